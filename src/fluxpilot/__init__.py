@@ -1,0 +1,19 @@
+"""fluxpilot: drone-based greenhouse-gas flux inference and flight planning.
+
+The numerical core flows one way: :mod:`~fluxpilot.scenario` -> :mod:`~fluxpilot.plume`
+(footprint) -> :mod:`~fluxpilot.assimilation` and :mod:`~fluxpilot.scores` ->
+environment -> agents -> evaluation -> report.
+"""
+
+from importlib.metadata import PackageNotFoundError, version as _version
+
+try:
+    __version__ = _version("fluxpilot")
+except PackageNotFoundError:  # pragma: no cover - running from a source tree
+    __version__ = "0.0.0+unknown"
+
+from fluxpilot.errors import FluxpilotError, ScenarioError  # noqa: E402
+from fluxpilot.scenario import PAPER, Scenario, load_scenario  # noqa: E402
+
+__all__ = ["PAPER", "FluxpilotError", "Scenario", "ScenarioError", "__version__",
+           "load_scenario"]

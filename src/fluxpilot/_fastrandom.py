@@ -1,0 +1,166 @@
+"""Random streams for the compiled kernels.
+
+The hot kernels draw about 10^10 normal deviates per training, one independent stream per
+flight so that the numbers do not depend on how many threads run. Each stream is an
+xoshiro256++ generator whose 256-bit state is expanded by splitmix64 from one 64-bit seed, and
+the seeds themselves are drawn from the single ``numpy.random.Generator`` the caller passes
+down (:func:`draw_seeds`). Normal deviates come from a 256-layer ziggurat
+(Marsaglia & Tsang 2000), the method numpy uses too.
+
+References: Blackman & Vigna, "Scrambled linear pseudorandom number generators", ACM TOMS 2021;
+Marsaglia & Tsang, "The ziggurat method for generating random variables", JSS 2000.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit, prange, uint64, float64, int64
+
+__all__ = ["draw_seeds", "normals_for_seeds", "standard_normal", "uniform"]
+
+
+def _ziggurat_tables(n: int = 256, r: float = 3.6541528853610088, v: float = 0.00492867323399):
+    """Layer edges ``x[0..n]`` (x[0] = v / f(r) is the base strip's virtual width) and f(x)."""
+    f = lambda t: math.exp(-0.5 * t * t)  # noqa: E731 - unnormalised normal density
+    x = np.zeros(n + 1)
+    x[0] = v / f(r)
+    x[1] = r
+    for i in range(2, n):
+        x[i] = math.sqrt(-2.0 * math.log(v / x[i - 1] + f(x[i - 1])))
+    x[n] = 0.0
+    return x, np.exp(-0.5 * x * x)
+
+
+_ZX, _ZF = _ziggurat_tables()
+_TWO53 = 1.0 / 9007199254740992.0
+
+
+@njit(inline="always")
+def _rotl(x, k):
+    return (x << uint64(k)) | (x >> uint64(64 - k))
+
+
+@njit(inline="always")
+def seed_state(seed, s):
+    """Fill the 4-word xoshiro state ``s`` from a 64-bit seed by splitmix64."""
+    z = uint64(seed)
+    for j in range(4):
+        z += uint64(0x9E3779B97F4A7C15)
+        w = z
+        w = (w ^ (w >> uint64(30))) * uint64(0xBF58476D1CE4E5B9)
+        w = (w ^ (w >> uint64(27))) * uint64(0x94D049BB133111EB)
+        s[j] = w ^ (w >> uint64(31))
+
+
+@njit(inline="always")
+def next_u64(s):
+    """xoshiro256++ step."""
+    result = _rotl(s[0] + s[3], 23) + s[0]
+    t = s[1] << uint64(17)
+    s[2] ^= s[0]
+    s[3] ^= s[1]
+    s[1] ^= s[2]
+    s[0] ^= s[3]
+    s[2] ^= t
+    s[3] = _rotl(s[3], 45)
+    return result
+
+
+@njit(inline="always")
+def next_uniform(s):
+    """Uniform on [0, 1) with 53 random bits."""
+    return float64(next_u64(s) >> uint64(11)) * _TWO53
+
+
+@njit(inline="always")
+def next_normal(s):
+    """Standard normal deviate by the ziggurat method."""
+    X = _ZX
+    FX = _ZF
+    while True:
+        r = next_u64(s)
+        i = int64(r & uint64(255))
+        x = float64(r >> uint64(11)) * _TWO53 * X[i]
+        if x < X[i + 1]:
+            break  # inside the layer's rectangle: ~98.8 % of draws
+        if i == 0:  # base strip beyond r: sample the tail exactly
+            while True:
+                xx = -math.log(1.0 - next_uniform(s)) / X[1]
+                yy = -math.log(1.0 - next_uniform(s))
+                if 2.0 * yy > xx * xx:
+                    break
+            x = X[1] + xx
+            break
+        if FX[i] + next_uniform(s) * (FX[i + 1] - FX[i]) < math.exp(-0.5 * x * x):
+            break
+    return x if (r >> uint64(8)) & uint64(1) else -x
+
+
+@njit(inline="always")
+def next_below(s, n):
+    """Uniform integer in [0, n) for small n (Lemire's multiply-shift, bias < n / 2**32)."""
+    return int64(((next_u64(s) >> uint64(32)) * uint64(n)) >> uint64(32))
+
+
+def draw_seeds(rng: np.random.Generator, n: int) -> np.ndarray:
+    """``n`` independent 64-bit stream seeds drawn from ``rng``, shape (n,) uint64."""
+    return rng.integers(0, np.iinfo(np.uint64).max, size=n, dtype=np.uint64, endpoint=True)
+
+
+@njit(parallel=True, cache=True)
+def _normals_rows(seeds, cols):
+    n = seeds.shape[0]
+    out = np.empty((n, cols))
+    for i in prange(n):
+        s = np.empty(4, dtype=np.uint64)
+        seed_state(seeds[i], s)
+        for j in range(cols):
+            out[i, j] = next_normal(s)
+    return out
+
+
+@njit(parallel=True, cache=True)
+def _uniform_rows(seeds, cols):
+    n = seeds.shape[0]
+    out = np.empty((n, cols))
+    for i in prange(n):
+        s = np.empty(4, dtype=np.uint64)
+        seed_state(seeds[i], s)
+        for j in range(cols):
+            out[i, j] = next_uniform(s)
+    return out
+
+
+def normals_for_seeds(seeds: np.ndarray, count: int) -> np.ndarray:
+    """The first ``count`` normals of each seed's stream, shape (len(seeds), count).
+
+    A kernel that seeds flight ``f`` with ``seeds[f]`` and draws ``count`` normals consumes
+    exactly row ``f``; tests use this to replay a kernel's randomness in plain numpy.
+    """
+    return _normals_rows(np.ascontiguousarray(seeds, dtype=np.uint64), int(count))
+
+
+def _rows(shape) -> tuple[int, int]:
+    shape = (shape,) if np.isscalar(shape) else tuple(shape)
+    size = int(np.prod(shape)) if shape else 1
+    cols = shape[-1] if shape and shape[-1] > 0 else 1
+    return (size // cols if cols else 0), cols
+
+
+def standard_normal(rng: np.random.Generator, shape) -> np.ndarray:
+    """Standard normal deviates of the given shape, seeded from ``rng`` (fast, parallel).
+
+    One stream per row of the last axis, so the values do not depend on the thread count.
+    """
+    shape = (shape,) if np.isscalar(shape) else tuple(shape)
+    rows, cols = _rows(shape)
+    return _normals_rows(draw_seeds(rng, rows), cols).reshape(shape)
+
+
+def uniform(rng: np.random.Generator, shape) -> np.ndarray:
+    """Uniform deviates on [0, 1) of the given shape, seeded from ``rng``."""
+    shape = (shape,) if np.isscalar(shape) else tuple(shape)
+    rows, cols = _rows(shape)
+    return _uniform_rows(draw_seeds(rng, rows), cols).reshape(shape)

@@ -1,0 +1,401 @@
+"""Data assimilation of concentration observations into a lognormal flux belief.
+
+Design note. The belief is an ensemble of log-fluxes ``u = ln(flux)`` shaped
+(flights, members). The forward model is linear in the flux, so the prediction of member ``m``
+at a cell with unit footprint ``k`` (ppm per mg m^-2 s^-1) is ``y_m = b + k exp(u_m)``.
+
+Each observation is assimilated by an iterative ensemble Kalman filter of the ES-MDA kind
+(Emerick & Reynolds 2013) with ``N_a`` iterations of inflation ``alpha``::
+
+    y_m  = b + k exp(u_m)
+    K    = cov(u, y) / (var(y) + alpha R)          # members' moments, ddof 0
+    u_m <- u_m + K (c + sqrt(alpha R) z_m - y_m),   z_m ~ N(0, 1) fresh per iteration
+
+For one scalar observation per flight the gain is a scalar, so there is no matrix inverse; the
+batched kernel (:func:`esmda_update`) runs all flights in parallel, each with its own random
+stream seeded from the caller's generator. :func:`esmda_update_reference` is the same update
+written plainly in numpy, for tests and the benchmark. :func:`esmda_flight` assimilates a whole
+flight's observations at once (field logs), and :func:`exact_posterior` gives the exact Bayesian
+posterior of one flight by quadrature, the yardstick for both.
+
+Notation: the public API says ``log_flux``, ``obs_ppm``, ``footprint``, ``obs_var``; the
+kernels use the paper's ``u``, ``c``, ``k``, ``R``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit, prange
+
+from fluxpilot import _fastrandom as fr
+
+__all__ = [
+    "Analysis",
+    "ExactPosterior",
+    "esmda_flight",
+    "esmda_update",
+    "esmda_update_reference",
+    "exact_posterior",
+    "prior_log_ensemble",
+]
+
+# Flights per parallel work item: big enough to amortise the scratch allocation, small enough
+# to balance two or more threads. Results never depend on it (one random stream per flight).
+_CHUNK = 64
+
+
+@dataclass(frozen=True)
+class Analysis:
+    """Result of one assimilation step.
+
+    Attributes
+    ----------
+    log_flux : ndarray, shape (flights, members)
+        Updated ensemble of ln(flux / (mg m^-2 s^-1)).
+    mean, sd : ndarray, shape (flights,)
+        Mean and ddof-0 standard deviation of ``log_flux`` over the members.
+    """
+
+    log_flux: np.ndarray
+    mean: np.ndarray
+    sd: np.ndarray
+
+
+def prior_log_ensemble(median: float, geometric_sd: float, flights: int, members: int,
+                       rng: np.random.Generator) -> np.ndarray:
+    """Draw a lognormal prior ensemble of log-fluxes, shape (flights, members).
+
+    ``u = ln(median) + ln(geometric_sd) z`` with ``z ~ N(0, 1)``; fluxes in mg m^-2 s^-1.
+    """
+    z = fr.standard_normal(rng, (int(flights), int(members)))
+    return math.log(median) + math.log(geometric_sd) * z
+
+
+@njit(parallel=True, cache=True)
+def _esmda_kernel(u, d, k, R, alpha, iterations, seeds, mean_out, sd_out):
+    # u: (F, M) updated in place; d = c - background: (F,); k: (F,); R: (F,).
+    F, M = u.shape
+    nchunks = (F + _CHUNK - 1) // _CHUNK
+    for ch in prange(nchunks):
+        s = np.empty(4, dtype=np.uint64)
+        e = np.empty(M)
+        for f in range(ch * _CHUNK, min(F, (ch + 1) * _CHUNK)):
+            fr.seed_state(seeds[f], s)
+            kf = k[f]
+            df = d[f]
+            aR = alpha * R[f]
+            sq = math.sqrt(aR)
+            for _ in range(iterations):
+                # moments of (u, e = exp u), shifted by member 0 for round-off safety
+                u0 = u[f, 0]
+                e0 = math.exp(u0)
+                su = 0.0
+                se = 0.0
+                sue = 0.0
+                see = 0.0
+                for m in range(M):
+                    em = math.exp(u[f, m])
+                    e[m] = em
+                    du = u[f, m] - u0
+                    de = em - e0
+                    su += du
+                    se += de
+                    sue += du * de
+                    see += de * de
+                mu = su / M
+                me = se / M
+                cov_uy = kf * (sue / M - mu * me)
+                var_y = kf * kf * (see / M - me * me)
+                gain = cov_uy / (var_y + aR)
+                for m in range(M):
+                    u[f, m] += gain * (df + sq * fr.next_normal(s) - kf * e[m])
+            u0 = u[f, 0]
+            su = 0.0
+            suu = 0.0
+            for m in range(M):
+                du = u[f, m] - u0
+                su += du
+                suu += du * du
+            mu = su / M
+            mean_out[f] = u0 + mu
+            sd_out[f] = math.sqrt(max(suu / M - mu * mu, 0.0))
+
+
+def _as_flights(name: str, value, flights: int) -> np.ndarray:
+    a = np.asarray(value, dtype=float)
+    if a.ndim == 0:
+        return np.full(flights, float(a))
+    if a.shape != (flights,):
+        raise ValueError(f"`{name}` must be a scalar or shaped (flights,) = ({flights},), "
+                         f"got shape {a.shape}")
+    return np.ascontiguousarray(a)
+
+
+def _check_ensemble(log_flux) -> np.ndarray:
+    u = np.asarray(log_flux, dtype=float)
+    if u.ndim != 2 or u.shape[1] < 2:
+        raise ValueError("`log_flux` must be shaped (flights, members) with members >= 2, "
+                         f"got shape {u.shape}")
+    return u
+
+
+def esmda_update(log_flux, obs_ppm, footprint, *, background_ppm: float, obs_var,
+                 iterations: int = 4, alpha: float | None = None,
+                 rng: np.random.Generator, out: np.ndarray | None = None) -> Analysis:
+    """Assimilate one scalar observation per flight by ES-MDA, all flights at once.
+
+    Parameters
+    ----------
+    log_flux : array_like, shape (flights, members)
+        Prior ensemble of ln(flux), flux in mg m^-2 s^-1. Not modified unless passed as ``out``.
+    obs_ppm : array_like, shape (flights,)
+        Observed concentration of each flight (ppm, background included).
+    footprint : array_like, shape (flights,) or scalar
+        Unit footprint of each flight's cell: ppm above background per mg m^-2 s^-1.
+    background_ppm : float
+        Background concentration (ppm).
+    obs_var : float or array_like, shape (flights,)
+        Observation error variance R (ppm^2).
+    iterations : int
+        ES-MDA iterations N_a (>= 1).
+    alpha : float, optional
+        Inflation of every iteration; defaults to ``iterations`` (so that sum 1/alpha = 1).
+    rng : numpy.random.Generator
+        Source of the perturbations (one 64-bit seed per flight is drawn from it).
+    out : ndarray, optional
+        Float64 C-contiguous array of the ensemble's shape to write the result into (may be
+        ``log_flux`` itself, for an in-place update).
+
+    Returns
+    -------
+    Analysis
+        ``log_flux`` (flights, members) and its mean and sd (flights,).
+
+    Examples
+    --------
+    >>> rng = np.random.default_rng(1)
+    >>> u = prior_log_ensemble(100.0, 3.0, flights=2, members=100, rng=rng)
+    >>> a = esmda_update(u, [600.0, 600.0], [0.8, 0.8], background_ppm=400.0, obs_var=75.0,
+    ...                  rng=rng)
+    >>> bool(np.all(np.abs(np.exp(a.mean) - 250.0) < 25.0))   # 400 + 0.8 * 250 = 600 ppm
+    True
+    """
+    u = _check_ensemble(log_flux)
+    flights, _ = u.shape
+    c = _as_flights("obs_ppm", obs_ppm, flights)
+    k = _as_flights("footprint", footprint, flights)
+    R = _as_flights("obs_var", obs_var, flights)
+    iterations = int(iterations)
+    if iterations < 1:
+        raise ValueError(f"`iterations` must be >= 1, got {iterations}")
+    alpha = float(iterations if alpha is None else alpha)
+    if not alpha > 0:
+        raise ValueError(f"`alpha` must be > 0, got {alpha}")
+    if np.any(~(R > 0)):
+        raise ValueError("`obs_var` must be > 0")
+    if out is None:
+        out = np.array(u, dtype=float, order="C", copy=True)
+    else:
+        if out.shape != u.shape or out.dtype != np.float64 or not out.flags.c_contiguous:
+            raise ValueError("`out` must be a C-contiguous float64 array of shape "
+                             f"{u.shape}")
+        if out is not log_flux:
+            out[...] = u
+    mean = np.empty(flights)
+    sd = np.empty(flights)
+    _esmda_kernel(out, c - float(background_ppm), k, R, alpha, iterations,
+                  fr.draw_seeds(rng, flights), mean, sd)
+    return Analysis(out, mean, sd)
+
+
+def esmda_update_reference(log_flux, obs_ppm, footprint, *, background_ppm: float, obs_var,
+                           alpha: float, normals) -> Analysis:
+    """The ES-MDA update of :func:`esmda_update` in plain numpy, with given perturbations.
+
+    Parameters
+    ----------
+    normals : array_like, shape (iterations, flights, members)
+        Standard normal perturbations ``z`` of each iteration.
+
+    Other parameters are those of :func:`esmda_update` (``obs_var`` scalar or (flights,)).
+    """
+    u = _check_ensemble(log_flux).copy()
+    z = np.asarray(normals, dtype=float)
+    c = np.asarray(obs_ppm, dtype=float)[:, None]
+    k = np.asarray(footprint, dtype=float)
+    k = (k[:, None] if k.ndim else k)
+    R = np.asarray(obs_var, dtype=float)
+    R = R[:, None] if R.ndim else R
+    for zi in z:
+        y = background_ppm + k * np.exp(u)
+        du = u - u.mean(axis=1, keepdims=True)
+        dy = y - y.mean(axis=1, keepdims=True)
+        gain = (du * dy).mean(axis=1, keepdims=True) / ((dy * dy).mean(axis=1, keepdims=True)
+                                                        + alpha * R)
+        u = u + gain * (c + np.sqrt(alpha * R) * zi - y)
+    return Analysis(u, u.mean(axis=1), u.std(axis=1))
+
+
+def esmda_flight(log_flux, obs_ppm, footprint, *, background_ppm: float, obs_var,
+                 iterations: int = 4, alpha: float | None = None,
+                 rng: np.random.Generator, log_bounds: tuple[float, float] | None = None
+                 ) -> Analysis:
+    """Assimilate all observations of each flight together by ES-MDA.
+
+    Parameters
+    ----------
+    log_flux : array_like, shape (flights, members)
+        Prior ensemble of ln(flux), flux in mg m^-2 s^-1.
+    obs_ppm, footprint : array_like, shape (flights, n_obs)
+        Observations (ppm) and the unit footprints of their cells (ppm per mg m^-2 s^-1).
+    obs_var : float or array_like, shape (flights, n_obs)
+        Error variance of each observation (ppm^2); observations are independent.
+    iterations, alpha, rng
+        As in :func:`esmda_update`.
+    log_bounds : (float, float), optional
+        Clip the log-flux ensemble to this range after every iteration. Field data far
+        outside what the prior expects can otherwise drive members to overflow.
+
+    Returns
+    -------
+    Analysis
+    """
+    u = _check_ensemble(log_flux).copy()
+    flights, members = u.shape
+    c = np.asarray(obs_ppm, dtype=float)
+    if c.ndim == 1:
+        c = c[None, :]
+    if c.shape[0] != flights:
+        raise ValueError(f"`obs_ppm` must be shaped (flights, n_obs) with flights = {flights}, "
+                         f"got {c.shape}")
+    k = np.broadcast_to(np.asarray(footprint, dtype=float), c.shape)
+    R = np.broadcast_to(np.asarray(obs_var, dtype=float), c.shape)
+    if np.any(~(R > 0)):
+        raise ValueError("`obs_var` must be > 0")
+    alpha = float(iterations if alpha is None else alpha)
+    for _ in range(int(iterations)):
+        y = background_ppm + k[:, :, None] * np.exp(u)[:, None, :]     # (F, n, M)
+        A = u - u.mean(axis=1, keepdims=True)                          # (F, M)
+        B = y - y.mean(axis=2, keepdims=True)                          # (F, n, M)
+        c_uy = np.einsum("fnm,fm->fn", B, A) / members                 # (F, n)
+        c_yy = np.einsum("fnm,fpm->fnp", B, B) / members               # (F, n, n)
+        S = c_yy + alpha * R[:, :, None] * np.eye(c.shape[1])
+        z = rng.standard_normal(y.shape)
+        innov = c[:, :, None] + np.sqrt(alpha * R)[:, :, None] * z - y
+        u = u + np.einsum("fn,fnm->fm", c_uy, np.linalg.solve(S, innov))
+        if log_bounds is not None:
+            u = np.clip(u, *log_bounds)
+    return Analysis(u, u.mean(axis=1), u.std(axis=1))
+
+
+@dataclass(frozen=True)
+class ExactPosterior:
+    """Posterior of the flux on a fine grid of log-fluxes.
+
+    Attributes
+    ----------
+    log_flux : ndarray, shape (n,)
+        Grid of ln(flux), uniformly spaced.
+    density : ndarray, shape (n,)
+        Posterior density of ln(flux) on the grid (integrates to 1 over ``log_flux``).
+    """
+
+    log_flux: np.ndarray
+    density: np.ndarray
+
+    @property
+    def flux(self) -> np.ndarray:
+        """Grid of fluxes (mg m^-2 s^-1)."""
+        return np.exp(self.log_flux)
+
+    @property
+    def flux_density(self) -> np.ndarray:
+        """Posterior density of the flux itself (per mg m^-2 s^-1) on :attr:`flux`."""
+        return self.density / self.flux
+
+    def cdf(self) -> np.ndarray:
+        """Cumulative distribution on the grid (trapezoidal), from 0 to 1."""
+        h = np.diff(self.log_flux)
+        c = np.concatenate([[0.0], np.cumsum(0.5 * h * (self.density[1:] + self.density[:-1]))])
+        return c / c[-1]
+
+    def quantile(self, q) -> np.ndarray:
+        """Flux quantile(s) (mg m^-2 s^-1) for probabilities ``q``."""
+        return np.exp(np.interp(q, self.cdf(), self.log_flux))
+
+    @property
+    def median(self) -> float:
+        return float(self.quantile(0.5))
+
+    def _expect(self, g) -> float:
+        return float(np.trapezoid(g * self.density, self.log_flux))
+
+    @property
+    def mean(self) -> float:
+        """Posterior mean flux (mg m^-2 s^-1)."""
+        return self._expect(np.exp(self.log_flux))
+
+    @property
+    def mean_log(self) -> float:
+        return self._expect(self.log_flux)
+
+    @property
+    def sd_log(self) -> float:
+        m = self.mean_log
+        return math.sqrt(max(self._expect((self.log_flux - m) ** 2), 0.0))
+
+
+def _log_posterior(u, info, score, mu0, s0):
+    # The likelihood is Gaussian in the flux, so it needs only two sufficient statistics:
+    # -1/2 sum (c_i - b - k_i phi)^2 / R_i = -1/2 info phi^2 + score phi + const.
+    phi = np.exp(u)
+    return -0.5 * ((u - mu0) / s0) ** 2 - 0.5 * info * phi**2 + score * phi
+
+
+def exact_posterior(obs_ppm, footprint, *, background_ppm: float, obs_var, prior_median: float,
+                    prior_geometric_sd: float, points: int = 4001) -> ExactPosterior:
+    """Exact Bayesian posterior of one flight's flux by quadrature.
+
+    Prior ln(flux) ~ N(ln median, ln(gsd)^2); likelihood of independent Gaussian observations
+    ``c_i ~ N(b + k_i flux, R_i)``. The log-posterior is evaluated on a coarse grid over the
+    prior's +-12 sd, then on ``points`` nodes over the region within 50 nats of its maximum.
+
+    Parameters
+    ----------
+    obs_ppm, footprint : array_like, shape (n_obs,)
+        Observations (ppm) and unit footprints of their cells (ppm per mg m^-2 s^-1).
+    obs_var : float or array_like, shape (n_obs,)
+        Error variance of each observation (ppm^2).
+    prior_median, prior_geometric_sd : float
+        Lognormal prior (mg m^-2 s^-1).
+
+    Examples
+    --------
+    With no informative observation (zero footprint) the posterior is the prior:
+
+    >>> p = exact_posterior([400.0], [0.0], background_ppm=400.0, obs_var=75.0,
+    ...                     prior_median=100.0, prior_geometric_sd=3.0)
+    >>> round(p.median, 3), round(p.sd_log, 4)
+    (100.0, 1.0986)
+    """
+    c = np.atleast_1d(np.asarray(obs_ppm, dtype=float))
+    k = np.broadcast_to(np.asarray(footprint, dtype=float), c.shape)
+    R = np.broadcast_to(np.asarray(obs_var, dtype=float), c.shape)
+    mu0 = math.log(prior_median)
+    s0 = math.log(prior_geometric_sd)
+    info = float(np.sum(k * k / R))
+    score = float(np.sum(k * (c - background_ppm) / R))
+    coarse = np.linspace(mu0 - 12 * s0, mu0 + 12 * s0, 40001)
+    lp = _log_posterior(coarse, info, score, mu0, s0)
+    keep = np.flatnonzero(lp > lp.max() - 50.0)
+    step = coarse[1] - coarse[0]
+    lo = coarse[max(keep[0] - 1, 0)] - step
+    hi = coarse[min(keep[-1] + 1, coarse.size - 1)] + step
+    grid = np.linspace(lo, hi, int(points))
+    lp = _log_posterior(grid, info, score, mu0, s0)
+    dens = np.exp(lp - lp.max())
+    dens /= np.trapezoid(dens, grid)
+    return ExactPosterior(grid, dens)

@@ -1,0 +1,115 @@
+"""Scores of an ensemble belief: CRPS, KL divergence and entropy of lognormal fits.
+
+All functions are batched: the members are the last axis, every other axis (flights first)
+broadcasts. Fluxes are in mg m^-2 s^-1 unless a docstring says otherwise.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["crps_ensemble", "entropy_lognormal", "kl_normal", "lognormal_fit"]
+
+
+def crps_ensemble(ensemble, observation):
+    """Continuous ranked probability score of an ensemble against an observed value.
+
+    The empirical-CDF form (what ``properscoring.crps_ensemble`` computes, not the "fair" one):
+
+    .. math:: \\mathrm{CRPS} = \\frac{1}{N}\\sum_i |X_i - y| - \\frac{1}{2N^2}\\sum_{i,j}|X_i - X_j|
+
+    computed in O(N log N) by sorting: with :math:`X_{(1)} \\le \\dots \\le X_{(N)}`,
+    :math:`\\sum_{i,j}|X_i - X_j| = 2\\sum_k (2k - N - 1) X_{(k)}`.
+
+    Parameters
+    ----------
+    ensemble : array_like, shape (..., members)
+        Ensemble values (e.g. flux, mg m^-2 s^-1).
+    observation : array_like, shape (...)
+        Verifying value(s), broadcast against ``ensemble[..., 0]``.
+
+    Returns
+    -------
+    ndarray, shape (...)
+        CRPS in the unit of the ensemble; >= 0, and 0 only for a degenerate ensemble at the
+        observation.
+
+    References
+    ----------
+    Hersbach (2000), Weather and Forecasting 15, 559-570.
+
+    Examples
+    --------
+    >>> float(crps_ensemble([250.0, 250.0, 250.0], 250.0))
+    0.0
+    >>> round(float(crps_ensemble([1.0, 2.0, 3.0], 2.0)), 6)   # 2/3 - 8/18
+    0.222222
+    """
+    x = np.asarray(ensemble, dtype=float)
+    y = np.asarray(observation, dtype=float)
+    if x.ndim == 0 or x.shape[-1] == 0:
+        raise ValueError(f"`ensemble` needs a members axis with >= 1 member, got shape {x.shape}")
+    try:
+        np.broadcast_shapes(x.shape[:-1], y.shape)
+    except ValueError:
+        raise ValueError(f"ensemble shape {x.shape} and observation shape {y.shape} are not "
+                         "compatible: the observation broadcasts against ensemble[..., 0]") from None
+    n = x.shape[-1]
+    xs = np.sort(x, axis=-1)
+    spread_weights = (2.0 * np.arange(1, n + 1) - n - 1) / (n * n)
+    absdev = np.abs(xs - y[..., None]).mean(axis=-1)
+    # shifting by the smallest member (the weights sum to zero) makes a degenerate ensemble's
+    # spread exactly 0; the clip removes round-off below the true minimum of 0
+    spread = (xs - xs[..., :1]) @ spread_weights
+    return np.maximum(absdev - spread, 0.0)
+
+
+def lognormal_fit(ensemble):
+    """Mean and standard deviation (ddof 0) of ln(ensemble) over the members axis.
+
+    Parameters
+    ----------
+    ensemble : array_like, shape (..., members), > 0
+
+    Returns
+    -------
+    mean, sd : ndarray, shape (...)
+    """
+    u = np.log(np.asarray(ensemble, dtype=float))
+    return u.mean(axis=-1), u.std(axis=-1)
+
+
+def kl_normal(mean_q, sd_q, mean_p, sd_p):
+    """KL divergence KL(q || p) between two normal distributions (nats).
+
+    Applied to the normal fits of ln(flux) it is the KL between the two lognormal fits:
+
+    .. math:: \\ln\\frac{s_p}{s_q} + \\frac{s_q^2 + (m_q - m_p)^2}{2 s_p^2} - \\frac{1}{2}
+
+    Examples
+    --------
+    >>> float(kl_normal(0.0, 1.0, 0.0, 1.0))
+    0.0
+    >>> round(float(kl_normal(1.0, 1.0, 0.0, 1.0)), 3)
+    0.5
+    """
+    mq, sq, mp, sp = (np.asarray(a, dtype=float) for a in (mean_q, sd_q, mean_p, sd_p))
+    return np.log(sp / sq) + (sq**2 + (mq - mp) ** 2) / (2.0 * sp**2) - 0.5
+
+
+def entropy_lognormal(mean_log, sd_log):
+    """Differential entropy (nats) of a lognormal with log-mean ``m`` and log-sd ``s``.
+
+    :math:`H = m + \\tfrac12 \\ln(2 \\pi e s^2)`, for the flux in mg m^-2 s^-1. H falls when the
+    median falls as well as when the spread does.
+
+    Examples
+    --------
+    >>> from scipy import stats
+    >>> h = entropy_lognormal(np.log(100.0), np.log(3.0))
+    >>> bool(np.isclose(h, stats.lognorm(s=np.log(3.0), scale=100.0).entropy()))
+    True
+    """
+    m = np.asarray(mean_log, dtype=float)
+    s = np.asarray(sd_log, dtype=float)
+    return m + 0.5 * np.log(2.0 * np.pi * np.e * s**2)

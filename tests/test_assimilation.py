@@ -1,0 +1,159 @@
+"""ES-MDA against its numpy reference and the exact posterior; the exact posterior itself."""
+
+import math
+
+import numpy as np
+import pytest
+from scipy import integrate
+
+from fluxpilot import _fastrandom as fr
+from fluxpilot import assimilation as A
+from fluxpilot import plume, sensing
+from fluxpilot.scenario import PAPER
+
+K = plume.unit_footprint(PAPER)
+SD = PAPER.sensor.observation_sd_ppm
+HOTSPOT_PATH = [(0, 9), (1, 9), (2, 9), (2, 8)] + [(2, 7)] * 12  # upwind start, then hover
+
+
+def _flights(path, flights, truth, rng):
+    kk = np.array([K[c] for c in path])
+    obs = np.stack([sensing.observe(np.full(flights, truth), np.full(flights, kc),
+                                    background_ppm=400.0, sd_ppm=SD, rng=rng) for kc in kk], axis=1)
+    return kk, obs
+
+
+def test_kernel_equals_numpy_reference_with_the_same_normals():
+    rng = np.random.default_rng(11)
+    F, M, iters = 37, 100, 4
+    u = A.prior_log_ensemble(100.0, 3.0, F, M, rng)
+    k = rng.uniform(0.0, 0.9, F)
+    c = 400.0 + k * 250.0 + rng.normal(0, SD, F)
+    R = rng.uniform(50, 100, F)
+    got = A.esmda_update(u, c, k, background_ppm=400.0, obs_var=R, iterations=iters,
+                         rng=np.random.default_rng(99))
+    seeds = fr.draw_seeds(np.random.default_rng(99), F)
+    z = fr.normals_for_seeds(seeds, iters * M).reshape(F, iters, M).transpose(1, 0, 2)
+    ref = A.esmda_update_reference(u, c, k, background_ppm=400.0, obs_var=R, alpha=4.0, normals=z)
+    np.testing.assert_allclose(got.log_flux, ref.log_flux, rtol=1e-11, atol=1e-11)
+    np.testing.assert_allclose(got.mean, ref.mean, rtol=1e-11)
+    np.testing.assert_allclose(got.sd, ref.sd, rtol=1e-9)
+
+
+def test_same_seed_same_numbers_and_input_untouched():
+    u = A.prior_log_ensemble(100.0, 3.0, 64, 100, np.random.default_rng(1))
+    u0 = u.copy()
+    kw = dict(background_ppm=400.0, obs_var=75.0)
+    a = A.esmda_update(u, np.full(64, 550.0), np.full(64, 0.8), rng=np.random.default_rng(5), **kw)
+    b = A.esmda_update(u, np.full(64, 550.0), np.full(64, 0.8), rng=np.random.default_rng(5), **kw)
+    np.testing.assert_array_equal(a.log_flux, b.log_flux)
+    np.testing.assert_array_equal(u, u0)
+    assert a.log_flux.dtype == np.float64
+    c = A.esmda_update(u, np.full(64, 550.0), np.full(64, 0.8), rng=np.random.default_rng(6), **kw)
+    assert not np.array_equal(a.log_flux, c.log_flux)
+    # in place
+    A.esmda_update(u, np.full(64, 550.0), np.full(64, 0.8), rng=np.random.default_rng(5), out=u, **kw)
+    np.testing.assert_array_equal(u, a.log_flux)
+
+
+def test_zero_footprint_leaves_the_belief_alone():
+    u = A.prior_log_ensemble(100.0, 3.0, 8, 100, np.random.default_rng(2))
+    a = A.esmda_update(u, np.full(8, 400.0), 0.0, background_ppm=400.0, obs_var=75.0,
+                       rng=np.random.default_rng(3))
+    np.testing.assert_array_equal(a.log_flux, u)
+
+
+def test_posterior_moves_toward_the_truth_and_narrows():
+    rng = np.random.default_rng(21)
+    F, truth = 400, 250.0
+    kk, obs = _flights(HOTSPOT_PATH, F, truth, rng)
+    u = A.prior_log_ensemble(100.0, 3.0, F, 100, rng)
+    errs, sds = [], []
+    for t in range(len(HOTSPOT_PATH)):
+        a = A.esmda_update(u, obs[:, t], np.full(F, kk[t]), background_ppm=400.0, obs_var=SD**2,
+                           rng=rng, out=u)
+        errs.append(np.mean(np.abs(np.exp(a.mean) - truth)))
+        sds.append(np.mean(a.sd))
+    assert errs[-1] < 0.05 * abs(100.0 - truth)
+    # after the first hotspot observation every further one narrows the belief
+    assert np.all(np.diff(sds[4:]) < 0)
+    assert sds[-1] < 0.5 * sds[4] < math.log(3.0)
+
+
+def _gap(path, flights, seed):
+    rng = np.random.default_rng(seed)
+    kk, obs = _flights(path, flights, 250.0, rng)
+    u = A.prior_log_ensemble(100.0, 3.0, flights, 100, rng)
+    for t in range(len(path)):
+        A.esmda_update(u, obs[:, t], np.full(flights, kk[t]), background_ppm=400.0, obs_var=SD**2,
+                       rng=rng, out=u)
+    rel, ratio = [], []
+    for f in range(flights):
+        ex = A.exact_posterior(obs[f], kk, background_ppm=400.0, obs_var=SD**2,
+                               prior_median=100.0, prior_geometric_sd=3.0)
+        rel.append(math.exp(np.median(u[f])) / ex.median - 1.0)
+        ratio.append(np.std(u[f]) / ex.sd_log)
+    return np.array(rel), np.array(ratio)
+
+
+def test_sequential_esmda_agrees_with_the_exact_posterior_on_a_paper_flight():
+    rel, ratio = _gap(HOTSPOT_PATH, 300, seed=31)
+    assert np.mean(np.abs(rel)) < 0.006       # measured 0.25 % over 1000 flights
+    assert abs(np.mean(rel)) < 0.002
+    assert 0.95 < np.median(ratio) < 1.08     # measured 1.01
+
+
+def test_whole_flight_esmda_agrees_with_the_exact_posterior():
+    rng = np.random.default_rng(41)
+    F = 200
+    kk, obs = _flights(HOTSPOT_PATH, F, 250.0, rng)
+    u = A.prior_log_ensemble(100.0, 3.0, F, 100, rng)
+    a = A.esmda_flight(u, obs, np.broadcast_to(kk, obs.shape), background_ppm=400.0,
+                       obs_var=SD**2, rng=rng)
+    rel = []
+    for f in range(F):
+        ex = A.exact_posterior(obs[f], kk, background_ppm=400.0, obs_var=SD**2,
+                               prior_median=100.0, prior_geometric_sd=3.0)
+        rel.append(math.exp(np.median(a.log_flux[f])) / ex.median - 1.0)
+    assert np.mean(np.abs(rel)) < 0.02
+
+
+def test_exact_posterior_against_adaptive_quadrature():
+    obs = np.array([420.0, 455.0, 610.0])
+    kk = np.array([K[3, 6], K[2, 6], K[2, 7]])
+    ex = A.exact_posterior(obs, kk, background_ppm=400.0, obs_var=75.0, prior_median=100.0,
+                           prior_geometric_sd=3.0)
+
+    def unnorm(u):
+        resid = obs - 400.0 - kk * math.exp(u)
+        return math.exp(-0.5 * ((u - math.log(100)) / math.log(3)) ** 2 - 0.5 * np.sum(resid**2) / 75.0)
+
+    z, _ = integrate.quad(unnorm, 0.0, 10.0, points=[5.5], limit=200)
+    mean, _ = integrate.quad(lambda u: math.exp(u) * unnorm(u) / z, 0.0, 10.0, points=[5.5],
+                             limit=200)
+    assert ex.mean == pytest.approx(mean, rel=1e-6)
+    half, _ = integrate.quad(lambda u: unnorm(u) / z, 0.0, math.log(ex.median), limit=200)
+    assert half == pytest.approx(0.5, abs=1e-5)
+    q = ex.quantile([0.05, 0.95])
+    assert q[0] < ex.median < q[1]
+
+
+def test_exact_posterior_prior_only_is_lognormal():
+    ex = A.exact_posterior([400.0], [0.0], background_ppm=400.0, obs_var=75.0,
+                           prior_median=100.0, prior_geometric_sd=3.0)
+    assert ex.median == pytest.approx(100.0, rel=1e-6)
+    assert ex.mean == pytest.approx(100.0 * math.exp(0.5 * math.log(3) ** 2), rel=1e-5)
+    assert ex.quantile(0.95) == pytest.approx(100.0 * 3 ** 1.6448536, rel=1e-4)
+
+
+def test_bad_shapes():
+    u = np.zeros((4, 10))
+    with pytest.raises(ValueError, match="obs_ppm"):
+        A.esmda_update(u, np.zeros(3), 0.5, background_ppm=400.0, obs_var=75.0,
+                       rng=np.random.default_rng(0))
+    with pytest.raises(ValueError, match="members"):
+        A.esmda_update(np.zeros((4, 1)), np.zeros(4), 0.5, background_ppm=400.0, obs_var=75.0,
+                       rng=np.random.default_rng(0))
+    with pytest.raises(ValueError, match="obs_var"):
+        A.esmda_update(u, np.zeros(4), 0.5, background_ppm=400.0, obs_var=0.0,
+                       rng=np.random.default_rng(0))

@@ -1,0 +1,69 @@
+"""`fluxpilot field` and scenario errors on the command line."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from fluxpilot.cli import main
+
+
+def test_field_table(capsys):
+    assert main(["field"]) == 0
+    out = capsys.readouterr().out
+    assert "peak 604.1 ppm in cell (2, 7)" in out
+    assert "604.1" in out.splitlines()[5]  # row y = 7 (north at the top: 9, 8, 7)
+
+
+def test_field_json_indexed_x_y(capsys):
+    assert main(["field", "--json", "--flux", "100"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert data["flux"] == 100.0
+    f = np.array(data["field_ppm"])
+    assert f.shape == (10, 10)
+    assert np.unravel_index(f.argmax(), f.shape) == (2, 7)
+    assert f[2, 7] == pytest.approx(400 + (604.05 - 400) * 100 / 250, abs=0.05)
+
+
+def test_field_plot_and_force(tmp_path, capsys):
+    out = tmp_path / "field.png"
+    assert main(["field", "--plot", str(out)]) == 0
+    data = out.read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10000
+    assert main(["field", "--plot", str(out)]) == 2
+    assert "--force" in capsys.readouterr().err
+    assert main(["field", "--plot", str(out), "--force"]) == 0
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temp file left
+
+
+def test_scenario_file_changes_the_field(tmp_path, capsys):
+    s = tmp_path / "west.toml"
+    s.write_text("[weather]\nwind_direction_deg = 270\n")
+    assert main(["field", "--json", "--scenario", str(s)]) == 0
+    f = np.array(json.loads(capsys.readouterr().out)["field_ppm"])
+    i, j = np.unravel_index(f.argmax(), f.shape)
+    assert j == 8
+
+
+def test_bad_scenario_exits_2_without_traceback(tmp_path):
+    s = tmp_path / "bad.toml"
+    s.write_text("[weather]\nwind_speed_m_s = -3\n")
+    r = subprocess.run([sys.executable, "-m", "fluxpilot.cli", "field", "--scenario", str(s)],
+                       capture_output=True, text=True)
+    assert r.returncode == 2
+    assert "Traceback" not in r.stderr
+    assert "line 2" in r.stderr and "weather.wind_speed_m_s" in r.stderr and "> 0" in r.stderr
+    assert r.stdout == ""
+
+
+def test_bad_flag_exits_2(capsys):
+    with pytest.raises(SystemExit) as info:
+        main(["field", "--flux", "-5"])
+    assert info.value.code == 2
+
+
+def test_scenario_command_prints_resolved_toml(capsys):
+    assert main(["scenario"]) == 0
+    assert "wind_direction_deg = 320.0" in capsys.readouterr().out

@@ -1,0 +1,127 @@
+"""Scenario: paper defaults, TOML overrides, validation messages."""
+
+import math
+import tomllib
+
+import pytest
+
+from fluxpilot.errors import ScenarioError
+from fluxpilot.scenario import (PAPER, Prior, load_scenario, parse_stability, resolve_start,
+                                scenario_from_mapping, scenario_to_toml)
+
+
+def test_paper_values():
+    s = PAPER
+    assert (s.grid.nx, s.grid.ny, s.grid.cell_size_m, s.grid.altitude_m) == (10, 10, 100.0, 10.0)
+    assert (s.source.x_m, s.source.y_m, s.source.z_m) == (150.0, 850.0, 0.0)
+    assert s.source_cell == (1, 8)
+    w = s.weather
+    assert (w.wind_speed_m_s, w.wind_direction_deg, w.stability, w.background_ppm) == (4.0, 320.0, 2, 400.0)
+    assert (w.temperature_k, w.pressure_pa, s.gas.molar_mass_g_mol) == (298.15, 101325.0, 44.01)
+    assert s.sensor.observation_sd_ppm == pytest.approx(30 / math.sqrt(12))
+    assert s.sensor.observation_sd_ppm**2 == pytest.approx(75.0)
+    assert s.sensor.sampling_time_s == 120.0
+    assert (s.prior.median, s.prior.geometric_sd) == (100.0, 3.0)
+    assert s.prior.mode == pytest.approx(29.9, abs=0.05)
+    assert (s.assimilation.members, s.assimilation.iterations, s.assimilation.alpha) == (100, 4, 4.0)
+    assert s.flight.observations == 16 and s.flight.moves == 15
+    assert (s.training.flux_min, s.training.flux_max) == (200.0, 300.0)
+    assert s.starts == {"upwind": (0, 9), "crosswind": (0, 0), "downwind": (9, 0)}
+
+
+def test_toml_round_trip(tmp_path):
+    text = scenario_to_toml(PAPER)
+    assert scenario_from_mapping(tomllib.loads(text)) == PAPER
+    p = tmp_path / "s.toml"
+    p.write_text(text)
+    assert load_scenario(p) == PAPER
+
+
+def test_partial_override(tmp_path):
+    p = tmp_path / "site.toml"
+    p.write_text('name = "site"\n[weather]\nwind_speed_m_s = 6\nstability = "D"\n'
+                 '[starts]\nnorth = [5, 9]\n')
+    s = load_scenario(p)
+    assert s.name == "site" and s.weather.wind_speed_m_s == 6.0 and s.weather.stability == 4
+    assert s.weather.wind_direction_deg == 320.0  # untouched keys keep the paper's values
+    assert s.starts["north"] == (5, 9) and s.starts["upwind"] == (0, 9)
+
+
+def test_prior_by_mode():
+    s = scenario_from_mapping({"prior": {"median": 100.0, "mode": 100 * math.exp(-math.log(3) ** 2)}})
+    assert s.prior.geometric_sd == pytest.approx(3.0, rel=1e-12)
+
+
+@pytest.mark.parametrize("value, expected", [(1, 1), (6, 6), ("A", 1), ("f", 6), ("neutral", 4),
+                                             (3.0, 3)])
+def test_stability_names(value, expected):
+    assert parse_stability(value) == expected
+
+
+@pytest.mark.parametrize("text, key, fragment", [
+    ("[weather]\nstability = 7\n", "weather.stability", "1-6 or A-F"),
+    ("[weather]\nstability = \"G\"\n", "weather.stability", "1-6 or A-F"),
+    ("[weather]\nwind_speed_m_s = 0\n", "weather.wind_speed_m_s", "> 0"),
+    ("[weather]\nwind_direction_deg = 360\n", "weather.wind_direction_deg", "< 360"),
+    ("[weather]\nwind_direction_deg = -1\n", "weather.wind_direction_deg", ">= 0"),
+    ("[source]\nx_m = 5000\n", "source.x_m", "inside the domain"),
+    ("[starts]\nupwind = [10, 9]\n", "starts.upwind", "inside the grid"),
+    ("[assimilation]\nmembers = 1\n", "assimilation.members", ">= 2"),
+    ("[assimilation]\niterations = 0\n", "assimilation.iterations", ">= 1"),
+    ("[sensor]\nnoise_sd_ppm = 0\n", "sensor.noise_sd_ppm", "> 0"),
+    ("[prior]\nmedian = -5\n", "prior.median", "> 0"),
+    ("[prior]\nmode = 200\n", "prior.mode", "< prior.median"),
+    ("[weather]\nwind_speed_m_s = \"fast\"\n", "weather.wind_speed_m_s", "number"),
+    ("[grid]\nnx = 2.5\n", "grid.nx", "integer"),
+    ("[training]\nflux_min = 300\nflux_max = 200\n", "training.flux_max", ">= training.flux_min"),
+])
+def test_bad_values_name_key_value_and_line(tmp_path, text, key, fragment):
+    p = tmp_path / "bad.toml"
+    p.write_text("# a comment\n" + text)
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(p)
+    err = info.value
+    assert err.key == key
+    msg = str(err)
+    assert str(p) in msg and key in msg and fragment in msg
+    assert err.line is not None and err.line >= 2
+
+
+def test_unknown_key_did_you_mean(tmp_path):
+    p = tmp_path / "typo.toml"
+    p.write_text("[weather]\nwind_sped_m_s = 3\n")
+    with pytest.raises(ScenarioError, match=r"did you mean 'weather.wind_speed_m_s'") as info:
+        load_scenario(p)
+    assert info.value.line == 2
+    with pytest.raises(ScenarioError, match="did you mean 'weather'"):
+        scenario_from_mapping({"wheather": {}})
+
+
+def test_unreadable_files(tmp_path):
+    with pytest.raises(ScenarioError, match="not found"):
+        load_scenario(tmp_path / "missing.toml")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[weather\n")
+    with pytest.raises(ScenarioError, match="invalid TOML") as info:
+        load_scenario(bad)
+    assert info.value.line == 1
+    binary = tmp_path / "bin.toml"
+    binary.write_bytes(b"\xff\xfe\x00")
+    with pytest.raises(ScenarioError, match="UTF-8"):
+        load_scenario(binary)
+    with pytest.raises(ScenarioError, match="directory"):
+        load_scenario(tmp_path)
+
+
+def test_prior_validation_direct():
+    with pytest.raises(ScenarioError, match="geometric_sd"):
+        Prior(geometric_sd=1.0)
+
+
+def test_resolve_start():
+    assert resolve_start(PAPER, "upwind") == (0, 9)
+    assert resolve_start(PAPER, "3,4") == (3, 4)
+    with pytest.raises(ScenarioError, match="upwind, crosswind, downwind"):
+        resolve_start(PAPER, "sideways")
+    with pytest.raises(ScenarioError, match="inside the grid"):
+        resolve_start(PAPER, "10,0")
