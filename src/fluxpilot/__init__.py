@@ -17,3 +17,15 @@ from fluxpilot.scenario import PAPER, Scenario, load_scenario  # noqa: E402
 
 __all__ = ["PAPER", "FluxpilotError", "Scenario", "ScenarioError", "__version__",
            "load_scenario"]
+
+
+def _register_gymnasium_env() -> None:
+    # Registering needs only the entry-point strings: fluxpilot.env is imported on first make().
+    import gymnasium
+
+    if "fluxpilot/DroneFlux-v0" not in gymnasium.registry:
+        gymnasium.register(id="fluxpilot/DroneFlux-v0", entry_point="fluxpilot.env:DroneFluxEnv",
+                           vector_entry_point="fluxpilot.env:DroneFluxVectorEnv")
+
+
+_register_gymnasium_env()

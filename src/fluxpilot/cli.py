@@ -114,6 +114,163 @@ def cmd_scenario(args) -> int:
     return 0
 
 
+def _format_path(path) -> str:
+    return " ".join(f"({x},{y})" for x, y in path)
+
+
+def _decay(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number in (0, 1], got {text!r}") from None
+    if not 0 < v <= 1:
+        raise argparse.ArgumentTypeError(f"expected a number in (0, 1], got {text!r}")
+    return v
+
+
+def _train_config(args, base=None):
+    from dataclasses import replace
+
+    from fluxpilot.qlearning import QLearningConfig
+
+    given = {k: v for k, v in dict(reward=args.reward, episodes=args.episodes, batch=args.batch,
+                                   seed=args.seed, epsilon_decay=args.epsilon_decay).items()
+             if v is not None}
+    if base is None:
+        return QLearningConfig(**given)
+    for key, value in given.items():
+        if key != "episodes" and getattr(base, key) != value:
+            raise FluxpilotError(f"--{key.replace('_', '-')} {value} differs from the run being "
+                                 f"resumed ({getattr(base, key)}); leave it out to resume")
+    return replace(base, **given)
+
+
+@command("train")
+def cmd_train(args) -> int:
+    from pathlib import Path
+
+    from fluxpilot.progress import Progress, format_duration
+    from fluxpilot.qlearning import TrainingInterrupted
+    from fluxpilot.rewards import get_reward
+    from fluxpilot.runs import RunFolder, run_training
+    from fluxpilot.scenario import load_scenario
+
+    if args.resume and args.force:
+        raise FluxpilotError("--resume and --force exclude each other")
+    if args.reward is not None:
+        get_reward(args.reward)
+    if args.out is None:
+        if args.resume:
+            raise FluxpilotError("--resume needs --out RUN_FOLDER")
+        if args.reward is None:
+            raise FluxpilotError("--reward is required (crps, kl, entropy or kl-step)")
+        args.out = f"runs/{args.reward}-seed{0 if args.seed is None else args.seed}"
+    folder = RunFolder(args.out)
+    if args.resume:
+        if args.scenario is not None:
+            raise FluxpilotError("--scenario cannot change on --resume; the run's own "
+                                 "scenario.toml is used")
+        if not (folder.file("checkpoint.npz")).exists() and folder.file("q_table.npz").exists():
+            print(f"{folder.path}: training is already complete; nothing to resume")
+            return 0
+        state, base = folder.read_checkpoint()
+        config = _train_config(args, base)
+        if config.episodes < state.episodes_done:
+            raise FluxpilotError(f"--episodes {config.episodes} is below the "
+                                 f"{state.episodes_done} episodes already trained")
+        scenario = load_scenario(folder.file("scenario.toml"))
+    else:
+        if args.reward is None:
+            raise FluxpilotError("--reward is required (crps, kl, entropy or kl-step)")
+        scenario = load_scenario(args.scenario)
+        config = _train_config(args)
+        folder.prepare(force=args.force)
+        state = None
+    command_line = "fluxpilot " + " ".join(sys.argv[1:]) if sys.argv else ""
+    done0 = 0 if state is None else state.episodes_done
+    bar = Progress(config.episodes, desc=f"train {config.reward}", unit="ep", start=done0,
+                   enabled=not args.quiet)
+    try:
+        state, info = run_training(folder, scenario, config, state, progress=bar,
+                                   checkpoint_every=args.checkpoint_every, command=command_line)
+    except TrainingInterrupted as exc:
+        print(f"interrupted after {exc.state.episodes_done:,} episodes; checkpoint saved. "
+              f"Continue with: fluxpilot train --resume --out {folder.path}", file=sys.stderr)
+        return 130
+    paths = info["greedy_paths"]
+    eps_s = info["episodes_per_s"]
+    print(f"trained {config.reward!r}: {state.episodes_done:,} episodes in "
+          f"{format_duration(state.wall_time_s)} ({eps_s:,.0f} episodes/s, measured); "
+          f"peak memory {info['peak_rss_mb']:.0f} MiB -> {Path(folder.path)}")
+    for name, cells in paths.items():
+        print(f"  greedy path from {name:>9} {tuple(cells[0])}: " + _format_path(cells[1:]))
+    return 0
+
+
+@command("policy")
+def cmd_policy(args) -> int:
+    from fluxpilot.qlearning import greedy_path
+    from fluxpilot.runs import load_run
+    from fluxpilot.scenario import resolve_start
+
+    run = load_run(args.run)
+    start = resolve_start(run.scenario, args.start)
+    cells, actions = greedy_path(run.q, start)
+    if args.plot:
+        from fluxpilot.figures import path_figure, save_figure
+        save_figure(path_figure(run.scenario, {f"{args.start} {start}": cells},
+                                title=f"greedy path of {run.name} ({run.config.reward})"),
+                    args.plot, force=args.force)
+    if args.json:
+        print(json.dumps({"run": str(run.path), "reward": run.config.reward,
+                          "start": list(start), "path": [list(c) for c in cells],
+                          "actions": actions}))
+        return 0
+    from fluxpilot import plume
+    field = plume.concentration_field(run.scenario, run.scenario.evaluation.flux)
+    print(f"greedy path of {run.path} (reward {run.config.reward}) from {args.start} {start}:")
+    print(f"  obs  0: cell {cells[0]}  {field[cells[0]]:7.1f} ppm at "
+          f"{run.scenario.evaluation.flux:g} mg m^-2 s^-1")
+    for t, (a, c) in enumerate(zip(actions, cells[1:]), start=1):
+        print(f"  obs {t:2d}: {a:>5} -> cell {c}  {field[c]:7.1f} ppm")
+    if args.plot:
+        print(f"wrote {args.plot}")
+    return 0
+
+
+@command("evaluate")
+def cmd_evaluate(args) -> int:
+    from fluxpilot.evaluation import evaluate
+    from fluxpilot.policies import get_policy
+    from fluxpilot.scenario import load_scenario, resolve_start
+
+    scenario = None if args.scenario is None else load_scenario(args.scenario)
+    policy = get_policy(args.policy, scenario)
+    s = policy.scenario
+    start = resolve_start(s, args.start)
+    start_name = args.start if args.start in s.starts else None
+    flights = s.evaluation.flights if args.flights is None else args.flights
+    flux = s.evaluation.flux if args.flux is None else args.flux
+    res = evaluate(policy, start, flights=flights, flux=flux,
+                   rng=np.random.default_rng(args.seed), start_name=start_name)
+    if args.json:
+        print(json.dumps(res.to_dict()))
+        return 0
+    c = res.crps_summary
+    print(f"policy {res.policy} from {args.start} {start}: {flights} flights, true flux "
+          f"{flux:g} mg m^-2 s^-1, scenario {s.name}")
+    print(f"  final CRPS  {c['mean']:.3f} +- {c['sem']:.3f} (sem)  std {c['std']:.3f} "
+          "mg m^-2 s^-1")
+    print(f"  final RMSE  {res.final_rmse.mean():.3f} mg m^-2 s^-1 (ensemble members vs truth)")
+    print("  mean CRPS after each observation:")
+    print("    " + " ".join(f"{v:.2f}" for v in res.crps_by_step))
+    if res.path is not None:
+        print(f"  path: {_format_path(res.path)}")
+    else:
+        print("  path: random (different for every flight)")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from fluxpilot import __version__
 
@@ -133,6 +290,50 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("scenario", help="print the fully resolved scenario as TOML")
     _add_scenario(p)
+
+    from fluxpilot.qlearning import DEFAULT_DECAY
+    from fluxpilot.rewards import REWARDS
+    p = sub.add_parser("train", help="learn a flight path by tabular Q-learning",
+                       description="Train a Q-table on synthetic flights; writes a run folder "
+                       "(scenario.toml, run.json, q_table.npz, learning_curve.npz).")
+    p.add_argument("--reward", choices=list(REWARDS), default=None, help="reward by name")
+    _add_scenario(p)
+    p.add_argument("--episodes", type=_positive_int, default=None,
+                   help="training episodes (default 1,500,000)")
+    p.add_argument("--batch", type=_positive_int, default=None,
+                   help="flights stepping together (default 4096; 1 = sequential Q-learning)")
+    p.add_argument("--seed", type=_seed, default=None, help="random seed (default 0)")
+    p.add_argument("--epsilon-decay", type=_decay, default=None,
+                   help=f"per-episode exploration decay (default {DEFAULT_DECAY}, which "
+                   "reaches 0.01 at 1.5 million episodes)")
+    p.add_argument("--out", metavar="DIR", default=None,
+                   help="run folder (default runs/REWARD-seedS)")
+    p.add_argument("--force", action="store_true", help="overwrite an existing run folder")
+    p.add_argument("--resume", action="store_true", help="continue from the folder's checkpoint")
+    p.add_argument("--checkpoint-every", type=_positive_int, default=100_000, metavar="N",
+                   help="episodes between checkpoints (default 100,000)")
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+
+    p = sub.add_parser("policy", help="print or plot the greedy path of a trained run")
+    p.add_argument("run", metavar="RUN", help="run folder written by `fluxpilot train`")
+    p.add_argument("--start", required=True,
+                   help="named start (upwind, crosswind, downwind) or cell indices X,Y")
+    p.add_argument("--json", action="store_true", help="print the path as JSON")
+    p.add_argument("--plot", metavar="FILE.png", help="draw the path over the field")
+    p.add_argument("--force", action="store_true", help="overwrite an existing output file")
+
+    p = sub.add_parser("evaluate", help="score a policy by the CRPS of many simulated flights")
+    p.add_argument("policy", metavar="POLICY",
+                   help="a run folder, or a baseline: grid, tomax, random, optimal")
+    p.add_argument("--start", required=True,
+                   help="named start (upwind, crosswind, downwind) or cell indices X,Y")
+    _add_scenario(p)
+    p.add_argument("--flights", type=_positive_int, default=None,
+                   help="simulated flights (default 5000)")
+    p.add_argument("--flux", type=_positive_float, default=None,
+                   help="true flux in mg m^-2 s^-1 (default 250)")
+    p.add_argument("--seed", type=_seed, default=0, help="random seed (default 0)")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
     return parser
 
 

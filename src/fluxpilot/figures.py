@@ -16,7 +16,9 @@ from fluxpilot import plume
 from fluxpilot.files import atomic_path
 from fluxpilot.scenario import Scenario
 
-__all__ = ["draw_field", "field_figure", "save_figure"]
+__all__ = ["crps_by_step_figure", "draw_field", "draw_path", "field_figure",
+           "learning_curves_figure", "moving_average", "path_figure", "reward_figure",
+           "save_figure"]
 
 PATH_COLOURS = ("#d95f02", "#1b9e77", "#7570b3", "#e7298a", "#66a61e", "#e6ab02")
 
@@ -91,4 +93,130 @@ def field_figure(scenario: Scenario, flux: float) -> Figure:
     ax.set_title(f"{scenario.name}: field at {flux:g} mg m$^{{-2}}$ s$^{{-1}}$, "
                  f"z = {scenario.grid.altitude_m:g} m")
     ax.legend(loc="upper right", fontsize=8)
+    return fig
+
+
+def path_figure(scenario: Scenario, paths: dict, *, title: str = "", flux: float | None = None
+                ) -> Figure:
+    """Paths (label -> list of cells) over the field at ``flux`` (default evaluation flux)."""
+    flux = scenario.evaluation.flux if flux is None else flux
+    fig = Figure(figsize=(6.4, 5.2), layout="constrained")
+    ax = fig.add_subplot()
+    draw_field(ax, scenario, flux, log=True)
+    for i, (label, cells) in enumerate(paths.items()):
+        draw_path(ax, scenario, cells, colour=PATH_COLOURS[i % len(PATH_COLOURS)], label=label,
+                  dots=True, offset=(i - (len(paths) - 1) / 2) * 0.06 * scenario.grid.cell_size_m)
+    ax.set_title(title or f"{scenario.name}: flight paths")
+    ax.legend(loc="upper right", fontsize=8)
+    return fig
+
+
+def moving_average(x, window: int) -> np.ndarray:
+    """Trailing moving average over ``window`` values (over fewer at the start), same length.
+
+    Examples
+    --------
+    >>> moving_average([1.0, 2.0, 3.0, 4.0], 2).tolist()
+    [1.0, 1.5, 2.5, 3.5]
+    """
+    x = np.asarray(x, dtype=float)
+    c = np.concatenate([[0.0], np.cumsum(x)])
+    i = np.arange(1, x.size + 1)
+    lo = np.maximum(i - int(window), 0)
+    return (c[i] - c[lo]) / (i - lo)
+
+
+def learning_curves_figure(curves: dict, *, window: int = 1000, points: int = 3000) -> Figure:
+    """Range-normalised learning curves: moving average of the sum of rewards per episode.
+
+    ``curves`` maps a label to the returns of every episode. Each smoothed curve is scaled to
+    [0, 1] by its own minimum and maximum, so rewards of different units share one axis.
+    """
+    fig = Figure(figsize=(7.0, 4.2), layout="constrained")
+    ax = fig.add_subplot()
+    for i, (label, returns) in enumerate(curves.items()):
+        r = np.asarray(returns, dtype=float)
+        m = moving_average(r, window)
+        lo, hi = m.min(), m.max()
+        norm = (m - lo) / (hi - lo) if hi > lo else np.zeros_like(m)
+        step = max(1, r.size // points)
+        ep = np.arange(1, r.size + 1)
+        ax.plot(ep[::step], norm[::step], color=PATH_COLOURS[i % len(PATH_COLOURS)], lw=1.4,
+                label=label)
+    ax.set_xlabel("episode")
+    ax.set_ylabel(f"range-normalised sum of rewards\n({window}-episode moving average)")
+    ax.set_ylim(-0.05, 1.05)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower right")
+    return fig
+
+
+def reward_figure(scenario: Scenario, title: str, paths: dict, grid_cells, posteriors: dict,
+                  *, flux: float, grid_posterior=None) -> Figure:
+    """Left: field (log colours) with the paths from each start and the grid survey in grey.
+    Right: prior, true flux and the lognormal fits of individual flights' final posteriors.
+
+    ``paths`` maps a start label to its cells; ``posteriors`` maps the same labels to
+    ``(log_means, log_sds)`` arrays of the flights to draw; ``grid_posterior`` likewise.
+    """
+    from scipy import stats
+
+    fig = Figure(figsize=(12.0, 4.8), layout="constrained")
+    ax0, ax1 = fig.subplots(1, 2, width_ratios=[1.1, 1.0])
+    draw_field(ax0, scenario, flux, log=True)
+    gx = (np.asarray(grid_cells, dtype=float) + 0.5) * scenario.grid.cell_size_m
+    ax0.plot(gx[:, 0], gx[:, 1], color="0.6", lw=1.2, label="grid path")
+    ax0.plot(gx[:, 0], gx[:, 1], "o", color="0.5", ms=4)
+    n = len(paths)
+    for i, (label, cells) in enumerate(paths.items()):
+        draw_path(ax0, scenario, cells, colour=PATH_COLOURS[i % len(PATH_COLOURS)], label=label,
+                  offset=(i - (n - 1) / 2) * 0.08 * scenario.grid.cell_size_m)
+    ax0.set_title(title)
+    ax0.legend(loc="upper right", fontsize=7)
+
+    p = scenario.prior
+    hi = max(2.0 * flux, p.median * p.geometric_sd**2)
+    x = np.linspace(hi / 4000, hi, 4000)
+    ax1.plot(x, stats.lognorm.pdf(x, s=p.log_sd, scale=p.median), color="black", lw=2,
+             label="prior")
+    ax1.axvline(flux, color="black", ls="--", lw=1.5, label="true flux")
+    peak = 0.0
+    groups = list(posteriors.items()) + ([("grid path", grid_posterior)] if grid_posterior else [])
+    for i, (label, (means, sds)) in enumerate(groups):
+        colour = "0.6" if label == "grid path" else PATH_COLOURS[i % len(PATH_COLOURS)]
+        for j, (m, s) in enumerate(zip(means, sds)):
+            y = stats.lognorm.pdf(x, s=max(s, 1e-6), scale=np.exp(m))
+            peak = max(peak, float(np.nanmax(y)))
+            ax1.plot(x, y, color=colour, alpha=0.45, lw=1, label=label if j == 0 else None)
+    ax1.set_xlim(0, hi)
+    ax1.set_xlabel(f"source flux [mg {scenario.gas.name} m$^{{-2}}$ s$^{{-1}}$]")
+    ax1.set_ylabel("probability density [(mg m$^{-2}$ s$^{-1}$)$^{-1}$]")
+    ax1.set_title("prior and final posteriors (lognormal fits) of individual flights")
+    ax1.legend(loc="upper left", fontsize=8)
+    return fig
+
+
+def crps_by_step_figure(rows: list[dict], starts: list[str]) -> Figure:
+    """Mean CRPS after each observation, one panel per start, one line per policy.
+
+    ``rows`` are dicts with keys ``policy``, ``start`` (name) and ``crps_by_step``.
+    """
+    fig = Figure(figsize=(4.2 * len(starts), 4.0), layout="constrained")
+    axes = np.atleast_1d(fig.subplots(1, len(starts), sharey=True))
+    policies = list(dict.fromkeys(r["policy"] for r in rows))
+    styles = {p: (PATH_COLOURS[i % len(PATH_COLOURS)], "-" if p.startswith("rl-") else "--")
+              for i, p in enumerate(policies)}
+    for ax, start in zip(axes, starts):
+        for r in rows:
+            if r["start"] != start:
+                continue
+            c, ls = styles[r["policy"]]
+            y = np.asarray(r["crps_by_step"])
+            ax.plot(np.arange(1, y.size + 1), y, color=c, ls=ls, lw=1.5, label=r["policy"])
+        ax.set_yscale("log")
+        ax.set_xlabel("observation number")
+        ax.set_title(f"start {start}")
+        ax.grid(alpha=0.3, which="both")
+    axes[0].set_ylabel("mean CRPS [mg m$^{-2}$ s$^{-1}$]")
+    axes[-1].legend(fontsize=7, loc="upper right")
     return fig

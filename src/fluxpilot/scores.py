@@ -6,9 +6,49 @@ broadcasts. Fluxes are in mg m^-2 s^-1 unless a docstring says otherwise.
 
 from __future__ import annotations
 
-import numpy as np
+import math
 
-__all__ = ["crps_ensemble", "entropy_lognormal", "kl_normal", "lognormal_fit"]
+import numpy as np
+from numba import njit, prange
+
+__all__ = ["crps_ensemble", "crps_ensemble_from_log", "entropy_lognormal", "kl_normal",
+           "lognormal_fit"]
+
+
+@njit(parallel=True, cache=True)
+def _crps_sorted_rows(xs, y, take_exp, out):
+    # xs: (F, M) sorted along members (of log-values when take_exp); y: (F,)
+    F, M = xs.shape
+    inv_m2 = 1.0 / (M * M)
+    for f in prange(F):
+        x0 = math.exp(xs[f, 0]) if take_exp else xs[f, 0]
+        absdev = 0.0
+        spread = 0.0
+        for m in range(M):
+            x = math.exp(xs[f, m]) if take_exp else xs[f, m]
+            absdev += abs(x - y[f])
+            # weight (2k - M - 1) for 1-based rank k = m + 1; shifted by the smallest member so
+            # that a degenerate ensemble's spread is exactly 0
+            spread += (2 * m + 1 - M) * (x - x0)
+        out[f] = max(absdev / M - spread * inv_m2, 0.0)
+
+
+def _crps(values, observation, take_exp: bool):
+    x = np.asarray(values, dtype=float)
+    y = np.asarray(observation, dtype=float)
+    if x.ndim == 0 or x.shape[-1] == 0:
+        raise ValueError(f"`ensemble` needs a members axis with >= 1 member, got shape {x.shape}")
+    try:
+        lead = np.broadcast_shapes(x.shape[:-1], y.shape)
+    except ValueError:
+        raise ValueError(f"ensemble shape {x.shape} and observation shape {y.shape} are not "
+                         "compatible: the observation broadcasts against ensemble[..., 0]") from None
+    x = np.broadcast_to(x, lead + x.shape[-1:]).reshape(-1, x.shape[-1])
+    xs = np.sort(x, axis=-1)  # numpy's vectorised sort beats a compiled one on short rows
+    yy = np.ascontiguousarray(np.broadcast_to(y, lead).ravel())
+    out = np.empty(xs.shape[0])
+    _crps_sorted_rows(xs, yy, take_exp, out)
+    return out.reshape(lead)
 
 
 def crps_ensemble(ensemble, observation):
@@ -45,23 +85,23 @@ def crps_ensemble(ensemble, observation):
     >>> round(float(crps_ensemble([1.0, 2.0, 3.0], 2.0)), 6)   # 2/3 - 8/18
     0.222222
     """
-    x = np.asarray(ensemble, dtype=float)
-    y = np.asarray(observation, dtype=float)
-    if x.ndim == 0 or x.shape[-1] == 0:
-        raise ValueError(f"`ensemble` needs a members axis with >= 1 member, got shape {x.shape}")
-    try:
-        np.broadcast_shapes(x.shape[:-1], y.shape)
-    except ValueError:
-        raise ValueError(f"ensemble shape {x.shape} and observation shape {y.shape} are not "
-                         "compatible: the observation broadcasts against ensemble[..., 0]") from None
-    n = x.shape[-1]
-    xs = np.sort(x, axis=-1)
-    spread_weights = (2.0 * np.arange(1, n + 1) - n - 1) / (n * n)
-    absdev = np.abs(xs - y[..., None]).mean(axis=-1)
-    # shifting by the smallest member (the weights sum to zero) makes a degenerate ensemble's
-    # spread exactly 0; the clip removes round-off below the true minimum of 0
-    spread = (xs - xs[..., :1]) @ spread_weights
-    return np.maximum(absdev - spread, 0.0)
+    return _crps(ensemble, observation, take_exp=False)
+
+
+def crps_ensemble_from_log(log_ensemble, observation):
+    """CRPS of the ensemble ``exp(log_ensemble)`` against ``observation``.
+
+    Equal to ``crps_ensemble(np.exp(log_ensemble), observation)``, but sorts the logs (exp is
+    monotone) and exponentiates inside the compiled pass: the form the ``crps`` reward uses on
+    (flights, members) log-flux ensembles.
+
+    Examples
+    --------
+    >>> u = np.log([[200.0, 250.0, 300.0]])
+    >>> bool(np.isclose(crps_ensemble_from_log(u, 250.0), crps_ensemble(np.exp(u), 250.0)))
+    True
+    """
+    return _crps(log_ensemble, observation, take_exp=True)
 
 
 def lognormal_fit(ensemble):

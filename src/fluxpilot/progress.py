@@ -1,0 +1,84 @@
+"""Progress reporting for long work: a bar on a terminal, a line every few seconds elsewhere."""
+
+from __future__ import annotations
+
+import sys
+import time
+from typing import TextIO
+
+__all__ = ["Progress", "format_duration"]
+
+
+def format_duration(seconds: float) -> str:
+    """``75 -> '1:15'``, ``3725 -> '1:02:05'``."""
+    if seconds != seconds or seconds == float("inf"):
+        return "?"
+    s = int(round(seconds))
+    h, rem = divmod(s, 3600)
+    m, s = divmod(rem, 60)
+    return f"{h}:{m:02d}:{s:02d}" if h else f"{m}:{s:02d}"
+
+
+class Progress:
+    """Report progress of ``total`` units of work on ``stream`` (stderr by default).
+
+    On a terminal, a bar redrawn at most every 0.2 s with count, rate and ETA; off a terminal
+    (CI, logs), one line every ``interval`` seconds and at the end. Extra fields (epsilon, mean
+    reward, ...) are passed to :meth:`update` as keywords and printed as ``key value``.
+    """
+
+    def __init__(self, total: int, *, desc: str, unit: str = "it", stream: TextIO | None = None,
+                 interval: float | None = None, start: int = 0, enabled: bool = True):
+        self.total = max(int(total), 1)
+        self.desc = desc
+        self.unit = unit
+        self.stream = sys.stderr if stream is None else stream
+        self.enabled = enabled
+        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
+        self.interval = interval if interval is not None else (0.2 if self.tty else 5.0)
+        self.start_count = int(start)
+        self.t0 = time.perf_counter()
+        self.last = -float("inf")
+        self.done = int(start)
+        self._open = False
+
+    def rate(self) -> float:
+        dt = time.perf_counter() - self.t0
+        return (self.done - self.start_count) / dt if dt > 0 else 0.0
+
+    def _line(self, fields: dict) -> str:
+        rate = self.rate()
+        eta = (self.total - self.done) / rate if rate > 0 else float("inf")
+        pct = 100.0 * self.done / self.total
+        extra = "".join(f"  {k} {v}" for k, v in fields.items())
+        counts = f"{self.done:,}/{self.total:,} {self.unit}"
+        timing = f"{rate:,.0f} {self.unit}/s  ETA {format_duration(eta)}"
+        if self.tty:
+            width = 24
+            fill = int(width * self.done / self.total)
+            bar = "#" * fill + "-" * (width - fill)
+            return f"\r{self.desc} |{bar}| {pct:5.1f}% {counts}  {timing}{extra}\x1b[K"
+        return f"{self.desc}: {counts} ({pct:.0f}%), {timing}{extra}\n"
+
+    def update(self, done: int, **fields) -> None:
+        """Record that ``done`` units are complete (absolute count) and maybe print."""
+        self.done = int(done)
+        if not self.enabled:
+            return
+        now = time.perf_counter()
+        if now - self.last >= self.interval or self.done >= self.total:
+            self.last = now
+            self.stream.write(self._line(fields))
+            self.stream.flush()
+            self._open = self.tty
+
+    def close(self, message: str | None = None) -> None:
+        """End the bar's line; print ``message`` if given."""
+        if not self.enabled:
+            return
+        if self._open:
+            self.stream.write("\n")
+            self._open = False
+        if message:
+            self.stream.write(message + "\n")
+        self.stream.flush()

@@ -1,0 +1,318 @@
+"""Tabular Q-learning of the flight path, with a batch of flights stepping together.
+
+The algorithm is Watkins' Q-learning with gamma = 1, a constant learning rate and
+epsilon-greedy exploration over the *available* actions, epsilon = max(eps_min,
+eps_start * decay**episode), the greedy choice breaking ties by the lowest action index.
+
+Batches. ``batch`` flights run at once, all at the same time step. At each step every flight
+chooses its action from the current table, the batch steps, and then every state-action pair
+taken at that step gets one update toward the mean TD target of the flights that took it:
+``Q(s, a) += lr (mean_f[r_f + gamma max_a' Q(s'_f, a')] - Q(s, a))``. With ``batch = 1`` this
+is exactly the sequential algorithm. Averaging over the batch matters for this task: the
+reward of one flight is noisy (it depends on that flight's noise and true flux) while the
+value differences that decide the late-flight moves are small, and a flight-by-flight update
+with a constant learning rate keeps about ten flights' worth of noise in every value.
+
+The table is shaped (nx, ny, T, 5) with T = observations per flight; entries of actions that
+would leave the grid are NaN and never read. :func:`train` reads top to bottom; the
+per-flight work is in small compiled kernels.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Callable
+
+import numpy as np
+from numba import njit
+
+from fluxpilot.env import ACTIONS, DX, DY, SamplingDynamics, available_actions
+from fluxpilot.rewards import get_reward
+from fluxpilot.scenario import Scenario
+
+__all__ = ["QLearningConfig", "TrainingInterrupted", "TrainingState", "epsilon_at",
+           "greedy_action", "greedy_path", "new_q_table", "new_training", "train"]
+
+DEFAULT_DECAY = 0.99999693
+"""Default epsilon decay per episode: reaches 0.01 after 1.5 million episodes."""
+
+
+@dataclass(frozen=True)
+class QLearningConfig:
+    """Hyperparameters of one training run."""
+
+    reward: str = "crps"
+    """Reward name (see :data:`fluxpilot.rewards.REWARDS`)."""
+    episodes: int = 1_500_000
+    """Training episodes (flights)."""
+    batch: int = 4096
+    """Flights stepping together; 1 is the sequential algorithm."""
+    learning_rate: float = 0.1
+    gamma: float = 1.0
+    """Discount factor."""
+    epsilon_start: float = 1.0
+    epsilon_min: float = 0.01
+    epsilon_decay: float = DEFAULT_DECAY
+    """Per-episode factor of the exploration rate."""
+    seed: int = 0
+
+    def __post_init__(self):
+        get_reward(self.reward)
+        if int(self.episodes) < 1:
+            raise ValueError(f"`episodes` must be >= 1, got {self.episodes}")
+        if int(self.batch) < 1:
+            raise ValueError(f"`batch` must be >= 1, got {self.batch}")
+        if not 0 < self.epsilon_decay <= 1:
+            raise ValueError(f"`epsilon_decay` must be in (0, 1], got {self.epsilon_decay}")
+        if not 0 <= self.epsilon_min <= self.epsilon_start <= 1:
+            raise ValueError("need 0 <= epsilon_min <= epsilon_start <= 1")
+        if not 0 < self.learning_rate <= 1:
+            raise ValueError(f"`learning_rate` must be in (0, 1], got {self.learning_rate}")
+
+
+def epsilon_at(episode, config: QLearningConfig):
+    """Exploration rate of (0-based) episode(s): max(eps_min, eps_start * decay**episode).
+
+    Examples
+    --------
+    >>> cfg = QLearningConfig()
+    >>> float(epsilon_at(0, cfg)), round(float(epsilon_at(1_499_999, cfg)), 4)
+    (1.0, 0.01)
+    """
+    e = np.asarray(episode, dtype=float)
+    return np.maximum(config.epsilon_min,
+                      config.epsilon_start * np.exp(e * math.log(config.epsilon_decay)))
+
+
+def new_q_table(nx: int, ny: int, horizon: int) -> np.ndarray:
+    """Zero table shaped (nx, ny, horizon, 5) with NaN for the moves that leave the grid."""
+    i, j = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")
+    avail = available_actions(i, j, nx, ny)                        # (nx, ny, 5)
+    q = np.zeros((nx, ny, horizon, 5))
+    q[np.broadcast_to(~avail[:, :, None, :], q.shape)] = np.nan
+    return q
+
+
+@njit(inline="always")
+def _available(x, y, a, nx, ny):
+    if a == 0:
+        return x < nx - 1
+    if a == 1:
+        return x > 0
+    if a == 2:
+        return y < ny - 1
+    if a == 3:
+        return y > 0
+    return True
+
+
+@njit(inline="always")
+def _greedy(q, x, y, t, nx, ny):
+    best = -1
+    best_v = -np.inf
+    for a in range(5):  # strictly larger wins, so ties go to the lowest index
+        if _available(x, y, a, nx, ny) and (best < 0 or q[x, y, t, a] > best_v):
+            best = a
+            best_v = q[x, y, t, a]
+    return best
+
+
+@njit(cache=True)
+def _greedy_kernel(q, x, y, t, nx, ny, out):
+    for f in range(x.shape[0]):
+        out[f] = _greedy(q, x[f], y[f], t[f], nx, ny)
+
+
+@njit(cache=True)
+def _select_actions(q, x, y, t, epsilon, u_explore, u_pick, nx, ny, out):
+    """Epsilon-greedy over the available actions.
+
+    Flight f explores when ``u_explore[f] < epsilon[f]`` and then takes available action
+    number ``floor(u_pick[f] * n_available)`` in index order; otherwise the greedy one.
+    """
+    for f in range(x.shape[0]):
+        if u_explore[f] < epsilon[f]:
+            n_avail = 0
+            for a in range(5):
+                if _available(x[f], y[f], a, nx, ny):
+                    n_avail += 1
+            pick = int(u_pick[f] * n_avail)
+            for a in range(5):
+                if _available(x[f], y[f], a, nx, ny):
+                    if pick == 0:
+                        out[f] = a
+                        break
+                    pick -= 1
+        else:
+            out[f] = _greedy(q, x[f], y[f], t[f], nx, ny)
+
+
+@njit(cache=True)
+def _update(q, x, y, t, a, r, x2, y2, lr, gamma, nx, ny, horizon, sums, counts):
+    """One TD update per state-action pair of this time step, toward its flights' mean target.
+
+    All flights of a batch are at the same time step, and the targets use the next step's
+    values, which this call does not change. With one flight this is the textbook update
+    ``Q += lr (r + gamma max Q' - Q)``. ``sums`` and ``counts`` are (nx, ny, 5) scratch.
+    """
+    sums[:] = 0.0
+    counts[:] = 0.0
+    for f in range(x.shape[0]):
+        target = r[f]
+        t2 = t[f] + 1
+        if t2 < horizon - 1:  # the terminal state's values are 0 by definition
+            best = -np.inf
+            for b in range(5):
+                if _available(x2[f], y2[f], b, nx, ny) and q[x2[f], y2[f], t2, b] > best:
+                    best = q[x2[f], y2[f], t2, b]
+            target += gamma * best
+        sums[x[f], y[f], a[f]] += target
+        counts[x[f], y[f], a[f]] += 1.0
+    step = t[0]
+    for i in range(nx):
+        for j in range(ny):
+            for b in range(5):
+                if counts[i, j, b] > 0:
+                    old = q[i, j, step, b]
+                    q[i, j, step, b] = old + lr * (sums[i, j, b] / counts[i, j, b] - old)
+
+
+def greedy_action(q: np.ndarray, x, y, t) -> np.ndarray:
+    """Greedy available action for each (x, y, t), ties to the lowest index, shape (n,)."""
+    x, y, t = (np.atleast_1d(np.asarray(v, dtype=np.int64)) for v in (x, y, t))
+    out = np.empty(x.shape[0], dtype=np.int64)
+    _greedy_kernel(np.ascontiguousarray(q), x, y, t, q.shape[0], q.shape[1], out)
+    return out
+
+
+def greedy_path(q: np.ndarray, start) -> tuple[list[tuple[int, int]], list[str]]:
+    """Greedy flight from ``start``: the cells of all observations and the actions' names."""
+    nx, ny, horizon, _ = q.shape
+    x, y = (int(v) for v in start)
+    cells, actions = [(x, y)], []
+    for t in range(horizon - 1):
+        a = int(greedy_action(q, x, y, t)[0])
+        x, y = x + int(DX[a]), y + int(DY[a])
+        cells.append((x, y))
+        actions.append(ACTIONS[a])
+    return cells, actions
+
+
+@dataclass
+class TrainingState:
+    """Everything needed to continue a training exactly where it stopped."""
+
+    q: np.ndarray
+    returns: np.ndarray
+    """Sum of rewards of every episode so far (float64), shape (episodes_done,)."""
+    episodes_done: int
+    rng: np.random.Generator
+    wall_time_s: float = 0.0
+    """Training time so far, summed over resumed sessions (s)."""
+    extra: dict = field(default_factory=dict)
+
+
+class TrainingInterrupted(Exception):
+    """Raised by :func:`train` on Ctrl-C, carrying the state at the last completed batch."""
+
+    def __init__(self, state: TrainingState):
+        super().__init__(f"interrupted after {state.episodes_done} episodes")
+        self.state = state
+
+
+def new_training(scenario: Scenario, config: QLearningConfig) -> TrainingState:
+    """A fresh state: zero table, no episodes, ``default_rng(config.seed)``."""
+    g = scenario.grid
+    return TrainingState(q=new_q_table(g.nx, g.ny, scenario.flight.observations),
+                         returns=np.empty(0), episodes_done=0,
+                         rng=np.random.default_rng(config.seed))
+
+
+def _copy_rng(rng: np.random.Generator) -> np.random.Generator:
+    twin = np.random.Generator(type(rng.bit_generator)())
+    twin.bit_generator.state = rng.bit_generator.state
+    return twin
+
+
+def train(scenario: Scenario, config: QLearningConfig, state: TrainingState | None = None, *,
+          progress: Callable[[int, float, float], None] | None = None,
+          checkpoint: Callable[[TrainingState], None] | None = None,
+          checkpoint_every: int = 100_000) -> TrainingState:
+    """Train a Q-table; returns the final :class:`TrainingState`.
+
+    Parameters
+    ----------
+    scenario, config
+        The experiment and the hyperparameters.
+    state : TrainingState, optional
+        Continue from this state (a checkpoint); default a fresh one.
+    progress : callable(episodes_done, epsilon, mean_recent_return), optional
+        Called after every batch.
+    checkpoint : callable(TrainingState), optional
+        Called with a consistent state about every ``checkpoint_every`` episodes.
+
+    Raises
+    ------
+    TrainingInterrupted
+        On KeyboardInterrupt, with the state at the end of the last completed batch.
+    """
+    if state is None:
+        state = new_training(scenario, config)
+    dyn = SamplingDynamics(scenario, config.reward)
+    nx, ny, horizon = dyn.nx, dyn.ny, dyn.horizon
+    q, rng = state.q, state.rng
+    returns = np.empty(config.episodes)
+    returns[:state.episodes_done] = state.returns
+    done = state.episodes_done
+    next_checkpoint = (done // checkpoint_every + 1) * checkpoint_every
+    started = time.perf_counter() - state.wall_time_s
+
+    while done < config.episodes:
+        # Ctrl-C inside a batch rolls back to its start; after it, the batch counts.
+        q_before, rng_before, done_before = q.copy(), _copy_rng(rng), done
+        try:
+            n = min(config.batch, config.episodes - done)
+            eps = epsilon_at(np.arange(done, done + n), config)
+            # -- reset: random edge start, random true flux, first observation assimilated
+            flights = dyn.reset(n, rng)
+            total = np.zeros(n)
+            action = np.empty(n, dtype=np.int64)
+            sums, counts = np.empty((nx, ny, 5)), np.empty((nx, ny, 5))
+            for t in range(horizon - 1):
+                x, y, tt = flights.x.copy(), flights.y.copy(), flights.t.copy()
+                # -- act: epsilon-greedy on the current table
+                u = rng.random((2, n))
+                _select_actions(q, x, y, tt, eps, u[0], u[1], nx, ny, action)
+                # -- step: move, observe, assimilate, reward
+                r = dyn.step(flights, action, rng)
+                total += r
+                # -- learn: TD updates of this step's state-action pairs
+                _update(q, x, y, tt, action, r, flights.x, flights.y, config.learning_rate,
+                        config.gamma, nx, ny, horizon, sums, counts)
+            returns[done:done + n] = total
+            done += n
+            state.episodes_done = done
+            state.wall_time_s = time.perf_counter() - started
+            if progress is not None:
+                progress(done, float(eps[-1]), float(total[-min(n, 1000):].mean()))
+            if checkpoint is not None and done >= next_checkpoint and done < config.episodes:
+                checkpoint(TrainingState(q=q.copy(), returns=returns[:done].copy(),
+                                         episodes_done=done, rng=_copy_rng(rng),
+                                         wall_time_s=state.wall_time_s))
+                next_checkpoint = (done // checkpoint_every + 1) * checkpoint_every
+        except KeyboardInterrupt:
+            if done == done_before:
+                q, rng = q_before, rng_before
+            raise TrainingInterrupted(TrainingState(
+                q=q.copy(), returns=returns[:done].copy(), episodes_done=done,
+                rng=_copy_rng(rng), wall_time_s=time.perf_counter() - started)) from None
+    state.returns = returns[:done]
+    state.wall_time_s = time.perf_counter() - started
+    return state
+
+
+def config_dict(config: QLearningConfig) -> dict:
+    """The config as plain JSON data."""
+    return asdict(config)

@@ -1,0 +1,129 @@
+"""The batched sampling dynamics, the rewards and the Gymnasium views."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import fluxpilot  # noqa: F401 - registers the env
+from fluxpilot.env import (DroneFluxEnv, DroneFluxVectorEnv, SamplingDynamics, available_actions,
+                           edge_cells)
+from fluxpilot.errors import FluxpilotError
+from fluxpilot.rewards import REWARDS, get_reward
+from fluxpilot.scenario import PAPER
+from fluxpilot.scores import crps_ensemble, entropy_lognormal, kl_normal
+
+
+def test_action_mask_and_edges():
+    m = available_actions([0, 9, 4], [0, 9, 5], 10, 10)
+    np.testing.assert_array_equal(m, [[1, 0, 1, 0, 1], [0, 1, 0, 1, 1], [1, 1, 1, 1, 1]])
+    e = edge_cells(10, 10)
+    assert len(e) == 36 and len({tuple(c) for c in e}) == 36
+    assert all(c[0] in (0, 9) or c[1] in (0, 9) for c in e)
+
+
+def test_reset_distribution_and_first_observation():
+    dyn = SamplingDynamics(PAPER, reward=None)
+    st = dyn.reset(36000, np.random.default_rng(0))
+    assert np.all(st.t == 0)
+    assert st.true_flux.min() >= 200 and st.true_flux.max() <= 300
+    cells, counts = np.unique(np.stack([st.x, st.y], 1), axis=0, return_counts=True)
+    assert len(cells) == 36
+    # chi-square for uniformity over the 36 edge cells (df = 35; 99.9 % quantile 66.6)
+    chi2 = np.sum((counts - 1000.0) ** 2 / 1000.0)
+    assert chi2 < 66.6
+    # the prior moments are those of the drawn ensemble, before the first observation
+    assert np.all(np.abs(st.prior_mean - np.log(100)) < 0.5)
+    assert st.log_flux.shape == (36000, 100)
+
+
+def test_episode_has_16_observations_and_masked_moves_stay():
+    dyn = SamplingDynamics(PAPER, reward="kl")
+    rng = np.random.default_rng(1)
+    st = dyn.reset(2, rng, start=(0, 0), flux=250.0)
+    dyn.step(st, np.array([1, 3]), rng)  # -x and -y are off the grid at (0, 0): stay
+    assert list(zip(st.x, st.y)) == [(0, 0), (0, 0)]
+    for _ in range(14):
+        assert not dyn.terminated(st).any()
+        dyn.step(st, np.array([0, 2]), rng)
+    assert dyn.terminated(st).all() and np.all(st.t == 15)
+    assert (st.x[0], st.y[0]) == (9, 0) and (st.x[1], st.y[1]) == (0, 9)
+    with pytest.raises(ValueError, match="reset"):
+        dyn.step(st, np.array([4, 4]), rng)
+
+
+def test_rewards_match_their_definitions():
+    rng = np.random.default_rng(2)
+    for name in ("crps", "kl", "entropy", "kl-step"):
+        dyn = SamplingDynamics(PAPER, reward=name)
+        st = dyn.reset(50, rng, start=(2, 8), flux=250.0)
+        prior_m, prior_s = st.prior_mean.copy(), st.prior_sd.copy()
+        prev_m, prev_s = st.mean.copy(), st.sd.copy()
+        r = dyn.step(st, np.full(50, 3), rng)  # -y: into the hotspot cell (2, 7)
+        u = st.log_flux
+        m, s = u.mean(1), u.std(1)
+        np.testing.assert_allclose(st.mean, m, rtol=1e-12)
+        expected = {"crps": -crps_ensemble(np.exp(u), 250.0),
+                    "kl": kl_normal(m, s, prior_m, prior_s),
+                    "entropy": -entropy_lognormal(m, s),
+                    "kl-step": kl_normal(m, s, prev_m, prev_s)}[name]
+        np.testing.assert_allclose(r, expected, rtol=1e-9, atol=1e-12)
+
+
+def test_reward_registry():
+    assert set(REWARDS) >= {"crps", "kl", "entropy", "kl-step"}
+    assert get_reward("crps").needs_truth and not get_reward("kl").needs_truth
+    with pytest.raises(FluxpilotError, match="crps, kl, entropy, kl-step"):
+        get_reward("mse")
+
+
+def test_single_env_passes_the_gymnasium_checker():
+    env = DroneFluxEnv(reward="entropy")
+    check_env(env, skip_render_check=True)
+
+
+def test_single_env_episode_and_seeding():
+    env = gym.make("fluxpilot/DroneFlux-v0", reward="kl", start="upwind", flux=250.0)
+    obs, info = env.reset(seed=7)
+    assert obs.tolist() == [0, 9, 0]
+    assert info["action_mask"].tolist() == [1, 0, 0, 1, 1]
+    rewards, done = [], False
+    for a in [0, 3, 0, 3] + [4] * 11:
+        assert not done
+        obs, r, done, trunc, info = env.step(a)
+        rewards.append(r)
+        assert not trunc
+    assert done and obs.tolist() == [2, 7, 15]
+    # same seed, same numbers
+    env.reset(seed=7)
+    again = [env.step(a)[1] for a in [0, 3, 0, 3] + [4] * 11]
+    assert again == rewards
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step(4)
+    with pytest.raises(ValueError, match="0-4"):
+        env.reset()
+        env.step(7)
+
+
+def test_make_vec_returns_the_native_batched_env():
+    venv = gym.make_vec("fluxpilot/DroneFlux-v0", num_envs=64, reward="entropy")
+    assert isinstance(venv, DroneFluxVectorEnv)
+    obs, info = venv.reset(seed=3)
+    assert obs.shape == (64, 3) and info["action_mask"].shape == (64, 5)
+    assert venv.observation_space.contains(obs)
+    for t in range(15):
+        obs, r, term, trunc, info = venv.step(np.full(64, 4))
+        assert r.shape == (64,) and np.all(np.isfinite(r))
+        assert term.all() == (t == 14)
+    # next-step autoreset: this step's actions are ignored, rewards are 0, t restarts at 0
+    obs, r, term, trunc, info = venv.step(np.full(64, 0))
+    assert np.all(obs[:, 2] == 0) and np.all(r == 0) and not term.any()
+
+
+def test_vector_env_partial_reset():
+    venv = DroneFluxVectorEnv(num_envs=4, start=(5, 5), flux=250.0)
+    venv.reset(seed=0)
+    venv.step(np.array([0, 0, 0, 0]))
+    obs, _ = venv.reset(options={"reset_mask": np.array([True, False, False, False])})
+    assert obs[:, 2].tolist() == [0, 1, 1, 1]
+    assert obs[:, 0].tolist() == [5, 6, 6, 6]
