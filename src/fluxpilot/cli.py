@@ -271,6 +271,29 @@ def cmd_evaluate(args) -> int:
     return 0
 
 
+@command("reproduce")
+def cmd_reproduce(args) -> int:
+    from pathlib import Path
+
+    from fluxpilot.progress import format_duration
+    from fluxpilot.reproduce import ReproduceSettings, reproduce
+
+    settings = ReproduceSettings.quick(args.seed) if args.quick else ReproduceSettings(seed=args.seed)
+    out = Path(args.out)
+    data = reproduce(out, settings=settings, force=args.force, show_progress=not args.quiet)
+    print(f"reproduction written to {out}/report.md in {format_duration(data['timings_s']['total'])}"
+          f" ({data['timings_s']['total']:.0f} s)")
+    print(f"{'policy':>11} " + " ".join(f"{s:>16}" for s in ("upwind", "downwind", "crosswind")))
+    rows = {(r["policy"], r["start"]): r for r in data["rows"]}
+    for p in ("rl-crps", "rl-kl", "rl-entropy", "grid", "tomax", "optimal", "random"):
+        cells = []
+        for s in ("upwind", "downwind", "crosswind"):
+            c = rows[(p, s)]["final_crps"]
+            cells.append(f"{c['mean']:7.2f} +- {c['sem']:5.2f}")
+        print(f"{p:>11} " + " ".join(f"{c:>16}" for c in cells))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     from fluxpilot import __version__
 
@@ -334,6 +357,18 @@ def build_parser() -> argparse.ArgumentParser:
                    help="true flux in mg m^-2 s^-1 (default 250)")
     p.add_argument("--seed", type=_seed, default=0, help="random seed (default 0)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
+
+    p = sub.add_parser("reproduce", help="reproduce the paper's table and figures",
+                       description="Train the three rewards at the paper's settings, evaluate "
+                       "every policy from the three starts and write DIR/report.md, table.csv, "
+                       "results.json and the figures.")
+    p.add_argument("--out", metavar="DIR", default="reproduction",
+                   help="report folder (default ./reproduction)")
+    p.add_argument("--quick", action="store_true",
+                   help="small budget (100k episodes, 500 flights): under a minute, a first look")
+    p.add_argument("--seed", type=_seed, default=0, help="random seed (default 0)")
+    p.add_argument("--force", action="store_true", help="overwrite an existing report folder")
+    p.add_argument("--quiet", action="store_true", help="no progress output")
     return parser
 
 

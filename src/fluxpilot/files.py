@@ -23,6 +23,15 @@ __all__ = ["OutputExistsError", "atomic_path", "check_writable", "load_npz", "re
            "write_bytes", "write_json", "write_npz", "write_text"]
 
 
+def _current_umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+_UMASK = _current_umask()
+
+
 class OutputExistsError(FluxpilotError, FileExistsError):
     """An output already exists and ``--force`` was not given."""
 
@@ -52,6 +61,7 @@ def atomic_path(path: str | os.PathLike, *, force: bool = False, suffix: str | N
                                dir=p.parent if str(p.parent) else ".")
     os.close(fd)
     tmp_path = Path(tmp)
+    os.chmod(tmp_path, 0o666 & ~_UMASK)  # mkstemp makes 0600; outputs get the usual mode
     try:
         yield tmp_path
         if not force and p.exists():

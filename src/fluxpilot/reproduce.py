@@ -68,8 +68,9 @@ class ReproduceSettings:
 
     @classmethod
     def quick(cls, seed: int = 0) -> "ReproduceSettings":
-        """About 100k episodes and 500 flights per evaluation: under a minute."""
-        return cls(episodes=100_000, flights=500, seed=seed)
+        """100k episodes (batch 512, so that the table still gets ~200 updates) and 500
+        flights per evaluation: under a minute."""
+        return cls(episodes=100_000, flights=500, batch=512, seed=seed)
 
     def config(self, reward: str) -> QLearningConfig:
         base = QLearningConfig(reward=reward, episodes=self.episodes, batch=self.batch,
