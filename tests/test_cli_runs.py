@@ -1,0 +1,160 @@
+"""`fluxpilot train`, `policy`, `evaluate` and `reproduce` on the command line."""
+
+import json
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from fluxpilot.cli import main
+from fluxpilot.files import load_npz
+from fluxpilot.runs import load_run
+
+SMALL = ["--episodes", "3000", "--batch", "500", "--epsilon-decay", "0.999", "--quiet"]
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("runs") / "kl"
+    assert main(["train", "--reward", "kl", "--out", str(out), *SMALL]) == 0
+    return out
+
+
+def test_train_writes_a_complete_run_folder(run_dir):
+    names = sorted(p.name for p in run_dir.iterdir())
+    assert names == ["learning_curve.npz", "q_table.npz", "run.json", "scenario.toml"]
+    info = json.loads((run_dir / "run.json").read_text())
+    assert info["status"] == "complete" and info["reward"] == "kl" and info["batch"] == 500
+    assert info["episodes"] == info["episodes_done"] == 3000
+    assert info["epsilon"]["decay"] == 0.999 and info["seed"] == 0
+    assert info["episodes_per_s"] > 0 and info["wall_time_s"] > 0 and info["peak_rss_mb"] > 0
+    assert {"numpy", "numba", "gymnasium", "fluxpilot", "python"} <= set(info["versions"])
+    curve = load_npz(run_dir / "learning_curve.npz")["returns"]
+    assert curve.shape == (3000,) and curve.dtype == np.float64
+    run = load_run(run_dir)
+    assert run.q.shape == (10, 10, 16, 5)
+
+
+def test_train_refuses_to_overwrite(run_dir, capsys):
+    before = (run_dir / "q_table.npz").read_bytes()
+    assert main(["train", "--reward", "kl", "--out", str(run_dir), *SMALL]) == 2
+    assert "--force" in capsys.readouterr().err
+    assert (run_dir / "q_table.npz").read_bytes() == before
+
+
+def test_same_seed_same_table_through_the_cli(run_dir, tmp_path):
+    out = tmp_path / "again"
+    assert main(["train", "--reward", "kl", "--out", str(out), *SMALL]) == 0
+    np.testing.assert_array_equal(load_run(out).q, load_run(run_dir).q)
+
+
+def test_bad_train_flags_exit_2(tmp_path, capsys):
+    with pytest.raises(SystemExit) as info:
+        main(["train", "--reward", "mse"])
+    assert info.value.code == 2
+    assert main(["train", "--out", str(tmp_path / "x")]) == 2
+    assert "--reward is required" in capsys.readouterr().err
+    assert main(["train", "--resume", "--out", str(tmp_path / "nothing")]) == 2
+    assert "no checkpoint" in capsys.readouterr().err
+
+
+def test_policy_text_json_and_plot(run_dir, tmp_path, capsys):
+    assert main(["policy", str(run_dir), "--start", "upwind", "--json"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert data["start"] == [0, 9] and len(data["path"]) == 16 and len(data["actions"]) == 15
+    assert set(data["actions"]) <= {"+x", "-x", "+y", "-y", "hover"}
+    png = tmp_path / "p.png"
+    assert main(["policy", str(run_dir), "--start", "3,4", "--plot", str(png)]) == 0
+    assert "obs 15" in capsys.readouterr().out
+    assert png.read_bytes()[:4] == b"\x89PNG"
+    assert main(["policy", str(tmp_path), "--start", "upwind"]) == 2
+    assert "not a complete fluxpilot run folder" in capsys.readouterr().err
+
+
+def test_evaluate_json_has_the_documented_keys(run_dir, capsys):
+    for policy in ("optimal", "random", str(run_dir)):
+        assert main(["evaluate", policy, "--start", "crosswind", "--flights", "200",
+                     "--json"]) == 0
+        d = json.loads(capsys.readouterr().out)
+        assert {"policy", "start", "flights", "flux", "final_crps", "crps_by_step",
+                "path"} <= set(d)
+        assert set(d["final_crps"]) == {"mean", "std", "sem"}
+        assert d["start"] == [0, 0] and d["flights"] == 200 and d["flux"] == 250.0
+        assert len(d["crps_by_step"]) == 16
+        assert (d["path"] is None) == (policy == "random")
+    assert main(["evaluate", "sideways", "--start", "upwind"]) == 2
+    assert "grid, tomax, random, optimal" in capsys.readouterr().err
+
+
+def test_evaluate_text(capsys):
+    assert main(["evaluate", "grid", "--start", "upwind", "--flights", "300", "--seed", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "final CRPS" in out and "(1,1) (1,3) (1,6) (1,8)" in out
+
+
+def test_ctrl_c_leaves_a_resumable_checkpoint(tmp_path):
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "fluxpilot.cli", "train", "--reward", "entropy", "--out",
+           str(out), "--episodes", "400000", "--batch", "1000", "--checkpoint-every", "1000",
+           "--seed", "3"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 60
+    while not (out / "checkpoint.npz").exists() and time.time() < deadline:
+        time.sleep(0.2)
+    time.sleep(0.5)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err and "--resume" in err
+    info = json.loads((out / "run.json").read_text())
+    assert info["status"] == "interrupted"
+    done = info["episodes_done"]
+    assert 0 < done < 400000
+    # resume to a small total; equal to an uninterrupted run of that length
+    total = str(done + 2000)
+    assert main(["train", "--resume", "--out", str(out), "--episodes", total, "--quiet"]) == 0
+    # equal, bit for bit, to an uninterrupted run of that length (epsilon depends only on
+    # the episode index, and the checkpoint holds the table and the generator's state)
+    ref = tmp_path / "ref"
+    assert main(["train", "--reward", "entropy", "--out", str(ref), "--episodes", total,
+                 "--batch", "1000", "--seed", "3", "--quiet"]) == 0
+    np.testing.assert_array_equal(load_run(out).q, load_run(ref).q)
+    np.testing.assert_array_equal(load_run(out).learning_curve(), load_run(ref).learning_curve())
+    assert json.loads((out / "run.json").read_text())["status"] == "complete"
+    assert not (out / "checkpoint.npz").exists()
+
+
+def test_reproduce_quick_writes_every_promised_file(tmp_path):
+    out = tmp_path / "rep"
+    r = subprocess.run([sys.executable, "-m", "fluxpilot.cli", "reproduce", "--quick", "--out",
+                        str(out), "--quiet"], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr
+    for name in ("report.md", "table.csv", "results.json", "scenario.toml",
+                 "learning_curves.png", "paths_crps.png", "paths_kl.png", "paths_entropy.png",
+                 "crps_by_step.png"):
+        assert (out / name).exists(), name
+    for png in out.glob("*.png"):
+        data = png.read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 20000, png
+    data = json.loads((out / "results.json").read_text())
+    assert {"scenario", "versions", "timings_s", "rows"} <= set(data)
+    policies = {r["policy"] for r in data["rows"]}
+    assert policies == {"rl-crps", "rl-kl", "rl-entropy", "grid", "tomax", "optimal", "random"}
+    assert {r["start"] for r in data["rows"]} == {"upwind", "crosswind", "downwind"}
+    for row in data["rows"]:
+        assert {"policy", "start", "flights", "final_crps", "crps_by_step", "path"} <= set(row)
+        assert row["flights"] == 500 and len(row["crps_by_step"]) == 16
+    report = (out / "report.md").read_text()
+    assert "Table 1" in report and "paper 20.3" in report and "![learning curves]" in report
+    assert "quick mode" in report
+    lines = (out / "table.csv").read_text().splitlines()
+    assert len(lines) == 1 + 21
+    for run in ("rl-crps", "rl-kl", "rl-entropy"):
+        assert load_run(out / "runs" / run).q.shape == (10, 10, 16, 5)
+    # a second reproduction into the same folder needs --force
+    r = subprocess.run([sys.executable, "-m", "fluxpilot.cli", "reproduce", "--quick", "--out",
+                        str(out), "--quiet"], capture_output=True, text=True, timeout=600)
+    assert r.returncode == 2 and "--force" in r.stderr
