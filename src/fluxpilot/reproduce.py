@@ -48,6 +48,14 @@ PUBLISHED = {
     ("grid", "crosswind"): (20.3, 13.4),
 }
 PAPER_FLIGHTS = 5000
+# Hotspot-cell observations of the published policies, read off the paper's Section 3.2: the
+# shortest path to the hotspot (4, 9 and 14 moves), then sampling there, with one (-CRPS) or
+# three (KL) observations in adjacent cells from the upwind and crosswind starts.
+PAPER_HOTSPOT_OBSERVATIONS = {
+    ("rl-crps", "upwind"): 11, ("rl-crps", "crosswind"): 6, ("rl-crps", "downwind"): 2,
+    ("rl-kl", "upwind"): 9, ("rl-kl", "crosswind"): 4, ("rl-kl", "downwind"): 2,
+    ("rl-entropy", "upwind"): 12, ("rl-entropy", "crosswind"): 7, ("rl-entropy", "downwind"): 2,
+}
 TRAINED = ("crps", "kl", "entropy")
 LABELS = {"rl-crps": "r = -CRPS", "rl-kl": "r = D_KL", "rl-entropy": "r = -H",
           "grid": "grid path", "tomax": "tomax (shortest path, hover)",
@@ -307,14 +315,22 @@ def _report(data: dict, results: dict, fig_files: dict) -> str:
         direction = "lower" if m < pub["mean"] else "higher"
         why = ""
         if pname.startswith("rl-"):
-            why = (f" Our greedy path takes {hot(r)} of its {len(r['path'])} observations in "
-                   f"the hotspot cell (the optimal path {hot(opt[st])}); the final CRPS "
-                   "depends mostly on that number, and which late-flight detours a tabular "
-                   "policy keeps is decided by small, noisy Q-value differences that vary "
-                   "between trainings (the paper reports one training per reward).")
-        elif pname == "grid":
-            why = (" The paper does not list its grid path's 16 locations; ours is the 4 x 4 "
-                   "lattice at x, y in {1, 3, 6, 8}, read off its Figure 3.")
+            n, n_opt = r["hotspot_observations"], opt[st]["hotspot_observations"]
+            n_pub = PAPER_HOTSPOT_OBSERVATIONS[(pname, st)]
+            why = (f" Our greedy path takes {n} of its {len(r['path'])} observations in the "
+                   f"hotspot cell (the optimal path {n_opt}; the paper's description of its "
+                   f"policy implies about {n_pub}).")
+            if m < pub["mean"] and n >= n_pub:
+                why += (" Fewer detours than the published policy (or a route through "
+                        "stronger plume cells before the hotspot) give the lower CRPS.")
+            elif m > pub["mean"] and n < n_pub:
+                why += (" Our policy keeps more late-flight detours; whether a tabular "
+                        "policy keeps them hinges on small, noisy Q-value differences and "
+                        "varies between trainings (the paper reports one training per reward).")
+            else:
+                why += (" With the same number of hotspot observations, the route through "
+                        "the plume before the hotspot decides the rest; the paper does not "
+                        "list its paths.")
         notes.append(f"- {LABELS[pname]}, {st}: ours {m:.2f} is {direction} than the published "
                      f"{pub['mean']:.1f}.{why}")
     lines += notes or ["All rows agree with the published values within the criterion above."]
