@@ -31,6 +31,7 @@ import numpy as np
 from numba import njit, prange
 
 from fluxpilot import _fastrandom as fr
+from fluxpilot._fastmath import exp_into
 
 __all__ = [
     "Analysis",
@@ -82,25 +83,26 @@ def _esmda_kernel(u, d, k, R, alpha, iterations, seeds, mean_out, sd_out):
     for ch in prange(nchunks):
         s = np.empty(4, dtype=np.uint64)
         e = np.empty(M)
+        bits = np.empty(M, dtype=np.int64)
         for f in range(ch * _CHUNK, min(F, (ch + 1) * _CHUNK)):
             fr.seed_state(seeds[f], s)
+            uf = u[f]
             kf = k[f]
             df = d[f]
             aR = alpha * R[f]
             sq = math.sqrt(aR)
             for _ in range(iterations):
-                # moments of (u, e = exp u), shifted by member 0 for round-off safety
-                u0 = u[f, 0]
-                e0 = math.exp(u0)
+                exp_into(uf, e, bits)  # e = exp(u): the members' fluxes
+                # moments of (u, e), shifted by member 0 for round-off safety
+                u0 = uf[0]
+                e0 = e[0]
                 su = 0.0
                 se = 0.0
                 sue = 0.0
                 see = 0.0
                 for m in range(M):
-                    em = math.exp(u[f, m])
-                    e[m] = em
-                    du = u[f, m] - u0
-                    de = em - e0
+                    du = uf[m] - u0
+                    de = e[m] - e0
                     su += du
                     se += de
                     sue += du * de
@@ -111,12 +113,12 @@ def _esmda_kernel(u, d, k, R, alpha, iterations, seeds, mean_out, sd_out):
                 var_y = kf * kf * (see / M - me * me)
                 gain = cov_uy / (var_y + aR)
                 for m in range(M):
-                    u[f, m] += gain * (df + sq * fr.next_normal(s) - kf * e[m])
-            u0 = u[f, 0]
+                    uf[m] += gain * (df + sq * fr.next_normal(s) - kf * e[m])
+            u0 = uf[0]
             su = 0.0
             suu = 0.0
             for m in range(M):
-                du = u[f, m] - u0
+                du = uf[m] - u0
                 su += du
                 suu += du * du
             mu = su / M

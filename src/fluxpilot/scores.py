@@ -6,10 +6,10 @@ broadcasts. Fluxes are in mg m^-2 s^-1 unless a docstring says otherwise.
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 from numba import njit, prange
+
+from fluxpilot._fastmath import exp_into
 
 __all__ = ["crps_ensemble", "crps_ensemble_from_log", "entropy_lognormal", "kl_normal",
            "lognormal_fit"]
@@ -21,15 +21,18 @@ def _crps_sorted_rows(xs, y, take_exp, out):
     F, M = xs.shape
     inv_m2 = 1.0 / (M * M)
     for f in prange(F):
-        x0 = math.exp(xs[f, 0]) if take_exp else xs[f, 0]
+        x = np.empty(M)
+        if take_exp:
+            exp_into(xs[f], x, np.empty(M, dtype=np.int64))
+        else:
+            x[:] = xs[f]
         absdev = 0.0
         spread = 0.0
         for m in range(M):
-            x = math.exp(xs[f, m]) if take_exp else xs[f, m]
-            absdev += abs(x - y[f])
+            absdev += abs(x[m] - y[f])
             # weight (2k - M - 1) for 1-based rank k = m + 1; shifted by the smallest member so
             # that a degenerate ensemble's spread is exactly 0
-            spread += (2 * m + 1 - M) * (x - x0)
+            spread += (2 * m + 1 - M) * (x[m] - x[0])
         out[f] = max(absdev / M - spread * inv_m2, 0.0)
 
 
