@@ -278,9 +278,16 @@ def cmd_reproduce(args) -> int:
     from fluxpilot.progress import format_duration
     from fluxpilot.reproduce import ReproduceSettings, reproduce
 
+    from fluxpilot.qlearning import TrainingInterrupted
+
     settings = ReproduceSettings.quick(args.seed) if args.quick else ReproduceSettings(seed=args.seed)
     out = Path(args.out)
-    data = reproduce(out, settings=settings, force=args.force, show_progress=not args.quiet)
+    try:
+        data = reproduce(out, settings=settings, force=args.force, show_progress=not args.quiet)
+    except TrainingInterrupted as exc:
+        print(f"interrupted during training after {exc.state.episodes_done:,} episodes; no "
+              f"report was written (the runs so far are in {out}/runs)", file=sys.stderr)
+        return 130
     print(f"reproduction written to {out}/report.md in {format_duration(data['timings_s']['total'])}"
           f" ({data['timings_s']['total']:.0f} s)")
     print(f"{'policy':>11} " + " ".join(f"{s:>16}" for s in ("upwind", "downwind", "crosswind")))

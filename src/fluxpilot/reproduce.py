@@ -148,8 +148,7 @@ def reproduce(out, *, settings: ReproduceSettings | None = None, force: bool = F
     rng = np.random.default_rng(settings.seed)
     jobs = [(p, s) for p in policies for s in START_ORDER]
     children = rng.spawn(len(jobs))  # one independent stream per row
-    bar = Progress(len(jobs), desc="evaluate", unit="rows", stream=stream, enabled=show_progress,
-                   interval=0.0 if stream is not None and not stream.isatty() else None)
+    bar = Progress(len(jobs), desc="evaluate", unit="rows", stream=stream, enabled=show_progress)
     t0 = time.perf_counter()
     results: dict[tuple[str, str], EvaluationResult] = {}
     flux = scenario.evaluation.flux
