@@ -92,7 +92,7 @@ def test_evaluate_json_has_the_documented_keys(run_dir, capsys):
 def test_evaluate_text(capsys):
     assert main(["evaluate", "grid", "--start", "upwind", "--flights", "300", "--seed", "1"]) == 0
     out = capsys.readouterr().out
-    assert "final CRPS" in out and "(1,1) (1,3) (1,6) (1,8)" in out
+    assert "final CRPS" in out and "(1,1) (3,1) (6,1) (8,1) (8,3)" in out
 
 
 def test_ctrl_c_leaves_a_resumable_checkpoint(tmp_path):

@@ -58,6 +58,12 @@ def draw_field(ax, scenario: Scenario, flux: float, *, log: bool = False, colorb
     if colorbar:
         cb = ax.figure.colorbar(mesh, ax=ax)
         cb.set_label(f"{scenario.gas.name} concentration [ppm]")
+        if log:  # plain numbers rather than 6x10^2 on a log scale
+            from matplotlib.ticker import MaxNLocator, NullFormatter, ScalarFormatter
+            lo, hi = norm.vmin, norm.vmax
+            cb.set_ticks(MaxNLocator(5).tick_values(lo, hi)[1:-1] if hi - lo > 5 else [lo, hi])
+            cb.ax.yaxis.set_major_formatter(ScalarFormatter())
+            cb.ax.yaxis.set_minor_formatter(NullFormatter())
     if isoline:
         level = bg + scenario.sensor.observation_sd_ppm
         X, Y, C = _fine_field(scenario, flux)
@@ -175,7 +181,7 @@ def reward_figure(scenario: Scenario, title: str, paths: dict, grid_cells, poste
     ax0.legend(loc="upper right", fontsize=7)
 
     p = scenario.prior
-    hi = max(2.0 * flux, p.median * p.geometric_sd**2)
+    hi = 2.0 * flux
     x = np.linspace(hi / 4000, hi, 4000)
     ax1.plot(x, stats.lognorm.pdf(x, s=p.log_sd, scale=p.median), color="black", lw=2,
              label="prior")
@@ -191,7 +197,7 @@ def reward_figure(scenario: Scenario, title: str, paths: dict, grid_cells, poste
     ax1.set_xlim(0, hi)
     ax1.set_xlabel(f"source flux [mg {scenario.gas.name} m$^{{-2}}$ s$^{{-1}}$]")
     ax1.set_ylabel("probability density [(mg m$^{-2}$ s$^{-1}$)$^{-1}$]")
-    ax1.set_title("prior and final posteriors (lognormal fits) of individual flights")
+    ax1.set_title("prior and 10 flights' final posteriors (lognormal fits)")
     ax1.legend(loc="upper left", fontsize=8)
     return fig
 
@@ -204,7 +210,8 @@ def crps_by_step_figure(rows: list[dict], starts: list[str]) -> Figure:
     fig = Figure(figsize=(4.2 * len(starts), 4.0), layout="constrained")
     axes = np.atleast_1d(fig.subplots(1, len(starts), sharey=True))
     policies = list(dict.fromkeys(r["policy"] for r in rows))
-    styles = {p: (PATH_COLOURS[i % len(PATH_COLOURS)], "-" if p.startswith("rl-") else "--")
+    palette = [f"C{i}" for i in range(10)]  # matplotlib's ten distinct default colours
+    styles = {p: (palette[i % len(palette)], "-" if p.startswith("rl-") else "--")
               for i, p in enumerate(policies)}
     for ax, start in zip(axes, starts):
         for r in rows:

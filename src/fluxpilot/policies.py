@@ -9,8 +9,9 @@ name       path
 ========== ===================================================================================
 RUN folder greedy on the run's Q-table (ties to the lowest action index)
 grid       a survey of the domain: a lattice of ``observations`` points (4 x 4 on the paper
-           grid at x, y in {1, 3, 6, 8}) flown column by column in a serpentine, the same
-           whatever the start; observations only at the lattice points
+           grid at x, y in {1, 3, 6, 8}) flown row by row as a lawnmower (along +x, back
+           along -x one row up, ...), the same whatever the start; observations only at the
+           lattice points
 tomax      the shortest path to the cell of highest expected concentration, then hover
 random     uniform over the available one-cell moves (hover included)
 optimal    the one-cell-move path that maximises the information about the flux
@@ -108,16 +109,17 @@ def shortest_path_to(start, target, observations: int) -> list[tuple[int, int]]:
 
 
 def grid_survey_cells(nx: int, ny: int, observations: int) -> list[tuple[int, int]]:
-    """Lattice of observation points spread over the domain, in serpentine order.
+    """Lattice of observation points spread over the domain, flown as a lawnmower.
 
     ``c = ceil(sqrt(n))`` columns and ``ceil(n / c)`` rows at evenly spaced cell indices from 1
-    to nx-2 (ny-2), flown column by column (up the first, down the next, ...); the first ``n``
-    points are used. On the paper's 10 x 10 grid with 16 observations: x, y in {1, 3, 6, 8}.
+    to nx-2 (ny-2), flown row by row from the south-west corner: along +x on the first row,
+    back along -x on the next, and so on; the first ``n`` points are used. On the paper's
+    10 x 10 grid with 16 observations: x, y in {1, 3, 6, 8}.
 
     Examples
     --------
-    >>> grid_survey_cells(10, 10, 16)[:5]
-    [(1, 1), (1, 3), (1, 6), (1, 8), (3, 8)]
+    >>> grid_survey_cells(10, 10, 16)[:6]
+    [(1, 1), (3, 1), (6, 1), (8, 1), (8, 3), (6, 3)]
     """
     n = int(observations)
     cols = int(np.ceil(np.sqrt(n)))
@@ -129,8 +131,8 @@ def grid_survey_cells(nx: int, ny: int, observations: int) -> list[tuple[int, in
 
     xs, ys = positions(nx, cols), positions(ny, rows)
     cells = []
-    for c, x in enumerate(xs):
-        for y in (ys if c % 2 == 0 else ys[::-1]):
+    for r, y in enumerate(ys):
+        for x in (xs if r % 2 == 0 else xs[::-1]):
             cells.append((x, y))
     return cells[:n]
 

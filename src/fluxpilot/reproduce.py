@@ -330,6 +330,10 @@ def _report(data: dict, results: dict, fig_files: dict) -> str:
                 why += (" With the same number of hotspot observations, the route through "
                         "the plume before the hotspot decides the rest; the paper does not "
                         "list its paths.")
+        elif pname == "grid":
+            why = (" The paper does not list its grid path's 16 locations; ours is the 4 x 4 "
+                   "lattice at x, y in {1, 3, 6, 8} flown row by row, our reading of its "
+                   "Figure 3 (the order of the points changes the result by about 1.5).")
         notes.append(f"- {LABELS[pname]}, {st}: ours {m:.2f} is {direction} than the published "
                      f"{pub['mean']:.1f}.{why}")
     lines += notes or ["All rows agree with the published values within the criterion above."]
