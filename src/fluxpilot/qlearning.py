@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
@@ -280,7 +280,7 @@ def train(scenario: Scenario, config: QLearningConfig, state: TrainingState | No
             total = np.zeros(n)
             action = np.empty(n, dtype=np.int64)
             sums, counts = np.empty((nx, ny, 5)), np.empty((nx, ny, 5))
-            for t in range(horizon - 1):
+            for _ in range(horizon - 1):
                 x, y, tt = flights.x.copy(), flights.y.copy(), flights.t.copy()
                 # -- act: epsilon-greedy on the current table
                 u = rng.random((2, n))
@@ -312,7 +312,3 @@ def train(scenario: Scenario, config: QLearningConfig, state: TrainingState | No
     state.wall_time_s = time.perf_counter() - started
     return state
 
-
-def config_dict(config: QLearningConfig) -> dict:
-    """The config as plain JSON data."""
-    return asdict(config)
