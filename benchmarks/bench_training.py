@@ -30,8 +30,6 @@ def _run(reward: str, episodes: int, batch: int, folder: Path) -> dict:
            "sys.exit(rc)",
            "train", "--reward", reward, "--episodes", str(episodes), "--batch", str(batch),
            "--out", str(folder), "--quiet"]
-    if episodes != 1_500_000:  # the same schedule shape: epsilon reaches 0.01 at the end
-        cmd += ["--epsilon-decay", repr(0.01 ** (1.0 / episodes))]
     t = time.perf_counter()
     r = subprocess.run(cmd, capture_output=True, text=True)
     wall = time.perf_counter() - t

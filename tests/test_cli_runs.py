@@ -99,7 +99,7 @@ def test_ctrl_c_leaves_a_resumable_checkpoint(tmp_path):
     out = tmp_path / "run"
     cmd = [sys.executable, "-m", "fluxpilot.cli", "train", "--reward", "entropy", "--out",
            str(out), "--episodes", "400000", "--batch", "1000", "--checkpoint-every", "1000",
-           "--seed", "3"]
+           "--seed", "3", "--epsilon-decay", "0.9999"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 60
     while not (out / "checkpoint.npz").exists() and time.time() < deadline:
@@ -116,11 +116,11 @@ def test_ctrl_c_leaves_a_resumable_checkpoint(tmp_path):
     # resume to a small total; equal to an uninterrupted run of that length
     total = str(done + 2000)
     assert main(["train", "--resume", "--out", str(out), "--episodes", total, "--quiet"]) == 0
-    # equal, bit for bit, to an uninterrupted run of that length (epsilon depends only on
-    # the episode index, and the checkpoint holds the table and the generator's state)
+    # equal, bit for bit, to an uninterrupted run of that length with the same decay (epsilon
+    # depends only on the episode index; the checkpoint holds the table and generator state)
     ref = tmp_path / "ref"
     assert main(["train", "--reward", "entropy", "--out", str(ref), "--episodes", total,
-                 "--batch", "1000", "--seed", "3", "--quiet"]) == 0
+                 "--batch", "1000", "--seed", "3", "--epsilon-decay", "0.9999", "--quiet"]) == 0
     np.testing.assert_array_equal(load_run(out).q, load_run(ref).q)
     np.testing.assert_array_equal(load_run(out).learning_curve(), load_run(ref).learning_curve())
     assert json.loads((out / "run.json").read_text())["status"] == "complete"

@@ -15,7 +15,10 @@ def test_epsilon_schedule():
     cfg = QLearningConfig(epsilon_decay=0.9)
     np.testing.assert_allclose(epsilon_at([0, 1, 2], cfg), [1.0, 0.9, 0.81])
     assert epsilon_at(10_000, cfg) == 0.01
-    assert epsilon_at(1_500_000 - 1, QLearningConfig()) == pytest.approx(0.01, rel=1e-3)
+    # default: epsilon 0.1 at the last episode, whatever the number of episodes
+    assert epsilon_at(1_500_000 - 1, QLearningConfig()) == pytest.approx(0.1, rel=1e-9)
+    assert epsilon_at(999, QLearningConfig(episodes=1000)) == pytest.approx(0.1, rel=1e-9)
+    assert QLearningConfig().epsilon_decay == pytest.approx(0.9999984649, abs=1e-10)
 
 
 def test_q_table_marks_moves_off_the_grid():

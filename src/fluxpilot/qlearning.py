@@ -32,11 +32,26 @@ from fluxpilot.env import ACTIONS, DX, DY, SamplingDynamics, available_actions
 from fluxpilot.rewards import get_reward
 from fluxpilot.scenario import Scenario
 
-__all__ = ["QLearningConfig", "TrainingInterrupted", "TrainingState", "epsilon_at",
+__all__ = ["DEFAULT_FINAL_EPSILON", "QLearningConfig", "TrainingInterrupted", "TrainingState",
+           "decay_reaching", "epsilon_at",
            "greedy_action", "greedy_path", "new_q_table", "new_training", "train"]
 
-DEFAULT_DECAY = 0.99999693
-"""Default epsilon decay per episode: reaches 0.01 after 1.5 million episodes."""
+DEFAULT_FINAL_EPSILON = 0.1
+"""By default epsilon decays to this value at the last training episode."""
+
+
+def decay_reaching(final_epsilon: float, episodes: int, start: float = 1.0) -> float:
+    """Per-episode decay that takes epsilon from ``start`` to ``final_epsilon`` at the last
+    episode (index ``episodes - 1``).
+
+    Examples
+    --------
+    >>> round(decay_reaching(0.1, 1_500_000), 10)
+    0.9999984649
+    >>> round(decay_reaching(0.01, 1_500_001), 8)   # the paper-length schedule to 0.01
+    0.99999693
+    """
+    return (final_epsilon / start) ** (1.0 / max(int(episodes) - 1, 1))
 
 
 @dataclass(frozen=True)
@@ -54,12 +69,16 @@ class QLearningConfig:
     """Discount factor."""
     epsilon_start: float = 1.0
     epsilon_min: float = 0.01
-    epsilon_decay: float = DEFAULT_DECAY
-    """Per-episode factor of the exploration rate."""
+    epsilon_decay: float | None = None
+    """Per-episode factor of the exploration rate; default: epsilon reaches
+    :data:`DEFAULT_FINAL_EPSILON` (0.1) at the last episode (0.9999984649 for 1.5 million)."""
     seed: int = 0
 
     def __post_init__(self):
         get_reward(self.reward)
+        if self.epsilon_decay is None:
+            object.__setattr__(self, "epsilon_decay", decay_reaching(
+                DEFAULT_FINAL_EPSILON, self.episodes, self.epsilon_start))
         if int(self.episodes) < 1:
             raise ValueError(f"`episodes` must be >= 1, got {self.episodes}")
         if int(self.batch) < 1:
@@ -79,7 +98,7 @@ def epsilon_at(episode, config: QLearningConfig):
     --------
     >>> cfg = QLearningConfig()
     >>> float(epsilon_at(0, cfg)), round(float(epsilon_at(1_499_999, cfg)), 4)
-    (1.0, 0.01)
+    (1.0, 0.1)
     """
     e = np.asarray(episode, dtype=float)
     return np.maximum(config.epsilon_min,

@@ -72,7 +72,7 @@ class ReproduceSettings:
     batch: int = 4096
     seed: int = 0
     epsilon_decay: float | None = None
-    """Default: the Q-learning default for the paper budget, else reaching 0.01 at the end."""
+    """Default: the Q-learning default (epsilon 0.1 at the last episode)."""
 
     @classmethod
     def quick(cls, seed: int = 0) -> "ReproduceSettings":
@@ -85,8 +85,6 @@ class ReproduceSettings:
                                seed=self.seed)
         if self.epsilon_decay is not None:
             return replace(base, epsilon_decay=self.epsilon_decay)
-        if self.episodes != 1_500_000:  # keep the schedule's shape: 0.01 at the last episode
-            return replace(base, epsilon_decay=0.01 ** (1.0 / self.episodes))
         return base
 
 
