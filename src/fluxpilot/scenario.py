@@ -58,6 +58,8 @@ def _number(key: str, value, *, positive=False, nonneg=False, integer=False, lo=
     """Validate one scalar; return it as float (or int)."""
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         _fail(key, value, "must be a number" if not integer else "must be an integer")
+    if isinstance(value, int) and not -2**63 <= value < 2**63:  # float() would overflow
+        _fail(key, value, "must be a 64-bit integer, as TOML allows")
     if integer and (not float(value).is_integer()):
         _fail(key, value, "must be an integer")
     if not math.isfinite(value):
@@ -550,6 +552,8 @@ def load_scenario(path: str | os.PathLike | None) -> Scenario:
         m = re.search(r"line (\d+)", msg)
         raise ScenarioError("", None, f"invalid TOML: {msg}", file=shown,
                             line=int(m.group(1)) if m else None) from None
+    except RecursionError:  # tomllib recurses once per nested array or inline table
+        raise ScenarioError("", None, "is nested too deeply", file=shown) from None
     try:
         return scenario_from_mapping(data)
     except ScenarioError as exc:
