@@ -376,6 +376,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=_seed, default=0, help="random seed (default 0)")
     p.add_argument("--force", action="store_true", help="overwrite an existing report folder")
     p.add_argument("--quiet", action="store_true", help="no progress output")
+    from fluxpilot.cli_field import add_commands
+    add_commands(sub, command)
     return parser
 
 

@@ -1,0 +1,279 @@
+"""Field commands of the command line: ``simulate``, ``infer``, ``plan`` and ``next``.
+
+:func:`add_commands` adds their subparsers to ``fluxpilot``'s and registers the handlers with
+the ``command`` decorator of :mod:`fluxpilot.cli`, which turns every
+:class:`~fluxpilot.errors.FluxpilotError` into a one-line message and exit status 2. Every
+output is checked for writability before any work and written atomically; an existing one
+is kept unless ``--force``. The numerics are in :mod:`fluxpilot.field`, the file formats in
+:mod:`fluxpilot.fieldlog`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+
+import numpy as np
+
+__all__ = ["add_commands"]
+
+INFER_SEED = 0
+"""Seed of the ES-MDA ensemble of ``fluxpilot infer``, so that a log always gives one answer."""
+
+
+def _positive_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}") from None
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}")
+    return v
+
+
+def _seed(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}")
+    return v
+
+
+def _num(v: float) -> str:
+    """About four significant digits, thousands separated, no exponent for 1e-3 <= |v| < 1e9."""
+    if not math.isfinite(v):
+        return str(v)
+    if v == 0 or 1e-3 <= abs(v) < 1e9:
+        digits = 0 if v == 0 else max(0, 3 - math.floor(math.log10(abs(v))))
+        return f"{v:,.{digits}f}"
+    return f"{v:.3e}"
+
+
+def _cell(c) -> str:
+    return f"({int(c[0])}, {int(c[1])})"
+
+
+# -- simulate ------------------------------------------------------------------------------
+
+def cmd_simulate(args) -> int:
+    from fluxpilot.field import simulate_log
+    from fluxpilot.fieldlog import write_log
+    from fluxpilot.files import check_writable
+    from fluxpilot.policies import get_policy
+    from fluxpilot.scenario import load_scenario, resolve_start
+
+    scenario = None if args.scenario is None else load_scenario(args.scenario)
+    policy = get_policy(args.policy, scenario)
+    s = policy.scenario
+    start = resolve_start(s, args.start)
+    check_writable(args.out, force=args.force)
+    rng = np.random.default_rng(args.seed)
+    cells = policy.path(start)
+    if cells is None:
+        cells = policy.random_paths(start, 1, rng)[0]
+    log = simulate_log(cells, s, flux=args.flux, rng=rng)
+    write_log(args.out, log, force=args.force)
+    sensor = s.sensor
+    print(f"simulated {policy.name} from {args.start} {start} over scenario {s.name} at a true "
+          f"flux of {args.flux:g} mg m^-2 s^-1 (seed {args.seed}): {len(cells)} locations x "
+          f"{sensor.samples_per_observation} readings at {1 / sensor.sample_interval_s:g} Hz = "
+          f"{len(log)} readings -> {args.out}")
+    return 0
+
+
+# -- infer ---------------------------------------------------------------------------------
+
+def _infer_json(args, s, obs, res) -> dict:
+    t = res.tonnes_per_year_per_flux
+    return {"log": args.log, "scenario": s.name, "readings": res.readings,
+            "observations": res.observations, "source_cell": list(s.source_cell),
+            "cell_area_m2": s.grid.cell_size_m ** 2, "unit": "mg m^-2 s^-1",
+            "mass_unit": f"t {s.gas.name} per year", "t_per_year_per_unit_flux": t,
+            "enkf": res.enkf.as_dict(t), "exact": res.exact.as_dict(t),
+            "prior": res.prior.as_dict(t), "crossed_plume": res.crossed_plume,
+            "constrained": res.constrained, "model_fits": res.model_fits,
+            "chi_square": res.chi_square, "warnings": list(res.warnings)}
+
+
+def _infer_text(args, s, res) -> str:
+    t = res.tonnes_per_year_per_flux
+    g, a = s.grid, s.assimilation
+    lines = [f"{args.log}: {res.readings} readings averaged into {res.observations} "
+             f"observations; scenario {s.name}",
+             f"source cell {s.source_cell} of {g.cell_size_m:g} m x {g.cell_size_m:g} m; prior "
+             f"median {s.prior.median:g} mg m^-2 s^-1, geometric sd {s.prior.geometric_sd:.3g}; "
+             f"ES-MDA {a.members} members x {a.iterations} iterations",
+             f"{'':29}{'median':>10}{'mean':>11}   90% credible interval"]
+    for label, summary in (("ES-MDA", res.enkf), ("exact", res.exact), ("prior", res.prior)):
+        for unit, f in (("mg m^-2 s^-1", 1.0), (f"t {s.gas.name}/yr", t)):
+            lines.append(f"{label:8}{unit:<21}{_num(summary.median * f):>10}"
+                         f"{_num(summary.mean * f):>11}   {_num(summary.lower * f)} to "
+                         f"{_num(summary.upper * f)}")
+            label = ""
+    lines += [f"warning: {w}" for w in res.warnings]
+    return "\n".join(lines)
+
+
+def cmd_infer(args) -> int:
+    from fluxpilot.field import infer_flux
+    from fluxpilot.fieldlog import group_readings, read_log
+    from fluxpilot.files import check_writable
+    from fluxpilot.scenario import load_scenario
+
+    s = load_scenario(args.scenario)
+    if args.plot:
+        check_writable(args.plot, force=args.force)
+    log = read_log(args.log, s)
+    obs = group_readings(log, s)
+    res = infer_flux(obs, s, rng=np.random.default_rng(INFER_SEED))
+    if args.plot:
+        from fluxpilot.figures import save_figure
+        from fluxpilot.figures_field import inference_figure
+        save_figure(inference_figure(s, obs, res), args.plot, force=args.force)
+    if args.json:
+        print(json.dumps(_infer_json(args, s, obs, res)))
+        return 0
+    print(_infer_text(args, s, res))
+    if args.plot:
+        print(f"wrote {args.plot}")
+    return 0
+
+
+# -- plan ----------------------------------------------------------------------------------
+
+def cmd_plan(args) -> int:
+    from fluxpilot.errors import ScenarioError
+    from fluxpilot.field import flight_plan
+    from fluxpilot.fieldlog import format_plan_csv, plan_geojson
+    from fluxpilot.files import check_writable, write_text
+    from fluxpilot.qlearning import greedy_path
+    from fluxpilot.runs import load_run
+    from fluxpilot.scenario import resolve_start
+
+    run = load_run(args.run)
+    s = run.scenario
+    start = resolve_start(s, args.start)
+    if args.format == "geojson" and not s.site.has_origin:
+        raise ScenarioError("site.origin_lat_deg", None, "--format geojson needs longitude and "
+                            f"latitude, and the run's scenario ({args.run}/scenario.toml) has no "
+                            "site origin: train with a scenario that has [site] origin_lat_deg "
+                            "and origin_lon_deg, or use --format csv (metres)")
+    if args.out:
+        check_writable(args.out, force=args.force)
+    cells, _ = greedy_path(run.q, start)
+    plan = flight_plan(cells, s)
+    if args.format == "geojson":
+        text = json.dumps(plan_geojson(plan, {
+            "run": str(args.run), "reward": run.config.reward, "start": args.start,
+            "start_cell": list(start), "scenario": s.name, "speed_m_s": s.flight.speed_m_s,
+            "hover_s_per_observation": s.sensor.sampling_time_s}), indent=1) + "\n"
+    else:
+        text = format_plan_csv(plan)
+    if not args.out:
+        print(text, end="")
+        return 0
+    write_text(args.out, text, force=args.force)
+    total = plan.arrival_s[-1] + plan.hover_s[-1]
+    print(f"flight plan of {args.run} from {args.start} {start}: {len(plan)} waypoints, "
+          f"{int(plan.observations.sum())} observations, {total / 60:.1f} min -> {args.out}")
+    return 0
+
+
+# -- next ----------------------------------------------------------------------------------
+
+def cmd_next(args) -> int:
+    from fluxpilot.field import next_step
+    from fluxpilot.fieldlog import group_readings, read_log
+    from fluxpilot.runs import load_run
+
+    run = load_run(args.run)
+    s = run.scenario
+    obs = group_readings(read_log(args.log, s), s)
+    st = next_step(run.q, obs, s)
+    per = s.sensor.samples_per_observation
+    print(f"{args.log}: {int(obs.readings.sum())} readings, {st.observations} of {st.budget} "
+          f"observations so far; the drone is at cell {_cell(st.cell)}")
+    if st.readings_missing:
+        print(f"first finish observation {st.observations} at cell {_cell(st.cell)}: "
+              f"{st.readings_missing} more of its {per} readings "
+              f"({st.readings_missing * s.sensor.sample_interval_s:g} s)")
+    if st.done:
+        print(f"the flight's {st.budget} observations are taken: return and land")
+        return 0
+    where = f"x {st.x_m:g} m, y {st.y_m:g} m, z {st.z_m:g} m"
+    if st.lon is not None:
+        where += f" (lon {st.lon:.7f}, lat {st.lat:.7f})"
+    print(f"next: {st.action} -> cell {_cell(st.next_cell)} at {where}")
+    print(f"  fly {st.transit_s:g} s, then hover {st.hover_s:g} s ({per} readings) for "
+          f"observation {st.observations + 1} of {st.budget}")
+    return 0
+
+
+# -- parsers -------------------------------------------------------------------------------
+
+def add_commands(sub, command) -> None:
+    """Add the ``simulate``, ``infer``, ``plan`` and ``next`` subparsers and their handlers.
+
+    Parameters
+    ----------
+    sub : argparse._SubParsersAction
+        The subparsers of the ``fluxpilot`` parser.
+    command : callable(name) -> decorator
+        Registers a handler ``f(args) -> exit status`` under a command name.
+    """
+    start_help = "named start of the scenario (upwind, crosswind, downwind) or cell indices X,Y"
+    scenario_help = "scenario file overriding the built-in paper scenario (default: paper)"
+
+    p = sub.add_parser("simulate", help="fly a policy over the plume and write its raw readings",
+                       description="Simulate a flight of POLICY over the scenario's plume and "
+                       "write its raw sensor readings (samples_per_observation per location "
+                       "at 1 / sample_interval_s Hz, 12 at 0.1 Hz in the paper) as a flight log "
+                       "CSV.")
+    p.add_argument("policy", metavar="POLICY",
+                   help="a run folder written by `fluxpilot train`, or a baseline: grid, tomax, "
+                   "random, optimal")
+    p.add_argument("--start", required=True, metavar="NAME|X,Y", help=start_help)
+    p.add_argument("--flux", type=_positive_float, required=True, metavar="F",
+                   help="true source flux in mg m^-2 s^-1")
+    p.add_argument("--seed", type=_seed, default=0, metavar="S", help="random seed (default 0)")
+    p.add_argument("--out", required=True, metavar="LOG.csv", help="flight log to write")
+    p.add_argument("--force", action="store_true", help="overwrite an existing output file")
+    p.add_argument("--scenario", metavar="FILE.toml", default=None, help=scenario_help)
+    command("simulate")(cmd_simulate)
+
+    p = sub.add_parser("infer", help="estimate the source flux from a flight log",
+                       description="Assimilate a flight log (whole-flight ES-MDA, and the exact "
+                       "posterior beside it) and print the posterior median, mean and 90%% "
+                       "credible interval of the source cell's flux in mg m^-2 s^-1 and in t "
+                       "per year.")
+    p.add_argument("log", metavar="LOG.csv", help="flight log (see the README's Field use)")
+    p.add_argument("--scenario", metavar="FILE.toml", default=None, help=scenario_help)
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.add_argument("--plot", metavar="FILE.png",
+                   help="draw prior vs posterior and the flight over the field")
+    p.add_argument("--force", action="store_true", help="overwrite an existing output file")
+    command("infer")(cmd_infer)
+
+    p = sub.add_parser("plan", help="write the waypoints of a trained run's flight",
+                       description="Waypoints of the run's greedy path from START with arrival "
+                       "and hover times: CSV in metres (and lon/lat when the scenario has a "
+                       "site origin) or GeoJSON.")
+    p.add_argument("run", metavar="RUN", help="run folder written by `fluxpilot train`")
+    p.add_argument("--start", required=True, metavar="NAME|X,Y", help=start_help)
+    p.add_argument("--format", choices=("csv", "geojson"), default="csv",
+                   help="csv (default) or geojson (needs the scenario's site origin)")
+    p.add_argument("--out", metavar="FILE", default=None, help="write here (default: stdout)")
+    p.add_argument("--force", action="store_true", help="overwrite an existing output file")
+    command("plan")(cmd_plan)
+
+    p = sub.add_parser("next", help="the next waypoint of an ongoing flight",
+                       description="From a partial flight log (the drone's position and the "
+                       "number of observations so far), print the next waypoint of the run's "
+                       "greedy policy.")
+    p.add_argument("run", metavar="RUN", help="run folder written by `fluxpilot train`")
+    p.add_argument("--log", required=True, metavar="LOG.csv", help="the flight's log so far")
+    command("next")(cmd_next)
+

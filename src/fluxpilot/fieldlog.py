@@ -1,0 +1,610 @@
+"""Flight logs: the CSV of a drone's raw CO2 readings, read with full validation.
+
+Format
+------
+UTF-8 text (a byte-order mark is allowed), comma-separated, one header row naming the
+columns in any order, then one row per sensor reading in the order they were taken. Blank
+lines are skipped. Column names are matched after stripping spaces and lower-casing.
+
+============= ======== =======================================================================
+column        unit     meaning
+============= ======== =======================================================================
+``x_m``       m        east of the grid's (0, 0) corner, ``0 <= x_m < nx * cell_size_m``
+``y_m``       m        north of the grid's (0, 0) corner, ``0 <= y_m < ny * cell_size_m``
+``z_m``       m        height above ground, ``0 <= z_m <= 1000``
+``lat``       degrees  WGS84 latitude, instead of ``y_m``: needs the scenario's ``[site]`` origin
+``lon``       degrees  WGS84 longitude, instead of ``x_m``
+``alt_m``     m        height above ground, instead of ``z_m``
+``co2_ppm``   ppm      the reading (background included), ``0 <= co2_ppm <= 100000``
+``time``      s or ISO optional: seconds (any origin) or ISO 8601 (``2024-06-01T10:15:00Z``);
+                       never decreasing; all rows in the same form
+``sigma_ppm`` ppm      optional: noise sd of this reading, ``0.001 <= sigma_ppm <= 100000``
+============= ======== =======================================================================
+
+Positions are given either as ``x_m, y_m, z_m`` or as ``lat, lon, alt_m``, not both. Every
+cell must hold a finite number (no ``nan``, ``inf`` or empty cell). The concentration bound
+of 100,000 ppm (10 % CO2, :data:`MAX_PPM`) is far above what a plume a few metres off the
+ground can give and catches values logged in the wrong unit (ppb for ppm, say).
+
+Projection. Latitude and longitude are turned into grid metres by a local equirectangular
+projection about the site origin ``(lat0, lon0)``, the grid's (0, 0) corner::
+
+    x = R cos(lat0) (lon - lon0) pi / 180      # east
+    y = R (lat - lat0) pi / 180                # north,   R = 6,371,008.8 m
+
+Over a survey of a few kilometres away from the poles its error is well under 0.1 %.
+
+Waypoints. Consecutive readings in the same grid cell are one visit of a waypoint; a visit
+is cut into observations of at most ``sensor.samples_per_observation`` readings (12 in the
+paper), so a drone that hovers for three observations gives three. An observation is the
+inverse-variance weighted mean of its readings, with sd ``sensor_sd / sqrt(n)`` when the
+log has no ``sigma_ppm`` (``1 / sqrt(sum 1 / sigma_i^2)`` when it has). Its footprint is
+its cell's :func:`fluxpilot.plume.unit_footprint`, at the cell centre and the scenario's
+flight altitude, as in the paper (and as the flight plans and the learned policies assume).
+The plume model is not evaluated at the readings' exact positions: within metres of a
+ground-level source it diverges, and one stray GPS fix there would decide the estimate.
+
+Every problem raises :class:`~fluxpilot.errors.InputFileError` naming the file, the line,
+the column, the value and what is allowed. Logs are written atomically
+(:func:`write_log`).
+
+Flight plans (:class:`FlightPlan`, made by :func:`fluxpilot.field.flight_plan`) are written
+as CSV (:func:`format_plan_csv`) or GeoJSON (:func:`plan_geojson`).
+"""
+
+from __future__ import annotations
+
+import csv
+import difflib
+import io
+import math
+import os
+from dataclasses import dataclass
+from datetime import datetime
+from pathlib import Path
+
+import numpy as np
+
+from fluxpilot import plume
+from fluxpilot.errors import InputFileError
+from fluxpilot.files import write_text
+from fluxpilot.scenario import Scenario, Site
+
+__all__ = ["COLUMNS", "EARTH_RADIUS_M", "MAX_ALTITUDE_M", "MAX_PPM", "MIN_SIGMA_PPM",
+           "FlightLog", "FlightPlan", "Observations", "format_log", "format_plan_csv",
+           "group_readings", "local_to_lonlat", "lonlat_to_local", "parse_log", "plan_geojson",
+           "read_log", "write_log"]
+
+EARTH_RADIUS_M = 6_371_008.8
+"""Mean Earth radius (m, IUGG) of the local equirectangular projection."""
+MAX_PPM = 100_000.0
+"""Highest concentration (ppm) a log may hold; 10 % by volume."""
+MIN_SIGMA_PPM = 0.001
+"""Smallest noise sd (ppm) a reading may claim; no CO2 sensor is better."""
+MAX_ALTITUDE_M = 1000.0
+"""Highest reading height above ground (m) a log may hold."""
+
+COLUMNS = ("x_m", "y_m", "z_m", "lat", "lon", "alt_m", "co2_ppm", "time", "sigma_ppm")
+"""Every column name a log may have."""
+_METRES = ("x_m", "y_m", "z_m")
+_DEGREES = ("lat", "lon", "alt_m")
+
+
+def lonlat_to_local(lat, lon, site: Site) -> tuple[np.ndarray, np.ndarray]:
+    """Grid metres ``(x east, y north)`` of WGS84 points, about the site origin.
+
+    Local equirectangular projection (see the module notes); ``lon - lon0`` is wrapped into
+    [-180, 180) so a site on the antimeridian works.
+
+    Examples
+    --------
+    >>> site = Site(origin_lat_deg=60.0, origin_lon_deg=10.0)
+    >>> x, y = lonlat_to_local(60.001, 10.002, site)   # 0.001 degrees of latitude: 111.2 m
+    >>> round(float(x), 1), round(float(y), 1)
+    (111.2, 111.2)
+    """
+    _need_origin(site)
+    lat = np.asarray(lat, dtype=float)
+    dlon = (np.asarray(lon, dtype=float) - site.origin_lon_deg + 180.0) % 360.0 - 180.0
+    x = EARTH_RADIUS_M * math.cos(math.radians(site.origin_lat_deg)) * np.radians(dlon)
+    y = EARTH_RADIUS_M * np.radians(lat - site.origin_lat_deg)
+    return x, y
+
+
+def local_to_lonlat(x_m, y_m, site: Site) -> tuple[np.ndarray, np.ndarray]:
+    """WGS84 ``(lon, lat)`` in degrees of grid points (m); the inverse of :func:`lonlat_to_local`.
+
+    Examples
+    --------
+    >>> site = Site(origin_lat_deg=60.0, origin_lon_deg=10.0)
+    >>> lon, lat = local_to_lonlat(*lonlat_to_local(60.001, 10.002, site), site)
+    >>> round(float(lon), 9), round(float(lat), 9)
+    (10.002, 60.001)
+    """
+    _need_origin(site)
+    lat = site.origin_lat_deg + np.degrees(np.asarray(y_m, dtype=float) / EARTH_RADIUS_M)
+    dlon = np.degrees(np.asarray(x_m, dtype=float)
+                      / (EARTH_RADIUS_M * math.cos(math.radians(site.origin_lat_deg))))
+    lon = (site.origin_lon_deg + dlon + 180.0) % 360.0 - 180.0
+    return lon, lat
+
+
+def _need_origin(site: Site) -> None:
+    if not site.has_origin:
+        raise ValueError("the site has no origin (origin_lat_deg, origin_lon_deg)")
+
+
+@dataclass(frozen=True)
+class FlightLog:
+    """Raw readings of one flight, in the order they were taken; all arrays shape (readings,).
+
+    Attributes
+    ----------
+    x_m, y_m, z_m : ndarray
+        Position of each reading in grid metres (x east, y north of the grid's (0, 0)
+        corner; z above ground).
+    co2_ppm : ndarray
+        Readings (ppm, background included).
+    time_s : ndarray or None
+        Time of each reading (s, from any origin; ISO times are counted from the first).
+    sigma_ppm : ndarray or None
+        Noise sd of each reading (ppm); ``None``: the scenario's sensor noise.
+    line : ndarray of int or None
+        1-based line of each reading in its file (for messages).
+    name : str
+        The file the log came from, for messages.
+    """
+
+    x_m: np.ndarray
+    y_m: np.ndarray
+    z_m: np.ndarray
+    co2_ppm: np.ndarray
+    time_s: np.ndarray | None = None
+    sigma_ppm: np.ndarray | None = None
+    line: np.ndarray | None = None
+    name: str = "<flight log>"
+
+    def __len__(self) -> int:
+        return int(self.co2_ppm.size)
+
+
+@dataclass(frozen=True)
+class Observations:
+    """Readings averaged per waypoint visit; all arrays shape (observations,).
+
+    Attributes
+    ----------
+    cell : ndarray of int, shape (observations, 2)
+        Grid cell ``(i, j)`` of each observation.
+    obs_ppm : ndarray
+        Observed concentration (ppm, background included): weighted mean of its readings.
+    sd_ppm : ndarray
+        Noise sd of each observation (ppm).
+    footprint : ndarray
+        Unit footprint of each observation's cell: ppm above background per mg m^-2 s^-1.
+    readings : ndarray of int
+        Readings averaged into each observation.
+    x_m, y_m, z_m : ndarray
+        Mean position of each observation's readings (m).
+    """
+
+    cell: np.ndarray
+    obs_ppm: np.ndarray
+    sd_ppm: np.ndarray
+    footprint: np.ndarray
+    readings: np.ndarray
+    x_m: np.ndarray
+    y_m: np.ndarray
+    z_m: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.obs_ppm.size)
+
+
+def _fail(name: str, line: int | None, column: str | None, value, allowed: str):
+    where = name + (f", line {line}" if line is not None else "")
+    what = f"{column} = {value!r} is not allowed: " if column is not None else ""
+    raise InputFileError(f"{where}: {what}{allowed}")
+
+
+def _header(row: list[str], name: str, line: int) -> list[str]:
+    cols = [c.strip().lower() for c in row]
+    allowed = ", ".join(COLUMNS)
+    for n, col in enumerate(cols, start=1):
+        if not col:
+            _fail(name, line, None, None, f"column {n} of the header has no name "
+                  f"(allowed columns: {allowed})")
+        if col not in COLUMNS:
+            near = difflib.get_close_matches(col, COLUMNS, n=1, cutoff=0.6)
+            hint = f"; did you mean '{near[0]}'?" if near else ""
+            _fail(name, line, "column", row[n - 1].strip(),
+                  f"unknown column{hint} (allowed: {allowed})")
+        if cols.count(col) > 1:
+            _fail(name, line, "column", col, "appears twice in the header")
+    has_m = [c for c in _METRES if c in cols]
+    has_d = [c for c in _DEGREES if c in cols]
+    if has_m and has_d:
+        _fail(name, line, None, None, f"the header has both {', '.join(has_m)} and "
+              f"{', '.join(has_d)}: give positions as x_m, y_m, z_m or as lat, lon, alt_m")
+    needed = list(_DEGREES if has_d else _METRES) + ["co2_ppm"]
+    missing = [c for c in needed if c not in cols]
+    if missing:
+        _fail(name, line, None, None, f"missing column{'s' if len(missing) > 1 else ''} "
+              f"{', '.join(missing)}; a log needs co2_ppm and x_m, y_m, z_m (or lat, lon, "
+              f"alt_m), and may have time and sigma_ppm (header: {', '.join(cols)})")
+    return cols
+
+
+def _number(text: str, name: str, line: int, column: str, lo: float, hi: float,
+            allowed: str) -> float:
+    t = text.strip()
+    if not t:
+        _fail(name, line, column, text, f"the cell is empty; expected {allowed}")
+    try:
+        v = float(t)
+    except ValueError:
+        _fail(name, line, column, t, f"not a number; expected {allowed}")
+    if not math.isfinite(v):
+        _fail(name, line, column, t, f"must be finite; expected {allowed}")
+    if v < lo or v > hi:
+        _fail(name, line, column, t, f"out of range; expected {allowed}")
+    return v
+
+
+def _time(text: str, name: str, line: int) -> tuple[str, float | datetime]:
+    t = text.strip()
+    allowed = "seconds (a finite number) or an ISO 8601 time such as 2024-06-01T10:15:00Z"
+    if not t:
+        _fail(name, line, "time", text, f"the cell is empty; expected {allowed}")
+    try:
+        v = float(t)
+    except ValueError:
+        pass
+    else:
+        if not math.isfinite(v):
+            _fail(name, line, "time", t, f"must be finite; expected {allowed}")
+        return "seconds", v
+    try:
+        return "iso", datetime.fromisoformat(t)
+    except ValueError:
+        _fail(name, line, "time", t, f"not a time; expected {allowed}")
+
+
+def parse_log(text: str, scenario: Scenario, *, name: str = "<flight log>") -> FlightLog:
+    """Parse and validate the text of a flight log (see the module notes for the format).
+
+    Parameters
+    ----------
+    text : str
+        The whole log.
+    scenario : Scenario
+        Gives the domain and, for ``lat``/``lon`` columns, the site origin.
+    name : str
+        Shown in error messages (the file name).
+
+    Raises
+    ------
+    InputFileError
+        Naming ``name``, the 1-based line, the column, the value and what is allowed.
+
+    Examples
+    --------
+    >>> from fluxpilot.scenario import PAPER
+    >>> log = parse_log("x_m,y_m,z_m,co2_ppm\\n250,750,10,612.5\\n250,750,10,598.0\\n", PAPER)
+    >>> len(log), float(log.co2_ppm.mean())
+    (2, 605.25)
+    """
+    if text.startswith("\ufeff"):
+        text = text[1:]
+    g = scenario.grid
+    reader = csv.reader(io.StringIO(text, newline=""), strict=True)
+    cols: list[str] | None = None
+    header_line = 0
+    rows: list[tuple[int, list[str]]] = []
+    try:
+        for row in reader:
+            line = reader.line_num
+            if not row or all(not c.strip() for c in row):
+                continue
+            if cols is None:
+                cols, header_line = _header(row, name, line), line
+                continue
+            if len(row) != len(cols):
+                _fail(name, line, None, None, f"the row has {len(row)} cells, the header "
+                      f"(line {header_line}) has {len(cols)}: {', '.join(cols)}")
+            rows.append((line, row))
+    except csv.Error as exc:
+        _fail(name, reader.line_num or None, None, None, f"not valid CSV ({exc})")
+    if cols is None:
+        _fail(name, None, None, None, "the file is empty; a flight log needs a header row "
+              "(e.g. x_m,y_m,z_m,co2_ppm) and one row per reading")
+    if not rows:
+        _fail(name, None, None, None, f"the log has a header (line {header_line}) but no "
+              "readings")
+    degrees = "lat" in cols
+    if degrees and not scenario.site.has_origin:
+        _fail(name, header_line, None, None, "positions are given as lat, lon but the scenario "
+              f"{scenario.name!r} has no site origin: add [site] origin_lat_deg and "
+              "origin_lon_deg to the scenario file, or give x_m, y_m, z_m")
+    idx = {c: n for n, c in enumerate(cols)}
+    n = len(rows)
+    a, b, z, c = (np.empty(n) for _ in range(4))
+    sigma = np.empty(n) if "sigma_ppm" in idx else None
+    times: list = []
+    kind = None
+    lines = np.empty(n, dtype=np.int64)
+    xmax, ymax = g.nx * g.cell_size_m, g.ny * g.cell_size_m
+    for r, (line, row) in enumerate(rows):
+        lines[r] = line
+        if degrees:
+            a[r] = _number(row[idx["lat"]], name, line, "lat", -90, 90,
+                           "a latitude in degrees, -90 to 90")
+            b[r] = _number(row[idx["lon"]], name, line, "lon", -180, 180,
+                           "a longitude in degrees, -180 to 180")
+            z[r] = _number(row[idx["alt_m"]], name, line, "alt_m", 0, MAX_ALTITUDE_M,
+                           f"a height above ground in m, 0 to {MAX_ALTITUDE_M:g}")
+        else:
+            a[r] = _number(row[idx["x_m"]], name, line, "x_m", -math.inf, math.inf,
+                           f"metres east of the grid corner, 0 <= x_m < {xmax:g}")
+            b[r] = _number(row[idx["y_m"]], name, line, "y_m", -math.inf, math.inf,
+                           f"metres north of the grid corner, 0 <= y_m < {ymax:g}")
+            for col, v, hi in (("x_m", a[r], xmax), ("y_m", b[r], ymax)):
+                if not 0 <= v < hi:
+                    _fail(name, line, col, row[idx[col]].strip(), f"outside the domain; "
+                          f"expected 0 <= {col} < {hi:g} (the grid is {g.nx} x {g.ny} "
+                          f"cells of {g.cell_size_m:g} m)")
+            z[r] = _number(row[idx["z_m"]], name, line, "z_m", 0, MAX_ALTITUDE_M,
+                           f"a height above ground in m, 0 to {MAX_ALTITUDE_M:g}")
+        c[r] = _number(row[idx["co2_ppm"]], name, line, "co2_ppm", 0, MAX_PPM,
+                       f"a concentration in ppm, 0 to {MAX_PPM:g}")
+        if sigma is not None:
+            sigma[r] = _number(row[idx["sigma_ppm"]], name, line, "sigma_ppm", MIN_SIGMA_PPM,
+                               MAX_PPM, f"a noise sd in ppm, {MIN_SIGMA_PPM:g} to {MAX_PPM:g}")
+        if "time" in idx:
+            k, t = _time(row[idx["time"]], name, line)
+            if kind is None:
+                kind = k
+            elif k != kind:
+                _fail(name, line, "time", row[idx["time"]].strip(), f"the times before are "
+                      f"{'ISO 8601' if kind == 'iso' else 'seconds'}: use one form for all rows")
+            times.append(t)
+    if degrees:
+        lat, lon = a, b
+        x, y = lonlat_to_local(lat, lon, scenario.site)
+        outside = ~((x >= 0) & (x < xmax) & (y >= 0) & (y < ymax))
+        if outside.any():
+            r = int(np.argmax(outside))
+            _fail(name, int(lines[r]), "lat, lon", (float(lat[r]), float(lon[r])),
+                  f"outside the domain: {x[r]:.1f} m east and {y[r]:.1f} m north of the site "
+                  f"origin ({scenario.site.origin_lat_deg:g}, {scenario.site.origin_lon_deg:g}); "
+                  f"expected 0 <= x < {xmax:g} and 0 <= y < {ymax:g} m")
+    else:
+        x, y = a, b
+    time_s = None
+    if times:
+        if kind == "iso":
+            aware = [t.tzinfo is not None and t.utcoffset() is not None for t in times]
+            if any(aware) and not all(aware):
+                r = aware.index(not aware[0])
+                _fail(name, int(lines[r]), "time", rows[r][1][idx["time"]].strip(),
+                      "some ISO times have a time zone and some do not: use one form")
+            time_s = np.array([(t - times[0]).total_seconds() for t in times])
+        else:
+            time_s = np.array(times, dtype=float)
+        back = np.flatnonzero(np.diff(time_s) < 0)
+        if back.size:
+            r = int(back[0]) + 1
+            _fail(name, int(lines[r]), "time", rows[r][1][idx["time"]].strip(),
+                  f"earlier than the reading before it (line {int(lines[r - 1])}); rows must "
+                  "be in the order the readings were taken")
+    return FlightLog(x, y, z, c, time_s, sigma, lines, name)
+
+
+def read_log(path: str | os.PathLike, scenario: Scenario) -> FlightLog:
+    """Read and validate a flight log file; see :func:`parse_log`.
+
+    Raises
+    ------
+    InputFileError
+        Missing, unreadable or not UTF-8, or any problem :func:`parse_log` finds.
+    """
+    p = Path(path)
+    shown = str(path)
+    try:
+        raw = p.read_bytes()
+    except FileNotFoundError:
+        raise InputFileError(f"{shown}: flight log not found") from None
+    except IsADirectoryError:
+        raise InputFileError(f"{shown}: is a directory, not a flight log CSV") from None
+    except OSError as exc:
+        raise InputFileError(f"{shown}: cannot be read ({exc.strerror})") from None
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = raw[:exc.start].count(b"\n") + 1
+        raise InputFileError(f"{shown}, line {line}: byte {raw[exc.start]:#04x} at offset "
+                             f"{exc.start} is not UTF-8 text; a flight log is a UTF-8 CSV "
+                             "file") from None
+    if "\x00" in text:
+        line = text[:text.index("\x00")].count("\n") + 1
+        raise InputFileError(f"{shown}, line {line}: contains a NUL byte; a flight log is a "
+                             "UTF-8 CSV text file")
+    return parse_log(text, scenario, name=shown)
+
+
+def group_readings(log: FlightLog, scenario: Scenario) -> Observations:
+    """Average the readings of each waypoint visit into observations (module notes).
+
+    Consecutive readings in the same grid cell form a visit, cut into observations of at
+    most ``scenario.sensor.samples_per_observation`` readings. Weights are ``1 / sigma^2``
+    (equal without ``sigma_ppm``).
+
+    Returns
+    -------
+    Observations
+        ``obs_ppm = sum w c / sum w`` and ``sd_ppm = 1 / sqrt(sum w)`` (``sensor_sd /
+        sqrt(n)`` for equal sds); ``footprint`` the unit footprint of the cell.
+
+    Examples
+    --------
+    >>> from fluxpilot.scenario import PAPER
+    >>> log = parse_log("x_m,y_m,z_m,co2_ppm\\n" + "250,750,10,600\\n" * 12 +
+    ...                 "350,750,10,410\\n", PAPER)
+    >>> obs = group_readings(log, PAPER)
+    >>> obs.cell.tolist(), obs.readings.tolist(), [round(float(s), 3) for s in obs.sd_ppm]
+    ([[2, 7], [3, 7]], [12, 1], [8.66, 30.0])
+    """
+    g = scenario.grid
+    n = len(log)
+    ci = np.minimum((log.x_m // g.cell_size_m).astype(np.int64), g.nx - 1)
+    cj = np.minimum((log.y_m // g.cell_size_m).astype(np.int64), g.ny - 1)
+    sd = (np.full(n, scenario.sensor.noise_sd_ppm) if log.sigma_ppm is None
+          else np.asarray(log.sigma_ppm, dtype=float))
+    w = 1.0 / sd**2
+    # observation index of every reading: a new one at each change of cell, and every
+    # samples_per_observation readings within a visit
+    per = scenario.sensor.samples_per_observation
+    new_visit = np.ones(n, dtype=bool)
+    new_visit[1:] = (ci[1:] != ci[:-1]) | (cj[1:] != cj[:-1])
+    visit = np.cumsum(new_visit) - 1
+    visit_start = np.flatnonzero(new_visit)
+    within = np.arange(n) - visit_start[visit]
+    new_obs = new_visit | (within % per == 0)
+    obs = np.cumsum(new_obs) - 1
+    m = int(obs[-1]) + 1
+    sw = np.bincount(obs, weights=w, minlength=m)
+    first = np.flatnonzero(new_obs)
+    count = np.bincount(obs, minlength=m)
+    cell = np.stack([ci[first], cj[first]], axis=1)
+    return Observations(
+        cell=cell,
+        obs_ppm=np.bincount(obs, weights=w * log.co2_ppm, minlength=m) / sw,
+        sd_ppm=1.0 / np.sqrt(sw),
+        footprint=plume.unit_footprint(scenario)[cell[:, 0], cell[:, 1]],
+        readings=count.astype(np.int64),
+        x_m=np.bincount(obs, weights=log.x_m, minlength=m) / count,
+        y_m=np.bincount(obs, weights=log.y_m, minlength=m) / count,
+        z_m=np.bincount(obs, weights=log.z_m, minlength=m) / count,
+    )
+
+
+def format_log(log: FlightLog) -> str:
+    """The log as CSV text in metres: ``x_m,y_m,z_m[,time][,sigma_ppm],co2_ppm``.
+
+    Positions to the millimetre, times to the millisecond, concentrations to 1e-4 ppm.
+    """
+    cols = ["x_m", "y_m", "z_m"] + (["time"] if log.time_s is not None else []) + \
+        (["sigma_ppm"] if log.sigma_ppm is not None else []) + ["co2_ppm"]
+    out = [",".join(cols)]
+    for r in range(len(log)):
+        cells = [f"{log.x_m[r]:.3f}", f"{log.y_m[r]:.3f}", f"{log.z_m[r]:.3f}"]
+        if log.time_s is not None:
+            cells.append(f"{log.time_s[r]:.3f}")
+        if log.sigma_ppm is not None:
+            cells.append(f"{log.sigma_ppm[r]:.4f}")
+        cells.append(f"{log.co2_ppm[r]:.4f}")
+        out.append(",".join(cells))
+    return "\n".join(out) + "\n"
+
+
+def write_log(path: str | os.PathLike, log: FlightLog, *, force: bool = False) -> Path:
+    """Write ``log`` as CSV (:func:`format_log`) atomically; never overwrite without ``force``.
+
+    Raises
+    ------
+    OutputExistsError
+        ``path`` exists and ``force`` is false.
+    """
+    return write_text(path, format_log(log), force=force)
+
+
+@dataclass(frozen=True)
+class FlightPlan:
+    """Waypoints of a flight; consecutive observations in one cell share a waypoint.
+
+    All arrays are shaped (waypoints,) (``cell``: (waypoints, 2)).
+
+    Attributes
+    ----------
+    cell : ndarray of int
+        Grid cell ``(i, j)``.
+    x_m, y_m, z_m : ndarray
+        Cell centre (m, x east and y north of the grid corner) and the flight altitude.
+    arrival_s, hover_s : ndarray
+        Arrival time from the start (s) and the time to hover there (s).
+    observations : ndarray of int
+        Observations to take at the waypoint (``hover_s / sampling_time_s``).
+    lon, lat : ndarray or None
+        WGS84 degrees, when the scenario has a site origin.
+    """
+
+    cell: np.ndarray
+    x_m: np.ndarray
+    y_m: np.ndarray
+    z_m: np.ndarray
+    arrival_s: np.ndarray
+    hover_s: np.ndarray
+    observations: np.ndarray
+    lon: np.ndarray | None = None
+    lat: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return int(self.arrival_s.size)
+
+
+def format_plan_csv(plan: FlightPlan) -> str:
+    """A flight plan as CSV text, one row per waypoint.
+
+    Columns ``waypoint, cell_x, cell_y, x_m, y_m, z_m[, lon, lat], arrival_s, hover_s,
+    observations``: metres in the grid frame, WGS84 degrees when the plan has them, seconds
+    from the start of the flight.
+    """
+    geo = plan.lon is not None
+    cols = (["waypoint", "cell_x", "cell_y", "x_m", "y_m", "z_m"] + (["lon", "lat"] if geo else [])
+            + ["arrival_s", "hover_s", "observations"])
+    out = [",".join(cols)]
+    for w in range(len(plan)):
+        cells = [str(w), str(int(plan.cell[w, 0])), str(int(plan.cell[w, 1])),
+                 f"{plan.x_m[w]:.3f}", f"{plan.y_m[w]:.3f}", f"{plan.z_m[w]:.3f}"]
+        if geo:
+            cells += [f"{plan.lon[w]:.7f}", f"{plan.lat[w]:.7f}"]
+        cells += [f"{plan.arrival_s[w]:.1f}", f"{plan.hover_s[w]:.1f}",
+                  str(int(plan.observations[w]))]
+        out.append(",".join(cells))
+    return "\n".join(out) + "\n"
+
+
+def plan_geojson(plan: FlightPlan, properties: dict | None = None) -> dict:
+    """A flight plan as a GeoJSON (RFC 7946) FeatureCollection in WGS84 lon/lat.
+
+    The first feature is the path, a ``LineString`` through the waypoints (its properties:
+    ``properties`` plus the totals); then one ``Point`` per waypoint with ``index``,
+    ``cell``, ``x_m``, ``y_m``, ``z_m`` (height above ground), ``arrival_s``, ``hover_s`` and
+    ``observations``.
+
+    Raises
+    ------
+    ValueError
+        The plan has no lon/lat (the scenario has no site origin).
+    """
+    if plan.lon is None:
+        raise ValueError("the plan has no lon/lat: its scenario has no site origin")
+    coords = [[round(float(lo), 7), round(float(la), 7)] for lo, la in zip(plan.lon, plan.lat)]
+    line = coords if len(coords) > 1 else coords * 2   # a LineString needs two positions
+    total = float(plan.arrival_s[-1] + plan.hover_s[-1])
+    features = [{"type": "Feature", "geometry": {"type": "LineString", "coordinates": line},
+                 "properties": dict(properties or {}, waypoints=len(plan),
+                                    observations=int(plan.observations.sum()),
+                                    duration_s=round(total, 1))}]
+    for w in range(len(plan)):
+        features.append({"type": "Feature",
+                         "geometry": {"type": "Point", "coordinates": coords[w]},
+                         "properties": {"index": w,
+                                        "cell": [int(plan.cell[w, 0]), int(plan.cell[w, 1])],
+                                        "x_m": round(float(plan.x_m[w]), 3),
+                                        "y_m": round(float(plan.y_m[w]), 3),
+                                        "z_m": round(float(plan.z_m[w]), 3),
+                                        "arrival_s": round(float(plan.arrival_s[w]), 1),
+                                        "hover_s": round(float(plan.hover_s[w]), 1),
+                                        "observations": int(plan.observations[w])}})
+    return {"type": "FeatureCollection", "features": features}

@@ -1,0 +1,85 @@
+"""Figures of field use (``fluxpilot infer --plot``): prior vs posterior, and the flight.
+
+Built on :class:`matplotlib.figure.Figure` without pyplot, like :mod:`fluxpilot.figures`,
+whose :func:`~fluxpilot.figures.draw_field` and :func:`~fluxpilot.figures.save_figure` it
+reuses.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from matplotlib.figure import Figure
+
+from fluxpilot.field import Inference
+from fluxpilot.fieldlog import Observations
+from fluxpilot.figures import PATH_COLOURS, draw_field
+from fluxpilot.scenario import Scenario
+
+__all__ = ["inference_figure"]
+
+
+def inference_figure(scenario: Scenario, obs: Observations, result: Inference, *,
+                     title: str = "") -> Figure:
+    """Left: the flight's observations over the field at the posterior median flux.
+    Right: prior, exact posterior and ES-MDA ensemble of the flux, with their 90 % intervals.
+
+    Densities are per unit ln(flux), both axes logarithmic, so a prior and a posterior
+    orders of magnitude narrower share one panel.
+
+    Parameters
+    ----------
+    obs : Observations
+        The assimilated observations (positions in m, observed ppm).
+    result : Inference
+        From :func:`fluxpilot.field.infer_flux` on ``obs``.
+    """
+    fig = Figure(figsize=(12.0, 4.8), layout="constrained")
+    ax0, ax1 = fig.subplots(1, 2, width_ratios=[1.1, 1.0])
+
+    # -- the flight over the field
+    draw_field(ax0, scenario, result.exact.median, log=True)
+    excess = np.asarray(obs.obs_ppm) - scenario.weather.background_ppm
+    ax0.plot(obs.x_m, obs.y_m, color="0.25", lw=1.0, alpha=0.8, label="flight")
+    sc = ax0.scatter(obs.x_m, obs.y_m, c=excess, cmap="viridis", s=36, edgecolors="black",
+                     linewidths=0.6, zorder=3, label="observations")
+    ax0.plot(obs.x_m[0], obs.y_m[0], marker="s", color="black", ms=8, ls="none", label="first")
+    cb = fig.colorbar(sc, ax=ax0, location="left")
+    cb.set_label("observed above background [ppm]")
+    ax0.set_title(title or f"{scenario.name}: {len(obs)} observations; field at the posterior "
+                  f"median {result.exact.median:.4g} mg m$^{{-2}}$ s$^{{-1}}$", fontsize=9)
+    ax0.legend(loc="upper right", fontsize=7)
+
+    # -- prior vs posterior, per unit ln(flux)
+    p = scenario.prior
+    post = result.posterior
+    ens = np.asarray(result.ensemble_log_flux)
+    lo = min(p.log_mean - 4 * p.log_sd, post.log_flux[0], ens.min())
+    hi = max(p.log_mean + 4 * p.log_sd, post.log_flux[-1], ens.max())
+    u = np.linspace(lo, hi, 2000)
+    prior_density = (np.exp(-0.5 * ((u - p.log_mean) / p.log_sd) ** 2)
+                     / (p.log_sd * np.sqrt(2 * np.pi)))
+    ax1.plot(np.exp(u), prior_density, color="black", lw=2, label="prior")
+    ax1.plot(post.flux, post.density, color=PATH_COLOURS[0], lw=2, label="exact posterior")
+    span = max(float(np.ptp(ens)), 0.01 * p.log_sd)   # a collapsed ensemble still gets bins
+    bins = np.linspace(ens.min() - 0.05 * span, ens.max() + 0.05 * span, 26)
+    per_member = 1.0 / (ens.size * (bins[1] - bins[0]))   # histogram per unit ln(flux)
+    ax1.hist(np.exp(ens), bins=np.exp(bins), weights=np.full(ens.size, per_member),
+             color=PATH_COLOURS[1], alpha=0.45, label=f"ES-MDA ensemble ({ens.size} members)")
+    for summary, colour, name in ((result.exact, PATH_COLOURS[0], "exact"),
+                                  (result.enkf, PATH_COLOURS[1], "ES-MDA")):
+        ax1.axvspan(summary.lower, summary.upper, color=colour, alpha=0.12,
+                    label=f"90% interval, {name}")
+        ax1.axvline(summary.median, color=colour, ls="--", lw=1.2)
+    ax1.set_xscale("log")
+    ax1.set_xlim(np.exp(lo), np.exp(hi))
+    # log densities: a posterior a hundred times narrower than the prior stays readable
+    ax1.set_yscale("log")
+    peak = max(float(prior_density.max()), float(post.density.max()))
+    ax1.set_ylim(1e-3 * float(prior_density.max()), 3.0 * peak)
+    ax1.set_xlabel(f"source flux [mg {scenario.gas.name} m$^{{-2}}$ s$^{{-1}}$]")
+    ax1.set_ylabel("probability density per unit ln(flux)")
+    t = result.tonnes_per_year_per_flux
+    ax1.set_title(f"posterior median {result.exact.median:.4g} mg m$^{{-2}}$ s$^{{-1}}$ = "
+                  f"{result.exact.median * t:,.0f} t {scenario.gas.name}/yr", fontsize=9)
+    ax1.legend(loc="upper left", fontsize=7)
+    return fig

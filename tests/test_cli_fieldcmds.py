@@ -1,0 +1,463 @@
+"""`fluxpilot simulate`, `infer`, `plan` and `next`; bad input; the README's field session."""
+
+import contextlib
+import io
+import json
+import math
+import os
+import re
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from fluxpilot import fieldlog
+from fluxpilot.cli import main
+from fluxpilot.errors import FluxpilotError
+from fluxpilot.scenario import PAPER, Scenario, load_scenario
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+SITE_TOML = 'name = "demo"\n[site]\norigin_lat_deg = 59.94\norigin_lon_deg = 10.72\n'
+SMALL = ["--episodes", "3000", "--batch", "500", "--epsilon-decay", "0.999", "--quiet"]
+
+
+def _run(argv) -> tuple[int, str, str]:
+    """Run the CLI in-process; an unexpected exception propagates (and fails the test)."""
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = main([str(a) for a in argv])
+    return code, out.getvalue(), err.getvalue()
+
+
+@pytest.fixture(scope="module")
+def site(tmp_path_factory):
+    d = tmp_path_factory.mktemp("site")
+    (d / "site.toml").write_text(SITE_TOML)
+    return d / "site.toml"
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory, site):
+    out = tmp_path_factory.mktemp("runs") / "kl"
+    code, _, err = _run(["train", "--reward", "kl", "--scenario", site, "--out", out, *SMALL])
+    assert code == 0, err
+    return out
+
+
+@pytest.fixture(scope="module")
+def flight(tmp_path_factory):
+    p = tmp_path_factory.mktemp("logs") / "flight.csv"
+    code, out, err = _run(["simulate", "optimal", "--start", "upwind", "--flux", "250",
+                           "--seed", "3", "--out", p])
+    assert code == 0, err
+    return p
+
+
+# -- simulate -------------------------------------------------------------------------------
+
+def test_simulate_writes_the_raw_readings(flight):
+    log = fieldlog.read_log(flight, PAPER)
+    assert len(log) == 16 * 12
+    assert flight.read_text().splitlines()[0] == "x_m,y_m,z_m,time,co2_ppm"
+    np.testing.assert_allclose(np.diff(log.time_s[:12]), 10.0)   # 0.1 Hz
+
+
+def test_simulate_is_reproducible_and_never_overwrites_without_force(tmp_path, flight):
+    p = tmp_path / "again.csv"
+    assert _run(["simulate", "optimal", "--start", "upwind", "--flux", "250", "--seed", "3",
+                 "--out", p])[0] == 0
+    assert p.read_bytes() == flight.read_bytes()
+    code, _, err = _run(["simulate", "grid", "--start", "upwind", "--flux", "250", "--out", p])
+    assert code == 2 and "already exists" in err and "--force" in err
+    assert p.read_bytes() == flight.read_bytes()
+    assert _run(["simulate", "grid", "--start", "upwind", "--flux", "250", "--out", p,
+                 "--force"])[0] == 0
+    assert p.read_bytes() != flight.read_bytes()
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["again.csv"]   # no temporary left
+
+
+def test_simulate_a_run_and_the_random_baseline(tmp_path, run_dir):
+    assert _run(["simulate", run_dir, "--start", "0,9", "--flux", "100", "--out",
+                 tmp_path / "rl.csv"])[0] == 0
+    assert _run(["simulate", "random", "--start", "downwind", "--flux", "100", "--seed", "2",
+                 "--out", tmp_path / "rnd.csv"])[0] == 0
+    assert len(fieldlog.read_log(tmp_path / "rnd.csv", PAPER)) == 192
+
+
+@pytest.mark.parametrize("args, fragment", [
+    (["nosuch", "--start", "upwind"], "unknown policy 'nosuch'"),
+    (["grid", "--start", "north"], "--start = 'north' is not allowed: must be one of upwind"),
+    (["grid", "--start", "10,3"], "inside the grid"),
+])
+def test_simulate_bad_policy_or_start(tmp_path, args, fragment):
+    code, out, err = _run(["simulate", *args, "--flux", "250", "--out", tmp_path / "x.csv"])
+    assert code == 2 and fragment in err and out == ""
+    assert not (tmp_path / "x.csv").exists()
+
+
+def test_simulate_flux_beyond_the_log_format(tmp_path):
+    code, _, err = _run(["simulate", "tomax", "--start", "upwind", "--flux", "1e7", "--out",
+                         tmp_path / "x.csv"])
+    assert code == 2 and "100000 ppm" in err and not (tmp_path / "x.csv").exists()
+
+
+def test_simulate_bad_flag_values_exit_2():
+    for bad in (["--flux", "-1"], ["--flux", "nan"], ["--seed", "-3"]):
+        with pytest.raises(SystemExit) as info:
+            main(["simulate", "grid", "--start", "upwind", "--flux", "250", "--out", "x.csv",
+                  *bad])
+        assert info.value.code == 2
+
+
+# -- infer ----------------------------------------------------------------------------------
+
+def test_infer_text(flight):
+    code, out, err = _run(["infer", flight])
+    assert code == 0, err
+    lines = out.splitlines()
+    assert lines[0] == f"{flight}: 192 readings averaged into 16 observations; scenario paper"
+    assert "90% credible interval" in lines[2]
+    assert lines[3].startswith("ES-MDA  mg m^-2 s^-1") and lines[4].split()[:2] == ["t", "CO2/yr"]
+    assert lines[5].startswith("exact   mg m^-2 s^-1") and lines[7].startswith("prior")
+    assert not any(line.startswith("warning") for line in lines)
+
+
+def test_infer_json_reports_both_posteriors_in_both_units(flight):
+    code, out, _ = _run(["infer", flight, "--json"])
+    data = json.loads(out)
+    assert code == 0 and data["observations"] == 16 and data["readings"] == 192
+    assert data["source_cell"] == [1, 8] and data["cell_area_m2"] == 10000.0
+    for key in ("enkf", "exact"):
+        lo, hi = data[key]["interval90"]
+        assert lo < data[key]["median"] < hi and lo < 250.0 < hi
+        t = data[key]["t_per_year"]
+        assert t["median"] == pytest.approx(data[key]["median"] * 315.576)
+    assert data["crossed_plume"] and data["constrained"] and data["warnings"] == []
+
+
+def test_infer_warns_when_the_log_never_crossed_the_plume(tmp_path):
+    p = tmp_path / "far.csv"
+    p.write_text("x_m,y_m,z_m,co2_ppm\n" + "950,950,10,401.5\n" * 24)
+    code, out, _ = _run(["infer", p])
+    assert code == 0
+    assert "warning: the log never crossed the plume" in out
+    assert "warning: the data cannot constrain the flux" in out
+    data = json.loads(_run(["infer", p, "--json"])[1])
+    assert not data["crossed_plume"] and not data["constrained"]
+
+
+def test_infer_plot_and_force(tmp_path, flight):
+    png = tmp_path / "post.png"
+    assert _run(["infer", flight, "--plot", png])[0] == 0
+    data = png.read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 20000
+    code, _, err = _run(["infer", flight, "--plot", png])
+    assert code == 2 and "--force" in err and png.read_bytes() == data
+    assert _run(["infer", flight, "--plot", png, "--force"])[0] == 0
+    assert [p.name for p in tmp_path.iterdir()] == ["post.png"]
+
+
+def test_bad_log_leaves_no_plot_and_names_the_line(tmp_path):
+    p = tmp_path / "bad.csv"
+    p.write_text("x_m,y_m,z_m,co2_ppm\n250,750,10,600\n250,750,10,NaN\n")
+    code, out, err = _run(["infer", p, "--plot", tmp_path / "fig.png"])
+    assert code == 2 and out == ""
+    assert err.startswith("fluxpilot infer: error: ") and err.count("\n") == 1
+    assert f"{p}, line 3: co2_ppm = 'NaN' is not allowed: must be finite" in err
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["bad.csv"]
+
+
+@pytest.mark.parametrize("toml, fragment", [
+    ("[wether]\nwind_speed_m_s = 3\n", "did you mean 'weather'"),
+    ("[weather]\nwind_speed_m_s = -3\n", "line 2: weather.wind_speed_m_s = -3"),
+    ("[prior]\ngeometric_sd = 1e40\n", "prior.geometric_sd"),
+    ("[starts]\nupwind = [0, 10]\n", "starts.upwind = [0, 10]"),
+    # a valid scenario whose domain the log leaves
+    ("[grid]\nnx = 5\n[starts]\ndownwind = [4, 0]\n", "line 3: x_m = '750' is not allowed: "
+     "outside the domain; expected 0 <= x_m < 500"),
+])
+def test_infer_bad_scenario_or_a_log_outside_its_domain(tmp_path, toml, fragment):
+    log = tmp_path / "log.csv"
+    log.write_text("x_m,y_m,z_m,co2_ppm\n250,750,10,600\n750,750,10,410\n")
+    assert _run(["infer", log])[0] == 0
+    s = tmp_path / "s.toml"
+    s.write_text(toml)
+    code, out, err = _run(["infer", log, "--scenario", s])
+    assert code == 2 and fragment in err and out == "", err
+
+
+def test_bad_input_exits_2_without_a_traceback_in_a_real_process(tmp_path):
+    p = tmp_path / "binary.csv"
+    p.write_bytes(b"x_m,y_m,z_m,co2_ppm\n\x89PNG\r\n\x1a\n\x00\x00")
+    r = subprocess.run([sys.executable, "-m", "fluxpilot.cli", "infer", str(p)],
+                       capture_output=True, text=True)
+    assert r.returncode == 2 and "Traceback" not in r.stderr and r.stdout == ""
+    assert str(p) in r.stderr and "not UTF-8" in r.stderr
+
+
+# -- plan and next --------------------------------------------------------------------------
+
+def test_plan_csv_to_stdout_matches_the_greedy_path(run_dir):
+    from fluxpilot.qlearning import greedy_path
+    from fluxpilot.runs import load_run
+
+    code, out, _ = _run(["plan", run_dir, "--start", "upwind"])
+    assert code == 0
+    rows = [line.split(",") for line in out.splitlines()]
+    assert rows[0][:8] == ["waypoint", "cell_x", "cell_y", "x_m", "y_m", "z_m", "lon", "lat"]
+    cells, _ = greedy_path(load_run(run_dir).q, (0, 9))
+    merged = [c for n, c in enumerate(cells) if n == 0 or c != cells[n - 1]]
+    assert [(int(r[1]), int(r[2])) for r in rows[1:]] == merged
+    assert sum(int(r[-1]) for r in rows[1:]) == 16
+    assert sum(float(r[9]) for r in rows[1:]) == pytest.approx(16 * 120.0)   # hover_s
+
+
+def test_plan_geojson_to_a_file_with_force(tmp_path, run_dir):
+    out = tmp_path / "plan.geojson"
+    assert _run(["plan", run_dir, "--start", "upwind", "--format", "geojson", "--out", out])[0] == 0
+    gj = json.loads(out.read_text())
+    line, *points = gj["features"]
+    assert line["geometry"]["type"] == "LineString" and line["properties"]["observations"] == 16
+    assert line["properties"]["reward"] == "kl" and line["properties"]["start_cell"] == [0, 9]
+    assert points[0]["properties"]["arrival_s"] == 0.0 and points[0]["properties"]["index"] == 0
+    lon, lat = points[0]["geometry"]["coordinates"]
+    assert lat == pytest.approx(59.94 + 950 / 111195.0, abs=1e-5)
+    code, _, err = _run(["plan", run_dir, "--start", "upwind", "--format", "geojson", "--out", out])
+    assert code == 2 and "--force" in err
+    assert _run(["plan", run_dir, "--start", "downwind", "--out", out, "--force"])[0] == 0
+    assert out.read_text().startswith("waypoint,")
+
+
+def test_plan_geojson_needs_a_site_origin(tmp_path):
+    run = tmp_path / "paper-run"
+    assert _run(["train", "--reward", "entropy", "--out", run, "--episodes", "500", "--batch",
+                 "250", "--quiet"])[0] == 0
+    code, out, err = _run(["plan", run, "--start", "upwind", "--format", "geojson"])
+    assert code == 2 and out == "" and "site origin" in err and "--format csv" in err
+
+
+@pytest.mark.parametrize("make, fragment", [
+    (lambda d: d / "missing", "not a run folder (no such folder)"),
+    (lambda d: d, "not a complete fluxpilot run folder (missing run.json"),
+])
+def test_plan_and_next_refuse_what_is_not_a_run_folder(tmp_path, flight, make, fragment):
+    folder = make(tmp_path)
+    for argv in (["plan", folder, "--start", "upwind"], ["next", folder, "--log", flight]):
+        code, out, err = _run(argv)
+        assert code == 2 and fragment in err and out == ""
+
+
+def test_next_from_a_partial_log(tmp_path, run_dir, site):
+    from fluxpilot.qlearning import greedy_path
+    from fluxpilot.runs import load_run
+
+    cells, actions = greedy_path(load_run(run_dir).q, (0, 9))
+    log = tmp_path / "flight.csv"
+    assert _run(["simulate", run_dir, "--start", "upwind", "--flux", "250", "--out", log])[0] == 0
+    lines = log.read_text().splitlines(keepends=True)
+    partial = tmp_path / "partial.csv"
+    partial.write_text("".join(lines[:1 + 5 * 12]))            # five complete observations
+    code, out, _ = _run(["next", run_dir, "--log", partial])
+    assert code == 0
+    assert "5 of 16 observations so far" in out and f"cell ({cells[4][0]}, {cells[4][1]})" in out
+    assert f"next: {actions[4]} -> cell ({cells[5][0]}, {cells[5][1]})" in out
+    assert "lon 10.7" in out and "observation 6 of 16" in out
+    partial.write_text("".join(lines[:1 + 5 * 12 - 3]))        # the fifth still being taken
+    out = _run(["next", run_dir, "--log", partial])[1]
+    assert "first finish observation 5" in out and "3 more of its 12 readings (30 s)" in out
+    out = _run(["next", run_dir, "--log", log])[1]
+    assert "16 of 16" in out and "return and land" in out
+
+
+def test_next_with_a_log_outside_the_run_domain(tmp_path, run_dir):
+    p = tmp_path / "x.csv"
+    p.write_text("lat,lon,alt_m,co2_ppm\n60.5,10.72,10,400\n")
+    code, _, err = _run(["next", run_dir, "--log", p])
+    assert code == 2 and "line 2" in err and "outside the domain" in err
+
+
+# -- property: random bytes, rows and TOML end in a result or a clean error -------------------
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.one_of(st.binary(max_size=300),
+                 st.binary(max_size=200).map(lambda b: b"x_m,y_m,z_m,co2_ppm\n" + b),
+                 st.lists(st.tuples(st.floats(-50, 1100), st.floats(-50, 1100),
+                                    st.floats(-5, 50),
+                                    st.one_of(st.floats(-10, 2e5), st.just(math.nan))),
+                          min_size=1, max_size=30).map(
+                     lambda rows: ("x_m,y_m,z_m,co2_ppm\n" + "".join(
+                         f"{x},{y},{z},{c}\n" for x, y, z, c in rows)).encode())))
+def test_infer_on_random_input_ends_in_a_result_or_exit_2(data):
+    with tempfile.TemporaryDirectory() as d:
+        p = Path(d) / "random.csv"
+        p.write_bytes(data)
+        code, out, err = _run(["infer", p, "--json"])
+    assert code in (0, 2)
+    if code == 0:
+        res = json.loads(out)
+        assert all(math.isfinite(v) for v in res["exact"]["interval90"] + res["enkf"]["interval90"])
+    else:
+        assert err.startswith("fluxpilot infer: error: ") and err.count("\n") == 1
+
+
+_SECTIONS = {
+    "grid": ["nx", "ny", "cell_size_m", "altitude_m"], "source": ["x_m", "y_m", "z_m"],
+    "weather": ["wind_speed_m_s", "wind_direction_deg", "stability", "background_ppm",
+                "temperature_k", "pressure_pa"],
+    "gas": ["name", "molar_mass_g_mol"],
+    "sensor": ["noise_sd_ppm", "samples_per_observation", "sample_interval_s"],
+    "prior": ["median", "geometric_sd", "mode"],
+    "assimilation": ["members", "iterations", "inflation"],
+    "flight": ["observations", "speed_m_s"], "training": ["flux_min", "flux_max"],
+    "evaluation": ["flux", "flights"], "site": ["origin_lat_deg", "origin_lon_deg"],
+    "starts": ["upwind", "north", "Bad Name"],
+}
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, float):
+        if math.isnan(v):
+            return "nan"
+        return ("inf" if v > 0 else "-inf") if math.isinf(v) else repr(v)
+    if isinstance(v, str):
+        return json.dumps(v, ensure_ascii=False)
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    return str(v)
+
+
+_edges = st.sampled_from([10**400, -10**400, 2**63, -1, 0, 1, 2, 9, 10, 1000, 1001, 1e308, 5e-324,
+                          math.inf, math.nan, 359.99, 360.0, 89.9, 90.0])
+_scalars = st.one_of(_edges, st.integers(-10**30, 10**30), st.floats(), st.booleans(),
+                     st.text(max_size=6), st.sampled_from(["A", "F", "neutral", "paper"]),
+                     st.floats(0.1, 2000.0))
+_values = st.one_of(_edges, _scalars, st.lists(st.one_of(_edges, _scalars), max_size=3),
+                    st.lists(st.lists(_scalars, max_size=2), max_size=2))
+_names = st.text(min_size=1, max_size=6)
+
+
+def _section(name):
+    keys = st.one_of(st.sampled_from(_SECTIONS[name]), _names)
+    return st.tuples(st.just(name), st.dictionaries(keys, _values, max_size=3))
+
+
+# mostly real tables with their real keys (and some typos), sometimes anything at all
+_tables = st.lists(st.one_of(*[_section(n) for n in _SECTIONS],
+                             st.tuples(_names, st.dictionaries(_names, _values, max_size=2))),
+                   max_size=4, unique_by=lambda t: t[0]).map(dict)
+
+
+def _toml_text(tables: dict, top: dict) -> str:
+    def key(k):
+        return json.dumps(k, ensure_ascii=False)
+
+    lines = [f"{key(k)} = {_toml_value(v)}" for k, v in top.items()]
+    for name, keys in tables.items():
+        lines.append(f"[{key(name)}]")
+        lines += [f"{key(k)} = {_toml_value(v)}" for k, v in keys.items()]
+    return "\n".join(lines) + "\n"
+
+
+@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(_tables, st.dictionaries(st.sampled_from(["name", "grid", "x"]), _values, max_size=2),
+       st.one_of(st.none(), st.binary(max_size=40)))
+def test_load_scenario_on_random_toml_gives_a_scenario_or_a_clean_error(tables, top, noise):
+    text = _toml_text(tables, top).encode("utf-8") + (noise or b"")
+    with tempfile.TemporaryDirectory() as d:
+        p = Path(d) / "random.toml"
+        p.write_bytes(text)
+        try:
+            s = load_scenario(p)
+        except FluxpilotError as exc:
+            assert str(exc).startswith(str(p))
+            return
+    assert isinstance(s, Scenario)
+
+
+@settings(max_examples=100, deadline=None,
+          suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
+@given(_tables)
+def test_infer_with_random_toml_ends_in_a_result_or_exit_2(flight, tables):
+    with tempfile.TemporaryDirectory() as d:
+        p = Path(d) / "random.toml"
+        p.write_text(_toml_text(tables, {}), encoding="utf-8")
+        code, out, err = _run(["infer", flight, "--scenario", p, "--json"])
+    assert code in (0, 2)
+    if code == 2:
+        assert err.startswith("fluxpilot infer: error: ") and "Traceback" not in err
+    else:
+        assert math.isfinite(json.loads(out)["exact"]["median"])
+
+
+def test_deeply_nested_toml_is_a_clean_error(tmp_path):
+    for text in ("a = " + "[" * 3000 + "]" * 3000 + "\n", "a = " + "{b = " * 800 + "1" + "}" * 800):
+        p = tmp_path / "deep.toml"
+        p.write_text(text)
+        code, _, err = _run(["infer", "x.csv", "--scenario", p])
+        assert code == 2 and str(p) in err
+
+
+def test_huge_integers_in_toml_are_a_clean_error(tmp_path):
+    p = tmp_path / "huge.toml"
+    p.write_text("[grid]\nnx = 1" + "0" * 400 + "\n")
+    code, _, err = _run(["infer", "x.csv", "--scenario", p])
+    assert code == 2 and "line 2" in err and "grid.nx" in err
+
+
+# -- the README's field session, end to end ------------------------------------------------
+
+def _readme_section() -> str:
+    text = README.read_text()
+    start = text.index("## Field use")
+    end = text.find("\n## ", start + 1)
+    return text[start:] if end < 0 else text[start:end]
+
+
+def _blocks(section: str, lang: str) -> list[str]:
+    return re.findall(rf"```{lang}\n(.*?)```", section, flags=re.S)
+
+
+_NUMBER = re.compile(r"\d[\d,]*(?:\.\d+)?(?:e[+-]?\d+)?")
+
+
+def _shape(line: str) -> str:
+    """A line with every number replaced by N and runs of spaces squeezed."""
+    return re.sub(r"\s+", " ", _NUMBER.sub("N", line)).strip()
+
+
+def test_readme_field_session_runs_end_to_end(tmp_path):
+    section = _readme_section()
+    session = _blocks(section, "bash")[0]
+    commands = [c for c in session.splitlines() if c.strip() and not c.startswith("#")]
+    assert any(c.startswith(f"fluxpilot {name} ") for name in ("simulate", "infer", "plan", "next")
+               for c in commands)
+    env = dict(os.environ, PATH=str(Path(sys.executable).parent) + os.pathsep + os.environ["PATH"])
+    outputs = {}
+    for cmd in commands:
+        r = subprocess.run(["bash", "-c", cmd], cwd=tmp_path, env=env, capture_output=True,
+                           text=True)
+        assert r.returncode == 0, f"{cmd}\n{r.stderr}"
+        assert "Traceback" not in r.stderr
+        outputs[cmd] = r.stdout
+    # the outputs the README shows are what the commands print (numbers aside)
+    shown = [b for b in _blocks(section, "text") if b.startswith("$ ")]
+    assert len(shown) >= 2
+    for block in shown:
+        first, *expected = block.rstrip("\n").splitlines()
+        cmd = first[2:]
+        assert cmd in outputs, f"README shows output of {cmd!r}, which the session does not run"
+        got = outputs[cmd].rstrip("\n").splitlines()
+        assert [_shape(x) for x in got] == [_shape(x) for x in expected], cmd
+    # and the files it promises are there and valid
+    gj = json.loads((tmp_path / "plan.geojson").read_text())
+    assert gj["features"][0]["geometry"]["type"] == "LineString"
+    assert (tmp_path / "posterior.png").read_bytes()[:4] == b"\x89PNG"
+    site = load_scenario(tmp_path / "site.toml")
+    assert len(fieldlog.read_log(tmp_path / "flight.csv", site)) == 192

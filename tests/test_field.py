@@ -1,0 +1,253 @@
+"""Field numerics: simulated readings, inference from a log (ES-MDA and exact), plans, next step."""
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from fluxpilot import field, fieldlog, plume
+from fluxpilot.assimilation import esmda_flight, prior_log_ensemble
+from fluxpilot.errors import FluxpilotError, ScenarioError
+from fluxpilot.policies import get_policy
+from fluxpilot.qlearning import new_q_table
+from fluxpilot.scenario import PAPER, Assimilation, Prior, Site
+
+K = plume.unit_footprint(PAPER)
+HOTSPOT = [(0, 9), (1, 9), (2, 9), (2, 8)] + [(2, 7)] * 12   # upwind start, then hover
+FAR = [(9, 9)] * 16                                          # never near the plume
+
+
+def _observe(cells, flux, seed, scenario=PAPER):
+    rng = np.random.default_rng(seed)
+    log = field.simulate_log(cells, scenario, flux=flux, rng=rng)
+    # through the CSV text, as in the field
+    log = fieldlog.parse_log(fieldlog.format_log(log), scenario, name="sim.csv")
+    return fieldlog.group_readings(log, scenario)
+
+
+def _with_readings(obs, value):
+    return replace(obs, obs_ppm=np.full(len(obs), float(value)))
+
+
+# -- simulation -------------------------------------------------------------------------------
+
+def test_simulated_readings_have_the_plume_mean_and_the_sensor_noise():
+    cells = [(2, 7)] * 50
+    log = field.simulate_log(cells, PAPER, flux=250.0, rng=np.random.default_rng(0))
+    assert len(log) == 50 * 12 and log.sigma_ppm is None
+    expected = 400.0 + K[2, 7] * 250.0
+    assert log.co2_ppm.mean() == pytest.approx(expected, abs=4 * 30 / math.sqrt(600))
+    assert log.co2_ppm.std() == pytest.approx(30.0, rel=0.1)
+    np.testing.assert_array_equal(log.x_m, 250.0)
+    np.testing.assert_array_equal(log.z_m, PAPER.grid.altitude_m)
+    # 12 readings at 0.1 Hz per location, locations 120 s apart when hovering
+    np.testing.assert_allclose(log.time_s[:13], list(np.arange(12) * 10.0) + [120.0])
+
+
+def test_simulation_is_seeded_by_the_generator_passed_in():
+    a = field.simulate_log(HOTSPOT, PAPER, flux=250.0, rng=np.random.default_rng(5))
+    b = field.simulate_log(HOTSPOT, PAPER, flux=250.0, rng=np.random.default_rng(5))
+    c = field.simulate_log(HOTSPOT, PAPER, flux=250.0, rng=np.random.default_rng(6))
+    np.testing.assert_array_equal(a.co2_ppm, b.co2_ppm)
+    assert not np.array_equal(a.co2_ppm, c.co2_ppm)
+
+
+def test_simulation_refuses_a_flux_beyond_the_log_format():
+    with pytest.raises(FluxpilotError, match="above the flight log's limit of 100000 ppm"):
+        field.simulate_log(HOTSPOT, PAPER, flux=1e6, rng=0)
+    with pytest.raises(FluxpilotError, match="must be a number > 0"):
+        field.simulate_log(HOTSPOT, PAPER, flux=-1.0, rng=0)
+
+
+def test_schedule_uses_sampling_time_and_speed():
+    arrival, hover = field.observation_schedule([(0, 0), (1, 0), (1, 1), (1, 1)], PAPER)
+    np.testing.assert_allclose(hover, 120.0)
+    np.testing.assert_allclose(arrival, [0.0, 140.0, 280.0, 400.0])   # 100 m at 5 m/s = 20 s
+
+
+# -- inference --------------------------------------------------------------------------------
+
+def test_informative_flight_recovers_the_flux_and_both_methods_agree():
+    obs = _observe(HOTSPOT, 250.0, seed=1)
+    res = field.infer_flux(obs, PAPER, rng=np.random.default_rng(2))
+    assert res.observations == 16 and res.readings == 192
+    assert res.crossed_plume and res.constrained and res.model_fits and res.warnings == ()
+    for s in (res.exact, res.enkf):
+        assert s.lower < s.median < s.upper and s.covers(250.0)
+    assert res.enkf.median == pytest.approx(res.exact.median, rel=0.05)
+    # the exact posterior: log-normal-ish and narrow, its mean the grid's expectation
+    post = res.posterior
+    assert res.exact.mean == pytest.approx(float(np.trapezoid(post.flux * post.density,
+                                                              post.log_flux)))
+    assert res.exact.upper / res.exact.lower < 1.2
+    # the prior summary is the lognormal's
+    assert res.prior.median == pytest.approx(100.0)
+    assert res.prior.upper == pytest.approx(100.0 * 3.0 ** 1.6448536269514722)
+
+
+def test_tonnes_per_year_is_flux_times_cell_area_over_a_julian_year():
+    # 1 mg m^-2 s^-1 over 100 m x 100 m = 10 g/s = 315.576 t/yr
+    assert float(field.flux_to_tonnes_per_year(1.0, PAPER)) == pytest.approx(315.576)
+    res = field.infer_flux(_observe(HOTSPOT, 250.0, seed=1), PAPER, rng=0)
+    d = res.exact.as_dict(res.tonnes_per_year_per_flux)
+    assert d["t_per_year"]["median"] == pytest.approx(d["median"] * 315.576)
+    assert d["t_per_year"]["interval90"][1] == pytest.approx(d["interval90"][1] * 315.576)
+
+
+def test_a_log_that_never_crosses_the_plume_is_flagged_and_gives_the_prior():
+    res = field.infer_flux(_observe(FAR, 250.0, seed=3), PAPER, rng=4)
+    assert not res.crossed_plume and not res.constrained
+    assert any("never crossed the plume" in w for w in res.warnings)
+    assert any("cannot constrain" in w for w in res.warnings)
+    assert res.exact.median == pytest.approx(100.0, rel=1e-3)
+    assert res.exact.lower == pytest.approx(res.prior.lower, rel=0.01)
+
+
+@pytest.mark.parametrize("value, warning", [
+    (0.0, "below the scenario's background"),        # far below background
+    (50_000.0, "does not fit"),                       # far above anything the prior expects
+    (400.0, None),                                    # all identical, at background
+    (1000.0, "does not fit"),                         # all identical, everywhere
+])
+def test_extreme_readings_stay_finite_and_are_reported(value, warning):
+    obs = _with_readings(_observe(HOTSPOT, 250.0, seed=1), value)
+    res = field.infer_flux(obs, PAPER, rng=5)
+    for s in (res.exact, res.enkf, res.prior):
+        v = np.array([s.median, s.mean, s.lower, s.upper])
+        assert np.all(np.isfinite(v)) and np.all(v > 0)
+    assert np.all(np.isfinite(res.ensemble_log_flux))
+    if warning is None:
+        assert res.model_fits and res.exact.upper < 20.0   # readings at background: a small flux
+    else:
+        assert not res.model_fits and any(warning in w for w in res.warnings)
+
+
+def test_readings_at_the_clip_bound_are_reported_as_an_ensemble_failure():
+    res = field.infer_flux(_with_readings(_observe(HOTSPOT, 250.0, seed=1), 50_000.0), PAPER,
+                           rng=5)
+    # the exact posterior finds the flux the readings imply; ES-MDA overshoots: say so
+    k_hot = K[2, 7]
+    assert res.exact.median == pytest.approx((50_000.0 - 400.0) / k_hot, rel=0.3)
+    assert any("disagree" in w for w in res.warnings)
+
+
+def test_readings_far_from_the_flight_altitude_are_reported():
+    obs = _observe(HOTSPOT, 250.0, seed=1)
+    assert not any("altitude" in w for w in field.infer_flux(obs, PAPER, rng=0).warnings)
+    high = replace(obs, z_m=np.full(len(obs), 40.0))
+    res = field.infer_flux(high, PAPER, rng=0)
+    assert any("30 m away from the scenario's flight altitude of 10 m" in w for w in res.warnings)
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.lists(st.tuples(st.integers(0, 9), st.integers(0, 9),
+                          st.floats(0.0, fieldlog.MAX_PPM), st.integers(1, 30)),
+                min_size=1, max_size=20),
+       st.integers(0, 2**32 - 1))
+def test_any_valid_observations_give_a_finite_posterior(rows, seed):
+    cell = np.array([(i, j) for i, j, _, _ in rows])
+    n = np.array([r[3] for r in rows])
+    obs = fieldlog.Observations(cell=cell, obs_ppm=np.array([r[2] for r in rows]),
+                                sd_ppm=30.0 / np.sqrt(n), footprint=K[cell[:, 0], cell[:, 1]],
+                                readings=n, x_m=(cell[:, 0] + 0.5) * 100,
+                                y_m=(cell[:, 1] + 0.5) * 100, z_m=np.full(len(rows), 10.0))
+    res = field.infer_flux(obs, PAPER, rng=seed)
+    for s in (res.exact, res.enkf):
+        assert all(math.isfinite(v) and v > 0 for v in (s.median, s.mean, s.lower, s.upper))
+        assert s.lower <= s.median <= s.upper
+
+
+def test_a_prior_too_wide_for_floating_point_is_a_scenario_error():
+    wide = PAPER.replace(prior=Prior(median=100.0, geometric_sd=1e30))
+    with pytest.raises(ScenarioError, match="prior.geometric_sd"):
+        field.infer_flux(_observe(HOTSPOT, 250.0, seed=1), wide, rng=0)
+
+
+def test_a_prior_far_from_the_data_gives_finite_numbers_or_a_clean_error():
+    obs = _observe(HOTSPOT, 250.0, seed=1)
+    # found by the property tests: the ensemble's (16, 16) solve is singular in float64 here
+    far = PAPER.replace(prior=Prior(median=1432980232.0, geometric_sd=3.0))
+    res = field.infer_flux(obs, far, rng=0)
+    assert all(math.isfinite(v) for v in (res.enkf.median, res.enkf.upper, res.exact.upper))
+    assert not res.model_fits and any("disagree" in w for w in res.warnings)
+    beyond = PAPER.replace(prior=Prior(median=1e100, geometric_sd=1.5))
+    with pytest.raises(FluxpilotError, match="incompatible"):
+        field.infer_flux(obs, beyond, rng=0)
+
+
+def test_many_observations_are_compressed_without_changing_the_ensemble_update():
+    scenario = PAPER.replace(assimilation=Assimilation(members=2000, iterations=4))
+    cells = [(2, 7), (3, 6)] * 201                  # 402 observations, above the limit of 400
+    obs = _observe(cells, 40.0, seed=7, scenario=scenario)
+    assert len(obs) > field.MAX_ENSEMBLE_OBSERVATIONS
+    for seed in (8, 9):
+        res = field.infer_flux(obs, scenario, rng=np.random.default_rng(seed))   # compressed
+        # the same prior ensemble (infer_flux draws it first), all 402 observations
+        p = scenario.prior
+        u = prior_log_ensemble(p.median, p.geometric_sd, 1, 2000, np.random.default_rng(seed))
+        full = esmda_flight(u, obs.obs_ppm[None], obs.footprint[None], background_ppm=400.0,
+                            obs_var=obs.sd_ppm[None] ** 2, iterations=4,
+                            rng=np.random.default_rng(seed + 100), log_bounds=(-9.0, 18.0))
+        sd = full.sd[0]
+        assert abs(np.mean(res.ensemble_log_flux) - full.mean[0]) < 0.1 * sd
+        assert np.std(res.ensemble_log_flux) == pytest.approx(sd, rel=0.1)
+
+
+# -- coverage of the 90 % interval, simulate then infer (benchmarks/bench_coverage.py: 1000s) ----
+
+def test_coverage_of_the_90_percent_interval_over_200_flights():
+    # True fluxes drawn from the prior: then a calibrated 90 % credible interval covers the
+    # truth in 90 % of flights. Binomial tolerance: 3 sd of 200 Bernoulli(0.9), +-0.064.
+    rng = np.random.default_rng(2024)
+    policies = [get_policy(n, PAPER) for n in ("grid", "tomax", "optimal", "random")]
+    starts = list(PAPER.starts.values())
+    flights, hits = 200, {"enkf": 0, "exact": 0}
+    for f in range(flights):
+        policy, start = policies[f % 4], starts[(f // 4) % 3]
+        cells = policy.path(start)
+        if cells is None:
+            cells = policy.random_paths(start, 1, rng)[0]
+        truth = float(np.exp(rng.normal(PAPER.prior.log_mean, PAPER.prior.log_sd)))
+        log = field.simulate_log(cells, PAPER, flux=truth, rng=rng)
+        obs = fieldlog.group_readings(fieldlog.parse_log(fieldlog.format_log(log), PAPER), PAPER)
+        res = field.infer_flux(obs, PAPER, rng=rng)
+        hits["enkf"] += res.enkf.covers(truth)
+        hits["exact"] += res.exact.covers(truth)
+    tol = 3 * math.sqrt(0.9 * 0.1 / flights)
+    for method, h in hits.items():
+        assert abs(h / flights - 0.9) <= tol, f"{method}: coverage {h / flights:.3f}"
+
+
+# -- plans and the next step -----------------------------------------------------------------
+
+def test_flight_plan_merges_hovers_and_times_them():
+    site = PAPER.replace(site=Site(origin_lat_deg=59.94, origin_lon_deg=10.72))
+    plan = field.flight_plan(HOTSPOT, site)
+    assert plan.cell.tolist() == [[0, 9], [1, 9], [2, 9], [2, 8], [2, 7]]
+    assert plan.observations.tolist() == [1, 1, 1, 1, 12]
+    np.testing.assert_allclose(plan.hover_s, [120, 120, 120, 120, 1440])
+    np.testing.assert_allclose(plan.arrival_s, [0, 140, 280, 420, 560])
+    assert plan.lon is not None and field.flight_plan(HOTSPOT, PAPER).lon is None
+
+
+def test_next_step_follows_the_q_table_from_the_logged_state():
+    q = new_q_table(10, 10, 16)
+    q[2, 7, 4, :] = [0.0, 0.0, 0.0, 5.0, 1.0]   # after observation index 4 at (2, 7): -y
+    obs = _observe(HOTSPOT[:5], 250.0, seed=0)
+    st = field.next_step(q, obs, PAPER)
+    assert (st.observations, st.cell, st.action, st.next_cell) == (5, (2, 7), "-y", (2, 6))
+    assert (st.x_m, st.y_m, st.transit_s, st.hover_s) == (250.0, 650.0, 20.0, 120.0)
+    assert st.readings_missing == 0 and not st.done
+    # an observation still being taken
+    part = fieldlog.group_readings(replace(
+        field.simulate_log(HOTSPOT[:5], PAPER, flux=250.0, rng=0),
+        **{f: getattr(field.simulate_log(HOTSPOT[:5], PAPER, flux=250.0, rng=0), f)[:-4]
+           for f in ("x_m", "y_m", "z_m", "co2_ppm", "time_s")}), PAPER)
+    st = field.next_step(q, part, PAPER)
+    assert st.observations == 5 and st.readings_missing == 4 and st.action == "-y"
+    # the budget used up
+    st = field.next_step(q, _observe(HOTSPOT, 250.0, seed=0), PAPER)
+    assert st.done and st.action is None and st.observations == 16

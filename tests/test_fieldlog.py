@@ -1,0 +1,287 @@
+"""Flight-log CSV: validation messages, waypoint averaging, projection, atomic writing."""
+
+import math
+import tempfile
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from fluxpilot import fieldlog, plume
+from fluxpilot.errors import InputFileError
+from fluxpilot.field import flight_plan, simulate_log
+from fluxpilot.files import OutputExistsError
+from fluxpilot.scenario import PAPER, Site
+
+SITE = PAPER.replace(site=Site(origin_lat_deg=59.94, origin_lon_deg=10.72))
+HEAD = "x_m,y_m,z_m,co2_ppm\n"
+
+
+def _error(tmp_path, content, scenario=PAPER, name="log.csv") -> str:
+    p = tmp_path / name
+    p.write_bytes(content if isinstance(content, bytes) else content.encode("utf-8"))
+    with pytest.raises(InputFileError) as info:
+        fieldlog.read_log(p, scenario)
+    msg = str(info.value)
+    assert msg.startswith(str(p)), msg          # every message names the file first
+    assert "\n" not in msg
+    return msg
+
+
+# -- reading -----------------------------------------------------------------------------------
+
+def test_reads_metres_with_time_and_sigma_in_any_column_order(tmp_path):
+    p = tmp_path / "log.csv"
+    p.write_text("\ufeff Time , CO2_ppm,x_m,y_m,z_m,sigma_ppm\n"
+                 "2024-06-01T10:00:00Z,612.5,250,750,10,8\n"
+                 "\n"
+                 "2024-06-01T10:00:10+00:00,598,250.5,749,10.2,9\n")
+    log = fieldlog.read_log(p, PAPER)
+    assert len(log) == 2 and log.name == str(p)
+    np.testing.assert_array_equal(log.co2_ppm, [612.5, 598.0])
+    np.testing.assert_array_equal(log.time_s, [0.0, 10.0])
+    np.testing.assert_array_equal(log.sigma_ppm, [8.0, 9.0])
+    np.testing.assert_array_equal(log.line, [2, 4])   # the blank line is skipped, not renumbered
+
+
+def test_lat_lon_become_grid_metres_about_the_site_origin():
+    text = "lat,lon,alt_m,co2_ppm\n59.9467449,10.7244885,10,500\n"
+    log = fieldlog.parse_log(text, SITE)
+    assert log.x_m[0] == pytest.approx(250.0, abs=0.01)
+    assert log.y_m[0] == pytest.approx(750.0, abs=0.01)
+    assert log.z_m[0] == 10.0
+
+
+@given(st.floats(0, 5000), st.floats(0, 5000), st.floats(-89, 89), st.floats(-180, 179.99))
+def test_projection_round_trip(x, y, lat0, lon0):
+    site = Site(origin_lat_deg=lat0, origin_lon_deg=lon0)
+    lon, lat = fieldlog.local_to_lonlat(x, y, site)
+    x2, y2 = fieldlog.lonlat_to_local(lat, lon, site)
+    assert float(x2) == pytest.approx(x, abs=1e-6) and float(y2) == pytest.approx(y, abs=1e-6)
+
+
+def test_projection_matches_the_great_circle_distance_over_a_kilometre():
+    site = SITE.site
+    lon, lat = fieldlog.local_to_lonlat(700.0, 700.0, site)
+    p1, p2 = math.radians(site.origin_lat_deg), math.radians(float(lat))
+    dl = math.radians(float(lon) - site.origin_lon_deg)
+    hav = math.sin((p2 - p1) / 2) ** 2 + math.cos(p1) * math.cos(p2) * math.sin(dl / 2) ** 2
+    d = 2 * fieldlog.EARTH_RADIUS_M * math.asin(math.sqrt(hav))
+    assert d == pytest.approx(math.hypot(700.0, 700.0), rel=1e-3)
+
+
+# -- every bad input names file, line, column, value and what is allowed ----------------------
+
+BAD = [
+    ("x_m,y_m,z_m\n250,750,10\n", ["line 1", "missing column co2_ppm", "x_m, y_m, z_m"]),
+    ("x_m,y_m,co2_ppm\n250,750,500\n", ["line 1", "missing column z_m"]),
+    ("x_m,y_m,z_m,co2\n250,750,10,500\n", ["line 1", "'co2'", "unknown column",
+                                          "did you mean 'co2_ppm'", "allowed: x_m"]),
+    ("x_m,y_m,z_m,co2_ppm,co2_ppm\n1,1,1,1,1\n", ["line 1", "'co2_ppm'", "twice"]),
+    ("x_m,y_m,z_m,lat,lon,alt_m,co2_ppm\n", ["line 1", "both", "lat, lon, alt_m"]),
+    (HEAD + "250,750,10,500\n250,750,10,abc\n", ["line 3", "co2_ppm = 'abc'", "not a number",
+                                                 "ppm, 0 to 100000"]),
+    (HEAD + "250,750,10,nan\n", ["line 2", "co2_ppm = 'nan'", "must be finite"]),
+    (HEAD + "250,inf,10,500\n", ["line 2", "y_m = 'inf'", "must be finite"]),
+    (HEAD + "250,750,10,-3\n", ["line 2", "co2_ppm = '-3'", "0 to 100000"]),
+    (HEAD + "250,750,10,250000\n", ["line 2", "co2_ppm = '250000'", "0 to 100000"]),
+    (HEAD + "250,750,10,\n", ["line 2", "co2_ppm = ''", "empty"]),
+    (HEAD + "1000,750,10,500\n", ["line 2", "x_m = '1000'", "outside the domain",
+                                  "0 <= x_m < 1000"]),
+    (HEAD + "250,-0.5,10,500\n", ["line 2", "y_m = '-0.5'", "outside the domain"]),
+    (HEAD + "250,750,-1,500\n", ["line 2", "z_m = '-1'", "0 to 1000"]),
+    (HEAD + "250,750,10\n", ["line 2", "3 cells", "has 4"]),
+    (HEAD + '250,750,10,"5\n', ["not valid CSV"]),
+    ("", ["the file is empty", "header"]),
+    ("\n\n  \n", ["the file is empty"]),
+    (HEAD, ["no readings"]),
+    ("x_m,y_m,z_m,co2_ppm,time\n1,1,1,500,10\n1,1,1,500,5\n",
+     ["line 3", "time = '5'", "earlier than the reading before it (line 2)"]),
+    ("x_m,y_m,z_m,co2_ppm,time\n1,1,1,500,10\n1,1,1,500,2024-06-01T10:00:00\n",
+     ["line 3", "time = '2024-06-01T10:00:00'", "one form"]),
+    ("x_m,y_m,z_m,co2_ppm,time\n1,1,1,500,yesterday\n", ["line 2", "time = 'yesterday'",
+                                                         "ISO 8601"]),
+    ("x_m,y_m,z_m,co2_ppm,time\n1,1,1,500,2024-06-01T10:00:00\n1,1,1,500,2024-06-01T10:00:10Z\n",
+     ["line 3", "time zone"]),
+    ("x_m,y_m,z_m,co2_ppm,sigma_ppm\n1,1,1,500,0\n", ["line 2", "sigma_ppm = '0'",
+                                                       "0.001 to 100000"]),
+    (",x_m,y_m,z_m,co2_ppm\n", ["line 1", "column 1 of the header has no name"]),
+]
+
+
+@pytest.mark.parametrize("content, fragments", BAD)
+def test_bad_log_is_named_precisely(tmp_path, content, fragments):
+    msg = _error(tmp_path, content)
+    for f in fragments:
+        assert f in msg, f"{f!r} not in {msg!r}"
+
+
+def test_lat_lon_without_a_site_origin(tmp_path):
+    msg = _error(tmp_path, "lat,lon,alt_m,co2_ppm\n59.9,10.7,10,500\n")
+    assert "line 1" in msg and "no site origin" in msg and "origin_lat_deg" in msg
+
+
+def test_lat_lon_outside_the_domain(tmp_path):
+    msg = _error(tmp_path, "lat,lon,alt_m,co2_ppm\n59.9467,10.7244,10,500\n59.95,10.80,10,500\n",
+                 scenario=SITE)
+    assert "line 3" in msg and "lat, lon = (59.95, 10.8)" in msg and "outside the domain" in msg
+    assert "0 <= x < 1000" in msg
+    msg = _error(tmp_path, "lat,lon,alt_m,co2_ppm\n91,10.7,10,500\n", scenario=SITE)
+    assert "lat = '91'" in msg and "-90 to 90" in msg
+
+
+def test_undecodable_bytes_and_nul(tmp_path):
+    msg = _error(tmp_path, HEAD.encode() + b"250,750,10,5\xff0\n")
+    assert "line 2" in msg and "0xff" in msg and "not UTF-8" in msg
+    msg = _error(tmp_path, HEAD.encode() + b"250,750,10\x00,500\n")
+    assert "line 2" in msg and "NUL" in msg
+
+
+def test_missing_file_and_directory(tmp_path):
+    with pytest.raises(InputFileError, match="not found"):
+        fieldlog.read_log(tmp_path / "nope.csv", PAPER)
+    with pytest.raises(InputFileError, match="is a directory"):
+        fieldlog.read_log(tmp_path, PAPER)
+
+
+# -- property: random bytes and random rows end in a log or a clean error ---------------------
+
+@settings(max_examples=150, deadline=None)
+@given(st.one_of(st.binary(max_size=400),
+                 st.binary(max_size=300).map(lambda b: HEAD.encode() + b),
+                 st.binary(max_size=300).map(lambda b: HEAD.encode() + b"250,750,10,500\n" + b)))
+def test_random_bytes_give_a_log_or_a_clean_error(data):
+    with tempfile.TemporaryDirectory() as d:
+        p = Path(d) / "random.csv"
+        p.write_bytes(data)
+        try:
+            log = fieldlog.read_log(p, PAPER)
+        except InputFileError as exc:
+            assert str(exc).startswith(str(p)) and "\n" not in str(exc)
+            return
+    assert len(log) >= 1 and np.all(np.isfinite(log.co2_ppm))
+
+
+_cell_text = st.one_of(
+    st.floats(allow_nan=True, allow_infinity=True).map(repr),
+    st.floats(-10, 2000).map(lambda v: f"{v:.3f}"),
+    st.integers(-5, 200000).map(str),
+    st.text(alphabet="0123456789.eE+-naif x,\"", max_size=8),
+    st.just(""),
+)
+
+
+@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.permutations(["x_m", "y_m", "z_m", "co2_ppm", "time", "sigma_ppm"]),
+       st.lists(st.lists(_cell_text, min_size=5, max_size=7), min_size=0, max_size=12))
+def test_random_rows_give_a_valid_log_or_a_clean_error(columns, rows):
+    text = ",".join(columns) + "\n" + "\n".join(",".join(r) for r in rows) + "\n"
+    try:
+        log = fieldlog.parse_log(text, PAPER, name="random.csv")
+    except InputFileError as exc:
+        assert str(exc).startswith("random.csv")
+        return
+    # whatever is accepted obeys the documented bounds
+    assert len(log) == len(rows)
+    assert np.all((log.x_m >= 0) & (log.x_m < 1000) & (log.y_m >= 0) & (log.y_m < 1000))
+    assert np.all((log.co2_ppm >= 0) & (log.co2_ppm <= fieldlog.MAX_PPM))
+    assert np.all(log.sigma_ppm >= fieldlog.MIN_SIGMA_PPM) and np.all(np.diff(log.time_s) >= 0)
+    obs = fieldlog.group_readings(log, PAPER)
+    assert obs.readings.sum() == len(log) and np.all(np.isfinite(obs.obs_ppm))
+
+
+# -- waypoints: readings averaged into observations ------------------------------------------
+
+def test_twelve_readings_at_a_waypoint_are_one_observation_with_sd_over_sqrt_12():
+    log = simulate_log([(2, 7), (3, 7)], PAPER, flux=250.0, rng=0)
+    obs = fieldlog.group_readings(log, PAPER)
+    assert obs.cell.tolist() == [[2, 7], [3, 7]] and obs.readings.tolist() == [12, 12]
+    np.testing.assert_allclose(obs.sd_ppm, 30.0 / math.sqrt(12))
+    np.testing.assert_allclose(obs.obs_ppm, log.co2_ppm.reshape(2, 12).mean(axis=1))
+    k = plume.unit_footprint(PAPER)
+    np.testing.assert_array_equal(obs.footprint, [k[2, 7], k[3, 7]])
+
+
+def test_hovering_is_cut_into_observations_and_a_revisit_is_a_new_one():
+    log = simulate_log([(2, 7), (2, 7), (2, 8), (2, 7)], PAPER, flux=250.0, rng=0)
+    short = replace(log, **{f: getattr(log, f)[:-5] for f in ("x_m", "y_m", "z_m", "co2_ppm",
+                                                               "time_s")})
+    obs = fieldlog.group_readings(short, PAPER)
+    assert obs.cell.tolist() == [[2, 7], [2, 7], [2, 8], [2, 7]]
+    assert obs.readings.tolist() == [12, 12, 12, 7]
+    assert obs.sd_ppm[-1] == pytest.approx(30.0 / math.sqrt(7))
+
+
+def test_sigma_weights_the_mean_by_inverse_variance():
+    text = "x_m,y_m,z_m,co2_ppm,sigma_ppm\n250,750,10,600,10\n250,750,10,500,20\n"
+    obs = fieldlog.group_readings(fieldlog.parse_log(text, PAPER), PAPER)
+    w = np.array([1 / 100, 1 / 400])
+    assert obs.obs_ppm[0] == pytest.approx((600 * w[0] + 500 * w[1]) / w.sum())
+    assert obs.sd_ppm[0] == pytest.approx(1 / math.sqrt(w.sum()))
+
+
+def test_readme_example_log_is_valid():
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    section = readme[readme.index("## Field use"):]
+    text = section[section.index("```csv\n") + 7:]
+    text = text[:text.index("```")]
+    log = fieldlog.parse_log(text, PAPER, name="README example")
+    obs = fieldlog.group_readings(log, PAPER)
+    assert len(log) >= 3 and len(obs) >= 2
+
+
+# -- writing -------------------------------------------------------------------------------
+
+def test_write_read_round_trip_and_no_overwrite_without_force(tmp_path):
+    log = simulate_log([(2, 7), (5, 5)], PAPER, flux=250.0, rng=3)
+    p = tmp_path / "flight.csv"
+    fieldlog.write_log(p, log)
+    back = fieldlog.read_log(p, PAPER)
+    np.testing.assert_allclose(back.co2_ppm, log.co2_ppm, atol=5e-5)
+    np.testing.assert_allclose(back.time_s, log.time_s, atol=5e-4)
+    before = p.read_bytes()
+    with pytest.raises(OutputExistsError, match="--force"):
+        fieldlog.write_log(p, simulate_log([(0, 0)], PAPER, flux=1.0, rng=1))
+    assert p.read_bytes() == before
+    fieldlog.write_log(p, simulate_log([(0, 0)], PAPER, flux=1.0, rng=1), force=True)
+    assert len(fieldlog.read_log(p, PAPER)) == 12
+
+
+def test_a_failed_write_leaves_no_half_written_file(tmp_path, monkeypatch):
+    p = tmp_path / "flight.csv"
+
+    def write_half_then_fail(self, data):
+        with open(self, "wb") as fh:
+            fh.write(data[: len(data) // 2])
+        raise OSError("disk full")
+
+    monkeypatch.setattr(Path, "write_bytes", write_half_then_fail)
+    with pytest.raises(OSError, match="disk full"):
+        fieldlog.write_log(p, simulate_log([(2, 7)], PAPER, flux=250.0, rng=0))
+    assert list(tmp_path.iterdir()) == []
+
+
+# -- flight plan formats --------------------------------------------------------------------
+
+def test_plan_csv_and_geojson():
+    plan = flight_plan([(0, 9), (1, 9), (1, 9), (2, 9)], SITE)
+    lines = fieldlog.format_plan_csv(plan).splitlines()
+    assert lines[0] == "waypoint,cell_x,cell_y,x_m,y_m,z_m,lon,lat,arrival_s,hover_s,observations"
+    assert lines[2].startswith("1,1,9,150.000,950.000,10.000,") and lines[2].endswith(
+        ",140.0,240.0,2")
+    gj = fieldlog.plan_geojson(plan, {"run": "r"})
+    assert gj["type"] == "FeatureCollection"
+    line, *points = gj["features"]
+    assert line["geometry"]["type"] == "LineString" and len(line["geometry"]["coordinates"]) == 3
+    assert line["properties"]["run"] == "r" and line["properties"]["observations"] == 4
+    assert [p["properties"]["index"] for p in points] == [0, 1, 2]
+    assert [p["properties"]["hover_s"] for p in points] == [120.0, 240.0, 120.0]
+    lon, lat = points[1]["geometry"]["coordinates"]
+    x, y = fieldlog.lonlat_to_local(lat, lon, SITE.site)
+    assert (float(x), float(y)) == pytest.approx((150.0, 950.0), abs=0.01)
+    assert "lon" not in fieldlog.format_plan_csv(flight_plan([(0, 9)], PAPER))
+    with pytest.raises(ValueError, match="site origin"):
+        fieldlog.plan_geojson(flight_plan([(0, 9)], PAPER))
