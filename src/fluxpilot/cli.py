@@ -321,7 +321,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("scenario", help="print the fully resolved scenario as TOML")
     _add_scenario(p)
 
-    from fluxpilot.qlearning import DEFAULT_DECAY
+    from fluxpilot.qlearning import DEFAULT_FINAL_EPSILON
     from fluxpilot.rewards import REWARDS
     p = sub.add_parser("train", help="learn a flight path by tabular Q-learning",
                        description="Train a Q-table on synthetic flights; writes a run folder "
@@ -334,8 +334,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="flights stepping together (default 4096; 1 = sequential Q-learning)")
     p.add_argument("--seed", type=_seed, default=None, help="random seed (default 0)")
     p.add_argument("--epsilon-decay", type=_decay, default=None,
-                   help=f"per-episode exploration decay (default {DEFAULT_DECAY}, which "
-                   "reaches 0.01 at 1.5 million episodes)")
+                   help="per-episode exploration decay: epsilon = max(0.01, decay**episode) "
+                   f"(default: reach {DEFAULT_FINAL_EPSILON} at the last episode, 0.9999984649 "
+                   "for 1.5 million; 0.99999693 reaches 0.01 there)")
     p.add_argument("--out", metavar="DIR", default=None,
                    help="run folder (default runs/REWARD-seedS)")
     p.add_argument("--force", action="store_true", help="overwrite an existing run folder")
