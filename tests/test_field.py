@@ -172,10 +172,16 @@ def test_a_prior_far_from_the_data_gives_finite_numbers_or_a_clean_error():
     far = PAPER.replace(prior=Prior(median=1432980232.0, geometric_sd=3.0))
     res = field.infer_flux(obs, far, rng=0)
     assert all(math.isfinite(v) for v in (res.enkf.median, res.enkf.upper, res.exact.upper))
-    assert not res.model_fits and any("disagree" in w for w in res.warnings)
+    # the quadrature reaches the data 14 prior sd away (the fit is good); the ensemble does not
+    assert res.model_fits and 200.0 < res.exact.median < 300.0
+    assert any("disagree" in w for w in res.warnings)
+    # a prior 1e98 times the truth: the quadrature follows the data out there, the ensemble
+    # cannot, and both facts are reported
     beyond = PAPER.replace(prior=Prior(median=1e100, geometric_sd=1.5))
-    with pytest.raises(FluxpilotError, match="incompatible"):
-        field.infer_flux(obs, beyond, rng=0)
+    res = field.infer_flux(obs, beyond, rng=0)
+    assert 200.0 < res.exact.median < 350.0 and math.isfinite(res.enkf.median)
+    assert any("disagree" in w for w in res.warnings)
+    assert any("does not fit" in w for w in res.warnings)
 
 
 def test_many_observations_are_compressed_without_changing_the_ensemble_update():

@@ -363,7 +363,9 @@ def exact_posterior(obs_ppm, footprint, *, background_ppm: float, obs_var, prior
 
     Prior ln(flux) ~ N(ln median, ln(gsd)^2); likelihood of independent Gaussian observations
     ``c_i ~ N(b + k_i flux, R_i)``. The log-posterior is evaluated on a coarse grid over the
-    prior's +-12 sd, then on ``points`` nodes over the region within 50 nats of its maximum.
+    prior's +-12 sd (widened to reach the likelihood's peak, ln(flux) +- 3 around the maximum
+    likelihood flux, when the data lie beyond it), then on ``points`` nodes over the region
+    within 50 nats of its maximum.
 
     Parameters
     ----------
@@ -390,9 +392,14 @@ def exact_posterior(obs_ppm, footprint, *, background_ppm: float, obs_var, prior
     s0 = math.log(prior_geometric_sd)
     info = float(np.sum(k * k / R))
     score = float(np.sum(k * (c - background_ppm) / R))
-    coarse = np.linspace(mu0 - 12 * s0, mu0 + 12 * s0, 40001)
+    lo, hi = mu0 - 12 * s0, mu0 + 12 * s0
+    if info > 0 and score > 0:  # data far from the prior: cover the likelihood's peak too
+        u_mle = math.log(score / info)
+        lo, hi = min(lo, u_mle - 3.0), max(hi, u_mle + 3.0)
+    coarse = np.linspace(lo, hi, 40001)
     lp = _log_posterior(coarse, info, score, mu0, s0)
-    keep = np.flatnonzero(lp > lp.max() - 50.0)
+    # >= keeps the maximum itself even when lp.max() - 50 rounds to lp.max() (|lp| ~ 1e192)
+    keep = np.flatnonzero(lp >= lp.max() - 50.0)
     step = coarse[1] - coarse[0]
     lo = coarse[max(keep[0] - 1, 0)] - step
     hi = coarse[min(keep[-1] + 1, coarse.size - 1)] + step
