@@ -13,6 +13,10 @@ from typing import Callable
 
 import numpy as np
 
+from fluxpilot._argtypes import decay as _decay
+from fluxpilot._argtypes import positive_float as _positive_float
+from fluxpilot._argtypes import positive_int as _positive_int
+from fluxpilot._argtypes import seed as _seed
 from fluxpilot.errors import FluxpilotError
 
 __all__ = ["main"]
@@ -29,36 +33,6 @@ def command(name: str):
 
 class _Parser(argparse.ArgumentParser):
     """argparse with exit status 2 and a one-line error (argparse's own behaviour, kept)."""
-
-
-def _positive_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}") from None
-    if not (np.isfinite(v) and v > 0):
-        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}")
-    return v
-
-
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text.replace("_", ""))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
-    return v
-
-
-def _seed(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}")
-    return v
 
 
 def _add_scenario(p: argparse.ArgumentParser) -> None:
@@ -116,16 +90,6 @@ def cmd_scenario(args) -> int:
 
 def _format_path(path) -> str:
     return " ".join(f"({x},{y})" for x, y in path)
-
-
-def _decay(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number in (0, 1], got {text!r}") from None
-    if not 0 < v <= 1:
-        raise argparse.ArgumentTypeError(f"expected a number in (0, 1], got {text!r}")
-    return v
 
 
 def _train_config(args, base=None):

@@ -10,36 +10,18 @@ is kept unless ``--force``. The numerics are in :mod:`fluxpilot.field`, the file
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 
 import numpy as np
 
+from fluxpilot._argtypes import positive_float as _positive_float
+from fluxpilot._argtypes import seed as _seed
+
 __all__ = ["add_commands"]
 
 INFER_SEED = 0
 """Seed of the ES-MDA ensemble of ``fluxpilot infer``, so that a log always gives one answer."""
-
-
-def _positive_float(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}") from None
-    if not (math.isfinite(v) and v > 0):
-        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}")
-    return v
-
-
-def _seed(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}")
-    return v
 
 
 def _num(v: float) -> str:
