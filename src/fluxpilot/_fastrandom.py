@@ -110,26 +110,15 @@ def draw_seeds(rng: np.random.Generator, n: int) -> np.ndarray:
 
 
 @njit(parallel=True, cache=True)
-def _normals_rows(seeds, cols):
+def _fill_rows(seeds, cols, normal):
+    """Row i holds the first ``cols`` normals (or uniforms) of the stream seeded by seeds[i]."""
     n = seeds.shape[0]
     out = np.empty((n, cols))
     for i in prange(n):
         s = np.empty(4, dtype=np.uint64)
         seed_state(seeds[i], s)
         for j in range(cols):
-            out[i, j] = next_normal(s)
-    return out
-
-
-@njit(parallel=True, cache=True)
-def _uniform_rows(seeds, cols):
-    n = seeds.shape[0]
-    out = np.empty((n, cols))
-    for i in prange(n):
-        s = np.empty(4, dtype=np.uint64)
-        seed_state(seeds[i], s)
-        for j in range(cols):
-            out[i, j] = next_uniform(s)
+            out[i, j] = next_normal(s) if normal else next_uniform(s)
     return out
 
 
@@ -139,7 +128,7 @@ def normals_for_seeds(seeds: np.ndarray, count: int) -> np.ndarray:
     A kernel that seeds flight ``f`` with ``seeds[f]`` and draws ``count`` normals consumes
     exactly row ``f``; tests use this to replay a kernel's randomness in plain numpy.
     """
-    return _normals_rows(np.ascontiguousarray(seeds, dtype=np.uint64), int(count))
+    return _fill_rows(np.ascontiguousarray(seeds, dtype=np.uint64), int(count), True)
 
 
 def _rows(shape) -> tuple[int, int]:
@@ -156,11 +145,11 @@ def standard_normal(rng: np.random.Generator, shape) -> np.ndarray:
     """
     shape = (shape,) if np.isscalar(shape) else tuple(shape)
     rows, cols = _rows(shape)
-    return _normals_rows(draw_seeds(rng, rows), cols).reshape(shape)
+    return _fill_rows(draw_seeds(rng, rows), cols, True).reshape(shape)
 
 
 def uniform(rng: np.random.Generator, shape) -> np.ndarray:
     """Uniform deviates on [0, 1) of the given shape, seeded from ``rng``."""
     shape = (shape,) if np.isscalar(shape) else tuple(shape)
     rows, cols = _rows(shape)
-    return _uniform_rows(draw_seeds(rng, rows), cols).reshape(shape)
+    return _fill_rows(draw_seeds(rng, rows), cols, False).reshape(shape)

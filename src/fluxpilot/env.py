@@ -237,7 +237,29 @@ def _info(dyn: SamplingDynamics, state: Flights) -> dict:
             "true_flux": state.true_flux.copy()}
 
 
-class DroneFluxEnv(gym.Env):
+class _FlightsView:
+    """What both Gymnasium views share: the dynamics, the configured start and flux."""
+
+    def _configure(self, scenario, reward: str, start, flux) -> tuple[spaces.Space, spaces.Space]:
+        self.scenario = _scenario_arg(scenario)
+        self.dynamics = SamplingDynamics(self.scenario, reward)
+        self._start = _start_arg(self.scenario, start)
+        self._flux = flux
+        self._state: Flights | None = None
+        d = self.dynamics
+        return spaces.Discrete(5), spaces.MultiDiscrete([d.nx, d.ny, d.horizon])
+
+    def _new_flights(self, n: int, options: dict) -> Flights:
+        start = _start_arg(self.scenario, options["start"]) if "start" in options else self._start
+        return self.dynamics.reset(n, self.np_random, start=start,
+                                   flux=options.get("flux", self._flux))
+
+    def _obs(self) -> np.ndarray:
+        s = self._state
+        return np.stack([s.x, s.y, s.t], axis=-1).astype(np.int64)
+
+
+class DroneFluxEnv(_FlightsView, gym.Env):
     """A drone samples a CO2 plume to estimate the source flux (one flight).
 
     ## Description
@@ -283,26 +305,12 @@ class DroneFluxEnv(gym.Env):
     metadata = {"render_modes": []}
 
     def __init__(self, scenario=None, reward: str = "crps", start=None, flux=None):
-        self.scenario = _scenario_arg(scenario)
-        self.dynamics = SamplingDynamics(self.scenario, reward)
-        self._start = _start_arg(self.scenario, start)
-        self._flux = flux
-        d = self.dynamics
-        self.action_space = spaces.Discrete(5)
-        self.observation_space = spaces.MultiDiscrete([d.nx, d.ny, d.horizon])
-        self._state: Flights | None = None
-
-    def _obs(self) -> np.ndarray:
-        s = self._state
-        return np.array([s.x[0], s.y[0], s.t[0]], dtype=np.int64)
+        self.action_space, self.observation_space = self._configure(scenario, reward, start, flux)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
-        options = options or {}
-        start = _start_arg(self.scenario, options["start"]) if "start" in options else self._start
-        flux = options.get("flux", self._flux)
-        self._state = self.dynamics.reset(1, self.np_random, start=start, flux=flux)
-        return self._obs(), {k: v[0] for k, v in _info(self.dynamics, self._state).items()}
+        self._state = self._new_flights(1, options or {})
+        return self._obs()[0], {k: v[0] for k, v in _info(self.dynamics, self._state).items()}
 
     def step(self, action):
         if self._state is None:
@@ -315,10 +323,10 @@ class DroneFluxEnv(gym.Env):
         reward = 0.0 if r is None else float(r[0])
         terminated = bool(self.dynamics.terminated(self._state)[0])
         info = {k: v[0] for k, v in _info(self.dynamics, self._state).items()}
-        return self._obs(), reward, terminated, False, info
+        return self._obs()[0], reward, terminated, False, info
 
 
-class DroneFluxVectorEnv(VectorEnv):
+class DroneFluxVectorEnv(_FlightsView, VectorEnv):
     """``num_envs`` flights stepping together on the batched dynamics (no loop over flights).
 
     Same spaces, rewards and episodes as :class:`DroneFluxEnv`, batched. Autoreset mode
@@ -334,40 +342,25 @@ class DroneFluxVectorEnv(VectorEnv):
         if int(num_envs) < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
         self.num_envs = int(num_envs)
-        self.scenario = _scenario_arg(scenario)
-        self.dynamics = SamplingDynamics(self.scenario, reward)
-        self._start = _start_arg(self.scenario, start)
-        self._flux = flux
-        d = self.dynamics
-        self.single_action_space = spaces.Discrete(5)
-        self.single_observation_space = spaces.MultiDiscrete([d.nx, d.ny, d.horizon])
+        self.single_action_space, self.single_observation_space = self._configure(
+            scenario, reward, start, flux)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
-        self._state: Flights | None = None
         self._autoreset = np.zeros(self.num_envs, dtype=bool)
-
-    def _obs(self) -> np.ndarray:
-        s = self._state
-        return np.stack([s.x, s.y, s.t], axis=1).astype(np.int64)
-
-    def _new(self, n: int, options: dict) -> Flights:
-        start = _start_arg(self.scenario, options["start"]) if "start" in options else self._start
-        return self.dynamics.reset(n, self.np_random, start=start,
-                                   flux=options.get("flux", self._flux))
 
     def reset(self, *, seed=None, options: dict | None = None):
         super().reset(seed=seed)
         options = dict(options or {})
         mask = options.pop("reset_mask", None)
         if mask is None or self._state is None:
-            self._state = self._new(self.num_envs, options)
+            self._state = self._new_flights(self.num_envs, options)
             self._autoreset[:] = False
         else:
             mask = np.asarray(mask, dtype=bool)
             if mask.shape != (self.num_envs,):
                 raise ValueError(f"reset_mask must be shaped ({self.num_envs},)")
             if mask.any():
-                self._state.assign(mask, self._new(int(mask.sum()), options))
+                self._state.assign(mask, self._new_flights(int(mask.sum()), options))
             self._autoreset[mask] = False
         return self._obs(), _info(self.dynamics, self._state)
 
@@ -378,7 +371,7 @@ class DroneFluxVectorEnv(VectorEnv):
         rewards = np.zeros(self.num_envs)
         reset_now = self._autoreset.copy()
         if reset_now.any():
-            self._state.assign(reset_now, self._new(int(reset_now.sum()), {}))
+            self._state.assign(reset_now, self._new_flights(int(reset_now.sum()), {}))
         stepping = ~reset_now
         if stepping.all():
             r = self.dynamics.step(self._state, actions, self.np_random)
