@@ -317,17 +317,19 @@ def _report(data: dict, results: dict, fig_files: dict) -> str:
             why = (f" Our greedy path takes {n} of its {len(r['path'])} observations in the "
                    f"hotspot cell (the optimal path {n_opt}; the paper's description of its "
                    f"policy implies about {n_pub}).")
-            if m < pub["mean"] and n >= n_pub:
-                why += (" Fewer detours than the published policy (or a route through "
-                        "stronger plume cells before the hotspot) give the lower CRPS.")
+            if m < pub["mean"] and n > n_pub:
+                why += (" Fewer late detours than the published policy give the lower CRPS.")
             elif m > pub["mean"] and n < n_pub:
                 why += (" Our policy keeps more late-flight detours; whether a tabular "
                         "policy keeps them hinges on small, noisy Q-value differences and "
                         "varies between trainings (the paper reports one training per reward).")
             else:
-                why += (" With the same number of hotspot observations, the route through "
-                        "the plume before the hotspot decides the rest; the paper does not "
-                        "list its paths.")
+                ref = ", ".join(f"{name} {rows[(name, st)]['final_crps']['mean']:.2f}"
+                                for name in ("optimal", "tomax"))
+                why += (" With as many hotspot observations as the paper describes, the "
+                        "difference lies in the route before the hotspot or in the published "
+                        "policy's actual path, which the paper does not list; from this start "
+                        f"our reference paths score {ref}.")
         elif pname == "grid":
             why = (" The paper does not list its grid path's 16 locations; ours is the 4 x 4 "
                    "lattice at x, y in {1, 3, 6, 8} flown row by row, our reading of its "
