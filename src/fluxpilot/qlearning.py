@@ -20,6 +20,7 @@ per-flight work is in small compiled kernels.
 
 from __future__ import annotations
 
+import copy
 import math
 import time
 from dataclasses import dataclass, field
@@ -250,9 +251,7 @@ def new_training(scenario: Scenario, config: QLearningConfig) -> TrainingState:
 
 
 def _copy_rng(rng: np.random.Generator) -> np.random.Generator:
-    twin = np.random.Generator(type(rng.bit_generator)())
-    twin.bit_generator.state = rng.bit_generator.state
-    return twin
+    return copy.deepcopy(rng)  # an independent generator in the same state
 
 
 def train(scenario: Scenario, config: QLearningConfig, state: TrainingState | None = None, *,

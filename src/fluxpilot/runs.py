@@ -34,6 +34,7 @@ from fluxpilot.scenario import Scenario, load_scenario, scenario_to_toml
 __all__ = ["Run", "RunFolder", "load_run", "peak_rss_mb", "run_training", "utc_now", "versions"]
 
 RUN_FORMAT = 1
+_BIT_GENERATORS = ("PCG64", "PCG64DXSM", "Philox", "SFC64", "MT19937")
 _FILES = ("scenario.toml", "run.json", "q_table.npz", "learning_curve.npz", "checkpoint.npz")
 
 
@@ -130,7 +131,11 @@ class RunFolder:
         z = load_npz(p)
         try:
             meta = json.loads(str(z["meta"]))
-            rng = np.random.Generator(getattr(np.random, meta["rng_state"]["bit_generator"])())
+            # rebuild the training's generator exactly where the checkpoint left it
+            name = meta["rng_state"]["bit_generator"]
+            if name not in _BIT_GENERATORS:
+                raise ValueError(f"unknown bit generator {name!r}")
+            rng = np.random.Generator(getattr(np.random, name)(0))
             rng.bit_generator.state = meta["rng_state"]
             state = TrainingState(q=z["q"].astype(float), returns=z["returns"].astype(float),
                                   episodes_done=int(meta["episodes_done"]), rng=rng,
