@@ -40,7 +40,7 @@ def _add_scenario(p: argparse.ArgumentParser) -> None:
                    help="scenario file overriding the built-in paper scenario (default: paper)")
 
 
-def _format_table(field: np.ndarray, scenario) -> str:
+def _format_table(field: np.ndarray) -> str:
     """Field as text: rows are y (north at the top), columns x, values in ppm."""
     nx, ny = field.shape
     width = max(7, len(f"{field.max():.1f}") + 1)
@@ -71,7 +71,7 @@ def cmd_field(args) -> int:
               f"z = {g.altitude_m:g} m for a source flux of {flux:g} mg m^-2 s^-1")
         print(f"cells of {g.cell_size_m:g} m; cell (x, y) is centred at ((x+0.5), (y+0.5)) x "
               f"{g.cell_size_m:g} m; source in cell {scenario.source_cell}")
-        print(_format_table(field, scenario))
+        print(_format_table(field))
         print(f"peak {field[i, j]:.1f} ppm in cell ({i}, {j}); background "
               f"{scenario.weather.background_ppm:g} ppm; observation noise sd "
               f"{scenario.sensor.observation_sd_ppm:.2f} ppm")

@@ -338,7 +338,7 @@ class DroneFluxVectorEnv(_FlightsView, VectorEnv):
     metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": []}
 
     def __init__(self, num_envs: int = 1, scenario=None, reward: str = "crps", start=None,
-                 flux=None, max_episode_steps: int | None = None):
+                 flux=None):
         if int(num_envs) < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
         self.num_envs = int(num_envs)

@@ -194,7 +194,7 @@ def reproduce(out, *, settings: ReproduceSettings | None = None, force: bool = F
     write_text(out / "scenario.toml", scenario_to_toml(scenario), force=True)
     write_json(out / "results.json", data, force=True)
     write_text(out / "table.csv", _table_csv(rows), force=True)
-    write_text(out / "report.md", _report(data, results, fig_files), force=True)
+    write_text(out / "report.md", _report(data, fig_files), force=True)
     return data
 
 
@@ -240,7 +240,7 @@ def _cell(r: dict) -> str:
     return f"{c['mean']:.2f} ± {c['std']:.2f} (sem {c['sem']:.2f})"
 
 
-def _report(data: dict, results: dict, fig_files: dict) -> str:
+def _report(data: dict, fig_files: dict) -> str:
     rows = {(r["policy"], r["start"]): r for r in data["rows"]}
     s = data["settings"]
     t = data["timings_s"]
