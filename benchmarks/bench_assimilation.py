@@ -1,6 +1,6 @@
 """Benchmark: one ES-MDA assimilation (4 iterations, random numbers included) for a batch.
 
-Compares the compiled batched kernel (:func:`fluxpilot.assimilation.esmda_update`) with a
+Compares the compiled batched kernel (:func:`fluxpilot.inference.assimilation.esmda_update`) with a
 straightforward numpy version of the same update (perturbations drawn with
 ``Generator.standard_normal``) in the same run, and prints medians over repeats.
 
@@ -19,9 +19,9 @@ import time
 import numba
 import numpy as np
 
-from fluxpilot import assimilation as A
-from fluxpilot import plume
-from fluxpilot.scenario import PAPER
+from fluxpilot.inference import assimilation as A
+from fluxpilot.model import plume
+from fluxpilot.config.scenario import PAPER
 
 
 def _numpy_version(u, c, k, rng, iterations, alpha, R):

@@ -1,9 +1,9 @@
 """Benchmark: coverage of the 90 % credible interval in simulate-then-infer.
 
 Every flight goes through the field pipeline exactly as ``fluxpilot simulate`` and
-``fluxpilot infer`` do: :func:`fluxpilot.field.simulate_log` (12 readings per location at
-0.1 Hz), the CSV text (:func:`fluxpilot.fieldlog.format_log` / ``parse_log``), waypoint
-averaging (``group_readings``) and :func:`fluxpilot.field.infer_flux` (whole-flight ES-MDA and
+``fluxpilot infer`` do: :func:`fluxpilot.survey.field.simulate_log` (12 readings per location at
+0.1 Hz), the CSV text (:func:`fluxpilot.survey.logs.format_log` / ``parse_log``), waypoint
+averaging (``group_readings``) and :func:`fluxpilot.survey.field.infer_flux` (whole-flight ES-MDA and
 the exact posterior). Flights cycle over the baselines grid, tomax, optimal and random and
 the three named starts, plus any trained run folders given.
 
@@ -29,9 +29,10 @@ import time
 
 import numpy as np
 
-from fluxpilot import field, fieldlog
-from fluxpilot.policies import get_policy
-from fluxpilot.scenario import PAPER
+from fluxpilot.survey import field
+from fluxpilot.survey import logs as fieldlog
+from fluxpilot.agents.baselines import get_policy
+from fluxpilot.config.scenario import PAPER
 
 Z95 = 1.6448536269514722
 

@@ -16,10 +16,11 @@ import argparse
 
 import numpy as np
 
-from fluxpilot import assimilation as A
-from fluxpilot import plume, sensing
-from fluxpilot.policies import get_policy
-from fluxpilot.scenario import PAPER
+from fluxpilot.inference import assimilation as A
+from fluxpilot.model import plume
+from fluxpilot.model import sensing
+from fluxpilot.agents.baselines import get_policy
+from fluxpilot.config.scenario import PAPER
 
 
 def main() -> None:

@@ -25,7 +25,7 @@ from pathlib import Path
 
 def _run(reward: str, episodes: int, batch: int, folder: Path) -> dict:
     cmd = [sys.executable, "-c",
-           "import resource, sys; from fluxpilot.cli import main; rc = main(sys.argv[1:]); "
+           "import resource, sys; from fluxpilot.cli.main import main; rc = main(sys.argv[1:]); "
            "print('PEAK_RSS_KB', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss); "
            "sys.exit(rc)",
            "train", "--reward", reward, "--episodes", str(episodes), "--batch", str(batch),

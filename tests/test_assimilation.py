@@ -6,10 +6,11 @@ import numpy as np
 import pytest
 from scipy import integrate
 
-from fluxpilot import _fastrandom as fr
-from fluxpilot import assimilation as A
-from fluxpilot import plume, sensing
-from fluxpilot.scenario import PAPER
+from fluxpilot.kernels import streams as fr
+from fluxpilot.inference import assimilation as A
+from fluxpilot.model import plume
+from fluxpilot.model import sensing
+from fluxpilot.config.scenario import PAPER
 
 K = plume.unit_footprint(PAPER)
 SD = PAPER.sensor.observation_sd_ppm

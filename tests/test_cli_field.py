@@ -7,7 +7,7 @@ import sys
 import numpy as np
 import pytest
 
-from fluxpilot.cli import main
+from fluxpilot.cli.main import main
 
 
 def test_field_table(capsys):
@@ -50,7 +50,7 @@ def test_scenario_file_changes_the_field(tmp_path, capsys):
 def test_bad_scenario_exits_2_without_traceback(tmp_path):
     s = tmp_path / "bad.toml"
     s.write_text("[weather]\nwind_speed_m_s = -3\n")
-    r = subprocess.run([sys.executable, "-m", "fluxpilot.cli", "field", "--scenario", str(s)],
+    r = subprocess.run([sys.executable, "-m", "fluxpilot", "field", "--scenario", str(s)],
                        capture_output=True, text=True)
     assert r.returncode == 2
     assert "Traceback" not in r.stderr

@@ -16,10 +16,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from fluxpilot import fieldlog
-from fluxpilot.cli import main
+from fluxpilot.survey import logs as fieldlog
+from fluxpilot.cli.main import main
 from fluxpilot.errors import FluxpilotError
-from fluxpilot.scenario import PAPER, Scenario, load_scenario
+from fluxpilot.config.scenario import PAPER, Scenario, load_scenario
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 SITE_TOML = 'name = "demo"\n[site]\norigin_lat_deg = 59.94\norigin_lon_deg = 10.72\n'
@@ -194,7 +194,7 @@ def test_infer_bad_scenario_or_a_log_outside_its_domain(tmp_path, toml, fragment
 def test_bad_input_exits_2_without_a_traceback_in_a_real_process(tmp_path):
     p = tmp_path / "binary.csv"
     p.write_bytes(b"x_m,y_m,z_m,co2_ppm\n\x89PNG\r\n\x1a\n\x00\x00")
-    r = subprocess.run([sys.executable, "-m", "fluxpilot.cli", "infer", str(p)],
+    r = subprocess.run([sys.executable, "-m", "fluxpilot", "infer", str(p)],
                        capture_output=True, text=True)
     assert r.returncode == 2 and "Traceback" not in r.stderr and r.stdout == ""
     assert str(p) in r.stderr and "not UTF-8" in r.stderr
@@ -203,8 +203,8 @@ def test_bad_input_exits_2_without_a_traceback_in_a_real_process(tmp_path):
 # -- plan and next --------------------------------------------------------------------------
 
 def test_plan_csv_to_stdout_matches_the_greedy_path(run_dir):
-    from fluxpilot.qlearning import greedy_path
-    from fluxpilot.runs import load_run
+    from fluxpilot.agents.qlearning import greedy_path
+    from fluxpilot.experiments.runs import load_run
 
     code, out, _ = _run(["plan", run_dir, "--start", "upwind"])
     assert code == 0
@@ -253,8 +253,8 @@ def test_plan_and_next_refuse_what_is_not_a_run_folder(tmp_path, flight, make, f
 
 
 def test_next_from_a_partial_log(tmp_path, run_dir, site):
-    from fluxpilot.qlearning import greedy_path
-    from fluxpilot.runs import load_run
+    from fluxpilot.agents.qlearning import greedy_path
+    from fluxpilot.experiments.runs import load_run
 
     cells, actions = greedy_path(load_run(run_dir).q, (0, 9))
     log = tmp_path / "flight.csv"

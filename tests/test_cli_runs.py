@@ -9,9 +9,9 @@ import time
 import numpy as np
 import pytest
 
-from fluxpilot.cli import main
+from fluxpilot.cli.main import main
 from fluxpilot.files import load_npz
-from fluxpilot.runs import load_run
+from fluxpilot.experiments.runs import load_run
 
 SMALL = ["--episodes", "3000", "--batch", "500", "--epsilon-decay", "0.999", "--quiet"]
 
@@ -97,7 +97,7 @@ def test_evaluate_text(capsys):
 
 def test_ctrl_c_leaves_a_resumable_checkpoint(tmp_path):
     out = tmp_path / "run"
-    cmd = [sys.executable, "-m", "fluxpilot.cli", "train", "--reward", "entropy", "--out",
+    cmd = [sys.executable, "-m", "fluxpilot", "train", "--reward", "entropy", "--out",
            str(out), "--episodes", "400000", "--batch", "1000", "--checkpoint-every", "1000",
            "--seed", "3", "--epsilon-decay", "0.9999"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -129,7 +129,7 @@ def test_ctrl_c_leaves_a_resumable_checkpoint(tmp_path):
 
 def test_reproduce_quick_writes_every_promised_file(tmp_path):
     out = tmp_path / "rep"
-    r = subprocess.run([sys.executable, "-m", "fluxpilot.cli", "reproduce", "--quick", "--out",
+    r = subprocess.run([sys.executable, "-m", "fluxpilot", "reproduce", "--quick", "--out",
                         str(out), "--quiet"], capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
     for name in ("report.md", "table.csv", "results.json", "scenario.toml",
@@ -155,6 +155,6 @@ def test_reproduce_quick_writes_every_promised_file(tmp_path):
     for run in ("rl-crps", "rl-kl", "rl-entropy"):
         assert load_run(out / "runs" / run).q.shape == (10, 10, 16, 5)
     # a second reproduction into the same folder needs --force
-    r = subprocess.run([sys.executable, "-m", "fluxpilot.cli", "reproduce", "--quick", "--out",
+    r = subprocess.run([sys.executable, "-m", "fluxpilot", "reproduce", "--quick", "--out",
                         str(out), "--quiet"], capture_output=True, text=True, timeout=600)
     assert r.returncode == 2 and "--force" in r.stderr

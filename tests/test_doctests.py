@@ -1,4 +1,4 @@
-"""Run the examples in the docstrings of the installed package."""
+"""Run the examples in the docstrings of every module of the installed package."""
 
 import doctest
 import importlib
@@ -8,7 +8,13 @@ import pytest
 
 import fluxpilot
 
-MODULES = sorted(m.name for m in pkgutil.iter_modules(fluxpilot.__path__, "fluxpilot."))
+MODULES = sorted(m.name for m in pkgutil.walk_packages(fluxpilot.__path__, "fluxpilot.")
+                 if not m.name.endswith("__main__"))
+
+
+def test_every_subpackage_is_walked():
+    # a guard for the walk itself: the modules of the subpackages must be found
+    assert "fluxpilot.model.plume" in MODULES and "fluxpilot.cli.main" in MODULES
 
 
 @pytest.mark.parametrize("name", MODULES)

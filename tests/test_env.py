@@ -6,12 +6,12 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import fluxpilot  # noqa: F401 - registers the env
-from fluxpilot.env import (DroneFluxEnv, DroneFluxVectorEnv, SamplingDynamics, available_actions,
+from fluxpilot.env.dynamics import (DroneFluxEnv, DroneFluxVectorEnv, SamplingDynamics, available_actions,
                            edge_cells)
 from fluxpilot.errors import FluxpilotError
-from fluxpilot.rewards import REWARDS, get_reward
-from fluxpilot.scenario import PAPER
-from fluxpilot.scores import crps_ensemble, entropy_lognormal, kl_normal
+from fluxpilot.env.rewards import REWARDS, get_reward
+from fluxpilot.config.scenario import PAPER
+from fluxpilot.inference.scores import crps_ensemble, entropy_lognormal, kl_normal
 
 
 def test_action_mask_and_edges():

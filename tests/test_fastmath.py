@@ -3,7 +3,7 @@
 import numpy as np
 from numba import njit
 
-from fluxpilot._fastmath import exp_into
+from fluxpilot.kernels.fastmath import exp_into
 
 
 @njit

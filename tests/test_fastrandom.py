@@ -3,7 +3,7 @@
 import numpy as np
 from scipy import stats
 
-from fluxpilot import _fastrandom as fr
+from fluxpilot.kernels import streams as fr
 
 
 def test_normals_are_standard_normal():

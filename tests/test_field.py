@@ -8,12 +8,14 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from fluxpilot import field, fieldlog, plume
-from fluxpilot.assimilation import esmda_flight, prior_log_ensemble
+from fluxpilot.survey import field
+from fluxpilot.survey import logs as fieldlog
+from fluxpilot.model import plume
+from fluxpilot.inference.assimilation import esmda_flight, prior_log_ensemble
 from fluxpilot.errors import FluxpilotError, ScenarioError
-from fluxpilot.policies import get_policy
-from fluxpilot.qlearning import new_q_table
-from fluxpilot.scenario import PAPER, Assimilation, Prior, Site
+from fluxpilot.agents.baselines import get_policy
+from fluxpilot.agents.qlearning import new_q_table
+from fluxpilot.config.scenario import PAPER, Assimilation, Prior, Site
 
 K = plume.unit_footprint(PAPER)
 HOTSPOT = [(0, 9), (1, 9), (2, 9), (2, 8)] + [(2, 7)] * 12   # upwind start, then hover

@@ -10,11 +10,12 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from fluxpilot import fieldlog, plume
+from fluxpilot.survey import logs as fieldlog
+from fluxpilot.model import plume
 from fluxpilot.errors import InputFileError
-from fluxpilot.field import flight_plan, simulate_log
+from fluxpilot.survey.field import flight_plan, simulate_log
 from fluxpilot.files import OutputExistsError
-from fluxpilot.scenario import PAPER, Site
+from fluxpilot.config.scenario import PAPER, Site
 
 SITE = PAPER.replace(site=Site(origin_lat_deg=59.94, origin_lon_deg=10.72))
 HEAD = "x_m,y_m,z_m,co2_ppm\n"

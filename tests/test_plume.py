@@ -5,8 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from fluxpilot import plume
-from fluxpilot.scenario import PAPER, Scenario, Weather
+from fluxpilot.model import plume
+from fluxpilot.config.scenario import PAPER, Scenario, Weather
 
 # --- an independent scalar evaluation of conventions.md, written without the module's code ---
 _TABLE = {

@@ -5,11 +5,11 @@ import itertools
 import numpy as np
 import pytest
 
-from fluxpilot.env import DX, DY, available_actions
+from fluxpilot.env.dynamics import DX, DY, available_actions
 from fluxpilot.errors import FluxpilotError
-from fluxpilot.policies import (get_policy, grid_survey_cells, plan_information_path,
+from fluxpilot.agents.baselines import (get_policy, grid_survey_cells, plan_information_path,
                                 shortest_path_to)
-from fluxpilot.scenario import PAPER
+from fluxpilot.config.scenario import PAPER
 
 
 def _all_paths(nx, ny, start, T):

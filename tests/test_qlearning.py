@@ -5,10 +5,10 @@ import math
 import numpy as np
 import pytest
 
-from fluxpilot.env import SamplingDynamics, available_actions
-from fluxpilot.qlearning import (QLearningConfig, TrainingInterrupted, epsilon_at, greedy_action,
+from fluxpilot.env.dynamics import SamplingDynamics, available_actions
+from fluxpilot.agents.qlearning import (QLearningConfig, TrainingInterrupted, epsilon_at, greedy_action,
                                  greedy_path, new_q_table, train)
-from fluxpilot.scenario import PAPER
+from fluxpilot.config.scenario import PAPER
 
 
 def test_epsilon_schedule():

@@ -6,7 +6,7 @@ import tomllib
 import pytest
 
 from fluxpilot.errors import ScenarioError
-from fluxpilot.scenario import (PAPER, Prior, load_scenario, parse_stability, resolve_start,
+from fluxpilot.config.scenario import (PAPER, Prior, load_scenario, parse_stability, resolve_start,
                                 scenario_from_mapping, scenario_to_toml)
 
 

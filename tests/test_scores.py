@@ -5,7 +5,7 @@ import pytest
 import scoringrules
 from scipy import stats
 
-from fluxpilot.scores import crps_ensemble, entropy_lognormal, kl_normal, lognormal_fit
+from fluxpilot.inference.scores import crps_ensemble, entropy_lognormal, kl_normal, lognormal_fit
 
 
 def test_crps_matches_scoringrules_energy_form():

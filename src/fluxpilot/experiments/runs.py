@@ -26,10 +26,10 @@ import numpy as np
 
 from fluxpilot.errors import InputFileError, ScenarioError
 from fluxpilot.files import OutputExistsError, load_npz, read_json, write_json, write_npz, write_text
-from fluxpilot.progress import Progress
-from fluxpilot.qlearning import (QLearningConfig, TrainingInterrupted, TrainingState, greedy_path,
+from fluxpilot.experiments.progress import Progress
+from fluxpilot.agents.qlearning import (QLearningConfig, TrainingInterrupted, TrainingState, greedy_path,
                                  train)
-from fluxpilot.scenario import Scenario, load_scenario, scenario_to_toml
+from fluxpilot.config.scenario import Scenario, load_scenario, scenario_to_toml
 
 __all__ = ["Run", "RunFolder", "load_run", "peak_rss_mb", "run_training", "utc_now", "versions"]
 

@@ -30,8 +30,8 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit, prange
 
-from fluxpilot import _fastrandom as fr
-from fluxpilot._fastmath import exp_into
+from fluxpilot.kernels import streams as fr
+from fluxpilot.kernels.fastmath import exp_into
 
 __all__ = [
     "Analysis",

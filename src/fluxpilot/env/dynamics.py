@@ -21,9 +21,11 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from fluxpilot import assimilation, plume, sensing
-from fluxpilot.rewards import Belief, get_reward
-from fluxpilot.scenario import PAPER, Scenario, load_scenario, resolve_start
+from fluxpilot.inference import assimilation
+from fluxpilot.model import plume
+from fluxpilot.model import sensing
+from fluxpilot.env.rewards import Belief, get_reward
+from fluxpilot.config.scenario import PAPER, Scenario, load_scenario, resolve_start
 
 __all__ = ["ACTIONS", "DX", "DY", "DroneFluxEnv", "DroneFluxVectorEnv", "Flights",
            "SamplingDynamics", "available_actions", "edge_cells"]
@@ -96,7 +98,7 @@ class SamplingDynamics:
     scenario : Scenario
         Site, weather, sensor, prior, assimilation and flight budget.
     reward : str or None
-        Name of a reward in :data:`fluxpilot.rewards.REWARDS`, or ``None`` to compute none.
+        Name of a reward in :data:`fluxpilot.env.rewards.REWARDS`, or ``None`` to compute none.
 
     Notes
     -----

@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
-from fluxpilot._fastmath import exp_into
+from fluxpilot.kernels.fastmath import exp_into
 
 __all__ = ["crps_ensemble", "crps_ensemble_from_log", "entropy_lognormal", "kl_normal",
            "lognormal_fit"]

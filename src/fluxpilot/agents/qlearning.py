@@ -29,9 +29,9 @@ from typing import Callable
 import numpy as np
 from numba import njit
 
-from fluxpilot.env import ACTIONS, DX, DY, SamplingDynamics, available_actions
-from fluxpilot.rewards import get_reward
-from fluxpilot.scenario import Scenario
+from fluxpilot.env.dynamics import ACTIONS, DX, DY, SamplingDynamics, available_actions
+from fluxpilot.env.rewards import get_reward
+from fluxpilot.config.scenario import Scenario
 
 __all__ = ["DEFAULT_FINAL_EPSILON", "QLearningConfig", "TrainingInterrupted", "TrainingState",
            "decay_reaching", "epsilon_at",
@@ -60,7 +60,7 @@ class QLearningConfig:
     """Hyperparameters of one training run."""
 
     reward: str = "crps"
-    """Reward name (see :data:`fluxpilot.rewards.REWARDS`)."""
+    """Reward name (see :data:`fluxpilot.env.rewards.REWARDS`)."""
     episodes: int = 1_500_000
     """Training episodes (flights)."""
     batch: int = 4096

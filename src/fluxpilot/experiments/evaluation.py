@@ -1,6 +1,6 @@
 """Evaluation of a policy: many flights with a known true flux, scored by CRPS.
 
-Flights are batched exactly like training (:class:`~fluxpilot.env.SamplingDynamics`): all
+Flights are batched exactly like training (:class:`~fluxpilot.env.dynamics.SamplingDynamics`): all
 flights of an evaluation step together, each with its own prior draw and observation noise.
 """
 
@@ -10,9 +10,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from fluxpilot.env import SamplingDynamics
-from fluxpilot.policies import Policy
-from fluxpilot.scores import crps_ensemble_from_log
+from fluxpilot.env.dynamics import SamplingDynamics
+from fluxpilot.agents.baselines import Policy
+from fluxpilot.inference.scores import crps_ensemble_from_log
 
 __all__ = ["EvaluationResult", "evaluate"]
 

@@ -1,18 +1,18 @@
 """Field use: simulate a flight into raw readings, infer the flux from a log, plan flights.
 
-Numerics only; :mod:`fluxpilot.cli_field` parses flags and prints. Design notes:
+Numerics only; :mod:`fluxpilot.cli.survey` parses flags and prints. Design notes:
 
 * **Schedule.** Observation ``t`` of a flight starts on arrival at its cell and lasts the
   sensor's sampling time (``samples_per_observation * sample_interval_s``, 12 x 10 s = 120 s
   in the paper); the drone then flies to the next cell centre at ``flight.speed_m_s``. The
   first observation starts at 0 s. Simulated readings are taken at ``arrival + r *
   sample_interval_s``, ``r = 0 .. samples - 1``, at the cell centre and the flight altitude.
-* **Inference.** Whole-flight ES-MDA (:func:`~fluxpilot.assimilation.esmda_flight`) with the
+* **Inference.** Whole-flight ES-MDA (:func:`~fluxpilot.inference.assimilation.esmda_flight`) with the
   scenario's members, iterations and inflation, from a prior ensemble drawn with the
   generator passed in, the log-flux clipped to the prior's +-12 sd after every iteration
   (the range the exact posterior's quadrature covers, so that readings far from what the
   prior expects cannot overflow ``exp``). Beside it the exact posterior by quadrature
-  (:func:`~fluxpilot.assimilation.exact_posterior`). The ES-MDA summary is read off the
+  (:func:`~fluxpilot.inference.assimilation.exact_posterior`). The ES-MDA summary is read off the
   final ensemble's members (median, mean, 5 % and 95 % quantiles, linear interpolation); the
   exact one off the quadrature. The 90 % credible interval runs from the 5 % to the 95 %
   quantile. (A lognormal fit of the ensemble gives a wider interval: with the paper's 4
@@ -54,13 +54,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from fluxpilot import plume, sensing
-from fluxpilot.assimilation import (ExactPosterior, esmda_flight, exact_posterior,
+from fluxpilot.model import plume
+from fluxpilot.model import sensing
+from fluxpilot.inference.assimilation import (ExactPosterior, esmda_flight, exact_posterior,
                                     prior_log_ensemble)
-from fluxpilot.env import ACTIONS, DX, DY
+from fluxpilot.env.dynamics import ACTIONS, DX, DY
 from fluxpilot.errors import FluxpilotError, ScenarioError
-from fluxpilot.fieldlog import MAX_PPM, FlightLog, FlightPlan, Observations, local_to_lonlat
-from fluxpilot.scenario import Scenario
+from fluxpilot.survey.logs import MAX_PPM, FlightLog, FlightPlan, Observations, local_to_lonlat
+from fluxpilot.config.scenario import Scenario
 
 __all__ = ["MAX_ENSEMBLE_OBSERVATIONS", "SECONDS_PER_YEAR", "FluxSummary",
            "Inference", "NextStep", "flight_plan", "flux_to_tonnes_per_year", "infer_flux",
@@ -82,7 +83,7 @@ def flux_to_tonnes_per_year(flux, scenario: Scenario):
 
     Examples
     --------
-    >>> from fluxpilot.scenario import PAPER
+    >>> from fluxpilot.config.scenario import PAPER
     >>> round(float(flux_to_tonnes_per_year(250.0, PAPER)))
     78894
     """
@@ -108,7 +109,7 @@ def observation_schedule(cells, scenario: Scenario) -> tuple[np.ndarray, np.ndar
 
     Examples
     --------
-    >>> from fluxpilot.scenario import PAPER
+    >>> from fluxpilot.config.scenario import PAPER
     >>> arrival, hover = observation_schedule([(0, 9), (1, 9), (1, 9)], PAPER)
     >>> arrival.tolist(), hover.tolist()    # 120 s per observation, 100 m at 5 m/s
     ([0.0, 140.0, 260.0], [120.0, 120.0, 120.0])
@@ -147,11 +148,11 @@ def simulate_log(cells, scenario: Scenario, *, flux: float,
     Raises
     ------
     FluxpilotError
-        The flux would give readings above the log format's :data:`~fluxpilot.fieldlog.MAX_PPM`.
+        The flux would give readings above the log format's :data:`~fluxpilot.survey.logs.MAX_PPM`.
 
     Examples
     --------
-    >>> from fluxpilot.scenario import PAPER
+    >>> from fluxpilot.config.scenario import PAPER
     >>> log = simulate_log([(2, 7), (3, 7)], PAPER, flux=250.0, rng=1)
     >>> len(log), log.time_s[:2].tolist(), float(log.x_m[0]), float(log.z_m[0])
     (24, [0.0, 10.0], 250.0, 10.0)
@@ -320,7 +321,7 @@ def infer_flux(obs: Observations, scenario: Scenario, *,
     Parameters
     ----------
     obs : Observations
-        From :func:`fluxpilot.fieldlog.group_readings`; at least one observation.
+        From :func:`fluxpilot.survey.logs.group_readings`; at least one observation.
     scenario : Scenario
         Prior, background, assimilation settings and the cell area.
     rng : numpy.random.Generator, int or None
@@ -342,8 +343,8 @@ def infer_flux(obs: Observations, scenario: Scenario, *,
     --------
     Twelve observations at the hotspot of the paper's plume, at a true flux of 250:
 
-    >>> from fluxpilot import fieldlog
-    >>> from fluxpilot.scenario import PAPER
+    >>> from fluxpilot.survey import logs as fieldlog
+    >>> from fluxpilot.config.scenario import PAPER
     >>> log = simulate_log([(2, 7)] * 12, PAPER, flux=250.0, rng=3)
     >>> res = infer_flux(fieldlog.group_readings(log, PAPER), PAPER, rng=4)
     >>> res.observations, res.crossed_plume, res.constrained
@@ -445,7 +446,7 @@ def flight_plan(cells, scenario: Scenario) -> FlightPlan:
 
     Examples
     --------
-    >>> from fluxpilot.scenario import PAPER
+    >>> from fluxpilot.config.scenario import PAPER
     >>> plan = flight_plan([(0, 9), (1, 9), (1, 9), (1, 8)], PAPER)
     >>> plan.cell.tolist(), plan.arrival_s.tolist(), plan.hover_s.tolist()
     ([[0, 9], [1, 9], [1, 8]], [0.0, 140.0, 400.0], [120.0, 240.0, 120.0])
@@ -516,22 +517,22 @@ def next_step(q: np.ndarray, obs: Observations, scenario: Scenario) -> NextStep:
     Parameters
     ----------
     q : ndarray, shape (nx, ny, observations, 5)
-        A trained Q-table (:mod:`fluxpilot.qlearning`).
+        A trained Q-table (:mod:`fluxpilot.agents.qlearning`).
     obs : Observations
-        The flight so far (:func:`fluxpilot.fieldlog.group_readings`).
+        The flight so far (:func:`fluxpilot.survey.logs.group_readings`).
 
     Examples
     --------
-    >>> from fluxpilot import fieldlog
-    >>> from fluxpilot.qlearning import new_q_table
-    >>> from fluxpilot.scenario import PAPER
+    >>> from fluxpilot.survey import logs as fieldlog
+    >>> from fluxpilot.agents.qlearning import new_q_table
+    >>> from fluxpilot.config.scenario import PAPER
     >>> q = new_q_table(10, 10, 16)   # all zero: ties go to the first action, +x
     >>> obs = fieldlog.group_readings(simulate_log([(0, 9)], PAPER, flux=100.0, rng=0), PAPER)
     >>> st = next_step(q, obs, PAPER)
     >>> st.observations, st.action, st.next_cell, st.transit_s, st.hover_s
     (1, '+x', (1, 9), 20.0, 120.0)
     """
-    from fluxpilot.qlearning import greedy_action
+    from fluxpilot.agents.qlearning import greedy_action
 
     s = scenario
     g = s.grid

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from fluxpilot import _fastrandom as fr
+from fluxpilot.kernels import streams as fr
 
 __all__ = ["observe", "raw_readings"]
 

@@ -24,15 +24,16 @@ from typing import TextIO
 
 import numpy as np
 
-from fluxpilot import figures, plume
+from fluxpilot.viz import figures
+from fluxpilot.model import plume
 from fluxpilot.errors import InputFileError
-from fluxpilot.evaluation import EvaluationResult, evaluate
+from fluxpilot.experiments.evaluation import EvaluationResult, evaluate
 from fluxpilot.files import OutputExistsError, write_json, write_text
-from fluxpilot.policies import Policy, get_policy
-from fluxpilot.progress import Progress, format_duration
-from fluxpilot.qlearning import QLearningConfig
-from fluxpilot.runs import RunFolder, run_training, utc_now, versions
-from fluxpilot.scenario import PAPER, Scenario, scenario_to_toml
+from fluxpilot.agents.baselines import Policy, get_policy
+from fluxpilot.experiments.progress import Progress, format_duration
+from fluxpilot.agents.qlearning import QLearningConfig
+from fluxpilot.experiments.runs import RunFolder, run_training, utc_now, versions
+from fluxpilot.config.scenario import PAPER, Scenario, scenario_to_toml
 
 __all__ = ["PUBLISHED", "ReproduceSettings", "reproduce"]
 

@@ -13,10 +13,10 @@ from typing import Callable
 
 import numpy as np
 
-from fluxpilot._argtypes import decay as _decay
-from fluxpilot._argtypes import positive_float as _positive_float
-from fluxpilot._argtypes import positive_int as _positive_int
-from fluxpilot._argtypes import seed as _seed
+from fluxpilot.cli.argtypes import decay as _decay
+from fluxpilot.cli.argtypes import positive_float as _positive_float
+from fluxpilot.cli.argtypes import positive_int as _positive_int
+from fluxpilot.cli.argtypes import seed as _seed
 from fluxpilot.errors import FluxpilotError
 
 __all__ = ["main"]
@@ -53,14 +53,14 @@ def _format_table(field: np.ndarray) -> str:
 
 @command("field")
 def cmd_field(args) -> int:
-    from fluxpilot import plume
-    from fluxpilot.scenario import load_scenario
+    from fluxpilot.model import plume
+    from fluxpilot.config.scenario import load_scenario
 
     scenario = load_scenario(args.scenario)
     flux = scenario.evaluation.flux if args.flux is None else args.flux
     field = plume.concentration_field(scenario, flux)
     if args.plot:
-        from fluxpilot.figures import field_figure, save_figure
+        from fluxpilot.viz.figures import field_figure, save_figure
         save_figure(field_figure(scenario, flux), args.plot, force=args.force)
     if args.json:
         print(json.dumps({"flux": flux, "field_ppm": field.tolist()}))
@@ -82,7 +82,7 @@ def cmd_field(args) -> int:
 
 @command("scenario")
 def cmd_scenario(args) -> int:
-    from fluxpilot.scenario import load_scenario, scenario_to_toml
+    from fluxpilot.config.scenario import load_scenario, scenario_to_toml
 
     print(scenario_to_toml(load_scenario(args.scenario)), end="")
     return 0
@@ -95,7 +95,7 @@ def _format_path(path) -> str:
 def _train_config(args, base=None):
     from dataclasses import replace
 
-    from fluxpilot.qlearning import QLearningConfig
+    from fluxpilot.agents.qlearning import QLearningConfig
 
     given = {k: v for k, v in dict(reward=args.reward, episodes=args.episodes, batch=args.batch,
                                    seed=args.seed, epsilon_decay=args.epsilon_decay).items()
@@ -113,11 +113,11 @@ def _train_config(args, base=None):
 def cmd_train(args) -> int:
     from pathlib import Path
 
-    from fluxpilot.progress import Progress, format_duration
-    from fluxpilot.qlearning import TrainingInterrupted
-    from fluxpilot.rewards import get_reward
-    from fluxpilot.runs import RunFolder, run_training
-    from fluxpilot.scenario import load_scenario
+    from fluxpilot.experiments.progress import Progress, format_duration
+    from fluxpilot.agents.qlearning import TrainingInterrupted
+    from fluxpilot.env.rewards import get_reward
+    from fluxpilot.experiments.runs import RunFolder, run_training
+    from fluxpilot.config.scenario import load_scenario
 
     if args.resume and args.force:
         raise FluxpilotError("--resume and --force exclude each other")
@@ -173,15 +173,15 @@ def cmd_train(args) -> int:
 
 @command("policy")
 def cmd_policy(args) -> int:
-    from fluxpilot.qlearning import greedy_path
-    from fluxpilot.runs import load_run
-    from fluxpilot.scenario import resolve_start
+    from fluxpilot.agents.qlearning import greedy_path
+    from fluxpilot.experiments.runs import load_run
+    from fluxpilot.config.scenario import resolve_start
 
     run = load_run(args.run)
     start = resolve_start(run.scenario, args.start)
     cells, actions = greedy_path(run.q, start)
     if args.plot:
-        from fluxpilot.figures import path_figure, save_figure
+        from fluxpilot.viz.figures import path_figure, save_figure
         save_figure(path_figure(run.scenario, {f"{args.start} {start}": cells},
                                 title=f"greedy path of {run.name} ({run.config.reward})"),
                     args.plot, force=args.force)
@@ -190,7 +190,7 @@ def cmd_policy(args) -> int:
                           "start": list(start), "path": [list(c) for c in cells],
                           "actions": actions}))
         return 0
-    from fluxpilot import plume
+    from fluxpilot.model import plume
     field = plume.concentration_field(run.scenario, run.scenario.evaluation.flux)
     print(f"greedy path of {run.path} (reward {run.config.reward}) from {args.start} {start}:")
     print(f"  obs  0: cell {cells[0]}  {field[cells[0]]:7.1f} ppm at "
@@ -204,9 +204,9 @@ def cmd_policy(args) -> int:
 
 @command("evaluate")
 def cmd_evaluate(args) -> int:
-    from fluxpilot.evaluation import evaluate
-    from fluxpilot.policies import get_policy
-    from fluxpilot.scenario import load_scenario, resolve_start
+    from fluxpilot.experiments.evaluation import evaluate
+    from fluxpilot.agents.baselines import get_policy
+    from fluxpilot.config.scenario import load_scenario, resolve_start
 
     scenario = None if args.scenario is None else load_scenario(args.scenario)
     policy = get_policy(args.policy, scenario)
@@ -239,10 +239,10 @@ def cmd_evaluate(args) -> int:
 def cmd_reproduce(args) -> int:
     from pathlib import Path
 
-    from fluxpilot.progress import format_duration
-    from fluxpilot.reproduce import ReproduceSettings, reproduce
+    from fluxpilot.experiments.progress import format_duration
+    from fluxpilot.experiments.vanhove2023 import ReproduceSettings, reproduce
 
-    from fluxpilot.qlearning import TrainingInterrupted
+    from fluxpilot.agents.qlearning import TrainingInterrupted
 
     settings = ReproduceSettings.quick(args.seed) if args.quick else ReproduceSettings(seed=args.seed)
     out = Path(args.out)
@@ -285,8 +285,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("scenario", help="print the fully resolved scenario as TOML")
     _add_scenario(p)
 
-    from fluxpilot.qlearning import DEFAULT_FINAL_EPSILON
-    from fluxpilot.rewards import REWARDS
+    from fluxpilot.agents.qlearning import DEFAULT_FINAL_EPSILON
+    from fluxpilot.env.rewards import REWARDS
     p = sub.add_parser("train", help="learn a flight path by tabular Q-learning",
                        description="Train a Q-table on synthetic flights; writes a run folder "
                        "(scenario.toml, run.json, q_table.npz, learning_curve.npz).")
@@ -341,7 +341,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=_seed, default=0, help="random seed (default 0)")
     p.add_argument("--force", action="store_true", help="overwrite an existing report folder")
     p.add_argument("--quiet", action="store_true", help="no progress output")
-    from fluxpilot.cli_field import add_commands
+    from fluxpilot.cli.survey import add_commands
     add_commands(sub, command)
     return parser
 

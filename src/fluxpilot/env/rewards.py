@@ -19,7 +19,7 @@ from typing import Callable
 import numpy as np
 
 from fluxpilot.errors import FluxpilotError
-from fluxpilot.scores import crps_ensemble_from_log, entropy_lognormal, kl_normal
+from fluxpilot.inference.scores import crps_ensemble_from_log, entropy_lognormal, kl_normal
 
 __all__ = ["REWARDS", "Belief", "Reward", "get_reward", "register_reward"]
 

@@ -12,9 +12,9 @@ import numpy as np
 from matplotlib.colors import LogNorm
 from matplotlib.figure import Figure
 
-from fluxpilot import plume
+from fluxpilot.model import plume
 from fluxpilot.files import atomic_path
-from fluxpilot.scenario import Scenario
+from fluxpilot.config.scenario import Scenario
 
 __all__ = ["crps_by_step_figure", "draw_field", "draw_path", "field_figure",
            "learning_curves_figure", "moving_average", "path_figure", "reward_figure",

@@ -31,10 +31,10 @@ from pathlib import Path
 
 import numpy as np
 
-from fluxpilot import plume
-from fluxpilot.env import DX, DY, available_actions
+from fluxpilot.model import plume
+from fluxpilot.env.dynamics import DX, DY, available_actions
 from fluxpilot.errors import FluxpilotError
-from fluxpilot.scenario import Scenario
+from fluxpilot.config.scenario import Scenario
 
 __all__ = ["BASELINES", "Policy", "get_policy", "grid_survey_cells", "plan_information_path",
            "shortest_path_to"]
@@ -158,7 +158,7 @@ class Policy:
         s = self.scenario
         g, T = s.grid, s.flight.observations
         if self.kind == "rl":
-            from fluxpilot.qlearning import greedy_path
+            from fluxpilot.agents.qlearning import greedy_path
             return greedy_path(self.q, start)[0]
         if self.kind == "grid":
             return grid_survey_cells(g.nx, g.ny, T)
@@ -196,11 +196,11 @@ def get_policy(name: str, scenario: Scenario | None = None) -> Policy:
     A run folder brings its own scenario; ``scenario`` then must be ``None`` or equal to it.
     """
     if name in BASELINES:
-        from fluxpilot.scenario import PAPER
+        from fluxpilot.config.scenario import PAPER
         return Policy(name, scenario or PAPER, name)
     p = Path(name)
     if p.is_dir():
-        from fluxpilot.runs import load_run
+        from fluxpilot.experiments.runs import load_run
         run = load_run(p)
         if scenario is not None and scenario != run.scenario:
             raise FluxpilotError(f"{p}: the run was trained on scenario {run.scenario.name!r}, "

@@ -29,7 +29,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 if TYPE_CHECKING:  # pragma: no cover - imported for type hints only
-    from fluxpilot.scenario import Scenario
+    from fluxpilot.config.scenario import Scenario
 
 __all__ = [
     "GAS_CONSTANT",
@@ -296,7 +296,7 @@ def unit_footprint(scenario: "Scenario") -> np.ndarray:
 
     Examples
     --------
-    >>> from fluxpilot.scenario import PAPER
+    >>> from fluxpilot.config.scenario import PAPER
     >>> k = unit_footprint(PAPER)
     >>> k.shape, tuple(int(v) for v in np.unravel_index(k.argmax(), k.shape))
     ((10, 10), (2, 7))
@@ -313,7 +313,7 @@ def concentration_field(scenario: "Scenario", flux_mg_m2_s: float) -> np.ndarray
 
     Examples
     --------
-    >>> from fluxpilot.scenario import PAPER
+    >>> from fluxpilot.config.scenario import PAPER
     >>> round(float(concentration_field(PAPER, 250.0).max()))
     604
     """

@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from fluxpilot.errors import ScenarioError
-from fluxpilot.plume import STABILITY_CLASSES
+from fluxpilot.model.plume import STABILITY_CLASSES
 
 __all__ = [
     "PAPER",

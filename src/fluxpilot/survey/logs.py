@@ -39,7 +39,7 @@ is cut into observations of at most ``sensor.samples_per_observation`` readings 
 paper), so a drone that hovers for three observations gives three. An observation is the
 inverse-variance weighted mean of its readings, with sd ``sensor_sd / sqrt(n)`` when the
 log has no ``sigma_ppm`` (``1 / sqrt(sum 1 / sigma_i^2)`` when it has). Its footprint is
-its cell's :func:`fluxpilot.plume.unit_footprint`, at the cell centre and the scenario's
+its cell's :func:`fluxpilot.model.plume.unit_footprint`, at the cell centre and the scenario's
 flight altitude, as in the paper (and as the flight plans and the learned policies assume).
 The plume model is not evaluated at the readings' exact positions: within metres of a
 ground-level source it diverges, and one stray GPS fix there would decide the estimate.
@@ -48,7 +48,7 @@ Every problem raises :class:`~fluxpilot.errors.InputFileError` naming the file, 
 the column, the value and what is allowed. Logs are written atomically
 (:func:`write_log`).
 
-Flight plans (:class:`FlightPlan`, made by :func:`fluxpilot.field.flight_plan`) are written
+Flight plans (:class:`FlightPlan`, made by :func:`fluxpilot.survey.field.flight_plan`) are written
 as CSV (:func:`format_plan_csv`) or GeoJSON (:func:`plan_geojson`).
 """
 
@@ -65,10 +65,10 @@ from pathlib import Path
 
 import numpy as np
 
-from fluxpilot import plume
+from fluxpilot.model import plume
 from fluxpilot.errors import InputFileError
 from fluxpilot.files import write_text
-from fluxpilot.scenario import Scenario, Site
+from fluxpilot.config.scenario import Scenario, Site
 
 __all__ = ["COLUMNS", "EARTH_RADIUS_M", "MAX_ALTITUDE_M", "MAX_PPM", "MIN_SIGMA_PPM",
            "FlightLog", "FlightPlan", "Observations", "format_log", "format_plan_csv",
@@ -289,7 +289,7 @@ def parse_log(text: str, scenario: Scenario, *, name: str = "<flight log>") -> F
 
     Examples
     --------
-    >>> from fluxpilot.scenario import PAPER
+    >>> from fluxpilot.config.scenario import PAPER
     >>> log = parse_log("x_m,y_m,z_m,co2_ppm\\n250,750,10,612.5\\n250,750,10,598.0\\n", PAPER)
     >>> len(log), float(log.co2_ppm.mean())
     (2, 605.25)
@@ -447,7 +447,7 @@ def group_readings(log: FlightLog, scenario: Scenario) -> Observations:
 
     Examples
     --------
-    >>> from fluxpilot.scenario import PAPER
+    >>> from fluxpilot.config.scenario import PAPER
     >>> log = parse_log("x_m,y_m,z_m,co2_ppm\\n" + "250,750,10,600\\n" * 12 +
     ...                 "350,750,10,410\\n", PAPER)
     >>> obs = group_readings(log, PAPER)

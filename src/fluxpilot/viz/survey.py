@@ -1,7 +1,7 @@
 """Figures of field use (``fluxpilot infer --plot``): prior vs posterior, and the flight.
 
-Built on :class:`matplotlib.figure.Figure` without pyplot, like :mod:`fluxpilot.figures`,
-whose :func:`~fluxpilot.figures.draw_field` and :func:`~fluxpilot.figures.save_figure` it
+Built on :class:`matplotlib.figure.Figure` without pyplot, like :mod:`fluxpilot.viz.figures`,
+whose :func:`~fluxpilot.viz.figures.draw_field` and :func:`~fluxpilot.viz.figures.save_figure` it
 reuses.
 """
 
@@ -10,10 +10,10 @@ from __future__ import annotations
 import numpy as np
 from matplotlib.figure import Figure
 
-from fluxpilot.field import Inference
-from fluxpilot.fieldlog import Observations
-from fluxpilot.figures import PATH_COLOURS, draw_field
-from fluxpilot.scenario import Scenario
+from fluxpilot.survey.field import Inference
+from fluxpilot.survey.logs import Observations
+from fluxpilot.viz.figures import PATH_COLOURS, draw_field
+from fluxpilot.config.scenario import Scenario
 
 __all__ = ["inference_figure"]
 
@@ -31,7 +31,7 @@ def inference_figure(scenario: Scenario, obs: Observations, result: Inference, *
     obs : Observations
         The assimilated observations (positions in m, observed ppm).
     result : Inference
-        From :func:`fluxpilot.field.infer_flux` on ``obs``.
+        From :func:`fluxpilot.survey.field.infer_flux` on ``obs``.
     """
     fig = Figure(figsize=(12.0, 4.8), layout="constrained")
     ax0, ax1 = fig.subplots(1, 2, width_ratios=[1.1, 1.0])

@@ -1,11 +1,11 @@
 """Field commands of the command line: ``simulate``, ``infer``, ``plan`` and ``next``.
 
 :func:`add_commands` adds their subparsers to ``fluxpilot``'s and registers the handlers with
-the ``command`` decorator of :mod:`fluxpilot.cli`, which turns every
+the ``command`` decorator of :mod:`fluxpilot.cli.main`, which turns every
 :class:`~fluxpilot.errors.FluxpilotError` into a one-line message and exit status 2. Every
 output is checked for writability before any work and written atomically; an existing one
-is kept unless ``--force``. The numerics are in :mod:`fluxpilot.field`, the file formats in
-:mod:`fluxpilot.fieldlog`.
+is kept unless ``--force``. The numerics are in :mod:`fluxpilot.survey.field`, the file formats in
+:mod:`fluxpilot.survey.logs`.
 """
 
 from __future__ import annotations
@@ -15,8 +15,8 @@ import math
 
 import numpy as np
 
-from fluxpilot._argtypes import positive_float as _positive_float
-from fluxpilot._argtypes import seed as _seed
+from fluxpilot.cli.argtypes import positive_float as _positive_float
+from fluxpilot.cli.argtypes import seed as _seed
 
 __all__ = ["add_commands"]
 
@@ -41,11 +41,11 @@ def _cell(c) -> str:
 # -- simulate ------------------------------------------------------------------------------
 
 def cmd_simulate(args) -> int:
-    from fluxpilot.field import simulate_log
-    from fluxpilot.fieldlog import write_log
+    from fluxpilot.survey.field import simulate_log
+    from fluxpilot.survey.logs import write_log
     from fluxpilot.files import check_writable
-    from fluxpilot.policies import get_policy
-    from fluxpilot.scenario import load_scenario, resolve_start
+    from fluxpilot.agents.baselines import get_policy
+    from fluxpilot.config.scenario import load_scenario, resolve_start
 
     scenario = None if args.scenario is None else load_scenario(args.scenario)
     policy = get_policy(args.policy, scenario)
@@ -100,10 +100,10 @@ def _infer_text(args, s, res) -> str:
 
 
 def cmd_infer(args) -> int:
-    from fluxpilot.field import infer_flux
-    from fluxpilot.fieldlog import group_readings, read_log
+    from fluxpilot.survey.field import infer_flux
+    from fluxpilot.survey.logs import group_readings, read_log
     from fluxpilot.files import check_writable
-    from fluxpilot.scenario import load_scenario
+    from fluxpilot.config.scenario import load_scenario
 
     s = load_scenario(args.scenario)
     if args.plot:
@@ -112,8 +112,8 @@ def cmd_infer(args) -> int:
     obs = group_readings(log, s)
     res = infer_flux(obs, s, rng=np.random.default_rng(INFER_SEED))
     if args.plot:
-        from fluxpilot.figures import save_figure
-        from fluxpilot.figures_field import inference_figure
+        from fluxpilot.viz.figures import save_figure
+        from fluxpilot.viz.survey import inference_figure
         save_figure(inference_figure(s, obs, res), args.plot, force=args.force)
     if args.json:
         print(json.dumps(_infer_json(args, s, obs, res)))
@@ -128,12 +128,12 @@ def cmd_infer(args) -> int:
 
 def cmd_plan(args) -> int:
     from fluxpilot.errors import ScenarioError
-    from fluxpilot.field import flight_plan
-    from fluxpilot.fieldlog import format_plan_csv, plan_geojson
+    from fluxpilot.survey.field import flight_plan
+    from fluxpilot.survey.logs import format_plan_csv, plan_geojson
     from fluxpilot.files import check_writable, write_text
-    from fluxpilot.qlearning import greedy_path
-    from fluxpilot.runs import load_run
-    from fluxpilot.scenario import resolve_start
+    from fluxpilot.agents.qlearning import greedy_path
+    from fluxpilot.experiments.runs import load_run
+    from fluxpilot.config.scenario import resolve_start
 
     run = load_run(args.run)
     s = run.scenario
@@ -167,9 +167,9 @@ def cmd_plan(args) -> int:
 # -- next ----------------------------------------------------------------------------------
 
 def cmd_next(args) -> int:
-    from fluxpilot.field import next_step
-    from fluxpilot.fieldlog import group_readings, read_log
-    from fluxpilot.runs import load_run
+    from fluxpilot.survey.field import next_step
+    from fluxpilot.survey.logs import group_readings, read_log
+    from fluxpilot.experiments.runs import load_run
 
     run = load_run(args.run)
     s = run.scenario

@@ -1,0 +1,5 @@
+"""TODO"""
+
+from fluxpilot.cli.main import main
+
+__all__ = ["main"]

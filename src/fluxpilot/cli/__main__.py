@@ -1,0 +1,7 @@
+"""``python -m fluxpilot.cli``: the command line."""
+
+import sys
+
+from fluxpilot.cli import main
+
+sys.exit(main())
