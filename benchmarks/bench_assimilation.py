@@ -19,9 +19,9 @@ import time
 import numba
 import numpy as np
 
-from fluxpilot.inference import assimilation as A
-from fluxpilot.model import plume
 from fluxpilot.config.scenario import PAPER
+from fluxpilot.inference import esmda as A
+from fluxpilot.model.footprint import build_footprint
 
 
 def _numpy_version(u, c, k, rng, iterations, alpha, R):
@@ -42,7 +42,7 @@ def main() -> None:
     F, M = args.flights, args.members
     s = PAPER
     R = s.sensor.observation_sd_ppm ** 2
-    K = plume.unit_footprint(s)
+    K = build_footprint(s).of(0)
     cells = rng.integers(0, 10, size=(F, 2))
     k = K[cells[:, 0], cells[:, 1]]
     c = 400.0 + k * rng.uniform(200, 300, F) + rng.normal(0, np.sqrt(R), F)

@@ -1,9 +1,9 @@
 """Benchmark: coverage of the 90 % credible interval in simulate-then-infer.
 
 Every flight goes through the field pipeline exactly as ``fluxpilot simulate`` and
-``fluxpilot infer`` do: :func:`fluxpilot.survey.field.simulate_log` (12 readings per location at
+``fluxpilot infer`` do: :func:`fluxpilot.survey.simulate.simulate_log` (12 readings per location at
 0.1 Hz), the CSV text (:func:`fluxpilot.survey.logs.format_log` / ``parse_log``), waypoint
-averaging (``group_readings``) and :func:`fluxpilot.survey.field.infer_flux` (whole-flight ES-MDA and
+averaging (``group_readings``) and :func:`fluxpilot.survey.infer.infer_flux` (whole-flight ES-MDA and
 the exact posterior). Flights cycle over the baselines grid, tomax, optimal and random and
 the three named starts, plus any trained run folders given.
 
@@ -29,10 +29,14 @@ import time
 
 import numpy as np
 
-from fluxpilot.survey import field
-from fluxpilot.survey import logs as fieldlog
-from fluxpilot.agents.baselines import get_policy
 from fluxpilot.config.scenario import PAPER
+from fluxpilot.env.dynamics import SamplingDynamics
+from fluxpilot.experiments.evaluation import rollout
+from fluxpilot.experiments.policies import resolve_policy
+from fluxpilot.model.footprint import build_footprint
+from fluxpilot.survey import logs as fieldlog
+from fluxpilot.survey.infer import infer_flux
+from fluxpilot.survey.simulate import simulate_log
 
 Z95 = 1.6448536269514722
 
@@ -40,19 +44,19 @@ Z95 = 1.6448536269514722
 def coverage(policies, flights: int, *, truth: str, rng: np.random.Generator) -> dict:
     """Coverage counts by method and policy over ``flights`` simulated flights."""
     s = PAPER
+    footprint = build_footprint(s)
+    dyn = SamplingDynamics(s, reward=None, footprint=footprint)
     starts = list(s.starts.items())
     counts: dict = {}
     for f in range(flights):
         policy = policies[f % len(policies)]
         start_name, start = starts[(f // len(policies)) % len(starts)]
-        cells = policy.path(start)
-        if cells is None:
-            cells = policy.random_paths(start, 1, rng)[0]
+        cells = rollout(policy, dyn, start, flux=s.evaluation.flux, rng=rng)
         flux = (float(np.exp(rng.normal(s.prior.log_mean, s.prior.log_sd))) if truth == "prior"
                 else s.evaluation.flux)
-        log = field.simulate_log(cells, s, flux=flux, rng=rng)
+        log = simulate_log(cells, s, footprint, flux=flux, rng=rng)
         log = fieldlog.parse_log(fieldlog.format_log(log), s, name="simulated.csv")
-        res = field.infer_flux(fieldlog.group_readings(log, s), s, rng=rng)
+        res = infer_flux(fieldlog.group_readings(log, s, footprint), s, rng=rng)
         u = res.ensemble_log_flux
         m, sd = float(u.mean()), float(u.std())
         fit = math.exp(m - Z95 * sd) <= flux <= math.exp(m + Z95 * sd)
@@ -73,8 +77,8 @@ def main() -> None:
     ap.add_argument("--flights", type=int, default=1000, help="flights per setting (>= 1000)")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
-    policies = [get_policy(n, PAPER) for n in ("grid", "tomax", "optimal", "random")]
-    policies += [get_policy(r) for r in args.runs]
+    policies = [resolve_policy(n).policy for n in ("grid", "tomax", "optimal", "random")]
+    policies += [resolve_policy(r).policy for r in args.runs]
     rng = np.random.default_rng(args.seed)
     n = args.flights
     tol = 1.96 * math.sqrt(0.9 * 0.1 / n)

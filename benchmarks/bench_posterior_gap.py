@@ -16,11 +16,14 @@ import argparse
 
 import numpy as np
 
-from fluxpilot.inference import assimilation as A
-from fluxpilot.model import plume
-from fluxpilot.model import sensing
-from fluxpilot.agents.baselines import get_policy
+from fluxpilot.agents import get_policy
 from fluxpilot.config.scenario import PAPER
+from fluxpilot.env.dynamics import SamplingDynamics
+from fluxpilot.experiments.evaluation import rollout
+from fluxpilot.inference import esmda as A
+from fluxpilot.inference.exact import exact_posterior
+from fluxpilot.model import sensing
+from fluxpilot.model.footprint import build_footprint
 
 
 def main() -> None:
@@ -29,13 +32,20 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
     s = PAPER
-    K = plume.unit_footprint(s)
+    footprint = build_footprint(s)
+    K = footprint.of(0)
+    dyn = SamplingDynamics(s, reward=None, footprint=footprint)
+
+    def path(name):
+        return rollout(get_policy(name, s, footprint), dyn, s.starts["upwind"], flux=250.0,
+                       rng=np.random.default_rng(0))
+
     sd = s.sensor.observation_sd_ppm
     bg = s.weather.background_ppm
     paths = {
-        "optimal from upwind": get_policy("optimal").path(s.starts["upwind"]),
-        "grid survey": get_policy("grid").path(s.starts["upwind"]),
-        "upwind, first 3 cells": get_policy("optimal").path(s.starts["upwind"])[:3],
+        "optimal from upwind": path("optimal"),
+        "grid survey": path("grid"),
+        "upwind, first 3 cells": path("optimal")[:3],
     }
     rng = np.random.default_rng(args.seed)
     F, truth = args.flights, s.evaluation.flux
@@ -52,7 +62,7 @@ def main() -> None:
                            iterations=s.assimilation.iterations, rng=rng, out=u)
         rel, sd_ratio, w_ratio = np.empty(F), np.empty(F), np.empty(F)
         for f in range(F):
-            ex = A.exact_posterior(obs[f], kk, background_ppm=bg, obs_var=sd**2,
+            ex = exact_posterior(obs[f], kk, background_ppm=bg, obs_var=sd**2,
                                    prior_median=s.prior.median,
                                    prior_geometric_sd=s.prior.geometric_sd)
             q = ex.quantile([0.05, 0.95])

@@ -54,7 +54,7 @@ def test_bad_scenario_exits_2_without_traceback(tmp_path):
                        capture_output=True, text=True)
     assert r.returncode == 2
     assert "Traceback" not in r.stderr
-    assert "line 2" in r.stderr and "weather.wind_speed_m_s" in r.stderr and "> 0" in r.stderr
+    assert "line 2" in r.stderr and "weather.wind_speed_m_s" in r.stderr and ">= 0.1" in r.stderr
     assert r.stdout == ""
 
 

@@ -35,7 +35,7 @@ def test_train_writes_a_complete_run_folder(run_dir):
     curve = load_npz(run_dir / "learning_curve.npz")["returns"]
     assert curve.shape == (3000,) and curve.dtype == np.float64
     run = load_run(run_dir)
-    assert run.q.shape == (10, 10, 16, 5)
+    assert run.arrays["q"].shape == (10, 10, 16, 5)
 
 
 def test_train_refuses_to_overwrite(run_dir, capsys):
@@ -48,7 +48,7 @@ def test_train_refuses_to_overwrite(run_dir, capsys):
 def test_same_seed_same_table_through_the_cli(run_dir, tmp_path):
     out = tmp_path / "again"
     assert main(["train", "--reward", "kl", "--out", str(out), *SMALL]) == 0
-    np.testing.assert_array_equal(load_run(out).q, load_run(run_dir).q)
+    np.testing.assert_array_equal(load_run(out).arrays["q"], load_run(run_dir).arrays["q"])
 
 
 def test_bad_train_flags_exit_2(tmp_path, capsys):
@@ -121,7 +121,7 @@ def test_ctrl_c_leaves_a_resumable_checkpoint(tmp_path):
     ref = tmp_path / "ref"
     assert main(["train", "--reward", "entropy", "--out", str(ref), "--episodes", total,
                  "--batch", "1000", "--seed", "3", "--epsilon-decay", "0.9999", "--quiet"]) == 0
-    np.testing.assert_array_equal(load_run(out).q, load_run(ref).q)
+    np.testing.assert_array_equal(load_run(out).arrays["q"], load_run(ref).arrays["q"])
     np.testing.assert_array_equal(load_run(out).learning_curve(), load_run(ref).learning_curve())
     assert json.loads((out / "run.json").read_text())["status"] == "complete"
     assert not (out / "checkpoint.npz").exists()
@@ -153,7 +153,7 @@ def test_reproduce_quick_writes_every_promised_file(tmp_path):
     lines = (out / "table.csv").read_text().splitlines()
     assert len(lines) == 1 + 21
     for run in ("rl-crps", "rl-kl", "rl-entropy"):
-        assert load_run(out / "runs" / run).q.shape == (10, 10, 16, 5)
+        assert load_run(out / "runs" / run).arrays["q"].shape == (10, 10, 16, 5)
     # a second reproduction into the same folder needs --force
     r = subprocess.run([sys.executable, "-m", "fluxpilot", "reproduce", "--quick", "--out",
                         str(out), "--quiet"], capture_output=True, text=True, timeout=600)

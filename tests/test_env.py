@@ -5,13 +5,13 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-import fluxpilot  # noqa: F401 - registers the env
-from fluxpilot.env.dynamics import (DroneFluxEnv, DroneFluxVectorEnv, SamplingDynamics, available_actions,
-                           edge_cells)
-from fluxpilot.errors import FluxpilotError
-from fluxpilot.env.rewards import REWARDS, get_reward
 from fluxpilot.config.scenario import PAPER
+from fluxpilot.env.dynamics import SamplingDynamics
+from fluxpilot.env.gym import DroneFluxEnv, DroneFluxVectorEnv  # importing registers the env
+from fluxpilot.env.rewards import REWARDS, get_reward
+from fluxpilot.errors import FluxpilotError
 from fluxpilot.inference.scores import crps_ensemble, entropy_lognormal, kl_normal
+from fluxpilot.model.grid import available_actions, edge_cells
 
 
 def test_action_mask_and_edges():

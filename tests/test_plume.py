@@ -5,8 +5,11 @@ import math
 import numpy as np
 import pytest
 
-from fluxpilot.model import plume
 from fluxpilot.config.scenario import PAPER, Scenario, Weather
+from fluxpilot.model import plume
+from fluxpilot.model.dispersion import STABILITY_CLASSES, dispersion_sigmas
+from fluxpilot.model.footprint import build_footprint, concentration_field, plume_parameters
+from fluxpilot.model.grid import cell_centres
 
 # --- an independent scalar evaluation of conventions.md, written without the module's code ---
 _TABLE = {
@@ -58,7 +61,7 @@ def _conc_ref(q, xr, yr, zr, xs, ys, zs, u, wd, cls, bg, T, p, M):
 
 
 def test_textbook_sigmas_class_d_at_500m():
-    sy, sz = plume.dispersion_sigmas(500.0, 4)
+    sy, sz = dispersion_sigmas(500.0, 4)
     assert sy == pytest.approx(36.1, abs=0.05)
     assert sz == pytest.approx(18.3, abs=0.05)
 
@@ -110,7 +113,7 @@ def test_matches_independent_evaluation(cls):
 @pytest.mark.parametrize("cls", range(1, 7))
 def test_each_class_sigma_table(cls):
     for x in (50.0, 120.0, 350.0, 999.0, 2500.0, 45000.0):
-        sy, sz = plume.dispersion_sigmas(x, cls)
+        sy, sz = dispersion_sigmas(x, cls)
         ry, rz = _sigma_ref(x, cls)
         assert sy == pytest.approx(ry, rel=1e-12)
         assert sz == pytest.approx(rz, rel=1e-12)
@@ -118,27 +121,27 @@ def test_each_class_sigma_table(cls):
 
 def test_bin_edge_is_strict():
     # at exactly 200 m, class B still uses the first bin (lower edge 0 < 200)
-    _, sz = plume.dispersion_sigmas(200.0, 2)
+    _, sz = dispersion_sigmas(200.0, 2)
     assert sz == pytest.approx(90.673 * 0.2**0.93198, rel=1e-14)
-    _, sz = plume.dispersion_sigmas(200.0 + 1e-9, 2)
+    _, sz = dispersion_sigmas(200.0 + 1e-9, 2)
     assert sz == pytest.approx(98.483 * 0.2**0.98332, rel=1e-9)
 
 
 def test_sz_capped_for_unstable_classes():
     for cls in (1, 2, 3):
-        assert plume.dispersion_sigmas(1e6, cls)[1] == 5000.0
-    assert plume.dispersion_sigmas(1e8, 4)[1] > 5000.0  # class D is not capped
+        assert dispersion_sigmas(1e6, cls)[1] == 5000.0
+    assert dispersion_sigmas(1e8, 4)[1] > 5000.0  # class D is not capped
 
 
 def test_stability_orders_the_spread():
-    sy = [float(plume.dispersion_sigmas(800.0, c)[0]) for c in range(1, 7)]
-    sz = [float(plume.dispersion_sigmas(800.0, c)[1]) for c in range(1, 7)]
+    sy = [float(dispersion_sigmas(800.0, c)[0]) for c in range(1, 7)]
+    sz = [float(dispersion_sigmas(800.0, c)[1]) for c in range(1, 7)]
     assert sy == sorted(sy, reverse=True)
     assert sz == sorted(sz, reverse=True)
 
 
 def _paper_kwargs():
-    return plume.plume_parameters(PAPER)
+    return plume_parameters(PAPER)
 
 
 def test_symmetric_about_the_plume_axis():
@@ -201,15 +204,15 @@ def test_linear_in_emission_and_broadcasts():
 
 
 def test_paper_field_peak_and_footprint():
-    field = plume.concentration_field(PAPER, 250.0)
+    field = concentration_field(PAPER, 250.0)
     assert np.unravel_index(field.argmax(), field.shape) == (2, 7)
     assert field.max() == pytest.approx(604.0, abs=0.5)
     assert field[1, 8] == 400.0  # the hotspot cell itself reads background
     assert field[0, 9] == 400.0  # upwind start
-    k = plume.unit_footprint(PAPER)
+    k = build_footprint(PAPER).of(0)
     np.testing.assert_allclose(400.0 + 250.0 * k, field, rtol=1e-14)
     # the field agrees with a direct evaluation at 2500 g/s
-    xc, yc = plume.cell_centres(10, 10, 100.0)
+    xc, yc = cell_centres(10, 10, 100.0)
     direct = plume.concentration_ppm(2500.0, xc, yc, 10.0, **_paper_kwargs())
     np.testing.assert_allclose(field, direct, rtol=1e-13)
 
@@ -238,6 +241,6 @@ def test_bad_arguments(bad, match):
 
 def test_other_scenario_footprint_moves_with_the_wind():
     s = Scenario(weather=Weather(wind_direction_deg=270.0, stability="D"))
-    k = plume.unit_footprint(s)
+    k = build_footprint(s).of(0)
     i, j = np.unravel_index(k.argmax(), k.shape)
     assert j == 8 and i > 1   # west wind: plume along +x in the source's row

@@ -5,7 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from fluxpilot.env.dynamics import SamplingDynamics, available_actions
+from fluxpilot.env.dynamics import SamplingDynamics
+from fluxpilot.model.grid import available_actions
 from fluxpilot.agents.qlearning import (QLearningConfig, TrainingInterrupted, epsilon_at, greedy_action,
                                  greedy_path, new_q_table, train)
 from fluxpilot.config.scenario import PAPER

@@ -6,15 +6,16 @@ import tomllib
 import pytest
 
 from fluxpilot.errors import ScenarioError
-from fluxpilot.config.scenario import (PAPER, Prior, load_scenario, parse_stability, resolve_start,
-                                scenario_from_mapping, scenario_to_toml)
+from fluxpilot.config import (PAPER, load_scenario, resolve_start, scenario_from_mapping,
+                              scenario_to_toml)
+from fluxpilot.config.scenario import Prior
+from fluxpilot.config.stability import parse_stability
 
 
 def test_paper_values():
     s = PAPER
     assert (s.grid.nx, s.grid.ny, s.grid.cell_size_m, s.grid.altitude_m) == (10, 10, 100.0, 10.0)
     assert (s.source.x_m, s.source.y_m, s.source.z_m) == (150.0, 850.0, 0.0)
-    assert s.source_cell == (1, 8)
     w = s.weather
     assert (w.wind_speed_m_s, w.wind_direction_deg, w.stability, w.background_ppm) == (4.0, 320.0, 2, 400.0)
     assert (w.temperature_k, w.pressure_pa, s.gas.molar_mass_g_mol) == (298.15, 101325.0, 44.01)
@@ -61,15 +62,15 @@ def test_stability_names(value, expected):
 @pytest.mark.parametrize("text, key, fragment", [
     ("[weather]\nstability = 7\n", "weather.stability", "1-6 or A-F"),
     ("[weather]\nstability = \"G\"\n", "weather.stability", "1-6 or A-F"),
-    ("[weather]\nwind_speed_m_s = 0\n", "weather.wind_speed_m_s", "> 0"),
+    ("[weather]\nwind_speed_m_s = 0\n", "weather.wind_speed_m_s", ">= 0.1"),
     ("[weather]\nwind_direction_deg = 360\n", "weather.wind_direction_deg", "< 360"),
     ("[weather]\nwind_direction_deg = -1\n", "weather.wind_direction_deg", ">= 0"),
     ("[source]\nx_m = 5000\n", "source.x_m", "inside the domain"),
     ("[starts]\nupwind = [10, 9]\n", "starts.upwind", "inside the grid"),
     ("[assimilation]\nmembers = 1\n", "assimilation.members", ">= 2"),
     ("[assimilation]\niterations = 0\n", "assimilation.iterations", ">= 1"),
-    ("[sensor]\nnoise_sd_ppm = 0\n", "sensor.noise_sd_ppm", "> 0"),
-    ("[prior]\nmedian = -5\n", "prior.median", "> 0"),
+    ("[sensor]\nnoise_sd_ppm = 0\n", "sensor.noise_sd_ppm", ">= 0.001"),
+    ("[prior]\nmedian = -5\n", "prior.median", ">= 1e-06"),
     ("[prior]\nmode = 200\n", "prior.mode", "< prior.median"),
     ("[weather]\nwind_speed_m_s = \"fast\"\n", "weather.wind_speed_m_s", "number"),
     ("[grid]\nnx = 2.5\n", "grid.nx", "integer"),

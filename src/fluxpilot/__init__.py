@@ -1,8 +1,25 @@
 """fluxpilot: drone-based greenhouse-gas flux inference and flight planning.
 
-The numerical core flows one way: :mod:`~fluxpilot.config.scenario` -> :mod:`~fluxpilot.model.plume`
-(footprint) -> :mod:`~fluxpilot.inference.assimilation` and :mod:`~fluxpilot.inference.scores` ->
-environment -> agents -> evaluation -> report.
+The package is layered; each subpackage imports only those below it (its ``__init__`` says
+which), so the drawn house has no circle:
+
+==============  ===================================================================
+``cli``         the ``fluxpilot`` command line (top)
+``experiments`` run folders, closed-loop evaluation, the paper's reproduction, progress
+``viz``         figures (PNG, units on every axis)
+``survey``      field use: flight logs, inference from a log, flight plans
+``agents``      the policy protocol, baselines and planners, Q-learning
+``env``         the batched sampling dynamics, rewards, Gymnasium views
+``inference``   ES-MDA, the exact posterior, scores
+``model``       dispersion, the plume, footprints, the grid and moves, sensing
+``config``      the scenario tree, TOML files, validation
+``kernels``     compiled random streams and elementary functions
+``errors``,     the foundation: domain errors; atomic, never-overwriting file output
+``files``
+==============  ===================================================================
+
+``import fluxpilot`` loads only the configuration; the Gymnasium environments are registered
+when :mod:`fluxpilot.env` is imported.
 """
 
 from importlib.metadata import PackageNotFoundError, version as _version
@@ -12,20 +29,8 @@ try:
 except PackageNotFoundError:  # pragma: no cover - running from a source tree
     __version__ = "0.0.0+unknown"
 
+from fluxpilot.config import PAPER, Scenario, load_scenario  # noqa: E402
 from fluxpilot.errors import FluxpilotError, ScenarioError  # noqa: E402
-from fluxpilot.config.scenario import PAPER, Scenario, load_scenario  # noqa: E402
 
 __all__ = ["PAPER", "FluxpilotError", "Scenario", "ScenarioError", "__version__",
            "load_scenario"]
-
-
-def _register_gymnasium_env() -> None:
-    # Registering needs only the entry-point strings: fluxpilot.env.dynamics is imported on first make().
-    import gymnasium
-
-    if "fluxpilot/DroneFlux-v0" not in gymnasium.registry:
-        gymnasium.register(id="fluxpilot/DroneFlux-v0", entry_point="fluxpilot.env.dynamics:DroneFluxEnv",
-                           vector_entry_point="fluxpilot.env.dynamics:DroneFluxVectorEnv")
-
-
-_register_gymnasium_env()

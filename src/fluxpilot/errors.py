@@ -7,6 +7,38 @@ array shape passed by code) stay ordinary ``ValueError``/``TypeError``.
 
 from __future__ import annotations
 
+MAX_QUOTED = 200
+"""Characters of a bad value that an error message quotes at most."""
+
+
+def quote(value: object) -> str:
+    """``repr(value)`` on one line, cut to :data:`MAX_QUOTED` characters.
+
+    Examples
+    --------
+    >>> quote("x" * 500)[-20:]
+    'xxxxx... (502 chars)'
+    >>> quote(10 ** 5000)
+    '<an integer of 5001 digits>'
+    """
+    if isinstance(value, int) and not isinstance(value, bool) and abs(value) >= 10 ** 300:
+        return f"<an integer of {len(str(abs(value))) if abs(value) < 10 ** 4000 else _digits(value)} digits>"
+    text = repr(value)
+    return text if len(text) <= MAX_QUOTED else text[:MAX_QUOTED - 20] + f"... ({len(text)} chars)"
+
+
+def _digits(value: int) -> int:
+    # str() refuses integers over 4300 digits; count them from the bit length instead
+    n = abs(value)
+    d = int(n.bit_length() * 0.30102999566398) + 1
+    return d if n >= 10 ** (d - 1) else d - 1
+
+
+def printable(text: str) -> str:
+    """``text`` if it is printable on one line, else its escaped form (newlines as \\n)."""
+    text = str(text)
+    return text if text.isprintable() else text.encode("unicode_escape").decode("ascii")
+
 
 class FluxpilotError(Exception):
     """Base class of the errors caused by user input (files, flags, values)."""
@@ -46,8 +78,9 @@ class ScenarioError(FluxpilotError, ValueError):
                 where += f", line {self.line}"
             where += ": "
         if self.key:
-            return f"{where}{self.key} = {self.value!r} is not allowed: {self.allowed}"
-        return f"{where}{self.allowed}"
+            return (f"{where}{printable(self.key)} = {quote(self.value)} is not allowed: "
+                    f"{printable(self.allowed)}")
+        return f"{where}{printable(self.allowed)}"
 
     def located(self, file: str, line: int | None) -> "ScenarioError":
         """Return a copy of this error that names the file and line it came from."""

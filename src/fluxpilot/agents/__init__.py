@@ -1,1 +1,17 @@
-"""TODO"""
+"""Agents: the policy protocol, baselines and planners, and the learners.
+
+Holds :mod:`~fluxpilot.agents.base` (the protocol every policy acts through, and the registry
+by name), :mod:`~fluxpilot.agents.planners` (the information-optimal dynamic program, shortest
+paths, the survey lattice), :mod:`~fluxpilot.agents.baselines` (``grid``, ``tomax``,
+``random``, ``optimal``, a user's path) and :mod:`~fluxpilot.agents.qlearning` (tabular
+Q-learning on the batched dynamics).
+
+May import: :mod:`fluxpilot.env`, :mod:`fluxpilot.inference`, :mod:`fluxpilot.model`,
+:mod:`fluxpilot.config`, :mod:`fluxpilot.kernels`, :mod:`fluxpilot.errors`. Knows nothing of
+run folders, files or plots.
+"""
+
+from fluxpilot.agents import baselines as _baselines  # noqa: F401 - registers the baselines
+from fluxpilot.agents.base import POLICIES, BasePolicy, Policy, get_policy, register_policy
+
+__all__ = ["POLICIES", "BasePolicy", "Policy", "get_policy", "register_policy"]

@@ -1,210 +1,168 @@
-"""Flight policies by name: trained runs, baselines and the information-optimal planner.
-
-Every policy answers one question: at which cells does a flight from ``start`` take its
-observations? Deterministic policies give one path of cells (the first at the start); the
-``random`` policy gives one path per flight.
+"""Baseline policies, by name: the survey lattice, the plume follower, a random walk, the
+information-optimal planner, and a user's own path.
 
 ========== ===================================================================================
-name       path
+name       what it does
 ========== ===================================================================================
-RUN folder greedy on the run's Q-table (ties to the lowest action index)
 grid       a survey of the domain: a lattice of ``observations`` points (4 x 4 on the paper
-           grid at x, y in {1, 3, 6, 8}) flown row by row as a lawnmower (along +x, back
-           along -x one row up, ...), the same whatever the start; observations only at the
-           lattice points
-tomax      the shortest path to the cell of highest expected concentration, then hover
+           grid at x, y in {1, 3, 6, 8}) flown row by row as a lawnmower, the same whatever
+           the start; it flies to its first point before observing, and transits between
+           points without observing
+tomax      follows the plume to the cell of highest expected concentration, then hovers:
+           among the moves that shorten the (Manhattan) distance to that cell it takes the one
+           into the neighbour of higher expected concentration (lowest action index on ties)
 random     uniform over the available one-cell moves (hover included)
-optimal    the one-cell-move path that maximises the information about the flux
+optimal    the one-cell-move path that maximises the information about the flux (the
+           dynamic program of :mod:`fluxpilot.agents.planners`), acted on closed loop
+path       a given list of observation cells (:class:`PathPolicy`, ``path:FILE`` on the
+           command line)
 ========== ===================================================================================
 
-The ``optimal`` planner: the forward model is linear in the flux and the noise Gaussian, so
-an observation at cell ``c`` adds Fisher information ``k(c)^2 / sigma^2(c)`` about the flux
-(times flux^2 in log-flux terms). Maximising the sum over a flight under the one-cell move rule
-is a dynamic program over (cell, time) that needs no knowledge of the true flux
-(:func:`plan_information_path`).
+All act through the protocol of :mod:`fluxpilot.agents.base` on whole batches of flights.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from pathlib import Path
-
 import numpy as np
 
-from fluxpilot.model import plume
-from fluxpilot.env.dynamics import DX, DY, available_actions
-from fluxpilot.errors import FluxpilotError
+from fluxpilot.agents.base import BasePolicy, register_policy
+from fluxpilot.agents.planners import best_move, grid_survey_cells, information_values
 from fluxpilot.config.scenario import Scenario
+from fluxpilot.env.dynamics import Observation
+from fluxpilot.errors import FluxpilotError
+from fluxpilot.model import grid as moves
+from fluxpilot.model.footprint import Footprint
 
-__all__ = ["BASELINES", "Policy", "get_policy", "grid_survey_cells", "plan_information_path",
-           "shortest_path_to"]
+__all__ = ["GridSurvey", "InformationOptimal", "PathPolicy", "PlumeFollower", "RandomWalk"]
 
 
-def plan_information_path(weights, start, observations: int) -> list[tuple[int, int]]:
-    """Path of one-cell moves (or hovers) maximising the summed per-cell weights.
-
-    Dynamic programming over (cell, time): ``V[t, c] = w[c] + max_{c' reachable from c}
-    V[t + 1, c']``. The first observation is at ``start``; ties go to the lowest action index
-    (+x, -x, +y, -y, hover), as for the trained policies.
+class PathPolicy(BasePolicy):
+    """Fly a fixed list of observation cells: one-cell moves where they are adjacent (or the
+    same cell), transits where they are not.
 
     Parameters
     ----------
-    weights : array_like, shape (nx, ny)
-        Value of one observation at each cell, e.g. ``footprint**2 / noise_variance``.
-    start : (int, int)
-        Cell of the first observation.
-    observations : int
-        Observations per flight (the path has this many cells).
+    cells : array_like of int, shape (observations, 2)
+        Cell of every observation, the first included; its length must be the flight's
+        observation budget.
+    scenario : Scenario
+    name : str
 
-    Returns
-    -------
-    list of (int, int)
-
-    Examples
-    --------
-    A single bright cell two moves away: go there and stay.
-
-    >>> w = np.zeros((3, 3)); w[2, 2] = 1.0
-    >>> plan_information_path(w, (0, 2), 4)
-    [(0, 2), (1, 2), (2, 2), (2, 2)]
-    """
-    w = np.asarray(weights, dtype=float)
-    nx, ny = w.shape
-    T = int(observations)
-    i, j = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")
-    avail = available_actions(i, j, nx, ny)                       # (nx, ny, 5)
-    nxt_i = np.clip(i[..., None] + DX, 0, nx - 1)
-    nxt_j = np.clip(j[..., None] + DY, 0, ny - 1)
-    value = np.empty((T, nx, ny))
-    value[T - 1] = w
-    for t in range(T - 2, -1, -1):
-        cont = np.where(avail, value[t + 1][nxt_i, nxt_j], -np.inf)  # (nx, ny, 5)
-        value[t] = w + cont.max(axis=-1)
-    x, y = (int(v) for v in start)
-    path = [(x, y)]
-    for t in range(1, T):
-        cont = np.where(avail[x, y], value[t][nxt_i[x, y], nxt_j[x, y]], -np.inf)
-        a = int(np.argmax(cont))       # first maximum: lowest action index
-        x, y = x + int(DX[a]), y + int(DY[a])
-        path.append((x, y))
-    return path
-
-
-def shortest_path_to(start, target, observations: int) -> list[tuple[int, int]]:
-    """Shortest one-cell-move path to ``target``, then hover; moves in action order.
-
-    At each step the first action in the order +x, -x, +y, -y that brings the flight closer
-    is taken, so the path goes along x first.
-    """
-    x, y = (int(v) for v in start)
-    tx, ty = (int(v) for v in target)
-    path = [(x, y)]
-    for _ in range(int(observations) - 1):
-        if x != tx:
-            x += 1 if tx > x else -1
-        elif y != ty:
-            y += 1 if ty > y else -1
-        path.append((x, y))
-    return path
-
-
-def grid_survey_cells(nx: int, ny: int, observations: int) -> list[tuple[int, int]]:
-    """Lattice of observation points spread over the domain, flown as a lawnmower.
-
-    ``c = ceil(sqrt(n))`` columns and ``ceil(n / c)`` rows at evenly spaced cell indices from 1
-    to nx-2 (ny-2), flown row by row from the south-west corner: along +x on the first row,
-    back along -x on the next, and so on; the first ``n`` points are used. On the paper's
-    10 x 10 grid with 16 observations: x, y in {1, 3, 6, 8}.
-
-    Examples
-    --------
-    >>> grid_survey_cells(10, 10, 16)[:6]
-    [(1, 1), (3, 1), (6, 1), (8, 1), (8, 3), (6, 3)]
-    """
-    n = int(observations)
-    cols = int(np.ceil(np.sqrt(n)))
-    rows = int(np.ceil(n / cols))
-
-    def positions(size, count):
-        lo, hi = (1, size - 2) if size >= 3 else (0, size - 1)
-        return [int(v) for v in np.round(np.linspace(lo, hi, count))]
-
-    xs, ys = positions(nx, cols), positions(ny, rows)
-    cells = []
-    for r, y in enumerate(ys):
-        for x in (xs if r % 2 == 0 else xs[::-1]):
-            cells.append((x, y))
-    return cells[:n]
-
-
-@dataclass(frozen=True)
-class Policy:
-    """A named flight policy.
-
-    ``path(start)`` gives the deterministic path (a list of cells), or ``None`` for a random
-    policy, whose flights come from ``random_paths``.
+    Raises
+    ------
+    FluxpilotError
+        A cell off the grid, or a path of another length than the budget.
     """
 
-    name: str
-    scenario: Scenario
-    kind: str
-    q: np.ndarray | None = None
+    def __init__(self, cells, scenario: Scenario, name: str = "path"):
+        g, T = scenario.grid, scenario.flight.observations
+        c = np.asarray(cells, dtype=np.int64).reshape(-1, 2)
+        if len(c) != T:
+            raise FluxpilotError(f"the path has {len(c)} observations; the scenario's flight "
+                                 f"takes {T} (flight.observations): give exactly {T} cells")
+        off = (c[:, 0] < 0) | (c[:, 0] >= g.nx) | (c[:, 1] < 0) | (c[:, 1] >= g.ny)
+        if off.any():
+            n = int(np.argmax(off))
+            raise FluxpilotError(f"observation {n + 1} of the path, cell ({c[n, 0]}, {c[n, 1]}), "
+                                 f"leaves the grid: 0 <= x < {g.nx}, 0 <= y < {g.ny}")
+        self.cells = c
+        self.name = name
+        self._ny = g.ny
+        step = np.abs(np.diff(c, axis=0)).sum(axis=1)
+        # the action from observation t to t + 1: a move where it is one, else a transit
+        nxt = c[1:]
+        move_of = {(int(dx), int(dy)): a for a, (dx, dy) in enumerate(zip(moves.DX, moves.DY))}
+        acts = [move_of[(int(d[0]), int(d[1]))] if s <= 1 else int(moves.transit_action(
+            n[0], n[1], g.ny)) for d, s, n in zip(np.diff(c, axis=0), step, nxt)]
+        self._actions = np.array(acts + [moves.HOVER], dtype=np.int64)
+        self.transits = int(np.sum(step > 1))
+        """Steps between observations that are not one-cell moves (flown without observing)."""
 
-    @property
-    def deterministic(self) -> bool:
-        return self.kind != "random"
+    def reset(self, starts, mask=None):
+        return np.broadcast_to(self.cells[0], np.shape(starts)).astype(np.int64)
 
-    def path(self, start) -> list[tuple[int, int]] | None:
-        s = self.scenario
-        g, T = s.grid, s.flight.observations
-        if self.kind == "rl":
-            from fluxpilot.agents.qlearning import greedy_path
-            return greedy_path(self.q, start)[0]
-        if self.kind == "grid":
-            return grid_survey_cells(g.nx, g.ny, T)
-        k = plume.unit_footprint(s)
-        if self.kind == "tomax":
-            target = np.unravel_index(int(np.argmax(k)), k.shape)
-            return shortest_path_to(start, target, T)
-        if self.kind == "optimal":
-            return plan_information_path(k**2 / s.sensor.observation_sd_ppm**2, start, T)
-        return None
-
-    def random_paths(self, start, flights: int, rng: np.random.Generator) -> np.ndarray:
-        """Random walks over the available moves, shape (flights, observations, 2)."""
-        g, T = self.scenario.grid, self.scenario.flight.observations
-        cells = np.empty((flights, T, 2), dtype=np.int64)
-        x = np.full(flights, int(start[0]))
-        y = np.full(flights, int(start[1]))
-        cells[:, 0, 0], cells[:, 0, 1] = x, y
-        for t in range(1, T):
-            avail = available_actions(x, y, g.nx, g.ny)
-            # a uniform choice among the available actions: the k-th available one
-            k = np.floor(rng.random(flights) * avail.sum(axis=1)).astype(int)
-            a = np.argmax(np.cumsum(avail, axis=1) > k[:, None], axis=1)
-            x, y = x + DX[a], y + DY[a]
-            cells[:, t, 0], cells[:, t, 1] = x, y
-        return cells
+    def act(self, observation: Observation, action_mask, rng):
+        return self._actions[observation.t]
 
 
-BASELINES = ("grid", "tomax", "random", "optimal")
+class GridSurvey(PathPolicy):
+    """The lawnmower survey lattice of :func:`~fluxpilot.agents.planners.grid_survey_cells`."""
+
+    def __init__(self, scenario: Scenario):
+        g = scenario.grid
+        super().__init__(grid_survey_cells(g.nx, g.ny, scenario.flight.observations), scenario,
+                         name="grid")
 
 
-def get_policy(name: str, scenario: Scenario | None = None) -> Policy:
-    """A baseline by name (on ``scenario``), or a trained run by its folder path.
+class PlumeFollower(BasePolicy):
+    """``tomax``: toward the cell of highest expected concentration through the plume.
 
-    A run folder brings its own scenario; ``scenario`` then must be ``None`` or equal to it.
+    Among the (at most two) moves that shorten the Manhattan distance to the hotspot, the one
+    into the neighbour with the larger footprint; ties to the lowest action index; hover on
+    arrival.
     """
-    if name in BASELINES:
-        from fluxpilot.config.scenario import PAPER
-        return Policy(name, scenario or PAPER, name)
-    p = Path(name)
-    if p.is_dir():
-        from fluxpilot.experiments.runs import load_run
-        run = load_run(p)
-        if scenario is not None and scenario != run.scenario:
-            raise FluxpilotError(f"{p}: the run was trained on scenario {run.scenario.name!r}, "
-                                 "which differs from the --scenario given; leave --scenario out")
-        return Policy(f"rl-{run.config.reward}", run.scenario, "rl", q=run.q)
-    raise FluxpilotError(f"unknown policy {name!r}: give a run folder written by "
-                         f"`fluxpilot train` or one of: {', '.join(BASELINES)}")
+
+    name = "tomax"
+
+    def __init__(self, footprint: Footprint):
+        self.k = footprint.of(0)
+        self.target = footprint.hotspot(0)
+
+    def act(self, observation: Observation, action_mask, rng):
+        x, y = observation.x, observation.y
+        tx, ty = self.target
+        k = self.k
+        ax = np.where(tx > x, 0, np.where(tx < x, 1, -1))           # the x move toward it
+        ay = np.where(ty > y, 2, np.where(ty < y, 3, -1))           # the y move toward it
+        kx = np.where(ax >= 0, k[np.clip(x + np.sign(tx - x), 0, k.shape[0] - 1), y], -np.inf)
+        ky = np.where(ay >= 0, k[x, np.clip(y + np.sign(ty - y), 0, k.shape[1] - 1)], -np.inf)
+        # x moves (0, 1) come before y moves (2, 3): >= gives ties to the lower index
+        a = np.where(ax < 0, ay, np.where(ay < 0, ax, np.where(kx >= ky, ax, ay)))
+        return np.where(a < 0, moves.HOVER, a).astype(np.int64)
+
+
+class RandomWalk(BasePolicy):
+    """Uniform over the available one-cell moves, hover included."""
+
+    name = "random"
+    deterministic = False
+
+    def act(self, observation: Observation, action_mask, rng):
+        return moves.pick_available(action_mask, rng.random(observation.size))
+
+
+class InformationOptimal(BasePolicy):
+    """``optimal``: the dynamic program maximising the summed Fisher information
+    ``k^2 / sigma^2`` of the flight, acted on closed loop from its value table."""
+
+    name = "optimal"
+
+    def __init__(self, scenario: Scenario, footprint: Footprint):
+        w = footprint.of(0) ** 2 / scenario.sensor.observation_sd_ppm ** 2
+        self.values = information_values(w, scenario.flight.observations)   # (T, nx, ny)
+
+    def act(self, observation: Observation, action_mask, rng):
+        t_next = np.minimum(observation.t + 1, self.values.shape[0] - 1)
+        if np.all(t_next == t_next[0]):   # a batch steps together: one table slice
+            return best_move(self.values[t_next[0]], observation.x, observation.y, action_mask)
+        return best_move(self.values[t_next], observation.x, observation.y, action_mask)
+
+
+@register_policy("grid", "lawnmower survey of a lattice of points over the domain")
+def _grid(scenario: Scenario, footprint: Footprint):
+    return GridSurvey(scenario)
+
+
+@register_policy("tomax", "follow the plume to the cell of highest expected concentration")
+def _tomax(scenario: Scenario, footprint: Footprint):
+    return PlumeFollower(footprint)
+
+
+@register_policy("random", "uniform over the available one-cell moves")
+def _random(scenario: Scenario, footprint: Footprint):
+    return RandomWalk()
+
+
+@register_policy("optimal", "the path of most information about the flux (dynamic program)")
+def _optimal(scenario: Scenario, footprint: Footprint):
+    return InformationOptimal(scenario, footprint)

@@ -29,13 +29,16 @@ from typing import Callable
 import numpy as np
 from numba import njit
 
-from fluxpilot.env.dynamics import ACTIONS, DX, DY, SamplingDynamics, available_actions
-from fluxpilot.env.rewards import get_reward
+from fluxpilot.agents.base import BasePolicy
 from fluxpilot.config.scenario import Scenario
+from fluxpilot.env.dynamics import Observation, SamplingDynamics
+from fluxpilot.env.rewards import get_reward
+from fluxpilot.model.grid import (ACTIONS, available_actions, available_at, moved_at,
+                                  pick_available_at)
 
-__all__ = ["DEFAULT_FINAL_EPSILON", "QLearningConfig", "TrainingInterrupted", "TrainingState",
-           "decay_reaching", "epsilon_at",
-           "greedy_action", "greedy_path", "new_q_table", "new_training", "train"]
+__all__ = ["DEFAULT_FINAL_EPSILON", "QLearningConfig", "QTablePolicy", "TrainingInterrupted",
+           "TrainingState", "decay_reaching", "epsilon_at", "greedy_action", "greedy_path",
+           "new_q_table", "new_training", "train"]
 
 DEFAULT_FINAL_EPSILON = 0.1
 """By default epsilon decays to this value at the last training episode."""
@@ -116,24 +119,11 @@ def new_q_table(nx: int, ny: int, horizon: int) -> np.ndarray:
 
 
 @njit(inline="always")
-def _available(x, y, a, nx, ny):
-    if a == 0:
-        return x < nx - 1
-    if a == 1:
-        return x > 0
-    if a == 2:
-        return y < ny - 1
-    if a == 3:
-        return y > 0
-    return True
-
-
-@njit(inline="always")
 def _greedy(q, x, y, t, nx, ny):
     best = -1
     best_v = -np.inf
     for a in range(5):  # strictly larger wins, so ties go to the lowest index
-        if _available(x, y, a, nx, ny) and (best < 0 or q[x, y, t, a] > best_v):
+        if available_at(x, y, a, nx, ny) and (best < 0 or q[x, y, t, a] > best_v):
             best = a
             best_v = q[x, y, t, a]
     return best
@@ -154,17 +144,7 @@ def _select_actions(q, x, y, t, epsilon, u_explore, u_pick, nx, ny, out):
     """
     for f in range(x.shape[0]):
         if u_explore[f] < epsilon[f]:
-            n_avail = 0
-            for a in range(5):
-                if _available(x[f], y[f], a, nx, ny):
-                    n_avail += 1
-            pick = int(u_pick[f] * n_avail)
-            for a in range(5):
-                if _available(x[f], y[f], a, nx, ny):
-                    if pick == 0:
-                        out[f] = a
-                        break
-                    pick -= 1
+            out[f] = pick_available_at(x[f], y[f], nx, ny, u_pick[f])
         else:
             out[f] = _greedy(q, x[f], y[f], t[f], nx, ny)
 
@@ -185,7 +165,7 @@ def _update(q, x, y, t, a, r, x2, y2, lr, gamma, nx, ny, horizon, sums, counts):
         if t2 < horizon - 1:  # the terminal state's values are 0 by definition
             best = -np.inf
             for b in range(5):
-                if _available(x2[f], y2[f], b, nx, ny) and q[x2[f], y2[f], t2, b] > best:
+                if available_at(x2[f], y2[f], b, nx, ny) and q[x2[f], y2[f], t2, b] > best:
                     best = q[x2[f], y2[f], t2, b]
             target += gamma * best
         sums[x[f], y[f], a[f]] += target
@@ -214,10 +194,27 @@ def greedy_path(q: np.ndarray, start) -> tuple[list[tuple[int, int]], list[str]]
     cells, actions = [(x, y)], []
     for t in range(horizon - 1):
         a = int(greedy_action(q, x, y, t)[0])
-        x, y = x + int(DX[a]), y + int(DY[a])
+        x, y = moved_at(x, y, a)
         cells.append((x, y))
         actions.append(ACTIONS[a])
     return cells, actions
+
+
+class QTablePolicy(BasePolicy):
+    """Greedy on a Q-table (ties to the lowest action index): the trained tabular policy.
+
+    Parameters
+    ----------
+    q : ndarray, shape (nx, ny, T, 5)
+    name : str
+    """
+
+    def __init__(self, q: np.ndarray, name: str = "qlearning"):
+        self.q = np.ascontiguousarray(q, dtype=float)
+        self.name = name
+
+    def act(self, observation: Observation, action_mask, rng):
+        return greedy_action(self.q, observation.x, observation.y, observation.t)
 
 
 @dataclass

@@ -53,15 +53,18 @@ def _format_table(field: np.ndarray) -> str:
 
 @command("field")
 def cmd_field(args) -> int:
-    from fluxpilot.model import plume
-    from fluxpilot.config.scenario import load_scenario
+    from fluxpilot.config.toml import load_scenario
+    from fluxpilot.model.footprint import build_footprint
+    from fluxpilot.model.grid import source_cell
 
     scenario = load_scenario(args.scenario)
     flux = scenario.evaluation.flux if args.flux is None else args.flux
-    field = plume.concentration_field(scenario, flux)
+    footprint = build_footprint(scenario)
+    field = footprint.field(flux)
     if args.plot:
         from fluxpilot.viz.figures import field_figure, save_figure
-        save_figure(field_figure(scenario, flux), args.plot, force=args.force)
+        save_figure(field_figure(scenario, flux, footprint=footprint), args.plot,
+                    force=args.force)
     if args.json:
         print(json.dumps({"flux": flux, "field_ppm": field.tolist()}))
     else:
@@ -70,7 +73,7 @@ def cmd_field(args) -> int:
         print(f"scenario {scenario.name}: noise-free {scenario.gas.name} concentration [ppm] at "
               f"z = {g.altitude_m:g} m for a source flux of {flux:g} mg m^-2 s^-1")
         print(f"cells of {g.cell_size_m:g} m; cell (x, y) is centred at ((x+0.5), (y+0.5)) x "
-              f"{g.cell_size_m:g} m; source in cell {scenario.source_cell}")
+              f"{g.cell_size_m:g} m; source in cell {source_cell(scenario)}")
         print(_format_table(field))
         print(f"peak {field[i, j]:.1f} ppm in cell ({i}, {j}); background "
               f"{scenario.weather.background_ppm:g} ppm; observation noise sd "
@@ -82,7 +85,7 @@ def cmd_field(args) -> int:
 
 @command("scenario")
 def cmd_scenario(args) -> int:
-    from fluxpilot.config.scenario import load_scenario, scenario_to_toml
+    from fluxpilot.config.toml import load_scenario, scenario_to_toml
 
     print(scenario_to_toml(load_scenario(args.scenario)), end="")
     return 0
@@ -90,6 +93,36 @@ def cmd_scenario(args) -> int:
 
 def _format_path(path) -> str:
     return " ".join(f"({x},{y})" for x, y in path)
+
+
+def resolve_policy_arg(spec: str, scenario_file: str | None):
+    """The policy a POLICY argument names, on ``--scenario`` (or the run's own scenario)."""
+    from fluxpilot.config.toml import load_scenario
+    from fluxpilot.experiments.policies import resolve_policy
+
+    scenario = None if scenario_file is None else load_scenario(scenario_file)
+    return resolve_policy(spec, scenario)
+
+
+def action_names(cells) -> list[str]:
+    """Name of the action between consecutive cells: a move, or ``transit`` to a far cell."""
+    from fluxpilot.model.grid import ACTIONS, DX, DY
+
+    names = []
+    for (x0, y0), (x1, y1) in zip(cells[:-1], cells[1:]):
+        d = (x1 - x0, y1 - y0)
+        names.append(next((ACTIONS[a] for a in range(5) if (DX[a], DY[a]) == d), "transit"))
+    return names
+
+
+def policy_path(resolved, start, seed: int = 0) -> list[tuple[int, int]]:
+    """Cells of one flight of the policy from ``start`` at the scenario's evaluation flux."""
+    from fluxpilot.env.dynamics import SamplingDynamics
+    from fluxpilot.experiments.evaluation import rollout
+
+    dyn = SamplingDynamics(resolved.scenario, reward=None, footprint=resolved.footprint)
+    return rollout(resolved.policy, dyn, start, flux=resolved.scenario.evaluation.flux,
+                   rng=np.random.default_rng(seed))
 
 
 def _train_config(args, base=None):
@@ -116,8 +149,8 @@ def cmd_train(args) -> int:
     from fluxpilot.experiments.progress import Progress, format_duration
     from fluxpilot.agents.qlearning import TrainingInterrupted
     from fluxpilot.env.rewards import get_reward
+    from fluxpilot.config.toml import load_scenario
     from fluxpilot.experiments.runs import RunFolder, run_training
-    from fluxpilot.config.scenario import load_scenario
 
     if args.resume and args.force:
         raise FluxpilotError("--resume and --force exclude each other")
@@ -173,30 +206,33 @@ def cmd_train(args) -> int:
 
 @command("policy")
 def cmd_policy(args) -> int:
-    from fluxpilot.agents.qlearning import greedy_path
-    from fluxpilot.experiments.runs import load_run
     from fluxpilot.config.scenario import resolve_start
 
-    run = load_run(args.run)
-    start = resolve_start(run.scenario, args.start)
-    cells, actions = greedy_path(run.q, start)
+    resolved = resolve_policy_arg(args.policy, args.scenario)
+    s, policy = resolved.scenario, resolved.policy
+    start = resolve_start(s, args.start)
+    cells = policy_path(resolved, start, args.seed)
+    actions = action_names(cells)
+    what = "path" if policy.deterministic else "one sampled path"
     if args.plot:
         from fluxpilot.viz.figures import path_figure, save_figure
-        save_figure(path_figure(run.scenario, {f"{args.start} {start}": cells},
-                                title=f"greedy path of {run.name} ({run.config.reward})"),
+        save_figure(path_figure(s, {f"{args.start} {start}": cells},
+                                title=f"{what} of {policy.name}", footprint=resolved.footprint),
                     args.plot, force=args.force)
     if args.json:
-        print(json.dumps({"run": str(run.path), "reward": run.config.reward,
-                          "start": list(start), "path": [list(c) for c in cells],
-                          "actions": actions}))
+        out = {"policy": policy.name, "start": list(start), "deterministic": policy.deterministic,
+               "path": [list(c) for c in cells], "actions": actions}
+        if resolved.run is not None:
+            out.update(run=str(resolved.run.path), agent=resolved.run.agent,
+                       reward=getattr(resolved.run.config, "reward", None))
+        print(json.dumps(out))
         return 0
-    from fluxpilot.model import plume
-    field = plume.concentration_field(run.scenario, run.scenario.evaluation.flux)
-    print(f"greedy path of {run.path} (reward {run.config.reward}) from {args.start} {start}:")
-    print(f"  obs  0: cell {cells[0]}  {field[cells[0]]:7.1f} ppm at "
-          f"{run.scenario.evaluation.flux:g} mg m^-2 s^-1")
+    flux = s.evaluation.flux
+    field = resolved.footprint.field(flux)
+    print(f"{what} of {policy.name} from {args.start} {start}:")
+    print(f"  obs  0: cell {cells[0]}  {field[cells[0]]:7.1f} ppm at {flux:g} mg m^-2 s^-1")
     for t, (a, c) in enumerate(zip(actions, cells[1:]), start=1):
-        print(f"  obs {t:2d}: {a:>5} -> cell {c}  {field[c]:7.1f} ppm")
+        print(f"  obs {t:2d}: {a:>7} -> cell {c}  {field[c]:7.1f} ppm")
     if args.plot:
         print(f"wrote {args.plot}")
     return 0
@@ -204,18 +240,18 @@ def cmd_policy(args) -> int:
 
 @command("evaluate")
 def cmd_evaluate(args) -> int:
+    from fluxpilot.config.scenario import resolve_start
+    from fluxpilot.env.dynamics import SamplingDynamics
     from fluxpilot.experiments.evaluation import evaluate
-    from fluxpilot.agents.baselines import get_policy
-    from fluxpilot.config.scenario import load_scenario, resolve_start
 
-    scenario = None if args.scenario is None else load_scenario(args.scenario)
-    policy = get_policy(args.policy, scenario)
-    s = policy.scenario
+    resolved = resolve_policy_arg(args.policy, args.scenario)
+    s = resolved.scenario
     start = resolve_start(s, args.start)
     start_name = args.start if args.start in s.starts else None
     flights = s.evaluation.flights if args.flights is None else args.flights
     flux = s.evaluation.flux if args.flux is None else args.flux
-    res = evaluate(policy, start, flights=flights, flux=flux,
+    dyn = SamplingDynamics(s, reward=None, footprint=resolved.footprint)
+    res = evaluate(resolved.policy, dyn, start, flights=flights, flux=flux,
                    rng=np.random.default_rng(args.seed), start_name=start_name)
     if args.json:
         print(json.dumps(res.to_dict()))
@@ -231,7 +267,7 @@ def cmd_evaluate(args) -> int:
     if res.path is not None:
         print(f"  path: {_format_path(res.path)}")
     else:
-        print("  path: random (different for every flight)")
+        print("  path: different for every flight")
     return 0
 
 
@@ -244,7 +280,10 @@ def cmd_reproduce(args) -> int:
 
     from fluxpilot.agents.qlearning import TrainingInterrupted
 
-    settings = ReproduceSettings.quick(args.seed) if args.quick else ReproduceSettings(seed=args.seed)
+    from fluxpilot.agents.qlearning import QLearningConfig
+
+    settings = (ReproduceSettings.quick(args.seed) if args.quick
+                else ReproduceSettings(QLearningConfig(seed=args.seed)))
     out = Path(args.out)
     try:
         data = reproduce(out, settings=settings, force=args.force, show_progress=not args.quiet)
@@ -285,6 +324,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("scenario", help="print the fully resolved scenario as TOML")
     _add_scenario(p)
 
+    from fluxpilot.agents import POLICIES
     from fluxpilot.agents.qlearning import DEFAULT_FINAL_EPSILON
     from fluxpilot.env.rewards import REWARDS
     p = sub.add_parser("train", help="learn a flight path by tabular Q-learning",
@@ -309,17 +349,26 @@ def build_parser() -> argparse.ArgumentParser:
                    help="episodes between checkpoints (default 100,000)")
     p.add_argument("--quiet", action="store_true", help="no progress output")
 
-    p = sub.add_parser("policy", help="print or plot the greedy path of a trained run")
-    p.add_argument("run", metavar="RUN", help="run folder written by `fluxpilot train`")
+    policy_help = ("a run folder written by `fluxpilot train`, path:FILE (a plan or cells "
+                   "x,y;x,y;...), or a baseline: " + ", ".join(POLICIES))
+    p = sub.add_parser("policy", help="print or plot the path a policy flies from a start",
+                       description="The observation cells of one flight of POLICY from START "
+                       "(for a policy that acts on the cell and time only, its path whatever "
+                       "the noise), at the scenario's evaluation flux.")
+    p.add_argument("policy", metavar="POLICY", help=policy_help)
     p.add_argument("--start", required=True,
                    help="named start (upwind, crosswind, downwind) or cell indices X,Y")
+    _add_scenario(p)
+    p.add_argument("--seed", type=_seed, default=0,
+                   help="random seed of the simulated flight (default 0)")
     p.add_argument("--json", action="store_true", help="print the path as JSON")
     p.add_argument("--plot", metavar="FILE.png", help="draw the path over the field")
     p.add_argument("--force", action="store_true", help="overwrite an existing output file")
 
-    p = sub.add_parser("evaluate", help="score a policy by the CRPS of many simulated flights")
-    p.add_argument("policy", metavar="POLICY",
-                   help="a run folder, or a baseline: grid, tomax, random, optimal")
+    p = sub.add_parser("evaluate", help="score a policy by the CRPS of many simulated flights",
+                       description="Fly many flights of POLICY closed loop and score their "
+                       "flux posteriors by CRPS.")
+    p.add_argument("policy", metavar="POLICY", help=policy_help)
     p.add_argument("--start", required=True,
                    help="named start (upwind, crosswind, downwind) or cell indices X,Y")
     _add_scenario(p)

@@ -4,8 +4,7 @@
 the ``command`` decorator of :mod:`fluxpilot.cli.main`, which turns every
 :class:`~fluxpilot.errors.FluxpilotError` into a one-line message and exit status 2. Every
 output is checked for writability before any work and written atomically; an existing one
-is kept unless ``--force``. The numerics are in :mod:`fluxpilot.survey.field`, the file formats in
-:mod:`fluxpilot.survey.logs`.
+is kept unless ``--force``. The numerics and formats are in :mod:`fluxpilot.survey`.
 """
 
 from __future__ import annotations
@@ -15,6 +14,7 @@ import math
 
 import numpy as np
 
+from fluxpilot.model.grid import source_cell
 from fluxpilot.cli.argtypes import positive_float as _positive_float
 from fluxpilot.cli.argtypes import seed as _seed
 
@@ -41,22 +41,19 @@ def _cell(c) -> str:
 # -- simulate ------------------------------------------------------------------------------
 
 def cmd_simulate(args) -> int:
-    from fluxpilot.survey.field import simulate_log
-    from fluxpilot.survey.logs import write_log
+    from fluxpilot.cli.main import policy_path, resolve_policy_arg
+    from fluxpilot.config.scenario import resolve_start
     from fluxpilot.files import check_writable
-    from fluxpilot.agents.baselines import get_policy
-    from fluxpilot.config.scenario import load_scenario, resolve_start
+    from fluxpilot.survey.logs import write_log
+    from fluxpilot.survey.simulate import simulate_log
 
-    scenario = None if args.scenario is None else load_scenario(args.scenario)
-    policy = get_policy(args.policy, scenario)
-    s = policy.scenario
+    resolved = resolve_policy_arg(args.policy, args.scenario)
+    s, policy = resolved.scenario, resolved.policy
     start = resolve_start(s, args.start)
     check_writable(args.out, force=args.force)
-    rng = np.random.default_rng(args.seed)
-    cells = policy.path(start)
-    if cells is None:
-        cells = policy.random_paths(start, 1, rng)[0]
-    log = simulate_log(cells, s, flux=args.flux, rng=rng)
+    cells = policy_path(resolved, start, args.seed)
+    log = simulate_log(cells, s, resolved.footprint, flux=args.flux,
+                       rng=np.random.default_rng(args.seed))
     write_log(args.out, log, force=args.force)
     sensor = s.sensor
     print(f"simulated {policy.name} from {args.start} {start} over scenario {s.name} at a true "
@@ -71,7 +68,7 @@ def cmd_simulate(args) -> int:
 def _infer_json(args, s, obs, res) -> dict:
     t = res.tonnes_per_year_per_flux
     return {"log": args.log, "scenario": s.name, "readings": res.readings,
-            "observations": res.observations, "source_cell": list(s.source_cell),
+            "observations": res.observations, "source_cell": list(source_cell(s)),
             "cell_area_m2": s.grid.cell_size_m ** 2, "unit": "mg m^-2 s^-1",
             "mass_unit": f"t {s.gas.name} per year", "t_per_year_per_unit_flux": t,
             "enkf": res.enkf.as_dict(t), "exact": res.exact.as_dict(t),
@@ -85,7 +82,7 @@ def _infer_text(args, s, res) -> str:
     g, a = s.grid, s.assimilation
     lines = [f"{args.log}: {res.readings} readings averaged into {res.observations} "
              f"observations; scenario {s.name}",
-             f"source cell {s.source_cell} of {g.cell_size_m:g} m x {g.cell_size_m:g} m; prior "
+             f"source cell {source_cell(s)} of {g.cell_size_m:g} m x {g.cell_size_m:g} m; prior "
              f"median {s.prior.median:g} mg m^-2 s^-1, geometric sd {s.prior.geometric_sd:.3g}; "
              f"ES-MDA {a.members} members x {a.iterations} iterations",
              f"{'':29}{'median':>10}{'mean':>11}   90% credible interval"]
@@ -100,21 +97,24 @@ def _infer_text(args, s, res) -> str:
 
 
 def cmd_infer(args) -> int:
-    from fluxpilot.survey.field import infer_flux
-    from fluxpilot.survey.logs import group_readings, read_log
+    from fluxpilot.config.toml import load_scenario
     from fluxpilot.files import check_writable
-    from fluxpilot.config.scenario import load_scenario
+    from fluxpilot.model.footprint import build_footprint
+    from fluxpilot.survey.infer import infer_flux
+    from fluxpilot.survey.logs import group_readings, read_log
 
     s = load_scenario(args.scenario)
     if args.plot:
         check_writable(args.plot, force=args.force)
     log = read_log(args.log, s)
-    obs = group_readings(log, s)
-    res = infer_flux(obs, s, rng=np.random.default_rng(INFER_SEED))
+    footprint = build_footprint(s)
+    obs = group_readings(log, s, footprint)
+    res = infer_flux(obs, s, rng=np.random.default_rng(INFER_SEED), sequential=args.sequential)
     if args.plot:
         from fluxpilot.viz.figures import save_figure
         from fluxpilot.viz.survey import inference_figure
-        save_figure(inference_figure(s, obs, res), args.plot, force=args.force)
+        save_figure(inference_figure(s, obs, res, footprint=footprint), args.plot,
+                    force=args.force)
     if args.json:
         print(json.dumps(_infer_json(args, s, obs, res)))
         return 0
@@ -127,31 +127,32 @@ def cmd_infer(args) -> int:
 # -- plan ----------------------------------------------------------------------------------
 
 def cmd_plan(args) -> int:
-    from fluxpilot.errors import ScenarioError
-    from fluxpilot.survey.field import flight_plan
-    from fluxpilot.survey.logs import format_plan_csv, plan_geojson
-    from fluxpilot.files import check_writable, write_text
-    from fluxpilot.agents.qlearning import greedy_path
-    from fluxpilot.experiments.runs import load_run
+    from fluxpilot.cli.main import policy_path, resolve_policy_arg
     from fluxpilot.config.scenario import resolve_start
+    from fluxpilot.errors import ScenarioError
+    from fluxpilot.files import check_writable, write_text
+    from fluxpilot.survey.plans import flight_plan, format_plan_csv, plan_geojson
 
-    run = load_run(args.run)
-    s = run.scenario
+    resolved = resolve_policy_arg(args.policy, args.scenario)
+    s, policy = resolved.scenario, resolved.policy
     start = resolve_start(s, args.start)
     if args.format == "geojson" and not s.site.has_origin:
+        where = (f"the run's scenario ({args.policy}/scenario.toml)" if resolved.run is not None
+                 else f"the scenario {s.name!r}")
         raise ScenarioError("site.origin_lat_deg", None, "--format geojson needs longitude and "
-                            f"latitude, and the run's scenario ({args.run}/scenario.toml) has no "
-                            "site origin: train with a scenario that has [site] origin_lat_deg "
-                            "and origin_lon_deg, or use --format csv (metres)")
+                            f"latitude, and {where} has no site origin: use a scenario that has "
+                            "[site] origin_lat_deg and origin_lon_deg, or --format csv (metres)")
     if args.out:
         check_writable(args.out, force=args.force)
-    cells, _ = greedy_path(run.q, start)
+    cells = policy_path(resolved, start)
     plan = flight_plan(cells, s)
     if args.format == "geojson":
-        text = json.dumps(plan_geojson(plan, {
-            "run": str(args.run), "reward": run.config.reward, "start": args.start,
-            "start_cell": list(start), "scenario": s.name, "speed_m_s": s.flight.speed_m_s,
-            "hover_s_per_observation": s.sensor.sampling_time_s}), indent=1) + "\n"
+        props = {"policy": policy.name, "start": args.start, "start_cell": list(start),
+                 "scenario": s.name, "speed_m_s": s.flight.speed_m_s,
+                 "hover_s_per_observation": s.sensor.sampling_time_s}
+        if resolved.run is not None:
+            props.update(run=str(args.policy), reward=getattr(resolved.run.config, "reward", None))
+        text = json.dumps(plan_geojson(plan, props), indent=1) + "\n"
     else:
         text = format_plan_csv(plan)
     if not args.out:
@@ -159,7 +160,7 @@ def cmd_plan(args) -> int:
         return 0
     write_text(args.out, text, force=args.force)
     total = plan.arrival_s[-1] + plan.hover_s[-1]
-    print(f"flight plan of {args.run} from {args.start} {start}: {len(plan)} waypoints, "
+    print(f"flight plan of {args.policy} from {args.start} {start}: {len(plan)} waypoints, "
           f"{int(plan.observations.sum())} observations, {total / 60:.1f} min -> {args.out}")
     return 0
 
@@ -167,15 +168,25 @@ def cmd_plan(args) -> int:
 # -- next ----------------------------------------------------------------------------------
 
 def cmd_next(args) -> int:
-    from fluxpilot.survey.field import next_step
+    from fluxpilot.cli.main import resolve_policy_arg
     from fluxpilot.survey.logs import group_readings, read_log
-    from fluxpilot.experiments.runs import load_run
+    from fluxpilot.survey.plans import next_step
 
-    run = load_run(args.run)
-    s = run.scenario
-    obs = group_readings(read_log(args.log, s), s)
-    st = next_step(run.q, obs, s)
+    resolved = resolve_policy_arg(args.policy, args.scenario)
+    s = resolved.scenario
+    obs = group_readings(read_log(args.log, s), s, resolved.footprint)
+    st = next_step(resolved.policy, obs, s, rng=np.random.default_rng(INFER_SEED))
     per = s.sensor.samples_per_observation
+    if args.json:
+        print(json.dumps({
+            "log": args.log, "policy": resolved.policy.name, "readings": int(obs.readings.sum()),
+            "observations": st.observations, "budget": st.budget, "cell": list(st.cell),
+            "readings_missing": st.readings_missing,
+            "wait_s": st.readings_missing * s.sensor.sample_interval_s, "done": st.done,
+            "action": st.action, "next_cell": None if st.next_cell is None else list(st.next_cell),
+            "x_m": st.x_m, "y_m": st.y_m, "z_m": st.z_m, "lon": st.lon, "lat": st.lat,
+            "transit_s": st.transit_s, "hover_s": st.hover_s}))
+        return 0
     print(f"{args.log}: {int(obs.readings.sum())} readings, {st.observations} of {st.budget} "
           f"observations so far; the drone is at cell {_cell(st.cell)}")
     if st.readings_missing:
@@ -206,17 +217,19 @@ def add_commands(sub, command) -> None:
     command : callable(name) -> decorator
         Registers a handler ``f(args) -> exit status`` under a command name.
     """
+    from fluxpilot.agents import POLICIES
+
     start_help = "named start of the scenario (upwind, crosswind, downwind) or cell indices X,Y"
     scenario_help = "scenario file overriding the built-in paper scenario (default: paper)"
+    policy_help = ("a run folder written by `fluxpilot train`, path:FILE (a plan or cells "
+                   "x,y;x,y;...), or a baseline: " + ", ".join(POLICIES))
 
     p = sub.add_parser("simulate", help="fly a policy over the plume and write its raw readings",
                        description="Simulate a flight of POLICY over the scenario's plume and "
                        "write its raw sensor readings (samples_per_observation per location "
                        "at 1 / sample_interval_s Hz, 12 at 0.1 Hz in the paper) as a flight log "
                        "CSV.")
-    p.add_argument("policy", metavar="POLICY",
-                   help="a run folder written by `fluxpilot train`, or a baseline: grid, tomax, "
-                   "random, optimal")
+    p.add_argument("policy", metavar="POLICY", help=policy_help)
     p.add_argument("--start", required=True, metavar="NAME|X,Y", help=start_help)
     p.add_argument("--flux", type=_positive_float, required=True, metavar="F",
                    help="true source flux in mg m^-2 s^-1")
@@ -234,16 +247,20 @@ def add_commands(sub, command) -> None:
     p.add_argument("log", metavar="LOG.csv", help="flight log (see the README's Field use)")
     p.add_argument("--scenario", metavar="FILE.toml", default=None, help=scenario_help)
     p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.add_argument("--sequential", action="store_true",
+                   help="ES-MDA one observation at a time in flight order (the paper's scheme; "
+                   "matches the exact posterior's width) instead of all at once")
     p.add_argument("--plot", metavar="FILE.png",
                    help="draw prior vs posterior and the flight over the field")
     p.add_argument("--force", action="store_true", help="overwrite an existing output file")
     command("infer")(cmd_infer)
 
-    p = sub.add_parser("plan", help="write the waypoints of a trained run's flight",
-                       description="Waypoints of the run's greedy path from START with arrival "
+    p = sub.add_parser("plan", help="write the waypoints of a policy's flight",
+                       description="Waypoints of the path POLICY flies from START, with arrival "
                        "and hover times: CSV in metres (and lon/lat when the scenario has a "
                        "site origin) or GeoJSON.")
-    p.add_argument("run", metavar="RUN", help="run folder written by `fluxpilot train`")
+    p.add_argument("policy", metavar="POLICY", help=policy_help)
+    p.add_argument("--scenario", metavar="FILE.toml", default=None, help=scenario_help)
     p.add_argument("--start", required=True, metavar="NAME|X,Y", help=start_help)
     p.add_argument("--format", choices=("csv", "geojson"), default="csv",
                    help="csv (default) or geojson (needs the scenario's site origin)")
@@ -252,10 +269,12 @@ def add_commands(sub, command) -> None:
     command("plan")(cmd_plan)
 
     p = sub.add_parser("next", help="the next waypoint of an ongoing flight",
-                       description="From a partial flight log (the drone's position and the "
-                       "number of observations so far), print the next waypoint of the run's "
-                       "greedy policy.")
-    p.add_argument("run", metavar="RUN", help="run folder written by `fluxpilot train`")
+                       description="From a partial flight log (the drone's position, the "
+                       "observations so far and the belief they give), print the next waypoint "
+                       "of POLICY.")
+    p.add_argument("policy", metavar="POLICY", help=policy_help)
     p.add_argument("--log", required=True, metavar="LOG.csv", help="the flight's log so far")
+    p.add_argument("--scenario", metavar="FILE.toml", default=None, help=scenario_help)
+    p.add_argument("--json", action="store_true", help="print the next waypoint as JSON")
     command("next")(cmd_next)
 

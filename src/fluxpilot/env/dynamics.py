@@ -1,53 +1,29 @@
-"""The drone-sampling environment: dynamics written once, for a batch of flights.
+"""The drone-sampling dynamics, written once for a batch of flights.
 
 :class:`SamplingDynamics` moves a batch of flights, takes one noisy observation per flight,
 assimilates it with the batched ES-MDA kernel and scores the new belief with a named reward.
-A single flight is a batch of one: :class:`DroneFluxEnv` (Gymnasium ``Env``) and
-:class:`DroneFluxVectorEnv` (Gymnasium ``VectorEnv``) are thin views of the same dynamics, and
-the Q-learner drives the dynamics directly.
+A single flight is a batch of one: the Gymnasium views (:mod:`fluxpilot.env.gym`), the
+learners and the closed-loop evaluation all go through :meth:`SamplingDynamics.step`, the one
+way into the dynamics.
 
-Registered as ``fluxpilot/DroneFlux-v0`` on ``import fluxpilot``;
-``gymnasium.make_vec("fluxpilot/DroneFlux-v0", num_envs=N)`` returns the native batched
-:class:`DroneFluxVectorEnv`.
+A policy sees an :class:`Observation` of each flight: where it is, how many observations it
+has taken, and its belief; never the true flux.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-import gymnasium as gym
 import numpy as np
-from gymnasium import spaces
-from gymnasium.vector import AutoresetMode, VectorEnv
-from gymnasium.vector.utils import batch_space
 
-from fluxpilot.inference import assimilation
-from fluxpilot.model import plume
-from fluxpilot.model import sensing
+from fluxpilot.config.scenario import PAPER, Scenario
 from fluxpilot.env.rewards import Belief, get_reward
-from fluxpilot.config.scenario import PAPER, Scenario, load_scenario, resolve_start
+from fluxpilot.inference import esmda
+from fluxpilot.model import grid as moves
+from fluxpilot.model import sensing
+from fluxpilot.model.footprint import Footprint, build_footprint
 
-__all__ = ["ACTIONS", "DX", "DY", "DroneFluxEnv", "DroneFluxVectorEnv", "Flights",
-           "SamplingDynamics", "available_actions", "edge_cells"]
-
-ACTIONS = ("+x", "-x", "+y", "-y", "hover")
-"""Action names by index: 0 +x, 1 -x, 2 +y, 3 -y, 4 hover."""
-DX = np.array([1, -1, 0, 0, 0], dtype=np.int64)
-DY = np.array([0, 0, 1, -1, 0], dtype=np.int64)
-
-
-def available_actions(x, y, nx: int, ny: int) -> np.ndarray:
-    """Which actions keep each flight on the grid, shape (flights, 5) bool (hover always)."""
-    x = np.asarray(x)
-    y = np.asarray(y)
-    return np.stack([x < nx - 1, x > 0, y < ny - 1, y > 0, np.ones_like(x, dtype=bool)], axis=-1)
-
-
-def edge_cells(nx: int, ny: int) -> np.ndarray:
-    """The cells on the grid's border, shape (n, 2), in row-major order (36 on 10 x 10)."""
-    i, j = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")
-    edge = (i == 0) | (i == nx - 1) | (j == 0) | (j == ny - 1)
-    return np.stack([i[edge], j[edge]], axis=1)
+__all__ = ["Flights", "Observation", "SamplingDynamics"]
 
 
 @dataclass
@@ -89,6 +65,43 @@ class Flights:
         for name in self.__dataclass_fields__:
             getattr(self, name)[mask] = getattr(other, name)
 
+    def select(self, mask: np.ndarray) -> "Flights":
+        """A copy of the flights selected by ``mask``."""
+        return Flights(**{k: getattr(self, k)[mask] for k in self.__dataclass_fields__})
+
+
+@dataclass(frozen=True)
+class Observation:
+    """What a policy may see of a batch of flights (views into the state; do not modify).
+
+    Attributes
+    ----------
+    x, y, t : ndarray (flights,) int64
+        Cell and observation index (0 after the first observation).
+    horizon : int
+        Observations per flight; a flight with ``t = horizon - 1`` has ended.
+    log_flux : ndarray (flights, members)
+        The belief: ensemble of ln(flux), flux in mg m^-2 s^-1.
+    mean, sd : ndarray (flights,)
+        Its normal fit.
+    prior_mean, prior_sd : ndarray (flights,)
+        The normal fit of the flight's prior.
+    """
+
+    x: np.ndarray
+    y: np.ndarray
+    t: np.ndarray
+    horizon: int
+    log_flux: np.ndarray
+    mean: np.ndarray
+    sd: np.ndarray
+    prior_mean: np.ndarray
+    prior_sd: np.ndarray
+
+    @property
+    def size(self) -> int:
+        return int(self.x.shape[0])
+
 
 class SamplingDynamics:
     """Batched dynamics of drone flights over one scenario.
@@ -99,27 +112,37 @@ class SamplingDynamics:
         Site, weather, sensor, prior, assimilation and flight budget.
     reward : str or None
         Name of a reward in :data:`fluxpilot.env.rewards.REWARDS`, or ``None`` to compute none.
+    footprint : Footprint, optional
+        The scenario's plume operator, if the caller has built it already (it is built here
+        otherwise: once, for every flight of every batch).
 
     Notes
     -----
-    An action that would leave the grid is not available; the learners never choose one. When
-    a caller passes one anyway the drone stays in its cell (it hovers), as Gymnasium's Taxi
-    treats a move into a wall; ``available_actions`` gives the mask.
+    Actions are those of :mod:`fluxpilot.model.grid`: the five moves, and transits to any
+    cell. A move that would leave the grid is not available; the learners never choose one.
+    When a caller passes one anyway the drone stays in its cell (it hovers), as Gymnasium's
+    Taxi treats a move into a wall; :meth:`action_mask` gives the mask.
     """
 
-    def __init__(self, scenario: Scenario = PAPER, reward: str | None = "crps"):
+    def __init__(self, scenario: Scenario = PAPER, reward: str | None = "crps", *,
+                 footprint: Footprint | None = None):
         self.scenario = scenario
         self.reward = None if reward is None else get_reward(reward)
         g = scenario.grid
         self.nx, self.ny = g.nx, g.ny
         self.horizon = scenario.flight.observations          # observations per flight
-        self.footprint = np.ascontiguousarray(plume.unit_footprint(scenario))
+        self.footprint = build_footprint(scenario) if footprint is None else footprint
+        if self.footprint.shape != (self.nx, self.ny):
+            raise ValueError(f"the footprint is shaped {self.footprint.shape}, the scenario's "
+                             f"grid ({self.nx}, {self.ny})")
+        self._k = self.footprint.of(0)
         self.background = scenario.weather.background_ppm
         self.obs_sd = scenario.sensor.observation_sd_ppm
         self.obs_var = self.obs_sd**2
         a = scenario.assimilation
         self.members, self.iterations, self.alpha = a.members, a.iterations, a.alpha
-        self.edges = edge_cells(self.nx, self.ny)
+        self.edges = moves.edge_cells(self.nx, self.ny)
+        self.n_actions = moves.N_MOVES + self.nx * self.ny   # moves, then a transit per cell
 
     # -- reset -------------------------------------------------------------------------------
     def reset(self, flights: int, rng: np.random.Generator, *, start=None, flux=None) -> Flights:
@@ -149,7 +172,7 @@ class SamplingDynamics:
         else:
             true_flux = np.broadcast_to(np.asarray(flux, dtype=float), (n,)).copy()
         p = self.scenario.prior
-        u = assimilation.prior_log_ensemble(p.median, p.geometric_sd, n, self.members, rng)
+        u = esmda.prior_log_ensemble(p.median, p.geometric_sd, n, self.members, rng)
         prior_mean, prior_sd = u.mean(axis=1), u.std(axis=1)
         state = Flights(x=cells[:, 0].copy(), y=cells[:, 1].copy(), t=np.zeros(n, np.int64),
                         log_flux=u, mean=prior_mean, sd=prior_sd, prior_mean=prior_mean,
@@ -157,10 +180,42 @@ class SamplingDynamics:
         self._observe(state, rng)
         return state
 
-    # -- step --------------------------------------------------------------------------------
+    # -- what a policy sees ------------------------------------------------------------------
+    def observation(self, state: Flights) -> Observation:
+        """The policy's view of ``state`` (no copies, no truth)."""
+        return Observation(state.x, state.y, state.t, self.horizon, state.log_flux, state.mean,
+                           state.sd, state.prior_mean, state.prior_sd)
+
     def action_mask(self, state: Flights) -> np.ndarray:
-        """Available actions of every flight, shape (flights, 5) bool."""
-        return available_actions(state.x, state.y, self.nx, self.ny)
+        """Available moves of every flight, shape (flights, 5) bool."""
+        return moves.available_actions(state.x, state.y, self.nx, self.ny)
+
+    # -- step --------------------------------------------------------------------------------
+    def destinations(self, state: Flights, actions) -> tuple[np.ndarray, np.ndarray]:
+        """Cells the actions lead to: moves (unavailable ones hover) and transits.
+
+        Raises
+        ------
+        ValueError
+            An action outside ``0 .. n_actions - 1`` or a batch of the wrong shape.
+        """
+        a = np.asarray(actions)
+        if a.shape != (state.size,) or not np.issubdtype(a.dtype, np.integer):
+            raise ValueError(f"`actions` must be integers shaped ({state.size},), got "
+                             f"{a.dtype} {a.shape}")
+        a = a.astype(np.int64, copy=False)
+        if np.any((a < 0) | (a >= self.n_actions)):
+            raise ValueError("actions must be 0-4 (" + ", ".join(
+                f"{i} {n}" for i, n in enumerate(moves.ACTIONS)) + f") or transits "
+                f"{moves.N_MOVES}-{self.n_actions - 1} (model.grid.transit_action)")
+        transit = moves.is_transit(a)
+        m = np.where(transit, moves.HOVER, a)
+        ok = self.action_mask(state)[np.arange(state.size), m]
+        x, y = moves.move(state.x, state.y, np.where(ok, m, moves.HOVER))
+        if transit.any():
+            tx, ty = moves.transit_target(a, self.ny)
+            x, y = np.where(transit, tx, x), np.where(transit, ty, y)
+        return x, y
 
     def step(self, state: Flights, actions, rng: np.random.Generator) -> np.ndarray | None:
         """Move, observe, assimilate; return the reward of every flight (or None).
@@ -168,28 +223,9 @@ class SamplingDynamics:
         ``state`` is updated in place. Flights already at the last observation must be reset
         first.
         """
-        a = np.asarray(actions, dtype=np.int64)
-        if a.shape != (state.size,):
-            raise ValueError(f"`actions` must be shaped ({state.size},), got {a.shape}")
-        if np.any((a < 0) | (a > 4)):
-            raise ValueError("actions must be integers 0-4 (" + ", ".join(
-                f"{i} {n}" for i, n in enumerate(ACTIONS)) + ")")
-        ok = self.action_mask(state)[np.arange(state.size), a]
-        a = np.where(ok, a, 4)
-        return self.observe_at(state, state.x + DX[a], state.y + DY[a], rng)
-
-    def observe_at(self, state: Flights, x, y, rng: np.random.Generator) -> np.ndarray | None:
-        """Take the next observation of every flight at cells (x, y), wherever they are.
-
-        :meth:`step` is this after a one-cell move; evaluation uses it directly for paths
-        whose observation points are not adjacent (the grid survey). Returns the reward.
-        """
-        x = np.broadcast_to(np.asarray(x, dtype=np.int64), (state.size,))
-        y = np.broadcast_to(np.asarray(y, dtype=np.int64), (state.size,))
-        if np.any((x < 0) | (x >= self.nx) | (y < 0) | (y >= self.ny)):
-            raise ValueError(f"observation cells must lie in the {self.nx} x {self.ny} grid")
         if np.any(state.t >= self.horizon - 1):
             raise ValueError("a flight has taken all its observations; reset it first")
+        x, y = self.destinations(state, actions)
         state.x[:] = x
         state.y[:] = y
         state.t += 1
@@ -205,188 +241,10 @@ class SamplingDynamics:
         return state.t >= self.horizon - 1
 
     def _observe(self, state: Flights, rng: np.random.Generator) -> None:
-        k = self.footprint[state.x, state.y]
+        k = self._k[state.x, state.y]
         c = sensing.observe(state.true_flux, k, background_ppm=self.background,
                             sd_ppm=self.obs_sd, rng=rng)
-        an = assimilation.esmda_update(state.log_flux, c, k, background_ppm=self.background,
-                                       obs_var=self.obs_var, iterations=self.iterations,
-                                       alpha=self.alpha, rng=rng, out=state.log_flux)
+        an = esmda.esmda_update(state.log_flux, c, k, background_ppm=self.background,
+                                obs_var=self.obs_var, iterations=self.iterations,
+                                alpha=self.alpha, rng=rng, out=state.log_flux)
         state.mean, state.sd = an.mean, an.sd
-
-
-# ---------------------------------------------------------------------------------------------
-# Gymnasium views of the dynamics
-
-
-def _scenario_arg(scenario) -> Scenario:
-    if isinstance(scenario, Scenario):
-        return scenario
-    return load_scenario(scenario)
-
-
-def _start_arg(scenario: Scenario, start):
-    if start is None:
-        return None
-    if isinstance(start, str):
-        return resolve_start(scenario, start)
-    x, y = (int(v) for v in start)
-    return resolve_start(scenario, f"{x},{y}")
-
-
-def _info(dyn: SamplingDynamics, state: Flights) -> dict:
-    return {"action_mask": dyn.action_mask(state).astype(np.int8),
-            "flux_median": np.exp(state.mean), "log_flux_sd": state.sd.copy(),
-            "true_flux": state.true_flux.copy()}
-
-
-class _FlightsView:
-    """What both Gymnasium views share: the dynamics, the configured start and flux."""
-
-    def _configure(self, scenario, reward: str, start, flux) -> tuple[spaces.Space, spaces.Space]:
-        self.scenario = _scenario_arg(scenario)
-        self.dynamics = SamplingDynamics(self.scenario, reward)
-        self._start = _start_arg(self.scenario, start)
-        self._flux = flux
-        self._state: Flights | None = None
-        d = self.dynamics
-        return spaces.Discrete(5), spaces.MultiDiscrete([d.nx, d.ny, d.horizon])
-
-    def _new_flights(self, n: int, options: dict) -> Flights:
-        start = _start_arg(self.scenario, options["start"]) if "start" in options else self._start
-        return self.dynamics.reset(n, self.np_random, start=start,
-                                   flux=options.get("flux", self._flux))
-
-    def _obs(self) -> np.ndarray:
-        s = self._state
-        return np.stack([s.x, s.y, s.t], axis=-1).astype(np.int64)
-
-
-class DroneFluxEnv(_FlightsView, gym.Env):
-    """A drone samples a CO2 plume to estimate the source flux (one flight).
-
-    ## Description
-    Each flight takes ``observations`` (16) noisy concentration observations: the first at the
-    start cell, then one after each move. Every observation is assimilated into a lognormal
-    flux belief by ES-MDA; the reward scores the belief after each move.
-
-    ## Action Space
-    ``Discrete(5)``: 0 move +x, 1 move -x, 2 move +y, 3 move -y, 4 hover. Moves off the grid
-    are not available; ``info["action_mask"]`` marks the available ones (1). A masked action
-    leaves the drone where it is.
-
-    ## Observation Space
-    ``MultiDiscrete([nx, ny, observations])``:
-
-    | index | meaning | range |
-    |---|---|---|
-    | 0 | cell x | 0 .. nx-1 |
-    | 1 | cell y | 0 .. ny-1 |
-    | 2 | t, observations taken minus one | 0 .. observations-1 |
-
-    ## Rewards
-    By name (``reward=``): ``crps`` (-CRPS against the true flux, mg m^-2 s^-1), ``kl``
-    (KL of the posterior from the episode's initial prior), ``entropy`` (-entropy of the
-    lognormal fit), ``kl-step`` (KL from the belief before the observation).
-
-    ## Starting State
-    A start cell uniform over the edge cells (or ``start=`` / ``options={"start": ...}``), a
-    true flux uniform on the scenario's training range (or ``flux=``), a fresh prior ensemble,
-    and the first observation at the start cell already assimilated (no reward for it).
-
-    ## Episode End
-    Terminated when t = observations - 1 (15 moves); never truncated.
-
-    ## Arguments
-    ``scenario`` (Scenario, TOML path or None for the paper's), ``reward`` (str), ``start``
-    (name, (x, y) or None), ``flux`` (float or None).
-
-    ## Version History
-    * v0: the experiment of van Hove et al. (2023).
-    """
-
-    metadata = {"render_modes": []}
-
-    def __init__(self, scenario=None, reward: str = "crps", start=None, flux=None):
-        self.action_space, self.observation_space = self._configure(scenario, reward, start, flux)
-
-    def reset(self, *, seed: int | None = None, options: dict | None = None):
-        super().reset(seed=seed)
-        self._state = self._new_flights(1, options or {})
-        return self._obs()[0], {k: v[0] for k, v in _info(self.dynamics, self._state).items()}
-
-    def step(self, action):
-        if self._state is None:
-            raise RuntimeError("call reset() before step()")
-        if not self.action_space.contains(action):
-            raise ValueError(f"action must be an int in 0-4, got {action!r}")
-        if self.dynamics.terminated(self._state)[0]:
-            raise RuntimeError("the flight has ended; call reset()")
-        r = self.dynamics.step(self._state, np.array([int(action)]), self.np_random)
-        reward = 0.0 if r is None else float(r[0])
-        terminated = bool(self.dynamics.terminated(self._state)[0])
-        info = {k: v[0] for k, v in _info(self.dynamics, self._state).items()}
-        return self._obs()[0], reward, terminated, False, info
-
-
-class DroneFluxVectorEnv(_FlightsView, VectorEnv):
-    """``num_envs`` flights stepping together on the batched dynamics (no loop over flights).
-
-    Same spaces, rewards and episodes as :class:`DroneFluxEnv`, batched. Autoreset mode
-    ``NEXT_STEP``: the step after a flight's last observation resets it (its action is
-    ignored) and returns its first observation with reward 0. ``reset(options={"reset_mask":
-    mask})`` resets only the flights selected.
-    """
-
-    metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": []}
-
-    def __init__(self, num_envs: int = 1, scenario=None, reward: str = "crps", start=None,
-                 flux=None):
-        if int(num_envs) < 1:
-            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
-        self.num_envs = int(num_envs)
-        self.single_action_space, self.single_observation_space = self._configure(
-            scenario, reward, start, flux)
-        self.action_space = batch_space(self.single_action_space, self.num_envs)
-        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
-        self._autoreset = np.zeros(self.num_envs, dtype=bool)
-
-    def reset(self, *, seed=None, options: dict | None = None):
-        super().reset(seed=seed)
-        options = dict(options or {})
-        mask = options.pop("reset_mask", None)
-        if mask is None or self._state is None:
-            self._state = self._new_flights(self.num_envs, options)
-            self._autoreset[:] = False
-        else:
-            mask = np.asarray(mask, dtype=bool)
-            if mask.shape != (self.num_envs,):
-                raise ValueError(f"reset_mask must be shaped ({self.num_envs},)")
-            if mask.any():
-                self._state.assign(mask, self._new_flights(int(mask.sum()), options))
-            self._autoreset[mask] = False
-        return self._obs(), _info(self.dynamics, self._state)
-
-    def step(self, actions):
-        if self._state is None:
-            raise RuntimeError("call reset() before step()")
-        actions = np.asarray(actions, dtype=np.int64).reshape(self.num_envs)
-        rewards = np.zeros(self.num_envs)
-        reset_now = self._autoreset.copy()
-        if reset_now.any():
-            self._state.assign(reset_now, self._new_flights(int(reset_now.sum()), {}))
-        stepping = ~reset_now
-        if stepping.all():
-            r = self.dynamics.step(self._state, actions, self.np_random)
-            if r is not None:
-                rewards[:] = r
-        elif stepping.any():
-            sub = Flights(**{k: getattr(self._state, k)[stepping]
-                             for k in self._state.__dataclass_fields__})
-            r = self.dynamics.step(sub, actions[stepping], self.np_random)
-            self._state.assign(stepping, sub)
-            if r is not None:
-                rewards[stepping] = r
-        terminated = self.dynamics.terminated(self._state) & stepping
-        self._autoreset = terminated.copy()
-        truncated = np.zeros(self.num_envs, dtype=bool)
-        return self._obs(), rewards, terminated, truncated, _info(self.dynamics, self._state)

@@ -1,1 +1,12 @@
-"""TODO"""
+"""Experiments: run folders, closed-loop evaluation, the paper's reproduction, progress.
+
+Holds :mod:`~fluxpilot.experiments.runs` (run folders of any agent kind: write, resume, load),
+:mod:`~fluxpilot.experiments.policies` (a policy from a name, a path or a run folder),
+:mod:`~fluxpilot.experiments.evaluation` (closed-loop evaluation through the dynamics' step),
+:mod:`~fluxpilot.experiments.vanhove2023` (the reproduction of van Hove, Aalstad & Pirk 2023,
+named after the paper) and :mod:`~fluxpilot.experiments.progress` (progress bars).
+
+May import: :mod:`fluxpilot.viz`, :mod:`fluxpilot.survey`, :mod:`fluxpilot.agents`,
+:mod:`fluxpilot.env`, :mod:`fluxpilot.inference`, :mod:`fluxpilot.model`,
+:mod:`fluxpilot.config`, :mod:`fluxpilot.files`, :mod:`fluxpilot.errors`. Not the command line.
+"""

@@ -1,7 +1,10 @@
-"""Evaluation of a policy: many flights with a known true flux, scored by CRPS.
+"""Closed-loop evaluation of a policy: many flights with a known true flux, scored by CRPS.
 
-Flights are batched exactly like training (:class:`~fluxpilot.env.dynamics.SamplingDynamics`): all
-flights of an evaluation step together, each with its own prior draw and observation noise.
+Every flight is flown through the one way into the dynamics: the policy sees each flight's
+:class:`~fluxpilot.env.dynamics.Observation`, acts, and
+:meth:`~fluxpilot.env.dynamics.SamplingDynamics.step` moves, observes and assimilates
+(Stable-Baselines3's ``evaluate_policy`` pattern, batched). All flights of a batch step
+together, each with its own prior draw and observation noise, exactly as in training.
 """
 
 from __future__ import annotations
@@ -10,11 +13,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from fluxpilot.env.dynamics import SamplingDynamics
-from fluxpilot.agents.baselines import Policy
+from fluxpilot.agents.base import Policy
+from fluxpilot.env.dynamics import Flights, SamplingDynamics
 from fluxpilot.inference.scores import crps_ensemble_from_log
 
-__all__ = ["EvaluationResult", "evaluate"]
+__all__ = ["EvaluationResult", "evaluate", "rollout"]
 
 
 @dataclass(frozen=True)
@@ -22,6 +25,8 @@ class EvaluationResult:
     """Scores of ``flights`` flights of one policy from one start.
 
     ``crps`` is in mg m^-2 s^-1; ``crps_by_step[t]`` is the mean CRPS after observation t+1.
+    ``path`` is the cells of the observations when every flight flew the same path (a
+    deterministic policy), else ``None``.
     """
 
     policy: str
@@ -52,14 +57,36 @@ class EvaluationResult:
                 "path": None if self.path is None else [list(c) for c in self.path]}
 
 
-def evaluate(policy: Policy, start, *, flights: int = 5000, flux: float = 250.0,
-             rng: np.random.Generator, start_name: str | None = None,
+def _fly(policy: Policy, dyn: SamplingDynamics, starts: np.ndarray, flux, rng,
+         on_step=None) -> tuple[Flights, np.ndarray]:
+    """Fly one batch closed loop; ``on_step(state)`` after every observation. Returns the
+    final state and the cells of every observation, shape (flights, T, 2)."""
+    n = len(starts)
+    first = policy.reset(starts)
+    state = dyn.reset(n, rng, start=first, flux=flux)
+    cells = np.empty((n, dyn.horizon, 2), dtype=np.int64)
+    cells[:, 0, 0], cells[:, 0, 1] = state.x, state.y
+    if on_step is not None:
+        on_step(state)
+    for t in range(1, dyn.horizon):
+        actions = policy.act(dyn.observation(state), dyn.action_mask(state), rng)
+        dyn.step(state, actions, rng)
+        cells[:, t, 0], cells[:, t, 1] = state.x, state.y
+        if on_step is not None:
+            on_step(state)
+    return state, cells
+
+
+def evaluate(policy: Policy, dynamics: SamplingDynamics, start, *, flights: int = 5000,
+             flux: float = 250.0, rng: np.random.Generator, start_name: str | None = None,
              batch: int = 8192) -> EvaluationResult:
     """Fly ``flights`` flights of ``policy`` from ``start`` with true flux ``flux``.
 
     Parameters
     ----------
     policy : Policy
+    dynamics : SamplingDynamics
+        The scenario's dynamics (its reward is not used).
     start : (int, int)
         Start cell.
     flights : int
@@ -71,32 +98,45 @@ def evaluate(policy: Policy, start, *, flights: int = 5000, flux: float = 250.0,
         Flights stepping together (memory bound only; results do not depend on it beyond
         the random streams).
     """
-    scenario = policy.scenario
-    dyn = SamplingDynamics(scenario, reward=None)
-    T = dyn.horizon
+    T = dynamics.horizon
     start = (int(start[0]), int(start[1]))
-    path = policy.path(start)
     crps_sum = np.zeros(T)
     final, rmse, lm, ls = [], [], [], []
+    first, same = None, True
+    step = [0]
+
+    def score(state):
+        c = crps_ensemble_from_log(state.log_flux, flux)
+        crps_sum[step[0]] += c.sum()
+        step[0] += 1
+        score.last = c
+
     done = 0
     while done < flights:
         n = min(batch, flights - done)
-        cells = (np.broadcast_to(np.asarray(path, dtype=np.int64), (n, T, 2)) if path is not None
-                 else policy.random_paths(start, n, rng))
-        state = dyn.reset(n, rng, start=cells[:, 0], flux=flux)
-        c = crps_ensemble_from_log(state.log_flux, flux)
-        crps_sum[0] += c.sum()
-        for t in range(1, T):
-            dyn.observe_at(state, cells[:, t, 0], cells[:, t, 1], rng)
-            c = crps_ensemble_from_log(state.log_flux, flux)
-            crps_sum[t] += c.sum()
-        final.append(c)
+        step[0] = 0
+        state, cells = _fly(policy, dynamics, np.tile(start, (n, 1)), flux, rng, score)
+        final.append(score.last)
         rmse.append(np.sqrt(np.mean((np.exp(state.log_flux) - flux) ** 2, axis=1)))
         lm.append(state.mean.copy())
         ls.append(state.sd.copy())
+        first = cells[0] if first is None else first
+        same = same and bool(np.all(cells == first))
         done += n
+    path = [(int(x), int(y)) for x, y in first] if same else None
     return EvaluationResult(policy=policy.name, start=start, start_name=start_name,
                             flights=int(flights), flux=float(flux),
                             final_crps=np.concatenate(final), crps_by_step=crps_sum / flights,
                             final_rmse=np.concatenate(rmse), final_log_mean=np.concatenate(lm),
                             final_log_sd=np.concatenate(ls), path=path)
+
+
+def rollout(policy: Policy, dynamics: SamplingDynamics, start, *, flux: float,
+            rng: np.random.Generator) -> list[tuple[int, int]]:
+    """The observation cells of one simulated flight of ``policy`` from ``start``.
+
+    For a policy that acts on the cell and time only (every baseline but ``random``, a
+    Q-table) this is its path whatever the noise; otherwise one sample of it.
+    """
+    _, cells = _fly(policy, dynamics, np.array([[int(start[0]), int(start[1])]]), flux, rng)
+    return [(int(x), int(y)) for x, y in cells[0]]

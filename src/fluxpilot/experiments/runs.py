@@ -3,10 +3,14 @@
 A run folder holds::
 
     scenario.toml        the fully resolved scenario
-    run.json             reward, seed, batch, episodes, epsilon schedule, versions, timings, status
-    q_table.npz          q: (nx, ny, T, 5) float64, NaN for moves off the grid
+    run.json             agent kind, reward, seed, hyperparameters, versions, timings, status
+    q_table.npz          q: (nx, ny, T, 5) float64, NaN for moves off the grid (qlearning)
     learning_curve.npz   returns: (episodes,) float64, the sum of rewards of every episode
     checkpoint.npz       the latest resumable state (table, returns, RNG state) while training
+
+``run.json`` names the agent kind (``"agent": "qlearning"``); :func:`load_run` dispatches on
+it through :data:`AGENT_KINDS`, so a new kind of agent is one more entry. A folder written
+before the field existed (fluxpilot 0.1, ``format`` 1) is a Q-learning run.
 
 Every file is written atomically; arrays are read with ``allow_pickle=False``.
 """
@@ -24,16 +28,21 @@ from pathlib import Path
 
 import numpy as np
 
+from fluxpilot.agents.base import Policy
+from fluxpilot.agents.qlearning import (QLearningConfig, QTablePolicy, TrainingInterrupted,
+                                        TrainingState, greedy_path, train)
+from fluxpilot.config.scenario import Scenario
+from fluxpilot.config.toml import load_scenario, scenario_to_toml
 from fluxpilot.errors import InputFileError, ScenarioError
-from fluxpilot.files import OutputExistsError, load_npz, read_json, write_json, write_npz, write_text
 from fluxpilot.experiments.progress import Progress
-from fluxpilot.agents.qlearning import (QLearningConfig, TrainingInterrupted, TrainingState, greedy_path,
-                                 train)
-from fluxpilot.config.scenario import Scenario, load_scenario, scenario_to_toml
+from fluxpilot.files import OutputExistsError, load_npz, read_json, write_json, write_npz, write_text
+from fluxpilot.model.footprint import Footprint
 
-__all__ = ["Run", "RunFolder", "load_run", "peak_rss_mb", "run_training", "utc_now", "versions"]
+__all__ = ["AGENT_KINDS", "AgentKind", "Run", "RunFolder", "load_run", "peak_rss_mb",
+           "run_training", "utc_now", "versions"]
 
-RUN_FORMAT = 1
+RUN_FORMAT = 2
+"""2: run.json names its agent kind. 1 (fluxpilot 0.1): Q-learning runs without the field."""
 _BIT_GENERATORS = ("PCG64", "PCG64DXSM", "Philox", "SFC64", "MT19937")
 _FILES = ("scenario.toml", "run.json", "q_table.npz", "learning_curve.npz", "checkpoint.npz")
 
@@ -99,6 +108,7 @@ class RunFolder:
         write_text(self.file("scenario.toml"), scenario_to_toml(scenario), force=True)
         info = {
             "format": RUN_FORMAT,
+            "agent": "qlearning",
             "status": status,
             "reward": config.reward,
             "seed": config.seed,
@@ -156,17 +166,41 @@ class RunFolder:
 
 @dataclass(frozen=True)
 class Run:
-    """A completed training, loaded from its folder."""
+    """A completed training, loaded from its folder.
+
+    Attributes
+    ----------
+    path : Path
+    scenario : Scenario
+    agent : str
+        The agent kind (a key of :data:`AGENT_KINDS`).
+    config : object
+        The agent's typed configuration (e.g. :class:`QLearningConfig`).
+    arrays : dict of str to ndarray
+        The trained parameters (``{"q": ...}`` for Q-learning), checked against the scenario.
+    info : dict
+        The content of run.json.
+    """
 
     path: Path
     scenario: Scenario
-    config: QLearningConfig
-    q: np.ndarray
+    agent: str
+    config: object
+    arrays: dict
     info: dict
 
     @property
     def name(self) -> str:
         return self.path.name
+
+    @property
+    def label(self) -> str:
+        """Short name for tables and legends: the agent and its reward, e.g. ``rl-kl``."""
+        return AGENT_KINDS[self.agent].label(self)
+
+    def policy(self, footprint: Footprint | None = None) -> Policy:
+        """The trained policy (greedy, for a Q-table)."""
+        return AGENT_KINDS[self.agent].policy(self, footprint)
 
     def learning_curve(self) -> np.ndarray:
         """Sum of rewards of every episode, shape (episodes,)."""
@@ -176,26 +210,22 @@ class Run:
         return z["returns"]
 
 
-def load_run(path: str | Path) -> Run:
-    """Load a completed run folder; anything that is not one raises :class:`InputFileError`."""
-    p = Path(path)
-    if not p.is_dir():
-        raise InputFileError(f"{p}: not a run folder (no such folder)")
-    missing = [n for n in ("run.json", "scenario.toml", "q_table.npz") if not (p / n).exists()]
-    if missing:
-        hint = ""
-        if (p / "checkpoint.npz").exists():
-            hint = "; its training did not finish: continue it with `fluxpilot train --resume`"
-        raise InputFileError(f"{p}: not a complete fluxpilot run folder (missing "
-                             f"{', '.join(missing)}){hint}")
-    info = read_json(p / "run.json")
-    if not isinstance(info, dict) or "config" not in info:
-        raise InputFileError(f"{p / 'run.json'}: not a fluxpilot run.json (no 'config')")
+@dataclass(frozen=True)
+class AgentKind:
+    """How to load one kind of trained agent from its run folder.
+
+    ``load(path, info, scenario) -> (config, arrays)`` reads and checks its files;
+    ``policy(run, footprint)`` builds the acting policy; ``label(run)`` names it.
+    """
+
+    name: str
+    load: object
+    policy: object
+    label: object
+
+
+def _load_qlearning(p: Path, info: dict, scenario: Scenario):
     config = _config_from(info["config"], str(p / "run.json"))
-    try:
-        scenario = load_scenario(p / "scenario.toml")
-    except ScenarioError as exc:
-        raise InputFileError(f"{p}: its scenario.toml is invalid: {exc}") from None
     z = load_npz(p / "q_table.npz")
     q = z.get("q")
     g = scenario.grid
@@ -203,7 +233,50 @@ def load_run(path: str | Path) -> Run:
     if q is None or q.shape != expected or not np.issubdtype(q.dtype, np.floating):
         raise InputFileError(f"{p / 'q_table.npz'}: expected a float array 'q' shaped "
                              f"{expected}, got {None if q is None else (q.shape, str(q.dtype))}")
-    return Run(p, scenario, config, q.astype(float), info)
+    return config, {"q": q.astype(float)}
+
+
+AGENT_KINDS: dict[str, AgentKind] = {
+    "qlearning": AgentKind(
+        "qlearning", _load_qlearning,
+        policy=lambda run, footprint: QTablePolicy(run.arrays["q"], name=run.label),
+        label=lambda run: f"rl-{run.config.reward}"),
+}
+"""Agent kinds by the name run.json gives them."""
+
+
+def load_run(path: str | Path) -> Run:
+    """Load a completed run folder of any agent kind; anything that is not one raises
+    :class:`InputFileError`."""
+    p = Path(path)
+    if not p.is_dir():
+        raise InputFileError(f"{p}: not a run folder (no such folder)")
+    missing = [n for n in ("run.json", "scenario.toml") if not (p / n).exists()]
+    if missing:
+        raise InputFileError(f"{p}: not a complete fluxpilot run folder (missing "
+                             f"{', '.join(missing)})")
+    info = read_json(p / "run.json")
+    if not isinstance(info, dict) or "config" not in info:
+        raise InputFileError(f"{p / 'run.json'}: not a fluxpilot run.json (no 'config')")
+    agent = info.get("agent", "qlearning")   # format 1 runs predate the field
+    if agent not in AGENT_KINDS:
+        raise InputFileError(f"{p / 'run.json'}: agent = {str(agent)[:60]!r} is not a known "
+                             f"agent kind (known: {', '.join(AGENT_KINDS)})")
+    if info.get("status", "complete") != "complete":
+        hint = ""
+        if (p / "checkpoint.npz").exists():
+            hint = "; continue it with `fluxpilot train --resume --out " + str(p) + "`"
+        raise InputFileError(f"{p}: its training did not finish (status "
+                             f"{str(info.get('status'))[:40]!r}){hint}")
+    try:
+        scenario = load_scenario(p / "scenario.toml")
+    except ScenarioError as exc:
+        raise InputFileError(f"{p}: its scenario.toml is invalid: {exc}") from None
+    try:
+        config, arrays = AGENT_KINDS[agent].load(p, info, scenario)
+    except FileNotFoundError as exc:
+        raise InputFileError(f"{p}: not a complete run folder ({exc})") from None
+    return Run(p, scenario, agent, config, arrays, info)
 
 
 def run_training(folder: RunFolder, scenario: Scenario, config: QLearningConfig,

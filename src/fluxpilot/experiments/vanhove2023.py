@@ -18,22 +18,24 @@ import csv
 import io
 import math
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TextIO
 
 import numpy as np
 
-from fluxpilot.viz import figures
-from fluxpilot.model import plume
+from fluxpilot.agents import Policy, get_policy
+from fluxpilot.agents.qlearning import QLearningConfig
+from fluxpilot.config.scenario import PAPER, Scenario
+from fluxpilot.config.toml import scenario_to_toml
+from fluxpilot.env.dynamics import SamplingDynamics
 from fluxpilot.errors import InputFileError
 from fluxpilot.experiments.evaluation import EvaluationResult, evaluate
-from fluxpilot.files import OutputExistsError, write_json, write_text
-from fluxpilot.agents.baselines import Policy, get_policy
 from fluxpilot.experiments.progress import Progress, format_duration
-from fluxpilot.agents.qlearning import QLearningConfig
-from fluxpilot.experiments.runs import RunFolder, run_training, utc_now, versions
-from fluxpilot.config.scenario import PAPER, Scenario, scenario_to_toml
+from fluxpilot.experiments.runs import RunFolder, load_run, run_training, utc_now, versions
+from fluxpilot.files import OutputExistsError, write_json, write_text
+from fluxpilot.model.footprint import build_footprint
+from fluxpilot.viz import figures
 
 __all__ = ["PUBLISHED", "ReproduceSettings", "reproduce"]
 
@@ -66,27 +68,25 @@ START_ORDER = ("upwind", "downwind", "crosswind")  # the paper's column order
 
 @dataclass(frozen=True)
 class ReproduceSettings:
-    """Budget of a reproduction."""
+    """Budget of a reproduction: the training template and the flights per evaluation."""
 
-    episodes: int = 1_500_000
+    training: QLearningConfig = field(default_factory=QLearningConfig)
+    """Hyperparameters of the three trainings; each replaces only the reward."""
     flights: int = 5000
-    batch: int = 4096
-    seed: int = 0
-    epsilon_decay: float | None = None
-    """Default: the Q-learning default (epsilon 0.1 at the last episode)."""
+    """Flights per (policy, start) evaluation."""
+
+    @property
+    def seed(self) -> int:
+        return self.training.seed
 
     @classmethod
     def quick(cls, seed: int = 0) -> "ReproduceSettings":
         """100k episodes (batch 512, so that the table still gets ~200 updates) and 500
         flights per evaluation: under a minute."""
-        return cls(episodes=100_000, flights=500, batch=512, seed=seed)
+        return cls(QLearningConfig(episodes=100_000, batch=512, seed=seed), flights=500)
 
     def config(self, reward: str) -> QLearningConfig:
-        base = QLearningConfig(reward=reward, episodes=self.episodes, batch=self.batch,
-                               seed=self.seed)
-        if self.epsilon_decay is not None:
-            return replace(base, epsilon_decay=self.epsilon_decay)
-        return base
+        return replace(self.training, reward=reward)
 
 
 def _agreement(mean: float, sem: float, published: tuple[float, float]) -> tuple[bool, float]:
@@ -120,6 +120,8 @@ def reproduce(out, *, settings: ReproduceSettings | None = None, force: bool = F
     t_all = time.perf_counter()
     timings: dict[str, float] = {}
     started = utc_now()
+    footprint = build_footprint(scenario)              # once, for every consumer below
+    dynamics = SamplingDynamics(scenario, reward=None, footprint=footprint)
 
     # -- 1. train the three rewards -------------------------------------------------------------
     policies: dict[str, Policy] = {}
@@ -135,13 +137,13 @@ def reproduce(out, *, settings: ReproduceSettings | None = None, force: bool = F
         state, info = run_training(folder, scenario, cfg, progress=bar,
                                    command=f"fluxpilot reproduce (reward {reward})")
         timings[f"train_{reward}"] = round(time.perf_counter() - t0, 2)
-        policies[f"rl-{reward}"] = get_policy(str(folder.path))
+        policies[f"rl-{reward}"] = load_run(folder.path).policy(footprint)
         curves[LABELS[f"rl-{reward}"]] = state.returns
         train_info[f"rl-{reward}"] = {k: info[k] for k in ("episodes", "batch", "seed",
                                                           "epsilon", "wall_time_s",
                                                           "episodes_per_s", "peak_rss_mb")}
     for name in ("grid", "tomax", "optimal", "random"):
-        policies[name] = get_policy(name, scenario)
+        policies[name] = get_policy(name, scenario, footprint)
 
     # -- 2. evaluate every policy from every start -----------------------------------------------
     rng = np.random.default_rng(settings.seed)
@@ -152,7 +154,7 @@ def reproduce(out, *, settings: ReproduceSettings | None = None, force: bool = F
     results: dict[tuple[str, str], EvaluationResult] = {}
     flux = scenario.evaluation.flux
     for i, ((pname, sname), child) in enumerate(zip(jobs, children)):
-        results[(pname, sname)] = evaluate(policies[pname], scenario.starts[sname],
+        results[(pname, sname)] = evaluate(policies[pname], dynamics, scenario.starts[sname],
                                            flights=settings.flights, flux=flux, rng=child,
                                            start_name=sname)
         bar.update(i + 1)
@@ -174,11 +176,11 @@ def reproduce(out, *, settings: ReproduceSettings | None = None, force: bool = F
         fig = figures.reward_figure(
             scenario, f"{LABELS[pname]}: greedy paths at {flux:g} mg m$^{{-2}}$ s$^{{-1}}$",
             paths, grid_res.path, post, flux=flux,
-            grid_posterior=(grid_res.final_log_mean[:10], grid_res.final_log_sd[:10]))
+            grid_posterior=(grid_res.final_log_mean[:10], grid_res.final_log_sd[:10]),
+            footprint=footprint)
         fig_files[f"paths_{reward}"] = f"paths_{reward}.png"
         figures.save_figure(fig, out / fig_files[f"paths_{reward}"], force=True)
-    k = plume.unit_footprint(scenario)
-    hotspot = tuple(int(v) for v in np.unravel_index(int(np.argmax(k)), k.shape))
+    hotspot = footprint.hotspot()
     rows = [_row(r, pname, hotspot) for (pname, _), r in results.items()]
     figures.save_figure(figures.crps_by_step_figure(rows, list(START_ORDER)),
                         out / fig_files["crps_by_step"], force=True)
@@ -188,9 +190,9 @@ def reproduce(out, *, settings: ReproduceSettings | None = None, force: bool = F
     # -- 4. report -------------------------------------------------------------------------------
     data = {"scenario": _scenario_dict(scenario), "versions": versions(), "timings_s": timings,
             "hotspot_cell": list(hotspot),
-            "settings": {"episodes": settings.episodes, "flights": settings.flights,
-                         "batch": settings.batch, "seed": settings.seed,
-                         "quick": settings.episodes < 1_500_000},
+            "settings": {"episodes": settings.training.episodes, "flights": settings.flights,
+                         "batch": settings.training.batch, "seed": settings.seed,
+                         "quick": settings.training.episodes < 1_500_000},
             "training": train_info, "started": started, "finished": utc_now(), "rows": rows}
     write_text(out / "scenario.toml", scenario_to_toml(scenario), force=True)
     write_json(out / "results.json", data, force=True)

@@ -39,7 +39,7 @@ is cut into observations of at most ``sensor.samples_per_observation`` readings 
 paper), so a drone that hovers for three observations gives three. An observation is the
 inverse-variance weighted mean of its readings, with sd ``sensor_sd / sqrt(n)`` when the
 log has no ``sigma_ppm`` (``1 / sqrt(sum 1 / sigma_i^2)`` when it has). Its footprint is
-its cell's :func:`fluxpilot.model.plume.unit_footprint`, at the cell centre and the scenario's
+its cell's :class:`~fluxpilot.model.footprint.Footprint`, at the cell centre and the scenario's
 flight altitude, as in the paper (and as the flight plans and the learned policies assume).
 The plume model is not evaluated at the readings' exact positions: within metres of a
 ground-level source it diverges, and one stray GPS fix there would decide the estimate.
@@ -48,11 +48,7 @@ Every problem raises :class:`~fluxpilot.errors.InputFileError` naming the file, 
 the column, the value and what is allowed. Logs are written atomically
 (:func:`write_log`).
 
-Flight plans (:class:`FlightPlan`, made by :func:`fluxpilot.survey.field.flight_plan`) are written
-as CSV (:func:`format_plan_csv`) or GeoJSON (:func:`plan_geojson`).
 """
-
-from __future__ import annotations
 
 import csv
 import difflib
@@ -65,18 +61,16 @@ from pathlib import Path
 
 import numpy as np
 
-from fluxpilot.model import plume
+from fluxpilot.config.scenario import Scenario
 from fluxpilot.errors import InputFileError
 from fluxpilot.files import write_text
-from fluxpilot.config.scenario import Scenario, Site
+from fluxpilot.model.footprint import Footprint
+from fluxpilot.model.grid import cell_of
+from fluxpilot.survey.geo import lonlat_to_local
 
-__all__ = ["COLUMNS", "EARTH_RADIUS_M", "MAX_ALTITUDE_M", "MAX_PPM", "MIN_SIGMA_PPM",
-           "FlightLog", "FlightPlan", "Observations", "format_log", "format_plan_csv",
-           "group_readings", "local_to_lonlat", "lonlat_to_local", "parse_log", "plan_geojson",
-           "read_log", "write_log"]
+__all__ = ["COLUMNS", "MAX_ALTITUDE_M", "MAX_PPM", "MIN_SIGMA_PPM", "FlightLog", "Observations",
+           "format_log", "group_readings", "parse_log", "read_log", "write_log"]
 
-EARTH_RADIUS_M = 6_371_008.8
-"""Mean Earth radius (m, IUGG) of the local equirectangular projection."""
 MAX_PPM = 100_000.0
 """Highest concentration (ppm) a log may hold; 10 % by volume."""
 MIN_SIGMA_PPM = 0.001
@@ -88,50 +82,6 @@ COLUMNS = ("x_m", "y_m", "z_m", "lat", "lon", "alt_m", "co2_ppm", "time", "sigma
 """Every column name a log may have."""
 _METRES = ("x_m", "y_m", "z_m")
 _DEGREES = ("lat", "lon", "alt_m")
-
-
-def lonlat_to_local(lat, lon, site: Site) -> tuple[np.ndarray, np.ndarray]:
-    """Grid metres ``(x east, y north)`` of WGS84 points, about the site origin.
-
-    Local equirectangular projection (see the module notes); ``lon - lon0`` is wrapped into
-    [-180, 180) so a site on the antimeridian works.
-
-    Examples
-    --------
-    >>> site = Site(origin_lat_deg=60.0, origin_lon_deg=10.0)
-    >>> x, y = lonlat_to_local(60.001, 10.002, site)   # 0.001 degrees of latitude: 111.2 m
-    >>> round(float(x), 1), round(float(y), 1)
-    (111.2, 111.2)
-    """
-    _need_origin(site)
-    lat = np.asarray(lat, dtype=float)
-    dlon = (np.asarray(lon, dtype=float) - site.origin_lon_deg + 180.0) % 360.0 - 180.0
-    x = EARTH_RADIUS_M * math.cos(math.radians(site.origin_lat_deg)) * np.radians(dlon)
-    y = EARTH_RADIUS_M * np.radians(lat - site.origin_lat_deg)
-    return x, y
-
-
-def local_to_lonlat(x_m, y_m, site: Site) -> tuple[np.ndarray, np.ndarray]:
-    """WGS84 ``(lon, lat)`` in degrees of grid points (m); the inverse of :func:`lonlat_to_local`.
-
-    Examples
-    --------
-    >>> site = Site(origin_lat_deg=60.0, origin_lon_deg=10.0)
-    >>> lon, lat = local_to_lonlat(*lonlat_to_local(60.001, 10.002, site), site)
-    >>> round(float(lon), 9), round(float(lat), 9)
-    (10.002, 60.001)
-    """
-    _need_origin(site)
-    lat = site.origin_lat_deg + np.degrees(np.asarray(y_m, dtype=float) / EARTH_RADIUS_M)
-    dlon = np.degrees(np.asarray(x_m, dtype=float)
-                      / (EARTH_RADIUS_M * math.cos(math.radians(site.origin_lat_deg))))
-    lon = (site.origin_lon_deg + dlon + 180.0) % 360.0 - 180.0
-    return lon, lat
-
-
-def _need_origin(site: Site) -> None:
-    if not site.has_origin:
-        raise ValueError("the site has no origin (origin_lat_deg, origin_lon_deg)")
 
 
 @dataclass(frozen=True)
@@ -432,7 +382,7 @@ def read_log(path: str | os.PathLike, scenario: Scenario) -> FlightLog:
     return parse_log(text, scenario, name=shown)
 
 
-def group_readings(log: FlightLog, scenario: Scenario) -> Observations:
+def group_readings(log: FlightLog, scenario: Scenario, footprint: Footprint) -> Observations:
     """Average the readings of each waypoint visit into observations (module notes).
 
     Consecutive readings in the same grid cell form a visit, cut into observations of at
@@ -450,14 +400,14 @@ def group_readings(log: FlightLog, scenario: Scenario) -> Observations:
     >>> from fluxpilot.config.scenario import PAPER
     >>> log = parse_log("x_m,y_m,z_m,co2_ppm\\n" + "250,750,10,600\\n" * 12 +
     ...                 "350,750,10,410\\n", PAPER)
-    >>> obs = group_readings(log, PAPER)
+    >>> from fluxpilot.model.footprint import build_footprint
+    >>> obs = group_readings(log, PAPER, build_footprint(PAPER))
     >>> obs.cell.tolist(), obs.readings.tolist(), [round(float(s), 3) for s in obs.sd_ppm]
     ([[2, 7], [3, 7]], [12, 1], [8.66, 30.0])
     """
     g = scenario.grid
     n = len(log)
-    ci = np.minimum((log.x_m // g.cell_size_m).astype(np.int64), g.nx - 1)
-    cj = np.minimum((log.y_m // g.cell_size_m).astype(np.int64), g.ny - 1)
+    ci, cj = cell_of(log.x_m, log.y_m, cell_size_m=g.cell_size_m, nx=g.nx, ny=g.ny)
     sd = (np.full(n, scenario.sensor.noise_sd_ppm) if log.sigma_ppm is None
           else np.asarray(log.sigma_ppm, dtype=float))
     w = 1.0 / sd**2
@@ -480,7 +430,7 @@ def group_readings(log: FlightLog, scenario: Scenario) -> Observations:
         cell=cell,
         obs_ppm=np.bincount(obs, weights=w * log.co2_ppm, minlength=m) / sw,
         sd_ppm=1.0 / np.sqrt(sw),
-        footprint=plume.unit_footprint(scenario)[cell[:, 0], cell[:, 1]],
+        footprint=footprint.at(cell[:, 0], cell[:, 1]),
         readings=count.astype(np.int64),
         x_m=np.bincount(obs, weights=log.x_m, minlength=m) / count,
         y_m=np.bincount(obs, weights=log.y_m, minlength=m) / count,
@@ -516,95 +466,3 @@ def write_log(path: str | os.PathLike, log: FlightLog, *, force: bool = False) -
         ``path`` exists and ``force`` is false.
     """
     return write_text(path, format_log(log), force=force)
-
-
-@dataclass(frozen=True)
-class FlightPlan:
-    """Waypoints of a flight; consecutive observations in one cell share a waypoint.
-
-    All arrays are shaped (waypoints,) (``cell``: (waypoints, 2)).
-
-    Attributes
-    ----------
-    cell : ndarray of int
-        Grid cell ``(i, j)``.
-    x_m, y_m, z_m : ndarray
-        Cell centre (m, x east and y north of the grid corner) and the flight altitude.
-    arrival_s, hover_s : ndarray
-        Arrival time from the start (s) and the time to hover there (s).
-    observations : ndarray of int
-        Observations to take at the waypoint (``hover_s / sampling_time_s``).
-    lon, lat : ndarray or None
-        WGS84 degrees, when the scenario has a site origin.
-    """
-
-    cell: np.ndarray
-    x_m: np.ndarray
-    y_m: np.ndarray
-    z_m: np.ndarray
-    arrival_s: np.ndarray
-    hover_s: np.ndarray
-    observations: np.ndarray
-    lon: np.ndarray | None = None
-    lat: np.ndarray | None = None
-
-    def __len__(self) -> int:
-        return int(self.arrival_s.size)
-
-
-def format_plan_csv(plan: FlightPlan) -> str:
-    """A flight plan as CSV text, one row per waypoint.
-
-    Columns ``waypoint, cell_x, cell_y, x_m, y_m, z_m[, lon, lat], arrival_s, hover_s,
-    observations``: metres in the grid frame, WGS84 degrees when the plan has them, seconds
-    from the start of the flight.
-    """
-    geo = plan.lon is not None
-    cols = (["waypoint", "cell_x", "cell_y", "x_m", "y_m", "z_m"] + (["lon", "lat"] if geo else [])
-            + ["arrival_s", "hover_s", "observations"])
-    out = [",".join(cols)]
-    for w in range(len(plan)):
-        cells = [str(w), str(int(plan.cell[w, 0])), str(int(plan.cell[w, 1])),
-                 f"{plan.x_m[w]:.3f}", f"{plan.y_m[w]:.3f}", f"{plan.z_m[w]:.3f}"]
-        if geo:
-            cells += [f"{plan.lon[w]:.7f}", f"{plan.lat[w]:.7f}"]
-        cells += [f"{plan.arrival_s[w]:.1f}", f"{plan.hover_s[w]:.1f}",
-                  str(int(plan.observations[w]))]
-        out.append(",".join(cells))
-    return "\n".join(out) + "\n"
-
-
-def plan_geojson(plan: FlightPlan, properties: dict | None = None) -> dict:
-    """A flight plan as a GeoJSON (RFC 7946) FeatureCollection in WGS84 lon/lat.
-
-    The first feature is the path, a ``LineString`` through the waypoints (its properties:
-    ``properties`` plus the totals); then one ``Point`` per waypoint with ``index``,
-    ``cell``, ``x_m``, ``y_m``, ``z_m`` (height above ground), ``arrival_s``, ``hover_s`` and
-    ``observations``.
-
-    Raises
-    ------
-    ValueError
-        The plan has no lon/lat (the scenario has no site origin).
-    """
-    if plan.lon is None:
-        raise ValueError("the plan has no lon/lat: its scenario has no site origin")
-    coords = [[round(float(lo), 7), round(float(la), 7)] for lo, la in zip(plan.lon, plan.lat)]
-    line = coords if len(coords) > 1 else coords * 2   # a LineString needs two positions
-    total = float(plan.arrival_s[-1] + plan.hover_s[-1])
-    features = [{"type": "Feature", "geometry": {"type": "LineString", "coordinates": line},
-                 "properties": dict(properties or {}, waypoints=len(plan),
-                                    observations=int(plan.observations.sum()),
-                                    duration_s=round(total, 1))}]
-    for w in range(len(plan)):
-        features.append({"type": "Feature",
-                         "geometry": {"type": "Point", "coordinates": coords[w]},
-                         "properties": {"index": w,
-                                        "cell": [int(plan.cell[w, 0]), int(plan.cell[w, 1])],
-                                        "x_m": round(float(plan.x_m[w]), 3),
-                                        "y_m": round(float(plan.y_m[w]), 3),
-                                        "z_m": round(float(plan.z_m[w]), 3),
-                                        "arrival_s": round(float(plan.arrival_s[w]), 1),
-                                        "hover_s": round(float(plan.hover_s[w]), 1),
-                                        "observations": int(plan.observations[w])}})
-    return {"type": "FeatureCollection", "features": features}

@@ -12,9 +12,10 @@ import numpy as np
 from matplotlib.colors import LogNorm
 from matplotlib.figure import Figure
 
-from fluxpilot.model import plume
-from fluxpilot.files import atomic_path
 from fluxpilot.config.scenario import Scenario
+from fluxpilot.files import atomic_path
+from fluxpilot.model.footprint import Footprint, build_footprint, plume_parameters
+from fluxpilot.model.plume import concentration_ppm, flux_to_emission
 
 __all__ = ["crps_by_step_figure", "draw_field", "draw_path", "field_figure",
            "learning_curves_figure", "moving_average", "path_figure", "reward_figure",
@@ -35,20 +36,21 @@ def _fine_field(scenario: Scenario, flux: float, n: int = 300):
     x = np.linspace(0, g.nx * g.cell_size_m, n)
     y = np.linspace(0, g.ny * g.cell_size_m, n)
     X, Y = np.meshgrid(x, y, indexing="xy")
-    q = plume.flux_to_emission(flux, g.cell_size_m)
-    C = plume.concentration_ppm(q, X, Y, g.altitude_m, background_ppm=scenario.weather.background_ppm,
-                                **plume.plume_parameters(scenario))
+    q = flux_to_emission(flux, g.cell_size_m)
+    C = concentration_ppm(q, X, Y, g.altitude_m, background_ppm=scenario.weather.background_ppm,
+                          **plume_parameters(scenario))
     return X, Y, C
 
 
 def draw_field(ax, scenario: Scenario, flux: float, *, log: bool = False, colorbar: bool = True,
-               isoline: bool = True):
+               isoline: bool = True, footprint: Footprint | None = None):
     """Draw the noise-free field at ``flux`` (mg m^-2 s^-1) as cells on ``ax`` (axes in m).
 
     Marks the source with a cross and draws the isoline at background + observation noise sd.
+    ``footprint`` is the scenario's, if the caller has it (built here otherwise).
     """
     g = scenario.grid
-    field = plume.concentration_field(scenario, flux)
+    field = (build_footprint(scenario) if footprint is None else footprint).field(flux)
     xe = np.arange(g.nx + 1) * g.cell_size_m
     ye = np.arange(g.ny + 1) * g.cell_size_m
     bg = scenario.weather.background_ppm
@@ -91,24 +93,25 @@ def draw_path(ax, scenario: Scenario, cells: Sequence[Sequence[int]], *, colour:
         ax.plot(xy[:, 0], xy[:, 1], marker="o", color=colour, ms=4, ls="none")
 
 
-def field_figure(scenario: Scenario, flux: float) -> Figure:
+def field_figure(scenario: Scenario, flux: float, *, footprint: Footprint | None = None
+                 ) -> Figure:
     """Heatmap of the concentration field at ``flux`` with the source and the noise isoline."""
     fig = Figure(figsize=(6.4, 5.2), layout="constrained")
     ax = fig.add_subplot()
-    draw_field(ax, scenario, flux)
+    draw_field(ax, scenario, flux, footprint=footprint)
     ax.set_title(f"{scenario.name}: field at {flux:g} mg m$^{{-2}}$ s$^{{-1}}$, "
                  f"z = {scenario.grid.altitude_m:g} m")
     ax.legend(loc="upper right", fontsize=8)
     return fig
 
 
-def path_figure(scenario: Scenario, paths: dict, *, title: str = "", flux: float | None = None
-                ) -> Figure:
+def path_figure(scenario: Scenario, paths: dict, *, title: str = "", flux: float | None = None,
+                footprint: Footprint | None = None) -> Figure:
     """Paths (label -> list of cells) over the field at ``flux`` (default evaluation flux)."""
     flux = scenario.evaluation.flux if flux is None else flux
     fig = Figure(figsize=(6.4, 5.2), layout="constrained")
     ax = fig.add_subplot()
-    draw_field(ax, scenario, flux, log=True)
+    draw_field(ax, scenario, flux, log=True, footprint=footprint)
     for i, (label, cells) in enumerate(paths.items()):
         draw_path(ax, scenario, cells, colour=PATH_COLOURS[i % len(PATH_COLOURS)], label=label,
                   dots=True, offset=(i - (len(paths) - 1) / 2) * 0.06 * scenario.grid.cell_size_m)
@@ -158,7 +161,8 @@ def learning_curves_figure(curves: dict, *, window: int = 1000, points: int = 30
 
 
 def reward_figure(scenario: Scenario, title: str, paths: dict, grid_cells, posteriors: dict,
-                  *, flux: float, grid_posterior=None) -> Figure:
+                  *, flux: float, grid_posterior=None, footprint: Footprint | None = None
+                  ) -> Figure:
     """Left: field (log colours) with the paths from each start and the grid survey in grey.
     Right: prior, true flux and the lognormal fits of individual flights' final posteriors.
 
@@ -169,7 +173,7 @@ def reward_figure(scenario: Scenario, title: str, paths: dict, grid_cells, poste
 
     fig = Figure(figsize=(12.0, 4.8), layout="constrained")
     ax0, ax1 = fig.subplots(1, 2, width_ratios=[1.1, 1.0])
-    draw_field(ax0, scenario, flux, log=True)
+    draw_field(ax0, scenario, flux, log=True, footprint=footprint)
     gx = (np.asarray(grid_cells, dtype=float) + 0.5) * scenario.grid.cell_size_m
     ax0.plot(gx[:, 0], gx[:, 1], color="0.6", lw=1.2, label="grid path")
     ax0.plot(gx[:, 0], gx[:, 1], "o", color="0.5", ms=4)

@@ -10,16 +10,17 @@ from __future__ import annotations
 import numpy as np
 from matplotlib.figure import Figure
 
-from fluxpilot.survey.field import Inference
+from fluxpilot.survey.infer import Inference
 from fluxpilot.survey.logs import Observations
-from fluxpilot.viz.figures import PATH_COLOURS, draw_field
 from fluxpilot.config.scenario import Scenario
+from fluxpilot.model.footprint import Footprint
+from fluxpilot.viz.figures import PATH_COLOURS, draw_field
 
 __all__ = ["inference_figure"]
 
 
 def inference_figure(scenario: Scenario, obs: Observations, result: Inference, *,
-                     title: str = "") -> Figure:
+                     title: str = "", footprint: Footprint | None = None) -> Figure:
     """Left: the flight's observations over the field at the posterior median flux.
     Right: prior, exact posterior and ES-MDA ensemble of the flux, with their 90 % intervals.
 
@@ -37,7 +38,7 @@ def inference_figure(scenario: Scenario, obs: Observations, result: Inference, *
     ax0, ax1 = fig.subplots(1, 2, width_ratios=[1.1, 1.0])
 
     # -- the flight over the field
-    draw_field(ax0, scenario, result.exact.median, log=True)
+    draw_field(ax0, scenario, result.exact.median, log=True, footprint=footprint)
     excess = np.asarray(obs.obs_ppm) - scenario.weather.background_ppm
     ax0.plot(obs.x_m, obs.y_m, color="0.25", lw=1.0, alpha=0.8, label="flight")
     sc = ax0.scatter(obs.x_m, obs.y_m, c=excess, cmap="viridis", s=36, edgecolors="black",

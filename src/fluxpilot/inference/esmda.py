@@ -14,9 +14,10 @@ Each observation is assimilated by an iterative ensemble Kalman filter of the ES
 For one scalar observation per flight the gain is a scalar, so there is no matrix inverse; the
 batched kernel (:func:`esmda_update`) runs all flights in parallel, each with its own random
 stream seeded from the caller's generator. :func:`esmda_update_reference` is the same update
-written plainly in numpy, for tests and the benchmark. :func:`esmda_flight` assimilates a whole
-flight's observations at once (field logs), and :func:`exact_posterior` gives the exact Bayesian
-posterior of one flight by quadrature, the yardstick for both.
+written plainly in numpy, for tests and the benchmark. :func:`esmda_sequential` assimilates
+a flight's observations one after the other, as the drone takes them (the paper's scheme);
+:func:`esmda_flight` assimilates them all at once (a whole field log). The exact Bayesian
+posterior (:mod:`fluxpilot.inference.exact`) is the yardstick for all three.
 
 Notation: the public API says ``log_flux``, ``obs_ppm``, ``footprint``, ``obs_var``; the
 kernels use the paper's ``u``, ``c``, ``k``, ``R``.
@@ -35,11 +36,10 @@ from fluxpilot.kernels.fastmath import exp_into
 
 __all__ = [
     "Analysis",
-    "ExactPosterior",
     "esmda_flight",
+    "esmda_sequential",
     "esmda_update",
     "esmda_update_reference",
-    "exact_posterior",
     "prior_log_ensemble",
 ]
 
@@ -241,6 +241,43 @@ def esmda_update_reference(log_flux, obs_ppm, footprint, *, background_ppm: floa
     return Analysis(u, u.mean(axis=1), u.std(axis=1))
 
 
+def esmda_sequential(log_flux, obs_ppm, footprint, *, background_ppm: float, obs_var,
+                     iterations: int = 4, alpha: float | None = None,
+                     rng: np.random.Generator) -> Analysis:
+    """Assimilate each flight's observations one at a time, in order (the paper's scheme).
+
+    Each observation is one :func:`esmda_update`; its posterior is the next prior.
+
+    Parameters
+    ----------
+    log_flux : array_like, shape (flights, members)
+        Prior ensemble of ln(flux), flux in mg m^-2 s^-1. Not modified.
+    obs_ppm, footprint : array_like, shape (flights, n_obs)
+        Observations (ppm) in the order taken, and the unit footprints of their cells.
+    obs_var : float or array_like, shape (flights, n_obs)
+        Error variance of each observation (ppm^2).
+    iterations, alpha, rng
+        As in :func:`esmda_update`.
+
+    Returns
+    -------
+    Analysis
+    """
+    u = np.array(_check_ensemble(log_flux), dtype=float, order="C", copy=True)
+    c = np.atleast_2d(np.asarray(obs_ppm, dtype=float))
+    if c.shape[0] != u.shape[0]:
+        raise ValueError(f"`obs_ppm` must be shaped (flights, n_obs) with flights = "
+                         f"{u.shape[0]}, got {c.shape}")
+    k = np.broadcast_to(np.asarray(footprint, dtype=float), c.shape)
+    R = np.broadcast_to(np.asarray(obs_var, dtype=float), c.shape)
+    a = Analysis(u, u.mean(axis=1), u.std(axis=1))
+    for t in range(c.shape[1]):
+        a = esmda_update(u, c[:, t], np.ascontiguousarray(k[:, t]), background_ppm=background_ppm,
+                         obs_var=np.ascontiguousarray(R[:, t]), iterations=iterations,
+                         alpha=alpha, rng=rng, out=u)
+    return a
+
+
 def esmda_flight(log_flux, obs_ppm, footprint, *, background_ppm: float, obs_var,
                  iterations: int = 4, alpha: float | None = None,
                  rng: np.random.Generator, log_bounds: tuple[float, float] | None = None
@@ -291,120 +328,3 @@ def esmda_flight(log_flux, obs_ppm, footprint, *, background_ppm: float, obs_var
         if log_bounds is not None:
             u = np.clip(u, *log_bounds)
     return Analysis(u, u.mean(axis=1), u.std(axis=1))
-
-
-@dataclass(frozen=True)
-class ExactPosterior:
-    """Posterior of the flux on a fine grid of log-fluxes.
-
-    Attributes
-    ----------
-    log_flux : ndarray, shape (n,)
-        Grid of ln(flux), uniformly spaced.
-    density : ndarray, shape (n,)
-        Posterior density of ln(flux) on the grid (integrates to 1 over ``log_flux``).
-    """
-
-    log_flux: np.ndarray
-    density: np.ndarray
-
-    @property
-    def flux(self) -> np.ndarray:
-        """Grid of fluxes (mg m^-2 s^-1)."""
-        return np.exp(self.log_flux)
-
-    @property
-    def flux_density(self) -> np.ndarray:
-        """Posterior density of the flux itself (per mg m^-2 s^-1) on :attr:`flux`."""
-        return self.density / self.flux
-
-    def cdf(self) -> np.ndarray:
-        """Cumulative distribution on the grid (trapezoidal), from 0 to 1."""
-        h = np.diff(self.log_flux)
-        c = np.concatenate([[0.0], np.cumsum(0.5 * h * (self.density[1:] + self.density[:-1]))])
-        return c / c[-1]
-
-    def quantile(self, q) -> np.ndarray:
-        """Flux quantile(s) (mg m^-2 s^-1) for probabilities ``q``."""
-        return np.exp(np.interp(q, self.cdf(), self.log_flux))
-
-    @property
-    def median(self) -> float:
-        return float(self.quantile(0.5))
-
-    def _expect(self, g) -> float:
-        return float(np.trapezoid(g * self.density, self.log_flux))
-
-    @property
-    def mean(self) -> float:
-        """Posterior mean flux (mg m^-2 s^-1)."""
-        return self._expect(np.exp(self.log_flux))
-
-    @property
-    def mean_log(self) -> float:
-        return self._expect(self.log_flux)
-
-    @property
-    def sd_log(self) -> float:
-        m = self.mean_log
-        return math.sqrt(max(self._expect((self.log_flux - m) ** 2), 0.0))
-
-
-def _log_posterior(u, info, score, mu0, s0):
-    # The likelihood is Gaussian in the flux, so it needs only two sufficient statistics:
-    # -1/2 sum (c_i - b - k_i phi)^2 / R_i = -1/2 info phi^2 + score phi + const.
-    phi = np.exp(u)
-    return -0.5 * ((u - mu0) / s0) ** 2 - 0.5 * info * phi**2 + score * phi
-
-
-def exact_posterior(obs_ppm, footprint, *, background_ppm: float, obs_var, prior_median: float,
-                    prior_geometric_sd: float, points: int = 4001) -> ExactPosterior:
-    """Exact Bayesian posterior of one flight's flux by quadrature.
-
-    Prior ln(flux) ~ N(ln median, ln(gsd)^2); likelihood of independent Gaussian observations
-    ``c_i ~ N(b + k_i flux, R_i)``. The log-posterior is evaluated on a coarse grid over the
-    prior's +-12 sd (widened to reach the likelihood's peak, ln(flux) +- 3 around the maximum
-    likelihood flux, when the data lie beyond it), then on ``points`` nodes over the region
-    within 50 nats of its maximum.
-
-    Parameters
-    ----------
-    obs_ppm, footprint : array_like, shape (n_obs,)
-        Observations (ppm) and unit footprints of their cells (ppm per mg m^-2 s^-1).
-    obs_var : float or array_like, shape (n_obs,)
-        Error variance of each observation (ppm^2).
-    prior_median, prior_geometric_sd : float
-        Lognormal prior (mg m^-2 s^-1).
-
-    Examples
-    --------
-    With no informative observation (zero footprint) the posterior is the prior:
-
-    >>> p = exact_posterior([400.0], [0.0], background_ppm=400.0, obs_var=75.0,
-    ...                     prior_median=100.0, prior_geometric_sd=3.0)
-    >>> round(p.median, 3), round(p.sd_log, 4)
-    (100.0, 1.0986)
-    """
-    c = np.atleast_1d(np.asarray(obs_ppm, dtype=float))
-    k = np.broadcast_to(np.asarray(footprint, dtype=float), c.shape)
-    R = np.broadcast_to(np.asarray(obs_var, dtype=float), c.shape)
-    mu0 = math.log(prior_median)
-    s0 = math.log(prior_geometric_sd)
-    info = float(np.sum(k * k / R))
-    score = float(np.sum(k * (c - background_ppm) / R))
-    lo, hi = mu0 - 12 * s0, mu0 + 12 * s0
-    if info > 0 and score > 0:  # data far from the prior: cover the likelihood's peak too
-        u_mle = math.log(score / info)
-        lo, hi = min(lo, u_mle - 3.0), max(hi, u_mle + 3.0)
-    coarse = np.linspace(lo, hi, 40001)
-    lp = _log_posterior(coarse, info, score, mu0, s0)
-    # >= keeps the maximum itself even when lp.max() - 50 rounds to lp.max() (|lp| ~ 1e192)
-    keep = np.flatnonzero(lp >= lp.max() - 50.0)
-    step = coarse[1] - coarse[0]
-    lo = coarse[max(keep[0] - 1, 0)] - step
-    hi = coarse[min(keep[-1] + 1, coarse.size - 1)] + step
-    grid = np.linspace(lo, hi, int(points))
-    lp = _log_posterior(grid, info, score, mu0, s0)
-    dens = np.exp(lp - lp.max())
-    dens /= np.trapezoid(dens, grid)
-    return ExactPosterior(grid, dens)

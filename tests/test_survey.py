@@ -8,26 +8,28 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from fluxpilot.survey import field
-from fluxpilot.survey import logs as fieldlog
-from fluxpilot.model import plume
-from fluxpilot.inference.assimilation import esmda_flight, prior_log_ensemble
-from fluxpilot.errors import FluxpilotError, ScenarioError
-from fluxpilot.agents.baselines import get_policy
-from fluxpilot.agents.qlearning import new_q_table
+from fluxpilot.agents.qlearning import QTablePolicy, new_q_table
 from fluxpilot.config.scenario import PAPER, Assimilation, Prior, Site
+from fluxpilot.env.dynamics import SamplingDynamics
+from fluxpilot.experiments.evaluation import rollout
+from fluxpilot.errors import FluxpilotError, ScenarioError
+from fluxpilot.experiments.policies import resolve_policy
+from fluxpilot.inference.esmda import esmda_flight, prior_log_ensemble
+from fluxpilot.model.footprint import build_footprint
+from fluxpilot.survey import infer, plans, simulate
+from fluxpilot.survey import logs as fieldlog
 
-K = plume.unit_footprint(PAPER)
+K = build_footprint(PAPER).of(0)
 HOTSPOT = [(0, 9), (1, 9), (2, 9), (2, 8)] + [(2, 7)] * 12   # upwind start, then hover
 FAR = [(9, 9)] * 16                                          # never near the plume
 
 
 def _observe(cells, flux, seed, scenario=PAPER):
     rng = np.random.default_rng(seed)
-    log = field.simulate_log(cells, scenario, flux=flux, rng=rng)
+    log = simulate.simulate_log(cells, scenario, build_footprint(scenario), flux=flux, rng=rng)
     # through the CSV text, as in the field
     log = fieldlog.parse_log(fieldlog.format_log(log), scenario, name="sim.csv")
-    return fieldlog.group_readings(log, scenario)
+    return fieldlog.group_readings(log, scenario, build_footprint(scenario))
 
 
 def _with_readings(obs, value):
@@ -38,7 +40,7 @@ def _with_readings(obs, value):
 
 def test_simulated_readings_have_the_plume_mean_and_the_sensor_noise():
     cells = [(2, 7)] * 50
-    log = field.simulate_log(cells, PAPER, flux=250.0, rng=np.random.default_rng(0))
+    log = simulate.simulate_log(cells, PAPER, build_footprint(PAPER), flux=250.0, rng=np.random.default_rng(0))
     assert len(log) == 50 * 12 and log.sigma_ppm is None
     expected = 400.0 + K[2, 7] * 250.0
     assert log.co2_ppm.mean() == pytest.approx(expected, abs=4 * 30 / math.sqrt(600))
@@ -50,22 +52,22 @@ def test_simulated_readings_have_the_plume_mean_and_the_sensor_noise():
 
 
 def test_simulation_is_seeded_by_the_generator_passed_in():
-    a = field.simulate_log(HOTSPOT, PAPER, flux=250.0, rng=np.random.default_rng(5))
-    b = field.simulate_log(HOTSPOT, PAPER, flux=250.0, rng=np.random.default_rng(5))
-    c = field.simulate_log(HOTSPOT, PAPER, flux=250.0, rng=np.random.default_rng(6))
+    a = simulate.simulate_log(HOTSPOT, PAPER, build_footprint(PAPER), flux=250.0, rng=np.random.default_rng(5))
+    b = simulate.simulate_log(HOTSPOT, PAPER, build_footprint(PAPER), flux=250.0, rng=np.random.default_rng(5))
+    c = simulate.simulate_log(HOTSPOT, PAPER, build_footprint(PAPER), flux=250.0, rng=np.random.default_rng(6))
     np.testing.assert_array_equal(a.co2_ppm, b.co2_ppm)
     assert not np.array_equal(a.co2_ppm, c.co2_ppm)
 
 
 def test_simulation_refuses_a_flux_beyond_the_log_format():
     with pytest.raises(FluxpilotError, match="above the flight log's limit of 100000 ppm"):
-        field.simulate_log(HOTSPOT, PAPER, flux=1e6, rng=0)
+        simulate.simulate_log(HOTSPOT, PAPER, build_footprint(PAPER), flux=1e6, rng=0)
     with pytest.raises(FluxpilotError, match="must be a number > 0"):
-        field.simulate_log(HOTSPOT, PAPER, flux=-1.0, rng=0)
+        simulate.simulate_log(HOTSPOT, PAPER, build_footprint(PAPER), flux=-1.0, rng=0)
 
 
 def test_schedule_uses_sampling_time_and_speed():
-    arrival, hover = field.observation_schedule([(0, 0), (1, 0), (1, 1), (1, 1)], PAPER)
+    arrival, hover = simulate.observation_schedule([(0, 0), (1, 0), (1, 1), (1, 1)], PAPER)
     np.testing.assert_allclose(hover, 120.0)
     np.testing.assert_allclose(arrival, [0.0, 140.0, 280.0, 400.0])   # 100 m at 5 m/s = 20 s
 
@@ -74,7 +76,7 @@ def test_schedule_uses_sampling_time_and_speed():
 
 def test_informative_flight_recovers_the_flux_and_both_methods_agree():
     obs = _observe(HOTSPOT, 250.0, seed=1)
-    res = field.infer_flux(obs, PAPER, rng=np.random.default_rng(2))
+    res = infer.infer_flux(obs, PAPER, rng=np.random.default_rng(2))
     assert res.observations == 16 and res.readings == 192
     assert res.crossed_plume and res.constrained and res.model_fits and res.warnings == ()
     for s in (res.exact, res.enkf):
@@ -92,15 +94,15 @@ def test_informative_flight_recovers_the_flux_and_both_methods_agree():
 
 def test_tonnes_per_year_is_flux_times_cell_area_over_a_julian_year():
     # 1 mg m^-2 s^-1 over 100 m x 100 m = 10 g/s = 315.576 t/yr
-    assert float(field.flux_to_tonnes_per_year(1.0, PAPER)) == pytest.approx(315.576)
-    res = field.infer_flux(_observe(HOTSPOT, 250.0, seed=1), PAPER, rng=0)
+    assert float(infer.flux_to_tonnes_per_year(1.0, PAPER)) == pytest.approx(315.576)
+    res = infer.infer_flux(_observe(HOTSPOT, 250.0, seed=1), PAPER, rng=0)
     d = res.exact.as_dict(res.tonnes_per_year_per_flux)
     assert d["t_per_year"]["median"] == pytest.approx(d["median"] * 315.576)
     assert d["t_per_year"]["interval90"][1] == pytest.approx(d["interval90"][1] * 315.576)
 
 
 def test_a_log_that_never_crosses_the_plume_is_flagged_and_gives_the_prior():
-    res = field.infer_flux(_observe(FAR, 250.0, seed=3), PAPER, rng=4)
+    res = infer.infer_flux(_observe(FAR, 250.0, seed=3), PAPER, rng=4)
     assert not res.crossed_plume and not res.constrained
     assert any("never crossed the plume" in w for w in res.warnings)
     assert any("cannot constrain" in w for w in res.warnings)
@@ -116,7 +118,7 @@ def test_a_log_that_never_crosses_the_plume_is_flagged_and_gives_the_prior():
 ])
 def test_extreme_readings_stay_finite_and_are_reported(value, warning):
     obs = _with_readings(_observe(HOTSPOT, 250.0, seed=1), value)
-    res = field.infer_flux(obs, PAPER, rng=5)
+    res = infer.infer_flux(obs, PAPER, rng=5)
     for s in (res.exact, res.enkf, res.prior):
         v = np.array([s.median, s.mean, s.lower, s.upper])
         assert np.all(np.isfinite(v)) and np.all(v > 0)
@@ -128,7 +130,7 @@ def test_extreme_readings_stay_finite_and_are_reported(value, warning):
 
 
 def test_readings_at_the_clip_bound_are_reported_as_an_ensemble_failure():
-    res = field.infer_flux(_with_readings(_observe(HOTSPOT, 250.0, seed=1), 50_000.0), PAPER,
+    res = infer.infer_flux(_with_readings(_observe(HOTSPOT, 250.0, seed=1), 50_000.0), PAPER,
                            rng=5)
     # the exact posterior finds the flux the readings imply; ES-MDA overshoots: say so
     k_hot = K[2, 7]
@@ -138,9 +140,9 @@ def test_readings_at_the_clip_bound_are_reported_as_an_ensemble_failure():
 
 def test_readings_far_from_the_flight_altitude_are_reported():
     obs = _observe(HOTSPOT, 250.0, seed=1)
-    assert not any("altitude" in w for w in field.infer_flux(obs, PAPER, rng=0).warnings)
+    assert not any("altitude" in w for w in infer.infer_flux(obs, PAPER, rng=0).warnings)
     high = replace(obs, z_m=np.full(len(obs), 40.0))
-    res = field.infer_flux(high, PAPER, rng=0)
+    res = infer.infer_flux(high, PAPER, rng=0)
     assert any("30 m away from the scenario's flight altitude of 10 m" in w for w in res.warnings)
 
 
@@ -156,43 +158,43 @@ def test_any_valid_observations_give_a_finite_posterior(rows, seed):
                                 sd_ppm=30.0 / np.sqrt(n), footprint=K[cell[:, 0], cell[:, 1]],
                                 readings=n, x_m=(cell[:, 0] + 0.5) * 100,
                                 y_m=(cell[:, 1] + 0.5) * 100, z_m=np.full(len(rows), 10.0))
-    res = field.infer_flux(obs, PAPER, rng=seed)
+    res = infer.infer_flux(obs, PAPER, rng=seed)
     for s in (res.exact, res.enkf):
         assert all(math.isfinite(v) and v > 0 for v in (s.median, s.mean, s.lower, s.upper))
         assert s.lower <= s.median <= s.upper
 
 
 def test_a_prior_too_wide_for_floating_point_is_a_scenario_error():
-    wide = PAPER.replace(prior=Prior(median=100.0, geometric_sd=1e30))
+    # refused when the scenario is built: the +-12 sd the inference covers must stay finite
     with pytest.raises(ScenarioError, match="prior.geometric_sd"):
-        field.infer_flux(_observe(HOTSPOT, 250.0, seed=1), wide, rng=0)
+        Prior(median=100.0, geometric_sd=1e30)
 
 
 def test_a_prior_far_from_the_data_gives_finite_numbers_or_a_clean_error():
     obs = _observe(HOTSPOT, 250.0, seed=1)
     # found by the property tests: the ensemble's (16, 16) solve is singular in float64 here
     far = PAPER.replace(prior=Prior(median=1432980232.0, geometric_sd=3.0))
-    res = field.infer_flux(obs, far, rng=0)
+    res = infer.infer_flux(obs, far, rng=0)
     assert all(math.isfinite(v) for v in (res.enkf.median, res.enkf.upper, res.exact.upper))
     # the quadrature reaches the data 14 prior sd away (the fit is good); the ensemble does not
     assert res.model_fits and 200.0 < res.exact.median < 300.0
     assert any("disagree" in w for w in res.warnings)
-    # a prior 1e98 times the truth: the quadrature follows the data out there, the ensemble
-    # cannot, and both facts are reported
-    beyond = PAPER.replace(prior=Prior(median=1e100, geometric_sd=1.5))
-    res = field.infer_flux(obs, beyond, rng=0)
+    # a prior 4e7 times the truth (the largest median a scenario allows, 43 prior sd away):
+    # the quadrature follows the data out there (whose likelihood outweighs the prior, so the
+    # model fits), the ensemble cannot, and that is reported
+    beyond = PAPER.replace(prior=Prior(median=1e10, geometric_sd=1.5))
+    res = infer.infer_flux(obs, beyond, rng=0)
     assert 200.0 < res.exact.median < 350.0 and math.isfinite(res.enkf.median)
     assert any("disagree" in w for w in res.warnings)
-    assert any("does not fit" in w for w in res.warnings)
 
 
 def test_many_observations_are_compressed_without_changing_the_ensemble_update():
     scenario = PAPER.replace(assimilation=Assimilation(members=2000, iterations=4))
     cells = [(2, 7), (3, 6)] * 201                  # 402 observations, above the limit of 400
     obs = _observe(cells, 40.0, seed=7, scenario=scenario)
-    assert len(obs) > field.MAX_ENSEMBLE_OBSERVATIONS
+    assert len(obs) > infer.MAX_ENSEMBLE_OBSERVATIONS
     for seed in (8, 9):
-        res = field.infer_flux(obs, scenario, rng=np.random.default_rng(seed))   # compressed
+        res = infer.infer_flux(obs, scenario, rng=np.random.default_rng(seed))   # compressed
         # the same prior ensemble (infer_flux draws it first), all 402 observations
         p = scenario.prior
         u = prior_log_ensemble(p.median, p.geometric_sd, 1, 2000, np.random.default_rng(seed))
@@ -210,18 +212,17 @@ def test_coverage_of_the_90_percent_interval_over_200_flights():
     # True fluxes drawn from the prior: then a calibrated 90 % credible interval covers the
     # truth in 90 % of flights. Binomial tolerance: 3 sd of 200 Bernoulli(0.9), +-0.064.
     rng = np.random.default_rng(2024)
-    policies = [get_policy(n, PAPER) for n in ("grid", "tomax", "optimal", "random")]
+    policies = [resolve_policy(n, PAPER) for n in ("grid", "tomax", "optimal", "random")]
+    dyn = SamplingDynamics(PAPER, reward=None, footprint=policies[0].footprint)
     starts = list(PAPER.starts.values())
     flights, hits = 200, {"enkf": 0, "exact": 0}
     for f in range(flights):
-        policy, start = policies[f % 4], starts[(f // 4) % 3]
-        cells = policy.path(start)
-        if cells is None:
-            cells = policy.random_paths(start, 1, rng)[0]
+        policy, start = policies[f % 4].policy, starts[(f // 4) % 3]
+        cells = rollout(policy, dyn, start, flux=250.0, rng=rng)
         truth = float(np.exp(rng.normal(PAPER.prior.log_mean, PAPER.prior.log_sd)))
-        log = field.simulate_log(cells, PAPER, flux=truth, rng=rng)
-        obs = fieldlog.group_readings(fieldlog.parse_log(fieldlog.format_log(log), PAPER), PAPER)
-        res = field.infer_flux(obs, PAPER, rng=rng)
+        log = simulate.simulate_log(cells, PAPER, build_footprint(PAPER), flux=truth, rng=rng)
+        obs = fieldlog.group_readings(fieldlog.parse_log(fieldlog.format_log(log), PAPER), PAPER, build_footprint(PAPER))
+        res = infer.infer_flux(obs, PAPER, rng=rng)
         hits["enkf"] += res.enkf.covers(truth)
         hits["exact"] += res.exact.covers(truth)
     tol = 3 * math.sqrt(0.9 * 0.1 / flights)
@@ -233,29 +234,31 @@ def test_coverage_of_the_90_percent_interval_over_200_flights():
 
 def test_flight_plan_merges_hovers_and_times_them():
     site = PAPER.replace(site=Site(origin_lat_deg=59.94, origin_lon_deg=10.72))
-    plan = field.flight_plan(HOTSPOT, site)
+    plan = plans.flight_plan(HOTSPOT, site)
     assert plan.cell.tolist() == [[0, 9], [1, 9], [2, 9], [2, 8], [2, 7]]
     assert plan.observations.tolist() == [1, 1, 1, 1, 12]
     np.testing.assert_allclose(plan.hover_s, [120, 120, 120, 120, 1440])
     np.testing.assert_allclose(plan.arrival_s, [0, 140, 280, 420, 560])
-    assert plan.lon is not None and field.flight_plan(HOTSPOT, PAPER).lon is None
+    assert plan.lon is not None and plans.flight_plan(HOTSPOT, PAPER).lon is None
 
 
 def test_next_step_follows_the_q_table_from_the_logged_state():
     q = new_q_table(10, 10, 16)
     q[2, 7, 4, :] = [0.0, 0.0, 0.0, 5.0, 1.0]   # after observation index 4 at (2, 7): -y
     obs = _observe(HOTSPOT[:5], 250.0, seed=0)
-    st = field.next_step(q, obs, PAPER)
+    policy = QTablePolicy(q)
+    st = plans.next_step(policy, obs, PAPER, rng=np.random.default_rng(0))
     assert (st.observations, st.cell, st.action, st.next_cell) == (5, (2, 7), "-y", (2, 6))
     assert (st.x_m, st.y_m, st.transit_s, st.hover_s) == (250.0, 650.0, 20.0, 120.0)
     assert st.readings_missing == 0 and not st.done
     # an observation still being taken
     part = fieldlog.group_readings(replace(
-        field.simulate_log(HOTSPOT[:5], PAPER, flux=250.0, rng=0),
-        **{f: getattr(field.simulate_log(HOTSPOT[:5], PAPER, flux=250.0, rng=0), f)[:-4]
-           for f in ("x_m", "y_m", "z_m", "co2_ppm", "time_s")}), PAPER)
-    st = field.next_step(q, part, PAPER)
+        simulate.simulate_log(HOTSPOT[:5], PAPER, build_footprint(PAPER), flux=250.0, rng=0),
+        **{f: getattr(simulate.simulate_log(HOTSPOT[:5], PAPER, build_footprint(PAPER), flux=250.0, rng=0), f)[:-4]
+           for f in ("x_m", "y_m", "z_m", "co2_ppm", "time_s")}), PAPER, build_footprint(PAPER))
+    st = plans.next_step(policy, part, PAPER, rng=np.random.default_rng(0))
     assert st.observations == 5 and st.readings_missing == 4 and st.action == "-y"
     # the budget used up
-    st = field.next_step(q, _observe(HOTSPOT, 250.0, seed=0), PAPER)
+    st = plans.next_step(policy, _observe(HOTSPOT, 250.0, seed=0), PAPER,
+                         rng=np.random.default_rng(0))
     assert st.done and st.action is None and st.observations == 16

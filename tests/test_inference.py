@@ -7,12 +7,13 @@ import pytest
 from scipy import integrate
 
 from fluxpilot.kernels import streams as fr
-from fluxpilot.inference import assimilation as A
-from fluxpilot.model import plume
-from fluxpilot.model import sensing
 from fluxpilot.config.scenario import PAPER
+from fluxpilot.inference import esmda as A
+from fluxpilot.inference.exact import exact_posterior
+from fluxpilot.model import sensing
+from fluxpilot.model.footprint import build_footprint
 
-K = plume.unit_footprint(PAPER)
+K = build_footprint(PAPER).of(0)
 SD = PAPER.sensor.observation_sd_ppm
 HOTSPOT_PATH = [(0, 9), (1, 9), (2, 9), (2, 8)] + [(2, 7)] * 12  # upwind start, then hover
 
@@ -90,7 +91,7 @@ def _gap(path, flights, seed):
                        rng=rng, out=u)
     rel, ratio = [], []
     for f in range(flights):
-        ex = A.exact_posterior(obs[f], kk, background_ppm=400.0, obs_var=SD**2,
+        ex = exact_posterior(obs[f], kk, background_ppm=400.0, obs_var=SD**2,
                                prior_median=100.0, prior_geometric_sd=3.0)
         rel.append(math.exp(np.median(u[f])) / ex.median - 1.0)
         ratio.append(np.std(u[f]) / ex.sd_log)
@@ -113,7 +114,7 @@ def test_whole_flight_esmda_agrees_with_the_exact_posterior():
                        obs_var=SD**2, rng=rng)
     rel = []
     for f in range(F):
-        ex = A.exact_posterior(obs[f], kk, background_ppm=400.0, obs_var=SD**2,
+        ex = exact_posterior(obs[f], kk, background_ppm=400.0, obs_var=SD**2,
                                prior_median=100.0, prior_geometric_sd=3.0)
         rel.append(math.exp(np.median(a.log_flux[f])) / ex.median - 1.0)
     assert np.mean(np.abs(rel)) < 0.02
@@ -122,7 +123,7 @@ def test_whole_flight_esmda_agrees_with_the_exact_posterior():
 def test_exact_posterior_against_adaptive_quadrature():
     obs = np.array([420.0, 455.0, 610.0])
     kk = np.array([K[3, 6], K[2, 6], K[2, 7]])
-    ex = A.exact_posterior(obs, kk, background_ppm=400.0, obs_var=75.0, prior_median=100.0,
+    ex = exact_posterior(obs, kk, background_ppm=400.0, obs_var=75.0, prior_median=100.0,
                            prior_geometric_sd=3.0)
 
     def unnorm(u):
@@ -140,7 +141,7 @@ def test_exact_posterior_against_adaptive_quadrature():
 
 
 def test_exact_posterior_prior_only_is_lognormal():
-    ex = A.exact_posterior([400.0], [0.0], background_ppm=400.0, obs_var=75.0,
+    ex = exact_posterior([400.0], [0.0], background_ppm=400.0, obs_var=75.0,
                            prior_median=100.0, prior_geometric_sd=3.0)
     assert ex.median == pytest.approx(100.0, rel=1e-6)
     assert ex.mean == pytest.approx(100.0 * math.exp(0.5 * math.log(3) ** 2), rel=1e-5)

@@ -10,12 +10,14 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from fluxpilot.survey import logs as fieldlog
-from fluxpilot.model import plume
-from fluxpilot.errors import InputFileError
-from fluxpilot.survey.field import flight_plan, simulate_log
-from fluxpilot.files import OutputExistsError
 from fluxpilot.config.scenario import PAPER, Site
+from fluxpilot.errors import InputFileError
+from fluxpilot.files import OutputExistsError
+from fluxpilot.model.footprint import build_footprint
+from fluxpilot.survey import geo, plans
+from fluxpilot.survey import logs as fieldlog
+from fluxpilot.survey.plans import flight_plan
+from fluxpilot.survey.simulate import simulate_log
 
 SITE = PAPER.replace(site=Site(origin_lat_deg=59.94, origin_lon_deg=10.72))
 HEAD = "x_m,y_m,z_m,co2_ppm\n"
@@ -59,18 +61,18 @@ def test_lat_lon_become_grid_metres_about_the_site_origin():
 @given(st.floats(0, 5000), st.floats(0, 5000), st.floats(-89, 89), st.floats(-180, 179.99))
 def test_projection_round_trip(x, y, lat0, lon0):
     site = Site(origin_lat_deg=lat0, origin_lon_deg=lon0)
-    lon, lat = fieldlog.local_to_lonlat(x, y, site)
-    x2, y2 = fieldlog.lonlat_to_local(lat, lon, site)
+    lon, lat = geo.local_to_lonlat(x, y, site)
+    x2, y2 = geo.lonlat_to_local(lat, lon, site)
     assert float(x2) == pytest.approx(x, abs=1e-6) and float(y2) == pytest.approx(y, abs=1e-6)
 
 
 def test_projection_matches_the_great_circle_distance_over_a_kilometre():
     site = SITE.site
-    lon, lat = fieldlog.local_to_lonlat(700.0, 700.0, site)
+    lon, lat = geo.local_to_lonlat(700.0, 700.0, site)
     p1, p2 = math.radians(site.origin_lat_deg), math.radians(float(lat))
     dl = math.radians(float(lon) - site.origin_lon_deg)
     hav = math.sin((p2 - p1) / 2) ** 2 + math.cos(p1) * math.cos(p2) * math.sin(dl / 2) ** 2
-    d = 2 * fieldlog.EARTH_RADIUS_M * math.asin(math.sqrt(hav))
+    d = 2 * geo.EARTH_RADIUS_M * math.asin(math.sqrt(hav))
     assert d == pytest.approx(math.hypot(700.0, 700.0), rel=1e-3)
 
 
@@ -190,27 +192,27 @@ def test_random_rows_give_a_valid_log_or_a_clean_error(columns, rows):
     assert np.all((log.x_m >= 0) & (log.x_m < 1000) & (log.y_m >= 0) & (log.y_m < 1000))
     assert np.all((log.co2_ppm >= 0) & (log.co2_ppm <= fieldlog.MAX_PPM))
     assert np.all(log.sigma_ppm >= fieldlog.MIN_SIGMA_PPM) and np.all(np.diff(log.time_s) >= 0)
-    obs = fieldlog.group_readings(log, PAPER)
+    obs = fieldlog.group_readings(log, PAPER, build_footprint(PAPER))
     assert obs.readings.sum() == len(log) and np.all(np.isfinite(obs.obs_ppm))
 
 
 # -- waypoints: readings averaged into observations ------------------------------------------
 
 def test_twelve_readings_at_a_waypoint_are_one_observation_with_sd_over_sqrt_12():
-    log = simulate_log([(2, 7), (3, 7)], PAPER, flux=250.0, rng=0)
-    obs = fieldlog.group_readings(log, PAPER)
+    log = simulate_log([(2, 7), (3, 7)], PAPER, build_footprint(PAPER), flux=250.0, rng=0)
+    obs = fieldlog.group_readings(log, PAPER, build_footprint(PAPER))
     assert obs.cell.tolist() == [[2, 7], [3, 7]] and obs.readings.tolist() == [12, 12]
     np.testing.assert_allclose(obs.sd_ppm, 30.0 / math.sqrt(12))
     np.testing.assert_allclose(obs.obs_ppm, log.co2_ppm.reshape(2, 12).mean(axis=1))
-    k = plume.unit_footprint(PAPER)
+    k = build_footprint(PAPER).of(0)
     np.testing.assert_array_equal(obs.footprint, [k[2, 7], k[3, 7]])
 
 
 def test_hovering_is_cut_into_observations_and_a_revisit_is_a_new_one():
-    log = simulate_log([(2, 7), (2, 7), (2, 8), (2, 7)], PAPER, flux=250.0, rng=0)
+    log = simulate_log([(2, 7), (2, 7), (2, 8), (2, 7)], PAPER, build_footprint(PAPER), flux=250.0, rng=0)
     short = replace(log, **{f: getattr(log, f)[:-5] for f in ("x_m", "y_m", "z_m", "co2_ppm",
                                                                "time_s")})
-    obs = fieldlog.group_readings(short, PAPER)
+    obs = fieldlog.group_readings(short, PAPER, build_footprint(PAPER))
     assert obs.cell.tolist() == [[2, 7], [2, 7], [2, 8], [2, 7]]
     assert obs.readings.tolist() == [12, 12, 12, 7]
     assert obs.sd_ppm[-1] == pytest.approx(30.0 / math.sqrt(7))
@@ -218,7 +220,7 @@ def test_hovering_is_cut_into_observations_and_a_revisit_is_a_new_one():
 
 def test_sigma_weights_the_mean_by_inverse_variance():
     text = "x_m,y_m,z_m,co2_ppm,sigma_ppm\n250,750,10,600,10\n250,750,10,500,20\n"
-    obs = fieldlog.group_readings(fieldlog.parse_log(text, PAPER), PAPER)
+    obs = fieldlog.group_readings(fieldlog.parse_log(text, PAPER), PAPER, build_footprint(PAPER))
     w = np.array([1 / 100, 1 / 400])
     assert obs.obs_ppm[0] == pytest.approx((600 * w[0] + 500 * w[1]) / w.sum())
     assert obs.sd_ppm[0] == pytest.approx(1 / math.sqrt(w.sum()))
@@ -230,14 +232,14 @@ def test_readme_example_log_is_valid():
     text = section[section.index("```csv\n") + 7:]
     text = text[:text.index("```")]
     log = fieldlog.parse_log(text, PAPER, name="README example")
-    obs = fieldlog.group_readings(log, PAPER)
+    obs = fieldlog.group_readings(log, PAPER, build_footprint(PAPER))
     assert len(log) >= 3 and len(obs) >= 2
 
 
 # -- writing -------------------------------------------------------------------------------
 
 def test_write_read_round_trip_and_no_overwrite_without_force(tmp_path):
-    log = simulate_log([(2, 7), (5, 5)], PAPER, flux=250.0, rng=3)
+    log = simulate_log([(2, 7), (5, 5)], PAPER, build_footprint(PAPER), flux=250.0, rng=3)
     p = tmp_path / "flight.csv"
     fieldlog.write_log(p, log)
     back = fieldlog.read_log(p, PAPER)
@@ -245,9 +247,9 @@ def test_write_read_round_trip_and_no_overwrite_without_force(tmp_path):
     np.testing.assert_allclose(back.time_s, log.time_s, atol=5e-4)
     before = p.read_bytes()
     with pytest.raises(OutputExistsError, match="--force"):
-        fieldlog.write_log(p, simulate_log([(0, 0)], PAPER, flux=1.0, rng=1))
+        fieldlog.write_log(p, simulate_log([(0, 0)], PAPER, build_footprint(PAPER), flux=1.0, rng=1))
     assert p.read_bytes() == before
-    fieldlog.write_log(p, simulate_log([(0, 0)], PAPER, flux=1.0, rng=1), force=True)
+    fieldlog.write_log(p, simulate_log([(0, 0)], PAPER, build_footprint(PAPER), flux=1.0, rng=1), force=True)
     assert len(fieldlog.read_log(p, PAPER)) == 12
 
 
@@ -261,7 +263,7 @@ def test_a_failed_write_leaves_no_half_written_file(tmp_path, monkeypatch):
 
     monkeypatch.setattr(Path, "write_bytes", write_half_then_fail)
     with pytest.raises(OSError, match="disk full"):
-        fieldlog.write_log(p, simulate_log([(2, 7)], PAPER, flux=250.0, rng=0))
+        fieldlog.write_log(p, simulate_log([(2, 7)], PAPER, build_footprint(PAPER), flux=250.0, rng=0))
     assert list(tmp_path.iterdir()) == []
 
 
@@ -269,11 +271,11 @@ def test_a_failed_write_leaves_no_half_written_file(tmp_path, monkeypatch):
 
 def test_plan_csv_and_geojson():
     plan = flight_plan([(0, 9), (1, 9), (1, 9), (2, 9)], SITE)
-    lines = fieldlog.format_plan_csv(plan).splitlines()
+    lines = plans.format_plan_csv(plan).splitlines()
     assert lines[0] == "waypoint,cell_x,cell_y,x_m,y_m,z_m,lon,lat,arrival_s,hover_s,observations"
     assert lines[2].startswith("1,1,9,150.000,950.000,10.000,") and lines[2].endswith(
         ",140.0,240.0,2")
-    gj = fieldlog.plan_geojson(plan, {"run": "r"})
+    gj = plans.plan_geojson(plan, {"run": "r"})
     assert gj["type"] == "FeatureCollection"
     line, *points = gj["features"]
     assert line["geometry"]["type"] == "LineString" and len(line["geometry"]["coordinates"]) == 3
@@ -281,8 +283,8 @@ def test_plan_csv_and_geojson():
     assert [p["properties"]["index"] for p in points] == [0, 1, 2]
     assert [p["properties"]["hover_s"] for p in points] == [120.0, 240.0, 120.0]
     lon, lat = points[1]["geometry"]["coordinates"]
-    x, y = fieldlog.lonlat_to_local(lat, lon, SITE.site)
+    x, y = geo.lonlat_to_local(lat, lon, SITE.site)
     assert (float(x), float(y)) == pytest.approx((150.0, 950.0), abs=0.01)
-    assert "lon" not in fieldlog.format_plan_csv(flight_plan([(0, 9)], PAPER))
+    assert "lon" not in plans.format_plan_csv(flight_plan([(0, 9)], PAPER))
     with pytest.raises(ValueError, match="site origin"):
-        fieldlog.plan_geojson(flight_plan([(0, 9)], PAPER))
+        plans.plan_geojson(flight_plan([(0, 9)], PAPER))

@@ -1,23 +1,22 @@
-"""Field use: simulate a flight into raw readings, infer the flux from a log, plan flights.
+"""Inference of the source flux from one flight's observations (a field log).
 
-Numerics only; :mod:`fluxpilot.cli.survey` parses flags and prints. Design notes:
+Design notes:
 
-* **Schedule.** Observation ``t`` of a flight starts on arrival at its cell and lasts the
-  sensor's sampling time (``samples_per_observation * sample_interval_s``, 12 x 10 s = 120 s
-  in the paper); the drone then flies to the next cell centre at ``flight.speed_m_s``. The
-  first observation starts at 0 s. Simulated readings are taken at ``arrival + r *
-  sample_interval_s``, ``r = 0 .. samples - 1``, at the cell centre and the flight altitude.
-* **Inference.** Whole-flight ES-MDA (:func:`~fluxpilot.inference.assimilation.esmda_flight`) with the
+* **Inference.** By default whole-flight ES-MDA (:func:`~fluxpilot.inference.esmda.esmda_flight`) with the
   scenario's members, iterations and inflation, from a prior ensemble drawn with the
   generator passed in, the log-flux clipped to the prior's +-12 sd after every iteration
   (the range the exact posterior's quadrature covers, so that readings far from what the
   prior expects cannot overflow ``exp``). Beside it the exact posterior by quadrature
-  (:func:`~fluxpilot.inference.assimilation.exact_posterior`). The ES-MDA summary is read off the
+  (:func:`~fluxpilot.inference.exact.exact_posterior`). The ES-MDA summary is read off the
   final ensemble's members (median, mean, 5 % and 95 % quantiles, linear interpolation); the
   exact one off the quadrature. The 90 % credible interval runs from the 5 % to the 95 %
   quantile. (A lognormal fit of the ensemble gives a wider interval: with the paper's 4
   iterations ES-MDA leaves a few members of the prior's tails behind, which inflate the
   ensemble's sd more than its quantiles; ``benchmarks/bench_coverage.py`` measures both.)
+  With ``sequential=True`` the observations are assimilated one at a time in flight order
+  (:func:`~fluxpilot.inference.esmda.esmda_sequential`), the paper's scheme, which matches
+  the exact posterior's width where the whole-flight update with 4 iterations stays about
+  twice as wide.
 * **Units.** Fluxes in mg m^-2 s^-1 over the source cell; as a mass rate of the gas
   ``flux * cell_size_m**2 * 1e-9 t/mg * 31,557,600 s/yr`` (Julian year), in t per year:
   250 mg m^-2 s^-1 over a 100 m x 100 m cell is 78,894 t CO2 per year.
@@ -54,18 +53,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from fluxpilot.model import plume
-from fluxpilot.model import sensing
-from fluxpilot.inference.assimilation import (ExactPosterior, esmda_flight, exact_posterior,
-                                    prior_log_ensemble)
-from fluxpilot.env.dynamics import ACTIONS, DX, DY
-from fluxpilot.errors import FluxpilotError, ScenarioError
-from fluxpilot.survey.logs import MAX_PPM, FlightLog, FlightPlan, Observations, local_to_lonlat
 from fluxpilot.config.scenario import Scenario
+from fluxpilot.errors import FluxpilotError, ScenarioError
+from fluxpilot.inference.esmda import esmda_flight, esmda_sequential, prior_log_ensemble
+from fluxpilot.inference.exact import ExactPosterior, exact_posterior
+from fluxpilot.survey.logs import Observations
 
-__all__ = ["MAX_ENSEMBLE_OBSERVATIONS", "SECONDS_PER_YEAR", "FluxSummary",
-           "Inference", "NextStep", "flight_plan", "flux_to_tonnes_per_year", "infer_flux",
-           "next_step", "observation_schedule", "simulate_log"]
+__all__ = ["MAX_ENSEMBLE_OBSERVATIONS", "SECONDS_PER_YEAR", "FluxSummary", "Inference",
+           "flux_to_tonnes_per_year", "infer_flux"]
 
 SECONDS_PER_YEAR = 31_557_600.0
 """Seconds in a Julian year (365.25 days), for t per year."""
@@ -73,7 +68,6 @@ MAX_ENSEMBLE_OBSERVATIONS = 400
 """Above this many observations ES-MDA assimilates their compressed equivalent (notes)."""
 _Z95 = 1.6448536269514722  # standard normal 95 % quantile: the 90 % interval is mu +- _Z95 s
 _LOG_RANGE_SD = 12.0       # prior sds either side of the prior median kept by both methods
-_MAX_LOG_FLUX = 300.0      # |ln flux| beyond which exp(u)**2 sums could overflow float64
 
 
 def flux_to_tonnes_per_year(flux, scenario: Scenario):
@@ -89,100 +83,6 @@ def flux_to_tonnes_per_year(flux, scenario: Scenario):
     """
     area = scenario.grid.cell_size_m ** 2
     return np.asarray(flux, dtype=float) * area * 1e-9 * SECONDS_PER_YEAR
-
-
-def _cell_centres(cells, scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
-    c = (np.asarray(cells, dtype=float).reshape(-1, 2) + 0.5) * scenario.grid.cell_size_m
-    return c[:, 0], c[:, 1]
-
-
-def observation_schedule(cells, scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
-    """Arrival time and hover time (s) of every observation of a path, each shape (n,).
-
-    ``arrival[0] = 0``; ``arrival[t] = arrival[t-1] + hover + |centre_t - centre_{t-1}| /
-    speed``; ``hover = sensor.sampling_time_s`` for every observation.
-
-    Parameters
-    ----------
-    cells : array_like of int, shape (n, 2)
-        Cells ``(i, j)`` of the observations, in flight order.
-
-    Examples
-    --------
-    >>> from fluxpilot.config.scenario import PAPER
-    >>> arrival, hover = observation_schedule([(0, 9), (1, 9), (1, 9)], PAPER)
-    >>> arrival.tolist(), hover.tolist()    # 120 s per observation, 100 m at 5 m/s
-    ([0.0, 140.0, 260.0], [120.0, 120.0, 120.0])
-    """
-    x, y = _cell_centres(cells, scenario)
-    hover = np.full(x.size, scenario.sensor.sampling_time_s)
-    transit = np.hypot(np.diff(x), np.diff(y)) / scenario.flight.speed_m_s
-    arrival = np.concatenate([[0.0], np.cumsum(hover[:-1] + transit)])
-    return arrival, hover
-
-
-def simulate_log(cells, scenario: Scenario, *, flux: float,
-                 rng: np.random.Generator | int | None = None) -> FlightLog:
-    """Raw sensor readings of a flight over the scenario's plume, as a flight log.
-
-    At each observation cell the drone takes ``sensor.samples_per_observation`` readings
-    ``b + k flux + e``, ``e ~ N(0, noise_sd^2)`` independent, at the cell centre and the flight
-    altitude, timed by :func:`observation_schedule`. A sensor reports no negative
-    concentration: readings below 0 ppm (possible only with a background within a few noise
-    sds of 0) are written as 0.
-
-    Parameters
-    ----------
-    cells : array_like of int, shape (n, 2)
-        Observation cells in flight order (a policy's path).
-    flux : float
-        True source flux (mg m^-2 s^-1), > 0.
-    rng : numpy.random.Generator, int or None
-        Source of the noise.
-
-    Returns
-    -------
-    FlightLog
-        ``n * samples`` readings, no ``sigma_ppm``.
-
-    Raises
-    ------
-    FluxpilotError
-        The flux would give readings above the log format's :data:`~fluxpilot.survey.logs.MAX_PPM`.
-
-    Examples
-    --------
-    >>> from fluxpilot.config.scenario import PAPER
-    >>> log = simulate_log([(2, 7), (3, 7)], PAPER, flux=250.0, rng=1)
-    >>> len(log), log.time_s[:2].tolist(), float(log.x_m[0]), float(log.z_m[0])
-    (24, [0.0, 10.0], 250.0, 10.0)
-    """
-    rng = np.random.default_rng(rng)
-    s = scenario
-    flux = float(flux)
-    if not (math.isfinite(flux) and flux > 0):
-        raise FluxpilotError(f"flux = {flux!r} is not allowed: must be a number > 0 "
-                             "(mg m^-2 s^-1)")
-    cells = np.asarray(cells, dtype=np.int64).reshape(-1, 2)
-    k = plume.unit_footprint(s)[cells[:, 0], cells[:, 1]]
-    b = s.weather.background_ppm
-    peak = b + float(k.max(initial=0.0)) * flux + 6.0 * s.sensor.noise_sd_ppm
-    if not peak <= MAX_PPM:
-        raise FluxpilotError(f"flux = {flux:g} mg m^-2 s^-1 is not allowed: on this path it "
-                             f"gives readings up to about {peak:.0f} ppm, above the flight log's "
-                             f"limit of {MAX_PPM:g} ppm")
-    n = s.sensor.samples_per_observation
-    readings = sensing.raw_readings(flux, k, background_ppm=b, noise_sd_ppm=s.sensor.noise_sd_ppm,
-                                    samples=n, rng=rng)             # (locations, samples)
-    arrival, _ = observation_schedule(cells, s)
-    t = arrival[:, None] + s.sensor.sample_interval_s * np.arange(n)
-    x, y = _cell_centres(cells, s)
-    shape = (k.size, n)
-    return FlightLog(x_m=np.broadcast_to(x[:, None], shape).ravel().copy(),
-                     y_m=np.broadcast_to(y[:, None], shape).ravel().copy(),
-                     z_m=np.full(k.size * n, s.grid.altitude_m),
-                     co2_ppm=np.maximum(readings, 0.0).ravel(), time_s=t.ravel(),
-                     name="<simulated>")
 
 
 @dataclass(frozen=True)
@@ -272,20 +172,11 @@ class Inference:
     chi_square: float = math.nan
 
 
-def _check_prior_range(scenario: Scenario) -> tuple[float, float]:
+def _prior_range(scenario: Scenario) -> tuple[float, float]:
+    """The prior's +-12 sd in ln flux; the scenario's ranges (median <= 1e10, geometric sd <=
+    1000) keep it within +-106, where exp(u)**2 sums stay finite in float64."""
     p = scenario.prior
-    lo = p.log_mean - _LOG_RANGE_SD * p.log_sd
-    hi = p.log_mean + _LOG_RANGE_SD * p.log_sd
-    # the ensemble's moments square predicted concentrations ~ exp(u): keep exp(2u) finite
-    if hi > _MAX_LOG_FLUX or lo < -_MAX_LOG_FLUX:
-        key, value = (("prior.median", p.median) if abs(p.log_mean) >= _MAX_LOG_FLUX
-                      else ("prior.geometric_sd", p.geometric_sd))
-        raise ScenarioError(key, value, f"the prior's +-12 sd (median {p.median:g}, geometric "
-                            f"sd {p.geometric_sd:g}) reach fluxes of exp({lo:.0f}) to "
-                            f"exp({hi:.0f}) mg m^-2 s^-1, beyond what the assimilation can "
-                            f"compute in floating point: ln(median) +- 12 ln(geometric sd) must "
-                            f"stay within +-{_MAX_LOG_FLUX:g}")
-    return lo, hi
+    return p.log_mean - _LOG_RANGE_SD * p.log_sd, p.log_mean + _LOG_RANGE_SD * p.log_sd
 
 
 def _compressed(c, k, R, b):
@@ -315,7 +206,8 @@ def _whole_flight_esmda(u, c, k, R, s: Scenario, rng, bounds):
 
 
 def infer_flux(obs: Observations, scenario: Scenario, *,
-               rng: np.random.Generator | int | None = None) -> Inference:
+               rng: np.random.Generator | int | None = None,
+               sequential: bool = False) -> Inference:
     """Posterior of the source flux from one flight's observations (module notes).
 
     Parameters
@@ -326,6 +218,9 @@ def infer_flux(obs: Observations, scenario: Scenario, *,
         Prior, background, assimilation settings and the cell area.
     rng : numpy.random.Generator, int or None
         Source of the ES-MDA prior ensemble and perturbations.
+    sequential : bool
+        Assimilate the observations one at a time in flight order (the paper's scheme)
+        instead of all at once (module notes).
 
     Returns
     -------
@@ -333,8 +228,6 @@ def infer_flux(obs: Observations, scenario: Scenario, *,
 
     Raises
     ------
-    ScenarioError
-        A prior too wide for floating point.
     FluxpilotError
         No observations, or readings so far from the prior that the posterior lies beyond the
         prior's +-12 sd.
@@ -343,10 +236,13 @@ def infer_flux(obs: Observations, scenario: Scenario, *,
     --------
     Twelve observations at the hotspot of the paper's plume, at a true flux of 250:
 
-    >>> from fluxpilot.survey import logs as fieldlog
     >>> from fluxpilot.config.scenario import PAPER
-    >>> log = simulate_log([(2, 7)] * 12, PAPER, flux=250.0, rng=3)
-    >>> res = infer_flux(fieldlog.group_readings(log, PAPER), PAPER, rng=4)
+    >>> from fluxpilot.model.footprint import build_footprint
+    >>> from fluxpilot.survey.logs import group_readings
+    >>> from fluxpilot.survey.simulate import simulate_log
+    >>> k = build_footprint(PAPER)
+    >>> log = simulate_log([(2, 7)] * 12, PAPER, k, flux=250.0, rng=3)
+    >>> res = infer_flux(group_readings(log, PAPER, k), PAPER, rng=4)
     >>> res.observations, res.crossed_plume, res.constrained
     (12, True, True)
     >>> res.exact.covers(250.0) and res.enkf.covers(250.0)
@@ -357,7 +253,7 @@ def infer_flux(obs: Observations, scenario: Scenario, *,
     n = len(obs)
     if n < 1:
         raise FluxpilotError("no observations to assimilate")
-    lo, hi = _check_prior_range(s)
+    lo, hi = _prior_range(s)
     p, b = s.prior, s.weather.background_ppm
     c = np.asarray(obs.obs_ppm, dtype=float)
     k = np.asarray(obs.footprint, dtype=float)
@@ -381,7 +277,12 @@ def infer_flux(obs: Observations, scenario: Scenario, *,
 
     # -- whole-flight ES-MDA (API names -> the paper's: c, k, R)
     u = prior_log_ensemble(p.median, p.geometric_sd, 1, s.assimilation.members, rng)
-    a = _whole_flight_esmda(u, c, k, R, s, rng, (lo, hi))
+    if sequential:
+        a = esmda_sequential(u, c[None, :], k[None, :], background_ppm=b, obs_var=R[None, :],
+                             iterations=s.assimilation.iterations, alpha=s.assimilation.alpha,
+                             rng=rng)
+    else:
+        a = _whole_flight_esmda(u, c, k, R, s, rng, (lo, hi))
     ens = a.log_flux[0]
     enkf = FluxSummary.ensemble(ens)
     prior = FluxSummary.lognormal(p.log_mean, p.log_sd)
@@ -439,121 +340,3 @@ def infer_flux(obs: Observations, scenario: Scenario, *,
         raise FluxpilotError("the posterior could not be computed in floating point for these "
                              f"readings (ES-MDA {enkf}, exact {exact}); check the scenario")
     return res
-
-
-def flight_plan(cells, scenario: Scenario) -> FlightPlan:
-    """Waypoints of a path of observation cells, timed by :func:`observation_schedule`.
-
-    Examples
-    --------
-    >>> from fluxpilot.config.scenario import PAPER
-    >>> plan = flight_plan([(0, 9), (1, 9), (1, 9), (1, 8)], PAPER)
-    >>> plan.cell.tolist(), plan.arrival_s.tolist(), plan.hover_s.tolist()
-    ([[0, 9], [1, 9], [1, 8]], [0.0, 140.0, 400.0], [120.0, 240.0, 120.0])
-    """
-    cells = np.asarray(cells, dtype=np.int64).reshape(-1, 2)
-    arrival, hover = observation_schedule(cells, scenario)
-    new = np.ones(len(cells), dtype=bool)
-    new[1:] = np.any(cells[1:] != cells[:-1], axis=1)
-    way = np.cumsum(new) - 1
-    first = np.flatnonzero(new)
-    x, y = _cell_centres(cells[first], scenario)
-    lon = lat = None
-    if scenario.site.has_origin:
-        lon, lat = local_to_lonlat(x, y, scenario.site)
-    z = np.full(x.size, scenario.grid.altitude_m)
-    return FlightPlan(cell=cells[first], x_m=x, y_m=y, z_m=z,
-                      arrival_s=arrival[first], hover_s=np.bincount(way, weights=hover),
-                      observations=np.bincount(way).astype(np.int64), lon=lon, lat=lat)
-
-
-@dataclass(frozen=True)
-class NextStep:
-    """What an ongoing flight does next.
-
-    Attributes
-    ----------
-    observations, budget : int
-        Observations so far (an incomplete one included) and the flight's total.
-    cell : (int, int)
-        Cell of the last observation: where the drone is.
-    readings_missing : int
-        Readings still to take there to complete its observation (0 when complete).
-    done : bool
-        The budget is used up: after any missing readings the flight is over.
-    action : str or None
-        Greedy action of the Q-table (``"+x"``, ``"-x"``, ``"+y"``, ``"-y"``, ``"hover"``).
-    next_cell : (int, int) or None
-        Cell of the next observation.
-    x_m, y_m, z_m, lon, lat : float or None
-        Its centre (m; WGS84 degrees with a site origin).
-    transit_s, hover_s : float
-        Flight time to it (s, after any missing readings) and the time to hover there (s).
-    """
-
-    observations: int
-    budget: int
-    cell: tuple[int, int]
-    readings_missing: int
-    done: bool
-    action: str | None = None
-    next_cell: tuple[int, int] | None = None
-    x_m: float | None = None
-    y_m: float | None = None
-    z_m: float | None = None
-    lon: float | None = None
-    lat: float | None = None
-    transit_s: float = 0.0
-    hover_s: float = 0.0
-
-
-def next_step(q: np.ndarray, obs: Observations, scenario: Scenario) -> NextStep:
-    """Next waypoint of an ongoing flight: the greedy action of ``q`` at its current state.
-
-    The state is the cell of the last observation and its index ``t = observations - 1``
-    (the Q-table's time axis); an observation with fewer than ``samples_per_observation``
-    readings is still being taken.
-
-    Parameters
-    ----------
-    q : ndarray, shape (nx, ny, observations, 5)
-        A trained Q-table (:mod:`fluxpilot.agents.qlearning`).
-    obs : Observations
-        The flight so far (:func:`fluxpilot.survey.logs.group_readings`).
-
-    Examples
-    --------
-    >>> from fluxpilot.survey import logs as fieldlog
-    >>> from fluxpilot.agents.qlearning import new_q_table
-    >>> from fluxpilot.config.scenario import PAPER
-    >>> q = new_q_table(10, 10, 16)   # all zero: ties go to the first action, +x
-    >>> obs = fieldlog.group_readings(simulate_log([(0, 9)], PAPER, flux=100.0, rng=0), PAPER)
-    >>> st = next_step(q, obs, PAPER)
-    >>> st.observations, st.action, st.next_cell, st.transit_s, st.hover_s
-    (1, '+x', (1, 9), 20.0, 120.0)
-    """
-    from fluxpilot.agents.qlearning import greedy_action
-
-    s = scenario
-    g = s.grid
-    if q.ndim != 4 or q.shape[:2] != (g.nx, g.ny) or q.shape[3] != len(ACTIONS):
-        raise ValueError(f"`q` must be shaped ({g.nx}, {g.ny}, T, {len(ACTIONS)}), got {q.shape}")
-    n = len(obs)
-    if n < 1:
-        raise FluxpilotError("no observations yet: the flight starts at its first waypoint")
-    budget = int(q.shape[2])
-    x, y = (int(v) for v in obs.cell[-1])
-    missing = max(0, s.sensor.samples_per_observation - int(obs.readings[-1]))
-    if n >= budget:
-        return NextStep(n, budget, (x, y), missing, True)
-    a = int(greedy_action(q, x, y, n - 1)[0])
-    nx_, ny_ = x + int(DX[a]), y + int(DY[a])
-    cx, cy = _cell_centres([(nx_, ny_)], s)
-    lon = lat = None
-    if s.site.has_origin:
-        lo, la = local_to_lonlat(cx, cy, s.site)
-        lon, lat = float(lo[0]), float(la[0])
-    transit = math.hypot(DX[a], DY[a]) * g.cell_size_m / s.flight.speed_m_s
-    return NextStep(n, budget, (x, y), missing, False, ACTIONS[a], (nx_, ny_), float(cx[0]),
-                    float(cy[0]), g.altitude_m, lon, lat, float(transit),
-                    s.sensor.sampling_time_s)

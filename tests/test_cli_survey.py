@@ -19,7 +19,7 @@ from hypothesis import strategies as st
 from fluxpilot.survey import logs as fieldlog
 from fluxpilot.cli.main import main
 from fluxpilot.errors import FluxpilotError
-from fluxpilot.config.scenario import PAPER, Scenario, load_scenario
+from fluxpilot.config import PAPER, Scenario, load_scenario
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 SITE_TOML = 'name = "demo"\n[site]\norigin_lat_deg = 59.94\norigin_lon_deg = 10.72\n'
@@ -210,7 +210,7 @@ def test_plan_csv_to_stdout_matches_the_greedy_path(run_dir):
     assert code == 0
     rows = [line.split(",") for line in out.splitlines()]
     assert rows[0][:8] == ["waypoint", "cell_x", "cell_y", "x_m", "y_m", "z_m", "lon", "lat"]
-    cells, _ = greedy_path(load_run(run_dir).q, (0, 9))
+    cells, _ = greedy_path(load_run(run_dir).arrays["q"], (0, 9))
     merged = [c for n, c in enumerate(cells) if n == 0 or c != cells[n - 1]]
     assert [(int(r[1]), int(r[2])) for r in rows[1:]] == merged
     assert sum(int(r[-1]) for r in rows[1:]) == 16
@@ -256,7 +256,7 @@ def test_next_from_a_partial_log(tmp_path, run_dir, site):
     from fluxpilot.agents.qlearning import greedy_path
     from fluxpilot.experiments.runs import load_run
 
-    cells, actions = greedy_path(load_run(run_dir).q, (0, 9))
+    cells, actions = greedy_path(load_run(run_dir).arrays["q"], (0, 9))
     log = tmp_path / "flight.csv"
     assert _run(["simulate", run_dir, "--start", "upwind", "--flux", "250", "--out", log])[0] == 0
     lines = log.read_text().splitlines(keepends=True)

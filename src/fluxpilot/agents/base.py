@@ -1,0 +1,106 @@
+"""The policy protocol: every flight policy acts through it, and a registry finds them by name.
+
+A policy drives a batch of flights in closed loop, one step at a time (pysteps-style
+interface, documented once here)::
+
+    starts = policy.reset(starts)                    # (flights, 2) -> first observation cells
+    while flights go on:
+        actions = policy.act(observation, action_mask, rng)      # (flights,) int64
+        dynamics.step(state, actions, rng)
+
+``reset(starts, mask=None)``
+    Flights ``mask`` (all when ``None``) begin at ``starts`` (flights, 2). Returns the cells
+    of their first observation, shape (flights, 2): normally the starts themselves; a survey
+    pattern flies to its first waypoint before it observes. Stateful policies forget the
+    flights being reset.
+``act(observation, action_mask, rng) -> actions``
+    ``observation`` is the :class:`~fluxpilot.env.dynamics.Observation` of the batch (cell,
+    observation index, belief; never the truth), ``action_mask`` (flights, 5) bool the
+    available moves, ``rng`` the one generator of the run. Returns one action per flight
+    (flights,) int64: a move 0-4 (:mod:`fluxpilot.model.grid`) that the mask allows, or a
+    transit to a cell (``N_MOVES + i ny + j``).
+
+``deterministic`` tells whether a policy's actions depend on ``rng`` (False for ``random``):
+evaluation and plans print a path only for deterministic ones.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable, Protocol, runtime_checkable
+
+import numpy as np
+
+from fluxpilot.config.scenario import Scenario
+from fluxpilot.env.dynamics import Observation
+from fluxpilot.errors import FluxpilotError
+from fluxpilot.model.footprint import Footprint
+
+__all__ = ["POLICIES", "BasePolicy", "Policy", "PolicyEntry", "get_policy", "register_policy"]
+
+
+@runtime_checkable
+class Policy(Protocol):
+    """What every flight policy implements (module notes)."""
+
+    name: str
+    deterministic: bool
+
+    def reset(self, starts: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray: ...
+
+    def act(self, observation: Observation, action_mask: np.ndarray,
+            rng: np.random.Generator) -> np.ndarray: ...
+
+
+class BasePolicy:
+    """Defaults for policies whose action depends only on the observation: ``reset`` starts
+    where told and keeps no state."""
+
+    name = "policy"
+    deterministic = True
+
+    def reset(self, starts: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
+        return np.asarray(starts, dtype=np.int64).reshape(-1, 2)
+
+    def act(self, observation: Observation, action_mask: np.ndarray,
+            rng: np.random.Generator) -> np.ndarray:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+
+@dataclass(frozen=True)
+class PolicyEntry:
+    """A registered policy: its name, a line for listings, and how to build it."""
+
+    name: str
+    description: str
+    build: Callable[[Scenario, Footprint], Policy]
+
+
+POLICIES: dict[str, PolicyEntry] = {}
+"""Policies by name."""
+
+
+def register_policy(name: str, description: str):
+    """Decorator adding a factory ``f(scenario, footprint) -> Policy`` to :data:`POLICIES`."""
+    def deco(build):
+        if name in POLICIES:
+            raise ValueError(f"policy {name!r} is already registered")
+        POLICIES[name] = PolicyEntry(name, description, build)
+        return build
+    return deco
+
+
+def get_policy(name: str, scenario: Scenario, footprint: Footprint) -> Policy:
+    """The registered policy ``name`` for a scenario and its footprint.
+
+    Raises
+    ------
+    FluxpilotError
+        Unknown name; the message lists the registered ones.
+    """
+    try:
+        entry = POLICIES[name]
+    except KeyError:
+        raise FluxpilotError(f"unknown policy {name!r}; choose one of: "
+                             + ", ".join(POLICIES)) from None
+    return entry.build(scenario, footprint)

@@ -1,0 +1,210 @@
+"""Scenario files: TOML in (with file and line in every error), fully resolved TOML out.
+
+A file overrides any subset of the ``paper`` scenario's keys; unknown keys are refused with a
+did-you-mean suggestion, and every error names the file and, where it can be found, the line
+of the offending key. :func:`scenario_to_toml` writes the fully resolved scenario, which
+:func:`load_scenario` reads back equal.
+"""
+
+from __future__ import annotations
+
+import difflib
+import math
+import os
+import re
+import tomllib
+from dataclasses import fields, replace
+from pathlib import Path
+from typing import Any, Mapping
+
+from fluxpilot.config.scenario import PAPER, SECTIONS, Prior, Scenario
+from fluxpilot.config.validation import Range, check_number, fail
+from fluxpilot.errors import ScenarioError
+
+__all__ = ["load_scenario", "scenario_from_mapping", "scenario_to_toml"]
+
+_TOP_LEVEL = ("name", "starts", *SECTIONS)
+
+
+def _unknown(key: str, value, candidates) -> None:
+    parts = key.rsplit(".", 1)
+    near = difflib.get_close_matches(parts[-1], list(candidates), n=1, cutoff=0.6)
+    hint = f"; did you mean '{(parts[0] + '.' if len(parts) > 1 else '') + near[0]}'?" if near else ""
+    raise ScenarioError(key, value, "unknown key" + hint +
+                        f" (allowed: {', '.join(sorted(candidates))})")
+
+
+def _prior_kwargs(value: Mapping, kwargs: dict) -> dict:
+    """``prior.mode`` in place of ``prior.geometric_sd``: mode = median exp(-ln(gsd)^2)."""
+    if "mode" not in value:
+        return kwargs
+    if "geometric_sd" in value:
+        fail("prior.mode", value["mode"], "give prior.mode or prior.geometric_sd, not both")
+    mode = check_number("prior.mode", kwargs.pop("mode"), Range(0.0, lo_open=True))
+    median = check_number("prior.median", kwargs["median"], Range(0.0, lo_open=True))
+    if not mode < median:
+        fail("prior.mode", mode, f"must be < prior.median ({median:g}) for a lognormal")
+    kwargs["geometric_sd"] = math.exp(math.sqrt(math.log(median / mode)))
+    return kwargs
+
+
+def scenario_from_mapping(data: Mapping[str, Any], base: Scenario = PAPER) -> Scenario:
+    """Build a scenario from a nested mapping (as read from TOML) overriding ``base``.
+
+    ``prior.mode`` may replace ``prior.geometric_sd``. Unknown keys are rejected with a
+    did-you-mean suggestion.
+    """
+    if not isinstance(data, Mapping):
+        raise ScenarioError("", data, "a scenario must be a table of tables")
+    changes: dict[str, Any] = {}
+    for section, value in data.items():
+        if section not in _TOP_LEVEL:
+            _unknown(section, value, _TOP_LEVEL)
+        if section == "name":
+            changes["name"] = value
+            continue
+        if section == "starts":
+            if not isinstance(value, Mapping):
+                fail("starts", value, "must be a table of name = [i, j]")
+            merged = dict(base.starts)
+            merged.update({k: tuple(v) if isinstance(v, list) else v for k, v in value.items()})
+            changes["starts"] = merged
+            continue
+        if not isinstance(value, Mapping):
+            fail(section, value, f"must be a table: write [{section}] and its keys below it")
+        cls = SECTIONS[section]
+        current = getattr(base, section)
+        allowed = {f.name for f in fields(cls)} | ({"mode"} if cls is Prior else set())
+        kwargs = {f.name: getattr(current, f.name) for f in fields(cls)}
+        for key, v in value.items():
+            if key not in allowed:
+                _unknown(f"{section}.{key}", v, allowed)
+            kwargs[key] = v
+        if cls is Prior:
+            kwargs = _prior_kwargs(value, kwargs)
+        changes[section] = cls(**kwargs)
+    return replace(base, **changes)
+
+
+def _locate(text: str, key: str) -> int | None:
+    """Best-effort 1-based line of a dotted key in TOML text (None if not found)."""
+    if not key:
+        return None
+    parts = key.split(".")
+    table, name = (parts[0], parts[-1]) if len(parts) > 1 else ("", parts[0])
+    current = ""
+    header = re.compile(r"^\s*\[\s*([^\]\s]+)\s*\]")
+    assign = re.compile(r"^\s*\"?([A-Za-z0-9_\-]+)\"?\s*=")
+    lines = text.splitlines()
+    for lineno, line in enumerate(lines, start=1):
+        m = header.match(line)
+        if m:
+            current = m.group(1)
+            if not table and current == name:
+                return lineno
+            continue
+        m = assign.match(line)
+        if m and m.group(1) == name and current == table:
+            return lineno
+        if m and not table and current == "" and m.group(1) == name:
+            return lineno
+    if table:  # the whole table, e.g. a cross-field error
+        for lineno, line in enumerate(lines, start=1):
+            m = header.match(line)
+            if m and m.group(1) == table:
+                return lineno
+    return None
+
+
+def parse_toml(text: str, *, file: str) -> dict:
+    """``tomllib.loads`` with its errors as :class:`ScenarioError` naming ``file`` and the line."""
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        msg = str(exc)
+        m = re.search(r"line (\d+)", msg)
+        raise ScenarioError("", None, f"invalid TOML: {msg}", file=file,
+                            line=int(m.group(1)) if m else None) from None
+    except RecursionError:  # tomllib recurses once per nested array or inline table
+        raise ScenarioError("", None, "is nested too deeply", file=file) from None
+    except ValueError as exc:  # e.g. an integer literal over Python's 4300-digit limit
+        raise ScenarioError("", None, f"invalid TOML: {exc}"[:300], file=file) from None
+
+
+def read_text(path: str | os.PathLike, what: str = "scenario") -> str:
+    """UTF-8 text of a file, with missing, unreadable and non-UTF-8 files as ScenarioError."""
+    shown = str(path)
+    try:
+        raw = Path(path).read_bytes()
+    except FileNotFoundError:
+        raise ScenarioError("", None, f"{what} file not found", file=shown) from None
+    except IsADirectoryError:
+        raise ScenarioError("", None, f"is a directory, not a {what} TOML file",
+                            file=shown) from None
+    except OSError as exc:
+        raise ScenarioError("", None, f"cannot be read ({exc.strerror})", file=shown) from None
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ScenarioError("", None, f"is not UTF-8 text (byte {exc.start})",
+                            file=shown) from None
+
+
+def load_scenario(path: str | os.PathLike | None) -> Scenario:
+    """Load a scenario: ``None`` or ``"paper"`` gives :data:`PAPER`, otherwise a TOML file.
+
+    Raises
+    ------
+    ScenarioError
+        Unreadable file, bad TOML (with its line) or a bad key or value (with its line).
+    """
+    if path is None or str(path) == "paper":
+        return PAPER
+    shown = str(path)
+    text = read_text(path)
+    data = parse_toml(text, file=shown)
+    try:
+        return scenario_from_mapping(data)
+    except ScenarioError as exc:
+        raise exc.located(shown, _locate(text, exc.key)) from None
+    except RecursionError:
+        raise ScenarioError("", None, "is nested too deeply", file=shown) from None
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        return repr(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {type(v).__name__} to TOML")
+
+
+def scenario_to_toml(s: Scenario) -> str:
+    """The fully resolved scenario as TOML text; :func:`load_scenario` reads it back equal.
+
+    Examples
+    --------
+    >>> scenario_from_mapping(tomllib.loads(scenario_to_toml(PAPER))) == PAPER
+    True
+    """
+    lines = ["# fluxpilot scenario (fully resolved)", f"name = {_toml_value(s.name)}", ""]
+    for section in SECTIONS:
+        obj = getattr(s, section)
+        lines.append(f"[{section}]")
+        for f in fields(obj):
+            v = getattr(obj, f.name)
+            if v is None:
+                continue
+            lines.append(f"{f.name} = {_toml_value(v)}")
+        lines.append("")
+    lines.append("[starts]")
+    for name, cell in s.starts.items():
+        lines.append(f"{name} = {_toml_value(list(cell))}")
+    lines.append("")
+    return "\n".join(lines)

@@ -1,0 +1,96 @@
+"""Declarative validation of the scenario's numbers.
+
+A section of the scenario is a frozen dataclass whose numeric fields are declared with
+:func:`number`, which records the key's physical range in the field's metadata;
+:class:`Section` checks every such field once, when the section is built, and stores it as a
+float (or an int). One rule, one message style::
+
+    weather.wind_speed_m_s = -3.0 is not allowed: must be >= 0.1 (m/s)
+
+The ranges are what the models can compute with (a cell of 1e300 m or a sensor noise of
+1e-300 ppm passes no physical test and overflows later), not what is typical.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields
+
+from fluxpilot.errors import ScenarioError
+
+__all__ = ["Range", "Section", "check_number", "fail", "number"]
+
+def fail(key: str, value: object, allowed: str):
+    """Raise the :class:`ScenarioError` of one bad key."""
+    raise ScenarioError(key, value, allowed)
+
+
+@dataclass(frozen=True)
+class Range:
+    """Allowed values of one number: ``lo <= v <= hi`` (or strict), optionally an integer."""
+
+    lo: float | None = None
+    hi: float | None = None
+    lo_open: bool = False
+    hi_open: bool = False
+    integer: bool = False
+    unit: str = ""
+
+    def describe(self) -> str:
+        parts = []
+        if self.lo is not None:
+            parts.append(f"{'>' if self.lo_open else '>='} {self.lo:g}")
+        if self.hi is not None:
+            parts.append(f"{'<' if self.hi_open else '<='} {self.hi:g}")
+        what = "an integer" if self.integer else "a number"
+        return (f"must be {what} " + " and ".join(parts) if parts else f"must be {what}") + (
+            f" ({self.unit})" if self.unit else "")
+
+
+def check_number(key: str, value, rule: Range):
+    """Validate one scalar against ``rule``; return it as float (or int for integers)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        fail(key, value, rule.describe())
+    if isinstance(value, int) and not -2**63 <= value < 2**63:  # float() would overflow
+        fail(key, value, rule.describe() + ", a 64-bit integer as TOML allows")
+    if not math.isfinite(value):
+        fail(key, value, rule.describe() + "; it must be finite")
+    if rule.integer and not float(value).is_integer():
+        fail(key, value, rule.describe())
+    v = int(value) if rule.integer else float(value)
+    if rule.lo is not None and (v <= rule.lo if rule.lo_open else v < rule.lo):
+        fail(key, value, rule.describe())
+    if rule.hi is not None and (v >= rule.hi if rule.hi_open else v > rule.hi):
+        fail(key, value, rule.describe())
+    return v
+
+
+def number(default, *, lo=None, hi=None, lo_open=False, hi_open=False, integer=False,
+           unit: str = "", optional: bool = False):
+    """A dataclass field holding a number of the given range (``None`` allowed if optional)."""
+    rule = Range(lo, hi, lo_open, hi_open, integer, unit)
+    return field(default=default, metadata={"range": rule, "optional": optional})
+
+
+class Section:
+    """Base of the scenario's tables: checks every :func:`number` field when built.
+
+    Subclasses name their table in ``_table`` (e.g. ``"weather"``) and may add a
+    ``_check(self)`` method for rules across fields; it runs after the numbers are checked.
+    """
+
+    _table = ""
+
+    def __post_init__(self):
+        for f in fields(self):
+            rule = f.metadata.get("range")
+            if rule is None:
+                continue
+            v = getattr(self, f.name)
+            if v is None and f.metadata.get("optional"):
+                continue
+            object.__setattr__(self, f.name, check_number(f"{self._table}.{f.name}", v, rule))
+        self._check()
+
+    def _check(self) -> None:
+        """Rules across fields; nothing by default."""

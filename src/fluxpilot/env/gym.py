@@ -1,0 +1,210 @@
+"""Gymnasium views of the sampling dynamics: ``fluxpilot/DroneFlux-v0`` and its vector env.
+
+:class:`DroneFluxEnv` (one flight, ``gymnasium.Env``) and :class:`DroneFluxVectorEnv`
+(``num_envs`` flights, ``gymnasium.vector.VectorEnv``) are thin views of the same batched
+:class:`~fluxpilot.env.dynamics.SamplingDynamics`; neither writes the dynamics again.
+Registered under ``fluxpilot/DroneFlux-v0`` through the ``gymnasium.envs`` entry point (so
+``gymnasium.make`` finds it without ``import fluxpilot``) and on ``import fluxpilot``;
+``gymnasium.make_vec("fluxpilot/DroneFlux-v0", num_envs=N)`` returns the native batched
+:class:`DroneFluxVectorEnv`.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+from fluxpilot.config.scenario import Scenario, resolve_start
+from fluxpilot.config.toml import load_scenario
+from fluxpilot.env.dynamics import Flights, SamplingDynamics
+
+__all__ = ["DroneFluxEnv", "DroneFluxVectorEnv", "register_envs"]
+
+ENV_ID = "fluxpilot/DroneFlux-v0"
+
+
+def register_envs() -> None:
+    """Register fluxpilot's environments with Gymnasium (idempotent).
+
+    Gymnasium calls this through the ``gymnasium.envs`` entry point of the package; only the
+    entry-point strings are registered, so nothing heavy is imported until ``make()``.
+    """
+    if ENV_ID not in gym.registry:
+        gym.register(id=ENV_ID, entry_point="fluxpilot.env.gym:DroneFluxEnv",
+                     vector_entry_point="fluxpilot.env.gym:DroneFluxVectorEnv")
+
+
+def _scenario_arg(scenario) -> Scenario:
+    if isinstance(scenario, Scenario):
+        return scenario
+    return load_scenario(scenario)
+
+
+def _start_arg(scenario: Scenario, start):
+    if start is None:
+        return None
+    if isinstance(start, str):
+        return resolve_start(scenario, start)
+    x, y = (int(v) for v in start)
+    return resolve_start(scenario, f"{x},{y}")
+
+
+def _info(dyn: SamplingDynamics, state: Flights) -> dict:
+    return {"action_mask": dyn.action_mask(state).astype(np.int8),
+            "flux_median": np.exp(state.mean), "log_flux_sd": state.sd.copy(),
+            "true_flux": state.true_flux.copy()}
+
+
+class _FlightsView:
+    """What both Gymnasium views share: the dynamics, the configured start and flux."""
+
+    def _configure(self, scenario, reward: str, start, flux) -> tuple[spaces.Space, spaces.Space]:
+        self.scenario = _scenario_arg(scenario)
+        self.dynamics = SamplingDynamics(self.scenario, reward)
+        self._start = _start_arg(self.scenario, start)
+        self._flux = flux
+        self._state: Flights | None = None
+        d = self.dynamics
+        return spaces.Discrete(5), spaces.MultiDiscrete([d.nx, d.ny, d.horizon])
+
+    def _new_flights(self, n: int, options: dict) -> Flights:
+        start = _start_arg(self.scenario, options["start"]) if "start" in options else self._start
+        return self.dynamics.reset(n, self.np_random, start=start,
+                                   flux=options.get("flux", self._flux))
+
+    def _obs(self) -> np.ndarray:
+        s = self._state
+        return np.stack([s.x, s.y, s.t], axis=-1).astype(np.int64)
+
+
+class DroneFluxEnv(_FlightsView, gym.Env):
+    """A drone samples a CO2 plume to estimate the source flux (one flight).
+
+    ## Description
+    Each flight takes ``observations`` (16) noisy concentration observations: the first at the
+    start cell, then one after each move. Every observation is assimilated into a lognormal
+    flux belief by ES-MDA; the reward scores the belief after each move.
+
+    ## Action Space
+    ``Discrete(5)``: 0 move +x, 1 move -x, 2 move +y, 3 move -y, 4 hover. Moves off the grid
+    are not available; ``info["action_mask"]`` marks the available ones (1). A masked action
+    leaves the drone where it is.
+
+    ## Observation Space
+    ``MultiDiscrete([nx, ny, observations])``:
+
+    | index | meaning | range |
+    |---|---|---|
+    | 0 | cell x | 0 .. nx-1 |
+    | 1 | cell y | 0 .. ny-1 |
+    | 2 | t, observations taken minus one | 0 .. observations-1 |
+
+    ## Rewards
+    By name (``reward=``): ``crps`` (-CRPS against the true flux, mg m^-2 s^-1), ``kl``
+    (KL of the posterior from the episode's initial prior), ``entropy`` (-entropy of the
+    lognormal fit), ``kl-step`` (KL from the belief before the observation).
+
+    ## Starting State
+    A start cell uniform over the edge cells (or ``start=`` / ``options={"start": ...}``), a
+    true flux uniform on the scenario's training range (or ``flux=``), a fresh prior ensemble,
+    and the first observation at the start cell already assimilated (no reward for it).
+
+    ## Episode End
+    Terminated when t = observations - 1 (15 moves); never truncated.
+
+    ## Arguments
+    ``scenario`` (Scenario, TOML path or None for the paper's), ``reward`` (str), ``start``
+    (name, (x, y) or None), ``flux`` (float or None).
+
+    ## Version History
+    * v0: the experiment of van Hove et al. (2023).
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, scenario=None, reward: str = "crps", start=None, flux=None):
+        self.action_space, self.observation_space = self._configure(scenario, reward, start, flux)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        self._state = self._new_flights(1, options or {})
+        return self._obs()[0], {k: v[0] for k, v in _info(self.dynamics, self._state).items()}
+
+    def step(self, action):
+        if self._state is None:
+            raise RuntimeError("call reset() before step()")
+        if not self.action_space.contains(action):
+            raise ValueError(f"action must be an int in 0-4, got {action!r}")
+        if self.dynamics.terminated(self._state)[0]:
+            raise RuntimeError("the flight has ended; call reset()")
+        r = self.dynamics.step(self._state, np.array([int(action)]), self.np_random)
+        reward = 0.0 if r is None else float(r[0])
+        terminated = bool(self.dynamics.terminated(self._state)[0])
+        info = {k: v[0] for k, v in _info(self.dynamics, self._state).items()}
+        return self._obs()[0], reward, terminated, False, info
+
+
+class DroneFluxVectorEnv(_FlightsView, VectorEnv):
+    """``num_envs`` flights stepping together on the batched dynamics (no loop over flights).
+
+    Same spaces, rewards and episodes as :class:`DroneFluxEnv`, batched. Autoreset mode
+    ``NEXT_STEP``: the step after a flight's last observation resets it (its action is
+    ignored) and returns its first observation with reward 0. ``reset(options={"reset_mask":
+    mask})`` resets only the flights selected.
+    """
+
+    metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": []}
+
+    def __init__(self, num_envs: int = 1, scenario=None, reward: str = "crps", start=None,
+                 flux=None):
+        if int(num_envs) < 1:
+            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        self.num_envs = int(num_envs)
+        self.single_action_space, self.single_observation_space = self._configure(
+            scenario, reward, start, flux)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self._autoreset = np.zeros(self.num_envs, dtype=bool)
+
+    def reset(self, *, seed=None, options: dict | None = None):
+        super().reset(seed=seed)
+        options = dict(options or {})
+        mask = options.pop("reset_mask", None)
+        if mask is None or self._state is None:
+            self._state = self._new_flights(self.num_envs, options)
+            self._autoreset[:] = False
+        else:
+            mask = np.asarray(mask, dtype=bool)
+            if mask.shape != (self.num_envs,):
+                raise ValueError(f"reset_mask must be shaped ({self.num_envs},)")
+            if mask.any():
+                self._state.assign(mask, self._new_flights(int(mask.sum()), options))
+            self._autoreset[mask] = False
+        return self._obs(), _info(self.dynamics, self._state)
+
+    def step(self, actions):
+        if self._state is None:
+            raise RuntimeError("call reset() before step()")
+        actions = np.asarray(actions, dtype=np.int64).reshape(self.num_envs)
+        rewards = np.zeros(self.num_envs)
+        reset_now = self._autoreset.copy()
+        if reset_now.any():
+            self._state.assign(reset_now, self._new_flights(int(reset_now.sum()), {}))
+        stepping = ~reset_now
+        if stepping.all():
+            r = self.dynamics.step(self._state, actions, self.np_random)
+            if r is not None:
+                rewards[:] = r
+        elif stepping.any():
+            sub = self._state.select(stepping)
+            r = self.dynamics.step(sub, actions[stepping], self.np_random)
+            self._state.assign(stepping, sub)
+            if r is not None:
+                rewards[stepping] = r
+        terminated = self.dynamics.terminated(self._state) & stepping
+        self._autoreset = terminated.copy()
+        truncated = np.zeros(self.num_envs, dtype=bool)
+        return self._obs(), rewards, terminated, truncated, _info(self.dynamics, self._state)

@@ -1,0 +1,68 @@
+"""Policies named on the command line: a registered name, a user's path, or a run folder.
+
+``POLICY`` is one of
+
+* a registered policy (:data:`fluxpilot.agents.POLICIES`): ``grid``, ``tomax``, ``random``,
+  ``optimal``, ...;
+* ``path:FILE`` or ``path:x,y;x,y;...``: a user's own flight (a plan written by ``fluxpilot
+  plan``, GeoJSON or CSV, or cells as text; :func:`fluxpilot.survey.plans.read_path`);
+* a run folder written by ``fluxpilot train`` (any agent kind), which brings its own
+  scenario.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from fluxpilot.agents import POLICIES, Policy, get_policy
+from fluxpilot.agents.baselines import PathPolicy
+from fluxpilot.config.scenario import PAPER, Scenario
+from fluxpilot.errors import FluxpilotError
+from fluxpilot.experiments.runs import Run, load_run
+from fluxpilot.model.footprint import Footprint, build_footprint
+from fluxpilot.survey.plans import read_path
+
+__all__ = ["ResolvedPolicy", "resolve_policy"]
+
+
+@dataclass(frozen=True)
+class ResolvedPolicy:
+    """A policy with the scenario and footprint it acts on (and its run, if trained)."""
+
+    policy: Policy
+    scenario: Scenario
+    footprint: Footprint
+    run: Run | None = None
+
+
+def resolve_policy(spec: str, scenario: Scenario | None = None,
+                   footprint: Footprint | None = None) -> ResolvedPolicy:
+    """The policy ``spec`` names (module notes), on ``scenario`` (default: the paper's, or the
+    run's own).
+
+    Raises
+    ------
+    FluxpilotError
+        Unknown name, a bad path, or a run trained on a different scenario than the one given.
+    """
+    if spec.startswith("path:"):
+        s = scenario or PAPER
+        cells = read_path(spec[len("path:"):])
+        k = footprint or build_footprint(s)
+        return ResolvedPolicy(PathPolicy(cells, s, name="path"), s, k)
+    if spec in POLICIES:
+        s = scenario or PAPER
+        k = footprint or build_footprint(s)
+        return ResolvedPolicy(get_policy(spec, s, k), s, k)
+    p = Path(spec)
+    if p.is_dir() or any(sep in spec for sep in ("/", "\\")):
+        run = load_run(p)
+        if scenario is not None and scenario != run.scenario:
+            raise FluxpilotError(f"{p}: the run was trained on scenario {run.scenario.name!r}, "
+                                 "which differs from the --scenario given; leave --scenario out")
+        k = footprint or build_footprint(run.scenario)
+        return ResolvedPolicy(run.policy(k), run.scenario, k, run)
+    raise FluxpilotError(f"unknown policy {spec[:80]!r}: give a run folder written by "
+                         f"`fluxpilot train`, path:FILE (or path:x,y;x,y;...) or one of: "
+                         f"{', '.join(POLICIES)}")

@@ -1,0 +1,134 @@
+"""The exact Bayesian posterior of a flight's flux, by quadrature: the referee of ES-MDA.
+
+The prior is lognormal, ln(flux) ~ N(mu0, s0^2); the observations are independent Gaussians
+``c_i ~ N(b + k_i flux, R_i)``, linear in the flux. The log-likelihood is therefore a quadratic
+in the flux with two sufficient statistics, ``info = sum k_i^2 / R_i`` and ``score = sum k_i
+(c_i - b) / R_i``, and the posterior of ln(flux) is a one-dimensional density evaluated on a
+fine grid.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["ExactPosterior", "exact_posterior"]
+
+
+@dataclass(frozen=True)
+class ExactPosterior:
+    """Posterior of the flux on a fine grid of log-fluxes.
+
+    Attributes
+    ----------
+    log_flux : ndarray, shape (n,)
+        Grid of ln(flux), uniformly spaced.
+    density : ndarray, shape (n,)
+        Posterior density of ln(flux) on the grid (integrates to 1 over ``log_flux``).
+    """
+
+    log_flux: np.ndarray
+    density: np.ndarray
+
+    @property
+    def flux(self) -> np.ndarray:
+        """Grid of fluxes (mg m^-2 s^-1)."""
+        return np.exp(self.log_flux)
+
+    @property
+    def flux_density(self) -> np.ndarray:
+        """Posterior density of the flux itself (per mg m^-2 s^-1) on :attr:`flux`."""
+        return self.density / self.flux
+
+    def cdf(self) -> np.ndarray:
+        """Cumulative distribution on the grid (trapezoidal), from 0 to 1."""
+        h = np.diff(self.log_flux)
+        c = np.concatenate([[0.0], np.cumsum(0.5 * h * (self.density[1:] + self.density[:-1]))])
+        return c / c[-1]
+
+    def quantile(self, q) -> np.ndarray:
+        """Flux quantile(s) (mg m^-2 s^-1) for probabilities ``q``."""
+        return np.exp(np.interp(q, self.cdf(), self.log_flux))
+
+    @property
+    def median(self) -> float:
+        return float(self.quantile(0.5))
+
+    def _expect(self, g) -> float:
+        return float(np.trapezoid(g * self.density, self.log_flux))
+
+    @property
+    def mean(self) -> float:
+        """Posterior mean flux (mg m^-2 s^-1)."""
+        return self._expect(np.exp(self.log_flux))
+
+    @property
+    def mean_log(self) -> float:
+        return self._expect(self.log_flux)
+
+    @property
+    def sd_log(self) -> float:
+        m = self.mean_log
+        return math.sqrt(max(self._expect((self.log_flux - m) ** 2), 0.0))
+
+
+def _log_posterior(u, info, score, mu0, s0):
+    # The likelihood is Gaussian in the flux, so it needs only two sufficient statistics:
+    # -1/2 sum (c_i - b - k_i phi)^2 / R_i = -1/2 info phi^2 + score phi + const.
+    phi = np.exp(u)
+    return -0.5 * ((u - mu0) / s0) ** 2 - 0.5 * info * phi**2 + score * phi
+
+
+def exact_posterior(obs_ppm, footprint, *, background_ppm: float, obs_var, prior_median: float,
+                    prior_geometric_sd: float, points: int = 4001) -> ExactPosterior:
+    """Exact Bayesian posterior of one flight's flux by quadrature.
+
+    Prior ln(flux) ~ N(ln median, ln(gsd)^2); likelihood of independent Gaussian observations
+    ``c_i ~ N(b + k_i flux, R_i)``. The log-posterior is evaluated on a coarse grid over the
+    prior's +-12 sd (widened to reach the likelihood's peak, ln(flux) +- 3 around the maximum
+    likelihood flux, when the data lie beyond it), then on ``points`` nodes over the region
+    within 50 nats of its maximum.
+
+    Parameters
+    ----------
+    obs_ppm, footprint : array_like, shape (n_obs,)
+        Observations (ppm) and unit footprints of their cells (ppm per mg m^-2 s^-1).
+    obs_var : float or array_like, shape (n_obs,)
+        Error variance of each observation (ppm^2).
+    prior_median, prior_geometric_sd : float
+        Lognormal prior (mg m^-2 s^-1).
+
+    Examples
+    --------
+    With no informative observation (zero footprint) the posterior is the prior:
+
+    >>> p = exact_posterior([400.0], [0.0], background_ppm=400.0, obs_var=75.0,
+    ...                     prior_median=100.0, prior_geometric_sd=3.0)
+    >>> round(p.median, 3), round(p.sd_log, 4)
+    (100.0, 1.0986)
+    """
+    c = np.atleast_1d(np.asarray(obs_ppm, dtype=float))
+    k = np.broadcast_to(np.asarray(footprint, dtype=float), c.shape)
+    R = np.broadcast_to(np.asarray(obs_var, dtype=float), c.shape)
+    mu0 = math.log(prior_median)
+    s0 = math.log(prior_geometric_sd)
+    info = float(np.sum(k * k / R))
+    score = float(np.sum(k * (c - background_ppm) / R))
+    lo, hi = mu0 - 12 * s0, mu0 + 12 * s0
+    if info > 0 and score > 0:  # data far from the prior: cover the likelihood's peak too
+        u_mle = math.log(score / info)
+        lo, hi = min(lo, u_mle - 3.0), max(hi, u_mle + 3.0)
+    coarse = np.linspace(lo, hi, 40001)
+    lp = _log_posterior(coarse, info, score, mu0, s0)
+    # >= keeps the maximum itself even when lp.max() - 50 rounds to lp.max() (|lp| ~ 1e192)
+    keep = np.flatnonzero(lp >= lp.max() - 50.0)
+    step = coarse[1] - coarse[0]
+    lo = coarse[max(keep[0] - 1, 0)] - step
+    hi = coarse[min(keep[-1] + 1, coarse.size - 1)] + step
+    grid = np.linspace(lo, hi, int(points))
+    lp = _log_posterior(grid, info, score, mu0, s0)
+    dens = np.exp(lp - lp.max())
+    dens /= np.trapezoid(dens, grid)
+    return ExactPosterior(grid, dens)

@@ -1,0 +1,167 @@
+"""The plume as a linear operator on the grid: ppm above background per unit surface flux.
+
+The Gaussian plume is linear in the emission rate, so one evaluation per cell gives what every
+ensemble member, every flight and every flux needs: a flight observing cell ``(i, j)``
+expects ``background + k[s, i, j] flux_s`` from source ``s``. :class:`Footprint` holds those
+sensitivities for one weather state, shaped ``(sources, nx, ny)``; it is built once per
+scenario (or per weather state) by the caller and passed to whatever needs it (dynamics,
+planners, field inference, figures), never rebuilt per member or per step.
+
+The plume depends on source and receptor only through their offset. For sources at cell
+centres, :func:`offset_kernel` evaluates it once on the ``(2 nx - 1, 2 ny - 1)`` offsets and
+:func:`candidate_footprints` slices that kernel for any set of candidate source cells, so a
+prior over thousands of candidate locations costs one plume call per weather state.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from fluxpilot.config.scenario import Grid, Scenario, Weather
+from fluxpilot.model.grid import cell_centres
+from fluxpilot.model.plume import concentration_ppm, flux_to_emission
+
+__all__ = ["Footprint", "build_footprint", "candidate_footprints", "concentration_field",
+           "offset_kernel", "plume_parameters"]
+
+
+@dataclass(frozen=True)
+class Footprint:
+    """Sensitivity of every cell to every source, for one weather state.
+
+    Attributes
+    ----------
+    values : ndarray, shape (sources, nx, ny)
+        ppm above background per mg m^-2 s^-1 of source ``s``'s flux, at the centre of cell
+        ``(i, j)`` and the flight altitude. Non-negative and finite.
+    background_ppm : float
+        Background concentration (ppm) that observations add to it.
+    """
+
+    values: np.ndarray
+    background_ppm: float
+
+    def __post_init__(self):
+        v = np.ascontiguousarray(self.values, dtype=float)
+        if v.ndim == 2:
+            v = v[None]
+        if v.ndim != 3:
+            raise ValueError(f"`values` must be shaped (sources, nx, ny), got {v.shape}")
+        v.setflags(write=False)
+        object.__setattr__(self, "values", v)
+
+    @property
+    def sources(self) -> int:
+        return int(self.values.shape[0])
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """Grid shape ``(nx, ny)``."""
+        return int(self.values.shape[1]), int(self.values.shape[2])
+
+    def of(self, source: int = 0) -> np.ndarray:
+        """The (nx, ny) footprint of one source."""
+        return self.values[source]
+
+    def at(self, x, y, source: int = 0) -> np.ndarray:
+        """Footprint at cells ``(x, y)`` (int arrays of any shape) of one source."""
+        return self.values[source][x, y]
+
+    def field(self, flux, source: int = 0) -> np.ndarray:
+        """Noise-free concentration (ppm, background included) at every cell, shape (nx, ny)."""
+        return self.background_ppm + self.values[source] * float(flux)
+
+    def hotspot(self, source: int = 0) -> tuple[int, int]:
+        """Cell of highest sensitivity (the first such cell in row-major order)."""
+        k = self.values[source]
+        i, j = np.unravel_index(int(np.argmax(k)), k.shape)
+        return int(i), int(j)
+
+
+def plume_parameters(scenario: Scenario) -> dict:
+    """Keyword arguments of :func:`~fluxpilot.model.plume.concentration_ppm` (all but the
+    background) for the scenario's source and weather."""
+    w, s = scenario.weather, scenario.source
+    return dict(source=(s.x_m, s.y_m, s.z_m), **_weather_parameters(w),
+                molar_mass=scenario.gas.molar_mass_g_mol)
+
+
+def _weather_parameters(w: Weather) -> dict:
+    return dict(wind_speed=w.wind_speed_m_s, wind_direction=w.wind_direction_deg,
+                stability=w.stability, temperature=w.temperature_k, pressure=w.pressure_pa)
+
+
+def build_footprint(scenario: Scenario) -> Footprint:
+    """The footprint of the scenario's one source under its weather, shape (1, nx, ny).
+
+    Examples
+    --------
+    >>> from fluxpilot.config.scenario import PAPER
+    >>> k = build_footprint(PAPER)
+    >>> k.values.shape, k.hotspot()
+    ((1, 10, 10), (2, 7))
+    """
+    g = scenario.grid
+    xc, yc = cell_centres(g.nx, g.ny, g.cell_size_m)
+    q = flux_to_emission(1.0, g.cell_size_m)
+    k = concentration_ppm(q, xc, yc, g.altitude_m, background_ppm=0.0,
+                          **plume_parameters(scenario))
+    return Footprint(k[None], scenario.weather.background_ppm)
+
+
+def offset_kernel(grid: Grid, weather: Weather, *, source_z_m: float, molar_mass: float
+                  ) -> np.ndarray:
+    """Plume of a unit flux at a cell centre, seen from every offset of cells.
+
+    Returns
+    -------
+    ndarray, shape (2 nx - 1, 2 ny - 1)
+        ``K[di + nx - 1, dj + ny - 1]``: ppm above background per mg m^-2 s^-1, at the
+        centre of the cell ``(di, dj)`` cells away from the source's cell, at the flight
+        altitude.
+    """
+    c = grid.cell_size_m
+    di = np.arange(-(grid.nx - 1), grid.nx) * c
+    dj = np.arange(-(grid.ny - 1), grid.ny) * c
+    X, Y = np.meshgrid(di, dj, indexing="ij")
+    q = flux_to_emission(1.0, c)
+    return concentration_ppm(q, X, Y, grid.altitude_m, background_ppm=0.0,
+                             source=(0.0, 0.0, source_z_m), **_weather_parameters(weather),
+                             molar_mass=molar_mass)
+
+
+def candidate_footprints(kernel: np.ndarray, cells) -> np.ndarray:
+    """Footprints of sources at the centres of ``cells``, sliced from an :func:`offset_kernel`.
+
+    Parameters
+    ----------
+    kernel : ndarray, shape (2 nx - 1, 2 ny - 1)
+    cells : array_like of int, shape (sources, 2)
+
+    Returns
+    -------
+    ndarray, shape (sources, nx, ny)
+        ``out[s, i, j] = kernel[i - si + nx - 1, j - sj + ny - 1]``.
+    """
+    kx, ky = kernel.shape
+    nx, ny = (kx + 1) // 2, (ky + 1) // 2
+    cells = np.asarray(cells, dtype=np.int64).reshape(-1, 2)
+    ii = np.arange(nx)[None, :] - cells[:, :1] + nx - 1          # (sources, nx)
+    jj = np.arange(ny)[None, :] - cells[:, 1:] + ny - 1          # (sources, ny)
+    return kernel[ii[:, :, None], jj[:, None, :]]
+
+
+def concentration_field(scenario: Scenario, flux_mg_m2_s: float,
+                        footprint: Footprint | None = None) -> np.ndarray:
+    """Noise-free concentration (ppm, background included) at every cell, shape (nx, ny).
+
+    Examples
+    --------
+    >>> from fluxpilot.config.scenario import PAPER
+    >>> round(float(concentration_field(PAPER, 250.0).max()))
+    604
+    """
+    k = build_footprint(scenario) if footprint is None else footprint
+    return k.field(flux_mg_m2_s)

@@ -1,0 +1,367 @@
+"""Flight plans: waypoints with arrival and hover times, their formats, a user's path, and
+the next waypoint of an ongoing flight.
+
+A plan is the path of a policy turned into waypoints (consecutive observations in one cell
+share a waypoint), timed by :func:`~fluxpilot.survey.simulate.observation_schedule`, written
+as CSV (:func:`format_plan_csv`) or GeoJSON (:func:`plan_geojson`). :func:`read_path` reads a
+path back, from such a file or from ``x,y;x,y;...`` text, for ``fluxpilot evaluate path:FILE``.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from fluxpilot.agents.base import Policy
+from fluxpilot.config.scenario import Scenario
+from fluxpilot.env.dynamics import Observation
+from fluxpilot.errors import FluxpilotError, InputFileError
+from fluxpilot.inference.esmda import esmda_sequential, prior_log_ensemble
+from fluxpilot.model.grid import (ACTIONS, DX, DY, available_actions, centre_of, is_transit,
+                                  transit_target)
+from fluxpilot.survey.geo import local_to_lonlat
+from fluxpilot.survey.logs import Observations
+from fluxpilot.survey.simulate import observation_schedule
+
+__all__ = ["FlightPlan", "NextStep", "flight_observation", "flight_plan", "format_plan_csv", "next_step",
+           "plan_geojson", "read_path"]
+
+
+@dataclass(frozen=True)
+class FlightPlan:
+    """Waypoints of a flight; consecutive observations in one cell share a waypoint.
+
+    All arrays are shaped (waypoints,) (``cell``: (waypoints, 2)).
+
+    Attributes
+    ----------
+    cell : ndarray of int
+        Grid cell ``(i, j)``.
+    x_m, y_m, z_m : ndarray
+        Cell centre (m, x east and y north of the grid corner) and the flight altitude.
+    arrival_s, hover_s : ndarray
+        Arrival time from the start (s) and the time to hover there (s).
+    observations : ndarray of int
+        Observations to take at the waypoint (``hover_s / sampling_time_s``).
+    lon, lat : ndarray or None
+        WGS84 degrees, when the scenario has a site origin.
+    """
+
+    cell: np.ndarray
+    x_m: np.ndarray
+    y_m: np.ndarray
+    z_m: np.ndarray
+    arrival_s: np.ndarray
+    hover_s: np.ndarray
+    observations: np.ndarray
+    lon: np.ndarray | None = None
+    lat: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return int(self.arrival_s.size)
+
+
+def format_plan_csv(plan: FlightPlan) -> str:
+    """A flight plan as CSV text, one row per waypoint.
+
+    Columns ``waypoint, cell_x, cell_y, x_m, y_m, z_m[, lon, lat], arrival_s, hover_s,
+    observations``: metres in the grid frame, WGS84 degrees when the plan has them, seconds
+    from the start of the flight.
+    """
+    geo = plan.lon is not None
+    cols = (["waypoint", "cell_x", "cell_y", "x_m", "y_m", "z_m"] + (["lon", "lat"] if geo else [])
+            + ["arrival_s", "hover_s", "observations"])
+    out = [",".join(cols)]
+    for w in range(len(plan)):
+        cells = [str(w), str(int(plan.cell[w, 0])), str(int(plan.cell[w, 1])),
+                 f"{plan.x_m[w]:.3f}", f"{plan.y_m[w]:.3f}", f"{plan.z_m[w]:.3f}"]
+        if geo:
+            cells += [f"{plan.lon[w]:.7f}", f"{plan.lat[w]:.7f}"]
+        cells += [f"{plan.arrival_s[w]:.1f}", f"{plan.hover_s[w]:.1f}",
+                  str(int(plan.observations[w]))]
+        out.append(",".join(cells))
+    return "\n".join(out) + "\n"
+
+
+def plan_geojson(plan: FlightPlan, properties: dict | None = None) -> dict:
+    """A flight plan as a GeoJSON (RFC 7946) FeatureCollection in WGS84 lon/lat.
+
+    The first feature is the path, a ``LineString`` through the waypoints (its properties:
+    ``properties`` plus the totals); then one ``Point`` per waypoint with ``index``,
+    ``cell``, ``x_m``, ``y_m``, ``z_m`` (height above ground), ``arrival_s``, ``hover_s`` and
+    ``observations``.
+
+    Raises
+    ------
+    ValueError
+        The plan has no lon/lat (the scenario has no site origin).
+    """
+    if plan.lon is None:
+        raise ValueError("the plan has no lon/lat: its scenario has no site origin")
+    coords = [[round(float(lo), 7), round(float(la), 7)] for lo, la in zip(plan.lon, plan.lat)]
+    line = coords if len(coords) > 1 else coords * 2   # a LineString needs two positions
+    total = float(plan.arrival_s[-1] + plan.hover_s[-1])
+    features = [{"type": "Feature", "geometry": {"type": "LineString", "coordinates": line},
+                 "properties": dict(properties or {}, waypoints=len(plan),
+                                    observations=int(plan.observations.sum()),
+                                    duration_s=round(total, 1))}]
+    for w in range(len(plan)):
+        features.append({"type": "Feature",
+                         "geometry": {"type": "Point", "coordinates": coords[w]},
+                         "properties": {"index": w,
+                                        "cell": [int(plan.cell[w, 0]), int(plan.cell[w, 1])],
+                                        "x_m": round(float(plan.x_m[w]), 3),
+                                        "y_m": round(float(plan.y_m[w]), 3),
+                                        "z_m": round(float(plan.z_m[w]), 3),
+                                        "arrival_s": round(float(plan.arrival_s[w]), 1),
+                                        "hover_s": round(float(plan.hover_s[w]), 1),
+                                        "observations": int(plan.observations[w])}})
+    return {"type": "FeatureCollection", "features": features}
+
+
+def flight_plan(cells, scenario: Scenario) -> FlightPlan:
+    """Waypoints of a path of observation cells, timed by :func:`observation_schedule`.
+
+    Examples
+    --------
+    >>> from fluxpilot.config.scenario import PAPER
+    >>> plan = flight_plan([(0, 9), (1, 9), (1, 9), (1, 8)], PAPER)
+    >>> plan.cell.tolist(), plan.arrival_s.tolist(), plan.hover_s.tolist()
+    ([[0, 9], [1, 9], [1, 8]], [0.0, 140.0, 400.0], [120.0, 240.0, 120.0])
+    """
+    cells = np.asarray(cells, dtype=np.int64).reshape(-1, 2)
+    arrival, hover = observation_schedule(cells, scenario)
+    new = np.ones(len(cells), dtype=bool)
+    new[1:] = np.any(cells[1:] != cells[:-1], axis=1)
+    way = np.cumsum(new) - 1
+    first = np.flatnonzero(new)
+    x, y = centre_of(cells[first, 0], cells[first, 1], cell_size_m=scenario.grid.cell_size_m)
+    lon = lat = None
+    if scenario.site.has_origin:
+        lon, lat = local_to_lonlat(x, y, scenario.site)
+    z = np.full(x.size, scenario.grid.altitude_m)
+    return FlightPlan(cell=cells[first], x_m=x, y_m=y, z_m=z,
+                      arrival_s=arrival[first], hover_s=np.bincount(way, weights=hover),
+                      observations=np.bincount(way).astype(np.int64), lon=lon, lat=lat)
+
+
+@dataclass(frozen=True)
+class NextStep:
+    """What an ongoing flight does next.
+
+    Attributes
+    ----------
+    observations, budget : int
+        Observations so far (an incomplete one included) and the flight's total.
+    cell : (int, int)
+        Cell of the last observation: where the drone is.
+    readings_missing : int
+        Readings still to take there to complete its observation (0 when complete).
+    done : bool
+        The budget is used up: after any missing readings the flight is over.
+    action : str or None
+        The policy's action (``"+x"``, ``"-x"``, ``"+y"``, ``"-y"``, ``"hover"``, or
+        ``"transit"`` to a cell further away).
+    next_cell : (int, int) or None
+        Cell of the next observation.
+    x_m, y_m, z_m, lon, lat : float or None
+        Its centre (m; WGS84 degrees with a site origin).
+    transit_s, hover_s : float
+        Flight time to it (s, after any missing readings) and the time to hover there (s).
+    """
+
+    observations: int
+    budget: int
+    cell: tuple[int, int]
+    readings_missing: int
+    done: bool
+    action: str | None = None
+    next_cell: tuple[int, int] | None = None
+    x_m: float | None = None
+    y_m: float | None = None
+    z_m: float | None = None
+    lon: float | None = None
+    lat: float | None = None
+    transit_s: float = 0.0
+    hover_s: float = 0.0
+
+
+def flight_observation(obs: Observations, scenario: Scenario,
+                       rng: np.random.Generator) -> Observation:
+    """What a policy would see after the flight's observations so far.
+
+    The cell of the last observation, its index ``t = len(obs) - 1``, and the belief: a prior
+    ensemble drawn from ``rng``, the observations assimilated one at a time in flight order
+    (the in-flight scheme, :func:`~fluxpilot.inference.esmda.esmda_sequential`).
+    """
+    p, a = scenario.prior, scenario.assimilation
+    u = prior_log_ensemble(p.median, p.geometric_sd, 1, a.members, rng)
+    belief = esmda_sequential(u, obs.obs_ppm[None, :], obs.footprint[None, :],
+                              background_ppm=scenario.weather.background_ppm,
+                              obs_var=(obs.sd_ppm**2)[None, :], iterations=a.iterations,
+                              alpha=a.alpha, rng=rng)
+    x, y = (np.array([int(v)]) for v in obs.cell[-1])
+    return Observation(x, y, np.array([len(obs) - 1]), scenario.flight.observations,
+                       belief.log_flux, belief.mean, belief.sd, u.mean(axis=1), u.std(axis=1))
+
+
+def next_step(policy: Policy, obs: Observations, scenario: Scenario, *,
+              rng: np.random.Generator) -> NextStep:
+    """Next waypoint of an ongoing flight: the policy's action at the flight's state.
+
+    The policy sees what it would have seen in flight: the cell of the last observation, its
+    index ``t = observations - 1``, and the belief after the observations so far
+    (:func:`flight_observation`). An observation with fewer than ``samples_per_observation`` readings
+    is still being taken.
+
+    Parameters
+    ----------
+    policy : Policy
+        Any policy (:mod:`fluxpilot.agents`), e.g. a trained run's.
+    obs : Observations
+        The flight so far (:func:`fluxpilot.survey.logs.group_readings`).
+    rng : numpy.random.Generator
+        For the belief's ensemble and for policies that act at random.
+
+    Examples
+    --------
+    >>> from fluxpilot.agents.qlearning import QTablePolicy, new_q_table
+    >>> from fluxpilot.config.scenario import PAPER
+    >>> from fluxpilot.model.footprint import build_footprint
+    >>> from fluxpilot.survey.logs import group_readings
+    >>> from fluxpilot.survey.simulate import simulate_log
+    >>> k = build_footprint(PAPER)
+    >>> policy = QTablePolicy(new_q_table(10, 10, 16))   # all zero: ties go to +x
+    >>> obs = group_readings(simulate_log([(0, 9)], PAPER, k, flux=100.0, rng=0), PAPER, k)
+    >>> st = next_step(policy, obs, PAPER, rng=np.random.default_rng(0))
+    >>> st.observations, st.action, st.next_cell, st.transit_s, st.hover_s
+    (1, '+x', (1, 9), 20.0, 120.0)
+    """
+    s = scenario
+    g = s.grid
+    n = len(obs)
+    if n < 1:
+        raise FluxpilotError("no observations yet: the flight starts at its first waypoint")
+    budget = s.flight.observations
+    x, y = (int(v) for v in obs.cell[-1])
+    missing = max(0, s.sensor.samples_per_observation - int(obs.readings[-1]))
+    if n >= budget:
+        return NextStep(n, budget, (x, y), missing, True)
+    view = flight_observation(obs, s, rng)
+    a = int(policy.act(view, available_actions(view.x, view.y, g.nx, g.ny), rng)[0])
+    if is_transit(a):
+        tx, ty = transit_target(a, g.ny)
+        nx_, ny_, name = int(tx), int(ty), "transit"
+    else:
+        nx_, ny_ = x + int(DX[a]), y + int(DY[a])
+        name = ACTIONS[a]
+    cx, cy = centre_of(nx_, ny_, cell_size_m=g.cell_size_m)
+    lon = lat = None
+    if s.site.has_origin:
+        lo, la = local_to_lonlat(cx, cy, s.site)
+        lon, lat = float(lo), float(la)
+    transit = math.hypot(nx_ - x, ny_ - y) * g.cell_size_m / s.flight.speed_m_s
+    return NextStep(n, budget, (x, y), missing, False, name, (nx_, ny_), float(cx),
+                    float(cy), g.altitude_m, lon, lat, float(transit),
+                    s.sensor.sampling_time_s)
+
+
+def _cells_text(text: str, name: str) -> list[tuple[int, int]]:
+    cells = []
+    parts = [p for p in text.replace("\n", ";").split(";") if p.strip()]
+    for n, part in enumerate(parts, start=1):
+        bits = part.split(",")
+        try:
+            if len(bits) != 2:
+                raise ValueError
+            cells.append((int(bits[0]), int(bits[1])))
+        except ValueError:
+            raise InputFileError(f"{name}: cell {n} of the path, {part.strip()[:40]!r}, is not "
+                                 "'x,y' (two integers); write cells as x,y;x,y;...") from None
+    if not cells:
+        raise InputFileError(f"{name}: the path has no cells; write cells as x,y;x,y;...")
+    return cells
+
+
+def _plan_csv(text: str, name: str) -> list[tuple[int, int]]:
+    rows = list(csv.DictReader(io.StringIO(text)))
+    cells = []
+    for n, row in enumerate(rows, start=2):
+        try:
+            c = (int(row["cell_x"]), int(row["cell_y"]))
+            k = int(row.get("observations") or 1)
+        except (TypeError, ValueError):
+            raise InputFileError(f"{name}, line {n}: cell_x, cell_y and observations must be "
+                                 "integers (a plan written by `fluxpilot plan`)") from None
+        if not 1 <= k <= 100_000:
+            raise InputFileError(f"{name}, line {n}: observations = {k} is not allowed: must "
+                                 "be 1 to 100000")
+        cells += [c] * k
+    if not cells:
+        raise InputFileError(f"{name}: the plan has no waypoints")
+    return cells
+
+
+def _plan_geojson(data, name: str) -> list[tuple[int, int]]:
+    try:
+        points = [f["properties"] for f in data["features"]
+                  if f["geometry"]["type"] == "Point"]
+        points.sort(key=lambda p: int(p["index"]))
+        cells = []
+        for p in points:
+            k = int(p.get("observations", 1))
+            if not 1 <= k <= 100_000:
+                raise ValueError(f"observations = {k}")
+            cells += [(int(p["cell"][0]), int(p["cell"][1]))] * k
+    except (KeyError, TypeError, ValueError, IndexError) as exc:
+        raise InputFileError(f"{name}: not a flight plan GeoJSON as `fluxpilot plan --format "
+                             f"geojson` writes it (Point features with index, cell and "
+                             f"observations; {str(exc)[:80]})") from None
+    if not cells:
+        raise InputFileError(f"{name}: the plan has no waypoints")
+    return cells
+
+
+def read_path(spec: str) -> list[tuple[int, int]]:
+    """Observation cells of a path given as a file or as text.
+
+    ``spec`` is a file written by ``fluxpilot plan`` (CSV with ``cell_x``, ``cell_y`` and
+    ``observations``, or GeoJSON), a text file of cells, or the cells themselves as
+    ``x,y;x,y;...``. A waypoint of ``k`` observations gives ``k`` cells.
+
+    Raises
+    ------
+    InputFileError
+        Unreadable file, or text that is no path; the message names the file and the line.
+
+    Examples
+    --------
+    >>> read_path("0,9;1,9;1,9")
+    [(0, 9), (1, 9), (1, 9)]
+    """
+    p = Path(spec)
+    if not p.is_file():
+        if any(ch in spec for ch in "/\\") or spec.endswith((".csv", ".json", ".geojson", ".txt")):
+            raise InputFileError(f"{spec}: path file not found")
+        return _cells_text(spec, "path")
+    try:
+        text = p.read_text(encoding="utf-8-sig")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputFileError(f"{spec}: cannot be read as UTF-8 text ({exc})") from None
+    head = text.lstrip()[:1]
+    if head == "{":
+        try:
+            data = json.loads(text)
+        except (json.JSONDecodeError, RecursionError) as exc:
+            raise InputFileError(f"{spec}: invalid JSON ({str(exc)[:80]})") from None
+        return _plan_geojson(data, spec)
+    first = text.lstrip().splitlines()[0] if text.strip() else ""
+    if "cell_x" in first:
+        return _plan_csv(text, spec)
+    return _cells_text(text, spec)

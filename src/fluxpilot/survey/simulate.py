@@ -1,0 +1,118 @@
+"""Simulated flights as raw sensor readings: what a drone flying a path would log.
+
+* **Schedule.** Observation ``t`` of a flight starts on arrival at its cell and lasts the
+  sensor's sampling time (``samples_per_observation * sample_interval_s``, 12 x 10 s = 120 s
+  in the paper); the drone then flies to the next cell centre at ``flight.speed_m_s``. The
+  first observation starts at 0 s. Simulated readings are taken at ``arrival + r *
+  sample_interval_s``, ``r = 0 .. samples - 1``, at the cell centre and the flight altitude.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from fluxpilot.config.scenario import Scenario
+from fluxpilot.errors import FluxpilotError
+from fluxpilot.model import sensing
+from fluxpilot.model.footprint import Footprint
+from fluxpilot.model.grid import centre_of
+from fluxpilot.survey.logs import MAX_PPM, FlightLog
+
+__all__ = ["observation_schedule", "simulate_log"]
+
+
+def _cell_centres(cells, scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
+    c = np.asarray(cells, dtype=np.int64).reshape(-1, 2)
+    return centre_of(c[:, 0], c[:, 1], cell_size_m=scenario.grid.cell_size_m)
+
+
+def observation_schedule(cells, scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
+    """Arrival time and hover time (s) of every observation of a path, each shape (n,).
+
+    ``arrival[0] = 0``; ``arrival[t] = arrival[t-1] + hover + |centre_t - centre_{t-1}| /
+    speed``; ``hover = sensor.sampling_time_s`` for every observation.
+
+    Parameters
+    ----------
+    cells : array_like of int, shape (n, 2)
+        Cells ``(i, j)`` of the observations, in flight order.
+
+    Examples
+    --------
+    >>> from fluxpilot.config.scenario import PAPER
+    >>> arrival, hover = observation_schedule([(0, 9), (1, 9), (1, 9)], PAPER)
+    >>> arrival.tolist(), hover.tolist()    # 120 s per observation, 100 m at 5 m/s
+    ([0.0, 140.0, 260.0], [120.0, 120.0, 120.0])
+    """
+    x, y = _cell_centres(cells, scenario)
+    hover = np.full(x.size, scenario.sensor.sampling_time_s)
+    transit = np.hypot(np.diff(x), np.diff(y)) / scenario.flight.speed_m_s
+    arrival = np.concatenate([[0.0], np.cumsum(hover[:-1] + transit)])
+    return arrival, hover
+
+
+def simulate_log(cells, scenario: Scenario, footprint: Footprint, *, flux: float,
+                 rng: np.random.Generator | int | None = None) -> FlightLog:
+    """Raw sensor readings of a flight over the scenario's plume, as a flight log.
+
+    At each observation cell the drone takes ``sensor.samples_per_observation`` readings
+    ``b + k flux + e``, ``e ~ N(0, noise_sd^2)`` independent, at the cell centre and the flight
+    altitude, timed by :func:`observation_schedule`. A sensor reports no negative
+    concentration: readings below 0 ppm (possible only with a background within a few noise
+    sds of 0) are written as 0.
+
+    Parameters
+    ----------
+    cells : array_like of int, shape (n, 2)
+        Observation cells in flight order (a policy's path).
+    flux : float
+        True source flux (mg m^-2 s^-1), > 0.
+    rng : numpy.random.Generator, int or None
+        Source of the noise.
+
+    Returns
+    -------
+    FlightLog
+        ``n * samples`` readings, no ``sigma_ppm``.
+
+    Raises
+    ------
+    FluxpilotError
+        The flux would give readings above the log format's :data:`~fluxpilot.survey.logs.MAX_PPM`.
+
+    Examples
+    --------
+    >>> from fluxpilot.config.scenario import PAPER
+    >>> from fluxpilot.model.footprint import build_footprint
+    >>> log = simulate_log([(2, 7), (3, 7)], PAPER, build_footprint(PAPER), flux=250.0, rng=1)
+    >>> len(log), log.time_s[:2].tolist(), float(log.x_m[0]), float(log.z_m[0])
+    (24, [0.0, 10.0], 250.0, 10.0)
+    """
+    rng = np.random.default_rng(rng)
+    s = scenario
+    flux = float(flux)
+    if not (math.isfinite(flux) and flux > 0):
+        raise FluxpilotError(f"flux = {flux!r} is not allowed: must be a number > 0 "
+                             "(mg m^-2 s^-1)")
+    cells = np.asarray(cells, dtype=np.int64).reshape(-1, 2)
+    k = footprint.at(cells[:, 0], cells[:, 1])
+    b = s.weather.background_ppm
+    peak = b + float(k.max(initial=0.0)) * flux + 6.0 * s.sensor.noise_sd_ppm
+    if not peak <= MAX_PPM:
+        raise FluxpilotError(f"flux = {flux:g} mg m^-2 s^-1 is not allowed: on this path it "
+                             f"gives readings up to about {peak:.0f} ppm, above the flight log's "
+                             f"limit of {MAX_PPM:g} ppm")
+    n = s.sensor.samples_per_observation
+    readings = sensing.raw_readings(flux, k, background_ppm=b, noise_sd_ppm=s.sensor.noise_sd_ppm,
+                                    samples=n, rng=rng)             # (locations, samples)
+    arrival, _ = observation_schedule(cells, s)
+    t = arrival[:, None] + s.sensor.sample_interval_s * np.arange(n)
+    x, y = _cell_centres(cells, s)
+    shape = (k.size, n)
+    return FlightLog(x_m=np.broadcast_to(x[:, None], shape).ravel().copy(),
+                     y_m=np.broadcast_to(y[:, None], shape).ravel().copy(),
+                     z_m=np.full(k.size * n, s.grid.altitude_m),
+                     co2_ppm=np.maximum(readings, 0.0).ravel(), time_s=t.ravel(),
+                     name="<simulated>")

@@ -1,0 +1,201 @@
+"""Policies: the protocol, the DP planner against brute force, the baselines' paths, closed-loop
+evaluation with the same numbers as the open-loop evaluation of fluxpilot 0.1."""
+
+import itertools
+
+import numpy as np
+import pytest
+
+from fluxpilot.agents import POLICIES, Policy, get_policy
+from fluxpilot.agents.baselines import PathPolicy
+from fluxpilot.agents.planners import (grid_survey_cells, plan_information_path,
+                                       shortest_path_to)
+from fluxpilot.config.scenario import PAPER
+from fluxpilot.env.dynamics import SamplingDynamics
+from fluxpilot.errors import FluxpilotError
+from fluxpilot.experiments.evaluation import evaluate, rollout
+from fluxpilot.experiments.policies import resolve_policy
+from fluxpilot.model.footprint import build_footprint
+from fluxpilot.model.grid import DX, DY, available_actions
+
+K = build_footprint(PAPER)
+DYN = SamplingDynamics(PAPER, reward=None, footprint=K)
+LEGACY_RUN = "tests/data/run-v0.1.0-kl"   # written by fluxpilot 0.1.0 (run.json format 1)
+
+
+def _path(name, start):
+    return rollout(get_policy(name, PAPER, K), DYN, start, flux=250.0,
+                   rng=np.random.default_rng(0))
+
+
+def _all_paths(nx, ny, start, T):
+    """Every one-cell-move path of T observations from start (brute force)."""
+    paths = [[tuple(start)]]
+    for _ in range(T - 1):
+        grown = []
+        for p in paths:
+            x, y = p[-1]
+            avail = available_actions(x, y, nx, ny)
+            for a in range(5):
+                if avail[a]:
+                    grown.append(p + [(x + int(DX[a]), y + int(DY[a]))])
+        paths = grown
+    return paths
+
+
+def _value(w, path):
+    return sum(w[c] for c in path)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_dp_matches_brute_force_on_random_footprints(seed):
+    rng = np.random.default_rng(seed)
+    w = rng.uniform(0, 1, size=(3, 4))
+    start = (int(rng.integers(3)), int(rng.integers(4)))
+    best = max(_value(w, p) for p in _all_paths(3, 4, start, 6))
+    path = plan_information_path(w, start, 6)
+    assert path[0] == start and len(path) == 6
+    assert all(abs(a[0] - b[0]) + abs(a[1] - b[1]) <= 1 for a, b in itertools.pairwise(path))
+    assert _value(w, path) == pytest.approx(best, rel=1e-12)
+
+
+def test_dp_known_answers():
+    # one bright cell: go there by a shortest path and stay
+    w = np.zeros((5, 5))
+    w[4, 4] = 1.0
+    path = plan_information_path(w, (0, 0), 10)
+    assert path[8:] == [(4, 4), (4, 4)] and path.count((4, 4)) == 2
+    # a bright cell out of reach is ignored for a reachable dimmer one
+    w = np.zeros((1, 9))
+    w[0, 8], w[0, 1] = 10.0, 1.0
+    assert plan_information_path(w, (0, 0), 4) == [(0, 0), (0, 1), (0, 1), (0, 1)]
+    # two cells worth staying at: the DP weighs the walk between them
+    w = np.zeros((1, 5))
+    w[0, 0], w[0, 4] = 1.0, 1.5
+    assert plan_information_path(w, (0, 0), 6) == [(0, 0)] * 6          # 6 x 1 > 1 + 1 x 1.5
+    assert plan_information_path(w, (0, 0), 12).count((0, 4)) == 8       # 1 + 8 x 1.5 > 12 x 1
+    # ties go to the lowest action index (+x before +y before hover)
+    assert plan_information_path(np.ones((2, 2)), (0, 0), 2) == [(0, 0), (1, 0)]
+
+
+def test_every_registered_policy_implements_the_protocol():
+    assert set(POLICIES) >= {"grid", "tomax", "random", "optimal"}
+    for name in POLICIES:
+        p = get_policy(name, PAPER, K)
+        assert isinstance(p, Policy) and p.name == name
+        starts = np.array([[0, 9], [9, 0], [0, 0]])
+        first = p.reset(starts)
+        assert first.shape == (3, 2)
+        st = DYN.reset(3, np.random.default_rng(1), start=first, flux=250.0)
+        a = p.act(DYN.observation(st), DYN.action_mask(st), np.random.default_rng(2))
+        assert a.shape == (3,) and np.issubdtype(a.dtype, np.integer)
+
+
+def test_closed_loop_optimal_follows_the_dp_path():
+    for name, moves in (("upwind", 4), ("crosswind", 9), ("downwind", 14)):
+        start = PAPER.starts[name]
+        path = _path("optimal", start)
+        w = K.of(0) ** 2 / PAPER.sensor.observation_sd_ppm ** 2
+        assert path == plan_information_path(w, start, 16)
+        assert path[moves] == (2, 7) and path[moves:] == [(2, 7)] * (16 - moves)
+
+
+def test_tomax_follows_the_plume_then_hovers():
+    k = K.of(0)
+    for name, moves in (("upwind", 4), ("crosswind", 9), ("downwind", 14)):
+        path = _path("tomax", PAPER.starts[name])
+        assert path[moves:] == [(2, 7)] * (16 - moves)          # a shortest path, then hover
+        for a, b in itertools.pairwise(path[:moves + 1]):
+            x, y = a
+            options = [(x + (1 if 2 > x else -1), y)] if x != 2 else []
+            options += [(x, y + (1 if 7 > y else -1))] if y != 7 else []
+            assert b == max(options, key=lambda c: k[c])        # the brighter shortening move
+    # from downwind it flies through the plume, not along the grid's south edge
+    down = _path("tomax", PAPER.starts["downwind"])
+    assert down != shortest_path_to((9, 0), (2, 7), 16)
+    assert sum(k[c] for c in down) > sum(k[c] for c in shortest_path_to((9, 0), (2, 7), 16))
+
+
+def test_grid_survey_is_spread_over_the_domain():
+    cells = grid_survey_cells(10, 10, 16)
+    assert len(set(cells)) == 16
+    assert {c[0] for c in cells} == {1, 3, 6, 8} == {c[1] for c in cells}
+    assert cells[:4] == [(1, 1), (3, 1), (6, 1), (8, 1)] and cells[4] == (8, 3)
+    assert _path("grid", (0, 9)) == _path("grid", (9, 0)) == cells    # the start is ignored
+    assert len(grid_survey_cells(7, 12, 9)) == 9
+
+
+def test_random_walks_only_take_available_moves():
+    p = get_policy("random", PAPER, K)
+    assert not p.deterministic
+    rng = np.random.default_rng(0)
+    st = DYN.reset(3000, rng, start=(0, 0), flux=250.0)
+    cells = [np.stack([st.x, st.y], 1)]
+    for _ in range(15):
+        DYN.step(st, p.act(DYN.observation(st), DYN.action_mask(st), rng), rng)
+        cells.append(np.stack([st.x, st.y], 1))
+    walks = np.stack(cells, 1)
+    assert np.all(np.abs(np.diff(walks, axis=1)).sum(axis=2) <= 1)
+    assert walks.min() >= 0 and walks.max() <= 9
+    # uniform over the 3 available actions at the corner (0, 0): +x, +y, hover
+    first = walks[:, 1] - walks[:, 0]
+    counts = [np.sum((first == d).all(axis=1)) for d in ([1, 0], [0, 1], [0, 0])]
+    assert sum(counts) == 3000 and min(counts) > 880
+
+
+def test_unknown_policy_lists_the_names():
+    with pytest.raises(FluxpilotError, match="grid, tomax, random, optimal"):
+        get_policy("zigzag", PAPER, K)
+    with pytest.raises(FluxpilotError, match="path:FILE"):
+        resolve_policy("zigzag")
+
+
+def test_path_policy_checks_the_grid_and_the_budget():
+    with pytest.raises(FluxpilotError, match="leaves the grid"):
+        PathPolicy([(0, 9), (0, 10)] + [(0, 9)] * 14, PAPER)
+    with pytest.raises(FluxpilotError, match="16"):
+        PathPolicy([(0, 9)] * 15, PAPER)
+    p = PathPolicy([(0, 9), (5, 5)] + [(5, 5)] * 14, PAPER)
+    assert p.transits == 1 and _flown(p, (3, 3)) == [(0, 9), (5, 5)] + [(5, 5)] * 14
+
+
+def _flown(policy, start):
+    return rollout(policy, DYN, start, flux=250.0, rng=np.random.default_rng(0))
+
+
+# Evaluations of fluxpilot 0.1.0 (open loop: the path first, then observe_at), 300 flights,
+# seed 5. Closed loop consumes the random streams the same way for deterministic policies, so
+# the CRPS must agree to the last digit; the random walk draws its moves between the
+# observations instead of before them, so it agrees within 2 combined standard errors.
+V010 = {
+    ("grid", "upwind"): 19.66280892781677, ("grid", "downwind"): 19.66280892781677,
+    ("optimal", "upwind"): 1.7503045626713913, ("optimal", "downwind"): 3.9865467993720345,
+    ("optimal", "crosswind"): 2.2712982012149343,
+    (LEGACY_RUN, "upwind"): 2.548217558634414, (LEGACY_RUN, "downwind"): 72.43214777928713,
+    (LEGACY_RUN, "crosswind"): 53.32426067734225,
+    # the 0.1.0 tomax path (x first along the grid's edge), flown as a user's path
+    ("path:9,0;8,0;7,0;6,0;5,0;4,0;3,0;2,0;2,1;2,2;2,3;2,4;2,5;2,6;2,7;2,7", "downwind"):
+        4.32990002677812,
+}
+V010_RANDOM = {"upwind": (58.20930794172171, 2.153956447350962),
+               "crosswind": (79.92783136589469, 1.0034292941511576)}
+
+
+@pytest.mark.parametrize("spec, start", list(V010))
+def test_closed_loop_gives_the_numbers_of_the_open_loop_release(spec, start):
+    r = resolve_policy(spec, None)
+    dyn = SamplingDynamics(r.scenario, reward=None, footprint=r.footprint)
+    res = evaluate(r.policy, dyn, r.scenario.starts[start], flights=300,
+                   rng=np.random.default_rng(5))
+    assert float(res.final_crps.mean()) == V010[(spec, start)]
+    assert res.path is not None and len(res.path) == 16
+
+
+@pytest.mark.parametrize("start", list(V010_RANDOM))
+def test_closed_loop_random_walk_agrees_within_two_standard_errors(start):
+    res = evaluate(get_policy("random", PAPER, K), DYN, PAPER.starts[start], flights=300,
+                   rng=np.random.default_rng(5))
+    old, old_sem = V010_RANDOM[start]
+    c = res.crps_summary
+    assert abs(c["mean"] - old) <= 2 * np.hypot(c["sem"], old_sem)
+    assert res.path is None

@@ -1,0 +1,107 @@
+"""The drawn house: each subpackage imports only what its ``__init__`` docstring allows, the
+subpackages form no circle, and numerics never import files, the command line or plots."""
+
+import ast
+import pathlib
+import re
+import subprocess
+import sys
+
+import pytest
+
+import fluxpilot
+
+ROOT = pathlib.Path(fluxpilot.__file__).parent
+SUBPACKAGES = sorted(p.name for p in ROOT.iterdir() if (p / "__init__.py").exists())
+FOUNDATION = {"errors", "files"}                # top-level modules below everything
+NUMERICS = ("kernels", "config", "model", "inference", "env", "agents")
+
+
+def _unit(module: str) -> str | None:
+    """The subpackage or foundation module a ``fluxpilot.*`` import belongs to."""
+    parts = module.split(".")
+    if parts[0] != "fluxpilot" or len(parts) < 2:
+        return None
+    return parts[1]
+
+
+def _imports(path: pathlib.Path) -> set[str]:
+    """Every fluxpilot unit a module imports, at any depth (function-level imports too)."""
+    tree = ast.parse(path.read_text())
+    found = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            found |= {u for a in node.names if (u := _unit(a.name))}
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+            if node.module == "fluxpilot":
+                found |= {a.name for a in node.names}
+            elif (u := _unit(node.module)):
+                found.add(u)
+    return found
+
+
+def _allowed(package: str) -> set[str]:
+    doc = ast.get_docstring(ast.parse((ROOT / package / "__init__.py").read_text())) or ""
+    m = re.search(r"May import:(.*?)(?:\.\s|\.$|$)", doc, flags=re.S)
+    assert m, f"fluxpilot.{package}'s __init__ docstring does not say what it may import"
+    return set(re.findall(r"fluxpilot\.(\w+)", m.group(1)))
+
+
+def _graph() -> dict[str, set[str]]:
+    graph = {}
+    for package in SUBPACKAGES:
+        used = set()
+        for path in (ROOT / package).rglob("*.py"):
+            used |= _imports(path)
+        graph[package] = used - {package}
+    return graph
+
+
+def test_every_subpackage_says_what_it_holds_and_may_import():
+    for package in SUBPACKAGES:
+        doc = ast.get_docstring(ast.parse((ROOT / package / "__init__.py").read_text()))
+        assert doc and len(doc) > 80 and "Holds" in doc, package
+        _allowed(package)
+
+
+@pytest.mark.parametrize("package", SUBPACKAGES)
+def test_imports_stay_within_what_the_docstring_allows(package):
+    if package == "cli":
+        return                                   # the top: it may import everything
+    extra = _graph()[package] - _allowed(package)
+    assert not extra, f"fluxpilot.{package} imports {sorted(extra)} beyond its docstring"
+
+
+def test_the_subpackages_form_no_circle():
+    graph = {k: v & set(SUBPACKAGES) for k, v in _graph().items()}
+    state: dict[str, int] = {}
+
+    def visit(node, trail):
+        if state.get(node) == 1:
+            raise AssertionError("import circle: " + " -> ".join(trail + [node]))
+        if state.get(node) == 2:
+            return
+        state[node] = 1
+        for nxt in sorted(graph[node]):
+            visit(nxt, trail + [node])
+        state[node] = 2
+
+    for node in graph:
+        visit(node, [])
+
+
+def test_numerics_import_no_files_cli_or_plots():
+    for package in NUMERICS:
+        for path in (ROOT / package).rglob("*.py"):
+            used = _imports(path)
+            assert not used & {"files", "cli", "viz", "experiments", "survey"}, path
+            assert "matplotlib" not in path.read_text(), path
+    for name in FOUNDATION:
+        assert _imports(ROOT / f"{name}.py") <= {"errors"}
+
+
+def test_field_use_does_not_load_gymnasium_or_matplotlib():
+    code = ("import sys, fluxpilot.survey.infer, fluxpilot.survey.logs; "
+            "print(sorted(m for m in ('gymnasium', 'matplotlib', 'torch') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
