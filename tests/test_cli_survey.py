@@ -274,6 +274,66 @@ def test_next_from_a_partial_log(tmp_path, run_dir, site):
     assert "16 of 16" in out and "return and land" in out
 
 
+def test_next_json_and_a_baseline_policy(tmp_path, flight):
+    lines = flight.read_text().splitlines(keepends=True)
+    partial = tmp_path / "partial.csv"
+    partial.write_text("".join(lines[:1 + 3 * 12]))            # three observations
+    code, out, _ = _run(["next", "optimal", "--log", partial, "--json"])
+    assert code == 0
+    d = json.loads(out)
+    assert (d["observations"], d["budget"], d["done"], d["policy"]) == (3, 16, False, "optimal")
+    assert d["action"] in ("+x", "-x", "+y", "-y", "hover") and len(d["next_cell"]) == 2
+    assert d["hover_s"] == 120.0 and d["readings_missing"] == 0
+    # the grid survey transits to its next lattice point
+    d = json.loads(_run(["next", "grid", "--log", partial, "--json"])[1])
+    assert d["action"] == "transit" and d["next_cell"] == [8, 1]
+
+
+def test_evaluate_a_users_path_from_a_plan_file_or_text(tmp_path, run_dir):
+    plan = tmp_path / "plan.csv"
+    assert _run(["plan", run_dir, "--start", "upwind", "--out", plan])[0] == 0
+    geo = tmp_path / "plan.geojson"
+    assert _run(["plan", run_dir, "--start", "upwind", "--format", "geojson", "--out", geo])[0] == 0
+    ref = json.loads(_run(["evaluate", run_dir, "--start", "upwind", "--flights", "50",
+                           "--json"])[1])
+    for spec in (f"path:{plan}", f"path:{geo}",
+                 "path:" + ";".join(f"{x},{y}" for x, y in ref["path"])):
+        code, out, err = _run(["evaluate", spec, "--scenario", run_dir / "scenario.toml",
+                               "--start", "upwind", "--flights", "50", "--json"])
+        assert code == 0, err
+        d = json.loads(out)
+        assert d["path"] == ref["path"] and d["final_crps"] == ref["final_crps"]
+
+
+@pytest.mark.parametrize("spec, fragment", [
+    ("path:0,9;0,10" + ";0,9" * 14, "leaves the grid"),
+    ("path:0,9;1,9", "the path has 2 observations; the scenario's flight takes 16"),
+    ("path:0,9;x", "is not 'x,y'"),
+    ("path:missing/plan.csv", "path file not found"),
+])
+def test_a_bad_path_is_one_clear_line(spec, fragment):
+    code, out, err = _run(["evaluate", spec, "--start", "upwind", "--flights", "5"])
+    assert code == 2 and out == "" and fragment in err and len(err.strip().splitlines()) == 1
+
+
+def test_infer_sequential_is_as_narrow_as_the_exact_posterior(tmp_path):
+    log = tmp_path / "hot.csv"
+    assert _run(["simulate", "optimal", "--start", "upwind", "--flux", "250", "--seed", "4",
+                 "--out", log])[0] == 0
+    whole = json.loads(_run(["infer", log, "--json"])[1])
+    seq = json.loads(_run(["infer", log, "--json", "--sequential"])[1])
+
+    def width(d):
+        lo, hi = d["interval90"]
+        return math.log(hi / lo)
+
+    assert seq["method"] == "sequential" and whole["method"] == "whole-flight"
+    assert seq["exact"] == whole["exact"]
+    # the paper's per-observation scheme matches the exact width; all-at-once stays wider
+    assert abs(width(seq["enkf"]) / width(seq["exact"]) - 1.0) < 0.35
+    assert width(whole["enkf"]) > 1.4 * width(seq["enkf"])
+
+
 def test_next_with_a_log_outside_the_run_domain(tmp_path, run_dir):
     p = tmp_path / "x.csv"
     p.write_text("lat,lon,alt_m,co2_ppm\n60.5,10.72,10,400\n")

@@ -126,3 +126,12 @@ def test_resolve_start():
         resolve_start(PAPER, "sideways")
     with pytest.raises(ScenarioError, match="inside the grid"):
         resolve_start(PAPER, "10,0")
+
+
+def test_a_key_with_a_newline_is_a_one_line_error(tmp_path):
+    p = tmp_path / "nl.toml"
+    p.write_text('[weather]\n"wind\\nspeed" = 3\n')
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(p)
+    msg = str(info.value)
+    assert "\n" not in msg and "wind\\nspeed" in msg and "unknown key" in msg

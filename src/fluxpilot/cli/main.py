@@ -7,6 +7,7 @@ never a traceback; outputs are written atomically and never overwritten without 
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import sys
 from typing import Callable
@@ -22,6 +23,8 @@ from fluxpilot.errors import FluxpilotError
 __all__ = ["main"]
 
 COMMANDS: dict[str, Callable[[argparse.Namespace], int]] = {}
+COMMAND_MODULES = ("fluxpilot.cli.survey",)
+"""Modules that add commands: each has ``add_commands(subparsers, command)``."""
 
 
 def command(name: str):
@@ -390,8 +393,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=_seed, default=0, help="random seed (default 0)")
     p.add_argument("--force", action="store_true", help="overwrite an existing report folder")
     p.add_argument("--quiet", action="store_true", help="no progress output")
-    from fluxpilot.cli.survey import add_commands
-    add_commands(sub, command)
+    for name in COMMAND_MODULES:
+        importlib.import_module(name).add_commands(sub, command)
     return parser
 
 

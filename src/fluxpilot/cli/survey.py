@@ -68,7 +68,8 @@ def cmd_simulate(args) -> int:
 def _infer_json(args, s, obs, res) -> dict:
     t = res.tonnes_per_year_per_flux
     return {"log": args.log, "scenario": s.name, "readings": res.readings,
-            "observations": res.observations, "source_cell": list(source_cell(s)),
+            "observations": res.observations, "method": res.method,
+            "source_cell": list(source_cell(s)),
             "cell_area_m2": s.grid.cell_size_m ** 2, "unit": "mg m^-2 s^-1",
             "mass_unit": f"t {s.gas.name} per year", "t_per_year_per_unit_flux": t,
             "enkf": res.enkf.as_dict(t), "exact": res.exact.as_dict(t),
@@ -84,7 +85,8 @@ def _infer_text(args, s, res) -> str:
              f"observations; scenario {s.name}",
              f"source cell {source_cell(s)} of {g.cell_size_m:g} m x {g.cell_size_m:g} m; prior "
              f"median {s.prior.median:g} mg m^-2 s^-1, geometric sd {s.prior.geometric_sd:.3g}; "
-             f"ES-MDA {a.members} members x {a.iterations} iterations",
+             f"ES-MDA {a.members} members x {a.iterations} iterations"
+             + (", one observation at a time" if res.method == "sequential" else ""),
              f"{'':29}{'median':>10}{'mean':>11}   90% credible interval"]
     for label, summary in (("ES-MDA", res.enkf), ("exact", res.exact), ("prior", res.prior)):
         for unit, f in (("mg m^-2 s^-1", 1.0), (f"t {s.gas.name}/yr", t)):

@@ -170,6 +170,8 @@ class Inference:
     ensemble_log_flux: np.ndarray = field(repr=False)
     posterior: ExactPosterior = field(repr=False)
     chi_square: float = math.nan
+    method: str = "whole-flight"
+    """ES-MDA scheme: ``"whole-flight"`` (all observations at once) or ``"sequential"``."""
 
 
 def _prior_range(scenario: Scenario) -> tuple[float, float]:
@@ -335,7 +337,8 @@ def infer_flux(obs: Observations, scenario: Scenario, *,
                     readings=int(np.sum(obs.readings)), crossed_plume=crossed,
                     constrained=constrained, model_fits=fits, warnings=tuple(warnings),
                     tonnes_per_year_per_flux=float(flux_to_tonnes_per_year(1.0, s)),
-                    ensemble_log_flux=ens, posterior=post, chi_square=chi2)
+                    ensemble_log_flux=ens, posterior=post, chi_square=chi2,
+                    method="sequential" if sequential else "whole-flight")
     if not (enkf._finite() and exact._finite() and np.all(np.isfinite(ens))):
         raise FluxpilotError("the posterior could not be computed in floating point for these "
                              f"readings (ES-MDA {enkf}, exact {exact}); check the scenario")
