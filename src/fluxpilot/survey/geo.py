@@ -1,11 +1,23 @@
 """Geographic coordinates: a local equirectangular projection about the site origin.
 
-The site origin ``(lat0, lon0)`` is the grid's (0, 0) corner; x is east and y north::
+The site origin ``(lat0, lon0)`` is the grid's (0, 0) corner. East ``e`` and north ``n`` of
+it are::
 
-    x = R cos(lat0) (lon - lon0) pi / 180
-    y = R (lat - lat0) pi / 180,          R = 6,371,008.8 m
+    e = R cos(lat0) (lon - lon0) pi / 180
+    n = R (lat - lat0) pi / 180,          R = 6,371,008.8 m
 
 Over a survey of a few kilometres away from the poles its error is well under 0.1 %.
+
+The grid may be turned against north by ``rotation_deg`` (theta, chosen when a flight is
+planned): its +y axis then points at the bearing theta (degrees clockwise from north) and its
++x axis at theta + 90, so that::
+
+    x = e cos(theta) - n sin(theta)
+    y = e sin(theta) + n cos(theta)
+
+With theta = 0 (the default) x is east and y north. Directions given in the grid frame, such
+as the scenario's wind direction, turn with it: a wind from ``d`` degrees in the grid frame
+is a wind from ``d + theta`` degrees true.
 """
 
 from __future__ import annotations
@@ -21,11 +33,21 @@ __all__ = ["EARTH_RADIUS_M", "local_to_lonlat", "lonlat_to_local"]
 EARTH_RADIUS_M = 6_371_008.8
 """Mean Earth radius (m, IUGG) of the local equirectangular projection."""
 
-def lonlat_to_local(lat, lon, site: Site) -> tuple[np.ndarray, np.ndarray]:
-    """Grid metres ``(x east, y north)`` of WGS84 points, about the site origin.
+def lonlat_to_local(lat, lon, site: Site, *, rotation_deg: float = 0.0
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """Grid metres ``(x, y)`` of WGS84 points, about the site origin.
 
-    Local equirectangular projection (see the module notes); ``lon - lon0`` is wrapped into
-    [-180, 180) so a site on the antimeridian works.
+    Local equirectangular projection, then the grid's rotation (see the module notes);
+    ``lon - lon0`` is wrapped into [-180, 180) so a site on the antimeridian works.
+
+    Parameters
+    ----------
+    lat, lon : array_like
+        WGS84 latitude and longitude (degrees).
+    site : Site
+        Its origin is the grid's (0, 0) corner.
+    rotation_deg : float
+        Bearing of the grid's +y axis (degrees clockwise from north); 0: x east, y north.
 
     Examples
     --------
@@ -33,17 +55,33 @@ def lonlat_to_local(lat, lon, site: Site) -> tuple[np.ndarray, np.ndarray]:
     >>> x, y = lonlat_to_local(60.001, 10.002, site)   # 0.001 degrees of latitude: 111.2 m
     >>> round(float(x), 1), round(float(y), 1)
     (111.2, 111.2)
+    >>> x, y = lonlat_to_local(60.001, 10.0, site, rotation_deg=90.0)  # north is the grid's -x
+    >>> round(float(x), 1), round(float(y), 1)
+    (-111.2, 0.0)
     """
     _need_origin(site)
     lat = np.asarray(lat, dtype=float)
     dlon = (np.asarray(lon, dtype=float) - site.origin_lon_deg + 180.0) % 360.0 - 180.0
-    x = EARTH_RADIUS_M * math.cos(math.radians(site.origin_lat_deg)) * np.radians(dlon)
-    y = EARTH_RADIUS_M * np.radians(lat - site.origin_lat_deg)
-    return x, y
+    east = EARTH_RADIUS_M * math.cos(math.radians(site.origin_lat_deg)) * np.radians(dlon)
+    north = EARTH_RADIUS_M * np.radians(lat - site.origin_lat_deg)
+    if rotation_deg == 0.0:
+        return east, north
+    c, s = _cos_sin(rotation_deg)
+    return east * c - north * s, east * s + north * c
 
 
-def local_to_lonlat(x_m, y_m, site: Site) -> tuple[np.ndarray, np.ndarray]:
+def local_to_lonlat(x_m, y_m, site: Site, *, rotation_deg: float = 0.0
+                    ) -> tuple[np.ndarray, np.ndarray]:
     """WGS84 ``(lon, lat)`` in degrees of grid points (m); the inverse of :func:`lonlat_to_local`.
+
+    Parameters
+    ----------
+    x_m, y_m : array_like
+        Grid metres from the (0, 0) corner.
+    site : Site
+        Its origin is the grid's (0, 0) corner.
+    rotation_deg : float
+        Bearing of the grid's +y axis (degrees clockwise from north); 0: x east, y north.
 
     Examples
     --------
@@ -51,13 +89,28 @@ def local_to_lonlat(x_m, y_m, site: Site) -> tuple[np.ndarray, np.ndarray]:
     >>> lon, lat = local_to_lonlat(*lonlat_to_local(60.001, 10.002, site), site)
     >>> round(float(lon), 9), round(float(lat), 9)
     (10.002, 60.001)
+    >>> xy = lonlat_to_local(60.001, 10.002, site, rotation_deg=30.0)
+    >>> lon, lat = local_to_lonlat(*xy, site, rotation_deg=30.0)
+    >>> round(float(lon), 9), round(float(lat), 9)
+    (10.002, 60.001)
     """
     _need_origin(site)
-    lat = site.origin_lat_deg + np.degrees(np.asarray(y_m, dtype=float) / EARTH_RADIUS_M)
-    dlon = np.degrees(np.asarray(x_m, dtype=float)
-                      / (EARTH_RADIUS_M * math.cos(math.radians(site.origin_lat_deg))))
+    east = np.asarray(x_m, dtype=float)
+    north = np.asarray(y_m, dtype=float)
+    if rotation_deg != 0.0:
+        c, s = _cos_sin(rotation_deg)
+        east, north = east * c + north * s, north * c - east * s
+    lat = site.origin_lat_deg + np.degrees(north / EARTH_RADIUS_M)
+    dlon = np.degrees(east / (EARTH_RADIUS_M * math.cos(math.radians(site.origin_lat_deg))))
     lon = (site.origin_lon_deg + dlon + 180.0) % 360.0 - 180.0
     return lon, lat
+
+
+def _cos_sin(rotation_deg: float) -> tuple[float, float]:
+    if not math.isfinite(rotation_deg):
+        raise ValueError(f"rotation_deg must be finite, got {rotation_deg!r}")
+    t = math.radians(rotation_deg % 360.0)
+    return math.cos(t), math.sin(t)
 
 
 def _need_origin(site: Site) -> None:

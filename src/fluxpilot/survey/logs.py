@@ -21,6 +21,9 @@ column        unit     meaning
 ``sigma_ppm`` ppm      optional: noise sd of this reading, ``0.001 <= sigma_ppm <= 100000``
 ============= ======== =======================================================================
 
+Optional wind measured at each reading, both or neither: ``wind_speed_m_s`` (m/s, 0 to 50)
+and ``wind_dir_deg`` (degrees clockwise from north that the wind blows from, 0 to 360).
+
 Positions are given either as ``x_m, y_m, z_m`` or as ``lat, lon, alt_m``, not both. Every
 cell must hold a finite number (no ``nan``, ``inf`` or empty cell). The concentration bound
 of 100,000 ppm (10 % CO2, :data:`MAX_PPM`) is far above what a plume a few metres off the
@@ -32,7 +35,9 @@ projection about the site origin ``(lat0, lon0)``, the grid's (0, 0) corner::
     x = R cos(lat0) (lon - lon0) pi / 180      # east
     y = R (lat - lat0) pi / 180                # north,   R = 6,371,008.8 m
 
-Over a survey of a few kilometres away from the poles its error is well under 0.1 %.
+Over a survey of a few kilometres away from the poles its error is well under 0.1 %. A grid
+turned against north when the flight was planned (``rotation_deg``) is turned the same way
+(:mod:`fluxpilot.survey.geo`).
 
 Waypoints. Consecutive readings in the same grid cell are one visit of a waypoint; a visit
 is cut into observations of at most ``sensor.samples_per_observation`` readings (12 in the
@@ -47,6 +52,10 @@ ground-level source it diverges, and one stray GPS fix there would decide the es
 Every problem raises :class:`~fluxpilot.errors.InputFileError` naming the file, the line,
 the column, the value and what is allowed. Logs are written atomically
 (:func:`write_log`).
+
+Other programs' logs (:mod:`fluxpilot.survey.formats`: GasFlux CSV, PX4 ULog) are checked
+by the same code: :func:`parse_log` takes their column names (``columns``), ignores the
+columns they do not name and quotes the file's own names in its messages.
 
 """
 
@@ -68,7 +77,8 @@ from fluxpilot.model.footprint import Footprint
 from fluxpilot.model.grid import cell_of
 from fluxpilot.survey.geo import lonlat_to_local
 
-__all__ = ["COLUMNS", "MAX_ALTITUDE_M", "MAX_PPM", "MIN_SIGMA_PPM", "FlightLog", "Observations",
+__all__ = ["COLUMNS", "MAX_ALTITUDE_M", "MAX_PPM", "MAX_WIND_M_S", "MIN_SIGMA_PPM", "FlightLog",
+           "Observations",
            "format_log", "group_readings", "parse_log", "read_log", "write_log"]
 
 MAX_PPM = 100_000.0
@@ -78,10 +88,15 @@ MIN_SIGMA_PPM = 0.001
 MAX_ALTITUDE_M = 1000.0
 """Highest reading height above ground (m) a log may hold."""
 
-COLUMNS = ("x_m", "y_m", "z_m", "lat", "lon", "alt_m", "co2_ppm", "time", "sigma_ppm")
+MAX_WIND_M_S = 50.0
+"""Highest wind speed (m/s) a log may hold; no survey drone flies in more."""
+
+COLUMNS = ("x_m", "y_m", "z_m", "lat", "lon", "alt_m", "co2_ppm", "time", "sigma_ppm",
+           "wind_speed_m_s", "wind_dir_deg")
 """Every column name a log may have."""
 _METRES = ("x_m", "y_m", "z_m")
 _DEGREES = ("lat", "lon", "alt_m")
+_WIND = ("wind_speed_m_s", "wind_dir_deg")
 
 
 @dataclass(frozen=True)
@@ -103,6 +118,9 @@ class FlightLog:
         1-based line of each reading in its file (for messages).
     name : str
         The file the log came from, for messages.
+    wind_speed_m_s, wind_dir_deg : ndarray or None
+        Wind measured at each reading, when the log has it: speed (m/s) and the direction
+        it blows from (degrees clockwise from north). Carried, not yet used by inference.
     """
 
     x_m: np.ndarray
@@ -113,6 +131,8 @@ class FlightLog:
     sigma_ppm: np.ndarray | None = None
     line: np.ndarray | None = None
     name: str = "<flight log>"
+    wind_speed_m_s: np.ndarray | None = None
+    wind_dir_deg: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.co2_ppm.size)
@@ -157,8 +177,19 @@ def _fail(name: str, line: int | None, column: str | None, value, allowed: str):
     raise InputFileError(f"{where}: {what}{allowed}")
 
 
-def _header(row: list[str], name: str, line: int) -> list[str]:
+_MEANING = {"x_m": "metres east", "y_m": "metres north", "z_m": "height above ground",
+            "lat": "latitude", "lon": "longitude", "alt_m": "height above ground",
+            "co2_ppm": "the gas reading in ppm", "time": "time", "sigma_ppm": "noise sd",
+            "wind_speed_m_s": "wind speed", "wind_dir_deg": "wind direction"}
+
+
+def _header(row: list[str], name: str, line: int,
+            columns: dict[str, str] | None = None) -> list[str | None]:
+    """Our name of each column of the header (``None``: a column of another program's log
+    that ``columns`` does not name, ignored)."""
     cols = [c.strip().lower() for c in row]
+    if columns is not None:
+        return _mapped_header(cols, name, line, columns)
     allowed = ", ".join(COLUMNS)
     for n, col in enumerate(cols, start=1):
         if not col:
@@ -181,8 +212,39 @@ def _header(row: list[str], name: str, line: int) -> list[str]:
     if missing:
         _fail(name, line, None, None, f"missing column{'s' if len(missing) > 1 else ''} "
               f"{', '.join(missing)}; a log needs co2_ppm and x_m, y_m, z_m (or lat, lon, "
-              f"alt_m), and may have time and sigma_ppm (header: {', '.join(cols)})")
+              f"alt_m), and may have time, sigma_ppm, wind_speed_m_s and wind_dir_deg "
+              f"(header: {', '.join(cols)})")
+    _wind_pair(cols, name, line, {})
     return cols
+
+
+def _mapped_header(cols: list[str], name: str, line: int,
+                   columns: dict[str, str]) -> list[str | None]:
+    theirs = {ours: col.strip().lower() for ours, col in columns.items()}
+    ours_of = {col: ours for ours, col in theirs.items()}
+    mapped = [ours_of.get(c) for c in cols]
+    for col in set(cols) & set(ours_of):
+        if cols.count(col) > 1:
+            _fail(name, line, "column", col, "appears twice in the header")
+    degrees = any(c in mapped for c in _DEGREES) or not any(c in mapped for c in _METRES)
+    needed = list(_DEGREES if degrees else _METRES) + ["co2_ppm"]
+    missing = [c for c in needed if c not in mapped]
+    if missing:
+        what = ", ".join(f"{columns.get(c, c)} ({_MEANING[c]})" for c in missing)
+        _fail(name, line, None, None, f"missing column{'s' if len(missing) > 1 else ''} "
+              f"{what} (header: {', '.join(cols)}); name the columns with the [log] table "
+              "or the command's options")
+    _wind_pair(mapped, name, line, columns)
+    return mapped
+
+
+def _wind_pair(cols, name: str, line: int, columns: dict[str, str]) -> None:
+    has = [c for c in _WIND if c in cols]
+    if len(has) == 1:
+        other = next(c for c in _WIND if c not in has)
+        _fail(name, line, None, None, f"the header has {columns.get(has[0], has[0])} but no "
+              f"{columns.get(other, other)}: give the wind as both its speed and direction, "
+              "or neither")
 
 
 def _number(text: str, name: str, line: int, column: str, lo: float, hi: float,
@@ -201,26 +263,28 @@ def _number(text: str, name: str, line: int, column: str, lo: float, hi: float,
     return v
 
 
-def _time(text: str, name: str, line: int) -> tuple[str, float | datetime]:
+def _time(text: str, name: str, line: int, column: str = "time"
+          ) -> tuple[str, float | datetime]:
     t = text.strip()
     allowed = "seconds (a finite number) or an ISO 8601 time such as 2024-06-01T10:15:00Z"
     if not t:
-        _fail(name, line, "time", text, f"the cell is empty; expected {allowed}")
+        _fail(name, line, column, text, f"the cell is empty; expected {allowed}")
     try:
         v = float(t)
     except ValueError:
         pass
     else:
         if not math.isfinite(v):
-            _fail(name, line, "time", t, f"must be finite; expected {allowed}")
+            _fail(name, line, column, t, f"must be finite; expected {allowed}")
         return "seconds", v
     try:
         return "iso", datetime.fromisoformat(t)
     except ValueError:
-        _fail(name, line, "time", t, f"not a time; expected {allowed}")
+        _fail(name, line, column, t, f"not a time; expected {allowed}")
 
 
-def parse_log(text: str, scenario: Scenario, *, name: str = "<flight log>") -> FlightLog:
+def parse_log(text: str, scenario: Scenario, *, name: str = "<flight log>",
+              columns: dict[str, str] | None = None, rotation_deg: float = 0.0) -> FlightLog:
     """Parse and validate the text of a flight log (see the module notes for the format).
 
     Parameters
@@ -231,6 +295,13 @@ def parse_log(text: str, scenario: Scenario, *, name: str = "<flight log>") -> F
         Gives the domain and, for ``lat``/``lon`` columns, the site origin.
     name : str
         Shown in error messages (the file name).
+    columns : dict of str to str, optional
+        For another program's log: the file's name of each of our columns, e.g.
+        ``{"lat": "latitude", "co2_ppm": "co2"}``. Columns it does not name are ignored,
+        and messages quote the file's names. ``None``: our own format (every column known).
+    rotation_deg : float
+        Bearing of the grid's +y axis (degrees clockwise from north), for ``lat``/``lon``
+        (:func:`~fluxpilot.survey.geo.lonlat_to_local`).
 
     Raises
     ------
@@ -257,11 +328,12 @@ def parse_log(text: str, scenario: Scenario, *, name: str = "<flight log>") -> F
             if not row or all(not c.strip() for c in row):
                 continue
             if cols is None:
-                cols, header_line = _header(row, name, line), line
+                cols, header_line = _header(row, name, line, columns), line
+                names = [c.strip() for c in row]
                 continue
             if len(row) != len(cols):
                 _fail(name, line, None, None, f"the row has {len(row)} cells, the header "
-                      f"(line {header_line}) has {len(cols)}: {', '.join(cols)}")
+                      f"(line {header_line}) has {len(cols)}: {', '.join(names)}")
             rows.append((line, row))
     except csv.Error as exc:
         _fail(name, reader.line_num or None, None, None, f"not valid CSV ({exc})")
@@ -276,10 +348,12 @@ def parse_log(text: str, scenario: Scenario, *, name: str = "<flight log>") -> F
         _fail(name, header_line, None, None, "positions are given as lat, lon but the scenario "
               f"{scenario.name!r} has no site origin: add [site] origin_lat_deg and "
               "origin_lon_deg to the scenario file, or give x_m, y_m, z_m")
-    idx = {c: n for n, c in enumerate(cols)}
+    idx = {c: n for n, c in enumerate(cols) if c is not None}
+    label = {c: (columns or {}).get(c, c) for c in COLUMNS}   # the file's names, for messages
     n = len(rows)
     a, b, z, c = (np.empty(n) for _ in range(4))
     sigma = np.empty(n) if "sigma_ppm" in idx else None
+    wind = np.empty((2, n)) if "wind_speed_m_s" in idx else None
     times: list = []
     kind = None
     lines = np.empty(n, dtype=np.int64)
@@ -287,47 +361,57 @@ def parse_log(text: str, scenario: Scenario, *, name: str = "<flight log>") -> F
     for r, (line, row) in enumerate(rows):
         lines[r] = line
         if degrees:
-            a[r] = _number(row[idx["lat"]], name, line, "lat", -90, 90,
+            a[r] = _number(row[idx["lat"]], name, line, label["lat"], -90, 90,
                            "a latitude in degrees, -90 to 90")
-            b[r] = _number(row[idx["lon"]], name, line, "lon", -180, 180,
+            b[r] = _number(row[idx["lon"]], name, line, label["lon"], -180, 180,
                            "a longitude in degrees, -180 to 180")
-            z[r] = _number(row[idx["alt_m"]], name, line, "alt_m", 0, MAX_ALTITUDE_M,
+            z[r] = _number(row[idx["alt_m"]], name, line, label["alt_m"], 0, MAX_ALTITUDE_M,
                            f"a height above ground in m, 0 to {MAX_ALTITUDE_M:g}")
         else:
-            a[r] = _number(row[idx["x_m"]], name, line, "x_m", -math.inf, math.inf,
+            a[r] = _number(row[idx["x_m"]], name, line, label["x_m"], -math.inf, math.inf,
                            f"metres east of the grid corner, 0 <= x_m < {xmax:g}")
-            b[r] = _number(row[idx["y_m"]], name, line, "y_m", -math.inf, math.inf,
+            b[r] = _number(row[idx["y_m"]], name, line, label["y_m"], -math.inf, math.inf,
                            f"metres north of the grid corner, 0 <= y_m < {ymax:g}")
             for col, v, hi in (("x_m", a[r], xmax), ("y_m", b[r], ymax)):
                 if not 0 <= v < hi:
-                    _fail(name, line, col, row[idx[col]].strip(), f"outside the domain; "
+                    _fail(name, line, label[col], row[idx[col]].strip(), f"outside the domain; "
                           f"expected 0 <= {col} < {hi:g} (the grid is {g.nx} x {g.ny} "
                           f"cells of {g.cell_size_m:g} m)")
-            z[r] = _number(row[idx["z_m"]], name, line, "z_m", 0, MAX_ALTITUDE_M,
+            z[r] = _number(row[idx["z_m"]], name, line, label["z_m"], 0, MAX_ALTITUDE_M,
                            f"a height above ground in m, 0 to {MAX_ALTITUDE_M:g}")
-        c[r] = _number(row[idx["co2_ppm"]], name, line, "co2_ppm", 0, MAX_PPM,
+        c[r] = _number(row[idx["co2_ppm"]], name, line, label["co2_ppm"], 0, MAX_PPM,
                        f"a concentration in ppm, 0 to {MAX_PPM:g}")
         if sigma is not None:
-            sigma[r] = _number(row[idx["sigma_ppm"]], name, line, "sigma_ppm", MIN_SIGMA_PPM,
-                               MAX_PPM, f"a noise sd in ppm, {MIN_SIGMA_PPM:g} to {MAX_PPM:g}")
+            sigma[r] = _number(row[idx["sigma_ppm"]], name, line, label["sigma_ppm"],
+                               MIN_SIGMA_PPM, MAX_PPM,
+                               f"a noise sd in ppm, {MIN_SIGMA_PPM:g} to {MAX_PPM:g}")
+        if wind is not None:
+            wind[0, r] = _number(row[idx["wind_speed_m_s"]], name, line,
+                                 label["wind_speed_m_s"], 0, MAX_WIND_M_S,
+                                 f"a wind speed in m/s, 0 to {MAX_WIND_M_S:g}")
+            wind[1, r] = _number(row[idx["wind_dir_deg"]], name, line, label["wind_dir_deg"],
+                                 0, 360, "the direction the wind blows from in degrees "
+                                 "clockwise from north, 0 to 360")
         if "time" in idx:
-            k, t = _time(row[idx["time"]], name, line)
+            k, t = _time(row[idx["time"]], name, line, label["time"])
             if kind is None:
                 kind = k
             elif k != kind:
-                _fail(name, line, "time", row[idx["time"]].strip(), f"the times before are "
+                _fail(name, line, label["time"], row[idx["time"]].strip(), f"the times before are "
                       f"{'ISO 8601' if kind == 'iso' else 'seconds'}: use one form for all rows")
             times.append(t)
     if degrees:
         lat, lon = a, b
-        x, y = lonlat_to_local(lat, lon, scenario.site)
+        x, y = lonlat_to_local(lat, lon, scenario.site, rotation_deg=rotation_deg)
         outside = ~((x >= 0) & (x < xmax) & (y >= 0) & (y < ymax))
         if outside.any():
             r = int(np.argmax(outside))
-            _fail(name, int(lines[r]), "lat, lon", (float(lat[r]), float(lon[r])),
-                  f"outside the domain: {x[r]:.1f} m east and {y[r]:.1f} m north of the site "
-                  f"origin ({scenario.site.origin_lat_deg:g}, {scenario.site.origin_lon_deg:g}); "
-                  f"expected 0 <= x < {xmax:g} and 0 <= y < {ymax:g} m")
+            turned = f" (grid turned {rotation_deg:g} degrees)" if rotation_deg else ""
+            _fail(name, int(lines[r]), f"{label['lat']}, {label['lon']}",
+                  (float(lat[r]), float(lon[r])),
+                  f"outside the domain: x = {x[r]:.1f} m and y = {y[r]:.1f} m from the site "
+                  f"origin ({scenario.site.origin_lat_deg:g}, {scenario.site.origin_lon_deg:g})"
+                  f"{turned}; expected 0 <= x < {xmax:g} and 0 <= y < {ymax:g} m")
     else:
         x, y = a, b
     time_s = None
@@ -336,7 +420,7 @@ def parse_log(text: str, scenario: Scenario, *, name: str = "<flight log>") -> F
             aware = [t.tzinfo is not None and t.utcoffset() is not None for t in times]
             if any(aware) and not all(aware):
                 r = aware.index(not aware[0])
-                _fail(name, int(lines[r]), "time", rows[r][1][idx["time"]].strip(),
+                _fail(name, int(lines[r]), label["time"], rows[r][1][idx["time"]].strip(),
                       "some ISO times have a time zone and some do not: use one form")
             time_s = np.array([(t - times[0]).total_seconds() for t in times])
         else:
@@ -344,10 +428,11 @@ def parse_log(text: str, scenario: Scenario, *, name: str = "<flight log>") -> F
         back = np.flatnonzero(np.diff(time_s) < 0)
         if back.size:
             r = int(back[0]) + 1
-            _fail(name, int(lines[r]), "time", rows[r][1][idx["time"]].strip(),
+            _fail(name, int(lines[r]), label["time"], rows[r][1][idx["time"]].strip(),
                   f"earlier than the reading before it (line {int(lines[r - 1])}); rows must "
                   "be in the order the readings were taken")
-    return FlightLog(x, y, z, c, time_s, sigma, lines, name)
+    return FlightLog(x, y, z, c, time_s, sigma, lines, name,
+                     None if wind is None else wind[0], None if wind is None else wind[1])
 
 
 def read_log(path: str | os.PathLike, scenario: Scenario) -> FlightLog:
@@ -358,6 +443,11 @@ def read_log(path: str | os.PathLike, scenario: Scenario) -> FlightLog:
     InputFileError
         Missing, unreadable or not UTF-8, or any problem :func:`parse_log` finds.
     """
+    return parse_log(_decode(_read_bytes(path), str(path)), scenario, name=str(path))
+
+
+def _read_bytes(path: str | os.PathLike) -> bytes:
+    """The bytes of a log file; a missing or unreadable file is an :class:`InputFileError`."""
     p = Path(path)
     shown = str(path)
     try:
@@ -368,6 +458,11 @@ def read_log(path: str | os.PathLike, scenario: Scenario) -> FlightLog:
         raise InputFileError(f"{shown}: is a directory, not a flight log CSV") from None
     except OSError as exc:
         raise InputFileError(f"{shown}: cannot be read ({exc.strerror})") from None
+    return raw
+
+
+def _decode(raw: bytes, shown: str) -> str:
+    """The UTF-8 text of a CSV log; other bytes or a NUL are an :class:`InputFileError`."""
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as exc:
@@ -379,7 +474,7 @@ def read_log(path: str | os.PathLike, scenario: Scenario) -> FlightLog:
         line = text[:text.index("\x00")].count("\n") + 1
         raise InputFileError(f"{shown}, line {line}: contains a NUL byte; a flight log is a "
                              "UTF-8 CSV text file")
-    return parse_log(text, scenario, name=shown)
+    return text
 
 
 def group_readings(log: FlightLog, scenario: Scenario, footprint: Footprint) -> Observations:
@@ -439,12 +534,16 @@ def group_readings(log: FlightLog, scenario: Scenario, footprint: Footprint) -> 
 
 
 def format_log(log: FlightLog) -> str:
-    """The log as CSV text in metres: ``x_m,y_m,z_m[,time][,sigma_ppm],co2_ppm``.
+    """The log as CSV text in metres:
+    ``x_m,y_m,z_m[,time][,sigma_ppm][,wind_speed_m_s,wind_dir_deg],co2_ppm``.
 
-    Positions to the millimetre, times to the millisecond, concentrations to 1e-4 ppm.
+    Positions to the millimetre, times to the millisecond, concentrations to 1e-4 ppm, wind
+    to 1e-3 m/s and 1e-3 degrees.
     """
+    wind = log.wind_speed_m_s is not None and log.wind_dir_deg is not None
     cols = ["x_m", "y_m", "z_m"] + (["time"] if log.time_s is not None else []) + \
-        (["sigma_ppm"] if log.sigma_ppm is not None else []) + ["co2_ppm"]
+        (["sigma_ppm"] if log.sigma_ppm is not None else []) + \
+        (list(_WIND) if wind else []) + ["co2_ppm"]
     out = [",".join(cols)]
     for r in range(len(log)):
         cells = [f"{log.x_m[r]:.3f}", f"{log.y_m[r]:.3f}", f"{log.z_m[r]:.3f}"]
@@ -452,6 +551,8 @@ def format_log(log: FlightLog) -> str:
             cells.append(f"{log.time_s[r]:.3f}")
         if log.sigma_ppm is not None:
             cells.append(f"{log.sigma_ppm[r]:.4f}")
+        if wind:
+            cells += [f"{log.wind_speed_m_s[r]:.3f}", f"{log.wind_dir_deg[r]:.3f}"]
         cells.append(f"{log.co2_ppm[r]:.4f}")
         out.append(",".join(cells))
     return "\n".join(out) + "\n"
