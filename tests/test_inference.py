@@ -35,11 +35,36 @@ def test_kernel_equals_numpy_reference_with_the_same_normals():
     got = A.esmda_update(u, c, k, background_ppm=400.0, obs_var=R, iterations=iters,
                          rng=np.random.default_rng(99))
     seeds = fr.draw_seeds(np.random.default_rng(99), F)
-    z = fr.normals_for_seeds(seeds, iters * M).reshape(F, iters, M).transpose(1, 0, 2)
+    z = fr.normals_for_seeds(seeds, iters * M).reshape(F, iters, M)
     ref = A.esmda_update_reference(u, c, k, background_ppm=400.0, obs_var=R, alpha=4.0, normals=z)
     np.testing.assert_allclose(got.log_flux, ref.log_flux, rtol=1e-11, atol=1e-11)
     np.testing.assert_allclose(got.mean, ref.mean, rtol=1e-11)
     np.testing.assert_allclose(got.sd, ref.sd, rtol=1e-9)
+
+
+def test_restricted_steps_equal_the_reference_and_reach_the_data_far_in_the_tail():
+    # true fluxes 2000-10000 under a prior of median 100 (2.7-3.6 prior sd): unrestricted,
+    # the linear update overshoots by orders of magnitude; restricted, it tempers its way there
+    rng = np.random.default_rng(12)
+    F, M = 48, 100
+    u = A.prior_log_ensemble(100.0, 3.0, F, M, rng)
+    truth = rng.uniform(2000.0, 10000.0, F)
+    c = 400.0 + 0.8 * truth + rng.normal(0, SD, F)
+    got = A.esmda_update(u, c, 0.8, background_ppm=400.0, obs_var=SD**2,
+                         rng=np.random.default_rng(7))
+    assert np.all(got.steps >= 4) and np.any(got.steps > 4)
+    seeds = fr.draw_seeds(np.random.default_rng(7), F)
+    S = int(got.steps.max())
+    z = fr.normals_for_seeds(seeds, S * M).reshape(F, S, M)
+    ref = A.esmda_update_reference(u, c, 0.8, background_ppm=400.0, obs_var=SD**2, normals=z)
+    np.testing.assert_array_equal(ref.steps, got.steps)
+    np.testing.assert_allclose(got.log_flux, ref.log_flux, rtol=1e-9, atol=1e-9)
+    err = np.abs(np.exp(got.mean) / truth - 1.0)
+    assert np.median(err) < 0.05 and err.max() < 0.3
+    off = A.esmda_update(u, c, 0.8, background_ppm=400.0, obs_var=SD**2,
+                         rng=np.random.default_rng(7), step_limit=0.0)
+    assert np.all(off.steps == 4)
+    assert np.max(np.abs(np.exp(off.mean) / truth - 1.0)) > 10.0   # the overshoot it fixes
 
 
 def test_same_seed_same_numbers_and_input_untouched():

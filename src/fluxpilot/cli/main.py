@@ -255,7 +255,10 @@ def cmd_evaluate(args) -> int:
     flux = s.evaluation.flux if args.flux is None else args.flux
     dyn = SamplingDynamics(s, reward=None, footprint=resolved.footprint)
     res = evaluate(resolved.policy, dyn, start, flights=flights, flux=flux,
-                   rng=np.random.default_rng(args.seed), start_name=start_name)
+                   rng=np.random.default_rng(args.seed), start_name=start_name,
+                   exact=args.exact)
+    for w in res.warnings():
+        print(f"fluxpilot evaluate: warning: {w}", file=sys.stderr)
     if args.json:
         print(json.dumps(res.to_dict()))
         return 0
@@ -265,6 +268,10 @@ def cmd_evaluate(args) -> int:
     print(f"  final CRPS  {c['mean']:.3f} +- {c['sem']:.3f} (sem)  std {c['std']:.3f} "
           "mg m^-2 s^-1")
     print(f"  final RMSE  {res.final_rmse.mean():.3f} mg m^-2 s^-1 (ensemble members vs truth)")
+    if res.exact_crps is not None:
+        e = res.exact_crps
+        print(f"  exact posterior CRPS  {e.mean():.3f} +- {e.std(ddof=1) / np.sqrt(e.size):.3f} "
+              f"(sem) mg m^-2 s^-1; ES-MDA / exact = {c['mean'] / e.mean():.3f}")
     print("  mean CRPS after each observation:")
     print("    " + " ".join(f"{v:.2f}" for v in res.crps_by_step))
     if res.path is not None:
@@ -380,6 +387,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--flux", type=_positive_float, default=None,
                    help="true flux in mg m^-2 s^-1 (default 250)")
     p.add_argument("--seed", type=_seed, default=0, help="random seed (default 0)")
+    p.add_argument("--exact", action="store_true",
+                   help="also score each flight's exact posterior (quadrature), the referee of "
+                   "the ensemble")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
 
     p = sub.add_parser("reproduce", help="reproduce the paper's table and figures",

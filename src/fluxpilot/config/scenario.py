@@ -183,6 +183,10 @@ class Assimilation(Section):
     """ES-MDA iterations per observation."""
     inflation: float | None = number(None, lo=0.01, hi=1e6, optional=True)
     """Observation-error inflation alpha of every iteration; default = iterations."""
+    step_limit: float = number(3.0, lo=0.0, hi=100.0)
+    """Largest move of the members' mean ln(flux) in one iteration; a larger one is restricted
+    and the iterations continue until sum 1/alpha is spent (0: never restrict). Never
+    reached in the paper's regime (see :mod:`fluxpilot.inference.esmda`)."""
 
     @property
     def alpha(self) -> float:

@@ -44,6 +44,14 @@ class Flights:
         Normal fit of the prior ensemble drawn at reset.
     true_flux : ndarray (flights,)
         True source flux (mg m^-2 s^-1).
+    steps : ndarray (flights,) int64
+        Most ES-MDA iterations any observation of the flight took: the scenario's
+        ``iterations``, or more where the data lay so far from the belief that steps were
+        restricted (:mod:`fluxpilot.inference.esmda`).
+    info, score : ndarray (flights,)
+        The flight's data as the exact posterior needs them: ``sum k_i^2 / R`` and
+        ``sum k_i (c_i - b) / R`` over its observations so far
+        (:func:`fluxpilot.inference.exact.posterior_grids`).
     """
 
     x: np.ndarray
@@ -55,6 +63,9 @@ class Flights:
     prior_mean: np.ndarray
     prior_sd: np.ndarray
     true_flux: np.ndarray
+    steps: np.ndarray
+    info: np.ndarray
+    score: np.ndarray
 
     @property
     def size(self) -> int:
@@ -141,6 +152,7 @@ class SamplingDynamics:
         self.obs_var = self.obs_sd**2
         a = scenario.assimilation
         self.members, self.iterations, self.alpha = a.members, a.iterations, a.alpha
+        self.step_limit = a.step_limit
         self.edges = moves.edge_cells(self.nx, self.ny)
         self.n_actions = moves.N_MOVES + self.nx * self.ny   # moves, then a transit per cell
 
@@ -176,7 +188,8 @@ class SamplingDynamics:
         prior_mean, prior_sd = u.mean(axis=1), u.std(axis=1)
         state = Flights(x=cells[:, 0].copy(), y=cells[:, 1].copy(), t=np.zeros(n, np.int64),
                         log_flux=u, mean=prior_mean, sd=prior_sd, prior_mean=prior_mean,
-                        prior_sd=prior_sd, true_flux=true_flux)
+                        prior_sd=prior_sd, true_flux=true_flux,
+                        steps=np.zeros(n, np.int64), info=np.zeros(n), score=np.zeros(n))
         self._observe(state, rng)
         return state
 
@@ -244,7 +257,11 @@ class SamplingDynamics:
         k = self._k[state.x, state.y]
         c = sensing.observe(state.true_flux, k, background_ppm=self.background,
                             sd_ppm=self.obs_sd, rng=rng)
+        state.info += k * k / self.obs_var
+        state.score += k * (c - self.background) / self.obs_var
         an = esmda.esmda_update(state.log_flux, c, k, background_ppm=self.background,
                                 obs_var=self.obs_var, iterations=self.iterations,
-                                alpha=self.alpha, rng=rng, out=state.log_flux)
+                                alpha=self.alpha, rng=rng, out=state.log_flux,
+                                step_limit=self.step_limit)
         state.mean, state.sd = an.mean, an.sd
+        state.steps = np.maximum(state.steps, an.steps)

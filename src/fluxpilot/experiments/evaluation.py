@@ -15,6 +15,8 @@ import numpy as np
 
 from fluxpilot.agents.base import Policy
 from fluxpilot.env.dynamics import Flights, SamplingDynamics
+from fluxpilot.inference.esmda import MAX_STEPS
+from fluxpilot.inference.exact import crps_exact
 from fluxpilot.inference.scores import crps_ensemble_from_log
 
 __all__ = ["EvaluationResult", "evaluate", "rollout"]
@@ -26,7 +28,10 @@ class EvaluationResult:
 
     ``crps`` is in mg m^-2 s^-1; ``crps_by_step[t]`` is the mean CRPS after observation t+1.
     ``path`` is the cells of the observations when every flight flew the same path (a
-    deterministic policy), else ``None``.
+    deterministic policy), else ``None``. ``restricted`` and ``capped`` are the shares of
+    flights whose ES-MDA restricted its steps (the data far in the prior's tail) or used
+    all its steps for an observation; ``exact_crps`` (when asked for) the CRPS of each
+    flight's exact posterior, the referee of the ensemble's.
     """
 
     policy: str
@@ -40,21 +45,59 @@ class EvaluationResult:
     final_log_mean: np.ndarray        # (flights,) normal fit of the final ln(flux) ensemble
     final_log_sd: np.ndarray
     path: list[tuple[int, int]] | None
+    restricted: float = 0.0
+    capped: float = 0.0
+    exact_crps: np.ndarray | None = None  # (flights,)
     extra: dict = field(default_factory=dict)
 
     @property
     def crps_summary(self) -> dict[str, float]:
-        c = self.final_crps
-        return {"mean": float(c.mean()), "std": float(c.std(ddof=1)) if c.size > 1 else 0.0,
-                "sem": float(c.std(ddof=1) / np.sqrt(c.size)) if c.size > 1 else 0.0}
+        return _summary(self.final_crps)
+
+    @property
+    def trusted(self) -> bool:
+        """Whether the ES-MDA posteriors can be taken at face value: no flight used up its
+        steps, and (when the exact posterior was computed) their mean CRPS is within 10 % of
+        the exact posteriors'."""
+        if self.capped > 0:
+            return False
+        return bool(self.exact_crps is None
+                    or self.final_crps.mean() <= 1.1 * self.exact_crps.mean())
+
+    def warnings(self) -> list[str]:
+        """Sentences on what the numbers cannot be trusted for (empty when all is well)."""
+        out = []
+        if self.capped > 0:
+            out.append(f"ES-MDA used all its {MAX_STEPS} steps on an observation in "
+                       f"{self.capped:.1%} of flights: the truth lies too far from the prior for "
+                       "the ensemble; its CRPS is not to be trusted")
+        elif self.restricted > 0 and self.exact_crps is None:
+            out.append(f"ES-MDA restricted its steps in {self.restricted:.1%} of flights (the "
+                       "truth lies far in the prior's tail); compare with the exact posterior "
+                       "(evaluate --exact)")
+        if self.exact_crps is not None and not self.trusted and self.capped == 0:
+            out.append(f"the ensemble's mean CRPS {self.final_crps.mean():.4g} is more than 10% "
+                       f"above the exact posterior's {self.exact_crps.mean():.4g}")
+        return out
 
     def to_dict(self) -> dict:
         """The JSON form of ``fluxpilot evaluate --json``."""
-        return {"policy": self.policy, "start": list(self.start), "start_name": self.start_name,
-                "flights": self.flights, "flux": self.flux, "final_crps": self.crps_summary,
-                "final_rmse": float(self.final_rmse.mean()),
-                "crps_by_step": [float(v) for v in self.crps_by_step],
-                "path": None if self.path is None else [list(c) for c in self.path]}
+        d = {"policy": self.policy, "start": list(self.start), "start_name": self.start_name,
+             "flights": self.flights, "flux": self.flux, "final_crps": self.crps_summary,
+             "final_rmse": float(self.final_rmse.mean()),
+             "crps_by_step": [float(v) for v in self.crps_by_step],
+             "path": None if self.path is None else [list(c) for c in self.path],
+             "assimilation": {"restricted_flights": self.restricted,
+                              "capped_flights": self.capped, "trusted": self.trusted},
+             "warnings": self.warnings()}
+        if self.exact_crps is not None:
+            d["exact_crps"] = _summary(self.exact_crps)
+        return d
+
+
+def _summary(c: np.ndarray) -> dict[str, float]:
+    return {"mean": float(c.mean()), "std": float(c.std(ddof=1)) if c.size > 1 else 0.0,
+            "sem": float(c.std(ddof=1) / np.sqrt(c.size)) if c.size > 1 else 0.0}
 
 
 def _fly(policy: Policy, dyn: SamplingDynamics, starts: np.ndarray, flux, rng,
@@ -79,7 +122,7 @@ def _fly(policy: Policy, dyn: SamplingDynamics, starts: np.ndarray, flux, rng,
 
 def evaluate(policy: Policy, dynamics: SamplingDynamics, start, *, flights: int = 5000,
              flux: float = 250.0, rng: np.random.Generator, start_name: str | None = None,
-             batch: int = 8192) -> EvaluationResult:
+             batch: int = 8192, exact: bool = False) -> EvaluationResult:
     """Fly ``flights`` flights of ``policy`` from ``start`` with true flux ``flux``.
 
     Parameters
@@ -97,11 +140,13 @@ def evaluate(policy: Policy, dynamics: SamplingDynamics, start, *, flights: int 
     batch : int
         Flights stepping together (memory bound only; results do not depend on it beyond
         the random streams).
+    exact : bool
+        Also score every flight's exact posterior (:func:`~fluxpilot.inference.exact.crps_exact`).
     """
     T = dynamics.horizon
     start = (int(start[0]), int(start[1]))
     crps_sum = np.zeros(T)
-    final, rmse, lm, ls = [], [], [], []
+    final, rmse, lm, ls, steps, exact_c = [], [], [], [], [], []
     first, same = None, True
     step = [0]
 
@@ -120,15 +165,24 @@ def evaluate(policy: Policy, dynamics: SamplingDynamics, start, *, flights: int 
         rmse.append(np.sqrt(np.mean((np.exp(state.log_flux) - flux) ** 2, axis=1)))
         lm.append(state.mean.copy())
         ls.append(state.sd.copy())
+        steps.append(state.steps.copy())
+        if exact:
+            p = dynamics.scenario.prior
+            exact_c.append(crps_exact(state.info, state.score, flux, prior_log_mean=p.log_mean,
+                                      prior_log_sd=p.log_sd))
         first = cells[0] if first is None else first
         same = same and bool(np.all(cells == first))
         done += n
     path = [(int(x), int(y)) for x, y in first] if same else None
+    steps = np.concatenate(steps)
     return EvaluationResult(policy=policy.name, start=start, start_name=start_name,
                             flights=int(flights), flux=float(flux),
                             final_crps=np.concatenate(final), crps_by_step=crps_sum / flights,
                             final_rmse=np.concatenate(rmse), final_log_mean=np.concatenate(lm),
-                            final_log_sd=np.concatenate(ls), path=path)
+                            final_log_sd=np.concatenate(ls), path=path,
+                            restricted=float(np.mean(steps > dynamics.iterations)),
+                            capped=float(np.mean(steps >= MAX_STEPS)),
+                            exact_crps=np.concatenate(exact_c) if exact else None)
 
 
 def rollout(policy: Policy, dynamics: SamplingDynamics, start, *, flux: float,

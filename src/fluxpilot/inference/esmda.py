@@ -11,6 +11,20 @@ Each observation is assimilated by an iterative ensemble Kalman filter of the ES
     K    = cov(u, y) / (var(y) + alpha R)          # members' moments, ddof 0
     u_m <- u_m + K (c + sqrt(alpha R) z_m - y_m),   z_m ~ N(0, 1) fresh per iteration
 
+The forward model is exponential in ``u``. When an observation lies far outside what the
+ensemble predicts (a true flux deep in the prior's tail), the linear update extrapolates that
+exponential from where the members are and overshoots by orders of magnitude; later
+iterations, each a near-full step because the members' spread dwarfs ``alpha R``, cannot
+bring it back (from above, a step moves ln(flux) by about -1). The batched update therefore
+restricts the step (Le, Emerick & Reynolds 2016, "An adaptive ensemble smoother with multiple
+data assimilation for assisted history matching", SPE J. 21): an iteration that would move
+the members' mean ln(flux) by more than ``step_limit`` (3, a factor e^3 = 20) gets a larger
+inflation, just large enough to move it by ``step_limit``, and iterations continue until
+``sum 1/alpha_i`` reaches its planned value ``iterations / alpha`` (at most ``max_steps``).
+Within the paper's regime (true fluxes 200-300 under its prior) no step is restricted, so the
+update is the paper's 4 iterations of alpha = 4, bit for bit; ``step_limit=0`` turns the
+restriction off.
+
 For one scalar observation per flight the gain is a scalar, so there is no matrix inverse; the
 batched kernel (:func:`esmda_update`) runs all flights in parallel, each with its own random
 stream seeded from the caller's generator. :func:`esmda_update_reference` is the same update
@@ -46,6 +60,10 @@ __all__ = [
 # Flights per parallel work item: big enough to amortise the scratch allocation, small enough
 # to balance two or more threads. Results never depend on it (one random stream per flight).
 _CHUNK = 64
+STEP_LIMIT = 3.0
+"""Default largest move of the members' mean ln(flux) in one ES-MDA iteration (notes)."""
+MAX_STEPS = 100
+"""Default cap on the iterations of one observation's (restricted) update."""
 
 
 @dataclass(frozen=True)
@@ -58,11 +76,15 @@ class Analysis:
         Updated ensemble of ln(flux / (mg m^-2 s^-1)).
     mean, sd : ndarray, shape (flights,)
         Mean and ddof-0 standard deviation of ``log_flux`` over the members.
+    steps : ndarray of int, shape (flights,) or None
+        ES-MDA iterations each flight took for its last observation: the planned number,
+        or more where steps were restricted (module notes); ``None`` where not counted.
     """
 
     log_flux: np.ndarray
     mean: np.ndarray
     sd: np.ndarray
+    steps: np.ndarray | None = None
 
 
 def prior_log_ensemble(median: float, geometric_sd: float, flights: int, members: int,
@@ -75,11 +97,33 @@ def prior_log_ensemble(median: float, geometric_sd: float, flights: int, members
     return math.log(median) + math.log(geometric_sd) * z
 
 
+@njit(inline="always")
+def _inflation(left, alpha, cov_uy, var_y, mean_innov, R, step_limit, last):
+    """Inflation of the next iteration, given the budget ``left`` of sum 1/inflation.
+
+    ``alpha`` while the budget allows a full step, then the remainder. A step that would
+    move the members' mean ln(flux) by more than ``step_limit`` is restricted: its inflation
+    is raised until the move is ``step_limit`` (the budget then lasts more iterations). The
+    ``last`` step allowed spends whatever is left.
+    """
+    full = left > 1.0 / alpha - 1e-12
+    a = alpha if full else 1.0 / left
+    if last:
+        return 1.0 / left if left > 1.0 / alpha + 1e-12 else a
+    if step_limit > 0.0:
+        need = (abs(cov_uy * mean_innov) / step_limit - var_y) / R
+        if need > a:
+            return need
+    return a
+
+
 @njit(parallel=True, cache=True)
-def _esmda_kernel(u, d, k, R, alpha, iterations, seeds, mean_out, sd_out):
+def _esmda_kernel(u, d, k, R, alpha, iterations, step_limit, max_steps, seeds, mean_out,
+                  sd_out, steps_out):
     # u: (F, M) updated in place; d = c - background: (F,); k: (F,); R: (F,).
     F, M = u.shape
     nchunks = (F + _CHUNK - 1) // _CHUNK
+    budget = iterations / alpha            # sum of 1 / inflation over the iterations
     for ch in prange(nchunks):
         s = np.empty(4, dtype=np.uint64)
         e = np.empty(M)
@@ -91,7 +135,9 @@ def _esmda_kernel(u, d, k, R, alpha, iterations, seeds, mean_out, sd_out):
             df = d[f]
             aR = alpha * R[f]
             sq = math.sqrt(aR)
-            for _ in range(iterations):
+            used = 0.0
+            steps = 0
+            while budget - used > 1e-9:
                 exp_into(uf, e, bits)  # e = exp(u): the members' fluxes
                 # moments of (u, e), shifted by member 0 for round-off safety
                 u0 = uf[0]
@@ -111,9 +157,20 @@ def _esmda_kernel(u, d, k, R, alpha, iterations, seeds, mean_out, sd_out):
                 me = se / M
                 cov_uy = kf * (sue / M - mu * me)
                 var_y = kf * kf * (see / M - me * me)
-                gain = cov_uy / (var_y + aR)
-                for m in range(M):
-                    uf[m] += gain * (df + sq * fr.next_normal(s) - kf * e[m])
+                a = _inflation(budget - used, alpha, cov_uy, var_y, df - kf * (e0 + me), R[f],
+                               step_limit, steps == max_steps - 1)
+                if a == alpha:               # the paper's iteration, bit for bit
+                    gain = cov_uy / (var_y + aR)
+                    for m in range(M):
+                        uf[m] += gain * (df + sq * fr.next_normal(s) - kf * e[m])
+                else:
+                    gain = cov_uy / (var_y + a * R[f])
+                    sa = math.sqrt(a * R[f])
+                    for m in range(M):
+                        uf[m] += gain * (df + sa * fr.next_normal(s) - kf * e[m])
+                used += 1.0 / a
+                steps += 1
+            steps_out[f] = steps
             u0 = uf[0]
             su = 0.0
             suu = 0.0
@@ -146,7 +203,8 @@ def _check_ensemble(log_flux) -> np.ndarray:
 
 def esmda_update(log_flux, obs_ppm, footprint, *, background_ppm: float, obs_var,
                  iterations: int = 4, alpha: float | None = None,
-                 rng: np.random.Generator, out: np.ndarray | None = None) -> Analysis:
+                 rng: np.random.Generator, out: np.ndarray | None = None,
+                 step_limit: float = STEP_LIMIT, max_steps: int = MAX_STEPS) -> Analysis:
     """Assimilate one scalar observation per flight by ES-MDA, all flights at once.
 
     Parameters
@@ -170,11 +228,16 @@ def esmda_update(log_flux, obs_ppm, footprint, *, background_ppm: float, obs_var
     out : ndarray, optional
         Float64 C-contiguous array of the ensemble's shape to write the result into (may be
         ``log_flux`` itself, for an in-place update).
+    step_limit : float
+        Largest move of the members' mean ln(flux) per iteration before the step is
+        restricted (module notes); 0 turns the restriction off.
+    max_steps : int
+        Most iterations one observation may take (>= ``iterations``).
 
     Returns
     -------
     Analysis
-        ``log_flux`` (flights, members) and its mean and sd (flights,).
+        ``log_flux`` (flights, members), its mean and sd (flights,) and the iterations taken.
 
     Examples
     --------
@@ -206,44 +269,74 @@ def esmda_update(log_flux, obs_ppm, footprint, *, background_ppm: float, obs_var
                              f"{u.shape}")
         if out is not log_flux:
             out[...] = u
+    step_limit = float(step_limit)
+    if not step_limit >= 0:
+        raise ValueError(f"`step_limit` must be >= 0, got {step_limit}")
+    max_steps = int(max_steps)
+    if max_steps < iterations:
+        raise ValueError(f"`max_steps` must be >= iterations ({iterations}), got {max_steps}")
     mean = np.empty(flights)
     sd = np.empty(flights)
-    _esmda_kernel(out, c - float(background_ppm), k, R, alpha, iterations,
-                  fr.draw_seeds(rng, flights), mean, sd)
-    return Analysis(out, mean, sd)
+    steps = np.empty(flights, dtype=np.int64)
+    _esmda_kernel(out, c - float(background_ppm), k, R, alpha, iterations, step_limit,
+                  max_steps, fr.draw_seeds(rng, flights), mean, sd, steps)
+    return Analysis(out, mean, sd, steps)
 
 
 def esmda_update_reference(log_flux, obs_ppm, footprint, *, background_ppm: float, obs_var,
-                           alpha: float, normals) -> Analysis:
-    """The ES-MDA update of :func:`esmda_update` in plain numpy, with given perturbations.
+                           iterations: int = 4, alpha: float | None = None, normals,
+                           step_limit: float = STEP_LIMIT, max_steps: int = MAX_STEPS
+                           ) -> Analysis:
+    """The update of :func:`esmda_update` in plain numpy, with given perturbations.
 
     Parameters
     ----------
-    normals : array_like, shape (iterations, flights, members)
-        Standard normal perturbations ``z`` of each iteration.
+    normals : array_like, shape (flights, steps, members)
+        Standard normal perturbations ``z`` of each flight's successive iterations (its own
+        stream, as the kernel draws them); ``steps`` must cover the iterations taken.
 
     Other parameters are those of :func:`esmda_update` (``obs_var`` scalar or (flights,)).
     """
     u = _check_ensemble(log_flux).copy()
+    F, M = u.shape
     z = np.asarray(normals, dtype=float)
-    c = np.asarray(obs_ppm, dtype=float)[:, None]
-    k = np.asarray(footprint, dtype=float)
-    k = (k[:, None] if k.ndim else k)
-    R = np.asarray(obs_var, dtype=float)
-    R = R[:, None] if R.ndim else R
-    for zi in z:
-        y = background_ppm + k * np.exp(u)
+    c = np.broadcast_to(np.asarray(obs_ppm, dtype=float), (F,))
+    k = np.broadcast_to(np.asarray(footprint, dtype=float), (F,))
+    R = np.broadcast_to(np.asarray(obs_var, dtype=float), (F,))
+    alpha = float(iterations if alpha is None else alpha)
+    budget = iterations / alpha
+    used = np.zeros(F)
+    steps = np.zeros(F, dtype=np.int64)
+    active = budget - used > 1e-9
+    while active.any():
+        y = background_ppm + k[:, None] * np.exp(u)
         du = u - u.mean(axis=1, keepdims=True)
         dy = y - y.mean(axis=1, keepdims=True)
-        gain = (du * dy).mean(axis=1, keepdims=True) / ((dy * dy).mean(axis=1, keepdims=True)
-                                                        + alpha * R)
-        u = u + gain * (c + np.sqrt(alpha * R) * zi - y)
-    return Analysis(u, u.mean(axis=1), u.std(axis=1))
+        cov_uy = (du * dy).mean(axis=1)
+        var_y = (dy * dy).mean(axis=1)
+        left = np.where(active, budget - used, 1.0)
+        a = np.where(left > 1.0 / alpha - 1e-12, alpha, 1.0 / left)
+        need = (np.abs(cov_uy * (c - y.mean(axis=1))) / max(step_limit, 1e-300) - var_y) / R
+        if step_limit > 0:
+            a = np.where(need > a, need, a)
+        last = steps == max_steps - 1
+        a = np.where(last & (left > 1.0 / alpha + 1e-12), 1.0 / left, np.where(
+            last, np.where(left > 1.0 / alpha - 1e-12, alpha, 1.0 / left), a))
+        gain = cov_uy / (var_y + a * R)
+        zi = z[np.arange(F), np.minimum(steps, z.shape[1] - 1)]
+        if np.any(active & (steps >= z.shape[1])):
+            raise ValueError("`normals` has too few steps for the iterations taken")
+        step = gain[:, None] * (c[:, None] + np.sqrt(a * R)[:, None] * zi - y)
+        u = np.where(active[:, None], u + step, u)
+        used = np.where(active, used + 1.0 / a, used)
+        steps += active
+        active = budget - used > 1e-9
+    return Analysis(u, u.mean(axis=1), u.std(axis=1), steps)
 
 
 def esmda_sequential(log_flux, obs_ppm, footprint, *, background_ppm: float, obs_var,
                      iterations: int = 4, alpha: float | None = None,
-                     rng: np.random.Generator) -> Analysis:
+                     rng: np.random.Generator, step_limit: float = STEP_LIMIT) -> Analysis:
     """Assimilate each flight's observations one at a time, in order (the paper's scheme).
 
     Each observation is one :func:`esmda_update`; its posterior is the next prior.
@@ -256,12 +349,13 @@ def esmda_sequential(log_flux, obs_ppm, footprint, *, background_ppm: float, obs
         Observations (ppm) in the order taken, and the unit footprints of their cells.
     obs_var : float or array_like, shape (flights, n_obs)
         Error variance of each observation (ppm^2).
-    iterations, alpha, rng
+    iterations, alpha, rng, step_limit
         As in :func:`esmda_update`.
 
     Returns
     -------
     Analysis
+        With ``steps`` the most iterations any of its observations took, per flight.
     """
     u = np.array(_check_ensemble(log_flux), dtype=float, order="C", copy=True)
     c = np.atleast_2d(np.asarray(obs_ppm, dtype=float))
@@ -270,12 +364,14 @@ def esmda_sequential(log_flux, obs_ppm, footprint, *, background_ppm: float, obs
                          f"{u.shape[0]}, got {c.shape}")
     k = np.broadcast_to(np.asarray(footprint, dtype=float), c.shape)
     R = np.broadcast_to(np.asarray(obs_var, dtype=float), c.shape)
-    a = Analysis(u, u.mean(axis=1), u.std(axis=1))
+    a = Analysis(u, u.mean(axis=1), u.std(axis=1), np.zeros(u.shape[0], dtype=np.int64))
+    most = a.steps
     for t in range(c.shape[1]):
         a = esmda_update(u, c[:, t], np.ascontiguousarray(k[:, t]), background_ppm=background_ppm,
                          obs_var=np.ascontiguousarray(R[:, t]), iterations=iterations,
-                         alpha=alpha, rng=rng, out=u)
-    return a
+                         alpha=alpha, rng=rng, out=u, step_limit=step_limit)
+        most = np.maximum(most, a.steps)
+    return Analysis(a.log_flux, a.mean, a.sd, most)
 
 
 def esmda_flight(log_flux, obs_ppm, footprint, *, background_ppm: float, obs_var,

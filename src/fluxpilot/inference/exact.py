@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["ExactPosterior", "exact_posterior"]
+__all__ = ["ExactPosterior", "crps_exact", "exact_posterior", "posterior_grids"]
 
 
 @dataclass(frozen=True)
@@ -132,3 +132,101 @@ def exact_posterior(obs_ppm, footprint, *, background_ppm: float, obs_var, prior
     dens = np.exp(lp - lp.max())
     dens /= np.trapezoid(dens, grid)
     return ExactPosterior(grid, dens)
+
+
+def _log_post_batch(u, info, score, mu0, s0):
+    # u: (F, n); info, score: (F, 1)
+    with np.errstate(over="ignore", invalid="ignore"):
+        phi = np.exp(np.minimum(u, 700.0))
+        lp = -0.5 * ((u - mu0) / s0) ** 2 - 0.5 * info * phi**2 + score * phi
+    return np.where(np.isfinite(lp), lp, -np.inf)
+
+
+def posterior_grids(info, score, *, prior_log_mean: float, prior_log_sd: float,
+                    points: int = 801, coarse: int = 512) -> tuple[np.ndarray, np.ndarray]:
+    """Exact posteriors of many flights at once, each on its own grid of ln(flux).
+
+    The data of a flight enter only through its two sufficient statistics (module notes), so
+    a batch of flights is two arrays. Each flight's log-posterior is evaluated on a coarse
+    grid over the prior's +-12 sd, widened to reach the likelihood's peak, then on ``points``
+    nodes over the region within 40 nats of its maximum (which also covers both modes of a
+    bimodal posterior, where a prior far below and data far above compete).
+
+    Parameters
+    ----------
+    info, score : array_like, shape (flights,)
+        ``sum k_i^2 / R_i`` ((ppm per mg m^-2 s^-1)^2 / ppm^2) and ``sum k_i (c_i - b) / R_i``.
+    prior_log_mean, prior_log_sd : float
+        The lognormal prior of the flux, in ln(mg m^-2 s^-1).
+
+    Returns
+    -------
+    log_flux, density : ndarray, shape (flights, points)
+        The grids and the posterior density per unit ln(flux) on them (each integrates to 1).
+    """
+    info = np.asarray(info, dtype=float).reshape(-1, 1)
+    score = np.asarray(score, dtype=float).reshape(-1, 1)
+    mu0, s0 = float(prior_log_mean), float(prior_log_sd)
+    lo = np.full(info.shape, mu0 - 12 * s0)
+    hi = np.full(info.shape, mu0 + 12 * s0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u_mle = np.where((info > 0) & (score > 0), np.log(score / info), np.nan)
+    far = np.isfinite(u_mle)
+    lo = np.where(far, np.minimum(lo, u_mle - 3.0), lo)
+    hi = np.where(far, np.maximum(hi, u_mle + 3.0), hi)
+    t = np.linspace(0.0, 1.0, coarse)[None, :]
+    grid = lo + (hi - lo) * t
+    lp = _log_post_batch(grid, info, score, mu0, s0)
+    keep = lp >= lp.max(axis=1, keepdims=True) - 40.0
+    step = (hi - lo) / (coarse - 1)
+    first = np.argmax(keep, axis=1)[:, None]
+    last = coarse - 1 - np.argmax(keep[:, ::-1], axis=1)[:, None]
+    a = np.take_along_axis(grid, first, axis=1) - step
+    b = np.take_along_axis(grid, last, axis=1) + step
+    u = a + (b - a) * np.linspace(0.0, 1.0, int(points))[None, :]
+    lp = _log_post_batch(u, info, score, mu0, s0)
+    dens = np.exp(lp - lp.max(axis=1, keepdims=True))
+    dens /= np.trapezoid(dens, u, axis=1)[:, None]
+    return u, dens
+
+
+def crps_exact(info, score, truth, *, prior_log_mean: float, prior_log_sd: float,
+               points: int = 801, chunk: int = 2048) -> np.ndarray:
+    """CRPS (mg m^-2 s^-1) of each flight's exact posterior of the flux against the truth.
+
+    ``CRPS = int (F(x) - 1{x >= y})^2 dx`` over the flux ``x``, by the trapezoidal rule on the
+    grids of :func:`posterior_grids` (the grid's edges are 40 nats below the maximum, where
+    the tails contribute nothing measurable). Done in chunks of ``chunk`` flights.
+
+    Parameters
+    ----------
+    info, score : array_like, shape (flights,)
+    truth : float or array_like, shape (flights,)
+        True flux (mg m^-2 s^-1).
+
+    Returns
+    -------
+    ndarray, shape (flights,)
+    """
+    info = np.asarray(info, dtype=float).ravel()
+    score = np.asarray(score, dtype=float).ravel()
+    y = np.broadcast_to(np.asarray(truth, dtype=float), info.shape)
+    out = np.empty(info.size)
+    for s in range(0, info.size, chunk):
+        sl = slice(s, s + chunk)
+        u, dens = posterior_grids(info[sl], score[sl], prior_log_mean=prior_log_mean,
+                                  prior_log_sd=prior_log_sd, points=points)
+        h = np.diff(u, axis=1)
+        cdf = np.concatenate([np.zeros((u.shape[0], 1)),
+                              np.cumsum(0.5 * h * (dens[:, 1:] + dens[:, :-1]), axis=1)], axis=1)
+        cdf /= cdf[:, -1:]
+        x = np.exp(u)
+        yy = y[sl, None]
+        g = np.where(x >= yy, (1.0 - cdf) ** 2, cdf**2)
+        inside = np.trapezoid(g, x, axis=1)
+        # the truth outside the grid: the mass is all on one side of it
+        below = yy[:, 0] < x[:, 0]
+        above = yy[:, 0] > x[:, -1]
+        inside += np.where(below, x[:, 0] - yy[:, 0], 0.0) + np.where(above, yy[:, 0] - x[:, -1], 0.0)
+        out[sl] = inside
+    return out

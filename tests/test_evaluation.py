@@ -1,0 +1,48 @@
+"""Closed-loop evaluation: ES-MDA against the exact posterior, also far in the prior's tail."""
+
+import json
+
+import numpy as np
+import pytest
+
+from fluxpilot.agents import get_policy
+from fluxpilot.agents.qlearning import QLearningConfig, train
+from fluxpilot.config.scenario import PAPER, Training
+from fluxpilot.env.dynamics import SamplingDynamics
+from fluxpilot.experiments.evaluation import evaluate
+from fluxpilot.model.footprint import build_footprint
+
+K = build_footprint(PAPER)
+DYN = SamplingDynamics(PAPER, reward=None, footprint=K)
+
+
+@pytest.mark.parametrize("flux", [250.0, 1000.0, 2000.0, 5000.0, 1e4])
+def test_es_mda_stays_within_10_percent_of_the_exact_posterior_in_the_tail(flux):
+    # before the restricted step, 2000 gave a mean CRPS of 1812 and 1e4 one of 4e23
+    res = evaluate(get_policy("optimal", PAPER, K), DYN, PAPER.starts["upwind"], flights=300,
+                   flux=flux, rng=np.random.default_rng(1), exact=True)
+    enkf, exact = res.final_crps.mean(), res.exact_crps.mean()
+    assert np.isfinite(enkf) and 0.95 < enkf / exact < 1.10
+    assert res.trusted and res.capped == 0.0
+    assert (res.restricted > 0.5) == (flux >= 2000.0)
+    json.dumps(res.to_dict(), allow_nan=False)        # valid JSON: no NaN, no Infinity
+
+
+def test_the_paper_regime_is_never_restricted():
+    # training flights: random edge starts and moves, true fluxes U(200, 300)
+    rng = np.random.default_rng(0)
+    st = DYN.reset(8192, rng)
+    for _ in range(15):
+        mask = DYN.action_mask(st)
+        a = np.argmax(np.cumsum(mask, 1) > (rng.random(st.size) * mask.sum(1))[:, None], 1)
+        DYN.step(st, a, rng)
+    assert np.all(st.steps == PAPER.assimilation.iterations)
+
+
+def test_training_far_in_the_tail_gives_a_finite_table():
+    s = PAPER.replace(training=Training(flux_min=1e4, flux_max=1e5))
+    state = train(s, QLearningConfig(reward="crps", episodes=4000, batch=500, seed=1))
+    q = state.q
+    masked = np.isnan(q)
+    assert masked.sum() == 640                    # exactly the moves that leave the grid
+    assert np.all(np.isfinite(q[~masked])) and np.all(np.isfinite(state.returns))
