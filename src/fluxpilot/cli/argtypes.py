@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import math
 
-__all__ = ["decay", "positive_float", "positive_int", "seed"]
+__all__ = ["amsl_m", "decay", "origin", "positive_float", "positive_int", "rotation", "seed"]
 
 
 def positive_float(text: str) -> float:
@@ -45,4 +45,48 @@ def decay(text: str) -> float:
         raise argparse.ArgumentTypeError(f"expected a number in (0, 1], got {text!r}") from None
     if not 0 < v <= 1:
         raise argparse.ArgumentTypeError(f"expected a number in (0, 1], got {text!r}")
+    return v
+
+
+def origin(text: str) -> tuple[float, float]:
+    """``LAT,LON`` in WGS84 degrees: the grid's (0, 0) corner (latitude -89.9 to 89.9)."""
+    parts = text.split(",")
+    try:
+        if len(parts) != 2:
+            raise ValueError
+        lat, lon = float(parts[0]), float(parts[1])
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected LAT,LON in degrees, e.g. 59.94,10.72, got "
+                                         f"{text[:80]!r}") from None
+    if not (math.isfinite(lat) and -89.9 <= lat <= 89.9):
+        raise argparse.ArgumentTypeError(f"expected a latitude from -89.9 to 89.9 degrees, got "
+                                         f"{parts[0][:40]!r}")
+    if not (math.isfinite(lon) and -180 <= lon <= 180):
+        raise argparse.ArgumentTypeError(f"expected a longitude from -180 to 180 degrees, got "
+                                         f"{parts[1][:40]!r}")
+    return lat, lon
+
+
+def rotation(text: str) -> float:
+    """Degrees clockwise from north, -360 to 360."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected degrees from -360 to 360, got "
+                                         f"{text[:80]!r}") from None
+    if not (math.isfinite(v) and -360 <= v <= 360):
+        raise argparse.ArgumentTypeError(f"expected degrees from -360 to 360, got {text[:80]!r}")
+    return v
+
+
+def amsl_m(text: str) -> float:
+    """Metres above mean sea level, -500 to 9000."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected metres above sea level, -500 to 9000, got "
+                                         f"{text[:80]!r}") from None
+    if not (math.isfinite(v) and -500 <= v <= 9000):
+        raise argparse.ArgumentTypeError(f"expected metres above sea level, -500 to 9000, got "
+                                         f"{text[:80]!r}")
     return v

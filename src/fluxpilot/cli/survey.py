@@ -15,7 +15,10 @@ import math
 import numpy as np
 
 from fluxpilot.model.grid import source_cell
+from fluxpilot.cli.argtypes import amsl_m as _amsl_m
+from fluxpilot.cli.argtypes import origin as _origin
 from fluxpilot.cli.argtypes import positive_float as _positive_float
+from fluxpilot.cli.argtypes import rotation as _rotation
 from fluxpilot.cli.argtypes import seed as _seed
 
 __all__ = ["add_commands"]
@@ -36,6 +39,28 @@ def _num(v: float) -> str:
 
 def _cell(c) -> str:
     return f"({int(c[0])}, {int(c[1])})"
+
+
+# -- the site and the log's format, shared by the commands ----------------------------------
+
+LONLAT_FORMATS = ("geojson", "qgc", "kml")
+"""``plan`` formats that need longitude and latitude (a site origin)."""
+
+
+def _with_site(args, s):
+    """The scenario with ``--origin`` as its site origin, when given."""
+    if args.origin is None:
+        return s
+    from fluxpilot.config.scenario import Site
+    return s.replace(site=Site(origin_lat_deg=args.origin[0], origin_lon_deg=args.origin[1]))
+
+
+def _read_log(args, s):
+    """The flight log of ``args.log`` in any format (:func:`fluxpilot.survey.formats.read_flight_log`)."""
+    from fluxpilot.survey.formats import load_log_options, read_flight_log
+    options = load_log_options(args.log_map, format=args.format, gas_column=args.gas_column,
+                               gas_field=args.gas_field)
+    return read_flight_log(args.log, s, options, rotation_deg=args.rotation_deg)
 
 
 # -- simulate ------------------------------------------------------------------------------
@@ -103,12 +128,12 @@ def cmd_infer(args) -> int:
     from fluxpilot.files import check_writable
     from fluxpilot.model.footprint import build_footprint
     from fluxpilot.survey.infer import infer_flux
-    from fluxpilot.survey.logs import group_readings, read_log
+    from fluxpilot.survey.logs import group_readings
 
-    s = load_scenario(args.scenario)
+    s = _with_site(args, load_scenario(args.scenario))
     if args.plot:
         check_writable(args.plot, force=args.force)
-    log = read_log(args.log, s)
+    log = _read_log(args, s)
     footprint = build_footprint(s)
     obs = group_readings(log, s, footprint)
     res = infer_flux(obs, s, rng=np.random.default_rng(INFER_SEED), sequential=args.sequential)
@@ -133,22 +158,33 @@ def cmd_plan(args) -> int:
     from fluxpilot.config.scenario import resolve_start
     from fluxpilot.errors import ScenarioError
     from fluxpilot.files import check_writable, write_text
+    from fluxpilot.survey.missions import plan_kml, plan_qgc
     from fluxpilot.survey.plans import flight_plan, format_plan_csv, plan_geojson
 
     resolved = resolve_policy_arg(args.policy, args.scenario)
-    s, policy = resolved.scenario, resolved.policy
+    s, policy = _with_site(args, resolved.scenario), resolved.policy
     start = resolve_start(s, args.start)
-    if args.format == "geojson" and not s.site.has_origin:
+    if args.format in LONLAT_FORMATS and not s.site.has_origin:
         where = (f"the run's scenario ({args.policy}/scenario.toml)" if resolved.run is not None
                  else f"the scenario {s.name!r}")
-        raise ScenarioError("site.origin_lat_deg", None, "--format geojson needs longitude and "
-                            f"latitude, and {where} has no site origin: use a scenario that has "
-                            "[site] origin_lat_deg and origin_lon_deg, or --format csv (metres)")
+        raise ScenarioError("site.origin_lat_deg", None, f"--format {args.format} needs "
+                            f"longitude and latitude, and {where} has no site origin: give "
+                            "--origin LAT,LON (the grid's (0, 0) corner), use a scenario that "
+                            "has [site] origin_lat_deg and origin_lon_deg, or --format csv "
+                            "(metres)")
     if args.out:
         check_writable(args.out, force=args.force)
     cells = policy_path(resolved, start)
-    plan = flight_plan(cells, s)
-    if args.format == "geojson":
+    plan = flight_plan(cells, s, rotation_deg=args.rotation_deg)
+    if args.format == "qgc":
+        text = json.dumps(plan_qgc(plan, s, rotation_deg=args.rotation_deg,
+                                   home_amsl_m=args.home_amsl_m), indent=1) + "\n"
+    elif args.format == "kml":
+        text = plan_kml(plan, s, rotation_deg=args.rotation_deg,
+                        name=f"fluxpilot: {policy.name} from {args.start}",
+                        description=f"scenario {s.name}, start cell {start}, grid turned "
+                        f"{args.rotation_deg:g} degrees from north")
+    elif args.format == "geojson":
         props = {"policy": policy.name, "start": args.start, "start_cell": list(start),
                  "scenario": s.name, "speed_m_s": s.flight.speed_m_s,
                  "hover_s_per_observation": s.sensor.sampling_time_s}
@@ -164,6 +200,11 @@ def cmd_plan(args) -> int:
     total = plan.arrival_s[-1] + plan.hover_s[-1]
     print(f"flight plan of {args.policy} from {args.start} {start}: {len(plan)} waypoints, "
           f"{int(plan.observations.sum())} observations, {total / 60:.1f} min -> {args.out}")
+    if args.rotation_deg:
+        wind = s.weather.wind_direction_deg
+        print(f"the grid is turned {args.rotation_deg:g} degrees from north: the scenario's "
+              f"wind from {wind:g} degrees (grid frame) is a wind from "
+              f"{(wind + args.rotation_deg) % 360:g} degrees true")
     return 0
 
 
@@ -171,13 +212,14 @@ def cmd_plan(args) -> int:
 
 def cmd_next(args) -> int:
     from fluxpilot.cli.main import resolve_policy_arg
-    from fluxpilot.survey.logs import group_readings, read_log
+    from fluxpilot.survey.logs import group_readings
     from fluxpilot.survey.plans import next_step
 
     resolved = resolve_policy_arg(args.policy, args.scenario)
-    s = resolved.scenario
-    obs = group_readings(read_log(args.log, s), s, resolved.footprint)
-    st = next_step(resolved.policy, obs, s, rng=np.random.default_rng(INFER_SEED))
+    s = _with_site(args, resolved.scenario)
+    obs = group_readings(_read_log(args, s), s, resolved.footprint)
+    st = next_step(resolved.policy, obs, s, rng=np.random.default_rng(INFER_SEED),
+                   rotation_deg=args.rotation_deg)
     per = s.sensor.samples_per_observation
     if args.json:
         print(json.dumps({
@@ -255,6 +297,8 @@ def add_commands(sub, command) -> None:
     p.add_argument("--plot", metavar="FILE.png",
                    help="draw prior vs posterior and the flight over the field")
     p.add_argument("--force", action="store_true", help="overwrite an existing output file")
+    _add_log_options(p)
+    _add_site_options(p)
     command("infer")(cmd_infer)
 
     p = sub.add_parser("plan", help="write the waypoints of a policy's flight",
@@ -264,10 +308,15 @@ def add_commands(sub, command) -> None:
     p.add_argument("policy", metavar="POLICY", help=policy_help)
     p.add_argument("--scenario", metavar="FILE.toml", default=None, help=scenario_help)
     p.add_argument("--start", required=True, metavar="NAME|X,Y", help=start_help)
-    p.add_argument("--format", choices=("csv", "geojson"), default="csv",
-                   help="csv (default) or geojson (needs the scenario's site origin)")
+    p.add_argument("--format", choices=("csv", "geojson", "qgc", "kml"), default="csv",
+                   help="csv (default), geojson, qgc (a QGroundControl .plan mission) or kml "
+                   "(Google Earth); all but csv need a site origin")
     p.add_argument("--out", metavar="FILE", default=None, help="write here (default: stdout)")
     p.add_argument("--force", action="store_true", help="overwrite an existing output file")
+    _add_site_options(p)
+    p.add_argument("--home-amsl-m", type=_amsl_m, default=0.0, metavar="M",
+                   help="qgc: altitude of the take-off point above sea level, for the "
+                   "planned home position (default 0; waypoint altitudes are relative to home)")
     command("plan")(cmd_plan)
 
     p = sub.add_parser("next", help="the next waypoint of an ongoing flight",
@@ -278,5 +327,31 @@ def add_commands(sub, command) -> None:
     p.add_argument("--log", required=True, metavar="LOG.csv", help="the flight's log so far")
     p.add_argument("--scenario", metavar="FILE.toml", default=None, help=scenario_help)
     p.add_argument("--json", action="store_true", help="print the next waypoint as JSON")
+    _add_log_options(p)
+    _add_site_options(p)
     command("next")(cmd_next)
+
+
+def _add_log_options(p) -> None:
+    from fluxpilot.survey.formats import FORMATS
+    p.add_argument("--format", choices=FORMATS, default=None,
+                   help="the log's format (default: .ulg or the ULog header means ulog, a CSV "
+                   "header with latitude and longitude gasflux, else fluxpilot)")
+    p.add_argument("--log-map", metavar="FILE.toml", default=None,
+                   help="a TOML file whose [log] table names the log's columns or topics "
+                   "(see the README's Field use)")
+    p.add_argument("--gas-column", metavar="NAME", default=None,
+                   help="gasflux: the column of the gas reading in ppm (default: the "
+                   "scenario's gas, e.g. co2)")
+    p.add_argument("--gas-field", metavar="TOPIC.FIELD", default=None,
+                   help="ulog: the topic and field of the gas reading in ppm")
+
+
+def _add_site_options(p) -> None:
+    p.add_argument("--origin", type=_origin, default=None, metavar="LAT,LON",
+                   help="WGS84 degrees of the grid's (0, 0) corner (default: the scenario's "
+                   "[site])")
+    p.add_argument("--rotation-deg", type=_rotation, default=0.0, metavar="DEG",
+                   help="bearing of the grid's +y axis, degrees clockwise from north "
+                   "(default 0: x east, y north); the scenario's wind turns with the grid")
 

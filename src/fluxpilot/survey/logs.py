@@ -345,9 +345,11 @@ def parse_log(text: str, scenario: Scenario, *, name: str = "<flight log>",
               "readings")
     degrees = "lat" in cols
     if degrees and not scenario.site.has_origin:
-        _fail(name, header_line, None, None, "positions are given as lat, lon but the scenario "
-              f"{scenario.name!r} has no site origin: add [site] origin_lat_deg and "
-              "origin_lon_deg to the scenario file, or give x_m, y_m, z_m")
+        lat_lon = ", ".join((columns or {}).get(c, c) for c in ("lat", "lon"))
+        _fail(name, header_line, None, None, f"positions are given as {lat_lon} but the "
+              f"scenario {scenario.name!r} has no site origin: add [site] origin_lat_deg and "
+              "origin_lon_deg to the scenario file (or give --origin LAT,LON), or give x_m, "
+              "y_m, z_m")
     idx = {c: n for n, c in enumerate(cols) if c is not None}
     label = {c: (columns or {}).get(c, c) for c in COLUMNS}   # the file's names, for messages
     n = len(rows)

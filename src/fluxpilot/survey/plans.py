@@ -125,8 +125,11 @@ def plan_geojson(plan: FlightPlan, properties: dict | None = None) -> dict:
     return {"type": "FeatureCollection", "features": features}
 
 
-def flight_plan(cells, scenario: Scenario) -> FlightPlan:
+def flight_plan(cells, scenario: Scenario, *, rotation_deg: float = 0.0) -> FlightPlan:
     """Waypoints of a path of observation cells, timed by :func:`observation_schedule`.
+
+    ``lon``/``lat`` come with a site origin, for a grid whose +y axis points at the bearing
+    ``rotation_deg`` (degrees clockwise from north; :mod:`fluxpilot.survey.geo`).
 
     Examples
     --------
@@ -144,7 +147,7 @@ def flight_plan(cells, scenario: Scenario) -> FlightPlan:
     x, y = centre_of(cells[first, 0], cells[first, 1], cell_size_m=scenario.grid.cell_size_m)
     lon = lat = None
     if scenario.site.has_origin:
-        lon, lat = local_to_lonlat(x, y, scenario.site)
+        lon, lat = local_to_lonlat(x, y, scenario.site, rotation_deg=rotation_deg)
     z = np.full(x.size, scenario.grid.altitude_m)
     return FlightPlan(cell=cells[first], x_m=x, y_m=y, z_m=z,
                       arrival_s=arrival[first], hover_s=np.bincount(way, weights=hover),
@@ -212,7 +215,7 @@ def flight_observation(obs: Observations, scenario: Scenario,
 
 
 def next_step(policy: Policy, obs: Observations, scenario: Scenario, *,
-              rng: np.random.Generator) -> NextStep:
+              rng: np.random.Generator, rotation_deg: float = 0.0) -> NextStep:
     """Next waypoint of an ongoing flight: the policy's action at the flight's state.
 
     The policy sees what it would have seen in flight: the cell of the last observation, its
@@ -228,6 +231,8 @@ def next_step(policy: Policy, obs: Observations, scenario: Scenario, *,
         The flight so far (:func:`fluxpilot.survey.logs.group_readings`).
     rng : numpy.random.Generator
         For the belief's ensemble and for policies that act at random.
+    rotation_deg : float
+        Bearing of the grid's +y axis (degrees clockwise from north), for ``lon``/``lat``.
 
     Examples
     --------
@@ -264,7 +269,7 @@ def next_step(policy: Policy, obs: Observations, scenario: Scenario, *,
     cx, cy = centre_of(nx_, ny_, cell_size_m=g.cell_size_m)
     lon = lat = None
     if s.site.has_origin:
-        lo, la = local_to_lonlat(cx, cy, s.site)
+        lo, la = local_to_lonlat(cx, cy, s.site, rotation_deg=rotation_deg)
         lon, lat = float(lo), float(la)
     transit = math.hypot(nx_ - x, ny_ - y) * g.cell_size_m / s.flight.speed_m_s
     return NextStep(n, budget, (x, y), missing, False, name, (nx_, ny_), float(cx),

@@ -1,0 +1,504 @@
+"""Practitioners' flight logs: fluxpilot's CSV, GasFlux's CSV and PX4 ULog, read by one function.
+
+Design. Every format is checked by the one validator, :func:`~fluxpilot.survey.logs.parse_log`:
+a GasFlux CSV is handed to it with its own column names, and the samples of a ULog are laid
+out as the rows of a table in our columns first. So a bad value gets the same one-line
+message (file, where, column, value, what is allowed) whatever the format; for a ULog the
+place is the gas topic's sample and time, not a line.
+
+Formats (:data:`FORMATS`)
+-------------------------
+``fluxpilot``
+    Our CSV (:mod:`fluxpilot.survey.logs`).
+``gasflux``
+    The input CSV of GasFlux, the drone mass-balance package (github.com/gasflux/gasflux,
+    README "The data file" and ``gasflux_config.yaml``): ``timestamp`` (datetime),
+    ``latitude``, ``longitude`` (degrees), ``height_ato`` (m above take-off; older versions
+    ``altitude_ato``), ``windspeed`` (m/s at each reading), ``winddir`` (degrees, 0-360,
+    the direction the wind blows from), ``temperature`` (degrees C), ``pressure`` (hPa) and
+    one column per gas in ppm named after it (``co2``, ``ch4``, ...). We read the time,
+    position, wind and one gas (the scenario's, lower-cased, unless named otherwise); the
+    other columns are ignored. Height above take-off is taken as height above ground (a
+    flat site, taking off from the ground).
+``ulog``
+    A PX4 flight log (docs.px4.io, "ULog File Format"), read with the ``pyulog`` package
+    (``pip install 'fluxpilot[ulog]'``). Position from the ``vehicle_global_position``
+    topic (``lat``, ``lon`` in degrees, ``alt`` in m above mean sea level, timestamps in
+    microseconds since boot), interpolated linearly to the time of each gas sample; the gas
+    from a topic and field the user names (``TOPIC.FIELD``, in ppm). Height above ground is
+    ``alt`` minus the ground's altitude: ``ground_alt_m`` when given, else the log's
+    ``home_position.alt`` (the take-off point), else the first position fix's. Gas samples
+    before the first or after the last position fix are left out (they have no position);
+    so are those taken on the ground (PX4's ``vehicle_land_detected.landed``, when logged);
+one between two fixes further apart than ``max_fix_gap_s`` (1 s) is an error. When the
+    log has PX4's ``wind`` estimate (``windspeed_north``, ``windspeed_east``, m/s) covering
+    the readings, its speed and direction are kept with them.
+
+Which format a file is in is detected when not given: ``.ulg`` or the ULog magic bytes mean
+``ulog``; a CSV header with ``latitude`` and ``longitude`` means ``gasflux``; anything else
+is read as ``fluxpilot``. Column and topic names come from :class:`LogOptions`, built from a
+small TOML file's ``[log]`` table (:func:`load_log_options`) and the command's options.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import dataclasses
+import difflib
+import io
+import math
+import os
+import re
+import struct
+import tomllib
+from dataclasses import dataclass, fields
+from pathlib import Path
+
+import numpy as np
+
+from fluxpilot.config.scenario import Scenario
+from fluxpilot.errors import InputFileError, printable, quote
+from fluxpilot.survey.logs import FlightLog, _decode, _read_bytes, parse_log
+
+__all__ = ["FORMATS", "ULOG_MAGIC", "LogOptions", "detect_format", "gasflux_columns",
+           "load_log_options", "parse_ulog", "read_flight_log"]
+
+FORMATS = ("fluxpilot", "gasflux", "ulog")
+"""Names of the flight-log formats, for ``--format`` and ``[log] format``."""
+
+ULOG_MAGIC = b"ULog\x01\x12\x35"
+"""First seven bytes of every ULog file (the ULog spec's file header)."""
+
+_GASFLUX_HEIGHTS = ("height_ato", "altitude_ato", "height")
+"""GasFlux's name of the height column, newest first (``altitude_ato`` before 2024)."""
+
+
+@dataclass(frozen=True)
+class LogOptions:
+    """How to read a flight log: its format and the names of its columns or topics.
+
+    Every field has a default; a TOML file's ``[log]`` table sets any of them by name
+    (:func:`load_log_options`).
+    """
+
+    format: str | None = None
+    """One of :data:`FORMATS`; ``None``: detect from the extension or the header."""
+    gas_column: str | None = None
+    """GasFlux: the column of the gas reading (ppm); ``None``: the scenario's gas, lower-case."""
+    time_column: str = "timestamp"
+    """GasFlux: the column of the reading's time (ISO 8601 date and time, or seconds)."""
+    latitude_column: str = "latitude"
+    """GasFlux: the column of the WGS84 latitude (degrees)."""
+    longitude_column: str = "longitude"
+    """GasFlux: the column of the WGS84 longitude (degrees)."""
+    height_column: str | None = None
+    """GasFlux: the column of the height above ground (m); ``None``: ``height_ato``,
+    ``altitude_ato`` or ``height``, whichever the header has."""
+    wind_speed_column: str = "windspeed"
+    """GasFlux: the column of the wind speed (m/s); left out when the header lacks it."""
+    wind_dir_column: str = "winddir"
+    """GasFlux: the column of the wind direction (degrees the wind blows from)."""
+    gas_field: str | None = None
+    """ULog: the gas reading as ``TOPIC.FIELD`` (ppm), e.g. ``"sensor_gas.co2_ppm"``."""
+    position_topic: str = "vehicle_global_position"
+    """ULog: the topic with ``lat``, ``lon`` (degrees) and ``alt`` (m above sea level)."""
+    wind_topic: str = "wind"
+    """ULog: the topic of PX4's wind estimate (``windspeed_north``, ``windspeed_east``);
+    ``""``: keep no wind."""
+    ground_alt_m: float | None = None
+    """ULog: the ground's altitude above sea level (m); ``None``: ``home_position.alt``, else
+    the first position fix's ``alt``."""
+    max_fix_gap_s: float = 1.0
+    """ULog: the longest gap between position fixes (s) a gas sample may fall in."""
+
+    def __post_init__(self):
+        if self.format is not None and self.format not in FORMATS:
+            raise InputFileError(f"log format {quote(self.format)} is not known; expected one "
+                                 f"of {', '.join(FORMATS)}")
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, str) and f.name != "format" and not _name_ok(v, f.name):
+                raise InputFileError(f"[log] {f.name} = {quote(v)} is not allowed: a column or "
+                                     "topic name is printable text of 1 to 200 characters")
+        if self.ground_alt_m is not None and not (math.isfinite(self.ground_alt_m)
+                                                  and -500.0 <= self.ground_alt_m <= 9000.0):
+            raise InputFileError(f"[log] ground_alt_m = {quote(self.ground_alt_m)} is not "
+                                 "allowed: expected metres above sea level, -500 to 9000")
+        if not (math.isfinite(self.max_fix_gap_s) and 0.0 < self.max_fix_gap_s <= 3600.0):
+            raise InputFileError(f"[log] max_fix_gap_s = {quote(self.max_fix_gap_s)} is not "
+                                 "allowed: expected seconds, > 0 and <= 3600")
+        if self.gas_field is not None and not _split_field(self.gas_field):
+            raise InputFileError(f"[log] gas_field = {quote(self.gas_field)} is not allowed: "
+                                 "write it as TOPIC.FIELD, e.g. sensor_gas.co2_ppm")
+
+
+def _name_ok(v: str, key: str) -> bool:
+    if key == "wind_topic" and v == "":
+        return True
+    return 0 < len(v) <= 200 and v.isprintable() and "," not in v and v.strip() == v
+
+
+def _split_field(spec: str) -> tuple[str, str] | None:
+    topic, dot, field = spec.partition(".")
+    return (topic, field) if dot and topic and field else None
+
+
+def load_log_options(path: str | os.PathLike, **overrides) -> LogOptions:
+    """Log options from the ``[log]`` table of a TOML file, then ``overrides`` (not ``None``).
+
+    Parameters
+    ----------
+    path : path-like or None
+        A TOML file with a ``[log]`` table whose keys are :class:`LogOptions` fields;
+        ``None``: the defaults.
+    **overrides
+        Fields set by the command's options; ``None`` values are skipped.
+
+    Raises
+    ------
+    InputFileError
+        An unreadable file, bad TOML, no ``[log]`` table, an unknown key (with a
+        did-you-mean) or a value of the wrong type or range.
+
+    Examples
+    --------
+    >>> load_log_options(None, gas_column="ch4").gas_column
+    'ch4'
+    """
+    table: dict = {}
+    if path is not None:
+        shown = printable(str(path))
+        try:
+            data = tomllib.loads(Path(path).read_text(encoding="utf-8-sig"))
+        except FileNotFoundError:
+            raise InputFileError(f"{shown}: log options file not found") from None
+        except (OSError, UnicodeDecodeError) as exc:
+            raise InputFileError(f"{shown}: cannot be read as UTF-8 text ({exc})") from None
+        except (tomllib.TOMLDecodeError, RecursionError, ValueError) as exc:
+            raise InputFileError(f"{shown}: not valid TOML ({str(exc)[:120]})") from None
+        if not isinstance(data.get("log"), dict):
+            raise InputFileError(f"{shown}: needs a [log] table (keys: "
+                                 f"{', '.join(f.name for f in fields(LogOptions))})")
+        table = dict(data["log"])
+        types = {f.name: f.type for f in fields(LogOptions)}
+        for key, v in table.items():
+            if key not in types:
+                near = difflib.get_close_matches(key, list(types), n=1, cutoff=0.6)
+                hint = f"; did you mean '{near[0]}'?" if near else ""
+                raise InputFileError(f"{shown}: [log] {printable(key)[:80]} is not a known key"
+                                     f"{hint} (allowed: {', '.join(types)})")
+            numeric = key in ("ground_alt_m", "max_fix_gap_s")
+            if numeric and not (isinstance(v, (int, float)) and not isinstance(v, bool)):
+                raise InputFileError(f"{shown}: [log] {key} = {quote(v)} is not allowed: "
+                                     "expected a number")
+            if not numeric and not isinstance(v, str):
+                raise InputFileError(f"{shown}: [log] {key} = {quote(v)} is not allowed: "
+                                     "expected a string")
+            if numeric:
+                try:
+                    table[key] = float(v)
+                except OverflowError:
+                    raise InputFileError(f"{shown}: [log] {key} = {quote(v)} is not allowed: "
+                                         "too large") from None
+    table.update({k: v for k, v in overrides.items() if v is not None})
+    try:
+        return LogOptions(**table)
+    except InputFileError as exc:
+        raise InputFileError(f"{printable(str(path))}: {exc}" if path is not None
+                             else str(exc)) from None
+
+
+def detect_format(path: str | os.PathLike, raw: bytes) -> str:
+    """The format of a log file: ``ulog`` by extension or magic bytes, ``gasflux`` by header.
+
+    Examples
+    --------
+    >>> detect_format("f.csv", b"timestamp,latitude,longitude,height_ato,co2\\n")
+    'gasflux'
+    >>> detect_format("f.csv", b"x_m,y_m,z_m,co2_ppm\\n")
+    'fluxpilot'
+    """
+    if str(path).lower().endswith(".ulg") or raw.startswith(ULOG_MAGIC):
+        return "ulog"
+    head = _header_cells(raw.decode("utf-8", errors="replace"))
+    return "gasflux" if {"latitude", "longitude"} <= set(head) else "fluxpilot"
+
+
+def _header_cells(text: str) -> list[str]:
+    text = text.removeprefix("\ufeff")
+    for line in text.splitlines()[:1000]:
+        if line.strip():
+            try:
+                return [c.strip().lower() for c in next(csv.reader([line]))]
+            except (csv.Error, StopIteration):
+                return []
+    return []
+
+
+def gasflux_columns(header: list[str], options: LogOptions, scenario: Scenario
+                    ) -> dict[str, str]:
+    """Our column names -> a GasFlux CSV's, for :func:`~fluxpilot.survey.logs.parse_log`.
+
+    The wind is mapped only when the header has both its columns; the height column is the
+    one named in ``options`` or the first of ``height_ato``, ``altitude_ato``, ``height``
+    the header has.
+
+    Examples
+    --------
+    >>> from fluxpilot.config.scenario import PAPER
+    >>> head = "timestamp,latitude,longitude,height_ato,windspeed,winddir,co2".split(",")
+    >>> gasflux_columns(head, LogOptions(), PAPER)["alt_m"]
+    'height_ato'
+    """
+    o = options
+    height = o.height_column or next((h for h in _GASFLUX_HEIGHTS if h in header),
+                                     _GASFLUX_HEIGHTS[0])
+    columns = {"lat": o.latitude_column, "lon": o.longitude_column, "alt_m": height,
+               "co2_ppm": o.gas_column or scenario.gas.name.lower()}
+    if o.time_column.lower() in header:
+        columns["time"] = o.time_column
+    if o.wind_speed_column.lower() in header and o.wind_dir_column.lower() in header:
+        columns.update(wind_speed_m_s=o.wind_speed_column, wind_dir_deg=o.wind_dir_column)
+    return columns
+
+
+def read_flight_log(path: str | os.PathLike, scenario: Scenario,
+                    options: LogOptions | None = None, *, rotation_deg: float = 0.0
+                    ) -> FlightLog:
+    """Read and validate a flight log in any of :data:`FORMATS` (see the module notes).
+
+    Parameters
+    ----------
+    path : path-like
+        The log file.
+    scenario : Scenario
+        Gives the domain, the gas and the site origin (for positions in degrees).
+    options : LogOptions, optional
+        Format and column or topic names; default: detect the format, GasFlux's names.
+    rotation_deg : float
+        Bearing of the grid's +y axis (degrees clockwise from north) chosen when the flight
+        was planned (:mod:`fluxpilot.survey.geo`).
+
+    Returns
+    -------
+    FlightLog
+        With ``wind_speed_m_s`` and ``wind_dir_deg`` when the log has the wind.
+
+    Raises
+    ------
+    InputFileError
+        One line naming the file, the line (or ULog sample), the column, the value and
+        what is allowed; or what to install to read a ULog.
+    """
+    options = options or LogOptions()
+    shown = printable(str(path))
+    raw = _read_bytes(path)
+    fmt = options.format or detect_format(path, raw)
+    if fmt == "ulog":
+        return parse_ulog(raw, scenario, options, name=shown, rotation_deg=rotation_deg)
+    if raw.startswith(ULOG_MAGIC):
+        raise InputFileError(f"{shown}: is a PX4 ULog file, not a {fmt} CSV; read it with "
+                             "--format ulog (or leave --format out)")
+    text = _decode(raw, shown)
+    columns = None
+    if fmt == "gasflux":
+        columns = gasflux_columns(_header_cells(text), options, scenario)
+    return parse_log(text, scenario, name=shown, columns=columns, rotation_deg=rotation_deg)
+
+
+# -- ULog ------------------------------------------------------------------------------------
+
+def parse_ulog(raw: bytes, scenario: Scenario, options: LogOptions, *, name: str,
+               rotation_deg: float = 0.0) -> FlightLog:
+    """The gas readings of a PX4 ULog file with their positions (see the module notes).
+
+    Parameters
+    ----------
+    raw : bytes
+        The whole ``.ulg`` file.
+    options : LogOptions
+        ``gas_field`` (required), ``position_topic``, ``wind_topic``, ``ground_alt_m``,
+        ``max_fix_gap_s``.
+    name : str
+        The file, for messages.
+
+    Returns
+    -------
+    FlightLog
+        One reading per gas sample that has a position; ``time_s`` in seconds since boot;
+        ``line`` the 1-based sample number in the gas topic.
+
+    Raises
+    ------
+    InputFileError
+        pyulog missing (with how to install it), not a ULog, a topic or field missing
+        (listing those the log has), or any value :func:`~fluxpilot.survey.logs.parse_log`
+        refuses.
+    """
+    try:
+        from pyulog import ULog
+        from pyulog.exceptions import ULogException
+    except ImportError:
+        raise InputFileError(f"{name}: reading PX4 ULog files needs the pyulog package: "
+                             "pip install 'fluxpilot[ulog]' (or pip install pyulog)") from None
+    o = options
+    if o.gas_field is None:
+        raise InputFileError(f"{name}: a ULog needs the topic and field of the gas reading: "
+                             "give --gas-field TOPIC.FIELD (or [log] gas_field)")
+    if not scenario.site.has_origin:
+        raise InputFileError(f"{name}: a ULog gives positions as latitude and longitude, but "
+                             f"the scenario {scenario.name!r} has no site origin: add [site] "
+                             "origin_lat_deg and origin_lon_deg, or give --origin LAT,LON")
+    if not raw.startswith(ULOG_MAGIC):
+        raise InputFileError(f"{name}: not a PX4 ULog file (it does not start with the ULog "
+                             "header bytes)")
+    try:
+        # pyulog reports skipped corrupt messages on stdout; keep them out of our output
+        with contextlib.redirect_stdout(io.StringIO()):
+            ulog = ULog(io.BytesIO(raw))
+    except (ULogException, struct.error, ValueError, IndexError, KeyError, OverflowError,
+            UnicodeDecodeError, MemoryError) as exc:
+        raise InputFileError(f"{name}: not a readable PX4 ULog file "
+                             f"({type(exc).__name__}: {str(exc)[:120]})") from None
+    topic, field = _split_field(o.gas_field)
+    gas = _dataset(ulog, topic, name)
+    if field not in gas.data:
+        raise InputFileError(f"{name}: topic {topic} has no field {printable(field)[:80]} "
+                             f"(fields: {', '.join(sorted(gas.data)[:40])})")
+    pos = _dataset(ulog, o.position_topic, name)
+    for f in ("lat", "lon", "alt"):
+        if f not in pos.data:
+            raise InputFileError(f"{name}: topic {o.position_topic} has no field {f}; a "
+                                 "position topic needs lat, lon (degrees) and alt (m)")
+    t_pos = pos.data["timestamp"].astype(np.float64) / 1e6
+    t_gas = gas.data["timestamp"].astype(np.float64) / 1e6
+    if t_pos.size < 2 or np.any(np.diff(t_pos) <= 0):
+        bad = int(np.argmax(np.diff(t_pos) <= 0)) + 2 if t_pos.size >= 2 else 1
+        raise InputFileError(f"{name}: {o.position_topic} needs at least two fixes with "
+                             f"increasing timestamps (sample {bad} is not after the one "
+                             "before it)")
+
+    # gas samples with a position: inside the fixes' time span, not in a long gap
+    kept = np.flatnonzero((t_gas >= t_pos[0]) & (t_gas <= t_pos[-1]))
+    if kept.size == 0:
+        raise InputFileError(f"{name}: no {topic} sample falls within the {o.position_topic} "
+                             f"fixes ({t_pos[0]:.3f} s to {t_pos[-1]:.3f} s since boot); the "
+                             f"gas samples run from {t_gas.min():.3f} s to {t_gas.max():.3f} s")
+    flying = _airborne(ulog, t_gas[kept])
+    if not flying.any():
+        raise InputFileError(f"{name}: every {topic} sample with a position was taken on the "
+                             "ground (vehicle_land_detected.landed); a survey log needs "
+                             "readings in flight")
+    kept = kept[flying]
+    t = t_gas[kept]
+    after = np.clip(np.searchsorted(t_pos, t, side="left"), 1, t_pos.size - 1)
+    gap = t_pos[after] - t_pos[after - 1]
+    long_gap = (gap > o.max_fix_gap_s) & (t != t_pos[after]) & (t != t_pos[after - 1])
+    if long_gap.any():
+        r = int(np.argmax(long_gap))
+        raise InputFileError(f"{name}, {topic} sample {int(kept[r]) + 1} (t = {t[r]:.3f} s): "
+                             f"no position: {o.position_topic} has no fix from "
+                             f"{t_pos[after[r] - 1]:.3f} s to {t_pos[after[r]]:.3f} s, longer "
+                             f"than max_fix_gap_s = {o.max_fix_gap_s:g} s")
+    lat = np.interp(t, t_pos, pos.data["lat"].astype(np.float64))
+    lon_unwrapped = np.unwrap(pos.data["lon"].astype(np.float64), period=360.0)
+    lon = (np.interp(t, t_pos, lon_unwrapped) + 180.0) % 360.0 - 180.0
+    ground = _ground_alt_m(ulog, pos, o)
+    height = np.interp(t, t_pos, pos.data["alt"].astype(np.float64)) - ground
+
+    columns = {"time": f"{topic}.timestamp", "lat": f"{o.position_topic}.lat",
+               "lon": f"{o.position_topic}.lon",
+               "alt_m": f"{o.position_topic}.alt - {ground:g} m", "co2_ppm": o.gas_field}
+    table = {"time": t, "lat": lat, "lon": lon, "alt_m": height, "co2_ppm": gas.data[field][kept]}
+    wind = _wind(ulog, o.wind_topic, t)
+    if wind is not None:
+        columns.update(wind_speed_m_s=f"{o.wind_topic}.windspeed_north/east (speed)",
+                       wind_dir_deg=f"{o.wind_topic}.windspeed_north/east (direction)")
+        table.update(wind_speed_m_s=wind[0], wind_dir_deg=wind[1])
+    text = _table_text(table, columns)
+    try:
+        log = parse_log(text, scenario, name=name, columns=columns, rotation_deg=rotation_deg)
+    except InputFileError as exc:
+        raise InputFileError(_samples_not_lines(str(exc), name, topic, kept, t)) from None
+    return dataclasses.replace(log, line=kept.astype(np.int64) + 1)
+
+
+def _dataset(ulog, topic: str, name: str):
+    try:
+        return ulog.get_dataset(topic)
+    except (KeyError, IndexError, ValueError):
+        have = sorted({d.name for d in ulog.data_list})
+        near = difflib.get_close_matches(topic, have, n=1, cutoff=0.6)
+        hint = f"; did you mean '{near[0]}'?" if near else ""
+        raise InputFileError(f"{name}: has no topic {printable(topic)[:80]}{hint} (topics: "
+                             f"{', '.join(have[:40]) or 'none'})") from None
+
+
+def _airborne(ulog, t: np.ndarray) -> np.ndarray:
+    """Whether the vehicle was flying at times ``t`` (s): PX4's last ``landed`` flag before
+    each, True where the log has no ``vehicle_land_detected`` yet."""
+    try:
+        d = ulog.get_dataset("vehicle_land_detected")
+        tl = d.data["timestamp"].astype(np.float64) / 1e6
+        landed = d.data["landed"]
+    except (KeyError, IndexError, ValueError):
+        return np.ones(t.size, dtype=bool)
+    last = np.searchsorted(tl, t, side="right") - 1
+    return (last < 0) | (landed[np.maximum(last, 0)] == 0)
+
+
+def _ground_alt_m(ulog, pos, options: LogOptions) -> float:
+    if options.ground_alt_m is not None:
+        return options.ground_alt_m
+    with contextlib.suppress(KeyError, IndexError, ValueError):
+        home = ulog.get_dataset("home_position").data["alt"]
+        if home.size and math.isfinite(float(home[0])):
+            return float(home[0])
+    first = float(pos.data["alt"][0])
+    return first if math.isfinite(first) else 0.0
+
+
+def _wind(ulog, topic: str, t: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """Speed (m/s) and from-direction (degrees) of PX4's wind estimate at times ``t``, if it
+    covers them."""
+    if not topic:
+        return None
+    try:
+        w = ulog.get_dataset(topic)
+        tw = w.data["timestamp"].astype(np.float64) / 1e6
+        north = w.data["windspeed_north"].astype(np.float64)
+        east = w.data["windspeed_east"].astype(np.float64)
+    except (KeyError, IndexError, ValueError):
+        return None
+    if tw.size < 2 or np.any(np.diff(tw) <= 0) or t[0] < tw[0] or t[-1] > tw[-1]:
+        return None
+    n, e = np.interp(t, tw, north), np.interp(t, tw, east)
+    # the estimate is the air's velocity (north, east); a wind "from" points the other way
+    return np.hypot(n, e), np.degrees(np.arctan2(-e, -n)) % 360.0
+
+
+def _table_text(table: dict[str, np.ndarray], columns: dict[str, str]) -> str:
+    """The samples as CSV text headed by the file's names: doubles written exactly (repr),
+    float32 fields as their shortest decimal."""
+    keys = list(table)
+    cells = [[repr(float(v)) if a.dtype == np.float64 else str(v) for v in a]
+             for a in (np.asarray(table[k]) for k in keys)]
+    lines = [",".join(columns[k] for k in keys)]
+    lines += [",".join(row) for row in zip(*cells)]
+    return "\n".join(lines) + "\n"
+
+
+def _samples_not_lines(message: str, name: str, topic: str, kept: np.ndarray,
+                       t: np.ndarray) -> str:
+    """A message of :func:`parse_log` about the laid-out table, with each ``line L`` (row
+    ``L - 1`` of the table) told as the gas topic's sample and its time."""
+    def where(m: re.Match) -> str:
+        row = int(m.group(1)) - 2
+        if not 0 <= row < kept.size:
+            return "the table"
+        return f"{topic} sample {int(kept[row]) + 1} (t = {t[row]:.3f} s)"
+    if message.startswith(name):
+        head, rest = name, message[len(name):]
+        return head + re.sub(r"\bline (\d+)\b", where, rest)
+    return message

@@ -1,0 +1,274 @@
+"""Missions: a flight plan as a QGroundControl ``.plan`` or as a KML for Google Earth.
+
+Both need longitude and latitude, so the plan must come from a scenario with a site origin
+(``[site]`` or ``plan --origin``), and both place the grid the way the plan did, turned by
+``rotation_deg`` (:mod:`fluxpilot.survey.geo`).
+
+QGroundControl plan
+-------------------
+The JSON of QGroundControl's Plan file format (docs.qgroundcontrol.com, "Plan File Format";
+checked against the plans in QGroundControl's own test folder): ``fileType`` "Plan",
+``version`` 1, ``groundStation``, a ``mission`` (version 2) with ``firmwareType`` 12 (PX4),
+``vehicleType`` 2 (quadrotor), ``cruiseSpeed`` and ``hoverSpeed`` (the scenario's
+``flight.speed_m_s``), ``globalPlanAltitudeMode`` 1 (relative to home),
+``plannedHomePosition`` ``[lat, lon, AMSL m]`` at the first waypoint, and ``items``, each a
+``SimpleItem`` MAVLink mission item:
+
+======== ======================== =====================================================
+command  MAV_CMD                  params (param1..4, lat, lon, alt)
+======== ======================== =====================================================
+22       NAV_TAKEOFF              0, 0, 0, yaw none; the first waypoint; flight altitude
+178      DO_CHANGE_SPEED          1 (ground speed), speed m/s, -1 (throttle as is), 0...
+16       NAV_WAYPOINT (one each)  hold time s (the waypoint's hover), 0 (acceptance
+                                  radius: the autopilot's), 0, yaw none; lat, lon, alt
+20       NAV_RETURN_TO_LAUNCH     all 0
+======== ======================== =====================================================
+
+Positions are in ``frame`` 3 (MAV_FRAME_GLOBAL_RELATIVE_ALT, ``AltitudeMode`` 1): the
+altitude is the plan's height above ground, flown as height above the take-off point, which
+assumes a flat site and a take-off from the ground. The ``geoFence`` holds one inclusion
+polygon, the grid's outline, and ``rallyPoints`` none.
+
+KML
+---
+KML 2.2 (OGC 07-147r2) for Google Earth: a ``LineString`` of the path, a closed
+``LineString`` of the grid's outline, and one ``Placemark`` per waypoint named by its
+number, with its cell, arrival and hover times in the description and as ``ExtendedData``.
+Altitudes are ``relativeToGround``.
+"""
+
+from __future__ import annotations
+
+import xml.etree.ElementTree as ET
+
+import numpy as np
+
+from fluxpilot.config.scenario import Scenario
+from fluxpilot.survey.geo import local_to_lonlat
+from fluxpilot.survey.plans import FlightPlan
+
+__all__ = ["KML_NAMESPACE", "MAV_CMD", "grid_outline", "plan_kml", "plan_qgc"]
+
+KML_NAMESPACE = "http://www.opengis.net/kml/2.2"
+"""The KML 2.2 namespace."""
+
+MAV_CMD = {"NAV_WAYPOINT": 16, "NAV_RETURN_TO_LAUNCH": 20, "NAV_TAKEOFF": 22,
+           "DO_CHANGE_SPEED": 178}
+"""The MAVLink commands a mission uses, by name."""
+_FRAME_MISSION = 2             # MAV_FRAME_MISSION: a command without a position
+_FRAME_RELATIVE = 3            # MAV_FRAME_GLOBAL_RELATIVE_ALT: altitude above home
+_ALTITUDE_RELATIVE = 1         # QGroundControl's AltitudeModeRelative
+_MAV_AUTOPILOT_PX4 = 12
+_MAV_TYPE_QUADROTOR = 2
+
+
+def _need_lonlat(plan: FlightPlan) -> None:
+    if plan.lon is None or plan.lat is None:
+        raise ValueError("the plan has no lon/lat: its scenario has no site origin")
+
+
+def grid_outline(scenario: Scenario, *, rotation_deg: float = 0.0
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """WGS84 ``(lon, lat)`` of the grid's corners, shape (5,) each, closed (first = last).
+
+    Corners ``(0, 0), (nx, 0), (nx, ny), (0, ny)`` cells, counter-clockwise seen from above
+    in the grid frame.
+
+    Examples
+    --------
+    >>> from dataclasses import replace
+    >>> from fluxpilot.config.scenario import PAPER, Site
+    >>> s = replace(PAPER, site=Site(origin_lat_deg=60.0, origin_lon_deg=10.0))
+    >>> lon, lat = grid_outline(s)
+    >>> [round(float(v), 5) for v in lat]      # 1 km north is 0.00899 degrees
+    [60.0, 60.0, 60.00899, 60.00899, 60.0]
+    """
+    g = scenario.grid
+    w, h = g.nx * g.cell_size_m, g.ny * g.cell_size_m
+    x = np.array([0.0, w, w, 0.0, 0.0])
+    y = np.array([0.0, 0.0, h, h, 0.0])
+    return local_to_lonlat(x, y, scenario.site, rotation_deg=rotation_deg)
+
+
+def _item(jump_id: int, command: int, frame: int, params: list, altitude: float | None = None
+          ) -> dict:
+    item = {"autoContinue": True, "command": command, "doJumpId": jump_id, "frame": frame,
+            "params": params, "type": "SimpleItem"}
+    if altitude is not None:
+        item.update(AMSLAltAboveTerrain=None, Altitude=altitude, AltitudeMode=_ALTITUDE_RELATIVE)
+    return item
+
+
+def plan_qgc(plan: FlightPlan, scenario: Scenario, *, rotation_deg: float = 0.0,
+             home_amsl_m: float = 0.0, ground_station: str = "fluxpilot") -> dict:
+    """A flight plan as a QGroundControl Plan file (JSON object; see the module notes).
+
+    Take off at the first waypoint, set the ground speed to ``flight.speed_m_s`` (the speed
+    the plan's arrival times assume), fly the waypoints holding ``hover_s`` at each, return
+    to launch.
+
+    Parameters
+    ----------
+    plan : FlightPlan
+        With lon/lat (:func:`~fluxpilot.survey.plans.flight_plan` on a scenario with a site
+        origin, turned by ``rotation_deg``).
+    scenario : Scenario
+        Gives the speed and the grid for the geofence.
+    rotation_deg : float
+        Bearing of the grid's +y axis (degrees clockwise from north), as for the plan.
+    home_amsl_m : float
+        Altitude of the take-off point above mean sea level (m), for the planned home
+        position shown by QGroundControl; the mission's altitudes are relative to home.
+    ground_station : str
+        The ``groundStation`` written.
+
+    Raises
+    ------
+    ValueError
+        The plan has no lon/lat.
+
+    Examples
+    --------
+    >>> from dataclasses import replace
+    >>> from fluxpilot.config.scenario import PAPER, Site
+    >>> from fluxpilot.survey.plans import flight_plan
+    >>> s = replace(PAPER, site=Site(origin_lat_deg=60.0, origin_lon_deg=10.0))
+    >>> doc = plan_qgc(flight_plan([(0, 9), (1, 9), (1, 9)], s), s)
+    >>> [(i["command"], i["params"][0]) for i in doc["mission"]["items"]]
+    [(22, 0), (178, 1), (16, 120.0), (16, 240.0), (20, 0)]
+    """
+    _need_lonlat(plan)
+    lat = [round(float(v), 7) for v in plan.lat]
+    lon = [round(float(v), 7) for v in plan.lon]
+    z = [round(float(v), 3) for v in plan.z_m]
+    speed = float(scenario.flight.speed_m_s)
+    items = [_item(1, MAV_CMD["NAV_TAKEOFF"], _FRAME_RELATIVE,
+                   [0, 0, 0, None, lat[0], lon[0], z[0]], z[0]),
+             _item(2, MAV_CMD["DO_CHANGE_SPEED"], _FRAME_MISSION, [1, speed, -1, 0, 0, 0, 0])]
+    for w in range(len(plan)):
+        items.append(_item(len(items) + 1, MAV_CMD["NAV_WAYPOINT"], _FRAME_RELATIVE,
+                           [round(float(plan.hover_s[w]), 1), 0, 0, None, lat[w], lon[w], z[w]],
+                           z[w]))
+    items.append(_item(len(items) + 1, MAV_CMD["NAV_RETURN_TO_LAUNCH"], _FRAME_MISSION,
+                       [0, 0, 0, 0, 0, 0, 0]))
+    fence_lon, fence_lat = grid_outline(scenario, rotation_deg=rotation_deg)
+    fence = [[round(float(a), 7), round(float(o), 7)]
+             for a, o in zip(fence_lat[:-1], fence_lon[:-1])]
+    return {
+        "fileType": "Plan",
+        "geoFence": {"circles": [],
+                     "polygons": [{"inclusion": True, "polygon": fence, "version": 1}],
+                     "version": 2},
+        "groundStation": ground_station,
+        "mission": {"cruiseSpeed": speed, "firmwareType": _MAV_AUTOPILOT_PX4,
+                    "globalPlanAltitudeMode": _ALTITUDE_RELATIVE, "hoverSpeed": speed,
+                    "items": items,
+                    "plannedHomePosition": [lat[0], lon[0], round(float(home_amsl_m), 3)],
+                    "vehicleType": _MAV_TYPE_QUADROTOR, "version": 2},
+        "rallyPoints": {"points": [], "version": 2},
+        "version": 1,
+    }
+
+
+def _kml(parent: ET.Element, tag: str, text: str | None = None, **attrib) -> ET.Element:
+    el = ET.SubElement(parent, f"{{{KML_NAMESPACE}}}{tag}", attrib)
+    if text is not None:
+        el.text = text
+    return el
+
+
+def _coords(lon, lat, alt) -> str:
+    return " ".join(f"{float(o):.7f},{float(a):.7f},{float(z):.3f}"
+                    for o, a, z in zip(lon, lat, alt))
+
+
+def plan_kml(plan: FlightPlan, scenario: Scenario, *, rotation_deg: float = 0.0,
+             name: str = "fluxpilot flight plan", description: str = "") -> str:
+    """A flight plan as KML 2.2 text for Google Earth (see the module notes).
+
+    Parameters
+    ----------
+    plan : FlightPlan
+        With lon/lat.
+    scenario : Scenario
+        Gives the grid's outline.
+    rotation_deg : float
+        Bearing of the grid's +y axis (degrees clockwise from north), as for the plan.
+    name, description : str
+        Of the KML document.
+
+    Raises
+    ------
+    ValueError
+        The plan has no lon/lat.
+
+    Examples
+    --------
+    >>> from dataclasses import replace
+    >>> from fluxpilot.config.scenario import PAPER, Site
+    >>> from fluxpilot.survey.plans import flight_plan
+    >>> s = replace(PAPER, site=Site(origin_lat_deg=60.0, origin_lon_deg=10.0))
+    >>> text = plan_kml(flight_plan([(0, 9), (1, 9)], s), s)
+    >>> root = ET.fromstring(text)
+    >>> len(root.findall(".//{http://www.opengis.net/kml/2.2}Point"))
+    2
+    """
+    _need_lonlat(plan)
+    ET.register_namespace("", KML_NAMESPACE)
+    root = ET.Element(f"{{{KML_NAMESPACE}}}kml")
+    doc = _kml(root, "Document")
+    _kml(doc, "name", name)
+    if description:
+        _kml(doc, "description", description)
+    for sid, colour, width in (("path", "ff0000ff", "3"), ("grid", "ffffffff", "1")):
+        line_style = _kml(_kml(doc, "Style", id=sid), "LineStyle")
+        _kml(line_style, "color", colour)      # aabbggrr: opaque red, opaque white
+        _kml(line_style, "width", width)
+
+    total = float(plan.arrival_s[-1] + plan.hover_s[-1])
+    path = _kml(doc, "Placemark")
+    _kml(path, "name", "path")
+    _kml(path, "description", f"{len(plan)} waypoints, {int(plan.observations.sum())} "
+         f"observations, {total / 60:.1f} min at {scenario.flight.speed_m_s:g} m/s")
+    _kml(path, "styleUrl", "#path")
+    lon, lat, z = plan.lon, plan.lat, plan.z_m
+    if len(plan) == 1:                       # a LineString needs two positions
+        lon, lat, z = (np.repeat(a, 2) for a in (lon, lat, z))
+    line = _kml(path, "LineString")
+    _kml(line, "tessellate", "1")
+    _kml(line, "altitudeMode", "relativeToGround")
+    _kml(line, "coordinates", _coords(lon, lat, z))
+
+    outline = _kml(doc, "Placemark")
+    g = scenario.grid
+    _kml(outline, "name", "survey grid")
+    _kml(outline, "description", f"{g.nx} x {g.ny} cells of {g.cell_size_m:g} m, turned "
+         f"{rotation_deg:g} degrees from north")
+    _kml(outline, "styleUrl", "#grid")
+    ring = _kml(outline, "LineString")
+    _kml(ring, "tessellate", "1")
+    _kml(ring, "altitudeMode", "clampToGround")
+    olon, olat = grid_outline(scenario, rotation_deg=rotation_deg)
+    _kml(ring, "coordinates", _coords(olon, olat, np.zeros(olon.size)))
+
+    folder = _kml(doc, "Folder")
+    _kml(folder, "name", "waypoints")
+    for w in range(len(plan)):
+        cell = (int(plan.cell[w, 0]), int(plan.cell[w, 1]))
+        k = int(plan.observations[w])
+        mark = _kml(folder, "Placemark")
+        _kml(mark, "name", str(w))
+        _kml(mark, "description", f"cell {cell}: arrive at {plan.arrival_s[w]:.0f} s, hover "
+             f"{plan.hover_s[w]:.0f} s ({k} observation{'s' if k != 1 else ''}) at "
+             f"{plan.z_m[w]:g} m above ground")
+        data = _kml(mark, "ExtendedData")
+        for key, value in (("cell", f"{cell[0]},{cell[1]}"),
+                           ("arrival_s", f"{plan.arrival_s[w]:.1f}"),
+                           ("hover_s", f"{plan.hover_s[w]:.1f}"), ("observations", str(k))):
+            _kml(_kml(data, "Data", name=key), "value", value)
+        point = _kml(mark, "Point")
+        _kml(point, "altitudeMode", "relativeToGround")
+        _kml(point, "coordinates", _coords(plan.lon[w:w + 1], plan.lat[w:w + 1],
+                                           plan.z_m[w:w + 1]))
+    ET.indent(root, space=" ")
+    return ET.tostring(root, encoding="unicode", xml_declaration=True) + "\n"
