@@ -1,0 +1,516 @@
+"""Practitioners' log formats (fluxpilot.survey.formats): GasFlux CSV and PX4 ULog files made
+here, read to the same readings as our own CSV; every bad input one line, exit 2."""
+
+import contextlib
+import datetime as dt
+import io
+import json
+import re
+import struct
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fluxpilot.cli.main import main
+from fluxpilot.config import PAPER
+from fluxpilot.config.scenario import Site
+from fluxpilot.errors import InputFileError
+from fluxpilot.model.footprint import build_footprint
+from fluxpilot.survey import formats
+from fluxpilot.survey import logs as fieldlog
+from fluxpilot.survey.geo import local_to_lonlat
+from fluxpilot.survey.simulate import simulate_log
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+SITE = PAPER.replace(name="demo", site=Site(origin_lat_deg=59.94, origin_lon_deg=10.72))
+SITE_TOML = 'name = "demo"\n[site]\norigin_lat_deg = 59.94\norigin_lon_deg = 10.72\n'
+PATH = [(0, 9), (1, 9), (1, 8), (1, 8), (2, 8), (2, 7)]
+BOOT_S = 60.0          # the ULog's readings start a minute after boot
+GROUND_AMSL_M = 120.0
+
+
+def _run(argv) -> tuple[int, str, str]:
+    """The CLI in-process: exit status (argparse's too), stdout, stderr."""
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            code = main([str(a) for a in argv])
+        except SystemExit as exc:
+            code = exc.code
+    return code, out.getvalue(), err.getvalue()
+
+
+@pytest.fixture(scope="module")
+def flight():
+    """A simulated flight: 6 observations x 12 readings at 0.1 Hz over SITE's plume."""
+    return simulate_log(PATH, SITE, build_footprint(SITE), flux=250.0, rng=7)
+
+
+@pytest.fixture
+def site_toml(tmp_path):
+    p = tmp_path / "site.toml"
+    p.write_text(SITE_TOML)
+    return p
+
+
+# -- GasFlux CSV -----------------------------------------------------------------------------
+
+GASFLUX_HEADER = "timestamp,latitude,longitude,height_ato,windspeed,winddir,temperature,pressure,ch4,co2"
+
+
+def gasflux_text(log, scenario=SITE, *, rotation_deg=0.0, height="height_ato",
+                 wind=(4.0, 320.0)) -> str:
+    """``log`` in GasFlux's input layout (its README: timestamp, latitude, longitude,
+    height_ato, windspeed, winddir, temperature, pressure, one column per gas in ppm)."""
+    lon, lat = local_to_lonlat(log.x_m, log.y_m, scenario.site, rotation_deg=rotation_deg)
+    t0 = dt.datetime(2022, 9, 26, 2, 3, 0)
+    rows = [GASFLUX_HEADER.replace("height_ato", height)]
+    for r in range(len(log)):
+        t = t0 + dt.timedelta(seconds=float(log.time_s[r]))
+        rows.append(f"{t.isoformat(sep=' ')},{float(lat[r])!r},{float(lon[r])!r},"
+                    f"{log.z_m[r]:g},{wind[0] + 0.01 * r:.2f},{(wind[1] + r) % 360:.1f},"
+                    f"12.5,1001.3,1.95,{log.co2_ppm[r]:.4f}")
+    return "\n".join(rows) + "\n"
+
+
+def test_a_gasflux_csv_gives_the_readings_of_our_csv(tmp_path, flight):
+    p = tmp_path / "gasflux.csv"
+    p.write_text(gasflux_text(flight))
+    log = formats.read_flight_log(p, SITE)
+    np.testing.assert_allclose(log.x_m, flight.x_m, atol=1e-6)
+    np.testing.assert_allclose(log.y_m, flight.y_m, atol=1e-6)
+    np.testing.assert_array_equal(log.z_m, flight.z_m)
+    np.testing.assert_allclose(log.co2_ppm, flight.co2_ppm, atol=1e-4)
+    np.testing.assert_array_equal(log.time_s, flight.time_s)     # ISO times from the first
+    # the wind of every reading is kept, in m/s and degrees from north
+    assert log.wind_speed_m_s is not None and log.wind_dir_deg is not None
+    np.testing.assert_allclose(log.wind_speed_m_s, 4.0 + 0.01 * np.arange(len(log)), atol=1e-9)
+    np.testing.assert_allclose(log.wind_dir_deg, (320.0 + np.arange(len(log))) % 360, atol=1e-9)
+    # and the same observations as our format
+    k = build_footprint(SITE)
+    a, b = fieldlog.group_readings(log, SITE, k), fieldlog.group_readings(flight, SITE, k)
+    np.testing.assert_array_equal(a.cell, b.cell)
+    np.testing.assert_allclose(a.obs_ppm, b.obs_ppm, atol=1e-4)
+
+
+def test_gasflux_header_variants_and_the_gas_column(tmp_path, flight):
+    # GasFlux before 2024 called the height altitude_ato; any other gas column by name
+    text = gasflux_text(flight, height="altitude_ato")
+    log = fieldlog.parse_log(text, SITE, columns=formats.gasflux_columns(
+        GASFLUX_HEADER.replace("height_ato", "altitude_ato").split(","),
+        formats.LogOptions(), SITE))
+    np.testing.assert_array_equal(log.z_m, flight.z_m)
+    p = tmp_path / "g.csv"
+    p.write_text(text)
+    ch4 = formats.read_flight_log(p, SITE, formats.LogOptions(gas_column="ch4"))
+    np.testing.assert_array_equal(ch4.co2_ppm, 1.95)
+
+
+def test_a_gasflux_log_without_wind_has_none(tmp_path, flight):
+    text = gasflux_text(flight)
+    lines = [",".join(c for n, c in enumerate(row.split(",")) if n != 5)   # drop winddir
+             for row in text.splitlines()]
+    log = fieldlog.parse_log("\n".join(lines) + "\n", SITE, columns=formats.gasflux_columns(
+        lines[0].split(","), formats.LogOptions(), SITE))
+    assert log.wind_speed_m_s is None and log.wind_dir_deg is None
+
+
+@pytest.mark.parametrize("column, value, fragment", [
+    (1, "59.9x", "latitude = '59.9x' is not allowed: not a number"),
+    (2, "", "longitude = '' is not allowed: the cell is empty"),
+    (3, "-10", "height_ato = '-10' is not allowed: out of range; expected a height above ground"),
+    (4, "-1", "windspeed = '-1' is not allowed: out of range; expected a wind speed in m/s, 0 to 50"),
+    (5, "400", "winddir = '400' is not allowed: out of range"),
+    (9, "nan", "co2 = 'nan' is not allowed: must be finite"),
+    (0, "yesterday", "timestamp = 'yesterday' is not allowed: not a time"),
+])
+def test_a_bad_gasflux_cell_is_one_line_naming_its_file_line_and_column(tmp_path, flight,
+                                                                       column, value, fragment):
+    rows = gasflux_text(flight).splitlines()
+    cells = rows[5].split(",")
+    cells[column] = value
+    rows[5] = ",".join(cells)
+    p = tmp_path / "bad.csv"
+    p.write_text("\n".join(rows) + "\n")
+    with pytest.raises(InputFileError) as exc:
+        formats.read_flight_log(p, SITE)
+    msg = str(exc.value)
+    assert msg.startswith(f"{p}, line 6: ") and fragment in msg and "\n" not in msg
+
+
+def test_a_gasflux_log_outside_the_domain_or_missing_a_column(tmp_path, flight):
+    p = tmp_path / "g.csv"
+    p.write_text(gasflux_text(flight).replace("height_ato", "height_agl"))
+    with pytest.raises(InputFileError, match=r"line 1: missing column height_ato \(height"):
+        formats.read_flight_log(p, SITE)
+    far = SITE.replace(site=Site(origin_lat_deg=50.0, origin_lon_deg=10.72))
+    p.write_text(gasflux_text(flight))
+    with pytest.raises(InputFileError, match=r"line 2: latitude, longitude = .*outside the domain"):
+        formats.read_flight_log(p, far)
+    with pytest.raises(InputFileError, match="no site origin.*--origin"):
+        formats.read_flight_log(p, PAPER)
+
+
+# -- format detection and options ------------------------------------------------------------
+
+@pytest.mark.parametrize("name, head, expected", [
+    ("f.csv", b"timestamp,latitude,longitude,height_ato,co2\n", "gasflux"),
+    ("f.csv", b"\xef\xbb\xbf\n Latitude , LONGITUDE,co2\n", "gasflux"),
+    ("f.csv", b"x_m,y_m,z_m,co2_ppm\n", "fluxpilot"),
+    ("f.csv", b"lat,lon,alt_m,co2_ppm\n", "fluxpilot"),
+    ("f.ULG", b"", "ulog"),
+    ("f.bin", formats.ULOG_MAGIC + b"\x01" + bytes(8), "ulog"),
+    ("f.csv", b"", "fluxpilot"),
+])
+def test_detect_format(name, head, expected):
+    assert formats.detect_format(name, head) == expected
+
+
+def test_log_options_from_a_toml_log_table(tmp_path):
+    p = tmp_path / "log.toml"
+    p.write_text('[log]\nformat = "gasflux"\ngas_column = "CO2_dry"\nheight_column = "agl"\n'
+                 'ground_alt_m = 35\n')
+    o = formats.load_log_options(p, gas_column=None, gas_field="gas.c")
+    assert (o.format, o.gas_column, o.height_column, o.ground_alt_m, o.gas_field) == \
+        ("gasflux", "CO2_dry", "agl", 35.0, "gas.c")
+    assert formats.load_log_options(p, gas_column="ch4").gas_column == "ch4"   # options win
+
+
+@pytest.mark.parametrize("text, fragment", [
+    ("[log]\ngas_colum = 'x'\n", "[log] gas_colum is not a known key; did you mean 'gas_column'?"),
+    ("[log]\nformat = 'csv'\n", "log format 'csv' is not known; expected one of fluxpilot, gasflux, ulog"),
+    ("[log]\nground_alt_m = 'high'\n", "[log] ground_alt_m = 'high' is not allowed: expected a number"),
+    ("[log]\nground_alt_m = nan\n", "ground_alt_m = nan is not allowed"),
+    ("[log]\nmax_fix_gap_s = 0\n", "max_fix_gap_s = 0.0 is not allowed"),
+    ("[log]\ngas_field = 'co2'\n", "write it as TOPIC.FIELD"),
+    ("[log]\ngas_column = 3\n", "gas_column = 3 is not allowed: expected a string"),
+    ("[log]\ngas_column = 'a,b'\n", "a column or topic name"),
+    ("[site]\nx = 1\n", "needs a [log] table"),
+    ("[log\n", "not valid TOML"),
+])
+def test_bad_log_options_are_one_line(tmp_path, text, fragment):
+    p = tmp_path / "log.toml"
+    p.write_text(text)
+    with pytest.raises(InputFileError) as exc:
+        formats.load_log_options(p)
+    assert fragment in str(exc.value) and str(exc.value).startswith(str(p))
+
+
+# -- PX4 ULog --------------------------------------------------------------------------------
+
+_ULOG_CODES = {"uint64_t": "Q", "double": "d", "float": "f", "uint8_t": "B", "bool": "?"}
+
+
+def write_ulog(path, topics: dict, *, start_us: int = 0) -> Path:
+    """A minimal ULog file after the spec (docs.px4.io, "ULog File Format", version 1).
+
+    ``topics`` maps a topic name to ``(fields, rows)``: fields ``[(type, name), ...]`` with
+    ``("uint64_t", "timestamp")`` first, rows tuples of values. Written: the 16-byte header,
+    a flag-bits message, one format message per topic, then per topic a subscription
+    ('A', multi id 0) and its data messages ('D'), all in time order.
+    """
+    out = bytearray(formats.ULOG_MAGIC + b"\x01" + struct.pack("<Q", start_us))
+
+    def message(kind: str, payload: bytes) -> None:
+        out.extend(struct.pack("<HB", len(payload), ord(kind)) + payload)
+
+    message("B", bytes(16) + struct.pack("<3Q", 0, 0, 0))
+    key = b"char[3] sys_name"
+    message("I", bytes([len(key)]) + key + b"PX4")
+    for name, (fields, _) in topics.items():
+        message("F", (name + ":" + "".join(f"{t} {f};" for t, f in fields)).encode())
+    for msg_id, name in enumerate(topics):
+        message("A", struct.pack("<BH", 0, msg_id) + name.encode())
+    data = []
+    for msg_id, (fields, rows) in enumerate(topics.values()):
+        code = "<" + "".join(_ULOG_CODES[t] for t, _ in fields)
+        data += [(row[0], msg_id, struct.pack(code, *row)) for row in rows]
+    for _, msg_id, payload in sorted(data, key=lambda d: d[:2]):
+        message("D", struct.pack("<H", msg_id) + payload)
+    Path(path).write_bytes(bytes(out))
+    return Path(path)
+
+
+POSITION = [("uint64_t", "timestamp"), ("double", "lat"), ("double", "lon"), ("float", "alt"),
+            ("float", "terrain_alt"), ("bool", "terrain_alt_valid")]
+GAS = [("uint64_t", "timestamp"), ("float", "co2_ppm"), ("float", "ch4_ppm")]
+GROUND_READINGS = 3    # gas samples on the ground before take-off
+
+
+def _us(t_s) -> int:
+    return int(round((BOOT_S + t_s) * 1e6))
+
+
+def ulog_topics(log, scenario=SITE, *, fix_s=0.5, gas=None, wind=(-3.0, -4.0), home=True,
+                landed=True, rotation_deg=0.0) -> dict:
+    """A PX4 log of ``log``'s flight: fixes every ``fix_s`` along the path through the
+    readings, the gas at the readings (after GROUND_READINGS on the ground), PX4's wind."""
+    t_end = float(log.time_s[-1])
+    t_fix = np.arange(-10.0, t_end + 5.0 + fix_s / 2, fix_s)
+    x = np.interp(t_fix, log.time_s, log.x_m)
+    y = np.interp(t_fix, log.time_s, log.y_m)
+    z = np.where(t_fix < 0, 0.0, np.interp(t_fix, log.time_s, log.z_m))
+    lon, lat = local_to_lonlat(x, y, scenario.site, rotation_deg=rotation_deg)
+    topics = {"vehicle_global_position": (POSITION, [
+        (_us(t), float(a), float(o), GROUND_AMSL_M + float(h), 0.0, False)
+        for t, a, o, h in zip(t_fix, lat, lon, z)])}
+    values = log.co2_ppm if gas is None else gas
+    ground = [(_us(-5.0 + k), 399.0, 1.9) for k in range(GROUND_READINGS)]
+    topics["sensor_gas"] = (GAS, ground + [(_us(t), float(c), 1.95)
+                                           for t, c in zip(log.time_s, values)])
+    if home:
+        topics["home_position"] = ([("uint64_t", "timestamp"), ("double", "lat"),
+                                    ("double", "lon"), ("float", "alt")],
+                                   [(_us(-8.0), float(lat[0]), float(lon[0]), GROUND_AMSL_M)])
+    if landed:
+        topics["vehicle_land_detected"] = ([("uint64_t", "timestamp"), ("bool", "landed")],
+                                           [(_us(-9.0), True), (_us(-0.5), False)])
+    if wind is not None:
+        topics["wind"] = ([("uint64_t", "timestamp"), ("float", "windspeed_north"),
+                           ("float", "windspeed_east")],
+                          [(_us(t), wind[0], wind[1]) for t in np.arange(-10.0, t_end + 6, 1.0)])
+    return topics
+
+
+ULOG_OPTIONS = formats.LogOptions(gas_field="sensor_gas.co2_ppm")
+
+
+def test_a_ulog_gives_the_readings_of_our_csv(tmp_path, flight):
+    p = write_ulog(tmp_path / "flight.ulg", ulog_topics(flight))
+    log = formats.read_flight_log(p, SITE, ULOG_OPTIONS)
+    assert len(log) == len(flight)          # the readings on the ground are left out
+    np.testing.assert_allclose(log.x_m, flight.x_m, atol=1e-6)
+    np.testing.assert_allclose(log.y_m, flight.y_m, atol=1e-6)
+    np.testing.assert_allclose(log.z_m, flight.z_m, atol=1e-4)   # alt - home_position.alt
+    np.testing.assert_allclose(log.co2_ppm, flight.co2_ppm.astype(np.float32), rtol=1e-7)
+    np.testing.assert_allclose(log.time_s, BOOT_S + flight.time_s, atol=1e-6)
+    # PX4's wind (-3 north, -4 east: air moving south-west) blows from 53.13 degrees at 5 m/s
+    np.testing.assert_allclose(log.wind_speed_m_s, 5.0, rtol=1e-6)
+    np.testing.assert_allclose(log.wind_dir_deg, np.degrees(np.arctan2(4, 3)), rtol=1e-6)
+    np.testing.assert_array_equal(log.line, np.arange(len(flight)) + GROUND_READINGS + 1)
+    k = build_footprint(SITE)
+    a, b = fieldlog.group_readings(log, SITE, k), fieldlog.group_readings(flight, SITE, k)
+    np.testing.assert_array_equal(a.cell, b.cell)
+    np.testing.assert_allclose(a.obs_ppm, b.obs_ppm, rtol=1e-6)
+
+
+def test_ulog_heights_from_home_from_the_first_fix_or_as_given(tmp_path, flight):
+    p = write_ulog(tmp_path / "f.ulg", ulog_topics(flight, home=False, wind=None))
+    log = formats.read_flight_log(p, SITE, ULOG_OPTIONS)       # the first fix: on the ground
+    np.testing.assert_allclose(log.z_m, flight.z_m, atol=1e-4)
+    assert log.wind_speed_m_s is None and log.wind_dir_deg is None
+    o = formats.LogOptions(gas_field="sensor_gas.co2_ppm", ground_alt_m=GROUND_AMSL_M - 2.5)
+    np.testing.assert_allclose(formats.read_flight_log(p, SITE, o).z_m, flight.z_m + 2.5,
+                               atol=1e-4)
+
+
+def test_ulog_gas_before_the_first_fix_is_left_out(tmp_path, flight):
+    topics = ulog_topics(flight, landed=False)
+    fields, rows = topics["sensor_gas"]
+    topics["sensor_gas"] = (fields, [(_us(-30.0), 400.0, 1.9)] + rows)   # before any fix
+    log = formats.read_flight_log(write_ulog(tmp_path / "f.ulg", topics), SITE, ULOG_OPTIONS)
+    # no land detector: the ground readings stay (heights 0), the one without a fix goes
+    assert len(log) == len(flight) + GROUND_READINGS
+    assert log.line[0] == 2
+
+
+def test_a_bad_ulog_value_names_the_sample_and_its_time(tmp_path, flight):
+    gas = flight.co2_ppm.copy()
+    gas[7] = np.nan
+    p = write_ulog(tmp_path / "flight.ulg", ulog_topics(flight, gas=gas))
+    with pytest.raises(InputFileError) as exc:
+        formats.read_flight_log(p, SITE, ULOG_OPTIONS)
+    t = BOOT_S + flight.time_s[7]
+    assert str(exc.value) == (
+        f"{p}, sensor_gas sample {7 + GROUND_READINGS + 1} (t = {t:.3f} s): sensor_gas.co2_ppm "
+        "= 'nan' is not allowed: must be finite; expected a concentration in ppm, 0 to 100000")
+
+
+def test_a_ulog_flight_outside_the_domain(tmp_path, flight):
+    p = write_ulog(tmp_path / "f.ulg", ulog_topics(flight))
+    far = SITE.replace(site=Site(origin_lat_deg=59.95, origin_lon_deg=10.72))
+    with pytest.raises(InputFileError, match=r"sensor_gas sample 4 \(t = 60\.000 s\): "
+                       r"vehicle_global_position.lat, vehicle_global_position.lon = .* "
+                       "outside the domain"):
+        formats.read_flight_log(p, far, ULOG_OPTIONS)
+
+
+def test_a_gap_in_the_position_fixes(tmp_path, flight):
+    topics = ulog_topics(flight)
+    fields, rows = topics["vehicle_global_position"]
+    topics["vehicle_global_position"] = (fields, [r for r in rows
+                                                  if not _us(30.0) < r[0] < _us(45.0)])
+    p = write_ulog(tmp_path / "f.ulg", topics)
+    with pytest.raises(InputFileError, match=r"sensor_gas sample 8 \(t = 100\.000 s\): no "
+                       r"position: vehicle_global_position has no fix from 90\.000 s to "
+                       r"105\.000 s, longer than max_fix_gap_s = 1 s"):
+        formats.read_flight_log(p, SITE, ULOG_OPTIONS)
+    o = formats.LogOptions(gas_field="sensor_gas.co2_ppm", max_fix_gap_s=20.0)
+    assert len(formats.read_flight_log(p, SITE, o)) == len(flight)
+
+
+@pytest.mark.parametrize("options, fragment", [
+    (formats.LogOptions(), "needs the topic and field of the gas reading: give --gas-field"),
+    (formats.LogOptions(gas_field="sensor_gaz.co2_ppm"),
+     "has no topic sensor_gaz; did you mean 'sensor_gas'? (topics: home_position, sensor_gas,"),
+    (formats.LogOptions(gas_field="sensor_gas.co2"),
+     "topic sensor_gas has no field co2 (fields: ch4_ppm, co2_ppm, timestamp)"),
+    (formats.LogOptions(gas_field="sensor_gas.co2_ppm", position_topic="vehicle_gps_position"),
+     "has no topic vehicle_gps_position"),
+])
+def test_ulog_topics_and_fields_that_are_not_there(tmp_path, flight, options, fragment):
+    p = write_ulog(tmp_path / "f.ulg", ulog_topics(flight))
+    with pytest.raises(InputFileError) as exc:
+        formats.read_flight_log(p, SITE, options)
+    assert fragment in str(exc.value)
+
+
+def test_a_ulog_needs_pyulog_and_says_how_to_install_it(tmp_path, flight, monkeypatch):
+    p = write_ulog(tmp_path / "f.ulg", ulog_topics(flight))
+    monkeypatch.setitem(sys.modules, "pyulog", None)       # import pyulog -> ImportError
+    with pytest.raises(InputFileError, match=r"needs the pyulog package: pip install "
+                       r"'fluxpilot\[ulog\]'"):
+        formats.read_flight_log(p, SITE, ULOG_OPTIONS)
+    code, out, err = _run(["infer", p, "--gas-field", "sensor_gas.co2_ppm", "--origin",
+                           "59.94,10.72"])
+    assert code == 2 and out == "" and "pip install" in err and len(err.splitlines()) == 1
+
+
+def test_truncated_or_corrupt_ulogs_end_in_readings_or_one_clean_error(tmp_path, flight):
+    good = write_ulog(tmp_path / "good.ulg", ulog_topics(flight)).read_bytes()
+    rng = np.random.default_rng(0)
+    cuts = [0, 5, 16, 17, 40, 200, len(good) // 3, len(good) - 7]
+    flips = [bytes(b ^ 0xFF if i in set(rng.integers(16, len(good), 5)) else b
+                   for i, b in enumerate(good)) for _ in range(10)]
+    for n, raw in enumerate([good[:c] for c in cuts] + flips):
+        p = tmp_path / f"bad{n}.ulg"
+        p.write_bytes(raw)
+        try:
+            log = formats.read_flight_log(p, SITE, ULOG_OPTIONS)
+        except InputFileError as exc:
+            assert "\n" not in str(exc) and str(exc).startswith(str(p))
+        else:
+            assert np.isfinite(log.co2_ppm).all() and len(log) > 0
+
+
+def test_a_ulog_read_as_csv_says_what_it_is(tmp_path, flight):
+    p = write_ulog(tmp_path / "f.log", ulog_topics(flight))
+    with pytest.raises(InputFileError, match="is a PX4 ULog file, not a gasflux CSV"):
+        formats.read_flight_log(p, SITE, formats.LogOptions(format="gasflux"))
+
+
+# -- our own CSV carries the wind too --------------------------------------------------------
+
+def test_our_csv_with_wind_round_trips(flight):
+    windy = fieldlog.FlightLog(flight.x_m, flight.y_m, flight.z_m, flight.co2_ppm,
+                               flight.time_s, wind_speed_m_s=np.full(len(flight), 3.25),
+                               wind_dir_deg=np.linspace(0, 360, len(flight)))
+    text = fieldlog.format_log(windy)
+    assert text.splitlines()[0] == "x_m,y_m,z_m,time,wind_speed_m_s,wind_dir_deg,co2_ppm"
+    back = fieldlog.parse_log(text, SITE)
+    np.testing.assert_allclose(back.wind_speed_m_s, 3.25)
+    np.testing.assert_allclose(back.wind_dir_deg, windy.wind_dir_deg, atol=1e-3)
+    with pytest.raises(InputFileError, match="has wind_speed_m_s but no wind_dir_deg"):
+        fieldlog.parse_log("x_m,y_m,z_m,co2_ppm,wind_speed_m_s\n1,1,10,400,3\n", SITE)
+
+
+# -- the command line ------------------------------------------------------------------------
+
+def test_infer_and_next_read_every_format_to_the_same_result(tmp_path, flight, site_toml):
+    csv_path = tmp_path / "flight.csv"
+    fieldlog.write_log(csv_path, flight)
+    (tmp_path / "gasflux.csv").write_text(gasflux_text(flight))
+    ulg = write_ulog(tmp_path / "flight.ulg", ulog_topics(flight))
+    results = {}
+    for path, extra in ((csv_path, []), (tmp_path / "gasflux.csv", []),
+                        (ulg, ["--gas-field", "sensor_gas.co2_ppm"])):
+        code, out, err = _run(["infer", path, "--scenario", site_toml, "--json", *extra])
+        assert code == 0, err
+        results[path.name] = json.loads(out)
+        code, out, err = _run(["next", "optimal", "--log", path, "--scenario", site_toml,
+                               "--json", *extra])
+        assert code == 0, err
+        results[path.name]["next"] = json.loads(out)["next_cell"]
+    a, b, c = results.values()
+    for r in (b, c):
+        assert r["observations"] == a["observations"] == 6
+        assert r["exact"]["median"] == pytest.approx(a["exact"]["median"], rel=1e-5)
+        assert r["next"] == a["next"]
+
+
+def test_the_log_map_names_a_gasflux_logs_columns(tmp_path, flight, site_toml):
+    head, rest = gasflux_text(flight).split("\n", 1)
+    text = head.replace("latitude", "Lat_WGS84").replace(",co2", ",CO2_dry") + "\n" + rest
+    p = tmp_path / "custom.csv"
+    p.write_text(text)
+    m = tmp_path / "log.toml"
+    m.write_text('[log]\nformat = "gasflux"\nlatitude_column = "Lat_WGS84"\n'
+                 'gas_column = "CO2_dry"\n')
+    code, out, err = _run(["infer", p, "--scenario", site_toml, "--log-map", m, "--json"])
+    assert code == 0, err
+    assert json.loads(out)["readings"] == len(flight)
+    code, out, err = _run(["infer", p, "--scenario", site_toml, "--format", "gasflux"])
+    assert code == 2 and "missing columns latitude (latitude), co2 (the gas reading" in err
+
+
+@pytest.mark.parametrize("extra, fragment", [
+    (["--format", "ulog", "--gas-field", "a.b"], "not a PX4 ULog file"),
+    (["--format", "fluxpilot"], "column = 'timestamp' is not allowed: unknown column"),
+    (["--gas-field", "nodot"], "write it as TOPIC.FIELD"),
+    (["--origin", "95,10"], "expected a latitude from -89.9 to 89.9 degrees"),
+    (["--rotation-deg", "nan"], "expected degrees from -360 to 360"),
+    (["--log-map", "missing.toml"], "log options file not found"),
+])
+def test_bad_log_flags_are_one_line_exit_2(tmp_path, flight, site_toml, extra, fragment):
+    p = tmp_path / "g.csv"
+    p.write_text(gasflux_text(flight))
+    code, out, err = _run(["infer", p, "--scenario", site_toml, *extra])
+    assert code == 2 and out == "" and fragment in err
+    assert len([x for x in err.splitlines() if not x.startswith(("usage:", " "))]) == 1
+
+
+def test_a_log_of_a_turned_grid_needs_the_same_rotation(tmp_path, flight, site_toml):
+    p = tmp_path / "turned.csv"
+    p.write_text(gasflux_text(flight, rotation_deg=35.0))
+    code, out, err = _run(["infer", p, "--scenario", site_toml, "--rotation-deg", "35",
+                           "--json"])
+    assert code == 0, err
+    assert json.loads(out)["observations"] == 6
+    # read without the rotation, the readings fall elsewhere: refused, not silently wrong
+    log = formats.read_flight_log(p, SITE, rotation_deg=35.0)
+    np.testing.assert_allclose(log.x_m, flight.x_m, atol=1e-6)
+    try:
+        other = formats.read_flight_log(p, SITE)
+    except InputFileError as exc:
+        assert "outside the domain" in str(exc)
+    else:
+        assert not np.allclose(other.x_m, flight.x_m, atol=1.0)
+
+
+def test_origin_on_the_command_line_stands_in_for_the_site(tmp_path, flight):
+    p = tmp_path / "g.csv"
+    p.write_text(gasflux_text(flight))
+    code, out, err = _run(["infer", p, "--json"])
+    assert code == 2 and "no site origin" in err and "--origin LAT,LON" in err
+    code, out, err = _run(["infer", p, "--origin", "59.94,10.72", "--json"])
+    assert code == 0, err
+
+
+# -- the README's examples of the formats ------------------------------------------------------
+
+def _readme_block(after: str, lang: str) -> str:
+    text = README.read_text()
+    start = text.index(after)
+    return re.search(rf"```{lang}\n(.*?)```", text[start:], flags=re.S).group(1)
+
+
+def test_the_readmes_gasflux_and_log_map_examples_read(tmp_path):
+    p = tmp_path / "gasflux.csv"
+    p.write_text(_readme_block("#### GasFlux CSV", "csv"))
+    log = formats.read_flight_log(p, SITE)
+    assert len(log) == 3 and log.wind_speed_m_s is not None
+    m = tmp_path / "log.toml"
+    m.write_text(_readme_block("#### Column and topic names", "toml"))
+    assert formats.load_log_options(m).gas_field == "sensor_gas.co2_ppm"
