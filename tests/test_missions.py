@@ -1,0 +1,246 @@
+"""Mission export (fluxpilot.survey.missions): QGroundControl .plan JSON and KML, checked for
+structure, for the plan's positions and times, and for a grid turned at plan time."""
+
+import contextlib
+import io
+import json
+import math
+import xml.etree.ElementTree as ET
+
+import numpy as np
+import pytest
+
+from fluxpilot.cli.main import main
+from fluxpilot.config import PAPER
+from fluxpilot.config.scenario import Site
+from fluxpilot.survey.geo import EARTH_RADIUS_M, local_to_lonlat, lonlat_to_local
+from fluxpilot.survey.missions import MAV_CMD, grid_outline, plan_kml, plan_qgc
+from fluxpilot.survey.plans import flight_plan
+
+SITE = PAPER.replace(name="demo", site=Site(origin_lat_deg=59.94, origin_lon_deg=10.72))
+PATH = [(0, 9), (1, 9), (1, 9), (1, 8), (2, 8), (2, 8), (2, 8), (3, 8)]
+KML = "{http://www.opengis.net/kml/2.2}"
+
+
+def _run(argv) -> tuple[int, str, str]:
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            code = main([str(a) for a in argv])
+        except SystemExit as exc:
+            code = exc.code
+    return code, out.getvalue(), err.getvalue()
+
+
+def _metres(lat_a, lon_a, lat_b, lon_b) -> float:
+    """Haversine distance (m), independent of the projection under test."""
+    pa, pb = math.radians(lat_a), math.radians(lat_b)
+    h = (math.sin((pb - pa) / 2) ** 2
+         + math.cos(pa) * math.cos(pb) * math.sin(math.radians(lon_b - lon_a) / 2) ** 2)
+    return 2 * EARTH_RADIUS_M * math.asin(math.sqrt(h))
+
+
+def _bearing(lat_a, lon_a, lat_b, lon_b) -> float:
+    pa, pb = math.radians(lat_a), math.radians(lat_b)
+    dl = math.radians(lon_b - lon_a)
+    y = math.sin(dl) * math.cos(pb)
+    x = math.cos(pa) * math.sin(pb) - math.sin(pa) * math.cos(pb) * math.cos(dl)
+    return math.degrees(math.atan2(y, x)) % 360
+
+
+def _inside(lat, lon, polygon) -> bool:
+    """Ray casting in (lon, lat): is the point inside the polygon of [lat, lon] vertices?"""
+    inside = False
+    for (a_lat, a_lon), (b_lat, b_lon) in zip(polygon, polygon[1:] + polygon[:1]):
+        if (a_lat > lat) != (b_lat > lat):
+            cross = a_lon + (lat - a_lat) * (b_lon - a_lon) / (b_lat - a_lat)
+            inside ^= lon < cross
+    return inside
+
+
+def check_qgc_plan(doc: dict) -> None:
+    """The parts of QGroundControl's Plan file format a mission needs (its docs' "Plan File
+    Format" and the plans in its test folder): required keys and their types."""
+    assert doc["fileType"] == "Plan" and doc["version"] == 1
+    assert isinstance(doc["groundStation"], str)
+    m = doc["mission"]
+    for key, kind in (("version", int), ("firmwareType", int), ("vehicleType", int),
+                      ("globalPlanAltitudeMode", int), ("cruiseSpeed", float),
+                      ("hoverSpeed", float), ("items", list), ("plannedHomePosition", list)):
+        assert isinstance(m[key], kind), key
+    assert m["version"] == 2 and len(m["plannedHomePosition"]) == 3 and m["items"]
+    for n, item in enumerate(m["items"], start=1):
+        assert item["type"] == "SimpleItem" and item["doJumpId"] == n
+        assert item["autoContinue"] is True and isinstance(item["command"], int)
+        assert isinstance(item["frame"], int) and len(item["params"]) == 7
+        assert all(p is None or isinstance(p, (int, float)) for p in item["params"])
+        if item["frame"] == 3:              # positions: relative altitude, as QGC writes them
+            assert item["AltitudeMode"] == 1 and item["AMSLAltAboveTerrain"] is None
+            assert item["Altitude"] == item["params"][6]
+    fence = doc["geoFence"]
+    assert fence["version"] == 2 and fence["circles"] == []
+    for poly in fence["polygons"]:
+        assert poly["version"] == 1 and isinstance(poly["inclusion"], bool)
+        assert len(poly["polygon"]) >= 3 and all(len(v) == 2 for v in poly["polygon"])
+    assert doc["rallyPoints"] == {"points": [], "version": 2}
+
+
+def test_the_qgc_plan_flies_the_plans_waypoints_and_hovers(tmp_path):
+    plan = flight_plan(PATH, SITE)
+    doc = plan_qgc(plan, SITE, home_amsl_m=123.4)
+    check_qgc_plan(doc)
+    json.loads(json.dumps(doc, allow_nan=False))           # valid strict JSON
+    items = doc["mission"]["items"]
+    assert [i["command"] for i in items] == ([MAV_CMD["NAV_TAKEOFF"], MAV_CMD["DO_CHANGE_SPEED"]]
+                                             + [MAV_CMD["NAV_WAYPOINT"]] * len(plan)
+                                             + [MAV_CMD["NAV_RETURN_TO_LAUNCH"]])
+    assert items[1]["params"][:3] == [1, SITE.flight.speed_m_s, -1]     # ground speed, m/s
+    way = items[2:-1]
+    np.testing.assert_allclose([w["params"][4] for w in way], plan.lat, atol=1e-7)
+    np.testing.assert_allclose([w["params"][5] for w in way], plan.lon, atol=1e-7)
+    assert [w["params"][6] for w in way] == [SITE.grid.altitude_m] * len(plan)
+    # the hold time is the waypoint's hover: 120 s per observation in the paper
+    assert [w["params"][0] for w in way] == [120.0, 240.0, 120.0, 360.0, 120.0]
+    assert doc["mission"]["plannedHomePosition"] == [way[0]["params"][4], way[0]["params"][5],
+                                                     123.4]
+    assert doc["mission"]["hoverSpeed"] == SITE.flight.speed_m_s
+    fence = doc["geoFence"]["polygons"][0]["polygon"]
+    assert all(_inside(w["params"][4], w["params"][5], fence) for w in way)
+    # neighbouring cells are 100 m apart on the ground
+    for a, b in zip(way, way[1:]):
+        d = _metres(a["params"][4], a["params"][5], b["params"][4], b["params"][5])
+        assert d == pytest.approx(100.0, rel=1e-3)
+
+
+@pytest.mark.parametrize("rotation", [0.0, 30.0, -75.0, 180.0])
+def test_a_grid_turned_at_plan_time_points_its_y_axis_at_the_bearing(rotation):
+    plan = flight_plan([(2, 2), (2, 3), (3, 3)], SITE, rotation_deg=rotation)
+    # within 0.01 degrees (2 mm in 100 m): the local projection's error, not the rotation's
+    assert _bearing(plan.lat[0], plan.lon[0], plan.lat[1], plan.lon[1]) == \
+        pytest.approx(rotation % 360, abs=1e-2)            # +y
+    assert _bearing(plan.lat[1], plan.lon[1], plan.lat[2], plan.lon[2]) == \
+        pytest.approx((rotation + 90) % 360, abs=1e-2)     # +x
+    assert _metres(plan.lat[0], plan.lon[0], plan.lat[1], plan.lon[1]) == \
+        pytest.approx(100.0, rel=1e-3)
+    # the origin stays where it is and the grid turns about it
+    lon, lat = grid_outline(SITE, rotation_deg=rotation)
+    assert (lat[0], lon[0]) == pytest.approx((59.94, 10.72))
+    doc = plan_qgc(plan, SITE, rotation_deg=rotation)
+    fence = doc["geoFence"]["polygons"][0]["polygon"]
+    assert all(_inside(a, o, fence) for a, o in zip(plan.lat, plan.lon))
+
+
+def test_projection_round_trip_with_a_rotation():
+    rng = np.random.default_rng(1)
+    x, y = rng.uniform(0, 1000, 50), rng.uniform(0, 1000, 50)
+    for rotation in (0.0, 12.5, 90.0, 271.0):
+        lon, lat = local_to_lonlat(x, y, SITE.site, rotation_deg=rotation)
+        bx, by = lonlat_to_local(lat, lon, SITE.site, rotation_deg=rotation)
+        np.testing.assert_allclose(bx, x, atol=1e-6)
+        np.testing.assert_allclose(by, y, atol=1e-6)
+    # rotating by 360 changes nothing; no rotation is x east, y north
+    a = local_to_lonlat(x, y, SITE.site, rotation_deg=360.0)
+    b = local_to_lonlat(x, y, SITE.site)
+    np.testing.assert_allclose(a, b, atol=1e-12)
+
+
+def test_the_kml_has_the_path_the_grid_and_a_placemark_per_waypoint():
+    plan = flight_plan(PATH, SITE, rotation_deg=20.0)
+    root = ET.fromstring(plan_kml(plan, SITE, rotation_deg=20.0, name="test"))
+    assert root.tag == f"{KML}kml"
+    doc = root.find(f"{KML}Document")
+    assert doc.find(f"{KML}name").text == "test"
+    lines = doc.findall(f"{KML}Placemark/{KML}LineString")
+    assert len(lines) == 2                          # the path and the grid's outline
+    path = [tuple(map(float, c.split(","))) for c in
+            lines[0].find(f"{KML}coordinates").text.split()]
+    assert len(path) == len(plan)
+    np.testing.assert_allclose([p[0] for p in path], plan.lon, atol=1e-7)   # lon, lat, alt
+    np.testing.assert_allclose([p[1] for p in path], plan.lat, atol=1e-7)
+    assert lines[0].find(f"{KML}altitudeMode").text == "relativeToGround"
+    outline = lines[1].find(f"{KML}coordinates").text.split()
+    assert len(outline) == 5 and outline[0] == outline[-1]
+    marks = doc.findall(f"{KML}Folder/{KML}Placemark")
+    assert [m.find(f"{KML}name").text for m in marks] == [str(w) for w in range(len(plan))]
+    for w, m in enumerate(marks):
+        data = {d.get("name"): d.find(f"{KML}value").text
+                for d in m.findall(f"{KML}ExtendedData/{KML}Data")}
+        assert float(data["hover_s"]) == plan.hover_s[w]
+        assert int(data["observations"]) == plan.observations[w]
+        assert f"hover {plan.hover_s[w]:.0f} s" in m.find(f"{KML}description").text
+        lon, lat, alt = map(float, m.find(f"{KML}Point/{KML}coordinates").text.split(","))
+        assert (lon, lat, alt) == pytest.approx((plan.lon[w], plan.lat[w], plan.z_m[w]),
+                                                abs=1e-7)
+
+
+def test_a_one_waypoint_plan_still_has_a_path():
+    plan = flight_plan([(4, 4), (4, 4)], SITE)
+    root = ET.fromstring(plan_kml(plan, SITE))
+    coords = root.find(f".//{KML}Placemark/{KML}LineString/{KML}coordinates").text.split()
+    assert len(coords) == 2 and coords[0] == coords[1]
+    check_qgc_plan(plan_qgc(plan, SITE))
+
+
+def test_missions_need_longitude_and_latitude():
+    plan = flight_plan(PATH, PAPER)                 # no site origin
+    for export in (plan_qgc, plan_kml):
+        with pytest.raises(ValueError, match="no lon/lat"):
+            export(plan, PAPER)
+
+
+# -- the command line ------------------------------------------------------------------------
+
+def test_plan_qgc_and_kml_from_the_command_line(tmp_path):
+    out = tmp_path / "mission.plan"
+    code, text, err = _run(["plan", "grid", "--start", "upwind", "--format", "qgc", "--origin",
+                            "59.94,10.72", "--rotation-deg", "30", "--out", out])
+    assert code == 0, err
+    assert "wind from 320 degrees (grid frame) is a wind from 350 degrees true" in text
+    doc = json.loads(out.read_text())
+    check_qgc_plan(doc)
+    assert sum(i["command"] == 16 for i in doc["mission"]["items"]) >= 10
+    code, text, err = _run(["plan", "grid", "--start", "upwind", "--format", "kml", "--origin",
+                            "59.94,10.72", "--rotation-deg", "30"])
+    assert code == 0, err
+    root = ET.fromstring(text)
+    first = root.find(f".//{KML}Folder/{KML}Placemark/{KML}Point/{KML}coordinates").text
+    first_qgc = next(i for i in doc["mission"]["items"] if i["command"] == 16)["params"]
+    lon, lat, _ = map(float, first.split(","))
+    assert (lat, lon) == pytest.approx((first_qgc[4], first_qgc[5]), abs=1e-7)
+    # the CSV of the same plan has the same positions
+    code, text, err = _run(["plan", "grid", "--start", "upwind", "--origin", "59.94,10.72",
+                            "--rotation-deg", "30"])
+    row = text.splitlines()[1].split(",")
+    assert (float(row[6]), float(row[7])) == pytest.approx((lon, lat), abs=1e-7)
+
+
+@pytest.mark.parametrize("fmt", ["qgc", "kml", "geojson"])
+def test_plan_formats_that_need_lonlat_refuse_without_an_origin(tmp_path, fmt):
+    code, out, err = _run(["plan", "grid", "--start", "upwind", "--format", fmt,
+                           "--out", tmp_path / "x"])
+    assert code == 2 and out == "" and not (tmp_path / "x").exists()
+    assert f"--format {fmt} needs longitude and latitude" in err and "--origin LAT,LON" in err
+    assert len(err.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("extra, fragment", [
+    (["--origin", "59.94"], "expected LAT,LON in degrees"),
+    (["--origin", "59.94,200"], "expected a longitude from -180 to 180 degrees"),
+    (["--rotation-deg", "400"], "expected degrees from -360 to 360"),
+    (["--home-amsl-m", "inf"], "expected metres above sea level"),
+    (["--format", "kmz"], "invalid choice: 'kmz'"),
+])
+def test_bad_plan_flags_exit_2(extra, fragment):
+    code, out, err = _run(["plan", "grid", "--start", "upwind", "--format", "qgc", "--origin",
+                           "59.94,10.72", *extra])
+    assert code == 2 and out == "" and fragment in err
+
+
+def test_plan_never_overwrites_a_mission_without_force(tmp_path):
+    out = tmp_path / "m.plan"
+    argv = ["plan", "grid", "--start", "upwind", "--format", "qgc", "--origin", "59.94,10.72",
+            "--out", out]
+    assert _run(argv)[0] == 0
+    code, _, err = _run(argv)
+    assert code == 2 and "--force" in err
+    assert _run([*argv, "--force"])[0] == 0
