@@ -115,7 +115,7 @@ def test_the_qgc_plan_flies_the_plans_waypoints_and_hovers(tmp_path):
 @pytest.mark.parametrize("rotation", [0.0, 30.0, -75.0, 180.0])
 def test_a_grid_turned_at_plan_time_points_its_y_axis_at_the_bearing(rotation):
     plan = flight_plan([(2, 2), (2, 3), (3, 3)], SITE, rotation_deg=rotation)
-    # within 0.01 degrees (2 mm in 100 m): the local projection's error, not the rotation's
+    # within 0.01 degrees (2 cm in 100 m): the local projection's error, not the rotation's
     assert _bearing(plan.lat[0], plan.lon[0], plan.lat[1], plan.lon[1]) == \
         pytest.approx(rotation % 360, abs=1e-2)            # +y
     assert _bearing(plan.lat[1], plan.lon[1], plan.lat[2], plan.lon[2]) == \
@@ -202,6 +202,7 @@ def test_plan_qgc_and_kml_from_the_command_line(tmp_path):
     code, text, err = _run(["plan", "grid", "--start", "upwind", "--format", "kml", "--origin",
                             "59.94,10.72", "--rotation-deg", "30"])
     assert code == 0, err
+    assert "350 degrees true" in err                # stdout holds only the KML
     root = ET.fromstring(text)
     first = root.find(f".//{KML}Folder/{KML}Placemark/{KML}Point/{KML}coordinates").text
     first_qgc = next(i for i in doc["mission"]["items"] if i["command"] == 16)["params"]

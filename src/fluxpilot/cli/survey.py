@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 
 import numpy as np
 
@@ -193,18 +194,23 @@ def cmd_plan(args) -> int:
         text = json.dumps(plan_geojson(plan, props), indent=1) + "\n"
     else:
         text = format_plan_csv(plan)
+    turned = None
+    if args.rotation_deg:
+        wind = s.weather.wind_direction_deg
+        turned = (f"the grid is turned {args.rotation_deg:g} degrees from north: the "
+                  f"scenario's wind from {wind:g} degrees (grid frame) is a wind from "
+                  f"{(wind + args.rotation_deg) % 360:g} degrees true")
     if not args.out:
         print(text, end="")
+        if turned:
+            print(turned, file=sys.stderr)     # stdout holds the plan itself
         return 0
     write_text(args.out, text, force=args.force)
     total = plan.arrival_s[-1] + plan.hover_s[-1]
     print(f"flight plan of {args.policy} from {args.start} {start}: {len(plan)} waypoints, "
           f"{int(plan.observations.sum())} observations, {total / 60:.1f} min -> {args.out}")
-    if args.rotation_deg:
-        wind = s.weather.wind_direction_deg
-        print(f"the grid is turned {args.rotation_deg:g} degrees from north: the scenario's "
-              f"wind from {wind:g} degrees (grid frame) is a wind from "
-              f"{(wind + args.rotation_deg) % 360:g} degrees true")
+    if turned:
+        print(turned)
     return 0
 
 
