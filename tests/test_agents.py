@@ -79,9 +79,15 @@ def test_dp_known_answers():
 
 
 def test_every_registered_policy_implements_the_protocol():
-    assert set(POLICIES) >= {"grid", "tomax", "random", "optimal"}
+    assert set(POLICIES) >= {"grid", "tomax", "random", "optimal", "infotaxis"}
+    built = set()
     for name in POLICIES:
-        p = get_policy(name, PAPER, K)
+        try:
+            p = get_policy(name, PAPER, K)
+        except FluxpilotError as exc:       # a survey's planner: it says what to use instead
+            assert "optimal" in str(exc)
+            continue
+        built.add(name)
         assert isinstance(p, Policy) and p.name == name
         starts = np.array([[0, 9], [9, 0], [0, 0]])
         first = p.reset(starts)
@@ -89,6 +95,7 @@ def test_every_registered_policy_implements_the_protocol():
         st = DYN.reset(3, np.random.default_rng(1), start=first, flux=250.0)
         a = p.act(DYN.observation(st), DYN.action_mask(st), np.random.default_rng(2))
         assert a.shape == (3,) and np.issubdtype(a.dtype, np.integer)
+    assert built == {"grid", "tomax", "random", "optimal"}
 
 
 def test_closed_loop_optimal_follows_the_dp_path():

@@ -135,3 +135,72 @@ def test_a_key_with_a_newline_is_a_one_line_error(tmp_path):
         load_scenario(p)
     msg = str(info.value)
     assert "\n" not in msg and "wind\\nspeed" in msg and "unknown key" in msg
+
+
+# -- weather that varies between flights, sources at unknown cells (issue 9) ------------------
+
+def test_the_survey_scenario_round_trips_and_is_a_name():
+    from fluxpilot.config import SURVEY
+    from fluxpilot.config.distributions import Distribution
+
+    assert load_scenario("survey") == SURVEY and not SURVEY.paper_world and PAPER.paper_world
+    assert scenario_from_mapping(tomllib.loads(scenario_to_toml(SURVEY))) == SURVEY
+    w = SURVEY.weather
+    assert w.wind_direction_deg == Distribution("uniform", (280.0, 360.0), True)
+    assert w.stability == Distribution("choice", (2, 3, 4)) and w.varies
+    assert len(SURVEY.candidate_cells) == 100 and SURVEY.evaluation.flux == "prior"
+
+
+@pytest.mark.parametrize("text, key, fragment", [
+    ("[weather]\nwind_speed_m_s = { uniform = [5.0, 2.0] }\n", "weather.wind_speed_m_s",
+     "empty or reversed range"),
+    ("[weather]\nwind_speed_m_s = { uniform = [3.0, 3.0] }\n", "weather.wind_speed_m_s",
+     "empty or reversed range"),
+    ("[weather]\nwind_speed_m_s = { uniform = [0.0, 3.0] }\n", "weather.wind_speed_m_s.uniform",
+     ">= 0.1"),
+    ("[weather]\nwind_speed_m_s = { gamma = [1, 2] }\n", "weather.wind_speed_m_s",
+     "unknown distribution 'gamma'"),
+    ("[weather]\nwind_direction_deg = { normal = [320.0, 0.0] }\n",
+     "weather.wind_direction_deg", "standard deviation > 0"),
+    ("[weather]\nwind_direction_deg = { uniform = [0.0, 400.0] }\n",
+     "weather.wind_direction_deg", "at most 360 degrees"),
+    ("[weather]\nstability = []\n", "weather.stability", "empty choice"),
+    ("[weather]\nstability = [\"B\", \"Q\"]\n", "weather.stability.choice", "1-6 or A-F"),
+    ("[weather]\ndirection_drift_deg = -1\n", "weather.direction_drift_deg", ">= 0"),
+    ("[source]\nlocation = \"somewhere\"\n", "source.location", "known"),
+    ("[source]\nlocation = \"unknown\"\ncandidates = [[0, 0], [10, 3]]\n", "source.candidates",
+     "inside the grid"),
+    ("[source]\nlocation = \"unknown\"\ncandidates = [[0, 0]]\ncount = 2\n", "source.count",
+     "only 1 candidate cells for 2 sources"),
+    ("[source]\nlocation = \"unknown\"\ncandidate_mask = [[1, 0], [0, 1]]\n",
+     "source.candidate_mask", "shaped like the grid"),
+    ("[source]\ncount = 2\n", "source.count", "known sources are given by position"),
+    ("[source]\ncandidates = [[1, 1]]\n", "source.candidates", 'location = "unknown"'),
+    ("[evaluation]\nflux = \"posterior\"\n", "evaluation.flux", "must be a number"),
+    ("[training]\nsource_flux = \"gaussian\"\n", "training.source_flux", '"prior"'),
+])
+def test_bad_varying_keys_name_key_value_and_line(tmp_path, text, key, fragment):
+    p = tmp_path / "bad.toml"
+    p.write_text("# a comment\n" + text)
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(p)
+    err = info.value
+    assert err.key == key, str(err)
+    assert fragment in str(err) and err.line is not None and err.line >= 2
+
+
+def test_varying_weather_and_candidates_from_a_file(tmp_path):
+    p = tmp_path / "s.toml"
+    p.write_text('[weather]\nwind_speed_m_s = { normal = [4.0, 1.0] }\n'
+                 'wind_direction_deg = { uniform = [300.0, 400.0] }\n'
+                 'stability = { choice = ["C", 4] }\ndirection_drift_deg = 5.0\n'
+                 '[source]\nlocation = "unknown"\ncandidates = [[1, 8], [2, 8], [5, 5]]\n'
+                 '[evaluation]\nsource_cells = [[5, 5]]\n')
+    s = load_scenario(p)
+    assert s.candidate_cells == ((1, 8), (2, 8), (5, 5)) and s.weather.varies
+    assert s.weather.stability.params == (3, 4)
+    assert scenario_from_mapping(tomllib.loads(scenario_to_toml(s))) == s
+    mask = [[0] * 10 for _ in range(10)]
+    mask[3][4] = mask[7][1] = 1
+    s2 = scenario_from_mapping({"source": {"location": "unknown", "candidate_mask": mask}})
+    assert s2.candidate_cells == ((3, 4), (7, 1))

@@ -10,7 +10,10 @@ grid       a survey of the domain: a lattice of ``observations`` points (4 x 4 o
            points without observing
 tomax      follows the plume to the cell of highest expected concentration, then hovers:
            among the moves that shorten the (Manhattan) distance to that cell it takes the one
-           into the neighbour of higher expected concentration (lowest action index on ties)
+           into the neighbour of higher expected concentration (lowest action index on ties);
+           in a survey the expected concentration is the flight's, on its current posterior
+infotaxis  a survey's: the move of most expected information about (location, flux)
+           (:mod:`fluxpilot.agents.infotaxis`)
 random     uniform over the available one-cell moves (hover included)
 optimal    the one-cell-move path that maximises the information about the flux (the
            dynamic program of :mod:`fluxpilot.agents.planners`), acted on closed loop
@@ -26,6 +29,7 @@ from __future__ import annotations
 import numpy as np
 
 from fluxpilot.agents.base import BasePolicy, register_policy
+from fluxpilot.agents.infotaxis import Infotaxis, expected_concentration
 from fluxpilot.agents.planners import best_move, grid_survey_cells, information_values
 from fluxpilot.config.scenario import Scenario
 from fluxpilot.env.dynamics import Observation
@@ -98,24 +102,45 @@ class PlumeFollower(BasePolicy):
     """``tomax``: toward the cell of highest expected concentration through the plume.
 
     Among the (at most two) moves that shorten the Manhattan distance to the hotspot, the one
-    into the neighbour with the larger footprint; ties to the lowest action index; hover on
-    arrival.
+    into the neighbour with the larger expected concentration; ties to the lowest action
+    index; hover on arrival. In the paper's world the expected concentration is the
+    footprint's; in a survey it is each flight's, under its weather and its current posterior
+    over the source's cell (:func:`~fluxpilot.agents.infotaxis.expected_concentration`), so
+    the target moves as the belief does.
+
+    Parameters
+    ----------
+    footprint : Footprint or None
+        The paper world's footprint; ``None`` in a survey.
+    source : (int, int), optional
+        A survey's known source cell (for a source at an unknown cell the posterior decides).
     """
 
     name = "tomax"
 
-    def __init__(self, footprint: Footprint):
-        self.k = footprint.of(0)
-        self.target = footprint.hotspot(0)
+    def __init__(self, footprint: Footprint | None, source: tuple[int, int] | None = None):
+        self.k = None if footprint is None else footprint.of(0)
+        self.source = source
 
     def act(self, observation: Observation, action_mask, rng):
         x, y = observation.x, observation.y
-        tx, ty = self.target
-        k = self.k
+        if self.k is not None:
+            bright = np.broadcast_to(self.k, (observation.size,) + self.k.shape)
+        elif observation.posterior is not None:
+            bright = expected_concentration(observation)
+        else:                      # a known source under the flight's weather
+            K = observation.kernels
+            nx, ny = (K.shape[1] + 1) // 2, (K.shape[2] + 1) // 2
+            bright = K[:, nx - 1 - self.source[0]:2 * nx - 1 - self.source[0],
+                       ny - 1 - self.source[1]:2 * ny - 1 - self.source[1]]
+        F, nx, ny = bright.shape
+        flat = bright.reshape(F, -1).argmax(axis=1)
+        tx, ty = flat // ny, flat % ny
+        f = np.arange(F)
         ax = np.where(tx > x, 0, np.where(tx < x, 1, -1))           # the x move toward it
         ay = np.where(ty > y, 2, np.where(ty < y, 3, -1))           # the y move toward it
-        kx = np.where(ax >= 0, k[np.clip(x + np.sign(tx - x), 0, k.shape[0] - 1), y], -np.inf)
-        ky = np.where(ay >= 0, k[x, np.clip(y + np.sign(ty - y), 0, k.shape[1] - 1)], -np.inf)
+        kx = np.where(ax >= 0, bright[f, np.clip(x + np.sign(tx - x), 0, nx - 1), y], -np.inf)
+        ky = np.where(ay >= 0, bright[f, x, np.clip(y + np.sign(ty - y), 0, ny - 1)], -np.inf)
         # x moves (0, 1) come before y moves (2, 3): >= gives ties to the lower index
         a = np.where(ax < 0, ay, np.where(ay < 0, ax, np.where(kx >= ky, ax, ay)))
         return np.where(a < 0, moves.HOVER, a).astype(np.int64)
@@ -154,8 +179,8 @@ def _grid(scenario: Scenario, footprint: Footprint):
 
 
 @register_policy("tomax", "follow the plume to the cell of highest expected concentration")
-def _tomax(scenario: Scenario, footprint: Footprint):
-    return PlumeFollower(footprint)
+def _tomax(scenario: Scenario, footprint: Footprint | None):
+    return PlumeFollower(footprint, scenario.candidate_cells[0])
 
 
 @register_policy("random", "uniform over the available one-cell moves")
@@ -164,5 +189,18 @@ def _random(scenario: Scenario, footprint: Footprint):
 
 
 @register_policy("optimal", "the path of most information about the flux (dynamic program)")
-def _optimal(scenario: Scenario, footprint: Footprint):
+def _optimal(scenario: Scenario, footprint: Footprint | None):
+    if footprint is None:
+        raise FluxpilotError("optimal plans on a known footprint: it needs the paper's world "
+                             "(a known source under steady weather); in a survey use "
+                             "infotaxis")
     return InformationOptimal(scenario, footprint)
+
+
+@register_policy("infotaxis", "greedy one-step expected information about (location, flux)")
+def _infotaxis(scenario: Scenario, footprint: Footprint | None):
+    if scenario.source.known:
+        raise FluxpilotError("infotaxis plans on a posterior over candidate cells: it needs a "
+                             'source at an unknown cell (source.location = "unknown"); in '
+                             "the paper's world use optimal")
+    return Infotaxis(scenario.sensor.observation_sd_ppm ** 2)

@@ -22,11 +22,13 @@ from dataclasses import dataclass, field, replace
 from typing import Mapping
 
 from fluxpilot.config.stability import parse_stability
-from fluxpilot.config.validation import Section, fail, number
+from fluxpilot.config.validation import Range, Section, fail, number
 from fluxpilot.errors import ScenarioError
 
 __all__ = [
+    "BUILTIN",
     "PAPER",
+    "SURVEY",
     "SECTIONS",
     "Assimilation",
     "Evaluation",
@@ -68,40 +70,144 @@ class Grid(Section):
         return self.nx * self.cell_size_m, self.ny * self.cell_size_m
 
 
+LOCATIONS = ("known", "unknown")
+
+
 @dataclass(frozen=True)
 class Source(Section):
-    """Position of the emission source (m); it emits the flux of the cell that contains it."""
+    """The emission source(s); each emits the flux of the cell that contains it.
+
+    ``location = "known"`` (the paper): one source at ``(x_m, y_m, z_m)``, or several at the
+    centres of ``cells``. ``location = "unknown"``: ``count`` sources at the centres of cells
+    drawn uniformly from the candidates (the whole grid, or ``candidates`` as a list of cells
+    ``[[i, j], ...]``, or ``candidate_mask`` indexed ``[i][j]`` like ``fluxpilot field
+    --json``), each with an independent lognormal flux prior (``[prior]``).
+    """
 
     _table = "source"
+    location: str = "known"
+    """``"known"`` or ``"unknown"``."""
     x_m: float = number(150.0, unit="m")
-    """East of the grid's (0, 0) corner (m)."""
+    """East of the grid's (0, 0) corner (m), a known single source."""
     y_m: float = number(850.0, unit="m")
-    """North of the grid's (0, 0) corner (m)."""
+    """North of the grid's (0, 0) corner (m), a known single source."""
     z_m: float = number(0.0, lo=0.0, hi=1000.0, unit="m")
     """Release height above ground (m)."""
+    count: int = number(1, lo=1, hi=16, integer=True)
+    """Number of sources K (unknown location); known sources count their ``cells``."""
+    cells: tuple | None = None
+    """Known sources at these cell centres ``[[i, j], ...]`` (instead of x_m, y_m)."""
+    candidates: tuple | str | None = None
+    """Unknown location: the candidate cells ``[[i, j], ...]`` or ``"grid"`` (default)."""
+    candidate_mask: tuple | None = None
+    """Unknown location: candidates as a 0/1 mask indexed ``[i][j]`` (instead of a list)."""
+
+    def _check(self):
+        if self.location not in LOCATIONS:
+            fail("source.location", self.location, "must be \"known\" or \"unknown\"")
+        object.__setattr__(self, "cells", _cell_list("source.cells", self.cells))
+        if self.location == "known":
+            for key in ("candidates", "candidate_mask"):
+                if getattr(self, key) is not None:
+                    fail(f"source.{key}", getattr(self, key), "candidates belong to "
+                         'location = "unknown"; a known source is x_m, y_m or cells')
+            if self.cells is not None:
+                object.__setattr__(self, "count", len(self.cells))
+            elif self.count != 1:
+                fail("source.count", self.count, "known sources are given by position: one "
+                     "at x_m, y_m, or several as cells = [[i, j], ...]")
+            return
+        if self.cells is not None:
+            fail("source.cells", list(map(list, self.cells)), 'known cells belong to location '
+                 '= "known"; for an unknown location give candidates')
+        if self.candidates is not None and self.candidate_mask is not None:
+            fail("source.candidate_mask", "...", "give candidates or candidate_mask, not both")
+        if isinstance(self.candidates, str):
+            if self.candidates != "grid":
+                fail("source.candidates", self.candidates,
+                     'must be "grid" or a list of cells [[i, j], ...]')
+        elif self.candidates is not None:
+            object.__setattr__(self, "candidates",
+                               _cell_list("source.candidates", self.candidates))
+        if self.candidate_mask is not None:
+            m = self.candidate_mask
+            if (not isinstance(m, (list, tuple)) or not m
+                    or any(not isinstance(r, (list, tuple)) or len(r) != len(m[0]) for r in m)
+                    or any(v not in (0, 1) or isinstance(v, float) for r in m for v in r)):
+                fail("source.candidate_mask", "...", "must be a rectangular list of lists of "
+                     "0 and 1, indexed [i][j]")
+            object.__setattr__(self, "candidate_mask", tuple(tuple(int(v) for v in r) for r in m))
+
+    @property
+    def known(self) -> bool:
+        return self.location == "known"
+
+
+def _cell_list(key: str, cells):
+    if cells is None:
+        return None
+    if (not isinstance(cells, (list, tuple)) or not cells
+            or any(not isinstance(c, (list, tuple)) or len(c) != 2
+                   or any(isinstance(v, bool) or not isinstance(v, int) for v in c)
+                   for c in cells)):
+        fail(key, cells, "must be a non-empty list of cells [[i, j], ...] of integers")
+    out = tuple((int(c[0]), int(c[1])) for c in cells)
+    if len(set(out)) != len(out):
+        fail(key, [list(c) for c in cells], "lists a cell twice")
+    return out
 
 
 @dataclass(frozen=True)
 class Weather(Section):
-    """Steady, known meteorology."""
+    """The meteorology: known and steady within a flight (measured on site).
+
+    The wind speed, its direction and the stability class each take a fixed value (the
+    paper's) or a distribution drawn afresh for every flight
+    (:mod:`fluxpilot.config.distributions`); ``direction_drift_deg`` lets the direction
+    random-walk between the observations of a flight.
+    """
 
     _table = "weather"
-    wind_speed_m_s: float = number(4.0, lo=0.1, hi=50.0, unit="m/s")
+    wind_speed_m_s: float = number(4.0, lo=0.1, hi=50.0, unit="m/s", varies=True)
     """Wind speed (m/s); the Gaussian plume needs a wind."""
     wind_direction_deg: float = number(320.0, lo=0.0, hi=360.0, hi_open=True,
-                                       unit="degrees clockwise from north")
+                                       unit="degrees clockwise from north", varies=True,
+                                       circular=True)
     """Direction the wind blows from, degrees clockwise from north (+y), in [0, 360)."""
     stability: int = 2
-    """Pasquill-Gifford stability class 1-6 (A very unstable ... F very stable)."""
+    """Pasquill-Gifford stability class 1-6 (A very unstable ... F very stable), or a list."""
     background_ppm: float = number(400.0, lo=0.0, hi=100_000.0, unit="ppm")
     """Background concentration (ppm)."""
     temperature_k: float = number(298.15, lo=150.0, hi=350.0, unit="K")
     """Air temperature (K)."""
     pressure_pa: float = number(101325.0, lo=10_000.0, hi=120_000.0, unit="Pa")
     """Air pressure (Pa)."""
+    direction_drift_deg: float = number(0.0, lo=0.0, hi=90.0, unit="degrees per observation")
+    """Standard deviation of the change of the wind direction between consecutive
+    observations (a random walk; 0: steady within a flight)."""
 
     def _check(self):
-        object.__setattr__(self, "stability", parse_stability(self.stability))
+        from fluxpilot.config.distributions import Distribution, parse_distribution
+
+        s = self.stability
+        if isinstance(s, (list, tuple, Mapping)) and not isinstance(s, str):
+            s = parse_distribution("weather.stability", s, Range(1, 6, integer=True),
+                                   parse_value=lambda v, k: parse_stability(v, k))
+            if s.kind != "choice":
+                fail("weather.stability", self.stability, "a stability varies as a list of "
+                     'classes, e.g. ["B", "C", "D"] or { choice = [2, 3] }')
+        elif not isinstance(s, Distribution):
+            s = parse_stability(s)
+        object.__setattr__(self, "stability", s)
+
+    @property
+    def varies(self) -> bool:
+        """Whether the weather differs between flights or within one."""
+        from fluxpilot.config.distributions import Distribution
+
+        return self.direction_drift_deg > 0 or any(
+            isinstance(getattr(self, k), Distribution)
+            for k in ("wind_speed_m_s", "wind_direction_deg", "stability"))
 
 
 @dataclass(frozen=True)
@@ -210,6 +316,9 @@ class Flight(Section):
         return self.observations - 1
 
 
+FLUX_DRAWS = ("uniform", "prior")
+
+
 @dataclass(frozen=True)
 class Training(Section):
     """Synthetic training flights."""
@@ -219,11 +328,17 @@ class Training(Section):
     """Lowest true flux drawn for a training flight (mg m^-2 s^-1)."""
     flux_max: float = number(300.0, lo=1e-6, hi=1e9, unit="mg m^-2 s^-1")
     """Highest true flux drawn for a training flight (mg m^-2 s^-1)."""
+    source_flux: str = "uniform"
+    """How training flights draw their true fluxes: ``"uniform"`` on [flux_min, flux_max]
+    (the paper), or ``"prior"`` from the scenario's lognormal prior."""
 
     def _check(self):
         if self.flux_max < self.flux_min:
             fail("training.flux_max", self.flux_max,
                  f"must be >= training.flux_min ({self.flux_min})")
+        if self.source_flux not in FLUX_DRAWS:
+            fail("training.source_flux", self.source_flux,
+                 'must be "uniform" (flux_min to flux_max) or "prior"')
 
 
 @dataclass(frozen=True)
@@ -231,10 +346,24 @@ class Evaluation(Section):
     """Defaults of evaluation and of ``fluxpilot field``."""
 
     _table = "evaluation"
-    flux: float = number(250.0, lo=1e-6, hi=1e9, unit="mg m^-2 s^-1")
-    """True flux of evaluation flights (mg m^-2 s^-1)."""
+    flux: float | str = 250.0
+    """True flux of evaluation flights (mg m^-2 s^-1), or ``"prior"``: drawn from the prior
+    for every flight (then a calibrated posterior's 90 % interval covers it 90 % of the
+    time); ``fluxpilot field`` then shows the prior median."""
     flights: int = number(5000, lo=1, hi=10_000_000, integer=True)
     """Flights per evaluation."""
+    source_cells: tuple | None = None
+    """An unknown-location scenario's true source cells in evaluation, ``[[i, j], ...]``
+    (default: drawn from the candidates for every flight)."""
+
+    def _check(self):
+        if self.flux != "prior":
+            from fluxpilot.config.validation import check_number
+
+            object.__setattr__(self, "flux", check_number(
+                "evaluation.flux", self.flux, Range(1e-6, 1e9, unit="mg m^-2 s^-1")))
+        object.__setattr__(self, "source_cells",
+                           _cell_list("evaluation.source_cells", self.source_cells))
 
 
 @dataclass(frozen=True)
@@ -289,11 +418,41 @@ class Scenario:
             fail("name", self.name, "must be a non-empty printable string")
         g = self.grid
         xmax, ymax = g.extent_m
-        for key, v, hi in (("source.x_m", self.source.x_m, xmax),
-                           ("source.y_m", self.source.y_m, ymax)):
-            if not 0 <= v < hi:
-                fail(key, v, f"the source must lie inside the domain [0, {xmax:g}) x "
-                     f"[0, {ymax:g}) m")
+        src = self.source
+        if src.known and src.cells is None:
+            for key, v, hi in (("source.x_m", src.x_m, xmax), ("source.y_m", src.y_m, ymax)):
+                if not 0 <= v < hi:
+                    fail(key, v, f"the source must lie inside the domain [0, {xmax:g}) x "
+                         f"[0, {ymax:g}) m")
+        inside = f"inside the grid: 0 <= i < {g.nx}, 0 <= j < {g.ny}"
+        for key, cells in (("source.cells", src.cells), ("source.candidates",
+                           src.candidates if not isinstance(src.candidates, str) else None),
+                           ("evaluation.source_cells", self.evaluation.source_cells)):
+            for c in cells or ():
+                if not (0 <= c[0] < g.nx and 0 <= c[1] < g.ny):
+                    fail(key, list(c), f"the cell must be {inside}")
+        if src.candidate_mask is not None:
+            m = src.candidate_mask
+            if (len(m), len(m[0])) != (g.nx, g.ny):
+                fail("source.candidate_mask", f"{len(m)} x {len(m[0])}",
+                     f"must be shaped like the grid, {g.nx} x {g.ny}, indexed [i][j]")
+        if not src.known:
+            n = len(self.candidate_cells)
+            if n < src.count:
+                fail("source.count", src.count, f"there are only {n} candidate cells for "
+                     f"{src.count} sources")
+            fixed = self.evaluation.source_cells
+            if fixed is not None:
+                if len(fixed) != src.count:
+                    fail("evaluation.source_cells", [list(c) for c in fixed],
+                         f"give one cell per source (source.count = {src.count})")
+                cand = set(self.candidate_cells)
+                for c in fixed:
+                    if c not in cand:
+                        fail("evaluation.source_cells", list(c), "must be a candidate cell")
+        elif self.evaluation.source_cells is not None:
+            fail("evaluation.source_cells", "...", 'belongs to location = "unknown": a known '
+                 "source's cell is its position")
         starts = {}
         if not isinstance(self.starts, Mapping):
             fail("starts", self.starts, "must be a table of name = [i, j]")
@@ -310,6 +469,29 @@ class Scenario:
             starts[name] = (int(i), int(j))
         object.__setattr__(self, "starts", starts)
 
+    @property
+    def candidate_cells(self) -> tuple[tuple[int, int], ...]:
+        """Cells a source may sit in: an unknown location's candidates (row-major for the
+        whole grid or a mask), or the known sources' cells."""
+        src, g = self.source, self.grid
+        if src.known:
+            if src.cells is not None:
+                return src.cells
+            c = g.cell_size_m
+            return ((int(src.x_m // c), int(src.y_m // c)),)
+        if src.candidate_mask is not None:
+            return tuple((i, j) for i in range(g.nx) for j in range(g.ny)
+                         if src.candidate_mask[i][j])
+        if src.candidates is None or src.candidates == "grid":
+            return tuple((i, j) for i in range(g.nx) for j in range(g.ny))
+        return src.candidates
+
+    @property
+    def paper_world(self) -> bool:
+        """One source at a known position under steady, known weather: the paper's world,
+        where the ensemble (ES-MDA) belief and the paper's rewards apply."""
+        return self.source.known and self.source.count == 1 and not self.weather.varies
+
     def replace(self, **changes) -> "Scenario":
         """A copy with whole sections replaced, e.g. ``s.replace(weather=Weather(...))``."""
         return replace(self, **changes)
@@ -317,6 +499,20 @@ class Scenario:
 
 PAPER = Scenario()
 """The built-in ``paper`` scenario (van Hove et al. 2023, conventions.md)."""
+
+SURVEY = Scenario(
+    name="survey",
+    source=Source(location="unknown", candidates="grid"),
+    weather=Weather(wind_direction_deg={"uniform": [280.0, 360.0]}, stability=["B", "C", "D"]),
+    training=Training(source_flux="prior"),
+    evaluation=Evaluation(flux="prior"),
+)
+"""The built-in ``survey`` scenario: the paper's site and sensor, but a hotspot at an unknown
+cell of the grid (uniform prior), the wind from 280-360 degrees and stability B-D, drawn
+afresh for every flight, and true fluxes drawn from the prior."""
+
+BUILTIN = {"paper": PAPER, "survey": SURVEY}
+"""Scenarios by name, usable wherever a scenario file is."""
 
 SECTIONS = {"grid": Grid, "source": Source, "weather": Weather, "gas": Gas, "sensor": Sensor,
             "prior": Prior, "assimilation": Assimilation, "flight": Flight,

@@ -17,7 +17,8 @@ from dataclasses import fields, replace
 from pathlib import Path
 from typing import Any, Mapping
 
-from fluxpilot.config.scenario import PAPER, SECTIONS, Prior, Scenario
+from fluxpilot.config.distributions import Distribution
+from fluxpilot.config.scenario import BUILTIN, PAPER, SECTIONS, Prior, Scenario
 from fluxpilot.config.validation import Range, check_number, fail
 from fluxpilot.errors import ScenarioError
 
@@ -151,15 +152,19 @@ def read_text(path: str | os.PathLike, what: str = "scenario") -> str:
 
 
 def load_scenario(path: str | os.PathLike | None) -> Scenario:
-    """Load a scenario: ``None`` or ``"paper"`` gives :data:`PAPER`, otherwise a TOML file.
+    """Load a scenario: ``None`` gives :data:`PAPER`, a built-in name (``"paper"``,
+    ``"survey"``, :data:`~fluxpilot.config.scenario.BUILTIN`) that scenario, anything else a
+    TOML file.
 
     Raises
     ------
     ScenarioError
         Unreadable file, bad TOML (with its line) or a bad key or value (with its line).
     """
-    if path is None or str(path) == "paper":
+    if path is None:
         return PAPER
+    if str(path) in BUILTIN:
+        return BUILTIN[str(path)]
     shown = str(path)
     text = read_text(path)
     data = parse_toml(text, file=shown)
@@ -172,6 +177,9 @@ def load_scenario(path: str | os.PathLike | None) -> Scenario:
 
 
 def _toml_value(v) -> str:
+    if isinstance(v, Distribution):
+        (kind, params), = v.to_toml().items()
+        return "{ " + f"{kind} = {_toml_value(params)}" + " }"
     if isinstance(v, bool):
         return "true" if v else "false"
     if isinstance(v, int):
@@ -199,7 +207,7 @@ def scenario_to_toml(s: Scenario) -> str:
         lines.append(f"[{section}]")
         for f in fields(obj):
             v = getattr(obj, f.name)
-            if v is None:
+            if v is None or (section == "source" and not obj.known and f.name in ("x_m", "y_m")):
                 continue
             lines.append(f"{f.name} = {_toml_value(v)}")
         lines.append("")

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, fields
+from typing import Mapping
 
 from fluxpilot.errors import ScenarioError
 
@@ -66,10 +67,16 @@ def check_number(key: str, value, rule: Range):
 
 
 def number(default, *, lo=None, hi=None, lo_open=False, hi_open=False, integer=False,
-           unit: str = "", optional: bool = False):
-    """A dataclass field holding a number of the given range (``None`` allowed if optional)."""
+           unit: str = "", optional: bool = False, varies: bool = False,
+           circular: bool = False):
+    """A dataclass field holding a number of the given range (``None`` allowed if optional).
+
+    ``varies``: the key may instead hold a distribution over flights
+    (:mod:`fluxpilot.config.distributions`); ``circular``: its values are degrees on a circle.
+    """
     rule = Range(lo, hi, lo_open, hi_open, integer, unit)
-    return field(default=default, metadata={"range": rule, "optional": optional})
+    return field(default=default, metadata={"range": rule, "optional": optional,
+                                            "varies": varies, "circular": circular})
 
 
 class Section:
@@ -82,6 +89,9 @@ class Section:
     _table = ""
 
     def __post_init__(self):
+        # distributions build on this module's rules, so they are imported where used
+        from fluxpilot.config.distributions import Distribution, parse_distribution
+
         for f in fields(self):
             rule = f.metadata.get("range")
             if rule is None:
@@ -89,8 +99,15 @@ class Section:
             v = getattr(self, f.name)
             if v is None and f.metadata.get("optional"):
                 continue
-            object.__setattr__(self, f.name, check_number(f"{self._table}.{f.name}", v, rule))
+            key = f"{self._table}.{f.name}"
+            if f.metadata.get("varies") and isinstance(v, (Mapping, list, tuple, Distribution)):
+                if not isinstance(v, Distribution):
+                    v = parse_distribution(key, v, rule, circular=f.metadata.get("circular"))
+                object.__setattr__(self, f.name, v)
+                continue
+            object.__setattr__(self, f.name, check_number(key, v, rule))
         self._check()
 
     def _check(self) -> None:
         """Rules across fields; nothing by default."""
+

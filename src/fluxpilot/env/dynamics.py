@@ -7,21 +7,38 @@ learners and the closed-loop evaluation all go through :meth:`SamplingDynamics.s
 way into the dynamics.
 
 A policy sees an :class:`Observation` of each flight: where it is, how many observations it
-has taken, and its belief; never the true flux.
+has taken, its weather and its belief; never the truth.
+
+Two worlds, one dynamics:
+
+* the paper's (:attr:`~fluxpilot.config.scenario.Scenario.paper_world`): one source at a
+  known position under steady, known weather. The plume is one footprint for every flight,
+  the belief an ES-MDA ensemble of ln(flux), the rewards the paper's. This path is the paper's
+  experiment, number for number.
+* a survey: the weather drawn per flight (and drifting between observations), the source at
+  a known cell or at an unknown one of the candidate cells. Every flight carries its own
+  offset kernel of the plume (:mod:`fluxpilot.model.weather`), and the belief is an ES-MDA
+  ensemble with the flight's own footprints (known cell) or the exact posterior over
+  (location, flux) (unknown cell, :mod:`fluxpilot.inference.location`), kept by two running
+  sums per candidate cell.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
 
 from fluxpilot.config.scenario import PAPER, Scenario
-from fluxpilot.env.rewards import Belief, get_reward
+from fluxpilot.env.rewards import Belief, get_reward, rewards_for
+from fluxpilot.errors import FluxpilotError
 from fluxpilot.inference import esmda
 from fluxpilot.model import grid as moves
 from fluxpilot.model import sensing
 from fluxpilot.model.footprint import Footprint, build_footprint
+from fluxpilot.model.weather import (WeatherDraw, draw_weather, drift_direction, footprints_at,
+                                     scenario_kernels)
 
 __all__ = ["Flights", "Observation", "SamplingDynamics"]
 
@@ -48,10 +65,18 @@ class Flights:
         Most ES-MDA iterations any observation of the flight took: the scenario's
         ``iterations``, or more where the data lay so far from the belief that steps were
         restricted (:mod:`fluxpilot.inference.esmda`).
-    info, score : ndarray (flights,)
-        The flight's data as the exact posterior needs them: ``sum k_i^2 / R`` and
-        ``sum k_i (c_i - b) / R`` over its observations so far
-        (:func:`fluxpilot.inference.exact.posterior_grids`).
+    info, score : ndarray (flights, candidates)
+        The flight's data as the exact posterior needs them, per candidate source cell:
+        ``sum k_i^2 / R`` and ``sum k_i (c_i - b) / R`` over its observations so far
+        (:func:`fluxpilot.inference.exact.posterior_grids`; one column in the paper's world).
+    source : ndarray (flights,) int64
+        The true source: an index into the dynamics' ``candidates`` (0 in the paper's world).
+    weather : WeatherDraw or None
+        Each flight's weather now (survey worlds).
+    kernels : ndarray (flights, 2 nx - 1, 2 ny - 1) or None
+        Each flight's plume offset kernel under that weather (survey worlds).
+    posterior : object or None
+        The exact (location, flux) posterior after the last observation (unknown location).
     """
 
     x: np.ndarray
@@ -66,6 +91,10 @@ class Flights:
     steps: np.ndarray
     info: np.ndarray
     score: np.ndarray
+    source: np.ndarray
+    weather: WeatherDraw | None = None
+    kernels: np.ndarray | None = None
+    posterior: object | None = None
 
     @property
     def size(self) -> int:
@@ -74,11 +103,27 @@ class Flights:
     def assign(self, mask: np.ndarray, other: "Flights") -> None:
         """Replace the flights selected by ``mask`` with those of ``other`` (same count)."""
         for name in self.__dataclass_fields__:
-            getattr(self, name)[mask] = getattr(other, name)
+            mine, theirs = getattr(self, name), getattr(other, name)
+            if isinstance(mine, np.ndarray):
+                mine[mask] = theirs
+            elif isinstance(mine, WeatherDraw):
+                mine.assign(mask, theirs)
+            elif mine is not None:          # the posterior: a dataclass of (flights, ...) arrays
+                for f in dataclasses.fields(mine):
+                    getattr(mine, f.name)[mask] = getattr(theirs, f.name)
 
     def select(self, mask: np.ndarray) -> "Flights":
         """A copy of the flights selected by ``mask``."""
-        return Flights(**{k: getattr(self, k)[mask] for k in self.__dataclass_fields__})
+        def take(v):
+            if isinstance(v, np.ndarray):
+                return v[mask]
+            if isinstance(v, WeatherDraw):
+                return v.select(mask)
+            if v is None:
+                return None
+            return dataclasses.replace(v, **{f.name: getattr(v, f.name)[mask]
+                                             for f in dataclasses.fields(v)})
+        return Flights(**{k: take(getattr(self, k)) for k in self.__dataclass_fields__})
 
 
 @dataclass(frozen=True)
@@ -97,6 +142,17 @@ class Observation:
         Its normal fit.
     prior_mean, prior_sd : ndarray (flights,)
         The normal fit of the flight's prior.
+    weather : WeatherDraw or None
+        The flight's weather (survey worlds; measured on site).
+    kernels : ndarray (flights, 2 nx - 1, 2 ny - 1) or None
+        The flight's plume offset kernel under that weather (survey worlds): with
+        :func:`~fluxpilot.model.weather.footprints_at` the footprint of any candidate source
+        at any cell.
+    candidates : ndarray (candidates, 2) or None
+        The candidate source cells (unknown location).
+    posterior : object or None
+        The exact (location, flux) posterior (unknown location); ``mean``, ``sd`` are then
+        its flux marginal's ln-flux moments and ``log_flux`` is empty.
     """
 
     x: np.ndarray
@@ -108,6 +164,10 @@ class Observation:
     sd: np.ndarray
     prior_mean: np.ndarray
     prior_sd: np.ndarray
+    weather: WeatherDraw | None = None
+    kernels: np.ndarray | None = None
+    candidates: np.ndarray | None = None
+    posterior: object | None = None
 
     @property
     def size(self) -> int:
@@ -138,15 +198,33 @@ class SamplingDynamics:
     def __init__(self, scenario: Scenario = PAPER, reward: str | None = "crps", *,
                  footprint: Footprint | None = None):
         self.scenario = scenario
-        self.reward = None if reward is None else get_reward(reward)
         g = scenario.grid
         self.nx, self.ny = g.nx, g.ny
         self.horizon = scenario.flight.observations          # observations per flight
-        self.footprint = build_footprint(scenario) if footprint is None else footprint
-        if self.footprint.shape != (self.nx, self.ny):
-            raise ValueError(f"the footprint is shaped {self.footprint.shape}, the scenario's "
-                             f"grid ({self.nx}, {self.ny})")
-        self._k = self.footprint.of(0)
+        self.paper_world = scenario.paper_world
+        src = scenario.source
+        if src.count != 1:
+            raise FluxpilotError(f"source.count = {src.count}: the sampling dynamics fly one "
+                                 "source; several sources are inferred by fluxpilot.inference "
+                                 "(esmda_vector, the exact posterior over cell pairs)")
+        self.candidates = np.array(scenario.candidate_cells, dtype=np.int64).reshape(-1, 2)
+        self.exact_belief = not src.known        # the exact (location, flux) posterior
+        self.reward = None if reward is None else get_reward(reward)
+        if self.reward is not None:
+            needs = "posterior" if self.exact_belief else "ensemble"
+            if self.reward.needs != needs:
+                raise FluxpilotError(
+                    f"reward {self.reward.name!r} scores {self.reward.needs_text}; this "
+                    f"scenario's belief is {'the exact (location, flux) posterior' if self.exact_belief else 'an ES-MDA ensemble'}: "
+                    "choose one of " + ", ".join(r.name for r in rewards_for(needs)))
+        if self.paper_world:
+            self.footprint = build_footprint(scenario) if footprint is None else footprint
+            if self.footprint.shape != (self.nx, self.ny):
+                raise ValueError(f"the footprint is shaped {self.footprint.shape}, the "
+                                 f"scenario's grid ({self.nx}, {self.ny})")
+            self._k = self.footprint.of(0)
+        else:
+            self.footprint = None                # one kernel per flight instead
         self.background = scenario.weather.background_ppm
         self.obs_sd = scenario.sensor.observation_sd_ppm
         self.obs_var = self.obs_sd**2
@@ -157,7 +235,8 @@ class SamplingDynamics:
         self.n_actions = moves.N_MOVES + self.nx * self.ny   # moves, then a transit per cell
 
     # -- reset -------------------------------------------------------------------------------
-    def reset(self, flights: int, rng: np.random.Generator, *, start=None, flux=None) -> Flights:
+    def reset(self, flights: int, rng: np.random.Generator, *, start=None, flux=None,
+              source=None) -> Flights:
         """New flights: prior drawn, first observation at the start cell assimilated.
 
         Parameters
@@ -168,7 +247,11 @@ class SamplingDynamics:
         start : (int, int) or ndarray (flights, 2), optional
             Start cell(s); default uniform over the edge cells.
         flux : float or ndarray (flights,), optional
-            True flux (mg m^-2 s^-1); default uniform on the scenario's training range.
+            True flux (mg m^-2 s^-1); default drawn as ``training.source_flux`` says
+            (uniform on the training range, or from the prior).
+        source : (int, int) or ndarray (flights, 2), optional
+            True source cell of an unknown-location world (a candidate); default uniform over
+            the candidates.
         """
         n = int(flights)
         if start is None:
@@ -178,26 +261,58 @@ class SamplingDynamics:
             if np.any((cells[:, 0] < 0) | (cells[:, 0] >= self.nx) | (cells[:, 1] < 0)
                        | (cells[:, 1] >= self.ny)):
                 raise ValueError(f"start cells must lie in the {self.nx} x {self.ny} grid")
+        s = self.scenario
         if flux is None:
-            tr = self.scenario.training
-            true_flux = rng.uniform(tr.flux_min, tr.flux_max, size=n)
+            tr = s.training
+            if tr.source_flux == "prior":
+                true_flux = np.exp(s.prior.log_mean + s.prior.log_sd * rng.standard_normal(n))
+            else:
+                true_flux = rng.uniform(tr.flux_min, tr.flux_max, size=n)
         else:
             true_flux = np.broadcast_to(np.asarray(flux, dtype=float), (n,)).copy()
-        p = self.scenario.prior
-        u = esmda.prior_log_ensemble(p.median, p.geometric_sd, n, self.members, rng)
-        prior_mean, prior_sd = u.mean(axis=1), u.std(axis=1)
+        weather = kernels = None
+        src_index = np.zeros(n, np.int64)
+        if not self.paper_world:
+            weather = draw_weather(s.weather, n, rng)
+            kernels = scenario_kernels(s, weather)
+            if self.exact_belief:
+                src_index = self._source_index(source, n, rng)
+        C = len(self.candidates) if self.exact_belief else 1
+        p = s.prior
+        if self.exact_belief:
+            u = np.empty((n, 0))                 # no ensemble: the posterior is exact
+            prior_mean, prior_sd = np.full(n, p.log_mean), np.full(n, p.log_sd)
+        else:
+            u = esmda.prior_log_ensemble(p.median, p.geometric_sd, n, self.members, rng)
+            prior_mean, prior_sd = u.mean(axis=1), u.std(axis=1)
         state = Flights(x=cells[:, 0].copy(), y=cells[:, 1].copy(), t=np.zeros(n, np.int64),
-                        log_flux=u, mean=prior_mean, sd=prior_sd, prior_mean=prior_mean,
-                        prior_sd=prior_sd, true_flux=true_flux,
-                        steps=np.zeros(n, np.int64), info=np.zeros(n), score=np.zeros(n))
+                        log_flux=u, mean=prior_mean.copy(), sd=prior_sd.copy(),
+                        prior_mean=prior_mean, prior_sd=prior_sd, true_flux=true_flux,
+                        steps=np.zeros(n, np.int64), info=np.zeros((n, C)),
+                        score=np.zeros((n, C)), source=src_index, weather=weather,
+                        kernels=kernels)
         self._observe(state, rng)
         return state
+
+    def _source_index(self, source, n: int, rng: np.random.Generator) -> np.ndarray:
+        if source is None:
+            return rng.integers(0, len(self.candidates), size=n).astype(np.int64)
+        cells = np.broadcast_to(np.asarray(source, dtype=np.int64), (n, 2))
+        flat = self.candidates[:, 0] * self.ny + self.candidates[:, 1]
+        lookup = np.full(self.nx * self.ny, -1, np.int64)
+        lookup[flat] = np.arange(len(flat))
+        idx = lookup[cells[:, 0] * self.ny + cells[:, 1]]
+        if np.any(idx < 0):
+            raise ValueError("true source cells must be candidate cells")
+        return idx
 
     # -- what a policy sees ------------------------------------------------------------------
     def observation(self, state: Flights) -> Observation:
         """The policy's view of ``state`` (no copies, no truth)."""
         return Observation(state.x, state.y, state.t, self.horizon, state.log_flux, state.mean,
-                           state.sd, state.prior_mean, state.prior_sd)
+                           state.sd, state.prior_mean, state.prior_sd, state.weather,
+                           state.kernels, self.candidates if self.exact_belief else None,
+                           state.posterior)
 
     def action_mask(self, state: Flights) -> np.ndarray:
         """Available moves of every flight, shape (flights, 5) bool."""
@@ -243,25 +358,56 @@ class SamplingDynamics:
         state.y[:] = y
         state.t += 1
         previous_mean, previous_sd = state.mean, state.sd
+        if state.weather is not None and self.scenario.weather.direction_drift_deg > 0:
+            drift_direction(state.weather, self.scenario.weather.direction_drift_deg, rng)
+            state.kernels = scenario_kernels(self.scenario, state.weather)
         self._observe(state, rng)
         if self.reward is None:
             return None
         return self.reward(Belief(state.log_flux, state.mean, state.sd, previous_mean,
-                                  previous_sd, state.prior_mean, state.prior_sd, state.true_flux))
+                                  previous_sd, state.prior_mean, state.prior_sd, state.true_flux,
+                                  state.posterior, state.source))
 
     def terminated(self, state: Flights) -> np.ndarray:
         """Whether each flight has taken its last observation, shape (flights,) bool."""
         return state.t >= self.horizon - 1
 
+    def footprints(self, state: Flights) -> np.ndarray:
+        """Footprint at each flight's cell of every candidate source (survey worlds), or of the
+        one source (the paper's world): shape (flights, candidates)."""
+        if self.paper_world:
+            return self._k[state.x, state.y][:, None]
+        return footprints_at(state.kernels, state.x, state.y,
+                             self.candidates if self.exact_belief else self.candidates[:1])
+
     def _observe(self, state: Flights, rng: np.random.Generator) -> None:
-        k = self._k[state.x, state.y]
+        if self.paper_world:
+            k = self._k[state.x, state.y]
+            k_all = k[:, None]
+        else:
+            k_all = self.footprints(state)                        # (flights, candidates)
+            k = k_all[np.arange(state.size), state.source]        # the true source's
         c = sensing.observe(state.true_flux, k, background_ppm=self.background,
                             sd_ppm=self.obs_sd, rng=rng)
-        state.info += k * k / self.obs_var
-        state.score += k * (c - self.background) / self.obs_var
+        state.info += k_all * k_all / self.obs_var
+        state.score += k_all * (c - self.background)[:, None] / self.obs_var
+        if self.exact_belief:
+            from fluxpilot.inference.location import location_posterior
+
+            p = self.scenario.prior
+            post = location_posterior(state.info, state.score, prior_log_mean=p.log_mean,
+                                      prior_log_sd=p.log_sd)
+            state.posterior = post
+            state.mean, state.sd = _marginal_moments(post)
+            return
         an = esmda.esmda_update(state.log_flux, c, k, background_ppm=self.background,
                                 obs_var=self.obs_var, iterations=self.iterations,
                                 alpha=self.alpha, rng=rng, out=state.log_flux,
                                 step_limit=self.step_limit)
         state.mean, state.sd = an.mean, an.sd
         state.steps = np.maximum(state.steps, an.steps)
+
+
+def _marginal_moments(post) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and sd of ln(flux) under the flux marginal of an exact posterior."""
+    return post.marginal_mean_log, post.marginal_sd_log

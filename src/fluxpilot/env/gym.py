@@ -21,9 +21,11 @@ from fluxpilot.config.scenario import Scenario, resolve_start
 from fluxpilot.config.toml import load_scenario
 from fluxpilot.env.dynamics import Flights, SamplingDynamics
 
-__all__ = ["DroneFluxEnv", "DroneFluxVectorEnv", "register_envs"]
+__all__ = ["DroneFluxEnv", "DroneFluxVectorEnv", "DroneSurveyEnv", "DroneSurveyVectorEnv",
+           "register_envs"]
 
 ENV_ID = "fluxpilot/DroneFlux-v0"
+SURVEY_ENV_ID = "fluxpilot/DroneSurvey-v0"
 
 
 def register_envs() -> None:
@@ -35,6 +37,9 @@ def register_envs() -> None:
     if ENV_ID not in gym.registry:
         gym.register(id=ENV_ID, entry_point="fluxpilot.env.gym:DroneFluxEnv",
                      vector_entry_point="fluxpilot.env.gym:DroneFluxVectorEnv")
+    if SURVEY_ENV_ID not in gym.registry:
+        gym.register(id=SURVEY_ENV_ID, entry_point="fluxpilot.env.gym:DroneSurveyEnv",
+                     vector_entry_point="fluxpilot.env.gym:DroneSurveyVectorEnv")
 
 
 def _scenario_arg(scenario) -> Scenario:
@@ -58,22 +63,38 @@ def _info(dyn: SamplingDynamics, state: Flights) -> dict:
             "true_flux": state.true_flux.copy()}
 
 
+def _first(batch):
+    """Flight 0 of a batched observation (an array or a dict of arrays)."""
+    if isinstance(batch, dict):
+        return {k: v[0] for k, v in batch.items()}
+    return batch[0]
+
+
 class _FlightsView:
-    """What both Gymnasium views share: the dynamics, the configured start and flux."""
+    """What the Gymnasium views share: the dynamics, the configured start and flux, and the
+    observation of a batch (the paper's ``(x, y, t)``; the survey's is a dict)."""
+
+    default_scenario = None
 
     def _configure(self, scenario, reward: str, start, flux) -> tuple[spaces.Space, spaces.Space]:
-        self.scenario = _scenario_arg(scenario)
+        self.scenario = _scenario_arg(self.default_scenario if scenario is None else scenario)
         self.dynamics = SamplingDynamics(self.scenario, reward)
         self._start = _start_arg(self.scenario, start)
         self._flux = flux
         self._state: Flights | None = None
+        return spaces.Discrete(5), self._single_space()
+
+    def _single_space(self) -> spaces.Space:
         d = self.dynamics
-        return spaces.Discrete(5), spaces.MultiDiscrete([d.nx, d.ny, d.horizon])
+        return spaces.MultiDiscrete([d.nx, d.ny, d.horizon])
 
     def _new_flights(self, n: int, options: dict) -> Flights:
         start = _start_arg(self.scenario, options["start"]) if "start" in options else self._start
-        return self.dynamics.reset(n, self.np_random, start=start,
-                                   flux=options.get("flux", self._flux))
+        flux = options.get("flux", self._flux)
+        if flux == "prior":
+            p = self.scenario.prior
+            flux = np.exp(p.log_mean + p.log_sd * self.np_random.standard_normal(n))
+        return self.dynamics.reset(n, self.np_random, start=start, flux=flux)
 
     def _obs(self) -> np.ndarray:
         s = self._state
@@ -131,7 +152,7 @@ class DroneFluxEnv(_FlightsView, gym.Env):
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         self._state = self._new_flights(1, options or {})
-        return self._obs()[0], {k: v[0] for k, v in _info(self.dynamics, self._state).items()}
+        return _first(self._obs()), {k: v[0] for k, v in _info(self.dynamics, self._state).items()}
 
     def step(self, action):
         if self._state is None:
@@ -144,7 +165,7 @@ class DroneFluxEnv(_FlightsView, gym.Env):
         reward = 0.0 if r is None else float(r[0])
         terminated = bool(self.dynamics.terminated(self._state)[0])
         info = {k: v[0] for k, v in _info(self.dynamics, self._state).items()}
-        return self._obs()[0], reward, terminated, False, info
+        return _first(self._obs()), reward, terminated, False, info
 
 
 class DroneFluxVectorEnv(_FlightsView, VectorEnv):
@@ -208,3 +229,97 @@ class DroneFluxVectorEnv(_FlightsView, VectorEnv):
         self._autoreset = terminated.copy()
         truncated = np.zeros(self.num_envs, dtype=bool)
         return self._obs(), rewards, terminated, truncated, _info(self.dynamics, self._state)
+
+
+class _SurveyView(_FlightsView):
+    """The survey's observation: cell, time, the flight's weather and a summary of the belief."""
+
+    default_scenario = "survey"
+
+    def _single_space(self) -> spaces.Space:
+        d = self.dynamics
+        return spaces.Dict({
+            "cell": spaces.MultiDiscrete([d.nx, d.ny]),
+            "t": spaces.Discrete(d.horizon),
+            "weather": spaces.Box(low=np.array([0.0, 0.0, 1.0], dtype=np.float32),
+                                  high=np.array([50.0, 360.0, 6.0], dtype=np.float32)),
+            "location": spaces.Box(0.0, 1.0, shape=(d.nx, d.ny), dtype=np.float32),
+            "flux": spaces.Box(low=np.array([-30.0, 0.0], dtype=np.float32),
+                               high=np.array([30.0, 30.0], dtype=np.float32)),
+        })
+
+    def _obs(self) -> dict:
+        s, d = self._state, self.dynamics
+        n = s.size
+        if s.weather is None:            # steady weather: the scenario's, for every flight
+            w = d.scenario.weather
+            weather = np.tile([w.wind_speed_m_s, w.wind_direction_deg, w.stability], (n, 1))
+        else:
+            weather = np.stack([s.weather.wind_speed_m_s, s.weather.wind_direction_deg,
+                                s.weather.stability], axis=1)
+        loc = np.zeros((n, d.nx, d.ny), dtype=np.float32)
+        if s.posterior is None:          # a known source: all the probability at its cell
+            c = d.candidates[0]
+            loc[:, c[0], c[1]] = 1.0
+        else:
+            loc[:, d.candidates[:, 0], d.candidates[:, 1]] = s.posterior.p
+        return {"cell": np.stack([s.x, s.y], axis=-1).astype(np.int64),
+                "t": s.t.astype(np.int64),
+                "weather": weather.astype(np.float32), "location": loc,
+                "flux": np.stack([s.mean, s.sd], axis=-1).astype(np.float32)}
+
+
+class DroneSurveyEnv(_SurveyView, DroneFluxEnv):
+    """A drone surveys a site whose hotspot it must find and quantify (one flight).
+
+    ## Description
+    The survey world of issue 9: the wind speed, direction and stability are drawn for every
+    flight (and the direction may drift between observations), and the source sits at an
+    unknown candidate cell. Each observation updates the exact posterior over (location,
+    flux); the reward scores it after each move.
+
+    ## Action Space
+    ``Discrete(5)`` as in ``DroneFlux-v0``; ``info["action_mask"]`` marks the available moves.
+
+    ## Observation Space
+    ``Dict``:
+
+    | key | meaning | space |
+    |---|---|---|
+    | cell | the drone's cell (x, y) | MultiDiscrete([nx, ny]) |
+    | t | observations taken minus one | Discrete(observations) |
+    | weather | wind speed m/s, direction degrees (from), stability class 1-6 | Box(3,) |
+    | location | posterior probability of the source in each cell, indexed [x, y] | Box((nx, ny)) |
+    | flux | mean and sd of ln(flux) under the flux marginal (flux in mg m^-2 s^-1) | Box(2,) |
+
+    ## Rewards
+    By name: ``kl-joint`` (default), ``entropy-joint``, ``crps-flux``, ``location``,
+    ``location-entropy`` (:mod:`fluxpilot.env.rewards`). A scenario with a known source
+    takes the paper's rewards instead.
+
+    ## Starting State
+    A start cell uniform over the edge cells (or ``start=``), the weather drawn, the source
+    cell uniform over the candidates, the true flux as the scenario's training says (or
+    ``flux=``, a number or ``"prior"``), the first observation assimilated (no reward).
+
+    ## Episode End
+    Terminated when t = observations - 1; never truncated.
+
+    ## Arguments
+    ``scenario`` (default the built-in ``survey``), ``reward``, ``start``, ``flux``.
+
+    ## Version History
+    * v0: issue 9's survey world.
+    """
+
+    def __init__(self, scenario=None, reward: str = "kl-joint", start=None, flux=None):
+        super().__init__(scenario, reward, start, flux)
+
+
+class DroneSurveyVectorEnv(_SurveyView, DroneFluxVectorEnv):
+    """``num_envs`` survey flights stepping together (the native vector env of
+    ``fluxpilot/DroneSurvey-v0``); autoreset ``NEXT_STEP`` as :class:`DroneFluxVectorEnv`."""
+
+    def __init__(self, num_envs: int = 1, scenario=None, reward: str = "kl-joint", start=None,
+                 flux=None):
+        super().__init__(num_envs, scenario, reward, start, flux)

@@ -4,11 +4,20 @@ A reward is one function of the batch's :class:`Belief` after an observation, re
 value per flight (fluxes in mg m^-2 s^-1, so CRPS is in mg m^-2 s^-1 and KL, entropy in nats).
 Adding a reward is adding one decorated function here::
 
-    @register_reward("my-reward", "what it rewards", needs_truth=False)
+    @register_reward("my-reward", "what it rewards", needs_truth=False, needs="ensemble")
     def my_reward(b: Belief) -> np.ndarray:
         return ...
 
 The scale of a reward does not change the greedy policy it teaches.
+
+Two families, by the belief they score. The paper's (``crps``, ``kl``, ``entropy``,
+``kl-step``) score the ES-MDA ensemble of one source's ln(flux), exactly as the paper does.
+Those of a survey with the source at an unknown cell score the exact posterior over
+(location, flux): ``crps-flux`` (-CRPS of the flux marginal), ``kl-joint`` (KL of the joint
+posterior from the flight's prior), ``entropy-joint`` (-its entropy, the flux in mg units),
+``location`` (ln of the posterior probability of the true cell) and ``location-entropy``
+(-the entropy of the location posterior). For one source at a known cell the joint ones are
+the paper's quantities computed exactly instead of from the ensemble's lognormal fit.
 """
 
 from __future__ import annotations
@@ -21,7 +30,7 @@ import numpy as np
 from fluxpilot.errors import FluxpilotError
 from fluxpilot.inference.scores import crps_ensemble_from_log, entropy_lognormal, kl_normal
 
-__all__ = ["REWARDS", "Belief", "Reward", "get_reward", "register_reward"]
+__all__ = ["REWARDS", "Belief", "Reward", "get_reward", "register_reward", "rewards_for"]
 
 
 @dataclass(frozen=True)
@@ -40,6 +49,11 @@ class Belief:
         The same for the prior ensemble drawn at the start of the episode.
     true_flux : ndarray, shape (flights,)
         True flux (mg m^-2 s^-1); only rewards with ``needs_truth`` may use it.
+    posterior : object or None
+        The exact (location, flux) posterior (:mod:`fluxpilot.inference.location`), for a
+        source at an unknown cell.
+    source : ndarray (flights,) int or None
+        Index of the true source among the candidates; only rewards with ``needs_truth``.
     """
 
     log_flux: np.ndarray
@@ -50,6 +64,8 @@ class Belief:
     prior_mean: np.ndarray
     prior_sd: np.ndarray
     true_flux: np.ndarray
+    posterior: object | None = None
+    source: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -60,6 +76,13 @@ class Reward:
     description: str
     needs_truth: bool
     fn: Callable[[Belief], np.ndarray]
+    needs: str = "ensemble"
+    """The belief it scores: ``"ensemble"`` (ES-MDA) or ``"posterior"`` (exact)."""
+
+    @property
+    def needs_text(self) -> str:
+        return ("an ES-MDA ensemble of one known source's flux" if self.needs == "ensemble"
+                else "the exact (location, flux) posterior of a source at an unknown cell")
 
     def __call__(self, belief: Belief) -> np.ndarray:
         return self.fn(belief)
@@ -68,14 +91,23 @@ class Reward:
 REWARDS: dict[str, Reward] = {}
 
 
-def register_reward(name: str, description: str, *, needs_truth: bool):
+def register_reward(name: str, description: str, *, needs_truth: bool,
+                    needs: str = "ensemble"):
     """Decorator adding a reward function to :data:`REWARDS` under ``name``."""
+    if needs not in ("ensemble", "posterior"):
+        raise ValueError(f"`needs` must be 'ensemble' or 'posterior', got {needs!r}")
+
     def deco(fn: Callable[[Belief], np.ndarray]):
         if name in REWARDS:
             raise ValueError(f"reward {name!r} is already registered")
-        REWARDS[name] = Reward(name, description, needs_truth, fn)
+        REWARDS[name] = Reward(name, description, needs_truth, fn, needs)
         return fn
     return deco
+
+
+def rewards_for(needs: str) -> list[Reward]:
+    """The registered rewards that score a belief of this kind."""
+    return [r for r in REWARDS.values() if r.needs == needs]
 
 
 def get_reward(name: str) -> Reward:
@@ -109,3 +141,36 @@ def entropy_reward(b: Belief) -> np.ndarray:
                  needs_truth=False)
 def kl_step_reward(b: Belief) -> np.ndarray:
     return kl_normal(b.mean, b.sd, b.previous_mean, b.previous_sd)
+
+
+# -- the exact (location, flux) posterior of a source at an unknown cell ------------------------
+
+@register_reward("crps-flux", "-CRPS of the flux marginal of the exact (location, flux) posterior "
+                 "against the true flux (mg m^-2 s^-1)", needs_truth=True, needs="posterior")
+def crps_flux_reward(b: Belief) -> np.ndarray:
+    return -b.posterior.crps(b.true_flux)
+
+
+@register_reward("kl-joint", "KL(joint posterior || the flight's prior) over (location, flux) "
+                 "(nats)", needs_truth=False, needs="posterior")
+def kl_joint_reward(b: Belief) -> np.ndarray:
+    return b.posterior.kl
+
+
+@register_reward("entropy-joint", "-entropy of the joint posterior over (location, flux), the "
+                 "flux in mg m^-2 s^-1 (nats)", needs_truth=False, needs="posterior")
+def entropy_joint_reward(b: Belief) -> np.ndarray:
+    return -b.posterior.entropy
+
+
+@register_reward("location", "ln of the posterior probability of the true source cell",
+                 needs_truth=True, needs="posterior")
+def location_reward(b: Belief) -> np.ndarray:
+    p = b.posterior.p[np.arange(b.source.size), b.source]
+    return np.log(np.maximum(p, 1e-300))
+
+
+@register_reward("location-entropy", "-entropy of the location posterior (nats)",
+                 needs_truth=False, needs="posterior")
+def location_entropy_reward(b: Belief) -> np.ndarray:
+    return -b.posterior.location_entropy

@@ -48,6 +48,9 @@ class EvaluationResult:
     restricted: float = 0.0
     capped: float = 0.0
     exact_crps: np.ndarray | None = None  # (flights,)
+    scenario: str = ""
+    final: dict = field(default_factory=dict)      # metric -> (flights,), after the last obs
+    by_step: dict = field(default_factory=dict)    # metric -> (observations,) mean over flights
     extra: dict = field(default_factory=dict)
 
     @property
@@ -92,6 +95,11 @@ class EvaluationResult:
              "warnings": self.warnings()}
         if self.exact_crps is not None:
             d["exact_crps"] = _summary(self.exact_crps)
+        d["scenario"] = self.scenario
+        for m, v in self.final.items():
+            d[m] = {"mean": float(v.mean()),
+                    "sem": float(v.std(ddof=1) / np.sqrt(v.size)) if v.size > 1 else 0.0}
+        d["by_step"] = {m: [float(x) for x in v] for m, v in self.by_step.items()}
         return d
 
 
@@ -101,12 +109,12 @@ def _summary(c: np.ndarray) -> dict[str, float]:
 
 
 def _fly(policy: Policy, dyn: SamplingDynamics, starts: np.ndarray, flux, rng,
-         on_step=None) -> tuple[Flights, np.ndarray]:
+         on_step=None, source=None) -> tuple[Flights, np.ndarray]:
     """Fly one batch closed loop; ``on_step(state)`` after every observation. Returns the
     final state and the cells of every observation, shape (flights, T, 2)."""
     n = len(starts)
     first = policy.reset(starts)
-    state = dyn.reset(n, rng, start=first, flux=flux)
+    state = dyn.reset(n, rng, start=first, flux=flux, source=source)
     cells = np.empty((n, dyn.horizon, 2), dtype=np.int64)
     cells[:, 0, 0], cells[:, 0, 1] = state.x, state.y
     if on_step is not None:
@@ -120,9 +128,49 @@ def _fly(policy: Policy, dyn: SamplingDynamics, starts: np.ndarray, flux, rng,
     return state, cells
 
 
+METRICS = ("crps", "p_true_cell", "map_correct", "location_error_m", "coverage_90")
+"""Scores of every flight after every observation (module notes of :func:`step_scores`)."""
+
+
+def step_scores(dyn: SamplingDynamics, state: Flights) -> dict[str, np.ndarray]:
+    """Each flight's scores of its belief now, each shape (flights,).
+
+    ``crps`` (mg m^-2 s^-1) of the flux belief against the truth: the ensemble's (ES-MDA) or
+    the exact flux marginal's; ``p_true_cell`` the posterior probability of the true source
+    cell and ``map_correct`` whether it is the most probable one; ``location_error_m`` the
+    distance from the posterior-mean position (cell centres weighted by probability) to the
+    true source's cell centre (m); ``coverage_90`` whether the 90 % interval of the flux
+    holds the truth: for the exact posterior its 5 % to 95 % quantiles, for an ensemble the
+    share of members below the truth lying in [0.05, 0.95]. A known source's location scores
+    are 1, 1, 0.
+    """
+    truth = state.true_flux
+    n = state.size
+    post = state.posterior
+    if post is None:
+        crps = crps_ensemble_from_log(state.log_flux, truth)
+        below = np.mean(state.log_flux < np.log(truth)[:, None], axis=1)
+        cover = (below >= 0.05) & (below <= 0.95)
+        ones = np.ones(n)
+        return {"crps": crps, "p_true_cell": ones, "map_correct": ones,
+                "location_error_m": np.zeros(n), "coverage_90": cover.astype(float)}
+    p = post.p
+    c = dyn.candidates
+    cell = dyn.scenario.grid.cell_size_m
+    centre = (c + 0.5) * cell                                        # (candidates, 2) m
+    mean_pos = p @ centre                                            # (flights, 2)
+    err = np.hypot(*(mean_pos - centre[state.source]).T)
+    q = post.quantiles([0.05, 0.95])
+    return {"crps": post.crps(truth), "p_true_cell": p[np.arange(n), state.source],
+            "map_correct": (np.argmax(p, axis=1) == state.source).astype(float),
+            "location_error_m": err,
+            "coverage_90": ((truth >= q[:, 0]) & (truth <= q[:, 1])).astype(float)}
+
+
 def evaluate(policy: Policy, dynamics: SamplingDynamics, start, *, flights: int = 5000,
-             flux: float = 250.0, rng: np.random.Generator, start_name: str | None = None,
-             batch: int = 8192, exact: bool = False) -> EvaluationResult:
+             flux: float | str = 250.0, rng: np.random.Generator,
+             start_name: str | None = None, batch: int = 8192, exact: bool = False,
+             source=None) -> EvaluationResult:
     """Fly ``flights`` flights of ``policy`` from ``start`` with true flux ``flux``.
 
     Parameters
@@ -133,64 +181,90 @@ def evaluate(policy: Policy, dynamics: SamplingDynamics, start, *, flights: int 
     start : (int, int)
         Start cell.
     flights : int
-        Number of flights (each with its own prior ensemble and noise).
-    flux : float
-        True flux (mg m^-2 s^-1).
+        Number of flights (each with its own prior, noise and, in a survey, weather and
+        source cell).
+    flux : float or "prior"
+        True flux (mg m^-2 s^-1), or ``"prior"``: drawn from the prior for every flight.
     rng : numpy.random.Generator
     batch : int
         Flights stepping together (memory bound only; results do not depend on it beyond
         the random streams).
     exact : bool
-        Also score every flight's exact posterior (:func:`~fluxpilot.inference.exact.crps_exact`).
+        Also score every flight's exact posterior (:func:`~fluxpilot.inference.exact.crps_exact`;
+        a known source only: for an unknown one the exact posterior is the belief).
+    source : (int, int), optional
+        The true source cell of an unknown-location scenario (default: drawn per flight).
     """
     T = dynamics.horizon
     start = (int(start[0]), int(start[1]))
-    crps_sum = np.zeros(T)
-    final, rmse, lm, ls, steps, exact_c = [], [], [], [], [], []
+    sums = {m: np.zeros(T) for m in METRICS}
+    finals = {m: [] for m in METRICS}
+    rmse, lm, ls, steps, exact_c = [], [], [], [], []
     first, same = None, True
     step = [0]
+    last = {}
 
     def score(state):
-        c = crps_ensemble_from_log(state.log_flux, flux)
-        crps_sum[step[0]] += c.sum()
+        s = step_scores(dynamics, state)
+        for m in METRICS:
+            sums[m][step[0]] += s[m].sum()
         step[0] += 1
-        score.last = c
+        last.update(s)
 
+    prior = dynamics.scenario.prior
     done = 0
     while done < flights:
         n = min(batch, flights - done)
         step[0] = 0
-        state, cells = _fly(policy, dynamics, np.tile(start, (n, 1)), flux, rng, score)
-        final.append(score.last)
-        rmse.append(np.sqrt(np.mean((np.exp(state.log_flux) - flux) ** 2, axis=1)))
+        truth = (np.exp(prior.log_mean + prior.log_sd * rng.standard_normal(n))
+                 if flux == "prior" else flux)
+        state, cells = _fly(policy, dynamics, np.tile(start, (n, 1)), truth, rng, score,
+                            source)
+        for m in METRICS:
+            finals[m].append(last[m])
+        if state.posterior is None:
+            rmse.append(np.sqrt(np.mean((np.exp(state.log_flux) - state.true_flux[:, None]) ** 2,
+                                        axis=1)))
+        else:
+            post, y = state.posterior, state.true_flux
+            second = np.sum(post.p * (post.var_flux + post.mean_flux ** 2), axis=1)
+            rmse.append(np.sqrt(np.maximum(second - 2 * post.marginal_mean_flux * y + y * y,
+                                           0.0)))
         lm.append(state.mean.copy())
         ls.append(state.sd.copy())
         steps.append(state.steps.copy())
-        if exact:
-            p = dynamics.scenario.prior
-            exact_c.append(crps_exact(state.info, state.score, flux, prior_log_mean=p.log_mean,
-                                      prior_log_sd=p.log_sd))
+        if exact and state.posterior is None:
+            exact_c.append(crps_exact(state.info, state.score, state.true_flux,
+                                      prior_log_mean=prior.log_mean,
+                                      prior_log_sd=prior.log_sd))
         first = cells[0] if first is None else first
         same = same and bool(np.all(cells == first))
         done += n
     path = [(int(x), int(y)) for x, y in first] if same else None
     steps = np.concatenate(steps)
+    final = {m: np.concatenate(v) for m, v in finals.items()}
     return EvaluationResult(policy=policy.name, start=start, start_name=start_name,
-                            flights=int(flights), flux=float(flux),
-                            final_crps=np.concatenate(final), crps_by_step=crps_sum / flights,
+                            flights=int(flights), flux=flux if flux == "prior" else float(flux),
+                            final_crps=final["crps"], crps_by_step=sums["crps"] / flights,
                             final_rmse=np.concatenate(rmse), final_log_mean=np.concatenate(lm),
                             final_log_sd=np.concatenate(ls), path=path,
                             restricted=float(np.mean(steps > dynamics.iterations)),
                             capped=float(np.mean(steps >= MAX_STEPS)),
-                            exact_crps=np.concatenate(exact_c) if exact else None)
+                            exact_crps=np.concatenate(exact_c) if exact_c else None,
+                            scenario=dynamics.scenario.name,
+                            final={m: final[m] for m in METRICS[1:]},
+                            by_step={m: sums[m] / flights for m in METRICS[1:]})
 
 
-def rollout(policy: Policy, dynamics: SamplingDynamics, start, *, flux: float,
+def rollout(policy: Policy, dynamics: SamplingDynamics, start, *, flux,
             rng: np.random.Generator) -> list[tuple[int, int]]:
     """The observation cells of one simulated flight of ``policy`` from ``start``.
 
     For a policy that acts on the cell and time only (every baseline but ``random``, a
     Q-table) this is its path whatever the noise; otherwise one sample of it.
     """
+    if flux == "prior":
+        p = dynamics.scenario.prior
+        flux = float(np.exp(p.log_mean + p.log_sd * rng.standard_normal()))
     _, cells = _fly(policy, dynamics, np.array([[int(start[0]), int(start[1])]]), flux, rng)
     return [(int(x), int(y)) for x, y in cells[0]]

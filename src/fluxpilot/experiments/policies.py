@@ -20,7 +20,7 @@ from fluxpilot.agents.baselines import PathPolicy
 from fluxpilot.config.scenario import PAPER, Scenario
 from fluxpilot.errors import FluxpilotError
 from fluxpilot.experiments.runs import Run, load_run
-from fluxpilot.model.footprint import Footprint, build_footprint
+from fluxpilot.model.footprint import Footprint, scenario_footprint
 from fluxpilot.survey.plans import read_path
 
 __all__ = ["ResolvedPolicy", "resolve_policy"]
@@ -32,7 +32,8 @@ class ResolvedPolicy:
 
     policy: Policy
     scenario: Scenario
-    footprint: Footprint
+    footprint: Footprint | None
+    """The paper world's shared footprint; ``None`` in a survey (one kernel per flight)."""
     run: Run | None = None
 
 
@@ -49,11 +50,11 @@ def resolve_policy(spec: str, scenario: Scenario | None = None,
     if spec.startswith("path:"):
         s = scenario or PAPER
         cells = read_path(spec[len("path:"):])
-        k = footprint or build_footprint(s)
+        k = footprint or scenario_footprint(s)
         return ResolvedPolicy(PathPolicy(cells, s, name="path"), s, k)
     if spec in POLICIES:
         s = scenario or PAPER
-        k = footprint or build_footprint(s)
+        k = footprint or scenario_footprint(s)
         return ResolvedPolicy(get_policy(spec, s, k), s, k)
     p = Path(spec)
     if p.is_dir() or any(sep in spec for sep in ("/", "\\")):
@@ -61,7 +62,7 @@ def resolve_policy(spec: str, scenario: Scenario | None = None,
         if scenario is not None and scenario != run.scenario:
             raise FluxpilotError(f"{p}: the run was trained on scenario {run.scenario.name!r}, "
                                  "which differs from the --scenario given; leave --scenario out")
-        k = footprint or build_footprint(run.scenario)
+        k = footprint or scenario_footprint(run.scenario)
         return ResolvedPolicy(run.policy(k), run.scenario, k, run)
     raise FluxpilotError(f"unknown policy {spec[:80]!r}: give a run folder written by "
                          f"`fluxpilot train`, path:FILE (or path:x,y;x,y;...) or one of: "

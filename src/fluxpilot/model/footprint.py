@@ -20,10 +20,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from fluxpilot.config.scenario import Grid, Scenario, Weather
+from fluxpilot.errors import FluxpilotError
 from fluxpilot.model.grid import cell_centres
 from fluxpilot.model.plume import concentration_ppm, flux_to_emission
 
 __all__ = ["Footprint", "build_footprint", "candidate_footprints", "concentration_field",
+           "scenario_footprint",
            "offset_kernel", "plume_parameters"]
 
 
@@ -93,8 +95,21 @@ def _weather_parameters(w: Weather) -> dict:
                 stability=w.stability, temperature=w.temperature_k, pressure=w.pressure_pa)
 
 
+def scenario_footprint(scenario: Scenario) -> Footprint | None:
+    """The one footprint every flight shares in the paper's world; ``None`` in a survey
+    (weather drawn per flight, a source at an unknown cell), where each flight carries its
+    own kernel (:mod:`fluxpilot.model.weather`)."""
+    return build_footprint(scenario) if scenario.paper_world else None
+
+
 def build_footprint(scenario: Scenario) -> Footprint:
     """The footprint of the scenario's one source under its weather, shape (1, nx, ny).
+
+    Raises
+    ------
+    FluxpilotError
+        The scenario has no single footprint: its weather varies or its source is not one
+        at a known position (use :func:`scenario_footprint`).
 
     Examples
     --------
@@ -103,6 +118,11 @@ def build_footprint(scenario: Scenario) -> Footprint:
     >>> k.values.shape, k.hotspot()
     ((1, 10, 10), (2, 7))
     """
+    if not scenario.paper_world:
+        why = ("its weather varies between flights" if scenario.weather.varies
+               else "its source is not one at a known position")
+        raise FluxpilotError(f"scenario {scenario.name!r} has no single concentration field: "
+                             f"{why}; every flight has its own")
     g = scenario.grid
     xc, yc = cell_centres(g.nx, g.ny, g.cell_size_m)
     q = flux_to_emission(1.0, g.cell_size_m)

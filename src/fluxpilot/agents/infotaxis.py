@@ -1,0 +1,182 @@
+"""Planners on the belief of a survey: infotaxis and the plume follower on the posterior.
+
+A source at an unknown cell makes the next observation's value uncertain twice over: which
+cell emits, and how much. Both planners look one step ahead from each flight's current exact
+posterior over (location, flux) (:mod:`fluxpilot.inference.location`), under the flight's
+own weather (its plume offset kernel, :mod:`fluxpilot.model.weather`).
+
+**Infotaxis** (Vergassola, Villermaux & Shraiman 2007; in source-term estimation, Ristic et
+al. 2016) takes the available move whose observation carries the most expected information
+about (location, flux). For a receptor ``r`` the observation is ``y = b + k_r(c) phi + e``;
+given the cell ``c`` its predictive is approximated by a Gaussian of mean
+``b + k_r(c) E[phi|c]`` and variance ``v_c = k_r(c)^2 Var[phi|c] + R``. The expected gain
+splits exactly as ``I(c, phi; y) = I(phi; y | c) + I(c; y)``:
+
+* ``I(phi; y | c) = sum_c p_c ln(v_c / R) / 2``, exact for the Gaussian predictive;
+* ``I(c; y)``, the information about the location, is the mutual information of a Gaussian
+  mixture, estimated by the pairwise Bhattacharyya estimator of Kolchinsky & Tracey (2017,
+  Entropy 19, 361): ``-sum_i p_i ln sum_j p_j exp(-D_B(i, j))``, a lower bound within a few
+  per cent of the truth in their tests.
+
+Candidates whose predictive is the background alone (``k_r(c) E[phi|c]`` below 1e-3 noise
+sd) are merged into one component; of the rest the 64 most probable are kept (the pairwise
+sum is quadratic in their number). Ties go to the lowest action index.
+
+**tomax** on the posterior flies toward the cell of highest expected concentration,
+``E[k_r(c) phi] = sum_c p_c E[phi|c] k_r(c)``, by the rule of the paper world's
+:class:`~fluxpilot.agents.baselines.PlumeFollower`.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit, prange
+
+from fluxpilot.agents.base import BasePolicy
+from fluxpilot.env.dynamics import Observation
+from fluxpilot.model.grid import HOVER, available_at, moved_at
+
+__all__ = ["Infotaxis", "expected_concentration", "expected_information_gain"]
+
+_KEEP = 64          # components of the mixture kept for the pairwise estimator
+
+
+@njit(parallel=True, cache=True)
+def _eig_kernel(kernels, x, y, cand, p, mean_phi, var_phi, R, nx, ny, out):
+    F = x.shape[0]
+    C = cand.shape[0]
+    for f in prange(F):
+        mu = np.empty(C + 1)
+        v = np.empty(C + 1)
+        w = np.empty(C + 1)
+        for a in range(5):
+            if not available_at(x[f], y[f], a, nx, ny):
+                out[f, a] = -np.inf
+                continue
+            rx, ry = moved_at(x[f], y[f], a)
+            # components: one merged background-only component, then the rest
+            n = 1
+            mu[0] = 0.0
+            v[0] = R
+            w[0] = 0.0
+            within = 0.0
+            for c in range(C):
+                if p[f, c] <= 0.0:
+                    continue
+                k = kernels[f, rx - cand[c, 0] + nx - 1, ry - cand[c, 1] + ny - 1]
+                m = k * mean_phi[f, c]
+                if m < 1e-3 * math.sqrt(R):
+                    w[0] += p[f, c]
+                    continue
+                mu[n] = m
+                v[n] = k * k * var_phi[f, c] + R
+                w[n] = p[f, c]
+                within += p[f, c] * 0.5 * math.log(v[n] / R)
+                n += 1
+            # keep the _KEEP most probable components (a partial selection by weight)
+            if n > _KEEP:
+                order = np.argsort(-w[:n])[:_KEEP]
+                mu2, v2, w2 = mu[order].copy(), v[order].copy(), w[order].copy()
+                n = _KEEP
+                mu[:n], v[:n], w[:n] = mu2, v2, w2
+            total = 0.0
+            for i in range(n):
+                total += w[i]
+            mi = 0.0
+            for i in range(n):
+                if w[i] <= 0.0:
+                    continue
+                s = 0.0
+                for j in range(n):
+                    if w[j] <= 0.0:
+                        continue
+                    vs = v[i] + v[j]
+                    d = (mu[i] - mu[j]) ** 2 / (4.0 * vs) + 0.5 * math.log(
+                        vs / (2.0 * math.sqrt(v[i] * v[j])))
+                    s += w[j] / total * math.exp(-d)
+                mi -= w[i] / total * math.log(s)
+            out[f, a] = within + mi
+
+
+def expected_information_gain(observation: Observation, obs_var: float) -> np.ndarray:
+    """Expected information (nats) about (location, flux) of each move's next observation.
+
+    Parameters
+    ----------
+    observation : Observation
+        With ``kernels``, ``candidates`` and ``posterior`` (a survey with an unknown source).
+    obs_var : float
+        Observation noise variance R (ppm^2).
+
+    Returns
+    -------
+    ndarray, shape (flights, 5)
+        ``-inf`` for moves that leave the grid.
+    """
+    post, K = observation.posterior, observation.kernels
+    nx, ny = (K.shape[1] + 1) // 2, (K.shape[2] + 1) // 2
+    out = np.empty((observation.size, 5))
+    _eig_kernel(K, observation.x, observation.y, observation.candidates,
+                np.ascontiguousarray(post.p), np.ascontiguousarray(post.mean_flux),
+                np.ascontiguousarray(post.var_flux), float(obs_var), nx, ny, out)
+    return out
+
+
+@njit(parallel=True, cache=True)
+def _expected_map(kernels, cand, weight, nx, ny, out):
+    F = weight.shape[0]
+    for f in prange(F):
+        for i in range(nx):
+            for j in range(ny):
+                out[f, i, j] = 0.0
+        for c in range(cand.shape[0]):
+            wc = weight[f, c]
+            if wc <= 0.0:
+                continue
+            ci, cj = cand[c, 0], cand[c, 1]
+            for i in range(nx):
+                for j in range(ny):
+                    out[f, i, j] += wc * kernels[f, i - ci + nx - 1, j - cj + ny - 1]
+
+
+def expected_concentration(observation: Observation) -> np.ndarray:
+    """Expected concentration above background (ppm) at every cell, shape (flights, nx, ny).
+
+    ``E[k_r(c) phi] = sum_c p_c E[phi | c] k_r(c)`` under the flight's posterior and kernel;
+    for a known source (no posterior) the flight's footprint times the flux marginal's mean.
+    """
+    K = observation.kernels
+    nx, ny = (K.shape[1] + 1) // 2, (K.shape[2] + 1) // 2
+    post = observation.posterior
+    if post is None:               # a known source under the flight's weather
+        raise ValueError("expected_concentration needs a posterior over candidate cells")
+    out = np.empty((observation.size, nx, ny))
+    _expected_map(K, observation.candidates, np.ascontiguousarray(post.p * post.mean_flux),
+                  nx, ny, out)
+    return out
+
+
+class Infotaxis(BasePolicy):
+    """Greedy one-step expected information gain about (location, flux) (module notes).
+
+    Parameters
+    ----------
+    obs_var : float
+        The scenario's observation noise variance (ppm^2).
+    """
+
+    name = "infotaxis"
+
+    def __init__(self, obs_var: float):
+        self.obs_var = float(obs_var)
+
+    def act(self, observation: Observation, action_mask, rng):
+        if observation.posterior is None:
+            raise ValueError("infotaxis needs a source at an unknown cell (a posterior over "
+                             "candidate cells); in the paper's world use optimal")
+        gain = expected_information_gain(observation, self.obs_var)
+        gain = np.where(action_mask, gain, -np.inf)
+        a = np.argmax(gain, axis=1).astype(np.int64)      # first maximum: lowest index
+        return np.where(np.isfinite(gain.max(axis=1)), a, HOVER)

@@ -1,0 +1,127 @@
+"""Values drawn afresh for every flight: the vocabulary of a varying scenario key.
+
+A scenario key that may vary (the wind speed, its direction, the stability class) takes a
+fixed value, as in the paper, or a distribution written as a one-key TOML table::
+
+    wind_speed_m_s = { uniform = [2.0, 8.0] }       # m/s, every value equally likely
+    wind_direction_deg = { normal = [320.0, 15.0] }  # degrees; circular (wrapped mod 360)
+    stability = ["B", "C", "D"]                       # one of these, equally likely
+    stability = { choice = ["B", "C"] }               # the same, written as a table
+
+A ``normal`` of a non-circular key is truncated to the key's range (values outside are drawn
+again). The draws themselves are :func:`fluxpilot.model.weather.draw_weather`'s; this module
+only validates and stores what the user wrote.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Mapping
+
+from fluxpilot.config.validation import Range, check_number, fail
+
+__all__ = ["KINDS", "Distribution", "parse_distribution"]
+
+KINDS = ("uniform", "normal", "choice")
+"""The distributions a varying key may take."""
+
+
+@dataclass(frozen=True)
+class Distribution:
+    """A distribution of one scenario key over flights.
+
+    Attributes
+    ----------
+    kind : str
+        ``"uniform"`` (params: low, high), ``"normal"`` (mean, sd) or ``"choice"`` (the values).
+    params : tuple of float
+    circular : bool
+        Values live on a circle of 360 degrees (wind direction): draws are wrapped mod 360.
+    """
+
+    kind: str
+    params: tuple
+    circular: bool = False
+
+    def to_toml(self) -> dict:
+        """The one-key table this distribution was read from, e.g. ``{"uniform": [2.0, 8.0]}``."""
+        return {self.kind: list(self.params)}
+
+    @property
+    def support(self) -> tuple[float, float]:
+        """Smallest and largest value a draw can take (before wrapping a circular one)."""
+        if self.kind == "uniform":
+            return self.params[0], self.params[1]
+        if self.kind == "choice":
+            return min(self.params), max(self.params)
+        m, s = self.params
+        return (-math.inf, math.inf) if not self.circular else (0.0, 360.0)
+
+
+def parse_distribution(key: str, value, rule: Range, *, circular: bool = False,
+                       parse_value=None) -> Distribution:
+    """Validate a distribution written for ``key`` whose fixed values obey ``rule``.
+
+    Parameters
+    ----------
+    key : str
+        Dotted key, for messages.
+    value : mapping or list
+        ``{"uniform": [lo, hi]}``, ``{"normal": [mean, sd]}``, ``{"choice": [...]}`` or a
+        plain list (a choice).
+    rule : Range
+        The range of one value of the key.
+    circular : bool
+        Degrees on a circle: a uniform range may cross north (``[300, 400]``, ``hi - lo <=
+        360``), a normal's sd is at most 180.
+    parse_value : callable, optional
+        Turns one value of a choice into a number (e.g. stability letters into classes).
+
+    Raises
+    ------
+    ScenarioError
+        Naming the key, the value and what is allowed: an unknown kind, an empty or reversed
+        range, values outside the key's range, an empty choice.
+    """
+    forms = ("{ uniform = [low, high] }, { normal = [mean, sd] }, { choice = [v1, v2, ...] } "
+             "or a list of values")
+    if isinstance(value, (list, tuple)):
+        value = {"choice": list(value)}
+    if not isinstance(value, Mapping) or len(value) != 1:
+        fail(key, value, f"must be a number or a distribution: {forms}")
+    (kind, params), = value.items()
+    if kind not in KINDS:
+        fail(key, value, f"unknown distribution {str(kind)[:40]!r}; write {forms}")
+    if not isinstance(params, (list, tuple)):
+        fail(key, value, f"{kind} takes a list: {forms}")
+    check = parse_value or (lambda v, k: check_number(k, v, rule))
+    if kind == "choice":
+        if not params:
+            fail(key, value, "an empty choice: give at least one value")
+        vals = tuple(check(v, f"{key}.choice") for v in params)
+        return Distribution("choice", vals, circular)
+    if len(params) != 2:
+        fail(key, value, f"{kind} takes two numbers: " + ("[low, high]" if kind == "uniform"
+                                                           else "[mean, sd]"))
+    a, b = (check_number(f"{key}.{kind}", v, Range()) for v in params)
+    if kind == "uniform":
+        if not a < b:
+            fail(key, value, f"an empty or reversed range: uniform needs low < high, got "
+                 f"[{a:g}, {b:g}]")
+        if circular:
+            if b - a > 360.0 or not -360.0 <= a <= 360.0:
+                fail(key, value, "a range of directions spans at most 360 degrees, its low end "
+                     "within -360 to 360 (draws are wrapped into [0, 360))")
+        else:
+            check_number(f"{key}.uniform", a, rule)
+            check_number(f"{key}.uniform", b, rule)
+        return Distribution("uniform", (a, b), circular)
+    if not b > 0:
+        fail(key, value, f"normal needs a standard deviation > 0, got {b:g}")
+    if circular:
+        if b > 180.0:
+            fail(key, value, "a circular normal's sd is at most 180 degrees")
+        return Distribution("normal", (a % 360.0, b), circular)
+    check_number(f"{key}.normal", a, rule)
+    return Distribution("normal", (a, b), circular)
