@@ -58,7 +58,8 @@ def test_bad_train_flags_exit_2(tmp_path, capsys):
     assert main(["train", "--out", str(tmp_path / "x")]) == 2
     assert "--reward is required" in capsys.readouterr().err
     assert main(["train", "--resume", "--out", str(tmp_path / "nothing")]) == 2
-    assert "no checkpoint" in capsys.readouterr().err
+    assert "nothing to resume" in capsys.readouterr().err
+    assert not (tmp_path / "nothing").exists()   # a refusal leaves no folder behind
 
 
 def test_policy_text_json_and_plot(run_dir, tmp_path, capsys):

@@ -143,10 +143,11 @@ def test_infer_json_reports_both_posteriors_in_both_units(flight):
 def test_infer_warns_when_the_log_never_crossed_the_plume(tmp_path):
     p = tmp_path / "far.csv"
     p.write_text("x_m,y_m,z_m,co2_ppm\n" + "950,950,10,401.5\n" * 24)
-    code, out, _ = _run(["infer", p])
-    assert code == 0
-    assert "warning: the log never crossed the plume" in out
-    assert "warning: the data cannot constrain the flux" in out
+    code, out, err = _run(["infer", p])
+    assert code == 0 and "warning" not in out      # warnings go to stderr, results to stdout
+    assert "fluxpilot infer: warning: the log never crossed the plume" in err
+    assert "fluxpilot infer: warning: the data cannot constrain the flux" in err
+    assert _run(["infer", p, "--strict"])[0] == 3  # --strict: a warning fails the command
     data = json.loads(_run(["infer", p, "--json"])[1])
     assert not data["crossed_plume"] and not data["constrained"]
 

@@ -18,19 +18,35 @@ which), so the drawn house has no circle:
 ``files``
 ==============  ===================================================================
 
-``import fluxpilot`` loads only the configuration; the Gymnasium environments are registered
-when :mod:`fluxpilot.env` is imported.
+``import fluxpilot`` loads nothing else: the names below are imported on first use (PEP 562),
+so that the command line's first instructions run at once (an interrupt during start-up then
+meets its handler, not a traceback). The Gymnasium environments are registered when
+:mod:`fluxpilot.env` is imported.
 """
-
-from importlib.metadata import PackageNotFoundError, version as _version
-
-try:
-    __version__ = _version("fluxpilot")
-except PackageNotFoundError:  # pragma: no cover - running from a source tree
-    __version__ = "0.0.0+unknown"
-
-from fluxpilot.config import PAPER, Scenario, load_scenario  # noqa: E402
-from fluxpilot.errors import FluxpilotError, ScenarioError  # noqa: E402
 
 __all__ = ["PAPER", "FluxpilotError", "Scenario", "ScenarioError", "__version__",
            "load_scenario"]
+
+_LAZY = {"PAPER": "fluxpilot.config", "Scenario": "fluxpilot.config",
+         "load_scenario": "fluxpilot.config", "FluxpilotError": "fluxpilot.errors",
+         "ScenarioError": "fluxpilot.errors"}
+
+
+def __getattr__(name: str):
+    if name == "__version__":
+        from importlib.metadata import PackageNotFoundError, version
+        try:
+            value = version("fluxpilot")
+        except PackageNotFoundError:  # pragma: no cover - running from a source tree
+            value = "0.0.0+unknown"
+    elif name in _LAZY:
+        import importlib
+        value = getattr(importlib.import_module(_LAZY[name]), name)
+    else:
+        raise AttributeError(f"module 'fluxpilot' has no attribute {name!r}")
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(__all__))

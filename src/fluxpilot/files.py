@@ -4,23 +4,38 @@ Every file fluxpilot writes goes to a temporary file in the destination's folder
 then renamed over the destination (``os.replace`` is atomic on POSIX and Windows), so an
 interrupted run never leaves a half-written file. Arrays are stored as ``.npz`` and read back
 with ``allow_pickle=False``; metadata as JSON; never pickle.
+
+Reading is as careful as writing: a file that is truncated, corrupt, of another kind (a
+``.npy`` where an ``.npz`` belongs), nested too deeply or larger than the caller allows raises
+:class:`~fluxpilot.errors.InputFileError` with one line naming the file, never a traceback.
+Every operating-system error on an output (no permission, a read-only or full disk, a name
+too long for the file system) is an :class:`~fluxpilot.errors.InputFileError` naming the path.
 """
 
 from __future__ import annotations
 
 import contextlib
+import errno
+import hashlib
 import json
 import os
 import tempfile
+import zipfile
+import zlib
 from pathlib import Path
 from typing import Any, Iterator
 
 import numpy as np
 
-from fluxpilot.errors import FluxpilotError, InputFileError
+from fluxpilot.errors import FluxpilotError, InputFileError, quote
 
-__all__ = ["OutputExistsError", "atomic_path", "check_writable", "load_npz", "read_json",
-           "write_bytes", "write_json", "write_npz", "write_text"]
+__all__ = ["FolderLockedError", "OutputExistsError", "atomic_path", "check_writable",
+           "folder_lock", "load_npz", "read_json", "sha256_file", "write_bytes", "write_json",
+           "write_npz", "write_text"]
+
+MAX_ARRAY_BYTES = 8 * 2**30
+"""Largest array (bytes, uncompressed) :func:`load_npz` reads unless told otherwise."""
+_TMP_PREFIX_CHARS = 64  # of the destination's name in a temporary file's name
 
 
 def _current_umask() -> int:
@@ -36,16 +51,66 @@ class OutputExistsError(FluxpilotError, FileExistsError):
     """An output already exists and ``--force`` was not given."""
 
 
+class FolderLockedError(FluxpilotError):
+    """Another process holds the folder's lock (:func:`folder_lock`)."""
+
+
+def os_error(path, exc: OSError, doing: str = "cannot be written") -> InputFileError:
+    """An :class:`InputFileError` naming ``path`` and what the operating system said.
+
+    Examples
+    --------
+    >>> str(os_error("out/a.png", PermissionError(13, "Permission denied")))
+    'out/a.png: cannot be written (Permission denied)'
+    """
+    if exc.errno == errno.ENAMETOOLONG:
+        name = Path(path).name
+        return InputFileError(f"{quote(str(path))[1:-1]}: the name is too long for the file "
+                              f"system ({len(name.encode())} bytes; at most "
+                              f"{_name_max(path)} per file or folder name)")
+    why = exc.strerror or type(exc).__name__
+    return InputFileError(f"{quote(str(path))[1:-1]}: {doing} ({why})")
+
+
+def _name_max(path) -> int:
+    try:
+        return os.pathconf(Path(path).parent if str(Path(path).parent) else ".", "PC_NAME_MAX")
+    except (OSError, ValueError):
+        return 255
+
+
 def check_writable(path: str | os.PathLike, *, force: bool) -> Path:
-    """Raise unless ``path`` may be written: it must not exist (or ``force``) and its folder must."""
+    """Raise unless ``path`` may be written: it must not exist (or ``force``), its folder must
+    exist and accept a new file (checked by creating and removing a temporary one).
+
+    Raises
+    ------
+    OutputExistsError
+        ``path`` exists and ``force`` is false.
+    InputFileError
+        ``path`` is a folder, its folder is missing, not writable, or the name is too long.
+    """
     p = Path(path)
-    if p.exists() and not force:
+    try:
+        exists, is_dir = p.exists(), p.is_dir()
+        parent = p.parent if str(p.parent) else Path(".")
+        parent_ok = parent.is_dir()
+    except OSError as exc:
+        raise os_error(p, exc) from None
+    if exists and not force:
         raise OutputExistsError(f"{p}: already exists; pass --force to overwrite it")
-    if p.is_dir():
+    if is_dir:
         raise InputFileError(f"{p}: is a directory, expected a file path")
-    parent = p.parent if str(p.parent) else Path(".")
-    if not parent.is_dir():
+    if not parent_ok:
         raise InputFileError(f"{p}: the folder {parent} does not exist")
+    if len(p.name.encode()) > _name_max(p):
+        raise os_error(p, OSError(errno.ENAMETOOLONG, os.strerror(errno.ENAMETOOLONG)))
+    try:  # the folder must take a new file (permissions, read-only file systems)
+        fd, probe = tempfile.mkstemp(prefix=".fluxpilot-probe.", dir=parent)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise os_error(p, exc) from None
     return p
 
 
@@ -54,22 +119,89 @@ def atomic_path(path: str | os.PathLike, *, force: bool = False, suffix: str | N
                 ) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; on success rename it to ``path``.
 
-    On any exception the temporary file is removed and ``path`` is untouched.
+    On any exception the temporary file is removed and ``path`` is untouched. An
+    operating-system error while writing (no permission, disk full) becomes an
+    :class:`~fluxpilot.errors.InputFileError` naming ``path``.
     """
     p = check_writable(path, force=force)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=suffix or p.suffix or ".tmp",
-                               dir=p.parent if str(p.parent) else ".")
-    os.close(fd)
-    tmp_path = Path(tmp)
-    os.chmod(tmp_path, 0o666 & ~_UMASK)  # mkstemp makes 0600; outputs get the usual mode
+    parent = p.parent if str(p.parent) else Path(".")
     try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{p.name[:_TMP_PREFIX_CHARS]}.",
+                                   suffix=suffix or p.suffix[:16] or ".tmp", dir=parent)
+        os.close(fd)
+    except OSError as exc:
+        raise os_error(p, exc) from None
+    tmp_path = Path(tmp)
+    try:
+        os.chmod(tmp_path, 0o666 & ~_UMASK)  # mkstemp makes 0600; outputs get the usual mode
         yield tmp_path
         if not force and p.exists():
             raise OutputExistsError(f"{p}: appeared while writing; pass --force to overwrite it")
         os.replace(tmp_path, p)
+    except OSError as exc:
+        if isinstance(exc, FluxpilotError):
+            raise
+        raise os_error(p, exc) from None
     finally:
-        if tmp_path.exists():
+        with contextlib.suppress(OSError):
             tmp_path.unlink()
+
+
+def sha256_file(path) -> str:
+    """Hex SHA-256 of a file's bytes.
+
+    Raises
+    ------
+    InputFileError
+        The file cannot be read.
+    """
+    h = hashlib.sha256()
+    try:
+        with open(path, "rb") as fh:
+            for chunk in iter(lambda: fh.read(1 << 20), b""):
+                h.update(chunk)
+    except FileNotFoundError:
+        raise InputFileError(f"{path}: not found") from None
+    except OSError as exc:
+        raise os_error(path, exc, "cannot be read") from None
+    return h.hexdigest()
+
+
+@contextlib.contextmanager
+def folder_lock(path: str | os.PathLike) -> Iterator[Path]:
+    """Hold an exclusive lock on the folder ``path`` (created if missing) while inside.
+
+    A second process that asks for the same folder's lock gets :class:`FolderLockedError`
+    at once, so two runs can never write their files into one folder. The lock is the
+    operating system's (``flock`` on the folder itself): it leaves no file behind and dies
+    with its process, even one killed by SIGKILL. Where ``fcntl`` is missing (Windows) the
+    folder is not locked.
+    """
+    p = Path(path)
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+    except FileExistsError:
+        raise InputFileError(f"{p}: exists and is not a folder") from None
+    except OSError as exc:
+        raise os_error(p, exc, "cannot create the folder") from None
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - Windows
+        yield p
+        return
+    try:
+        fd = os.open(p, os.O_RDONLY)
+    except OSError as exc:
+        raise os_error(p, exc, "cannot be opened") from None
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            raise FolderLockedError(f"{p}: another fluxpilot process is writing this folder; "
+                                    "wait for it to finish or choose another folder") from None
+        yield p
+    finally:
+        os.close(fd)  # closing the descriptor releases the lock
 
 
 def write_bytes(path, data: bytes, *, force: bool = False) -> Path:
@@ -108,7 +240,8 @@ def write_npz(path, *, force: bool = False, **arrays: np.ndarray) -> Path:
 
 
 def read_json(path) -> Any:
-    """Read a JSON file; a missing or malformed file raises :class:`InputFileError`."""
+    """Read a JSON file; a missing, malformed or too deeply nested file raises
+    :class:`InputFileError`."""
     p = Path(path)
     try:
         return json.loads(p.read_text(encoding="utf-8"))
@@ -118,15 +251,68 @@ def read_json(path) -> Any:
         raise InputFileError(f"{p}: cannot be read ({exc})") from None
     except json.JSONDecodeError as exc:
         raise InputFileError(f"{p}, line {exc.lineno}: invalid JSON ({exc.msg})") from None
+    except RecursionError:
+        raise InputFileError(f"{p}: invalid JSON (nested too deeply)") from None
+    except ValueError as exc:  # e.g. an integer of over 4300 digits
+        raise InputFileError(f"{p}: invalid JSON ({str(exc)[:200]})") from None
 
 
-def load_npz(path) -> dict[str, np.ndarray]:
-    """Read all arrays of an ``.npz`` without pickle."""
+def load_npz(path, *, max_bytes: int = MAX_ARRAY_BYTES) -> dict[str, np.ndarray]:
+    """Read all arrays of an ``.npz`` archive without pickle.
+
+    Parameters
+    ----------
+    path : path-like
+    max_bytes : int
+        Largest uncompressed array member the archive may hold (bytes); a larger one is
+        refused before it is read.
+
+    Returns
+    -------
+    dict of str to ndarray
+        The arrays by name (``np.savez``'s keyword).
+
+    Raises
+    ------
+    InputFileError
+        Missing, unreadable, not a zip archive (a lone ``.npy`` is named as such), truncated
+        or corrupt (a bad CRC), an array of Python objects, or a member over ``max_bytes``.
+    """
     p = Path(path)
     try:
-        with np.load(p, allow_pickle=False) as z:
-            return {k: z[k] for k in z.files}
+        fh = open(p, "rb")
     except FileNotFoundError:
         raise InputFileError(f"{p}: not found") from None
-    except (OSError, ValueError, EOFError) as exc:
-        raise InputFileError(f"{p}: not a readable .npz array file ({exc})") from None
+    except IsADirectoryError:
+        raise InputFileError(f"{p}: is a directory, expected an .npz array file") from None
+    except OSError as exc:
+        raise os_error(p, exc, "cannot be read") from None
+    with fh:
+        try:
+            head = fh.read(6)
+            fh.seek(0)
+            if head == b"\x93NUMPY":
+                raise InputFileError(f"{p}: is a single .npy array, expected an .npz archive of "
+                                     "named arrays (numpy.savez)")
+            out = {}
+            with zipfile.ZipFile(fh) as zf:
+                for info in zf.infolist():
+                    if not info.filename.endswith(".npy"):
+                        continue
+                    if info.file_size > max_bytes:
+                        raise InputFileError(
+                            f"{p}: array {quote(info.filename[:-4])} holds {info.file_size:,} "
+                            f"bytes, more than the {max_bytes:,} this file may hold")
+                    with zf.open(info) as member:
+                        out[info.filename[:-4]] = np.lib.format.read_array(
+                            member, allow_pickle=False)
+            return out
+        except InputFileError:
+            raise
+        except (zipfile.BadZipFile, zlib.error, EOFError, ValueError, OSError, RuntimeError,
+                NotImplementedError, MemoryError, RecursionError, SyntaxError, TypeError
+                ) as exc:
+            why = str(exc).splitlines()[0][:160] if str(exc) else type(exc).__name__
+            if isinstance(exc, ValueError) and "pickle" in why:
+                why = "it holds Python objects, which fluxpilot never loads"
+            raise InputFileError(f"{p}: not a readable .npz array file ({why})") from None

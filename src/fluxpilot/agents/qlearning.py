@@ -33,12 +33,13 @@ from fluxpilot.agents.base import BasePolicy
 from fluxpilot.config.scenario import Scenario
 from fluxpilot.env.dynamics import Observation, SamplingDynamics
 from fluxpilot.env.rewards import get_reward
+from fluxpilot.errors import FluxpilotError
 from fluxpilot.model.grid import (ACTIONS, available_actions, available_at, moved_at,
                                   pick_available_at)
 
-__all__ = ["DEFAULT_FINAL_EPSILON", "QLearningConfig", "QTablePolicy", "TrainingInterrupted",
-           "TrainingState", "decay_reaching", "epsilon_at", "greedy_action", "greedy_path",
-           "new_q_table", "new_training", "train"]
+__all__ = ["DEFAULT_FINAL_EPSILON", "QLearningConfig", "QTablePolicy", "TrainingDiverged",
+           "TrainingInterrupted", "TrainingState", "decay_reaching", "epsilon_at", "greedy_action",
+           "greedy_path", "new_q_table", "new_training", "q_table_problem", "train"]
 
 DEFAULT_FINAL_EPSILON = 0.1
 """By default epsilon decays to this value at the last training episode."""
@@ -116,6 +117,44 @@ def new_q_table(nx: int, ny: int, horizon: int) -> np.ndarray:
     q = np.zeros((nx, ny, horizon, 5))
     q[np.broadcast_to(~avail[:, :, None, :], q.shape)] = np.nan
     return q
+
+
+def q_table_problem(q, nx: int, ny: int, horizon: int) -> str | None:
+    """What is wrong with ``q`` as a Q-table of an ``nx`` x ``ny`` grid and ``horizon``
+    observations, in words; ``None`` if nothing.
+
+    A table must be a float64 array shaped (nx, ny, horizon, 5) whose entries of the moves
+    that stay on the grid are finite (those that leave it are never read). The compiled
+    kernels index the table by cell and time without bounds checks, so every table from a
+    file passes through here first.
+
+    Examples
+    --------
+    >>> q = new_q_table(3, 2, 4)
+    >>> q_table_problem(q, 3, 2, 4) is None
+    True
+    >>> q_table_problem(q[:2], 3, 2, 4)
+    'shaped (2, 2, 4, 5), expected (3, 2, 4, 5) for this scenario'
+    >>> q[1, 1, 2, 4] = np.inf
+    >>> q_table_problem(q, 3, 2, 4)
+    '1 non-finite value among the moves on the grid (first at cell (1, 1), t 2, action hover)'
+    """
+    expected = (int(nx), int(ny), int(horizon), 5)
+    if not isinstance(q, np.ndarray):
+        return f"not an array ({type(q).__name__})"
+    if q.dtype != np.float64:
+        return f"of dtype {q.dtype}, expected float64"
+    if q.shape != expected:
+        return f"shaped {q.shape}, expected {expected} for this scenario"
+    i, j = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")
+    avail = np.broadcast_to(available_actions(i, j, nx, ny)[:, :, None, :], q.shape)
+    bad = avail & ~np.isfinite(q)
+    n = int(bad.sum())
+    if n:
+        x, y, t, a = (int(v) for v in np.argwhere(bad)[0])
+        return (f"{n:,} non-finite value{'s' if n > 1 else ''} among the moves on the grid "
+                f"(first at cell ({x}, {y}), t {t}, action {ACTIONS[a]})")
+    return None
 
 
 @njit(inline="always")
@@ -232,10 +271,19 @@ class TrainingState:
 
 
 class TrainingInterrupted(Exception):
-    """Raised by :func:`train` on Ctrl-C, carrying the state at the last completed batch."""
+    """Raised by :func:`train` on Ctrl-C or a stop request, carrying the state at the last
+    completed batch."""
 
     def __init__(self, state: TrainingState):
         super().__init__(f"interrupted after {state.episodes_done} episodes")
+        self.state = state
+
+
+class TrainingDiverged(FluxpilotError):
+    """The Q-table took non-finite values: the rewards overflowed. Carries the state."""
+
+    def __init__(self, message: str, state: TrainingState):
+        super().__init__(message)
         self.state = state
 
 
@@ -254,7 +302,8 @@ def _copy_rng(rng: np.random.Generator) -> np.random.Generator:
 def train(scenario: Scenario, config: QLearningConfig, state: TrainingState | None = None, *,
           progress: Callable[[int, float, float], None] | None = None,
           checkpoint: Callable[[TrainingState], None] | None = None,
-          checkpoint_every: int = 100_000) -> TrainingState:
+          checkpoint_every: int = 100_000,
+          stop: Callable[[], bool] | None = None) -> TrainingState:
     """Train a Q-table; returns the final :class:`TrainingState`.
 
     Parameters
@@ -267,11 +316,19 @@ def train(scenario: Scenario, config: QLearningConfig, state: TrainingState | No
         Called after every batch.
     checkpoint : callable(TrainingState), optional
         Called with a consistent state about every ``checkpoint_every`` episodes.
+    stop : callable() -> bool, optional
+        Asked before every batch; when it returns true the training stops there. A caller
+        whose signal handlers only set a flag (:func:`fluxpilot.experiments.signals.stop_on_signals`)
+        passes the flag here, so that an interrupt never lands inside a batch or a file write.
 
     Raises
     ------
     TrainingInterrupted
-        On KeyboardInterrupt, with the state at the end of the last completed batch.
+        On a stop request or a KeyboardInterrupt, with the state at the end of the last
+        completed batch.
+    TrainingDiverged
+        When a batch leaves a non-finite value in the table (the rewards overflowed), with
+        the state before that batch.
     """
     if state is None:
         state = new_training(scenario, config)
@@ -283,8 +340,16 @@ def train(scenario: Scenario, config: QLearningConfig, state: TrainingState | No
     done = state.episodes_done
     next_checkpoint = (done // checkpoint_every + 1) * checkpoint_every
     started = time.perf_counter() - state.wall_time_s
+    i, j = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")
+    off_grid = ~np.broadcast_to(available_actions(i, j, nx, ny)[:, :, None, :], q.shape)
+
+    def snapshot() -> TrainingState:
+        return TrainingState(q=q.copy(), returns=returns[:done].copy(), episodes_done=done,
+                             rng=_copy_rng(rng), wall_time_s=time.perf_counter() - started)
 
     while done < config.episodes:
+        if stop is not None and stop():
+            raise TrainingInterrupted(snapshot())
         # Ctrl-C inside a batch rolls back to its start; after it, the batch counts.
         q_before, rng_before, done_before = q.copy(), _copy_rng(rng), done
         try:
@@ -306,6 +371,14 @@ def train(scenario: Scenario, config: QLearningConfig, state: TrainingState | No
                 # -- learn: TD updates of this step's state-action pairs
                 _update(q, x, y, tt, action, r, flights.x, flights.y, config.learning_rate,
                         config.gamma, nx, ny, horizon, sums, counts)
+            if not (np.isfinite(q) | off_grid).all():  # a reward overflowed: stop here
+                bad = int((~np.isfinite(q) & ~off_grid).sum())
+                q, rng = q_before, rng_before
+                raise TrainingDiverged(
+                    f"the Q-table took {bad:,} non-finite values in the batch after episode "
+                    f"{done:,}: the rewards overflowed. The ensemble cannot follow true fluxes "
+                    f"this far from the prior (training.flux_min/flux_max against "
+                    f"prior.median); nothing non-finite was saved", snapshot())
             returns[done:done + n] = total
             done += n
             state.episodes_done = done
@@ -320,9 +393,7 @@ def train(scenario: Scenario, config: QLearningConfig, state: TrainingState | No
         except KeyboardInterrupt:
             if done == done_before:
                 q, rng = q_before, rng_before
-            raise TrainingInterrupted(TrainingState(
-                q=q.copy(), returns=returns[:done].copy(), episodes_done=done,
-                rng=_copy_rng(rng), wall_time_s=time.perf_counter() - started)) from None
+            raise TrainingInterrupted(snapshot()) from None
     state.returns = returns[:done]
     state.wall_time_s = time.perf_counter() - started
     return state

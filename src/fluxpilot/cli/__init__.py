@@ -8,6 +8,12 @@ May import: every other part of fluxpilot (it is the top of the house), e.g.
 :mod:`fluxpilot.experiments`; nothing imports it.
 """
 
-from fluxpilot.cli.main import main
+import sys
 
 __all__ = ["main"]
+
+try:  # the command line's modules load here: Ctrl-C meanwhile ends with one line, no traceback
+    from fluxpilot.cli.main import main
+except KeyboardInterrupt:
+    sys.stderr.write("fluxpilot: interrupted while starting\n")
+    raise SystemExit(130) from None

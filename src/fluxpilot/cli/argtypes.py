@@ -4,37 +4,64 @@ from __future__ import annotations
 
 import argparse
 import math
+import re
 
 __all__ = ["amsl_m", "decay", "origin", "positive_float", "positive_int", "rotation", "seed"]
+
+
+def _shown(text: str) -> str:
+    """``text`` quoted for a message, at most about 80 characters."""
+    return repr(text) if len(text) <= 80 else repr(text[:60]) + f"... ({len(text)} chars)"
+
+
+def _integer(text: str) -> int:
+    """An integer written with optional thousands separators: ``1,500,000`` or ``1_500_000``
+    (the form ``--help`` prints). A separator must sit between groups of three digits."""
+    t = text.strip()
+    if "," in t and not re.fullmatch(r"[+-]?\d{1,3}(,\d{3})+", t):
+        raise ValueError(t)
+    if len(t) > 40:
+        raise ValueError(t)
+    return int(t.replace(",", "").replace("_", ""))
 
 
 def positive_float(text: str) -> float:
     try:
         v = float(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}") from None
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {_shown(text)}") from None
     if not (math.isfinite(v) and v > 0):
-        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {_shown(text)}")
     return v
 
 
 def positive_int(text: str) -> int:
+    """An integer >= 1; ``1,500,000`` and ``1_500_000`` are accepted.
+
+    Examples
+    --------
+    >>> positive_int("1,500,000"), positive_int("1_500_000"), positive_int("42")
+    (1500000, 1500000, 42)
+    """
     try:
-        v = int(text.replace("_", ""))
+        v = _integer(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1 (e.g. 1500000 or "
+                                         f"1,500,000), got {_shown(text)}") from None
     if v < 1:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {_shown(text)}")
     return v
 
 
 def seed(text: str) -> int:
     try:
-        v = int(text)
+        v = _integer(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got "
+                                         f"{_shown(text)}") from None
+    if v < 0 or v >= 2**128:
+        raise argparse.ArgumentTypeError(f"expected an integer from 0 to 2**128 - 1, got "
+                                         f"{_shown(text)}")
     return v
 
 
@@ -42,9 +69,10 @@ def decay(text: str) -> float:
     try:
         v = float(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number in (0, 1], got {text!r}") from None
+        raise argparse.ArgumentTypeError(f"expected a number in (0, 1], got "
+                                         f"{_shown(text)}") from None
     if not 0 < v <= 1:
-        raise argparse.ArgumentTypeError(f"expected a number in (0, 1], got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected a number in (0, 1], got {_shown(text)}")
     return v
 
 
@@ -90,3 +118,14 @@ def amsl_m(text: str) -> float:
         raise argparse.ArgumentTypeError(f"expected metres above sea level, -500 to 9000, got "
                                          f"{text[:80]!r}")
     return v
+
+
+def flux_or_prior(text: str):
+    """A flux > 0 (mg m^-2 s^-1), or ``prior``: drawn from the scenario's prior per flight."""
+    if text.strip().lower() == "prior":
+        return "prior"
+    try:
+        return positive_float(text)
+    except argparse.ArgumentTypeError:
+        raise argparse.ArgumentTypeError(f"expected a flux > 0 in mg m^-2 s^-1 or 'prior', "
+                                         f"got {text[:40]!r}") from None

@@ -7,14 +7,19 @@ never a traceback; outputs are written atomically and never overwritten without 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import json
+import math
+import os
 import sys
+import warnings
 from typing import Callable
 
 import numpy as np
 
 from fluxpilot.cli.argtypes import decay as _decay
+from fluxpilot.cli.argtypes import flux_or_prior
 from fluxpilot.cli.argtypes import positive_float as _positive_float
 from fluxpilot.cli.argtypes import positive_int as _positive_int
 from fluxpilot.cli.argtypes import seed as _seed
@@ -35,12 +40,53 @@ def command(name: str):
 
 
 class _Parser(argparse.ArgumentParser):
-    """argparse with exit status 2 and a one-line error (argparse's own behaviour, kept)."""
+    """argparse with exit status 2 and a one-line error (no usage block before it)."""
+
+    def error(self, message):
+        self.exit(2, f"{self.prog}: error: {' '.join(str(message).split())} (see "
+                     f"`{self.prog} --help`)\n")
+
+
+def print_json(obj) -> None:
+    """Print ``obj`` as one line of strict JSON (RFC 8259): NaN and infinities, which JSON
+    cannot hold, become ``null``; numpy values become plain numbers and lists.
+
+    Examples
+    --------
+    >>> print_json({"a": float("nan"), "b": [1.5, float("inf")], "c": np.float64(2)})
+    {"a": null, "b": [1.5, null], "c": 2.0}
+    """
+    print(json.dumps(_finite(obj), allow_nan=False))
+
+
+def _finite(obj):
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {str(k): _finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _finite(obj.tolist())
+    if isinstance(obj, np.generic):
+        return _finite(obj.item())
+    if isinstance(obj, (str, int, bool)) or obj is None:
+        return obj
+    return str(obj)
+
+
+def warn(args, message: str) -> None:
+    """Print ``fluxpilot COMMAND: warning: MESSAGE`` on stderr and count it (``--strict``
+    turns a command that warned into exit status 3)."""
+    text = " ".join(str(message).split())
+    args._warnings.append(text)
+    print(f"fluxpilot {args.command}: warning: {text}", file=sys.stderr)
 
 
 def _add_scenario(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--scenario", metavar="FILE.toml", default=None,
-                   help="scenario file overriding the built-in paper scenario (default: paper)")
+    p.add_argument("--scenario", metavar="FILE.toml|NAME", default=None,
+                   help="scenario file overriding the built-in paper scenario, or a built-in "
+                   "scenario by name (paper, survey; default: paper)")
 
 
 def _format_table(field: np.ndarray) -> str:
@@ -61,6 +107,7 @@ def cmd_field(args) -> int:
     from fluxpilot.model.grid import source_cell
 
     scenario = load_scenario(args.scenario)
+    check_plot(args)
     flux = scenario.evaluation.flux if args.flux is None else args.flux
     footprint = build_footprint(scenario)
     field = footprint.field(flux)
@@ -69,7 +116,7 @@ def cmd_field(args) -> int:
         save_figure(field_figure(scenario, flux, footprint=footprint), args.plot,
                     force=args.force)
     if args.json:
-        print(json.dumps({"flux": flux, "field_ppm": field.tolist()}))
+        print_json({"flux": flux, "field_ppm": field})
     else:
         i, j = np.unravel_index(field.argmax(), field.shape)
         g = scenario.grid
@@ -88,10 +135,36 @@ def cmd_field(args) -> int:
 
 @command("scenario")
 def cmd_scenario(args) -> int:
+    import tomllib
+
     from fluxpilot.config.toml import load_scenario, scenario_to_toml
 
-    print(scenario_to_toml(load_scenario(args.scenario)), end="")
+    if args.list:
+        from fluxpilot.config.scenario import BUILTIN
+
+        for name, s in BUILTIN.items():
+            where = ("known source" if s.source.known else
+                     f"source at an unknown cell of {len(s.candidate_cells)}")
+            print(f"{name:8} {where}; weather {'varies per flight' if s.weather.varies else 'steady'}; "
+                  f"{s.flight.observations} observations of {s.grid.nx} x {s.grid.ny} cells")
+        return 0
+    text = scenario_to_toml(load_scenario(args.scenario))
+    if args.json:
+        print_json(tomllib.loads(text))
+    else:
+        print(text, end="")
     return 0
+
+
+def check_plot(args) -> None:
+    """Refuse a ``--plot`` path before any work: its extension must name PNG, PDF or SVG and
+    its folder must take the file."""
+    if getattr(args, "plot", None):
+        from fluxpilot.files import check_writable
+        from fluxpilot.viz.figures import figure_format
+
+        figure_format(args.plot)
+        check_writable(args.plot, force=args.force)
 
 
 def _format_path(path) -> str:
@@ -103,7 +176,14 @@ def resolve_policy_arg(spec: str, scenario_file: str | None):
     from fluxpilot.config.toml import load_scenario
     from fluxpilot.experiments.policies import resolve_policy
 
+    from fluxpilot.agents import POLICIES
+    from fluxpilot.experiments.budget import require_memory, table_bytes
+
     scenario = None if scenario_file is None else load_scenario(scenario_file)
+    if scenario is not None and spec in POLICIES:  # planners hold (cell, time) tables
+        g = scenario.grid
+        require_memory(2 * table_bytes(scenario), f"policy {spec} on a {g.nx} x {g.ny} grid "
+                       f"with {scenario.flight.observations} observations per flight")
     return resolve_policy(spec, scenario)
 
 
@@ -128,6 +208,24 @@ def policy_path(resolved, start, seed: int = 0) -> list[tuple[int, int]]:
                    rng=np.random.default_rng(seed))
 
 
+def _warn_off_plume(args, resolved, cells, where: str) -> None:
+    """Warn when no observation of a path sees the plume: at the prior median flux, no
+    cell's expected signal reaches the observation noise sd (the test ``infer`` applies to
+    a flown log)."""
+    s = resolved.scenario
+    c = np.asarray(cells, dtype=np.int64).reshape(-1, 2)
+    if c.size == 0:
+        return
+    signal = resolved.footprint.at(c[:, 0], c[:, 1]) * s.prior.median
+    sd = s.sensor.observation_sd_ppm
+    if not float(np.max(signal)) >= sd:
+        name = resolved.run.title if resolved.run is not None else resolved.policy.name
+        warn(args, f"the path of {name} {where} never reaches the plume: at the prior median "
+             f"flux ({s.prior.median:g} mg m^-2 s^-1) no observation's expected signal reaches "
+             f"the noise sd ({sd:.3g} ppm), so its flights cannot constrain the flux; choose "
+             "another start or policy")
+
+
 def _train_config(args, base=None):
     from dataclasses import replace
 
@@ -149,11 +247,13 @@ def _train_config(args, base=None):
 def cmd_train(args) -> int:
     from pathlib import Path
 
-    from fluxpilot.experiments.progress import Progress, format_duration
     from fluxpilot.agents.qlearning import TrainingInterrupted
-    from fluxpilot.env.rewards import get_reward
     from fluxpilot.config.toml import load_scenario
-    from fluxpilot.experiments.runs import RunFolder, run_training
+    from fluxpilot.env.rewards import get_reward
+    from fluxpilot.experiments.budget import require_memory, training_bytes
+    from fluxpilot.experiments.progress import Progress, format_duration
+    from fluxpilot.experiments.runs import RunFolder, open_training, run_training
+    from fluxpilot.experiments.signals import StopRequest, stop_on_signals
 
     if args.resume and args.force:
         raise FluxpilotError("--resume and --force exclude each other")
@@ -165,40 +265,57 @@ def cmd_train(args) -> int:
         if args.reward is None:
             raise FluxpilotError("--reward is required (crps, kl, entropy or kl-step)")
         args.out = f"runs/{args.reward}-seed{0 if args.seed is None else args.seed}"
-    folder = RunFolder(args.out)
-    if args.resume:
-        if args.scenario is not None:
-            raise FluxpilotError("--scenario cannot change on --resume; the run's own "
-                                 "scenario.toml is used")
-        if not (folder.file("checkpoint.npz")).exists() and folder.file("q_table.npz").exists():
-            print(f"{folder.path}: training is already complete; nothing to resume")
-            return 0
-        state, base = folder.read_checkpoint()
-        config = _train_config(args, base)
-        if config.episodes < state.episodes_done:
-            raise FluxpilotError(f"--episodes {config.episodes} is below the "
-                                 f"{state.episodes_done} episodes already trained")
-        scenario = load_scenario(folder.file("scenario.toml"))
-    else:
+    if args.out == "-":
+        raise FluxpilotError("--out -: a run folder cannot go to standard output; give a "
+                             "folder path")
+    if args.resume and args.scenario is not None:
+        raise FluxpilotError("--scenario cannot change on --resume; the run's own "
+                             "scenario.toml is used")
+    scenario = config = None
+    if not args.resume:
         if args.reward is None:
             raise FluxpilotError("--reward is required (crps, kl, entropy or kl-step)")
         scenario = load_scenario(args.scenario)
         config = _train_config(args)
-        folder.prepare(force=args.force)
-        state = None
+        require_memory(training_bytes(scenario, config.episodes, config.batch),
+                       f"training {config.episodes:,} episodes on a {scenario.grid.nx} x "
+                       f"{scenario.grid.ny} grid with {scenario.flight.observations} "
+                       "observations per flight")
+    folder = RunFolder(args.out)
     command_line = "fluxpilot " + " ".join(sys.argv[1:]) if sys.argv else ""
-    done0 = 0 if state is None else state.episodes_done
-    bar = Progress(config.episodes, desc=f"train {config.reward}", unit="ep", start=done0,
-                   enabled=not args.quiet)
-    try:
-        state, info = run_training(folder, scenario, config, state, progress=bar,
-                                   checkpoint_every=args.checkpoint_every, command=command_line)
-    except TrainingInterrupted as exc:
-        print(f"interrupted after {exc.state.episodes_done:,} episodes; checkpoint saved. "
-              f"Continue with: fluxpilot train --resume --out {folder.path}", file=sys.stderr)
-        return 130
+    # SIGINT/SIGTERM from here on only ask the training to stop after its current batch
+    with stop_on_signals(StopRequest()) as stop, folder.lock():
+        start = open_training(folder, scenario=scenario, config=config, resume=args.resume,
+                              force=args.force, merge=lambda base: _train_config(args, base))
+        if start.note:
+            print(start.note, file=sys.stdout if start.complete else sys.stderr)
+        if start.complete:
+            return 0
+        scenario, config, state = start.scenario, start.config, start.state
+        if args.resume:
+            require_memory(training_bytes(scenario, config.episodes, config.batch),
+                           f"training {config.episodes:,} episodes")
+        done0 = 0 if state is None else state.episodes_done
+        bar = Progress(config.episodes, desc=f"train {config.reward}", unit="ep", start=done0,
+                       enabled=not args.quiet)
+        try:
+            state, info = run_training(folder, scenario, config, state, progress=bar,
+                                       checkpoint_every=args.checkpoint_every,
+                                       command=command_line, run_id=start.run_id, stop=stop)
+        except TrainingInterrupted as exc:
+            why = f"stopped by {stop.name}" if stop else "interrupted"
+            print(f"fluxpilot train: {why} after {exc.state.episodes_done:,} episodes; "
+                  f"checkpoint saved. Continue with: fluxpilot train --resume --out "
+                  f"{folder.path}", file=sys.stderr)
+            return stop.exit_status or 130
     paths = info["greedy_paths"]
-    eps_s = info["episodes_per_s"]
+    eps_s = info["episodes_per_s"] or 0.0
+    if getattr(args, "json", False):
+        print_json({"run": str(folder.path), "status": info["status"], "reward": config.reward,
+                    "episodes": state.episodes_done, "wall_time_s": info["wall_time_s"],
+                    "episodes_per_s": info["episodes_per_s"], "peak_rss_mb": info["peak_rss_mb"],
+                    "greedy_paths": paths})
+        return 0
     print(f"trained {config.reward!r}: {state.episodes_done:,} episodes in "
           f"{format_duration(state.wall_time_s)} ({eps_s:,.0f} episodes/s, measured); "
           f"peak memory {info['peak_rss_mb']:.0f} MiB -> {Path(folder.path)}")
@@ -217,10 +334,13 @@ def cmd_policy(args) -> int:
     cells = policy_path(resolved, start, args.seed)
     actions = action_names(cells)
     what = "path" if policy.deterministic else "one sampled path"
+    check_plot(args)
+    _warn_off_plume(args, resolved, cells, f"from {args.start} {start}")
     if args.plot:
         from fluxpilot.viz.figures import path_figure, save_figure
+        title = resolved.run.title if resolved.run is not None else policy.name
         save_figure(path_figure(s, {f"{args.start} {start}": cells},
-                                title=f"{what} of {policy.name}", footprint=resolved.footprint),
+                                title=f"{what} of {title}", footprint=resolved.footprint),
                     args.plot, force=args.force)
     if args.json:
         out = {"policy": policy.name, "start": list(start), "deterministic": policy.deterministic,
@@ -228,7 +348,7 @@ def cmd_policy(args) -> int:
         if resolved.run is not None:
             out.update(run=str(resolved.run.path), agent=resolved.run.agent,
                        reward=getattr(resolved.run.config, "reward", None))
-        print(json.dumps(out))
+        print_json(out)
         return 0
     flux = s.evaluation.flux
     field = resolved.footprint.field(flux)
@@ -245,7 +365,9 @@ def cmd_policy(args) -> int:
 def cmd_evaluate(args) -> int:
     from fluxpilot.config.scenario import resolve_start
     from fluxpilot.env.dynamics import SamplingDynamics
+    from fluxpilot.experiments.budget import evaluation_batch, evaluation_bytes, require_memory
     from fluxpilot.experiments.evaluation import evaluate
+    from fluxpilot.experiments.progress import Progress, ReportingPolicy
 
     resolved = resolve_policy_arg(args.policy, args.scenario)
     s = resolved.scenario
@@ -253,18 +375,30 @@ def cmd_evaluate(args) -> int:
     start_name = args.start if args.start in s.starts else None
     flights = s.evaluation.flights if args.flights is None else args.flights
     flux = s.evaluation.flux if args.flux is None else args.flux
+    require_memory(evaluation_bytes(s, flights), f"evaluating {flights:,} flights of "
+                   f"{s.assimilation.members:,} members")
     dyn = SamplingDynamics(s, reward=None, footprint=resolved.footprint)
-    res = evaluate(resolved.policy, dyn, start, flights=flights, flux=flux,
+    batch = evaluation_batch(s)
+    policy, steps = resolved.policy, -(-flights // batch) * (dyn.horizon - 1)
+    # a bar on stderr when the work is long (about 1e9 member-observations: ~10 s and more)
+    long = flights * s.assimilation.members * dyn.horizon >= 10**9
+    bar = Progress(steps, desc="evaluate", unit="steps", enabled=long and not args.quiet)
+    if long:
+        policy = ReportingPolicy(policy, bar)
+    fixed = s.evaluation.source_cells
+    res = evaluate(policy, dyn, start, flights=flights, flux=flux,
                    rng=np.random.default_rng(args.seed), start_name=start_name,
-                   exact=args.exact)
+                   exact=args.exact, batch=batch, source=None if fixed is None else fixed[0])
+    bar.close()
     for w in res.warnings():
-        print(f"fluxpilot evaluate: warning: {w}", file=sys.stderr)
+        warn(args, w)
     if args.json:
-        print(json.dumps(res.to_dict()))
+        print_json(res.to_dict())
         return 0
     c = res.crps_summary
+    truth = ("drawn from the prior" if flux == "prior" else f"{flux:g} mg m^-2 s^-1")
     print(f"policy {res.policy} from {args.start} {start}: {flights} flights, true flux "
-          f"{flux:g} mg m^-2 s^-1, scenario {s.name}")
+          f"{truth}, scenario {s.name}")
     print(f"  final CRPS  {c['mean']:.3f} +- {c['sem']:.3f} (sem)  std {c['std']:.3f} "
           "mg m^-2 s^-1")
     print(f"  final RMSE  {res.final_rmse.mean():.3f} mg m^-2 s^-1 (ensemble members vs truth)")
@@ -272,6 +406,12 @@ def cmd_evaluate(args) -> int:
         e = res.exact_crps
         print(f"  exact posterior CRPS  {e.mean():.3f} +- {e.std(ddof=1) / np.sqrt(e.size):.3f} "
               f"(sem) mg m^-2 s^-1; ES-MDA / exact = {c['mean'] / e.mean():.3f}")
+    if not s.source.known:
+        for m, label in (("p_true_cell", "P(true cell)"), ("map_correct", "MAP cell right"),
+                         ("location_error_m", "location error m"),
+                         ("coverage_90", "90% interval covers")):
+            v = res.final[m]
+            print(f"  {label:20} {v.mean():.3f} +- {v.std(ddof=1) / np.sqrt(v.size):.3f} (sem)")
     print("  mean CRPS after each observation:")
     print("    " + " ".join(f"{v:.2f}" for v in res.crps_by_step))
     if res.path is not None:
@@ -285,22 +425,33 @@ def cmd_evaluate(args) -> int:
 def cmd_reproduce(args) -> int:
     from pathlib import Path
 
+    from fluxpilot.agents.qlearning import QLearningConfig, TrainingInterrupted
     from fluxpilot.experiments.progress import format_duration
-    from fluxpilot.experiments.vanhove2023 import ReproduceSettings, reproduce
+    from fluxpilot.experiments.signals import StopRequest
+    from fluxpilot.experiments.vanhove2023 import (ReproduceSettings, ReproductionStopped,
+                                                   reproduce)
 
-    from fluxpilot.agents.qlearning import TrainingInterrupted
-
-    from fluxpilot.agents.qlearning import QLearningConfig
-
+    if args.out == "-":
+        raise FluxpilotError("--out -: a report folder cannot go to standard output; give a "
+                             "folder path")
     settings = (ReproduceSettings.quick(args.seed) if args.quick
                 else ReproduceSettings(QLearningConfig(seed=args.seed)))
     out = Path(args.out)
+    stop = StopRequest()
     try:
-        data = reproduce(out, settings=settings, force=args.force, show_progress=not args.quiet)
-    except TrainingInterrupted as exc:
-        print(f"interrupted during training after {exc.state.episodes_done:,} episodes; no "
-              f"report was written (the runs so far are in {out}/runs)", file=sys.stderr)
-        return 130
+        data = reproduce(out, settings=settings, force=args.force, show_progress=not args.quiet,
+                         stop=stop)
+    except (TrainingInterrupted, ReproductionStopped) as exc:
+        what = (f"during training after {exc.state.episodes_done:,} episodes (checkpoint saved)"
+                if isinstance(exc, TrainingInterrupted) else f"during {exc.stage}")
+        print(f"fluxpilot reproduce: {'stopped by ' + stop.name if stop else 'interrupted'} "
+              f"{what}; no report was written. Run the same command again to continue: the "
+              f"finished trainings in {out}/runs are kept", file=sys.stderr)
+        return stop.exit_status or 130
+    if args.json:
+        print_json({"report": str(out / "report.md"), "timings_s": data["timings_s"],
+                    "settings": data["settings"], "rows": data["rows"]})
+        return 0
     print(f"reproduction written to {out}/report.md in {format_duration(data['timings_s']['total'])}"
           f" ({data['timings_s']['total']:.0f} s)")
     print(f"{'policy':>11} " + " ".join(f"{s:>16}" for s in ("upwind", "downwind", "crosswind")))
@@ -333,6 +484,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("scenario", help="print the fully resolved scenario as TOML")
     _add_scenario(p)
+    p.add_argument("--list", action="store_true", help="list the built-in scenarios by name")
+    p.add_argument("--json", action="store_true", help="print it as one JSON object instead")
 
     from fluxpilot.agents import POLICIES
     from fluxpilot.agents.qlearning import DEFAULT_FINAL_EPSILON
@@ -358,6 +511,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint-every", type=_positive_int, default=100_000, metavar="N",
                    help="episodes between checkpoints (default 100,000)")
     p.add_argument("--quiet", action="store_true", help="no progress output")
+    p.add_argument("--json", action="store_true",
+                   help="print the result (run folder, episodes, timings, greedy paths) as JSON")
 
     policy_help = ("a run folder written by `fluxpilot train`, path:FILE (a plan or cells "
                    "x,y;x,y;...), or a baseline: " + ", ".join(POLICIES))
@@ -384,13 +539,16 @@ def build_parser() -> argparse.ArgumentParser:
     _add_scenario(p)
     p.add_argument("--flights", type=_positive_int, default=None,
                    help="simulated flights (default 5000)")
-    p.add_argument("--flux", type=_positive_float, default=None,
-                   help="true flux in mg m^-2 s^-1 (default 250)")
+    p.add_argument("--flux", type=flux_or_prior, default=None,
+                   help="true flux in mg m^-2 s^-1, or prior: drawn from the prior per flight "
+                   "(default: the scenario's evaluation.flux, 250 in the paper)")
     p.add_argument("--seed", type=_seed, default=0, help="random seed (default 0)")
     p.add_argument("--exact", action="store_true",
                    help="also score each flight's exact posterior (quadrature), the referee of "
                    "the ensemble")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.add_argument("--quiet", action="store_true",
+                   help="no progress output (shown for long evaluations)")
 
     p = sub.add_parser("reproduce", help="reproduce the paper's table and figures",
                        description="Train the three rewards at the paper's settings, evaluate "
@@ -401,26 +559,56 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true",
                    help="small budget (100k episodes, 500 flights): under a minute, a first look")
     p.add_argument("--seed", type=_seed, default=0, help="random seed (default 0)")
-    p.add_argument("--force", action="store_true", help="overwrite an existing report folder")
+    p.add_argument("--force", action="store_true",
+                   help="start over in an existing report folder (by default a folder of an "
+                   "unfinished reproduction is continued: its finished trainings are kept)")
     p.add_argument("--quiet", action="store_true", help="no progress output")
+    p.add_argument("--json", action="store_true",
+                   help="print the table (every policy and start) as JSON")
     for name in COMMAND_MODULES:
         importlib.import_module(name).add_commands(sub, command)
+    for p in sub.choices.values():  # every command: warnings can fail it
+        p.add_argument("--strict", action="store_true",
+                       help="exit with status 3 when the command printed a warning")
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of the ``fluxpilot`` console script; returns the exit status."""
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    """Entry point of the ``fluxpilot`` console script; returns the exit status.
+
+    0 success, 2 a refusal (one line on stderr: bad input, a file that cannot be used, work
+    that would not fit in memory), 3 warnings under ``--strict``, 130/143 stopped by
+    SIGINT/SIGTERM. Warnings, also numpy's and matplotlib's, go to stderr.
+    """
+    command = "?"
     try:
-        return COMMANDS[args.command](args)
+        parser = build_parser()
+        args = parser.parse_args(argv)
+        command = args.command
+        args._warnings = []
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("default")
+            try:
+                status = COMMANDS[command](args)
+            finally:
+                for text in dict.fromkeys(f"{w.message} ({w.category.__name__})"
+                                          for w in caught):
+                    warn(args, text)
+        if status == 0 and args._warnings and getattr(args, "strict", False):
+            print(f"fluxpilot {command}: {len(args._warnings)} warning(s) under --strict: exit "
+                  "status 3", file=sys.stderr)
+            return 3
+        return status
     except FluxpilotError as exc:
-        print(f"fluxpilot {args.command}: error: {exc}", file=sys.stderr)
+        text = " ".join(str(exc).split())
+        print(f"fluxpilot {command}: error: {text[:2000]}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(f"fluxpilot {args.command}: interrupted", file=sys.stderr)
+        print(f"fluxpilot {command}: interrupted", file=sys.stderr)
         return 130
-    except BrokenPipeError:  # e.g. piped into `head`
+    except BrokenPipeError:  # e.g. piped into `head`: stop quietly, also at exit's flush
+        with contextlib.suppress(OSError, ValueError):
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
 
 

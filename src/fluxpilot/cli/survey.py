@@ -67,25 +67,40 @@ def _read_log(args, s):
 # -- simulate ------------------------------------------------------------------------------
 
 def cmd_simulate(args) -> int:
-    from fluxpilot.cli.main import policy_path, resolve_policy_arg
+    from fluxpilot.cli.main import policy_path, print_json, resolve_policy_arg
     from fluxpilot.config.scenario import resolve_start
+    from fluxpilot.experiments.budget import log_bytes, require_memory
     from fluxpilot.files import check_writable
-    from fluxpilot.survey.logs import write_log
+    from fluxpilot.survey.logs import format_log, write_log
     from fluxpilot.survey.simulate import simulate_log
 
     resolved = resolve_policy_arg(args.policy, args.scenario)
     s, policy = resolved.scenario, resolved.policy
     start = resolve_start(s, args.start)
-    check_writable(args.out, force=args.force)
+    to_stdout = args.out == "-"
+    if not to_stdout:
+        check_writable(args.out, force=args.force)
+    require_memory(log_bytes(s, s.flight.observations), f"a log of {s.flight.observations:,} "
+                   f"locations x {s.sensor.samples_per_observation:,} readings")
     cells = policy_path(resolved, start, args.seed)
     log = simulate_log(cells, s, resolved.footprint, flux=args.flux,
                        rng=np.random.default_rng(args.seed))
-    write_log(args.out, log, force=args.force)
+    if to_stdout:
+        sys.stdout.write(format_log(log))
+    else:
+        write_log(args.out, log, force=args.force)
     sensor = s.sensor
-    print(f"simulated {policy.name} from {args.start} {start} over scenario {s.name} at a true "
-          f"flux of {args.flux:g} mg m^-2 s^-1 (seed {args.seed}): {len(cells)} locations x "
-          f"{sensor.samples_per_observation} readings at {1 / sensor.sample_interval_s:g} Hz = "
-          f"{len(log)} readings -> {args.out}")
+    summary = (f"simulated {policy.name} from {args.start} {start} over scenario {s.name} at a "
+               f"true flux of {args.flux:g} mg m^-2 s^-1 (seed {args.seed}): {len(cells)} "
+               f"locations x {sensor.samples_per_observation} readings at "
+               f"{1 / sensor.sample_interval_s:g} Hz = {len(log)} readings -> {args.out}")
+    if args.json and not to_stdout:
+        print_json({"out": args.out, "policy": policy.name, "start": list(start),
+                    "scenario": s.name, "flux": args.flux, "seed": args.seed,
+                    "locations": len(cells), "readings": len(log),
+                    "path": [list(c) for c in cells]})
+    else:  # with --out -, stdout holds the log itself
+        print(summary, file=sys.stderr if to_stdout else sys.stdout)
     return 0
 
 
@@ -101,7 +116,8 @@ def _infer_json(args, s, obs, res) -> dict:
             "enkf": res.enkf.as_dict(t), "exact": res.exact.as_dict(t),
             "prior": res.prior.as_dict(t), "crossed_plume": res.crossed_plume,
             "constrained": res.constrained, "model_fits": res.model_fits,
-            "chi_square": res.chi_square, "warnings": list(res.warnings)}
+            "chi_square": res.chi_square, "warnings": list(res.warnings),
+            "plot": getattr(args, "plot", None)}
 
 
 def _infer_text(args, s, res) -> str:
@@ -120,44 +136,54 @@ def _infer_text(args, s, res) -> str:
                          f"{_num(summary.mean * f):>11}   {_num(summary.lower * f)} to "
                          f"{_num(summary.upper * f)}")
             label = ""
-    lines += [f"warning: {w}" for w in res.warnings]
-    return "\n".join(lines)
+    return "\n".join(lines)  # the warnings go to stderr (cmd_infer)
 
 
 def cmd_infer(args) -> int:
+    from fluxpilot.cli.main import check_plot, print_json, warn
     from fluxpilot.config.toml import load_scenario
-    from fluxpilot.files import check_writable
+    from fluxpilot.errors import FluxpilotError
     from fluxpilot.model.footprint import build_footprint
     from fluxpilot.survey.infer import infer_flux
     from fluxpilot.survey.logs import group_readings
 
     s = _with_site(args, load_scenario(args.scenario))
-    if args.plot:
-        check_writable(args.plot, force=args.force)
+    check_plot(args)
     log = _read_log(args, s)
     footprint = build_footprint(s)
     obs = group_readings(log, s, footprint)
     res = infer_flux(obs, s, rng=np.random.default_rng(INFER_SEED), sequential=args.sequential)
-    if args.plot:
+    plot_error = None
+    if args.plot:  # a figure that cannot be written must not cost the result
         from fluxpilot.viz.figures import save_figure
         from fluxpilot.viz.survey import inference_figure
-        save_figure(inference_figure(s, obs, res, footprint=footprint), args.plot,
-                    force=args.force)
+        try:
+            save_figure(inference_figure(s, obs, res, footprint=footprint), args.plot,
+                        force=args.force)
+        except FluxpilotError as exc:
+            plot_error = exc
+    for w in res.warnings:
+        warn(args, w)
     if args.json:
-        print(json.dumps(_infer_json(args, s, obs, res)))
-        return 0
-    print(_infer_text(args, s, res))
-    if args.plot:
-        print(f"wrote {args.plot}")
+        out = _infer_json(args, s, obs, res)
+        out["plot"] = None if plot_error or not args.plot else args.plot
+        print_json(out)
+    else:
+        print(_infer_text(args, s, res))
+        if args.plot and plot_error is None:
+            print(f"wrote {args.plot}")
+    sys.stdout.flush()
+    if plot_error is not None:
+        raise plot_error  # the result is printed; the command still fails (exit status 2)
     return 0
 
 
 # -- plan ----------------------------------------------------------------------------------
 
 def cmd_plan(args) -> int:
-    from fluxpilot.cli.main import policy_path, resolve_policy_arg
+    from fluxpilot.cli.main import _warn_off_plume, policy_path, print_json, resolve_policy_arg
     from fluxpilot.config.scenario import resolve_start
-    from fluxpilot.errors import ScenarioError
+    from fluxpilot.errors import FluxpilotError, ScenarioError
     from fluxpilot.files import check_writable, write_text
     from fluxpilot.survey.missions import plan_kml, plan_qgc
     from fluxpilot.survey.plans import flight_plan, format_plan_csv, plan_geojson
@@ -173,9 +199,15 @@ def cmd_plan(args) -> int:
                             "--origin LAT,LON (the grid's (0, 0) corner), use a scenario that "
                             "has [site] origin_lat_deg and origin_lon_deg, or --format csv "
                             "(metres)")
+    if args.out == "-":
+        args.out = None  # standard output, as without --out
+    if args.json and not args.out:
+        raise FluxpilotError("--json prints a summary of the plan written with --out FILE; "
+                             "without --out the plan itself goes to standard output")
     if args.out:
         check_writable(args.out, force=args.force)
     cells = policy_path(resolved, start)
+    _warn_off_plume(args, resolved, cells, f"from {args.start} {start}")
     plan = flight_plan(cells, s, rotation_deg=args.rotation_deg)
     if args.format == "qgc":
         text = json.dumps(plan_qgc(plan, s, rotation_deg=args.rotation_deg,
@@ -207,6 +239,12 @@ def cmd_plan(args) -> int:
         return 0
     write_text(args.out, text, force=args.force)
     total = plan.arrival_s[-1] + plan.hover_s[-1]
+    if args.json:
+        print_json({"out": args.out, "format": args.format, "policy": policy.name,
+                    "start": list(start), "waypoints": len(plan),
+                    "observations": int(plan.observations.sum()), "duration_s": float(total),
+                    "path": [list(c) for c in cells]})
+        return 0
     print(f"flight plan of {args.policy} from {args.start} {start}: {len(plan)} waypoints, "
           f"{int(plan.observations.sum())} observations, {total / 60:.1f} min -> {args.out}")
     if turned:
@@ -217,25 +255,29 @@ def cmd_plan(args) -> int:
 # -- next ----------------------------------------------------------------------------------
 
 def cmd_next(args) -> int:
-    from fluxpilot.cli.main import resolve_policy_arg
+    from fluxpilot.cli.main import _warn_off_plume, policy_path, print_json, resolve_policy_arg
     from fluxpilot.survey.logs import group_readings
     from fluxpilot.survey.plans import next_step
 
     resolved = resolve_policy_arg(args.policy, args.scenario)
     s = _with_site(args, resolved.scenario)
     obs = group_readings(_read_log(args, s), s, resolved.footprint)
+    if len(obs):
+        first = (int(obs.cell[0][0]), int(obs.cell[0][1]))
+        _warn_off_plume(args, resolved, np.concatenate([obs.cell, policy_path(resolved, first)]),
+                        f"from the flight's first cell {first}")
     st = next_step(resolved.policy, obs, s, rng=np.random.default_rng(INFER_SEED),
                    rotation_deg=args.rotation_deg)
     per = s.sensor.samples_per_observation
     if args.json:
-        print(json.dumps({
+        print_json({
             "log": args.log, "policy": resolved.policy.name, "readings": int(obs.readings.sum()),
             "observations": st.observations, "budget": st.budget, "cell": list(st.cell),
             "readings_missing": st.readings_missing,
             "wait_s": st.readings_missing * s.sensor.sample_interval_s, "done": st.done,
             "action": st.action, "next_cell": None if st.next_cell is None else list(st.next_cell),
             "x_m": st.x_m, "y_m": st.y_m, "z_m": st.z_m, "lon": st.lon, "lat": st.lat,
-            "transit_s": st.transit_s, "hover_s": st.hover_s}))
+            "transit_s": st.transit_s, "hover_s": st.hover_s})
         return 0
     print(f"{args.log}: {int(obs.readings.sum())} readings, {st.observations} of {st.budget} "
           f"observations so far; the drone is at cell {_cell(st.cell)}")
@@ -284,24 +326,29 @@ def add_commands(sub, command) -> None:
     p.add_argument("--flux", type=_positive_float, required=True, metavar="F",
                    help="true source flux in mg m^-2 s^-1")
     p.add_argument("--seed", type=_seed, default=0, metavar="S", help="random seed (default 0)")
-    p.add_argument("--out", required=True, metavar="LOG.csv", help="flight log to write")
+    p.add_argument("--out", required=True, metavar="LOG.csv",
+                   help="flight log to write (- for standard output)")
     p.add_argument("--force", action="store_true", help="overwrite an existing output file")
     p.add_argument("--scenario", metavar="FILE.toml", default=None, help=scenario_help)
+    p.add_argument("--json", action="store_true",
+                   help="print what was simulated (path, readings) as JSON")
     command("simulate")(cmd_simulate)
 
     p = sub.add_parser("infer", help="estimate the source flux from a flight log",
                        description="Assimilate a flight log (whole-flight ES-MDA, and the exact "
-                       "posterior beside it) and print the posterior median, mean and 90%% "
+                       "posterior beside it) and print the posterior median, mean and 90% "
                        "credible interval of the source cell's flux in mg m^-2 s^-1 and in t "
                        "per year.")
-    p.add_argument("log", metavar="LOG.csv", help="flight log (see the README's Field use)")
+    p.add_argument("log", metavar="LOG.csv",
+                   help="flight log (see the README's Field use); - reads standard input")
     p.add_argument("--scenario", metavar="FILE.toml", default=None, help=scenario_help)
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.add_argument("--sequential", action="store_true",
                    help="ES-MDA one observation at a time in flight order (the paper's scheme; "
                    "matches the exact posterior's width) instead of all at once")
     p.add_argument("--plot", metavar="FILE.png",
-                   help="draw prior vs posterior and the flight over the field")
+                   help="draw prior vs posterior and the flight over the field (.png, .pdf or "
+                   ".svg); the result is printed even when the figure cannot be written")
     p.add_argument("--force", action="store_true", help="overwrite an existing output file")
     _add_log_options(p)
     _add_site_options(p)
@@ -317,7 +364,10 @@ def add_commands(sub, command) -> None:
     p.add_argument("--format", choices=("csv", "geojson", "qgc", "kml"), default="csv",
                    help="csv (default), geojson, qgc (a QGroundControl .plan mission) or kml "
                    "(Google Earth); all but csv need a site origin")
-    p.add_argument("--out", metavar="FILE", default=None, help="write here (default: stdout)")
+    p.add_argument("--out", metavar="FILE", default=None,
+                   help="write here (default, or -: standard output)")
+    p.add_argument("--json", action="store_true",
+                   help="with --out, print a summary of the plan (waypoints, duration) as JSON")
     p.add_argument("--force", action="store_true", help="overwrite an existing output file")
     _add_site_options(p)
     p.add_argument("--home-amsl-m", type=_amsl_m, default=0.0, metavar="M",
@@ -330,7 +380,8 @@ def add_commands(sub, command) -> None:
                        "observations so far and the belief they give), print the next waypoint "
                        "of POLICY.")
     p.add_argument("policy", metavar="POLICY", help=policy_help)
-    p.add_argument("--log", required=True, metavar="LOG.csv", help="the flight's log so far")
+    p.add_argument("--log", required=True, metavar="LOG.csv",
+                   help="the flight's log so far (- reads standard input)")
     p.add_argument("--scenario", metavar="FILE.toml", default=None, help=scenario_help)
     p.add_argument("--json", action="store_true", help="print the next waypoint as JSON")
     _add_log_options(p)

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import os
+import shutil
 import sys
 import time
 from typing import TextIO
 
-__all__ = ["Progress", "format_duration"]
+__all__ = ["Progress", "ReportingPolicy", "format_duration"]
 
 
 def format_duration(seconds: float) -> str:
@@ -22,8 +24,11 @@ def format_duration(seconds: float) -> str:
 class Progress:
     """Report progress of ``total`` units of work on ``stream`` (stderr by default).
 
-    On a terminal, a bar redrawn at most every 0.2 s with count, rate and ETA; off a terminal
-    (CI, logs), one line every ``interval`` seconds and at the end. Extra fields (epsilon, mean
+    On a terminal, a bar redrawn at most every 0.2 s with count, rate and ETA, never wider
+    than the terminal (``shutil.get_terminal_size``: the bar shrinks, then the extra fields
+    go, so that a narrow window never wraps it into a cascade); off a terminal (CI, logs) or
+    on one with ``TERM=dumb`` (no cursor control), one plain line every ``interval`` seconds
+    and at the end. Extra fields (epsilon, mean
     reward, ...) are passed to :meth:`update` as keywords and printed as ``key value``.
     """
 
@@ -34,7 +39,12 @@ class Progress:
         self.unit = unit
         self.stream = sys.stderr if stream is None else stream
         self.enabled = enabled
-        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
+        try:
+            self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
+        except (OSError, ValueError):  # a closed stream
+            self.tty = False
+        if os.environ.get("TERM", "") == "dumb":
+            self.tty = False
         self.interval = interval if interval is not None else (0.2 if self.tty else 5.0)
         self.start_count = int(start)
         self.t0 = time.perf_counter()
@@ -54,11 +64,23 @@ class Progress:
         counts = f"{self.done:,}/{self.total:,} {self.unit}"
         timing = f"{rate:,.0f} {self.unit}/s  ETA {format_duration(eta)}"
         if self.tty:
-            width = 24
-            fill = int(width * self.done / self.total)
-            bar = "#" * fill + "-" * (width - fill)
-            return f"\r{self.desc} |{bar}| {pct:5.1f}% {counts}  {timing}{extra}\x1b[K"
+            return "\r" + self._fit(pct, counts, timing, extra) + "\x1b[K"
         return f"{self.desc}: {counts} ({pct:.0f}%), {timing}{extra}\n"
+
+    def _fit(self, pct: float, counts: str, timing: str, extra: str) -> str:
+        """The bar's line in at most the terminal's width - 1 columns: the bar shrinks (to 8)
+        or goes before the timing, and the timing before the count."""
+        columns = shutil.get_terminal_size((80, 24)).columns - 1
+        tails = (f" {pct:5.1f}% {counts}  {timing}{extra}", f" {pct:5.1f}% {counts}  {timing}",
+                 f" {pct:5.1f}% {counts}", f" {pct:5.1f}%")
+        for tail in tails:
+            width = min(24, columns - len(self.desc) - len(tail) - 3)
+            if width >= 8:
+                fill = int(width * self.done / self.total)
+                return f"{self.desc} |{'#' * fill}{'-' * (width - fill)}|{tail}"
+            if len(self.desc) + len(tail) <= columns:
+                return f"{self.desc}{tail}"
+        return f"{self.desc}{tails[-1]}"[:max(columns, 1)]
 
     def update(self, done: int, **fields) -> None:
         """Record that ``done`` units are complete (absolute count) and maybe print."""
@@ -82,3 +104,29 @@ class Progress:
         if message:
             self.stream.write(message + "\n")
         self.stream.flush()
+
+
+class ReportingPolicy:
+    """A policy that advances a :class:`Progress` by one step each time it acts.
+
+    Evaluation steps every batch of flights through ``act`` once per observation, so a bar
+    of ``ceil(flights / batch) * (observations - 1)`` steps follows a long evaluation without
+    a hook inside it. Everything else is the wrapped policy's.
+    """
+
+    def __init__(self, policy, progress: Progress):
+        self._policy = policy
+        self._progress = progress
+        self._steps = 0
+
+    def __getattr__(self, name):
+        return getattr(self._policy, name)
+
+    def reset(self, starts, mask=None):
+        return self._policy.reset(starts, mask)
+
+    def act(self, observation, action_mask, rng):
+        actions = self._policy.act(observation, action_mask, rng)
+        self._steps += 1
+        self._progress.update(self._steps)
+        return actions

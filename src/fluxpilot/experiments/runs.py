@@ -2,8 +2,9 @@
 
 A run folder holds::
 
-    scenario.toml        the fully resolved scenario
-    run.json             agent kind, reward, seed, hyperparameters, versions, timings, status
+    scenario.toml        the fully resolved scenario (its first lines name the run's id)
+    run.json             agent kind, reward, seed, hyperparameters, versions, timings, status,
+                         the run's id and the SHA-256 of the folder's other files
     q_table.npz          q: (nx, ny, T, 5) float64, NaN for moves off the grid (qlearning)
     learning_curve.npz   returns: (episodes,) float64, the sum of rewards of every episode
     checkpoint.npz       the latest resumable state (table, returns, RNG state) while training
@@ -12,39 +13,71 @@ A run folder holds::
 it through :data:`AGENT_KINDS`, so a new kind of agent is one more entry. A folder written
 before the field existed (fluxpilot 0.1, ``format`` 1) is a Q-learning run.
 
-Every file is written atomically; arrays are read with ``allow_pickle=False``.
+Integrity. Every file is written atomically (a killed process leaves the previous version
+or a stray ``.NAME.*`` temporary file, never half a file); arrays are read with
+``allow_pickle=False``. ``run.json`` records the SHA-256 of ``scenario.toml`` and, once
+complete, of the two array files, and the checkpoint names the run's id and the SHA-256 of
+its ``scenario.toml``: loading refuses a folder whose files do not belong together (edited
+by hand, or mixed from two trainings). Every array read from a folder is checked for shape,
+dtype and finite values against the run's own scenario before any compiled kernel sees it
+(:func:`~fluxpilot.agents.qlearning.q_table_problem`); a table with a non-finite value is
+never written.
+
+Life cycle. ``status`` in run.json is ``running`` while training (also after a SIGKILL),
+``interrupted`` after SIGINT/SIGTERM (with a checkpoint), ``failed`` after an error, and
+``complete``. A folder that is not complete can always be continued with ``--resume`` (from
+its checkpoint, or from episode 0 with its recorded settings when it has none) or taken over
+by a plain rerun (:meth:`RunFolder.inspect`, :meth:`RunFolder.prepare`). While a process
+trains into a folder it holds the folder's lock (:func:`fluxpilot.files.folder_lock`), so two
+runs never mix their files.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
+import math
 import platform
+import re
 import resource
 import sys
-from dataclasses import asdict, dataclass
+import uuid
+from dataclasses import asdict, dataclass, field
 from datetime import datetime, timezone
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 
 from fluxpilot.agents.base import Policy
-from fluxpilot.agents.qlearning import (QLearningConfig, QTablePolicy, TrainingInterrupted,
-                                        TrainingState, greedy_path, train)
+from fluxpilot.agents.qlearning import (QLearningConfig, QTablePolicy, TrainingDiverged,
+                                        TrainingInterrupted, TrainingState, greedy_path,
+                                        q_table_problem, train)
 from fluxpilot.config.scenario import Scenario
 from fluxpilot.config.toml import load_scenario, scenario_to_toml
-from fluxpilot.errors import InputFileError, ScenarioError
+from fluxpilot.errors import FluxpilotError, InputFileError, ScenarioError, quote
 from fluxpilot.experiments.progress import Progress
-from fluxpilot.files import OutputExistsError, load_npz, read_json, write_json, write_npz, write_text
+from fluxpilot.experiments.signals import StopRequest, stop_on_signals
+from fluxpilot.files import (OutputExistsError, folder_lock, load_npz, read_json, sha256_file,
+                             write_json, write_npz, write_text)
 from fluxpilot.model.footprint import Footprint
 
-__all__ = ["AGENT_KINDS", "AgentKind", "Run", "RunFolder", "load_run", "peak_rss_mb",
-           "run_training", "utc_now", "versions"]
+__all__ = ["AGENT_KINDS", "REWARD_TITLES", "AgentKind", "FolderContents", "Run", "RunFolder",
+           "TrainingStart", "load_run", "open_training", "peak_rss_mb", "run_training",
+           "utc_now", "versions"]
 
-RUN_FORMAT = 2
-"""2: run.json names its agent kind. 1 (fluxpilot 0.1): Q-learning runs without the field."""
+RUN_FORMAT = 3
+"""3: run.json holds the run's id and its files' SHA-256. 2: run.json names its agent kind.
+1 (fluxpilot 0.1): Q-learning runs without the field."""
 _BIT_GENERATORS = ("PCG64", "PCG64DXSM", "Philox", "SFC64", "MT19937")
 _FILES = ("scenario.toml", "run.json", "q_table.npz", "learning_curve.npz", "checkpoint.npz")
+_STRAY = re.compile(r"^\.(?:" + "|".join(re.escape(f) for f in _FILES) +
+                    r"|fluxpilot-probe)\..*$")
+"""Temporary files of an atomic write that a killed process can leave behind."""
+REWARD_TITLES = {"crps": "r = -CRPS", "kl": "r = D_KL", "entropy": "r = -H",
+                 "kl-step": "r = D_KL per step"}
+"""The paper's names of the rewards, for legends and titles."""
 
 
 def versions() -> dict[str, str]:
@@ -68,11 +101,99 @@ def utc_now() -> str:
     return datetime.now(timezone.utc).isoformat(timespec="seconds")
 
 
-def _config_from(data: dict, where: str) -> QLearningConfig:
+def _config_from(data, where: str) -> QLearningConfig:
+    if not isinstance(data, dict):
+        raise InputFileError(f"{where}: invalid training configuration (expected a table, "
+                             f"got {quote(data)})")
     try:
-        return QLearningConfig(**data)
-    except (TypeError, ValueError) as exc:
-        raise InputFileError(f"{where}: invalid training configuration ({exc})") from None
+        config = QLearningConfig(**data)
+        _check_config(config)
+        return config
+    except (TypeError, ValueError, OverflowError, FluxpilotError) as exc:
+        raise InputFileError(f"{where}: invalid training configuration ({str(exc)[:200]})"
+                             ) from None
+
+
+def _check_config(c: QLearningConfig) -> None:
+    """Types and ranges of a configuration read from a file (the dataclass trusts code)."""
+    for name in ("episodes", "batch", "seed"):
+        v = getattr(c, name)
+        if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+            raise ValueError(f"`{name}` must be a non-negative integer, got {quote(v)}")
+    for name in ("learning_rate", "gamma", "epsilon_start", "epsilon_min", "epsilon_decay"):
+        v = getattr(c, name)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise ValueError(f"`{name}` must be a finite number, got {quote(v)}")
+    if not 0 <= c.gamma <= 1:
+        raise ValueError(f"`gamma` must be in [0, 1], got {c.gamma}")
+
+
+def _expected_q_shape(scenario: Scenario) -> tuple[int, int, int, int]:
+    g = scenario.grid
+    return (g.nx, g.ny, scenario.flight.observations, 5)
+
+
+@dataclass(frozen=True)
+class FolderContents:
+    """What a run folder holds, as far as it can be read (:meth:`RunFolder.inspect`).
+
+    Attributes
+    ----------
+    exists : bool
+    foreign : list of str
+        Names of entries fluxpilot did not write.
+    info : dict or None
+        run.json, when it is readable.
+    problem : str
+        Why run.json could not be read ("" when it could or is absent).
+    has_checkpoint, has_table : bool
+        checkpoint.npz, q_table.npz present.
+    """
+
+    exists: bool
+    foreign: list = field(default_factory=list)
+    info: dict | None = None
+    problem: str = ""
+    has_checkpoint: bool = False
+    has_table: bool = False
+    ours: list = field(default_factory=list)
+
+    @property
+    def empty(self) -> bool:
+        return not self.foreign and not self.ours
+
+    @property
+    def status(self) -> str:
+        """``complete``, ``running``, ``interrupted``, ``failed``, ``unreadable`` or ``none``."""
+        if self.info is None:
+            return "unreadable" if self.problem else "none"
+        s = self.info.get("status", "complete")
+        return s if s in ("complete", "running", "interrupted", "failed") else "unreadable"
+
+    @property
+    def complete(self) -> bool:
+        return self.status == "complete" and self.has_table
+
+    @property
+    def unfinished(self) -> bool:
+        """Holds only fluxpilot's files, and not a complete training."""
+        return not self.foreign and bool(self.ours) and not self.complete
+
+    def describe(self) -> str:
+        """E.g. ``an interrupted training (12,000 episodes, a checkpoint)``."""
+        st = self.status
+        what = {"running": "a training that was stopped without a word (status running: "
+                           "killed, or its machine went down)",
+                "interrupted": "an interrupted training", "failed": "a failed training",
+                "unreadable": f"an unreadable run.json ({self.problem})",
+                "none": "the start of a training (no run.json)",
+                "complete": "a training without its q_table.npz"}[st]
+        done = (self.info or {}).get("episodes_done")
+        parts = []
+        if isinstance(done, int) and not isinstance(done, bool):
+            parts.append(f"{done:,} episodes")
+        parts.append("a checkpoint" if self.has_checkpoint else "no checkpoint")
+        return f"{what} ({', '.join(parts)})"
 
 
 class RunFolder:
@@ -84,31 +205,107 @@ class RunFolder:
     def file(self, name: str) -> Path:
         return self.path / name
 
-    def prepare(self, *, force: bool) -> None:
-        """Create the folder; refuse an existing non-empty one unless ``force`` (then clear it
-        of fluxpilot's files, leaving anything else)."""
+    @contextlib.contextmanager
+    def lock(self) -> Iterator[Path]:
+        """Hold the folder's lock (:func:`fluxpilot.files.folder_lock`) inside the block.
+
+        A folder that the lock had to create and that is still empty at the end is removed
+        again, so that a refused command leaves nothing behind.
+        """
+        existed = self.path.exists()
+        try:
+            with folder_lock(self.path):
+                yield self.path
+        finally:
+            if not existed:
+                with contextlib.suppress(OSError):
+                    self.path.rmdir()  # only when empty
+
+    def inspect(self) -> FolderContents:
+        """What the folder holds, without changing it."""
         p = self.path
-        if p.exists() and not p.is_dir():
+        if not p.exists():
+            return FolderContents(exists=False)
+        if not p.is_dir():
             raise InputFileError(f"{p}: exists and is not a folder")
-        if p.is_dir() and any(p.iterdir()):
-            if not force:
+        try:
+            names = sorted(e.name for e in p.iterdir())
+        except OSError as exc:
+            raise InputFileError(f"{p}: cannot be read ({exc.strerror})") from None
+        ours = [n for n in names if n in _FILES or _STRAY.match(n)]
+        foreign = [n for n in names if n not in ours]
+        info, problem = None, ""
+        if "run.json" in names:
+            try:
+                info = read_json(p / "run.json")
+                if not isinstance(info, dict):
+                    info, problem = None, "not a JSON object"
+            except InputFileError as exc:
+                problem = str(exc).split(": ", 1)[-1]
+        return FolderContents(True, foreign, info, problem, "checkpoint.npz" in names,
+                              "q_table.npz" in names, ours)
+
+    def prepare(self, *, force: bool) -> FolderContents:
+        """Create the folder, or make an existing one ready for a new training.
+
+        An empty folder is used as it is. A folder of fluxpilot's files whose training did
+        not finish is taken over (the caller says so; :meth:`inspect` tells what it held).
+        A complete run, or a folder with other files, is refused unless ``force``; then
+        fluxpilot's files are removed and anything else is left.
+
+        Returns
+        -------
+        FolderContents
+            What the folder held before.
+        """
+        p = self.path
+        contents = self.inspect()
+        if contents.exists and not contents.empty:
+            if not force and not contents.unfinished:
                 raise OutputExistsError(f"{p}: folder exists and is not empty; pass --force to "
                                         "overwrite it or --resume to continue its training")
-            for name in _FILES:
-                if (p / name).exists():
-                    (p / name).unlink()
+            self.clear()
         try:
             p.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
             raise InputFileError(f"{p}: cannot create the folder ({exc.strerror})") from None
+        return contents
+
+    def clear(self, *, keep_checkpoint: bool = False) -> None:
+        """Remove fluxpilot's files (and stray temporary files) from the folder."""
+        if not self.path.is_dir():
+            return
+        for entry in self.path.iterdir():
+            if entry.name in _FILES or _STRAY.match(entry.name):
+                if keep_checkpoint and entry.name == "checkpoint.npz":
+                    continue
+                try:
+                    entry.unlink()
+                except OSError as exc:
+                    raise InputFileError(f"{entry}: cannot be removed ({exc.strerror})") from None
+
+    def clear_strays(self) -> None:
+        """Remove temporary files that a killed process left behind."""
+        if self.path.is_dir():
+            for entry in self.path.iterdir():
+                if _STRAY.match(entry.name):
+                    entry.unlink(missing_ok=True)
 
     def write_header(self, scenario: Scenario, config: QLearningConfig, *, status: str,
-                     extra: dict | None = None) -> dict:
-        """Write scenario.toml and run.json (overwriting the run's own files)."""
-        write_text(self.file("scenario.toml"), scenario_to_toml(scenario), force=True)
+                     run_id: str, extra: dict | None = None,
+                     arrays: dict[str, str] | None = None) -> dict:
+        """Write scenario.toml and run.json (overwriting the run's own files).
+
+        ``arrays`` maps the names of array files written so far to their SHA-256.
+        """
+        toml = scenario_to_toml(scenario)
+        header = (f"# run {run_id}: the scenario this run was trained on; run.json holds its "
+                  "SHA-256, and a run whose file was edited does not load\n")
+        write_text(self.file("scenario.toml"), header + toml, force=True)
         info = {
             "format": RUN_FORMAT,
             "agent": "qlearning",
+            "run_id": run_id,
             "status": status,
             "reward": config.reward,
             "seed": config.seed,
@@ -121,47 +318,125 @@ class RunFolder:
                         "schedule": "max(min, start * decay**episode), episode from 0"},
             "config": asdict(config),
             "scenario": "scenario.toml",
+            "sha256": {"scenario.toml": sha256_file(self.file("scenario.toml")),
+                       **(arrays or {})},
             "versions": versions(),
         }
         info.update(extra or {})
         write_json(self.file("run.json"), info, force=True)
         return info
 
-    def write_checkpoint(self, state: TrainingState, config: QLearningConfig) -> None:
+    def write_checkpoint(self, state: TrainingState, config: QLearningConfig,
+                         run_id: str) -> None:
+        """Write the resumable state; a table with a non-finite value is refused."""
+        problem = q_table_problem(state.q, *state.q.shape[:3])
+        if problem is not None:
+            raise TrainingDiverged(f"{self.path}: the Q-table is {problem}; not saved", state)
         meta = {"episodes_done": state.episodes_done, "wall_time_s": state.wall_time_s,
                 "rng_state": state.rng.bit_generator.state, "config": asdict(config),
+                "run_id": run_id,
+                "scenario_sha256": sha256_file(self.file("scenario.toml")),
                 "written": utc_now()}
         write_npz(self.file("checkpoint.npz"), force=True, q=state.q, returns=state.returns,
                   meta=np.array(json.dumps(meta)))
 
-    def read_checkpoint(self) -> tuple[TrainingState, QLearningConfig]:
+    def read_checkpoint(self, scenario: Scenario, *, run_id: str | None = None
+                        ) -> tuple[TrainingState, QLearningConfig, str]:
+        """The checkpoint's state, configuration and run id, checked against ``scenario``.
+
+        Raises
+        ------
+        InputFileError
+            Missing or unreadable, not a fluxpilot checkpoint, an array of the wrong shape,
+            dtype or with non-finite values, an RNG state that numpy refuses, or a
+            checkpoint of another run (``run_id``) or scenario.
+        """
         p = self.file("checkpoint.npz")
         if not p.exists():
             raise InputFileError(f"{self.path}: no checkpoint.npz to resume from")
-        z = load_npz(p)
+        shape = _expected_q_shape(scenario)
+        z = load_npz(p, max_bytes=max(8 * math.prod(shape), 2**31) + 4096)
+        bad = f"{p}: not a fluxpilot checkpoint"
+        missing = [k for k in ("q", "returns", "meta") if k not in z]
+        if missing:
+            raise InputFileError(f"{bad} (no {', '.join(repr(k) for k in missing)} array)")
+        m = z["meta"]
+        if m.shape != () or m.dtype.kind != "U":
+            raise InputFileError(f"{bad} ('meta' is {m.dtype} shaped {m.shape}, expected a "
+                                 "JSON string)")
         try:
-            meta = json.loads(str(z["meta"]))
-            # rebuild the training's generator exactly where the checkpoint left it
-            name = meta["rng_state"]["bit_generator"]
-            if name not in _BIT_GENERATORS:
-                raise ValueError(f"unknown bit generator {name!r}")
-            rng = np.random.Generator(getattr(np.random, name)(0))
-            rng.bit_generator.state = meta["rng_state"]
-            state = TrainingState(q=z["q"].astype(float), returns=z["returns"].astype(float),
-                                  episodes_done=int(meta["episodes_done"]), rng=rng,
-                                  wall_time_s=float(meta["wall_time_s"]))
-        except (KeyError, ValueError, TypeError, AttributeError) as exc:
-            raise InputFileError(f"{p}: not a fluxpilot checkpoint ({exc})") from None
-        if state.returns.shape != (state.episodes_done,):
-            raise InputFileError(f"{p}: inconsistent checkpoint (returns vs episodes_done)")
-        return state, _config_from(meta["config"], str(p))
+            meta = json.loads(str(m))
+        except RecursionError:
+            raise InputFileError(f"{bad} ('meta' is nested too deeply)") from None
+        except ValueError as exc:
+            raise InputFileError(f"{bad} ('meta' is not JSON: {str(exc)[:100]})") from None
+        if not isinstance(meta, dict):
+            raise InputFileError(f"{bad} ('meta' is not a JSON object)")
+        config = _config_from(meta.get("config"), f"{p} ('meta')")
+        done = meta.get("episodes_done")
+        if isinstance(done, bool) or not isinstance(done, int) or not 0 <= done <= config.episodes:
+            raise InputFileError(f"{bad} (episodes_done = {quote(done)}, expected an integer "
+                                 f"from 0 to the run's {config.episodes:,} episodes)")
+        wall = meta.get("wall_time_s", 0.0)
+        if isinstance(wall, bool) or not isinstance(wall, (int, float)) or \
+                not 0 <= wall < 1e10:
+            raise InputFileError(f"{bad} (wall_time_s = {quote(wall)}, expected seconds >= 0)")
+        q, returns = z["q"], z["returns"]
+        problem = q_table_problem(q, *shape[:3])
+        if problem is not None:
+            raise InputFileError(f"{p}: its table 'q' is {problem}")
+        if returns.dtype != np.float64 or returns.shape != (done,) or \
+                not np.isfinite(returns).all():
+            raise InputFileError(f"{p}: 'returns' is {returns.dtype} shaped {returns.shape}, "
+                                 f"expected {done:,} finite float64 values (episodes_done)")
+        rng = _rng_from(meta.get("rng_state"), bad)
+        ck_id = meta.get("run_id")
+        if run_id is not None and ck_id is not None and ck_id != run_id:
+            raise InputFileError(f"{p}: belongs to run {quote(ck_id)}, not to the run "
+                                 f"{quote(run_id)} of the run.json beside it; the folder mixes "
+                                 "two trainings: start it over with --force")
+        sha = meta.get("scenario_sha256")
+        if sha is not None and sha != sha256_file(self.file("scenario.toml")):
+            raise InputFileError(f"{p}: was written for another scenario.toml than the one "
+                                 "in its folder (SHA-256 differs); start over with --force")
+        state = TrainingState(q=np.array(q, dtype=np.float64), returns=np.array(returns),
+                              episodes_done=done, rng=rng, wall_time_s=float(wall))
+        return state, config, ck_id if isinstance(ck_id, str) else (run_id or _new_run_id())
 
-    def write_final(self, state: TrainingState) -> None:
+    def write_final(self, state: TrainingState) -> dict[str, str]:
+        """Write q_table.npz and learning_curve.npz; returns the files' SHA-256. A table with a
+        non-finite value is refused, and nothing written. The caller removes the checkpoint
+        once run.json says "complete", so that a kill in between leaves a resumable folder."""
+        problem = q_table_problem(state.q, *state.q.shape[:3])
+        if problem is not None or not np.isfinite(state.returns).all():
+            raise TrainingDiverged(f"{self.path}: the trained Q-table is "
+                                   f"{problem or 'fed by non-finite returns'}; not saved", state)
         write_npz(self.file("q_table.npz"), force=True, q=state.q)
         write_npz(self.file("learning_curve.npz"), force=True, returns=state.returns)
-        ck = self.file("checkpoint.npz")
-        if ck.exists():
-            ck.unlink()
+        return {name: sha256_file(self.file(name)) for name in ("q_table.npz",
+                                                                 "learning_curve.npz")}
+
+
+def _new_run_id() -> str:
+    return uuid.uuid4().hex
+
+
+def _rng_from(state, bad: str) -> np.random.Generator:
+    """A generator in the saved state; anything numpy refuses is an InputFileError."""
+    if not isinstance(state, dict):
+        raise InputFileError(f"{bad} (rng_state = {quote(state)}, expected a table)")
+    name = state.get("bit_generator")
+    if name not in _BIT_GENERATORS:
+        raise InputFileError(f"{bad} (unknown bit generator {quote(name)}; allowed: "
+                             f"{', '.join(_BIT_GENERATORS)})")
+    try:
+        rng = np.random.Generator(getattr(np.random, name)(0))
+        rng.bit_generator.state = state
+        rng.bit_generator.state  # noqa: B018 - reading it back checks it is whole
+    except (TypeError, ValueError, KeyError, OverflowError, IndexError, AttributeError) as exc:
+        raise InputFileError(f"{bad} (its {name} RNG state is not valid: "
+                             f"{str(exc)[:120] or type(exc).__name__})") from None
+    return rng
 
 
 @dataclass(frozen=True)
@@ -195,19 +470,32 @@ class Run:
 
     @property
     def label(self) -> str:
-        """Short name for tables and legends: the agent and its reward, e.g. ``rl-kl``."""
+        """Short name for tables and JSON: the agent and its reward, e.g. ``rl-kl``."""
         return AGENT_KINDS[self.agent].label(self)
+
+    @property
+    def title(self) -> str:
+        """The paper's name for legends and titles, e.g. ``r = D_KL``."""
+        return REWARD_TITLES.get(getattr(self.config, "reward", ""), self.label)
 
     def policy(self, footprint: Footprint | None = None) -> Policy:
         """The trained policy (greedy, for a Q-table)."""
         return AGENT_KINDS[self.agent].policy(self, footprint)
 
     def learning_curve(self) -> np.ndarray:
-        """Sum of rewards of every episode, shape (episodes,)."""
-        z = load_npz(self.path / "learning_curve.npz")
-        if "returns" not in z:
-            raise InputFileError(f"{self.path / 'learning_curve.npz'}: no 'returns' array")
-        return z["returns"]
+        """Sum of rewards of every episode, shape (episodes,), checked like the table."""
+        p = self.path / "learning_curve.npz"
+        _check_sha(self.path, self.info, "learning_curve.npz")
+        episodes = self.info.get("episodes_done", getattr(self.config, "episodes", None))
+        z = load_npz(p, max_bytes=8 * int(episodes) + 4096 if isinstance(episodes, int)
+                     else 2**31)
+        r = z.get("returns")
+        if r is None or r.dtype != np.float64 or r.ndim != 1 or not np.isfinite(r).all() or \
+                (isinstance(episodes, int) and r.shape != (episodes,)):
+            got = "none" if r is None else f"{r.dtype} shaped {r.shape}"
+            raise InputFileError(f"{p}: expected 'returns', {episodes} finite float64 values "
+                                 f"(one per episode), got {got}")
+        return r
 
 
 @dataclass(frozen=True)
@@ -224,16 +512,30 @@ class AgentKind:
     label: object
 
 
+def _check_sha(p: Path, info: dict, name: str) -> None:
+    """Refuse ``name`` when run.json records another SHA-256 for it (format 3 and later)."""
+    recorded = info.get("sha256")
+    if not isinstance(recorded, dict) or name not in recorded:
+        return
+    if sha256_file(p / name) != recorded[name]:
+        raise InputFileError(f"{p / name}: does not match the run.json beside it (its SHA-256 "
+                             "differs): the file was changed after the training, or the folder "
+                             "mixes files of two trainings; train again with --force")
+
+
 def _load_qlearning(p: Path, info: dict, scenario: Scenario):
     config = _config_from(info["config"], str(p / "run.json"))
-    z = load_npz(p / "q_table.npz")
+    _check_sha(p, info, "q_table.npz")
+    shape = _expected_q_shape(scenario)
+    z = load_npz(p / "q_table.npz", max_bytes=8 * math.prod(shape) + 4096)
     q = z.get("q")
-    g = scenario.grid
-    expected = (g.nx, g.ny, scenario.flight.observations, 5)
-    if q is None or q.shape != expected or not np.issubdtype(q.dtype, np.floating):
-        raise InputFileError(f"{p / 'q_table.npz'}: expected a float array 'q' shaped "
-                             f"{expected}, got {None if q is None else (q.shape, str(q.dtype))}")
-    return config, {"q": q.astype(float)}
+    if q is None:
+        raise InputFileError(f"{p / 'q_table.npz'}: no array 'q' (it holds "
+                             f"{', '.join(map(repr, z)) or 'no arrays'})")
+    problem = q_table_problem(q, *shape[:3])
+    if problem is not None:
+        raise InputFileError(f"{p / 'q_table.npz'}: its table 'q' is {problem}")
+    return config, {"q": q}
 
 
 AGENT_KINDS: dict[str, AgentKind] = {
@@ -249,7 +551,11 @@ def load_run(path: str | Path) -> Run:
     """Load a completed run folder of any agent kind; anything that is not one raises
     :class:`InputFileError`."""
     p = Path(path)
-    if not p.is_dir():
+    try:
+        is_dir = p.is_dir()
+    except OSError as exc:
+        raise InputFileError(f"{quote(str(p))[1:-1]}: not a run folder ({exc.strerror})") from None
+    if not is_dir:
         raise InputFileError(f"{p}: not a run folder (no such folder)")
     missing = [n for n in ("run.json", "scenario.toml") if not (p / n).exists()]
     if missing:
@@ -259,15 +565,14 @@ def load_run(path: str | Path) -> Run:
     if not isinstance(info, dict) or "config" not in info:
         raise InputFileError(f"{p / 'run.json'}: not a fluxpilot run.json (no 'config')")
     agent = info.get("agent", "qlearning")   # format 1 runs predate the field
-    if agent not in AGENT_KINDS:
-        raise InputFileError(f"{p / 'run.json'}: agent = {str(agent)[:60]!r} is not a known "
+    if not isinstance(agent, str) or agent not in AGENT_KINDS:
+        raise InputFileError(f"{p / 'run.json'}: agent = {quote(agent)} is not a known "
                              f"agent kind (known: {', '.join(AGENT_KINDS)})")
     if info.get("status", "complete") != "complete":
-        hint = ""
-        if (p / "checkpoint.npz").exists():
-            hint = "; continue it with `fluxpilot train --resume --out " + str(p) + "`"
         raise InputFileError(f"{p}: its training did not finish (status "
-                             f"{str(info.get('status'))[:40]!r}){hint}")
+                             f"{quote(info.get('status'))}); continue it with `fluxpilot train "
+                             f"--resume --out {p}`")
+    _check_sha(p, info, "scenario.toml")
     try:
         scenario = load_scenario(p / "scenario.toml")
     except ScenarioError as exc:
@@ -279,41 +584,200 @@ def load_run(path: str | Path) -> Run:
     return Run(p, scenario, agent, config, arrays, info)
 
 
+@dataclass(frozen=True)
+class TrainingStart:
+    """How a training into a folder begins (:func:`open_training`).
+
+    Attributes
+    ----------
+    scenario : Scenario
+    config : QLearningConfig
+    state : TrainingState or None
+        The checkpoint to continue from; ``None``: from episode 0.
+    run_id : str or None
+        The run's id to keep (``None``: a new run).
+    note : str
+        What was found and what is done about it, for the user ("" when nothing to say).
+    complete : bool
+        The folder already holds this very training, complete (nothing to do).
+    """
+
+    scenario: Scenario
+    config: QLearningConfig
+    state: TrainingState | None = None
+    run_id: str | None = None
+    note: str = ""
+    complete: bool = False
+
+
+def _folder_scenario(folder: RunFolder, info: dict | None) -> Scenario:
+    if info is not None:
+        _check_sha(folder.path, info, "scenario.toml")
+    try:
+        return load_scenario(folder.file("scenario.toml"))
+    except ScenarioError as exc:
+        raise InputFileError(f"{folder.path}: its scenario.toml is invalid: {exc}") from None
+
+
+def open_training(folder: RunFolder, *, scenario: Scenario | None = None,
+                  config: QLearningConfig | None = None, resume: bool = False,
+                  force: bool = False, merge=None, reuse_complete: bool = False
+                  ) -> TrainingStart:
+    """Decide, and prepare the folder for, how a training into ``folder`` begins.
+
+    The caller holds the folder's lock. With ``resume`` the folder's own scenario and
+    settings are used (``merge(base_config)`` may change the episodes): from its checkpoint,
+    or from episode 0 when none was written yet. Otherwise ``scenario`` and ``config`` are
+    trained: a folder whose training did not finish is taken over, continued from its
+    checkpoint when that is of the same scenario and settings, started over when not; a
+    complete one is refused unless ``force`` (``reuse_complete``: kept when it is the same
+    training).
+
+    Raises
+    ------
+    InputFileError, OutputExistsError
+        Nothing to resume, a folder of other files, or a complete run without ``force``.
+    """
+    contents = folder.inspect()
+    info = contents.info
+    if resume:
+        if contents.complete:
+            cfg = _config_from(info["config"], str(folder.file("run.json")))
+            return TrainingStart(_folder_scenario(folder, info), cfg, complete=True,
+                                 note=f"{folder.path}: training is already complete; nothing "
+                                      "to resume")
+        if not contents.exists or contents.empty or "scenario.toml" not in contents.ours:
+            raise InputFileError(f"{folder.path}: nothing to resume (no run.json, scenario.toml "
+                                 "or checkpoint.npz); run the same command without --resume "
+                                 "to start the training")
+        scen = _folder_scenario(folder, info)
+        run_id = info.get("run_id") if info else None
+        if contents.has_checkpoint:
+            state, base, run_id = folder.read_checkpoint(scen, run_id=run_id)
+            note = ""
+        elif info is not None and "config" in info:
+            state, base = None, _config_from(info["config"], str(folder.file("run.json")))
+            note = (f"{folder.path}: {contents.describe()}; no checkpoint was written yet, so "
+                    "it trains again from episode 0 with its recorded settings")
+        else:
+            raise InputFileError(f"{folder.path}: nothing to resume ({contents.describe()}); "
+                                 "run the same command without --resume to start it again")
+        cfg = merge(base) if merge is not None else base
+        if state is not None and cfg.episodes < state.episodes_done:
+            raise InputFileError(f"--episodes {cfg.episodes:,} is below the "
+                                 f"{state.episodes_done:,} episodes already trained")
+        folder.clear_strays()
+        return TrainingStart(scen, cfg, state, run_id or _new_run_id(), note)
+
+    if scenario is None or config is None:
+        raise TypeError("open_training needs scenario and config unless resume is true")
+    if reuse_complete and contents.complete and not force:
+        try:
+            run = load_run(folder.path)
+            if run.scenario == scenario and run.config == config:
+                return TrainingStart(scenario, config, run_id=info.get("run_id"),
+                                     complete=True,
+                                     note=f"{folder.path}: complete training reused")
+        except FluxpilotError:
+            pass
+        force = True  # a different or broken training in our own folder: redo it
+    if contents.unfinished and not force:
+        if contents.has_checkpoint:
+            try:
+                scen = _folder_scenario(folder, info)
+                state, base, run_id = folder.read_checkpoint(
+                    scen, run_id=info.get("run_id") if info else None)
+                if scen == scenario and base == config:
+                    folder.clear_strays()
+                    return TrainingStart(scenario, config, state, run_id,
+                                         f"{folder.path}: holds {contents.describe()} of the "
+                                         f"same scenario and settings; continuing it from "
+                                         f"episode {state.episodes_done:,} (--force starts "
+                                         "over)")
+            except FluxpilotError:
+                pass
+        folder.prepare(force=True)
+        return TrainingStart(scenario, config, None, None,
+                             f"{folder.path}: holds {contents.describe()}; starting it over "
+                             "with the settings given (--resume would continue it with its "
+                             "own)")
+    folder.prepare(force=force)
+    return TrainingStart(scenario, config)
+
+
 def run_training(folder: RunFolder, scenario: Scenario, config: QLearningConfig,
                  state: TrainingState | None = None, *, progress: Progress | None = None,
-                 checkpoint_every: int = 100_000, command: str = "") -> tuple[TrainingState, dict]:
+                 checkpoint_every: int = 100_000, command: str = "",
+                 run_id: str | None = None, stop: StopRequest | None = None
+                 ) -> tuple[TrainingState, dict]:
     """Train into a prepared run folder, writing its header, checkpoints and final files.
 
-    Returns the final state and the run.json content. On Ctrl-C the last consistent state is
-    saved as the checkpoint, run.json says "interrupted", and :class:`TrainingInterrupted`
-    propagates.
+    While it runs, SIGINT and SIGTERM only set ``stop`` (:func:`stop_on_signals`); the
+    training stops after its current batch, saves that state as the checkpoint, marks
+    run.json "interrupted" and raises :class:`TrainingInterrupted`. An error (a diverging
+    table) marks run.json "failed" with the message, keeps the last good checkpoint and
+    propagates. The previous signal handlers are back when it returns.
+
+    Parameters
+    ----------
+    folder : RunFolder
+        Prepared (:meth:`RunFolder.prepare`) and locked by the caller.
+    state : TrainingState, optional
+        Resume from this state (a checkpoint); default a fresh training.
+    run_id : str, optional
+        The run's id (kept across resumes); default a new one.
+    stop : StopRequest, optional
+        The caller's stop flag, when its own :func:`stop_on_signals` block is active.
+
+    Returns
+    -------
+    (TrainingState, dict)
+        The final state and the run.json content.
     """
+    run_id = run_id or _new_run_id()
     header = dict(started=utc_now(), command=command)
-    folder.write_header(scenario, config, status="running", extra=header)
+    if state is not None and state.episodes_done:
+        header["resumed_from"] = state.episodes_done
 
     def on_progress(done, eps, recent):
         if progress is not None:
             progress.update(done, eps=f"{eps:.3f}", reward=f"{recent:.4g}")
 
-    try:
-        state = train(scenario, config, state, progress=on_progress,
-                      checkpoint=lambda st: folder.write_checkpoint(st, config),
-                      checkpoint_every=checkpoint_every)
-    except TrainingInterrupted as exc:
-        if progress is not None:
-            progress.close()
-        folder.write_checkpoint(exc.state, config)
-        folder.write_header(scenario, config, status="interrupted", extra=dict(
-            header, episodes_done=exc.state.episodes_done, interrupted=utc_now()))
-        raise
-    if progress is not None:
-        progress.close()
-    folder.write_final(state)
-    paths = {name: [list(c) for c in greedy_path(state.q, cell)[0]]
-             for name, cell in scenario.starts.items()}
-    eps_s = state.episodes_done / state.wall_time_s if state.wall_time_s > 0 else float("nan")
-    info = folder.write_header(scenario, config, status="complete", extra=dict(
-        header, finished=utc_now(), episodes_done=state.episodes_done,
-        wall_time_s=round(state.wall_time_s, 3), episodes_per_s=round(eps_s, 1),
-        peak_rss_mb=round(peak_rss_mb(), 1), greedy_paths=paths))
+    with stop_on_signals(stop) as stop:
+        folder.clear_strays()
+        folder.write_header(scenario, config, status="running", run_id=run_id, extra=header)
+        try:
+            state = train(scenario, config, state, progress=on_progress,
+                          checkpoint=lambda st: folder.write_checkpoint(st, config, run_id),
+                          checkpoint_every=checkpoint_every, stop=stop)
+            if progress is not None:
+                progress.close()
+            arrays = folder.write_final(state)
+        except TrainingInterrupted as exc:
+            if progress is not None:
+                progress.close()
+            folder.write_checkpoint(exc.state, config, run_id)
+            folder.write_header(scenario, config, status="interrupted", run_id=run_id,
+                                extra=dict(header, episodes_done=exc.state.episodes_done,
+                                           interrupted=utc_now(),
+                                           signal=stop.name or "KeyboardInterrupt"))
+            raise
+        except FluxpilotError as exc:
+            if progress is not None:
+                progress.close()
+            done = exc.state.episodes_done if isinstance(exc, TrainingDiverged) else None
+            folder.write_header(scenario, config, status="failed", run_id=run_id,
+                                extra=dict(header, failed=utc_now(), error=str(exc)[:500],
+                                           episodes_done=done))
+            raise
+        paths = {name: [list(c) for c in greedy_path(state.q, cell)[0]]
+                 for name, cell in scenario.starts.items()}
+        eps_s = state.episodes_done / state.wall_time_s if state.wall_time_s > 0 else None
+        info = folder.write_header(scenario, config, status="complete", run_id=run_id,
+                                   arrays=arrays, extra=dict(
+            header, finished=utc_now(), episodes_done=state.episodes_done,
+            wall_time_s=round(state.wall_time_s, 3),
+            episodes_per_s=None if eps_s is None else round(eps_s, 1),
+            peak_rss_mb=round(peak_rss_mb(), 1), greedy_paths=paths))
+        folder.file("checkpoint.npz").unlink(missing_ok=True)
     return state, info

@@ -10,6 +10,17 @@ policy from the three named starts, and writes a report folder::
     paths_<reward>.png   Figure 3 (a-c): paths over the field, prior and posteriors
     crps_by_step.png     mean CRPS after each observation, every policy, every start
     runs/rl-<reward>/    the three training run folders
+
+An interrupted reproduction (Ctrl-C, SIGTERM, a killed process) is continued by running the
+same command again: its finished trainings are kept (same settings and scenario, checked by
+the run folders' hashes), an interrupted one goes on from its checkpoint, and the evaluation
+is redone (it takes seconds). ``--force`` starts over.
+
+Besides the paper's rows the report measures a *hotspot ladder* from every start: the tomax
+route flown so that it takes exactly k observations in the hotspot cell (it waits at the
+start, then flies the route and hovers), for every k the flight's budget allows. It shows
+which number of hotspot observations a published score corresponds to, with the same
+flights and noise as our rows.
 """
 
 from __future__ import annotations
@@ -17,6 +28,8 @@ from __future__ import annotations
 import csv
 import io
 import math
+import re
+import sys
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -25,19 +38,23 @@ from typing import TextIO
 import numpy as np
 
 from fluxpilot.agents import Policy, get_policy
+from fluxpilot.agents.baselines import PathPolicy
 from fluxpilot.agents.qlearning import QLearningConfig
 from fluxpilot.config.scenario import PAPER, Scenario
 from fluxpilot.config.toml import scenario_to_toml
 from fluxpilot.env.dynamics import SamplingDynamics
 from fluxpilot.errors import InputFileError
-from fluxpilot.experiments.evaluation import EvaluationResult, evaluate
+from fluxpilot.experiments.evaluation import EvaluationResult, evaluate, rollout
 from fluxpilot.experiments.progress import Progress, format_duration
-from fluxpilot.experiments.runs import RunFolder, load_run, run_training, utc_now, versions
-from fluxpilot.files import OutputExistsError, write_json, write_text
+from fluxpilot.experiments.runs import (REWARD_TITLES, RunFolder, load_run, open_training,
+                                        run_training, utc_now, versions)
+from fluxpilot.experiments.signals import StopRequest, stop_on_signals
+from fluxpilot.files import OutputExistsError, folder_lock, write_json, write_text
 from fluxpilot.model.footprint import build_footprint
 from fluxpilot.viz import figures
 
-__all__ = ["PUBLISHED", "ReproduceSettings", "reproduce"]
+__all__ = ["PUBLISHED", "ReproduceSettings", "ReproductionStopped", "hotspot_ladder_path",
+           "reproduce"]
 
 # Table 1 of van Hove et al. (2023): final CRPS (mg m^-2 s^-1), mean +- std over 5000 flights.
 PUBLISHED = {
@@ -60,9 +77,23 @@ PAPER_HOTSPOT_OBSERVATIONS = {
     ("rl-entropy", "upwind"): 12, ("rl-entropy", "crosswind"): 7, ("rl-entropy", "downwind"): 2,
 }
 TRAINED = ("crps", "kl", "entropy")
-LABELS = {"rl-crps": "r = -CRPS", "rl-kl": "r = D_KL", "rl-entropy": "r = -H",
+LABELS = {**{f"rl-{r}": REWARD_TITLES[r] for r in TRAINED},
           "grid": "grid path", "tomax": "tomax (shortest path, hover)",
           "optimal": "optimal (information DP)", "random": "random"}
+"""The paper's names in tables and legends (``rl-kl`` is ``r = D_KL``)."""
+START_COLOURS = {"upwind": "#d95f02", "crosswind": "#1b9e77", "downwind": "#7570b3"}
+"""The paper's Figure 3 colours: upwind orange, crosswind green, downwind purple."""
+_OUTPUTS = re.compile(r"^(runs|report\.md|table\.csv|results\.json|scenario\.toml|"
+                      r"[a-z_]+\.png|\..+\.(md|csv|json|toml|png)\..*)$")
+"""What a reproduction folder holds (and the temporary files of its atomic writes)."""
+
+
+class ReproductionStopped(Exception):
+    """SIGINT or SIGTERM outside a training (between trainings, during the evaluation)."""
+
+    def __init__(self, stage: str):
+        super().__init__(f"stopped during {stage}")
+        self.stage = stage
 START_ORDER = ("upwind", "downwind", "crosswind")  # the paper's column order
 
 
@@ -101,47 +132,111 @@ def _agreement(mean: float, sem: float, published: tuple[float, float]) -> tuple
     return diff <= 3.0 * combined + 0.05, diff / combined if combined > 0 else float("inf")
 
 
-def _prepare(out: Path, force: bool) -> None:
+def _prepare(out: Path, force: bool) -> str:
+    """Make ``out`` ready; returns a note when an unfinished reproduction is continued.
+
+    A folder that holds a finished reproduction (report.md), or files that are not a
+    reproduction's, is refused unless ``force``.
+    """
     if out.exists() and not out.is_dir():
         raise InputFileError(f"{out}: exists and is not a folder")
+    note = ""
     if out.is_dir() and any(out.iterdir()) and not force:
-        raise OutputExistsError(f"{out}: folder exists and is not empty; pass --force to "
-                                "overwrite the reproduction in it")
+        names = sorted(e.name for e in out.iterdir())
+        foreign = [n for n in names if not _OUTPUTS.match(n)]
+        if "report.md" in names or foreign:
+            raise OutputExistsError(f"{out}: folder exists and is not empty; pass --force to "
+                                    "overwrite the reproduction in it")
+        note = (f"{out}: continuing the unfinished reproduction in it (finished trainings are "
+                "kept; --force starts over)")
     out.mkdir(parents=True, exist_ok=True)
+    return note
+
+
+def hotspot_ladder_path(route, hotspot, observations: int, k: int) -> list[tuple[int, int]]:
+    """The cells of a flight that takes exactly ``k`` observations in ``hotspot``.
+
+    ``route`` is a flight's cells from its start; it is cut at its first arrival at the
+    hotspot (d moves). The flight waits at the start for ``observations - d - k`` extra
+    observations, flies the route and hovers at the hotspot for the rest.
+
+    Examples
+    --------
+    >>> hotspot_ladder_path([(0, 0), (1, 0), (2, 0), (2, 0)], (2, 0), 5, 2)
+    [(0, 0), (0, 0), (1, 0), (2, 0), (2, 0)]
+    """
+    cells = [tuple(int(v) for v in c) for c in route]
+    hot = tuple(int(v) for v in hotspot)
+    if hot not in cells:
+        raise ValueError("the route never reaches the hotspot")
+    d = cells.index(hot)
+    if not 1 <= k <= observations - d:
+        raise ValueError(f"k = {k} hotspot observations need 1 <= k <= {observations - d}")
+    return [cells[0]] * (observations - d - k) + cells[:d + 1] + [hot] * (k - 1)
 
 
 def reproduce(out, *, settings: ReproduceSettings | None = None, force: bool = False,
               scenario: Scenario = PAPER, stream: TextIO | None = None,
-              show_progress: bool = True) -> dict:
-    """Train, evaluate, draw and report; returns the content of results.json."""
+              show_progress: bool = True, stop: StopRequest | None = None) -> dict:
+    """Train, evaluate, draw and report; returns the content of results.json.
+
+    Continues an unfinished reproduction in ``out`` (module notes) unless ``force``. While
+    it runs, SIGINT and SIGTERM only set ``stop``: a training stops after its batch with a
+    checkpoint (:class:`~fluxpilot.agents.qlearning.TrainingInterrupted`), and elsewhere the
+    work stops at the next row (:class:`ReproductionStopped`).
+    """
     settings = settings or ReproduceSettings()
     out = Path(out)
-    _prepare(out, force)
+    with stop_on_signals(stop) as stop, folder_lock(out):
+        note = _prepare(out, force)
+        if note and show_progress:
+            print(note, file=stream or sys.stderr)
+        return _reproduce(out, settings, force, scenario, stream, show_progress, stop)
+
+
+def _reproduce(out: Path, settings: ReproduceSettings, force: bool, scenario: Scenario,
+               stream: TextIO | None, show_progress: bool, stop: StopRequest) -> dict:
     t_all = time.perf_counter()
     timings: dict[str, float] = {}
     started = utc_now()
     footprint = build_footprint(scenario)              # once, for every consumer below
     dynamics = SamplingDynamics(scenario, reward=None, footprint=footprint)
+    err = stream or sys.stderr
 
-    # -- 1. train the three rewards -------------------------------------------------------------
+    # -- 1. train the three rewards (or keep the finished trainings of an earlier attempt) -----
     policies: dict[str, Policy] = {}
     curves: dict[str, np.ndarray] = {}
     train_info: dict[str, dict] = {}
     for reward in TRAINED:
         cfg = settings.config(reward)
         folder = RunFolder(out / "runs" / f"rl-{reward}")
-        folder.prepare(force=True)
-        bar = Progress(cfg.episodes, desc=f"train {reward:>7}", unit="ep", stream=stream,
-                       enabled=show_progress)
         t0 = time.perf_counter()
-        state, info = run_training(folder, scenario, cfg, progress=bar,
-                                   command=f"fluxpilot reproduce (reward {reward})")
+        with folder.lock():
+            start = open_training(folder, scenario=scenario, config=cfg, force=force,
+                                  reuse_complete=True)
+            if start.note and show_progress:
+                print(start.note, file=err)
+            if start.complete:
+                run = load_run(folder.path)
+                returns, info = run.learning_curve(), run.info
+            else:
+                bar = Progress(cfg.episodes, desc=f"train {reward:>7}", unit="ep",
+                               stream=stream, enabled=show_progress,
+                               start=0 if start.state is None else start.state.episodes_done)
+                state, info = run_training(folder, scenario, cfg, start.state, progress=bar,
+                                           command=f"fluxpilot reproduce (reward {reward})",
+                                           run_id=start.run_id, stop=stop)
+                returns = state.returns
+                run = load_run(folder.path)
         timings[f"train_{reward}"] = round(time.perf_counter() - t0, 2)
-        policies[f"rl-{reward}"] = load_run(folder.path).policy(footprint)
-        curves[LABELS[f"rl-{reward}"]] = state.returns
-        train_info[f"rl-{reward}"] = {k: info[k] for k in ("episodes", "batch", "seed",
-                                                          "epsilon", "wall_time_s",
-                                                          "episodes_per_s", "peak_rss_mb")}
+        policies[f"rl-{reward}"] = run.policy(footprint)
+        curves[LABELS[f"rl-{reward}"]] = returns
+        train_info[f"rl-{reward}"] = {k: info.get(k) for k in (
+            "episodes", "batch", "seed", "epsilon", "wall_time_s", "episodes_per_s",
+            "peak_rss_mb")}
+        train_info[f"rl-{reward}"]["reused"] = bool(start.complete)
+        if stop:
+            raise ReproductionStopped("the trainings")
     for name in ("grid", "tomax", "optimal", "random"):
         policies[name] = get_policy(name, scenario, footprint)
 
@@ -149,7 +244,11 @@ def reproduce(out, *, settings: ReproduceSettings | None = None, force: bool = F
     rng = np.random.default_rng(settings.seed)
     jobs = [(p, s) for p in policies for s in START_ORDER]
     children = rng.spawn(len(jobs))  # one independent stream per row
-    bar = Progress(len(jobs), desc="evaluate", unit="rows", stream=stream, enabled=show_progress)
+    hotspot = footprint.hotspot()
+    ladders = _ladder_jobs(policies["tomax"], dynamics, scenario, hotspot)
+    ladder_rngs = rng.spawn(len(ladders))  # after the rows' streams: those stay as they were
+    bar = Progress(len(jobs) + len(ladders), desc="evaluate", unit="rows", stream=stream,
+                   enabled=show_progress)
     t0 = time.perf_counter()
     results: dict[tuple[str, str], EvaluationResult] = {}
     flux = scenario.evaluation.flux
@@ -158,6 +257,20 @@ def reproduce(out, *, settings: ReproduceSettings | None = None, force: bool = F
                                            flights=settings.flights, flux=flux, rng=child,
                                            start_name=sname)
         bar.update(i + 1)
+        if stop:
+            bar.close()
+            raise ReproductionStopped("the evaluation")
+    ladder_rows = []
+    for i, ((sname, k, cells), child) in enumerate(zip(ladders, ladder_rngs)):
+        r = evaluate(PathPolicy(cells, scenario, name=f"ladder-{k}"), dynamics,
+                     scenario.starts[sname], flights=settings.flights, flux=flux, rng=child,
+                     start_name=sname)
+        ladder_rows.append({"start": sname, "hotspot_observations": k, "final_crps":
+                            r.crps_summary, "path": [list(c) for c in cells]})
+        bar.update(len(jobs) + i + 1)
+        if stop:
+            bar.close()
+            raise ReproductionStopped("the evaluation")
     bar.close()
     timings["evaluate"] = round(time.perf_counter() - t0, 2)
 
@@ -169,20 +282,19 @@ def reproduce(out, *, settings: ReproduceSettings | None = None, force: bool = F
     grid_res = results[("grid", "crosswind")]
     for reward in TRAINED:
         pname = f"rl-{reward}"
-        paths = {f"{s} {tuple(scenario.starts[s])}": results[(pname, s)].path for s in START_ORDER}
-        post = {f"{s} {tuple(scenario.starts[s])}": (results[(pname, s)].final_log_mean[:10],
-                                                    results[(pname, s)].final_log_sd[:10])
-                for s in START_ORDER}
+        label = {s: f"{s} {tuple(scenario.starts[s])}" for s in START_ORDER}
+        paths = {label[s]: results[(pname, s)].path for s in START_ORDER}
+        post = {label[s]: (results[(pname, s)].final_log_mean[:10],
+                           results[(pname, s)].final_log_sd[:10]) for s in START_ORDER}
         fig = figures.reward_figure(
             scenario, f"{LABELS[pname]}: greedy paths at {flux:g} mg m$^{{-2}}$ s$^{{-1}}$",
             paths, grid_res.path, post, flux=flux,
             grid_posterior=(grid_res.final_log_mean[:10], grid_res.final_log_sd[:10]),
-            footprint=footprint)
+            footprint=footprint, colours={label[s]: START_COLOURS[s] for s in START_ORDER})
         fig_files[f"paths_{reward}"] = f"paths_{reward}.png"
         figures.save_figure(fig, out / fig_files[f"paths_{reward}"], force=True)
-    hotspot = footprint.hotspot()
     rows = [_row(r, pname, hotspot) for (pname, _), r in results.items()]
-    figures.save_figure(figures.crps_by_step_figure(rows, list(START_ORDER)),
+    figures.save_figure(figures.crps_by_step_figure(rows, list(START_ORDER), labels=LABELS),
                         out / fig_files["crps_by_step"], force=True)
     timings["figures"] = round(time.perf_counter() - t0, 2)
     timings["total"] = round(time.perf_counter() - t_all, 2)
@@ -193,12 +305,29 @@ def reproduce(out, *, settings: ReproduceSettings | None = None, force: bool = F
             "settings": {"episodes": settings.training.episodes, "flights": settings.flights,
                          "batch": settings.training.batch, "seed": settings.seed,
                          "quick": settings.training.episodes < 1_500_000},
-            "training": train_info, "started": started, "finished": utc_now(), "rows": rows}
+            "training": train_info, "started": started, "finished": utc_now(), "rows": rows,
+            "hotspot_ladder": ladder_rows}
     write_text(out / "scenario.toml", scenario_to_toml(scenario), force=True)
     write_json(out / "results.json", data, force=True)
     write_text(out / "table.csv", _table_csv(rows), force=True)
     write_text(out / "report.md", _report(data, fig_files), force=True)
     return data
+
+
+def _ladder_jobs(tomax: Policy, dynamics: SamplingDynamics, scenario: Scenario,
+                 hotspot) -> list[tuple[str, int, list]]:
+    """(start, k, cells) of the hotspot ladder of every start (module notes)."""
+    T = scenario.flight.observations
+    jobs = []
+    for sname in START_ORDER:
+        route = rollout(tomax, dynamics, scenario.starts[sname], flux=scenario.evaluation.flux,
+                        rng=np.random.default_rng(0))
+        if tuple(hotspot) not in [tuple(c) for c in route]:
+            continue
+        d = [tuple(c) for c in route].index(tuple(hotspot))
+        for k in range(1, T - d + 1):
+            jobs.append((sname, k, hotspot_ladder_path(route, hotspot, T, k)))
+    return jobs
 
 
 def _row(r: EvaluationResult, pname: str, hotspot: tuple[int, int]) -> dict:
@@ -305,6 +434,20 @@ def _report(data: dict, fig_files: dict) -> str:
         for st in START_ORDER:
             path = rows[(pname, st)]["path"]
             lines.append(f"- {LABELS[pname]}, {st}: " + " ".join(f"({x},{y})" for x, y in path))
+    ladder = {}
+    for lr in data.get("hotspot_ladder", []):
+        ladder.setdefault(lr["start"], {})[lr["hotspot_observations"]] = lr["final_crps"]
+    lines += ["", "## Hotspot ladder: the score of k observations in the hotspot cell", "",
+              f"The tomax route from each start, flown so that exactly k of the "
+              f"{len(rows[('tomax', START_ORDER[0])]['path'])} observations fall in the hotspot "
+              f"cell {hot_cell} (it waits at the start, flies the route, then hovers): final "
+              f"CRPS, mean ± standard deviation over the same number of flights as the table.",
+              ""]
+    for st in START_ORDER:
+        if st in ladder:
+            lines.append(f"- {st}: " + "; ".join(
+                f"k = {k}: {c['mean']:.2f} ± {c['std']:.2f}"
+                for k, c in sorted(ladder[st].items())))
     lines += ["", "## Agreement with the paper", ""]
     notes = []
     for (pname, st), r in rows.items():
@@ -318,25 +461,30 @@ def _report(data: dict, fig_files: dict) -> str:
             n, n_opt = r["hotspot_observations"], opt[st]["hotspot_observations"]
             n_pub = PAPER_HOTSPOT_OBSERVATIONS[(pname, st)]
             why = (f" Our greedy path takes {n} of its {len(r['path'])} observations in the "
-                   f"hotspot cell (the optimal path {n_opt}; the paper's description of its "
-                   f"policy implies about {n_pub}).")
-            if m < pub["mean"] and n > n_pub:
-                why += (" Fewer late detours than the published policy give the lower CRPS.")
-            elif m > pub["mean"] and n < n_pub:
-                why += (" Our policy keeps more late-flight detours; whether a tabular "
-                        "policy keeps them hinges on small, noisy Q-value differences and "
-                        "varies between trainings (the paper reports one training per reward).")
-            else:
-                ref = ", ".join(f"{name} {rows[(name, st)]['final_crps']['mean']:.2f}"
-                                for name in ("optimal", "tomax"))
-                why += (" With as many hotspot observations as the paper describes, the "
-                        "difference lies in the route before the hotspot or in the published "
-                        "policy's actual path, which the paper does not list; from this start "
-                        f"our reference paths score {ref}.")
+                   f"hotspot cell (the optimal path {n_opt}, scoring "
+                   f"{opt[st]['final_crps']['mean']:.2f}; the paper's description of its policy "
+                   f"implies about {n_pub}).")
+            steps = ladder.get(st, {})
+            if steps:
+                k_best = min(steps, key=lambda k: abs(steps[k]["mean"] - pub["mean"]))
+                c = steps[k_best]
+                why += (f" On the hotspot ladder from this start, {k_best} hotspot "
+                        f"observation{'s' if k_best != 1 else ''} score{'s' if k_best == 1 else ''} "
+                        f"{c['mean']:.2f} ± {c['std']:.2f}, the nearest to the published "
+                        f"{pub['mean']:.1f} ± {pub['std']:.1f}")
+                if k_best == n_pub:
+                    why += ", as many as the paper describes."
+                else:
+                    shortest = max(steps)
+                    why += (f"; with as many as the paper describes ({n_pub}) the ladder "
+                            f"scores {steps[n_pub]['mean']:.2f}."
+                            if n_pub in steps else
+                            f"; the most this start allows is {shortest}, scoring "
+                            f"{steps[shortest]['mean']:.2f}.")
         elif pname == "grid":
             why = (" The paper does not list its grid path's 16 locations; ours is the 4 x 4 "
                    "lattice at x, y in {1, 3, 6, 8} flown row by row, our reading of its "
-                   "Figure 3 (the order of the points changes the result by about 1.5).")
+                   "Figure 3.")
         notes.append(f"- {LABELS[pname]}, {st}: ours {m:.2f} is {direction} than the published "
                      f"{pub['mean']:.1f}.{why}")
     lines += notes or ["All rows agree with the published values within the criterion above."]

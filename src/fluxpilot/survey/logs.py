@@ -64,6 +64,7 @@ import difflib
 import io
 import math
 import os
+import sys
 from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
@@ -449,9 +450,15 @@ def read_log(path: str | os.PathLike, scenario: Scenario) -> FlightLog:
 
 
 def _read_bytes(path: str | os.PathLike) -> bytes:
-    """The bytes of a log file; a missing or unreadable file is an :class:`InputFileError`."""
+    """The bytes of a log file (``-``: standard input); a missing or unreadable file is an
+    :class:`InputFileError`."""
     p = Path(path)
-    shown = str(path)
+    shown = str(path) if len(str(path)) <= 200 else str(path)[:180] + "..."
+    if str(path) == "-":
+        try:
+            return sys.stdin.buffer.read()
+        except (OSError, AttributeError, ValueError) as exc:
+            raise InputFileError(f"-: standard input cannot be read ({exc})") from None
     try:
         raw = p.read_bytes()
     except FileNotFoundError:

@@ -1,4 +1,4 @@
-"""Figures (matplotlib, PNG, units on every axis).
+"""Figures (matplotlib; PNG, PDF or SVG by the file's extension; units on every axis).
 
 Figures are built on :class:`matplotlib.figure.Figure` directly, without pyplot, so they work
 on machines without a display and never touch global plotting state.
@@ -13,22 +13,56 @@ from matplotlib.colors import LogNorm
 from matplotlib.figure import Figure
 
 from fluxpilot.config.scenario import Scenario
+from fluxpilot.errors import InputFileError
 from fluxpilot.files import atomic_path
 from fluxpilot.model.footprint import Footprint, build_footprint, plume_parameters
 from fluxpilot.model.plume import concentration_ppm, flux_to_emission
 
-__all__ = ["crps_by_step_figure", "draw_field", "draw_path", "field_figure",
-           "learning_curves_figure", "moving_average", "path_figure", "reward_figure",
-           "save_figure"]
+__all__ = ["FIGURE_FORMATS", "crps_by_step_figure", "draw_field", "draw_path", "field_figure",
+           "figure_format", "learning_curves_figure", "moving_average", "path_figure",
+           "reward_figure", "save_figure"]
 
 PATH_COLOURS = ("#d95f02", "#1b9e77", "#7570b3", "#e7298a", "#66a61e", "#e6ab02")
+LINE_STYLES = ("-", "--", ":", "-.")
+MARKERS = ("o", "s", "^", "D", "v", "P")
+FIGURE_FORMATS = {".png": "png", ".pdf": "pdf", ".svg": "svg"}
+"""File extensions a figure may be written to, and the format each names."""
+
+
+def figure_format(path) -> str:
+    """The format (``png``, ``pdf`` or ``svg``) that ``path``'s extension names.
+
+    Raises
+    ------
+    InputFileError
+        Any other extension, or none.
+
+    Examples
+    --------
+    >>> figure_format("field.PDF")
+    'pdf'
+    """
+    from pathlib import Path
+
+    suffix = Path(str(path)).suffix.lower()
+    if suffix not in FIGURE_FORMATS:
+        raise InputFileError(f"{str(path)[:200]}: a figure is written as PNG, PDF or SVG, chosen "
+                             f"by the extension (.png, .pdf, .svg); got "
+                             f"{repr(suffix[:20]) if suffix else 'no extension'}")
+    return FIGURE_FORMATS[suffix]
 
 
 def save_figure(fig: Figure, path, *, force: bool = False, dpi: int = 120):
-    """Write ``fig`` as PNG atomically (temporary file, then rename)."""
-    with atomic_path(path, force=force, suffix=".png") as tmp:
-        fig.savefig(tmp, format="png", dpi=dpi)
+    """Write ``fig`` atomically (temporary file, then rename) in the format its extension
+    names (:func:`figure_format`)."""
+    fmt = figure_format(path)
+    with atomic_path(path, force=force, suffix="." + fmt) as tmp:
+        fig.savefig(tmp, format=fmt, dpi=dpi, metadata=_METADATA[fmt])
     return path
+
+
+# no creation date in PDF/SVG, so that a figure's bytes depend on its content only
+_METADATA = {"png": None, "pdf": {"CreationDate": None}, "svg": {"Date": None}}
 
 
 def _fine_field(scenario: Scenario, flux: float, n: int = 300):
@@ -83,14 +117,30 @@ def draw_field(ax, scenario: Scenario, flux: float, *, log: bool = False, colorb
 
 
 def draw_path(ax, scenario: Scenario, cells: Sequence[Sequence[int]], *, colour: str, label: str,
-              dots: bool = False, lw: float = 2.0, offset: float = 0.0):
-    """Draw a path of cell indices over a field drawn by :func:`draw_field`."""
+              dots: bool = False, lw: float = 2.0, offset: float = 0.0, ls: str = "-",
+              hovers: bool = True, hover_slot: int = 0):
+    """Draw a path of cell indices over a field drawn by :func:`draw_field`.
+
+    ``offset`` (m) shifts the line so that paths sharing cells stay visible side by side;
+    ``hovers`` writes, in the path's colour, the number of observations taken in every cell
+    it observes more than once (``x6``), at corner ``hover_slot`` of the cell so that the
+    counts of several paths in one cell do not cover each other.
+    """
     c = scenario.grid.cell_size_m
     xy = (np.asarray(cells, dtype=float) + 0.5) * c + offset
-    ax.plot(xy[:, 0], xy[:, 1], color=colour, lw=lw, alpha=0.85, label=label)
+    ax.plot(xy[:, 0], xy[:, 1], color=colour, lw=lw, ls=ls, alpha=0.85, label=label)
     ax.plot(xy[0, 0], xy[0, 1], marker="s", color=colour, ms=7, ls="none")
     if dots:
         ax.plot(xy[:, 0], xy[:, 1], marker="o", color=colour, ms=4, ls="none")
+    if hovers:
+        cells_t = [tuple(int(v) for v in cell) for cell in cells]
+        corner = [(-0.42, 0.28), (0.08, 0.28), (-0.42, -0.40), (0.08, -0.40)][hover_slot % 4]
+        for cell in dict.fromkeys(cells_t):
+            n = cells_t.count(cell)
+            if n > 1:
+                ax.text((cell[0] + 0.5 + corner[0]) * c, (cell[1] + 0.5 + corner[1]) * c,
+                        f"\u00d7{n}", color=colour, fontsize=8, fontweight="bold",
+                        bbox=dict(boxstyle="round,pad=0.1", fc="white", ec="none", alpha=0.75))
 
 
 def field_figure(scenario: Scenario, flux: float, *, footprint: Footprint | None = None
@@ -114,7 +164,8 @@ def path_figure(scenario: Scenario, paths: dict, *, title: str = "", flux: float
     draw_field(ax, scenario, flux, log=True, footprint=footprint)
     for i, (label, cells) in enumerate(paths.items()):
         draw_path(ax, scenario, cells, colour=PATH_COLOURS[i % len(PATH_COLOURS)], label=label,
-                  dots=True, offset=(i - (len(paths) - 1) / 2) * 0.06 * scenario.grid.cell_size_m)
+                  dots=True, offset=(i - (len(paths) - 1) / 2) * 0.06 * scenario.grid.cell_size_m,
+                  ls=LINE_STYLES[i % len(LINE_STYLES)], hover_slot=i)
     ax.set_title(title or f"{scenario.name}: flight paths")
     ax.legend(loc="upper right", fontsize=8)
     return fig
@@ -151,7 +202,7 @@ def learning_curves_figure(curves: dict, *, window: int = 1000, points: int = 30
         step = max(1, r.size // points)
         ep = np.arange(1, r.size + 1)
         ax.plot(ep[::step], norm[::step], color=PATH_COLOURS[i % len(PATH_COLOURS)], lw=1.4,
-                label=label)
+                ls=LINE_STYLES[i % len(LINE_STYLES)], label=label)
     ax.set_xlabel("episode")
     ax.set_ylabel(f"range-normalised sum of rewards\n({window}-episode moving average)")
     ax.set_ylim(-0.05, 1.05)
@@ -161,14 +212,20 @@ def learning_curves_figure(curves: dict, *, window: int = 1000, points: int = 30
 
 
 def reward_figure(scenario: Scenario, title: str, paths: dict, grid_cells, posteriors: dict,
-                  *, flux: float, grid_posterior=None, footprint: Footprint | None = None
-                  ) -> Figure:
-    """Left: field (log colours) with the paths from each start and the grid survey in grey.
+                  *, flux: float, grid_posterior=None, footprint: Footprint | None = None,
+                  colours: dict | None = None) -> Figure:
+    """Left: field (log colours) with the paths from each start and the grid survey in grey,
+    each path in its own colour and line style, shifted sideways where paths share cells,
+    with the number of observations in every cell observed more than once (``x6``).
     Right: prior, true flux and the lognormal fits of individual flights' final posteriors.
 
     ``paths`` maps a start label to its cells; ``posteriors`` maps the same labels to
-    ``(log_means, log_sds)`` arrays of the flights to draw; ``grid_posterior`` likewise.
+    ``(log_means, log_sds)`` arrays of the flights to draw; ``grid_posterior`` likewise;
+    ``colours`` maps labels to colours (default :data:`PATH_COLOURS` in order).
     """
+    colours = dict(colours or {})
+    for i, label in enumerate(paths):
+        colours.setdefault(label, PATH_COLOURS[i % len(PATH_COLOURS)])
     from scipy import stats
 
     fig = Figure(figsize=(12.0, 4.8), layout="constrained")
@@ -179,8 +236,9 @@ def reward_figure(scenario: Scenario, title: str, paths: dict, grid_cells, poste
     ax0.plot(gx[:, 0], gx[:, 1], "o", color="0.5", ms=4)
     n = len(paths)
     for i, (label, cells) in enumerate(paths.items()):
-        draw_path(ax0, scenario, cells, colour=PATH_COLOURS[i % len(PATH_COLOURS)], label=label,
-                  offset=(i - (n - 1) / 2) * 0.08 * scenario.grid.cell_size_m)
+        draw_path(ax0, scenario, cells, colour=colours[label], label=label,
+                  offset=(i - (n - 1) / 2) * 0.08 * scenario.grid.cell_size_m,
+                  ls=LINE_STYLES[i % len(LINE_STYLES)], hover_slot=i)
     ax0.set_title(title)
     ax0.legend(loc="upper right", fontsize=7)
 
@@ -193,7 +251,7 @@ def reward_figure(scenario: Scenario, title: str, paths: dict, grid_cells, poste
     peak = 0.0
     groups = list(posteriors.items()) + ([("grid path", grid_posterior)] if grid_posterior else [])
     for i, (label, (means, sds)) in enumerate(groups):
-        colour = "0.6" if label == "grid path" else PATH_COLOURS[i % len(PATH_COLOURS)]
+        colour = "0.6" if label == "grid path" else colours[label]
         for j, (m, s) in enumerate(zip(means, sds)):
             y = stats.lognorm.pdf(x, s=max(s, 1e-6), scale=np.exp(m))
             peak = max(peak, float(np.nanmax(y)))
@@ -206,24 +264,37 @@ def reward_figure(scenario: Scenario, title: str, paths: dict, grid_cells, poste
     return fig
 
 
-def crps_by_step_figure(rows: list[dict], starts: list[str]) -> Figure:
+def crps_by_step_figure(rows: list[dict], starts: list[str], *,
+                        labels: dict | None = None) -> Figure:
     """Mean CRPS after each observation, one panel per start, one line per policy.
 
-    ``rows`` are dicts with keys ``policy``, ``start`` (name) and ``crps_by_step``.
+    ``rows`` are dicts with keys ``policy``, ``start`` (name) and ``crps_by_step``;
+    ``labels`` maps policy names to legend names (e.g. ``rl-kl`` to ``r = D_KL``). Trained
+    policies (``rl-*``) are solid lines told apart by their markers, placed at different
+    observations, so that policies flying the same path, whose lines coincide, stay visible.
     """
+    labels = labels or {}
     fig = Figure(figsize=(4.2 * len(starts), 4.0), layout="constrained")
     axes = np.atleast_1d(fig.subplots(1, len(starts), sharey=True))
     policies = list(dict.fromkeys(r["policy"] for r in rows))
     palette = [f"C{i}" for i in range(10)]  # matplotlib's ten distinct default colours
-    styles = {p: (palette[i % len(palette)], "-" if p.startswith("rl-") else "--")
-              for i, p in enumerate(policies)}
+    rl = [p for p in policies if p.startswith("rl-")]
+    styles = {}
+    for i, p in enumerate(policies):
+        if p in rl:
+            k = rl.index(p)
+            styles[p] = dict(color=palette[i % len(palette)], ls="-", marker=MARKERS[k % 6],
+                             ms=5, markevery=(k, len(rl)), lw=1.5 + 0.8 * (len(rl) - 1 - k))
+        else:
+            styles[p] = dict(color=palette[i % len(palette)], ls="--", lw=1.3)
     for ax, start in zip(axes, starts):
         for r in rows:
             if r["start"] != start:
                 continue
-            c, ls = styles[r["policy"]]
             y = np.asarray(r["crps_by_step"])
-            ax.plot(np.arange(1, y.size + 1), y, color=c, ls=ls, lw=1.5, label=r["policy"])
+            ax.plot(np.arange(1, y.size + 1), y, alpha=0.9, label=labels.get(r["policy"],
+                                                                              r["policy"]),
+                    **styles[r["policy"]])
         ax.set_yscale("log")
         ax.set_xlabel("observation number")
         ax.set_title(f"start {start}")

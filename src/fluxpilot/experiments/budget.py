@@ -1,0 +1,120 @@
+"""Memory budgets: refuse, before any work, what this machine cannot hold.
+
+A count from the command line or a scenario (``--episodes 10**12``, ``--flights 10**19``, a
+1000 x 1000 grid with 10,000 observations per flight) can ask for more memory than any
+machine has. numpy would then fail deep inside the work with a ``MemoryError`` (or the
+kernel would kill the process), after minutes of it and with files half made. The
+estimates here are upper bounds of the large arrays each piece of work holds at once; a
+command compares them with the memory available now and refuses with the size it would
+need.
+
+==================  =================================================================
+work                what grows
+==================  =================================================================
+training            learning curve and its checkpoint copy (8 + 8 bytes per episode);
+                    Q-table and its copies (4 x nx ny T 5 x 8 bytes); one batch's
+                    ensembles (batch x members x 8 bytes, a few arrays)
+evaluation          per flight: scores and fits (4 x 8 bytes); one batch's ensembles
+                    and cells; a planner's (cell, time) tables
+a simulated log     per reading: position, time and value (5 x 8 bytes) and ~60 bytes of
+                    CSV text
+==================  =================================================================
+"""
+
+from __future__ import annotations
+
+import os
+
+from fluxpilot.config.scenario import Scenario
+from fluxpilot.errors import FluxpilotError
+
+__all__ = ["MemoryBudgetError", "available_bytes", "evaluation_batch", "evaluation_bytes",
+           "format_bytes", "log_bytes", "require_memory", "table_bytes", "training_bytes"]
+
+_ENSEMBLE_ARRAYS = 8
+"""(flights, members) float64 arrays alive at once in a step of the dynamics (an upper bound)."""
+_EVALUATION_ENSEMBLE_VALUES = 2**22
+"""flights x members of one evaluation batch at most (32 MiB per array)."""
+
+
+class MemoryBudgetError(FluxpilotError, MemoryError):
+    """The work would need more memory than is available."""
+
+
+def available_bytes() -> int:
+    """Memory available to this process now (bytes): Linux's MemAvailable, else the
+    physical memory."""
+    try:
+        with open("/proc/meminfo", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+    except (ValueError, OSError, AttributeError):  # pragma: no cover - no sysconf
+        return 2**34
+
+
+def format_bytes(n: float) -> str:
+    """Bytes in binary units.
+
+    Examples
+    --------
+    >>> format_bytes(1536), format_bytes(8e12), format_bytes(3.2e20)
+    ('1.5 KiB', '7.3 TiB', '277.6 EiB')
+    """
+    n = float(n)
+    for unit in ("B", "KiB", "MiB", "GiB", "TiB", "PiB"):
+        if n < 1024:
+            return f"{n:,.0f} {unit}" if unit == "B" else f"{n:,.1f} {unit}"
+        n /= 1024
+    return f"{n:,.1f} EiB" if n < 1e6 else f"{n:.2e} EiB"
+
+
+def require_memory(needed: int, what: str) -> None:
+    """Refuse ``what`` when it needs more than the available memory.
+
+    Raises
+    ------
+    MemoryBudgetError
+        With the size it would need and the size available.
+    """
+    have = available_bytes()
+    if needed > have:
+        raise MemoryBudgetError(f"{what} would need about {format_bytes(needed)} of memory; "
+                                f"{format_bytes(have)} is available")
+
+
+def table_bytes(scenario: Scenario) -> int:
+    """One (nx, ny, observations, 5) float64 table: a Q-table or a planner's values."""
+    g = scenario.grid
+    return int(g.nx) * int(g.ny) * int(scenario.flight.observations) * 5 * 8
+
+
+def training_bytes(scenario: Scenario, episodes: int, batch: int) -> int:
+    """Upper bound of the memory a Q-learning training holds (module notes)."""
+    flights = min(int(batch), int(episodes))
+    ensembles = flights * int(scenario.assimilation.members) * 8 * _ENSEMBLE_ARRAYS
+    return 16 * int(episodes) + 4 * table_bytes(scenario) + ensembles
+
+
+def evaluation_batch(scenario: Scenario) -> int:
+    """Flights that step together in an evaluation: 8192, fewer for large ensembles so that
+    one batch's (flights, members) arrays stay at 32 MiB each."""
+    return max(1, min(8192, _EVALUATION_ENSEMBLE_VALUES // int(scenario.assimilation.members)))
+
+
+def evaluation_bytes(scenario: Scenario, flights: int, *, planner: bool = True) -> int:
+    """Upper bound of the memory an evaluation of ``flights`` flights holds (module notes);
+    ``planner`` adds a (cell, time) table policy such as ``optimal`` or a Q-table."""
+    n = min(int(flights), evaluation_batch(scenario))
+    T = int(scenario.flight.observations)
+    per_batch = n * int(scenario.assimilation.members) * 8 * _ENSEMBLE_ARRAYS + n * T * 16
+    return 32 * int(flights) + 8 * T + per_batch + (2 * table_bytes(scenario) if planner else 0)
+
+
+def log_bytes(scenario: Scenario, locations: int) -> int:
+    """Upper bound of the memory a simulated flight log of ``locations`` waypoints holds."""
+    return int(locations) * int(scenario.sensor.samples_per_observation) * (5 * 8 + 60)
