@@ -28,7 +28,7 @@ from fluxpilot.errors import FluxpilotError
 __all__ = ["main"]
 
 COMMANDS: dict[str, Callable[[argparse.Namespace], int]] = {}
-COMMAND_MODULES = ("fluxpilot.cli.survey",)
+COMMAND_MODULES = ("fluxpilot.cli.survey", "fluxpilot.cli.sweep")
 """Modules that add commands: each has ``add_commands(subparsers, command)``."""
 
 

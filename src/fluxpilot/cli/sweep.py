@@ -1,0 +1,158 @@
+"""The ``sweep`` command: many scenarios x agents x seeds, on local processes or a Dask cluster.
+
+:func:`add_commands` adds the subparser and registers the handler with the ``command``
+decorator of :mod:`fluxpilot.cli.main`, which turns every
+:class:`~fluxpilot.errors.FluxpilotError` into a one-line message and exit status 2. The sweep
+file and every cell's scenario are validated before anything runs; the machinery is in
+:mod:`fluxpilot.experiments.sweep`. Exit status: 0 when every cell is done, 1 when some
+failed (rerun the same command to retry them), 2 for bad input, 130 on Ctrl-C.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from fluxpilot.cli.argtypes import positive_int as _positive_int
+from fluxpilot.errors import FluxpilotError
+
+__all__ = ["add_commands"]
+
+
+def _describe_cell(cell) -> str:
+    parts = [cell.policy] + [f"{k} = {v}" for k, v in cell.values] + [f"seed {cell.seed}"]
+    return ", ".join(parts)
+
+
+def _engine_text(engine: dict) -> str:
+    if engine.get("kind") == "local":
+        n = engine["jobs"]
+        return f"{n} local process{'es' if n != 1 else ''}"
+    if engine.get("kind") == "dask":
+        return (f"Dask at {engine['address']} ({engine.get('workers', '?')} workers, "
+                f"{engine.get('threads', '?')} threads)")
+    return "no engine (nothing to run)"
+
+
+def _plot_title(sweep) -> str:
+    cell = sweep.cells[0]
+    s = cell.scenario
+    title = (f"sweep {sweep.name}: {s.evaluation.flights:,} flights from each of "
+             f"{len(sweep.starts)} start{'s' if len(sweep.starts) > 1 else ''} at "
+             f"{s.evaluation.flux:g} mg m$^{{-2}}$ s$^{{-1}}$, {len(sweep.seeds)} "
+             f"seed{'s' if len(sweep.seeds) > 1 else ''}")
+    trained = [c.config for c in sweep.cells if c.config is not None
+               and hasattr(c.config, "episodes")]
+    if trained:
+        title += f"; trained {trained[0].episodes:,} episodes"
+    return title
+
+
+def cmd_sweep(args) -> int:
+    from fluxpilot.experiments.progress import format_duration
+    from fluxpilot.experiments.sweep import EXAMPLE_SWEEP, load_sweep, run_sweep
+    from fluxpilot.files import check_writable
+
+    if args.example:
+        if args.file is not None:
+            raise FluxpilotError("--example prints the built-in sweep file; give no FILE "
+                                 "with it (fluxpilot sweep --example > sweep.toml)")
+        print(EXAMPLE_SWEEP, end="")
+        return 0
+    if args.file is None:
+        raise FluxpilotError("give a sweep file: fluxpilot sweep FILE.toml (fluxpilot sweep "
+                             "--example > sweep.toml writes one)")
+    if args.dask is not None and args.jobs is not None:
+        raise FluxpilotError("--jobs sets the local processes; on a Dask cluster its workers "
+                             "run the cells: leave --jobs out")
+    sweep = load_sweep(args.file)
+    out = Path(args.out) if args.out else Path("sweeps") / sweep.name
+    if args.plot:
+        check_writable(args.plot, force=args.force)
+        if not sweep.axes:
+            raise FluxpilotError("--plot draws the final CRPS against the sweep's scenario "
+                                 "axes, and this sweep varies no scenario key")
+    if args.dry_run:
+        from fluxpilot.experiments.sweep import done_cells
+        done = len(done_cells(sweep, out))
+        trainings = sum(c.trainable for c in sweep.cells)
+        print(f"sweep {sweep.name}: {len(sweep)} cells ({trainings} with a training), "
+              f"{done} done in {out}, {len(sweep) - done} to run")
+        for a in sweep.axes:
+            print(f"  {a.key}: {', '.join(str(v) for v in a.values)}")
+        print(f"  agent: {', '.join(sweep.agents)}; reward: {', '.join(sweep.rewards)}; "
+              f"seed: {', '.join(map(str, sweep.seeds))}; design {sweep.design}")
+        return 0
+    command = "fluxpilot " + " ".join(sys.argv[1:]) if sys.argv else ""
+    try:
+        report = run_sweep(sweep, out, jobs=args.jobs, dask=args.dask, force=args.force,
+                           show_progress=not args.quiet, command=command)
+    except KeyboardInterrupt:
+        print(f"fluxpilot sweep: interrupted; the cells done so far are in {out} (see "
+              f"{out}/results.csv); rerun the same command to continue", file=sys.stderr)
+        return 130
+    print(f"sweep {sweep.name}: {len(sweep)} cells: {len(report.done_before)} done before, "
+          f"{len(report.computed)} computed, {len(report.failed)} failed, in "
+          f"{format_duration(report.wall_s)} on {_engine_text(report.engine)} -> "
+          f"{out / 'results.csv'}")
+    by_id = {c.id: c for c in sweep.cells}
+    for cid, error in report.failed.items():
+        print(f"  failed: cell {cid} ({_describe_cell(by_id[cid])}): {error}", file=sys.stderr)
+    if report.failed:
+        print(f"  {len(report.failed)} cell{'s' if len(report.failed) > 1 else ''} failed "
+              "(tracebacks in sweep.json); rerun the same command to retry "
+              f"{'them' if len(report.failed) > 1 else 'it'}", file=sys.stderr)
+    if report.stale:
+        print(f"note: {len(report.stale)} done cells were computed by another fluxpilot "
+              "version; --force recomputes every cell")
+    if args.plot:
+        if not report.records:
+            raise FluxpilotError("--plot: no cell is done, nothing to draw")
+        from fluxpilot.experiments.sensitivity import sensitivity_panels
+        from fluxpilot.viz.figures import save_figure
+        from fluxpilot.viz.sweep import sensitivity_figure
+
+        fig = sensitivity_figure(sensitivity_panels(sweep, report.records),
+                                 title=_plot_title(sweep))
+        save_figure(fig, args.plot, force=args.force)
+        print(f"wrote {args.plot}")
+    return 1 if report.failed else 0
+
+
+def add_commands(sub, command) -> None:
+    """Add the ``sweep`` subparser and its handler.
+
+    Parameters
+    ----------
+    sub : argparse._SubParsersAction
+        The subparsers of the ``fluxpilot`` parser.
+    command : callable(name) -> decorator
+        Registers a handler ``f(args) -> exit status`` under a command name.
+    """
+    p = sub.add_parser(
+        "sweep", help="run many scenarios x agents x seeds (locally or on Dask), resumable",
+        description="Every cell of the sweep file (a scenario point x an agent x a reward x a "
+        "seed) is a training where the agent needs one and an evaluation from every start, "
+        "written as a run folder under OUT/cells/ and one row of OUT/results.csv "
+        "(results.json: the full evaluations). A rerun skips the cells already done. "
+        "Exit status 1 when some cells failed.")
+    p.add_argument("file", metavar="FILE.toml", nargs="?", default=None,
+                   help="the sweep file (fluxpilot sweep --example prints one)")
+    p.add_argument("--jobs", type=_positive_int, default=None, metavar="N",
+                   help="local worker processes (default: one per CPU)")
+    p.add_argument("--dask", metavar="ADDRESS", default=None,
+                   help="run on an existing Dask cluster: the scheduler's address "
+                   "(tcp://host:8786) or its scheduler file (needs pip install "
+                   "'fluxpilot[dask]'; OUT must be on a filesystem the workers share)")
+    p.add_argument("--out", metavar="DIR", default=None,
+                   help="the sweep's folder (default sweeps/NAME); reused to resume")
+    p.add_argument("--force", action="store_true",
+                   help="recompute every cell and overwrite an existing --plot file")
+    p.add_argument("--plot", metavar="FILE.png", default=None,
+                   help="draw the final CRPS against each scenario axis, one line per policy")
+    p.add_argument("--example", action="store_true",
+                   help="print the built-in example sweep (wind, stability, noise, budget)")
+    p.add_argument("--dry-run", action="store_true",
+                   help="validate the file and count the cells to run; run nothing")
+    p.add_argument("--quiet", action="store_true", help="no progress line")
+    command("sweep")(cmd_sweep)

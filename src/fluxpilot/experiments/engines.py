@@ -1,0 +1,325 @@
+"""Engines that run independent tasks: local worker processes, or an existing Dask cluster.
+
+An engine runs one function over many tasks and reports each result as it completes::
+
+    engine.start()                         # connect and check: errors before any task runs
+    for event in engine.run(fn, tasks):    # a Completed, or None about every half second
+        ...
+    engine.close()
+
+Both engines promise the same things, so that what a task computes cannot depend on where it
+ran: a task is a plain picklable value, ``fn(task)`` runs in a worker process, and its return
+value (or exception) comes back as :class:`Completed`. A worker process that dies mid-task
+(killed, out of memory, a crash) loses only that task, reported as :class:`WorkerDied`; the
+other tasks go on.
+
+* :class:`LocalEngine` runs ``jobs`` processes of this machine, each a one-process
+  :class:`concurrent.futures.ProcessPoolExecutor`, so that one dead process breaks only its
+  own executor (a shared pool would fail every pending task) and the count of running tasks
+  is exact. Processes start by ``forkserver`` where the platform has it (``spawn`` otherwise),
+  never by ``fork`` from a process that has threads.
+* :class:`DaskEngine` submits the tasks to an existing ``dask.distributed`` scheduler (``dask
+  scheduler`` / ``dask worker``, or a cluster that dask-jobqueue starts on SLURM or PBS); it is
+  an optional extra (``pip install 'fluxpilot[dask]'``). The scheduler itself reruns a task
+  whose worker died on another worker, up to its ``distributed.scheduler.allowed-failures``
+  (3 by default), and then reports ``KilledWorker``.
+
+Neither engine retries a task that raised.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import multiprocessing
+import os
+import time
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Iterator, Sequence
+
+from fluxpilot.errors import FluxpilotError
+
+__all__ = ["Completed", "DaskEngine", "LocalEngine", "WorkerDied", "available_cpus",
+           "dask_install_hint"]
+
+TICK_S = 0.5
+"""Longest wait for a result before :meth:`run` yields a tick (``None``) for progress."""
+
+
+def available_cpus() -> int:
+    """CPUs this process may run on (its affinity where the platform reports it)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - macOS, Windows
+        return os.cpu_count() or 1
+
+
+def dask_install_hint() -> str:
+    return ("--dask needs the optional dependency dask[distributed]: pip install "
+            "'fluxpilot[dask]' (or pip install 'dask[distributed]')")
+
+
+class WorkerDied(Exception):
+    """The worker process running a task ended before the task did."""
+
+
+@dataclass(frozen=True)
+class Completed:
+    """One finished task: ``result`` if ``fn`` returned, else ``error``.
+
+    ``worker`` names where it ran when the engine knows (``"local-2"``, a Dask address).
+    """
+
+    task: Any
+    result: Any = None
+    error: BaseException | None = None
+    worker: str | None = None
+
+
+def _start_method() -> str:
+    return "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
+
+
+class LocalEngine:
+    """``jobs`` worker processes on this machine.
+
+    Parameters
+    ----------
+    jobs : int
+        Worker processes (>= 1).
+    initializer : callable, optional
+        Run once in every worker process before its first task, with ``initargs`` (e.g. to
+        load compiled kernels, so that every task's own time excludes that start-up).
+    initargs : tuple
+    """
+
+    kind = "local"
+
+    def __init__(self, jobs: int, *, initializer: Callable | None = None,
+                 initargs: tuple = ()):
+        if int(jobs) < 1:
+            raise FluxpilotError(f"--jobs must be >= 1, got {jobs}")
+        self.jobs = int(jobs)
+        self.initializer = initializer
+        self.initargs = tuple(initargs)
+        self._executors: list[cf.ProcessPoolExecutor | None] = [None] * self.jobs
+        self._context = multiprocessing.get_context(_start_method())
+        self.running = 0
+        """Tasks being computed right now (exact: one per busy worker)."""
+
+    @property
+    def slots(self) -> int:
+        """Tasks that run at once."""
+        return self.jobs
+
+    def describe(self) -> dict:
+        return {"kind": self.kind, "jobs": self.jobs, "start_method": _start_method(),
+                "cpus": available_cpus()}
+
+    def start(self) -> None:
+        """Nothing to connect to; worker processes start with their first task."""
+
+    def _executor(self, slot: int) -> cf.ProcessPoolExecutor:
+        ex = self._executors[slot]
+        if ex is None:
+            ex = cf.ProcessPoolExecutor(max_workers=1, mp_context=self._context,
+                                        initializer=self.initializer, initargs=self.initargs)
+            self._executors[slot] = ex
+        return ex
+
+    def run(self, fn: Callable, tasks: Sequence) -> Iterator[Completed | None]:
+        """Run ``fn(task)`` for every task, ``jobs`` at a time; yield each :class:`Completed`
+        as it finishes (a dead worker's task with :class:`WorkerDied`), and ``None`` when
+        nothing finished for :data:`TICK_S` seconds."""
+        queue = deque(tasks)
+        busy: dict[cf.Future, tuple[int, Any]] = {}
+        free = list(range(self.jobs))
+        try:
+            while queue or busy:
+                while queue and free:
+                    slot = free.pop(0)
+                    task = queue.popleft()
+                    busy[self._executor(slot).submit(fn, task)] = (slot, task)
+                self.running = len(busy)
+                finished, _ = cf.wait(list(busy), timeout=TICK_S,
+                                      return_when=cf.FIRST_COMPLETED)
+                if not finished:
+                    yield None
+                    continue
+                for fut in finished:
+                    slot, task = busy.pop(fut)
+                    free.append(slot)
+                    free.sort()
+                    try:
+                        done = Completed(task, result=fut.result(), worker=f"local-{slot}")
+                    except cf.process.BrokenProcessPool:
+                        # only this slot's executor is broken: replace it, the others go on
+                        self._executors[slot].shutdown(wait=False, cancel_futures=True)
+                        self._executors[slot] = None
+                        done = Completed(task, error=WorkerDied(
+                            "the worker process died while computing it (killed, out of "
+                            "memory or crashed)"), worker=f"local-{slot}")
+                    except Exception as exc:  # e.g. a task that cannot be pickled
+                        done = Completed(task, error=exc, worker=f"local-{slot}")
+                    self.running = len(busy)
+                    yield done
+        finally:
+            self.running = 0
+            if busy:  # interrupted: drop what has not started; running tasks may finish
+                for ex in self._executors:
+                    if ex is not None:
+                        ex.shutdown(wait=False, cancel_futures=True)
+                self._executors = [None] * self.jobs
+
+    def close(self) -> None:
+        """Stop the worker processes (after their current task)."""
+        for ex in self._executors:
+            if ex is not None:
+                ex.shutdown(wait=True, cancel_futures=True)
+        self._executors = [None] * self.jobs
+
+
+class DaskEngine:
+    """The workers of an existing Dask distributed cluster.
+
+    Parameters
+    ----------
+    address : str
+        The scheduler's address (``tcp://host:8786``) or the path of its scheduler file
+        (``dask scheduler --scheduler-file FILE``, as on SLURM or PBS clusters).
+    initializer : callable, optional
+        Run once on every worker present at :meth:`start`, with ``initargs``; its results
+        are kept in :attr:`initialized` (worker address -> value).
+    check : callable, optional
+        Run on every worker at :meth:`start` with ``check_args``; a worker for which it
+        returns a string (a problem in words) stops the start with that message.
+    timeout_s : float
+        Seconds to wait for the scheduler.
+    """
+
+    kind = "dask"
+
+    def __init__(self, address: str, *, initializer: Callable | None = None,
+                 initargs: tuple = (), check: Callable | None = None, check_args: tuple = (),
+                 timeout_s: float = 10.0):
+        try:
+            import distributed  # noqa: F401
+        except ImportError:
+            raise FluxpilotError(dask_install_hint()) from None
+        self.address = str(address)
+        self.initializer = initializer
+        self.initargs = tuple(initargs)
+        self.check = check
+        self.check_args = tuple(check_args)
+        self.timeout_s = timeout_s
+        self.client = None
+        self.initialized: dict[str, Any] = {}
+        self._threads = 1
+        self._pending = 0
+
+    @property
+    def slots(self) -> int:
+        """Worker threads of the cluster (as of the last look)."""
+        return self._threads
+
+    @property
+    def running(self) -> int:
+        """Tasks submitted and not finished, at most one per worker thread (the scheduler
+        does not tell the client which ones have started)."""
+        return min(self._pending, self._threads)
+
+    def describe(self) -> dict:
+        import distributed
+
+        info = {"kind": self.kind, "address": self.address,
+                "distributed": distributed.__version__}
+        if self.client is not None:
+            nthreads = self.client.nthreads()
+            info.update(workers=len(nthreads), threads=sum(nthreads.values()))
+        return info
+
+    def start(self) -> None:
+        """Connect, check and initialise every worker; a problem raises FluxpilotError."""
+        from distributed import Client
+
+        try:
+            if Path(self.address).is_file():
+                self.client = Client(scheduler_file=self.address, timeout=self.timeout_s,
+                                     set_as_default=False)
+            else:
+                self.client = Client(self.address, timeout=self.timeout_s, set_as_default=False)
+        except (OSError, TimeoutError, ValueError) as exc:
+            raise FluxpilotError(f"--dask {self.address}: cannot connect to a Dask scheduler "
+                                 f"({type(exc).__name__}: {str(exc)[:200]})") from None
+        nthreads = self.client.nthreads()
+        if not nthreads:
+            self.close()
+            raise FluxpilotError(f"--dask {self.address}: the scheduler has no workers; start "
+                                 "some with `dask worker ADDRESS`")
+        self._threads = sum(nthreads.values())
+        if self.check is not None:
+            problems = self.client.run(self.check, *self.check_args)
+            bad = {w: p for w, p in problems.items() if isinstance(p, str)}
+            if bad:
+                worker, problem = sorted(bad.items())[0]
+                self.close()
+                raise FluxpilotError(f"--dask {self.address}: worker {worker}: {problem}")
+        if self.initializer is not None:
+            self.initialized = self.client.run(self.initializer, *self.initargs)
+
+    def run(self, fn: Callable, tasks: Sequence) -> Iterator[Completed | None]:
+        """Submit ``fn(task)`` for every task; yield each :class:`Completed` as it finishes
+        (``KilledWorker`` and the like as its error), ``None`` on a quiet :data:`TICK_S`.
+
+        Tasks are keyed ``fluxpilot-<key>`` when a task has a ``key`` attribute, so the
+        scheduler's dashboard names them."""
+        from distributed import wait
+
+        if self.client is None:
+            self.start()
+        futures = {}
+        for task in tasks:
+            key = getattr(task, "key", None)
+            fut = self.client.submit(fn, task, key=None if key is None else f"fluxpilot-{key}",
+                                     pure=False, retries=0)
+            futures[fut] = task
+        pending = set(futures)
+        self._pending = len(pending)
+        last_look = time.monotonic()
+        try:
+            while pending:
+                try:
+                    with self.client.as_current():
+                        finished = wait(list(pending), timeout=TICK_S,
+                                        return_when="FIRST_COMPLETED").done
+                except TimeoutError:
+                    finished = set()
+                if time.monotonic() - last_look > 10:  # workers come and go
+                    self._threads = max(1, sum(self.client.nthreads().values()))
+                    last_look = time.monotonic()
+                if not finished:
+                    yield None
+                    continue
+                for fut in finished:
+                    pending.discard(fut)
+                    self._pending = len(pending)
+                    task = futures[fut]
+                    if fut.status == "finished":
+                        yield Completed(task, result=fut.result())
+                    else:
+                        try:
+                            exc = fut.exception()
+                        except BaseException as e:  # cancelled futures raise here
+                            exc = e
+                        yield Completed(task, error=exc if exc is not None else WorkerDied(
+                            f"the task ended with status {fut.status!r}"))
+        finally:
+            self._pending = 0
+            if pending:
+                self.client.cancel(list(pending))
+
+    def close(self) -> None:
+        if self.client is not None:
+            self.client.close()
+            self.client = None

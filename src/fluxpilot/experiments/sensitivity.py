@@ -1,0 +1,143 @@
+"""The sensitivity of a sweep: final CRPS against each varied scenario key, per policy.
+
+A point of a line is the mean over seeds of the cells' mean final CRPS (the flights of every
+start pooled), with a standard error from the seeds and the flights (:func:`combine_seeds`).
+In a one-at-a-time sweep the other axes are at the base scenario's values; in a grid the
+point averages over the other axes' combinations (a main effect, :func:`combine_strata`).
+The figure itself is :func:`fluxpilot.viz.sweep.sensitivity_figure`; this module computes
+its plain data.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import fields
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+from fluxpilot.config.scenario import SECTIONS
+from fluxpilot.config.stability import STABILITY_LETTERS
+from fluxpilot.config.validation import Range
+from fluxpilot.experiments.sweep import Sweep, canonical, scenario_value
+from fluxpilot.viz.sweep import SensitivityLine, SensitivityPanel
+
+__all__ = ["axis_label", "combine_seeds", "combine_strata", "sensitivity_panels"]
+
+
+def combine_seeds(means: Sequence[float], sems: Sequence[float]) -> tuple[float, float]:
+    """Mean over seeds of per-seed mean final CRPS, and its standard error.
+
+    The error is the larger of the spread between seeds, sd(means) / sqrt(n), which holds
+    the flights' noise too, and the flights' own error, sqrt(mean(sem^2) / n): with few
+    seeds the spread can be small by chance; with one seed it is the flights' error alone.
+
+    Examples
+    --------
+    >>> combine_seeds([10.0], [0.5])
+    (10.0, 0.5)
+    >>> m, se = combine_seeds([9.0, 11.0], [0.1, 0.1]); m, round(se, 6)
+    (10.0, 1.0)
+    """
+    m = np.asarray(means, dtype=float)
+    e = np.asarray(sems, dtype=float)
+    n = m.size
+    flights = math.sqrt(float(np.mean(e**2)) / n)
+    spread = float(m.std(ddof=1)) / math.sqrt(n) if n > 1 else 0.0
+    return float(m.mean()), max(spread, flights)
+
+
+def combine_strata(stats: Sequence[tuple[float, float]]) -> tuple[float, float]:
+    """Mean of K stratum means (the other axes' combinations) and its error sqrt(sum se^2)/K.
+
+    Examples
+    --------
+    >>> combine_strata([(2.0, 0.3), (4.0, 0.4)])
+    (3.0, 0.25)
+    """
+    m = np.array([s[0] for s in stats], dtype=float)
+    e = np.array([s[1] for s in stats], dtype=float)
+    return float(m.mean()), float(math.sqrt(float(np.sum(e**2))) / len(e))
+
+
+def axis_label(key: str) -> str:
+    """The x-axis label of a scenario key, with its unit (``weather.wind_speed_m_s [m/s]``)."""
+    if key == "weather.stability":
+        return "weather.stability [Pasquill-Gifford class]"
+    parts = key.split(".")
+    if parts[0] == "starts":
+        return f"{key} [cell index]"
+    if parts[0] not in SECTIONS or len(parts) != 2:
+        return key
+    section, name = SECTIONS[parts[0]], parts[1]
+    lookup = "median" if (parts[0], name) == ("prior", "mode") else name
+    f = {f.name: f for f in fields(section)}.get(lookup)
+    rule = f.metadata.get("range") if f is not None else None
+    if isinstance(rule, Range) and rule.unit:
+        return f"{key} [{rule.unit}]"
+    if isinstance(rule, Range) and rule.integer:
+        return f"{key} [count]"
+    return f"{key} [dimensionless]"
+
+
+def sensitivity_panels(sweep: Sweep, records: Mapping[str, dict]) -> list[SensitivityPanel]:
+    """The data of the sensitivity figure: final CRPS against each scenario axis, one line
+    per policy, from the done cells.
+
+    A point is the mean over seeds of the cells' mean final CRPS (flights of every start
+    pooled) with the error of :func:`combine_seeds`. In a one-at-a-time sweep the other axes
+    are at the base; in a grid, the point averages the other axes' combinations
+    (:func:`combine_strata`, a main effect).
+    """
+    base_values = {a.key: scenario_value(sweep.base_point, a.key) for a in sweep.axes}
+    panels = []
+    for axis in sweep.axes:
+        groups: dict[str, dict[Any, dict[tuple, list]]] = {}
+        for c in sweep.cells:
+            rec = records.get(c.id)
+            if rec is None:
+                continue
+            vals = dict(c.values)
+            others = tuple((k, canonical(v)) for k, v in vals.items() if k != axis.key)
+            if sweep.design == "one-at-a-time" and any(
+                    canonical(vals[k]) != canonical(base_values[k]) for k in vals
+                    if k != axis.key):
+                continue
+            x = vals[axis.key]
+            x = tuple(x) if isinstance(x, list) else x
+            fc = rec["summary"]["final_crps"]
+            groups.setdefault(c.policy, {}).setdefault(x, {}).setdefault(others, []).append(
+                (fc["mean"], fc["sem"]))
+        xs_all = sorted({x for g in groups.values() for x in g}, key=_sort_key)
+        numeric = all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in xs_all)
+        if axis.key == "weather.stability":
+            positions = {x: float(x) for x in xs_all}
+            ticks = ([float(x) for x in xs_all], [STABILITY_LETTERS[x] for x in xs_all])
+        elif numeric:
+            positions = {x: float(x) for x in xs_all}
+            ticks = None
+        else:
+            positions = {x: float(i) for i, x in enumerate(xs_all)}
+            ticks = (list(positions.values()), [str(list(x) if isinstance(x, tuple) else x)
+                                                for x in xs_all])
+        lines = []
+        for policy, by_x in groups.items():
+            xs = sorted(by_x, key=_sort_key)
+            stats = [combine_strata([combine_seeds([m for m, _ in v], [e for _, e in v])
+                                     for v in by_x[x].values()]) for x in xs]
+            lines.append(SensitivityLine(policy, np.array([positions[x] for x in xs]),
+                                         np.array([s[0] for s in stats]),
+                                         np.array([s[1] for s in stats])))
+        lo_hi = [p for p in positions.values()]
+        log = (numeric and axis.key != "weather.stability" and min(lo_hi, default=0) > 0
+               and max(lo_hi, default=1) / min(lo_hi, default=1) >= 10)
+        note = ("other axes at the base" if sweep.design == "one-at-a-time"
+                else "mean over the other axes")
+        panels.append(SensitivityPanel(axis.key, axis_label(axis.key), lines, ticks=ticks,
+                                       log_x=log, note=note if len(sweep.axes) > 1 else ""))
+    return panels
+
+
+def _sort_key(x):
+    return (0, float(x), "") if isinstance(x, (int, float)) and not isinstance(x, bool) \
+        else (1, 0.0, str(x))

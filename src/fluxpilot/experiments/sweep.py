@@ -1,0 +1,1208 @@
+"""Sweeps: many scenarios x agents x seeds, each cell a training (where needed) and an evaluation.
+
+A sweep file names a base scenario, what to vary and what to evaluate::
+
+    [sweep]
+    name = "wind-noise"            # names the output folder (default: the file's name)
+    base = "paper"                 # the built-in scenario, or a scenario file (relative path:
+                                   # relative to this file)
+    design = "grid"                # every combination of the scenario axes; or
+                                   # "one-at-a-time": the base point, then each axis alone
+
+    [scenario]                     # fixed overrides of the base, in every cell
+    weather.wind_direction_deg = 300.0
+
+    [axes]                         # lists of values: any scenario key, and agent, reward, seed
+    weather.wind_speed_m_s = [2, 4, 8]
+    sensor.noise_sd_ppm = [2, 8.66, 20]
+    agent = ["qlearning", "tomax", "optimal"]   # trainable agents and baseline policies
+    reward = ["crps"]              # what the trainable agents learn from (default crps)
+    seed = [0, 1, 2]               # default [0]
+
+    [evaluation]
+    starts = ["upwind", "crosswind", "downwind"]   # default: every named start
+    flights = 200                  # the same as scenario.evaluation.flights
+    flux = 250.0                   # the same as scenario.evaluation.flux (mg m^-2 s^-1)
+
+    [agents.qlearning]             # a trainable agent's hyperparameters (the axes set its
+    episodes = 20000               # reward and seed)
+    batch = 512
+
+The cells are the scenario points x agents x rewards (trainable agents only: a baseline does
+not learn) x seeds. Every cell's scenario is built and validated when the file is read, so a
+bad key or value stops the sweep with one line naming it before anything runs.
+
+Identity and seeds. A cell is identified by a hash of what it computes: its resolved scenario
+(the content of its scenario TOML), its agent and the agent's full configuration, its seed
+and its evaluation starts (:func:`cell_id`). A rerun skips the cells whose folder exists, so
+a sweep resumes where it stopped, and a cell shared by two sweeps is computed once. The
+training of seed ``s`` draws from ``default_rng(s)`` (exactly ``fluxpilot train --seed s``);
+the flights from start cell (x, y) from ``SeedSequence(s, spawn_key=(1, x, y))``, the same
+for every policy and scenario point of that seed (common random numbers: differences between
+policies are paired). Nothing depends on the engine, the number of workers or the order in
+which cells run.
+
+Output folder::
+
+    sweep.toml            the resolved sweep; `fluxpilot sweep OUT/sweep.toml --out OUT`
+                          resumes the same cells
+    base_scenario.toml    the base scenario, fully resolved
+    sweep.json            this session: engine, versions, timings, failures
+    results.csv           one row per cell, in the sweep's order (no timings: the same table
+                          whatever the engine)
+    results.json          the same with every cell's full evaluation
+    cells/<id>/           one folder per cell, written in cells/.tmp-<id>.<pid>.<token>/ and
+                          renamed into place when complete: for a trainable agent an ordinary
+                          run folder (scenario.toml, run.json, q_table.npz, ...), for a baseline
+                          its scenario.toml; with cell.json (evaluation, timings, versions)
+                          and evaluation.npz (every flight's final CRPS, RMSE, log-normal fit)
+
+A trainable agent kind is one entry of :data:`AGENTS` (a typed configuration, a trainer that
+writes a run folder and returns the :class:`~fluxpilot.experiments.runs.Run`, a label); every
+registered baseline policy (:data:`fluxpilot.agents.POLICIES`) can be a sweep's agent as is.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import io
+import itertools
+import json
+import math
+import os
+import re
+import shutil
+import socket
+import sys
+import time
+import tomllib
+import traceback
+import typing
+from contextlib import closing
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any, Callable, Mapping, Sequence, TextIO
+
+import numpy as np
+
+from fluxpilot.agents import POLICIES, get_policy
+from fluxpilot.agents.qlearning import QLearningConfig, TrainingInterrupted
+from fluxpilot.config.scenario import PAPER, SECTIONS, Scenario, resolve_start
+from fluxpilot.config.toml import load_scenario, scenario_from_mapping, scenario_to_toml
+from fluxpilot.env.dynamics import SamplingDynamics
+from fluxpilot.env.rewards import REWARDS
+from fluxpilot.errors import FluxpilotError, InputFileError, ScenarioError, quote
+from fluxpilot.experiments.engines import (Completed, DaskEngine, LocalEngine, WorkerDied,
+                                           available_cpus)
+from fluxpilot.experiments.evaluation import EvaluationResult, evaluate
+from fluxpilot.experiments.progress import format_duration
+from fluxpilot.experiments.runs import Run, RunFolder, load_run, run_training, utc_now, versions
+from fluxpilot.files import OutputExistsError, read_json, write_json, write_npz, write_text
+from fluxpilot.model.footprint import build_footprint
+
+__all__ = ["AGENTS", "CELL_FORMAT", "Axis", "Cell", "CellTask", "EXAMPLE_SWEEP", "Sweep",
+           "SweepReport", "TrainableAgent", "canonical", "cell_id", "load_sweep", "done_cells", "run_cell",
+           "run_sweep", "scenario_value", "sweep_from_mapping", "sweep_to_toml", "table_rows",
+           "warm_up"]
+
+CELL_FORMAT = 1
+"""Version of what a cell computes and writes; part of its identity."""
+_EVALUATION_STREAM = 1
+"""First word of the spawn key of the evaluation flights' seed sequence (training: none)."""
+_TABLES = ("sweep", "scenario", "axes", "evaluation", "agents")
+_SPECIAL_AXES = ("agent", "reward", "seed")
+_DESIGNS = ("grid", "one-at-a-time")
+_NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
+
+
+# -- trainable agents -------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class TrainableAgent:
+    """A kind of agent that a sweep trains before it evaluates.
+
+    Attributes
+    ----------
+    name : str
+        The name a sweep file uses (``agent = ["qlearning"]``).
+    description : str
+    config_type : type
+        A dataclass of hyperparameters with a default for every field; a sweep's
+        ``[agents.<name>]`` table sets any of them except ``reward`` and ``seed``, which come
+        from the axes.
+    train : callable(folder, scenario, config, command) -> Run
+        Trains into the empty :class:`~fluxpilot.experiments.runs.RunFolder` ``folder`` and
+        returns the completed run (loadable by :func:`~fluxpilot.experiments.runs.load_run`).
+    label : callable(config) -> str
+        The policy's name in tables and legends, e.g. ``rl-crps``.
+    """
+
+    name: str
+    description: str
+    config_type: type
+    train: Callable[[RunFolder, Scenario, Any, str], Run]
+    label: Callable[[Any], str]
+
+    def config(self, params: Mapping[str, Any], *, reward: str, seed: int):
+        """The typed configuration of a cell."""
+        return self.config_type(**params, reward=reward, seed=seed)
+
+
+def _train_qlearning(folder: RunFolder, scenario: Scenario, config: QLearningConfig,
+                     command: str) -> Run:
+    folder.prepare(force=False)
+    run_training(folder, scenario, config, progress=None, command=command,
+                 checkpoint_every=max(config.episodes, 1))
+    return load_run(folder.path)
+
+
+AGENTS: dict[str, TrainableAgent] = {
+    "qlearning": TrainableAgent(
+        "qlearning", "tabular Q-learning (fluxpilot train)", QLearningConfig,
+        train=_train_qlearning, label=lambda config: f"rl-{config.reward}"),
+}
+"""Trainable agent kinds by name. The registered baselines need no entry."""
+
+
+# -- the sweep and its cells ------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Axis:
+    """One scenario key and its values (as given in the file)."""
+
+    key: str
+    values: tuple
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One training (if the agent needs one) and one evaluation.
+
+    Attributes
+    ----------
+    id : str
+        16 hex digits of :func:`cell_id`.
+    index : int
+        Position in the sweep's order.
+    values : tuple of (str, object)
+        The resolved value of each scenario axis in this cell's scenario.
+    agent : str
+        A key of :data:`AGENTS` or a registered baseline policy.
+    reward : str or None
+        What a trainable agent learns from; ``None`` for a baseline.
+    seed : int
+    config : dataclass or None
+        The trainable agent's full configuration.
+    scenario : Scenario
+    starts : tuple of (str, (int, int))
+        Evaluation starts: the name as given and the cell.
+    policy : str
+        The name in tables and legends (``rl-crps``, ``tomax``).
+    """
+
+    id: str
+    index: int
+    values: tuple
+    agent: str
+    reward: str | None
+    seed: int
+    config: Any
+    scenario: Scenario
+    starts: tuple
+    policy: str
+
+    @property
+    def trainable(self) -> bool:
+        return self.agent in AGENTS
+
+
+@dataclass(frozen=True)
+class Sweep:
+    """A validated sweep: its settings and every cell (see the module notes).
+
+    ``overrides`` and the axes' values are kept as given, so that :func:`sweep_to_toml`
+    writes a file that gives the same cells.
+    """
+
+    name: str
+    file: str | None
+    base: Scenario
+    design: str
+    overrides: dict
+    axes: tuple[Axis, ...]
+    agents: tuple[str, ...]
+    rewards: tuple[str, ...]
+    seeds: tuple[int, ...]
+    starts: tuple[str, ...]
+    agent_params: dict
+    cells: tuple[Cell, ...]
+    base_point: Scenario
+
+    def __len__(self) -> int:
+        return len(self.cells)
+
+
+def canonical(obj) -> str:
+    """Canonical JSON of a value: sorted keys, no spaces (for hashes and comparisons)."""
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"), allow_nan=False)
+
+
+def cell_id(scenario: Scenario, agent: str, config, seed: int, starts) -> str:
+    """The identity of a cell: 16 hex digits of the SHA-256 of what it computes.
+
+    Hashes the content of the cell's resolved scenario TOML (not its formatting), the agent,
+    its full configuration, the seed, the evaluation starts and :data:`CELL_FORMAT`.
+
+    Examples
+    --------
+    >>> a = cell_id(PAPER, "tomax", None, 0, [("upwind", (0, 9))])
+    >>> len(a), a == cell_id(PAPER, "tomax", None, 0, [("upwind", (0, 9))])
+    (16, True)
+    >>> a == cell_id(PAPER, "tomax", None, 1, [("upwind", (0, 9))])
+    False
+    """
+    content = {"cell_format": CELL_FORMAT,
+               "scenario": tomllib.loads(scenario_to_toml(scenario)),
+               "agent": agent, "config": None if config is None else asdict(config),
+               "seed": int(seed), "starts": [[n, int(c[0]), int(c[1])] for n, c in starts]}
+    return hashlib.sha256(canonical(content).encode()).hexdigest()[:16]
+
+
+def scenario_value(scenario: Scenario, key: str):
+    """The resolved value of a dotted scenario key (``weather.stability`` -> 2)."""
+    parts = key.split(".")
+    if parts[0] == "starts":
+        return list(scenario.starts[parts[1]])
+    obj = scenario
+    for p in parts:
+        obj = getattr(obj, p)
+    return obj
+
+
+# -- reading a sweep file ---------------------------------------------------------------------
+
+def _locate(text: str, key: str) -> int | None:
+    """1-based line of a dotted key (``axes.weather.wind_speed_m_s``) in TOML text, whether
+    written under ``[axes]`` as a dotted key, under ``[axes.weather]``, or quoted; else the
+    line of the longest enclosing table header; None if neither is found."""
+    if not text or not key:
+        return None
+
+    def split(k: str) -> list[str]:
+        out = []
+        for part in re.findall(r'"[^"]*"|\'[^\']*\'|[^.]+', k):
+            part = part.strip().strip("\"'").strip()
+            out.extend(part.split("."))
+        return out
+
+    target = split(key)
+    header = re.compile(r"^\s*\[\s*([^\]]+?)\s*\]")
+    assign = re.compile(r"^\s*((?:\"[^\"]*\"|'[^']*'|[A-Za-z0-9_.\- ])+?)\s*=")
+    current: list[str] = []
+    best, best_len = None, 0
+    for lineno, line in enumerate(text.splitlines(), start=1):
+        m = header.match(line)
+        if m and not line.lstrip().startswith("[["):
+            current = split(m.group(1))
+            if current == target[:len(current)] and len(current) > best_len:
+                best, best_len = lineno, len(current)
+            continue
+        m = assign.match(line)
+        if m and current + split(m.group(1)) == target:
+            return lineno
+    return best
+
+
+def _flatten(table: Mapping, prefix: str = "") -> dict[str, Any]:
+    """``{"weather": {"wind_speed_m_s": [2, 4]}}`` -> ``{"weather.wind_speed_m_s": [2, 4]}``;
+    quoted dotted keys (``"weather.wind_speed_m_s"``) give the same."""
+    out: dict[str, Any] = {}
+    for k, v in table.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, Mapping):
+            out.update(_flatten(v, key + "."))
+        else:
+            if key in out:
+                raise ScenarioError(key, v, "is given twice")
+            out[key] = v
+    return out
+
+
+def _nest(flat: Mapping[str, Any]) -> dict:
+    out: dict = {}
+    for key, v in flat.items():
+        *head, last = key.split(".")
+        d = out
+        for h in head:
+            d = d.setdefault(h, {})
+        d[last] = v
+    return out
+
+
+def _check_table(data: Mapping, where: str, allowed: Sequence[str]) -> None:
+    import difflib
+
+    for k, v in data.items():
+        if k not in allowed:
+            near = difflib.get_close_matches(str(k), list(allowed), n=1, cutoff=0.6)
+            hint = f"; did you mean '{where}{near[0]}'?" if near else ""
+            raise ScenarioError(f"{where}{k}", v, f"unknown key{hint} (allowed: "
+                                f"{', '.join(allowed)})")
+
+
+def _scenario_key_ok(key: str, value) -> None:
+    """A key names a scenario table and field (checked again by the scenario itself)."""
+    top = key.split(".")[0]
+    allowed = ("name", "starts", *SECTIONS)
+    if top not in allowed and top not in _SPECIAL_AXES:
+        _check_table({top: value}, "", allowed + _SPECIAL_AXES)
+
+
+def _typed(config_type: type, name: str, params: Mapping[str, Any], fixed=("reward", "seed")):
+    """Check ``[agents.<name>]`` against the config dataclass's fields and types."""
+    hints = typing.get_type_hints(config_type)
+    allowed = [f.name for f in fields(config_type) if f.name not in fixed]
+    for key, v in params.items():
+        where = f"agents.{name}.{key}"
+        if key in fixed:
+            raise ScenarioError(where, v, f"set by the sweep's axes (axes.{key}), not here")
+        _check_table({key: v}, f"agents.{name}.", allowed)
+        kinds = typing.get_args(hints[key]) or (hints[key],)
+        ok = any((t is int and isinstance(v, int) and not isinstance(v, bool))
+                 or (t is float and isinstance(v, (int, float)) and not isinstance(v, bool))
+                 or (t is str and isinstance(v, str)) or (t is bool and isinstance(v, bool))
+                 for t in kinds)
+        if not ok:
+            names = " or ".join(getattr(t, "__name__", str(t)) for t in kinds
+                                if t is not type(None))
+            raise ScenarioError(where, v, f"must be {names}")
+    return {k: (float(v) if float in (typing.get_args(hints[k]) or (hints[k],))
+                and int not in (typing.get_args(hints[k]) or (hints[k],)) else v)
+            for k, v in params.items()}
+
+
+def _list(key: str, value, what: str = "a list of values, e.g. [2, 4, 8]") -> list:
+    if not isinstance(value, list):
+        raise ScenarioError(key, value, f"must be {what}")
+    if not value:
+        raise ScenarioError(key, value, "an axis needs at least one value")
+    return value
+
+
+def _distinct(key: str, values: Sequence, resolved: Sequence) -> None:
+    seen: dict[str, Any] = {}
+    for v, r in zip(values, resolved):
+        k = canonical(r if not isinstance(r, tuple) else list(r))
+        if k in seen:
+            raise ScenarioError(key, v, f"gives the same value as {quote(seen[k])}; give each "
+                                "value once")
+        seen[k] = v
+
+
+def load_sweep(path: str | os.PathLike) -> Sweep:
+    """Read and validate a sweep file, building every cell's scenario.
+
+    Raises
+    ------
+    ScenarioError
+        One line naming the file, the line, the key and the value: an unknown key, an empty
+        or repeated axis value, a value the scenario rejects (also in combination with the
+        other axes), an unknown agent, reward or start.
+    """
+    from fluxpilot.config.toml import parse_toml, read_text
+
+    shown = str(path)
+    text = read_text(path, what="sweep")
+    data = parse_toml(text, file=shown)
+    try:
+        return sweep_from_mapping(data, file=shown, base_dir=Path(path).parent,
+                                  default_name=Path(path).stem)
+    except ScenarioError as exc:
+        if exc.file is not None:       # an error in the base scenario file: already located
+            raise
+        raise exc.located(shown, _locate(text, exc.key)) from None
+
+
+def sweep_from_mapping(data: Mapping[str, Any], *, file: str | None = None,
+                       base_dir: str | os.PathLike = ".", default_name: str = "sweep") -> Sweep:
+    """Build and validate a sweep from a mapping (as read from a sweep TOML file)."""
+    if not isinstance(data, Mapping):
+        raise ScenarioError("", data, "a sweep must be a table of tables")
+    _check_table(data, "", _TABLES)
+    for t in _TABLES:
+        if t in data and not isinstance(data[t], Mapping):
+            raise ScenarioError(t, data[t], f"must be a table: write [{t}] and its keys below it")
+    head = dict(data.get("sweep", {}))
+    _check_table(head, "sweep.", ("name", "base", "design"))
+    name = head.get("name", re.sub(r"[^A-Za-z0-9_.-]", "-", default_name) or "sweep")
+    if not isinstance(name, str) or not _NAME_RE.match(name):
+        raise ScenarioError("sweep.name", name, "a sweep name is 1-64 letters, digits, '.', '_' "
+                            "or '-' (it names the output folder)")
+    design = head.get("design", "grid")
+    if design not in _DESIGNS:
+        raise ScenarioError("sweep.design", design, f"must be one of {', '.join(_DESIGNS)}")
+    base_spec = head.get("base", "paper")
+    if not isinstance(base_spec, str) or not base_spec:
+        raise ScenarioError("sweep.base", base_spec, "must be 'paper' or a scenario file path")
+    if base_spec == "paper":
+        base = PAPER
+    else:
+        p = Path(base_spec)
+        base = load_scenario(p if p.is_absolute() else Path(base_dir) / p)
+
+    # -- fixed overrides, with [evaluation] flights and flux as scenario.evaluation.* --------
+    overrides = _flatten(data.get("scenario", {}))
+    for key, v in overrides.items():
+        _scenario_key_ok(key, v)
+        if key.split(".")[0] in _SPECIAL_AXES:
+            raise ScenarioError(f"scenario.{key}", v, "is not a scenario key; agent, reward "
+                                "and seed are axes: put them in [axes]")
+    ev = dict(data.get("evaluation", {}))
+    _check_table(ev, "evaluation.", ("starts", "flights", "flux"))
+    for k in ("flights", "flux"):
+        if k in ev:
+            if f"evaluation.{k}" in overrides:
+                raise ScenarioError(f"evaluation.{k}", ev[k], "is also given as scenario."
+                                    f"evaluation.{k}; give it once")
+            overrides[f"evaluation.{k}"] = ev[k]
+    try:
+        base_point = scenario_from_mapping(_nest(overrides), base)
+    except ScenarioError as exc:
+        where = ("evaluation." + exc.key.split(".", 1)[1]
+                 if exc.key in ("evaluation.flights", "evaluation.flux")
+                 and exc.key.split(".", 1)[1] in ev else f"scenario.{exc.key}")
+        raise ScenarioError(where, exc.value, exc.allowed) from None
+
+    # -- axes -------------------------------------------------------------------------------
+    flat = _flatten(data.get("axes", {}))
+    axes: list[Axis] = []
+    special: dict[str, list] = {}
+    for key, values in flat.items():
+        where = f"axes.{key}"
+        _scenario_key_ok(key, values)
+        values = _list(where, values)
+        if key in _SPECIAL_AXES:
+            special[key] = values
+            continue
+        if key.split(".")[0] in _SPECIAL_AXES:
+            _check_table({key: values}, "axes.", _SPECIAL_AXES)
+        if key in overrides:
+            raise ScenarioError(where, values, f"is also a fixed override (scenario.{key}); "
+                                "give it once")
+        resolved = []
+        for v in values:       # each value alone on the base point: clear per-value errors
+            try:
+                s = scenario_from_mapping(_nest({**overrides, key: v}), base)
+            except ScenarioError as exc:
+                if exc.key == key:
+                    raise ScenarioError(where, v, exc.allowed) from None
+                raise ScenarioError(where, v, f"{exc}") from None
+            resolved.append(scenario_value(s, key))
+        _distinct(where, values, resolved)
+        axes.append(Axis(key, tuple(values)))
+
+    agents = special.get("agent", ["qlearning"])
+    known = list(AGENTS) + [p for p in POLICIES if p not in AGENTS]
+    for a in agents:
+        if not isinstance(a, str) or a not in known:
+            raise ScenarioError("axes.agent", a, "unknown agent; choose from "
+                                + ", ".join(known))
+    rewards = special.get("reward", ["crps"])
+    for r in rewards:
+        if not isinstance(r, str) or r not in REWARDS:
+            raise ScenarioError("axes.reward", r, "unknown reward; choose from "
+                                + ", ".join(REWARDS))
+    seeds = special.get("seed", [0])
+    for s in seeds:
+        if isinstance(s, bool) or not isinstance(s, int) or not 0 <= s < 2**63:
+            raise ScenarioError("axes.seed", s, "a seed is an integer >= 0")
+    for key, vals in (("axes.agent", agents), ("axes.reward", rewards), ("axes.seed", seeds)):
+        _distinct(key, vals, vals)
+
+    # -- agents' hyperparameters ----------------------------------------------------------------
+    params_all = data.get("agents", {})
+    agent_params: dict[str, dict] = {}
+    for aname, params in params_all.items():
+        if aname not in AGENTS:
+            raise ScenarioError(f"agents.{aname}", params, "not a trainable agent (trainable: "
+                                f"{', '.join(AGENTS)}; baselines need no settings)")
+        if not isinstance(params, Mapping):
+            raise ScenarioError(f"agents.{aname}", params, f"must be a table: write "
+                                f"[agents.{aname}] and its keys below it")
+        agent_params[aname] = _typed(AGENTS[aname].config_type, aname, params)
+    configs: dict[tuple[str, str, int], Any] = {}
+    for a in agents:
+        if a not in AGENTS:
+            continue
+        for r in rewards:
+            for s in seeds:
+                try:
+                    configs[(a, r, s)] = AGENTS[a].config(agent_params.get(a, {}), reward=r,
+                                                          seed=s)
+                except (TypeError, ValueError) as exc:
+                    raise ScenarioError(f"agents.{a}", agent_params.get(a, {}),
+                                        str(exc)) from None
+
+    # -- starts -----------------------------------------------------------------------------
+    starts = ev.get("starts", list(base_point.starts))
+    starts = _list("evaluation.starts", starts, "a list of start names or \"X,Y\" cells")
+    for st in starts:
+        if not isinstance(st, str):
+            raise ScenarioError("evaluation.starts", st, "a start is a name of the scenario's "
+                                "[starts] or \"X,Y\" cell indices")
+    _distinct("evaluation.starts", starts, starts)
+
+    # -- every cell, validated ----------------------------------------------------------------
+    points = _points(axes, design)
+    scenarios: list[Scenario] = []
+    seen: set[str] = set()
+    for point in points:
+        try:
+            s = scenario_from_mapping(_nest({**overrides, **point}), base)
+        except ScenarioError as exc:
+            shown = ", ".join(f"{k} = {quote(v)}" for k, v in point.items())
+            raise ScenarioError("", None, f"the cell with {shown}: {exc}") from None
+        key = canonical(tomllib.loads(scenario_to_toml(s)))
+        if key in seen:        # one-at-a-time: an axis value equal to the base's
+            continue
+        seen.add(key)
+        scenarios.append(s)
+    cells: list[Cell] = []
+    for s in scenarios:
+        resolved_starts = []
+        for st in starts:
+            try:
+                resolved_starts.append((st, tuple(resolve_start(s, st))))
+            except ScenarioError as exc:
+                raise ScenarioError("evaluation.starts", st, exc.allowed) from None
+        values = tuple((a.key, scenario_value(s, a.key)) for a in axes)
+        for a in agents:
+            for r in (rewards if a in AGENTS else [None]):
+                for seed in seeds:
+                    config = configs.get((a, r, seed)) if r is not None else None
+                    label = AGENTS[a].label(config) if a in AGENTS else a
+                    cid = cell_id(s, a, config, seed, resolved_starts)
+                    cells.append(Cell(cid, len(cells), values, a, r, int(seed), config, s,
+                                      tuple(resolved_starts), label))
+    ids = [c.id for c in cells]
+    if len(set(ids)) != len(ids):  # pragma: no cover - excluded by the distinct values above
+        raise ScenarioError("axes", None, "two cells are identical; give each value once")
+    return Sweep(name=name, file=file, base=base, design=design, overrides=overrides,
+                 axes=tuple(axes), agents=tuple(agents), rewards=tuple(rewards),
+                 seeds=tuple(int(s) for s in seeds), starts=tuple(starts),
+                 agent_params=agent_params, cells=tuple(cells), base_point=base_point)
+
+
+def _points(axes: Sequence[Axis], design: str) -> list[dict[str, Any]]:
+    """The scenario points: every combination (grid), or the base point followed by each
+    axis's values with the other axes at the base (one-at-a-time)."""
+    if design == "grid":
+        return [dict(zip([a.key for a in axes], combo))
+                for combo in itertools.product(*(a.values for a in axes))]
+    return [{}] + [{a.key: v} for a in axes for v in a.values]
+
+
+# -- writing the resolved sweep ---------------------------------------------------------------
+
+def _toml_key(key: str) -> str:
+    return ".".join(p if re.fullmatch(r"[A-Za-z0-9_-]+", p) else json.dumps(p)
+                    for p in key.split("."))
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(float(v)) if isinstance(v, float) else str(v)
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {type(v).__name__} to TOML")
+
+
+def sweep_to_toml(sweep: Sweep, base_file: str = "base_scenario.toml") -> str:
+    """The resolved sweep as a sweep file over ``base_file`` (the base scenario, written
+    beside it): every setting explicit, the agents' full configurations, the same cells."""
+    lines = [f"# fluxpilot sweep (resolved): {len(sweep)} cells",
+             "[sweep]", f"name = {_toml_value(sweep.name)}", f"base = {_toml_value(base_file)}",
+             f"design = {_toml_value(sweep.design)}", ""]
+    if sweep.overrides:
+        lines.append("[scenario]")
+        lines += [f"{_toml_key(k)} = {_toml_value(v)}" for k, v in sweep.overrides.items()]
+        lines.append("")
+    lines.append("[axes]")
+    lines += [f"{_toml_key(a.key)} = {_toml_value(list(a.values))}" for a in sweep.axes]
+    lines += [f"agent = {_toml_value(list(sweep.agents))}",
+              f"reward = {_toml_value(list(sweep.rewards))}",
+              f"seed = {_toml_value(list(sweep.seeds))}", "",
+              "[evaluation]", f"starts = {_toml_value(list(sweep.starts))}", ""]
+    for a in sweep.agents:
+        if a not in AGENTS:
+            continue
+        config = next(c.config for c in sweep.cells if c.agent == a)
+        lines.append(f"[agents.{a}]")
+        for f in fields(config):
+            v = getattr(config, f.name)
+            if f.name in ("reward", "seed") or v is None:
+                continue
+            lines.append(f"{f.name} = {_toml_value(v)}")
+        lines.append("")
+    return "\n".join(lines)
+
+
+# -- one cell (runs in a worker process) ------------------------------------------------------
+
+@dataclass(frozen=True)
+class CellTask:
+    """What a worker needs: the cell, where to write it, and whether to replace it."""
+
+    cell: Cell
+    cells_dir: str
+    replace: bool = False
+    command: str = ""
+
+    @property
+    def key(self) -> str:
+        return self.cell.id
+
+
+def _evaluation_rng(seed: int, start) -> np.random.Generator:
+    ss = np.random.SeedSequence(int(seed), spawn_key=(_EVALUATION_STREAM, int(start[0]),
+                                                      int(start[1])))
+    return np.random.default_rng(ss)
+
+
+def warm_up(threads: int | None = None) -> float:
+    """Load the compiled kernels of training and evaluation in this process (once per
+    process, so that no cell's own time includes it); with ``threads``, run numba's parallel
+    kernels on that many threads. Returns the seconds it took.
+
+    A failure here is left to the cells, which report it as their own error.
+    """
+    t0 = time.perf_counter()
+    if threads is not None:
+        import numba
+        numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))
+    try:
+        from fluxpilot.agents.qlearning import train
+
+        train(PAPER, QLearningConfig(episodes=4, batch=4, seed=0))
+        footprint = build_footprint(PAPER)
+        dyn = SamplingDynamics(PAPER, reward=None, footprint=footprint)
+        evaluate(get_policy("optimal", PAPER, footprint), dyn, (0, 0), flights=2, flux=250.0,
+                 rng=np.random.default_rng(0))
+    except Exception:  # noqa: BLE001 - an optimisation only; the cells report the error
+        pass
+    return time.perf_counter() - t0
+
+
+def _summary(results: Mapping[str, EvaluationResult]) -> dict:
+    """Pooled scores of a cell's starts: the mean and sd over all flights, and the standard
+    error of the mean over starts, sqrt(sum_k sem_k^2) / K (starts differ systematically)."""
+    crps = np.concatenate([r.final_crps for r in results.values()])
+    sems = np.array([r.crps_summary["sem"] for r in results.values()])
+    return {"final_crps": {"mean": float(crps.mean()),
+                           "std": float(crps.std(ddof=1)) if crps.size > 1 else 0.0,
+                           "sem": float(np.sqrt(np.sum(sems**2)) / len(sems))},
+            "final_rmse": float(np.concatenate([r.final_rmse for r in results.values()]).mean()),
+            "flights": int(crps.size)}
+
+
+def _move_into_place(tmp: Path, final: Path, replace: bool) -> None:
+    """Rename the finished temporary folder to the cell's folder (atomic on one filesystem).
+
+    If the cell's folder appeared meanwhile (the same cell computed elsewhere: the same
+    content) ours is dropped; with ``replace`` it takes the old one's place.
+    """
+    try:
+        os.rename(tmp, final)
+        return
+    except OSError:
+        if not final.exists() and not final.is_symlink():
+            raise
+    if not replace and _read_record(final) is not None:
+        shutil.rmtree(tmp, ignore_errors=True)
+        return
+    if not replace or not final.is_dir() or final.is_symlink():
+        raise InputFileError(f"{final}: exists and is not a complete cell folder; remove it "
+                             "(or pass --force to replace it)")
+    old = final.with_name(f".old-{tmp.name[5:]}")
+    os.rename(final, old)
+    os.rename(tmp, final)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def run_cell(task: CellTask) -> dict:
+    """Train (if the agent needs it) and evaluate one cell; write its folder; return its record.
+
+    Everything is written to ``cells/.tmp-<id>.<pid>.<token>`` and renamed to
+    ``cells/<id>`` when complete, so a worker killed mid-cell leaves no half cell. An
+    exception inside the cell is returned as ``{"status": "failed", "error": ...}``.
+    """
+    cell = task.cell
+    t_cell = time.perf_counter()
+    started = utc_now()
+    cells_dir = Path(task.cells_dir)
+    tmp = cells_dir / f".tmp-{cell.id}.{os.getpid()}.{os.urandom(3).hex()}"
+    try:
+        tmp.mkdir(parents=False)
+        s = cell.scenario
+        footprint = build_footprint(s)
+        timings: dict[str, float] = {}
+        if cell.trainable:
+            t0 = time.perf_counter()
+            command = f"{task.command} (cell {cell.id})".strip()
+            run = AGENTS[cell.agent].train(RunFolder(tmp), s, cell.config, command)
+            policy = run.policy(footprint)
+            timings["train"] = round(time.perf_counter() - t0, 4)
+        else:
+            write_text(tmp / "scenario.toml", scenario_to_toml(s))
+            policy = get_policy(cell.agent, s, footprint)
+        t0 = time.perf_counter()
+        dyn = SamplingDynamics(s, reward=None, footprint=footprint)
+        results = {name: evaluate(policy, dyn, start, flights=s.evaluation.flights,
+                                  flux=s.evaluation.flux, rng=_evaluation_rng(cell.seed, start),
+                                  start_name=name)
+                   for name, start in cell.starts}
+        timings["evaluate"] = round(time.perf_counter() - t0, 4)
+        write_npz(tmp / "evaluation.npz", starts=np.array(list(results)),
+                  **{f"{k}": np.stack([getattr(r, k) for r in results.values()])
+                     for k in ("final_crps", "final_rmse", "final_log_mean", "final_log_sd")})
+        timings["cell"] = round(time.perf_counter() - t_cell, 4)
+        record = {
+            "format": CELL_FORMAT, "kind": "fluxpilot sweep cell", "id": cell.id,
+            "agent": cell.agent, "trainable": cell.trainable, "policy": cell.policy,
+            "reward": cell.reward, "seed": cell.seed,
+            "config": None if cell.config is None else asdict(cell.config),
+            "scenario": "scenario.toml",
+            "evaluation": {"flights": s.evaluation.flights, "flux": s.evaluation.flux,
+                           "seeds": f"SeedSequence({cell.seed}, spawn_key=({_EVALUATION_STREAM}"
+                                    ", x, y)) for the start cell (x, y)",
+                           "starts": {n: r.to_dict() for n, r in results.items()}},
+            "summary": _summary(results), "timings_s": timings,
+            "worker": {"host": socket.gethostname(), "pid": os.getpid()},
+            "started": started, "finished": utc_now(), "versions": versions(),
+        }
+        write_json(tmp / "cell.json", record)
+        _move_into_place(tmp, cells_dir / cell.id, task.replace)
+        return {"status": "done", "record": record}
+    except TrainingInterrupted:   # SIGINT/SIGTERM reached the worker: not the cell's fault
+        shutil.rmtree(tmp, ignore_errors=True)
+        return {"status": "interrupted", "timings_s": {
+            "cell": round(time.perf_counter() - t_cell, 4)}}
+    except Exception as exc:
+        shutil.rmtree(tmp, ignore_errors=True)
+        return {"status": "failed", "error": f"{type(exc).__name__}: {exc}",
+                "traceback": traceback.format_exc(),
+                "timings_s": {"cell": round(time.perf_counter() - t_cell, 4)}}
+    except BaseException:      # Ctrl-C, SystemExit: leave nothing half written
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def _worker_check(cells_dir: str, version: str) -> str | None:
+    """On a Dask worker: can it write the cells folder, and does it run our fluxpilot?"""
+    import fluxpilot
+
+    if fluxpilot.__version__ != version:
+        return (f"runs fluxpilot {fluxpilot.__version__}, the sweep {version}; install the "
+                "same version on every worker")
+    p = Path(cells_dir)
+    if not p.is_dir() or not os.access(p, os.W_OK):
+        return (f"cannot write {p}: the sweep folder must be on a filesystem every worker "
+                "shares (give an --out there)")
+    return None
+
+
+# -- the whole sweep (runs in the client) -----------------------------------------------------
+
+@dataclass
+class SweepReport:
+    """What one session of :func:`run_sweep` did.
+
+    ``records`` maps the id of every done cell (before or now) to its cell.json content;
+    ``failed`` the id of each failed cell to its error; ``pending`` lists the cells not run
+    (after an interrupt).
+    """
+
+    out: Path
+    sweep: Sweep
+    done_before: list[str]
+    computed: list[str]
+    failed: dict[str, str]
+    pending: list[str]
+    records: dict[str, dict]
+    wall_s: float
+    engine: dict
+    stale: list[str] = field(default_factory=list)
+    """Done cells computed by another fluxpilot version."""
+
+
+class _Progress:
+    """``sweep NAME: 12/72 cells done, 2 running, 1 failed; ETA 3:12`` (a bar on a terminal,
+    a line every ``interval`` s elsewhere)."""
+
+    def __init__(self, name: str, total: int, done_before: int, *, stream: TextIO | None,
+                 enabled: bool, interval: float | None = None):
+        self.name, self.total, self.before = name, total, done_before
+        self.stream = sys.stderr if stream is None else stream
+        self.enabled = enabled
+        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
+        self.interval = interval if interval is not None else (0.5 if self.tty else 5.0)
+        self.t0 = time.perf_counter()
+        self.last = -math.inf
+        self._open = False
+
+    def update(self, done: int, running: int, failed: int, *, force: bool = False) -> None:
+        if not self.enabled:
+            return
+        now = time.perf_counter()
+        if not force and now - self.last < self.interval:
+            return
+        self.last = now
+        finished = done - self.before + failed
+        left = self.total - done - failed
+        eta = (now - self.t0) / finished * left if finished > 0 else math.inf
+        line = (f"sweep {self.name}: {done}/{self.total} cells done, {running} running, "
+                f"{failed} failed; ETA {format_duration(eta) if left else '0:00'}")
+        if self.tty:
+            self.stream.write("\r" + line + "\x1b[K")
+            self._open = True
+        else:
+            self.stream.write(line + "\n")
+        self.stream.flush()
+
+    def close(self) -> None:
+        if self.enabled and self._open:
+            self.stream.write("\n")
+            self.stream.flush()
+            self._open = False
+
+
+def _read_record(folder: Path) -> dict | None:
+    """A done cell's cell.json, or None if the folder is missing or incomplete."""
+    p = folder / "cell.json"
+    if not p.is_file():
+        return None
+    try:
+        rec = read_json(p)
+    except InputFileError:
+        return None
+    return rec if isinstance(rec, dict) and rec.get("kind") == "fluxpilot sweep cell" else None
+
+
+def done_cells(sweep: Sweep, out: str | os.PathLike) -> dict[str, dict]:
+    """The cells of ``sweep`` already done in the folder ``out``: id -> cell.json content."""
+    cells_dir = Path(out) / "cells"
+    if not cells_dir.is_dir():
+        return {}
+    found = {}
+    for c in sweep.cells:
+        rec = _read_record(cells_dir / c.id)
+        if rec is not None:
+            found[c.id] = rec
+    return found
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:   # pragma: no cover - someone else's process
+        return True
+    return True
+
+
+def _prepare_out(out: Path, sweep: Sweep, force: bool) -> Path:
+    """Check and create the output folder and take its lock; returns the lock's path."""
+    if out.exists() and not out.is_dir():
+        raise InputFileError(f"{out}: exists and is not a folder")
+    record = out / "sweep.json"
+    if out.is_dir() and any(out.iterdir()) and not force:
+        if not record.exists():
+            raise OutputExistsError(f"{out}: folder exists, is not empty and holds no sweep; "
+                                    "give another --out or pass --force")
+        info = read_json(record)
+        if isinstance(info, dict) and info.get("name") not in (None, sweep.name):
+            raise OutputExistsError(f"{out}: holds the sweep {str(info.get('name'))[:64]!r}, "
+                                    f"not {sweep.name!r}; give another --out or pass --force")
+    try:
+        (out / "cells").mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputFileError(f"{out}: cannot create the folder ({exc.strerror})") from None
+    lock = out / ".lock"
+    me = f"{socket.gethostname()} {os.getpid()}"
+    for _ in range(2):
+        try:
+            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+        except FileExistsError:
+            try:
+                host, pid = lock.read_text().split()
+            except (OSError, ValueError):
+                host, pid = "", "0"
+            if host == socket.gethostname() and pid.isdigit() and not _pid_alive(int(pid)):
+                lock.unlink(missing_ok=True)   # left by a sweep that was killed
+                continue
+            raise FluxpilotError(f"{out}: another fluxpilot sweep is writing here (process "
+                                 f"{pid} on {host or '?'}); if it is gone, delete {lock}")
+        with os.fdopen(fd, "w") as fh:
+            fh.write(me)
+        return lock
+    raise FluxpilotError(f"{out}: cannot take the lock {lock}")  # pragma: no cover
+
+
+def _remove_stale(cells_dir: Path) -> None:
+    """Remove the temporary folders of cells whose worker died (this session holds the lock)."""
+    for p in cells_dir.iterdir():
+        if p.is_dir() and (p.name.startswith(".tmp-") or p.name.startswith(".old-")):
+            shutil.rmtree(p, ignore_errors=True)
+
+
+def _engine(jobs: int | None, dask: str | None, cells_dir: Path):
+    if dask is not None:
+        import fluxpilot
+        return DaskEngine(dask, initializer=warm_up, check=_worker_check,
+                          check_args=(str(cells_dir.resolve()), fluxpilot.__version__))
+    cpus = available_cpus()
+    n = jobs if jobs is not None else cpus     # a worker process starts with its first cell
+    # the cells are the parallel work: numba's kernels get the CPUs left per worker (1 when
+    # there are as many workers as CPUs, which is fastest for small batches on a busy machine)
+    return LocalEngine(n, initializer=warm_up, initargs=(max(1, cpus // n),))
+
+
+def run_sweep(sweep: Sweep, out: str | os.PathLike, *, jobs: int | None = None,
+              dask: str | None = None, force: bool = False, stream: TextIO | None = None,
+              show_progress: bool = True, command: str = "") -> SweepReport:
+    """Run the cells of ``sweep`` that are not done yet and write the tables.
+
+    Parameters
+    ----------
+    sweep : Sweep
+    out : path
+        The sweep's folder (module notes); reused to resume, created if missing.
+    jobs : int, optional
+        Local worker processes (default: one per CPU); each runs numba's parallel kernels on
+        ``cpus // jobs`` threads (at least 1).
+    dask : str, optional
+        Run on this Dask scheduler (address or scheduler file) instead of locally.
+    force : bool
+        Recompute every cell, replacing its folder; write into a non-empty foreign folder.
+    stream : text stream, optional
+        Where the progress line goes (stderr by default).
+
+    Returns
+    -------
+    SweepReport
+        Failed cells are reported there (and in sweep.json), not raised.
+
+    Raises
+    ------
+    FluxpilotError
+        The folder cannot be used, the engine cannot start. KeyboardInterrupt propagates after
+        the tables of the cells done so far are written.
+    """
+    t0 = time.perf_counter()
+    out = Path(out)
+    cells_dir = out / "cells"
+    done = {} if force else done_cells(sweep, out)
+    done_before = list(done)
+    todo = [c for c in sweep.cells if c.id not in done]
+    engine = _engine(jobs, dask, cells_dir) if todo else None  # fails here without Dask
+    lock = _prepare_out(out, sweep, force)
+    started = utc_now()
+    failures: dict[str, dict] = {}
+    computed: list[str] = []
+    timings: dict[str, dict] = {}
+    state = {"status": "running", "engine": {"kind": "none"}}
+    try:
+        _remove_stale(cells_dir)
+        write_text(out / "base_scenario.toml", scenario_to_toml(sweep.base), force=True)
+        write_text(out / "sweep.toml", sweep_to_toml(sweep), force=True)
+        _write_session(out, sweep, state, started, t0, done, computed, failures, timings,
+                       command)
+        if engine is not None:
+            engine.start()
+            state["engine"] = engine.describe()
+            bar = _Progress(sweep.name, len(sweep), len(done_before), stream=stream,
+                            enabled=show_progress)
+            where = str(cells_dir.resolve())   # workers may run in another folder
+            tasks = [CellTask(c, where, replace=force, command=command) for c in todo]
+            try:
+                with closing(engine.run(run_cell, tasks)) as events:
+                    for ev in events:
+                        if ev is not None:
+                            _collect(ev, done, computed, failures, timings)
+                        bar.update(len(done), engine.running, len(failures),
+                                   force=ev is not None and bar.tty)
+            finally:
+                bar.update(len(done), 0, len(failures), force=True)
+                bar.close()
+                engine.close()
+        state["status"] = "failed cells" if failures else "complete"
+    except BaseException as exc:
+        state["status"] = ("interrupted" if isinstance(exc, KeyboardInterrupt)
+                           else f"stopped: {type(exc).__name__}: {str(exc)[:200]}")
+        raise
+    finally:
+        pending = [c.id for c in sweep.cells if c.id not in done and c.id not in failures]
+        _write_tables(out, sweep, done, failures)
+        state["pending"] = pending
+        _write_session(out, sweep, state, started, t0, done, computed, failures, timings,
+                       command)
+        lock.unlink(missing_ok=True)
+    import fluxpilot
+    stale = [i for i, r in done.items()
+             if r.get("versions", {}).get("fluxpilot") != fluxpilot.__version__]
+    return SweepReport(out=out, sweep=sweep, done_before=done_before, computed=computed,
+                       failed={k: v["error"] for k, v in failures.items()}, pending=pending,
+                       records=done, wall_s=time.perf_counter() - t0, engine=state["engine"],
+                       stale=stale)
+
+
+def _collect(ev: Completed, done, computed, failures, timings) -> None:
+    cell = ev.task.cell
+    if ev.error is not None:
+        err = ev.error
+        msg = (f"{err}" if isinstance(err, WorkerDied) else f"{type(err).__name__}: {err}")
+        failures[cell.id] = {"error": msg, "worker": ev.worker}
+        return
+    res = ev.result
+    if res["status"] == "interrupted":
+        return                  # stays pending
+    if res["status"] == "done":
+        done[cell.id] = res["record"]
+        computed.append(cell.id)
+        timings[cell.id] = dict(res["record"]["timings_s"], worker=ev.worker or "{}:{}".format(
+            res["record"]["worker"]["host"], res["record"]["worker"]["pid"]))
+    else:
+        failures[cell.id] = {"error": res["error"], "traceback": res["traceback"],
+                             "worker": ev.worker}
+        timings[cell.id] = res["timings_s"]
+
+
+def _write_session(out, sweep, state, started, t0, done, computed, failures, timings,
+                   command) -> None:
+    write_json(out / "sweep.json", {
+        "format": CELL_FORMAT, "kind": "fluxpilot sweep", "name": sweep.name,
+        "file": sweep.file, "command": command, "status": state["status"],
+        "engine": state["engine"], "cells": len(sweep), "done": len(done),
+        "computed": computed, "failed": [{"id": k, **v} for k, v in failures.items()],
+        "pending": state.get("pending", []), "started": started, "finished": utc_now(),
+        "wall_s": round(time.perf_counter() - t0, 3), "timings_s": timings,
+        "versions": versions()}, force=True)
+
+
+# -- the results table ------------------------------------------------------------------------
+
+def _columns(sweep: Sweep) -> list[str]:
+    cols = ["cell", "status", "policy", "agent", "reward", "seed",
+            *[a.key for a in sweep.axes], "flights", "flux",
+            "final_crps_mean", "final_crps_std", "final_crps_sem", "final_rmse_mean"]
+    for st in sweep.starts:
+        cols += [f"final_crps_mean[{st}]", f"final_crps_sem[{st}]"]
+    return cols + ["error"]
+
+
+def _csv_value(v) -> str:
+    if v is None:
+        return ""
+    if isinstance(v, float):
+        return repr(v)
+    if isinstance(v, (list, tuple)):
+        return json.dumps(list(v))
+    return str(v)
+
+
+def table_rows(sweep: Sweep, records: Mapping[str, dict],
+               failures: Mapping[str, dict] | None = None) -> list[dict]:
+    """One row per cell in the sweep's order: its axes, its scores (done cells) or error."""
+    failures = failures or {}
+    rows = []
+    for c in sweep.cells:
+        rec = records.get(c.id)
+        row = {"cell": c.id, "status": "done" if rec else ("failed" if c.id in failures
+                                                           else "pending"),
+               "policy": c.policy, "agent": c.agent, "reward": c.reward, "seed": c.seed,
+               **dict(c.values), "flights": c.scenario.evaluation.flights,
+               "flux": c.scenario.evaluation.flux}
+        if rec:
+            s = rec["summary"]
+            row.update(final_crps_mean=s["final_crps"]["mean"],
+                       final_crps_std=s["final_crps"]["std"],
+                       final_crps_sem=s["final_crps"]["sem"], final_rmse_mean=s["final_rmse"])
+            for st in sweep.starts:
+                fc = rec["evaluation"]["starts"][st]["final_crps"]
+                row[f"final_crps_mean[{st}]"] = fc["mean"]
+                row[f"final_crps_sem[{st}]"] = fc["sem"]
+        elif c.id in failures:
+            row["error"] = " ".join(str(failures[c.id]["error"]).split())[:300]
+        rows.append(row)
+    return rows
+
+
+def _write_tables(out: Path, sweep: Sweep, records, failures) -> None:
+    rows = table_rows(sweep, records, failures)
+    cols = _columns(sweep)
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(cols)
+    for r in rows:
+        w.writerow([_csv_value(r.get(k)) for k in cols])
+    write_text(out / "results.csv", buf.getvalue(), force=True)
+    cells = []
+    for c, row in zip(sweep.cells, rows):
+        rec = records.get(c.id)
+        cells.append({"cell": c.id, "status": row["status"], "policy": c.policy,
+                      "agent": c.agent, "reward": c.reward, "seed": c.seed,
+                      "values": dict(c.values),
+                      "config": None if c.config is None else asdict(c.config),
+                      "folder": f"cells/{c.id}",
+                      "summary": rec["summary"] if rec else None,
+                      "evaluation": rec["evaluation"] if rec else None,
+                      "error": row.get("error")})
+    write_json(out / "results.json", {"format": CELL_FORMAT, "sweep": sweep.name,
+                                      "design": sweep.design, "columns": cols,
+                                      "cells": cells}, force=True)
+
+
+# -- the built-in example ---------------------------------------------------------------------
+
+EXAMPLE_SWEEP = """\
+# fluxpilot example sweep: how accurate is one drone flight of the paper's experiment when
+# the wind, the atmospheric stability, the sensor noise or the battery change?
+#
+# One-at-a-time around the paper scenario: the base point, then each axis's values with the
+# others at the paper's; 10 scenario points x 4 policies x 2 seeds = 80 cells, 20 of them
+# trainings. Run it with
+#
+#     fluxpilot sweep --example > sweep.toml
+#     fluxpilot sweep sweep.toml --plot sweep.png
+#
+# (a few minutes on 2 cores). A rerun skips the cells already done.
+
+[sweep]
+name = "example"
+base = "paper"
+design = "one-at-a-time"
+
+[axes]
+weather.wind_speed_m_s = [2.0, 4.0, 8.0]   # m/s (paper: 4)
+weather.stability = ["A", "B", "D", "F"]   # Pasquill-Gifford class (paper: B)
+sensor.noise_sd_ppm = [10.0, 30.0, 60.0]   # ppm per reading, 12 readings per observation (30)
+flight.observations = [8, 16, 24]          # the battery: observations per flight (16)
+agent = ["qlearning", "tomax", "optimal", "grid"]
+reward = ["crps"]
+seed = [0, 1]
+
+[evaluation]
+starts = ["upwind", "crosswind", "downwind"]
+flights = 300
+
+[agents.qlearning]
+episodes = 30000
+batch = 512
+"""
+"""The sweep of ``fluxpilot sweep --example``."""

@@ -1,0 +1,449 @@
+"""`fluxpilot sweep`: cells, identity and seeds, engines (local processes and a real Dask
+cluster), resume, a killed worker, failed cells, bad files, the example and the figure."""
+
+import csv
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fluxpilot.cli.main import main
+from fluxpilot.experiments.runs import load_run
+from fluxpilot.experiments.sensitivity import combine_seeds, combine_strata, sensitivity_panels
+from fluxpilot.experiments.sweep import (EXAMPLE_SWEEP, cell_id, done_cells, load_sweep,
+                                         sweep_from_mapping)
+from fluxpilot.config import PAPER
+
+# 8 cells: 2 wind speeds x (qlearning, tomax) x 2 seeds, each a second or less
+TINY = """\
+[sweep]
+name = "tiny"
+
+[axes]
+weather.wind_speed_m_s = [2.0, 4.0]
+agent = ["qlearning", "tomax"]
+seed = [0, 1]
+
+[evaluation]
+starts = ["upwind", "downwind"]
+flights = 50
+
+[agents.qlearning]
+episodes = 2000
+batch = 250
+"""
+
+
+def _csv(path: Path) -> list[dict]:
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def _sweep(*args) -> int:
+    return main(["sweep", *map(str, args), "--quiet"])
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory) -> Path:
+    d = tmp_path_factory.mktemp("sweep")
+    (d / "tiny.toml").write_text(TINY)
+    return d / "tiny.toml"
+
+
+@pytest.fixture(scope="module")
+def local_run(tiny) -> Path:
+    out = tiny.parent / "local"
+    assert _sweep(tiny, "--out", out, "--jobs", 2) == 0
+    return out
+
+
+# -- what a sweep writes --------------------------------------------------------------------
+
+def test_every_cell_is_a_folder_and_one_row(tiny, local_run):
+    sweep = load_sweep(tiny)
+    assert len(sweep) == 8
+    rows = _csv(local_run / "results.csv")
+    assert [r["cell"] for r in rows] == [c.id for c in sweep.cells]
+    assert {r["status"] for r in rows} == {"done"}
+    assert {(r["policy"], r["weather.wind_speed_m_s"], r["seed"]) for r in rows} == {
+        (p, w, s) for p in ("rl-crps", "tomax") for w in ("2.0", "4.0") for s in ("0", "1")}
+    for r in rows:
+        c = float(r["final_crps_mean"])
+        per_start = [float(r[f"final_crps_mean[{s}]"]) for s in ("upwind", "downwind")]
+        assert c > 0 and c == pytest.approx(np.mean(per_start))   # 50 flights per start
+        assert float(r["final_crps_sem"]) > 0 and r["flights"] == "50"
+    for cell in sweep.cells:
+        folder = local_run / "cells" / cell.id
+        record = json.loads((folder / "cell.json").read_text())
+        assert record["id"] == cell.id and record["seed"] == cell.seed
+        assert set(record["evaluation"]["starts"]) == {"upwind", "downwind"}
+        assert len(record["evaluation"]["starts"]["upwind"]["crps_by_step"]) == 16
+        assert {"evaluate", "cell"} <= set(record["timings_s"])
+        assert {"numpy", "numba", "fluxpilot"} <= set(record["versions"])
+        if cell.agent == "qlearning":          # an ordinary run folder
+            run = load_run(folder)
+            assert run.scenario == cell.scenario and run.config.seed == cell.seed
+            assert run.scenario.weather.wind_speed_m_s == dict(cell.values)[
+                "weather.wind_speed_m_s"]
+            assert run.config.episodes == 2000 and run.config.batch == 250
+        else:
+            assert (folder / "scenario.toml").exists() and not (folder / "run.json").exists()
+    data = json.loads((local_run / "results.json").read_text())
+    assert len(data["cells"]) == 8 and data["cells"][0]["evaluation"]["flights"] == 50
+    info = json.loads((local_run / "sweep.json").read_text())
+    assert info["status"] == "complete" and info["engine"]["jobs"] == 2
+    assert len(info["computed"]) == 8 and set(info["timings_s"]) == set(info["computed"])
+    assert not any(p.name.startswith(".") for p in (local_run / "cells").iterdir())
+
+
+def test_the_training_is_exactly_fluxpilot_train(tiny, local_run, tmp_path):
+    cell = next(c for c in load_sweep(tiny).cells if c.agent == "qlearning" and c.seed == 1)
+    scen = local_run / "cells" / cell.id / "scenario.toml"
+    out = tmp_path / "train"
+    assert main(["train", "--reward", "crps", "--scenario", str(scen), "--episodes", "2000",
+                 "--batch", "250", "--seed", "1", "--out", str(out), "--quiet"]) == 0
+    np.testing.assert_array_equal(load_run(out).arrays["q"],
+                                  load_run(local_run / "cells" / cell.id).arrays["q"])
+
+
+def test_the_number_of_workers_does_not_change_the_table(tiny, local_run, tmp_path):
+    out = tmp_path / "three"
+    assert _sweep(tiny, "--out", out, "--jobs", 3) == 0     # other cells share a worker
+    assert (out / "results.csv").read_bytes() == (local_run / "results.csv").read_bytes()
+    assert (out / "results.json").read_bytes() == (local_run / "results.json").read_bytes()
+
+
+def test_a_rerun_skips_done_cells_and_runs_only_new_ones(tiny, local_run, tmp_path, capsys):
+    out = tmp_path / "copy"
+    shutil.copytree(local_run, out)
+    stamps = {p.name: p.stat().st_mtime_ns for p in (out / "cells").glob("*/cell.json")
+              for p in [p.parent]}
+    assert _sweep(tiny, "--out", out) == 0
+    assert "8 done before, 0 computed" in capsys.readouterr().out
+    assert json.loads((out / "sweep.json").read_text())["computed"] == []
+    # a third seed: only its 4 cells run; the table grows in the sweep's order
+    more = tmp_path / "more.toml"
+    more.write_text(TINY.replace("seed = [0, 1]", "seed = [0, 1, 2]"))
+    assert _sweep(more, "--out", out, "--jobs", 2) == 0
+    computed = json.loads((out / "sweep.json").read_text())["computed"]
+    new = {c.id for c in load_sweep(more).cells if c.seed == 2}
+    assert set(computed) == new and len(new) == 4
+    assert {p.name: p.stat().st_mtime_ns for p in (out / "cells").glob("*")
+            if p.name in stamps} == stamps
+    rows = _csv(out / "results.csv")
+    old = {r["cell"]: r for r in _csv(local_run / "results.csv")}
+    assert len(rows) == 12 and all(old[r["cell"]] == r for r in rows if r["cell"] in old)
+
+
+def test_the_resolved_sweep_file_gives_the_same_cells(tiny, local_run):
+    again = load_sweep(local_run / "sweep.toml")
+    assert [c.id for c in again.cells] == [c.id for c in load_sweep(tiny).cells]
+    assert len(done_cells(again, local_run)) == 8
+
+
+def test_cell_ids_name_what_the_cell_computes(tiny):
+    cells = load_sweep(tiny).cells
+    assert len({c.id for c in cells}) == len(cells)
+    data = {"axes": {"agent": ["tomax"], "seed": [0]}, "evaluation": {"starts": ["upwind"]}}
+    a = sweep_from_mapping(data).cells[0]
+    assert a.id == cell_id(PAPER, "tomax", None, 0, [("upwind", (0, 9))])
+    more = sweep_from_mapping({**data, "evaluation": {"starts": ["upwind"], "flights": 10}})
+    assert more.cells[0].id != a.id                 # the flights are part of the scenario
+    # a value written another way is the same cell
+    b = sweep_from_mapping({**data, "axes": {**data["axes"], "weather": {"stability": ["B"]}}})
+    c = sweep_from_mapping({**data, "axes": {**data["axes"], "weather.stability": [2]}})
+    assert b.cells[0].id == c.cells[0].id == a.id   # B = 2 is the paper's class
+
+
+# -- engines ----------------------------------------------------------------------------------
+
+def _wait_for(path: Path, timeout: float = 30.0) -> None:
+    deadline = time.time() + timeout
+    while not path.exists():
+        if time.time() > deadline:
+            raise TimeoutError(f"{path} did not appear")
+        time.sleep(0.05)
+
+
+@pytest.fixture()
+def dask_cluster(tmp_path):
+    """A real scheduler and two one-thread workers on 127.0.0.1, stopped by pid."""
+    pytest.importorskip("distributed")
+    dask = Path(sys.executable).with_name("dask")
+    cmd = [str(dask)] if dask.exists() else [sys.executable, "-m", "distributed.cli.dask_spec"]
+    sched_file = tmp_path / "scheduler.json"
+    procs = []
+    try:
+        procs.append(subprocess.Popen(
+            [*cmd, "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
+             "--scheduler-file", str(sched_file)], cwd=tmp_path,
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+        _wait_for(sched_file)
+        for _ in range(2):
+            procs.append(subprocess.Popen(
+                [*cmd, "worker", "--scheduler-file", str(sched_file), "--nthreads", "1",
+                 "--no-nanny", "--no-dashboard", "--host", "127.0.0.1"], cwd=tmp_path,
+                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+        from distributed import Client
+        with Client(scheduler_file=str(sched_file), timeout=30) as client:
+            client.wait_for_workers(2, timeout=60)
+        yield sched_file
+    finally:
+        for p in reversed(procs):
+            if p.poll() is None:
+                os.kill(p.pid, signal.SIGTERM)
+        for p in reversed(procs):
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                os.kill(p.pid, signal.SIGKILL)
+                p.wait()
+
+
+def test_a_dask_cluster_gives_the_same_table(tiny, local_run, dask_cluster, tmp_path, capsys):
+    out = tmp_path / "dask"
+    assert _sweep(tiny, "--out", out, "--dask", dask_cluster) == 0
+    assert "Dask at" in capsys.readouterr().out
+    assert (out / "results.csv").read_bytes() == (local_run / "results.csv").read_bytes()
+    assert (out / "results.json").read_bytes() == (local_run / "results.json").read_bytes()
+    info = json.loads((out / "sweep.json").read_text())
+    assert info["engine"]["kind"] == "dask" and info["engine"]["workers"] == 2
+    assert len({t["worker"] for t in info["timings_s"].values()}) == 2   # both worked
+
+
+def test_dask_missing_says_how_to_install_it(tiny, tmp_path, monkeypatch, capsys):
+    monkeypatch.setitem(sys.modules, "distributed", None)     # import distributed fails
+    out = tmp_path / "nodask"
+    assert _sweep(tiny, "--out", out, "--dask", "tcp://127.0.0.1:1") == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "pip install 'fluxpilot[dask]'" in err
+    assert not out.exists()
+
+
+def test_a_killed_worker_loses_only_its_cell(tmp_path):
+    sweep = tmp_path / "kill.toml"
+    sweep.write_text(TINY.replace("episodes = 2000", "episodes = 8000")
+                     .replace('agent = ["qlearning", "tomax"]', 'agent = ["qlearning"]')
+                     .replace("weather.wind_speed_m_s = [2.0, 4.0]",
+                              "weather.wind_speed_m_s = [4.0]")
+                     .replace("seed = [0, 1]", "seed = [0, 1, 2]"))
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "fluxpilot", "sweep", str(sweep), "--out",
+                             str(out), "--jobs", "2", "--quiet"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.time() + 60
+        busy = []
+        while not busy and time.time() < deadline and proc.poll() is None:
+            busy = sorted((out / "cells").glob(".tmp-*")) if (out / "cells").is_dir() else []
+            time.sleep(0.02)
+        assert busy, "no cell started"
+        victim = busy[0].name[len(".tmp-"):].split(".")
+        lost, pid = victim[0], int(victim[1])
+        os.kill(pid, signal.SIGKILL)                         # the worker, mid-cell
+        stdout, stderr = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 1, stderr
+    assert "worker process died" in stderr and lost in stderr
+    rows = {r["cell"]: r for r in _csv(out / "results.csv")}
+    assert rows[lost]["status"] == "failed" and "died" in rows[lost]["error"]
+    assert [r["status"] for c, r in rows.items() if c != lost] == ["done", "done"]
+    assert not (out / "cells" / lost).exists()
+    kept = {c: (out / "cells" / c / "cell.json").stat().st_mtime_ns for c in rows if c != lost}
+    # the rerun computes the lost cell only, and cleans up the dead worker's folder
+    assert _sweep(sweep, "--out", out, "--jobs", 2) == 0
+    assert json.loads((out / "sweep.json").read_text())["computed"] == [lost]
+    assert {c: (out / "cells" / c / "cell.json").stat().st_mtime_ns for c in kept} == kept
+    assert not list((out / "cells").glob(".tmp-*"))
+    assert {r["status"] for r in _csv(out / "results.csv")} == {"done"}
+
+
+def test_a_failed_cell_is_reported_and_the_others_go_on(tiny, local_run, tmp_path, capsys):
+    sweep = load_sweep(tiny)
+    out = tmp_path / "fail"
+    shutil.copytree(local_run, out)
+    bad, other = sweep.cells[3].id, sweep.cells[5].id
+    for cid in (bad, other):
+        shutil.rmtree(out / "cells" / cid)
+    (out / "cells" / bad).write_text("not a cell")          # its folder cannot be made
+    assert _sweep(tiny, "--out", out, "--jobs", 2) == 1
+    err = capsys.readouterr().err
+    assert f"failed: cell {bad}" in err and "not a complete cell folder" in err
+    rows = _csv(out / "results.csv")
+    assert [r["status"] for r in rows].count("done") == 7
+    info = json.loads((out / "sweep.json").read_text())
+    assert info["status"] == "failed cells" and info["failed"][0]["id"] == bad
+    assert info["computed"] == [other]                      # the rest went on
+    assert "Traceback" in info["failed"][0]["traceback"]
+    (out / "cells" / bad).unlink()
+    assert _sweep(tiny, "--out", out) == 0
+    assert json.loads((out / "sweep.json").read_text())["computed"] == [bad]
+    assert (out / "results.csv").read_bytes() == (local_run / "results.csv").read_bytes()
+
+
+def test_an_existing_foreign_folder_is_kept(tiny, tmp_path, capsys):
+    out = tmp_path / "foreign"
+    out.mkdir()
+    (out / "notes.txt").write_text("mine")
+    assert _sweep(tiny, "--out", out) == 2
+    assert "--force" in capsys.readouterr().err
+    assert sorted(p.name for p in out.iterdir()) == ["notes.txt"]
+
+
+# -- bad sweep files --------------------------------------------------------------------------
+
+BAD = {
+    "unknown scenario key": ("weather.wind_speed_m_s = [2.0, 4.0]",
+                             "weather.wind_sped_m_s = [2.0, 4.0]",
+                             ["axes.weather.wind_sped_m_s", "did you mean", "line 5"]),
+    "empty axis": ("seed = [0, 1]", "seed = [0, 1]\nsensor.noise_sd_ppm = []",
+                   ["axes.sensor.noise_sd_ppm = []", "at least one value"]),
+    "a value the scenario rejects": ("[2.0, 4.0]", "[2.0, -3.0]",
+                                     ["axes.weather.wind_speed_m_s = -3.0", "line 5", ">= 0.1 and <= 50 (m/s)"]),
+    "a repeated value": ("[2.0, 4.0]", "[2.0, 2]", ["axes.weather.wind_speed_m_s = 2",
+                                                    "same value"]),
+    "unknown table": ("[axes]", "[axis]", ["axis", "did you mean 'axes'"]),
+    "unknown agent": ('"tomax"]', '"ppo"]', ["axes.agent = 'ppo'", "qlearning, grid"]),
+    "unknown reward": ("seed = [0, 1]", 'seed = [0, 1]\nreward = ["mse"]',
+                       ["axes.reward = 'mse'", "crps"]),
+    "bad seed": ("seed = [0, 1]", "seed = [0, -1]", ["axes.seed = -1", "integer >= 0"]),
+    "not a list": ("seed = [0, 1]", "seed = 3", ["axes.seed = 3", "a list of values"]),
+    "bad agent setting": ("episodes = 2000", 'episodes = "many"',
+                          ["agents.qlearning.episodes = 'many'", "must be int", "line 14"]),
+    "unknown agent setting": ("episodes = 2000", "episodez = 2000",
+                              ["agents.qlearning.episodez", "did you mean"]),
+    "reward given to an agent": ("episodes = 2000", 'reward = "kl"',
+                                 ["agents.qlearning.reward", "axes.reward"]),
+    "unknown start": ('"downwind"]', '"sideways"]', ["evaluation.starts = 'sideways'",
+                                                    "upwind, crosswind, downwind"]),
+    "bad flights": ("flights = 50", "flights = 0", ["evaluation.flights = 0", ">= 1"]),
+    "a key in two places": ("[evaluation]", "[scenario]\nweather.wind_speed_m_s = 3.0\n"
+                            "[evaluation]", ["axes.weather.wind_speed_m_s",
+                                             "fixed override"]),
+    "an invalid combination": ("seed = [0, 1]", "seed = [0, 1]\ntraining.flux_min = [100.0, "
+                               "250.0]\ntraining.flux_max = [200.0, 300.0]",
+                               ["training.flux_min = 250.0, training.flux_max = 200.0",
+                                "training.flux_max = 200.0 is not allowed"]),
+    "missing base file": ('name = "tiny"', 'name = "tiny"\nbase = "nope.toml"',
+                          ["nope.toml", "not found"]),
+    "bad design": ('name = "tiny"', 'name = "tiny"\ndesign = "random"',
+                   ["sweep.design = 'random'", "grid, one-at-a-time"]),
+    "bad TOML": ("seed = [0, 1]", "seed = [0, 1", ["invalid TOML"]),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD))
+def test_a_bad_sweep_file_exits_2_with_one_line_before_anything_runs(case, tmp_path, capsys):
+    old, new, expected = BAD[case]
+    assert old in TINY, case
+    f = tmp_path / "bad.toml"
+    f.write_text(TINY.replace(old, new, 1))
+    out = tmp_path / "out"
+    assert _sweep(f, "--out", out) == 2
+    err = capsys.readouterr().err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("fluxpilot sweep: error: "), err
+    assert str(f) in lines[0] or case == "missing base file", err
+    for text in expected:
+        assert text in lines[0], (case, lines[0])
+    assert not out.exists()
+
+
+def test_command_line_misuse_exits_2(tiny, tmp_path, capsys):
+    assert main(["sweep"]) == 2
+    assert "--example" in capsys.readouterr().err
+    assert main(["sweep", str(tiny), "--jobs", "2", "--dask", "tcp://127.0.0.1:1"]) == 2
+    assert "leave --jobs out" in capsys.readouterr().err
+    png = tmp_path / "exists.png"
+    png.write_bytes(b"x")
+    assert main(["sweep", str(tiny), "--out", str(tmp_path / "o"), "--plot", str(png)]) == 2
+    assert "--force" in capsys.readouterr().err and not (tmp_path / "o").exists()
+
+
+# -- the example and the figure ---------------------------------------------------------------
+
+def test_the_example_sweep(tmp_path, capsys):
+    assert main(["sweep", "--example"]) == 0
+    text = capsys.readouterr().out
+    assert text == EXAMPLE_SWEEP
+    f = tmp_path / "sweep.toml"
+    f.write_text(text)
+    sweep = load_sweep(f)
+    assert [a.key for a in sweep.axes] == ["weather.wind_speed_m_s", "weather.stability",
+                                           "sensor.noise_sd_ppm", "flight.observations"]
+    assert sweep.design == "one-at-a-time" and sweep.base == PAPER
+    # one-at-a-time: the base point and each other value alone: 1 + 2 + 3 + 2 + 2 points
+    points = {c.values for c in sweep.cells}
+    assert len(points) == 10 and len(sweep) == 10 * 4 * 2
+    base = dict(sweep.cells[0].values)
+    assert base == {"weather.wind_speed_m_s": 4.0, "weather.stability": 2,
+                    "sensor.noise_sd_ppm": 30.0, "flight.observations": 16}
+    for values in points:
+        assert sum(v != base[k] for k, v in values) <= 1
+    assert main(["sweep", str(f), "--dry-run", "--out", str(tmp_path / "x")]) == 0
+    assert "80 cells (20 with a training)" in capsys.readouterr().out
+
+
+def test_plot_of_a_done_sweep(tiny, local_run, tmp_path, capsys):
+    png = tmp_path / "sens.png"
+    out = tmp_path / "plotted"
+    shutil.copytree(local_run, out)
+    assert _sweep(tiny, "--out", out, "--plot", png) == 0
+    assert f"wrote {png}" in capsys.readouterr().out
+    data = png.read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 20000
+    # the points are the means over seeds of the table's rows
+    sweep = load_sweep(tiny)
+    panel, = sensitivity_panels(sweep, done_cells(sweep, out))
+    assert panel.xlabel == "weather.wind_speed_m_s [m/s]"
+    rows = _csv(out / "results.csv")
+    tomax = next(ln for ln in panel.lines if ln.label == "tomax")
+    np.testing.assert_array_equal(tomax.x, [2.0, 4.0])
+    for x, m in zip(tomax.x, tomax.mean):
+        vals = [float(r["final_crps_mean"]) for r in rows
+                if r["policy"] == "tomax" and float(r["weather.wind_speed_m_s"]) == x]
+        assert m == pytest.approx(np.mean(vals)) and len(vals) == 2
+
+
+def test_error_bars_combine_seeds_and_flights():
+    rng = np.random.default_rng(5)
+    for _ in range(50):
+        n = int(rng.integers(1, 6))
+        means, sems = rng.uniform(1, 10, n), rng.uniform(0.01, 2, n)
+        m, se = combine_seeds(means, sems)
+        assert m == pytest.approx(means.mean())
+        assert se >= np.sqrt(np.mean(sems**2) / n) - 1e-12    # never below the flights' error
+        if n > 1:
+            assert se >= means.std(ddof=1) / np.sqrt(n) - 1e-12
+    # identical seeds: only the flights' error remains
+    assert combine_seeds([3.0, 3.0, 3.0, 3.0], [0.4] * 4) == (3.0, pytest.approx(0.2))
+    # strata: the error of a mean of independent means
+    assert combine_strata([(1.0, 0.3), (2.0, 0.4), (3.0, 0.0)])[1] == pytest.approx(0.5 / 3)
+
+
+def test_one_at_a_time_panels_hold_the_other_axes_at_the_base():
+    data = {"sweep": {"design": "one-at-a-time"},
+            "axes": {"weather": {"wind_speed_m_s": [2.0, 8.0]}, "sensor": {
+                "noise_sd_ppm": [3.0, 60.0]}, "agent": ["tomax"]},
+            "evaluation": {"starts": ["upwind"], "flights": 10}}
+    sweep = sweep_from_mapping(data)
+    assert len(sweep) == 5                                    # base + 2 + 2
+    records = {c.id: {"summary": {"final_crps": {"mean": float(i), "sem": 0.1}}}
+               for i, c in enumerate(sweep.cells)}
+    wind, noise = sensitivity_panels(sweep, records)
+    # the base point (4 m/s, 30 ppm) is on both panels; the other axis's cells are not
+    np.testing.assert_array_equal(wind.lines[0].x, [2.0, 4.0, 8.0])
+    np.testing.assert_array_equal(noise.lines[0].x, [3.0, 30.0, 60.0])
+    by = {dict(c.values)["weather.wind_speed_m_s"]: i for i, c in enumerate(sweep.cells)
+          if dict(c.values)["sensor.noise_sd_ppm"] == 30.0}
+    np.testing.assert_array_equal(wind.lines[0].mean, [by[2.0], by[4.0], by[8.0]])
+    assert noise.log_x and noise.xlabel == "sensor.noise_sd_ppm [ppm]"
