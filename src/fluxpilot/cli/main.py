@@ -23,7 +23,7 @@ from fluxpilot.cli.argtypes import flux_or_prior
 from fluxpilot.cli.argtypes import positive_float as _positive_float
 from fluxpilot.cli.argtypes import positive_int as _positive_int
 from fluxpilot.cli.argtypes import seed as _seed
-from fluxpilot.errors import FluxpilotError
+from fluxpilot.errors import FluxpilotError, quote
 
 __all__ = ["main"]
 
@@ -610,6 +610,10 @@ def main(argv: list[str] | None = None) -> int:
         with contextlib.suppress(OSError, ValueError):
             os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
+    except OSError as exc:  # a path the user gave that the system refuses (name too long...)
+        name = "" if exc.filename is None else f"{quote(str(exc.filename))[1:-1]}: "
+        print(f"fluxpilot {command}: error: {name}{exc.strerror or exc}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":  # pragma: no cover

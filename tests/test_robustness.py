@@ -1,0 +1,545 @@
+"""Issue 12, items 2, 3, 5 and 6: what used to crash, leave a dead-end folder or trip a newcomer.
+
+Every test here failed before its fix: a segfault or a wrong-shape table from a tampered
+checkpoint, a traceback from a corrupt file, an interrupt or an output that cannot be
+written, a folder that neither ``--resume`` nor a rerun would continue, and the small
+surprises of the command line. The interrupt stress (SIGINT, SIGTERM and SIGKILL at random
+moments) is ``benchmarks/bench_interrupts.py``; the fuzzer is ``benchmarks/bench_fuzz.py``.
+"""
+
+import contextlib
+import errno
+import fcntl
+import io
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fluxpilot.cli.main import main
+from fluxpilot.config import PAPER
+
+SMALL = ["--episodes", "1000", "--batch", "500", "--epsilon-decay", "0.999", "--quiet"]
+
+
+def _run(argv, stdin: bytes | None = None, monkeypatch=None) -> tuple[int, str, str]:
+    """The CLI in-process; an exception other than SystemExit propagates and fails the test."""
+    out, err = io.StringIO(), io.StringIO()
+    if stdin is not None:
+        monkeypatch.setattr(sys, "stdin", io.TextIOWrapper(io.BytesIO(stdin)))
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = main([str(a) for a in argv])
+    return code, out.getvalue(), err.getvalue()
+
+
+def _one_line_refusal(code: int, err: str) -> None:
+    assert code == 2, err
+    assert err.count("\n") == 1 and "Traceback" not in err and ": error: " in err, err
+
+
+def _cli(*argv, timeout=120, **kw) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "fluxpilot", *map(str, argv)],
+                          capture_output=True, text=True, timeout=timeout, **kw)
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("robust") / "kl"
+    code, _, err = _run(["train", "--reward", "kl", "--out", out, *SMALL])
+    assert code == 0, err
+    return out
+
+
+def _copy(run_dir: Path, dest: Path) -> Path:
+    shutil.copytree(run_dir, dest)
+    return dest
+
+
+def _unfinished(run_dir: Path, dest: Path, *, q=None, done: int = 500, meta: dict | None = None,
+                status: str = "interrupted", checkpoint: bool = True) -> Path:
+    """A copy of ``run_dir`` as a training stopped after ``done`` episodes (files by hand)."""
+    dest.mkdir()
+    shutil.copy(run_dir / "scenario.toml", dest)
+    info = json.loads((run_dir / "run.json").read_text())
+    info.update(status=status, episodes_done=done)
+    info.pop("sha256", None)  # as a training stopped early writes it: the scenario's only
+    (dest / "run.json").write_text(json.dumps(info))
+    if checkpoint:
+        table = np.load(run_dir / "q_table.npz")["q"] if q is None else q
+        m = {"episodes_done": done, "wall_time_s": 1.0, "config": info["config"],
+             "rng_state": np.random.default_rng(7).bit_generator.state}
+        m.update(meta or {})
+        np.savez(dest / "checkpoint.npz", q=table, returns=np.zeros(done),
+                 meta=np.array(json.dumps(m)))
+    return dest
+
+
+# -- 2. memory safety: arrays from a folder are checked before any compiled kernel ----------
+
+@pytest.mark.parametrize("change", ["smaller", "larger", "2-d", "float32", "nan"])
+def test_resume_refuses_a_checkpoint_table_that_does_not_fit_the_scenario(run_dir, tmp_path,
+                                                                        change):
+    q = np.load(run_dir / "q_table.npz")["q"]
+    q = {"smaller": q[:5], "larger": np.concatenate([q, q[:1]]), "2-d": q.reshape(100, -1),
+         "float32": q.astype(np.float32), "nan": np.where(np.isnan(q), np.nan, np.nan)}[change]
+    folder = _unfinished(run_dir, tmp_path / "run", q=q)
+    # a subprocess: the unchecked table crashed the interpreter (exit 139 or 134)
+    r = _cli("train", "--resume", "--out", folder, "--quiet")
+    _one_line_refusal(r.returncode, r.stderr)
+    assert "checkpoint.npz: its table 'q' is" in r.stderr
+    assert not (folder / "q_table.npz").exists()
+
+
+@pytest.mark.parametrize("rng_state", [
+    {"bit_generator": "PCG64", "state": {"state": 2**200, "inc": 1}, "has_uint32": 0,
+     "uinteger": 0},
+    {"bit_generator": "MT19937", "state": {"key": [1, 2, 3], "pos": 10**30}},
+])
+def test_resume_refuses_a_bad_rng_state_in_one_line(run_dir, tmp_path, rng_state):
+    folder = _unfinished(run_dir, tmp_path / "run", meta={"rng_state": rng_state})
+    code, _, err = _run(["train", "--resume", "--out", folder, "--quiet"])
+    _one_line_refusal(code, err)
+    assert "checkpoint" in err
+
+
+def test_resume_refuses_returns_that_do_not_match_and_nested_meta(run_dir, tmp_path):
+    folder = _unfinished(run_dir, tmp_path / "a", meta={"episodes_done": 10**12})
+    _one_line_refusal(*_run(["train", "--resume", "--out", folder, "--quiet"])[::2])
+    folder = _unfinished(run_dir, tmp_path / "b")
+    z = dict(np.load(folder / "checkpoint.npz"))
+    z["meta"] = np.array("[" * 100_000 + "]" * 100_000)
+    np.savez(folder / "checkpoint.npz", **z)
+    _one_line_refusal(*_run(["train", "--resume", "--out", folder, "--quiet"])[::2])
+
+
+@pytest.mark.parametrize("damage", ["truncated", "bad crc", "npy", "not a zip", "object array",
+                                    "nan at a move", "no q"])
+def test_a_damaged_q_table_is_a_one_line_error(run_dir, tmp_path, damage):
+    folder = _copy(run_dir, tmp_path / "run")
+    p = folder / "q_table.npz"
+    raw = p.read_bytes()
+    q = np.load(p)["q"]
+    if damage == "truncated":
+        p.write_bytes(raw[:len(raw) // 2])
+    elif damage == "bad crc":
+        b = bytearray(raw)
+        b[raw.index(b"\x93NUMPY") + 200] ^= 0xFF
+        p.write_bytes(bytes(b))
+    elif damage == "npy":
+        with open(p, "wb") as fh:
+            np.save(fh, q)
+    elif damage == "not a zip":
+        p.write_bytes(b"PK\x03\x04" + os.urandom(300))
+    elif damage == "object array":
+        np.savez(p, q=np.array([{"a": 1}], dtype=object))
+    elif damage == "nan at a move":
+        q[3, 3, 2, 4] = np.nan
+        np.savez(p, q=q)
+    else:
+        np.savez(p, table=q)
+    info = json.loads((folder / "run.json").read_text())
+    info.pop("sha256")  # the damage must be found by the checks of the array itself
+    (folder / "run.json").write_text(json.dumps(info))
+    code, _, err = _run(["policy", folder, "--start", "upwind"])
+    _one_line_refusal(code, err)
+    assert "q_table.npz" in err
+
+
+def test_deeply_nested_or_huge_run_json_is_a_one_line_error(run_dir, tmp_path):
+    folder = _copy(run_dir, tmp_path / "run")
+    (folder / "run.json").write_text("[" * 200_000 + "]" * 200_000)
+    _one_line_refusal(*_run(["policy", folder, "--start", "upwind"])[::2])
+    (folder / "run.json").write_text('{"config": ' + "9" * 5000 + "}")
+    _one_line_refusal(*_run(["policy", folder, "--start", "upwind"])[::2])
+
+
+def test_a_table_with_a_non_finite_value_is_never_saved(monkeypatch):
+    from fluxpilot.agents.qlearning import QLearningConfig, TrainingDiverged, train
+    from fluxpilot.env import rewards
+
+    # a reward that overflows, as the rewards did for fluxes far in the prior's tail
+    monkeypatch.setitem(rewards.REWARDS, "overflow", rewards.Reward(
+        "overflow", "test", False, lambda b: np.where(b.mean > -1e300, np.inf, 0.0)))
+    cfg = QLearningConfig(reward="overflow", episodes=1000, batch=500, seed=0)
+    with pytest.raises(TrainingDiverged) as info:
+        train(PAPER, cfg)
+    assert "non-finite" in str(info.value) and info.value.state.episodes_done == 0
+    assert np.isfinite(np.nan_to_num(info.value.state.q, nan=0.0)).all()
+
+
+def test_write_final_refuses_a_non_finite_table(tmp_path):
+    from fluxpilot.agents.qlearning import TrainingState, new_q_table
+    from fluxpilot.experiments.runs import RunFolder
+
+    q = new_q_table(10, 10, 16)
+    q[2, 2, 3, 0] = -np.inf
+    state = TrainingState(q=q, returns=np.zeros(3), episodes_done=3,
+                          rng=np.random.default_rng(0))
+    with pytest.raises(Exception, match="non-finite"):
+        RunFolder(tmp_path).write_final(state)
+    assert not (tmp_path / "q_table.npz").exists()
+
+
+# -- 3. tracebacks to clean errors -----------------------------------------------------------
+
+def test_an_output_that_cannot_be_written_is_one_line(monkeypatch, tmp_path, run_dir):
+    import tempfile
+
+    def denied(*a, **k):
+        raise PermissionError(errno.EACCES, "Permission denied")
+
+    monkeypatch.setattr(tempfile, "mkstemp", denied)
+    for argv in (["field", "--plot", tmp_path / "f.png"],
+                 ["simulate", "grid", "--start", "upwind", "--flux", "250", "--out",
+                  tmp_path / "s.csv"],
+                 ["plan", "grid", "--start", "upwind", "--out", tmp_path / "p.csv"],
+                 ["policy", run_dir, "--start", "upwind", "--plot", tmp_path / "p.png"],
+                 ["train", "--reward", "kl", "--out", tmp_path / "r", *SMALL]):
+        code, _, err = _run(argv)
+        _one_line_refusal(code, err)
+        assert "Permission denied" in err, argv
+    assert not list(tmp_path.iterdir())
+
+
+def test_reproduce_into_a_folder_it_cannot_create_is_one_line(monkeypatch, tmp_path):
+    def denied(self, *a, **k):
+        raise PermissionError(errno.EACCES, "Permission denied")
+
+    monkeypatch.setattr(Path, "mkdir", denied)
+    code, _, err = _run(["reproduce", "--quick", "--quiet", "--out", tmp_path / "rep"])
+    _one_line_refusal(code, err)
+
+
+def test_infer_prints_its_result_when_only_its_plot_fails(monkeypatch, tmp_path):
+    from matplotlib.figure import Figure
+
+    log = tmp_path / "f.csv"
+    assert _run(["simulate", "optimal", "--start", "upwind", "--flux", "250", "--out",
+                 log])[0] == 0
+
+    def full(self, *a, **k):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(Figure, "savefig", full)
+    code, out, err = _run(["infer", log, "--plot", tmp_path / "post.png"])
+    _one_line_refusal(code, err)
+    assert "ES-MDA" in out and "90% credible interval" in out and "No space left" in err
+    code, out, err = _run(["infer", log, "--plot", tmp_path / "post.png", "--json"])
+    assert code == 2 and json.loads(out)["plot"] is None
+
+
+def test_a_name_too_long_for_the_file_system_is_one_line(tmp_path):
+    long = tmp_path / ("a" * 300 + ".png")
+    code, _, err = _run(["field", "--plot", long])
+    _one_line_refusal(code, err)
+    assert "too long" in err and len(err) < 600
+    _one_line_refusal(*_run(["policy", tmp_path / ("b" * 300), "--start", "upwind"])[::2])
+
+
+def test_counts_that_cannot_fit_in_memory_are_refused_up_front(tmp_path):
+    code, _, err = _run(["train", "--reward", "kl", "--episodes", str(10**12), "--out",
+                         tmp_path / "r", "--quiet"])
+    _one_line_refusal(code, err)
+    assert "would need about 14.6 TiB" in err and not (tmp_path / "r").exists()
+    code, _, err = _run(["evaluate", "grid", "--start", "upwind", "--flights", str(10**19)])
+    _one_line_refusal(code, err)
+    assert "would need about" in err
+    big = tmp_path / "big.toml"
+    big.write_text("[grid]\nnx = 1000\nny = 1000\n[source]\nx_m = 150.0\ny_m = 850.0\n"
+                   "[flight]\nobservations = 10000\n")
+    code, _, err = _run(["train", "--reward", "kl", "--scenario", big, "--out", tmp_path / "b",
+                         "--quiet"])
+    _one_line_refusal(code, err)
+    assert "1000 x 1000 grid with 10000 observations" in err
+
+
+def test_a_long_evaluation_shows_its_progress():
+    from fluxpilot.agents import get_policy
+    from fluxpilot.env.dynamics import SamplingDynamics
+    from fluxpilot.experiments.budget import evaluation_batch
+    from fluxpilot.experiments.evaluation import evaluate
+    from fluxpilot.experiments.progress import Progress, ReportingPolicy
+    from fluxpilot.model.footprint import build_footprint
+
+    class Tty(io.StringIO):
+        def isatty(self):
+            return True
+
+    big = PAPER.replace(assimilation=PAPER.assimilation.__class__(members=100_000))
+    assert evaluation_batch(big) == 41 and evaluation_batch(PAPER) == 8192
+    k = build_footprint(PAPER)
+    stream = Tty()
+    bar = Progress(15 * 3, desc="evaluate", unit="steps", stream=stream, interval=0.0)
+    policy = ReportingPolicy(get_policy("grid", PAPER, k), bar)
+    res = evaluate(policy, SamplingDynamics(PAPER, reward=None, footprint=k), (0, 9), flights=30,
+                   rng=np.random.default_rng(0), batch=10)
+    assert res.policy == "grid" and res.final_crps.shape == (30,)
+    assert stream.getvalue().count("\r") == 45 and "45/45 steps" in stream.getvalue()
+
+
+def test_sigint_in_the_first_half_second_of_train_is_one_line(tmp_path):
+    for i, delay in enumerate((0.15, 0.3, 0.5)):
+        out = tmp_path / f"r{i}"
+        p = subprocess.Popen([sys.executable, "-m", "fluxpilot", "train", "--reward", "kl",
+                              "--out", str(out), *SMALL], stderr=subprocess.PIPE, text=True)
+        time.sleep(delay)
+        p.send_signal(signal.SIGINT)
+        err = p.communicate(timeout=120)[1]
+        assert p.returncode in (0, 130), err
+        assert "Traceback" not in err and err.count("\n") <= 1, err
+        # whatever it left, a rerun of the same command finishes the training
+        r = _cli("train", "--reward", "kl", "--out", out, *SMALL)
+        assert r.returncode == 0 and "Traceback" not in r.stderr, r.stderr
+
+
+# -- 5. no dead-end folders ------------------------------------------------------------------
+
+def test_sigterm_writes_a_checkpoint_like_sigint(tmp_path):
+    out = tmp_path / "run"
+    p = subprocess.Popen([sys.executable, "-m", "fluxpilot", "train", "--reward", "kl", "--out",
+                          str(out), "--episodes", "400000", "--batch", "1000",
+                          "--checkpoint-every", "1000", "--quiet"],
+                         stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 60
+    while not (out / "checkpoint.npz").exists() and time.time() < deadline:
+        time.sleep(0.05)
+    p.send_signal(signal.SIGTERM)
+    err = p.communicate(timeout=60)[1]
+    assert p.returncode == 143, err
+    assert "SIGTERM" in err and "--resume" in err and "Traceback" not in err
+    info = json.loads((out / "run.json").read_text())
+    assert info["status"] == "interrupted" and info["signal"] == "SIGTERM"
+    assert 0 < info["episodes_done"] < 400000
+
+
+def test_resume_without_a_checkpoint_trains_from_the_start(run_dir, tmp_path):
+    folder = _unfinished(run_dir, tmp_path / "run", status="running", checkpoint=False)
+    code, out, err = _run(["train", "--resume", "--out", folder, "--quiet"])
+    assert code == 0, err
+    assert "no checkpoint was written yet" in err
+    np.testing.assert_array_equal(np.load(folder / "q_table.npz")["q"],
+                                  np.load(run_dir / "q_table.npz")["q"])
+
+
+def test_a_plain_rerun_takes_over_an_unfinished_folder_and_says_so(run_dir, tmp_path):
+    folder = _unfinished(run_dir, tmp_path / "run", status="running", checkpoint=False)
+    (folder / ".run.json.x1y2.json").write_text("{")  # a killed atomic write's leftover
+    code, _, err = _run(["train", "--reward", "kl", "--out", folder, *SMALL])
+    assert code == 0, err
+    assert "starting it over" in err
+    assert sorted(p.name for p in folder.iterdir()) == ["learning_curve.npz", "q_table.npz",
+                                                         "run.json", "scenario.toml"]
+    np.testing.assert_array_equal(np.load(folder / "q_table.npz")["q"],
+                                  np.load(run_dir / "q_table.npz")["q"])
+    # a complete folder is still refused without --force
+    _one_line_refusal(*_run(["train", "--reward", "kl", "--out", folder, *SMALL])[::2])
+
+
+def test_a_folder_being_written_by_another_process_is_refused(tmp_path):
+    folder = tmp_path / "run"
+    folder.mkdir()
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # as a running `fluxpilot train` does
+        code, _, err = _run(["train", "--reward", "kl", "--out", folder, "--force", *SMALL])
+        _one_line_refusal(code, err)
+        assert "another fluxpilot process" in err and not any(folder.iterdir())
+    finally:
+        os.close(fd)
+    assert _run(["train", "--reward", "kl", "--out", folder, "--force", *SMALL])[0] == 0
+
+
+def test_files_that_do_not_belong_together_do_not_load(run_dir, tmp_path):
+    folder = _copy(run_dir, tmp_path / "edited")
+    toml = folder / "scenario.toml"
+    toml.write_text(toml.read_text().replace("wind_speed_m_s = 4.0", "wind_speed_m_s = 4.5"))
+    code, _, err = _run(["policy", folder, "--start", "upwind"])
+    _one_line_refusal(code, err)
+    assert "scenario.toml: does not match the run.json" in err
+    other = tmp_path / "other"
+    assert _run(["train", "--reward", "kl", "--out", other, "--seed", "1", *SMALL])[0] == 0
+    mixed = _copy(run_dir, tmp_path / "mixed")
+    shutil.copy(other / "q_table.npz", mixed / "q_table.npz")
+    code, _, err = _run(["policy", mixed, "--start", "upwind"])
+    _one_line_refusal(code, err)
+    assert "q_table.npz: does not match the run.json" in err
+
+
+# -- 6. what a newcomer tripped over ---------------------------------------------------------
+
+def test_the_progress_bar_fits_the_terminal_and_is_plain_on_a_dumb_one(monkeypatch):
+    from fluxpilot.experiments.progress import Progress
+
+    class Tty(io.StringIO):
+        def isatty(self):
+            return True
+
+    monkeypatch.setenv("TERM", "xterm")
+    for columns in (40, 60, 80, 120):
+        monkeypatch.setenv("COLUMNS", str(columns))
+        stream = Tty()
+        bar = Progress(1_500_000, desc="train entropy", unit="ep", stream=stream)
+        bar.update(750_000, eps="0.316", reward="-12.3456")
+        line = stream.getvalue().removeprefix("\r").removesuffix("\x1b[K")
+        assert 10 < len(line) < columns, (columns, line)
+    monkeypatch.setenv("TERM", "dumb")
+    stream = Tty()
+    Progress(10, desc="x", stream=stream).update(5)
+    assert "\r" not in stream.getvalue() and "\x1b" not in stream.getvalue()
+    assert stream.getvalue().endswith("\n")
+
+
+def test_dash_is_stdin_for_logs_and_stdout_for_out(monkeypatch, tmp_path):
+    code, log, err = _run(["simulate", "optimal", "--start", "upwind", "--flux", "250",
+                           "--out", "-"])
+    assert code == 0 and log.startswith("x_m,y_m,z_m,") and "simulated" in err
+    assert not (Path.cwd() / "-").exists()
+    code, out, err = _run(["infer", "-", "--json"], stdin=log.encode(), monkeypatch=monkeypatch)
+    assert code == 0, err
+    assert json.loads(out)["readings"] == 192
+    code, out, _ = _run(["next", "optimal", "--log", "-", "--json"], stdin=log.encode()[:2000],
+                        monkeypatch=monkeypatch)
+    assert code == 0 and json.loads(out)["observations"] >= 1
+    code, out, _ = _run(["plan", "grid", "--start", "upwind", "--out", "-"])
+    assert code == 0 and out.startswith("waypoint,")
+
+
+def test_plot_writes_the_format_its_extension_names(tmp_path):
+    for ext, magic in ((".png", b"\x89PNG"), (".pdf", b"%PDF"), (".svg", b"<?xml"),
+                       (".SVG", b"<?xml")):
+        out = tmp_path / f"field{ext}"
+        assert _run(["field", "--plot", out, "--force"])[0] == 0
+        assert out.read_bytes().startswith(magic), ext
+
+
+def test_plot_refuses_an_extension_it_cannot_write(tmp_path):
+    for name in ("field.jpg", "field", "field.png.txt"):
+        code, _, err = _run(["field", "--plot", tmp_path / name])
+        _one_line_refusal(code, err)
+        assert "PNG, PDF or SVG" in err
+    assert not list(tmp_path.iterdir())
+
+
+def test_every_command_that_prints_results_has_json(tmp_path, run_dir):
+    log = tmp_path / "f.csv"
+    assert _run(["simulate", "grid", "--start", "upwind", "--flux", "250", "--out", log])[0] == 0
+    commands = [
+        ["field"], ["scenario"], ["policy", "grid", "--start", "upwind"],
+        ["evaluate", "grid", "--start", "upwind", "--flights", "50"],
+        ["simulate", "grid", "--start", "upwind", "--flux", "250", "--out", tmp_path / "g.csv"],
+        ["infer", log], ["next", "grid", "--log", log],
+        ["plan", "grid", "--start", "upwind", "--out", tmp_path / "p.csv"],
+        ["train", "--reward", "kl", "--out", tmp_path / "r", *SMALL],
+    ]
+    for argv in commands:
+        code, out, err = _run(argv + ["--json"])
+        assert code == 0, (argv, err)
+        json.loads(out, parse_constant=lambda c: pytest.fail(f"{argv}: {c} in JSON"))
+
+
+def test_json_never_holds_nan_or_infinity(capsys):
+    from fluxpilot.cli.main import print_json
+
+    print_json({"a": float("nan"), "b": [np.inf, -np.inf, 1.0], "c": np.array([np.nan, 2.0])})
+    text = capsys.readouterr().out
+    assert json.loads(text) == {"a": None, "b": [None, None, 1.0], "c": [None, 2.0]}
+
+
+def test_plan_and_next_warn_when_the_policy_never_reaches_the_plume(tmp_path):
+    far = "path:" + ";".join(["9,9"] * 16)
+    code, out, err = _run(["plan", far, "--start", "9,9"])
+    assert code == 0 and "never reaches the plume" in err and "warning" not in out
+    assert _run(["plan", far, "--start", "9,9", "--strict"])[0] == 3
+    log = tmp_path / "far.csv"
+    log.write_text("x_m,y_m,z_m,co2_ppm\n" + "950,950,10,400.5\n" * 12)
+    code, _, err = _run(["next", far, "--log", log])
+    assert code == 0 and "never reaches the plume" in err
+    code, _, err = _run(["plan", "optimal", "--start", "upwind"])
+    assert code == 0 and "warning" not in err
+
+
+def test_counts_take_the_thousands_separators_help_prints():
+    from fluxpilot.cli.argtypes import positive_int
+
+    assert positive_int("1,500,000") == positive_int("1_500_000") == 1_500_000
+    for bad in ("1,50,000", "1,5", ",100", "1e6"):
+        with pytest.raises(Exception):
+            positive_int(bad)
+    code, _, err = _run(["train", "--reward", "kl", "--episodes", "1,500,000", "--resume",
+                         "--force"])
+    assert code == 2 and "exclude each other" in err   # parsed, then refused for the flags
+
+
+def test_help_shows_a_single_percent_sign():
+    r = _cli("infer", "--help")
+    assert r.returncode == 0 and "90% credible" in r.stdout.replace("\n", " ")
+    assert "%%" not in r.stdout
+
+
+def test_argparse_refusals_are_one_line():
+    r = _cli("train", "--episodes", "many")
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "usage" not in r.stderr
+
+
+def test_figures_use_the_papers_colours_names_and_hover_counts():
+    from matplotlib.colors import to_hex
+
+    from fluxpilot.experiments.vanhove2023 import START_COLOURS
+    from fluxpilot.viz.figures import crps_by_step_figure, reward_figure
+
+    assert START_COLOURS == {"upwind": "#d95f02", "crosswind": "#1b9e77",
+                             "downwind": "#7570b3"}
+    up = [(0, 9), (1, 9), (1, 8), (1, 7), (2, 7)] + [(2, 7)] * 11
+    down = [(9, 0)] + [(x, 0) for x in range(8, 1, -1)] + [(2, y) for y in range(1, 8)] + [(2, 7)]
+    paths = {"upwind (0, 9)": up, "downwind (9, 0)": down}
+    post = {k: (np.log([250.0]), np.array([0.1])) for k in paths}
+    fig = reward_figure(PAPER, "t", paths, up, post, flux=250.0,
+                        colours={"upwind (0, 9)": START_COLOURS["upwind"],
+                                 "downwind (9, 0)": START_COLOURS["downwind"]})
+    lines = {ln.get_label(): ln for ln in fig.axes[0].get_lines()}
+    assert to_hex(lines["upwind (0, 9)"].get_color()) == "#d95f02"
+    assert to_hex(lines["downwind (9, 0)"].get_color()) == "#7570b3"
+    texts = [t.get_text() for t in fig.axes[0].texts]
+    assert "\u00d712" in texts and "\u00d72" in texts   # hover counts at the hotspot
+    rows = [{"policy": p, "start": "upwind", "crps_by_step": list(range(16, 0, -1))}
+            for p in ("rl-crps", "rl-kl", "rl-entropy", "grid")]
+    fig = crps_by_step_figure(rows, ["upwind"], labels={"rl-crps": "r = -CRPS",
+                                                        "rl-kl": "r = D_KL",
+                                                        "rl-entropy": "r = -H",
+                                                        "grid": "grid path"})
+    lines = fig.axes[0].get_lines()
+    assert [ln.get_label() for ln in lines] == ["r = -CRPS", "r = D_KL", "r = -H", "grid path"]
+    # identical curves stay distinguishable: different markers at different observations
+    assert len({ln.get_marker() for ln in lines[:3]}) == 3
+    assert len({str(ln.get_markevery()) for ln in lines[:3]}) == 3
+
+
+def test_hotspot_ladder_paths_take_k_hotspot_observations():
+    from fluxpilot.experiments.vanhove2023 import hotspot_ladder_path
+
+    route = [(9, 0)] + [(x, 0) for x in range(8, 1, -1)] + [(2, y) for y in range(1, 8)] + \
+        [(2, 7)]
+    for k in (1, 2):
+        cells = hotspot_ladder_path(route, (2, 7), 16, k)
+        assert len(cells) == 16 and cells.count((2, 7)) == k and cells[0] == (9, 0)
+    with pytest.raises(ValueError):
+        hotspot_ladder_path(route, (2, 7), 16, 3)  # 14 moves leave room for two at most
+
+
+def test_npz_reader_refuses_a_member_larger_than_allowed(tmp_path):
+    from fluxpilot.errors import InputFileError
+    from fluxpilot.files import load_npz
+
+    np.savez(tmp_path / "a.npz", q=np.zeros(1000))
+    with pytest.raises(InputFileError, match="more than the 4,000"):
+        load_npz(tmp_path / "a.npz", max_bytes=4000)
+    with zipfile.ZipFile(tmp_path / "a.npz") as z:
+        assert z.namelist() == ["q.npy"]
