@@ -85,9 +85,9 @@ def test_a_gasflux_csv_gives_the_readings_of_our_csv(tmp_path, flight):
     np.testing.assert_allclose(log.co2_ppm, flight.co2_ppm, atol=1e-4)
     np.testing.assert_array_equal(log.time_s, flight.time_s)     # ISO times from the first
     # the wind of every reading is kept, in m/s and degrees from north
-    assert log.wind_speed_m_s is not None and log.wind_dir_deg is not None
+    assert log.wind_speed_m_s is not None and log.wind_direction_deg is not None
     np.testing.assert_allclose(log.wind_speed_m_s, 4.0 + 0.01 * np.arange(len(log)), atol=1e-9)
-    np.testing.assert_allclose(log.wind_dir_deg, (320.0 + np.arange(len(log))) % 360, atol=1e-9)
+    np.testing.assert_allclose(log.wind_direction_deg, (320.0 + np.arange(len(log))) % 360, atol=1e-9)
     # and the same observations as our format
     k = build_footprint(SITE)
     a, b = fieldlog.group_readings(log, SITE, k), fieldlog.group_readings(flight, SITE, k)
@@ -114,7 +114,7 @@ def test_a_gasflux_log_without_wind_has_none(tmp_path, flight):
              for row in text.splitlines()]
     log = fieldlog.parse_log("\n".join(lines) + "\n", SITE, columns=formats.gasflux_columns(
         lines[0].split(","), formats.LogOptions(), SITE))
-    assert log.wind_speed_m_s is None and log.wind_dir_deg is None
+    assert log.wind_speed_m_s is None and log.wind_direction_deg is None
 
 
 @pytest.mark.parametrize("column, value, fragment", [
@@ -288,7 +288,7 @@ def test_a_ulog_gives_the_readings_of_our_csv(tmp_path, flight):
     np.testing.assert_allclose(log.time_s, BOOT_S + flight.time_s, atol=1e-6)
     # PX4's wind (-3 north, -4 east: air moving south-west) blows from 53.13 degrees at 5 m/s
     np.testing.assert_allclose(log.wind_speed_m_s, 5.0, rtol=1e-6)
-    np.testing.assert_allclose(log.wind_dir_deg, np.degrees(np.arctan2(4, 3)), rtol=1e-6)
+    np.testing.assert_allclose(log.wind_direction_deg, np.degrees(np.arctan2(4, 3)), rtol=1e-6)
     np.testing.assert_array_equal(log.line, np.arange(len(flight)) + GROUND_READINGS + 1)
     k = build_footprint(SITE)
     a, b = fieldlog.group_readings(log, SITE, k), fieldlog.group_readings(flight, SITE, k)
@@ -300,7 +300,7 @@ def test_ulog_heights_from_home_from_the_first_fix_or_as_given(tmp_path, flight)
     p = write_ulog(tmp_path / "f.ulg", ulog_topics(flight, home=False, wind=None))
     log = formats.read_flight_log(p, SITE, ULOG_OPTIONS)       # the first fix: on the ground
     np.testing.assert_allclose(log.z_m, flight.z_m, atol=1e-4)
-    assert log.wind_speed_m_s is None and log.wind_dir_deg is None
+    assert log.wind_speed_m_s is None and log.wind_direction_deg is None
     o = formats.LogOptions(gas_field="sensor_gas.co2_ppm", ground_alt_m=GROUND_AMSL_M - 2.5)
     np.testing.assert_allclose(formats.read_flight_log(p, SITE, o).z_m, flight.z_m + 2.5,
                                atol=1e-4)
@@ -406,13 +406,13 @@ def test_a_ulog_read_as_csv_says_what_it_is(tmp_path, flight):
 def test_our_csv_with_wind_round_trips(flight):
     windy = fieldlog.FlightLog(flight.x_m, flight.y_m, flight.z_m, flight.co2_ppm,
                                flight.time_s, wind_speed_m_s=np.full(len(flight), 3.25),
-                               wind_dir_deg=np.linspace(0, 360, len(flight)))
+                               wind_direction_deg=np.linspace(0, 360, len(flight)))
     text = fieldlog.format_log(windy)
-    assert text.splitlines()[0] == "x_m,y_m,z_m,time,wind_speed_m_s,wind_dir_deg,co2_ppm"
+    assert text.splitlines()[0] == "x_m,y_m,z_m,time,wind_speed_m_s,wind_direction_deg,co2_ppm"
     back = fieldlog.parse_log(text, SITE)
     np.testing.assert_allclose(back.wind_speed_m_s, 3.25)
-    np.testing.assert_allclose(back.wind_dir_deg, windy.wind_dir_deg, atol=1e-3)
-    with pytest.raises(InputFileError, match="has wind_speed_m_s but no wind_dir_deg"):
+    np.testing.assert_allclose(back.wind_direction_deg, windy.wind_direction_deg, atol=1e-3)
+    with pytest.raises(InputFileError, match="has wind_speed_m_s but no wind_direction_deg"):
         fieldlog.parse_log("x_m,y_m,z_m,co2_ppm,wind_speed_m_s\n1,1,10,400,3\n", SITE)
 
 

@@ -259,7 +259,7 @@ def gasflux_columns(header: list[str], options: LogOptions, scenario: Scenario
     if o.time_column.lower() in header:
         columns["time"] = o.time_column
     if o.wind_speed_column.lower() in header and o.wind_dir_column.lower() in header:
-        columns.update(wind_speed_m_s=o.wind_speed_column, wind_dir_deg=o.wind_dir_column)
+        columns.update(wind_speed_m_s=o.wind_speed_column, wind_direction_deg=o.wind_dir_column)
     return columns
 
 
@@ -283,7 +283,7 @@ def read_flight_log(path: str | os.PathLike, scenario: Scenario,
     Returns
     -------
     FlightLog
-        With ``wind_speed_m_s`` and ``wind_dir_deg`` when the log has the wind.
+        With ``wind_speed_m_s`` and ``wind_direction_deg`` when the log has the wind.
 
     Raises
     ------
@@ -414,8 +414,8 @@ def parse_ulog(raw: bytes, scenario: Scenario, options: LogOptions, *, name: str
     wind = _wind(ulog, o.wind_topic, t)
     if wind is not None:
         columns.update(wind_speed_m_s=f"{o.wind_topic}.windspeed_north/east (speed)",
-                       wind_dir_deg=f"{o.wind_topic}.windspeed_north/east (direction)")
-        table.update(wind_speed_m_s=wind[0], wind_dir_deg=wind[1])
+                       wind_direction_deg=f"{o.wind_topic}.windspeed_north/east (direction)")
+        table.update(wind_speed_m_s=wind[0], wind_direction_deg=wind[1])
     text = _table_text(table, columns)
     try:
         log = parse_log(text, scenario, name=name, columns=columns, rotation_deg=rotation_deg)

@@ -22,7 +22,7 @@ column        unit     meaning
 ============= ======== =======================================================================
 
 Optional wind measured at each reading, both or neither: ``wind_speed_m_s`` (m/s, 0 to 50)
-and ``wind_dir_deg`` (degrees clockwise from north that the wind blows from, 0 to 360).
+and ``wind_direction_deg`` (degrees clockwise from north that the wind blows from, 0 to 360).
 
 Positions are given either as ``x_m, y_m, z_m`` or as ``lat, lon, alt_m``, not both. Every
 cell must hold a finite number (no ``nan``, ``inf`` or empty cell). The concentration bound
@@ -93,11 +93,11 @@ MAX_WIND_M_S = 50.0
 """Highest wind speed (m/s) a log may hold; no survey drone flies in more."""
 
 COLUMNS = ("x_m", "y_m", "z_m", "lat", "lon", "alt_m", "co2_ppm", "time", "sigma_ppm",
-           "wind_speed_m_s", "wind_dir_deg")
+           "wind_speed_m_s", "wind_direction_deg")
 """Every column name a log may have."""
 _METRES = ("x_m", "y_m", "z_m")
 _DEGREES = ("lat", "lon", "alt_m")
-_WIND = ("wind_speed_m_s", "wind_dir_deg")
+_WIND = ("wind_speed_m_s", "wind_direction_deg")
 
 
 @dataclass(frozen=True)
@@ -119,7 +119,7 @@ class FlightLog:
         1-based line of each reading in its file (for messages).
     name : str
         The file the log came from, for messages.
-    wind_speed_m_s, wind_dir_deg : ndarray or None
+    wind_speed_m_s, wind_direction_deg : ndarray or None
         Wind measured at each reading, when the log has it: speed (m/s) and the direction
         it blows from (degrees clockwise from north). Carried, not yet used by inference.
     """
@@ -133,7 +133,7 @@ class FlightLog:
     line: np.ndarray | None = None
     name: str = "<flight log>"
     wind_speed_m_s: np.ndarray | None = None
-    wind_dir_deg: np.ndarray | None = None
+    wind_direction_deg: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.co2_ppm.size)
@@ -181,7 +181,7 @@ def _fail(name: str, line: int | None, column: str | None, value, allowed: str):
 _MEANING = {"x_m": "metres east", "y_m": "metres north", "z_m": "height above ground",
             "lat": "latitude", "lon": "longitude", "alt_m": "height above ground",
             "co2_ppm": "the gas reading in ppm", "time": "time", "sigma_ppm": "noise sd",
-            "wind_speed_m_s": "wind speed", "wind_dir_deg": "wind direction"}
+            "wind_speed_m_s": "wind speed", "wind_direction_deg": "wind direction"}
 
 
 def _header(row: list[str], name: str, line: int,
@@ -213,7 +213,7 @@ def _header(row: list[str], name: str, line: int,
     if missing:
         _fail(name, line, None, None, f"missing column{'s' if len(missing) > 1 else ''} "
               f"{', '.join(missing)}; a log needs co2_ppm and x_m, y_m, z_m (or lat, lon, "
-              f"alt_m), and may have time, sigma_ppm, wind_speed_m_s and wind_dir_deg "
+              f"alt_m), and may have time, sigma_ppm, wind_speed_m_s and wind_direction_deg "
               f"(header: {', '.join(cols)})")
     _wind_pair(cols, name, line, {})
     return cols
@@ -392,7 +392,7 @@ def parse_log(text: str, scenario: Scenario, *, name: str = "<flight log>",
             wind[0, r] = _number(row[idx["wind_speed_m_s"]], name, line,
                                  label["wind_speed_m_s"], 0, MAX_WIND_M_S,
                                  f"a wind speed in m/s, 0 to {MAX_WIND_M_S:g}")
-            wind[1, r] = _number(row[idx["wind_dir_deg"]], name, line, label["wind_dir_deg"],
+            wind[1, r] = _number(row[idx["wind_direction_deg"]], name, line, label["wind_direction_deg"],
                                  0, 360, "the direction the wind blows from in degrees "
                                  "clockwise from north, 0 to 360")
         if "time" in idx:
@@ -544,12 +544,12 @@ def group_readings(log: FlightLog, scenario: Scenario, footprint: Footprint) -> 
 
 def format_log(log: FlightLog) -> str:
     """The log as CSV text in metres:
-    ``x_m,y_m,z_m[,time][,sigma_ppm][,wind_speed_m_s,wind_dir_deg],co2_ppm``.
+    ``x_m,y_m,z_m[,time][,sigma_ppm][,wind_speed_m_s,wind_direction_deg],co2_ppm``.
 
     Positions to the millimetre, times to the millisecond, concentrations to 1e-4 ppm, wind
     to 1e-3 m/s and 1e-3 degrees.
     """
-    wind = log.wind_speed_m_s is not None and log.wind_dir_deg is not None
+    wind = log.wind_speed_m_s is not None and log.wind_direction_deg is not None
     cols = ["x_m", "y_m", "z_m"] + (["time"] if log.time_s is not None else []) + \
         (["sigma_ppm"] if log.sigma_ppm is not None else []) + \
         (list(_WIND) if wind else []) + ["co2_ppm"]
@@ -561,7 +561,7 @@ def format_log(log: FlightLog) -> str:
         if log.sigma_ppm is not None:
             cells.append(f"{log.sigma_ppm[r]:.4f}")
         if wind:
-            cells += [f"{log.wind_speed_m_s[r]:.3f}", f"{log.wind_dir_deg[r]:.3f}"]
+            cells += [f"{log.wind_speed_m_s[r]:.3f}", f"{log.wind_direction_deg[r]:.3f}"]
         cells.append(f"{log.co2_ppm[r]:.4f}")
         out.append(",".join(cells))
     return "\n".join(out) + "\n"
