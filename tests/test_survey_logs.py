@@ -262,7 +262,7 @@ def test_a_failed_write_leaves_no_half_written_file(tmp_path, monkeypatch):
         raise OSError("disk full")
 
     monkeypatch.setattr(Path, "write_bytes", write_half_then_fail)
-    with pytest.raises(OSError, match="disk full"):
+    with pytest.raises(InputFileError, match="cannot be written .disk full"):
         fieldlog.write_log(p, simulate_log([(2, 7)], PAPER, build_footprint(PAPER), flux=250.0, rng=0))
     assert list(tmp_path.iterdir()) == []
 

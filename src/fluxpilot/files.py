@@ -68,8 +68,8 @@ def os_error(path, exc: OSError, doing: str = "cannot be written") -> InputFileE
         return InputFileError(f"{quote(str(path))[1:-1]}: the name is too long for the file "
                               f"system ({len(name.encode())} bytes; at most "
                               f"{_name_max(path)} per file or folder name)")
-    why = exc.strerror or type(exc).__name__
-    return InputFileError(f"{quote(str(path))[1:-1]}: {doing} ({why})")
+    why = exc.strerror or str(exc) or type(exc).__name__
+    return InputFileError(f"{quote(str(path))[1:-1]}: {doing} ({why[:200]})")
 
 
 def _name_max(path) -> int:
