@@ -11,9 +11,10 @@ divided by 2: the ideal for 2 workers.
 Target (issue 11): wall <= 1.2 x (sum of the cells' own times / 2).
 
 With dask[distributed] installed it also runs the same sweep on a local Dask cluster of 2
-one-thread worker processes (one numba thread each, already started, as an existing cluster would be) and states
-the Dask overhead per task: the extra wall time per cell of the sweep, and the round trip of
-an empty task (submit -> result, one at a time) and its cost in a batch of 200.
+one-thread worker processes (one numba thread each; started beforehand, as an existing
+cluster would be) and states the Dask overhead per task: the extra wall time per cell of the
+sweep, and the round trip of an empty task (submit -> result, one at a time) and its cost in
+a batch of 200.
 """
 
 from __future__ import annotations

@@ -290,6 +290,17 @@ def test_a_failed_cell_is_reported_and_the_others_go_on(tiny, local_run, tmp_pat
     assert (out / "results.csv").read_bytes() == (local_run / "results.csv").read_bytes()
 
 
+def test_one_sweep_process_per_folder(tiny, local_run, tmp_path, capsys):
+    from fluxpilot.files import folder_lock
+
+    out = tmp_path / "locked"
+    shutil.copytree(local_run, out)
+    with folder_lock(out):                   # as another sweep process writing it would
+        assert _sweep(tiny, "--out", out) == 2
+    assert "another fluxpilot process" in capsys.readouterr().err
+    assert _sweep(tiny, "--out", out) == 0   # the lock dies with its holder
+
+
 def test_an_existing_foreign_folder_is_kept(tiny, tmp_path, capsys):
     out = tmp_path / "foreign"
     out.mkdir()
@@ -308,7 +319,8 @@ BAD = {
     "empty axis": ("seed = [0, 1]", "seed = [0, 1]\nsensor.noise_sd_ppm = []",
                    ["axes.sensor.noise_sd_ppm = []", "at least one value"]),
     "a value the scenario rejects": ("[2.0, 4.0]", "[2.0, -3.0]",
-                                     ["axes.weather.wind_speed_m_s = -3.0", "line 5", ">= 0.1 and <= 50 (m/s)"]),
+                                     ["axes.weather.wind_speed_m_s = -3.0", "line 5",
+                                      ">= 0.1 and <= 50 (m/s)"]),
     "a repeated value": ("[2.0, 4.0]", "[2.0, 2]", ["axes.weather.wind_speed_m_s = 2",
                                                     "same value"]),
     "unknown table": ("[axes]", "[axis]", ["axis", "did you mean 'axes'"]),

@@ -92,19 +92,20 @@ from fluxpilot.config.scenario import PAPER, SECTIONS, Scenario, resolve_start
 from fluxpilot.config.toml import load_scenario, scenario_from_mapping, scenario_to_toml
 from fluxpilot.env.dynamics import SamplingDynamics
 from fluxpilot.env.rewards import REWARDS
-from fluxpilot.errors import FluxpilotError, InputFileError, ScenarioError, quote
+from fluxpilot.errors import InputFileError, ScenarioError, quote
 from fluxpilot.experiments.engines import (Completed, DaskEngine, LocalEngine, WorkerDied,
                                            available_cpus)
 from fluxpilot.experiments.evaluation import EvaluationResult, evaluate
 from fluxpilot.experiments.progress import format_duration
 from fluxpilot.experiments.runs import Run, RunFolder, load_run, run_training, utc_now, versions
-from fluxpilot.files import OutputExistsError, read_json, write_json, write_npz, write_text
+from fluxpilot.files import (OutputExistsError, folder_lock, read_json, write_json, write_npz,
+                             write_text)
 from fluxpilot.model.footprint import build_footprint
 
 __all__ = ["AGENTS", "CELL_FORMAT", "Axis", "Cell", "CellTask", "EXAMPLE_SWEEP", "Sweep",
-           "SweepReport", "TrainableAgent", "canonical", "cell_id", "load_sweep", "done_cells", "run_cell",
-           "run_sweep", "scenario_value", "sweep_from_mapping", "sweep_to_toml", "table_rows",
-           "warm_up"]
+           "SweepReport", "TrainableAgent", "canonical", "cell_id", "done_cells", "load_sweep",
+           "run_cell", "run_sweep", "scenario_value", "sweep_from_mapping", "sweep_to_toml",
+           "table_rows", "warm_up"]
 
 CELL_FORMAT = 1
 """Version of what a cell computes and writes; part of its identity."""
@@ -252,7 +253,9 @@ def cell_id(scenario: Scenario, agent: str, config, seed: int, starts) -> str:
     """The identity of a cell: 16 hex digits of the SHA-256 of what it computes.
 
     Hashes the content of the cell's resolved scenario TOML (not its formatting), the agent,
-    its full configuration, the seed, the evaluation starts and :data:`CELL_FORMAT`.
+    its full configuration, the seed, the evaluation starts and :data:`CELL_FORMAT`. A new
+    scenario key or configuration field (a fluxpilot upgrade) gives new ids: such cells are
+    computed again rather than trusted.
 
     Examples
     --------
@@ -262,11 +265,18 @@ def cell_id(scenario: Scenario, agent: str, config, seed: int, starts) -> str:
     >>> a == cell_id(PAPER, "tomax", None, 1, [("upwind", (0, 9))])
     False
     """
-    content = {"cell_format": CELL_FORMAT,
-               "scenario": tomllib.loads(scenario_to_toml(scenario)),
-               "agent": agent, "config": None if config is None else asdict(config),
-               "seed": int(seed), "starts": [[n, int(c[0]), int(c[1])] for n, c in starts]}
-    return hashlib.sha256(canonical(content).encode()).hexdigest()[:16]
+    return _cell_id(_scenario_content(scenario), agent, config, seed, starts)
+
+
+def _scenario_content(scenario: Scenario) -> dict:
+    return tomllib.loads(scenario_to_toml(scenario))
+
+
+def _cell_id(content: dict, agent: str, config, seed: int, starts) -> str:
+    what = {"cell_format": CELL_FORMAT, "scenario": content, "agent": agent,
+            "config": None if config is None else asdict(config), "seed": int(seed),
+            "starts": [[n, int(c[0]), int(c[1])] for n, c in starts]}
+    return hashlib.sha256(canonical(what).encode()).hexdigest()[:16]
 
 
 def scenario_value(scenario: Scenario, key: str):
@@ -351,35 +361,33 @@ def _check_table(data: Mapping, where: str, allowed: Sequence[str]) -> None:
                                 f"{', '.join(allowed)})")
 
 
-def _scenario_key_ok(key: str, value) -> None:
-    """A key names a scenario table and field (checked again by the scenario itself)."""
-    top = key.split(".")[0]
-    allowed = ("name", "starts", *SECTIONS)
-    if top not in allowed and top not in _SPECIAL_AXES:
-        _check_table({top: value}, "", allowed + _SPECIAL_AXES)
+def _scenario_key_ok(key: str, value, where: str, extra: Sequence[str] = ()) -> None:
+    """The first part of a key names a scenario table (the scenario checks the rest)."""
+    _check_table({key.split(".")[0]: value}, where, ("name", "starts", *SECTIONS, *extra))
 
 
-def _typed(config_type: type, name: str, params: Mapping[str, Any], fixed=("reward", "seed")):
-    """Check ``[agents.<name>]`` against the config dataclass's fields and types."""
+def _typed(config_type: type, name: str, params: Mapping[str, Any],
+           fixed: Sequence[str] = ("reward", "seed")) -> dict[str, Any]:
+    """Check ``[agents.<name>]`` against the fields and types of the config dataclass; ints
+    given for float fields become floats."""
     hints = typing.get_type_hints(config_type)
     allowed = [f.name for f in fields(config_type) if f.name not in fixed]
+    out = {}
     for key, v in params.items():
         where = f"agents.{name}.{key}"
         if key in fixed:
             raise ScenarioError(where, v, f"set by the sweep's axes (axes.{key}), not here")
         _check_table({key: v}, f"agents.{name}.", allowed)
         kinds = typing.get_args(hints[key]) or (hints[key],)
-        ok = any((t is int and isinstance(v, int) and not isinstance(v, bool))
-                 or (t is float and isinstance(v, (int, float)) and not isinstance(v, bool))
+        number = isinstance(v, (int, float)) and not isinstance(v, bool)
+        ok = any((t is int and number and isinstance(v, int)) or (t is float and number)
                  or (t is str and isinstance(v, str)) or (t is bool and isinstance(v, bool))
                  for t in kinds)
         if not ok:
-            names = " or ".join(getattr(t, "__name__", str(t)) for t in kinds
-                                if t is not type(None))
+            names = " or ".join(t.__name__ for t in kinds if t is not type(None))
             raise ScenarioError(where, v, f"must be {names}")
-    return {k: (float(v) if float in (typing.get_args(hints[k]) or (hints[k],))
-                and int not in (typing.get_args(hints[k]) or (hints[k],)) else v)
-            for k, v in params.items()}
+        out[key] = float(v) if float in kinds and int not in kinds else v
+    return out
 
 
 def _list(key: str, value, what: str = "a list of values, e.g. [2, 4, 8]") -> list:
@@ -454,10 +462,10 @@ def sweep_from_mapping(data: Mapping[str, Any], *, file: str | None = None,
     # -- fixed overrides, with [evaluation] flights and flux as scenario.evaluation.* --------
     overrides = _flatten(data.get("scenario", {}))
     for key, v in overrides.items():
-        _scenario_key_ok(key, v)
         if key.split(".")[0] in _SPECIAL_AXES:
             raise ScenarioError(f"scenario.{key}", v, "is not a scenario key; agent, reward "
                                 "and seed are axes: put them in [axes]")
+        _scenario_key_ok(key, v, "scenario.")
     ev = dict(data.get("evaluation", {}))
     _check_table(ev, "evaluation.", ("starts", "flights", "flux"))
     for k in ("flights", "flux"):
@@ -480,7 +488,7 @@ def sweep_from_mapping(data: Mapping[str, Any], *, file: str | None = None,
     special: dict[str, list] = {}
     for key, values in flat.items():
         where = f"axes.{key}"
-        _scenario_key_ok(key, values)
+        _scenario_key_ok(key, values, "axes.", _SPECIAL_AXES)
         values = _list(where, values)
         if key in _SPECIAL_AXES:
             special[key] = values
@@ -493,12 +501,12 @@ def sweep_from_mapping(data: Mapping[str, Any], *, file: str | None = None,
         resolved = []
         for v in values:       # each value alone on the base point: clear per-value errors
             try:
-                s = scenario_from_mapping(_nest({**overrides, key: v}), base)
+                alone = scenario_from_mapping(_nest({**overrides, key: v}), base)
             except ScenarioError as exc:
                 if exc.key == key:
                     raise ScenarioError(where, v, exc.allowed) from None
-                raise ScenarioError(where, v, f"{exc}") from None
-            resolved.append(scenario_value(s, key))
+                raise ScenarioError(where, v, f"with it, {exc}") from None
+            resolved.append(scenario_value(alone, key))
         _distinct(where, values, resolved)
         axes.append(Axis(key, tuple(values)))
 
@@ -514,9 +522,9 @@ def sweep_from_mapping(data: Mapping[str, Any], *, file: str | None = None,
             raise ScenarioError("axes.reward", r, "unknown reward; choose from "
                                 + ", ".join(REWARDS))
     seeds = special.get("seed", [0])
-    for s in seeds:
-        if isinstance(s, bool) or not isinstance(s, int) or not 0 <= s < 2**63:
-            raise ScenarioError("axes.seed", s, "a seed is an integer >= 0")
+    for seed in seeds:
+        if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**63:
+            raise ScenarioError("axes.seed", seed, "a seed is an integer >= 0")
     for key, vals in (("axes.agent", agents), ("axes.reward", rewards), ("axes.seed", seeds)):
         _distinct(key, vals, vals)
 
@@ -536,10 +544,10 @@ def sweep_from_mapping(data: Mapping[str, Any], *, file: str | None = None,
         if a not in AGENTS:
             continue
         for r in rewards:
-            for s in seeds:
+            for seed in seeds:
                 try:
-                    configs[(a, r, s)] = AGENTS[a].config(agent_params.get(a, {}), reward=r,
-                                                          seed=s)
+                    configs[(a, r, seed)] = AGENTS[a].config(agent_params.get(a, {}),
+                                                             reward=r, seed=seed)
                 except (TypeError, ValueError) as exc:
                     raise ScenarioError(f"agents.{a}", agent_params.get(a, {}),
                                         str(exc)) from None
@@ -554,22 +562,18 @@ def sweep_from_mapping(data: Mapping[str, Any], *, file: str | None = None,
     _distinct("evaluation.starts", starts, starts)
 
     # -- every cell, validated ----------------------------------------------------------------
-    points = _points(axes, design)
-    scenarios: list[Scenario] = []
-    seen: set[str] = set()
-    for point in points:
+    scenarios: dict[str, tuple[Scenario, dict]] = {}
+    for point in _points(axes, design):
         try:
             s = scenario_from_mapping(_nest({**overrides, **point}), base)
         except ScenarioError as exc:
             shown = ", ".join(f"{k} = {quote(v)}" for k, v in point.items())
             raise ScenarioError("", None, f"the cell with {shown}: {exc}") from None
-        key = canonical(tomllib.loads(scenario_to_toml(s)))
-        if key in seen:        # one-at-a-time: an axis value equal to the base's
-            continue
-        seen.add(key)
-        scenarios.append(s)
+        content = _scenario_content(s)
+        # one-at-a-time: an axis value equal to the base's gives the base point again
+        scenarios.setdefault(canonical(content), (s, content))
     cells: list[Cell] = []
-    for s in scenarios:
+    for s, content in scenarios.values():
         resolved_starts = []
         for st in starts:
             try:
@@ -582,7 +586,7 @@ def sweep_from_mapping(data: Mapping[str, Any], *, file: str | None = None,
                 for seed in seeds:
                     config = configs.get((a, r, seed)) if r is not None else None
                     label = AGENTS[a].label(config) if a in AGENTS else a
-                    cid = cell_id(s, a, config, seed, resolved_starts)
+                    cid = _cell_id(content, a, config, seed, resolved_starts)
                     cells.append(Cell(cid, len(cells), values, a, r, int(seed), config, s,
                                       tuple(resolved_starts), label))
     ids = [c.id for c in cells]
@@ -906,52 +910,20 @@ def done_cells(sweep: Sweep, out: str | os.PathLike) -> dict[str, dict]:
     return found
 
 
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:   # pragma: no cover - someone else's process
-        return True
-    return True
-
-
-def _prepare_out(out: Path, sweep: Sweep, force: bool) -> Path:
-    """Check and create the output folder and take its lock; returns the lock's path."""
+def _check_out(out: Path, sweep: Sweep, force: bool) -> None:
+    """The output folder may be used: missing, empty, or this sweep's (unless ``force``)."""
     if out.exists() and not out.is_dir():
         raise InputFileError(f"{out}: exists and is not a folder")
+    if not out.is_dir() or force or not any(out.iterdir()):
+        return
     record = out / "sweep.json"
-    if out.is_dir() and any(out.iterdir()) and not force:
-        if not record.exists():
-            raise OutputExistsError(f"{out}: folder exists, is not empty and holds no sweep; "
-                                    "give another --out or pass --force")
-        info = read_json(record)
-        if isinstance(info, dict) and info.get("name") not in (None, sweep.name):
-            raise OutputExistsError(f"{out}: holds the sweep {str(info.get('name'))[:64]!r}, "
-                                    f"not {sweep.name!r}; give another --out or pass --force")
-    try:
-        (out / "cells").mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise InputFileError(f"{out}: cannot create the folder ({exc.strerror})") from None
-    lock = out / ".lock"
-    me = f"{socket.gethostname()} {os.getpid()}"
-    for _ in range(2):
-        try:
-            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
-        except FileExistsError:
-            try:
-                host, pid = lock.read_text().split()
-            except (OSError, ValueError):
-                host, pid = "", "0"
-            if host == socket.gethostname() and pid.isdigit() and not _pid_alive(int(pid)):
-                lock.unlink(missing_ok=True)   # left by a sweep that was killed
-                continue
-            raise FluxpilotError(f"{out}: another fluxpilot sweep is writing here (process "
-                                 f"{pid} on {host or '?'}); if it is gone, delete {lock}")
-        with os.fdopen(fd, "w") as fh:
-            fh.write(me)
-        return lock
-    raise FluxpilotError(f"{out}: cannot take the lock {lock}")  # pragma: no cover
+    if not record.exists():
+        raise OutputExistsError(f"{out}: folder exists, is not empty and holds no sweep; "
+                                "give another --out or pass --force")
+    info = read_json(record)
+    if isinstance(info, dict) and info.get("name") not in (None, sweep.name):
+        raise OutputExistsError(f"{out}: holds the sweep {str(info.get('name'))[:64]!r}, "
+                                f"not {sweep.name!r}; give another --out or pass --force")
 
 
 def _remove_stale(cells_dir: Path) -> None:
@@ -973,6 +945,64 @@ def _engine(jobs: int | None, dask: str | None, cells_dir: Path):
     return LocalEngine(n, initializer=warm_up, initargs=(max(1, cpus // n),))
 
 
+@dataclass
+class _Session:
+    """What one run of :func:`run_sweep` did so far, and how to write it down."""
+
+    out: Path
+    sweep: Sweep
+    command: str
+    done: dict[str, dict]
+    t0: float = field(default_factory=time.perf_counter)
+    started: str = field(default_factory=utc_now)
+    status: str = "running"
+    engine: dict = field(default_factory=lambda: {"kind": "none"})
+    computed: list[str] = field(default_factory=list)
+    failures: dict[str, dict] = field(default_factory=dict)
+    timings: dict[str, dict] = field(default_factory=dict)
+
+    @property
+    def pending(self) -> list[str]:
+        return [c.id for c in self.sweep.cells
+                if c.id not in self.done and c.id not in self.failures]
+
+    def collect(self, ev: Completed) -> None:
+        """Record one finished task of the engine."""
+        cell = ev.task.cell
+        if ev.error is not None:
+            err = ev.error
+            msg = f"{err}" if isinstance(err, WorkerDied) else f"{type(err).__name__}: {err}"
+            self.failures[cell.id] = {"error": msg, "worker": ev.worker}
+            return
+        res = ev.result
+        if res["status"] == "interrupted":        # a signal reached the worker: still to do
+            return
+        if res["status"] == "done":
+            rec = res["record"]
+            self.done[cell.id] = rec
+            self.computed.append(cell.id)
+            where = ev.worker or f"{rec['worker']['host']}:{rec['worker']['pid']}"
+            self.timings[cell.id] = dict(rec["timings_s"], worker=where)
+        else:
+            self.failures[cell.id] = {"error": res["error"], "traceback": res["traceback"],
+                                      "worker": ev.worker}
+            self.timings[cell.id] = res["timings_s"]
+
+    def write(self, *, tables: bool) -> None:
+        """sweep.json (and, with ``tables``, results.csv and results.json)."""
+        if tables:
+            _write_tables(self.out, self.sweep, self.done, self.failures)
+        write_json(self.out / "sweep.json", {
+            "format": CELL_FORMAT, "kind": "fluxpilot sweep", "name": self.sweep.name,
+            "file": self.sweep.file, "command": self.command, "status": self.status,
+            "engine": self.engine, "cells": len(self.sweep), "done": len(self.done),
+            "computed": self.computed,
+            "failed": [{"id": k, **v} for k, v in self.failures.items()],
+            "pending": self.pending, "started": self.started, "finished": utc_now(),
+            "wall_s": round(time.perf_counter() - self.t0, 3), "timings_s": self.timings,
+            "versions": versions()}, force=True)
+
+
 def run_sweep(sweep: Sweep, out: str | os.PathLike, *, jobs: int | None = None,
               dask: str | None = None, force: bool = False, stream: TextIO | None = None,
               show_progress: bool = True, command: str = "") -> SweepReport:
@@ -982,7 +1012,8 @@ def run_sweep(sweep: Sweep, out: str | os.PathLike, *, jobs: int | None = None,
     ----------
     sweep : Sweep
     out : path
-        The sweep's folder (module notes); reused to resume, created if missing.
+        The sweep's folder (module notes); reused to resume, created if missing. One sweep
+        process at a time writes it (:func:`fluxpilot.files.folder_lock`).
     jobs : int, optional
         Local worker processes (default: one per CPU); each runs numba's parallel kernels on
         ``cpus // jobs`` threads (at least 1).
@@ -1004,95 +1035,61 @@ def run_sweep(sweep: Sweep, out: str | os.PathLike, *, jobs: int | None = None,
         The folder cannot be used, the engine cannot start. KeyboardInterrupt propagates after
         the tables of the cells done so far are written.
     """
-    t0 = time.perf_counter()
+    import fluxpilot
+
     out = Path(out)
     cells_dir = out / "cells"
     done = {} if force else done_cells(sweep, out)
     done_before = list(done)
     todo = [c for c in sweep.cells if c.id not in done]
     engine = _engine(jobs, dask, cells_dir) if todo else None  # fails here without Dask
-    lock = _prepare_out(out, sweep, force)
-    started = utc_now()
-    failures: dict[str, dict] = {}
-    computed: list[str] = []
-    timings: dict[str, dict] = {}
-    state = {"status": "running", "engine": {"kind": "none"}}
-    try:
-        _remove_stale(cells_dir)
-        write_text(out / "base_scenario.toml", scenario_to_toml(sweep.base), force=True)
-        write_text(out / "sweep.toml", sweep_to_toml(sweep), force=True)
-        _write_session(out, sweep, state, started, t0, done, computed, failures, timings,
-                       command)
-        if engine is not None:
-            engine.start()
-            state["engine"] = engine.describe()
-            bar = _Progress(sweep.name, len(sweep), len(done_before), stream=stream,
-                            enabled=show_progress)
-            where = str(cells_dir.resolve())   # workers may run in another folder
-            tasks = [CellTask(c, where, replace=force, command=command) for c in todo]
-            try:
-                with closing(engine.run(run_cell, tasks)) as events:
-                    for ev in events:
-                        if ev is not None:
-                            _collect(ev, done, computed, failures, timings)
-                        bar.update(len(done), engine.running, len(failures),
-                                   force=ev is not None and bar.tty)
-            finally:
-                bar.update(len(done), 0, len(failures), force=True)
-                bar.close()
-                engine.close()
-        state["status"] = "failed cells" if failures else "complete"
-    except BaseException as exc:
-        state["status"] = ("interrupted" if isinstance(exc, KeyboardInterrupt)
-                           else f"stopped: {type(exc).__name__}: {str(exc)[:200]}")
-        raise
-    finally:
-        pending = [c.id for c in sweep.cells if c.id not in done and c.id not in failures]
-        _write_tables(out, sweep, done, failures)
-        state["pending"] = pending
-        _write_session(out, sweep, state, started, t0, done, computed, failures, timings,
-                       command)
-        lock.unlink(missing_ok=True)
-    import fluxpilot
+    _check_out(out, sweep, force)
+    session = _Session(out, sweep, command, done)
+    with folder_lock(out):
+        try:
+            cells_dir.mkdir(exist_ok=True)
+            _remove_stale(cells_dir)
+            write_text(out / "base_scenario.toml", scenario_to_toml(sweep.base), force=True)
+            write_text(out / "sweep.toml", sweep_to_toml(sweep), force=True)
+            session.write(tables=False)
+            if engine is not None:
+                _run_cells(engine, session, todo, cells_dir, force, stream, show_progress)
+            session.status = "failed cells" if session.failures else "complete"
+        except BaseException as exc:
+            session.status = ("interrupted" if isinstance(exc, KeyboardInterrupt)
+                              else f"stopped: {type(exc).__name__}: {str(exc)[:200]}")
+            raise
+        finally:
+            session.write(tables=True)
     stale = [i for i, r in done.items()
              if r.get("versions", {}).get("fluxpilot") != fluxpilot.__version__]
-    return SweepReport(out=out, sweep=sweep, done_before=done_before, computed=computed,
-                       failed={k: v["error"] for k, v in failures.items()}, pending=pending,
-                       records=done, wall_s=time.perf_counter() - t0, engine=state["engine"],
+    return SweepReport(out=out, sweep=sweep, done_before=done_before,
+                       computed=session.computed,
+                       failed={k: v["error"] for k, v in session.failures.items()},
+                       pending=session.pending, records=done,
+                       wall_s=time.perf_counter() - session.t0, engine=session.engine,
                        stale=stale)
 
 
-def _collect(ev: Completed, done, computed, failures, timings) -> None:
-    cell = ev.task.cell
-    if ev.error is not None:
-        err = ev.error
-        msg = (f"{err}" if isinstance(err, WorkerDied) else f"{type(err).__name__}: {err}")
-        failures[cell.id] = {"error": msg, "worker": ev.worker}
-        return
-    res = ev.result
-    if res["status"] == "interrupted":
-        return                  # stays pending
-    if res["status"] == "done":
-        done[cell.id] = res["record"]
-        computed.append(cell.id)
-        timings[cell.id] = dict(res["record"]["timings_s"], worker=ev.worker or "{}:{}".format(
-            res["record"]["worker"]["host"], res["record"]["worker"]["pid"]))
-    else:
-        failures[cell.id] = {"error": res["error"], "traceback": res["traceback"],
-                             "worker": ev.worker}
-        timings[cell.id] = res["timings_s"]
-
-
-def _write_session(out, sweep, state, started, t0, done, computed, failures, timings,
-                   command) -> None:
-    write_json(out / "sweep.json", {
-        "format": CELL_FORMAT, "kind": "fluxpilot sweep", "name": sweep.name,
-        "file": sweep.file, "command": command, "status": state["status"],
-        "engine": state["engine"], "cells": len(sweep), "done": len(done),
-        "computed": computed, "failed": [{"id": k, **v} for k, v in failures.items()],
-        "pending": state.get("pending", []), "started": started, "finished": utc_now(),
-        "wall_s": round(time.perf_counter() - t0, 3), "timings_s": timings,
-        "versions": versions()}, force=True)
+def _run_cells(engine, session: _Session, todo: Sequence[Cell], cells_dir: Path, force: bool,
+               stream: TextIO | None, show_progress: bool) -> None:
+    engine.start()
+    session.engine = engine.describe()
+    bar = _Progress(session.sweep.name, len(session.sweep), len(session.done), stream=stream,
+                    enabled=show_progress)
+    where = str(cells_dir.resolve())       # the workers may run in another folder
+    tasks = [CellTask(c, where, replace=force, command=session.command) for c in todo]
+    try:
+        with closing(engine.run(run_cell, tasks)) as events:
+            for ev in events:
+                if ev is not None:
+                    session.collect(ev)
+                bar.update(len(session.done), engine.running, len(session.failures),
+                           force=ev is not None and bar.tty)
+    finally:
+        bar.update(len(session.done), 0, len(session.failures), force=True)
+        bar.close()
+        engine.close()
 
 
 # -- the results table ------------------------------------------------------------------------
@@ -1181,7 +1178,8 @@ EXAMPLE_SWEEP = """\
 #     fluxpilot sweep --example > sweep.toml
 #     fluxpilot sweep sweep.toml --plot sweep.png
 #
-# (a few minutes on 2 cores). A rerun skips the cells already done.
+# (a few minutes on 2 cores). A rerun skips the cells already done; --dask ADDRESS runs the
+# same cells on a Dask cluster.
 
 [sweep]
 name = "example"
@@ -1202,7 +1200,7 @@ starts = ["upwind", "crosswind", "downwind"]
 flights = 300
 
 [agents.qlearning]
-episodes = 30000
+episodes = 100000                          # fluxpilot reproduce --quick's budget
 batch = 512
 """
 """The sweep of ``fluxpilot sweep --example``."""

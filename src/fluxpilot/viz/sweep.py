@@ -13,12 +13,24 @@ from typing import Sequence
 
 import numpy as np
 from matplotlib.figure import Figure
+from matplotlib.ticker import FixedLocator, FuncFormatter, NullLocator, ScalarFormatter
 
 from fluxpilot.viz.figures import PATH_COLOURS
 
 __all__ = ["SensitivityLine", "SensitivityPanel", "sensitivity_figure"]
 
 CRPS_LABEL = "final CRPS [mg m$^{-2}$ s$^{-1}$]"
+
+
+def _plain(v, _pos=None) -> str:
+    """A tick as a plain number (``20``, ``0.5``), not ``2 x 10^1``."""
+    return f"{v:g}"
+
+
+def _plain_2_5(v, _pos=None) -> str:
+    """Label the minor log ticks at 2 and 5 times a power of ten only."""
+    lead = f"{v:.0e}"[0]
+    return f"{v:g}" if lead in "25" else ""
 
 
 @dataclass(frozen=True)
@@ -99,7 +111,6 @@ def sensitivity_figure(panels: Sequence[SensitivityPanel], *, title: str = "",
                         capsize=3, label=ln.label)
         if panel.log_x:
             ax.set_xscale("log")
-            from matplotlib.ticker import FixedLocator, NullLocator, ScalarFormatter
             ax.xaxis.set_major_locator(FixedLocator(xs))
             ax.xaxis.set_minor_locator(NullLocator())
             ax.xaxis.set_major_formatter(ScalarFormatter())
@@ -109,6 +120,8 @@ def sensitivity_figure(panels: Sequence[SensitivityPanel], *, title: str = "",
             ax.set_xticks(xs)
         if log_y:
             ax.set_yscale("log")
+            ax.yaxis.set_major_formatter(FuncFormatter(_plain))
+            ax.yaxis.set_minor_formatter(FuncFormatter(_plain_2_5))
         ax.set_xlabel(panel.xlabel)
         ax.set_ylabel(ylabel)
         if panel.note:
