@@ -167,6 +167,13 @@ class Observations:
     x_m: np.ndarray
     y_m: np.ndarray
     z_m: np.ndarray
+    footprints: np.ndarray | None = None
+    """(observations, candidates): the footprint of every candidate source cell at each
+    observation, for a source at an unknown cell; ``footprint`` is then its first column."""
+    wind_speed_m_s: np.ndarray | None = None
+    """Mean measured wind speed of each observation's readings (m/s), when the log has it."""
+    wind_direction_deg: np.ndarray | None = None
+    """Circular mean of the measured wind direction of each observation's readings."""
 
     def __len__(self) -> int:
         return int(self.obs_ppm.size)
@@ -486,18 +493,31 @@ def _decode(raw: bytes, shown: str) -> str:
     return text
 
 
-def group_readings(log: FlightLog, scenario: Scenario, footprint: Footprint) -> Observations:
+def group_readings(log: FlightLog, scenario: Scenario, footprint: Footprint | None
+                   ) -> Observations:
     """Average the readings of each waypoint visit into observations (module notes).
 
     Consecutive readings in the same grid cell form a visit, cut into observations of at
     most ``scenario.sensor.samples_per_observation`` readings. Weights are ``1 / sigma^2``
     (equal without ``sigma_ppm``).
 
+    The footprints: with ``footprint`` (the paper's world, and a log without wind) the unit
+    footprint of each observation's cell; otherwise each observation's own, under the wind
+    its readings measured (mean speed, circular mean direction) or the scenario's steady
+    wind, with the scenario's stability class, for the known source or for every candidate
+    cell of an unknown one (``footprints``).
+
     Returns
     -------
     Observations
         ``obs_ppm = sum w c / sum w`` and ``sd_ppm = 1 / sqrt(sum w)`` (``sensor_sd /
         sqrt(n)`` for equal sds); ``footprint`` the unit footprint of the cell.
+
+    Raises
+    ------
+    InputFileError
+        The scenario's weather varies between flights and the log measured no wind, or its
+        stability varies (a log carries no stability class).
 
     Examples
     --------
@@ -530,16 +550,56 @@ def group_readings(log: FlightLog, scenario: Scenario, footprint: Footprint) -> 
     first = np.flatnonzero(new_obs)
     count = np.bincount(obs, minlength=m)
     cell = np.stack([ci[first], cj[first]], axis=1)
+    speed = direction = None
+    if log.wind_speed_m_s is not None:
+        speed = np.bincount(obs, weights=log.wind_speed_m_s, minlength=m) / count
+        rad = np.radians(log.wind_direction_deg)
+        direction = np.degrees(np.arctan2(np.bincount(obs, weights=np.sin(rad), minlength=m),
+                                          np.bincount(obs, weights=np.cos(rad), minlength=m)))
+        direction %= 360.0
+    footprints = None
+    if footprint is not None and speed is None:
+        k = footprint.at(cell[:, 0], cell[:, 1])
+    else:
+        kk = _observation_footprints(cell, speed, direction, scenario, log.name)
+        k = kk[:, 0]
+        footprints = kk if not scenario.source.known else None
     return Observations(
         cell=cell,
         obs_ppm=np.bincount(obs, weights=w * log.co2_ppm, minlength=m) / sw,
         sd_ppm=1.0 / np.sqrt(sw),
-        footprint=footprint.at(cell[:, 0], cell[:, 1]),
+        footprint=k,
         readings=count.astype(np.int64),
         x_m=np.bincount(obs, weights=log.x_m, minlength=m) / count,
         y_m=np.bincount(obs, weights=log.y_m, minlength=m) / count,
         z_m=np.bincount(obs, weights=log.z_m, minlength=m) / count,
+        footprints=footprints, wind_speed_m_s=speed, wind_direction_deg=direction,
     )
+
+
+def _observation_footprints(cell, speed, direction, scenario: Scenario, name: str):
+    """(observations, candidates) footprints under each observation's wind (see above)."""
+    from fluxpilot.config.distributions import Distribution
+    from fluxpilot.model.weather import WeatherDraw, footprints_at, scenario_kernels
+
+    w = scenario.weather
+    n = len(cell)
+    if isinstance(w.stability, Distribution):
+        raise InputFileError(f"{name}: the scenario's stability varies between flights "
+                             f"({w.stability.params}); a log carries no stability class: give "
+                             "weather.stability one class for this flight")
+    if speed is None:
+        if isinstance(w.wind_speed_m_s, Distribution) or isinstance(w.wind_direction_deg,
+                                                                    Distribution):
+            raise InputFileError(f"{name}: the scenario's wind varies between flights and the "
+                                 "log measured none: add the columns wind_speed_m_s and "
+                                 "wind_direction_deg, or give the scenario the flight's wind")
+        speed = np.full(n, float(w.wind_speed_m_s))
+        direction = np.full(n, float(w.wind_direction_deg))
+    draw = WeatherDraw(np.maximum(speed, 0.1), direction, np.full(n, int(w.stability)))
+    kernels = scenario_kernels(scenario, draw)             # one kernel per observation
+    cand = np.array(scenario.candidate_cells, dtype=np.int64).reshape(-1, 2)
+    return footprints_at(kernels, cell[:, 0], cell[:, 1], cand)
 
 
 def format_log(log: FlightLog) -> str:

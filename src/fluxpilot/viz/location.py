@@ -1,0 +1,97 @@
+"""Figures of a survey with the source at an unknown cell: where the belief puts the source
+as a flight goes on, and the scores of each policy after every observation.
+
+Plain data in (arrays, dicts), PNG out; built on :class:`matplotlib.figure.Figure` without
+pyplot like :mod:`fluxpilot.viz.figures`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from matplotlib.colors import LogNorm
+from matplotlib.figure import Figure
+
+from fluxpilot.config.scenario import Scenario
+from fluxpilot.viz.figures import PATH_COLOURS
+
+__all__ = ["METRIC_LABELS", "location_maps_figure", "metric_curves_figure"]
+
+METRIC_LABELS = {
+    "crps": "flux CRPS [mg m$^{-2}$ s$^{-1}$]",
+    "p_true_cell": "P(true cell)",
+    "map_correct": "share of flights with the right MAP cell",
+    "location_error_m": "distance of the posterior-mean position to the source [m]",
+    "coverage_90": "share of flights whose 90% flux interval covers the truth",
+}
+
+
+def location_maps_figure(scenario: Scenario, cells, maps: dict, *, true_cell, title: str = ""
+                         ) -> Figure:
+    """The location posterior after chosen observations of one flight, with its path.
+
+    Parameters
+    ----------
+    scenario : Scenario
+    cells : array_like of int, shape (observations, 2)
+        The flight's observation cells.
+    maps : dict of int to ndarray (nx, ny)
+        Observation number (1-based) -> posterior probability of the source in each cell.
+    true_cell : (int, int)
+        Where the source is.
+    """
+    g = scenario.grid
+    c = g.cell_size_m
+    xe, ye = np.arange(g.nx + 1) * c, np.arange(g.ny + 1) * c
+    fig = Figure(figsize=(3.4 * len(maps) + 1.0, 3.6), layout="constrained")
+    axes = np.atleast_1d(fig.subplots(1, len(maps), sharey=True))
+    xy = (np.asarray(cells, dtype=float) + 0.5) * c
+    norm = LogNorm(vmin=1e-4, vmax=1.0)
+    mesh = None
+    for ax, (step, p) in zip(axes, maps.items()):
+        mesh = ax.pcolormesh(xe, ye, np.clip(np.asarray(p).T, 1e-4, 1.0), cmap="magma_r",
+                             norm=norm, edgecolors="white", linewidth=0.2)
+        ax.plot(xy[:step, 0], xy[:step, 1], color=PATH_COLOURS[2], lw=1.6, marker="o", ms=3,
+                label="path so far")
+        ax.plot(*xy[0], marker="s", color=PATH_COLOURS[2], ms=6, ls="none")
+        ax.plot((true_cell[0] + 0.5) * c, (true_cell[1] + 0.5) * c, marker="x", color="cyan",
+                ms=10, mew=2.5, ls="none", label="source")
+        ax.set_title(f"after observation {step}", fontsize=9)
+        ax.set_aspect("equal")
+        ax.set_xlabel("x [m]")
+    axes[0].set_ylabel("y [m]")
+    axes[0].legend(loc="lower left", fontsize=7)
+    cb = fig.colorbar(mesh, ax=axes.tolist(), shrink=0.85)
+    cb.set_label("posterior probability of the source's cell")
+    if title:
+        fig.suptitle(title, fontsize=10)
+    return fig
+
+
+def metric_curves_figure(curves: dict, *, metrics=("crps", "p_true_cell", "location_error_m",
+                                                   "coverage_90"), title: str = "") -> Figure:
+    """Each metric after every observation, one line per policy.
+
+    Parameters
+    ----------
+    curves : dict of str to dict of str to array_like
+        Policy -> metric -> mean over flights after each observation.
+    """
+    fig = Figure(figsize=(3.6 * len(metrics), 3.4), layout="constrained")
+    axes = np.atleast_1d(fig.subplots(1, len(metrics)))
+    styles = ("-", "--", "-.", ":")
+    for ax, m in zip(axes, metrics):
+        for i, (name, by) in enumerate(curves.items()):
+            y = np.asarray(by[m], dtype=float)
+            ax.plot(np.arange(1, y.size + 1), y, color=f"C{i % 10}", ls=styles[i % 4], lw=1.5,
+                    label=name)
+        if m == "crps":
+            ax.set_yscale("log")
+        if m == "coverage_90":
+            ax.axhline(0.9, color="0.5", lw=0.8, ls=":")
+        ax.set_xlabel("observation number")
+        ax.set_ylabel(METRIC_LABELS[m], fontsize=8)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7)
+    if title:
+        fig.suptitle(title, fontsize=10)
+    return fig

@@ -1,0 +1,136 @@
+"""The survey world (issue 9): weather per flight, a source at an unknown cell, the planners
+that act on the posterior, the Gymnasium view."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+from fluxpilot.agents import get_policy
+from fluxpilot.agents.infotaxis import expected_concentration, expected_information_gain
+from fluxpilot.agents.qlearning import QLearningConfig, train
+from fluxpilot.config import SURVEY, scenario_from_mapping
+from fluxpilot.config.scenario import PAPER, Weather
+from fluxpilot.env.dynamics import SamplingDynamics
+from fluxpilot.env.gym import DroneSurveyEnv
+from fluxpilot.errors import FluxpilotError
+from fluxpilot.model.footprint import offset_kernel
+from fluxpilot.model.weather import draw_weather, footprints_at, scenario_kernels
+
+DYN = SamplingDynamics(SURVEY, reward="kl-joint")
+
+
+def test_weather_is_drawn_per_flight_and_its_kernels_are_the_plume():
+    rng = np.random.default_rng(0)
+    st = DYN.reset(400, rng, start=(0, 9))
+    w = st.weather
+    assert w.wind_direction_deg.min() >= 280 and w.wind_direction_deg.max() < 360
+    assert set(np.unique(w.stability)) == {2, 3, 4} and np.all(w.wind_speed_m_s == 4.0)
+    for f in (0, 7, 99):
+        ref = offset_kernel(SURVEY.grid, Weather(wind_direction_deg=float(w.wind_direction_deg[f]),
+                                                 stability=int(w.stability[f])),
+                            source_z_m=0.0, molar_mass=44.01)
+        np.testing.assert_allclose(st.kernels[f], ref, rtol=1e-11, atol=1e-300)
+
+
+def test_running_sums_are_the_observations_footprints_and_the_truth_is_hidden():
+    rng = np.random.default_rng(1)
+    st = DYN.reset(64, rng, start=(4, 4))
+    cells = [(int(x), int(y)) for x, y in zip(st.x, st.y)]
+    k0 = footprints_at(st.kernels, st.x, st.y, DYN.candidates)
+    np.testing.assert_allclose(st.info, k0 ** 2 / DYN.obs_var)
+    assert np.all((st.source >= 0) & (st.source < 100)) and len(np.unique(st.source)) > 20
+    obs = DYN.observation(st)
+    assert not hasattr(obs, "true_flux") and not hasattr(obs, "source")
+    np.testing.assert_allclose(obs.posterior.p.sum(axis=1), 1.0, rtol=1e-9)
+    assert cells == [(4, 4)] * 64
+
+
+@pytest.mark.parametrize("name", ["grid", "tomax", "random", "infotaxis"])
+def test_survey_policies_act_on_available_moves(name):
+    rng = np.random.default_rng(2)
+    policy = get_policy(name, SURVEY, None)
+    st = DYN.reset(32, rng, start=policy.reset(np.tile((0, 9), (32, 1))))
+    for _ in range(15):
+        mask = DYN.action_mask(st)
+        a = policy.act(DYN.observation(st), mask, rng)
+        moves = a < 5
+        assert np.all(mask[np.arange(32)[moves], a[moves]])
+        r = DYN.step(st, a, rng)
+        assert np.all(np.isfinite(r))
+    assert np.all(DYN.terminated(st))
+
+
+def test_infotaxis_prefers_the_informative_move_and_tomax_the_bright_cell():
+    # two candidate cells, the wind from the north: their plumes run south along columns 1
+    # and 8. From (0, 1), +x enters the plume of (1, 8): the observation that tells them apart
+    s = scenario_from_mapping({"source": {"location": "unknown", "candidates": [[1, 8], [8, 8]]},
+                               "weather": {"wind_direction_deg": 0.0}})
+    dyn = SamplingDynamics(s, reward=None)
+    rng = np.random.default_rng(3)
+    st = dyn.reset(8, rng, start=(0, 1), source=(8, 8))
+    obs = dyn.observation(st)
+    gain = expected_information_gain(obs, dyn.obs_var)
+    assert gain.shape == (8, 5) and np.all(gain[:, 1] == -np.inf)      # -x leaves the grid
+    assert np.all(gain[:, 0] > 1.5 * gain[:, 4]) and np.all(gain[np.isfinite(gain)] >= -1e-9)
+    a = get_policy("infotaxis", s, None).act(obs, dyn.action_mask(st), rng)
+    np.testing.assert_array_equal(a, 0)
+    bright = expected_concentration(obs)
+    assert bright.shape == (8, 10, 10) and np.all(bright >= 0)
+    column = bright.sum(axis=2).argsort(axis=1)[:, -2:]               # the two brightest
+    assert all(set(c) == {1, 8} for c in column.tolist())
+
+
+def test_planners_refuse_a_world_they_cannot_plan_in():
+    with pytest.raises(FluxpilotError, match="infotaxis"):
+        get_policy("optimal", SURVEY, None)
+    with pytest.raises(FluxpilotError, match="optimal"):
+        from fluxpilot.model.footprint import build_footprint
+        get_policy("infotaxis", PAPER, build_footprint(PAPER))
+    with pytest.raises(FluxpilotError, match="crps-flux"):
+        SamplingDynamics(SURVEY, reward="crps")
+    with pytest.raises(FluxpilotError, match="crps, kl"):
+        SamplingDynamics(PAPER, reward="kl-joint")
+
+
+def test_the_tabular_agent_trains_blind_to_varying_weather():
+    # a known source under a wind that varies between flights: the Q-table's (x, y, t) state
+    # cannot see it, the ES-MDA belief uses each flight's own footprints
+    s = PAPER.replace(weather=Weather(wind_direction_deg={"uniform": [300.0, 340.0]}))
+    state = train(s, QLearningConfig(reward="kl", episodes=3000, batch=500, seed=0))
+    assert np.all(np.isfinite(state.returns)) and np.nanmax(state.q) > 0
+    dyn = SamplingDynamics(s, reward="kl")
+    st = dyn.reset(16, np.random.default_rng(0))
+    assert st.kernels.shape == (16, 19, 19) and st.log_flux.shape == (16, 100)
+
+
+def test_drift_moves_the_direction_between_observations():
+    s = SURVEY.replace(weather=Weather(wind_direction_deg={"uniform": [280.0, 360.0]},
+                                       stability=["B", "C", "D"], direction_drift_deg=10.0))
+    dyn = SamplingDynamics(s, reward=None)
+    rng = np.random.default_rng(4)
+    st = dyn.reset(200, rng, start=(0, 9))
+    d0 = st.weather.wind_direction_deg.copy()
+    dyn.step(st, np.full(200, 4), rng)
+    change = (st.weather.wind_direction_deg - d0 + 180) % 360 - 180
+    assert 7.0 < change.std() < 13.0
+    np.testing.assert_allclose(st.kernels, scenario_kernels(s, st.weather))
+
+
+def test_the_survey_gymnasium_env_passes_the_checker():
+    env = DroneSurveyEnv()
+    check_env(env, skip_render_check=True)
+    obs, info = env.reset(seed=5)
+    assert obs["location"].shape == (10, 10) and abs(obs["location"].sum() - 1) < 1e-5
+    venv = gym.make_vec("fluxpilot/DroneSurvey-v0", num_envs=16)
+    obs, _ = venv.reset(seed=6)
+    assert type(venv).__name__ == "DroneSurveyVectorEnv" and obs["weather"].shape == (16, 3)
+    for _ in range(17):                          # through an autoreset
+        obs, r, term, trunc, info = venv.step(venv.action_space.sample())
+    assert venv.observation_space.contains(obs) and np.all(np.isfinite(r))
+
+
+def test_draw_weather_normal_is_truncated_to_the_keys_range():
+    w = Weather(wind_speed_m_s={"normal": [1.0, 3.0]})
+    d = draw_weather(w, 20000, np.random.default_rng(7))
+    assert d.wind_speed_m_s.min() >= 0.1 and d.wind_speed_m_s.max() <= 50.0
