@@ -227,23 +227,33 @@ def test_dask_missing_says_how_to_install_it(tiny, tmp_path, monkeypatch, capsys
     assert not out.exists()
 
 
+# 3 trainings of a second or two: long enough to be caught mid-cell
+KILL_SWEEP = (TINY.replace("episodes = 2000", "episodes = 8000")
+              .replace('agent = ["qlearning", "tomax"]', 'agent = ["qlearning"]')
+              .replace("weather.wind_speed_m_s = [2.0, 4.0]", "weather.wind_speed_m_s = [4.0]")
+              .replace("seed = [0, 1]", "seed = [0, 1, 2]"))
+
+
+def _started(out: Path, proc, timeout: float = 60.0) -> list[Path]:
+    """The temporary folders of the cells being computed, once there is one."""
+    deadline = time.time() + timeout
+    while time.time() < deadline and proc.poll() is None:
+        busy = sorted((out / "cells").glob(".tmp-*")) if (out / "cells").is_dir() else []
+        if busy:
+            return busy
+        time.sleep(0.02)
+    return []
+
+
 def test_a_killed_worker_loses_only_its_cell(tmp_path):
     sweep = tmp_path / "kill.toml"
-    sweep.write_text(TINY.replace("episodes = 2000", "episodes = 8000")
-                     .replace('agent = ["qlearning", "tomax"]', 'agent = ["qlearning"]')
-                     .replace("weather.wind_speed_m_s = [2.0, 4.0]",
-                              "weather.wind_speed_m_s = [4.0]")
-                     .replace("seed = [0, 1]", "seed = [0, 1, 2]"))
+    sweep.write_text(KILL_SWEEP)
     out = tmp_path / "out"
     proc = subprocess.Popen([sys.executable, "-m", "fluxpilot", "sweep", str(sweep), "--out",
                              str(out), "--jobs", "2", "--quiet"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        deadline = time.time() + 60
-        busy = []
-        while not busy and time.time() < deadline and proc.poll() is None:
-            busy = sorted((out / "cells").glob(".tmp-*")) if (out / "cells").is_dir() else []
-            time.sleep(0.02)
+        busy = _started(out, proc)
         assert busy, "no cell started"
         victim = busy[0].name[len(".tmp-"):].split(".")
         lost, pid = victim[0], int(victim[1])
@@ -265,6 +275,30 @@ def test_a_killed_worker_loses_only_its_cell(tmp_path):
     assert {c: (out / "cells" / c / "cell.json").stat().st_mtime_ns for c in kept} == kept
     assert not list((out / "cells").glob(".tmp-*"))
     assert {r["status"] for r in _csv(out / "results.csv")} == {"done"}
+
+
+def test_sigterm_stops_after_the_running_cells(tmp_path):
+    sweep = tmp_path / "term.toml"
+    sweep.write_text(KILL_SWEEP)
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "fluxpilot", "sweep", str(sweep), "--out",
+                             str(out), "--jobs", "2", "--quiet"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert _started(out, proc), "no cell started"
+        proc.send_signal(signal.SIGTERM)                     # the sweep process only
+        _, stderr = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 143 and "stopped by SIGTERM" in stderr, stderr
+    assert "Traceback" not in stderr
+    status = [r["status"] for r in _csv(out / "results.csv")]
+    assert status == ["done", "done", "pending"]             # the 2 running cells finished
+    info = json.loads((out / "sweep.json").read_text())
+    assert info["status"] == "interrupted" and len(info["pending"]) == 1
+    assert _sweep(sweep, "--out", out, "--jobs", 2) == 0
+    assert json.loads((out / "sweep.json").read_text())["computed"] == info["pending"]
 
 
 def test_a_failed_cell_is_reported_and_the_others_go_on(tiny, local_run, tmp_path, capsys):

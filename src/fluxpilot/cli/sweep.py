@@ -5,7 +5,8 @@ decorator of :mod:`fluxpilot.cli.main`, which turns every
 :class:`~fluxpilot.errors.FluxpilotError` into a one-line message and exit status 2. The sweep
 file and every cell's scenario are validated before anything runs; the machinery is in
 :mod:`fluxpilot.experiments.sweep`. Exit status: 0 when every cell is done, 1 when some
-failed (rerun the same command to retry them), 2 for bad input, 130 on Ctrl-C.
+failed (rerun the same command to retry them), 2 for bad input, 130 after SIGINT (Ctrl-C)
+and 143 after SIGTERM, once the running cells have finished (no new one starts).
 """
 
 from __future__ import annotations
@@ -87,10 +88,11 @@ def cmd_sweep(args) -> int:
     try:
         report = run_sweep(sweep, out, jobs=args.jobs, dask=args.dask, force=args.force,
                            show_progress=not args.quiet, command=command)
-    except KeyboardInterrupt:
-        print(f"fluxpilot sweep: interrupted; the cells done so far are in {out} (see "
+    except KeyboardInterrupt as exc:    # SweepInterrupted: SIGINT or SIGTERM
+        why = f"stopped by {exc.signal_name}" if hasattr(exc, "signal_name") else "interrupted"
+        print(f"fluxpilot sweep: {why}; the cells done so far are in {out} (see "
               f"{out}/results.csv); rerun the same command to continue", file=sys.stderr)
-        return 130
+        return getattr(exc, "exit_status", 130)
     print(f"sweep {sweep.name}: {len(sweep)} cells: {len(report.done_before)} done before, "
           f"{len(report.computed)} computed, {len(report.failed)} failed, in "
           f"{format_duration(report.wall_s)} on {_engine_text(report.engine)} -> "

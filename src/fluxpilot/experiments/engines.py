@@ -2,8 +2,9 @@
 
 An engine runs one function over many tasks and reports each result as it completes::
 
-    engine.start()                         # connect and check: errors before any task runs
-    for event in engine.run(fn, tasks):    # a Completed, or None about every half second
+    engine.connect()                       # errors before anything is written
+    engine.start()                         # check and initialise the workers
+    for event in engine.run(fn, tasks, stop=stop):  # a Completed, or None (a tick)
         ...
     engine.close()
 
@@ -32,6 +33,7 @@ from __future__ import annotations
 import concurrent.futures as cf
 import multiprocessing
 import os
+import re
 import time
 from collections import deque
 from dataclasses import dataclass
@@ -45,6 +47,8 @@ __all__ = ["Completed", "DaskEngine", "LocalEngine", "WorkerDied", "available_cp
 
 TICK_S = 0.5
 """Longest wait for a result before :meth:`run` yields a tick (``None``) for progress."""
+_ADDRESS = re.compile(r"^(?:[a-z][a-z0-9+.-]*://)?[^\s/]+:\d+$")
+"""A scheduler address: ``tcp://host:8786``, ``tls://[::1]:8786`` or ``host:8786``."""
 
 
 def available_cpus() -> int:
@@ -117,8 +121,11 @@ class LocalEngine:
         return {"kind": self.kind, "jobs": self.jobs, "start_method": _start_method(),
                 "cpus": available_cpus()}
 
+    def connect(self) -> None:
+        """Nothing to connect to."""
+
     def start(self) -> None:
-        """Nothing to connect to; worker processes start with their first task."""
+        """Nothing to start: a worker process starts with its first task."""
 
     def _executor(self, slot: int) -> cf.ProcessPoolExecutor:
         ex = self._executors[slot]
@@ -128,16 +135,18 @@ class LocalEngine:
             self._executors[slot] = ex
         return ex
 
-    def run(self, fn: Callable, tasks: Sequence) -> Iterator[Completed | None]:
+    def run(self, fn: Callable, tasks: Sequence, *,
+            stop: Callable[[], bool] | None = None) -> Iterator[Completed | None]:
         """Run ``fn(task)`` for every task, ``jobs`` at a time; yield each :class:`Completed`
         as it finishes (a dead worker's task with :class:`WorkerDied`), and ``None`` when
-        nothing finished for :data:`TICK_S` seconds."""
+        nothing finished for :data:`TICK_S` seconds. Once ``stop()`` is true no task
+        starts; the running ones are waited for."""
         queue = deque(tasks)
         busy: dict[cf.Future, tuple[int, Any]] = {}
         free = list(range(self.jobs))
         try:
-            while queue or busy:
-                while queue and free:
+            while busy or (queue and not (stop is not None and stop())):
+                while queue and free and not (stop is not None and stop()):
                     slot = free.pop(0)
                     task = queue.popleft()
                     busy[self._executor(slot).submit(fn, task)] = (slot, task)
@@ -160,7 +169,7 @@ class LocalEngine:
                         done = Completed(task, error=WorkerDied(
                             "the worker process died while computing it (killed, out of "
                             "memory or crashed)"), worker=f"local-{slot}")
-                    except Exception as exc:  # e.g. a task that cannot be pickled
+                    except BaseException as exc:  # raised in the worker (or unpicklable)
                         done = Completed(task, error=exc, worker=f"local-{slot}")
                     self.running = len(busy)
                     yield done
@@ -239,12 +248,20 @@ class DaskEngine:
             info.update(workers=len(nthreads), threads=sum(nthreads.values()))
         return info
 
-    def start(self) -> None:
-        """Connect, check and initialise every worker; a problem raises FluxpilotError."""
+    def connect(self) -> None:
+        """Connect to the scheduler; a bad address or an unreachable or empty cluster raises
+        :class:`FluxpilotError`."""
+        if self.client is not None:
+            return
         from distributed import Client
 
+        is_file = Path(self.address).is_file()
+        if not is_file and not _ADDRESS.match(self.address):
+            raise FluxpilotError(f"--dask {self.address}: give the scheduler's address "
+                                 "(tcp://host:8786) or the path of its scheduler file (no such "
+                                 "file)")
         try:
-            if Path(self.address).is_file():
+            if is_file:
                 self.client = Client(scheduler_file=self.address, timeout=self.timeout_s,
                                      set_as_default=False)
             else:
@@ -258,6 +275,11 @@ class DaskEngine:
             raise FluxpilotError(f"--dask {self.address}: the scheduler has no workers; start "
                                  "some with `dask worker ADDRESS`")
         self._threads = sum(nthreads.values())
+
+    def start(self) -> None:
+        """Connect (if not yet), then check and initialise every worker; a problem raises
+        :class:`FluxpilotError`."""
+        self.connect()
         if self.check is not None:
             problems = self.client.run(self.check, *self.check_args)
             bad = {w: p for w, p in problems.items() if isinstance(p, str)}
@@ -268,9 +290,12 @@ class DaskEngine:
         if self.initializer is not None:
             self.initialized = self.client.run(self.initializer, *self.initargs)
 
-    def run(self, fn: Callable, tasks: Sequence) -> Iterator[Completed | None]:
+    def run(self, fn: Callable, tasks: Sequence, *,
+            stop: Callable[[], bool] | None = None) -> Iterator[Completed | None]:
         """Submit ``fn(task)`` for every task; yield each :class:`Completed` as it finishes
         (``KilledWorker`` and the like as its error), ``None`` on a quiet :data:`TICK_S`.
+        Once ``stop()`` is true the unfinished tasks are cancelled (the scheduler drops the
+        result of one already running; what it writes itself stays written).
 
         Tasks are keyed ``fluxpilot-<key>`` when a task has a ``key`` attribute, so the
         scheduler's dashboard names them."""
@@ -288,7 +313,7 @@ class DaskEngine:
         self._pending = len(pending)
         last_look = time.monotonic()
         try:
-            while pending:
+            while pending and not (stop is not None and stop()):
                 try:
                     with self.client.as_current():
                         finished = wait(list(pending), timeout=TICK_S,

@@ -98,12 +98,13 @@ from fluxpilot.experiments.engines import (Completed, DaskEngine, LocalEngine, W
 from fluxpilot.experiments.evaluation import EvaluationResult, evaluate
 from fluxpilot.experiments.progress import format_duration
 from fluxpilot.experiments.runs import Run, RunFolder, load_run, run_training, utc_now, versions
+from fluxpilot.experiments.signals import stop_on_signals
 from fluxpilot.files import (OutputExistsError, folder_lock, read_json, write_json, write_npz,
                              write_text)
 from fluxpilot.model.footprint import build_footprint
 
 __all__ = ["AGENTS", "CELL_FORMAT", "Axis", "Cell", "CellTask", "EXAMPLE_SWEEP", "Sweep",
-           "SweepReport", "TrainableAgent", "canonical", "cell_id", "done_cells", "load_sweep",
+           "SweepInterrupted", "SweepReport", "TrainableAgent", "canonical", "cell_id", "done_cells", "load_sweep",
            "run_cell", "run_sweep", "scenario_value", "sweep_from_mapping", "sweep_to_toml",
            "table_rows", "warm_up"]
 
@@ -844,6 +845,18 @@ class SweepReport:
     """Done cells computed by another fluxpilot version."""
 
 
+class SweepInterrupted(KeyboardInterrupt):
+    """SIGINT or SIGTERM stopped the sweep after its running cells; the tables are written.
+
+    ``exit_status`` is the shell's 128 + signal number (130, 143).
+    """
+
+    def __init__(self, signal_name: str, exit_status: int):
+        super().__init__(f"stopped by {signal_name}")
+        self.signal_name = signal_name
+        self.exit_status = exit_status
+
+
 class _Progress:
     """``sweep NAME: 12/72 cells done, 2 running, 1 failed; ETA 3:12`` (a bar on a terminal,
     a line every ``interval`` s elsewhere)."""
@@ -969,6 +982,8 @@ class _Session:
     def collect(self, ev: Completed) -> None:
         """Record one finished task of the engine."""
         cell = ev.task.cell
+        if isinstance(ev.error, KeyboardInterrupt):   # Ctrl-C reached the worker too
+            return
         if ev.error is not None:
             err = ev.error
             msg = f"{err}" if isinstance(err, WorkerDied) else f"{type(err).__name__}: {err}"
@@ -1032,8 +1047,10 @@ def run_sweep(sweep: Sweep, out: str | os.PathLike, *, jobs: int | None = None,
     Raises
     ------
     FluxpilotError
-        The folder cannot be used, the engine cannot start. KeyboardInterrupt propagates after
-        the tables of the cells done so far are written.
+        The folder cannot be used, the engine cannot start.
+    SweepInterrupted
+        After SIGINT or SIGTERM: no more cells started, the running ones were collected
+        and the tables of the cells done so far written.
     """
     import fluxpilot
 
@@ -1043,24 +1060,31 @@ def run_sweep(sweep: Sweep, out: str | os.PathLike, *, jobs: int | None = None,
     done_before = list(done)
     todo = [c for c in sweep.cells if c.id not in done]
     engine = _engine(jobs, dask, cells_dir) if todo else None  # fails here without Dask
-    _check_out(out, sweep, force)
     session = _Session(out, sweep, command, done)
-    with folder_lock(out):
-        try:
-            cells_dir.mkdir(exist_ok=True)
-            _remove_stale(cells_dir)
-            write_text(out / "base_scenario.toml", scenario_to_toml(sweep.base), force=True)
-            write_text(out / "sweep.toml", sweep_to_toml(sweep), force=True)
-            session.write(tables=False)
-            if engine is not None:
-                _run_cells(engine, session, todo, cells_dir, force, stream, show_progress)
-            session.status = "failed cells" if session.failures else "complete"
-        except BaseException as exc:
-            session.status = ("interrupted" if isinstance(exc, KeyboardInterrupt)
-                              else f"stopped: {type(exc).__name__}: {str(exc)[:200]}")
-            raise
-        finally:
-            session.write(tables=True)
+    try:
+        if engine is not None:
+            engine.connect()                # a bad address fails before anything is written
+        _check_out(out, sweep, force)
+        with folder_lock(out):
+            try:
+                cells_dir.mkdir(exist_ok=True)
+                _remove_stale(cells_dir)
+                write_text(out / "base_scenario.toml", scenario_to_toml(sweep.base),
+                           force=True)
+                write_text(out / "sweep.toml", sweep_to_toml(sweep), force=True)
+                session.write(tables=False)
+                if engine is not None:
+                    _run_cells(engine, session, todo, cells_dir, force, stream, show_progress)
+                session.status = "failed cells" if session.failures else "complete"
+            except BaseException as exc:
+                session.status = ("interrupted" if isinstance(exc, KeyboardInterrupt)
+                                  else f"stopped: {type(exc).__name__}: {str(exc)[:200]}")
+                raise
+            finally:
+                session.write(tables=True)
+    finally:
+        if engine is not None:
+            engine.close()
     stale = [i for i, r in done.items()
              if r.get("versions", {}).get("fluxpilot") != fluxpilot.__version__]
     return SweepReport(out=out, sweep=sweep, done_before=done_before,
@@ -1079,17 +1103,20 @@ def _run_cells(engine, session: _Session, todo: Sequence[Cell], cells_dir: Path,
                     enabled=show_progress)
     where = str(cells_dir.resolve())       # the workers may run in another folder
     tasks = [CellTask(c, where, replace=force, command=session.command) for c in todo]
-    try:
-        with closing(engine.run(run_cell, tasks)) as events:
-            for ev in events:
-                if ev is not None:
-                    session.collect(ev)
-                bar.update(len(session.done), engine.running, len(session.failures),
-                           force=ev is not None and bar.tty)
-    finally:
-        bar.update(len(session.done), 0, len(session.failures), force=True)
-        bar.close()
-        engine.close()
+    # SIGINT/SIGTERM: start no more cells, collect the running ones, then stop
+    with stop_on_signals() as stop:
+        try:
+            with closing(engine.run(run_cell, tasks, stop=stop)) as events:
+                for ev in events:
+                    if ev is not None:
+                        session.collect(ev)
+                    bar.update(len(session.done), engine.running, len(session.failures),
+                               force=ev is not None and bar.tty)
+        finally:
+            bar.update(len(session.done), 0, len(session.failures), force=True)
+            bar.close()
+    if stop:
+        raise SweepInterrupted(stop.name, stop.exit_status)
 
 
 # -- the results table ------------------------------------------------------------------------
