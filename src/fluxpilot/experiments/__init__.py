@@ -4,7 +4,10 @@ Holds :mod:`~fluxpilot.experiments.runs` (run folders of any agent kind: write, 
 :mod:`~fluxpilot.experiments.policies` (a policy from a name, a path or a run folder),
 :mod:`~fluxpilot.experiments.evaluation` (closed-loop evaluation through the dynamics' step),
 :mod:`~fluxpilot.experiments.vanhove2023` (the reproduction of van Hove, Aalstad & Pirk 2023,
-named after the paper) and :mod:`~fluxpilot.experiments.progress` (progress bars).
+named after the paper), :mod:`~fluxpilot.experiments.sweep` (sweeps of scenarios x agents x
+seeds: cells, identity, resume, tables), :mod:`~fluxpilot.experiments.engines` (local worker
+processes or a Dask cluster), :mod:`~fluxpilot.experiments.sensitivity` (a sweep's final CRPS
+against each axis) and :mod:`~fluxpilot.experiments.progress` (progress bars).
 
 May import: :mod:`fluxpilot.viz`, :mod:`fluxpilot.survey`, :mod:`fluxpilot.agents`,
 :mod:`fluxpilot.env`, :mod:`fluxpilot.inference`, :mod:`fluxpilot.model`,
