@@ -204,3 +204,22 @@ def test_varying_weather_and_candidates_from_a_file(tmp_path):
     mask[3][4] = mask[7][1] = 1
     s2 = scenario_from_mapping({"source": {"location": "unknown", "candidate_mask": mask}})
     assert s2.candidate_cells == ((3, 4), (7, 1))
+
+
+def test_starts_are_named_from_the_wind_where_a_file_names_none(tmp_path):
+    from fluxpilot.config.scenario import wind_starts
+
+    # the paper keeps its cells; a westerly wind puts upwind on the west edge at the source
+    assert scenario_from_mapping({"prior": {"median": 50.0}}).starts == PAPER.starts
+    s = scenario_from_mapping({"weather": {"wind_direction_deg": 270.0}})
+    assert s.starts == {"upwind": (0, 8), "downwind": (9, 8), "crosswind": (1, 0)}
+    east = scenario_from_mapping({"weather": {"wind_direction_deg": 90.0}})
+    assert east.starts["upwind"] == (9, 8) and east.starts["downwind"] == (0, 8)
+    # named starts in the file win
+    p = tmp_path / "s.toml"
+    p.write_text("[weather]\nwind_direction_deg = 90.0\n[starts]\nhome = [4, 0]\n")
+    assert load_scenario(p).starts == {"upwind": (9, 8), "downwind": (0, 8), "crosswind": (1, 0),
+                                       "home": (4, 0)}
+    # for the paper's wind the computed upwind and downwind are the paper's corners
+    w = wind_starts(PAPER.grid, PAPER.source, PAPER.weather)
+    assert (w["upwind"], w["downwind"]) == (PAPER.starts["upwind"], PAPER.starts["downwind"])

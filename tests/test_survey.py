@@ -262,3 +262,11 @@ def test_next_step_follows_the_q_table_from_the_logged_state():
     st = plans.next_step(policy, _observe(HOTSPOT, 250.0, seed=0), PAPER,
                          rng=np.random.default_rng(0))
     assert st.done and st.action is None and st.observations == 16
+
+
+def test_readings_in_a_mole_fraction_get_a_unit_hint():
+    obs = _observe(HOTSPOT, 250.0, seed=2)
+    frac = replace(obs, obs_ppm=obs.obs_ppm * 1e-6, sd_ppm=obs.sd_ppm * 1e-6)
+    res = infer.infer_flux(frac, PAPER, rng=0)
+    assert "mole fraction" in res.warnings[0] and "1e6" in res.warnings[0]
+    assert not any("mole fraction" in w for w in infer.infer_flux(obs, PAPER, rng=0).warnings)

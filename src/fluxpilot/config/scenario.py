@@ -42,7 +42,9 @@ __all__ = [
     "Source",
     "Training",
     "Weather",
+    "central_direction",
     "resolve_start",
+    "wind_starts",
 ]
 
 
@@ -518,6 +520,58 @@ SECTIONS = {"grid": Grid, "source": Source, "weather": Weather, "gas": Gas, "sen
             "prior": Prior, "assimilation": Assimilation, "flight": Flight,
             "training": Training, "evaluation": Evaluation, "site": Site}
 """The scenario's tables, by TOML name, in the order they are written."""
+
+
+def central_direction(weather: Weather) -> float:
+    """The wind direction a varying wind centres on (degrees from north, blowing from): a
+    uniform's midpoint, a normal's mean, a choice's circular mean; a fixed one as it is."""
+    from fluxpilot.config.distributions import Distribution
+
+    d = weather.wind_direction_deg
+    if not isinstance(d, Distribution):
+        return float(d)
+    if d.kind == "uniform":
+        return (d.params[0] + d.params[1]) / 2.0 % 360.0
+    if d.kind == "normal":
+        return d.params[0] % 360.0
+    s = sum(math.sin(math.radians(v)) for v in d.params)
+    c = sum(math.cos(math.radians(v)) for v in d.params)
+    return math.degrees(math.atan2(s, c)) % 360.0
+
+
+def wind_starts(grid: Grid, source: Source, weather: Weather) -> dict[str, tuple[int, int]]:
+    """Named starts on the grid's edge from the wind: ``upwind`` (the edge cell furthest
+    upwind of the source, along the wind), ``downwind`` (furthest downwind) and ``crosswind``
+    (furthest from the source across the wind among the edge cells at most one cell up or
+    down the wind from it). Ties go to the first cell in row-major order. The reference point
+    is the known source, else the grid's centre; a varying wind counts by its
+    :func:`central_direction`.
+
+    Examples
+    --------
+    >>> wind_starts(Grid(), Source(), Weather(wind_direction_deg=270.0))   # from the west
+    {'upwind': (0, 8), 'downwind': (9, 8), 'crosswind': (1, 0)}
+    """
+    c = grid.cell_size_m
+    if source.known and source.cells is None:
+        sx, sy = source.x_m, source.y_m
+    else:
+        sx, sy = grid.nx * c / 2.0, grid.ny * c / 2.0
+    to = math.radians(central_direction(weather) - 180.0)
+    ex, ey = math.sin(to), math.cos(to)
+    edge = [(i, j) for i in range(grid.nx) for j in range(grid.ny)
+            if i in (0, grid.nx - 1) or j in (0, grid.ny - 1)]
+
+    def along_cross(cell):
+        rx, ry = (cell[0] + 0.5) * c - sx, (cell[1] + 0.5) * c - sy
+        return rx * ex + ry * ey, abs(rx * ey - ry * ex)
+
+    ac = {cell: along_cross(cell) for cell in edge}
+    up = min(edge, key=lambda k: (round(ac[k][0], 9), round(ac[k][1], 9)))
+    down = max(edge, key=lambda k: (round(ac[k][0], 9), -round(ac[k][1], 9)))
+    near = [k for k in edge if abs(ac[k][0]) <= c] or edge
+    cross = max(near, key=lambda k: (round(ac[k][1], 9), -round(abs(ac[k][0]), 9)))
+    return {"upwind": up, "downwind": down, "crosswind": cross}
 
 
 def resolve_start(scenario: Scenario, start: str) -> tuple[int, int]:

@@ -18,7 +18,8 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from fluxpilot.config.distributions import Distribution
-from fluxpilot.config.scenario import BUILTIN, PAPER, SECTIONS, Prior, Scenario
+from fluxpilot.config.scenario import (BUILTIN, PAPER, SECTIONS, Prior, Scenario,
+                                      central_direction, wind_starts)
 from fluxpilot.config.validation import Range, check_number, fail
 from fluxpilot.errors import ScenarioError
 
@@ -67,9 +68,6 @@ def scenario_from_mapping(data: Mapping[str, Any], base: Scenario = PAPER) -> Sc
         if section == "starts":
             if not isinstance(value, Mapping):
                 fail("starts", value, "must be a table of name = [i, j]")
-            merged = dict(base.starts)
-            merged.update({k: tuple(v) if isinstance(v, list) else v for k, v in value.items()})
-            changes["starts"] = merged
             continue
         if not isinstance(value, Mapping):
             fail(section, value, f"must be a table: write [{section}] and its keys below it")
@@ -84,6 +82,17 @@ def scenario_from_mapping(data: Mapping[str, Any], base: Scenario = PAPER) -> Sc
         if cls is Prior:
             kwargs = _prior_kwargs(value, kwargs)
         changes[section] = cls(**kwargs)
+    starts = dict(base.starts)
+    if base.starts == PAPER.starts:
+        # the paper's starts fit the paper's site and wind; elsewhere name them from the wind
+        site = [changes.get(k, getattr(base, k)) for k in ("grid", "source", "weather")]
+        if (site[0], site[1], central_direction(site[2])) != (
+                PAPER.grid, PAPER.source, central_direction(PAPER.weather)):
+            starts = wind_starts(*site)
+    value = data.get("starts", {})
+    starts.update({k: tuple(v) if isinstance(v, list) else v for k, v in value.items()})
+    if starts != base.starts:
+        changes["starts"] = starts
     return replace(base, **changes)
 
 

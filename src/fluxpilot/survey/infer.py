@@ -327,6 +327,15 @@ def infer_flux(obs: Observations, scenario: Scenario, *,
                         f"{exact.upper:.4g} mg m^-2 s^-1: {how}): the ensemble's linear "
                         "updates fail for readings this far from what the prior expects; use "
                         "the exact posterior")
+    level = float(np.median(c))
+    if 0 < level < 1.0 and b >= 100.0:
+        warnings.insert(0, f"the readings look like a mole fraction, not ppm (median {level:.3g}, "
+                        f"against a background of {b:g} ppm): 0.0004 is 400 ppm; multiply the "
+                        "concentration column by 1e6")
+    elif 1.0 <= level < 0.01 * b:
+        warnings.insert(0, f"the readings (median {level:.3g}) are far below the scenario's "
+                        f"background of {b:g} ppm: check their unit (ppm expected, not % or "
+                        "mg m^-3) and weather.background_ppm")
     alt = s.grid.altitude_m
     dz = float(np.median(np.abs(np.asarray(obs.z_m) - alt)))
     if dz > max(2.0, 0.2 * alt):
