@@ -413,6 +413,9 @@ def test_command_line_misuse_exits_2(tiny, tmp_path, capsys):
     png.write_bytes(b"x")
     assert main(["sweep", str(tiny), "--out", str(tmp_path / "o"), "--plot", str(png)]) == 2
     assert "--force" in capsys.readouterr().err and not (tmp_path / "o").exists()
+    assert main(["sweep", str(tiny), "--out", str(tmp_path / "o"), "--plot",
+                 str(tmp_path / "s.jpg")]) == 2
+    assert "PNG, PDF or SVG" in capsys.readouterr().err and not (tmp_path / "o").exists()
 
 
 # -- the example and the figure ---------------------------------------------------------------

@@ -50,9 +50,9 @@ def _plot_title(sweep) -> str:
 
 
 def cmd_sweep(args) -> int:
+    from fluxpilot.cli.main import check_plot
     from fluxpilot.experiments.progress import format_duration
     from fluxpilot.experiments.sweep import EXAMPLE_SWEEP, load_sweep, run_sweep
-    from fluxpilot.files import check_writable
 
     if args.example:
         if args.file is not None:
@@ -69,7 +69,7 @@ def cmd_sweep(args) -> int:
     sweep = load_sweep(args.file)
     out = Path(args.out) if args.out else Path("sweeps") / sweep.name
     if args.plot:
-        check_writable(args.plot, force=args.force)
+        check_plot(args)               # PNG, PDF or SVG, writable: refused before any work
         if not sweep.axes:
             raise FluxpilotError("--plot draws the final CRPS against the sweep's scenario "
                                  "axes, and this sweep varies no scenario key")
@@ -151,7 +151,8 @@ def add_commands(sub, command) -> None:
     p.add_argument("--force", action="store_true",
                    help="recompute every cell and overwrite an existing --plot file")
     p.add_argument("--plot", metavar="FILE.png", default=None,
-                   help="draw the final CRPS against each scenario axis, one line per policy")
+                   help="draw the final CRPS against each scenario axis, one line per policy "
+                   "(.png, .pdf or .svg)")
     p.add_argument("--example", action="store_true",
                    help="print the built-in example sweep (wind, stability, noise, budget)")
     p.add_argument("--dry-run", action="store_true",
