@@ -301,6 +301,24 @@ def test_sigterm_stops_after_the_running_cells(tmp_path):
     assert json.loads((out / "sweep.json").read_text())["computed"] == info["pending"]
 
 
+def _pid(_task) -> int:
+    return os.getpid()
+
+
+def test_the_local_engine_replaces_a_worker_that_died_between_tasks():
+    from fluxpilot.experiments.engines import LocalEngine
+
+    engine = LocalEngine(1)
+    try:
+        first, = [ev.result for ev in engine.run(_pid, [0]) if ev is not None]
+        os.kill(first, signal.SIGKILL)
+        time.sleep(0.3)
+        again, = [ev for ev in engine.run(_pid, [1]) if ev is not None]
+    finally:
+        engine.close()
+    assert again.error is None and again.result != first
+
+
 def test_a_failed_cell_is_reported_and_the_others_go_on(tiny, local_run, tmp_path, capsys):
     sweep = load_sweep(tiny)
     out = tmp_path / "fail"

@@ -135,6 +135,14 @@ class LocalEngine:
             self._executors[slot] = ex
         return ex
 
+    def _submit(self, slot: int, fn: Callable, task) -> cf.Future:
+        try:
+            return self._executor(slot).submit(fn, task)
+        except cf.process.BrokenProcessPool:   # its process died between two tasks
+            self._executors[slot].shutdown(wait=False, cancel_futures=True)
+            self._executors[slot] = None
+            return self._executor(slot).submit(fn, task)
+
     def run(self, fn: Callable, tasks: Sequence, *,
             stop: Callable[[], bool] | None = None) -> Iterator[Completed | None]:
         """Run ``fn(task)`` for every task, ``jobs`` at a time; yield each :class:`Completed`
@@ -149,7 +157,7 @@ class LocalEngine:
                 while queue and free and not (stop is not None and stop()):
                     slot = free.pop(0)
                     task = queue.popleft()
-                    busy[self._executor(slot).submit(fn, task)] = (slot, task)
+                    busy[self._submit(slot, fn, task)] = (slot, task)
                 self.running = len(busy)
                 finished, _ = cf.wait(list(busy), timeout=TICK_S,
                                       return_when=cf.FIRST_COMPLETED)
