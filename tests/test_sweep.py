@@ -362,6 +362,24 @@ def test_an_existing_foreign_folder_is_kept(tiny, tmp_path, capsys):
     assert sorted(p.name for p in out.iterdir()) == ["notes.txt"]
 
 
+def test_the_progress_line_counts_done_running_failed_and_the_eta(monkeypatch):
+    import io
+
+    from fluxpilot.experiments import sweep as sweep_module
+
+    clock = iter([100.0, 100.0, 110.0, 120.0])
+    monkeypatch.setattr(sweep_module.time, "perf_counter", lambda: next(clock))
+    buf = io.StringIO()
+    bar = sweep_module._Progress("x", 10, 2, stream=buf, enabled=True, interval=0)
+    bar.update(2, 2, 0)                 # nothing finished yet in this session
+    bar.update(4, 2, 1)                 # 3 finished in 10 s, 5 left: 16.7 s
+    bar.update(9, 0, 1)
+    assert buf.getvalue().splitlines() == [
+        "sweep x: 2/10 cells done, 2 running, 0 failed; ETA ?",
+        "sweep x: 4/10 cells done, 2 running, 1 failed; ETA 0:17",
+        "sweep x: 9/10 cells done, 0 running, 1 failed; ETA 0:00"]
+
+
 # -- bad sweep files --------------------------------------------------------------------------
 
 BAD = {

@@ -866,7 +866,8 @@ class _Progress:
         self.name, self.total, self.before = name, total, done_before
         self.stream = sys.stderr if stream is None else stream
         self.enabled = enabled
-        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
+        self.tty = (bool(getattr(self.stream, "isatty", lambda: False)())
+                    and os.environ.get("TERM") != "dumb")
         self.interval = interval if interval is not None else (0.5 if self.tty else 5.0)
         self.t0 = time.perf_counter()
         self.last = -math.inf
@@ -885,7 +886,8 @@ class _Progress:
         line = (f"sweep {self.name}: {done}/{self.total} cells done, {running} running, "
                 f"{failed} failed; ETA {format_duration(eta) if left else '0:00'}")
         if self.tty:
-            self.stream.write("\r" + line + "\x1b[K")
+            width = shutil.get_terminal_size((100, 24)).columns
+            self.stream.write("\r" + line[:max(width - 1, 20)] + "\x1b[K")
             self._open = True
         else:
             self.stream.write(line + "\n")
