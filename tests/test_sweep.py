@@ -162,6 +162,33 @@ def test_cell_ids_name_what_the_cell_computes(tiny):
     assert b.cells[0].id == c.cells[0].id == a.id   # B = 2 is the paper's class
 
 
+def test_rewards_multiply_the_trainable_agents_only():
+    sweep = sweep_from_mapping({"axes": {"agent": ["qlearning", "tomax"],
+                                         "reward": ["crps", "kl"], "seed": [0, 1]},
+                                "agents": {"qlearning": {"episodes": 100}}})
+    assert [(c.policy, c.seed) for c in sweep.cells] == [
+        ("rl-crps", 0), ("rl-crps", 1), ("rl-kl", 0), ("rl-kl", 1), ("tomax", 0), ("tomax", 1)]
+    kl = [c for c in sweep.cells if c.reward == "kl"]
+    assert all(c.config.reward == "kl" and c.config.episodes == 100 for c in kl)
+    assert {c.config.seed for c in kl} == {0, 1}
+    assert all(c.config is None and c.reward is None for c in sweep.cells if c.agent == "tomax")
+
+
+def test_a_base_scenario_file_is_read_relative_to_the_sweep_file(tmp_path):
+    (tmp_path / "site").mkdir()
+    (tmp_path / "site" / "base.toml").write_text('name = "site"\n[weather]\nstability = "D"\n')
+    f = tmp_path / "site" / "sweep.toml"
+    f.write_text('[sweep]\nbase = "base.toml"\n[scenario]\nweather.wind_speed_m_s = 6.0\n'
+                 '[axes]\nagent = ["tomax"]\nsensor.noise_sd_ppm = [10.0, 20.0]\n')
+    sweep = load_sweep(f)
+    assert sweep.name == "sweep" and sweep.base.name == "site"
+    for cell, noise in zip(sweep.cells, (10.0, 20.0)):
+        s = cell.scenario
+        assert (s.weather.stability, s.weather.wind_speed_m_s, s.sensor.noise_sd_ppm) == (
+            4, 6.0, noise)
+        assert s.weather.background_ppm == PAPER.weather.background_ppm
+
+
 # -- engines ----------------------------------------------------------------------------------
 
 def _wait_for(path: Path, timeout: float = 30.0) -> None:
