@@ -106,7 +106,7 @@ def cmd_sweep(args) -> int:
               f"{'them' if len(report.failed) > 1 else 'it'}", file=sys.stderr)
     if report.stale:
         print(f"note: {len(report.stale)} done cells were computed by another fluxpilot "
-              "version; --force recomputes every cell")
+              "version; --force recomputes every cell", file=sys.stderr)
     if args.plot:
         if not report.records:
             raise FluxpilotError("--plot: no cell is done, nothing to draw")
