@@ -142,6 +142,19 @@ def test_a_rerun_skips_done_cells_and_runs_only_new_ones(tiny, local_run, tmp_pa
     assert len(rows) == 12 and all(old[r["cell"]] == r for r in rows if r["cell"] in old)
 
 
+def test_cells_of_another_version_are_kept_and_named(tiny, local_run, tmp_path, capsys):
+    out = tmp_path / "old"
+    shutil.copytree(local_run, out)
+    record = next((out / "cells").glob("*/cell.json"))
+    data = json.loads(record.read_text())
+    data["versions"]["fluxpilot"] = "0.0.1"
+    record.write_text(json.dumps(data))
+    assert _sweep(tiny, "--out", out) == 0
+    captured = capsys.readouterr()
+    assert "8 done before, 0 computed" in captured.out
+    assert "note: 1 done cells were computed by another fluxpilot version" in captured.err
+
+
 def test_the_resolved_sweep_file_gives_the_same_cells(tiny, local_run):
     again = load_sweep(local_run / "sweep.toml")
     assert [c.id for c in again.cells] == [c.id for c in load_sweep(tiny).cells]
