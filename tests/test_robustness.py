@@ -286,7 +286,12 @@ def test_a_long_evaluation_shows_its_progress():
 
 
 def test_sigint_in_the_first_half_second_of_train_is_one_line(tmp_path):
-    for i, delay in enumerate((0.15, 0.3, 0.5)):
+    # the interpreter's own start-up (before any fluxpilot code runs) is outside our reach:
+    # measure it here, on this machine and its load, and signal after it
+    t = time.perf_counter()
+    subprocess.run([sys.executable, "-c", "import os, abc"], check=True)
+    startup = time.perf_counter() - t
+    for i, delay in enumerate((startup + 0.05, startup + 0.2, startup + 0.5)):
         out = tmp_path / f"r{i}"
         p = subprocess.Popen([sys.executable, "-m", "fluxpilot", "train", "--reward", "kl",
                               "--out", str(out), *SMALL], stderr=subprocess.PIPE, text=True)
@@ -543,3 +548,33 @@ def test_npz_reader_refuses_a_member_larger_than_allowed(tmp_path):
         load_npz(tmp_path / "a.npz", max_bytes=4000)
     with zipfile.ZipFile(tmp_path / "a.npz") as z:
         assert z.namelist() == ["q.npy"]
+
+
+def test_an_interrupted_reproduction_keeps_its_finished_trainings(tmp_path, monkeypatch):
+    from fluxpilot.agents.qlearning import QLearningConfig
+    from fluxpilot.experiments import vanhove2023
+    from fluxpilot.experiments.signals import StopRequest
+
+    settings = vanhove2023.ReproduceSettings(QLearningConfig(episodes=1000, batch=500),
+                                             flights=10)
+    out = tmp_path / "rep"
+    stop, real = StopRequest(), vanhove2023.run_training
+
+    def train_then_sigterm(*args, **kw):  # SIGTERM arrives while the first training finishes
+        result = real(*args, **kw)
+        stop.set(signal.SIGTERM)
+        return result
+
+    monkeypatch.setattr(vanhove2023, "run_training", train_then_sigterm)
+    with pytest.raises(vanhove2023.ReproductionStopped):
+        vanhove2023.reproduce(out, settings=settings, show_progress=False, stop=stop)
+    monkeypatch.setattr(vanhove2023, "run_training", real)
+    table = (out / "runs" / "rl-crps" / "q_table.npz").read_bytes()
+    assert not (out / "runs" / "rl-kl").exists() and not (out / "report.md").exists()
+    data = vanhove2023.reproduce(out, settings=settings, show_progress=False)  # run it again
+    assert [t["reused"] for t in data["training"].values()] == [True, False, False]
+    assert (out / "runs" / "rl-crps" / "q_table.npz").read_bytes() == table
+    report = (out / "report.md").read_text()
+    assert "## Hotspot ladder" in report and "k = 1:" in report
+    with pytest.raises(Exception, match="--force"):   # a finished one is not overwritten
+        vanhove2023.reproduce(out, settings=settings, show_progress=False)

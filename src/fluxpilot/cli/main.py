@@ -12,6 +12,7 @@ import importlib
 import json
 import math
 import os
+import signal
 import sys
 import warnings
 from typing import Callable
@@ -24,6 +25,7 @@ from fluxpilot.cli.argtypes import positive_float as _positive_float
 from fluxpilot.cli.argtypes import positive_int as _positive_int
 from fluxpilot.cli.argtypes import seed as _seed
 from fluxpilot.errors import FluxpilotError, quote
+from fluxpilot.experiments.signals import StopRequest, Terminated, interrupts_recorded
 
 __all__ = ["main"]
 
@@ -142,6 +144,9 @@ def cmd_scenario(args) -> int:
     if args.list:
         from fluxpilot.config.scenario import BUILTIN
 
+        if args.json:
+            print_json({name: tomllib.loads(scenario_to_toml(s)) for name, s in BUILTIN.items()})
+            return 0
         for name, s in BUILTIN.items():
             where = ("known source" if s.source.known else
                      f"source at an unknown cell of {len(s.candidate_cells)}")
@@ -214,11 +219,11 @@ def _warn_off_plume(args, resolved, cells, where: str) -> None:
     a flown log)."""
     s = resolved.scenario
     c = np.asarray(cells, dtype=np.int64).reshape(-1, 2)
-    if c.size == 0:
+    if c.size == 0 or resolved.footprint is None:  # a survey: one plume per flight
         return
-    signal = resolved.footprint.at(c[:, 0], c[:, 1]) * s.prior.median
+    expected = resolved.footprint.at(c[:, 0], c[:, 1]) * s.prior.median
     sd = s.sensor.observation_sd_ppm
-    if not float(np.max(signal)) >= sd:
+    if not float(np.max(expected)) >= sd:
         name = resolved.run.title if resolved.run is not None else resolved.policy.name
         warn(args, f"the path of {name} {where} never reaches the plume: at the prior median "
              f"flux ({s.prior.median:g} mg m^-2 s^-1) no observation's expected signal reaches "
@@ -288,8 +293,10 @@ def cmd_train(args) -> int:
         start = open_training(folder, scenario=scenario, config=config, resume=args.resume,
                               force=args.force, merge=lambda base: _train_config(args, base))
         if start.note:
-            print(start.note, file=sys.stdout if start.complete else sys.stderr)
+            print(start.note, file=sys.stderr if args.json or not start.complete else sys.stdout)
         if start.complete:
+            if args.json:
+                print_json({"run": str(folder.path), "status": "complete", "trained": False})
             return 0
         scenario, config, state = start.scenario, start.config, start.state
         if args.resume:
@@ -580,6 +587,23 @@ def main(argv: list[str] | None = None) -> int:
     that would not fit in memory), 3 warnings under ``--strict``, 130/143 stopped by
     SIGINT/SIGTERM. Warnings, also numpy's and matplotlib's, go to stderr.
     """
+    interrupted = StopRequest()
+    try:
+        with interrupts_recorded(interrupted):
+            try:
+                return _main(argv)
+            except Exception:  # an interrupt that surfaced as another error (an import cut
+                if not interrupted:  # short raises ImportError)
+                    raise
+                print(f"fluxpilot: stopped by {interrupted.name}", file=sys.stderr)
+                return interrupted.exit_status
+    except KeyboardInterrupt as exc:  # one that landed while the handlers were changing
+        term = isinstance(exc, Terminated) or interrupted.signum == signal.SIGTERM
+        print(f"fluxpilot: {'terminated' if term else 'interrupted'}", file=sys.stderr)
+        return 143 if term else 130
+
+
+def _main(argv: list[str] | None) -> int:
     command = "?"
     try:
         parser = build_parser()
@@ -603,9 +627,10 @@ def main(argv: list[str] | None = None) -> int:
         text = " ".join(str(exc).split())
         print(f"fluxpilot {command}: error: {text[:2000]}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print(f"fluxpilot {command}: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:
+        term = isinstance(exc, Terminated)
+        print(f"fluxpilot {command}: {'terminated' if term else 'interrupted'}", file=sys.stderr)
+        return 143 if term else 130
     except BrokenPipeError:  # e.g. piped into `head`: stop quietly, also at exit's flush
         with contextlib.suppress(OSError, ValueError):
             os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())

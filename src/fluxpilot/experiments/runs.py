@@ -186,7 +186,7 @@ class FolderContents:
                            "killed, or its machine went down)",
                 "interrupted": "an interrupted training", "failed": "a failed training",
                 "unreadable": f"an unreadable run.json ({self.problem})",
-                "none": "the start of a training (no run.json)",
+                "none": "the start of a training, no run.json yet",
                 "complete": "a training without its q_table.npz"}[st]
         done = (self.info or {}).get("episodes_done")
         parts = []

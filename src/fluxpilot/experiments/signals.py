@@ -20,7 +20,8 @@ import signal
 import threading
 from typing import Iterator
 
-__all__ = ["EXIT_STATUS", "StopRequest", "stop_on_signals"]
+__all__ = ["EXIT_STATUS", "StopRequest", "Terminated", "interrupts_recorded",
+           "stop_on_signals"]
 
 EXIT_STATUS = {signal.SIGINT: 130, signal.SIGTERM: 143}
 """Exit status of a command stopped by each signal: 128 + the signal number, as shells do."""
@@ -93,6 +94,43 @@ def stop_on_signals(request: StopRequest | None = None,
                 continue
             previous[s] = signal.SIG_DFL if old is None else old
             signal.signal(s, handler)
+        yield request
+    finally:
+        for s, old in previous.items():
+            signal.signal(s, old)
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM outside :func:`stop_on_signals`: handled where Ctrl-C is (exit status 143)."""
+
+
+@contextlib.contextmanager
+def interrupts_recorded(request: StopRequest | None = None) -> Iterator[StopRequest]:
+    """Within the block SIGINT raises ``KeyboardInterrupt`` and SIGTERM :class:`Terminated`
+    (instead of ending the process at once), and both are recorded in the request.
+
+    The record matters because an interrupt can surface as another exception: one that lands
+    inside the import of a compiled module makes that import fail with ``ImportError``. A
+    caller that finds ``request`` set knows such an exception for what it is. Only handlers
+    at their defaults, on the main thread, are replaced; the previous ones come back.
+    """
+    request = StopRequest() if request is None else request
+    if threading.current_thread() is not threading.main_thread():
+        yield request
+        return
+
+    def handler(signum, frame):
+        request.set(signum)
+        raise Terminated() if signum == signal.SIGTERM else KeyboardInterrupt()
+
+    defaults = {signal.SIGINT: signal.default_int_handler, signal.SIGTERM: signal.SIG_DFL}
+    previous = {}
+    try:
+        for s, default in defaults.items():
+            old = signal.getsignal(s)
+            if old is default:
+                previous[s] = old
+                signal.signal(s, handler)
         yield request
     finally:
         for s, old in previous.items():

@@ -78,7 +78,7 @@ PAPER_HOTSPOT_OBSERVATIONS = {
 }
 TRAINED = ("crps", "kl", "entropy")
 LABELS = {**{f"rl-{r}": REWARD_TITLES[r] for r in TRAINED},
-          "grid": "grid path", "tomax": "tomax (shortest path, hover)",
+          "grid": "grid path", "tomax": "tomax (shortest path through the plume, hover)",
           "optimal": "optimal (information DP)", "random": "random"}
 """The paper's names in tables and legends (``rl-kl`` is ``r = D_KL``)."""
 START_COLOURS = {"upwind": "#d95f02", "crosswind": "#1b9e77", "downwind": "#7570b3"}
