@@ -1,0 +1,283 @@
+"""Small PyTorch networks over encoded observations, and the policy that acts with one.
+
+Design note. A network maps encoded rows (flights, features) (:mod:`~fluxpilot.agents.encoders`)
+to one value per move: logits for the actor of PPO, action values for DQN, one value for a
+critic. Two bodies, chosen by name: ``mlp`` (the whole row through fully connected layers;
+the default, small enough for the paper world's 38 features and the survey's 10 x 10 map) and
+``cnn`` (the maps through two small convolutions, then joined with the flat part).
+
+Randomness. Weights are initialised from a :class:`torch.Generator` seeded from the run's one
+numpy generator; nothing here draws from torch's global generator, so a run is reproduced by
+its seed alone. On the CPU with a fixed thread count torch's kernels are deterministic, so the
+same seed gives the same weights bit for bit (a test checks it).
+
+Files. Weights and optimiser moments go to ``.npz`` files as plain arrays, named by the
+``state_dict`` keys (:func:`module_arrays`), never by pickle; :func:`load_module_arrays` checks
+every name and shape against the network the run's configuration builds before loading.
+
+PyTorch is imported by this module: import it only where a neural agent is used
+(:func:`~fluxpilot.agents.encoders.require_torch` says how to install it).
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from fluxpilot.agents.base import BasePolicy
+from fluxpilot.agents.encoders import Encoder, require_torch
+from fluxpilot.env.dynamics import Observation
+from fluxpilot.errors import FluxpilotError
+
+torch = require_torch()
+nn = torch.nn
+
+__all__ = ["NETWORKS", "NetworkPolicy", "NeuralTrainingState", "build_network",
+           "load_module_arrays", "load_optimizer_arrays", "masked", "module_arrays",
+           "optimizer_arrays", "set_threads", "torch_generator", "torch_info"]
+
+NETWORKS = {"mlp": "fully connected layers over the whole encoded row",
+            "cnn": "two 3x3 convolutions over the maps (8 and 16 channels, the second of "
+                   "stride 2), joined with the flat part, then fully connected layers"}
+"""Network bodies by name."""
+
+NEG = -1e9
+"""The logit / value given to an unavailable move (never chosen, exp() is exactly 0)."""
+
+
+def set_threads(threads: int) -> None:
+    """Use ``threads`` CPU threads for torch's kernels (process-wide; 1 is fastest for these
+    small networks on a 2-core machine)."""
+    threads = int(threads)
+    if threads < 1:
+        raise ValueError(f"`threads` must be >= 1, got {threads}")
+    if torch.get_num_threads() != threads:
+        torch.set_num_threads(threads)
+
+
+def torch_info() -> dict:
+    """The torch version and thread count, for run.json."""
+    return {"torch": torch.__version__, "torch_threads": torch.get_num_threads()}
+
+
+def torch_generator(rng: np.random.Generator) -> "torch.Generator":
+    """A torch generator seeded from the run's numpy generator (one draw)."""
+    g = torch.Generator()
+    g.manual_seed(int(rng.integers(0, 2**63 - 1)))
+    return g
+
+
+class _MLPBody(nn.Module):
+    def __init__(self, inputs: int, hidden: tuple[int, ...], activation):
+        super().__init__()
+        layers, n = [], inputs
+        for h in hidden:
+            layers += [nn.Linear(n, h), activation()]
+            n = h
+        self.net = nn.Sequential(*layers)
+        self.out_features = n
+
+    def forward(self, x):
+        return self.net(x)
+
+
+class _CNNBody(nn.Module):
+    """Convolutions over the maps of an encoded row, joined with its flat part."""
+
+    def __init__(self, encoder: Encoder, hidden: tuple[int, ...], activation):
+        super().__init__()
+        if encoder.map_shape is None:
+            raise FluxpilotError(f"network 'cnn' needs an encoder with a map; "
+                                 f"{encoder.spec!r} has none (use 'mlp')")
+        self.v = encoder.vector_size
+        self.c = encoder.channels
+        self.hw = encoder.map_shape
+        self.conv = nn.Sequential(nn.Conv2d(self.c, 8, 3, padding=1), nn.ReLU(),
+                                  nn.Conv2d(8, 16, 3, stride=2, padding=1), nn.ReLU(),
+                                  nn.Flatten())
+        h2, w2 = (self.hw[0] + 1) // 2, (self.hw[1] + 1) // 2
+        self.mlp = _MLPBody(self.v + 16 * h2 * w2, hidden, activation)
+        self.out_features = self.mlp.out_features
+
+    def forward(self, x):
+        maps = x[:, self.v:].reshape(-1, self.c, *self.hw)
+        return self.mlp(torch.cat([x[:, :self.v], self.conv(maps)], dim=1))
+
+
+def build_network(kind: str, encoder: Encoder, outputs: int, hidden: tuple[int, ...], *,
+                  activation: str = "tanh", out_gain: float = 1.0,
+                  generator: "torch.Generator") -> "nn.Module":
+    """A network from encoded rows (B, encoder.size) to (B, outputs), initialised from
+    ``generator``: orthogonal weights of gain sqrt(2) in the body and ``out_gain`` in the last
+    layer, zero biases (the initialisation of CleanRL's PPO)."""
+    if kind not in NETWORKS:
+        raise FluxpilotError(f"unknown network {kind!r}; choose one of: " + ", ".join(NETWORKS))
+    act = {"tanh": nn.Tanh, "relu": nn.ReLU}[activation]
+    hidden = tuple(int(h) for h in hidden)
+    body = (_MLPBody(encoder.size, hidden, act) if kind == "mlp"
+            else _CNNBody(encoder, hidden, act))
+    net = nn.Sequential(body, nn.Linear(body.out_features, int(outputs)))
+    last = net[-1]
+    with torch.no_grad():
+        for m in net.modules():
+            if isinstance(m, (nn.Linear, nn.Conv2d)):
+                gain = out_gain if m is last else math.sqrt(2.0)
+                nn.init.orthogonal_(m.weight, gain, generator=generator)
+                nn.init.zeros_(m.bias)
+    return net
+
+
+def masked(values: "torch.Tensor", mask: "torch.Tensor") -> "torch.Tensor":
+    """``values`` where the move is available, :data:`NEG` where not."""
+    return torch.where(mask, values, torch.full_like(values, NEG))
+
+
+# -- arrays in and out -------------------------------------------------------------------------
+
+def module_arrays(module: "nn.Module", prefix: str = "") -> dict[str, np.ndarray]:
+    """The module's ``state_dict`` as numpy arrays (copies), keys prefixed."""
+    return {prefix + k: v.detach().cpu().numpy().copy() for k, v in module.state_dict().items()}
+
+
+def load_module_arrays(module: "nn.Module", arrays: dict[str, np.ndarray], prefix: str = "",
+                       where: str = "weights") -> None:
+    """Load ``arrays`` (as :func:`module_arrays` wrote them) into ``module``, checking that
+    the names, shapes and dtypes are exactly those of the module and the values finite.
+
+    Raises
+    ------
+    FluxpilotError
+        A missing or extra array, a shape or dtype that differs, a non-finite value.
+    """
+    expected = module.state_dict()
+    given = {k[len(prefix):]: v for k, v in arrays.items() if k.startswith(prefix)}
+    missing = [k for k in expected if k not in given]
+    extra = [k for k in given if k not in expected]
+    if missing or extra:
+        raise FluxpilotError(f"{where}: the arrays do not match the network of the run's "
+                             f"configuration (missing {missing[:3] or 'none'}, unexpected "
+                             f"{extra[:3] or 'none'})")
+    state = {}
+    for k, ref in expected.items():
+        a = given[k]
+        want = tuple(ref.shape)
+        dtype = str(ref.dtype).replace("torch.", "")
+        if not isinstance(a, np.ndarray) or a.shape != want or str(a.dtype) != dtype:
+            got = (f"{a.dtype} shaped {a.shape}" if isinstance(a, np.ndarray)
+                   else type(a).__name__)
+            raise FluxpilotError(f"{where}: {prefix + k} is {got}, expected {dtype} shaped "
+                                 f"{want}")
+        if a.dtype.kind == "f" and not np.isfinite(a).all():
+            raise FluxpilotError(f"{where}: {prefix + k} holds non-finite values")
+        state[k] = torch.from_numpy(np.array(a))
+    module.load_state_dict(state)
+
+
+def optimizer_arrays(opt: "torch.optim.Optimizer", prefix: str = "opt.") -> dict[str, np.ndarray]:
+    """Adam's per-parameter state (step, first and second moments) as arrays."""
+    out = {}
+    for i, st in opt.state_dict()["state"].items():
+        for k, v in st.items():
+            out[f"{prefix}{i}.{k}"] = (v.detach().cpu().numpy().copy() if torch.is_tensor(v)
+                                       else np.asarray(v))
+    return out
+
+
+def load_optimizer_arrays(opt: "torch.optim.Optimizer", arrays: dict[str, np.ndarray],
+                          prefix: str = "opt.", where: str = "checkpoint") -> None:
+    """Restore what :func:`optimizer_arrays` saved into a freshly built optimiser, checking
+    every moment's shape against its parameter."""
+    sd = opt.state_dict()
+    params = [p for g in opt.param_groups for p in g["params"]]
+    state = {}
+    for i, p in enumerate(params):
+        keys = {k[len(f"{prefix}{i}."):]: v for k, v in arrays.items()
+                if k.startswith(f"{prefix}{i}.")}
+        if not keys:
+            continue                                        # never stepped
+        entry = {}
+        for k, v in keys.items():
+            if k in ("exp_avg", "exp_avg_sq") and tuple(v.shape) != tuple(p.shape):
+                raise FluxpilotError(f"{where}: optimiser state {prefix}{i}.{k} is shaped "
+                                     f"{v.shape}, its parameter {tuple(p.shape)}")
+            if v.dtype.kind == "f" and not np.isfinite(v).all():
+                raise FluxpilotError(f"{where}: optimiser state {prefix}{i}.{k} is not finite")
+            entry[k] = torch.from_numpy(np.array(v))
+        state[i] = entry
+    sd["state"] = state
+    opt.load_state_dict(sd)
+
+
+@dataclass
+class NeuralTrainingState:
+    """Everything needed to continue a neural training exactly where it stopped.
+
+    Attributes
+    ----------
+    arrays : dict of str to ndarray
+        The networks' weights (``actor.*``, ``critic.*``, ``q.*``, ``target.*``), the
+        optimiser's moments (``opt.*``) and the agent's buffers (``replay.*``).
+    returns : ndarray (episodes_done,) float64
+        Sum of rewards of every episode so far (the registry's rewards, unscaled).
+    episodes_done : int
+    rng : numpy.random.Generator
+        The run's one generator, in its state after the last completed batch.
+    wall_time_s : float
+        Training time so far, summed over resumed sessions (s).
+    extra : dict
+        JSON-able scalars of the algorithm (reward scale, update count, ...).
+    """
+
+    arrays: dict
+    returns: np.ndarray
+    episodes_done: int
+    rng: np.random.Generator
+    wall_time_s: float = 0.0
+    extra: dict = field(default_factory=dict)
+
+    def copy(self) -> "NeuralTrainingState":
+        return NeuralTrainingState({k: v.copy() for k, v in self.arrays.items()},
+                                   self.returns.copy(), self.episodes_done,
+                                   copy.deepcopy(self.rng), self.wall_time_s, dict(self.extra))
+
+
+class NetworkPolicy(BasePolicy):
+    """Greedy on a network's outputs over the available moves (ties to the lowest index).
+
+    Parameters
+    ----------
+    network : torch.nn.Module
+        Encoded rows (B, encoder.size) -> (B, 5): logits (PPO's actor) or action values (DQN).
+    encoder : Encoder
+    name : str
+    batch : int
+        Rows per forward pass (memory bound only).
+    threads : int or None
+        torch CPU threads while acting (default: leave torch's setting).
+    """
+
+    deterministic = True   # argmax: the same observation gives the same move
+
+    def __init__(self, network, encoder: Encoder, name: str = "neural", *, batch: int = 16384,
+                 threads: int | None = 1):
+        self.network = network.eval()
+        self.encoder = encoder
+        self.name = name
+        self.batch = int(batch)
+        self.threads = threads
+
+    def act(self, observation: Observation, action_mask, rng):
+        if self.threads is not None:
+            set_threads(self.threads)
+        x = self.encoder(observation)
+        mask = np.asarray(action_mask, dtype=bool)
+        out = np.empty(x.shape[0], dtype=np.int64)
+        with torch.no_grad():
+            for i in range(0, x.shape[0], self.batch):
+                v = self.network(torch.from_numpy(x[i:i + self.batch]))
+                v = masked(v, torch.from_numpy(mask[i:i + self.batch]))
+                out[i:i + self.batch] = torch.argmax(v, dim=1).numpy()
+        return out

@@ -1,0 +1,360 @@
+"""Proximal policy optimisation (PPO) of the flight path, on the batched dynamics.
+
+The algorithm is the clipped-objective PPO of Schulman et al. (2017) as CleanRL writes it
+(``ppo.py``): an actor giving a categorical distribution over the five moves, a separate
+critic, generalised advantage estimation (GAE), several epochs of minibatch Adam steps on the
+clipped surrogate, the value loss and an entropy bonus, the learning rate annealed to zero.
+The mask of the available moves is applied to the logits (an unavailable move gets logit
+-1e9: probability exactly 0, never sampled, never in the entropy).
+
+Batches. Every iteration resets ``flights`` new flights (random edge start, weather, source
+and flux as the scenario's training says) and flies them start to end together: the
+``observations - 1`` moves of every flight are one rollout of ``flights`` x 15 transitions,
+so an episode never spans two policies and there is no bootstrapping at a cut. The dynamics
+step all flights as arrays (:class:`~fluxpilot.env.dynamics.SamplingDynamics`); the networks
+see them as one (flights, features) batch (:mod:`~fluxpilot.agents.encoders`).
+
+Rewards. The registry's reward after every observation (the paper's choice; ``reward_form =
+"sum"``), or only the final belief's score (``"final"``): then the reward of move t is the
+change of the score, ``r_t = s_t - s_{t-1}``, whose sum is the last score less the first
+(the start's, which no move changes): potential-based shaping (Ng, Harada & Russell 1999),
+the same optimal policy as scoring the last belief alone, with a signal at every step.
+Rewards are multiplied by ``reward_scale`` for learning (default: one over the standard
+deviation of the first batch's returns); the returns reported are the unscaled sums.
+
+Randomness. One numpy generator (``default_rng(seed)``) drives everything: the dynamics,
+the actions (Gumbel-max sampling from the logits), the minibatch order, and the seed of the
+torch generator that initialises the weights. With the same seed and thread count a training
+gives the same weights bit for bit, also when stopped and resumed.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, replace
+from typing import Callable, Literal
+
+import numpy as np
+
+from fluxpilot.agents.encoders import Encoder, require_torch
+from fluxpilot.agents.networks import (NetworkPolicy, NeuralTrainingState, build_network,
+                                       load_module_arrays, load_optimizer_arrays, masked,
+                                       module_arrays, optimizer_arrays, set_threads,
+                                       torch_generator)
+from fluxpilot.config.scenario import Scenario
+from fluxpilot.env.dynamics import Flights, SamplingDynamics
+from fluxpilot.env.rewards import Belief, get_reward
+from fluxpilot.errors import FluxpilotError
+
+torch = require_torch("the ppo agent")
+
+__all__ = ["PPOConfig", "PPOPolicy", "TrainingInterrupted", "build_networks",
+           "default_encoder", "gae", "initial_score", "new_training", "ppo_policy", "train"]
+
+
+def default_encoder(scenario: Scenario) -> str:
+    """The encoder a run uses unless told: position, time and the flux belief in the paper's
+    world; with the flight's weather and the location posterior map in a survey."""
+    if scenario.paper_world:
+        return "paper"
+    return "survey" if not scenario.source.known else "cell+time+weather+flux"
+
+
+@dataclass(frozen=True)
+class PPOConfig:
+    """Hyperparameters of one PPO training."""
+
+    reward: str = "crps"
+    """Reward name (:data:`fluxpilot.env.rewards.REWARDS`)."""
+    episodes: int = 1_000_000
+    """Training episodes (flights)."""
+    flights: int = 4096
+    """Flights flown together per iteration (each iteration: flights x 15 transitions)."""
+    encoder: str | None = None
+    """Observation encoder (:data:`fluxpilot.agents.encoders.ENCODERS` or parts joined with
+    '+'); None: :func:`default_encoder` of the scenario."""
+    network: str = "mlp"
+    """Network body (:data:`fluxpilot.agents.networks.NETWORKS`): mlp or cnn."""
+    hidden: tuple[int, ...] = (64, 64)
+    """Widths of the hidden layers of the actor and of the critic."""
+    learning_rate: float = 3e-3
+    """Adam step size at the first iteration."""
+    anneal_lr: bool = True
+    """Decay the step size linearly to 0 at the last episode."""
+    gamma: float = 1.0
+    """Discount factor (1: the episode's sum of rewards, as the paper)."""
+    gae_lambda: float = 0.95
+    """GAE's lambda: 1 is the Monte Carlo return, 0 the one-step TD target."""
+    epochs: int = 4
+    """Passes over each rollout."""
+    minibatches: int = 4
+    """Minibatches per pass."""
+    clip_coef: float = 0.2
+    """Clipping range of the probability ratio."""
+    ent_coef: float = 0.003
+    """Weight of the entropy bonus."""
+    vf_coef: float = 0.5
+    """Weight of the value loss."""
+    max_grad_norm: float = 0.5
+    """Gradients are clipped to this global norm."""
+    reward_form: Literal["sum", "final"] = "sum"
+    """'sum': the reward after every observation counts (the paper); 'final': only the last
+    belief's score (as step differences, module notes)."""
+    reward_scale: float | None = None
+    """Factor on the rewards for learning; None: 1 / std of the first batch's returns."""
+    seed: int = 0
+    """Seed of the run's one generator."""
+    threads: int = 1
+    """torch CPU threads (1 measured fastest for these small networks on 2 cores)."""
+
+    def __post_init__(self):
+        object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
+        get_reward(self.reward)
+        for name in ("episodes", "flights", "epochs", "minibatches", "threads"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"`{name}` must be an integer >= 1, got {v!r}")
+        if not self.hidden or min(self.hidden) < 1:
+            raise ValueError(f"`hidden` must be widths >= 1, got {self.hidden}")
+        if not 0 < self.learning_rate < 1:
+            raise ValueError(f"`learning_rate` must be in (0, 1), got {self.learning_rate}")
+        if not (0 <= self.gamma <= 1 and 0 <= self.gae_lambda <= 1):
+            raise ValueError("`gamma` and `gae_lambda` must be in [0, 1]")
+        if self.reward_form not in ("sum", "final"):
+            raise ValueError(f"`reward_form` must be 'sum' or 'final', got {self.reward_form!r}")
+        if self.reward_scale is not None and not self.reward_scale > 0:
+            raise ValueError(f"`reward_scale` must be > 0, got {self.reward_scale}")
+        if self.flights < self.minibatches:
+            raise ValueError("`minibatches` must not exceed `flights`")
+
+    def resolved(self, scenario: Scenario) -> "PPOConfig":
+        """The configuration with the scenario's default encoder filled in."""
+        return self if self.encoder else replace(self, encoder=default_encoder(scenario))
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["hidden"] = list(self.hidden)
+        return d
+
+
+class TrainingInterrupted(Exception):
+    """Raised by :func:`train` on Ctrl-C or a stop request, with the state at the last
+    completed iteration."""
+
+    def __init__(self, state: NeuralTrainingState):
+        super().__init__(f"interrupted after {state.episodes_done} episodes")
+        self.state = state
+
+
+def build_networks(scenario: Scenario, config: PPOConfig, generator):
+    """Encoder, actor (rows -> 5 logits) and critic (rows -> 1 value) of a configuration."""
+    config = config.resolved(scenario)
+    enc = Encoder(config.encoder, scenario)
+    actor = build_network(config.network, enc, 5, config.hidden, out_gain=0.01,
+                          generator=generator)
+    critic = build_network(config.network, enc, 1, config.hidden, out_gain=1.0,
+                           generator=generator)
+    return enc, actor, critic
+
+
+class PPOPolicy(NetworkPolicy):
+    """The trained PPO policy: the most probable available move of its actor."""
+
+
+def ppo_policy(scenario: Scenario, config: PPOConfig, arrays: dict, name: str = "ppo",
+               threads: int | None = None) -> PPOPolicy:
+    """The greedy policy of trained weights (``actor.*`` arrays), shapes checked."""
+    enc, actor, _ = build_networks(scenario, config, torch.Generator().manual_seed(0))
+    load_module_arrays(actor, arrays, "actor.", where=f"{name} weights")
+    return PPOPolicy(actor, enc, name, threads=config.threads if threads is None else threads)
+
+
+def new_training(scenario: Scenario, config: PPOConfig) -> NeuralTrainingState:
+    """A fresh state: weights drawn from ``default_rng(seed)``, no episodes."""
+    rng = np.random.default_rng(config.seed)
+    _, actor, critic = build_networks(scenario, config, torch_generator(rng))
+    return NeuralTrainingState(arrays={**module_arrays(actor, "actor."),
+                                       **module_arrays(critic, "critic.")},
+                               returns=np.empty(0), episodes_done=0, rng=rng,
+                               extra={"iterations": 0})
+
+
+def initial_score(dyn: SamplingDynamics, state: Flights) -> np.ndarray:
+    """The reward's score of each flight's belief after its first observation."""
+    return dyn.reward(Belief(state.log_flux, state.mean, state.sd, state.prior_mean,
+                             state.prior_sd, state.prior_mean, state.prior_sd,
+                             state.true_flux, state.posterior, state.source))
+
+
+def gae(rewards: np.ndarray, values: np.ndarray, gamma: float, lam: float) -> np.ndarray:
+    """Generalised advantages of fixed-length episodes that end after the last step.
+
+    ``rewards``, ``values``: (steps, flights); the value after the last step is 0.
+
+    Examples
+    --------
+    >>> r = np.array([[1.0], [2.0]]); v = np.zeros((2, 1))
+    >>> gae(r, v, 1.0, 1.0)[:, 0]            # lambda = 1: the returns to go
+    array([3., 2.])
+    """
+    adv = np.zeros_like(rewards)
+    last = np.zeros(rewards.shape[1:])
+    for t in range(rewards.shape[0] - 1, -1, -1):
+        nxt = values[t + 1] if t + 1 < rewards.shape[0] else 0.0
+        delta = rewards[t] + gamma * nxt - values[t]
+        last = delta + gamma * lam * last
+        adv[t] = last
+    return adv
+
+
+def train(scenario: Scenario, config: PPOConfig, state: NeuralTrainingState | None = None, *,
+          progress: Callable[[int, dict], None] | None = None,
+          checkpoint: Callable[[NeuralTrainingState], None] | None = None,
+          checkpoint_every: int = 100_000,
+          stop: Callable[[], bool] | None = None) -> NeuralTrainingState:
+    """Train an actor-critic by PPO; returns the final :class:`NeuralTrainingState`.
+
+    Parameters
+    ----------
+    scenario, config
+        The world and the hyperparameters (``config.resolved(scenario)`` is trained).
+    state : NeuralTrainingState, optional
+        Continue from this state (a checkpoint); default :func:`new_training`.
+    progress : callable(episodes_done, fields), optional
+        Called after every iteration with ``{"return": mean recent return, ...}``.
+    checkpoint : callable(NeuralTrainingState), optional
+        Called with a consistent state about every ``checkpoint_every`` episodes.
+    stop : callable() -> bool, optional
+        Asked before every iteration; true stops the training there.
+
+    Raises
+    ------
+    TrainingInterrupted
+        On a stop request or a KeyboardInterrupt, with the state after the last completed
+        iteration.
+    """
+    config = config.resolved(scenario)
+    set_threads(config.threads)
+    if state is None:
+        state = new_training(scenario, config)
+    dyn = SamplingDynamics(scenario, config.reward)
+    T = dyn.horizon - 1                                   # moves per flight
+    rng = state.rng
+    enc, actor, critic = build_networks(scenario, config, torch.Generator().manual_seed(0))
+    load_module_arrays(actor, state.arrays, "actor.", where="ppo state")
+    load_module_arrays(critic, state.arrays, "critic.", where="ppo state")
+    params = list(actor.parameters()) + list(critic.parameters())
+    opt = torch.optim.Adam(params, lr=config.learning_rate, eps=1e-5)
+    load_optimizer_arrays(opt, state.arrays, where="ppo state")
+    returns = np.empty(config.episodes)
+    returns[:state.episodes_done] = state.returns
+    done = state.episodes_done
+    extra = dict(state.extra)
+    next_checkpoint = (done // checkpoint_every + 1) * checkpoint_every
+    started = time.perf_counter() - state.wall_time_s
+
+    def snapshot() -> NeuralTrainingState:
+        return NeuralTrainingState(
+            arrays={**module_arrays(actor, "actor."), **module_arrays(critic, "critic."),
+                    **optimizer_arrays(opt)},
+            returns=returns[:done].copy(), episodes_done=done, rng=copy_rng(rng),
+            wall_time_s=time.perf_counter() - started, extra=dict(extra))
+
+    while done < config.episodes:
+        if stop is not None and stop():
+            raise TrainingInterrupted(snapshot())
+        before = snapshot()                       # Ctrl-C inside an iteration rolls back to it
+        try:
+            n = min(config.flights, config.episodes - done)
+            if config.anneal_lr:
+                for g in opt.param_groups:
+                    g["lr"] = config.learning_rate * (1.0 - done / config.episodes)
+            # -- rollout: fly n new flights start to end with the current policy
+            flights = dyn.reset(n, rng)
+            obs = np.empty((T, n, enc.size), dtype=np.float32)
+            masks = np.empty((T, n, 5), dtype=bool)
+            actions = np.empty((T, n), dtype=np.int64)
+            logps = np.empty((T, n), dtype=np.float32)
+            values = np.empty((T, n), dtype=np.float64)
+            rewards = np.empty((T, n), dtype=np.float64)
+            score = initial_score(dyn, flights) if config.reward_form == "final" else None
+            for t in range(T):
+                obs[t] = enc(dyn.observation(flights))
+                masks[t] = dyn.action_mask(flights)
+                with torch.no_grad():
+                    x = torch.from_numpy(obs[t])
+                    logits = masked(actor(x), torch.from_numpy(masks[t]))
+                    logp_all = torch.log_softmax(logits, dim=1).numpy()
+                    values[t] = critic(x)[:, 0].numpy()
+                gumbel = -np.log(-np.log(rng.random((n, 5))))   # Gumbel-max: a ~ softmax
+                actions[t] = np.argmax(np.where(masks[t], logp_all + gumbel, -np.inf), axis=1)
+                logps[t] = logp_all[np.arange(n), actions[t]]
+                r = dyn.step(flights, actions[t], rng)
+                if score is not None:
+                    r, score = r - score, r
+                rewards[t] = r
+            total = rewards.sum(axis=0)
+            if config.reward_form == "final":     # report the last score, not its change
+                total = score
+            if "reward_scale" not in extra:
+                sd = float(rewards.sum(axis=0).std())
+                extra["reward_scale"] = (config.reward_scale if config.reward_scale is not None
+                                         else 1.0 / sd if sd > 0 else 1.0)
+            scale = extra["reward_scale"]
+            # -- advantages and value targets (the critic learns the scaled returns)
+            adv = gae(rewards * scale, values, config.gamma, config.gae_lambda)
+            targets = adv + values
+            b_obs = torch.from_numpy(obs.reshape(T * n, -1))
+            b_mask = torch.from_numpy(masks.reshape(T * n, 5))
+            b_act = torch.from_numpy(actions.reshape(-1))
+            b_logp = torch.from_numpy(logps.reshape(-1))
+            b_adv = torch.from_numpy(adv.reshape(-1).astype(np.float32))
+            b_ret = torch.from_numpy(targets.reshape(-1).astype(np.float32))
+            # -- learn: epochs of minibatch steps on the clipped objective
+            N = T * n
+            size = N // config.minibatches
+            clipped = []
+            for _ in range(config.epochs):
+                order = torch.from_numpy(rng.permutation(N))
+                for k in range(config.minibatches):
+                    mb = order[k * size:(k + 1) * size]
+                    logits = masked(actor(b_obs[mb]), b_mask[mb])
+                    logp_all = torch.log_softmax(logits, dim=1)
+                    new_logp = logp_all.gather(1, b_act[mb, None])[:, 0]
+                    entropy = -(logp_all.exp() * logp_all).sum(dim=1).mean()
+                    ratio = (new_logp - b_logp[mb]).exp()
+                    a = b_adv[mb]
+                    a = (a - a.mean()) / (a.std() + 1e-8)
+                    pg_loss = torch.max(-a * ratio, -a * ratio.clamp(1 - config.clip_coef,
+                                                                     1 + config.clip_coef)).mean()
+                    v_loss = 0.5 * ((critic(b_obs[mb])[:, 0] - b_ret[mb]) ** 2).mean()
+                    loss = pg_loss - config.ent_coef * entropy + config.vf_coef * v_loss
+                    opt.zero_grad()
+                    loss.backward()
+                    torch.nn.utils.clip_grad_norm_(params, config.max_grad_norm)
+                    opt.step()
+                    clipped.append(float(((ratio - 1).abs() > config.clip_coef).float().mean()))
+            returns[done:done + n] = total
+            done += n
+            extra["iterations"] = extra.get("iterations", 0) + 1
+            if progress is not None:
+                progress(done, {"return": float(total.mean()),
+                                "entropy": float(entropy.detach()), "clipped": float(np.mean(clipped))})
+            if checkpoint is not None and done >= next_checkpoint and done < config.episodes:
+                checkpoint(snapshot())
+                next_checkpoint = (done // checkpoint_every + 1) * checkpoint_every
+        except KeyboardInterrupt:
+            raise TrainingInterrupted(before if done == before.episodes_done
+                                      else snapshot()) from None
+    final = snapshot()
+    if not np.isfinite(final.returns).all() or not all(
+            np.isfinite(v).all() for v in final.arrays.values() if v.dtype.kind == "f"):
+        raise FluxpilotError("the ppo training produced non-finite weights or returns")
+    return final
+
+
+def copy_rng(rng: np.random.Generator) -> np.random.Generator:
+    """An independent generator in the same state."""
+    import copy
+
+    return copy.deepcopy(rng)
