@@ -71,7 +71,8 @@ RUN_FORMAT = 3
 """3: run.json holds the run's id and its files' SHA-256. 2: run.json names its agent kind.
 1 (fluxpilot 0.1): Q-learning runs without the field."""
 _BIT_GENERATORS = ("PCG64", "PCG64DXSM", "Philox", "SFC64", "MT19937")
-_FILES = ("scenario.toml", "run.json", "q_table.npz", "learning_curve.npz", "checkpoint.npz")
+_FILES = ("scenario.toml", "run.json", "q_table.npz", "learning_curve.npz", "checkpoint.npz",
+          "weights.npz")
 _STRAY = re.compile(r"^\.(?:" + "|".join(re.escape(f) for f in _FILES) +
                     r"|fluxpilot-probe)\..*$")
 """Temporary files of an atomic write that a killed process can leave behind."""
@@ -243,7 +244,7 @@ class RunFolder:
             except InputFileError as exc:
                 problem = str(exc).split(": ", 1)[-1]
         return FolderContents(True, foreign, info, problem, "checkpoint.npz" in names,
-                              "q_table.npz" in names, ours)
+                              "q_table.npz" in names or "weights.npz" in names, ours)
 
     def prepare(self, *, force: bool) -> FolderContents:
         """Create the folder, or make an existing one ready for a new training.
@@ -543,8 +544,17 @@ AGENT_KINDS: dict[str, AgentKind] = {
         "qlearning", _load_qlearning,
         policy=lambda run, footprint: QTablePolicy(run.arrays["q"], name=run.label),
         label=lambda run: f"rl-{run.config.reward}"),
+    **{kind: AgentKind(  # the neural agents (experiments.neural; their modules import torch)
+        kind, lambda p, info, s, kind=kind: _neural().load_neural(kind, p, info, s),
+        policy=lambda run, footprint: _neural().neural_policy(run, footprint),
+        label=lambda run, kind=kind: f"{kind}-{run.config.reward}") for kind in ("ppo", "dqn")},
 }
 """Agent kinds by the name run.json gives them."""
+
+
+def _neural():
+    from fluxpilot.experiments import neural  # imports this module: loaded on first use
+    return neural
 
 
 def load_run(path: str | Path) -> Run:

@@ -1,0 +1,381 @@
+"""Run folders of the neural agents (``ppo``, ``dqn``): train into one, checkpoint, resume, load.
+
+A neural run folder holds, beside what every run folder holds (:mod:`~fluxpilot.experiments.runs`)::
+
+    scenario.toml        the fully resolved scenario
+    run.json             "agent": "ppo" or "dqn", the resolved configuration (encoder, network,
+                         hyperparameters), the torch version and thread count, timings, status,
+                         the run's id and the SHA-256 of the other files
+    weights.npz          the networks' state_dict arrays by name (ppo: actor.*, critic.*; dqn:
+                         q.*, target.*), float32
+    learning_curve.npz   returns: (episodes,) float64, the sum of rewards of every episode
+    checkpoint.npz       while training: weights, Adam's moments, the replay buffer (dqn), the
+                         returns so far, and a JSON 'meta' (episodes, RNG state, configuration,
+                         run id, the scenario's SHA-256)
+
+Nothing is pickled: arrays go in ``.npz`` by name and are read with ``allow_pickle=False``;
+before loading, every array's name, shape and dtype is checked against the network that the
+run's own configuration builds on its own scenario (:func:`load_neural`). The life cycle
+(status, lock, Ctrl-C, resume) is that of the Q-learning runs.
+
+This module does not import torch; the agents do, when a run is trained or its policy built.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from fluxpilot.config.scenario import Scenario
+from fluxpilot.config.toml import load_scenario, scenario_to_toml
+from fluxpilot.errors import FluxpilotError, InputFileError, ScenarioError, quote
+from fluxpilot.experiments.progress import Progress
+from fluxpilot.experiments.runs import (RUN_FORMAT, RunFolder, _check_sha, _new_run_id,
+                                        _rng_from, peak_rss_mb, utc_now, versions)
+from fluxpilot.experiments.signals import StopRequest, stop_on_signals
+from fluxpilot.files import load_npz, sha256_file, write_json, write_npz, write_text
+
+__all__ = ["NEURAL_AGENTS", "NeuralStart", "agent_module", "config_from", "load_neural",
+           "neural_policy", "open_neural_training", "run_neural_training"]
+
+NEURAL_AGENTS = ("ppo", "dqn")
+"""Agent kinds whose run folders this module writes and reads."""
+_WEIGHTS = {"ppo": ("actor.", "critic."), "dqn": ("q.", "target.")}
+"""Prefixes of the arrays of weights.npz, by agent."""
+
+
+def agent_module(agent: str):
+    """The agent's module (:mod:`fluxpilot.agents.ppo` or ``dqn``); imports torch."""
+    import importlib
+
+    if agent not in NEURAL_AGENTS:
+        raise FluxpilotError(f"unknown neural agent {agent!r}; choose one of: "
+                             + ", ".join(NEURAL_AGENTS))
+    return importlib.import_module(f"fluxpilot.agents.{agent}")
+
+
+def config_from(agent: str, data, where: str):
+    """The agent's typed configuration from run.json's ``config`` table; anything it refuses
+    is an :class:`InputFileError` naming the file."""
+    module = agent_module(agent)
+    cls = module.PPOConfig if agent == "ppo" else module.DQNConfig
+    if not isinstance(data, dict):
+        raise InputFileError(f"{where}: invalid training configuration (expected a table, "
+                             f"got {quote(data)})")
+    try:
+        return cls(**data)
+    except (TypeError, ValueError, OverflowError, FluxpilotError) as exc:
+        raise InputFileError(f"{where}: invalid {agent} configuration ({str(exc)[:200]})"
+                             ) from None
+
+
+def _header(folder: RunFolder, agent: str, scenario: Scenario, config, *, status: str,
+            run_id: str, extra: dict | None = None, arrays: dict | None = None) -> dict:
+    """Write scenario.toml and run.json (the run's own files are overwritten)."""
+    from fluxpilot.agents.encoders import Encoder
+    from fluxpilot.agents.networks import torch_info
+
+    toml = scenario_to_toml(scenario)
+    write_text(folder.file("scenario.toml"),
+               f"# run {run_id}: the scenario this run was trained on; run.json holds its "
+               "SHA-256, and a run whose file was edited does not load\n" + toml, force=True)
+    enc = Encoder(config.encoder, scenario)
+    info = {
+        "format": RUN_FORMAT,
+        "agent": agent,
+        "run_id": run_id,
+        "status": status,
+        "reward": config.reward,
+        "seed": config.seed,
+        "episodes": config.episodes,
+        "config": config.to_dict(),
+        "encoder": {"name": config.encoder, "spec": enc.spec, "features": enc.size,
+                    "parts": enc.describe()},
+        "scenario": "scenario.toml",
+        "sha256": {"scenario.toml": sha256_file(folder.file("scenario.toml")),
+                   **(arrays or {})},
+        "versions": {**versions(), **torch_info()},
+    }
+    info.update(extra or {})
+    write_json(folder.file("run.json"), info, force=True)
+    return info
+
+
+def _write_checkpoint(folder: RunFolder, agent: str, state, config, run_id: str) -> None:
+    meta = {"agent": agent, "episodes_done": state.episodes_done,
+            "wall_time_s": state.wall_time_s, "rng_state": state.rng.bit_generator.state,
+            "config": config.to_dict(), "extra": state.extra, "run_id": run_id,
+            "scenario_sha256": sha256_file(folder.file("scenario.toml")), "written": utc_now()}
+    write_npz(folder.file("checkpoint.npz"), force=True, returns=state.returns,
+              meta=np.array(json.dumps(meta)), **{"a." + k: v for k, v in state.arrays.items()})
+
+
+def _read_checkpoint(folder: RunFolder, agent: str, scenario: Scenario, run_id: str | None):
+    """The checkpoint's state, configuration and run id, every array checked against the state
+    a fresh training of that configuration holds."""
+    p = folder.file("checkpoint.npz")
+    bad = f"{p}: not a fluxpilot {agent} checkpoint"
+    z = load_npz(p, max_bytes=2**33)
+    if "meta" not in z or "returns" not in z:
+        raise InputFileError(f"{bad} (no 'meta' or 'returns' array)")
+    m = z["meta"]
+    if m.shape != () or m.dtype.kind != "U":
+        raise InputFileError(f"{bad} ('meta' is {m.dtype} shaped {m.shape}, expected JSON)")
+    try:
+        meta = json.loads(str(m))
+    except (ValueError, RecursionError):
+        raise InputFileError(f"{bad} ('meta' is not JSON)") from None
+    if not isinstance(meta, dict) or meta.get("agent") != agent:
+        raise InputFileError(f"{bad} (it is not a checkpoint of a {agent} training)")
+    config = config_from(agent, meta.get("config"), f"{p} ('meta')")
+    done = meta.get("episodes_done")
+    if isinstance(done, bool) or not isinstance(done, int) or not 0 <= done <= config.episodes:
+        raise InputFileError(f"{bad} (episodes_done = {quote(done)}, expected 0 to "
+                             f"{config.episodes:,})")
+    wall = meta.get("wall_time_s", 0.0)
+    if isinstance(wall, bool) or not isinstance(wall, (int, float)) or not 0 <= wall < 1e10:
+        raise InputFileError(f"{bad} (wall_time_s = {quote(wall)})")
+    extra = meta.get("extra", {})
+    if not isinstance(extra, dict):
+        raise InputFileError(f"{bad} ('extra' is not a table)")
+    returns = z["returns"]
+    if returns.dtype != np.float64 or returns.shape != (done,) or not np.isfinite(returns).all():
+        raise InputFileError(f"{p}: 'returns' is {returns.dtype} shaped {returns.shape}, "
+                             f"expected {done:,} finite float64 values")
+    ck_id = meta.get("run_id")
+    if run_id is not None and ck_id is not None and ck_id != run_id:
+        raise InputFileError(f"{p}: belongs to run {quote(ck_id)}, not to the run "
+                             f"{quote(run_id)} of the run.json beside it; start over with --force")
+    sha = meta.get("scenario_sha256")
+    if sha is not None and sha != sha256_file(folder.file("scenario.toml")):
+        raise InputFileError(f"{p}: was written for another scenario.toml than the one in its "
+                             "folder (SHA-256 differs); start over with --force")
+    arrays = {k[2:]: v for k, v in z.items() if k.startswith("a.")}
+    template = agent_module(agent).new_training(scenario, config).arrays
+    for k, ref in template.items():
+        a = arrays.get(k)
+        if a is None or a.shape != ref.shape or a.dtype != ref.dtype:
+            got = "missing" if a is None else f"{a.dtype} shaped {a.shape}"
+            raise InputFileError(f"{p}: array {k!r} is {got}, expected {ref.dtype} shaped "
+                                 f"{ref.shape} for this run's configuration")
+    from fluxpilot.agents.networks import NeuralTrainingState
+
+    state = NeuralTrainingState(arrays=arrays, returns=np.array(returns), episodes_done=done,
+                                rng=_rng_from(meta.get("rng_state"), bad),
+                                wall_time_s=float(wall), extra=extra)
+    return state, config, ck_id if isinstance(ck_id, str) else (run_id or _new_run_id())
+
+
+def _write_final(folder: RunFolder, agent: str, state) -> dict[str, str]:
+    weights = {k: v for k, v in state.arrays.items() if k.startswith(_WEIGHTS[agent])}
+    write_npz(folder.file("weights.npz"), force=True, **weights)
+    write_npz(folder.file("learning_curve.npz"), force=True, returns=state.returns)
+    return {n: sha256_file(folder.file(n)) for n in ("weights.npz", "learning_curve.npz")}
+
+
+# -- loading (AGENT_KINDS of experiments.runs) ----------------------------------------------------
+
+def load_neural(agent: str, p: Path, info: dict, scenario: Scenario):
+    """Configuration and weights of a complete ``ppo`` / ``dqn`` run folder, every array
+    checked by name, shape and dtype against the network of its configuration."""
+    config = config_from(agent, info.get("config"), str(p / "run.json"))
+    _check_sha(p, info, "weights.npz")
+    if not (p / "weights.npz").exists():
+        raise InputFileError(f"{p}: not a complete run folder (no weights.npz)")
+    z = load_npz(p / "weights.npz", max_bytes=2**31)
+    module = agent_module(agent)
+    template = module.new_training(scenario, config).arrays
+    expected = {k: v for k, v in template.items() if k.startswith(_WEIGHTS[agent])}
+    missing = sorted(set(expected) - set(z))
+    extra = sorted(set(z) - set(expected))
+    if missing or extra:
+        raise InputFileError(f"{p / 'weights.npz'}: its arrays are not those of the run's "
+                             f"{agent} network (missing {missing[:3] or 'none'}, unexpected "
+                             f"{extra[:3] or 'none'})")
+    for k, ref in expected.items():
+        a = z[k]
+        if a.shape != ref.shape or a.dtype != ref.dtype:
+            raise InputFileError(f"{p / 'weights.npz'}: {k} is {a.dtype} shaped {a.shape}, "
+                                 f"expected {ref.dtype} shaped {ref.shape} for the run's "
+                                 f"encoder {config.encoder!r} and network {config.network!r}")
+        if not np.isfinite(a).all():
+            raise InputFileError(f"{p / 'weights.npz'}: {k} holds non-finite values")
+    return config, dict(z)
+
+
+def neural_policy(run, footprint=None):
+    """The acting policy of a loaded neural run (greedy over the available moves)."""
+    module = agent_module(run.agent)
+    build = module.ppo_policy if run.agent == "ppo" else module.dqn_policy
+    return build(run.scenario, run.config, run.arrays, name=run.label)
+
+
+# -- training into a folder -----------------------------------------------------------------
+
+@dataclass(frozen=True)
+class NeuralStart:
+    """How a neural training into a folder begins (:func:`open_neural_training`)."""
+
+    scenario: Scenario
+    config: object
+    state: object | None = None
+    run_id: str | None = None
+    note: str = ""
+    complete: bool = False
+
+
+def _folder_scenario(folder: RunFolder, info: dict | None) -> Scenario:
+    if info is not None:
+        _check_sha(folder.path, info, "scenario.toml")
+    try:
+        return load_scenario(folder.file("scenario.toml"))
+    except ScenarioError as exc:
+        raise InputFileError(f"{folder.path}: its scenario.toml is invalid: {exc}") from None
+
+
+def open_neural_training(folder: RunFolder, agent: str, *, scenario: Scenario | None = None,
+                         config=None, resume: bool = False, force: bool = False,
+                         episodes: int | None = None) -> NeuralStart:
+    """Decide, and prepare the folder for, how a neural training into ``folder`` begins.
+
+    The caller holds the folder's lock. With ``resume``: the folder's own scenario and
+    configuration (``episodes`` may raise the budget), from its checkpoint or from episode 0.
+    Otherwise ``scenario`` and ``config`` are trained: an unfinished training of the same
+    scenario and configuration is continued from its checkpoint, any other unfinished one
+    started over, a complete one refused unless ``force``.
+    """
+    from dataclasses import replace
+
+    contents = folder.inspect()
+    info = contents.info
+    if info is not None and info.get("agent", "qlearning") != agent and not force and \
+            (resume or contents.complete):
+        raise InputFileError(f"{folder.path}: holds a {info.get('agent', 'qlearning')} run, not "
+                             f"a {agent} one; choose another --out or pass --force")
+    if resume:
+        if not contents.exists or "scenario.toml" not in contents.ours or info is None:
+            raise InputFileError(f"{folder.path}: nothing to resume (no run.json, scenario.toml "
+                                 "or checkpoint.npz); run the same command without --resume "
+                                 "to start the training")
+        scen = _folder_scenario(folder, info)
+        if contents.complete and info.get("status") == "complete":
+            cfg = config_from(agent, info.get("config"), str(folder.file("run.json")))
+            return NeuralStart(scen, cfg, complete=True,
+                               note=f"{folder.path}: training is already complete; nothing "
+                                    "to resume")
+        run_id = info.get("run_id")
+        if contents.has_checkpoint:
+            state, cfg, run_id = _read_checkpoint(folder, agent, scen, run_id)
+            note = ""
+        else:
+            state = None
+            cfg = config_from(agent, info.get("config"), str(folder.file("run.json")))
+            note = (f"{folder.path}: {contents.describe()}; no checkpoint was written yet, so "
+                    "it trains again from episode 0 with its recorded settings")
+        if episodes is not None:
+            if state is not None and episodes < state.episodes_done:
+                raise InputFileError(f"--episodes {episodes:,} is below the "
+                                     f"{state.episodes_done:,} episodes already trained")
+            cfg = replace(cfg, episodes=episodes)
+        folder.clear_strays()
+        return NeuralStart(scen, cfg, state, run_id or _new_run_id(), note)
+    if scenario is None or config is None:
+        raise TypeError("open_neural_training needs scenario and config unless resume is true")
+    config = config.resolved(scenario)
+    if contents.unfinished and not force and contents.has_checkpoint and info is not None \
+            and info.get("agent") == agent:
+        try:
+            scen = _folder_scenario(folder, info)
+            state, base, run_id = _read_checkpoint(folder, agent, scen, info.get("run_id"))
+            if scen == scenario and base == config:
+                folder.clear_strays()
+                return NeuralStart(scenario, config, state, run_id,
+                                   f"{folder.path}: holds {contents.describe()} of the same "
+                                   f"scenario and settings; continuing it from episode "
+                                   f"{state.episodes_done:,} (--force starts over)")
+        except FluxpilotError:
+            pass
+    if contents.unfinished and not force:
+        folder.prepare(force=True)
+        return NeuralStart(scenario, config, note=f"{folder.path}: holds {contents.describe()}; "
+                           "starting it over with the settings given")
+    folder.prepare(force=force)
+    return NeuralStart(scenario, config)
+
+
+def run_neural_training(folder: RunFolder, agent: str, scenario: Scenario, config,
+                        state=None, *, progress: Progress | None = None,
+                        checkpoint_every: int = 100_000, command: str = "",
+                        run_id: str | None = None, stop: StopRequest | None = None):
+    """Train a neural agent into a prepared, locked run folder (as
+    :func:`fluxpilot.experiments.runs.run_training` does for Q-learning).
+
+    SIGINT and SIGTERM only set ``stop``: the training stops after its current iteration,
+    saves the checkpoint, marks run.json "interrupted" and raises the agent's
+    ``TrainingInterrupted``. Returns ``(state, run.json content)``.
+    """
+    module = agent_module(agent)
+    config = config.resolved(scenario)
+    run_id = run_id or _new_run_id()
+    header = dict(started=utc_now(), command=command)
+    if state is not None and state.episodes_done:
+        header["resumed_from"] = state.episodes_done
+
+    def on_progress(done, fields):
+        if progress is not None:
+            progress.update(done, **{"return": f"{fields['return']:.4g}"})
+
+    with stop_on_signals(stop) as stop:
+        folder.clear_strays()
+        _header(folder, agent, scenario, config, status="running", run_id=run_id, extra=header)
+        try:
+            state = module.train(scenario, config, state, progress=on_progress,
+                                 checkpoint=lambda st: _write_checkpoint(folder, agent, st,
+                                                                         config, run_id),
+                                 checkpoint_every=checkpoint_every, stop=stop)
+            if progress is not None:
+                progress.close()
+            arrays = _write_final(folder, agent, state)
+        except module.TrainingInterrupted as exc:
+            if progress is not None:
+                progress.close()
+            _write_checkpoint(folder, agent, exc.state, config, run_id)
+            _header(folder, agent, scenario, config, status="interrupted", run_id=run_id,
+                    extra=dict(header, episodes_done=exc.state.episodes_done,
+                               interrupted=utc_now(), signal=stop.name or "KeyboardInterrupt"))
+            raise
+        except FluxpilotError as exc:
+            if progress is not None:
+                progress.close()
+            _header(folder, agent, scenario, config, status="failed", run_id=run_id,
+                    extra=dict(header, failed=utc_now(), error=str(exc)[:500]))
+            raise
+        eps_s = state.episodes_done / state.wall_time_s if state.wall_time_s > 0 else None
+        info = _header(folder, agent, scenario, config, status="complete", run_id=run_id,
+                       arrays=arrays, extra=dict(
+            header, finished=utc_now(), episodes_done=state.episodes_done,
+            wall_time_s=round(state.wall_time_s, 3),
+            episodes_per_s=None if eps_s is None else round(eps_s, 1),
+            peak_rss_mb=round(peak_rss_mb(), 1), reward_scale=state.extra.get("reward_scale"),
+            greedy_paths=_paths(agent, scenario, config, state)))
+        folder.file("checkpoint.npz").unlink(missing_ok=True)
+    return state, info
+
+
+def _paths(agent: str, scenario: Scenario, config, state) -> dict:
+    """One flight of the trained policy from every named start, at the evaluation flux (seed
+    0; the policy acts on the belief too, so another flight may differ)."""
+    from fluxpilot.env.dynamics import SamplingDynamics
+    from fluxpilot.experiments.evaluation import rollout
+
+    module = agent_module(agent)
+    build = module.ppo_policy if agent == "ppo" else module.dqn_policy
+    policy = build(scenario, config, state.arrays)
+    dyn = SamplingDynamics(scenario, reward=None)
+    flux = scenario.evaluation.flux
+    return {name: [list(c) for c in rollout(policy, dyn, cell, flux=flux,
+                                             rng=np.random.default_rng(0))]
+            for name, cell in scenario.starts.items()}
