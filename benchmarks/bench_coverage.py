@@ -56,7 +56,7 @@ def coverage(policies, flights: int, *, truth: str, rng: np.random.Generator) ->
                 else s.evaluation.flux)
         log = simulate_log(cells, s, footprint, flux=flux, rng=rng)
         log = fieldlog.parse_log(fieldlog.format_log(log), s, name="simulated.csv")
-        res = infer_flux(fieldlog.group_readings(log, s, footprint), s, rng=rng)
+        res = infer_flux(fieldlog.group_readings(log, s), s, rng=rng)
         u = res.ensemble_log_flux
         m, sd = float(u.mean()), float(u.std())
         fit = math.exp(m - Z95 * sd) <= flux <= math.exp(m + Z95 * sd)

@@ -29,7 +29,7 @@ def _observe(cells, flux, seed, scenario=PAPER):
     log = simulate.simulate_log(cells, scenario, build_footprint(scenario), flux=flux, rng=rng)
     # through the CSV text, as in the field
     log = fieldlog.parse_log(fieldlog.format_log(log), scenario, name="sim.csv")
-    return fieldlog.group_readings(log, scenario, build_footprint(scenario))
+    return fieldlog.group_readings(log, scenario)
 
 
 def _with_readings(obs, value):
@@ -221,7 +221,7 @@ def test_coverage_of_the_90_percent_interval_over_200_flights():
         cells = rollout(policy, dyn, start, flux=250.0, rng=rng)
         truth = float(np.exp(rng.normal(PAPER.prior.log_mean, PAPER.prior.log_sd)))
         log = simulate.simulate_log(cells, PAPER, build_footprint(PAPER), flux=truth, rng=rng)
-        obs = fieldlog.group_readings(fieldlog.parse_log(fieldlog.format_log(log), PAPER), PAPER, build_footprint(PAPER))
+        obs = fieldlog.group_readings(fieldlog.parse_log(fieldlog.format_log(log), PAPER), PAPER)
         res = infer.infer_flux(obs, PAPER, rng=rng)
         hits["enkf"] += res.enkf.covers(truth)
         hits["exact"] += res.exact.covers(truth)
@@ -255,7 +255,7 @@ def test_next_step_follows_the_q_table_from_the_logged_state():
     part = fieldlog.group_readings(replace(
         simulate.simulate_log(HOTSPOT[:5], PAPER, build_footprint(PAPER), flux=250.0, rng=0),
         **{f: getattr(simulate.simulate_log(HOTSPOT[:5], PAPER, build_footprint(PAPER), flux=250.0, rng=0), f)[:-4]
-           for f in ("x_m", "y_m", "z_m", "co2_ppm", "time_s")}), PAPER, build_footprint(PAPER))
+           for f in ("x_m", "y_m", "z_m", "co2_ppm", "time_s")}), PAPER)
     st = plans.next_step(policy, part, PAPER, rng=np.random.default_rng(0))
     assert st.observations == 5 and st.readings_missing == 4 and st.action == "-y"
     # the budget used up
@@ -270,3 +270,23 @@ def test_readings_in_a_mole_fraction_get_a_unit_hint():
     res = infer.infer_flux(frac, PAPER, rng=0)
     assert "mole fraction" in res.warnings[0] and "1e6" in res.warnings[0]
     assert not any("mole fraction" in w for w in infer.infer_flux(obs, PAPER, rng=0).warnings)
+
+
+def test_an_unknown_background_is_inferred_with_the_flux():
+    # readings 25 ppm above the scenario's background: known, the flux takes it all; with a
+    # background prior of sd 30 ppm, upwind observations pin the background and the flux
+    # stays right (the exact posterior integrates the background out in closed form)
+    cells = [(0, 9), (0, 8), (1, 9)] * 2 + [(2, 7)] * 10      # 6 upwind, 10 at the hotspot
+    obs = _observe(cells, 250.0, seed=3)
+    shifted = replace(obs, obs_ppm=obs.obs_ppm + 25.0)
+    known = infer.infer_flux(shifted, PAPER, rng=0)
+    unsure = PAPER.replace(weather=replace(PAPER.weather, background_sd_ppm=30.0))
+    free = infer.infer_flux(shifted, unsure, rng=0)
+    assert not known.exact.covers(250.0)
+    for s in (free.exact, free.enkf):
+        assert abs(s.median - 250.0) < 0.35 * abs(known.exact.median - 250.0)
+        assert s.lower - 5.0 < 250.0 < s.upper + 5.0
+    mean, sd = free.background
+    assert abs(mean - 425.0) < 3 * sd and sd < 10.0
+    with pytest.raises(FluxpilotError, match="--sequential"):
+        infer.infer_flux(shifted, unsure, rng=0, sequential=True)

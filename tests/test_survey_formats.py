@@ -5,6 +5,7 @@ import contextlib
 import datetime as dt
 import io
 import json
+import math
 import re
 import struct
 import sys
@@ -61,7 +62,7 @@ GASFLUX_HEADER = "timestamp,latitude,longitude,height_ato,windspeed,winddir,temp
 
 
 def gasflux_text(log, scenario=SITE, *, rotation_deg=0.0, height="height_ato",
-                 wind=(4.0, 320.0)) -> str:
+                 wind=(4.0, 320.0), jitter=True) -> str:
     """``log`` in GasFlux's input layout (its README: timestamp, latitude, longitude,
     height_ato, windspeed, winddir, temperature, pressure, one column per gas in ppm)."""
     lon, lat = local_to_lonlat(log.x_m, log.y_m, scenario.site, rotation_deg=rotation_deg)
@@ -70,7 +71,8 @@ def gasflux_text(log, scenario=SITE, *, rotation_deg=0.0, height="height_ato",
     for r in range(len(log)):
         t = t0 + dt.timedelta(seconds=float(log.time_s[r]))
         rows.append(f"{t.isoformat(sep=' ')},{float(lat[r])!r},{float(lon[r])!r},"
-                    f"{log.z_m[r]:g},{wind[0] + 0.01 * r:.2f},{(wind[1] + r) % 360:.1f},"
+                    f"{log.z_m[r]:g},{wind[0] + 0.01 * r * jitter:.2f},"
+                    f"{(wind[1] + r * jitter) % 360:.1f},"
                     f"12.5,1001.3,1.95,{log.co2_ppm[r]:.4f}")
     return "\n".join(rows) + "\n"
 
@@ -90,7 +92,7 @@ def test_a_gasflux_csv_gives_the_readings_of_our_csv(tmp_path, flight):
     np.testing.assert_allclose(log.wind_direction_deg, (320.0 + np.arange(len(log))) % 360, atol=1e-9)
     # and the same observations as our format
     k = build_footprint(SITE)
-    a, b = fieldlog.group_readings(log, SITE, k), fieldlog.group_readings(flight, SITE, k)
+    a, b = fieldlog.group_readings(log, SITE), fieldlog.group_readings(flight, SITE)
     np.testing.assert_array_equal(a.cell, b.cell)
     np.testing.assert_allclose(a.obs_ppm, b.obs_ppm, atol=1e-4)
 
@@ -291,7 +293,7 @@ def test_a_ulog_gives_the_readings_of_our_csv(tmp_path, flight):
     np.testing.assert_allclose(log.wind_direction_deg, np.degrees(np.arctan2(4, 3)), rtol=1e-6)
     np.testing.assert_array_equal(log.line, np.arange(len(flight)) + GROUND_READINGS + 1)
     k = build_footprint(SITE)
-    a, b = fieldlog.group_readings(log, SITE, k), fieldlog.group_readings(flight, SITE, k)
+    a, b = fieldlog.group_readings(log, SITE), fieldlog.group_readings(flight, SITE)
     np.testing.assert_array_equal(a.cell, b.cell)
     np.testing.assert_allclose(a.obs_ppm, b.obs_ppm, rtol=1e-6)
 
@@ -421,8 +423,12 @@ def test_our_csv_with_wind_round_trips(flight):
 def test_infer_and_next_read_every_format_to_the_same_result(tmp_path, flight, site_toml):
     csv_path = tmp_path / "flight.csv"
     fieldlog.write_log(csv_path, flight)
-    (tmp_path / "gasflux.csv").write_text(gasflux_text(flight))
-    ulg = write_ulog(tmp_path / "flight.ulg", ulog_topics(flight))
+    # the logs carry the wind the flight was simulated under: 4 m/s from 320 degrees, i.e.
+    # a velocity of 4 (cos 140, sin 140) m/s north and east; inference uses the measured wind
+    (tmp_path / "gasflux.csv").write_text(gasflux_text(flight, jitter=False))
+    to = math.radians(140.0)
+    ulg = write_ulog(tmp_path / "flight.ulg",
+                     ulog_topics(flight, wind=(4.0 * math.cos(to), 4.0 * math.sin(to))))
     results = {}
     for path, extra in ((csv_path, []), (tmp_path / "gasflux.csv", []),
                         (ulg, ["--gas-field", "sensor_gas.co2_ppm"])):

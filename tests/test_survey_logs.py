@@ -192,7 +192,7 @@ def test_random_rows_give_a_valid_log_or_a_clean_error(columns, rows):
     assert np.all((log.x_m >= 0) & (log.x_m < 1000) & (log.y_m >= 0) & (log.y_m < 1000))
     assert np.all((log.co2_ppm >= 0) & (log.co2_ppm <= fieldlog.MAX_PPM))
     assert np.all(log.sigma_ppm >= fieldlog.MIN_SIGMA_PPM) and np.all(np.diff(log.time_s) >= 0)
-    obs = fieldlog.group_readings(log, PAPER, build_footprint(PAPER))
+    obs = fieldlog.group_readings(log, PAPER)
     assert obs.readings.sum() == len(log) and np.all(np.isfinite(obs.obs_ppm))
 
 
@@ -200,19 +200,20 @@ def test_random_rows_give_a_valid_log_or_a_clean_error(columns, rows):
 
 def test_twelve_readings_at_a_waypoint_are_one_observation_with_sd_over_sqrt_12():
     log = simulate_log([(2, 7), (3, 7)], PAPER, build_footprint(PAPER), flux=250.0, rng=0)
-    obs = fieldlog.group_readings(log, PAPER, build_footprint(PAPER))
+    obs = fieldlog.group_readings(log, PAPER)
     assert obs.cell.tolist() == [[2, 7], [3, 7]] and obs.readings.tolist() == [12, 12]
     np.testing.assert_allclose(obs.sd_ppm, 30.0 / math.sqrt(12))
     np.testing.assert_allclose(obs.obs_ppm, log.co2_ppm.reshape(2, 12).mean(axis=1))
     k = build_footprint(PAPER).of(0)
-    np.testing.assert_array_equal(obs.footprint, [k[2, 7], k[3, 7]])
+    # the plume at the readings (here the cell centres at the flight altitude): the cells'
+    np.testing.assert_allclose(obs.footprint, [k[2, 7], k[3, 7]], rtol=1e-13)
 
 
 def test_hovering_is_cut_into_observations_and_a_revisit_is_a_new_one():
     log = simulate_log([(2, 7), (2, 7), (2, 8), (2, 7)], PAPER, build_footprint(PAPER), flux=250.0, rng=0)
     short = replace(log, **{f: getattr(log, f)[:-5] for f in ("x_m", "y_m", "z_m", "co2_ppm",
                                                                "time_s")})
-    obs = fieldlog.group_readings(short, PAPER, build_footprint(PAPER))
+    obs = fieldlog.group_readings(short, PAPER)
     assert obs.cell.tolist() == [[2, 7], [2, 7], [2, 8], [2, 7]]
     assert obs.readings.tolist() == [12, 12, 12, 7]
     assert obs.sd_ppm[-1] == pytest.approx(30.0 / math.sqrt(7))
@@ -220,7 +221,7 @@ def test_hovering_is_cut_into_observations_and_a_revisit_is_a_new_one():
 
 def test_sigma_weights_the_mean_by_inverse_variance():
     text = "x_m,y_m,z_m,co2_ppm,sigma_ppm\n250,750,10,600,10\n250,750,10,500,20\n"
-    obs = fieldlog.group_readings(fieldlog.parse_log(text, PAPER), PAPER, build_footprint(PAPER))
+    obs = fieldlog.group_readings(fieldlog.parse_log(text, PAPER), PAPER)
     w = np.array([1 / 100, 1 / 400])
     assert obs.obs_ppm[0] == pytest.approx((600 * w[0] + 500 * w[1]) / w.sum())
     assert obs.sd_ppm[0] == pytest.approx(1 / math.sqrt(w.sum()))
@@ -232,7 +233,7 @@ def test_readme_example_log_is_valid():
     text = section[section.index("```csv\n") + 7:]
     text = text[:text.index("```")]
     log = fieldlog.parse_log(text, PAPER, name="README example")
-    obs = fieldlog.group_readings(log, PAPER, build_footprint(PAPER))
+    obs = fieldlog.group_readings(log, PAPER)
     assert len(log) >= 3 and len(obs) >= 2
 
 
@@ -288,3 +289,36 @@ def test_plan_csv_and_geojson():
     assert "lon" not in plans.format_plan_csv(flight_plan([(0, 9)], PAPER))
     with pytest.raises(ValueError, match="site origin"):
         plans.plan_geojson(flight_plan([(0, 9)], PAPER))
+
+
+def test_an_inlet_lag_puts_each_reading_where_its_air_was_sampled():
+    # the drone flies east at 10 m/s and logs 400 + x / 10; a 3 s lag means the reading
+    # logged at t came from x(t - 3)
+    t = np.arange(0.0, 60.0, 1.0)
+    x = 5.0 + 10.0 * t
+    text = "time,x_m,y_m,z_m,co2_ppm\n" + "".join(
+        f"{ti:g},{xi:g},50,10,{400 + (xi - 30.0) / 10:.6f}\n" for ti, xi in zip(t, x))
+    log = fieldlog.parse_log(text, PAPER)
+    shifted = fieldlog.shift_for_lag(log, 3.0)
+    assert len(shifted) == len(log) - 3
+    np.testing.assert_allclose(shifted.co2_ppm, 400 + shifted.x_m / 10.0)
+    lagged = replace(PAPER, sensor=replace(PAPER.sensor, inlet_lag_s=3.0))
+    assert fieldlog.group_readings(log, lagged).readings.sum() == len(log) - 3
+    with pytest.raises(InputFileError, match="needs the readings' times"):
+        fieldlog.group_readings(fieldlog.parse_log("x_m,y_m,z_m,co2_ppm\n1,1,10,400\n", PAPER),
+                                lagged)
+
+
+def test_footprints_are_taken_where_the_readings_were():
+    # two readings of one observation, one at the cell centre and one 30 m east and 5 m up:
+    # the observation's footprint is the weighted mean of the two readings' plumes
+    from fluxpilot.model.plume import concentration_ppm, flux_to_emission
+    from fluxpilot.model.footprint import plume_parameters
+
+    log = fieldlog.parse_log("x_m,y_m,z_m,co2_ppm,sigma_ppm\n250,750,10,600,10\n"
+                             "280,750,15,610,20\n", PAPER)
+    obs = fieldlog.group_readings(log, PAPER)
+    k = [float(concentration_ppm(flux_to_emission(1.0, 100.0), x, 750.0, z, background_ppm=0.0,
+                                 **plume_parameters(PAPER))) for x, z in ((250, 10), (280, 15))]
+    w = np.array([1 / 100.0, 1 / 400.0])
+    assert obs.footprint[0] == pytest.approx(float(np.dot(w, k) / w.sum()), rel=1e-12)

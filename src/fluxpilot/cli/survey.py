@@ -56,6 +56,27 @@ def _with_site(args, s):
     return s.replace(site=Site(origin_lat_deg=args.origin[0], origin_lon_deg=args.origin[1]))
 
 
+def _nonneg_seconds(text: str) -> float:
+    import argparse
+
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected seconds >= 0, got {text[:40]!r}") from None
+    if not (math.isfinite(v) and 0 <= v <= 600):
+        raise argparse.ArgumentTypeError(f"expected seconds from 0 to 600, got {text[:40]!r}")
+    return v
+
+
+def _with_lag(args, s):
+    """The scenario with ``--lag-s`` as its sensor's inlet lag, when given."""
+    lag = getattr(args, "lag_s", None)
+    if lag is None:
+        return s
+    from dataclasses import replace
+    return s.replace(sensor=replace(s.sensor, inlet_lag_s=lag))
+
+
 def _read_log(args, s):
     """The flight log of ``args.log`` in any format (:func:`fluxpilot.survey.formats.read_flight_log`)."""
     from fluxpilot.survey.formats import load_log_options, read_flight_log
@@ -110,6 +131,8 @@ def _infer_json(args, s, obs, res) -> dict:
     t = res.tonnes_per_year_per_flux
     return {"log": args.log, "scenario": s.name, "readings": res.readings,
             "observations": res.observations, "method": res.method,
+            "background_ppm": (None if res.background is None else
+                               {"mean": res.background[0], "sd": res.background[1]}),
             "source_cell": list(source_cell(s)),
             "cell_area_m2": s.grid.cell_size_m ** 2, "unit": "mg m^-2 s^-1",
             "mass_unit": f"t {s.gas.name} per year", "t_per_year_per_unit_flux": t,
@@ -136,6 +159,10 @@ def _infer_text(args, s, res) -> str:
                          f"{_num(summary.mean * f):>11}   {_num(summary.lower * f)} to "
                          f"{_num(summary.upper * f)}")
             label = ""
+    if res.background is not None:
+        lines.append(f"background, inferred: {res.background[0]:.2f} +- {res.background[1]:.2f} "
+                     f"ppm (prior {s.weather.background_ppm:g} +- "
+                     f"{s.weather.background_sd_ppm:g} ppm)")
     return "\n".join(lines)  # the warnings go to stderr (cmd_infer)
 
 
@@ -143,15 +170,15 @@ def cmd_infer(args) -> int:
     from fluxpilot.cli.main import check_plot, print_json, warn
     from fluxpilot.config.toml import load_scenario
     from fluxpilot.errors import FluxpilotError
-    from fluxpilot.model.footprint import build_footprint
+    from fluxpilot.model.footprint import scenario_footprint
     from fluxpilot.survey.infer import infer_flux
     from fluxpilot.survey.logs import group_readings
 
-    s = _with_site(args, load_scenario(args.scenario))
+    s = _with_lag(args, _with_site(args, load_scenario(args.scenario)))
     check_plot(args)
     log = _read_log(args, s)
-    footprint = build_footprint(s)
-    obs = group_readings(log, s, footprint)
+    footprint = scenario_footprint(s)
+    obs = group_readings(log, s)
     res = infer_flux(obs, s, rng=np.random.default_rng(INFER_SEED), sequential=args.sequential)
     plot_error = None
     if args.plot:  # a figure that cannot be written must not cost the result
@@ -260,8 +287,8 @@ def cmd_next(args) -> int:
     from fluxpilot.survey.plans import next_step
 
     resolved = resolve_policy_arg(args.policy, args.scenario)
-    s = _with_site(args, resolved.scenario)
-    obs = group_readings(_read_log(args, s), s, resolved.footprint)
+    s = _with_lag(args, _with_site(args, resolved.scenario))
+    obs = group_readings(_read_log(args, s), s)
     if len(obs):
         first = (int(obs.cell[0][0]), int(obs.cell[0][1]))
         _warn_off_plume(args, resolved, np.concatenate([obs.cell, policy_path(resolved, first)]),
@@ -402,6 +429,9 @@ def _add_log_options(p) -> None:
                    "scenario's gas, e.g. co2)")
     p.add_argument("--gas-field", metavar="TOPIC.FIELD", default=None,
                    help="ulog: the topic and field of the gas reading in ppm")
+    p.add_argument("--lag-s", type=_nonneg_seconds, default=None, metavar="S",
+                   help="inlet lag: a reading logged at t was sampled where the drone was at "
+                   "t - S (default: the scenario's sensor.inlet_lag_s, 0)")
 
 
 def _add_site_options(p) -> None:

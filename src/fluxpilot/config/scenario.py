@@ -179,7 +179,10 @@ class Weather(Section):
     stability: int = 2
     """Pasquill-Gifford stability class 1-6 (A very unstable ... F very stable), or a list."""
     background_ppm: float = number(400.0, lo=0.0, hi=100_000.0, unit="ppm")
-    """Background concentration (ppm)."""
+    """Background concentration (ppm); with ``background_sd_ppm`` the mean of its prior."""
+    background_sd_ppm: float = number(0.0, lo=0.0, hi=10_000.0, unit="ppm")
+    """Prior sd of the background in field inference (``infer``): 0 takes it as known (the
+    paper); above 0 it is a parameter inferred with the flux, integrated out exactly."""
     temperature_k: float = number(298.15, lo=150.0, hi=350.0, unit="K")
     """Air temperature (K)."""
     pressure_pa: float = number(101325.0, lo=10_000.0, hi=120_000.0, unit="Pa")
@@ -238,6 +241,9 @@ class Sensor(Section):
     """Readings averaged into one observation."""
     sample_interval_s: float = number(10.0, lo=0.001, hi=3600.0, unit="s")
     """Time between readings (s); 10 s is 0.1 Hz."""
+    inlet_lag_s: float = number(0.0, lo=0.0, hi=600.0, unit="s")
+    """Time the air takes from the inlet to the analyser (s): a reading logged at time t was
+    sampled where the drone was at t - lag (field logs with times; 0: none)."""
 
     @property
     def observation_sd_ppm(self) -> float:

@@ -376,8 +376,8 @@ def esmda_sequential(log_flux, obs_ppm, footprint, *, background_ppm: float, obs
 
 def esmda_flight(log_flux, obs_ppm, footprint, *, background_ppm: float, obs_var,
                  iterations: int = 4, alpha: float | None = None,
-                 rng: np.random.Generator, log_bounds: tuple[float, float] | None = None
-                 ) -> Analysis:
+                 rng: np.random.Generator, log_bounds: tuple[float, float] | None = None,
+                 background_sd_ppm: float = 0.0) -> Analysis:
     """Assimilate all observations of each flight together by ES-MDA.
 
     Parameters
@@ -393,6 +393,9 @@ def esmda_flight(log_flux, obs_ppm, footprint, *, background_ppm: float, obs_var
     log_bounds : (float, float), optional
         Clip the log-flux ensemble to this range after every iteration. Field data far
         outside what the prior expects can otherwise drive members to overflow.
+    background_sd_ppm : float
+        Prior sd of an unknown background (ppm): the observation errors then share it,
+        ``Sigma = diag(R) + sb^2 1 1^T``, and every perturbation adds one common draw.
 
     Returns
     -------
@@ -417,9 +420,12 @@ def esmda_flight(log_flux, obs_ppm, footprint, *, background_ppm: float, obs_var
         B = y - y.mean(axis=2, keepdims=True)                          # (F, n, M)
         c_uy = np.einsum("fnm,fm->fn", B, A) / members                 # (F, n)
         c_yy = np.einsum("fnm,fpm->fnp", B, B) / members               # (F, n, n)
-        S = c_yy + alpha * R[:, :, None] * np.eye(c.shape[1])
+        S = c_yy + alpha * (R[:, :, None] * np.eye(c.shape[1]) + background_sd_ppm**2)
         z = rng.standard_normal(y.shape)
         innov = c[:, :, None] + np.sqrt(alpha * R)[:, :, None] * z - y
+        if background_sd_ppm > 0:     # the shared background error, one draw per member
+            z0 = rng.standard_normal((flights, 1, members))
+            innov = innov + math.sqrt(alpha) * background_sd_ppm * z0
         u = u + np.einsum("fn,fnm->fm", c_uy, np.linalg.solve(S, innov))
         if log_bounds is not None:
             u = np.clip(u, *log_bounds)

@@ -14,7 +14,82 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["ExactPosterior", "crps_exact", "exact_posterior", "posterior_grids"]
+__all__ = ["ExactPosterior", "background_posterior", "crps_exact", "exact_posterior",
+           "posterior_grids", "sufficient_statistics"]
+
+
+def sufficient_statistics(obs_ppm, footprint, *, background_ppm: float, obs_var,
+                          background_sd_ppm: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """The two numbers through which a flight's data enter the flux's posterior.
+
+    With independent noise, ``info = sum k_i^2 / R_i`` and ``score = sum k_i (c_i - b) / R_i``.
+    An unknown background ``b ~ N(b0, sb^2)``, integrated out, adds ``sb^2`` to every
+    covariance between observations, ``Sigma = diag(R) + sb^2 1 1^T``; by Sherman-Morrison
+    ``info = k^T Sigma^-1 k`` and ``score = k^T Sigma^-1 (c - b0)`` stay closed-form, so the
+    exact posterior of the flux is as cheap as with a known background.
+
+    Parameters
+    ----------
+    obs_ppm : array_like, shape (n_obs,)
+        Observations (ppm).
+    footprint : array_like, shape (n_obs,) or (n_obs, candidates)
+        Unit footprints (ppm per mg m^-2 s^-1), of one source or of every candidate cell.
+    background_ppm : float
+        The background, or its prior mean ``b0`` (ppm).
+    obs_var : float or array_like, shape (n_obs,)
+        Noise variance of each observation (ppm^2).
+    background_sd_ppm : float
+        Prior sd of the background (ppm); 0: known.
+
+    Returns
+    -------
+    info, score : float or ndarray, shape (candidates,)
+
+    Examples
+    --------
+    A background uncertain by 20 ppm removes most of what two equally placed observations
+    tell: their common level could be the background (known: info 0.00667):
+
+    >>> info, score = sufficient_statistics([420.0, 420.0], [0.5, 0.5], background_ppm=400.0,
+    ...                                     obs_var=75.0, background_sd_ppm=20.0)
+    >>> round(float(info), 5), round(float(score), 3)
+    (0.00057, 0.023)
+    """
+    c = np.atleast_1d(np.asarray(obs_ppm, dtype=float))
+    k = np.asarray(footprint, dtype=float)
+    k = k.reshape(c.size, -1) if k.ndim else np.full((c.size, 1), float(k))
+    d = 1.0 / np.broadcast_to(np.asarray(obs_var, dtype=float), c.shape)[:, None]
+    e = (c - float(background_ppm))[:, None]
+    info = np.sum(d * k * k, axis=0)
+    score = np.sum(d * k * e, axis=0)
+    sb = float(background_sd_ppm)
+    if sb > 0:
+        a = np.sum(d * k, axis=0)
+        denom = 1.0 / sb**2 + float(np.sum(d))
+        info = info - a * a / denom
+        score = score - a * float(np.sum(d * e)) / denom
+    if np.ndim(footprint) <= 1:
+        return float(info[0]), float(score[0])
+    return info, score
+
+
+def background_posterior(obs_ppm, footprint, *, background_ppm: float, obs_var,
+                         background_sd_ppm: float, flux_mean: float, flux_var: float
+                         ) -> tuple[float, float]:
+    """Posterior mean and sd of an unknown background (ppm) given the flux's posterior moments.
+
+    Given the flux ``phi``, ``b`` is Gaussian with precision ``1/sb^2 + sum 1/R_i`` and mean
+    ``(b0/sb^2 + sum (c_i - k_i phi)/R_i) / precision``; its mean and variance over the
+    flux's posterior follow from the flux's mean and variance.
+    """
+    c = np.atleast_1d(np.asarray(obs_ppm, dtype=float))
+    k = np.broadcast_to(np.asarray(footprint, dtype=float), c.shape)
+    d = 1.0 / np.broadcast_to(np.asarray(obs_var, dtype=float), c.shape)
+    sb = float(background_sd_ppm)
+    prec = 1.0 / sb**2 + float(np.sum(d))
+    a = float(np.sum(d * k)) / prec
+    mean = (background_ppm / sb**2 + float(np.sum(d * c))) / prec - a * flux_mean
+    return mean, math.sqrt(1.0 / prec + a * a * flux_var)
 
 
 @dataclass(frozen=True)
@@ -82,7 +157,8 @@ def _log_posterior(u, info, score, mu0, s0):
 
 
 def exact_posterior(obs_ppm, footprint, *, background_ppm: float, obs_var, prior_median: float,
-                    prior_geometric_sd: float, points: int = 4001) -> ExactPosterior:
+                    prior_geometric_sd: float, points: int = 4001,
+                    background_sd_ppm: float = 0.0) -> ExactPosterior:
     """Exact Bayesian posterior of one flight's flux by quadrature.
 
     Prior ln(flux) ~ N(ln median, ln(gsd)^2); likelihood of independent Gaussian observations
@@ -114,8 +190,8 @@ def exact_posterior(obs_ppm, footprint, *, background_ppm: float, obs_var, prior
     R = np.broadcast_to(np.asarray(obs_var, dtype=float), c.shape)
     mu0 = math.log(prior_median)
     s0 = math.log(prior_geometric_sd)
-    info = float(np.sum(k * k / R))
-    score = float(np.sum(k * (c - background_ppm) / R))
+    info, score = sufficient_statistics(c, k, background_ppm=background_ppm, obs_var=R,
+                                        background_sd_ppm=background_sd_ppm)
     lo, hi = mu0 - 12 * s0, mu0 + 12 * s0
     if info > 0 and score > 0:  # data far from the prior: cover the likelihood's peak too
         u_mle = math.log(score / info)

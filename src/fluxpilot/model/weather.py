@@ -25,7 +25,8 @@ from fluxpilot.config.scenario import Grid, Scenario, Weather
 from fluxpilot.model.dispersion import STABILITY_CLASSES
 from fluxpilot.model.plume import GAS_CONSTANT
 
-__all__ = ["WeatherDraw", "draw_weather", "drift_direction", "footprints_at", "offset_kernels",
+__all__ = ["WeatherDraw", "draw_weather", "drift_direction", "footprints_at",
+           "footprints_at_points", "offset_kernels",
            "scenario_kernels"]
 
 
@@ -204,6 +205,52 @@ def offset_kernels(grid: Grid, draw: WeatherDraw, *, source_z_m: float, weather:
              ppm_per_gm3, np.ascontiguousarray(draw.wind_speed_m_s, dtype=float),
              np.ascontiguousarray(draw.wind_direction_deg, dtype=float),
              np.ascontiguousarray(draw.stability, dtype=np.int64), _EDGES, _A, _B, _CD, out)
+    return out
+
+
+@njit(parallel=True, cache=True)
+def _points(x, y, z, sx, sy, zs, q, ppm_per_gm3, speed, direction, stability, edges, a, b, cd,
+            out):
+    n, C = out.shape
+    for r in prange(n):
+        cls = stability[r] - 1
+        for c in range(C):
+            out[r, c] = q * ppm_per_gm3 * _unit_g_m3(x[r] - sx[c], y[r] - sy[c], z[r], zs,
+                                                     speed[r], direction[r], cls, edges, a,
+                                                     b, cd)
+
+
+def footprints_at_points(x_m, y_m, z_m, sources_m, draw: WeatherDraw, *, cell_size_m: float,
+                         source_z_m: float, weather: Weather, molar_mass: float) -> np.ndarray:
+    """Footprints of sources at given positions, seen at receptor points, each point under its
+    own weather (a reading and the wind measured with it).
+
+    Parameters
+    ----------
+    x_m, y_m, z_m : array_like, shape (points,)
+        Receptor positions (m; z above ground).
+    sources_m : array_like, shape (sources, 2)
+        Source positions (m).
+    draw : WeatherDraw
+        The weather at each point (``len(draw) == points``).
+    cell_size_m : float
+        The cell a source's flux is spread over (m).
+
+    Returns
+    -------
+    ndarray, shape (points, sources)
+        ppm above background per mg m^-2 s^-1 of each source's flux.
+    """
+    x = np.ascontiguousarray(x_m, dtype=float)
+    src = np.asarray(sources_m, dtype=float).reshape(-1, 2)
+    out = np.empty((x.size, len(src)))
+    ppm_per_gm3 = GAS_CONSTANT * weather.temperature_k / weather.pressure_pa / molar_mass * 1e6
+    _points(x, np.ascontiguousarray(y_m, dtype=float), np.ascontiguousarray(z_m, dtype=float),
+            np.ascontiguousarray(src[:, 0]), np.ascontiguousarray(src[:, 1]), float(source_z_m),
+            cell_size_m ** 2 * 1e-3, ppm_per_gm3,
+            np.ascontiguousarray(draw.wind_speed_m_s, dtype=float),
+            np.ascontiguousarray(draw.wind_direction_deg, dtype=float),
+            np.ascontiguousarray(draw.stability, dtype=np.int64), _EDGES, _A, _B, _CD, out)
     return out
 
 

@@ -56,7 +56,8 @@ import numpy as np
 from fluxpilot.config.scenario import Scenario
 from fluxpilot.errors import FluxpilotError, ScenarioError
 from fluxpilot.inference.esmda import esmda_flight, esmda_sequential, prior_log_ensemble
-from fluxpilot.inference.exact import ExactPosterior, exact_posterior
+from fluxpilot.inference.exact import (ExactPosterior, background_posterior, exact_posterior,
+                                       sufficient_statistics)
 from fluxpilot.survey.logs import Observations
 
 __all__ = ["MAX_ENSEMBLE_OBSERVATIONS", "SECONDS_PER_YEAR", "FluxSummary", "Inference",
@@ -172,6 +173,9 @@ class Inference:
     chi_square: float = math.nan
     method: str = "whole-flight"
     """ES-MDA scheme: ``"whole-flight"`` (all observations at once) or ``"sequential"``."""
+    background: tuple[float, float] | None = None
+    """Posterior mean and sd of the background (ppm), when it was inferred
+    (``weather.background_sd_ppm > 0``)."""
 
 
 def _prior_range(scenario: Scenario) -> tuple[float, float]:
@@ -181,13 +185,12 @@ def _prior_range(scenario: Scenario) -> tuple[float, float]:
     return p.log_mean - _LOG_RANGE_SD * p.log_sd, p.log_mean + _LOG_RANGE_SD * p.log_sd
 
 
-def _compressed(c, k, R, b):
+def _compressed(c, k, R, b, sb: float = 0.0):
     """One observation carrying all the information of ``c``, ``k``, ``R`` (module notes)."""
-    info = float(np.sum(k * k / R))
+    info, score = sufficient_statistics(c, k, background_ppm=b, obs_var=R, background_sd_ppm=sb)
     if not info > 0:   # no observation sees the plume: nothing to assimilate
         return np.array([b]), np.array([0.0]), np.array([1.0])
-    phi_hat = float(np.sum(k * (c - b) / R)) / info
-    return np.array([b + phi_hat]), np.array([1.0]), np.array([1.0 / info])
+    return np.array([b + score / info]), np.array([1.0]), np.array([1.0 / info])
 
 
 def _whole_flight_esmda(u, c, k, R, s: Scenario, rng, bounds):
@@ -196,14 +199,16 @@ def _whole_flight_esmda(u, c, k, R, s: Scenario, rng, bounds):
     predicting concentrations some 1e8 times the noise)."""
     kw = dict(background_ppm=s.weather.background_ppm, iterations=s.assimilation.iterations,
               alpha=s.assimilation.alpha, rng=rng, log_bounds=bounds)
+    sb = s.weather.background_sd_ppm
     if c.size <= MAX_ENSEMBLE_OBSERVATIONS:
         try:
-            a = esmda_flight(u, c[None, :], k[None, :], obs_var=R[None, :], **kw)
+            a = esmda_flight(u, c[None, :], k[None, :], obs_var=R[None, :],
+                             background_sd_ppm=sb, **kw)
             if np.all(np.isfinite(a.log_flux)):
                 return a
         except np.linalg.LinAlgError:
             pass
-    c1, k1, R1 = _compressed(c, k, R, s.weather.background_ppm)
+    c1, k1, R1 = _compressed(c, k, R, s.weather.background_ppm, sb)
     return esmda_flight(u, c1[None, :], k1[None, :], obs_var=R1[None, :], **kw)
 
 
@@ -244,7 +249,7 @@ def infer_flux(obs: Observations, scenario: Scenario, *,
     >>> from fluxpilot.survey.simulate import simulate_log
     >>> k = build_footprint(PAPER)
     >>> log = simulate_log([(2, 7)] * 12, PAPER, k, flux=250.0, rng=3)
-    >>> res = infer_flux(group_readings(log, PAPER, k), PAPER, rng=4)
+    >>> res = infer_flux(group_readings(log, PAPER), PAPER, rng=4)
     >>> res.observations, res.crossed_plume, res.constrained
     (12, True, True)
     >>> res.exact.covers(250.0) and res.enkf.covers(250.0)
@@ -261,10 +266,17 @@ def infer_flux(obs: Observations, scenario: Scenario, *,
     k = np.asarray(obs.footprint, dtype=float)
     R = np.asarray(obs.sd_ppm, dtype=float) ** 2
 
+    sb = s.weather.background_sd_ppm
+    if sequential and sb > 0:
+        raise FluxpilotError("--sequential assimilates the observations as independent ones, "
+                             "and an unknown background (weather.background_sd_ppm = "
+                             f"{sb:g}) ties them together: leave out --sequential (the "
+                             "whole-flight update takes the shared background into account) or "
+                             "set weather.background_sd_ppm = 0")
     # -- exact posterior by quadrature
     try:
         post = exact_posterior(c, k, background_ppm=b, obs_var=R, prior_median=p.median,
-                               prior_geometric_sd=p.geometric_sd)
+                               prior_geometric_sd=p.geometric_sd, background_sd_ppm=sb)
         q05, q50, q95 = (float(v) for v in post.quantile([0.05, 0.5, 0.95]))
         ok = math.isfinite(post.mean) and 0 < q05 <= q50 <= q95 < math.inf
     except (IndexError, ValueError, ZeroDivisionError, FloatingPointError):
@@ -342,12 +354,22 @@ def infer_flux(obs: Observations, scenario: Scenario, *,
         warnings.append(f"the readings were taken about {dz:.3g} m away from the scenario's "
                         f"flight altitude of {alt:g} m (grid.altitude_m), where the footprints "
                         "are computed")
+    background = None
+    if sb > 0:
+        phi = post.flux
+        w = post.density / phi * np.gradient(phi)           # mass per node, in flux
+        w /= w.sum()
+        m1 = float(np.sum(w * phi))
+        background = background_posterior(c, k, background_ppm=b, obs_var=R,
+                                          background_sd_ppm=sb, flux_mean=m1,
+                                          flux_var=float(np.sum(w * phi**2)) - m1 * m1)
     res = Inference(enkf=enkf, exact=exact, prior=prior, observations=n,
                     readings=int(np.sum(obs.readings)), crossed_plume=crossed,
                     constrained=constrained, model_fits=fits, warnings=tuple(warnings),
                     tonnes_per_year_per_flux=float(flux_to_tonnes_per_year(1.0, s)),
                     ensemble_log_flux=ens, posterior=post, chi_square=chi2,
-                    method="sequential" if sequential else "whole-flight")
+                    method="sequential" if sequential else "whole-flight",
+                    background=background)
     if not (enkf._finite() and exact._finite() and np.all(np.isfinite(ens))):
         raise FluxpilotError("the posterior could not be computed in floating point for these "
                              f"readings (ES-MDA {enkf}, exact {exact}); check the scenario")

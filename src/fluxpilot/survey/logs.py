@@ -74,7 +74,6 @@ import numpy as np
 from fluxpilot.config.scenario import Scenario
 from fluxpilot.errors import InputFileError
 from fluxpilot.files import write_text
-from fluxpilot.model.footprint import Footprint
 from fluxpilot.model.grid import cell_of
 from fluxpilot.survey.geo import lonlat_to_local
 
@@ -493,19 +492,20 @@ def _decode(raw: bytes, shown: str) -> str:
     return text
 
 
-def group_readings(log: FlightLog, scenario: Scenario, footprint: Footprint | None
-                   ) -> Observations:
+def group_readings(log: FlightLog, scenario: Scenario) -> Observations:
     """Average the readings of each waypoint visit into observations (module notes).
 
     Consecutive readings in the same grid cell form a visit, cut into observations of at
     most ``scenario.sensor.samples_per_observation`` readings. Weights are ``1 / sigma^2``
     (equal without ``sigma_ppm``).
 
-    The footprints: with ``footprint`` (the paper's world, and a log without wind) the unit
-    footprint of each observation's cell; otherwise each observation's own, under the wind
-    its readings measured (mean speed, circular mean direction) or the scenario's steady
-    wind, with the scenario's stability class, for the known source or for every candidate
-    cell of an unknown one (``footprints``).
+    Footprints are taken where the readings were: each reading's unit footprint is the plume
+    at its own position and height, under the wind it measured (or the scenario's steady
+    wind) with the scenario's stability class, and an observation's footprint is the same
+    weighted mean of its readings' as its concentration is of theirs (so ``c = b + k phi +
+    e`` holds for the mean exactly). For a known source that is one column; for an unknown
+    one every candidate cell's (``footprints``). A simulated log, read at cell centres and
+    the flight altitude, gets the cells' footprints.
 
     Returns
     -------
@@ -524,11 +524,11 @@ def group_readings(log: FlightLog, scenario: Scenario, footprint: Footprint | No
     >>> from fluxpilot.config.scenario import PAPER
     >>> log = parse_log("x_m,y_m,z_m,co2_ppm\\n" + "250,750,10,600\\n" * 12 +
     ...                 "350,750,10,410\\n", PAPER)
-    >>> from fluxpilot.model.footprint import build_footprint
-    >>> obs = group_readings(log, PAPER, build_footprint(PAPER))
+    >>> obs = group_readings(log, PAPER)
     >>> obs.cell.tolist(), obs.readings.tolist(), [round(float(s), 3) for s in obs.sd_ppm]
     ([[2, 7], [3, 7]], [12, 1], [8.66, 30.0])
     """
+    log = shift_for_lag(log, scenario.sensor.inlet_lag_s)
     g = scenario.grid
     n = len(log)
     ci, cj = cell_of(log.x_m, log.y_m, cell_size_m=g.cell_size_m, nx=g.nx, ny=g.ny)
@@ -557,13 +557,11 @@ def group_readings(log: FlightLog, scenario: Scenario, footprint: Footprint | No
         direction = np.degrees(np.arctan2(np.bincount(obs, weights=np.sin(rad), minlength=m),
                                           np.bincount(obs, weights=np.cos(rad), minlength=m)))
         direction %= 360.0
-    footprints = None
-    if footprint is not None and speed is None:
-        k = footprint.at(cell[:, 0], cell[:, 1])
-    else:
-        kk = _observation_footprints(cell, speed, direction, scenario, log.name)
-        k = kk[:, 0]
-        footprints = kk if not scenario.source.known else None
+    kr = _reading_footprints(log, scenario)                 # (readings, sources)
+    kk = np.stack([np.bincount(obs, weights=w * kr[:, j], minlength=m)
+                   for j in range(kr.shape[1])], axis=1) / sw[:, None]
+    k = kk[:, 0]
+    footprints = None if scenario.source.known else kk
     return Observations(
         cell=cell,
         obs_ppm=np.bincount(obs, weights=w * log.co2_ppm, minlength=m) / sw,
@@ -577,18 +575,59 @@ def group_readings(log: FlightLog, scenario: Scenario, footprint: Footprint | No
     )
 
 
-def _observation_footprints(cell, speed, direction, scenario: Scenario, name: str):
-    """(observations, candidates) footprints under each observation's wind (see above)."""
-    from fluxpilot.config.distributions import Distribution
-    from fluxpilot.model.weather import WeatherDraw, footprints_at, scenario_kernels
+def shift_for_lag(log: FlightLog, lag_s: float) -> FlightLog:
+    """The log with each reading placed where the drone was ``lag_s`` seconds before it was
+    logged (the inlet's delay): positions (and wind) interpolated linearly in time at
+    ``t - lag``; readings whose ``t - lag`` falls before the first position are dropped.
 
-    w = scenario.weather
-    n = len(cell)
+    Raises
+    ------
+    InputFileError
+        A lag for a log without times, or one longer than the whole log.
+
+    Examples
+    --------
+    >>> log = FlightLog(np.array([0.0, 10.0, 20.0]), np.zeros(3), np.full(3, 10.0),
+    ...                 np.array([400.0, 410.0, 420.0]), time_s=np.array([0.0, 10.0, 20.0]))
+    >>> shift_for_lag(log, 5.0).x_m.tolist()     # the readings at 10 and 20 s, sampled at 5, 15
+    [5.0, 15.0]
+    """
+    if not lag_s:
+        return log
+    if log.time_s is None:
+        raise InputFileError(f"{log.name}: an inlet lag of {lag_s:g} s needs the readings' "
+                             "times: the log has no time column")
+    t = np.asarray(log.time_s, dtype=float)
+    keep = t - lag_s >= t[0]
+    if not keep.any():
+        raise InputFileError(f"{log.name}: the inlet lag of {lag_s:g} s is longer than the "
+                             f"whole log ({t[-1] - t[0]:g} s)")
+    ts = t[keep] - lag_s
+
+    def at(v):
+        return None if v is None else np.interp(ts, t, np.asarray(v, dtype=float))
+
+    sel = {name: (None if getattr(log, name) is None else np.asarray(getattr(log, name))[keep])
+           for name in ("co2_ppm", "time_s", "sigma_ppm", "line")}
+    direction = None
+    if log.wind_direction_deg is not None:   # interpolate the direction on the circle
+        rad = np.radians(log.wind_direction_deg)
+        direction = np.degrees(np.arctan2(at(np.sin(rad)), at(np.cos(rad)))) % 360.0
+    return FlightLog(at(log.x_m), at(log.y_m), at(log.z_m), sel["co2_ppm"], sel["time_s"],
+                     sel["sigma_ppm"], sel["line"], log.name, at(log.wind_speed_m_s), direction)
+
+
+def _reading_footprints(log: FlightLog, scenario: Scenario) -> np.ndarray:
+    """(readings, sources) unit footprints at each reading's position under its wind."""
+    from fluxpilot.config.distributions import Distribution
+    from fluxpilot.model.weather import WeatherDraw, footprints_at_points
+
+    w, name, n = scenario.weather, log.name, len(log)
     if isinstance(w.stability, Distribution):
         raise InputFileError(f"{name}: the scenario's stability varies between flights "
                              f"({w.stability.params}); a log carries no stability class: give "
                              "weather.stability one class for this flight")
-    if speed is None:
+    if log.wind_speed_m_s is None:
         if isinstance(w.wind_speed_m_s, Distribution) or isinstance(w.wind_direction_deg,
                                                                     Distribution):
             raise InputFileError(f"{name}: the scenario's wind varies between flights and the "
@@ -596,10 +635,19 @@ def _observation_footprints(cell, speed, direction, scenario: Scenario, name: st
                                  "wind_direction_deg, or give the scenario the flight's wind")
         speed = np.full(n, float(w.wind_speed_m_s))
         direction = np.full(n, float(w.wind_direction_deg))
-    draw = WeatherDraw(np.maximum(speed, 0.1), direction, np.full(n, int(w.stability)))
-    kernels = scenario_kernels(scenario, draw)             # one kernel per observation
-    cand = np.array(scenario.candidate_cells, dtype=np.int64).reshape(-1, 2)
-    return footprints_at(kernels, cell[:, 0], cell[:, 1], cand)
+    else:
+        # a calm reading still needs a wind for the plume; 0.1 m/s is the scenario's floor
+        speed = np.maximum(np.asarray(log.wind_speed_m_s, dtype=float), 0.1)
+        direction = np.asarray(log.wind_direction_deg, dtype=float) % 360.0
+    src, c = scenario.source, scenario.grid.cell_size_m
+    if src.known and src.cells is None:
+        sources = np.array([[src.x_m, src.y_m]])
+    else:
+        sources = (np.array(scenario.candidate_cells, dtype=float).reshape(-1, 2) + 0.5) * c
+    draw = WeatherDraw(speed, direction, np.full(n, int(w.stability), dtype=np.int64))
+    return footprints_at_points(log.x_m, log.y_m, log.z_m, sources, draw, cell_size_m=c,
+                                source_z_m=src.z_m, weather=w,
+                                molar_mass=scenario.gas.molar_mass_g_mol)
 
 
 def format_log(log: FlightLog) -> str:

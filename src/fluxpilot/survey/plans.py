@@ -243,7 +243,7 @@ def next_step(policy: Policy, obs: Observations, scenario: Scenario, *,
     >>> from fluxpilot.survey.simulate import simulate_log
     >>> k = build_footprint(PAPER)
     >>> policy = QTablePolicy(new_q_table(10, 10, 16))   # all zero: ties go to +x
-    >>> obs = group_readings(simulate_log([(0, 9)], PAPER, k, flux=100.0, rng=0), PAPER, k)
+    >>> obs = group_readings(simulate_log([(0, 9)], PAPER, k, flux=100.0, rng=0), PAPER)
     >>> st = next_step(policy, obs, PAPER, rng=np.random.default_rng(0))
     >>> st.observations, st.action, st.next_cell, st.transit_s, st.hover_s
     (1, '+x', (1, 9), 20.0, 120.0)
