@@ -260,6 +260,14 @@ def cmd_train(args) -> int:
     from fluxpilot.experiments.runs import RunFolder, open_training, run_training
     from fluxpilot.experiments.signals import StopRequest, stop_on_signals
 
+    if args.agent in ("ppo", "dqn"):
+        from fluxpilot.cli.neural import cmd_train_neural
+        return cmd_train_neural(args)
+    from fluxpilot.cli.neural import NEURAL_FLAGS
+    for flag in NEURAL_FLAGS:
+        if getattr(args, flag, None) is not None:
+            raise FluxpilotError(f"--{flag.replace('_', '-')} is a flag of the neural agents; "
+                                 "give --agent ppo or dqn")
     if args.resume and args.force:
         raise FluxpilotError("--resume and --force exclude each other")
     if args.reward is not None:
@@ -438,6 +446,9 @@ def cmd_reproduce(args) -> int:
     from fluxpilot.experiments.vanhove2023 import (ReproduceSettings, ReproductionStopped,
                                                    reproduce)
 
+    if args.study == "survey":
+        from fluxpilot.cli.neural import cmd_reproduce_survey
+        return cmd_reproduce_survey(args)
     if args.out == "-":
         raise FluxpilotError("--out -: a report folder cannot go to standard output; give a "
                              "folder path")
@@ -497,9 +508,10 @@ def build_parser() -> argparse.ArgumentParser:
     from fluxpilot.agents import POLICIES
     from fluxpilot.agents.qlearning import DEFAULT_FINAL_EPSILON
     from fluxpilot.env.rewards import REWARDS
-    p = sub.add_parser("train", help="learn a flight path by tabular Q-learning",
-                       description="Train a Q-table on synthetic flights; writes a run folder "
-                       "(scenario.toml, run.json, q_table.npz, learning_curve.npz).")
+    p = sub.add_parser("train", help="learn a flight policy (tabular Q-learning; PPO or DQN)",
+                       description="Train a Q-table (or, with --agent ppo|dqn, a neural "
+                       "policy) on synthetic flights; writes a run folder (scenario.toml, "
+                       "run.json, q_table.npz or weights.npz, learning_curve.npz).")
     p.add_argument("--reward", choices=list(REWARDS), default=None, help="reward by name")
     _add_scenario(p)
     p.add_argument("--episodes", type=_positive_int, default=None,
@@ -520,6 +532,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress output")
     p.add_argument("--json", action="store_true",
                    help="print the result (run folder, episodes, timings, greedy paths) as JSON")
+    from fluxpilot.cli.neural import add_train_flags
+    add_train_flags(p)
 
     policy_help = ("a run folder written by `fluxpilot train`, path:FILE (a plan or cells "
                    "x,y;x,y;...), or a baseline: " + ", ".join(POLICIES))
@@ -572,6 +586,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress output")
     p.add_argument("--json", action="store_true",
                    help="print the table (every policy and start) as JSON")
+    p.add_argument("--study", choices=("paper", "survey"), default="paper",
+                   help="paper: van Hove et al. (2023), the default; survey: the neural agents "
+                   "(PPO, DQN; need PyTorch) against infotaxis and the baselines on the survey "
+                   "scenario (report in ./survey-study unless --out)")
     for name in COMMAND_MODULES:
         importlib.import_module(name).add_commands(sub, command)
     for p in sub.choices.values():  # every command: warnings can fail it

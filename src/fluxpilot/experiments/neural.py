@@ -38,7 +38,8 @@ from fluxpilot.experiments.runs import (RUN_FORMAT, RunFolder, _check_sha, _new_
 from fluxpilot.experiments.signals import StopRequest, stop_on_signals
 from fluxpilot.files import load_npz, sha256_file, write_json, write_npz, write_text
 
-__all__ = ["NEURAL_AGENTS", "NeuralStart", "agent_module", "config_from", "load_neural",
+__all__ = ["DEFAULT_EPISODES", "NEURAL_AGENTS", "NeuralStart", "agent_module", "config_from",
+           "default_episodes", "load_neural",
            "neural_policy", "open_neural_training", "run_neural_training"]
 
 NEURAL_AGENTS = ("ppo", "dqn")
@@ -379,3 +380,14 @@ def _paths(agent: str, scenario: Scenario, config, state) -> dict:
     return {name: [list(c) for c in rollout(policy, dyn, cell, flux=flux,
                                              rng=np.random.default_rng(0))]
             for name, cell in scenario.starts.items()}
+
+
+DEFAULT_EPISODES = {("ppo", "paper"): 300_000, ("ppo", "survey"): 400_000,
+                    ("dqn", "paper"): 300_000, ("dqn", "survey"): 200_000}
+"""Training budgets of ``fluxpilot train`` by agent and world (paper's, or a survey), chosen
+by measurement (README, Neural policies)."""
+
+
+def default_episodes(agent: str, scenario: Scenario) -> int:
+    """The default budget of ``agent`` on ``scenario`` (:data:`DEFAULT_EPISODES`)."""
+    return DEFAULT_EPISODES[(agent, "paper" if scenario.paper_world else "survey")]

@@ -1,0 +1,209 @@
+"""The neural agents on the command line: ``train --agent ppo|dqn`` and ``reproduce --study survey``.
+
+:func:`add_train_flags` adds the neural agents' flags to ``train``; :mod:`fluxpilot.cli.main`
+hands a ``train`` with ``--agent ppo`` or ``dqn`` to :func:`cmd_train_neural` and a
+``reproduce --study survey`` to :func:`cmd_reproduce_survey`. PyTorch is imported only
+here, when one of them runs; without it they end with the line that says how to install it
+(exit status 2).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from fluxpilot.cli.argtypes import positive_float as _positive_float
+from fluxpilot.cli.argtypes import positive_int as _positive_int
+from fluxpilot.errors import FluxpilotError
+
+__all__ = ["NEURAL_FLAGS", "add_train_flags", "cmd_reproduce_survey", "cmd_train_neural"]
+
+NEURAL_FLAGS = {"encoder": "encoder", "network": "network", "hidden": "hidden",
+                "flights": "flights", "learning_rate": "learning_rate", "threads": "threads",
+                "reward_form": "reward_form"}
+"""Flags of ``train`` that only the neural agents take, by their configuration field."""
+
+
+def _hidden(text: str) -> tuple[int, ...]:
+    try:
+        widths = tuple(int(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected layer widths like 64,64, got {text!r}"
+                                         ) from None
+    if not widths or min(widths) < 1 or max(widths) > 4096 or len(widths) > 8:
+        raise argparse.ArgumentTypeError(f"expected 1-8 widths of 1-4096, got {text!r}")
+    return widths
+
+
+def add_train_flags(p: argparse.ArgumentParser) -> None:
+    """The ``--agent`` choice and the neural agents' flags of ``train``."""
+    p.add_argument("--agent", choices=("qlearning", "ppo", "dqn"), default=None,
+                   help="learner: qlearning (tabular, the default), ppo or dqn (neural "
+                   "networks; need PyTorch: pip install 'fluxpilot[deep]')")
+    g = p.add_argument_group("neural agents (--agent ppo or dqn)")
+    g.add_argument("--encoder", default=None,
+                   help="observation encoder: paper, paper-scaled, survey, survey-centred, "
+                   "survey-plume, or parts joined with '+' (cell, cell-scaled, time, "
+                   "time-scaled, weather, flux, map, map-centred, concentration, "
+                   "concentration-centred); default paper in the paper's world, survey in a "
+                   "survey")
+    g.add_argument("--network", choices=("mlp", "cnn"), default=None,
+                   help="network body (default mlp)")
+    g.add_argument("--hidden", type=_hidden, default=None, metavar="W,W",
+                   help="hidden layer widths (default 64,64)")
+    g.add_argument("--flights", type=_positive_int, default=None,
+                   help="flights flown together per iteration (default 4096 for ppo, 1024 "
+                   "for dqn)")
+    g.add_argument("--learning-rate", type=_positive_float, default=None,
+                   help="Adam step size (default 0.003 for ppo, 0.001 for dqn)")
+    g.add_argument("--threads", type=_positive_int, default=None,
+                   help="torch CPU threads (default 1: fastest for these small networks)")
+    g.add_argument("--reward-form", choices=("sum", "final"), default=None,
+                   help="sum: every observation's reward counts (the paper, default); final: "
+                   "only the last belief's score, given as step differences")
+
+
+def _given(args) -> dict:
+    out = {field: getattr(args, flag) for flag, field in NEURAL_FLAGS.items()
+           if getattr(args, flag, None) is not None}
+    for key in ("reward", "episodes", "seed"):
+        if getattr(args, key, None) is not None:
+            out[key] = getattr(args, key)
+    return out
+
+
+def _check_resume(given: dict, base) -> None:
+    for key, value in given.items():
+        if key != "episodes" and getattr(base, key) != value:
+            raise FluxpilotError(f"--{key.replace('_', '-')} {value} differs from the run being "
+                                 f"resumed ({getattr(base, key)}); leave it out to resume")
+
+
+def cmd_train_neural(args) -> int:
+    """``fluxpilot train --agent ppo|dqn``: train into a run folder (as Q-learning does)."""
+    from fluxpilot.cli.main import print_json
+    from fluxpilot.config.toml import load_scenario
+    from fluxpilot.env.rewards import get_reward
+    from fluxpilot.experiments.neural import (agent_module, default_episodes,
+                                              open_neural_training, run_neural_training)
+    from fluxpilot.experiments.progress import Progress, format_duration
+    from fluxpilot.experiments.runs import RunFolder
+    from fluxpilot.experiments.signals import StopRequest, stop_on_signals
+
+    agent = args.agent
+    for flag in ("batch", "epsilon_decay"):
+        if getattr(args, flag, None) is not None:
+            raise FluxpilotError(f"--{flag.replace('_', '-')} is a qlearning flag; --agent "
+                                 f"{agent} takes --flights and --learning-rate instead")
+    if args.resume and args.force:
+        raise FluxpilotError("--resume and --force exclude each other")
+    if args.reward is not None:
+        get_reward(args.reward)
+    if args.out is None:
+        if args.resume:
+            raise FluxpilotError("--resume needs --out RUN_FOLDER")
+        if args.reward is None:
+            raise FluxpilotError("--reward is required")
+        args.out = f"runs/{agent}-{args.reward}-seed{0 if args.seed is None else args.seed}"
+    if args.out == "-":
+        raise FluxpilotError("--out -: a run folder cannot go to standard output; give a "
+                             "folder path")
+    if args.resume and args.scenario is not None:
+        raise FluxpilotError("--scenario cannot change on --resume; the run's own "
+                             "scenario.toml is used")
+    module = agent_module(agent)                        # imports torch, or says how to install it
+    cls = module.PPOConfig if agent == "ppo" else module.DQNConfig
+    given = _given(args)
+    scenario = config = None
+    if not args.resume:
+        if args.reward is None:
+            raise FluxpilotError("--reward is required")
+        scenario = load_scenario(args.scenario)
+        given.setdefault("episodes", default_episodes(agent, scenario))
+        try:
+            config = cls(**given).resolved(scenario)
+        except ValueError as exc:
+            raise FluxpilotError(f"train --agent {agent}: {exc}") from None
+        from fluxpilot.agents.encoders import Encoder
+        from fluxpilot.env.dynamics import SamplingDynamics
+
+        SamplingDynamics(scenario, config.reward)     # the reward fits the scenario's belief
+        Encoder(config.encoder, scenario)             # and the encoder its world
+    folder = RunFolder(args.out)
+    command_line = "fluxpilot " + " ".join(sys.argv[1:]) if sys.argv else ""
+    with stop_on_signals(StopRequest()) as stop, folder.lock():
+        start = open_neural_training(folder, agent, scenario=scenario, config=config,
+                                     resume=args.resume, force=args.force,
+                                     episodes=args.episodes if args.resume else None)
+        if args.resume:
+            _check_resume(given, start.config)
+        if start.note:
+            print(start.note, file=sys.stdout if start.complete else sys.stderr)
+        if start.complete:
+            return 0
+        scenario, config, state = start.scenario, start.config, start.state
+        done0 = 0 if state is None else state.episodes_done
+        bar = Progress(config.episodes, desc=f"train {agent} {config.reward}", unit="ep",
+                       start=done0, enabled=not args.quiet)
+        try:
+            state, info = run_neural_training(folder, agent, scenario, config, state,
+                                              progress=bar,
+                                              checkpoint_every=args.checkpoint_every,
+                                              command=command_line, run_id=start.run_id,
+                                              stop=stop)
+        except module.TrainingInterrupted as exc:
+            why = f"stopped by {stop.name}" if stop else "interrupted"
+            print(f"fluxpilot train: {why} after {exc.state.episodes_done:,} episodes; "
+                  f"checkpoint saved. Continue with: fluxpilot train --agent {agent} --resume "
+                  f"--out {folder.path}", file=sys.stderr)
+            return stop.exit_status or 130
+    paths = info["greedy_paths"]
+    if getattr(args, "json", False):
+        print_json({"run": str(folder.path), "agent": agent, "status": info["status"],
+                    "reward": config.reward, "episodes": state.episodes_done,
+                    "wall_time_s": info["wall_time_s"], "episodes_per_s": info["episodes_per_s"],
+                    "peak_rss_mb": info["peak_rss_mb"], "torch": info["versions"]["torch"],
+                    "torch_threads": info["versions"]["torch_threads"], "greedy_paths": paths})
+        return 0
+    eps_s = info["episodes_per_s"] or 0.0
+    print(f"trained {agent} {config.reward!r} ({config.encoder} encoder, {config.network} "
+          f"{'x'.join(map(str, config.hidden))}): {state.episodes_done:,} episodes in "
+          f"{format_duration(state.wall_time_s)} ({eps_s:,.0f} episodes/s, measured, "
+          f"{info['versions']['torch_threads']} torch thread(s)); peak memory "
+          f"{info['peak_rss_mb']:.0f} MiB -> {Path(folder.path)}")
+    for name, cells in paths.items():
+        print(f"  path from {name:>9} {tuple(cells[0])} (one flight): "
+              + " ".join(f"({x},{y})" for x, y in cells[1:]))
+    return 0
+
+
+def cmd_reproduce_survey(args) -> int:
+    """``fluxpilot reproduce --study survey``: the survey study (:mod:`fluxpilot.experiments.survey_study`)."""
+    from fluxpilot.cli.main import print_json
+    from fluxpilot.experiments.progress import format_duration
+    from fluxpilot.experiments.signals import StopRequest
+    from fluxpilot.experiments.survey_study import StudySettings, StudyStopped, run_study
+
+    if args.out == "-":
+        raise FluxpilotError("--out -: a report folder cannot go to standard output")
+    out = Path("survey-study" if args.out == "reproduction" else args.out)
+    settings = StudySettings.quick(args.seed) if args.quick else StudySettings(seed=args.seed)
+    stop = StopRequest()
+    try:
+        data = run_study(out, settings=settings, force=args.force,
+                         show_progress=not args.quiet, stop=stop)
+    except StudyStopped as exc:
+        print(f"fluxpilot reproduce: {'stopped by ' + stop.name if stop else 'interrupted'} "
+              f"during {exc.stage}; no report was written. Run the same command again to "
+              f"continue: the finished trainings in {out}/runs are kept", file=sys.stderr)
+        return stop.exit_status or 130
+    if args.json:
+        print_json({"report": str(out / "report.md"), "timings_s": data["timings_s"],
+                    "settings": data["settings"], "rows": data["rows"]})
+        return 0
+    print(f"survey study written to {out}/report.md in "
+          f"{format_duration(data['timings_s']['total'])} ({data['timings_s']['total']:.0f} s)")
+    for line in data["summary"]:
+        print(line)
+    return 0
