@@ -26,6 +26,7 @@ import os
 os.environ.setdefault("NUMBA_NUM_THREADS", "1")
 
 import argparse  # noqa: E402
+import json  # noqa: E402
 import statistics  # noqa: E402
 import sys  # noqa: E402
 import tempfile  # noqa: E402
@@ -53,8 +54,13 @@ def _measure(sweep, out: Path, **engine) -> dict:
         raise SystemExit(f"the sweep did not complete: {report.failed}")
     own = [r["timings_s"]["cell"] for r in report.records.values()]
     ideal = sum(own) / 2
+    busy: dict[str, float] = {}            # each worker's cells, back to back
+    for cid, t in json.loads((out / "sweep.json").read_text())["timings_s"].items():
+        busy[t["worker"]] = busy.get(t["worker"], 0.0) + t["cell"]
+    longest = max(busy.values())
     return {"wall": wall, "sum": sum(own), "ideal": ideal, "ratio": wall / ideal,
-            "per_cell": statistics.mean(own), "engine": report.engine}
+            "per_cell": statistics.mean(own), "engine": report.engine,
+            "imbalance": longest - ideal, "rest": wall - longest}
 
 
 def _noop(x):
@@ -88,7 +94,9 @@ def main() -> None:
         for i, r in enumerate(runs):
             print(f"  local, 2 workers, run {i + 1}: wall {r['wall']:.2f} s, cells' own "
                   f"times {r['sum']:.2f} s (mean {r['per_cell']:.2f} s), ideal {r['ideal']:.2f} "
-                  f"s, ratio {r['ratio']:.3f}")
+                  f"s, ratio {r['ratio']:.3f}; over the ideal: {r['imbalance']:.2f} s uneven "
+                  f"split of the cells, {r['rest']:.2f} s start-up (processes, imports, "
+                  "kernels), scheduling and files")
         best = min(runs, key=lambda r: r["ratio"])
         med = statistics.median(r["ratio"] for r in runs)
         print(f"local: ratio median {med:.3f}, best {best['ratio']:.3f}; target <= 1.2 "
@@ -109,7 +117,8 @@ def main() -> None:
             for i, r in enumerate(runs):
                 print(f"  dask, 2 workers, run {i + 1}: wall {r['wall']:.2f} s, cells' own "
                       f"times {r['sum']:.2f} s, ideal {r['ideal']:.2f} s, ratio "
-                      f"{r['ratio']:.3f}")
+                      f"{r['ratio']:.3f}; {r['imbalance']:.2f} s uneven split, "
+                      f"{r['rest']:.2f} s the rest")
             extra = statistics.median((r["wall"] - r["ideal"]) / 4 for r in runs)
             print(f"dask: ratio median {statistics.median(r['ratio'] for r in runs):.3f}; "
                   f"extra wall {extra:.3f} s per cell (connect, check, warm-up, scheduling, "
