@@ -90,6 +90,7 @@ def _read_log(args, s):
 def cmd_simulate(args) -> int:
     from fluxpilot.cli.main import policy_path, print_json, resolve_policy_arg
     from fluxpilot.config.scenario import resolve_start
+    from fluxpilot.errors import FluxpilotError
     from fluxpilot.experiments.budget import log_bytes, require_memory
     from fluxpilot.files import check_writable
     from fluxpilot.survey.logs import format_log, write_log
@@ -99,6 +100,9 @@ def cmd_simulate(args) -> int:
     s, policy = resolved.scenario, resolved.policy
     start = resolve_start(s, args.start)
     to_stdout = args.out == "-"
+    if to_stdout and args.json:
+        raise FluxpilotError("--json and --out - both want standard output: write the log to a "
+                             "file, or leave --json out")
     if not to_stdout:
         check_writable(args.out, force=args.force)
     require_memory(log_bytes(s, s.flight.observations), f"a log of {s.flight.observations:,} "

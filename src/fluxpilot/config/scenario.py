@@ -293,8 +293,9 @@ class Assimilation(Section):
     _table = "assimilation"
     members: int = number(100, lo=2, hi=100_000, integer=True)
     """Ensemble members."""
-    iterations: int = number(4, lo=1, hi=1000, integer=True)
-    """ES-MDA iterations per observation."""
+    iterations: int = number(4, lo=1, hi=100, integer=True)
+    """ES-MDA iterations per observation (at most 100: the step budget of one observation's
+    update, :data:`fluxpilot.inference.esmda.MAX_STEPS`)."""
     inflation: float | None = number(None, lo=0.01, hi=1e6, optional=True)
     """Observation-error inflation alpha of every iteration; default = iterations."""
     step_limit: float = number(3.0, lo=0.0, hi=100.0)
