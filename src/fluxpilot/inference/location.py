@@ -1,0 +1,1148 @@
+"""The exact posterior of one source at an unknown cell and its flux, batched over flights.
+
+Design note. A flight's observations are ``c_i = b + k_i(s) phi + e_i``, ``e_i ~ N(0, R_i)``,
+for a source of flux ``phi > 0`` (mg m^-2 s^-1) at candidate cell ``s`` with footprint
+``k_i(s) >= 0`` (ppm per mg m^-2 s^-1). The log-likelihood of candidate ``c`` is a quadratic in
+the flux, ``log L_c(phi) = S phi - I phi^2 / 2`` up to a constant that is the same for every
+candidate, so per flight and candidate two running sums carry all the data::
+
+    I[f, c] = sum_i k_i(c)^2 / R_i            (ppm per mg m^-2 s^-1)^2 / ppm^2
+    S[f, c] = sum_i k_i(c) (c_i - b) / R_i    (ppm per mg m^-2 s^-1) / ppm
+
+With the prior ``u = ln phi ~ N(mu0, s0^2)`` and location weights ``pi_c`` (uniform unless
+given), everything follows from one-dimensional integrals over ``u`` per candidate::
+
+    g_c(u) = -(u - mu0)^2 / (2 s0^2) + S e^u - I e^{2u} / 2     (log prior + log likelihood)
+    Z_c    = int N(u; mu0, s0^2) L_c(e^u) du = int e^{g_c(u)} du / sqrt(2 pi s0^2)
+    p_c    = pi_c Z_c / sum_d pi_d Z_d                           (location posterior)
+
+and the conditional moments ``E[u | c]``, ``Var[u | c]``, ``E[phi | c]``, ``Var[phi | c]`` are
+ratios of such integrals. The joint posterior over (cell, u) is ``pi_c p0(u) L_c(u) / Z`` with
+``Z = sum_c pi_c Z_c``, hence (all in nats)::
+
+    KL(post || prior) = E_post[log L_c(u)] - log Z
+                      = sum_c p_c (S_c E[phi | c] - I_c E[phi^2 | c] / 2) - log Z
+    H(c, u)           = E_post[-log pi_c] + E_post[-log p0(u)] - KL
+    E_post[-log p0(u)] = ln(2 pi s0^2) / 2 + sum_c p_c (Var[u | c] + (E[u | c] - mu0)^2) / (2 s0^2)
+    H(c, phi)         = H(c, u) + E_post[u]          (flux in mg m^-2 s^-1: the density of phi
+                                                       is that of u divided by phi)
+    H(c)              = -sum_c p_c ln p_c
+
+``H(c, phi)`` reduces, for one known cell, to the differential entropy of the flux, which for a
+lognormal is the paper's entropy reward ``m + ln(2 pi e s^2) / 2``.
+
+Quadrature. Per (flight, candidate) the mode of ``g`` is found by a safeguarded Newton iteration
+on ``g'``, then ``int e^g`` is an adaptive Gauss-Hermite rule centred there with the width of
+the curvature, ``sigma = (-g''(u*))^{-1/2}``::
+
+    int e^{g(u)} du ~= sqrt(2) sigma sum_j W_j e^{x_j^2} e^{g(u* + sqrt(2) sigma x_j)}
+
+``g`` need not be concave. ``g''(u) = -1/s0^2 + S x - 2 I x^2`` (``x = e^u``) is a concave
+quadratic in ``x``, so where ``S^2 > 8 I / s0^2`` there are two inflection points
+``x_{-+} = (S -+ sqrt(S^2 - 8 I / s0^2)) / (4 I)``, ``g'`` is decreasing, increasing,
+decreasing, and ``g`` has at most two modes: one left of ``u_-`` and one right of ``u_+``
+(prior against data far above it). All stationary points lie in
+``[min(mu0, ln(S/I)), max(mu0, ln(S/I))]`` for ``S > 0``, and in ``[mu0 - ln(1 + A), mu0]``,
+``A = s0^2 (|S| e^{mu0} + I e^{2 mu0})``, for ``S <= 0`` (then ``g`` is concave): each mode
+is bracketed on an interval where ``g'`` is monotone, and a Newton step leaving the bracket is
+replaced by bisection. Where two modes both carry mass (log masses within
+:data:`MODE_GAP` nats) or the inflection point next to the mode is within :data:`SHOULDER`
+nats of it (a shoulder the Gaussian shape would miss), the integral is instead a composite
+8-point Gauss-Legendre rule over the range where ``g`` is within 40 nats of its maximum, with
+panels two of the narrowest mode's widths wide (at most :data:`MAX_PANELS`). ``I = 0`` (no
+footprint yet) is the prior exactly, whatever ``S``.
+
+The number of Gauss-Hermite nodes (:data:`NODES`) was chosen against brute-force quadrature
+(``benchmarks/bench_location.py --accuracy``): see :func:`location_posterior`.
+
+:func:`location_posterior` is the compiled kernel (parallel over chunks of flights);
+:func:`location_posterior_reference` the same algorithm in plain numpy, vectorised over
+flights and candidates, for tests and the benchmark. The flux marginal (a mixture over the
+candidates) has its CDF, quantiles and CRPS in :func:`flux_cdf`, :func:`flux_quantiles` and
+:func:`crps_location` (slower: for the end of flights), and :func:`predictive_moments` gives
+the moments of a next observation.
+
+Notation: the public API says ``info``, ``score``, ``prior_log_mean``, ``prior_log_sd``; the
+kernels use ``I``, ``S``, ``mu0``, ``s0``, ``q = 1 / s0^2``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit, prange
+
+from fluxpilot.kernels.fastmath import exp_into
+
+__all__ = [
+    "LocationPosterior",
+    "add_observation",
+    "crps_location",
+    "flux_cdf",
+    "flux_quantiles",
+    "location_posterior",
+    "location_posterior_reference",
+    "predictive_moments",
+]
+
+NODES = 16
+"""Default Gauss-Hermite nodes per candidate (chosen by measurement, see the module notes)."""
+SEGMENT_NODES = 16
+"""Default Gauss-Legendre nodes per segment of the segment rule (module notes)."""
+DELTA = 1e-3
+"""Largest |g(u* +- 3 sigma) - g(u*) + 9/2| (nats) for which Gauss-Hermite is used."""
+_TAIL = 36.0                     # nats below the maximum where the segment rule's range ends,
+_TAIL_IN, _TAIL_OUT = 30.0, 50.0 # within this window
+_EDGE_IT = 30                    # Newton/bisection steps of an edge, at most
+_MAXSEG = 5                      # segments of the segment rule, at most
+_CHUNK = 16                      # flights per parallel work item
+_MAXIT = 200                     # Newton/bisection iterations per mode, at most
+_TOL = 1e-6                      # Newton stops when a step is below _TOL curvature widths
+_HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
+
+# what _cell writes into its result row
+_R_LOGINT, _R_MU, _R_VU, _R_MX, _R_VX, _R_KL, _R_U1, _R_S1, _R_U2, _R_S2, _R_METHOD = range(11)
+_NRES = 11                       # the rows' columns (the kernel's tuple has a 12th: ln z)
+METHOD_PRIOR, METHOD_HERMITE, METHOD_SEGMENTS, METHOD_SERIES = 0, 1, 2, 3
+_FAST = {"reassoc", "contract"}  # lets LLVM vectorise the node sums; NaN and inf keep meaning
+_SERIES = 1e-15                  # largest second-order term (relative) of the series path
+
+
+def _hermite(nodes: int) -> tuple[np.ndarray, np.ndarray]:
+    """Gauss-Hermite nodes ``x`` and ``log(W) + x^2`` (the weights of ``int f(u) du``)."""
+    x, w = np.polynomial.hermite.hermgauss(int(nodes))
+    return x, np.log(w) + x * x
+
+
+def _legendre(nodes: int) -> tuple[np.ndarray, np.ndarray]:
+    """Gauss-Legendre nodes on [-1, 1] and the logs of their weights."""
+    x, w = np.polynomial.legendre.leggauss(int(nodes))
+    return x, np.log(w)
+
+
+# --------------------------------------------------------------------------------------------
+# One (flight, candidate) integral: the compiled kernel
+# --------------------------------------------------------------------------------------------
+# Every rule integrates e^{g(u) - g(u_r)} over t = u - u_r around the dominant mode u_r, with
+#   dg(t) = g(u_r + t) - g(u_r) = -q t^2 / 2 + q (u_r - mu0) (em - t) + r em - (I x_r^2 / 2) em^2
+# where em = e^t - 1, x_r = e^{u_r} and r = g'(u_r) (~0): no term is large when g is, so the
+# weights keep their precision for data far from the prior (g ~ S^2 / 2I ~ 1e13).
+
+@njit(inline="always", error_model="numpy")
+def _dg(t, em, q, d, r, hx):
+    # hx = I x_r^2 / 2, d = u_r - mu0
+    return -0.5 * q * t * t + q * d * (em - t) + r * em - hx * em * em
+
+
+@njit(inline="always", error_model="numpy")
+def _d1(u, I, S, mu0, q):
+    x = math.exp(min(u, 709.0))
+    return -q * (u - mu0) + x * (S - I * x)
+
+
+@njit(inline="always", error_model="numpy")
+def _mode(a, b, u, I, S, mu0, q):
+    """The root of g' in [a, b], where g' is decreasing with g'(a) >= 0 >= g'(b).
+
+    Newton from ``u``, kept in the bracket: a step that leaves it goes to the nearer end once
+    (the root may sit at an end to rounding, e.g. for a negligible footprint), otherwise to the
+    midpoint. Stops when a step is below 1e-6 of the curvature width ``(-g'')^{-1/2}``: the
+    rules below use the mode only as a centre and carry ``g'`` there exactly.
+    """
+    if not (a < u < b):
+        u = 0.5 * (a + b)
+    clamped = False
+    for _ in range(_MAXIT):
+        x = math.exp(min(u, 709.0))
+        d1 = -q * (u - mu0) + x * (S - I * x)
+        d2 = -q + x * (S - 2.0 * I * x)
+        if d1 > 0.0:
+            a = u
+        elif d1 < 0.0:
+            b = u
+        else:
+            return u
+        if d2 < 0.0:
+            un = u - d1 / d2
+            if abs(un - u) <= _TOL / math.sqrt(-d2):
+                return min(max(un, a), b)
+        else:
+            un = a - (b - a)
+        if not (a < un < b):
+            if not clamped and a - (b - a) < un < b + (b - a):
+                un = min(max(un, a), b)
+                clamped = True
+            else:
+                un = 0.5 * (a + b)
+                clamped = False
+        else:
+            clamped = False
+        u = un
+    return u
+
+
+@njit(inline="always", error_model="numpy")
+def _lambert_w(z):
+    """W(z) for z >= 0 to about 1 % (a starting point): ln(1 + z) with one correction."""
+    w = math.log1p(z)
+    return w * (1.0 - math.log1p(w) / (2.0 + w))
+
+
+@njit(inline="always", error_model="numpy")
+def _edge(side, to, so, v3, ur, xr, I, S, mu0, q, d, r, hx):
+    """An end of the segment rule's range beyond the mode at ``to`` (relative to ``ur``).
+
+    ``side`` is -1 or +1, ``so`` the mode's width and ``v3 = dg(to + 3 side so)``. Returns a
+    ``t`` with ``dg(t)`` in [-_TAIL_OUT, -_TAIL_IN]: extrapolated from ``v3`` as if Gaussian,
+    doubled while above, then Newton on ``ln(-dg) = ln(_TAIL)`` from outside (``ln(-dg)`` is
+    nearly linear where the tail falls like ``exp(-I e^{2u})``), kept between the last points
+    inside and outside.
+    """
+    inner = to
+    t3 = to + 3.0 * side * so
+    if v3 <= -_TAIL_IN:
+        outer = t3
+        v = v3
+    else:
+        inner = t3
+        grow = math.sqrt(_TAIL / -v3) if v3 < -_TAIL / 400.0 else 20.0
+        t = to + 3.0 * side * so * max(grow, 1.5)
+        v = 0.0
+        for _ in range(64):
+            v = _dg(t, math.expm1(t), q, d, r, hx)
+            if v <= -_TAIL_IN:
+                break
+            inner = t
+            t = to + 2.0 * (t - to)
+        outer = t
+    for _ in range(_EDGE_IT):
+        if v >= -_TAIL_OUT:
+            break
+        slope = _d1(ur + outer, I, S, mu0, q)           # d dg / dt = g'
+        cand = outer - math.log(-v / _TAIL) * v / slope if slope != 0.0 else inner
+        if not (min(inner, outer) < cand < max(inner, outer)):
+            cand = 0.5 * (inner + outer)
+        vc = _dg(cand, math.expm1(cand), q, d, r, hx)
+        if vc > -_TAIL_IN:
+            inner = cand
+        else:
+            outer = cand
+            v = vc
+    return outer
+
+
+@njit(cache=True, error_model="numpy")
+def _consts(mu0, s0):
+    """What every candidate of a call shares: q, e^{mu0}, e^{2 mu0}, the prior's moments
+    E phi^k = e^{k mu0 + k^2 s0^2 / 2} (k = 1..4), the series' thresholds and ln sqrt(2 pi) s0."""
+    v = s0 * s0
+    return (1.0 / v, math.exp(min(mu0, 709.0)), math.exp(min(2.0 * mu0, 709.0)),
+            math.exp(min(mu0 + 0.5 * v, 709.0)), math.exp(min(2.0 * mu0 + 2.0 * v, 709.0)),
+            math.exp(min(3.0 * mu0 + 4.5 * v, 709.0)), math.exp(min(4.0 * mu0 + 8.0 * v, 709.0)),
+            math.exp(min(5.0 * v, 709.0)), math.exp(min(12.0 * v, 709.0)),
+            _HALF_LOG_2PI + math.log(s0))
+
+
+@njit(inline="always", error_model="numpy")
+def _series(I, S, mu0, s0, K):
+    """The first-order expansion in Y = S phi - I phi^2 / 2 about the prior, where it is exact
+    to double precision (module notes); the row's method is METHOD_SERIES only then."""
+    v = s0 * s0
+    m1, m2, m3, m4 = K[3], K[4], K[5], K[6]
+    a = abs(S) * m1
+    b = I * m2
+    ok = a * a * K[7] < _SERIES and b * b * K[8] < _SERIES and (S <= 0.0 or S * S < 2e-9 * I)
+    if not ok:
+        return (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0)
+    c1 = S * (m2 - m1 * m1) - 0.5 * I * (m3 - m1 * m2)      # Cov(phi, Y)
+    c2 = S * (m3 - m1 * m2) - 0.5 * I * (m4 - m2 * m2)      # Cov(phi^2, Y)
+    k2 = S * S * (m2 - m1 * m1) - S * I * (m3 - m1 * m2) + 0.25 * I * I * (m4 - m2 * m2)
+    lev = S * m1 - 0.5 * I * m2                             # ln Z = E Y + O(Y^2)
+    return (lev + K[9], mu0 + v * (S * m1 - I * m2),
+            v + v * v * (S * m1 - 2.0 * I * m2), m1 + c1,
+            m2 - m1 * m1 + c2 - 2.0 * m1 * c1, 0.5 * k2, mu0, s0, np.nan, np.nan,
+            float(METHOD_SERIES), 0.0)
+
+
+@njit(inline="always", error_model="numpy")
+def _cell(I, S, mu0, s0, K, ghx, ghlw, glx, glw, nt, nw, ne, bits, pts):
+    """Integrals of e^g over u for one (flight, candidate) with I > 0: the tuple of _R_* order.
+
+    ``nt, nw, ne, bits``: scratch of at least max(len(ghx), _MAXSEG * len(glx)); ``pts`` of
+    _MAXSEG + 1.
+    """
+    q = K[0]
+    ser = _series(I, S, mu0, s0, K)
+    if ser[10] == METHOD_SERIES:
+        return ser
+    # -- the modes, each in a bracket where g' is monotone (module notes)
+    two = False
+    um = np.nan
+    up = np.nan
+    u2 = np.nan
+    if S > 0.0:
+        rr = math.log(S / I)
+        lo = min(mu0, rr)
+        hi = max(mu0, rr)
+        w = S * S / I                                       # Fisher information at ln(S/I)
+        # the mode where the data dominate, and where the prior does
+        ud = rr - q * (rr - mu0) / w if w > 0.0 else mu0
+        upr = mu0 + (S * K[1] - I * K[2]) / q
+        disc = S * S - 8.0 * I * q
+        if disc > 0.0:
+            sq = math.sqrt(disc)
+            um = math.log(2.0 * q / (S + sq))               # x_- without cancellation
+            up = math.log((S + sq) / (4.0 * I))
+            left = _d1(um, I, S, mu0, q) < 0.0
+            right = _d1(up, I, S, mu0, q) > 0.0 or not left
+            if left:
+                u1 = _mode(lo, um, upr, I, S, mu0, q)
+                if right:
+                    two = True
+                    u2 = _mode(up, hi, ud, I, S, mu0, q)
+            else:
+                u1 = _mode(up, hi, ud, I, S, mu0, q)
+        else:
+            u1 = _mode(lo, hi, ud if w >= q else upr, I, S, mu0, q)
+    else:
+        B = -S * K[1] / q
+        C = I * K[2] / q
+        t0 = max(_lambert_w(B), 0.5 * _lambert_w(2.0 * C))
+        u1 = _mode(mu0 - math.log1p(B + C), mu0, mu0 - t0, I, S, mu0, q)
+    # -- the dominant mode is the reference point
+    x1 = math.exp(min(u1, 709.0))
+    g1 = -0.5 * q * (u1 - mu0) ** 2 + x1 * (S - 0.5 * I * x1)
+    ur = u1
+    if two:
+        x2 = math.exp(min(u2, 709.0))
+        g2 = -0.5 * q * (u2 - mu0) ** 2 + x2 * (S - 0.5 * I * x2)
+        if g2 > g1:
+            ur = u2
+            u2 = u1
+            g1, g2 = g2, g1
+        two = g2 - g1 > -_TAIL                              # the minor mode matters
+    xr = math.exp(min(ur, 709.0))
+    d = ur - mu0
+    r = -q * d + xr * (S - I * xr)
+    hr = q - xr * (S - 2.0 * I * xr)                        # -g''(u_r) >= 0
+    hx = 0.5 * I * xr * xr
+    sig = 1.0 / math.sqrt(max(hr, 1e-300))
+    # -- Gauss-Hermite where e^g is Gaussian-like to 3 sigma and no inflection is in range
+    seg = two or not hr > 1e-12 * q
+    if not seg and um == um:
+        tm = um - ur
+        tp = up - ur
+        seg = (_dg(tm, math.expm1(tm), q, d, r, hx) > -_TAIL
+               or _dg(tp, math.expm1(tp), q, d, r, hx) > -_TAIL)
+    t3 = 3.0 * sig
+    e3 = math.exp(min(t3, 709.0))
+    vp = _dg(t3, e3 - 1.0, q, d, r, hx)
+    vm = _dg(-t3, 1.0 / e3 - 1.0, q, d, r, hx)
+    if not seg:
+        seg = not max(abs(vp + 4.5), abs(vm + 4.5)) < DELTA
+    if not seg:
+        n = ghx.shape[0]
+        sc = math.sqrt(2.0) * sig
+        for j in range(n):
+            nt[j] = sc * ghx[j]
+            nw[j] = ghlw[j]
+        lscale = math.log(sc)
+        ou2 = np.nan
+        os2 = np.nan
+        method = METHOD_HERMITE
+    else:
+        # -- Gauss-Legendre on the segments between the range's ends, the modes and the
+        #    inflection points inside it (all relative to u_r)
+        if two:
+            x2 = math.exp(min(u2, 709.0))
+            s2 = 1.0 / math.sqrt(max(q - x2 * (S - 2.0 * I * x2), 1e-300))
+            t2 = u2 - ur
+            side = 1.0 if t2 > 0.0 else -1.0
+            tb3 = t2 + 3.0 * side * s2
+            vb = _dg(tb3, math.expm1(tb3), q, d, r, hx)
+            if side > 0.0:
+                a = _edge(-1.0, 0.0, sig, vm, ur, xr, I, S, mu0, q, d, r, hx)
+                b = _edge(1.0, t2, s2, vb, ur, xr, I, S, mu0, q, d, r, hx)
+            else:
+                a = _edge(-1.0, t2, s2, vb, ur, xr, I, S, mu0, q, d, r, hx)
+                b = _edge(1.0, 0.0, sig, vp, ur, xr, I, S, mu0, q, d, r, hx)
+            ou2 = u2
+            os2 = s2
+        else:
+            t2 = 0.0
+            a = _edge(-1.0, 0.0, sig, vm, ur, xr, I, S, mu0, q, d, r, hx)
+            b = _edge(1.0, 0.0, sig, vp, ur, xr, I, S, mu0, q, d, r, hx)
+            ou2 = np.nan
+            os2 = np.nan
+        npt = 0
+        pts[npt] = a
+        npt += 1
+        for v in (um - ur, up - ur, 0.0, t2):
+            if a < v < b:                               # insertion in order
+                k = npt
+                while pts[k - 1] > v:
+                    pts[k] = pts[k - 1]
+                    k -= 1
+                pts[k] = v
+                npt += 1
+        pts[npt] = b
+        npt += 1
+        m = glx.shape[0]
+        n = 0
+        for k in range(npt - 1):
+            left_edge = pts[k]
+            w = pts[k + 1] - left_edge
+            if not w > 0.0:
+                continue
+            lw = math.log(0.5 * w)
+            for j in range(m):
+                nt[n] = left_edge + 0.5 * w * (glx[j] + 1.0)
+                nw[n] = glw[j] + lw
+                n += 1
+        lscale = 0.0
+        method = METHOD_SEGMENTS
+    # -- weights w_j = W_j e^{dg(t_j)} and the moments, in one pass (t and e^t - 1 are
+    #    centred near 0, so the raw second moments lose nothing)
+    tt = nt[:n]
+    ee = ne[:n]
+    ww = nw[:n]
+    bb = bits[:n]
+    exp_into(tt, ee, bb)
+    for j in range(n):
+        em = ee[j] - 1.0
+        ee[j] = em
+        dg = _dg(tt[j], em, q, d, r, hx)
+        ww[j] += dg
+    exp_into(ww, ww, bb)
+    z = 0.0
+    st = 0.0
+    stt = 0.0
+    se = 0.0
+    see = 0.0
+    sl = 0.0
+    for j in range(n):
+        wj = ww[j]
+        t = tt[j]
+        em = ee[j]
+        z += wj
+        st += wj * t
+        stt += wj * t * t
+        se += wj * em
+        see += wj * em * em
+        # log L(u_j) - log L(u_r) = dg + q t (d + t / 2)
+        sl += wj * (_dg(t, em, q, d, r, hx) + q * t * (d + 0.5 * t))
+    mt = st / z
+    me = se / z
+    vt = max(stt / z - mt * mt, 0.0)
+    ve = max(see / z - me * me, 0.0)
+    lz = math.log(z) + lscale
+    return (g1 + lz, ur + mt, vt, xr * (1.0 + me), xr * xr * ve,
+            sl / z + 0.5 * q * d * d - lz + K[9], ur, sig, ou2, os2, float(method), lz)
+
+
+@njit(cache=True, error_model="numpy")
+def _prior_row(mu0, s0):
+    """The _cell tuple of a candidate without footprint: the prior itself."""
+    return (_HALF_LOG_2PI + math.log(s0), mu0, s0 * s0, math.exp(mu0 + 0.5 * s0 * s0),
+            math.expm1(s0 * s0) * math.exp(2.0 * mu0 + s0 * s0), 0.0, mu0, s0, np.nan, np.nan,
+            float(METHOD_PRIOR), 0.0)
+
+@njit(cache=True, error_model="numpy")
+def _flight_summary(logpi, lev, mu, vu, kl, mu0, s0, p_out, fl):
+    """Location posterior and the joint summaries of one flight (module notes).
+
+    ``fl``: [kl, entropy H(c, phi), location entropy, marginal mean ln phi, marginal sd,
+    log Z].
+    """
+    C = logpi.shape[0]
+    top = -np.inf
+    for c in range(C):
+        a = logpi[c] + lev[c]
+        if a > top:
+            top = a
+    tot = 0.0
+    for c in range(C):
+        tot += math.exp(logpi[c] + lev[c] - top)
+    logz = top + math.log(tot)
+    e_kl = 0.0
+    e_pi = 0.0
+    e_p0 = 0.0
+    m = 0.0
+    hloc = 0.0
+    for c in range(C):
+        lp = logpi[c] + lev[c] - logz                       # ln p_c
+        pc = math.exp(lp)
+        p_out[c] = pc
+        if pc > 0.0:
+            e_kl += pc * (kl[c] + lp - logpi[c])            # KL = KL(cell) + E KL(flux | cell)
+            e_pi -= pc * logpi[c]
+            dd = mu[c] - mu0
+            e_p0 += pc * (vu[c] + dd * dd)
+            m += pc * mu[c]
+            hloc -= pc * lp
+    v = 0.0
+    for c in range(C):
+        if p_out[c] > 0.0:
+            dd = mu[c] - m
+            v += p_out[c] * (vu[c] + dd * dd)
+    e_p0 = _HALF_LOG_2PI + math.log(s0) + e_p0 / (2.0 * s0 * s0)
+    fl[0] = e_kl
+    fl[1] = e_pi + e_p0 - e_kl + m
+    fl[2] = hloc
+    fl[3] = m
+    fl[4] = math.sqrt(max(v, 0.0))
+    fl[5] = logz
+
+
+@njit(inline="always", error_model="numpy")
+def _scratch(ghx, glx):
+    n = max(ghx.shape[0], _MAXSEG * glx.shape[0])
+    return (np.empty(n), np.empty(n), np.empty(n), np.empty(n, dtype=np.int64),
+            np.empty(_MAXSEG + 1))
+
+
+@njit(parallel=True, cache=True, error_model="numpy", fastmath=_FAST)
+def _location_kernel(info, score, logpi, mu0, s0, ghx, ghlw, glx, glw, prior, incremental,
+                     changed, old, cells, p, fl):
+    """``cells[k]`` (k: ln Z, E u, Var u, E phi, Var phi, KL given the cell) for every (f, c),
+    recomputed where ``changed`` (or everywhere unless ``incremental``), else copied from
+    ``old``; then each flight's summaries."""
+    F, C = info.shape
+    nchunks = (F + _CHUNK - 1) // _CHUNK
+    half_log = _HALF_LOG_2PI + math.log(s0)
+    K = _consts(mu0, s0)
+    for ch in prange(nchunks):
+        nt, nw, ne, bits, pts = _scratch(ghx, glx)
+        for f in range(ch * _CHUNK, min(F, (ch + 1) * _CHUNK)):
+            for c in range(C):
+                if incremental and not changed[f, c]:
+                    for k in range(6):
+                        cells[k, f, c] = old[k, f, c]
+                    continue
+                if info[f, c] > 0.0:
+                    res = _cell(info[f, c], score[f, c], mu0, s0, K, ghx, ghlw, glx, glw, nt,
+                                nw, ne, bits, pts)
+                else:
+                    res = prior
+                cells[0, f, c] = res[0] - half_log
+                cells[1, f, c] = res[1]
+                cells[2, f, c] = res[2]
+                cells[3, f, c] = res[3]
+                cells[4, f, c] = res[4]
+                cells[5, f, c] = res[5]
+            _flight_summary(logpi, cells[0, f], cells[1, f], cells[2, f], cells[5, f], mu0, s0,
+                            p[f], fl[f])
+
+
+@njit(cache=True, error_model="numpy", fastmath=_FAST)
+def _cells_kernel(info, score, mu0, s0, ghx, ghlw, glx, glw, out):
+    """Every cell's _cell result row (1-d inputs), for tests and the evaluation functions."""
+    nt, nw, ne, bits, pts = _scratch(ghx, glx)
+    prior = _prior_row(mu0, s0)
+    K = _consts(mu0, s0)
+    for i in range(info.shape[0]):
+        if info[i] > 0.0:
+            res = _cell(info[i], score[i], mu0, s0, K, ghx, ghlw, glx, glw, nt, nw, ne, bits,
+                        pts)
+        else:
+            res = prior
+        for k in range(_NRES):
+            out[i, k] = res[k]
+
+
+def _rules(nodes: int, segment_nodes: int):
+    nodes, segment_nodes = int(nodes), int(segment_nodes)
+    if not 1 <= nodes <= 200:
+        raise ValueError(f"`nodes` must be in 1..200, got {nodes}")
+    if not 2 <= segment_nodes <= 200:
+        raise ValueError(f"`segment_nodes` must be in 2..200, got {segment_nodes}")
+    return _hermite(nodes) + _legendre(segment_nodes)
+
+
+def cell_integrals(info, score, *, prior_log_mean: float, prior_log_sd: float,
+                   nodes: int = NODES, segment_nodes: int = SEGMENT_NODES) -> np.ndarray:
+    """The per-candidate integrals of the compiled kernel, one row per element (diagnostics).
+
+    Returns an array shaped ``info.shape + (11,)``: ``ln int e^g du``, ``E[u]``, ``Var[u]``,
+    ``E[phi]``, ``Var[phi]``, ``KL(flux posterior || prior)`` given the cell, the dominant
+    mode, its curvature width, the other mode (NaN if none), its width, and the rule used
+    (0 prior, 1 Gauss-Hermite, 2 segments).
+    """
+    I = np.ascontiguousarray(np.asarray(info, dtype=float).ravel())
+    S = np.ascontiguousarray(np.asarray(score, dtype=float).ravel())
+    out = np.empty((I.size, _NRES))
+    _cells_kernel(I, S, float(prior_log_mean), float(prior_log_sd), *_rules(nodes, segment_nodes),
+                  out)
+    return out.reshape(np.shape(info) + (_NRES,))
+
+
+# --------------------------------------------------------------------------------------------
+# The same algorithm in plain numpy (the reference of tests and the benchmark)
+# --------------------------------------------------------------------------------------------
+
+def _np_d1(u, I, S, mu0, q):
+    x = np.exp(np.minimum(u, 709.0))
+    return -q * (u - mu0) + x * (S - I * x)
+
+
+def _np_dg(t, em, q, d, r, hx):
+    return -0.5 * q * t * t + q * d * (em - t) + r * em - hx * em * em
+
+
+def _np_lambert_w(z):
+    w = np.log1p(z)
+    return w * (1.0 - np.log1p(w) / (2.0 + w))
+
+
+def _np_series(I, S, mu0, s0):
+    """:func:`_series` for arrays: rows (n, _NRES); method -1 where the series is not used."""
+    v = s0 * s0
+    m1 = math.exp(mu0 + 0.5 * v)
+    m2 = math.exp(min(2.0 * mu0 + 2.0 * v, 709.0))
+    m3 = math.exp(min(3.0 * mu0 + 4.5 * v, 709.0))
+    m4 = math.exp(min(4.0 * mu0 + 8.0 * v, 709.0))
+    a = np.abs(S) * m1
+    b = I * m2
+    with np.errstate(over="ignore", invalid="ignore"):
+        ok = ((a * a * math.exp(min(5.0 * v, 709.0)) < _SERIES)
+              & (b * b * math.exp(min(12.0 * v, 709.0)) < _SERIES)
+              & ((S <= 0.0) | (S * S < 2e-9 * I)))
+    c1 = S * (m2 - m1 * m1) - 0.5 * I * (m3 - m1 * m2)
+    c2 = S * (m3 - m1 * m2) - 0.5 * I * (m4 - m2 * m2)
+    k2 = S * S * (m2 - m1 * m1) - S * I * (m3 - m1 * m2) + 0.25 * I * I * (m4 - m2 * m2)
+    rows = np.stack([S * m1 - 0.5 * I * m2 + _HALF_LOG_2PI + math.log(s0),
+                     mu0 + v * (S * m1 - I * m2), v + v * v * (S * m1 - 2.0 * I * m2),
+                     m1 + c1, m2 - m1 * m1 + c2 - 2.0 * m1 * c1, 0.5 * k2,
+                     np.full(I.shape, mu0), np.full(I.shape, s0), np.full(I.shape, np.nan),
+                     np.full(I.shape, np.nan), np.where(ok, float(METHOD_SERIES), -1.0)], axis=1)
+    return rows
+
+
+def _np_mode(a, b, u, I, S, mu0, q):
+    """:func:`_mode` for arrays of brackets, all iterated together."""
+    a, b = a.copy(), b.copy()
+    u = np.where((a < u) & (u < b), u, 0.5 * (a + b))
+    out = u.copy()
+    clamped = np.zeros(u.shape, dtype=bool)
+    active = np.ones(u.shape, dtype=bool)
+    for _ in range(_MAXIT):
+        if not active.any():
+            break
+        x = np.exp(np.minimum(u, 709.0))
+        d1 = -q * (u - mu0) + x * (S - I * x)
+        d2 = -q + x * (S - 2.0 * I * x)
+        a = np.where(active & (d1 > 0.0), u, a)
+        b = np.where(active & (d1 < 0.0), u, b)
+        zero = active & (d1 == 0.0)
+        out = np.where(zero, u, out)
+        active &= ~zero
+        neg = d2 < 0.0
+        safe = np.where(neg, d2, -1.0)
+        un = np.where(neg, u - d1 / safe, a - (b - a))
+        conv = active & neg & (np.abs(un - u) <= _TOL / np.sqrt(-safe))
+        out = np.where(conv, np.minimum(np.maximum(un, a), b), out)
+        active &= ~conv
+        inside = (a < un) & (un < b)
+        clamp = ~inside & ~clamped & (a - (b - a) < un) & (un < b + (b - a))
+        un = np.where(inside, un, np.where(clamp, np.minimum(np.maximum(un, a), b), 0.5 * (a + b)))
+        clamped = np.where(active, clamp, clamped)
+        u = np.where(active, un, u)
+    return np.where(active, u, out)
+
+
+def _np_edge(side, to, so, v3, ur, I, S, mu0, q, d, r, hx):
+    """:func:`_edge` for arrays."""
+    t3 = to + 3.0 * side * so
+    direct = v3 <= -_TAIL_IN
+    inner = np.where(direct, to, t3)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        grow = np.where(v3 < -_TAIL / 400.0, np.sqrt(_TAIL / np.where(v3 < 0, -v3, 1.0)), 20.0)
+    t = to + 3.0 * side * so * np.maximum(grow, 1.5)
+    v = np.where(direct, v3, 0.0)
+    outer = np.where(direct, t3, t)
+    searching = ~direct
+    for _ in range(64):
+        if not searching.any():
+            break
+        vt = _np_dg(t, np.expm1(t), q, d, r, hx)
+        v = np.where(searching, vt, v)
+        done = searching & (vt <= -_TAIL_IN)
+        outer = np.where(done, t, outer)
+        searching &= ~done
+        inner = np.where(searching, t, inner)
+        t = np.where(searching, to + 2.0 * (t - to), t)
+    outer = np.where(searching, t, outer)
+    active = v < -_TAIL_OUT
+    for _ in range(_EDGE_IT):
+        if not active.any():
+            break
+        slope = _np_d1(ur + outer, I, S, mu0, q)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            cand = np.where(slope != 0.0, outer - np.log(-v / _TAIL) * v / slope, inner)
+        lo_, hi_ = np.minimum(inner, outer), np.maximum(inner, outer)
+        cand = np.where((lo_ < cand) & (cand < hi_), cand, 0.5 * (inner + outer))
+        vc = _np_dg(cand, np.expm1(cand), q, d, r, hx)
+        up = active & (vc > -_TAIL_IN)
+        dn = active & ~(vc > -_TAIL_IN)
+        inner = np.where(up, cand, inner)
+        outer = np.where(dn, cand, outer)
+        v = np.where(dn, vc, v)
+        active &= ~(v >= -_TAIL_OUT)
+    return outer
+
+
+def _cells_reference(I, S, mu0, s0, ghx, ghlw, glx, glw):
+    """The rows of :func:`_cells_kernel` (1-d inputs), vectorised over the cells."""
+    out = np.empty((I.size, _NRES))
+    out[:] = np.array(_prior_row(mu0, s0))[:_NRES]
+    ser = _np_series(I, S, mu0, s0)
+    k = np.flatnonzero(I > 0.0)
+    serk = ser[k, 10] == METHOD_SERIES
+    out[k[serk]] = ser[k[serk]]
+    k = k[~serk]
+    if k.size == 0:
+        return out
+    I, S = I[k], S[k]
+    q = 1.0 / (s0 * s0)
+    nan = np.full(I.shape, np.nan)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        pos = S > 0.0
+        rr = np.where(pos, np.log(np.where(pos, S, 1.0) / I), nan)
+        lo, hi = np.minimum(mu0, rr), np.maximum(mu0, rr)
+        w = S * S / I
+        ud = np.where(w > 0.0, rr - q * (rr - mu0) / w, mu0)
+        upr = mu0 + (S * math.exp(mu0) - I * math.exp(min(2.0 * mu0, 709.0))) / q
+        disc = S * S - 8.0 * I * q
+        infl = pos & (disc > 0.0)
+        sq = np.sqrt(np.maximum(disc, 0.0))
+        um = np.where(infl, np.log(2.0 * q / (S + sq)), nan)
+        up = np.where(infl, np.log((S + sq) / (4.0 * I)), nan)
+        left = infl & (_np_d1(um, I, S, mu0, q) < 0.0)
+        right = infl & ((_np_d1(up, I, S, mu0, q) > 0.0) | ~left)
+        two = left & right
+        e0 = math.exp(mu0)
+        B = -S * e0 / q
+        C = I * e0 * e0 / q
+        t0 = np.maximum(_np_lambert_w(B), 0.5 * _np_lambert_w(2.0 * C))
+        neg_lo = mu0 - np.log1p(B + C)
+    a1 = np.where(~pos, neg_lo, np.where(infl & left, lo, np.where(infl, up, lo)))
+    b1 = np.where(~pos, mu0, np.where(infl & left, um, hi))
+    s1 = np.where(~pos, mu0 - t0, np.where(infl & left, upr,
+                                           np.where(infl | (w >= q), ud, upr)))
+    u1 = _np_mode(a1, b1, s1, I, S, mu0, q)
+    u2 = nan.copy()
+    if two.any():
+        j = np.flatnonzero(two)
+        u2[j] = _np_mode(up[j], hi[j], ud[j], I[j], S[j], mu0, q)
+    # the dominant mode is the reference point
+    x1 = np.exp(np.minimum(u1, 709.0))
+    g1 = -0.5 * q * (u1 - mu0) ** 2 + x1 * (S - 0.5 * I * x1)
+    x2 = np.exp(np.minimum(u2, 709.0))
+    g2 = -0.5 * q * (u2 - mu0) ** 2 + x2 * (S - 0.5 * I * x2)
+    swap = two & (g2 > g1)
+    ur = np.where(swap, u2, u1)
+    u2 = np.where(swap, u1, u2)
+    g1, g2 = np.where(swap, g2, g1), np.where(swap, g1, g2)
+    two = two & (g2 - g1 > -_TAIL)
+    xr = np.exp(np.minimum(ur, 709.0))
+    d = ur - mu0
+    r = -q * d + xr * (S - I * xr)
+    hr = q - xr * (S - 2.0 * I * xr)
+    hx = 0.5 * I * xr * xr
+    sig = 1.0 / np.sqrt(np.maximum(hr, 1e-300))
+    seg = two | ~(hr > 1e-12 * q)
+    with np.errstate(invalid="ignore", over="ignore"):
+        tm, tp = um - ur, up - ur
+        rel = (_np_dg(tm, np.expm1(tm), q, d, r, hx) > -_TAIL) | (
+            _np_dg(tp, np.expm1(tp), q, d, r, hx) > -_TAIL)
+    seg |= ~seg & infl & rel
+    t3 = 3.0 * sig
+    e3 = np.exp(np.minimum(t3, 709.0))
+    vp = _np_dg(t3, e3 - 1.0, q, d, r, hx)
+    vm = _np_dg(-t3, 1.0 / e3 - 1.0, q, d, r, hx)
+    seg |= ~(np.maximum(np.abs(vp + 4.5), np.abs(vm + 4.5)) < DELTA)
+    res = np.empty((I.size, _NRES))
+    res[:, 6] = ur
+    res[:, 7] = sig
+    res[:, 8] = np.where(seg & two, u2, np.nan)
+    res[:, 9] = np.nan
+    res[:, 10] = np.where(seg, METHOD_SEGMENTS, METHOD_HERMITE)
+    gh = np.flatnonzero(~seg)
+    if gh.size:
+        sc = math.sqrt(2.0) * sig[gh, None]
+        _np_moments(res, gh, sc * ghx, np.broadcast_to(ghlw, (gh.size, ghx.size)),
+                    np.log(sc[:, 0]), q, d, r, hx, xr, g1, mu0, s0)
+    sg = np.flatnonzero(seg)
+    if sg.size:
+        i = sg
+        x2 = np.exp(np.minimum(u2[i], 709.0))
+        s2 = 1.0 / np.sqrt(np.maximum(q - x2 * (S[i] - 2.0 * I[i] * x2), 1e-300))
+        tw = two[i]
+        t2 = np.where(tw, u2[i] - ur[i], 0.0)
+        side = np.where(t2 > 0.0, 1.0, -1.0)
+        with np.errstate(invalid="ignore", over="ignore"):
+            tb3 = t2 + 3.0 * side * s2
+            vb = _np_dg(tb3, np.expm1(tb3), q, d[i], r[i], hx[i])
+        right2 = tw & (side > 0.0)
+        left2 = tw & ~(side > 0.0)
+        args = (ur[i], I[i], S[i], mu0, q, d[i], r[i], hx[i])
+        a = _np_edge(-1.0, np.where(left2, t2, 0.0), np.where(left2, s2, sig[i]),
+                     np.where(left2, vb, vm[i]), *args)
+        b = _np_edge(1.0, np.where(right2, t2, 0.0), np.where(right2, s2, sig[i]),
+                     np.where(right2, vb, vp[i]), *args)
+        res[i, 9] = np.where(tw, s2, np.nan)
+        cand = np.stack([um[i] - ur[i], up[i] - ur[i], np.zeros(i.size), t2], axis=1)
+        inside = (a[:, None] < cand) & (cand < b[:, None])
+        pts = np.sort(np.concatenate([a[:, None], np.where(inside, cand, b[:, None]),
+                                      b[:, None]], axis=1), axis=1)
+        left_edge, width = pts[:, :-1], np.diff(pts, axis=1)            # (n, _MAXSEG)
+        t = (left_edge[:, :, None] + 0.5 * width[:, :, None] * (glx + 1.0)).reshape(i.size, -1)
+        with np.errstate(divide="ignore"):
+            lw = (glw + np.log(0.5 * width)[:, :, None]).reshape(i.size, -1)
+        _np_moments(res, i, t, lw, np.zeros(i.size), q, d, r, hx, xr, g1, mu0, s0)
+    out[k] = res
+    return out
+
+
+def _np_moments(res, i, t, lw, lscale, q, d, r, hx, xr, g1, mu0, s0):
+    """Fill rows ``i`` of ``res`` from nodes ``t`` and log weights ``lw`` (both (n, nodes))."""
+    d, r, hx, xr, g1 = d[i, None], r[i, None], hx[i, None], xr[i], g1[i]
+    em = np.exp(t) - 1.0
+    dg = _np_dg(t, em, q, d, r, hx)
+    w = np.exp(lw + dg)
+    z = w.sum(axis=1)
+    mt = (w * t).sum(axis=1) / z
+    me = (w * em).sum(axis=1) / z
+    vt = np.maximum((w * t * t).sum(axis=1) / z - mt * mt, 0.0)
+    ve = np.maximum((w * em * em).sum(axis=1) / z - me * me, 0.0)
+    sl = (w * (dg + q * t * (d + 0.5 * t))).sum(axis=1) / z
+    lz = np.log(z) + lscale
+    res[i, 0] = g1 + lz
+    res[i, 1] = res[i, 6] + mt
+    res[i, 2] = vt
+    res[i, 3] = xr * (1.0 + me)
+    res[i, 4] = xr * xr * ve
+    res[i, 5] = sl + 0.5 * q * d[:, 0] ** 2 - lz + _HALF_LOG_2PI + math.log(s0)
+
+
+# --------------------------------------------------------------------------------------------
+# The public result and functions
+# --------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class LocationPosterior:
+    """Exact joint posterior of (cell, flux) for one source, for a batch of flights.
+
+    Shapes: flights axis first, ``C`` candidate cells last. Fluxes in mg m^-2 s^-1; ``u`` is
+    ln(flux). Formulas in the module notes.
+
+    Attributes
+    ----------
+    p : ndarray, shape (flights, C)
+        Posterior probability of each candidate cell (sums to 1 over C).
+    log_evidence : ndarray, shape (flights, C)
+        ``ln Z_c = ln int N(u; mu0, s0^2) exp(S e^u - I e^{2u} / 2) du`` (nats): the likelihood
+        of candidate ``c`` relative to that of a zero flux.
+    mean_log, var_log : ndarray, shape (flights, C)
+        ``E[u | c]`` and ``Var[u | c]``.
+    mean_flux, var_flux : ndarray, shape (flights, C)
+        ``E[phi | c]`` (mg m^-2 s^-1) and ``Var[phi | c]``.
+    kl_flux : ndarray, shape (flights, C)
+        ``KL(p(u | c) || p0(u))`` (nats): what the data taught about the flux, were the source
+        at ``c``.
+    kl : ndarray, shape (flights,)
+        ``KL(posterior || prior)`` of the joint (cell, u) (nats, >= 0 up to round-off),
+        ``= sum_c p_c (ln(p_c / pi_c) + kl_flux_c)``.
+    entropy : ndarray, shape (flights,)
+        Joint entropy ``H(c, phi) = H(c, u) + E[u]`` (nats, flux in mg m^-2 s^-1).
+    location_entropy : ndarray, shape (flights,)
+        ``H(c) = -sum_c p_c ln p_c`` (nats).
+    marginal_mean_log, marginal_sd_log : ndarray, shape (flights,)
+        Mean and sd of ln(flux) under the flux marginal (the mixture over cells).
+    log_marginal : ndarray, shape (flights,)
+        ``ln sum_c pi_c Z_c``: the log evidence of each flight's data (relative to zero flux).
+    settings : tuple
+        ``(prior_log_mean, prior_log_sd, nodes, segment_nodes)``, checked when this posterior
+        is passed as ``previous``.
+    log_prior : ndarray, shape (C,)
+        The normalised log location prior ``ln pi_c``.
+    """
+
+    p: np.ndarray
+    log_evidence: np.ndarray
+    mean_log: np.ndarray
+    var_log: np.ndarray
+    mean_flux: np.ndarray
+    var_flux: np.ndarray
+    kl_flux: np.ndarray
+    kl: np.ndarray
+    entropy: np.ndarray
+    location_entropy: np.ndarray
+    marginal_mean_log: np.ndarray
+    marginal_sd_log: np.ndarray
+    log_marginal: np.ndarray
+    settings: tuple
+    log_prior: np.ndarray
+
+    @property
+    def map_cell(self) -> np.ndarray:
+        """Index of each flight's most probable candidate, shape (flights,) int."""
+        return np.argmax(self.p, axis=1)
+
+    @property
+    def marginal_mean_flux(self) -> np.ndarray:
+        """Mean flux of the marginal, ``sum_c p_c E[phi | c]`` (mg m^-2 s^-1), (flights,)."""
+        return np.sum(self.p * self.mean_flux, axis=1)
+
+    def _cells(self) -> np.ndarray:
+        return np.stack([self.log_evidence, self.mean_log, self.var_log, self.mean_flux,
+                         self.var_flux, self.kl_flux])
+
+
+def _check_sums(info, score) -> tuple[np.ndarray, np.ndarray]:
+    I = np.asarray(info, dtype=float)
+    S = np.asarray(score, dtype=float)
+    if I.ndim != 2 or I.shape != S.shape:
+        raise ValueError("`info` and `score` must both be shaped (flights, candidates), got "
+                         f"{I.shape} and {S.shape}")
+    if I.shape[1] < 1:
+        raise ValueError(f"need at least one candidate cell, got shape {I.shape}")
+    if not (np.all(np.isfinite(I)) and np.all(np.isfinite(S))):
+        raise ValueError("`info` and `score` must be finite")
+    if np.any(I < 0):
+        raise ValueError(f"`info` must be >= 0 (a sum of k^2 / R), got min {I.min()!r}")
+    return np.ascontiguousarray(I), np.ascontiguousarray(S)
+
+
+def _check_prior(prior_log_mean, prior_log_sd, log_prior, C) -> tuple[float, float, np.ndarray]:
+    mu0, s0 = float(prior_log_mean), float(prior_log_sd)
+    if not math.isfinite(mu0):
+        raise ValueError(f"`prior_log_mean` must be finite, got {mu0}")
+    if not (s0 > 0 and math.isfinite(s0)):
+        raise ValueError(f"`prior_log_sd` must be > 0, got {s0}")
+    if log_prior is None:
+        return mu0, s0, np.full(C, -math.log(C))
+    lp = np.asarray(log_prior, dtype=float)
+    if lp.shape != (C,):
+        raise ValueError(f"`log_prior` must be shaped (candidates,) = ({C},), got {lp.shape}")
+    if np.any(np.isnan(lp)) or np.any(lp == np.inf) or not np.any(np.isfinite(lp)):
+        raise ValueError("`log_prior` must be finite or -inf, with at least one finite entry")
+    top = lp[np.isfinite(lp)].max()
+    return mu0, s0, np.ascontiguousarray(lp - (top + math.log(np.sum(np.exp(lp - top)))))
+
+
+def _result(cells, p, fl, settings, logpi) -> LocationPosterior:
+    return LocationPosterior(p, *cells, *(np.ascontiguousarray(fl[:, k]) for k in range(6)),
+                             settings=settings, log_prior=logpi)
+
+
+def location_posterior(info, score, *, prior_log_mean: float, prior_log_sd: float,
+                       log_prior=None, nodes: int = NODES, segment_nodes: int = SEGMENT_NODES,
+                       previous: LocationPosterior | None = None, changed=None
+                       ) -> LocationPosterior:
+    """Exact posterior of (source cell, flux) from each flight's running sums, compiled.
+
+    Parameters
+    ----------
+    info : array_like, shape (flights, C)
+        ``I[f, c] = sum_i k_i(c)^2 / R_i`` over the flight's observations so far, >= 0.
+    score : array_like, shape (flights, C)
+        ``S[f, c] = sum_i k_i(c) (c_i - b) / R_i``; any sign.
+    prior_log_mean, prior_log_sd : float
+        The lognormal flux prior: ln(flux / (mg m^-2 s^-1)) ~ N(mu0, s0^2).
+    log_prior : array_like, shape (C,), optional
+        Log prior weights of the candidates (normalised here; -inf excludes a cell); uniform
+        by default.
+    nodes, segment_nodes : int
+        Gauss-Hermite nodes per candidate, and Gauss-Legendre nodes per segment of the
+        segment rule (module notes). The defaults keep every per-candidate quantity within
+        3e-5 (relative; absolute for ln Z) of brute-force quadrature, and 99 % of the
+        candidates within 5e-6, on the survey and adversarial sets of
+        ``benchmarks/bench_location.py --accuracy``.
+    previous : LocationPosterior, optional
+        The posterior before the last observation, with the same settings: candidates not
+        flagged in ``changed`` keep its per-candidate results (their sums did not change), so
+        one observation costs what its footprint touches.
+    changed : array_like of bool, shape (flights, C), optional
+        Where the sums changed since ``previous`` (e.g. ``footprint > 0``); required with it.
+
+    Returns
+    -------
+    LocationPosterior
+        Inputs are not modified.
+
+    Examples
+    --------
+    Three candidates, one observation that only the first one sees (footprint 0.8 ppm per
+    mg m^-2 s^-1, 200 ppm above background, R = 75 ppm^2):
+
+    >>> k = np.array([[0.8, 0.0, 0.0]])
+    >>> post = location_posterior(k**2 / 75.0, k * 200.0 / 75.0,
+    ...                           prior_log_mean=np.log(100.0), prior_log_sd=np.log(3.0))
+    >>> np.round(post.p, 4)
+    array([[1., 0., 0.]])
+    >>> round(float(np.exp(post.mean_log[0, 0])), 1)      # ~ 200 / 0.8 = 250
+    248.3
+
+    Where no candidate is seen, the posterior is the prior: uniform cells, the lognormal flux.
+
+    >>> post = location_posterior(np.zeros((1, 4)), np.zeros((1, 4)),
+    ...                           prior_log_mean=np.log(100.0), prior_log_sd=np.log(3.0))
+    >>> post.p[0], round(float(post.kl[0]), 12)
+    (array([0.25, 0.25, 0.25, 0.25]), 0.0)
+    """
+    I, S = _check_sums(info, score)
+    F, C = I.shape
+    mu0, s0, logpi = _check_prior(prior_log_mean, prior_log_sd, log_prior, C)
+    rules = _rules(nodes, segment_nodes)
+    settings = (mu0, s0, int(nodes), int(segment_nodes))
+    cells = np.empty((6, F, C))
+    if previous is None:
+        incremental, mask, old = False, np.zeros((1, 1), dtype=np.bool_), cells[:, :1, :1]
+    else:
+        if changed is None:
+            raise ValueError("`changed` (flights, C) is required with `previous`")
+        mask = np.ascontiguousarray(changed, dtype=np.bool_)
+        if mask.shape != (F, C) or previous.p.shape != (F, C):
+            raise ValueError(f"`changed` {mask.shape} and `previous` {previous.p.shape} must be "
+                             f"shaped like `info` {(F, C)}")
+        if previous.settings != settings or not np.array_equal(previous.log_prior, logpi):
+            raise ValueError(f"`previous` was computed with settings {previous.settings}, not "
+                             f"{settings} (or another location prior)")
+        incremental, old = True, np.ascontiguousarray(previous._cells())
+    p = np.empty((F, C))
+    fl = np.empty((F, 6))
+    _location_kernel(I, S, logpi, mu0, s0, *rules, _prior_row(mu0, s0), incremental, mask, old,
+                     cells, p, fl)
+    return _result(cells, p, fl, settings, logpi)
+
+
+def _summaries_reference(cells, logpi, mu0, s0):
+    """The flight summaries of :func:`_flight_summary` in numpy, vectorised over flights."""
+    lev, mu, vu, kl = cells[0], cells[1], cells[2], cells[5]
+    a = logpi + lev
+    top = a.max(axis=1, keepdims=True)
+    logz = top[:, 0] + np.log(np.exp(a - top).sum(axis=1))
+    lp = a - logz[:, None]
+    p = np.exp(lp)
+    pos = p > 0.0
+    with np.errstate(invalid="ignore"):
+        e_kl = np.where(pos, p * (kl + lp - logpi), 0.0).sum(axis=1)
+        e_pi = -np.where(pos, p * logpi, 0.0).sum(axis=1)
+        e_p0 = np.where(pos, p * (vu + (mu - mu0) ** 2), 0.0).sum(axis=1)
+        m = np.where(pos, p * mu, 0.0).sum(axis=1)
+        hloc = -np.where(pos, p * lp, 0.0).sum(axis=1)
+        v = np.where(pos, p * (vu + (mu - m[:, None]) ** 2), 0.0).sum(axis=1)
+    e_p0 = _HALF_LOG_2PI + math.log(s0) + e_p0 / (2.0 * s0 * s0)
+    fl = np.stack([e_kl, e_pi + e_p0 - e_kl + m, hloc, m, np.sqrt(np.maximum(v, 0.0)), logz],
+                  axis=1)
+    return p, fl
+
+
+def location_posterior_reference(info, score, *, prior_log_mean: float, prior_log_sd: float,
+                                 log_prior=None, nodes: int = NODES,
+                                 segment_nodes: int = SEGMENT_NODES, chunk: int = 8192
+                                 ) -> LocationPosterior:
+    """:func:`location_posterior` written in plain numpy (the same algorithm), for tests and
+    the benchmark: vectorised over flights and candidates, ``chunk`` candidates at a time
+    (peak memory about ``chunk * 5 * segment_nodes * 80`` bytes beside the result)."""
+    I, S = _check_sums(info, score)
+    F, C = I.shape
+    mu0, s0, logpi = _check_prior(prior_log_mean, prior_log_sd, log_prior, C)
+    rules = _rules(nodes, segment_nodes)
+    flat_I, flat_S = I.ravel(), S.ravel()
+    rows = np.empty((flat_I.size, 6))
+    for k in range(0, flat_I.size, int(chunk)):
+        sl = slice(k, k + int(chunk))
+        rows[sl] = _cells_reference(flat_I[sl], flat_S[sl], mu0, s0, *rules)[:, :6]
+    cells = np.ascontiguousarray(rows.T.reshape(6, F, C))
+    cells[0] -= _HALF_LOG_2PI + math.log(s0)
+    p, fl = _summaries_reference(cells, logpi, mu0, s0)
+    return _result(cells, p, fl, (mu0, s0, int(nodes), int(segment_nodes)), logpi)
+
+
+def add_observation(info, score, footprint, excess_ppm, obs_var) -> None:
+    """Add one observation per flight to the running sums, in place.
+
+    ``info += k^2 / R`` and ``score += k (c - b) / R`` for every candidate.
+
+    Parameters
+    ----------
+    info, score : ndarray, shape (flights, C), float64
+        Running sums, updated in place.
+    footprint : array_like, shape (flights, C)
+        ``k(c)`` at this observation's receptor (ppm per mg m^-2 s^-1), >= 0.
+    excess_ppm : array_like, shape (flights,)
+        ``c - b``: the observation above background (ppm).
+    obs_var : float or array_like, shape (flights,)
+        Its error variance R (ppm^2), > 0.
+
+    Examples
+    --------
+    >>> I, S = np.zeros((1, 2)), np.zeros((1, 2))
+    >>> add_observation(I, S, [[0.5, 0.0]], [10.0], 25.0)
+    >>> I, S
+    (array([[0.01, 0.  ]]), array([[0.2, 0. ]]))
+    """
+    k = np.asarray(footprint, dtype=float)
+    if k.shape != info.shape or score.shape != info.shape:
+        raise ValueError(f"`footprint` {k.shape}, `info` {info.shape} and `score` "
+                         f"{score.shape} must all be shaped (flights, candidates)")
+    F = info.shape[0]
+    d = np.broadcast_to(np.asarray(excess_ppm, dtype=float), (F,))
+    R = np.broadcast_to(np.asarray(obs_var, dtype=float), (F,))
+    if np.any(~(R > 0)):
+        raise ValueError("`obs_var` must be > 0")
+    w = k / R[:, None]
+    score += w * d[:, None]
+    w *= k
+    info += w
+
+
+def predictive_moments(post: LocationPosterior, footprint, *, obs_var=0.0):
+    """Moments of a next observation's excess ``k_r(c) phi (+ e)`` under the joint posterior.
+
+    Parameters
+    ----------
+    post : LocationPosterior
+    footprint : array_like, shape (flights, C) or (flights, A, C)
+        ``k_r(c)``: footprint of each candidate at the receptor (or at each of ``A``
+        candidate receptors), ppm per mg m^-2 s^-1.
+    obs_var : float or array_like broadcasting to the receptors' shape, optional
+        Observation error variance R (ppm^2) to add to the variances; 0 gives the moments of
+        the noise-free excess.
+
+    Returns
+    -------
+    mean_cell, var_cell : ndarray, shape of ``footprint``
+        ``k E[phi | c]`` and ``k^2 Var[phi | c] + R``: given the source at ``c`` (ppm, ppm^2).
+    mean, var : ndarray, shape (flights,) or (flights, A)
+        Mixed over the cells: ``m = sum_c p_c k E[phi | c]`` and
+        ``sum_c p_c (k^2 Var[phi | c] + (k E[phi | c] - m)^2) + R``.
+
+    Examples
+    --------
+    >>> k = np.array([[0.8, 0.0]])
+    >>> post = location_posterior(k**2 / 75.0, k * 200.0 / 75.0,
+    ...                           prior_log_mean=np.log(100.0), prior_log_sd=np.log(3.0))
+    >>> mc, vc, m, v = predictive_moments(post, k, obs_var=75.0)
+    >>> bool(np.isclose(m[0], 0.8 * post.mean_flux[0, 0]))
+    True
+    """
+    k = np.asarray(footprint, dtype=float)
+    F, C = post.p.shape
+    if k.ndim == 2 and k.shape == (F, C):
+        p, m, v = post.p, post.mean_flux, post.var_flux
+    elif k.ndim == 3 and k.shape[0] == F and k.shape[2] == C:
+        p, m, v = post.p[:, None, :], post.mean_flux[:, None, :], post.var_flux[:, None, :]
+    else:
+        raise ValueError(f"`footprint` must be shaped (flights, C) = {(F, C)} or (flights, A, "
+                         f"C), got {k.shape}")
+    R = np.asarray(obs_var, dtype=float)
+    mean_cell = k * m
+    var_cell = k * k * v
+    mean = np.sum(p * mean_cell, axis=-1)
+    var = np.sum(p * (var_cell + (mean_cell - mean[..., None]) ** 2), axis=-1) + R
+    return mean_cell, var_cell + R[..., None] if R.ndim else var_cell + R, mean, var
