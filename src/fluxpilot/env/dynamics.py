@@ -109,8 +109,8 @@ class Flights:
             elif isinstance(mine, WeatherDraw):
                 mine.assign(mask, theirs)
             elif mine is not None:          # the posterior: a dataclass of (flights, ...) arrays
-                for f in dataclasses.fields(mine):
-                    getattr(mine, f.name)[mask] = getattr(theirs, f.name)
+                for name in _per_flight(mine, self.size):
+                    getattr(mine, name)[mask] = getattr(theirs, name)
 
     def select(self, mask: np.ndarray) -> "Flights":
         """A copy of the flights selected by ``mask``."""
@@ -121,9 +121,19 @@ class Flights:
                 return v.select(mask)
             if v is None:
                 return None
-            return dataclasses.replace(v, **{f.name: getattr(v, f.name)[mask]
-                                             for f in dataclasses.fields(v)})
+            return dataclasses.replace(v, **{name: getattr(v, name)[mask]
+                                             for name in _per_flight(v, self.size)})
         return Flights(**{k: take(getattr(self, k)) for k in self.__dataclass_fields__})
+
+
+_SHARED = frozenset({"settings", "log_prior"})   # a posterior's fields common to all flights
+
+
+def _per_flight(post, flights: int) -> list[str]:
+    """The fields of a posterior dataclass that hold one row per flight."""
+    return [f.name for f in dataclasses.fields(post) if f.name not in _SHARED
+            and isinstance(getattr(post, f.name), np.ndarray)
+            and getattr(post, f.name).ndim and getattr(post, f.name).shape[0] == flights]
 
 
 @dataclass(frozen=True)
@@ -364,9 +374,11 @@ class SamplingDynamics:
         self._observe(state, rng)
         if self.reward is None:
             return None
+        p = self.scenario.prior
         return self.reward(Belief(state.log_flux, state.mean, state.sd, previous_mean,
                                   previous_sd, state.prior_mean, state.prior_sd, state.true_flux,
-                                  state.posterior, state.source))
+                                  state.posterior, state.source, state.info, state.score,
+                                  (p.log_mean, p.log_sd), rng))
 
     def terminated(self, state: Flights) -> np.ndarray:
         """Whether each flight has taken its last observation, shape (flights,) bool."""

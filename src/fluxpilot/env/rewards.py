@@ -66,6 +66,13 @@ class Belief:
     true_flux: np.ndarray
     posterior: object | None = None
     source: np.ndarray | None = None
+    info: np.ndarray | None = None
+    """(flights, candidates) running sums the posterior was computed from (exact belief)."""
+    score: np.ndarray | None = None
+    prior_log: tuple[float, float] | None = None
+    """The flux prior's (mean, sd) of ln(flux)."""
+    rng: np.random.Generator | None = None
+    """For rewards estimated by sampling (``crps-flux``)."""
 
 
 @dataclass(frozen=True)
@@ -148,7 +155,10 @@ def kl_step_reward(b: Belief) -> np.ndarray:
 @register_reward("crps-flux", "-CRPS of the flux marginal of the exact (location, flux) posterior "
                  "against the true flux (mg m^-2 s^-1)", needs_truth=True, needs="posterior")
 def crps_flux_reward(b: Belief) -> np.ndarray:
-    return -b.posterior.crps(b.true_flux)
+    from fluxpilot.inference.marginal import crps_flux
+
+    return -crps_flux(b.posterior, b.info, b.score, b.true_flux, prior_log_mean=b.prior_log[0],
+                      prior_log_sd=b.prior_log[1], rng=b.rng)
 
 
 @register_reward("kl-joint", "KL(joint posterior || the flight's prior) over (location, flux) "

@@ -17,6 +17,7 @@ from fluxpilot.agents.base import Policy
 from fluxpilot.env.dynamics import Flights, SamplingDynamics
 from fluxpilot.inference.esmda import MAX_STEPS
 from fluxpilot.inference.exact import crps_exact
+from fluxpilot.inference.marginal import crps_flux
 from fluxpilot.inference.scores import crps_ensemble_from_log
 
 __all__ = ["EvaluationResult", "evaluate", "rollout"]
@@ -132,15 +133,17 @@ METRICS = ("crps", "p_true_cell", "map_correct", "location_error_m", "coverage_9
 """Scores of every flight after every observation (module notes of :func:`step_scores`)."""
 
 
-def step_scores(dyn: SamplingDynamics, state: Flights) -> dict[str, np.ndarray]:
+def step_scores(dyn: SamplingDynamics, state: Flights, rng: np.random.Generator
+                ) -> dict[str, np.ndarray]:
     """Each flight's scores of its belief now, each shape (flights,).
 
     ``crps`` (mg m^-2 s^-1) of the flux belief against the truth: the ensemble's (ES-MDA) or
-    the exact flux marginal's; ``p_true_cell`` the posterior probability of the true source
+    the exact flux marginal's (by 256 draws from it, :func:`~fluxpilot.inference.marginal.crps_flux`,
+    which use ``rng``); ``p_true_cell`` the posterior probability of the true source
     cell and ``map_correct`` whether it is the most probable one; ``location_error_m`` the
     distance from the posterior-mean position (cell centres weighted by probability) to the
     true source's cell centre (m); ``coverage_90`` whether the 90 % interval of the flux
-    holds the truth: for the exact posterior its 5 % to 95 % quantiles, for an ensemble the
+    holds the truth: for the exact posterior its CDF at the truth lies in [0.05, 0.95], for an ensemble the
     share of members below the truth lying in [0.05, 0.95]. A known source's location scores
     are 1, 1, 0.
     """
@@ -160,11 +163,14 @@ def step_scores(dyn: SamplingDynamics, state: Flights) -> dict[str, np.ndarray]:
     centre = (c + 0.5) * cell                                        # (candidates, 2) m
     mean_pos = p @ centre                                            # (flights, 2)
     err = np.hypot(*(mean_pos - centre[state.source]).T)
-    q = post.quantiles([0.05, 0.95])
-    return {"crps": post.crps(truth), "p_true_cell": p[np.arange(n), state.source],
+    pr = dyn.scenario.prior
+    kw = dict(prior_log_mean=pr.log_mean, prior_log_sd=pr.log_sd)
+    crps, level = crps_flux(post, state.info, state.score, truth, rng=rng, with_cdf=True, **kw)
+    return {"crps": crps,
+            "p_true_cell": p[np.arange(n), state.source],
             "map_correct": (np.argmax(p, axis=1) == state.source).astype(float),
             "location_error_m": err,
-            "coverage_90": ((truth >= q[:, 0]) & (truth <= q[:, 1])).astype(float)}
+            "coverage_90": ((level >= 0.05) & (level <= 0.95)).astype(float)}
 
 
 def evaluate(policy: Policy, dynamics: SamplingDynamics, start, *, flights: int = 5000,
@@ -205,7 +211,7 @@ def evaluate(policy: Policy, dynamics: SamplingDynamics, start, *, flights: int 
     last = {}
 
     def score(state):
-        s = step_scores(dynamics, state)
+        s = step_scores(dynamics, state, rng)
         for m in METRICS:
             sums[m][step[0]] += s[m].sum()
         step[0] += 1
@@ -227,7 +233,10 @@ def evaluate(policy: Policy, dynamics: SamplingDynamics, start, *, flights: int 
                                         axis=1)))
         else:
             post, y = state.posterior, state.true_flux
-            second = np.sum(post.p * (post.var_flux + post.mean_flux ** 2), axis=1)
+            with np.errstate(over="ignore"):   # a candidate of negligible p may hold inf
+                second = np.sum(np.where(post.p > 0, post.p * (post.var_flux
+                                                              + post.mean_flux ** 2), 0.0),
+                                axis=1)
             rmse.append(np.sqrt(np.maximum(second - 2 * post.marginal_mean_flux * y + y * y,
                                            0.0)))
         lm.append(state.mean.copy())

@@ -1,0 +1,85 @@
+"""The flux marginal of the (location, flux) posterior: CDF, quantiles and CRPS against brute
+force and the one-candidate exact posterior."""
+
+import math
+
+import numpy as np
+import pytest
+
+from fluxpilot.inference.exact import crps_exact, exact_posterior
+from fluxpilot.inference.location import location_posterior
+from fluxpilot.inference.marginal import crps_flux, flux_cdf, flux_quantiles
+
+MU0, S0 = math.log(100.0), math.log(3.0)
+KW = dict(prior_log_mean=MU0, prior_log_sd=S0)
+
+
+def _brute_mixture(I, S, p, u):
+    """Mixture density of ln flux on a dense grid u, per flight (brute force)."""
+    lg = (-0.5 * ((u[None, None, :] - MU0) / S0) ** 2 + S[..., None] * np.exp(u)
+          - 0.5 * I[..., None] * np.exp(2 * u))
+    d = np.exp(lg - lg.max(axis=2, keepdims=True))
+    d /= np.trapezoid(d, u, axis=2)[..., None]
+    return np.sum(p[..., None] * d, axis=1)
+
+
+def test_one_candidate_is_the_exact_posterior():
+    rng = np.random.default_rng(0)
+    k = np.full(12, 0.8)
+    c = 400 + k * 250 + rng.normal(0, math.sqrt(75), 12)
+    I = np.array([[np.sum(k * k / 75)]])
+    S = np.array([[np.sum(k * (c - 400) / 75)]])
+    post = location_posterior(I, S, **KW)
+    ex = exact_posterior(c, k, background_ppm=400, obs_var=75, prior_median=100,
+                         prior_geometric_sd=3)
+    np.testing.assert_allclose(flux_quantiles(post, I, S, [0.05, 0.5, 0.95], **KW)[0],
+                               ex.quantile([0.05, 0.5, 0.95]), rtol=5e-4)
+    assert flux_cdf(post, I, S, 250.0, **KW)[0] == pytest.approx(
+        np.interp(math.log(250.0), ex.log_flux, ex.cdf()), abs=2e-4)
+    many = 4000
+    Im, Sm = np.repeat(I, many, 0), np.repeat(S, many, 0)
+    cr = crps_flux(location_posterior(Im, Sm, **KW), Im, Sm, 250.0, **KW,
+                   rng=np.random.default_rng(1))
+    exact = float(crps_exact(I[0], S[0], 250.0, **KW)[0])
+    assert abs(cr.mean() - exact) < 4 * cr.std() / math.sqrt(many)
+
+
+def test_a_mixture_of_candidates_against_brute_force():
+    rng = np.random.default_rng(2)
+    F, C = 6, 5
+    I = rng.uniform(0.0, 0.1, (F, C))
+    S = I * rng.uniform(20.0, 600.0, (F, C))
+    I[0] = S[0] = 0.0                                 # one flight that saw nothing
+    post = location_posterior(I, S, **KW)
+    u = np.linspace(MU0 - 12 * S0, MU0 + 12 * S0, 200001)
+    dens = _brute_mixture(I, S, post.p, u)
+    cdf = np.concatenate([np.zeros((F, 1)), np.cumsum(
+        0.5 * np.diff(u) * (dens[:, 1:] + dens[:, :-1]), axis=1)], axis=1)
+    ref_q = np.array([np.exp(np.interp([0.05, 0.5, 0.95], cdf[f], u)) for f in range(F)])
+    np.testing.assert_allclose(flux_quantiles(post, I, S, [0.05, 0.5, 0.95], **KW), ref_q,
+                               rtol=5e-4)
+    y = rng.uniform(50.0, 400.0, F)
+    np.testing.assert_allclose(flux_cdf(post, I, S, y, **KW),
+                               [np.interp(math.log(y[f]), u, cdf[f]) for f in range(F)],
+                               atol=1e-4)
+    # the CRPS by draws, averaged over repeats, against the brute-force integral
+    x = np.exp(u)
+    ref = [np.trapezoid(np.where(x >= y[f], (1 - cdf[f]) ** 2, cdf[f] ** 2), x) for f in range(F)]
+    reps = 400
+    Ir, Sr = np.repeat(I, reps, 0), np.repeat(S, reps, 0)
+    cr = crps_flux(location_posterior(Ir, Sr, **KW), Ir, Sr, np.repeat(y, reps), **KW,
+                   rng=np.random.default_rng(3)).reshape(F, reps)
+    sem = cr.std(axis=1) / math.sqrt(reps)
+    assert np.all(np.abs(cr.mean(axis=1) - ref) < 4 * sem + 1e-3 * np.asarray(ref))
+
+
+def test_shapes_are_checked_and_inputs_kept():
+    I = np.full((3, 2), 0.01)
+    S = np.full((3, 2), 2.0)
+    post = location_posterior(I, S, **KW)
+    I0, S0_ = I.copy(), S.copy()
+    flux_cdf(post, I, S, 100.0, **KW)
+    np.testing.assert_array_equal(I, I0)
+    np.testing.assert_array_equal(S, S0_)
+    with pytest.raises(ValueError, match="same"):
+        flux_cdf(post, I[:2], S[:2], 100.0, **KW)
