@@ -26,7 +26,7 @@ from fluxpilot.experiments.evaluation import METRICS, evaluate, step_scores
 from fluxpilot.viz.figures import save_figure
 from fluxpilot.viz.location import location_maps_figure, metric_curves_figure
 
-POLICIES = ("infotaxis", "tomax", "grid", "random")
+POLICIES = ("infotaxis", "infotaxis-global", "tomax", "grid", "random")
 
 
 def one_flight_maps(policy, dyn, start, rng, steps=(1, 4, 8, 16)):

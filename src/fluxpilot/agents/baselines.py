@@ -29,7 +29,7 @@ from __future__ import annotations
 import numpy as np
 
 from fluxpilot.agents.base import BasePolicy, register_policy
-from fluxpilot.agents.infotaxis import Infotaxis, expected_concentration
+from fluxpilot.agents.infotaxis import GlobalInfotaxis, Infotaxis, expected_concentration
 from fluxpilot.agents.planners import best_move, grid_survey_cells, information_values
 from fluxpilot.config.scenario import Scenario
 from fluxpilot.env.dynamics import Observation
@@ -37,7 +37,8 @@ from fluxpilot.errors import FluxpilotError
 from fluxpilot.model import grid as moves
 from fluxpilot.model.footprint import Footprint
 
-__all__ = ["GridSurvey", "InformationOptimal", "PathPolicy", "PlumeFollower", "RandomWalk"]
+__all__ = ["GridSurvey", "InformationOptimal", "PathPolicy", "PlumeFollower", "RandomWalk",
+           "toward"]
 
 
 class PathPolicy(BasePolicy):
@@ -98,6 +99,35 @@ class GridSurvey(PathPolicy):
                          name="grid")
 
 
+def toward(bright: np.ndarray, x, y) -> np.ndarray:
+    """The move toward each flight's brightest cell: of the (at most two) moves that shorten
+    the Manhattan distance to it, the one into the brighter neighbour (ties to the lowest
+    action index); hover on arrival.
+
+    Parameters
+    ----------
+    bright : ndarray, shape (flights, nx, ny)
+        What to head for (an expected concentration, an expected information).
+    x, y : ndarray (flights,) int
+        The flights' cells.
+
+    Returns
+    -------
+    ndarray (flights,) int64
+    """
+    F, nx, ny = bright.shape
+    flat = bright.reshape(F, -1).argmax(axis=1)
+    tx, ty = flat // ny, flat % ny
+    f = np.arange(F)
+    ax = np.where(tx > x, 0, np.where(tx < x, 1, -1))           # the x move toward it
+    ay = np.where(ty > y, 2, np.where(ty < y, 3, -1))           # the y move toward it
+    kx = np.where(ax >= 0, bright[f, np.clip(x + np.sign(tx - x), 0, nx - 1), y], -np.inf)
+    ky = np.where(ay >= 0, bright[f, x, np.clip(y + np.sign(ty - y), 0, ny - 1)], -np.inf)
+    # x moves (0, 1) come before y moves (2, 3): >= gives ties to the lower index
+    a = np.where(ax < 0, ay, np.where(ay < 0, ax, np.where(kx >= ky, ax, ay)))
+    return np.where(a < 0, moves.HOVER, a).astype(np.int64)
+
+
 class PlumeFollower(BasePolicy):
     """``tomax``: toward the cell of highest expected concentration through the plume.
 
@@ -133,17 +163,7 @@ class PlumeFollower(BasePolicy):
             nx, ny = (K.shape[1] + 1) // 2, (K.shape[2] + 1) // 2
             bright = K[:, nx - 1 - self.source[0]:2 * nx - 1 - self.source[0],
                        ny - 1 - self.source[1]:2 * ny - 1 - self.source[1]]
-        F, nx, ny = bright.shape
-        flat = bright.reshape(F, -1).argmax(axis=1)
-        tx, ty = flat // ny, flat % ny
-        f = np.arange(F)
-        ax = np.where(tx > x, 0, np.where(tx < x, 1, -1))           # the x move toward it
-        ay = np.where(ty > y, 2, np.where(ty < y, 3, -1))           # the y move toward it
-        kx = np.where(ax >= 0, bright[f, np.clip(x + np.sign(tx - x), 0, nx - 1), y], -np.inf)
-        ky = np.where(ay >= 0, bright[f, x, np.clip(y + np.sign(ty - y), 0, ny - 1)], -np.inf)
-        # x moves (0, 1) come before y moves (2, 3): >= gives ties to the lower index
-        a = np.where(ax < 0, ay, np.where(ay < 0, ax, np.where(kx >= ky, ax, ay)))
-        return np.where(a < 0, moves.HOVER, a).astype(np.int64)
+        return toward(bright, x, y)
 
 
 class RandomWalk(BasePolicy):
@@ -204,3 +224,12 @@ def _infotaxis(scenario: Scenario, footprint: Footprint | None):
                              'source at an unknown cell (source.location = "unknown"); in '
                              "the paper's world use optimal")
     return Infotaxis(scenario.sensor.observation_sd_ppm ** 2)
+
+
+@register_policy("infotaxis-global", "toward the cell of most expected information, anywhere")
+def _infotaxis_global(scenario: Scenario, footprint: Footprint | None):
+    if scenario.source.known:
+        raise FluxpilotError("infotaxis-global plans on a posterior over candidate cells: it "
+                             'needs a source at an unknown cell (source.location = "unknown"); '
+                             "in the paper's world use optimal")
+    return GlobalInfotaxis(scenario.sensor.observation_sd_ppm ** 2)

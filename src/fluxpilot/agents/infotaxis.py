@@ -38,9 +38,58 @@ from fluxpilot.agents.base import BasePolicy
 from fluxpilot.env.dynamics import Observation
 from fluxpilot.model.grid import HOVER, available_at, moved_at
 
-__all__ = ["Infotaxis", "expected_concentration", "expected_information_gain"]
+__all__ = ["GlobalInfotaxis", "Infotaxis", "expected_concentration",
+           "expected_information_gain", "expected_information_map"]
 
 _KEEP = 64          # components of the mixture kept for the pairwise estimator
+
+
+@njit(inline="always")
+def _eig_at(kernels, f, rx, ry, cand, p, mean_phi, var_phi, R, nx, ny, mu, v, w):
+    """Expected information (nats) of an observation at (rx, ry) for flight f."""
+    C = cand.shape[0]
+    # components: one merged background-only component, then the rest
+    n = 1
+    mu[0] = 0.0
+    v[0] = R
+    w[0] = 0.0
+    within = 0.0
+    for c in range(C):
+        if p[f, c] <= 0.0:
+            continue
+        k = kernels[f, rx - cand[c, 0] + nx - 1, ry - cand[c, 1] + ny - 1]
+        m = k * mean_phi[f, c]
+        if m < 1e-3 * math.sqrt(R):
+            w[0] += p[f, c]
+            continue
+        mu[n] = m
+        v[n] = k * k * var_phi[f, c] + R
+        w[n] = p[f, c]
+        within += p[f, c] * 0.5 * math.log(v[n] / R)
+        n += 1
+    # keep the _KEEP most probable components
+    if n > _KEEP:
+        order = np.argsort(-w[:n])[:_KEEP]
+        mu2, v2, w2 = mu[order].copy(), v[order].copy(), w[order].copy()
+        n = _KEEP
+        mu[:n], v[:n], w[:n] = mu2, v2, w2
+    total = 0.0
+    for i in range(n):
+        total += w[i]
+    mi = 0.0
+    for i in range(n):
+        if w[i] <= 0.0:
+            continue
+        s = 0.0
+        for j in range(n):
+            if w[j] <= 0.0:
+                continue
+            vs = v[i] + v[j]
+            d = (mu[i] - mu[j]) ** 2 / (4.0 * vs) + 0.5 * math.log(
+                vs / (2.0 * math.sqrt(v[i] * v[j])))
+            s += w[j] / total * math.exp(-d)
+        mi -= w[i] / total * math.log(s)
+    return within + mi
 
 
 @njit(parallel=True, cache=True)
@@ -56,48 +105,33 @@ def _eig_kernel(kernels, x, y, cand, p, mean_phi, var_phi, R, nx, ny, out):
                 out[f, a] = -np.inf
                 continue
             rx, ry = moved_at(x[f], y[f], a)
-            # components: one merged background-only component, then the rest
-            n = 1
-            mu[0] = 0.0
-            v[0] = R
-            w[0] = 0.0
-            within = 0.0
-            for c in range(C):
-                if p[f, c] <= 0.0:
-                    continue
-                k = kernels[f, rx - cand[c, 0] + nx - 1, ry - cand[c, 1] + ny - 1]
-                m = k * mean_phi[f, c]
-                if m < 1e-3 * math.sqrt(R):
-                    w[0] += p[f, c]
-                    continue
-                mu[n] = m
-                v[n] = k * k * var_phi[f, c] + R
-                w[n] = p[f, c]
-                within += p[f, c] * 0.5 * math.log(v[n] / R)
-                n += 1
-            # keep the _KEEP most probable components (a partial selection by weight)
-            if n > _KEEP:
-                order = np.argsort(-w[:n])[:_KEEP]
-                mu2, v2, w2 = mu[order].copy(), v[order].copy(), w[order].copy()
-                n = _KEEP
-                mu[:n], v[:n], w[:n] = mu2, v2, w2
-            total = 0.0
-            for i in range(n):
-                total += w[i]
-            mi = 0.0
-            for i in range(n):
-                if w[i] <= 0.0:
-                    continue
-                s = 0.0
-                for j in range(n):
-                    if w[j] <= 0.0:
-                        continue
-                    vs = v[i] + v[j]
-                    d = (mu[i] - mu[j]) ** 2 / (4.0 * vs) + 0.5 * math.log(
-                        vs / (2.0 * math.sqrt(v[i] * v[j])))
-                    s += w[j] / total * math.exp(-d)
-                mi -= w[i] / total * math.log(s)
-            out[f, a] = within + mi
+            out[f, a] = _eig_at(kernels, f, rx, ry, cand, p, mean_phi, var_phi, R, nx, ny,
+                                mu, v, w)
+
+
+@njit(parallel=True, cache=True)
+def _eig_map_kernel(kernels, cand, p, mean_phi, var_phi, R, nx, ny, out):
+    F = p.shape[0]
+    C = cand.shape[0]
+    for f in prange(F):
+        mu = np.empty(C + 1)
+        v = np.empty(C + 1)
+        w = np.empty(C + 1)
+        for i in range(nx):
+            for j in range(ny):
+                out[f, i, j] = _eig_at(kernels, f, i, j, cand, p, mean_phi, var_phi, R, nx,
+                                       ny, mu, v, w)
+
+
+def expected_information_map(observation: Observation, obs_var: float) -> np.ndarray:
+    """Expected information (nats) of an observation at every cell, shape (flights, nx, ny)."""
+    post, K = observation.posterior, observation.kernels
+    nx, ny = (K.shape[1] + 1) // 2, (K.shape[2] + 1) // 2
+    out = np.empty((observation.size, nx, ny))
+    _eig_map_kernel(K, observation.candidates, np.ascontiguousarray(post.p),
+                    np.ascontiguousarray(post.mean_flux), np.ascontiguousarray(post.var_flux),
+                    float(obs_var), nx, ny, out)
+    return out
 
 
 def expected_information_gain(observation: Observation, obs_var: float) -> np.ndarray:
@@ -180,3 +214,27 @@ class Infotaxis(BasePolicy):
         gain = np.where(action_mask, gain, -np.inf)
         a = np.argmax(gain, axis=1).astype(np.int64)      # first maximum: lowest index
         return np.where(np.isfinite(gain.max(axis=1)), a, HOVER)
+
+
+class GlobalInfotaxis(BasePolicy):
+    """``infotaxis-global``: toward the cell whose observation would carry the most expected
+    information, wherever it is, by the shortening-move rule of ``tomax`` (the brighter of
+    the moves that shorten the distance, brightness the information here); it hovers there.
+
+    One-step infotaxis sees only the five cells a move reaches; where none of them can see
+    any candidate's plume (an upwind corner) its choice is blind. This variant looks at the
+    whole grid each step and pays for it: 20 times the information evaluations.
+    """
+
+    name = "infotaxis-global"
+
+    def __init__(self, obs_var: float):
+        self.obs_var = float(obs_var)
+
+    def act(self, observation: Observation, action_mask, rng):
+        if observation.posterior is None:
+            raise ValueError("infotaxis-global needs a source at an unknown cell")
+        from fluxpilot.agents.baselines import toward
+
+        gain = expected_information_map(observation, self.obs_var)
+        return toward(gain, observation.x, observation.y)
