@@ -522,3 +522,21 @@ def test_readme_field_session_runs_end_to_end(tmp_path):
     assert (tmp_path / "posterior.png").read_bytes()[:4] == b"\x89PNG"
     site = load_scenario(tmp_path / "site.toml")
     assert len(fieldlog.read_log(tmp_path / "flight.csv", site)) == 192
+
+
+def test_infer_with_a_source_at_an_unknown_cell_prints_where_it_is(tmp_path):
+    log = tmp_path / "f.csv"
+    assert _run(["simulate", "optimal", "--start", "upwind", "--flux", "250", "--out", log])[0] == 0
+    s = tmp_path / "unknown.toml"
+    s.write_text('[source]\nlocation = "unknown"\n')
+    code, out, err = _run(["infer", log, "--scenario", s])
+    assert code == 0, err
+    assert "most probable source cells:  (1, 8)" in out
+    d = json.loads(_run(["infer", log, "--scenario", s, "--json", "--plot", tmp_path / "m.png"])[1])
+    top = d["location"]["top"]
+    assert top[0]["cell"] == [1, 8] and top[0]["p"] > 0.5
+    assert abs(sum(map(sum, d["location"]["p"])) - 1.0) < 1e-9
+    lo, hi = d["flux"]["interval90"]
+    assert lo < 250.0 < hi and (tmp_path / "m.png").read_bytes()[:4] == b"\x89PNG"
+    code, _, err = _run(["infer", log, "--scenario", s, "--sequential"])
+    assert code == 2 and "--sequential" in err

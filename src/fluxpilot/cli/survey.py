@@ -183,6 +183,8 @@ def cmd_infer(args) -> int:
     log = _read_log(args, s)
     footprint = scenario_footprint(s)
     obs = group_readings(log, s)
+    if not s.source.known:
+        return _infer_location(args, s, obs)
     res = infer_flux(obs, s, rng=np.random.default_rng(INFER_SEED), sequential=args.sequential)
     plot_error = None
     if args.plot:  # a figure that cannot be written must not cost the result
@@ -206,6 +208,64 @@ def cmd_infer(args) -> int:
     sys.stdout.flush()
     if plot_error is not None:
         raise plot_error  # the result is printed; the command still fails (exit status 2)
+    return 0
+
+
+def _infer_location(args, s, obs) -> int:
+    """``infer`` for a source at an unknown cell: the location posterior beside the flux."""
+    from fluxpilot.cli.main import print_json, warn
+    from fluxpilot.errors import FluxpilotError
+    from fluxpilot.survey.infer import infer_location
+
+    if args.sequential:
+        raise FluxpilotError("--sequential is an ES-MDA scheme; a source at an unknown cell "
+                             "is inferred by its exact posterior: leave --sequential out")
+    res = infer_location(obs, s)
+    t = res.tonnes_per_year_per_flux
+    plot_error = None
+    if args.plot:
+        from fluxpilot.viz.figures import save_figure
+        from fluxpilot.viz.location import location_maps_figure
+        try:
+            cells = np.asarray(obs.cell)
+            top = res.top(1)[0][0]
+            fig = location_maps_figure(s, cells, {len(obs): res.map_of(s.grid.nx, s.grid.ny)},
+                                       true_cell=top, mark="most probable cell",
+                                       title="posterior of the source's cell")
+            save_figure(fig, args.plot, force=args.force)
+        except FluxpilotError as exc:
+            plot_error = exc
+    for w in res.warnings:
+        warn(args, w)
+    if args.json:
+        print_json({"log": args.log, "scenario": s.name, "readings": res.readings,
+                    "observations": res.observations, "method": "exact (location, flux)",
+                    "unit": "mg m^-2 s^-1", "mass_unit": f"t {s.gas.name} per year",
+                    "t_per_year_per_unit_flux": t, "flux": res.flux.as_dict(t),
+                    "prior": res.prior.as_dict(t),
+                    "location": {"top": [{"cell": list(c), "p": q} for c, q in res.top(10)],
+                                 "entropy_nats": res.location_entropy,
+                                 "p": res.map_of(s.grid.nx, s.grid.ny).tolist()},
+                    "warnings": list(res.warnings),
+                    "plot": None if plot_error or not args.plot else args.plot})
+    else:
+        print(f"{args.log}: {res.readings} readings averaged into {res.observations} "
+              f"observations; scenario {s.name}; the source at one of "
+              f"{len(res.cells)} candidate cells")
+        print("most probable source cells:  " + "  ".join(
+            f"{_cell(c)} {q:.3f}" for c, q in res.top(5)))
+        print(f"{'':29}{'median':>10}{'mean':>11}   90% credible interval")
+        for label, summary in (("flux", res.flux), ("prior", res.prior)):
+            for unit, f in (("mg m^-2 s^-1", 1.0), (f"t {s.gas.name}/yr", t)):
+                print(f"{label:8}{unit:<21}{_num(summary.median * f):>10}"
+                      f"{_num(summary.mean * f):>11}   {_num(summary.lower * f)} to "
+                      f"{_num(summary.upper * f)}")
+                label = ""
+        if args.plot and plot_error is None:
+            print(f"wrote {args.plot}")
+    sys.stdout.flush()
+    if plot_error is not None:
+        raise plot_error
     return 0
 
 

@@ -61,6 +61,7 @@ from fluxpilot.inference.exact import (ExactPosterior, background_posterior, exa
 from fluxpilot.survey.logs import Observations
 
 __all__ = ["MAX_ENSEMBLE_OBSERVATIONS", "SECONDS_PER_YEAR", "FluxSummary", "Inference",
+           "LocationInference", "infer_location",
            "flux_to_tonnes_per_year", "infer_flux"]
 
 SECONDS_PER_YEAR = 31_557_600.0
@@ -374,3 +375,107 @@ def infer_flux(obs: Observations, scenario: Scenario, *,
         raise FluxpilotError("the posterior could not be computed in floating point for these "
                              f"readings (ES-MDA {enkf}, exact {exact}); check the scenario")
     return res
+
+
+@dataclass(frozen=True)
+class LocationInference:
+    """Where the source is and how strong, from one flight's log (a source at an unknown cell).
+
+    Attributes
+    ----------
+    cells : ndarray of int, shape (candidates, 2)
+        The candidate cells.
+    p : ndarray, shape (candidates,)
+        Posterior probability of each.
+    flux : FluxSummary
+        The flux marginal (a mixture over the cells): median, mean, 90 % interval.
+    prior : FluxSummary
+        The flux prior.
+    observations, readings : int
+    location_entropy : float
+        Nats; ``ln(candidates)`` is no information.
+    warnings : tuple of str
+    tonnes_per_year_per_flux : float
+    """
+
+    cells: np.ndarray
+    p: np.ndarray
+    flux: FluxSummary
+    prior: FluxSummary
+    observations: int
+    readings: int
+    location_entropy: float
+    warnings: tuple[str, ...]
+    tonnes_per_year_per_flux: float
+
+    def top(self, n: int = 5) -> list[tuple[tuple[int, int], float]]:
+        """The ``n`` most probable cells with their probabilities, most probable first."""
+        order = np.argsort(-self.p, kind="stable")[:n]
+        return [((int(self.cells[i, 0]), int(self.cells[i, 1])), float(self.p[i]))
+                for i in order]
+
+    def map_of(self, nx: int, ny: int) -> np.ndarray:
+        """The probabilities on the grid, shape (nx, ny) (0 off the candidates)."""
+        m = np.zeros((nx, ny))
+        m[self.cells[:, 0], self.cells[:, 1]] = self.p
+        return m
+
+
+def infer_location(obs: Observations, scenario: Scenario) -> LocationInference:
+    """The exact posterior over (location, flux) of one flight's observations.
+
+    Every observation carries the footprints of every candidate cell under the wind it
+    measured (:func:`fluxpilot.survey.logs.group_readings`); an uncertain background
+    (``weather.background_sd_ppm``) is integrated out in the sums
+    (:func:`~fluxpilot.inference.exact.sufficient_statistics`).
+
+    Raises
+    ------
+    FluxpilotError
+        No observations, or observations without candidates' footprints (a known source).
+
+    Examples
+    --------
+    >>> from fluxpilot.config import scenario_from_mapping
+    >>> from fluxpilot.survey.logs import parse_log, group_readings
+    >>> s = scenario_from_mapping({"source": {"location": "unknown",
+    ...                                       "candidates": [[1, 8], [6, 3]]}})
+    >>> log = parse_log("x_m,y_m,z_m,co2_ppm\\n" + "250,750,10,600\\n" * 12, s)
+    >>> res = infer_location(group_readings(log, s), s)
+    >>> res.top(1)[0][0], res.top(1)[0][1] > 0.99
+    ((1, 8), True)
+    """
+    from fluxpilot.inference.location import location_posterior
+    from fluxpilot.inference.marginal import flux_quantiles
+
+    if len(obs) < 1:
+        raise FluxpilotError("no observations to assimilate")
+    if obs.footprints is None:
+        raise FluxpilotError("the scenario's source is at a known position: use infer_flux")
+    s, p = scenario, scenario.prior
+    b = s.weather.background_ppm
+    R = np.asarray(obs.sd_ppm, dtype=float) ** 2
+    info, score = sufficient_statistics(obs.obs_ppm, obs.footprints, background_ppm=b,
+                                        obs_var=R, background_sd_ppm=s.weather.background_sd_ppm)
+    I, S = np.asarray(info)[None, :], np.asarray(score)[None, :]
+    post = location_posterior(I, S, prior_log_mean=p.log_mean, prior_log_sd=p.log_sd)
+    q05, q50, q95 = flux_quantiles(post, I, S, [0.05, 0.5, 0.95], prior_log_mean=p.log_mean,
+                                   prior_log_sd=p.log_sd)[0]
+    flux = FluxSummary(median=float(q50), mean=float(post.marginal_mean_flux[0]),
+                       lower=float(q05), upper=float(q95))
+    cells = np.array(s.candidate_cells, dtype=np.int64).reshape(-1, 2)
+    warnings = []
+    signal = np.max(obs.footprints, axis=1) * p.median
+    if not np.any(signal >= np.sqrt(R)):
+        warnings.append("the log never crossed the plume of any candidate cell: at the prior "
+                        f"median flux ({p.median:g} mg m^-2 s^-1) no observation expects a "
+                        "signal as large as its noise; the location is the prior's")
+    H = float(post.location_entropy[0])
+    if H > 0.9 * math.log(len(cells)):
+        warnings.append(f"the location is barely constrained: its posterior's entropy is "
+                        f"{H:.2f} nats of at most {math.log(len(cells)):.2f}")
+    return LocationInference(cells=cells, p=post.p[0].copy(), flux=flux,
+                             prior=FluxSummary.lognormal(p.log_mean, p.log_sd),
+                             observations=len(obs), readings=int(np.sum(obs.readings)),
+                             location_entropy=H, warnings=tuple(warnings),
+                             tonnes_per_year_per_flux=float(flux_to_tonnes_per_year(1.0, s)))

@@ -25,8 +25,8 @@ METRIC_LABELS = {
 }
 
 
-def location_maps_figure(scenario: Scenario, cells, maps: dict, *, true_cell, title: str = ""
-                         ) -> Figure:
+def location_maps_figure(scenario: Scenario, cells, maps: dict, *, true_cell, title: str = "",
+                         mark: str = "source") -> Figure:
     """The location posterior after chosen observations of one flight, with its path.
 
     Parameters
@@ -37,7 +37,9 @@ def location_maps_figure(scenario: Scenario, cells, maps: dict, *, true_cell, ti
     maps : dict of int to ndarray (nx, ny)
         Observation number (1-based) -> posterior probability of the source in each cell.
     true_cell : (int, int)
-        Where the source is.
+        The cell to mark: where the source is (a simulation) or the most probable one.
+    mark : str
+        The legend's name of that mark.
     """
     g = scenario.grid
     c = g.cell_size_m
@@ -54,7 +56,7 @@ def location_maps_figure(scenario: Scenario, cells, maps: dict, *, true_cell, ti
                 label="path so far")
         ax.plot(*xy[0], marker="s", color=PATH_COLOURS[2], ms=6, ls="none")
         ax.plot((true_cell[0] + 0.5) * c, (true_cell[1] + 0.5) * c, marker="x", color="cyan",
-                ms=10, mew=2.5, ls="none", label="source")
+                ms=10, mew=2.5, ls="none", label=mark)
         ax.set_title(f"after observation {step}", fontsize=9)
         ax.set_aspect("equal")
         ax.set_xlabel("x [m]")
