@@ -123,8 +123,8 @@ def draw_path(ax, scenario: Scenario, cells: Sequence[Sequence[int]], *, colour:
 
     ``offset`` (m) shifts the line so that paths sharing cells stay visible side by side;
     ``hovers`` writes, in the path's colour, the number of observations taken in every cell
-    it observes more than once (``x6``), at corner ``hover_slot`` of the cell so that the
-    counts of several paths in one cell do not cover each other.
+    it observes more than once (``x6``), on line ``hover_slot`` of the cell (top to bottom) so
+    that the counts of several paths in one cell do not cover each other.
     """
     c = scenario.grid.cell_size_m
     xy = (np.asarray(cells, dtype=float) + 0.5) * c + offset
@@ -134,13 +134,13 @@ def draw_path(ax, scenario: Scenario, cells: Sequence[Sequence[int]], *, colour:
         ax.plot(xy[:, 0], xy[:, 1], marker="o", color=colour, ms=4, ls="none")
     if hovers:
         cells_t = [tuple(int(v) for v in cell) for cell in cells]
-        corner = [(-0.42, 0.28), (0.08, 0.28), (-0.42, -0.40), (0.08, -0.40)][hover_slot % 4]
+        row = hover_slot % 3
         for cell in dict.fromkeys(cells_t):
             n = cells_t.count(cell)
             if n > 1:
-                ax.text((cell[0] + 0.5 + corner[0]) * c, (cell[1] + 0.5 + corner[1]) * c,
-                        f"\u00d7{n}", color=colour, fontsize=8, fontweight="bold",
-                        bbox=dict(boxstyle="round,pad=0.1", fc="white", ec="none", alpha=0.75))
+                ax.text((cell[0] + 0.06) * c, (cell[1] + 0.94 - 0.31 * row) * c, f"\u00d7{n}",
+                        color=colour, fontsize=7, fontweight="bold", ha="left", va="top",
+                        bbox=dict(boxstyle="round,pad=0.08", fc="white", ec="none", alpha=0.8))
 
 
 def field_figure(scenario: Scenario, flux: float, *, footprint: Footprint | None = None
@@ -279,6 +279,8 @@ def crps_by_step_figure(rows: list[dict], starts: list[str], *,
     policies = list(dict.fromkeys(r["policy"] for r in rows))
     palette = [f"C{i}" for i in range(10)]  # matplotlib's ten distinct default colours
     rl = [p for p in policies if p.startswith("rl-")]
+    others = [p for p in policies if p not in rl]
+    dashes = ("--", "-.", ":", (0, (5, 1, 1, 1)), (0, (1, 3)))
     styles = {}
     for i, p in enumerate(policies):
         if p in rl:
@@ -286,7 +288,8 @@ def crps_by_step_figure(rows: list[dict], starts: list[str], *,
             styles[p] = dict(color=palette[i % len(palette)], ls="-", marker=MARKERS[k % 6],
                              ms=5, markevery=(k, len(rl)), lw=1.5 + 0.8 * (len(rl) - 1 - k))
         else:
-            styles[p] = dict(color=palette[i % len(palette)], ls="--", lw=1.3)
+            styles[p] = dict(color=palette[i % len(palette)],
+                             ls=dashes[others.index(p) % len(dashes)], lw=1.3)
     for ax, start in zip(axes, starts):
         for r in rows:
             if r["start"] != start:
@@ -300,5 +303,6 @@ def crps_by_step_figure(rows: list[dict], starts: list[str], *,
         ax.set_title(f"start {start}")
         ax.grid(alpha=0.3, which="both")
     axes[0].set_ylabel("mean CRPS [mg m$^{-2}$ s$^{-1}$]")
-    axes[-1].legend(fontsize=7, loc="upper right")
+    handles, names = axes[0].get_legend_handles_labels()
+    fig.legend(handles, names, fontsize=8, loc="outside lower center", ncol=min(4, len(names)))
     return fig
