@@ -236,15 +236,17 @@ def dask_cluster(tmp_path):
             client.wait_for_workers(2, timeout=60)
         yield sched_file
     finally:
-        for p in reversed(procs):
-            if p.poll() is None:
-                os.kill(p.pid, signal.SIGTERM)
-        for p in reversed(procs):
-            try:
-                p.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                os.kill(p.pid, signal.SIGKILL)
-                p.wait()
+        # the workers first, while their scheduler can still see them go; then the scheduler
+        for group in (procs[1:], procs[:1]):
+            for p in group:
+                if p.poll() is None:
+                    os.kill(p.pid, signal.SIGTERM)
+            for p in group:
+                try:
+                    p.wait(timeout=10)
+                except subprocess.TimeoutExpired:
+                    os.kill(p.pid, signal.SIGKILL)
+                    p.wait()
 
 
 def test_a_dask_cluster_gives_the_same_table(tiny, local_run, dask_cluster, tmp_path, capsys):
