@@ -540,3 +540,21 @@ def test_infer_with_a_source_at_an_unknown_cell_prints_where_it_is(tmp_path):
     assert lo < 250.0 < hi and (tmp_path / "m.png").read_bytes()[:4] == b"\x89PNG"
     code, _, err = _run(["infer", log, "--scenario", s, "--sequential"])
     assert code == 2 and "--sequential" in err
+
+
+def test_a_survey_flight_is_logged_with_its_wind_and_inferred_with_its_stability_summed_out(
+        tmp_path):
+    log = tmp_path / "survey.csv"
+    code, _, err = _run(["simulate", "tomax", "--scenario", "survey", "--start", "downwind",
+                         "--flux", "300", "--seed", "2", "--out", log])
+    assert code == 0 and "drew a wind of 4 m/s from" in err
+    head = log.read_text().splitlines()[0]
+    assert "wind_speed_m_s" in head and "wind_direction_deg" in head
+    code, out, err = _run(["infer", log, "--scenario", "survey", "--json"])
+    assert code == 0, err
+    d = json.loads(out)
+    assert len(d["location"]["top"]) == 10 and abs(sum(map(sum, d["location"]["p"])) - 1) < 1e-9
+    # a known source under a varying stability cannot be inferred from a log: it says so
+    code, _, err = _run(["infer", log, "--scenario", tmp_path / "k.toml"]) if (
+        tmp_path / "k.toml").write_text('[weather]\nstability = ["B", "C"]\n') else (0, "", "")
+    assert code == 2 and "stability varies" in err

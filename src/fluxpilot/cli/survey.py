@@ -107,9 +107,23 @@ def cmd_simulate(args) -> int:
         check_writable(args.out, force=args.force)
     require_memory(log_bytes(s, s.flight.observations), f"a log of {s.flight.observations:,} "
                    f"locations x {s.sensor.samples_per_observation:,} readings")
-    cells = policy_path(resolved, start, args.seed)
-    log = simulate_log(cells, s, resolved.footprint, flux=args.flux,
-                       rng=np.random.default_rng(args.seed))
+    if s.paper_world:
+        cells = policy_path(resolved, start, args.seed)
+        log = simulate_log(cells, s, resolved.footprint, flux=args.flux,
+                           rng=np.random.default_rng(args.seed))
+    else:   # the flight's own weather and source: fly it, then log it with its wind
+        from fluxpilot.env.dynamics import SamplingDynamics
+        from fluxpilot.experiments.evaluation import fly_one
+
+        rng = np.random.default_rng(args.seed)
+        flight = fly_one(policy, SamplingDynamics(s, reward=None), start, flux=args.flux,
+                         rng=rng)
+        cells = flight.cells
+        log = simulate_log(cells, s, None, flux=args.flux, rng=rng, k=flight.footprint,
+                           wind=(flight.wind_speed_m_s, flight.wind_direction_deg))
+        print(f"the flight drew a wind of {flight.wind_speed_m_s[0]:g} m/s from "
+              f"{flight.wind_direction_deg[0]:.1f} degrees and a source in cell "
+              f"{_cell(flight.source)}", file=sys.stderr)
     if to_stdout:
         sys.stdout.write(format_log(log))
     else:

@@ -20,7 +20,7 @@ from fluxpilot.inference.exact import crps_exact
 from fluxpilot.inference.marginal import crps_flux
 from fluxpilot.inference.scores import crps_ensemble_from_log
 
-__all__ = ["EvaluationResult", "evaluate", "rollout"]
+__all__ = ["EvaluationResult", "SimulatedFlight", "evaluate", "fly_one", "rollout"]
 
 
 @dataclass(frozen=True)
@@ -277,3 +277,48 @@ def rollout(policy: Policy, dynamics: SamplingDynamics, start, *, flux,
         flux = float(np.exp(p.log_mean + p.log_sd * rng.standard_normal()))
     _, cells = _fly(policy, dynamics, np.array([[int(start[0]), int(start[1])]]), flux, rng)
     return [(int(x), int(y)) for x, y in cells[0]]
+
+
+@dataclass(frozen=True)
+class SimulatedFlight:
+    """One flight of a policy with what a log of it needs: the cells, the true source's
+    footprint at each (under the flight's weather), the weather of each observation, the
+    source's cell and the true flux."""
+
+    cells: list[tuple[int, int]]
+    footprint: np.ndarray                   # (observations,) ppm per mg m^-2 s^-1
+    wind_speed_m_s: np.ndarray               # (observations,)
+    wind_direction_deg: np.ndarray           # (observations,)
+    source: tuple[int, int]
+    flux: float
+
+
+def fly_one(policy: Policy, dynamics: SamplingDynamics, start, *, flux,
+            rng: np.random.Generator) -> SimulatedFlight:
+    """Fly one flight closed loop and record what its log needs (:class:`SimulatedFlight`).
+
+    In the paper's world the weather is the scenario's and the footprint its one footprint's;
+    in a survey both are the flight's own draw.
+    """
+    if flux == "prior":
+        p = dynamics.scenario.prior
+        flux = float(np.exp(p.log_mean + p.log_sd * rng.standard_normal()))
+    k, speed, direction = [], [], []
+    w = dynamics.scenario.weather
+
+    def record(state):
+        k.append(float(dynamics.footprints(state)[0, state.source[0]]))
+        if state.weather is None:
+            speed.append(float(w.wind_speed_m_s))
+            direction.append(float(w.wind_direction_deg))
+        else:
+            speed.append(float(state.weather.wind_speed_m_s[0]))
+            direction.append(float(state.weather.wind_direction_deg[0]))
+
+    state, cells = _fly(policy, dynamics, np.array([[int(start[0]), int(start[1])]]), flux,
+                        rng, record)
+    src = dynamics.candidates[state.source[0]] if dynamics.exact_belief else \
+        dynamics.candidates[0]
+    return SimulatedFlight([(int(x), int(y)) for x, y in cells[0]], np.array(k),
+                           np.array(speed), np.array(direction), (int(src[0]), int(src[1])),
+                           float(flux))

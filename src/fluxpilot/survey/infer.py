@@ -427,7 +427,9 @@ def infer_location(obs: Observations, scenario: Scenario) -> LocationInference:
     Every observation carries the footprints of every candidate cell under the wind it
     measured (:func:`fluxpilot.survey.logs.group_readings`); an uncertain background
     (``weather.background_sd_ppm``) is integrated out in the sums
-    (:func:`~fluxpilot.inference.exact.sufficient_statistics`).
+    (:func:`~fluxpilot.inference.exact.sufficient_statistics`), and a stability class the
+    scenario lets vary (a log measures none) is summed out: each (class, cell) pair is a
+    candidate of the exact posterior, with the class prior uniform over the allowed ones.
 
     Raises
     ------
@@ -458,23 +460,26 @@ def infer_location(obs: Observations, scenario: Scenario) -> LocationInference:
     info, score = sufficient_statistics(obs.obs_ppm, obs.footprints, background_ppm=b,
                                         obs_var=R, background_sd_ppm=s.weather.background_sd_ppm)
     I, S = np.asarray(info)[None, :], np.asarray(score)[None, :]
+    cells = np.array(s.candidate_cells, dtype=np.int64).reshape(-1, 2)
+    C = len(cells)
+    classes = I.shape[1] // C      # the stability classes the scenario allows, class-major
     post = location_posterior(I, S, prior_log_mean=p.log_mean, prior_log_sd=p.log_sd)
     q05, q50, q95 = flux_quantiles(post, I, S, [0.05, 0.5, 0.95], prior_log_mean=p.log_mean,
                                    prior_log_sd=p.log_sd)[0]
     flux = FluxSummary(median=float(q50), mean=float(post.marginal_mean_flux[0]),
                        lower=float(q05), upper=float(q95))
-    cells = np.array(s.candidate_cells, dtype=np.int64).reshape(-1, 2)
     warnings = []
     signal = np.max(obs.footprints, axis=1) * p.median
     if not np.any(signal >= np.sqrt(R)):
         warnings.append("the log never crossed the plume of any candidate cell: at the prior "
                         f"median flux ({p.median:g} mg m^-2 s^-1) no observation expects a "
                         "signal as large as its noise; the location is the prior's")
-    H = float(post.location_entropy[0])
+    p_cell = post.p[0].reshape(classes, C).sum(axis=0)         # the classes summed out
+    H = float(-np.sum(np.where(p_cell > 0, p_cell * np.log(np.maximum(p_cell, 1e-300)), 0.0)))
     if H > 0.9 * math.log(len(cells)):
         warnings.append(f"the location is barely constrained: its posterior's entropy is "
                         f"{H:.2f} nats of at most {math.log(len(cells)):.2f}")
-    return LocationInference(cells=cells, p=post.p[0].copy(), flux=flux,
+    return LocationInference(cells=cells, p=p_cell, flux=flux,
                              prior=FluxSummary.lognormal(p.log_mean, p.log_sd),
                              observations=len(obs), readings=int(np.sum(obs.readings)),
                              location_entropy=H, warnings=tuple(warnings),

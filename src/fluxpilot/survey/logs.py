@@ -167,8 +167,9 @@ class Observations:
     y_m: np.ndarray
     z_m: np.ndarray
     footprints: np.ndarray | None = None
-    """(observations, candidates): the footprint of every candidate source cell at each
-    observation, for a source at an unknown cell; ``footprint`` is then its first column."""
+    """(observations, classes x candidates): the footprint of every candidate source cell at
+    each observation, for a source at an unknown cell, one block of columns per stability
+    class the scenario allows (:func:`stability_classes`); ``footprint`` is its first column."""
     wind_speed_m_s: np.ndarray | None = None
     """Mean measured wind speed of each observation's readings (m/s), when the log has it."""
     wind_direction_deg: np.ndarray | None = None
@@ -623,7 +624,8 @@ def _reading_footprints(log: FlightLog, scenario: Scenario) -> np.ndarray:
     from fluxpilot.model.weather import WeatherDraw, footprints_at_points
 
     w, name, n = scenario.weather, log.name, len(log)
-    if isinstance(w.stability, Distribution):
+    classes = stability_classes(scenario)
+    if len(classes) > 1 and scenario.source.known:
         raise InputFileError(f"{name}: the scenario's stability varies between flights "
                              f"({w.stability.params}); a log carries no stability class: give "
                              "weather.stability one class for this flight")
@@ -644,10 +646,21 @@ def _reading_footprints(log: FlightLog, scenario: Scenario) -> np.ndarray:
         sources = np.array([[src.x_m, src.y_m]])
     else:
         sources = (np.array(scenario.candidate_cells, dtype=float).reshape(-1, 2) + 0.5) * c
-    draw = WeatherDraw(speed, direction, np.full(n, int(w.stability), dtype=np.int64))
-    return footprints_at_points(log.x_m, log.y_m, log.z_m, sources, draw, cell_size_m=c,
-                                source_z_m=src.z_m, weather=w,
-                                molar_mass=scenario.gas.molar_mass_g_mol)
+    # a stability the log cannot tell is one more unknown: every class's footprints, as
+    # columns of (class, candidate) pairs, class-major (infer_location sums the classes out)
+    return np.concatenate([footprints_at_points(
+        log.x_m, log.y_m, log.z_m, sources, WeatherDraw(speed, direction,
+                                                         np.full(n, cls, dtype=np.int64)),
+        cell_size_m=c, source_z_m=src.z_m, weather=w,
+        molar_mass=scenario.gas.molar_mass_g_mol) for cls in classes], axis=1)
+
+
+def stability_classes(scenario: Scenario) -> tuple[int, ...]:
+    """The stability classes a flight of the scenario may have: one, or a choice's."""
+    from fluxpilot.config.distributions import Distribution
+
+    s = scenario.weather.stability
+    return tuple(int(v) for v in s.params) if isinstance(s, Distribution) else (int(s),)
 
 
 def format_log(log: FlightLog) -> str:

@@ -53,8 +53,8 @@ def observation_schedule(cells, scenario: Scenario) -> tuple[np.ndarray, np.ndar
     return arrival, hover
 
 
-def simulate_log(cells, scenario: Scenario, footprint: Footprint, *, flux: float,
-                 rng: np.random.Generator | int | None = None) -> FlightLog:
+def simulate_log(cells, scenario: Scenario, footprint: Footprint | None, *, flux: float,
+                 rng: np.random.Generator | int | None = None, k=None, wind=None) -> FlightLog:
     """Raw sensor readings of a flight over the scenario's plume, as a flight log.
 
     At each observation cell the drone takes ``sensor.samples_per_observation`` readings
@@ -71,6 +71,12 @@ def simulate_log(cells, scenario: Scenario, footprint: Footprint, *, flux: float
         True source flux (mg m^-2 s^-1), > 0.
     rng : numpy.random.Generator, int or None
         Source of the noise.
+    k : array_like, shape (n,), optional
+        The true source's footprint at each observation, instead of ``footprint`` at the
+        cells: a survey flight's, under its own weather (:func:`simulate_survey_flight`).
+    wind : (array_like, array_like), optional
+        Wind speed (m/s) and direction (degrees) of each observation, written into the
+        log's wind columns for every reading of it.
 
     Returns
     -------
@@ -97,7 +103,8 @@ def simulate_log(cells, scenario: Scenario, footprint: Footprint, *, flux: float
         raise FluxpilotError(f"flux = {flux!r} is not allowed: must be a number > 0 "
                              "(mg m^-2 s^-1)")
     cells = np.asarray(cells, dtype=np.int64).reshape(-1, 2)
-    k = footprint.at(cells[:, 0], cells[:, 1])
+    k = (footprint.at(cells[:, 0], cells[:, 1]) if k is None
+         else np.asarray(k, dtype=float).reshape(-1))
     b = s.weather.background_ppm
     peak = b + float(k.max(initial=0.0)) * flux + 6.0 * s.sensor.noise_sd_ppm
     if not peak <= MAX_PPM:
@@ -111,8 +118,12 @@ def simulate_log(cells, scenario: Scenario, footprint: Footprint, *, flux: float
     t = arrival[:, None] + s.sensor.sample_interval_s * np.arange(n)
     x, y = _cell_centres(cells, s)
     shape = (k.size, n)
+    speed = direction = None
+    if wind is not None:
+        speed = np.repeat(np.asarray(wind[0], dtype=float), n)
+        direction = np.repeat(np.asarray(wind[1], dtype=float), n)
     return FlightLog(x_m=np.broadcast_to(x[:, None], shape).ravel().copy(),
                      y_m=np.broadcast_to(y[:, None], shape).ravel().copy(),
                      z_m=np.full(k.size * n, s.grid.altitude_m),
                      co2_ppm=np.maximum(readings, 0.0).ravel(), time_s=t.ravel(),
-                     name="<simulated>")
+                     name="<simulated>", wind_speed_m_s=speed, wind_direction_deg=direction)
