@@ -34,9 +34,9 @@ from fluxpilot.agents.networks import (NetworkPolicy, NeuralTrainingState, build
                                        load_module_arrays, load_optimizer_arrays, masked,
                                        module_arrays, optimizer_arrays, set_threads,
                                        torch_generator)
-from fluxpilot.agents.ppo import TrainingInterrupted, default_encoder, initial_score
+from fluxpilot.agents.ppo import (TrainingInterrupted, check_finite, default_encoder,
+                                  reward_dynamics)
 from fluxpilot.config.scenario import Scenario
-from fluxpilot.env.dynamics import SamplingDynamics
 from fluxpilot.env.rewards import get_reward
 from fluxpilot.errors import FluxpilotError
 from fluxpilot.model.grid import pick_available
@@ -86,7 +86,8 @@ class DQNConfig:
     max_grad_norm: float = 10.0
     """Gradients are clipped to this global norm."""
     reward_form: Literal["sum", "final"] = "sum"
-    """'sum': every observation's reward counts (the paper); 'final': only the last belief's."""
+    """'sum': every observation's reward counts (the paper); 'final': only the last belief's
+    score (:mod:`fluxpilot.agents.ppo`)."""
     reward_scale: float | None = None
     """Factor on the rewards for learning; None: 1 / std of the first batch's returns."""
     seed: int = 0
@@ -196,7 +197,7 @@ def train(scenario: Scenario, config: DQNConfig, state: NeuralTrainingState | No
     set_threads(config.threads)
     if state is None:
         state = new_training(scenario, config)
-    dyn = SamplingDynamics(scenario, config.reward)
+    dyn, dyn_last = reward_dynamics(scenario, config.reward, config.reward_form)
     T = dyn.horizon - 1
     rng = state.rng
     enc, q, target = build_networks(scenario, config, torch.Generator().manual_seed(0))
@@ -245,9 +246,9 @@ def train(scenario: Scenario, config: DQNConfig, state: NeuralTrainingState | No
             masks = np.empty((n, T + 1, 5), dtype=bool)
             actions = np.empty((n, T), dtype=np.int64)
             rewards = np.empty((n, T), dtype=np.float64)
-            score = initial_score(dyn, flights) if config.reward_form == "final" else None
             for t in range(T + 1):
                 obs[:, t] = enc(dyn.observation(flights))
+                check_finite("observations", obs[:, t], flights)
                 masks[:, t] = dyn.action_mask(flights)
                 if t == T:
                     break
@@ -257,11 +258,10 @@ def train(scenario: Scenario, config: DQNConfig, state: NeuralTrainingState | No
                 u = rng.random((2, n))
                 explore = pick_available(masks[:, t], u[1])
                 actions[:, t] = np.where(u[0] < eps, explore, greedy)
-                r = dyn.step(flights, actions[:, t], rng)
-                if score is not None:
-                    r, score = r - score, r
-                rewards[:, t] = r
-            total = score if config.reward_form == "final" else rewards.sum(axis=1)
+                r = (dyn_last if t == T - 1 else dyn).step(flights, actions[:, t], rng)
+                rewards[:, t] = 0.0 if r is None else r
+            check_finite("rewards", rewards, flights)
+            total = rewards.sum(axis=1)
             if "reward_scale" not in extra:
                 sd = float(rewards.sum(axis=1).std())
                 extra["reward_scale"] = (config.reward_scale if config.reward_scale is not None
@@ -295,7 +295,11 @@ def train(scenario: Scenario, config: DQNConfig, state: NeuralTrainingState | No
                     loss = torch.nn.functional.smooth_l1_loss(pred, y)
                     opt.zero_grad()
                     loss.backward()
-                    torch.nn.utils.clip_grad_norm_(q.parameters(), config.max_grad_norm)
+                    if not torch.isfinite(torch.nn.utils.clip_grad_norm_(q.parameters(),
+                                                                        config.max_grad_norm)):
+                        raise FluxpilotError(f"the dqn loss's gradient is not finite after "
+                                             f"{done:,} episodes; the weights were not changed "
+                                             "(try a smaller --learning-rate)")
                     opt.step()
                     losses.append(float(loss.detach()))
                     extra["updates"] += 1

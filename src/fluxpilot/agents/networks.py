@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import copy
 import math
+import os
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -32,6 +33,11 @@ from fluxpilot.agents.encoders import Encoder, require_torch
 from fluxpilot.env.dynamics import Observation
 from fluxpilot.errors import FluxpilotError
 
+# torch and numba both run OpenMP; by default an idle OpenMP thread spins for a while after
+# each parallel region, taking the core the other library needs next. Waiting passively
+# measured 1.6x less CPU per PPO iteration on 2 cores (it must be set before OpenMP starts;
+# a user's own setting wins).
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 torch = require_torch()
 nn = torch.nn
 

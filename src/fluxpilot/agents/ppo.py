@@ -15,10 +15,9 @@ step all flights as arrays (:class:`~fluxpilot.env.dynamics.SamplingDynamics`); 
 see them as one (flights, features) batch (:mod:`~fluxpilot.agents.encoders`).
 
 Rewards. The registry's reward after every observation (the paper's choice; ``reward_form =
-"sum"``), or only the final belief's score (``"final"``): then the reward of move t is the
-change of the score, ``r_t = s_t - s_{t-1}``, whose sum is the last score less the first
-(the start's, which no move changes): potential-based shaping (Ng, Harada & Russell 1999),
-the same optimal policy as scoring the last belief alone, with a signal at every step.
+"sum"``), or only the final belief's score (``"final"``: 0 after every move but the last,
+whose reward scores the last belief), which is what the evaluation reports and costs one
+reward per flight instead of 15 (the flux marginal's CRPS of a survey is the expensive one).
 Rewards are multiplied by ``reward_scale`` for learning (default: one over the standard
 deviation of the first batch's returns); the returns reported are the unscaled sums.
 
@@ -43,13 +42,14 @@ from fluxpilot.agents.networks import (NetworkPolicy, NeuralTrainingState, build
                                        torch_generator)
 from fluxpilot.config.scenario import Scenario
 from fluxpilot.env.dynamics import Flights, SamplingDynamics
-from fluxpilot.env.rewards import Belief, get_reward
+from fluxpilot.env.rewards import get_reward
 from fluxpilot.errors import FluxpilotError
 
 torch = require_torch("the ppo agent")
 
 __all__ = ["PPOConfig", "PPOPolicy", "TrainingInterrupted", "build_networks",
-           "default_encoder", "gae", "initial_score", "new_training", "ppo_policy", "train"]
+           "check_finite", "default_encoder", "gae", "new_training", "ppo_policy",
+           "reward_dynamics", "train"]
 
 
 def default_encoder(scenario: Scenario) -> str:
@@ -85,9 +85,9 @@ class PPOConfig:
     """Discount factor (1: the episode's sum of rewards, as the paper)."""
     gae_lambda: float = 0.95
     """GAE's lambda: 1 is the Monte Carlo return, 0 the one-step TD target."""
-    epochs: int = 4
+    epochs: int = 2
     """Passes over each rollout."""
-    minibatches: int = 4
+    minibatches: int = 2
     """Minibatches per pass."""
     clip_coef: float = 0.2
     """Clipping range of the probability ratio."""
@@ -99,7 +99,7 @@ class PPOConfig:
     """Gradients are clipped to this global norm."""
     reward_form: Literal["sum", "final"] = "sum"
     """'sum': the reward after every observation counts (the paper); 'final': only the last
-    belief's score (as step differences, module notes)."""
+    belief's score (module notes)."""
     reward_scale: float | None = None
     """Factor on the rewards for learning; None: 1 / std of the first batch's returns."""
     seed: int = 0
@@ -179,11 +179,25 @@ def new_training(scenario: Scenario, config: PPOConfig) -> NeuralTrainingState:
                                extra={"iterations": 0})
 
 
-def initial_score(dyn: SamplingDynamics, state: Flights) -> np.ndarray:
-    """The reward's score of each flight's belief after its first observation."""
-    return dyn.reward(Belief(state.log_flux, state.mean, state.sd, state.prior_mean,
-                             state.prior_sd, state.prior_mean, state.prior_sd,
-                             state.true_flux, state.posterior, state.source))
+def reward_dynamics(scenario: Scenario, reward: str, form: str
+                    ) -> tuple[SamplingDynamics, SamplingDynamics]:
+    """The dynamics that step a flight's moves but its last, and the one that steps its last:
+    both with the reward (``form = "sum"``), or the first without one (``"final"``). They
+    share the scenario's footprint; the flights' state is the caller's."""
+    last = SamplingDynamics(scenario, reward)
+    if form == "sum":
+        return last, last
+    return SamplingDynamics(scenario, None, footprint=last.footprint), last
+
+
+def check_finite(what: str, values: np.ndarray, flights: Flights) -> None:
+    """Refuse non-finite observations or rewards before they reach the networks."""
+    bad = ~np.isfinite(values).reshape(values.shape[0], -1).all(axis=1)
+    if bad.any():
+        f = int(np.flatnonzero(bad)[0])
+        raise FluxpilotError(f"{int(bad.sum()):,} flight(s) gave non-finite {what} (first at "
+                             f"cell ({flights.x[f]}, {flights.y[f]}), t {flights.t[f]}, true "
+                             f"flux {flights.true_flux[f]:.4g}); nothing was learned from them")
 
 
 def gae(rewards: np.ndarray, values: np.ndarray, gamma: float, lam: float) -> np.ndarray:
@@ -237,7 +251,7 @@ def train(scenario: Scenario, config: PPOConfig, state: NeuralTrainingState | No
     set_threads(config.threads)
     if state is None:
         state = new_training(scenario, config)
-    dyn = SamplingDynamics(scenario, config.reward)
+    dyn, dyn_last = reward_dynamics(scenario, config.reward, config.reward_form)
     T = dyn.horizon - 1                                   # moves per flight
     rng = state.rng
     enc, actor, critic = build_networks(scenario, config, torch.Generator().manual_seed(0))
@@ -275,36 +289,35 @@ def train(scenario: Scenario, config: PPOConfig, state: NeuralTrainingState | No
             masks = np.empty((T, n, 5), dtype=bool)
             actions = np.empty((T, n), dtype=np.int64)
             logps = np.empty((T, n), dtype=np.float32)
-            values = np.empty((T, n), dtype=np.float64)
             rewards = np.empty((T, n), dtype=np.float64)
-            score = initial_score(dyn, flights) if config.reward_form == "final" else None
             for t in range(T):
                 obs[t] = enc(dyn.observation(flights))
+                check_finite("observations", obs[t], flights)
                 masks[t] = dyn.action_mask(flights)
                 with torch.no_grad():
-                    x = torch.from_numpy(obs[t])
-                    logits = masked(actor(x), torch.from_numpy(masks[t]))
+                    logits = masked(actor(torch.from_numpy(obs[t])), torch.from_numpy(masks[t]))
                     logp_all = torch.log_softmax(logits, dim=1).numpy()
-                    values[t] = critic(x)[:, 0].numpy()
-                gumbel = -np.log(-np.log(rng.random((n, 5))))   # Gumbel-max: a ~ softmax
-                actions[t] = np.argmax(np.where(masks[t], logp_all + gumbel, -np.inf), axis=1)
+                # a ~ softmax(logits) by the inverse CDF: the first move whose cumulative
+                # probability exceeds u (an unavailable move has probability exactly 0)
+                cdf = np.cumsum(np.exp(logp_all, dtype=np.float64), axis=1)
+                u = rng.random(n) * cdf[:, -1]
+                actions[t] = np.minimum((cdf <= u[:, None]).sum(axis=1), 4)
                 logps[t] = logp_all[np.arange(n), actions[t]]
-                r = dyn.step(flights, actions[t], rng)
-                if score is not None:
-                    r, score = r - score, r
-                rewards[t] = r
+                r = (dyn_last if t == T - 1 else dyn).step(flights, actions[t], rng)
+                rewards[t] = 0.0 if r is None else r
+            check_finite("rewards", rewards.T, flights)
             total = rewards.sum(axis=0)
-            if config.reward_form == "final":     # report the last score, not its change
-                total = score
             if "reward_scale" not in extra:
                 sd = float(rewards.sum(axis=0).std())
                 extra["reward_scale"] = (config.reward_scale if config.reward_scale is not None
                                          else 1.0 / sd if sd > 0 else 1.0)
             scale = extra["reward_scale"]
             # -- advantages and value targets (the critic learns the scaled returns)
+            b_obs = torch.from_numpy(obs.reshape(T * n, -1))
+            with torch.no_grad():
+                values = critic(b_obs)[:, 0].numpy().reshape(T, n).astype(np.float64)
             adv = gae(rewards * scale, values, config.gamma, config.gae_lambda)
             targets = adv + values
-            b_obs = torch.from_numpy(obs.reshape(T * n, -1))
             b_mask = torch.from_numpy(masks.reshape(T * n, 5))
             b_act = torch.from_numpy(actions.reshape(-1))
             b_logp = torch.from_numpy(logps.reshape(-1))
@@ -331,7 +344,11 @@ def train(scenario: Scenario, config: PPOConfig, state: NeuralTrainingState | No
                     loss = pg_loss - config.ent_coef * entropy + config.vf_coef * v_loss
                     opt.zero_grad()
                     loss.backward()
-                    torch.nn.utils.clip_grad_norm_(params, config.max_grad_norm)
+                    if not torch.isfinite(torch.nn.utils.clip_grad_norm_(params,
+                                                                        config.max_grad_norm)):
+                        raise FluxpilotError(f"the ppo loss's gradient is not finite after "
+                                             f"{done:,} episodes; the weights were not changed "
+                                             "(try a smaller --learning-rate)")
                     opt.step()
                     clipped.append(float(((ratio - 1).abs() > config.clip_coef).float().mean()))
             returns[done:done + n] = total

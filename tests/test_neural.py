@@ -1,0 +1,292 @@
+"""The neural agents: encoders, PPO and DQN on the batched dynamics, their run folders.
+
+Learning tests use small budgets on the paper's site with a smaller ensemble (the dynamics are
+the same, only cheaper); they still fail when the agent does not learn: the greedy flight
+from the upwind start must reach the hotspot's plume peak and stay on the plume.
+"""
+
+import json
+import signal
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+pytest.importorskip("torch")
+
+from fluxpilot.agents import dqn, ppo  # noqa: E402
+from fluxpilot.agents.encoders import ENCODERS, Encoder  # noqa: E402
+from fluxpilot.agents.networks import module_arrays  # noqa: E402
+from fluxpilot.config.scenario import PAPER, SURVEY, Assimilation  # noqa: E402
+from fluxpilot.env.dynamics import SamplingDynamics  # noqa: E402
+from fluxpilot.errors import FluxpilotError, InputFileError  # noqa: E402
+from fluxpilot.experiments.evaluation import evaluate, rollout  # noqa: E402
+from fluxpilot.experiments.neural import (open_neural_training,  # noqa: E402
+                                          run_neural_training)
+from fluxpilot.experiments.runs import RunFolder, load_run  # noqa: E402
+from fluxpilot.experiments.signals import StopRequest  # noqa: E402
+from fluxpilot.files import write_npz  # noqa: E402
+
+SMALL = PAPER.replace(assimilation=Assimilation(members=25))
+PEAK = (2, 7)                       # the paper's plume peaks there (604 ppm at 250)
+NEAR_PEAK = {(2, 7), (2, 6), (3, 6), (3, 7), (1, 7), (2, 8)}
+
+
+def _observation(scenario, n=4, seed=0):
+    dyn = SamplingDynamics(scenario, None)
+    state = dyn.reset(n, np.random.default_rng(seed))
+    return dyn, state, dyn.observation(state)
+
+
+# -- encoders ---------------------------------------------------------------------------------
+
+def test_paper_encoder_one_hot_position_time_and_belief():
+    dyn, state, obs = _observation(PAPER)
+    enc = Encoder("paper", PAPER)
+    x = enc(obs)
+    assert x.shape == (4, 10 + 10 + 16 + 2) and x.dtype == np.float32
+    assert np.all(x[np.arange(4), state.x] == 1) and np.all(x[:, :10].sum(axis=1) == 1)
+    assert np.all(x[np.arange(4), 10 + state.y] == 1) and np.all(x[:, 20] == 1)   # t = 0
+    np.testing.assert_allclose(x[:, -1], state.sd / PAPER.prior.log_sd, rtol=1e-6)
+
+
+def test_survey_encoders_carry_weather_and_the_location_map():
+    dyn, state, obs = _observation(SURVEY)
+    enc = Encoder("survey", SURVEY)
+    x = enc(obs)
+    assert enc.map_shape == (10, 10) and x.shape == (4, enc.vector_size + 100)
+    np.testing.assert_allclose(x[:, enc.vector_size:].sum(axis=1), 1.0, rtol=1e-5)
+    w = x[:, 36:45]                               # after cell (20) and time (16)
+    rad = np.deg2rad(state.weather.wind_direction_deg)
+    np.testing.assert_allclose(w[:, 0], np.sin(rad), rtol=1e-5)
+    assert np.all(w[np.arange(4), 3 + state.weather.stability - 1] == 1)
+    c = Encoder("survey-centred", SURVEY)
+    m = c(obs)[:, c.vector_size:].reshape(4, 19, 19)
+    p = obs.posterior.p.reshape(4, 10, 10)
+    for f in range(4):            # the drone's own cell is the window's centre
+        assert m[f, 9, 9] == pytest.approx(p[f, state.x[f], state.y[f]])
+        assert m[f].sum() == pytest.approx(1.0, rel=1e-5)
+
+
+def test_encoder_names_and_errors():
+    for name in ENCODERS:
+        world = PAPER if name.startswith("paper") else SURVEY
+        assert Encoder(name, world).size > 0
+    with pytest.raises(FluxpilotError, match="unknown part 'wind'.*cell-scaled"):
+        Encoder("cell+wind", PAPER)
+    with pytest.raises(FluxpilotError, match="share one shape"):
+        Encoder("cell+map+concentration-centred", SURVEY)
+    with pytest.raises(FluxpilotError, match="unknown cell"):
+        Encoder("cell+concentration", PAPER)
+
+
+# -- PPO ----------------------------------------------------------------------------------------
+
+PPO_SMALL = ppo.PPOConfig(episodes=24_576, flights=2048, seed=3)
+
+
+@pytest.fixture(scope="module")
+def ppo_state():
+    return ppo.train(SMALL, PPO_SMALL)
+
+
+def test_ppo_learns_to_fly_to_the_plume(ppo_state):
+    policy = ppo.ppo_policy(SMALL, PPO_SMALL, ppo_state.arrays)
+    dyn = SamplingDynamics(SMALL, None)
+    cells = rollout(policy, dyn, (0, 9), flux=250.0, rng=np.random.default_rng(0))
+    assert PEAK in cells[:9], cells                    # 4 moves away: reached early
+    assert sum(c in NEAR_PEAK for c in cells) >= 10, cells
+    start = np.mean(ppo_state.returns[:2048])
+    end = np.mean(ppo_state.returns[-2048:])
+    assert end > start                                  # the return went up
+
+
+def test_ppo_same_seed_same_weights_and_numbers(ppo_state):
+    again = ppo.train(SMALL, PPO_SMALL)
+    for k, v in ppo_state.arrays.items():
+        np.testing.assert_array_equal(v, again.arrays[k], err_msg=k)
+    np.testing.assert_array_equal(ppo_state.returns, again.returns)
+    dyn = SamplingDynamics(SMALL, None)
+    scores = [evaluate(ppo.ppo_policy(SMALL, PPO_SMALL, st.arrays), dyn, (9, 0), flights=300,
+                       flux=250.0, rng=np.random.default_rng(1)).final_crps
+              for st in (ppo_state, again)]
+    np.testing.assert_array_equal(*scores)
+    other = ppo.new_training(SMALL, ppo.PPOConfig(seed=4)).arrays["actor.0.net.0.weight"]
+    assert not np.array_equal(other, ppo.new_training(SMALL, PPO_SMALL).arrays[
+        "actor.0.net.0.weight"])
+
+
+def test_ppo_stopped_and_resumed_is_bit_identical():
+    cfg = ppo.PPOConfig(episodes=3 * 512, flights=512, seed=1)
+    straight = ppo.train(SMALL, cfg)
+    calls = []
+    with pytest.raises(ppo.TrainingInterrupted) as info:
+        ppo.train(SMALL, cfg, stop=lambda: calls.append(1) or len(calls) > 1)
+    assert info.value.state.episodes_done == 512
+    resumed = ppo.train(SMALL, cfg, info.value.state.copy())
+    for k, v in straight.arrays.items():
+        np.testing.assert_array_equal(v, resumed.arrays[k], err_msg=k)
+    np.testing.assert_array_equal(straight.returns, resumed.returns)
+
+
+def test_ppo_final_reward_form_reports_the_last_score():
+    cfg = ppo.PPOConfig(episodes=256, flights=256, reward_form="final", epochs=1)
+    st = ppo.train(SMALL, cfg)
+    assert st.returns.shape == (256,) and np.all(st.returns < 0)   # -CRPS of the last belief
+    assert st.returns.mean() > -200
+
+
+# -- DQN ----------------------------------------------------------------------------------------
+
+def test_dqn_learns_to_fly_to_the_plume():
+    cfg = dqn.DQNConfig(episodes=16_384, flights=1024, learning_starts=2048,
+                        exploration_fraction=0.6, seed=0)
+    st = dqn.train(SMALL, cfg)
+    policy = dqn.dqn_policy(SMALL, cfg, st.arrays)
+    cells = rollout(policy, SamplingDynamics(SMALL, None), (0, 9), flux=250.0,
+                    rng=np.random.default_rng(0))
+    assert sum(c in NEAR_PEAK for c in cells) >= 6, cells
+
+
+def test_dqn_stopped_and_resumed_is_bit_identical():
+    cfg = dqn.DQNConfig(episodes=3 * 256, flights=256, learning_starts=256,
+                        buffer_episodes=512, batch_size=256, target_every=3, seed=2)
+    straight = dqn.train(SMALL, cfg)
+    calls = []
+    with pytest.raises(dqn.TrainingInterrupted) as info:
+        dqn.train(SMALL, cfg, stop=lambda: calls.append(1) or len(calls) > 2)
+    assert info.value.state.episodes_done == 512
+    resumed = dqn.train(SMALL, cfg, info.value.state.copy())
+    for k, v in straight.arrays.items():
+        np.testing.assert_array_equal(v, resumed.arrays[k], err_msg=k)
+
+
+def test_configs_refuse_bad_values():
+    with pytest.raises(ValueError, match="`flights` must be an integer >= 1"):
+        ppo.PPOConfig(flights=0)
+    with pytest.raises(ValueError, match="reward_form"):
+        dqn.DQNConfig(reward_form="last")
+    with pytest.raises(FluxpilotError, match="unknown reward"):
+        ppo.PPOConfig(reward="mse")
+
+
+# -- run folders -----------------------------------------------------------------------------
+
+def _train_into(path, agent, config, scenario=SMALL, **kw):
+    folder = RunFolder(path)
+    with folder.lock():
+        start = open_neural_training(folder, agent, scenario=scenario, config=config, **kw)
+        return run_neural_training(folder, agent, start.scenario, start.config, start.state,
+                                   checkpoint_every=512, run_id=start.run_id)
+
+
+@pytest.fixture(scope="module")
+def ppo_run(tmp_path_factory):
+    path = tmp_path_factory.mktemp("neural") / "ppo"
+    _train_into(path, "ppo", ppo.PPOConfig(episodes=1024, flights=512, seed=5))
+    return path
+
+
+def test_run_folder_round_trip_without_pickle(ppo_run):
+    names = sorted(p.name for p in ppo_run.iterdir())
+    assert names == ["learning_curve.npz", "run.json", "scenario.toml", "weights.npz"]
+    info = json.loads((ppo_run / "run.json").read_text())
+    assert info["agent"] == "ppo" and info["status"] == "complete"
+    assert info["versions"]["torch"] and info["versions"]["torch_threads"] == 1
+    assert info["config"]["encoder"] == "paper" and info["encoder"]["features"] == 38
+    run = load_run(ppo_run)
+    assert run.label == "ppo-crps" and run.config.episodes == 1024
+    with np.load(ppo_run / "weights.npz", allow_pickle=False) as z:
+        assert all(z[k].dtype == np.float32 for k in z.files)
+        assert {k.split(".")[0] for k in z.files} == {"actor", "critic"}
+    policy = run.policy()
+    dyn = SamplingDynamics(run.scenario, None)
+    assert len(rollout(policy, dyn, (0, 0), flux=250.0, rng=np.random.default_rng(0))) == 16
+
+
+def test_weights_of_the_wrong_shape_are_refused(ppo_run, tmp_path):
+    import shutil
+
+    bad = tmp_path / "bad"
+    shutil.copytree(ppo_run, bad)
+    with np.load(bad / "weights.npz") as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays["actor.0.net.0.weight"] = arrays["actor.0.net.0.weight"][:, :30]
+    write_npz(bad / "weights.npz", force=True, **arrays)
+    info = json.loads((bad / "run.json").read_text())
+    info["sha256"].pop("weights.npz")              # past the checksum: the shape check
+    (bad / "run.json").write_text(json.dumps(info))
+    with pytest.raises(InputFileError, match=r"actor.0.net.0.weight is float32 shaped "
+                                             r"\(64, 30\), expected float32 shaped \(64, 38\)"):
+        load_run(bad)
+
+
+class _StopAfter(StopRequest):
+    """A stop request that arrives (as SIGINT would) when asked the n-th time."""
+
+    def __init__(self, n):
+        super().__init__()
+        self.n = n
+
+    def __call__(self):
+        self.n -= 1
+        if self.n < 0:
+            self.set(signal.SIGINT)
+        return super().__call__()
+
+
+def test_folder_checkpoint_resume_is_bit_identical(tmp_path):
+    cfg = ppo.PPOConfig(episodes=1536, flights=512, seed=6)
+    _train_into(tmp_path / "a", "ppo", cfg)
+    folder = RunFolder(tmp_path / "b")
+    with folder.lock():
+        start = open_neural_training(folder, "ppo", scenario=SMALL, config=cfg)
+        with pytest.raises(ppo.TrainingInterrupted):
+            run_neural_training(folder, "ppo", SMALL, cfg, None, checkpoint_every=512,
+                                run_id=start.run_id, stop=_StopAfter(2))
+    info = json.loads((tmp_path / "b" / "run.json").read_text())
+    assert info["status"] == "interrupted" and (tmp_path / "b" / "checkpoint.npz").exists()
+    with folder.lock():
+        start = open_neural_training(folder, "ppo", resume=True)
+        assert start.state.episodes_done == 1024
+        run_neural_training(folder, "ppo", start.scenario, start.config, start.state,
+                            run_id=start.run_id)
+    a, b = load_run(tmp_path / "a"), load_run(tmp_path / "b")
+    for k, v in a.arrays.items():
+        np.testing.assert_array_equal(v, b.arrays[k], err_msg=k)
+    assert (tmp_path / "b" / "learning_curve.npz").read_bytes() == \
+        (tmp_path / "a" / "learning_curve.npz").read_bytes()
+    assert not (tmp_path / "b" / "checkpoint.npz").exists()
+
+
+def test_dqn_run_folder_and_policy(tmp_path):
+    cfg = dqn.DQNConfig(episodes=512, flights=256, learning_starts=256, buffer_episodes=512)
+    _train_into(tmp_path / "d", "dqn", cfg)
+    run = load_run(tmp_path / "d")
+    assert run.agent == "dqn" and run.label == "dqn-crps"
+    assert {k.split(".")[0] for k in run.arrays} == {"q", "target"}
+    res = evaluate(run.policy(), SamplingDynamics(run.scenario, None), (0, 9), flights=64,
+                   flux=250.0, rng=np.random.default_rng(0))
+    assert res.final_crps.shape == (64,)
+
+
+# -- without torch ---------------------------------------------------------------------------
+
+def test_without_torch_the_neural_commands_say_how_to_install(tmp_path):
+    code = ("import sys; sys.modules['torch'] = None; from fluxpilot.cli import main; "
+            f"sys.exit(main(['train', '--agent', 'ppo', '--reward', 'crps', '--out', "
+            f"{str(tmp_path / 'r')!r}, '--quiet']))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 2, out.stderr
+    assert "pip install 'fluxpilot[deep]'" in out.stderr and len(out.stderr.splitlines()) == 1
+
+
+def test_the_main_commands_do_not_import_torch():
+    code = ("import sys; sys.modules['torch'] = None; "
+            "from fluxpilot.cli.main import build_parser; "
+            "import fluxpilot.experiments.vanhove2023, fluxpilot.experiments.runs, "
+            "fluxpilot.experiments.policies, fluxpilot.env, fluxpilot.agents; "
+            "build_parser(); print('ok')")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.stdout.strip() == "ok", out.stderr
