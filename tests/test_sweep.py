@@ -17,9 +17,10 @@ import pytest
 from fluxpilot.cli.main import main
 from fluxpilot.experiments.runs import load_run
 from fluxpilot.experiments.sensitivity import combine_seeds, combine_strata, sensitivity_panels
+from fluxpilot.errors import ScenarioError
 from fluxpilot.experiments.sweep import (EXAMPLE_SWEEP, cell_id, done_cells, load_sweep,
-                                         sweep_from_mapping)
-from fluxpilot.config import PAPER
+                                         sweep_from_mapping, sweep_to_toml)
+from fluxpilot.config import PAPER, scenario_to_toml
 
 # 8 cells: 2 wind speeds x (qlearning, tomax) x 2 seeds, each a second or less
 TINY = """\
@@ -185,6 +186,28 @@ def test_rewards_multiply_the_trainable_agents_only():
     assert all(c.config.reward == "kl" and c.config.episodes == 100 for c in kl)
     assert {c.config.seed for c in kl} == {0, 1}
     assert all(c.config is None and c.reward is None for c in sweep.cells if c.agent == "tomax")
+
+
+def test_the_neural_agents_are_sweep_agents_too(tmp_path):
+    pytest.importorskip("torch")
+    f = tmp_path / "nn.toml"
+    f.write_text('[axes]\nagent = ["ppo", "dqn"]\nreward = ["kl"]\n[evaluation]\n'
+                 'starts = ["upwind"]\n[agents.ppo]\nepisodes = 4096\nhidden = [16, 16]\n'
+                 'reward_form = "final"\n[agents.dqn]\nbatch_size = 64\n')
+    sweep = load_sweep(f)
+    ppo, dqn = sweep.cells
+    assert (ppo.policy, ppo.config.hidden, ppo.config.reward_form) == ("ppo-kl", (16, 16),
+                                                                        "final")
+    assert dqn.policy == "dqn-kl" and dqn.config.batch_size == 64
+    # the resolved sweep (every field written out) gives the same cells
+    (tmp_path / "out").mkdir()
+    (tmp_path / "out" / "base_scenario.toml").write_text(scenario_to_toml(sweep.base))
+    (tmp_path / "out" / "sweep.toml").write_text(sweep_to_toml(sweep))
+    assert [c.id for c in load_sweep(tmp_path / "out" / "sweep.toml").cells] == [
+        ppo.id, dqn.id]
+    f.write_text(f.read_text().replace('"final"', '"last"'))
+    with pytest.raises(ScenarioError, match="agents.ppo.reward_form = 'last'.*'sum', 'final'"):
+        load_sweep(f)
 
 
 def test_a_base_scenario_file_is_read_relative_to_the_sweep_file(tmp_path):
@@ -436,7 +459,7 @@ BAD = {
     "a repeated value": ("[2.0, 4.0]", "[2.0, 2]", ["axes.weather.wind_speed_m_s = 2",
                                                     "same value"]),
     "unknown table": ("[axes]", "[axis]", ["axis", "did you mean 'axes'"]),
-    "unknown agent": ('"tomax"]', '"ppo"]', ["axes.agent = 'ppo'", "qlearning, grid"]),
+    "unknown agent": ('"tomax"]', '"sarsa"]', ["axes.agent = 'sarsa'", "qlearning, ppo, dqn, grid"]),
     "unknown reward": ("seed = [0, 1]", 'seed = [0, 1]\nreward = ["mse"]',
                        ["axes.reward = 'mse'", "crps"]),
     "bad seed": ("seed = [0, 1]", "seed = [0, -1]", ["axes.seed = -1", "integer >= 0"]),

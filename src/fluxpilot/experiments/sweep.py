@@ -65,6 +65,7 @@ registered baseline policy (:data:`fluxpilot.agents.POLICIES`) can be a sweep's 
 from __future__ import annotations
 
 import csv
+import functools
 import hashlib
 import io
 import itertools
@@ -78,6 +79,7 @@ import sys
 import time
 import tomllib
 import traceback
+import types
 import typing
 from contextlib import closing
 from dataclasses import asdict, dataclass, field, fields
@@ -92,7 +94,7 @@ from fluxpilot.config.scenario import PAPER, SECTIONS, Scenario, resolve_start
 from fluxpilot.config.toml import load_scenario, scenario_from_mapping, scenario_to_toml
 from fluxpilot.env.dynamics import SamplingDynamics
 from fluxpilot.env.rewards import REWARDS
-from fluxpilot.errors import InputFileError, ScenarioError, quote
+from fluxpilot.errors import FluxpilotError, InputFileError, ScenarioError, quote
 from fluxpilot.experiments.engines import (Completed, DaskEngine, LocalEngine, WorkerDied,
                                            available_cpus)
 from fluxpilot.experiments.evaluation import EvaluationResult, evaluate
@@ -103,7 +105,7 @@ from fluxpilot.files import (OutputExistsError, folder_lock, read_json, write_js
                              write_text)
 from fluxpilot.model.footprint import build_footprint
 
-__all__ = ["AGENTS", "CELL_FORMAT", "Axis", "Cell", "CellTask", "EXAMPLE_SWEEP", "Sweep",
+__all__ = ["AGENTS", "CELL_FORMAT", "Axis", "Cell", "CellInterrupted", "CellTask", "EXAMPLE_SWEEP", "Sweep",
            "SweepInterrupted", "SweepReport", "TrainableAgent", "canonical", "cell_id", "done_cells", "load_sweep",
            "run_cell", "run_sweep", "scenario_value", "sweep_from_mapping", "sweep_to_toml",
            "table_rows", "warm_up"]
@@ -120,6 +122,10 @@ _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 
 # -- trainable agents -------------------------------------------------------------------------
 
+class CellInterrupted(Exception):
+    """A signal stopped a cell's training (the cell stays to do; nothing of it is kept)."""
+
+
 @dataclass(frozen=True)
 class TrainableAgent:
     """A kind of agent that a sweep trains before it evaluates.
@@ -127,24 +133,40 @@ class TrainableAgent:
     Attributes
     ----------
     name : str
-        The name a sweep file uses (``agent = ["qlearning"]``).
+        The name a sweep file uses (``agent = ["qlearning"]``), and the run folder's kind.
     description : str
-    config_type : type
-        A dataclass of hyperparameters with a default for every field; a sweep's
-        ``[agents.<name>]`` table sets any of them except ``reward`` and ``seed``, which come
-        from the axes.
+    config_path : str
+        ``"module:Class"`` of a dataclass of hyperparameters with a default for every field,
+        imported when a sweep uses the agent (the neural agents' modules import torch). A
+        sweep's ``[agents.<name>]`` table sets any field but ``reward`` and ``seed``, which
+        come from the axes.
     train : callable(folder, scenario, config, command) -> Run
         Trains into the empty :class:`~fluxpilot.experiments.runs.RunFolder` ``folder`` and
-        returns the completed run (loadable by :func:`~fluxpilot.experiments.runs.load_run`).
+        returns the completed run (loadable by :func:`~fluxpilot.experiments.runs.load_run`);
+        raises :class:`CellInterrupted` when a signal stopped the training.
     label : callable(config) -> str
         The policy's name in tables and legends, e.g. ``rl-crps``.
+    install : str
+        What to install when the config's module cannot be imported.
     """
 
     name: str
     description: str
-    config_type: type
+    config_path: str
     train: Callable[[RunFolder, Scenario, Any, str], Run]
     label: Callable[[Any], str]
+    install: str = ""
+
+    @property
+    def config_type(self) -> type:
+        import importlib
+
+        module, cls = self.config_path.split(":")
+        try:
+            return getattr(importlib.import_module(module), cls)
+        except ImportError as exc:
+            raise ScenarioError("axes.agent", self.name, f"needs {exc.name}: "
+                                f"{self.install or 'pip install ' + str(exc.name)}") from None
 
     def config(self, params: Mapping[str, Any], *, reward: str, seed: int):
         """The typed configuration of a cell."""
@@ -154,17 +176,43 @@ class TrainableAgent:
 def _train_qlearning(folder: RunFolder, scenario: Scenario, config: QLearningConfig,
                      command: str) -> Run:
     folder.prepare(force=False)
-    run_training(folder, scenario, config, progress=None, command=command,
-                 checkpoint_every=max(config.episodes, 1))
+    try:
+        run_training(folder, scenario, config, progress=None, command=command,
+                     checkpoint_every=max(config.episodes, 1))
+    except TrainingInterrupted:
+        raise CellInterrupted() from None
+    return load_run(folder.path)
+
+
+def _train_neural(folder: RunFolder, scenario: Scenario, config, command: str, *,
+                  agent: str) -> Run:
+    from fluxpilot.experiments.neural import agent_module, run_neural_training
+
+    folder.prepare(force=False)
+    try:
+        run_neural_training(folder, agent, scenario, config, progress=None, command=command,
+                            checkpoint_every=max(config.episodes, 1))
+    except agent_module(agent).TrainingInterrupted:
+        raise CellInterrupted() from None
     return load_run(folder.path)
 
 
 AGENTS: dict[str, TrainableAgent] = {
     "qlearning": TrainableAgent(
-        "qlearning", "tabular Q-learning (fluxpilot train)", QLearningConfig,
-        train=_train_qlearning, label=lambda config: f"rl-{config.reward}"),
+        "qlearning", "tabular Q-learning (fluxpilot train)",
+        "fluxpilot.agents.qlearning:QLearningConfig", train=_train_qlearning,
+        label=lambda config: f"rl-{config.reward}"),
+    "ppo": TrainableAgent(
+        "ppo", "PPO, a neural policy (fluxpilot train --agent ppo)",
+        "fluxpilot.agents.ppo:PPOConfig", train=functools.partial(_train_neural, agent="ppo"),
+        label=lambda config: f"ppo-{config.reward}", install="pip install 'fluxpilot[deep]'"),
+    "dqn": TrainableAgent(
+        "dqn", "DQN, a neural Q-function (fluxpilot train --agent dqn)",
+        "fluxpilot.agents.dqn:DQNConfig", train=functools.partial(_train_neural, agent="dqn"),
+        label=lambda config: f"dqn-{config.reward}", install="pip install 'fluxpilot[deep]'"),
 }
-"""Trainable agent kinds by name. The registered baselines need no entry."""
+"""Trainable agent kinds by name: a new kind is one entry. The registered baselines
+(:data:`fluxpilot.agents.POLICIES`) need none."""
 
 
 # -- the sweep and its cells ------------------------------------------------------------------
@@ -367,10 +415,55 @@ def _scenario_key_ok(key: str, value, where: str, extra: Sequence[str] = ()) -> 
     _check_table({key.split(".")[0]: value}, where, ("name", "starts", *SECTIONS, *extra))
 
 
+def _describe(kind) -> str:
+    """An annotation in words: ``int``, ``one of 'sum', 'final'``, ``a list of int``."""
+    origin, args = typing.get_origin(kind), typing.get_args(kind)
+    if origin is typing.Literal:
+        return "one of " + ", ".join(repr(a) for a in args)
+    if origin in (typing.Union, types.UnionType):
+        return " or ".join(_describe(a) for a in args if a is not type(None))
+    if origin is tuple:
+        return f"a list of {_describe(args[0])}"
+    return getattr(kind, "__name__", str(kind))
+
+
+def _coerce(kind, v):
+    """``v`` (a TOML value) as the annotation ``kind`` wants it; TypeError if it cannot be."""
+    origin, args = typing.get_origin(kind), typing.get_args(kind)
+    if origin is typing.Literal:
+        if any(type(v) is type(a) and v == a for a in args):
+            return v
+    elif origin in (typing.Union, types.UnionType):
+        for a in args:
+            try:
+                return _coerce(a, v)
+            except TypeError:
+                continue
+    elif origin is tuple:
+        if isinstance(v, list):
+            each = args[0] if len(args) == 2 and args[1] is Ellipsis else None
+            if each is not None or len(args) == len(v):
+                return tuple(_coerce(each or a, x) for a, x in zip(args * len(v), v))
+    elif kind is bool:
+        if isinstance(v, bool):
+            return v
+    elif kind is int:
+        if isinstance(v, int) and not isinstance(v, bool):
+            return v
+    elif kind is float:
+        if isinstance(v, (int, float)) and not isinstance(v, bool):
+            return float(v)
+    elif kind is str:
+        if isinstance(v, str):
+            return v
+    raise TypeError(_describe(kind))
+
+
 def _typed(config_type: type, name: str, params: Mapping[str, Any],
            fixed: Sequence[str] = ("reward", "seed")) -> dict[str, Any]:
-    """Check ``[agents.<name>]`` against the fields and types of the config dataclass; ints
-    given for float fields become floats."""
+    """Check ``[agents.<name>]`` against the fields of the config dataclass and their
+    annotations (numbers, strings, booleans, ``Literal``, ``X | None``, ``tuple[int, ...]``
+    from a list); ints given for float fields become floats."""
     hints = typing.get_type_hints(config_type)
     allowed = [f.name for f in fields(config_type) if f.name not in fixed]
     out = {}
@@ -379,15 +472,10 @@ def _typed(config_type: type, name: str, params: Mapping[str, Any],
         if key in fixed:
             raise ScenarioError(where, v, f"set by the sweep's axes (axes.{key}), not here")
         _check_table({key: v}, f"agents.{name}.", allowed)
-        kinds = typing.get_args(hints[key]) or (hints[key],)
-        number = isinstance(v, (int, float)) and not isinstance(v, bool)
-        ok = any((t is int and number and isinstance(v, int)) or (t is float and number)
-                 or (t is str and isinstance(v, str)) or (t is bool and isinstance(v, bool))
-                 for t in kinds)
-        if not ok:
-            names = " or ".join(t.__name__ for t in kinds if t is not type(None))
-            raise ScenarioError(where, v, f"must be {names}")
-        out[key] = float(v) if float in kinds and int not in kinds else v
+        try:
+            out[key] = _coerce(hints[key], v)
+        except TypeError:
+            raise ScenarioError(where, v, f"must be {_describe(hints[key])}") from None
     return out
 
 
@@ -549,7 +637,9 @@ def sweep_from_mapping(data: Mapping[str, Any], *, file: str | None = None,
                 try:
                     configs[(a, r, seed)] = AGENTS[a].config(agent_params.get(a, {}),
                                                              reward=r, seed=seed)
-                except (TypeError, ValueError) as exc:
+                except ScenarioError:
+                    raise
+                except (TypeError, ValueError, FluxpilotError) as exc:
                     raise ScenarioError(f"agents.{a}", agent_params.get(a, {}),
                                         str(exc)) from None
 
@@ -793,7 +883,7 @@ def run_cell(task: CellTask) -> dict:
         write_json(tmp / "cell.json", record)
         _move_into_place(tmp, cells_dir / cell.id, task.replace)
         return {"status": "done", "record": record}
-    except TrainingInterrupted:   # SIGINT/SIGTERM reached the worker: not the cell's fault
+    except CellInterrupted:       # SIGINT/SIGTERM reached the worker: not the cell's fault
         shutil.rmtree(tmp, ignore_errors=True)
         return {"status": "interrupted", "timings_s": {
             "cell": round(time.perf_counter() - t_cell, 4)}}
