@@ -89,7 +89,7 @@ __all__ = [
 
 NODES = 16
 """Default Gauss-Hermite nodes per candidate (chosen by measurement, see the module notes)."""
-SEGMENT_NODES = 16
+SEGMENT_NODES = 20
 """Default Gauss-Legendre nodes per segment of the segment rule (module notes)."""
 DELTA = 1e-3
 """Largest |g(u* +- 3 sigma) - g(u*) + 9/2| (nats) for which Gauss-Hermite is used."""
@@ -496,60 +496,62 @@ def _flight_summary(logpi, lev, mu, vu, kl, mu0, s0, p_out, fl):
     fl[5] = logz
 
 
-@njit(inline="always", error_model="numpy")
-def _scratch(ghx, glx):
+@njit(cache=True, error_model="numpy", fastmath=_FAST)
+def _cells_row(I, S, mu0, s0, ghx, ghlw, glx, glw, use_mask, mask, rows):
+    """``rows[i]`` = the _cell tuple of (I[i], S[i]) (1-d inputs), where ``mask[i]`` or
+    everywhere unless ``use_mask``. The one place _cell is compiled: kernels call this once per
+    flight, so a call's overhead (its array arguments) is paid per flight, not per candidate."""
     n = max(ghx.shape[0], _MAXSEG * glx.shape[0])
-    return (np.empty(n), np.empty(n), np.empty(n), np.empty(n, dtype=np.int64),
-            np.empty(_MAXSEG + 1))
+    nt = np.empty(n)
+    nw = np.empty(n)
+    ne = np.empty(n)
+    bits = np.empty(n, dtype=np.int64)
+    pts = np.empty(_MAXSEG + 1)
+    prior = _prior_row(mu0, s0)
+    K = _consts(mu0, s0)
+    for i in range(I.shape[0]):
+        if use_mask and not mask[i]:
+            continue
+        if I[i] > 0.0:
+            res = _cell(I[i], S[i], mu0, s0, K, ghx, ghlw, glx, glw, nt, nw, ne, bits, pts)
+        else:
+            res = prior
+        for k in range(12):
+            rows[i, k] = res[k]
 
 
-@njit(parallel=True, cache=True, error_model="numpy", fastmath=_FAST)
-def _location_kernel(info, score, logpi, mu0, s0, ghx, ghlw, glx, glw, prior, incremental,
-                     changed, old, cells, p, fl):
+@njit(parallel=True, cache=True, error_model="numpy")
+def _location_kernel(info, score, logpi, mu0, s0, ghx, ghlw, glx, glw, incremental, changed,
+                     old, cells, p, fl):
     """``cells[k]`` (k: ln Z, E u, Var u, E phi, Var phi, KL given the cell) for every (f, c),
     recomputed where ``changed`` (or everywhere unless ``incremental``), else copied from
     ``old``; then each flight's summaries."""
     F, C = info.shape
     nchunks = (F + _CHUNK - 1) // _CHUNK
     half_log = _HALF_LOG_2PI + math.log(s0)
-    K = _consts(mu0, s0)
     for ch in prange(nchunks):
-        nt, nw, ne, bits, pts = _scratch(ghx, glx)
+        rows = np.empty((C, 12))
         for f in range(ch * _CHUNK, min(F, (ch + 1) * _CHUNK)):
+            _cells_row(info[f], score[f], mu0, s0, ghx, ghlw, glx, glw, incremental,
+                       changed[f] if incremental else changed[0], rows)
             for c in range(C):
                 if incremental and not changed[f, c]:
                     for k in range(6):
                         cells[k, f, c] = old[k, f, c]
-                    continue
-                if info[f, c] > 0.0:
-                    res = _cell(info[f, c], score[f, c], mu0, s0, K, ghx, ghlw, glx, glw, nt,
-                                nw, ne, bits, pts)
                 else:
-                    res = prior
-                cells[0, f, c] = res[0] - half_log
-                cells[1, f, c] = res[1]
-                cells[2, f, c] = res[2]
-                cells[3, f, c] = res[3]
-                cells[4, f, c] = res[4]
-                cells[5, f, c] = res[5]
+                    cells[0, f, c] = rows[c, 0] - half_log
+                    for k in range(1, 6):
+                        cells[k, f, c] = rows[c, k]
             _flight_summary(logpi, cells[0, f], cells[1, f], cells[2, f], cells[5, f], mu0, s0,
                             p[f], fl[f])
 
 
-@njit(cache=True, error_model="numpy", fastmath=_FAST)
 def _cells_kernel(info, score, mu0, s0, ghx, ghlw, glx, glw, out):
-    """Every cell's _cell result row (1-d inputs), for tests and the evaluation functions."""
-    nt, nw, ne, bits, pts = _scratch(ghx, glx)
-    prior = _prior_row(mu0, s0)
-    K = _consts(mu0, s0)
-    for i in range(info.shape[0]):
-        if info[i] > 0.0:
-            res = _cell(info[i], score[i], mu0, s0, K, ghx, ghlw, glx, glw, nt, nw, ne, bits,
-                        pts)
-        else:
-            res = prior
-        for k in range(_NRES):
-            out[i, k] = res[k]
+    """Every cell's _cell row (1-d inputs) into ``out`` (n, _NRES)."""
+    rows = np.empty((info.shape[0], 12))
+    _cells_row(info, score, mu0, s0, ghx, ghlw, glx, glw, False, np.zeros(1, dtype=np.bool_),
+               rows)
+    out[:] = rows[:, :_NRES]
 
 
 def _rules(nodes: int, segment_nodes: int):
@@ -984,7 +986,7 @@ def location_posterior(info, score, *, prior_log_mean: float, prior_log_sd: floa
     >>> np.round(post.p, 4)
     array([[1., 0., 0.]])
     >>> round(float(np.exp(post.mean_log[0, 0])), 1)      # ~ 200 / 0.8 = 250
-    248.3
+    248.9
 
     Where no candidate is seen, the posterior is the prior: uniform cells, the lognormal flux.
 
@@ -1000,7 +1002,8 @@ def location_posterior(info, score, *, prior_log_mean: float, prior_log_sd: floa
     settings = (mu0, s0, int(nodes), int(segment_nodes))
     cells = np.empty((6, F, C))
     if previous is None:
-        incremental, mask, old = False, np.zeros((1, 1), dtype=np.bool_), cells[:, :1, :1]
+        # the same argument types either way: one compiled kernel, the same numbers
+        incremental, mask, old = False, np.zeros((1, 1), dtype=np.bool_), np.zeros((6, 1, 1))
     else:
         if changed is None:
             raise ValueError("`changed` (flights, C) is required with `previous`")
@@ -1014,8 +1017,7 @@ def location_posterior(info, score, *, prior_log_mean: float, prior_log_sd: floa
         incremental, old = True, np.ascontiguousarray(previous._cells())
     p = np.empty((F, C))
     fl = np.empty((F, 6))
-    _location_kernel(I, S, logpi, mu0, s0, *rules, _prior_row(mu0, s0), incremental, mask, old,
-                     cells, p, fl)
+    _location_kernel(I, S, logpi, mu0, s0, *rules, incremental, mask, old, cells, p, fl)
     return _result(cells, p, fl, settings, logpi)
 
 
@@ -1146,3 +1148,339 @@ def predictive_moments(post: LocationPosterior, footprint, *, obs_var=0.0):
     mean = np.sum(p * mean_cell, axis=-1)
     var = np.sum(p * (var_cell + (mean_cell - mean[..., None]) ** 2), axis=-1) + R
     return mean_cell, var_cell + R[..., None] if R.ndim else var_cell + R, mean, var
+
+
+# --------------------------------------------------------------------------------------------
+# The flux marginal: CDF, quantiles and CRPS on a per-flight grid (evaluation, slower)
+# --------------------------------------------------------------------------------------------
+# Each flight's grid of u = ln(flux) is the union, over the candidates with p_c > 1e-15, of
+# 121 points at 1/6 of a width over +-10 widths around each mode (its curvature width) and
+# around the conditional mean (the conditional sd), thinned where candidates overlap to at most
+# 1.5 of the finest spacing required there, plus the points asked for. The mixture density
+# sum_c p_c p(u | c) is evaluated exactly at the points and the midpoints; the CDF integrates
+# the quadratic through them (exact for quadratics), quantiles invert that cubic, and the CRPS
+# int (F(phi) - 1{phi >= y})^2 dphi = int (F(u) - 1{u >= ln y})^2 e^u du is Simpson's rule on
+# the grid with ln y inserted, each interval cut into steps of at most 0.02 (e^u varies there).
+
+_GRID_HALF = 10.0                # widths each side
+_GRID_STEP = 6.0                 # points per width
+_GRID_PMIN = 1e-15               # candidates below this probability are left out
+_CRPS_STEP = 0.02                # longest Simpson step of the CRPS integral in u
+
+
+@njit(inline="always", error_model="numpy")
+def _log_density(u, I, S, mu0, s0, q, method, ur, lz, logint):
+    """ln p(u | c) of one candidate: exact, from its _cell results."""
+    if method == METHOD_PRIOR:
+        z = (u - mu0) / s0
+        return -0.5 * z * z - (_HALF_LOG_2PI + math.log(s0))
+    if method == METHOD_SERIES:
+        x = math.exp(min(u, 709.0))
+        return -0.5 * q * (u - mu0) ** 2 + x * (S - 0.5 * I * x) - logint
+    xr = math.exp(min(ur, 709.0))
+    d = ur - mu0
+    r = -q * d + xr * (S - I * xr)
+    t = u - ur
+    return _dg(t, math.expm1(t), q, d, r, 0.5 * I * xr * xr) - lz
+
+
+@njit(parallel=True, cache=True, error_model="numpy")
+def _marginal_kernel(info, score, logpi, mu0, s0, ghx, ghlw, glx, glw, xs, qs, ylog,
+                     cdf_out, q_out, crps_out):
+    F, C = info.shape
+    q = 1.0 / (s0 * s0)
+    half_log = _HALF_LOG_2PI + math.log(s0)
+    npg = int(2 * _GRID_HALF * _GRID_STEP) + 1
+    for f in prange(F):
+        rows = np.empty((C, 12))
+        _cells_row(info[f], score[f], mu0, s0, ghx, ghlw, glx, glw, False, np.zeros(1, np.bool_),
+                   rows)
+        top = -np.inf
+        for c in range(C):
+            top = max(top, logpi[c] + rows[c, 0] - half_log)
+        tot = 0.0
+        for c in range(C):
+            tot += math.exp(logpi[c] + rows[c, 0] - half_log - top)
+        lzt = top + math.log(tot)
+        pc = np.empty(C)
+        nkeep = 0
+        for c in range(C):
+            pc[c] = math.exp(logpi[c] + rows[c, 0] - half_log - lzt)
+            if pc[c] > _GRID_PMIN:
+                nkeep += 1
+        # -- candidate grid points (position, required spacing; 0 = a point asked for)
+        nx = xs.shape[1]
+        n = nkeep * 3 * npg + nx + 1
+        pos = np.empty(n)
+        req = np.empty(n)
+        lo_c = np.full(C, np.inf)
+        hi_c = np.full(C, -np.inf)
+        m = 0
+        for c in range(C):
+            if not pc[c] > _GRID_PMIN:
+                continue
+            for k in range(3):
+                if k == 0:
+                    centre, w = rows[c, _R_U1], rows[c, _R_S1]
+                elif k == 1:
+                    centre, w = rows[c, _R_U2], rows[c, _R_S2]
+                else:
+                    centre, w = rows[c, _R_MU], math.sqrt(rows[c, _R_VU])
+                if not (w > 0.0 and centre == centre):
+                    continue
+                h = w / _GRID_STEP
+                a = centre - _GRID_HALF * w
+                lo_c[c] = min(lo_c[c], a)
+                hi_c[c] = max(hi_c[c], centre + _GRID_HALF * w)
+                for j in range(npg):
+                    pos[m] = a + j * h
+                    req[m] = h
+                    m += 1
+        for j in range(nx):
+            if xs[f, j] == xs[f, j]:
+                pos[m] = xs[f, j]
+                req[m] = 0.0
+                m += 1
+        if ylog[f] == ylog[f]:
+            pos[m] = ylog[f]
+            req[m] = 0.0
+            m += 1
+        order = np.argsort(pos[:m])
+        grid = np.empty(m)
+        G = 0
+        for i in range(m):
+            v = pos[order[i]]
+            hreq = req[order[i]]
+            if G == 0:
+                grid[0] = v
+                G = 1
+            elif v > grid[G - 1] and (hreq == 0.0 or v - grid[G - 1] >= 0.5 * hreq):
+                grid[G] = v
+                G += 1
+        grid = grid[:G]
+        # -- the mixture density at the points and the midpoints
+        dens = np.zeros(G)
+        densm = np.zeros(max(G - 1, 0))
+        for c in range(C):
+            if not pc[c] > _GRID_PMIN:
+                continue
+            i0 = np.searchsorted(grid, lo_c[c])
+            i1 = np.searchsorted(grid, hi_c[c], side="right")
+            meth = rows[c, _R_METHOD]
+            ur = rows[c, _R_U1]
+            lz = rows[c, 11]
+            li = rows[c, 0]
+            for i in range(max(i0 - 1, 0), min(i1 + 1, G)):
+                dens[i] += pc[c] * math.exp(_log_density(grid[i], info[f, c], score[f, c], mu0,
+                                                         s0, q, meth, ur, lz, li))
+                if i + 1 < G:
+                    um_ = 0.5 * (grid[i] + grid[i + 1])
+                    densm[i] += pc[c] * math.exp(_log_density(um_, info[f, c], score[f, c],
+                                                              mu0, s0, q, meth, ur, lz, li))
+        # -- CDF at the points (quadratic through point, midpoint, point) and midpoints
+        cdf = np.zeros(G)
+        cdfm = np.zeros(max(G - 1, 0))
+        for i in range(G - 1):
+            h = grid[i + 1] - grid[i]
+            cdfm[i] = cdf[i] + h / 24.0 * (5.0 * dens[i] + 8.0 * densm[i] - dens[i + 1])
+            cdf[i + 1] = cdf[i] + h / 6.0 * (dens[i] + 4.0 * densm[i] + dens[i + 1])
+        total = cdf[G - 1] if G > 1 else 1.0
+        for i in range(G):
+            cdf[i] /= total
+        for i in range(G - 1):
+            cdfm[i] /= total
+            densm[i] /= total
+        for i in range(G):
+            dens[i] /= total
+        for j in range(nx):
+            x = xs[f, j]
+            if not x == x:
+                cdf_out[f, j] = np.nan
+            elif x < grid[0]:
+                cdf_out[f, j] = 0.0
+            elif x > grid[G - 1]:
+                cdf_out[f, j] = 1.0
+            else:
+                cdf_out[f, j] = cdf[np.searchsorted(grid, x)]
+        # -- quantiles: invert the cubic CDF of the interval by Newton from the linear guess
+        for j in range(qs.shape[0]):
+            target = qs[j]
+            i = np.searchsorted(cdf, target, side="right") - 1
+            if i < 0:
+                q_out[f, j] = math.exp(grid[0])
+                continue
+            if i >= G - 1:
+                q_out[f, j] = math.exp(grid[G - 1])
+                continue
+            h = grid[i + 1] - grid[i]
+            # density on the interval as a quadratic in s = t / h: a0 + a1 s + a2 s^2
+            a0 = dens[i]
+            a1 = -3.0 * dens[i] + 4.0 * densm[i] - dens[i + 1]
+            a2 = 2.0 * dens[i] - 4.0 * densm[i] + 2.0 * dens[i + 1]
+            span = cdf[i + 1] - cdf[i]
+            s = (target - cdf[i]) / span if span > 0.0 else 0.5
+            for _ in range(8):
+                val = cdf[i] + h * (a0 * s + 0.5 * a1 * s * s + a2 * s * s * s / 3.0) - target
+                der = h * (a0 + a1 * s + a2 * s * s)
+                if not der > 0.0:
+                    break
+                sn = min(max(s - val / der, 0.0), 1.0)
+                if abs(sn - s) < 1e-13:
+                    s = sn
+                    break
+                s = sn
+            q_out[f, j] = math.exp(grid[i] + s * h)
+        # -- CRPS against the truth: Simpson on sub-intervals of at most _CRPS_STEP in u, the
+        #    CDF inside an interval from the quadratic density through its three values
+        y = ylog[f]
+        if y == y:
+            acc = 0.0
+            for i in range(G - 1):
+                a = grid[i]
+                h = grid[i + 1] - a
+                right = a >= y                               # the interval lies right of ln y
+                a0 = dens[i]
+                a1 = -3.0 * dens[i] + 4.0 * densm[i] - dens[i + 1]
+                a2 = 2.0 * dens[i] - 4.0 * densm[i] + 2.0 * dens[i + 1]
+                nsub = max(1, int(math.ceil(h / _CRPS_STEP)))
+                ds = 1.0 / nsub
+                for k in range(nsub):
+                    sub = 0.0
+                    for jj in range(3):
+                        sv = (k + 0.5 * jj) * ds
+                        fv = cdf[i] + h * sv * (a0 + sv * (0.5 * a1 + sv * a2 / 3.0))
+                        if right:
+                            fv -= 1.0
+                        wgt = 4.0 if jj == 1 else 1.0
+                        sub += wgt * fv * fv * math.exp(a + sv * h)
+                    acc += h * ds / 6.0 * sub
+            ey = math.exp(y)
+            if y < grid[0]:
+                acc += math.exp(grid[0]) - ey
+            elif y > grid[G - 1]:
+                acc += ey - math.exp(grid[G - 1])
+            crps_out[f] = acc
+        else:
+            crps_out[f] = np.nan
+
+
+def _marginal(info, score, prior_log_mean, prior_log_sd, log_prior, nodes, segment_nodes,
+              xs=None, qs=None, ylog=None):
+    I, S = _check_sums(info, score)
+    F, C = I.shape
+    mu0, s0, logpi = _check_prior(prior_log_mean, prior_log_sd, log_prior, C)
+    rules = _rules(nodes, segment_nodes)
+    xs = np.zeros((F, 0)) if xs is None else np.ascontiguousarray(xs, dtype=float)
+    qs = np.zeros(0) if qs is None else np.ascontiguousarray(qs, dtype=float)
+    ylog = np.full(F, np.nan) if ylog is None else np.ascontiguousarray(ylog, dtype=float)
+    cdf = np.empty(xs.shape)
+    quant = np.empty((F, qs.size))
+    crps = np.empty(F)
+    _marginal_kernel(I, S, logpi, mu0, s0, *rules, xs, qs, ylog, cdf, quant, crps)
+    return cdf, quant, crps
+
+
+def flux_cdf(info, score, flux, *, prior_log_mean: float, prior_log_sd: float, log_prior=None,
+             nodes: int = NODES, segment_nodes: int = 24) -> np.ndarray:
+    """CDF of each flight's flux marginal (the mixture over candidate cells) at ``flux``.
+
+    Parameters
+    ----------
+    info, score : array_like, shape (flights, C)
+        The running sums (:func:`location_posterior`).
+    flux : array_like, shape (n,) or (flights, n)
+        Fluxes (mg m^-2 s^-1, > 0) at which to evaluate it.
+    prior_log_mean, prior_log_sd, log_prior, nodes, segment_nodes
+        As in :func:`location_posterior` (more segment nodes by default: evaluation).
+
+    Returns
+    -------
+    ndarray, shape (flights, n)
+        ``P(phi <= flux)``; within 1e-6 of brute-force quadrature in the tests.
+
+    Examples
+    --------
+    With no data the marginal is the lognormal prior, whose median is e^{mu0}:
+
+    >>> round(float(flux_cdf(np.zeros((1, 3)), np.zeros((1, 3)), [100.0],
+    ...                      prior_log_mean=np.log(100.0), prior_log_sd=np.log(3.0))[0, 0]), 9)
+    0.5
+    """
+    I = np.asarray(info)
+    x = np.asarray(flux, dtype=float)
+    if x.ndim == 1:
+        x = np.broadcast_to(x, (I.shape[0], x.size))
+    if x.ndim != 2 or x.shape[0] != I.shape[0]:
+        raise ValueError(f"`flux` must be shaped (n,) or (flights, n) with flights = "
+                         f"{I.shape[0]}, got {np.shape(flux)}")
+    if np.any(~(x > 0)):
+        raise ValueError("`flux` must be > 0")
+    return _marginal(info, score, prior_log_mean, prior_log_sd, log_prior, nodes,
+                     segment_nodes, xs=np.log(x))[0]
+
+
+def flux_quantiles(info, score, q, *, prior_log_mean: float, prior_log_sd: float,
+                   log_prior=None, nodes: int = NODES, segment_nodes: int = 24) -> np.ndarray:
+    """Quantiles (mg m^-2 s^-1) of each flight's flux marginal.
+
+    Parameters
+    ----------
+    q : array_like, shape (nq,)
+        Probabilities in (0, 1), e.g. ``[0.05, 0.95]`` for the 90 % interval.
+
+    Other parameters as in :func:`flux_cdf`.
+
+    Returns
+    -------
+    ndarray, shape (flights, nq)
+
+    Examples
+    --------
+    >>> lo, hi = flux_quantiles(np.zeros((1, 2)), np.zeros((1, 2)), [0.05, 0.95],
+    ...                         prior_log_mean=np.log(100.0), prior_log_sd=np.log(3.0))[0]
+    >>> round(float(lo), 2), round(float(hi), 2)    # 100 * 3 ** (-+1.6449)
+    (16.41, 609.25)
+    """
+    qs = np.atleast_1d(np.asarray(q, dtype=float))
+    if qs.ndim != 1 or np.any(~((qs > 0) & (qs < 1))):
+        raise ValueError(f"`q` must be probabilities in (0, 1), got {q!r}")
+    return _marginal(info, score, prior_log_mean, prior_log_sd, log_prior, nodes,
+                     segment_nodes, qs=qs)[1]
+
+
+def crps_location(info, score, truth, *, prior_log_mean: float, prior_log_sd: float,
+                  log_prior=None, nodes: int = NODES, segment_nodes: int = 24) -> np.ndarray:
+    """CRPS (mg m^-2 s^-1) of each flight's flux marginal against the true flux.
+
+    ``CRPS = int (F(phi) - 1{phi >= y})^2 dphi`` with ``F`` the marginal's CDF (the mixture
+    over candidate cells; notes above this function's source).
+
+    Parameters
+    ----------
+    truth : float or array_like, shape (flights,)
+        True flux (mg m^-2 s^-1, > 0).
+
+    Other parameters as in :func:`flux_cdf`.
+
+    Returns
+    -------
+    ndarray, shape (flights,)
+
+    Examples
+    --------
+    For one candidate it is the CRPS of the known-location exact posterior:
+
+    >>> from fluxpilot.inference.exact import crps_exact
+    >>> I, S = np.array([[0.02]]), np.array([[4.0]])
+    >>> a = crps_location(I, S, 180.0, prior_log_mean=np.log(100.0), prior_log_sd=np.log(3.0))
+    >>> b = crps_exact(I[:, 0], S[:, 0], 180.0, prior_log_mean=np.log(100.0),
+    ...                prior_log_sd=np.log(3.0), points=20001)
+    >>> bool(np.isclose(a[0], b[0], rtol=1e-4))
+    True
+    """
+    I = np.asarray(info)
+    y = np.broadcast_to(np.asarray(truth, dtype=float), (I.shape[0],))
+    if np.any(~(y > 0)):
+        raise ValueError("`truth` must be > 0")
+    return _marginal(info, score, prior_log_mean, prior_log_sd, log_prior, nodes,
+                     segment_nodes, ylog=np.log(y))[2]
