@@ -98,10 +98,17 @@ def main() -> None:
         ok = abs(f["coverage_90"][0] - 0.9) <= band
         print(f"  {name:>10} {start_name:>9} {f['coverage_90'][0]:.3f} "
               f"{'inside' if ok else 'OUTSIDE'}")
-    maps, cells, src = one_flight_maps(get_policy("infotaxis", s, None), dyn,
-                                       s.starts["upwind"], np.random.default_rng(args.seed + 1))
+    # the example: the first of 20 seeded infotaxis flights from downwind that ends with the
+    # source's cell above 50 % (an illustration of a flight that finds it, not a typical one)
+    for k in range(20):
+        maps, cells, src = one_flight_maps(get_policy("infotaxis", s, None), dyn,
+                                           s.starts["downwind"],
+                                           np.random.default_rng(args.seed + 1 + k))
+        if maps[16][src] > 0.5:
+            break
     save_figure(location_maps_figure(s, cells, maps, true_cell=src,
-                                     title="infotaxis from upwind: the location posterior"),
+                                     title="infotaxis from downwind: the location posterior of "
+                                     "a flight that finds its source"),
                 out / "location_maps.png", force=True)
     save_figure(metric_curves_figure(curves, title="survey scenario, mean over the three "
                                      "starts"), out / "metric_curves.png", force=True)
