@@ -239,14 +239,16 @@ def _folder_scenario(folder: RunFolder, info: dict | None) -> Scenario:
 
 def open_neural_training(folder: RunFolder, agent: str, *, scenario: Scenario | None = None,
                          config=None, resume: bool = False, force: bool = False,
-                         episodes: int | None = None) -> NeuralStart:
+                         episodes: int | None = None, reuse_complete: bool = False
+                         ) -> NeuralStart:
     """Decide, and prepare the folder for, how a neural training into ``folder`` begins.
 
     The caller holds the folder's lock. With ``resume``: the folder's own scenario and
     configuration (``episodes`` may raise the budget), from its checkpoint or from episode 0.
     Otherwise ``scenario`` and ``config`` are trained: an unfinished training of the same
     scenario and configuration is continued from its checkpoint, any other unfinished one
-    started over, a complete one refused unless ``force``.
+    started over, a complete one refused unless ``force`` (``reuse_complete``: kept when it
+    is the same training, trained again when not).
     """
     from dataclasses import replace
 
@@ -286,6 +288,17 @@ def open_neural_training(folder: RunFolder, agent: str, *, scenario: Scenario | 
     if scenario is None or config is None:
         raise TypeError("open_neural_training needs scenario and config unless resume is true")
     config = config.resolved(scenario)
+    if reuse_complete and contents.complete and not force:
+        try:
+            from fluxpilot.experiments.runs import load_run
+
+            run = load_run(folder.path)
+            if run.agent == agent and run.scenario == scenario and run.config == config:
+                return NeuralStart(scenario, config, run_id=info.get("run_id"), complete=True,
+                                   note=f"{folder.path}: complete training reused")
+        except FluxpilotError:
+            pass
+        force = True                  # another or a broken training in our own folder: redo it
     if contents.unfinished and not force and contents.has_checkpoint and info is not None \
             and info.get("agent") == agent:
         try:

@@ -1,0 +1,536 @@
+"""The survey study: neural policies against infotaxis and the baselines, in one command.
+
+``fluxpilot reproduce --study survey`` trains PPO and DQN on the built-in ``survey`` scenario
+(a hotspot at an unknown cell of the grid, the wind from 280-360 degrees and stability B-D
+drawn for every flight, true fluxes from the prior), flies them and the planners from the
+three named starts on held-out seeds, measures what a policy trained on one range of wind
+directions loses on an unseen range, and writes a report folder::
+
+    report.md              the table, the targets checked, the generalisation, the settings
+    table.csv              one row per (policy, scenario range, start)
+    results.json           settings, versions, timings, every row with its metrics by step
+    learning_curves.png    sum of rewards per episode of every training
+    metrics_<start>.png    flux CRPS, P(true cell), location error, coverage by observation
+    example_worlds.png     one flight of every policy in the same example worlds
+    runs/<name>/           the training run folders (ppo, dqn, ppo-<lo>-<hi>)
+
+Paired evaluation. All policies from one start fly the same flights: the same held-out
+random stream (seeded apart from every training's), hence the same true fluxes, weather,
+source cells and first observation; only what the policies' moves change differs. The
+metrics are those of :func:`fluxpilot.experiments.evaluation.evaluate`.
+
+An interrupted study is continued by running the same command again: finished trainings
+are kept (same settings and scenario), an interrupted one goes on from its checkpoint, and
+the evaluation is redone. ``--force`` starts over.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import sys
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import TextIO
+
+import numpy as np
+
+from fluxpilot.agents import get_policy
+from fluxpilot.agents import infotaxis as _infotaxis  # noqa: F401 - registers the planners
+from fluxpilot.agents.dqn import DQNConfig
+from fluxpilot.agents.ppo import PPOConfig
+from fluxpilot.config.scenario import SURVEY, Scenario
+from fluxpilot.env.dynamics import SamplingDynamics
+from fluxpilot.errors import InputFileError
+from fluxpilot.experiments.evaluation import evaluate
+from fluxpilot.experiments.neural import open_neural_training, run_neural_training
+from fluxpilot.experiments.progress import Progress, format_duration
+from fluxpilot.experiments.runs import RunFolder, load_run, utc_now, versions
+from fluxpilot.experiments.signals import StopRequest, stop_on_signals
+from fluxpilot.files import OutputExistsError, folder_lock, write_json, write_text
+
+__all__ = ["StudySettings", "StudyStopped", "run_study", "wind_range"]
+
+START_ORDER = ("upwind", "crosswind", "downwind")
+METRICS = ("crps", "p_true_cell", "map_correct", "location_error_m", "coverage_90")
+
+
+class StudyStopped(Exception):
+    """SIGINT or SIGTERM during the study (a training keeps its checkpoint)."""
+
+    def __init__(self, stage: str):
+        super().__init__(f"stopped during {stage}")
+        self.stage = stage
+
+
+def wind_range(scenario: Scenario, lo: float, hi: float) -> Scenario:
+    """``scenario`` with the wind direction drawn uniformly from [lo, hi) degrees."""
+    return scenario.replace(weather=replace(scenario.weather,
+                                            wind_direction_deg={"uniform": [lo, hi]}))
+
+
+def _ppo() -> PPOConfig:
+    return PPOConfig(reward="crps-flux", reward_form="final", encoder="survey-plume",
+                     hidden=(128, 128), episodes=300_000)
+
+
+def _dqn() -> DQNConfig:
+    return DQNConfig(reward="crps-flux", reward_form="final", encoder="survey-plume",
+                     hidden=(128, 128), episodes=150_000)
+
+
+@dataclass(frozen=True)
+class StudySettings:
+    """Budget and design of a survey study."""
+
+    ppo: PPOConfig = field(default_factory=_ppo)
+    """The PPO training on the whole scenario."""
+    dqn: DQNConfig | None = field(default_factory=_dqn)
+    """The DQN training on the whole scenario (None: no DQN)."""
+    generalisation: PPOConfig | None = field(
+        default_factory=lambda: replace(_ppo(), episodes=200_000))
+    """The PPO training on ``train_range`` only (None: no generalisation study)."""
+    train_range: tuple[float, float] = (280.0, 320.0)
+    """Wind directions (degrees from) of the generalisation training."""
+    test_range: tuple[float, float] = (320.0, 360.0)
+    """The unseen wind directions it is evaluated on."""
+    planners: tuple[str, ...] = ("infotaxis", "tomax", "grid")
+    """Registered policies flown beside the neural ones."""
+    flights: int = 5000
+    """Flights per (policy, start) on the whole scenario."""
+    generalisation_flights: int = 2000
+    """Flights per (policy, start) of the generalisation rows."""
+    examples: int = 3
+    """Example worlds drawn in example_worlds.png."""
+    seed: int = 0
+    """Seed of the trainings; the evaluation's streams are seeded apart from them."""
+
+    def __post_init__(self):
+        object.__setattr__(self, "ppo", replace(self.ppo, seed=self.seed))
+        if self.dqn is not None:
+            object.__setattr__(self, "dqn", replace(self.dqn, seed=self.seed))
+        if self.generalisation is not None:
+            object.__setattr__(self, "generalisation", replace(self.generalisation,
+                                                               seed=self.seed))
+
+    @classmethod
+    def quick(cls, seed: int = 0) -> "StudySettings":
+        """A first look in a few minutes: small trainings, 300 flights per row."""
+        return cls(ppo=replace(_ppo(), episodes=16_384, flights=2048),
+                   dqn=replace(_dqn(), episodes=8192, learning_starts=2048),
+                   generalisation=replace(_ppo(), episodes=8192, flights=2048),
+                   flights=300, generalisation_flights=200, seed=seed)
+
+    @property
+    def quick_mode(self) -> bool:
+        return self.ppo.episodes < 100_000
+
+    def to_dict(self) -> dict:
+        return {"ppo": self.ppo.to_dict(), "dqn": None if self.dqn is None else self.dqn.to_dict(),
+                "generalisation": (None if self.generalisation is None
+                                   else self.generalisation.to_dict()),
+                "train_range": list(self.train_range), "test_range": list(self.test_range),
+                "planners": list(self.planners), "flights": self.flights,
+                "generalisation_flights": self.generalisation_flights, "seed": self.seed,
+                "quick": self.quick_mode}
+
+
+def _prepare(out: Path, force: bool) -> str:
+    if out.exists() and not out.is_dir():
+        raise InputFileError(f"{out}: exists and is not a folder")
+    if out.is_dir() and any(out.iterdir()) and not force:
+        names = sorted(e.name for e in out.iterdir())
+        ours = {"runs", "report.md", "table.csv", "results.json", "learning_curves.png",
+                "example_worlds.png"} | {f"metrics_{s}.png" for s in START_ORDER}
+        foreign = [n for n in names if n not in ours and not n.startswith(".")]
+        if "report.md" in names or foreign:
+            raise OutputExistsError(f"{out}: folder exists and is not empty; pass --force to "
+                                    "overwrite the study in it")
+        out.mkdir(parents=True, exist_ok=True)
+        return (f"{out}: continuing the unfinished study in it (finished trainings are kept; "
+                "--force starts over)")
+    out.mkdir(parents=True, exist_ok=True)
+    return ""
+
+
+def run_study(out, *, settings: StudySettings | None = None, force: bool = False,
+              scenario: Scenario = SURVEY, stream: TextIO | None = None,
+              show_progress: bool = True, stop: StopRequest | None = None) -> dict:
+    """Train, evaluate, draw and report the survey study; returns results.json's content.
+
+    While it runs, SIGINT and SIGTERM only set ``stop``: a training stops after its current
+    iteration with a checkpoint, the evaluation at its next row; then :class:`StudyStopped`.
+    """
+    settings = settings or StudySettings()
+    out = Path(out)
+    with stop_on_signals(stop) as stop, folder_lock(out):
+        note = _prepare(out, force)
+        if note and show_progress:
+            print(note, file=stream or sys.stderr)
+        return _study(out, settings, force, scenario, stream, show_progress, stop)
+
+
+def _train(out: Path, name: str, agent: str, scenario: Scenario, config, force: bool,
+           stream, show_progress: bool, stop: StopRequest):
+    """One training into runs/<name> (or the finished one kept); returns the loaded run."""
+    folder = RunFolder(out / "runs" / name)
+    with folder.lock():
+        start = open_neural_training(folder, agent, scenario=scenario, config=config,
+                                     force=force, reuse_complete=True)
+        if start.note and show_progress:
+            print(start.note, file=stream or sys.stderr)
+        if not start.complete:
+            bar = Progress(config.episodes, desc=f"train {name}", unit="ep", stream=stream,
+                           enabled=show_progress,
+                           start=0 if start.state is None else start.state.episodes_done)
+            try:
+                run_neural_training(folder, agent, start.scenario, start.config, start.state,
+                                    progress=bar, command=f"fluxpilot reproduce --study survey "
+                                    f"({name})", run_id=start.run_id, stop=stop)
+            except Exception as exc:
+                if type(exc).__name__ == "TrainingInterrupted":
+                    raise StudyStopped(f"the training of {name} (checkpoint saved)") from None
+                raise
+    return load_run(folder.path)
+
+
+def _study(out: Path, settings: StudySettings, force: bool, scenario: Scenario,
+           stream: TextIO | None, show_progress: bool, stop: StopRequest) -> dict:
+    t_all = time.perf_counter()
+    timings: dict[str, float] = {}
+    started = utc_now()
+
+    # -- 1. train (or keep the finished trainings of an earlier attempt) ------------------------
+    trainings = [("ppo", "ppo", scenario, settings.ppo)]
+    if settings.dqn is not None:
+        trainings.append(("dqn", "dqn", scenario, settings.dqn))
+    lo, hi = settings.train_range
+    seen = wind_range(scenario, lo, hi)
+    gen_name = f"ppo-{lo:g}-{hi:g}"
+    if settings.generalisation is not None:
+        trainings.append((gen_name, "ppo", seen, settings.generalisation))
+    runs = {}
+    for name, agent, scen, cfg in trainings:
+        t0 = time.perf_counter()
+        runs[name] = _train(out, name, agent, scen, cfg, force, stream, show_progress, stop)
+        timings[f"train_{name}"] = round(time.perf_counter() - t0, 2)
+        if stop:
+            raise StudyStopped("the trainings")
+
+    # -- 2. evaluate every policy from every start, paired by start -----------------------------
+    policies = {name: run.policy() for name, run in runs.items() if name != gen_name}
+    for p in settings.planners:
+        policies[p] = get_policy(p, scenario, None)
+    jobs = [(p, scenario, "all", settings.flights) for p in policies]
+    unseen = wind_range(scenario, *settings.test_range)
+    if settings.generalisation is not None:
+        gen_policy = runs[gen_name].policy()
+        g = settings.generalisation_flights
+        jobs += [(gen_name, seen, "seen", g), (gen_name, unseen, "unseen", g),
+                 ("ppo", unseen, "unseen", g), ("infotaxis", unseen, "unseen", g)]
+        policies[gen_name] = gen_policy
+    ranges = {"all": _range_of(scenario), "seen": [lo, hi], "unseen": list(settings.test_range)}
+    bar = Progress(len(jobs) * len(START_ORDER), desc="evaluate", unit="rows", stream=stream,
+                   enabled=show_progress)
+    t0 = time.perf_counter()
+    rows = []
+    for pname, scen, rname, flights in jobs:
+        if pname not in policies:
+            continue
+        dyn = SamplingDynamics(scen, reward=None)
+        for sname in START_ORDER:
+            # the same stream for every policy from this start and range; apart from the
+            # trainings' default_rng(seed)
+            rng = np.random.default_rng([settings.seed, 2026, START_ORDER.index(sname),
+                                         list(ranges).index(rname)])
+            r = evaluate(policies[pname], dyn, scen.starts[sname], flights=flights,
+                         flux="prior", rng=rng, start_name=sname)
+            rows.append(_row(r, pname, rname, ranges[rname]))
+            bar.update(len(rows))
+            if stop:
+                bar.close()
+                raise StudyStopped("the evaluation")
+    bar.close()
+    timings["evaluate"] = round(time.perf_counter() - t0, 2)
+
+    # -- 3. figures ------------------------------------------------------------------------------
+    t0 = time.perf_counter()
+    from fluxpilot.viz import figures
+    from fluxpilot.viz.location import metric_curves_figure
+    from fluxpilot.viz.worlds import example_worlds_figure
+
+    fig_files = {"learning_curves": "learning_curves.png"}
+    curves = {_label(n): run.learning_curve() for n, run in runs.items()}
+    figures.save_figure(figures.learning_curves_figure(curves, window=4096),
+                        out / "learning_curves.png", force=True)
+    main_rows = [r for r in rows if r["range"] == "all"]
+    for sname in START_ORDER:
+        by = {_label(r["policy"]): r["by_step"] for r in main_rows if r["start"] == sname}
+        fig = metric_curves_figure(by, metrics=("crps", "p_true_cell", "location_error_m",
+                                                "coverage_90"),
+                                   title=f"survey scenario from {sname} "
+                                   f"{tuple(scenario.starts[sname])}: mean over "
+                                   f"{settings.flights:,} flights after each observation")
+        fig_files[f"metrics_{sname}"] = f"metrics_{sname}.png"
+        figures.save_figure(fig, out / fig_files[f"metrics_{sname}"], force=True)
+    shown = {k: v for k, v in policies.items() if k != gen_name}
+    worlds = _example_worlds(shown, scenario, settings)
+    figures.save_figure(example_worlds_figure(scenario, worlds, title="one flight of every "
+                                              "policy in the same worlds (x: the source; "
+                                              "arrow: where the wind blows)"),
+                        out / "example_worlds.png", force=True)
+    fig_files["example_worlds"] = "example_worlds.png"
+    timings["figures"] = round(time.perf_counter() - t0, 2)
+    timings["total"] = round(time.perf_counter() - t_all, 2)
+
+    # -- 4. report -------------------------------------------------------------------------------
+    training = {n: {k: run.info.get(k) for k in ("agent", "reward", "episodes", "wall_time_s",
+                                                 "episodes_per_s", "peak_rss_mb")}
+                | {"config": run.info.get("config"), "torch": run.info["versions"].get("torch"),
+                   "torch_threads": run.info["versions"].get("torch_threads")}
+                for n, run in runs.items()}
+    data = {"scenario": scenario.name, "versions": versions(), "timings_s": timings,
+            "settings": settings.to_dict(), "training": training, "started": started,
+            "finished": utc_now(), "rows": rows, "generalisation_run": gen_name}
+    data["targets"] = _targets(rows, settings, gen_name)
+    data["summary"] = _summary_lines(data)
+    write_json(out / "results.json", data, force=True)
+    write_text(out / "table.csv", _table_csv(rows), force=True)
+    write_text(out / "report.md", _report(data, fig_files), force=True)
+    return data
+
+
+def _range_of(scenario: Scenario) -> list:
+    d = scenario.weather.wind_direction_deg
+    return list(getattr(d, "params", [d, d]))
+
+
+def _label(name: str) -> str:
+    return {"ppo": "PPO", "dqn": "DQN", "infotaxis": "infotaxis", "tomax": "tomax",
+            "grid": "grid", "random": "random"}.get(name, name.replace("ppo-", "PPO trained on ")
+                                                    + (" deg" if name.startswith("ppo-") else ""))
+
+
+def _row(r, pname: str, rname: str, rng_deg) -> dict:
+    row = {"policy": pname, "range": rname, "wind_deg": rng_deg, "start": r.start_name,
+           "cell": list(r.start), "flights": r.flights, "final_crps": r.crps_summary}
+    for m, v in r.final.items():
+        row[m] = {"mean": float(v.mean()), "sem": float(v.std(ddof=1) / np.sqrt(v.size))}
+    row["by_step"] = {"crps": [float(v) for v in r.crps_by_step],
+                      **{m: [float(x) for x in v] for m, v in r.by_step.items()}}
+    return row
+
+
+def _fly_world(policy, dyn: SamplingDynamics, start, source, flux: float, seed: int):
+    """One flight of ``policy`` in a fixed world: its cells and final location posterior."""
+    rng = np.random.default_rng(seed)
+    first = policy.reset(np.array([start]))
+    state = dyn.reset(1, rng, start=first, flux=flux, source=source)
+    cells = [(int(state.x[0]), int(state.y[0]))]
+    for _ in range(1, dyn.horizon):
+        dyn.step(state, policy.act(dyn.observation(state), dyn.action_mask(state), rng), rng)
+        cells.append((int(state.x[0]), int(state.y[0])))
+    p = np.zeros((dyn.nx, dyn.ny))
+    p[dyn.candidates[:, 0], dyn.candidates[:, 1]] = state.posterior.p[0]
+    truth = p[source[0], source[1]]
+    return {"cells": cells, "p": p, "text": f"P(true cell) {truth:.2f}"}
+
+
+def _example_worlds(policies: dict, scenario: Scenario, settings: StudySettings) -> list:
+    """Example worlds with the weather fixed (drawn once from the scenario's): one per start."""
+    rng = np.random.default_rng(np.random.SeedSequence([settings.seed, 7]))
+    worlds = []
+    for k in range(settings.examples):
+        sname = START_ORDER[k % len(START_ORDER)]
+        d = float(rng.uniform(*_range_of(scenario))) if scenario.weather.varies else float(
+            scenario.weather.wind_direction_deg)
+        stab = scenario.weather.stability
+        cls = int(rng.choice(stab.params)) if hasattr(stab, "params") else int(stab)
+        world = scenario.replace(weather=replace(scenario.weather, wind_direction_deg=d,
+                                                 stability=cls))
+        cand = np.array(scenario.candidate_cells)
+        source = tuple(int(v) for v in cand[rng.integers(len(cand))])
+        flux = float(np.exp(scenario.prior.log_mean + scenario.prior.log_sd *
+                            rng.standard_normal()))
+        dyn = SamplingDynamics(world, reward=None)
+        flights = {_label(n): _fly_world(p, dyn, scenario.starts[sname], source, flux,
+                                         settings.seed + k) for n, p in policies.items()}
+        worlds.append({"label": f"{sname}; wind from {d:.0f} deg, class {'ABCDEF'[cls - 1]}, "
+                                f"flux {flux:.0f}", "source": source,
+                       "wind_direction_deg": d, "flights": flights})
+    return worlds
+
+
+def _find(rows, policy, rname, start):
+    for r in rows:
+        if r["policy"] == policy and r["range"] == rname and r["start"] == start:
+            return r
+    return None
+
+
+def _targets(rows: list, settings: StudySettings, gen_name: str) -> dict:
+    """The issue's targets: the best neural policy against infotaxis from every start, and what
+    the policy trained on one wind range loses on the unseen one."""
+    out = {"starts": {}}
+    neural = [p for p in ("ppo", "dqn") if _find(rows, p, "all", START_ORDER[0])]
+    if _find(rows, "infotaxis", "all", START_ORDER[0]) and neural:
+        # the best neural policy: the lowest mean flux CRPS over the three starts
+        best = min(neural, key=lambda p: np.mean([_find(rows, p, "all", s)["final_crps"]["mean"]
+                                                  for s in START_ORDER]))
+        out["best_neural"] = best
+        ok_all = True
+        for s in START_ORDER:
+            a, b = _find(rows, best, "all", s), _find(rows, "infotaxis", "all", s)
+            ratio = a["final_crps"]["mean"] / b["final_crps"]["mean"]
+            crps_ok = ratio <= 0.9
+            p_ok = a["p_true_cell"]["mean"] >= b["p_true_cell"]["mean"]
+            out["starts"][s] = {"crps_ratio": ratio, "crps_target_met": crps_ok,
+                                "p_true_cell": a["p_true_cell"]["mean"],
+                                "p_true_cell_infotaxis": b["p_true_cell"]["mean"],
+                                "p_true_cell_target_met": p_ok}
+            ok_all = ok_all and crps_ok and p_ok
+        out["all_met"] = ok_all
+    if settings.generalisation is not None:
+        g = {}
+        for s in START_ORDER:
+            seen = _find(rows, gen_name, "seen", s)
+            unseen = _find(rows, gen_name, "unseen", s)
+            full = _find(rows, "ppo", "unseen", s)
+            info = _find(rows, "infotaxis", "unseen", s)
+            g[s] = {"crps_seen": seen["final_crps"]["mean"], "crps_unseen":
+                    unseen["final_crps"]["mean"], "crps_trained_on_all": full["final_crps"]["mean"],
+                    "crps_infotaxis": info["final_crps"]["mean"],
+                    "loss_vs_trained_on_all": unseen["final_crps"]["mean"] /
+                    full["final_crps"]["mean"] - 1.0,
+                    "p_true_cell_unseen": unseen["p_true_cell"]["mean"],
+                    "p_true_cell_trained_on_all": full["p_true_cell"]["mean"]}
+        out["generalisation"] = g
+    return out
+
+
+def _summary_lines(data: dict) -> list[str]:
+    rows = data["rows"]
+    lines = [f"{'policy':>10} " + " ".join(f"{s:>26}" for s in START_ORDER)]
+    names = []
+    for r in rows:
+        if r["range"] == "all" and r["policy"] not in names:
+            names.append(r["policy"])
+    for p in names:
+        cells = []
+        for s in START_ORDER:
+            r = _find(rows, p, "all", s)
+            cells.append(f"CRPS {r['final_crps']['mean']:6.2f}, P {r['p_true_cell']['mean']:.3f}")
+        lines.append(f"{p:>10} " + " ".join(f"{c:>26}" for c in cells))
+    t = data["targets"]
+    if "best_neural" in t:
+        lines.append(f"best neural policy {t['best_neural']}: flux CRPS / infotaxis's " +
+                     ", ".join(f"{s} {v['crps_ratio']:.3f}" for s, v in t["starts"].items()) +
+                     f" (target <= 0.9 and P(true cell) >= infotaxis's: "
+                     f"{'met' if t['all_met'] else 'NOT met'})")
+    if "generalisation" in t:
+        lines.append("trained on wind " + "-".join(f"{v:g}" for v in data["settings"]
+                                                   ["train_range"]) + ", flown on " +
+                     "-".join(f"{v:g}" for v in data["settings"]["test_range"]) +
+                     ": flux CRPS vs PPO trained on all directions " +
+                     ", ".join(f"{s} {v['loss_vs_trained_on_all']:+.1%}"
+                               for s, v in t["generalisation"].items()))
+    return lines
+
+
+def _table_csv(rows: list) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["policy", "range", "wind_lo_deg", "wind_hi_deg", "start", "x", "y", "flights",
+                "crps_mean", "crps_sem", *[f"{m}_{k}" for m in METRICS[1:]
+                                           for k in ("mean", "sem")]])
+    for r in rows:
+        w.writerow([r["policy"], r["range"], *r["wind_deg"], r["start"], *r["cell"],
+                    r["flights"], f"{r['final_crps']['mean']:.4f}",
+                    f"{r['final_crps']['sem']:.4f}",
+                    *[f"{r[m][k]:.4f}" for m in METRICS[1:] for k in ("mean", "sem")]])
+    return buf.getvalue()
+
+
+def _report(data: dict, fig_files: dict) -> str:
+    rows = data["rows"]
+    s = data["settings"]
+    t = data["timings_s"]
+    tg = data["targets"]
+    lines = [
+        "# fluxpilot survey study: neural policies against infotaxis",
+        "",
+        f"Run {data['started']} to {data['finished']}; total wall time "
+        f"**{format_duration(t['total'])}** ({t['total']:.0f} s: training "
+        + ", ".join(f"{k.removeprefix('train_')} {v:.0f} s" for k, v in t.items()
+                    if k.startswith("train_"))
+        + f", evaluation {t['evaluate']:.0f} s, figures {t['figures']:.0f} s).",
+        "",
+        f"Scenario `{data['scenario']}`: the source at an unknown cell of the 10 x 10 grid "
+        "(uniform prior), the wind from "
+        + "-".join(f"{v:g}" for v in _find(rows, rows[0]["policy"], "all",
+                                           START_ORDER[0])["wind_deg"])
+        + " degrees and stability B-D drawn for every flight, true fluxes from the prior. "
+        f"{s['flights']:,} flights per row, paired by start (module notes), on held-out "
+        f"seeds; trainings seeded {s['seed']}"
+        + (" — **quick mode: a small budget for a first look**." if s["quick"] else "."),
+        "",
+        "## Final scores (after the 16th observation)",
+        "",
+        "Mean over flights (standard error). CRPS of the flux marginal in mg m⁻² s⁻¹ (lower "
+        "is better); P(true cell) the posterior probability of the source's cell (higher is "
+        "better); MAP: share of flights whose most probable cell is right; error: distance of "
+        "the posterior-mean position to the source (m); 90%: share of flights whose 90% flux "
+        "interval holds the truth.",
+        "",
+        "| policy | start | flux CRPS | P(true cell) | MAP | error m | 90% |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        if r["range"] != "all":
+            continue
+        lines.append(f"| {_label(r['policy'])} | {r['start']} | {r['final_crps']['mean']:.2f} "
+                     f"({r['final_crps']['sem']:.2f}) | {r['p_true_cell']['mean']:.3f} "
+                     f"({r['p_true_cell']['sem']:.3f}) | {r['map_correct']['mean']:.3f} | "
+                     f"{r['location_error_m']['mean']:.0f} | {r['coverage_90']['mean']:.3f} |")
+    if "best_neural" in tg:
+        lines += ["", "## Targets", "",
+                  f"Best neural policy (lowest mean flux CRPS over the starts): "
+                  f"**{_label(tg['best_neural'])}**. Target: flux CRPS at least 10% below "
+                  "infotaxis's and P(true cell) at least as high, from every start.", "",
+                  "| start | CRPS / infotaxis | P(true cell) | infotaxis | met |",
+                  "|---|---|---|---|---|"]
+        for st, v in tg["starts"].items():
+            met = v["crps_target_met"] and v["p_true_cell_target_met"]
+            lines.append(f"| {st} | {v['crps_ratio']:.3f} | {v['p_true_cell']:.3f} | "
+                         f"{v['p_true_cell_infotaxis']:.3f} | {'yes' if met else '**no**'} |")
+    if "generalisation" in tg:
+        lo, hi = s["train_range"]
+        a, b = s["test_range"]
+        lines += ["", "## Generalisation to unseen wind directions", "",
+                  f"PPO trained on wind from {lo:g}-{hi:g} degrees only, flown on {a:g}-{b:g} "
+                  f"(unseen), against PPO trained on all directions and infotaxis on the same "
+                  f"flights ({s['generalisation_flights']:,} per start). Loss: its flux CRPS "
+                  "over that of the PPO trained on all directions, minus 1.", "",
+                  f"| start | CRPS on {lo:g}-{hi:g} (seen) | on {a:g}-{b:g} (unseen) | "
+                  f"PPO trained on all | infotaxis | loss | P(true cell) unseen / all |",
+                  "|---|---|---|---|---|---|---|"]
+        for st, v in tg["generalisation"].items():
+            lines.append(f"| {st} | {v['crps_seen']:.2f} | {v['crps_unseen']:.2f} | "
+                         f"{v['crps_trained_on_all']:.2f} | {v['crps_infotaxis']:.2f} | "
+                         f"{v['loss_vs_trained_on_all']:+.1%} | {v['p_true_cell_unseen']:.3f} / "
+                         f"{v['p_true_cell_trained_on_all']:.3f} |")
+    lines += ["", "## Figures", "", f"![learning curves]({fig_files['learning_curves']})", ""]
+    for st in START_ORDER:
+        lines += [f"![metrics from {st}]({fig_files[f'metrics_{st}']})", ""]
+    lines += [f"![example worlds]({fig_files['example_worlds']})", "", "## Trainings", "",
+              "| run | agent | reward | episodes | wall s | episodes/s | torch (threads) |",
+              "|---|---|---|---|---|---|---|"]
+    for n, tr in data["training"].items():
+        lines.append(f"| {n} | {tr['agent']} | {tr['reward']} "
+                     f"({tr['config'].get('reward_form', 'sum')}) | {tr['episodes']:,} | "
+                     f"{tr['wall_time_s']:.0f} | {tr['episodes_per_s']:,.0f} | "
+                     f"{tr['torch']} ({tr['torch_threads']}) |")
+    lines += ["", "Configurations: `results.json` (settings, training) and each run folder's "
+              "`run.json`.", ""]
+    return "\n".join(lines)

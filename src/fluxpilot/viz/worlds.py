@@ -1,0 +1,67 @@
+"""Figures of policies flown in the same example worlds: one flight each, side by side.
+
+Plain data in (cells, maps), a :class:`matplotlib.figure.Figure` out, built without pyplot
+like :mod:`fluxpilot.viz.figures`.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from matplotlib.colors import LogNorm
+from matplotlib.figure import Figure
+
+from fluxpilot.config.scenario import Scenario
+
+__all__ = ["example_worlds_figure"]
+
+
+def example_worlds_figure(scenario: Scenario, worlds: list[dict], *, title: str = "") -> Figure:
+    """One row per example world, one column per policy: the flight's path over its final
+    location posterior, the true source and the wind.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        The grid.
+    worlds : list of dict
+        Each ``{"label": str, "source": (i, j), "wind_direction_deg": float, "flights":
+        {policy: {"cells": (T, 2) cells, "p": (nx, ny) final posterior, "text": str}}}``.
+    """
+    g = scenario.grid
+    c = g.cell_size_m
+    xe, ye = np.arange(g.nx + 1) * c, np.arange(g.ny + 1) * c
+    names = list(worlds[0]["flights"])
+    fig = Figure(figsize=(2.7 * len(names) + 1.0, 2.8 * len(worlds) + 0.6), layout="constrained")
+    axes = np.atleast_2d(fig.subplots(len(worlds), len(names), sharex=True, sharey=True))
+    norm = LogNorm(vmin=1e-4, vmax=1.0)
+    mesh = None
+    for r, world in enumerate(worlds):
+        for k, name in enumerate(names):
+            ax = axes[r, k]
+            f = world["flights"][name]
+            mesh = ax.pcolormesh(xe, ye, np.clip(np.asarray(f["p"]).T, 1e-4, 1.0),
+                                 cmap="magma_r", norm=norm, edgecolors="white", linewidth=0.15)
+            xy = (np.asarray(f["cells"], dtype=float) + 0.5) * c
+            ax.plot(xy[:, 0], xy[:, 1], color="#1b9e77", lw=1.6, marker="o", ms=2.5)
+            ax.plot(*xy[0], marker="s", color="#1b9e77", ms=6, ls="none")
+            sx, sy = ((np.asarray(world["source"], dtype=float) + 0.5) * c)
+            ax.plot(sx, sy, marker="x", color="cyan", ms=9, mew=2.2, ls="none")
+            # the wind blows toward (sin(D - 180), cos(D - 180)): an arrow from the corner
+            d = math.radians(world["wind_direction_deg"] - 180.0)
+            x0, y0 = 0.12 * g.nx * c, 0.88 * g.ny * c
+            ax.annotate("", xy=(x0 + 0.1 * g.nx * c * math.sin(d), y0 + 0.1 * g.ny * c *
+                                math.cos(d)), xytext=(x0, y0),
+                        arrowprops=dict(arrowstyle="->", color="#2166ac", lw=1.5))
+            ax.set_title(f"{name}\n{f.get('text', '')}", fontsize=8)
+            ax.set_aspect("equal")
+            if r == len(worlds) - 1:
+                ax.set_xlabel("x [m]")
+            if k == 0:
+                ax.set_ylabel(f"{world['label']}\ny [m]", fontsize=8)
+    cb = fig.colorbar(mesh, ax=axes.ravel().tolist(), shrink=0.8)
+    cb.set_label("final posterior probability of the source's cell")
+    if title:
+        fig.suptitle(title, fontsize=10)
+    return fig
