@@ -769,13 +769,16 @@ def _evaluation_rng(seed: int, start) -> np.random.Generator:
     return np.random.default_rng(ss)
 
 
-def warm_up(threads: int | None = None) -> float:
-    """Load the compiled kernels of training and evaluation in this process (once per
-    process, so that no cell's own time includes it); with ``threads``, run numba's parallel
-    kernels on that many threads. Returns the seconds it took.
+def warm_up(threads: int | None = None, agents: Sequence[str] = ()) -> float:
+    """Load the compiled kernels of training and evaluation, and the modules of the trainable
+    ``agents`` (torch for the neural ones), in this process: once per worker, so that no
+    cell's own time includes it. With ``threads``, numba's parallel kernels run on that many
+    threads. Returns the seconds it took.
 
     A failure here is left to the cells, which report it as their own error.
     """
+    import importlib
+
     t0 = time.perf_counter()
     if threads is not None:
         import numba
@@ -788,6 +791,8 @@ def warm_up(threads: int | None = None) -> float:
         dyn = SamplingDynamics(PAPER, reward=None, footprint=footprint)
         evaluate(get_policy("optimal", PAPER, footprint), dyn, (0, 0), flights=2, flux=250.0,
                  rng=np.random.default_rng(0))
+        for name in agents:
+            importlib.import_module(AGENTS[name].config_path.split(":")[0])
     except Exception:  # noqa: BLE001 - an optimisation only; the cells report the error
         pass
     return time.perf_counter() - t0
@@ -1038,16 +1043,18 @@ def _remove_stale(cells_dir: Path) -> None:
             shutil.rmtree(p, ignore_errors=True)
 
 
-def _engine(jobs: int | None, dask: str | None, cells_dir: Path):
+def _engine(jobs: int | None, dask: str | None, cells_dir: Path, todo: Sequence[Cell]):
+    agents = tuple(sorted({c.agent for c in todo if c.trainable}))
     if dask is not None:
         import fluxpilot
-        return DaskEngine(dask, initializer=warm_up, check=_worker_check,
+        return DaskEngine(dask, initializer=warm_up, initargs=(None, agents),
+                          check=_worker_check,
                           check_args=(str(cells_dir.resolve()), fluxpilot.__version__))
     cpus = available_cpus()
     n = jobs if jobs is not None else cpus     # a worker process starts with its first cell
     # the cells are the parallel work: numba's kernels get the CPUs left per worker (1 when
     # there are as many workers as CPUs, which is fastest for small batches on a busy machine)
-    return LocalEngine(n, initializer=warm_up, initargs=(max(1, cpus // n),))
+    return LocalEngine(n, initializer=warm_up, initargs=(max(1, cpus // n), agents))
 
 
 @dataclass
@@ -1151,7 +1158,7 @@ def run_sweep(sweep: Sweep, out: str | os.PathLike, *, jobs: int | None = None,
     done = {} if force else done_cells(sweep, out)
     done_before = list(done)
     todo = [c for c in sweep.cells if c.id not in done]
-    engine = _engine(jobs, dask, cells_dir) if todo else None  # fails here without Dask
+    engine = _engine(jobs, dask, cells_dir, todo) if todo else None  # fails without Dask
     session = _Session(out, sweep, command, done)
     try:
         if engine is not None:
