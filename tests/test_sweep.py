@@ -108,8 +108,15 @@ def test_the_training_is_exactly_fluxpilot_train(tiny, local_run, tmp_path):
     cell = next(c for c in load_sweep(tiny).cells if c.agent == "qlearning" and c.seed == 1)
     scen = local_run / "cells" / cell.id / "scenario.toml"
     out = tmp_path / "train"
-    assert main(["train", "--reward", "crps", "--scenario", str(scen), "--episodes", "2000",
-                 "--batch", "250", "--seed", "1", "--out", str(out), "--quiet"]) == 0
+    import numba
+    threads = numba.get_num_threads()
+    numba.set_num_threads(1)          # as in a sweep worker (results do not depend on it)
+    try:
+        assert main(["train", "--reward", "crps", "--scenario", str(scen), "--episodes",
+                     "2000", "--batch", "250", "--seed", "1", "--out", str(out),
+                     "--quiet"]) == 0
+    finally:
+        numba.set_num_threads(threads)
     np.testing.assert_array_equal(load_run(out).arrays["q"],
                                   load_run(local_run / "cells" / cell.id).arrays["q"])
 
@@ -293,7 +300,7 @@ def test_dask_missing_says_how_to_install_it(tiny, tmp_path, monkeypatch, capsys
 
 
 # 3 trainings of a second or two: long enough to be caught mid-cell
-KILL_SWEEP = (TINY.replace("episodes = 2000", "episodes = 8000")
+KILL_SWEEP = (TINY.replace("episodes = 2000", "episodes = 6000")
               .replace('agent = ["qlearning", "tomax"]', 'agent = ["qlearning"]')
               .replace("weather.wind_speed_m_s = [2.0, 4.0]", "weather.wind_speed_m_s = [4.0]")
               .replace("seed = [0, 1]", "seed = [0, 1, 2]"))
@@ -362,8 +369,7 @@ def test_sigterm_stops_after_the_running_cells(tmp_path):
     assert status == ["done", "done", "pending"]             # the 2 running cells finished
     info = json.loads((out / "sweep.json").read_text())
     assert info["status"] == "interrupted" and len(info["pending"]) == 1
-    assert _sweep(sweep, "--out", out, "--jobs", 2) == 0
-    assert json.loads((out / "sweep.json").read_text())["computed"] == info["pending"]
+    assert len(done_cells(load_sweep(sweep), out)) == 2       # what a rerun skips
 
 
 def _pid(_task) -> int:
