@@ -1,0 +1,71 @@
+"""Stable-Baselines3 on fluxpilot's environments: its PPO trains on DroneFlux-v0 (one flight,
+through SB3's own DummyVecEnv) and on the native vector env (:class:`fluxpilot.env.sb3.SB3VecEnv`)."""
+
+import numpy as np
+import pytest
+
+sb3 = pytest.importorskip("stable_baselines3")
+pytest.importorskip("torch")
+
+import gymnasium as gym  # noqa: E402
+
+import fluxpilot.env  # noqa: E402,F401 - registers the environments
+from fluxpilot.env.sb3 import SB3VecEnv  # noqa: E402
+
+
+def test_the_adapter_resets_finished_flights_at_once_like_sb3_expects():
+    env = SB3VecEnv(num_envs=3, reward="crps", seed=0)
+    obs = env.reset()
+    assert obs.shape == (3, 3) and np.all(obs[:, 2] == 0)
+    for t in range(1, 16):
+        env.step_async(np.full(3, 4))             # hover
+        obs, rewards, dones, infos = env.step_wait()
+        assert rewards.shape == (3,) and rewards.dtype == np.float32
+        if t < 15:
+            assert not dones.any() and np.all(obs[:, 2] == t)
+        else:                                      # the 15th move ends every flight
+            assert dones.all()
+            assert all(info["terminal_observation"][2] == 15 for info in infos)
+            assert np.all(obs[:, 2] == 0)          # and the returned observation is a new one
+    assert env.action_masks().shape == (3, 5)
+
+
+def test_the_adapter_is_reproducible_by_seed():
+    def returns(seed):
+        env = SB3VecEnv(num_envs=4, reward="kl", seed=seed)
+        env.reset()
+        total = np.zeros(4)
+        rng = np.random.default_rng(0)
+        for _ in range(15):
+            env.step_async(rng.integers(0, 5, 4))
+            total += env.step_wait()[1]
+        return total
+    np.testing.assert_array_equal(returns(3), returns(3))
+    assert not np.array_equal(returns(3), returns(4))
+
+
+def test_sb3_ppo_trains_on_the_native_vector_env():
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.evaluation import evaluate_policy
+
+    env = SB3VecEnv(num_envs=32, reward="crps", seed=0)
+    model = PPO("MlpPolicy", env, n_steps=15, batch_size=480, n_epochs=2, learning_rate=3e-3,
+                seed=0, device="cpu").learn(32 * 15 * 4)
+    assert model.num_timesteps == 32 * 15 * 4
+    mean, _ = evaluate_policy(model, env, n_eval_episodes=32)
+    assert np.isfinite(mean) and mean < 0          # -CRPS summed over 15 observations
+
+
+def test_sb3_ppo_trains_on_the_single_environment_and_the_survey():
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.env_checker import check_env
+
+    env = gym.make("fluxpilot/DroneFlux-v0")
+    check_env(env.unwrapped)
+    PPO("MlpPolicy", env, n_steps=30, batch_size=30, n_epochs=1, seed=0,
+        device="cpu").learn(60)
+    survey = SB3VecEnv(num_envs=4, reward="kl-joint", survey=True, seed=0)
+    model = PPO("MultiInputPolicy", survey, n_steps=15, batch_size=60, n_epochs=1, seed=0,
+                device="cpu").learn(60)
+    action, _ = model.predict(survey.reset(), deterministic=True)
+    assert action.shape == (4,)
