@@ -811,6 +811,11 @@ def _cells_reference(I, S, mu0, s0, ghx, ghlw, glx, glw):
 def _np_moments(res, i, t, lw, lscale, q, d, r, hx, xr, g1, mu0, s0):
     """Fill rows ``i`` of ``res`` from nodes ``t`` and log weights ``lw`` (both (n, nodes))."""
     d, r, hx, xr, g1 = d[i, None], r[i, None], hx[i, None], xr[i], g1[i]
+    with np.errstate(over="ignore", invalid="ignore"):
+        _np_moments_fill(res, i, t, lw, lscale, q, d, r, hx, xr, g1, s0)
+
+
+def _np_moments_fill(res, i, t, lw, lscale, q, d, r, hx, xr, g1, s0):
     em = np.exp(t) - 1.0
     dg = _np_dg(t, em, q, d, r, hx)
     w = np.exp(lw + dg)
@@ -870,6 +875,9 @@ class LocationPosterior:
         is passed as ``previous``.
     log_prior : ndarray, shape (C,)
         The normalised log location prior ``ln pi_c``.
+    cells : ndarray, shape (6, flights, C)
+        ``log_evidence, mean_log, var_log, mean_flux, var_flux, kl_flux`` stacked: those six
+        attributes are views of it.
     """
 
     p: np.ndarray
@@ -887,6 +895,7 @@ class LocationPosterior:
     log_marginal: np.ndarray
     settings: tuple
     log_prior: np.ndarray
+    cells: np.ndarray
 
     @property
     def map_cell(self) -> np.ndarray:
@@ -899,8 +908,7 @@ class LocationPosterior:
         return np.sum(self.p * self.mean_flux, axis=1)
 
     def _cells(self) -> np.ndarray:
-        return np.stack([self.log_evidence, self.mean_log, self.var_log, self.mean_flux,
-                         self.var_flux, self.kl_flux])
+        return self.cells
 
 
 def _check_sums(info, score) -> tuple[np.ndarray, np.ndarray]:
@@ -937,7 +945,7 @@ def _check_prior(prior_log_mean, prior_log_sd, log_prior, C) -> tuple[float, flo
 
 def _result(cells, p, fl, settings, logpi) -> LocationPosterior:
     return LocationPosterior(p, *cells, *(np.ascontiguousarray(fl[:, k]) for k in range(6)),
-                             settings=settings, log_prior=logpi)
+                             settings=settings, log_prior=logpi, cells=cells)
 
 
 def location_posterior(info, score, *, prior_log_mean: float, prior_log_sd: float,

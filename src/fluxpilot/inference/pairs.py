@@ -1,0 +1,314 @@
+"""The exact posterior of two sources at unknown cells and their fluxes, over cell pairs.
+
+Design note. With two sources of fluxes ``phi_1, phi_2`` at distinct candidate cells
+``a < b`` (unordered: the sources are exchangeable), the log-likelihood is a bivariate
+quadratic in the fluxes whose coefficients are running sums over the flight's observations::
+
+    log L_ab = S_a phi_1 + S_b phi_2 - (I_aa phi_1^2 + 2 I_ab phi_1 phi_2 + I_bb phi_2^2) / 2
+    I_ab = sum_i k_i(a) k_i(b) / R_i      (the information matrix, (C, C) per flight)
+    S_a  = sum_i k_i(a) (c_i - b) / R_i
+
+With independent priors ``u_j = ln phi_j ~ N(mu0, s0^2)``, the integral over ``u_2`` given
+``u_1`` is the one-source integral of :mod:`fluxpilot.inference.location` with information
+``I_bb`` and score ``S_b - I_ab phi_1``, so each pair's evidence is one outer integral::
+
+    Z_ab = int N(u_1) exp(S_a phi_1 - I_aa phi_1^2 / 2) Z_1(I_bb, S_b - I_ab phi_1) du_1
+
+computed with the compiled one-source kernel at every outer node (its moments give those of
+``u_2`` and ``phi_2`` given ``u_1``). The outer rule is the trapezoid on ``outer`` points over
+the range where the outer integrand is within 40 nats of its maximum, found on two coarser
+grids of 64 points (from the prior's +-12 sd, widened to the data's ln(S_a / I_aa) + 5): robust
+to a bimodal outer integrand (one source takes the flux or the other). Cost: about
+``(128 + outer)`` one-source integrals per pair and flight, so ``C (C - 1) / 2`` pairs grow
+quadratically (``benchmarks/bench_location_gap.py --pairs`` measures it).
+
+The posterior over pairs is ``p_ab = pi_ab Z_ab / sum pi Z`` with ``pi_ab`` uniform over the
+``C (C - 1) / 2`` unordered pairs (or ``pi_a pi_b`` normalised from per-cell weights), and
+``KL = sum_ab p_ab (E[log L_ab] - ln Z_ab) + sum_ab p_ab ln(p_ab / pi_ab)``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit, prange
+
+from fluxpilot.inference.location import _check_prior, _cells_row, _rules, NODES
+
+__all__ = ["PairPosterior", "add_observation_pairs", "pair_posterior", "pair_cells"]
+
+_LEVEL = 64                      # points of each coarse outer grid
+_TAIL = 40.0                     # nats: the outer range
+_HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
+
+
+@dataclass(frozen=True)
+class PairPosterior:
+    """Exact posterior of two sources at distinct unknown cells, for a batch of flights.
+
+    Attributes
+    ----------
+    pairs : ndarray of int, shape (P, 2)
+        The unordered cell pairs ``(a, b)``, ``a < b``, ``P = C (C - 1) / 2``; source 1 sits
+        at ``a``, source 2 at ``b``.
+    p : ndarray, shape (flights, P)
+        Posterior probability of each pair.
+    log_evidence : ndarray, shape (flights, P)
+        ``ln Z_ab`` (relative to zero fluxes).
+    mean_log, sd_log : ndarray, shape (flights, P, 2)
+        Mean and sd of ``ln phi_1``, ``ln phi_2`` given the pair.
+    mean_flux, sd_flux : ndarray, shape (flights, P, 2)
+        Mean and sd of the fluxes given the pair (mg m^-2 s^-1).
+    inclusion : ndarray, shape (flights, C)
+        ``P(a source at c)``: the sum of ``p`` over the pairs holding ``c`` (sums to 2).
+    kl : ndarray, shape (flights,)
+        ``KL(posterior || prior)`` over (pair, u_1, u_2), nats.
+    """
+
+    pairs: np.ndarray
+    p: np.ndarray
+    log_evidence: np.ndarray
+    mean_log: np.ndarray
+    sd_log: np.ndarray
+    mean_flux: np.ndarray
+    sd_flux: np.ndarray
+    inclusion: np.ndarray
+    kl: np.ndarray
+
+
+@njit(cache=True, error_model="numpy")
+def _outer(Iaa, Iab, Ibb, Sa, Sb, mu0, s0, ghx, ghlw, glx, glw, lo, hi, n, Iin, Sin, rows,
+           out):
+    """The outer integrand on n points of [lo, hi]: fills Iin, Sin, rows; returns its values in
+    ``out`` (h(u_1) = ln prior_1 (unnormalised) + ln L_1 + ln int e^{g_2} du_2)."""
+    q = 1.0 / (s0 * s0)
+    for j in range(n):
+        u = lo + (hi - lo) * j / (n - 1)
+        x = math.exp(min(u, 709.0))
+        Iin[j] = Ibb
+        Sin[j] = Sb - Iab * x
+    _cells_row(Iin[:n], Sin[:n], mu0, s0, ghx, ghlw, glx, glw, False, np.zeros(1, np.bool_),
+               rows)
+    for j in range(n):
+        u = lo + (hi - lo) * j / (n - 1)
+        x = math.exp(min(u, 709.0))
+        out[j] = -0.5 * q * (u - mu0) ** 2 + x * (Sa - 0.5 * Iaa * x) + rows[j, 0]
+
+
+@njit(inline="always")
+def _span(vals, n, lo, hi):
+    """The range of the points within _TAIL of the maximum, widened by one step each side."""
+    top = -np.inf
+    for j in range(n):
+        if vals[j] > top:
+            top = vals[j]
+    first = n - 1
+    last = 0
+    for j in range(n):
+        if vals[j] >= top - _TAIL:
+            first = min(first, j)
+            last = max(last, j)
+    step = (hi - lo) / (n - 1)
+    return lo + (first - 1) * step, lo + (last + 1) * step
+
+
+@njit(cache=True, error_model="numpy")
+def _pair(Iaa, Iab, Ibb, Sa, Sb, mu0, s0, ghx, ghlw, glx, glw, nout, Iin, Sin, rows, vals, res):
+    """One pair's ln Z (with both priors' normalisation) and moments into ``res``:
+    [lnZ, Eu1, Eu2, Vu1, Vu2, Ephi1, Ephi2, Vphi1, Vphi2, Ephi1phi2]."""
+    lo = mu0 - 12.0 * s0
+    hi = mu0 + 12.0 * s0
+    if Sa > 0.0 and Iaa > 0.0:
+        r = math.log(Sa / Iaa)
+        lo = min(lo, r - 5.0)
+        hi = max(hi, r + 5.0)
+    if Sa < 0.0:
+        A = s0 * s0 * (-Sa * math.exp(mu0) + Iaa * math.exp(min(2.0 * mu0, 709.0)))
+        lo = min(lo, mu0 - math.log1p(A) - 5.0)
+    for _ in range(2):
+        _outer(Iaa, Iab, Ibb, Sa, Sb, mu0, s0, ghx, ghlw, glx, glw, lo, hi, _LEVEL, Iin, Sin,
+               rows, vals)
+        lo, hi = _span(vals, _LEVEL, lo, hi)
+    _outer(Iaa, Iab, Ibb, Sa, Sb, mu0, s0, ghx, ghlw, glx, glw, lo, hi, nout, Iin, Sin, rows,
+           vals)
+    top = -np.inf
+    for j in range(nout):
+        top = max(top, vals[j])
+    z = 0.0
+    acc = np.zeros(9)
+    for j in range(nout):
+        u = lo + (hi - lo) * j / (nout - 1)
+        x = math.exp(min(u, 709.0))
+        w = math.exp(vals[j] - top) * (0.5 if j == 0 or j == nout - 1 else 1.0)
+        e2 = rows[j, 3]
+        v2 = rows[j, 4]
+        z += w
+        acc[0] += w * u
+        acc[1] += w * rows[j, 1]
+        acc[2] += w * u * u
+        acc[3] += w * (rows[j, 2] + rows[j, 1] ** 2)
+        acc[4] += w * x
+        acc[5] += w * e2
+        acc[6] += w * x * x
+        acc[7] += w * (v2 + e2 * e2)
+        acc[8] += w * x * e2
+    h = (hi - lo) / (nout - 1)
+    res[0] = top + math.log(z * h) - 2.0 * (_HALF_LOG_2PI + math.log(s0))
+    for k in range(9):
+        acc[k] /= z
+    res[1] = acc[0]
+    res[2] = acc[1]
+    res[3] = max(acc[2] - acc[0] ** 2, 0.0)
+    res[4] = max(acc[3] - acc[1] ** 2, 0.0)
+    res[5] = acc[4]
+    res[6] = acc[5]
+    res[7] = max(acc[6] - acc[4] ** 2, 0.0)
+    res[8] = max(acc[7] - acc[5] ** 2, 0.0)
+    res[9] = acc[8]
+
+
+@njit(parallel=True, cache=True, error_model="numpy")
+def _pairs_kernel(info, score, pairs, mu0, s0, ghx, ghlw, glx, glw, nout, out):
+    F = info.shape[0]
+    P = pairs.shape[0]
+    n = max(nout, _LEVEL)
+    for f in prange(F):
+        Iin = np.empty(n)
+        Sin = np.empty(n)
+        rows = np.empty((n, 12))
+        vals = np.empty(n)
+        res = np.empty(10)
+        for k in range(P):
+            a = pairs[k, 0]
+            b = pairs[k, 1]
+            _pair(info[f, a, a], info[f, a, b], info[f, b, b], score[f, a], score[f, b], mu0,
+                  s0, ghx, ghlw, glx, glw, nout, Iin, Sin, rows, vals, res)
+            for j in range(10):
+                out[f, k, j] = res[j]
+
+
+def pair_cells(C: int) -> np.ndarray:
+    """The ``C (C - 1) / 2`` unordered pairs ``(a, b)``, ``a < b``, shape (P, 2) int.
+
+    Examples
+    --------
+    >>> pair_cells(3).tolist()
+    [[0, 1], [0, 2], [1, 2]]
+    """
+    a, b = np.triu_indices(int(C), k=1)
+    return np.stack([a, b], axis=1).astype(np.int64)
+
+
+def add_observation_pairs(info, score, footprint, excess_ppm, obs_var) -> None:
+    """Add one observation per flight to the pair sums, in place.
+
+    ``info += k k^T / R`` (the (C, C) information matrix) and ``score += k (c - b) / R``.
+
+    Parameters
+    ----------
+    info : ndarray, shape (flights, C, C)
+    score : ndarray, shape (flights, C)
+    footprint : array_like, shape (flights, C)
+    excess_ppm : array_like, shape (flights,)
+    obs_var : float or array_like, shape (flights,)
+
+    Examples
+    --------
+    >>> I, S = np.zeros((1, 2, 2)), np.zeros((1, 2))
+    >>> add_observation_pairs(I, S, [[0.5, 0.2]], [10.0], 25.0)
+    >>> I[0].tolist(), S[0].tolist()
+    ([[0.01, 0.004], [0.004, 0.0016]], [0.2, 0.08])
+    """
+    k = np.asarray(footprint, dtype=float)
+    F, C = score.shape
+    if k.shape != (F, C) or info.shape != (F, C, C):
+        raise ValueError(f"`footprint` {k.shape}, `score` {score.shape} and `info` {info.shape} "
+                         "must be (flights, C), (flights, C) and (flights, C, C)")
+    d = np.broadcast_to(np.asarray(excess_ppm, dtype=float), (F,))
+    R = np.broadcast_to(np.asarray(obs_var, dtype=float), (F,))
+    if np.any(~(R > 0)):
+        raise ValueError("`obs_var` must be > 0")
+    w = k / R[:, None]
+    score += w * d[:, None]
+    info += w[:, :, None] * k[:, None, :]
+
+
+def pair_posterior(info, score, *, prior_log_mean: float, prior_log_sd: float,
+                   log_prior=None, outer: int = 96, nodes: int = NODES,
+                   segment_nodes: int = 24) -> PairPosterior:
+    """Exact posterior of two sources at distinct unknown cells (module notes).
+
+    Parameters
+    ----------
+    info : array_like, shape (flights, C, C)
+        The information matrices ``I_ab = sum_i k_i(a) k_i(b) / R_i`` (symmetric, PSD).
+    score : array_like, shape (flights, C)
+        ``S_a = sum_i k_i(a) (c_i - b) / R_i``.
+    prior_log_mean, prior_log_sd : float
+        Each source's lognormal flux prior.
+    log_prior : array_like, shape (C,), optional
+        Per-cell log weights; a pair's prior is ``pi_a pi_b`` normalised over the pairs.
+        Uniform by default.
+    outer : int
+        Trapezoid points of the outer integral (>= 16).
+    nodes, segment_nodes : int
+        Of the inner one-source integrals (:func:`~fluxpilot.inference.location.location_posterior`).
+
+    Returns
+    -------
+    PairPosterior
+
+    Examples
+    --------
+    Two cells seen by one observation each, each explaining 200 ppm with footprint 0.8:
+
+    >>> I = np.zeros((1, 3, 3)); S = np.zeros((1, 3))
+    >>> for k in ([0.8, 0.0, 0.0], [0.0, 0.8, 0.0]):
+    ...     add_observation_pairs(I, S, [k], [200.0], 75.0)
+    >>> post = pair_posterior(I, S, prior_log_mean=np.log(100.0), prior_log_sd=np.log(3.0))
+    >>> post.pairs[np.argmax(post.p[0])].tolist(), round(float(post.p[0].max()), 6)
+    ([0, 1], 1.0)
+    """
+    I = np.ascontiguousarray(info, dtype=float)
+    S = np.ascontiguousarray(score, dtype=float)
+    if I.ndim != 3 or S.ndim != 2 or I.shape != S.shape + (S.shape[1],):
+        raise ValueError(f"`info` must be (flights, C, C) and `score` (flights, C), got {I.shape} "
+                         f"and {S.shape}")
+    F, C = S.shape
+    if C < 2:
+        raise ValueError(f"two sources need at least 2 candidate cells, got {C}")
+    if not (np.all(np.isfinite(I)) and np.all(np.isfinite(S))):
+        raise ValueError("`info` and `score` must be finite")
+    if np.any(np.diagonal(I, axis1=1, axis2=2) < 0) or not np.allclose(I, I.transpose(0, 2, 1)):
+        raise ValueError("`info` must be symmetric with a non-negative diagonal")
+    outer = int(outer)
+    if outer < 16:
+        raise ValueError(f"`outer` must be >= 16, got {outer}")
+    mu0, s0, logpi_c = _check_prior(prior_log_mean, prior_log_sd, log_prior, C)
+    pairs = pair_cells(C)
+    lp = logpi_c[pairs[:, 0]] + logpi_c[pairs[:, 1]]
+    fin = np.isfinite(lp)
+    lp = lp - (lp[fin].max() + math.log(np.sum(np.exp(lp[fin] - lp[fin].max()))))
+    out = np.empty((F, len(pairs), 10))
+    _pairs_kernel(I, S, pairs, mu0, s0, *_rules(nodes, segment_nodes), outer, out)
+    lev = out[..., 0]
+    a = lp + lev
+    top = a.max(axis=1, keepdims=True)
+    logz = top + np.log(np.exp(a - top).sum(axis=1, keepdims=True))
+    logp = a - logz
+    p = np.exp(logp)
+    Sa, Sb = S[:, pairs[:, 0]], S[:, pairs[:, 1]]
+    Iaa = I[:, pairs[:, 0], pairs[:, 0]]
+    Iab = I[:, pairs[:, 0], pairs[:, 1]]
+    Ibb = I[:, pairs[:, 1], pairs[:, 1]]
+    e1, e2, v1, v2, e12 = out[..., 5], out[..., 6], out[..., 7], out[..., 8], out[..., 9]
+    ell = Sa * e1 + Sb * e2 - 0.5 * (Iaa * (v1 + e1 * e1) + 2.0 * Iab * e12 + Ibb * (v2 + e2 * e2))
+    with np.errstate(invalid="ignore"):
+        kl = np.where(p > 0, p * (ell - lev + logp - lp), 0.0).sum(axis=1)
+    inclusion = np.zeros((F, C))
+    np.add.at(inclusion, (slice(None), pairs[:, 0]), p)
+    np.add.at(inclusion, (slice(None), pairs[:, 1]), p)
+    return PairPosterior(pairs, p, lev, out[..., 1:3], np.sqrt(out[..., 3:5]), out[..., 5:7],
+                         np.sqrt(out[..., 7:9]), inclusion, kl)

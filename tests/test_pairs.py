@@ -1,0 +1,104 @@
+"""The exact posterior of two sources at unknown cells, against a 2-D brute force."""
+
+import math
+
+import numpy as np
+import pytest
+
+from fluxpilot.inference import pairs as PP
+from fluxpilot.inference.location import location_posterior
+
+MU0, S0 = math.log(100.0), math.log(3.0)
+PRIOR = dict(prior_log_mean=MU0, prior_log_sd=S0)
+R = 75.0
+
+
+def _sums(rng, C, n_obs, cells, fluxes):
+    I = np.zeros((1, C, C))
+    S = np.zeros((1, C))
+    for _ in range(n_obs):
+        k = rng.exponential(0.2, C)
+        c = sum(k[a] * phi for a, phi in zip(cells, fluxes)) + rng.normal(0, math.sqrt(R))
+        PP.add_observation_pairs(I, S, k[None], [c], R)
+    return I, S
+
+
+def _brute_pair(Iaa, Iab, Ibb, Sa, Sb, n=1601):
+    """ln Z and moments on a dense (u1, u2) grid over where the integrand is within 60 nats."""
+    q = 1 / S0**2
+    def lg(u1, u2):
+        x1, x2 = np.exp(u1), np.exp(u2)
+        return (-0.5 * q * ((u1 - MU0) ** 2 + (u2 - MU0) ** 2) + Sa * x1 + Sb * x2
+                - 0.5 * (Iaa * x1 * x1 + 2 * Iab * x1 * x2 + Ibb * x2 * x2))
+    lo, hi = MU0 - 12 * S0, MU0 + 12 * S0
+    for _ in range(2):                               # zoom onto the region that matters
+        u = np.linspace(lo, hi, n)
+        U1, U2 = np.meshgrid(u, u, indexing="ij")
+        g = lg(U1, U2)
+        keep = g >= g.max() - 60
+        lo = min(U1[keep].min(), U2[keep].min()) - 2 * (u[1] - u[0])
+        hi = max(U1[keep].max(), U2[keep].max()) + 2 * (u[1] - u[0])
+    u = np.linspace(lo, hi, n)
+    U1, U2 = np.meshgrid(u, u, indexing="ij")
+    g = lg(U1, U2)
+    w = np.exp(g - g.max())
+    h = u[1] - u[0]
+    z = w.sum() * h * h
+    E = lambda f: (w * f).sum() * h * h / z  # noqa: E731
+    return dict(lev=g.max() + math.log(z) - math.log(2 * math.pi * S0**2), m1=E(U1), m2=E(U2),
+                v1=E(U1**2) - E(U1) ** 2, v2=E(U2**2) - E(U2) ** 2, f1=E(np.exp(U1)),
+                f2=E(np.exp(U2)))
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_pairs_match_a_two_dimensional_brute_force(seed):
+    rng = np.random.default_rng(seed)
+    C = 3
+    I, S = _sums(rng, C, 6, cells=(0, 2), fluxes=(250.0, 120.0))
+    post = PP.pair_posterior(I, S, **PRIOR)
+    lev = []
+    for k, (a, b) in enumerate(post.pairs):
+        ref = _brute_pair(I[0, a, a], I[0, a, b], I[0, b, b], S[0, a], S[0, b])
+        lev.append(ref["lev"])
+        assert post.log_evidence[0, k] == pytest.approx(ref["lev"], abs=2e-4)
+        np.testing.assert_allclose(post.mean_log[0, k], [ref["m1"], ref["m2"]], atol=2e-4)
+        np.testing.assert_allclose(post.sd_log[0, k], np.sqrt([ref["v1"], ref["v2"]]),
+                                   rtol=2e-3)
+        np.testing.assert_allclose(post.mean_flux[0, k], [ref["f1"], ref["f2"]], rtol=2e-4)
+    p = np.exp(np.array(lev) - np.logaddexp.reduce(lev))
+    np.testing.assert_allclose(post.p[0], p, atol=2e-4)
+    np.testing.assert_allclose(post.inclusion.sum(axis=1), 2.0)
+    assert post.kl[0] > 0
+
+
+def test_without_cross_information_a_pair_factorises_into_two_sources():
+    # disjoint footprints: I_ab = 0, so Z_ab = Z_a Z_b of the one-source posterior
+    rng = np.random.default_rng(3)
+    C = 4
+    I = np.zeros((2, C, C))
+    S = np.zeros((2, C))
+    for f in range(2):
+        for c in range(C):
+            k = np.zeros(C)
+            k[c] = rng.uniform(0.05, 0.9)
+            PP.add_observation_pairs(I[f:f + 1], S[f:f + 1], k[None],
+                                     [k[c] * rng.uniform(0, 400) + rng.normal(0, 8.0)], R)
+    post = PP.pair_posterior(I, S, **PRIOR)
+    one = location_posterior(np.diagonal(I, axis1=1, axis2=2).copy(), S, **PRIOR)
+    a, b = post.pairs[:, 0], post.pairs[:, 1]
+    np.testing.assert_allclose(post.log_evidence, one.log_evidence[:, a] + one.log_evidence[:, b],
+                               atol=1e-6)
+    np.testing.assert_allclose(post.mean_log[..., 0], one.mean_log[:, a], atol=1e-6)
+    np.testing.assert_allclose(post.mean_flux[..., 1], one.mean_flux[:, b], rtol=1e-6)
+
+
+def test_no_data_is_the_prior_and_bad_input():
+    post = PP.pair_posterior(np.zeros((1, 4, 4)), np.zeros((1, 4)), **PRIOR)
+    np.testing.assert_allclose(post.p, 1 / 6, rtol=1e-12)
+    np.testing.assert_allclose(post.log_evidence, 0.0, atol=1e-12)
+    np.testing.assert_allclose(post.mean_log, MU0, atol=1e-10)
+    np.testing.assert_allclose(post.kl, 0.0, atol=1e-10)
+    with pytest.raises(ValueError, match="symmetric"):
+        PP.pair_posterior(np.arange(4.0).reshape(1, 2, 2), np.zeros((1, 2)), **PRIOR)
+    with pytest.raises(ValueError, match="at least 2"):
+        PP.pair_posterior(np.zeros((1, 1, 1)), np.zeros((1, 1)), **PRIOR)
