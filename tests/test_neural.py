@@ -102,15 +102,16 @@ def test_ppo_learns_to_fly_to_the_plume(ppo_state):
     assert end > start                                  # the return went up
 
 
-def test_ppo_same_seed_same_weights_and_numbers(ppo_state):
-    again = ppo.train(SMALL, PPO_SMALL)
-    for k, v in ppo_state.arrays.items():
+def test_ppo_same_seed_same_weights_and_numbers():
+    cfg = ppo.PPOConfig(episodes=1024, flights=512, seed=8)
+    first, again = ppo.train(SMALL, cfg), ppo.train(SMALL, cfg)
+    for k, v in first.arrays.items():
         np.testing.assert_array_equal(v, again.arrays[k], err_msg=k)
-    np.testing.assert_array_equal(ppo_state.returns, again.returns)
+    np.testing.assert_array_equal(first.returns, again.returns)
     dyn = SamplingDynamics(SMALL, None)
-    scores = [evaluate(ppo.ppo_policy(SMALL, PPO_SMALL, st.arrays), dyn, (9, 0), flights=300,
+    scores = [evaluate(ppo.ppo_policy(SMALL, cfg, st.arrays), dyn, (9, 0), flights=200,
                        flux=250.0, rng=np.random.default_rng(1)).final_crps
-              for st in (ppo_state, again)]
+              for st in (first, again)]
     np.testing.assert_array_equal(*scores)
     other = ppo.new_training(SMALL, ppo.PPOConfig(seed=4)).arrays["actor.0.net.0.weight"]
     assert not np.array_equal(other, ppo.new_training(SMALL, PPO_SMALL).arrays[
@@ -290,3 +291,46 @@ def test_the_main_commands_do_not_import_torch():
             "build_parser(); print('ok')")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert out.stdout.strip() == "ok", out.stderr
+
+
+# -- the command line ------------------------------------------------------------------------
+
+def test_cli_train_ppo_then_policy_evaluate_and_resume(tmp_path, capsys):
+    from fluxpilot.cli.main import main
+
+    out = tmp_path / "run"
+    flags = ["--episodes", "512", "--flights", "256", "--quiet"]
+    assert main(["train", "--agent", "ppo", "--reward", "kl", "--out", str(out), *flags,
+                 "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["agent"] == "ppo" and info["episodes"] == 512 and info["torch_threads"] == 1
+    assert set(info["greedy_paths"]) == {"upwind", "crosswind", "downwind"}
+    assert main(["policy", str(out), "--start", "upwind", "--json"]) == 0
+    assert len(json.loads(capsys.readouterr().out)["path"]) == 16
+    assert main(["evaluate", str(out), "--start", "downwind", "--flights", "50", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["policy"] == "ppo-kl"
+    assert main(["train", "--agent", "ppo", "--resume", "--out", str(out), "--quiet"]) == 0
+    assert "already complete" in capsys.readouterr().out
+    assert main(["train", "--agent", "ppo", "--reward", "kl", "--out", str(out), *flags]) == 2
+    assert "--force" in capsys.readouterr().err
+    assert main(["train", "--agent", "dqn", "--reward", "kl", "--batch", "8",
+                 "--out", str(tmp_path / "x")]) == 2
+    assert "qlearning flag" in capsys.readouterr().err
+    assert main(["train", "--reward", "kl", "--encoder", "paper", "--out", str(tmp_path / "y")]) == 2
+    assert "--agent ppo or dqn" in capsys.readouterr().err
+    assert main(["train", "--agent", "ppo", "--reward", "crps", "--scenario", "survey",
+                 "--out", str(tmp_path / "z")]) == 2
+    assert "crps-flux" in capsys.readouterr().err          # the survey's rewards are listed
+    assert not (tmp_path / "z").exists()
+
+
+def test_the_readme_test_command_is_what_ci_runs():
+    import pathlib
+
+    root = pathlib.Path(__file__).resolve().parents[1]
+    if not (root / ".ci" / "run").exists():
+        pytest.skip("not a source checkout")
+    command = "pip install -c .ci/constraints.txt '.[test]' && python -m pytest"
+    assert command in (root / "README.md").read_text()
+    assert (root / ".ci" / "run").read_text().strip().endswith(command)
+    assert "torch==" in (root / ".ci" / "constraints.txt").read_text()
