@@ -17,7 +17,11 @@ directions loses on an unseen range, and writes a report folder::
 Paired evaluation. All policies from one start fly the same flights: the same held-out
 random stream (seeded apart from every training's), hence the same true fluxes, weather,
 source cells and first observation; only what the policies' moves change differs. The
-metrics are those of :func:`fluxpilot.experiments.evaluation.evaluate`.
+metrics are those of :func:`fluxpilot.experiments.evaluation.step_scores` (scored with a
+stream of their own, so that scoring leaves the flights' stream alone): the final ones over
+every flight, the curves by observation over the first ``curve_flights`` of them (the flux
+marginal's CRPS costs about as much as flying, so scoring all 16 observations of every
+flight would take most of the study's time).
 
 An interrupted study is continued by running the same command again: finished trainings
 are kept (same settings and scenario), an interrupted one goes on from its checkpoint, and
@@ -43,7 +47,7 @@ from fluxpilot.agents.ppo import PPOConfig
 from fluxpilot.config.scenario import SURVEY, Scenario
 from fluxpilot.env.dynamics import SamplingDynamics
 from fluxpilot.errors import InputFileError
-from fluxpilot.experiments.evaluation import evaluate
+from fluxpilot.experiments.evaluation import step_scores
 from fluxpilot.experiments.neural import open_neural_training, run_neural_training
 from fluxpilot.experiments.progress import Progress, format_duration
 from fluxpilot.experiments.runs import RunFolder, load_run, utc_now, versions
@@ -95,10 +99,12 @@ class StudySettings:
     """Wind directions (degrees from) of the generalisation training."""
     test_range: tuple[float, float] = (320.0, 360.0)
     """The unseen wind directions it is evaluated on."""
-    planners: tuple[str, ...] = ("infotaxis", "tomax", "grid")
+    planners: tuple[str, ...] = ("infotaxis", "infotaxis-global", "tomax", "grid", "random")
     """Registered policies flown beside the neural ones."""
     flights: int = 5000
     """Flights per (policy, start) on the whole scenario."""
+    curve_flights: int = 1000
+    """Of these, the flights scored after every observation (the metric curves)."""
     generalisation_flights: int = 2000
     """Flights per (policy, start) of the generalisation rows."""
     examples: int = 3
@@ -120,7 +126,7 @@ class StudySettings:
         return cls(ppo=replace(_ppo(), episodes=16_384, flights=2048),
                    dqn=replace(_dqn(), episodes=8192, learning_starts=2048),
                    generalisation=replace(_ppo(), episodes=8192, flights=2048),
-                   flights=300, generalisation_flights=200, seed=seed)
+                   flights=300, curve_flights=100, generalisation_flights=200, seed=seed)
 
     @property
     def quick_mode(self) -> bool:
@@ -132,6 +138,7 @@ class StudySettings:
                                    else self.generalisation.to_dict()),
                 "train_range": list(self.train_range), "test_range": list(self.test_range),
                 "planners": list(self.planners), "flights": self.flights,
+                "curve_flights": self.curve_flights,
                 "generalisation_flights": self.generalisation_flights, "seed": self.seed,
                 "quick": self.quick_mode}
 
@@ -244,9 +251,11 @@ def _study(out: Path, settings: StudySettings, force: bool, scenario: Scenario,
             # trainings' default_rng(seed)
             rng = np.random.default_rng([settings.seed, 2026, START_ORDER.index(sname),
                                          list(ranges).index(rname)])
-            r = evaluate(policies[pname], dyn, scen.starts[sname], flights=flights,
-                         flux="prior", rng=rng, start_name=sname)
-            rows.append(_row(r, pname, rname, ranges[rname]))
+            scoring = np.random.default_rng([settings.seed, 2027, START_ORDER.index(sname)])
+            row = _evaluate_row(policies[pname], dyn, scen.starts[sname], flights,
+                                min(settings.curve_flights, flights), rng, scoring)
+            rows.append({"policy": pname, "range": rname, "wind_deg": ranges[rname],
+                         "start": sname, **row})
             bar.update(len(rows))
             if stop:
                 bar.close()
@@ -271,7 +280,7 @@ def _study(out: Path, settings: StudySettings, force: bool, scenario: Scenario,
                                                 "coverage_90"),
                                    title=f"survey scenario from {sname} "
                                    f"{tuple(scenario.starts[sname])}: mean over "
-                                   f"{settings.flights:,} flights after each observation")
+                                   f"{settings.curve_flights:,} flights after each observation")
         fig_files[f"metrics_{sname}"] = f"metrics_{sname}.png"
         figures.save_figure(fig, out / fig_files[f"metrics_{sname}"], force=True)
     shown = {k: v for k, v in policies.items() if k != gen_name}
@@ -312,14 +321,36 @@ def _label(name: str) -> str:
                                                     + (" deg" if name.startswith("ppo-") else ""))
 
 
-def _row(r, pname: str, rname: str, rng_deg) -> dict:
-    row = {"policy": pname, "range": rname, "wind_deg": rng_deg, "start": r.start_name,
-           "cell": list(r.start), "flights": r.flights, "final_crps": r.crps_summary}
-    for m, v in r.final.items():
-        row[m] = {"mean": float(v.mean()), "sem": float(v.std(ddof=1) / np.sqrt(v.size))}
-    row["by_step"] = {"crps": [float(v) for v in r.crps_by_step],
-                      **{m: [float(x) for x in v] for m, v in r.by_step.items()}}
-    return row
+def _evaluate_row(policy, dyn: SamplingDynamics, start, flights: int, curve_flights: int,
+                  rng: np.random.Generator, scoring: np.random.Generator) -> dict:
+    """Fly ``flights`` flights closed loop from ``start`` (true fluxes from the prior) and
+    score them: every flight after its last observation, the first ``curve_flights`` after
+    every observation. Returns the row's final metrics (mean, sem) and curves."""
+    p = dyn.scenario.prior
+    truth = np.exp(p.log_mean + p.log_sd * rng.standard_normal(flights))
+    first = policy.reset(np.tile(np.asarray(start, dtype=np.int64), (flights, 1)))
+    state = dyn.reset(flights, rng, start=first, flux=truth)
+    sub = np.arange(flights) < curve_flights
+    curves = {m: [] for m in METRICS}
+
+    def record(scores):
+        for m in METRICS:
+            curves[m].append(float(np.mean(scores[m])))
+
+    for t in range(1, dyn.horizon):
+        record(step_scores(dyn, state.select(sub), scoring))
+        dyn.step(state, policy.act(dyn.observation(state), dyn.action_mask(state), rng), rng)
+    final = step_scores(dyn, state, scoring)
+    last = {m: v[sub] for m, v in final.items()}
+    record(last)
+    out = {"cell": [int(v) for v in start], "flights": int(flights),
+           "curve_flights": int(curve_flights)}
+    for m, v in final.items():
+        summary = {"mean": float(v.mean()), "sem": float(v.std(ddof=1) / np.sqrt(v.size))}
+        out["final_crps" if m == "crps" else m] = summary
+    out["final_crps"]["std"] = float(final["crps"].std(ddof=1))
+    out["by_step"] = curves
+    return out
 
 
 def _fly_world(policy, dyn: SamplingDynamics, start, source, flux: float, seed: int):
