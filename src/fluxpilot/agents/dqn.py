@@ -34,7 +34,7 @@ from fluxpilot.agents.networks import (NetworkPolicy, NeuralTrainingState, build
                                        load_module_arrays, load_optimizer_arrays, masked,
                                        module_arrays, optimizer_arrays, set_threads,
                                        torch_generator)
-from fluxpilot.agents.ppo import (TrainingInterrupted, check_finite, default_encoder,
+from fluxpilot.agents.ppo import (TrainingInterrupted, default_encoder, finite_rewards,
                                   reward_dynamics)
 from fluxpilot.config.scenario import Scenario
 from fluxpilot.env.rewards import get_reward
@@ -246,9 +246,10 @@ def train(scenario: Scenario, config: DQNConfig, state: NeuralTrainingState | No
             masks = np.empty((n, T + 1, 5), dtype=bool)
             actions = np.empty((n, T), dtype=np.int64)
             rewards = np.empty((n, T), dtype=np.float64)
+            skip = np.zeros(n, dtype=bool)      # flights with a non-finite belief or reward
             for t in range(T + 1):
-                obs[:, t] = enc(dyn.observation(flights))
-                check_finite("observations", obs[:, t], flights)
+                obs[:, t], bad = enc.encode(dyn.observation(flights))
+                skip |= bad
                 masks[:, t] = dyn.action_mask(flights)
                 if t == T:
                     break
@@ -260,17 +261,23 @@ def train(scenario: Scenario, config: DQNConfig, state: NeuralTrainingState | No
                 actions[:, t] = np.where(u[0] < eps, explore, greedy)
                 r = (dyn_last if t == T - 1 else dyn).step(flights, actions[:, t], rng)
                 rewards[:, t] = 0.0 if r is None else r
-            check_finite("rewards", rewards, flights)
+            rewards, bad = finite_rewards(rewards.T)
+            rewards = rewards.T
+            skip |= bad
+            if skip.any():        # left out of the buffer: they take no slot (ppo notes)
+                extra["nonfinite_flights"] = extra.get("nonfinite_flights", 0) + int(skip.sum())
             total = rewards.sum(axis=1)
             if "reward_scale" not in extra:
-                sd = float(rewards.sum(axis=1).std())
+                sd = float(rewards.sum(axis=1)[~skip].std())
                 extra["reward_scale"] = (config.reward_scale if config.reward_scale is not None
                                          else 1.0 / sd if sd > 0 else 1.0)
             # -- store the episodes
-            buf["obs"][slots], buf["mask"][slots] = obs, masks
-            buf["action"][slots] = actions
-            buf["reward"][slots] = (rewards * extra["reward_scale"]).astype(np.float32)
-            extra["stored"] += n
+            good = ~skip
+            used = slots[:int(good.sum())]
+            buf["obs"][used], buf["mask"][used] = obs[good], masks[good]
+            buf["action"][used] = actions[good]
+            buf["reward"][used] = (rewards[good] * extra["reward_scale"]).astype(np.float32)
+            extra["stored"] += len(used)
             returns[done:done + n] = total
             done += n
             # -- learn: double-DQN steps on minibatches from the buffer

@@ -16,6 +16,10 @@ direction as its sine and cosine; ln(flux) moments relative to the prior's (``(m
 A map may be re-centred on the drone (``map-centred``): the (2 nx - 1, 2 ny - 1) window of
 offsets from the drone's cell, with zeros outside the grid, so that "the source is two cells
 upwind of me" is the same input wherever the drone is.
+
+A network must never see a non-finite value: where the belief is not finite (a posterior the
+inference could not resolve, e.g. a candidate whose footprint underflowed) the value reads 0,
+and every value is clipped to [-1000, 1000]; :meth:`Encoder.encode` says which flights had one.
 """
 
 from __future__ import annotations
@@ -258,13 +262,23 @@ class Encoder:
         self._nx, self._ny = scenario.grid.nx, scenario.grid.ny
 
     def __call__(self, observation: Observation) -> np.ndarray:
-        """The rows of a batch, shape (flights, size) float32."""
+        """The rows of a batch, shape (flights, size) float32 (module notes)."""
+        return self.encode(observation)[0]
+
+    def encode(self, observation: Observation) -> tuple[np.ndarray, np.ndarray]:
+        """The rows of a batch (flights, size) float32, and which flights had a non-finite
+        value before it was replaced (flights,) bool (module notes)."""
         out = np.empty((observation.size, self.size), dtype=np.float32)
         i = 0
-        for p in self.parts:
-            p.fill(observation, out[:, i:i + p.width])
-            i += p.width
-        return out
+        with np.errstate(over="ignore", invalid="ignore"):
+            for p in self.parts:
+                p.fill(observation, out[:, i:i + p.width])
+                i += p.width
+        bad = ~np.isfinite(out).all(axis=1)
+        if bad.any():
+            np.nan_to_num(out, copy=False, nan=0.0, posinf=0.0, neginf=0.0)
+        np.clip(out, -1000.0, 1000.0, out=out)
+        return out, bad
 
     def describe(self) -> list[str]:
         """One line per part: its name, width and meaning."""

@@ -48,7 +48,7 @@ from fluxpilot.errors import FluxpilotError
 torch = require_torch("the ppo agent")
 
 __all__ = ["PPOConfig", "PPOPolicy", "TrainingInterrupted", "build_networks",
-           "check_finite", "default_encoder", "gae", "new_training", "ppo_policy",
+           "default_encoder", "finite_rewards", "gae", "new_training", "ppo_policy",
            "reward_dynamics", "train"]
 
 
@@ -190,14 +190,16 @@ def reward_dynamics(scenario: Scenario, reward: str, form: str
     return SamplingDynamics(scenario, None, footprint=last.footprint), last
 
 
-def check_finite(what: str, values: np.ndarray, flights: Flights) -> None:
-    """Refuse non-finite observations or rewards before they reach the networks."""
-    bad = ~np.isfinite(values).reshape(values.shape[0], -1).all(axis=1)
-    if bad.any():
-        f = int(np.flatnonzero(bad)[0])
-        raise FluxpilotError(f"{int(bad.sum()):,} flight(s) gave non-finite {what} (first at "
-                             f"cell ({flights.x[f]}, {flights.y[f]}), t {flights.t[f]}, true "
-                             f"flux {flights.true_flux[f]:.4g}); nothing was learned from them")
+def finite_rewards(rewards: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rewards with the non-finite ones set to 0, and which flights had one (flights,).
+
+    A non-finite reward comes from a belief the inference could not resolve (rare: about
+    one flight in 10^5 of the survey, a candidate whose footprint underflowed); such a
+    flight is left out of the update, and its reported return is the sum of its finite
+    rewards (the count is kept in the state's ``extra["nonfinite_flights"]``).
+    """
+    bad = ~np.isfinite(rewards)
+    return np.where(bad, 0.0, rewards), bad.any(axis=0)
 
 
 def gae(rewards: np.ndarray, values: np.ndarray, gamma: float, lam: float) -> np.ndarray:
@@ -290,9 +292,10 @@ def train(scenario: Scenario, config: PPOConfig, state: NeuralTrainingState | No
             actions = np.empty((T, n), dtype=np.int64)
             logps = np.empty((T, n), dtype=np.float32)
             rewards = np.empty((T, n), dtype=np.float64)
+            skip = np.zeros(n, dtype=bool)      # flights with a non-finite belief or reward
             for t in range(T):
-                obs[t] = enc(dyn.observation(flights))
-                check_finite("observations", obs[t], flights)
+                obs[t], bad = enc.encode(dyn.observation(flights))
+                skip |= bad
                 masks[t] = dyn.action_mask(flights)
                 with torch.no_grad():
                     logits = masked(actor(torch.from_numpy(obs[t])), torch.from_numpy(masks[t]))
@@ -305,10 +308,13 @@ def train(scenario: Scenario, config: PPOConfig, state: NeuralTrainingState | No
                 logps[t] = logp_all[np.arange(n), actions[t]]
                 r = (dyn_last if t == T - 1 else dyn).step(flights, actions[t], rng)
                 rewards[t] = 0.0 if r is None else r
-            check_finite("rewards", rewards.T, flights)
+            rewards, bad = finite_rewards(rewards)
+            skip |= bad
+            if skip.any():
+                extra["nonfinite_flights"] = extra.get("nonfinite_flights", 0) + int(skip.sum())
             total = rewards.sum(axis=0)
             if "reward_scale" not in extra:
-                sd = float(rewards.sum(axis=0).std())
+                sd = float(rewards.sum(axis=0)[~skip].std())
                 extra["reward_scale"] = (config.reward_scale if config.reward_scale is not None
                                          else 1.0 / sd if sd > 0 else 1.0)
             scale = extra["reward_scale"]
@@ -318,13 +324,15 @@ def train(scenario: Scenario, config: PPOConfig, state: NeuralTrainingState | No
                 values = critic(b_obs)[:, 0].numpy().reshape(T, n).astype(np.float64)
             adv = gae(rewards * scale, values, config.gamma, config.gae_lambda)
             targets = adv + values
-            b_mask = torch.from_numpy(masks.reshape(T * n, 5))
-            b_act = torch.from_numpy(actions.reshape(-1))
-            b_logp = torch.from_numpy(logps.reshape(-1))
-            b_adv = torch.from_numpy(adv.reshape(-1).astype(np.float32))
-            b_ret = torch.from_numpy(targets.reshape(-1).astype(np.float32))
+            keep = np.flatnonzero(np.broadcast_to(~skip, (T, n)).reshape(-1))
+            b_obs = b_obs[keep] if skip.any() else b_obs
+            b_mask = torch.from_numpy(masks.reshape(T * n, 5)[keep])
+            b_act = torch.from_numpy(actions.reshape(-1)[keep])
+            b_logp = torch.from_numpy(logps.reshape(-1)[keep])
+            b_adv = torch.from_numpy(adv.reshape(-1)[keep].astype(np.float32))
+            b_ret = torch.from_numpy(targets.reshape(-1)[keep].astype(np.float32))
             # -- learn: epochs of minibatch steps on the clipped objective
-            N = T * n
+            N = len(keep)
             size = N // config.minibatches
             clipped = []
             for _ in range(config.epochs):

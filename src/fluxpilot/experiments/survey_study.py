@@ -335,7 +335,7 @@ def _evaluate_row(policy, dyn: SamplingDynamics, start, flights: int, curve_flig
 
     def record(scores):
         for m in METRICS:
-            curves[m].append(float(np.mean(scores[m])))
+            curves[m].append(float(np.nanmean(scores[m])))
 
     for t in range(1, dyn.horizon):
         record(step_scores(dyn, state.select(sub), scoring))
@@ -343,12 +343,15 @@ def _evaluate_row(policy, dyn: SamplingDynamics, start, flights: int, curve_flig
     final = step_scores(dyn, state, scoring)
     last = {m: v[sub] for m, v in final.items()}
     record(last)
+    # a flight whose posterior the inference could not resolve scores NaN: counted, left out
+    ok = np.all([np.isfinite(v) for v in final.values()], axis=0)
     out = {"cell": [int(v) for v in start], "flights": int(flights),
-           "curve_flights": int(curve_flights)}
+           "curve_flights": int(curve_flights), "nonfinite_flights": int((~ok).sum())}
     for m, v in final.items():
+        v = v[ok]
         summary = {"mean": float(v.mean()), "sem": float(v.std(ddof=1) / np.sqrt(v.size))}
         out["final_crps" if m == "crps" else m] = summary
-    out["final_crps"]["std"] = float(final["crps"].std(ddof=1))
+    out["final_crps"]["std"] = float(final["crps"][ok].std(ddof=1))
     out["by_step"] = curves
     return out
 
