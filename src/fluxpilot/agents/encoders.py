@@ -146,25 +146,38 @@ def _parts(scenario: Scenario) -> dict[str, EncoderPart]:
             raise ValueError("the concentration map needs a posterior over candidate cells")
         return expected_concentration(o) / sd
 
+    def infogain(o, out):
+        """Expected information (nats) of each move's next observation, as infotaxis has it."""
+        from fluxpilot.agents.infotaxis import expected_information_gain
+
+        if o.posterior is None:
+            raise ValueError("the information gain needs a posterior over candidate cells")
+        g = expected_information_gain(o, sd * sd)
+        out[:] = np.where(np.isfinite(g), g, 0.0)        # unavailable moves: masked anyway
+
     def flat_map(make):
         def fill(o, out):
             out[:] = make(o).reshape(o.size, -1)
         return fill
 
-    def centred_map(make):
+    def centred(m, o, r):
+        """The (2r + 1, 2r + 1) window of map ``m`` around each flight's cell, 0 off the grid."""
+        n = o.size
+        pad = np.zeros((n, nx + 2 * r, ny + 2 * r), dtype=np.float32)
+        pad[:, r:r + nx, r:r + ny] = m
+        a = o.x[:, None] + np.arange(2 * r + 1)[None, :]                 # (flights, 2r+1)
+        b = o.y[:, None] + np.arange(2 * r + 1)[None, :]
+        return pad[np.arange(n)[:, None, None], a[:, :, None], b[:, None, :]]
+
+    def centred_map(make, r=None):
         def fill(o, out):
-            m = make(o)
-            n = o.size
-            win = np.zeros((n, 2 * nx - 1, 2 * ny - 1), dtype=np.float32)
-            # window index (a, b) holds the cell (x - nx + 1 + a, y - ny + 1 + b)
-            a = np.arange(nx)[None, :] + (nx - 1) - o.x[:, None]          # (flights, nx)
-            b = np.arange(ny)[None, :] + (ny - 1) - o.y[:, None]
-            f = np.arange(n)[:, None, None]
-            win[f, a[:, :, None], b[:, None, :]] = m
-            out[:] = win.reshape(n, -1)
+            # window index (a, b) holds the cell (x - r + a, y - r + b)
+            out[:] = centred(make(o), o, r or max(nx, ny) - 1).reshape(o.size, -1)
         return fill
 
-    full, centred = (nx, ny), (2 * nx - 1, 2 * ny - 1)
+    R = max(nx, ny) - 1                        # the centred window's radius: the whole grid
+    full, win = (nx, ny), (2 * R + 1, 2 * R + 1)
+    local = 2                                  # the local window's radius (5 x 5 cells)
     parts = [
         EncoderPart("cell", "the drone's cell, one-hot in x and in y", nx + ny, cell),
         EncoderPart("cell-scaled", "the drone's cell, x and y scaled to [-1, 1]", 2,
@@ -179,12 +192,18 @@ def _parts(scenario: Scenario) -> dict[str, EncoderPart]:
         EncoderPart("map", "the location posterior on the grid", nx * ny,
                     flat_map(location), full),
         EncoderPart("map-centred", "the location posterior re-centred on the drone",
-                    centred[0] * centred[1], centred_map(location), centred),
+                    win[0] * win[1], centred_map(location), win),
         EncoderPart("concentration", "the expected concentration above background at every "
                     "cell under the flight's posterior and weather, in noise sd", nx * ny,
                     flat_map(concentration), full),
         EncoderPart("concentration-centred", "the expected concentration, re-centred on the "
-                    "drone", centred[0] * centred[1], centred_map(concentration), centred),
+                    "drone", win[0] * win[1], centred_map(concentration), win),
+        EncoderPart("concentration-local", "the expected concentration in the 5 x 5 cells "
+                    "around the drone", (2 * local + 1) ** 2,
+                    centred_map(concentration, local)),
+        EncoderPart("infogain", "the expected information (nats) about (location, flux) of "
+                    "each move's next observation (infotaxis's criterion; 0 for moves off the "
+                    "grid)", 5, infogain),
     ]
     return {p.name: p for p in parts}
 
@@ -198,6 +217,7 @@ ENCODERS = {
     "survey": "cell+time+weather+flux+map",
     "survey-centred": "cell+time+weather+flux+map-centred",
     "survey-plume": "cell+time+weather+flux+map+concentration",
+    "survey-info": "cell+time+weather+flux+infogain+concentration-local+map",
 }
 """Named encoders (each a ``+``-joined list of :data:`PARTS`)."""
 
@@ -249,7 +269,8 @@ class Encoder:
         if len({p.map_shape for p in maps}) > 1:
             raise FluxpilotError(f"encoder {name!r}: its maps must share one shape (all "
                                  "centred on the drone, or none)")
-        if scenario.source.known and any(p.name.startswith("concentration") for p in maps):
+        if scenario.source.known and any(p.name.startswith(("concentration", "infogain"))
+                                         for p in parts):
             raise FluxpilotError(f"encoder {name!r}: the concentration map needs a source at "
                                  "an unknown cell (a posterior over candidates)")
         self.name = name
