@@ -3,8 +3,12 @@
 Holds :mod:`~fluxpilot.agents.base` (the protocol every policy acts through, and the registry
 by name), :mod:`~fluxpilot.agents.planners` (the information-optimal dynamic program, shortest
 paths, the survey lattice), :mod:`~fluxpilot.agents.baselines` (``grid``, ``tomax``,
-``random``, ``optimal``, a user's path) and :mod:`~fluxpilot.agents.qlearning` (tabular
-Q-learning on the batched dynamics).
+``random``, ``optimal``, a user's path), :mod:`~fluxpilot.agents.qlearning` (tabular
+Q-learning on the batched dynamics), and the neural agents: :mod:`~fluxpilot.agents.encoders`
+(observations as network inputs, by name), :mod:`~fluxpilot.agents.networks` (small torch
+networks, weights as plain arrays), :mod:`~fluxpilot.agents.ppo` and
+:mod:`~fluxpilot.agents.dqn`. The last three import PyTorch (optional): nothing here imports
+them unless asked.
 
 May import: :mod:`fluxpilot.env`, :mod:`fluxpilot.inference`, :mod:`fluxpilot.model`,
 :mod:`fluxpilot.config`, :mod:`fluxpilot.kernels`, :mod:`fluxpilot.errors`. Knows nothing of

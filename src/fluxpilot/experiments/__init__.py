@@ -7,7 +7,9 @@ Holds :mod:`~fluxpilot.experiments.runs` (run folders of any agent kind: write, 
 named after the paper), :mod:`~fluxpilot.experiments.sweep` (sweeps of scenarios x agents x
 seeds: cells, identity, resume, tables), :mod:`~fluxpilot.experiments.engines` (local worker
 processes or a Dask cluster), :mod:`~fluxpilot.experiments.sensitivity` (a sweep's final CRPS
-against each axis) and :mod:`~fluxpilot.experiments.progress` (progress bars).
+against each axis), :mod:`~fluxpilot.experiments.neural` (run folders of the neural agents),
+:mod:`~fluxpilot.experiments.survey_study` (neural policies against infotaxis on the survey
+scenario) and :mod:`~fluxpilot.experiments.progress` (progress bars).
 
 May import: :mod:`fluxpilot.viz`, :mod:`fluxpilot.survey`, :mod:`fluxpilot.agents`,
 :mod:`fluxpilot.env`, :mod:`fluxpilot.inference`, :mod:`fluxpilot.model`,

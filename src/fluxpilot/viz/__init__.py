@@ -2,7 +2,8 @@
 
 Holds :mod:`~fluxpilot.viz.figures` (fields, paths, learning curves, CRPS by step),
 :mod:`~fluxpilot.viz.survey` (the figure of ``fluxpilot infer --plot``) and
-:mod:`~fluxpilot.viz.sweep` (the sensitivity figure of ``fluxpilot sweep --plot``).
+:mod:`~fluxpilot.viz.sweep` (the sensitivity figure of ``fluxpilot sweep --plot``) and
+:mod:`~fluxpilot.viz.worlds` (policies flown in the same example worlds, for the survey study).
 
 May import: :mod:`fluxpilot.survey`, :mod:`fluxpilot.model`, :mod:`fluxpilot.config`,
 :mod:`fluxpilot.files`, :mod:`fluxpilot.errors`.
