@@ -6,8 +6,10 @@ receptor paths, a true cell and flux drawn from the prior) x 100 candidate cells
 (:func:`~fluxpilot.inference.location.add_observation`), the posterior and a reward from it
 (the information gain ``KL_t - KL_{t-1}`` of the joint posterior from the prior), three ways in
 the same run: the compiled kernel recomputing every candidate, the compiled kernel recomputing
-only the candidates the observation's footprint touches (``previous=``, ``changed=``), and the
-plain numpy reference. Peak memory is what ``tracemalloc`` sees beyond the inputs (numpy's
+only the candidates the observation's footprint touches (``previous=``, ``changed=k > 0``:
+the same numbers), the same with :func:`~fluxpilot.inference.location.changed_cells` at
+``rtol=1e-14`` (candidates the footprint only grazes keep their results), and the plain numpy
+reference. Peak memory is what ``tracemalloc`` sees beyond the inputs (numpy's
 allocations; the kernel's own scratch is a few kB per thread).
 
 Accuracy (``--accuracy``): every per-candidate quantity against brute-force quadrature (a
@@ -96,8 +98,10 @@ def speed(args) -> None:
     before = L.location_posterior(I, S, **PRIOR)            # also compiles
     k, excess = observe()
     touched = k > 0
+    grazed = L.changed_cells(I, S, k, excess, R, **PRIOR, rtol=1e-14)
     print(f"{F} flights x {C} candidate cells after {args.steps} observations; the next one "
-          f"touches {touched.mean():.0%} of the candidates; load average "
+          f"touches {touched.mean():.0%} of the candidates ({grazed.mean():.0%} by more than 1e-14 "
+          f"relatively); load average "
           f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
 
     def step(method):
@@ -108,6 +112,8 @@ def speed(args) -> None:
                 post = L.location_posterior(I1, S1, **PRIOR)
             elif method == "incremental":
                 post = L.location_posterior(I1, S1, **PRIOR, previous=before, changed=touched)
+            elif method == "incr. 1e-14":
+                post = L.location_posterior(I1, S1, **PRIOR, previous=before, changed=grazed)
             else:
                 post = L.location_posterior_reference(I1, S1, **PRIOR)
             reward = post.kl - before.kl
@@ -117,7 +123,7 @@ def speed(args) -> None:
         return run
 
     results = {}
-    for method in ("full", "incremental", "numpy"):
+    for method in ("full", "incremental", "incr. 1e-14", "numpy"):
         reps = args.repeats if method != "numpy" else max(2, args.repeats // 3)
         (post, reward), t, cpu = _timed(step(method), reps)
         results[method] = post
@@ -129,7 +135,8 @@ def speed(args) -> None:
     a, b = results["full"], results["numpy"]
     print(f"  compiled vs numpy: max |dp| {np.abs(a.p - b.p).max():.1e}, max |dKL| "
           f"{np.abs(a.kl - b.kl).max():.1e}; incremental vs full: max |dp| "
-          f"{np.abs(results['incremental'].p - a.p).max():.1e}")
+          f"{np.abs(results['incremental'].p - a.p).max():.1e}, with rtol 1e-14 "
+          f"{np.abs(results['incr. 1e-14'].p - a.p).max():.1e}")
     rules = L.cell_integrals(I, S, **PRIOR)[..., 10]
     names = {L.METHOD_PRIOR: "prior (no footprint)", L.METHOD_SERIES: "series",
              L.METHOD_HERMITE: "Gauss-Hermite", L.METHOD_SEGMENTS: "segments"}

@@ -305,6 +305,23 @@ def test_incremental_update_equals_recomputation_and_inputs_are_not_mutated():
                              changed=np.ones((F, C), bool))
 
 
+def test_grazed_candidates_can_keep_their_results():
+    rng = np.random.default_rng(12)
+    F, C = 32, 25
+    I, S = np.zeros((F, C)), np.zeros((F, C))
+    post = L.location_posterior(I, S, **PRIOR)
+    for _ in range(6):
+        k = rng.exponential(0.1, (F, C)) * 10.0 ** rng.uniform(-25, 0, (F, C))
+        excess = k[:, 3] * 250.0 + rng.normal(0, math.sqrt(R), F)
+        ch = L.changed_cells(I, S, k, excess, R, **PRIOR)
+        assert ch.mean() < (k > 0).mean()
+        L.add_observation(I, S, k, excess, R)
+        post = L.location_posterior(I, S, **PRIOR, previous=post, changed=ch)
+    full = L.location_posterior(I, S, **PRIOR)
+    np.testing.assert_allclose(post.p, full.p, rtol=1e-11, atol=1e-14)
+    np.testing.assert_allclose(post.kl, full.kl, rtol=1e-11, atol=1e-12)
+
+
 def test_add_observation_accumulates_the_sums():
     I, S = np.zeros((2, 3)), np.zeros((2, 3))
     k = np.array([[0.5, 0.0, 0.1], [0.2, 0.3, 0.0]])

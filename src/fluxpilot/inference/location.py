@@ -52,8 +52,10 @@ nats of it (a shoulder the Gaussian shape would miss), the integral is instead a
 panels two of the narrowest mode's widths wide (at most :data:`MAX_PANELS`). ``I = 0`` (no
 footprint yet) is the prior exactly, whatever ``S``.
 
-The number of Gauss-Hermite nodes (:data:`NODES`) was chosen against brute-force quadrature
-(``benchmarks/bench_location.py --accuracy``): see :func:`location_posterior`.
+The node counts (:data:`NODES`, :data:`SEGMENT_NODES`) were chosen against brute-force
+quadrature (``benchmarks/bench_location.py --accuracy``): see :func:`location_posterior`.
+Where the data are negligible (a plume's far tail) a first-order series about the prior is
+exact to double precision and replaces the quadrature (:func:`_series`).
 
 :func:`location_posterior` is the compiled kernel (parallel over chunks of flights);
 :func:`location_posterior_reference` the same algorithm in plain numpy, vectorised over
@@ -79,6 +81,8 @@ from fluxpilot.kernels.fastmath import exp_into
 __all__ = [
     "LocationPosterior",
     "add_observation",
+    "cell_integrals",
+    "changed_cells",
     "crps_location",
     "flux_cdf",
     "flux_quantiles",
@@ -137,6 +141,12 @@ def _dg(t, em, q, d, r, hx):
 
 
 @njit(inline="always", error_model="numpy")
+def _em(t):
+    """e^t - 1: expm1 near 0, where it matters, the cheaper exp elsewhere."""
+    return math.expm1(t) if abs(t) < 0.5 else math.exp(t) - 1.0
+
+
+@njit(inline="always", error_model="numpy")
 def _d1(u, I, S, mu0, q):
     x = math.exp(min(u, 709.0))
     return -q * (u - mu0) + x * (S - I * x)
@@ -166,7 +176,7 @@ def _mode(a, b, u, I, S, mu0, q):
             return u
         if d2 < 0.0:
             un = u - d1 / d2
-            if abs(un - u) <= _TOL / math.sqrt(-d2):
+            if (un - u) * (un - u) * -d2 <= _TOL * _TOL:
                 return min(max(un, a), b)
         else:
             un = a - (b - a)
@@ -211,7 +221,7 @@ def _edge(side, to, so, v3, ur, xr, I, S, mu0, q, d, r, hx):
         t = to + 3.0 * side * so * max(grow, 1.5)
         v = 0.0
         for _ in range(64):
-            v = _dg(t, math.expm1(t), q, d, r, hx)
+            v = _dg(t, _em(t), q, d, r, hx)
             if v <= -_TAIL_IN:
                 break
             inner = t
@@ -224,7 +234,7 @@ def _edge(side, to, so, v3, ur, xr, I, S, mu0, q, d, r, hx):
         cand = outer - math.log(-v / _TAIL) * v / slope if slope != 0.0 else inner
         if not (min(inner, outer) < cand < max(inner, outer)):
             cand = 0.5 * (inner + outer)
-        vc = _dg(cand, math.expm1(cand), q, d, r, hx)
+        vc = _dg(cand, _em(cand), q, d, r, hx)
         if vc > -_TAIL_IN:
             inner = cand
         else:
@@ -967,10 +977,11 @@ def location_posterior(info, score, *, prior_log_mean: float, prior_log_sd: floa
         by default.
     nodes, segment_nodes : int
         Gauss-Hermite nodes per candidate, and Gauss-Legendre nodes per segment of the
-        segment rule (module notes). The defaults keep every per-candidate quantity within
-        3e-5 (relative; absolute for ln Z) of brute-force quadrature, and 99 % of the
-        candidates within 5e-6, on the survey and adversarial sets of
-        ``benchmarks/bench_location.py --accuracy``.
+        segment rule (module notes). With the defaults (16, 20) every per-candidate quantity
+        (ln Z absolute, the moments relative, E u in sd) was within 1e-5 of brute-force
+        quadrature, 99 % of the candidates within 1e-6 and the median 1e-10, on the survey
+        and adversarial sets of ``benchmarks/bench_location.py --accuracy`` (1500 candidates
+        each; 12 segment nodes: 7e-4, 16: 3e-5).
     previous : LocationPosterior, optional
         The posterior before the last observation, with the same settings: candidates not
         flagged in ``changed`` keep its per-candidate results (their sums did not change), so
@@ -1109,6 +1120,41 @@ def add_observation(info, score, footprint, excess_ppm, obs_var) -> None:
     score += w * d[:, None]
     w *= k
     info += w
+
+
+def changed_cells(info, score, footprint, excess_ppm, obs_var, *, prior_log_mean: float,
+                  prior_log_sd: float, rtol: float = 1e-14) -> np.ndarray:
+    """Where one observation changes the running sums by more than ``rtol``, relatively.
+
+    The ``changed`` mask for :func:`location_posterior`'s ``previous=``: an increment
+    ``dI = k^2 / R`` counts if ``dI > rtol (I + 1 / E phi^2)`` and ``dS = k (c - b) / R`` if
+    ``|dS| > rtol (|S| + sqrt(I) + 1 / E phi)`` (prior moments), so candidates the footprint only
+    grazes keep their results; ``rtol=0`` flags every ``k > 0``. Call it with the sums before
+    the observation is added.
+
+    Returns
+    -------
+    ndarray of bool, shape (flights, C)
+
+    Examples
+    --------
+    >>> I, S = np.zeros((1, 3)), np.zeros((1, 3))
+    >>> changed_cells(I, S, [[0.5, 1e-30, 0.0]], [10.0], 75.0, prior_log_mean=np.log(100.0),
+    ...               prior_log_sd=np.log(3.0)).tolist()
+    [[True, False, False]]
+    """
+    I = np.asarray(info, dtype=float)
+    S = np.asarray(score, dtype=float)
+    k = np.asarray(footprint, dtype=float)
+    F = I.shape[0]
+    d = np.broadcast_to(np.asarray(excess_ppm, dtype=float), (F,))[:, None]
+    R = np.broadcast_to(np.asarray(obs_var, dtype=float), (F,))[:, None]
+    v = float(prior_log_sd) ** 2
+    m1 = math.exp(float(prior_log_mean) + 0.5 * v)
+    m2 = math.exp(min(2.0 * float(prior_log_mean) + 2.0 * v, 709.0))
+    dI = k * k / R
+    dS = k * d / R
+    return (dI > rtol * (I + 1.0 / m2)) | (np.abs(dS) > rtol * (np.abs(S) + np.sqrt(I) + 1.0 / m1))
 
 
 def predictive_moments(post: LocationPosterior, footprint, *, obs_var=0.0):
