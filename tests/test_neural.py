@@ -9,6 +9,7 @@ import json
 import signal
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -334,3 +335,27 @@ def test_the_readme_test_command_is_what_ci_runs():
     assert command in (root / "README.md").read_text()
     assert (root / ".ci" / "run").read_text().strip().endswith(command)
     assert "torch==" in (root / ".ci" / "constraints.txt").read_text()
+
+
+def test_cli_ctrl_c_leaves_a_checkpoint_and_resume_finishes(tmp_path):
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "fluxpilot", "train", "--agent", "ppo", "--reward", "kl",
+           "--episodes", "5120", "--flights", "256", "--checkpoint-every", "256", "--out",
+           str(out), "--quiet"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while not (out / "checkpoint.npz").exists() and time.time() < deadline:
+        time.sleep(0.1)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err and "--agent ppo --resume" in err
+    info = json.loads((out / "run.json").read_text())
+    assert info["status"] == "interrupted" and 0 < info["episodes_done"] < 5120
+    assert (out / "checkpoint.npz").exists()
+    r = subprocess.run([sys.executable, "-m", "fluxpilot", "train", "--agent", "ppo", "--resume",
+                        "--out", str(out), "--quiet", "--json"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["episodes"] == 5120
+    assert json.loads((out / "run.json").read_text())["resumed_from"] == info["episodes_done"]
+    assert not (out / "checkpoint.npz").exists()
