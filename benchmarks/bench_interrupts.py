@@ -6,8 +6,8 @@ training, so that it lands in imports, the numba warm-up, batches, checkpoint an
 writes, and the final files; a signal inside the interpreter's start-up, before any
 fluxpilot code runs, is beyond any program's reach),
 and then continues the folder the way a user would: ``--resume`` (every odd trial) or the
-same command again (every even one); when ``--resume`` finds nothing to resume, the plain
-rerun must take over. A trial passes when
+same command again (every even one); when the one refuses (nothing to resume; a complete
+folder that a plain rerun will not overwrite), the other must succeed. A trial passes when
 
 * the signalled process printed no traceback (SIGINT/SIGTERM: exit status 0, 130 or 143),
 * the continuation exits 0 without a traceback, and
@@ -17,7 +17,7 @@ rerun must take over. A trial passes when
 It also runs two ``--force`` trainings into one folder at once (``--pairs``): one must be
 refused by the folder's lock, and the folder must load as the other's complete run.
 
-    python benchmarks/bench_interrupts.py [--trials 10] [--seed 0] [--max-delay 4.0]
+    python benchmarks/bench_interrupts.py [--trials 10] [--seed 0] [--max-delay S]
 
 Prints one line per trial and a summary per signal; exits 1 if any trial failed.
 """
@@ -62,12 +62,14 @@ def _trial(folder: Path, sig: signal.Signals, delay: float, resume: bool,
     if sig != signal.SIGKILL and p.returncode not in (0, 130, 143):
         return False, f"exit {p.returncode} after {sig.name}: {err.strip()[-200:]}"
     first = p.returncode
+    resume_cmd = ["train", "--resume", "--out", folder, "--quiet"]
+    rerun_cmd = [*TRAIN, "--out", folder]
     how = "resume" if resume else "rerun"
-    r = _cli(["train", "--resume", "--out", folder, "--quiet"] if resume else
-             [*TRAIN, "--out", folder])
-    if resume and r.returncode == 2 and "nothing to resume" in r.stderr:
-        how = "resume refused (nothing to resume), rerun"
-        r = _cli([*TRAIN, "--out", folder])
+    r = _cli(resume_cmd if resume else rerun_cmd)
+    if r.returncode == 2 and "Traceback" not in r.stderr:
+        why = r.stderr.strip().split(": ")[-1][:40]
+        how = f"{how} refused ({why}...), {'rerun' if resume else 'resume'}"
+        r = _cli(rerun_cmd if resume else resume_cmd)
     if r.returncode != 0 or "Traceback" in r.stderr:
         return False, f"{how} failed (exit {r.returncode}): {r.stderr.strip()[-300:]}"
     if _arrays(folder) != reference:
@@ -100,8 +102,9 @@ def main() -> None:
     ap.add_argument("--trials", type=int, default=10, help="trials per signal (default 10)")
     ap.add_argument("--pairs", type=int, default=3, help="concurrent --force pairs (default 3)")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--max-delay", type=float, default=4.0,
-                    help="latest signal, s after the start (default 4; a training takes ~3)")
+    ap.add_argument("--max-delay", type=float, default=None,
+                    help="latest signal, s after the start (default: 1.1 x the reference "
+                    "training's process time, so that some land in its last writes)")
     args = ap.parse_args()
     rnd = random.Random(args.seed)
     failures = 0
@@ -112,7 +115,10 @@ def main() -> None:
         if r.returncode != 0:
             raise SystemExit(f"reference training failed: {r.stderr}")
         reference = _arrays(tmp / "reference")
-        print(f"reference training: {time.perf_counter() - t0:.1f} s (process included)")
+        wall = time.perf_counter() - t0
+        max_delay = args.max_delay or 1.1 * wall
+        print(f"reference training: {wall:.1f} s (process included); signals up to "
+              f"{max_delay:.1f} s")
         t0 = time.perf_counter()
         subprocess.run([sys.executable, "-c", "import os, abc"], check=True)
         startup = time.perf_counter() - t0
@@ -120,7 +126,7 @@ def main() -> None:
         for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGKILL):
             passed = 0
             for i in range(args.trials):
-                delay = rnd.uniform(startup, args.max_delay)
+                delay = rnd.uniform(startup, max_delay)
                 ok, what = _trial(tmp / f"{sig.name}-{i}", sig, delay, resume=i % 2 == 1,
                                   reference=reference)
                 passed += ok

@@ -323,19 +323,26 @@ def cmd_train(args) -> int:
                   f"checkpoint saved. Continue with: fluxpilot train --resume --out "
                   f"{folder.path}", file=sys.stderr)
             return stop.exit_status or 130
-    paths = info["greedy_paths"]
-    eps_s = info["episodes_per_s"] or 0.0
-    if getattr(args, "json", False):
-        print_json({"run": str(folder.path), "status": info["status"], "reward": config.reward,
-                    "episodes": state.episodes_done, "wall_time_s": info["wall_time_s"],
-                    "episodes_per_s": info["episodes_per_s"], "peak_rss_mb": info["peak_rss_mb"],
-                    "greedy_paths": paths})
-        return 0
-    print(f"trained {config.reward!r}: {state.episodes_done:,} episodes in "
-          f"{format_duration(state.wall_time_s)} ({eps_s:,.0f} episodes/s, measured); "
-          f"peak memory {info['peak_rss_mb']:.0f} MiB -> {Path(folder.path)}")
-    for name, cells in paths.items():
-        print(f"  greedy path from {name:>9} {tuple(cells[0])}: " + _format_path(cells[1:]))
+        # the summary too is printed with the signals deferred: an interrupt now must not
+        # report a complete training as interrupted
+        paths = info["greedy_paths"]
+        eps_s = info["episodes_per_s"] or 0.0
+        if getattr(args, "json", False):
+            print_json({"run": str(folder.path), "status": info["status"],
+                        "reward": config.reward, "episodes": state.episodes_done,
+                        "wall_time_s": info["wall_time_s"],
+                        "episodes_per_s": info["episodes_per_s"],
+                        "peak_rss_mb": info["peak_rss_mb"], "greedy_paths": paths})
+        else:
+            print(f"trained {config.reward!r}: {state.episodes_done:,} episodes in "
+                  f"{format_duration(state.wall_time_s)} ({eps_s:,.0f} episodes/s, measured); "
+                  f"peak memory {info['peak_rss_mb']:.0f} MiB -> {Path(folder.path)}")
+            for name, cells in paths.items():
+                print(f"  greedy path from {name:>9} {tuple(cells[0])}: "
+                      + _format_path(cells[1:]))
+        if stop:
+            print(f"fluxpilot train: {stop.name} arrived after the training had finished; "
+                  f"{folder.path} is complete", file=sys.stderr)
     return 0
 
 
