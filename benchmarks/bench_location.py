@@ -139,7 +139,8 @@ def speed(args) -> None:
           f"{np.abs(results['incr. 1e-14'].p - a.p).max():.1e}")
     rules = L.cell_integrals(I, S, **PRIOR)[..., 10]
     names = {L.METHOD_PRIOR: "prior (no footprint)", L.METHOD_SERIES: "series",
-             L.METHOD_HERMITE: "Gauss-Hermite", L.METHOD_SEGMENTS: "segments"}
+             L.METHOD_HERMITE: "Gauss-Hermite", L.METHOD_SEGMENTS: "segments",
+             L.METHOD_LAPLACE: "Laplace"}
     print("  rules used: " + ", ".join(f"{names[m]} {np.mean(rules == m):.0%}" for m in names))
 
 

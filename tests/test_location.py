@@ -193,7 +193,7 @@ def test_compiled_kernel_equals_the_numpy_reference(flights):
                                        atol=1e-11, err_msg=name)
         np.testing.assert_allclose(got.kl_flux, ref.kl_flux, rtol=1e-8, atol=1e-10)
         rows_k = L.cell_integrals(a, b, **PRIOR)
-        assert set(np.unique(rows_k[..., 10])) <= {0.0, 1.0, 2.0, 3.0}
+        assert set(np.unique(rows_k[..., 10])) <= {0.0, 1.0, 2.0, 3.0, 4.0}
 
 
 def test_every_rule_is_exercised_and_accurate():
@@ -206,6 +206,10 @@ def test_every_rule_is_exercised_and_accurate():
         b = brute_cell(i, s)
         assert row[1] == pytest.approx(b["mu"], abs=1e-6 * math.sqrt(b["vu"]))
         assert row[4] == pytest.approx(b["vx"], rel=2e-6)
+    # a flux known to 3e-17: below what nodes can resolve, the Laplace limit, finite
+    lap = L.cell_integrals(np.array([8.0e7]), np.array([1.44e21]), **PRIOR)[0]
+    assert lap[10] == L.METHOD_LAPLACE and np.all(np.isfinite(lap[:6]))
+    assert lap[3] == pytest.approx(1.44e21 / 8.0e7, rel=1e-9)
     two = L.cell_integrals(np.array([8.18e-14]), np.array([2.655e-6]), **PRIOR)[0]
     assert two[10] == L.METHOD_SEGMENTS and np.isfinite(two[8])   # both modes integrated
 

@@ -55,7 +55,9 @@ footprint yet) is the prior exactly, whatever ``S``.
 The node counts (:data:`NODES`, :data:`SEGMENT_NODES`) were chosen against brute-force
 quadrature (``benchmarks/bench_location.py --accuracy``): see :func:`location_posterior`.
 Where the data are negligible (a plume's far tail) a first-order series about the prior is
-exact to double precision and replaces the quadrature (:func:`_series`).
+exact to double precision and replaces the quadrature (:func:`_series`); where the flux is
+known to better than 1e-9 relatively (narrower than nodes can be placed in double precision),
+the Laplace limit is used.
 
 :func:`location_posterior` is the compiled kernel (parallel over chunks of flights);
 :func:`location_posterior_reference` the same algorithm in plain numpy, vectorised over
@@ -109,7 +111,8 @@ _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 # what _cell writes into its result row
 _R_LOGINT, _R_MU, _R_VU, _R_MX, _R_VX, _R_KL, _R_U1, _R_S1, _R_U2, _R_S2, _R_METHOD = range(11)
 _NRES = 11                       # the rows' columns (the kernel's tuple has a 12th: ln z)
-METHOD_PRIOR, METHOD_HERMITE, METHOD_SEGMENTS, METHOD_SERIES = 0, 1, 2, 3
+METHOD_PRIOR, METHOD_HERMITE, METHOD_SEGMENTS, METHOD_SERIES, METHOD_LAPLACE = 0, 1, 2, 3, 4
+_LAPLACE = 1e-9                  # below this width (in ln flux) the Laplace limit is exact
 _FAST = {"reassoc", "contract"}  # lets LLVM vectorise the node sums; NaN and inf keep meaning
 _SERIES = 1e-15                  # largest second-order term (relative) of the series path
 
@@ -339,6 +342,13 @@ def _cell(I, S, mu0, s0, K, ghx, ghlw, glx, glw, nt, nw, ne, bits, pts):
     hr = q - xr * (S - 2.0 * I * xr)                        # -g''(u_r) >= 0
     hx = 0.5 * I * xr * xr
     sig = 1.0 / math.sqrt(max(hr, 1e-300))
+    if sig < _LAPLACE and not two:
+        # narrower than quadrature nodes can resolve in double precision (ln flux to 1e-9):
+        # the Laplace limit, exact to O(sigma)
+        lh = 0.5 * math.log(2.0 * math.pi / hr)
+        return (g1 + lh, ur, 1.0 / hr, xr, xr * xr / hr,
+                0.5 * q * d * d - 0.5 + 0.5 * q / hr + 0.5 * math.log(hr * s0 * s0), ur, sig,
+                np.nan, np.nan, float(METHOD_LAPLACE), lh)
     # -- Gauss-Hermite where e^g is Gaussian-like to 3 sigma and no inflection is in range
     seg = two or not hr > 1e-12 * q
     if not seg and um == um:
@@ -580,7 +590,7 @@ def cell_integrals(info, score, *, prior_log_mean: float, prior_log_sd: float,
     Returns an array shaped ``info.shape + (11,)``: ``ln int e^g du``, ``E[u]``, ``Var[u]``,
     ``E[phi]``, ``Var[phi]``, ``KL(flux posterior || prior)`` given the cell, the dominant
     mode, its curvature width, the other mode (NaN if none), its width, and the rule used
-    (0 prior, 1 Gauss-Hermite, 2 segments).
+    (0 prior, 1 Gauss-Hermite, 2 segments, 3 series, 4 Laplace limit).
     """
     I = np.ascontiguousarray(np.asarray(info, dtype=float).ravel())
     S = np.ascontiguousarray(np.asarray(score, dtype=float).ravel())
@@ -764,6 +774,7 @@ def _cells_reference(I, S, mu0, s0, ghx, ghlw, glx, glw):
     hr = q - xr * (S - 2.0 * I * xr)
     hx = 0.5 * I * xr * xr
     sig = 1.0 / np.sqrt(np.maximum(hr, 1e-300))
+    lap = (sig < _LAPLACE) & ~two
     seg = two | ~(hr > 1e-12 * q)
     with np.errstate(invalid="ignore", over="ignore"):
         tm, tp = um - ur, up - ur
@@ -780,8 +791,18 @@ def _cells_reference(I, S, mu0, s0, ghx, ghlw, glx, glw):
     res[:, 7] = sig
     res[:, 8] = np.where(seg & two, u2, np.nan)
     res[:, 9] = np.nan
-    res[:, 10] = np.where(seg, METHOD_SEGMENTS, METHOD_HERMITE)
-    gh = np.flatnonzero(~seg)
+    res[:, 10] = np.where(lap, METHOD_LAPLACE, np.where(seg, METHOD_SEGMENTS, METHOD_HERMITE))
+    if lap.any():
+        j = np.flatnonzero(lap)
+        h = hr[j]
+        res[j, 0] = g1[j] + 0.5 * np.log(2.0 * math.pi / h)
+        res[j, 1] = ur[j]
+        res[j, 2] = 1.0 / h
+        res[j, 3] = xr[j]
+        res[j, 4] = xr[j] ** 2 / h
+        res[j, 5] = 0.5 * q * d[j] ** 2 - 0.5 + 0.5 * q / h + 0.5 * np.log(h * s0 * s0)
+    seg &= ~lap
+    gh = np.flatnonzero(~seg & ~lap)
     if gh.size:
         sc = math.sqrt(2.0) * sig[gh, None]
         _np_moments(res, gh, sc * ghx, np.broadcast_to(ghlw, (gh.size, ghx.size)),
