@@ -83,3 +83,29 @@ def test_shapes_are_checked_and_inputs_kept():
     np.testing.assert_array_equal(S, S0_)
     with pytest.raises(ValueError, match="same"):
         flux_cdf(post, I[:2], S[:2], 100.0, **KW)
+
+
+def test_the_fast_marginal_agrees_with_the_exact_referee_on_survey_flights():
+    # inference.location's flux_cdf / crps_location integrate the marginal exactly (slowly);
+    # these tables and draws are what evaluation uses at every step
+    from fluxpilot.agents import get_policy
+    from fluxpilot.config import SURVEY
+    from fluxpilot.env.dynamics import SamplingDynamics
+    from fluxpilot.inference import location
+
+    dyn = SamplingDynamics(SURVEY, None)
+    policy = get_policy("tomax", SURVEY, None)
+    rng = np.random.default_rng(4)
+    n = 300
+    st = dyn.reset(n, rng, start=(9, 0), flux=np.exp(MU0 + S0 * rng.standard_normal(n)))
+    for _ in range(8):
+        dyn.step(st, policy.act(dyn.observation(st), dyn.action_mask(st), rng), rng)
+    y = st.true_flux
+    np.testing.assert_allclose(flux_cdf(st.posterior, st.info, st.score, y, **KW),
+                               location.flux_cdf(st.info, st.score, y[:, None], **KW)[:, 0],
+                               atol=2e-4)
+    exact = location.crps_location(st.info, st.score, y, **KW)
+    reps = 20
+    mc = np.mean([crps_flux(st.posterior, st.info, st.score, y, **KW,
+                            rng=np.random.default_rng(10 + r)) for r in range(reps)], axis=0)
+    assert abs(mc.mean() / exact.mean() - 1.0) < 0.02

@@ -15,6 +15,11 @@ nothing measurable; its CDF follows by the trapezoidal rule. Then
   Monte-Carlo error of a few per cent, which averages out over the flights of an
   evaluation, and it costs what one CRPS of an ensemble does.
 
+These are the fast forms that evaluation calls after every observation of thousands of
+flights; :mod:`fluxpilot.inference.location` integrates the same marginal exactly
+(``flux_cdf``, ``flux_quantiles``, ``crps_location``, about ten times slower), the referee a
+test holds these to.
+
 Candidates with ``p_c`` below 1e-8 are left out (the CDF moves by less than 1e-6 for a
 hundred of them). The tables' CDF carries an Euler-Maclaurin end correction; tail quantiles
 agree with brute-force quadrature to about 3e-4 relative, the CDF at a value to 1e-5.
