@@ -271,8 +271,10 @@ def crps_exact(info, score, truth, *, prior_log_mean: float, prior_log_sd: float
     """CRPS (mg m^-2 s^-1) of each flight's exact posterior of the flux against the truth.
 
     ``CRPS = int (F(x) - 1{x >= y})^2 dx`` over the flux ``x``, by the trapezoidal rule on the
-    grids of :func:`posterior_grids` (the grid's edges are 40 nats below the maximum, where
-    the tails contribute nothing measurable). Done in chunks of ``chunk`` flights.
+    grids of :func:`posterior_grids`, split at the truth ``y`` (the integrand jumps there;
+    across the jump the rule would be first order), the grid's edges 40 nats below the
+    maximum where the tails contribute nothing measurable. Done in chunks of ``chunk``
+    flights.
 
     Parameters
     ----------
@@ -297,12 +299,28 @@ def crps_exact(info, score, truth, *, prior_log_mean: float, prior_log_sd: float
                               np.cumsum(0.5 * h * (dens[:, 1:] + dens[:, :-1]), axis=1)], axis=1)
         cdf /= cdf[:, -1:]
         x = np.exp(u)
-        yy = y[sl, None]
-        g = np.where(x >= yy, (1.0 - cdf) ** 2, cdf**2)
-        inside = np.trapezoid(g, x, axis=1)
-        # the truth outside the grid: the mass is all on one side of it
-        below = yy[:, 0] < x[:, 0]
-        above = yy[:, 0] > x[:, -1]
-        inside += np.where(below, x[:, 0] - yy[:, 0], 0.0) + np.where(above, yy[:, 0] - x[:, -1], 0.0)
-        out[sl] = inside
+        out[sl] = _split_crps(x, cdf, y[sl])
     return out
+
+
+def _split_crps(x: np.ndarray, cdf: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """``int F^2 dx`` below ``y`` plus ``int (1 - F)^2 dx`` above, each by the trapezoidal rule
+    with ``y`` itself a node; rows are flights, ``x`` increasing."""
+    F, n = x.shape
+    j = np.clip(np.array([np.searchsorted(x[f], y[f]) for f in range(F)]), 1, n - 1)
+    r = np.arange(F)
+    x0, x1, c0, c1 = x[r, j - 1], x[r, j], cdf[r, j - 1], cdf[r, j]
+    yy = np.clip(y, x[:, 0], x[:, -1])
+    cy = c0 + (c1 - c0) * (yy - x0) / np.where(x1 > x0, x1 - x0, 1.0)
+    h = np.diff(x, axis=1)
+    low = np.concatenate([np.zeros((F, 1)), np.cumsum(0.5 * h * (cdf[:, 1:] ** 2
+                                                                  + cdf[:, :-1] ** 2), axis=1)],
+                         axis=1)
+    up = 1.0 - cdf
+    high = np.concatenate([np.zeros((F, 1)), np.cumsum(0.5 * h * (up[:, 1:] ** 2
+                                                                   + up[:, :-1] ** 2), axis=1)],
+                          axis=1)
+    below = low[r, j - 1] + 0.5 * (yy - x0) * (c0 ** 2 + cy ** 2)
+    above = 0.5 * (x1 - yy) * ((1 - cy) ** 2 + (1 - c1) ** 2) + (high[:, -1] - high[r, j])
+    # the truth outside the grid: all the mass on one side of it
+    return below + above + np.maximum(x[:, 0] - y, 0.0) + np.maximum(y - x[:, -1], 0.0)
