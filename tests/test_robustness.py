@@ -578,3 +578,36 @@ def test_an_interrupted_reproduction_keeps_its_finished_trainings(tmp_path, monk
     assert "## Hotspot ladder" in report and "k = 1:" in report
     with pytest.raises(Exception, match="--force"):   # a finished one is not overwritten
         vanhove2023.reproduce(out, settings=settings, show_progress=False)
+
+
+def test_a_second_ctrl_c_while_the_checkpoint_is_written_does_not_escape(tmp_path,
+                                                                        monkeypatch):
+    # the flaky failure of test_ctrl_c_leaves_a_resumable_checkpoint, made certain: SIGINT
+    # lands in the handler that writes the checkpoint after the first one
+    from fluxpilot.agents.qlearning import QLearningConfig, TrainingInterrupted
+    from fluxpilot.experiments.runs import RunFolder, run_training
+
+    real = RunFolder.write_checkpoint
+
+    def interrupted_write(self, *args, **kw):
+        os.kill(os.getpid(), signal.SIGINT)
+        return real(self, *args, **kw)
+
+    class CtrlC:  # a progress sink that presses Ctrl-C after the second batch
+        def update(self, done, **kw):
+            if done == 1000:
+                os.kill(os.getpid(), signal.SIGINT)
+
+        def close(self, *a):
+            pass
+
+    monkeypatch.setattr(RunFolder, "write_checkpoint", interrupted_write)
+    folder = RunFolder(tmp_path / "run")
+    folder.prepare(force=False)
+    cfg = QLearningConfig(reward="kl", episodes=5000, batch=500, epsilon_decay=0.999)
+    with pytest.raises(TrainingInterrupted) as info:
+        run_training(folder, PAPER, cfg, progress=CtrlC(), checkpoint_every=10**6)
+    assert info.value.state.episodes_done == 1000
+    assert json.loads((folder.path / "run.json").read_text())["status"] == "interrupted"
+    assert np.load(folder.path / "checkpoint.npz")["returns"].shape == (1000,)
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # restored
