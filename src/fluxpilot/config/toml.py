@@ -138,7 +138,10 @@ def parse_toml(text: str, *, file: str) -> dict:
     except RecursionError:  # tomllib recurses once per nested array or inline table
         raise ScenarioError("", None, "is nested too deeply", file=file) from None
     except ValueError as exc:  # e.g. an integer literal over Python's 4300-digit limit
-        raise ScenarioError("", None, f"invalid TOML: {exc}"[:300], file=file) from None
+        why = str(exc)
+        if "digits" in why or "int_max_str_digits" in why:
+            why = "an integer with more than 4300 digits (no scenario number is that long)"
+        raise ScenarioError("", None, f"invalid TOML: {why}"[:300], file=file) from None
 
 
 def read_text(path: str | os.PathLike, what: str = "scenario") -> str:
