@@ -34,8 +34,8 @@ from fluxpilot.agents.networks import (NetworkPolicy, NeuralTrainingState, build
                                        load_module_arrays, load_optimizer_arrays, masked,
                                        module_arrays, optimizer_arrays, set_threads,
                                        torch_generator)
-from fluxpilot.agents.ppo import (TrainingInterrupted, default_encoder, finite_rewards,
-                                  reward_dynamics)
+from fluxpilot.agents.ppo import (TrainingInterrupted, default_encoder, draw_starts,
+                                  finite_rewards, reward_dynamics)
 from fluxpilot.config.scenario import Scenario
 from fluxpilot.env.rewards import get_reward
 from fluxpilot.errors import FluxpilotError
@@ -90,6 +90,8 @@ class DQNConfig:
     score (:mod:`fluxpilot.agents.ppo`)."""
     reward_scale: float | None = None
     """Factor on the rewards for learning; None: 1 / std of the first batch's returns."""
+    starts: Literal["edges", "named"] = "edges"
+    """Training starts: uniform over the grid's edge cells, or over the scenario's named ones."""
     seed: int = 0
     """Seed of the run's one generator."""
     threads: int = 1
@@ -117,6 +119,8 @@ class DQNConfig:
             raise ValueError(f"`reward_form` must be 'sum' or 'final', got {self.reward_form!r}")
         if self.reward_scale is not None and not self.reward_scale > 0:
             raise ValueError(f"`reward_scale` must be > 0, got {self.reward_scale}")
+        if self.starts not in ("edges", "named"):
+            raise ValueError(f"`starts` must be 'edges' or 'named', got {self.starts!r}")
 
     def resolved(self, scenario: Scenario) -> "DQNConfig":
         """The configuration with the scenario's default encoder filled in."""
@@ -241,7 +245,7 @@ def train(scenario: Scenario, config: DQNConfig, state: NeuralTrainingState | No
             n = len(slots)
             eps = epsilon_at(np.arange(done, done + n), config)
             # -- rollout: fly n new flights, epsilon-greedy on the online network
-            flights = dyn.reset(n, rng)
+            flights = dyn.reset(n, rng, start=draw_starts(scenario, config.starts, n, rng))
             obs = np.empty((n, T + 1, enc.size), dtype=np.float32)
             masks = np.empty((n, T + 1, 5), dtype=bool)
             actions = np.empty((n, T), dtype=np.int64)

@@ -7,8 +7,9 @@ clipped surrogate, the value loss and an entropy bonus, the learning rate anneal
 The mask of the available moves is applied to the logits (an unavailable move gets logit
 -1e9: probability exactly 0, never sampled, never in the entropy).
 
-Batches. Every iteration resets ``flights`` new flights (random edge start, weather, source
-and flux as the scenario's training says) and flies them start to end together: the
+Batches. Every iteration resets ``flights`` new flights (a start uniform over the grid's edge
+cells, or over the scenario's named starts with ``starts = "named"``; weather, source and
+flux as the scenario's training says) and flies them start to end together: the
 ``observations - 1`` moves of every flight are one rollout of ``flights`` x 15 transitions,
 so an episode never spans two policies and there is no bootstrapping at a cut. The dynamics
 step all flights as arrays (:class:`~fluxpilot.env.dynamics.SamplingDynamics`); the networks
@@ -48,7 +49,7 @@ from fluxpilot.errors import FluxpilotError
 torch = require_torch("the ppo agent")
 
 __all__ = ["PPOConfig", "PPOPolicy", "TrainingInterrupted", "build_networks",
-           "default_encoder", "finite_rewards", "gae", "new_training", "ppo_policy",
+           "default_encoder", "draw_starts", "finite_rewards", "gae", "new_training", "ppo_policy",
            "reward_dynamics", "train"]
 
 
@@ -102,6 +103,9 @@ class PPOConfig:
     belief's score (module notes)."""
     reward_scale: float | None = None
     """Factor on the rewards for learning; None: 1 / std of the first batch's returns."""
+    starts: Literal["edges", "named"] = "edges"
+    """Training starts: uniform over the grid's edge cells (the paper's), or over the
+    scenario's named starts (where the flights will be launched)."""
     seed: int = 0
     """Seed of the run's one generator."""
     threads: int = 1
@@ -124,6 +128,8 @@ class PPOConfig:
             raise ValueError(f"`reward_form` must be 'sum' or 'final', got {self.reward_form!r}")
         if self.reward_scale is not None and not self.reward_scale > 0:
             raise ValueError(f"`reward_scale` must be > 0, got {self.reward_scale}")
+        if self.starts not in ("edges", "named"):
+            raise ValueError(f"`starts` must be 'edges' or 'named', got {self.starts!r}")
         if self.flights < self.minibatches:
             raise ValueError("`minibatches` must not exceed `flights`")
 
@@ -188,6 +194,15 @@ def reward_dynamics(scenario: Scenario, reward: str, form: str
     if form == "sum":
         return last, last
     return SamplingDynamics(scenario, None, footprint=last.footprint), last
+
+
+def draw_starts(scenario: Scenario, how: str, n: int, rng: np.random.Generator):
+    """Start cells of ``n`` training flights: ``None`` (the dynamics draw them uniformly over
+    the edge cells) or uniform over the scenario's named starts, shape (n, 2)."""
+    if how == "edges":
+        return None
+    named = np.array(list(scenario.starts.values()), dtype=np.int64).reshape(-1, 2)
+    return named[rng.integers(0, len(named), n)]
 
 
 def finite_rewards(rewards: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -286,7 +301,7 @@ def train(scenario: Scenario, config: PPOConfig, state: NeuralTrainingState | No
                 for g in opt.param_groups:
                     g["lr"] = config.learning_rate * (1.0 - done / config.episodes)
             # -- rollout: fly n new flights start to end with the current policy
-            flights = dyn.reset(n, rng)
+            flights = dyn.reset(n, rng, start=draw_starts(scenario, config.starts, n, rng))
             obs = np.empty((T, n, enc.size), dtype=np.float32)
             masks = np.empty((T, n, 5), dtype=bool)
             actions = np.empty((T, n), dtype=np.int64)
