@@ -232,6 +232,21 @@ def test_a_base_scenario_file_is_read_relative_to_the_sweep_file(tmp_path):
         assert s.weather.background_ppm == PAPER.weather.background_ppm
 
 
+def test_a_survey_base_sweeps_worlds_drawn_per_flight(tmp_path):
+    """The built-in survey scenario (weather per flight, a source at an unknown cell) has no
+    single footprint: its cells evaluate with per-flight kernels instead of failing."""
+    f = tmp_path / "survey.toml"
+    f.write_text('[sweep]\nbase = "survey"\n[axes]\nagent = ["infotaxis", "grid"]\n'
+                 'weather.wind_speed_m_s = [3.0, 6.0]\n[evaluation]\nstarts = ["upwind"]\n'
+                 'flights = 20\n')
+    assert load_sweep(f).base.name == "survey"
+    assert _sweep(f, "--out", tmp_path / "out", "--jobs", 1) == 0
+    rows = _csv(tmp_path / "out" / "results.csv")
+    assert [r["status"] for r in rows] == ["done"] * 4
+    assert {r["flux"] for r in rows} == {"prior"}
+    assert all(np.isfinite(float(r["final_crps_mean"])) for r in rows)
+
+
 # -- engines ----------------------------------------------------------------------------------
 
 def _wait_for(path: Path, timeout: float = 30.0) -> None:

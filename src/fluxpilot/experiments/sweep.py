@@ -4,8 +4,8 @@ A sweep file names a base scenario, what to vary and what to evaluate::
 
     [sweep]
     name = "wind-noise"            # names the output folder (default: the file's name)
-    base = "paper"                 # the built-in scenario, or a scenario file (relative path:
-                                   # relative to this file)
+    base = "paper"                 # a built-in scenario (paper, survey), or a scenario file
+                                   # (relative path: relative to this file)
     design = "grid"                # every combination of the scenario axes; or
                                    # "one-at-a-time": the base point, then each axis alone
 
@@ -90,7 +90,7 @@ import numpy as np
 
 from fluxpilot.agents import POLICIES, get_policy
 from fluxpilot.agents.qlearning import QLearningConfig, TrainingInterrupted
-from fluxpilot.config.scenario import PAPER, SECTIONS, Scenario, resolve_start
+from fluxpilot.config.scenario import BUILTIN, PAPER, SECTIONS, Scenario, resolve_start
 from fluxpilot.config.toml import load_scenario, scenario_from_mapping, scenario_to_toml
 from fluxpilot.env.dynamics import SamplingDynamics
 from fluxpilot.env.rewards import REWARDS
@@ -103,7 +103,7 @@ from fluxpilot.experiments.runs import Run, RunFolder, load_run, run_training, u
 from fluxpilot.experiments.signals import stop_on_signals
 from fluxpilot.files import (OutputExistsError, folder_lock, read_json, write_json, write_npz,
                              write_text)
-from fluxpilot.model.footprint import build_footprint
+from fluxpilot.model.footprint import build_footprint, scenario_footprint
 
 __all__ = ["AGENTS", "CELL_FORMAT", "Axis", "Cell", "CellInterrupted", "CellTask", "EXAMPLE_SWEEP", "Sweep",
            "SweepInterrupted", "SweepReport", "TrainableAgent", "canonical", "cell_id", "done_cells", "load_sweep",
@@ -541,9 +541,10 @@ def sweep_from_mapping(data: Mapping[str, Any], *, file: str | None = None,
         raise ScenarioError("sweep.design", design, f"must be one of {', '.join(_DESIGNS)}")
     base_spec = head.get("base", "paper")
     if not isinstance(base_spec, str) or not base_spec:
-        raise ScenarioError("sweep.base", base_spec, "must be 'paper' or a scenario file path")
-    if base_spec == "paper":
-        base = PAPER
+        raise ScenarioError("sweep.base", base_spec, "must be a built-in scenario ("
+                            + ", ".join(BUILTIN) + ") or a scenario file path")
+    if base_spec in BUILTIN:
+        base = BUILTIN[base_spec]
     else:
         p = Path(base_spec)
         base = load_scenario(p if p.is_absolute() else Path(base_dir) / p)
@@ -849,7 +850,7 @@ def run_cell(task: CellTask) -> dict:
     try:
         tmp.mkdir(parents=False)
         s = cell.scenario
-        footprint = build_footprint(s)
+        footprint = scenario_footprint(s)        # None in a survey: per-flight kernels
         timings: dict[str, float] = {}
         if cell.trainable:
             t0 = time.perf_counter()
