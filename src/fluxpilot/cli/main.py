@@ -248,13 +248,37 @@ def _train_config(args, base=None):
     return replace(base, **given)
 
 
+def check_train_args(args, default_out: str) -> None:
+    """The checks every ``train`` shares, whatever the agent: --resume against --force and
+    --scenario, a reward by name (required unless resuming), and the run folder, which
+    defaults to ``default_out`` formatted with the reward and seed."""
+    from fluxpilot.env.rewards import REWARDS, get_reward
+
+    if args.resume and args.force:
+        raise FluxpilotError("--resume and --force exclude each other")
+    if args.reward is not None:
+        get_reward(args.reward)
+    elif not args.resume:
+        raise FluxpilotError("--reward is required (" + ", ".join(REWARDS) + ")")
+    if args.out is None:
+        if args.resume:
+            raise FluxpilotError("--resume needs --out RUN_FOLDER")
+        args.out = default_out.format(reward=args.reward,
+                                      seed=0 if args.seed is None else args.seed)
+    if args.out == "-":
+        raise FluxpilotError("--out -: a run folder cannot go to standard output; give a "
+                             "folder path")
+    if args.resume and args.scenario is not None:
+        raise FluxpilotError("--scenario cannot change on --resume; the run's own "
+                             "scenario.toml is used")
+
+
 @command("train")
 def cmd_train(args) -> int:
     from pathlib import Path
 
     from fluxpilot.agents.qlearning import TrainingInterrupted
     from fluxpilot.config.toml import load_scenario
-    from fluxpilot.env.rewards import get_reward
     from fluxpilot.experiments.budget import require_memory, training_bytes
     from fluxpilot.experiments.progress import Progress, format_duration
     from fluxpilot.experiments.runs import RunFolder, open_training, run_training
@@ -268,26 +292,9 @@ def cmd_train(args) -> int:
         if getattr(args, flag, None) is not None:
             raise FluxpilotError(f"--{flag.replace('_', '-')} is a flag of the neural agents; "
                                  "give --agent ppo or dqn")
-    if args.resume and args.force:
-        raise FluxpilotError("--resume and --force exclude each other")
-    if args.reward is not None:
-        get_reward(args.reward)
-    if args.out is None:
-        if args.resume:
-            raise FluxpilotError("--resume needs --out RUN_FOLDER")
-        if args.reward is None:
-            raise FluxpilotError("--reward is required (crps, kl, entropy or kl-step)")
-        args.out = f"runs/{args.reward}-seed{0 if args.seed is None else args.seed}"
-    if args.out == "-":
-        raise FluxpilotError("--out -: a run folder cannot go to standard output; give a "
-                             "folder path")
-    if args.resume and args.scenario is not None:
-        raise FluxpilotError("--scenario cannot change on --resume; the run's own "
-                             "scenario.toml is used")
+    check_train_args(args, "runs/{reward}-seed{seed}")
     scenario = config = None
     if not args.resume:
-        if args.reward is None:
-            raise FluxpilotError("--reward is required (crps, kl, entropy or kl-step)")
         scenario = load_scenario(args.scenario)
         config = _train_config(args)
         require_memory(training_bytes(scenario, config.episodes, config.batch),

@@ -82,9 +82,8 @@ def _check_resume(given: dict, base) -> None:
 
 def cmd_train_neural(args) -> int:
     """``fluxpilot train --agent ppo|dqn``: train into a run folder (as Q-learning does)."""
-    from fluxpilot.cli.main import print_json
+    from fluxpilot.cli.main import check_train_args, print_json
     from fluxpilot.config.toml import load_scenario
-    from fluxpilot.env.rewards import get_reward
     from fluxpilot.experiments.neural import (agent_module, default_episodes,
                                               open_neural_training, run_neural_training)
     from fluxpilot.experiments.progress import Progress, format_duration
@@ -96,29 +95,12 @@ def cmd_train_neural(args) -> int:
         if getattr(args, flag, None) is not None:
             raise FluxpilotError(f"--{flag.replace('_', '-')} is a qlearning flag; --agent "
                                  f"{agent} takes --flights and --learning-rate instead")
-    if args.resume and args.force:
-        raise FluxpilotError("--resume and --force exclude each other")
-    if args.reward is not None:
-        get_reward(args.reward)
-    if args.out is None:
-        if args.resume:
-            raise FluxpilotError("--resume needs --out RUN_FOLDER")
-        if args.reward is None:
-            raise FluxpilotError("--reward is required")
-        args.out = f"runs/{agent}-{args.reward}-seed{0 if args.seed is None else args.seed}"
-    if args.out == "-":
-        raise FluxpilotError("--out -: a run folder cannot go to standard output; give a "
-                             "folder path")
-    if args.resume and args.scenario is not None:
-        raise FluxpilotError("--scenario cannot change on --resume; the run's own "
-                             "scenario.toml is used")
+    check_train_args(args, f"runs/{agent}-{{reward}}-seed{{seed}}")
     module = agent_module(agent)                        # imports torch, or says how to install it
     cls = module.PPOConfig if agent == "ppo" else module.DQNConfig
     given = _given(args)
     scenario = config = None
     if not args.resume:
-        if args.reward is None:
-            raise FluxpilotError("--reward is required")
         scenario = load_scenario(args.scenario)
         given.setdefault("episodes", default_episodes(agent, scenario))
         try:
@@ -180,7 +162,7 @@ def cmd_train_neural(args) -> int:
 
 def cmd_reproduce_survey(args) -> int:
     """``fluxpilot reproduce --study survey``: the survey study (:mod:`fluxpilot.experiments.survey_study`)."""
-    from fluxpilot.cli.main import print_json
+    from fluxpilot.cli.main import check_train_args, print_json
     from fluxpilot.experiments.progress import format_duration
     from fluxpilot.experiments.signals import StopRequest
     from fluxpilot.experiments.survey_study import StudySettings, StudyStopped, run_study

@@ -30,11 +30,12 @@ from pathlib import Path
 import numpy as np
 
 from fluxpilot.config.scenario import Scenario
-from fluxpilot.config.toml import load_scenario, scenario_to_toml
-from fluxpilot.errors import FluxpilotError, InputFileError, ScenarioError, quote
+from fluxpilot.config.toml import scenario_to_toml
+from fluxpilot.errors import FluxpilotError, InputFileError, quote
 from fluxpilot.experiments.progress import Progress
-from fluxpilot.experiments.runs import (RUN_FORMAT, RunFolder, _check_sha, _new_run_id,
-                                        _rng_from, peak_rss_mb, utc_now, versions)
+from fluxpilot.experiments.runs import (RUN_FORMAT, RunFolder, _check_sha, _folder_scenario,
+                                        _new_run_id, _rng_from, peak_rss_mb, utc_now,
+                                        versions)
 from fluxpilot.experiments.signals import StopRequest, stop_on_signals
 from fluxpilot.files import load_npz, sha256_file, write_json, write_npz, write_text
 
@@ -226,15 +227,6 @@ class NeuralStart:
     run_id: str | None = None
     note: str = ""
     complete: bool = False
-
-
-def _folder_scenario(folder: RunFolder, info: dict | None) -> Scenario:
-    if info is not None:
-        _check_sha(folder.path, info, "scenario.toml")
-    try:
-        return load_scenario(folder.file("scenario.toml"))
-    except ScenarioError as exc:
-        raise InputFileError(f"{folder.path}: its scenario.toml is invalid: {exc}") from None
 
 
 def open_neural_training(folder: RunFolder, agent: str, *, scenario: Scenario | None = None,
