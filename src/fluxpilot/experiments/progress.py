@@ -8,7 +8,7 @@ import sys
 import time
 from typing import TextIO
 
-__all__ = ["Progress", "ReportingPolicy", "format_duration"]
+__all__ = ["Progress", "ReportingPolicy", "format_duration", "timings_line"]
 
 
 def format_duration(seconds: float) -> str:
@@ -19,6 +19,20 @@ def format_duration(seconds: float) -> str:
     h, rem = divmod(s, 3600)
     m, s = divmod(rem, 60)
     return f"{h}:{m:02d}:{s:02d}" if h else f"{m}:{s:02d}"
+
+
+def timings_line(started: str, finished: str, timings_s: dict) -> str:
+    """The first line of a study's report: when it ran and where the time went.
+
+    ``timings_s`` holds ``total``, ``evaluate``, ``figures`` and one ``train_<name>`` per
+    training, in seconds.
+    """
+    t = timings_s
+    return (f"Run {started} to {finished}; total wall time **{format_duration(t['total'])}** "
+            f"({t['total']:.0f} s: training "
+            + ", ".join(f"{k.removeprefix('train_')} {v:.0f} s" for k, v in t.items()
+                        if k.startswith("train_"))
+            + f", evaluation {t['evaluate']:.0f} s, figures {t['figures']:.0f} s).")
 
 
 class Progress:

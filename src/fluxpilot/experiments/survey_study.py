@@ -49,7 +49,7 @@ from fluxpilot.env.dynamics import SamplingDynamics
 from fluxpilot.errors import InputFileError
 from fluxpilot.experiments.evaluation import step_scores
 from fluxpilot.experiments.neural import open_neural_training, run_neural_training
-from fluxpilot.experiments.progress import Progress, format_duration
+from fluxpilot.experiments.progress import Progress, timings_line
 from fluxpilot.experiments.runs import RunFolder, load_run, utc_now, versions
 from fluxpilot.experiments.signals import StopRequest, stop_on_signals
 from fluxpilot.files import OutputExistsError, folder_lock, write_json, write_text
@@ -494,11 +494,7 @@ def _report(data: dict, fig_files: dict) -> str:
     lines = [
         "# fluxpilot survey study: neural policies against infotaxis",
         "",
-        f"Run {data['started']} to {data['finished']}; total wall time "
-        f"**{format_duration(t['total'])}** ({t['total']:.0f} s: training "
-        + ", ".join(f"{k.removeprefix('train_')} {v:.0f} s" for k, v in t.items()
-                    if k.startswith("train_"))
-        + f", evaluation {t['evaluate']:.0f} s, figures {t['figures']:.0f} s).",
+        timings_line(data["started"], data["finished"], t),
         "",
         f"Scenario `{data['scenario']}`: the source at an unknown cell of the 10 x 10 grid "
         "(uniform prior), the wind from "

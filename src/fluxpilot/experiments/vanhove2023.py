@@ -45,7 +45,7 @@ from fluxpilot.config.toml import scenario_to_toml
 from fluxpilot.env.dynamics import SamplingDynamics
 from fluxpilot.errors import InputFileError
 from fluxpilot.experiments.evaluation import EvaluationResult, evaluate, rollout
-from fluxpilot.experiments.progress import Progress, format_duration
+from fluxpilot.experiments.progress import Progress, timings_line
 from fluxpilot.experiments.runs import (REWARD_TITLES, RunFolder, load_run, open_training,
                                         run_training, utc_now, versions)
 from fluxpilot.experiments.signals import StopRequest, stop_on_signals
@@ -386,11 +386,7 @@ def _report(data: dict, fig_files: dict) -> str:
     lines = [
         "# fluxpilot reproduction of van Hove, Aalstad & Pirk (2023)",
         "",
-        f"Run {data['started']} to {data['finished']}; total wall time "
-        f"**{format_duration(t['total'])}** ({t['total']:.0f} s: training "
-        + ", ".join(f"{k.removeprefix('train_')} {v:.0f} s" for k, v in t.items()
-                    if k.startswith("train_"))
-        + f", evaluation {t['evaluate']:.0f} s, figures {t['figures']:.0f} s).",
+        timings_line(data["started"], data["finished"], t),
         "",
         f"Settings: {s['episodes']:,} training episodes per reward (batch {s['batch']}), "
         f"{s['flights']:,} flights per evaluation, true flux "

@@ -1,0 +1,91 @@
+"""The survey study (``fluxpilot reproduce --study survey``) on a budget a test can afford:
+every promised file, the targets computed from the table, the same numbers from the same
+seed, and a rerun that keeps the finished trainings."""
+
+import csv
+import json
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+pytest.importorskip("torch")
+
+from fluxpilot.files import OutputExistsError  # noqa: E402
+
+from fluxpilot.experiments.survey_study import (START_ORDER, StudySettings,  # noqa: E402
+                                                _dqn, _ppo, run_study)
+
+
+def _tiny(seed: int = 0) -> StudySettings:
+    return StudySettings(ppo=replace(_ppo(), episodes=512, flights=256, hidden=(16,)),
+                         dqn=replace(_dqn(), episodes=512, flights=256, learning_starts=256,
+                                     hidden=(16,)),
+                         generalisation=replace(_ppo(), episodes=256, flights=256,
+                                                hidden=(16,)),
+                         planners=("infotaxis", "grid"), flights=24, curve_flights=8,
+                         generalisation_flights=12, examples=1, seed=seed)
+
+
+@pytest.fixture(scope="module")
+def study(tmp_path_factory):
+    out = tmp_path_factory.mktemp("study") / "s"
+    return out, run_study(out, settings=_tiny(), show_progress=False)
+
+
+def test_the_study_writes_its_report_table_and_figures(study):
+    out, data = study
+    for name in ("report.md", "table.csv", "results.json", "learning_curves.png",
+                 "example_worlds.png", *(f"metrics_{s}.png" for s in START_ORDER)):
+        assert (out / name).exists(), name
+    for png in out.glob("*.png"):
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", png
+    for run in ("ppo", "dqn", "ppo-280-320"):
+        info = json.loads((out / "runs" / run / "run.json").read_text())
+        assert info["status"] == "complete" and info["versions"]["torch_threads"] == 1
+    rows = data["rows"]
+    # 4 policies on the whole scenario, 4 generalisation rows; each from 3 starts
+    assert len(rows) == (4 + 4) * 3
+    assert {r["policy"] for r in rows if r["range"] == "all"} == {"ppo", "dqn", "infotaxis",
+                                                                    "grid"}
+    with open(out / "table.csv", newline="") as fh:
+        assert len(list(csv.DictReader(fh))) == len(rows)
+    for r in rows:
+        assert np.isfinite(r["final_crps"]["mean"]) and 0 <= r["p_true_cell"]["mean"] <= 1
+    assert json.loads((out / "results.json").read_text())["rows"] == json.loads(
+        json.dumps(rows))
+    report = (out / "report.md").read_text()
+    assert "infotaxis" in report and "![" in report and "total wall time" in report
+
+
+def test_the_targets_follow_from_the_rows(study):
+    _, data = study
+    tg = data["targets"]
+    best = tg["best_neural"]
+    assert best in ("ppo", "dqn")
+    for s in START_ORDER:
+        a = next(r for r in data["rows"] if (r["policy"], r["range"], r["start"]) ==
+                 (best, "all", s))
+        b = next(r for r in data["rows"] if (r["policy"], r["range"], r["start"]) ==
+                 ("infotaxis", "all", s))
+        t = tg["starts"][s]
+        assert t["crps_ratio"] == pytest.approx(a["final_crps"]["mean"] /
+                                                b["final_crps"]["mean"])
+        assert t["crps_target_met"] == (t["crps_ratio"] <= 0.9)
+    assert set(tg["generalisation"]) == set(START_ORDER)
+
+
+def test_the_same_seed_gives_the_same_study_and_a_rerun_keeps_the_trainings(study, tmp_path):
+    out, data = study
+    again = run_study(tmp_path / "s", settings=_tiny(), show_progress=False)
+    assert again["rows"] == data["rows"]
+    # a study stopped before its report continues: the finished trainings are kept
+    weights = tmp_path / "s" / "runs" / "ppo" / "weights.npz"
+    mtime = weights.stat().st_mtime_ns
+    (tmp_path / "s" / "report.md").unlink()
+    third = run_study(tmp_path / "s", settings=_tiny(), show_progress=False)
+    assert third["rows"] == data["rows"]
+    assert weights.stat().st_mtime_ns == mtime
+    # a finished study is not overwritten without --force
+    with pytest.raises(OutputExistsError, match="--force"):
+        run_study(tmp_path / "s", settings=_tiny(), show_progress=False)
