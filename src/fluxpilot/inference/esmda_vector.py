@@ -34,14 +34,10 @@ from typing import Callable
 
 import numpy as np
 
+from fluxpilot.inference.esmda import MAX_STEPS, STEP_LIMIT  # the scalar update's defaults
 from fluxpilot.kernels import streams as fr
 
 __all__ = ["VectorAnalysis", "esmda_known_cells", "esmda_sources", "esmda_vector_update"]
-
-STEP_LIMIT = 3.0
-"""Default largest move of a log-flux component of the members' mean in one iteration."""
-MAX_STEPS = 100
-"""Default cap on the iterations of one observation's (restricted) update."""
 
 
 @dataclass(frozen=True)
