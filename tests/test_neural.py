@@ -139,6 +139,46 @@ def test_ppo_final_reward_form_reports_the_last_score():
     assert st.returns.mean() > -200
 
 
+def _agreement(policy, teacher, flights: int = 300) -> float:
+    """Share of steps on which ``policy`` takes ``teacher``'s move, on the teacher's flights."""
+    dyn = SamplingDynamics(SURVEY, None)
+    rng = np.random.default_rng(5)
+    f = dyn.reset(flights, rng)
+    same = []
+    for _ in range(dyn.horizon - 1):
+        o, m = dyn.observation(f), dyn.action_mask(f)
+        a = teacher.act(o, m, rng)
+        same.append(np.mean(policy.act(o, m, rng) == a))
+        dyn.step(f, a, rng)
+    return float(np.mean(same))
+
+
+def test_ppo_imitates_its_teacher_first():
+    from fluxpilot.agents import get_policy
+
+    cfg = ppo.PPOConfig(reward="crps-flux", reward_form="final", encoder="survey-info",
+                        hidden=(32,), episodes=1024, flights=256, epochs=4, minibatches=4,
+                        teacher="infotaxis", teacher_episodes=1024)
+    cloned = ppo.ppo_policy(SURVEY, cfg, ppo.train(SURVEY, cfg).arrays)
+    untrained = ppo.ppo_policy(SURVEY, cfg, ppo.new_training(SURVEY, cfg).arrays)
+    teacher = get_policy("infotaxis", SURVEY, None)
+    # 1,024 cloned flights: about 2 moves in 3 are infotaxis's (an untrained actor: ~1 in 4)
+    assert _agreement(cloned, teacher) > 0.55
+    assert _agreement(untrained, teacher) < 0.4
+
+
+def test_a_teacher_must_fly_moves_and_come_with_episodes():
+    with pytest.raises(ValueError, match="go together"):
+        ppo.PPOConfig(teacher="infotaxis")
+    with pytest.raises(ValueError, match="registered policy"):
+        ppo.PPOConfig(teacher="infotax", teacher_episodes=10)
+    with pytest.raises(ValueError, match="from 0 to `episodes`"):
+        ppo.PPOConfig(episodes=100, teacher="infotaxis", teacher_episodes=200)
+    cfg = ppo.PPOConfig(episodes=256, flights=256, teacher="grid", teacher_episodes=256)
+    with pytest.raises(FluxpilotError, match="does not start where the flight starts"):
+        ppo.train(SMALL, cfg)
+
+
 # -- DQN ----------------------------------------------------------------------------------------
 
 def test_dqn_learns_to_fly_to_the_plume():

@@ -18,11 +18,10 @@ from fluxpilot.experiments.survey_study import (START_ORDER, StudySettings,  # n
 
 
 def _tiny(seed: int = 0) -> StudySettings:
-    return StudySettings(ppo=replace(_ppo(), episodes=512, flights=256, hidden=(16,)),
+    return StudySettings(ppo=replace(_ppo(512, 256), flights=256, hidden=(16,)),
                          dqn=replace(_dqn(), episodes=512, flights=256, learning_starts=256,
                                      hidden=(16,)),
-                         generalisation=replace(_ppo(), episodes=256, flights=256,
-                                                hidden=(16,)),
+                         generalisation=replace(_ppo(256, 256), flights=256, hidden=(16,)),
                          planners=("infotaxis", "grid"), flights=24, curve_flights=8,
                          generalisation_flights=12, examples=1, seed=seed)
 

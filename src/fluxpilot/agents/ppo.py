@@ -22,6 +22,14 @@ reward per flight instead of 15 (the flux marginal's CRPS of a survey is the exp
 Rewards are multiplied by ``reward_scale`` for learning (default: one over the standard
 deviation of the first batch's returns); the returns reported are the unscaled sums.
 
+A teacher. With ``teacher = "infotaxis"`` and ``teacher_episodes = N`` the first N episodes
+are flown by that policy instead of the actor: the actor learns its moves by cross-entropy
+(behaviour cloning on the teacher's own flights), the critic the returns they earned; then
+PPO goes on from the cloned actor. This starts the search at a planner's level instead of a
+random walk's, which the survey world's sparse final reward otherwise takes most of the
+budget to leave. The teacher must fly one-cell moves from the flight's start (not the
+``grid`` survey's transits).
+
 Randomness. One numpy generator (``default_rng(seed)``) drives everything: the dynamics,
 the actions (Gumbel-max sampling from the logits), the minibatch order, and the seed of the
 torch generator that initialises the weights. With the same seed and thread count a training
@@ -106,6 +114,12 @@ class PPOConfig:
     starts: Literal["edges", "named"] = "edges"
     """Training starts: uniform over the grid's edge cells (the paper's), or over the
     scenario's named starts (where the flights will be launched)."""
+    teacher: str | None = None
+    """A registered policy (e.g. ``infotaxis``) whose moves the actor imitates first; None:
+    none (module notes)."""
+    teacher_episodes: int = 0
+    """Episodes flown by the teacher at the start of the training, its moves learnt by the
+    actor (cross-entropy) and its returns by the critic; PPO from then on."""
     seed: int = 0
     """Seed of the run's one generator."""
     threads: int = 1
@@ -132,6 +146,19 @@ class PPOConfig:
             raise ValueError(f"`starts` must be 'edges' or 'named', got {self.starts!r}")
         if self.flights < self.minibatches:
             raise ValueError("`minibatches` must not exceed `flights`")
+        t = self.teacher_episodes
+        if isinstance(t, bool) or not isinstance(t, int) or not 0 <= t <= self.episodes:
+            raise ValueError(f"`teacher_episodes` must be an integer from 0 to `episodes`, "
+                             f"got {t!r}")
+        if (self.teacher is None) != (t == 0):
+            raise ValueError("`teacher` and `teacher_episodes` go together: name a policy and "
+                             "give it episodes, or neither")
+        if self.teacher is not None:
+            from fluxpilot.agents import POLICIES
+
+            if self.teacher not in POLICIES:
+                raise ValueError(f"`teacher` must be a registered policy ({', '.join(POLICIES)}), "
+                                 f"got {self.teacher!r}")
 
     def resolved(self, scenario: Scenario) -> "PPOConfig":
         """The configuration with the scenario's default encoder filled in."""
@@ -274,6 +301,11 @@ def train(scenario: Scenario, config: PPOConfig, state: NeuralTrainingState | No
     enc, actor, critic = build_networks(scenario, config, torch.Generator().manual_seed(0))
     load_module_arrays(actor, state.arrays, "actor.", where="ppo state")
     load_module_arrays(critic, state.arrays, "critic.", where="ppo state")
+    teacher = None
+    if config.teacher is not None and state.episodes_done < config.teacher_episodes:
+        from fluxpilot.agents import get_policy
+
+        teacher = get_policy(config.teacher, scenario, dyn.footprint)
     params = list(actor.parameters()) + list(critic.parameters())
     opt = torch.optim.Adam(params, lr=config.learning_rate, eps=1e-5)
     load_optimizer_arrays(opt, state.arrays, where="ppo state")
@@ -300,8 +332,16 @@ def train(scenario: Scenario, config: PPOConfig, state: NeuralTrainingState | No
             if config.anneal_lr:
                 for g in opt.param_groups:
                     g["lr"] = config.learning_rate * (1.0 - done / config.episodes)
-            # -- rollout: fly n new flights start to end with the current policy
+            imitate = teacher is not None and done < config.teacher_episodes
+            if imitate:                       # the teacher's batches end at teacher_episodes
+                n = min(n, config.teacher_episodes - done)
+            # -- rollout: fly n new flights start to end with the current policy (or teacher)
             flights = dyn.reset(n, rng, start=draw_starts(scenario, config.starts, n, rng))
+            if imitate:
+                here = np.stack([flights.x, flights.y], axis=1)
+                if not np.array_equal(teacher.reset(here), here):
+                    raise FluxpilotError(f"teacher {config.teacher!r} does not start where the "
+                                         "flight starts; name one that flies one-cell moves")
             obs = np.empty((T, n, enc.size), dtype=np.float32)
             masks = np.empty((T, n, 5), dtype=bool)
             actions = np.empty((T, n), dtype=np.int64)
@@ -309,9 +349,19 @@ def train(scenario: Scenario, config: PPOConfig, state: NeuralTrainingState | No
             rewards = np.empty((T, n), dtype=np.float64)
             skip = np.zeros(n, dtype=bool)      # flights with a non-finite belief or reward
             for t in range(T):
-                obs[t], bad = enc.encode(dyn.observation(flights))
+                o = dyn.observation(flights)
+                obs[t], bad = enc.encode(o)
                 skip |= bad
                 masks[t] = dyn.action_mask(flights)
+                if imitate:
+                    actions[t] = teacher.act(o, masks[t], rng)
+                    if (actions[t] >= 5).any():
+                        raise FluxpilotError(f"teacher {config.teacher!r} took a transit, not a "
+                                             "one-cell move; name one that flies moves")
+                    logps[t] = 0.0
+                    r = (dyn_last if t == T - 1 else dyn).step(flights, actions[t], rng)
+                    rewards[t] = 0.0 if r is None else r
+                    continue
                 with torch.no_grad():
                     logits = masked(actor(torch.from_numpy(obs[t])), torch.from_numpy(masks[t]))
                     logp_all = torch.log_softmax(logits, dim=1).numpy()
@@ -358,13 +408,17 @@ def train(scenario: Scenario, config: PPOConfig, state: NeuralTrainingState | No
                     logp_all = torch.log_softmax(logits, dim=1)
                     new_logp = logp_all.gather(1, b_act[mb, None])[:, 0]
                     entropy = -(logp_all.exp() * logp_all).sum(dim=1).mean()
-                    ratio = (new_logp - b_logp[mb]).exp()
-                    a = b_adv[mb]
-                    a = (a - a.mean()) / (a.std() + 1e-8)
-                    pg_loss = torch.max(-a * ratio, -a * ratio.clamp(1 - config.clip_coef,
-                                                                     1 + config.clip_coef)).mean()
                     v_loss = 0.5 * ((critic(b_obs[mb])[:, 0] - b_ret[mb]) ** 2).mean()
-                    loss = pg_loss - config.ent_coef * entropy + config.vf_coef * v_loss
+                    if imitate:                   # behaviour cloning: the teacher's moves
+                        ratio = torch.ones_like(new_logp)
+                        loss = -new_logp.mean() + config.vf_coef * v_loss
+                    else:
+                        ratio = (new_logp - b_logp[mb]).exp()
+                        a = b_adv[mb]
+                        a = (a - a.mean()) / (a.std() + 1e-8)
+                        pg_loss = torch.max(-a * ratio, -a * ratio.clamp(
+                            1 - config.clip_coef, 1 + config.clip_coef)).mean()
+                        loss = pg_loss - config.ent_coef * entropy + config.vf_coef * v_loss
                     opt.zero_grad()
                     loss.backward()
                     if not torch.isfinite(torch.nn.utils.clip_grad_norm_(params,

@@ -21,7 +21,8 @@ __all__ = ["NEURAL_FLAGS", "add_train_flags", "cmd_reproduce_survey", "cmd_train
 
 NEURAL_FLAGS = {"encoder": "encoder", "network": "network", "hidden": "hidden",
                 "flights": "flights", "learning_rate": "learning_rate", "threads": "threads",
-                "reward_form": "reward_form"}
+                "reward_form": "reward_form", "teacher": "teacher",
+                "teacher_episodes": "teacher_episodes"}
 """Flags of ``train`` that only the neural agents take, by their configuration field."""
 
 
@@ -44,10 +45,10 @@ def add_train_flags(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("neural agents (--agent ppo or dqn)")
     g.add_argument("--encoder", default=None,
                    help="observation encoder: paper, paper-scaled, survey, survey-centred, "
-                   "survey-plume, or parts joined with '+' (cell, cell-scaled, time, "
-                   "time-scaled, weather, flux, map, map-centred, concentration, "
-                   "concentration-centred); default paper in the paper's world, survey in a "
-                   "survey")
+                   "survey-plume, survey-info, or parts joined with '+' (cell, cell-scaled, "
+                   "time, time-scaled, weather, flux, map, map-centred, concentration, "
+                   "concentration-centred, concentration-local, infogain); default paper in "
+                   "the paper's world, survey in a survey")
     g.add_argument("--network", choices=("mlp", "cnn"), default=None,
                    help="network body (default mlp)")
     g.add_argument("--hidden", type=_hidden, default=None, metavar="W,W",
@@ -59,6 +60,11 @@ def add_train_flags(p: argparse.ArgumentParser) -> None:
                    help="Adam step size (default 0.003 for ppo, 0.001 for dqn)")
     g.add_argument("--threads", type=_positive_int, default=None,
                    help="torch CPU threads (default 1: fastest for these small networks)")
+    g.add_argument("--teacher", default=None, metavar="POLICY",
+                   help="ppo: a registered policy (e.g. infotaxis) whose moves the actor "
+                   "imitates in the first --teacher-episodes, before PPO goes on")
+    g.add_argument("--teacher-episodes", type=_positive_int, default=None, metavar="N",
+                   help="ppo: episodes flown by the --teacher")
     g.add_argument("--reward-form", choices=("sum", "final"), default=None,
                    help="sum: every observation's reward counts (the paper, default); final: "
                    "only the last belief's score, given as step differences")
@@ -96,6 +102,8 @@ def cmd_train_neural(args) -> int:
             raise FluxpilotError(f"--{flag.replace('_', '-')} is a qlearning flag; --agent "
                                  f"{agent} takes --flights and --learning-rate instead")
     check_train_args(args, f"runs/{agent}-{{reward}}-seed{{seed}}")
+    if agent != "ppo" and (args.teacher is not None or args.teacher_episodes is not None):
+        raise FluxpilotError("--teacher and --teacher-episodes are flags of --agent ppo")
     module = agent_module(agent)                        # imports torch, or says how to install it
     cls = module.PPOConfig if agent == "ppo" else module.DQNConfig
     given = _given(args)

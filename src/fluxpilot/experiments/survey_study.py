@@ -74,9 +74,14 @@ def wind_range(scenario: Scenario, lo: float, hi: float) -> Scenario:
                                             wind_direction_deg={"uniform": [lo, hi]}))
 
 
-def _ppo() -> PPOConfig:
-    return PPOConfig(reward="crps-flux", reward_form="final", encoder="survey-plume",
-                     hidden=(128, 128), episodes=300_000)
+def _ppo(episodes: int = 250_000, teacher_episodes: int = 40_960) -> PPOConfig:
+    # infotaxis's flights first (behaviour cloning), then PPO on the final flux CRPS; the
+    # encoder carries each move's expected information (infotaxis's criterion), so the actor
+    # can represent its teacher and learn where to depart from it. Without the teacher,
+    # 300,000 episodes of PPO on survey-plume stayed 4-61% above infotaxis's CRPS.
+    return PPOConfig(reward="crps-flux", reward_form="final", encoder="survey-info",
+                     hidden=(128, 128), episodes=episodes, epochs=4, minibatches=4,
+                     teacher="infotaxis", teacher_episodes=teacher_episodes)
 
 
 def _dqn() -> DQNConfig:
@@ -92,8 +97,7 @@ class StudySettings:
     """The PPO training on the whole scenario."""
     dqn: DQNConfig | None = field(default_factory=_dqn)
     """The DQN training on the whole scenario (None: no DQN)."""
-    generalisation: PPOConfig | None = field(
-        default_factory=lambda: replace(_ppo(), episodes=200_000))
+    generalisation: PPOConfig | None = field(default_factory=lambda: _ppo(150_000))
     """The PPO training on ``train_range`` only (None: no generalisation study)."""
     train_range: tuple[float, float] = (280.0, 320.0)
     """Wind directions (degrees from) of the generalisation training."""
@@ -123,9 +127,9 @@ class StudySettings:
     @classmethod
     def quick(cls, seed: int = 0) -> "StudySettings":
         """A first look in a few minutes: small trainings, 300 flights per row."""
-        return cls(ppo=replace(_ppo(), episodes=16_384, flights=2048),
+        return cls(ppo=replace(_ppo(16_384, 4096), flights=2048),
                    dqn=replace(_dqn(), episodes=8192, learning_starts=2048),
-                   generalisation=replace(_ppo(), episodes=8192, flights=2048),
+                   generalisation=replace(_ppo(8192, 2048), flights=2048),
                    flights=300, curve_flights=100, generalisation_flights=200, seed=seed)
 
     @property
