@@ -275,7 +275,15 @@ def _study(out: Path, settings: StudySettings, force: bool, scenario: Scenario,
 
     fig_files = {"learning_curves": "learning_curves.png"}
     curves = {_label(n): run.learning_curve() for n, run in runs.items()}
-    figures.save_figure(figures.learning_curves_figure(curves, window=4096),
+    rewards = {(run.info.get("reward"), (run.info.get("config") or {}).get("reward_form"))
+               for run in runs.values()}
+    # one reward for every training: its own units, not range-normalised
+    ylabel = None
+    if rewards == {("crps-flux", "final")}:
+        ylabel = "return: -(final flux CRPS) [mg m$^{-2}$ s$^{-1}$]"
+    elif len(rewards) == 1:
+        ylabel = f"return ({next(iter(rewards))[0]})"
+    figures.save_figure(figures.learning_curves_figure(curves, window=4096, ylabel=ylabel),
                         out / "learning_curves.png", force=True)
     main_rows = [r for r in rows if r["range"] == "all"]
     for sname in START_ORDER:

@@ -186,26 +186,40 @@ def moving_average(x, window: int) -> np.ndarray:
     return (c[i] - c[lo]) / (i - lo)
 
 
-def learning_curves_figure(curves: dict, *, window: int = 1000, points: int = 3000) -> Figure:
-    """Range-normalised learning curves: moving average of the sum of rewards per episode.
+def learning_curves_figure(curves: dict, *, window: int = 1000, points: int = 3000,
+                           ylabel: str | None = None, references: dict | None = None) -> Figure:
+    """Learning curves: the moving average of the sum of rewards per episode.
 
-    ``curves`` maps a label to the returns of every episode. Each smoothed curve is scaled to
-    [0, 1] by its own minimum and maximum, so rewards of different units share one axis.
+    ``curves`` maps a label to the returns of every episode. Without ``ylabel`` each smoothed
+    curve is scaled to [0, 1] by its own minimum and maximum, so rewards of different units
+    share one axis; with it (curves of one reward) they are drawn as they are, in the units
+    the label names, beside horizontal ``references`` (label -> value, e.g. a planner's mean
+    return on the same kind of flights).
     """
     fig = Figure(figsize=(7.0, 4.2), layout="constrained")
     ax = fig.add_subplot()
     for i, (label, returns) in enumerate(curves.items()):
         r = np.asarray(returns, dtype=float)
         m = moving_average(r, window)
-        lo, hi = m.min(), m.max()
-        norm = (m - lo) / (hi - lo) if hi > lo else np.zeros_like(m)
+        # the first window - 1 averages are over fewer episodes (noisier): left out where the
+        # curve is long enough to show without them
+        first = window - 1 if r.size > 4 * window else 0
+        if ylabel is None:
+            lo, hi = m[first:].min(), m[first:].max()
+            m = (m - lo) / (hi - lo) if hi > lo else np.zeros_like(m)
         step = max(1, r.size // points)
         ep = np.arange(1, r.size + 1)
-        ax.plot(ep[::step], norm[::step], color=PATH_COLOURS[i % len(PATH_COLOURS)], lw=1.4,
+        ax.plot(ep[first::step], m[first::step], color=PATH_COLOURS[i % len(PATH_COLOURS)], lw=1.4,
                 ls=LINE_STYLES[i % len(LINE_STYLES)], label=label)
+    for j, (label, value) in enumerate((references or {}).items()):
+        ax.axhline(value, color="0.35", lw=1.0, ls=LINE_STYLES[(j + 1) % len(LINE_STYLES)],
+                   label=label)
     ax.set_xlabel("episode")
-    ax.set_ylabel(f"range-normalised sum of rewards\n({window}-episode moving average)")
-    ax.set_ylim(-0.05, 1.05)
+    if ylabel is None:
+        ax.set_ylabel(f"range-normalised sum of rewards\n({window}-episode moving average)")
+        ax.set_ylim(-0.05, 1.05)
+    else:
+        ax.set_ylabel(f"{ylabel}\n({window}-episode moving average)")
     ax.grid(alpha=0.3)
     ax.legend(loc="lower right")
     return fig
