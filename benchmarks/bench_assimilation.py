@@ -25,9 +25,16 @@ from fluxpilot.model.footprint import build_footprint
 
 
 def _numpy_version(u, c, k, rng, iterations, alpha, R):
-    z = rng.standard_normal((iterations,) + u.shape)
-    return A.esmda_update_reference(u, c, k, background_ppm=400.0, obs_var=R, alpha=alpha,
-                                    normals=z)
+    # (flights, steps, members): each flight's own stream; a restricted update takes more
+    # steps than planned, which the kernel draws on demand and this version redraws for
+    steps = iterations
+    while True:
+        z = rng.standard_normal((u.shape[0], steps, u.shape[1]))
+        try:
+            return A.esmda_update_reference(u, c, k, background_ppm=400.0, obs_var=R,
+                                            alpha=alpha, normals=z)
+        except ValueError:
+            steps *= 2
 
 
 def main() -> None:
