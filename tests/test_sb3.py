@@ -47,12 +47,13 @@ def test_the_adapter_is_reproducible_by_seed():
 def test_sb3_ppo_trains_on_the_native_vector_env():
     from stable_baselines3 import PPO
     from stable_baselines3.common.evaluation import evaluate_policy
+    from stable_baselines3.common.vec_env import VecMonitor
 
     env = SB3VecEnv(num_envs=32, reward="crps", seed=0)
     model = PPO("MlpPolicy", env, n_steps=15, batch_size=480, n_epochs=2, learning_rate=3e-3,
                 seed=0, device="cpu").learn(32 * 15 * 4)
     assert model.num_timesteps == 32 * 15 * 4
-    mean, _ = evaluate_policy(model, env, n_eval_episodes=32)
+    mean, _ = evaluate_policy(model, VecMonitor(env), n_eval_episodes=32)
     assert np.isfinite(mean) and mean < 0          # -CRPS summed over 15 observations
 
 
