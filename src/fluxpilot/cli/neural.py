@@ -67,7 +67,7 @@ def add_train_flags(p: argparse.ArgumentParser) -> None:
                    help="ppo: episodes flown by the --teacher")
     g.add_argument("--reward-form", choices=("sum", "final"), default=None,
                    help="sum: every observation's reward counts (the paper, default); final: "
-                   "only the last belief's score, given as step differences")
+                   "0 after every move but the last, whose reward scores the last belief")
 
 
 def _given(args) -> dict:
@@ -170,7 +170,7 @@ def cmd_train_neural(args) -> int:
 
 def cmd_reproduce_survey(args) -> int:
     """``fluxpilot reproduce --study survey``: the survey study (:mod:`fluxpilot.experiments.survey_study`)."""
-    from fluxpilot.cli.main import check_train_args, print_json
+    from fluxpilot.cli.main import print_json
     from fluxpilot.experiments.progress import format_duration
     from fluxpilot.experiments.signals import StopRequest
     from fluxpilot.experiments.survey_study import StudySettings, StudyStopped, run_study
