@@ -506,6 +506,9 @@ BAD = {
     "bad design": ('name = "tiny"', 'name = "tiny"\ndesign = "random"',
                    ["sweep.design = 'random'", "grid, one-at-a-time"]),
     "bad TOML": ("seed = [0, 1]", "seed = [0, 1", ["invalid TOML"]),
+    "a reward the world's belief cannot give": (
+        'name = "tiny"', 'name = "tiny"\nbase = "survey"',
+        ["axes.reward = 'crps'", "exact (location, flux) posterior", "crps-flux"]),
 }
 
 

@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from fluxpilot.config.scenario import PAPER, Scenario
-from fluxpilot.env.rewards import Belief, get_reward, rewards_for
+from fluxpilot.env.rewards import Belief, Reward, get_reward, rewards_for
 from fluxpilot.errors import FluxpilotError
 from fluxpilot.inference import esmda
 from fluxpilot.model import grid as moves
@@ -40,7 +40,7 @@ from fluxpilot.model.footprint import Footprint, build_footprint
 from fluxpilot.model.weather import (WeatherDraw, draw_weather, drift_direction, footprints_at,
                                      scenario_kernels)
 
-__all__ = ["Flights", "Observation", "SamplingDynamics"]
+__all__ = ["Flights", "Observation", "SamplingDynamics", "check_reward"]
 
 
 @dataclass
@@ -184,6 +184,21 @@ class Observation:
         return int(self.x.shape[0])
 
 
+def check_reward(scenario: Scenario, name: str) -> Reward:
+    """The reward ``name`` if it scores the belief this scenario's dynamics keep (an ES-MDA
+    ensemble for a known source, the exact (location, flux) posterior for one at an unknown
+    cell); otherwise a :class:`FluxpilotError` naming the rewards that do."""
+    reward = get_reward(name)
+    exact = not scenario.source.known
+    needs = "posterior" if exact else "ensemble"
+    if reward.needs != needs:
+        belief = "the exact (location, flux) posterior" if exact else "an ES-MDA ensemble"
+        raise FluxpilotError(f"reward {reward.name!r} scores {reward.needs_text}; this "
+                             f"scenario's belief is {belief}: choose one of "
+                             + ", ".join(r.name for r in rewards_for(needs)))
+    return reward
+
+
 class SamplingDynamics:
     """Batched dynamics of drone flights over one scenario.
 
@@ -219,14 +234,7 @@ class SamplingDynamics:
                                  "(esmda_vector, the exact posterior over cell pairs)")
         self.candidates = np.array(scenario.candidate_cells, dtype=np.int64).reshape(-1, 2)
         self.exact_belief = not src.known        # the exact (location, flux) posterior
-        self.reward = None if reward is None else get_reward(reward)
-        if self.reward is not None:
-            needs = "posterior" if self.exact_belief else "ensemble"
-            if self.reward.needs != needs:
-                raise FluxpilotError(
-                    f"reward {self.reward.name!r} scores {self.reward.needs_text}; this "
-                    f"scenario's belief is {'the exact (location, flux) posterior' if self.exact_belief else 'an ES-MDA ensemble'}: "
-                    "choose one of " + ", ".join(r.name for r in rewards_for(needs)))
+        self.reward = None if reward is None else check_reward(scenario, reward)
         if self.paper_world:
             self.footprint = build_footprint(scenario) if footprint is None else footprint
             if self.footprint.shape != (self.nx, self.ny):

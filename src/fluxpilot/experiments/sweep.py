@@ -92,7 +92,7 @@ from fluxpilot.agents import POLICIES, get_policy
 from fluxpilot.agents.qlearning import QLearningConfig, TrainingInterrupted
 from fluxpilot.config.scenario import BUILTIN, PAPER, SECTIONS, Scenario, resolve_start
 from fluxpilot.config.toml import load_scenario, scenario_from_mapping, scenario_to_toml
-from fluxpilot.env.dynamics import SamplingDynamics
+from fluxpilot.env.dynamics import SamplingDynamics, check_reward
 from fluxpilot.env.rewards import REWARDS
 from fluxpilot.errors import FluxpilotError, InputFileError, ScenarioError, quote
 from fluxpilot.experiments.engines import (Completed, DaskEngine, LocalEngine, WorkerDied,
@@ -665,7 +665,13 @@ def sweep_from_mapping(data: Mapping[str, Any], *, file: str | None = None,
         # one-at-a-time: an axis value equal to the base's gives the base point again
         scenarios.setdefault(canonical(content), (s, content))
     cells: list[Cell] = []
+    trained = list(rewards) if any(a in AGENTS for a in agents) else []
     for s, content in scenarios.values():
+        for r in trained:              # the reward must score the belief of the cell's world
+            try:
+                check_reward(s, r)
+            except FluxpilotError as exc:
+                raise ScenarioError("axes.reward", r, str(exc)) from None
         resolved_starts = []
         for st in starts:
             try:
