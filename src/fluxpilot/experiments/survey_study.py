@@ -283,7 +283,9 @@ def _study(out: Path, settings: StudySettings, force: bool, scenario: Scenario,
         ylabel = "return: -(final flux CRPS) [mg m$^{-2}$ s$^{-1}$]"
     elif len(rewards) == 1:
         ylabel = f"return ({next(iter(rewards))[0]})"
-    figures.save_figure(figures.learning_curves_figure(curves, window=4096, ylabel=ylabel),
+    # one iteration's flights (4,096) per point, fewer for short (quick) trainings
+    window = int(min(4096, max(64, min(len(c) for c in curves.values()) // 8)))
+    figures.save_figure(figures.learning_curves_figure(curves, window=window, ylabel=ylabel),
                         out / "learning_curves.png", force=True)
     main_rows = [r for r in rows if r["range"] == "all"]
     for sname in START_ORDER:
