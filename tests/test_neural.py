@@ -119,8 +119,11 @@ def test_ppo_same_seed_same_weights_and_numbers():
         "actor.0.net.0.weight"])
 
 
-def test_ppo_stopped_and_resumed_is_bit_identical():
-    cfg = ppo.PPOConfig(episodes=3 * 512, flights=512, seed=1)
+@pytest.mark.parametrize("teacher", [None, "tomax"])
+def test_ppo_stopped_and_resumed_is_bit_identical(teacher):
+    # with a teacher the stop falls inside its 1,024 episodes; the resumed run goes on to PPO
+    cfg = ppo.PPOConfig(episodes=3 * 512, flights=512, seed=1, teacher=teacher,
+                        teacher_episodes=0 if teacher is None else 1024)
     straight = ppo.train(SMALL, cfg)
     calls = []
     with pytest.raises(ppo.TrainingInterrupted) as info:
