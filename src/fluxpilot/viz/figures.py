@@ -187,14 +187,13 @@ def moving_average(x, window: int) -> np.ndarray:
 
 
 def learning_curves_figure(curves: dict, *, window: int = 1000, points: int = 3000,
-                           ylabel: str | None = None, references: dict | None = None) -> Figure:
+                           ylabel: str | None = None) -> Figure:
     """Learning curves: the moving average of the sum of rewards per episode.
 
     ``curves`` maps a label to the returns of every episode. Without ``ylabel`` each smoothed
     curve is scaled to [0, 1] by its own minimum and maximum, so rewards of different units
     share one axis; with it (curves of one reward) they are drawn as they are, in the units
-    the label names, beside horizontal ``references`` (label -> value, e.g. a planner's mean
-    return on the same kind of flights).
+    the label names.
     """
     fig = Figure(figsize=(7.0, 4.2), layout="constrained")
     ax = fig.add_subplot()
@@ -211,9 +210,6 @@ def learning_curves_figure(curves: dict, *, window: int = 1000, points: int = 30
         ep = np.arange(1, r.size + 1)
         ax.plot(ep[first::step], m[first::step], color=PATH_COLOURS[i % len(PATH_COLOURS)], lw=1.4,
                 ls=LINE_STYLES[i % len(LINE_STYLES)], label=label)
-    for j, (label, value) in enumerate((references or {}).items()):
-        ax.axhline(value, color="0.35", lw=1.0, ls=LINE_STYLES[(j + 1) % len(LINE_STYLES)],
-                   label=label)
     ax.set_xlabel("episode")
     if ylabel is None:
         ax.set_ylabel(f"range-normalised sum of rewards\n({window}-episode moving average)")
