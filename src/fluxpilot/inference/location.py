@@ -1132,15 +1132,22 @@ def add_observation(info, score, footprint, excess_ppm, obs_var) -> None:
     if k.shape != info.shape or score.shape != info.shape:
         raise ValueError(f"`footprint` {k.shape}, `info` {info.shape} and `score` "
                          f"{score.shape} must all be shaped (flights, candidates)")
-    F = info.shape[0]
+    w = _add_score(score, k, excess_ppm, obs_var)
+    w *= k
+    info += w
+
+
+def _add_score(score, k, excess_ppm, obs_var) -> np.ndarray:
+    """``score += k (c - b) / R`` in place (``k``, ``score``: (flights, C)); returns ``k / R``,
+    from which the caller forms its information term. Shared with the pair sums."""
+    F = score.shape[0]
     d = np.broadcast_to(np.asarray(excess_ppm, dtype=float), (F,))
     R = np.broadcast_to(np.asarray(obs_var, dtype=float), (F,))
     if np.any(~(R > 0)):
         raise ValueError("`obs_var` must be > 0")
     w = k / R[:, None]
     score += w * d[:, None]
-    w *= k
-    info += w
+    return w
 
 
 def changed_cells(info, score, footprint, excess_ppm, obs_var, *, prior_log_mean: float,

@@ -35,7 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit, prange
 
-from fluxpilot.inference.location import _check_prior, _cells_row, _rules, NODES
+from fluxpilot.inference.location import _add_score, _check_prior, _cells_row, _rules, NODES
 
 __all__ = ["PairPosterior", "add_observation_pairs", "pair_posterior", "pair_cells"]
 
@@ -226,12 +226,7 @@ def add_observation_pairs(info, score, footprint, excess_ppm, obs_var) -> None:
     if k.shape != (F, C) or info.shape != (F, C, C):
         raise ValueError(f"`footprint` {k.shape}, `score` {score.shape} and `info` {info.shape} "
                          "must be (flights, C), (flights, C) and (flights, C, C)")
-    d = np.broadcast_to(np.asarray(excess_ppm, dtype=float), (F,))
-    R = np.broadcast_to(np.asarray(obs_var, dtype=float), (F,))
-    if np.any(~(R > 0)):
-        raise ValueError("`obs_var` must be > 0")
-    w = k / R[:, None]
-    score += w * d[:, None]
+    w = _add_score(score, k, excess_ppm, obs_var)
     info += w[:, :, None] * k[:, None, :]
 
 
