@@ -86,18 +86,8 @@ def stop_on_signals(request: StopRequest | None = None,
     def handler(signum, frame):
         request.set(signum)
 
-    previous = {}
-    try:
-        for s in signals:
-            old = signal.getsignal(s)
-            if old is signal.SIG_IGN:
-                continue
-            previous[s] = signal.SIG_DFL if old is None else old
-            signal.signal(s, handler)
+    with _handlers(handler, {s: lambda old: old is not signal.SIG_IGN for s in signals}):
         yield request
-    finally:
-        for s, old in previous.items():
-            signal.signal(s, old)
 
 
 class Terminated(KeyboardInterrupt):
@@ -123,15 +113,24 @@ def interrupts_recorded(request: StopRequest | None = None) -> Iterator[StopRequ
         request.set(signum)
         raise Terminated() if signum == signal.SIGTERM else KeyboardInterrupt()
 
-    defaults = {signal.SIGINT: signal.default_int_handler, signal.SIGTERM: signal.SIG_DFL}
+    with _handlers(handler, {signal.SIGINT: lambda old: old is signal.default_int_handler,
+                             signal.SIGTERM: lambda old: old is signal.SIG_DFL}):
+        yield request
+
+
+@contextlib.contextmanager
+def _handlers(handler, replace: dict) -> Iterator[None]:
+    """Install ``handler`` for each signal whose current handler ``replace[signal]`` accepts,
+    and put the previous ones back at the end (a handler installed from C, which Python
+    sees as None, comes back as the default)."""
     previous = {}
     try:
-        for s, default in defaults.items():
+        for s, accept in replace.items():
             old = signal.getsignal(s)
-            if old is default:
-                previous[s] = old
+            if accept(old):
+                previous[s] = signal.SIG_DFL if old is None else old
                 signal.signal(s, handler)
-        yield request
+        yield
     finally:
         for s, old in previous.items():
             signal.signal(s, old)
