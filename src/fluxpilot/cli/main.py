@@ -450,12 +450,33 @@ def cmd_evaluate(args) -> int:
     return 0
 
 
+def report_stopped(stop, what: str, out) -> int:
+    """A study stopped before its report: say so and how to continue; the exit status."""
+    print(f"fluxpilot reproduce: {'stopped by ' + stop.name if stop else 'interrupted'} "
+          f"{what}; no report was written. Run the same command again to continue: the "
+          f"finished trainings in {out}/runs are kept", file=sys.stderr)
+    return stop.exit_status or 130
+
+
+def report_written(args, data: dict, out, what: str) -> bool:
+    """With --json print a study's results and return True; else say where its report went
+    and how long it took (the caller prints its summary)."""
+    from fluxpilot.experiments.progress import format_duration
+
+    if args.json:
+        print_json({"report": str(out / "report.md"), "timings_s": data["timings_s"],
+                    "settings": data["settings"], "rows": data["rows"]})
+        return True
+    total = data["timings_s"]["total"]
+    print(f"{what} written to {out}/report.md in {format_duration(total)} ({total:.0f} s)")
+    return False
+
+
 @command("reproduce")
 def cmd_reproduce(args) -> int:
     from pathlib import Path
 
     from fluxpilot.agents.qlearning import QLearningConfig, TrainingInterrupted
-    from fluxpilot.experiments.progress import format_duration
     from fluxpilot.experiments.signals import StopRequest
     from fluxpilot.experiments.vanhove2023 import (ReproduceSettings, ReproductionStopped,
                                                    reproduce)
@@ -476,16 +497,9 @@ def cmd_reproduce(args) -> int:
     except (TrainingInterrupted, ReproductionStopped) as exc:
         what = (f"during training after {exc.state.episodes_done:,} episodes (checkpoint saved)"
                 if isinstance(exc, TrainingInterrupted) else f"during {exc.stage}")
-        print(f"fluxpilot reproduce: {'stopped by ' + stop.name if stop else 'interrupted'} "
-              f"{what}; no report was written. Run the same command again to continue: the "
-              f"finished trainings in {out}/runs are kept", file=sys.stderr)
-        return stop.exit_status or 130
-    if args.json:
-        print_json({"report": str(out / "report.md"), "timings_s": data["timings_s"],
-                    "settings": data["settings"], "rows": data["rows"]})
+        return report_stopped(stop, what, out)
+    if report_written(args, data, out, "reproduction"):
         return 0
-    print(f"reproduction written to {out}/report.md in {format_duration(data['timings_s']['total'])}"
-          f" ({data['timings_s']['total']:.0f} s)")
     print(f"{'policy':>11} " + " ".join(f"{s:>16}" for s in ("upwind", "downwind", "crosswind")))
     rows = {(r["policy"], r["start"]): r for r in data["rows"]}
     for p in ("rl-crps", "rl-kl", "rl-entropy", "grid", "tomax", "optimal", "random"):

@@ -170,8 +170,7 @@ def cmd_train_neural(args) -> int:
 
 def cmd_reproduce_survey(args) -> int:
     """``fluxpilot reproduce --study survey``: the survey study (:mod:`fluxpilot.experiments.survey_study`)."""
-    from fluxpilot.cli.main import print_json
-    from fluxpilot.experiments.progress import format_duration
+    from fluxpilot.cli.main import report_stopped, report_written
     from fluxpilot.experiments.signals import StopRequest
     from fluxpilot.experiments.survey_study import StudySettings, StudyStopped, run_study
 
@@ -184,16 +183,9 @@ def cmd_reproduce_survey(args) -> int:
         data = run_study(out, settings=settings, force=args.force,
                          show_progress=not args.quiet, stop=stop)
     except StudyStopped as exc:
-        print(f"fluxpilot reproduce: {'stopped by ' + stop.name if stop else 'interrupted'} "
-              f"during {exc.stage}; no report was written. Run the same command again to "
-              f"continue: the finished trainings in {out}/runs are kept", file=sys.stderr)
-        return stop.exit_status or 130
-    if args.json:
-        print_json({"report": str(out / "report.md"), "timings_s": data["timings_s"],
-                    "settings": data["settings"], "rows": data["rows"]})
+        return report_stopped(stop, f"during {exc.stage}", out)
+    if report_written(args, data, out, "survey study"):
         return 0
-    print(f"survey study written to {out}/report.md in "
-          f"{format_duration(data['timings_s']['total'])} ({data['timings_s']['total']:.0f} s)")
     for line in data["summary"]:
         print(line)
     return 0
