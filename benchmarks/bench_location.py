@@ -150,11 +150,13 @@ def _brute(I, S):
     q = 1.0 / S0**2
     for n, (i, s) in enumerate(zip(I, S)):
         lo, hi = MU0 - 15 * S0, MU0 + 15 * S0
-        if i > 0 and s > 0:
+        # beyond 15 prior sd, g <= s^2 / 2i - 112.5 (s e^u - i e^2u / 2 <= s^2 / 2i): the data's
+        # mode far out carries mass only where s^2 / 2i is large
+        if i > 0 and s > 0 and s * s / (2 * i) > 50:
             lo, hi = min(lo, math.log(s / i) - 5), max(hi, math.log(s / i) + 5)
         if s < 0:
             lo = min(lo, MU0 - math.log1p(S0**2 * (-s * math.exp(MU0) + i * math.exp(2 * MU0))) - 5)
-        u = np.linspace(lo, hi, 40001)
+        u = np.linspace(lo, hi, max(40001, int(500 * (hi - lo) / S0)))  # >= 500 per prior sd
         x = np.exp(u)
         d1 = -q * (u - MU0) + x * (s - i * x)
         parts, modes = [u], []

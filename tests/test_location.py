@@ -214,6 +214,28 @@ def test_every_rule_is_exercised_and_accurate():
     assert two[10] == L.METHOD_SEGMENTS and np.isfinite(two[8])   # both modes integrated
 
 
+def test_series_holds_where_a_far_data_mode_is_negligible():
+    # a footprint in the plume's far tail: the data alone would put the flux ~1e30 times the
+    # prior's, where S^2 / 2I nats (0.5 .. 100) cannot outweigh the prior's tail; the series
+    # about the prior must take these and agree with adaptive quadrature over the prior
+    from scipy.integrate import quad
+
+    cases = [(2.4e-177, 5.1e-89), (1.8e-71, 2.1e-36), (3.0e-161, 8.7e-80), (4.7e-34, 1.6e-17)]
+    for i, s in cases:
+        row = L.cell_integrals(np.array([i]), np.array([s]), **PRIOR)[0]
+        assert row[10] == L.METHOD_SERIES, (i, s)
+        g = lambda u: math.exp(-0.5 * ((u - MU0) / S0) ** 2 + s * math.exp(u)  # noqa: E731
+                               - 0.5 * i * math.exp(2 * u))
+        span = (MU0 - 40 * S0, MU0 + 40 * S0)
+        z = quad(g, *span, epsabs=0, epsrel=1e-13, limit=500)[0]
+        ephi = quad(lambda u: math.exp(u) * g(u), *span, epsabs=0, epsrel=1e-13, limit=500)[0]
+        assert row[0] == pytest.approx(math.log(z), abs=1e-13)
+        assert row[3] == pytest.approx(ephi / z, rel=1e-13)
+    # where the data's mode does carry mass (S^2 / 2I = 800 nats), no series
+    row = L.cell_integrals(np.array([1e-6]), np.array([0.04]), **PRIOR)[0]
+    assert row[10] != L.METHOD_SERIES
+
+
 # --------------------------------------------------------------------------------------------
 # Properties and limits
 # --------------------------------------------------------------------------------------------

@@ -46,6 +46,35 @@ def test_running_sums_are_the_observations_footprints_and_the_truth_is_hidden():
     assert cells == [(4, 4)] * 64
 
 
+def test_the_posterior_is_updated_where_the_footprint_reaches_and_equals_a_recompute():
+    # the dynamics recompute only the candidates an observation's footprint touches; after
+    # moves, resets of some flights (assign) and a selection (select: 6 flights, as many as
+    # the posterior has per-cell quantities), every number is that of a full recompute
+    from fluxpilot.inference.location import location_posterior
+
+    rng = np.random.default_rng(5)
+    dyn = SamplingDynamics(SURVEY, reward="kl-joint")
+    st = dyn.reset(40, rng, start=(0, 9))
+    for t in range(6):
+        if t == 3:
+            fresh = np.zeros(40, bool)
+            fresh[::3] = True
+            st.assign(fresh, dyn.reset(int(fresh.sum()), rng, start=(5, 5)))
+        dyn.step(st, rng.integers(0, 5, 40), rng)
+    sub = st.select(np.arange(40) % 7 == 1)
+    dyn.step(sub, rng.integers(0, 5, sub.size), rng)
+    p = SURVEY.prior
+    for state in (st, sub):
+        full = location_posterior(state.info, state.score, prior_log_mean=p.log_mean,
+                                  prior_log_sd=p.log_sd)
+        for name in ("cells", "p", "kl", "entropy", "location_entropy", "marginal_mean_log",
+                     "marginal_sd_log", "log_marginal"):
+            np.testing.assert_array_equal(getattr(state.posterior, name), getattr(full, name),
+                                          err_msg=name)
+        assert state.posterior.mean_log.base is state.posterior.cells
+    assert sub.size == 6
+
+
 @pytest.mark.parametrize("name", ["grid", "tomax", "random", "infotaxis"])
 def test_survey_policies_act_on_available_moves(name):
     rng = np.random.default_rng(2)

@@ -25,7 +25,6 @@ Two worlds, one dynamics:
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -108,9 +107,8 @@ class Flights:
                 mine[mask] = theirs
             elif isinstance(mine, WeatherDraw):
                 mine.assign(mask, theirs)
-            elif mine is not None:          # the posterior: a dataclass of (flights, ...) arrays
-                for name in _per_flight(mine, self.size):
-                    getattr(mine, name)[mask] = getattr(theirs, name)
+            elif mine is not None:          # the posterior
+                mine.assign(mask, theirs)
 
     def select(self, mask: np.ndarray) -> "Flights":
         """A copy of the flights selected by ``mask``."""
@@ -119,21 +117,8 @@ class Flights:
                 return v[mask]
             if isinstance(v, WeatherDraw):
                 return v.select(mask)
-            if v is None:
-                return None
-            return dataclasses.replace(v, **{name: getattr(v, name)[mask]
-                                             for name in _per_flight(v, self.size)})
+            return None if v is None else v.select(mask)
         return Flights(**{k: take(getattr(self, k)) for k in self.__dataclass_fields__})
-
-
-_SHARED = frozenset({"settings", "log_prior"})   # a posterior's fields common to all flights
-
-
-def _per_flight(post, flights: int) -> list[str]:
-    """The fields of a posterior dataclass that hold one row per flight."""
-    return [f.name for f in dataclasses.fields(post) if f.name not in _SHARED
-            and isinstance(getattr(post, f.name), np.ndarray)
-            and getattr(post, f.name).ndim and getattr(post, f.name).shape[0] == flights]
 
 
 @dataclass(frozen=True)
@@ -415,8 +400,12 @@ class SamplingDynamics:
             from fluxpilot.inference.location import location_posterior
 
             p = self.scenario.prior
+            # only the candidates this observation's footprint reaches changed their sums:
+            # the others keep their results (the same numbers as recomputing them)
+            previous = state.posterior
             post = location_posterior(state.info, state.score, prior_log_mean=p.log_mean,
-                                      prior_log_sd=p.log_sd)
+                                      prior_log_sd=p.log_sd, previous=previous,
+                                      changed=None if previous is None else k_all > 0)
             state.posterior = post
             state.mean, state.sd = _marginal_moments(post)
             return

@@ -55,7 +55,12 @@ footprint yet) is the prior exactly, whatever ``S``.
 The node counts (:data:`NODES`, :data:`SEGMENT_NODES`) were chosen against brute-force
 quadrature (``benchmarks/bench_location.py --accuracy``): see :func:`location_posterior`.
 Where the data are negligible (a plume's far tail) a first-order series about the prior is
-exact to double precision and replaces the quadrature (:func:`_series`); where the flux is
+exact to double precision and replaces the quadrature (:func:`_series`: with
+``Y = S phi - I phi^2 / 2`` the remainder of ``e^Y = 1 + Y + (Y^2 / 2) e^xi`` is at most
+``e^{max Y}`` times the second-order terms, ``max Y = S^2 / 2I``, so a data mode far out in
+the prior's tail, e.g. a footprint of 1e-80 that alone would put the flux at 1e30, still takes
+the series: 20 % of the survey benchmark's candidates, against 9 % under the bound
+``max Y < 1e-9`` it replaced); where the flux is
 known to better than 1e-9 relatively (narrower than nodes can be placed in double precision),
 the Laplace limit is used.
 
@@ -266,7 +271,11 @@ def _series(I, S, mu0, s0, K):
     m1, m2, m3, m4 = K[3], K[4], K[5], K[6]
     a = abs(S) * m1
     b = I * m2
-    ok = a * a * K[7] < _SERIES and b * b * K[8] < _SERIES and (S <= 0.0 or S * S < 2e-9 * I)
+    # the remainder of e^Y = 1 + Y + (Y^2 / 2) e^xi is at most e^{max Y} times the second-order
+    # terms bounded here; max Y = S^2 / 2I for S > 0 (the data's own mode), 0 otherwise
+    ymax = 0.5 * S * S / I if S > 0.0 else 0.0
+    grow = math.exp(ymax) if ymax < 700.0 else math.inf
+    ok = a * a * K[7] * grow < _SERIES and b * b * K[8] * grow < _SERIES
     if not ok:
         return (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0)
     c1 = S * (m2 - m1 * m1) - 0.5 * I * (m3 - m1 * m2)      # Cov(phi, Y)
@@ -627,10 +636,11 @@ def _np_series(I, S, mu0, s0):
     m4 = math.exp(min(4.0 * mu0 + 8.0 * v, 709.0))
     a = np.abs(S) * m1
     b = I * m2
-    with np.errstate(over="ignore", invalid="ignore"):
-        ok = ((a * a * math.exp(min(5.0 * v, 709.0)) < _SERIES)
-              & (b * b * math.exp(min(12.0 * v, 709.0)) < _SERIES)
-              & ((S <= 0.0) | (S * S < 2e-9 * I)))
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        ymax = np.where(S > 0.0, 0.5 * S * S / I, 0.0)
+        grow = np.where(ymax < 700.0, np.exp(np.minimum(ymax, 700.0)), np.inf)
+        ok = ((a * a * math.exp(min(5.0 * v, 709.0)) * grow < _SERIES)
+              & (b * b * math.exp(min(12.0 * v, 709.0)) * grow < _SERIES))
     c1 = S * (m2 - m1 * m1) - 0.5 * I * (m3 - m1 * m2)
     c2 = S * (m3 - m1 * m2) - 0.5 * I * (m4 - m2 * m2)
     k2 = S * S * (m2 - m1 * m1) - S * I * (m3 - m1 * m2) + 0.25 * I * I * (m4 - m2 * m2)
@@ -940,6 +950,30 @@ class LocationPosterior:
 
     def _cells(self) -> np.ndarray:
         return self.cells
+
+    def select(self, mask) -> "LocationPosterior":
+        """A copy holding the flights ``mask`` selects (boolean or indices over flights)."""
+        fl = np.stack([getattr(self, name)[mask] for name in _SUMMARIES], axis=1)
+        return _result(np.ascontiguousarray(self.cells[:, mask]), self.p[mask], fl,
+                       self.settings, self.log_prior)
+
+    def assign(self, mask, other: "LocationPosterior") -> None:
+        """Replace the flights ``mask`` selects with ``other``'s, in place (the per-cell
+        attributes are views of ``cells``, so they follow)."""
+        if other.settings != self.settings or not np.array_equal(other.log_prior,
+                                                                 self.log_prior):
+            raise ValueError(f"cannot assign a posterior computed with settings "
+                             f"{other.settings} to one with {self.settings} (or another "
+                             "location prior)")
+        self.cells[:, mask] = other.cells
+        self.p[mask] = other.p
+        for name in _SUMMARIES:
+            getattr(self, name)[mask] = getattr(other, name)
+
+
+# the per-flight summaries, in the order of the kernel's ``fl`` columns
+_SUMMARIES = ("kl", "entropy", "location_entropy", "marginal_mean_log", "marginal_sd_log",
+              "log_marginal")
 
 
 def _check_sums(info, score) -> tuple[np.ndarray, np.ndarray]:
