@@ -7,7 +7,7 @@ receptor paths, a true cell and flux drawn from the prior) x 100 candidate cells
 (the information gain ``KL_t - KL_{t-1}`` of the joint posterior from the prior), three ways in
 the same run: the compiled kernel recomputing every candidate, the compiled kernel recomputing
 only the candidates the observation's footprint touches (``previous=``, ``changed=k > 0``:
-the same numbers), the same with :func:`~fluxpilot.inference.location.changed_cells` at
+the same numbers; what the survey dynamics do every step), the same with :func:`~fluxpilot.inference.location.changed_cells` at
 ``rtol=1e-14`` (candidates the footprint only grazes keep their results), and the plain numpy
 reference. Peak memory is what ``tracemalloc`` sees beyond the inputs (numpy's
 allocations; the kernel's own scratch is a few kB per thread).

@@ -493,8 +493,11 @@ def _flight_summary(logpi, lev, mu, vu, kl, mu0, s0, p_out, fl):
             top = a
     tot = 0.0
     for c in range(C):
-        tot += math.exp(logpi[c] + lev[c] - top)
+        e = math.exp(logpi[c] + lev[c] - top)
+        p_out[c] = e
+        tot += e
     logz = top + math.log(tot)
+    inv = 1.0 / tot
     e_kl = 0.0
     e_pi = 0.0
     e_p0 = 0.0
@@ -502,7 +505,7 @@ def _flight_summary(logpi, lev, mu, vu, kl, mu0, s0, p_out, fl):
     hloc = 0.0
     for c in range(C):
         lp = logpi[c] + lev[c] - logz                       # ln p_c
-        pc = math.exp(lp)
+        pc = p_out[c] * inv                                 # = e^{lp}, one exp per cell
         p_out[c] = pc
         if pc > 0.0:
             e_kl += pc * (kl[c] + lp - logpi[c])            # KL = KL(cell) + E KL(flux | cell)
@@ -1102,7 +1105,8 @@ def _summaries_reference(cells, logpi, mu0, s0):
     top = a.max(axis=1, keepdims=True)
     logz = top[:, 0] + np.log(np.exp(a - top).sum(axis=1))
     lp = a - logz[:, None]
-    p = np.exp(lp)
+    e = np.exp(a - top)
+    p = e * (1.0 / e.sum(axis=1, keepdims=True))     # as the kernel: e^{a - top} / total
     pos = p > 0.0
     with np.errstate(invalid="ignore"):
         e_kl = np.where(pos, p * (kl + lp - logpi), 0.0).sum(axis=1)
