@@ -8,6 +8,7 @@ after observations 1, 4, 8 and 16 of one infotaxis flight; the metric curves by 
 ``--out``::
 
     python benchmarks/bench_survey.py [--flights 5000] [--seed 0] [--out survey-figures]
+                                      [--policies infotaxis,grid]
 """
 
 from __future__ import annotations
@@ -26,7 +27,8 @@ from fluxpilot.experiments.evaluation import METRICS, evaluate, step_scores
 from fluxpilot.viz.figures import save_figure
 from fluxpilot.viz.location import location_maps_figure, metric_curves_figure
 
-POLICIES = ("infotaxis", "infotaxis-global", "tomax", "grid", "random")
+POLICIES = ("infotaxis", "infotaxis-global", "tomax", "grid", "random", "infotaxis-hop")
+# (appended last: each policy keeps the random streams of its index)
 
 
 def one_flight_maps(policy, dyn, start, rng, steps=(1, 4, 8, 16)):
@@ -56,7 +58,14 @@ def main() -> None:
     ap.add_argument("--flights", type=int, default=5000)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="survey-figures")
+    ap.add_argument("--policies", default=",".join(POLICIES),
+                    help="comma-separated policies (default: all); each keeps its random "
+                    "streams whichever others run")
     args = ap.parse_args()
+    names = [n.strip() for n in args.policies.split(",") if n.strip()]
+    unknown = sorted(set(names) - set(POLICIES))
+    if unknown:
+        ap.error(f"unknown policies {unknown}; choose from {', '.join(POLICIES)}")
     s = SURVEY
     dyn = SamplingDynamics(s, reward=None)
     out = Path(args.out)
@@ -64,15 +73,15 @@ def main() -> None:
     rng = np.random.default_rng(args.seed)
     children = rng.spawn(len(POLICIES) * len(s.starts))
     rows, curves = [], {}
-    i = 0
     print(f"survey scenario, {args.flights} flights per (policy, start), true fluxes from the "
           "prior, seed {args.seed}".replace("{args.seed}", str(args.seed)))
-    head = (f"{'policy':>10} {'start':>9} {'flux CRPS':>16} {'P(true cell)':>15} "
+    head = (f"{'policy':>16} {'start':>9} {'flux CRPS':>16} {'P(true cell)':>15} "
             f"{'MAP right':>11} {'loc. error m':>14} {'cover 90%':>10} {'s':>6}")
     print(head)
-    for name in POLICIES:
+    for name in names:
         policy = get_policy(name, s, None)
         acc = {m: np.zeros(dyn.horizon) for m in METRICS}
+        i = POLICIES.index(name) * len(s.starts)
         for start_name, start in s.starts.items():
             t0 = time.perf_counter()
             r = evaluate(policy, dyn, start, flights=args.flights, flux="prior",
@@ -85,7 +94,7 @@ def main() -> None:
             acc["crps"] += r.crps_by_step / len(s.starts)
             for m in METRICS[1:]:
                 acc[m] += r.by_step[m] / len(s.starts)
-            print(f"{name:>10} {start_name:>9} {c['mean']:8.2f} +- {c['sem']:5.2f} "
+            print(f"{name:>16} {start_name:>9} {c['mean']:8.2f} +- {c['sem']:5.2f} "
                   f"{f['p_true_cell'][0]:7.3f} +- {f['p_true_cell'][1]:.3f} "
                   f"{f['map_correct'][0]:11.3f} {f['location_error_m'][0]:8.0f} +- "
                   f"{f['location_error_m'][1]:3.0f} {f['coverage_90'][0]:10.3f} {dt:6.1f}",
@@ -96,7 +105,7 @@ def main() -> None:
           f"0.900 +- {band:.3f}")
     for name, start_name, c, f in rows:
         ok = abs(f["coverage_90"][0] - 0.9) <= band
-        print(f"  {name:>10} {start_name:>9} {f['coverage_90'][0]:.3f} "
+        print(f"  {name:>16} {start_name:>9} {f['coverage_90'][0]:.3f} "
               f"{'inside' if ok else 'OUTSIDE'}")
     # the example: the first of 20 seeded infotaxis flights from downwind that ends with the
     # source's cell above 50 % (an illustration of a flight that finds it, not a typical one)

@@ -90,6 +90,52 @@ def test_survey_policies_act_on_available_moves(name):
     assert np.all(DYN.terminated(st))
 
 
+def test_infotaxis_hop_is_infotaxis_over_the_cells_within_its_reach():
+    from fluxpilot.agents.baselines import grid_survey_reach
+    from fluxpilot.agents.infotaxis import HopInfotaxis, expected_information_map, reach_offsets
+    from fluxpilot.model.grid import is_transit, transit_target
+
+    assert reach_offsets(1).tolist() == [[1, 0], [-1, 0], [0, 1], [0, -1], [0, 0]]
+    off = reach_offsets(3)
+    assert len(off) == 25 == len({tuple(o) for o in off}) and np.abs(off).sum(axis=1).max() == 3
+    assert grid_survey_reach(SURVEY) == 3           # the lattice x, y in {1, 3, 6, 8}
+    rng = np.random.default_rng(4)
+    st = DYN.reset(48, rng, start=(0, 9))
+    for _ in range(3):
+        DYN.step(st, rng.integers(0, 5, 48), rng)
+    obs, mask = DYN.observation(st), DYN.action_mask(st)
+    var = SURVEY.sensor.observation_sd_ppm ** 2
+    # reach 1 is one-cell infotaxis, move for move
+    one = HopInfotaxis(var, 1, SURVEY.grid.ny).act(obs, mask, rng)
+    np.testing.assert_array_equal(one, get_policy("infotaxis", SURVEY, None).act(obs, mask, rng))
+    # reach 3: the cell of most information within 3 cells, by transit beyond a neighbour
+    a = get_policy("infotaxis-hop", SURVEY, None).act(obs, mask, rng)
+    gain = expected_information_map(obs, var)
+    ii, jj = np.meshgrid(np.arange(10), np.arange(10), indexing="ij")
+    for f in range(48):
+        if is_transit(a[f]):
+            tx, ty = (int(v) for v in transit_target(a[f], 10))
+        else:
+            tx, ty = st.x[f] + (1, -1, 0, 0, 0)[a[f]], st.y[f] + (0, 0, 1, -1, 0)[a[f]]
+        near = np.abs(ii - st.x[f]) + np.abs(jj - st.y[f]) <= 3
+        assert abs(tx - st.x[f]) + abs(ty - st.y[f]) <= 3
+        assert gain[f, tx, ty] == pytest.approx(gain[f][near].max(), rel=1e-12)
+    assert np.any(is_transit(a))
+
+
+def test_infotaxis_hop_finds_the_source_from_upwind_where_one_cell_infotaxis_cannot():
+    # from the upwind corner one-cell moves see no candidate's plume for several observations;
+    # hops of the grid survey's length reach it (the README's table: 0.49 against 0.18)
+    from fluxpilot.experiments.evaluation import evaluate
+
+    p_true = {}
+    for name in ("infotaxis", "infotaxis-hop"):
+        r = evaluate(get_policy(name, SURVEY, None), DYN, SURVEY.starts["upwind"], flights=200,
+                     flux="prior", rng=np.random.default_rng(8), start_name="upwind")
+        p_true[name] = r.final["p_true_cell"].mean()
+    assert p_true["infotaxis-hop"] > p_true["infotaxis"] + 0.15, p_true
+
+
 def test_infotaxis_prefers_the_informative_move_and_tomax_the_bright_cell():
     # two candidate cells, the wind from the north: their plumes run south along columns 1
     # and 8. From (0, 1), +x enters the plume of (1, 8): the observation that tells them apart

@@ -13,7 +13,9 @@ tomax      follows the plume to the cell of highest expected concentration, then
            into the neighbour of higher expected concentration (lowest action index on ties);
            in a survey the expected concentration is the flight's, on its current posterior
 infotaxis  a survey's: the move of most expected information about (location, flux)
-           (:mod:`fluxpilot.agents.infotaxis`)
+           (:mod:`fluxpilot.agents.infotaxis`); ``infotaxis-hop`` flies to the cell of most
+           within the grid survey's hop (transits), ``infotaxis-global`` one move toward the
+           cell of most anywhere
 random     uniform over the available one-cell moves (hover included)
 optimal    the one-cell-move path that maximises the information about the flux (the
            dynamic program of :mod:`fluxpilot.agents.planners`), acted on closed loop
@@ -29,7 +31,8 @@ from __future__ import annotations
 import numpy as np
 
 from fluxpilot.agents.base import BasePolicy, register_policy
-from fluxpilot.agents.infotaxis import GlobalInfotaxis, Infotaxis, expected_concentration
+from fluxpilot.agents.infotaxis import (GlobalInfotaxis, HopInfotaxis, Infotaxis,
+                                        expected_concentration)
 from fluxpilot.agents.planners import best_move, grid_survey_cells, information_values
 from fluxpilot.config.scenario import Scenario
 from fluxpilot.env.dynamics import Observation
@@ -224,6 +227,23 @@ def _infotaxis(scenario: Scenario, footprint: Footprint | None):
                              'source at an unknown cell (source.location = "unknown"); in '
                              "the paper's world use optimal")
     return Infotaxis(scenario.sensor.observation_sd_ppm ** 2)
+
+
+def grid_survey_reach(scenario: Scenario) -> int:
+    """The longest hop (Manhattan, cells) between consecutive points of the grid survey."""
+    g = scenario.grid
+    cells = np.array(grid_survey_cells(g.nx, g.ny, scenario.flight.observations))
+    return max(1, int(np.abs(np.diff(cells, axis=0)).sum(axis=1).max(initial=1)))
+
+
+@register_policy("infotaxis-hop", "infotaxis over every cell within the grid survey's hop")
+def _infotaxis_hop(scenario: Scenario, footprint: Footprint | None):
+    if scenario.source.known:
+        raise FluxpilotError("infotaxis-hop plans on a posterior over candidate cells: it "
+                             'needs a source at an unknown cell (source.location = "unknown"); '
+                             "in the paper's world use optimal")
+    return HopInfotaxis(scenario.sensor.observation_sd_ppm ** 2, grid_survey_reach(scenario),
+                        scenario.grid.ny)
 
 
 @register_policy("infotaxis-global", "toward the cell of most expected information, anywhere")

@@ -22,6 +22,11 @@ Candidates whose predictive is the background alone (``k_r(c) E[phi|c]`` below 1
 sd) are merged into one component; of the rest the 64 most probable are kept (the pairwise
 sum is quadratic in their number). Ties go to the lowest action index.
 
+**infotaxis-hop** takes the same greedy choice over every cell within the grid survey's hop
+(3 cells, Manhattan, on the survey grid), flown to by transit: the battery counts
+observations, not distance, and the lawnmower it is compared with hops that far. From the
+upwind corner one-cell moves see no candidate's plume for the first observations; hops do.
+
 **tomax** on the posterior flies toward the cell of highest expected concentration,
 ``E[k_r(c) phi] = sum_c p_c E[phi|c] k_r(c)``, by the rule of the paper world's
 :class:`~fluxpilot.agents.baselines.PlumeFollower`.
@@ -36,10 +41,10 @@ from numba import njit, prange
 
 from fluxpilot.agents.base import BasePolicy
 from fluxpilot.env.dynamics import Observation
-from fluxpilot.model.grid import HOVER, available_at, moved_at
+from fluxpilot.model.grid import HOVER, transit_action
 
-__all__ = ["GlobalInfotaxis", "Infotaxis", "expected_concentration",
-           "expected_information_gain", "expected_information_map"]
+__all__ = ["GlobalInfotaxis", "HopInfotaxis", "Infotaxis", "expected_concentration",
+           "expected_information_gain", "expected_information_map", "reach_offsets"]
 
 _KEEP = 64          # components of the mixture kept for the pairwise estimator
 
@@ -92,21 +97,42 @@ def _eig_at(kernels, f, rx, ry, cand, p, mean_phi, var_phi, R, nx, ny, mu, v, w)
     return within + mi
 
 
+def reach_offsets(reach: int) -> np.ndarray:
+    """The cell offsets within Manhattan distance ``reach``, shape (n, 2) int64: the five
+    moves' first (in action order: +x, -x, +y, -y, hover), then by distance, x, y."""
+    first = [(1, 0), (-1, 0), (0, 1), (0, -1), (0, 0)]
+    rest = sorted(((dx, dy) for dx in range(-reach, reach + 1) for dy in range(-reach, reach + 1)
+                   if 1 < abs(dx) + abs(dy) <= reach), key=lambda d: (abs(d[0]) + abs(d[1]), d))
+    return np.array(first + rest, dtype=np.int64)
+
+
+_MOVES = reach_offsets(1)   # the five moves, in action order
+
+
 @njit(parallel=True, cache=True)
-def _eig_kernel(kernels, x, y, cand, p, mean_phi, var_phi, R, nx, ny, out):
+def _eig_reach_kernel(kernels, x, y, offsets, cand, p, mean_phi, var_phi, R, nx, ny, gain,
+                      best):
+    """Per flight, the expected information at every cell ``(x, y) + offsets[o]`` on the grid
+    (``gain[f, o]``, -inf off it) and the first best offset (``best[f]``)."""
     F = x.shape[0]
     C = cand.shape[0]
     for f in prange(F):
         mu = np.empty(C + 1)
         v = np.empty(C + 1)
         w = np.empty(C + 1)
-        for a in range(5):
-            if not available_at(x[f], y[f], a, nx, ny):
-                out[f, a] = -np.inf
+        top = -np.inf
+        best[f] = 0
+        for o in range(offsets.shape[0]):
+            rx = x[f] + offsets[o, 0]
+            ry = y[f] + offsets[o, 1]
+            if rx < 0 or rx >= nx or ry < 0 or ry >= ny:
+                gain[f, o] = -np.inf
                 continue
-            rx, ry = moved_at(x[f], y[f], a)
-            out[f, a] = _eig_at(kernels, f, rx, ry, cand, p, mean_phi, var_phi, R, nx, ny,
-                                mu, v, w)
+            g = _eig_at(kernels, f, rx, ry, cand, p, mean_phi, var_phi, R, nx, ny, mu, v, w)
+            gain[f, o] = g
+            if g > top:
+                top = g
+                best[f] = o
 
 
 @njit(parallel=True, cache=True)
@@ -149,13 +175,20 @@ def expected_information_gain(observation: Observation, obs_var: float) -> np.nd
     ndarray, shape (flights, 5)
         ``-inf`` for moves that leave the grid.
     """
+    return _gains(observation, obs_var, _MOVES)[0]
+
+
+def _gains(observation: Observation, obs_var: float, offsets: np.ndarray):
+    """Expected information at each flight's cell + ``offsets`` ((flights, n), -inf off the
+    grid) and the first best offset of each flight ((flights,) int64)."""
     post, K = observation.posterior, observation.kernels
     nx, ny = (K.shape[1] + 1) // 2, (K.shape[2] + 1) // 2
-    out = np.empty((observation.size, 5))
-    _eig_kernel(K, observation.x, observation.y, observation.candidates,
-                np.ascontiguousarray(post.p), np.ascontiguousarray(post.mean_flux),
-                np.ascontiguousarray(post.var_flux), float(obs_var), nx, ny, out)
-    return out
+    gain = np.empty((observation.size, len(offsets)))
+    best = np.empty(observation.size, np.int64)
+    _eig_reach_kernel(K, observation.x, observation.y, offsets, observation.candidates,
+                      np.ascontiguousarray(post.p), np.ascontiguousarray(post.mean_flux),
+                      np.ascontiguousarray(post.var_flux), float(obs_var), nx, ny, gain, best)
+    return gain, best
 
 
 @njit(parallel=True, cache=True)
@@ -214,6 +247,46 @@ class Infotaxis(BasePolicy):
         gain = np.where(action_mask, gain, -np.inf)
         a = np.argmax(gain, axis=1).astype(np.int64)      # first maximum: lowest index
         return np.where(np.isfinite(gain.max(axis=1)), a, HOVER)
+
+
+class HopInfotaxis(BasePolicy):
+    """``infotaxis-hop``: the greedy one-step choice of infotaxis over every cell within
+    ``reach`` cells (Manhattan) of the drone, flown to by transit where it is not a neighbour.
+
+    The battery counts observations, not distance (conventions: 16 observations), and the
+    grid survey hops up to ``reach`` cells between its observation points (3 on the 10 x 10
+    grid with 16 observations; it also flies to its first point before observing). One-cell
+    infotaxis against it compares two mobilities as well as two rules; this planner has the
+    grid survey's reach. Ties go to the first offset of :func:`reach_offsets`.
+
+    Parameters
+    ----------
+    obs_var : float
+        The scenario's observation noise variance (ppm^2).
+    reach : int
+        Largest Manhattan distance of a hop (>= 1; 1 is :class:`Infotaxis`).
+    ny : int
+        The grid's cells along y (transit actions encode the target cell).
+    """
+
+    name = "infotaxis-hop"
+
+    def __init__(self, obs_var: float, reach: int, ny: int):
+        if int(reach) < 1:
+            raise ValueError(f"`reach` must be >= 1 cell, got {reach}")
+        self.obs_var = float(obs_var)
+        self.reach = int(reach)
+        self.ny = int(ny)
+        self.offsets = reach_offsets(self.reach)
+
+    def act(self, observation: Observation, action_mask, rng):
+        if observation.posterior is None:
+            raise ValueError("infotaxis-hop needs a source at an unknown cell")
+        best = _gains(observation, self.obs_var, self.offsets)[1]
+        # a neighbour (or the cell itself) is a move; further cells are transits
+        tx = observation.x + self.offsets[best, 0]
+        ty = observation.y + self.offsets[best, 1]
+        return np.where(best < 5, best, transit_action(tx, ty, self.ny)).astype(np.int64)
 
 
 class GlobalInfotaxis(BasePolicy):

@@ -103,7 +103,7 @@ class StudySettings:
     """Wind directions (degrees from) of the generalisation training."""
     test_range: tuple[float, float] = (320.0, 360.0)
     """The unseen wind directions it is evaluated on."""
-    planners: tuple[str, ...] = ("infotaxis", "infotaxis-global", "tomax", "grid", "random")
+    planners: tuple[str, ...] = ("infotaxis", "infotaxis-hop", "tomax", "grid", "random")
     """Registered policies flown beside the neural ones."""
     flights: int = 5000
     """Flights per (policy, start) on the whole scenario."""
