@@ -109,3 +109,30 @@ def test_the_fast_marginal_agrees_with_the_exact_referee_on_survey_flights():
     mc = np.mean([crps_flux(st.posterior, st.info, st.score, y, **KW,
                             rng=np.random.default_rng(10 + r)) for r in range(reps)], axis=0)
     assert abs(mc.mean() / exact.mean() - 1.0) < 0.02
+
+
+def test_crps_flux_gain_is_zero_on_average_without_data_and_positive_with():
+    # the reward crps-flux-gain = CRPS of the prior - CRPS of the marginal, truths drawn from
+    # the prior: with no footprint the marginal is the prior (gain 0 within its sampling
+    # error); with an informative observation the gain is positive on average
+    from fluxpilot.env.rewards import Belief, get_reward
+
+    rng = np.random.default_rng(11)
+    F, C = 4000, 4
+    truth = np.exp(rng.normal(MU0, S0, F))
+    reward = get_reward("crps-flux-gain").fn
+    R = 75.0                                        # ppm^2
+
+    def gain(I, S):
+        post = location_posterior(I, S, prior_log_mean=MU0, prior_log_sd=S0)
+        b = Belief(None, None, None, None, None, None, None, truth, post, None, I, S,
+                   (MU0, S0), np.random.default_rng(3))
+        return reward(b)
+
+    g0 = gain(np.zeros((F, C)), np.zeros((F, C)))
+    assert abs(g0.mean()) < 3 * g0.std() / math.sqrt(F) + 1e-9
+    k = np.zeros((F, C))
+    k[:, 0] = 0.5                                   # every flight sees candidate 0, its source
+    y = k[:, 0] * truth + rng.normal(0.0, math.sqrt(R), F)
+    g1 = gain(k * k / R, k * y[:, None] / R)
+    assert g1.mean() > 10 * g1.std() / math.sqrt(F)

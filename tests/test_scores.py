@@ -5,7 +5,8 @@ import pytest
 import scoringrules
 from scipy import stats
 
-from fluxpilot.inference.scores import crps_ensemble, entropy_lognormal, kl_normal, lognormal_fit
+from fluxpilot.inference.scores import (crps_ensemble, crps_lognormal, entropy_lognormal, kl_normal,
+                                       lognormal_fit)
 
 
 def test_crps_matches_scoringrules_energy_form():
@@ -72,3 +73,12 @@ def test_lognormal_fit_is_ddof0():
     x = np.exp(np.array([[1.0, 2.0, 3.0]]))
     m, s = lognormal_fit(x)
     assert m[0] == pytest.approx(2.0) and s[0] == pytest.approx(np.sqrt(2 / 3))
+
+
+def test_crps_lognormal_matches_scoringrules_and_a_large_ensemble():
+    y = np.array([0.5, 30.0, 100.0, 250.0, 1e4])
+    got = crps_lognormal(np.log(100.0), np.log(3.0), y)
+    np.testing.assert_allclose(got, scoringrules.crps_lognormal(y, np.log(100.0), np.log(3.0)),
+                               rtol=1e-12)
+    ens = np.exp(np.random.default_rng(0).normal(np.log(100.0), np.log(3.0), 200_000))
+    np.testing.assert_allclose(got, crps_ensemble(np.tile(ens, (5, 1)), y), rtol=5e-3)

@@ -220,13 +220,19 @@ def _optimal(scenario: Scenario, footprint: Footprint | None):
     return InformationOptimal(scenario, footprint)
 
 
-@register_policy("infotaxis", "greedy one-step expected information about (location, flux)")
-def _infotaxis(scenario: Scenario, footprint: Footprint | None):
+def _needs_unknown_source(name: str, scenario: Scenario) -> float:
+    """The scenario's observation variance (ppm^2), for a planner on the location posterior;
+    refused where the source's cell is known."""
     if scenario.source.known:
-        raise FluxpilotError("infotaxis plans on a posterior over candidate cells: it needs a "
+        raise FluxpilotError(f"{name} plans on a posterior over candidate cells: it needs a "
                              'source at an unknown cell (source.location = "unknown"); in '
                              "the paper's world use optimal")
-    return Infotaxis(scenario.sensor.observation_sd_ppm ** 2)
+    return scenario.sensor.observation_sd_ppm ** 2
+
+
+@register_policy("infotaxis", "greedy one-step expected information about (location, flux)")
+def _infotaxis(scenario: Scenario, footprint: Footprint | None):
+    return Infotaxis(_needs_unknown_source("infotaxis", scenario))
 
 
 def grid_survey_reach(scenario: Scenario) -> int:
@@ -238,18 +244,10 @@ def grid_survey_reach(scenario: Scenario) -> int:
 
 @register_policy("infotaxis-hop", "infotaxis over every cell within the grid survey's hop")
 def _infotaxis_hop(scenario: Scenario, footprint: Footprint | None):
-    if scenario.source.known:
-        raise FluxpilotError("infotaxis-hop plans on a posterior over candidate cells: it "
-                             'needs a source at an unknown cell (source.location = "unknown"); '
-                             "in the paper's world use optimal")
-    return HopInfotaxis(scenario.sensor.observation_sd_ppm ** 2, grid_survey_reach(scenario),
-                        scenario.grid.ny)
+    return HopInfotaxis(_needs_unknown_source("infotaxis-hop", scenario),
+                        grid_survey_reach(scenario), scenario.grid.ny)
 
 
 @register_policy("infotaxis-global", "toward the cell of most expected information, anywhere")
 def _infotaxis_global(scenario: Scenario, footprint: Footprint | None):
-    if scenario.source.known:
-        raise FluxpilotError("infotaxis-global plans on a posterior over candidate cells: it "
-                             'needs a source at an unknown cell (source.location = "unknown"); '
-                             "in the paper's world use optimal")
-    return GlobalInfotaxis(scenario.sensor.observation_sd_ppm ** 2)
+    return GlobalInfotaxis(_needs_unknown_source("infotaxis-global", scenario))

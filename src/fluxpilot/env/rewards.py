@@ -13,7 +13,9 @@ The scale of a reward does not change the greedy policy it teaches.
 Two families, by the belief they score. The paper's (``crps``, ``kl``, ``entropy``,
 ``kl-step``) score the ES-MDA ensemble of one source's ln(flux), exactly as the paper does.
 Those of a survey with the source at an unknown cell score the exact posterior over
-(location, flux): ``crps-flux`` (-CRPS of the flux marginal), ``kl-joint`` (KL of the joint
+(location, flux): ``crps-flux`` (-CRPS of the flux marginal), ``crps-flux-gain`` (what the
+flight's data took off the prior's CRPS: the same best policy, returns far less spread by the
+size of the true flux), ``kl-joint`` (KL of the joint
 posterior from the flight's prior), ``entropy-joint`` (-its entropy, the flux in mg units),
 ``location`` (ln of the posterior probability of the true cell) and ``location-entropy``
 (-the entropy of the location posterior). For one source at a known cell the joint ones are
@@ -28,7 +30,8 @@ from typing import Callable
 import numpy as np
 
 from fluxpilot.errors import FluxpilotError
-from fluxpilot.inference.scores import crps_ensemble_from_log, entropy_lognormal, kl_normal
+from fluxpilot.inference.scores import (crps_ensemble_from_log, crps_lognormal, entropy_lognormal,
+                                       kl_normal)
 
 __all__ = ["REWARDS", "Belief", "Reward", "get_reward", "register_reward", "rewards_for"]
 
@@ -159,6 +162,16 @@ def crps_flux_reward(b: Belief) -> np.ndarray:
 
     return -crps_flux(b.posterior, b.info, b.score, b.true_flux, prior_log_mean=b.prior_log[0],
                       prior_log_sd=b.prior_log[1], rng=b.rng)
+
+
+@register_reward("crps-flux-gain", "CRPS of the flight's flux prior minus that of the flux "
+                 "marginal, both against the true flux (mg m^-2 s^-1): crps-flux plus a term of "
+                 "the truth alone", needs_truth=True, needs="posterior")
+def crps_flux_gain_reward(b: Belief) -> np.ndarray:
+    # the prior's CRPS depends on the true flux only, not on where the drone flew: the same
+    # best policy as crps-flux, but the heavy tail of the fluxes drawn from the prior (the
+    # CRPS grows with the flux) no longer dominates the returns a learner sees
+    return crps_lognormal(b.prior_log[0], b.prior_log[1], b.true_flux) + crps_flux_reward(b)
 
 
 @register_reward("kl-joint", "KL(joint posterior || the flight's prior) over (location, flux) "

@@ -11,8 +11,8 @@ from numba import njit, prange
 
 from fluxpilot.kernels.fastmath import exp_into
 
-__all__ = ["crps_ensemble", "crps_ensemble_from_log", "entropy_lognormal", "kl_normal",
-           "lognormal_fit"]
+__all__ = ["crps_ensemble", "crps_ensemble_from_log", "crps_lognormal", "entropy_lognormal",
+           "kl_normal", "lognormal_fit"]
 
 
 @njit(parallel=True, cache=True)
@@ -138,6 +138,28 @@ def kl_normal(mean_q, sd_q, mean_p, sd_p):
     """
     mq, sq, mp, sp = (np.asarray(a, dtype=float) for a in (mean_q, sd_q, mean_p, sd_p))
     return np.log(sp / sq) + (sq**2 + (mq - mp) ** 2) / (2.0 * sp**2) - 0.5
+
+
+def crps_lognormal(mean_log, sd_log, y):
+    """CRPS of a lognormal with log-mean ``m`` and log-sd ``s`` at ``y > 0`` (units of ``y``).
+
+    The closed form of Baran & Lerch (2015, QJRMS 141, 2289), with ``w = (ln y - m) / s``:
+    :math:`y (2 \\Phi(w) - 1) - 2 e^{m + s^2/2} (\\Phi(w - s) + \\Phi(s / \\sqrt 2) - 1)`.
+    Arrays broadcast.
+
+    Examples
+    --------
+    >>> round(float(crps_lognormal(np.log(100.0), np.log(3.0), 250.0)), 3)
+    84.193
+    """
+    from scipy.special import ndtr
+
+    m = np.asarray(mean_log, dtype=float)
+    s = np.asarray(sd_log, dtype=float)
+    y = np.asarray(y, dtype=float)
+    w = (np.log(y) - m) / s
+    return (y * (2.0 * ndtr(w) - 1.0)
+            - 2.0 * np.exp(m + 0.5 * s * s) * (ndtr(w - s) + ndtr(s / np.sqrt(2.0)) - 1.0))
 
 
 def entropy_lognormal(mean_log, sd_log):

@@ -20,8 +20,8 @@ METRIC_LABELS = {
     "crps": "flux CRPS [mg m$^{-2}$ s$^{-1}$]",
     "p_true_cell": "P(true cell)",
     "map_correct": "share of flights with the right MAP cell",
-    "location_error_m": "distance of the posterior-mean position to the source [m]",
-    "coverage_90": "share of flights whose 90% flux interval covers the truth",
+    "location_error_m": "location error (posterior mean) [m]",
+    "coverage_90": "90% flux interval coverage (share)",
 }
 
 
