@@ -14,7 +14,7 @@ import time
 import numpy as np
 import pytest
 
-pytest.importorskip("torch")
+torch = pytest.importorskip("torch")
 
 from fluxpilot.agents import dqn, ppo  # noqa: E402
 from fluxpilot.agents.encoders import ENCODERS, Encoder  # noqa: E402
@@ -168,6 +168,51 @@ def test_ppo_imitates_its_teacher_first():
     # 1,024 cloned flights: about 2 moves in 3 are infotaxis's (an untrained actor: ~1 in 4)
     assert _agreement(cloned, teacher) > 0.55
     assert _agreement(untrained, teacher) < 0.4
+
+
+def test_hop_actions_index_and_mask_round_trip():
+    from fluxpilot.agents.infotaxis import hop_actions, hop_index, hop_mask, reach_offsets
+    from fluxpilot.model.grid import available_actions
+
+    rng = np.random.default_rng(6)
+    x, y = rng.integers(0, 10, 500), rng.integers(0, 10, 500)
+    np.testing.assert_array_equal(hop_mask(x, y, reach_offsets(1), 10, 10),
+                                  available_actions(x, y, 10, 10))
+    off = reach_offsets(3)
+    mask = hop_mask(x, y, off, 10, 10)
+    idx = np.array([rng.choice(np.flatnonzero(m)) for m in mask])
+    acts = hop_actions(x, y, idx, off, 10)
+    assert np.all((acts < 5) == (idx < 5))
+    np.testing.assert_array_equal(hop_index(x, y, acts, off, 10), idx)
+    assert np.all(hop_index(x, y, acts, reach_offsets(1), 10)[idx >= 5] == -1)
+
+
+def test_ppo_with_hops_imitates_infotaxis_hop():
+    from fluxpilot.agents import get_policy
+    from fluxpilot.model.grid import is_transit
+
+    with pytest.raises(ValueError, match="reach"):
+        ppo.PPOConfig(reach=0)
+    cfg = ppo.PPOConfig(reward="crps-flux", reward_form="final", encoder="survey-hops",
+                        hidden=(32,), episodes=1024, flights=256, epochs=4, minibatches=4,
+                        teacher="infotaxis-hop", teacher_episodes=1024, reach=3)
+    cloned = ppo.ppo_policy(SURVEY, cfg, ppo.train(SURVEY, cfg).arrays)
+    rows = cloned.encoder(SamplingDynamics(SURVEY, None).observation(
+        SamplingDynamics(SURVEY, None).reset(2, np.random.default_rng(1))))
+    assert cloned.network(torch.from_numpy(rows)).shape == (2, 25)     # one logit per hop
+    untrained = ppo.ppo_policy(SURVEY, cfg, ppo.new_training(SURVEY, cfg).arrays)
+    teacher = get_policy("infotaxis-hop", SURVEY, None)
+    # 25 actions: an untrained actor agrees about 1 in 25; 1,024 cloned flights far more often
+    assert _agreement(cloned, teacher) > 0.3
+    assert _agreement(untrained, teacher) < 0.15
+    dyn = SamplingDynamics(SURVEY, None)
+    f = dyn.reset(64, np.random.default_rng(2), start=(0, 9))
+    assert is_transit(cloned.act(dyn.observation(f), dyn.action_mask(f), None)).any()
+    # a one-cell actor cannot learn from a teacher that hops
+    one = ppo.PPOConfig(reward="crps-flux", reward_form="final", encoder="survey-info",
+                        episodes=256, flights=256, teacher="infotaxis-hop", teacher_episodes=256)
+    with pytest.raises(FluxpilotError, match="further than the actor's reach"):
+        ppo.train(SURVEY, one)
 
 
 def test_a_teacher_must_fly_moves_and_come_with_episodes():
@@ -366,6 +411,9 @@ def test_cli_train_ppo_then_policy_evaluate_and_resume(tmp_path, capsys):
                  "--out", str(tmp_path / "z")]) == 2
     assert "crps-flux" in capsys.readouterr().err          # the survey's rewards are listed
     assert not (tmp_path / "z").exists()
+    assert main(["train", "--agent", "dqn", "--reward", "kl", "--reach", "3",
+                 "--out", str(tmp_path / "w")]) == 2
+    assert "flags of --agent ppo" in capsys.readouterr().err
 
 
 def test_the_readme_test_command_is_what_ci_runs():

@@ -98,6 +98,11 @@ def _parts(scenario: Scenario) -> dict[str, EncoderPart]:
     cand = np.array(scenario.candidate_cells, dtype=np.int64).reshape(-1, 2)
     sd = scenario.sensor.observation_sd_ppm
     steady = None if scenario.weather.varies else _steady_weather(scenario)
+    from fluxpilot.agents.baselines import grid_survey_reach
+    from fluxpilot.agents.infotaxis import reach_offsets
+
+    reach = grid_survey_reach(scenario)
+    hops = reach_offsets(reach)
 
     def cell(o, out):
         _one_hot(o.x, nx, out[:, :nx])
@@ -155,6 +160,15 @@ def _parts(scenario: Scenario) -> dict[str, EncoderPart]:
         g = expected_information_gain(o, sd * sd)
         out[:] = np.where(np.isfinite(g), g, 0.0)        # unavailable moves: masked anyway
 
+    def infogain_hops(o, out):
+        """Expected information of an observation at every cell a hop reaches."""
+        from fluxpilot.agents.infotaxis import expected_information_hops
+
+        if o.posterior is None:
+            raise ValueError("the information gain needs a posterior over candidate cells")
+        g = expected_information_hops(o, sd * sd, hops)
+        out[:] = np.where(np.isfinite(g), g, 0.0)        # cells off the grid: masked anyway
+
     def flat_map(make):
         def fill(o, out):
             out[:] = make(o).reshape(o.size, -1)
@@ -204,6 +218,10 @@ def _parts(scenario: Scenario) -> dict[str, EncoderPart]:
         EncoderPart("infogain", "the expected information (nats) about (location, flux) of "
                     "each move's next observation (infotaxis's criterion; 0 for moves off the "
                     "grid)", 5, infogain),
+        EncoderPart("infogain-hops", "the expected information of an observation at every "
+                    f"cell within the grid survey's hop ({reach} cells; infotaxis-hop's "
+                    "criterion, the actions of a PPO with that reach; 0 off the grid)",
+                    len(hops), infogain_hops),
     ]
     return {p.name: p for p in parts}
 
@@ -218,6 +236,7 @@ ENCODERS = {
     "survey-centred": "cell+time+weather+flux+map-centred",
     "survey-plume": "cell+time+weather+flux+map+concentration",
     "survey-info": "cell+time+weather+flux+infogain+concentration-local+map",
+    "survey-hops": "cell+time+weather+flux+infogain-hops+concentration-local+map",
 }
 """Named encoders (each a ``+``-joined list of :data:`PARTS`)."""
 

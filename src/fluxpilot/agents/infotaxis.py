@@ -44,7 +44,9 @@ from fluxpilot.env.dynamics import Observation
 from fluxpilot.model.grid import HOVER, transit_action
 
 __all__ = ["GlobalInfotaxis", "HopInfotaxis", "Infotaxis", "expected_concentration",
-           "expected_information_gain", "expected_information_map", "reach_offsets"]
+           "expected_information_gain", "expected_information_hops",
+           "expected_information_map", "hop_actions", "hop_index",
+           "hop_mask", "reach_offsets"]
 
 _KEEP = 64          # components of the mixture kept for the pairwise estimator
 
@@ -109,6 +111,37 @@ def reach_offsets(reach: int) -> np.ndarray:
 _MOVES = reach_offsets(1)   # the five moves, in action order
 
 
+def hop_mask(x, y, offsets: np.ndarray, nx: int, ny: int) -> np.ndarray:
+    """Which cells ``(x, y) + offsets`` lie on the grid, shape (flights, n) bool (for
+    ``reach_offsets(1)`` the five moves' action mask)."""
+    tx = np.asarray(x)[:, None] + offsets[None, :, 0]
+    ty = np.asarray(y)[:, None] + offsets[None, :, 1]
+    return (tx >= 0) & (tx < nx) & (ty >= 0) & (ty < ny)
+
+
+def hop_actions(x, y, index, offsets: np.ndarray, ny: int) -> np.ndarray:
+    """The dynamics' actions that fly to ``(x, y) + offsets[index]``: the move where it is
+    one (the first five offsets), else the transit there; shape (flights,) int64."""
+    index = np.asarray(index, dtype=np.int64)
+    tx = np.asarray(x) + offsets[index, 0]
+    ty = np.asarray(y) + offsets[index, 1]
+    return np.where(index < 5, index, transit_action(tx, ty, ny)).astype(np.int64)
+
+
+def hop_index(x, y, actions, offsets: np.ndarray, ny: int) -> np.ndarray:
+    """The inverse of :func:`hop_actions`: each action's index into ``offsets``, or -1 where
+    it flies further than they reach."""
+    a = np.asarray(actions, dtype=np.int64)
+    far = a >= 5
+    tx = np.where(far, (a - 5) // ny, 0) - np.where(far, np.asarray(x), 0)
+    ty = np.where(far, (a - 5) % ny, 0) - np.where(far, np.asarray(y), 0)
+    lookup = {(int(dx), int(dy)): o for o, (dx, dy) in enumerate(offsets)}
+    out = a.copy()
+    for f in np.flatnonzero(far):
+        out[f] = lookup.get((int(tx[f]), int(ty[f])), -1)
+    return out
+
+
 @njit(parallel=True, cache=True)
 def _eig_reach_kernel(kernels, x, y, offsets, cand, p, mean_phi, var_phi, R, nx, ny, gain,
                       best):
@@ -160,6 +193,13 @@ def expected_information_map(observation: Observation, obs_var: float) -> np.nda
     return out
 
 
+def expected_information_hops(observation: Observation, obs_var: float,
+                              offsets: np.ndarray) -> np.ndarray:
+    """Expected information (nats) of an observation at each flight's cell + ``offsets``,
+    shape (flights, len(offsets)); ``-inf`` off the grid."""
+    return _gains(observation, obs_var, offsets)[0]
+
+
 def expected_information_gain(observation: Observation, obs_var: float) -> np.ndarray:
     """Expected information (nats) about (location, flux) of each move's next observation.
 
@@ -175,7 +215,7 @@ def expected_information_gain(observation: Observation, obs_var: float) -> np.nd
     ndarray, shape (flights, 5)
         ``-inf`` for moves that leave the grid.
     """
-    return _gains(observation, obs_var, _MOVES)[0]
+    return expected_information_hops(observation, obs_var, _MOVES)
 
 
 def _gains(observation: Observation, obs_var: float, offsets: np.ndarray):
@@ -283,10 +323,7 @@ class HopInfotaxis(BasePolicy):
         if observation.posterior is None:
             raise ValueError("infotaxis-hop needs a source at an unknown cell")
         best = _gains(observation, self.obs_var, self.offsets)[1]
-        # a neighbour (or the cell itself) is a move; further cells are transits
-        tx = observation.x + self.offsets[best, 0]
-        ty = observation.y + self.offsets[best, 1]
-        return np.where(best < 5, best, transit_action(tx, ty, self.ny)).astype(np.int64)
+        return hop_actions(observation.x, observation.y, best, self.offsets, self.ny)
 
 
 class GlobalInfotaxis(BasePolicy):

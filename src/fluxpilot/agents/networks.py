@@ -256,34 +256,54 @@ class NetworkPolicy(BasePolicy):
     Parameters
     ----------
     network : torch.nn.Module
-        Encoded rows (B, encoder.size) -> (B, 5): logits (PPO's actor) or action values (DQN).
+        Encoded rows (B, encoder.size) -> (B, 5): logits (PPO's actor) or action values (DQN);
+        (B, len(offsets)) with ``offsets``.
     encoder : Encoder
     name : str
     batch : int
         Rows per forward pass (memory bound only).
     threads : int or None
         torch CPU threads while acting (default: leave torch's setting).
+    offsets : ndarray (n, 2) or None
+        The network's actions as cell offsets (:func:`~fluxpilot.agents.infotaxis.reach_offsets`
+        of a PPO with ``reach > 1``, flown to by transit); None: the five moves.
+    grid : (nx, ny), required with ``offsets``
     """
 
     deterministic = True   # argmax: the same observation gives the same move
 
     def __init__(self, network, encoder: Encoder, name: str = "neural", *, batch: int = 16384,
-                 threads: int | None = 1):
+                 threads: int | None = 1, offsets: np.ndarray | None = None,
+                 grid: tuple[int, int] | None = None):
         self.network = network.eval()
         self.encoder = encoder
         self.name = name
         self.batch = int(batch)
         self.threads = threads
+        if offsets is not None and grid is None:
+            raise ValueError("a network over hops needs the grid's (nx, ny)")
+        self.offsets = offsets
+        self.grid = grid
 
     def act(self, observation: Observation, action_mask, rng):
         if self.threads is not None:
             set_threads(self.threads)
         x = self.encoder(observation)
-        mask = np.asarray(action_mask, dtype=bool)
+        if self.offsets is None:
+            mask = np.asarray(action_mask, dtype=bool)
+        else:                       # hops: every cell within reach that is on the grid
+            from fluxpilot.agents.infotaxis import hop_mask
+
+            nx, ny = self.grid
+            mask = hop_mask(observation.x, observation.y, self.offsets, nx, ny)
         out = np.empty(x.shape[0], dtype=np.int64)
         with torch.no_grad():
             for i in range(0, x.shape[0], self.batch):
                 v = self.network(torch.from_numpy(x[i:i + self.batch]))
                 v = masked(v, torch.from_numpy(mask[i:i + self.batch]))
                 out[i:i + self.batch] = torch.argmax(v, dim=1).numpy()
-        return out
+        if self.offsets is None:
+            return out
+        from fluxpilot.agents.infotaxis import hop_actions
+
+        return hop_actions(observation.x, observation.y, out, self.offsets, ny)

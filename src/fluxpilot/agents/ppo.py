@@ -27,8 +27,11 @@ are flown by that policy instead of the actor: the actor learns its moves by cro
 (behaviour cloning on the teacher's own flights), the critic the returns they earned; then
 PPO goes on from the cloned actor. This starts the search at a planner's level instead of a
 random walk's, which the survey world's sparse final reward otherwise takes most of the
-budget to leave. The teacher must fly one-cell moves from the flight's start (not the
-``grid`` survey's transits).
+budget to leave. The teacher must start where the flight starts and stay within the actor's
+reach: one-cell moves for the default actor (not the ``grid`` survey's transits), hops of up
+to ``reach`` cells for an actor with that reach (``reach = 3``, ``teacher =
+"infotaxis-hop"``, the ``survey-hops`` encoder: infotaxis-hop's criterion at every cell a hop
+reaches).
 
 Randomness. One numpy generator (``default_rng(seed)``) drives everything: the dynamics,
 the actions (Gumbel-max sampling from the logits), the minibatch order, and the seed of the
@@ -45,6 +48,7 @@ from typing import Callable, Literal
 import numpy as np
 
 from fluxpilot.agents.encoders import Encoder, require_torch
+from fluxpilot.agents.infotaxis import hop_actions, hop_index, hop_mask, reach_offsets
 from fluxpilot.agents.networks import (NetworkPolicy, NeuralTrainingState, build_network,
                                        load_module_arrays, load_optimizer_arrays, masked,
                                        module_arrays, optimizer_arrays, set_threads,
@@ -120,6 +124,10 @@ class PPOConfig:
     teacher_episodes: int = 0
     """Episodes flown by the teacher at the start of the training, its moves learnt by the
     actor (cross-entropy) and its returns by the critic; PPO from then on."""
+    reach: int = 1
+    """The actor's actions: 1, the five one-cell moves (the paper's); r > 1, every cell within
+    r cells (Manhattan) of the drone, flown to by transit (as ``infotaxis-hop``, whose reach
+    on the survey grid is 3; :func:`~fluxpilot.agents.infotaxis.reach_offsets` orders them)."""
     seed: int = 0
     """Seed of the run's one generator."""
     threads: int = 1
@@ -128,7 +136,7 @@ class PPOConfig:
     def __post_init__(self):
         object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
         get_reward(self.reward)
-        for name in ("episodes", "flights", "epochs", "minibatches", "threads"):
+        for name in ("episodes", "flights", "epochs", "minibatches", "threads", "reach"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"`{name}` must be an integer >= 1, got {v!r}")
@@ -180,10 +188,12 @@ class TrainingInterrupted(Exception):
 
 
 def build_networks(scenario: Scenario, config: PPOConfig, generator):
-    """Encoder, actor (rows -> 5 logits) and critic (rows -> 1 value) of a configuration."""
+    """Encoder, actor (rows -> one logit per action of its reach) and critic (rows -> 1
+    value) of a configuration."""
     config = config.resolved(scenario)
     enc = Encoder(config.encoder, scenario)
-    actor = build_network(config.network, enc, 5, config.hidden, out_gain=0.01,
+    actor = build_network(config.network, enc, len(reach_offsets(config.reach)), config.hidden,
+                          out_gain=0.01,
                           generator=generator)
     critic = build_network(config.network, enc, 1, config.hidden, out_gain=1.0,
                            generator=generator)
@@ -199,7 +209,9 @@ def ppo_policy(scenario: Scenario, config: PPOConfig, arrays: dict, name: str = 
     """The greedy policy of trained weights (``actor.*`` arrays), shapes checked."""
     enc, actor, _ = build_networks(scenario, config, torch.Generator().manual_seed(0))
     load_module_arrays(actor, arrays, "actor.", where=f"{name} weights")
-    return PPOPolicy(actor, enc, name, threads=config.threads if threads is None else threads)
+    return PPOPolicy(actor, enc, name, threads=config.threads if threads is None else threads,
+                     offsets=reach_offsets(config.reach) if config.reach > 1 else None,
+                     grid=(scenario.grid.nx, scenario.grid.ny))
 
 
 def new_training(scenario: Scenario, config: PPOConfig) -> NeuralTrainingState:
@@ -297,6 +309,8 @@ def train(scenario: Scenario, config: PPOConfig, state: NeuralTrainingState | No
         state = new_training(scenario, config)
     dyn, dyn_last = reward_dynamics(scenario, config.reward, config.reward_form)
     T = dyn.horizon - 1                                   # moves per flight
+    offsets = reach_offsets(config.reach)
+    A = len(offsets)                                      # the actor's actions
     rng = state.rng
     enc, actor, critic = build_networks(scenario, config, torch.Generator().manual_seed(0))
     load_module_arrays(actor, state.arrays, "actor.", where="ppo state")
@@ -343,7 +357,7 @@ def train(scenario: Scenario, config: PPOConfig, state: NeuralTrainingState | No
                     raise FluxpilotError(f"teacher {config.teacher!r} does not start where the "
                                          "flight starts; name one that flies one-cell moves")
             obs = np.empty((T, n, enc.size), dtype=np.float32)
-            masks = np.empty((T, n, 5), dtype=bool)
+            masks = np.empty((T, n, A), dtype=bool)
             actions = np.empty((T, n), dtype=np.int64)
             logps = np.empty((T, n), dtype=np.float32)
             rewards = np.empty((T, n), dtype=np.float64)
@@ -352,14 +366,17 @@ def train(scenario: Scenario, config: PPOConfig, state: NeuralTrainingState | No
                 o = dyn.observation(flights)
                 obs[t], bad = enc.encode(o)
                 skip |= bad
-                masks[t] = dyn.action_mask(flights)
+                masks[t] = (dyn.action_mask(flights) if A == 5 else
+                            hop_mask(flights.x, flights.y, offsets, dyn.nx, dyn.ny))
                 if imitate:
-                    actions[t] = teacher.act(o, masks[t], rng)
-                    if (actions[t] >= 5).any():
-                        raise FluxpilotError(f"teacher {config.teacher!r} took a transit, not a "
-                                             "one-cell move; name one that flies moves")
+                    flown = teacher.act(o, dyn.action_mask(flights), rng)
+                    actions[t] = hop_index(flights.x, flights.y, flown, offsets, dyn.ny)
+                    if (actions[t] < 0).any():
+                        raise FluxpilotError(f"teacher {config.teacher!r} flew further than the "
+                                             f"actor's reach ({config.reach} cells); name one "
+                                             "that stays within it, or raise the reach")
                     logps[t] = 0.0
-                    r = (dyn_last if t == T - 1 else dyn).step(flights, actions[t], rng)
+                    r = (dyn_last if t == T - 1 else dyn).step(flights, flown, rng)
                     rewards[t] = 0.0 if r is None else r
                     continue
                 with torch.no_grad():
@@ -369,9 +386,11 @@ def train(scenario: Scenario, config: PPOConfig, state: NeuralTrainingState | No
                 # probability exceeds u (an unavailable move has probability exactly 0)
                 cdf = np.cumsum(np.exp(logp_all, dtype=np.float64), axis=1)
                 u = rng.random(n) * cdf[:, -1]
-                actions[t] = np.minimum((cdf <= u[:, None]).sum(axis=1), 4)
+                actions[t] = np.minimum((cdf <= u[:, None]).sum(axis=1), A - 1)
                 logps[t] = logp_all[np.arange(n), actions[t]]
-                r = (dyn_last if t == T - 1 else dyn).step(flights, actions[t], rng)
+                flown = actions[t] if A == 5 else hop_actions(flights.x, flights.y, actions[t],
+                                                             offsets, dyn.ny)
+                r = (dyn_last if t == T - 1 else dyn).step(flights, flown, rng)
                 rewards[t] = 0.0 if r is None else r
             rewards, bad = finite_rewards(rewards)
             skip |= bad
@@ -391,7 +410,7 @@ def train(scenario: Scenario, config: PPOConfig, state: NeuralTrainingState | No
             targets = adv + values
             keep = np.flatnonzero(np.broadcast_to(~skip, (T, n)).reshape(-1))
             b_obs = b_obs[keep] if skip.any() else b_obs
-            b_mask = torch.from_numpy(masks.reshape(T * n, 5)[keep])
+            b_mask = torch.from_numpy(masks.reshape(T * n, A)[keep])
             b_act = torch.from_numpy(actions.reshape(-1)[keep])
             b_logp = torch.from_numpy(logps.reshape(-1)[keep])
             b_adv = torch.from_numpy(adv.reshape(-1)[keep].astype(np.float32))

@@ -22,7 +22,7 @@ __all__ = ["NEURAL_FLAGS", "add_train_flags", "cmd_reproduce_survey", "cmd_train
 NEURAL_FLAGS = {"encoder": "encoder", "network": "network", "hidden": "hidden",
                 "flights": "flights", "learning_rate": "learning_rate", "threads": "threads",
                 "reward_form": "reward_form", "teacher": "teacher",
-                "teacher_episodes": "teacher_episodes"}
+                "teacher_episodes": "teacher_episodes", "reach": "reach"}
 """Flags of ``train`` that only the neural agents take, by their configuration field."""
 
 
@@ -65,6 +65,10 @@ def add_train_flags(p: argparse.ArgumentParser) -> None:
                    "imitates in the first --teacher-episodes, before PPO goes on")
     g.add_argument("--teacher-episodes", type=_positive_int, default=None, metavar="N",
                    help="ppo: episodes flown by the --teacher")
+    g.add_argument("--reach", type=_positive_int, default=None, metavar="CELLS",
+                   help="ppo: the actor's actions, every cell within CELLS (Manhattan) flown "
+                   "to by transit (default 1: the five one-cell moves; 3 is infotaxis-hop's "
+                   "reach on the survey grid)")
     g.add_argument("--reward-form", choices=("sum", "final"), default=None,
                    help="sum: every observation's reward counts (the paper, default); final: "
                    "0 after every move but the last, whose reward scores the last belief")
@@ -102,8 +106,9 @@ def cmd_train_neural(args) -> int:
             raise FluxpilotError(f"--{flag.replace('_', '-')} is a qlearning flag; --agent "
                                  f"{agent} takes --flights and --learning-rate instead")
     check_train_args(args, f"runs/{agent}-{{reward}}-seed{{seed}}")
-    if agent != "ppo" and (args.teacher is not None or args.teacher_episodes is not None):
-        raise FluxpilotError("--teacher and --teacher-episodes are flags of --agent ppo")
+    if agent != "ppo" and (args.teacher is not None or args.teacher_episodes is not None
+                           or args.reach is not None):
+        raise FluxpilotError("--teacher, --teacher-episodes and --reach are flags of --agent ppo")
     module = agent_module(agent)                        # imports torch, or says how to install it
     cls = module.PPOConfig if agent == "ppo" else module.DQNConfig
     given = _given(args)
