@@ -41,7 +41,8 @@ from numba import njit, prange
 
 from fluxpilot.agents.base import BasePolicy
 from fluxpilot.env.dynamics import Observation
-from fluxpilot.model.grid import HOVER, transit_action
+from fluxpilot.model.grid import (DX, DY, HOVER, N_MOVES, is_transit, transit_action,
+                                  transit_target)
 
 __all__ = ["GlobalInfotaxis", "HopInfotaxis", "Infotaxis", "expected_concentration",
            "expected_information_gain", "expected_information_hops",
@@ -102,7 +103,7 @@ def _eig_at(kernels, f, rx, ry, cand, p, mean_phi, var_phi, R, nx, ny, mu, v, w)
 def reach_offsets(reach: int) -> np.ndarray:
     """The cell offsets within Manhattan distance ``reach``, shape (n, 2) int64: the five
     moves' first (in action order: +x, -x, +y, -y, hover), then by distance, x, y."""
-    first = [(1, 0), (-1, 0), (0, 1), (0, -1), (0, 0)]
+    first = [(int(dx), int(dy)) for dx, dy in zip(DX, DY)]
     rest = sorted(((dx, dy) for dx in range(-reach, reach + 1) for dy in range(-reach, reach + 1)
                    if 1 < abs(dx) + abs(dy) <= reach), key=lambda d: (abs(d[0]) + abs(d[1]), d))
     return np.array(first + rest, dtype=np.int64)
@@ -121,25 +122,27 @@ def hop_mask(x, y, offsets: np.ndarray, nx: int, ny: int) -> np.ndarray:
 
 def hop_actions(x, y, index, offsets: np.ndarray, ny: int) -> np.ndarray:
     """The dynamics' actions that fly to ``(x, y) + offsets[index]``: the move where it is
-    one (the first five offsets), else the transit there; shape (flights,) int64."""
+    one (the first five offsets are the moves, in action order), else the transit there;
+    shape (flights,) int64."""
     index = np.asarray(index, dtype=np.int64)
     tx = np.asarray(x) + offsets[index, 0]
     ty = np.asarray(y) + offsets[index, 1]
-    return np.where(index < 5, index, transit_action(tx, ty, ny)).astype(np.int64)
+    return np.where(index < N_MOVES, index, transit_action(tx, ty, ny)).astype(np.int64)
 
 
 def hop_index(x, y, actions, offsets: np.ndarray, ny: int) -> np.ndarray:
     """The inverse of :func:`hop_actions`: each action's index into ``offsets``, or -1 where
-    it flies further than they reach."""
+    it flies further than they reach; shape (flights,) int64."""
     a = np.asarray(actions, dtype=np.int64)
-    far = a >= 5
-    tx = np.where(far, (a - 5) // ny, 0) - np.where(far, np.asarray(x), 0)
-    ty = np.where(far, (a - 5) % ny, 0) - np.where(far, np.asarray(y), 0)
-    lookup = {(int(dx), int(dy)): o for o, (dx, dy) in enumerate(offsets)}
-    out = a.copy()
-    for f in np.flatnonzero(far):
-        out[f] = lookup.get((int(tx[f]), int(ty[f])), -1)
-    return out
+    far = is_transit(a)
+    tx, ty = transit_target(np.where(far, a, N_MOVES), ny)
+    dx, dy = tx - np.asarray(x), ty - np.asarray(y)
+    r = int(np.abs(offsets).max())
+    table = np.full((2 * r + 1, 2 * r + 1), -1, np.int64)     # offset -> its index
+    table[offsets[:, 0] + r, offsets[:, 1] + r] = np.arange(len(offsets))
+    inside = (np.abs(dx) <= r) & (np.abs(dy) <= r)
+    hit = table[np.clip(dx + r, 0, 2 * r), np.clip(dy + r, 0, 2 * r)]
+    return np.where(far, np.where(inside, hit, -1), a)
 
 
 @njit(parallel=True, cache=True)
