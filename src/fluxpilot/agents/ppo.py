@@ -193,8 +193,7 @@ def build_networks(scenario: Scenario, config: PPOConfig, generator):
     config = config.resolved(scenario)
     enc = Encoder(config.encoder, scenario)
     actor = build_network(config.network, enc, len(reach_offsets(config.reach)), config.hidden,
-                          out_gain=0.01,
-                          generator=generator)
+                          out_gain=0.01, generator=generator)
     critic = build_network(config.network, enc, 1, config.hidden, out_gain=1.0,
                            generator=generator)
     return enc, actor, critic
