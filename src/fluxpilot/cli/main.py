@@ -287,11 +287,12 @@ def cmd_train(args) -> int:
     if args.agent in ("ppo", "dqn"):
         from fluxpilot.cli.neural import cmd_train_neural
         return cmd_train_neural(args)
-    from fluxpilot.cli.neural import NEURAL_FLAGS
+    from fluxpilot.cli.neural import NEURAL_FLAGS, PPO_FLAGS
     for flag in NEURAL_FLAGS:
         if getattr(args, flag, None) is not None:
+            which = "--agent ppo" if flag in PPO_FLAGS else "--agent ppo or dqn"
             raise FluxpilotError(f"--{flag.replace('_', '-')} is a flag of the neural agents; "
-                                 "give --agent ppo or dqn")
+                                 f"give {which}")
     check_train_args(args, "runs/{reward}-seed{seed}")
     scenario = config = None
     if not args.resume:

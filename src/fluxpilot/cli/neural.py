@@ -17,13 +17,16 @@ from fluxpilot.cli.argtypes import positive_float as _positive_float
 from fluxpilot.cli.argtypes import positive_int as _positive_int
 from fluxpilot.errors import FluxpilotError
 
-__all__ = ["NEURAL_FLAGS", "add_train_flags", "cmd_reproduce_survey", "cmd_train_neural"]
+__all__ = ["NEURAL_FLAGS", "PPO_FLAGS", "add_train_flags", "cmd_reproduce_survey",
+           "cmd_train_neural"]
 
 NEURAL_FLAGS = {"encoder": "encoder", "network": "network", "hidden": "hidden",
                 "flights": "flights", "learning_rate": "learning_rate", "threads": "threads",
                 "reward_form": "reward_form", "teacher": "teacher",
                 "teacher_episodes": "teacher_episodes", "reach": "reach"}
 """Flags of ``train`` that only the neural agents take, by their configuration field."""
+PPO_FLAGS = ("teacher", "teacher_episodes", "reach")
+"""Of these, the ones only PPO takes."""
 
 
 def _hidden(text: str) -> tuple[int, ...]:
@@ -106,8 +109,7 @@ def cmd_train_neural(args) -> int:
             raise FluxpilotError(f"--{flag.replace('_', '-')} is a qlearning flag; --agent "
                                  f"{agent} takes --flights and --learning-rate instead")
     check_train_args(args, f"runs/{agent}-{{reward}}-seed{{seed}}")
-    if agent != "ppo" and (args.teacher is not None or args.teacher_episodes is not None
-                           or args.reach is not None):
+    if agent != "ppo" and any(getattr(args, f) is not None for f in PPO_FLAGS):
         raise FluxpilotError("--teacher, --teacher-episodes and --reach are flags of --agent ppo")
     module = agent_module(agent)                        # imports torch, or says how to install it
     cls = module.PPOConfig if agent == "ppo" else module.DQNConfig
