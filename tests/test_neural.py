@@ -414,6 +414,8 @@ def test_cli_train_ppo_then_policy_evaluate_and_resume(tmp_path, capsys):
     assert main(["train", "--agent", "dqn", "--reward", "kl", "--reach", "3",
                  "--out", str(tmp_path / "w")]) == 2
     assert "flags of --agent ppo" in capsys.readouterr().err
+    assert main(["train", "--reward", "kl", "--reach", "3", "--out", str(tmp_path / "u")]) == 2
+    assert "give --agent ppo\n" in capsys.readouterr().err       # not dqn: it has no reach
 
 
 def test_the_readme_test_command_is_what_ci_runs():
