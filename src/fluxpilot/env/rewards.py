@@ -14,8 +14,7 @@ Two families, by the belief they score. The paper's (``crps``, ``kl``, ``entropy
 ``kl-step``) score the ES-MDA ensemble of one source's ln(flux), exactly as the paper does.
 Those of a survey with the source at an unknown cell score the exact posterior over
 (location, flux): ``crps-flux`` (-CRPS of the flux marginal), ``crps-flux-gain`` (what the
-flight's data took off the prior's CRPS: the same best policy, returns far less spread by the
-size of the true flux), ``kl-joint`` (KL of the joint
+flight's data took off the prior's CRPS: the same best policy), ``kl-joint`` (KL of the joint
 posterior from the flight's prior), ``entropy-joint`` (-its entropy, the flux in mg units),
 ``location`` (ln of the posterior probability of the true cell) and ``location-entropy``
 (-the entropy of the location posterior). For one source at a known cell the joint ones are
@@ -169,8 +168,9 @@ def crps_flux_reward(b: Belief) -> np.ndarray:
                  "the truth alone", needs_truth=True, needs="posterior")
 def crps_flux_gain_reward(b: Belief) -> np.ndarray:
     # the prior's CRPS depends on the true flux only, not on where the drone flew: the same
-    # best policy as crps-flux, but the heavy tail of the fluxes drawn from the prior (the
-    # CRPS grows with the flux) no longer dominates the returns a learner sees
+    # best policy as crps-flux, a baseline meant to take the size of the true flux out of the
+    # returns. Measured, it takes little: on 2,000 infotaxis flights from downwind the final
+    # reward's sd is 180 against crps-flux's 191 (the large fluxes dominate both)
     return crps_lognormal(b.prior_log[0], b.prior_log[1], b.true_flux) + crps_flux_reward(b)
 
 
