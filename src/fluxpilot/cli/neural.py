@@ -46,12 +46,12 @@ def add_train_flags(p: argparse.ArgumentParser) -> None:
                    help="learner: qlearning (tabular, the default), ppo or dqn (neural "
                    "networks; need PyTorch: pip install 'fluxpilot[deep]')")
     g = p.add_argument_group("neural agents (--agent ppo or dqn)")
+    from fluxpilot.agents.encoders import ENCODERS, PARTS     # torch-free: names only
+
     g.add_argument("--encoder", default=None,
-                   help="observation encoder: paper, paper-scaled, survey, survey-centred, "
-                   "survey-plume, survey-info, or parts joined with '+' (cell, cell-scaled, "
-                   "time, time-scaled, weather, flux, map, map-centred, concentration, "
-                   "concentration-centred, concentration-local, infogain); default paper in "
-                   "the paper's world, survey in a survey")
+                   help="observation encoder: " + ", ".join(ENCODERS) + ", or parts joined "
+                   "with '+' (" + ", ".join(PARTS) + "); default paper in the paper's world, "
+                   "survey in a survey")
     g.add_argument("--network", choices=("mlp", "cnn"), default=None,
                    help="network body (default mlp)")
     g.add_argument("--hidden", type=_hidden, default=None, metavar="W,W",
