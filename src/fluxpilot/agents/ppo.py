@@ -365,8 +365,7 @@ def train(scenario: Scenario, config: PPOConfig, state: NeuralTrainingState | No
                 o = dyn.observation(flights)
                 obs[t], bad = enc.encode(o)
                 skip |= bad
-                masks[t] = (dyn.action_mask(flights) if A == 5 else
-                            hop_mask(flights.x, flights.y, offsets, dyn.nx, dyn.ny))
+                masks[t] = hop_mask(flights.x, flights.y, offsets, dyn.nx, dyn.ny)
                 if imitate:
                     flown = teacher.act(o, dyn.action_mask(flights), rng)
                     actions[t] = hop_index(flights.x, flights.y, flown, offsets, dyn.ny)
@@ -387,8 +386,7 @@ def train(scenario: Scenario, config: PPOConfig, state: NeuralTrainingState | No
                 u = rng.random(n) * cdf[:, -1]
                 actions[t] = np.minimum((cdf <= u[:, None]).sum(axis=1), A - 1)
                 logps[t] = logp_all[np.arange(n), actions[t]]
-                flown = actions[t] if A == 5 else hop_actions(flights.x, flights.y, actions[t],
-                                                             offsets, dyn.ny)
+                flown = hop_actions(flights.x, flights.y, actions[t], offsets, dyn.ny)
                 r = (dyn_last if t == T - 1 else dyn).step(flights, flown, rng)
                 rewards[t] = 0.0 if r is None else r
             rewards, bad = finite_rewards(rewards)
