@@ -358,6 +358,36 @@ def test_add_observation_accumulates_the_sums():
         L.add_observation(I, S, k, [1.0, 1.0], 0.0)
 
 
+def test_footprints_whose_square_underflows_count_as_none():
+    from fluxpilot.env.dynamics import SamplingDynamics
+    from fluxpilot.config.scenario import SURVEY
+    from fluxpilot.inference.exact import FOOTPRINT_FLOOR, sufficient_statistics
+
+    # a strong plume over the first candidate; the second's footprint is 3e-161, whose square
+    # over R is a few subnormal ulps: left in, S kept what I lost, and ln(S / I) put a false
+    # data mode at a flux of 1e163 that took all the probability (p = [0, 1])
+    k = np.array([[0.05, 3e-161]])
+    I, S = np.zeros((1, 2)), np.zeros((1, 2))
+    for _ in range(16):
+        L.add_observation(I, S, k, [2700.0], R)
+    assert I[0, 1] == 0.0 and S[0, 1] == 0.0
+    post = L.location_posterior(I, S, **PRIOR)
+    np.testing.assert_array_equal(post.p, [[1.0, 0.0]])
+    assert np.all(np.isfinite(post.cells))
+    info, score = sufficient_statistics([2700.0 + 400.0] * 3, np.repeat(k, 3, axis=0),
+                                        background_ppm=400.0, obs_var=R)
+    assert info[1] == 0.0 and score[1] == 0.0 and info[0] > 0.0
+    # the dynamics form their sums the same way: every candidate's I and S are 0 or normal
+    dyn = SamplingDynamics(SURVEY, None)
+    rng = np.random.default_rng(3)
+    f = dyn.reset(512, rng)
+    for _ in range(dyn.horizon - 1):
+        dyn.step(f, rng.integers(0, 5, f.size), rng)
+    assert np.all((f.info == 0.0) | (f.info >= np.finfo(float).tiny))
+    assert np.all(np.isfinite(f.posterior.p))
+    assert FOOTPRINT_FLOOR ** 2 / R > np.finfo(float).tiny
+
+
 # --------------------------------------------------------------------------------------------
 # The flux marginal and the predictive moments
 # --------------------------------------------------------------------------------------------

@@ -14,6 +14,7 @@ from fluxpilot.config.scenario import PAPER, Weather
 from fluxpilot.env.dynamics import SamplingDynamics
 from fluxpilot.env.gym import DroneSurveyEnv
 from fluxpilot.errors import FluxpilotError
+from fluxpilot.inference.exact import usable_footprint
 from fluxpilot.model.footprint import offset_kernel
 from fluxpilot.model.weather import draw_weather, footprints_at, scenario_kernels
 
@@ -37,7 +38,7 @@ def test_running_sums_are_the_observations_footprints_and_the_truth_is_hidden():
     rng = np.random.default_rng(1)
     st = DYN.reset(64, rng, start=(4, 4))
     cells = [(int(x), int(y)) for x, y in zip(st.x, st.y)]
-    k0 = footprints_at(st.kernels, st.x, st.y, DYN.candidates)
+    k0 = usable_footprint(footprints_at(st.kernels, st.x, st.y, DYN.candidates))
     np.testing.assert_allclose(st.info, k0 ** 2 / DYN.obs_var)
     assert np.all((st.source >= 0) & (st.source < 100)) and len(np.unique(st.source)) > 20
     obs = DYN.observation(st)

@@ -394,11 +394,15 @@ class SamplingDynamics:
             k = k_all[np.arange(state.size), state.source]        # the true source's
         c = sensing.observe(state.true_flux, k, background_ppm=self.background,
                             sd_ppm=self.obs_sd, rng=rng)
+        if self.exact_belief:
+            from fluxpilot.inference.exact import usable_footprint
+            from fluxpilot.inference.location import location_posterior
+
+            # a footprint whose square underflows would add to S what it cannot add to I
+            k_all = usable_footprint(k_all)
         state.info += k_all * k_all / self.obs_var
         state.score += k_all * (c - self.background)[:, None] / self.obs_var
         if self.exact_belief:
-            from fluxpilot.inference.location import location_posterior
-
             p = self.scenario.prior
             # only the candidates this observation's footprint reaches changed their sums:
             # the others keep their results (the same numbers as recomputing them)

@@ -14,15 +14,39 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["ExactPosterior", "background_posterior", "crps_exact", "exact_posterior",
-           "posterior_grids", "sufficient_statistics"]
+__all__ = ["FOOTPRINT_FLOOR", "ExactPosterior", "background_posterior", "crps_exact",
+           "exact_posterior", "posterior_grids", "sufficient_statistics", "usable_footprint"]
+
+
+FOOTPRINT_FLOOR = 1e-150
+"""Footprints below this (ppm per mg m^-2 s^-1) enter the running sums as 0
+(:func:`usable_footprint`): their square falls out of double precision's normal range (below
+1e-308), so the score ``S`` would keep what the information ``I`` lost and ``ln(S / I)`` would
+put a false data mode far beyond any flux (it made the whole posterior of a survey flight
+NaN: 1 flight in 2,000 of an evaluation). What such a footprint says about any flux below
+1e140 is below double precision."""
+
+
+def usable_footprint(footprint) -> np.ndarray:
+    """The footprints with those smaller than :data:`FOOTPRINT_FLOOR` in magnitude set to 0:
+    what enters the running sums (a new array; ppm per mg m^-2 s^-1, any shape).
+
+    Examples
+    --------
+    >>> usable_footprint([0.5, 1e-120, 1e-160]).tolist()
+    [0.5, 1e-120, 0.0]
+    """
+    k = np.array(footprint, dtype=float)
+    k[np.abs(k) < FOOTPRINT_FLOOR] = 0.0
+    return k
 
 
 def sufficient_statistics(obs_ppm, footprint, *, background_ppm: float, obs_var,
                           background_sd_ppm: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """The two numbers through which a flight's data enter the flux's posterior.
 
-    With independent noise, ``info = sum k_i^2 / R_i`` and ``score = sum k_i (c_i - b) / R_i``.
+    With independent noise, ``info = sum k_i^2 / R_i`` and ``score = sum k_i (c_i - b) / R_i``
+    (footprints below :data:`FOOTPRINT_FLOOR` count as 0).
     An unknown background ``b ~ N(b0, sb^2)``, integrated out, adds ``sb^2`` to every
     covariance between observations, ``Sigma = diag(R) + sb^2 1 1^T``; by Sherman-Morrison
     ``info = k^T Sigma^-1 k`` and ``score = k^T Sigma^-1 (c - b0)`` stay closed-form, so the
@@ -56,7 +80,7 @@ def sufficient_statistics(obs_ppm, footprint, *, background_ppm: float, obs_var,
     (0.00057, 0.023)
     """
     c = np.atleast_1d(np.asarray(obs_ppm, dtype=float))
-    k = np.asarray(footprint, dtype=float)
+    k = usable_footprint(footprint)
     k = k.reshape(c.size, -1) if k.ndim else np.full((c.size, 1), float(k))
     d = 1.0 / np.broadcast_to(np.asarray(obs_var, dtype=float), c.shape)[:, None]
     e = (c - float(background_ppm))[:, None]

@@ -50,7 +50,9 @@ replaced by bisection. Where two modes both carry mass (log masses within
 nats of it (a shoulder the Gaussian shape would miss), the integral is instead a composite
 8-point Gauss-Legendre rule over the range where ``g`` is within 40 nats of its maximum, with
 panels two of the narrowest mode's widths wide (at most :data:`MAX_PANELS`). ``I = 0`` (no
-footprint yet) is the prior exactly, whatever ``S``.
+footprint yet) is the prior exactly, whatever ``S``; a footprint whose square would underflow
+enters the sums as 0 (:func:`add_observation`, :data:`~fluxpilot.inference.exact.FOOTPRINT_FLOOR`),
+so that ``I`` never loses what ``S`` keeps.
 
 The node counts (:data:`NODES`, :data:`SEGMENT_NODES`) were chosen against brute-force
 quadrature (``benchmarks/bench_location.py --accuracy``): see :func:`location_posterior`.
@@ -83,6 +85,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit, prange
 
+from fluxpilot.inference.exact import usable_footprint
 from fluxpilot.kernels.fastmath import exp_into
 
 __all__ = [
@@ -120,6 +123,7 @@ METHOD_PRIOR, METHOD_HERMITE, METHOD_SEGMENTS, METHOD_SERIES, METHOD_LAPLACE = 0
 _LAPLACE = 1e-9                  # below this width (in ln flux) the Laplace limit is exact
 _FAST = {"reassoc", "contract"}  # lets LLVM vectorise the node sums; NaN and inf keep meaning
 _SERIES = 1e-15                  # largest second-order term (relative) of the series path
+
 
 
 def _hermite(nodes: int) -> tuple[np.ndarray, np.ndarray]:
@@ -1146,7 +1150,8 @@ def location_posterior_reference(info, score, *, prior_log_mean: float, prior_lo
 def add_observation(info, score, footprint, excess_ppm, obs_var) -> None:
     """Add one observation per flight to the running sums, in place.
 
-    ``info += k^2 / R`` and ``score += k (c - b) / R`` for every candidate.
+    ``info += k^2 / R`` and ``score += k (c - b) / R`` for every candidate, footprints below
+    :data:`~fluxpilot.inference.exact.FOOTPRINT_FLOOR` counting as 0.
 
     Parameters
     ----------
@@ -1166,7 +1171,7 @@ def add_observation(info, score, footprint, excess_ppm, obs_var) -> None:
     >>> I, S
     (array([[0.01, 0.  ]]), array([[0.2, 0. ]]))
     """
-    k = np.asarray(footprint, dtype=float)
+    k = usable_footprint(footprint)
     if k.shape != info.shape or score.shape != info.shape:
         raise ValueError(f"`footprint` {k.shape}, `info` {info.shape} and `score` "
                          f"{score.shape} must all be shaped (flights, candidates)")
@@ -1211,7 +1216,7 @@ def changed_cells(info, score, footprint, excess_ppm, obs_var, *, prior_log_mean
     """
     I = np.asarray(info, dtype=float)
     S = np.asarray(score, dtype=float)
-    k = np.asarray(footprint, dtype=float)
+    k = usable_footprint(footprint)
     F = I.shape[0]
     d = np.broadcast_to(np.asarray(excess_ppm, dtype=float), (F,))[:, None]
     R = np.broadcast_to(np.asarray(obs_var, dtype=float), (F,))[:, None]

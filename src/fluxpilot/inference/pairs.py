@@ -35,6 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit, prange
 
+from fluxpilot.inference.exact import usable_footprint
 from fluxpilot.inference.location import _add_score, _check_prior, _cells_row, _rules, NODES
 
 __all__ = ["PairPosterior", "add_observation_pairs", "pair_posterior", "pair_cells"]
@@ -204,7 +205,8 @@ def pair_cells(C: int) -> np.ndarray:
 def add_observation_pairs(info, score, footprint, excess_ppm, obs_var) -> None:
     """Add one observation per flight to the pair sums, in place.
 
-    ``info += k k^T / R`` (the (C, C) information matrix) and ``score += k (c - b) / R``.
+    ``info += k k^T / R`` (the (C, C) information matrix) and ``score += k (c - b) / R``,
+    footprints below :data:`~fluxpilot.inference.exact.FOOTPRINT_FLOOR` counting as 0.
 
     Parameters
     ----------
@@ -221,7 +223,7 @@ def add_observation_pairs(info, score, footprint, excess_ppm, obs_var) -> None:
     >>> I[0].tolist(), S[0].tolist()
     ([[0.01, 0.004], [0.004, 0.0016]], [0.2, 0.08])
     """
-    k = np.asarray(footprint, dtype=float)
+    k = usable_footprint(footprint)
     F, C = score.shape
     if k.shape != (F, C) or info.shape != (F, C, C):
         raise ValueError(f"`footprint` {k.shape}, `score` {score.shape} and `info` {info.shape} "
