@@ -402,6 +402,17 @@ def test_the_progress_bar_fits_the_terminal_and_is_plain_on_a_dumb_one(monkeypat
     assert stream.getvalue().endswith("\n")
 
 
+def test_a_slow_progress_shows_its_rate_in_two_digits(monkeypatch):
+    from fluxpilot.experiments import progress
+
+    monkeypatch.setenv("TERM", "dumb")
+    clock = iter([0.0, 25.0, 25.0, 25.0])      # 5 rows in 25 s: 0.2 rows/s, not "0 rows/s"
+    monkeypatch.setattr(progress.time, "perf_counter", lambda: next(clock))
+    stream = io.StringIO()
+    progress.Progress(33, desc="evaluate", unit="rows", stream=stream, interval=0.0).update(5)
+    assert "0.2 rows/s" in stream.getvalue() and "ETA 2:20" in stream.getvalue()
+
+
 def test_dash_is_stdin_for_logs_and_stdout_for_out(monkeypatch, tmp_path):
     code, log, err = _run(["simulate", "optimal", "--start", "upwind", "--flux", "250",
                            "--out", "-"])

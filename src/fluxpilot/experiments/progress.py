@@ -76,7 +76,9 @@ class Progress:
         pct = 100.0 * self.done / self.total
         extra = "".join(f"  {k} {v}" for k, v in fields.items())
         counts = f"{self.done:,}/{self.total:,} {self.unit}"
-        timing = f"{rate:,.0f} {self.unit}/s  ETA {format_duration(eta)}"
+        # below 10 units/s two significant digits (an evaluation's rows take seconds each)
+        shown = f"{rate:,.0f}" if rate >= 10 or rate == 0 else f"{rate:.2g}"
+        timing = f"{shown} {self.unit}/s  ETA {format_duration(eta)}"
         if self.tty:
             return "\r" + self._fit(pct, counts, timing, extra) + "\x1b[K"
         return f"{self.desc}: {counts} ({pct:.0f}%), {timing}{extra}\n"
