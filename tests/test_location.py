@@ -359,8 +359,8 @@ def test_add_observation_accumulates_the_sums():
 
 
 def test_footprints_whose_square_underflows_count_as_none():
-    from fluxpilot.env.dynamics import SamplingDynamics
     from fluxpilot.config.scenario import SURVEY
+    from fluxpilot.env.dynamics import SamplingDynamics
     from fluxpilot.inference.exact import FOOTPRINT_FLOOR, sufficient_statistics
 
     # a strong plume over the first candidate; the second's footprint is 3e-161, whose square
@@ -377,7 +377,8 @@ def test_footprints_whose_square_underflows_count_as_none():
     info, score = sufficient_statistics([2700.0 + 400.0] * 3, np.repeat(k, 3, axis=0),
                                         background_ppm=400.0, obs_var=R)
     assert info[1] == 0.0 and score[1] == 0.0 and info[0] > 0.0
-    # the dynamics form their sums the same way: every candidate's I and S are 0 or normal
+    # the dynamics form their sums the same way: every candidate's I is 0 or a normal number
+    # (without the floor, 123 cells of these 512 flights had a subnormal I)
     dyn = SamplingDynamics(SURVEY, None)
     rng = np.random.default_rng(3)
     f = dyn.reset(512, rng)

@@ -125,7 +125,6 @@ _FAST = {"reassoc", "contract"}  # lets LLVM vectorise the node sums; NaN and in
 _SERIES = 1e-15                  # largest second-order term (relative) of the series path
 
 
-
 def _hermite(nodes: int) -> tuple[np.ndarray, np.ndarray]:
     """Gauss-Hermite nodes ``x`` and ``log(W) + x^2`` (the weights of ``int f(u) du``)."""
     x, w = np.polynomial.hermite.hermgauss(int(nodes))
