@@ -416,6 +416,12 @@ def test_cli_train_ppo_then_policy_evaluate_and_resume(tmp_path, capsys):
     assert "flags of --agent ppo" in capsys.readouterr().err
     assert main(["train", "--reward", "kl", "--reach", "3", "--out", str(tmp_path / "u")]) == 2
     assert "give --agent ppo\n" in capsys.readouterr().err       # not dqn: it has no reach
+    assert json.loads((out / "run.json").read_text())["config"]["starts"] == "edges"
+    assert main(["train", "--agent", "ppo", "--reward", "kl", "--starts", "named",
+                 "--out", str(tmp_path / "named"), *flags]) == 0
+    assert json.loads((tmp_path / "named" / "run.json").read_text())["config"]["starts"] == "named"
+    assert main(["train", "--reward", "kl", "--starts", "named", "--out", str(tmp_path / "t")]) == 2
+    assert "--agent ppo or dqn" in capsys.readouterr().err
 
 
 def test_the_readme_test_command_is_what_ci_runs():

@@ -23,7 +23,7 @@ __all__ = ["NEURAL_FLAGS", "PPO_FLAGS", "add_train_flags", "cmd_reproduce_survey
 NEURAL_FLAGS = {"encoder": "encoder", "network": "network", "hidden": "hidden",
                 "flights": "flights", "learning_rate": "learning_rate", "threads": "threads",
                 "reward_form": "reward_form", "teacher": "teacher",
-                "teacher_episodes": "teacher_episodes", "reach": "reach"}
+                "teacher_episodes": "teacher_episodes", "reach": "reach", "starts": "starts"}
 """Flags of ``train`` that only the neural agents take, by their configuration field."""
 PPO_FLAGS = ("teacher", "teacher_episodes", "reach")
 """Of these, the ones only PPO takes."""
@@ -72,6 +72,10 @@ def add_train_flags(p: argparse.ArgumentParser) -> None:
                    help="ppo: the actor's actions, every cell within CELLS (Manhattan) flown "
                    "to by transit (default 1: the five one-cell moves; 3 is infotaxis-hop's "
                    "reach on the survey grid)")
+    g.add_argument("--starts", choices=("edges", "named"), default=None,
+                   help="where the training flights start: edges, uniform over the grid's edge "
+                   "cells (default); named, uniform over the scenario's named starts (where "
+                   "the flights will be launched)")
     g.add_argument("--reward-form", choices=("sum", "final"), default=None,
                    help="sum: every observation's reward counts (the paper, default); final: "
                    "0 after every move but the last, whose reward scores the last belief")
