@@ -5,10 +5,13 @@ moves, as one-cell infotaxis does. ``infotaxis-hop`` may hop 3 cells by transit,
 survey does, and is far ahead of every one-cell policy. This benchmark asks whether a PPO
 with the same reach learns to beat it: the study's PPO settings with ``reach = 3``, the
 ``survey-hops`` encoder and ``infotaxis-hop`` as the teacher (its first 40,960 episodes
-cloned), trained with seed 0, then flown with the two planners from every named start on the
+cloned), trained with seed 0 on the final flux CRPS from the grid's edge cells (the study's
+reward and starts when the README's figures were measured; ``--reward location --starts
+named`` gives today's), then flown with the two planners from every named start on the
 same flights (one held-out stream per start: paired differences).
 
     python benchmarks/bench_hops.py [--episodes 150000] [--flights 2000] [--seed 777]
+                                    [--reward crps-flux] [--starts edges]
 
 Prints final flux CRPS (mg m^-2 s^-1) and P(true cell) per policy and start, and PPO's paired
 difference to each planner (mean +- sem over flights).
@@ -36,14 +39,18 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=150_000)
     ap.add_argument("--flights", type=int, default=2000)
     ap.add_argument("--seed", type=int, default=777, help="the evaluation's streams")
+    ap.add_argument("--reward", default="crps-flux", help="the training's final reward")
+    ap.add_argument("--starts", choices=("edges", "named"), default="edges",
+                    help="where the training flights start")
     args = ap.parse_args()
     cfg = replace(_ppo(args.episodes), encoder="survey-hops", teacher="infotaxis-hop", reach=3,
-                  seed=0)
+                  reward=args.reward, starts=args.starts, seed=0)
     t = time.perf_counter()
     state = train(SURVEY, cfg)
     dt = time.perf_counter() - t
     print(f"PPO over hops: {args.episodes:,} episodes ({cfg.teacher_episodes:,} cloned from "
-          f"infotaxis-hop) in {dt:.0f} s ({args.episodes / dt:.0f} episodes/s)", flush=True)
+          f"infotaxis-hop; reward {cfg.reward}, starts {cfg.starts}) in {dt:.0f} s "
+          f"({args.episodes / dt:.0f} episodes/s)", flush=True)
     policies = {"ppo-hops": ppo_policy(SURVEY, cfg, state.arrays),
                 "infotaxis-hop": get_policy("infotaxis-hop", SURVEY, None),
                 "infotaxis": get_policy("infotaxis", SURVEY, None)}

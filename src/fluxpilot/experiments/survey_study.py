@@ -74,19 +74,24 @@ def wind_range(scenario: Scenario, lo: float, hi: float) -> Scenario:
                                             wind_direction_deg={"uniform": [lo, hi]}))
 
 
-def _ppo(episodes: int = 250_000, teacher_episodes: int = 40_960) -> PPOConfig:
-    # infotaxis's flights first (behaviour cloning), then PPO on the final flux CRPS; the
-    # encoder carries each move's expected information (infotaxis's criterion), so the actor
-    # can represent its teacher and learn where to depart from it. Without the teacher,
-    # 300,000 episodes of PPO on survey-plume stayed 4-61% above infotaxis's CRPS.
-    return PPOConfig(reward="crps-flux", reward_form="final", encoder="survey-info",
+def _ppo(episodes: int = 400_000, teacher_episodes: int = 40_960) -> PPOConfig:
+    # infotaxis's flights first (behaviour cloning), then PPO; the encoder carries each move's
+    # expected information (infotaxis's criterion), so the actor can represent its teacher
+    # and learn where to depart from it. Without the teacher, 300,000 episodes of PPO on
+    # survey-plume stayed 4-61% above infotaxis's CRPS. The reward is ln P(true cell) after
+    # the last observation: the final flux CRPS is mostly a localisation score (93-97% of
+    # infotaxis's comes from flights whose MAP cell is wrong) and its returns are dominated
+    # by the few largest true fluxes. On the same budget and starts, PPO trained on the CRPS
+    # itself localised less from every start and scored a higher CRPS from two of the three
+    # (README). Training flights start where the study flies them.
+    return PPOConfig(reward="location", reward_form="final", encoder="survey-info",
                      hidden=(128, 128), episodes=episodes, epochs=4, minibatches=4,
-                     teacher="infotaxis", teacher_episodes=teacher_episodes)
+                     teacher="infotaxis", teacher_episodes=teacher_episodes, starts="named")
 
 
 def _dqn() -> DQNConfig:
-    return DQNConfig(reward="crps-flux", reward_form="final", encoder="survey-plume",
-                     hidden=(128, 128), episodes=150_000)
+    return DQNConfig(reward="location", reward_form="final", encoder="survey-plume",
+                     hidden=(128, 128), episodes=150_000, starts="named")
 
 
 @dataclass(frozen=True)
@@ -281,6 +286,8 @@ def _study(out: Path, settings: StudySettings, force: bool, scenario: Scenario,
     ylabel = None
     if rewards == {("crps-flux", "final")}:
         ylabel = "return: -(final flux CRPS) [mg m$^{-2}$ s$^{-1}$]"
+    elif rewards == {("location", "final")}:
+        ylabel = "return: ln P(true cell) after the last observation"
     elif len(rewards) == 1:
         ylabel = f"return ({next(iter(rewards))[0]})"
     # one iteration's flights (4,096) per point, fewer for short (quick) trainings
@@ -555,7 +562,10 @@ def _report(data: dict, fig_files: dict) -> str:
                   f"PPO trained on wind from {lo:g}-{hi:g} degrees only, flown on {a:g}-{b:g} "
                   f"(unseen), against PPO trained on all directions and infotaxis on the same "
                   f"flights ({s['generalisation_flights']:,} per start). Loss: its flux CRPS "
-                  "over that of the PPO trained on all directions, minus 1.", "",
+                  "over that of the PPO trained on all directions, minus 1"
+                  + ("." if s["generalisation"]["episodes"] == s["ppo"]["episodes"] else
+                     f"; it includes the smaller budget ({s['generalisation']['episodes']:,} "
+                     f"training episodes against {s['ppo']['episodes']:,})."), "",
                   f"| start | CRPS on {lo:g}-{hi:g} (seen) | on {a:g}-{b:g} (unseen) | "
                   f"PPO trained on all | infotaxis | loss | P(true cell) unseen / all |",
                   "|---|---|---|---|---|---|---|"]
