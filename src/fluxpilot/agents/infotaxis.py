@@ -53,8 +53,9 @@ _KEEP = 64          # components of the mixture kept for the pairwise estimator
 
 
 @njit(inline="always")
-def _eig_at(kernels, f, rx, ry, cand, p, mean_phi, var_phi, R, nx, ny, mu, v, w):
-    """Expected information (nats) of an observation at (rx, ry) for flight f."""
+def _eig_at(kernels, f, rx, ry, cand, p, mean_phi, var_phi, R, nx, ny, mu, v, w, e):
+    """Expected information (nats) of an observation at (rx, ry) for flight f; ``mu``, ``v``,
+    ``w`` (C + 1,) and ``e`` (``_KEEP``, ``_KEEP``) are scratch."""
     C = cand.shape[0]
     # components: one merged background-only component, then the rest
     n = 1
@@ -84,6 +85,18 @@ def _eig_at(kernels, f, rx, ry, cand, p, mean_phi, var_phi, R, nx, ny, mu, v, w)
     total = 0.0
     for i in range(n):
         total += w[i]
+    # exp(-D_B(i, j)) once per pair: D_B is symmetric, and each order computes the same bits
+    for i in range(n):
+        if w[i] <= 0.0:
+            continue
+        for j in range(i, n):
+            if w[j] <= 0.0:
+                continue
+            vs = v[i] + v[j]
+            d = (mu[i] - mu[j]) ** 2 / (4.0 * vs) + 0.5 * math.log(
+                vs / (2.0 * math.sqrt(v[i] * v[j])))
+            e[i, j] = math.exp(-d)
+            e[j, i] = e[i, j]
     mi = 0.0
     for i in range(n):
         if w[i] <= 0.0:
@@ -92,10 +105,7 @@ def _eig_at(kernels, f, rx, ry, cand, p, mean_phi, var_phi, R, nx, ny, mu, v, w)
         for j in range(n):
             if w[j] <= 0.0:
                 continue
-            vs = v[i] + v[j]
-            d = (mu[i] - mu[j]) ** 2 / (4.0 * vs) + 0.5 * math.log(
-                vs / (2.0 * math.sqrt(v[i] * v[j])))
-            s += w[j] / total * math.exp(-d)
+            s += w[j] / total * e[i, j]
         mi -= w[i] / total * math.log(s)
     return within + mi
 
@@ -156,6 +166,7 @@ def _eig_reach_kernel(kernels, x, y, offsets, cand, p, mean_phi, var_phi, R, nx,
         mu = np.empty(C + 1)
         v = np.empty(C + 1)
         w = np.empty(C + 1)
+        e = np.empty((_KEEP, _KEEP))
         top = -np.inf
         best[f] = 0
         for o in range(offsets.shape[0]):
@@ -164,7 +175,7 @@ def _eig_reach_kernel(kernels, x, y, offsets, cand, p, mean_phi, var_phi, R, nx,
             if rx < 0 or rx >= nx or ry < 0 or ry >= ny:
                 gain[f, o] = -np.inf
                 continue
-            g = _eig_at(kernels, f, rx, ry, cand, p, mean_phi, var_phi, R, nx, ny, mu, v, w)
+            g = _eig_at(kernels, f, rx, ry, cand, p, mean_phi, var_phi, R, nx, ny, mu, v, w, e)
             gain[f, o] = g
             if g > top:
                 top = g
@@ -179,10 +190,11 @@ def _eig_map_kernel(kernels, cand, p, mean_phi, var_phi, R, nx, ny, out):
         mu = np.empty(C + 1)
         v = np.empty(C + 1)
         w = np.empty(C + 1)
+        e = np.empty((_KEEP, _KEEP))
         for i in range(nx):
             for j in range(ny):
                 out[f, i, j] = _eig_at(kernels, f, i, j, cand, p, mean_phi, var_phi, R, nx,
-                                       ny, mu, v, w)
+                                       ny, mu, v, w, e)
 
 
 def expected_information_map(observation: Observation, obs_var: float) -> np.ndarray:
