@@ -1,0 +1,96 @@
+"""The survey study's PPO under other rewards, starts and budgets, against infotaxis.
+
+Each variant is the study's PPO configuration (``fluxpilot reproduce --study survey``: the
+``survey-info`` encoder, 128 x 128, 40,960 episodes cloned from infotaxis) with some fields
+changed, trained with seed 0 and flown with infotaxis from every named start on the same
+held-out flights (one stream per start: paired differences)::
+
+    python benchmarks/bench_ppo_settings.py [--variants location-named,crps-edges]
+                                            [--flights 2000] [--seed 777]
+    python benchmarks/bench_ppo_settings.py --set '{"reward": "kl-joint", "episodes": 250000}'
+
+Prints, per variant, the training time, final flux CRPS (mg m^-2 s^-1) and P(true cell) per
+start, and the ratio of its CRPS to infotaxis's with the paired difference (mean +- sem).
+One variant of 250,000 episodes takes about 6 minutes to train on the 2-core machine, one
+of 400,000 about 9.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from dataclasses import replace
+
+import numpy as np
+
+from fluxpilot.agents import get_policy
+from fluxpilot.agents.ppo import ppo_policy, train
+from fluxpilot.config import SURVEY
+from fluxpilot.env.dynamics import SamplingDynamics
+from fluxpilot.experiments.evaluation import evaluate
+from fluxpilot.experiments.survey_study import _ppo
+
+VARIANTS = {
+    # the previous study's PPO: the final flux CRPS, training flights from every edge cell
+    "crps-edges": {"reward": "crps-flux", "starts": "edges", "episodes": 250_000},
+    "kl-joint-edges": {"reward": "kl-joint", "starts": "edges", "episodes": 250_000},
+    "location-edges": {"reward": "location", "starts": "edges", "episodes": 250_000},
+    "crps-named": {"reward": "crps-flux", "episodes": 250_000},
+    "location-named": {"episodes": 250_000},
+    "crps-named-400k": {"reward": "crps-flux"},
+    "location-named-400k": {},                                   # the study's PPO
+    "location-named-400k-e8": {"epochs": 8, "minibatches": 8},
+}
+"""Changes to the study's PPO configuration, by name."""
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--variants", default="location-named,crps-edges",
+                    help="comma-separated names: " + ", ".join(VARIANTS))
+    ap.add_argument("--set", default=None, metavar="JSON",
+                    help="one variant given as PPOConfig fields, instead of --variants")
+    ap.add_argument("--flights", type=int, default=2000, help="flights per (policy, start)")
+    ap.add_argument("--seed", type=int, default=777, help="the evaluation's streams")
+    args = ap.parse_args()
+    if args.set is not None:
+        variants = {"custom": json.loads(args.set)}
+    else:
+        unknown = [v for v in args.variants.split(",") if v not in VARIANTS]
+        if unknown:
+            ap.error(f"unknown variant(s) {', '.join(unknown)}; known: {', '.join(VARIANTS)}")
+        variants = {v: VARIANTS[v] for v in args.variants.split(",")}
+    dyn = SamplingDynamics(SURVEY, None)
+
+    def fly(policy):
+        out = {}
+        for name, start in SURVEY.starts.items():
+            r = evaluate(policy, dyn, start, flights=args.flights, flux="prior",
+                         rng=np.random.default_rng(args.seed), start_name=name)
+            out[name] = (r.final_crps, float(r.final["p_true_cell"].mean()))
+        return out
+
+    info = fly(get_policy("infotaxis", SURVEY, None))
+    print(f"{args.flights:,} flights per start (seed {args.seed}), true fluxes from the prior; "
+          "final flux CRPS, P(true cell)")
+    print("infotaxis: " + "  ".join(f"{s} {c.mean():.2f}, {p:.3f}" for s, (c, p) in info.items()),
+          flush=True)
+    for vname, changes in variants.items():
+        cfg = replace(_ppo(), seed=0, **changes)
+        t = time.perf_counter()
+        state = train(SURVEY, cfg)
+        dt = time.perf_counter() - t
+        res = fly(ppo_policy(SURVEY, cfg, state.arrays))
+        print(f"{vname} ({cfg.reward}, starts {cfg.starts}, {cfg.episodes:,} episodes, "
+              f"{cfg.epochs} epochs x {cfg.minibatches}; trained in {dt:.0f} s):")
+        for s, (c, p) in res.items():
+            d = c - info[s][0]
+            print(f"  {s:>9}: {c.mean():6.2f}, {p:.3f}   ratio {c.mean() / info[s][0].mean():.3f}"
+                  f"   paired {d.mean():+.2f} +- {d.std(ddof=1) / math.sqrt(d.size):.2f}",
+                  flush=True)
+
+
+if __name__ == "__main__":
+    main()
