@@ -8,6 +8,12 @@ held-out flights (one stream per start: paired differences)::
     python benchmarks/bench_ppo_settings.py [--variants location-named,crps-edges]
                                             [--flights 2000] [--seed 777]
     python benchmarks/bench_ppo_settings.py --set '{"reward": "kl-joint", "episodes": 250000}'
+    python benchmarks/bench_ppo_settings.py --set '{"episodes": 1000000}' --streams study \
+                                            --flights 5000
+
+``--streams study`` flies the study's own flights (its held-out streams of seed 0, the
+numbers of its table for the same policy) instead of one stream of ``--seed`` per start;
+the study's rows are scored as summaries, so no paired difference is printed then.
 
 Prints, per variant, the training time, final flux CRPS (mg m^-2 s^-1) and P(true cell) per
 start, and the ratio of its CRPS to infotaxis's with the paired difference (mean +- sem).
@@ -30,7 +36,7 @@ from fluxpilot.agents.ppo import ppo_policy, train
 from fluxpilot.config import SURVEY
 from fluxpilot.env.dynamics import SamplingDynamics
 from fluxpilot.experiments.evaluation import evaluate
-from fluxpilot.experiments.survey_study import _ppo
+from fluxpilot.experiments.survey_study import START_ORDER, _evaluate_row, _ppo
 
 VARIANTS = {
     # the previous study's PPO: the final flux CRPS, training flights from every edge cell
@@ -54,6 +60,9 @@ def main() -> None:
                     help="one variant given as PPOConfig fields, instead of --variants")
     ap.add_argument("--flights", type=int, default=2000, help="flights per (policy, start)")
     ap.add_argument("--seed", type=int, default=777, help="the evaluation's streams")
+    ap.add_argument("--streams", choices=("seed", "study"), default="seed",
+                    help="seed: one stream of --seed per start (paired differences); study: "
+                    "the survey study's own flights")
     args = ap.parse_args()
     if args.set is not None:
         variants = {"custom": json.loads(args.set)}
@@ -66,14 +75,23 @@ def main() -> None:
 
     def fly(policy):
         out = {}
-        for name, start in SURVEY.starts.items():
+        for i, name in enumerate(START_ORDER):
+            start = SURVEY.starts[name]
+            if args.streams == "study":
+                # the study's stream of this start on its whole wind range, and its scoring
+                row = _evaluate_row(policy, dyn, start, args.flights, 1,
+                                    np.random.default_rng([0, 2026, i, 0]),
+                                    np.random.default_rng([0, 2027, i]))
+                out[name] = (np.array([row["final_crps"]["mean"]]), row["p_true_cell"]["mean"])
+                continue
             r = evaluate(policy, dyn, start, flights=args.flights, flux="prior",
                          rng=np.random.default_rng(args.seed), start_name=name)
             out[name] = (r.final_crps, float(r.final["p_true_cell"].mean()))
         return out
 
     info = fly(get_policy("infotaxis", SURVEY, None))
-    print(f"{args.flights:,} flights per start (seed {args.seed}), true fluxes from the prior; "
+    which = "the study's flights" if args.streams == "study" else f"seed {args.seed}"
+    print(f"{args.flights:,} flights per start ({which}), true fluxes from the prior; "
           "final flux CRPS, P(true cell)")
     print("infotaxis: " + "  ".join(f"{s} {c.mean():.2f}, {p:.3f}" for s, (c, p) in info.items()),
           flush=True)
@@ -86,10 +104,11 @@ def main() -> None:
         print(f"{vname} ({cfg.reward}, starts {cfg.starts}, {cfg.episodes:,} episodes, "
               f"{cfg.epochs} epochs x {cfg.minibatches}; trained in {dt:.0f} s):")
         for s, (c, p) in res.items():
-            d = c - info[s][0]
-            print(f"  {s:>9}: {c.mean():6.2f}, {p:.3f}   ratio {c.mean() / info[s][0].mean():.3f}"
-                  f"   paired {d.mean():+.2f} +- {d.std(ddof=1) / math.sqrt(d.size):.2f}",
-                  flush=True)
+            line = f"  {s:>9}: {c.mean():6.2f}, {p:.3f}   ratio {c.mean() / info[s][0].mean():.3f}"
+            if c.size > 1:
+                d = c - info[s][0]
+                line += f"   paired {d.mean():+.2f} +- {d.std(ddof=1) / math.sqrt(d.size):.2f}"
+            print(line, flush=True)
 
 
 if __name__ == "__main__":
