@@ -55,6 +55,8 @@ def test_the_study_writes_its_report_table_and_figures(study):
         json.dumps(rows))
     report = (out / "report.md").read_text()
     assert "infotaxis" in report and "![" in report and "total wall time" in report
+    # the generalisation loss says when it mixes in a smaller training budget
+    assert "includes the smaller budget (256 training episodes against 512)" in report
 
 
 def test_the_targets_follow_from_the_rows(study):
