@@ -48,6 +48,7 @@ VARIANTS = {
     "crps-named-400k": {"reward": "crps-flux"},
     "location-named-400k": {},                                   # the study's PPO
     "location-named-400k-e8": {"epochs": 8, "minibatches": 8},
+    "location-named-400k-ent01": {"ent_coef": 0.01},
 }
 """Changes to the study's PPO configuration, by name."""
 
