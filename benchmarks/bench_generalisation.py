@@ -28,7 +28,7 @@ from fluxpilot.agents.ppo import PPOConfig, ppo_policy, train
 from fluxpilot.config import SURVEY
 from fluxpilot.env.dynamics import SamplingDynamics
 from fluxpilot.experiments.runs import load_run
-from fluxpilot.experiments.survey_study import START_ORDER, _evaluate_row, wind_range
+from fluxpilot.experiments.survey_study import START_ORDER, _evaluate_row, _streams, wind_range
 
 
 def main() -> None:
@@ -59,10 +59,8 @@ def main() -> None:
     crps = {}
     for name, policy in policies.items():
         cells = []
-        for i, start in enumerate(START_ORDER):
-            # the study's unseen-range stream (its ranges: all, seen, unseen) and scoring stream
-            rng = np.random.default_rng([settings["seed"], 2026, i, 2])
-            scoring = np.random.default_rng([settings["seed"], 2027, i])
+        for start in START_ORDER:
+            rng, scoring = _streams(settings["seed"], start, "unseen")
             row = _evaluate_row(policy, dyn, unseen.starts[start], args.flights, 1, rng, scoring)
             crps[name, start] = row["final_crps"]["mean"]
             cells.append(f"{start} {row['final_crps']['mean']:6.2f} +- "

@@ -36,7 +36,7 @@ from fluxpilot.agents.ppo import ppo_policy, train
 from fluxpilot.config import SURVEY
 from fluxpilot.env.dynamics import SamplingDynamics
 from fluxpilot.experiments.evaluation import evaluate
-from fluxpilot.experiments.survey_study import START_ORDER, _evaluate_row, _ppo
+from fluxpilot.experiments.survey_study import START_ORDER, _evaluate_row, _ppo, _streams
 
 VARIANTS = {
     # the previous study's PPO: the final flux CRPS, training flights from every edge cell
@@ -76,13 +76,11 @@ def main() -> None:
 
     def fly(policy):
         out = {}
-        for i, name in enumerate(START_ORDER):
+        for name in START_ORDER:
             start = SURVEY.starts[name]
             if args.streams == "study":
-                # the study's stream of this start on its whole wind range, and its scoring
-                row = _evaluate_row(policy, dyn, start, args.flights, 1,
-                                    np.random.default_rng([0, 2026, i, 0]),
-                                    np.random.default_rng([0, 2027, i]))
+                # the study's (seed 0) streams of this start on its whole wind range
+                row = _evaluate_row(policy, dyn, start, args.flights, 1, *_streams(0, name))
                 out[name] = (np.array([row["final_crps"]["mean"]]), row["p_true_cell"]["mean"])
                 continue
             r = evaluate(policy, dyn, start, flights=args.flights, flux="prior",

@@ -57,6 +57,8 @@ from fluxpilot.files import OutputExistsError, folder_lock, write_json, write_te
 __all__ = ["StudySettings", "StudyStopped", "run_study", "wind_range"]
 
 START_ORDER = ("upwind", "crosswind", "downwind")
+RANGES = ("all", "seen", "unseen")      # the rows' wind ranges: the scenario's, and the
+                                        # generalisation's training and unseen ones
 METRICS = ("crps", "p_true_cell", "map_correct", "location_error_m", "coverage_90")
 
 
@@ -246,7 +248,7 @@ def _study(out: Path, settings: StudySettings, force: bool, scenario: Scenario,
         jobs += [(gen_name, seen, "seen", g), (gen_name, unseen, "unseen", g),
                  ("ppo", unseen, "unseen", g), ("infotaxis", unseen, "unseen", g)]
         policies[gen_name] = gen_policy
-    ranges = {"all": _range_of(scenario), "seen": [lo, hi], "unseen": list(settings.test_range)}
+    ranges = dict(zip(RANGES, (_range_of(scenario), [lo, hi], list(settings.test_range))))
     bar = Progress(len(jobs) * len(START_ORDER), desc="evaluate", unit="rows", stream=stream,
                    enabled=show_progress)
     t0 = time.perf_counter()
@@ -256,11 +258,7 @@ def _study(out: Path, settings: StudySettings, force: bool, scenario: Scenario,
             continue
         dyn = SamplingDynamics(scen, reward=None)
         for sname in START_ORDER:
-            # the same stream for every policy from this start and range; apart from the
-            # trainings' default_rng(seed)
-            rng = np.random.default_rng([settings.seed, 2026, START_ORDER.index(sname),
-                                         list(ranges).index(rname)])
-            scoring = np.random.default_rng([settings.seed, 2027, START_ORDER.index(sname)])
+            rng, scoring = _streams(settings.seed, sname, rname)
             row = _evaluate_row(policies[pname], dyn, scen.starts[sname], flights,
                                 min(settings.curve_flights, flights), rng, scoring)
             rows.append({"policy": pname, "range": rname, "wind_deg": ranges[rname],
@@ -340,6 +338,15 @@ def _label(name: str) -> str:
     return {"ppo": "PPO", "dqn": "DQN", "infotaxis": "infotaxis", "tomax": "tomax",
             "grid": "grid", "random": "random"}.get(name, name.replace("ppo-", "PPO trained on ")
                                                     + (" deg" if name.startswith("ppo-") else ""))
+
+
+def _streams(seed: int, start: str, range_name: str = "all"):
+    """The flights' and the scoring's streams of the rows from ``start`` (a name of
+    START_ORDER) on ``range_name`` (one of RANGES): the same for every policy, and apart from
+    the trainings' ``default_rng(seed)``."""
+    i = START_ORDER.index(start)
+    return (np.random.default_rng([seed, 2026, i, RANGES.index(range_name)]),
+            np.random.default_rng([seed, 2027, i]))
 
 
 def _evaluate_row(policy, dyn: SamplingDynamics, start, flights: int, curve_flights: int,
