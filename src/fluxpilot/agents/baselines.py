@@ -15,7 +15,8 @@ tomax      follows the plume to the cell of highest expected concentration, then
 infotaxis  a survey's: the move of most expected information about (location, flux)
            (:mod:`fluxpilot.agents.infotaxis`); ``infotaxis-hop`` flies to the cell of most
            within the grid survey's hop (transits), ``infotaxis-global`` one move toward the
-           cell of most anywhere
+           cell of most anywhere, ``infotaxis-path`` the first move of the path of 3 moves
+           whose observations together carry the most
 random     uniform over the available one-cell moves (hover included)
 optimal    the one-cell-move path that maximises the information about the flux (the
            dynamic program of :mod:`fluxpilot.agents.planners`), acted on closed loop
@@ -32,7 +33,7 @@ import numpy as np
 
 from fluxpilot.agents.base import BasePolicy, register_policy
 from fluxpilot.agents.infotaxis import (GlobalInfotaxis, HopInfotaxis, Infotaxis,
-                                        expected_concentration)
+                                        PathInfotaxis, expected_concentration)
 from fluxpilot.agents.planners import best_move, grid_survey_cells, information_values
 from fluxpilot.config.scenario import Scenario
 from fluxpilot.env.dynamics import Observation
@@ -246,6 +247,15 @@ def grid_survey_reach(scenario: Scenario) -> int:
 def _infotaxis_hop(scenario: Scenario, footprint: Footprint | None):
     return HopInfotaxis(_needs_unknown_source("infotaxis-hop", scenario),
                         grid_survey_reach(scenario), scenario.grid.ny)
+
+
+PATH_HORIZON = 3
+"""Moves ``infotaxis-path`` looks ahead (5^3 = 125 paths a step)."""
+
+
+@register_policy("infotaxis-path", "the first move of the most informative path of 3 moves")
+def _infotaxis_path(scenario: Scenario, footprint: Footprint | None):
+    return PathInfotaxis(_needs_unknown_source("infotaxis-path", scenario), PATH_HORIZON)
 
 
 @register_policy("infotaxis-global", "toward the cell of most expected information, anywhere")

@@ -27,6 +27,21 @@ sum is quadratic in their number). Ties go to the lowest action index.
 observations, not distance, and the lawnmower it is compared with hops that far. From the
 upwind corner one-cell moves see no candidate's plume for the first observations; hops do.
 
+**infotaxis-path** looks further ahead on one-cell moves: it takes the first move of the path
+of ``horizon`` moves (3; fewer near the battery's end) whose observations together carry the
+most expected information, ``I(c, phi; y_1..y_H)``, the paths planned open-loop from the
+current posterior. Given the cell the H observations' predictive is Gaussian with mean
+``k_c E[phi|c]`` and covariance ``Var[phi|c] k_c k_c^T + R I`` (``k_c`` the footprints of
+cell c at the H receptors), so both terms keep their one-step forms: the flux term is
+``sum_c p_c ln(1 + Var[phi|c] |k_c|^2 / R) / 2``, and the pairwise Bhattacharyya distance
+between two components, covariances of rank one above ``R I``, needs only the dot products of
+their footprint vectors (the matrix determinant lemma and Woodbury's identity on the 2 x 2
+matrix of the pair). One step ahead (``horizon = 1``) it is infotaxis. Each path costs one
+one-step evaluation of the mixture, and there are up to 5^H of them; of the components the
+``_PATH_KEEP`` most probable are kept. Greedy one-step infotaxis cannot see that a move
+which tells little now leads where the next two tell much (a crossing of the plume); the
+path's information can.
+
 **tomax** on the posterior flies toward the cell of highest expected concentration,
 ``E[k_r(c) phi] = sum_c p_c E[phi|c] k_r(c)``, by the rule of the paper world's
 :class:`~fluxpilot.agents.baselines.PlumeFollower`.
@@ -44,12 +59,14 @@ from fluxpilot.env.dynamics import Observation
 from fluxpilot.model.grid import (DX, DY, HOVER, N_MOVES, is_transit, transit_action,
                                   transit_target)
 
-__all__ = ["GlobalInfotaxis", "HopInfotaxis", "Infotaxis", "expected_concentration",
-           "expected_information_gain", "expected_information_hops",
+__all__ = ["GlobalInfotaxis", "HopInfotaxis", "Infotaxis", "PathInfotaxis",
+           "expected_concentration", "expected_information_gain", "expected_information_hops",
+           "expected_information_paths", "path_moves",
            "expected_information_map", "hop_actions", "hop_index",
            "hop_mask", "reach_offsets"]
 
 _KEEP = 64          # components of the mixture kept for the pairwise estimator
+_PATH_KEEP = 32     # the same for a path's (one estimate per path, up to 5^H paths a step)
 
 
 @njit(inline="always")
@@ -108,6 +125,146 @@ def _eig_at(kernels, f, rx, ry, cand, p, mean_phi, var_phi, R, nx, ny, mu, v, w,
             s += w[j] / total * e[i, j]
         mi -= w[i] / total * math.log(s)
     return within + mi
+
+
+@njit(inline="always")
+def _path_info_at(kernels, f, rx, ry, L, cand, p, mean_phi, var_phi, R, nx, ny, k, kk, m, lg,
+                  r, w, e):
+    """Expected information (nats) of the L observations at (rx[h], ry[h]), h < L, for flight
+    f (module notes); ``k`` (C + 1, >= L), ``kk``, ``m``, ``lg``, ``r``, ``w`` (C + 1,) and
+    ``e`` (``_PATH_KEEP``, ``_PATH_KEEP``) are scratch."""
+    C = cand.shape[0]
+    # component 0: every candidate whose plume none of the receptors sees (merged)
+    n = 1
+    w[0] = 0.0
+    kk[0] = 0.0
+    m[0] = 0.0
+    lg[0] = 0.0
+    r[0] = 0.0
+    for h in range(L):
+        k[0, h] = 0.0
+    within = 0.0
+    floor = 1e-3 * math.sqrt(R)
+    for c in range(C):
+        if p[f, c] <= 0.0:
+            continue
+        seen = False
+        q = 0.0
+        for h in range(L):
+            kh = kernels[f, rx[h] - cand[c, 0] + nx - 1, ry[h] - cand[c, 1] + ny - 1]
+            k[n, h] = kh
+            q += kh * kh
+            if kh * mean_phi[f, c] >= floor:
+                seen = True
+        if not seen:
+            w[0] += p[f, c]
+            continue
+        kk[n] = q                                   # |k_c|^2
+        m[n] = mean_phi[f, c]
+        lg[n] = math.log(1.0 + var_phi[f, c] * q / R)
+        r[n] = math.sqrt(0.5 * var_phi[f, c])       # the pair's covariance is R I + U U^T,
+        w[n] = p[f, c]                              # U = [r_i k_i, r_j k_j]
+        within += p[f, c] * 0.5 * lg[n]
+        n += 1
+    if n > _PATH_KEEP:
+        order = np.argsort(-w[:n])[:_PATH_KEEP]
+        k2, kk2, m2, lg2, r2, w2 = (k[order].copy(), kk[order].copy(), m[order].copy(),
+                                    lg[order].copy(), r[order].copy(), w[order].copy())
+        n = _PATH_KEEP
+        k[:n], kk[:n], m[:n], lg[:n], r[:n], w[:n] = k2, kk2, m2, lg2, r2, w2
+    total = 0.0
+    for i in range(n):
+        total += w[i]
+    for i in range(n):
+        if w[i] <= 0.0:
+            continue
+        for j in range(i, n):
+            if w[j] <= 0.0:
+                continue
+            kij = 0.0
+            for h in range(L):
+                kij += k[i, h] * k[j, h]
+            # the pair's mean covariance R I + U U^T: its determinant is R^(H-2) det(A),
+            # A = R I_2 + U^T U, and Woodbury turns the quadratic form into A's
+            a = R + r[i] * r[i] * kk[i]
+            d = R + r[j] * r[j] * kk[j]
+            b = r[i] * r[j] * kij
+            det = a * d - b * b
+            dd = m[i] * m[i] * kk[i] - 2.0 * m[i] * m[j] * kij + m[j] * m[j] * kk[j]
+            u1 = r[i] * (m[i] * kk[i] - m[j] * kij)
+            u2 = r[j] * (m[i] * kij - m[j] * kk[j])
+            quad = (dd - (d * u1 * u1 - 2.0 * b * u1 * u2 + a * u2 * u2) / det) / R
+            # exp(-D_B), D_B = quad / 8 + ln(det Sigma / sqrt(det Sigma_i det Sigma_j)) / 2
+            e[i, j] = math.exp(-quad / 8.0 + 0.25 * (lg[i] + lg[j])) * (R / math.sqrt(det))
+            e[j, i] = e[i, j]
+    mi = 0.0
+    for i in range(n):
+        if w[i] <= 0.0:
+            continue
+        s = 0.0
+        for j in range(n):
+            if w[j] <= 0.0:
+                continue
+            s += w[j] / total * e[i, j]
+        mi -= w[i] / total * math.log(s)
+    return within + mi
+
+
+def path_moves(horizon: int) -> np.ndarray:
+    """Every sequence of ``horizon`` moves, shape (5^horizon, horizon) int64, in
+    lexicographic order of the action indices (the first move slowest)."""
+    if int(horizon) < 1:
+        raise ValueError(f"`horizon` must be >= 1 move, got {horizon}")
+    grids = np.meshgrid(*[np.arange(N_MOVES)] * int(horizon), indexing="ij")
+    return np.stack([g.ravel() for g in grids], axis=1).astype(np.int64)
+
+
+@njit(parallel=True, cache=True)
+def _path_kernel(kernels, x, y, left, mask, moves, paths, cand, p, mean_phi, var_phi, R, nx,
+                 ny, gain):
+    """Per flight and first move, the most information of a path starting with it
+    (``gain[f, a]``, -inf where the move is masked); paths are cut to the moves left."""
+    F = x.shape[0]
+    C = cand.shape[0]
+    H = paths.shape[1]
+    for f in prange(F):
+        k = np.empty((C + 1, H))
+        kk = np.empty(C + 1)
+        m = np.empty(C + 1)
+        lg = np.empty(C + 1)
+        r = np.empty(C + 1)
+        w = np.empty(C + 1)
+        e = np.empty((_PATH_KEEP, _PATH_KEEP))
+        rx = np.empty(H, np.int64)
+        ry = np.empty(H, np.int64)
+        L = min(H, max(left[f], 1))
+        for a in range(N_MOVES):
+            gain[f, a] = -np.inf
+        for q in range(paths.shape[0]):
+            if not mask[f, paths[q, 0]]:
+                continue
+            cut = False                 # a path cut to L moves: once, as the one that hovers
+            for h in range(L, H):
+                if paths[q, h] != HOVER:
+                    cut = True
+            if cut:
+                continue
+            cx, cy = x[f], y[f]
+            on = True
+            for h in range(L):
+                cx += moves[paths[q, h], 0]
+                cy += moves[paths[q, h], 1]
+                if cx < 0 or cx >= nx or cy < 0 or cy >= ny:
+                    on = False
+                    break
+                rx[h] = cx
+                ry[h] = cy
+            if not on:
+                continue
+            g = _path_info_at(kernels, f, rx, ry, L, cand, p, mean_phi, var_phi, R, nx, ny, k,
+                              kk, m, lg, r, w, e)
+            if g > gain[f, paths[q, 0]]:
+                gain[f, paths[q, 0]] = g
 
 
 def reach_offsets(reach: int) -> np.ndarray:
@@ -246,6 +403,39 @@ def _gains(observation: Observation, obs_var: float, offsets: np.ndarray):
     return gain, best
 
 
+def expected_information_paths(observation: Observation, obs_var: float, horizon: int,
+                               action_mask: np.ndarray) -> np.ndarray:
+    """The most expected information (nats) about (location, flux) of the observations along
+    any path of ``horizon`` one-cell moves that starts with each move (module notes).
+
+    Parameters
+    ----------
+    observation : Observation
+        With ``kernels``, ``candidates`` and ``posterior`` (a survey with an unknown source).
+    obs_var : float
+        Observation noise variance R (ppm^2).
+    horizon : int
+        Moves per path (>= 1); a flight with fewer moves left plans that many.
+    action_mask : ndarray (flights, 5) bool
+        The moves available now; later moves of a path need only stay on the grid.
+
+    Returns
+    -------
+    ndarray, shape (flights, 5)
+        ``-inf`` for masked moves; with ``horizon = 1`` infotaxis's criterion.
+    """
+    post, K = observation.posterior, observation.kernels
+    nx, ny = (K.shape[1] + 1) // 2, (K.shape[2] + 1) // 2
+    left = (observation.horizon - 1 - np.asarray(observation.t)).astype(np.int64)
+    gain = np.empty((observation.size, N_MOVES))
+    _path_kernel(K, observation.x, observation.y, left,
+                 np.ascontiguousarray(action_mask, dtype=np.bool_), _MOVES, path_moves(horizon),
+                 observation.candidates, np.ascontiguousarray(post.p),
+                 np.ascontiguousarray(post.mean_flux), np.ascontiguousarray(post.var_flux),
+                 float(obs_var), nx, ny, gain)
+    return gain
+
+
 @njit(parallel=True, cache=True)
 def _expected_map(kernels, cand, weight, nx, ny, out):
     F = weight.shape[0]
@@ -300,6 +490,34 @@ class Infotaxis(BasePolicy):
                              "candidate cells); in the paper's world use optimal")
         gain = expected_information_gain(observation, self.obs_var)
         gain = np.where(action_mask, gain, -np.inf)
+        a = np.argmax(gain, axis=1).astype(np.int64)      # first maximum: lowest index
+        return np.where(np.isfinite(gain.max(axis=1)), a, HOVER)
+
+
+class PathInfotaxis(BasePolicy):
+    """``infotaxis-path``: the first move of the most informative path of ``horizon`` one-cell
+    moves (module notes); ties go to the lowest action index.
+
+    Parameters
+    ----------
+    obs_var : float
+        The scenario's observation noise variance (ppm^2).
+    horizon : int
+        Moves looked ahead (>= 1; 1 is :class:`Infotaxis`, up to the kept components).
+    """
+
+    name = "infotaxis-path"
+
+    def __init__(self, obs_var: float, horizon: int):
+        if int(horizon) < 1:
+            raise ValueError(f"`horizon` must be >= 1 move, got {horizon}")
+        self.obs_var = float(obs_var)
+        self.horizon = int(horizon)
+
+    def act(self, observation: Observation, action_mask, rng):
+        if observation.posterior is None:
+            raise ValueError("infotaxis-path needs a source at an unknown cell")
+        gain = expected_information_paths(observation, self.obs_var, self.horizon, action_mask)
         a = np.argmax(gain, axis=1).astype(np.int64)      # first maximum: lowest index
         return np.where(np.isfinite(gain.max(axis=1)), a, HOVER)
 

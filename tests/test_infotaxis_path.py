@@ -1,0 +1,139 @@
+"""infotaxis-path: the joint information of the next observations along a path of moves,
+checked against the Gaussian-mixture estimator written out with full matrices."""
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from fluxpilot.agents import get_policy
+from fluxpilot.agents.infotaxis import (PathInfotaxis, expected_information_gain,
+                                        expected_information_paths, path_moves, reach_offsets)
+from fluxpilot.config import SURVEY
+from fluxpilot.env.dynamics import SamplingDynamics
+
+R = SURVEY.sensor.observation_sd_ppm ** 2
+MOVES = reach_offsets(1)
+
+
+def _bhattacharyya(m1, s1, m2, s2):
+    s = (s1 + s2) / 2
+    d = m1 - m2
+    return d @ np.linalg.solve(s, d) / 8 + 0.5 * np.log(
+        np.linalg.det(s) / np.sqrt(np.linalg.det(s1) * np.linalg.det(s2)))
+
+
+def _reference(kernel, cand, p, mean, var, cells):
+    """I(c, phi; y) of observations at ``cells`` with full H x H matrices: the within-cell
+    term and the pairwise Bhattacharyya estimator over the seen components, the unseen
+    merged into one background component."""
+    nx, ny = (kernel.shape[0] + 1) // 2, (kernel.shape[1] + 1) // 2
+    H = len(cells)
+    comps = [(0.0, np.zeros(H), R * np.eye(H))]          # (weight, mean, covariance)
+    within = 0.0
+    for c, (ci, cj) in enumerate(cand):
+        k = np.array([kernel[x - ci + nx - 1, y - cj + ny - 1] for x, y in cells])
+        if np.all(k * mean[c] < 1e-3 * np.sqrt(R)):
+            comps[0] = (comps[0][0] + p[c], comps[0][1], comps[0][2])
+            continue
+        cov = var[c] * np.outer(k, k) + R * np.eye(H)
+        within += p[c] * 0.5 * np.log(np.linalg.det(cov / R))
+        comps.append((p[c], mean[c] * k, cov))
+    w = np.array([c[0] for c in comps])
+    keep = w > 0
+    comps = [c for c, k in zip(comps, keep) if k]
+    w = w[keep] / w[keep].sum()
+    e = np.array([[np.exp(-_bhattacharyya(a[1], a[2], b[1], b[2])) for b in comps]
+                  for a in comps])
+    return within - np.sum(w * np.log(e @ w))
+
+
+def _fake(rng, flights=6, C=20, t=3):
+    """A batch of flights on the survey's kernels with a random posterior over C cells
+    (fewer than the path estimator keeps, so that the reference keeps them all)."""
+    dyn = SamplingDynamics(SURVEY, None)
+    st = dyn.reset(flights, rng, start=(4, 4))
+    cand = np.array(SURVEY.candidate_cells)[rng.choice(100, C, replace=False)]
+    p = rng.dirichlet(np.ones(C), flights)
+    post = SimpleNamespace(p=p, mean_flux=rng.uniform(20, 400, (flights, C)),
+                           var_flux=rng.uniform(10, 400, (flights, C)) ** 2)
+    obs = SimpleNamespace(x=rng.integers(0, 10, flights), y=rng.integers(0, 10, flights),
+                          t=np.full(flights, t), horizon=SURVEY.flight.observations,
+                          kernels=st.kernels, candidates=cand, posterior=post, size=flights)
+    mask = np.ones((flights, 5), bool)
+    mask[:, 0] &= obs.x < 9
+    mask[:, 1] &= obs.x > 0
+    mask[:, 2] &= obs.y < 9
+    mask[:, 3] &= obs.y > 0
+    return obs, mask
+
+
+def test_path_moves_are_every_sequence_first_move_slowest():
+    P = path_moves(2)
+    assert P.shape == (25, 2) and P.dtype == np.int64
+    assert P[:6].tolist() == [[0, 0], [0, 1], [0, 2], [0, 3], [0, 4], [1, 0]]
+    assert len({tuple(r) for r in path_moves(3)}) == 125
+    with pytest.raises(ValueError, match="horizon"):
+        path_moves(0)
+
+
+@pytest.mark.parametrize("horizon", [1, 2, 3])
+def test_the_paths_information_is_the_mixture_estimator_with_full_matrices(horizon):
+    rng = np.random.default_rng(horizon)
+    obs, mask = _fake(rng)
+    gain = expected_information_paths(obs, R, horizon, mask)
+    post = obs.posterior
+    for f in range(obs.size):
+        best = np.full(5, -np.inf)
+        for path in path_moves(horizon):
+            cells, x, y = [], obs.x[f], obs.y[f]
+            for a in path:
+                x, y = x + MOVES[a, 0], y + MOVES[a, 1]
+                cells.append((x, y))
+            if not mask[f, path[0]] or any(not (0 <= u < 10 and 0 <= v < 10) for u, v in cells):
+                continue
+            ref = _reference(obs.kernels[f], obs.candidates, post.p[f], post.mean_flux[f],
+                             post.var_flux[f], cells)
+            best[path[0]] = max(best[path[0]], ref)
+        np.testing.assert_allclose(gain[f], best, rtol=1e-9)
+        assert np.all(np.isneginf(gain[f][~mask[f]]))
+
+
+def test_one_move_ahead_is_infotaxis_and_the_battery_cuts_the_horizon():
+    rng = np.random.default_rng(7)
+    obs, mask = _fake(rng, flights=16)
+    one = np.where(mask, expected_information_gain(obs, R), -np.inf)
+    np.testing.assert_allclose(expected_information_paths(obs, R, 1, mask), one, rtol=1e-9,
+                               atol=1e-12)
+    # one move left: a path of three is one move
+    last = SimpleNamespace(**{**vars(obs), "t": np.full(16, obs.horizon - 2)})
+    np.testing.assert_allclose(expected_information_paths(last, R, 3, mask), one, rtol=1e-9,
+                               atol=1e-12)
+    # two moves left: the paths of two
+    two = SimpleNamespace(**{**vars(obs), "t": np.full(16, obs.horizon - 3)})
+    np.testing.assert_array_equal(expected_information_paths(two, R, 3, mask),
+                                  expected_information_paths(obs, R, 2, mask))
+    # a longer path never tells less than its first move
+    three = expected_information_paths(obs, R, 3, mask)
+    assert np.all(three[mask] >= one[mask] - 1e-12)
+
+
+def test_infotaxis_path_flies_on_the_grid_from_the_registry_and_refuses_a_known_source():
+    dyn = SamplingDynamics(SURVEY, None)
+    rng = np.random.default_rng(3)
+    policy = get_policy("infotaxis-path", SURVEY, None)
+    assert isinstance(policy, PathInfotaxis) and policy.horizon == 3
+    st = dyn.reset(32, rng, start=SURVEY.starts["crosswind"])
+    while not np.all(dyn.terminated(st)):
+        obs, mask = dyn.observation(st), dyn.action_mask(st)
+        a = policy.act(obs, mask, rng)
+        assert np.all(mask[np.arange(32), a])
+        gain = expected_information_paths(obs, R, 3, mask)
+        assert np.all(gain[np.arange(32), a] == gain.max(axis=1))
+        dyn.step(st, a, rng)
+    with pytest.raises(ValueError, match="horizon"):
+        PathInfotaxis(R, 0)
+    from fluxpilot.config.scenario import PAPER
+    from fluxpilot.errors import FluxpilotError
+    with pytest.raises(FluxpilotError, match="unknown cell"):
+        get_policy("infotaxis-path", PAPER, None)
