@@ -49,6 +49,11 @@ VARIANTS = {
     "location-named-400k": {},                                   # the study's PPO
     "location-named-400k-e8": {"epochs": 8, "minibatches": 8},
     "location-named-400k-ent01": {"ent_coef": 0.01},
+    # infotaxis-path (3 moves ahead) as the teacher; then also its criterion (2 moves ahead)
+    # as the actor's input in place of infotaxis's
+    "location-named-400k-path-teacher": {"teacher": "infotaxis-path"},
+    "location-named-250k-path": {"teacher": "infotaxis-path", "encoder": "survey-path",
+                                 "episodes": 250_000},
 }
 """Changes to the study's PPO configuration, by name."""
 

@@ -70,6 +70,25 @@ def test_survey_encoders_carry_weather_and_the_location_map():
         assert m[f].sum() == pytest.approx(1.0, rel=1e-5)
 
 
+def test_the_information_parts_are_the_planners_criteria():
+    from fluxpilot.agents.infotaxis import (expected_information_gain,
+                                            expected_information_paths)
+
+    dyn, state, _ = _observation(SURVEY, n=6, seed=2)
+    rng = np.random.default_rng(2)
+    for _ in range(3):
+        dyn.step(state, np.full(6, 4), rng)                    # hover: t = 3, posterior moved
+    obs, mask = dyn.observation(state), dyn.action_mask(state)
+    var = SURVEY.sensor.observation_sd_ppm ** 2
+    one, path = Encoder("infogain", SURVEY)(obs), Encoder("infogain-path", SURVEY)(obs)
+    np.testing.assert_allclose(one, np.where(mask, expected_information_gain(obs, var), 0),
+                               rtol=1e-6)
+    np.testing.assert_allclose(path, np.where(mask, expected_information_paths(obs, var, 2,
+                                                                               mask), 0),
+                               rtol=1e-6)
+    assert np.all(path[mask] >= 0) and np.any(path > one)      # two moves see further
+
+
 def test_encoder_names_and_errors():
     for name in ENCODERS:
         world = PAPER if name.startswith("paper") else SURVEY

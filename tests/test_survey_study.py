@@ -22,7 +22,7 @@ def _tiny(seed: int = 0) -> StudySettings:
                          dqn=replace(_dqn(), episodes=512, flights=256, learning_starts=256,
                                      hidden=(16,)),
                          generalisation=replace(_ppo(256, 256), flights=256, hidden=(16,)),
-                         planners=("infotaxis", "grid"), flights=24, curve_flights=8,
+                         planners=("infotaxis", "infotaxis-path", "grid"), flights=24, curve_flights=8,
                          generalisation_flights=12, examples=1, seed=seed)
 
 
@@ -43,10 +43,10 @@ def test_the_study_writes_its_report_table_and_figures(study):
         info = json.loads((out / "runs" / run / "run.json").read_text())
         assert info["status"] == "complete" and info["versions"]["torch_threads"] == 1
     rows = data["rows"]
-    # 4 policies on the whole scenario, 4 generalisation rows; each from 3 starts
-    assert len(rows) == (4 + 4) * 3
-    assert {r["policy"] for r in rows if r["range"] == "all"} == {"ppo", "dqn", "infotaxis",
-                                                                    "grid"}
+    # 5 policies on the whole scenario, 4 generalisation rows; each from 3 starts
+    assert len(rows) == (5 + 4) * 3
+    assert {r["policy"] for r in rows if r["range"] == "all"} == {
+        "ppo", "dqn", "infotaxis", "infotaxis-path", "grid"}
     with open(out / "table.csv", newline="") as fh:
         assert len(list(csv.DictReader(fh))) == len(rows)
     for r in rows:
@@ -55,6 +55,7 @@ def test_the_study_writes_its_report_table_and_figures(study):
         json.dumps(rows))
     report = (out / "report.md").read_text()
     assert "infotaxis" in report and "![" in report and "total wall time" in report
+    assert "| CRPS / infotaxis-path |" in report
     # the generalisation loss says when it mixes in a smaller training budget
     assert "includes the smaller budget (256 training episodes against 512)" in report
 
@@ -73,6 +74,10 @@ def test_the_targets_follow_from_the_rows(study):
         assert t["crps_ratio"] == pytest.approx(a["final_crps"]["mean"] /
                                                 b["final_crps"]["mean"])
         assert t["crps_target_met"] == (t["crps_ratio"] <= 0.9)
+        c = next(r for r in data["rows"] if (r["policy"], r["range"], r["start"]) ==
+                 ("infotaxis-path", "all", s))
+        assert t["crps_ratio_infotaxis_path"] == pytest.approx(a["final_crps"]["mean"] /
+                                                               c["final_crps"]["mean"])
     assert set(tg["generalisation"]) == set(START_ORDER)
 
 

@@ -169,6 +169,20 @@ def _parts(scenario: Scenario) -> dict[str, EncoderPart]:
         g = expected_information_hops(o, sd * sd, hops)
         out[:] = np.where(np.isfinite(g), g, 0.0)        # cells off the grid: masked anyway
 
+    def infogain_path(o, out):
+        """The most expected information along a path of two moves from each move."""
+        from fluxpilot.agents.infotaxis import expected_information_paths
+
+        if o.posterior is None:
+            raise ValueError("the information gain needs a posterior over candidate cells")
+        g = expected_information_paths(o, sd * sd, 2, _on_grid(o))
+        out[:] = np.where(np.isfinite(g), g, 0.0)        # unavailable moves: masked anyway
+
+    def _on_grid(o):
+        tx = o.x[:, None] + np.array([1, -1, 0, 0, 0])[None, :]
+        ty = o.y[:, None] + np.array([0, 0, 1, -1, 0])[None, :]
+        return (tx >= 0) & (tx < nx) & (ty >= 0) & (ty < ny)
+
     def flat_map(make):
         def fill(o, out):
             out[:] = make(o).reshape(o.size, -1)
@@ -218,6 +232,9 @@ def _parts(scenario: Scenario) -> dict[str, EncoderPart]:
         EncoderPart("infogain", "the expected information (nats) about (location, flux) of "
                     "each move's next observation (infotaxis's criterion; 0 for moves off the "
                     "grid)", 5, infogain),
+        EncoderPart("infogain-path", "the most expected information of the observations "
+                    "along a path of two moves starting with each move (infotaxis-path's "
+                    "criterion; 0 for moves off the grid)", 5, infogain_path),
         EncoderPart("infogain-hops", "the expected information of an observation at every "
                     f"cell within the grid survey's hop ({reach} cells; infotaxis-hop's "
                     "criterion, the actions of a PPO with that reach; 0 off the grid)",
@@ -237,6 +254,7 @@ ENCODERS = {
     "survey-plume": "cell+time+weather+flux+map+concentration",
     "survey-info": "cell+time+weather+flux+infogain+concentration-local+map",
     "survey-hops": "cell+time+weather+flux+infogain-hops+concentration-local+map",
+    "survey-path": "cell+time+weather+flux+infogain-path+concentration-local+map",
 }
 """Named encoders (each a ``+``-joined list of :data:`PARTS`)."""
 

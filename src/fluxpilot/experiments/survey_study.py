@@ -110,7 +110,8 @@ class StudySettings:
     """Wind directions (degrees from) of the generalisation training."""
     test_range: tuple[float, float] = (320.0, 360.0)
     """The unseen wind directions it is evaluated on."""
-    planners: tuple[str, ...] = ("infotaxis", "infotaxis-hop", "tomax", "grid", "random")
+    planners: tuple[str, ...] = ("infotaxis", "infotaxis-path", "infotaxis-hop", "tomax", "grid",
+                                 "random")
     """Registered policies flown beside the neural ones."""
     flights: int = 5000
     """Flights per (policy, start) on the whole scenario."""
@@ -451,6 +452,10 @@ def _targets(rows: list, settings: StudySettings, gen_name: str) -> dict:
                                 "p_true_cell": a["p_true_cell"]["mean"],
                                 "p_true_cell_infotaxis": b["p_true_cell"]["mean"],
                                 "p_true_cell_target_met": p_ok}
+            look = _find(rows, "infotaxis-path", "all", s)    # beside it: the lookahead
+            if look is not None:
+                out["starts"][s]["crps_ratio_infotaxis_path"] = (
+                    a["final_crps"]["mean"] / look["final_crps"]["mean"])
             ok_all = ok_all and crps_ok and p_ok
         out["all_met"] = ok_all
     if settings.generalisation is not None:
@@ -552,16 +557,21 @@ def _report(data: dict, fig_files: dict) -> str:
                      f"({r['p_true_cell']['sem']:.3f}) | {r['map_correct']['mean']:.3f} | "
                      f"{r['location_error_m']['mean']:.0f} | {r['coverage_90']['mean']:.3f} |")
     if "best_neural" in tg:
+        look = all("crps_ratio_infotaxis_path" in v for v in tg["starts"].values())
         lines += ["", "## Targets", "",
                   f"Best neural policy (lowest mean flux CRPS over the starts): "
                   f"**{_label(tg['best_neural'])}**. Target: flux CRPS at least 10% below "
-                  "infotaxis's and P(true cell) at least as high, from every start.", "",
-                  "| start | CRPS / infotaxis | P(true cell) | infotaxis | met |",
-                  "|---|---|---|---|---|"]
+                  "infotaxis's and P(true cell) at least as high, from every start"
+                  + ("; beside it, its CRPS over that of infotaxis-path, which looks three "
+                     "moves ahead (not a target)." if look else "."), "",
+                  "| start | CRPS / infotaxis | P(true cell) | infotaxis | met |"
+                  + (" CRPS / infotaxis-path |" if look else ""),
+                  "|---|---|---|---|---|" + ("---|" if look else "")]
         for st, v in tg["starts"].items():
             met = v["crps_target_met"] and v["p_true_cell_target_met"]
             lines.append(f"| {st} | {v['crps_ratio']:.3f} | {v['p_true_cell']:.3f} | "
-                         f"{v['p_true_cell_infotaxis']:.3f} | {'yes' if met else '**no**'} |")
+                         f"{v['p_true_cell_infotaxis']:.3f} | {'yes' if met else '**no**'} |"
+                         + (f" {v['crps_ratio_infotaxis_path']:.3f} |" if look else ""))
     if "generalisation" in tg:
         lo, hi = s["train_range"]
         a, b = s["test_range"]
