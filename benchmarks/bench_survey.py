@@ -27,7 +27,8 @@ from fluxpilot.experiments.evaluation import METRICS, evaluate, step_scores
 from fluxpilot.viz.figures import save_figure
 from fluxpilot.viz.location import location_maps_figure, metric_curves_figure
 
-POLICIES = ("infotaxis", "infotaxis-global", "tomax", "grid", "random", "infotaxis-hop")
+POLICIES = ("infotaxis", "infotaxis-global", "tomax", "grid", "random", "infotaxis-hop",
+            "infotaxis-path")
 # (appended last: each policy keeps the random streams of its index)
 
 
