@@ -103,6 +103,7 @@ def _parts(scenario: Scenario) -> dict[str, EncoderPart]:
 
     reach = grid_survey_reach(scenario)
     hops = reach_offsets(reach)
+    moves = reach_offsets(1)                   # the five one-cell moves, in action order
 
     def cell(o, out):
         _one_hot(o.x, nx, out[:, :nx])
@@ -171,17 +172,13 @@ def _parts(scenario: Scenario) -> dict[str, EncoderPart]:
 
     def infogain_path(o, out):
         """The most expected information along a path of two moves from each move."""
-        from fluxpilot.agents.infotaxis import expected_information_paths
+        from fluxpilot.agents.infotaxis import expected_information_paths, hop_mask
 
         if o.posterior is None:
             raise ValueError("the information gain needs a posterior over candidate cells")
-        g = expected_information_paths(o, sd * sd, 2, _on_grid(o))
+        on_grid = hop_mask(o.x, o.y, moves, nx, ny)         # the five moves' mask
+        g = expected_information_paths(o, sd * sd, 2, on_grid)
         out[:] = np.where(np.isfinite(g), g, 0.0)        # unavailable moves: masked anyway
-
-    def _on_grid(o):
-        tx = o.x[:, None] + np.array([1, -1, 0, 0, 0])[None, :]
-        ty = o.y[:, None] + np.array([0, 0, 1, -1, 0])[None, :]
-        return (tx >= 0) & (tx < nx) & (ty >= 0) & (ty < ny)
 
     def flat_map(make):
         def fill(o, out):

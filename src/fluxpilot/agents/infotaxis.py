@@ -422,7 +422,8 @@ def expected_information_paths(observation: Observation, obs_var: float, horizon
     Returns
     -------
     ndarray, shape (flights, 5)
-        ``-inf`` for masked moves; with ``horizon = 1`` infotaxis's criterion.
+        ``-inf`` for masked moves; with ``horizon = 1`` infotaxis's criterion (up to the
+        components kept: ``_PATH_KEEP`` here, ``_KEEP`` there).
     """
     post, K = observation.posterior, observation.kernels
     nx, ny = (K.shape[1] + 1) // 2, (K.shape[2] + 1) // 2
