@@ -70,6 +70,23 @@ _PATH_KEEP = 32     # the same for a path's (one estimate per path, up to 5^H pa
 
 
 @njit(inline="always")
+def _mixture_information(w, e, n, total):
+    """The pairwise estimate ``-sum_i p_i ln sum_j p_j exp(-D_B(i, j))`` (nats) over the first
+    ``n`` components, weights ``w / total``, ``e[i, j] = exp(-D_B(i, j))``."""
+    mi = 0.0
+    for i in range(n):
+        if w[i] <= 0.0:
+            continue
+        s = 0.0
+        for j in range(n):
+            if w[j] <= 0.0:
+                continue
+            s += w[j] / total * e[i, j]
+        mi -= w[i] / total * math.log(s)
+    return mi
+
+
+@njit(inline="always")
 def _eig_at(kernels, f, rx, ry, cand, p, mean_phi, var_phi, R, nx, ny, mu, v, w, e):
     """Expected information (nats) of an observation at (rx, ry) for flight f; ``mu``, ``v``,
     ``w`` (C + 1,) and ``e`` (``_KEEP``, ``_KEEP``) are scratch."""
@@ -114,17 +131,7 @@ def _eig_at(kernels, f, rx, ry, cand, p, mean_phi, var_phi, R, nx, ny, mu, v, w,
                 vs / (2.0 * math.sqrt(v[i] * v[j])))
             e[i, j] = math.exp(-d)
             e[j, i] = e[i, j]
-    mi = 0.0
-    for i in range(n):
-        if w[i] <= 0.0:
-            continue
-        s = 0.0
-        for j in range(n):
-            if w[j] <= 0.0:
-                continue
-            s += w[j] / total * e[i, j]
-        mi -= w[i] / total * math.log(s)
-    return within + mi
+    return within + _mixture_information(w, e, n, total)
 
 
 @njit(inline="always")
@@ -197,17 +204,7 @@ def _path_info_at(kernels, f, rx, ry, L, cand, p, mean_phi, var_phi, R, nx, ny, 
             # exp(-D_B), D_B = quad / 8 + ln(det Sigma / sqrt(det Sigma_i det Sigma_j)) / 2
             e[i, j] = math.exp(-quad / 8.0 + 0.25 * (lg[i] + lg[j])) * (R / math.sqrt(det))
             e[j, i] = e[i, j]
-    mi = 0.0
-    for i in range(n):
-        if w[i] <= 0.0:
-            continue
-        s = 0.0
-        for j in range(n):
-            if w[j] <= 0.0:
-                continue
-            s += w[j] / total * e[i, j]
-        mi -= w[i] / total * math.log(s)
-    return within + mi
+    return within + _mixture_information(w, e, n, total)
 
 
 def path_moves(horizon: int) -> np.ndarray:
