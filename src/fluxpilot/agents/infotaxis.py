@@ -70,9 +70,12 @@ _PATH_KEEP = 32     # the same for a path's (one estimate per path, up to 5^H pa
 
 
 @njit(inline="always")
-def _mixture_information(w, e, n, total):
+def _mixture_information(w, e, n):
     """The pairwise estimate ``-sum_i p_i ln sum_j p_j exp(-D_B(i, j))`` (nats) over the first
-    ``n`` components, weights ``w / total``, ``e[i, j] = exp(-D_B(i, j))``."""
+    ``n`` components, weights ``p = w / sum(w)``, ``e[i, j] = exp(-D_B(i, j))``."""
+    total = 0.0
+    for i in range(n):
+        total += w[i]
     mi = 0.0
     for i in range(n):
         if w[i] <= 0.0:
@@ -116,9 +119,6 @@ def _eig_at(kernels, f, rx, ry, cand, p, mean_phi, var_phi, R, nx, ny, mu, v, w,
         mu2, v2, w2 = mu[order].copy(), v[order].copy(), w[order].copy()
         n = _KEEP
         mu[:n], v[:n], w[:n] = mu2, v2, w2
-    total = 0.0
-    for i in range(n):
-        total += w[i]
     # exp(-D_B(i, j)) once per pair: D_B is symmetric, and each order computes the same bits
     for i in range(n):
         if w[i] <= 0.0:
@@ -131,7 +131,7 @@ def _eig_at(kernels, f, rx, ry, cand, p, mean_phi, var_phi, R, nx, ny, mu, v, w,
                 vs / (2.0 * math.sqrt(v[i] * v[j])))
             e[i, j] = math.exp(-d)
             e[j, i] = e[i, j]
-    return within + _mixture_information(w, e, n, total)
+    return within + _mixture_information(w, e, n)
 
 
 @njit(inline="always")
@@ -179,9 +179,6 @@ def _path_info_at(kernels, f, rx, ry, L, cand, p, mean_phi, var_phi, R, nx, ny, 
                                     lg[order].copy(), r[order].copy(), w[order].copy())
         n = _PATH_KEEP
         k[:n], kk[:n], m[:n], lg[:n], r[:n], w[:n] = k2, kk2, m2, lg2, r2, w2
-    total = 0.0
-    for i in range(n):
-        total += w[i]
     for i in range(n):
         if w[i] <= 0.0:
             continue
@@ -204,7 +201,7 @@ def _path_info_at(kernels, f, rx, ry, L, cand, p, mean_phi, var_phi, R, nx, ny, 
             # exp(-D_B), D_B = quad / 8 + ln(det Sigma / sqrt(det Sigma_i det Sigma_j)) / 2
             e[i, j] = math.exp(-quad / 8.0 + 0.25 * (lg[i] + lg[j])) * (R / math.sqrt(det))
             e[j, i] = e[i, j]
-    return within + _mixture_information(w, e, n, total)
+    return within + _mixture_information(w, e, n)
 
 
 def path_moves(horizon: int) -> np.ndarray:
