@@ -164,7 +164,7 @@ class FluxCriterion(BasePolicy):
         post, K = observation.posterior, observation.kernels
         nx, ny = (K.shape[1] + 1) // 2, (K.shape[2] + 1) // 2
         out = np.empty((observation.size, 5))
-        _kernel(K, observation.x, observation.y, np.ascontiguousarray(action_mask[:, :5]),
+        _kernel(K, observation.x, observation.y, np.ascontiguousarray(action_mask),
                 observation.candidates, np.ascontiguousarray(post.p),
                 np.ascontiguousarray(post.mean_flux), np.ascontiguousarray(post.var_flux),
                 self.obs_var, nx, ny, self.crps, out)
