@@ -106,6 +106,10 @@ def main() -> None:
                     help="latest signal, s after the start (default: 1.1 x the reference "
                     "training's process time, so that some land in its last writes)")
     args = ap.parse_args()
+    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        # started in the background (nohup, `cmd &` in a script): the trainings would inherit
+        # SIGINT as ignored and finish as if no signal came; they get the default back
+        signal.signal(signal.SIGINT, signal.default_int_handler)
     rnd = random.Random(args.seed)
     failures = 0
     with tempfile.TemporaryDirectory() as tmp:

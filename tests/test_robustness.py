@@ -305,6 +305,52 @@ def test_sigint_in_the_first_half_second_of_train_is_one_line(tmp_path):
         assert r.returncode == 0 and "Traceback" not in r.stderr, r.stderr
 
 
+def _python_module(tmp_path, name: str, code: str) -> subprocess.CompletedProcess:
+    """Run ``code`` as ``python -m name`` (the way the tests start fluxpilot) from tmp_path."""
+    (tmp_path / f"{name}.py").write_text(code)
+    return subprocess.run([sys.executable, "-m", name], cwd=tmp_path, capture_output=True,
+                          text=True, timeout=120)
+
+
+def test_an_interrupt_handled_inside_exec_still_exits_130(tmp_path):
+    # CPython flags an interrupt raised in exec'd code (dataclasses and numba build functions
+    # so while they import) as unhandled even when it was caught; under `python -m` the
+    # process then killed itself with SIGINT (returncode -2), whatever main returned
+    fake = ("import sys\nimport fluxpilot.cli\nm = sys.modules['fluxpilot.cli.main']\n"
+            "def main(argv=None):\n    try:\n        exec('raise KeyboardInterrupt')\n"
+            "    except KeyboardInterrupt:\n        return 130\n"
+            "m.main = main\n")
+    r = _python_module(tmp_path, "exec_interrupt", fake + "sys.exit(fluxpilot.cli.console())\n")
+    assert r.returncode == 130, r.stderr
+
+
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
+def test_a_signal_after_the_command_returned_does_not_kill_it(tmp_path, sig):
+    # the work is over: a Ctrl-C or a scheduler's SIGTERM while the interpreter shuts down
+    # must not turn status 0 into a death by the signal
+    code = ("import os, signal, sys\nimport fluxpilot.cli\n"
+            "sys.modules['fluxpilot.cli.main'].main = lambda argv=None: 0\n"
+            f"status = fluxpilot.cli.console()\nos.kill(os.getpid(), signal.{sig})\n"
+            "sys.exit(status)\n")
+    r = _python_module(tmp_path, f"late_{sig}", code)
+    assert r.returncode == 0 and "Traceback" not in r.stderr, r.stderr
+
+
+def test_an_interrupt_during_an_import_is_raised_when_the_import_is_over(tmp_path):
+    # raised inside the import system, KeyboardInterrupt can be swallowed ("Exception ignored"
+    # in the module lock's weakref callback) or leave the module half-imported
+    (tmp_path / "slow_module.py").write_text(
+        "import os, signal, time\nos.kill(os.getpid(), signal.SIGINT)\n"
+        "t = time.perf_counter()\nwhile time.perf_counter() - t < 0.3:\n    pass\nDONE = True\n")
+    code = ("import sys, time\nfrom fluxpilot.experiments.signals import interrupts_recorded\n"
+            "try:\n    with interrupts_recorded() as request:\n        import slow_module\n"
+            "        time.sleep(5)\n    print('not raised')\nexcept KeyboardInterrupt:\n"
+            "    print('raised after the import:', sys.modules['slow_module'].DONE, "
+            "request.name)\n")
+    r = _python_module(tmp_path, "import_interrupt", code)
+    assert r.stdout.strip() == "raised after the import: True SIGINT", r.stdout + r.stderr
+
+
 # -- 5. no dead-end folders ------------------------------------------------------------------
 
 def test_sigterm_writes_a_checkpoint_like_sigint(tmp_path):

@@ -12,7 +12,7 @@ May import: every other part of fluxpilot (it is the top of the house), e.g.
 import _signal  # the C module: importing it runs no Python code (``signal`` imports enum)
 import sys
 
-__all__ = ["main"]
+__all__ = ["console", "main"]
 
 # The command line's modules load with SIGINT and SIGTERM deferred (an interrupt that lands
 # inside the import of a compiled module would make it fail with a traceback); this comes
@@ -27,7 +27,7 @@ for _s, _default in ((_signal.SIGINT, _signal.default_int_handler),
     except ValueError:  # not the main thread: nothing to guard
         break
 try:
-    from fluxpilot.cli.main import main
+    from fluxpilot.cli.main import console, main
 finally:
     for _s, _old in _previous.items():
         _signal.signal(_s, _old)

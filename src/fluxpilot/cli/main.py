@@ -25,9 +25,10 @@ from fluxpilot.cli.argtypes import positive_float as _positive_float
 from fluxpilot.cli.argtypes import positive_int as _positive_int
 from fluxpilot.cli.argtypes import seed as _seed
 from fluxpilot.errors import FluxpilotError, quote
-from fluxpilot.experiments.signals import StopRequest, Terminated, interrupts_recorded
+from fluxpilot.experiments.signals import (StopRequest, Terminated, interrupts_recorded,
+                                           stop_on_signals)
 
-__all__ = ["main"]
+__all__ = ["console", "main"]
 
 COMMANDS: dict[str, Callable[[argparse.Namespace], int]] = {}
 COMMAND_MODULES = ("fluxpilot.cli.survey", "fluxpilot.cli.sweep")
@@ -282,7 +283,6 @@ def cmd_train(args) -> int:
     from fluxpilot.experiments.budget import require_memory, training_bytes
     from fluxpilot.experiments.progress import Progress, format_duration
     from fluxpilot.experiments.runs import RunFolder, open_training, run_training
-    from fluxpilot.experiments.signals import StopRequest, stop_on_signals
 
     if args.agent in ("ppo", "dqn"):
         from fluxpilot.cli.neural import cmd_train_neural
@@ -628,7 +628,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of the ``fluxpilot`` console script; returns the exit status.
+    """Run one command line (``argv``, or ``sys.argv[1:]``) and return its exit status; the
+    ``fluxpilot`` script runs it through :func:`console`.
 
     0 success, 2 a refusal (one line on stderr: bad input, a file that cannot be used, work
     that would not fit in memory), 3 warnings under ``--strict``, 130/143 stopped by
@@ -638,7 +639,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         with interrupts_recorded(interrupted):
             try:
-                return _main(argv)
+                return _main(argv, interrupted)
             except Exception:  # an interrupt that surfaced as another error (an import cut
                 if not interrupted:  # short raises ImportError)
                     raise
@@ -650,11 +651,57 @@ def main(argv: list[str] | None = None) -> int:
         return 143 if term else 130
 
 
-def _main(argv: list[str] | None) -> int:
+def console() -> int:
+    """Entry point of the ``fluxpilot`` script and of ``python -m fluxpilot``: :func:`main`, in
+    a process that then exits with main's status.
+
+    Two details of the interpreter would otherwise turn a finished or cleanly stopped command
+    into a death by SIGINT (status -2 to the parent process, whatever main returned):
+
+    * an interrupt that lands in code run by ``exec`` (dataclasses and numba build functions
+      that way while they import) sets CPython's flag of an unhandled KeyboardInterrupt even
+      though main handled it, and under ``python -m`` the interpreter kills itself with SIGINT
+      as it exits (3.11 to 3.13). Running any code through ``exec`` clears the flag.
+    * a SIGINT or SIGTERM that comes after main returned, while the interpreter shuts down,
+      meets the default action. The command's work is over by then, so both are ignored
+      from there on (SIGKILL still ends the process).
+
+    Programs that call fluxpilot in-process use :func:`main`, which changes no handler.
+    """
+    status = None
+    try:
+        status = main()
+        _ignore_stop_signals()
+    except KeyboardInterrupt:  # in the instant between main's return and the line above
+        _ignore_stop_signals()
+        if status is None:
+            print("fluxpilot: interrupted", file=sys.stderr)
+            status = 130
+    exec("pass")  # clears the flag (CPython resets it before running exec'd code)
+    return status
+
+
+def _ignore_stop_signals() -> None:
+    """Ignore SIGINT and SIGTERM where their handlers are Python's defaults."""
+    with contextlib.suppress(ValueError):  # ValueError: not the main thread
+        for s, default in ((signal.SIGINT, signal.default_int_handler),
+                           (signal.SIGTERM, signal.SIG_DFL)):
+            if signal.getsignal(s) is default:
+                signal.signal(s, signal.SIG_IGN)
+
+
+def _main(argv: list[str] | None, interrupted: StopRequest) -> int:
     command = "?"
     try:
-        parser = build_parser()
-        args = parser.parse_args(argv)
+        # building the parser imports most of fluxpilot and numba: an interrupt raised inside
+        # an import can be swallowed (in a weakref callback of the import lock) or surface as
+        # another error, so until the command runs a signal is only recorded
+        with stop_on_signals(interrupted):
+            parser = build_parser()
+            args = parser.parse_args(argv)
+        if interrupted:
+            print(f"fluxpilot: stopped by {interrupted.name} while starting", file=sys.stderr)
+            return interrupted.exit_status
         command = args.command
         args._warnings = []
         with warnings.catch_warnings(record=True) as caught:

@@ -16,6 +16,7 @@ handlers, nothing is installed and the request is never set.
 from __future__ import annotations
 
 import contextlib
+import os
 import signal
 import threading
 from typing import Iterator
@@ -99,10 +100,16 @@ def interrupts_recorded(request: StopRequest | None = None) -> Iterator[StopRequ
     """Within the block SIGINT raises ``KeyboardInterrupt`` and SIGTERM :class:`Terminated`
     (instead of ending the process at once), and both are recorded in the request.
 
-    The record matters because an interrupt can surface as another exception: one that lands
-    inside the import of a compiled module makes that import fail with ``ImportError``. A
-    caller that finds ``request`` set knows such an exception for what it is. Only handlers
+    The record matters because an interrupt can surface as another exception (raised inside
+    a library, it may come out as that library's error). A caller that finds ``request`` set
+    knows such an exception for what it is. Only handlers
     at their defaults, on the main thread, are replaced; the previous ones come back.
+
+    A signal that lands while a module is being imported is raised only once the import is
+    over: inside the import system the exception could be swallowed (a weakref callback of the
+    module lock reports it as "Exception ignored" and the command goes on as if no signal had
+    come) or leave a module half-initialised. Until then the signal is delivered again every
+    ``RETRY_S`` seconds.
     """
     request = StopRequest() if request is None else request
     if threading.current_thread() is not threading.main_thread():
@@ -111,11 +118,46 @@ def interrupts_recorded(request: StopRequest | None = None) -> Iterator[StopRequ
 
     def handler(signum, frame):
         request.set(signum)
+        if _importing(frame):
+            _deliver_again(signum, active)
+            return
         raise Terminated() if signum == signal.SIGTERM else KeyboardInterrupt()
 
+    active = threading.Event()
+    active.set()
     with _handlers(handler, {signal.SIGINT: lambda old: old is signal.default_int_handler,
                              signal.SIGTERM: lambda old: old is signal.SIG_DFL}):
-        yield request
+        try:
+            yield request
+        finally:
+            active.clear()
+
+
+RETRY_S = 0.05
+"""Seconds between deliveries of a signal that :func:`interrupts_recorded` holds back."""
+
+
+def _importing(frame) -> bool:
+    """Whether the interrupted ``frame`` runs inside an import (the import system's frames are
+    the frozen ``importlib._bootstrap`` modules, also for an ``import`` statement)."""
+    while frame is not None:
+        if frame.f_code.co_filename.startswith("<frozen importlib"):
+            return True
+        frame = frame.f_back
+    return False
+
+
+def _deliver_again(signum: int, active: threading.Event) -> None:
+    """Send ``signum`` to this process after ``RETRY_S`` seconds if the block is still
+    ``active`` (after it the signal is not ours to repeat). A handler installed meanwhile
+    inside the block (:func:`stop_on_signals`'s) gets it."""
+    def again():
+        if active.is_set():
+            os.kill(os.getpid(), signum)
+
+    timer = threading.Timer(RETRY_S, again)
+    timer.daemon = True
+    timer.start()
 
 
 @contextlib.contextmanager
