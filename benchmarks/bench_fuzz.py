@@ -353,7 +353,8 @@ def _edit_npz(path: Path, rnd: random.Random) -> None:
     elif r < 0.4:
         z[name] = a.reshape(-1) if a.ndim > 1 else a.reshape(1, -1)
     elif r < 0.55:
-        z[name] = a.astype(rnd.choice(["float32", "int64", "complex128", "bool", "<U3"]))
+        with np.errstate(invalid="ignore"):  # a NaN or infinity cast to int64 is the point
+            z[name] = a.astype(rnd.choice(["float32", "int64", "complex128", "bool", "<U3"]))
     elif r < 0.75 and a.dtype.kind == "f" and a.size:
         b = a.copy().reshape(-1)
         b[rnd.randrange(b.size)] = rnd.choice([np.nan, np.inf, -np.inf, 1e308])

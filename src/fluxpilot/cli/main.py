@@ -640,8 +640,8 @@ def main(argv: list[str] | None = None) -> int:
         with interrupts_recorded(interrupted):
             try:
                 return _main(argv, interrupted)
-            except Exception:  # an interrupt that surfaced as another error (an import cut
-                if not interrupted:  # short raises ImportError)
+            except Exception:  # an interrupt that surfaced as another error (raised inside
+                if not interrupted:  # a library, it can come out as the library's own)
                     raise
                 print(f"fluxpilot: stopped by {interrupted.name}", file=sys.stderr)
                 return interrupted.exit_status

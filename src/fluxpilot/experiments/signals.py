@@ -102,8 +102,8 @@ def interrupts_recorded(request: StopRequest | None = None) -> Iterator[StopRequ
 
     The record matters because an interrupt can surface as another exception (raised inside
     a library, it may come out as that library's error). A caller that finds ``request`` set
-    knows such an exception for what it is. Only handlers
-    at their defaults, on the main thread, are replaced; the previous ones come back.
+    knows such an exception for what it is. Only handlers at their defaults, on the main
+    thread, are replaced; the previous ones come back.
 
     A signal that lands while a module is being imported is raised only once the import is
     over: inside the import system the exception could be swallowed (a weakref callback of the
