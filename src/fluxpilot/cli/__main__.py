@@ -2,6 +2,6 @@
 
 import sys
 
-from fluxpilot.cli import main
+from fluxpilot.cli import console
 
-sys.exit(main())
+sys.exit(console())

@@ -652,8 +652,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def console() -> int:
-    """Entry point of the ``fluxpilot`` script and of ``python -m fluxpilot``: :func:`main`, in
-    a process that then exits with main's status.
+    """Entry point of the ``fluxpilot`` script and of ``python -m fluxpilot`` (and
+    ``fluxpilot.cli``): :func:`main`, in a process that then exits with main's status.
 
     Two details of the interpreter would otherwise turn a finished or cleanly stopped command
     into a death by SIGINT (status -2 to the parent process, whatever main returned):
