@@ -306,8 +306,12 @@ def test_sigint_in_the_first_half_second_of_train_is_one_line(tmp_path):
 
 
 def _python_module(tmp_path, name: str, code: str) -> subprocess.CompletedProcess:
-    """Run ``code`` as ``python -m name`` (the way the tests start fluxpilot) from tmp_path."""
-    (tmp_path / f"{name}.py").write_text(code)
+    """Run ``code`` as ``python -m name`` (the way the tests start fluxpilot) from tmp_path,
+    with SIGINT and SIGTERM at Python's defaults (not as inherited: a suite started in the
+    background gets SIGINT ignored)."""
+    reset = ("import signal as _s\n_s.signal(_s.SIGINT, _s.default_int_handler)\n"
+             "_s.signal(_s.SIGTERM, _s.SIG_DFL)\n")
+    (tmp_path / f"{name}.py").write_text(reset + code)
     return subprocess.run([sys.executable, "-m", name], cwd=tmp_path, capture_output=True,
                           text=True, timeout=120)
 
