@@ -656,7 +656,7 @@ def console() -> int:
     ``fluxpilot.cli``): :func:`main`, in a process that then exits with main's status.
 
     Two details of the interpreter would otherwise turn a finished or cleanly stopped command
-    into a death by SIGINT (status -2 to the parent process, whatever main returned):
+    into a death by a signal (status -2 or -15 to the parent process, whatever main returned):
 
     * an interrupt that lands in code run by ``exec`` (dataclasses and numba build functions
       that way while they import) sets CPython's flag of an unhandled KeyboardInterrupt even
