@@ -465,6 +465,13 @@ def expected_concentration(observation: Observation) -> np.ndarray:
     return out
 
 
+def _first_best(gain: np.ndarray) -> np.ndarray:
+    """Each flight's move of most ``gain`` ((flights, 5), -inf where unavailable; the first
+    maximum, the lowest index, on ties), or hover where no move has a finite gain."""
+    a = np.argmax(gain, axis=1).astype(np.int64)
+    return np.where(np.isfinite(gain.max(axis=1)), a, HOVER)
+
+
 class Infotaxis(BasePolicy):
     """Greedy one-step expected information gain about (location, flux) (module notes).
 
@@ -484,9 +491,7 @@ class Infotaxis(BasePolicy):
             raise ValueError("infotaxis needs a source at an unknown cell (a posterior over "
                              "candidate cells); in the paper's world use optimal")
         gain = expected_information_gain(observation, self.obs_var)
-        gain = np.where(action_mask, gain, -np.inf)
-        a = np.argmax(gain, axis=1).astype(np.int64)      # first maximum: lowest index
-        return np.where(np.isfinite(gain.max(axis=1)), a, HOVER)
+        return _first_best(np.where(action_mask, gain, -np.inf))
 
 
 class PathInfotaxis(BasePolicy):
@@ -512,9 +517,8 @@ class PathInfotaxis(BasePolicy):
     def act(self, observation: Observation, action_mask, rng):
         if observation.posterior is None:
             raise ValueError("infotaxis-path needs a source at an unknown cell")
-        gain = expected_information_paths(observation, self.obs_var, self.horizon, action_mask)
-        a = np.argmax(gain, axis=1).astype(np.int64)      # first maximum: lowest index
-        return np.where(np.isfinite(gain.max(axis=1)), a, HOVER)
+        return _first_best(expected_information_paths(observation, self.obs_var, self.horizon,
+                                                      action_mask))
 
 
 class HopInfotaxis(BasePolicy):
