@@ -693,9 +693,9 @@ def _ignore_stop_signals() -> None:
 def _main(argv: list[str] | None, interrupted: StopRequest) -> int:
     command = "?"
     try:
-        # building the parser imports most of fluxpilot and numba: an interrupt raised inside
-        # an import can be swallowed (in a weakref callback of the import lock) or surface as
-        # another error, so until the command runs a signal is only recorded
+        # building the parser imports most of fluxpilot and numba (interrupts_recorded would
+        # hold a signal back until each import is over anyway): until the command runs a
+        # signal is only recorded, and the stop is then reported as a stop at start-up
         with stop_on_signals(interrupted):
             parser = build_parser()
             args = parser.parse_args(argv)
