@@ -18,7 +18,7 @@ torch = pytest.importorskip("torch")
 
 from fluxpilot.agents import dqn, ppo  # noqa: E402
 from fluxpilot.agents.encoders import ENCODERS, Encoder  # noqa: E402
-from fluxpilot.agents.networks import module_arrays  # noqa: E402
+from fluxpilot.agents.networks import load_module_arrays, module_arrays  # noqa: E402
 from fluxpilot.config.scenario import PAPER, SURVEY, Assimilation  # noqa: E402
 from fluxpilot.env.dynamics import SamplingDynamics  # noqa: E402
 from fluxpilot.errors import FluxpilotError, InputFileError  # noqa: E402
@@ -234,6 +234,75 @@ def test_ppo_with_hops_imitates_infotaxis_hop():
         ppo.train(SURVEY, one)
 
 
+def test_truth_features_are_the_flights_truth():
+    from fluxpilot.env.rewards import Belief, get_reward
+
+    dyn = SamplingDynamics(SURVEY, None)
+    f = dyn.reset(300, np.random.default_rng(3))
+    z = ppo.truth_features(dyn, f)
+    assert z.shape == (300, ppo.TRUTH_FEATURES) and z.dtype == np.float32
+    lp = get_reward("location")(Belief(*(None,) * 8, posterior=f.posterior, source=f.source))
+    sure = lp > np.log(1e-12)
+    np.testing.assert_allclose(z[sure, 0] * np.log(len(dyn.candidates)), lp[sure], rtol=1e-5)
+    src = dyn.candidates[f.source]
+    np.testing.assert_allclose(z[:, 1] * dyn.nx + f.x, src[:, 0], atol=1e-5)
+    np.testing.assert_allclose(z[:, 2] * dyn.ny + f.y, src[:, 1], atol=1e-5)
+    # ln(true flux) drawn from the prior: standardised, about N(0, 1)
+    assert abs(z[:, 3].mean()) < 0.25 and 0.8 < z[:, 3].std() < 1.2
+
+
+def _critic_r2(state, cfg, flights: int = 400, steps: int = 5) -> float:
+    """R^2 of the trained critic's values against the scaled returns of fresh infotaxis
+    flights (location reward after the last observation), over their first ``steps``."""
+    from fluxpilot.agents import get_policy
+
+    dyn = SamplingDynamics(SURVEY, "location")
+    enc, _, critic = ppo.build_networks(SURVEY, cfg, torch.Generator().manual_seed(0))
+    load_module_arrays(critic, state.arrays, "critic.")
+    teacher = get_policy("infotaxis", SURVEY, None)
+    rng = np.random.default_rng(11)
+    f = dyn.reset(flights, rng, start=(9, 0))
+    rows = []
+    for t in range(dyn.horizon - 1):
+        o = dyn.observation(f)
+        x, _ = enc.encode(o)
+        if t < steps:
+            rows.append(np.concatenate([x, ppo.truth_features(dyn, f)], axis=1)
+                        if cfg.critic_truth else x)
+        last = dyn.step(f, teacher.act(o, dyn.action_mask(f), rng), rng)
+    with torch.no_grad():
+        v = critic(torch.from_numpy(np.concatenate(rows)))[:, 0].numpy()
+    target = np.tile(last * state.extra["reward_scale"], len(rows))
+    return 1.0 - np.mean((v - target) ** 2) / target.var()
+
+
+def test_ppo_asymmetric_critic_sees_the_truth_and_the_actor_does_not():
+    kw = dict(reward="location", reward_form="final", encoder="survey-info", hidden=(32, 32),
+              episodes=2048, flights=512, epochs=4, minibatches=4, teacher="infotaxis",
+              teacher_episodes=2048, starts="named")
+    blind, sees = ppo.PPOConfig(**kw), ppo.PPOConfig(**kw, critic_truth=True)
+    st_blind, st_sees = ppo.train(SURVEY, blind), ppo.train(SURVEY, sees)
+    size = Encoder("survey-info", SURVEY).size
+    assert st_blind.arrays["critic.0.net.0.weight"].shape == (32, size)
+    assert st_sees.arrays["critic.0.net.0.weight"].shape == (32, size + ppo.TRUTH_FEATURES)
+    assert st_sees.arrays["actor.0.net.0.weight"].shape == (32, size)
+    # early in a flight the belief says little of the final ln P(true cell); the truth says
+    # more (R^2 over the first 5 steps from the downwind corner: 0.17 blind, 0.32 seeing;
+    # 0.17 with the truth's columns zeroed)
+    r2_blind, r2_sees = _critic_r2(st_blind, blind), _critic_r2(st_sees, sees)
+    assert r2_sees > r2_blind + 0.08, (r2_blind, r2_sees)
+    # the policy is the actor alone, flown as any other
+    dyn = SamplingDynamics(SURVEY, None)
+    r = evaluate(ppo.ppo_policy(SURVEY, sees, st_sees.arrays), dyn, (9, 0), flights=50,
+                 flux="prior", rng=np.random.default_rng(1))
+    assert np.isfinite(r.final_crps).all()
+    with pytest.raises(FluxpilotError, match="unknown cell"):
+        ppo.new_training(SMALL, ppo.PPOConfig(critic_truth=True))
+    with pytest.raises(FluxpilotError, match="mlp"):
+        ppo.new_training(SURVEY, ppo.PPOConfig(critic_truth=True, network="cnn",
+                                               encoder="survey"))
+
+
 def test_a_teacher_must_fly_moves_and_come_with_episodes():
     with pytest.raises(ValueError, match="go together"):
         ppo.PPOConfig(teacher="infotaxis")
@@ -435,6 +504,13 @@ def test_cli_train_ppo_then_policy_evaluate_and_resume(tmp_path, capsys):
     assert "flags of --agent ppo" in capsys.readouterr().err
     assert main(["train", "--reward", "kl", "--reach", "3", "--out", str(tmp_path / "u")]) == 2
     assert "give --agent ppo\n" in capsys.readouterr().err       # not dqn: it has no reach
+    assert main(["train", "--agent", "ppo", "--reward", "kl", "--critic-truth",
+                 "--out", str(tmp_path / "v")]) == 2
+    assert "unknown cell" in capsys.readouterr().err and not (tmp_path / "v").exists()
+    assert main(["train", "--agent", "ppo", "--scenario", "survey", "--reward", "location",
+                 "--reward-form", "final", "--critic-truth", "--out", str(tmp_path / "s"),
+                 *flags]) == 0
+    assert json.loads((tmp_path / "s" / "run.json").read_text())["config"]["critic_truth"]
     assert json.loads((out / "run.json").read_text())["config"]["starts"] == "edges"
     assert main(["train", "--agent", "ppo", "--reward", "kl", "--starts", "named",
                  "--out", str(tmp_path / "named"), *flags]) == 0

@@ -114,16 +114,19 @@ class _CNNBody(nn.Module):
 
 
 def build_network(kind: str, encoder: Encoder, outputs: int, hidden: tuple[int, ...], *,
-                  activation: str = "tanh", out_gain: float = 1.0,
+                  activation: str = "tanh", out_gain: float = 1.0, extra_inputs: int = 0,
                   generator: "torch.Generator") -> "nn.Module":
     """A network from encoded rows (B, encoder.size) to (B, outputs), initialised from
     ``generator``: orthogonal weights of gain sqrt(2) in the body and ``out_gain`` in the last
-    layer, zero biases (the initialisation of CleanRL's PPO)."""
+    layer, zero biases (the initialisation of CleanRL's PPO). ``extra_inputs`` columns after
+    the encoded ones (an mlp only): rows are then (B, encoder.size + extra_inputs)."""
     if kind not in NETWORKS:
         raise FluxpilotError(f"unknown network {kind!r}; choose one of: " + ", ".join(NETWORKS))
+    if extra_inputs and kind != "mlp":
+        raise FluxpilotError(f"extra inputs need the mlp network, not {kind!r}")
     act = {"tanh": nn.Tanh, "relu": nn.ReLU}[activation]
     hidden = tuple(int(h) for h in hidden)
-    body = (_MLPBody(encoder.size, hidden, act) if kind == "mlp"
+    body = (_MLPBody(encoder.size + int(extra_inputs), hidden, act) if kind == "mlp"
             else _CNNBody(encoder, hidden, act))
     net = nn.Sequential(body, nn.Linear(body.out_features, int(outputs)))
     last = net[-1]

@@ -33,6 +33,15 @@ to ``reach`` cells for an actor with that reach (``reach = 3``, ``teacher =
 "infotaxis-hop"``, the ``survey-hops`` encoder: infotaxis-hop's criterion at every cell a hop
 reaches).
 
+An asymmetric critic. With ``critic_truth = True`` (survey worlds with the source at an
+unknown cell) the critic's rows carry four more columns, the flight's truth
+(:func:`truth_features`): ln P(true cell) under the current belief, the source's offset from
+the drone, the true flux. The actor sees only the observation, so the trained policy is flown
+as any other; only the baseline of its advantages changes. A baseline that depends on the
+truth as well as on the belief leaves the policy gradient unbiased, since the belief is the
+whole history's summary (Baisero & Amato 2022 on history-state critics; Pinto et al. 2018),
+and a location reward's return depends mostly on where the source is.
+
 Randomness. One numpy generator (``default_rng(seed)``) drives everything: the dynamics,
 the actions (Gumbel-max sampling from the logits), the minibatch order, and the seed of the
 torch generator that initialises the weights. With the same seed and thread count a training
@@ -124,6 +133,11 @@ class PPOConfig:
     teacher_episodes: int = 0
     """Episodes flown by the teacher at the start of the training, its moves learnt by the
     actor (cross-entropy) and its returns by the critic; PPO from then on."""
+    critic_truth: bool = False
+    """The critic also sees the flight's truth (an asymmetric actor-critic; module notes):
+    ln P(true cell), the source's offset from the drone and the standardised ln true flux.
+    The actor does not, so the trained policy is flown as any other. Survey worlds with an
+    unknown source and the mlp network only."""
     reach: int = 1
     """The actor's actions: 1, the five one-cell moves (the paper's); r > 1, every cell within
     r cells (Manhattan) of the drone, flown to by transit (as ``infotaxis-hop``, whose reach
@@ -169,7 +183,17 @@ class PPOConfig:
                                  f"got {self.teacher!r}")
 
     def resolved(self, scenario: Scenario) -> "PPOConfig":
-        """The configuration with the scenario's default encoder filled in."""
+        """The configuration with the scenario's default encoder filled in.
+
+        Raises
+        ------
+        FluxpilotError
+            ``critic_truth`` in a world whose source is at a known cell.
+        """
+        if self.critic_truth and (scenario.paper_world or scenario.source.known):
+            raise FluxpilotError("critic_truth (--critic-truth) needs a survey scenario with "
+                                 "the source at an unknown cell; the truth it shows is the "
+                                 "source's cell")
         return self if self.encoder else replace(self, encoder=default_encoder(scenario))
 
     def to_dict(self) -> dict:
@@ -188,15 +212,34 @@ class TrainingInterrupted(Exception):
 
 
 def build_networks(scenario: Scenario, config: PPOConfig, generator):
-    """Encoder, actor (rows -> one logit per action of its reach) and critic (rows -> 1
-    value) of a configuration."""
+    """Encoder, actor (rows -> one logit per action of its reach) and critic (rows, with
+    :data:`TRUTH_FEATURES` more columns if ``critic_truth`` -> 1 value) of a configuration."""
     config = config.resolved(scenario)
     enc = Encoder(config.encoder, scenario)
     actor = build_network(config.network, enc, len(reach_offsets(config.reach)), config.hidden,
                           out_gain=0.01, generator=generator)
     critic = build_network(config.network, enc, 1, config.hidden, out_gain=1.0,
+                           extra_inputs=TRUTH_FEATURES if config.critic_truth else 0,
                            generator=generator)
     return enc, actor, critic
+
+
+TRUTH_FEATURES = 4
+"""Columns of :func:`truth_features`."""
+
+
+def truth_features(dyn: SamplingDynamics, flights: Flights) -> np.ndarray:
+    """What the asymmetric critic sees beside the observation, shape (flights, 4) float32:
+    ln P(true cell) / ln(candidates) (0 when the belief is sure of it; clipped at P = 1e-12),
+    the source's offset from the drone in grid widths (x, y), and ln(true flux) in standard
+    deviations of the flight's prior from its mean."""
+    n = flights.size
+    p = flights.posterior.p[np.arange(n), flights.source]
+    lp = np.log(np.maximum(p, 1e-12)) / np.log(len(dyn.candidates))
+    src = dyn.candidates[flights.source]
+    z = (np.log(flights.true_flux) - flights.prior_mean) / flights.prior_sd
+    return np.stack([lp, (src[:, 0] - flights.x) / dyn.nx, (src[:, 1] - flights.y) / dyn.ny, z],
+                    axis=1).astype(np.float32)
 
 
 class PPOPolicy(NetworkPolicy):
@@ -356,6 +399,8 @@ def train(scenario: Scenario, config: PPOConfig, state: NeuralTrainingState | No
                     raise FluxpilotError(f"teacher {config.teacher!r} does not start where the "
                                          "flight starts; name one that flies one-cell moves")
             obs = np.empty((T, n, enc.size), dtype=np.float32)
+            truth = np.empty((T, n, TRUTH_FEATURES if config.critic_truth else 0),
+                             dtype=np.float32)
             masks = np.empty((T, n, A), dtype=bool)
             actions = np.empty((T, n), dtype=np.int64)
             logps = np.empty((T, n), dtype=np.float32)
@@ -365,6 +410,8 @@ def train(scenario: Scenario, config: PPOConfig, state: NeuralTrainingState | No
                 o = dyn.observation(flights)
                 obs[t], bad = enc.encode(o)
                 skip |= bad
+                if config.critic_truth:
+                    truth[t] = truth_features(dyn, flights)
                 masks[t] = hop_mask(flights.x, flights.y, offsets, dyn.nx, dyn.ny)
                 if imitate:
                     flown = teacher.act(o, dyn.action_mask(flights), rng)
@@ -401,12 +448,16 @@ def train(scenario: Scenario, config: PPOConfig, state: NeuralTrainingState | No
             scale = extra["reward_scale"]
             # -- advantages and value targets (the critic learns the scaled returns)
             b_obs = torch.from_numpy(obs.reshape(T * n, -1))
+            # the critic's rows: the observation, and the truth if it sees it
+            b_cin = (torch.from_numpy(np.concatenate([obs, truth], axis=2).reshape(T * n, -1))
+                     if config.critic_truth else b_obs)
             with torch.no_grad():
-                values = critic(b_obs)[:, 0].numpy().reshape(T, n).astype(np.float64)
+                values = critic(b_cin)[:, 0].numpy().reshape(T, n).astype(np.float64)
             adv = gae(rewards * scale, values, config.gamma, config.gae_lambda)
             targets = adv + values
             keep = np.flatnonzero(np.broadcast_to(~skip, (T, n)).reshape(-1))
-            b_obs = b_obs[keep] if skip.any() else b_obs
+            if skip.any():
+                b_obs, b_cin = b_obs[keep], b_cin[keep]
             b_mask = torch.from_numpy(masks.reshape(T * n, A)[keep])
             b_act = torch.from_numpy(actions.reshape(-1)[keep])
             b_logp = torch.from_numpy(logps.reshape(-1)[keep])
@@ -424,7 +475,7 @@ def train(scenario: Scenario, config: PPOConfig, state: NeuralTrainingState | No
                     logp_all = torch.log_softmax(logits, dim=1)
                     new_logp = logp_all.gather(1, b_act[mb, None])[:, 0]
                     entropy = -(logp_all.exp() * logp_all).sum(dim=1).mean()
-                    v_loss = 0.5 * ((critic(b_obs[mb])[:, 0] - b_ret[mb]) ** 2).mean()
+                    v_loss = 0.5 * ((critic(b_cin[mb])[:, 0] - b_ret[mb]) ** 2).mean()
                     if imitate:                   # behaviour cloning: the teacher's moves
                         ratio = torch.ones_like(new_logp)
                         loss = -new_logp.mean() + config.vf_coef * v_loss

@@ -23,9 +23,10 @@ __all__ = ["NEURAL_FLAGS", "PPO_FLAGS", "add_train_flags", "cmd_reproduce_survey
 NEURAL_FLAGS = {"encoder": "encoder", "network": "network", "hidden": "hidden",
                 "flights": "flights", "learning_rate": "learning_rate", "threads": "threads",
                 "reward_form": "reward_form", "teacher": "teacher",
-                "teacher_episodes": "teacher_episodes", "reach": "reach", "starts": "starts"}
+                "teacher_episodes": "teacher_episodes", "reach": "reach", "starts": "starts",
+                "critic_truth": "critic_truth"}
 """Flags of ``train`` that only the neural agents take, by their configuration field."""
-PPO_FLAGS = ("teacher", "teacher_episodes", "reach")
+PPO_FLAGS = ("teacher", "teacher_episodes", "reach", "critic_truth")
 """Of these, the ones only PPO takes."""
 
 
@@ -72,6 +73,10 @@ def add_train_flags(p: argparse.ArgumentParser) -> None:
                    help="ppo: the actor's actions, every cell within CELLS (Manhattan) flown "
                    "to by transit (default 1: the five one-cell moves; 3 is infotaxis-hop's "
                    "reach on the survey grid)")
+    g.add_argument("--critic-truth", action="store_true", default=None,
+                   help="ppo, survey worlds with the source at an unknown cell: the critic also "
+                   "sees the flight's truth (source cell, flux); the actor, the policy flown, "
+                   "does not")
     g.add_argument("--starts", choices=("edges", "named"), default=None,
                    help="where the training flights start: edges, uniform over the grid's edge "
                    "cells (default); named, uniform over the scenario's named starts (where "
@@ -114,7 +119,8 @@ def cmd_train_neural(args) -> int:
                                  f"{agent} takes --flights and --learning-rate instead")
     check_train_args(args, f"runs/{agent}-{{reward}}-seed{{seed}}")
     if agent != "ppo" and any(getattr(args, f) is not None for f in PPO_FLAGS):
-        raise FluxpilotError("--teacher, --teacher-episodes and --reach are flags of --agent ppo")
+        raise FluxpilotError("--teacher, --teacher-episodes, --reach and --critic-truth are "
+                             "flags of --agent ppo")
     module = agent_module(agent)                        # imports torch, or says how to install it
     cls = module.PPOConfig if agent == "ppo" else module.DQNConfig
     given = _given(args)
@@ -124,7 +130,7 @@ def cmd_train_neural(args) -> int:
         given.setdefault("episodes", default_episodes(agent, scenario))
         try:
             config = cls(**given).resolved(scenario)
-        except ValueError as exc:
+        except (ValueError, FluxpilotError) as exc:
             raise FluxpilotError(f"train --agent {agent}: {exc}") from None
         from fluxpilot.agents.encoders import Encoder
         from fluxpilot.env.dynamics import SamplingDynamics
