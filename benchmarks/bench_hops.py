@@ -6,12 +6,12 @@ survey does, and is far ahead of every one-cell policy. This benchmark asks whet
 with the same reach learns to beat it: the study's PPO settings with ``reach = 3``, the
 ``survey-hops`` encoder and ``infotaxis-hop`` as the teacher (its first 40,960 episodes
 cloned), trained with seed 0 on the final flux CRPS from the grid's edge cells (the study's
-reward and starts when the README's figures were measured; ``--reward location --starts
-named`` gives today's), then flown with the two planners from every named start on the
+reward, starts and blind critic when the README's figures were measured; ``--reward
+location --starts named --critic-truth`` gives today's), then flown with the two planners from every named start on the
 same flights (one held-out stream per start: paired differences).
 
     python benchmarks/bench_hops.py [--episodes 150000] [--flights 2000] [--seed 777]
-                                    [--reward crps-flux] [--starts edges]
+                                    [--reward crps-flux] [--starts edges] [--critic-truth]
 
 Prints final flux CRPS (mg m^-2 s^-1) and P(true cell) per policy and start, and PPO's paired
 difference to each planner (mean +- sem over flights).
@@ -42,9 +42,11 @@ def main() -> None:
     ap.add_argument("--reward", default="crps-flux", help="the training's final reward")
     ap.add_argument("--starts", choices=("edges", "named"), default="edges",
                     help="where the training flights start")
+    ap.add_argument("--critic-truth", action="store_true",
+                    help="the critic also sees the flight's truth (the study's PPO today)")
     args = ap.parse_args()
     cfg = replace(_ppo(args.episodes), encoder="survey-hops", teacher="infotaxis-hop", reach=3,
-                  reward=args.reward, starts=args.starts, seed=0)
+                  reward=args.reward, starts=args.starts, critic_truth=args.critic_truth, seed=0)
     t = time.perf_counter()
     state = train(SURVEY, cfg)
     dt = time.perf_counter() - t

@@ -1,9 +1,9 @@
 """The survey study's PPO under other rewards, starts and budgets, against infotaxis.
 
 Each variant is the study's PPO configuration (``fluxpilot reproduce --study survey``: the
-``survey-info`` encoder, 128 x 128, 40,960 episodes cloned from infotaxis) with some fields
-changed, trained with seed 0 and flown with infotaxis from every named start on the same
-held-out flights (one stream per start: paired differences)::
+``survey-info`` encoder, 128 x 128, 40,960 episodes cloned from infotaxis, a critic that
+sees the truth) with some fields changed, trained with seed 0 and flown with infotaxis from
+every named start on the same held-out flights (one stream per start: paired differences)::
 
     python benchmarks/bench_ppo_settings.py [--variants location-named,crps-edges]
                                             [--flights 2000] [--seed 777]
@@ -38,22 +38,28 @@ from fluxpilot.env.dynamics import SamplingDynamics
 from fluxpilot.experiments.evaluation import evaluate
 from fluxpilot.experiments.survey_study import START_ORDER, _evaluate_row, _ppo, _streams
 
+_BLIND = {"critic_truth": False}
+"""The variants measured before the study's critic saw the truth keep a blind critic."""
+
 VARIANTS = {
     # the previous study's PPO: the final flux CRPS, training flights from every edge cell
-    "crps-edges": {"reward": "crps-flux", "starts": "edges", "episodes": 250_000},
-    "kl-joint-edges": {"reward": "kl-joint", "starts": "edges", "episodes": 250_000},
-    "location-edges": {"reward": "location", "starts": "edges", "episodes": 250_000},
-    "crps-named": {"reward": "crps-flux", "episodes": 250_000},
-    "location-named": {"episodes": 250_000},
-    "crps-named-400k": {"reward": "crps-flux"},
-    "location-named-400k": {},                                   # the study's PPO
-    "location-named-400k-e8": {"epochs": 8, "minibatches": 8},
-    "location-named-400k-ent01": {"ent_coef": 0.01},
+    "crps-edges": {**_BLIND, "reward": "crps-flux", "starts": "edges", "episodes": 250_000},
+    "kl-joint-edges": {**_BLIND, "reward": "kl-joint", "starts": "edges", "episodes": 250_000},
+    "location-edges": {**_BLIND, "reward": "location", "starts": "edges", "episodes": 250_000},
+    "crps-named": {**_BLIND, "reward": "crps-flux", "episodes": 250_000},
+    "location-named": {**_BLIND, "episodes": 250_000},
+    "crps-named-400k": {**_BLIND, "reward": "crps-flux"},
+    "location-named-400k": {**_BLIND},                           # the previous study's PPO
+    "location-named-400k-e8": {**_BLIND, "epochs": 8, "minibatches": 8},
+    "location-named-400k-ent01": {**_BLIND, "ent_coef": 0.01},
     # infotaxis-path (3 moves ahead) as the teacher; then also its criterion (2 moves ahead)
     # as the actor's input in place of infotaxis's
-    "location-named-400k-path-teacher": {"teacher": "infotaxis-path"},
-    "location-named-250k-path": {"teacher": "infotaxis-path", "encoder": "survey-path",
-                                 "episodes": 250_000},
+    "location-named-400k-path-teacher": {**_BLIND, "teacher": "infotaxis-path"},
+    "location-named-250k-path": {**_BLIND, "teacher": "infotaxis-path",
+                                 "encoder": "survey-path", "episodes": 250_000},
+    # the critic also sees the flight's truth (an asymmetric actor-critic)
+    "location-named-400k-critic-truth": {},                      # the study's PPO
+    "location-named-400k-critic-truth-ent01": {"ent_coef": 0.01},
 }
 """Changes to the study's PPO configuration, by name."""
 

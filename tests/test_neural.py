@@ -519,6 +519,26 @@ def test_cli_train_ppo_then_policy_evaluate_and_resume(tmp_path, capsys):
     assert "--agent ppo or dqn" in capsys.readouterr().err
 
 
+def test_the_readme_command_of_the_study_ppo_is_the_study_configuration():
+    import argparse
+    import re
+    import shlex
+    from pathlib import Path
+
+    from fluxpilot.cli.main import build_parser
+    from fluxpilot.cli.neural import _given
+    from fluxpilot.experiments.survey_study import StudySettings
+
+    readme = (Path(__file__).parents[1] / "README.md").read_text(encoding="utf-8")
+    found = re.search(r"^(fluxpilot train --agent ppo --scenario survey .*?)# the study's PPO",
+                      readme, re.M | re.S)
+    assert found, "README: no command marked '# the study's PPO'"
+    words = shlex.split(found.group(1).replace("\\\n", " "))[1:]
+    args = build_parser().parse_args(words)
+    assert isinstance(args, argparse.Namespace) and args.agent == "ppo"
+    assert ppo.PPOConfig(**_given(args)) == StudySettings().ppo
+
+
 def test_the_readme_test_command_is_what_ci_runs():
     import pathlib
 

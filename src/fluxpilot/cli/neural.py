@@ -24,9 +24,9 @@ NEURAL_FLAGS = {"encoder": "encoder", "network": "network", "hidden": "hidden",
                 "flights": "flights", "learning_rate": "learning_rate", "threads": "threads",
                 "reward_form": "reward_form", "teacher": "teacher",
                 "teacher_episodes": "teacher_episodes", "reach": "reach", "starts": "starts",
-                "critic_truth": "critic_truth"}
+                "critic_truth": "critic_truth", "epochs": "epochs", "minibatches": "minibatches"}
 """Flags of ``train`` that only the neural agents take, by their configuration field."""
-PPO_FLAGS = ("teacher", "teacher_episodes", "reach", "critic_truth")
+PPO_FLAGS = ("teacher", "teacher_episodes", "reach", "critic_truth", "epochs", "minibatches")
 """Of these, the ones only PPO takes."""
 
 
@@ -73,6 +73,10 @@ def add_train_flags(p: argparse.ArgumentParser) -> None:
                    help="ppo: the actor's actions, every cell within CELLS (Manhattan) flown "
                    "to by transit (default 1: the five one-cell moves; 3 is infotaxis-hop's "
                    "reach on the survey grid)")
+    g.add_argument("--epochs", type=_positive_int, default=None,
+                   help="ppo: passes over each rollout (default 2)")
+    g.add_argument("--minibatches", type=_positive_int, default=None,
+                   help="ppo: minibatches per pass (default 2)")
     g.add_argument("--critic-truth", action="store_true", default=None,
                    help="ppo, survey worlds with the source at an unknown cell: the critic also "
                    "sees the flight's truth (source cell, flux); the actor, the policy flown, "
@@ -119,8 +123,8 @@ def cmd_train_neural(args) -> int:
                                  f"{agent} takes --flights and --learning-rate instead")
     check_train_args(args, f"runs/{agent}-{{reward}}-seed{{seed}}")
     if agent != "ppo" and any(getattr(args, f) is not None for f in PPO_FLAGS):
-        raise FluxpilotError("--teacher, --teacher-episodes, --reach and --critic-truth are "
-                             "flags of --agent ppo")
+        raise FluxpilotError("--teacher, --teacher-episodes, --reach, --critic-truth, --epochs "
+                             "and --minibatches are flags of --agent ppo")
     module = agent_module(agent)                        # imports torch, or says how to install it
     cls = module.PPOConfig if agent == "ppo" else module.DQNConfig
     given = _given(args)

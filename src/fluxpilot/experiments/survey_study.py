@@ -85,10 +85,13 @@ def _ppo(episodes: int = 400_000, teacher_episodes: int = 40_960) -> PPOConfig:
     # infotaxis's comes from flights whose MAP cell is wrong) and its returns are dominated
     # by the few largest true fluxes. On the same budget and starts, PPO trained on the CRPS
     # itself localised less from every start and scored a higher CRPS from two of the three
-    # (README). Training flights start where the study flies them.
+    # (README). Training flights start where the study flies them. The critic sees the
+    # flight's truth (the actor does not): on the variant flights its PPO was 4% lower in
+    # CRPS from two starts than with a blind critic, 3% higher from the third (README).
     return PPOConfig(reward="location", reward_form="final", encoder="survey-info",
                      hidden=(128, 128), episodes=episodes, epochs=4, minibatches=4,
-                     teacher="infotaxis", teacher_episodes=teacher_episodes, starts="named")
+                     teacher="infotaxis", teacher_episodes=teacher_episodes, starts="named",
+                     critic_truth=True)
 
 
 def _dqn() -> DQNConfig:
