@@ -511,6 +511,10 @@ def test_cli_train_ppo_then_policy_evaluate_and_resume(tmp_path, capsys):
                  "--reward-form", "final", "--critic-truth", "--out", str(tmp_path / "s"),
                  *flags]) == 0
     assert json.loads((tmp_path / "s" / "run.json").read_text())["config"]["critic_truth"]
+    capsys.readouterr()
+    assert main(["evaluate", str(tmp_path / "s"), "--start", "downwind", "--flights", "20",
+                 "--json"]) == 0                  # the weights load; the actor alone flies
+    assert json.loads(capsys.readouterr().out)["policy"] == "ppo-location"
     assert json.loads((out / "run.json").read_text())["config"]["starts"] == "edges"
     assert main(["train", "--agent", "ppo", "--reward", "kl", "--starts", "named",
                  "--out", str(tmp_path / "named"), *flags]) == 0
