@@ -298,6 +298,8 @@ def test_ppo_asymmetric_critic_sees_the_truth_and_the_actor_does_not():
     assert np.isfinite(r.final_crps).all()
     with pytest.raises(FluxpilotError, match="unknown cell"):
         ppo.new_training(SMALL, ppo.PPOConfig(critic_truth=True))
+    with pytest.raises(ValueError, match="true or false"):
+        ppo.PPOConfig(critic_truth="yes")
     with pytest.raises(FluxpilotError, match="mlp"):
         ppo.new_training(SURVEY, ppo.PPOConfig(critic_truth=True, network="cnn",
                                                encoder="survey"))

@@ -37,10 +37,11 @@ An asymmetric critic. With ``critic_truth = True`` (survey worlds with the sourc
 unknown cell) the critic's rows carry four more columns, the flight's truth
 (:func:`truth_features`): ln P(true cell) under the current belief, the source's offset from
 the drone, the true flux. The actor sees only the observation, so the trained policy is flown
-as any other; only the baseline of its advantages changes. A baseline that depends on the
-truth as well as on the belief leaves the policy gradient unbiased, since the belief is the
-whole history's summary (Baisero & Amato 2022 on history-state critics; Pinto et al. 2018),
-and a location reward's return depends mostly on where the source is.
+as any other; only the baseline of its advantages changes. A critic of the history and the
+state together does not bias the policy gradient (Baisero & Amato 2022; Pinto et al. 2018
+for the asymmetric actor-critic), and this one sees the belief, the history's summary,
+beside the truth; a location reward's return depends mostly on where the source is, which
+the belief early in a flight says little of.
 
 Randomness. One numpy generator (``default_rng(seed)``) drives everything: the dynamics,
 the actions (Gumbel-max sampling from the logits), the minibatch order, and the seed of the
@@ -166,6 +167,8 @@ class PPOConfig:
             raise ValueError(f"`reward_scale` must be > 0, got {self.reward_scale}")
         if self.starts not in ("edges", "named"):
             raise ValueError(f"`starts` must be 'edges' or 'named', got {self.starts!r}")
+        if not isinstance(self.critic_truth, bool):
+            raise ValueError(f"`critic_truth` must be true or false, got {self.critic_truth!r}")
         if self.flights < self.minibatches:
             raise ValueError("`minibatches` must not exceed `flights`")
         t = self.teacher_episodes
