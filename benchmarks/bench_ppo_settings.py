@@ -60,6 +60,7 @@ VARIANTS = {
     # the critic also sees the flight's truth (an asymmetric actor-critic)
     "location-named-400k-critic-truth": {},                      # the study's PPO
     "location-named-400k-critic-truth-ent01": {"ent_coef": 0.01},
+    "crps-named-400k-critic-truth": {"reward": "crps-flux"},
 }
 """Changes to the study's PPO configuration, by name."""
 
