@@ -7,8 +7,9 @@ with the same reach learns to beat it: the study's PPO settings with ``reach = 3
 ``survey-hops`` encoder and ``infotaxis-hop`` as the teacher (its first 40,960 episodes
 cloned), trained with seed 0 on the final flux CRPS from the grid's edge cells (the study's
 reward, starts and blind critic when the README's figures were measured; ``--reward
-location --starts named --critic-truth`` gives today's), then flown with the two planners from every named start on the
-same flights (one held-out stream per start: paired differences).
+location --starts named --critic-truth`` gives today's), then flown with the two planners
+from every named start on the same flights (one held-out stream per start: paired
+differences).
 
     python benchmarks/bench_hops.py [--episodes 150000] [--flights 2000] [--seed 777]
                                     [--reward crps-flux] [--starts edges] [--critic-truth]

@@ -42,7 +42,7 @@ _BLIND = {"critic_truth": False}
 """The variants measured before the study's critic saw the truth keep a blind critic."""
 
 VARIANTS = {
-    # the previous study's PPO: the final flux CRPS, training flights from every edge cell
+    # an earlier study's PPO: the final flux CRPS, training flights from every edge cell
     "crps-edges": {**_BLIND, "reward": "crps-flux", "starts": "edges", "episodes": 250_000},
     "kl-joint-edges": {**_BLIND, "reward": "kl-joint", "starts": "edges", "episodes": 250_000},
     "location-edges": {**_BLIND, "reward": "location", "starts": "edges", "episodes": 250_000},
