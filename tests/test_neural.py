@@ -300,9 +300,8 @@ def test_ppo_asymmetric_critic_sees_the_truth_and_the_actor_does_not():
         ppo.new_training(SMALL, ppo.PPOConfig(critic_truth=True))
     with pytest.raises(ValueError, match="true or false"):
         ppo.PPOConfig(critic_truth="yes")
-    with pytest.raises(FluxpilotError, match="mlp"):
-        ppo.new_training(SURVEY, ppo.PPOConfig(critic_truth=True, network="cnn",
-                                               encoder="survey"))
+    with pytest.raises(ValueError, match="mlp"):
+        ppo.PPOConfig(critic_truth=True, network="cnn", encoder="survey")
 
 
 def test_a_teacher_must_fly_moves_and_come_with_episodes():
@@ -509,6 +508,14 @@ def test_cli_train_ppo_then_policy_evaluate_and_resume(tmp_path, capsys):
     assert main(["train", "--agent", "ppo", "--reward", "kl", "--critic-truth",
                  "--out", str(tmp_path / "v")]) == 2
     assert "unknown cell" in capsys.readouterr().err and not (tmp_path / "v").exists()
+    assert main(["train", "--agent", "ppo", "--scenario", "survey", "--reward", "location",
+                 "--network", "cnn", "--encoder", "survey", "--critic-truth",
+                 "--out", str(tmp_path / "c")]) == 2
+    assert "mlp network" in capsys.readouterr().err and not (tmp_path / "c").exists()
+    assert main(["train", "--agent", "ppo", "--reward", "kl", "--network", "cnn",
+                 "--out", str(tmp_path / "m")]) == 2
+    assert "needs an encoder with a map" in capsys.readouterr().err
+    assert not (tmp_path / "m").exists()          # refused before the folder is written
     assert main(["train", "--agent", "ppo", "--scenario", "survey", "--reward", "location",
                  "--reward-form", "final", "--critic-truth", "--out", str(tmp_path / "s"),
                  *flags]) == 0

@@ -41,7 +41,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 torch = require_torch()
 nn = torch.nn
 
-__all__ = ["NETWORKS", "NetworkPolicy", "NeuralTrainingState", "build_network",
+__all__ = ["NETWORKS", "NetworkPolicy", "NeuralTrainingState", "build_network", "check_network",
            "load_module_arrays", "load_optimizer_arrays", "masked", "module_arrays",
            "optimizer_arrays", "set_threads", "torch_generator", "torch_info"]
 
@@ -95,9 +95,6 @@ class _CNNBody(nn.Module):
 
     def __init__(self, encoder: Encoder, hidden: tuple[int, ...], activation):
         super().__init__()
-        if encoder.map_shape is None:
-            raise FluxpilotError(f"network 'cnn' needs an encoder with a map; "
-                                 f"{encoder.spec!r} has none (use 'mlp')")
         self.v = encoder.vector_size
         self.c = encoder.channels
         self.hw = encoder.map_shape
@@ -113,6 +110,21 @@ class _CNNBody(nn.Module):
         return self.mlp(torch.cat([x[:, :self.v], self.conv(maps)], dim=1))
 
 
+def check_network(kind: str, encoder: Encoder) -> None:
+    """Refuse a network that cannot read the encoder's rows (before anything is written).
+
+    Raises
+    ------
+    FluxpilotError
+        An unknown network, or ``cnn`` over an encoder without a map.
+    """
+    if kind not in NETWORKS:
+        raise FluxpilotError(f"unknown network {kind!r}; choose one of: " + ", ".join(NETWORKS))
+    if kind == "cnn" and encoder.map_shape is None:
+        raise FluxpilotError(f"network 'cnn' needs an encoder with a map; "
+                             f"{encoder.spec!r} has none (use 'mlp')")
+
+
 def build_network(kind: str, encoder: Encoder, outputs: int, hidden: tuple[int, ...], *,
                   activation: str = "tanh", out_gain: float = 1.0, extra_inputs: int = 0,
                   generator: "torch.Generator") -> "nn.Module":
@@ -120,8 +132,7 @@ def build_network(kind: str, encoder: Encoder, outputs: int, hidden: tuple[int, 
     ``generator``: orthogonal weights of gain sqrt(2) in the body and ``out_gain`` in the last
     layer, zero biases (the initialisation of CleanRL's PPO). ``extra_inputs`` columns after
     the encoded ones (an mlp only): rows are then (B, encoder.size + extra_inputs)."""
-    if kind not in NETWORKS:
-        raise FluxpilotError(f"unknown network {kind!r}; choose one of: " + ", ".join(NETWORKS))
+    check_network(kind, encoder)
     if extra_inputs and kind != "mlp":
         raise FluxpilotError(f"extra inputs need the mlp network, not {kind!r}")
     act = {"tanh": nn.Tanh, "relu": nn.ReLU}[activation]

@@ -169,6 +169,8 @@ class PPOConfig:
             raise ValueError(f"`starts` must be 'edges' or 'named', got {self.starts!r}")
         if not isinstance(self.critic_truth, bool):
             raise ValueError(f"`critic_truth` must be true or false, got {self.critic_truth!r}")
+        if self.critic_truth and self.network != "mlp":
+            raise ValueError(f"`critic_truth` needs the mlp network, not {self.network!r}")
         if self.flights < self.minibatches:
             raise ValueError("`minibatches` must not exceed `flights`")
         t = self.teacher_episodes

@@ -137,10 +137,11 @@ def cmd_train_neural(args) -> int:
         except (ValueError, FluxpilotError) as exc:
             raise FluxpilotError(f"train --agent {agent}: {exc}") from None
         from fluxpilot.agents.encoders import Encoder
+        from fluxpilot.agents.networks import check_network
         from fluxpilot.env.dynamics import SamplingDynamics
 
-        SamplingDynamics(scenario, config.reward)     # the reward fits the scenario's belief
-        Encoder(config.encoder, scenario)             # and the encoder its world
+        SamplingDynamics(scenario, config.reward)     # the reward fits the scenario's belief,
+        check_network(config.network, Encoder(config.encoder, scenario))  # the network its rows
     folder = RunFolder(args.out)
     command_line = "fluxpilot " + " ".join(sys.argv[1:]) if sys.argv else ""
     with stop_on_signals(StopRequest()) as stop, folder.lock():
