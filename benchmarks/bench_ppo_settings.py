@@ -8,12 +8,13 @@ every named start on the same held-out flights (one stream per start: paired dif
     python benchmarks/bench_ppo_settings.py [--variants location-named,crps-edges]
                                             [--flights 2000] [--seed 777]
     python benchmarks/bench_ppo_settings.py --set '{"reward": "kl-joint", "episodes": 250000}'
-    python benchmarks/bench_ppo_settings.py --set '{"episodes": 1000000}' --streams study \
-                                            --flights 5000
+    python benchmarks/bench_ppo_settings.py --set '{"episodes": 1000000}' --streams study
 
 ``--streams study`` flies the study's own flights (its held-out streams of seed 0, the
 numbers of its table for the same policy) instead of one stream of ``--seed`` per start;
 the study's rows are scored as summaries, so no paired difference is printed then.
+``--streams seed,study`` flies both after one training. The study's streams are flown
+``--study-flights`` times per start (default 5,000, the study's), the seed's ``--flights``.
 
 Prints, per variant, the training time, final flux CRPS (mg m^-2 s^-1) and P(true cell) per
 start, and the ratio of its CRPS to infotaxis's with the paired difference (mean +- sem).
@@ -61,6 +62,9 @@ VARIANTS = {
     "location-named-400k-critic-truth": {},                      # the study's PPO
     "location-named-400k-critic-truth-ent01": {"ent_coef": 0.01},
     "crps-named-400k-critic-truth": {"reward": "crps-flux"},
+    # cloned from the clairvoyant teacher (it knows each flight's source and flux) instead
+    # of infotaxis
+    "location-named-400k-clairvoyant": {"teacher": "clairvoyant"},
 }
 """Changes to the study's PPO configuration, by name."""
 
@@ -71,12 +75,18 @@ def main() -> None:
                     help="comma-separated names: " + ", ".join(VARIANTS))
     ap.add_argument("--set", default=None, metavar="JSON",
                     help="one variant given as PPOConfig fields, instead of --variants")
-    ap.add_argument("--flights", type=int, default=2000, help="flights per (policy, start)")
+    ap.add_argument("--flights", type=int, default=2000,
+                    help="flights per (policy, start) on the --seed streams")
+    ap.add_argument("--study-flights", type=int, default=5000,
+                    help="flights per (policy, start) on the study's streams")
     ap.add_argument("--seed", type=int, default=777, help="the evaluation's streams")
-    ap.add_argument("--streams", choices=("seed", "study"), default="seed",
+    ap.add_argument("--streams", default="seed",
                     help="seed: one stream of --seed per start (paired differences); study: "
-                    "the survey study's own flights")
+                    "the survey study's own flights; seed,study: both, one training")
     args = ap.parse_args()
+    kinds = args.streams.split(",")
+    if not kinds or any(k not in ("seed", "study") for k in kinds):
+        ap.error(f"--streams must be seed, study or seed,study, got {args.streams!r}")
     if args.set is not None:
         variants = {"custom": json.loads(args.set)}
     else:
@@ -86,13 +96,14 @@ def main() -> None:
         variants = {v: VARIANTS[v] for v in args.variants.split(",")}
     dyn = SamplingDynamics(SURVEY, None)
 
-    def fly(policy):
+    def fly(policy, streams):
         out = {}
         for name in START_ORDER:
             start = SURVEY.starts[name]
-            if args.streams == "study":
+            if streams == "study":
                 # the study's (seed 0) streams of this start on its whole wind range
-                row = _evaluate_row(policy, dyn, start, args.flights, 1, *_streams(0, name))
+                row = _evaluate_row(policy, dyn, start, args.study_flights, 1,
+                                    *_streams(0, name))
                 out[name] = (np.array([row["final_crps"]["mean"]]), row["p_true_cell"]["mean"])
                 continue
             r = evaluate(policy, dyn, start, flights=args.flights, flux="prior",
@@ -100,26 +111,35 @@ def main() -> None:
             out[name] = (r.final_crps, float(r.final["p_true_cell"].mean()))
         return out
 
-    info = fly(get_policy("infotaxis", SURVEY, None))
-    which = "the study's flights" if args.streams == "study" else f"seed {args.seed}"
-    print(f"{args.flights:,} flights per start ({which}), true fluxes from the prior; "
-          "final flux CRPS, P(true cell)")
-    print("infotaxis: " + "  ".join(f"{s} {c.mean():.2f}, {p:.3f}" for s, (c, p) in info.items()),
-          flush=True)
+    infotaxis = get_policy("infotaxis", SURVEY, None)
+    info = {kind: fly(infotaxis, kind) for kind in kinds}
+    for kind in kinds:
+        which, n = (("the study's flights", args.study_flights) if kind == "study"
+                    else (f"seed {args.seed}", args.flights))
+        print(f"{n:,} flights per start ({which}), true fluxes from the prior; "
+              "final flux CRPS, P(true cell)")
+        print("infotaxis: " + "  ".join(f"{s} {c.mean():.2f}, {p:.3f}"
+                                        for s, (c, p) in info[kind].items()), flush=True)
     for vname, changes in variants.items():
         cfg = replace(_ppo(), seed=0, **changes)
         t = time.perf_counter()
         state = train(SURVEY, cfg)
         dt = time.perf_counter() - t
-        res = fly(ppo_policy(SURVEY, cfg, state.arrays))
+        policy = ppo_policy(SURVEY, cfg, state.arrays)
         print(f"{vname} ({cfg.reward}, starts {cfg.starts}, {cfg.episodes:,} episodes, "
-              f"{cfg.epochs} epochs x {cfg.minibatches}; trained in {dt:.0f} s):")
-        for s, (c, p) in res.items():
-            line = f"  {s:>9}: {c.mean():6.2f}, {p:.3f}   ratio {c.mean() / info[s][0].mean():.3f}"
-            if c.size > 1:
-                d = c - info[s][0]
-                line += f"   paired {d.mean():+.2f} +- {d.std(ddof=1) / math.sqrt(d.size):.2f}"
-            print(line, flush=True)
+              f"{cfg.epochs} epochs x {cfg.minibatches}, teacher {cfg.teacher}; trained in "
+              f"{dt:.0f} s):")
+        for kind in kinds:
+            if len(kinds) > 1:
+                print(f"  on {'the study' if kind == 'study' else 'seed'}'s flights:")
+            for s, (c, p) in fly(policy, kind).items():
+                ref = info[kind][s][0]
+                line = f"  {s:>9}: {c.mean():6.2f}, {p:.3f}   ratio {c.mean() / ref.mean():.3f}"
+                if c.size > 1:
+                    d = c - ref
+                    line += (f"   paired {d.mean():+.2f} +- "
+                             f"{d.std(ddof=1) / math.sqrt(d.size):.2f}")
+                print(line, flush=True)
 
 
 if __name__ == "__main__":

@@ -161,15 +161,19 @@ def test_ppo_final_reward_form_reports_the_last_score():
     assert st.returns.mean() > -200
 
 
-def _agreement(policy, teacher, flights: int = 300) -> float:
-    """Share of steps on which ``policy`` takes ``teacher``'s move, on the teacher's flights."""
+def _agreement(policy, teacher, flights: int = 300, start=None) -> float:
+    """Share of steps on which ``policy`` takes ``teacher``'s move, on the teacher's flights
+    (a policy, or the clairvoyant, which reads the flights' state)."""
+    from fluxpilot.agents.clairvoyant import ClairvoyantTeacher
+
     dyn = SamplingDynamics(SURVEY, None)
     rng = np.random.default_rng(5)
-    f = dyn.reset(flights, rng)
+    f = dyn.reset(flights, rng, start=start)
     same = []
     for _ in range(dyn.horizon - 1):
         o, m = dyn.observation(f), dyn.action_mask(f)
-        a = teacher.act(o, m, rng)
+        a = (teacher.moves(f, rng) if isinstance(teacher, ClairvoyantTeacher)
+             else teacher.act(o, m, rng))
         same.append(np.mean(policy.act(o, m, rng) == a))
         dyn.step(f, a, rng)
     return float(np.mean(same))
@@ -187,6 +191,27 @@ def test_ppo_imitates_its_teacher_first():
     # 1,024 cloned flights: about 2 moves in 3 are infotaxis's (an untrained actor: ~1 in 4)
     assert _agreement(cloned, teacher) > 0.55
     assert _agreement(untrained, teacher) < 0.4
+
+
+def test_ppo_imitates_the_clairvoyant_teacher_from_its_belief():
+    from fluxpilot.agents.clairvoyant import ClairvoyantTeacher
+
+    cfg = ppo.PPOConfig(reward="location", reward_form="final", encoder="survey-info",
+                        hidden=(32,), episodes=512, flights=256, epochs=4, minibatches=4,
+                        teacher="clairvoyant", teacher_episodes=512, starts="named")
+    cloned = ppo.ppo_policy(SURVEY, cfg, ppo.train(SURVEY, cfg).arrays)
+    untrained = ppo.ppo_policy(SURVEY, cfg, ppo.new_training(SURVEY, cfg).arrays)
+    teacher = ClairvoyantTeacher(SURVEY)
+    # the actor cannot see the source the teacher flies to, but its belief and the flight so
+    # far say something of where it goes: from the downwind corner, after 512 cloned flights
+    # it takes 2 in 5 of the teacher's moves (measured 0.40; an untrained actor 0.14)
+    cloned_share = _agreement(cloned, teacher, flights=100, start=(9, 0))
+    untrained_share = _agreement(untrained, teacher, flights=100, start=(9, 0))
+    assert cloned_share > untrained_share + 0.15, (cloned_share, untrained_share)
+    with pytest.raises(FluxpilotError, match="unknown cell"):
+        ppo.new_training(SMALL, ppo.PPOConfig(teacher="clairvoyant", teacher_episodes=256))
+    with pytest.raises(ValueError, match="'clairvoyant'"):
+        ppo.PPOConfig(teacher="clairvoyance", teacher_episodes=10)
 
 
 def test_hop_actions_index_and_mask_round_trip():
@@ -508,6 +533,9 @@ def test_cli_train_ppo_then_policy_evaluate_and_resume(tmp_path, capsys):
     assert main(["train", "--agent", "ppo", "--reward", "kl", "--critic-truth",
                  "--out", str(tmp_path / "v")]) == 2
     assert "unknown cell" in capsys.readouterr().err and not (tmp_path / "v").exists()
+    assert main(["train", "--agent", "ppo", "--reward", "kl", "--teacher", "clairvoyant",
+                 "--teacher-episodes", "256", "--out", str(tmp_path / "k")]) == 2
+    assert "unknown cell" in capsys.readouterr().err and not (tmp_path / "k").exists()
     assert main(["train", "--agent", "ppo", "--scenario", "survey", "--reward", "location",
                  "--network", "cnn", "--encoder", "survey", "--critic-truth",
                  "--out", str(tmp_path / "c")]) == 2

@@ -8,7 +8,8 @@ Q-learning on the batched dynamics), and the neural agents: :mod:`~fluxpilot.age
 (observations as network inputs, by name), :mod:`~fluxpilot.agents.networks` (small torch
 networks, weights as plain arrays), :mod:`~fluxpilot.agents.ppo` and
 :mod:`~fluxpilot.agents.dqn`. The last three import PyTorch (optional): nothing here imports
-them unless asked.
+them unless asked. :mod:`~fluxpilot.agents.clairvoyant` is PPO's privileged teacher, which
+knows each flight's truth (not a policy: nothing in the field could fly it).
 
 May import: :mod:`fluxpilot.env`, :mod:`fluxpilot.inference`, :mod:`fluxpilot.model`,
 :mod:`fluxpilot.config`, :mod:`fluxpilot.kernels`, :mod:`fluxpilot.errors`. Knows nothing of

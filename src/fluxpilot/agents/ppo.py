@@ -31,7 +31,11 @@ budget to leave. The teacher must start where the flight starts and stay within 
 reach: one-cell moves for the default actor (not the ``grid`` survey's transits), hops of up
 to ``reach`` cells for an actor with that reach (``reach = 3``, ``teacher =
 "infotaxis-hop"``, the ``survey-hops`` encoder: infotaxis-hop's criterion at every cell a hop
-reaches).
+reaches). ``teacher = "clairvoyant"`` (survey worlds with the source at an unknown cell) is
+not a policy but a privileged teacher that knows each flight's source and flux
+(:mod:`~fluxpilot.agents.clairvoyant`: the first move of the two-move path that makes the
+true cell most probable); the actor still sees only its observation, so it learns the move
+the clairvoyant makes on average over the worlds its belief allows.
 
 An asymmetric critic. With ``critic_truth = True`` (survey worlds with the source at an
 unknown cell) the critic's rows carry four more columns, the flight's truth
@@ -57,6 +61,7 @@ from typing import Callable, Literal
 
 import numpy as np
 
+from fluxpilot.agents.clairvoyant import CLAIRVOYANT, ClairvoyantTeacher
 from fluxpilot.agents.encoders import Encoder, require_torch
 from fluxpilot.agents.infotaxis import hop_actions, hop_index, hop_mask, reach_offsets
 from fluxpilot.agents.networks import (NetworkPolicy, NeuralTrainingState, build_network,
@@ -129,8 +134,9 @@ class PPOConfig:
     """Training starts: uniform over the grid's edge cells (the paper's), or over the
     scenario's named starts (where the flights will be launched)."""
     teacher: str | None = None
-    """A registered policy (e.g. ``infotaxis``) whose moves the actor imitates first; None:
-    none (module notes)."""
+    """A registered policy (e.g. ``infotaxis``) whose moves the actor imitates first, or
+    ``"clairvoyant"`` (a teacher that knows the truth; survey worlds with an unknown source);
+    None: none (module notes)."""
     teacher_episodes: int = 0
     """Episodes flown by the teacher at the start of the training, its moves learnt by the
     actor (cross-entropy) and its returns by the critic; PPO from then on."""
@@ -183,9 +189,9 @@ class PPOConfig:
         if self.teacher is not None:
             from fluxpilot.agents import POLICIES
 
-            if self.teacher not in POLICIES:
-                raise ValueError(f"`teacher` must be a registered policy ({', '.join(POLICIES)}), "
-                                 f"got {self.teacher!r}")
+            if self.teacher not in POLICIES and self.teacher != CLAIRVOYANT:
+                raise ValueError(f"`teacher` must be a registered policy ({', '.join(POLICIES)}) "
+                                 f"or {CLAIRVOYANT!r}, got {self.teacher!r}")
 
     def resolved(self, scenario: Scenario) -> "PPOConfig":
         """The configuration with the scenario's default encoder filled in.
@@ -193,12 +199,18 @@ class PPOConfig:
         Raises
         ------
         FluxpilotError
-            ``critic_truth`` in a world whose source is at a known cell.
+            ``critic_truth`` or the clairvoyant teacher in a world whose source is at a known
+            cell.
         """
-        if self.critic_truth and (scenario.paper_world or scenario.source.known):
+        known = scenario.paper_world or scenario.source.known
+        if self.critic_truth and known:
             raise FluxpilotError("critic_truth (--critic-truth) needs a survey scenario with "
                                  "the source at an unknown cell; the truth it shows is the "
                                  "source's cell")
+        if self.teacher == CLAIRVOYANT and known:
+            raise FluxpilotError(f"the {CLAIRVOYANT!r} teacher needs a survey scenario with "
+                                 "the source at an unknown cell: it flies to tell the true "
+                                 "cell from the others")
         return self if self.encoder else replace(self, encoder=default_encoder(scenario))
 
     def to_dict(self) -> dict:
@@ -364,9 +376,13 @@ def train(scenario: Scenario, config: PPOConfig, state: NeuralTrainingState | No
     load_module_arrays(critic, state.arrays, "critic.", where="ppo state")
     teacher = None
     if config.teacher is not None and state.episodes_done < config.teacher_episodes:
-        from fluxpilot.agents import get_policy
+        if config.teacher == CLAIRVOYANT:
+            teacher = ClairvoyantTeacher(scenario)
+        else:
+            from fluxpilot.agents import get_policy
 
-        teacher = get_policy(config.teacher, scenario, dyn.footprint)
+            teacher = get_policy(config.teacher, scenario, dyn.footprint)
+    privileged = isinstance(teacher, ClairvoyantTeacher)
     params = list(actor.parameters()) + list(critic.parameters())
     opt = torch.optim.Adam(params, lr=config.learning_rate, eps=1e-5)
     load_optimizer_arrays(opt, state.arrays, where="ppo state")
@@ -398,7 +414,7 @@ def train(scenario: Scenario, config: PPOConfig, state: NeuralTrainingState | No
                 n = min(n, config.teacher_episodes - done)
             # -- rollout: fly n new flights start to end with the current policy (or teacher)
             flights = dyn.reset(n, rng, start=draw_starts(scenario, config.starts, n, rng))
-            if imitate:
+            if imitate and not privileged:
                 here = np.stack([flights.x, flights.y], axis=1)
                 if not np.array_equal(teacher.reset(here), here):
                     raise FluxpilotError(f"teacher {config.teacher!r} does not start where the "
@@ -419,7 +435,8 @@ def train(scenario: Scenario, config: PPOConfig, state: NeuralTrainingState | No
                     truth[t] = truth_features(dyn, flights)
                 masks[t] = hop_mask(flights.x, flights.y, offsets, dyn.nx, dyn.ny)
                 if imitate:
-                    flown = teacher.act(o, dyn.action_mask(flights), rng)
+                    flown = (teacher.moves(flights, rng) if privileged
+                             else teacher.act(o, dyn.action_mask(flights), rng))
                     actions[t] = hop_index(flights.x, flights.y, flown, offsets, dyn.ny)
                     if (actions[t] < 0).any():
                         raise FluxpilotError(f"teacher {config.teacher!r} flew further than the "

@@ -66,7 +66,9 @@ def add_train_flags(p: argparse.ArgumentParser) -> None:
                    help="torch CPU threads (default 1: fastest for these small networks)")
     g.add_argument("--teacher", default=None, metavar="POLICY",
                    help="ppo: a registered policy (e.g. infotaxis) whose moves the actor "
-                   "imitates in the first --teacher-episodes, before PPO goes on")
+                   "imitates in the first --teacher-episodes, before PPO goes on; or "
+                   "clairvoyant, a teacher that knows each flight's source and flux (survey "
+                   "worlds with the source at an unknown cell)")
     g.add_argument("--teacher-episodes", type=_positive_int, default=None, metavar="N",
                    help="ppo: episodes flown by the --teacher")
     g.add_argument("--reach", type=_positive_int, default=None, metavar="CELLS",
