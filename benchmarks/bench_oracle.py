@@ -51,17 +51,16 @@ class _Revealing(SamplingDynamics):
 
 class Clairvoyant(BasePolicy):
     """The clairvoyant as a policy of ``evaluate``: it reads the flights' state, truth
-    included, from ``world``, the dynamics ``evaluate`` flies. Its lookahead draws from
-    ``rng`` (noise scaled to zero), so the evaluation's own streams stay those of every
-    other policy."""
+    included, from ``world``, the dynamics ``evaluate`` flies. It draws nothing, so the
+    evaluation's streams stay those of every other policy."""
 
-    def __init__(self, world: _Revealing, horizon: int, rng: np.random.Generator):
+    def __init__(self, world: _Revealing, horizon: int):
         self.name = f"clairvoyant (H {horizon})"
-        self.world, self.rng = world, rng
+        self.world = world
         self.teacher = ClairvoyantTeacher(world.scenario, horizon)
 
     def act(self, observation, action_mask, rng):
-        return self.teacher.moves(self.world.state, self.rng)
+        return self.teacher.moves(self.world.state)
 
 
 def main() -> None:
@@ -84,8 +83,7 @@ def main() -> None:
     if args.run is not None:
         from fluxpilot.experiments.runs import load_run
         policies.append(load_run(args.run).policy())
-    look = np.random.default_rng(args.seed + 1)
-    policies += [Clairvoyant(world, int(h), look) for h in args.horizons.split(",")]
+    policies += [Clairvoyant(world, int(h)) for h in args.horizons.split(",")]
     print(f"{args.flights:,} flights per start (seed {args.seed}), true fluxes from the prior; "
           "final flux CRPS (mg m^-2 s^-1), its ratio to infotaxis's, P(true cell)", flush=True)
     for start in starts:

@@ -172,7 +172,7 @@ def _agreement(policy, teacher, flights: int = 300, start=None) -> float:
     same = []
     for _ in range(dyn.horizon - 1):
         o, m = dyn.observation(f), dyn.action_mask(f)
-        a = (teacher.moves(f, rng) if isinstance(teacher, ClairvoyantTeacher)
+        a = (teacher.moves(f) if isinstance(teacher, ClairvoyantTeacher)
              else teacher.act(o, m, rng))
         same.append(np.mean(policy.act(o, m, rng) == a))
         dyn.step(f, a, rng)

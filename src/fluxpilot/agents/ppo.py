@@ -435,7 +435,7 @@ def train(scenario: Scenario, config: PPOConfig, state: NeuralTrainingState | No
                     truth[t] = truth_features(dyn, flights)
                 masks[t] = hop_mask(flights.x, flights.y, offsets, dyn.nx, dyn.ny)
                 if imitate:
-                    flown = (teacher.moves(flights, rng) if privileged
+                    flown = (teacher.moves(flights) if privileged
                              else teacher.act(o, dyn.action_mask(flights), rng))
                     actions[t] = hop_index(flights.x, flights.y, flown, offsets, dyn.ny)
                     if (actions[t] < 0).any():
