@@ -18,7 +18,7 @@ as ``bench_ppo_settings.py``), so differences are paired::
 ``--run`` adds a trained run's policy, e.g. the survey study's PPO (``STUDY_DIR/runs/ppo``).
 Prints per start the final flux CRPS (mg m^-2 s^-1, mean +- sem), its ratio to infotaxis's
 with the paired difference's sem, and P(true cell). Cost per 1,000 flights and start on the
-2-core machine: horizon 1 about 3 s, 2 about 15 s, 3 about 2 minutes (5^H paths).
+2-core machine: horizon 1 about 3 s, 2 about 10 s, 3 about a minute (5^H paths).
 """
 
 from __future__ import annotations

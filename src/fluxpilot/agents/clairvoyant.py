@@ -13,7 +13,8 @@ equal paths the first in lexicographic order of the moves
 No policy can fly like this in the field; it is a training device. PPO's actor imitates it
 first (``PPOConfig.teacher = "clairvoyant"``): the actor sees only its observation, so what
 it learns is the move the clairvoyant makes on average over the worlds its belief allows,
-and PPO goes on from there (the "learning by cheating" scheme of Chen et al. 2019). With
+and PPO goes on from there (the "learning by cheating" scheme of Chen et al. 2019). In the
+survey study's setting it did no better than infotaxis as the teacher (README). With
 ``horizon = 2`` it flies to 0.73-0.76 of infotaxis's final flux CRPS from the survey
 study's named starts (``benchmarks/bench_oracle.py``); its cost is one exact posterior
 of 25 rows per flight and move.
