@@ -204,7 +204,7 @@ def test_ppo_imitates_the_clairvoyant_teacher_from_its_belief():
     teacher = ClairvoyantTeacher(SURVEY)
     # the actor cannot see the source the teacher flies to, but its belief and the flight so
     # far say something of where it goes: from the downwind corner, after 512 cloned flights
-    # it takes 2 in 5 of the teacher's moves (measured 0.40; an untrained actor 0.14)
+    # it takes nearly 2 in 5 of the teacher's moves (measured 0.38; an untrained actor 0.13)
     cloned_share = _agreement(cloned, teacher, flights=100, start=(9, 0))
     untrained_share = _agreement(untrained, teacher, flights=100, start=(9, 0))
     assert cloned_share > untrained_share + 0.15, (cloned_share, untrained_share)
