@@ -2,13 +2,15 @@
 
 Each variant is the study's PPO configuration (``fluxpilot reproduce --study survey``: the
 ``survey-info`` encoder, 128 x 128, 40,960 episodes cloned from infotaxis, a critic that
-sees the truth) with some fields changed, trained with seed 0 and flown with infotaxis from
-every named start on the same held-out flights (one stream per start: paired differences)::
+sees the truth) with some fields changed, trained with seed 0 (unless ``seed`` is one of
+them: another training of the same variant) and flown with infotaxis from every named start
+on the same held-out flights (one stream per start: paired differences)::
 
     python benchmarks/bench_ppo_settings.py [--variants location-named,crps-edges]
                                             [--flights 2000] [--seed 777]
     python benchmarks/bench_ppo_settings.py --set '{"reward": "kl-joint", "episodes": 250000}'
     python benchmarks/bench_ppo_settings.py --set '{"episodes": 1000000}' --streams study
+    python benchmarks/bench_ppo_settings.py --set '{"seed": 1}' --streams seed,study
 
 ``--streams study`` flies the study's own flights (its held-out streams of seed 0, the
 numbers of its table for the same policy) instead of one stream of ``--seed`` per start;
@@ -121,12 +123,13 @@ def main() -> None:
         print("infotaxis: " + "  ".join(f"{s} {c.mean():.2f}, {p:.3f}"
                                         for s, (c, p) in info[kind].items()), flush=True)
     for vname, changes in variants.items():
-        cfg = replace(_ppo(), seed=0, **changes)
+        cfg = replace(_ppo(), **{"seed": 0, **changes})   # --set '{"seed": 1}': another training
         t = time.perf_counter()
         state = train(SURVEY, cfg)
         dt = time.perf_counter() - t
         policy = ppo_policy(SURVEY, cfg, state.arrays)
         print(f"{vname} ({cfg.reward}, starts {cfg.starts}, {cfg.episodes:,} episodes, "
+              f"hidden {'x'.join(map(str, cfg.hidden))}, seed {cfg.seed}, "
               f"{cfg.epochs} epochs x {cfg.minibatches}, teacher {cfg.teacher}; trained in "
               f"{dt:.0f} s):")
         for kind in kinds:
