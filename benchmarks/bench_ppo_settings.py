@@ -129,7 +129,7 @@ def main() -> None:
         dt = time.perf_counter() - t
         policy = ppo_policy(SURVEY, cfg, state.arrays)
         print(f"{vname} ({cfg.reward}, starts {cfg.starts}, {cfg.episodes:,} episodes, "
-              f"hidden {'x'.join(map(str, cfg.hidden))}, seed {cfg.seed}, "
+              f"{cfg.network} {'x'.join(map(str, cfg.hidden))}, seed {cfg.seed}, "
               f"{cfg.epochs} epochs x {cfg.minibatches}, teacher {cfg.teacher}; trained in "
               f"{dt:.0f} s):")
         for kind in kinds:
