@@ -6,7 +6,8 @@ each path of H one-cell moves by ln P(true cell) after the path's expected obser
 the true world, and flies the first move of the best. It is a heuristic, not the optimal
 clairvoyant policy, so it bounds nothing; it shows how much knowing where the source is can
 buy a flight that moves one cell per observation, beside what the one-cell planners and a
-trained policy reach. (The study's PPO is taught by it, at H = 2.)
+trained policy reach. (At H = 2 it is PPO's ``--teacher clairvoyant``; the study's PPO is
+taught by infotaxis.)
 
 Every policy is flown on the same flights from every named start of the ``survey``
 scenario (one stream of ``--seed`` per start, true fluxes from the prior; the same streams

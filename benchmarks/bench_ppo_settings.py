@@ -87,7 +87,7 @@ def main() -> None:
                     "the survey study's own flights; seed,study: both, one training")
     args = ap.parse_args()
     kinds = args.streams.split(",")
-    if not kinds or any(k not in ("seed", "study") for k in kinds):
+    if any(k not in ("seed", "study") for k in kinds):
         ap.error(f"--streams must be seed, study or seed,study, got {args.streams!r}")
     if args.set is not None:
         variants = {"custom": json.loads(args.set)}
