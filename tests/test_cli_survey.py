@@ -317,6 +317,33 @@ def test_a_bad_path_is_one_clear_line(spec, fragment):
     assert code == 2 and out == "" and fragment in err and len(err.strip().splitlines()) == 1
 
 
+@pytest.mark.parametrize("name, content, fragment", [
+    ("nocol.csv", "cell_x,foo\n1,2\n", "line 1: no column cell_y"),
+    ("huge.geojson", '{"features": [{"geometry": {"type": "Point"}, "properties": '
+     '{"index": 0, "cell": [1, 2], "observations": 1e400}}]}', "is not a whole number"),
+    ("frac.geojson", '{"features": [{"geometry": {"type": "Point"}, "properties": '
+     '{"index": 0, "cell": [1.7, 2], "observations": 1}}]}', "1.7 is not a whole number"),
+    ("three.geojson", '{"features": [{"geometry": {"type": "Point"}, "properties": '
+     '{"index": 0, "cell": [1, 2, 3], "observations": 1}}]}', "is not [x, y]"),
+])
+def test_a_bad_plan_file_is_one_clear_error(tmp_path, name, content, fragment):
+    from fluxpilot.errors import InputFileError
+    from fluxpilot.survey.plans import read_path
+
+    p = tmp_path / name
+    p.write_text(content)
+    with pytest.raises(InputFileError, match=re.escape(fragment)) as info:
+        read_path(str(p))
+    assert str(info.value).startswith(str(p))
+
+
+def test_a_long_inline_path_is_read_as_cells_not_as_a_file_name():
+    from fluxpilot.survey.plans import read_path
+
+    cells = [(i % 10, i // 10 % 10) for i in range(70)]     # 281 characters: no file name
+    assert read_path(";".join(f"{x},{y}" for x, y in cells)) == cells
+
+
 def test_infer_sequential_is_as_narrow_as_the_exact_posterior(tmp_path):
     log = tmp_path / "hot.csv"
     assert _run(["simulate", "optimal", "--start", "upwind", "--flux", "250", "--seed", "4",

@@ -213,6 +213,12 @@ def test_plan_qgc_and_kml_from_the_command_line(tmp_path):
                             "--rotation-deg", "30"])
     row = text.splitlines()[1].split(",")
     assert (float(row[6]), float(row[7])) == pytest.approx((lon, lat), abs=1e-7)
+    # a scenario whose wind direction is a range of directions turns it as a whole
+    code, text, err = _run(["plan", "grid", "--start", "upwind", "--scenario", "survey",
+                            "--origin", "59.94,10.72", "--rotation-deg", "-10"])
+    assert code == 0, err
+    assert "wind from d degrees in the grid frame (uniform [280.0, 360.0]) is a wind from " \
+        "d - 10 degrees true" in err
 
 
 @pytest.mark.parametrize("fmt", ["qgc", "kml", "geojson"])

@@ -264,11 +264,67 @@ def test_next_step_follows_the_q_table_from_the_logged_state():
     assert st.done and st.action is None and st.observations == 16
 
 
+def _survey_log(scenario, policy_name, seed):
+    """A survey flight flown closed loop by a policy and logged with its wind (``simulate``)."""
+    from fluxpilot.agents import get_policy
+    from fluxpilot.experiments.evaluation import fly_one
+
+    rng = np.random.default_rng(seed)
+    flight = fly_one(get_policy(policy_name, scenario, None), SamplingDynamics(scenario, None),
+                     scenario.starts["downwind"], flux=300.0, rng=rng)
+    return flight, simulate.simulate_log(flight.cells, scenario, None, flux=300.0, rng=rng,
+                                         k=flight.footprint,
+                                         wind=(flight.wind_speed_m_s, flight.wind_direction_deg))
+
+
+def _first(log, readings):
+    return replace(log, **{f: getattr(log, f)[:readings] for f in
+                           ("x_m", "y_m", "z_m", "co2_ppm", "time_s", "wind_speed_m_s",
+                            "wind_direction_deg")})
+
+
+def test_next_step_in_a_survey_world_sees_the_belief_and_weather_of_the_world():
+    # a source at an unknown cell: the policy sees the exact location posterior of the log's
+    # observations (the same as infer's), the measured wind and its plume kernel
+    from fluxpilot.agents import get_policy
+    from fluxpilot.config import SURVEY
+    from fluxpilot.model.weather import footprints_at
+
+    s = SURVEY.replace(weather=replace(SURVEY.weather, stability=3))     # one class: C
+    flight, log = _survey_log(s, "infotaxis", seed=5)
+    per = s.sensor.samples_per_observation
+    obs = fieldlog.group_readings(_first(log, 6 * per), s)
+    view = plans.flight_observation(obs, s, np.random.default_rng(0))
+    assert (int(view.x[0]), int(view.y[0]), int(view.t[0])) == (*flight.cells[5], 5)
+    assert view.weather.stability.tolist() == [3]
+    assert view.weather.wind_direction_deg[0] == pytest.approx(flight.wind_direction_deg[5])
+    cells = np.array(flight.cells[:6])
+    np.testing.assert_allclose(footprints_at(np.repeat(view.kernels, 6, axis=0), cells[:, 0],
+                                             cells[:, 1], view.candidates),
+                               obs.footprints, rtol=1e-9, atol=1e-300)
+    np.testing.assert_allclose(view.posterior.p[0], infer.infer_location(obs, s).p,
+                               rtol=1e-9, atol=1e-15)
+    st = plans.next_step(get_policy("infotaxis", s, None), obs, s,
+                         rng=np.random.default_rng(0))
+    assert st.observations == 6 and abs(st.next_cell[0] - st.cell[0]) + abs(
+        st.next_cell[1] - st.cell[1]) <= 1
+    # several stability classes: the most probable one is the policy's weather
+    obs3 = fieldlog.group_readings(_first(log, 6 * per), SURVEY)
+    view3 = plans.flight_observation(obs3, SURVEY, np.random.default_rng(0))
+    assert int(view3.weather.stability[0]) in (2, 3, 4)
+    for name in ("infotaxis", "infotaxis-hop", "tomax"):
+        plans.next_step(get_policy(name, SURVEY, None), obs3, SURVEY,
+                        rng=np.random.default_rng(0))
+
+
 def test_readings_in_a_mole_fraction_get_a_unit_hint():
     obs = _observe(HOTSPOT, 250.0, seed=2)
     frac = replace(obs, obs_ppm=obs.obs_ppm * 1e-6, sd_ppm=obs.sd_ppm * 1e-6)
     res = infer.infer_flux(frac, PAPER, rng=0)
     assert "mole fraction" in res.warnings[0] and "1e6" in res.warnings[0]
+    pct = replace(obs, obs_ppm=obs.obs_ppm * 1e-4, sd_ppm=obs.sd_ppm * 1e-4)   # CO2 in %
+    w = infer.infer_flux(pct, PAPER, rng=0).warnings[0]
+    assert "a percentage" in w and "by 1e4" in w
     assert not any("mole fraction" in w for w in infer.infer_flux(obs, PAPER, rng=0).warnings)
 
 

@@ -495,6 +495,24 @@ def test_a_log_of_a_turned_grid_needs_the_same_rotation(tmp_path, flight, site_t
         assert not np.allclose(other.x_m, flight.x_m, atol=1.0)
 
 
+def test_the_wind_of_a_turned_grid_is_turned_with_it(flight):
+    # the scenario's wind (320 degrees) is in the grid's frame; on a grid turned by theta the
+    # same wind is one from 320 + theta degrees true, which is what the log measures
+    def footprints(theta):
+        text = gasflux_text(flight, rotation_deg=theta, wind=(4.0, (320.0 + theta) % 360),
+                            jitter=False)
+        log = fieldlog.parse_log(text, SITE, columns=formats.gasflux_columns(
+            GASFLUX_HEADER.split(","), formats.LogOptions(), SITE), rotation_deg=theta)
+        np.testing.assert_allclose(log.wind_direction_deg, 320.0, atol=1e-9)
+        return fieldlog.group_readings(log, SITE).footprint
+
+    straight = footprints(0.0)
+    np.testing.assert_allclose(straight, build_footprint(SITE).at(*np.array(PATH).T),
+                               rtol=1e-9)
+    for theta in (-45.0, 35.0, 200.0):
+        np.testing.assert_allclose(footprints(theta), straight, rtol=1e-6)
+
+
 def test_origin_on_the_command_line_stands_in_for_the_site(tmp_path, flight):
     p = tmp_path / "g.csv"
     p.write_text(gasflux_text(flight))

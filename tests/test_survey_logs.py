@@ -322,3 +322,38 @@ def test_footprints_are_taken_where_the_readings_were():
                                  **plume_parameters(PAPER))) for x, z in ((250, 10), (280, 15))]
     w = np.array([1 / 100.0, 1 / 400.0])
     assert obs.footprint[0] == pytest.approx(float(np.dot(w, k) / w.sum()), rel=1e-12)
+
+
+def test_a_reading_in_the_near_field_of_the_source_is_named():
+    # one stray fix 25 m downwind of the ground-level source and 1 m up, where the point-source
+    # plume diverges: its footprint is many times any cell centre's, and the estimate follows it
+    from fluxpilot.survey.infer import infer_flux
+
+    flight = simulate_log([(0, 9), (1, 9), (2, 9), (2, 8), (2, 7), (3, 7)], PAPER,
+                          build_footprint(PAPER), flux=250.0, rng=3)
+    clean = fieldlog.group_readings(flight, PAPER)
+    assert clean.near_field is None
+    assert not any("near" in w or "diverges" in w
+                   for w in infer_flux(clean, PAPER, rng=0).warnings)
+    x, z = flight.x_m.copy(), flight.z_m.copy()
+    x[30], z[30] = 175.0, 1.0                      # reading 31 (1-based), the third waypoint's
+    stray = replace(flight, x_m=x, z_m=z, y_m=np.where(np.arange(x.size) == 30, 825.0,
+                                                       flight.y_m),
+                    line=np.arange(2, x.size + 2))
+    obs = fieldlog.group_readings(stray, PAPER)
+    nf = obs.near_field
+    assert nf is not None and nf.readings == 1 and nf.line == 32
+    assert (nf.x_m, nf.y_m, nf.z_m) == (175.0, 825.0, 1.0)
+    assert nf.ratio > fieldlog.NEAR_FIELD_RATIO
+    # against the plume's peak over the whole-cell offsets from the source (a waypoint's best)
+    from fluxpilot.model.footprint import plume_parameters
+    from fluxpilot.model.plume import concentration_ppm, flux_to_emission
+
+    k = fieldlog._reading_footprints(stray, PAPER)[:, 0]
+    d = np.arange(-9, 10) * 100.0
+    peak = concentration_ppm(flux_to_emission(1.0, 100.0), 150.0 + d[:, None], 850.0 + d,
+                             10.0, background_ppm=0.0, **plume_parameters(PAPER)).max()
+    assert peak == pytest.approx(build_footprint(PAPER).values[0].max())   # at (2, 7)
+    assert nf.ratio == pytest.approx(k[30] / peak, rel=1e-9)
+    warning = [w for w in infer_flux(obs, PAPER, rng=0).warnings if "diverges" in w]
+    assert len(warning) == 1 and "line 32" in warning[0] and "1 reading sees" in warning[0]

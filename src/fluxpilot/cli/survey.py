@@ -333,10 +333,18 @@ def cmd_plan(args) -> int:
         text = format_plan_csv(plan)
     turned = None
     if args.rotation_deg:
+        from fluxpilot.config.distributions import Distribution
+
         wind = s.weather.wind_direction_deg
-        turned = (f"the grid is turned {args.rotation_deg:g} degrees from north: the "
-                  f"scenario's wind from {wind:g} degrees (grid frame) is a wind from "
-                  f"{(wind + args.rotation_deg) % 360:g} degrees true")
+        turned = f"the grid is turned {args.rotation_deg:g} degrees from north: the scenario's "
+        if isinstance(wind, Distribution):     # a range of directions turns as a whole
+            sign = "+" if args.rotation_deg > 0 else "-"
+            turned += (f"wind from d degrees in the grid frame ({wind.kind} "
+                       f"{list(wind.params)}) is a wind from d {sign} "
+                       f"{abs(args.rotation_deg):g} degrees true")
+        else:
+            turned += (f"wind from {wind:g} degrees (grid frame) is a wind from "
+                       f"{(wind + args.rotation_deg) % 360:g} degrees true")
     if not args.out:
         print(text, end="")
         if turned:

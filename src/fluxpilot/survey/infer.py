@@ -35,7 +35,13 @@ Design notes:
     the ensemble's is over 10 times wider (in ln flux): the ensemble's linear updates have
     failed, as they do for readings far outside what the prior expects.
   - the readings' median height is more than max(2 m, 20 %) away from ``grid.altitude_m``,
-    the height the footprints are computed at.
+    the height the scenario's plans and policies fly at (the footprints are computed at the
+    readings' own heights).
+  - *near field*: some readings see a candidate source's plume over
+    :data:`~fluxpilot.survey.logs.NEAR_FIELD_RATIO` times more strongly than a waypoint
+    (a cell centre at the flight altitude) ever does
+    (:class:`~fluxpilot.survey.logs.NearField`): close to a ground-level source the
+    point-source plume diverges and those readings decide the estimate.
 
 * **Many observations.** Above :data:`MAX_ENSEMBLE_OBSERVATIONS` observations (the ES-MDA
   solve is cubic in their number), or when the solve is singular in floating point (a prior
@@ -342,9 +348,14 @@ def infer_flux(obs: Observations, scenario: Scenario, *,
                         "the exact posterior")
     level = float(np.median(c))
     if 0 < level < 1.0 and b >= 100.0:
-        warnings.insert(0, f"the readings look like a mole fraction, not ppm (median {level:.3g}, "
-                        f"against a background of {b:g} ppm): 0.0004 is 400 ppm; multiply the "
-                        "concentration column by 1e6")
+        # a mole fraction (0.0004) or a percentage (0.04 %): the scale that brings the
+        # readings nearer the background
+        percent = abs(math.log(level * 1e4 / b)) < abs(math.log(level * 1e6 / b))
+        what, example, scale = (("a percentage", "0.04 % is 400 ppm", "1e4") if percent else
+                                ("a mole fraction", "0.0004 is 400 ppm", "1e6"))
+        warnings.insert(0, f"the readings look like {what}, not ppm (median {level:.3g}, "
+                        f"against a background of {b:g} ppm): {example}; multiply the "
+                        f"concentration column by {scale}")
     elif 1.0 <= level < 0.01 * b:
         warnings.insert(0, f"the readings (median {level:.3g}) are far below the scenario's "
                         f"background of {b:g} ppm: check their unit (ppm expected, not % or "
@@ -353,8 +364,11 @@ def infer_flux(obs: Observations, scenario: Scenario, *,
     dz = float(np.median(np.abs(np.asarray(obs.z_m) - alt)))
     if dz > max(2.0, 0.2 * alt):
         warnings.append(f"the readings were taken about {dz:.3g} m away from the scenario's "
-                        f"flight altitude of {alt:g} m (grid.altitude_m), where the footprints "
-                        "are computed")
+                        f"flight altitude of {alt:g} m (grid.altitude_m): the footprints are "
+                        "computed at the readings' heights, but the scenario's plans and "
+                        "policies fly at that altitude")
+    if obs.near_field is not None:
+        warnings.append(obs.near_field.describe())
     background = None
     if sb > 0:
         phi = post.flux
@@ -479,6 +493,8 @@ def infer_location(obs: Observations, scenario: Scenario) -> LocationInference:
     if H > 0.9 * math.log(len(cells)):
         warnings.append(f"the location is barely constrained: its posterior's entropy is "
                         f"{H:.2f} nats of at most {math.log(len(cells)):.2f}")
+    if obs.near_field is not None:
+        warnings.append(obs.near_field.describe())
     return LocationInference(cells=cells, p=p_cell, flux=flux,
                              prior=FluxSummary.lognormal(p.log_mean, p.log_sd),
                              observations=len(obs), readings=int(np.sum(obs.readings)),

@@ -22,7 +22,10 @@ column        unit     meaning
 ============= ======== =======================================================================
 
 Optional wind measured at each reading, both or neither: ``wind_speed_m_s`` (m/s, 0 to 50)
-and ``wind_direction_deg`` (degrees clockwise from north that the wind blows from, 0 to 360).
+and ``wind_direction_deg`` (degrees clockwise that the wind blows from, 0 to 360): from the
+grid's +y axis in a log in grid metres, from true north in one in ``lat``/``lon`` (turned
+into the grid's frame when the grid is turned, ``rotation_deg``). The inference computes the
+plume under it (below).
 
 Positions are given either as ``x_m, y_m, z_m`` or as ``lat, lon, alt_m``, not both. Every
 cell must hold a finite number (no ``nan``, ``inf`` or empty cell). The concentration bound
@@ -43,11 +46,15 @@ Waypoints. Consecutive readings in the same grid cell are one visit of a waypoin
 is cut into observations of at most ``sensor.samples_per_observation`` readings (12 in the
 paper), so a drone that hovers for three observations gives three. An observation is the
 inverse-variance weighted mean of its readings, with sd ``sensor_sd / sqrt(n)`` when the
-log has no ``sigma_ppm`` (``1 / sqrt(sum 1 / sigma_i^2)`` when it has). Its footprint is
-its cell's :class:`~fluxpilot.model.footprint.Footprint`, at the cell centre and the scenario's
-flight altitude, as in the paper (and as the flight plans and the learned policies assume).
-The plume model is not evaluated at the readings' exact positions: within metres of a
-ground-level source it diverges, and one stray GPS fix there would decide the estimate.
+log has no ``sigma_ppm`` (``1 / sqrt(sum 1 / sigma_i^2)`` when it has). Its footprint is the
+same weighted mean of its readings' footprints, each the plume at the reading's own position
+and height under the wind the log measured with it (the scenario's wind when it measured
+none), so a log read at the cell centres and the flight altitude under the scenario's wind
+gets the cells' footprints of the paper. Close to a ground-level source the point-source plume
+diverges, so a reading there (a stray GPS or altitude fix, say) can decide the estimate:
+:func:`group_readings` counts the readings that see a candidate source's plume over
+:data:`NEAR_FIELD_RATIO` times more strongly than a waypoint (a cell centre at the flight
+altitude) ever does, and the inference warns of them.
 
 Every problem raises :class:`~fluxpilot.errors.InputFileError` naming the file, the line,
 the column, the value and what is allowed. Logs are written atomically
@@ -77,8 +84,8 @@ from fluxpilot.files import write_text
 from fluxpilot.model.grid import cell_of
 from fluxpilot.survey.geo import lonlat_to_local
 
-__all__ = ["COLUMNS", "MAX_ALTITUDE_M", "MAX_PPM", "MAX_WIND_M_S", "MIN_SIGMA_PPM", "FlightLog",
-           "Observations",
+__all__ = ["COLUMNS", "MAX_ALTITUDE_M", "MAX_PPM", "MAX_WIND_M_S", "MIN_SIGMA_PPM",
+           "NEAR_FIELD_RATIO", "FlightLog", "NearField", "Observations",
            "format_log", "group_readings", "parse_log", "read_log", "write_log"]
 
 MAX_PPM = 100_000.0
@@ -120,7 +127,8 @@ class FlightLog:
         The file the log came from, for messages.
     wind_speed_m_s, wind_direction_deg : ndarray or None
         Wind measured at each reading, when the log has it: speed (m/s) and the direction
-        it blows from (degrees clockwise from north). Carried, not yet used by inference.
+        it blows from (degrees clockwise from the grid's +y axis, north when the grid is not
+        turned); the footprints are computed under it.
     """
 
     x_m: np.ndarray
@@ -138,6 +146,53 @@ class FlightLog:
         return int(self.co2_ppm.size)
 
 
+NEAR_FIELD_RATIO = 10.0
+"""A reading whose footprint is over this many times the largest a waypoint (a cell centre
+at the flight altitude, any whole-cell offset from the source) sees under the same wind is
+in the plume's near field."""
+
+
+@dataclass(frozen=True)
+class NearField:
+    """Readings in the near field of a candidate source (:func:`group_readings`).
+
+    Close to a ground-level source the point-source plume diverges; a reading there, where
+    no waypoint of the grid ever is, gets a footprint many times any cell's, and the few
+    such readings then decide the estimate. Often it is a stray GPS or altitude fix.
+
+    Attributes
+    ----------
+    readings : int
+        How many readings are over :data:`NEAR_FIELD_RATIO`.
+    ratio : float
+        The largest footprint's multiple of the grid's largest.
+    x_m, y_m, z_m : float
+        Where that reading was (grid metres).
+    line : int or None
+        Its line in the log's file (None for a log made in code).
+    """
+
+    readings: int
+    ratio: float
+    x_m: float
+    y_m: float
+    z_m: float
+    line: int | None
+
+    def describe(self) -> str:
+        """The warning, in words."""
+        where = f"line {self.line}, " if self.line is not None else ""
+        one = self.readings == 1
+        return (f"{self.readings} reading{'' if one else 's'} {'sees' if one else 'see'} a "
+                f"candidate source's plume over {NEAR_FIELD_RATIO:g} times more strongly than "
+                f"a waypoint at the flight altitude ever does ({'' if one else 'up to '}"
+                f"{self.ratio:.3g} times, {where}at x = {self.x_m:.1f}, y = {self.y_m:.1f}, "
+                f"z = {self.z_m:.1f} m): close to a ground-level source the point-source plume "
+                f"diverges, so {'it decides' if one else 'they decide'} the estimate; check "
+                f"{'its position' if one else 'their positions'} (a stray GPS or altitude "
+                f"fix?) or leave {'it' if one else 'them'} out")
+
+
 @dataclass(frozen=True)
 class Observations:
     """Readings averaged per waypoint visit; all arrays shape (observations,).
@@ -151,7 +206,8 @@ class Observations:
     sd_ppm : ndarray
         Noise sd of each observation (ppm).
     footprint : ndarray
-        Unit footprint of each observation's cell: ppm above background per mg m^-2 s^-1.
+        Unit footprint of each observation (the weighted mean of its readings'): ppm above
+        background per mg m^-2 s^-1 of the source, or of the first candidate cell.
     readings : ndarray of int
         Readings averaged into each observation.
     x_m, y_m, z_m : ndarray
@@ -174,6 +230,8 @@ class Observations:
     """Mean measured wind speed of each observation's readings (m/s), when the log has it."""
     wind_direction_deg: np.ndarray | None = None
     """Circular mean of the measured wind direction of each observation's readings."""
+    near_field: NearField | None = None
+    """The readings close enough to a candidate source to decide the estimate, if any."""
 
     def __len__(self) -> int:
         return int(self.obs_ppm.size)
@@ -309,7 +367,8 @@ def parse_log(text: str, scenario: Scenario, *, name: str = "<flight log>",
         and messages quote the file's names. ``None``: our own format (every column known).
     rotation_deg : float
         Bearing of the grid's +y axis (degrees clockwise from north), for ``lat``/``lon``
-        (:func:`~fluxpilot.survey.geo.lonlat_to_local`).
+        (:func:`~fluxpilot.survey.geo.lonlat_to_local`). The wind directions of such a log,
+        from true north, are turned into the grid's frame with the positions.
 
     Raises
     ------
@@ -422,6 +481,10 @@ def parse_log(text: str, scenario: Scenario, *, name: str = "<flight log>",
                   f"outside the domain: x = {x[r]:.1f} m and y = {y[r]:.1f} m from the site "
                   f"origin ({scenario.site.origin_lat_deg:g}, {scenario.site.origin_lon_deg:g})"
                   f"{turned}; expected 0 <= x < {xmax:g} and 0 <= y < {ymax:g} m")
+        if wind is not None and rotation_deg:
+            # a measured wind's direction is from true north; the plume model's is from the
+            # grid's +y axis, which points at the bearing rotation_deg
+            wind[1] = (wind[1] - rotation_deg) % 360.0
     else:
         x, y = a, b
     time_s = None
@@ -512,7 +575,8 @@ def group_readings(log: FlightLog, scenario: Scenario) -> Observations:
     -------
     Observations
         ``obs_ppm = sum w c / sum w`` and ``sd_ppm = 1 / sqrt(sum w)`` (``sensor_sd /
-        sqrt(n)`` for equal sds); ``footprint`` the unit footprint of the cell.
+        sqrt(n)`` for equal sds); ``footprint`` their footprints' same mean;
+        ``near_field`` the readings in a candidate source's near field (:class:`NearField`).
 
     Raises
     ------
@@ -559,6 +623,7 @@ def group_readings(log: FlightLog, scenario: Scenario) -> Observations:
                                           np.bincount(obs, weights=np.cos(rad), minlength=m)))
         direction %= 360.0
     kr = _reading_footprints(log, scenario)                 # (readings, sources)
+    near = _near_field(log, scenario, kr, obs, sd)
     kk = np.stack([np.bincount(obs, weights=w * kr[:, j], minlength=m)
                    for j in range(kr.shape[1])], axis=1) / sw[:, None]
     k = kk[:, 0]
@@ -573,6 +638,7 @@ def group_readings(log: FlightLog, scenario: Scenario) -> Observations:
         y_m=np.bincount(obs, weights=log.y_m, minlength=m) / count,
         z_m=np.bincount(obs, weights=log.z_m, minlength=m) / count,
         footprints=footprints, wind_speed_m_s=speed, wind_direction_deg=direction,
+        near_field=near,
     )
 
 
@@ -618,14 +684,13 @@ def shift_for_lag(log: FlightLog, lag_s: float) -> FlightLog:
                      sel["sigma_ppm"], sel["line"], log.name, at(log.wind_speed_m_s), direction)
 
 
-def _reading_footprints(log: FlightLog, scenario: Scenario) -> np.ndarray:
-    """(readings, sources) unit footprints at each reading's position under its wind."""
+def _reading_wind(log: FlightLog, scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
+    """Wind speed (m/s) and from-direction (degrees, grid frame) at each reading, shape
+    (readings,): the log's, or the scenario's steady wind when the log measured none."""
     from fluxpilot.config.distributions import Distribution
-    from fluxpilot.model.weather import WeatherDraw, footprints_at_points
 
     w, name, n = scenario.weather, log.name, len(log)
-    classes = stability_classes(scenario)
-    if len(classes) > 1 and scenario.source.known:
+    if len(stability_classes(scenario)) > 1 and scenario.source.known:
         raise InputFileError(f"{name}: the scenario's stability varies between flights "
                              f"({w.stability.params}); a log carries no stability class: give "
                              "weather.stability one class for this flight")
@@ -641,7 +706,16 @@ def _reading_footprints(log: FlightLog, scenario: Scenario) -> np.ndarray:
         # a calm reading still needs a wind for the plume; 0.1 m/s is the scenario's floor
         speed = np.maximum(np.asarray(log.wind_speed_m_s, dtype=float), 0.1)
         direction = np.asarray(log.wind_direction_deg, dtype=float) % 360.0
-    src, c = scenario.source, scenario.grid.cell_size_m
+    return speed, direction
+
+
+def _footprints(x_m, y_m, z_m, speed, direction, scenario: Scenario) -> np.ndarray:
+    """(points, classes x sources) unit footprints (ppm per mg m^-2 s^-1) of the scenario's
+    source, or of each candidate cell, at points (m, shape (points,)) each under its own
+    wind (speed m/s, from-direction degrees)."""
+    from fluxpilot.model.weather import WeatherDraw, footprints_at_points
+
+    src, c, n = scenario.source, scenario.grid.cell_size_m, np.size(x_m)
     if src.known and src.cells is None:
         sources = np.array([[src.x_m, src.y_m]])
     else:
@@ -649,10 +723,63 @@ def _reading_footprints(log: FlightLog, scenario: Scenario) -> np.ndarray:
     # a stability the log cannot tell is one more unknown: every class's footprints, as
     # columns of (class, candidate) pairs, class-major (infer_location sums the classes out)
     return np.concatenate([footprints_at_points(
-        log.x_m, log.y_m, log.z_m, sources, WeatherDraw(speed, direction,
-                                                         np.full(n, cls, dtype=np.int64)),
-        cell_size_m=c, source_z_m=src.z_m, weather=w,
-        molar_mass=scenario.gas.molar_mass_g_mol) for cls in classes], axis=1)
+        x_m, y_m, z_m, sources, WeatherDraw(speed, direction, np.full(n, cls, dtype=np.int64)),
+        cell_size_m=c, source_z_m=src.z_m, weather=scenario.weather,
+        molar_mass=scenario.gas.molar_mass_g_mol) for cls in stability_classes(scenario)],
+        axis=1)
+
+
+def _reading_footprints(log: FlightLog, scenario: Scenario) -> np.ndarray:
+    """(readings, classes x sources) unit footprints at each reading's position under its
+    wind."""
+    return _footprints(log.x_m, log.y_m, log.z_m, *_reading_wind(log, scenario), scenario)
+
+
+def _near_field(log: FlightLog, scenario: Scenario, kr: np.ndarray, obs: np.ndarray,
+                sd: np.ndarray) -> NearField | None:
+    """The readings that see a candidate source's plume over :data:`NEAR_FIELD_RATIO` times
+    more strongly than a waypoint ever does, and strongly enough to matter (the signal at the
+    prior median flux reaches the reading's noise sd); None if there are none.
+
+    A waypoint's strongest view of a source's plume is the largest footprint at the flight
+    altitude over every whole-cell offset from the source (the plume depends on source and
+    receptor only through their offset), under the wind of the reading's observation (the
+    mean of its readings': one plume per observation, not per reading) and each stability
+    class the scenario allows.
+
+    ``kr``: (readings, classes x sources) their footprints, class-major; ``obs``:
+    (readings,) the observation of each; ``sd``: (readings,) their noise sds (ppm).
+    """
+    from fluxpilot.model.weather import WeatherDraw, footprints_at_points
+
+    g, c = scenario.grid, scenario.grid.cell_size_m
+    speed, direction = _reading_wind(log, scenario)
+    m = int(obs[-1]) + 1
+    rad = np.radians(direction)
+    speed = np.bincount(obs, weights=speed, minlength=m) / np.bincount(obs, minlength=m)
+    direction = np.degrees(np.arctan2(np.bincount(obs, weights=np.sin(rad), minlength=m),
+                                      np.bincount(obs, weights=np.cos(rad), minlength=m)))
+    di, dj = np.meshgrid(np.arange(1 - g.nx, g.nx), np.arange(1 - g.ny, g.ny), indexing="ij")
+    P = di.size
+    classes = stability_classes(scenario)
+    peak = np.stack([footprints_at_points(
+        np.tile(di.ravel() * c, m), np.tile(dj.ravel() * c, m), np.full(m * P, g.altitude_m),
+        np.zeros((1, 2)), WeatherDraw(np.repeat(speed, P), np.repeat(direction % 360.0, P),
+                                      np.full(m * P, cls, dtype=np.int64)),
+        cell_size_m=c, source_z_m=scenario.source.z_m, weather=scenario.weather,
+        molar_mass=scenario.gas.molar_mass_g_mol).reshape(m, P).max(axis=1)
+        for cls in classes], axis=1)                         # (observations, classes)
+    per_class = kr.shape[1] // len(classes)
+    ratio = kr / np.maximum(np.repeat(peak, per_class, axis=1)[obs], 1e-300)
+    seen = kr * scenario.prior.median >= sd[:, None]
+    ratio = np.where(seen, ratio, 0.0).max(axis=1)            # (readings,)
+    flagged = ratio > NEAR_FIELD_RATIO
+    if not flagged.any():
+        return None
+    r = int(np.argmax(ratio))
+    return NearField(readings=int(flagged.sum()), ratio=float(ratio[r]),
+                     x_m=float(log.x_m[r]), y_m=float(log.y_m[r]), z_m=float(log.z_m[r]),
+                     line=None if log.line is None else int(log.line[r]))
 
 
 def stability_classes(scenario: Scenario) -> tuple[int, ...]:

@@ -13,7 +13,7 @@ import csv
 import io
 import json
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +25,7 @@ from fluxpilot.errors import FluxpilotError, InputFileError
 from fluxpilot.inference.esmda import esmda_sequential, prior_log_ensemble
 from fluxpilot.model.grid import (ACTIONS, DX, DY, available_actions, centre_of, is_transit,
                                   transit_target)
+from fluxpilot.model.weather import WeatherDraw, scenario_kernels
 from fluxpilot.survey.geo import local_to_lonlat
 from fluxpilot.survey.logs import Observations
 from fluxpilot.survey.simulate import observation_schedule
@@ -199,19 +200,86 @@ def flight_observation(obs: Observations, scenario: Scenario,
                        rng: np.random.Generator) -> Observation:
     """What a policy would see after the flight's observations so far.
 
-    The cell of the last observation, its index ``t = len(obs) - 1``, and the belief: a prior
-    ensemble drawn from ``rng``, the observations assimilated one at a time in flight order
-    (the in-flight scheme, :func:`~fluxpilot.inference.esmda.esmda_sequential`).
+    The cell of the last observation, its index ``t = len(obs) - 1``, and the belief the
+    scenario's world keeps (:class:`~fluxpilot.env.dynamics.SamplingDynamics`):
+
+    * a known source: a prior ensemble drawn from ``rng``, the observations assimilated one
+      at a time in flight order (the in-flight scheme,
+      :func:`~fluxpilot.inference.esmda.esmda_sequential`), with each observation's
+      footprint where its readings were (:func:`~fluxpilot.survey.logs.group_readings`);
+    * a source at an unknown cell: the exact (location, flux) posterior of the observations
+      (:func:`~fluxpilot.inference.location.location_posterior`, an uncertain background
+      integrated out as :func:`~fluxpilot.survey.infer.infer_location` does).
+
+    Outside the paper's world the policy also sees the flight's weather and its plume kernel:
+    the wind the log measured over its last observation (the scenario's steady wind when it
+    measured none), and the stability class. A log cannot tell the class; when the scenario
+    allows several, the most probable one under the location posterior is taken (the
+    classes are summed out by ``infer``, not here: a policy acts on one weather).
     """
     p, a = scenario.prior, scenario.assimilation
-    u = prior_log_ensemble(p.median, p.geometric_sd, 1, a.members, rng)
-    belief = esmda_sequential(u, obs.obs_ppm[None, :], obs.footprint[None, :],
-                              background_ppm=scenario.weather.background_ppm,
-                              obs_var=(obs.sd_ppm**2)[None, :], iterations=a.iterations,
-                              alpha=a.alpha, rng=rng)
     x, y = (np.array([int(v)]) for v in obs.cell[-1])
-    return Observation(x, y, np.array([len(obs) - 1]), scenario.flight.observations,
-                       belief.log_flux, belief.mean, belief.sd, u.mean(axis=1), u.std(axis=1))
+    t = np.array([len(obs) - 1])
+    horizon = scenario.flight.observations
+    R = obs.sd_ppm**2
+    if scenario.source.known:
+        u = prior_log_ensemble(p.median, p.geometric_sd, 1, a.members, rng)
+        belief = esmda_sequential(u, obs.obs_ppm[None, :], obs.footprint[None, :],
+                                  background_ppm=scenario.weather.background_ppm,
+                                  obs_var=R[None, :], iterations=a.iterations,
+                                  alpha=a.alpha, rng=rng)
+        view = Observation(x, y, t, horizon, belief.log_flux, belief.mean, belief.sd,
+                           u.mean(axis=1), u.std(axis=1))
+        if scenario.paper_world:
+            return view
+        weather = _flight_weather(obs, scenario, None)
+        return replace(view, weather=weather, kernels=scenario_kernels(scenario, weather))
+    from fluxpilot.inference.exact import sufficient_statistics
+    from fluxpilot.inference.location import location_posterior
+    from fluxpilot.survey.logs import stability_classes
+
+    info, score = sufficient_statistics(obs.obs_ppm, obs.footprints,
+                                        background_ppm=scenario.weather.background_ppm,
+                                        obs_var=R,
+                                        background_sd_ppm=scenario.weather.background_sd_ppm)
+    classes = stability_classes(scenario)
+    C = len(scenario.candidate_cells)
+    info, score = np.reshape(info, (len(classes), C)), np.reshape(score, (len(classes), C))
+    cls = 0
+    if len(classes) > 1:
+        joint = location_posterior(info.reshape(1, -1), score.reshape(1, -1),
+                                   prior_log_mean=p.log_mean, prior_log_sd=p.log_sd)
+        cls = int(np.argmax(joint.p[0].reshape(len(classes), C).sum(axis=1)))
+    post = location_posterior(info[cls][None, :], score[cls][None, :],
+                              prior_log_mean=p.log_mean, prior_log_sd=p.log_sd)
+    weather = _flight_weather(obs, scenario, classes[cls])
+    return Observation(x, y, t, horizon, np.empty((1, 0)), post.marginal_mean_log,
+                       post.marginal_sd_log, np.array([p.log_mean]), np.array([p.log_sd]),
+                       weather, scenario_kernels(scenario, weather),
+                       np.array(scenario.candidate_cells, dtype=np.int64).reshape(-1, 2), post)
+
+
+def _flight_weather(obs: Observations, scenario: Scenario, stability: int | None
+                    ) -> WeatherDraw:
+    """The weather a policy sees at the end of the flight so far, one flight: the wind of
+    the last observation (the scenario's when the log measured none) and ``stability`` (the
+    scenario's one class when None)."""
+    from fluxpilot.config.distributions import Distribution
+
+    w = scenario.weather
+    if obs.wind_speed_m_s is not None:
+        speed = max(float(obs.wind_speed_m_s[-1]), 0.1)    # the plume's floor, as in logs
+        direction = float(obs.wind_direction_deg[-1]) % 360.0
+    else:   # group_readings has refused a log without wind in a world whose wind varies
+        speed, direction = float(w.wind_speed_m_s), float(w.wind_direction_deg)
+    if stability is None:
+        if isinstance(w.stability, Distribution):
+            raise FluxpilotError(f"the scenario's stability varies between flights "
+                                 f"({w.stability.params}) and a log carries no stability "
+                                 "class: give weather.stability one class for this flight")
+        stability = int(w.stability)
+    return WeatherDraw(np.array([speed]), np.array([direction]),
+                       np.array([int(stability)], dtype=np.int64))
 
 
 def next_step(policy: Policy, obs: Observations, scenario: Scenario, *,
@@ -294,8 +362,23 @@ def _cells_text(text: str, name: str) -> list[tuple[int, int]]:
     return cells
 
 
+def _whole(v) -> int:
+    """A JSON number that is a whole number, as int; anything else a ValueError (1.7 is not
+    truncated to 1, nor True taken for 1)."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise ValueError(f"{v!r} is not a whole number")
+    if isinstance(v, float) and not (math.isfinite(v) and v.is_integer()):
+        raise ValueError(f"{v!r} is not a whole number")
+    return int(v)
+
+
 def _plan_csv(text: str, name: str) -> list[tuple[int, int]]:
-    rows = list(csv.DictReader(io.StringIO(text)))
+    reader = csv.DictReader(io.StringIO(text))
+    missing = [c for c in ("cell_x", "cell_y") if c not in (reader.fieldnames or [])]
+    if missing:
+        raise InputFileError(f"{name}, line 1: no column {', '.join(missing)}; a plan written "
+                             "by `fluxpilot plan` has cell_x, cell_y and observations")
+    rows = list(reader)
     cells = []
     for n, row in enumerate(rows, start=2):
         try:
@@ -317,13 +400,15 @@ def _plan_geojson(data, name: str) -> list[tuple[int, int]]:
     try:
         points = [f["properties"] for f in data["features"]
                   if f["geometry"]["type"] == "Point"]
-        points.sort(key=lambda p: int(p["index"]))
+        points.sort(key=lambda p: _whole(p["index"]))
         cells = []
         for p in points:
-            k = int(p.get("observations", 1))
+            k = _whole(p.get("observations", 1))
             if not 1 <= k <= 100_000:
                 raise ValueError(f"observations = {k}")
-            cells += [(int(p["cell"][0]), int(p["cell"][1]))] * k
+            if len(p["cell"]) != 2:
+                raise ValueError(f"cell {p['cell']!r} is not [x, y]")
+            cells += [(_whole(p["cell"][0]), _whole(p["cell"][1]))] * k
     except (KeyError, TypeError, ValueError, IndexError) as exc:
         raise InputFileError(f"{name}: not a flight plan GeoJSON as `fluxpilot plan --format "
                              f"geojson` writes it (Point features with index, cell and "
@@ -351,7 +436,11 @@ def read_path(spec: str) -> list[tuple[int, int]]:
     [(0, 9), (1, 9), (1, 9)]
     """
     p = Path(spec)
-    if not p.is_file():
+    try:
+        is_file = p.is_file()
+    except OSError:           # a name too long for a file (a long inline path), say
+        is_file = False
+    if not is_file:
         if any(ch in spec for ch in "/\\") or spec.endswith((".csv", ".json", ".geojson", ".txt")):
             raise InputFileError(f"{spec}: path file not found")
         return _cells_text(spec, "path")
