@@ -75,6 +75,20 @@ def test_policy_text_json_and_plot(run_dir, tmp_path, capsys):
     assert "not a complete fluxpilot run folder" in capsys.readouterr().err
 
 
+def test_policy_and_field_in_worlds_without_one_field_or_one_flux(tmp_path, capsys):
+    # the survey world has no single concentration field: the path is shown without ppm
+    assert main(["policy", "grid", "--scenario", "survey", "--start", "upwind"]) == 0
+    out = capsys.readouterr().out
+    assert "obs 15" in out and "ppm" not in out
+    # evaluation fluxes drawn from the prior: the field is shown at the prior median
+    s = tmp_path / "prior.toml"
+    s.write_text('[evaluation]\nflux = "prior"\n')
+    assert main(["policy", "grid", "--scenario", str(s), "--start", "upwind"]) == 0
+    assert "ppm at 100 mg m^-2 s^-1 (the prior median)" in capsys.readouterr().out
+    assert main(["field", "--scenario", str(s)]) == 0
+    assert "source flux of 100 mg m^-2 s^-1 (the prior median)" in capsys.readouterr().out
+
+
 def test_evaluate_json_has_the_documented_keys(run_dir, capsys):
     for policy in ("optimal", "random", str(run_dir)):
         assert main(["evaluate", policy, "--start", "crosswind", "--flights", "200",

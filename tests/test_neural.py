@@ -27,7 +27,7 @@ from fluxpilot.experiments.neural import (open_neural_training,  # noqa: E402
                                           run_neural_training)
 from fluxpilot.experiments.runs import RunFolder, load_run  # noqa: E402
 from fluxpilot.experiments.signals import StopRequest  # noqa: E402
-from fluxpilot.files import write_npz  # noqa: E402
+from fluxpilot.files import sha256_file, write_npz  # noqa: E402
 
 SMALL = PAPER.replace(assimilation=Assimilation(members=25))
 PEAK = (2, 7)                       # the paper's plume peaks there (604 ppm at 250)
@@ -329,6 +329,15 @@ def test_ppo_asymmetric_critic_sees_the_truth_and_the_actor_does_not():
         ppo.PPOConfig(critic_truth=True, network="cnn", encoder="survey")
 
 
+@pytest.mark.parametrize("hidden", [(10**30,), (0, 4), (), (4096,) * 9, (1.5,), (True,)])
+def test_layer_widths_are_checked_as_the_hidden_flag_checks_them(hidden):
+    # a run.json or sweep file is read into these configs without the flag's check
+    for config in (ppo.PPOConfig, dqn.DQNConfig):
+        with pytest.raises(ValueError, match="1-8 integer widths of 1-4096"):
+            config(hidden=hidden)
+    assert ppo.PPOConfig(hidden=[4096] * 8).hidden == (4096,) * 8
+
+
 def test_a_teacher_must_fly_moves_and_come_with_episodes():
     with pytest.raises(ValueError, match="go together"):
         ppo.PPOConfig(teacher="infotaxis")
@@ -419,7 +428,8 @@ def test_weights_of_the_wrong_shape_are_refused(ppo_run, tmp_path):
     arrays["actor.0.net.0.weight"] = arrays["actor.0.net.0.weight"][:, :30]
     write_npz(bad / "weights.npz", force=True, **arrays)
     info = json.loads((bad / "run.json").read_text())
-    info["sha256"].pop("weights.npz")              # past the checksum: the shape check
+    # the damaged file's checksum, past which the shape check must find the damage
+    info["sha256"]["weights.npz"] = sha256_file(bad / "weights.npz")
     (bad / "run.json").write_text(json.dumps(info))
     with pytest.raises(InputFileError, match=r"actor.0.net.0.weight is float32 shaped "
                                              r"\(64, 30\), expected float32 shaped \(64, 38\)"):

@@ -22,6 +22,14 @@ def test_epsilon_schedule():
     assert QLearningConfig().epsilon_decay == pytest.approx(0.9999984649, abs=1e-10)
 
 
+@pytest.mark.parametrize("key, value", [("episodes", 10**30), ("episodes", 0),
+                                        ("episodes", 2.5), ("batch", True), ("batch", 0)])
+def test_counts_are_whole_numbers_in_range(key, value):
+    # checked before the default decay is computed from them (10**30 overflowed a float)
+    with pytest.raises(ValueError, match=f"`{key}` must be an integer from 1 to"):
+        QLearningConfig(**{key: value})
+
+
 def test_q_table_marks_moves_off_the_grid():
     q = new_q_table(10, 10, 16)
     assert q.shape == (10, 10, 16, 5)

@@ -146,7 +146,9 @@ def test_a_damaged_q_table_is_a_one_line_error(run_dir, tmp_path, damage):
     else:
         np.savez(p, table=q)
     info = json.loads((folder / "run.json").read_text())
-    info.pop("sha256")  # the damage must be found by the checks of the array itself
+    # the checksum of the damaged file: the damage must be found by the checks of the array
+    from fluxpilot.files import sha256_file
+    info["sha256"]["q_table.npz"] = sha256_file(p)
     (folder / "run.json").write_text(json.dumps(info))
     code, _, err = _run(["policy", folder, "--start", "upwind"])
     _one_line_refusal(code, err)
@@ -382,6 +384,64 @@ def test_resume_without_a_checkpoint_trains_from_the_start(run_dir, tmp_path):
     assert "no checkpoint was written yet" in err
     np.testing.assert_array_equal(np.load(folder / "q_table.npz")["q"],
                                   np.load(run_dir / "q_table.npz")["q"])
+
+
+def test_a_rerun_with_other_settings_keeps_an_unfinished_checkpoint(run_dir, tmp_path):
+    # an interrupted training's checkpoint is work: other settings do not discard it unasked
+    folder = _unfinished(run_dir, tmp_path / "run")
+    before = (folder / "checkpoint.npz").read_bytes()
+    code, _, err = _run(["train", "--reward", "entropy", "--out", folder, *SMALL])
+    _one_line_refusal(code, err)
+    assert "episode 500 of another scenario or other settings" in err
+    assert "--resume continues it" in err and "--force starts over" in err
+    assert (folder / "checkpoint.npz").read_bytes() == before
+    code, _, err = _run(["train", "--agent", "ppo", "--reward", "crps", "--out", folder,
+                         "--episodes", "4096", "--quiet"])
+    _one_line_refusal(code, err)
+    assert "another scenario or other settings" in err
+    assert (folder / "checkpoint.npz").read_bytes() == before
+    # the same settings continue it; --force starts over
+    code, _, err = _run(["train", "--reward", "entropy", "--out", folder, *SMALL, "--force"])
+    assert code == 0, err
+    assert json.loads((folder / "run.json").read_text())["reward"] == "entropy"
+
+
+def test_another_agents_training_is_not_resumed_as_ours(run_dir, tmp_path):
+    folder = _unfinished(run_dir, tmp_path / "run")
+    code, _, err = _run(["train", "--agent", "ppo", "--resume", "--out", folder])
+    _one_line_refusal(code, err)
+    assert "holds a training of the 'qlearning' agent, not ppo: resume it with --agent " \
+        "qlearning" in err
+
+
+@pytest.mark.parametrize("change, fragment", [
+    ({"sha256": "x"}, "records no SHA-256 for scenario.toml"),
+    ({"sha256": {}}, "records no SHA-256 for scenario.toml"),
+    ({"format": 99}, "format = 99 is not one this fluxpilot reads (1 to 3)"),
+    ({"format": "3"}, "format = '3' is not one"),
+])
+def test_a_run_json_that_skips_its_integrity_check_is_refused(run_dir, tmp_path, change,
+                                                             fragment):
+    folder = _copy(run_dir, tmp_path / "run")
+    info = json.loads((folder / "run.json").read_text())
+    info.update(change)
+    (folder / "run.json").write_text(json.dumps(info))
+    code, _, err = _run(["policy", folder, "--start", "upwind"])
+    _one_line_refusal(code, err)
+    assert fragment in err
+
+
+def test_a_refused_reward_leaves_no_folder_and_keeps_a_finished_run(run_dir, tmp_path):
+    code, _, err = _run(["train", "--reward", "crps", "--scenario", "survey", "--out",
+                         tmp_path / "new", *SMALL])
+    _one_line_refusal(code, err)
+    assert not (tmp_path / "new").exists()
+    done = _copy(run_dir, tmp_path / "done")
+    files = sorted(p.name for p in done.iterdir())
+    code, _, err = _run(["train", "--reward", "crps", "--scenario", "survey", "--out", done,
+                         *SMALL, "--force"])
+    _one_line_refusal(code, err)
+    assert sorted(p.name for p in done.iterdir()) == files
 
 
 def test_a_plain_rerun_takes_over_an_unfinished_folder_and_says_so(run_dir, tmp_path):

@@ -178,6 +178,16 @@ def test_the_survey_scenario_round_trips_and_is_a_name():
     ("[source]\ncandidates = [[1, 1]]\n", "source.candidates", 'location = "unknown"'),
     ("[evaluation]\nflux = \"posterior\"\n", "evaluation.flux", "must be a number"),
     ("[training]\nsource_flux = \"gaussian\"\n", "training.source_flux", '"prior"'),
+    # a position has no meaning for an unknown location: refused, not dropped unseen
+    ("[source]\nlocation = \"unknown\"\nx_m = 500.0\n", "source.x_m",
+     "leave x_m and y_m out"),
+    # draws outside the key's range are drawn again: a normal mostly outside never ends
+    ("[weather]\nwind_speed_m_s = { normal = [4.0, 1e12] }\n", "weather.wind_speed_m_s",
+     "of this normal lies in the key's range"),
+    ("[weather]\nstability = 1" + "0" * 400 + "\n", "weather.stability", "1-6 or A-F"),
+    ("[weather]\nstability = [2, 1" + "0" * 400 + "]\n", "weather.stability.choice",
+     "1-6 or A-F"),
+    ("[prior]\nmode = 1e-300\nmedian = 1e10\n", "prior.mode", "above its 1000"),
 ])
 def test_bad_varying_keys_name_key_value_and_line(tmp_path, text, key, fragment):
     p = tmp_path / "bad.toml"
@@ -223,3 +233,17 @@ def test_starts_are_named_from_the_wind_where_a_file_names_none(tmp_path):
     # for the paper's wind the computed upwind and downwind are the paper's corners
     w = wind_starts(PAPER.grid, PAPER.source, PAPER.weather)
     assert (w["upwind"], w["downwind"]) == (PAPER.starts["upwind"], PAPER.starts["downwind"])
+
+
+def test_a_byte_order_mark_is_skipped(tmp_path):
+    p = tmp_path / "bom.toml"
+    p.write_bytes(b"\xef\xbb\xbf[weather]\nwind_speed_m_s = 5.0\n")
+    assert load_scenario(p).weather.wind_speed_m_s == 5.0
+
+
+def test_a_normal_that_keeps_enough_of_its_range_is_accepted(tmp_path):
+    from fluxpilot.config.distributions import Distribution
+
+    p = tmp_path / "n.toml"
+    p.write_text("[weather]\nwind_speed_m_s = { normal = [4.0, 3.0] }\n")
+    assert load_scenario(p).weather.wind_speed_m_s == Distribution("normal", (4.0, 3.0))

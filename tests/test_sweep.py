@@ -240,7 +240,9 @@ def test_a_survey_base_sweeps_worlds_drawn_per_flight(tmp_path):
                  'weather.wind_speed_m_s = [3.0, 6.0]\n[evaluation]\nstarts = ["upwind"]\n'
                  'flights = 20\n')
     assert load_sweep(f).base.name == "survey"
-    assert _sweep(f, "--out", tmp_path / "out", "--jobs", 1) == 0
+    png = tmp_path / "survey.png"
+    assert _sweep(f, "--out", tmp_path / "out", "--jobs", 1, "--plot", png) == 0
+    assert png.read_bytes()[:4] == b"\x89PNG"        # titled "true fluxes from the prior"
     rows = _csv(tmp_path / "out" / "results.csv")
     assert [r["status"] for r in rows] == ["done"] * 4
     assert {r["flux"] for r in rows} == {"prior"}
@@ -506,6 +508,10 @@ BAD = {
     "bad design": ('name = "tiny"', 'name = "tiny"\ndesign = "random"',
                    ["sweep.design = 'random'", "grid, one-at-a-time"]),
     "bad TOML": ("seed = [0, 1]", "seed = [0, 1", ["invalid TOML"]),
+    "a distribution as an axis value": ("[2.0, 4.0]", "[{ uniform = [1.0, 2.0] }, 4.0]",
+                                        ["axes.weather.wind_speed_m_s", "not a distribution"]),
+    "an episode count past any training": ("episodes = 2000", "episodes = 1" + "0" * 30,
+                                           ["agents.qlearning", "1 to 1,000,000,000,000"]),
     "a reward the world's belief cannot give": (
         'name = "tiny"', 'name = "tiny"\nbase = "survey"',
         ["axes.reward = 'crps'", "exact (location, flux) posterior", "crps-flux"]),

@@ -31,9 +31,9 @@ import numpy as np
 
 from fluxpilot.agents.encoders import Encoder, require_torch
 from fluxpilot.agents.networks import (NetworkPolicy, NeuralTrainingState, build_network,
-                                       load_module_arrays, load_optimizer_arrays, masked,
-                                       module_arrays, optimizer_arrays, set_threads,
-                                       torch_generator)
+                                       check_hidden, load_module_arrays,
+                                       load_optimizer_arrays, masked, module_arrays,
+                                       optimizer_arrays, set_threads, torch_generator)
 from fluxpilot.agents.ppo import (TrainingInterrupted, default_encoder, draw_starts,
                                   finite_rewards, reward_dynamics)
 from fluxpilot.config.scenario import Scenario
@@ -98,15 +98,13 @@ class DQNConfig:
     """torch CPU threads."""
 
     def __post_init__(self):
-        object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
+        object.__setattr__(self, "hidden", check_hidden(self.hidden))
         get_reward(self.reward)
         for name in ("episodes", "flights", "buffer_episodes", "batch_size", "target_every",
                      "threads"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"`{name}` must be an integer >= 1, got {v!r}")
-        if not self.hidden or min(self.hidden) < 1:
-            raise ValueError(f"`hidden` must be widths >= 1, got {self.hidden}")
         if not 0 < self.learning_rate < 1:
             raise ValueError(f"`learning_rate` must be in (0, 1), got {self.learning_rate}")
         if not 0 <= self.epsilon_end <= self.epsilon_start <= 1:

@@ -41,7 +41,8 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 torch = require_torch()
 nn = torch.nn
 
-__all__ = ["NETWORKS", "NetworkPolicy", "NeuralTrainingState", "build_network", "check_network",
+__all__ = ["MAX_LAYERS", "MAX_WIDTH", "NETWORKS", "NetworkPolicy", "NeuralTrainingState",
+           "build_network", "check_hidden", "check_network",
            "load_module_arrays", "load_optimizer_arrays", "masked", "module_arrays",
            "optimizer_arrays", "set_threads", "torch_generator", "torch_info"]
 
@@ -52,6 +53,29 @@ NETWORKS = {"mlp": "fully connected layers over the whole encoded row",
 
 NEG = -1e9
 """The logit / value given to an unavailable move (never chosen, exp() is exactly 0)."""
+MAX_WIDTH, MAX_LAYERS = 4096, 8
+"""The widest hidden layer and the most hidden layers a configuration may ask for."""
+
+
+def check_hidden(hidden) -> tuple[int, ...]:
+    """Hidden-layer widths as a tuple of ints: 1 to :data:`MAX_LAYERS` integers of 1 to
+    :data:`MAX_WIDTH` (a run.json or sweep file is checked as the ``--hidden`` flag is).
+
+    Raises
+    ------
+    ValueError
+        Naming what is allowed.
+    """
+    try:
+        widths = tuple(hidden)
+    except TypeError:
+        widths = ()
+    if not 1 <= len(widths) <= MAX_LAYERS or any(
+            isinstance(h, bool) or not isinstance(h, (int, np.integer))
+            or not 1 <= h <= MAX_WIDTH for h in widths):
+        raise ValueError(f"`hidden` must be 1-{MAX_LAYERS} integer widths of 1-{MAX_WIDTH}, "
+                         f"got {hidden!r}"[:200])
+    return tuple(int(h) for h in widths)
 
 
 def set_threads(threads: int) -> None:

@@ -65,9 +65,9 @@ from fluxpilot.agents.clairvoyant import CLAIRVOYANT, ClairvoyantTeacher
 from fluxpilot.agents.encoders import Encoder, require_torch
 from fluxpilot.agents.infotaxis import hop_actions, hop_index, hop_mask, reach_offsets
 from fluxpilot.agents.networks import (NetworkPolicy, NeuralTrainingState, build_network,
-                                       load_module_arrays, load_optimizer_arrays, masked,
-                                       module_arrays, optimizer_arrays, set_threads,
-                                       torch_generator)
+                                       check_hidden, load_module_arrays,
+                                       load_optimizer_arrays, masked, module_arrays,
+                                       optimizer_arrays, set_threads, torch_generator)
 from fluxpilot.config.scenario import Scenario
 from fluxpilot.env.dynamics import Flights, SamplingDynamics
 from fluxpilot.env.rewards import get_reward
@@ -155,14 +155,12 @@ class PPOConfig:
     """torch CPU threads (1 measured fastest for these small networks on 2 cores)."""
 
     def __post_init__(self):
-        object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
+        object.__setattr__(self, "hidden", check_hidden(self.hidden))
         get_reward(self.reward)
         for name in ("episodes", "flights", "epochs", "minibatches", "threads", "reach"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"`{name}` must be an integer >= 1, got {v!r}")
-        if not self.hidden or min(self.hidden) < 1:
-            raise ValueError(f"`hidden` must be widths >= 1, got {self.hidden}")
         if not 0 < self.learning_rate < 1:
             raise ValueError(f"`learning_rate` must be in (0, 1), got {self.learning_rate}")
         if not (0 <= self.gamma <= 1 and 0 <= self.gae_lambda <= 1):

@@ -43,6 +43,8 @@ __all__ = ["DEFAULT_FINAL_EPSILON", "QLearningConfig", "QTablePolicy", "Training
 
 DEFAULT_FINAL_EPSILON = 0.1
 """By default epsilon decays to this value at the last training episode."""
+MAX_EPISODES = 10**12
+"""Most episodes (and flights per batch) a configuration may ask for: months of training."""
 
 
 def decay_reaching(final_epsilon: float, episodes: int, start: float = 1.0) -> float:
@@ -81,13 +83,13 @@ class QLearningConfig:
 
     def __post_init__(self):
         get_reward(self.reward)
+        for key, hi in (("episodes", MAX_EPISODES), ("batch", MAX_EPISODES)):
+            v = getattr(self, key)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not 1 <= v <= hi:
+                raise ValueError(f"`{key}` must be an integer from 1 to {hi:,}, got {v!r}")
         if self.epsilon_decay is None:
             object.__setattr__(self, "epsilon_decay", decay_reaching(
                 DEFAULT_FINAL_EPSILON, self.episodes, self.epsilon_start))
-        if int(self.episodes) < 1:
-            raise ValueError(f"`episodes` must be >= 1, got {self.episodes}")
-        if int(self.batch) < 1:
-            raise ValueError(f"`batch` must be >= 1, got {self.batch}")
         if not 0 < self.epsilon_decay <= 1:
             raise ValueError(f"`epsilon_decay` must be in (0, 1], got {self.epsilon_decay}")
         if not 0 <= self.epsilon_min <= self.epsilon_start <= 1:

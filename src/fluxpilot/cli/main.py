@@ -103,6 +103,15 @@ def _format_table(field: np.ndarray) -> str:
     return "\n".join(lines)
 
 
+def _shown_flux(scenario, flux) -> tuple[float, str]:
+    """The flux (mg m^-2 s^-1) a concentration field is drawn for, and its words: ``"prior"``
+    (evaluation fluxes drawn from the prior) shows the prior median."""
+    if flux == "prior":
+        m = scenario.prior.median
+        return m, f"{m:g} mg m^-2 s^-1 (the prior median)"
+    return float(flux), f"{float(flux):g} mg m^-2 s^-1"
+
+
 @command("field")
 def cmd_field(args) -> int:
     from fluxpilot.config.toml import load_scenario
@@ -111,7 +120,8 @@ def cmd_field(args) -> int:
 
     scenario = load_scenario(args.scenario)
     check_plot(args)
-    flux = scenario.evaluation.flux if args.flux is None else args.flux
+    flux, at = _shown_flux(scenario, scenario.evaluation.flux if args.flux is None
+                           else args.flux)
     footprint = build_footprint(scenario)
     field = footprint.field(flux)
     if args.plot:
@@ -124,7 +134,7 @@ def cmd_field(args) -> int:
         i, j = np.unravel_index(field.argmax(), field.shape)
         g = scenario.grid
         print(f"scenario {scenario.name}: noise-free {scenario.gas.name} concentration [ppm] at "
-              f"z = {g.altitude_m:g} m for a source flux of {flux:g} mg m^-2 s^-1")
+              f"z = {g.altitude_m:g} m for a source flux of {at}")
         print(f"cells of {g.cell_size_m:g} m; cell (x, y) is centred at ((x+0.5), (y+0.5)) x "
               f"{g.cell_size_m:g} m; source in cell {source_cell(scenario)}")
         print(_format_table(field))
@@ -302,6 +312,10 @@ def cmd_train(args) -> int:
                        f"training {config.episodes:,} episodes on a {scenario.grid.nx} x "
                        f"{scenario.grid.ny} grid with {scenario.flight.observations} "
                        "observations per flight")
+        from fluxpilot.env.dynamics import SamplingDynamics
+
+        SamplingDynamics(scenario, config.reward)   # refuse a reward or world now, not after
+        # the folder has been prepared (or, with --force, a finished run there removed)
     folder = RunFolder(args.out)
     command_line = "fluxpilot " + " ".join(sys.argv[1:]) if sys.argv else ""
     # SIGINT/SIGTERM from here on only ask the training to stop after its current batch
@@ -380,12 +394,18 @@ def cmd_policy(args) -> int:
                        reward=getattr(resolved.run.config, "reward", None))
         print_json(out)
         return 0
-    flux = s.evaluation.flux
-    field = resolved.footprint.field(flux)
     print(f"{what} of {policy.name} from {args.start} {start}:")
-    print(f"  obs  0: cell {cells[0]}  {field[cells[0]]:7.1f} ppm at {flux:g} mg m^-2 s^-1")
-    for t, (a, c) in enumerate(zip(actions, cells[1:]), start=1):
-        print(f"  obs {t:2d}: {a:>7} -> cell {c}  {field[c]:7.1f} ppm")
+    if resolved.footprint is None:
+        # no one concentration field: the weather or the source differ between flights
+        print(f"  obs  0: cell {cells[0]}")
+        for t, (a, c) in enumerate(zip(actions, cells[1:]), start=1):
+            print(f"  obs {t:2d}: {a:>7} -> cell {c}")
+    else:
+        flux, at = _shown_flux(s, s.evaluation.flux)
+        field = resolved.footprint.field(flux)
+        print(f"  obs  0: cell {cells[0]}  {field[cells[0]]:7.1f} ppm at {at}")
+        for t, (a, c) in enumerate(zip(actions, cells[1:]), start=1):
+            print(f"  obs {t:2d}: {a:>7} -> cell {c}  {field[c]:7.1f} ppm")
     if args.plot:
         print(f"wrote {args.plot}")
     return 0

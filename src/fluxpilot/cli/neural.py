@@ -31,14 +31,18 @@ PPO_FLAGS = ("teacher", "teacher_episodes", "reach", "critic_truth", "epochs", "
 
 
 def _hidden(text: str) -> tuple[int, ...]:
+    from fluxpilot.agents.networks import MAX_LAYERS, MAX_WIDTH, check_hidden
+
     try:
         widths = tuple(int(v) for v in text.split(","))
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected layer widths like 64,64, got {text!r}"
                                          ) from None
-    if not widths or min(widths) < 1 or max(widths) > 4096 or len(widths) > 8:
-        raise argparse.ArgumentTypeError(f"expected 1-8 widths of 1-4096, got {text!r}")
-    return widths
+    try:
+        return check_hidden(widths)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected 1-{MAX_LAYERS} widths of 1-{MAX_WIDTH}, "
+                                         f"got {text!r}") from None
 
 
 def add_train_flags(p: argparse.ArgumentParser) -> None:

@@ -9,7 +9,7 @@ fixed value, as in the paper, or a distribution written as a one-key TOML table:
     stability = { choice = ["B", "C"] }               # the same, written as a table
 
 A ``normal`` of a non-circular key is truncated to the key's range (values outside are drawn
-again). The draws themselves are :func:`fluxpilot.model.weather.draw_weather`'s; this module
+again), so at least :data:`MIN_NORMAL_MASS` of it must lie in that range. The draws themselves are :func:`fluxpilot.model.weather.draw_weather`'s; this module
 only validates and stores what the user wrote.
 """
 
@@ -21,10 +21,13 @@ from typing import Mapping
 
 from fluxpilot.config.validation import Range, check_number, fail
 
-__all__ = ["KINDS", "Distribution", "parse_distribution"]
+__all__ = ["KINDS", "MIN_NORMAL_MASS", "Distribution", "parse_distribution"]
 
 KINDS = ("uniform", "normal", "choice")
 """The distributions a varying key may take."""
+MIN_NORMAL_MASS = 0.01
+"""Least probability a truncated normal must keep in its key's range (draws outside are
+drawn again: with 1 % kept, 100 tries a value on average)."""
 
 
 @dataclass(frozen=True)
@@ -124,4 +127,14 @@ def parse_distribution(key: str, value, rule: Range, *, circular: bool = False,
             fail(key, value, "a circular normal's sd is at most 180 degrees")
         return Distribution("normal", (a % 360.0, b), circular)
     check_number(f"{key}.normal", a, rule)
+    # draws outside the key's range are drawn again; a normal that mostly falls outside would
+    # take for ever (sd 1e12 m/s for a wind speed of at most 50)
+    lo = -math.inf if rule.lo is None else rule.lo
+    hi = math.inf if rule.hi is None else rule.hi
+    inside = 0.5 * (math.erf((hi - a) / (b * math.sqrt(2.0)))
+                    - math.erf((lo - a) / (b * math.sqrt(2.0))))
+    if inside < MIN_NORMAL_MASS:
+        fail(key, value, f"only {100 * inside:.2g}% of this normal lies in the key's range "
+             f"({rule.describe().removeprefix('must be a number ')}), where draws are kept: "
+             f"give an sd that keeps at least {100 * MIN_NORMAL_MASS:g}% in it")
     return Distribution("normal", (a, b), circular)

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import math
 import re
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from typing import Mapping
 
 from fluxpilot.config.stability import parse_stability
@@ -122,6 +122,11 @@ class Source(Section):
         if self.cells is not None:
             fail("source.cells", list(map(list, self.cells)), 'known cells belong to location '
                  '= "known"; for an unknown location give candidates')
+        for key in ("x_m", "y_m"):     # no meaning here: refused, so nothing is dropped unseen
+            if getattr(self, key) != next(f.default for f in fields(self) if f.name == key):
+                fail(f"source.{key}", getattr(self, key), 'a position belongs to location = '
+                     '"known"; an unknown location\'s sources sit at candidate cells: leave '
+                     'x_m and y_m out')
         if self.candidates is not None and self.candidate_mask is not None:
             fail("source.candidate_mask", "...", "give candidates or candidate_mask, not both")
         if isinstance(self.candidates, str):

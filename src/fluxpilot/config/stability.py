@@ -35,7 +35,9 @@ def parse_stability(value, key: str = "weather.stability") -> int:
     """
     if isinstance(value, bool):
         fail(key, value, _ALLOWED)
-    if isinstance(value, (int, float)) and float(value).is_integer() and int(value) in STABILITY_LETTERS:
+    if isinstance(value, int) and value in STABILITY_LETTERS:     # no float(): 1e400 as int
+        return int(value)
+    if isinstance(value, float) and value.is_integer() and int(value) in STABILITY_LETTERS:
         return int(value)
     if isinstance(value, str) and value.strip().lower() in _LOOKUP:
         return _LOOKUP[value.strip().lower()]

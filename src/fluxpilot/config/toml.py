@@ -46,7 +46,13 @@ def _prior_kwargs(value: Mapping, kwargs: dict) -> dict:
     median = check_number("prior.median", kwargs["median"], Range(0.0, lo_open=True))
     if not mode < median:
         fail("prior.mode", mode, f"must be < prior.median ({median:g}) for a lognormal")
-    kwargs["geometric_sd"] = math.exp(math.sqrt(math.log(median / mode)))
+    gsd = math.exp(math.sqrt(math.log(median / mode)))
+    hi = next(f for f in fields(Prior) if f.name == "geometric_sd").metadata["range"].hi
+    if not gsd <= hi:        # reported as the key the user wrote, not the one derived from it
+        fail("prior.mode", mode, f"gives a geometric sd of {gsd:.4g}, above its {hi:g}: must "
+             f"be >= {median * math.exp(-math.log(hi) ** 2):.4g} for prior.median = "
+             f"{median:g}")
+    kwargs["geometric_sd"] = gsd
     return kwargs
 
 
@@ -127,9 +133,10 @@ def _locate(text: str, key: str) -> int | None:
 
 
 def parse_toml(text: str, *, file: str) -> dict:
-    """``tomllib.loads`` with its errors as :class:`ScenarioError` naming ``file`` and the line."""
+    """``tomllib.loads`` with its errors as :class:`ScenarioError` naming ``file`` and the line;
+    a leading byte-order mark (as some Windows editors write) is skipped."""
     try:
-        return tomllib.loads(text)
+        return tomllib.loads(text.removeprefix("\ufeff"))
     except tomllib.TOMLDecodeError as exc:
         msg = str(exc)
         m = re.search(r"line (\d+)", msg)

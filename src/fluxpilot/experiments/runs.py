@@ -514,9 +514,15 @@ class AgentKind:
 
 
 def _check_sha(p: Path, info: dict, name: str) -> None:
-    """Refuse ``name`` when run.json records another SHA-256 for it (format 3 and later)."""
+    """Refuse ``name`` when run.json records another SHA-256 for it, or none where a
+    complete run of format 3 and later records one."""
     recorded = info.get("sha256")
     if not isinstance(recorded, dict) or name not in recorded:
+        fmt = info.get("format", 1)
+        if isinstance(fmt, int) and fmt >= 3 and info.get("status", "complete") == "complete":
+            raise InputFileError(f"{p / 'run.json'}: records no SHA-256 for {name} (a complete "
+                                 "run of format 3 records one for each of its files); train "
+                                 "again with --force")
         return
     if sha256_file(p / name) != recorded[name]:
         raise InputFileError(f"{p / name}: does not match the run.json beside it (its SHA-256 "
@@ -582,6 +588,11 @@ def load_run(path: str | Path) -> Run:
         raise InputFileError(f"{p}: its training did not finish (status "
                              f"{quote(info.get('status'))}); continue it with `fluxpilot train "
                              f"--resume --out {p}`")
+    fmt = info.get("format", 1)
+    if isinstance(fmt, bool) or not isinstance(fmt, int) or not 1 <= fmt <= RUN_FORMAT:
+        raise InputFileError(f"{p / 'run.json'}: format = {quote(fmt)[:40]} is not one this "
+                             f"fluxpilot reads (1 to {RUN_FORMAT}); a newer fluxpilot wrote it, "
+                             "or the file was edited")
     _check_sha(p, info, "scenario.toml")
     try:
         scenario = load_scenario(p / "scenario.toml")
@@ -629,6 +640,22 @@ def _folder_scenario(folder: RunFolder, info: dict | None) -> Scenario:
         raise InputFileError(f"{folder.path}: its scenario.toml is invalid: {exc}") from None
 
 
+def check_agent(folder: RunFolder, info: dict, agent: str) -> None:
+    """Refuse to resume another agent's training (run.json's ``agent``; Q-learning when
+    absent, as fluxpilot 0.1 wrote it) as ``agent``'s, naming the flag that resumes it."""
+    theirs = info.get("agent", "qlearning")
+    if theirs != agent:
+        raise InputFileError(f"{folder.path}: holds a training of the {quote(str(theirs))[:40]} "
+                             f"agent, not {agent}: resume it with --agent {theirs}"[:300])
+
+
+def other_checkpoint(folder: RunFolder, contents, episodes: int) -> OutputExistsError:
+    """The refusal to discard an unfinished training's checkpoint of other settings."""
+    return OutputExistsError(f"{folder.path}: holds {contents.describe()} at episode "
+                             f"{episodes:,} of another scenario or other settings; --resume "
+                             "continues it with its own, --force starts over with those given")
+
+
 def open_training(folder: RunFolder, *, scenario: Scenario | None = None,
                   config: QLearningConfig | None = None, resume: bool = False,
                   force: bool = False, merge=None, reuse_complete: bool = False
@@ -639,18 +666,22 @@ def open_training(folder: RunFolder, *, scenario: Scenario | None = None,
     settings are used (``merge(base_config)`` may change the episodes): from its checkpoint,
     or from episode 0 when none was written yet. Otherwise ``scenario`` and ``config`` are
     trained: a folder whose training did not finish is taken over, continued from its
-    checkpoint when that is of the same scenario and settings, started over when not; a
-    complete one is refused unless ``force`` (``reuse_complete``: kept when it is the same
+    checkpoint when that is of the same scenario and settings, started over when it has no
+    (readable) checkpoint; one whose checkpoint is of other settings, or a complete one, is
+    refused unless ``force`` (``reuse_complete``: a complete one is kept when it is the same
     training).
 
     Raises
     ------
     InputFileError, OutputExistsError
-        Nothing to resume, a folder of other files, or a complete run without ``force``.
+        Nothing to resume, a folder of other files, a complete run or a checkpoint of other
+        settings without ``force``.
     """
     contents = folder.inspect()
     info = contents.info
     if resume:
+        if info is not None:
+            check_agent(folder, info, "qlearning")
         if contents.complete:
             cfg = _config_from(info["config"], str(folder.file("run.json")))
             return TrainingStart(_folder_scenario(folder, info), cfg, complete=True,
@@ -697,15 +728,16 @@ def open_training(folder: RunFolder, *, scenario: Scenario | None = None,
                 scen = _folder_scenario(folder, info)
                 state, base, run_id = folder.read_checkpoint(
                     scen, run_id=info.get("run_id") if info else None)
-                if scen == scenario and base == config:
-                    folder.clear_strays()
-                    return TrainingStart(scenario, config, state, run_id,
-                                         f"{folder.path}: holds {contents.describe()} of the "
-                                         f"same scenario and settings; continuing it from "
-                                         f"episode {state.episodes_done:,} (--force starts "
-                                         "over)")
             except FluxpilotError:
-                pass
+                state = None          # a broken checkpoint: nothing there to keep
+            if state is not None and scen == scenario and base == config:
+                folder.clear_strays()
+                return TrainingStart(scenario, config, state, run_id,
+                                     f"{folder.path}: holds {contents.describe()} of the "
+                                     f"same scenario and settings; continuing it from "
+                                     f"episode {state.episodes_done:,} (--force starts over)")
+            if state is not None:
+                raise other_checkpoint(folder, contents, state.episodes_done)
         folder.prepare(force=True)
         return TrainingStart(scenario, config, None, None,
                              f"{folder.path}: holds {contents.describe()}; starting it over "

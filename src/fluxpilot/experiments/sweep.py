@@ -90,6 +90,7 @@ import numpy as np
 
 from fluxpilot.agents import POLICIES, get_policy
 from fluxpilot.agents.qlearning import QLearningConfig, TrainingInterrupted
+from fluxpilot.config.distributions import Distribution
 from fluxpilot.config.scenario import BUILTIN, PAPER, SECTIONS, Scenario, resolve_start
 from fluxpilot.config.toml import load_scenario, scenario_from_mapping, scenario_to_toml
 from fluxpilot.env.dynamics import SamplingDynamics, check_reward
@@ -596,7 +597,14 @@ def sweep_from_mapping(data: Mapping[str, Any], *, file: str | None = None,
                 if exc.key == key:
                     raise ScenarioError(where, v, exc.allowed) from None
                 raise ScenarioError(where, v, f"with it, {exc}") from None
-            resolved.append(scenario_value(alone, key))
+            value = scenario_value(alone, key)
+            if isinstance(value, Distribution):
+                # an axis is a line of values in tables and figures; a distribution is one
+                # point's weather, drawn per flight
+                raise ScenarioError(where, v, "an axis value is one value, not a distribution: "
+                                    "give the distribution in [scenario] (one for the whole "
+                                    "sweep), or sweep over the values themselves")
+            resolved.append(value)
         _distinct(where, values, resolved)
         axes.append(Axis(key, tuple(values)))
 
