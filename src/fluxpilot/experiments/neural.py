@@ -35,10 +35,9 @@ from fluxpilot.errors import FluxpilotError, InputFileError, quote
 from fluxpilot.experiments.progress import Progress
 from fluxpilot.experiments.runs import (RUN_FORMAT, RunFolder, _check_sha, _folder_scenario,
                                         _new_run_id, _rng_from, check_agent, other_checkpoint,
-                                        peak_rss_mb, utc_now, versions)
+                                        peak_rss_mb, take_over, utc_now, versions)
 from fluxpilot.experiments.signals import StopRequest, stop_on_signals
-from fluxpilot.files import (OutputExistsError, load_npz, sha256_file, write_json, write_npz,
-                             write_text)
+from fluxpilot.files import load_npz, sha256_file, write_json, write_npz, write_text
 
 __all__ = ["DEFAULT_EPISODES", "NEURAL_AGENTS", "NeuralStart", "agent_module", "config_from",
            "default_episodes", "load_neural",
@@ -295,25 +294,14 @@ def open_neural_training(folder: RunFolder, agent: str, *, scenario: Scenario | 
             pass
         force = True                  # another or a broken training in our own folder: redo it
     if contents.unfinished and not force and contents.has_checkpoint and info is not None:
-        state = None
-        try:
-            scen = _folder_scenario(folder, info)
-            other = info.get("agent", "qlearning")
-            if other != agent:     # another agent's checkpoint: kept, not read as ours
+        def read(scen):
+            if info.get("agent", "qlearning") != agent:   # kept, not read as ours
                 raise other_checkpoint(folder, contents, int(info.get("episodes_done", 0)))
-            state, base, run_id = _read_checkpoint(folder, agent, scen, info.get("run_id"))
-        except OutputExistsError:
-            raise
-        except (FluxpilotError, TypeError, ValueError):
-            state = None                              # a broken checkpoint: nothing to keep
-        if state is not None and scen == scenario and base == config:
-            folder.clear_strays()
-            return NeuralStart(scenario, config, state, run_id,
-                               f"{folder.path}: holds {contents.describe()} of the same "
-                               f"scenario and settings; continuing it from episode "
-                               f"{state.episodes_done:,} (--force starts over)")
-        if state is not None:
-            raise other_checkpoint(folder, contents, state.episodes_done)
+            return _read_checkpoint(folder, agent, scen, info.get("run_id"))
+
+        kept = take_over(folder, contents, scenario, config, read)
+        if kept is not None:
+            return NeuralStart(scenario, config, *kept)
     if contents.unfinished and not force:
         folder.prepare(force=True)
         return NeuralStart(scenario, config, note=f"{folder.path}: holds {contents.describe()}; "

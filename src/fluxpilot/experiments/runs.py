@@ -656,6 +656,28 @@ def other_checkpoint(folder: RunFolder, contents, episodes: int) -> OutputExists
                              "continues it with its own, --force starts over with those given")
 
 
+def take_over(folder: RunFolder, contents, scenario: Scenario, config, read
+              ) -> tuple | None:
+    """An unfinished folder's checkpoint when a training of ``scenario`` and ``config`` is
+    asked for: ``(state, run_id, note)`` to continue it when it is of the same scenario and
+    settings, None when it cannot be read (nothing there to keep); any other checkpoint is
+    refused (:func:`other_checkpoint`). ``read(folder_scenario)`` gives ``(state, config,
+    run_id)``."""
+    try:
+        scen = _folder_scenario(folder, contents.info)
+        state, base, run_id = read(scen)
+    except OutputExistsError:
+        raise
+    except (FluxpilotError, TypeError, ValueError):
+        return None                                       # a broken checkpoint
+    if scen != scenario or base != config:
+        raise other_checkpoint(folder, contents, state.episodes_done)
+    folder.clear_strays()
+    return state, run_id, (f"{folder.path}: holds {contents.describe()} of the same scenario "
+                           f"and settings; continuing it from episode "
+                           f"{state.episodes_done:,} (--force starts over)")
+
+
 def open_training(folder: RunFolder, *, scenario: Scenario | None = None,
                   config: QLearningConfig | None = None, resume: bool = False,
                   force: bool = False, merge=None, reuse_complete: bool = False
@@ -724,20 +746,10 @@ def open_training(folder: RunFolder, *, scenario: Scenario | None = None,
         force = True  # a different or broken training in our own folder: redo it
     if contents.unfinished and not force:
         if contents.has_checkpoint:
-            try:
-                scen = _folder_scenario(folder, info)
-                state, base, run_id = folder.read_checkpoint(
-                    scen, run_id=info.get("run_id") if info else None)
-            except FluxpilotError:
-                state = None          # a broken checkpoint: nothing there to keep
-            if state is not None and scen == scenario and base == config:
-                folder.clear_strays()
-                return TrainingStart(scenario, config, state, run_id,
-                                     f"{folder.path}: holds {contents.describe()} of the "
-                                     f"same scenario and settings; continuing it from "
-                                     f"episode {state.episodes_done:,} (--force starts over)")
-            if state is not None:
-                raise other_checkpoint(folder, contents, state.episodes_done)
+            kept = take_over(folder, contents, scenario, config, lambda scen: (
+                folder.read_checkpoint(scen, run_id=info.get("run_id") if info else None)))
+            if kept is not None:
+                return TrainingStart(scenario, config, *kept)
         folder.prepare(force=True)
         return TrainingStart(scenario, config, None, None,
                              f"{folder.path}: holds {contents.describe()}; starting it over "
