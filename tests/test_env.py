@@ -127,3 +127,26 @@ def test_vector_env_partial_reset():
     obs, _ = venv.reset(options={"reset_mask": np.array([True, False, False, False])})
     assert obs[:, 2].tolist() == [0, 1, 1, 1]
     assert obs[:, 0].tolist() == [5, 6, 6, 6]
+
+
+def test_the_vector_env_takes_only_its_action_space():
+    # the dynamics read actions from 5 on as transits to any cell; the view's space is 0-4
+    venv = DroneFluxVectorEnv(num_envs=2, start=(0, 0), flux=250.0)
+    venv.reset(seed=0)
+    for bad in ([104, 5], [-1, 0], [0.5, 1]):
+        with pytest.raises(ValueError, match="ints in 0-4"):
+            venv.step(np.array(bad))
+    obs = venv.step(np.array([0.0, 2.0]))[0]          # whole numbers of any dtype are moves
+    assert obs[:, :2].tolist() == [[1, 0], [0, 1]]
+    # per-flight true fluxes as an array
+    venv.reset(options={"flux": np.array([100.0, 300.0])})
+    np.testing.assert_array_equal(venv._state.true_flux, [100.0, 300.0])
+
+
+def test_a_true_source_off_the_grid_is_refused_not_wrapped():
+    from fluxpilot.config import SURVEY
+
+    dyn = SamplingDynamics(SURVEY, None)
+    for cell in ((0, 10), (-1, 5), (10, 0)):
+        with pytest.raises(ValueError, match="lie in the 10 x 10 grid"):
+            dyn.reset(1, np.random.default_rng(0), start=(0, 0), source=cell)

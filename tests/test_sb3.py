@@ -70,3 +70,33 @@ def test_sb3_ppo_trains_on_the_single_environment_and_the_survey():
                 device="cpu").learn(60)
     action, _ = model.predict(survey.reset(), deterministic=True)
     assert action.shape == (4,)
+
+
+def test_maskable_ppo_trains_on_the_adapter_and_takes_only_available_moves():
+    contrib = pytest.importorskip("sb3_contrib")
+    from sb3_contrib.common.maskable.utils import get_action_masks, is_masking_supported
+
+    for survey in (False, True):
+        env = SB3VecEnv(num_envs=8, survey=survey, seed=0)     # kl-joint for the survey
+        assert is_masking_supported(env)
+        model = contrib.MaskablePPO("MultiInputPolicy" if survey else "MlpPolicy", env,
+                                    n_steps=15, batch_size=120, n_epochs=1, seed=0,
+                                    device="cpu").learn(8 * 15 * 2)
+        assert model.num_timesteps == 8 * 15 * 2
+        obs = env.reset()
+        for _ in range(15):
+            masks = get_action_masks(env)
+            action, _ = model.predict(obs, action_masks=masks, deterministic=False)
+            assert masks[np.arange(8), action].all()
+            env.step_async(action)
+            obs = env.step_wait()[0]
+
+
+def test_set_options_apply_to_the_next_reset_only():
+    env = SB3VecEnv(num_envs=4, seed=0)
+    env.set_options({"start": (0, 0), "flux": 250.0})
+    obs = env.reset()
+    assert obs[:, :2].tolist() == [[0, 0]] * 4
+    np.testing.assert_array_equal(env.venv._state.true_flux, 250.0)
+    obs = env.reset()                       # options are for one reset, as SB3's VecEnv says
+    assert not np.all(env.venv._state.true_flux == 250.0)

@@ -301,6 +301,9 @@ class SamplingDynamics:
         if source is None:
             return rng.integers(0, len(self.candidates), size=n).astype(np.int64)
         cells = np.broadcast_to(np.asarray(source, dtype=np.int64), (n, 2))
+        if np.any((cells[:, 0] < 0) | (cells[:, 0] >= self.nx) | (cells[:, 1] < 0)
+                  | (cells[:, 1] >= self.ny)):      # flattened, (0, 10) would be (1, 0)
+            raise ValueError(f"true source cells must lie in the {self.nx} x {self.ny} grid")
         flat = self.candidates[:, 0] * self.ny + self.candidates[:, 1]
         lookup = np.full(self.nx * self.ny, -1, np.int64)
         lookup[flat] = np.arange(len(flat))

@@ -3,10 +3,9 @@
 :class:`DroneFluxEnv` (one flight, ``gymnasium.Env``) and :class:`DroneFluxVectorEnv`
 (``num_envs`` flights, ``gymnasium.vector.VectorEnv``) are thin views of the same batched
 :class:`~fluxpilot.env.dynamics.SamplingDynamics`; neither writes the dynamics again.
-Registered under ``fluxpilot/DroneFlux-v0`` through the ``gymnasium.envs`` entry point (so
-``gymnasium.make`` finds it without ``import fluxpilot``) and on ``import fluxpilot``;
-``gymnasium.make_vec("fluxpilot/DroneFlux-v0", num_envs=N)`` returns the native batched
-:class:`DroneFluxVectorEnv`.
+Registered under ``fluxpilot/DroneFlux-v0`` (and ``fluxpilot/DroneSurvey-v0``) on
+``import fluxpilot.env``; ``gymnasium.make_vec("fluxpilot/DroneFlux-v0", num_envs=N)`` then
+returns the native batched :class:`DroneFluxVectorEnv`.
 """
 
 from __future__ import annotations
@@ -29,11 +28,9 @@ SURVEY_ENV_ID = "fluxpilot/DroneSurvey-v0"
 
 
 def register_envs() -> None:
-    """Register fluxpilot's environments with Gymnasium (idempotent).
-
-    Gymnasium calls this through the ``gymnasium.envs`` entry point of the package; only the
-    entry-point strings are registered, so nothing heavy is imported until ``make()``.
-    """
+    """Register fluxpilot's environments with Gymnasium (idempotent; ``import fluxpilot.env``
+    calls it). Only the entry-point strings are registered, so nothing heavy is imported
+    until ``make()``."""
     if ENV_ID not in gym.registry:
         gym.register(id=ENV_ID, entry_point="fluxpilot.env.gym:DroneFluxEnv",
                      vector_entry_point="fluxpilot.env.gym:DroneFluxVectorEnv")
@@ -91,7 +88,7 @@ class _FlightsView:
     def _new_flights(self, n: int, options: dict) -> Flights:
         start = _start_arg(self.scenario, options["start"]) if "start" in options else self._start
         flux = options.get("flux", self._flux)
-        if flux == "prior":
+        if isinstance(flux, str) and flux == "prior":
             p = self.scenario.prior
             flux = np.exp(p.log_mean + p.log_sd * self.np_random.standard_normal(n))
         return self.dynamics.reset(n, self.np_random, start=start, flux=flux)
@@ -209,7 +206,13 @@ class DroneFluxVectorEnv(_FlightsView, VectorEnv):
     def step(self, actions):
         if self._state is None:
             raise RuntimeError("call reset() before step()")
-        actions = np.asarray(actions, dtype=np.int64).reshape(self.num_envs)
+        actions = np.asarray(actions).reshape(self.num_envs)
+        if not np.issubdtype(actions.dtype, np.number) or np.any(
+                (actions < 0) | (actions > 4) | (actions != np.floor(actions))):
+            # the dynamics read 5.. as transits to any cell: not this space's actions
+            raise ValueError(f"actions must be ints in 0-4 (the action space), got "
+                             f"{actions[:8].tolist()}{' ...' if actions.size > 8 else ''}")
+        actions = actions.astype(np.int64)
         rewards = np.zeros(self.num_envs)
         reset_now = self._autoreset.copy()
         if reset_now.any():

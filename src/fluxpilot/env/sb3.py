@@ -44,19 +44,25 @@ class SB3VecEnv(VecEnv):
     scenario : Scenario, str or None
         As for the Gymnasium environments (default: the paper's; with ``survey=True`` the
         built-in survey).
-    reward : str
-        Reward by name.
+    reward : str, optional
+        Reward by name; default ``crps`` (the paper's world), ``kl-joint`` with
+        ``survey=True`` (as the Gymnasium environments).
     start, flux
         Fixed start cell / true flux, as for the Gymnasium environments (default drawn).
     survey : bool
         The survey view (``DroneSurvey-v0``'s Dict observation) instead of ``DroneFlux-v0``'s.
     seed : int, optional
         Seed of the first reset (the generator then runs on).
+
+    ``set_options({"start": ..., "flux": ...})`` applies to the next ``reset()``, as SB3's
+    ``VecEnv`` promises.
     """
 
-    def __init__(self, num_envs: int = 16, scenario=None, reward: str = "crps", start=None,
-                 flux=None, *, survey: bool = False, seed: int | None = None):
+    def __init__(self, num_envs: int = 16, scenario=None, reward: str | None = None,
+                 start=None, flux=None, *, survey: bool = False, seed: int | None = None):
         cls = DroneSurveyVectorEnv if survey else DroneFluxVectorEnv
+        if reward is None:
+            reward = "kl-joint" if survey else "crps"
         self.venv = cls(num_envs, scenario=scenario, reward=reward, start=start, flux=flux)
         self.render_mode = None
         super().__init__(int(num_envs), self.venv.single_observation_space,
@@ -69,8 +75,10 @@ class SB3VecEnv(VecEnv):
     def reset(self):
         seed = self._seeds[0] if self._seeds[0] is not None else self._first_seed
         self._first_seed = None
-        obs, info = self.venv.reset(seed=seed)
+        # one set of options for all flights: the native env resets them as one batch
+        obs, info = self.venv.reset(seed=seed, options=dict(self._options[0] or {}))
         self._reset_seeds()
+        self._reset_options()
         self._mask = info["action_mask"].astype(bool)
         return obs
 
@@ -97,7 +105,9 @@ class SB3VecEnv(VecEnv):
         self.venv.close()
 
     def get_attr(self, attr_name: str, indices=None) -> list[Any]:
-        return [getattr(self, attr_name) if attr_name == "render_mode"
+        # action_masks is ours, not the native env's: sb3-contrib's MaskablePPO asks
+        # has_attr("action_masks") before it masks
+        return [getattr(self, attr_name) if attr_name in ("render_mode", "action_masks")
                 else getattr(self.venv, attr_name)
                 for _ in self._get_indices(indices)]
 
