@@ -39,10 +39,10 @@ def _plot_title(sweep) -> str:
     cell = sweep.cells[0]
     s = cell.scenario
     flux = s.evaluation.flux
-    truth = ("true fluxes from the prior" if flux == "prior"
-             else f"at {flux:g} mg m$^{{-2}}$ s$^{{-1}}$")
+    truth = (", true fluxes from the prior" if flux == "prior"
+             else f" at {flux:g} mg m$^{{-2}}$ s$^{{-1}}$")
     title = (f"sweep {sweep.name}: {s.evaluation.flights:,} flights from each of "
-             f"{len(sweep.starts)} start{'s' if len(sweep.starts) > 1 else ''} {truth}, "
+             f"{len(sweep.starts)} start{'s' if len(sweep.starts) > 1 else ''}{truth}, "
              f"{len(sweep.seeds)} seed{'s' if len(sweep.seeds) > 1 else ''}")
     trained = [c.config for c in sweep.cells if c.config is not None
                and hasattr(c.config, "episodes")]

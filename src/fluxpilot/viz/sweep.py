@@ -8,6 +8,7 @@ Plain data in (:class:`SensitivityPanel`, built by
 from __future__ import annotations
 
 import math
+import textwrap
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -137,5 +138,8 @@ def sensitivity_figure(panels: Sequence[SensitivityPanel], *, title: str = "",
     fig.legend([seen[s] for s in names], names, loc="outside lower center",
                ncols=min(len(names), 6), frameon=False)
     if title:
-        fig.suptitle(title, fontsize=11)
+        # about 11 characters per inch at this size: a one-panel figure wraps the title
+        # rather than cutting it at both edges
+        width = max(40, int(11 * 4.6 * cols))
+        fig.suptitle(textwrap.fill(title, width), fontsize=11)
     return fig
