@@ -71,6 +71,46 @@ def test_pairs_match_a_two_dimensional_brute_force(seed):
     assert post.kl[0] > 0
 
 
+def _brute_pair_axes(Iaa, Iab, Ibb, Sa, Sb, n=2001):
+    """ln Z and the mean of u1 on a dense grid zoomed on each axis apart: the rank-1 case's
+    ridge is a hundredth of a unit wide in u1, narrower than _brute_pair's shared box sees."""
+    q = 1 / S0**2
+
+    def grid(lo1, hi1, lo2, hi2):
+        u1, u2 = np.linspace(lo1, hi1, n), np.linspace(lo2, hi2, n)
+        U1, U2 = np.meshgrid(u1, u2, indexing="ij")
+        x1, x2 = np.exp(U1), np.exp(U2)
+        g = (-0.5 * q * ((U1 - MU0) ** 2 + (U2 - MU0) ** 2) + Sa * x1 + Sb * x2
+             - 0.5 * (Iaa * x1 * x1 + 2 * Iab * x1 * x2 + Ibb * x2 * x2))
+        return u1, u2, U1, g
+
+    lo, hi = MU0 - 14 * S0, MU0 + 14 * S0
+    u1, u2, U1, g = grid(lo, hi, lo, hi)
+    keep = g >= g.max() - 45
+    U2 = np.broadcast_to(u2, g.shape)
+    u1, u2, U1, g = grid(U1[keep].min() - 0.1, U1[keep].max() + 0.1, U2[keep].min() - 0.1,
+                         U2[keep].max() + 0.1)
+    w = np.exp(g - g.max())
+    z = np.trapezoid(np.trapezoid(w, u2, axis=1), u1)
+    m1 = np.trapezoid(np.trapezoid(w * U1, u2, axis=1), u1) / z
+    return g.max() + math.log(z) - math.log(2 * math.pi * S0**2), m1
+
+
+def test_one_observation_of_two_sources_is_exact_too():
+    # after one observation every pair's information is rank-1: "source 1 alone explains the
+    # reading" puts a third of a pair's posterior within 0.02 of u1; 96 even outer points
+    # missed it (p off by 0.03, ln Z by 0.25)
+    I, S = np.zeros((1, 3, 3)), np.zeros((1, 3))
+    PP.add_observation_pairs(I, S, [[0.48, 0.44, 0.73]], [1000.0], R)
+    post = PP.pair_posterior(I, S, **PRIOR)
+    ref = [_brute_pair_axes(I[0, a, a], I[0, a, b], I[0, b, b], S[0, a], S[0, b])
+           for a, b in post.pairs]
+    lev = np.array([r[0] for r in ref])
+    np.testing.assert_allclose(post.log_evidence[0], lev, atol=1e-4)
+    np.testing.assert_allclose(post.mean_log[0, :, 0], [r[1] for r in ref], atol=1e-3)
+    np.testing.assert_allclose(post.p[0], np.exp(lev - np.logaddexp.reduce(lev)), atol=1e-5)
+
+
 def test_without_cross_information_a_pair_factorises_into_two_sources():
     # disjoint footprints: I_ab = 0, so Z_ab = Z_a Z_b of the one-source posterior
     rng = np.random.default_rng(3)

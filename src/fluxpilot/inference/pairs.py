@@ -18,9 +18,12 @@ computed with the compiled one-source kernel at every outer node (its moments gi
 ``u_2`` and ``phi_2`` given ``u_1``). The outer rule is the trapezoid on ``outer`` points over
 the range where the outer integrand is within 40 nats of its maximum, found on two coarser
 grids of 64 points (from the prior's +-12 sd, widened to the data's ln(S_a / I_aa) + 5): robust
-to a bimodal outer integrand (one source takes the flux or the other). Cost: about
-``(128 + outer)`` one-source integrals per pair and flight, so ``C (C - 1) / 2`` pairs grow
-quadratically (``benchmarks/bench_location_gap.py --pairs`` measures it).
+to a bimodal outer integrand (one source takes the flux or the other). The points are even in
+u_1, or, where the configurations with source 1 alone explaining the data make a feature
+narrower than the even step (early in a flight, when the information is nearly rank-1), even
+in t with ``u_1 = c + W sinh(t)`` about it (``_pair``). Cost: about ``(128 + outer)``
+one-source integrals per pair and flight, so ``C (C - 1) / 2`` pairs grow quadratically
+(``benchmarks/bench_location_gap.py --pairs`` measures it).
 
 The posterior over pairs is ``p_ab = pi_ab Z_ab / sum pi Z`` with ``pi_ab`` uniform over the
 ``C (C - 1) / 2`` unordered pairs (or ``pi_a pi_b`` normalised from per-cell weights), and
@@ -80,22 +83,26 @@ class PairPosterior:
 
 
 @njit(cache=True, error_model="numpy")
-def _outer(Iaa, Iab, Ibb, Sa, Sb, mu0, s0, ghx, ghlw, glx, glw, lo, hi, n, Iin, Sin, rows,
-           out):
-    """The outer integrand on n points of [lo, hi]: fills Iin, Sin, rows; returns its values in
-    ``out`` (h(u_1) = ln prior_1 (unnormalised) + ln L_1 + ln int e^{g_2} du_2)."""
+def _outer(Iaa, Iab, Ibb, Sa, Sb, mu0, s0, ghx, ghlw, glx, glw, us, n, Iin, Sin, rows, out):
+    """The outer integrand at the n points ``us[:n]``: fills Iin, Sin, rows; returns its values
+    in ``out`` (h(u_1) = ln prior_1 (unnormalised) + ln L_1 + ln int e^{g_2} du_2)."""
     q = 1.0 / (s0 * s0)
     for j in range(n):
-        u = lo + (hi - lo) * j / (n - 1)
-        x = math.exp(min(u, 709.0))
+        x = math.exp(min(us[j], 709.0))
         Iin[j] = Ibb
         Sin[j] = Sb - Iab * x
     _cells_row(Iin[:n], Sin[:n], mu0, s0, ghx, ghlw, glx, glw, False, np.zeros(1, np.bool_),
                rows)
     for j in range(n):
-        u = lo + (hi - lo) * j / (n - 1)
+        u = us[j]
         x = math.exp(min(u, 709.0))
         out[j] = -0.5 * q * (u - mu0) ** 2 + x * (Sa - 0.5 * Iaa * x) + rows[j, 0]
+
+
+@njit(inline="always")
+def _uniform(us, lo, hi, n):
+    for j in range(n):
+        us[j] = lo + (hi - lo) * j / (n - 1)
 
 
 @njit(inline="always")
@@ -116,7 +123,8 @@ def _span(vals, n, lo, hi):
 
 
 @njit(cache=True, error_model="numpy")
-def _pair(Iaa, Iab, Ibb, Sa, Sb, mu0, s0, ghx, ghlw, glx, glw, nout, Iin, Sin, rows, vals, res):
+def _pair(Iaa, Iab, Ibb, Sa, Sb, mu0, s0, ghx, ghlw, glx, glw, nout, us, wts, Iin, Sin, rows,
+          vals, res):
     """One pair's ln Z (with both priors' normalisation) and moments into ``res``:
     [lnZ, Eu1, Eu2, Vu1, Vu2, Ephi1, Ephi2, Vphi1, Vphi2, Ephi1phi2]."""
     lo = mu0 - 12.0 * s0
@@ -129,20 +137,52 @@ def _pair(Iaa, Iab, Ibb, Sa, Sb, mu0, s0, ghx, ghlw, glx, glw, nout, Iin, Sin, r
         A = s0 * s0 * (-Sa * math.exp(mu0) + Iaa * math.exp(min(2.0 * mu0, 709.0)))
         lo = min(lo, mu0 - math.log1p(A) - 5.0)
     for _ in range(2):
-        _outer(Iaa, Iab, Ibb, Sa, Sb, mu0, s0, ghx, ghlw, glx, glw, lo, hi, _LEVEL, Iin, Sin,
-               rows, vals)
+        _uniform(us, lo, hi, _LEVEL)
+        _outer(Iaa, Iab, Ibb, Sa, Sb, mu0, s0, ghx, ghlw, glx, glw, us, _LEVEL, Iin, Sin, rows,
+               vals)
         lo, hi = _span(vals, _LEVEL, lo, hi)
-    _outer(Iaa, Iab, Ibb, Sa, Sb, mu0, s0, ghx, ghlw, glx, glw, lo, hi, nout, Iin, Sin, rows,
-           vals)
+    # Where source 1 alone explains the data (phi_2 ~ 0, so the whole prior of u_2 is allowed)
+    # the outer integrand can peak within a hundredth of a unit of u_1, next to the broad part
+    # where source 2 explains it: with one observation (rank-1 information) a third of the
+    # posterior sat there, and 96 even points missed it. The feature is at phi_1 = S_a / I_aa,
+    # as wide as phi_1's likelihood (sqrt(I_aa) / S_a in u_1), or where phi_2's conditional
+    # mean reaches 0, phi_1 = S_b / I_ab (sqrt(I_bb) / S_b wide). When it is narrower than the
+    # even step, the points are even in t with u = c + W sinh(t), W three widths: dense at the
+    # feature, coarse far from it, and still the trapezoid on a smooth integrand (spectrally
+    # accurate: 1e-11 in ln Z with 96 points where the even rule was 0.34 off).
+    c = np.nan
+    width = np.inf
+    if Iaa > 0.0 and Sa > 0.0:
+        c = math.log(Sa / Iaa)
+        width = math.sqrt(Iaa) / Sa
+    if Ibb > 0.0 and Iab > 0.0 and Sb > 0.0 and math.sqrt(Ibb) / Sb < width:
+        c = math.log(Sb / Iab)
+        width = math.sqrt(Ibb) / Sb
+    step = (hi - lo) / (nout - 1)
+    if lo < c < hi and 3.0 * width < step:
+        W = 3.0 * width
+        t0 = math.asinh((lo - c) / W)
+        dt = (math.asinh((hi - c) / W) - t0) / (nout - 1)
+        for j in range(nout):
+            t = t0 + dt * j
+            us[j] = c + W * math.sinh(t)
+            wts[j] = W * math.cosh(t) * dt
+    else:
+        _uniform(us, lo, hi, nout)
+        for j in range(nout):
+            wts[j] = step
+    wts[0] *= 0.5
+    wts[nout - 1] *= 0.5
+    _outer(Iaa, Iab, Ibb, Sa, Sb, mu0, s0, ghx, ghlw, glx, glw, us, nout, Iin, Sin, rows, vals)
     top = -np.inf
     for j in range(nout):
         top = max(top, vals[j])
     z = 0.0
     acc = np.zeros(9)
     for j in range(nout):
-        u = lo + (hi - lo) * j / (nout - 1)
+        u = us[j]
         x = math.exp(min(u, 709.0))
-        w = math.exp(vals[j] - top) * (0.5 if j == 0 or j == nout - 1 else 1.0)
+        w = math.exp(vals[j] - top) * wts[j]
         e2 = rows[j, 3]
         v2 = rows[j, 4]
         z += w
@@ -155,8 +195,7 @@ def _pair(Iaa, Iab, Ibb, Sa, Sb, mu0, s0, ghx, ghlw, glx, glw, nout, Iin, Sin, r
         acc[6] += w * x * x
         acc[7] += w * (v2 + e2 * e2)
         acc[8] += w * x * e2
-    h = (hi - lo) / (nout - 1)
-    res[0] = top + math.log(z * h) - 2.0 * (_HALF_LOG_2PI + math.log(s0))
+    res[0] = top + math.log(z) - 2.0 * (_HALF_LOG_2PI + math.log(s0))
     for k in range(9):
         acc[k] /= z
     res[1] = acc[0]
@@ -176,6 +215,8 @@ def _pairs_kernel(info, score, pairs, mu0, s0, ghx, ghlw, glx, glw, nout, out):
     P = pairs.shape[0]
     n = max(nout, _LEVEL)
     for f in prange(F):
+        us = np.empty(n)
+        wts = np.empty(n)
         Iin = np.empty(n)
         Sin = np.empty(n)
         rows = np.empty((n, 12))
@@ -185,7 +226,7 @@ def _pairs_kernel(info, score, pairs, mu0, s0, ghx, ghlw, glx, glw, nout, out):
             a = pairs[k, 0]
             b = pairs[k, 1]
             _pair(info[f, a, a], info[f, a, b], info[f, b, b], score[f, a], score[f, b], mu0,
-                  s0, ghx, ghlw, glx, glw, nout, Iin, Sin, rows, vals, res)
+                  s0, ghx, ghlw, glx, glw, nout, us, wts, Iin, Sin, rows, vals, res)
             for j in range(10):
                 out[f, k, j] = res[j]
 
