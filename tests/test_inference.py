@@ -184,3 +184,27 @@ def test_bad_shapes():
     with pytest.raises(ValueError, match="obs_var"):
         A.esmda_update(u, np.zeros(4), 0.5, background_ppm=400.0, obs_var=0.0,
                        rng=np.random.default_rng(0))
+
+
+def test_exact_forms_refuse_inconsistent_sums_and_find_a_mode_far_below_the_prior():
+    import math
+
+    from fluxpilot.inference.exact import crps_exact, exact_posterior
+
+    kw = dict(prior_log_mean=math.log(100.0), prior_log_sd=math.log(3.0))
+    for info, score in ((-1.0, 0.0), (0.0, 5.0), (np.nan, 0.0)):
+        with pytest.raises(ValueError):
+            crps_exact([info], [score], [100.0], **kw)
+    with pytest.raises(ValueError, match="obs_var"):
+        exact_posterior([500.0], [1.0], background_ppm=400.0, obs_var=-75.0,
+                        prior_median=100.0, prior_geometric_sd=3.0)
+    # a reading far below background with a strong footprint: the mode is many prior sds
+    # under the prior's (the grid used to stop at -12 sd and miss it)
+    Rv, k = 75.0, math.sqrt(1e9 * 75.0)
+    p = exact_posterior([400.0 - 30 * math.sqrt(1e9) * Rv / k], [k], background_ppm=400.0,
+                        obs_var=Rv, prior_median=100.0, prior_geometric_sd=3.0)
+    u = np.linspace(-60, 10, 200001)
+    lg = -0.5 * ((u - math.log(100.0)) / math.log(3.0)) ** 2 - 30 * math.sqrt(1e9) * np.exp(u) \
+        - 0.5 * 1e9 * np.exp(2 * u)
+    w = np.exp(lg - lg.max())
+    assert p.mean_log == pytest.approx(np.sum(w * u) / np.sum(w), abs=1e-3)

@@ -136,3 +136,30 @@ def test_crps_flux_gain_is_zero_on_average_without_data_and_positive_with():
     y = k[:, 0] * truth + rng.normal(0.0, math.sqrt(R), F)
     g1 = gain(k * k / R, k * y[:, None] / R)
     assert g1.mean() > 10 * g1.std() / math.sqrt(F)
+
+
+def test_the_prior_alone_to_its_closed_form_in_the_tails():
+    # the tables' CDF is the cubic through the end-corrected nodes; the integral of the
+    # piecewise-linear density between them was 3e-3 off at the 0.999 quantile, 4.5e-5 in
+    # the CDF at 50 mg m^-2 s^-1
+    from scipy import stats
+
+    I = S = np.zeros((1, 1))
+    post = location_posterior(I, S, **KW)
+    q = np.array([0.001, 0.01, 0.5, 0.99, 0.999])
+    np.testing.assert_allclose(flux_quantiles(post, I, S, q, **KW)[0],
+                               np.exp(MU0 + S0 * stats.norm.ppf(q)), rtol=3e-4)
+    for y in (20.0, 50.0, 300.0, 1000.0):
+        assert flux_cdf(post, I, S, y, **KW)[0] == pytest.approx(
+            stats.norm.cdf((math.log(y) - MU0) / S0), abs=1e-5)
+
+
+def test_bad_probabilities_and_fluxes_are_refused():
+    I = S = np.zeros((1, 2))
+    post = location_posterior(I, S, **KW)
+    for q in ([0.0], [1.5], [np.nan]):
+        with pytest.raises(ValueError, match=r"in \(0, 1\)"):
+            flux_quantiles(post, I, S, q, **KW)
+    for y in (0.0, -3.0, np.inf):
+        with pytest.raises(ValueError, match="finite and > 0"):
+            flux_cdf(post, I, S, y, **KW)

@@ -12,11 +12,17 @@ given the cell ``c`` its predictive is approximated by a Gaussian of mean
 ``b + k_r(c) E[phi|c]`` and variance ``v_c = k_r(c)^2 Var[phi|c] + R``. The expected gain
 splits exactly as ``I(c, phi; y) = I(phi; y | c) + I(c; y)``:
 
-* ``I(phi; y | c) = sum_c p_c ln(v_c / R) / 2``, exact for the Gaussian predictive;
+* ``I(phi; y | c) = sum_c p_c ln(v_c / R) / 2``, exact for the Gaussian predictive, not for
+  the lognormal-based one it stands for: against the exact posterior it is an upper bound
+  (3.48 nats against a true 2.56 for one candidate under the prior with k = 1);
 * ``I(c; y)``, the information about the location, is the mutual information of a Gaussian
   mixture, estimated by the pairwise Bhattacharyya estimator of Kolchinsky & Tracey (2017,
-  Entropy 19, 361): ``-sum_i p_i ln sum_j p_j exp(-D_B(i, j))``, a lower bound within a few
-  per cent of the truth in their tests.
+  Entropy 19, 361): ``-sum_i p_i ln sum_j p_j exp(-D_B(i, j))``, a lower bound. On survey
+  states it ran 30-60 % below a Monte-Carlo estimate (0.208 against 0.329 nats, say): the
+  ranking of moves, not the value, is what the planners use.
+
+So the sum bounds the true ``I(c, phi; y)`` neither way (1.36 against 0.92 nats in one
+state, 0.036 against 0.065 in another; a review's Monte-Carlo checks, 2026-12-14).
 
 Candidates whose predictive is the background alone (``k_r(c) E[phi|c]`` below 1e-3 noise
 sd) are merged into one component; of the rest the 64 most probable are kept (the pairwise

@@ -216,10 +216,13 @@ def exact_posterior(obs_ppm, footprint, *, background_ppm: float, obs_var, prior
     s0 = math.log(prior_geometric_sd)
     info, score = sufficient_statistics(c, k, background_ppm=background_ppm, obs_var=R,
                                         background_sd_ppm=background_sd_ppm)
+    if not (np.all(np.isfinite(R)) and np.all(R > 0)):
+        raise ValueError("`obs_var` must be finite and > 0")
     lo, hi = mu0 - 12 * s0, mu0 + 12 * s0
     if info > 0 and score > 0:  # data far from the prior: cover the likelihood's peak too
         u_mle = math.log(score / info)
         lo, hi = min(lo, u_mle - 3.0), max(hi, u_mle + 3.0)
+    lo = min(lo, _low_end(info, score, mu0, s0))
     coarse = np.linspace(lo, hi, 40001)
     lp = _log_posterior(coarse, info, score, mu0, s0)
     # >= keeps the maximum itself even when lp.max() - 50 rounds to lp.max() (|lp| ~ 1e192)
@@ -232,6 +235,15 @@ def exact_posterior(obs_ppm, footprint, *, background_ppm: float, obs_var, prior
     dens = np.exp(lp - lp.max())
     dens /= np.trapezoid(dens, grid)
     return ExactPosterior(grid, dens)
+
+
+def _low_end(info: float, score: float, mu0: float, s0: float) -> float:
+    """A low end for the grid of ln flux when the data pull the posterior below the prior
+    (a negative score, or much information): the mode solves ``mu0 - u = s0^2 (-S e^u + I
+    e^{2u})``, which lies above ``mu0 - ln(1 + A) - 5`` with A that right side at ``u = mu0``
+    (the rule of the pair posterior's outer integral)."""
+    A = s0 * s0 * (-score * math.exp(mu0) + info * math.exp(min(2.0 * mu0, 709.0)))
+    return mu0 - math.log1p(max(A, 0.0)) - 5.0
 
 
 def _log_post_batch(u, info, score, mu0, s0):
@@ -266,12 +278,18 @@ def posterior_grids(info, score, *, prior_log_mean: float, prior_log_sd: float,
     """
     info = np.asarray(info, dtype=float).reshape(-1, 1)
     score = np.asarray(score, dtype=float).reshape(-1, 1)
+    if not (np.all(np.isfinite(info)) and np.all(np.isfinite(score)) and np.all(info >= 0)):
+        raise ValueError("`info` must be finite and >= 0, `score` finite")
+    if np.any((info == 0) & (score != 0)):
+        raise ValueError("a `score` without `info`: both are sums over the same footprints "
+                         "(k (c - b) / R and k^2 / R), so info = 0 means score = 0")
     mu0, s0 = float(prior_log_mean), float(prior_log_sd)
     lo = np.full(info.shape, mu0 - 12 * s0)
     hi = np.full(info.shape, mu0 + 12 * s0)
     with np.errstate(divide="ignore", invalid="ignore"):
         u_mle = np.where((info > 0) & (score > 0), np.log(score / info), np.nan)
     far = np.isfinite(u_mle)
+    lo = np.minimum(lo, np.vectorize(_low_end)(info, score, mu0, s0))
     lo = np.where(far, np.minimum(lo, u_mle - 3.0), lo)
     hi = np.where(far, np.maximum(hi, u_mle + 3.0), hi)
     t = np.linspace(0.0, 1.0, coarse)[None, :]

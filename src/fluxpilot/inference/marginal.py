@@ -21,8 +21,15 @@ flights; :mod:`fluxpilot.inference.location` integrates the same marginal exactl
 test holds these to.
 
 Candidates with ``p_c`` below 1e-8 are left out (the CDF moves by less than 1e-6 for a
-hundred of them). The tables' CDF carries an Euler-Maclaurin end correction; tail quantiles
-agree with brute-force quadrature to about 3e-4 relative, the CDF at a value to 1e-5.
+hundred of them). The tables' CDF carries an Euler-Maclaurin end correction at the nodes and
+is the cubic through them (their densities as slopes) in between. For the prior alone the
+0.001 and 0.999 quantiles are within 2.2e-4 relative of the closed form and the CDF within
+5e-6; on random flights of 1-200 candidates and adversarial sums, quantiles from 0.001 to
+0.999 were within 1e-3 relative of brute-force quadrature and the CDF within 2e-5 (2026-12-14;
+the integral of the piecewise-linear density used before was 10 times further off). A
+component's table spans its mean +- 10 sd: a far lower tail that follows the prior (a weak
+footprint reading many noise sds) is cut, up to 7e-4 of CDF in the worst case measured
+(:mod:`fluxpilot.inference.location`'s exact forms span the same range).
 """
 
 from __future__ import annotations
@@ -78,8 +85,20 @@ def _table(I, S, mu0, s0, m, sd, grid, dens, cdf):
 
 
 @njit(inline="always")
+def _hermite(j, h, step, dens, cdf):
+    """The CDF a distance ``h`` into interval ``j``: the cubic through the end-corrected node
+    values with the densities as slopes (continuous at the nodes and O(step^4), where the
+    integral of the piecewise-linear density left the corrected nodes by O(step^2))."""
+    t = h / step
+    t2 = t * t
+    t3 = t2 * t
+    return ((2.0 * t3 - 3.0 * t2 + 1.0) * cdf[j] + (t3 - 2.0 * t2 + t) * step * dens[j]
+            + (-2.0 * t3 + 3.0 * t2) * cdf[j + 1] + (t3 - t2) * step * dens[j + 1])
+
+
+@njit(inline="always")
 def _interp(v, grid, dens, cdf):
-    """The CDF at ``v``: the integral of the piecewise-linear density (exact between nodes)."""
+    """The CDF at ``v`` (:func:`_hermite` between the nodes)."""
     n = grid.shape[0]
     if v <= grid[0]:
         return 0.0
@@ -87,14 +106,13 @@ def _interp(v, grid, dens, cdf):
         return 1.0
     step = grid[1] - grid[0]
     j = min(max(int((v - grid[0]) / step), 0), n - 2)
-    h = v - grid[j]
-    return cdf[j] + h * dens[j] + 0.5 * h * h * (dens[j + 1] - dens[j]) / step
+    return min(max(_hermite(j, v - grid[j], step, dens, cdf), 0.0), 1.0)
 
 
 @njit(inline="always")
 def _inverse(q, grid, dens, cdf):
-    """``u`` with ``F_c(u) = q`` on a table: the node bracket by bisection, then the root of
-    the quadratic the piecewise-linear density integrates to."""
+    """``u`` with ``F_c(u) = q`` on a table: the node bracket by bisection, then Newton's
+    method on the interval's cubic (:func:`_hermite`), kept inside the interval."""
     n = grid.shape[0]
     lo, hi = 0, n - 1
     while hi - lo > 1:
@@ -104,15 +122,17 @@ def _inverse(q, grid, dens, cdf):
         else:
             hi = mid
     step = grid[1] - grid[0]
-    a = 0.5 * (dens[hi] - dens[lo]) / step
-    b = dens[lo]
-    r = q - cdf[lo]
-    if abs(a) * step < 1e-12 * max(b, 1e-300):
-        h = r / b if b > 0 else 0.5 * step
-    else:
-        disc = max(b * b + 4.0 * a * r, 0.0)
-        h = 2.0 * r / (b + math.sqrt(disc)) if b + math.sqrt(disc) > 0 else 0.5 * step
-    return grid[lo] + min(max(h, 0.0), step)
+    span = cdf[hi] - cdf[lo]
+    h = step * (q - cdf[lo]) / span if span > 0 else 0.5 * step
+    h = min(max(h, 0.0), step)
+    for _ in range(4):
+        t = h / step
+        slope = ((6.0 * t * t - 6.0 * t) * cdf[lo] / step + (3.0 * t * t - 4.0 * t + 1.0) * dens[lo]
+                 + (-6.0 * t * t + 6.0 * t) * cdf[hi] / step + (3.0 * t * t - 2.0 * t) * dens[hi])
+        if not slope > 0.0:
+            break
+        h = min(max(h - (_hermite(lo, h, step, dens, cdf) - q) / slope, 0.0), step)
+    return grid[lo] + h
 
 
 @njit(parallel=True, cache=True)
@@ -186,7 +206,11 @@ def _run(post, info, score, prior_log_mean, prior_log_sd, log_y=None, probs=(), 
     F = I.shape[0]
     ly = np.empty(0) if log_y is None else np.ascontiguousarray(
         np.broadcast_to(np.asarray(log_y, dtype=float), (F,)))
+    if not np.all(np.isfinite(ly)):
+        raise ValueError("fluxes must be finite and > 0")
     pr = np.asarray(probs, dtype=float)
+    if not np.all((pr > 0) & (pr < 1)):
+        raise ValueError(f"probabilities must lie in (0, 1), got {pr.tolist()}"[:200])
     cdf = np.empty(F)
     q = np.empty((F, pr.size))
     draws = np.empty((F, samples))
@@ -209,8 +233,9 @@ def flux_cdf(post, info, score, flux, *, prior_log_mean: float, prior_log_sd: fl
     flux : float or array_like, shape (flights,)
         mg m^-2 s^-1, > 0.
     """
-    return _run(post, info, score, prior_log_mean, prior_log_sd,
-                log_y=np.log(np.asarray(flux, dtype=float)))[0]
+    with np.errstate(divide="ignore", invalid="ignore"):   # <= 0 is refused by _run
+        log_y = np.log(np.asarray(flux, dtype=float))
+    return _run(post, info, score, prior_log_mean, prior_log_sd, log_y=log_y)[0]
 
 
 def flux_quantiles(post, info, score, probs, *, prior_log_mean: float, prior_log_sd: float
