@@ -9,8 +9,9 @@ fixed value, as in the paper, or a distribution written as a one-key TOML table:
     stability = { choice = ["B", "C"] }               # the same, written as a table
 
 A ``normal`` of a non-circular key is truncated to the key's range (values outside are drawn
-again), so at least :data:`MIN_NORMAL_MASS` of it must lie in that range. The draws themselves are :func:`fluxpilot.model.weather.draw_weather`'s; this module
-only validates and stores what the user wrote.
+again), so at least :data:`MIN_NORMAL_MASS` of it must lie in that range. The draws
+themselves are :func:`fluxpilot.model.weather.draw_weather`'s; this module only validates
+and stores what the user wrote.
 """
 
 from __future__ import annotations

@@ -127,8 +127,8 @@ def _inverse(q, grid, dens, cdf):
     h = min(max(h, 0.0), step)
     for _ in range(4):
         t = h / step
-        slope = ((6.0 * t * t - 6.0 * t) * cdf[lo] / step + (3.0 * t * t - 4.0 * t + 1.0) * dens[lo]
-                 + (-6.0 * t * t + 6.0 * t) * cdf[hi] / step + (3.0 * t * t - 2.0 * t) * dens[hi])
+        slope = ((6.0 * t * t - 6.0 * t) * (cdf[lo] - cdf[hi]) / step
+                 + (3.0 * t * t - 4.0 * t + 1.0) * dens[lo] + (3.0 * t * t - 2.0 * t) * dens[hi])
         if not slope > 0.0:
             break
         h = min(max(h - (_hermite(lo, h, step, dens, cdf) - q) / slope, 0.0), step)
