@@ -83,8 +83,11 @@ def test_policy_and_field_in_worlds_without_one_field_or_one_flux(tmp_path, caps
     # evaluation fluxes drawn from the prior: the field is shown at the prior median
     s = tmp_path / "prior.toml"
     s.write_text('[evaluation]\nflux = "prior"\n')
-    assert main(["policy", "grid", "--scenario", str(s), "--start", "upwind"]) == 0
+    png = tmp_path / "prior.png"
+    assert main(["policy", "grid", "--scenario", str(s), "--start", "upwind", "--plot",
+                 str(png)]) == 0
     assert "ppm at 100 mg m^-2 s^-1 (the prior median)" in capsys.readouterr().out
+    assert png.read_bytes()[:4] == b"\x89PNG"
     assert main(["field", "--scenario", str(s)]) == 0
     assert "source flux of 100 mg m^-2 s^-1 (the prior median)" in capsys.readouterr().out
 

@@ -157,8 +157,11 @@ def field_figure(scenario: Scenario, flux: float, *, footprint: Footprint | None
 
 def path_figure(scenario: Scenario, paths: dict, *, title: str = "", flux: float | None = None,
                 footprint: Footprint | None = None) -> Figure:
-    """Paths (label -> list of cells) over the field at ``flux`` (default evaluation flux)."""
+    """Paths (label -> list of cells) over the field at ``flux`` (default: the evaluation
+    flux, or the prior median where evaluation fluxes are drawn from the prior)."""
     flux = scenario.evaluation.flux if flux is None else flux
+    if isinstance(flux, str) and flux == "prior":
+        flux = scenario.prior.median
     fig = Figure(figsize=(6.4, 5.2), layout="constrained")
     ax = fig.add_subplot()
     draw_field(ax, scenario, flux, log=True, footprint=footprint)
