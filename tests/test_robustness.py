@@ -406,6 +406,20 @@ def test_a_rerun_with_other_settings_keeps_an_unfinished_checkpoint(run_dir, tmp
     assert json.loads((folder / "run.json").read_text())["reward"] == "entropy"
 
 
+def test_a_reproductions_own_folder_redoes_a_training_of_other_settings(run_dir, tmp_path):
+    # `reproduce` keeps what fits its settings and redoes the rest (--quick after a full run)
+    from fluxpilot.agents.qlearning import QLearningConfig
+    from fluxpilot.config.scenario import PAPER
+    from fluxpilot.experiments.runs import RunFolder, open_training
+
+    folder = RunFolder(_unfinished(run_dir, tmp_path / "run"))
+    with folder.lock():
+        start = open_training(folder, scenario=PAPER, config=QLearningConfig(
+            reward="entropy", episodes=1000, batch=500), reuse_complete=True)
+    assert start.state is None and not start.complete
+    assert not (tmp_path / "run" / "checkpoint.npz").exists()
+
+
 def test_another_agents_training_is_not_resumed_as_ours(run_dir, tmp_path):
     folder = _unfinished(run_dir, tmp_path / "run")
     code, _, err = _run(["train", "--agent", "ppo", "--resume", "--out", folder])

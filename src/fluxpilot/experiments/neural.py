@@ -238,9 +238,10 @@ def open_neural_training(folder: RunFolder, agent: str, *, scenario: Scenario | 
     The caller holds the folder's lock. With ``resume``: the folder's own scenario and
     configuration (``episodes`` may raise the budget), from its checkpoint or from episode 0.
     Otherwise ``scenario`` and ``config`` are trained: an unfinished training of the same
-    scenario and configuration is continued from its checkpoint, any other unfinished one
-    started over, a complete one refused unless ``force`` (``reuse_complete``: kept when it
-    is the same training, trained again when not).
+    scenario and configuration is continued from its checkpoint, one without a (readable)
+    checkpoint started over, one whose checkpoint is of other settings or a complete one
+    refused unless ``force`` (``reuse_complete``, a reproduction's own folder: a complete one
+    kept when it is the same training, and any other trained again).
     """
     from dataclasses import replace
 
@@ -299,7 +300,7 @@ def open_neural_training(folder: RunFolder, agent: str, *, scenario: Scenario | 
                 raise other_checkpoint(folder, contents, int(info.get("episodes_done", 0)))
             return _read_checkpoint(folder, agent, scen, info.get("run_id"))
 
-        kept = take_over(folder, contents, scenario, config, read)
+        kept = take_over(folder, contents, scenario, config, read, own=reuse_complete)
         if kept is not None:
             return NeuralStart(scenario, config, *kept)
     if contents.unfinished and not force:

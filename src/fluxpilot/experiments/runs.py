@@ -656,21 +656,26 @@ def other_checkpoint(folder: RunFolder, contents, episodes: int) -> OutputExists
                              "continues it with its own, --force starts over with those given")
 
 
-def take_over(folder: RunFolder, contents, scenario: Scenario, config, read
-              ) -> tuple | None:
+def take_over(folder: RunFolder, contents, scenario: Scenario, config, read, *,
+              own: bool = False) -> tuple | None:
     """An unfinished folder's checkpoint when a training of ``scenario`` and ``config`` is
     asked for: ``(state, run_id, note)`` to continue it when it is of the same scenario and
     settings, None when it cannot be read (nothing there to keep); any other checkpoint is
-    refused (:func:`other_checkpoint`). ``read(folder_scenario)`` gives ``(state, config,
-    run_id)``."""
+    refused (:func:`other_checkpoint`), unless the folder is a reproduction's own (``own``:
+    its trainings are redone as its settings say, as a complete one of other settings is).
+    ``read(folder_scenario)`` gives ``(state, config, run_id)``."""
     try:
         scen = _folder_scenario(folder, contents.info)
         state, base, run_id = read(scen)
     except OutputExistsError:
+        if own:
+            return None
         raise
     except (FluxpilotError, TypeError, ValueError):
         return None                                       # a broken checkpoint
     if scen != scenario or base != config:
+        if own:
+            return None
         raise other_checkpoint(folder, contents, state.episodes_done)
     folder.clear_strays()
     return state, run_id, (f"{folder.path}: holds {contents.describe()} of the same scenario "
@@ -690,8 +695,8 @@ def open_training(folder: RunFolder, *, scenario: Scenario | None = None,
     trained: a folder whose training did not finish is taken over, continued from its
     checkpoint when that is of the same scenario and settings, started over when it has no
     (readable) checkpoint; one whose checkpoint is of other settings, or a complete one, is
-    refused unless ``force`` (``reuse_complete``: a complete one is kept when it is the same
-    training).
+    refused unless ``force`` (``reuse_complete``, a reproduction's own folder: a complete one
+    is kept when it is the same training, and any other trained again).
 
     Raises
     ------
@@ -747,7 +752,8 @@ def open_training(folder: RunFolder, *, scenario: Scenario | None = None,
     if contents.unfinished and not force:
         if contents.has_checkpoint:
             kept = take_over(folder, contents, scenario, config, lambda scen: (
-                folder.read_checkpoint(scen, run_id=info.get("run_id") if info else None)))
+                folder.read_checkpoint(scen, run_id=info.get("run_id") if info else None)),
+                own=reuse_complete)
             if kept is not None:
                 return TrainingStart(scenario, config, *kept)
         folder.prepare(force=True)
