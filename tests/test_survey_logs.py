@@ -349,7 +349,8 @@ def test_a_reading_in_the_near_field_of_the_source_is_named():
     from fluxpilot.model.footprint import plume_parameters
     from fluxpilot.model.plume import concentration_ppm, flux_to_emission
 
-    k = fieldlog._reading_footprints(stray, PAPER)[:, 0]
+    k = fieldlog._footprints(stray.x_m, stray.y_m, stray.z_m,
+                             *fieldlog._reading_wind(stray, PAPER), PAPER)[:, 0]
     d = np.arange(-9, 10) * 100.0
     peak = concentration_ppm(flux_to_emission(1.0, 100.0), 150.0 + d[:, None], 850.0 + d,
                              10.0, background_ppm=0.0, **plume_parameters(PAPER)).max()

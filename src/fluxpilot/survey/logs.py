@@ -617,13 +617,11 @@ def group_readings(log: FlightLog, scenario: Scenario) -> Observations:
     cell = np.stack([ci[first], cj[first]], axis=1)
     speed = direction = None
     if log.wind_speed_m_s is not None:
-        speed = np.bincount(obs, weights=log.wind_speed_m_s, minlength=m) / count
-        rad = np.radians(log.wind_direction_deg)
-        direction = np.degrees(np.arctan2(np.bincount(obs, weights=np.sin(rad), minlength=m),
-                                          np.bincount(obs, weights=np.cos(rad), minlength=m)))
-        direction %= 360.0
-    kr = _reading_footprints(log, scenario)                 # (readings, sources)
-    near = _near_field(log, scenario, kr, obs, sd)
+        speed, direction = _observation_wind(log.wind_speed_m_s, log.wind_direction_deg, obs,
+                                             count)
+    wind = _reading_wind(log, scenario)                     # the plume's, floored
+    kr = _footprints(log.x_m, log.y_m, log.z_m, *wind, scenario)   # (readings, sources)
+    near = _near_field(log, scenario, kr, obs, sd, *_observation_wind(*wind, obs, count))
     kk = np.stack([np.bincount(obs, weights=w * kr[:, j], minlength=m)
                    for j in range(kr.shape[1])], axis=1) / sw[:, None]
     k = kk[:, 0]
@@ -729,47 +727,43 @@ def _footprints(x_m, y_m, z_m, speed, direction, scenario: Scenario) -> np.ndarr
         axis=1)
 
 
-def _reading_footprints(log: FlightLog, scenario: Scenario) -> np.ndarray:
-    """(readings, classes x sources) unit footprints at each reading's position under its
-    wind."""
-    return _footprints(log.x_m, log.y_m, log.z_m, *_reading_wind(log, scenario), scenario)
+def _observation_wind(speed, direction, obs: np.ndarray, count: np.ndarray
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """Mean speed (m/s) and circular-mean direction (degrees, [0, 360)) of each observation's
+    readings' winds, shape (observations,); ``obs`` the observation of each reading,
+    ``count`` the readings of each observation."""
+    m = count.size
+    rad = np.radians(direction)
+    mean_dir = np.degrees(np.arctan2(np.bincount(obs, weights=np.sin(rad), minlength=m),
+                                     np.bincount(obs, weights=np.cos(rad), minlength=m)))
+    return np.bincount(obs, weights=speed, minlength=m) / count, mean_dir % 360.0
 
 
 def _near_field(log: FlightLog, scenario: Scenario, kr: np.ndarray, obs: np.ndarray,
-                sd: np.ndarray) -> NearField | None:
+                sd: np.ndarray, speed: np.ndarray, direction: np.ndarray) -> NearField | None:
     """The readings that see a candidate source's plume over :data:`NEAR_FIELD_RATIO` times
     more strongly than a waypoint ever does, and strongly enough to matter (the signal at the
     prior median flux reaches the reading's noise sd); None if there are none.
 
-    A waypoint's strongest view of a source's plume is the largest footprint at the flight
-    altitude over every whole-cell offset from the source (the plume depends on source and
-    receptor only through their offset), under the wind of the reading's observation (the
-    mean of its readings': one plume per observation, not per reading) and each stability
-    class the scenario allows.
+    A waypoint's strongest view of a source's plume is the largest of its offset kernel
+    (:func:`~fluxpilot.model.weather.scenario_kernels`: the footprint at the flight altitude
+    at every whole-cell offset from the source), under the wind of the reading's
+    observation (one plume per observation, not per reading) and each stability class the
+    scenario allows.
 
     ``kr``: (readings, classes x sources) their footprints, class-major; ``obs``:
-    (readings,) the observation of each; ``sd``: (readings,) their noise sds (ppm).
+    (readings,) the observation of each; ``sd``: (readings,) their noise sds (ppm);
+    ``speed``, ``direction``: (observations,) the plume's wind of each observation.
     """
-    from fluxpilot.model.weather import WeatherDraw, footprints_at_points
+    from fluxpilot.model.weather import WeatherDraw, scenario_kernels
 
-    g, c = scenario.grid, scenario.grid.cell_size_m
-    speed, direction = _reading_wind(log, scenario)
-    m = int(obs[-1]) + 1
-    rad = np.radians(direction)
-    speed = np.bincount(obs, weights=speed, minlength=m) / np.bincount(obs, minlength=m)
-    direction = np.degrees(np.arctan2(np.bincount(obs, weights=np.sin(rad), minlength=m),
-                                      np.bincount(obs, weights=np.cos(rad), minlength=m)))
-    di, dj = np.meshgrid(np.arange(1 - g.nx, g.nx), np.arange(1 - g.ny, g.ny), indexing="ij")
-    P = di.size
-    classes = stability_classes(scenario)
-    peak = np.stack([footprints_at_points(
-        np.tile(di.ravel() * c, m), np.tile(dj.ravel() * c, m), np.full(m * P, g.altitude_m),
-        np.zeros((1, 2)), WeatherDraw(np.repeat(speed, P), np.repeat(direction % 360.0, P),
-                                      np.full(m * P, cls, dtype=np.int64)),
-        cell_size_m=c, source_z_m=scenario.source.z_m, weather=scenario.weather,
-        molar_mass=scenario.gas.molar_mass_g_mol).reshape(m, P).max(axis=1)
-        for cls in classes], axis=1)                         # (observations, classes)
-    per_class = kr.shape[1] // len(classes)
+    classes = np.array(stability_classes(scenario), dtype=np.int64)
+    m = speed.size
+    # one kernel per (class, observation), class-major like the columns of kr
+    draw = WeatherDraw(np.tile(speed, classes.size), np.tile(direction, classes.size),
+                       np.repeat(classes, m))
+    peak = scenario_kernels(scenario, draw).max(axis=(1, 2)).reshape(classes.size, m).T
+    per_class = kr.shape[1] // classes.size
     ratio = kr / np.maximum(np.repeat(peak, per_class, axis=1)[obs], 1e-300)
     seen = kr * scenario.prior.median >= sd[:, None]
     ratio = np.where(seen, ratio, 0.0).max(axis=1)            # (readings,)
