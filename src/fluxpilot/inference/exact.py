@@ -222,7 +222,7 @@ def exact_posterior(obs_ppm, footprint, *, background_ppm: float, obs_var, prior
     if info > 0 and score > 0:  # data far from the prior: cover the likelihood's peak too
         u_mle = math.log(score / info)
         lo, hi = min(lo, u_mle - 3.0), max(hi, u_mle + 3.0)
-    lo = min(lo, _low_end(info, score, mu0, s0))
+    lo = min(lo, float(_low_end(info, score, mu0, s0)))
     coarse = np.linspace(lo, hi, 40001)
     lp = _log_posterior(coarse, info, score, mu0, s0)
     # >= keeps the maximum itself even when lp.max() - 50 rounds to lp.max() (|lp| ~ 1e192)
@@ -237,13 +237,14 @@ def exact_posterior(obs_ppm, footprint, *, background_ppm: float, obs_var, prior
     return ExactPosterior(grid, dens)
 
 
-def _low_end(info: float, score: float, mu0: float, s0: float) -> float:
+def _low_end(info, score, mu0: float, s0: float):
     """A low end for the grid of ln flux when the data pull the posterior below the prior
     (a negative score, or much information): the mode solves ``mu0 - u = s0^2 (-S e^u + I
     e^{2u})``, which lies above ``mu0 - ln(1 + A) - 5`` with A that right side at ``u = mu0``
-    (the rule of the pair posterior's outer integral)."""
-    A = s0 * s0 * (-score * math.exp(mu0) + info * math.exp(min(2.0 * mu0, 709.0)))
-    return mu0 - math.log1p(max(A, 0.0)) - 5.0
+    (the rule of the pair posterior's outer integral). Elementwise over arrays of sums."""
+    A = s0 * s0 * (-np.asarray(score) * math.exp(mu0)
+                   + np.asarray(info) * math.exp(min(2.0 * mu0, 709.0)))
+    return mu0 - np.log1p(np.maximum(A, 0.0)) - 5.0
 
 
 def _log_post_batch(u, info, score, mu0, s0):
@@ -289,7 +290,7 @@ def posterior_grids(info, score, *, prior_log_mean: float, prior_log_sd: float,
     with np.errstate(divide="ignore", invalid="ignore"):
         u_mle = np.where((info > 0) & (score > 0), np.log(score / info), np.nan)
     far = np.isfinite(u_mle)
-    lo = np.minimum(lo, np.vectorize(_low_end)(info, score, mu0, s0))
+    lo = np.minimum(lo, _low_end(info, score, mu0, s0))     # no loop over flights
     lo = np.where(far, np.minimum(lo, u_mle - 3.0), lo)
     hi = np.where(far, np.maximum(hi, u_mle + 3.0), hi)
     t = np.linspace(0.0, 1.0, coarse)[None, :]
