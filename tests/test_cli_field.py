@@ -38,6 +38,13 @@ def test_field_plot_and_force(tmp_path, capsys):
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temp file left
 
 
+def test_plot_to_a_folder_says_so_not_force(tmp_path, capsys):
+    (tmp_path / "f.png").mkdir()
+    assert main(["field", "--plot", str(tmp_path / "f.png")]) == 2
+    err = capsys.readouterr().err
+    assert "is a directory" in err and "--force" not in err
+
+
 def test_scenario_file_changes_the_field(tmp_path, capsys):
     s = tmp_path / "west.toml"
     s.write_text("[weather]\nwind_direction_deg = 270\n")

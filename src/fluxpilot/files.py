@@ -97,10 +97,10 @@ def check_writable(path: str | os.PathLike, *, force: bool) -> Path:
         parent_ok = parent.is_dir()
     except OSError as exc:
         raise os_error(p, exc) from None
+    if is_dir:  # before "exists": --force would not help, so say what would
+        raise InputFileError(f"{p}: is a directory, expected a file path")
     if exists and not force:
         raise OutputExistsError(f"{p}: already exists; pass --force to overwrite it")
-    if is_dir:
-        raise InputFileError(f"{p}: is a directory, expected a file path")
     if not parent_ok:
         raise InputFileError(f"{p}: the folder {parent} does not exist")
     if len(p.name.encode()) > _name_max(p):
