@@ -111,6 +111,10 @@ def test_evaluate_text(capsys):
     assert main(["evaluate", "grid", "--start", "upwind", "--flights", "300", "--seed", "1"]) == 0
     out = capsys.readouterr().out
     assert "final CRPS" in out and "(1,1) (3,1) (6,1) (8,1) (8,3)" in out
+    # the grid flies from its own first cell, and says so rather than "from upwind (0, 9)"
+    assert "from its own first cell (1, 1) (a fixed path: --start upwind does not apply)" in out
+    assert main(["policy", "optimal", "--start", "upwind"]) == 0
+    assert "path of optimal from upwind (0, 9):" in capsys.readouterr().out
 
 
 def test_ctrl_c_leaves_a_resumable_checkpoint(tmp_path):

@@ -224,6 +224,18 @@ def policy_path(resolved, start, seed: int = 0) -> list[tuple[int, int]]:
                    rng=np.random.default_rng(seed))
 
 
+def start_words(name: str, start, policy) -> str:
+    """The start as an output names it: ``upwind (0, 9)``; or, for a policy that flies a
+    fixed path from its own first cell (``grid``, ``path:FILE``), that cell, and that
+    ``--start`` did not apply (the label would otherwise name a cell the flight never saw).
+    """
+    first = np.asarray(policy.reset(np.array([start], dtype=np.int64)))[0]
+    first = (int(first[0]), int(first[1]))
+    if first == (int(start[0]), int(start[1])):
+        return f"{name} {start}"
+    return f"its own first cell {first} (a fixed path: --start {name} does not apply)"
+
+
 def _warn_off_plume(args, resolved, cells, where: str) -> None:
     """Warn when no observation of a path sees the plume: at the prior median flux, no
     cell's expected signal reaches the observation noise sd (the test ``infer`` applies to
@@ -379,11 +391,13 @@ def cmd_policy(args) -> int:
     actions = action_names(cells)
     what = "path" if policy.deterministic else "one sampled path"
     check_plot(args)
-    _warn_off_plume(args, resolved, cells, f"from {args.start} {start}")
+    where = start_words(args.start, start, policy)
+    _warn_off_plume(args, resolved, cells, f"from {where}")
     if args.plot:
         from fluxpilot.viz.figures import path_figure, save_figure
         title = resolved.run.title if resolved.run is not None else policy.name
-        save_figure(path_figure(s, {f"{args.start} {start}": cells},
+        label = f"{args.start} {start}" if where.startswith(args.start) else "fixed path"
+        save_figure(path_figure(s, {label: cells},
                                 title=f"{what} of {title}", footprint=resolved.footprint),
                     args.plot, force=args.force)
     if args.json:
@@ -394,7 +408,7 @@ def cmd_policy(args) -> int:
                        reward=getattr(resolved.run.config, "reward", None))
         print_json(out)
         return 0
-    print(f"{what} of {policy.name} from {args.start} {start}:")
+    print(f"{what} of {policy.name} from {where}:")
     if resolved.footprint is None:
         # no one concentration field: the weather or the source differ between flights
         print(f"  obs  0: cell {cells[0]}")
@@ -430,6 +444,7 @@ def cmd_evaluate(args) -> int:
     dyn = SamplingDynamics(s, reward=None, footprint=resolved.footprint)
     batch = evaluation_batch(s)
     policy, steps = resolved.policy, -(-flights // batch) * (dyn.horizon - 1)
+    where = start_words(args.start, start, policy)
     # a bar on stderr when the work is long (about 1e9 member-observations: ~10 s and more)
     long = flights * s.assimilation.members * dyn.horizon >= 10**9
     bar = Progress(steps, desc="evaluate", unit="steps", enabled=long and not args.quiet)
@@ -447,7 +462,7 @@ def cmd_evaluate(args) -> int:
         return 0
     c = res.crps_summary
     truth = ("drawn from the prior" if flux == "prior" else f"{flux:g} mg m^-2 s^-1")
-    print(f"policy {res.policy} from {args.start} {start}: {flights} flights, true flux "
+    print(f"policy {res.policy} from {where}: {flights} flights, true flux "
           f"{truth}, scenario {s.name}")
     print(f"  final CRPS  {c['mean']:.3f} +- {c['sem']:.3f} (sem)  std {c['std']:.3f} "
           "mg m^-2 s^-1")

@@ -88,7 +88,7 @@ def _read_log(args, s):
 # -- simulate ------------------------------------------------------------------------------
 
 def cmd_simulate(args) -> int:
-    from fluxpilot.cli.main import policy_path, print_json, resolve_policy_arg
+    from fluxpilot.cli.main import policy_path, print_json, resolve_policy_arg, start_words
     from fluxpilot.config.scenario import resolve_start
     from fluxpilot.errors import FluxpilotError
     from fluxpilot.experiments.budget import log_bytes, require_memory
@@ -129,7 +129,8 @@ def cmd_simulate(args) -> int:
     else:
         write_log(args.out, log, force=args.force)
     sensor = s.sensor
-    summary = (f"simulated {policy.name} from {args.start} {start} over scenario {s.name} at a "
+    where = start_words(args.start, start, policy)
+    summary = (f"simulated {policy.name} from {where} over scenario {s.name} at a "
                f"true flux of {args.flux:g} mg m^-2 s^-1 (seed {args.seed}): {len(cells)} "
                f"locations x {sensor.samples_per_observation} readings at "
                f"{1 / sensor.sample_interval_s:g} Hz = {len(log)} readings -> {args.out}")
@@ -286,7 +287,8 @@ def _infer_location(args, s, obs) -> int:
 # -- plan ----------------------------------------------------------------------------------
 
 def cmd_plan(args) -> int:
-    from fluxpilot.cli.main import _warn_off_plume, policy_path, print_json, resolve_policy_arg
+    from fluxpilot.cli.main import (_warn_off_plume, policy_path, print_json,
+                                    resolve_policy_arg, start_words)
     from fluxpilot.config.scenario import resolve_start
     from fluxpilot.errors import FluxpilotError, ScenarioError
     from fluxpilot.files import check_writable, write_text
@@ -312,18 +314,19 @@ def cmd_plan(args) -> int:
     if args.out:
         check_writable(args.out, force=args.force)
     cells = policy_path(resolved, start)
-    _warn_off_plume(args, resolved, cells, f"from {args.start} {start}")
+    where = start_words(args.start, start, policy)
+    _warn_off_plume(args, resolved, cells, f"from {where}")
     plan = flight_plan(cells, s, rotation_deg=args.rotation_deg)
     if args.format == "qgc":
         text = json.dumps(plan_qgc(plan, s, rotation_deg=args.rotation_deg,
                                    home_amsl_m=args.home_amsl_m), indent=1) + "\n"
     elif args.format == "kml":
         text = plan_kml(plan, s, rotation_deg=args.rotation_deg,
-                        name=f"fluxpilot: {policy.name} from {args.start}",
-                        description=f"scenario {s.name}, start cell {start}, grid turned "
+                        name=f"fluxpilot: {policy.name} from {where}",
+                        description=f"scenario {s.name}, start cell {tuple(cells[0])}, grid turned "
                         f"{args.rotation_deg:g} degrees from north")
     elif args.format == "geojson":
-        props = {"policy": policy.name, "start": args.start, "start_cell": list(start),
+        props = {"policy": policy.name, "start": args.start, "start_cell": list(cells[0]),
                  "scenario": s.name, "speed_m_s": s.flight.speed_m_s,
                  "hover_s_per_observation": s.sensor.sampling_time_s}
         if resolved.run is not None:
@@ -358,7 +361,7 @@ def cmd_plan(args) -> int:
                     "observations": int(plan.observations.sum()), "duration_s": float(total),
                     "path": [list(c) for c in cells]})
         return 0
-    print(f"flight plan of {args.policy} from {args.start} {start}: {len(plan)} waypoints, "
+    print(f"flight plan of {args.policy} from {where}: {len(plan)} waypoints, "
           f"{int(plan.observations.sum())} observations, {total / 60:.1f} min -> {args.out}")
     if turned:
         print(turned)
