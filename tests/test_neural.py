@@ -382,6 +382,29 @@ def test_configs_refuse_bad_values():
         dqn.DQNConfig(reward_form="last")
     with pytest.raises(FluxpilotError, match="unknown reward"):
         ppo.PPOConfig(reward="mse")
+    # coefficients a sweep file may set: finite and in range (nan, inf and 0 clip norms)
+    for bad in ({"clip_coef": -0.5}, {"ent_coef": float("nan")}, {"vf_coef": float("inf")},
+                {"max_grad_norm": 0.0}, {"reward_scale": float("inf")}):
+        with pytest.raises(ValueError, match=f"`{next(iter(bad))}` must be a finite number"):
+            ppo.PPOConfig(**bad)
+    for bad in ({"max_grad_norm": -1.0}, {"replay_ratio": float("inf")}):
+        with pytest.raises(ValueError, match=f"`{next(iter(bad))}` must be a finite number"):
+            dqn.DQNConfig(**bad)
+    with pytest.raises(ValueError, match="`learning_starts` must be an integer >= 0"):
+        dqn.DQNConfig(learning_starts=-5)
+    # a DQN run that would end before its first gradient step is refused, not written
+    with pytest.raises(ValueError, match="no step would be taken"):
+        dqn.DQNConfig(episodes=4096)
+
+
+def test_ppo_last_iteration_with_fewer_rows_than_minibatches():
+    # 33 episodes of 32 flights: the last iteration has 1 flight, 15 rows, < 32 minibatches;
+    # every minibatch must hold a row (no NaN entropy, no step on an empty batch)
+    cfg = ppo.PPOConfig(episodes=33, flights=32, minibatches=32, epochs=1, seed=0)
+    seen = []
+    st = ppo.train(SMALL, cfg, progress=lambda done, info: seen.append(info))
+    assert all(np.isfinite(v) for info in seen for v in info.values()), seen[-1]
+    assert all(np.isfinite(v).all() for v in st.arrays.values() if v.dtype.kind == "f")
 
 
 # -- run folders -----------------------------------------------------------------------------

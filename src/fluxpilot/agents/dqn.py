@@ -31,7 +31,7 @@ import numpy as np
 
 from fluxpilot.agents.encoders import Encoder, require_torch
 from fluxpilot.agents.networks import (NetworkPolicy, NeuralTrainingState, build_network,
-                                       check_hidden, load_module_arrays,
+                                       check_coefficients, check_hidden, load_module_arrays,
                                        load_optimizer_arrays, masked, module_arrays,
                                        optimizer_arrays, set_threads, torch_generator)
 from fluxpilot.agents.ppo import (TrainingInterrupted, default_encoder, draw_starts,
@@ -111,12 +111,18 @@ class DQNConfig:
             raise ValueError("need 0 <= epsilon_end <= epsilon_start <= 1")
         if not 0 < self.exploration_fraction <= 1:
             raise ValueError("`exploration_fraction` must be in (0, 1]")
-        if not self.replay_ratio > 0:
-            raise ValueError(f"`replay_ratio` must be > 0, got {self.replay_ratio}")
         if self.reward_form not in ("sum", "final"):
             raise ValueError(f"`reward_form` must be 'sum' or 'final', got {self.reward_form!r}")
-        if self.reward_scale is not None and not self.reward_scale > 0:
-            raise ValueError(f"`reward_scale` must be > 0, got {self.reward_scale}")
+        check_coefficients(self, {"max_grad_norm": "(0, inf)", "replay_ratio": "(0, inf)"})
+        if self.reward_scale is not None:
+            check_coefficients(self, {"reward_scale": "(0, inf)"})
+        ls = self.learning_starts
+        if isinstance(ls, bool) or not isinstance(ls, int) or ls < 0:
+            raise ValueError(f"`learning_starts` must be an integer >= 0, got {ls!r}")
+        if ls >= self.episodes:   # the run would end untrained yet be written as complete
+            raise ValueError(f"`learning_starts` ({ls:,} episodes flown before the first "
+                             f"gradient step) must be below `episodes` ({self.episodes:,}): "
+                             "no step would be taken; give more episodes")
         if self.starts not in ("edges", "named"):
             raise ValueError(f"`starts` must be 'edges' or 'named', got {self.starts!r}")
 

@@ -13,9 +13,10 @@ Every value is scaled to about [-1, 1]: positions and times one-hot or in [-1, 1
 direction as its sine and cosine; ln(flux) moments relative to the prior's (``(m - mu0) / s0``,
 ``s / s0``); maps of probabilities as they are, and of concentrations in units of the noise sd.
 
-A map may be re-centred on the drone (``map-centred``): the (2 nx - 1, 2 ny - 1) window of
-offsets from the drone's cell, with zeros outside the grid, so that "the source is two cells
-upwind of me" is the same input wherever the drone is.
+A map may be re-centred on the drone (``map-centred``): the square (2 R + 1, 2 R + 1) window
+of offsets from the drone's cell, R = max(nx, ny) - 1 (the whole grid from any cell), with
+zeros outside the grid, so that "the source is two cells upwind of me" is the same input
+wherever the drone is.
 
 A network must never see a non-finite value: where the belief is not finite (a posterior the
 inference could not resolve, e.g. a candidate whose footprint underflowed) the value reads 0,

@@ -78,6 +78,26 @@ def check_hidden(hidden) -> tuple[int, ...]:
     return tuple(int(h) for h in widths)
 
 
+def check_coefficients(config, rules: dict[str, str]) -> None:
+    """Check a configuration's float fields: each finite and in its range, given as
+    ``"(0, 1)"``, ``"[0, inf)"``, ``"(0, inf)"`` (brackets: closed ends; a TOML ``nan`` or
+    ``inf`` in a sweep file is refused here, not in a JSON writer later).
+
+    Raises
+    ------
+    ValueError
+        Naming the field, its value and the range.
+    """
+    for name, rule in rules.items():
+        v = getattr(config, name)
+        lo, hi = (float(b) for b in rule[1:-1].split(","))
+        ok = (not isinstance(v, bool) and isinstance(v, (int, float, np.floating))
+              and np.isfinite(v) and (lo <= v if rule[0] == "[" else lo < v)
+              and (v <= hi if rule[-1] == "]" else v < hi))
+        if not ok:
+            raise ValueError(f"`{name}` must be a finite number in {rule}, got {v!r}"[:200])
+
+
 def set_threads(threads: int) -> None:
     """Use ``threads`` CPU threads for torch's kernels (process-wide; 1 is fastest for these
     small networks on a 2-core machine)."""

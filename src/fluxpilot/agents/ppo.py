@@ -48,7 +48,7 @@ beside the truth; a location reward's return depends mostly on where the source 
 the belief early in a flight says little of.
 
 Randomness. One numpy generator (``default_rng(seed)``) drives everything: the dynamics,
-the actions (Gumbel-max sampling from the logits), the minibatch order, and the seed of the
+the actions (inverse-CDF sampling from the softmax), the minibatch order, and the seed of the
 torch generator that initialises the weights. With the same seed and thread count a training
 gives the same weights bit for bit, also when stopped and resumed.
 """
@@ -65,7 +65,7 @@ from fluxpilot.agents.clairvoyant import CLAIRVOYANT, ClairvoyantTeacher
 from fluxpilot.agents.encoders import Encoder, require_torch
 from fluxpilot.agents.infotaxis import hop_actions, hop_index, hop_mask, reach_offsets
 from fluxpilot.agents.networks import (NetworkPolicy, NeuralTrainingState, build_network,
-                                       check_hidden, load_module_arrays,
+                                       check_coefficients, check_hidden, load_module_arrays,
                                        load_optimizer_arrays, masked, module_arrays,
                                        optimizer_arrays, set_threads, torch_generator)
 from fluxpilot.config.scenario import Scenario
@@ -167,8 +167,10 @@ class PPOConfig:
             raise ValueError("`gamma` and `gae_lambda` must be in [0, 1]")
         if self.reward_form not in ("sum", "final"):
             raise ValueError(f"`reward_form` must be 'sum' or 'final', got {self.reward_form!r}")
-        if self.reward_scale is not None and not self.reward_scale > 0:
-            raise ValueError(f"`reward_scale` must be > 0, got {self.reward_scale}")
+        check_coefficients(self, {"clip_coef": "(0, 1)", "ent_coef": "[0, inf)",
+                                  "vf_coef": "(0, inf)", "max_grad_norm": "(0, inf)"})
+        if self.reward_scale is not None:
+            check_coefficients(self, {"reward_scale": "(0, inf)"})
         if self.starts not in ("edges", "named"):
             raise ValueError(f"`starts` must be 'edges' or 'named', got {self.starts!r}")
         if not isinstance(self.critic_truth, bool):
@@ -484,13 +486,16 @@ def train(scenario: Scenario, config: PPOConfig, state: NeuralTrainingState | No
             b_adv = torch.from_numpy(adv.reshape(-1)[keep].astype(np.float32))
             b_ret = torch.from_numpy(targets.reshape(-1)[keep].astype(np.float32))
             # -- learn: epochs of minibatch steps on the clipped objective
+            # every row in one minibatch, none empty: a last iteration of few flights may
+            # have fewer rows than --minibatches (equal parts where N divides, as CleanRL)
             N = len(keep)
-            size = N // config.minibatches
+            parts = min(config.minibatches, N)
+            bounds = np.arange(parts + 1) * N // parts
             clipped = []
             for _ in range(config.epochs):
                 order = torch.from_numpy(rng.permutation(N))
-                for k in range(config.minibatches):
-                    mb = order[k * size:(k + 1) * size]
+                for k in range(parts):
+                    mb = order[bounds[k]:bounds[k + 1]]
                     logits = masked(actor(b_obs[mb]), b_mask[mb])
                     logp_all = torch.log_softmax(logits, dim=1)
                     new_logp = logp_all.gather(1, b_act[mb, None])[:, 0]
@@ -502,7 +507,8 @@ def train(scenario: Scenario, config: PPOConfig, state: NeuralTrainingState | No
                     else:
                         ratio = (new_logp - b_logp[mb]).exp()
                         a = b_adv[mb]
-                        a = (a - a.mean()) / (a.std() + 1e-8)
+                        if len(a) > 1:            # one row has no spread to divide by
+                            a = (a - a.mean()) / (a.std() + 1e-8)
                         pg_loss = torch.max(-a * ratio, -a * ratio.clamp(
                             1 - config.clip_coef, 1 + config.clip_coef)).mean()
                         loss = pg_loss - config.ent_coef * entropy + config.vf_coef * v_loss
