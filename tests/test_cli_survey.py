@@ -89,6 +89,31 @@ def test_simulate_a_run_and_the_random_baseline(tmp_path, run_dir):
     assert len(fieldlog.read_log(tmp_path / "rnd.csv", PAPER)) == 192
 
 
+def test_simulate_logs_the_observations_a_closed_loop_policy_saw(tmp_path):
+    # infotaxis picks each move from the readings so far: the log must hold those readings,
+    # so that infer on it gives the belief the drone had (one stability class: the log
+    # does not carry the flight's class, which the in-flight belief knows)
+    from fluxpilot.agents import get_policy
+    from fluxpilot.config import SURVEY
+    from fluxpilot.config.scenario import Weather
+    from fluxpilot.config.toml import scenario_to_toml
+    from fluxpilot.env.dynamics import SamplingDynamics
+    from fluxpilot.experiments.evaluation import fly_one
+
+    s = SURVEY.replace(weather=Weather(wind_direction_deg={"uniform": [280.0, 360.0]},
+                                       stability=3))
+    scen, log = tmp_path / "one-class.toml", tmp_path / "flight.csv"
+    scen.write_text(scenario_to_toml(s))
+    assert _run(["simulate", "infotaxis", "--scenario", scen, "--start", "downwind",
+                 "--flux", "250", "--seed", "0", "--out", log])[0] == 0
+    s = load_scenario(scen)
+    flight = fly_one(get_policy("infotaxis", s, None), SamplingDynamics(s, reward=None),
+                     (9, 0), flux=250.0, rng=np.random.default_rng(0))
+    obs = fieldlog.group_readings(fieldlog.read_log(log, s), s)
+    assert [tuple(c) for c in obs.cell] == flight.cells
+    np.testing.assert_allclose(obs.obs_ppm, flight.observed, atol=1e-3)   # the CSV's digits
+
+
 @pytest.mark.parametrize("args, fragment", [
     (["nosuch", "--start", "upwind"], "unknown policy 'nosuch'"),
     (["grid", "--start", "north"], "--start = 'north' is not allowed: must be one of upwind"),

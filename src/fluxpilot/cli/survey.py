@@ -88,10 +88,12 @@ def _read_log(args, s):
 # -- simulate ------------------------------------------------------------------------------
 
 def cmd_simulate(args) -> int:
-    from fluxpilot.cli.main import policy_path, print_json, resolve_policy_arg, start_words
+    from fluxpilot.cli.main import print_json, resolve_policy_arg, start_words
     from fluxpilot.config.scenario import resolve_start
+    from fluxpilot.env.dynamics import SamplingDynamics
     from fluxpilot.errors import FluxpilotError
     from fluxpilot.experiments.budget import log_bytes, require_memory
+    from fluxpilot.experiments.evaluation import fly_one
     from fluxpilot.files import check_writable
     from fluxpilot.survey.logs import format_log, write_log
     from fluxpilot.survey.simulate import simulate_log
@@ -107,20 +109,17 @@ def cmd_simulate(args) -> int:
         check_writable(args.out, force=args.force)
     require_memory(log_bytes(s, s.flight.observations), f"a log of {s.flight.observations:,} "
                    f"locations x {s.sensor.samples_per_observation:,} readings")
-    if s.paper_world:
-        cells = policy_path(resolved, start, args.seed)
-        log = simulate_log(cells, s, resolved.footprint, flux=args.flux,
-                           rng=np.random.default_rng(args.seed))
-    else:   # the flight's own weather and source: fly it, then log it with its wind
-        from fluxpilot.env.dynamics import SamplingDynamics
-        from fluxpilot.experiments.evaluation import fly_one
-
-        rng = np.random.default_rng(args.seed)
-        flight = fly_one(policy, SamplingDynamics(s, reward=None), start, flux=args.flux,
-                         rng=rng)
-        cells = flight.cells
-        log = simulate_log(cells, s, None, flux=args.flux, rng=rng, k=flight.footprint,
-                           wind=(flight.wind_speed_m_s, flight.wind_direction_deg))
+    # fly it closed loop, then log the readings of the observations the policy saw (in a
+    # survey with the flight's own weather, source and wind)
+    rng = np.random.default_rng(args.seed)
+    flight = fly_one(policy, SamplingDynamics(s, reward=None, footprint=resolved.footprint),
+                     start, flux=args.flux, rng=rng)
+    cells = flight.cells
+    log = simulate_log(cells, s, None, flux=args.flux, rng=rng, k=flight.footprint,
+                       observed=flight.observed,
+                       wind=None if s.paper_world else (flight.wind_speed_m_s,
+                                                        flight.wind_direction_deg))
+    if not s.paper_world:
         print(f"the flight drew a wind of {flight.wind_speed_m_s[0]:g} m/s from "
               f"{flight.wind_direction_deg[0]:.1f} degrees and a source in cell "
               f"{_cell(flight.source)}", file=sys.stderr)

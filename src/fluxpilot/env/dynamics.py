@@ -76,6 +76,9 @@ class Flights:
         Each flight's plume offset kernel under that weather (survey worlds).
     posterior : object or None
         The exact (location, flux) posterior after the last observation (unknown location).
+    last_ppm : ndarray (flights,) or None
+        The last observation itself (ppm): the mean of its readings as the sensor would
+        report it, which the belief took in (a simulated log writes these, not new ones).
     """
 
     x: np.ndarray
@@ -94,6 +97,7 @@ class Flights:
     weather: WeatherDraw | None = None
     kernels: np.ndarray | None = None
     posterior: object | None = None
+    last_ppm: np.ndarray | None = None
 
     @property
     def size(self) -> int:
@@ -397,6 +401,7 @@ class SamplingDynamics:
             k = k_all[np.arange(state.size), state.source]        # the true source's
         c = sensing.observe(state.true_flux, k, background_ppm=self.background,
                             sd_ppm=self.obs_sd, rng=rng)
+        state.last_ppm = c
         if self.exact_belief:
             from fluxpilot.inference.exact import usable_footprint
             from fluxpilot.inference.location import location_posterior

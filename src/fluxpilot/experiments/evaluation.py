@@ -282,11 +282,12 @@ def rollout(policy: Policy, dynamics: SamplingDynamics, start, *, flux,
 @dataclass(frozen=True)
 class SimulatedFlight:
     """One flight of a policy with what a log of it needs: the cells, the true source's
-    footprint at each (under the flight's weather), the weather of each observation, the
-    source's cell and the true flux."""
+    footprint at each (under the flight's weather), the observations the policy saw, the
+    weather of each observation, the source's cell and the true flux."""
 
     cells: list[tuple[int, int]]
     footprint: np.ndarray                   # (observations,) ppm per mg m^-2 s^-1
+    observed: np.ndarray                    # (observations,) ppm, as the belief took them
     wind_speed_m_s: np.ndarray               # (observations,)
     wind_direction_deg: np.ndarray           # (observations,)
     source: tuple[int, int]
@@ -303,11 +304,12 @@ def fly_one(policy: Policy, dynamics: SamplingDynamics, start, *, flux,
     if flux == "prior":
         p = dynamics.scenario.prior
         flux = float(np.exp(p.log_mean + p.log_sd * rng.standard_normal()))
-    k, speed, direction = [], [], []
+    k, observed, speed, direction = [], [], [], []
     w = dynamics.scenario.weather
 
     def record(state):
         k.append(float(dynamics.footprints(state)[0, state.source[0]]))
+        observed.append(float(state.last_ppm[0]))
         if state.weather is None:
             speed.append(float(w.wind_speed_m_s))
             direction.append(float(w.wind_direction_deg))
@@ -320,5 +322,6 @@ def fly_one(policy: Policy, dynamics: SamplingDynamics, start, *, flux,
     src = dynamics.candidates[state.source[0]] if dynamics.exact_belief else \
         dynamics.candidates[0]
     return SimulatedFlight([(int(x), int(y)) for x, y in cells[0]], np.array(k),
+                           np.array(observed),
                            np.array(speed), np.array(direction), (int(src[0]), int(src[1])),
                            float(flux))

@@ -54,7 +54,8 @@ def observation_schedule(cells, scenario: Scenario) -> tuple[np.ndarray, np.ndar
 
 
 def simulate_log(cells, scenario: Scenario, footprint: Footprint | None, *, flux: float,
-                 rng: np.random.Generator | int | None = None, k=None, wind=None) -> FlightLog:
+                 rng: np.random.Generator | int | None = None, k=None, wind=None,
+                 observed=None) -> FlightLog:
     """Raw sensor readings of a flight over the scenario's plume, as a flight log.
 
     At each observation cell the drone takes ``sensor.samples_per_observation`` readings
@@ -62,6 +63,12 @@ def simulate_log(cells, scenario: Scenario, footprint: Footprint | None, *, flux
     altitude, timed by :func:`observation_schedule`. A sensor reports no negative
     concentration: readings below 0 ppm (possible only with a background within a few noise
     sds of 0) are written as 0.
+
+    A flight flown closed loop has already drawn its observations, and its policy chose its
+    cells from them: given ``observed``, each observation's readings are drawn given their
+    mean, ``observed + noise_sd (z - mean(z))`` with ``z`` standard normal (the readings'
+    conditional law given their mean), so the log's means are the observations the policy
+    saw and ``infer`` on the log gives the belief the drone had.
 
     Parameters
     ----------
@@ -73,10 +80,14 @@ def simulate_log(cells, scenario: Scenario, footprint: Footprint | None, *, flux
         Source of the noise.
     k : array_like, shape (n,), optional
         The true source's footprint at each observation, instead of ``footprint`` at the
-        cells: a survey flight's, under its own weather (:func:`simulate_survey_flight`).
+        cells: a survey flight's, under its own weather
+        (:func:`fluxpilot.experiments.evaluation.fly_one`).
     wind : (array_like, array_like), optional
         Wind speed (m/s) and direction (degrees) of each observation, written into the
         log's wind columns for every reading of it.
+    observed : array_like, shape (n,), optional
+        Each observation's mean reading (ppm) as a closed-loop flight drew it
+        (:class:`fluxpilot.experiments.evaluation.SimulatedFlight`); None: drawn here.
 
     Returns
     -------
@@ -106,14 +117,24 @@ def simulate_log(cells, scenario: Scenario, footprint: Footprint | None, *, flux
     k = (footprint.at(cells[:, 0], cells[:, 1]) if k is None
          else np.asarray(k, dtype=float).reshape(-1))
     b = s.weather.background_ppm
-    peak = b + float(k.max(initial=0.0)) * flux + 6.0 * s.sensor.noise_sd_ppm
+    noise = s.sensor.noise_sd_ppm
+    if observed is not None:
+        observed = np.asarray(observed, dtype=float).reshape(-1)
+        if observed.shape != k.shape:
+            raise FluxpilotError(f"{observed.size} observed values for {k.size} observations")
+    peak = (b + float(k.max(initial=0.0)) * flux if observed is None
+            else float(observed.max(initial=b))) + 6.0 * noise
     if not peak <= MAX_PPM:
         raise FluxpilotError(f"flux = {flux:g} mg m^-2 s^-1 is not allowed: on this path it "
                              f"gives readings up to about {peak:.0f} ppm, above the flight log's "
                              f"limit of {MAX_PPM:g} ppm")
     n = s.sensor.samples_per_observation
-    readings = sensing.raw_readings(flux, k, background_ppm=b, noise_sd_ppm=s.sensor.noise_sd_ppm,
-                                    samples=n, rng=rng)             # (locations, samples)
+    if observed is None:
+        readings = sensing.raw_readings(flux, k, background_ppm=b, noise_sd_ppm=noise,
+                                        samples=n, rng=rng)         # (locations, samples)
+    else:
+        z = rng.standard_normal((k.size, n))
+        readings = observed[:, None] + noise * (z - z.mean(axis=1, keepdims=True))
     arrival, _ = observation_schedule(cells, s)
     t = arrival[:, None] + s.sensor.sample_interval_s * np.arange(n)
     x, y = _cell_centres(cells, s)
