@@ -530,11 +530,16 @@ def test_a_slow_progress_shows_its_rate_in_two_digits(monkeypatch):
     from fluxpilot.experiments import progress
 
     monkeypatch.setenv("TERM", "dumb")
-    clock = iter([0.0, 25.0, 25.0, 25.0])      # 5 rows in 25 s: 0.2 rows/s, not "0 rows/s"
+    # the first row after 60 s of start-up, then 5 rows in 25 s: 0.2 rows/s, not "0 rows/s",
+    # and not the 6 rows in 85 s that would count the start-up as the work's pace
+    clock = iter([0.0, 60.0, 85.0])
     monkeypatch.setattr(progress.time, "perf_counter", lambda: next(clock))
     stream = io.StringIO()
-    progress.Progress(33, desc="evaluate", unit="rows", stream=stream, interval=0.0).update(5)
-    assert "0.2 rows/s" in stream.getvalue() and "ETA 2:20" in stream.getvalue()
+    bar = progress.Progress(33, desc="evaluate", unit="rows", stream=stream, interval=0.0)
+    bar.update(1)
+    assert "1/33 rows (3%), ? rows/s  ETA ?" in stream.getvalue()   # one row: no pace yet
+    bar.update(6)
+    assert "0.2 rows/s" in stream.getvalue() and "ETA 2:15" in stream.getvalue()
 
 
 def test_dash_is_stdin_for_logs_and_stdout_for_out(monkeypatch, tmp_path):
@@ -713,6 +718,17 @@ def test_an_interrupted_reproduction_keeps_its_finished_trainings(tmp_path, monk
     assert "## Hotspot ladder" in report and "k = 1:" in report
     with pytest.raises(Exception, match="--force"):   # a finished one is not overwritten
         vanhove2023.reproduce(out, settings=settings, show_progress=False)
+    # --force stopped half-way: the old report goes first, so the plain command continues
+    # the forced one rather than refusing a folder with a finished report beside new runs
+    stop = StopRequest()
+    monkeypatch.setattr(vanhove2023, "run_training", train_then_sigterm)
+    with pytest.raises(vanhove2023.ReproductionStopped):
+        vanhove2023.reproduce(out, settings=settings, force=True, show_progress=False,
+                              stop=stop)
+    monkeypatch.setattr(vanhove2023, "run_training", real)
+    assert not [p for p in out.iterdir() if p.name != "runs"]
+    data = vanhove2023.reproduce(out, settings=settings, show_progress=False)
+    assert [t["reused"] for t in data["training"].values()] == [True, True, True]
 
 
 def test_a_second_ctrl_c_while_the_checkpoint_is_written_does_not_escape(tmp_path,

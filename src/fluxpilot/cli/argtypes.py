@@ -6,7 +6,7 @@ import argparse
 import math
 import re
 
-__all__ = ["amsl_m", "decay", "origin", "positive_float", "positive_int", "rotation", "seed"]
+__all__ = ["amsl_m", "decay", "flux", "flux_or_prior", "origin", "positive_float", "positive_int", "rotation", "seed"]
 
 
 def _shown(text: str) -> str:
@@ -120,12 +120,24 @@ def amsl_m(text: str) -> float:
     return v
 
 
+def flux(text: str, *, prior: bool = False) -> float:
+    """A true flux in mg m^-2 s^-1 within the range ``evaluation.flux`` allows (1e-6 to 1e9:
+    far beyond it the scores overflow)."""
+    from fluxpilot.config.scenario import TRUE_FLUX
+
+    try:
+        v = float(text)
+    except ValueError:
+        v = math.nan
+    if not (math.isfinite(v) and TRUE_FLUX.lo <= v <= TRUE_FLUX.hi):
+        raise argparse.ArgumentTypeError(f"expected a flux in mg m^-2 s^-1 from "
+                                         f"{TRUE_FLUX.lo:g} to {TRUE_FLUX.hi:g}"
+                                         f"{', or prior' if prior else ''}, got {_shown(text)}")
+    return v
+
+
 def flux_or_prior(text: str):
-    """A flux > 0 (mg m^-2 s^-1), or ``prior``: drawn from the scenario's prior per flight."""
+    """A flux (:func:`flux`), or ``prior``: drawn from the scenario's prior per flight."""
     if text.strip().lower() == "prior":
         return "prior"
-    try:
-        return positive_float(text)
-    except argparse.ArgumentTypeError:
-        raise argparse.ArgumentTypeError(f"expected a flux > 0 in mg m^-2 s^-1 or 'prior', "
-                                         f"got {text[:40]!r}") from None
+    return flux(text, prior=True)

@@ -20,8 +20,8 @@ from typing import Callable
 import numpy as np
 
 from fluxpilot.cli.argtypes import decay as _decay
+from fluxpilot.cli.argtypes import flux as _flux
 from fluxpilot.cli.argtypes import flux_or_prior
-from fluxpilot.cli.argtypes import positive_float as _positive_float
 from fluxpilot.cli.argtypes import positive_int as _positive_int
 from fluxpilot.cli.argtypes import seed as _seed
 from fluxpilot.errors import FluxpilotError, quote
@@ -457,6 +457,10 @@ def cmd_evaluate(args) -> int:
     bar.close()
     for w in res.warnings():
         warn(args, w)
+    if args.exact and dyn.exact_belief:
+        print(f"fluxpilot evaluate: note: --exact compares an ensemble with the exact "
+              f"posterior; scenario {s.name!r} (a source at an unknown cell) has no ensemble: "
+              "its belief is the exact posterior", file=sys.stderr)
     if args.json:
         print_json(res.to_dict())
         return 0
@@ -466,17 +470,18 @@ def cmd_evaluate(args) -> int:
           f"{truth}, scenario {s.name}")
     print(f"  final CRPS  {c['mean']:.3f} +- {c['sem']:.3f} (sem)  std {c['std']:.3f} "
           "mg m^-2 s^-1")
-    print(f"  final RMSE  {res.final_rmse.mean():.3f} mg m^-2 s^-1 (ensemble members vs truth)")
+    print(f"  final RMSE  {res.final_rmse.mean():.3f} mg m^-2 s^-1 "
+          f"({'posterior' if dyn.exact_belief else 'ensemble members'} vs truth)")
     if res.exact_crps is not None:
-        e = res.exact_crps
-        print(f"  exact posterior CRPS  {e.mean():.3f} +- {e.std(ddof=1) / np.sqrt(e.size):.3f} "
-              f"(sem) mg m^-2 s^-1; ES-MDA / exact = {c['mean'] / e.mean():.3f}")
+        e = res.summary("exact_crps")
+        print(f"  exact posterior CRPS  {e['mean']:.3f} +- {e['sem']:.3f} "
+              f"(sem) mg m^-2 s^-1; ES-MDA / exact = {c['mean'] / e['mean']:.3f}")
     if not s.source.known:
         for m, label in (("p_true_cell", "P(true cell)"), ("map_correct", "MAP cell right"),
                          ("location_error_m", "location error m"),
                          ("coverage_90", "90% interval covers")):
-            v = res.final[m]
-            print(f"  {label:20} {v.mean():.3f} +- {v.std(ddof=1) / np.sqrt(v.size):.3f} (sem)")
+            v = res.summary(m)
+            print(f"  {label:20} {v['mean']:.3f} +- {v['sem']:.3f} (sem)")
     print("  mean CRPS after each observation:")
     print("    " + " ".join(f"{v:.2f}" for v in res.crps_by_step))
     if res.path is not None:
@@ -486,10 +491,11 @@ def cmd_evaluate(args) -> int:
     return 0
 
 
-def report_stopped(stop, what: str, out) -> int:
+def report_stopped(stop, what: str, out, force: bool = False) -> int:
     """A study stopped before its report: say so and how to continue; the exit status."""
+    again = "it again without --force" if force else "the same command again"
     print(f"fluxpilot reproduce: {'stopped by ' + stop.name if stop else 'interrupted'} "
-          f"{what}; no report was written. Run the same command again to continue: the "
+          f"{what}; no report was written. Run {again} to continue: the "
           f"finished trainings in {out}/runs are kept", file=sys.stderr)
     return stop.exit_status or 130
 
@@ -533,9 +539,10 @@ def cmd_reproduce(args) -> int:
     except (TrainingInterrupted, ReproductionStopped) as exc:
         what = (f"during training after {exc.state.episodes_done:,} episodes (checkpoint saved)"
                 if isinstance(exc, TrainingInterrupted) else f"during {exc.stage}")
-        return report_stopped(stop, what, out)
+        return report_stopped(stop, what, out, args.force)
     if report_written(args, data, out, "reproduction"):
         return 0
+    print("final CRPS, mg m^-2 s^-1: mean +- sem (report.md has the std, as the paper gives)")
     print(f"{'policy':>11} " + " ".join(f"{s:>16}" for s in ("upwind", "downwind", "crosswind")))
     rows = {(r["policy"], r["start"]): r for r in data["rows"]}
     for p in ("rl-crps", "rl-kl", "rl-entropy", "grid", "tomax", "optimal", "random"):
@@ -557,7 +564,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("field", help="print or plot a scenario's noise-free concentration field")
     _add_scenario(p)
-    p.add_argument("--flux", type=_positive_float, default=None,
+    p.add_argument("--flux", type=_flux, default=None,
                    help="source flux in mg m^-2 s^-1 (default: the scenario's evaluation flux, 250)")
     p.add_argument("--json", action="store_true",
                    help='print {"flux": F, "field_ppm": [[...]]} indexed [x][y]')

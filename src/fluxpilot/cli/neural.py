@@ -211,7 +211,7 @@ def cmd_reproduce_survey(args) -> int:
         data = run_study(out, settings=settings, force=args.force,
                          show_progress=not args.quiet, stop=stop)
     except StudyStopped as exc:
-        return report_stopped(stop, f"during {exc.stage}", out)
+        return report_stopped(stop, f"during {exc.stage}", out, args.force)
     if report_written(args, data, out, "survey study"):
         return 0
     for line in data["summary"]:

@@ -17,8 +17,8 @@ import numpy as np
 
 from fluxpilot.model.grid import source_cell
 from fluxpilot.cli.argtypes import amsl_m as _amsl_m
+from fluxpilot.cli.argtypes import flux as _flux
 from fluxpilot.cli.argtypes import origin as _origin
-from fluxpilot.cli.argtypes import positive_float as _positive_float
 from fluxpilot.cli.argtypes import rotation as _rotation
 from fluxpilot.cli.argtypes import seed as _seed
 
@@ -438,7 +438,7 @@ def add_commands(sub, command) -> None:
                        "CSV.")
     p.add_argument("policy", metavar="POLICY", help=policy_help)
     p.add_argument("--start", required=True, metavar="NAME|X,Y", help=start_help)
-    p.add_argument("--flux", type=_positive_float, required=True, metavar="F",
+    p.add_argument("--flux", type=_flux, required=True, metavar="F",
                    help="true source flux in mg m^-2 s^-1")
     p.add_argument("--seed", type=_seed, default=0, metavar="S", help="random seed (default 0)")
     p.add_argument("--out", required=True, metavar="LOG.csv",

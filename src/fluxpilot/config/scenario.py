@@ -355,6 +355,10 @@ class Training(Section):
                  'must be "uniform" (flux_min to flux_max) or "prior"')
 
 
+TRUE_FLUX = Range(1e-6, 1e9, unit="mg m^-2 s^-1")
+"""The range of a true flux to simulate (``evaluation.flux`` and every ``--flux``)."""
+
+
 @dataclass(frozen=True)
 class Evaluation(Section):
     """Defaults of evaluation and of ``fluxpilot field``."""
@@ -374,8 +378,8 @@ class Evaluation(Section):
         if self.flux != "prior":
             from fluxpilot.config.validation import check_number
 
-            object.__setattr__(self, "flux", check_number(
-                "evaluation.flux", self.flux, Range(1e-6, 1e9, unit="mg m^-2 s^-1")))
+            object.__setattr__(self, "flux", check_number("evaluation.flux", self.flux,
+                                                          TRUE_FLUX))
         object.__setattr__(self, "source_cells",
                            _cell_list("evaluation.source_cells", self.source_cells))
 

@@ -14,8 +14,9 @@ work                what grows
 training            learning curve and its checkpoint copy (8 + 8 bytes per episode);
                     Q-table and its copies (4 x nx ny T 5 x 8 bytes); one batch's
                     ensembles (batch x members x 8 bytes, a few arrays)
-evaluation          per flight: scores and fits (4 x 8 bytes); one batch's ensembles
-                    and cells; a planner's (cell, time) tables
+evaluation          per flight: scores and fits (10 x 8 bytes, twice while the batches are
+                    joined); one batch's ensembles and cells; a planner's (cell, time)
+                    tables
 a simulated log     per reading: position, time and value (5 x 8 bytes) and ~60 bytes of
                     CSV text
 ==================  =================================================================
@@ -112,7 +113,10 @@ def evaluation_bytes(scenario: Scenario, flights: int, *, planner: bool = True) 
     n = min(int(flights), evaluation_batch(scenario))
     T = int(scenario.flight.observations)
     per_batch = n * int(scenario.assimilation.members) * 8 * _ENSEMBLE_ARRAYS + n * T * 16
-    return 32 * int(flights) + 8 * T + per_batch + (2 * table_bytes(scenario) if planner else 0)
+    # 10 arrays of 8 bytes per flight (5 metrics, RMSE, 2 log moments, steps, exact CRPS),
+    # each held twice while the batches' pieces are concatenated (measured: 125 MiB for
+    # 1e6 flights of 2 members, where 32 bytes a flight had said 34)
+    return 160 * int(flights) + 8 * T + per_batch + (2 * table_bytes(scenario) if planner else 0)
 
 
 def log_bytes(scenario: Scenario, locations: int) -> int:

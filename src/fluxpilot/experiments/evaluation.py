@@ -58,12 +58,18 @@ class EvaluationResult:
     def crps_summary(self) -> dict[str, float]:
         return _summary(self.final_crps)
 
+    def summary(self, metric: str) -> dict[str, float]:
+        """Mean, std and sem over the flights of ``crps``, ``exact_crps`` or a final metric
+        (:data:`METRICS`); std and sem 0 for one flight."""
+        v = {"crps": self.final_crps, "exact_crps": self.exact_crps}.get(metric)
+        return _summary(self.final[metric] if v is None else v)
+
     @property
     def trusted(self) -> bool:
-        """Whether the ES-MDA posteriors can be taken at face value: no flight used up its
-        steps, and (when the exact posterior was computed) their mean CRPS is within 10 % of
-        the exact posteriors'."""
-        if self.capped > 0:
+        """Whether the ES-MDA posteriors can be taken at face value: every final CRPS is
+        finite, no flight used up its steps, and (when the exact posterior was computed)
+        their mean CRPS is within 10 % of the exact posteriors'."""
+        if self.capped > 0 or not np.isfinite(self.final_crps).all():
             return False
         return bool(self.exact_crps is None
                     or self.final_crps.mean() <= 1.1 * self.exact_crps.mean())
@@ -97,9 +103,8 @@ class EvaluationResult:
         if self.exact_crps is not None:
             d["exact_crps"] = _summary(self.exact_crps)
         d["scenario"] = self.scenario
-        for m, v in self.final.items():
-            d[m] = {"mean": float(v.mean()),
-                    "sem": float(v.std(ddof=1) / np.sqrt(v.size)) if v.size > 1 else 0.0}
+        for m in self.final:
+            d[m] = {k: v for k, v in self.summary(m).items() if k != "std"}
         d["by_step"] = {m: [float(x) for x in v] for m, v in self.by_step.items()}
         return d
 

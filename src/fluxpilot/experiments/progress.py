@@ -64,20 +64,32 @@ class Progress:
         self.t0 = time.perf_counter()
         self.last = -float("inf")
         self.done = int(start)
+        self._first: tuple[float, int] | None = None   # (time, count) of the first update
         self._open = False
 
-    def rate(self) -> float:
-        dt = time.perf_counter() - self.t0
+    def rate(self, now: float | None = None) -> float:
+        """Units per second since the first update: the time before it (imports, loading
+        the compiled kernels, the first batch's set-up) is not the work's pace, and counted
+        in it made the first ETAs several times too long. Until a later update (or when the
+        work is done at the first) it is the rate since the start; NaN when none can be told.
+        """
+        now = time.perf_counter() if now is None else now
+        if self._first is not None and self.done > self._first[1] and now > self._first[0]:
+            return (self.done - self._first[1]) / (now - self._first[0])
+        if self._first is not None and self.done < self.total:
+            return float("nan")               # one update: its pace is not known yet
+        dt = now - self.t0
         return (self.done - self.start_count) / dt if dt > 0 else 0.0
 
-    def _line(self, fields: dict) -> str:
-        rate = self.rate()
+    def _line(self, fields: dict, now: float) -> str:
+        rate = self.rate(now)
         eta = (self.total - self.done) / rate if rate > 0 else float("inf")
         pct = 100.0 * self.done / self.total
         extra = "".join(f"  {k} {v}" for k, v in fields.items())
         counts = f"{self.done:,}/{self.total:,} {self.unit}"
         # below 10 units/s two significant digits (an evaluation's rows take seconds each)
-        shown = f"{rate:,.0f}" if rate >= 10 or rate == 0 else f"{rate:.2g}"
+        shown = ("?" if rate != rate else f"{rate:,.0f}" if rate >= 10 or rate == 0
+                 else f"{rate:.2g}")
         timing = f"{shown} {self.unit}/s  ETA {format_duration(eta)}"
         if self.tty:
             return "\r" + self._fit(pct, counts, timing, extra) + "\x1b[K"
@@ -104,9 +116,11 @@ class Progress:
         if not self.enabled:
             return
         now = time.perf_counter()
+        if self._first is None:
+            self._first = (now, self.done)
         if now - self.last >= self.interval or self.done >= self.total:
             self.last = now
-            self.stream.write(self._line(fields))
+            self.stream.write(self._line(fields, now))
             self.stream.flush()
             self._open = self.tty
 

@@ -64,8 +64,8 @@ from fluxpilot.files import (OutputExistsError, folder_lock, load_npz, read_json
 from fluxpilot.model.footprint import Footprint
 
 __all__ = ["AGENT_KINDS", "REWARD_TITLES", "AgentKind", "FolderContents", "Run", "RunFolder",
-           "TrainingStart", "load_run", "open_training", "peak_rss_mb", "run_training",
-           "utc_now", "versions"]
+           "TrainingStart", "load_run", "open_training", "peak_rss_mb", "prepare_report_folder",
+           "run_training", "utc_now", "versions"]
 
 RUN_FORMAT = 3
 """3: run.json holds the run's id and its files' SHA-256. 2: run.json names its agent kind.
@@ -96,6 +96,41 @@ def peak_rss_mb() -> float:
     """Peak resident memory of this process so far (MiB; Linux reports KiB)."""
     kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     return kb / 1024.0 if sys.platform != "darwin" else kb / 2**20
+
+
+def prepare_report_folder(out: Path, force: bool, ours, what: str) -> str:
+    """Make a study's report folder ready (``fluxpilot reproduce``); returns a note when an
+    unfinished study in it is continued.
+
+    A folder that holds a finished study (``report.md``) or files that are not a study's
+    (``ours(name)`` false; dot files are the temporary files of atomic writes) is refused
+    unless ``force``. With ``force`` the old report files go first (``runs/`` stays: its
+    trainings redo themselves), so that a forced study stopped half-way leaves an unfinished
+    folder, which the plain command continues, not a finished report beside new runs.
+
+    Raises
+    ------
+    InputFileError
+        ``out`` is a file.
+    OutputExistsError
+        As above.
+    """
+    if out.exists() and not out.is_dir():
+        raise InputFileError(f"{out}: exists and is not a folder")
+    names = sorted(e.name for e in out.iterdir()) if out.is_dir() else []
+    note = ""
+    if force:
+        for n in names:
+            if n != "runs" and ours(n) and (out / n).is_file():
+                (out / n).unlink()
+    elif names:
+        if "report.md" in names or [n for n in names if not ours(n) and not n.startswith(".")]:
+            raise OutputExistsError(f"{out}: folder exists and is not empty; pass --force to "
+                                    f"overwrite the {what} in it")
+        note = (f"{out}: continuing the unfinished {what} in it (finished trainings are kept; "
+                "--force starts over)")
+    out.mkdir(parents=True, exist_ok=True)
+    return note
 
 
 def utc_now() -> str:

@@ -46,13 +46,13 @@ from fluxpilot.agents.dqn import DQNConfig
 from fluxpilot.agents.ppo import PPOConfig
 from fluxpilot.config.scenario import SURVEY, Scenario
 from fluxpilot.env.dynamics import SamplingDynamics
-from fluxpilot.errors import InputFileError
 from fluxpilot.experiments.evaluation import step_scores
 from fluxpilot.experiments.neural import open_neural_training, run_neural_training
 from fluxpilot.experiments.progress import Progress, timings_line
-from fluxpilot.experiments.runs import RunFolder, load_run, utc_now, versions
+from fluxpilot.experiments.runs import (RunFolder, load_run, prepare_report_folder, utc_now,
+                                        versions)
 from fluxpilot.experiments.signals import StopRequest, stop_on_signals
-from fluxpilot.files import OutputExistsError, folder_lock, write_json, write_text
+from fluxpilot.files import folder_lock, write_json, write_text
 
 __all__ = ["StudySettings", "StudyStopped", "run_study", "wind_range"]
 
@@ -158,22 +158,9 @@ class StudySettings:
                 "quick": self.quick_mode}
 
 
-def _prepare(out: Path, force: bool) -> str:
-    if out.exists() and not out.is_dir():
-        raise InputFileError(f"{out}: exists and is not a folder")
-    if out.is_dir() and any(out.iterdir()) and not force:
-        names = sorted(e.name for e in out.iterdir())
-        ours = {"runs", "report.md", "table.csv", "results.json", "learning_curves.png",
-                "example_worlds.png"} | {f"metrics_{s}.png" for s in START_ORDER}
-        foreign = [n for n in names if n not in ours and not n.startswith(".")]
-        if "report.md" in names or foreign:
-            raise OutputExistsError(f"{out}: folder exists and is not empty; pass --force to "
-                                    "overwrite the study in it")
-        out.mkdir(parents=True, exist_ok=True)
-        return (f"{out}: continuing the unfinished study in it (finished trainings are kept; "
-                "--force starts over)")
-    out.mkdir(parents=True, exist_ok=True)
-    return ""
+_OURS = frozenset({"runs", "report.md", "table.csv", "results.json", "learning_curves.png",
+                   "example_worlds.png"} | {f"metrics_{s}.png" for s in START_ORDER})
+"""What a study folder holds."""
 
 
 def run_study(out, *, settings: StudySettings | None = None, force: bool = False,
@@ -187,7 +174,7 @@ def run_study(out, *, settings: StudySettings | None = None, force: bool = False
     settings = settings or StudySettings()
     out = Path(out)
     with stop_on_signals(stop) as stop, folder_lock(out):
-        note = _prepare(out, force)
+        note = prepare_report_folder(out, force, _OURS.__contains__, "study")
         if note and show_progress:
             print(note, file=stream or sys.stderr)
         return _study(out, settings, force, scenario, stream, show_progress, stop)

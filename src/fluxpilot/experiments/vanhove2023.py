@@ -43,13 +43,13 @@ from fluxpilot.agents.qlearning import QLearningConfig
 from fluxpilot.config.scenario import PAPER, Scenario
 from fluxpilot.config.toml import scenario_to_toml
 from fluxpilot.env.dynamics import SamplingDynamics
-from fluxpilot.errors import InputFileError
 from fluxpilot.experiments.evaluation import EvaluationResult, evaluate, rollout
 from fluxpilot.experiments.progress import Progress, timings_line
 from fluxpilot.experiments.runs import (REWARD_TITLES, RunFolder, load_run, open_training,
-                                        run_training, utc_now, versions)
+                                        prepare_report_folder, run_training, utc_now,
+                                        versions)
 from fluxpilot.experiments.signals import StopRequest, stop_on_signals
-from fluxpilot.files import OutputExistsError, folder_lock, write_json, write_text
+from fluxpilot.files import folder_lock, write_json, write_text
 from fluxpilot.model.footprint import build_footprint
 from fluxpilot.viz import figures
 
@@ -132,27 +132,6 @@ def _agreement(mean: float, sem: float, published: tuple[float, float]) -> tuple
     return diff <= 3.0 * combined + 0.05, diff / combined if combined > 0 else float("inf")
 
 
-def _prepare(out: Path, force: bool) -> str:
-    """Make ``out`` ready; returns a note when an unfinished reproduction is continued.
-
-    A folder that holds a finished reproduction (report.md), or files that are not a
-    reproduction's, is refused unless ``force``.
-    """
-    if out.exists() and not out.is_dir():
-        raise InputFileError(f"{out}: exists and is not a folder")
-    note = ""
-    if out.is_dir() and any(out.iterdir()) and not force:
-        names = sorted(e.name for e in out.iterdir())
-        foreign = [n for n in names if not _OUTPUTS.match(n)]
-        if "report.md" in names or foreign:
-            raise OutputExistsError(f"{out}: folder exists and is not empty; pass --force to "
-                                    "overwrite the reproduction in it")
-        note = (f"{out}: continuing the unfinished reproduction in it (finished trainings are "
-                "kept; --force starts over)")
-    out.mkdir(parents=True, exist_ok=True)
-    return note
-
-
 def hotspot_ladder_path(route, hotspot, observations: int, k: int) -> list[tuple[int, int]]:
     """The cells of a flight that takes exactly ``k`` observations in ``hotspot``.
 
@@ -188,7 +167,7 @@ def reproduce(out, *, settings: ReproduceSettings | None = None, force: bool = F
     settings = settings or ReproduceSettings()
     out = Path(out)
     with stop_on_signals(stop) as stop, folder_lock(out):
-        note = _prepare(out, force)
+        note = prepare_report_folder(out, force, _OUTPUTS.match, "reproduction")
         if note and show_progress:
             print(note, file=stream or sys.stderr)
         return _reproduce(out, settings, force, scenario, stream, show_progress, stop)
@@ -241,30 +220,33 @@ def _reproduce(out: Path, settings: ReproduceSettings, force: bool, scenario: Sc
         policies[name] = get_policy(name, scenario, footprint)
 
     # -- 2. evaluate every policy from every start -----------------------------------------------
-    rng = np.random.default_rng(settings.seed)
+    # common random numbers: every row from one start (the ladder's too) flies the same
+    # flights and noise, one stream per start begun afresh for each policy, so two policies
+    # that fly one path score the same and a gap between two is not their streams' noise
+    streams = dict(zip(START_ORDER, np.random.SeedSequence(settings.seed).spawn(
+        len(START_ORDER))))
     jobs = [(p, s) for p in policies for s in START_ORDER]
-    children = rng.spawn(len(jobs))  # one independent stream per row
     hotspot = footprint.hotspot()
     ladders = _ladder_jobs(policies["tomax"], dynamics, scenario, hotspot)
-    ladder_rngs = rng.spawn(len(ladders))  # after the rows' streams: those stay as they were
     bar = Progress(len(jobs) + len(ladders), desc="evaluate", unit="rows", stream=stream,
                    enabled=show_progress)
     t0 = time.perf_counter()
     results: dict[tuple[str, str], EvaluationResult] = {}
     flux = scenario.evaluation.flux
-    for i, ((pname, sname), child) in enumerate(zip(jobs, children)):
+    for i, (pname, sname) in enumerate(jobs):
         results[(pname, sname)] = evaluate(policies[pname], dynamics, scenario.starts[sname],
-                                           flights=settings.flights, flux=flux, rng=child,
+                                           flights=settings.flights, flux=flux,
+                                           rng=np.random.default_rng(streams[sname]),
                                            start_name=sname)
         bar.update(i + 1)
         if stop:
             bar.close()
             raise ReproductionStopped("the evaluation")
     ladder_rows = []
-    for i, ((sname, k, cells), child) in enumerate(zip(ladders, ladder_rngs)):
+    for i, (sname, k, cells) in enumerate(ladders):
         r = evaluate(PathPolicy(cells, scenario, name=f"ladder-{k}"), dynamics,
-                     scenario.starts[sname], flights=settings.flights, flux=flux, rng=child,
-                     start_name=sname)
+                     scenario.starts[sname], flights=settings.flights, flux=flux,
+                     rng=np.random.default_rng(streams[sname]), start_name=sname)
         ladder_rows.append({"start": sname, "hotspot_observations": k, "final_crps":
                             r.crps_summary, "path": [list(c) for c in cells]})
         bar.update(len(jobs) + i + 1)
