@@ -510,3 +510,32 @@ def test_bad_input_names_the_argument():
     post = L.location_posterior(I, S, **PRIOR)
     with pytest.raises(ValueError, match="footprint"):
         L.predictive_moments(post, np.zeros((2, 4)))
+
+
+_KERNEL_HASH = """
+import hashlib, numpy as np
+from fluxpilot.inference.location import location_posterior
+rng = np.random.default_rng(0)
+info = rng.exponential(1e-3, (64, 100)) * (rng.random((64, 100)) < 0.6)
+score = info * rng.normal(250, 150, info.shape) + rng.normal(0, 0.05, info.shape) * info ** 0.5
+post = location_posterior(info, score, prior_log_mean=np.log(100), prior_log_sd=np.log(3))
+h = hashlib.sha256()
+for a in (post.p, post.mean_flux, post.var_flux, post.marginal_mean_log, post.marginal_sd_log):
+    h.update(np.ascontiguousarray(a).tobytes())
+print(h.hexdigest())
+"""
+
+
+def test_a_freshly_compiled_kernel_and_its_cached_copy_agree_to_the_bit(tmp_path):
+    # fastmath "contract" (FMA fusion) compiled differently in numba's JIT and in the object
+    # code it caches: a study's first run and its rerun differed in the last bits, and near
+    # ties in the planners' argmax then flipped moves. Compile in a fresh cache, then load.
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "numba"))
+    runs = [subprocess.run([sys.executable, "-c", _KERNEL_HASH], env=env, capture_output=True,
+                           text=True, check=True).stdout for _ in range(2)]
+    assert any((tmp_path / "numba").rglob("*.nbi"))             # the second run loaded it
+    assert runs[0] == runs[1] and len(runs[0].strip()) == 64

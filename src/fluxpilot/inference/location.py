@@ -121,7 +121,10 @@ _R_LOGINT, _R_MU, _R_VU, _R_MX, _R_VX, _R_KL, _R_U1, _R_S1, _R_U2, _R_S2, _R_MET
 _NRES = 11                       # the rows' columns (the kernel's tuple has a 12th: ln z)
 METHOD_PRIOR, METHOD_HERMITE, METHOD_SEGMENTS, METHOD_SERIES, METHOD_LAPLACE = 0, 1, 2, 3, 4
 _LAPLACE = 1e-9                  # below this width (in ln flux) the Laplace limit is exact
-_FAST = {"reassoc", "contract"}  # lets LLVM vectorise the node sums; NaN and inf keep meaning
+# reassociation lets LLVM vectorise the node sums (NaN and inf keep their meaning); not
+# "contract": numba's JIT and the object code it caches fused multiply-adds differently, so
+# a first run and a rerun from the cache differed in the last bits (and planners' near ties)
+_FAST = {"reassoc"}
 _SERIES = 1e-15                  # largest second-order term (relative) of the series path
 
 
