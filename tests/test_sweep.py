@@ -307,6 +307,36 @@ def test_a_dask_cluster_gives_the_same_table(tiny, local_run, dask_cluster, tmp_
     assert len({t["worker"] for t in info["timings_s"].values()}) == 2   # both worked
 
 
+def test_two_sweeps_on_one_cluster_each_write_their_own_cells(tiny, local_run, dask_cluster,
+                                                            tmp_path):
+    # the same cells, one scheduler: a task key shared by the two would hand the second
+    # sweep the first one's task, which writes into the first one's folder only
+    a, b = tmp_path / "a", tmp_path / "b"
+    cmd = [sys.executable, "-m", "fluxpilot", "sweep", str(tiny), "--dask", dask_cluster,
+           "--quiet", "--out"]
+    first = subprocess.Popen([*cmd, str(a)])
+    assert subprocess.run([*cmd, str(b)]).returncode == 0
+    assert first.wait() == 0
+    for out in (a, b):
+        assert (out / "results.csv").read_bytes() == (local_run / "results.csv").read_bytes()
+        assert sorted(p.name for p in (out / "cells").iterdir()) == sorted(
+            p.name for p in (local_run / "cells").iterdir())
+
+
+@pytest.mark.parametrize("text", ["", "{}", '{"address": "tcp://127.0.0.1:1"', "[]",
+                                  '{"address": 5}'])
+def test_a_scheduler_file_without_an_address_is_one_line_at_once(tiny, tmp_path, capsys, text):
+    # a scheduler still starting leaves an empty or half-written file: distributed waited
+    # 20 s on it and failed with an AssertionError
+    f = tmp_path / "scheduler.json"
+    f.write_text(text)
+    t = time.perf_counter()
+    assert _sweep(tiny, "--out", tmp_path / "o", "--dask", f) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "scheduler file" in err, err
+    assert time.perf_counter() - t < 5 and not (tmp_path / "o").exists()
+
+
 def test_dask_missing_says_how_to_install_it(tiny, tmp_path, monkeypatch, capsys):
     monkeypatch.setitem(sys.modules, "distributed", None)     # import distributed fails
     out = tmp_path / "nodask"
@@ -366,12 +396,17 @@ def test_a_killed_worker_loses_only_its_cell(tmp_path):
     assert {r["status"] for r in _csv(out / "results.csv")} == {"done"}
 
 
-def test_sigterm_stops_after_the_running_cells(tmp_path):
+@pytest.mark.parametrize("engine", ["local", "dask"])
+def test_sigterm_stops_after_the_running_cells(tmp_path, engine, request):
+    # on Dask too: a cancelled task that went on running wrote its cell after the sweep had
+    # exited and let go of the folder
     sweep = tmp_path / "term.toml"
     sweep.write_text(KILL_SWEEP)
     out = tmp_path / "out"
+    where = (["--jobs", "2"] if engine == "local"
+             else ["--dask", request.getfixturevalue("dask_cluster")])
     proc = subprocess.Popen([sys.executable, "-m", "fluxpilot", "sweep", str(sweep), "--out",
-                             str(out), "--jobs", "2", "--quiet"],
+                             str(out), *where, "--quiet"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         assert _started(out, proc), "no cell started"
@@ -383,10 +418,16 @@ def test_sigterm_stops_after_the_running_cells(tmp_path):
     assert proc.returncode == 143 and "stopped by SIGTERM" in stderr, stderr
     assert "Traceback" not in stderr
     status = [r["status"] for r in _csv(out / "results.csv")]
-    assert status == ["done", "done", "pending"]             # the 2 running cells finished
     info = json.loads((out / "sweep.json").read_text())
-    assert info["status"] == "interrupted" and len(info["pending"]) == 1
-    assert len(done_cells(load_sweep(sweep), out)) == 2       # what a rerun skips
+    assert info["status"] == "interrupted"
+    if engine == "local":
+        assert status == ["done", "done", "pending"]         # the 2 running cells finished
+        assert len(info["pending"]) == 1
+    else:   # a Dask worker may have taken a second task into its own queue: waited for too
+        assert status.count("done") >= 2 and set(status) <= {"done", "pending"}
+    assert len(done_cells(load_sweep(sweep), out)) == status.count("done")  # a rerun skips
+    time.sleep(3)                                   # nothing goes on writing after the exit
+    assert sorted(p.name for p in (out / "cells").iterdir()) == sorted(info["computed"])
 
 
 def _pid(_task) -> int:
@@ -512,6 +553,18 @@ BAD = {
                                         ["axes.weather.wind_speed_m_s", "not a distribution"]),
     "an episode count past any training": ("episodes = 2000", "episodes = 1" + "0" * 30,
                                            ["agents.qlearning", "1 to 1,000,000,000,000"]),
+    "gamma past 1": ("episodes = 2000", "episodes = 2000\ngamma = inf",
+                     ["agents.qlearning.gamma = inf", "[0, 1]", "line 15"]),
+    "a config value on its own line": ("batch = 250", "batch = 0",
+                                       ["agents.qlearning.batch = 0", "line 15"]),
+    "an unknown network": ('agent = ["qlearning", "tomax"]\nseed = [0, 1]',
+                           'agent = ["ppo", "tomax"]\nseed = [0, 1]\n[agents.ppo]\n'
+                           'episodes = 64\nnetwork = "bogus"',
+                           ["agents.ppo.network = 'bogus'", "mlp, cnn", "line 10"]),
+    "a key quoted and dotted": ("weather.wind_speed_m_s = [2.0, 4.0]",
+                                'weather.wind_speed_m_s = [2.0, 4.0]\n'
+                                '"weather.wind_speed_m_s" = [3.0]',
+                                ["axes.weather.wind_speed_m_s", "given twice"]),
     "a reward the world's belief cannot give": (
         'name = "tiny"', 'name = "tiny"\nbase = "survey"',
         ["axes.reward = 'crps'", "exact (location, flux) posterior", "crps-flux"]),

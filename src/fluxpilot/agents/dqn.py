@@ -107,6 +107,8 @@ class DQNConfig:
                 raise ValueError(f"`{name}` must be an integer >= 1, got {v!r}")
         if not 0 < self.learning_rate < 1:
             raise ValueError(f"`learning_rate` must be in (0, 1), got {self.learning_rate}")
+        if not 0 <= self.gamma <= 1:   # also refuses nan
+            raise ValueError(f"`gamma` must be in [0, 1], got {self.gamma}")
         if not 0 <= self.epsilon_end <= self.epsilon_start <= 1:
             raise ValueError("need 0 <= epsilon_end <= epsilon_start <= 1")
         if not 0 < self.exploration_fraction <= 1:

@@ -96,6 +96,8 @@ class QLearningConfig:
             raise ValueError("need 0 <= epsilon_min <= epsilon_start <= 1")
         if not 0 < self.learning_rate <= 1:
             raise ValueError(f"`learning_rate` must be in (0, 1], got {self.learning_rate}")
+        if not 0 <= self.gamma <= 1:   # also refuses nan
+            raise ValueError(f"`gamma` must be in [0, 1], got {self.gamma}")
 
 
 def epsilon_at(episode, config: QLearningConfig):

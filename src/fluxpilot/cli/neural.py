@@ -138,16 +138,13 @@ def cmd_train_neural(args) -> int:
     if not args.resume:
         scenario = load_scenario(args.scenario)
         given.setdefault("episodes", default_episodes(agent, scenario))
+        from fluxpilot.experiments.neural import check_neural_config
+
         try:
-            config = cls(**given).resolved(scenario)
+            config = cls(**given)
         except (ValueError, FluxpilotError) as exc:
             raise FluxpilotError(f"train --agent {agent}: {exc}") from None
-        from fluxpilot.agents.encoders import Encoder
-        from fluxpilot.agents.networks import check_network
-        from fluxpilot.env.dynamics import SamplingDynamics
-
-        SamplingDynamics(scenario, config.reward)     # the reward fits the scenario's belief,
-        check_network(config.network, Encoder(config.encoder, scenario))  # the network its rows
+        config = check_neural_config(config, scenario)
     folder = RunFolder(args.out)
     command_line = "fluxpilot " + " ".join(sys.argv[1:]) if sys.argv else ""
     with stop_on_signals(StopRequest()) as stop, folder.lock():

@@ -35,6 +35,7 @@ import multiprocessing
 import os
 import re
 import time
+import uuid
 from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
@@ -79,6 +80,28 @@ class Completed:
     result: Any = None
     error: BaseException | None = None
     worker: str | None = None
+
+
+def _watch_parent(parent: int, initializer: Callable | None, initargs: tuple) -> None:
+    """A local worker's initializer: exit when the sweep process ``parent`` is gone (killed
+    by SIGKILL or the OOM killer, it cannot stop its workers; under forkserver they are not
+    its children, and one would otherwise live on, blocked on its queue), then run the
+    sweep's own initializer."""
+    import threading
+
+    def watch():
+        while True:
+            time.sleep(1.0)
+            try:
+                os.kill(parent, 0)
+            except ProcessLookupError:
+                os._exit(1)
+            except PermissionError:      # a pid taken by another user's process: gone too
+                os._exit(1)
+
+    threading.Thread(target=watch, name="fluxpilot-parent-watch", daemon=True).start()
+    if initializer is not None:
+        initializer(*initargs)
 
 
 def _start_method() -> str:
@@ -131,7 +154,9 @@ class LocalEngine:
         ex = self._executors[slot]
         if ex is None:
             ex = cf.ProcessPoolExecutor(max_workers=1, mp_context=self._context,
-                                        initializer=self.initializer, initargs=self.initargs)
+                                        initializer=_watch_parent,
+                                        initargs=(os.getpid(), self.initializer,
+                                                  self.initargs))
             self._executors[slot] = ex
         return ex
 
@@ -234,6 +259,9 @@ class DaskEngine:
         self.initialized: dict[str, Any] = {}
         self._threads = 1
         self._pending = 0
+        # task keys are this engine's own: a second sweep on the same cluster submitting
+        # the same cell would otherwise be handed the first one's task (and its folder)
+        self._session = uuid.uuid4().hex[:8]
 
     @property
     def slots(self) -> int:
@@ -263,20 +291,13 @@ class DaskEngine:
             return
         from distributed import Client
 
-        is_file = Path(self.address).is_file()
-        if not is_file and not _ADDRESS.match(self.address):
-            raise FluxpilotError(f"--dask {self.address}: give the scheduler's address "
-                                 "(tcp://host:8786) or the path of its scheduler file (no such "
-                                 "file)")
+        address = _scheduler_address(self.address)
         try:
-            if is_file:
-                self.client = Client(scheduler_file=self.address, timeout=self.timeout_s,
-                                     set_as_default=False)
-            else:
-                self.client = Client(self.address, timeout=self.timeout_s, set_as_default=False)
-        except (OSError, TimeoutError, ValueError) as exc:
+            self.client = Client(address, timeout=self.timeout_s, set_as_default=False)
+        except Exception as exc:   # distributed raises OSError, TimeoutError, AssertionError...
             raise FluxpilotError(f"--dask {self.address}: cannot connect to a Dask scheduler "
-                                 f"({type(exc).__name__}: {str(exc)[:200]})") from None
+                                 f"at {address} ({type(exc).__name__}: {str(exc)[:200]})"
+                                 ) from None
         nthreads = self.client.nthreads()
         if not nthreads:
             self.close()
@@ -302,11 +323,12 @@ class DaskEngine:
             stop: Callable[[], bool] | None = None) -> Iterator[Completed | None]:
         """Submit ``fn(task)`` for every task; yield each :class:`Completed` as it finishes
         (``KilledWorker`` and the like as its error), ``None`` on a quiet :data:`TICK_S`.
-        Once ``stop()`` is true the unfinished tasks are cancelled (the scheduler drops the
-        result of one already running; what it writes itself stays written).
+        Once ``stop()`` is true the tasks no worker has taken are cancelled and those the
+        workers are processing are waited for, as the local engine does: a cancelled task
+        that went on running would write its cell after the sweep had let go of the folder.
 
-        Tasks are keyed ``fluxpilot-<key>`` when a task has a ``key`` attribute, so the
-        scheduler's dashboard names them."""
+        Tasks are keyed ``fluxpilot-<key>-<session>`` when a task has a ``key`` attribute,
+        so the scheduler's dashboard names them and two sweeps' tasks never merge."""
         from distributed import wait
 
         if self.client is None:
@@ -314,14 +336,24 @@ class DaskEngine:
         futures = {}
         for task in tasks:
             key = getattr(task, "key", None)
-            fut = self.client.submit(fn, task, key=None if key is None else f"fluxpilot-{key}",
-                                     pure=False, retries=0)
+            fut = self.client.submit(
+                fn, task, key=None if key is None else f"fluxpilot-{key}-{self._session}",
+                pure=False, retries=0)
             futures[fut] = task
         pending = set(futures)
         self._pending = len(pending)
         last_look = time.monotonic()
+        draining = False
         try:
-            while pending and not (stop is not None and stop()):
+            while pending:
+                if not draining and stop is not None and stop():
+                    draining = True
+                    taken = {k for keys in self.client.processing().values() for k in keys}
+                    queued = [f for f in pending if f.key not in taken]
+                    self.client.cancel(queued)
+                    pending.difference_update(queued)
+                    self._pending = len(pending)
+                    continue
                 try:
                     with self.client.as_current():
                         finished = wait(list(pending), timeout=TICK_S,
@@ -356,3 +388,34 @@ class DaskEngine:
         if self.client is not None:
             self.client.close()
             self.client = None
+
+
+def _scheduler_address(given: str) -> str:
+    """The scheduler address ``--dask`` names: itself, or the ``address`` of the scheduler
+    file it names (read here: distributed fails on a file still being written with an
+    assertion, after a 20 s wait).
+
+    Raises
+    ------
+    FluxpilotError
+        Neither an address nor a readable scheduler file with one.
+    """
+    import json
+
+    path = Path(given)
+    if not path.is_file():
+        if _ADDRESS.match(given):
+            return given
+        raise FluxpilotError(f"--dask {given}: give the scheduler's address (tcp://host:8786) "
+                             "or the path of its scheduler file (no such file)")
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        raise FluxpilotError(f"--dask {given}: not a Dask scheduler file ({type(exc).__name__}: "
+                             f"{str(exc)[:120]}); is the scheduler still starting?") from None
+    address = data.get("address") if isinstance(data, dict) else None
+    if not isinstance(address, str) or not _ADDRESS.match(address):
+        raise FluxpilotError(f"--dask {given}: a Dask scheduler file holds the scheduler's "
+                             f"\"address\" (tcp://host:8786); this one has "
+                             f"{str(address)[:80] if address is not None else 'none'}")
+    return address

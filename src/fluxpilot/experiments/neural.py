@@ -59,6 +59,26 @@ def agent_module(agent: str):
     return importlib.import_module(f"fluxpilot.agents.{agent}")
 
 
+def check_neural_config(config, scenario: Scenario):
+    """The configuration resolved for ``scenario`` (its default encoder filled in), checked as
+    a training would check it before writing anything: the reward scores the world's belief,
+    the encoder's parts exist there and the network can read its rows.
+
+    Raises
+    ------
+    FluxpilotError, ValueError
+        Naming what is wrong.
+    """
+    from fluxpilot.agents.encoders import Encoder
+    from fluxpilot.agents.networks import check_network
+    from fluxpilot.env.dynamics import check_reward
+
+    config = config.resolved(scenario)
+    check_reward(scenario, config.reward)
+    check_network(config.network, Encoder(config.encoder, scenario))
+    return config
+
+
 def config_from(agent: str, data, where: str):
     """The agent's typed configuration from run.json's ``config`` table; anything it refuses
     is an :class:`InputFileError` naming the file."""

@@ -99,6 +99,7 @@ from fluxpilot.errors import FluxpilotError, InputFileError, ScenarioError, quot
 from fluxpilot.experiments.engines import (Completed, DaskEngine, LocalEngine, WorkerDied,
                                            available_cpus)
 from fluxpilot.experiments.evaluation import EvaluationResult, evaluate
+from fluxpilot.experiments.neural import check_neural_config
 from fluxpilot.experiments.progress import format_duration
 from fluxpilot.experiments.runs import Run, RunFolder, load_run, run_training, utc_now, versions
 from fluxpilot.experiments.signals import stop_on_signals
@@ -149,6 +150,10 @@ class TrainableAgent:
         The policy's name in tables and legends, e.g. ``rl-crps``.
     install : str
         What to install when the config's module cannot be imported.
+    check : callable(config, scenario), optional
+        Raises (``ValueError``, ``FluxpilotError``) where the config cannot train in the
+        cell's world (an unknown network or encoder part), so that the sweep file is refused
+        when it is read rather than every such cell failing when it runs.
     """
 
     name: str
@@ -157,6 +162,7 @@ class TrainableAgent:
     train: Callable[[RunFolder, Scenario, Any, str], Run]
     label: Callable[[Any], str]
     install: str = ""
+    check: Callable[[Any, Scenario], Any] | None = None
 
     @property
     def config_type(self) -> type:
@@ -206,11 +212,13 @@ AGENTS: dict[str, TrainableAgent] = {
     "ppo": TrainableAgent(
         "ppo", "PPO, a neural policy (fluxpilot train --agent ppo)",
         "fluxpilot.agents.ppo:PPOConfig", train=functools.partial(_train_neural, agent="ppo"),
-        label=lambda config: f"ppo-{config.reward}", install="pip install 'fluxpilot[deep]'"),
+        label=lambda config: f"ppo-{config.reward}", install="pip install 'fluxpilot[deep]'",
+        check=check_neural_config),
     "dqn": TrainableAgent(
         "dqn", "DQN, a neural Q-function (fluxpilot train --agent dqn)",
         "fluxpilot.agents.dqn:DQNConfig", train=functools.partial(_train_neural, agent="dqn"),
-        label=lambda config: f"dqn-{config.reward}", install="pip install 'fluxpilot[deep]'"),
+        label=lambda config: f"dqn-{config.reward}", install="pip install 'fluxpilot[deep]'",
+        check=check_neural_config),
 }
 """Trainable agent kinds by name: a new kind is one entry. The registered baselines
 (:data:`fluxpilot.agents.POLICIES`) need none."""
@@ -374,17 +382,18 @@ def _locate(text: str, key: str) -> int | None:
     return best
 
 
-def _flatten(table: Mapping, prefix: str = "") -> dict[str, Any]:
+def _flatten(table: Mapping, prefix: str = "", section: str = "") -> dict[str, Any]:
     """``{"weather": {"wind_speed_m_s": [2, 4]}}`` -> ``{"weather.wind_speed_m_s": [2, 4]}``;
-    quoted dotted keys (``"weather.wind_speed_m_s"``) give the same."""
+    quoted dotted keys (``"weather.wind_speed_m_s"``) give the same, so a key written both
+    ways is refused (named with its ``section``, e.g. ``axes.``), in either order."""
     out: dict[str, Any] = {}
     for k, v in table.items():
         key = f"{prefix}{k}"
-        if isinstance(v, Mapping):
-            out.update(_flatten(v, key + "."))
-        else:
+        items = _flatten(v, key + ".", section).items() if isinstance(v, Mapping) else [(key, v)]
+        for key, v in items:
             if key in out:
-                raise ScenarioError(key, v, "is given twice")
+                raise ScenarioError(section + key, v, "is given twice (once as a quoted "
+                                    "dotted key, once as a table or dotted key): give it once")
             out[key] = v
     return out
 
@@ -480,6 +489,22 @@ def _typed(config_type: type, name: str, params: Mapping[str, Any],
     return out
 
 
+def _config_error(agent: str, params: Mapping[str, Any], exc: Exception) -> ScenarioError:
+    """A config's refusal as the sweep file's error: on the key it names (a message that
+    begins with the key in backquotes, or an unknown network, encoder or teacher name) when
+    the file sets that key, so that the message points at its line; else on the agent's
+    table."""
+    text = str(exc)
+    named = re.match(r"`(\w+)` (.*)", text, flags=re.S)
+    key = named.group(1) if named else next(
+        (k for k in ("network", "encoder", "teacher") if k in params and
+         repr(params[k]) in text), None)
+    if key is not None and key in params:
+        return ScenarioError(f"agents.{agent}.{key}", params[key],
+                             named.group(2) if named else text)
+    return ScenarioError(f"agents.{agent}", dict(params), text)
+
+
 def _list(key: str, value, what: str = "a list of values, e.g. [2, 4, 8]") -> list:
     if not isinstance(value, list):
         raise ScenarioError(key, value, f"must be {what}")
@@ -551,7 +576,7 @@ def sweep_from_mapping(data: Mapping[str, Any], *, file: str | None = None,
         base = load_scenario(p if p.is_absolute() else Path(base_dir) / p)
 
     # -- fixed overrides, with [evaluation] flights and flux as scenario.evaluation.* --------
-    overrides = _flatten(data.get("scenario", {}))
+    overrides = _flatten(data.get("scenario", {}), section="scenario.")
     for key, v in overrides.items():
         if key.split(".")[0] in _SPECIAL_AXES:
             raise ScenarioError(f"scenario.{key}", v, "is not a scenario key; agent, reward "
@@ -574,7 +599,7 @@ def sweep_from_mapping(data: Mapping[str, Any], *, file: str | None = None,
         raise ScenarioError(where, exc.value, exc.allowed) from None
 
     # -- axes -------------------------------------------------------------------------------
-    flat = _flatten(data.get("axes", {}))
+    flat = _flatten(data.get("axes", {}), section="axes.")
     axes: list[Axis] = []
     special: dict[str, list] = {}
     for key, values in flat.items():
@@ -649,8 +674,7 @@ def sweep_from_mapping(data: Mapping[str, Any], *, file: str | None = None,
                 except ScenarioError:
                     raise
                 except (TypeError, ValueError, FluxpilotError) as exc:
-                    raise ScenarioError(f"agents.{a}", agent_params.get(a, {}),
-                                        str(exc)) from None
+                    raise _config_error(a, agent_params.get(a, {}), exc) from None
 
     # -- starts -----------------------------------------------------------------------------
     starts = ev.get("starts", list(base_point.starts))
@@ -691,6 +715,11 @@ def sweep_from_mapping(data: Mapping[str, Any], *, file: str | None = None,
             for r in (rewards if a in AGENTS else [None]):
                 for seed in seeds:
                     config = configs.get((a, r, seed)) if r is not None else None
+                    if config is not None and AGENTS[a].check is not None and seed == seeds[0]:
+                        try:            # the seed changes nothing the check looks at
+                            AGENTS[a].check(config, s)
+                        except (ValueError, FluxpilotError) as exc:
+                            raise _config_error(a, agent_params.get(a, {}), exc) from None
                     label = AGENTS[a].label(config) if a in AGENTS else a
                     cid = _cell_id(content, a, config, seed, resolved_starts)
                     cells.append(Cell(cid, len(cells), values, a, r, int(seed), config, s,
