@@ -252,7 +252,8 @@ def test_plan_geojson_to_a_file_with_force(tmp_path, run_dir):
     assert line["properties"]["reward"] == "kl" and line["properties"]["start_cell"] == [0, 9]
     assert points[0]["properties"]["arrival_s"] == 0.0 and points[0]["properties"]["index"] == 0
     lon, lat = points[0]["geometry"]["coordinates"]
-    assert lat == pytest.approx(59.94 + 950 / 111195.0, abs=1e-5)
+    # 950 m north of the site origin on the WGS84 ellipsoid (geographiclib's Direct)
+    assert lat == pytest.approx(59.9485270, abs=2e-7)
     code, _, err = _run(["plan", run_dir, "--start", "upwind", "--format", "geojson", "--out", out])
     assert code == 2 and "--force" in err
     assert _run(["plan", run_dir, "--start", "downwind", "--out", out, "--force"])[0] == 0

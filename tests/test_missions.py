@@ -9,11 +9,12 @@ import xml.etree.ElementTree as ET
 
 import numpy as np
 import pytest
+from geographiclib.geodesic import Geodesic
 
 from fluxpilot.cli.main import main
 from fluxpilot.config import PAPER
 from fluxpilot.config.scenario import Site
-from fluxpilot.survey.geo import EARTH_RADIUS_M, local_to_lonlat, lonlat_to_local
+from fluxpilot.survey.geo import local_to_lonlat, lonlat_to_local
 from fluxpilot.survey.missions import MAV_CMD, grid_outline, plan_kml, plan_qgc
 from fluxpilot.survey.plans import flight_plan
 
@@ -33,19 +34,26 @@ def _run(argv) -> tuple[int, str, str]:
 
 
 def _metres(lat_a, lon_a, lat_b, lon_b) -> float:
-    """Haversine distance (m), independent of the projection under test."""
-    pa, pb = math.radians(lat_a), math.radians(lat_b)
-    h = (math.sin((pb - pa) / 2) ** 2
-         + math.cos(pa) * math.cos(pb) * math.sin(math.radians(lon_b - lon_a) / 2) ** 2)
-    return 2 * EARTH_RADIUS_M * math.asin(math.sqrt(h))
+    """WGS84 geodesic distance (m), independent of the projection under test."""
+    return Geodesic.WGS84.Inverse(lat_a, lon_a, lat_b, lon_b)["s12"]
 
 
 def _bearing(lat_a, lon_a, lat_b, lon_b) -> float:
-    pa, pb = math.radians(lat_a), math.radians(lat_b)
-    dl = math.radians(lon_b - lon_a)
-    y = math.sin(dl) * math.cos(pb)
-    x = math.cos(pa) * math.sin(pb) - math.sin(pa) * math.cos(pb) * math.cos(dl)
-    return math.degrees(math.atan2(y, x)) % 360
+    """WGS84 geodesic bearing (degrees clockwise from north) from a to b."""
+    return Geodesic.WGS84.Inverse(lat_a, lon_a, lat_b, lon_b)["azi1"] % 360
+
+
+@pytest.mark.parametrize("lat0", [0.0, 30.0, 59.94, 78.0])
+def test_the_projection_matches_wgs84_geodesics_over_two_kilometres(lat0):
+    # one mean Earth radius for both axes was 0.36-0.56 % off (a 1 km grid 3.6 m too wide)
+    site = Site(origin_lat_deg=lat0, origin_lon_deg=10.72)
+    for bearing in range(0, 360, 15):
+        for r in (100.0, 1000.0, 2000.0):
+            b = math.radians(bearing)
+            lon, lat = local_to_lonlat(r * math.sin(b), r * math.cos(b), site)
+            g = Geodesic.WGS84.Inverse(lat0, 10.72, float(lat), float(lon))
+            assert g["s12"] == pytest.approx(r, rel=3e-4), (bearing, r)
+            assert abs((g["azi1"] - bearing + 180) % 360 - 180) < 0.05, (bearing, r)
 
 
 def _inside(lat, lon, polygon) -> bool:

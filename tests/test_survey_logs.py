@@ -51,7 +51,7 @@ def test_reads_metres_with_time_and_sigma_in_any_column_order(tmp_path):
 
 
 def test_lat_lon_become_grid_metres_about_the_site_origin():
-    text = "lat,lon,alt_m,co2_ppm\n59.9467449,10.7244885,10,500\n"
+    text = "lat,lon,alt_m,co2_ppm\n59.9467318,10.7244722,10,500\n"   # WGS84 (250, 750) m
     log = fieldlog.parse_log(text, SITE)
     assert log.x_m[0] == pytest.approx(250.0, abs=0.01)
     assert log.y_m[0] == pytest.approx(750.0, abs=0.01)
@@ -66,14 +66,14 @@ def test_projection_round_trip(x, y, lat0, lon0):
     assert float(x2) == pytest.approx(x, abs=1e-6) and float(y2) == pytest.approx(y, abs=1e-6)
 
 
-def test_projection_matches_the_great_circle_distance_over_a_kilometre():
+def test_projection_matches_the_wgs84_geodesic_over_a_kilometre():
+    from geographiclib.geodesic import Geodesic
+
     site = SITE.site
     lon, lat = geo.local_to_lonlat(700.0, 700.0, site)
-    p1, p2 = math.radians(site.origin_lat_deg), math.radians(float(lat))
-    dl = math.radians(float(lon) - site.origin_lon_deg)
-    hav = math.sin((p2 - p1) / 2) ** 2 + math.cos(p1) * math.cos(p2) * math.sin(dl / 2) ** 2
-    d = 2 * geo.EARTH_RADIUS_M * math.asin(math.sqrt(hav))
-    assert d == pytest.approx(math.hypot(700.0, 700.0), rel=1e-3)
+    d = Geodesic.WGS84.Inverse(site.origin_lat_deg, site.origin_lon_deg, float(lat),
+                               float(lon))["s12"]
+    assert d == pytest.approx(math.hypot(700.0, 700.0), rel=3e-4)
 
 
 # -- every bad input names file, line, column, value and what is allowed ----------------------

@@ -144,7 +144,7 @@ def epsilon_at(episode, config: DQNConfig):
 
     Examples
     --------
-    >>> cfg = DQNConfig(episodes=1000)
+    >>> cfg = DQNConfig(episodes=1000, learning_starts=100)
     >>> [round(float(epsilon_at(e, cfg)), 3) for e in (0, 250, 500, 999)]
     [1.0, 0.525, 0.05, 0.05]
     """

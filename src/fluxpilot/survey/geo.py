@@ -1,12 +1,17 @@
 """Geographic coordinates: a local equirectangular projection about the site origin.
 
 The site origin ``(lat0, lon0)`` is the grid's (0, 0) corner. East ``e`` and north ``n`` of
-it are::
+it are, on the WGS84 ellipsoid (the datum of GPS positions)::
 
-    e = R cos(lat0) (lon - lon0) pi / 180
-    n = R (lat - lat0) pi / 180,          R = 6,371,008.8 m
+    e = N cos(lat0) (lon - lon0) pi / 180
+    n = M (lat - lat0) pi / 180
 
-Over a survey of a few kilometres away from the poles its error is well under 0.1 %.
+with ``N`` and ``M`` its radii of curvature at ``lat0`` (prime vertical and meridian: 6,394
+and 6,384 km at 60 degrees; one mean radius for both was 0.36-0.56 % off a geodesic). Against
+WGS84 geodesics (geographiclib), distances and bearings from the origin are within 0.03 % and
+0.05 degrees over 2 km, from the equator to 78 degrees (``tests/test_missions.py``); the
+east-west scale drifts with the latitude across the site (1.9 km north of the origin at 78
+degrees, a 100 m step east is 99.86 m on the ground, at 60 degrees 99.95 m).
 
 The grid may be turned against north by ``rotation_deg`` (theta, chosen when a flight is
 planned): its +y axis then points at the bearing theta (degrees clockwise from north) and its
@@ -28,10 +33,26 @@ import numpy as np
 
 from fluxpilot.config.scenario import Site
 
-__all__ = ["EARTH_RADIUS_M", "local_to_lonlat", "lonlat_to_local"]
+__all__ = ["WGS84_A_M", "WGS84_F", "local_to_lonlat", "lonlat_to_local", "radii_m"]
 
-EARTH_RADIUS_M = 6_371_008.8
-"""Mean Earth radius (m, IUGG) of the local equirectangular projection."""
+WGS84_A_M = 6_378_137.0
+"""WGS84 semi-major axis (m)."""
+WGS84_F = 1.0 / 298.257223563
+"""WGS84 flattening."""
+
+
+def radii_m(lat0_deg: float) -> tuple[float, float]:
+    """The metres per radian east (``N cos(lat0)``) and north (``M``) at latitude ``lat0``.
+
+    Examples
+    --------
+    >>> [round(r) for r in radii_m(0.0)]     # the equator: a, and a (1 - e^2)
+    [6378137, 6335439]
+    """
+    e2 = WGS84_F * (2.0 - WGS84_F)
+    phi = math.radians(lat0_deg)
+    w = 1.0 - e2 * math.sin(phi) ** 2
+    return WGS84_A_M / math.sqrt(w) * math.cos(phi), WGS84_A_M * (1.0 - e2) / w ** 1.5
 
 def lonlat_to_local(lat, lon, site: Site, *, rotation_deg: float = 0.0
                     ) -> tuple[np.ndarray, np.ndarray]:
@@ -52,18 +73,19 @@ def lonlat_to_local(lat, lon, site: Site, *, rotation_deg: float = 0.0
     Examples
     --------
     >>> site = Site(origin_lat_deg=60.0, origin_lon_deg=10.0)
-    >>> x, y = lonlat_to_local(60.001, 10.002, site)   # 0.001 degrees of latitude: 111.2 m
+    >>> x, y = lonlat_to_local(60.001, 10.002, site)   # 0.001 degrees of latitude: 111.4 m
     >>> round(float(x), 1), round(float(y), 1)
-    (111.2, 111.2)
+    (111.6, 111.4)
     >>> x, y = lonlat_to_local(60.001, 10.0, site, rotation_deg=90.0)  # north is the grid's -x
     >>> round(float(x), 1), round(float(y), 1)
-    (-111.2, 0.0)
+    (-111.4, 0.0)
     """
     _need_origin(site)
     lat = np.asarray(lat, dtype=float)
     dlon = (np.asarray(lon, dtype=float) - site.origin_lon_deg + 180.0) % 360.0 - 180.0
-    east = EARTH_RADIUS_M * math.cos(math.radians(site.origin_lat_deg)) * np.radians(dlon)
-    north = EARTH_RADIUS_M * np.radians(lat - site.origin_lat_deg)
+    r_east, r_north = radii_m(site.origin_lat_deg)
+    east = r_east * np.radians(dlon)
+    north = r_north * np.radians(lat - site.origin_lat_deg)
     if rotation_deg == 0.0:
         return east, north
     c, s = _cos_sin(rotation_deg)
@@ -100,8 +122,9 @@ def local_to_lonlat(x_m, y_m, site: Site, *, rotation_deg: float = 0.0
     if rotation_deg != 0.0:
         c, s = _cos_sin(rotation_deg)
         east, north = east * c + north * s, north * c - east * s
-    lat = site.origin_lat_deg + np.degrees(north / EARTH_RADIUS_M)
-    dlon = np.degrees(east / (EARTH_RADIUS_M * math.cos(math.radians(site.origin_lat_deg))))
+    r_east, r_north = radii_m(site.origin_lat_deg)
+    lat = site.origin_lat_deg + np.degrees(north / r_north)
+    dlon = np.degrees(east / r_east)
     lon = (site.origin_lon_deg + dlon + 180.0) % 360.0 - 180.0
     return lon, lat
 

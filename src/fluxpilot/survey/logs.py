@@ -35,10 +35,11 @@ ground can give and catches values logged in the wrong unit (ppb for ppm, say).
 Projection. Latitude and longitude are turned into grid metres by a local equirectangular
 projection about the site origin ``(lat0, lon0)``, the grid's (0, 0) corner::
 
-    x = R cos(lat0) (lon - lon0) pi / 180      # east
-    y = R (lat - lat0) pi / 180                # north,   R = 6,371,008.8 m
+    x = N cos(lat0) (lon - lon0) pi / 180      # east
+    y = M (lat - lat0) pi / 180                # north
 
-Over a survey of a few kilometres away from the poles its error is well under 0.1 %. A grid
+with ``N`` and ``M`` the WGS84 radii of curvature at ``lat0``; over 2 km from the origin its
+distances are within 0.03 % of the ellipsoid's geodesics (:mod:`fluxpilot.survey.geo`). A grid
 turned against north when the flight was planned (``rotation_deg``) is turned the same way
 (:mod:`fluxpilot.survey.geo`).
 

@@ -80,8 +80,8 @@ def grid_outline(scenario: Scenario, *, rotation_deg: float = 0.0
     >>> from fluxpilot.config.scenario import PAPER, Site
     >>> s = replace(PAPER, site=Site(origin_lat_deg=60.0, origin_lon_deg=10.0))
     >>> lon, lat = grid_outline(s)
-    >>> [round(float(v), 5) for v in lat]      # 1 km north is 0.00899 degrees
-    [60.0, 60.0, 60.00899, 60.00899, 60.0]
+    >>> [round(float(v), 5) for v in lat]      # 1 km north is 0.00898 degrees
+    [60.0, 60.0, 60.00898, 60.00898, 60.0]
     """
     g = scenario.grid
     w, h = g.nx * g.cell_size_m, g.ny * g.cell_size_m
