@@ -188,6 +188,34 @@ def test_infer_plot_and_force(tmp_path, flight):
     assert [p.name for p in tmp_path.iterdir()] == ["post.png"]
 
 
+def test_infer_plot_draws_the_field_under_the_wind_the_inference_used(tmp_path):
+    # a known source under weather drawn per flight: the figure has no one field to draw
+    # unless the log carries its wind; with it, the field is the log's mean wind's
+    from fluxpilot.survey.logs import group_readings, read_log
+    from fluxpilot.viz.survey import field_scenario
+
+    scen, log = tmp_path / "vary.toml", tmp_path / "f.csv"
+    scen.write_text('name = "vary"\n[weather]\nwind_speed_m_s = { uniform = [3.0, 5.0] }\n'
+                    'wind_direction_deg = { uniform = [300.0, 340.0] }\n'
+                    "direction_drift_deg = 5.0\n[source]\nx_m = 130.0\ny_m = 870.0\n")
+    assert _run(["simulate", "tomax", "--scenario", scen, "--start", "downwind", "--flux",
+                 "250", "--seed", "2", "--out", log])[0] == 0
+    for scenario in (scen, "paper"):
+        code, _, err = _run(["infer", log, "--scenario", scenario, "--plot",
+                             tmp_path / f"{Path(scenario).stem}.png"])
+        assert code == 0, err
+    s = load_scenario(scen)
+    obs = group_readings(read_log(log, s), s)
+    drawn, words = field_scenario(s, obs)
+    assert drawn is not None and drawn.paper_world and "the log's mean wind" in words
+    assert drawn.weather.wind_direction_deg == pytest.approx(
+        np.degrees(np.angle(np.exp(1j * np.radians(obs.wind_direction_deg)).mean())) % 360)
+    no_wind = obs.__class__(**{**obs.__dict__, "wind_speed_m_s": None,
+                               "wind_direction_deg": None})
+    assert field_scenario(s, no_wind) == (None, "the weather varies between flights and the "
+                                                "log has no wind")
+
+
 def test_bad_log_leaves_no_plot_and_names_the_line(tmp_path):
     p = tmp_path / "bad.csv"
     p.write_text("x_m,y_m,z_m,co2_ppm\n250,750,10,600\n250,750,10,NaN\n")

@@ -7,6 +7,8 @@ reuses.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 from matplotlib.figure import Figure
 
@@ -16,7 +18,32 @@ from fluxpilot.config.scenario import Scenario
 from fluxpilot.model.footprint import Footprint
 from fluxpilot.viz.figures import PATH_COLOURS, draw_field
 
-__all__ = ["inference_figure"]
+__all__ = ["field_scenario", "inference_figure"]
+
+
+def field_scenario(scenario: Scenario, obs: Observations) -> tuple[Scenario | None, str]:
+    """The scenario whose field the figure draws under the flight, and its wind in words.
+
+    Where the log carries the wind, the inference computed the plume under it: the field is
+    drawn under its mean (speed, circular mean of the directions), not the scenario's. Where
+    the scenario's weather varies between flights and the log has no wind, or the stability
+    class is only known as a distribution, there is no one field: ``(None, why)``.
+    """
+    w = scenario.weather
+    words = "the scenario's wind, {:.3g} m/s from {:.0f} deg"
+    if obs.wind_speed_m_s is not None and obs.wind_direction_deg is not None:
+        rad = np.radians(np.asarray(obs.wind_direction_deg, dtype=float))
+        direction = float(np.degrees(np.arctan2(np.sin(rad).mean(), np.cos(rad).mean())) % 360)
+        speed = float(np.mean(obs.wind_speed_m_s))
+        w = replace(w, wind_speed_m_s=speed, wind_direction_deg=direction,
+                    direction_drift_deg=0.0)
+        words = "the log's mean wind, {:.3g} m/s from {:.0f} deg"
+    drawn = replace(scenario, weather=w)
+    if not drawn.paper_world:
+        why = ("the stability class is drawn per flight" if obs.wind_speed_m_s is not None
+               else "the weather varies between flights and the log has no wind")
+        return None, why
+    return drawn, words.format(w.wind_speed_m_s, w.wind_direction_deg)
 
 
 def inference_figure(scenario: Scenario, obs: Observations, result: Inference, *,
@@ -37,8 +64,24 @@ def inference_figure(scenario: Scenario, obs: Observations, result: Inference, *
     fig = Figure(figsize=(12.0, 4.8), layout="constrained")
     ax0, ax1 = fig.subplots(1, 2, width_ratios=[1.1, 1.0])
 
-    # -- the flight over the field
-    draw_field(ax0, scenario, result.exact.median, log=True, footprint=footprint)
+    # -- the flight over the field, under the wind the inference used
+    drawn, wind = field_scenario(scenario, obs)
+    if drawn is not None:
+        same = drawn.weather == scenario.weather
+        draw_field(ax0, drawn, result.exact.median, log=True,
+                   footprint=footprint if same else None)
+        where = (f"field at the posterior median {result.exact.median:.4g} mg m$^{{-2}}$ "
+                 f"s$^{{-1}}$ under {wind}")
+    else:
+        g = scenario.grid
+        ax0.set_xlim(0, g.nx * g.cell_size_m)
+        ax0.set_ylim(0, g.ny * g.cell_size_m)
+        ax0.set_aspect("equal")
+        ax0.set_xlabel("x [m]")
+        ax0.set_ylabel("y [m]")
+        ax0.plot(scenario.source.x_m, scenario.source.y_m, marker="x", color="black", ms=9,
+                 mew=2, ls="none", label="source")
+        where = f"no one field to draw: {wind}"
     excess = np.asarray(obs.obs_ppm) - scenario.weather.background_ppm
     ax0.plot(obs.x_m, obs.y_m, color="0.25", lw=1.0, alpha=0.8, label="flight")
     sc = ax0.scatter(obs.x_m, obs.y_m, c=excess, cmap="viridis", s=36, edgecolors="black",
@@ -46,8 +89,8 @@ def inference_figure(scenario: Scenario, obs: Observations, result: Inference, *
     ax0.plot(obs.x_m[0], obs.y_m[0], marker="s", color="black", ms=8, ls="none", label="first")
     cb = fig.colorbar(sc, ax=ax0, location="left")
     cb.set_label("observed above background [ppm]")
-    ax0.set_title(title or f"{scenario.name}: {len(obs)} observations; field at the posterior "
-                  f"median {result.exact.median:.4g} mg m$^{{-2}}$ s$^{{-1}}$", fontsize=9)
+    ax0.set_title(title or f"{scenario.name}: {len(obs)} observations; {where}", fontsize=9,
+                  wrap=True)
     ax0.legend(loc="upper right", fontsize=7)
 
     # -- prior vs posterior, per unit ln(flux)
