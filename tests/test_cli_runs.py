@@ -115,6 +115,10 @@ def test_evaluate_text(capsys):
     assert "from its own first cell (1, 1) (a fixed path: --start upwind does not apply)" in out
     assert main(["policy", "optimal", "--start", "upwind"]) == 0
     assert "path of optimal from upwind (0, 9):" in capsys.readouterr().out
+    for command in (["policy"], ["evaluate", "--flights", "20"]):     # and in JSON
+        assert main([command[0], "grid", "--start", "upwind", *command[1:], "--json"]) == 0
+        d = json.loads(capsys.readouterr().out)
+        assert d["start"] == [0, 9] and d["start_cell"] == [1, 1]
 
 
 def test_ctrl_c_leaves_a_resumable_checkpoint(tmp_path):

@@ -214,6 +214,13 @@ def test_infer_plot_draws_the_field_under_the_wind_the_inference_used(tmp_path):
                                "wind_direction_deg": None})
     assert field_scenario(s, no_wind) == (None, "the weather varies between flights and the "
                                                 "log has no wind")
+    calm = obs.__class__(**{**obs.__dict__, "wind_speed_m_s": np.zeros(len(obs))})
+    assert field_scenario(s, calm)[0].weather.wind_speed_m_s == 0.1     # as calm readings are
+    # drift alone, no wind in the log: the inference's steady wind; several sources: none
+    drift = PAPER.replace(weather=PAPER.weather.__class__(direction_drift_deg=5.0))
+    assert field_scenario(drift, no_wind)[0].weather == PAPER.weather
+    two = PAPER.replace(source=PAPER.source.__class__(cells=[[5, 5], [7, 2]]))
+    assert field_scenario(two, no_wind) == (None, "the scenario has several sources")
 
 
 def test_bad_log_leaves_no_plot_and_names_the_line(tmp_path):

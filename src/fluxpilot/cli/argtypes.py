@@ -6,7 +6,8 @@ import argparse
 import math
 import re
 
-__all__ = ["amsl_m", "decay", "flux", "flux_or_prior", "origin", "positive_float", "positive_int", "rotation", "seed"]
+__all__ = ["amsl_m", "decay", "flux", "flux_or_prior", "origin", "positive_float",
+           "positive_int", "rotation", "seed"]
 
 
 def _shown(text: str) -> str:

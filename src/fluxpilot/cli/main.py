@@ -224,13 +224,20 @@ def policy_path(resolved, start, seed: int = 0) -> list[tuple[int, int]]:
                    rng=np.random.default_rng(seed))
 
 
+def first_cell(policy, start) -> tuple[int, int]:
+    """The cell a policy's flights from ``start`` begin in: ``start``, or a fixed path's own
+    first cell (``grid``, ``path:FILE``)."""
+    first = np.asarray(policy.reset(np.array([start], dtype=np.int64)))[0]
+    return int(first[0]), int(first[1])
+
+
 def start_words(name: str, start, policy) -> str:
     """The start as an output names it: ``upwind (0, 9)``; or, for a policy that flies a
     fixed path from its own first cell (``grid``, ``path:FILE``), that cell, and that
     ``--start`` did not apply (the label would otherwise name a cell the flight never saw).
+    JSON outputs give it as ``start_cell`` beside the ``start`` asked for.
     """
-    first = np.asarray(policy.reset(np.array([start], dtype=np.int64)))[0]
-    first = (int(first[0]), int(first[1]))
+    first = first_cell(policy, start)
     if first == (int(start[0]), int(start[1])):
         return f"{name} {start}"
     return f"its own first cell {first} (a fixed path: --start {name} does not apply)"
@@ -401,8 +408,9 @@ def cmd_policy(args) -> int:
                                 title=f"{what} of {title}", footprint=resolved.footprint),
                     args.plot, force=args.force)
     if args.json:
-        out = {"policy": policy.name, "start": list(start), "deterministic": policy.deterministic,
-               "path": [list(c) for c in cells], "actions": actions}
+        out = {"policy": policy.name, "start": list(start), "start_cell": list(cells[0]),
+               "deterministic": policy.deterministic, "path": [list(c) for c in cells],
+               "actions": actions}
         if resolved.run is not None:
             out.update(run=str(resolved.run.path), agent=resolved.run.agent,
                        reward=getattr(resolved.run.config, "reward", None))
@@ -462,7 +470,7 @@ def cmd_evaluate(args) -> int:
               f"posterior; scenario {s.name!r} (a source at an unknown cell) has no ensemble: "
               "its belief is the exact posterior", file=sys.stderr)
     if args.json:
-        print_json(res.to_dict())
+        print_json({**res.to_dict(), "start_cell": list(first_cell(policy, start))})
         return 0
     c = res.crps_summary
     truth = ("drawn from the prior" if flux == "prior" else f"{flux:g} mg m^-2 s^-1")

@@ -135,7 +135,8 @@ def cmd_simulate(args) -> int:
                f"{1 / sensor.sample_interval_s:g} Hz = {len(log)} readings -> {args.out}")
     if args.json and not to_stdout:
         print_json({"out": args.out, "policy": policy.name, "start": list(start),
-                    "scenario": s.name, "flux": args.flux, "seed": args.seed,
+                    "start_cell": list(cells[0]), "scenario": s.name, "flux": args.flux,
+                    "seed": args.seed,
                     "locations": len(cells), "readings": len(log),
                     "path": [list(c) for c in cells]})
     else:  # with --out -, stdout holds the log itself
@@ -322,7 +323,8 @@ def cmd_plan(args) -> int:
     elif args.format == "kml":
         text = plan_kml(plan, s, rotation_deg=args.rotation_deg,
                         name=f"fluxpilot: {policy.name} from {where}",
-                        description=f"scenario {s.name}, start cell {tuple(cells[0])}, grid turned "
+                        description=f"scenario {s.name}, start cell {tuple(cells[0])}, "
+                        f"grid turned "
                         f"{args.rotation_deg:g} degrees from north")
     elif args.format == "geojson":
         props = {"policy": policy.name, "start": args.start, "start_cell": list(cells[0]),
@@ -356,7 +358,7 @@ def cmd_plan(args) -> int:
     total = plan.arrival_s[-1] + plan.hover_s[-1]
     if args.json:
         print_json({"out": args.out, "format": args.format, "policy": policy.name,
-                    "start": list(start), "waypoints": len(plan),
+                    "start": list(start), "start_cell": list(cells[0]), "waypoints": len(plan),
                     "observations": int(plan.observations.sum()), "duration_s": float(total),
                     "path": [list(c) for c in cells]})
         return 0

@@ -90,18 +90,27 @@ def _watch_parent(parent: int, initializer: Callable | None, initargs: tuple) ->
     import threading
 
     def watch():
-        while True:
+        while _alive(parent):
             time.sleep(1.0)
-            try:
-                os.kill(parent, 0)
-            except ProcessLookupError:
-                os._exit(1)
-            except PermissionError:      # a pid taken by another user's process: gone too
-                os._exit(1)
+        os._exit(1)
 
     threading.Thread(target=watch, name="fluxpilot-parent-watch", daemon=True).start()
     if initializer is not None:
         initializer(*initargs)
+
+
+def _alive(pid: int) -> bool:
+    """Whether process ``pid`` runs: not gone, not another user's (a reused pid), and not a
+    zombie that its own parent has yet to reap (killed, but still answering signals)."""
+    try:
+        os.kill(pid, 0)
+    except (ProcessLookupError, PermissionError):
+        return False
+    try:
+        with open(f"/proc/{pid}/stat", encoding="ascii", errors="replace") as fh:
+            return fh.read().rsplit(")", 1)[-1].split()[0] != "Z"
+    except (OSError, IndexError):       # no /proc (macOS): the signal test alone
+        return True
 
 
 def _start_method() -> str:
@@ -349,7 +358,8 @@ class DaskEngine:
                 if not draining and stop is not None and stop():
                     draining = True
                     taken = {k for keys in self.client.processing().values() for k in keys}
-                    queued = [f for f in pending if f.key not in taken]
+                    # done since the last wait: yielded below, not cancelled
+                    queued = [f for f in pending if not f.done() and f.key not in taken]
                     self.client.cancel(queued)
                     pending.difference_update(queued)
                     self._pending = len(pending)

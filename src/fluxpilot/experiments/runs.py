@@ -98,15 +98,16 @@ def peak_rss_mb() -> float:
     return kb / 1024.0 if sys.platform != "darwin" else kb / 2**20
 
 
-def prepare_report_folder(out: Path, force: bool, ours, what: str) -> str:
+def prepare_report_folder(out: Path, force: bool, ours: frozenset[str], what: str) -> str:
     """Make a study's report folder ready (``fluxpilot reproduce``); returns a note when an
     unfinished study in it is continued.
 
     A folder that holds a finished study (``report.md``) or files that are not a study's
-    (``ours(name)`` false; dot files are the temporary files of atomic writes) is refused
-    unless ``force``. With ``force`` the old report files go first (``runs/`` stays: its
-    trainings redo themselves), so that a forced study stopped half-way leaves an unfinished
-    folder, which the plain command continues, not a finished report beside new runs.
+    (not named in ``ours``; dot files are the temporary files of atomic writes) is refused
+    unless ``force``. With ``force`` the old report files go first, those named in ``ours``
+    and no other (``runs/`` stays: its trainings redo themselves), so that a forced study
+    stopped half-way leaves an unfinished folder, which the plain command continues, not a
+    finished report beside new runs.
 
     Raises
     ------
@@ -121,10 +122,11 @@ def prepare_report_folder(out: Path, force: bool, ours, what: str) -> str:
     note = ""
     if force:
         for n in names:
-            if n != "runs" and ours(n) and (out / n).is_file():
+            if n != "runs" and n in ours and (out / n).is_file():
                 (out / n).unlink()
     elif names:
-        if "report.md" in names or [n for n in names if not ours(n) and not n.startswith(".")]:
+        foreign = [n for n in names if n not in ours and not n.startswith(".")]
+        if "report.md" in names or foreign:
             raise OutputExistsError(f"{out}: folder exists and is not empty; pass --force to "
                                     f"overwrite the {what} in it")
         note = (f"{out}: continuing the unfinished {what} in it (finished trainings are kept; "

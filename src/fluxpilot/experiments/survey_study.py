@@ -174,7 +174,7 @@ def run_study(out, *, settings: StudySettings | None = None, force: bool = False
     settings = settings or StudySettings()
     out = Path(out)
     with stop_on_signals(stop) as stop, folder_lock(out):
-        note = prepare_report_folder(out, force, _OURS.__contains__, "study")
+        note = prepare_report_folder(out, force, _OURS, "study")
         if note and show_progress:
             print(note, file=stream or sys.stderr)
         return _study(out, settings, force, scenario, stream, show_progress, stop)

@@ -491,11 +491,12 @@ def _typed(config_type: type, name: str, params: Mapping[str, Any],
 
 def _config_error(agent: str, params: Mapping[str, Any], exc: Exception) -> ScenarioError:
     """A config's refusal as the sweep file's error: on the key it names (a message that
-    begins with the key in backquotes, or an unknown network, encoder or teacher name) when
+    is about that key alone, or an unknown network, encoder or teacher name) when
     the file sets that key, so that the message points at its line; else on the agent's
     table."""
     text = str(exc)
-    named = re.match(r"`(\w+)` (.*)", text, flags=re.S)
+    # "`clip_coef` must be ...", about that field alone (not "`gamma` and `gae_lambda`...")
+    named = re.fullmatch(r"`(\w+)` (must [^`]*)", text, flags=re.S)
     key = named.group(1) if named else next(
         (k for k in ("network", "encoder", "teacher") if k in params and
          repr(params[k]) in text), None)

@@ -28,7 +28,6 @@ from __future__ import annotations
 import csv
 import io
 import math
-import re
 import sys
 import time
 from dataclasses import dataclass, field, replace
@@ -83,9 +82,10 @@ LABELS = {**{f"rl-{r}": REWARD_TITLES[r] for r in TRAINED},
 """The paper's names in tables and legends (``rl-kl`` is ``r = D_KL``)."""
 START_COLOURS = {"upwind": "#d95f02", "crosswind": "#1b9e77", "downwind": "#7570b3"}
 """The paper's Figure 3 colours: upwind orange, crosswind green, downwind purple."""
-_OUTPUTS = re.compile(r"^(runs|report\.md|table\.csv|results\.json|scenario\.toml|"
-                      r"[a-z_]+\.png|\..+\.(md|csv|json|toml|png)\..*)$")
-"""What a reproduction folder holds (and the temporary files of its atomic writes)."""
+_OUTPUTS = frozenset({"runs", "report.md", "table.csv", "results.json", "scenario.toml",
+                      "learning_curves.png", "crps_by_step.png"}
+                     | {f"paths_{r}.png" for r in TRAINED})
+"""What a reproduction folder holds, by name (what ``--force`` may remove)."""
 
 
 class ReproductionStopped(Exception):
@@ -167,7 +167,7 @@ def reproduce(out, *, settings: ReproduceSettings | None = None, force: bool = F
     settings = settings or ReproduceSettings()
     out = Path(out)
     with stop_on_signals(stop) as stop, folder_lock(out):
-        note = prepare_report_folder(out, force, _OUTPUTS.match, "reproduction")
+        note = prepare_report_folder(out, force, _OUTPUTS, "reproduction")
         if note and show_progress:
             print(note, file=stream or sys.stderr)
         return _reproduce(out, settings, force, scenario, stream, show_progress, stop)

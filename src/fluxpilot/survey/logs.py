@@ -107,6 +107,10 @@ _DEGREES = ("lat", "lon", "alt_m")
 _WIND = ("wind_speed_m_s", "wind_direction_deg")
 
 
+CALM_WIND_M_S = 0.1
+"""The wind a calm reading is given for its plume (m/s): the scenario's lowest wind speed."""
+
+
 @dataclass(frozen=True)
 class FlightLog:
     """Raw readings of one flight, in the order they were taken; all arrays shape (readings,).
@@ -702,8 +706,8 @@ def _reading_wind(log: FlightLog, scenario: Scenario) -> tuple[np.ndarray, np.nd
         speed = np.full(n, float(w.wind_speed_m_s))
         direction = np.full(n, float(w.wind_direction_deg))
     else:
-        # a calm reading still needs a wind for the plume; 0.1 m/s is the scenario's floor
-        speed = np.maximum(np.asarray(log.wind_speed_m_s, dtype=float), 0.1)
+        # a calm reading still needs a wind for the plume: the scenario's floor
+        speed = np.maximum(np.asarray(log.wind_speed_m_s, dtype=float), CALM_WIND_M_S)
         direction = np.asarray(log.wind_direction_deg, dtype=float) % 360.0
     return speed, direction
 

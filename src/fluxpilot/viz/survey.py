@@ -12,9 +12,10 @@ from dataclasses import replace
 import numpy as np
 from matplotlib.figure import Figure
 
-from fluxpilot.survey.infer import Inference
-from fluxpilot.survey.logs import Observations
+from fluxpilot.config.distributions import Distribution
 from fluxpilot.config.scenario import Scenario
+from fluxpilot.survey.infer import Inference
+from fluxpilot.survey.logs import CALM_WIND_M_S, Observations
 from fluxpilot.model.footprint import Footprint
 from fluxpilot.viz.figures import PATH_COLOURS, draw_field
 
@@ -25,25 +26,39 @@ def field_scenario(scenario: Scenario, obs: Observations) -> tuple[Scenario | No
     """The scenario whose field the figure draws under the flight, and its wind in words.
 
     Where the log carries the wind, the inference computed the plume under it: the field is
-    drawn under its mean (speed, circular mean of the directions), not the scenario's. Where
-    the scenario's weather varies between flights and the log has no wind, or the stability
-    class is only known as a distribution, there is no one field: ``(None, why)``.
+    drawn under its mean (speed, floored as calm readings are, and circular mean of the
+    directions), not the scenario's. Without it the inference takes the scenario's steady
+    wind (no drift: a log without wind cannot say how it drifted). Several sources, or a
+    stability class known only as a distribution, have no one field: ``(None, why)``.
     """
     w = scenario.weather
     words = "the scenario's wind, {:.3g} m/s from {:.0f} deg"
+    changes = {"direction_drift_deg": 0.0}
     if obs.wind_speed_m_s is not None and obs.wind_direction_deg is not None:
         rad = np.radians(np.asarray(obs.wind_direction_deg, dtype=float))
-        direction = float(np.degrees(np.arctan2(np.sin(rad).mean(), np.cos(rad).mean())) % 360)
-        speed = float(np.mean(obs.wind_speed_m_s))
-        w = replace(w, wind_speed_m_s=speed, wind_direction_deg=direction,
-                    direction_drift_deg=0.0)
+        changes.update(
+            wind_speed_m_s=float(np.mean(np.maximum(obs.wind_speed_m_s, CALM_WIND_M_S))),
+            wind_direction_deg=float(np.degrees(np.arctan2(np.sin(rad).mean(),
+                                                           np.cos(rad).mean())) % 360))
         words = "the log's mean wind, {:.3g} m/s from {:.0f} deg"
+    w = replace(w, **changes)
     drawn = replace(scenario, weather=w)
-    if not drawn.paper_world:
-        why = ("the stability class is drawn per flight" if obs.wind_speed_m_s is not None
-               else "the weather varies between flights and the log has no wind")
-        return None, why
-    return drawn, words.format(w.wind_speed_m_s, w.wind_direction_deg)
+    if drawn.paper_world:
+        return drawn, words.format(w.wind_speed_m_s, w.wind_direction_deg)
+    if not (scenario.source.known and scenario.source.count == 1):
+        return None, "the scenario has several sources"
+    if isinstance(w.stability, Distribution):
+        return None, "the stability class is drawn per flight"
+    return None, "the weather varies between flights and the log has no wind"
+
+
+def _source_positions(scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
+    """Where the known sources are (m): ``x_m, y_m``, or the centres of ``cells``."""
+    src, size = scenario.source, scenario.grid.cell_size_m
+    if src.cells is None:
+        return np.array([src.x_m]), np.array([src.y_m])
+    c = np.asarray(src.cells, dtype=float)
+    return (c[:, 0] + 0.5) * size, (c[:, 1] + 0.5) * size
 
 
 def inference_figure(scenario: Scenario, obs: Observations, result: Inference, *,
@@ -79,8 +94,9 @@ def inference_figure(scenario: Scenario, obs: Observations, result: Inference, *
         ax0.set_aspect("equal")
         ax0.set_xlabel("x [m]")
         ax0.set_ylabel("y [m]")
-        ax0.plot(scenario.source.x_m, scenario.source.y_m, marker="x", color="black", ms=9,
-                 mew=2, ls="none", label="source")
+        sx, sy = _source_positions(scenario)
+        ax0.plot(sx, sy, marker="x", color="black", ms=9, mew=2, ls="none",
+                 label="source" if sx.size == 1 else "sources")
         where = f"no one field to draw: {wind}"
     excess = np.asarray(obs.obs_ppm) - scenario.weather.background_ppm
     ax0.plot(obs.x_m, obs.y_m, color="0.25", lw=1.0, alpha=0.8, label="flight")
