@@ -25,19 +25,39 @@ def _unit(module: str) -> str | None:
     return parts[1]
 
 
+def _absolute(path: pathlib.Path, node: ast.ImportFrom) -> str:
+    """The absolute module of a ``from`` import; relative ones (``from ..viz import x``)
+    resolved against the importing module's package."""
+    if node.level == 0:
+        return node.module or ""
+    package = ["fluxpilot", *path.relative_to(ROOT).parent.parts]
+    base = package[:len(package) - (node.level - 1)]
+    return ".".join(base + ([node.module] if node.module else []))
+
+
 def _imports(path: pathlib.Path) -> set[str]:
-    """Every fluxpilot unit a module imports, at any depth (function-level imports too)."""
+    """Every fluxpilot unit a module imports, at any depth (function-level imports too), in
+    absolute or relative form."""
     tree = ast.parse(path.read_text())
     found = set()
     for node in ast.walk(tree):
         if isinstance(node, ast.Import):
             found |= {u for a in node.names if (u := _unit(a.name))}
-        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-            if node.module == "fluxpilot":
+        elif isinstance(node, ast.ImportFrom):
+            module = _absolute(path, node)
+            if module == "fluxpilot":
                 found |= {a.name for a in node.names}
-            elif (u := _unit(node.module)):
+            elif (u := _unit(module)):
                 found.add(u)
     return found
+
+
+def test_relative_imports_are_resolved():
+    # from ..viz import figures inside model/plume.py is an import of viz
+    node = ast.parse("from ..viz import figures").body[0]
+    assert _absolute(ROOT / "model" / "plume.py", node) == "fluxpilot.viz"
+    node = ast.parse("from . import grid").body[0]
+    assert _absolute(ROOT / "model" / "plume.py", node) == "fluxpilot.model"
 
 
 def _allowed(package: str) -> set[str]:

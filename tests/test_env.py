@@ -32,9 +32,15 @@ def test_reset_distribution_and_first_observation():
     # chi-square for uniformity over the 36 edge cells (df = 35; 99.9 % quantile 66.6)
     chi2 = np.sum((counts - 1000.0) ** 2 / 1000.0)
     assert chi2 < 66.6
-    # the prior moments are those of the drawn ensemble, before the first observation
+    # the prior moments are those of the drawn ensemble, before the first observation (not
+    # the analytic prior's): catch the ensemble as reset draws it, the observation held back
     assert np.all(np.abs(st.prior_mean - np.log(100)) < 0.5)
     assert st.log_flux.shape == (36000, 100)
+    dyn._observe = lambda state, rng: None
+    st = dyn.reset(500, np.random.default_rng(0))
+    np.testing.assert_array_equal(st.prior_mean, st.log_flux.mean(axis=1))
+    np.testing.assert_array_equal(st.prior_sd, st.log_flux.std(axis=1))
+    assert np.ptp(st.prior_mean) > 0.05                      # each flight its own fit
 
 
 def test_episode_has_16_observations_and_masked_moves_stay():

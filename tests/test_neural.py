@@ -375,6 +375,22 @@ def test_dqn_stopped_and_resumed_is_bit_identical():
         np.testing.assert_array_equal(v, resumed.arrays[k], err_msg=k)
 
 
+def test_dqn_never_takes_a_masked_move():
+    # a barely trained Q-network's argmax points off the grid at the corners about 2 times
+    # in 5: the mask, in the greedy policy as in training, must rule those moves out
+    cfg = dqn.DQNConfig(episodes=512, flights=256, learning_starts=256, buffer_episodes=512,
+                        seed=1)
+    policy = dqn.dqn_policy(SMALL, cfg, dqn.train(SMALL, cfg).arrays)
+    dyn, rng = SamplingDynamics(SMALL, None), np.random.default_rng(0)
+    starts = np.array([(0, 0), (0, 9), (9, 0), (9, 9)] * 100)
+    state = dyn.reset(len(starts), rng, start=policy.reset(starts))
+    for _ in range(dyn.horizon - 1):
+        mask = dyn.action_mask(state)
+        actions = policy.act(dyn.observation(state), mask, rng)
+        assert mask[np.arange(len(actions)), actions].all()
+        dyn.step(state, actions, rng)
+
+
 def test_configs_refuse_bad_values():
     with pytest.raises(ValueError, match="`flights` must be an integer >= 1"):
         ppo.PPOConfig(flights=0)

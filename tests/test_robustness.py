@@ -174,7 +174,12 @@ def test_a_table_with_a_non_finite_value_is_never_saved(monkeypatch):
     with pytest.raises(TrainingDiverged) as info:
         train(PAPER, cfg)
     assert "non-finite" in str(info.value) and info.value.state.episodes_done == 0
-    assert np.isfinite(np.nan_to_num(info.value.state.q, nan=0.0)).all()
+    # rolled back to the fresh table: NaN only for the moves off the grid, no inf anywhere
+    from fluxpilot.agents.qlearning import new_q_table
+
+    q = info.value.state.q
+    assert not np.isinf(q).any()
+    np.testing.assert_array_equal(np.isnan(q), np.isnan(new_q_table(10, 10, 16)))
 
 
 def test_write_final_refuses_a_non_finite_table(tmp_path):

@@ -207,6 +207,51 @@ def test_the_survey_gymnasium_env_passes_the_checker():
 
 
 def test_draw_weather_normal_is_truncated_to_the_keys_range():
+    from scipy import stats
+
     w = Weather(wind_speed_m_s={"normal": [1.0, 3.0]})
     d = draw_weather(w, 20000, np.random.default_rng(7))
-    assert d.wind_speed_m_s.min() >= 0.1 and d.wind_speed_m_s.max() <= 50.0
+    v = d.wind_speed_m_s
+    assert v.min() >= 0.1 and v.max() <= 50.0
+    # drawn again outside the range, not clipped to it: no pile of draws at 0.1 m/s, and the
+    # law is the truncated normal's (scipy's truncnorm, an independent oracle)
+    assert np.mean(v == 0.1) == 0.0
+    law = stats.truncnorm((0.1 - 1.0) / 3.0, (50.0 - 1.0) / 3.0, loc=1.0, scale=3.0)
+    assert stats.kstest(v, law.cdf).pvalue > 1e-3
+
+
+def test_a_circular_normal_direction_wraps_around_north():
+    # centred at 355 degrees: draws past 360 wrap to a few degrees, none is clipped
+    w = Weather(wind_direction_deg={"normal": [355.0, 15.0]})
+    d = draw_weather(w, 20000, np.random.default_rng(3)).wind_direction_deg
+    assert 0.0 <= d.min() and d.max() < 360.0
+    assert abs(np.mean(d < 180.0) - 0.3694) < 0.015         # P(355 + 15 z >= 360)
+    assert abs(np.mean(d < 10.0) - 0.2107) < 0.015          # P(360 <= 355 + 15 z < 370)
+    mean = np.degrees(np.angle(np.exp(1j * np.radians(d)).mean())) % 360
+    assert abs(mean - 355.0) < 0.5
+
+
+def test_the_joint_rewards_obey_the_entropy_kl_identity():
+    # independent of how the posterior computes them: with a uniform location prior over C
+    # cells and a lognormal flux prior, H(joint) = ln C - E[ln prior_flux(F)] - KL(joint ||
+    # prior), E taken with the flux marginal's moments of ln F; the location entropy is
+    # -sum p ln p; and KL(joint) >= KL(location) >= 0 (the chain rule)
+    rewards = {}
+    for name in ("kl-joint", "entropy-joint", "location-entropy"):
+        dyn = SamplingDynamics(SURVEY, reward=name)
+        rng = np.random.default_rng(5)
+        st = dyn.reset(300, rng, start=(9, 0))
+        for _ in range(4):
+            r = dyn.step(st, np.full(300, 1), rng)       # -x along the south edge
+        rewards[name] = r
+    post, pr = st.posterior, SURVEY.prior
+    p = post.p
+    m, sd = post.marginal_mean_log, post.marginal_sd_log
+    e_log_prior = (-m - np.log(pr.log_sd * np.sqrt(2 * np.pi))
+                   - (sd ** 2 + (m - pr.log_mean) ** 2) / (2 * pr.log_sd ** 2))
+    entropy = np.log(p.shape[1]) - e_log_prior - rewards["kl-joint"]
+    np.testing.assert_allclose(rewards["entropy-joint"], -entropy, atol=1e-10)
+    plogp = np.where(p > 0, p * np.log(np.where(p > 0, p, 1.0)), 0.0).sum(axis=1)
+    np.testing.assert_allclose(rewards["location-entropy"], plogp, atol=1e-10)
+    kl_location = plogp + np.log(p.shape[1])
+    assert np.all(rewards["kl-joint"] >= kl_location - 1e-12) and np.all(kl_location >= -1e-12)
