@@ -223,6 +223,26 @@ def test_infer_plot_draws_the_field_under_the_wind_the_inference_used(tmp_path):
     assert field_scenario(two, no_wind) == (None, "the scenario has several sources")
 
 
+def test_lag_flag_is_the_scenarios_inlet_lag(tmp_path, flight):
+    # --lag-s S on infer and next is sensor.inlet_lag_s = S; a log without times refuses it
+    lag = tmp_path / "lag.toml"
+    lag.write_text("[sensor]\ninlet_lag_s = 20\n")
+    by_flag = json.loads(_run(["infer", flight, "--lag-s", "20", "--json"])[1])
+    by_file = json.loads(_run(["infer", flight, "--scenario", lag, "--json"])[1])
+    plain = json.loads(_run(["infer", flight, "--json"])[1])
+    assert by_flag["exact"] == by_file["exact"] and by_flag["exact"] != plain["exact"]
+    assert by_flag["readings"] == by_file["readings"] < plain["readings"]   # 2 shifted off
+    code, out, _ = _run(["next", "optimal", "--log", flight, "--lag-s", "20"])
+    assert code == 0 and f"{by_flag['readings']} readings" in out
+    rows = Path(flight).read_text().splitlines()
+    cols = rows[0].split(",")
+    keep = [i for i, c in enumerate(cols) if c != "time"]
+    notime = tmp_path / "notime.csv"
+    notime.write_text("\n".join(",".join(r.split(",")[i] for i in keep) for r in rows) + "\n")
+    code, out, err = _run(["infer", notime, "--lag-s", "20"])
+    assert code == 2 and out == "" and err.count("\n") == 1 and "no time column" in err
+
+
 def test_bad_log_leaves_no_plot_and_names_the_line(tmp_path):
     p = tmp_path / "bad.csv"
     p.write_text("x_m,y_m,z_m,co2_ppm\n250,750,10,600\n250,750,10,NaN\n")

@@ -46,3 +46,32 @@ def test_training_far_in_the_tail_gives_a_finite_table():
     masked = np.isnan(q)
     assert masked.sum() == 640                    # exactly the moves that leave the grid
     assert np.all(np.isfinite(q[~masked])) and np.all(np.isfinite(state.returns))
+
+
+def test_survey_scores_against_a_direct_recomputation_and_calibration():
+    # the location scores, recomputed cell by cell from the final posterior, and the 90%
+    # interval's coverage when the true fluxes are drawn from the prior (a calibrated
+    # posterior covers them 90% of the time)
+    from fluxpilot.config.scenario import SURVEY
+    from fluxpilot.experiments.evaluation import step_scores
+
+    dyn, rng = SamplingDynamics(SURVEY, reward=None), np.random.default_rng(11)
+    policy = get_policy("tomax", SURVEY, None)
+    st = dyn.reset(300, rng, start=(9, 0))
+    for _ in range(8):
+        dyn.step(st, policy.act(dyn.observation(st), dyn.action_mask(st), rng), rng)
+    s = step_scores(dyn, st, rng)
+    size = SURVEY.grid.cell_size_m
+    for f in range(0, 300, 7):
+        p = st.posterior.p[f]
+        src = dyn.candidates[st.source[f]]
+        assert s["p_true_cell"][f] == p[st.source[f]]
+        assert s["map_correct"][f] == float(tuple(dyn.candidates[np.argmax(p)]) == tuple(src))
+        x = sum(pc * (c[0] + 0.5) * size for pc, c in zip(p, dyn.candidates))
+        y = sum(pc * (c[1] + 0.5) * size for pc, c in zip(p, dyn.candidates))
+        err = np.hypot(x - (src[0] + 0.5) * size, y - (src[1] + 0.5) * size)
+        assert s["location_error_m"][f] == pytest.approx(err, rel=1e-9, abs=1e-9)
+    res = evaluate(policy, dyn, (9, 0), flights=1500, flux="prior",
+                   rng=np.random.default_rng(12))
+    assert abs(res.final["coverage_90"].mean() - 0.90) < 0.025      # 3.2 binomial sd
+    assert 0.0 < res.final["map_correct"].mean() < 1.0

@@ -292,6 +292,20 @@ def test_a_long_evaluation_shows_its_progress():
     assert stream.getvalue().count("\r") == 45 and "45/45 steps" in stream.getvalue()
 
 
+def test_evaluate_shows_a_bar_only_when_the_evaluation_is_long(monkeypatch, capsys):
+    # the command's own decision, not a bar built by the test: over the threshold of
+    # member-observations a plain progress line (TERM=dumb), under it none
+    import re
+
+    cli = sys.modules["fluxpilot.cli.main"]       # the module (fluxpilot.cli.main is main())
+    monkeypatch.setenv("TERM", "dumb")
+    monkeypatch.setattr(cli, "LONG_EVALUATION", 30 * 100 * 16)
+    assert cli.main(["evaluate", "grid", "--start", "upwind", "--flights", "30"]) == 0
+    assert re.search(r"evaluate: \d+/\d+ steps", capsys.readouterr().err)
+    assert cli.main(["evaluate", "grid", "--start", "upwind", "--flights", "29"]) == 0
+    assert "steps" not in capsys.readouterr().err
+
+
 def test_sigint_in_the_first_half_second_of_train_is_one_line(tmp_path):
     # the interpreter's own start-up (before any fluxpilot code runs) is outside our reach:
     # measure it here, on this machine and its load, and signal after it

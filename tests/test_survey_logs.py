@@ -196,6 +196,30 @@ def test_random_rows_give_a_valid_log_or_a_clean_error(columns, rows):
     assert obs.readings.sum() == len(log) and np.all(np.isfinite(obs.obs_ppm))
 
 
+_valid_row = st.fixed_dictionaries({
+    "x_m": st.floats(0, 999.99), "y_m": st.floats(0, 999.99), "z_m": st.floats(0.5, 120),
+    "co2_ppm": st.floats(0, 5000), "dt": st.floats(0, 60), "sigma_ppm": st.floats(0.5, 100)})
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.permutations(["x_m", "y_m", "z_m", "co2_ppm", "time", "sigma_ppm"]),
+       st.lists(_valid_row, min_size=1, max_size=40))
+def test_rows_inside_the_documented_bounds_are_always_accepted_as_written(columns, rows):
+    # the accepting side of the property above, which random rows seldom reach: any order
+    # of the columns, values anywhere in their ranges, times that never go back
+    t = np.cumsum([r["dt"] for r in rows])
+    values = [{**r, "time": f"{ti:.3f}"} for r, ti in zip(rows, t)]
+    text = ",".join(columns) + "\n" + "\n".join(
+        ",".join(v[c] if c == "time" else f"{v[c]:.4f}" for c in columns) for v in values)
+    log = fieldlog.parse_log(text + "\n", PAPER, name="valid.csv")
+    assert len(log) == len(rows)
+    np.testing.assert_allclose(log.x_m, [round(r["x_m"], 4) for r in rows])
+    np.testing.assert_allclose(log.co2_ppm, [round(r["co2_ppm"], 4) for r in rows])
+    np.testing.assert_allclose(log.sigma_ppm, [round(r["sigma_ppm"], 4) for r in rows])
+    obs = fieldlog.group_readings(log, PAPER)
+    assert obs.readings.sum() == len(log) and np.all(np.isfinite(obs.obs_ppm))
+
+
 # -- waypoints: readings averaged into observations ------------------------------------------
 
 def test_twelve_readings_at_a_waypoint_are_one_observation_with_sd_over_sqrt_12():

@@ -78,6 +78,11 @@ def _finite(obj):
     return str(obj)
 
 
+LONG_EVALUATION = 10**9
+"""Member-observations (flights x members x observations) from which ``evaluate`` shows a
+progress bar: about 10 s of work and more."""
+
+
 def warn(args, message: str) -> None:
     """Print ``fluxpilot COMMAND: warning: MESSAGE`` on stderr and count it (``--strict``
     turns a command that warned into exit status 3)."""
@@ -454,7 +459,7 @@ def cmd_evaluate(args) -> int:
     policy, steps = resolved.policy, -(-flights // batch) * (dyn.horizon - 1)
     where = start_words(args.start, start, policy)
     # a bar on stderr when the work is long (about 1e9 member-observations: ~10 s and more)
-    long = flights * s.assimilation.members * dyn.horizon >= 10**9
+    long = flights * s.assimilation.members * dyn.horizon >= LONG_EVALUATION
     bar = Progress(steps, desc="evaluate", unit="steps", enabled=long and not args.quiet)
     if long:
         policy = ReportingPolicy(policy, bar)
