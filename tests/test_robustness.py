@@ -292,6 +292,31 @@ def test_a_long_evaluation_shows_its_progress():
     assert stream.getvalue().count("\r") == 45 and "45/45 steps" in stream.getvalue()
 
 
+def test_evaluate_edges_one_flight_a_flux_past_the_range_and_exact_without_an_ensemble():
+    # one flight: sems are 0, not NaN with numpy's warnings (which --strict made exit 3)
+    code, out, err = _run(["evaluate", "tomax", "--start", "upwind", "--flights", "1",
+                           "--exact", "--strict"])
+    assert code == 0 and "nan" not in out and err == "", err
+    # a true flux beyond evaluation.flux's range overflowed the scores to a NaN exit 0
+    r = _cli("evaluate", "tomax", "--start", "upwind", "--flux", "1e308")
+    _one_line_refusal(r.returncode, r.stderr)
+    assert "1e-06 to 1e+09" in r.stderr and r.stdout == ""
+    # --exact where the belief is the exact posterior already: said, not silently ignored
+    code, out, err = _run(["evaluate", "tomax", "--scenario", "survey", "--start", "upwind",
+                           "--flights", "5", "--exact"])
+    assert code == 0 and "has no ensemble" in err and "(posterior vs truth)" in out
+
+
+def test_a_non_finite_crps_is_not_trusted():
+    from fluxpilot.experiments.evaluation import EvaluationResult
+
+    z = np.zeros(3)
+    res = EvaluationResult(policy="p", start=(0, 0), start_name=None, flights=3, flux=250.0,
+                           final_crps=np.array([1.0, np.nan, 2.0]), crps_by_step=z,
+                           final_rmse=z, final_log_mean=z, final_log_sd=z, path=None)
+    assert not res.trusted and res.to_dict()["assimilation"]["trusted"] is False
+
+
 def test_evaluate_shows_a_bar_only_when_the_evaluation_is_long(monkeypatch, capsys):
     # the command's own decision, not a bar built by the test: over the threshold of
     # member-observations a plain progress line (TERM=dumb), under it none
@@ -732,6 +757,15 @@ def test_an_interrupted_reproduction_keeps_its_finished_trainings(tmp_path, monk
     assert not (out / "runs" / "rl-kl").exists() and not (out / "report.md").exists()
     data = vanhove2023.reproduce(out, settings=settings, show_progress=False)  # run it again
     assert [t["reused"] for t in data["training"].values()] == [True, False, False]
+    # common random numbers: from one start every policy flies the same flights and noise,
+    # so tomax and optimal, where they fly one path (from downwind and crosswind), score
+    # the same to the bit
+    rows = {(r["policy"], r["start"]): r for r in data["rows"]}
+    same = [st for st in ("upwind", "downwind", "crosswind")
+            if rows[("tomax", st)]["path"] == rows[("optimal", st)]["path"]]
+    assert len(same) >= 2
+    for st in same:
+        assert rows[("tomax", st)]["final_crps"] == rows[("optimal", st)]["final_crps"], st
     assert (out / "runs" / "rl-crps" / "q_table.npz").read_bytes() == table
     report = (out / "report.md").read_text()
     assert "## Hotspot ladder" in report and "k = 1:" in report
