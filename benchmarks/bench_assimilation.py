@@ -1,6 +1,6 @@
 """Benchmark: one ES-MDA assimilation (4 iterations, random numbers included) for a batch.
 
-Compares the compiled batched kernel (:func:`fluxpilot.inference.assimilation.esmda_update`) with a
+Compares the compiled batched kernel (:func:`fluxpilot.inference.esmda.esmda_update`) with a
 straightforward numpy version of the same update (perturbations drawn with
 ``Generator.standard_normal``) in the same run, and prints medians over repeats.
 

@@ -1,8 +1,8 @@
 """Closed-loop evaluation against fluxpilot 0.1's open-loop evaluation, in the same run.
 
-Every baseline from every named start, 5,000 flights, each timing in a fresh process, the two
-versions alternating (a shared machine: medians). The 0.1 release is imported from a
-checkout given by ``--baseline-src``::
+Every baseline from every named start, 5,000 flights; each version's 12 timings in a fresh
+process per repeat, the two versions alternating (a shared machine: medians). The 0.1
+release is imported from a checkout given by ``--baseline-src``::
 
     git worktree add /tmp/fluxpilot-0.1 9b65c06
     python benchmarks/bench_evaluate.py --baseline-src /tmp/fluxpilot-0.1/src [--repeats 3]

@@ -46,8 +46,15 @@ def main() -> None:
     ap.add_argument("--critic-truth", action="store_true",
                     help="the critic also sees the flight's truth (the study's PPO today)")
     args = ap.parse_args()
-    cfg = replace(_ppo(args.episodes), encoder="survey-hops", teacher="infotaxis-hop", reach=3,
-                  reward=args.reward, starts=args.starts, critic_truth=args.critic_truth, seed=0)
+    if args.episodes <= 40_960:
+        ap.error(f"--episodes must exceed the 40,960 episodes cloned from infotaxis-hop (about "
+                 f"5 minutes alone), got {args.episodes:,}")
+    try:
+        cfg = replace(_ppo(args.episodes), encoder="survey-hops", teacher="infotaxis-hop",
+                      reach=3, reward=args.reward, starts=args.starts,
+                      critic_truth=args.critic_truth, seed=0)
+    except ValueError as exc:
+        ap.error(str(exc))
     t = time.perf_counter()
     state = train(SURVEY, cfg)
     dt = time.perf_counter() - t

@@ -26,7 +26,7 @@ from pathlib import Path
 
 
 def _train(args: list[str], folder: Path) -> dict:
-    cmd = [sys.executable, "-m", "fluxpilot.cli.main", "train", *args, "--out", str(folder),
+    cmd = [sys.executable, "-m", "fluxpilot", "train", *args, "--out", str(folder),
            "--quiet", "--force"]
     t = time.perf_counter()
     r = subprocess.run(cmd, capture_output=True, text=True)

@@ -96,6 +96,12 @@ def main() -> None:
         if unknown:
             ap.error(f"unknown variant(s) {', '.join(unknown)}; known: {', '.join(VARIANTS)}")
         variants = {v: VARIANTS[v] for v in args.variants.split(",")}
+    configs = {}
+    for vname, changes in variants.items():   # every config checked before any flight
+        try:   # --set '{"seed": 1}': another training
+            configs[vname] = replace(_ppo(), **{"seed": 0, **changes})
+        except (TypeError, ValueError) as exc:
+            ap.error(f"variant {vname}: {exc}")
     dyn = SamplingDynamics(SURVEY, None)
 
     def fly(policy, streams):
@@ -122,8 +128,7 @@ def main() -> None:
               "final flux CRPS, P(true cell)")
         print("infotaxis: " + "  ".join(f"{s} {c.mean():.2f}, {p:.3f}"
                                         for s, (c, p) in info[kind].items()), flush=True)
-    for vname, changes in variants.items():
-        cfg = replace(_ppo(), **{"seed": 0, **changes})   # --set '{"seed": 1}': another training
+    for vname, cfg in configs.items():
         t = time.perf_counter()
         state = train(SURVEY, cfg)
         dt = time.perf_counter() - t

@@ -6,7 +6,7 @@ fresh folder, and compares its wall time (worker start-up, kernel warm-up, sched
 every file included) with the sum of the cells' own times (measured inside the workers)
 divided by 2: the ideal for 2 workers.
 
-    python benchmarks/bench_sweep.py [--episodes 20000] [--repeats 3] [--no-dask]
+    python benchmarks/bench_sweep.py [--episodes 20000] [--flights 200] [--repeats 3] [--no-dask]
 
 Target (issue 11): wall <= 1.2 x (sum of the cells' own times / 2).
 
