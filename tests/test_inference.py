@@ -208,3 +208,21 @@ def test_exact_forms_refuse_inconsistent_sums_and_find_a_mode_far_below_the_prio
         - 0.5 * 1e9 * np.exp(2 * u)
     w = np.exp(lg - lg.max())
     assert p.mean_log == pytest.approx(np.sum(w * u) / np.sum(w), abs=1e-3)
+
+
+@pytest.mark.parametrize("z", [500.0, 1e4, 1e5])
+def test_crps_exact_of_a_sharp_posterior_is_the_normal_closed_form(z):
+    # signal-to-noise z at 250 mg m^-2 s^-1: the posterior is N(250, (250 / z)^2) to within
+    # 1/z, the prior negligible. One coarse pass placed 801 nodes over at least 0.1 in ln
+    # flux, a few nodes on a posterior 1e-4 wide: the CRPS 57% off at the median (z = 1e4)
+    from scipy import stats
+
+    from fluxpilot.inference.exact import crps_exact
+
+    info, score = (z / 250.0) ** 2, 250.0 * (z / 250.0) ** 2
+    sd = 250.0 / z
+    zz = np.linspace(-2.5, 2.5, 21)
+    got = crps_exact(np.full(21, info), np.full(21, score), 250.0 + sd * zz,
+                     prior_log_mean=np.log(100.0), prior_log_sd=np.log(3.0))
+    want = sd * (zz * (2 * stats.norm.cdf(zz) - 1) + 2 * stats.norm.pdf(zz) - 1 / np.sqrt(np.pi))
+    np.testing.assert_allclose(got, want, rtol=5e-3)

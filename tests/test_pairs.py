@@ -111,6 +111,18 @@ def test_one_observation_of_two_sources_is_exact_too():
     np.testing.assert_allclose(post.p[0], np.exp(lev - np.logaddexp.reduce(lev)), atol=1e-5)
 
 
+def test_a_feature_a_few_even_steps_wide_takes_the_sinh_rule_too():
+    # nearly collinear footprints after one observation: the "source 1 alone" feature is
+    # 0.05 wide against an even step of 0.13, wider than the old switch (a third of a step)
+    # allowed, and the even rule left ln Z 6e-3 off (review of 2026-12-15)
+    Iaa, Iab, Ibb, Sa, Sb = 1.98909e-4, 1.99170e-4, 1.99431e-4, 0.274070, 0.274430
+    post = PP.pair_posterior(np.array([[[Iaa, Iab], [Iab, Ibb]]]), np.array([[Sa, Sb]]),
+                             **PRIOR)
+    lev, m1 = _brute_pair_axes(Iaa, Iab, Ibb, Sa, Sb)
+    assert abs(post.log_evidence[0, 0] - lev) < 1e-5
+    assert abs(post.mean_log[0, 0, 0] - m1) < 1e-4
+
+
 def test_without_cross_information_a_pair_factorises_into_two_sources():
     # disjoint footprints: I_ab = 0, so Z_ab = Z_a Z_b of the one-source posterior
     rng = np.random.default_rng(3)

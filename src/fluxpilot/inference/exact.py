@@ -261,9 +261,10 @@ def posterior_grids(info, score, *, prior_log_mean: float, prior_log_sd: float,
 
     The data of a flight enter only through its two sufficient statistics (module notes), so
     a batch of flights is two arrays. Each flight's log-posterior is evaluated on a coarse
-    grid over the prior's +-12 sd, widened to reach the likelihood's peak, then on ``points``
-    nodes over the region within 40 nats of its maximum (which also covers both modes of a
-    bimodal posterior, where a prior far below and data far above compete).
+    grid over the prior's +-12 sd, widened to reach the likelihood's peak, then on a second
+    coarse grid over the region within 40 nats of its maximum that the first found, then on
+    ``points`` nodes over that region as the second places it (which also covers both modes
+    of a bimodal posterior, where a prior far below and data far above compete).
 
     Parameters
     ----------
@@ -294,14 +295,19 @@ def posterior_grids(info, score, *, prior_log_mean: float, prior_log_sd: float,
     lo = np.where(far, np.minimum(lo, u_mle - 3.0), lo)
     hi = np.where(far, np.maximum(hi, u_mle + 3.0), hi)
     t = np.linspace(0.0, 1.0, coarse)[None, :]
-    grid = lo + (hi - lo) * t
-    lp = _log_post_batch(grid, info, score, mu0, s0)
-    keep = lp >= lp.max(axis=1, keepdims=True) - 40.0
-    step = (hi - lo) / (coarse - 1)
-    first = np.argmax(keep, axis=1)[:, None]
-    last = coarse - 1 - np.argmax(keep[:, ::-1], axis=1)[:, None]
-    a = np.take_along_axis(grid, first, axis=1) - step
-    b = np.take_along_axis(grid, last, axis=1) + step
+    # two coarse passes: the first over the prior's range finds the 40-nat region to within
+    # a step (0.05 in ln flux), the second within a step of that; one pass alone left a sharp
+    # posterior (sd below a thousandth) a few nodes on 801 and its CRPS biased upward
+    for _ in range(2):
+        grid = lo + (hi - lo) * t
+        lp = _log_post_batch(grid, info, score, mu0, s0)
+        keep = lp >= lp.max(axis=1, keepdims=True) - 40.0
+        step = (hi - lo) / (coarse - 1)
+        first = np.argmax(keep, axis=1)[:, None]
+        last = coarse - 1 - np.argmax(keep[:, ::-1], axis=1)[:, None]
+        lo = np.take_along_axis(grid, first, axis=1) - step
+        hi = np.take_along_axis(grid, last, axis=1) + step
+    a, b = lo, hi
     u = a + (b - a) * np.linspace(0.0, 1.0, int(points))[None, :]
     lp = _log_post_batch(u, info, score, mu0, s0)
     dens = np.exp(lp - lp.max(axis=1, keepdims=True))

@@ -20,8 +20,8 @@ the range where the outer integrand is within 40 nats of its maximum, found on t
 grids of 64 points (from the prior's +-12 sd, widened to the data's ln(S_a / I_aa) + 5): robust
 to a bimodal outer integrand (one source takes the flux or the other). The points are even in
 u_1, or, where the configurations with source 1 alone explaining the data make a feature
-narrower than the even step (early in a flight, when the information is nearly rank-1), even
-in t with ``u_1 = c + W sinh(t)`` about it (``_pair``). Cost: about ``(128 + outer)``
+in that range (sharpest early in a flight, when the information is nearly rank-1), even in
+t with ``u_1 = c + W sinh(t)`` about it (``_pair``). Cost: about ``(128 + outer)``
 one-source integrals per pair and flight, so ``C (C - 1) / 2`` pairs grow quadratically
 (``benchmarks/bench_location_gap.py --pairs`` measures it).
 
@@ -146,10 +146,13 @@ def _pair(Iaa, Iab, Ibb, Sa, Sb, mu0, s0, ghx, ghlw, glx, glw, nout, us, wts, Ii
     # where source 2 explains it: with one observation (rank-1 information) a third of the
     # posterior sat there, and 96 even points missed it. The feature is at phi_1 = S_a / I_aa,
     # as wide as phi_1's likelihood (sqrt(I_aa) / S_a in u_1), or where phi_2's conditional
-    # mean reaches 0, phi_1 = S_b / I_ab (sqrt(I_bb) / S_b wide). When it is narrower than the
-    # even step, the points are even in t with u = c + W sinh(t), W three widths: dense at the
-    # feature, coarse far from it, and still the trapezoid on a smooth integrand (spectrally
-    # accurate: 1e-11 in ln Z with 96 points where the even rule was 0.34 off).
+    # mean reaches 0, phi_1 = S_b / I_ab (sqrt(I_bb) / S_b wide). Wherever it lies in the
+    # range, the points are even in t with u = c + W sinh(t), W three widths: dense at the
+    # feature, coarse far from it (nearly even where W spans the range), and still the
+    # trapezoid on a smooth integrand. Used only when the feature was narrower than the even
+    # step, a feature one to three steps wide was left to the even rule (ln Z 6e-3 off with
+    # one observation, 6.5% of random pairs above 1e-4); now, against a brute force, ln Z is
+    # within 4e-6 on 100 random pairs and the rank-1 cases (within 1e-11 on the narrowest).
     c = np.nan
     width = np.inf
     if Iaa > 0.0 and Sa > 0.0:
@@ -159,7 +162,7 @@ def _pair(Iaa, Iab, Ibb, Sa, Sb, mu0, s0, ghx, ghlw, glx, glw, nout, us, wts, Ii
         c = math.log(Sb / Iab)
         width = math.sqrt(Ibb) / Sb
     step = (hi - lo) / (nout - 1)
-    if lo < c < hi and 3.0 * width < step:
+    if lo < c < hi:
         W = 3.0 * width
         t0 = math.asinh((lo - c) / W)
         dt = (math.asinh((hi - c) / W) - t0) / (nout - 1)
