@@ -28,8 +28,15 @@ is the cubic through them (their densities as slopes) in between. For the prior 
 0.999 were within 1e-3 relative of brute-force quadrature and the CDF within 2e-5 (2026-12-14;
 the integral of the piecewise-linear density used before was 10 times further off). A
 component's table spans its mean +- 10 sd: a far lower tail that follows the prior (a weak
-footprint reading many noise sds) is cut, up to 7e-4 of CDF in the worst case measured
-(:mod:`fluxpilot.inference.location`'s exact forms span the same range).
+footprint reading many noise sds) is cut, 5e-4 of CDF with the data's flux 3 prior sds above
+the median at 5 noise sds, 4.7e-3 at 6 sds and 7 noise sds (:mod:`fluxpilot.inference.location`'s
+exact forms span the same range). Known to fail (review of 2026-12-15, not fixed): a
+component with both a prior-shaped bump and a data peak 5-8 prior sds above the median at
+about as many noise sds has an sd of about 2.4 and a peak 1/z wide, which 129 nodes over
++-10 sd (a step of 0.37) do not resolve; its node CDF then goes non-monotone (the public CDF
+by up to 8.4e-5), its quantiles off by up to 180% (the 0.75 quantile at 6 sds, 6 noise sds)
+and the CRPS by draws biased by +4%. Tables built from the component's modes and widths
+would resolve it. Such data fluxes are 250-6,500 times the prior median.
 """
 
 from __future__ import annotations
