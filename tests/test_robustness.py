@@ -782,6 +782,12 @@ def test_an_interrupted_reproduction_keeps_its_finished_trainings(tmp_path, monk
     assert not [p for p in out.iterdir() if p.name != "runs"]
     data = vanhove2023.reproduce(out, settings=settings, show_progress=False)
     assert [t["reused"] for t in data["training"].values()] == [True, True, True]
+    # --force removes the study's own files by name, nothing else in the folder
+    (out / "holiday_photo.png").write_bytes(b"x")
+    from fluxpilot.experiments.runs import prepare_report_folder
+
+    prepare_report_folder(out, True, vanhove2023._OUTPUTS, "reproduction")
+    assert sorted(p.name for p in out.iterdir()) == ["holiday_photo.png", "runs"]
 
 
 def test_a_second_ctrl_c_while_the_checkpoint_is_written_does_not_escape(tmp_path,

@@ -337,6 +337,22 @@ def test_a_scheduler_file_without_an_address_is_one_line_at_once(tiny, tmp_path,
     assert time.perf_counter() - t < 5 and not (tmp_path / "o").exists()
 
 
+def test_a_local_worker_sees_a_killed_unreaped_parent_as_gone():
+    # a SIGKILLed sweep that its own parent has not reaped is a zombie: it still answers
+    # signal 0, so the workers' watch also reads its state
+    from fluxpilot.experiments.engines import _alive
+
+    p = subprocess.Popen(["sleep", "30"])
+    assert _alive(p.pid)
+    p.kill()
+    deadline = time.time() + 5
+    while _alive(p.pid) and time.time() < deadline:
+        time.sleep(0.05)
+    assert not _alive(p.pid)                    # a zombie until the wait below
+    p.wait()
+    assert not _alive(p.pid) and _alive(os.getpid())
+
+
 def test_dask_missing_says_how_to_install_it(tiny, tmp_path, monkeypatch, capsys):
     monkeypatch.setitem(sys.modules, "distributed", None)     # import distributed fails
     out = tmp_path / "nodask"
@@ -561,6 +577,10 @@ BAD = {
                            'agent = ["ppo", "tomax"]\nseed = [0, 1]\n[agents.ppo]\n'
                            'episodes = 64\nnetwork = "bogus"',
                            ["agents.ppo.network = 'bogus'", "mlp, cnn", "line 10"]),
+    "a message about two fields stays on the table": (
+        'agent = ["qlearning", "tomax"]\nseed = [0, 1]',
+        'agent = ["ppo", "tomax"]\nseed = [0, 1]\n[agents.ppo]\nepisodes = 64\n'
+        'gamma = 0.99\ngae_lambda = 2.0', ["agents.ppo = {", "`gamma` and `gae_lambda`"]),
     "a key quoted and dotted": ("weather.wind_speed_m_s = [2.0, 4.0]",
                                 'weather.wind_speed_m_s = [2.0, 4.0]\n'
                                 '"weather.wind_speed_m_s" = [3.0]',
