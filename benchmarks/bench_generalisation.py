@@ -61,7 +61,11 @@ def main() -> None:
         cells = []
         for start in START_ORDER:
             rng, scoring = _streams(settings["seed"], start, "unseen")
-            row = _evaluate_row(policy, dyn, unseen.starts[start], args.flights, 1, rng, scoring)
+            # the study's curve flights too: their scoring draws come first from the same
+            # stream, so the rows it shares with the study are the study's to the bit
+            curves = min(settings["curve_flights"], args.flights)
+            row = _evaluate_row(policy, dyn, unseen.starts[start], args.flights, curves, rng,
+                                scoring)
             crps[name, start] = row["final_crps"]["mean"]
             cells.append(f"{start} {row['final_crps']['mean']:6.2f} +- "
                          f"{row['final_crps']['sem']:.2f}, {row['p_true_cell']['mean']:.3f}")
