@@ -236,13 +236,14 @@ def first_cell(policy, start) -> tuple[int, int]:
     return int(first[0]), int(first[1])
 
 
-def start_words(name: str, start, policy) -> str:
-    """The start as an output names it: ``upwind (0, 9)``; or, for a policy that flies a
-    fixed path from its own first cell (``grid``, ``path:FILE``), that cell, and that
-    ``--start`` did not apply (the label would otherwise name a cell the flight never saw).
-    JSON outputs give it as ``start_cell`` beside the ``start`` asked for.
+def start_words(name: str, start, first) -> str:
+    """The start as an output names it: ``upwind (0, 9)``; or, where the flight began in
+    another cell ``first`` (a policy that flies a fixed path from its own first cell:
+    ``grid``, ``path:FILE``), that cell, and that ``--start`` did not apply (the label would
+    otherwise name a cell the flight never saw). JSON outputs give it as ``start_cell``
+    beside the ``start`` asked for.
     """
-    first = first_cell(policy, start)
+    first = (int(first[0]), int(first[1]))
     if first == (int(start[0]), int(start[1])):
         return f"{name} {start}"
     return f"its own first cell {first} (a fixed path: --start {name} does not apply)"
@@ -403,7 +404,7 @@ def cmd_policy(args) -> int:
     actions = action_names(cells)
     what = "path" if policy.deterministic else "one sampled path"
     check_plot(args)
-    where = start_words(args.start, start, policy)
+    where = start_words(args.start, start, cells[0])
     _warn_off_plume(args, resolved, cells, f"from {where}")
     if args.plot:
         from fluxpilot.viz.figures import path_figure, save_figure
@@ -457,7 +458,8 @@ def cmd_evaluate(args) -> int:
     dyn = SamplingDynamics(s, reward=None, footprint=resolved.footprint)
     batch = evaluation_batch(s)
     policy, steps = resolved.policy, -(-flights // batch) * (dyn.horizon - 1)
-    where = start_words(args.start, start, policy)
+    first = first_cell(policy, start)
+    where = start_words(args.start, start, first)
     # a bar on stderr when the work is long (about 1e9 member-observations: ~10 s and more)
     long = flights * s.assimilation.members * dyn.horizon >= LONG_EVALUATION
     bar = Progress(steps, desc="evaluate", unit="steps", enabled=long and not args.quiet)
@@ -475,7 +477,7 @@ def cmd_evaluate(args) -> int:
               f"posterior; scenario {s.name!r} (a source at an unknown cell) has no ensemble: "
               "its belief is the exact posterior", file=sys.stderr)
     if args.json:
-        print_json({**res.to_dict(), "start_cell": list(first_cell(policy, start))})
+        print_json({**res.to_dict(), "start_cell": list(first)})
         return 0
     c = res.crps_summary
     truth = ("drawn from the prior" if flux == "prior" else f"{flux:g} mg m^-2 s^-1")

@@ -128,7 +128,7 @@ def cmd_simulate(args) -> int:
     else:
         write_log(args.out, log, force=args.force)
     sensor = s.sensor
-    where = start_words(args.start, start, policy)
+    where = start_words(args.start, start, cells[0])
     summary = (f"simulated {policy.name} from {where} over scenario {s.name} at a "
                f"true flux of {args.flux:g} mg m^-2 s^-1 (seed {args.seed}): {len(cells)} "
                f"locations x {sensor.samples_per_observation} readings at "
@@ -314,7 +314,7 @@ def cmd_plan(args) -> int:
     if args.out:
         check_writable(args.out, force=args.force)
     cells = policy_path(resolved, start)
-    where = start_words(args.start, start, policy)
+    where = start_words(args.start, start, cells[0])
     _warn_off_plume(args, resolved, cells, f"from {where}")
     plan = flight_plan(cells, s, rotation_deg=args.rotation_deg)
     if args.format == "qgc":
