@@ -163,3 +163,30 @@ def test_bad_probabilities_and_fluxes_are_refused():
     for y in (0.0, -3.0, np.inf):
         with pytest.raises(ValueError, match="finite and > 0"):
             flux_cdf(post, I, S, y, **KW)
+
+
+@pytest.mark.parametrize("prior_sds, noise_sds", [(5, 5), (6, 6), (6, 7), (7, 8)])
+def test_a_data_peak_far_above_the_prior_beside_its_bump_or_tail(prior_sds, noise_sds):
+    # one cell whose data put the flux prior_sds prior sds above the median, at noise_sds
+    # noise sds: a prior-shaped bump (or a lower tail of ~1e-3) and a peak 1/noise_sds wide.
+    # Tables spread evenly over mean +- 10 sd missed the peak (quantiles 180% off, the CDF
+    # non-monotone) or cut the tail (the 0.001 quantile 8 times too high)
+    phi = math.exp(MU0 + prior_sds * S0)
+    I = np.array([[(noise_sds / phi) ** 2]])
+    S = I * phi
+    lo = MU0 - 12 * S0
+    u = np.unique(np.concatenate([np.linspace(lo, math.log(phi) + 2, 400001),
+                                  math.log(phi) + np.linspace(-1, 1, 200001)]))
+    lg = -0.5 * ((u - MU0) / S0) ** 2 + S[0, 0] * np.exp(u) - 0.5 * I[0, 0] * np.exp(2 * u)
+    d = np.exp(lg - lg.max())
+    cdf = np.concatenate([[0.0], np.cumsum(0.5 * np.diff(u) * (d[1:] + d[:-1]))])
+    cdf /= cdf[-1]
+    probs = np.array([0.001, 0.01, 0.25, 0.5, 0.75, 0.99, 0.999])
+    post = location_posterior(I, S, **KW)
+    np.testing.assert_allclose(flux_quantiles(post, I, S, probs, **KW)[0],
+                               np.exp(np.interp(probs, cdf, u)), rtol=5e-4)
+    ys = np.exp(np.linspace(MU0 - 3 * S0, math.log(phi) + 0.5, 2000))
+    many = np.repeat(I, ys.size, 0), np.repeat(S, ys.size, 0)
+    got = flux_cdf(location_posterior(*many, **KW), *many, ys, **KW)
+    np.testing.assert_allclose(got, np.interp(np.log(ys), u, cdf), atol=5e-5)
+    assert np.all(np.diff(got) >= -1e-7)

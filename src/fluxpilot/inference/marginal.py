@@ -3,9 +3,13 @@
 The marginal is a mixture over the candidate cells, ``p(phi) = sum_c p_c p(phi | c)``, each
 component the posterior of one cell's flux, ``p(u | c) ~ N(u; mu0, s0^2) exp(S_c e^u -
 I_c e^{2u} / 2)`` in ``u = ln phi`` (:mod:`fluxpilot.inference.location`). Each component is
-tabulated on its own grid of ``NODES`` points over its mean +- 10 sd of ``u`` (from the
-location posterior's conditional moments), where it is smooth and its tails beyond hold
-nothing measurable; its CDF follows by the trapezoidal rule. Then
+tabulated on nodes placed from its own shape: its log density ``g`` has one or two modes,
+found in closed form up to a bracketed Newton root (:func:`_modes`); :data:`NODES` nodes run
+evenly over the range where ``g`` is within :data:`_DROP` nats of its top, and
+:data:`MODE_NODES` more over +- 10 widths ``1 / sqrt(-g'')`` of a mode where the even step is
+coarser, which resolves a data peak far narrower than the whole range beside a prior-shaped
+bump or tail. The CDF at the nodes integrates the cubic through the densities and their exact
+slopes; between nodes it is the cubic through the node CDFs with the densities as slopes. Then
 
 * :func:`flux_cdf` at a value is ``sum_c p_c F_c(ln y)``, exact to the tables' accuracy;
 * :func:`flux_quantiles` solve ``F(u) = q`` by bisection in ``u``;
@@ -21,22 +25,16 @@ flights; :mod:`fluxpilot.inference.location` integrates the same marginal exactl
 test holds these to.
 
 Candidates with ``p_c`` below 1e-8 are left out (the CDF moves by less than 1e-6 for a
-hundred of them). The tables' CDF carries an Euler-Maclaurin end correction at the nodes and
-is the cubic through them (their densities as slopes) in between. For the prior alone the
-0.001 and 0.999 quantiles are within 2.2e-4 relative of the closed form and the CDF within
-5e-6; on random flights of 1-200 candidates and adversarial sums, quantiles from 0.001 to
-0.999 were within 1e-3 relative of brute-force quadrature and the CDF within 2e-5 (2026-12-14;
-the integral of the piecewise-linear density used before was 10 times further off). A
-component's table spans its mean +- 10 sd: a far lower tail that follows the prior (a weak
-footprint reading many noise sds) is cut, 5e-4 of CDF with the data's flux 3 prior sds above
-the median at 5 noise sds, 4.7e-3 at 6 sds and 7 noise sds (:mod:`fluxpilot.inference.location`'s
-exact forms span the same range). Known to fail (review of 2026-12-15, not fixed): a
-component with both a prior-shaped bump and a data peak 5-8 prior sds above the median at
-about as many noise sds has an sd of about 2.4 and a peak 1/z wide, which 129 nodes over
-+-10 sd (a step of 0.37) do not resolve; its node CDF then goes non-monotone (the public CDF
-by up to 8.4e-5), its quantiles off by up to 180% (the 0.75 quantile at 6 sds, 6 noise sds)
-and the CRPS by draws biased by +4%. Tables built from the component's modes and widths
-would resolve it. Such data fluxes are 250-6,500 times the prior median.
+hundred of them). Against brute-force quadrature (2026-12-15): for the prior alone the 0.001
+and 0.999 quantiles are within 2.2e-4 relative of the closed form and the CDF within 5e-6; on
+random flights of 2-40 candidates, quantiles from 0.001 to 0.999 are within 8e-4 relative and
+the CDF within 2.2e-5; a component with a prior-shaped bump and a data peak 5-8 prior sds
+above the median at as many noise sds (sd 2.4-2.8 in ``u``, its peak 1/6 wide) is within
+1.6e-4 in its quantiles and 2.3e-5 in its CDF, and a prior-shaped lower tail of 7e-3 beside a
+sharp data peak is kept (within 4e-6 at the 0.001 quantile). The even tables over the
+component mean +- 10 sd used before were up to 180% off in such quantiles and cut such tails;
+the CRPS by draws costs about 10% more than with them. Between nodes the cubic can overshoot:
+the mixture's CDF was seen to fall by at most 3e-8.
 """
 
 from __future__ import annotations
@@ -51,51 +49,196 @@ from fluxpilot.kernels import streams as fr
 __all__ = ["NODES", "crps_flux", "flux_cdf", "flux_quantiles"]
 
 NODES = 129
-"""Nodes of each candidate's table."""
-_SPAN = 10.0          # sds either side of a component's mean in u
+"""Nodes of each candidate's table over its whole range (more are added at its modes)."""
+MODE_NODES = 65
+"""Nodes added over +- ``_MODE_SPAN`` widths of each of a component's (at most two) modes."""
+_CAP = NODES + 2 * MODE_NODES
+_MODE_SPAN = 10.0     # a mode's widths (1 / sqrt(-g'')) its fine nodes cover either side
+_DROP = 46.0          # nats below the top where a component's table ends (e^-46 = 1e-20)
 _TINY = 1e-8
 
 
 @njit(inline="always")
-def _table(I, S, mu0, s0, m, sd, grid, dens, cdf):
-    """Fill ``grid`` (ln flux), the normalised density ``dens`` per unit ln flux and its
-    ``cdf`` (the integral of the piecewise-linear density) of one component."""
-    n = grid.shape[0]
-    lo = m - _SPAN * sd
-    hi = m + _SPAN * sd
-    step = (hi - lo) / (n - 1)
-    lmax = -np.inf
+def _x(u):
+    return math.exp(min(u, 700.0))
+
+
+@njit(inline="always")
+def _g(u, I, S, mu0, s0):
+    """The component's log density in ``u = ln phi``, up to a constant."""
+    x = _x(u)
+    return -0.5 * ((u - mu0) / s0) ** 2 + x * (S - 0.5 * I * x)
+
+
+@njit(inline="always")
+def _g1(u, I, S, mu0, s0):
+    x = _x(u)
+    return -(u - mu0) / (s0 * s0) + x * (S - I * x)
+
+
+@njit(inline="always")
+def _g2(u, I, S, mu0, s0):
+    x = _x(u)
+    return -1.0 / (s0 * s0) + x * (S - 2.0 * I * x)
+
+
+@njit(inline="always")
+def _root(a, b, guess, I, S, mu0, s0):
+    """The root of ``g'`` in ``[a, b]``, where ``g'`` falls from >= 0 to <= 0: Newton's
+    method from ``guess`` (the midpoint if it is outside), kept inside the shrinking bracket,
+    bisection where it would leave it."""
+    u = guess if a < guess < b else 0.5 * (a + b)
+    q = 1.0 / (s0 * s0)
+    for _ in range(200):
+        x = _x(u)
+        d = -(u - mu0) * q + x * (S - I * x)
+        if d > 0.0:
+            a = u
+        else:
+            b = u
+        if b - a <= 1e-13 * (1.0 + abs(u)) or d == 0.0:
+            break
+        d2 = -q + x * (S - 2.0 * I * x)
+        nu = u - d / d2 if d2 < 0.0 else 0.5 * (a + b)
+        if abs(nu - u) <= 1e-14 * (1.0 + abs(u)):
+            break
+        u = nu if a < nu < b else 0.5 * (a + b)
+    return u
+
+
+@njit(inline="always")
+def _modes(I, S, mu0, s0, guess, out):
+    """The local maxima of one component's log density (one or two), into ``out``; returns
+    their number. ``g'' = h' - 1 / s0^2`` with ``h' = S x - 2 I x^2`` at most ``S^2 / (8 I)``,
+    so ``g`` is concave (one mode) unless ``S^2 > 8 I / s0^2``; then ``g'`` falls, rises
+    between the inflections ``u1 < u2`` (closed form) and falls again, and each falling branch
+    holds a mode where ``g'`` crosses zero on it. Every mode lies between ``mu0`` and the
+    data's ``ln(S / I)`` (``g' > 0`` below both, ``< 0`` above both)."""
+    if S <= 0.0:
+        # g is concave (h' <= 0): one mode, at or below mu0, where g' = h(mu0) <= 0; g' >= 0
+        # at a, since |h| grows with x
+        x0 = _x(mu0)
+        a = mu0 - s0 * s0 * (-S * x0 + I * x0 * x0) - 1e-12
+        out[0] = _root(a, mu0 + 1e-12, guess, I, S, mu0, s0)
+        return 1
+    ud = math.log(S / I)
+    a = min(mu0, ud)
+    b = max(mu0, ud)
+    disc = S * S - 8.0 * I / (s0 * s0)
+    if disc <= 0.0:
+        out[0] = _root(a, b, guess, I, S, mu0, s0)
+        return 1
+    r = math.sqrt(disc)
+    u1 = math.log((S - r) / (4.0 * I))
+    u2 = math.log((S + r) / (4.0 * I))
+    n = 0
+    if _g1(u1, I, S, mu0, s0) < 0.0:
+        out[n] = _root(a, u1, guess, I, S, mu0, s0)
+        n += 1
+    if _g1(u2, I, S, mu0, s0) > 0.0:
+        out[n] = _root(u2, b, guess, I, S, mu0, s0)
+        n += 1
+    if n == 0:                      # g' = 0 at both inflections: a flat top
+        out[0] = u1
+        n = 1
+    return n
+
+
+@njit(inline="always")
+def _merge(a, na, b, nb, out, eps):
+    """Merge the sorted ``a[:na]`` and ``b[:nb]`` into ``out``, dropping a value within
+    ``eps`` of the one before it; returns the count."""
+    i = j = n = 0
+    while i < na or j < nb:
+        if j >= nb or (i < na and a[i] <= b[j]):
+            v = a[i]
+            i += 1
+        else:
+            v = b[j]
+            j += 1
+        if n == 0 or v - out[n - 1] > eps:
+            out[n] = v
+            n += 1
+    return n
+
+
+@njit(inline="always")
+def _table(I, S, mu0, s0, guess, grid, dens, cdf, work):
+    """One component's table: fill ``grid[:n]`` (ln flux), its normalised density ``dens``
+    per unit ln flux and ``cdf``; returns ``n``. ``work`` is scratch, shape (3, _CAP).
+
+    The nodes are :data:`NODES` evenly over the whole range, from where the log density has
+    fallen :data:`_DROP` nats below its top on one side of the modes to the same on the
+    other, and :data:`MODE_NODES` evenly over +- :data:`_MODE_SPAN` widths of each mode,
+    where a peak narrower than the even step lies. Between nodes the density is taken as the
+    cubic through its values and exact slopes ``f g'``, whose integral is the trapezoid less
+    ``h^2 (f'_{i+1} - f'_i) / 12`` (O(h^5) an interval on any spacing)."""
+    if I <= 0.0:
+        S = min(S, 0.0)            # no footprint ever read: S is 0 (an improper S > 0 is cut)
+    modes = work[2]
+    k = _modes(I, S, mu0, s0, guess, modes)
+    top = -np.inf
+    for j in range(k):
+        top = max(top, _g(modes[j], I, S, mu0, s0))
+    lo_m = modes[0]
+    hi_m = modes[k - 1]
+    w_lo = min(1.0 / math.sqrt(max(-_g2(lo_m, I, S, mu0, s0), 1e-300)), s0)
+    w_hi = min(1.0 / math.sqrt(max(-_g2(hi_m, I, S, mu0, s0), 1e-300)), s0)
+    # g rises below the lowest mode and falls above the highest (g' changes sign there only)
+    d = _MODE_SPAN * w_lo
+    for _ in range(200):
+        if _g(lo_m - d, I, S, mu0, s0) < top - _DROP:
+            break
+        d *= 1.5
+    lo = lo_m - d
+    d = _MODE_SPAN * w_hi
+    for _ in range(200):
+        if _g(hi_m + d, I, S, mu0, s0) < top - _DROP:
+            break
+        d *= 1.5
+    hi = hi_m + d
+    eps = 1e-12 * (hi - lo)
+    a = work[0]
+    b = work[1]
+    for i in range(NODES):
+        a[i] = lo + (hi - lo) * i / (NODES - 1)
+    n = NODES
+    for j in range(k):
+        w = w_lo if j == 0 else w_hi
+        f0 = max(modes[j] - _MODE_SPAN * w, lo)
+        f1 = min(modes[j] + _MODE_SPAN * w, hi)
+        if (hi - lo) / (NODES - 1) <= (f1 - f0) / (MODE_NODES - 1):
+            continue               # the even nodes are already as fine there
+        for i in range(MODE_NODES):
+            b[i] = f0 + (f1 - f0) * i / (MODE_NODES - 1)
+        n = _merge(a, n, b, MODE_NODES, grid, eps)
+        for i in range(n):
+            a[i] = grid[i]
     for i in range(n):
-        u = lo + i * step
-        grid[i] = u
-        e = math.exp(min(u, 700.0))
-        lg = -0.5 * ((u - mu0) / s0) ** 2 + S * e - 0.5 * I * e * e
-        dens[i] = lg
-        if lg > lmax:
-            lmax = lg
+        grid[i] = a[i]
+    # densities and their slopes (kept in work[1]) relative to the top
+    sl = work[1]
     for i in range(n):
-        dens[i] = math.exp(dens[i] - lmax)
+        u = grid[i]
+        dens[i] = math.exp(_g(u, I, S, mu0, s0) - top)
+        sl[i] = dens[i] * _g1(u, I, S, mu0, s0)
     cdf[0] = 0.0
     for i in range(1, n):
-        cdf[i] = cdf[i - 1] + 0.5 * step * (dens[i - 1] + dens[i])
-    # Euler-Maclaurin: the cumulative trapezoid is off by step^2/12 (f'(u) - f'(u_0)); taking
-    # it off leaves an O(step^4) error (1e-4 in a tail quantile becomes 1e-7)
-    d0 = (dens[1] - dens[0]) / step
-    for i in range(1, n):
-        di = ((dens[min(i + 1, n - 1)] - dens[i - 1]) / (2.0 * step) if i < n - 1
-              else (dens[n - 1] - dens[n - 2]) / step)
-        cdf[i] -= step * step / 12.0 * (di - d0)
+        h = grid[i] - grid[i - 1]
+        cdf[i] = cdf[i - 1] + max(0.5 * h * (dens[i - 1] + dens[i])
+                                  + h * h / 12.0 * (sl[i - 1] - sl[i]), 0.0)
     total = cdf[n - 1]
     for i in range(n):
         cdf[i] /= total
         dens[i] /= total
+    return n
 
 
 @njit(inline="always")
-def _hermite(j, h, step, dens, cdf):
-    """The CDF a distance ``h`` into interval ``j``: the cubic through the end-corrected node
-    values with the densities as slopes (continuous at the nodes and O(step^4), where the
-    integral of the piecewise-linear density left the corrected nodes by O(step^2))."""
+def _hermite(j, h, grid, dens, cdf):
+    """The CDF a distance ``h`` into interval ``j``: the cubic through the node values with
+    the densities as slopes (continuous at the nodes)."""
+    step = grid[j + 1] - grid[j]
     t = h / step
     t2 = t * t
     t3 = t2 * t
@@ -104,23 +247,26 @@ def _hermite(j, h, step, dens, cdf):
 
 
 @njit(inline="always")
-def _interp(v, grid, dens, cdf):
-    """The CDF at ``v`` (:func:`_hermite` between the nodes)."""
-    n = grid.shape[0]
+def _interp(v, grid, dens, cdf, n):
+    """The CDF at ``v`` (:func:`_hermite` between the nodes) on a table of ``n`` nodes."""
     if v <= grid[0]:
         return 0.0
     if v >= grid[n - 1]:
         return 1.0
-    step = grid[1] - grid[0]
-    j = min(max(int((v - grid[0]) / step), 0), n - 2)
-    return min(max(_hermite(j, v - grid[j], step, dens, cdf), 0.0), 1.0)
+    lo, hi = 0, n - 1
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        if grid[mid] <= v:
+            lo = mid
+        else:
+            hi = mid
+    return min(max(_hermite(lo, v - grid[lo], grid, dens, cdf), 0.0), 1.0)
 
 
 @njit(inline="always")
-def _inverse(q, grid, dens, cdf):
-    """``u`` with ``F_c(u) = q`` on a table: the node bracket by bisection, then Newton's
-    method on the interval's cubic (:func:`_hermite`), kept inside the interval."""
-    n = grid.shape[0]
+def _inverse(q, grid, dens, cdf, n):
+    """``u`` with ``F_c(u) = q`` on a table of ``n`` nodes: the node bracket by bisection,
+    then Newton's method on the interval's cubic (:func:`_hermite`), kept inside it."""
     lo, hi = 0, n - 1
     while hi - lo > 1:
         mid = (lo + hi) // 2
@@ -128,7 +274,7 @@ def _inverse(q, grid, dens, cdf):
             lo = mid
         else:
             hi = mid
-    step = grid[1] - grid[0]
+    step = grid[hi] - grid[lo]
     span = cdf[hi] - cdf[lo]
     h = step * (q - cdf[lo]) / span if span > 0 else 0.5 * step
     h = min(max(h, 0.0), step)
@@ -138,45 +284,45 @@ def _inverse(q, grid, dens, cdf):
                  + (3.0 * t * t - 4.0 * t + 1.0) * dens[lo] + (3.0 * t * t - 2.0 * t) * dens[hi])
         if not slope > 0.0:
             break
-        h = min(max(h - (_hermite(lo, h, step, dens, cdf) - q) / slope, 0.0), step)
+        h = min(max(h - (_hermite(lo, h, grid, dens, cdf) - q) / slope, 0.0), step)
     return grid[lo] + h
 
 
 @njit(parallel=True, cache=True)
-def _marginal_kernel(info, score, p, mean_log, sd_log, mu0, s0, log_y, probs, seeds,
-                     samples, cdf_out, q_out, draws_out):
+def _marginal_kernel(info, score, p, mean_log, mu0, s0, log_y, probs, seeds, samples, cdf_out,
+                     q_out, draws_out):
     F, C = info.shape
     for f in prange(F):
-        grid = np.empty((C, NODES))
-        dens = np.empty((C, NODES))
-        cdf = np.empty((C, NODES))
-        active = np.zeros(C, dtype=np.bool_)
+        grid = np.empty((C, _CAP))
+        dens = np.empty((C, _CAP))
+        cdf = np.empty((C, _CAP))
+        size = np.zeros(C, dtype=np.int64)      # 0: a cell left out
+        work = np.empty((3, _CAP))
         for c in range(C):
             if p[f, c] > _TINY:
-                active[c] = True
-                _table(info[f, c], score[f, c], mu0, s0, mean_log[f, c],
-                       max(sd_log[f, c], 1e-12), grid[c], dens[c], cdf[c])
+                size[c] = _table(info[f, c], score[f, c], mu0, s0, mean_log[f, c], grid[c],
+                                 dens[c], cdf[c], work)
         # the CDF at the truth
         if log_y.shape[0] > 0:
             acc = 0.0
             for c in range(C):
-                if active[c]:
-                    acc += p[f, c] * _interp(log_y[f], grid[c], dens[c], cdf[c])
+                if size[c]:
+                    acc += p[f, c] * _interp(log_y[f], grid[c], dens[c], cdf[c], size[c])
             cdf_out[f] = acc
         # quantiles by bisection on the mixture's CDF
         for k in range(probs.shape[0]):
             lo = np.inf
             hi = -np.inf
             for c in range(C):
-                if active[c]:
+                if size[c]:
                     lo = min(lo, grid[c, 0])
-                    hi = max(hi, grid[c, NODES - 1])
+                    hi = max(hi, grid[c, size[c] - 1])
             for _ in range(80):
                 mid = 0.5 * (lo + hi)
                 acc = 0.0
                 for c in range(C):
-                    if active[c]:
-                        acc += p[f, c] * _interp(mid, grid[c], dens[c], cdf[c])
+                    if size[c]:
+                        acc += p[f, c] * _interp(mid, grid[c], dens[c], cdf[c], size[c])
                 if acc < probs[k]:
                     lo = mid
                 else:
@@ -189,7 +335,7 @@ def _marginal_kernel(info, score, p, mean_log, sd_log, mu0, s0, log_y, probs, se
             cum = np.empty(C)
             acc = 0.0
             for c in range(C):
-                acc += p[f, c] if active[c] else 0.0
+                acc += p[f, c] if size[c] else 0.0
                 cum[c] = acc
             for j in range(samples):
                 r = fr.next_uniform(s) * acc
@@ -200,7 +346,8 @@ def _marginal_kernel(info, score, p, mean_log, sd_log, mu0, s0, log_y, probs, se
                         lo = mid + 1
                     else:
                         hi = mid
-                draws_out[f, j] = _inverse(fr.next_uniform(s), grid[lo], dens[lo], cdf[lo])
+                draws_out[f, j] = _inverse(fr.next_uniform(s), grid[lo], dens[lo], cdf[lo],
+                                           size[lo])
 
 
 def _run(post, info, score, prior_log_mean, prior_log_sd, log_y=None, probs=(), samples=0,
@@ -223,9 +370,8 @@ def _run(post, info, score, prior_log_mean, prior_log_sd, log_y=None, probs=(), 
     draws = np.empty((F, samples))
     seeds = (fr.draw_seeds(rng, F) if samples else np.zeros(F, dtype=np.uint64))
     _marginal_kernel(I, S, np.ascontiguousarray(post.p), np.ascontiguousarray(post.mean_log),
-                     np.ascontiguousarray(np.sqrt(np.maximum(post.var_log, 0.0))),
-                     float(prior_log_mean), float(prior_log_sd), ly, pr, seeds, int(samples),
-                     cdf, q, draws)
+                     float(prior_log_mean),
+                     float(prior_log_sd), ly, pr, seeds, int(samples), cdf, q, draws)
     return cdf, q, draws
 
 
