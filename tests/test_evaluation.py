@@ -7,19 +7,22 @@ import pytest
 
 from fluxpilot.agents import get_policy
 from fluxpilot.agents.qlearning import QLearningConfig, train
-from fluxpilot.config.scenario import PAPER, Training
+from fluxpilot.config.scenario import PAPER, Assimilation, Training
 from fluxpilot.env.dynamics import SamplingDynamics
 from fluxpilot.experiments.evaluation import evaluate
 from fluxpilot.model.footprint import build_footprint
 
 K = build_footprint(PAPER)
 DYN = SamplingDynamics(PAPER, reward=None, footprint=K)
+RESTRICTED = PAPER.replace(assimilation=Assimilation(step_limit=3.0))    # not the paper's rule
+DYN3 = SamplingDynamics(RESTRICTED, reward=None, footprint=K)
 
 
 @pytest.mark.parametrize("flux", [250.0, 1000.0, 2000.0, 5000.0, 1e4])
 def test_es_mda_stays_within_10_percent_of_the_exact_posterior_in_the_tail(flux):
-    # before the restricted step, 2000 gave a mean CRPS of 1812 and 1e4 one of 4e23
-    res = evaluate(get_policy("optimal", PAPER, K), DYN, PAPER.starts["upwind"], flights=300,
+    # with assimilation.step_limit = 3; unrestricted (the paper's update), 2000 gave a mean
+    # CRPS of 1812 and 1e4 one of 4e23
+    res = evaluate(get_policy("optimal", PAPER, K), DYN3, PAPER.starts["upwind"], flights=300,
                    flux=flux, rng=np.random.default_rng(1), exact=True)
     enkf, exact = res.final_crps.mean(), res.exact_crps.mean()
     assert np.isfinite(enkf) and 0.95 < enkf / exact < 1.10
@@ -28,19 +31,31 @@ def test_es_mda_stays_within_10_percent_of_the_exact_posterior_in_the_tail(flux)
     json.dumps(res.to_dict(), allow_nan=False)        # valid JSON: no NaN, no Infinity
 
 
-def test_the_paper_regime_is_never_restricted():
-    # training flights: random edge starts and moves, true fluxes U(200, 300)
-    rng = np.random.default_rng(0)
-    st = DYN.reset(8192, rng)
-    for _ in range(15):
-        mask = DYN.action_mask(st)
-        a = np.argmax(np.cumsum(mask, 1) > (rng.random(st.size) * mask.sum(1))[:, None], 1)
-        DYN.step(st, a, rng)
-    assert np.all(st.steps == PAPER.assimilation.iterations)
+def test_the_paper_scenario_has_the_papers_update_which_a_step_limit_leaves_alone_there():
+    # the conventions' ES-MDA has no restricted step, so the paper scenario has none; on
+    # training flights (random edge starts and moves, true fluxes U(200, 300)) a step limit
+    # of 3 would never act, so the two give the same numbers
+    assert PAPER.assimilation.step_limit == 0.0
+    states = []
+    for dyn in (DYN, DYN3):
+        rng = np.random.default_rng(0)
+        st = dyn.reset(8192, rng)
+        for _ in range(15):
+            mask = dyn.action_mask(st)
+            a = np.argmax(np.cumsum(mask, 1) > (rng.random(st.size) * mask.sum(1))[:, None], 1)
+            dyn.step(st, a, rng)
+        assert np.all(st.steps == PAPER.assimilation.iterations)
+        states.append(st)
+    np.testing.assert_array_equal(states[0].log_flux, states[1].log_flux)
+    # far in the tail the paper's update overshoots, and evaluation says so against --exact
+    res = evaluate(get_policy("optimal", PAPER, K), DYN, PAPER.starts["upwind"], flights=300,
+                   flux=2000.0, rng=np.random.default_rng(1), exact=True)
+    assert res.restricted == 0.0 and not res.trusted
+    assert res.final_crps.mean() > 10 * res.exact_crps.mean()
 
 
 def test_training_far_in_the_tail_gives_a_finite_table():
-    s = PAPER.replace(training=Training(flux_min=1e4, flux_max=1e5))
+    s = RESTRICTED.replace(training=Training(flux_min=1e4, flux_max=1e5))
     state = train(s, QLearningConfig(reward="crps", episodes=4000, batch=500, seed=1))
     q = state.q
     masked = np.isnan(q)

@@ -303,10 +303,12 @@ class Assimilation(Section):
     update, :data:`fluxpilot.inference.esmda.MAX_STEPS`)."""
     inflation: float | None = number(None, lo=0.01, hi=1e6, optional=True)
     """Observation-error inflation alpha of every iteration; default = iterations."""
-    step_limit: float = number(3.0, lo=0.0, hi=100.0)
+    step_limit: float = number(0.0, lo=0.0, hi=100.0)
     """Largest move of the members' mean ln(flux) in one iteration; a larger one is restricted
-    and the iterations continue until sum 1/alpha is spent (0: never restrict). Never
-    reached in the paper's regime (see :mod:`fluxpilot.inference.esmda`)."""
+    and the iterations continue until sum 1/alpha is spent. 0 (the default, the paper's
+    update) never restricts; 3 keeps the ensemble sane for true fluxes far in the prior's
+    tail, where the plain update overshoots by orders of magnitude, and is never reached in
+    the paper's training regime (see :mod:`fluxpilot.inference.esmda`)."""
 
     @property
     def alpha(self) -> float:
@@ -541,18 +543,18 @@ SECTIONS = {"grid": Grid, "source": Source, "weather": Weather, "gas": Gas, "sen
 def central_direction(weather: Weather) -> float:
     """The wind direction a varying wind centres on (degrees from north, blowing from): a
     uniform's midpoint, a normal's mean, a choice's circular mean; a fixed one as it is."""
-    from fluxpilot.config.distributions import Distribution
+    from fluxpilot.config.distributions import Distribution, wrap_degrees
 
     d = weather.wind_direction_deg
     if not isinstance(d, Distribution):
         return float(d)
     if d.kind == "uniform":
-        return (d.params[0] + d.params[1]) / 2.0 % 360.0
+        return wrap_degrees((d.params[0] + d.params[1]) / 2.0)
     if d.kind == "normal":
-        return d.params[0] % 360.0
+        return wrap_degrees(d.params[0])
     s = sum(math.sin(math.radians(v)) for v in d.params)
     c = sum(math.cos(math.radians(v)) for v in d.params)
-    return math.degrees(math.atan2(s, c)) % 360.0
+    return wrap_degrees(math.degrees(math.atan2(s, c)))
 
 
 def wind_starts(grid: Grid, source: Source, weather: Weather) -> dict[str, tuple[int, int]]:

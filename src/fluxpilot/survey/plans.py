@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from fluxpilot.agents.base import Policy
+from fluxpilot.config.distributions import wrap_degrees
 from fluxpilot.config.scenario import Scenario
 from fluxpilot.env.dynamics import Observation
 from fluxpilot.errors import FluxpilotError, InputFileError
@@ -227,7 +228,7 @@ def flight_observation(obs: Observations, scenario: Scenario,
         belief = esmda_sequential(u, obs.obs_ppm[None, :], obs.footprint[None, :],
                                   background_ppm=scenario.weather.background_ppm,
                                   obs_var=R[None, :], iterations=a.iterations,
-                                  alpha=a.alpha, rng=rng)
+                                  alpha=a.alpha, rng=rng, step_limit=a.step_limit)
         view = Observation(x, y, t, horizon, belief.log_flux, belief.mean, belief.sd,
                            u.mean(axis=1), u.std(axis=1))
         if scenario.paper_world:
@@ -269,7 +270,7 @@ def _flight_weather(obs: Observations, scenario: Scenario, stability: int | None
     w = scenario.weather
     if obs.wind_speed_m_s is not None:
         speed = max(float(obs.wind_speed_m_s[-1]), 0.1)    # the plume's floor, as in logs
-        direction = float(obs.wind_direction_deg[-1]) % 360.0
+        direction = wrap_degrees(float(obs.wind_direction_deg[-1]))
     else:   # group_readings has refused a log without wind in a world whose wind varies
         speed, direction = float(w.wind_speed_m_s), float(w.wind_direction_deg)
     if stability is None:
