@@ -216,6 +216,13 @@ def test_infer_plot_draws_the_field_under_the_wind_the_inference_used(tmp_path):
                                                 "log has no wind")
     calm = obs.__class__(**{**obs.__dict__, "wind_speed_m_s": np.zeros(len(obs))})
     assert field_scenario(s, calm)[0].weather.wind_speed_m_s == 0.1     # as calm readings are
+    # winds from 359 and 1 degrees average to a hair west of north: x % 360 gave 360.0, a
+    # direction the figure's scenario refused after the result was printed
+    north = tmp_path / "north.csv"
+    north.write_text("x_m,y_m,z_m,co2_ppm,wind_speed_m_s,wind_direction_deg\n"
+                     "250,750,10,600,4,359\n250,750,10,600,4,1\n")
+    code, _, err = _run(["infer", north, "--plot", tmp_path / "north.png"])
+    assert code == 0 and (tmp_path / "north.png").exists(), err
     # drift alone, no wind in the log: the inference's steady wind; several sources: none
     drift = PAPER.replace(weather=PAPER.weather.__class__(direction_drift_deg=5.0))
     assert field_scenario(drift, no_wind)[0].weather == PAPER.weather

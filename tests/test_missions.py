@@ -227,6 +227,11 @@ def test_plan_qgc_and_kml_from_the_command_line(tmp_path):
     assert code == 0, err
     assert "wind from d degrees in the grid frame (uniform [280.0, 360.0]) is a wind from " \
         "d - 10 degrees true" in err
+    # a southern, western origin after a space (argparse took "-33.45,-70.66" for an option)
+    spaced = _run(["plan", "grid", "--start", "upwind", "--origin", "-33.45,-70.66"])
+    assert spaced[0] == 0, spaced[2]
+    assert spaced[1] == _run(["plan", "grid", "--start", "upwind", "--origin=-33.45,-70.66"])[1]
+    assert float(spaced[1].splitlines()[1].split(",")[7]) == pytest.approx(-33.45, abs=0.01)
 
 
 @pytest.mark.parametrize("fmt", ["qgc", "kml", "geojson"])

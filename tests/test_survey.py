@@ -328,6 +328,21 @@ def test_readings_in_a_mole_fraction_get_a_unit_hint():
     assert not any("mole fraction" in w for w in infer.infer_flux(obs, PAPER, rng=0).warnings)
 
 
+def test_sequential_es_mda_and_next_take_the_scenarios_step_limit():
+    # infer --sequential and next assimilated with the library's default step limit whatever
+    # the scenario said; the paper scenario's update is the conventions' plain one (no
+    # limit), which overshoots a flux far in the prior's tail, and a file's limit tempers it
+    obs = _observe([(0, 9), (1, 9), (1, 8), (2, 8), (2, 7)], 5000.0, seed=4)
+    limited = PAPER.replace(assimilation=Assimilation(step_limit=3.0))
+    plain = infer.infer_flux(obs, PAPER, rng=0, sequential=True)
+    tempered = infer.infer_flux(obs, limited, rng=0, sequential=True)
+    assert abs(tempered.enkf.median / 5000.0 - 1.0) < 0.1
+    assert abs(plain.enkf.median / 5000.0 - 1.0) > 1.0
+    seen = [plans.flight_observation(obs, s, np.random.default_rng(0)) for s in (PAPER, limited)]
+    assert abs(math.exp(float(seen[1].log_flux.mean())) / 5000.0 - 1.0) < 0.1
+    assert abs(math.exp(float(seen[0].log_flux.mean())) / 5000.0 - 1.0) > 1.0
+
+
 def test_an_unknown_background_is_inferred_with_the_flux():
     # readings 25 ppm above the scenario's background: known, the flux takes it all; with a
     # background prior of sd 30 ppm, upwind observations pin the background and the flux
@@ -344,5 +359,9 @@ def test_an_unknown_background_is_inferred_with_the_flux():
         assert s.lower - 5.0 < 250.0 < s.upper + 5.0
     mean, sd = free.background
     assert abs(mean - 425.0) < 3 * sd and sd < 10.0
+    # the misfit test measures the readings against the background they imply, not the
+    # prior's 400 (chi-square 86 for 16 observations said "check the wind" on a good fit)
+    assert free.model_fits and not any("does not fit" in w for w in free.warnings)
+    assert free.chi_square < 40.0 and not known.model_fits
     with pytest.raises(FluxpilotError, match="--sequential"):
         infer.infer_flux(shifted, unsure, rng=0, sequential=True)

@@ -62,9 +62,10 @@ GASFLUX_HEADER = "timestamp,latitude,longitude,height_ato,windspeed,winddir,temp
 
 
 def gasflux_text(log, scenario=SITE, *, rotation_deg=0.0, height="height_ato",
-                 wind=(4.0, 320.0), jitter=True) -> str:
+                 wind=(4.0, 320.0), jitter=True, air=(25.0, 1013.25)) -> str:
     """``log`` in GasFlux's input layout (its README: timestamp, latitude, longitude,
-    height_ato, windspeed, winddir, temperature, pressure, one column per gas in ppm)."""
+    height_ato, windspeed, winddir, temperature, pressure, one column per gas in ppm); the
+    air (degrees C, hPa) by default the scenario's, so that the plume's ppm are ours."""
     lon, lat = local_to_lonlat(log.x_m, log.y_m, scenario.site, rotation_deg=rotation_deg)
     t0 = dt.datetime(2022, 9, 26, 2, 3, 0)
     rows = [GASFLUX_HEADER.replace("height_ato", height)]
@@ -73,7 +74,7 @@ def gasflux_text(log, scenario=SITE, *, rotation_deg=0.0, height="height_ato",
         rows.append(f"{t.isoformat(sep=' ')},{float(lat[r])!r},{float(lon[r])!r},"
                     f"{log.z_m[r]:g},{wind[0] + 0.01 * r * jitter:.2f},"
                     f"{(wind[1] + r * jitter) % 360:.1f},"
-                    f"12.5,1001.3,1.95,{log.co2_ppm[r]:.4f}")
+                    f"{air[0]:g},{air[1]:g},1.95,{log.co2_ppm[r]:.4f}")
     return "\n".join(rows) + "\n"
 
 
@@ -95,6 +96,31 @@ def test_a_gasflux_csv_gives_the_readings_of_our_csv(tmp_path, flight):
     a, b = fieldlog.group_readings(log, SITE), fieldlog.group_readings(flight, SITE)
     np.testing.assert_array_equal(a.cell, b.cell)
     np.testing.assert_allclose(a.obs_ppm, b.obs_ppm, atol=1e-4)
+
+
+def test_the_plume_is_taken_at_the_logs_temperature_and_pressure(tmp_path, flight):
+    # ppm per g m^-3 scales with T / p: at 12 C and 795 hPa (some 2,000 m up) every
+    # footprint is (285.15 / 298.15) (1013.25 / 795) = 1.219 times the scenario's, a bias
+    # the flux took whole when the columns were ignored; our CSV carries them too
+    p = tmp_path / "high.csv"
+    p.write_text(gasflux_text(flight, air=(12.0, 795.0)))
+    high = formats.read_flight_log(p, SITE)
+    np.testing.assert_array_equal(high.temperature_c, 12.0)
+    np.testing.assert_array_equal(high.pressure_hpa, 795.0)
+    p.write_text(gasflux_text(flight), encoding="utf-8")
+    sea = formats.read_flight_log(p, SITE)
+    ratio = (285.15 / 298.15) * (1013.25 / 795.0)
+    a, b = fieldlog.group_readings(high, SITE), fieldlog.group_readings(sea, SITE)
+    np.testing.assert_allclose(a.footprint, ratio * b.footprint, rtol=1e-12)
+    again = fieldlog.parse_log(fieldlog.format_log(high), SITE)
+    np.testing.assert_array_equal(again.pressure_hpa, 795.0)
+    np.testing.assert_allclose(fieldlog.group_readings(again, SITE).footprint, a.footprint,
+                               rtol=1e-6)
+    # a reading at 2e5 Pa is refused on its line and column
+    p.write_text(gasflux_text(flight, air=(12.0, 2000.0)))
+    with pytest.raises(InputFileError, match=r"line 2: pressure = '2000' is not allowed: out of "
+                                             r"range; expected the air pressure in hPa, 300 to 1100"):
+        formats.read_flight_log(p, SITE)
 
 
 def test_gasflux_header_variants_and_the_gas_column(tmp_path, flight):

@@ -348,6 +348,31 @@ def test_footprints_are_taken_where_the_readings_were():
     assert obs.footprint[0] == pytest.approx(float(np.dot(w, k) / w.sum()), rel=1e-12)
 
 
+def test_an_observation_takes_its_readings_mean_wind_and_warns_in_near_calm_air():
+    # the plume's spread already describes a wind averaged over minutes: each observation's
+    # footprint is under its readings' mean wind, so one calm reading among twelve moves it
+    # by the mean's change (4 -> 3.67 m/s), not 40-fold through its own 0.1 m/s plume
+    from fluxpilot.survey.infer import infer_flux
+
+    def obs_with(speeds, dirs=None):
+        dirs = [320.0] * len(speeds) if dirs is None else dirs
+        rows = "".join(f"250,750,10,600,{v},{d}\n" for v, d in zip(speeds, dirs))
+        return fieldlog.group_readings(fieldlog.parse_log(
+            "x_m,y_m,z_m,co2_ppm,wind_speed_m_s,wind_direction_deg\n" + rows, PAPER), PAPER)
+
+    steady = obs_with([4.0] * 12)
+    one_calm = obs_with([4.0] * 11 + [0.0])
+    mean_wind = obs_with([4.0 * 11 / 12] * 12)
+    assert one_calm.footprint[0] == pytest.approx(mean_wind.footprint[0], rel=1e-12)
+    assert 1.0 < one_calm.footprint[0] / steady.footprint[0] < 1.15
+    # the direction is the readings' circular mean: 310 and 330 make 320
+    split = obs_with([4.0] * 12, [310.0, 330.0] * 6)
+    assert split.footprint[0] == pytest.approx(steady.footprint[0], rel=1e-9)
+    light = infer_flux(obs_with([0.6] * 12), PAPER, rng=0)
+    assert any("mean wind below 1 m/s" in w for w in light.warnings)
+    assert not any("mean wind" in w for w in infer_flux(steady, PAPER, rng=0).warnings)
+
+
 def test_a_reading_in_the_near_field_of_the_source_is_named():
     # one stray fix 25 m downwind of the ground-level source and 1 m up, where the point-source
     # plume diverges: its footprint is many times any cell centre's, and the estimate follows it

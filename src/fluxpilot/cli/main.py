@@ -747,8 +747,25 @@ def _ignore_stop_signals() -> None:
                 signal.signal(s, signal.SIG_IGN)
 
 
+_SIGNED_PAIRS = ("--origin",)
+"""Options whose value is a pair that may start with a minus (``--origin -33.45,-70.66``)."""
+
+
+def _signed_pairs(argv: list) -> list:
+    """``argv`` with ``OPTION VALUE`` written ``OPTION=VALUE`` for :data:`_SIGNED_PAIRS` when
+    the value starts with a minus: argparse takes ``-33.45,-70.66`` for an option (it is no
+    plain negative number), so a southern or western site's origin was refused."""
+    out = list(argv)
+    for i in range(len(out) - 1):
+        a, b = str(out[i]), str(out[i + 1])
+        if a in _SIGNED_PAIRS and len(b) > 1 and b[0] == "-" and (b[1].isdigit() or b[1] == "."):
+            out[i:i + 2] = [f"{a}={b}", None]
+    return [a for a in out if a is not None]
+
+
 def _main(argv: list[str] | None, interrupted: StopRequest) -> int:
     command = "?"
+    argv = _signed_pairs(sys.argv[1:] if argv is None else argv)
     try:
         # building the parser imports most of fluxpilot and numba (interrupts_recorded would
         # hold a signal back until each import is over anyway): until the command runs a

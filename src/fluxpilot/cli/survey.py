@@ -16,6 +16,7 @@ import sys
 import numpy as np
 
 from fluxpilot.model.grid import source_cell
+from fluxpilot.config.distributions import wrap_degrees
 from fluxpilot.cli.argtypes import amsl_m as _amsl_m
 from fluxpilot.cli.argtypes import flux as _flux
 from fluxpilot.cli.argtypes import origin as _origin
@@ -348,7 +349,7 @@ def cmd_plan(args) -> int:
                        f"{abs(args.rotation_deg):g} degrees true")
         else:
             turned += (f"wind from {wind:g} degrees (grid frame) is a wind from "
-                       f"{(wind + args.rotation_deg) % 360:g} degrees true")
+                       f"{wrap_degrees(wind + args.rotation_deg):g} degrees true")
     if not args.out:
         print(text, end="")
         if turned:

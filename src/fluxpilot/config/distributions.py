@@ -22,7 +22,24 @@ from typing import Mapping
 
 from fluxpilot.config.validation import Range, check_number, fail
 
-__all__ = ["KINDS", "MIN_NORMAL_MASS", "Distribution", "parse_distribution"]
+__all__ = ["KINDS", "MIN_NORMAL_MASS", "Distribution", "parse_distribution", "wrap_degrees"]
+
+
+def wrap_degrees(x):
+    """Angles (degrees) onto [0, 360), as a float or an array like ``x``.
+
+    ``x % 360`` alone gives 360.0 for a tiny negative ``x`` (the remainder rounds up), a
+    direction that every check of [0, 360) refuses.
+
+    >>> wrap_degrees(-1e-14), wrap_degrees(725.0)
+    (0.0, 5.0)
+    """
+    import numpy as np
+
+    r = np.mod(x, 360.0)
+    if np.ndim(r):
+        return np.where(r >= 360.0, 0.0, r)
+    return 0.0 if r >= 360.0 else float(r)
 
 KINDS = ("uniform", "normal", "choice")
 """The distributions a varying key may take."""
@@ -126,7 +143,7 @@ def parse_distribution(key: str, value, rule: Range, *, circular: bool = False,
     if circular:
         if b > 180.0:
             fail(key, value, "a circular normal's sd is at most 180 degrees")
-        return Distribution("normal", (a % 360.0, b), circular)
+        return Distribution("normal", (wrap_degrees(a), b), circular)
     check_number(f"{key}.normal", a, rule)
     # draws outside the key's range are drawn again; a normal that mostly falls outside would
     # take for ever (sd 1e12 m/s for a wind speed of at most 50)

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit, prange
 
-from fluxpilot.config.distributions import Distribution
+from fluxpilot.config.distributions import Distribution, wrap_degrees
 from fluxpilot.config.scenario import Grid, Scenario, Weather
 from fluxpilot.model.dispersion import STABILITY_CLASSES
 from fluxpilot.model.plume import GAS_CONSTANT
@@ -67,10 +67,10 @@ def _draw(value, n: int, rng: np.random.Generator, lo: float, hi: float) -> np.n
     a, b = value.params
     if value.kind == "uniform":
         v = rng.uniform(a, b, n)
-        return v % 360.0 if value.circular else v
+        return wrap_degrees(v) if value.circular else v
     v = rng.normal(a, b, n)
     if value.circular:
-        return v % 360.0
+        return wrap_degrees(v)
     bad = (v < lo) | (v > hi)
     while bad.any():                 # truncated to the key's range: draw those again
         v[bad] = rng.normal(a, b, int(bad.sum()))
@@ -99,8 +99,8 @@ def draw_weather(weather: Weather, flights: int, rng: np.random.Generator) -> We
 def drift_direction(draw: WeatherDraw, sd_deg: float, rng: np.random.Generator) -> None:
     """One step of the direction's random walk, in place: ``D += N(0, sd^2)`` mod 360."""
     if sd_deg > 0:
-        draw.wind_direction_deg[:] = (draw.wind_direction_deg
-                                      + sd_deg * rng.standard_normal(len(draw))) % 360.0
+        draw.wind_direction_deg[:] = wrap_degrees(draw.wind_direction_deg
+                                                  + sd_deg * rng.standard_normal(len(draw)))
 
 
 def _tables():

@@ -17,8 +17,9 @@ Formats (:data:`FORMATS`)
     ``altitude_ato``), ``windspeed`` (m/s at each reading), ``winddir`` (degrees, 0-360,
     the direction the wind blows from), ``temperature`` (degrees C), ``pressure`` (hPa) and
     one column per gas in ppm named after it (``co2``, ``ch4``, ...). We read the time,
-    position, wind and one gas (the scenario's, lower-cased, unless named otherwise); the
-    other columns are ignored. Height above take-off is taken as height above ground (a
+    position, wind, temperature, pressure and one gas (the scenario's, lower-cased, unless
+    named otherwise); the other columns are ignored. The plume's ppm are taken at each
+    reading's temperature and pressure (:mod:`fluxpilot.survey.logs`). Height above take-off is taken as height above ground (a
     flat site, taking off from the ground).
 ``ulog``
     A PX4 flight log (docs.px4.io, "ULog File Format"), read with the ``pyulog`` package
@@ -57,6 +58,7 @@ from pathlib import Path
 
 import numpy as np
 
+from fluxpilot.config.distributions import wrap_degrees
 from fluxpilot.config.scenario import Scenario
 from fluxpilot.errors import InputFileError, printable, quote
 from fluxpilot.survey.logs import FlightLog, _decode, _read_bytes, parse_log
@@ -99,6 +101,11 @@ class LogOptions:
     """GasFlux: the column of the wind speed (m/s); left out when the header lacks it."""
     wind_dir_column: str = "winddir"
     """GasFlux: the column of the wind direction (degrees the wind blows from)."""
+    temperature_column: str = "temperature"
+    """GasFlux: the column of the air temperature (degrees C); left out when the header lacks
+    it."""
+    pressure_column: str = "pressure"
+    """GasFlux: the column of the air pressure (hPa); left out when the header lacks it."""
     gas_field: str | None = None
     """ULog: the gas reading as ``TOPIC.FIELD`` (ppm), e.g. ``"sensor_gas.co2_ppm"``."""
     position_topic: str = "vehicle_global_position"
@@ -260,6 +267,10 @@ def gasflux_columns(header: list[str], options: LogOptions, scenario: Scenario
         columns["time"] = o.time_column
     if o.wind_speed_column.lower() in header and o.wind_dir_column.lower() in header:
         columns.update(wind_speed_m_s=o.wind_speed_column, wind_direction_deg=o.wind_dir_column)
+    if o.temperature_column.lower() in header:
+        columns["temperature_c"] = o.temperature_column
+    if o.pressure_column.lower() in header:
+        columns["pressure_hpa"] = o.pressure_column
     return columns
 
 
@@ -475,7 +486,7 @@ def _wind(ulog, topic: str, t: np.ndarray) -> tuple[np.ndarray, np.ndarray] | No
         return None
     n, e = np.interp(t, tw, north), np.interp(t, tw, east)
     # the estimate is the air's velocity (north, east); a wind "from" points the other way
-    return np.hypot(n, e), np.degrees(np.arctan2(-e, -n)) % 360.0
+    return np.hypot(n, e), wrap_degrees(np.degrees(np.arctan2(-e, -n)))
 
 
 def _table_text(table: dict[str, np.ndarray], columns: dict[str, str]) -> str:

@@ -64,7 +64,7 @@ from fluxpilot.errors import FluxpilotError, ScenarioError
 from fluxpilot.inference.esmda import esmda_flight, esmda_sequential, prior_log_ensemble
 from fluxpilot.inference.exact import (ExactPosterior, background_posterior, exact_posterior,
                                        sufficient_statistics)
-from fluxpilot.survey.logs import Observations
+from fluxpilot.survey.logs import LIGHT_WIND_M_S, Observations
 
 __all__ = ["MAX_ENSEMBLE_OBSERVATIONS", "SECONDS_PER_YEAR", "FluxSummary", "Inference",
            "LocationInference", "infer_location",
@@ -219,6 +219,21 @@ def _whole_flight_esmda(u, c, k, R, s: Scenario, rng, bounds):
     return esmda_flight(u, c1[None, :], k1[None, :], obs_var=R1[None, :], **kw)
 
 
+def _log_warnings(obs: Observations) -> list[str]:
+    """Warnings about how the log was flown, shared by the flux and the location inference:
+    readings in a source's near field, and observations in winds too light for a plume."""
+    out = [] if obs.near_field is None else [obs.near_field.describe()]
+    if obs.wind_speed_m_s is not None:
+        light = np.asarray(obs.wind_speed_m_s) < LIGHT_WIND_M_S
+        if light.any():
+            out.append(f"{int(light.sum())} of {len(obs)} observations had a mean wind below "
+                       f"{LIGHT_WIND_M_S:g} m/s (the lightest {np.min(obs.wind_speed_m_s):.2g} "
+                       "m/s): a Gaussian plume does not describe such near-calm air (no "
+                       "regulatory model applies one), so the estimate may be off by more "
+                       "than its interval says")
+    return out
+
+
 def infer_flux(obs: Observations, scenario: Scenario, *,
                rng: np.random.Generator | int | None = None,
                sequential: bool = False) -> Inference:
@@ -301,7 +316,7 @@ def infer_flux(obs: Observations, scenario: Scenario, *,
     if sequential:
         a = esmda_sequential(u, c[None, :], k[None, :], background_ppm=b, obs_var=R[None, :],
                              iterations=s.assimilation.iterations, alpha=s.assimilation.alpha,
-                             rng=rng)
+                             rng=rng, step_limit=s.assimilation.step_limit)
     else:
         a = _whole_flight_esmda(u, c, k, R, s, rng, (lo, hi))
     ens = a.log_flux[0]
@@ -327,7 +342,12 @@ def infer_flux(obs: Observations, scenario: Scenario, *,
             "the data cannot constrain the flux: the posterior's 90% interval is "
             f"{100 * width / (2 * _Z95 * p.log_sd):.0f}% as wide as the prior's (in log "
             "flux); the estimate is essentially the prior")
-    chi2 = float(np.sum(((c - b - k * q50) / sd) ** 2))
+    fitted = b
+    if sb > 0:
+        # an inferred background: the one the readings imply at the median flux (its
+        # conditional posterior mean), not the prior's, which a real offset would fail
+        fitted = float((b / sb**2 + np.sum((c - k * q50) / R)) / (1.0 / sb**2 + np.sum(1.0 / R)))
+    chi2 = float(np.sum(((c - fitted - k * q50) / sd) ** 2))
     fits = bool(stats.chi2.sf(chi2, n) >= 1e-3)
     if not fits:
         mean_dev = float(np.sum((c - b) / R) / np.sum(1.0 / R))
@@ -335,8 +355,10 @@ def infer_flux(obs: Observations, scenario: Scenario, *,
                 f"{b:g} ppm: check weather.background_ppm and the sensor's calibration"
                 if mean_dev < -3.0 * float(1.0 / np.sqrt(np.sum(1.0 / R))) else
                 "; check the wind, the source position and the prior in the scenario")
+        at = ("the posterior median and the background it implies" if sb > 0 else
+              "the posterior median")
         warnings.append(f"the plume model does not fit the readings (chi-square {chi2:.4g} for "
-                        f"{n} observations at the posterior median){hint}")
+                        f"{n} observations at {at}){hint}")
     enkf_width = math.log(enkf.upper) - math.log(enkf.lower)
     if enkf.upper < exact.lower or enkf.lower > exact.upper or enkf_width > 10.0 * width:
         how = ("do not overlap" if enkf.upper < exact.lower or enkf.lower > exact.upper
@@ -367,8 +389,7 @@ def infer_flux(obs: Observations, scenario: Scenario, *,
                         f"flight altitude of {alt:g} m (grid.altitude_m): the footprints are "
                         "computed at the readings' heights, but the scenario's plans and "
                         "policies fly at that altitude")
-    if obs.near_field is not None:
-        warnings.append(obs.near_field.describe())
+    warnings.extend(_log_warnings(obs))
     background = None
     if sb > 0:
         phi = post.flux
@@ -493,8 +514,7 @@ def infer_location(obs: Observations, scenario: Scenario) -> LocationInference:
     if H > 0.9 * math.log(len(cells)):
         warnings.append(f"the location is barely constrained: its posterior's entropy is "
                         f"{H:.2f} nats of at most {math.log(len(cells)):.2f}")
-    if obs.near_field is not None:
-        warnings.append(obs.near_field.describe())
+    warnings.extend(_log_warnings(obs))
     return LocationInference(cells=cells, p=p_cell, flux=flux,
                              prior=FluxSummary.lognormal(p.log_mean, p.log_sd),
                              observations=len(obs), readings=int(np.sum(obs.readings)),

@@ -27,6 +27,13 @@ grid's +y axis in a log in grid metres, from true north in one in ``lat``/``lon`
 into the grid's frame when the grid is turned, ``rotation_deg``). The inference computes the
 plume under it (below).
 
+Optional air state at each reading, either or both: ``temperature_c`` (degrees C, -80 to 60)
+and ``pressure_hpa`` (hPa, 300 to 1100). A plume's g m^-3 is a mole fraction in ppm that
+scales with ``T / p`` (the ideal gas), so each reading's footprint is the scenario's (at
+``weather.temperature_k`` and ``weather.pressure_pa``) times ``(T / T_s) (p_s / p)``: at
+2,000 m (795 hPa, 12 C) it is 22% larger than at sea level, a bias the flux would otherwise
+take whole.
+
 Positions are given either as ``x_m, y_m, z_m`` or as ``lat, lon, alt_m``, not both. Every
 cell must hold a finite number (no ``nan``, ``inf`` or empty cell). The concentration bound
 of 100,000 ppm (10 % CO2, :data:`MAX_PPM`) is far above what a plume a few metres off the
@@ -49,9 +56,13 @@ paper), so a drone that hovers for three observations gives three. An observatio
 inverse-variance weighted mean of its readings, with sd ``sensor_sd / sqrt(n)`` when the
 log has no ``sigma_ppm`` (``1 / sqrt(sum 1 / sigma_i^2)`` when it has). Its footprint is the
 same weighted mean of its readings' footprints, each the plume at the reading's own position
-and height under the wind the log measured with it (the scenario's wind when it measured
-none), so a log read at the cell centres and the flight altitude under the scenario's wind
-gets the cells' footprints of the paper. Close to a ground-level source the point-source plume
+and height under the observation's wind: the mean of the winds the log measured with its
+readings (speed, and the circular mean of direction; the scenario's wind when it measured
+none), floored at :data:`CALM_WIND_M_S`. The spread curves describe a plume averaged over
+minutes, so an anemometer's gusts taken reading by reading would count the wind's
+fluctuations twice, and one calm reading would decide the flux. A log read at the cell
+centres and the flight altitude under the scenario's wind gets the cells' footprints of the
+paper. Close to a ground-level source the point-source plume
 diverges, so a reading there (a stray GPS or altitude fix, say) can decide the estimate:
 :func:`group_readings` counts the readings that see a candidate source's plume over
 :data:`NEAR_FIELD_RATIO` times more strongly than a waypoint (a cell centre at the flight
@@ -79,6 +90,7 @@ from pathlib import Path
 
 import numpy as np
 
+from fluxpilot.config.distributions import wrap_degrees
 from fluxpilot.config.scenario import Scenario
 from fluxpilot.errors import InputFileError
 from fluxpilot.files import write_text
@@ -100,15 +112,20 @@ MAX_WIND_M_S = 50.0
 """Highest wind speed (m/s) a log may hold; no survey drone flies in more."""
 
 COLUMNS = ("x_m", "y_m", "z_m", "lat", "lon", "alt_m", "co2_ppm", "time", "sigma_ppm",
-           "wind_speed_m_s", "wind_direction_deg")
+           "wind_speed_m_s", "wind_direction_deg", "temperature_c", "pressure_hpa")
 """Every column name a log may have."""
 _METRES = ("x_m", "y_m", "z_m")
 _DEGREES = ("lat", "lon", "alt_m")
 _WIND = ("wind_speed_m_s", "wind_direction_deg")
+_AIR = {"temperature_c": (-80.0, 60.0, "degrees C"), "pressure_hpa": (300.0, 1100.0, "hPa")}
 
 
 CALM_WIND_M_S = 0.1
-"""The wind a calm reading is given for its plume (m/s): the scenario's lowest wind speed."""
+"""The wind a calm observation is given for its plume (m/s): the scenario's lowest wind speed."""
+LIGHT_WIND_M_S = 1.0
+"""Mean wind (m/s) below which :func:`~fluxpilot.survey.infer.infer_flux` warns that the
+Gaussian plume does not hold (regulatory practice, the EPA's calms policy that ISC3 and
+AERMOD follow, models no plume below 1 m/s)."""
 
 
 @dataclass(frozen=True)
@@ -134,6 +151,9 @@ class FlightLog:
         Wind measured at each reading, when the log has it: speed (m/s) and the direction
         it blows from (degrees clockwise from the grid's +y axis, north when the grid is not
         turned); the footprints are computed under it.
+    temperature_c, pressure_hpa : ndarray or None
+        Air temperature (degrees C) and pressure (hPa) at each reading, when the log has
+        them: the plume's g m^-3 become ppm at them, not at the scenario's.
     """
 
     x_m: np.ndarray
@@ -146,6 +166,8 @@ class FlightLog:
     name: str = "<flight log>"
     wind_speed_m_s: np.ndarray | None = None
     wind_direction_deg: np.ndarray | None = None
+    temperature_c: np.ndarray | None = None
+    pressure_hpa: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.co2_ppm.size)
@@ -251,7 +273,8 @@ def _fail(name: str, line: int | None, column: str | None, value, allowed: str):
 _MEANING = {"x_m": "metres east", "y_m": "metres north", "z_m": "height above ground",
             "lat": "latitude", "lon": "longitude", "alt_m": "height above ground",
             "co2_ppm": "the gas reading in ppm", "time": "time", "sigma_ppm": "noise sd",
-            "wind_speed_m_s": "wind speed", "wind_direction_deg": "wind direction"}
+            "wind_speed_m_s": "wind speed", "wind_direction_deg": "wind direction",
+            "temperature_c": "air temperature", "pressure_hpa": "air pressure"}
 
 
 def _header(row: list[str], name: str, line: int,
@@ -283,7 +306,8 @@ def _header(row: list[str], name: str, line: int,
     if missing:
         _fail(name, line, None, None, f"missing column{'s' if len(missing) > 1 else ''} "
               f"{', '.join(missing)}; a log needs co2_ppm and x_m, y_m, z_m (or lat, lon, "
-              f"alt_m), and may have time, sigma_ppm, wind_speed_m_s and wind_direction_deg "
+              f"alt_m), and may have time, sigma_ppm, wind_speed_m_s and wind_direction_deg, "
+              f"temperature_c and pressure_hpa "
               f"(header: {', '.join(cols)})")
     _wind_pair(cols, name, line, {})
     return cols
@@ -428,6 +452,7 @@ def parse_log(text: str, scenario: Scenario, *, name: str = "<flight log>",
     a, b, z, c = (np.empty(n) for _ in range(4))
     sigma = np.empty(n) if "sigma_ppm" in idx else None
     wind = np.empty((2, n)) if "wind_speed_m_s" in idx else None
+    air = {col: np.empty(n) for col in _AIR if col in idx}
     times: list = []
     kind = None
     lines = np.empty(n, dtype=np.int64)
@@ -466,6 +491,10 @@ def parse_log(text: str, scenario: Scenario, *, name: str = "<flight log>",
             wind[1, r] = _number(row[idx["wind_direction_deg"]], name, line, label["wind_direction_deg"],
                                  0, 360, "the direction the wind blows from in degrees "
                                  "clockwise from north, 0 to 360")
+        for col, v in air.items():
+            lo, hi, unit = _AIR[col]
+            v[r] = _number(row[idx[col]], name, line, label[col], lo, hi,
+                           f"the {_MEANING[col]} in {unit}, {lo:g} to {hi:g}")
         if "time" in idx:
             k, t = _time(row[idx["time"]], name, line, label["time"])
             if kind is None:
@@ -489,7 +518,7 @@ def parse_log(text: str, scenario: Scenario, *, name: str = "<flight log>",
         if wind is not None and rotation_deg:
             # a measured wind's direction is from true north; the plume model's is from the
             # grid's +y axis, which points at the bearing rotation_deg
-            wind[1] = (wind[1] - rotation_deg) % 360.0
+            wind[1] = wrap_degrees(wind[1] - rotation_deg)
     else:
         x, y = a, b
     time_s = None
@@ -510,7 +539,8 @@ def parse_log(text: str, scenario: Scenario, *, name: str = "<flight log>",
                   f"earlier than the reading before it (line {int(lines[r - 1])}); rows must "
                   "be in the order the readings were taken")
     return FlightLog(x, y, z, c, time_s, sigma, lines, name,
-                     None if wind is None else wind[0], None if wind is None else wind[1])
+                     None if wind is None else wind[0], None if wind is None else wind[1],
+                     air.get("temperature_c"), air.get("pressure_hpa"))
 
 
 def read_log(path: str | os.PathLike, scenario: Scenario) -> FlightLog:
@@ -569,8 +599,8 @@ def group_readings(log: FlightLog, scenario: Scenario) -> Observations:
     (equal without ``sigma_ppm``).
 
     Footprints are taken where the readings were: each reading's unit footprint is the plume
-    at its own position and height, under the wind it measured (or the scenario's steady
-    wind) with the scenario's stability class, and an observation's footprint is the same
+    at its own position and height, under its observation's mean measured wind (or the
+    scenario's steady wind) with the scenario's stability class, and an observation's footprint is the same
     weighted mean of its readings' as its concentration is of theirs (so ``c = b + k phi +
     e`` holds for the mean exactly). For a known source that is one column; for an unknown
     one every candidate cell's (``footprints``). A simulated log, read at cell centres and
@@ -624,9 +654,15 @@ def group_readings(log: FlightLog, scenario: Scenario) -> Observations:
     if log.wind_speed_m_s is not None:
         speed, direction = _observation_wind(log.wind_speed_m_s, log.wind_direction_deg, obs,
                                              count)
-    wind = _reading_wind(log, scenario)                     # the plume's, floored
+    # the plume's wind: one per observation, its readings' mean. The spread curves describe
+    # a plume averaged over minutes, so an anemometer's gusts, reading by reading, would
+    # count the wind's fluctuations twice (and one calm reading would decide the flux)
+    plume_speed, plume_dir = _observation_wind(*_reading_wind(log, scenario), obs, count)
+    plume_speed = np.maximum(plume_speed, CALM_WIND_M_S)
+    wind = plume_speed[obs], plume_dir[obs]
     kr = _footprints(log.x_m, log.y_m, log.z_m, *wind, scenario)   # (readings, sources)
-    near = _near_field(log, scenario, kr, obs, sd, *_observation_wind(*wind, obs, count))
+    kr *= _air_factor(log, scenario)[:, None]
+    near = _near_field(log, scenario, kr, obs, sd, plume_speed, plume_dir)
     kk = np.stack([np.bincount(obs, weights=w * kr[:, j], minlength=m)
                    for j in range(kr.shape[1])], axis=1) / sw[:, None]
     k = kk[:, 0]
@@ -682,9 +718,10 @@ def shift_for_lag(log: FlightLog, lag_s: float) -> FlightLog:
     direction = None
     if log.wind_direction_deg is not None:   # interpolate the direction on the circle
         rad = np.radians(log.wind_direction_deg)
-        direction = np.degrees(np.arctan2(at(np.sin(rad)), at(np.cos(rad)))) % 360.0
+        direction = wrap_degrees(np.degrees(np.arctan2(at(np.sin(rad)), at(np.cos(rad)))))
     return FlightLog(at(log.x_m), at(log.y_m), at(log.z_m), sel["co2_ppm"], sel["time_s"],
-                     sel["sigma_ppm"], sel["line"], log.name, at(log.wind_speed_m_s), direction)
+                     sel["sigma_ppm"], sel["line"], log.name, at(log.wind_speed_m_s), direction,
+                     at(log.temperature_c), at(log.pressure_hpa))
 
 
 def _reading_wind(log: FlightLog, scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
@@ -706,9 +743,8 @@ def _reading_wind(log: FlightLog, scenario: Scenario) -> tuple[np.ndarray, np.nd
         speed = np.full(n, float(w.wind_speed_m_s))
         direction = np.full(n, float(w.wind_direction_deg))
     else:
-        # a calm reading still needs a wind for the plume: the scenario's floor
-        speed = np.maximum(np.asarray(log.wind_speed_m_s, dtype=float), CALM_WIND_M_S)
-        direction = np.asarray(log.wind_direction_deg, dtype=float) % 360.0
+        speed = np.asarray(log.wind_speed_m_s, dtype=float)
+        direction = wrap_degrees(np.asarray(log.wind_direction_deg, dtype=float))
     return speed, direction
 
 
@@ -732,6 +768,18 @@ def _footprints(x_m, y_m, z_m, speed, direction, scenario: Scenario) -> np.ndarr
         axis=1)
 
 
+def _air_factor(log: FlightLog, scenario: Scenario) -> np.ndarray:
+    """(readings,) ppm per g m^-3 at each reading's air over the scenario's: ``(T / T_s)
+    (p_s / p)`` (the ideal gas; 1 where the log has neither column)."""
+    w = scenario.weather
+    f = np.ones(len(log))
+    if log.temperature_c is not None:
+        f *= (np.asarray(log.temperature_c, dtype=float) + 273.15) / w.temperature_k
+    if log.pressure_hpa is not None:
+        f *= w.pressure_pa / (100.0 * np.asarray(log.pressure_hpa, dtype=float))
+    return f
+
+
 def _observation_wind(speed, direction, obs: np.ndarray, count: np.ndarray
                       ) -> tuple[np.ndarray, np.ndarray]:
     """Mean speed (m/s) and circular-mean direction (degrees, [0, 360)) of each observation's
@@ -741,7 +789,7 @@ def _observation_wind(speed, direction, obs: np.ndarray, count: np.ndarray
     rad = np.radians(direction)
     mean_dir = np.degrees(np.arctan2(np.bincount(obs, weights=np.sin(rad), minlength=m),
                                      np.bincount(obs, weights=np.cos(rad), minlength=m)))
-    return np.bincount(obs, weights=speed, minlength=m) / count, mean_dir % 360.0
+    return np.bincount(obs, weights=speed, minlength=m) / count, wrap_degrees(mean_dir)
 
 
 def _near_field(log: FlightLog, scenario: Scenario, kr: np.ndarray, obs: np.ndarray,
@@ -790,16 +838,17 @@ def stability_classes(scenario: Scenario) -> tuple[int, ...]:
 
 
 def format_log(log: FlightLog) -> str:
-    """The log as CSV text in metres:
-    ``x_m,y_m,z_m[,time][,sigma_ppm][,wind_speed_m_s,wind_direction_deg],co2_ppm``.
+    """The log as CSV text in metres: ``x_m,y_m,z_m[,time][,sigma_ppm][,wind_speed_m_s,
+    wind_direction_deg][,temperature_c][,pressure_hpa],co2_ppm``.
 
     Positions to the millimetre, times to the millisecond, concentrations to 1e-4 ppm, wind
-    to 1e-3 m/s and 1e-3 degrees.
+    to 1e-3 m/s and 1e-3 degrees, temperature to 1e-3 C and pressure to 1e-3 hPa.
     """
     wind = log.wind_speed_m_s is not None and log.wind_direction_deg is not None
+    air = {c: getattr(log, c) for c in _AIR if getattr(log, c) is not None}
     cols = ["x_m", "y_m", "z_m"] + (["time"] if log.time_s is not None else []) + \
         (["sigma_ppm"] if log.sigma_ppm is not None else []) + \
-        (list(_WIND) if wind else []) + ["co2_ppm"]
+        (list(_WIND) if wind else []) + list(air) + ["co2_ppm"]
     out = [",".join(cols)]
     for r in range(len(log)):
         cells = [f"{log.x_m[r]:.3f}", f"{log.y_m[r]:.3f}", f"{log.z_m[r]:.3f}"]
@@ -809,6 +858,7 @@ def format_log(log: FlightLog) -> str:
             cells.append(f"{log.sigma_ppm[r]:.4f}")
         if wind:
             cells += [f"{log.wind_speed_m_s[r]:.3f}", f"{log.wind_direction_deg[r]:.3f}"]
+        cells += [f"{v[r]:.3f}" for v in air.values()]
         cells.append(f"{log.co2_ppm[r]:.4f}")
         out.append(",".join(cells))
     return "\n".join(out) + "\n"

@@ -12,7 +12,7 @@ from dataclasses import replace
 import numpy as np
 from matplotlib.figure import Figure
 
-from fluxpilot.config.distributions import Distribution
+from fluxpilot.config.distributions import Distribution, wrap_degrees
 from fluxpilot.config.scenario import Scenario
 from fluxpilot.survey.infer import Inference
 from fluxpilot.survey.logs import CALM_WIND_M_S, Observations
@@ -38,8 +38,8 @@ def field_scenario(scenario: Scenario, obs: Observations) -> tuple[Scenario | No
         rad = np.radians(np.asarray(obs.wind_direction_deg, dtype=float))
         changes.update(
             wind_speed_m_s=float(np.mean(np.maximum(obs.wind_speed_m_s, CALM_WIND_M_S))),
-            wind_direction_deg=float(np.degrees(np.arctan2(np.sin(rad).mean(),
-                                                           np.cos(rad).mean())) % 360))
+            wind_direction_deg=wrap_degrees(float(np.degrees(np.arctan2(
+                np.sin(rad).mean(), np.cos(rad).mean())))))
         words = "the log's mean wind, {:.3g} m/s from {:.0f} deg"
     w = replace(w, **changes)
     drawn = replace(scenario, weather=w)
