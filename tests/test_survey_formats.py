@@ -181,6 +181,22 @@ def test_a_gasflux_log_outside_the_domain_or_missing_a_column(tmp_path, flight):
         formats.read_flight_log(p, PAPER)
 
 
+def test_heights_below_the_take_off_point_with_its_height_above_the_ground(tmp_path, flight):
+    # GasFlux allows height_ato down to -200 m (its example data starts at -10): a take-off
+    # from above the ground. Refused on its line with the key that says how high; read with
+    # [log] takeoff_height_m as that much higher above the ground
+    p = tmp_path / "low.csv"
+    low = flight.__class__(**{**flight.__dict__, "z_m": flight.z_m - 15.0})
+    p.write_text(gasflux_text(low))
+    with pytest.raises(InputFileError, match=r"line 2: height_ato = '-5' is not allowed: out of "
+                                             r"range.*\[log\] takeoff_height_m"):
+        formats.read_flight_log(p, SITE)
+    log = formats.read_flight_log(p, SITE, formats.LogOptions(takeoff_height_m=15.0))
+    np.testing.assert_allclose(log.z_m, flight.z_m, atol=1e-12)
+    with pytest.raises(InputFileError, match=r"takeoff_height_m = -1.0 is not allowed"):
+        formats.LogOptions(takeoff_height_m=-1.0)
+
+
 # -- format detection and options ------------------------------------------------------------
 
 @pytest.mark.parametrize("name, head, expected", [

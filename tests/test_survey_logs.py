@@ -112,6 +112,11 @@ BAD = [
     ("x_m,y_m,z_m,co2_ppm,sigma_ppm\n1,1,1,500,0\n", ["line 2", "sigma_ppm = '0'",
                                                        "0.001 to 100000"]),
     (",x_m,y_m,z_m,co2_ppm\n", ["line 1", "column 1 of the header has no name"]),
+    ("x_m;y_m;z_m;co2_ppm\n250;750;10;600\n", ["line 1", "separated by semicolons",
+                                               "comma-separated"]),
+    ("x_m\ty_m\tz_m\tco2_ppm\n250\t750\t10\t600\n", ["line 1", "separated by tabs"]),
+    ("x_m,y_m,z_m,co2_ppm,temperature_c\n250,750,10,600,95\n",
+     ["line 2", "temperature_c = '95'", "air temperature in degrees C, -80 to 60"]),
 ]
 
 

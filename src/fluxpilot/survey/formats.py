@@ -19,8 +19,9 @@ Formats (:data:`FORMATS`)
     one column per gas in ppm named after it (``co2``, ``ch4``, ...). We read the time,
     position, wind, temperature, pressure and one gas (the scenario's, lower-cased, unless
     named otherwise); the other columns are ignored. The plume's ppm are taken at each
-    reading's temperature and pressure (:mod:`fluxpilot.survey.logs`). Height above take-off is taken as height above ground (a
-    flat site, taking off from the ground).
+    reading's temperature and pressure (:mod:`fluxpilot.survey.logs`). Height above
+    take-off is taken as height above ground (a flat site), plus ``takeoff_height_m`` when
+    the drone took off that far above it.
 ``ulog``
     A PX4 flight log (docs.px4.io, "ULog File Format"), read with the ``pyulog`` package
     (``pip install 'fluxpilot[ulog]'``). Position from the ``vehicle_global_position``
@@ -106,6 +107,9 @@ class LogOptions:
     it."""
     pressure_column: str = "pressure"
     """GasFlux: the column of the air pressure (hPa); left out when the header lacks it."""
+    takeoff_height_m: float = 0.0
+    """GasFlux: the take-off point's height above the site's ground (m), added to the heights
+    above take-off (GasFlux allows them below 0: a take-off from a roof or a rise)."""
     gas_field: str | None = None
     """ULog: the gas reading as ``TOPIC.FIELD`` (ppm), e.g. ``"sensor_gas.co2_ppm"``."""
     position_topic: str = "vehicle_global_position"
@@ -132,6 +136,9 @@ class LogOptions:
                                                   and -500.0 <= self.ground_alt_m <= 9000.0):
             raise InputFileError(f"[log] ground_alt_m = {quote(self.ground_alt_m)} is not "
                                  "allowed: expected metres above sea level, -500 to 9000")
+        if not (math.isfinite(self.takeoff_height_m) and 0.0 <= self.takeoff_height_m <= 500.0):
+            raise InputFileError(f"[log] takeoff_height_m = {quote(self.takeoff_height_m)} is "
+                                 "not allowed: expected metres above the ground, 0 to 500")
         if not (math.isfinite(self.max_fix_gap_s) and 0.0 < self.max_fix_gap_s <= 3600.0):
             raise InputFileError(f"[log] max_fix_gap_s = {quote(self.max_fix_gap_s)} is not "
                                  "allowed: expected seconds, > 0 and <= 3600")
@@ -195,7 +202,7 @@ def load_log_options(path: str | os.PathLike, **overrides) -> LogOptions:
                 hint = f"; did you mean '{near[0]}'?" if near else ""
                 raise InputFileError(f"{shown}: [log] {printable(key)[:80]} is not a known key"
                                      f"{hint} (allowed: {', '.join(types)})")
-            numeric = key in ("ground_alt_m", "max_fix_gap_s")
+            numeric = key in ("ground_alt_m", "max_fix_gap_s", "takeoff_height_m")
             if numeric and not (isinstance(v, (int, float)) and not isinstance(v, bool)):
                 raise InputFileError(f"{shown}: [log] {key} = {quote(v)} is not allowed: "
                                      "expected a number")
@@ -312,10 +319,12 @@ def read_flight_log(path: str | os.PathLike, scenario: Scenario,
         raise InputFileError(f"{shown}: is a PX4 ULog file, not a {fmt} CSV; read it with "
                              "--format ulog (or leave --format out)")
     text = _decode(raw, shown)
-    columns = None
+    columns, offset = None, 0.0
     if fmt == "gasflux":
         columns = gasflux_columns(_header_cells(text), options, scenario)
-    return parse_log(text, scenario, name=shown, columns=columns, rotation_deg=rotation_deg)
+        offset = options.takeoff_height_m
+    return parse_log(text, scenario, name=shown, columns=columns, rotation_deg=rotation_deg,
+                     height_offset_m=offset)
 
 
 # -- ULog ------------------------------------------------------------------------------------

@@ -291,7 +291,7 @@ def _header(row: list[str], name: str, line: int,
                   f"(allowed columns: {allowed})")
         if col not in COLUMNS:
             near = difflib.get_close_matches(col, COLUMNS, n=1, cutoff=0.6)
-            hint = f"; did you mean '{near[0]}'?" if near else ""
+            hint = _separator_hint(cols) or (f"; did you mean '{near[0]}'?" if near else "")
             _fail(name, line, "column", row[n - 1].strip(),
                   f"unknown column{hint} (allowed: {allowed})")
         if cols.count(col) > 1:
@@ -313,6 +313,16 @@ def _header(row: list[str], name: str, line: int,
     return cols
 
 
+def _separator_hint(cols: list[str]) -> str:
+    """A hint for a header that is one cell holding semicolons or tabs ("" otherwise)."""
+    if len(cols) == 1:
+        for sep, what in ((";", "semicolons"), ("\t", "tabs")):
+            if sep in cols[0]:
+                return (f"; the header looks separated by {what}: a log is comma-separated "
+                        "(CSV), so save it with commas")
+    return ""
+
+
 def _mapped_header(cols: list[str], name: str, line: int,
                    columns: dict[str, str]) -> list[str | None]:
     theirs = {ours: col.strip().lower() for ours, col in columns.items()}
@@ -327,8 +337,9 @@ def _mapped_header(cols: list[str], name: str, line: int,
     if missing:
         what = ", ".join(f"{columns.get(c, c)} ({_MEANING[c]})" for c in missing)
         _fail(name, line, None, None, f"missing column{'s' if len(missing) > 1 else ''} "
-              f"{what} (header: {', '.join(cols)}); name the columns with the [log] table "
-              "or the command's options")
+              f"{what} (header: {', '.join(cols)}); "
+              + (_separator_hint(cols)[2:] or "name the columns with the [log] table or the "
+                 "command's options"))
     _wind_pair(mapped, name, line, columns)
     return mapped
 
@@ -379,7 +390,8 @@ def _time(text: str, name: str, line: int, column: str = "time"
 
 
 def parse_log(text: str, scenario: Scenario, *, name: str = "<flight log>",
-              columns: dict[str, str] | None = None, rotation_deg: float = 0.0) -> FlightLog:
+              columns: dict[str, str] | None = None, rotation_deg: float = 0.0,
+              height_offset_m: float = 0.0) -> FlightLog:
     """Parse and validate the text of a flight log (see the module notes for the format).
 
     Parameters
@@ -398,6 +410,9 @@ def parse_log(text: str, scenario: Scenario, *, name: str = "<flight log>",
         Bearing of the grid's +y axis (degrees clockwise from north), for ``lat``/``lon``
         (:func:`~fluxpilot.survey.geo.lonlat_to_local`). The wind directions of such a log,
         from true north, are turned into the grid's frame with the positions.
+    height_offset_m : float
+        Added to every height the log gives (m): for heights above a take-off point that
+        far above the ground. The sum must lie within 0 to :data:`MAX_ALTITUDE_M`.
 
     Raises
     ------
@@ -457,6 +472,11 @@ def parse_log(text: str, scenario: Scenario, *, name: str = "<flight log>",
     kind = None
     lines = np.empty(n, dtype=np.int64)
     xmax, ymax = g.nx * g.cell_size_m, g.ny * g.cell_size_m
+    heights = (f"a height above ground in m, 0 to {MAX_ALTITUDE_M:g}" if not height_offset_m else
+               f"a height above the take-off point, which is {height_offset_m:g} m above the "
+               f"ground, in m, {-height_offset_m:g} to {MAX_ALTITUDE_M - height_offset_m:g}")
+    if columns is not None and not height_offset_m:
+        heights += " (a take-off point above the ground: [log] takeoff_height_m)"
     for r, (line, row) in enumerate(rows):
         lines[r] = line
         if degrees:
@@ -464,8 +484,9 @@ def parse_log(text: str, scenario: Scenario, *, name: str = "<flight log>",
                            "a latitude in degrees, -90 to 90")
             b[r] = _number(row[idx["lon"]], name, line, label["lon"], -180, 180,
                            "a longitude in degrees, -180 to 180")
-            z[r] = _number(row[idx["alt_m"]], name, line, label["alt_m"], 0, MAX_ALTITUDE_M,
-                           f"a height above ground in m, 0 to {MAX_ALTITUDE_M:g}")
+            z[r] = height_offset_m + _number(row[idx["alt_m"]], name, line, label["alt_m"],
+                                             -height_offset_m, MAX_ALTITUDE_M - height_offset_m,
+                                             heights)
         else:
             a[r] = _number(row[idx["x_m"]], name, line, label["x_m"], -math.inf, math.inf,
                            f"metres east of the grid corner, 0 <= x_m < {xmax:g}")
@@ -476,8 +497,9 @@ def parse_log(text: str, scenario: Scenario, *, name: str = "<flight log>",
                     _fail(name, line, label[col], row[idx[col]].strip(), f"outside the domain; "
                           f"expected 0 <= {col} < {hi:g} (the grid is {g.nx} x {g.ny} "
                           f"cells of {g.cell_size_m:g} m)")
-            z[r] = _number(row[idx["z_m"]], name, line, label["z_m"], 0, MAX_ALTITUDE_M,
-                           f"a height above ground in m, 0 to {MAX_ALTITUDE_M:g}")
+            z[r] = height_offset_m + _number(row[idx["z_m"]], name, line, label["z_m"],
+                                             -height_offset_m, MAX_ALTITUDE_M - height_offset_m,
+                                             heights)
         c[r] = _number(row[idx["co2_ppm"]], name, line, label["co2_ppm"], 0, MAX_PPM,
                        f"a concentration in ppm, 0 to {MAX_PPM:g}")
         if sigma is not None:
