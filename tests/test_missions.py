@@ -234,6 +234,18 @@ def test_plan_qgc_and_kml_from_the_command_line(tmp_path):
     assert float(spaced[1].splitlines()[1].split(",")[7]) == pytest.approx(-33.45, abs=0.01)
 
 
+def test_a_grid_past_the_pole_is_refused_before_any_file(tmp_path):
+    # a 20 km grid from 89.9 N put waypoints at latitude 90.07 into the plan and the mission
+    scen = tmp_path / "pole.toml"
+    scen.write_text("[grid]\ncell_size_m = 2000\n")
+    for fmt in ("csv", "qgc"):
+        out = tmp_path / f"pole.{fmt}"
+        code, _, err = _run(["plan", "grid", "--start", "upwind", "--scenario", scen,
+                             "--origin", "89.9,10", "--format", fmt, "--out", out])
+        assert code == 2 and not out.exists(), err
+        assert "past the pole" in err and "Traceback" not in err
+
+
 @pytest.mark.parametrize("fmt", ["qgc", "kml", "geojson"])
 def test_plan_formats_that_need_lonlat_refuse_without_an_origin(tmp_path, fmt):
     code, out, err = _run(["plan", "grid", "--start", "upwind", "--format", fmt,

@@ -32,6 +32,7 @@ import math
 import numpy as np
 
 from fluxpilot.config.scenario import Site
+from fluxpilot.errors import FluxpilotError
 
 __all__ = ["WGS84_A_M", "WGS84_F", "local_to_lonlat", "lonlat_to_local", "radii_m"]
 
@@ -124,6 +125,13 @@ def local_to_lonlat(x_m, y_m, site: Site, *, rotation_deg: float = 0.0
         east, north = east * c + north * s, north * c - east * s
     r_east, r_north = radii_m(site.origin_lat_deg)
     lat = site.origin_lat_deg + np.degrees(north / r_north)
+    if np.any(np.abs(lat) > 90.0):
+        # a local plane this near the pole: the points have no latitude; a plan there
+        # would send the drone to latitude 90.07
+        raise FluxpilotError(f"the grid reaches latitude {float(np.max(np.abs(lat))):.4f}, past "
+                             f"the pole, from the site origin ({site.origin_lat_deg:g}, "
+                             f"{site.origin_lon_deg:g}): a grid this near the pole cannot be "
+                             "laid out on the local plane; move the origin or shrink the grid")
     dlon = np.degrees(east / r_east)
     lon = (site.origin_lon_deg + dlon + 180.0) % 360.0 - 180.0
     return lon, lat
