@@ -247,3 +247,29 @@ def test_a_normal_that_keeps_enough_of_its_range_is_accepted(tmp_path):
     p = tmp_path / "n.toml"
     p.write_text("[weather]\nwind_speed_m_s = { normal = [4.0, 3.0] }\n")
     assert load_scenario(p).weather.wind_speed_m_s == Distribution("normal", (4.0, 3.0))
+
+
+def test_one_known_cell_is_a_source_at_its_centre(tmp_path):
+    # cells = [[5, 5]] with one cell was ignored: the plume, the field and the simulated logs
+    # kept the default x_m, y_m (cell (1, 8)) while infer used (5, 5)
+    from fluxpilot.config import scenario_to_toml
+    from fluxpilot.model.footprint import build_footprint
+    from fluxpilot.model.grid import source_cell
+
+    p = tmp_path / "c55.toml"
+    p.write_text("[source]\ncells = [[5, 5]]\n")
+    s = load_scenario(p)
+    assert (s.source.x_m, s.source.y_m) == (550.0, 550.0) and source_cell(s) == (5, 5)
+    assert s.paper_world
+    k, k0 = build_footprint(s).values[0], build_footprint(PAPER).values[0]
+    assert k[5, 5] == 0.0 and k0[1, 8] == 0.0 and k0[5, 5] > 0.0 and k.max() > 0.0
+    assert k.argmax() != k0.argmax()
+    again = tmp_path / "again.toml"
+    again.write_text(scenario_to_toml(s))
+    assert load_scenario(again) == s
+    p.write_text("[source]\ncells = [[5, 5]]\nx_m = 300.0\n")
+    with pytest.raises(ScenarioError, match="line 3: source.x_m = 300.0.*not both"):
+        load_scenario(p)
+    p.write_text("[source]\ncells = [[5, 5], [2, 2]]\ny_m = 550.0\n")
+    with pytest.raises(ScenarioError, match="source.y_m = 550.0.*not both"):
+        load_scenario(p)

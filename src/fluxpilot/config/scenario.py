@@ -150,6 +150,9 @@ class Source(Section):
         return self.location == "known"
 
 
+_SOURCE_DEFAULTS = {f.name: f.default for f in fields(Source) if f.name in ("x_m", "y_m")}
+
+
 def _cell_list(key: str, cells):
     if cells is None:
         return None
@@ -439,6 +442,19 @@ class Scenario:
         g = self.grid
         xmax, ymax = g.extent_m
         src = self.source
+        if src.known and src.cells is not None:
+            # one known cell is one source at its centre, where everything that reads x_m,
+            # y_m (the paper's world) looks for it; a position beside cells is refused
+            c = g.cell_size_m
+            centre = ((src.cells[0][0] + 0.5) * c, (src.cells[0][1] + 0.5) * c)
+            for n, key in enumerate(("x_m", "y_m")):
+                v = getattr(src, key)
+                if v != _SOURCE_DEFAULTS[key] and not (len(src.cells) == 1 and v == centre[n]):
+                    fail(f"source.{key}", v, "known sources are given by x_m, y_m or by "
+                         "cells, not both: leave x_m and y_m out beside cells")
+            if len(src.cells) == 1:
+                src = replace(src, x_m=centre[0], y_m=centre[1])
+                object.__setattr__(self, "source", src)
         if src.known and src.cells is None:
             for key, v, hi in (("source.x_m", src.x_m, xmax), ("source.y_m", src.y_m, ymax)):
                 if not 0 <= v < hi:
