@@ -547,6 +547,27 @@ def test_the_main_commands_do_not_import_torch():
 
 # -- the command line ------------------------------------------------------------------------
 
+@pytest.mark.parametrize("flags, fragment", [
+    (["--agent", "ppo", "--flights", "1000000000"], "would need about"),
+    (["--agent", "dqn", "--flights", "50000000", "--episodes", "100000000"], "would need about"),
+    (["--agent", "ppo", "--reach", "1000"], "at most 18"),
+    (["--agent", "ppo", "--threads", "5000"], "`threads` = 5000 is not allowed: at most 256"),
+    (["--agent", "dqn", "--threads", "100000", "--episodes", "9000"], "at most 256"),
+])
+def test_cli_train_refuses_what_would_exhaust_the_machine_before_any_file(tmp_path, capsys,
+                                                                          flags, fragment):
+    # these gave a MemoryError traceback, an OOM kill, a segfault or a 120 s crawl, each
+    # leaving a run folder marked running
+    from fluxpilot.cli.main import main
+
+    out = tmp_path / "run"
+    code = main(["train", "--reward", "kl", "--episodes", "512", "--out", str(out), "--quiet",
+                 *flags])
+    err = capsys.readouterr().err
+    assert code == 2 and fragment in err and not out.exists(), err
+    assert len(err.strip().splitlines()) == 1
+
+
 def test_cli_train_ppo_then_policy_evaluate_and_resume(tmp_path, capsys):
     from fluxpilot.cli.main import main
 

@@ -145,6 +145,11 @@ def cmd_train_neural(args) -> int:
         except (ValueError, FluxpilotError) as exc:
             raise FluxpilotError(f"train --agent {agent}: {exc}") from None
         config = check_neural_config(config, scenario)
+        from fluxpilot.experiments.budget import require_memory
+        from fluxpilot.experiments.neural import training_bytes
+
+        require_memory(training_bytes(config, scenario),
+                       f"train --agent {agent} with {config.flights:,} flights an iteration")
     folder = RunFolder(args.out)
     command_line = "fluxpilot " + " ".join(sys.argv[1:]) if sys.argv else ""
     with stop_on_signals(StopRequest()) as stop, folder.lock():

@@ -59,6 +59,10 @@ def agent_module(agent: str):
     return importlib.import_module(f"fluxpilot.agents.{agent}")
 
 
+MAX_THREADS = 256
+"""Most torch threads a training may ask for."""
+
+
 def check_neural_config(config, scenario: Scenario):
     """The configuration resolved for ``scenario`` (its default encoder filled in), checked as
     a training would check it before writing anything: the reward scores the world's belief,
@@ -76,7 +80,35 @@ def check_neural_config(config, scenario: Scenario):
     config = config.resolved(scenario)
     check_reward(scenario, config.reward)
     check_network(config.network, Encoder(config.encoder, scenario))
+    if config.threads > MAX_THREADS:
+        # torch took 120 s for what 1 thread does in 1 s at 5,000, and crashed at 100,000
+        raise FluxpilotError(f"`threads` = {config.threads} is not allowed: at most "
+                             f"{MAX_THREADS} (more threads than cores only slows these small "
+                             "networks)")
+    g = scenario.grid
+    far = g.nx + g.ny - 2
+    if getattr(config, "reach", 1) > far:
+        raise FluxpilotError(f"`reach` = {config.reach} is not allowed: on a {g.nx} x {g.ny} "
+                             f"grid the farthest cell is {far} cells away, so at most {far}")
     return config
+
+
+def training_bytes(config, scenario: Scenario) -> int:
+    """A lower bound of the memory a neural training holds at once: one iteration's rollout
+    (float32 features, the actions' masks and logits, a few scalars per transition, twice for
+    the minibatch copies) and the flights' beliefs (as an evaluation of that many flights),
+    plus DQN's replay of ``buffer_episodes`` episodes."""
+    from fluxpilot.agents.encoders import Encoder
+    from fluxpilot.agents.infotaxis import reach_offsets
+    from fluxpilot.experiments.budget import evaluation_bytes
+
+    T = int(scenario.flight.observations)
+    features = Encoder(config.encoder, scenario).size
+    actions = len(reach_offsets(getattr(config, "reach", 1)))
+    per_transition = 4 * features + 5 * actions + 48
+    episodes = int(config.flights) + int(getattr(config, "buffer_episodes", 0))
+    return (2 * episodes * T * per_transition
+            + evaluation_bytes(scenario, config.flights, planner=False))
 
 
 def config_from(agent: str, data, where: str):
