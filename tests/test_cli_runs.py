@@ -45,6 +45,35 @@ def test_train_refuses_to_overwrite(run_dir, capsys):
     assert (run_dir / "q_table.npz").read_bytes() == before
 
 
+def test_force_never_replaces_the_commands_own_input(tmp_path, capsys):
+    # a hand-written scenario kept in the run folder as scenario.toml (or a sweep file as
+    # sweep.toml) was replaced by the resolved copy under --force, comments and all
+    site = tmp_path / "site"
+    site.mkdir()
+    mine = site / "scenario.toml"
+    mine.write_text("# my notes\n[weather]\nwind_speed_m_s = 5.0\n")
+    assert main(["train", "--reward", "kl", "--scenario", str(mine), "--out", str(site),
+                 "--force", *SMALL]) == 2
+    assert "is this command's input" in capsys.readouterr().err
+    assert mine.read_text().startswith("# my notes") and sorted(site.iterdir()) == [mine]
+    sweep = tmp_path / "sw" / "sweep.toml"
+    sweep.parent.mkdir()
+    from fluxpilot.experiments.sweep import EXAMPLE_SWEEP
+    sweep.write_text("# mine\n" + EXAMPLE_SWEEP)
+    assert main(["sweep", str(sweep), "--out", str(sweep.parent), "--force"]) == 2
+    assert "is this command's input" in capsys.readouterr().err
+    assert sweep.read_text().startswith("# mine")
+
+
+def test_a_refused_resume_leaves_no_folders(tmp_path, capsys):
+    # the lock removed the run folder it had made, not the parents it had made with it
+    for agent in ("qlearning", "ppo"):
+        assert main(["train", "--agent", agent, "--resume", "--out",
+                     str(tmp_path / "a" / "b" / "c")]) == 2
+        assert "nothing to resume" in capsys.readouterr().err
+        assert list(tmp_path.iterdir()) == []
+
+
 def test_same_seed_same_table_through_the_cli(run_dir, tmp_path):
     out = tmp_path / "again"
     assert main(["train", "--reward", "kl", "--out", str(out), *SMALL]) == 0

@@ -248,6 +248,7 @@ def test_a_name_too_long_for_the_file_system_is_one_line(tmp_path):
     code, _, err = _run(["field", "--plot", long])
     _one_line_refusal(code, err)
     assert "too long" in err and len(err) < 600
+    assert err.count("(") == err.count(")")     # the cut path's own parenthesis is closed
     _one_line_refusal(*_run(["policy", tmp_path / ("b" * 300), "--start", "upwind"])[::2])
 
 

@@ -27,11 +27,11 @@ from typing import Any, Iterator
 
 import numpy as np
 
-from fluxpilot.errors import FluxpilotError, InputFileError, quote
+from fluxpilot.errors import FluxpilotError, InputFileError, printable, quote
 
-__all__ = ["FolderLockedError", "OutputExistsError", "atomic_path", "check_writable",
-           "folder_lock", "load_npz", "read_json", "sha256_file", "write_bytes", "write_json",
-           "write_npz", "write_text"]
+__all__ = ["FolderLockedError", "OutputExistsError", "atomic_path", "check_input_kept",
+           "check_writable", "folder_lock", "load_npz", "read_json", "sha256_file",
+           "write_bytes", "write_json", "write_npz", "write_text"]
 
 MAX_ARRAY_BYTES = 8 * 2**30
 """Largest array (bytes, uncompressed) :func:`load_npz` reads unless told otherwise."""
@@ -65,11 +65,38 @@ def os_error(path, exc: OSError, doing: str = "cannot be written") -> InputFileE
     """
     if exc.errno == errno.ENAMETOOLONG:
         name = Path(path).name
-        return InputFileError(f"{quote(str(path))[1:-1]}: the name is too long for the file "
+        return InputFileError(f"{_shown(path)}: the name is too long for the file "
                               f"system ({len(name.encode())} bytes; at most "
                               f"{_name_max(path)} per file or folder name)")
     why = exc.strerror or str(exc) or type(exc).__name__
-    return InputFileError(f"{quote(str(path))[1:-1]}: {doing} ({why[:200]})")
+    return InputFileError(f"{_shown(path)}: {doing} ({why[:200]})")
+
+
+def _shown(path) -> str:
+    """A path for a message: printable, and a long one cut in the middle (``quote``'s own
+    cut ends in a parenthesis that a message's own would close)."""
+    text = printable(str(path))
+    return text if len(text) <= 120 else f"{text[:60]}...{text[-40:]} ({len(text)} chars)"
+
+
+def check_input_kept(path, folder, names, *, doing: str) -> None:
+    """Refuse ``doing`` (a command with ``--force``) when its input file ``path`` is one of
+    the files ``names`` it would replace in ``folder``: a hand-written scenario or sweep kept
+    in the output folder under the name of the resolved copy was overwritten by it.
+
+    Raises
+    ------
+    FluxpilotError
+        Naming the file.
+    """
+    if path is None or not Path(path).is_file():
+        return
+    for name in names:
+        dst = Path(folder) / name
+        if dst.is_file() and os.path.samefile(path, dst):
+            raise FluxpilotError(f"{_shown(path)} is this command's input and {doing} would "
+                                 f"replace it with its own {name}: copy it out of "
+                                 f"{_shown(folder)} first, or choose another --out")
 
 
 def _name_max(path) -> int:

@@ -25,6 +25,7 @@ from fluxpilot.cli.argtypes import flux_or_prior
 from fluxpilot.cli.argtypes import positive_int as _positive_int
 from fluxpilot.cli.argtypes import seed as _seed
 from fluxpilot.errors import FluxpilotError, quote
+from fluxpilot.files import check_input_kept
 from fluxpilot.experiments.signals import (StopRequest, Terminated, interrupts_recorded,
                                            stop_on_signals)
 
@@ -307,6 +308,8 @@ def check_train_args(args, default_out: str) -> None:
     if args.resume and args.scenario is not None:
         raise FluxpilotError("--scenario cannot change on --resume; the run's own "
                              "scenario.toml is used")
+    if args.force:
+        check_input_kept(args.scenario, args.out, ("scenario.toml",), doing="train --force")
 
 
 @command("train")

@@ -70,6 +70,9 @@ def cmd_sweep(args) -> int:
                              "run the cells: leave --jobs out")
     sweep = load_sweep(args.file)
     out = Path(args.out) if args.out else Path("sweeps") / sweep.name
+    if args.force and not args.dry_run:
+        from fluxpilot.files import check_input_kept
+        check_input_kept(args.file, out, ("sweep.toml",), doing="sweep --force")
     if args.plot:
         check_plot(args)               # PNG, PDF or SVG, writable: refused before any work
         if not sweep.axes:

@@ -248,16 +248,20 @@ class RunFolder:
         """Hold the folder's lock (:func:`fluxpilot.files.folder_lock`) inside the block.
 
         A folder that the lock had to create and that is still empty at the end is removed
-        again, so that a refused command leaves nothing behind.
+        again, with the parents it had to create, so that a refused command leaves nothing
+        behind.
         """
-        existed = self.path.exists()
+        # the folder and each missing parent the lock creates, deepest first
+        created = [q for q in (self.path, *self.path.parents) if not q.exists()]
         try:
             with folder_lock(self.path):
                 yield self.path
         finally:
-            if not existed:
-                with contextlib.suppress(OSError):
-                    self.path.rmdir()  # only when empty
+            for q in created:
+                try:
+                    q.rmdir()  # only when empty; a parent of a kept folder stays
+                except OSError:
+                    break
 
     def inspect(self) -> FolderContents:
         """What the folder holds, without changing it."""
