@@ -72,6 +72,8 @@ def test_a_refused_resume_leaves_no_folders(tmp_path, capsys):
                      str(tmp_path / "a" / "b" / "c")]) == 2
         assert "nothing to resume" in capsys.readouterr().err
         assert list(tmp_path.iterdir()) == []
+    assert main(["train", "--reward", "kl", "--out", ""]) == 2
+    assert "give the run folder a name" in capsys.readouterr().err
 
 
 def test_same_seed_same_table_through_the_cli(run_dir, tmp_path):

@@ -273,3 +273,13 @@ def test_one_known_cell_is_a_source_at_its_centre(tmp_path):
     p.write_text("[source]\ncells = [[5, 5], [2, 2]]\ny_m = 550.0\n")
     with pytest.raises(ScenarioError, match="source.y_m = 550.0.*not both"):
         load_scenario(p)
+
+
+def test_a_name_that_is_no_file_suggests_the_built_in_scenarios(tmp_path):
+    with pytest.raises(ScenarioError, match=r"survy: is neither a scenario file nor a built-in "
+                                            r"scenario \(paper, survey\); did you mean 'survey'"):
+        load_scenario("survy")
+    with pytest.raises(ScenarioError, match="no scenario named"):
+        load_scenario("")
+    with pytest.raises(ScenarioError, match="scenario file not found"):
+        load_scenario(tmp_path / "missing.toml")

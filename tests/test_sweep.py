@@ -700,3 +700,12 @@ def test_one_at_a_time_panels_hold_the_other_axes_at_the_base():
           if dict(c.values)["sensor.noise_sd_ppm"] == 30.0}
     np.testing.assert_array_equal(wind.lines[0].mean, [by[2.0], by[4.0], by[8.0]])
     assert noise.log_x and noise.xlabel == "sensor.noise_sd_ppm [ppm]"
+
+
+def test_an_empty_sweep_file_is_refused(tmp_path):
+    # every key has a default: an empty file was the paper's full training in every cell
+    for text in ("", "\n# only a comment\n"):
+        p = tmp_path / "empty.toml"
+        p.write_text(text)
+        with pytest.raises(ScenarioError, match="empty.toml: the sweep file is empty"):
+            load_sweep(p)

@@ -305,6 +305,9 @@ def check_train_args(args, default_out: str) -> None:
     if args.out == "-":
         raise FluxpilotError("--out -: a run folder cannot go to standard output; give a "
                              "folder path")
+    if not str(args.out).strip():
+        raise FluxpilotError("--out '': give the run folder a name (an empty one trained into "
+                             "the current folder)")
     if args.resume and args.scenario is not None:
         raise FluxpilotError("--scenario cannot change on --resume; the run's own "
                              "scenario.toml is used")

@@ -185,6 +185,16 @@ def load_scenario(path: str | os.PathLike | None) -> Scenario:
     if str(path) in BUILTIN:
         return BUILTIN[str(path)]
     shown = str(path)
+    names = ", ".join(BUILTIN)
+    if not shown:
+        raise ScenarioError("", None, f"no scenario named: give a TOML file or a built-in name "
+                            f"({names})", file="''")
+    if not Path(path).exists() and "/" not in shown and not shown.endswith(".toml"):
+        import difflib
+        near = difflib.get_close_matches(shown, list(BUILTIN), n=1, cutoff=0.6)
+        hint = f"; did you mean '{near[0]}'?" if near else ""
+        raise ScenarioError("", None, f"is neither a scenario file nor a built-in scenario "
+                            f"({names}){hint}", file=shown)
     text = read_text(path)
     data = parse_toml(text, file=shown)
     try:

@@ -539,6 +539,11 @@ def load_sweep(path: str | os.PathLike) -> Sweep:
     shown = str(path)
     text = read_text(path, what="sweep")
     data = parse_toml(text, file=shown)
+    if not data:
+        # every key has a default, so an empty file was the paper's whole 1.5-million-episode
+        # training in every cell: almost surely a file written wrong, not a wish
+        raise ScenarioError("", None, "the sweep file is empty (no tables or keys); "
+                            "fluxpilot sweep --example prints one to start from", file=shown)
     try:
         return sweep_from_mapping(data, file=shown, base_dir=Path(path).parent,
                                   default_name=Path(path).stem)
