@@ -190,3 +190,17 @@ def test_a_data_peak_far_above_the_prior_beside_its_bump_or_tail(prior_sds, nois
     got = flux_cdf(location_posterior(*many, **KW), *many, ys, **KW)
     np.testing.assert_allclose(got, np.interp(np.log(ys), u, cdf), atol=5e-5)
     assert np.all(np.diff(got) >= -1e-7)
+
+
+def test_the_table_ends_where_the_density_has_fallen_not_millions_of_nats_on():
+    # the data term falls as e^{2u}: a range grown from 10 widths ended 1.7e6 nats down,
+    # spread the even nodes 0.18 apart and put the 0.999 quantile 1.8e-3 off
+    I, S = np.array([[1.9046e-5]]), np.array([[0.009373]])
+    u = np.linspace(MU0 - 12 * S0, 9.0, 800001)
+    lg = -0.5 * ((u - MU0) / S0) ** 2 + S[0, 0] * np.exp(u) - 0.5 * I[0, 0] * np.exp(2 * u)
+    d = np.exp(lg - lg.max())
+    cdf = np.concatenate([[0.0], np.cumsum(0.5 * np.diff(u) * (d[1:] + d[:-1]))])
+    cdf /= cdf[-1]
+    probs = np.array([0.001, 0.5, 0.99, 0.999])
+    got = flux_quantiles(location_posterior(I, S, **KW), I, S, probs, **KW)[0]
+    np.testing.assert_allclose(got, np.exp(np.interp(probs, cdf, u)), rtol=4e-4)

@@ -232,6 +232,7 @@ def test_plan_qgc_and_kml_from_the_command_line(tmp_path):
     assert spaced[0] == 0, spaced[2]
     assert spaced[1] == _run(["plan", "grid", "--start", "upwind", "--origin=-33.45,-70.66"])[1]
     assert float(spaced[1].splitlines()[1].split(",")[7]) == pytest.approx(-33.45, abs=0.01)
+    assert _run(["plan", "grid", "--start", "upwind", "--orig", "-33.45,-70.66"])[1] == spaced[1]
 
 
 def test_a_grid_past_the_pole_is_refused_before_any_file(tmp_path):

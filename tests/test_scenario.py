@@ -270,6 +270,13 @@ def test_one_known_cell_is_a_source_at_its_centre(tmp_path):
     p.write_text("[source]\ncells = [[5, 5]]\nx_m = 300.0\n")
     with pytest.raises(ScenarioError, match="line 3: source.x_m = 300.0.*not both"):
         load_scenario(p)
+    # derived, so an override of the cells or the grid moves the source with them
+    moved = scenario_from_mapping({"source": {"cells": [[2, 2]]}}, base=s)
+    assert (moved.source.x_m, moved.source.y_m) == (250.0, 250.0)
+    finer = scenario_from_mapping({"grid": {"cell_size_m": 50.0}}, base=s)
+    assert (finer.source.x_m, finer.source.y_m) == (275.0, 275.0)
+    two = scenario_from_mapping({"source": {"cells": [[2, 2], [4, 4]]}}, base=s)
+    assert two.source.count == 2 and load_scenario(_written(tmp_path, two)) == two
     p.write_text("[source]\ncells = [[5, 5], [2, 2]]\ny_m = 550.0\n")
     with pytest.raises(ScenarioError, match="source.y_m = 550.0.*not both"):
         load_scenario(p)
@@ -283,3 +290,9 @@ def test_a_name_that_is_no_file_suggests_the_built_in_scenarios(tmp_path):
         load_scenario("")
     with pytest.raises(ScenarioError, match="scenario file not found"):
         load_scenario(tmp_path / "missing.toml")
+
+
+def _written(tmp_path, scenario):
+    p = tmp_path / "written.toml"
+    p.write_text(scenario_to_toml(scenario))
+    return p

@@ -376,6 +376,11 @@ def test_an_observation_takes_its_readings_mean_wind_and_warns_in_near_calm_air(
     light = infer_flux(obs_with([0.6] * 12), PAPER, rng=0)
     assert any("mean wind below 1 m/s" in w for w in light.warnings)
     assert not any("mean wind" in w for w in infer_flux(steady, PAPER, rng=0).warnings)
+    # a log without wind: the scenario's steady wind drives the plume and is judged the same
+    calm = PAPER.replace(weather=replace(PAPER.weather, wind_speed_m_s=0.6))
+    bare = fieldlog.group_readings(fieldlog.parse_log(
+        "x_m,y_m,z_m,co2_ppm\n" + "250,750,10,600\n" * 12, calm), calm)
+    assert any("mean wind below 1 m/s" in w for w in infer_flux(bare, calm, rng=0).warnings)
 
 
 def test_a_reading_in_the_near_field_of_the_source_is_named():

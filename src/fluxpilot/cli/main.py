@@ -764,7 +764,9 @@ def _signed_pairs(argv: list) -> list:
     out = list(argv)
     for i in range(len(out) - 1):
         a, b = str(out[i]), str(out[i + 1])
-        if a in _SIGNED_PAIRS and len(b) > 1 and b[0] == "-" and (b[1].isdigit() or b[1] == "."):
+        # argparse also takes an unambiguous abbreviation (--orig); "--or" is the shortest
+        named = any(a.startswith(o[:4]) and o.startswith(a) for o in _SIGNED_PAIRS)
+        if named and len(b) > 1 and b[0] == "-" and (b[1].isdigit() or b[1] == "."):
             out[i:i + 2] = [f"{a}={b}", None]
     return [a for a in out if a is not None]
 

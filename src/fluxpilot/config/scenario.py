@@ -153,6 +153,17 @@ class Source(Section):
 _SOURCE_DEFAULTS = {f.name: f.default for f in fields(Source) if f.name in ("x_m", "y_m")}
 
 
+def source_position(source: Source, grid: Grid) -> tuple[float, float]:
+    """``(x_m, y_m)`` a known source's ``cells`` imply (m): one cell's centre, the defaults
+    for several; the source's own position without cells."""
+    if source.cells is None:
+        return source.x_m, source.y_m
+    if len(source.cells) == 1:
+        c = grid.cell_size_m
+        return (source.cells[0][0] + 0.5) * c, (source.cells[0][1] + 0.5) * c
+    return _SOURCE_DEFAULTS["x_m"], _SOURCE_DEFAULTS["y_m"]
+
+
 def _cell_list(key: str, cells):
     if cells is None:
         return None
@@ -443,17 +454,13 @@ class Scenario:
         xmax, ymax = g.extent_m
         src = self.source
         if src.known and src.cells is not None:
-            # one known cell is one source at its centre, where everything that reads x_m,
-            # y_m (the paper's world) looks for it; a position beside cells is refused
-            c = g.cell_size_m
-            centre = ((src.cells[0][0] + 0.5) * c, (src.cells[0][1] + 0.5) * c)
-            for n, key in enumerate(("x_m", "y_m")):
-                v = getattr(src, key)
-                if v != _SOURCE_DEFAULTS[key] and not (len(src.cells) == 1 and v == centre[n]):
-                    fail(f"source.{key}", v, "known sources are given by x_m, y_m or by "
-                         "cells, not both: leave x_m and y_m out beside cells")
-            if len(src.cells) == 1:
-                src = replace(src, x_m=centre[0], y_m=centre[1])
+            # known cells decide x_m, y_m: one cell is one source at its centre, where all
+            # that reads x_m, y_m (the paper's world) looks for it; several leave them at the
+            # defaults. Derived here, so that a change of cells or grid moves them too (a
+            # file's own x_m, y_m beside cells is refused where the file is read)
+            xy = source_position(src, g)
+            if (src.x_m, src.y_m) != xy:
+                src = replace(src, x_m=xy[0], y_m=xy[1])
                 object.__setattr__(self, "source", src)
         if src.known and src.cells is None:
             for key, v, hi in (("source.x_m", src.x_m, xmax), ("source.y_m", src.y_m, ymax)):

@@ -19,7 +19,7 @@ from typing import Any, Mapping
 
 from fluxpilot.config.distributions import Distribution
 from fluxpilot.config.scenario import (BUILTIN, PAPER, SECTIONS, Prior, Scenario,
-                                      central_direction, wind_starts)
+                                      central_direction, source_position, wind_starts)
 from fluxpilot.config.validation import Range, check_number, fail
 from fluxpilot.errors import ScenarioError
 
@@ -88,6 +88,15 @@ def scenario_from_mapping(data: Mapping[str, Any], base: Scenario = PAPER) -> Sc
         if cls is Prior:
             kwargs = _prior_kwargs(value, kwargs)
         changes[section] = cls(**kwargs)
+    given = data.get("source")
+    src = changes.get("source", base.source)
+    if isinstance(given, Mapping) and src.known and src.cells is not None:
+        # x_m, y_m beside known cells: only as the cells imply them (a resolved file)
+        xy = source_position(src, changes.get("grid", base.grid))
+        for n, key in enumerate(("x_m", "y_m")):
+            if key in given and given[key] != xy[n]:
+                fail(f"source.{key}", given[key], "known sources are given by x_m, y_m or by "
+                     "cells, not both: leave x_m and y_m out beside cells")
     starts = dict(base.starts)
     if base.starts == PAPER.starts:
         # the paper's starts fit the paper's site and wind; elsewhere name them from the wind

@@ -27,14 +27,18 @@ test holds these to.
 Candidates with ``p_c`` below 1e-8 are left out (the CDF moves by less than 1e-6 for a
 hundred of them). Against brute-force quadrature (2026-12-15): for the prior alone the 0.001
 and 0.999 quantiles are within 2.2e-4 relative of the closed form and the CDF within 5e-6; on
-random flights of 2-40 candidates, quantiles from 0.001 to 0.999 are within 8e-4 relative and
-the CDF within 2.2e-5; a component with a prior-shaped bump and a data peak 5-8 prior sds
-above the median at as many noise sds (sd 2.4-2.8 in ``u``, its peak 1/6 wide) is within
-1.6e-4 in its quantiles and 2.3e-5 in its CDF, and a prior-shaped lower tail of 7e-3 beside a
-sharp data peak is kept (within 4e-6 at the 0.001 quantile). The even tables over the
-component mean +- 10 sd used before were up to 180% off in such quantiles and cut such tails;
-the CRPS by draws costs about 10% more than with them. Between nodes the cubic can overshoot:
-the mixture's CDF was seen to fall by at most 3e-8.
+random flights of 2-40 candidates, quantiles from 0.001 to 0.999 are within 2.1e-4 relative
+and the CDF within 7e-6; on 76 single candidates at prior geometric sds 3-30, within 4.4e-4;
+a component with a prior-shaped bump and a data peak 5-8 prior sds above the median at as
+many noise sds (sd 2.4-2.8 in ``u``, its peak 1/6 wide) within 1.1e-4 in its quantiles and
+1.1e-5 in its CDF, and a prior-shaped lower tail of 7e-3 beside a sharp data peak is kept;
+a flat maximum (``g'' = 0`` at the mode) within 5e-5 at geometric sd 3 (1.1e-3 at 100). The
+range ends where ``g`` has fallen :data:`_DROP` nats, found by bisection (:func:`_reach`):
+growing it from 10 widths only left the data term's side, which falls as ``e^{2u}``,
+millions of nats down and the even nodes 0.18 apart (1.8e-3 at the 0.999 quantile). The
+even tables over the component mean +- 10 sd used before were up to 180% off in bimodal
+quantiles and cut such tails; the CRPS by draws costs 7-10% more CPU than with them. Between
+nodes the cubic can overshoot: the mixture's CDF was seen to fall by at most 3e-8.
 """
 
 from __future__ import annotations
@@ -163,6 +167,30 @@ def _merge(a, na, b, nb, out, eps):
 
 
 @njit(inline="always")
+def _reach(m, side, d, w, level, I, S, mu0, s0):
+    """How far from the outer mode ``m`` towards ``side`` (-1 or +1) ``g`` falls to
+    ``level``, to within a quarter of the mode's width ``w``: from ``d`` the bracket is
+    widened (by 1.5) or narrowed until it holds the crossing, then halved. Beyond the
+    outer modes ``g`` is monotone, so the crossing is unique; a range cut where ``g`` is
+    far below ``level`` (the data term falls as ``e^{2u}``) spreads the even nodes too thin."""
+    inner = 0.0
+    for _ in range(200):
+        if _g(m + side * d, I, S, mu0, s0) < level:
+            break
+        inner = d
+        d *= 1.5
+    for _ in range(60):
+        if d - inner <= 0.25 * w:
+            break
+        mid = 0.5 * (inner + d)
+        if _g(m + side * mid, I, S, mu0, s0) < level:
+            d = mid
+        else:
+            inner = mid
+    return d
+
+
+@njit(inline="always")
 def _table(I, S, mu0, s0, guess, grid, dens, cdf, work):
     """One component's table: fill ``grid[:n]`` (ln flux), its normalised density ``dens``
     per unit ln flux and ``cdf``; returns ``n``. ``work`` is scratch, shape (3, _CAP).
@@ -185,18 +213,8 @@ def _table(I, S, mu0, s0, guess, grid, dens, cdf, work):
     w_lo = min(1.0 / math.sqrt(max(-_g2(lo_m, I, S, mu0, s0), 1e-300)), s0)
     w_hi = min(1.0 / math.sqrt(max(-_g2(hi_m, I, S, mu0, s0), 1e-300)), s0)
     # g rises below the lowest mode and falls above the highest (g' changes sign there only)
-    d = _MODE_SPAN * w_lo
-    for _ in range(200):
-        if _g(lo_m - d, I, S, mu0, s0) < top - _DROP:
-            break
-        d *= 1.5
-    lo = lo_m - d
-    d = _MODE_SPAN * w_hi
-    for _ in range(200):
-        if _g(hi_m + d, I, S, mu0, s0) < top - _DROP:
-            break
-        d *= 1.5
-    hi = hi_m + d
+    lo = lo_m - _reach(lo_m, -1.0, _MODE_SPAN * w_lo, w_lo, top - _DROP, I, S, mu0, s0)
+    hi = hi_m + _reach(hi_m, 1.0, _MODE_SPAN * w_hi, w_hi, top - _DROP, I, S, mu0, s0)
     eps = 1e-12 * (hi - lo)
     a = work[0]
     b = work[1]

@@ -219,18 +219,25 @@ def _whole_flight_esmda(u, c, k, R, s: Scenario, rng, bounds):
     return esmda_flight(u, c1[None, :], k1[None, :], obs_var=R1[None, :], **kw)
 
 
-def _log_warnings(obs: Observations) -> list[str]:
+def _log_warnings(obs: Observations, scenario: Scenario) -> list[str]:
     """Warnings about how the log was flown, shared by the flux and the location inference:
-    readings in a source's near field, and observations in winds too light for a plume."""
+    readings in a source's near field, and observations in winds too light for a plume
+    (the log's measured wind, or the scenario's steady one that the plume used without it)."""
+    from fluxpilot.config.distributions import Distribution
+
     out = [] if obs.near_field is None else [obs.near_field.describe()]
-    if obs.wind_speed_m_s is not None:
-        light = np.asarray(obs.wind_speed_m_s) < LIGHT_WIND_M_S
+    speed = obs.wind_speed_m_s
+    steady = scenario.weather.wind_speed_m_s
+    if speed is None and not isinstance(steady, Distribution):
+        speed = np.full(len(obs), float(steady))
+    if speed is not None:
+        light = np.asarray(speed) < LIGHT_WIND_M_S
         if light.any():
             out.append(f"{int(light.sum())} of {len(obs)} observations had a mean wind below "
-                       f"{LIGHT_WIND_M_S:g} m/s (the lightest {np.min(obs.wind_speed_m_s):.2g} "
-                       "m/s): a Gaussian plume does not describe such near-calm air (no "
-                       "regulatory model applies one), so the estimate may be off by more "
-                       "than its interval says")
+                       f"{LIGHT_WIND_M_S:g} m/s (the lightest {np.min(speed):.2g} m/s): a "
+                       "Gaussian plume does not describe such near-calm air (no regulatory "
+                       "model applies one), so the estimate may be off by more than its "
+                       "interval says")
     return out
 
 
@@ -389,7 +396,7 @@ def infer_flux(obs: Observations, scenario: Scenario, *,
                         f"flight altitude of {alt:g} m (grid.altitude_m): the footprints are "
                         "computed at the readings' heights, but the scenario's plans and "
                         "policies fly at that altitude")
-    warnings.extend(_log_warnings(obs))
+    warnings.extend(_log_warnings(obs, s))
     background = None
     if sb > 0:
         phi = post.flux
@@ -514,7 +521,7 @@ def infer_location(obs: Observations, scenario: Scenario) -> LocationInference:
     if H > 0.9 * math.log(len(cells)):
         warnings.append(f"the location is barely constrained: its posterior's entropy is "
                         f"{H:.2f} nats of at most {math.log(len(cells)):.2f}")
-    warnings.extend(_log_warnings(obs))
+    warnings.extend(_log_warnings(obs, s))
     return LocationInference(cells=cells, p=p_cell, flux=flux,
                              prior=FluxSummary.lognormal(p.log_mean, p.log_sd),
                              observations=len(obs), readings=int(np.sum(obs.readings)),
