@@ -13,6 +13,13 @@ import fluxpilot.env  # noqa: E402,F401 - registers the environments
 from fluxpilot.env.sb3 import SB3VecEnv  # noqa: E402
 
 
+@pytest.fixture(autouse=True)
+def _sb3_logs_in_tmp_path(tmp_path, monkeypatch):
+    # every learn() makes SB3 a log folder, by default a new SB3-<date> one in /tmp that no
+    # one removes; the test's own folder is removed with it
+    monkeypatch.setenv("SB3_LOGDIR", str(tmp_path / "sb3-logs"))
+
+
 def test_the_adapter_resets_finished_flights_at_once_like_sb3_expects():
     env = SB3VecEnv(num_envs=3, reward="crps", seed=0)
     obs = env.reset()
