@@ -16,11 +16,12 @@ ensemble predicts (a true flux deep in the prior's tail), the linear update extr
 exponential from where the members are and overshoots by orders of magnitude; later
 iterations, each a near-full step because the members' spread dwarfs ``alpha R``, cannot
 bring it back (from above, a step moves ln(flux) by about -1). The batched update can
-therefore restrict the step (Le, Emerick & Reynolds 2016, "An adaptive ensemble smoother with multiple
-data assimilation for assisted history matching", SPE J. 21): an iteration that would move
-the members' mean ln(flux) by more than ``step_limit`` (3, a factor e^3 = 20) gets a larger
-inflation, just large enough to move it by ``step_limit``, and iterations continue until
-``sum 1/alpha_i`` reaches its planned value ``iterations / alpha`` (at most ``max_steps``).
+therefore restrict the step (Le, Emerick & Reynolds 2016, "An adaptive ensemble smoother
+with multiple data assimilation for assisted history matching", SPE J. 21): an iteration
+that would move the members' mean ln(flux) by more than ``step_limit`` (3, a factor e^3 =
+20) gets a larger inflation, just large enough to move it by ``step_limit``, and
+iterations continue until ``sum 1/alpha_i`` reaches its planned value ``iterations /
+alpha`` (at most ``max_steps``).
 Within the paper's regime (true fluxes 200-300 under its prior) no step is restricted, so the
 update is the paper's 4 iterations of alpha = 4, bit for bit; ``step_limit=0`` turns the
 restriction off. The functions here restrict by default (:data:`STEP_LIMIT`); a scenario

@@ -26,7 +26,7 @@ test holds these to.
 
 Candidates with ``p_c`` below 1e-8 are left out (the CDF moves by less than 1e-6 for a
 hundred of them). Against brute-force quadrature (2026-12-15): for the prior alone the 0.001
-and 0.999 quantiles are within 2.2e-4 relative of the closed form and the CDF within 5e-6; on
+to 0.999 quantiles are within 4.5e-5 relative of the closed form and the CDF within 1.2e-6; on
 random flights of 2-40 candidates, quantiles from 0.001 to 0.999 are within 2.1e-4 relative
 and the CDF within 7e-6; on 76 single candidates at prior geometric sds 3-30, within 4.4e-4;
 a component with a prior-shaped bump and a data peak 5-8 prior sds above the median at as
@@ -38,7 +38,7 @@ growing it from 10 widths only left the data term's side, which falls as ``e^{2u
 millions of nats down and the even nodes 0.18 apart (1.8e-3 at the 0.999 quantile). The
 even tables over the component mean +- 10 sd used before were up to 180% off in bimodal
 quantiles and cut such tails; the CRPS by draws costs 7-10% more CPU than with them. Between
-nodes the cubic can overshoot: the mixture's CDF was seen to fall by at most 3e-8.
+nodes the cubic can overshoot: over 224 one-cell cases the CDF fell by at most 7e-10.
 """
 
 from __future__ import annotations

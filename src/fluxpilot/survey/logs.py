@@ -123,7 +123,7 @@ _AIR = {"temperature_c": (-80.0, 60.0, "degrees C"), "pressure_hpa": (300.0, 110
 CALM_WIND_M_S = 0.1
 """The wind a calm observation is given for its plume (m/s): the scenario's lowest wind speed."""
 LIGHT_WIND_M_S = 1.0
-"""Mean wind (m/s) below which :func:`~fluxpilot.survey.infer.infer_flux` warns that the
+"""Mean wind (m/s) below which the inference (:mod:`fluxpilot.survey.infer`) warns that the
 Gaussian plume does not hold (regulatory practice, the EPA's calms policy that ISC3 and
 AERMOD follow, models no plume below 1 m/s)."""
 
@@ -622,11 +622,11 @@ def group_readings(log: FlightLog, scenario: Scenario) -> Observations:
 
     Footprints are taken where the readings were: each reading's unit footprint is the plume
     at its own position and height, under its observation's mean measured wind (or the
-    scenario's steady wind) with the scenario's stability class, and an observation's footprint is the same
-    weighted mean of its readings' as its concentration is of theirs (so ``c = b + k phi +
-    e`` holds for the mean exactly). For a known source that is one column; for an unknown
-    one every candidate cell's (``footprints``). A simulated log, read at cell centres and
-    the flight altitude, gets the cells' footprints.
+    scenario's steady wind) with the scenario's stability class, and an observation's
+    footprint is the same weighted mean of its readings' as its concentration is of theirs
+    (so ``c = b + k phi + e`` holds for the mean exactly). For a known source that is one
+    column; for an unknown one every candidate cell's (``footprints``). A simulated log,
+    read at cell centres and the flight altitude, gets the cells' footprints.
 
     Returns
     -------
