@@ -353,10 +353,10 @@ def test_footprints_are_taken_where_the_readings_were():
     assert obs.footprint[0] == pytest.approx(float(np.dot(w, k) / w.sum()), rel=1e-12)
 
 
-def test_an_observation_takes_its_readings_mean_wind_and_warns_in_near_calm_air():
-    # the plume's spread already describes a wind averaged over minutes: each observation's
-    # footprint is under its readings' mean wind, so one calm reading among twelve moves it
-    # by the mean's change (4 -> 3.67 m/s), not 40-fold through its own 0.1 m/s plume
+def test_the_plume_takes_the_readings_mean_wind_and_warns_in_near_calm_air():
+    # the plume's spread already describes a wind averaged over minutes: footprints are
+    # under the readings' mean wind, so one calm reading among twelve moves it by the
+    # mean's change (4 -> 3.67 m/s), not 40-fold through its own 0.1 m/s plume
     from fluxpilot.survey.infer import infer_flux
 
     def obs_with(speeds, dirs=None):
@@ -376,6 +376,18 @@ def test_an_observation_takes_its_readings_mean_wind_and_warns_in_near_calm_air(
     light = infer_flux(obs_with([0.6] * 12), PAPER, rng=0)
     assert any("mean wind below 1 m/s" in w for w in light.warnings)
     assert not any("mean wind" in w for w in infer_flux(steady, PAPER, rng=0).warnings)
+    # a scenario whose wind is steady within a flight gives every observation the flight's
+    # mean wind (gusts of 0.8 m/s and 10 degrees a reading had left 16 of 40 intervals
+    # covering the truth, 31 now); one that lets the direction drift, each its own
+    two = obs_with([4.0] * 12 + [6.0] * 12)
+    assert two.footprint[0] == pytest.approx(two.footprint[1], rel=1e-12)
+    assert two.footprint[0] == pytest.approx(obs_with([5.0] * 24).footprint[0], rel=1e-12)
+    drift = PAPER.replace(weather=replace(PAPER.weather, direction_drift_deg=5.0))
+    rows = "".join(f"250,750,10,600,{v},320\n" for v in [4.0] * 12 + [6.0] * 12)
+    own = fieldlog.group_readings(fieldlog.parse_log(
+        "x_m,y_m,z_m,co2_ppm,wind_speed_m_s,wind_direction_deg\n" + rows, drift), drift)
+    assert own.footprint[0] == pytest.approx(steady.footprint[0], rel=1e-12)
+    assert own.footprint[1] < own.footprint[0]
     # a log without wind: the scenario's steady wind drives the plume and is judged the same
     calm = PAPER.replace(weather=replace(PAPER.weather, wind_speed_m_s=0.6))
     bare = fieldlog.group_readings(fieldlog.parse_log(

@@ -230,6 +230,9 @@ def _log_warnings(obs: Observations, scenario: Scenario) -> list[str]:
     steady = scenario.weather.wind_speed_m_s
     if speed is None and not isinstance(steady, Distribution):
         speed = np.full(len(obs), float(steady))
+    elif speed is not None and not scenario.weather.direction_drift_deg > 0:
+        # the plume had the flight's mean wind (group_readings), so that is the one judged
+        speed = np.full(len(obs), float(np.average(speed, weights=obs.readings)))
     if speed is not None:
         light = np.asarray(speed) < LIGHT_WIND_M_S
         if light.any():

@@ -56,9 +56,11 @@ paper), so a drone that hovers for three observations gives three. An observatio
 inverse-variance weighted mean of its readings, with sd ``sensor_sd / sqrt(n)`` when the
 log has no ``sigma_ppm`` (``1 / sqrt(sum 1 / sigma_i^2)`` when it has). Its footprint is the
 same weighted mean of its readings' footprints, each the plume at the reading's own position
-and height under the observation's wind: the mean of the winds the log measured with its
-readings (speed, and the circular mean of direction; the scenario's wind when it measured
-none), floored at :data:`CALM_WIND_M_S`. The spread curves describe a plume averaged over
+and height under the mean of the winds the log measured with the flight's readings (speed,
+and the circular mean of direction; the scenario's wind when it measured none), floored at
+:data:`CALM_WIND_M_S`: one wind for the whole flight where the scenario holds the wind
+steady within a flight (``weather.direction_drift_deg = 0``, the default), each
+observation's own mean where it lets the direction drift. The spread curves describe a plume averaged over
 minutes, so an anemometer's gusts taken reading by reading would count the wind's
 fluctuations twice, and one calm reading would decide the flux. A log read at the cell
 centres and the flight altitude under the scenario's wind gets the cells' footprints of the
@@ -621,8 +623,9 @@ def group_readings(log: FlightLog, scenario: Scenario) -> Observations:
     (equal without ``sigma_ppm``).
 
     Footprints are taken where the readings were: each reading's unit footprint is the plume
-    at its own position and height, under its observation's mean measured wind (or the
-    scenario's steady wind) with the scenario's stability class, and an observation's
+    at its own position and height, under the flight's mean measured wind (each
+    observation's own where the scenario's direction drifts; the scenario's steady wind
+    without one) with the scenario's stability class, and an observation's
     footprint is the same weighted mean of its readings' as its concentration is of theirs
     (so ``c = b + k phi + e`` holds for the mean exactly). For a known source that is one
     column; for an unknown one every candidate cell's (``footprints``). A simulated log,
@@ -676,11 +679,17 @@ def group_readings(log: FlightLog, scenario: Scenario) -> Observations:
     if log.wind_speed_m_s is not None:
         speed, direction = _observation_wind(log.wind_speed_m_s, log.wind_direction_deg, obs,
                                              count)
-    # the plume's wind: one per observation, its readings' mean. The spread curves describe
-    # a plume averaged over minutes, so an anemometer's gusts, reading by reading, would
-    # count the wind's fluctuations twice (and one calm reading would decide the flux)
-    plume_speed, plume_dir = _observation_wind(*_reading_wind(log, scenario), obs, count)
+    # the plume's wind: its readings' mean, over the whole flight where the scenario holds
+    # the wind steady within one (no direction drift), else over each observation. The
+    # spread curves describe a plume averaged over minutes, so an anemometer's gusts,
+    # reading by reading, would count the wind's fluctuations twice (and one calm reading
+    # would decide the flux)
+    group = obs if scenario.weather.direction_drift_deg > 0 else np.zeros(n, dtype=np.int64)
+    plume_speed, plume_dir = _observation_wind(*_reading_wind(log, scenario), group,
+                                               np.bincount(group))
     plume_speed = np.maximum(plume_speed, CALM_WIND_M_S)
+    if group is not obs:
+        plume_speed, plume_dir = np.full(m, plume_speed[0]), np.full(m, plume_dir[0])
     wind = plume_speed[obs], plume_dir[obs]
     kr = _footprints(log.x_m, log.y_m, log.z_m, *wind, scenario)   # (readings, sources)
     kr *= _air_factor(log, scenario)[:, None]
