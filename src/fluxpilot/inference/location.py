@@ -1524,10 +1524,11 @@ def flux_cdf(info, score, flux, *, prior_log_mean: float, prior_log_sd: float, l
     -------
     ndarray, shape (flights, n)
         ``P(phi <= flux)``; within 1e-6 of brute-force quadrature in the tests. Its
-        components span their mode +- 10 widths as :mod:`fluxpilot.inference.marginal`'s
-        tables do, and cut the same prior-shaped lower tail of a weak footprint reading
-        many noise sds: 5.1e-4 of CDF (and the 0.001 quantile 0.49 off) for a cell whose
-        data flux is 3 prior sds above the median at 5 noise sds (review of 2026-12-15).
+        components span their modes (and mean) +- 10 widths, so a prior-shaped lower tail
+        of a weak footprint reading many noise sds, which is no mode, is cut: 5.1e-4 of CDF
+        (and the 0.001 quantile 0.49 off) for a cell whose data flux is 3 prior sds above
+        the median at 5 noise sds (2026-12-15). :mod:`fluxpilot.inference.marginal`'s
+        tables, which end where the density has fallen 46 nats, keep it (4e-7 there).
 
     Examples
     --------

@@ -22,7 +22,8 @@ slopes; between nodes it is the cubic through the node CDFs with the densities a
 These are the fast forms that evaluation calls after every observation of thousands of
 flights; :mod:`fluxpilot.inference.location` integrates the same marginal exactly
 (``flux_cdf``, ``flux_quantiles``, ``crps_location``, about ten times slower), the referee a
-test holds these to.
+test holds these to on survey flights; brute-force quadrature is the referee in the tails,
+where those exact forms cut a prior-shaped lower tail that these tables keep.
 
 Candidates with ``p_c`` below 1e-8 are left out (the CDF moves by less than 1e-6 for a
 hundred of them). Against brute-force quadrature (2026-12-15): for the prior alone the 0.001

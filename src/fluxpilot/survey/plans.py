@@ -28,7 +28,7 @@ from fluxpilot.model.grid import (ACTIONS, DX, DY, available_actions, centre_of,
                                   transit_target)
 from fluxpilot.model.weather import WeatherDraw, scenario_kernels
 from fluxpilot.survey.geo import local_to_lonlat
-from fluxpilot.survey.logs import Observations
+from fluxpilot.survey.logs import CALM_WIND_M_S, Observations
 from fluxpilot.survey.simulate import observation_schedule
 
 __all__ = ["FlightPlan", "NextStep", "flight_observation", "flight_plan", "format_plan_csv", "next_step",
@@ -269,7 +269,7 @@ def _flight_weather(obs: Observations, scenario: Scenario, stability: int | None
 
     w = scenario.weather
     if obs.wind_speed_m_s is not None:
-        speed = max(float(obs.wind_speed_m_s[-1]), 0.1)    # the plume's floor, as in logs
+        speed = max(float(obs.wind_speed_m_s[-1]), CALM_WIND_M_S)   # the plume's floor
         direction = wrap_degrees(float(obs.wind_direction_deg[-1]))
     else:   # group_readings has refused a log without wind in a world whose wind varies
         speed, direction = float(w.wind_speed_m_s), float(w.wind_direction_deg)
