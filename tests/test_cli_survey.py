@@ -147,8 +147,9 @@ def test_infer_text(flight):
     lines = out.splitlines()
     assert lines[0] == f"{flight}: 192 readings averaged into 16 observations; scenario paper"
     assert "90% credible interval" in lines[2]
-    assert lines[3].startswith("ES-MDA  mg m^-2 s^-1") and lines[4].split()[:2] == ["t", "CO2/yr"]
-    assert lines[5].startswith("exact   mg m^-2 s^-1") and lines[7].startswith("prior")
+    # the exact posterior, the referee, first: ES-MDA's linear updates can fail (warned)
+    assert lines[3].startswith("exact   mg m^-2 s^-1") and lines[4].split()[:2] == ["t", "CO2/yr"]
+    assert lines[5].startswith("ES-MDA  mg m^-2 s^-1") and lines[7].startswith("prior")
     assert not any(line.startswith("warning") for line in lines)
 
 

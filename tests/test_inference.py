@@ -145,6 +145,45 @@ def test_whole_flight_esmda_agrees_with_the_exact_posterior():
     assert np.mean(np.abs(rel)) < 0.02
 
 
+def test_whole_flight_step_restriction_reaches_a_flux_deep_in_the_prior_tail():
+    # 5,000 under a prior of median 100, geometric sd 3 (3.6 prior sds): plain ES-MDA
+    # extrapolates the exponential and overshoots by orders of magnitude; the restricted
+    # update matches the exact posterior. Flights at 250 in the same batch are never
+    # restricted and come out bit for bit as with the restriction off.
+    rng = np.random.default_rng(43)
+    F = 40
+    truth = np.where(np.arange(F) % 2 == 0, 5000.0, 250.0)
+    kk = np.array([K[c] for c in HOTSPOT_PATH])
+    obs = np.stack([sensing.observe(truth, np.full(F, kc), background_ppm=400.0, sd_ppm=SD,
+                                    rng=rng) for kc in kk], axis=1)
+    u = A.prior_log_ensemble(100.0, 3.0, F, 100, rng)
+    kw = dict(background_ppm=400.0, obs_var=SD**2, log_bounds=(math.log(100.0) - 12 * math.log(3.0),
+                                                                math.log(100.0) + 12 * math.log(3.0)))
+    plain = A.esmda_flight(u, obs, kk[None, :], rng=np.random.default_rng(1), step_limit=0.0,
+                           **kw)
+    held = A.esmda_flight(u, obs, kk[None, :], rng=np.random.default_rng(1), **kw)  # limit 3
+    far = truth == 5000.0
+    assert np.all(plain.steps == 4) and np.all(held.steps[far] > 4)
+    np.testing.assert_array_equal(held.log_flux[~far], plain.log_flux[~far])
+    np.testing.assert_array_equal(held.steps[~far], 4)
+    ex = np.array([exact_posterior(obs[f], kk, background_ppm=400.0, obs_var=SD**2,
+                                   prior_median=100.0, prior_geometric_sd=3.0).median
+                   for f in np.flatnonzero(far)])
+    got_plain = np.exp(np.median(plain.log_flux[far], axis=1))
+    got_held = np.exp(np.median(held.log_flux[far], axis=1))
+    assert np.median(got_plain / ex) > 10.0               # measured 10,600 times
+    assert np.max(np.abs(got_held / ex - 1.0)) < 0.02      # measured within 0.4 %
+
+
+def test_whole_flight_esmda_refuses_bad_settings():
+    u = np.zeros((1, 10))
+    kw = dict(background_ppm=400.0, obs_var=1.0, rng=np.random.default_rng(0))
+    for bad, match in ((dict(step_limit=-1.0), "step_limit"), (dict(iterations=0), "iterations"),
+                       (dict(alpha=0.0), "alpha"), (dict(max_steps=2), "max_steps")):
+        with pytest.raises(ValueError, match=match):
+            A.esmda_flight(u, [[401.0]], [[1.0]], **kw, **bad)
+
+
 def test_exact_posterior_against_adaptive_quadrature():
     obs = np.array([420.0, 455.0, 610.0])
     kk = np.array([K[3, 6], K[2, 6], K[2, 7]])

@@ -138,6 +138,22 @@ def test_readings_at_the_clip_bound_are_reported_as_an_ensemble_failure():
     assert any("disagree" in w for w in res.warnings)
 
 
+def test_the_scenario_step_limit_restricts_the_whole_flight_update_far_in_the_tail():
+    # a true 5,000 under the paper's prior (median 100, geometric sd 3: 3.6 prior sds out)
+    obs = _observe(HOTSPOT, 5000.0, seed=2)
+    plain = infer.infer_flux(obs, PAPER, rng=5)
+    hint = [w for w in plain.warnings if "disagree" in w]
+    assert hint and "assimilation.step_limit = 3" in hint[0]
+    assert plain.enkf.median > 10 * plain.exact.upper and plain.exact.covers(5000.0)
+    held = PAPER.replace(assimilation=replace(PAPER.assimilation, step_limit=3.0))
+    res = infer.infer_flux(obs, held, rng=5)
+    assert res.enkf.covers(5000.0) and not any("disagree" in w for w in res.warnings)
+    assert res.enkf.median == pytest.approx(res.exact.median, rel=0.01)
+    # in the paper's regime the restriction never acts: the same numbers
+    obs = _observe(HOTSPOT, 250.0, seed=2)
+    assert infer.infer_flux(obs, held, rng=5).enkf == infer.infer_flux(obs, PAPER, rng=5).enkf
+
+
 def test_readings_far_from_the_flight_altitude_are_reported():
     obs = _observe(HOTSPOT, 250.0, seed=1)
     assert not any("altitude" in w for w in infer.infer_flux(obs, PAPER, rng=0).warnings)

@@ -173,7 +173,7 @@ def _infer_text(args, s, res) -> str:
              f"ES-MDA {a.members} members x {a.iterations} iterations"
              + (", one observation at a time" if res.method == "sequential" else ""),
              f"{'':29}{'median':>10}{'mean':>11}   90% credible interval"]
-    for label, summary in (("ES-MDA", res.enkf), ("exact", res.exact), ("prior", res.prior)):
+    for label, summary in (("exact", res.exact), ("ES-MDA", res.enkf), ("prior", res.prior)):
         for unit, f in (("mg m^-2 s^-1", 1.0), (f"t {s.gas.name}/yr", t)):
             lines.append(f"{label:8}{unit:<21}{_num(summary.median * f):>10}"
                          f"{_num(summary.mean * f):>11}   {_num(summary.lower * f)} to "

@@ -21,7 +21,8 @@ with multiple data assimilation for assisted history matching", SPE J. 21): an i
 that would move the members' mean ln(flux) by more than ``step_limit`` (3, a factor e^3 =
 20) gets a larger inflation, just large enough to move it by ``step_limit``, and
 iterations continue until ``sum 1/alpha_i`` reaches its planned value ``iterations /
-alpha`` (at most ``max_steps``).
+alpha`` (at most ``max_steps``). The whole-flight update (:func:`esmda_flight`) restricts
+the same way with one inflation for all of a flight's observations.
 Within the paper's regime (true fluxes 200-300 under its prior) no step is restricted, so the
 update is the paper's 4 iterations of alpha = 4, bit for bit; ``step_limit=0`` turns the
 restriction off. The functions here restrict by default (:data:`STEP_LIMIT`); a scenario
@@ -377,10 +378,50 @@ def esmda_sequential(log_flux, obs_ppm, footprint, *, background_ppm: float, obs
     return Analysis(a.log_flux, a.mean, a.sd, most)
 
 
+def _flight_inflation(c_uy, c_yy, Sigma, d, a0, step_limit):
+    """Smallest inflation ``a >= a0`` per flight at which the whole-flight update moves the
+    members' mean ln(flux) by at most ``step_limit`` (module notes).
+
+    The mean move is ``m(a) = c_uy^T (c_yy + a Sigma)^-1 d``, ``d`` the mean innovation. In
+    the basis that whitens ``Sigma`` and diagonalises ``c_yy`` it is
+    ``sum_j p_j q_j / (lam_j + a)``, cheap for any ``a``: bracket by doubling, then bisect
+    in ln a (the move falls off like 1/a, so doubling ends).
+
+    c_uy, d : (F, n); c_yy, Sigma : (F, n, n); a0 : (F,). Returns (F,).
+    """
+    L = np.linalg.cholesky(Sigma)
+    Li = np.linalg.inv(L)
+    lam, V = np.linalg.eigh(Li @ c_yy @ np.swapaxes(Li, 1, 2))
+    pq = (np.einsum("fnj,fn->fj", V, np.einsum("fnp,fp->fn", Li, c_uy))
+          * np.einsum("fnj,fn->fj", V, np.einsum("fnp,fp->fn", Li, d)))
+    lam = np.maximum(lam, 0.0)   # c_yy is a Gram matrix: round-off below 0 only
+
+    def move(a):
+        return np.abs(np.sum(pq / (lam + a[:, None]), axis=1))
+
+    lo = np.asarray(a0, dtype=float)
+    if not np.any(move(lo) > step_limit):
+        return lo
+    hi = lo.copy()
+    for _ in range(2000):
+        big = move(hi) > step_limit
+        if not big.any():
+            break
+        hi = np.where(big, 2.0 * hi, hi)
+    need = move(lo) > step_limit
+    for _ in range(60):   # ln(hi/lo) <= 1400 halves to below 1e-15 relative
+        mid = np.sqrt(lo * hi)
+        over = move(mid) > step_limit
+        lo = np.where(over, mid, lo)
+        hi = np.where(over, hi, mid)
+    return np.where(need, hi, a0)
+
+
 def esmda_flight(log_flux, obs_ppm, footprint, *, background_ppm: float, obs_var,
                  iterations: int = 4, alpha: float | None = None,
                  rng: np.random.Generator, log_bounds: tuple[float, float] | None = None,
-                 background_sd_ppm: float = 0.0) -> Analysis:
+                 background_sd_ppm: float = 0.0, step_limit: float = STEP_LIMIT,
+                 max_steps: int = MAX_STEPS) -> Analysis:
     """Assimilate all observations of each flight together by ES-MDA.
 
     Parameters
@@ -399,10 +440,36 @@ def esmda_flight(log_flux, obs_ppm, footprint, *, background_ppm: float, obs_var
     background_sd_ppm : float
         Prior sd of an unknown background (ppm): the observation errors then share it,
         ``Sigma = diag(R) + sb^2 1 1^T``, and every perturbation adds one common draw.
+    step_limit, max_steps
+        As in :func:`esmda_update`, with one inflation for all of a flight's observations:
+        an iteration that would move the members' mean ln(flux) by more than
+        ``step_limit`` gets the inflation that moves it by exactly that much; 0 is plain
+        ES-MDA.
 
     Returns
     -------
     Analysis
+        With ``steps`` the iterations each flight took.
+
+    Examples
+    --------
+    Sixteen readings of a flux of 5,000 under a prior of median 100 and geometric sd 3 (3.6
+    prior sds out): plain ES-MDA overshoots by orders of magnitude, the restricted update
+    lands on the truth in more iterations.
+
+    >>> rng = np.random.default_rng(0)
+    >>> u = prior_log_ensemble(100.0, 3.0, flights=1, members=100, rng=rng)
+    >>> c = 400.0 + 0.05 * 5000.0 + rng.normal(0.0, 1.0, (1, 16))
+    >>> lo, hi = math.log(100.0) - 12 * math.log(3.0), math.log(100.0) + 12 * math.log(3.0)
+    >>> kw = dict(background_ppm=400.0, obs_var=1.0, log_bounds=(lo, hi),
+    ...           rng=np.random.default_rng(1))
+    >>> plain = esmda_flight(u, c, np.full((1, 16), 0.05), step_limit=0.0, **kw)
+    >>> bool(np.exp(plain.mean[0]) > 5e4)
+    True
+    >>> kw["rng"] = np.random.default_rng(1)
+    >>> held = esmda_flight(u, c, np.full((1, 16), 0.05), **kw)   # step_limit 3
+    >>> round(float(np.exp(held.mean[0])), -2), int(held.steps[0]) > 4
+    (5000.0, True)
     """
     u = _check_ensemble(log_flux).copy()
     flights, members = u.shape
@@ -416,20 +483,49 @@ def esmda_flight(log_flux, obs_ppm, footprint, *, background_ppm: float, obs_var
     R = np.broadcast_to(np.asarray(obs_var, dtype=float), c.shape)
     if np.any(~(R > 0)):
         raise ValueError("`obs_var` must be > 0")
+    iterations = int(iterations)
+    if iterations < 1:
+        raise ValueError(f"`iterations` must be >= 1, got {iterations}")
     alpha = float(iterations if alpha is None else alpha)
-    for _ in range(int(iterations)):
+    if not alpha > 0:
+        raise ValueError(f"`alpha` must be > 0, got {alpha}")
+    step_limit = float(step_limit)
+    if not step_limit >= 0:
+        raise ValueError(f"`step_limit` must be >= 0, got {step_limit}")
+    max_steps = int(max_steps)
+    if max_steps < iterations:
+        raise ValueError(f"`max_steps` must be >= iterations ({iterations}), got {max_steps}")
+    n = c.shape[1]
+    Sigma = R[:, :, None] * np.eye(n) + background_sd_ppm**2          # (F, n, n)
+    budget = iterations / alpha              # sum of 1 / inflation over the iterations
+    used = np.zeros(flights)
+    steps = np.zeros(flights, dtype=np.int64)
+    active = np.ones(flights, dtype=bool)
+    while active.any():
         y = background_ppm + k[:, :, None] * np.exp(u)[:, None, :]     # (F, n, M)
         A = u - u.mean(axis=1, keepdims=True)                          # (F, M)
         B = y - y.mean(axis=2, keepdims=True)                          # (F, n, M)
         c_uy = np.einsum("fnm,fm->fn", B, A) / members                 # (F, n)
         c_yy = np.einsum("fnm,fpm->fnp", B, B) / members               # (F, n, n)
-        S = c_yy + alpha * (R[:, :, None] * np.eye(c.shape[1]) + background_sd_ppm**2)
+        left = np.where(active, budget - used, 1.0)
+        # the schedule of esmda_update: alpha while the budget allows, then the remainder
+        a = np.where(left > 1.0 / alpha - 1e-12, alpha, 1.0 / left)
+        last = steps == max_steps - 1
+        if step_limit > 0:
+            held = _flight_inflation(c_uy, c_yy, Sigma, c - y.mean(axis=2), a, step_limit)
+            a = np.where(last, a, held)
+        a = np.where(last & (left > 1.0 / alpha + 1e-12), 1.0 / left, a)
+        S = c_yy + a[:, None, None] * Sigma
         z = rng.standard_normal(y.shape)
-        innov = c[:, :, None] + np.sqrt(alpha * R)[:, :, None] * z - y
+        innov = c[:, :, None] + np.sqrt(a[:, None] * R)[:, :, None] * z - y
         if background_sd_ppm > 0:     # the shared background error, one draw per member
             z0 = rng.standard_normal((flights, 1, members))
-            innov = innov + math.sqrt(alpha) * background_sd_ppm * z0
-        u = u + np.einsum("fn,fnm->fm", c_uy, np.linalg.solve(S, innov))
+            innov = innov + np.sqrt(a)[:, None, None] * background_sd_ppm * z0
+        step = np.einsum("fn,fnm->fm", c_uy, np.linalg.solve(S, innov))
+        u = np.where(active[:, None], u + step, u)
         if log_bounds is not None:
             u = np.clip(u, *log_bounds)
-    return Analysis(u, u.mean(axis=1), u.std(axis=1))
+        used = np.where(active, used + 1.0 / a, used)
+        steps += active
+        active = budget - used > 1e-9
+    return Analysis(u, u.mean(axis=1), u.std(axis=1), steps)

@@ -3,8 +3,11 @@
 Design notes:
 
 * **Inference.** By default whole-flight ES-MDA (:func:`~fluxpilot.inference.esmda.esmda_flight`) with the
-  scenario's members, iterations and inflation, from a prior ensemble drawn with the
-  generator passed in, the log-flux clipped to the prior's +-12 sd after every iteration
+  scenario's members, iterations, inflation and step limit (``assimilation.step_limit``:
+  off by default; 3 keeps the ensemble with the exact posterior for true fluxes far in the
+  prior's tail, where the plain update overshoots by orders of magnitude), from a prior
+  ensemble drawn with the generator passed in, the log-flux clipped to the prior's +-12 sd
+  after every iteration
   (the range the exact posterior's quadrature covers, so that readings far from what the
   prior expects cannot overflow ``exp``). Beside it the exact posterior by quadrature
   (:func:`~fluxpilot.inference.exact.exact_posterior`). The ES-MDA summary is read off the
@@ -205,7 +208,8 @@ def _whole_flight_esmda(u, c, k, R, s: Scenario, rng, bounds):
     for the (n, n) solve, or when that solve is singular in floating point (an ensemble
     predicting concentrations some 1e8 times the noise)."""
     kw = dict(background_ppm=s.weather.background_ppm, iterations=s.assimilation.iterations,
-              alpha=s.assimilation.alpha, rng=rng, log_bounds=bounds)
+              alpha=s.assimilation.alpha, rng=rng, log_bounds=bounds,
+              step_limit=s.assimilation.step_limit)
     sb = s.weather.background_sd_ppm
     if c.size <= MAX_ENSEMBLE_OBSERVATIONS:
         try:
@@ -377,7 +381,10 @@ def infer_flux(obs: Observations, scenario: Scenario, *,
                         f"{enkf.lower:.4g} to {enkf.upper:.4g} and {exact.lower:.4g} to "
                         f"{exact.upper:.4g} mg m^-2 s^-1: {how}): the ensemble's linear "
                         "updates fail for readings this far from what the prior expects; use "
-                        "the exact posterior")
+                        "the exact posterior"
+                        + ("" if s.assimilation.step_limit > 0 or enkf.median < exact.median
+                           else ", or restrict ES-MDA's steps (assimilation.step_limit = 3 in "
+                           "the scenario file)"))
     level = float(np.median(c))
     if 0 < level < 1.0 and b >= 100.0:
         # a mole fraction (0.0004) or a percentage (0.04 %): the scale that brings the
