@@ -215,8 +215,11 @@ def test_infer_plot_draws_the_field_under_the_wind_the_inference_used(tmp_path):
                                "wind_direction_deg": None})
     assert field_scenario(s, no_wind) == (None, "the weather varies between flights and the "
                                                 "log has no wind")
-    calm = obs.__class__(**{**obs.__dict__, "wind_speed_m_s": np.zeros(len(obs))})
-    assert field_scenario(s, calm)[0].weather.wind_speed_m_s == 0.1     # as calm readings are
+    # observations built by hand, without the plume's wind: the measured, floored as calm
+    # readings are
+    calm = obs.__class__(**{**obs.__dict__, "wind_speed_m_s": np.zeros(len(obs)),
+                            "plume_speed_m_s": None, "plume_direction_deg": None})
+    assert field_scenario(s, calm)[0].weather.wind_speed_m_s == pytest.approx(0.1)
     # winds from 359 and 1 degrees average to a hair west of north: x % 360 gave 360.0, a
     # direction the figure's scenario refused after the result was printed
     north = tmp_path / "north.csv"

@@ -395,6 +395,45 @@ def test_the_plume_takes_the_readings_mean_wind_and_warns_in_near_calm_air():
     assert any("mean wind below 1 m/s" in w for w in infer_flux(bare, calm, rng=0).warnings)
 
 
+def test_observations_carry_the_plume_wind_that_the_figure_warnings_and_next_read():
+    # the wind the footprints were computed under is kept with the observations, and the
+    # field figure, the light-wind warning and next's flight weather all read that one
+    from fluxpilot.survey.infer import infer_flux
+    from fluxpilot.survey.plans import _flight_weather
+    from fluxpilot.viz.survey import field_scenario
+
+    def obs_with(speeds, scenario=PAPER):
+        rows = "".join(f"250,750,10,600,{v},320\n" for v in speeds)
+        return fieldlog.group_readings(fieldlog.parse_log(
+            "x_m,y_m,z_m,co2_ppm,wind_speed_m_s,wind_direction_deg\n" + rows, scenario),
+            scenario)
+
+    # steady within a flight: every observation has the flight's mean, weighted by readings
+    # (48 + 36) / 18 m/s; the measured means stay 4 and 6
+    uneven = obs_with([4.0] * 12 + [6.0] * 6)
+    np.testing.assert_allclose(uneven.wind_speed_m_s, [4.0, 6.0])
+    np.testing.assert_allclose(uneven.plume_speed_m_s, [84.0 / 18] * 2)
+    np.testing.assert_allclose(uneven.plume_direction_deg, [320.0] * 2)
+    drawn, words = field_scenario(PAPER, uneven)
+    assert drawn.weather.wind_speed_m_s == pytest.approx(84.0 / 18) and "4.67 m/s" in words
+    # next sees that wind too, not the last observation's 6 m/s
+    assert _flight_weather(uneven, PAPER, None).wind_speed_m_s[0] == pytest.approx(84.0 / 18)
+    # where the direction drifts, each observation's own, and the last one's for next
+    drift = PAPER.replace(weather=replace(PAPER.weather, direction_drift_deg=5.0))
+    own = obs_with([4.0] * 12 + [6.0] * 6, drift)
+    np.testing.assert_allclose(own.plume_speed_m_s, [4.0, 6.0])
+    assert _flight_weather(own, drift, None).wind_speed_m_s[0] == pytest.approx(6.0)
+    # the warning judges the plume's wind: light in one of two drifting observations, not
+    # over a steady flight whose mean is 1.8 m/s; a calm one is named as calm
+    assert not any("mean wind" in w for w in
+                   infer_flux(obs_with([0.6] * 12 + [3.0] * 12), PAPER, rng=0).warnings)
+    light = infer_flux(obs_with([0.6] * 12 + [3.0] * 12, drift), drift, rng=0).warnings
+    assert any(w.startswith("1 of 2 observations had a mean wind below 1 m/s (the lightest "
+                            "0.6 m/s)") for w in light)
+    calm = infer_flux(obs_with([0.0] * 12), PAPER, rng=0).warnings
+    assert any("(the lightest calm, at most 0.1 m/s)" in w for w in calm)
+
+
 def test_a_reading_in_the_near_field_of_the_source_is_named():
     # one stray fix 25 m downwind of the ground-level source and 1 m up, where the point-source
     # plume diverges: its footprint is many times any cell centre's, and the estimate follows it

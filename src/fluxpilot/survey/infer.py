@@ -63,11 +63,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from fluxpilot.config.scenario import Scenario
-from fluxpilot.errors import FluxpilotError, ScenarioError
+from fluxpilot.errors import FluxpilotError
 from fluxpilot.inference.esmda import esmda_flight, esmda_sequential, prior_log_ensemble
 from fluxpilot.inference.exact import (ExactPosterior, background_posterior, exact_posterior,
                                        sufficient_statistics)
-from fluxpilot.survey.logs import LIGHT_WIND_M_S, Observations
+from fluxpilot.survey.logs import CALM_WIND_M_S, LIGHT_WIND_M_S, Observations
 
 __all__ = ["MAX_ENSEMBLE_OBSERVATIONS", "SECONDS_PER_YEAR", "FluxSummary", "Inference",
            "LocationInference", "infer_location",
@@ -230,18 +230,18 @@ def _log_warnings(obs: Observations, scenario: Scenario) -> list[str]:
     from fluxpilot.config.distributions import Distribution
 
     out = [] if obs.near_field is None else [obs.near_field.describe()]
-    speed = obs.wind_speed_m_s
+    wind = obs.plume_wind()      # the wind the footprints were computed under
     steady = scenario.weather.wind_speed_m_s
-    if speed is None and not isinstance(steady, Distribution):
-        speed = np.full(len(obs), float(steady))
-    elif speed is not None and not scenario.weather.direction_drift_deg > 0:
-        # the plume had the flight's mean wind (group_readings), so that is the one judged
-        speed = np.full(len(obs), float(np.average(speed, weights=obs.readings)))
+    speed = (wind[0] if wind is not None else None if isinstance(steady, Distribution)
+             else np.full(len(obs), max(float(steady), CALM_WIND_M_S)))
     if speed is not None:
-        light = np.asarray(speed) < LIGHT_WIND_M_S
+        light = speed < LIGHT_WIND_M_S
         if light.any():
+            least = float(np.min(speed))
+            least = (f"calm, at most {CALM_WIND_M_S:g} m/s" if least <= CALM_WIND_M_S else
+                     f"{least:.2g} m/s")
             out.append(f"{int(light.sum())} of {len(obs)} observations had a mean wind below "
-                       f"{LIGHT_WIND_M_S:g} m/s (the lightest {np.min(speed):.2g} m/s): a "
+                       f"{LIGHT_WIND_M_S:g} m/s (the lightest {least}): a "
                        "Gaussian plume does not describe such near-calm air (no regulatory "
                        "model applies one), so the estimate may be off by more than its "
                        "interval says")

@@ -261,9 +261,29 @@ class Observations:
     """Circular mean of the measured wind direction of each observation's readings."""
     near_field: NearField | None = None
     """The readings close enough to a candidate source to decide the estimate, if any."""
+    plume_speed_m_s: np.ndarray | None = None
+    """The wind speed the footprints were computed under (m/s, floored at
+    :data:`CALM_WIND_M_S`), shape (observations,): the flight's mean measured wind, each
+    observation's own where the scenario's direction drifts, the scenario's steady wind
+    where the log has none (:func:`group_readings`). None where not built by it."""
+    plume_direction_deg: np.ndarray | None = None
+    """The from-direction (degrees) the footprints were computed under, as ``plume_speed_m_s``."""
 
     def __len__(self) -> int:
         return int(self.obs_ppm.size)
+
+    def plume_wind(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """Speed (m/s) and from-direction (degrees) per observation of the plume the
+        footprints describe: ``plume_speed_m_s``, ``plume_direction_deg``; for observations
+        built without them, the measured means (speed floored at :data:`CALM_WIND_M_S`);
+        None when neither is known (then it was the scenario's steady wind)."""
+        if self.plume_speed_m_s is not None and self.plume_direction_deg is not None:
+            return (np.asarray(self.plume_speed_m_s, dtype=float),
+                    np.asarray(self.plume_direction_deg, dtype=float))
+        if self.wind_speed_m_s is not None and self.wind_direction_deg is not None:
+            return (np.maximum(np.asarray(self.wind_speed_m_s, dtype=float), CALM_WIND_M_S),
+                    wrap_degrees(np.asarray(self.wind_direction_deg, dtype=float)))
+        return None
 
 
 def _fail(name: str, line: int | None, column: str | None, value, allowed: str):
@@ -708,7 +728,7 @@ def group_readings(log: FlightLog, scenario: Scenario) -> Observations:
         y_m=np.bincount(obs, weights=log.y_m, minlength=m) / count,
         z_m=np.bincount(obs, weights=log.z_m, minlength=m) / count,
         footprints=footprints, wind_speed_m_s=speed, wind_direction_deg=direction,
-        near_field=near,
+        near_field=near, plume_speed_m_s=plume_speed, plume_direction_deg=plume_dir,
     )
 
 

@@ -19,7 +19,6 @@ from pathlib import Path
 import numpy as np
 
 from fluxpilot.agents.base import Policy
-from fluxpilot.config.distributions import wrap_degrees
 from fluxpilot.config.scenario import Scenario
 from fluxpilot.env.dynamics import Observation
 from fluxpilot.errors import FluxpilotError, InputFileError
@@ -28,7 +27,7 @@ from fluxpilot.model.grid import (ACTIONS, DX, DY, available_actions, centre_of,
                                   transit_target)
 from fluxpilot.model.weather import WeatherDraw, scenario_kernels
 from fluxpilot.survey.geo import local_to_lonlat
-from fluxpilot.survey.logs import CALM_WIND_M_S, Observations
+from fluxpilot.survey.logs import Observations
 from fluxpilot.survey.simulate import observation_schedule
 
 __all__ = ["FlightPlan", "NextStep", "flight_observation", "flight_plan", "format_plan_csv", "next_step",
@@ -213,8 +212,9 @@ def flight_observation(obs: Observations, scenario: Scenario,
       integrated out as :func:`~fluxpilot.survey.infer.infer_location` does).
 
     Outside the paper's world the policy also sees the flight's weather and its plume kernel:
-    the wind the log measured over its last observation (the scenario's steady wind when it
-    measured none), and the stability class. A log cannot tell the class; when the scenario
+    the wind the last observation's plume was computed under (the flight's mean measured
+    wind, that observation's own where the scenario's direction drifts, the scenario's
+    steady wind when the log measured none), and the stability class. A log cannot tell the class; when the scenario
     allows several, the most probable one under the location posterior is taken (the
     classes are summed out by ``infer``, not here: a policy acts on one weather).
     """
@@ -262,15 +262,17 @@ def flight_observation(obs: Observations, scenario: Scenario,
 
 def _flight_weather(obs: Observations, scenario: Scenario, stability: int | None
                     ) -> WeatherDraw:
-    """The weather a policy sees at the end of the flight so far, one flight: the wind of
-    the last observation (the scenario's when the log measured none) and ``stability`` (the
-    scenario's one class when None)."""
+    """The weather a policy sees at the end of the flight so far, one flight: the wind the
+    last observation's plume was computed under (the flight's mean measured wind where the
+    scenario holds it steady within a flight, that observation's own where it drifts; the
+    scenario's when the log measured none) and ``stability`` (the scenario's one class when
+    None)."""
     from fluxpilot.config.distributions import Distribution
 
     w = scenario.weather
-    if obs.wind_speed_m_s is not None:
-        speed = max(float(obs.wind_speed_m_s[-1]), CALM_WIND_M_S)   # the plume's floor
-        direction = wrap_degrees(float(obs.wind_direction_deg[-1]))
+    wind = obs.plume_wind()
+    if wind is not None:
+        speed, direction = float(wind[0][-1]), float(wind[1][-1])
     else:   # group_readings has refused a log without wind in a world whose wind varies
         speed, direction = float(w.wind_speed_m_s), float(w.wind_direction_deg)
     if stability is None:

@@ -15,7 +15,7 @@ from matplotlib.figure import Figure
 from fluxpilot.config.distributions import Distribution, wrap_degrees
 from fluxpilot.config.scenario import Scenario
 from fluxpilot.survey.infer import Inference
-from fluxpilot.survey.logs import CALM_WIND_M_S, Observations
+from fluxpilot.survey.logs import Observations
 from fluxpilot.model.footprint import Footprint
 from fluxpilot.viz.figures import PATH_COLOURS, draw_field
 
@@ -25,21 +25,26 @@ __all__ = ["field_scenario", "inference_figure"]
 def field_scenario(scenario: Scenario, obs: Observations) -> tuple[Scenario | None, str]:
     """The scenario whose field the figure draws under the flight, and its wind in words.
 
-    Where the log carries the wind, the inference computed the plume under it: the field is
-    drawn under its mean (speed, floored as calm readings are, and circular mean of the
-    directions), not the scenario's. Without it the inference takes the scenario's steady
-    wind (no drift: a log without wind cannot say how it drifted). Several sources, or a
-    stability class known only as a distribution, have no one field: ``(None, why)``.
+    Where the log carries the wind, the inference computed the plume under it
+    (:meth:`~fluxpilot.survey.logs.Observations.plume_wind`: the flight's mean, or each
+    observation's where the direction drifts): the field is drawn under its mean over the
+    readings (speed, and circular mean of the directions), not the scenario's. Without it
+    the inference takes the scenario's steady wind (no drift: a log without wind cannot say
+    how it drifted). Several sources, or a stability class known only as a distribution,
+    have no one field: ``(None, why)``.
     """
     w = scenario.weather
     words = "the scenario's wind, {:.3g} m/s from {:.0f} deg"
     changes = {"direction_drift_deg": 0.0}
-    if obs.wind_speed_m_s is not None and obs.wind_direction_deg is not None:
-        rad = np.radians(np.asarray(obs.wind_direction_deg, dtype=float))
+    wind = obs.plume_wind() if obs.wind_speed_m_s is not None else None
+    if wind is not None:
+        weight = np.asarray(obs.readings, dtype=float)
+        rad = np.radians(wind[1])
         changes.update(
-            wind_speed_m_s=float(np.mean(np.maximum(obs.wind_speed_m_s, CALM_WIND_M_S))),
+            wind_speed_m_s=float(np.average(wind[0], weights=weight)),
             wind_direction_deg=wrap_degrees(float(np.degrees(np.arctan2(
-                np.sin(rad).mean(), np.cos(rad).mean())))))
+                np.average(np.sin(rad), weights=weight),
+                np.average(np.cos(rad), weights=weight))))))
         words = "the log's mean wind, {:.3g} m/s from {:.0f} deg"
     w = replace(w, **changes)
     drawn = replace(scenario, weather=w)
