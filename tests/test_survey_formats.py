@@ -2,6 +2,7 @@
 here, read to the same readings as our own CSV; every bad input one line, exit 2."""
 
 import contextlib
+import dataclasses
 import datetime as dt
 import io
 import json
@@ -409,6 +410,40 @@ def test_ulog_topics_and_fields_that_are_not_there(tmp_path, flight, options, fr
     with pytest.raises(InputFileError) as exc:
         formats.read_flight_log(p, SITE, options)
     assert fragment in str(exc.value)
+
+
+def test_a_ulog_wind_estimate_that_cannot_give_every_readings_wind_is_an_error(tmp_path, flight):
+    # left out silently, the plume would have taken the scenario's wind in its place
+    t_end = float(flight.time_s[-1])
+    fields = [("uint64_t", "timestamp"), ("float", "windspeed_north"), ("float", "windspeed_east")]
+    cases = [
+        ([(_us(t), -3.0, -4.0) for t in np.arange(20.0, t_end + 6, 1.0)],
+         "do not cover the gas samples"),
+        ([(_us(t), -3.0, -4.0) for t in np.arange(-10.0, t_end - 30.0, 1.0)],
+         "do not cover the gas samples"),
+        ([(_us(t), math.nan, -4.0) for t in np.arange(-10.0, t_end + 6, 1.0)],
+         "has no finite estimate"),
+    ]
+    for rows, fragment in cases:
+        topics = ulog_topics(flight, wind=None)
+        topics["wind"] = (fields, rows)
+        p = write_ulog(tmp_path / "f.ulg", topics)
+        with pytest.raises(InputFileError) as exc:
+            formats.read_flight_log(p, SITE, ULOG_OPTIONS)
+        assert fragment in str(exc.value) and 'wind_topic = ""' in str(exc.value)
+        # the way out it names: the log without its wind
+        log = formats.read_flight_log(p, SITE, dataclasses.replace(ULOG_OPTIONS, wind_topic=""))
+        assert log.wind_speed_m_s is None and len(log) == len(flight)
+    topics = ulog_topics(flight, wind=None)
+    topics["wind"] = ([("uint64_t", "timestamp"), ("float", "windspeed_n")], [(_us(0.0), 1.0)])
+    with pytest.raises(InputFileError, match="has no field windspeed_north, windspeed_east"):
+        formats.read_flight_log(write_ulog(tmp_path / "g.ulg", topics), SITE, ULOG_OPTIONS)
+    # estimates that start within max_fix_gap_s of the first reading are held back to it
+    topics = ulog_topics(flight, wind=None)
+    topics["wind"] = (fields, [(_us(t), -3.0, -4.0) for t in
+                               np.arange(float(flight.time_s[0]) + 0.5, t_end + 6, 1.0)])
+    log = formats.read_flight_log(write_ulog(tmp_path / "h.ulg", topics), SITE, ULOG_OPTIONS)
+    np.testing.assert_allclose(log.wind_speed_m_s, 5.0, rtol=1e-6)
 
 
 def test_a_ulog_needs_pyulog_and_says_how_to_install_it(tmp_path, flight, monkeypatch):

@@ -33,8 +33,11 @@ Formats (:data:`FORMATS`)
     before the first or after the last position fix are left out (they have no position);
     so are those taken on the ground (PX4's ``vehicle_land_detected.landed``, when logged);
 one between two fixes further apart than ``max_fix_gap_s`` (1 s) is an error. When the
-    log has PX4's ``wind`` estimate (``windspeed_north``, ``windspeed_east``, m/s) covering
-    the readings, its speed and direction are kept with them.
+    log has PX4's ``wind`` estimate (``windspeed_north``, ``windspeed_east``, m/s), its speed
+    and direction are kept with the readings (interpolated, and held for up to
+    ``max_fix_gap_s`` past its first and last estimate); an estimate that does not cover the
+    readings, lacks those fields or has no finite value is an error, since the plume would
+    silently take the scenario's wind instead (``wind_topic = ""`` reads a log without it).
 
 Which format a file is in is detected when not given: ``.ulg`` or the ULog magic bytes mean
 ``ulog``; a CSV header with ``latitude`` and ``longitude`` means ``gasflux``; anything else
@@ -431,7 +434,7 @@ def parse_ulog(raw: bytes, scenario: Scenario, options: LogOptions, *, name: str
                "lon": f"{o.position_topic}.lon",
                "alt_m": f"{o.position_topic}.alt - {ground:g} m", "co2_ppm": o.gas_field}
     table = {"time": t, "lat": lat, "lon": lon, "alt_m": height, "co2_ppm": gas.data[field][kept]}
-    wind = _wind(ulog, o.wind_topic, t)
+    wind = _wind(ulog, o.wind_topic, t, name, o.max_fix_gap_s)
     if wind is not None:
         columns.update(wind_speed_m_s=f"{o.wind_topic}.windspeed_north/east (speed)",
                        wind_direction_deg=f"{o.wind_topic}.windspeed_north/east (direction)")
@@ -479,20 +482,40 @@ def _ground_alt_m(ulog, pos, options: LogOptions) -> float:
     return first if math.isfinite(first) else 0.0
 
 
-def _wind(ulog, topic: str, t: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
-    """Speed (m/s) and from-direction (degrees) of PX4's wind estimate at times ``t``, if it
-    covers them."""
+def _wind(ulog, topic: str, t: np.ndarray, name: str, max_gap_s: float
+          ) -> tuple[np.ndarray, np.ndarray] | None:
+    """Speed (m/s) and from-direction (degrees) of PX4's wind estimate at times ``t`` (s),
+    interpolated linearly and held for up to ``max_gap_s`` beyond its first and last
+    estimate; None when the log has no such topic. A topic that is there but cannot give the
+    wind at every sample is an :class:`InputFileError`: left out silently, the plume would
+    take the scenario's wind in its place."""
     if not topic:
         return None
     try:
         w = ulog.get_dataset(topic)
-        tw = w.data["timestamp"].astype(np.float64) / 1e6
-        north = w.data["windspeed_north"].astype(np.float64)
-        east = w.data["windspeed_east"].astype(np.float64)
     except (KeyError, IndexError, ValueError):
         return None
-    if tw.size < 2 or np.any(np.diff(tw) <= 0) or t[0] < tw[0] or t[-1] > tw[-1]:
-        return None
+    off = ('; give [log] wind_topic = "" to read the log without its wind (the plume then '
+           "takes the scenario's)")
+    missing = [f for f in ("timestamp", "windspeed_north", "windspeed_east") if f not in w.data]
+    if missing:
+        raise InputFileError(f"{name}: topic {printable(topic)[:80]} has no field "
+                             f"{', '.join(missing)} (it has {', '.join(sorted(w.data))[:200]}); "
+                             f"PX4's wind estimate has windspeed_north and windspeed_east{off}")
+    tw = w.data["timestamp"].astype(np.float64) / 1e6
+    north = w.data["windspeed_north"].astype(np.float64)
+    east = w.data["windspeed_east"].astype(np.float64)
+    good = np.isfinite(north) & np.isfinite(east)
+    tw, north, east = tw[good], north[good], east[good]
+    if tw.size == 0 or np.any(np.diff(tw) <= 0):
+        why = ("has no finite estimate" if tw.size == 0 else
+               "has timestamps out of order")
+        raise InputFileError(f"{name}: topic {printable(topic)[:80]} {why}{off}")
+    if t[0] < tw[0] - max_gap_s or t[-1] > tw[-1] + max_gap_s:
+        raise InputFileError(
+            f"{name}: topic {printable(topic)[:80]}'s wind estimates run from {tw[0]:.3f} s to "
+            f"{tw[-1]:.3f} s since boot and do not cover the gas samples' {t[0]:.3f} s to "
+            f"{t[-1]:.3f} s (within max_fix_gap_s = {max_gap_s:g} s){off}")
     n, e = np.interp(t, tw, north), np.interp(t, tw, east)
     # the estimate is the air's velocity (north, east); a wind "from" points the other way
     return np.hypot(n, e), wrap_degrees(np.degrees(np.arctan2(-e, -n)))
