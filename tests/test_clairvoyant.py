@@ -108,6 +108,8 @@ def test_clairvoyant_needs_an_unknown_source_and_a_horizon():
     for bad in (0, 1.5, True):
         with pytest.raises(ValueError, match="horizon"):
             ClairvoyantTeacher(SURVEY, horizon=bad)
+        with pytest.raises(ValueError, match="chunk"):
+            ClairvoyantTeacher(SURVEY, chunk=bad)
     # with fewer moves left than its horizon it looks as far as the battery goes
     dyn = SamplingDynamics(SURVEY, None)
     rng = np.random.default_rng(3)

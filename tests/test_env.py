@@ -156,3 +156,36 @@ def test_a_true_source_off_the_grid_is_refused_not_wrapped():
     for cell in ((0, 10), (-1, 5), (10, 0)):
         with pytest.raises(ValueError, match="lie in the 10 x 10 grid"):
             dyn.reset(1, np.random.default_rng(0), start=(0, 0), source=cell)
+
+
+def test_bad_true_fluxes_starts_and_sources_are_refused_at_reset():
+    # a flux <= 0, NaN or infinite gave NaN or meaningless rewards; a start of three numbers,
+    # a fractional cell or a flux per flight of the wrong length gave numpy's errors
+    from fluxpilot.config import SURVEY
+
+    dyn = SamplingDynamics(PAPER, "crps")
+    rng = np.random.default_rng(0)
+    for flux in (-5.0, 0.0, np.nan, np.inf, [250.0, -1.0]):
+        with pytest.raises(ValueError, match=r"`flux` = .* the true flux must be a number >= 1e-06"):
+            dyn.reset(2, rng, flux=flux)
+    with pytest.raises(ValueError, match=r"`flux` must be shaped scalar .* or \(2,\)"):
+        dyn.reset(2, rng, flux=[250.0, 250.0, 250.0])
+    for start, match in (((1, 2, 3), "`start` must be shaped"), ((1.5, 2), "integer cell"),
+                         (np.zeros((3, 2), int), "`start` must be shaped")):
+        with pytest.raises(ValueError, match=match):
+            dyn.reset(2, rng, start=start)
+    assert dyn.reset(2, rng, start=np.array([(0, 9), (9, 0)]), flux=[200.0, 300.0]).x.tolist() \
+        == [0, 9]
+    with pytest.raises(ValueError, match="`source` must be shaped"):
+        SamplingDynamics(SURVEY, None).reset(2, rng, source=(1, 2, 3))
+    # the Gymnasium views say `start`, not the command line's --start
+    for start, match in (((1, 2, 3), "two integers"), (5, "two integers"),
+                         ((1.5, 2), "two integers"), ((10, 10), "inside the grid"),
+                         ("upwnd", "must be one of upwind")):
+        with pytest.raises(ValueError, match=match) as exc:
+            DroneFluxEnv(start=start)
+        assert "--start" not in str(exc.value)
+    env = DroneFluxEnv()
+    with pytest.raises(ValueError, match="the true flux"):
+        env.reset(seed=0, options={"flux": float("nan")})
+    assert env.reset(seed=0, options={"start": (np.int64(3), 9)})[0].tolist() == [3, 9, 0]

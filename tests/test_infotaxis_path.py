@@ -133,6 +133,26 @@ def test_infotaxis_path_flies_on_the_grid_from_the_registry_and_refuses_a_known_
         dyn.step(st, a, rng)
     with pytest.raises(ValueError, match="horizon"):
         PathInfotaxis(R, 0)
+
+
+def test_a_mask_of_the_wrong_shape_or_a_bad_noise_variance_is_refused():
+    # the compiled kernel indexes the mask unchecked: a (flights, 4) one read past its rows
+    from fluxpilot.agents.infotaxis import GlobalInfotaxis, HopInfotaxis, Infotaxis
+
+    obs, mask = _fake(np.random.default_rng(7), flights=4)
+    for bad in (mask[:, :4], mask[:3], mask[0]):
+        with pytest.raises(ValueError, match=r"`action_mask` must be shaped \(flights, 5\)"):
+            expected_information_paths(obs, R, 2, bad)
+    with pytest.raises(ValueError, match="horizon"):
+        expected_information_paths(obs, R, 0, mask)
+    # 0 or NaN made every gain NaN, and every policy hovered
+    for v in (0.0, -1.0, float("nan"), float("inf")):
+        for make in (lambda: Infotaxis(v), lambda: PathInfotaxis(v, 2),
+                     lambda: HopInfotaxis(v, 3, 10), lambda: GlobalInfotaxis(v)):
+            with pytest.raises(ValueError, match="`obs_var` must be a finite noise variance"):
+                make()
+        with pytest.raises(ValueError, match="obs_var"):
+            expected_information_paths(obs, v, 2, mask)
     from fluxpilot.config.scenario import PAPER
     from fluxpilot.errors import FluxpilotError
     with pytest.raises(FluxpilotError, match="unknown cell"):

@@ -60,6 +60,8 @@ class ClairvoyantTeacher:
                              "unknown cell")
         if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
             raise ValueError(f"`horizon` must be an integer >= 1, got {horizon!r}")
+        if isinstance(chunk, bool) or not isinstance(chunk, (int, np.integer)) or chunk < 1:
+            raise ValueError(f"`chunk` must be an integer >= 1 (flights per batch), got {chunk!r}")
         self.horizon, self.chunk = horizon, int(chunk)
         self.name = CLAIRVOYANT
         dyn = SamplingDynamics(scenario, None)

@@ -403,6 +403,15 @@ def _gains(observation: Observation, obs_var: float, offsets: np.ndarray):
     return gain, best
 
 
+def _noise_variance(obs_var) -> float:
+    """The observation noise variance R (ppm^2) as a float; > 0 and finite, or a ValueError
+    (with 0 or NaN every gain is NaN and every policy would hover)."""
+    v = float(obs_var)
+    if not (v > 0 and math.isfinite(v)):
+        raise ValueError(f"`obs_var` must be a finite noise variance > 0 (ppm^2), got {obs_var!r}")
+    return v
+
+
 def expected_information_paths(observation: Observation, obs_var: float, horizon: int,
                                action_mask: np.ndarray) -> np.ndarray:
     """The most expected information (nats) about (location, flux) of the observations along
@@ -428,12 +437,18 @@ def expected_information_paths(observation: Observation, obs_var: float, horizon
     post, K = observation.posterior, observation.kernels
     nx, ny = (K.shape[1] + 1) // 2, (K.shape[2] + 1) // 2
     left = (observation.horizon - 1 - np.asarray(observation.t)).astype(np.int64)
+    mask = np.asarray(action_mask)
+    if mask.shape != (observation.size, N_MOVES):   # the kernel indexes it unchecked
+        raise ValueError(f"`action_mask` must be shaped (flights, {N_MOVES}) = "
+                         f"({observation.size}, {N_MOVES}), got {mask.shape}")
+    if int(horizon) < 1:
+        raise ValueError(f"`horizon` must be >= 1 move, got {horizon}")
     gain = np.empty((observation.size, N_MOVES))
     _path_kernel(K, observation.x, observation.y, left,
-                 np.ascontiguousarray(action_mask, dtype=np.bool_), _MOVES, path_moves(horizon),
+                 np.ascontiguousarray(mask, dtype=np.bool_), _MOVES, path_moves(horizon),
                  observation.candidates, np.ascontiguousarray(post.p),
                  np.ascontiguousarray(post.mean_flux), np.ascontiguousarray(post.var_flux),
-                 float(obs_var), nx, ny, gain)
+                 _noise_variance(obs_var), nx, ny, gain)
     return gain
 
 
@@ -490,7 +505,7 @@ class Infotaxis(BasePolicy):
     name = "infotaxis"
 
     def __init__(self, obs_var: float):
-        self.obs_var = float(obs_var)
+        self.obs_var = _noise_variance(obs_var)
 
     def act(self, observation: Observation, action_mask, rng):
         if observation.posterior is None:
@@ -517,7 +532,7 @@ class PathInfotaxis(BasePolicy):
     def __init__(self, obs_var: float, horizon: int):
         if int(horizon) < 1:
             raise ValueError(f"`horizon` must be >= 1 move, got {horizon}")
-        self.obs_var = float(obs_var)
+        self.obs_var = _noise_variance(obs_var)
         self.horizon = int(horizon)
 
     def act(self, observation: Observation, action_mask, rng):
@@ -552,7 +567,7 @@ class HopInfotaxis(BasePolicy):
     def __init__(self, obs_var: float, reach: int, ny: int):
         if int(reach) < 1:
             raise ValueError(f"`reach` must be >= 1 cell, got {reach}")
-        self.obs_var = float(obs_var)
+        self.obs_var = _noise_variance(obs_var)
         self.reach = int(reach)
         self.ny = int(ny)
         self.offsets = reach_offsets(self.reach)
@@ -577,7 +592,7 @@ class GlobalInfotaxis(BasePolicy):
     name = "infotaxis-global"
 
     def __init__(self, obs_var: float):
-        self.obs_var = float(obs_var)
+        self.obs_var = _noise_variance(obs_var)
 
     def act(self, observation: Observation, action_mask, rng):
         if observation.posterior is None:

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fluxpilot.config.scenario import PAPER, Scenario
+from fluxpilot.config.scenario import PAPER, TRUE_FLUX, Scenario
 from fluxpilot.env.rewards import Belief, Reward, get_reward, rewards_for
 from fluxpilot.errors import FluxpilotError
 from fluxpilot.inference import esmda
@@ -188,6 +188,19 @@ def check_reward(scenario: Scenario, name: str) -> Reward:
     return reward
 
 
+def _per_flight(name: str, value, flights: int, shape: tuple, dtype) -> np.ndarray:
+    """``value`` for every flight, shape ``(flights,) + shape``: one for all, or one per
+    flight; a ValueError naming ``name`` otherwise (a fractional cell index included)."""
+    a = np.asarray(value)
+    want = (flights,) + shape
+    if a.shape not in (shape, want):
+        raise ValueError(f"`{name}` must be shaped {shape or 'scalar'} (all flights) or "
+                         f"{want} (one per flight), got shape {a.shape}")
+    if np.issubdtype(np.dtype(dtype), np.integer) and not np.issubdtype(a.dtype, np.integer):
+        raise ValueError(f"`{name}` must hold integer cell indices, got {a.dtype} values")
+    return np.broadcast_to(a.astype(dtype), want)
+
+
 class SamplingDynamics:
     """Batched dynamics of drone flights over one scenario.
 
@@ -264,7 +277,7 @@ class SamplingDynamics:
         if start is None:
             cells = self.edges[rng.integers(0, len(self.edges), size=n)]
         else:
-            cells = np.broadcast_to(np.asarray(start, dtype=np.int64), (n, 2))
+            cells = _per_flight("start", start, n, (2,), np.int64)
             if np.any((cells[:, 0] < 0) | (cells[:, 0] >= self.nx) | (cells[:, 1] < 0)
                        | (cells[:, 1] >= self.ny)):
                 raise ValueError(f"start cells must lie in the {self.nx} x {self.ny} grid")
@@ -276,7 +289,11 @@ class SamplingDynamics:
             else:
                 true_flux = rng.uniform(tr.flux_min, tr.flux_max, size=n)
         else:
-            true_flux = np.broadcast_to(np.asarray(flux, dtype=float), (n,)).copy()
+            true_flux = _per_flight("flux", flux, n, (), float).copy()
+            if not np.all((true_flux >= TRUE_FLUX.lo) & (true_flux <= TRUE_FLUX.hi)):
+                bad = true_flux[~((true_flux >= TRUE_FLUX.lo) & (true_flux <= TRUE_FLUX.hi))][0]
+                raise ValueError(f"`flux` = {float(bad)!r} is not allowed: the true flux "
+                                 f"{TRUE_FLUX.describe()}")
         weather = kernels = None
         src_index = np.zeros(n, np.int64)
         if not self.paper_world:
@@ -304,7 +321,7 @@ class SamplingDynamics:
     def _source_index(self, source, n: int, rng: np.random.Generator) -> np.ndarray:
         if source is None:
             return rng.integers(0, len(self.candidates), size=n).astype(np.int64)
-        cells = np.broadcast_to(np.asarray(source, dtype=np.int64), (n, 2))
+        cells = _per_flight("source", source, n, (2,), np.int64)
         if np.any((cells[:, 0] < 0) | (cells[:, 0] >= self.nx) | (cells[:, 1] < 0)
                   | (cells[:, 1] >= self.ny)):      # flattened, (0, 10) would be (1, 0)
             raise ValueError(f"true source cells must lie in the {self.nx} x {self.ny} grid")

@@ -17,6 +17,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from fluxpilot.config.scenario import Scenario, resolve_start
+from fluxpilot.errors import ScenarioError
 from fluxpilot.config.toml import load_scenario
 from fluxpilot.env.dynamics import Flights, SamplingDynamics
 
@@ -46,12 +47,24 @@ def _scenario_arg(scenario) -> Scenario:
 
 
 def _start_arg(scenario: Scenario, start):
+    """A start's name or cell ``(x, y)`` as its cell; a ValueError naming the argument."""
     if start is None:
         return None
     if isinstance(start, str):
-        return resolve_start(scenario, start)
-    x, y = (int(v) for v in start)
-    return resolve_start(scenario, f"{x},{y}")
+        try:
+            return resolve_start(scenario, start)
+        except ScenarioError as exc:
+            raise ValueError(f"`start` = {start!r} is not allowed: {exc.allowed}") from None
+    a = np.asarray(start)
+    g = scenario.grid
+    if a.shape != (2,) or not np.issubdtype(a.dtype, np.integer):
+        raise ValueError(f"`start` must be a start's name ({', '.join(scenario.starts)}) or a "
+                         f"cell (x, y) of two integers, got {start!r}")
+    x, y = int(a[0]), int(a[1])
+    if not (0 <= x < g.nx and 0 <= y < g.ny):
+        raise ValueError(f"`start` = ({x}, {y}) must be inside the grid: 0 <= x < {g.nx}, "
+                         f"0 <= y < {g.ny}")
+    return x, y
 
 
 def _info(dyn: SamplingDynamics, state: Flights) -> dict:
