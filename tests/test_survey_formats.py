@@ -349,6 +349,17 @@ def test_ulog_heights_from_home_from_the_first_fix_or_as_given(tmp_path, flight)
     o = formats.LogOptions(gas_field="sensor_gas.co2_ppm", ground_alt_m=GROUND_AMSL_M - 2.5)
     np.testing.assert_allclose(formats.read_flight_log(p, SITE, o).z_m, flight.z_m + 2.5,
                                atol=1e-4)
+    # a log that starts in the air, with no home position: its first fix is no ground, and
+    # heights from it put the readings near the ground (a flux near 1e-20 before)
+    topics = ulog_topics(flight, home=False, wind=None)
+    fields, rows = topics["vehicle_global_position"]
+    topics["vehicle_global_position"] = (fields, [r for r in rows if r[0] > _us(5.0)])
+    p = write_ulog(tmp_path / "air.ulg", topics)
+    with pytest.raises(InputFileError, match=r"first vehicle_global_position fix \(t = .*\) was "
+                                             r"taken in the air .* give \[log\] ground_alt_m"):
+        formats.read_flight_log(p, SITE, ULOG_OPTIONS)
+    o = formats.LogOptions(gas_field="sensor_gas.co2_ppm", ground_alt_m=GROUND_AMSL_M)
+    assert formats.read_flight_log(p, SITE, o).z_m.min() > 5.0
 
 
 def test_ulog_gas_before_the_first_fix_is_left_out(tmp_path, flight):

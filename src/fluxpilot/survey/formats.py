@@ -29,7 +29,8 @@ Formats (:data:`FORMATS`)
     microseconds since boot), interpolated linearly to the time of each gas sample; the gas
     from a topic and field the user names (``TOPIC.FIELD``, in ppm). Height above ground is
     ``alt`` minus the ground's altitude: ``ground_alt_m`` when given, else the log's
-    ``home_position.alt`` (the take-off point), else the first position fix's. Gas samples
+    ``home_position.alt`` (the take-off point), else the first position fix's (an error
+    when PX4's land detector says that fix was taken in the air). Gas samples
     before the first or after the last position fix are left out (they have no position);
     so are those taken on the ground (PX4's ``vehicle_land_detected.landed``, when logged);
 one between two fixes further apart than ``max_fix_gap_s`` (1 s) is an error. When the
@@ -427,7 +428,7 @@ def parse_ulog(raw: bytes, scenario: Scenario, options: LogOptions, *, name: str
     lat = np.interp(t, t_pos, pos.data["lat"].astype(np.float64))
     lon_unwrapped = np.unwrap(pos.data["lon"].astype(np.float64), period=360.0)
     lon = (np.interp(t, t_pos, lon_unwrapped) + 180.0) % 360.0 - 180.0
-    ground = _ground_alt_m(ulog, pos, o)
+    ground = _ground_alt_m(ulog, pos, o, name)
     height = np.interp(t, t_pos, pos.data["alt"].astype(np.float64)) - ground
 
     columns = {"time": f"{topic}.timestamp", "lat": f"{o.position_topic}.lat",
@@ -471,13 +472,32 @@ def _airborne(ulog, t: np.ndarray) -> np.ndarray:
     return (last < 0) | (landed[np.maximum(last, 0)] == 0)
 
 
-def _ground_alt_m(ulog, pos, options: LogOptions) -> float:
+def _ground_alt_m(ulog, pos, options: LogOptions, name: str) -> float:
+    """The ground's altitude (m above mean sea level): ``ground_alt_m``, else the take-off
+    point (``home_position.alt``), else the first fix's, unless PX4's land detector says
+    that fix was taken in the air (then the heights cannot be told: an error)."""
     if options.ground_alt_m is not None:
         return options.ground_alt_m
     with contextlib.suppress(KeyError, IndexError, ValueError):
         home = ulog.get_dataset("home_position").data["alt"]
         if home.size and math.isfinite(float(home[0])):
             return float(home[0])
+    t0 = float(pos.data["timestamp"][0]) / 1e6
+    try:
+        d = ulog.get_dataset("vehicle_land_detected")
+        tl = d.data["timestamp"].astype(np.float64) / 1e6
+        landed = d.data["landed"]
+    except (KeyError, IndexError, ValueError):
+        tl = landed = None
+    if tl is not None and tl.size:
+        last = int(np.searchsorted(tl, t0, side="right")) - 1
+        # before the detector's first message, its first say stands for the take-off
+        if not landed[max(last, 0)]:
+            raise InputFileError(
+                f"{name}: has no home_position and its first {options.position_topic} fix "
+                f"(t = {t0:.3f} s) was taken in the air (vehicle_land_detected), so the "
+                "ground's altitude is unknown and with it every reading's height: give "
+                "[log] ground_alt_m, the take-off point's altitude above sea level in m")
     first = float(pos.data["alt"][0])
     return first if math.isfinite(first) else 0.0
 
