@@ -342,6 +342,15 @@ def test_readings_in_a_mole_fraction_get_a_unit_hint():
     w = infer.infer_flux(pct, PAPER, rng=0).warnings[0]
     assert "a percentage" in w and "by 1e4" in w
     assert not any("mole fraction" in w for w in infer.infer_flux(obs, PAPER, rng=0).warnings)
+    # mg m^-3: CO2 at 25 C and 1013.25 hPa has 1.799 mg m^-3 per ppm
+    mass = replace(obs, obs_ppm=obs.obs_ppm * 1.799, sd_ppm=obs.sd_ppm * 1.799)
+    w = infer.infer_flux(mass, PAPER, rng=0).warnings[0]
+    assert "mass concentration in mg m^-3" in w and "divide the concentration column by 1.799" in w
+    assert not any("mg m^-3" in w for w in infer.infer_flux(obs, PAPER, rng=0).warnings)
+    # a strong plume in ppm that the model fails to fit is no mass concentration
+    strong = replace(obs, obs_ppm=obs.obs_ppm * 1.3)
+    res = infer.infer_flux(strong, PAPER, rng=0)
+    assert not res.model_fits and not any("mg m^-3" in w for w in res.warnings)
 
 
 def test_sequential_es_mda_and_next_take_the_scenarios_step_limit():

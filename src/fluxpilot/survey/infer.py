@@ -45,6 +45,10 @@ Design notes:
     (a cell centre at the flight altitude) ever does
     (:class:`~fluxpilot.survey.logs.NearField`): close to a ground-level source the
     point-source plume diverges and those readings decide the estimate.
+  - *units*: readings that look like a mole fraction or a percentage (a median below 1
+    against a background of 100 ppm or more), or, when the model does not fit, a mass
+    concentration in mg m^-3 (their lowest tenth within 15 % of the background's mg m^-3 at
+    the scenario's temperature and pressure), say which factor brings them to ppm.
 
 * **Many observations.** Above :data:`MAX_ENSEMBLE_OBSERVATIONS` observations (the ES-MDA
   solve is cubic in their number), or when the solve is singular in floating point (a prior
@@ -67,6 +71,7 @@ from fluxpilot.errors import FluxpilotError
 from fluxpilot.inference.esmda import esmda_flight, esmda_sequential, prior_log_ensemble
 from fluxpilot.inference.exact import (ExactPosterior, background_posterior, exact_posterior,
                                        sufficient_statistics)
+from fluxpilot.model.plume import GAS_CONSTANT
 from fluxpilot.survey.logs import CALM_WIND_M_S, LIGHT_WIND_M_S, Observations
 
 __all__ = ["MAX_ENSEMBLE_OBSERVATIONS", "SECONDS_PER_YEAR", "FluxSummary", "Inference",
@@ -386,6 +391,10 @@ def infer_flux(obs: Observations, scenario: Scenario, *,
                            else ", or restrict ES-MDA's steps (assimilation.step_limit = 3 in "
                            "the scenario file)"))
     level = float(np.median(c))
+    low = float(np.quantile(c, 0.1))
+    # mg m^-3 of the gas per ppm at the scenario's air: M p / (R T) * 1e-3
+    per_ppm = s.gas.molar_mass_g_mol * s.weather.pressure_pa / (
+        GAS_CONSTANT * s.weather.temperature_k) * 1e-3
     if 0 < level < 1.0 and b >= 100.0:
         # a mole fraction (0.0004) or a percentage (0.04 %): the scale that brings the
         # readings nearer the background
@@ -395,6 +404,14 @@ def infer_flux(obs: Observations, scenario: Scenario, *,
         warnings.insert(0, f"the readings look like {what}, not ppm (median {level:.3g}, "
                         f"against a background of {b:g} ppm): {example}; multiply the "
                         f"concentration column by {scale}")
+    elif not fits and b > 0 and abs(math.log(max(low, 1e-300) / (b * per_ppm))) < 0.15:
+        # a mass concentration: clean air (the lowest tenth) at the background's mg m^-3
+        warnings.insert(0, f"the readings look like a mass concentration in mg m^-3, not ppm "
+                        f"(their lowest tenth at {low:.4g}, where the background of {b:g} ppm "
+                        f"is {b * per_ppm:.4g} mg m^-3 of {s.gas.name} at "
+                        f"{s.weather.temperature_k - 273.15:.3g} C and "
+                        f"{s.weather.pressure_pa / 100:.4g} hPa): divide the concentration "
+                        f"column by {per_ppm:.4g}")
     elif 1.0 <= level < 0.01 * b:
         warnings.insert(0, f"the readings (median {level:.3g}) are far below the scenario's "
                         f"background of {b:g} ppm: check their unit (ppm expected, not % or "
