@@ -76,6 +76,18 @@ def test_a_refused_resume_leaves_no_folders(tmp_path, capsys):
     assert "give the run folder a name" in capsys.readouterr().err
 
 
+def test_resuming_a_complete_run_with_other_settings_is_refused(run_dir, capsys):
+    # it said "already complete" (exit 0) and ignored a reward or episodes that differ
+    before = sorted(p.name for p in run_dir.iterdir())
+    assert main(["train", "--resume", "--out", str(run_dir), "--quiet"]) == 0
+    assert "already complete" in capsys.readouterr().out
+    assert main(["train", "--resume", "--out", str(run_dir), "--reward", "crps"]) == 2
+    assert "--reward crps differs from the run being resumed (kl)" in capsys.readouterr().err
+    assert main(["train", "--resume", "--out", str(run_dir), "--episodes", "6000"]) == 2
+    assert "complete at 3,000 episodes" in capsys.readouterr().err
+    assert sorted(p.name for p in run_dir.iterdir()) == before
+
+
 def test_same_seed_same_table_through_the_cli(run_dir, tmp_path):
     out = tmp_path / "again"
     assert main(["train", "--reward", "kl", "--out", str(out), *SMALL]) == 0

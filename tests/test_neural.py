@@ -584,6 +584,13 @@ def test_cli_train_ppo_then_policy_evaluate_and_resume(tmp_path, capsys):
     assert json.loads(capsys.readouterr().out)["policy"] == "ppo-kl"
     assert main(["train", "--agent", "ppo", "--resume", "--out", str(out), "--quiet"]) == 0
     assert "already complete" in capsys.readouterr().out
+    # a complete run cannot be extended (no checkpoint) nor resumed as another reward
+    assert main(["train", "--agent", "ppo", "--resume", "--out", str(out), "--quiet",
+                 "--episodes", "1024"]) == 2
+    assert "complete at 512 episodes" in capsys.readouterr().err
+    assert main(["train", "--agent", "ppo", "--resume", "--out", str(out), "--quiet",
+                 "--reward", "crps"]) == 2
+    assert "--reward crps differs from the run being resumed (kl)" in capsys.readouterr().err
     assert main(["train", "--agent", "ppo", "--reward", "kl", "--out", str(out), *flags]) == 2
     assert "--force" in capsys.readouterr().err
     assert main(["train", "--agent", "dqn", "--reward", "kl", "--batch", "8",

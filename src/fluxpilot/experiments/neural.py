@@ -34,8 +34,9 @@ from fluxpilot.config.toml import scenario_to_toml
 from fluxpilot.errors import FluxpilotError, InputFileError, quote
 from fluxpilot.experiments.progress import Progress
 from fluxpilot.experiments.runs import (RUN_FORMAT, RunFolder, _check_sha, _folder_scenario,
-                                        _new_run_id, _rng_from, check_agent, other_checkpoint,
-                                        peak_rss_mb, take_over, utc_now, versions)
+                                        _new_run_id, _rng_from, check_agent,
+                                        check_complete_episodes, other_checkpoint, peak_rss_mb,
+                                        take_over, utc_now, versions)
 from fluxpilot.experiments.signals import StopRequest, stop_on_signals
 from fluxpilot.files import load_npz, sha256_file, write_json, write_npz, write_text
 
@@ -313,6 +314,7 @@ def open_neural_training(folder: RunFolder, agent: str, *, scenario: Scenario | 
         scen = _folder_scenario(folder, info)
         if contents.complete and info.get("status") == "complete":
             cfg = config_from(agent, info.get("config"), str(folder.file("run.json")))
+            check_complete_episodes(folder, cfg.episodes, episodes)
             return NeuralStart(scen, cfg, complete=True,
                                note=f"{folder.path}: training is already complete; nothing "
                                     "to resume")

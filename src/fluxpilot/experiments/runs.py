@@ -724,6 +724,16 @@ def take_over(folder: RunFolder, contents, scenario: Scenario, config, read, *,
                            f"{state.episodes_done:,} (--force starts over)")
 
 
+def check_complete_episodes(folder: RunFolder, trained: int, asked: int | None) -> None:
+    """Refuse ``--resume --episodes`` that would extend (or cut) a complete training: it
+    keeps its result, not the checkpoint a longer training would continue from."""
+    if asked is not None and asked != trained:
+        raise InputFileError(f"{folder.path}: training is already complete at {trained:,} "
+                             f"episodes, and a complete run keeps no checkpoint to continue "
+                             f"from, so --episodes {asked:,} cannot extend it: train a new run "
+                             "folder with those episodes")
+
+
 def open_training(folder: RunFolder, *, scenario: Scenario | None = None,
                   config: QLearningConfig | None = None, resume: bool = False,
                   force: bool = False, merge=None, reuse_complete: bool = False
@@ -752,6 +762,8 @@ def open_training(folder: RunFolder, *, scenario: Scenario | None = None,
             check_agent(folder, info, "qlearning")
         if contents.complete:
             cfg = _config_from(info["config"], str(folder.file("run.json")))
+            if merge is not None:         # refuses a flag that differs from the run's
+                check_complete_episodes(folder, cfg.episodes, merge(cfg).episodes)
             return TrainingStart(_folder_scenario(folder, info), cfg, complete=True,
                                  note=f"{folder.path}: training is already complete; nothing "
                                       "to resume")
