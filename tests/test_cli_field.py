@@ -74,3 +74,23 @@ def test_bad_flag_exits_2(capsys):
 def test_scenario_command_prints_resolved_toml(capsys):
     assert main(["scenario"]) == 0
     assert "wind_direction_deg = 320.0" in capsys.readouterr().out
+
+
+def test_map_legends_sit_below_the_map_and_log_colour_bars_span_their_decades():
+    # a legend inside the map hid the cell in its corner (a path's end, the most probable
+    # cell); a log colour bar with linear ticks labelled only its top decade
+    from dataclasses import replace
+
+    from fluxpilot.config.scenario import PAPER
+    from fluxpilot.viz.figures import log_ticks, path_figure
+
+    bg0 = PAPER.replace(weather=replace(PAPER.weather, background_ppm=0.0))
+    fig = path_figure(bg0, {"upwind": [(0, 9)] * 16})
+    fig.canvas.draw()
+    ax, cbar = fig.axes[0], fig.axes[1]
+    legend = ax.get_legend().get_window_extent()
+    assert legend.y1 <= ax.get_window_extent().y0          # wholly below the map
+    ticks = [t for t in cbar.get_yticks() if 1e-6 <= t <= 1e3]
+    assert len(ticks) >= 4 and max(ticks) / min(ticks) >= 1e6
+    assert log_ticks(400.0, 1004.0) == [450.0, 600.0, 750.0, 900.0]   # under a decade: linear
+    assert len(log_ticks(2.0, 2.0 + 1e-9)) >= 2              # a flat field keeps two ticks

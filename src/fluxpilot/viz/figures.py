@@ -6,10 +6,12 @@ on machines without a display and never touch global plotting state.
 
 from __future__ import annotations
 
+import math
 from typing import Sequence
 
 import numpy as np
 from matplotlib.colors import LogNorm
+from matplotlib.ticker import FuncFormatter, NullFormatter
 from matplotlib.figure import Figure
 
 from fluxpilot.config.scenario import Scenario
@@ -57,7 +59,10 @@ def save_figure(fig: Figure, path, *, force: bool = False, dpi: int = 120):
     names (:func:`figure_format`)."""
     fmt = figure_format(path)
     with atomic_path(path, force=force, suffix="." + fmt) as tmp:
-        fig.savefig(tmp, format=fmt, dpi=dpi, metadata=_METADATA[fmt])
+        # a tight box: a long title or a wide colour bar's labels widen the picture rather
+        # than being cut at its edge
+        fig.savefig(tmp, format=fmt, dpi=dpi, metadata=_METADATA[fmt], bbox_inches="tight",
+                    pad_inches=0.1)
     return path
 
 
@@ -74,6 +79,38 @@ def _fine_field(scenario: Scenario, flux: float, n: int = 300):
     C = concentration_ppm(q, X, Y, g.altitude_m, background_ppm=scenario.weather.background_ppm,
                           **plume_parameters(scenario))
     return X, Y, C
+
+
+def log_ticks(lo: float, hi: float, most: int = 7) -> list[float]:
+    """Ticks for a log colour bar from ``lo`` to ``hi`` (> 0): evenly spaced ones where the
+    range is under a decade (a background of 400 ppm to a plume of 1,000: 500, 600, ...),
+    else 1, 2, 5 times the powers of ten inside it, thinned to at most ``most``.
+
+    Examples
+    --------
+    >>> log_ticks(400.0, 1004.0)
+    [450.0, 600.0, 750.0, 900.0]
+    >>> log_ticks(1.9, 550.0)
+    [3.0, 10.0, 30.0, 100.0, 300.0]
+    >>> log_ticks(1e-6, 204.0)
+    [1e-06, 0.0001, 0.01, 1.0, 100.0]
+    """
+    from matplotlib.ticker import MaxNLocator
+
+    if hi <= 10.0 * lo:
+        ticks = [float(f"{v:.12g}") for v in MaxNLocator(6).tick_values(lo, hi)
+                 if lo <= v <= hi]
+        return ticks if len(ticks) >= 2 else [float(lo), float(hi)]
+    ticks = []
+    for subs in ((1.0,), (1.0, 3.0), (1.0, 2.0, 5.0)):
+        found = [m * 10.0 ** e for e in range(math.floor(math.log10(lo)),
+                                              math.ceil(math.log10(hi)) + 1)
+                 for m in subs if lo <= m * 10.0 ** e <= hi]
+        if len(found) > most and ticks:
+            break
+        ticks = found
+    step = max(1, math.ceil(len(ticks) / most))
+    return [float(f"{v:.12g}") for v in ticks[::step]]
 
 
 def draw_field(ax, scenario: Scenario, flux: float, *, log: bool = False, colorbar: bool = True,
@@ -95,11 +132,10 @@ def draw_field(ax, scenario: Scenario, flux: float, *, log: bool = False, colorb
         cb = ax.figure.colorbar(mesh, ax=ax)
         cb.set_label(f"{scenario.gas.name} concentration [ppm]")
         if log:  # plain numbers rather than 6x10^2 on a log scale
-            from matplotlib.ticker import MaxNLocator, NullFormatter, ScalarFormatter
-            lo, hi = norm.vmin, norm.vmax
-            cb.set_ticks(MaxNLocator(5).tick_values(lo, hi)[1:-1] if hi - lo > 5 else [lo, hi])
-            cb.ax.yaxis.set_major_formatter(ScalarFormatter())
+            cb.set_ticks(log_ticks(norm.vmin, norm.vmax))
+            cb.ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
             cb.ax.yaxis.set_minor_formatter(NullFormatter())
+            cb.minorticks_off()     # unlabelled log minor ticks between the labelled ones
     if isoline:
         level = bg + scenario.sensor.observation_sd_ppm
         X, Y, C = _fine_field(scenario, flux)
@@ -114,6 +150,14 @@ def draw_field(ax, scenario: Scenario, flux: float, *, log: bool = False, colorb
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     return mesh
+
+
+def map_legend(ax, *, fontsize: float):
+    """The legend of a map, below it: inside, it would hide the cells under it (a path's end
+    or the most probable cell in a corner)."""
+    handles, labels = ax.get_legend_handles_labels()
+    return ax.legend(handles, labels, loc="upper center", bbox_to_anchor=(0.5, -0.11),
+                     ncol=min(4, max(1, len(labels))), fontsize=fontsize, frameon=False)
 
 
 def draw_path(ax, scenario: Scenario, cells: Sequence[Sequence[int]], *, colour: str, label: str,
@@ -151,7 +195,7 @@ def field_figure(scenario: Scenario, flux: float, *, footprint: Footprint | None
     draw_field(ax, scenario, flux, footprint=footprint)
     ax.set_title(f"{scenario.name}: field at {flux:g} mg m$^{{-2}}$ s$^{{-1}}$, "
                  f"z = {scenario.grid.altitude_m:g} m")
-    ax.legend(loc="upper right", fontsize=8)
+    map_legend(ax, fontsize=8)
     return fig
 
 
@@ -170,7 +214,7 @@ def path_figure(scenario: Scenario, paths: dict, *, title: str = "", flux: float
                   dots=True, offset=(i - (len(paths) - 1) / 2) * 0.06 * scenario.grid.cell_size_m,
                   ls=LINE_STYLES[i % len(LINE_STYLES)], hover_slot=i)
     ax.set_title(title or f"{scenario.name}: flight paths")
-    ax.legend(loc="upper right", fontsize=8)
+    map_legend(ax, fontsize=8)
     return fig
 
 

@@ -61,7 +61,9 @@ def location_maps_figure(scenario: Scenario, cells, maps: dict, *, true_cell, ti
         ax.set_aspect("equal")
         ax.set_xlabel("x [m]")
     axes[0].set_ylabel("y [m]")
-    axes[0].legend(loc="lower left", fontsize=7)
+    # below the maps: inside one it hid the cells under it (the mark in a corner)
+    fig.legend(*axes[0].get_legend_handles_labels(), loc="outside lower center", ncol=2,
+               fontsize=7, frameon=False)
     cb = fig.colorbar(mesh, ax=axes.tolist(), shrink=0.85)
     cb.set_label("posterior probability of the source's cell")
     if title:

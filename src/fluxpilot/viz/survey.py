@@ -17,7 +17,7 @@ from fluxpilot.config.scenario import Scenario
 from fluxpilot.survey.infer import Inference
 from fluxpilot.survey.logs import Observations
 from fluxpilot.model.footprint import Footprint
-from fluxpilot.viz.figures import PATH_COLOURS, draw_field
+from fluxpilot.viz.figures import PATH_COLOURS, draw_field, map_legend
 
 __all__ = ["field_scenario", "inference_figure"]
 
@@ -112,7 +112,7 @@ def inference_figure(scenario: Scenario, obs: Observations, result: Inference, *
     cb.set_label("observed above background [ppm]")
     ax0.set_title(title or f"{scenario.name}: {len(obs)} observations; {where}", fontsize=9,
                   wrap=True)
-    ax0.legend(loc="upper right", fontsize=7)
+    map_legend(ax0, fontsize=7)
 
     # -- prior vs posterior, per unit ln(flux)
     p = scenario.prior
