@@ -125,6 +125,9 @@ def gap(args) -> None:
             ("90% flux coverage", cover * 1.0, e_cover * 1.0)]
     for name, mask in (("all", np.ones(F, bool)), ("ambiguous", ambiguous),
                        ("unambiguous", ~ambiguous)):
+        if not mask.any():     # a small run can leave a group empty: nothing to average
+            print(f"  {name} (0 flights)")
+            continue
         print(f"  {name} ({mask.sum()} flights): TV(exact, ES-MDA) location "
               f"{tv[mask].mean():.3f} +- {sem(tv[mask]):.3f}")
         for label, a, b in rows:
