@@ -98,6 +98,22 @@ def test_unknown_key_did_you_mean(tmp_path):
         scenario_from_mapping({"wheather": {}})
 
 
+@pytest.mark.parametrize("text, line", [
+    ('name = "t"\nweather.wind_speed_m_s = -3\n', 2),                     # a dotted key
+    ('name = "t"\nweather = { background_ppm = 400, wind_speed_m_s = -3 }\n', 2),  # inline
+    ('name = "t"\n\n[weather]\nstability = ["B",\n  "Q"]\n', 4),            # in a list
+    ('name = "t"\n[weather]\nwind_direction_deg = { uniform = [280.0, 1000.0] }\n', 3),
+    ('name = "t"\n[ "weather" ]\n"wind_speed_m_s" = -3\n', 3),                # quoted
+])
+def test_errors_in_dotted_keys_inline_tables_and_lists_name_their_line(tmp_path, text, line):
+    # they named no line, or their table's
+    p = tmp_path / "s.toml"
+    p.write_text(text)
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(p)
+    assert info.value.line == line, str(info.value)
+
+
 def test_unreadable_files(tmp_path):
     with pytest.raises(ScenarioError, match="not found"):
         load_scenario(tmp_path / "missing.toml")

@@ -112,32 +112,44 @@ def scenario_from_mapping(data: Mapping[str, Any], base: Scenario = PAPER) -> Sc
 
 
 def _locate(text: str, key: str) -> int | None:
-    """Best-effort 1-based line of a dotted key in TOML text (None if not found)."""
+    r"""Best-effort 1-based line of a dotted key in TOML text (None if not found): where it,
+    or the longest part of it that the text names, is set. Tables (``[weather]``), dotted
+    keys (``weather.wind_speed_m_s = 3``) and inline tables (``weather = { ... }``) count;
+    a key inside a value (a distribution's ``choice``) is found at the value's key.
+
+    Examples
+    --------
+    >>> text = 'name = "a"\nweather.stability = ["B",\n  "Q"]\n[grid]\nnx = 3\n'
+    >>> _locate(text, "weather.stability.choice"), _locate(text, "grid.nx"), _locate(text, "grid")
+    (2, 5, 4)
+    """
     if not key:
         return None
-    parts = key.split(".")
-    table, name = (parts[0], parts[-1]) if len(parts) > 1 else ("", parts[0])
+    header = re.compile(r"^\s*\[\s*([^\[\]]+?)\s*\]")
+    assign = re.compile(r"^\s*([A-Za-z0-9_\-.\"' ]+?)\s*=")
+    inline = re.compile(r"([A-Za-z0-9_\-]+)\s*=")
+
+    def dotted(k: str) -> str:
+        return ".".join(p.strip().strip("\"'") for p in k.split("."))
+
+    found: dict[str, int] = {}
     current = ""
-    header = re.compile(r"^\s*\[\s*([^\]\s]+)\s*\]")
-    assign = re.compile(r"^\s*\"?([A-Za-z0-9_\-]+)\"?\s*=")
-    lines = text.splitlines()
-    for lineno, line in enumerate(lines, start=1):
+    for lineno, line in enumerate(text.splitlines(), start=1):
         m = header.match(line)
         if m:
-            current = m.group(1)
-            if not table and current == name:
-                return lineno
+            current = dotted(m.group(1))
+            found.setdefault(current, lineno)
             continue
         m = assign.match(line)
-        if m and m.group(1) == name and current == table:
-            return lineno
-        if m and not table and current == "" and m.group(1) == name:
-            return lineno
-    if table:  # the whole table, e.g. a cross-field error
-        for lineno, line in enumerate(lines, start=1):
-            m = header.match(line)
-            if m and m.group(1) == table:
-                return lineno
+        if m:
+            full = (current + "." if current else "") + dotted(m.group(1))
+            found.setdefault(full, lineno)
+            for sub in inline.findall(line[m.end():].split("#")[0]):
+                found.setdefault(f"{full}.{sub}", lineno)
+    parts = key.split(".")
+    for n in range(len(parts), 0, -1):
+        if ".".join(parts[:n]) in found:
+            return found[".".join(parts[:n])]
     return None
 
 
