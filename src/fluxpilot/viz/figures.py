@@ -297,7 +297,7 @@ def reward_figure(scenario: Scenario, title: str, paths: dict, grid_cells, poste
                   offset=(i - (n - 1) / 2) * 0.08 * scenario.grid.cell_size_m,
                   ls=LINE_STYLES[i % len(LINE_STYLES)], hover_slot=i)
     ax0.set_title(title)
-    ax0.legend(loc="upper right", fontsize=7)
+    map_legend(ax0, fontsize=7)
 
     p = scenario.prior
     hi = 2.0 * flux
