@@ -81,6 +81,15 @@ def _fine_field(scenario: Scenario, flux: float, n: int = 300):
     return X, Y, C
 
 
+def plain_log_axis(axis) -> None:
+    """Label a log axis (``ax.yaxis``) with plain numbers, 40 rather than 4x10^1, the minor
+    ticks too where the axis spans less than about a decade."""
+    from matplotlib.ticker import LogFormatter
+
+    axis.set_major_formatter(LogFormatter())
+    axis.set_minor_formatter(LogFormatter(minor_thresholds=(1, 0.4)))
+
+
 def log_ticks(lo: float, hi: float, most: int = 7) -> list[float]:
     """Ticks for a log colour bar from ``lo`` to ``hi`` (> 0): evenly spaced ones where the
     range is under a decade (a background of 400 ppm to a plume of 1,000: 500, 600, ...),
@@ -356,6 +365,7 @@ def crps_by_step_figure(rows: list[dict], starts: list[str], *,
                                                                               r["policy"]),
                     **styles[r["policy"]])
         ax.set_yscale("log")
+        plain_log_axis(ax.yaxis)
         ax.set_xlabel("observation number")
         ax.set_title(f"start {start}")
         ax.grid(alpha=0.3, which="both")

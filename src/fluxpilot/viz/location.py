@@ -12,7 +12,7 @@ from matplotlib.colors import LogNorm
 from matplotlib.figure import Figure
 
 from fluxpilot.config.scenario import Scenario
-from fluxpilot.viz.figures import PATH_COLOURS
+from fluxpilot.viz.figures import PATH_COLOURS, plain_log_axis
 
 __all__ = ["METRIC_LABELS", "location_maps_figure", "metric_curves_figure"]
 
@@ -90,6 +90,7 @@ def metric_curves_figure(curves: dict, *, metrics=("crps", "p_true_cell", "locat
                     label=name)
         if m == "crps":
             ax.set_yscale("log")
+            plain_log_axis(ax.yaxis)
         if m == "coverage_90":
             ax.axhline(0.9, color="0.5", lw=0.8, ls=":")
         ax.set_xlabel("observation number")
