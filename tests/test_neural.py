@@ -6,6 +6,7 @@ from the upwind start must reach the hotspot's plume peak and stay on the plume.
 """
 
 import json
+import re
 import signal
 import subprocess
 import sys
@@ -513,6 +514,60 @@ def test_folder_checkpoint_resume_is_bit_identical(tmp_path):
     assert not (tmp_path / "b" / "checkpoint.npz").exists()
 
 
+def test_an_interrupted_neural_training_is_kept_from_a_qlearning_train(tmp_path, capsys):
+    # its checkpoint, read as a Q-learning one, failed and the folder was wiped (exit 0)
+    from fluxpilot.cli.main import main
+
+    cfg = ppo.PPOConfig(episodes=1536, flights=512, seed=6)
+    folder = RunFolder(tmp_path / "b")
+    with folder.lock():
+        start = open_neural_training(folder, "ppo", scenario=SMALL, config=cfg)
+        with pytest.raises(ppo.TrainingInterrupted):
+            run_neural_training(folder, "ppo", SMALL, cfg, None, checkpoint_every=512,
+                                run_id=start.run_id, stop=_StopAfter(2))
+    before = (tmp_path / "b" / "checkpoint.npz").read_bytes()
+    assert main(["train", "--reward", "crps", "--episodes", "2000", "--batch", "500",
+                 "--out", str(tmp_path / "b"), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "of the 'ppo' agent; fluxpilot train --agent 'ppo' --resume" in err, err
+    assert (tmp_path / "b" / "checkpoint.npz").read_bytes() == before
+
+
+def test_hand_edited_checkpoint_counters_and_run_threads_are_one_line(tmp_path):
+    # extra.reward_scale = "abc" gave a numpy traceback, [1] was taken; threads = 1e9 in a
+    # run.json made evaluate allocate 216 GB in libgomp
+    cfg = ppo.PPOConfig(episodes=1536, flights=512, seed=6)
+    folder = RunFolder(tmp_path / "b")
+    with folder.lock():
+        start = open_neural_training(folder, "ppo", scenario=SMALL, config=cfg)
+        with pytest.raises(ppo.TrainingInterrupted):
+            run_neural_training(folder, "ppo", SMALL, cfg, None, checkpoint_every=512,
+                                run_id=start.run_id, stop=_StopAfter(2))
+    ck = tmp_path / "b" / "checkpoint.npz"
+    original = dict(np.load(ck))
+    meta = json.loads(str(original["meta"]))
+    assert meta["extra"]["reward_scale"] > 0
+    for bad, fragment in (("abc", "extra.reward_scale = 'abc'"), (None, "reward_scale"),
+                          ([1], "reward_scale"), (-1.0, "a finite number > 0")):
+        edited = {**meta, "extra": {**meta["extra"], "reward_scale": bad}}
+        np.savez(ck, **{**original, "meta": np.array(json.dumps(edited))})
+        with folder.lock(), pytest.raises(InputFileError, match=re.escape(fragment)):
+            open_neural_training(folder, "ppo", resume=True)
+    edited = {**meta, "extra": {**meta["extra"], "iterations": True}}
+    np.savez(ck, **{**original, "meta": np.array(json.dumps(edited))})
+    with folder.lock(), pytest.raises(InputFileError, match="extra.iterations"):
+        open_neural_training(folder, "ppo", resume=True)
+    # a complete run whose run.json asks for a billion threads
+    done = tmp_path / "a"
+    _train_into(done, "ppo", ppo.PPOConfig(episodes=512, flights=256))
+    info = json.loads((done / "run.json").read_text())
+    info["config"]["threads"] = 1_000_000_000
+    (done / "run.json").write_text(json.dumps(info))
+    with pytest.raises(InputFileError, match=r"run.json: invalid ppo configuration for its "
+                                             r"scenario \(`threads` = 1000000000"):
+        load_run(done)
+
+
 def test_dqn_run_folder_and_policy(tmp_path):
     cfg = dqn.DQNConfig(episodes=512, flights=256, learning_starts=256, buffer_episodes=512)
     _train_into(tmp_path / "d", "dqn", cfg)
@@ -584,6 +639,10 @@ def test_cli_train_ppo_then_policy_evaluate_and_resume(tmp_path, capsys):
     assert json.loads(capsys.readouterr().out)["policy"] == "ppo-kl"
     assert main(["train", "--agent", "ppo", "--resume", "--out", str(out), "--quiet"]) == 0
     assert "already complete" in capsys.readouterr().out
+    assert main(["train", "--agent", "ppo", "--resume", "--out", str(out), "--json"]) == 0
+    done = capsys.readouterr()
+    assert json.loads(done.out) == {"run": str(out), "agent": "ppo", "status": "complete",
+                                    "trained": False} and "already complete" in done.err
     # a complete run cannot be extended (no checkpoint) nor resumed as another reward
     assert main(["train", "--agent", "ppo", "--resume", "--out", str(out), "--quiet",
                  "--episodes", "1024"]) == 2

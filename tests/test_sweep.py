@@ -163,6 +163,31 @@ def test_cells_of_another_version_are_kept_and_named(tiny, local_run, tmp_path, 
     assert "note: 1 done cells were computed by another fluxpilot version" in captured.err
 
 
+def test_a_rerun_redoes_damaged_cells_and_gives_the_same_table(tiny, local_run, tmp_path,
+                                                                capsys):
+    # a cell.json cut short failed its cell on every rerun; one without its scores crashed
+    # the tables (KeyError); a missing evaluation.npz or an overwritten Q-table counted as done
+    out = tmp_path / "damaged"
+    shutil.copytree(local_run, out)
+    cells = sorted((out / "cells").iterdir())
+    trained = [c for c in cells if (c / "q_table.npz").exists()]
+    baseline = [c for c in cells if not (c / "q_table.npz").exists()]
+    (cells[0] / "cell.json").write_text("{")
+    (cells[1] / "cell.json").write_text('{"kind": "fluxpilot sweep cell"}')
+    (baseline[-1] / "evaluation.npz").unlink()
+    q = trained[-1] / "q_table.npz"
+    q.write_bytes(q.read_bytes()[:-8] + b"\0" * 8)
+    damaged = {cells[0].name, cells[1].name, baseline[-1].name, trained[-1].name}
+    assert _sweep(tiny, "--out", out) == 0
+    assert "4 done before, 4 computed" in capsys.readouterr().out
+    assert set(json.loads((out / "sweep.json").read_text())["computed"]) == damaged
+    assert (out / "results.csv").read_text() == (local_run / "results.csv").read_text()
+    for c in damaged:                               # whole again, listed file by file
+        rec = json.loads((out / "cells" / c / "cell.json").read_text())
+        assert "evaluation.npz" in rec["files"]
+    assert not any(p.name.startswith(".") for p in (out / "cells").iterdir())
+
+
 def test_the_resolved_sweep_file_gives_the_same_cells(tiny, local_run):
     again = load_sweep(local_run / "sweep.toml")
     assert [c.id for c in again.cells] == [c.id for c in load_sweep(tiny).cells]
@@ -542,7 +567,7 @@ BAD = {
     "unknown agent": ('"tomax"]', '"sarsa"]', ["axes.agent = 'sarsa'", "qlearning, ppo, dqn, grid"]),
     "unknown reward": ("seed = [0, 1]", 'seed = [0, 1]\nreward = ["mse"]',
                        ["axes.reward = 'mse'", "crps"]),
-    "bad seed": ("seed = [0, 1]", "seed = [0, -1]", ["axes.seed = -1", "integer >= 0"]),
+    "bad seed": ("seed = [0, 1]", "seed = [0, -1]", ["axes.seed = -1", "an integer, 0 to 2**63 - 1"]),
     "not a list": ("seed = [0, 1]", "seed = 3", ["axes.seed = 3", "a list of values"]),
     "bad agent setting": ("episodes = 2000", 'episodes = "many"',
                           ["agents.qlearning.episodes = 'many'", "must be int", "line 14"]),

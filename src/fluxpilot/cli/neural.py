@@ -158,9 +158,13 @@ def cmd_train_neural(args) -> int:
                                      episodes=args.episodes if args.resume else None)
         if args.resume:
             _check_resume(given, start.config)
-        if start.note:
-            print(start.note, file=sys.stdout if start.complete else sys.stderr)
+        json_out = getattr(args, "json", False)
+        if start.note:     # with --json, stdout holds only the JSON
+            print(start.note, file=sys.stdout if start.complete and not json_out else sys.stderr)
         if start.complete:
+            if json_out:
+                print_json({"run": str(folder.path), "agent": agent, "status": "complete",
+                            "trained": False})
             return 0
         scenario, config, state = start.scenario, start.config, start.state
         done0 = 0 if state is None else state.episodes_done

@@ -24,6 +24,7 @@ This module does not import torch; the agents do, when a run is trained or its p
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -127,6 +128,42 @@ def config_from(agent: str, data, where: str):
                              ) from None
 
 
+def folder_config(agent: str, data, where: str, scenario: Scenario):
+    """:func:`config_from`, then checked against the run's scenario as a training is before it
+    starts (:func:`check_neural_config`: the thread cap, the reach, the encoder and network):
+    a hand-edited file is one line naming it, not a crash in torch."""
+    config = config_from(agent, data, where)
+    try:
+        check_neural_config(config, scenario)
+    except (FluxpilotError, ValueError) as exc:
+        raise InputFileError(f"{where}: invalid {agent} configuration for its scenario "
+                             f"({str(exc)[:200]})") from None
+    return config
+
+
+_EXTRA_COUNTS = ("iterations", "updates", "stored", "nonfinite_flights")
+
+
+def _check_extra(extra, bad: str) -> dict:
+    """A checkpoint's ``extra`` table: the agents' counters (integers >= 0) and the reward
+    scale they fixed at the first batch (a finite number > 0)."""
+    if not isinstance(extra, dict):
+        raise InputFileError(f"{bad} ('extra' is not a table)")
+    for k, v in extra.items():
+        if k in _EXTRA_COUNTS:
+            ok = isinstance(v, int) and not isinstance(v, bool) and v >= 0
+        elif k == "reward_scale":
+            ok = (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+                  and v > 0)
+        else:
+            raise InputFileError(f"{bad} ('extra' has an unknown key {quote(k)[:40]})")
+        if not ok:
+            raise InputFileError(f"{bad} (extra.{k} = {quote(v)[:40]} is not allowed: "
+                                 + ("a count, an integer >= 0)" if k in _EXTRA_COUNTS else
+                                    "a finite number > 0)"))
+    return extra
+
+
 def _header(folder: RunFolder, agent: str, scenario: Scenario, config, *, status: str,
             run_id: str, extra: dict | None = None, arrays: dict | None = None) -> dict:
     """Write scenario.toml and run.json (the run's own files are overwritten)."""
@@ -185,7 +222,7 @@ def _read_checkpoint(folder: RunFolder, agent: str, scenario: Scenario, run_id: 
         raise InputFileError(f"{bad} ('meta' is not JSON)") from None
     if not isinstance(meta, dict) or meta.get("agent") != agent:
         raise InputFileError(f"{bad} (it is not a checkpoint of a {agent} training)")
-    config = config_from(agent, meta.get("config"), f"{p} ('meta')")
+    config = folder_config(agent, meta.get("config"), f"{p} ('meta')", scenario)
     done = meta.get("episodes_done")
     if isinstance(done, bool) or not isinstance(done, int) or not 0 <= done <= config.episodes:
         raise InputFileError(f"{bad} (episodes_done = {quote(done)}, expected 0 to "
@@ -193,9 +230,7 @@ def _read_checkpoint(folder: RunFolder, agent: str, scenario: Scenario, run_id: 
     wall = meta.get("wall_time_s", 0.0)
     if isinstance(wall, bool) or not isinstance(wall, (int, float)) or not 0 <= wall < 1e10:
         raise InputFileError(f"{bad} (wall_time_s = {quote(wall)})")
-    extra = meta.get("extra", {})
-    if not isinstance(extra, dict):
-        raise InputFileError(f"{bad} ('extra' is not a table)")
+    extra = _check_extra(meta.get("extra", {}), bad)
     returns = z["returns"]
     if returns.dtype != np.float64 or returns.shape != (done,) or not np.isfinite(returns).all():
         raise InputFileError(f"{p}: 'returns' is {returns.dtype} shaped {returns.shape}, "
@@ -236,7 +271,7 @@ def _write_final(folder: RunFolder, agent: str, state) -> dict[str, str]:
 def load_neural(agent: str, p: Path, info: dict, scenario: Scenario):
     """Configuration and weights of a complete ``ppo`` / ``dqn`` run folder, every array
     checked by name, shape and dtype against the network of its configuration."""
-    config = config_from(agent, info.get("config"), str(p / "run.json"))
+    config = folder_config(agent, info.get("config"), str(p / "run.json"), scenario)
     _check_sha(p, info, "weights.npz")
     if not (p / "weights.npz").exists():
         raise InputFileError(f"{p}: not a complete run folder (no weights.npz)")
@@ -313,7 +348,7 @@ def open_neural_training(folder: RunFolder, agent: str, *, scenario: Scenario | 
                                  "to start the training")
         scen = _folder_scenario(folder, info)
         if contents.complete and info.get("status") == "complete":
-            cfg = config_from(agent, info.get("config"), str(folder.file("run.json")))
+            cfg = folder_config(agent, info.get("config"), str(folder.file("run.json")), scen)
             check_complete_episodes(folder, cfg.episodes, episodes)
             return NeuralStart(scen, cfg, complete=True,
                                note=f"{folder.path}: training is already complete; nothing "
@@ -324,7 +359,7 @@ def open_neural_training(folder: RunFolder, agent: str, *, scenario: Scenario | 
             note = ""
         else:
             state = None
-            cfg = config_from(agent, info.get("config"), str(folder.file("run.json")))
+            cfg = folder_config(agent, info.get("config"), str(folder.file("run.json")), scen)
             note = (f"{folder.path}: {contents.describe()}; no checkpoint was written yet, so "
                     "it trains again from episode 0 with its recorded settings")
         if episodes is not None:

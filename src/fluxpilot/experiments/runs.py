@@ -803,6 +803,13 @@ def open_training(folder: RunFolder, *, scenario: Scenario | None = None,
             pass
         force = True  # a different or broken training in our own folder: redo it
     if contents.unfinished and not force:
+        theirs = info.get("agent", "qlearning") if isinstance(info, dict) else "qlearning"
+        if contents.has_checkpoint and theirs != "qlearning" and not reuse_complete:
+            # its checkpoint is no Q-table: read as one it would fail and be wiped
+            shown = quote(str(theirs))[:40]
+            raise OutputExistsError(f"{folder.path}: holds {contents.describe()} of the {shown} "
+                                    f"agent; fluxpilot train --agent {shown} --resume continues "
+                                    "it, --force starts over with a qlearning training")
         if contents.has_checkpoint:
             kept = take_over(folder, contents, scenario, config, lambda scen: (
                 folder.read_checkpoint(scen, run_id=info.get("run_id") if info else None)),

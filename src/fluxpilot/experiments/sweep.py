@@ -103,8 +103,8 @@ from fluxpilot.experiments.neural import check_neural_config
 from fluxpilot.experiments.progress import format_duration
 from fluxpilot.experiments.runs import Run, RunFolder, load_run, run_training, utc_now, versions
 from fluxpilot.experiments.signals import stop_on_signals
-from fluxpilot.files import (OutputExistsError, folder_lock, read_json, write_json, write_npz,
-                             write_text)
+from fluxpilot.files import (OutputExistsError, folder_lock, read_json, sha256_file, write_json,
+                             write_npz, write_text)
 from fluxpilot.model.footprint import build_footprint, scenario_footprint
 
 __all__ = ["AGENTS", "CELL_FORMAT", "Axis", "Cell", "CellInterrupted", "CellTask", "EXAMPLE_SWEEP", "Sweep",
@@ -653,7 +653,7 @@ def sweep_from_mapping(data: Mapping[str, Any], *, file: str | None = None,
     seeds = special.get("seed", [0])
     for seed in seeds:
         if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**63:
-            raise ScenarioError("axes.seed", seed, "a seed is an integer >= 0")
+            raise ScenarioError("axes.seed", seed, "a seed is an integer, 0 to 2**63 - 1")
     for key, vals in (("axes.agent", agents), ("axes.reward", rewards), ("axes.seed", seeds)):
         _distinct(key, vals, vals)
 
@@ -864,7 +864,9 @@ def _move_into_place(tmp: Path, final: Path, replace: bool) -> None:
     """Rename the finished temporary folder to the cell's folder (atomic on one filesystem).
 
     If the cell's folder appeared meanwhile (the same cell computed elsewhere: the same
-    content) ours is dropped; with ``replace`` it takes the old one's place.
+    content) ours is dropped; with ``replace``, or where the folder there is a damaged cell
+    (:func:`_read_record`: the sweep's own output, which a rerun redoes), it takes the old
+    one's place.
     """
     try:
         os.rename(tmp, final)
@@ -875,7 +877,7 @@ def _move_into_place(tmp: Path, final: Path, replace: bool) -> None:
     if not replace and _read_record(final) is not None:
         shutil.rmtree(tmp, ignore_errors=True)
         return
-    if not replace or not final.is_dir() or final.is_symlink():
+    if not final.is_dir() or final.is_symlink():
         raise InputFileError(f"{final}: exists and is not a complete cell folder; remove it "
                              "(or pass --force to replace it)")
     old = final.with_name(f".old-{tmp.name[5:]}")
@@ -934,6 +936,7 @@ def run_cell(task: CellTask) -> dict:
             "summary": _summary(results), "timings_s": timings,
             "worker": {"host": socket.gethostname(), "pid": os.getpid()},
             "started": started, "finished": utc_now(), "versions": versions(),
+            "files": _cell_files(tmp),
         }
         write_json(tmp / "cell.json", record)
         _move_into_place(tmp, cells_dir / cell.id, task.replace)
@@ -1045,8 +1048,36 @@ class _Progress:
             self._open = False
 
 
+def _number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _scores_complete(rec: dict) -> bool:
+    """Whether a cell record has the scores the tables read (:func:`table_rows`)."""
+    s, ev = rec.get("summary"), rec.get("evaluation")
+    if not (isinstance(s, dict) and isinstance(ev, dict) and isinstance(ev.get("starts"), dict)
+            and ev["starts"]):
+        return False
+    fc = s.get("final_crps")
+    if not (isinstance(fc, dict) and all(_number(fc.get(k)) for k in ("mean", "std", "sem"))
+            and _number(s.get("final_rmse"))):
+        return False
+    return all(isinstance(r, dict) and isinstance(r.get("final_crps"), dict)
+               and all(_number(r["final_crps"].get(k)) for k in ("mean", "sem"))
+               for r in ev["starts"].values())
+
+
+def _cell_files(folder: Path) -> dict[str, str]:
+    """SHA-256 of every file of a cell's folder, by its path in the folder (cell.json aside)."""
+    return {f.relative_to(folder).as_posix(): sha256_file(f)
+            for f in sorted(folder.rglob("*")) if f.is_file() and f.name != "cell.json"}
+
+
 def _read_record(folder: Path) -> dict | None:
-    """A done cell's cell.json, or None if the folder is missing or incomplete."""
+    """A done cell's cell.json, or None if the folder is missing, incomplete or damaged: a
+    record without the scores the tables read, of another cell, or whose files (their
+    SHA-256s in ``files``; cells written before those, their evaluation.npz) are missing or
+    changed. Such a cell is computed again and replaces its folder."""
     p = folder / "cell.json"
     if not p.is_file():
         return None
@@ -1054,7 +1085,20 @@ def _read_record(folder: Path) -> dict | None:
         rec = read_json(p)
     except InputFileError:
         return None
-    return rec if isinstance(rec, dict) and rec.get("kind") == "fluxpilot sweep cell" else None
+    if not (isinstance(rec, dict) and rec.get("kind") == "fluxpilot sweep cell"
+            and rec.get("id") == folder.name and _scores_complete(rec)):
+        return None
+    files = rec.get("files")
+    if files is None:
+        return rec if (folder / "evaluation.npz").is_file() else None
+    if not (isinstance(files, dict) and "evaluation.npz" in files):
+        return None
+    for name, sha in files.items():
+        f = folder / str(name)
+        if not (isinstance(sha, str) and f.is_file() and not f.is_symlink()
+                and sha256_file(f) == sha):
+            return None
+    return rec
 
 
 def done_cells(sweep: Sweep, out: str | os.PathLike) -> dict[str, dict]:
