@@ -514,17 +514,23 @@ def test_folder_checkpoint_resume_is_bit_identical(tmp_path):
     assert not (tmp_path / "b" / "checkpoint.npz").exists()
 
 
-def test_an_interrupted_neural_training_is_kept_from_a_qlearning_train(tmp_path, capsys):
-    # its checkpoint, read as a Q-learning one, failed and the folder was wiped (exit 0)
-    from fluxpilot.cli.main import main
-
+def _interrupted_ppo(path) -> RunFolder:
+    """A PPO run folder stopped after 1,024 of 1,536 episodes, its checkpoint written."""
     cfg = ppo.PPOConfig(episodes=1536, flights=512, seed=6)
-    folder = RunFolder(tmp_path / "b")
+    folder = RunFolder(path)
     with folder.lock():
         start = open_neural_training(folder, "ppo", scenario=SMALL, config=cfg)
         with pytest.raises(ppo.TrainingInterrupted):
             run_neural_training(folder, "ppo", SMALL, cfg, None, checkpoint_every=512,
                                 run_id=start.run_id, stop=_StopAfter(2))
+    return folder
+
+
+def test_an_interrupted_neural_training_is_kept_from_a_qlearning_train(tmp_path, capsys):
+    # its checkpoint, read as a Q-learning one, failed and the folder was wiped (exit 0)
+    from fluxpilot.cli.main import main
+
+    _interrupted_ppo(tmp_path / "b")
     before = (tmp_path / "b" / "checkpoint.npz").read_bytes()
     assert main(["train", "--reward", "crps", "--episodes", "2000", "--batch", "500",
                  "--out", str(tmp_path / "b"), "--quiet"]) == 2
@@ -536,13 +542,7 @@ def test_an_interrupted_neural_training_is_kept_from_a_qlearning_train(tmp_path,
 def test_hand_edited_checkpoint_counters_and_run_threads_are_one_line(tmp_path):
     # extra.reward_scale = "abc" gave a numpy traceback, [1] was taken; threads = 1e9 in a
     # run.json made evaluate allocate 216 GB in libgomp
-    cfg = ppo.PPOConfig(episodes=1536, flights=512, seed=6)
-    folder = RunFolder(tmp_path / "b")
-    with folder.lock():
-        start = open_neural_training(folder, "ppo", scenario=SMALL, config=cfg)
-        with pytest.raises(ppo.TrainingInterrupted):
-            run_neural_training(folder, "ppo", SMALL, cfg, None, checkpoint_every=512,
-                                run_id=start.run_id, stop=_StopAfter(2))
+    folder = _interrupted_ppo(tmp_path / "b")
     ck = tmp_path / "b" / "checkpoint.npz"
     original = dict(np.load(ck))
     meta = json.loads(str(original["meta"]))

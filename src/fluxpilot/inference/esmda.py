@@ -205,6 +205,30 @@ def _check_ensemble(log_flux) -> np.ndarray:
     return u
 
 
+def iteration_settings(iterations, alpha, max_steps) -> tuple[int, float, int]:
+    """ES-MDA's iteration settings, checked: iterations >= 1, the inflation > 0 (default:
+    the iterations), a step budget of at least the iterations. ValueError otherwise."""
+    iterations = int(iterations)
+    if iterations < 1:
+        raise ValueError(f"`iterations` must be >= 1, got {iterations}")
+    alpha = float(iterations if alpha is None else alpha)
+    if not alpha > 0:
+        raise ValueError(f"`alpha` must be > 0, got {alpha}")
+    max_steps = int(max_steps)
+    if max_steps < iterations:
+        raise ValueError(f"`max_steps` must be >= iterations ({iterations}), got {max_steps}")
+    return iterations, alpha, max_steps
+
+
+def _settings(iterations, alpha, step_limit, max_steps) -> tuple[int, float, float, int]:
+    """:func:`iteration_settings` and a scalar step limit >= 0."""
+    iterations, alpha, max_steps = iteration_settings(iterations, alpha, max_steps)
+    step_limit = float(step_limit)
+    if not step_limit >= 0:
+        raise ValueError(f"`step_limit` must be >= 0, got {step_limit}")
+    return iterations, alpha, step_limit, max_steps
+
+
 def esmda_update(log_flux, obs_ppm, footprint, *, background_ppm: float, obs_var,
                  iterations: int = 4, alpha: float | None = None,
                  rng: np.random.Generator, out: np.ndarray | None = None,
@@ -257,12 +281,8 @@ def esmda_update(log_flux, obs_ppm, footprint, *, background_ppm: float, obs_var
     c = _as_flights("obs_ppm", obs_ppm, flights)
     k = _as_flights("footprint", footprint, flights)
     R = _as_flights("obs_var", obs_var, flights)
-    iterations = int(iterations)
-    if iterations < 1:
-        raise ValueError(f"`iterations` must be >= 1, got {iterations}")
-    alpha = float(iterations if alpha is None else alpha)
-    if not alpha > 0:
-        raise ValueError(f"`alpha` must be > 0, got {alpha}")
+    iterations, alpha, step_limit, max_steps = _settings(iterations, alpha, step_limit,
+                                                         max_steps)
     if np.any(~(R > 0)):
         raise ValueError("`obs_var` must be > 0")
     if out is None:
@@ -273,12 +293,6 @@ def esmda_update(log_flux, obs_ppm, footprint, *, background_ppm: float, obs_var
                              f"{u.shape}")
         if out is not log_flux:
             out[...] = u
-    step_limit = float(step_limit)
-    if not step_limit >= 0:
-        raise ValueError(f"`step_limit` must be >= 0, got {step_limit}")
-    max_steps = int(max_steps)
-    if max_steps < iterations:
-        raise ValueError(f"`max_steps` must be >= iterations ({iterations}), got {max_steps}")
     mean = np.empty(flights)
     sd = np.empty(flights)
     steps = np.empty(flights, dtype=np.int64)
@@ -483,18 +497,8 @@ def esmda_flight(log_flux, obs_ppm, footprint, *, background_ppm: float, obs_var
     R = np.broadcast_to(np.asarray(obs_var, dtype=float), c.shape)
     if np.any(~(R > 0)):
         raise ValueError("`obs_var` must be > 0")
-    iterations = int(iterations)
-    if iterations < 1:
-        raise ValueError(f"`iterations` must be >= 1, got {iterations}")
-    alpha = float(iterations if alpha is None else alpha)
-    if not alpha > 0:
-        raise ValueError(f"`alpha` must be > 0, got {alpha}")
-    step_limit = float(step_limit)
-    if not step_limit >= 0:
-        raise ValueError(f"`step_limit` must be >= 0, got {step_limit}")
-    max_steps = int(max_steps)
-    if max_steps < iterations:
-        raise ValueError(f"`max_steps` must be >= iterations ({iterations}), got {max_steps}")
+    iterations, alpha, step_limit, max_steps = _settings(iterations, alpha, step_limit,
+                                                         max_steps)
     n = c.shape[1]
     Sigma = R[:, :, None] * np.eye(n) + background_sd_ppm**2          # (F, n, n)
     budget = iterations / alpha              # sum of 1 / inflation over the iterations

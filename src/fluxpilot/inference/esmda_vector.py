@@ -34,7 +34,8 @@ from typing import Callable
 
 import numpy as np
 
-from fluxpilot.inference.esmda import MAX_STEPS, STEP_LIMIT  # the scalar update's defaults
+from fluxpilot.inference.esmda import (MAX_STEPS, STEP_LIMIT,  # the scalar update's defaults
+                                       iteration_settings)
 from fluxpilot.kernels import streams as fr
 
 __all__ = ["VectorAnalysis", "esmda_known_cells", "esmda_sources", "esmda_vector_update"]
@@ -144,15 +145,7 @@ def esmda_vector_update(params, predict: Callable[[np.ndarray], np.ndarray], obs
     R = _flights("obs_var", obs_var, F)
     if np.any(~(R > 0)):
         raise ValueError("`obs_var` must be > 0")
-    iterations = int(iterations)
-    if iterations < 1:
-        raise ValueError(f"`iterations` must be >= 1, got {iterations}")
-    alpha = float(iterations if alpha is None else alpha)
-    if not alpha > 0:
-        raise ValueError(f"`alpha` must be > 0, got {alpha}")
-    max_steps = int(max_steps)
-    if max_steps < iterations:
-        raise ValueError(f"`max_steps` must be >= iterations ({iterations}), got {max_steps}")
+    iterations, alpha, max_steps = iteration_settings(iterations, alpha, max_steps)
     lim = np.broadcast_to(np.asarray(step_limit, dtype=float), (P,))
     if np.any(~(lim >= 0)):
         raise ValueError(f"`step_limit` must be >= 0, got {step_limit!r}")
