@@ -11,7 +11,7 @@ from typing import Sequence
 
 import numpy as np
 from matplotlib.colors import LogNorm
-from matplotlib.ticker import FuncFormatter, NullFormatter
+from matplotlib.ticker import FuncFormatter, MaxNLocator, NullFormatter
 from matplotlib.figure import Figure
 
 from fluxpilot.config.scenario import Scenario
@@ -104,8 +104,6 @@ def log_ticks(lo: float, hi: float, most: int = 7) -> list[float]:
     >>> log_ticks(1e-6, 204.0)
     [1e-06, 0.0001, 0.01, 1.0, 100.0]
     """
-    from matplotlib.ticker import MaxNLocator
-
     if hi <= 10.0 * lo:
         ticks = [float(f"{v:.12g}") for v in MaxNLocator(6).tick_values(lo, hi)
                  if lo <= v <= hi]
@@ -367,6 +365,7 @@ def crps_by_step_figure(rows: list[dict], starts: list[str], *,
         ax.set_yscale("log")
         plain_log_axis(ax.yaxis)
         ax.set_xlabel("observation number")
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))   # no observation 2.5
         ax.set_title(f"start {start}")
         ax.grid(alpha=0.3, which="both")
     axes[0].set_ylabel("mean CRPS [mg m$^{-2}$ s$^{-1}$]")

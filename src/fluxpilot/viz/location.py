@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 from matplotlib.colors import LogNorm
 from matplotlib.figure import Figure
+from matplotlib.ticker import MaxNLocator
 
 from fluxpilot.config.scenario import Scenario
 from fluxpilot.viz.figures import PATH_COLOURS, plain_log_axis
@@ -94,6 +95,7 @@ def metric_curves_figure(curves: dict, *, metrics=("crps", "p_true_cell", "locat
         if m == "coverage_90":
             ax.axhline(0.9, color="0.5", lw=0.8, ls=":")
         ax.set_xlabel("observation number")
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))   # no observation 2.5
         ax.set_ylabel(METRIC_LABELS[m], fontsize=8)
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=7)
