@@ -166,8 +166,11 @@ def test_bad_true_fluxes_starts_and_sources_are_refused_at_reset():
     dyn = SamplingDynamics(PAPER, "crps")
     rng = np.random.default_rng(0)
     for flux in (-5.0, 0.0, np.nan, np.inf, [250.0, -1.0]):
-        with pytest.raises(ValueError, match=r"`flux` = .* the true flux must be a number >= 1e-06"):
+        with pytest.raises(ValueError, match=r"`flux` = .* a true flux is a finite number > 0"):
             dyn.reset(2, rng, flux=flux)
+    # beyond the command line's 1e9: a prior of median 5e8 draws such fluxes (evaluate
+    # --flux prior)
+    assert dyn.reset(2, rng, flux=[3e9, np.float32(1e-6)]).true_flux[0] == 3e9
     with pytest.raises(ValueError, match=r"`flux` must be shaped scalar .* or \(2,\)"):
         dyn.reset(2, rng, flux=[250.0, 250.0, 250.0])
     for start, match in (((1, 2, 3), "`start` must be shaped"), ((1.5, 2), "integer cell"),
@@ -186,6 +189,6 @@ def test_bad_true_fluxes_starts_and_sources_are_refused_at_reset():
             DroneFluxEnv(start=start)
         assert "--start" not in str(exc.value)
     env = DroneFluxEnv()
-    with pytest.raises(ValueError, match="the true flux"):
+    with pytest.raises(ValueError, match="a true flux is a finite number"):
         env.reset(seed=0, options={"flux": float("nan")})
     assert env.reset(seed=0, options={"start": (np.int64(3), 9)})[0].tolist() == [3, 9, 0]

@@ -351,6 +351,12 @@ def test_readings_in_a_mole_fraction_get_a_unit_hint():
     strong = replace(obs, obs_ppm=obs.obs_ppm * 1.3)
     res = infer.infer_flux(strong, PAPER, rng=0)
     assert not res.model_fits and not any("mg m^-3" in w for w in res.warnings)
+    # nor are ppm at 550 hPa, where CO2 has 1.004 mg m^-3 per ppm and the two look alike
+    high = PAPER.replace(weather=replace(PAPER.weather, pressure_pa=55_000.0,
+                                         temperature_k=290.0))
+    spiked = replace(obs, obs_ppm=np.where(np.arange(len(obs)) == 5, 3000.0, obs.obs_ppm))
+    res = infer.infer_flux(spiked, high, rng=0)
+    assert not res.model_fits and not any("mg m^-3" in w for w in res.warnings)
 
 
 def test_sequential_es_mda_and_next_take_the_scenarios_step_limit():

@@ -434,6 +434,10 @@ def test_a_ulog_wind_estimate_that_cannot_give_every_readings_wind_is_an_error(t
          "do not cover the gas samples"),
         ([(_us(t), math.nan, -4.0) for t in np.arange(-10.0, t_end + 6, 1.0)],
          "has no finite estimate"),
+        ([(_us(t), -3.0, -4.0) for t in np.arange(-10.0, t_end + 6, 1.0)
+          if not 100.0 < t < 600.0], "has no finite wind estimate from"),
+        ([(_us(t), -3.0 if not 100.0 < t < 600.0 else math.nan, -4.0)
+          for t in np.arange(-10.0, t_end + 6, 1.0)], "has no finite wind estimate from"),
     ]
     for rows, fragment in cases:
         topics = ulog_topics(flight, wind=None)
@@ -449,10 +453,12 @@ def test_a_ulog_wind_estimate_that_cannot_give_every_readings_wind_is_an_error(t
     topics["wind"] = ([("uint64_t", "timestamp"), ("float", "windspeed_n")], [(_us(0.0), 1.0)])
     with pytest.raises(InputFileError, match="has no field windspeed_north, windspeed_east"):
         formats.read_flight_log(write_ulog(tmp_path / "g.ulg", topics), SITE, ULOG_OPTIONS)
-    # estimates that start within max_fix_gap_s of the first reading are held back to it
+    # estimates that start within 10 s of the first reading are held back to it, and gaps of
+    # a few seconds (PX4 logs its wind at 1 Hz) are bridged
     topics = ulog_topics(flight, wind=None)
     topics["wind"] = (fields, [(_us(t), -3.0, -4.0) for t in
-                               np.arange(float(flight.time_s[0]) + 0.5, t_end + 6, 1.0)])
+                               np.arange(float(flight.time_s[0]) + 8.0, t_end + 6, 1.0)
+                               if not 300.0 < t < 306.0])
     log = formats.read_flight_log(write_ulog(tmp_path / "h.ulg", topics), SITE, ULOG_OPTIONS)
     np.testing.assert_allclose(log.wind_speed_m_s, 5.0, rtol=1e-6)
 

@@ -122,10 +122,13 @@ def _locate(text: str, key: str) -> int | None:
     >>> text = 'name = "a"\nweather.stability = ["B",\n  "Q"]\n[grid]\nnx = 3\n'
     >>> _locate(text, "weather.stability.choice"), _locate(text, "grid.nx"), _locate(text, "grid")
     (2, 5, 4)
+    >>> _locate('[source]\ncells = [\n  [1, 1],\n  [2, 2]\n]\nlocation = "x"\n', "source.location")
+    6
     """
     if not key:
         return None
-    header = re.compile(r"^\s*\[\s*([^\[\]]+?)\s*\]")
+    # a whole line [name] or [a.b]: not a row [1, 1], of a list written one row per line
+    header = re.compile(r"^\s*\[\s*([A-Za-z0-9_\-.\"' ]+?)\s*\]\s*(#.*)?$")
     assign = re.compile(r"^\s*([A-Za-z0-9_\-.\"' ]+?)\s*=")
     inline = re.compile(r"([A-Za-z0-9_\-]+)\s*=")
 

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fluxpilot.config.scenario import PAPER, TRUE_FLUX, Scenario
+from fluxpilot.config.scenario import PAPER, Scenario
 from fluxpilot.env.rewards import Belief, Reward, get_reward, rewards_for
 from fluxpilot.errors import FluxpilotError
 from fluxpilot.inference import esmda
@@ -290,10 +290,10 @@ class SamplingDynamics:
                 true_flux = rng.uniform(tr.flux_min, tr.flux_max, size=n)
         else:
             true_flux = _per_flight("flux", flux, n, (), float).copy()
-            if not np.all((true_flux >= TRUE_FLUX.lo) & (true_flux <= TRUE_FLUX.hi)):
-                bad = true_flux[~((true_flux >= TRUE_FLUX.lo) & (true_flux <= TRUE_FLUX.hi))][0]
-                raise ValueError(f"`flux` = {float(bad)!r} is not allowed: the true flux "
-                                 f"{TRUE_FLUX.describe()}")
+            ok = np.isfinite(true_flux) & (true_flux > 0)
+            if not ok.all():     # a prior's draws may pass the command line's 1e9 cap
+                raise ValueError(f"`flux` = {float(true_flux[~ok][0])!r} is not allowed: a "
+                                 "true flux is a finite number > 0 (mg m^-2 s^-1)")
         weather = kernels = None
         src_index = np.zeros(n, np.int64)
         if not self.paper_world:

@@ -35,10 +35,11 @@ Formats (:data:`FORMATS`)
     so are those taken on the ground (PX4's ``vehicle_land_detected.landed``, when logged);
 one between two fixes further apart than ``max_fix_gap_s`` (1 s) is an error. When the
     log has PX4's ``wind`` estimate (``windspeed_north``, ``windspeed_east``, m/s), its speed
-    and direction are kept with the readings (interpolated, and held for up to
-    ``max_fix_gap_s`` past its first and last estimate); an estimate that does not cover the
-    readings, lacks those fields or has no finite value is an error, since the plume would
-    silently take the scenario's wind instead (``wind_topic = ""`` reads a log without it).
+    and direction are kept with the readings (interpolated across gaps of up to
+    :data:`WIND_GAP_S`, 10 s, or ``max_fix_gap_s`` where longer, and held that long past its
+    first and last estimate); an estimate that does not cover the readings so, lacks those
+    fields or has no finite value is an error, since the plume would silently take the
+    scenario's wind instead (``wind_topic = ""`` reads a log without it).
 
 Which format a file is in is detected when not given: ``.ulg`` or the ULog magic bytes mean
 ``ulog``; a CSV header with ``latitude`` and ``longitude`` means ``gasflux``; anything else
@@ -435,7 +436,7 @@ def parse_ulog(raw: bytes, scenario: Scenario, options: LogOptions, *, name: str
                "lon": f"{o.position_topic}.lon",
                "alt_m": f"{o.position_topic}.alt - {ground:g} m", "co2_ppm": o.gas_field}
     table = {"time": t, "lat": lat, "lon": lon, "alt_m": height, "co2_ppm": gas.data[field][kept]}
-    wind = _wind(ulog, o.wind_topic, t, name, o.max_fix_gap_s)
+    wind = _wind(ulog, o.wind_topic, t, name, max(o.max_fix_gap_s, WIND_GAP_S))
     if wind is not None:
         columns.update(wind_speed_m_s=f"{o.wind_topic}.windspeed_north/east (speed)",
                        wind_direction_deg=f"{o.wind_topic}.windspeed_north/east (direction)")
@@ -502,13 +503,20 @@ def _ground_alt_m(ulog, pos, options: LogOptions, name: str) -> float:
     return first if math.isfinite(first) else 0.0
 
 
+WIND_GAP_S = 10.0
+"""Longest stretch (s) without a PX4 wind estimate that a reading may fall in, bridged by
+interpolation (or ``max_fix_gap_s`` where longer): PX4 logs its wind at 1 Hz, and the
+estimate varies slowly."""
+
+
 def _wind(ulog, topic: str, t: np.ndarray, name: str, max_gap_s: float
           ) -> tuple[np.ndarray, np.ndarray] | None:
     """Speed (m/s) and from-direction (degrees) of PX4's wind estimate at times ``t`` (s),
-    interpolated linearly and held for up to ``max_gap_s`` beyond its first and last
-    estimate; None when the log has no such topic. A topic that is there but cannot give the
-    wind at every sample is an :class:`InputFileError`: left out silently, the plume would
-    take the scenario's wind in its place."""
+    interpolated linearly between estimates at most ``max_gap_s`` apart and held for up to
+    ``max_gap_s`` beyond the first and the last; None when the log has no such topic. A
+    topic that is there but cannot give the wind at every sample is an
+    :class:`InputFileError`: left out silently, the plume would take the scenario's wind in
+    its place."""
     if not topic:
         return None
     try:
@@ -535,7 +543,19 @@ def _wind(ulog, topic: str, t: np.ndarray, name: str, max_gap_s: float
         raise InputFileError(
             f"{name}: topic {printable(topic)[:80]}'s wind estimates run from {tw[0]:.3f} s to "
             f"{tw[-1]:.3f} s since boot and do not cover the gas samples' {t[0]:.3f} s to "
-            f"{t[-1]:.3f} s (within max_fix_gap_s = {max_gap_s:g} s){off}")
+            f"{t[-1]:.3f} s (within {max_gap_s:g} s){off}")
+    # a reading between two estimates further apart than max_fix_gap_s, as for the fixes
+    after = np.clip(np.searchsorted(tw, t, side="left"), 1, max(tw.size - 1, 1))
+    if tw.size > 1:
+        gap = tw[after] - tw[after - 1]
+        inside = (t > tw[0]) & (t < tw[-1]) & (t != tw[after]) & (t != tw[after - 1])
+        long_gap = inside & (gap > max_gap_s)
+        if long_gap.any():
+            r = int(np.argmax(long_gap))
+            raise InputFileError(
+                f"{name}: topic {printable(topic)[:80]} has no finite wind estimate from "
+                f"{tw[after[r] - 1]:.3f} s to {tw[after[r]]:.3f} s, longer than "
+                f"{max_gap_s:g} s, and a gas sample at {t[r]:.3f} s falls in it{off}")
     n, e = np.interp(t, tw, north), np.interp(t, tw, east)
     # the estimate is the air's velocity (north, east); a wind "from" points the other way
     return np.hypot(n, e), wrap_degrees(np.degrees(np.arctan2(-e, -n)))

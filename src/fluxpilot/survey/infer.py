@@ -404,7 +404,9 @@ def infer_flux(obs: Observations, scenario: Scenario, *,
         warnings.insert(0, f"the readings look like {what}, not ppm (median {level:.3g}, "
                         f"against a background of {b:g} ppm): {example}; multiply the "
                         f"concentration column by {scale}")
-    elif not fits and b > 0 and abs(math.log(max(low, 1e-300) / (b * per_ppm))) < 0.15:
+    elif (not fits and b > 0 and abs(math.log(per_ppm)) > 0.3
+          and abs(math.log(max(low, 1e-300) / (b * per_ppm))) < 0.15):
+        # (where a ppm is about a mg m^-3, as CO2's is at 4-6 km, the two cannot be told)
         # a mass concentration: clean air (the lowest tenth) at the background's mg m^-3
         warnings.insert(0, f"the readings look like a mass concentration in mg m^-3, not ppm "
                         f"(their lowest tenth at {low:.4g}, where the background of {b:g} ppm "
