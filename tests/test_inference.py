@@ -157,8 +157,8 @@ def test_whole_flight_step_restriction_reaches_a_flux_deep_in_the_prior_tail():
     obs = np.stack([sensing.observe(truth, np.full(F, kc), background_ppm=400.0, sd_ppm=SD,
                                     rng=rng) for kc in kk], axis=1)
     u = A.prior_log_ensemble(100.0, 3.0, F, 100, rng)
-    kw = dict(background_ppm=400.0, obs_var=SD**2, log_bounds=(math.log(100.0) - 12 * math.log(3.0),
-                                                                math.log(100.0) + 12 * math.log(3.0)))
+    lo, hi = math.log(100.0) - 12 * math.log(3.0), math.log(100.0) + 12 * math.log(3.0)
+    kw = dict(background_ppm=400.0, obs_var=SD**2, log_bounds=(lo, hi))
     plain = A.esmda_flight(u, obs, kk[None, :], rng=np.random.default_rng(1), step_limit=0.0,
                            **kw)
     held = A.esmda_flight(u, obs, kk[None, :], rng=np.random.default_rng(1), **kw)  # limit 3

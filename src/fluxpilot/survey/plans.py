@@ -214,8 +214,9 @@ def flight_observation(obs: Observations, scenario: Scenario,
     Outside the paper's world the policy also sees the flight's weather and its plume kernel:
     the wind the last observation's plume was computed under (the flight's mean measured
     wind, that observation's own where the scenario's direction drifts, the scenario's
-    steady wind when the log measured none), and the stability class. A log cannot tell the class; when the scenario
-    allows several, the most probable one under the location posterior is taken (the
+    steady wind when the log measured none), and the stability class. A log cannot tell the
+    class; when the scenario allows several, the most probable one under the location
+    posterior is taken (the
     classes are summed out by ``infer``, not here: a policy acts on one weather).
     """
     p, a = scenario.prior, scenario.assimilation
