@@ -112,6 +112,16 @@ def ppo_state():
     return ppo.train(SMALL, PPO_SMALL)
 
 
+def test_named_training_starts_need_named_starts():
+    # a scenario built in code without starts gave numpy's "high <= 0"
+    rng = np.random.default_rng(0)
+    cells = ppo.draw_starts(SMALL, "named", 6, rng)
+    assert cells.shape == (6, 2) and {tuple(c) for c in cells} <= set(SMALL.starts.values())
+    assert ppo.draw_starts(SMALL, "edges", 6, rng) is None
+    with pytest.raises(ValueError, match="has no named starts"):
+        ppo.draw_starts(SMALL.replace(starts={}), "named", 6, rng)
+
+
 def test_ppo_learns_to_fly_to_the_plume(ppo_state):
     policy = ppo.ppo_policy(SMALL, PPO_SMALL, ppo_state.arrays)
     dyn = SamplingDynamics(SMALL, None)

@@ -299,6 +299,9 @@ def draw_starts(scenario: Scenario, how: str, n: int, rng: np.random.Generator):
     the edge cells) or uniform over the scenario's named starts, shape (n, 2)."""
     if how == "edges":
         return None
+    if not scenario.starts:    # a scenario built in code may have none (a file always has)
+        raise ValueError(f"training starts 'named': scenario {scenario.name!r} has no named "
+                         "starts; give it [starts] or train from the edges")
     named = np.array(list(scenario.starts.values()), dtype=np.int64).reshape(-1, 2)
     return named[rng.integers(0, len(named), n)]
 
