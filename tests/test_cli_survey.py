@@ -151,6 +151,15 @@ def test_infer_text(flight):
     assert lines[3].startswith("exact   mg m^-2 s^-1") and lines[4].split()[:2] == ["t", "CO2/yr"]
     assert lines[5].startswith("ES-MDA  mg m^-2 s^-1") and lines[7].startswith("prior")
     assert not any(line.startswith("warning") for line in lines)
+    assert lines[1].endswith("ES-MDA 100 members x 4 iterations")
+
+
+def test_infer_text_names_the_scenarios_step_limit(flight, tmp_path):
+    held = tmp_path / "held.toml"
+    held.write_text('name = "held"\n[assimilation]\nstep_limit = 3\n')
+    code, out, err = _run(["infer", flight, "--scenario", held])
+    assert code == 0, err
+    assert out.splitlines()[1].endswith("4 iterations, steps limited to 3 in ln flux")
 
 
 def test_infer_json_reports_both_posteriors_in_both_units(flight):

@@ -171,6 +171,7 @@ def _infer_text(args, s, res) -> str:
              f"source cell {source_cell(s)} of {g.cell_size_m:g} m x {g.cell_size_m:g} m; prior "
              f"median {s.prior.median:g} mg m^-2 s^-1, geometric sd {s.prior.geometric_sd:.3g}; "
              f"ES-MDA {a.members} members x {a.iterations} iterations"
+             + (f", steps limited to {a.step_limit:g} in ln flux" if a.step_limit > 0 else "")
              + (", one observation at a time" if res.method == "sequential" else ""),
              f"{'':29}{'median':>10}{'mean':>11}   90% credible interval"]
     for label, summary in (("exact", res.exact), ("ES-MDA", res.enkf), ("prior", res.prior)):
