@@ -160,6 +160,8 @@ def test_infer_text_names_the_scenarios_step_limit(flight, tmp_path):
     code, out, err = _run(["infer", flight, "--scenario", held])
     assert code == 0, err
     assert out.splitlines()[1].endswith("4 iterations, steps limited to 3 in ln flux")
+    code, out, err = _run(["infer", flight, "--scenario", held, "--json"])
+    assert code == 0 and json.loads(out)["step_limit"] == 3.0, err
 
 
 def test_infer_json_reports_both_posteriors_in_both_units(flight):

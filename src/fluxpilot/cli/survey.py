@@ -151,6 +151,7 @@ def _infer_json(args, s, obs, res) -> dict:
     t = res.tonnes_per_year_per_flux
     return {"log": args.log, "scenario": s.name, "readings": res.readings,
             "observations": res.observations, "method": res.method,
+            "step_limit": s.assimilation.step_limit,
             "background_ppm": (None if res.background is None else
                                {"mean": res.background[0], "sd": res.background[1]}),
             "source_cell": list(source_cell(s)),
