@@ -391,6 +391,15 @@ def test_next_json_and_a_baseline_policy(tmp_path, flight):
     # the grid survey transits to its next lattice point
     d = json.loads(_run(["next", "grid", "--log", partial, "--json"])[1])
     assert d["action"] == "transit" and d["next_cell"] == [8, 1]
+    # a log longer than the battery (no times, so rows may repeat): said so, not "20 of 16"
+    rows = [",".join(v for i, v in enumerate(line.rstrip("\n").split(",")) if i != 3) + "\n"
+            for line in lines]
+    assert rows[0] == "x_m,y_m,z_m,co2_ppm\n"
+    long = tmp_path / "long.csv"
+    long.write_text("".join(rows) + "".join(rows[-48:]))
+    code, out, _ = _run(["next", "tomax", "--log", long])
+    assert code == 0 and "20 observations, more than the flight's 16" in out
+    assert "return and land" in out
 
 
 def test_evaluate_a_users_path_from_a_plan_file_or_text(tmp_path, run_dir):

@@ -280,6 +280,32 @@ def test_next_step_follows_the_q_table_from_the_logged_state():
     assert st.done and st.action is None and st.observations == 16
 
 
+def test_next_step_of_a_fixed_path_is_its_next_cell_wherever_the_drone_is():
+    # the path's stored move was applied from the drone's cell: from (9, 9) it sent the
+    # drone to (10, 9), off the grid, and from (5, 5) to (6, 5), on no path
+    from fluxpilot.agents.baselines import PathPolicy
+    from fluxpilot.agents.base import BasePolicy
+
+    path = PathPolicy([(0, 9), (1, 9)] + [(1, 8)] * 14, PAPER)
+    for where, action in (((0, 9), "+x"), ((9, 9), "transit"), ((5, 5), "transit"),
+                          ((1, 9), "hover"), ((2, 9), "-x")):
+        st = plans.next_step(path, _observe([where], 250.0, seed=0), PAPER,
+                             rng=np.random.default_rng(0))
+        assert (st.next_cell, st.action) == ((1, 9), action), where
+    assert plans.next_step(path, _observe([(0, 9), (1, 9)], 250.0, seed=0), PAPER,
+                           rng=np.random.default_rng(0)).next_cell == (1, 8)
+
+    class AlwaysEast(BasePolicy):       # a policy that ignores the mask
+        name = "east"
+
+        def act(self, observation, action_mask, rng):
+            return np.zeros(observation.x.shape, dtype=np.int64)
+
+    with pytest.raises(FluxpilotError, match=r"moves \+x from cell \(9, 9\), off the 10 x 10"):
+        plans.next_step(AlwaysEast(), _observe([(9, 9)], 250.0, seed=0), PAPER,
+                        rng=np.random.default_rng(0))
+
+
 def _survey_log(scenario, policy_name, seed):
     """A survey flight flown closed loop by a policy and logged with its wind (``simulate``)."""
     from fluxpilot.agents import get_policy

@@ -399,8 +399,11 @@ def cmd_next(args) -> int:
             "x_m": st.x_m, "y_m": st.y_m, "z_m": st.z_m, "lon": st.lon, "lat": st.lat,
             "transit_s": st.transit_s, "hover_s": st.hover_s})
         return 0
-    print(f"{args.log}: {int(obs.readings.sum())} readings, {st.observations} of {st.budget} "
-          f"observations so far; the drone is at cell {_cell(st.cell)}")
+    count = (f"{st.observations} of {st.budget} observations so far" if st.observations <=
+             st.budget else f"{st.observations} observations, more than the flight's "
+             f"{st.budget}")
+    print(f"{args.log}: {int(obs.readings.sum())} readings, {count}; the drone is at cell "
+          f"{_cell(st.cell)}")
     if st.readings_missing:
         print(f"first finish observation {st.observations} at cell {_cell(st.cell)}: "
               f"{st.readings_missing} more of its {per} readings "

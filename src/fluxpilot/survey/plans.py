@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from fluxpilot.agents.base import Policy
+from fluxpilot.agents.baselines import PathPolicy
 from fluxpilot.config.scenario import Scenario
 from fluxpilot.env.dynamics import Observation
 from fluxpilot.errors import FluxpilotError, InputFileError
@@ -330,14 +331,26 @@ def next_step(policy: Policy, obs: Observations, scenario: Scenario, *,
     missing = max(0, s.sensor.samples_per_observation - int(obs.readings[-1]))
     if n >= budget:
         return NextStep(n, budget, (x, y), missing, True)
-    view = flight_observation(obs, s, rng)
-    a = int(policy.act(view, available_actions(view.x, view.y, g.nx, g.ny), rng)[0])
-    if is_transit(a):
-        tx, ty = transit_target(a, g.ny)
-        nx_, ny_, name = int(tx), int(ty), "transit"
+    if isinstance(policy, PathPolicy):
+        # a fixed path's next waypoint is its next cell wherever the drone is: its stored
+        # move, applied from a cell off the path, flew elsewhere (or off the grid)
+        nx_, ny_ = (int(v) for v in policy.cells[n])
+        step = {(int(dx), int(dy)): a for a, dx, dy in zip(ACTIONS, DX, DY)}
+        name = step.get((nx_ - x, ny_ - y), "transit")
     else:
-        nx_, ny_ = x + int(DX[a]), y + int(DY[a])
-        name = ACTIONS[a]
+        view = flight_observation(obs, s, rng)
+        mask = available_actions(view.x, view.y, g.nx, g.ny)
+        a = int(policy.act(view, mask, rng)[0])
+        if is_transit(a):
+            tx, ty = transit_target(a, g.ny)
+            nx_, ny_, name = int(tx), int(ty), "transit"
+        else:
+            if not mask[0, a]:
+                raise FluxpilotError(f"the policy {getattr(policy, 'name', 'given')!r} moves "
+                                     f"{ACTIONS[a]} from cell ({x}, {y}), off the "
+                                     f"{g.nx} x {g.ny} grid")
+            nx_, ny_ = x + int(DX[a]), y + int(DY[a])
+            name = ACTIONS[a]
     cx, cy = centre_of(nx_, ny_, cell_size_m=g.cell_size_m)
     lon = lat = None
     if s.site.has_origin:
