@@ -37,9 +37,9 @@ one between two fixes further apart than ``max_fix_gap_s`` (1 s) is an error. Wh
     log has PX4's ``wind`` estimate (``windspeed_north``, ``windspeed_east``, m/s), its speed
     and direction are kept with the readings (interpolated across gaps of up to
     :data:`WIND_GAP_S`, 10 s, or ``max_fix_gap_s`` where longer, and held that long past its
-    first and last estimate); an estimate that does not cover the readings so, lacks those
-    fields or has no finite value is an error, since the plume would silently take the
-    scenario's wind instead (``wind_topic = ""`` reads a log without it).
+    first and last estimate); a wind topic that cannot give every reading's wind that way,
+    lacks those fields or has no finite value is an error, since the plume would silently
+    take the scenario's wind instead (``wind_topic = ""`` reads a log without it).
 
 Which format a file is in is detected when not given: ``.ulg`` or the ULog magic bytes mean
 ``ulog``; a CSV header with ``latitude`` and ``longitude`` means ``gasflux``; anything else
