@@ -460,15 +460,25 @@ def _dataset(ulog, topic: str, name: str):
                              f"{', '.join(have[:40]) or 'none'})") from None
 
 
-def _airborne(ulog, t: np.ndarray) -> np.ndarray:
-    """Whether the vehicle was flying at times ``t`` (s): PX4's last ``landed`` flag before
-    each, True where the log has no ``vehicle_land_detected`` yet."""
+def _land_detector(ulog) -> tuple[np.ndarray, np.ndarray] | None:
+    """PX4's ``vehicle_land_detected``: its times (s since boot) and ``landed`` flags, or
+    None when the log has none."""
     try:
         d = ulog.get_dataset("vehicle_land_detected")
         tl = d.data["timestamp"].astype(np.float64) / 1e6
         landed = d.data["landed"]
     except (KeyError, IndexError, ValueError):
+        return None
+    return (tl, landed) if tl.size else None
+
+
+def _airborne(ulog, t: np.ndarray) -> np.ndarray:
+    """Whether the vehicle was flying at times ``t`` (s): PX4's last ``landed`` flag before
+    each, True where the log has no ``vehicle_land_detected`` yet."""
+    detector = _land_detector(ulog)
+    if detector is None:
         return np.ones(t.size, dtype=bool)
+    tl, landed = detector
     last = np.searchsorted(tl, t, side="right") - 1
     return (last < 0) | (landed[np.maximum(last, 0)] == 0)
 
@@ -484,13 +494,9 @@ def _ground_alt_m(ulog, pos, options: LogOptions, name: str) -> float:
         if home.size and math.isfinite(float(home[0])):
             return float(home[0])
     t0 = float(pos.data["timestamp"][0]) / 1e6
-    try:
-        d = ulog.get_dataset("vehicle_land_detected")
-        tl = d.data["timestamp"].astype(np.float64) / 1e6
-        landed = d.data["landed"]
-    except (KeyError, IndexError, ValueError):
-        tl = landed = None
-    if tl is not None and tl.size:
+    detector = _land_detector(ulog)
+    if detector is not None:
+        tl, landed = detector
         last = int(np.searchsorted(tl, t0, side="right")) - 1
         # before the detector's first message, its first say stands for the take-off
         if not landed[max(last, 0)]:

@@ -71,7 +71,7 @@ from fluxpilot.errors import FluxpilotError
 from fluxpilot.inference.esmda import esmda_flight, esmda_sequential, prior_log_ensemble
 from fluxpilot.inference.exact import (ExactPosterior, background_posterior, exact_posterior,
                                        sufficient_statistics)
-from fluxpilot.model.plume import GAS_CONSTANT
+from fluxpilot.model.plume import gm3_to_ppm
 from fluxpilot.survey.logs import CALM_WIND_M_S, LIGHT_WIND_M_S, Observations
 
 __all__ = ["MAX_ENSEMBLE_OBSERVATIONS", "SECONDS_PER_YEAR", "FluxSummary", "Inference",
@@ -392,9 +392,10 @@ def infer_flux(obs: Observations, scenario: Scenario, *,
                            "the scenario file)"))
     level = float(np.median(c))
     low = float(np.quantile(c, 0.1))
-    # mg m^-3 of the gas per ppm at the scenario's air: M p / (R T) * 1e-3
-    per_ppm = s.gas.molar_mass_g_mol * s.weather.pressure_pa / (
-        GAS_CONSTANT * s.weather.temperature_k) * 1e-3
+    # mg m^-3 of the gas per ppm at the scenario's air
+    per_ppm = 1e3 / float(gm3_to_ppm(1.0, temperature=s.weather.temperature_k,
+                                     pressure=s.weather.pressure_pa,
+                                     molar_mass=s.gas.molar_mass_g_mol))
     if 0 < level < 1.0 and b >= 100.0:
         # a mole fraction (0.0004) or a percentage (0.04 %): the scale that brings the
         # readings nearer the background
