@@ -414,7 +414,8 @@ def _flight_inflation(c_uy, c_yy, Sigma, d, a0, step_limit):
         return np.abs(np.sum(pq / (lam + a[:, None]), axis=1))
 
     lo = np.asarray(a0, dtype=float)
-    if not np.any(move(lo) > step_limit):
+    need = move(lo) > step_limit
+    if not need.any():
         return lo
     hi = lo.copy()
     for _ in range(2000):
@@ -422,7 +423,6 @@ def _flight_inflation(c_uy, c_yy, Sigma, d, a0, step_limit):
         if not big.any():
             break
         hi = np.where(big, 2.0 * hi, hi)
-    need = move(lo) > step_limit
     for _ in range(60):   # ln(hi/lo) <= 1400 halves to below 1e-15 relative
         mid = np.sqrt(lo * hi)
         over = move(mid) > step_limit
