@@ -27,6 +27,18 @@ def quote(value: object) -> str:
     return text if len(text) <= MAX_QUOTED else text[:MAX_QUOTED - 20] + f"... ({len(text)} chars)"
 
 
+def is_number(value: object) -> bool:
+    """Whether ``value`` is a number as TOML and JSON write one: an int or a float, not a bool
+    (``True`` is an ``int`` to Python, but ``flights = true`` is not a count).
+
+    Examples
+    --------
+    >>> is_number(3), is_number(2.5), is_number(True), is_number("3")
+    (True, True, False, False)
+    """
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
 def _digits(value: int) -> int:
     # str() refuses integers over 4300 digits; count them from the bit length instead
     n = abs(value)

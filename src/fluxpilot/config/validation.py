@@ -17,7 +17,7 @@ import math
 from dataclasses import dataclass, field, fields
 from typing import Mapping
 
-from fluxpilot.errors import ScenarioError
+from fluxpilot.errors import ScenarioError, is_number
 
 __all__ = ["Range", "Section", "check_number", "fail", "number"]
 
@@ -50,7 +50,7 @@ class Range:
 
 def check_number(key: str, value, rule: Range):
     """Validate one scalar against ``rule``; return it as float (or int for integers)."""
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
+    if not is_number(value):
         fail(key, value, rule.describe())
     if isinstance(value, int) and not -2**63 <= value < 2**63:  # float() would overflow
         fail(key, value, rule.describe() + ", a 64-bit integer as TOML allows")

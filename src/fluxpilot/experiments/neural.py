@@ -32,7 +32,7 @@ import numpy as np
 
 from fluxpilot.config.scenario import Scenario
 from fluxpilot.config.toml import scenario_to_toml
-from fluxpilot.errors import FluxpilotError, InputFileError, quote
+from fluxpilot.errors import FluxpilotError, InputFileError, is_number, quote
 from fluxpilot.experiments.progress import Progress
 from fluxpilot.experiments.runs import (RUN_FORMAT, RunFolder, _check_sha, _folder_scenario,
                                         _new_run_id, _rng_from, check_agent,
@@ -153,8 +153,7 @@ def _check_extra(extra, bad: str) -> dict:
         if k in _EXTRA_COUNTS:
             ok = isinstance(v, int) and not isinstance(v, bool) and v >= 0
         elif k == "reward_scale":
-            ok = (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-                  and v > 0)
+            ok = is_number(v) and math.isfinite(v) and v > 0
         else:
             raise InputFileError(f"{bad} ('extra' has an unknown key {quote(k)[:40]})")
         if not ok:

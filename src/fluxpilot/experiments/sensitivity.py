@@ -19,6 +19,7 @@ import numpy as np
 from fluxpilot.config.scenario import SECTIONS
 from fluxpilot.config.stability import STABILITY_LETTERS
 from fluxpilot.config.validation import Range
+from fluxpilot.errors import is_number
 from fluxpilot.experiments.sweep import Sweep, canonical, scenario_value
 from fluxpilot.viz.sweep import SensitivityLine, SensitivityPanel
 
@@ -109,7 +110,7 @@ def sensitivity_panels(sweep: Sweep, records: Mapping[str, dict]) -> list[Sensit
             groups.setdefault(c.policy, {}).setdefault(x, {}).setdefault(others, []).append(
                 (fc["mean"], fc["sem"]))
         xs_all = sorted({x for g in groups.values() for x in g}, key=_sort_key)
-        numeric = all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in xs_all)
+        numeric = all(is_number(x) for x in xs_all)
         if axis.key == "weather.stability":
             positions = {x: float(x) for x in xs_all}
             ticks = ([float(x) for x in xs_all], [STABILITY_LETTERS[x] for x in xs_all])
@@ -139,5 +140,4 @@ def sensitivity_panels(sweep: Sweep, records: Mapping[str, dict]) -> list[Sensit
 
 
 def _sort_key(x):
-    return (0, float(x), "") if isinstance(x, (int, float)) and not isinstance(x, bool) \
-        else (1, 0.0, str(x))
+    return (0, float(x), "") if is_number(x) else (1, 0.0, str(x))

@@ -95,7 +95,7 @@ from fluxpilot.config.scenario import BUILTIN, PAPER, SECTIONS, Scenario, resolv
 from fluxpilot.config.toml import load_scenario, scenario_from_mapping, scenario_to_toml
 from fluxpilot.env.dynamics import SamplingDynamics, check_reward
 from fluxpilot.env.rewards import REWARDS
-from fluxpilot.errors import FluxpilotError, InputFileError, ScenarioError, quote
+from fluxpilot.errors import FluxpilotError, InputFileError, ScenarioError, is_number, quote
 from fluxpilot.experiments.engines import (Completed, DaskEngine, LocalEngine, WorkerDied,
                                            available_cpus)
 from fluxpilot.experiments.evaluation import EvaluationResult, evaluate
@@ -461,7 +461,7 @@ def _coerce(kind, v):
         if isinstance(v, int) and not isinstance(v, bool):
             return v
     elif kind is float:
-        if isinstance(v, (int, float)) and not isinstance(v, bool):
+        if is_number(v):
             return float(v)
     elif kind is str:
         if isinstance(v, str):
@@ -1048,10 +1048,6 @@ class _Progress:
             self._open = False
 
 
-def _number(v) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool)
-
-
 def _scores_complete(rec: dict) -> bool:
     """Whether a cell record has the scores the tables read (:func:`table_rows`)."""
     s, ev = rec.get("summary"), rec.get("evaluation")
@@ -1059,11 +1055,11 @@ def _scores_complete(rec: dict) -> bool:
             and ev["starts"]):
         return False
     fc = s.get("final_crps")
-    if not (isinstance(fc, dict) and all(_number(fc.get(k)) for k in ("mean", "std", "sem"))
-            and _number(s.get("final_rmse"))):
+    if not (isinstance(fc, dict) and all(is_number(fc.get(k)) for k in ("mean", "std", "sem"))
+            and is_number(s.get("final_rmse"))):
         return False
     return all(isinstance(r, dict) and isinstance(r.get("final_crps"), dict)
-               and all(_number(r["final_crps"].get(k)) for k in ("mean", "sem"))
+               and all(is_number(r["final_crps"].get(k)) for k in ("mean", "sem"))
                for r in ev["starts"].values())
 
 

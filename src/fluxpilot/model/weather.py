@@ -23,7 +23,7 @@ from numba import njit, prange
 from fluxpilot.config.distributions import Distribution, wrap_degrees
 from fluxpilot.config.scenario import Grid, Scenario, Weather
 from fluxpilot.model.dispersion import STABILITY_CLASSES
-from fluxpilot.model.plume import GAS_CONSTANT
+from fluxpilot.model.plume import gm3_to_ppm
 
 __all__ = ["WeatherDraw", "draw_weather", "drift_direction", "footprints_at",
            "footprints_at_points", "offset_kernels",
@@ -198,7 +198,8 @@ def offset_kernels(grid: Grid, draw: WeatherDraw, *, source_z_m: float, weather:
     """
     n = len(draw)
     out = np.empty((n, 2 * grid.nx - 1, 2 * grid.ny - 1))
-    ppm_per_gm3 = GAS_CONSTANT * weather.temperature_k / weather.pressure_pa / molar_mass * 1e6
+    ppm_per_gm3 = float(gm3_to_ppm(1.0, temperature=weather.temperature_k,
+                                   pressure=weather.pressure_pa, molar_mass=molar_mass))
     q = grid.cell_size_m ** 2 * 1e-3            # g/s of 1 mg m^-2 s^-1 over one cell
     ox, oy = (float(v) for v in source_offset_m)
     _kernels(grid.nx, grid.ny, grid.cell_size_m, ox, oy, grid.altitude_m, float(source_z_m), q,
@@ -244,7 +245,8 @@ def footprints_at_points(x_m, y_m, z_m, sources_m, draw: WeatherDraw, *, cell_si
     x = np.ascontiguousarray(x_m, dtype=float)
     src = np.asarray(sources_m, dtype=float).reshape(-1, 2)
     out = np.empty((x.size, len(src)))
-    ppm_per_gm3 = GAS_CONSTANT * weather.temperature_k / weather.pressure_pa / molar_mass * 1e6
+    ppm_per_gm3 = float(gm3_to_ppm(1.0, temperature=weather.temperature_k,
+                                   pressure=weather.pressure_pa, molar_mass=molar_mass))
     _points(x, np.ascontiguousarray(y_m, dtype=float), np.ascontiguousarray(z_m, dtype=float),
             np.ascontiguousarray(src[:, 0]), np.ascontiguousarray(src[:, 1]), float(source_z_m),
             cell_size_m ** 2 * 1e-3, ppm_per_gm3,

@@ -66,7 +66,7 @@ import numpy as np
 
 from fluxpilot.config.distributions import wrap_degrees
 from fluxpilot.config.scenario import Scenario
-from fluxpilot.errors import InputFileError, printable, quote
+from fluxpilot.errors import InputFileError, is_number, printable, quote
 from fluxpilot.survey.logs import FlightLog, _decode, _read_bytes, parse_log
 
 __all__ = ["FORMATS", "ULOG_MAGIC", "LogOptions", "detect_format", "gasflux_columns",
@@ -208,7 +208,7 @@ def load_log_options(path: str | os.PathLike, **overrides) -> LogOptions:
                 raise InputFileError(f"{shown}: [log] {printable(key)[:80]} is not a known key"
                                      f"{hint} (allowed: {', '.join(types)})")
             numeric = key in ("ground_alt_m", "max_fix_gap_s", "takeoff_height_m")
-            if numeric and not (isinstance(v, (int, float)) and not isinstance(v, bool)):
+            if numeric and not is_number(v):
                 raise InputFileError(f"{shown}: [log] {key} = {quote(v)} is not allowed: "
                                      "expected a number")
             if not numeric and not isinstance(v, str):
