@@ -154,6 +154,20 @@ def test_the_scenario_step_limit_restricts_the_whole_flight_update_far_in_the_ta
     assert infer.infer_flux(obs, held, rng=5).enkf == infer.infer_flux(obs, PAPER, rng=5).enkf
 
 
+def test_an_ensemble_interval_holding_little_exact_probability_is_reported():
+    # a true 5, 2.1 prior sds below the median: the linear updates stay too high and too
+    # narrow, and the intervals overlap; what the ensemble's holds of the exact posterior says so
+    res = infer.infer_flux(_observe(HOTSPOT, 5.0, seed=7), PAPER, rng=5)
+    assert res.exact.covers(5.0) and not res.enkf.covers(5.0)
+    assert res.enkf.lower < res.exact.upper                     # they overlap
+    hint = [w for w in res.warnings if "disagree" in w]
+    assert hint and "the ensemble's holds 37% of the exact posterior's probability" in hint[0]
+    assert "step_limit" not in hint[0]              # a restriction of steps does not help here
+    for seed in range(4):                           # the paper's regime: never reported
+        res = infer.infer_flux(_observe(HOTSPOT, 250.0, seed=seed), PAPER, rng=5)
+        assert not any("disagree" in w for w in res.warnings)
+
+
 def test_readings_far_from_the_flight_altitude_are_reported():
     obs = _observe(HOTSPOT, 250.0, seed=1)
     assert not any("altitude" in w for w in infer.infer_flux(obs, PAPER, rng=0).warnings)

@@ -34,8 +34,10 @@ Design notes:
     ``sum ((c_i - b - k_i m) / sd_i)^2``, is below its 99.9 % point for ``n`` degrees of
     freedom. A misfit (readings far below background, a plume far stronger than any flux
     the prior allows, a wrong wind) is reported; the numbers stay finite.
-  - ES-MDA and the exact posterior *disagree* when their 90 % intervals do not overlap or
-    the ensemble's is over 10 times wider (in ln flux): the ensemble's linear updates have
+  - ES-MDA and the exact posterior *disagree* when the ensemble's 90 % interval holds less
+    than :data:`HELD_MIN` of the exact posterior's probability (it should hold about 0.9;
+    intervals that do not overlap hold none) or is over 10 times wider than the exact one
+    (in ln flux): the ensemble's linear updates have
     failed, as they do for readings far outside what the prior expects.
   - the readings' median height is more than max(2 m, 20 %) away from ``grid.altitude_m``,
     the height the scenario's plans and policies fly at (the footprints are computed at the
@@ -74,7 +76,7 @@ from fluxpilot.inference.exact import (ExactPosterior, background_posterior, exa
 from fluxpilot.model.plume import gm3_to_ppm
 from fluxpilot.survey.logs import CALM_WIND_M_S, LIGHT_WIND_M_S, Observations
 
-__all__ = ["MAX_ENSEMBLE_OBSERVATIONS", "SECONDS_PER_YEAR", "FluxSummary", "Inference",
+__all__ = ["HELD_MIN", "MAX_ENSEMBLE_OBSERVATIONS", "SECONDS_PER_YEAR", "FluxSummary", "Inference",
            "LocationInference", "infer_location",
            "flux_to_tonnes_per_year", "infer_flux"]
 
@@ -82,6 +84,10 @@ SECONDS_PER_YEAR = 31_557_600.0
 """Seconds in a Julian year (365.25 days), for t per year."""
 MAX_ENSEMBLE_OBSERVATIONS = 400
 """Above this many observations ES-MDA assimilates their compressed equivalent (notes)."""
+HELD_MIN = 0.5
+"""The least exact-posterior probability ES-MDA's 90 % interval must hold not to be reported
+as disagreeing. On 16 hotspot observations of the paper scenario (30 logs per flux) a sound
+ensemble holds at least 0.63 from a true flux of 30 up; at a true 5 it holds 0.33 to 0.7."""
 _Z95 = 1.6448536269514722  # standard normal 95 % quantile: the 90 % interval is mu +- _Z95 s
 _LOG_RANGE_SD = 12.0       # prior sds either side of the prior median kept by both methods
 
@@ -379,15 +385,23 @@ def infer_flux(obs: Observations, scenario: Scenario, *,
         warnings.append(f"the plume model does not fit the readings (chi-square {chi2:.4g} for "
                         f"{n} observations at {at}){hint}")
     enkf_width = math.log(enkf.upper) - math.log(enkf.lower)
-    if enkf.upper < exact.lower or enkf.lower > exact.upper or enkf_width > 10.0 * width:
+    # the exact posterior's probability of the ensemble's 90 % interval: a sound interval holds
+    # about 0.9 of it; well under half, the ensemble is somewhere else, even where the two
+    # intervals overlap (below the prior median the linear updates stay too high and too narrow)
+    held = float(np.diff(np.interp(np.log([enkf.lower, enkf.upper]), post.log_flux,
+                                   post.cdf()))[0])
+    if held < HELD_MIN or enkf_width > 10.0 * width:
         how = ("do not overlap" if enkf.upper < exact.lower or enkf.lower > exact.upper
-               else "the ensemble's is over 10 times wider")
+               else f"the ensemble's holds {held:.0%} of the exact posterior's probability"
+               if held < HELD_MIN else "the ensemble's is over 10 times wider")
         warnings.append(f"ES-MDA and the exact posterior disagree (90% intervals "
                         f"{enkf.lower:.4g} to {enkf.upper:.4g} and {exact.lower:.4g} to "
                         f"{exact.upper:.4g} mg m^-2 s^-1: {how}): the ensemble's linear "
                         "updates fail for readings this far from what the prior expects; use "
                         "the exact posterior"
+                        # the restriction tames overshoots into the upper tail only
                         + ("" if s.assimilation.step_limit > 0 or enkf.median < exact.median
+                           or exact.median < p.median
                            else ", or restrict ES-MDA's steps (assimilation.step_limit = 3 in "
                            "the scenario file)"))
     level = float(np.median(c))
