@@ -571,6 +571,27 @@ def test_bad_log_flags_are_one_line_exit_2(tmp_path, flight, site_toml, extra, f
     assert len([x for x in err.splitlines() if not x.startswith(("usage:", " "))]) == 1
 
 
+def test_an_option_of_another_format_than_the_logs_is_refused(tmp_path, flight, site_toml):
+    # each would be ignored without a word: the reading would come from another column
+    ours = tmp_path / "ours.csv"
+    fieldlog.write_log(ours, flight)
+    gas = tmp_path / "g.csv"
+    gas.write_text(gasflux_text(flight))
+    ulog_map = tmp_path / "ulog.toml"
+    ulog_map.write_text('[log]\nwind_topic = ""\n')
+    for path, extra, fragment in (
+            (ours, ["--gas-column", "ch4"], "--gas-column (or [log] gas_column) applies to "
+             "gasflux logs, and this log is read as fluxpilot"),
+            (gas, ["--gas-field", "sensor_gas.co2_ppm"], "--gas-field (or [log] gas_field) "
+             "applies to ulog logs, and this log is read as gasflux"),
+            (gas, ["--log-map", ulog_map], "[log] wind_topic applies to ulog logs")):
+        code, out, err = _run(["infer", path, "--scenario", site_toml, *extra])
+        assert code == 2 and out == "" and fragment in err, err
+    # the log's own format's options are read as before
+    code, out, err = _run(["infer", gas, "--scenario", site_toml, "--gas-column", "co2"])
+    assert code == 0, err
+
+
 def test_a_log_of_a_turned_grid_needs_the_same_rotation(tmp_path, flight, site_toml):
     p = tmp_path / "turned.csv"
     p.write_text(gasflux_text(flight, rotation_deg=35.0))

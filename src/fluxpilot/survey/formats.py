@@ -79,6 +79,14 @@ ULOG_MAGIC = b"ULog\x01\x12\x35"
 """First seven bytes of every ULog file (the ULog spec's file header)."""
 
 _GASFLUX_HEIGHTS = ("height_ato", "altitude_ato", "height")
+# the LogOptions fields each format reads; the other formats would ignore them
+_FORMAT_KEYS = {
+    "gasflux": ("gas_column", "time_column", "latitude_column", "longitude_column",
+                "height_column", "wind_speed_column", "wind_dir_column", "temperature_column",
+                "pressure_column", "takeoff_height_m"),
+    "ulog": ("gas_field", "position_topic", "wind_topic", "ground_alt_m", "max_fix_gap_s"),
+}
+_FLAGS = {"gas_column": "--gas-column", "gas_field": "--gas-field"}
 """GasFlux's name of the height column, newest first (``altitude_ato`` before 2024)."""
 
 
@@ -318,6 +326,7 @@ def read_flight_log(path: str | os.PathLike, scenario: Scenario,
     shown = printable(str(path))
     raw = _read_bytes(path)
     fmt = options.format or detect_format(path, raw)
+    _check_applies(options, fmt, shown)
     if fmt == "ulog":
         return parse_ulog(raw, scenario, options, name=shown, rotation_deg=rotation_deg)
     if raw.startswith(ULOG_MAGIC):
@@ -330,6 +339,19 @@ def read_flight_log(path: str | os.PathLike, scenario: Scenario,
         offset = options.takeoff_height_m
     return parse_log(text, scenario, name=shown, columns=columns, rotation_deg=rotation_deg,
                      height_offset_m=offset)
+
+
+def _check_applies(options: LogOptions, fmt: str, shown: str) -> None:
+    """Refuse an option set for another format than the log's: it would be ignored."""
+    default = LogOptions()
+    for owner, keys in _FORMAT_KEYS.items():
+        for key in keys if owner != fmt else ():
+            if getattr(options, key) != getattr(default, key):
+                given = (f"{_FLAGS[key]} (or [log] {key})" if key in _FLAGS
+                         else f"[log] {key}")
+                raise InputFileError(f"{shown}: {given} applies to {owner} logs, and this log "
+                                     f"is read as {fmt}, which has no use for it: leave it "
+                                     f"out, or give --format {owner} if the log is one")
 
 
 # -- ULog ------------------------------------------------------------------------------------
