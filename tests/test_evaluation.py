@@ -54,6 +54,21 @@ def test_the_paper_scenario_has_the_papers_update_which_a_step_limit_leaves_alon
     assert res.final_crps.mean() > 10 * res.exact_crps.mean()
 
 
+def test_an_ensemble_that_overflows_floating_point_is_reported():
+    # a true 1e5 (6.3 prior sds up): the paper's update overshoots past exp(709) in half the
+    # flights, whose scores turn nan; the restricted update does not
+    res = evaluate(get_policy("tomax", PAPER, K), DYN, PAPER.starts["upwind"], flights=200,
+                   flux=1e5, rng=np.random.default_rng(1))
+    lost = ~np.isfinite(res.final_crps)
+    assert 0 < lost.mean() < 1 and not res.trusted
+    w = [x for x in res.warnings() if "overflowed" in x]
+    assert w and f"in {lost.mean():.1%} of flights" in w[0] and "step_limit = 3" in w[0]
+    held = evaluate(get_policy("tomax", PAPER, K), DYN3, PAPER.starts["upwind"], flights=200,
+                    flux=1e5, rng=np.random.default_rng(1))
+    assert np.isfinite(held.final_crps).all() and not any("overflowed" in x
+                                                           for x in held.warnings())
+
+
 def test_training_far_in_the_tail_gives_a_finite_table():
     s = RESTRICTED.replace(training=Training(flux_min=1e4, flux_max=1e5))
     state = train(s, QLearningConfig(reward="crps", episodes=4000, batch=500, seed=1))

@@ -77,6 +77,13 @@ class EvaluationResult:
     def warnings(self) -> list[str]:
         """Sentences on what the numbers cannot be trusted for (empty when all is well)."""
         out = []
+        lost = float(np.mean(~np.isfinite(self.final_crps)))
+        if lost > 0:
+            out.append(f"ES-MDA's ensemble overflowed floating point in {lost:.1%} of flights "
+                       "(their scores are nan or inf): the plain update overshoots for a truth "
+                       "this far above the prior; assimilation.step_limit = 3 in the scenario "
+                       "file restricts its steps, and evaluate --exact scores the exact "
+                       "posterior")
         if self.capped > 0:
             out.append(f"ES-MDA used all its {MAX_STEPS} steps on an observation in "
                        f"{self.capped:.1%} of flights: the truth lies too far from the prior for "
