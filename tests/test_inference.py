@@ -265,3 +265,34 @@ def test_crps_exact_of_a_sharp_posterior_is_the_normal_closed_form(z):
                      prior_log_mean=np.log(100.0), prior_log_sd=np.log(3.0))
     want = sd * (zz * (2 * stats.norm.cdf(zz) - 1) + 2 * stats.norm.pdf(zz) - 1 / np.sqrt(np.pi))
     np.testing.assert_allclose(got, want, rtol=5e-3)
+
+
+@pytest.mark.parametrize("flux", [1e6, 1e7, 1e8, 1e9])
+def test_exact_forms_follow_a_posterior_far_sharper_than_their_first_grid(flux):
+    # 16 noise-free readings of a huge source: the posterior is N(flux, 2.706^2) in the
+    # flux, an sd of ln flux of 2.7 / flux. One refinement left 1e8 a node wide (sd_log
+    # 4e-15, median 20 off, CRPS 14 for 0.63), and -info phi^2 / 2 + score phi lost nats
+    # to round-off from 1e8 up
+    from fluxpilot.inference.exact import crps_exact, sufficient_statistics
+
+    c, k = np.full(16, 400.0 + 0.8 * flux), np.full(16, 0.8)
+    sd = math.sqrt(75.0 / 16) / 0.8
+    p = exact_posterior(c, k, background_ppm=400.0, obs_var=75.0, prior_median=100.0,
+                        prior_geometric_sd=3.0)
+    assert p.median == pytest.approx(flux, abs=0.05 * sd)
+    assert p.sd_log == pytest.approx(sd / flux, rel=0.01)
+    info, score = sufficient_statistics(c, k, background_ppm=400.0, obs_var=np.full(16, 75.0))
+    got = crps_exact([info], [score], flux, prior_log_mean=math.log(100.0),
+                     prior_log_sd=math.log(3.0))[0]
+    assert got == pytest.approx(sd * (2 * 0.3989422804014327 - 1 / math.sqrt(math.pi)),
+                                rel=0.01)
+
+
+def test_exact_posterior_refuses_no_or_non_finite_observations():
+    kw = dict(background_ppm=400.0, obs_var=75.0, prior_median=100.0, prior_geometric_sd=3.0)
+    with pytest.raises(ValueError, match="must be finite"):
+        exact_posterior([np.nan, 600.0], [0.8, 0.8], **kw)
+    with pytest.raises(ValueError, match="must be finite"):
+        exact_posterior([600.0], [np.inf], **kw)
+    with pytest.raises(ValueError, match="no observations"):
+        exact_posterior([], [], **kw)

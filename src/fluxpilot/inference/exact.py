@@ -173,11 +173,20 @@ class ExactPosterior:
         return math.sqrt(max(self._expect((self.log_flux - m) ** 2), 0.0))
 
 
-def _log_posterior(u, info, score, mu0, s0):
+def _log_likelihood(phi, info, score):
     # The likelihood is Gaussian in the flux, so it needs only two sufficient statistics:
-    # -1/2 sum (c_i - b - k_i phi)^2 / R_i = -1/2 info phi^2 + score phi + const.
-    phi = np.exp(u)
-    return -0.5 * ((u - mu0) / s0) ** 2 - 0.5 * info * phi**2 + score * phi
+    # -1/2 sum (c_i - b - k_i phi)^2 / R_i = -1/2 info (phi - score/info)^2 + const. Written
+    # about its peak: -1/2 info phi^2 + score phi loses a nat to round-off once info phi^2
+    # passes 1e15 (16 readings of a true 1e8), where the posterior is far narrower than that.
+    # info = 0 (no footprint) means score = 0: a flat likelihood, peak 0.
+    info = np.asarray(info, dtype=float)
+    peak = np.divide(score, info, out=np.zeros(np.broadcast(info, score).shape),
+                     where=info > 0)
+    return -0.5 * info * (phi - peak) ** 2
+
+
+def _log_posterior(u, info, score, mu0, s0):
+    return -0.5 * ((u - mu0) / s0) ** 2 + _log_likelihood(np.exp(u), info, score)
 
 
 def exact_posterior(obs_ppm, footprint, *, background_ppm: float, obs_var, prior_median: float,
@@ -214,27 +223,39 @@ def exact_posterior(obs_ppm, footprint, *, background_ppm: float, obs_var, prior
     R = np.broadcast_to(np.asarray(obs_var, dtype=float), c.shape)
     mu0 = math.log(prior_median)
     s0 = math.log(prior_geometric_sd)
-    info, score = sufficient_statistics(c, k, background_ppm=background_ppm, obs_var=R,
-                                        background_sd_ppm=background_sd_ppm)
+    if c.size == 0:
+        raise ValueError("no observations: `obs_ppm` is empty")
+    if not (np.all(np.isfinite(c)) and np.all(np.isfinite(k))):
+        raise ValueError("`obs_ppm` and `footprint` must be finite")
     if not (np.all(np.isfinite(R)) and np.all(R > 0)):
         raise ValueError("`obs_var` must be finite and > 0")
+    info, score = sufficient_statistics(c, k, background_ppm=background_ppm, obs_var=R,
+                                        background_sd_ppm=background_sd_ppm)
     lo, hi = mu0 - 12 * s0, mu0 + 12 * s0
     if info > 0 and score > 0:  # data far from the prior: cover the likelihood's peak too
         u_mle = math.log(score / info)
         lo, hi = min(lo, u_mle - 3.0), max(hi, u_mle + 3.0)
     lo = min(lo, float(_low_end(info, score, mu0, s0)))
-    coarse = np.linspace(lo, hi, 40001)
-    lp = _log_posterior(coarse, info, score, mu0, s0)
-    # >= keeps the maximum itself even when lp.max() - 50 rounds to lp.max() (|lp| ~ 1e192)
-    keep = np.flatnonzero(lp >= lp.max() - 50.0)
-    step = coarse[1] - coarse[0]
-    lo = coarse[max(keep[0] - 1, 0)] - step
-    hi = coarse[min(keep[-1] + 1, coarse.size - 1)] + step
-    grid = np.linspace(lo, hi, int(points))
-    lp = _log_posterior(grid, info, score, mu0, s0)
+    grid = np.linspace(lo, hi, 40001)
+    for passes in range(_MAX_PASSES):
+        lp = _log_posterior(grid, info, score, mu0, s0)
+        # >= keeps the maximum itself even when lp.max() - 50 rounds to lp.max() (|lp| ~ 1e192)
+        keep = np.flatnonzero(lp >= lp.max() - 50.0)
+        step = grid[1] - grid[0]
+        # done once the region holds an eighth of the nodes: a posterior far sharper than
+        # the first grid's step (sd of ln flux below 1e-5) needs more than one refinement
+        if passes > 0 and (keep.size >= grid.size // 8
+                           or step <= 64 * np.spacing(np.abs(grid).max())):
+            break
+        lo = grid[max(keep[0] - 1, 0)] - step
+        hi = grid[min(keep[-1] + 1, grid.size - 1)] + step
+        grid = np.linspace(lo, hi, int(points))
     dens = np.exp(lp - lp.max())
     dens /= np.trapezoid(dens, grid)
     return ExactPosterior(grid, dens)
+
+
+_MAX_PASSES = 12   # refinements of a grid; each narrows it at least 8-fold (or stops)
 
 
 def _low_end(info, score, mu0: float, s0: float):
@@ -251,7 +272,7 @@ def _log_post_batch(u, info, score, mu0, s0):
     # u: (F, n); info, score: (F, 1)
     with np.errstate(over="ignore", invalid="ignore"):
         phi = np.exp(np.minimum(u, 700.0))
-        lp = -0.5 * ((u - mu0) / s0) ** 2 - 0.5 * info * phi**2 + score * phi
+        lp = -0.5 * ((u - mu0) / s0) ** 2 + _log_likelihood(phi, info, score)
     return np.where(np.isfinite(lp), lp, -np.inf)
 
 
@@ -295,18 +316,26 @@ def posterior_grids(info, score, *, prior_log_mean: float, prior_log_sd: float,
     lo = np.where(far, np.minimum(lo, u_mle - 3.0), lo)
     hi = np.where(far, np.maximum(hi, u_mle + 3.0), hi)
     t = np.linspace(0.0, 1.0, coarse)[None, :]
-    # two coarse passes: the first over the prior's range finds the 40-nat region to within
-    # a step (0.05 in ln flux), the second within a step of that; one pass alone left a sharp
-    # posterior (sd below a thousandth) a few nodes on 801 and its CRPS biased upward
-    for _ in range(2):
+    # coarse passes: the first over the prior's range finds the 40-nat region to within a
+    # step (0.05 in ln flux), the second within a step of that; one pass alone left a sharp
+    # posterior (sd below a thousandth) a few nodes on 801 and its CRPS biased upward. A
+    # flight whose region still held fewer than an eighth of the second's nodes (sd of ln
+    # flux below about 1e-4) gets more passes, until it does
+    need = np.ones(info.shape, dtype=bool)
+    for passes in range(_MAX_PASSES):
         grid = lo + (hi - lo) * t
         lp = _log_post_batch(grid, info, score, mu0, s0)
         keep = lp >= lp.max(axis=1, keepdims=True) - 40.0
         step = (hi - lo) / (coarse - 1)
         first = np.argmax(keep, axis=1)[:, None]
         last = coarse - 1 - np.argmax(keep[:, ::-1], axis=1)[:, None]
-        lo = np.take_along_axis(grid, first, axis=1) - step
-        hi = np.take_along_axis(grid, last, axis=1) + step
+        lo = np.where(need, np.take_along_axis(grid, first, axis=1) - step, lo)
+        hi = np.where(need, np.take_along_axis(grid, last, axis=1) + step, hi)
+        if passes >= 1:
+            need &= ((keep.sum(axis=1, keepdims=True) < coarse // 8)
+                     & (step > 64 * np.spacing(np.abs(grid).max(axis=1, keepdims=True))))
+            if not need.any():
+                break
     a, b = lo, hi
     u = a + (b - a) * np.linspace(0.0, 1.0, int(points))[None, :]
     lp = _log_post_batch(u, info, score, mu0, s0)
