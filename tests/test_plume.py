@@ -244,3 +244,14 @@ def test_other_scenario_footprint_moves_with_the_wind():
     k = build_footprint(s).of(0)
     i, j = np.unravel_index(k.argmax(), k.shape)
     assert j == 8 and i > 1   # west wind: plume along +x in the source's row
+
+
+def test_a_plume_beyond_floating_point_is_inf_not_background():
+    # stability F, 1 cm downwind at the ground: 1e300 g/s is 5e307 ppm; 1e305 g/s overflows,
+    # and read as the background (400 ppm) before
+    kw = dict(source=(0.0, 0.0, 0.0), wind_speed=4.0, wind_direction=270.0, stability=6)
+    c = plume.concentration_ppm(np.array([1e300, 1e305]), 0.01, 0.0, 0.0, **kw)
+    assert 1e307 < c[0] < np.inf and c[1] == np.inf
+    for q in (np.inf, np.nan, -1.0):
+        with pytest.raises(ValueError, match="emission_g_s"):
+            plume.concentration_ppm(q, 100.0, 0.0, 0.0, **kw)

@@ -69,7 +69,10 @@ def plume_g_m3(q, x, y, z, xs, ys, zs, wind_speed, wind_direction, cls):
              * np.exp(-cross**2 / (2.0 * sy**2))
              * (np.exp(-(z - zs) ** 2 / (2.0 * sz**2)) + np.exp(-(z + zs) ** 2 / (2.0 * sz**2))))
     c = np.where(ok, c, 0.0)
-    return np.where(np.isfinite(c), c, 0.0)
+    # nan is inf * 0: a sigma so small that 1/sigma overflows, far off the axis where the
+    # exponential is 0, and 0 is the limit; an inf is a plume beyond floating point, kept so
+    # (it used to read as background)
+    return np.where(np.isnan(c), 0.0, c)
 
 
 def concentration_ppm(emission_g_s, x, y, z, *, source, wind_speed, wind_direction, stability,
@@ -102,7 +105,8 @@ def concentration_ppm(emission_g_s, x, y, z, *, source, wind_speed, wind_directi
     -------
     ndarray
         ppm, shaped like the broadcast of the inputs. Receptors at, or upwind of, the source
-        (downwind distance <= 0) read the background; the result is never NaN.
+        (downwind distance <= 0) read the background; the result is never NaN, and inf only
+        where the plume's g m^-3 exceed floating point (an emission near 1e300 g/s).
 
     Examples
     --------
@@ -125,6 +129,8 @@ def concentration_ppm(emission_g_s, x, y, z, *, source, wind_speed, wind_directi
     except (TypeError, ValueError):
         raise ValueError(f"`source` must be a tuple (xs, ys, zs) in m, got {source!r}") from None
     q = np.asarray(emission_g_s, dtype=float)
+    if not (np.all(np.isfinite(q)) and np.all(q >= 0)):
+        raise ValueError("`emission_g_s` must be finite and >= 0 (g/s)")
     c = plume_g_m3(q, np.asarray(x, dtype=float), np.asarray(y, dtype=float),
                     np.asarray(z, dtype=float), xs, ys, zs, wind_speed, float(wind_direction),
                     cls)
