@@ -69,6 +69,26 @@ def test_an_ensemble_that_overflows_floating_point_is_reported():
                                                            for x in held.warnings())
 
 
+@pytest.mark.parametrize("flux, side", [(5.0, "below"), (2000.0, "above")])
+def test_a_truth_far_in_the_tail_is_not_trusted_without_the_exact_posterior(flux, side):
+    # 2.7 prior sds either side: the plain update's CRPS (1,671 at 2,000, 1,000 times the
+    # exact posterior's) looked as sound as any before
+    kw = dict(flights=100, flux=flux)
+    res = evaluate(get_policy("tomax", PAPER, K), DYN, PAPER.starts["upwind"],
+                   rng=np.random.default_rng(1), **kw)
+    assert res.truth_sds == pytest.approx((np.log(flux) - np.log(100.0)) / np.log(3.0))
+    w = [x for x in res.warnings() if "prior sds" in x]
+    assert not res.trusted and w and f"2.7 prior sds {side} the prior median" in w[0]
+    assert ("step_limit = 3" in w[0]) == (side == "above")
+    # with the referee the verdict is the comparison's; in the prior's bulk, no word
+    refereed = evaluate(get_policy("tomax", PAPER, K), DYN, PAPER.starts["upwind"],
+                        rng=np.random.default_rng(1), exact=True, **kw)
+    assert not any("prior sds" in x for x in refereed.warnings())
+    bulk = evaluate(get_policy("tomax", PAPER, K), DYN, PAPER.starts["upwind"], flights=100,
+                    flux=1000.0, rng=np.random.default_rng(1))
+    assert bulk.trusted and bulk.warnings() == []
+
+
 def test_training_far_in_the_tail_gives_a_finite_table():
     s = RESTRICTED.replace(training=Training(flux_min=1e4, flux_max=1e5))
     state = train(s, QLearningConfig(reward="crps", episodes=4000, batch=500, seed=1))

@@ -32,7 +32,9 @@ class EvaluationResult:
     deterministic policy), else ``None``. ``restricted`` and ``capped`` are the shares of
     flights whose ES-MDA restricted its steps (the data far in the prior's tail) or used
     all its steps for an observation; ``exact_crps`` (when asked for) the CRPS of each
-    flight's exact posterior, the referee of the ensemble's.
+    flight's exact posterior, the referee of the ensemble's. ``truth_sds`` is how many prior
+    sds of ln flux the true flux lies from the prior median (``None`` where the truth is
+    drawn from the prior or the belief is exact).
     """
 
     policy: str
@@ -49,6 +51,7 @@ class EvaluationResult:
     restricted: float = 0.0
     capped: float = 0.0
     exact_crps: np.ndarray | None = None  # (flights,)
+    truth_sds: float | None = None
     scenario: str = ""
     final: dict = field(default_factory=dict)      # metric -> (flights,), after the last obs
     by_step: dict = field(default_factory=dict)    # metric -> (observations,) mean over flights
@@ -67,12 +70,18 @@ class EvaluationResult:
     @property
     def trusted(self) -> bool:
         """Whether the ES-MDA posteriors can be taken at face value: every final CRPS is
-        finite, no flight used up its steps, and (when the exact posterior was computed)
-        their mean CRPS is within 10 % of the exact posteriors'."""
-        if self.capped > 0 or not np.isfinite(self.final_crps).all():
+        finite, no flight used up its steps, and their mean CRPS is within 10 % of the exact
+        posteriors' when those were computed, else the truth lies within :data:`TAIL_SDS`
+        prior sds of the prior median (beyond, the linear updates may fail unseen)."""
+        if self.capped > 0 or not np.isfinite(self.final_crps).all() or self._unrefereed_tail:
             return False
         return bool(self.exact_crps is None
                     or self.final_crps.mean() <= 1.1 * self.exact_crps.mean())
+
+    @property
+    def _unrefereed_tail(self) -> bool:
+        return (self.exact_crps is None and self.truth_sds is not None
+                and abs(self.truth_sds) > TAIL_SDS)
 
     def warnings(self) -> list[str]:
         """Sentences on what the numbers cannot be trusted for (empty when all is well)."""
@@ -92,6 +101,14 @@ class EvaluationResult:
             out.append(f"ES-MDA restricted its steps in {self.restricted:.1%} of flights (the "
                        "truth lies far in the prior's tail); compare with the exact posterior "
                        "(evaluate --exact)")
+        elif self._unrefereed_tail and lost == 0:
+            side = "above" if self.truth_sds > 0 else "below"
+            out.append(f"the true flux lies {abs(self.truth_sds):.1f} prior sds {side} the "
+                       "prior median, where ES-MDA's linear updates can fail unnoticed "
+                       "(their intervals miss the truth"
+                       + (": an overshoot, which assimilation.step_limit = 3 restricts"
+                          if side == "above" else ", too high and too narrow") +
+                       "); compare with the exact posterior (evaluate --exact)")
         if self.exact_crps is not None and not self.trusted and self.capped == 0:
             out.append(f"the ensemble's mean CRPS {self.final_crps.mean():.4g} is more than 10% "
                        f"above the exact posterior's {self.exact_crps.mean():.4g}")
@@ -105,7 +122,8 @@ class EvaluationResult:
              "crps_by_step": [float(v) for v in self.crps_by_step],
              "path": None if self.path is None else [list(c) for c in self.path],
              "assimilation": {"restricted_flights": self.restricted,
-                              "capped_flights": self.capped, "trusted": self.trusted},
+                              "capped_flights": self.capped, "truth_prior_sds": self.truth_sds,
+                              "trusted": self.trusted},
              "warnings": self.warnings()}
         if self.exact_crps is not None:
             d["exact_crps"] = _summary(self.exact_crps)
@@ -140,6 +158,12 @@ def _fly(policy: Policy, dyn: SamplingDynamics, starts: np.ndarray, flux, rng,
             on_step(state)
     return state, cells
 
+
+TAIL_SDS = 2.5
+"""Prior sds of ln flux between the prior median and a true flux beyond which an evaluation
+without the exact posterior is not trusted: on 16 hotspot observations of the paper scenario
+the plain update's 90 % interval covered a truth 2.7 sds out in 1 or 9 of 40 flights (below,
+above) and one 2.1 sds above in 35 (``benchmarks/bench_esmda_tail.py``)."""
 
 METRICS = ("crps", "p_true_cell", "map_correct", "location_error_m", "coverage_90")
 """Scores of every flight after every observation (module notes of :func:`step_scores`)."""
@@ -272,6 +296,8 @@ def evaluate(policy: Policy, dynamics: SamplingDynamics, start, *, flights: int 
                             restricted=float(np.mean(steps > dynamics.iterations)),
                             capped=float(np.mean(steps >= MAX_STEPS)),
                             exact_crps=np.concatenate(exact_c) if exact_c else None,
+                            truth_sds=None if flux == "prior" or dynamics.exact_belief else
+                            (float(np.log(flux)) - prior.log_mean) / prior.log_sd,
                             scenario=dynamics.scenario.name,
                             final={m: final[m] for m in METRICS[1:]},
                             by_step={m: sums[m] / flights for m in METRICS[1:]})
