@@ -192,3 +192,51 @@ def test_bad_true_fluxes_starts_and_sources_are_refused_at_reset():
     with pytest.raises(ValueError, match="a true flux is a finite number"):
         env.reset(seed=0, options={"flux": float("nan")})
     assert env.reset(seed=0, options={"start": (np.int64(3), 9)})[0].tolist() == [3, 9, 0]
+
+
+TOMAX = [0, 0, 3, 3] + [4] * 11        # upwind (0, 9) to the hotspot (2, 7), then hover
+
+
+def test_a_flux_far_in_the_tail_warns_and_an_overflowing_reward_raises():
+    # the plain ES-MDA update cannot follow a truth of 1e4 (4.2 prior sds up): its ensemble
+    # collapsed, 264 of 960 kl rewards were inf, and the survey view's flux left its Box
+    with pytest.warns(UserWarning, match=r"flux = 10000 lies 4.2 prior sds above .*"
+                      r"step_limit = 3"):
+        venv = gym.make_vec("fluxpilot/DroneFlux-v0", num_envs=64, start="upwind",
+                            reward="kl", flux=1e4)
+    venv.reset(seed=0)
+    with pytest.raises(FloatingPointError, match=r"the reward of \d+ of 64 flights is not "
+                       r"finite \(true flux 10000\).*step_limit = 3"):
+        for a in TOMAX:
+            venv.step(np.full(64, a))
+    with pytest.warns(UserWarning, match="4.2 prior sds above"):
+        survey = gym.make_vec("fluxpilot/DroneSurvey-v0", num_envs=64, scenario="paper",
+                              reward="crps", start="upwind", flux=1e4)
+    obs, _ = survey.reset(seed=0)
+    beyond = False
+    for a in TOMAX:
+        obs, r, *_ = survey.step(np.full(64, a))
+        beyond |= bool(np.any(np.abs(survey.unwrapped._state.mean) > 30))
+        assert survey.observation_space.contains(obs)
+    assert beyond          # the ensemble's mean ln flux left the Box; the observation did not
+    # the restricted update follows it: no warning, finite rewards
+    from fluxpilot.config.scenario import Assimilation
+    held = PAPER.replace(assimilation=Assimilation(step_limit=3.0))
+    import warnings
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        venv = DroneFluxVectorEnv(64, scenario=held, start="upwind", reward="kl", flux=1e4)
+    venv.reset(seed=0)
+    for a in TOMAX:
+        assert np.isfinite(venv.step(np.full(64, a))[1]).all()
+
+
+def test_render_mode_none_is_taken_and_others_are_refused_by_name():
+    env = gym.make("fluxpilot/DroneFlux-v0", render_mode=None)
+    assert env.unwrapped.render_mode is None
+    with pytest.raises(ValueError, match="`render_mode` = 'human' is not available"):
+        gym.make("fluxpilot/DroneFlux-v0", render_mode="human")
+    with pytest.raises(ValueError, match=r"`flux` must be a number > 0 .* got 'abc'"):
+        gym.make("fluxpilot/DroneFlux-v0", flux="abc")
+    with pytest.raises(ValueError, match="a true flux is a finite number > 0"):
+        DroneFluxEnv(flux=-1.0)

@@ -10,6 +10,9 @@ returns the native batched :class:`DroneFluxVectorEnv`.
 
 from __future__ import annotations
 
+import math
+import warnings
+
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
@@ -20,6 +23,7 @@ from fluxpilot.config.scenario import Scenario, resolve_start
 from fluxpilot.errors import ScenarioError
 from fluxpilot.config.toml import load_scenario
 from fluxpilot.env.dynamics import Flights, SamplingDynamics
+from fluxpilot.inference.esmda import TAIL_SDS
 
 __all__ = ["DroneFluxEnv", "DroneFluxVectorEnv", "DroneSurveyEnv", "DroneSurveyVectorEnv",
            "register_envs"]
@@ -67,6 +71,59 @@ def _start_arg(scenario: Scenario, start):
     return x, y
 
 
+def _render_arg(render_mode):
+    if render_mode is not None:
+        raise ValueError(f"`render_mode` = {render_mode!r} is not available: these "
+                         "environments draw nothing (metadata['render_modes'] is empty; "
+                         "fluxpilot's figures are made by the `fluxpilot` commands)")
+
+
+def _flux_arg(flux):
+    """``flux=`` checked: None, ``"prior"``, or finite numbers > 0 (mg m^-2 s^-1; one, or
+    one per flight, whose count the dynamics check)."""
+    if flux is None or (isinstance(flux, str) and flux == "prior"):
+        return flux
+    try:
+        v = np.asarray(flux, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"`flux` must be a number > 0 (mg m^-2 s^-1) or one per flight, "
+                         f"\"prior\" or None, got {flux!r}") from None
+    ok = np.isfinite(v) & (v > 0)
+    if v.size == 0 or not ok.all():    # the dynamics' words, before any reset
+        raise ValueError(f"`flux` = {float(v[~ok][0]) if v.size else flux!r} is not allowed: "
+                         "a true flux is a finite number > 0 (mg m^-2 s^-1)")
+    return float(v) if v.ndim == 0 else v
+
+
+def _warn_tail(dyn: SamplingDynamics, flux) -> None:
+    """Warn where an ensemble is asked to follow a truth far in the prior's tail."""
+    if flux is None or isinstance(flux, str) or dyn.exact_belief \
+            or dyn.scenario.assimilation.step_limit > 0:
+        return
+    p = dyn.scenario.prior
+    far = np.ravel(flux)[np.argmax(np.abs(np.log(np.ravel(flux)) - p.log_mean))]
+    sds = (math.log(far) - p.log_mean) / p.log_sd
+    if abs(sds) > TAIL_SDS:
+        warnings.warn(f"flux = {far:g} lies {abs(sds):.1f} prior sds "
+                      f"{'above' if sds > 0 else 'below'} the prior median ({p.median:g}), "
+                      "where ES-MDA's linear updates fail: rewards and beliefs stop meaning "
+                      "anything (a -CRPS of -1e3 at 2,000, inf rewards at 1e4 and up)"
+                      + ("; assimilation.step_limit = 3 in the scenario restricts the steps"
+                         if sds > 0 else ""), UserWarning, stacklevel=4)
+
+
+def _checked(dyn: SamplingDynamics, state: Flights, r):
+    """The step's rewards; an error where they overflowed (a diverged ensemble)."""
+    if r is not None and not np.all(np.isfinite(r)):
+        bad = ~np.isfinite(r)
+        raise FloatingPointError(
+            f"the reward of {int(bad.sum())} of {r.size} flights is not finite (true flux "
+            f"{float(state.true_flux[np.flatnonzero(bad)[0]]):g}): the ensemble diverged far in "
+            "the prior's tail; bring the flux nearer the prior, or set "
+            "assimilation.step_limit = 3 in the scenario")
+    return r
+
+
 def _info(dyn: SamplingDynamics, state: Flights) -> dict:
     return {"action_mask": dyn.action_mask(state).astype(np.int8),
             "flux_median": np.exp(state.mean), "log_flux_sd": state.sd.copy(),
@@ -90,7 +147,9 @@ class _FlightsView:
         self.scenario = _scenario_arg(self.default_scenario if scenario is None else scenario)
         self.dynamics = SamplingDynamics(self.scenario, reward)
         self._start = _start_arg(self.scenario, start)
-        self._flux = flux
+        self._flux = _flux_arg(flux)
+        _warn_tail(self.dynamics, self._flux)
+        self.render_mode = None
         self._state: Flights | None = None
         return spaces.Discrete(5), self._single_space()
 
@@ -100,7 +159,11 @@ class _FlightsView:
 
     def _new_flights(self, n: int, options: dict) -> Flights:
         start = _start_arg(self.scenario, options["start"]) if "start" in options else self._start
-        flux = options.get("flux", self._flux)
+        if "flux" in options:
+            flux = _flux_arg(options["flux"])
+            _warn_tail(self.dynamics, flux)
+        else:
+            flux = self._flux
         if isinstance(flux, str) and flux == "prior":
             p = self.scenario.prior
             flux = np.exp(p.log_mean + p.log_sd * self.np_random.standard_normal(n))
@@ -148,7 +211,10 @@ class DroneFluxEnv(_FlightsView, gym.Env):
 
     ## Arguments
     ``scenario`` (Scenario, TOML path or None for the paper's), ``reward`` (str), ``start``
-    (name, (x, y) or None), ``flux`` (float or None).
+    (name, (x, y) or None), ``flux`` (a number > 0, ``"prior"`` or None; a truth more than
+    ``TAIL_SDS`` = 2.5 prior sds from the prior median warns, for the plain ES-MDA update
+    fails there, and a reward that overflows raises ``FloatingPointError``),
+    ``render_mode`` (None only: nothing is drawn).
 
     ## Version History
     * v0: the experiment of van Hove et al. (2023).
@@ -156,7 +222,9 @@ class DroneFluxEnv(_FlightsView, gym.Env):
 
     metadata = {"render_modes": []}
 
-    def __init__(self, scenario=None, reward: str = "crps", start=None, flux=None):
+    def __init__(self, scenario=None, reward: str = "crps", start=None, flux=None,
+                 render_mode=None):
+        _render_arg(render_mode)
         self.action_space, self.observation_space = self._configure(scenario, reward, start, flux)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -171,7 +239,8 @@ class DroneFluxEnv(_FlightsView, gym.Env):
             raise ValueError(f"action must be an int in 0-4, got {action!r}")
         if self.dynamics.terminated(self._state)[0]:
             raise RuntimeError("the flight has ended; call reset()")
-        r = self.dynamics.step(self._state, np.array([int(action)]), self.np_random)
+        r = _checked(self.dynamics, self._state,
+                     self.dynamics.step(self._state, np.array([int(action)]), self.np_random))
         reward = 0.0 if r is None else float(r[0])
         terminated = bool(self.dynamics.terminated(self._state)[0])
         info = {k: v[0] for k, v in _info(self.dynamics, self._state).items()}
@@ -190,7 +259,8 @@ class DroneFluxVectorEnv(_FlightsView, VectorEnv):
     metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": []}
 
     def __init__(self, num_envs: int = 1, scenario=None, reward: str = "crps", start=None,
-                 flux=None):
+                 flux=None, render_mode=None):
+        _render_arg(render_mode)
         if int(num_envs) < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
         self.num_envs = int(num_envs)
@@ -232,12 +302,14 @@ class DroneFluxVectorEnv(_FlightsView, VectorEnv):
             self._state.assign(reset_now, self._new_flights(int(reset_now.sum()), {}))
         stepping = ~reset_now
         if stepping.all():
-            r = self.dynamics.step(self._state, actions, self.np_random)
+            r = _checked(self.dynamics, self._state,
+                         self.dynamics.step(self._state, actions, self.np_random))
             if r is not None:
                 rewards[:] = r
         elif stepping.any():
             sub = self._state.select(stepping)
-            r = self.dynamics.step(sub, actions[stepping], self.np_random)
+            r = _checked(self.dynamics, sub,
+                         self.dynamics.step(sub, actions[stepping], self.np_random))
             self._state.assign(stepping, sub)
             if r is not None:
                 rewards[stepping] = r
@@ -282,7 +354,9 @@ class _SurveyView(_FlightsView):
         return {"cell": np.stack([s.x, s.y], axis=-1).astype(np.int64),
                 "t": s.t.astype(np.int64),
                 "weather": weather.astype(np.float32), "location": loc,
-                "flux": np.stack([s.mean, s.sd], axis=-1).astype(np.float32)}
+                # a diverged ensemble's moments can leave the space: kept inside it
+                "flux": np.clip(np.stack([s.mean, s.sd], axis=-1), [-30.0, 0.0],
+                                [30.0, 30.0]).astype(np.float32)}
 
 
 class DroneSurveyEnv(_SurveyView, DroneFluxEnv):
@@ -322,14 +396,16 @@ class DroneSurveyEnv(_SurveyView, DroneFluxEnv):
     Terminated when t = observations - 1; never truncated.
 
     ## Arguments
-    ``scenario`` (default the built-in ``survey``), ``reward``, ``start``, ``flux``.
+    ``scenario`` (default the built-in ``survey``), ``reward``, ``start``, ``flux``,
+    ``render_mode`` as in ``DroneFlux-v0``.
 
     ## Version History
     * v0: issue 9's survey world.
     """
 
-    def __init__(self, scenario=None, reward: str = "kl-joint", start=None, flux=None):
-        super().__init__(scenario, reward, start, flux)
+    def __init__(self, scenario=None, reward: str = "kl-joint", start=None, flux=None,
+                 render_mode=None):
+        super().__init__(scenario, reward, start, flux, render_mode)
 
 
 class DroneSurveyVectorEnv(_SurveyView, DroneFluxVectorEnv):
@@ -337,5 +413,5 @@ class DroneSurveyVectorEnv(_SurveyView, DroneFluxVectorEnv):
     ``fluxpilot/DroneSurvey-v0``); autoreset ``NEXT_STEP`` as :class:`DroneFluxVectorEnv`."""
 
     def __init__(self, num_envs: int = 1, scenario=None, reward: str = "kl-joint", start=None,
-                 flux=None):
-        super().__init__(num_envs, scenario, reward, start, flux)
+                 flux=None, render_mode=None):
+        super().__init__(num_envs, scenario, reward, start, flux, render_mode)

@@ -15,7 +15,7 @@ import numpy as np
 
 from fluxpilot.agents.base import Policy
 from fluxpilot.env.dynamics import Flights, SamplingDynamics
-from fluxpilot.inference.esmda import MAX_STEPS
+from fluxpilot.inference.esmda import MAX_STEPS, TAIL_SDS
 from fluxpilot.inference.exact import crps_exact
 from fluxpilot.inference.marginal import crps_flux
 from fluxpilot.inference.scores import crps_ensemble_from_log
@@ -71,8 +71,9 @@ class EvaluationResult:
     def trusted(self) -> bool:
         """Whether the ES-MDA posteriors can be taken at face value: every final CRPS is
         finite, no flight used up its steps, and their mean CRPS is within 10 % of the exact
-        posteriors' when those were computed, else the truth lies within :data:`TAIL_SDS`
-        prior sds of the prior median (beyond, the linear updates may fail unseen)."""
+        posteriors' when those were computed, else the truth lies within
+        :data:`~fluxpilot.inference.esmda.TAIL_SDS` prior sds of the prior median (beyond,
+        the linear updates may fail unseen)."""
         if self.capped > 0 or not np.isfinite(self.final_crps).all() or self._unrefereed_tail:
             return False
         return bool(self.exact_crps is None
@@ -158,12 +159,6 @@ def _fly(policy: Policy, dyn: SamplingDynamics, starts: np.ndarray, flux, rng,
             on_step(state)
     return state, cells
 
-
-TAIL_SDS = 2.5
-"""Prior sds of ln flux between the prior median and a true flux beyond which an evaluation
-without the exact posterior is not trusted: on 16 hotspot observations of the paper scenario
-the plain update's 90 % interval covered a truth 2.7 sds out in 1 or 9 of 40 flights (below,
-above) and one 2.1 sds above in 35 (``benchmarks/bench_esmda_tail.py``)."""
 
 METRICS = ("crps", "p_true_cell", "map_correct", "location_error_m", "coverage_90")
 """Scores of every flight after every observation (module notes of :func:`step_scores`)."""

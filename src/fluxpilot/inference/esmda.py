@@ -53,6 +53,7 @@ from fluxpilot.kernels import streams as fr
 from fluxpilot.kernels.fastmath import exp_into
 
 __all__ = [
+    "TAIL_SDS",
     "Analysis",
     "esmda_flight",
     "esmda_sequential",
@@ -68,6 +69,11 @@ STEP_LIMIT = 3.0
 """Default largest move of the members' mean ln(flux) in one ES-MDA iteration (notes)."""
 MAX_STEPS = 100
 """Default cap on the iterations of one observation's (restricted) update."""
+TAIL_SDS = 2.5
+"""Prior sds of ln flux between the prior median and a true flux beyond which an evaluation
+without the exact posterior is not trusted: on 16 hotspot observations of the paper scenario
+the plain update's 90 % interval covered a truth 2.7 sds out in 1 or 9 of 40 flights (below,
+above) and one 2.1 sds above in 35 (``benchmarks/bench_esmda_tail.py``)."""
 
 
 @dataclass(frozen=True)
