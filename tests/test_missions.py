@@ -233,6 +233,10 @@ def test_plan_qgc_and_kml_from_the_command_line(tmp_path):
     assert spaced[1] == _run(["plan", "grid", "--start", "upwind", "--origin=-33.45,-70.66"])[1]
     assert float(spaced[1].splitlines()[1].split(",")[7]) == pytest.approx(-33.45, abs=0.01)
     assert _run(["plan", "grid", "--start", "upwind", "--orig", "-33.45,-70.66"])[1] == spaced[1]
+    # a start cell with a minus is refused for being off the grid, not as a missing argument
+    for cmd in (["plan", "grid"], ["policy", "grid"], ["evaluate", "grid", "--flights", "2"]):
+        code, _, err = _run([*cmd, "--start", "-1,2"])
+        assert code == 2 and "inside the grid: 0 <= X < 10" in err, err
 
 
 def test_a_grid_past_the_pole_is_refused_before_any_file(tmp_path):

@@ -753,8 +753,9 @@ def _ignore_stop_signals() -> None:
                 signal.signal(s, signal.SIG_IGN)
 
 
-_SIGNED_PAIRS = ("--origin",)
-"""Options whose value is a pair that may start with a minus (``--origin -33.45,-70.66``)."""
+_SIGNED_PAIRS = ("--origin", "--start")
+"""Options whose value is a pair that may start with a minus (``--origin -33.45,-70.66``;
+``--start -1,2``, refused then by what it says, a cell outside the grid)."""
 
 
 def _signed_pairs(argv: list) -> list:
