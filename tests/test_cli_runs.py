@@ -73,7 +73,22 @@ def test_a_refused_resume_leaves_no_folders(tmp_path, capsys):
         assert "nothing to resume" in capsys.readouterr().err
         assert list(tmp_path.iterdir()) == []
     assert main(["train", "--reward", "kl", "--out", ""]) == 2
-    assert "give the run folder a name" in capsys.readouterr().err
+    assert "--out is given an empty value ('')" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv, said", [
+    (["field", "--plot", ""], "--plot is given an empty value"),    # exit 0, no figure
+    (["field", "--plot="], "--plot is given an empty value"),
+    (["plan", "tomax", "--start", "upwind", "--out", " "], "--out is given an empty value"),
+    (["train", "--agent", "ppo", "--reward", "kl", "--encoder", ""], "--encoder is given"),
+    (["policy", "", "--start", "upwind"], "an argument is empty"),   # ".: not a run folder"
+    (["infer", ""], "an argument is empty")])
+def test_an_empty_value_is_refused_by_name(argv, said, capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert said in err and len(err.splitlines()) == 1
+    assert list(tmp_path.iterdir()) == []
 
 
 def test_resuming_a_complete_run_with_other_settings_is_refused(run_dir, capsys):

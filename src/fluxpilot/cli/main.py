@@ -305,9 +305,6 @@ def check_train_args(args, default_out: str) -> None:
     if args.out == "-":
         raise FluxpilotError("--out -: a run folder cannot go to standard output; give a "
                              "folder path")
-    if not str(args.out).strip():
-        raise FluxpilotError("--out '': give the run folder a name (an empty one trained into "
-                             "the current folder)")
     if args.resume and args.scenario is not None:
         raise FluxpilotError("--scenario cannot change on --resume; the run's own "
                              "scenario.toml is used")
@@ -772,6 +769,19 @@ def _signed_pairs(argv: list) -> list:
     return [a for a in out if a is not None]
 
 
+def _blank_argument(argv: list) -> str | None:
+    """What is wrong with the first empty (or blank) value in ``argv``, if any: argparse takes
+    ``--plot ''`` as given, and ``''`` as a path is the current folder, as a name nothing."""
+    for i, a in enumerate(str(v) for v in argv):
+        opt, eq, value = a.partition("=") if a.startswith("--") else ("", "", a)
+        if (eq or not opt) and not value.strip():
+            prev = str(argv[i - 1]) if i else ""
+            opt = opt or (prev if prev.startswith("-") and not eq else "")
+            return (f"{opt} is given an empty value ({value!r}): give one, or leave the option out"
+                    if opt else f"an argument is empty ({value!r}): give a name or a path")
+    return None
+
+
 def _main(argv: list[str] | None, interrupted: StopRequest) -> int:
     command = "?"
     argv = _signed_pairs(sys.argv[1:] if argv is None else argv)
@@ -786,6 +796,9 @@ def _main(argv: list[str] | None, interrupted: StopRequest) -> int:
             print(f"fluxpilot: stopped by {interrupted.name} while starting", file=sys.stderr)
             return interrupted.exit_status
         command = args.command
+        blank = _blank_argument(argv)
+        if blank is not None:
+            raise FluxpilotError(blank)
         args._warnings = []
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("default")
