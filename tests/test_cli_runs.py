@@ -76,6 +76,14 @@ def test_a_refused_resume_leaves_no_folders(tmp_path, capsys):
     assert "--out is given an empty value ('')" in capsys.readouterr().err
 
 
+def test_a_folder_of_other_files_is_not_offered_a_resume(tmp_path, capsys):
+    (tmp_path / "notes.txt").write_text("field notes")
+    assert main(["train", "--reward", "kl", "--episodes", "100", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "holds files that are not a run's (notes.txt)" in err and "--resume" not in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt"]
+
+
 @pytest.mark.parametrize("argv, said", [
     (["field", "--plot", ""], "--plot is given an empty value"),    # exit 0, no figure
     (["field", "--plot="], "--plot is given an empty value"),

@@ -348,6 +348,10 @@ def test_plan_geojson_needs_a_site_origin(tmp_path):
 @pytest.mark.parametrize("make, fragment", [
     (lambda d: d / "missing", "not a run folder (no such folder)"),
     (lambda d: d, "not a complete fluxpilot run folder (missing run.json"),
+    # a run's file for its folder: it said "no such folder" of a path that exists
+    (lambda d: [(d / "run.json").write_text("{}"), (d / "q_table.npz").write_bytes(b"x"),
+                d / "q_table.npz"][-1],
+     "q_table.npz: is a file, not a run folder: give the folder that holds it"),
 ])
 def test_plan_and_next_refuse_what_is_not_a_run_folder(tmp_path, flight, make, fragment):
     folder = make(tmp_path)

@@ -304,6 +304,13 @@ class RunFolder:
         contents = self.inspect()
         if contents.exists and not contents.empty:
             if not force and not contents.unfinished:
+                if not contents.ours:    # nothing of a run's: nothing to overwrite or resume
+                    shown = ", ".join(contents.foreign[:3]) + (
+                        ", ..." if len(contents.foreign) > 3 else "")
+                    raise OutputExistsError(
+                        f"{p}: folder holds files that are not a run's ({shown}); give "
+                        "another --out, or pass --force to write the run beside them (they "
+                        "are kept)")
                 raise OutputExistsError(f"{p}: folder exists and is not empty; pass --force to "
                                         "overwrite it or --resume to continue its training")
             self.clear()
@@ -613,6 +620,10 @@ def load_run(path: str | Path) -> Run:
     except OSError as exc:
         raise InputFileError(f"{quote(str(p))[1:-1]}: not a run folder ({exc.strerror})") from None
     if not is_dir:
+        if p.exists():
+            held = p.parent if (p.parent / "run.json").is_file() else None
+            raise InputFileError(f"{p}: is a file, not a run folder"
+                                 + (f": give the folder that holds it, {held}" if held else ""))
         raise InputFileError(f"{p}: not a run folder (no such folder)")
     missing = [n for n in ("run.json", "scenario.toml") if not (p / n).exists()]
     if missing:
