@@ -735,3 +735,12 @@ def test_an_empty_sweep_file_is_refused(tmp_path):
         p.write_text(text)
         with pytest.raises(ScenarioError, match="empty.toml: the sweep file is empty"):
             load_sweep(p)
+
+
+def test_a_sweep_to_standard_output_is_refused(tmp_path, capsys, monkeypatch):
+    # train and reproduce refused --out -; a sweep wrote a folder named "-"
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "s.toml").write_text(EXAMPLE_SWEEP)
+    assert main(["sweep", "s.toml", "--out", "-"]) == 2
+    assert "--out -: a sweep's folder cannot go to standard output" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["s.toml"]

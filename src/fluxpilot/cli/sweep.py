@@ -68,6 +68,9 @@ def cmd_sweep(args) -> int:
     if args.dask is not None and args.jobs is not None:
         raise FluxpilotError("--jobs sets the local processes; on a Dask cluster its workers "
                              "run the cells: leave --jobs out")
+    if args.out == "-":           # as train and reproduce: a folder, never standard output
+        raise FluxpilotError("--out -: a sweep's folder cannot go to standard output; give a "
+                             "folder path")
     sweep = load_sweep(args.file)
     out = Path(args.out) if args.out else Path("sweeps") / sweep.name
     if args.force and not args.dry_run:
