@@ -618,6 +618,13 @@ def test_the_main_commands_do_not_import_torch():
     (["--agent", "ppo", "--reach", "1000"], "at most 18"),
     (["--agent", "ppo", "--threads", "5000"], "`threads` = 5000 is not allowed: at most 256"),
     (["--agent", "dqn", "--threads", "100000", "--episodes", "9000"], "at most 256"),
+    # a teacher for the wrong world, or one that hops past the actor's reach: refused after
+    # the folder was written (the second after 54 s of training)
+    (["--agent", "ppo", "--teacher", "infotaxis", "--teacher-episodes", "256"],
+     "infotaxis plans on a posterior over candidate cells"),
+    (["--agent", "ppo", "--scenario", "survey", "--reward", "location", "--teacher",
+      "infotaxis-hop", "--teacher-episodes", "256", "--flights", "64"],
+     "teacher 'infotaxis-hop' hops up to 3 cells and the actor's reach is 1"),
 ])
 def test_cli_train_refuses_what_would_exhaust_the_machine_before_any_file(tmp_path, capsys,
                                                                           flags, fragment):

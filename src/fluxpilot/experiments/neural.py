@@ -92,7 +92,28 @@ def check_neural_config(config, scenario: Scenario):
     if getattr(config, "reach", 1) > far:
         raise FluxpilotError(f"`reach` = {config.reach} is not allowed: on a {g.nx} x {g.ny} "
                              f"grid the farthest cell is {far} cells away, so at most {far}")
+    _check_teacher(config, scenario)
     return config
+
+
+def _check_teacher(config, scenario: Scenario) -> None:
+    """The teacher built as the training will build it (a planner for the wrong world is
+    refused), and a hop further than the actor's reach refused, before any folder or work."""
+    from fluxpilot.agents import get_policy
+    from fluxpilot.agents.clairvoyant import CLAIRVOYANT
+    from fluxpilot.model.footprint import build_footprint
+
+    name = getattr(config, "teacher", None)
+    if name is None or name == CLAIRVOYANT:
+        return
+    # the footprint as the dynamics hold it: one for the paper's world, else per flight
+    teacher = get_policy(name, scenario,
+                         build_footprint(scenario) if scenario.paper_world else None)
+    hops = int(getattr(teacher, "reach", 1))     # the policies that hop say how far
+    if hops > config.reach:
+        raise FluxpilotError(f"teacher {name!r} hops up to {hops} cells and the actor's reach "
+                             f"is {config.reach}: raise the reach to {hops} (--reach {hops}), "
+                             "or name a teacher that stays within it")
 
 
 def training_bytes(config, scenario: Scenario) -> int:
