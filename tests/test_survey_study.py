@@ -95,3 +95,14 @@ def test_the_same_seed_gives_the_same_study_and_a_rerun_keeps_the_trainings(stud
     # a finished study is not overwritten without --force
     with pytest.raises(OutputExistsError, match="--force"):
         run_study(tmp_path / "s", settings=_tiny(), show_progress=False)
+
+
+def test_an_out_named_reproduction_is_taken_as_given(tmp_path, monkeypatch, capsys):
+    # --out reproduction (the paper study's default) was swapped for survey-study
+    from fluxpilot.cli.main import main
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "reproduction").write_text("a file where the report folder would go")
+    assert main(["reproduce", "--study", "survey", "--out", "reproduction", "--quick"]) == 2
+    assert "reproduction: exists and is not a folder" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["reproduction"]

@@ -549,7 +549,7 @@ def cmd_reproduce(args) -> int:
                              "folder path")
     settings = (ReproduceSettings.quick(args.seed) if args.quick
                 else ReproduceSettings(QLearningConfig(seed=args.seed)))
-    out = Path(args.out)
+    out = Path("reproduction" if args.out is None else args.out)
     stop = StopRequest()
     try:
         data = reproduce(out, settings=settings, force=args.force, show_progress=not args.quiet,
@@ -664,8 +664,9 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Train the three rewards at the paper's settings, evaluate "
                        "every policy from the three starts and write DIR/report.md, table.csv, "
                        "results.json and the figures.")
-    p.add_argument("--out", metavar="DIR", default="reproduction",
-                   help="report folder (default ./reproduction)")
+    p.add_argument("--out", metavar="DIR", default=None,
+                   help="report folder (default ./reproduction; ./survey-study with --study "
+                   "survey)")
     p.add_argument("--quick", action="store_true",
                    help="small budget (100k episodes, 500 flights): under a minute, a first look")
     p.add_argument("--seed", type=_seed, default=0, help="random seed (default 0)")

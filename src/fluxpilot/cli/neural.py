@@ -210,7 +210,8 @@ def cmd_reproduce_survey(args) -> int:
 
     if args.out == "-":
         raise FluxpilotError("--out -: a report folder cannot go to standard output")
-    out = Path("survey-study" if args.out == "reproduction" else args.out)
+    # an --out given is taken as it is, "reproduction" too
+    out = Path("survey-study" if args.out is None else args.out)
     settings = StudySettings.quick(args.seed) if args.quick else StudySettings(seed=args.seed)
     stop = StopRequest()
     try:
