@@ -122,8 +122,9 @@ def amsl_m(text: str) -> float:
 
 
 def flux(text: str, *, prior: bool = False) -> float:
-    """A true flux in mg m^-2 s^-1 within the range ``evaluation.flux`` allows (1e-6 to 1e9:
-    far beyond it the scores overflow)."""
+    """A true flux in mg m^-2 s^-1 within the range ``evaluation.flux`` allows (1e-6 to 1e9,
+    what floating point can simulate; the plain ES-MDA update stops following the truth far
+    sooner, which ``evaluate`` warns of, and overflows from about 1e5)."""
     from fluxpilot.config.scenario import TRUE_FLUX
 
     try:
