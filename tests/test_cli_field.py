@@ -76,6 +76,21 @@ def test_scenario_command_prints_resolved_toml(capsys):
     assert "wind_direction_deg = 320.0" in capsys.readouterr().out
 
 
+def test_scenario_list_names_the_built_in_scenarios(capsys):
+    import json
+
+    assert main(["scenario", "--list"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert [x.split()[0] for x in lines] == ["paper", "survey"]
+    assert "known source; weather steady; 16 observations of 10 x 10 cells" in lines[0]
+    assert main(["scenario", "--list", "--json"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert data["paper"]["weather"]["wind_direction_deg"] == 320.0
+    # --scenario with --list was ignored without a word
+    assert main(["scenario", "--list", "--scenario", "survey"]) == 2
+    assert "--list prints the built-in scenarios" in capsys.readouterr().err
+
+
 def test_map_legends_sit_below_the_map_and_log_colour_bars_span_their_decades():
     # a legend inside the map hid the cell in its corner (a path's end, the most probable
     # cell); a log colour bar with linear ticks labelled only its top decade

@@ -161,6 +161,10 @@ def cmd_scenario(args) -> int:
     if args.list:
         from fluxpilot.config.scenario import BUILTIN
 
+        if args.scenario is not None:   # it would be ignored
+            raise FluxpilotError("--list prints the built-in scenarios; --scenario prints one "
+                                 "resolved: give one of them")
+
         if args.json:
             print_json({name: tomllib.loads(scenario_to_toml(s)) for name, s in BUILTIN.items()})
             return 0
