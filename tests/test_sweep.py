@@ -603,6 +603,10 @@ BAD = {
                            'agent = ["ppo", "tomax"]\nseed = [0, 1]\n[agents.ppo]\n'
                            'episodes = 64\nnetwork = "bogus"',
                            ["agents.ppo.network = 'bogus'", "mlp, cnn", "line 10"]),
+    # read, checked and never used: a sweep of baselines and ppo's table (issue note)
+    "a table for an agent not swept": ('agent = ["qlearning", "tomax"]', 'agent = ["tomax"]',
+                                       ["agents.qlearning", "sets an agent the sweep does not "
+                                        "train (axes.agent: tomax)"]),
     "a message about two fields stays on the table": (
         'agent = ["qlearning", "tomax"]\nseed = [0, 1]',
         'agent = ["ppo", "tomax"]\nseed = [0, 1]\n[agents.ppo]\nepisodes = 64\n'

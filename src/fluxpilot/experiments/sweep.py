@@ -733,6 +733,11 @@ def sweep_from_mapping(data: Mapping[str, Any], *, file: str | None = None,
     ids = [c.id for c in cells]
     if len(set(ids)) != len(ids):  # pragma: no cover - excluded by the distinct values above
         raise ScenarioError("axes", None, "two cells are identical; give each value once")
+    for aname, params in params_all.items():
+        if aname not in agents:          # it would be read and never used
+            raise ScenarioError(f"agents.{aname}", dict(params), "sets an agent the sweep does "
+                                f"not train (axes.agent: {', '.join(agents)}): add "
+                                f"{aname!r} to axes.agent, or leave the table out")
     return Sweep(name=name, file=file, base=base, design=design, overrides=overrides,
                  axes=tuple(axes), agents=tuple(agents), rewards=tuple(rewards),
                  seeds=tuple(int(s) for s in seeds), starts=tuple(starts),
