@@ -249,6 +249,19 @@ def test_starts_are_named_from_the_wind_where_a_file_names_none(tmp_path):
     # for the paper's wind the computed upwind and downwind are the paper's corners
     w = wind_starts(PAPER.grid, PAPER.source, PAPER.weather)
     assert (w["upwind"], w["downwind"]) == (PAPER.starts["upwind"], PAPER.starts["downwind"])
+    # a base file that named none: a change of wind moves them again (a sweep over the wind
+    # on such a base flew "upwind" from the downwind cell)
+    west = tmp_path / "west.toml"
+    west.write_text("[weather]\nwind_direction_deg = 270.0\n")
+    moved = scenario_from_mapping({"weather": {"wind_direction_deg": 90.0}}, load_scenario(west))
+    assert moved.starts == east.starts
+    assert scenario_from_mapping({"weather": {"wind_direction_deg": 320.0}},
+                                 load_scenario(west)).starts == PAPER.starts
+    # ... and starts a base named stay where it put them
+    named = tmp_path / "named.toml"
+    named.write_text("[weather]\nwind_direction_deg = 270.0\n[starts]\nupwind = [0, 5]\n")
+    kept = scenario_from_mapping({"weather": {"wind_direction_deg": 90.0}}, load_scenario(named))
+    assert kept.starts["upwind"] == (0, 5)
 
 
 def test_a_byte_order_mark_is_skipped(tmp_path):

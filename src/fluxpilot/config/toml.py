@@ -98,12 +98,18 @@ def scenario_from_mapping(data: Mapping[str, Any], base: Scenario = PAPER) -> Sc
                 fail(f"source.{key}", given[key], "known sources are given by x_m, y_m or by "
                      "cells, not both: leave x_m and y_m out beside cells")
     starts = dict(base.starts)
-    if base.starts == PAPER.starts:
-        # the paper's starts fit the paper's site and wind; elsewhere name them from the wind
+    if base.starts == PAPER.starts or base.starts == wind_starts(base.grid, base.source,
+                                                                 base.weather):
+        # starts the base did not name (the paper's, or its wind's) follow the site and
+        # wind: the paper's starts on the paper's site, elsewhere the wind's. A base that
+        # named none kept its own wind's before, and a sweep over the wind flew "upwind"
+        # from a downwind cell
         site = [changes.get(k, getattr(base, k)) for k in ("grid", "source", "weather")]
         if (site[0], site[1], central_direction(site[2])) != (
                 PAPER.grid, PAPER.source, central_direction(PAPER.weather)):
             starts = wind_starts(*site)
+        else:
+            starts = dict(PAPER.starts)
     value = data.get("starts", {})
     starts.update({k: tuple(v) if isinstance(v, list) else v for k, v in value.items()})
     if starts != base.starts:
