@@ -101,6 +101,14 @@ def test_tonnes_per_year_is_flux_times_cell_area_over_a_julian_year():
     assert d["t_per_year"]["interval90"][1] == pytest.approx(d["interval90"][1] * 315.576)
 
 
+def test_a_weak_path_past_a_strong_source_crossed_the_plume():
+    # 41, 23 and 45 ppm over a noise of 8.7 at a true 1,000: at the prior median (100) the
+    # path expects under its noise, and it was said never to have crossed the plume
+    res = infer.infer_flux(_observe([(5, 5), (6, 4), (4, 6)], 1000.0, seed=0), PAPER, rng=0)
+    assert res.crossed_plume and res.exact.covers(1000.0)
+    assert not any("never crossed" in w for w in res.warnings)
+
+
 def test_a_log_that_never_crosses_the_plume_is_flagged_and_gives_the_prior():
     res = infer.infer_flux(_observe(FAR, 250.0, seed=3), PAPER, rng=4)
     assert not res.crossed_plume and not res.constrained

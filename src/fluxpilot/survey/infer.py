@@ -25,9 +25,9 @@ Design notes:
   250 mg m^-2 s^-1 over a 100 m x 100 m cell is 78,894 t CO2 per year.
 * **Diagnostics**, each with a warning in words:
 
-  - *crossed the plume*: at least one observation's expected signal at the prior median
-    flux, ``k_i * median``, reaches its noise sd. Otherwise the log never saw the plume and
-    the posterior is essentially the prior.
+  - *crossed the plume*: at least one observation's expected signal at the exact
+    posterior's median flux, ``k_i * median``, reaches its noise sd. Otherwise the log never
+    saw the plume and the posterior is essentially the prior.
   - *constrained*: the exact posterior's 90 % interval of ln flux is less than 90 % as wide
     as the prior's (the data narrowed it by at least 10 %).
   - *model fits*: the chi-square of the observations at the exact posterior median,
@@ -353,11 +353,13 @@ def infer_flux(obs: Observations, scenario: Scenario, *,
 
     sd = np.sqrt(R)
     warnings = []
-    signal = k * p.median
+    # at the flux the data point to: at the prior's median a weak path to a strong source
+    # (40 ppm over a noise of 8.7 at a true 1,000) was said never to have crossed the plume
+    signal = k * q50
     crossed = bool(np.any(signal >= sd))
     if not crossed:
         warnings.append(
-            f"the log never crossed the plume: at the prior median flux ({p.median:g} "
+            f"the log never crossed the plume: at the posterior median flux ({q50:.4g} "
             f"mg m^-2 s^-1) the strongest expected signal of any observation is "
             f"{signal.max():.3g} ppm, below its noise sd of {sd[np.argmax(signal)]:.3g} ppm")
     width = math.log(q95) - math.log(q05)
@@ -555,11 +557,11 @@ def infer_location(obs: Observations, scenario: Scenario) -> LocationInference:
     flux = FluxSummary(median=float(q50), mean=float(post.marginal_mean_flux[0]),
                        lower=float(q05), upper=float(q95))
     warnings = []
-    signal = np.max(obs.footprints, axis=1) * p.median
+    signal = np.max(obs.footprints, axis=1) * float(q50)
     if not np.any(signal >= np.sqrt(R)):
-        warnings.append("the log never crossed the plume of any candidate cell: at the prior "
-                        f"median flux ({p.median:g} mg m^-2 s^-1) no observation expects a "
-                        "signal as large as its noise; the location is the prior's")
+        warnings.append("the log never crossed the plume of any candidate cell: at the "
+                        f"posterior median flux ({float(q50):.4g} mg m^-2 s^-1) no observation "
+                        "expects a signal as large as its noise; the location is the prior's")
     p_cell = post.p[0].reshape(classes, C).sum(axis=0)         # the classes summed out
     H = float(-np.sum(np.where(p_cell > 0, p_cell * np.log(np.maximum(p_cell, 1e-300)), 0.0)))
     if H > 0.9 * math.log(len(cells)):
