@@ -524,9 +524,9 @@ def test_folder_checkpoint_resume_is_bit_identical(tmp_path):
     assert not (tmp_path / "b" / "checkpoint.npz").exists()
 
 
-def _interrupted_ppo(path) -> RunFolder:
+def _interrupted_ppo(path, **settings) -> RunFolder:
     """A PPO run folder stopped after 1,024 of 1,536 episodes, its checkpoint written."""
-    cfg = ppo.PPOConfig(episodes=1536, flights=512, seed=6)
+    cfg = ppo.PPOConfig(episodes=1536, flights=512, seed=6, **settings)
     folder = RunFolder(path)
     with folder.lock():
         start = open_neural_training(folder, "ppo", scenario=SMALL, config=cfg)
@@ -547,6 +547,15 @@ def test_an_interrupted_neural_training_is_kept_from_a_qlearning_train(tmp_path,
     err = capsys.readouterr().err
     assert "of the 'ppo' agent; fluxpilot train --agent 'ppo' --resume" in err, err
     assert (tmp_path / "b" / "checkpoint.npz").read_bytes() == before
+
+
+def test_resume_episodes_that_the_runs_settings_refuse_are_one_line(tmp_path):
+    # 1,100 episodes pass "at least the 1,024 done" but not "teacher_episodes (1,536) <=
+    # episodes": the config's ValueError came out as a traceback (exit 1)
+    folder = _interrupted_ppo(tmp_path / "b", teacher="tomax", teacher_episodes=1536)
+    with folder.lock(), pytest.raises(InputFileError, match=r"--episodes 1,100 does not fit "
+                                      r"the run's settings: `teacher_episodes`"):
+        open_neural_training(folder, "ppo", resume=True, episodes=1100)
 
 
 def test_hand_edited_checkpoint_counters_and_run_threads_are_one_line(tmp_path):
@@ -625,6 +634,8 @@ def test_the_main_commands_do_not_import_torch():
     (["--agent", "ppo", "--scenario", "survey", "--reward", "location", "--teacher",
       "infotaxis-hop", "--teacher-episodes", "256", "--flights", "64"],
      "teacher 'infotaxis-hop' hops up to 3 cells and the actor's reach is 1"),
+    (["--agent", "ppo", "--teacher", "grid", "--teacher-episodes", "256"],
+     "teacher 'grid' does not start where the flight starts"),
 ])
 def test_cli_train_refuses_what_would_exhaust_the_machine_before_any_file(tmp_path, capsys,
                                                                           flags, fragment):
@@ -767,3 +778,4 @@ def test_cli_ctrl_c_leaves_a_checkpoint_and_resume_finishes(tmp_path):
     assert json.loads(r.stdout)["episodes"] == 5120
     assert json.loads((out / "run.json").read_text())["resumed_from"] == info["episodes_done"]
     assert not (out / "checkpoint.npz").exists()
+

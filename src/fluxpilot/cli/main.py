@@ -608,7 +608,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--reward", choices=list(REWARDS), default=None, help="reward by name")
     _add_scenario(p)
     p.add_argument("--episodes", type=_positive_int, default=None,
-                   help="training episodes (default 1,500,000)")
+                   help="training episodes (default 1,500,000 for qlearning; ppo and dqn "
+                   "300,000 in the paper's world, ppo 400,000 and dqn 200,000 in a survey)")
     p.add_argument("--batch", type=_positive_int, default=None,
                    help="flights stepping together (default 4096; 1 = sequential Q-learning)")
     p.add_argument("--seed", type=_seed, default=None, help="random seed (default 0)")

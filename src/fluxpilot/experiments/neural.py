@@ -109,6 +109,17 @@ def _check_teacher(config, scenario: Scenario) -> None:
     # the footprint as the dynamics hold it: one for the paper's world, else per flight
     teacher = get_policy(name, scenario,
                          build_footprint(scenario) if scenario.paper_world else None)
+    from fluxpilot.model.grid import edge_cells
+
+    # a fixed path begins at its own first cell, not where the flight does: the training
+    # would refuse it at its first batch
+    here = (np.array(list(scenario.starts.values()), dtype=np.int64).reshape(-1, 2)
+            if getattr(config, "starts", "edges") == "named"
+            else np.array(edge_cells(scenario.grid.nx, scenario.grid.ny),
+                          dtype=np.int64).reshape(-1, 2))
+    if len(here) and not np.array_equal(teacher.reset(here), here):
+        raise FluxpilotError(f"teacher {name!r} does not start where the flight starts; name "
+                             "one that flies one-cell moves")
     hops = int(getattr(teacher, "reach", 1))     # the policies that hop say how far
     if hops > config.reach:
         raise FluxpilotError(f"teacher {name!r} hops up to {hops} cells and the actor's reach "
@@ -386,7 +397,11 @@ def open_neural_training(folder: RunFolder, agent: str, *, scenario: Scenario | 
             if state is not None and episodes < state.episodes_done:
                 raise InputFileError(f"--episodes {episodes:,} is below the "
                                      f"{state.episodes_done:,} episodes already trained")
-            cfg = replace(cfg, episodes=episodes)
+            try:
+                cfg = replace(cfg, episodes=episodes)
+            except ValueError as exc:   # below the run's learning_starts or teacher_episodes
+                raise InputFileError(f"--episodes {episodes:,} does not fit the run's "
+                                     f"settings: {exc}") from None
         folder.clear_strays()
         return NeuralStart(scen, cfg, state, run_id or _new_run_id(), note)
     if scenario is None or config is None:
