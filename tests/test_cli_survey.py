@@ -701,3 +701,17 @@ def test_a_survey_flight_is_logged_with_its_wind_and_inferred_with_its_stability
     code, _, err = _run(["infer", log, "--scenario", tmp_path / "k.toml"]) if (
         tmp_path / "k.toml").write_text('[weather]\nstability = ["B", "C"]\n') else (0, "", "")
     assert code == 2 and "stability varies" in err
+
+
+@pytest.mark.parametrize("source", [
+    'location = "known"\ncells = [[1, 8], [6, 3]]',
+    'location = "unknown"\ncandidates = [[1, 8], [6, 3], [3, 5]]\ncount = 2'])
+def test_infer_refuses_a_scenario_of_several_sources(tmp_path, source):
+    # the first source's footprint took all the signal: 3,107 mg m^-2 s^-1 at cell (1, 8)
+    # for readings that a flux of 122 at (6, 3) explains
+    scen = tmp_path / "two.toml"
+    scen.write_text(f'name = "two"\n[source]\n{source}\n')
+    log = tmp_path / "two.csv"
+    log.write_text("x_m,y_m,z_m,co2_ppm\n" + "750,250,10,500\n" * 12)
+    code, out, err = _run(["infer", log, "--scenario", scen])
+    assert code == 2 and out == "" and "source.count = 2: field logs are inferred for one" in err

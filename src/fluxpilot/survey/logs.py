@@ -662,7 +662,7 @@ def group_readings(log: FlightLog, scenario: Scenario) -> Observations:
     ------
     InputFileError
         The scenario's weather varies between flights and the log measured no wind, or its
-        stability varies (a log carries no stability class).
+        stability varies (a log carries no stability class), or it has several sources.
 
     Examples
     --------
@@ -673,6 +673,14 @@ def group_readings(log: FlightLog, scenario: Scenario) -> Observations:
     >>> obs.cell.tolist(), obs.readings.tolist(), [round(float(s), 3) for s in obs.sd_ppm]
     ([[2, 7], [3, 7]], [12, 1], [8.66, 30.0])
     """
+    if scenario.source.count != 1:
+        # the footprints below are one source's (or one candidate's); a second source's
+        # plume would be credited to the first
+        raise InputFileError(f"scenario {scenario.name!r} has source.count = "
+                             f"{scenario.source.count}: field logs are inferred for one source "
+                             "(known, or at one of the candidate cells); several sources are "
+                             "inferred in Python by fluxpilot.inference (esmda_vector, the "
+                             "exact posterior over cell pairs)")
     log = shift_for_lag(log, scenario.sensor.inlet_lag_s)
     g = scenario.grid
     n = len(log)
