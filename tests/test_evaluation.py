@@ -125,3 +125,25 @@ def test_survey_scores_against_a_direct_recomputation_and_calibration():
                    rng=np.random.default_rng(12))
     assert abs(res.final["coverage_90"].mean() - 0.90) < 0.025      # 3.2 binomial sd
     assert 0.0 < res.final["map_correct"].mean() < 1.0
+
+
+def test_the_scenarios_fixed_source_is_the_truth_of_every_flight_flown():
+    # evaluation.source_cells reached evaluate only: sweeps, simulate, plan and policy drew
+    # the source per flight
+    from fluxpilot.config import SURVEY, scenario_from_mapping
+    from fluxpilot.experiments.evaluation import fly_one
+
+    fixed = scenario_from_mapping({"evaluation": {"source_cells": [[7, 2]], "flights": 20}},
+                                  SURVEY)
+    dyn = SamplingDynamics(fixed, reward=None)
+    policy = get_policy("infotaxis", fixed, None)
+    for seed in range(3):
+        flight = fly_one(policy, dyn, (0, 9), flux=250.0, rng=np.random.default_rng(seed))
+        assert flight.source == (7, 2)
+    a = evaluate(policy, dyn, (0, 9), flights=20, flux=250.0, rng=np.random.default_rng(0))
+    b = evaluate(policy, dyn, (0, 9), flights=20, flux=250.0, rng=np.random.default_rng(0),
+                 source=(7, 2))
+    np.testing.assert_array_equal(a.final_crps, b.final_crps)
+    free = SamplingDynamics(SURVEY, reward=None)
+    assert len({fly_one(policy, free, (0, 9), flux=250.0, rng=np.random.default_rng(s)).source
+                for s in range(6)}) > 1

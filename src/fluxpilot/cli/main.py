@@ -472,10 +472,9 @@ def cmd_evaluate(args) -> int:
     bar = Progress(steps, desc="evaluate", unit="steps", enabled=long and not args.quiet)
     if long:
         policy = ReportingPolicy(policy, bar)
-    fixed = s.evaluation.source_cells
     res = evaluate(policy, dyn, start, flights=flights, flux=flux,
                    rng=np.random.default_rng(args.seed), start_name=start_name,
-                   exact=args.exact, batch=batch, source=None if fixed is None else fixed[0])
+                   exact=args.exact, batch=batch)     # evaluation.source_cells: the truth
     bar.close()
     for w in res.warnings():
         warn(args, w)

@@ -143,7 +143,11 @@ def _summary(c: np.ndarray) -> dict[str, float]:
 def _fly(policy: Policy, dyn: SamplingDynamics, starts: np.ndarray, flux, rng,
          on_step=None, source=None) -> tuple[Flights, np.ndarray]:
     """Fly one batch closed loop; ``on_step(state)`` after every observation. Returns the
-    final state and the cells of every observation, shape (flights, T, 2)."""
+    final state and the cells of every observation, shape (flights, T, 2). The true source
+    is ``source``, else the scenario's ``evaluation.source_cells``, else drawn per flight."""
+    fixed = dyn.scenario.evaluation.source_cells
+    if source is None and fixed is not None and dyn.exact_belief:
+        source = fixed[0]     # every evaluation's truth, not only evaluate's
     n = len(starts)
     first = policy.reset(starts)
     state = dyn.reset(n, rng, start=first, flux=flux, source=source)
@@ -230,7 +234,8 @@ def evaluate(policy: Policy, dynamics: SamplingDynamics, start, *, flights: int 
         Also score every flight's exact posterior (:func:`~fluxpilot.inference.exact.crps_exact`;
         a known source only: for an unknown one the exact posterior is the belief).
     source : (int, int), optional
-        The true source cell of an unknown-location scenario (default: drawn per flight).
+        The true source cell of an unknown-location scenario (default: the scenario's
+        ``evaluation.source_cells``, else drawn per flight).
     """
     T = dynamics.horizon
     start = (int(start[0]), int(start[1]))
