@@ -193,6 +193,13 @@ def test_the_survey_scenario_round_trips_and_is_a_name():
     ("[source]\ncount = 2\n", "source.count", "known sources are given by position"),
     ("[source]\ncandidates = [[1, 1]]\n", "source.candidates", 'location = "unknown"'),
     ("[evaluation]\nflux = \"posterior\"\n", "evaluation.flux", "must be a number"),
+    # a misspelt "prior" is told that "prior" is allowed; values shown, not '...'
+    ("[evaluation]\nflux = \"prio\"\n", "evaluation.flux", 'or "prior"'),
+    ("[source]\nlocation = \"unknown\"\ncandidate_mask = [[1, 2]]\n", "source.candidate_mask",
+     "source.candidate_mask = [[1, 2]] is not allowed"),
+    ("[evaluation]\nsource_cells = [[1, 1]]\n", "evaluation.source_cells",
+     "evaluation.source_cells = [[1, 1]] is not allowed"),
+    ("[[grid]]\nnx = 3\n", "grid", "must be a table"),      # no line for [[...]] before
     ("[training]\nsource_flux = \"gaussian\"\n", "training.source_flux", '"prior"'),
     # a position has no meaning for an unknown location: refused, not dropped unseen
     ("[source]\nlocation = \"unknown\"\nx_m = 500.0\n", "source.x_m",

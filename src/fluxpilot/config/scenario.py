@@ -128,7 +128,8 @@ class Source(Section):
                      '"known"; an unknown location\'s sources sit at candidate cells: leave '
                      'x_m and y_m out')
         if self.candidates is not None and self.candidate_mask is not None:
-            fail("source.candidate_mask", "...", "give candidates or candidate_mask, not both")
+            fail("source.candidate_mask", self.candidate_mask,
+                 "give candidates or candidate_mask, not both")
         if isinstance(self.candidates, str):
             if self.candidates != "grid":
                 fail("source.candidates", self.candidates,
@@ -141,7 +142,7 @@ class Source(Section):
             if (not isinstance(m, (list, tuple)) or not m
                     or any(not isinstance(r, (list, tuple)) or len(r) != len(m[0]) for r in m)
                     or any(v not in (0, 1) or isinstance(v, float) for r in m for v in r)):
-                fail("source.candidate_mask", "...", "must be a rectangular list of lists of "
+                fail("source.candidate_mask", m, "must be a rectangular list of lists of "
                      "0 and 1, indexed [i][j]")
             object.__setattr__(self, "candidate_mask", tuple(tuple(int(v) for v in r) for r in m))
 
@@ -394,6 +395,10 @@ class Evaluation(Section):
         if self.flux != "prior":
             from fluxpilot.config.validation import check_number
 
+            if isinstance(self.flux, str):     # a misspelt "prior": say it is allowed
+                fail("evaluation.flux", self.flux, TRUE_FLUX.describe() + ', or "prior" (a '
+                     "flux drawn from the prior for every flight)")
+
             object.__setattr__(self, "flux", check_number("evaluation.flux", self.flux,
                                                           TRUE_FLUX))
         object.__setattr__(self, "source_cells",
@@ -494,8 +499,8 @@ class Scenario:
                     if c not in cand:
                         fail("evaluation.source_cells", list(c), "must be a candidate cell")
         elif self.evaluation.source_cells is not None:
-            fail("evaluation.source_cells", "...", 'belongs to location = "unknown": a known '
-                 "source's cell is its position")
+            fail("evaluation.source_cells", [list(c) for c in self.evaluation.source_cells],
+                 'belongs to location = "unknown": a known source\'s cell is its position')
         starts = {}
         if not isinstance(self.starts, Mapping):
             fail("starts", self.starts, "must be a table of name = [i, j]")

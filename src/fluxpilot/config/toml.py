@@ -130,11 +130,14 @@ def _locate(text: str, key: str) -> int | None:
     (2, 5, 4)
     >>> _locate('[source]\ncells = [\n  [1, 1],\n  [2, 2]\n]\nlocation = "x"\n', "source.location")
     6
+    >>> _locate('name = "a"\n[[grid]]\nnx = 3\n', "grid")
+    2
     """
     if not key:
         return None
-    # a whole line [name] or [a.b]: not a row [1, 1], of a list written one row per line
-    header = re.compile(r"^\s*\[\s*([A-Za-z0-9_\-.\"' ]+?)\s*\]\s*(#.*)?$")
+    # a whole line [name], [a.b] or [[name]] (an array of tables, which no scenario key is):
+    # not a row [1, 1], of a list written one row per line
+    header = re.compile(r"^\s*\[\[?\s*([A-Za-z0-9_\-.\"' ]+?)\s*\]\]?\s*(#.*)?$")
     assign = re.compile(r"^\s*([A-Za-z0-9_\-.\"' ]+?)\s*=")
     inline = re.compile(r"([A-Za-z0-9_\-]+)\s*=")
 
