@@ -268,7 +268,7 @@ def test_starts_are_named_from_the_wind_where_a_file_names_none(tmp_path):
     named = tmp_path / "named.toml"
     named.write_text("[weather]\nwind_direction_deg = 270.0\n[starts]\nupwind = [0, 5]\n")
     kept = scenario_from_mapping({"weather": {"wind_direction_deg": 90.0}}, load_scenario(named))
-    assert kept.starts["upwind"] == (0, 5)
+    assert kept.starts == {**east.starts, "upwind": (0, 5)}     # the others follow the wind
 
 
 def test_a_byte_order_mark_is_skipped(tmp_path):

@@ -98,23 +98,31 @@ def scenario_from_mapping(data: Mapping[str, Any], base: Scenario = PAPER) -> Sc
                 fail(f"source.{key}", given[key], "known sources are given by x_m, y_m or by "
                      "cells, not both: leave x_m and y_m out beside cells")
     starts = dict(base.starts)
-    if base.starts == PAPER.starts or base.starts == wind_starts(base.grid, base.source,
-                                                                 base.weather):
-        # starts the base did not name (the paper's, or its wind's) follow the site and
-        # wind: the paper's starts on the paper's site, elsewhere the wind's. A base that
-        # named none kept its own wind's before, and a sweep over the wind flew "upwind"
-        # from a downwind cell
-        site = [changes.get(k, getattr(base, k)) for k in ("grid", "source", "weather")]
-        if (site[0], site[1], central_direction(site[2])) != (
-                PAPER.grid, PAPER.source, central_direction(PAPER.weather)):
-            starts = wind_starts(*site)
-        else:
-            starts = dict(PAPER.starts)
+    # starts the base did not name (the paper's, or the ones its own wind gave) follow the
+    # site and wind: the paper's starts on the paper's site, elsewhere the wind's. A base
+    # that named none had kept its own wind's, and a sweep over the wind flew "upwind" from
+    # a downwind cell; a start the base named stays where it put it
+    derived = (set(base.starts) if base.starts == PAPER.starts else
+               {k for k, v in _site_starts(base.grid, base.source, base.weather).items()
+                if base.starts.get(k) == v})
+    if derived:
+        new = _site_starts(*(changes.get(k, getattr(base, k))
+                             for k in ("grid", "source", "weather")))
+        starts.update({k: new[k] for k in derived if k in new})
     value = data.get("starts", {})
     starts.update({k: tuple(v) if isinstance(v, list) else v for k, v in value.items()})
     if starts != base.starts:
         changes["starts"] = starts
     return replace(base, **changes)
+
+
+def _site_starts(grid, source, weather) -> dict[str, tuple[int, int]]:
+    """The starts a file that names none gets: the paper's on the paper's site and wind,
+    elsewhere the wind's (:func:`~fluxpilot.config.scenario.wind_starts`)."""
+    if (grid, source, central_direction(weather)) == (PAPER.grid, PAPER.source,
+                                                      central_direction(PAPER.weather)):
+        return dict(PAPER.starts)
+    return wind_starts(grid, source, weather)
 
 
 def _locate(text: str, key: str) -> int | None:
