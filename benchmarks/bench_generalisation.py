@@ -37,6 +37,9 @@ def main() -> None:
                     "folder")
     ap.add_argument("--flights", type=int, default=2000, help="flights per (policy, start)")
     args = ap.parse_args()
+    if not (args.study / "results.json").is_file():
+        ap.error(f"{args.study}: not a finished `fluxpilot reproduce --study survey` folder "
+                 "(no results.json)")
     settings = json.loads((args.study / "results.json").read_text())["settings"]
     lo, hi = settings["train_range"]
     test = settings["test_range"]

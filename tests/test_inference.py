@@ -42,6 +42,24 @@ def test_kernel_equals_numpy_reference_with_the_same_normals():
     np.testing.assert_allclose(got.sd, ref.sd, rtol=1e-9)
 
 
+def test_the_reference_without_a_step_limit_is_quiet_and_equals_the_kernel():
+    # it divided by 1e-300 to compute a restriction it then ignored: an overflow warning
+    import warnings
+
+    rng = np.random.default_rng(3)
+    u = A.prior_log_ensemble(100.0, 3.0, 50, 100, rng)
+    k = rng.uniform(0.1, 0.9, 50)
+    c = 400.0 + k * 2e4 + rng.normal(0, SD, 50)      # far up the tail: large steps
+    got = A.esmda_update(u, c, k, background_ppm=400.0, obs_var=SD**2, iterations=4,
+                         rng=np.random.default_rng(5), step_limit=0.0)
+    z = fr.normals_for_seeds(fr.draw_seeds(np.random.default_rng(5), 50), 400).reshape(50, 4, 100)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        ref = A.esmda_update_reference(u, c, k, background_ppm=400.0, obs_var=SD**2,
+                                       normals=z, step_limit=0.0)
+    np.testing.assert_allclose(got.log_flux, ref.log_flux, rtol=1e-11, atol=1e-11)
+
+
 def test_restricted_steps_equal_the_reference_and_reach_the_data_far_in_the_tail():
     # true fluxes 2000-10000 under a prior of median 100 (2.7-3.6 prior sd): unrestricted,
     # the linear update overshoots by orders of magnitude; restricted, it tempers its way there

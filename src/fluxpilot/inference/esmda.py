@@ -340,8 +340,8 @@ def esmda_update_reference(log_flux, obs_ppm, footprint, *, background_ppm: floa
         var_y = (dy * dy).mean(axis=1)
         left = np.where(active, budget - used, 1.0)
         a = np.where(left > 1.0 / alpha - 1e-12, alpha, 1.0 / left)
-        need = (np.abs(cov_uy * (c - y.mean(axis=1))) / max(step_limit, 1e-300) - var_y) / R
         if step_limit > 0:
+            need = (np.abs(cov_uy * (c - y.mean(axis=1))) / step_limit - var_y) / R
             a = np.where(need > a, need, a)
         last = steps == max_steps - 1
         a = np.where(last & (left > 1.0 / alpha + 1e-12), 1.0 / left, np.where(

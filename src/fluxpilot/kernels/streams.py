@@ -84,7 +84,7 @@ def next_normal(s):
         i = int64(r & uint64(255))
         x = float64(r >> uint64(11)) * _TWO53 * X[i]
         if x < X[i + 1]:
-            break  # inside the layer's rectangle: ~98.8 % of draws
+            break  # inside the layer's rectangle: ~98.5 % of draws
         if i == 0:  # base strip beyond r: sample the tail exactly
             while True:
                 xx = -math.log(1.0 - next_uniform(s)) / X[1]
