@@ -332,12 +332,3 @@ def _written(tmp_path, scenario):
     p = tmp_path / "written.toml"
     p.write_text(scenario_to_toml(scenario))
     return p
-
-
-def test_a_file_without_a_name_is_named_after_itself(tmp_path):
-    # it was reported as "paper" by evaluate, field and simulate, though its world differs
-    p = tmp_path / "west-wind.toml"
-    p.write_text("[weather]\nwind_direction_deg = 270.0\n")
-    assert load_scenario(p).name == "west-wind"
-    p.write_text('name = "landfill"\n[weather]\nwind_direction_deg = 270.0\n')
-    assert load_scenario(p).name == "landfill"

@@ -214,7 +214,7 @@ def read_text(path: str | os.PathLike, what: str = "scenario") -> str:
 def load_scenario(path: str | os.PathLike | None) -> Scenario:
     """Load a scenario: ``None`` gives :data:`PAPER`, a built-in name (``"paper"``,
     ``"survey"``, :data:`~fluxpilot.config.scenario.BUILTIN`) that scenario, anything else a
-    TOML file (named after the file, ``west.toml`` -> ``west``, where it names itself not).
+    TOML file.
 
     Raises
     ------
@@ -238,10 +238,6 @@ def load_scenario(path: str | os.PathLike | None) -> Scenario:
                             f"({names}){hint}", file=shown)
     text = read_text(path)
     data = parse_toml(text, file=shown)
-    stem = Path(path).stem
-    if "name" not in data and stem.strip() and stem.isprintable():
-        # a file's changes make another world than the paper's: outputs had called it "paper"
-        data = {"name": stem, **data}
     try:
         return scenario_from_mapping(data)
     except ScenarioError as exc:
