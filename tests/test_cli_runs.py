@@ -90,7 +90,12 @@ def test_a_folder_of_other_files_is_not_offered_a_resume(tmp_path, capsys):
     (["plan", "tomax", "--start", "upwind", "--out", " "], "--out is given an empty value"),
     (["train", "--agent", "ppo", "--reward", "kl", "--encoder", ""], "--encoder is given"),
     (["policy", "", "--start", "upwind"], "an argument is empty"),   # ".: not a run folder"
-    (["infer", ""], "an argument is empty")])
+    (["infer", ""], "an argument is empty"),
+    # a flag, a value or -- before an empty positional is not blamed for it
+    (["infer", "--strict", ""], "an argument is empty"),
+    (["infer", "--rotation-deg", "-30", ""], "an argument is empty"),
+    (["infer", "--strict", "--", ""], "an argument is empty"),
+    (["field", "--pl", ""], "--pl is given an empty value")])
 def test_an_empty_value_is_refused_by_name(argv, said, capsys, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     assert main(argv) == 2

@@ -87,6 +87,11 @@ def test_a_truth_far_in_the_tail_is_not_trusted_without_the_exact_posterior(flux
     bulk = evaluate(get_policy("tomax", PAPER, K), DYN, PAPER.starts["upwind"], flights=100,
                     flux=1000.0, rng=np.random.default_rng(1))
     assert bulk.trusted and bulk.warnings() == []
+    # a scenario that restricts its steps already is not told to
+    held = evaluate(get_policy("tomax", PAPER, K), DYN3, PAPER.starts["downwind"],
+                    flights=100, flux=1700.0, rng=np.random.default_rng(1))
+    w = [x for x in held.warnings() if "prior sds" in x]
+    assert held.restricted == 0 and w and "step_limit" not in w[0]
 
 
 def test_training_far_in_the_tail_gives_a_finite_table():

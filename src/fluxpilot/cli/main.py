@@ -774,17 +774,33 @@ def _signed_pairs(argv: list) -> list:
     return [a for a in out if a is not None]
 
 
-def _blank_argument(argv: list) -> str | None:
+def _blank_argument(argv: list, takes_value) -> str | None:
     """What is wrong with the first empty (or blank) value in ``argv``, if any: argparse takes
-    ``--plot ''`` as given, and ``''`` as a path is the current folder, as a name nothing."""
+    ``--plot ''`` as given, and ``''`` as a path is the current folder, as a name nothing.
+    ``takes_value(token)``: whether an option token takes the value after it."""
     for i, a in enumerate(str(v) for v in argv):
         opt, eq, value = a.partition("=") if a.startswith("--") else ("", "", a)
         if (eq or not opt) and not value.strip():
             prev = str(argv[i - 1]) if i else ""
-            opt = opt or (prev if prev.startswith("-") and not eq else "")
+            if not eq and prev.startswith("-") and takes_value(prev):
+                opt = prev
             return (f"{opt} is given an empty value ({value!r}): give one, or leave the option out"
                     if opt else f"an argument is empty ({value!r}): give a name or a path")
     return None
+
+
+def _takes_value(parser: argparse.ArgumentParser, command: str):
+    """``takes_value`` of :func:`_blank_argument` for ``command``'s options (a flag such as
+    ``--strict`` takes none, and ``--`` ends the options)."""
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    options = sub.choices[command]._option_string_actions
+
+    def takes(token: str) -> bool:
+        hits = [act for opt, act in options.items()
+                if opt == token or (token.startswith("--") and len(token) > 2
+                                    and opt.startswith(token))]
+        return len({id(h) for h in hits}) == 1 and hits[0].nargs != 0
+    return takes
 
 
 def _main(argv: list[str] | None, interrupted: StopRequest) -> int:
@@ -801,7 +817,7 @@ def _main(argv: list[str] | None, interrupted: StopRequest) -> int:
             print(f"fluxpilot: stopped by {interrupted.name} while starting", file=sys.stderr)
             return interrupted.exit_status
         command = args.command
-        blank = _blank_argument(argv)
+        blank = _blank_argument(argv, _takes_value(parser, command))
         if blank is not None:
             raise FluxpilotError(blank)
         args._warnings = []

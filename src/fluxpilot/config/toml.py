@@ -101,7 +101,8 @@ def scenario_from_mapping(data: Mapping[str, Any], base: Scenario = PAPER) -> Sc
     # starts the base did not name (the paper's, or the ones its own wind gave) follow the
     # site and wind: the paper's starts on the paper's site, elsewhere the wind's. A base
     # that named none had kept its own wind's, and a sweep over the wind flew "upwind" from
-    # a downwind cell; a start the base named stays where it put it
+    # a downwind cell; a start the base named stays where it put it, unless it named the
+    # very cell its wind gives (a loaded scenario cannot tell the two apart)
     derived = (set(base.starts) if base.starts == PAPER.starts else
                {k for k, v in _site_starts(base.grid, base.source, base.weather).items()
                 if base.starts.get(k) == v})

@@ -52,6 +52,7 @@ class EvaluationResult:
     capped: float = 0.0
     exact_crps: np.ndarray | None = None  # (flights,)
     truth_sds: float | None = None
+    step_limit: float = 0.0           # the scenario's assimilation.step_limit
     scenario: str = ""
     final: dict = field(default_factory=dict)      # metric -> (flights,), after the last obs
     by_step: dict = field(default_factory=dict)    # metric -> (observations,) mean over flights
@@ -90,10 +91,11 @@ class EvaluationResult:
         lost = float(np.mean(~np.isfinite(self.final_crps)))
         if lost > 0:
             out.append(f"ES-MDA's ensemble overflowed floating point in {lost:.1%} of flights "
-                       "(their scores are nan or inf): the plain update overshoots for a truth "
-                       "this far above the prior; assimilation.step_limit = 3 in the scenario "
-                       "file restricts its steps, and evaluate --exact scores the exact "
-                       "posterior")
+                       "(their scores are nan or inf): the update overshoots for a truth this "
+                       "far above the prior; "
+                       + ("" if self.step_limit > 0 else "assimilation.step_limit = 3 in the "
+                          "scenario file restricts its steps, and ")
+                       + "evaluate --exact scores the exact posterior")
         if self.capped > 0:
             out.append(f"ES-MDA used all its {MAX_STEPS} steps on an observation in "
                        f"{self.capped:.1%} of flights: the truth lies too far from the prior for "
@@ -107,8 +109,9 @@ class EvaluationResult:
             out.append(f"the true flux lies {abs(self.truth_sds):.1f} prior sds {side} the "
                        "prior median, where ES-MDA's linear updates can fail unnoticed "
                        "(their intervals miss the truth"
-                       + (": an overshoot, which assimilation.step_limit = 3 restricts"
-                          if side == "above" else ", too high and too narrow") +
+                       + ("" if side == "below" else ": an overshoot" if self.step_limit > 0
+                          else ": an overshoot, which assimilation.step_limit = 3 restricts")
+                       + (", too high and too narrow" if side == "below" else "") +
                        "); compare with the exact posterior (evaluate --exact)")
         if self.exact_crps is not None and not self.trusted and self.capped == 0:
             out.append(f"the ensemble's mean CRPS {self.final_crps.mean():.4g} is more than 10% "
@@ -298,6 +301,7 @@ def evaluate(policy: Policy, dynamics: SamplingDynamics, start, *, flights: int 
                             exact_crps=np.concatenate(exact_c) if exact_c else None,
                             truth_sds=None if flux == "prior" or dynamics.exact_belief else
                             (float(np.log(flux)) - prior.log_mean) / prior.log_sd,
+                            step_limit=float(dynamics.scenario.assimilation.step_limit),
                             scenario=dynamics.scenario.name,
                             final={m: final[m] for m in METRICS[1:]},
                             by_step={m: sums[m] / flights for m in METRICS[1:]})
