@@ -11,7 +11,8 @@ from fluxpilot.model.dispersion import STABILITY_CLASSES, dispersion_sigmas
 from fluxpilot.model.footprint import build_footprint, concentration_field, plume_parameters
 from fluxpilot.model.grid import cell_centres
 
-# --- an independent scalar evaluation of conventions.md, written without the module's code ---
+# --- an independent scalar evaluation of the paper's conventions (the authors' implementation:
+# README, Conventions and choices), written without the module's code ---
 _TABLE = {
     1: ([0, 100, 150, 200, 250, 300, 400, 500],
         [122.800, 158.080, 170.220, 179.520, 217.410, 258.89, 346.75, 453.85],

@@ -2,7 +2,7 @@
 
 A scenario is a tree of frozen dataclasses, one per TOML table. The built-in ``paper``
 scenario (:data:`PAPER`) is the experiment of van Hove, Aalstad & Pirk (2023) with the numbers
-of ``conventions.md``. A TOML file (:mod:`fluxpilot.config.toml`) overrides any subset of its
+of the authors' implementation (README, Conventions and choices). A TOML file (:mod:`fluxpilot.config.toml`) overrides any subset of its
 keys::
 
     [weather]
@@ -546,7 +546,8 @@ class Scenario:
 
 
 PAPER = Scenario()
-"""The built-in ``paper`` scenario (van Hove et al. 2023, conventions.md)."""
+"""The built-in ``paper`` scenario (van Hove et al. 2023, with the numbers of the authors'
+implementation: README, Conventions and choices)."""
 
 SURVEY = Scenario(
     name="survey",

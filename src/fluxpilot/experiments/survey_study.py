@@ -137,7 +137,8 @@ class StudySettings:
 
     @classmethod
     def quick(cls, seed: int = 0) -> "StudySettings":
-        """A first look in a few minutes: small trainings, 300 flights per row."""
+        """A first look in about a minute: small trainings, 300 flights per row (200 for the
+        generalisation rows)."""
         return cls(ppo=replace(_ppo(16_384, 4096), flights=2048),
                    dqn=replace(_dqn(), episodes=8192, learning_starts=2048),
                    generalisation=replace(_ppo(8192, 2048), flights=2048),

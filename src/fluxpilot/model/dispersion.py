@@ -2,7 +2,8 @@
 
 ``sigma_z = a (x/1000)^b`` with ``(a, b)`` from the last bin whose lower edge is strictly below
 the downwind distance ``x`` (m), capped at 5000 m for classes A-C; ``sigma_y = 465.11628
-(x/1000) tan(theta)``, ``theta = 0.017453293 (c - d ln(x/1000))`` radians (conventions.md).
+(x/1000) tan(theta)``, ``theta = 0.017453293 (c - d ln(x/1000))`` radians, with the
+coefficients of the authors' implementation (:data:`STABILITY_CLASSES`).
 The names of the classes are configuration vocabulary (:mod:`fluxpilot.config.stability`).
 """
 
