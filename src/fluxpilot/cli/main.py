@@ -672,9 +672,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="report folder (default ./reproduction; ./survey-study with --study "
                    "survey)")
     p.add_argument("--quick", action="store_true",
-                   help="small budgets, a first look: the paper study 100k episodes per reward and "
-                   "500 flights (under a minute); the survey study 16k PPO episodes and 300 "
-                   "flights (about a minute)")
+                   help="small budgets, a first look: the paper study 100k episodes per "
+                   "reward and 500 flights (under a minute); the survey study 16k PPO "
+                   "episodes and 300 flights (about a minute)")
     p.add_argument("--seed", type=_seed, default=0, help="random seed (default 0)")
     p.add_argument("--force", action="store_true",
                    help="start over in an existing report folder (by default a folder of an "

@@ -2,8 +2,8 @@
 
 A scenario is a tree of frozen dataclasses, one per TOML table. The built-in ``paper``
 scenario (:data:`PAPER`) is the experiment of van Hove, Aalstad & Pirk (2023) with the numbers
-of the authors' implementation (README, Conventions and choices). A TOML file (:mod:`fluxpilot.config.toml`) overrides any subset of its
-keys::
+of the authors' implementation (README, Conventions and choices). A TOML file
+(:mod:`fluxpilot.config.toml`) overrides any subset of its keys::
 
     [weather]
     wind_speed_m_s = 6.0

@@ -102,6 +102,7 @@ def _check_teacher(config, scenario: Scenario) -> None:
     from fluxpilot.agents import get_policy
     from fluxpilot.agents.clairvoyant import CLAIRVOYANT
     from fluxpilot.model.footprint import build_footprint
+    from fluxpilot.model.grid import edge_cells
 
     name = getattr(config, "teacher", None)
     if name is None or name == CLAIRVOYANT:
@@ -109,8 +110,6 @@ def _check_teacher(config, scenario: Scenario) -> None:
     # the footprint as the dynamics hold it: one for the paper's world, else per flight
     teacher = get_policy(name, scenario,
                          build_footprint(scenario) if scenario.paper_world else None)
-    from fluxpilot.model.grid import edge_cells
-
     # a fixed path begins at its own first cell, not where the flight does: the training
     # would refuse it at its first batch
     here = (np.array(list(scenario.starts.values()), dtype=np.int64).reshape(-1, 2)

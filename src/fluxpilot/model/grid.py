@@ -4,12 +4,12 @@ Cells are indexed ``(i, j)``, ``i`` along x (east) and ``j`` along y (north); ce
 is the half-open square ``[i c, (i+1) c) x [j c, (j+1) c)`` of edge ``c`` m, centred at
 ``((i + 0.5) c, (j + 0.5) c)``.
 
-Actions (the authors' implementation's): 0 ``+x``, 1 ``-x``, 2 ``+y``, 3 ``-y``, 4 ``hover``. A move that
-would leave the grid is *not available* (masked), never clipped. Beside the five moves, a
-*transit* action ``N_MOVES + i ny + j`` flies to cell ``(i, j)`` wherever it is, without
-observing on the way: survey patterns whose observation points lie further apart than one
-cell (the grid survey, a user's own path) use it; learners never do, and it is not part of
-any action mask.
+Actions, as the authors' implementation numbers them: 0 ``+x``, 1 ``-x``, 2 ``+y``, 3 ``-y``,
+4 ``hover``. A move that would leave the grid is *not available* (masked), never clipped.
+Beside the five moves, a *transit* action ``N_MOVES + i ny + j`` flies to cell ``(i, j)``
+wherever it is, without observing on the way: survey patterns whose observation points lie
+further apart than one cell (the grid survey, a user's own path) use it; learners never do,
+and it is not part of any action mask.
 
 Every rule has a numpy form over arrays of flights and, where a compiled kernel needs it, a
 numba twin beside it (``*_at`` functions, one flight at a time, ``inline="always"``); a test

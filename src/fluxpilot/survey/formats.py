@@ -79,6 +79,7 @@ ULOG_MAGIC = b"ULog\x01\x12\x35"
 """First seven bytes of every ULog file (the ULog spec's file header)."""
 
 _GASFLUX_HEIGHTS = ("height_ato", "altitude_ato", "height")
+"""GasFlux's name of the height column, newest first (``altitude_ato`` before 2024)."""
 # the LogOptions fields each format reads; the other formats would ignore them
 _FORMAT_KEYS = {
     "gasflux": ("gas_column", "time_column", "latitude_column", "longitude_column",
@@ -87,7 +88,6 @@ _FORMAT_KEYS = {
     "ulog": ("gas_field", "position_topic", "wind_topic", "ground_alt_m", "max_fix_gap_s"),
 }
 _FLAGS = {"gas_column": "--gas-column", "gas_field": "--gas-field"}
-"""GasFlux's name of the height column, newest first (``altitude_ato`` before 2024)."""
 
 
 @dataclass(frozen=True)

@@ -37,8 +37,8 @@ Design notes:
   - ES-MDA and the exact posterior *disagree* when the ensemble's 90 % interval holds less
     than :data:`HELD_MIN` of the exact posterior's probability (it should hold about 0.9;
     intervals that do not overlap hold none) or is over 10 times wider than the exact one
-    (in ln flux): the ensemble's linear updates have
-    failed, as they do for readings far outside what the prior expects.
+    (in ln flux): the ensemble's linear updates have failed, as they do for readings far
+    outside what the prior expects.
   - the readings' median height is more than max(2 m, 20 %) away from ``grid.altitude_m``,
     the height the scenario's plans and policies fly at (the footprints are computed at the
     readings' own heights).
