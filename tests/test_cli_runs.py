@@ -76,6 +76,17 @@ def test_a_refused_resume_leaves_no_folders(tmp_path, capsys):
     assert "--out is given an empty value ('')" in capsys.readouterr().err
 
 
+def test_a_complete_run_is_not_offered_a_resume(tmp_path, capsys):
+    # --resume on it says "already complete; nothing to resume"
+    out = str(tmp_path / "run")
+    flags = ["--reward", "kl", "--episodes", "500", "--batch", "250", "--out", out, "--quiet"]
+    assert main(["train", *flags]) == 0
+    capsys.readouterr()
+    assert main(["train", *flags]) == 2
+    err = capsys.readouterr().err
+    assert "holds a complete run; pass --force to overwrite it" in err and "--resume" not in err
+
+
 def test_a_folder_of_other_files_is_not_offered_a_resume(tmp_path, capsys):
     (tmp_path / "notes.txt").write_text("field notes")
     assert main(["train", "--reward", "kl", "--episodes", "100", "--out", str(tmp_path)]) == 2

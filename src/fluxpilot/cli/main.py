@@ -617,7 +617,8 @@ def build_parser() -> argparse.ArgumentParser:
                    f"(default: reach {DEFAULT_FINAL_EPSILON} at the last episode, 0.9999984649 "
                    "for 1.5 million; 0.99999693 reaches 0.01 there)")
     p.add_argument("--out", metavar="DIR", default=None,
-                   help="run folder (default runs/REWARD-seedS)")
+                   help="run folder (default runs/REWARD-seedS; runs/AGENT-REWARD-seedS for ppo "
+                   "and dqn)")
     p.add_argument("--force", action="store_true", help="overwrite an existing run folder")
     p.add_argument("--resume", action="store_true", help="continue from the folder's checkpoint")
     p.add_argument("--checkpoint-every", type=_positive_int, default=100_000, metavar="N",
