@@ -204,3 +204,20 @@ def test_the_table_ends_where_the_density_has_fallen_not_millions_of_nats_on():
     probs = np.array([0.001, 0.5, 0.99, 0.999])
     got = flux_quantiles(location_posterior(I, S, **KW), I, S, probs, **KW)[0]
     np.testing.assert_allclose(got, np.exp(np.interp(probs, cdf, u)), rtol=4e-4)
+
+
+@pytest.mark.parametrize("flux", [1e8, 1e9])
+def test_the_marginal_follows_a_posterior_far_sharper_than_its_grid(flux):
+    # 16 noise-free readings of a huge source at one of two candidates: the flux posterior is
+    # N(flux, 2.706^2). x (S - I x / 2) lost nats to round-off from I x^2 ~ 1e15 up: at 1e9
+    # the median was 0.6 off and the 90% interval 5.1 below and 6.4 above the truth
+    info = 16 * 0.64 / 75.0
+    I = np.array([[info, info * 1e-4]])
+    S = np.array([[info * flux, info * flux * 1e-4]])
+    kw = dict(prior_log_mean=math.log(100.0), prior_log_sd=math.log(3.0))
+    post = location_posterior(I, S, **kw)
+    lo, mid, hi = flux_quantiles(post, I, S, [0.05, 0.5, 0.95], **kw)[0]
+    sd = math.sqrt(75.0 / 16) / 0.8
+    assert abs(mid - flux) < 0.01 * sd
+    assert flux - lo == pytest.approx(1.6448536 * sd, rel=0.01)
+    assert hi - flux == pytest.approx(1.6448536 * sd, rel=0.01)

@@ -70,9 +70,15 @@ def _x(u):
 
 @njit(inline="always")
 def _g(u, I, S, mu0, s0):
-    """The component's log density in ``u = ln phi``, up to a constant."""
+    """The component's log density in ``u = ln phi``, up to a constant (its own: every use
+    is relative to the component's top). About the likelihood's peak ``S / I``: ``x (S - I
+    x / 2)`` loses nats to round-off once ``I x^2`` passes 1e15 (16 readings of a true 1e8),
+    where the density is far narrower than that."""
     x = _x(u)
-    return -0.5 * ((u - mu0) / s0) ** 2 + x * (S - 0.5 * I * x)
+    if I > 0.0:
+        d = x - S / I
+        return -0.5 * ((u - mu0) / s0) ** 2 - 0.5 * I * d * d
+    return -0.5 * ((u - mu0) / s0) ** 2 + x * S
 
 
 @njit(inline="always")
