@@ -87,8 +87,8 @@ MAX_ENSEMBLE_OBSERVATIONS = 400
 HELD_MIN = 0.5
 """The least exact-posterior probability ES-MDA's 90 % interval must hold not to be reported
 as disagreeing. On 16 hotspot observations of the paper scenario (30 logs per flux) a sound
-ensemble held at least 0.63 from a true flux of 30 up (0.98 at 100); at a true 5 a median of
-0.55 and as little as 0.33."""
+ensemble held at least 0.63 from a true flux of 30 up (a median of 0.98 at 100); at a true 5,
+a median of 0.55 and as little as 0.33."""
 _Z95 = 1.6448536269514722  # standard normal 95 % quantile: the 90 % interval is mu +- _Z95 s
 _LOG_RANGE_SD = 12.0       # prior sds either side of the prior median kept by both methods
 
