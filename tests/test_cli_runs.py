@@ -85,6 +85,11 @@ def test_a_complete_run_is_not_offered_a_resume(tmp_path, capsys):
     assert main(["train", *flags]) == 2
     err = capsys.readouterr().err
     assert "holds a complete run; pass --force to overwrite it" in err and "--resume" not in err
+    (tmp_path / "run" / "notes.txt").write_text("field notes")     # and beside other files
+    assert main(["train", *flags]) == 2
+    err = capsys.readouterr().err
+    assert "holds a complete run; pass --force to overwrite it (the files that are not the " \
+        "run's are kept)" in err and "--resume" not in err
 
 
 def test_a_folder_of_other_files_is_not_offered_a_resume(tmp_path, capsys):

@@ -311,9 +311,11 @@ class RunFolder:
                         f"{p}: folder holds files that are not a run's ({shown}); give "
                         "another --out, or pass --force to write the run beside them (they "
                         "are kept)")
-                if contents.complete and not contents.foreign:   # nothing left to resume
+                if contents.complete:            # nothing left to resume
+                    kept = " (the files that are not the run's are kept)" if contents.foreign \
+                        else ""
                     raise OutputExistsError(f"{p}: holds a complete run; pass --force to "
-                                            "overwrite it, or give another --out")
+                                            f"overwrite it{kept}, or give another --out")
                 raise OutputExistsError(f"{p}: folder exists and is not empty; pass --force to "
                                         "overwrite it or --resume to continue its training")
             self.clear()
