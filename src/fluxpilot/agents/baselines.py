@@ -84,6 +84,10 @@ class PathPolicy(BasePolicy):
         acts = [move_of[(int(d[0]), int(d[1]))] if s <= 1 else int(moves.transit_action(
             n[0], n[1], g.ny)) for d, s, n in zip(np.diff(c, axis=0), step, nxt)]
         self._actions = np.array(acts + [moves.HOVER], dtype=np.int64)
+        # the one-cell move of each offset (dx + 1, dy + 1); -1 where no move is one
+        self._move_at = np.full((3, 3), -1, dtype=np.int64)
+        for (dx, dy), a in move_of.items():
+            self._move_at[dx + 1, dy + 1] = a
         self.transits = int(np.sum(step > 1))
         """Steps between observations that are not one-cell moves (flown without observing)."""
 
@@ -91,7 +95,17 @@ class PathPolicy(BasePolicy):
         return np.broadcast_to(self.cells[0], np.shape(starts)).astype(np.int64)
 
     def act(self, observation: Observation, action_mask, rng):
-        return self._actions[observation.t]
+        # toward the path's next cell from wherever the drone is: on the path this is the
+        # stored action; off it (a field log read by `next`) the move or transit that
+        # reaches the path again, not the stored move flown from the wrong cell
+        t = np.asarray(observation.t)
+        last = t >= len(self.cells) - 1
+        nxt = self.cells[np.minimum(t + 1, len(self.cells) - 1)]
+        dx, dy = nxt[..., 0] - observation.x, nxt[..., 1] - observation.y
+        one = np.abs(dx) + np.abs(dy) <= 1
+        move = self._move_at[np.clip(dx, -1, 1) + 1, np.clip(dy, -1, 1) + 1]
+        act = np.where(one, move, moves.transit_action(nxt[..., 0], nxt[..., 1], self._ny))
+        return np.where(last, self._actions[-1], act).astype(np.int64)
 
 
 class GridSurvey(PathPolicy):

@@ -19,7 +19,6 @@ from pathlib import Path
 import numpy as np
 
 from fluxpilot.agents.base import Policy
-from fluxpilot.agents.baselines import PathPolicy
 from fluxpilot.config.scenario import Scenario
 from fluxpilot.env.dynamics import Observation
 from fluxpilot.errors import FluxpilotError, InputFileError
@@ -217,8 +216,8 @@ def flight_observation(obs: Observations, scenario: Scenario,
     wind, that observation's own where the scenario's direction drifts, the scenario's
     steady wind when the log measured none), and the stability class. A log cannot tell the
     class; when the scenario allows several, the most probable one under the location
-    posterior is taken (the
-    classes are summed out by ``infer``, not here: a policy acts on one weather).
+    posterior is taken (the classes are summed out by ``infer``, not here: a policy acts on
+    one weather).
     """
     p, a = scenario.prior, scenario.assimilation
     x, y = (np.array([int(v)]) for v in obs.cell[-1])
@@ -331,26 +330,20 @@ def next_step(policy: Policy, obs: Observations, scenario: Scenario, *,
     missing = max(0, s.sensor.samples_per_observation - int(obs.readings[-1]))
     if n >= budget:
         return NextStep(n, budget, (x, y), missing, True)
-    if isinstance(policy, PathPolicy):
-        # a fixed path's next waypoint is its next cell wherever the drone is: its stored
-        # move, applied from a cell off the path, flew elsewhere (or off the grid)
-        nx_, ny_ = (int(v) for v in policy.cells[n])
-        step = {(int(dx), int(dy)): a for a, dx, dy in zip(ACTIONS, DX, DY)}
-        name = step.get((nx_ - x, ny_ - y), "transit")
+    # a fixed path (PathPolicy) acts toward its next cell from wherever the log puts the drone
+    view = flight_observation(obs, s, rng)
+    mask = available_actions(view.x, view.y, g.nx, g.ny)
+    a = int(policy.act(view, mask, rng)[0])
+    if is_transit(a):
+        tx, ty = transit_target(a, g.ny)
+        nx_, ny_, name = int(tx), int(ty), "transit"
     else:
-        view = flight_observation(obs, s, rng)
-        mask = available_actions(view.x, view.y, g.nx, g.ny)
-        a = int(policy.act(view, mask, rng)[0])
-        if is_transit(a):
-            tx, ty = transit_target(a, g.ny)
-            nx_, ny_, name = int(tx), int(ty), "transit"
-        else:
-            if not mask[0, a]:
-                raise FluxpilotError(f"the policy {getattr(policy, 'name', 'given')!r} moves "
-                                     f"{ACTIONS[a]} from cell ({x}, {y}), off the "
-                                     f"{g.nx} x {g.ny} grid")
-            nx_, ny_ = x + int(DX[a]), y + int(DY[a])
-            name = ACTIONS[a]
+        if not mask[0, a]:
+            raise FluxpilotError(f"the policy {getattr(policy, 'name', 'given')!r} moves "
+                                 f"{ACTIONS[a]} from cell ({x}, {y}), off the "
+                                 f"{g.nx} x {g.ny} grid")
+        nx_, ny_ = x + int(DX[a]), y + int(DY[a])
+        name = ACTIONS[a]
     cx, cy = centre_of(nx_, ny_, cell_size_m=g.cell_size_m)
     lon = lat = None
     if s.site.has_origin:
