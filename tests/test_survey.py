@@ -302,6 +302,81 @@ def test_next_step_follows_the_q_table_from_the_logged_state():
     assert st.done and st.action is None and st.observations == 16
 
 
+def _head(log, readings):
+    """The first ``readings`` rows of a log."""
+    return replace(log, **{f: None if getattr(log, f) is None else getattr(log, f)[:readings]
+                           for f in ("x_m", "y_m", "z_m", "co2_ppm", "time_s", "line")})
+
+
+def _continuous_log(cells, scenario, *, every_s, flux=250.0, seed=0):
+    """A log that reads every ``every_s`` seconds through the whole flight, the transits
+    included, flown as the plan of ``cells`` says (positions interpolated between hovers)."""
+    plan = plans.flight_plan(cells, scenario)
+    k = build_footprint(scenario).of(0)
+    rng = np.random.default_rng(seed)
+    end = float(plan.arrival_s[-1] + plan.hover_s[-1])
+    rows = []
+    for t in np.arange(0.0, end, every_s):
+        i = int(np.searchsorted(plan.arrival_s, t, side="right")) - 1
+        x, y = plan.x_m[i], plan.y_m[i]
+        leave = plan.arrival_s[i] + plan.hover_s[i]
+        if t >= leave and i + 1 < len(plan.x_m):
+            f = (t - leave) / (plan.arrival_s[i + 1] - leave)
+            x, y = x + f * (plan.x_m[i + 1] - x), y + f * (plan.y_m[i + 1] - y)
+        ci, cj = min(int(x // 100), 9), min(int(y // 100), 9)
+        c = 400.0 + 250.0 * k[ci, cj] + rng.normal(0.0, scenario.sensor.noise_sd_ppm)
+        rows.append(f"{t:g},{x:g},{y:g},10,{c:.3f}")
+    return fieldlog.parse_log("time,x_m,y_m,z_m,co2_ppm\n" + "\n".join(rows) + "\n", scenario)
+
+
+def test_next_step_counts_hovers_not_the_readings_logged_in_transit():
+    # a sensor that logs through the whole flight adds readings between the waypoints: each
+    # had counted as one more observation, so `next` was two observations ahead after three
+    # waypoints (and asked for 9 more readings where the observation was complete)
+    policy = QTablePolicy(new_q_table(10, 10, 16))
+    cells = [(0, 9), (1, 9), (2, 9), (2, 8)]
+    log = _continuous_log(cells, PAPER, every_s=10.0)
+    # flown up to the arrival at the fourth waypoint: three hovers done
+    arrive = plans.flight_plan(cells, PAPER).arrival_s[3]
+    cut = _head(log, int(np.searchsorted(log.time_s, arrive)))
+    obs = fieldlog.group_readings(cut, PAPER)
+    assert len(obs) > 3                     # the passes are kept for the inference
+    st = plans.next_step(policy, obs, PAPER, rng=np.random.default_rng(0))
+    assert (st.observations, st.readings_missing, st.cell) == (3, 0, (2, 9))
+    assert st.passes == len(obs) - 3
+    hover_only = fieldlog.group_readings(_head(
+        fieldlog.parse_log("time,x_m,y_m,z_m,co2_ppm\n" + "".join(
+            f"{t:g},{x:g},{y:g},10,400\n" for t, x, y in zip(cut.time_s, cut.x_m, cut.y_m)
+            if x % 100 == 50 and y % 100 == 50), PAPER), 36), PAPER)
+    ref = plans.next_step(policy, hover_only, PAPER, rng=np.random.default_rng(0))
+    assert (ref.observations, ref.action, ref.next_cell) == (3, st.action, st.next_cell)
+    # one reading into the fourth waypoint's hover: its observation is being taken
+    more = _head(log, int(np.searchsorted(log.time_s, arrive)) + 2)
+    st = plans.next_step(policy, fieldlog.group_readings(more, PAPER), PAPER,
+                         rng=np.random.default_rng(0))
+    assert (st.observations, st.cell) == (4, (2, 8)) and st.readings_missing > 0
+
+
+def test_a_log_at_another_rate_is_cut_by_the_sensors_sampling_time():
+    # a 1 Hz analyser hovering the paper's 120 s gave 10 observations of 12 readings
+    rows = "".join(f"{t},250,750,10,600\n" for t in range(120))
+    log = fieldlog.parse_log("time,x_m,y_m,z_m,co2_ppm\n" + rows, PAPER)
+    assert fieldlog.readings_per_observation(log, PAPER) == 120
+    obs = fieldlog.group_readings(log, PAPER)
+    assert obs.readings.tolist() == [120] and obs.per_observation == 120
+    np.testing.assert_allclose(obs.sd_ppm, PAPER.sensor.noise_sd_ppm / math.sqrt(120))
+    st = plans.next_step(QTablePolicy(new_q_table(10, 10, 16)), obs, PAPER,
+                         rng=np.random.default_rng(0))
+    assert (st.observations, st.readings_missing) == (1, 0)
+    half = fieldlog.group_readings(_head(log, 60), PAPER)
+    st = plans.next_step(QTablePolicy(new_q_table(10, 10, 16)), half, PAPER,
+                         rng=np.random.default_rng(0))
+    assert (st.observations, st.readings_missing, st.wait_s) == (1, 60, 60.0)
+    # at the scenario's own rate, and without times, the scenario's count
+    assert fieldlog.readings_per_observation(_head(log, 1), PAPER) == 12
+    assert fieldlog.readings_per_observation(replace(log, time_s=None), PAPER) == 12
+
+
 def test_next_step_of_a_fixed_path_is_its_next_cell_wherever_the_drone_is():
     # the path's stored move was applied from the drone's cell: from (9, 9) it sent the
     # drone to (10, 9), off the grid, and from (5, 5) to (6, 5), on no path

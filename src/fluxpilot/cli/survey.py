@@ -388,13 +388,13 @@ def cmd_next(args) -> int:
                         f"from the flight's first cell {first}")
     st = next_step(resolved.policy, obs, s, rng=np.random.default_rng(INFER_SEED),
                    rotation_deg=args.rotation_deg)
-    per = s.sensor.samples_per_observation
+    per = st.per_observation
     if args.json:
         print_json({
             "log": args.log, "policy": resolved.policy.name, "readings": int(obs.readings.sum()),
             "observations": st.observations, "budget": st.budget, "cell": list(st.cell),
-            "readings_missing": st.readings_missing,
-            "wait_s": st.readings_missing * s.sensor.sample_interval_s, "done": st.done,
+            "uncounted_observations": st.passes, "readings_per_observation": per,
+            "readings_missing": st.readings_missing, "wait_s": st.wait_s, "done": st.done,
             "action": st.action, "next_cell": None if st.next_cell is None else list(st.next_cell),
             "x_m": st.x_m, "y_m": st.y_m, "z_m": st.z_m, "lon": st.lon, "lat": st.lat,
             "transit_s": st.transit_s, "hover_s": st.hover_s})
@@ -404,10 +404,14 @@ def cmd_next(args) -> int:
              f"{st.budget}")
     print(f"{args.log}: {int(obs.readings.sum())} readings, {count}; the drone is at cell "
           f"{_cell(st.cell)}")
+    if st.passes:
+        one = st.passes == 1
+        print(f"  {st.passes} stretch{'' if one else 'es'} of under half an observation's {per} "
+              "readings (in transit between waypoints, or after an observation before leaving) "
+              f"{'is' if one else 'are'} assimilated, not counted as observations")
     if st.readings_missing:
         print(f"first finish observation {st.observations} at cell {_cell(st.cell)}: "
-              f"{st.readings_missing} more of its {per} readings "
-              f"({st.readings_missing * s.sensor.sample_interval_s:g} s)")
+              f"{st.readings_missing} more of its {per} readings ({st.wait_s:.3g} s)")
     if st.done:
         print(f"the flight's {st.budget} observations are taken: return and land")
         return 0

@@ -52,7 +52,15 @@ turned against north when the flight was planned (``rotation_deg``) is turned th
 
 Waypoints. Consecutive readings in the same grid cell are one visit of a waypoint; a visit
 is cut into observations of at most ``sensor.samples_per_observation`` readings (12 in the
-paper), so a drone that hovers for three observations gives three. An observation is the
+paper), so a drone that hovers for three observations gives three. A log with times that
+reads at another rate than ``sensor.sample_interval_s`` is cut by the sensor's sampling time
+instead: an observation holds the readings that time takes at the log's median interval
+(:func:`readings_per_observation`; 120 at 1 Hz for the paper's 120 s). A visit of under half
+an observation's readings that the drone left (a reading logged in transit between
+waypoints), or the tail of a visit after its full observations (the readings a drone
+logs before it leaves), stays an observation for the inference, but the flight does not
+count it among its observations (:meth:`Observations.flight_observations`). An observation
+is the
 inverse-variance weighted mean of its readings, with sd ``sensor_sd / sqrt(n)`` when the
 log has no ``sigma_ppm`` (``1 / sqrt(sum 1 / sigma_i^2)`` when it has). Its footprint is the
 same weighted mean of its readings' footprints, each the plume at the reading's own position
@@ -101,7 +109,8 @@ from fluxpilot.survey.geo import lonlat_to_local
 
 __all__ = ["COLUMNS", "MAX_ALTITUDE_M", "MAX_PPM", "MAX_WIND_M_S", "MIN_SIGMA_PPM",
            "NEAR_FIELD_RATIO", "FlightLog", "NearField", "Observations",
-           "format_log", "group_readings", "parse_log", "read_log", "write_log"]
+           "format_log", "group_readings", "parse_log", "read_log",
+           "readings_per_observation", "write_log"]
 
 MAX_PPM = 100_000.0
 """Highest concentration (ppm) a log may hold; 10 % by volume."""
@@ -241,6 +250,9 @@ class Observations:
         Readings averaged into each observation.
     x_m, y_m, z_m : ndarray
         Mean position of each observation's readings (m).
+    per_observation : int or None
+        Readings of a full observation in this log (:func:`readings_per_observation`); None
+        where not built by :func:`group_readings` (then the scenario's).
     """
 
     cell: np.ndarray
@@ -268,9 +280,44 @@ class Observations:
     where the log has none (:func:`group_readings`). None where not built by it."""
     plume_direction_deg: np.ndarray | None = None
     """The from-direction (degrees) the footprints were computed under, as ``plume_speed_m_s``."""
+    per_observation: int | None = None
 
     def __len__(self) -> int:
         return int(self.obs_ppm.size)
+
+    def flight_observations(self, per: int | None = None) -> np.ndarray:
+        """Which observations the flight counts among its own, bool shape (observations,).
+
+        A visit's observations are cut from its first reading, so a short one (under half a
+        full observation's readings, ``per``, default ``per_observation``) is either a whole
+        visit or a visit's tail. Neither counts unless it is the last observation and a whole
+        visit (the drone has arrived at a waypoint and is taking its readings): a whole short
+        visit before the last is a pass between waypoints, readings logged in transit, and a
+        tail is the few readings a drone logs after its observation, before it leaves (or a
+        second observation there just begun, which the flight's next action then asks for
+        again). The inference keeps them all.
+
+        Examples
+        --------
+        >>> from fluxpilot.config.scenario import PAPER
+        >>> log = parse_log("x_m,y_m,z_m,co2_ppm\\n" + "150,950,10,400\\n" * 12 +
+        ...                 "250,950,10,400\\n" + "350,950,10,400\\n" * 14, PAPER)
+        >>> obs = group_readings(log, PAPER)
+        >>> obs.readings.tolist(), obs.flight_observations().tolist()
+        ([12, 1, 12, 2], [True, False, True, False])
+        >>> obs = group_readings(parse_log("x_m,y_m,z_m,co2_ppm\\n" + "150,950,10,400\\n"
+        ...                                * 12 + "250,950,10,400\\n" * 3, PAPER), PAPER)
+        >>> obs.readings.tolist(), obs.flight_observations().tolist()
+        ([12, 3], [True, True])
+        """
+        per = per if per is not None else self.per_observation
+        if per is None:
+            raise ValueError("flight_observations needs per (readings of a full observation)")
+        counted = 2 * np.asarray(self.readings) >= per
+        cell = np.asarray(self.cell)
+        if counted.size and (counted.size == 1 or np.any(cell[-1] != cell[-2])):
+            counted[-1] = True
+        return counted
 
     def plume_wind(self) -> tuple[np.ndarray, np.ndarray] | None:
         """Speed (m/s) and from-direction (degrees) per observation of the plume the
@@ -639,8 +686,9 @@ def group_readings(log: FlightLog, scenario: Scenario) -> Observations:
     """Average the readings of each waypoint visit into observations (module notes).
 
     Consecutive readings in the same grid cell form a visit, cut into observations of at
-    most ``scenario.sensor.samples_per_observation`` readings. Weights are ``1 / sigma^2``
-    (equal without ``sigma_ppm``).
+    most ``scenario.sensor.samples_per_observation`` readings (the sensor's sampling time's
+    worth where the log's times read at another rate: :func:`readings_per_observation`).
+    Weights are ``1 / sigma^2`` (equal without ``sigma_ppm``).
 
     Footprints are taken where the readings were: each reading's unit footprint is the plume
     at its own position and height, under the flight's mean measured wind (each
@@ -689,8 +737,8 @@ def group_readings(log: FlightLog, scenario: Scenario) -> Observations:
           else np.asarray(log.sigma_ppm, dtype=float))
     w = 1.0 / sd**2
     # observation index of every reading: a new one at each change of cell, and every
-    # samples_per_observation readings within a visit
-    per = scenario.sensor.samples_per_observation
+    # full observation's readings within a visit
+    per = readings_per_observation(log, scenario)
     new_visit = np.ones(n, dtype=bool)
     new_visit[1:] = (ci[1:] != ci[:-1]) | (cj[1:] != cj[:-1])
     visit = np.cumsum(new_visit) - 1
@@ -737,7 +785,35 @@ def group_readings(log: FlightLog, scenario: Scenario) -> Observations:
         z_m=np.bincount(obs, weights=log.z_m, minlength=m) / count,
         footprints=footprints, wind_speed_m_s=speed, wind_direction_deg=direction,
         near_field=near, plume_speed_m_s=plume_speed, plume_direction_deg=plume_dir,
+        per_observation=per,
     )
+
+
+def readings_per_observation(log: FlightLog, scenario: Scenario) -> int:
+    """Readings of one full observation in ``log``.
+
+    ``sensor.samples_per_observation``, unless the log has times and reads at another rate
+    than ``sensor.sample_interval_s``: then the readings that the sensor's sampling time
+    (``samples_per_observation * sample_interval_s``) takes at the log's median interval
+    between readings, so that an analyser logging at 1 Hz hovers 120 readings for the paper's
+    120 s observation, not 12.
+
+    Examples
+    --------
+    >>> from fluxpilot.config.scenario import PAPER
+    >>> rows = "".join(f"{t},250,750,10,600\\n" for t in range(240))
+    >>> readings_per_observation(parse_log("time,x_m,y_m,z_m,co2_ppm\\n" + rows, PAPER),
+    ...                          PAPER)
+    120
+    """
+    sensor = scenario.sensor
+    if log.time_s is None:
+        return sensor.samples_per_observation
+    dt = np.diff(np.asarray(log.time_s, dtype=float))
+    dt = dt[dt > 0]
+    if not dt.size:
+        return sensor.samples_per_observation
+    return max(1, int(round(sensor.sampling_time_s / float(np.median(dt)))))
 
 
 def shift_for_lag(log: FlightLog, lag_s: float) -> FlightLog:

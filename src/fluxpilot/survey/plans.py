@@ -162,11 +162,14 @@ class NextStep:
     Attributes
     ----------
     observations, budget : int
-        Observations so far (an incomplete one included) and the flight's total.
+        Observations so far (an incomplete one included; passes between waypoints and visits'
+        tails left out: :meth:`~fluxpilot.survey.logs.Observations.flight_observations`) and
+        the flight's total.
     cell : (int, int)
         Cell of the last observation: where the drone is.
     readings_missing : int
-        Readings still to take there to complete its observation (0 when complete).
+        Readings still to take there to complete its observation (0 when complete), at the
+        log's rate (:func:`~fluxpilot.survey.logs.readings_per_observation`).
     done : bool
         The budget is used up: after any missing readings the flight is over.
     action : str or None
@@ -194,14 +197,23 @@ class NextStep:
     lat: float | None = None
     transit_s: float = 0.0
     hover_s: float = 0.0
+    wait_s: float = 0.0
+    """Time the missing readings take (s)."""
+    per_observation: int = 0
+    """Readings of a full observation at the log's rate."""
+    passes: int = 0
+    """Observations the flight does not count: passes between waypoints and visits' tails
+    (:meth:`~fluxpilot.survey.logs.Observations.flight_observations`)."""
 
 
 def flight_observation(obs: Observations, scenario: Scenario,
                        rng: np.random.Generator) -> Observation:
     """What a policy would see after the flight's observations so far.
 
-    The cell of the last observation, its index ``t = len(obs) - 1``, and the belief the
-    scenario's world keeps (:class:`~fluxpilot.env.dynamics.SamplingDynamics`):
+    The cell of the last observation, its index ``t`` among the flight's observations
+    (:meth:`~fluxpilot.survey.logs.Observations.flight_observations`: passes between
+    waypoints and visits' tails left out), and the belief the scenario's world keeps, every observation
+    assimilated (:class:`~fluxpilot.env.dynamics.SamplingDynamics`):
 
     * a known source: a prior ensemble drawn from ``rng``, the observations assimilated one
       at a time in flight order (the in-flight scheme,
@@ -221,7 +233,8 @@ def flight_observation(obs: Observations, scenario: Scenario,
     """
     p, a = scenario.prior, scenario.assimilation
     x, y = (np.array([int(v)]) for v in obs.cell[-1])
-    t = np.array([len(obs) - 1])
+    per = obs.per_observation or scenario.sensor.samples_per_observation
+    t = np.array([int(obs.flight_observations(per).sum()) - 1])
     horizon = scenario.flight.observations
     R = obs.sd_ppm**2
     if scenario.source.known:
@@ -292,8 +305,10 @@ def next_step(policy: Policy, obs: Observations, scenario: Scenario, *,
 
     The policy sees what it would have seen in flight: the cell of the last observation, its
     index ``t = observations - 1``, and the belief after the observations so far
-    (:func:`flight_observation`). An observation with fewer than ``samples_per_observation`` readings
-    is still being taken.
+    (:func:`flight_observation`). An observation with fewer than a full one's readings is
+    still being taken if it is the last and a whole visit; one of under half a full one's
+    otherwise is a pass between waypoints (readings logged in transit) or the tail of a
+    visit, which the belief assimilates and the flight's count leaves out.
 
     Parameters
     ----------
@@ -327,9 +342,16 @@ def next_step(policy: Policy, obs: Observations, scenario: Scenario, *,
         raise FluxpilotError("no observations yet: the flight starts at its first waypoint")
     budget = s.flight.observations
     x, y = (int(v) for v in obs.cell[-1])
-    missing = max(0, s.sensor.samples_per_observation - int(obs.readings[-1]))
+    per = obs.per_observation or s.sensor.samples_per_observation
+    counted = obs.flight_observations(per)
+    passes = int(n - counted.sum())
+    n = int(counted.sum())
+    # a tail after the last full observation is not one being taken: nothing is missing
+    missing = max(0, per - int(obs.readings[-1])) if counted[-1] else 0
+    wait = missing * s.sensor.sampling_time_s / per
     if n >= budget:
-        return NextStep(n, budget, (x, y), missing, True)
+        return NextStep(n, budget, (x, y), missing, True, wait_s=wait, per_observation=per,
+                        passes=passes)
     # a fixed path (PathPolicy) acts toward its next cell from wherever the log puts the drone
     view = flight_observation(obs, s, rng)
     mask = available_actions(view.x, view.y, g.nx, g.ny)
@@ -352,7 +374,7 @@ def next_step(policy: Policy, obs: Observations, scenario: Scenario, *,
     transit = math.hypot(nx_ - x, ny_ - y) * g.cell_size_m / s.flight.speed_m_s
     return NextStep(n, budget, (x, y), missing, False, name, (nx_, ny_), float(cx),
                     float(cy), g.altitude_m, lon, lat, float(transit),
-                    s.sensor.sampling_time_s)
+                    s.sensor.sampling_time_s, wait, per, passes)
 
 
 def _cells_text(text: str, name: str) -> list[tuple[int, int]]:
