@@ -333,8 +333,50 @@ def test_plan_geojson_to_a_file_with_force(tmp_path, run_dir):
     assert lat == pytest.approx(59.9485270, abs=2e-7)
     code, _, err = _run(["plan", run_dir, "--start", "upwind", "--format", "geojson", "--out", out])
     assert code == 2 and "--force" in err
+    # without --format, the extension names the format (it had written CSV into plan.geojson)
     assert _run(["plan", run_dir, "--start", "downwind", "--out", out, "--force"])[0] == 0
-    assert out.read_text().startswith("waypoint,")
+    assert json.loads(out.read_text())["features"][0]["properties"]["start_cell"] == [9, 0]
+
+
+@pytest.mark.parametrize("name, fmt, head", [
+    ("p.kml", None, "<?xml"), ("p.plan", None, "{"), ("p.json", None, "{"),
+    ("p.txt", None, "waypoint,"), ("p.dat", "geojson", "{"), ("P.CSV", None, "waypoint,"),
+])
+def test_plan_takes_its_format_from_the_out_extension(tmp_path, run_dir, name, fmt, head):
+    out = tmp_path / name
+    fmt_args = [] if fmt is None else ["--format", fmt]
+    code, _, err = _run(["plan", run_dir, "--start", "upwind", "--out", out, *fmt_args])
+    assert code == 0, err
+    assert out.read_text().startswith(head)
+
+
+def test_plan_refuses_a_format_its_out_extension_contradicts(tmp_path, run_dir):
+    out = tmp_path / "p.kml"
+    code, stdout, err = _run(["plan", run_dir, "--start", "upwind", "--format", "csv",
+                              "--out", out])
+    assert code == 2 and stdout == "" and not out.exists()
+    assert "the extension .kml is for kml; give --format kml" in err
+
+
+def test_plan_and_policy_in_a_survey_name_the_world_their_one_flight_drew(tmp_path):
+    # a survey draws each flight's weather and source: the plan was one flight's, unsaid
+    out = tmp_path / "p.csv"
+    code, stdout, err = _run(["plan", "tomax", "--scenario", "survey", "--start", "upwind",
+                              "--out", out])
+    assert code == 0, err
+    assert "one flight in a world drawn with seed 0 (a wind of" in stdout
+    assert "the source in cell (" in stdout and "fluxpilot next" in stdout
+    code, stdout, _ = _run(["plan", "tomax", "--scenario", "survey", "--start", "upwind",
+                            "--out", out, "--force", "--json"])
+    world = json.loads(stdout)["world"]
+    assert len(world["source_cell"]) == 2 and world["wind_speed_m_s"] > 0
+    code, stdout, _ = _run(["policy", "tomax", "--scenario", "survey", "--start", "upwind"])
+    assert stdout.startswith("one sampled path of tomax") and "world drawn" in stdout
+    # a fixed path is the same in every world; the paper's world is one world
+    for argv in (["plan", "grid", "--scenario", "survey", "--start", "upwind"],
+                 ["plan", "tomax", "--start", "upwind"], ["policy", "tomax", "--start", "upwind"]):
+        code, stdout, err = _run(argv)
+        assert code == 0 and "world drawn" not in stdout + err, argv
 
 
 def test_plan_geojson_needs_a_site_origin(tmp_path):
@@ -431,6 +473,17 @@ def test_evaluate_a_users_path_from_a_plan_file_or_text(tmp_path, run_dir):
 def test_a_bad_path_is_one_clear_line(spec, fragment):
     code, out, err = _run(["evaluate", spec, "--start", "upwind", "--flights", "5"])
     assert code == 2 and out == "" and fragment in err and len(err.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("text, fragment", [
+    ("0,9;0,10" + ";0,9" * 14, "observation 2 of the path, cell (0, 10), leaves the grid"),
+    ("0,9;1,9", "the path has 2 observations"),
+])
+def test_a_path_file_that_does_not_fit_the_scenario_is_named(tmp_path, text, fragment):
+    p = tmp_path / "cells.txt"
+    p.write_text(text)
+    code, out, err = _run(["evaluate", f"path:{p}", "--start", "upwind", "--flights", "5"])
+    assert code == 2 and out == "" and f"{p}: {fragment}" in err
 
 
 @pytest.mark.parametrize("name, content, fragment", [

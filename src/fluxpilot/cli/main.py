@@ -226,12 +226,43 @@ def action_names(cells) -> list[str]:
 
 def policy_path(resolved, start, seed: int = 0) -> list[tuple[int, int]]:
     """Cells of one flight of the policy from ``start`` at the scenario's evaluation flux."""
+    return policy_flight(resolved, start, seed).cells
+
+
+def policy_flight(resolved, start, seed: int = 0):
+    """One flight of the policy from ``start`` at the scenario's evaluation flux, with the
+    world it drew (:class:`~fluxpilot.experiments.evaluation.SimulatedFlight`)."""
     from fluxpilot.env.dynamics import SamplingDynamics
-    from fluxpilot.experiments.evaluation import rollout
+    from fluxpilot.experiments.evaluation import fly_one
 
     dyn = SamplingDynamics(resolved.scenario, reward=None, footprint=resolved.footprint)
-    return rollout(resolved.policy, dyn, start, flux=resolved.scenario.evaluation.flux,
+    return fly_one(resolved.policy, dyn, start, flux=resolved.scenario.evaluation.flux,
                    rng=np.random.default_rng(seed))
+
+
+def drawn_world(scenario, policy, flight, seed: int) -> str | None:
+    """Where a scenario draws each flight's world (a survey: weather, source): the line
+    that says which world one flight of it drew, and that its path is one sample; None in
+    the paper's world, where every flight's world is the same, and for a fixed path."""
+    from fluxpilot.agents.baselines import PathPolicy
+
+    if scenario.paper_world or isinstance(policy, PathPolicy):
+        return None
+    d = flight.wind_direction_deg
+    wind = (f"a wind of {flight.wind_speed_m_s[0]:g} m/s from {d[0]:.1f} degrees" if
+            np.ptp(d) == 0 else f"a wind of {flight.wind_speed_m_s[0]:g} m/s from "
+            f"{d[0]:.1f} to {d[-1]:.1f} degrees")
+    return (f"one flight in a world drawn with seed {seed} ({wind}, the source in cell "
+            f"{tuple(flight.source)}): the scenario draws each flight's weather and source, "
+            "and a policy that acts on its readings flies another path in another world; in "
+            "the field, ask `fluxpilot next` after each waypoint")
+
+
+def _world_json(flight) -> dict:
+    """The drawn world of one flight, for ``--json``."""
+    return {"source_cell": list(flight.source), "flux": flight.flux,
+            "wind_speed_m_s": float(flight.wind_speed_m_s[0]),
+            "wind_direction_deg": [float(v) for v in flight.wind_direction_deg]}
 
 
 def first_cell(policy, start) -> tuple[int, int]:
@@ -407,9 +438,11 @@ def cmd_policy(args) -> int:
     resolved = resolve_policy_arg(args.policy, args.scenario)
     s, policy = resolved.scenario, resolved.policy
     start = resolve_start(s, args.start)
-    cells = policy_path(resolved, start, args.seed)
+    flight = policy_flight(resolved, start, args.seed)
+    cells = flight.cells
+    world = drawn_world(s, policy, flight, args.seed)
     actions = action_names(cells)
-    what = "path" if policy.deterministic else "one sampled path"
+    what = "path" if policy.deterministic and world is None else "one sampled path"
     check_plot(args)
     where = start_words(args.start, start, cells[0])
     _warn_off_plume(args, resolved, cells, f"from {where}")
@@ -427,9 +460,13 @@ def cmd_policy(args) -> int:
         if resolved.run is not None:
             out.update(run=str(resolved.run.path), agent=resolved.run.agent,
                        reward=getattr(resolved.run.config, "reward", None))
+        if world is not None:
+            out["world"] = _world_json(flight)
         print_json(out)
         return 0
     print(f"{what} of {policy.name} from {where}:")
+    if world is not None:
+        print(f"  {world}")
     if resolved.footprint is None:
         # no one concentration field: the weather or the source differ between flights
         print(f"  obs  0: cell {cells[0]}")

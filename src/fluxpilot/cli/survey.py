@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import sys
 
 import numpy as np
@@ -290,14 +291,15 @@ def _infer_location(args, s, obs) -> int:
 # -- plan ----------------------------------------------------------------------------------
 
 def cmd_plan(args) -> int:
-    from fluxpilot.cli.main import (_warn_off_plume, policy_path, print_json,
-                                    resolve_policy_arg, start_words)
+    from fluxpilot.cli.main import (_warn_off_plume, _world_json, drawn_world, policy_flight,
+                                    print_json, resolve_policy_arg, start_words)
     from fluxpilot.config.scenario import resolve_start
     from fluxpilot.errors import FluxpilotError, ScenarioError
     from fluxpilot.files import check_writable, write_text
     from fluxpilot.survey.missions import plan_kml, plan_qgc
     from fluxpilot.survey.plans import flight_plan, format_plan_csv, plan_geojson
 
+    args.format = plan_format(args.format, None if args.out == "-" else args.out)
     resolved = resolve_policy_arg(args.policy, args.scenario)
     s, policy = _with_site(args, resolved.scenario), resolved.policy
     start = resolve_start(s, args.start)
@@ -316,7 +318,9 @@ def cmd_plan(args) -> int:
                              "without --out the plan itself goes to standard output")
     if args.out:
         check_writable(args.out, force=args.force)
-    cells = policy_path(resolved, start)
+    flight = policy_flight(resolved, start)
+    cells = flight.cells
+    world = drawn_world(s, policy, flight, 0)
     where = start_words(args.start, start, cells[0])
     _warn_off_plume(args, resolved, cells, f"from {where}")
     plan = flight_plan(cells, s, rotation_deg=args.rotation_deg)
@@ -354,8 +358,9 @@ def cmd_plan(args) -> int:
                        f"{wrap_degrees(wind + args.rotation_deg):g} degrees true")
     if not args.out:
         print(text, end="")
-        if turned:
-            print(turned, file=sys.stderr)     # stdout holds the plan itself
+        for line in (world, turned):
+            if line:
+                print(line, file=sys.stderr)     # stdout holds the plan itself
         return 0
     write_text(args.out, text, force=args.force)
     total = plan.arrival_s[-1] + plan.hover_s[-1]
@@ -363,13 +368,43 @@ def cmd_plan(args) -> int:
         print_json({"out": args.out, "format": args.format, "policy": policy.name,
                     "start": list(start), "start_cell": list(cells[0]), "waypoints": len(plan),
                     "observations": int(plan.observations.sum()), "duration_s": float(total),
-                    "path": [list(c) for c in cells]})
+                    "path": [list(c) for c in cells],
+                    **({} if world is None else {"world": _world_json(flight)})})
         return 0
     print(f"flight plan of {args.policy} from {where}: {len(plan)} waypoints, "
           f"{int(plan.observations.sum())} observations, {total / 60:.1f} min -> {args.out}")
-    if turned:
-        print(turned)
+    for line in (world, turned):
+        if line:
+            print(line)
     return 0
+
+
+PLAN_FORMATS = {"csv": (".csv",), "geojson": (".geojson", ".json"), "qgc": (".plan",),
+                "kml": (".kml",)}
+"""The formats ``plan`` writes and the file extensions that name them."""
+
+
+def plan_format(given: str | None, out: str | None) -> str:
+    """The format a plan is written in: ``--format``, else the one ``--out``'s extension
+    names, else csv. A ``--format`` that another format's extension contradicts (``--format
+    csv --out x.kml``) is a :class:`~fluxpilot.errors.FluxpilotError`.
+
+    Examples
+    --------
+    >>> plan_format(None, "survey.plan"), plan_format(None, "plan.txt"), plan_format("kml", None)
+    ('qgc', 'csv', 'kml')
+    """
+    from fluxpilot.errors import FluxpilotError
+
+    ext = os.path.splitext(out or "")[1].lower()
+    named = next((f for f, exts in PLAN_FORMATS.items() if ext in exts), None)
+    if given is None:
+        return named or "csv"
+    if named is not None and named != given:
+        raise FluxpilotError(f"--format {given} and --out {out}: the extension {ext} is "
+                             f"for {named}; give --format {named}, or an --out ending in "
+                             f"{' or '.join(PLAN_FORMATS[given])}")
+    return given
 
 
 # -- next ----------------------------------------------------------------------------------
@@ -489,9 +524,10 @@ def add_commands(sub, command) -> None:
     p.add_argument("policy", metavar="POLICY", help=policy_help)
     p.add_argument("--scenario", metavar="FILE.toml|NAME", default=None, help=scenario_help)
     p.add_argument("--start", required=True, metavar="NAME|X,Y", help=start_help)
-    p.add_argument("--format", choices=("csv", "geojson", "qgc", "kml"), default="csv",
-                   help="csv (default), geojson, qgc (a QGroundControl .plan mission) or kml "
-                   "(Google Earth); all but csv need a site origin")
+    p.add_argument("--format", choices=tuple(PLAN_FORMATS), default=None,
+                   help="csv, geojson, qgc (a QGroundControl .plan mission) or kml (Google "
+                   "Earth); all but csv need a site origin. Default: the one --out's "
+                   "extension names (.csv, .geojson or .json, .plan, .kml), else csv")
     p.add_argument("--out", metavar="FILE", default=None,
                    help="write here (default, or -: standard output)")
     p.add_argument("--json", action="store_true",

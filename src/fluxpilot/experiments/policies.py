@@ -49,9 +49,16 @@ def resolve_policy(spec: str, scenario: Scenario | None = None,
     """
     if spec.startswith("path:"):
         s = scenario or PAPER
-        cells = read_path(spec[len("path:"):])
+        source = spec[len("path:"):]
+        cells = read_path(source)
+        try:
+            policy = PathPolicy(cells, s, name="path")
+        except FluxpilotError as exc:     # name the file the cells came from
+            if not Path(source).is_file():
+                raise
+            raise FluxpilotError(f"{source}: {exc}") from None
         k = footprint or scenario_footprint(s)
-        return ResolvedPolicy(PathPolicy(cells, s, name="path"), s, k)
+        return ResolvedPolicy(policy, s, k)
     if spec in POLICIES:
         s = scenario or PAPER
         k = footprint or scenario_footprint(s)
