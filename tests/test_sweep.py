@@ -18,8 +18,8 @@ from fluxpilot.cli.main import main
 from fluxpilot.experiments.runs import load_run
 from fluxpilot.experiments.sensitivity import combine_seeds, combine_strata, sensitivity_panels
 from fluxpilot.errors import ScenarioError
-from fluxpilot.experiments.sweep import (EXAMPLE_SWEEP, cell_id, done_cells, load_sweep,
-                                         sweep_from_mapping, sweep_to_toml)
+from fluxpilot.experiments.sweep import (EXAMPLE_SWEEP, _record_sha256, cell_id, done_cells,
+                                         load_sweep, sweep_from_mapping, sweep_to_toml)
 from fluxpilot.config import PAPER, scenario_to_toml
 
 # 8 cells: 2 wind speeds x (qlearning, tomax) x 2 seeds, each a second or less
@@ -156,6 +156,7 @@ def test_cells_of_another_version_are_kept_and_named(tiny, local_run, tmp_path, 
     record = next((out / "cells").glob("*/cell.json"))
     data = json.loads(record.read_text())
     data["versions"]["fluxpilot"] = "0.0.1"
+    data["record_sha256"] = _record_sha256(data)     # as that version would have written it
     record.write_text(json.dumps(data))
     assert _sweep(tiny, "--out", out) == 0
     captured = capsys.readouterr()
@@ -186,6 +187,36 @@ def test_a_rerun_redoes_damaged_cells_and_gives_the_same_table(tiny, local_run, 
         rec = json.loads((out / "cells" / c / "cell.json").read_text())
         assert "evaluation.npz" in rec["files"]
     assert not any(p.name.startswith(".") for p in (out / "cells").iterdir())
+
+
+def test_a_cell_record_edited_in_place_is_computed_again(tiny, local_run, tmp_path, capsys):
+    # the tables read a cell's scores from its cell.json, which no checksum covered: a score
+    # changed there went into results.csv as done
+    out = tmp_path / "edited"
+    shutil.copytree(local_run, out)
+    cell = sorted((out / "cells").iterdir())[0]
+    rec = json.loads((cell / "cell.json").read_text())
+    rec["summary"]["final_crps"]["mean"] = 0.0
+    (cell / "cell.json").write_text(json.dumps(rec))
+    assert _sweep(tiny, "--out", out) == 0
+    assert "7 done before, 1 computed" in capsys.readouterr().out
+    assert (out / "results.csv").read_text() == (local_run / "results.csv").read_text()
+
+
+def test_the_resolved_sweep_file_reads_back_with_any_characters(tmp_path):
+    # json.dumps wrote an emoji as a surrogate pair, which TOML refuses
+    text = TINY.replace('seed = [0, 1]', 'seed = [0]\nname = ["caf\u00e9 \U0001f600", '
+                        '"q\\"uote \\\\ back"]').replace('"qlearning", ', "")
+    text = text[:text.index("[agents.qlearning]")]
+    f = tmp_path / "names.toml"
+    f.write_text(text, encoding="utf-8")
+    sweep = load_sweep(f)
+    resolved = tmp_path / "sweep.toml"
+    resolved.write_text(sweep_to_toml(sweep), encoding="utf-8")
+    (tmp_path / "base_scenario.toml").write_text(scenario_to_toml(PAPER))
+    again = load_sweep(resolved)
+    assert [c.id for c in again.cells] == [c.id for c in sweep.cells]
+    assert {c.scenario.name for c in again.cells} == {"caf\u00e9 \U0001f600", 'q"uote \\ back'}
 
 
 def test_the_resolved_sweep_file_gives_the_same_cells(tiny, local_run):
@@ -615,6 +646,14 @@ BAD = {
                                 'weather.wind_speed_m_s = [2.0, 4.0]\n'
                                 '"weather.wind_speed_m_s" = [3.0]',
                                 ["axes.weather.wind_speed_m_s", "given twice"]),
+    # a list of tables passed the reading and crashed the loading (TypeError, IndexError)
+    "a whole table as an axis": ("seed = [0, 1]", "seed = [0, 1]\nsensor = "
+                                 "[{noise_sd_ppm = 10.0}, {noise_sd_ppm = 20.0}]",
+                                 ["axes.sensor = ", "whole [sensor] table",
+                                  "axes.sensor.noise_sd_ppm = [...]"]),
+    "the starts as an axis": ("seed = [0, 1]", "seed = [0, 1]\nstarts = "
+                              "[{upwind = [0, 9]}, {upwind = [1, 9]}]",
+                              ["axes.starts = ", "axes.starts.upwind = [...]"]),
     "a reward the world's belief cannot give": (
         'name = "tiny"', 'name = "tiny"\nbase = "survey"',
         ["axes.reward = 'crps'", "exact (location, flux) posterior", "crps-flux"]),

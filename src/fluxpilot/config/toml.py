@@ -247,6 +247,27 @@ def load_scenario(path: str | os.PathLike | None) -> Scenario:
         raise ScenarioError("", None, "is nested too deeply", file=shown) from None
 
 
+_TOML_ESCAPES = {'"': '\\"', "\\": "\\\\", "\b": "\\b", "\t": "\\t", "\n": "\\n",
+                 "\f": "\\f", "\r": "\\r"}
+
+
+def toml_string(v: str) -> str:
+    r"""``v`` as a TOML basic string: UTF-8 as it is, but for the quote, the backslash and the
+    control characters, which TOML wants escaped (a surrogate pair, as ``json.dumps`` writes
+    a character beyond U+FFFF, is not allowed).
+
+    Examples
+    --------
+    >>> print(toml_string('caf\u00e9 \U0001f600 "x"\n'))
+    "café 😀 \"x\"\n"
+    >>> tomllib.loads("k = " + toml_string("a\x7fb\x00"))["k"] == "a\x7fb\x00"
+    True
+    """
+    return '"' + "".join(_TOML_ESCAPES.get(ch) or (f"\\u{ord(ch):04x}" if ord(ch) < 0x20
+                                                    or ord(ch) == 0x7f else ch)
+                         for ch in v) + '"'
+
+
 def _toml_value(v) -> str:
     if isinstance(v, Distribution):
         (kind, params), = v.to_toml().items()
@@ -258,7 +279,7 @@ def _toml_value(v) -> str:
     if isinstance(v, float):
         return repr(v)
     if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        return toml_string(v)
     if isinstance(v, (list, tuple)):
         return "[" + ", ".join(_toml_value(x) for x in v) + "]"
     raise TypeError(f"cannot write {type(v).__name__} to TOML")

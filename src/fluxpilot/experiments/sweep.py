@@ -92,7 +92,8 @@ from fluxpilot.agents import POLICIES, get_policy
 from fluxpilot.agents.qlearning import QLearningConfig, TrainingInterrupted
 from fluxpilot.config.distributions import Distribution
 from fluxpilot.config.scenario import BUILTIN, PAPER, SECTIONS, Scenario, resolve_start
-from fluxpilot.config.toml import load_scenario, scenario_from_mapping, scenario_to_toml
+from fluxpilot.config.toml import (load_scenario, scenario_from_mapping, scenario_to_toml,
+                                   toml_string)
 from fluxpilot.env.dynamics import SamplingDynamics, check_reward
 from fluxpilot.env.rewards import REWARDS
 from fluxpilot.errors import FluxpilotError, InputFileError, ScenarioError, is_number, quote
@@ -335,6 +336,12 @@ def _cell_id(content: dict, agent: str, config, seed: int, starts) -> str:
             "config": None if config is None else asdict(config), "seed": int(seed),
             "starts": [[n, int(c[0]), int(c[1])] for n, c in starts]}
     return hashlib.sha256(canonical(what).encode()).hexdigest()[:16]
+
+
+_AXIS_EXAMPLES = {"weather": "wind_speed_m_s", "sensor": "noise_sd_ppm", "grid": "nx",
+                  "source": "x_m", "flight": "observations", "prior": "median",
+                  "starts": "upwind", "evaluation": "flux", "training": "source_flux",
+                  "assimilation": "members", "site": "origin_lat_deg", "gas": "molar_mass_g_mol"}
 
 
 def scenario_value(scenario: Scenario, key: str):
@@ -611,6 +618,12 @@ def sweep_from_mapping(data: Mapping[str, Any], *, file: str | None = None,
     for key, values in flat.items():
         where = f"axes.{key}"
         _scenario_key_ok(key, values, "axes.", _SPECIAL_AXES)
+        if key in SECTIONS or key == "starts":
+            # a list of tables: one axis would vary several settings at once, unnamed
+            example = _AXIS_EXAMPLES.get(key, "KEY")
+            raise ScenarioError(where, values, f"is a whole [{key}] table: an axis is one "
+                                f"setting, e.g. axes.{key}.{example} = [...] (several such "
+                                "axes make a grid of them)")
         values = _list(where, values)
         if key in _SPECIAL_AXES:
             special[key] = values
@@ -756,7 +769,7 @@ def _points(axes: Sequence[Axis], design: str) -> list[dict[str, Any]]:
 # -- writing the resolved sweep ---------------------------------------------------------------
 
 def _toml_key(key: str) -> str:
-    return ".".join(p if re.fullmatch(r"[A-Za-z0-9_-]+", p) else json.dumps(p)
+    return ".".join(p if re.fullmatch(r"[A-Za-z0-9_-]+", p) else toml_string(p)
                     for p in key.split("."))
 
 
@@ -766,7 +779,7 @@ def _toml_value(v) -> str:
     if isinstance(v, (int, float)):
         return repr(float(v)) if isinstance(v, float) else str(v)
     if isinstance(v, str):
-        return json.dumps(v)
+        return toml_string(v)
     if isinstance(v, (list, tuple)):
         return "[" + ", ".join(_toml_value(x) for x in v) + "]"
     raise TypeError(f"cannot write {type(v).__name__} to TOML")
@@ -943,6 +956,7 @@ def run_cell(task: CellTask) -> dict:
             "started": started, "finished": utc_now(), "versions": versions(),
             "files": _cell_files(tmp),
         }
+        record["record_sha256"] = _record_sha256(record)
         write_json(tmp / "cell.json", record)
         _move_into_place(tmp, cells_dir / cell.id, task.replace)
         return {"status": "done", "record": record}
@@ -1074,11 +1088,20 @@ def _cell_files(folder: Path) -> dict[str, str]:
             for f in sorted(folder.rglob("*")) if f.is_file() and f.name != "cell.json"}
 
 
+def _record_sha256(record: dict) -> str:
+    """SHA-256 of a cell record's content, its own ``record_sha256`` aside: the tables read
+    their scores from the record, so a record edited or damaged in place must not pass."""
+    rest = {k: v for k, v in record.items() if k != "record_sha256"}
+    return hashlib.sha256(json.dumps(rest, sort_keys=True, separators=(",", ":"),
+                                     ensure_ascii=False).encode()).hexdigest()
+
+
 def _read_record(folder: Path) -> dict | None:
     """A done cell's cell.json, or None if the folder is missing, incomplete or damaged: a
-    record without the scores the tables read, of another cell, or whose files (their
-    SHA-256s in ``files``; cells written before those, their evaluation.npz) are missing or
-    changed. Such a cell is computed again and replaces its folder."""
+    record without the scores the tables read, of another cell, whose own content is not
+    what its ``record_sha256`` says, or whose files (their SHA-256s in ``files``; cells
+    written before those, their evaluation.npz) are missing or changed. Such a cell is
+    computed again and replaces its folder."""
     p = folder / "cell.json"
     if not p.is_file():
         return None
@@ -1088,6 +1111,8 @@ def _read_record(folder: Path) -> dict | None:
         return None
     if not (isinstance(rec, dict) and rec.get("kind") == "fluxpilot sweep cell"
             and rec.get("id") == folder.name and _scores_complete(rec)):
+        return None
+    if "record_sha256" in rec and rec["record_sha256"] != _record_sha256(rec):
         return None
     files = rec.get("files")
     if files is None:
