@@ -155,6 +155,16 @@ def test_a_key_with_a_newline_is_a_one_line_error(tmp_path):
 
 # -- weather that varies between flights, sources at unknown cells (issue 9) ------------------
 
+def test_a_written_scenario_names_stability_classes_by_letter():
+    # names, not numbers: `fluxpilot scenario` printed stability = 2 for class B
+    from fluxpilot.config.scenario import SURVEY
+
+    assert 'stability = "B"' in scenario_to_toml(PAPER)
+    assert 'stability = { choice = ["B", "C", "D"] }' in scenario_to_toml(SURVEY)
+    for s in (PAPER, SURVEY):
+        assert scenario_from_mapping(tomllib.loads(scenario_to_toml(s))) == s
+
+
 def test_the_survey_scenario_round_trips_and_is_a_name():
     from fluxpilot.config import SURVEY
     from fluxpilot.config.distributions import Distribution

@@ -302,6 +302,17 @@ def test_next_step_follows_the_q_table_from_the_logged_state():
     assert st.done and st.action is None and st.observations == 16
 
 
+def test_simulating_and_inferring_need_a_generator_or_a_seed():
+    # both drew from an unseeded generator by default: the same call, other numbers
+    k = build_footprint(PAPER)
+    with pytest.raises(TypeError, match="rng"):
+        simulate.simulate_log([(2, 7)] * 16, PAPER, k, flux=250.0)
+    obs = _observe(HOTSPOT, 250.0, seed=0)
+    with pytest.raises(TypeError, match="rng"):
+        infer.infer_flux(obs, PAPER)
+    assert infer.infer_flux(obs, PAPER, rng=3).enkf == infer.infer_flux(obs, PAPER, rng=3).enkf
+
+
 def _head(log, readings):
     """The first ``readings`` rows of a log."""
     return replace(log, **{f: None if getattr(log, f) is None else getattr(log, f)[:readings]

@@ -219,6 +219,22 @@ def test_the_resolved_sweep_file_reads_back_with_any_characters(tmp_path):
     assert {c.scenario.name for c in again.cells} == {"caf\u00e9 \U0001f600", 'q"uote \\ back'}
 
 
+def test_the_tables_name_stability_classes_by_letter_and_ids_keep_their_numbers(tmp_path):
+    f = tmp_path / "stab.toml"
+    f.write_text('[sweep]\nname = "stab"\n[axes]\nweather.stability = ["A", "F"]\n'
+                 'agent = ["tomax"]\n[evaluation]\nflights = 3\nstarts = ["upwind"]\n')
+    out = tmp_path / "out"
+    assert _sweep(f, "--out", out) == 0
+    assert [r["weather.stability"] for r in _csv(out / "results.csv")] == ["A", "F"]
+    cells = json.loads((out / "results.json").read_text())["cells"]
+    assert [c["values"]["weather.stability"] for c in cells] == ["A", "F"]
+    assert {'stability = "A"', 'stability = "F"'} == {
+        line for c in cells for line in (out / c["folder"] / "scenario.toml").read_text()
+        .splitlines() if line.startswith("stability")}
+    # the ids hash the class's number, as before the letters: cells computed then are found
+    assert [c["cell"] for c in cells] == ["518e59c6f7c5258f", "72bc41b853d0730d"]
+
+
 def test_the_resolved_sweep_file_gives_the_same_cells(tiny, local_run):
     again = load_sweep(local_run / "sweep.toml")
     assert [c.id for c in again.cells] == [c.id for c in load_sweep(tiny).cells]

@@ -20,6 +20,7 @@ from typing import Any, Mapping
 from fluxpilot.config.distributions import Distribution
 from fluxpilot.config.scenario import (BUILTIN, PAPER, SECTIONS, Prior, Scenario,
                                       central_direction, source_position, wind_starts)
+from fluxpilot.config.stability import STABILITY_LETTERS
 from fluxpilot.config.validation import Range, check_number, fail
 from fluxpilot.errors import ScenarioError
 
@@ -285,6 +286,14 @@ def _toml_value(v) -> str:
     raise TypeError(f"cannot write {type(v).__name__} to TOML")
 
 
+def _stability_toml(v) -> str:
+    """A stability class (or a choice of them) as the user writes it: ``"B"``, not 2."""
+    if isinstance(v, Distribution):
+        (kind, params), = v.to_toml().items()
+        return "{ " + f"{kind} = {_toml_value([STABILITY_LETTERS[int(c)] for c in params])}" + " }"
+    return _toml_value(STABILITY_LETTERS[int(v)])
+
+
 def scenario_to_toml(s: Scenario) -> str:
     """The fully resolved scenario as TOML text; :func:`load_scenario` reads it back equal.
 
@@ -301,7 +310,9 @@ def scenario_to_toml(s: Scenario) -> str:
             v = getattr(obj, f.name)
             if v is None or (section == "source" and not obj.known and f.name in ("x_m", "y_m")):
                 continue
-            lines.append(f"{f.name} = {_toml_value(v)}")
+            text = (_stability_toml(v) if (section, f.name) == ("weather", "stability")
+                    else _toml_value(v))
+            lines.append(f"{f.name} = {text}")
         lines.append("")
     lines.append("[starts]")
     for name, cell in s.starts.items():

@@ -375,8 +375,21 @@ class SamplingDynamics:
     def step(self, state: Flights, actions, rng: np.random.Generator) -> np.ndarray | None:
         """Move, observe, assimilate; return the reward of every flight (or None).
 
-        ``state`` is updated in place. Flights already at the last observation must be reset
-        first.
+        Parameters
+        ----------
+        state : Flights
+            The batch, shape (flights,) per field; updated in place. Flights already at the
+            last observation must be reset first.
+        actions : array_like of int, shape (flights,)
+            Each flight's action: a move of :data:`fluxpilot.model.grid.ACTIONS` (0-4) or a
+            transit (:func:`fluxpilot.model.grid.transit_action`).
+        rng : numpy.random.Generator
+            The observation noise and the ES-MDA perturbations.
+
+        Returns
+        -------
+        ndarray, shape (flights,), or None
+            The reward of each flight for this step (None without a reward).
         """
         if np.any(state.t >= self.horizon - 1):
             raise ValueError("a flight has taken all its observations; reset it first")

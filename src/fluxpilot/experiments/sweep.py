@@ -92,6 +92,7 @@ from fluxpilot.agents import POLICIES, get_policy
 from fluxpilot.agents.qlearning import QLearningConfig, TrainingInterrupted
 from fluxpilot.config.distributions import Distribution
 from fluxpilot.config.scenario import BUILTIN, PAPER, SECTIONS, Scenario, resolve_start
+from fluxpilot.config.stability import STABILITY_LETTERS, parse_stability
 from fluxpilot.config.toml import (load_scenario, scenario_from_mapping, scenario_to_toml,
                                    toml_string)
 from fluxpilot.env.dynamics import SamplingDynamics, check_reward
@@ -328,7 +329,15 @@ def cell_id(scenario: Scenario, agent: str, config, seed: int, starts) -> str:
 
 
 def _scenario_content(scenario: Scenario) -> dict:
-    return tomllib.loads(scenario_to_toml(scenario))
+    content = tomllib.loads(scenario_to_toml(scenario))
+    # the TOML names a stability class by its letter; ids hash its number, as they did
+    # before, so that cells computed then are still found
+    w = content.get("weather", {})
+    if isinstance(w.get("stability"), str):
+        w["stability"] = parse_stability(w["stability"])
+    elif isinstance(w.get("stability"), dict):
+        w["stability"] = {k: [parse_stability(x) for x in v] for k, v in w["stability"].items()}
+    return content
 
 
 def _cell_id(content: dict, agent: str, config, seed: int, starts) -> str:
@@ -345,7 +354,8 @@ _AXIS_EXAMPLES = {"weather": "wind_speed_m_s", "sensor": "noise_sd_ppm", "grid":
 
 
 def scenario_value(scenario: Scenario, key: str):
-    """The resolved value of a dotted scenario key (``weather.stability`` -> 2)."""
+    """The resolved value of a dotted scenario key (``weather.stability`` -> 2, the class's
+    number; tables show its letter)."""
     parts = key.split(".")
     if parts[0] == "starts":
         return list(scenario.starts[parts[1]])
@@ -1349,6 +1359,14 @@ def _columns(sweep: Sweep) -> list[str]:
     return cols + ["error"]
 
 
+def _named(key: str, v):
+    """A table's value as the user writes it: a stability class by its letter (``B``), not
+    the number the scenario keeps."""
+    if key == "weather.stability" and isinstance(v, int) and v in STABILITY_LETTERS:
+        return STABILITY_LETTERS[v]
+    return v
+
+
 def _csv_value(v) -> str:
     if v is None:
         return ""
@@ -1393,14 +1411,14 @@ def _write_tables(out: Path, sweep: Sweep, records, failures) -> None:
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(cols)
     for r in rows:
-        w.writerow([_csv_value(r.get(k)) for k in cols])
+        w.writerow([_csv_value(_named(k, r.get(k))) for k in cols])
     write_text(out / "results.csv", buf.getvalue(), force=True)
     cells = []
     for c, row in zip(sweep.cells, rows):
         rec = records.get(c.id)
         cells.append({"cell": c.id, "status": row["status"], "policy": c.policy,
                       "agent": c.agent, "reward": c.reward, "seed": c.seed,
-                      "values": dict(c.values),
+                      "values": {k: _named(k, v) for k, v in c.values},
                       "config": None if c.config is None else asdict(c.config),
                       "folder": f"cells/{c.id}",
                       "summary": rec["summary"] if rec else None,

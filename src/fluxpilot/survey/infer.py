@@ -261,7 +261,7 @@ def _log_warnings(obs: Observations, scenario: Scenario) -> list[str]:
 
 
 def infer_flux(obs: Observations, scenario: Scenario, *,
-               rng: np.random.Generator | int | None = None,
+               rng: np.random.Generator | int,
                sequential: bool = False) -> Inference:
     """Posterior of the source flux from one flight's observations (module notes).
 
@@ -271,8 +271,9 @@ def infer_flux(obs: Observations, scenario: Scenario, *,
         From :func:`fluxpilot.survey.logs.group_readings`; at least one observation.
     scenario : Scenario
         Prior, background, assimilation settings and the cell area.
-    rng : numpy.random.Generator, int or None
-        Source of the ES-MDA prior ensemble and perturbations.
+    rng : numpy.random.Generator or int
+        Source of the ES-MDA prior ensemble and perturbations (an int seeds a new
+        generator); required, so that the same observations give the same numbers.
     sequential : bool
         Assimilate the observations one at a time in flight order (the paper's scheme)
         instead of all at once (module notes).

@@ -54,7 +54,7 @@ def observation_schedule(cells, scenario: Scenario) -> tuple[np.ndarray, np.ndar
 
 
 def simulate_log(cells, scenario: Scenario, footprint: Footprint | None, *, flux: float,
-                 rng: np.random.Generator | int | None = None, k=None, wind=None,
+                 rng: np.random.Generator | int, k=None, wind=None,
                  observed=None) -> FlightLog:
     """Raw sensor readings of a flight over the scenario's plume, as a flight log.
 
@@ -76,8 +76,9 @@ def simulate_log(cells, scenario: Scenario, footprint: Footprint | None, *, flux
         Observation cells in flight order (a policy's path).
     flux : float
         True source flux (mg m^-2 s^-1), > 0.
-    rng : numpy.random.Generator, int or None
-        Source of the noise.
+    rng : numpy.random.Generator or int
+        Source of the noise (an int seeds a new generator); required, so that a log is
+        never drawn from an unseeded one.
     k : array_like, shape (n,), optional
         The true source's footprint at each observation, instead of ``footprint`` at the
         cells: a survey flight's, under its own weather

@@ -79,7 +79,7 @@ def inference_figure(scenario: Scenario, obs: Observations, result: Inference, *
     obs : Observations
         The assimilated observations (positions in m, observed ppm).
     result : Inference
-        From :func:`fluxpilot.survey.field.infer_flux` on ``obs``.
+        From :func:`fluxpilot.survey.infer.infer_flux` on ``obs``.
     """
     fig = Figure(figsize=(12.0, 4.8), layout="constrained")
     ax0, ax1 = fig.subplots(1, 2, width_ratios=[1.1, 1.0])
