@@ -368,6 +368,30 @@ def test_next_step_counts_hovers_not_the_readings_logged_in_transit():
     assert (st.observations, st.cell) == (4, (2, 8)) and st.readings_missing > 0
 
 
+def test_a_hover_in_place_begun_counts_and_a_drone_leaving_does_not():
+    # a few readings after a full observation in the same cell: the next observation there
+    # begun if the policy hovers, the drone leaving if it moves on (a rule without the
+    # policy dropped the hovers' observations in progress and told the drone 120 s more)
+    text = fieldlog.format_log(simulate.simulate_log(HOTSPOT[:6], PAPER, build_footprint(PAPER),
+                                                     flux=250.0, rng=0))
+    log = fieldlog.parse_log(text, PAPER)
+    obs = fieldlog.group_readings(_head(log, 61), PAPER)          # 5 full, then 1 reading
+    assert obs.readings.tolist()[-2:] == [12, 1] and (obs.cell[-1] == obs.cell[-2]).all()
+    hover = QTablePolicy(new_q_table(10, 10, 16))
+    hover.q[2, 7, 4, 4] = 1.0                     # after observation index 4 at (2, 7): hover
+    st = plans.next_step(hover, obs, PAPER, rng=np.random.default_rng(0))
+    assert (st.observations, st.readings_missing, st.passes) == (6, 11, 0)
+    leave = QTablePolicy(new_q_table(10, 10, 16))
+    leave.q[2, 7, 4, 0] = 1.0                     # there: +x
+    st = plans.next_step(leave, obs, PAPER, rng=np.random.default_rng(0))
+    assert (st.observations, st.readings_missing, st.passes, st.action) == (5, 0, 1, "+x")
+    # asked on a copy of the generator: the flight's own step draws what it drew before
+    rng = np.random.default_rng(5)
+    state = rng.bit_generator.state
+    assert not plans._leaving(hover, obs, PAPER, 12, rng)
+    assert rng.bit_generator.state == state
+
+
 def test_a_log_at_another_rate_is_cut_by_the_sensors_sampling_time():
     # a 1 Hz analyser hovering the paper's 120 s gave 10 observations of 12 readings
     rows = "".join(f"{t},250,750,10,600\n" for t in range(120))
@@ -386,6 +410,25 @@ def test_a_log_at_another_rate_is_cut_by_the_sensors_sampling_time():
     # at the scenario's own rate, and without times, the scenario's count
     assert fieldlog.readings_per_observation(_head(log, 1), PAPER) == 12
     assert fieldlog.readings_per_observation(replace(log, time_s=None), PAPER) == 12
+    # 2 Hz under whole-second stamps: two readings a stamp, counted (the median of the
+    # positive steps read 1 Hz, and a flight of 6 hovers was 12 observations)
+    rows = "".join(f"{t // 2},250,750,10,600\n" for t in range(480))
+    two_hz = fieldlog.parse_log("time,x_m,y_m,z_m,co2_ppm\n" + rows, PAPER)
+    assert fieldlog.readings_per_observation(two_hz, PAPER) == 241   # 479 steps in 239 s
+    assert fieldlog.group_readings(two_hz, PAPER).readings.tolist() == [241, 239]
+    # transit gaps between cells are no reading interval: two readings an observation at
+    # the sensor's 10 s, 30 s between waypoints (the median step had read 20 s: 1 reading)
+    two = PAPER.replace(sensor=replace(PAPER.sensor, samples_per_observation=2))
+    rows = "".join(f"{t},{x},750,10,400\n" for t, x in ((0, 50), (10, 50), (40, 150),
+                                                          (50, 150), (80, 250)))
+    gaps = fieldlog.parse_log("time,x_m,y_m,z_m,co2_ppm\n" + rows, two)
+    assert fieldlog.readings_per_observation(gaps, two) == 2
+    # an observation a reading or two short of a long one is complete: the rate read from
+    # time stamps is good to about that
+    st = plans.next_step(QTablePolicy(new_q_table(10, 10, 16)),
+                         fieldlog.group_readings(_head(two_hz, 240), PAPER), PAPER,
+                         rng=np.random.default_rng(0))
+    assert (st.observations, st.readings_missing) == (1, 0)
 
 
 def test_next_step_of_a_fixed_path_is_its_next_cell_wherever_the_drone_is():

@@ -447,12 +447,17 @@ def cmd_policy(args) -> int:
     where = start_words(args.start, start, cells[0])
     _warn_off_plume(args, resolved, cells, f"from {where}")
     if args.plot:
-        from fluxpilot.viz.figures import path_figure, save_figure
+        from fluxpilot.viz.figures import path_figure, plain, save_figure
         title = resolved.run.title if resolved.run is not None else policy.name
         label = f"{args.start} {start}" if where.startswith(args.start) else "fixed path"
-        save_figure(path_figure(s, {label: cells},
-                                title=f"{what} of {title}", footprint=resolved.footprint),
-                    args.plot, force=args.force)
+        if resolved.footprint is None:
+            # no one field for every flight: the field of the world this flight drew
+            fig = path_figure(flight.world(s), {label: cells}, flux=flight.flux,
+                              title=f"{what} of {plain(title)} in one drawn world")
+        else:
+            fig = path_figure(s, {label: cells}, title=f"{what} of {plain(title)}",
+                              footprint=resolved.footprint)
+        save_figure(fig, args.plot, force=args.force)
     if args.json:
         out = {"policy": policy.name, "start": list(start), "start_cell": list(cells[0]),
                "deterministic": policy.deterministic, "path": [list(c) for c in cells],

@@ -299,6 +299,7 @@ def cmd_plan(args) -> int:
     from fluxpilot.survey.missions import plan_kml, plan_qgc
     from fluxpilot.survey.plans import flight_plan, format_plan_csv, plan_geojson
 
+    named_by_out = args.format is None
     args.format = plan_format(args.format, None if args.out == "-" else args.out)
     resolved = resolve_policy_arg(args.policy, args.scenario)
     s, policy = _with_site(args, resolved.scenario), resolved.policy
@@ -306,11 +307,13 @@ def cmd_plan(args) -> int:
     if args.format in LONLAT_FORMATS and not s.site.has_origin:
         where = (f"the run's scenario ({args.policy}/scenario.toml)" if resolved.run is not None
                  else f"the scenario {s.name!r}")
-        raise ScenarioError("site.origin_lat_deg", None, f"--format {args.format} needs "
-                            f"longitude and latitude, and {where} has no site origin: give "
-                            "--origin LAT,LON (the grid's (0, 0) corner), use a scenario that "
-                            "has [site] origin_lat_deg and origin_lon_deg, or --format csv "
-                            "(metres)")
+        what, other = ((f"--out {args.out} names the {args.format} format, which",
+                        "an --out ending in .csv (metres)") if named_by_out else
+                       (f"--format {args.format}", "--format csv (metres)"))
+        raise ScenarioError("site.origin_lat_deg", None, f"{what} needs longitude and "
+                            f"latitude, and {where} has no site origin: give --origin LAT,LON "
+                            "(the grid's (0, 0) corner), use a scenario that has [site] "
+                            f"origin_lat_deg and origin_lon_deg, or {other}")
     if args.out == "-":
         args.out = None  # standard output, as without --out
     if args.json and not args.out:

@@ -9,11 +9,12 @@ together, each with its own prior draw and observation noise, exactly as in trai
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from fluxpilot.agents.base import Policy
+from fluxpilot.config.scenario import Scenario
 from fluxpilot.env.dynamics import Flights, SamplingDynamics
 from fluxpilot.inference.esmda import MAX_STEPS, TAIL_SDS
 from fluxpilot.inference.exact import crps_exact
@@ -334,6 +335,26 @@ class SimulatedFlight:
     wind_direction_deg: np.ndarray           # (observations,)
     source: tuple[int, int]
     flux: float
+    stability: int | None = None
+    """The flight's Pasquill-Gifford class (1-6)."""
+
+    def world(self, scenario: Scenario) -> Scenario:
+        """``scenario`` narrowed to this flight's own world, the one every flight of the
+        result shares: the wind of its first observation, its stability class, and (for a
+        source at an unknown cell) a known source at the centre of its cell. A figure draws
+        the field of that world under the flight's path."""
+        w = replace(scenario.weather, wind_speed_m_s=float(self.wind_speed_m_s[0]),
+                    wind_direction_deg=float(self.wind_direction_deg[0]),
+                    direction_drift_deg=0.0,
+                    stability=scenario.weather.stability if self.stability is None
+                    else int(self.stability))
+        src = scenario.source
+        if not src.known:
+            c = scenario.grid.cell_size_m
+            src = replace(src, location="known", x_m=(self.source[0] + 0.5) * c,
+                          y_m=(self.source[1] + 0.5) * c, count=1, candidates=None,
+                          candidate_mask=None)
+        return replace(scenario, weather=w, source=src)
 
 
 def fly_one(policy: Policy, dynamics: SamplingDynamics, start, *, flux,
@@ -346,7 +367,7 @@ def fly_one(policy: Policy, dynamics: SamplingDynamics, start, *, flux,
     if flux == "prior":
         p = dynamics.scenario.prior
         flux = float(np.exp(p.log_mean + p.log_sd * rng.standard_normal()))
-    k, observed, speed, direction = [], [], [], []
+    k, observed, speed, direction, stability = [], [], [], [], []
     w = dynamics.scenario.weather
 
     def record(state):
@@ -358,6 +379,7 @@ def fly_one(policy: Policy, dynamics: SamplingDynamics, start, *, flux,
         else:
             speed.append(float(state.weather.wind_speed_m_s[0]))
             direction.append(float(state.weather.wind_direction_deg[0]))
+            stability.append(int(state.weather.stability[0]))
 
     state, cells = _fly(policy, dynamics, np.array([[int(start[0]), int(start[1])]]), flux,
                         rng, record)
@@ -366,4 +388,4 @@ def fly_one(policy: Policy, dynamics: SamplingDynamics, start, *, flux,
     return SimulatedFlight([(int(x), int(y)) for x, y in cells[0]], np.array(k),
                            np.array(observed),
                            np.array(speed), np.array(direction), (int(src[0]), int(src[1])),
-                           float(flux))
+                           float(flux), stability[0] if stability else None)

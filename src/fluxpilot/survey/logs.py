@@ -54,7 +54,7 @@ Waypoints. Consecutive readings in the same grid cell are one visit of a waypoin
 is cut into observations of at most ``sensor.samples_per_observation`` readings (12 in the
 paper), so a drone that hovers for three observations gives three. A log with times that
 reads at another rate than ``sensor.sample_interval_s`` is cut by the sensor's sampling time
-instead: an observation holds the readings that time takes at the log's median interval
+instead: an observation holds the readings that time takes at the log's rate
 (:func:`readings_per_observation`; 120 at 1 Hz for the paper's 120 s). A visit of under half
 an observation's readings that the drone left (a reading logged in transit between
 waypoints), or the tail of a visit after its full observations (the readings a drone
@@ -94,7 +94,7 @@ import io
 import math
 import os
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, fields, replace
 from datetime import datetime
 from pathlib import Path
 
@@ -102,6 +102,7 @@ import numpy as np
 
 from fluxpilot.config.distributions import wrap_degrees
 from fluxpilot.config.scenario import Scenario
+from fluxpilot.config.stability import STABILITY_LETTERS
 from fluxpilot.errors import InputFileError
 from fluxpilot.files import write_text
 from fluxpilot.model.grid import cell_of
@@ -289,13 +290,13 @@ class Observations:
         """Which observations the flight counts among its own, bool shape (observations,).
 
         A visit's observations are cut from its first reading, so a short one (under half a
-        full observation's readings, ``per``, default ``per_observation``) is either a whole
-        visit or a visit's tail. Neither counts unless it is the last observation and a whole
-        visit (the drone has arrived at a waypoint and is taking its readings): a whole short
-        visit before the last is a pass between waypoints, readings logged in transit, and a
-        tail is the few readings a drone logs after its observation, before it leaves (or a
-        second observation there just begun, which the flight's next action then asks for
-        again). The inference keeps them all.
+        full observation's readings, ``per``, default ``per_observation``) is a whole visit
+        or a visit's tail. Before the last observation neither counts: a short visit is a
+        pass between waypoints (readings logged in transit), a tail the readings a drone
+        logs after its observation before it leaves. The last observation counts: it is the
+        one being taken (whether a short tail there is the next observation begun or the
+        drone leaving, only the policy can say: :func:`~fluxpilot.survey.plans.next_step`
+        asks it). The inference keeps them all.
 
         Examples
         --------
@@ -304,20 +305,22 @@ class Observations:
         ...                 "250,950,10,400\\n" + "350,950,10,400\\n" * 14, PAPER)
         >>> obs = group_readings(log, PAPER)
         >>> obs.readings.tolist(), obs.flight_observations().tolist()
-        ([12, 1, 12, 2], [True, False, True, False])
-        >>> obs = group_readings(parse_log("x_m,y_m,z_m,co2_ppm\\n" + "150,950,10,400\\n"
-        ...                                * 12 + "250,950,10,400\\n" * 3, PAPER), PAPER)
-        >>> obs.readings.tolist(), obs.flight_observations().tolist()
-        ([12, 3], [True, True])
+        ([12, 1, 12, 2], [True, False, True, True])
         """
         per = per if per is not None else self.per_observation
         if per is None:
             raise ValueError("flight_observations needs per (readings of a full observation)")
         counted = 2 * np.asarray(self.readings) >= per
-        cell = np.asarray(self.cell)
-        if counted.size and (counted.size == 1 or np.any(cell[-1] != cell[-2])):
+        if counted.size:
             counted[-1] = True
         return counted
+
+    def head(self, n: int) -> "Observations":
+        """The first ``n`` observations (the flight as it was after them)."""
+        def cut(v):
+            return v[:n] if isinstance(v, np.ndarray) else v
+        return replace(self, **{f.name: cut(getattr(self, f.name)) for f in fields(self)
+                                if f.name != "near_field"})
 
     def plume_wind(self) -> tuple[np.ndarray, np.ndarray] | None:
         """Speed (m/s) and from-direction (degrees) per observation of the plume the
@@ -793,10 +796,13 @@ def readings_per_observation(log: FlightLog, scenario: Scenario) -> int:
     """Readings of one full observation in ``log``.
 
     ``sensor.samples_per_observation``, unless the log has times and reads at another rate
-    than ``sensor.sample_interval_s``: then the readings that the sensor's sampling time
-    (``samples_per_observation * sample_interval_s``) takes at the log's median interval
-    between readings, so that an analyser logging at 1 Hz hovers 120 readings for the paper's
-    120 s observation, not 12.
+    than ``sensor.sample_interval_s`` (by more than 10 %): then the readings that the
+    sensor's sampling time (``samples_per_observation * sample_interval_s``) takes at the
+    log's rate, so that an analyser logging at 1 Hz hovers 120 readings for the paper's
+    120 s observation, not 12. The rate is the log's readings per second within its visits
+    of a cell (transit gaps between them left out; readings logged at one time stamp, as a
+    fast analyser's whole-second stamps give, counted): a log needs two readings in a cell
+    for it.
 
     Examples
     --------
@@ -806,14 +812,19 @@ def readings_per_observation(log: FlightLog, scenario: Scenario) -> int:
     ...                          PAPER)
     120
     """
-    sensor = scenario.sensor
-    if log.time_s is None:
+    sensor, g = scenario.sensor, scenario.grid
+    if log.time_s is None or len(log) < 2:
         return sensor.samples_per_observation
-    dt = np.diff(np.asarray(log.time_s, dtype=float))
-    dt = dt[dt > 0]
-    if not dt.size:
+    t = np.asarray(log.time_s, dtype=float)
+    ci, cj = cell_of(log.x_m, log.y_m, cell_size_m=g.cell_size_m, nx=g.nx, ny=g.ny)
+    same = (ci[1:] == ci[:-1]) & (cj[1:] == cj[:-1])     # consecutive readings in one visit
+    span = float(np.sum(np.diff(t)[same]))
+    if not same.any() or span <= 0:
         return sensor.samples_per_observation
-    return max(1, int(round(sensor.sampling_time_s / float(np.median(dt)))))
+    per = sensor.sampling_time_s * int(same.sum()) / span
+    if abs(per / sensor.samples_per_observation - 1.0) <= 0.1:
+        return sensor.samples_per_observation      # the sensor's own rate, give or take
+    return max(1, int(round(per)))
 
 
 def shift_for_lag(log: FlightLog, lag_s: float) -> FlightLog:
@@ -867,7 +878,7 @@ def _reading_wind(log: FlightLog, scenario: Scenario) -> tuple[np.ndarray, np.nd
     w, name, n = scenario.weather, log.name, len(log)
     if len(stability_classes(scenario)) > 1 and scenario.source.known:
         raise InputFileError(f"{name}: the scenario's stability varies between flights "
-                             f"({w.stability.params}); a log carries no stability class: give "
+                             f"({', '.join(STABILITY_LETTERS[c] for c in w.stability.params)}); a log carries no stability class: give "
                              "weather.stability one class for this flight")
     if log.wind_speed_m_s is None:
         if isinstance(w.wind_speed_m_s, Distribution) or isinstance(w.wind_direction_deg,

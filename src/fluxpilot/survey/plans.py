@@ -9,6 +9,7 @@ path back, from such a file or from ``x,y;x,y;...`` text, for ``fluxpilot evalua
 
 from __future__ import annotations
 
+import copy
 import csv
 import io
 import json
@@ -20,11 +21,12 @@ import numpy as np
 
 from fluxpilot.agents.base import Policy
 from fluxpilot.config.scenario import Scenario
+from fluxpilot.config.stability import STABILITY_LETTERS
 from fluxpilot.env.dynamics import Observation
 from fluxpilot.errors import FluxpilotError, InputFileError
 from fluxpilot.inference.esmda import esmda_sequential, prior_log_ensemble
-from fluxpilot.model.grid import (ACTIONS, DX, DY, available_actions, centre_of, is_transit,
-                                  transit_target)
+from fluxpilot.model.grid import (ACTIONS, DX, DY, HOVER, available_actions, centre_of,
+                                  is_transit, transit_target)
 from fluxpilot.model.weather import WeatherDraw, scenario_kernels
 from fluxpilot.survey.geo import local_to_lonlat
 from fluxpilot.survey.logs import Observations
@@ -292,11 +294,32 @@ def _flight_weather(obs: Observations, scenario: Scenario, stability: int | None
     if stability is None:
         if isinstance(w.stability, Distribution):
             raise FluxpilotError(f"the scenario's stability varies between flights "
-                                 f"({w.stability.params}) and a log carries no stability "
+                                 f"({', '.join(STABILITY_LETTERS[c] for c in w.stability.params)}) and a log carries no stability "
                                  "class: give weather.stability one class for this flight")
         stability = int(w.stability)
     return WeatherDraw(np.array([speed]), np.array([direction]),
                        np.array([int(stability)], dtype=np.int64))
+
+
+def _leaving(policy: Policy, obs: Observations, scenario: Scenario, per: int,
+             rng: np.random.Generator) -> bool:
+    """Whether the log's last observation, a few readings after a full one in the same
+    cell, is the drone leaving rather than the next observation there begun: the policy,
+    at the flight's state after the full one, moves on (it would hover for the next).
+
+    The policy is asked on a copy of ``rng``, so that the flight's own next step draws its
+    belief as it would without the question.
+    """
+    n = len(obs)
+    if n < 2 or 2 * int(obs.readings[-1]) >= per or np.any(obs.cell[-1] != obs.cell[-2]):
+        return False
+    probe = copy.deepcopy(rng)
+    before = obs.head(n - 1)
+    if int(before.flight_observations(per).sum()) >= scenario.flight.observations:
+        return True      # the budget was used up there: the drone can only leave
+    view = flight_observation(before, scenario, probe)
+    mask = available_actions(view.x, view.y, scenario.grid.nx, scenario.grid.ny)
+    return int(policy.act(view, mask, probe)[0]) != HOVER
 
 
 def next_step(policy: Policy, obs: Observations, scenario: Scenario, *,
@@ -344,16 +367,23 @@ def next_step(policy: Policy, obs: Observations, scenario: Scenario, *,
     x, y = (int(v) for v in obs.cell[-1])
     per = obs.per_observation or s.sensor.samples_per_observation
     counted = obs.flight_observations(per)
+    if _leaving(policy, obs, s, per, rng):
+        counted[-1] = False
     passes = int(n - counted.sum())
     n = int(counted.sum())
-    # a tail after the last full observation is not one being taken: nothing is missing
+    # a tail after the last full observation is not one being taken: nothing is missing;
+    # nor is a rate read from time stamps good to a reading or two of a long observation
     missing = max(0, per - int(obs.readings[-1])) if counted[-1] else 0
+    if missing <= 0.02 * per:
+        missing = 0
     wait = missing * s.sensor.sampling_time_s / per
     if n >= budget:
         return NextStep(n, budget, (x, y), missing, True, wait_s=wait, per_observation=per,
                         passes=passes)
     # a fixed path (PathPolicy) acts toward its next cell from wherever the log puts the drone
     view = flight_observation(obs, s, rng)
+    if not counted[-1]:       # the drone is leaving: its tail is no observation of the flight
+        view = replace(view, t=np.array([n - 1]))
     mask = available_actions(view.x, view.y, g.nx, g.ny)
     a = int(policy.act(view, mask, rng)[0])
     if is_transit(a):

@@ -13,6 +13,7 @@ import numpy as np
 from matplotlib.colors import LogNorm
 from matplotlib.ticker import FuncFormatter, MaxNLocator, NullFormatter
 from matplotlib.figure import Figure
+from matplotlib.transforms import offset_copy
 
 from fluxpilot.config.scenario import Scenario
 from fluxpilot.errors import InputFileError
@@ -120,6 +121,19 @@ def log_ticks(lo: float, hi: float, most: int = 7) -> list[float]:
     return [float(f"{v:.12g}") for v in ticks[::step]]
 
 
+def plain(text: str) -> str:
+    r"""A user's text (a scenario's name, a start's, a run's) as matplotlib shows it
+    verbatim: a ``$`` would begin math markup, garbling ``a $5 and $6`` and raising on
+    ``$\foo$``.
+
+    Examples
+    --------
+    >>> plain("site $5")
+    'site \\$5'
+    """
+    return str(text).replace("$", r"\$")
+
+
 def draw_field(ax, scenario: Scenario, flux: float, *, log: bool = False, colorbar: bool = True,
                isoline: bool = True, footprint: Footprint | None = None):
     """Draw the noise-free field at ``flux`` (mg m^-2 s^-1) as cells on ``ax`` (axes in m).
@@ -137,7 +151,7 @@ def draw_field(ax, scenario: Scenario, flux: float, *, log: bool = False, colorb
                          linewidth=0.3)
     if colorbar:
         cb = ax.figure.colorbar(mesh, ax=ax)
-        cb.set_label(f"{scenario.gas.name} concentration [ppm]")
+        cb.set_label(f"{scenario.gas.name} concentration [ppm{', log scale' if log else ''}]")
         if log:  # plain numbers rather than 6x10^2 on a log scale
             cb.set_ticks(log_ticks(norm.vmin, norm.vmax))
             cb.ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
@@ -149,6 +163,8 @@ def draw_field(ax, scenario: Scenario, flux: float, *, log: bool = False, colorb
         if C.max() > level:
             cs = ax.contour(X, Y, C, levels=[level], colors="0.3", linewidths=1.2)
             ax.clabel(cs, fmt={level: f"{level:.1f} ppm"}, fontsize=8)
+            # what the line is, in the legend: where the plume first rises above the noise
+            ax.plot([], [], color="0.3", lw=1.2, label="background + observation sd")
     ax.plot(scenario.source.x_m, scenario.source.y_m, marker="x", color="black", ms=9, mew=2,
             ls="none", label="source")
     ax.set_xlim(0, g.nx * g.cell_size_m)
@@ -163,8 +179,13 @@ def map_legend(ax, *, fontsize: float):
     """The legend of a map, below it: inside, it would hide the cells under it (a path's end
     or the most probable cell in a corner)."""
     handles, labels = ax.get_legend_handles_labels()
-    return ax.legend(handles, labels, loc="upper center", bbox_to_anchor=(0.5, -0.11),
-                     ncol=min(4, max(1, len(labels))), fontsize=fontsize, frameon=False)
+    # a fixed distance below the axes (the tick labels, the x label and their pads at the
+    # default 10 pt): a share of the axes' height put it over the label on a grid wider than
+    # it is long
+    below = offset_copy(ax.transAxes, fig=ax.figure, y=-36.0, units="points")
+    return ax.legend(handles, labels, loc="upper center", bbox_to_anchor=(0.5, 0.0),
+                     bbox_transform=below, ncol=min(4, max(1, len(labels))), fontsize=fontsize,
+                     frameon=False)
 
 
 def draw_path(ax, scenario: Scenario, cells: Sequence[Sequence[int]], *, colour: str, label: str,
@@ -179,7 +200,7 @@ def draw_path(ax, scenario: Scenario, cells: Sequence[Sequence[int]], *, colour:
     """
     c = scenario.grid.cell_size_m
     xy = (np.asarray(cells, dtype=float) + 0.5) * c + offset
-    ax.plot(xy[:, 0], xy[:, 1], color=colour, lw=lw, ls=ls, alpha=0.85, label=label)
+    ax.plot(xy[:, 0], xy[:, 1], color=colour, lw=lw, ls=ls, alpha=0.85, label=plain(label))
     ax.plot(xy[0, 0], xy[0, 1], marker="s", color=colour, ms=7, ls="none")
     if dots:
         ax.plot(xy[:, 0], xy[:, 1], marker="o", color=colour, ms=4, ls="none")
@@ -200,7 +221,7 @@ def field_figure(scenario: Scenario, flux: float, *, footprint: Footprint | None
     fig = Figure(figsize=(6.4, 5.2), layout="constrained")
     ax = fig.add_subplot()
     draw_field(ax, scenario, flux, footprint=footprint)
-    ax.set_title(f"{scenario.name}: field at {flux:g} mg m$^{{-2}}$ s$^{{-1}}$, "
+    ax.set_title(f"{plain(scenario.name)}: field at {flux:g} mg m$^{{-2}}$ s$^{{-1}}$, "
                  f"z = {scenario.grid.altitude_m:g} m")
     map_legend(ax, fontsize=8)
     return fig
@@ -220,7 +241,8 @@ def path_figure(scenario: Scenario, paths: dict, *, title: str = "", flux: float
         draw_path(ax, scenario, cells, colour=PATH_COLOURS[i % len(PATH_COLOURS)], label=label,
                   dots=True, offset=(i - (len(paths) - 1) / 2) * 0.06 * scenario.grid.cell_size_m,
                   ls=LINE_STYLES[i % len(LINE_STYLES)], hover_slot=i)
-    ax.set_title(title or f"{scenario.name}: flight paths")
+    ax.set_title(f"{title or plain(scenario.name) + ': flight paths'}\nover the field at "
+                 f"{flux:.4g} mg m$^{{-2}}$ s$^{{-1}}$", fontsize=10)
     map_legend(ax, fontsize=8)
     return fig
 

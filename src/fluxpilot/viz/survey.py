@@ -7,6 +7,7 @@ reuses.
 
 from __future__ import annotations
 
+import textwrap
 from dataclasses import replace
 
 import numpy as np
@@ -17,7 +18,7 @@ from fluxpilot.config.scenario import Scenario
 from fluxpilot.survey.infer import Inference
 from fluxpilot.survey.logs import Observations
 from fluxpilot.model.footprint import Footprint
-from fluxpilot.viz.figures import PATH_COLOURS, draw_field, map_legend
+from fluxpilot.viz.figures import PATH_COLOURS, draw_field, map_legend, plain
 
 __all__ = ["field_scenario", "inference_figure"]
 
@@ -86,8 +87,13 @@ def inference_figure(scenario: Scenario, obs: Observations, result: Inference, *
 
     # -- the flight over the field, under the wind the inference used
     drawn, wind = field_scenario(scenario, obs)
+    # an uncertain background was inferred with the flux: the field and the excesses are
+    # drawn over its posterior mean, as the inference modelled the readings
+    background = (scenario.weather.background_ppm if result.background is None
+                  else float(result.background[0]))
     if drawn is not None:
-        same = drawn.weather == scenario.weather
+        same = drawn.weather == scenario.weather and result.background is None
+        drawn = replace(drawn, weather=replace(drawn.weather, background_ppm=background))
         draw_field(ax0, drawn, result.exact.median, log=True,
                    footprint=footprint if same else None)
         where = (f"field at the posterior median {result.exact.median:.4g} mg m$^{{-2}}$ "
@@ -103,15 +109,18 @@ def inference_figure(scenario: Scenario, obs: Observations, result: Inference, *
         ax0.plot(sx, sy, marker="x", color="black", ms=9, mew=2, ls="none",
                  label="source" if sx.size == 1 else "sources")
         where = f"no one field to draw: {wind}"
-    excess = np.asarray(obs.obs_ppm) - scenario.weather.background_ppm
+    excess = np.asarray(obs.obs_ppm) - background
     ax0.plot(obs.x_m, obs.y_m, color="0.25", lw=1.0, alpha=0.8, label="flight")
     sc = ax0.scatter(obs.x_m, obs.y_m, c=excess, cmap="viridis", s=36, edgecolors="black",
                      linewidths=0.6, zorder=3, label="observations")
     ax0.plot(obs.x_m[0], obs.y_m[0], marker="s", color="black", ms=8, ls="none", label="first")
     cb = fig.colorbar(sc, ax=ax0, location="left")
-    cb.set_label("observed above background [ppm]")
-    ax0.set_title(title or f"{scenario.name}: {len(obs)} observations; {where}", fontsize=9,
-                  wrap=True)
+    cb.set_label("observed above background [ppm]" if result.background is None else
+                 f"observed above background [ppm]\n(inferred: {background:.4g} ppm)")
+    # wrapped by hand: matplotlib's wrap= breaks at the figure's edge, and a title centred
+    # over the left panel then ran off the figure's left side
+    ax0.set_title(textwrap.fill(title or f"{plain(scenario.name)}: {len(obs)} observations; "
+                                f"{where}", 80), fontsize=9)
     map_legend(ax0, fontsize=7)
 
     # -- prior vs posterior, per unit ln(flux)

@@ -116,7 +116,7 @@ def sensitivity_figure(panels: Sequence[SensitivityPanel], *, title: str = "",
             ax.xaxis.set_minor_locator(NullLocator())
             ax.xaxis.set_major_formatter(ScalarFormatter())
         if panel.ticks is not None:
-            ax.set_xticks(panel.ticks[0], panel.ticks[1])
+            ax.set_xticks(panel.ticks[0], [plain(t) for t in panel.ticks[1]])
         elif not panel.log_x and xs.size <= 8:
             ax.set_xticks(xs)
         if log_y:

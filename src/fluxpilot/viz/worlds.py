@@ -50,9 +50,10 @@ def example_worlds_figure(scenario: Scenario, worlds: list[dict], *, title: str 
             ax.plot(sx, sy, marker="x", color="cyan", ms=9, mew=2.2, ls="none")
             # the wind blows toward (sin(D - 180), cos(D - 180)): an arrow from the corner
             d = math.radians(world["wind_direction_deg"] - 180.0)
-            x0, y0 = 0.12 * g.nx * c, 0.88 * g.ny * c
-            ax.annotate("", xy=(x0 + 0.1 * g.nx * c * math.sin(d), y0 + 0.1 * g.ny * c *
-                                math.cos(d)), xytext=(x0, y0),
+            # one length for both components: the axes are equal, so a length per axis
+            # would turn the arrow on a grid that is not square
+            x0, y0, r = 0.12 * g.nx * c, 0.88 * g.ny * c, 0.1 * min(g.nx, g.ny) * c
+            ax.annotate("", xy=(x0 + r * math.sin(d), y0 + r * math.cos(d)), xytext=(x0, y0),
                         arrowprops=dict(arrowstyle="->", color="#2166ac", lw=1.5))
             ax.set_title(f"{name}\n{f.get('text', '')}", fontsize=8)
             ax.set_aspect("equal")
