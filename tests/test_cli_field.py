@@ -109,3 +109,104 @@ def test_map_legends_sit_below_the_map_and_log_colour_bars_span_their_decades():
     assert len(ticks) >= 4 and max(ticks) / min(ticks) >= 1e6
     assert log_ticks(400.0, 1004.0) == [450.0, 600.0, 750.0, 900.0]   # under a decade: linear
     assert len(log_ticks(2.0, 2.0 + 1e-9)) >= 2              # a flat field keeps two ticks
+
+
+def test_map_legends_clear_the_x_label_on_a_grid_wider_than_long():
+    # the legend sat a share of the axes' height below them: over "x [m]" on a 20 x 10 grid
+    from dataclasses import replace
+
+    from fluxpilot.config.scenario import PAPER
+    from fluxpilot.viz.figures import field_figure
+
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    for nx, ny in ((20, 10), (10, 10), (12, 16)):
+        s = PAPER.replace(grid=replace(PAPER.grid, nx=nx, ny=ny))
+        fig = field_figure(s, 250.0)
+        FigureCanvasAgg(fig).draw()      # lays the figure out, as saving it does
+        ax = fig.axes[0]
+        assert ax.get_legend().get_window_extent().y1 <= \
+            ax.xaxis.label.get_window_extent().y0, (nx, ny)
+        labels = [t.get_text() for t in ax.get_legend().get_texts()]
+        assert "background + observation sd" in labels     # the isoline, said
+
+
+def test_a_dollar_in_a_scenario_name_is_drawn_as_it_is(tmp_path, capsys):
+    # matplotlib read $...$ in a name as math: a traceback for "$\foo$", "a 5*and*6" for
+    # "a $5 and $6"
+    from fluxpilot.config import load_scenario
+    from fluxpilot.viz.figures import field_figure
+
+    f = tmp_path / "dollar.toml"
+    f.write_text('name = "site $\\\\foo$ 2"\n')
+    assert main(["field", "--scenario", str(f), "--plot", str(tmp_path / "d.png")]) == 0
+    fig = field_figure(load_scenario(str(f)), 250.0)
+    fig.canvas.draw()
+    assert fig.axes[0].get_title().startswith("site \\$\\foo\\$ 2:")
+
+
+def test_policy_plot_in_a_drawn_world_draws_that_worlds_field(tmp_path, capsys):
+    # the survey's weather and source are drawn per flight: --plot was refused after the
+    # flight ("no single concentration field") though the text output worked
+    out = tmp_path / "p.png"
+    assert main(["policy", "tomax", "--scenario", "survey", "--start", "upwind", "--plot",
+                 str(out), "--json"]) == 0
+    world = json.loads(capsys.readouterr().out)["world"]
+    assert out.stat().st_size > 0
+    from fluxpilot.config.scenario import SURVEY
+    from fluxpilot.cli.main import policy_flight
+    from fluxpilot.experiments.policies import resolve_policy
+
+    flight = policy_flight(resolve_policy("tomax", SURVEY), SURVEY.starts["upwind"])
+    drawn = flight.world(SURVEY)
+    assert drawn.paper_world and drawn.source.known
+    assert (drawn.source.x_m, drawn.source.y_m) == tuple(
+        (np.array(world["source_cell"]) + 0.5) * SURVEY.grid.cell_size_m)
+    assert drawn.weather.wind_direction_deg == world["wind_direction_deg"][0]
+    assert drawn.weather.stability in (2, 3, 4)
+
+
+def test_the_inference_figure_draws_over_the_inferred_background(tmp_path):
+    # with background_sd_ppm the background is inferred (here 25 ppm above the prior's); the
+    # figure subtracted the prior's 400 ppm and drew the field over it
+    from fluxpilot.config.scenario import PAPER
+    from fluxpilot.model.footprint import build_footprint
+    from fluxpilot.survey.infer import infer_flux
+    from fluxpilot.survey.logs import format_log, group_readings, parse_log
+    from fluxpilot.survey.simulate import simulate_log
+    from fluxpilot.viz.survey import inference_figure
+    from dataclasses import replace
+
+    s = PAPER.replace(weather=replace(PAPER.weather, background_sd_ppm=30.0))
+    log = simulate_log([(9, 0)] + [(2, 7)] * 15, PAPER, build_footprint(PAPER), flux=250.0,
+                       rng=1)
+    log = replace(log, co2_ppm=log.co2_ppm + 25.0)
+    obs = group_readings(parse_log(format_log(log), s), s)
+    res = infer_flux(obs, s, rng=0)
+    bg = res.background[0]
+    assert 415 < bg < 435
+    fig = inference_figure(s, obs, res)
+    scatter = next(c for c in fig.axes[0].collections if c.get_array() is not None
+                   and len(c.get_array()) == len(obs))
+    np.testing.assert_allclose(scatter.get_array(), obs.obs_ppm - bg)
+    assert any(f"inferred: {bg:.4g} ppm" in a.get_ylabel() for a in fig.axes)
+
+
+def test_the_example_worlds_wind_arrow_points_where_the_wind_blows_on_any_grid():
+    # its east part was scaled by nx and its north part by ny: on a 20 x 5 grid a wind from
+    # 315 degrees (blowing toward 135) was drawn toward about 104
+    from dataclasses import replace
+
+    from fluxpilot.config.scenario import PAPER
+    from fluxpilot.viz.worlds import example_worlds_figure
+
+    s = PAPER.replace(grid=replace(PAPER.grid, nx=20, ny=5), starts={"upwind": (0, 4)},
+                      source=replace(PAPER.source, x_m=150.0, y_m=250.0))
+    for d in (315.0, 90.0, 200.0):
+        world = {"label": "w", "source": (1, 2), "wind_direction_deg": d,
+                 "flights": {"p": {"cells": [(0, 4), (1, 4)], "p": np.full((20, 5), 0.01)}}}
+        fig = example_worlds_figure(s, [world])
+        arrow = next(t for t in fig.axes[0].texts if getattr(t, "arrow_patch", None))
+        (x1, y1), (x0, y0) = arrow.xy, arrow.xyann
+        bearing = np.degrees(np.arctan2(x1 - x0, y1 - y0)) % 360
+        assert bearing == pytest.approx((d + 180.0) % 360, abs=1e-6), d

@@ -753,7 +753,7 @@ def test_a_survey_flight_is_logged_with_its_wind_and_inferred_with_its_stability
     # a known source under a varying stability cannot be inferred from a log: it says so
     code, _, err = _run(["infer", log, "--scenario", tmp_path / "k.toml"]) if (
         tmp_path / "k.toml").write_text('[weather]\nstability = ["B", "C"]\n') else (0, "", "")
-    assert code == 2 and "stability varies" in err
+    assert code == 2 and "stability varies between flights (B, C)" in err   # letters
 
 
 @pytest.mark.parametrize("source", [
