@@ -203,10 +203,12 @@ def test_the_example_worlds_wind_arrow_points_where_the_wind_blows_on_any_grid()
     s = PAPER.replace(grid=replace(PAPER.grid, nx=20, ny=5), starts={"upwind": (0, 4)},
                       source=replace(PAPER.source, x_m=150.0, y_m=250.0))
     for d in (315.0, 90.0, 200.0):
+        flight = {"cells": [(0, 4), (1, 4)], "p": np.full((20, 5), 0.01)}
         world = {"label": "w", "source": (1, 2), "wind_direction_deg": d,
-                 "flights": {"p": {"cells": [(0, 4), (1, 4)], "p": np.full((20, 5), 0.01)}}}
-        fig = example_worlds_figure(s, [world])
-        arrow = next(t for t in fig.axes[0].texts if getattr(t, "arrow_patch", None))
-        (x1, y1), (x0, y0) = arrow.xy, arrow.xyann
-        bearing = np.degrees(np.arctan2(x1 - x0, y1 - y0)) % 360
-        assert bearing == pytest.approx((d + 180.0) % 360, abs=1e-6), d
+                 "flights": {"a": flight, "b": flight}}
+        fig = example_worlds_figure(s, [world, world])      # two rows of two panels
+        for ax in fig.axes[:4]:
+            arrow = next(t for t in ax.texts if getattr(t, "arrow_patch", None))
+            (x1, y1), (x0, y0) = arrow.xy, arrow.xyann
+            bearing = np.degrees(np.arctan2(x1 - x0, y1 - y0)) % 360
+            assert bearing == pytest.approx((d + 180.0) % 360, abs=1e-6), d

@@ -52,8 +52,9 @@ def example_worlds_figure(scenario: Scenario, worlds: list[dict], *, title: str 
             d = math.radians(world["wind_direction_deg"] - 180.0)
             # one length for both components: the axes are equal, so a length per axis
             # would turn the arrow on a grid that is not square
-            x0, y0, r = 0.12 * g.nx * c, 0.88 * g.ny * c, 0.1 * min(g.nx, g.ny) * c
-            ax.annotate("", xy=(x0 + r * math.sin(d), y0 + r * math.cos(d)), xytext=(x0, y0),
+            x0, y0, length = 0.12 * g.nx * c, 0.88 * g.ny * c, 0.1 * min(g.nx, g.ny) * c
+            ax.annotate("", xy=(x0 + length * math.sin(d), y0 + length * math.cos(d)),
+                        xytext=(x0, y0),
                         arrowprops=dict(arrowstyle="->", color="#2166ac", lw=1.5))
             ax.set_title(f"{name}\n{f.get('text', '')}", fontsize=8)
             ax.set_aspect("equal")
