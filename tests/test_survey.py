@@ -388,8 +388,22 @@ def test_a_hover_in_place_begun_counts_and_a_drone_leaving_does_not():
     # asked on a copy of the generator: the flight's own step draws what it drew before
     rng = np.random.default_rng(5)
     state = rng.bit_generator.state
-    assert not plans._leaving(hover, obs, PAPER, 12, rng)
+    assert plans._leaving(hover, obs, PAPER, 12, rng) == (False, None)
     assert rng.bit_generator.state == state
+    # a policy that draws its moves cannot be asked what it did: an observation begun (the
+    # question drew a move of its own, and the answer then contradicted it half the time)
+    from fluxpilot.agents import get_policy
+
+    st = plans.next_step(get_policy("random", PAPER, None), obs, PAPER,
+                         rng=np.random.default_rng(0))
+    assert (st.observations, st.readings_missing, st.passes) == (6, 11, 0)
+    # a reading in a new cell once the budget is used: the way home, not a 17th observation
+    full = fieldlog.parse_log(fieldlog.format_log(simulate.simulate_log(
+        HOTSPOT, PAPER, build_footprint(PAPER), flux=250.0, rng=0)) + "350,750,10,9999,400\n",
+        PAPER)
+    st = plans.next_step(hover, fieldlog.group_readings(full, PAPER), PAPER,
+                         rng=np.random.default_rng(0))
+    assert (st.observations, st.readings_missing, st.passes, st.done) == (16, 0, 1, True)
 
 
 def test_a_log_at_another_rate_is_cut_by_the_sensors_sampling_time():

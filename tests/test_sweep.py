@@ -224,7 +224,9 @@ def test_the_tables_name_stability_classes_by_letter_and_ids_keep_their_numbers(
     f.write_text('[sweep]\nname = "stab"\n[axes]\nweather.stability = ["A", "F"]\n'
                  'agent = ["tomax"]\n[evaluation]\nflights = 3\nstarts = ["upwind"]\n')
     out = tmp_path / "out"
-    assert _sweep(f, "--out", out) == 0
+    # a categorical axis has tick labels: its figure had raised NameError after the cells
+    assert _sweep(f, "--out", out, "--plot", tmp_path / "stab.png") == 0
+    assert (tmp_path / "stab.png").stat().st_size > 0
     assert [r["weather.stability"] for r in _csv(out / "results.csv")] == ["A", "F"]
     cells = json.loads((out / "results.json").read_text())["cells"]
     assert [c["values"]["weather.stability"] for c in cells] == ["A", "F"]

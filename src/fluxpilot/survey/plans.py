@@ -302,24 +302,31 @@ def _flight_weather(obs: Observations, scenario: Scenario, stability: int | None
 
 
 def _leaving(policy: Policy, obs: Observations, scenario: Scenario, per: int,
-             rng: np.random.Generator) -> bool:
-    """Whether the log's last observation, a few readings after a full one in the same
-    cell, is the drone leaving rather than the next observation there begun: the policy,
-    at the flight's state after the full one, moves on (it would hover for the next).
+             rng: np.random.Generator) -> tuple[bool, int | None]:
+    """Whether the log's last observation, a few readings (under half a full one's) after
+    the flight's observations, is the drone leaving rather than an observation begun, and
+    the action it is leaving on.
 
-    The policy is asked on a copy of ``rng``, so that the flight's own next step draws its
-    belief as it would without the question.
+    Leaving: after the budget is used up, any such readings (the way home); in the cell of a
+    full observation, where the policy, asked at the flight's state after that one, moves on
+    (it would hover for the next). The policy is asked on a copy of ``rng``, so that an
+    observation begun is stepped from the generator as it would be without the question.
+    A policy that draws its actions (``deterministic`` False) cannot be asked what it did:
+    its readings count as an observation begun.
     """
     n = len(obs)
-    if n < 2 or 2 * int(obs.readings[-1]) >= per or np.any(obs.cell[-1] != obs.cell[-2]):
-        return False
-    probe = copy.deepcopy(rng)
+    if n < 2 or 2 * int(obs.readings[-1]) >= per:
+        return False, None
     before = obs.head(n - 1)
     if int(before.flight_observations(per).sum()) >= scenario.flight.observations:
-        return True      # the budget was used up there: the drone can only leave
+        return True, None      # the budget was used up: the drone can only be going home
+    if np.any(obs.cell[-1] != obs.cell[-2]) or not getattr(policy, "deterministic", False):
+        return False, None
+    probe = copy.deepcopy(rng)
     view = flight_observation(before, scenario, probe)
     mask = available_actions(view.x, view.y, scenario.grid.nx, scenario.grid.ny)
-    return int(policy.act(view, mask, probe)[0]) != HOVER
+    a = int(policy.act(view, mask, probe)[0])
+    return (a != HOVER), (a if a != HOVER else None)
 
 
 def next_step(policy: Policy, obs: Observations, scenario: Scenario, *,
@@ -367,7 +374,8 @@ def next_step(policy: Policy, obs: Observations, scenario: Scenario, *,
     x, y = (int(v) for v in obs.cell[-1])
     per = obs.per_observation or s.sensor.samples_per_observation
     counted = obs.flight_observations(per)
-    if _leaving(policy, obs, s, per, rng):
+    leaving, action = _leaving(policy, obs, s, per, rng)
+    if leaving:
         counted[-1] = False
     passes = int(n - counted.sum())
     n = int(counted.sum())
@@ -381,11 +389,12 @@ def next_step(policy: Policy, obs: Observations, scenario: Scenario, *,
         return NextStep(n, budget, (x, y), missing, True, wait_s=wait, per_observation=per,
                         passes=passes)
     # a fixed path (PathPolicy) acts toward its next cell from wherever the log puts the drone
-    view = flight_observation(obs, s, rng)
-    if not counted[-1]:       # the drone is leaving: its tail is no observation of the flight
-        view = replace(view, t=np.array([n - 1]))
-    mask = available_actions(view.x, view.y, g.nx, g.ny)
-    a = int(policy.act(view, mask, rng)[0])
+    mask = available_actions(np.array([x]), np.array([y]), g.nx, g.ny)
+    if action is not None:       # the drone is leaving on the move the policy chose
+        a = action
+    else:
+        view = flight_observation(obs, s, rng)
+        a = int(policy.act(view, mask, rng)[0])
     if is_transit(a):
         tx, ty = transit_target(a, g.ny)
         nx_, ny_, name = int(tx), int(ty), "transit"

@@ -16,7 +16,7 @@ import numpy as np
 from matplotlib.figure import Figure
 from matplotlib.ticker import FixedLocator, FuncFormatter, NullLocator, ScalarFormatter
 
-from fluxpilot.viz.figures import PATH_COLOURS
+from fluxpilot.viz.figures import PATH_COLOURS, plain
 
 __all__ = ["SensitivityLine", "SensitivityPanel", "sensitivity_figure"]
 
