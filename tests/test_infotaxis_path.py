@@ -153,6 +153,15 @@ def test_a_mask_of_the_wrong_shape_or_a_bad_noise_variance_is_refused():
                 make()
         with pytest.raises(ValueError, match="obs_var"):
             expected_information_paths(obs, v, 2, mask)
+        # the other public gains had returned NaN for them
+        from fluxpilot.agents.infotaxis import (expected_information_gain,
+                                                expected_information_hops,
+                                                expected_information_map)
+        for gain in (lambda: expected_information_gain(obs, v),
+                     lambda: expected_information_map(obs, v),
+                     lambda: expected_information_hops(obs, v, np.array([[0, 0], [1, 0]]))):
+            with pytest.raises(ValueError, match="`obs_var` must be a finite noise variance"):
+                gain()
     from fluxpilot.config.scenario import PAPER
     from fluxpilot.errors import FluxpilotError
     with pytest.raises(FluxpilotError, match="unknown cell"):

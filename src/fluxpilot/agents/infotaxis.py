@@ -361,7 +361,7 @@ def expected_information_map(observation: Observation, obs_var: float) -> np.nda
     out = np.empty((observation.size, nx, ny))
     _eig_map_kernel(K, observation.candidates, np.ascontiguousarray(post.p),
                     np.ascontiguousarray(post.mean_flux), np.ascontiguousarray(post.var_flux),
-                    float(obs_var), nx, ny, out)
+                    _noise_variance(obs_var), nx, ny, out)
     return out
 
 
@@ -399,7 +399,8 @@ def _gains(observation: Observation, obs_var: float, offsets: np.ndarray):
     best = np.empty(observation.size, np.int64)
     _eig_reach_kernel(K, observation.x, observation.y, offsets, observation.candidates,
                       np.ascontiguousarray(post.p), np.ascontiguousarray(post.mean_flux),
-                      np.ascontiguousarray(post.var_flux), float(obs_var), nx, ny, gain, best)
+                      np.ascontiguousarray(post.var_flux), _noise_variance(obs_var), nx, ny,
+                      gain, best)
     return gain, best
 
 
@@ -472,8 +473,9 @@ def _expected_map(kernels, cand, weight, nx, ny, out):
 def expected_concentration(observation: Observation) -> np.ndarray:
     """Expected concentration above background (ppm) at every cell, shape (flights, nx, ny).
 
-    ``E[k_r(c) phi] = sum_c p_c E[phi | c] k_r(c)`` under the flight's posterior and kernel;
-    for a known source (no posterior) the flight's footprint times the flux marginal's mean.
+    ``E[k_r(c) phi] = sum_c p_c E[phi | c] k_r(c)`` under the flight's posterior and kernel.
+    A known source has no posterior over cells: a ValueError (``tomax`` takes its footprint
+    instead).
     """
     K = observation.kernels
     nx, ny = (K.shape[1] + 1) // 2, (K.shape[2] + 1) // 2
