@@ -404,6 +404,14 @@ def test_a_hover_in_place_begun_counts_and_a_drone_leaving_does_not():
     st = plans.next_step(hover, fieldlog.group_readings(full, PAPER), PAPER,
                          rng=np.random.default_rng(0))
     assert (st.observations, st.readings_missing, st.passes, st.done) == (16, 0, 1, True)
+    # more there are a 17th observation, more than the flight: none to finish (7 of 12
+    # readings had been "first finish observation 17: 5 more", then "return and land")
+    seven = fieldlog.parse_log(fieldlog.format_log(simulate.simulate_log(
+        HOTSPOT, PAPER, build_footprint(PAPER), flux=250.0, rng=0)) + "".join(
+        f"550,550,10,{9000 + 10 * i},400\n" for i in range(7)), PAPER)
+    st = plans.next_step(hover, fieldlog.group_readings(seven, PAPER), PAPER,
+                         rng=np.random.default_rng(0))
+    assert (st.observations, st.readings_missing, st.passes, st.done) == (17, 0, 0, True)
 
 
 def test_a_log_at_another_rate_is_cut_by_the_sensors_sampling_time():

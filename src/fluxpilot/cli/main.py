@@ -95,7 +95,8 @@ def warn(args, message: str) -> None:
 def _add_scenario(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", metavar="FILE.toml|NAME", default=None,
                    help="scenario file overriding the built-in paper scenario, or a built-in "
-                   "scenario by name (paper, survey; default: paper)")
+                   "scenario by name (paper, survey; default: paper, or a run folder's own "
+                   "scenario, the only one a run accepts)")
 
 
 def _format_table(field: np.ndarray) -> str:

@@ -444,8 +444,9 @@ def cmd_next(args) -> int:
           f"{_cell(st.cell)}")
     if st.passes:
         one = st.passes == 1
-        print(f"  {st.passes} stretch{'' if one else 'es'} of under half an observation's {per} "
-              "readings (in transit between waypoints, or after an observation before leaving) "
+        print(f"  {st.passes} stretch{'' if one else 'es'} of readings (in transit between "
+              f"waypoints, under half an observation's {per}; after an observation before "
+              "leaving; or after the flight's last observation) "
               f"{'is' if one else 'are'} assimilated, not counted as observations")
     if st.readings_missing:
         print(f"first finish observation {st.observations} at cell {_cell(st.cell)}: "
@@ -478,7 +479,8 @@ def add_commands(sub, command) -> None:
 
     start_help = "named start of the scenario (upwind, crosswind, downwind) or cell indices X,Y"
     scenario_help = ("scenario file overriding the built-in paper scenario, or a built-in name "
-                     "(paper, survey; default: paper)")
+                     "(paper, survey; default: paper, or a run folder's own scenario, the only "
+                     "one a run accepts)")
     policy_help = ("a run folder written by `fluxpilot train`, path:FILE (a plan or cells "
                    "x,y;x,y;...), or a baseline: " + ", ".join(POLICIES))
 
@@ -522,8 +524,9 @@ def add_commands(sub, command) -> None:
 
     p = sub.add_parser("plan", help="write the waypoints of a policy's flight",
                        description="Waypoints of the path POLICY flies from START, with arrival "
-                       "and hover times: CSV in metres (and lon/lat when the scenario has a "
-                       "site origin) or GeoJSON.")
+                       "and hover times: CSV in metres (and lon/lat with a site origin: the "
+                       "scenario's [site] or --origin), GeoJSON, a QGroundControl .plan "
+                       "mission or a KML for Google Earth.")
     p.add_argument("policy", metavar="POLICY", help=policy_help)
     p.add_argument("--scenario", metavar="FILE.toml|NAME", default=None, help=scenario_help)
     p.add_argument("--start", required=True, metavar="NAME|X,Y", help=start_help)

@@ -303,16 +303,15 @@ def _flight_weather(obs: Observations, scenario: Scenario, stability: int | None
 
 def _leaving(policy: Policy, obs: Observations, scenario: Scenario, per: int,
              rng: np.random.Generator) -> tuple[bool, int | None]:
-    """Whether the log's last observation, a few readings (under half a full one's) after
-    the flight's observations, is the drone leaving rather than an observation begun, and
-    the action it is leaving on.
+    """Whether the log's last observation is the drone leaving rather than an observation
+    begun, and the action it is leaving on (None where there is none to give).
 
-    Leaving: after the budget is used up, any such readings (the way home); in the cell of a
-    full observation, where the policy, asked at the flight's state after that one, moves on
-    (it would hover for the next). The policy is asked on a copy of ``rng``, so that an
-    observation begun is stepped from the generator as it would be without the question.
-    A policy that draws its actions (``deterministic`` False) cannot be asked what it did:
-    its readings count as an observation begun.
+    Leaving, for a few readings (under half a full observation's): once the budget is used
+    up, anywhere (the way home); in the cell of a full observation, where the policy, asked
+    at the flight's state after that one, moves on (it would hover for the next). The policy is asked on a copy of ``rng``, so that an observation begun is stepped
+    from the generator as it would be without the question. A policy that draws its actions
+    (``deterministic`` False) cannot be asked what it did: its readings count as an
+    observation begun.
     """
     n = len(obs)
     if n < 2 or 2 * int(obs.readings[-1]) >= per:
@@ -382,7 +381,9 @@ def next_step(policy: Policy, obs: Observations, scenario: Scenario, *,
     # a tail after the last full observation is not one being taken: nothing is missing;
     # nor is a rate read from time stamps good to a reading or two of a long observation
     missing = max(0, per - int(obs.readings[-1])) if counted[-1] else 0
-    if missing <= 0.02 * per:
+    if missing <= 0.02 * per or n > budget:
+        # nor is an observation past the budget one to finish: the log holds more than the
+        # flight (a longer flight, or another scenario's log), which next says
         missing = 0
     wait = missing * s.sensor.sampling_time_s / per
     if n >= budget:
