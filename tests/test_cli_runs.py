@@ -271,3 +271,26 @@ def test_reproduce_quick_writes_every_promised_file(tmp_path):
     r = subprocess.run([sys.executable, "-m", "fluxpilot", "reproduce", "--quick", "--out",
                         str(out), "--quiet"], capture_output=True, text=True, timeout=600)
     assert r.returncode == 2 and "--force" in r.stderr
+
+
+def test_a_resumed_run_keeps_the_scenario_text_its_checkpoint_names(tmp_path):
+    # a run paused by the previous version holds `stability = 2`; rewriting it as "B" when
+    # resumed broke the checkpoint's SHA-256 until the next checkpoint, so a run killed in
+    # between could only start over
+    from dataclasses import replace
+
+    from fluxpilot.config import PAPER, scenario_to_toml
+    from fluxpilot.experiments.runs import RunFolder
+
+    folder = RunFolder(tmp_path)
+    header = ("# run r1: the scenario this run was trained on; run.json holds its SHA-256, "
+              "and a run whose file was edited does not load\n")
+    old = header + scenario_to_toml(PAPER).replace('stability = "B"', "stability = 2")
+    (tmp_path / "scenario.toml").write_text(old)
+    folder.write_scenario(PAPER, "r1")
+    assert (tmp_path / "scenario.toml").read_text() == old         # the same scenario: kept
+    folder.write_scenario(PAPER, "r2")                              # another run's: rewritten
+    assert (tmp_path / "scenario.toml").read_text().startswith("# run r2")
+    other = PAPER.replace(weather=replace(PAPER.weather, wind_speed_m_s=5.0))
+    folder.write_scenario(other, "r2")
+    assert "wind_speed_m_s = 5.0" in (tmp_path / "scenario.toml").read_text()

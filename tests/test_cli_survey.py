@@ -372,6 +372,11 @@ def test_plan_and_policy_in_a_survey_name_the_world_their_one_flight_drew(tmp_pa
     assert len(world["source_cell"]) == 2 and world["wind_speed_m_s"] > 0
     code, stdout, _ = _run(["policy", "tomax", "--scenario", "survey", "--start", "upwind"])
     assert stdout.startswith("one sampled path of tomax") and "world drawn" in stdout
+    # a known source under weather drawn per flight: only the weather is drawn
+    kw = tmp_path / "kw.toml"
+    kw.write_text('name = "kw"\n[weather]\nwind_speed_m_s = { uniform = [2.0, 8.0] }\n')
+    code, stdout, _ = _run(["policy", "tomax", "--scenario", kw, "--start", "upwind"])
+    assert "draws each flight's weather, and" in stdout and "source in cell" not in stdout
     # a fixed path is the same in every world; the paper's world is one world
     for argv in (["plan", "grid", "--scenario", "survey", "--start", "upwind"],
                  ["plan", "tomax", "--start", "upwind"], ["policy", "tomax", "--start", "upwind"]):
@@ -768,3 +773,13 @@ def test_infer_refuses_a_scenario_of_several_sources(tmp_path, source):
     log.write_text("x_m,y_m,z_m,co2_ppm\n" + "750,250,10,500\n" * 12)
     code, out, err = _run(["infer", log, "--scenario", scen])
     assert code == 2 and out == "" and "source.count = 2: field logs are inferred for one" in err
+
+
+def test_next_says_a_long_wait_in_plain_seconds(tmp_path):
+    # :.3g printed 1180 s as 1.18e+03 s
+    scen, log = tmp_path / "long.toml", tmp_path / "two.csv"
+    scen.write_text('name = "long"\n[sensor]\nsamples_per_observation = 120\n')
+    log.write_text("x_m,y_m,z_m,co2_ppm\n50,950,10,400\n50,950,10,400\n")
+    code, out, err = _run(["next", "tomax", "--scenario", scen, "--log", log])
+    assert code == 0, err
+    assert "118 more of its 120 readings (1180 s)" in out

@@ -669,6 +669,9 @@ BAD = {
                                  "[{noise_sd_ppm = 10.0}, {noise_sd_ppm = 20.0}]",
                                  ["axes.sensor = ", "whole [sensor] table",
                                   "axes.sensor.noise_sd_ppm = [...]"]),
+    # numbers under a table's name are not a table: said so, not "a whole [sensor] table"
+    "numbers under a table's name": ("seed = [0, 1]", "seed = [0, 1]\nsensor = [10.0, 20.0]",
+                                     ["axes.sensor = 10.0", "must be a table"]),
     "the starts as an axis": ("seed = [0, 1]", "seed = [0, 1]\nstarts = "
                               "[{upwind = [0, 9]}, {upwind = [1, 9]}]",
                               ["axes.starts = ", "axes.starts.upwind = [...]"]),

@@ -250,13 +250,15 @@ def drawn_world(scenario, policy, flight, seed: int) -> str | None:
     if scenario.paper_world or isinstance(policy, PathPolicy):
         return None
     d = flight.wind_direction_deg
-    wind = (f"a wind of {flight.wind_speed_m_s[0]:g} m/s from {d[0]:.1f} degrees" if
-            np.ptp(d) == 0 else f"a wind of {flight.wind_speed_m_s[0]:g} m/s from "
+    wind = (f"a wind of {flight.wind_speed_m_s[0]:.3g} m/s from {d[0]:.1f} degrees" if
+            np.ptp(d) == 0 else f"a wind of {flight.wind_speed_m_s[0]:.3g} m/s from "
             f"{d[0]:.1f} to {d[-1]:.1f} degrees")
-    return (f"one flight in a world drawn with seed {seed} ({wind}, the source in cell "
-            f"{tuple(flight.source)}): the scenario draws each flight's weather and source, "
-            "and a policy that acts on its readings flies another path in another world; in "
-            "the field, ask `fluxpilot next` after each waypoint")
+    drawn = "weather and source" if not scenario.source.known else "weather"
+    where = (f", the source in cell {tuple(flight.source)}" if not scenario.source.known
+             else "")
+    return (f"one flight in a world drawn with seed {seed} ({wind}{where}): the scenario "
+            f"draws each flight's {drawn}, and a policy that acts on its readings flies another "
+            "path in another world; in the field, ask `fluxpilot next` after each waypoint")
 
 
 def _world_json(flight) -> dict:

@@ -450,7 +450,7 @@ def cmd_next(args) -> int:
               f"{'is' if one else 'are'} assimilated, not counted as observations")
     if st.readings_missing:
         print(f"first finish observation {st.observations} at cell {_cell(st.cell)}: "
-              f"{st.readings_missing} more of its {per} readings ({st.wait_s:.3g} s)")
+              f"{st.readings_missing} more of its {per} readings ({st.wait_s:.4g} s)")
     if st.done:
         print(f"the flight's {st.budget} observations are taken: return and land")
         return 0

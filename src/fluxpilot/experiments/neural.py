@@ -31,7 +31,6 @@ from pathlib import Path
 import numpy as np
 
 from fluxpilot.config.scenario import Scenario
-from fluxpilot.config.toml import scenario_to_toml
 from fluxpilot.errors import FluxpilotError, InputFileError, is_number, quote
 from fluxpilot.experiments.progress import Progress
 from fluxpilot.experiments.runs import (RUN_FORMAT, RunFolder, _check_sha, _folder_scenario,
@@ -39,7 +38,7 @@ from fluxpilot.experiments.runs import (RUN_FORMAT, RunFolder, _check_sha, _fold
                                         check_complete_episodes, other_checkpoint, peak_rss_mb,
                                         take_over, utc_now, versions)
 from fluxpilot.experiments.signals import StopRequest, stop_on_signals
-from fluxpilot.files import load_npz, sha256_file, write_json, write_npz, write_text
+from fluxpilot.files import load_npz, sha256_file, write_json, write_npz
 
 __all__ = ["DEFAULT_EPISODES", "NEURAL_AGENTS", "NeuralStart", "agent_module", "config_from",
            "default_episodes", "load_neural",
@@ -200,10 +199,7 @@ def _header(folder: RunFolder, agent: str, scenario: Scenario, config, *, status
     from fluxpilot.agents.encoders import Encoder
     from fluxpilot.agents.networks import torch_info
 
-    toml = scenario_to_toml(scenario)
-    write_text(folder.file("scenario.toml"),
-               f"# run {run_id}: the scenario this run was trained on; run.json holds its "
-               "SHA-256, and a run whose file was edited does not load\n" + toml, force=True)
+    folder.write_scenario(scenario, run_id)
     enc = Encoder(config.encoder, scenario)
     info = {
         "format": RUN_FORMAT,

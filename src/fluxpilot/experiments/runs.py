@@ -345,6 +345,24 @@ class RunFolder:
                 if _STRAY.match(entry.name):
                     entry.unlink(missing_ok=True)
 
+    def write_scenario(self, scenario: Scenario, run_id: str) -> None:
+        """Write the run's scenario.toml, unless the folder's own already holds this run's
+        ``scenario``: a resumed run keeps the text its checkpoint's SHA-256 names (another
+        version may write the same scenario otherwise, e.g. a stability class by its number),
+        so that a run killed before its next checkpoint still resumes."""
+        f = self.file("scenario.toml")
+        header = (f"# run {run_id}: the scenario this run was trained on; run.json holds its "
+                  "SHA-256, and a run whose file was edited does not load\n")
+        if f.is_file():
+            try:
+                same = (f.read_text(encoding="utf-8").startswith(header)
+                        and load_scenario(str(f)) == scenario)
+            except (OSError, UnicodeDecodeError, FluxpilotError):
+                same = False
+            if same:
+                return
+        write_text(f, header + scenario_to_toml(scenario), force=True)
+
     def write_header(self, scenario: Scenario, config: QLearningConfig, *, status: str,
                      run_id: str, extra: dict | None = None,
                      arrays: dict[str, str] | None = None) -> dict:
@@ -352,10 +370,7 @@ class RunFolder:
 
         ``arrays`` maps the names of array files written so far to their SHA-256.
         """
-        toml = scenario_to_toml(scenario)
-        header = (f"# run {run_id}: the scenario this run was trained on; run.json holds its "
-                  "SHA-256, and a run whose file was edited does not load\n")
-        write_text(self.file("scenario.toml"), header + toml, force=True)
+        self.write_scenario(scenario, run_id)
         info = {
             "format": RUN_FORMAT,
             "agent": "qlearning",

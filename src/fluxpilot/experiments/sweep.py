@@ -628,7 +628,8 @@ def sweep_from_mapping(data: Mapping[str, Any], *, file: str | None = None,
     for key, values in flat.items():
         where = f"axes.{key}"
         _scenario_key_ok(key, values, "axes.", _SPECIAL_AXES)
-        if key in SECTIONS or key == "starts":
+        if ((key in SECTIONS or key == "starts") and isinstance(values, list)
+                and any(isinstance(v, dict) for v in values)):
             # a list of tables: one axis would vary several settings at once, unnamed
             example = _AXIS_EXAMPLES.get(key, "KEY")
             raise ScenarioError(where, values, f"is a whole [{key}] table: an axis is one "
