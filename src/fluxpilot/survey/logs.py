@@ -877,8 +877,9 @@ def _reading_wind(log: FlightLog, scenario: Scenario) -> tuple[np.ndarray, np.nd
 
     w, name, n = scenario.weather, log.name, len(log)
     if len(stability_classes(scenario)) > 1 and scenario.source.known:
+        classes = ", ".join(STABILITY_LETTERS[c] for c in w.stability.params)
         raise InputFileError(f"{name}: the scenario's stability varies between flights "
-                             f"({', '.join(STABILITY_LETTERS[c] for c in w.stability.params)}); a log carries no stability class: give "
+                             f"({classes}); a log carries no stability class: give "
                              "weather.stability one class for this flight")
     if log.wind_speed_m_s is None:
         if isinstance(w.wind_speed_m_s, Distribution) or isinstance(w.wind_direction_deg,

@@ -214,8 +214,9 @@ def flight_observation(obs: Observations, scenario: Scenario,
 
     The cell of the last observation, its index ``t`` among the flight's observations
     (:meth:`~fluxpilot.survey.logs.Observations.flight_observations`: passes between
-    waypoints and visits' tails left out), and the belief the scenario's world keeps, every observation
-    assimilated (:class:`~fluxpilot.env.dynamics.SamplingDynamics`):
+    waypoints and visits' tails before the last left out), and the belief the scenario's
+    world keeps, every observation assimilated
+    (:class:`~fluxpilot.env.dynamics.SamplingDynamics`):
 
     * a known source: a prior ensemble drawn from ``rng``, the observations assimilated one
       at a time in flight order (the in-flight scheme,
@@ -293,9 +294,10 @@ def _flight_weather(obs: Observations, scenario: Scenario, stability: int | None
         speed, direction = float(w.wind_speed_m_s), float(w.wind_direction_deg)
     if stability is None:
         if isinstance(w.stability, Distribution):
-            raise FluxpilotError(f"the scenario's stability varies between flights "
-                                 f"({', '.join(STABILITY_LETTERS[c] for c in w.stability.params)}) and a log carries no stability "
-                                 "class: give weather.stability one class for this flight")
+            classes = ", ".join(STABILITY_LETTERS[c] for c in w.stability.params)
+            raise FluxpilotError(f"the scenario's stability varies between flights ({classes}) "
+                                 "and a log carries no stability class: give "
+                                 "weather.stability one class for this flight")
         stability = int(w.stability)
     return WeatherDraw(np.array([speed]), np.array([direction]),
                        np.array([int(stability)], dtype=np.int64))
@@ -308,8 +310,9 @@ def _leaving(policy: Policy, obs: Observations, scenario: Scenario, per: int,
 
     Leaving, for a few readings (under half a full observation's): once the budget is used
     up, anywhere (the way home); in the cell of a full observation, where the policy, asked
-    at the flight's state after that one, moves on (it would hover for the next). The policy is asked on a copy of ``rng``, so that an observation begun is stepped
-    from the generator as it would be without the question. A policy that draws its actions
+    at the flight's state after that one, moves on (it would hover for the next). The policy
+    is asked on a copy of ``rng``, so that an observation begun is stepped from the
+    generator as it would be without the question. A policy that draws its actions
     (``deterministic`` False) cannot be asked what it did: its readings count as an
     observation begun.
     """
@@ -334,10 +337,13 @@ def next_step(policy: Policy, obs: Observations, scenario: Scenario, *,
 
     The policy sees what it would have seen in flight: the cell of the last observation, its
     index ``t = observations - 1``, and the belief after the observations so far
-    (:func:`flight_observation`). An observation with fewer than a full one's readings is
-    still being taken if it is the last and a whole visit; one of under half a full one's
-    otherwise is a pass between waypoints (readings logged in transit) or the tail of a
-    visit, which the belief assimilates and the flight's count leaves out.
+    (:func:`flight_observation`). The last observation, with fewer than a full one's
+    readings, is still being taken; before it, one of under half a full one's is a pass
+    between waypoints (readings logged in transit) or the tail of a visit, which the belief
+    assimilates and the flight's count leaves out. A few readings at the end in the cell of
+    a full observation are the next one begun if the policy hovers there, the drone leaving
+    if it moves on (then the answer is that move), and after the budget the way home
+    (:func:`_leaving`).
 
     Parameters
     ----------
