@@ -78,16 +78,9 @@ class PathPolicy(BasePolicy):
         self.name = name
         self._ny = g.ny
         step = np.abs(np.diff(c, axis=0)).sum(axis=1)
-        # the action from observation t to t + 1: a move where it is one, else a transit
-        nxt = c[1:]
-        move_of = {(int(dx), int(dy)): a for a, (dx, dy) in enumerate(zip(moves.DX, moves.DY))}
-        acts = [move_of[(int(d[0]), int(d[1]))] if s <= 1 else int(moves.transit_action(
-            n[0], n[1], g.ny)) for d, s, n in zip(np.diff(c, axis=0), step, nxt)]
-        self._actions = np.array(acts + [moves.HOVER], dtype=np.int64)
         # the one-cell move of each offset (dx + 1, dy + 1); -1 where no move is one
         self._move_at = np.full((3, 3), -1, dtype=np.int64)
-        for (dx, dy), a in move_of.items():
-            self._move_at[dx + 1, dy + 1] = a
+        self._move_at[moves.DX + 1, moves.DY + 1] = np.arange(moves.N_MOVES)
         self.transits = int(np.sum(step > 1))
         """Steps between observations that are not one-cell moves (flown without observing)."""
 
@@ -95,9 +88,9 @@ class PathPolicy(BasePolicy):
         return np.broadcast_to(self.cells[0], np.shape(starts)).astype(np.int64)
 
     def act(self, observation: Observation, action_mask, rng):
-        # toward the path's next cell from wherever the drone is: on the path this is the
-        # stored action; off it (a field log read by `next`) the move or transit that
-        # reaches the path again, not the stored move flown from the wrong cell
+        # toward the path's next cell from wherever the drone is: on the path, the move to
+        # it where it is one cell away, else a transit; off it (a field log read by `next`)
+        # the move or transit that reaches the path again; after the last cell, hover
         t = np.asarray(observation.t)
         last = t >= len(self.cells) - 1
         nxt = self.cells[np.minimum(t + 1, len(self.cells) - 1)]
@@ -105,7 +98,7 @@ class PathPolicy(BasePolicy):
         one = np.abs(dx) + np.abs(dy) <= 1
         move = self._move_at[np.clip(dx, -1, 1) + 1, np.clip(dy, -1, 1) + 1]
         act = np.where(one, move, moves.transit_action(nxt[..., 0], nxt[..., 1], self._ny))
-        return np.where(last, self._actions[-1], act).astype(np.int64)
+        return np.where(last, moves.HOVER, act).astype(np.int64)
 
 
 class GridSurvey(PathPolicy):
