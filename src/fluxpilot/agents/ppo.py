@@ -72,6 +72,7 @@ from fluxpilot.config.scenario import Scenario
 from fluxpilot.env.dynamics import Flights, SamplingDynamics
 from fluxpilot.env.rewards import get_reward
 from fluxpilot.errors import FluxpilotError
+from fluxpilot.model.grid import edge_cells
 
 torch = require_torch("the ppo agent")
 
@@ -294,15 +295,23 @@ def reward_dynamics(scenario: Scenario, reward: str, form: str
     return SamplingDynamics(scenario, None, footprint=last.footprint), last
 
 
+def start_cells(scenario: Scenario, how: str) -> np.ndarray:
+    """The cells training flights start from, shape (cells, 2): every edge cell
+    (``"edges"``) or the scenario's named starts (``"named"``)."""
+    if how == "edges":
+        return np.asarray(edge_cells(scenario.grid.nx, scenario.grid.ny), dtype=np.int64)
+    if not scenario.starts:    # a scenario built in code may have none (a file always has)
+        raise ValueError(f"training starts 'named': scenario {scenario.name!r} has no named "
+                         "starts; give it [starts] or train from the edges")
+    return np.array(list(scenario.starts.values()), dtype=np.int64).reshape(-1, 2)
+
+
 def draw_starts(scenario: Scenario, how: str, n: int, rng: np.random.Generator):
     """Start cells of ``n`` training flights: ``None`` (the dynamics draw them uniformly over
     the edge cells) or uniform over the scenario's named starts, shape (n, 2)."""
     if how == "edges":
         return None
-    if not scenario.starts:    # a scenario built in code may have none (a file always has)
-        raise ValueError(f"training starts 'named': scenario {scenario.name!r} has no named "
-                         "starts; give it [starts] or train from the edges")
-    named = np.array(list(scenario.starts.values()), dtype=np.int64).reshape(-1, 2)
+    named = start_cells(scenario, how)
     return named[rng.integers(0, len(named), n)]
 
 

@@ -100,8 +100,8 @@ def _check_teacher(config, scenario: Scenario) -> None:
     refused), and a hop further than the actor's reach refused, before any folder or work."""
     from fluxpilot.agents import get_policy
     from fluxpilot.agents.clairvoyant import CLAIRVOYANT
+    from fluxpilot.agents.ppo import start_cells
     from fluxpilot.model.footprint import build_footprint
-    from fluxpilot.model.grid import edge_cells
 
     name = getattr(config, "teacher", None)
     if name is None or name == CLAIRVOYANT:
@@ -111,13 +111,12 @@ def _check_teacher(config, scenario: Scenario) -> None:
                          build_footprint(scenario) if scenario.paper_world else None)
     # a fixed path begins at its own first cell, not where the flight does: the training
     # would refuse it at its first batch
-    here = (np.array(list(scenario.starts.values()), dtype=np.int64).reshape(-1, 2)
-            if getattr(config, "starts", "edges") == "named"
-            else np.array(edge_cells(scenario.grid.nx, scenario.grid.ny),
-                          dtype=np.int64).reshape(-1, 2))
-    if len(here) and not np.array_equal(teacher.reset(here), here):
-        raise FluxpilotError(f"teacher {name!r} does not start where the flight starts; name "
-                             "one that flies one-cell moves")
+    how = getattr(config, "starts", "edges")
+    if how == "edges" or scenario.starts:
+        here = start_cells(scenario, how)
+        if not np.array_equal(teacher.reset(here), here):
+            raise FluxpilotError(f"teacher {name!r} does not start where the flight starts; "
+                                 "name one that flies one-cell moves")
     hops = int(getattr(teacher, "reach", 1))     # the policies that hop say how far
     if hops > config.reach:
         raise FluxpilotError(f"teacher {name!r} hops up to {hops} cells and the actor's reach "
