@@ -741,7 +741,7 @@ def group_readings(log: FlightLog, scenario: Scenario) -> Observations:
     w = 1.0 / sd**2
     # observation index of every reading: a new one at each change of cell, and every
     # full observation's readings within a visit
-    per = readings_per_observation(log, scenario)
+    per = readings_per_observation(log, scenario, (ci, cj))
     new_visit = np.ones(n, dtype=bool)
     new_visit[1:] = (ci[1:] != ci[:-1]) | (cj[1:] != cj[:-1])
     visit = np.cumsum(new_visit) - 1
@@ -792,7 +792,7 @@ def group_readings(log: FlightLog, scenario: Scenario) -> Observations:
     )
 
 
-def readings_per_observation(log: FlightLog, scenario: Scenario) -> int:
+def readings_per_observation(log: FlightLog, scenario: Scenario, cells=None) -> int:
     """Readings of one full observation in ``log``.
 
     ``sensor.samples_per_observation``, unless the log has times and reads at another rate
@@ -802,7 +802,7 @@ def readings_per_observation(log: FlightLog, scenario: Scenario) -> int:
     120 s observation, not 12. The rate is the log's readings per second within its visits
     of a cell (transit gaps between them left out; readings logged at one time stamp, as a
     fast analyser's whole-second stamps give, counted): a log needs two readings in a cell
-    for it.
+    for it. ``cells``: the readings' cells ``(i, j)`` where the caller has them.
 
     Examples
     --------
@@ -816,7 +816,8 @@ def readings_per_observation(log: FlightLog, scenario: Scenario) -> int:
     if log.time_s is None or len(log) < 2:
         return sensor.samples_per_observation
     t = np.asarray(log.time_s, dtype=float)
-    ci, cj = cell_of(log.x_m, log.y_m, cell_size_m=g.cell_size_m, nx=g.nx, ny=g.ny)
+    ci, cj = (cell_of(log.x_m, log.y_m, cell_size_m=g.cell_size_m, nx=g.nx, ny=g.ny)
+              if cells is None else cells)
     same = (ci[1:] == ci[:-1]) & (cj[1:] == cj[:-1])     # consecutive readings in one visit
     span = float(np.sum(np.diff(t)[same]))
     if not same.any() or span <= 0:
