@@ -12,7 +12,7 @@ from fluxpilot.agents.qlearning import QTablePolicy, new_q_table
 from fluxpilot.config.scenario import PAPER, Assimilation, Prior, Site
 from fluxpilot.env.dynamics import SamplingDynamics
 from fluxpilot.experiments.evaluation import rollout
-from fluxpilot.errors import FluxpilotError, ScenarioError
+from fluxpilot.errors import FluxpilotError, InputFileError, ScenarioError
 from fluxpilot.experiments.policies import resolve_policy
 from fluxpilot.inference.esmda import esmda_flight, prior_log_ensemble
 from fluxpilot.model.footprint import build_footprint
@@ -451,6 +451,27 @@ def test_a_log_at_another_rate_is_cut_by_the_sensors_sampling_time():
                          fieldlog.group_readings(_head(two_hz, 240), PAPER), PAPER,
                          rng=np.random.default_rng(0))
     assert (st.observations, st.readings_missing) == (1, 0)
+
+
+def test_a_pause_in_one_cell_is_not_the_logs_rate_and_times_in_milliseconds_are_refused():
+    # a 1 Hz analyser that landed in its cell for 10 minutes (a battery swap) and went on:
+    # the pause had counted in the rate, and 240 readings had read as 34 per observation
+    rows = "".join(f"{t + 600 * (t >= 120)},250,750,10,600\n" for t in range(240))
+    log = fieldlog.parse_log("time,x_m,y_m,z_m,co2_ppm\n" + rows, PAPER)
+    assert fieldlog.readings_per_observation(log, PAPER) == 120
+    # the README's 10 s sensor with its times in milliseconds since boot: every reading had
+    # been an observation of its own, and `next` ended the flight after 5% of it
+    rows = "".join(f"{10_000 * k},250,750,10,600\n" for k in range(12))
+    ms = fieldlog.parse_log("time,x_m,y_m,z_m,co2_ppm\n" + rows, PAPER)
+    with pytest.raises(InputFileError, match=r"<flight log>: consecutive readings in one cell "
+                       r"are 10000 s apart \(median\), more than 2 times the sensor's sampling "
+                       r"time of 120 s.*milliseconds must be divided by 1000"):
+        fieldlog.group_readings(ms, PAPER)
+    # and in epoch milliseconds a flight spans weeks
+    rows = "".join(f"{1717236000000 + 10_000 * k},250,750,10,600\n" for k in range(192))
+    with pytest.raises(InputFileError, match=r"<flight log>, line 193: time = '1717237910000' "
+                       r"is not allowed: 22\.1 days after the first reading's time \(line 2\)"):
+        fieldlog.parse_log("time,x_m,y_m,z_m,co2_ppm\n" + rows, PAPER)
 
 
 def test_next_step_of_a_fixed_path_is_its_next_cell_wherever_the_drone_is():

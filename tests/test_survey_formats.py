@@ -139,11 +139,43 @@ def test_gasflux_header_variants_and_the_gas_column(tmp_path, flight):
 
 def test_a_gasflux_log_without_wind_has_none(tmp_path, flight):
     text = gasflux_text(flight)
-    lines = [",".join(c for n, c in enumerate(row.split(",")) if n != 5)   # drop winddir
-             for row in text.splitlines()]
+    lines = [",".join(c for n, c in enumerate(row.split(",")) if n not in (4, 5))
+             for row in text.splitlines()]                         # no windspeed, no winddir
     log = fieldlog.parse_log("\n".join(lines) + "\n", SITE, columns=formats.gasflux_columns(
         lines[0].split(","), formats.LogOptions(), SITE))
     assert log.wind_speed_m_s is None and log.wind_direction_deg is None
+
+
+@pytest.mark.parametrize("drop, fragment", [
+    (5, "g.csv: the header has windspeed but no winddir (name it with [log] wind_dir_column)"),
+    (4, "g.csv: the header has winddir but no windspeed (name it with [log] "
+        "wind_speed_column)"),
+])
+def test_half_a_gasflux_wind_is_refused_not_replaced_by_the_scenarios(tmp_path, flight, drop,
+                                                                      fragment):
+    # read without its direction, the log's speeds had been dropped and the plume had taken
+    # the scenario's wind: a flux off by the ratio of the two speeds, silently
+    lines = [",".join(c for n, c in enumerate(row.split(",")) if n != drop)
+             for row in gasflux_text(flight).splitlines()]
+    path = tmp_path / "g.csv"
+    path.write_text("\n".join(lines) + "\n")
+    with pytest.raises(InputFileError) as exc:
+        formats.read_flight_log(path, SITE)
+    assert fragment in str(exc.value).replace(str(tmp_path) + "/", "")
+
+
+@pytest.mark.parametrize("key, named", [("wind_dir_column", "wind_direction"),
+                                        ("wind_speed_column", "wind_speed"),
+                                        ("temperature_column", "temp_c"),
+                                        ("pressure_column", "p_hpa"),
+                                        ("time_column", "utc")])
+def test_a_gasflux_column_named_in_the_log_map_must_be_in_the_header(tmp_path, flight, key,
+                                                                      named):
+    path = tmp_path / "g.csv"
+    path.write_text(gasflux_text(flight))
+    with pytest.raises(InputFileError) as exc:
+        formats.read_flight_log(path, SITE, formats.LogOptions(**{key: named}))
+    assert f"the header has no column '{named}', which [log] {key} names" in str(exc.value)
 
 
 @pytest.mark.parametrize("column, value, fragment", [
@@ -461,6 +493,40 @@ def test_a_ulog_wind_estimate_that_cannot_give_every_readings_wind_is_an_error(t
                                if not 300.0 < t < 306.0])
     log = formats.read_flight_log(write_ulog(tmp_path / "h.ulg", topics), SITE, ULOG_OPTIONS)
     np.testing.assert_allclose(log.wind_speed_m_s, 5.0, rtol=1e-6)
+
+
+def test_a_ulog_wind_topic_named_but_absent_is_an_error_and_older_px4s_name_is_read(
+        tmp_path, flight):
+    fields = [("uint64_t", "timestamp"), ("float", "windspeed_north"), ("float", "windspeed_east")]
+    rows = [(_us(t), -0.6, -0.8) for t in np.arange(-10.0, float(flight.time_s[-1]) + 6, 1.0)]
+    topics = ulog_topics(flight, wind=None)
+    topics["wind_estimate"] = (fields, rows)          # PX4 before 1.14 logged it by this name
+    p = write_ulog(tmp_path / "old.ulg", topics)
+    log = formats.read_flight_log(p, SITE, ULOG_OPTIONS)
+    np.testing.assert_allclose(log.wind_speed_m_s, 1.0, rtol=1e-6)
+    # a topic named otherwise must be there: a typo had read the log with the scenario's wind
+    typo = dataclasses.replace(ULOG_OPTIONS, wind_topic="wind_estimat")
+    with pytest.raises(InputFileError, match="has no topic wind_estimat; did you mean "
+                       "'wind_estimate'"):
+        formats.read_flight_log(p, SITE, typo)
+    # without any wind topic the default reads the log without its wind, as before
+    p = write_ulog(tmp_path / "none.ulg", ulog_topics(flight, wind=None))
+    assert formats.read_flight_log(p, SITE, ULOG_OPTIONS).wind_speed_m_s is None
+
+
+def test_a_ulog_reading_in_the_near_field_is_named_by_its_sample_not_a_line(tmp_path, flight):
+    from fluxpilot.survey.logs import group_readings
+
+    p = write_ulog(tmp_path / "f.ulg", ulog_topics(flight))
+    log = formats.read_flight_log(p, SITE, ULOG_OPTIONS)
+    assert log.line_name == "sensor_gas sample"
+    x, y, z = log.x_m.copy(), log.y_m.copy(), log.z_m.copy()
+    # 25 m downwind of the ground-level source (150, 850) and 1 m up, where the plume diverges
+    # (the log's wind, 5 m/s, blows from 36.9 degrees toward the south-west)
+    x[30], y[30], z[30] = 135.0, 830.0, 1.0
+    nf = group_readings(dataclasses.replace(log, x_m=x, y_m=y, z_m=z), SITE).near_field
+    assert nf is not None and nf.line == GROUND_READINGS + 31
+    assert f"sensor_gas sample {GROUND_READINGS + 31}, at x = " in nf.describe()
 
 
 def test_a_ulog_needs_pyulog_and_says_how_to_install_it(tmp_path, flight, monkeypatch):

@@ -18,7 +18,10 @@ Formats (:data:`FORMATS`)
     the direction the wind blows from), ``temperature`` (degrees C), ``pressure`` (hPa) and
     one column per gas in ppm named after it (``co2``, ``ch4``, ...). We read the time,
     position, wind, temperature, pressure and one gas (the scenario's, lower-cased, unless
-    named otherwise); the other columns are ignored. The plume's ppm are taken at each
+    named otherwise); the other columns are ignored. The time, wind, temperature and
+    pressure are left out when the header lacks their default columns; a column named
+    otherwise must be there, and the wind needs both its columns or neither. The plume's ppm
+    are taken at each
     reading's temperature and pressure (:mod:`fluxpilot.survey.logs`). Height above
     take-off is taken as height above ground (a flat site), plus ``takeoff_height_m`` when
     the drone took off that far above it.
@@ -33,8 +36,9 @@ Formats (:data:`FORMATS`)
     when PX4's land detector says that fix was taken in the air). Gas samples
     before the first or after the last position fix are left out (they have no position);
     so are those taken on the ground (PX4's ``vehicle_land_detected.landed``, when logged);
-one between two fixes further apart than ``max_fix_gap_s`` (1 s) is an error. When the
-    log has PX4's ``wind`` estimate (``windspeed_north``, ``windspeed_east``, m/s), its speed
+    one between two fixes further apart than ``max_fix_gap_s`` (1 s) is an error. When the
+    log has PX4's ``wind`` estimate (``wind_estimate`` before PX4 1.14; ``windspeed_north``,
+    ``windspeed_east``, m/s), or the topic ``wind_topic`` names, which must be there, its speed
     and direction are kept with the readings (interpolated across gaps of up to
     :data:`WIND_GAP_S`, 10 s, or ``max_fix_gap_s`` where longer, and held that long past its
     first and last estimate); a wind topic that cannot give every reading's wind that way,
@@ -88,6 +92,14 @@ _FORMAT_KEYS = {
     "ulog": ("gas_field", "position_topic", "wind_topic", "ground_alt_m", "max_fix_gap_s"),
 }
 _FLAGS = {"gas_column": "--gas-column", "gas_field": "--gas-field"}
+# GasFlux's optional columns: our name -> the LogOptions field naming the file's column
+_GASFLUX_OPTIONAL = {"time": "time_column", "wind_speed_m_s": "wind_speed_column",
+                     "wind_direction_deg": "wind_dir_column",
+                     "temperature_c": "temperature_column", "pressure_hpa": "pressure_column"}
+_WIND_TOPICS = ("wind", "wind_estimate")
+"""PX4's wind estimate topic, newest name first (``wind_estimate`` before PX4 1.14), both
+with ``windspeed_north`` and ``windspeed_east``: tried in turn when ``wind_topic`` is
+left at its default."""
 
 
 @dataclass(frozen=True)
@@ -112,7 +124,8 @@ class LogOptions:
     """GasFlux: the column of the height above ground (m); ``None``: ``height_ato``,
     ``altitude_ato`` or ``height``, whichever the header has."""
     wind_speed_column: str = "windspeed"
-    """GasFlux: the column of the wind speed (m/s); left out when the header lacks it."""
+    """GasFlux: the column of the wind speed (m/s); left out when the header lacks it (a
+    name other than the default must be there)."""
     wind_dir_column: str = "winddir"
     """GasFlux: the column of the wind direction (degrees the wind blows from)."""
     temperature_column: str = "temperature"
@@ -129,7 +142,8 @@ class LogOptions:
     """ULog: the topic with ``lat``, ``lon`` (degrees) and ``alt`` (m above sea level)."""
     wind_topic: str = "wind"
     """ULog: the topic of PX4's wind estimate (``windspeed_north``, ``windspeed_east``);
-    ``""``: keep no wind."""
+    the default also takes ``wind_estimate`` (PX4 before 1.14) where the log has no
+    ``wind``; a topic named otherwise must be there; ``""``: keep no wind."""
     ground_alt_m: float | None = None
     """ULog: the ground's altitude above sea level (m); ``None``: ``home_position.alt``, else
     the first position fix's ``alt``."""
@@ -263,13 +277,20 @@ def _header_cells(text: str) -> list[str]:
     return []
 
 
-def gasflux_columns(header: list[str], options: LogOptions, scenario: Scenario
-                    ) -> dict[str, str]:
+def gasflux_columns(header: list[str], options: LogOptions, scenario: Scenario,
+                    name: str = "<flight log>") -> dict[str, str]:
     """Our column names -> a GasFlux CSV's, for :func:`~fluxpilot.survey.logs.parse_log`.
 
-    The wind is mapped only when the header has both its columns; the height column is the
-    one named in ``options`` or the first of ``height_ato``, ``altitude_ato``, ``height``
-    the header has.
+    The time, wind, temperature and pressure are mapped when the header has their columns;
+    a column that ``options`` names other than by its default must be there, and the wind
+    needs both its columns or neither (else the plume would silently take the scenario's
+    value in its place). The height column is the one named in ``options`` or the first of
+    ``height_ato``, ``altitude_ato``, ``height`` the header has.
+
+    Raises
+    ------
+    InputFileError
+        A named optional column the header lacks, or half the wind (``name``: the file).
 
     Examples
     --------
@@ -278,19 +299,27 @@ def gasflux_columns(header: list[str], options: LogOptions, scenario: Scenario
     >>> gasflux_columns(head, LogOptions(), PAPER)["alt_m"]
     'height_ato'
     """
-    o = options
+    o, default = options, LogOptions()
     height = o.height_column or next((h for h in _GASFLUX_HEIGHTS if h in header),
                                      _GASFLUX_HEIGHTS[0])
     columns = {"lat": o.latitude_column, "lon": o.longitude_column, "alt_m": height,
                "co2_ppm": o.gas_column or scenario.gas.name.lower()}
-    if o.time_column.lower() in header:
-        columns["time"] = o.time_column
-    if o.wind_speed_column.lower() in header and o.wind_dir_column.lower() in header:
-        columns.update(wind_speed_m_s=o.wind_speed_column, wind_direction_deg=o.wind_dir_column)
-    if o.temperature_column.lower() in header:
-        columns["temperature_c"] = o.temperature_column
-    if o.pressure_column.lower() in header:
-        columns["pressure_hpa"] = o.pressure_column
+    for ours, key in _GASFLUX_OPTIONAL.items():
+        col = getattr(o, key)
+        if col.lower() in header:
+            columns[ours] = col
+        elif col != getattr(default, key):
+            near = difflib.get_close_matches(col.lower(), header, n=1, cutoff=0.6)
+            hint = f"; did you mean '{near[0]}'?" if near else ""
+            raise InputFileError(f"{name}: the header has no column {quote(col)}, which [log] "
+                                 f"{key} names{hint} (header: {', '.join(header)[:300]})")
+    wind = [ours for ours in ("wind_speed_m_s", "wind_direction_deg") if ours in columns]
+    if len(wind) == 1:
+        lacks = ("wind_direction_deg" if wind[0] == "wind_speed_m_s" else "wind_speed_m_s")
+        key = _GASFLUX_OPTIONAL[lacks]
+        raise InputFileError(f"{name}: the header has {columns[wind[0]]} but no "
+                             f"{getattr(o, key)} (name it with [log] {key}): give the wind as "
+                             "both its speed and direction, or neither")
     return columns
 
 
@@ -335,7 +364,7 @@ def read_flight_log(path: str | os.PathLike, scenario: Scenario,
     text = _decode(raw, shown)
     columns, offset = None, 0.0
     if fmt == "gasflux":
-        columns = gasflux_columns(_header_cells(text), options, scenario)
+        columns = gasflux_columns(_header_cells(text), options, scenario, shown)
         offset = options.takeoff_height_m
     return parse_log(text, scenario, name=shown, columns=columns, rotation_deg=rotation_deg,
                      height_offset_m=offset)
@@ -460,15 +489,16 @@ def parse_ulog(raw: bytes, scenario: Scenario, options: LogOptions, *, name: str
     table = {"time": t, "lat": lat, "lon": lon, "alt_m": height, "co2_ppm": gas.data[field][kept]}
     wind = _wind(ulog, o.wind_topic, t, name, max(o.max_fix_gap_s, WIND_GAP_S))
     if wind is not None:
-        columns.update(wind_speed_m_s=f"{o.wind_topic}.windspeed_north/east (speed)",
-                       wind_direction_deg=f"{o.wind_topic}.windspeed_north/east (direction)")
-        table.update(wind_speed_m_s=wind[0], wind_direction_deg=wind[1])
+        speed, direction, wind_topic = wind
+        columns.update(wind_speed_m_s=f"{wind_topic}.windspeed_north/east (speed)",
+                       wind_direction_deg=f"{wind_topic}.windspeed_north/east (direction)")
+        table.update(wind_speed_m_s=speed, wind_direction_deg=direction)
     text = _table_text(table, columns)
     try:
         log = parse_log(text, scenario, name=name, columns=columns, rotation_deg=rotation_deg)
     except InputFileError as exc:
         raise InputFileError(_samples_not_lines(str(exc), name, topic, kept, t)) from None
-    return dataclasses.replace(log, line=kept.astype(np.int64) + 1)
+    return dataclasses.replace(log, line=kept.astype(np.int64) + 1, line_name=f"{topic} sample")
 
 
 def _dataset(ulog, topic: str, name: str):
@@ -538,19 +568,22 @@ estimate varies slowly."""
 
 
 def _wind(ulog, topic: str, t: np.ndarray, name: str, max_gap_s: float
-          ) -> tuple[np.ndarray, np.ndarray] | None:
+          ) -> tuple[np.ndarray, np.ndarray, str] | None:
     """Speed (m/s) and from-direction (degrees) of PX4's wind estimate at times ``t`` (s),
     interpolated linearly between estimates at most ``max_gap_s`` apart and held for up to
-    ``max_gap_s`` beyond the first and the last; None when the log has no such topic. A
-    topic that is there but cannot give the wind at every sample is an
-    :class:`InputFileError`: left out silently, the plume would take the scenario's wind in
-    its place."""
+    ``max_gap_s`` beyond the first and the last, and the topic they came from. The default
+    ``topic`` is any of :data:`_WIND_TOPICS`, and None is returned when the log has none; a
+    topic named otherwise must be there. A topic that is missing when named, or there but
+    cannot give the wind at every sample, is an :class:`InputFileError`: left out
+    silently, the plume would take the scenario's wind in its place."""
     if not topic:
         return None
-    try:
-        w = ulog.get_dataset(topic)
-    except (KeyError, IndexError, ValueError):
-        return None
+    if topic == LogOptions.wind_topic:
+        have = {d.name for d in ulog.data_list}
+        topic = next((w for w in _WIND_TOPICS if w in have), None)
+        if topic is None:
+            return None
+    w = _dataset(ulog, topic, name)
     off = ('; give [log] wind_topic = "" to read the log without its wind (the plume then '
            "takes the scenario's)")
     missing = [f for f in ("timestamp", "windspeed_north", "windspeed_east") if f not in w.data]
@@ -586,7 +619,7 @@ def _wind(ulog, topic: str, t: np.ndarray, name: str, max_gap_s: float
                 f"{max_gap_s:g} s, and a gas sample at {t[r]:.3f} s falls in it{off}")
     n, e = np.interp(t, tw, north), np.interp(t, tw, east)
     # the estimate is the air's velocity (north, east); a wind "from" points the other way
-    return np.hypot(n, e), wrap_degrees(np.degrees(np.arctan2(-e, -n)))
+    return np.hypot(n, e), wrap_degrees(np.degrees(np.arctan2(-e, -n))), topic
 
 
 def _table_text(table: dict[str, np.ndarray], columns: dict[str, str]) -> str:

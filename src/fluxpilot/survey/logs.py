@@ -108,7 +108,8 @@ from fluxpilot.files import write_text
 from fluxpilot.model.grid import cell_of
 from fluxpilot.survey.geo import lonlat_to_local
 
-__all__ = ["COLUMNS", "MAX_ALTITUDE_M", "MAX_PPM", "MAX_WIND_M_S", "MIN_SIGMA_PPM",
+__all__ = ["COLUMNS", "MAX_ALTITUDE_M", "MAX_LOG_SPAN_S", "MAX_PPM", "MAX_READING_GAP",
+           "MAX_WIND_M_S", "MIN_SIGMA_PPM",
            "NEAR_FIELD_RATIO", "FlightLog", "NearField", "Observations",
            "format_log", "group_readings", "parse_log", "read_log",
            "readings_per_observation", "write_log"]
@@ -166,6 +167,9 @@ class FlightLog:
     temperature_c, pressure_hpa : ndarray or None
         Air temperature (degrees C) and pressure (hPa) at each reading, when the log has
         them: the plume's g m^-3 become ppm at them, not at the scenario's.
+    line_name : str
+        What ``line`` counts, for messages: ``"line"`` (of a CSV file), or a ULog's gas
+        topic and ``"sample"`` (``"sensor_gas sample"``).
     """
 
     x_m: np.ndarray
@@ -180,10 +184,20 @@ class FlightLog:
     wind_direction_deg: np.ndarray | None = None
     temperature_c: np.ndarray | None = None
     pressure_hpa: np.ndarray | None = None
+    line_name: str = "line"
 
     def __len__(self) -> int:
         return int(self.co2_ppm.size)
 
+
+MAX_READING_GAP = 2.0
+"""Consecutive readings in one cell further apart than this many sampling times (of a whole
+observation) are a pause, left out of the log's rate (:func:`readings_per_observation`);
+a log with nothing else is refused."""
+
+MAX_LOG_SPAN_S = 2 * 86400.0
+"""Longest span (s) of a log's times given in seconds: one flight spans hours, and times
+in milliseconds (or microseconds) since any origin span weeks; such a log is refused."""
 
 NEAR_FIELD_RATIO = 10.0
 """A reading whose footprint is over this many times the largest a waypoint (a cell centre
@@ -209,6 +223,9 @@ class NearField:
         Where that reading was (grid metres).
     line : int or None
         Its line in the log's file (None for a log made in code).
+    line_name : str
+        What ``line`` counts (:attr:`FlightLog.line_name`): ``"line"``, or a ULog's
+        ``"TOPIC sample"``.
     """
 
     readings: int
@@ -217,10 +234,11 @@ class NearField:
     y_m: float
     z_m: float
     line: int | None
+    line_name: str = "line"
 
     def describe(self) -> str:
         """The warning, in words."""
-        where = f"line {self.line}, " if self.line is not None else ""
+        where = f"{self.line_name} {self.line}, " if self.line is not None else ""
         one = self.readings == 1
         return (f"{self.readings} reading{'' if one else 's'} {'sees' if one else 'see'} a "
                 f"candidate source's plume over {NEAR_FIELD_RATIO:g} times more strongly than "
@@ -632,6 +650,12 @@ def parse_log(text: str, scenario: Scenario, *, name: str = "<flight log>",
             _fail(name, int(lines[r]), label["time"], rows[r][1][idx["time"]].strip(),
                   f"earlier than the reading before it (line {int(lines[r - 1])}); rows must "
                   "be in the order the readings were taken")
+        if kind == "seconds" and time_s[-1] - time_s[0] > MAX_LOG_SPAN_S:
+            _fail(name, int(lines[-1]), label["time"], rows[-1][1][idx["time"]].strip(),
+                  f"{(time_s[-1] - time_s[0]) / 86400:.3g} days after the first reading's "
+                  f"time (line {int(lines[0])}), more than one flight spans: times are "
+                  "read in seconds, so times in milliseconds must be divided by 1000 (and "
+                  "microseconds by 1e6)")
     return FlightLog(x, y, z, c, time_s, sigma, lines, name,
                      None if wind is None else wind[0], None if wind is None else wind[1],
                      air.get("temperature_c"), air.get("pressure_hpa"))
@@ -819,10 +843,23 @@ def readings_per_observation(log: FlightLog, scenario: Scenario, cells=None) -> 
     ci, cj = (cell_of(log.x_m, log.y_m, cell_size_m=g.cell_size_m, nx=g.nx, ny=g.ny)
               if cells is None else cells)
     same = (ci[1:] == ci[:-1]) & (cj[1:] == cj[:-1])     # consecutive readings in one visit
-    span = float(np.sum(np.diff(t)[same]))
-    if not same.any() or span <= 0:
+    if not same.any():
         return sensor.samples_per_observation
-    per = sensor.sampling_time_s * int(same.sum()) / span
+    dt = np.diff(t)[same]
+    # a pause in one cell (a landing, a battery swap) is not the sensor's rate
+    dt = dt[dt <= MAX_READING_GAP * sensor.sampling_time_s]
+    if dt.size == 0:
+        raise InputFileError(
+            f"{log.name}: consecutive readings in one cell are "
+            f"{float(np.median(np.diff(t)[same])):g} s apart (median), more than {MAX_READING_GAP:g} times the sensor's sampling time "
+            f"of {sensor.sampling_time_s:g} s, so no observation would hold even one reading: "
+            "the time column is read in seconds (times in milliseconds must be divided by "
+            "1000), or the scenario's [sensor] sample_interval_s and samples_per_observation "
+            "are not this sensor's")
+    span = float(np.sum(dt))
+    if span <= 0:
+        return sensor.samples_per_observation
+    per = sensor.sampling_time_s * dt.size / span
     if abs(per / sensor.samples_per_observation - 1.0) <= 0.1:
         return sensor.samples_per_observation      # the sensor's own rate, give or take
     return max(1, int(round(per)))
@@ -868,7 +905,7 @@ def shift_for_lag(log: FlightLog, lag_s: float) -> FlightLog:
         direction = wrap_degrees(np.degrees(np.arctan2(at(np.sin(rad)), at(np.cos(rad)))))
     return FlightLog(at(log.x_m), at(log.y_m), at(log.z_m), sel["co2_ppm"], sel["time_s"],
                      sel["sigma_ppm"], sel["line"], log.name, at(log.wind_speed_m_s), direction,
-                     at(log.temperature_c), at(log.pressure_hpa))
+                     at(log.temperature_c), at(log.pressure_hpa), log.line_name)
 
 
 def _reading_wind(log: FlightLog, scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
@@ -974,7 +1011,8 @@ def _near_field(log: FlightLog, scenario: Scenario, kr: np.ndarray, obs: np.ndar
     r = int(np.argmax(ratio))
     return NearField(readings=int(flagged.sum()), ratio=float(ratio[r]),
                      x_m=float(log.x_m[r]), y_m=float(log.y_m[r]), z_m=float(log.z_m[r]),
-                     line=None if log.line is None else int(log.line[r]))
+                     line=None if log.line is None else int(log.line[r]),
+                     line_name=log.line_name)
 
 
 def stability_classes(scenario: Scenario) -> tuple[int, ...]:
