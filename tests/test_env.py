@@ -135,6 +135,22 @@ def test_vector_env_partial_reset():
     assert obs[:, 0].tolist() == [5, 6, 6, 6]
 
 
+def test_per_flight_fluxes_stay_each_flights_own_when_some_flights_reset():
+    # a partial reset, and the autoreset of flights out of step, had handed the whole
+    # batch's fluxes to the flights reset and failed on their shape
+    venv = DroneFluxVectorEnv(num_envs=3, start=(5, 5), flux=[50.0, 100.0, 200.0])
+    venv.reset(seed=0)
+    venv.reset(options={"reset_mask": np.array([False, False, True])})
+    np.testing.assert_array_equal(venv._state.true_flux, [50.0, 100.0, 200.0])
+    venv.reset(options={"reset_mask": np.array([True, False, True]),
+                        "flux": [7.0, 8.0, 9.0]})
+    np.testing.assert_array_equal(venv._state.true_flux, [7.0, 100.0, 9.0])
+    venv.reset(options={"reset_mask": np.array([True, False, False]), "flux": 60.0})
+    for _ in range(2 * venv.dynamics.horizon):    # the flights end at different steps
+        venv.step(np.full(3, 4))
+    np.testing.assert_array_equal(venv._state.true_flux, [50.0, 100.0, 200.0])
+
+
 def test_the_vector_env_takes_only_its_action_space():
     # the dynamics read actions from 5 on as transits to any cell; the view's space is 0-4
     venv = DroneFluxVectorEnv(num_envs=2, start=(0, 0), flux=250.0)
@@ -236,6 +252,10 @@ def test_render_mode_none_is_taken_and_others_are_refused_by_name():
     assert env.unwrapped.render_mode is None
     with pytest.raises(ValueError, match="`render_mode` = 'human' is not available"):
         gym.make("fluxpilot/DroneFlux-v0", render_mode="human")
+    # also a TypeError: Stable-Baselines3 asks an env id for "rgb_array" and falls back
+    # without it on a TypeError only (it had failed on the ValueError)
+    with pytest.raises(TypeError, match="`render_mode` = 'rgb_array' is not available"):
+        gym.make("fluxpilot/DroneFlux-v0", render_mode="rgb_array")
     with pytest.raises(ValueError, match=r"`flux` must be a number > 0 .* got 'abc'"):
         gym.make("fluxpilot/DroneFlux-v0", flux="abc")
     with pytest.raises(ValueError, match="a true flux is a finite number > 0"):

@@ -107,3 +107,48 @@ def test_set_options_apply_to_the_next_reset_only():
     np.testing.assert_array_equal(env.venv._state.true_flux, 250.0)
     obs = env.reset()                       # options are for one reset, as SB3's VecEnv says
     assert not np.all(env.venv._state.true_flux == 250.0)
+
+
+def test_sb3_builds_the_environment_from_its_id():
+    # SB3 asks an id for render_mode="rgb_array" and falls back on a TypeError only
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.env_util import make_vec_env
+
+    assert make_vec_env("fluxpilot/DroneFlux-v0", n_envs=2, seed=0).num_envs == 2
+    PPO("MlpPolicy", "fluxpilot/DroneFlux-v0", n_steps=30, batch_size=30, n_epochs=1,
+        seed=0, device="cpu").learn(30)
+
+
+def test_per_flight_options_apply_to_their_own_flights():
+    # the first flight's options had been applied to every flight
+    env = SB3VecEnv(num_envs=3, seed=0)
+    env.set_options([{"start": (0, 0), "flux": 50.0}, {"start": (9, 9), "flux": 100.0},
+                     {"start": (0, 0), "flux": 50.0}])
+    obs = env.reset()
+    assert obs[:, :2].tolist() == [[0, 0], [9, 9], [0, 0]]
+    np.testing.assert_array_equal(env.venv._state.true_flux, [50.0, 100.0, 50.0])
+    assert env.action_masks()[1].tolist() == [False, True, False, True, True]
+
+
+def test_the_adapters_attributes_and_methods_follow_sb3s_per_env_contract():
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    env = SB3VecEnv(num_envs=3, seed=0)
+    dummy = DummyVecEnv([lambda: gym.make("fluxpilot/DroneFlux-v0")] * 3)
+    for name in ("observation_space", "action_space"):     # one flight's, not the batch's
+        assert env.get_attr(name, indices=[0, 2]) == dummy.get_attr(name, indices=[0, 2])
+    env.reset()
+    for _ in range(3):
+        env.step_async(np.array([0, 2, 4]))
+        env.step_wait()
+    out = env.env_method("reset", indices=[1])     # flight 1 only, its mask with it
+    assert env.venv._state.t.tolist() == [3, 0, 3] and len(out) == 1
+    obs, info = out[0]
+    assert obs[2] == 0 and info["action_mask"].tolist() == env.action_masks()[1].astype(
+        int).tolist()
+    with pytest.raises(ValueError, match="one batch of all 3 flights"):
+        env.set_attr("x", 1, indices=[0])
+    with pytest.raises(ValueError, match="one batch of all 3 flights"):
+        env.env_method("close", indices=0)
+    env.set_attr("x", 1)
+    assert env.get_attr("x") == [1, 1, 1]

@@ -26,7 +26,7 @@ from fluxpilot.env.dynamics import Flights, SamplingDynamics
 from fluxpilot.inference.esmda import TAIL_SDS
 
 __all__ = ["DroneFluxEnv", "DroneFluxVectorEnv", "DroneSurveyEnv", "DroneSurveyVectorEnv",
-           "register_envs"]
+           "RenderModeError", "register_envs"]
 
 ENV_ID = "fluxpilot/DroneFlux-v0"
 SURVEY_ENV_ID = "fluxpilot/DroneSurvey-v0"
@@ -71,9 +71,16 @@ def _start_arg(scenario: Scenario, start):
     return x, y
 
 
+class RenderModeError(ValueError, TypeError):
+    """A ``render_mode`` other than None. Also a ``TypeError``, so that callers that ask
+    for a render mode in case the environment has one, and fall back without it on a
+    ``TypeError`` (Stable-Baselines3's ``make_vec_env`` and its algorithms given an env id
+    ask for ``"rgb_array"``), build the environment without."""
+
+
 def _render_arg(render_mode):
     if render_mode is not None:
-        raise ValueError(f"`render_mode` = {render_mode!r} is not available: these "
+        raise RenderModeError(f"`render_mode` = {render_mode!r} is not available: these "
                          "environments draw nothing (metadata['render_modes'] is empty; "
                          "fluxpilot's figures are made by the `fluxpilot` commands)")
 
@@ -158,7 +165,10 @@ class _FlightsView:
         d = self.dynamics
         return spaces.MultiDiscrete([d.nx, d.ny, d.horizon])
 
-    def _new_flights(self, n: int, options: dict) -> Flights:
+    def _new_flights(self, n: int, options: dict, mask: np.ndarray | None = None) -> Flights:
+        """``n`` new flights; ``mask``: (num_envs,) bool, the flights of the batch they
+        replace, whose own entries a per-flight ``flux`` (one per flight of the batch)
+        gives them."""
         start = _start_arg(self.scenario, options["start"]) if "start" in options else self._start
         if "flux" in options:
             flux = _flux_arg(options["flux"])
@@ -168,6 +178,9 @@ class _FlightsView:
         if isinstance(flux, str) and flux == "prior":
             p = self.scenario.prior
             flux = np.exp(p.log_mean + p.log_sd * self.np_random.standard_normal(n))
+        elif flux is not None and mask is not None and np.ndim(flux) == 1 \
+                and np.shape(flux)[0] == mask.size:
+            flux = np.asarray(flux, dtype=float)[mask]
         return self.dynamics.reset(n, self.np_random, start=start, flux=flux)
 
     def _obs(self) -> np.ndarray:
@@ -283,7 +296,7 @@ class DroneFluxVectorEnv(_FlightsView, VectorEnv):
             if mask.shape != (self.num_envs,):
                 raise ValueError(f"reset_mask must be shaped ({self.num_envs},)")
             if mask.any():
-                self._state.assign(mask, self._new_flights(int(mask.sum()), options))
+                self._state.assign(mask, self._new_flights(int(mask.sum()), options, mask))
             self._autoreset[mask] = False
         return self._obs(), _info(self.dynamics, self._state)
 
@@ -300,7 +313,8 @@ class DroneFluxVectorEnv(_FlightsView, VectorEnv):
         rewards = np.zeros(self.num_envs)
         reset_now = self._autoreset.copy()
         if reset_now.any():
-            self._state.assign(reset_now, self._new_flights(int(reset_now.sum()), {}))
+            self._state.assign(reset_now, self._new_flights(int(reset_now.sum()), {},
+                                                            reset_now))
         stepping = ~reset_now
         if stepping.all():
             r = _checked(self.dynamics, self._state,

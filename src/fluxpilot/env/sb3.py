@@ -55,7 +55,14 @@ class SB3VecEnv(VecEnv):
         Seed of the first reset (the generator then runs on).
 
     ``set_options({"start": ..., "flux": ...})`` applies to the next ``reset()``, as SB3's
-    ``VecEnv`` promises.
+    ``VecEnv`` promises; a list of one dict per flight too: the batch is reset with the
+    first flight's options, and the flights whose options differ are reset again with
+    theirs. The native env is one batch, not ``num_envs`` envs: ``get_attr`` gives its
+    attribute once per index (``observation_space`` and ``action_space``: one flight's),
+    ``env_method("reset", indices=...)`` resets those flights (their observation and info
+    each, as a Gymnasium env's ``reset`` answers), and
+    any other method, and ``set_attr``, act once on the whole batch, so they are refused
+    for some of its flights only.
     """
 
     def __init__(self, num_envs: int = 16, scenario=None, reward: str | None = None,
@@ -75,8 +82,18 @@ class SB3VecEnv(VecEnv):
     def reset(self):
         seed = self._seeds[0] if self._seeds[0] is not None else self._first_seed
         self._first_seed = None
-        # one set of options for all flights: the native env resets them as one batch
-        obs, info = self.venv.reset(seed=seed, options=dict(self._options[0] or {}))
+        options = [dict(o or {}) for o in self._options]
+        # the native env resets its flights as one batch, with the first flight's options;
+        # flights given other options are reset again with theirs (the generator runs on)
+        obs, info = self.venv.reset(seed=seed, options=options[0])
+        groups: dict[str, list[int]] = {}
+        for i, o in enumerate(options):
+            if _key(o) != _key(options[0]):
+                groups.setdefault(_key(o), []).append(i)
+        for members in groups.values():
+            mask = np.zeros(self.num_envs, dtype=bool)
+            mask[members] = True
+            obs, info = self.venv.reset(options={**options[members[0]], "reset_mask": mask})
         self._reset_seeds()
         self._reset_options()
         self._mask = info["action_mask"].astype(bool)
@@ -106,22 +123,56 @@ class SB3VecEnv(VecEnv):
 
     def get_attr(self, attr_name: str, indices=None) -> list[Any]:
         # action_masks is ours, not the native env's: sb3-contrib's MaskablePPO asks
-        # has_attr("action_masks") before it masks
-        return [getattr(self, attr_name) if attr_name in ("render_mode", "action_masks")
-                else getattr(self.venv, attr_name)
-                for _ in self._get_indices(indices)]
+        # has_attr("action_masks") before it masks; the spaces are one flight's, as each
+        # of a DummyVecEnv's envs has them
+        if attr_name in ("render_mode", "action_masks"):
+            value = getattr(self, attr_name)
+        else:
+            value = getattr(self.venv, _SINGLE.get(attr_name, attr_name))
+        return [value for _ in self._get_indices(indices)]
 
     def set_attr(self, attr_name: str, value: Any, indices=None) -> None:
+        self._whole_batch("set_attr", attr_name, indices)
         setattr(self.venv, attr_name, value)
 
     def env_method(self, method_name: str, *method_args, indices=None, **method_kwargs):
+        which = list(self._get_indices(indices))
         if method_name == "action_masks":
-            return list(self.action_masks()[list(self._get_indices(indices))])
-        return [getattr(self.venv, method_name)(*method_args, **method_kwargs)
-                for _ in self._get_indices(indices)]
+            return list(self.action_masks()[which])
+        if method_name == "reset":
+            if method_args or method_kwargs:
+                raise ValueError("env_method('reset') takes no arguments here: set the next "
+                                 "reset's options with set_options")
+            mask = np.zeros(self.num_envs, dtype=bool)
+            mask[which] = True
+            obs, info = self.venv.reset(options={"reset_mask": mask})
+            self._mask = info["action_mask"].astype(bool)
+            # as a DummyVecEnv's envs answer reset(): (observation, info) of each flight
+            return [(_row(obs, i), {k: v[i] for k, v in info.items()}) for i in which]
+        self._whole_batch("env_method", method_name, indices)
+        result = getattr(self.venv, method_name)(*method_args, **method_kwargs)
+        return [result for _ in which]
+
+    def _whole_batch(self, what: str, name: str, indices) -> None:
+        """Refuse ``what`` on some flights only: the native env is one batch."""
+        if sorted(set(self._get_indices(indices))) != list(range(self.num_envs)):
+            raise ValueError(f"{what}({name!r}) acts on the native env, one batch of all "
+                             f"{self.num_envs} flights, so it cannot be given to some "
+                             "flights only: leave indices out")
 
     def env_is_wrapped(self, wrapper_class, indices=None) -> list[bool]:
         return [False for _ in self._get_indices(indices)]
+
+
+_SINGLE = {"observation_space": "single_observation_space",
+           "action_space": "single_action_space"}
+"""SB3's per-env attribute -> the native vector env's name for one flight's."""
+
+
+def _key(options: dict) -> str:
+    """``options`` as a comparable text (their values may be tuples, lists or arrays)."""
+    return repr(sorted((k, np.asarray(v).tolist() if not isinstance(v, str) else v)
+                       for k, v in options.items()))
 
 
 def _row(obs, i: int):
