@@ -281,6 +281,22 @@ def test_starts_are_named_from_the_wind_where_a_file_names_none(tmp_path):
     assert kept.starts == {**east.starts, "upwind": (0, 5)}     # the others follow the wind
 
 
+def test_the_starts_move_with_the_site_and_wind_only():
+    # another flight altitude or release height had moved the paper's crosswind start from
+    # (0, 0) to (3, 9): a sweep over the altitude compared two different start cells
+    for change in ({"grid": {"altitude_m": 20.0}}, {"source": {"z_m": 2.0}},
+                   {"sensor": {"noise_sd_ppm": 60.0}}):
+        assert scenario_from_mapping(change).starts == PAPER.starts
+    # a known source written as its one cell is placed like the same source by position
+    # (the grid's centre had been the reference: crosswind (4, 0) against (1, 0))
+    west = {"wind_direction_deg": 270.0}
+    by_cell = scenario_from_mapping({"weather": west, "source": {"cells": [[1, 8]]}})
+    by_position = scenario_from_mapping({"weather": west})
+    assert by_cell.starts == by_position.starts == {"upwind": (0, 8), "downwind": (9, 8),
+                                                    "crosswind": (1, 0)}
+    assert scenario_from_mapping({"source": {"cells": [[1, 8]]}}).starts == PAPER.starts
+
+
 def test_a_byte_order_mark_is_skipped(tmp_path):
     p = tmp_path / "bom.toml"
     p.write_bytes(b"\xef\xbb\xbf[weather]\nwind_speed_m_s = 5.0\n")

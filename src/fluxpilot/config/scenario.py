@@ -44,6 +44,7 @@ __all__ = [
     "Weather",
     "central_direction",
     "resolve_start",
+    "start_reference",
     "wind_starts",
 ]
 
@@ -586,6 +587,19 @@ def central_direction(weather: Weather) -> float:
     return wrap_degrees(math.degrees(math.atan2(s, c)))
 
 
+def start_reference(grid: Grid, source: Source) -> tuple[float, float]:
+    """The point (m) the named starts are placed around (:func:`wind_starts`): a known
+    source's position (one known cell's centre, however it is written), else the grid's
+    centre (an unknown source, or several)."""
+    c = grid.cell_size_m
+    if source.known and source.cells is None:
+        return source.x_m, source.y_m
+    if source.known and len(source.cells) == 1:
+        (i, j), = source.cells
+        return (i + 0.5) * c, (j + 0.5) * c
+    return grid.nx * c / 2.0, grid.ny * c / 2.0
+
+
 def wind_starts(grid: Grid, source: Source, weather: Weather) -> dict[str, tuple[int, int]]:
     """Named starts on the grid's edge from the wind: ``upwind`` (the edge cell furthest
     upwind of the source, along the wind), ``downwind`` (furthest downwind) and ``crosswind``
@@ -600,10 +614,7 @@ def wind_starts(grid: Grid, source: Source, weather: Weather) -> dict[str, tuple
     {'upwind': (0, 8), 'downwind': (9, 8), 'crosswind': (1, 0)}
     """
     c = grid.cell_size_m
-    if source.known and source.cells is None:
-        sx, sy = source.x_m, source.y_m
-    else:
-        sx, sy = grid.nx * c / 2.0, grid.ny * c / 2.0
+    sx, sy = start_reference(grid, source)
     to = math.radians(central_direction(weather) - 180.0)
     ex, ey = math.sin(to), math.cos(to)
     edge = [(i, j) for i in range(grid.nx) for j in range(grid.ny)

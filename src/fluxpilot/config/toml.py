@@ -19,7 +19,8 @@ from typing import Any, Mapping
 
 from fluxpilot.config.distributions import Distribution
 from fluxpilot.config.scenario import (BUILTIN, PAPER, SECTIONS, Prior, Scenario,
-                                      central_direction, source_position, wind_starts)
+                                      central_direction, source_position, start_reference,
+                                      wind_starts)
 from fluxpilot.config.stability import STABILITY_LETTERS
 from fluxpilot.config.validation import Range, check_number, fail
 from fluxpilot.errors import ScenarioError
@@ -120,9 +121,12 @@ def scenario_from_mapping(data: Mapping[str, Any], base: Scenario = PAPER) -> Sc
 
 def _site_starts(grid, source, weather) -> dict[str, tuple[int, int]]:
     """The starts a file that names none gets: the paper's on the paper's site and wind,
-    elsewhere the wind's (:func:`~fluxpilot.config.scenario.wind_starts`)."""
-    if (grid, source, central_direction(weather)) == (PAPER.grid, PAPER.source,
-                                                      central_direction(PAPER.weather)):
+    elsewhere the wind's (:func:`~fluxpilot.config.scenario.wind_starts`). The site is
+    what places the starts, the grid's cells and the source's reference point: another
+    flight altitude or release height keeps the paper's."""
+    def site(g, s, w):
+        return g.nx, g.ny, g.cell_size_m, start_reference(g, s), central_direction(w)
+    if site(grid, source, weather) == site(PAPER.grid, PAPER.source, PAPER.weather):
         return dict(PAPER.starts)
     return wind_starts(grid, source, weather)
 
