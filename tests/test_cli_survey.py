@@ -265,6 +265,25 @@ def test_lag_flag_is_the_scenarios_inlet_lag(tmp_path, flight):
     assert code == 2 and out == "" and err.count("\n") == 1 and "no time column" in err
 
 
+def test_simulate_says_it_does_not_model_the_inlet_lag(tmp_path):
+    # a scenario's lag had been left out of the simulated log silently, and infer had then
+    # shifted its readings (192 readings into 46 observations instead of 16)
+    lag = tmp_path / "lag.toml"
+    lag.write_text("[sensor]\ninlet_lag_s = 60\n")
+    out_lag, out_plain = tmp_path / "lag.csv", tmp_path / "plain.csv"
+    code, _, err = _run(["simulate", "tomax", "--start", "upwind", "--flux", "250", "--seed",
+                         "2", "--scenario", lag, "--out", out_lag])
+    assert code == 0 and "sensor.inlet_lag_s = 60 s is not simulated" in err
+    assert "--lag-s 0" in err
+    code, _, err = _run(["simulate", "tomax", "--start", "upwind", "--flux", "250", "--seed",
+                         "2", "--out", out_plain])
+    assert code == 0 and "inlet_lag" not in err
+    assert out_lag.read_bytes() == out_plain.read_bytes()
+    by_zero = json.loads(_run(["infer", out_lag, "--scenario", lag, "--lag-s", "0",
+                               "--json"])[1])
+    assert by_zero["observations"] == 16
+
+
 def test_bad_log_leaves_no_plot_and_names_the_line(tmp_path):
     p = tmp_path / "bad.csv"
     p.write_text("x_m,y_m,z_m,co2_ppm\n250,750,10,600\n250,750,10,NaN\n")

@@ -121,6 +121,13 @@ def cmd_simulate(args) -> int:
                        observed=flight.observed,
                        wind=None if s.paper_world else (flight.wind_speed_m_s,
                                                         flight.wind_direction_deg))
+    if s.sensor.inlet_lag_s > 0:
+        # the readings are the observations the policy saw, each where it was sampled: a
+        # lagged log would need the plume along the transits, and infer would drop the
+        # first lag's worth
+        print(f"fluxpilot simulate: warning: the scenario's sensor.inlet_lag_s = "
+              f"{s.sensor.inlet_lag_s:g} s is not simulated: each reading is written where it "
+              "was sampled, so infer this log with --lag-s 0", file=sys.stderr)
     if not s.paper_world:
         print(f"the flight drew a wind of {flight.wind_speed_m_s[0]:g} m/s from "
               f"{flight.wind_direction_deg[0]:.1f} degrees and a source in cell "
