@@ -780,10 +780,12 @@ def test_a_survey_flight_is_logged_with_its_wind_and_inferred_with_its_stability
     assert code == 2 and "stability varies between flights (B, C)" in err   # letters
 
 
-@pytest.mark.parametrize("source", [
-    'location = "known"\ncells = [[1, 8], [6, 3]]',
-    'location = "unknown"\ncandidates = [[1, 8], [6, 3], [3, 5]]\ncount = 2'])
-def test_infer_refuses_a_scenario_of_several_sources(tmp_path, source):
+@pytest.mark.parametrize("source, said", [
+    ('location = "known"\ncells = [[1, 8], [6, 3]]',
+     "source.cells = [[1, 8], [6, 3]] (2 known sources): field logs are inferred for one"),
+    ('location = "unknown"\ncandidates = [[1, 8], [6, 3], [3, 5]]\ncount = 2',
+     "source.count = 2: field logs are inferred for one")])
+def test_infer_refuses_a_scenario_of_several_sources(tmp_path, source, said):
     # the first source's footprint took all the signal: 3,107 mg m^-2 s^-1 at cell (1, 8)
     # for readings that a flux of 122 at (6, 3) explains
     scen = tmp_path / "two.toml"
@@ -791,7 +793,15 @@ def test_infer_refuses_a_scenario_of_several_sources(tmp_path, source):
     log = tmp_path / "two.csv"
     log.write_text("x_m,y_m,z_m,co2_ppm\n" + "750,250,10,500\n" * 12)
     code, out, err = _run(["infer", log, "--scenario", scen])
-    assert code == 2 and out == "" and "source.count = 2: field logs are inferred for one" in err
+    assert code == 2 and out == "" and said in err
+    # the commands that fly a flight name the key the file wrote too (it had said
+    # source.count = 2 of a file that gave cells), and field names why it has no field
+    code, out, err = _run(["evaluate", "tomax", "--scenario", scen, "--start", "0,0",
+                           "--flights", "2"])
+    assert code == 2 and out == "" and said.split(":")[0] in err and "take one source" in err
+    if source.startswith('location = "known"'):
+        code, out, err = _run(["field", "--scenario", scen])
+        assert code == 2 and "it has 2 sources" in err
 
 
 def test_next_says_a_long_wait_in_plain_seconds(tmp_path):

@@ -297,6 +297,22 @@ def test_the_starts_move_with_the_site_and_wind_only():
     assert scenario_from_mapping({"source": {"cells": [[1, 8]]}}).starts == PAPER.starts
 
 
+def test_a_count_beside_known_cells_must_be_theirs_and_a_normals_mean_is_named(tmp_path):
+    # count = 3 beside two cells had been replaced by 2 unseen
+    p = tmp_path / "c.toml"
+    p.write_text("[source]\ncells = [[1, 1], [2, 2]]\ncount = 3\n")
+    with pytest.raises(ScenarioError, match=r"source.count = 3 is not allowed: source.cells "
+                       r"gives 2 known sources"):
+        load_scenario(p)
+    p.write_text("[source]\ncells = [[1, 1], [2, 2]]\ncount = 2\n")
+    assert load_scenario(p).source.count == 2
+    # the mean of a normal outside the key's range: the message says it is the mean
+    p.write_text("[weather]\nwind_speed_m_s = { normal = [0.0, 5.0] }\n")
+    with pytest.raises(ScenarioError, match=r"weather.wind_speed_m_s.normal = 0.0 is not "
+                       r"allowed: a normal's mean \(its first number\) must be a number >= 0.1"):
+        load_scenario(p)
+
+
 def test_a_byte_order_mark_is_skipped(tmp_path):
     p = tmp_path / "bom.toml"
     p.write_bytes(b"\xef\xbb\xbf[weather]\nwind_speed_m_s = 5.0\n")

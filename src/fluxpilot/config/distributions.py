@@ -21,6 +21,7 @@ from dataclasses import dataclass
 from typing import Mapping
 
 from fluxpilot.config.validation import Range, check_number, fail
+from fluxpilot.errors import ScenarioError
 
 __all__ = ["KINDS", "MIN_NORMAL_MASS", "Distribution", "parse_distribution", "wrap_degrees"]
 
@@ -144,7 +145,10 @@ def parse_distribution(key: str, value, rule: Range, *, circular: bool = False,
         if b > 180.0:
             fail(key, value, "a circular normal's sd is at most 180 degrees")
         return Distribution("normal", (wrap_degrees(a), b), circular)
-    check_number(f"{key}.normal", a, rule)
+    try:
+        check_number(f"{key}.normal", a, rule)
+    except ScenarioError as exc:     # say which of the two numbers it is
+        fail(f"{key}.normal", a, f"a normal's mean (its first number) {exc.allowed}")
     # draws outside the key's range are drawn again; a normal that mostly falls outside would
     # take for ever (sd 1e12 m/s for a wind speed of at most 50)
     lo = -math.inf if rule.lo is None else rule.lo

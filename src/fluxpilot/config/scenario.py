@@ -105,6 +105,14 @@ class Source(Section):
     candidate_mask: tuple | None = None
     """Unknown location: candidates as a 0/1 mask indexed ``[i][j]`` (instead of a list)."""
 
+    def count_written(self) -> str:
+        """How the file gave the number of sources, for messages: ``source.count = K``, or
+        the known ``source.cells`` that count them."""
+        if self.known and self.cells is not None:
+            return (f"source.cells = {[list(c) for c in self.cells]} ({self.count} known "
+                    f"source{'s' if self.count != 1 else ''})")
+        return f"source.count = {self.count}"
+
     def _check(self):
         if self.location not in LOCATIONS:
             fail("source.location", self.location, "must be \"known\" or \"unknown\"")
@@ -115,6 +123,9 @@ class Source(Section):
                     fail(f"source.{key}", getattr(self, key), "candidates belong to "
                          'location = "unknown"; a known source is x_m, y_m or cells')
             if self.cells is not None:
+                if self.count not in (1, len(self.cells)):   # 1: the default, unwritten
+                    fail("source.count", self.count, f"source.cells gives {len(self.cells)} "
+                         "known sources: leave count out, known sources count their cells")
                 object.__setattr__(self, "count", len(self.cells))
             elif self.count != 1:
                 fail("source.count", self.count, "known sources are given by position: one "

@@ -119,10 +119,15 @@ def build_footprint(scenario: Scenario) -> Footprint:
     ((1, 10, 10), (2, 7))
     """
     if not scenario.paper_world:
-        why = ("its weather varies between flights" if scenario.weather.varies
-               else "its source is not one at a known position")
+        src = scenario.source
+        if src.known and src.count > 1 and not scenario.weather.varies:
+            why = (f"it has {src.count} sources, and a field is one source's (per unit "
+                   "flux); several are inferred from Python by fluxpilot.inference")
+        else:
+            why = ("its weather varies between flights" if scenario.weather.varies
+                   else "its source is not one at a known position") + "; every flight has its own"
         raise FluxpilotError(f"scenario {scenario.name!r} has no single concentration field: "
-                             f"{why}; every flight has its own")
+                             f"{why}")
     g = scenario.grid
     xc, yc = cell_centres(g.nx, g.ny, g.cell_size_m)
     q = flux_to_emission(1.0, g.cell_size_m)

@@ -751,8 +751,9 @@ def group_readings(log: FlightLog, scenario: Scenario) -> Observations:
     if scenario.source.count != 1:
         # the footprints below are one source's (or one candidate's); a second source's
         # plume would be credited to the first
-        raise InputFileError(f"scenario {scenario.name!r} has source.count = "
-                             f"{scenario.source.count}: field logs are inferred for one source "
+        raise InputFileError(f"scenario {scenario.name!r} has "
+                             f"{scenario.source.count_written()}: field logs are inferred for "
+                             "one source "
                              "(known, or at one of the candidate cells); several sources are "
                              "inferred in Python by fluxpilot.inference (esmda_vector, the "
                              "exact posterior over cell pairs)")
