@@ -314,3 +314,35 @@ def test_exact_posterior_refuses_no_or_non_finite_observations():
         exact_posterior([600.0], [np.inf], **kw)
     with pytest.raises(ValueError, match="no observations"):
         exact_posterior([], [], **kw)
+
+
+def test_the_sufficient_statistics_under_an_uncertain_background_stay_exact_and_nonnegative():
+    # info - a^2 / (1/sb^2 + D) cancelled below 0 for flat footprints under a background sd of
+    # 1e4 ppm and readings good to 1e-3 ppm, and the location posterior refused it
+    from fractions import Fraction
+
+    from fluxpilot.inference.exact import sufficient_statistics
+
+    rng = np.random.default_rng(0)
+    k = 1.0 + 1e-7 * rng.random((50, 16))
+    info, _ = sufficient_statistics(600.0 + rng.random(50), k, background_ppm=400.0,
+                                    obs_var=1e-6, background_sd_ppm=1e4)
+    assert info.min() >= 0.0
+    # against exact rational arithmetic, on well-posed cases
+    for _ in range(10):
+        n = int(rng.integers(1, 8))
+        k, c = rng.random((n, 3)), 400.0 + 50.0 * rng.random(n)
+        var, sb = rng.uniform(1.0, 100.0, n), float(rng.uniform(0.1, 50.0))
+        info, score = sufficient_statistics(c, k, background_ppm=400.0, obs_var=var,
+                                            background_sd_ppm=sb)
+        d = [1 / Fraction(float(v)) for v in var]
+        e = [Fraction(float(x)) - 400 for x in c]
+        for j in range(3):
+            kj = [Fraction(float(x)) for x in k[:, j]]
+            a = sum(di * ki for di, ki in zip(d, kj))
+            den = 1 / Fraction(sb) ** 2 + sum(d)
+            exact_info = sum(di * ki * ki for di, ki in zip(d, kj)) - a * a / den
+            exact_score = (sum(di * ki * ei for di, ki, ei in zip(d, kj, e))
+                           - a * sum(di * ei for di, ei in zip(d, e)) / den)
+            assert info[j] == pytest.approx(float(exact_info), rel=1e-13)
+            assert score[j] == pytest.approx(float(exact_score), rel=1e-12, abs=1e-15)

@@ -88,10 +88,16 @@ def sufficient_statistics(obs_ppm, footprint, *, background_ppm: float, obs_var,
     score = np.sum(d * k * e, axis=0)
     sb = float(background_sd_ppm)
     if sb > 0:
+        # info - a^2 / (1/sb^2 + D) written as the weighted spread of k about its mean plus a
+        # positive rest: the plain difference cancels, and came out below 0 (a flat footprint
+        # under a background sd of 1e4 ppm) where it is >= 0 exactly
         a = np.sum(d * k, axis=0)
-        denom = 1.0 / sb**2 + float(np.sum(d))
-        info = info - a * a / denom
-        score = score - a * float(np.sum(d * e)) / denom
+        total, p = float(np.sum(d)), 1.0 / sb**2
+        de = float(np.sum(d * e))
+        rest = p / (total * (p + total))
+        dk = k - a / total
+        info = np.sum(d * dk * dk, axis=0) + a * a * rest
+        score = np.sum(d * dk * (e - de / total), axis=0) + a * de * rest
     if np.ndim(footprint) <= 1:
         return float(info[0]), float(score[0])
     return info, score
