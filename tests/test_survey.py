@@ -616,3 +616,31 @@ def test_an_unknown_background_is_inferred_with_the_flux():
     assert free.chi_square < 40.0 and not known.model_fits
     with pytest.raises(FluxpilotError, match="--sequential"):
         infer.infer_flux(shifted, unsure, rng=0, sequential=True)
+
+
+def test_a_survey_log_gets_the_fit_and_unit_checks_and_its_inferred_background():
+    # in a survey the location posterior had run none of the known source's checks: 2000 ppm
+    # everywhere gave a confident 20,587 mg m^-2 s^-1 at (0, 9) and no warning, and a mole
+    # fraction the prior, and an uncertain background was integrated out but not reported
+    from fluxpilot.config import SURVEY
+    from fluxpilot.survey.infer import infer_location
+
+    def log(ppm, scenario=SURVEY):
+        rows = "".join(f"{x},550,10,{ppm},4,320\n" for x in (250, 350, 450) for _ in range(12))
+        head = "x_m,y_m,z_m,co2_ppm,wind_speed_m_s,wind_direction_deg\n"
+        return fieldlog.group_readings(fieldlog.parse_log(head + rows, scenario), scenario)
+
+    far = infer_location(log(2000), SURVEY)
+    assert not far.model_fits and far.chi_square > 1000
+    assert any("the plume model does not fit the readings" in w and
+               "at the most probable cell and its posterior median flux" in w
+               for w in far.warnings)
+    frac = infer_location(log(0.000405), SURVEY)
+    assert frac.warnings[0].startswith("the readings look like a mole fraction, not ppm")
+    assert infer_location(log(400.0), SURVEY).model_fits        # clean air fits
+    # the background: inferred as with a known source (a mixture over the cells)
+    uncertain = SURVEY.replace(weather=replace(SURVEY.weather, background_sd_ppm=20.0))
+    res = infer_location(log(430.0, uncertain), uncertain)
+    assert res.background is not None and res.model_fits
+    assert 400.0 < res.background[0] < 431.0 and 0.0 < res.background[1] < 20.0
+    assert infer_location(log(430.0), SURVEY).background is None

@@ -272,6 +272,9 @@ def _infer_location(args, s, obs) -> int:
                     "location": {"top": [{"cell": list(c), "p": q} for c, q in res.top(10)],
                                  "entropy_nats": res.location_entropy,
                                  "p": res.map_of(s.grid.nx, s.grid.ny).tolist()},
+                    "background_ppm": (None if res.background is None else
+                                       {"mean": res.background[0], "sd": res.background[1]}),
+                    "model_fits": res.model_fits, "chi_square": res.chi_square,
                     "warnings": list(res.warnings),
                     "plot": None if plot_error or not args.plot else args.plot})
     else:
@@ -287,6 +290,10 @@ def _infer_location(args, s, obs) -> int:
                       f"{_num(summary.mean * f):>11}   {_num(summary.lower * f)} to "
                       f"{_num(summary.upper * f)}")
                 label = ""
+        if res.background is not None:
+            print(f"background, inferred: {res.background[0]:.2f} +- {res.background[1]:.2f} "
+                  f"ppm (prior {s.weather.background_ppm:g} +- "
+                  f"{s.weather.background_sd_ppm:g} ppm)")
         if args.plot and plot_error is None:
             print(f"wrote {args.plot}")
     sys.stdout.flush()

@@ -351,8 +351,6 @@ def infer_flux(obs: Observations, scenario: Scenario, *,
     prior = FluxSummary.lognormal(p.log_mean, p.log_sd)
 
     # -- diagnostics
-    from scipy import stats
-
     sd = np.sqrt(R)
     warnings = []
     # at the flux the data point to: at the prior's median a weak path to a strong source
@@ -371,23 +369,8 @@ def infer_flux(obs: Observations, scenario: Scenario, *,
             "the data cannot constrain the flux: the posterior's 90% interval is "
             f"{100 * width / (2 * _Z95 * p.log_sd):.0f}% as wide as the prior's (in log "
             "flux); the estimate is essentially the prior")
-    fitted = b
-    if sb > 0:
-        # an inferred background: the one the readings imply at the median flux (its
-        # conditional posterior mean), not the prior's, which a real offset would fail
-        fitted = float((b / sb**2 + np.sum((c - k * q50) / R)) / (1.0 / sb**2 + np.sum(1.0 / R)))
-    chi2 = float(np.sum(((c - fitted - k * q50) / sd) ** 2))
-    fits = bool(stats.chi2.sf(chi2, n) >= 1e-3)
-    if not fits:
-        mean_dev = float(np.sum((c - b) / R) / np.sum(1.0 / R))
-        hint = (f"; the readings average {-mean_dev:.3g} ppm below the scenario's background of "
-                f"{b:g} ppm: check weather.background_ppm and the sensor's calibration"
-                if mean_dev < -3.0 * float(1.0 / np.sqrt(np.sum(1.0 / R))) else
-                "; check the wind, the source position and the prior in the scenario")
-        at = ("the posterior median and the background it implies" if sb > 0 else
-              "the posterior median")
-        warnings.append(f"the plume model does not fit the readings (chi-square {chi2:.4g} for "
-                        f"{n} observations at {at}){hint}")
+    fits, chi2, misfit, units = _fit_warnings(c, k, R, q50, s)
+    warnings.extend(misfit)
     enkf_width = math.log(enkf.upper) - math.log(enkf.lower)
     # the exact posterior's probability of the ensemble's 90 % interval: a sound interval holds
     # about 0.9 of it; well under half, the ensemble is somewhere else, even where the two
@@ -408,35 +391,7 @@ def infer_flux(obs: Observations, scenario: Scenario, *,
                            or exact.median < p.median
                            else ", or restrict ES-MDA's steps (assimilation.step_limit = 3 in "
                            "the scenario file)"))
-    level = float(np.median(c))
-    low = float(np.quantile(c, 0.1))
-    # mg m^-3 of the gas per ppm at the scenario's air
-    per_ppm = 1e3 / float(gm3_to_ppm(1.0, temperature=s.weather.temperature_k,
-                                     pressure=s.weather.pressure_pa,
-                                     molar_mass=s.gas.molar_mass_g_mol))
-    if 0 < level < 1.0 and b >= 100.0:
-        # a mole fraction (0.0004) or a percentage (0.04 %): the scale that brings the
-        # readings nearer the background
-        percent = abs(math.log(level * 1e4 / b)) < abs(math.log(level * 1e6 / b))
-        what, example, scale = (("a percentage", "0.04 % is 400 ppm", "1e4") if percent else
-                                ("a mole fraction", "0.0004 is 400 ppm", "1e6"))
-        warnings.insert(0, f"the readings look like {what}, not ppm (median {level:.3g}, "
-                        f"against a background of {b:g} ppm): {example}; multiply the "
-                        f"concentration column by {scale}")
-    elif (not fits and b > 0 and abs(math.log(per_ppm)) > 0.3
-          and abs(math.log(max(low, 1e-300) / (b * per_ppm))) < 0.15):
-        # (where a ppm is about a mg m^-3, as CO2's is at 4-6 km, the two cannot be told)
-        # a mass concentration: clean air (the lowest tenth) at the background's mg m^-3
-        warnings.insert(0, f"the readings look like a mass concentration in mg m^-3, not ppm "
-                        f"(their lowest tenth at {low:.4g}, where the background of {b:g} ppm "
-                        f"is {b * per_ppm:.4g} mg m^-3 of {s.gas.name} at "
-                        f"{s.weather.temperature_k - 273.15:.3g} C and "
-                        f"{s.weather.pressure_pa / 100:.4g} hPa): divide the concentration "
-                        f"column by {per_ppm:.4g}")
-    elif 1.0 <= level < 0.01 * b:
-        warnings.insert(0, f"the readings (median {level:.3g}) are far below the scenario's "
-                        f"background of {b:g} ppm: check their unit (ppm expected, not % or "
-                        "mg m^-3) and weather.background_ppm")
+    warnings[0:0] = units
     alt = s.grid.altitude_m
     dz = float(np.median(np.abs(np.asarray(obs.z_m) - alt)))
     if dz > max(2.0, 0.2 * alt):
@@ -467,6 +422,72 @@ def infer_flux(obs: Observations, scenario: Scenario, *,
     return res
 
 
+def _fit_warnings(c: np.ndarray, k: np.ndarray, R: np.ndarray, q50: float, s: Scenario,
+                  at: str = "the posterior median") -> tuple[bool, float, list[str], list[str]]:
+    """Whether the plume model fits the readings, and what to say where it does not.
+
+    ``c``: (observations,) the observations (ppm); ``k``: (observations,) the footprint
+    they are fitted with (ppm per mg m^-2 s^-1; in a survey, the most probable cell's);
+    ``R``: (observations,) their noise variances (ppm^2); ``q50``: the flux (mg m^-2 s^-1)
+    they are fitted at, which ``at`` names in the warning. Returns ``fits``, the
+    chi-square, the misfit's warning (if any) and the warnings about the readings' unit,
+    which go first.
+    """
+    from scipy import stats
+
+    n = c.size
+    b, sb = s.weather.background_ppm, s.weather.background_sd_ppm
+    sd = np.sqrt(R)
+    warnings: list[str] = []
+    fitted = b
+    if sb > 0:
+        # an inferred background: the one the readings imply at the median flux (its
+        # conditional posterior mean), not the prior's, which a real offset would fail
+        fitted = float((b / sb**2 + np.sum((c - k * q50) / R)) / (1.0 / sb**2 + np.sum(1.0 / R)))
+    chi2 = float(np.sum(((c - fitted - k * q50) / sd) ** 2))
+    fits = bool(stats.chi2.sf(chi2, n) >= 1e-3)
+    if not fits:
+        mean_dev = float(np.sum((c - b) / R) / np.sum(1.0 / R))
+        hint = (f"; the readings average {-mean_dev:.3g} ppm below the scenario's background of "
+                f"{b:g} ppm: check weather.background_ppm and the sensor's calibration"
+                if mean_dev < -3.0 * float(1.0 / np.sqrt(np.sum(1.0 / R))) else
+                "; check the wind, the source position and the prior in the scenario")
+        at = f"{at} and the background it implies" if sb > 0 else at
+        warnings.append(f"the plume model does not fit the readings (chi-square {chi2:.4g} for "
+                        f"{n} observations at {at}){hint}")
+    units: list[str] = []
+    level = float(np.median(c))
+    low = float(np.quantile(c, 0.1))
+    # mg m^-3 of the gas per ppm at the scenario's air
+    per_ppm = 1e3 / float(gm3_to_ppm(1.0, temperature=s.weather.temperature_k,
+                                     pressure=s.weather.pressure_pa,
+                                     molar_mass=s.gas.molar_mass_g_mol))
+    if 0 < level < 1.0 and b >= 100.0:
+        # a mole fraction (0.0004) or a percentage (0.04 %): the scale that brings the
+        # readings nearer the background
+        percent = abs(math.log(level * 1e4 / b)) < abs(math.log(level * 1e6 / b))
+        what, example, scale = (("a percentage", "0.04 % is 400 ppm", "1e4") if percent else
+                                ("a mole fraction", "0.0004 is 400 ppm", "1e6"))
+        units.append(f"the readings look like {what}, not ppm (median {level:.3g}, "
+                     f"against a background of {b:g} ppm): {example}; multiply the "
+                     f"concentration column by {scale}")
+    elif (not fits and b > 0 and abs(math.log(per_ppm)) > 0.3
+          and abs(math.log(max(low, 1e-300) / (b * per_ppm))) < 0.15):
+        # (where a ppm is about a mg m^-3, as CO2's is at 4-6 km, the two cannot be told)
+        # a mass concentration: clean air (the lowest tenth) at the background's mg m^-3
+        units.append(f"the readings look like a mass concentration in mg m^-3, not ppm "
+                     f"(their lowest tenth at {low:.4g}, where the background of {b:g} ppm "
+                     f"is {b * per_ppm:.4g} mg m^-3 of {s.gas.name} at "
+                     f"{s.weather.temperature_k - 273.15:.3g} C and "
+                     f"{s.weather.pressure_pa / 100:.4g} hPa): divide the concentration "
+                     f"column by {per_ppm:.4g}")
+    elif 1.0 <= level < 0.01 * b:
+        units.append(f"the readings (median {level:.3g}) are far below the scenario's "
+                     f"background of {b:g} ppm: check their unit (ppm expected, not % or "
+                     "mg m^-3) and weather.background_ppm")
+    return fits, chi2, warnings, units
+
+
 @dataclass(frozen=True)
 class LocationInference:
     """Where the source is and how strong, from one flight's log (a source at an unknown cell).
@@ -486,6 +507,13 @@ class LocationInference:
         Nats; ``ln(candidates)`` is no information.
     warnings : tuple of str
     tonnes_per_year_per_flux : float
+    chi_square : float
+        Of the observations at the most probable (stability class, cell) and its flux.
+    model_fits : bool
+        Whether that chi-square is plausible (p >= 0.001).
+    background : (float, float) or None
+        Posterior mean and sd of the background (ppm), a mixture over the cells, where
+        the scenario has it uncertain (``weather.background_sd_ppm > 0``).
     """
 
     cells: np.ndarray
@@ -497,6 +525,9 @@ class LocationInference:
     location_entropy: float
     warnings: tuple[str, ...]
     tonnes_per_year_per_flux: float
+    chi_square: float = math.nan
+    model_fits: bool = True
+    background: tuple[float, float] | None = None
 
     def top(self, n: int = 5) -> list[tuple[tuple[int, int], float]]:
         """The ``n`` most probable cells with their probabilities, most probable first."""
@@ -569,9 +600,31 @@ def infer_location(obs: Observations, scenario: Scenario) -> LocationInference:
     if H > 0.9 * math.log(len(cells)):
         warnings.append(f"the location is barely constrained: its posterior's entropy is "
                         f"{H:.2f} nats of at most {math.log(len(cells)):.2f}")
+    # the fit and unit checks of a known source, at the most probable (class, cell) and
+    # its conditional median flux: where that candidate misfits, so do the others
+    c = np.asarray(obs.obs_ppm, dtype=float)
+    best = int(np.argmax(post.p[0]))
+    fits, chi2, misfit, units = _fit_warnings(
+        c, np.asarray(obs.footprints, dtype=float)[:, best], R,
+        float(np.exp(post.mean_log[0, best])), s,
+        at="the most probable cell and its posterior median flux")
+    warnings = units + warnings + misfit
     warnings.extend(_log_warnings(obs, s))
+    background = None
+    sb = s.weather.background_sd_ppm
+    if sb > 0:
+        # each candidate's background given its flux moments (background_posterior, for
+        # every candidate at once), mixed over the candidates by their probabilities
+        prec = 1.0 / sb**2 + float(np.sum(1.0 / R))
+        a = np.sum(np.asarray(obs.footprints, dtype=float) / R[:, None], axis=0) / prec
+        mean = (b / sb**2 + float(np.sum(c / R))) / prec - a * post.mean_flux[0]
+        var = 1.0 / prec + a * a * post.var_flux[0]
+        w = post.p[0]
+        m = float(np.sum(w * mean))
+        background = (m, math.sqrt(max(float(np.sum(w * (var + mean * mean))) - m * m, 0.0)))
     return LocationInference(cells=cells, p=p_cell, flux=flux,
                              prior=FluxSummary.lognormal(p.log_mean, p.log_sd),
                              observations=len(obs), readings=int(np.sum(obs.readings)),
                              location_entropy=H, warnings=tuple(warnings),
-                             tonnes_per_year_per_flux=float(flux_to_tonnes_per_year(1.0, s)))
+                             tonnes_per_year_per_flux=float(flux_to_tonnes_per_year(1.0, s)),
+                             chi_square=chi2, model_fits=fits, background=background)
