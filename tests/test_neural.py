@@ -549,6 +549,44 @@ def test_an_interrupted_neural_training_is_kept_from_a_qlearning_train(tmp_path,
     assert (tmp_path / "b" / "checkpoint.npz").read_bytes() == before
 
 
+def test_a_damaged_run_json_beside_a_checkpoint_still_resumes_bit_for_bit(tmp_path, capsys):
+    # --resume said "nothing to resume", and the plain command started over from episode 0:
+    # the checkpoint records the run's settings, as a Q-learning one does
+    import shutil
+
+    from fluxpilot.cli.main import main
+
+    cfg = ppo.PPOConfig(episodes=1536, flights=512, seed=6)
+    _train_into(tmp_path / "a", "ppo", cfg)
+    folder = _interrupted_ppo(tmp_path / "b")
+    (tmp_path / "b" / "run.json").write_text("[")
+    shutil.copytree(tmp_path / "b", tmp_path / "c")
+    with folder.lock():
+        start = open_neural_training(folder, "ppo", resume=True)
+        assert start.state.episodes_done == 1024
+    with RunFolder(tmp_path / "c").lock():
+        start = open_neural_training(RunFolder(tmp_path / "c"), "ppo", scenario=SMALL,
+                                     config=cfg)
+        assert start.state.episodes_done == 1024 and "continuing it from episode 1,024" in \
+            start.note
+        run_neural_training(RunFolder(tmp_path / "c"), "ppo", start.scenario, start.config,
+                            start.state, run_id=start.run_id)
+    a, c = load_run(tmp_path / "a"), load_run(tmp_path / "c")
+    for k, v in a.arrays.items():
+        np.testing.assert_array_equal(v, c.arrays[k], err_msg=k)
+    # the hints for another agent kind's folder name its --agent
+    assert main(["policy", str(tmp_path / "b"), "--start", "upwind"]) == 2
+    assert "fluxpilot train --agent ppo --resume --out" not in capsys.readouterr().err
+    interrupted = _interrupted_ppo(tmp_path / "d")
+    assert main(["policy", str(interrupted.path), "--start", "upwind"]) == 2
+    assert "continue it with `fluxpilot train --agent ppo --resume --out" in \
+        capsys.readouterr().err
+    assert main(["train", "--agent", "dqn", "--reward", "crps", "--episodes", "9000",
+                 "--out", str(interrupted.path), "--quiet"]) == 2
+    assert "of the 'ppo' agent; fluxpilot train --agent 'ppo' --resume continues it, " \
+        "--force starts over with a dqn training" in capsys.readouterr().err
+
+
 def test_resume_episodes_that_the_runs_settings_refuse_are_one_line(tmp_path):
     # 1,100 episodes pass "at least the 1,024 done" but not "teacher_episodes (1,536) <=
     # episodes": the config's ValueError came out as a traceback (exit 1)
@@ -779,3 +817,25 @@ def test_cli_ctrl_c_leaves_a_checkpoint_and_resume_finishes(tmp_path):
     assert json.loads((out / "run.json").read_text())["resumed_from"] == info["episodes_done"]
     assert not (out / "checkpoint.npz").exists()
 
+
+
+def test_policy_says_when_its_path_is_one_flight_of_a_policy_that_reads_its_readings(
+        ppo_run, capsys):
+    # a neural policy in the paper's world had printed "path of ..." and "deterministic":
+    # true for one flight, though flights with other readings fly other paths
+    from fluxpilot.cli.main import main
+
+    paths = []
+    for seed in range(4):
+        assert main(["policy", str(ppo_run), "--start", "upwind", "--seed", str(seed),
+                     "--json"]) == 0
+        out = json.loads(capsys.readouterr().out)
+        paths.append(out["path"])
+    assert any(p != paths[0] for p in paths)      # this run's paths from upwind differ
+    assert out["same_path_every_flight"] is False
+    assert main(["policy", str(ppo_run), "--start", "upwind", "--seed", "3"]) == 0
+    text = capsys.readouterr().out
+    assert text.startswith("one sampled path of") and "the policy acts on its readings" in text
+    # a fixed path, and a planner whose path does not depend on readings, say "path"
+    assert main(["policy", "tomax", "--start", "downwind", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["same_path_every_flight"] is True

@@ -241,6 +241,26 @@ def policy_flight(resolved, start, seed: int = 0):
                    rng=np.random.default_rng(seed))
 
 
+def readings_note(resolved, start, flight, seed: int) -> str | None:
+    """In the paper's world, where every flight's world is the same: the line that says the
+    path shown is one flight's, where a deterministic policy that acts on its readings (a
+    neural agent, infotaxis) flies another path on other readings; None where flights with
+    three other seeds fly the same path (a Q-table, a fixed path), or outside the paper's
+    world (:func:`drawn_world` says it there)."""
+    from fluxpilot.agents.baselines import PathPolicy
+
+    policy = resolved.policy
+    if (not resolved.scenario.paper_world or not policy.deterministic
+            or isinstance(policy, PathPolicy)):
+        return None
+    if all(np.array_equal(policy_flight(resolved, start, seed + k).cells, flight.cells)
+           for k in (1, 2, 3)):
+        return None
+    return (f"one flight, its readings drawn with seed {seed}: the policy acts on its readings, "
+            "so another flight flies another path (`fluxpilot evaluate` flies many); in the "
+            "field, ask `fluxpilot next` after each waypoint")
+
+
 def drawn_world(scenario, policy, flight, seed: int) -> str | None:
     """Where a scenario draws each flight's world (a survey: weather, source): the line
     that says which world one flight of it drew, and that its path is one sample; None in
@@ -444,8 +464,10 @@ def cmd_policy(args) -> int:
     flight = policy_flight(resolved, start, args.seed)
     cells = flight.cells
     world = drawn_world(s, policy, flight, args.seed)
+    varies = readings_note(resolved, start, flight, args.seed)
     actions = action_names(cells)
-    what = "path" if policy.deterministic and world is None else "one sampled path"
+    what = ("path" if policy.deterministic and world is None and varies is None
+            else "one sampled path")
     check_plot(args)
     where = start_words(args.start, start, cells[0])
     _warn_off_plume(args, resolved, cells, f"from {where}")
@@ -463,7 +485,8 @@ def cmd_policy(args) -> int:
         save_figure(fig, args.plot, force=args.force)
     if args.json:
         out = {"policy": policy.name, "start": list(start), "start_cell": list(cells[0]),
-               "deterministic": policy.deterministic, "path": [list(c) for c in cells],
+               "deterministic": policy.deterministic,
+               "same_path_every_flight": what == "path", "path": [list(c) for c in cells],
                "actions": actions}
         if resolved.run is not None:
             out.update(run=str(resolved.run.path), agent=resolved.run.agent,
@@ -473,8 +496,9 @@ def cmd_policy(args) -> int:
         print_json(out)
         return 0
     print(f"{what} of {policy.name} from {where}:")
-    if world is not None:
-        print(f"  {world}")
+    for line in (world, varies):
+        if line is not None:
+            print(f"  {line}")
     if resolved.footprint is None:
         # no one concentration field: the weather or the source differ between flights
         print(f"  obs  0: cell {cells[0]}")

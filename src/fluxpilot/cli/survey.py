@@ -306,7 +306,8 @@ def _infer_location(args, s, obs) -> int:
 
 def cmd_plan(args) -> int:
     from fluxpilot.cli.main import (_warn_off_plume, _world_json, drawn_world, policy_flight,
-                                    print_json, resolve_policy_arg, start_words)
+                                    print_json, readings_note, resolve_policy_arg,
+                                    start_words)
     from fluxpilot.config.scenario import resolve_start
     from fluxpilot.errors import FluxpilotError, ScenarioError
     from fluxpilot.files import check_writable, write_text
@@ -338,6 +339,7 @@ def cmd_plan(args) -> int:
     flight = policy_flight(resolved, start)
     cells = flight.cells
     world = drawn_world(s, policy, flight, 0)
+    note = world or readings_note(resolved, start, flight, 0)
     where = start_words(args.start, start, cells[0])
     _warn_off_plume(args, resolved, cells, f"from {where}")
     plan = flight_plan(cells, s, rotation_deg=args.rotation_deg)
@@ -375,7 +377,7 @@ def cmd_plan(args) -> int:
                        f"{wrap_degrees(wind + args.rotation_deg):g} degrees true")
     if not args.out:
         print(text, end="")
-        for line in (world, turned):
+        for line in (note, turned):
             if line:
                 print(line, file=sys.stderr)     # stdout holds the plan itself
         return 0
@@ -390,7 +392,7 @@ def cmd_plan(args) -> int:
         return 0
     print(f"flight plan of {args.policy} from {where}: {len(plan)} waypoints, "
           f"{int(plan.observations.sum())} observations, {total / 60:.1f} min -> {args.out}")
-    for line in (world, turned):
+    for line in (note, turned):
         if line:
             print(line)
     return 0

@@ -367,18 +367,21 @@ def open_neural_training(folder: RunFolder, agent: str, *, scenario: Scenario | 
         raise InputFileError(f"{folder.path}: holds a {info.get('agent', 'qlearning')} run, not "
                              f"a {agent} one; choose another --out or pass --force")
     if resume:
-        if not contents.exists or "scenario.toml" not in contents.ours or info is None:
-            raise InputFileError(f"{folder.path}: nothing to resume (no run.json, scenario.toml "
-                                 "or checkpoint.npz); run the same command without --resume "
-                                 "to start the training")
+        # an unreadable run.json beside a checkpoint: the checkpoint records the settings
+        if (not contents.exists or "scenario.toml" not in contents.ours
+                or (info is None and not contents.has_checkpoint)):
+            held = f" ({contents.describe()})" if contents.exists and not contents.empty else ""
+            raise InputFileError(f"{folder.path}: nothing to resume (it needs scenario.toml and "
+                                 f"a readable run.json or checkpoint.npz){held}; run the same "
+                                 "command without --resume to start the training")
         scen = _folder_scenario(folder, info)
-        if contents.complete and info.get("status") == "complete":
+        if info is not None and contents.complete and info.get("status") == "complete":
             cfg = folder_config(agent, info.get("config"), str(folder.file("run.json")), scen)
             check_complete_episodes(folder, cfg.episodes, episodes)
             return NeuralStart(scen, cfg, complete=True,
                                note=f"{folder.path}: training is already complete; nothing "
                                     "to resume")
-        run_id = info.get("run_id")
+        run_id = info.get("run_id") if info is not None else None
         if contents.has_checkpoint:
             state, cfg, run_id = _read_checkpoint(folder, agent, scen, run_id)
             note = ""
@@ -412,11 +415,14 @@ def open_neural_training(folder: RunFolder, agent: str, *, scenario: Scenario | 
         except FluxpilotError:
             pass
         force = True                  # another or a broken training in our own folder: redo it
-    if contents.unfinished and not force and contents.has_checkpoint and info is not None:
+    if contents.unfinished and not force and contents.has_checkpoint:
         def read(scen):
-            if info.get("agent", "qlearning") != agent:   # kept, not read as ours
-                raise other_checkpoint(folder, contents, int(info.get("episodes_done", 0)))
-            return _read_checkpoint(folder, agent, scen, info.get("run_id"))
+            theirs = info.get("agent", "qlearning") if info is not None else agent
+            if theirs != agent:                           # kept, not read as ours
+                raise other_checkpoint(folder, contents, int(info.get("episodes_done", 0)),
+                                       theirs=theirs, agent=agent)
+            return _read_checkpoint(folder, agent, scen,
+                                    info.get("run_id") if info is not None else None)
 
         kept = take_over(folder, contents, scenario, config, read, own=reuse_complete)
         if kept is not None:

@@ -657,9 +657,10 @@ def load_run(path: str | Path) -> Run:
         raise InputFileError(f"{p / 'run.json'}: agent = {quote(agent)} is not a known "
                              f"agent kind (known: {', '.join(AGENT_KINDS)})")
     if info.get("status", "complete") != "complete":
+        flag = "" if agent == "qlearning" else f"--agent {agent} "
         raise InputFileError(f"{p}: its training did not finish (status "
                              f"{quote(info.get('status'))}); continue it with `fluxpilot train "
-                             f"--resume --out {p}`")
+                             f"{flag}--resume --out {p}`")
     fmt = info.get("format", 1)
     if isinstance(fmt, bool) or not isinstance(fmt, int) or not 1 <= fmt <= RUN_FORMAT:
         raise InputFileError(f"{p / 'run.json'}: format = {quote(fmt)[:40]} is not one this "
@@ -721,8 +722,15 @@ def check_agent(folder: RunFolder, info: dict, agent: str) -> None:
                              f"agent, not {agent}: resume it with --agent {theirs}"[:300])
 
 
-def other_checkpoint(folder: RunFolder, contents, episodes: int) -> OutputExistsError:
-    """The refusal to discard an unfinished training's checkpoint of other settings."""
+def other_checkpoint(folder: RunFolder, contents, episodes: int, *, theirs: str | None = None,
+                     agent: str | None = None) -> OutputExistsError:
+    """The refusal to discard an unfinished training's checkpoint of other settings, or of
+    another agent kind (``theirs``, when a training of ``agent`` is asked for)."""
+    if theirs is not None and theirs != agent:
+        shown = quote(str(theirs))[:40]
+        return OutputExistsError(f"{folder.path}: holds {contents.describe()} of the {shown} "
+                                 f"agent; fluxpilot train --agent {shown} --resume continues "
+                                 f"it, --force starts over with a {agent} training")
     return OutputExistsError(f"{folder.path}: holds {contents.describe()} at episode "
                              f"{episodes:,} of another scenario or other settings; --resume "
                              "continues it with its own, --force starts over with those given")
@@ -837,10 +845,7 @@ def open_training(folder: RunFolder, *, scenario: Scenario | None = None,
         theirs = info.get("agent", "qlearning") if isinstance(info, dict) else "qlearning"
         if contents.has_checkpoint and theirs != "qlearning" and not reuse_complete:
             # its checkpoint is no Q-table: read as one it would fail and be wiped
-            shown = quote(str(theirs))[:40]
-            raise OutputExistsError(f"{folder.path}: holds {contents.describe()} of the {shown} "
-                                    f"agent; fluxpilot train --agent {shown} --resume continues "
-                                    "it, --force starts over with a qlearning training")
+            raise other_checkpoint(folder, contents, 0, theirs=theirs, agent="qlearning")
         if contents.has_checkpoint:
             kept = take_over(folder, contents, scenario, config, lambda scen: (
                 folder.read_checkpoint(scen, run_id=info.get("run_id") if info else None)),
