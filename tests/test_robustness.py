@@ -822,3 +822,34 @@ def test_a_second_ctrl_c_while_the_checkpoint_is_written_does_not_escape(tmp_pat
     assert json.loads((folder.path / "run.json").read_text())["status"] == "interrupted"
     assert np.load(folder.path / "checkpoint.npz")["returns"].shape == (1000,)
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # restored
+
+
+def test_a_checkpoint_of_another_run_is_started_over_without_pointing_at_resume(tmp_path,
+                                                                                capsys):
+    # the note had said "--resume would continue it with its own", and --resume refuses a
+    # checkpoint that belongs to another run
+    from fluxpilot.agents.qlearning import QLearningConfig, TrainingInterrupted
+    from fluxpilot.experiments.runs import RunFolder, run_training
+    from fluxpilot.experiments.signals import StopRequest
+
+    class StopAtOnce(StopRequest):
+        def __call__(self):
+            self.set(signal.SIGINT)
+            return super().__call__()
+
+    cfg = QLearningConfig(reward="kl", episodes=5000, batch=500, epsilon_decay=0.999)
+    for name in ("a", "b"):
+        folder = RunFolder(tmp_path / name)
+        folder.prepare(force=False)
+        with pytest.raises(TrainingInterrupted):
+            run_training(folder, PAPER, cfg, checkpoint_every=500, run_id=name,
+                         stop=StopAtOnce())
+    shutil.copy(tmp_path / "b" / "checkpoint.npz", tmp_path / "a" / "checkpoint.npz")
+    args = ["train", "--reward", "kl", "--episodes", "5000", "--batch", "500",
+            "--epsilon-decay", "0.999", "--out", str(tmp_path / "a"), "--quiet"]
+    assert main([*args, "--resume"]) == 2
+    assert "belongs to run" in capsys.readouterr().err
+    assert main(args) == 0
+    err = capsys.readouterr().err
+    assert "its checkpoint cannot be continued (unreadable, or another run's)" in err
+    assert "--resume would" not in err

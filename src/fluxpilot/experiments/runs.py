@@ -853,10 +853,14 @@ def open_training(folder: RunFolder, *, scenario: Scenario | None = None,
             if kept is not None:
                 return TrainingStart(scenario, config, *kept)
         folder.prepare(force=True)
+        # a checkpoint that take_over could not read (damaged, or another run's) is nothing
+        # --resume could continue either
+        why = ("; its checkpoint cannot be continued (unreadable, or another run's), so "
+               "starting it over with the settings given" if contents.has_checkpoint else
+               "; starting it over with the settings given (--resume would continue it with "
+               "its own)")
         return TrainingStart(scenario, config, None, None,
-                             f"{folder.path}: holds {contents.describe()}; starting it over "
-                             "with the settings given (--resume would continue it with its "
-                             "own)")
+                             f"{folder.path}: holds {contents.describe()}{why}")
     folder.prepare(force=force)
     return TrainingStart(scenario, config)
 
