@@ -276,6 +276,9 @@ def test_simulate_says_it_does_not_model_the_inlet_lag(tmp_path):
     assert code == 0 and "sensor.inlet_lag_s = 60 s is not simulated" in err
     assert "--lag-s 0" in err
     code, _, err = _run(["simulate", "tomax", "--start", "upwind", "--flux", "250", "--seed",
+                         "2", "--scenario", lag, "--out", out_lag, "--force", "--strict"])
+    assert code == 3                          # a warning, counted by --strict
+    code, _, err = _run(["simulate", "tomax", "--start", "upwind", "--flux", "250", "--seed",
                          "2", "--out", out_plain])
     assert code == 0 and "inlet_lag" not in err
     assert out_lag.read_bytes() == out_plain.read_bytes()

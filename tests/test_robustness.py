@@ -443,7 +443,8 @@ def test_a_rerun_with_other_settings_keeps_an_unfinished_checkpoint(run_dir, tmp
     code, _, err = _run(["train", "--agent", "ppo", "--reward", "crps", "--out", folder,
                          "--episodes", "4096", "--quiet"])
     _one_line_refusal(code, err)
-    assert "another scenario or other settings" in err
+    # another agent kind's: the message names the agent that continues it
+    assert "of the 'qlearning' agent; fluxpilot train --agent 'qlearning' --resume" in err
     assert (folder / "checkpoint.npz").read_bytes() == before
     # the same settings continue it; --force starts over
     code, _, err = _run(["train", "--reward", "entropy", "--out", folder, *SMALL, "--force"])

@@ -304,8 +304,17 @@ def test_a_count_beside_known_cells_must_be_theirs_and_a_normals_mean_is_named(t
     with pytest.raises(ScenarioError, match=r"source.count = 3 is not allowed: source.cells "
                        r"gives 2 known sources"):
         load_scenario(p)
+    p.write_text("[source]\ncells = [[1, 1], [2, 2]]\ncount = 1\n")       # 1 written too
+    with pytest.raises(ScenarioError, match=r"source.count = 1 is not allowed"):
+        load_scenario(p)
     p.write_text("[source]\ncells = [[1, 1], [2, 2]]\ncount = 2\n")
-    assert load_scenario(p).source.count == 2
+    two = load_scenario(p)
+    assert two.source.count == 2
+    # a count left from a base's or a copy's cells is no count written: derived again
+    from dataclasses import replace as copy
+
+    assert copy(two.source, cells=((1, 8), (6, 3), (4, 4))).count == 3
+    assert scenario_from_mapping({"source": {"cells": [[2, 2]]}}, two).source.count == 1
     # the mean of a normal outside the key's range: the message says it is the mean
     p.write_text("[weather]\nwind_speed_m_s = { normal = [0.0, 5.0] }\n")
     with pytest.raises(ScenarioError, match=r"weather.wind_speed_m_s.normal = 0.0 is not "

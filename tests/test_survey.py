@@ -453,20 +453,35 @@ def test_a_log_at_another_rate_is_cut_by_the_sensors_sampling_time():
     assert (st.observations, st.readings_missing) == (1, 0)
 
 
-def test_a_pause_in_one_cell_is_not_the_logs_rate_and_times_in_milliseconds_are_refused():
-    # a 1 Hz analyser that landed in its cell for 10 minutes (a battery swap) and went on:
-    # the pause had counted in the rate, and 240 readings had read as 34 per observation
-    rows = "".join(f"{t + 600 * (t >= 120)},250,750,10,600\n" for t in range(240))
-    log = fieldlog.parse_log("time,x_m,y_m,z_m,co2_ppm\n" + rows, PAPER)
-    assert fieldlog.readings_per_observation(log, PAPER) == 120
-    # the README's 10 s sensor with its times in milliseconds since boot: every reading had
-    # been an observation of its own, and `next` ended the flight after 5% of it
-    rows = "".join(f"{10_000 * k},250,750,10,600\n" for k in range(12))
-    ms = fieldlog.parse_log("time,x_m,y_m,z_m,co2_ppm\n" + rows, PAPER)
-    with pytest.raises(InputFileError, match=r"<flight log>: consecutive readings in one cell "
-                       r"are 10000 s apart \(median\), more than 2 times the sensor's sampling "
-                       r"time of 120 s.*milliseconds must be divided by 1000"):
-        fieldlog.group_readings(ms, PAPER)
+def test_a_pause_in_one_cell_is_not_the_logs_rate_and_times_in_the_wrong_unit_are_refused():
+    # a 1 Hz analyser that landed in its cell for 10 minutes (a battery swap), or lost its
+    # link for 200 s, and went on: the gap had counted in the rate (240 readings had read as
+    # 34 per observation, a 200 s dropout as 72 of 300), and `next` landed an observation early
+    for gap in (600, 200, 5):
+        rows = "".join(f"{t + gap * (t >= 120)},250,750,10,600\n" for t in range(240))
+        log = fieldlog.parse_log("time,x_m,y_m,z_m,co2_ppm\n" + rows, PAPER)
+        assert fieldlog.readings_per_observation(log, PAPER) == 120, gap
+    # the README's 10 s sensor, or a 10 Hz analyser, with its times in milliseconds since
+    # boot: every reading had been an observation of its own, and `next` ended the flight
+    for step, n in ((10_000, 12), (100, 600)):
+        rows = "".join(f"{step * k},250,750,10,600\n" for k in range(n))
+        ms = fieldlog.parse_log("time,x_m,y_m,z_m,co2_ppm\n" + rows, PAPER)
+        with pytest.raises(InputFileError, match=r"<flight log>: one visit of a cell lasts "
+                           rf"{step * (n - 1)} s by the log's times \(readings {step} s apart\), "
+                           r"over 2 times the whole flight's 1920 s of observations.*"
+                           r"milliseconds must be divided by 1000"):
+            fieldlog.group_readings(ms, PAPER)
+    # ... and times in hours: 0.1 Hz read as 360 readings a second
+    rows = "".join(f"{10 + k / 360},250,750,10,600\n" for k in range(60))
+    hours = fieldlog.parse_log("time,x_m,y_m,z_m,co2_ppm\n" + rows, PAPER)
+    with pytest.raises(InputFileError, match=r"0.00277778 s apart \(median\), under 0.01 s: "
+                       r"faster than any gas analyser.*minutes or hours must be multiplied"):
+        fieldlog.group_readings(hours, PAPER)
+    # a slow analyser, one averaged reading an observation, and a long hover are taken
+    for rows in ("".join(f"{120 * k},250,750,10,600\n" for k in range(3)),
+                 "".join(f"{k},250,750,10,600\n" for k in range(1200))):
+        log = fieldlog.parse_log("time,x_m,y_m,z_m,co2_ppm\n" + rows, PAPER)
+        assert len(fieldlog.group_readings(log, PAPER)) in (3, 10)
     # and in epoch milliseconds a flight spans weeks
     rows = "".join(f"{1717236000000 + 10_000 * k},250,750,10,600\n" for k in range(192))
     with pytest.raises(InputFileError, match=r"<flight log>, line 193: time = '1717237910000' "

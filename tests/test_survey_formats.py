@@ -162,6 +162,11 @@ def test_half_a_gasflux_wind_is_refused_not_replaced_by_the_scenarios(tmp_path, 
     with pytest.raises(InputFileError) as exc:
         formats.read_flight_log(path, SITE)
     assert fragment in str(exc.value).replace(str(tmp_path) + "/", "")
+    # the way out it names: the log read without its wind
+    key = "wind_dir_column" if drop == 5 else "wind_speed_column"
+    assert f'with [log] {key} = ""' in str(exc.value)
+    log = formats.read_flight_log(path, SITE, formats.LogOptions(**{key: ""}))
+    assert log.wind_speed_m_s is None and log.wind_direction_deg is None
 
 
 @pytest.mark.parametrize("key, named", [("wind_dir_column", "wind_direction"),

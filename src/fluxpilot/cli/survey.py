@@ -90,7 +90,7 @@ def _read_log(args, s):
 # -- simulate ------------------------------------------------------------------------------
 
 def cmd_simulate(args) -> int:
-    from fluxpilot.cli.main import print_json, resolve_policy_arg, start_words
+    from fluxpilot.cli.main import print_json, resolve_policy_arg, start_words, warn
     from fluxpilot.config.scenario import resolve_start
     from fluxpilot.env.dynamics import SamplingDynamics
     from fluxpilot.errors import FluxpilotError
@@ -125,9 +125,9 @@ def cmd_simulate(args) -> int:
         # the readings are the observations the policy saw, each where it was sampled: a
         # lagged log would need the plume along the transits, and infer would drop the
         # first lag's worth
-        print(f"fluxpilot simulate: warning: the scenario's sensor.inlet_lag_s = "
-              f"{s.sensor.inlet_lag_s:g} s is not simulated: each reading is written where it "
-              "was sampled, so infer this log with --lag-s 0", file=sys.stderr)
+        warn(args, f"the scenario's sensor.inlet_lag_s = {s.sensor.inlet_lag_s:g} s is not "
+             "simulated: each reading is written where it was sampled, so infer this log "
+             "with --lag-s 0")
     if not s.paper_world:
         print(f"the flight drew a wind of {flight.wind_speed_m_s[0]:g} m/s from "
               f"{flight.wind_direction_deg[0]:.1f} degrees and a source in cell "

@@ -123,9 +123,8 @@ class Source(Section):
                     fail(f"source.{key}", getattr(self, key), "candidates belong to "
                          'location = "unknown"; a known source is x_m, y_m or cells')
             if self.cells is not None:
-                if self.count not in (1, len(self.cells)):   # 1: the default, unwritten
-                    fail("source.count", self.count, f"source.cells gives {len(self.cells)} "
-                         "known sources: leave count out, known sources count their cells")
+                # (a count written beside the cells that contradicts them is refused where
+                # the file is read: here it may be a copy's, left from other cells)
                 object.__setattr__(self, "count", len(self.cells))
             elif self.count != 1:
                 fail("source.count", self.count, "known sources are given by position: one "

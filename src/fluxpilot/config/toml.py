@@ -93,6 +93,9 @@ def scenario_from_mapping(data: Mapping[str, Any], base: Scenario = PAPER) -> Sc
     given = data.get("source")
     src = changes.get("source", base.source)
     if isinstance(given, Mapping) and src.known and src.cells is not None:
+        if "count" in given and given["count"] != len(src.cells):
+            fail("source.count", given["count"], f"source.cells gives {len(src.cells)} known "
+                 "sources: leave count out, known sources count their cells")
         # x_m, y_m beside known cells: only as the cells imply them (a resolved file)
         xy = source_position(src, changes.get("grid", base.grid))
         for n, key in enumerate(("x_m", "y_m")):

@@ -125,7 +125,7 @@ class LogOptions:
     ``altitude_ato`` or ``height``, whichever the header has."""
     wind_speed_column: str = "windspeed"
     """GasFlux: the column of the wind speed (m/s); left out when the header lacks it (a
-    name other than the default must be there)."""
+    name other than the default must be there); ``""``: read the log without its wind."""
     wind_dir_column: str = "winddir"
     """GasFlux: the column of the wind direction (degrees the wind blows from)."""
     temperature_column: str = "temperature"
@@ -174,8 +174,13 @@ class LogOptions:
                                  "write it as TOPIC.FIELD, e.g. sensor_gas.co2_ppm")
 
 
+# the names that may be "": the log is read without that column or topic
+_MAY_BE_EMPTY = ("wind_topic", "wind_speed_column", "wind_dir_column", "temperature_column",
+                 "pressure_column")
+
+
 def _name_ok(v: str, key: str) -> bool:
-    if key == "wind_topic" and v == "":
+    if key in _MAY_BE_EMPTY and v == "":
         return True
     return 0 < len(v) <= 200 and v.isprintable() and "," not in v and v.strip() == v
 
@@ -282,9 +287,10 @@ def gasflux_columns(header: list[str], options: LogOptions, scenario: Scenario,
     """Our column names -> a GasFlux CSV's, for :func:`~fluxpilot.survey.logs.parse_log`.
 
     The time, wind, temperature and pressure are mapped when the header has their columns;
-    a column that ``options`` names other than by its default must be there, and the wind
-    needs both its columns or neither (else the plume would silently take the scenario's
-    value in its place). The height column is the one named in ``options`` or the first of
+    a column that ``options`` names other than by its default must be there, one it names
+    ``""`` is left out (an empty wind column leaves out the wind), and the wind needs both
+    its columns or neither (else the plume would silently take the scenario's value in its
+    place). The height column is the one named in ``options`` or the first of
     ``height_ato``, ``altitude_ato``, ``height`` the header has.
 
     Raises
@@ -304,8 +310,11 @@ def gasflux_columns(header: list[str], options: LogOptions, scenario: Scenario,
                                      _GASFLUX_HEIGHTS[0])
     columns = {"lat": o.latitude_column, "lon": o.longitude_column, "alt_m": height,
                "co2_ppm": o.gas_column or scenario.gas.name.lower()}
+    no_wind = "" in (o.wind_speed_column, o.wind_dir_column)   # the wind left out
     for ours, key in _GASFLUX_OPTIONAL.items():
         col = getattr(o, key)
+        if col == "" or (no_wind and ours in ("wind_speed_m_s", "wind_direction_deg")):
+            continue
         if col.lower() in header:
             columns[ours] = col
         elif col != getattr(default, key):
@@ -319,7 +328,8 @@ def gasflux_columns(header: list[str], options: LogOptions, scenario: Scenario,
         key = _GASFLUX_OPTIONAL[lacks]
         raise InputFileError(f"{name}: the header has {columns[wind[0]]} but no "
                              f"{getattr(o, key)} (name it with [log] {key}): give the wind as "
-                             "both its speed and direction, or neither")
+                             "both its speed and direction, or read the log without it (the "
+                             f"plume then takes the scenario's) with [log] {key} = \"\"")
     return columns
 
 

@@ -108,8 +108,8 @@ from fluxpilot.files import write_text
 from fluxpilot.model.grid import cell_of
 from fluxpilot.survey.geo import lonlat_to_local
 
-__all__ = ["COLUMNS", "MAX_ALTITUDE_M", "MAX_LOG_SPAN_S", "MAX_PPM", "MAX_READING_GAP",
-           "MAX_WIND_M_S", "MIN_SIGMA_PPM",
+__all__ = ["COLUMNS", "MAX_ALTITUDE_M", "MAX_LOG_SPAN_S", "MAX_PPM", "MAX_VISIT_FLIGHTS",
+           "MAX_WIND_M_S", "MIN_READING_STEP_S", "MIN_SIGMA_PPM", "PAUSE_STEPS",
            "NEAR_FIELD_RATIO", "FlightLog", "NearField", "Observations",
            "format_log", "group_readings", "parse_log", "read_log",
            "readings_per_observation", "write_log"]
@@ -190,10 +190,18 @@ class FlightLog:
         return int(self.co2_ppm.size)
 
 
-MAX_READING_GAP = 2.0
-"""Consecutive readings in one cell further apart than this many sampling times (of a whole
-observation) are a pause, left out of the log's rate (:func:`readings_per_observation`);
-a log with nothing else is refused."""
+PAUSE_STEPS = 3.0
+"""Consecutive readings in one cell further apart than this many times their median step
+are a pause or a dropout, left out of the log's rate (:func:`readings_per_observation`)."""
+
+MAX_VISIT_FLIGHTS = 2.0
+"""A log whose longest visit of a cell (its pauses left out) lasts over this many times the
+whole flight's observations (``flight.observations x sensor.sampling_time_s``) is refused:
+most likely its times are in milliseconds."""
+
+MIN_READING_STEP_S = 0.01
+"""A log whose readings in a cell are (median) under this many seconds apart, faster than
+any gas analyser, is refused: most likely its times are in minutes or hours."""
 
 MAX_LOG_SPAN_S = 2 * 86400.0
 """Longest span (s) of a log's times given in seconds: one flight spans hours, and times
@@ -846,20 +854,32 @@ def readings_per_observation(log: FlightLog, scenario: Scenario, cells=None) -> 
     same = (ci[1:] == ci[:-1]) & (cj[1:] == cj[:-1])     # consecutive readings in one visit
     if not same.any():
         return sensor.samples_per_observation
-    dt = np.diff(t)[same]
-    # a pause in one cell (a landing, a battery swap) is not the sensor's rate
-    dt = dt[dt <= MAX_READING_GAP * sensor.sampling_time_s]
-    if dt.size == 0:
+    dt, visit = np.diff(t)[same], np.cumsum(~same)[same]      # each step's visit
+    step = dt[dt > 0]
+    if step.size == 0:
+        return sensor.samples_per_observation
+    typical = float(np.median(step))
+    # a pause or a dropout in one cell (a landing, a battery swap, a lost link) is not the
+    # sensor's rate; steps of 0 (readings logged at one stamp) are
+    kept = dt <= PAUSE_STEPS * typical
+    dt, visit = dt[kept], visit[kept]
+    longest = float(np.bincount(visit, weights=dt).max())
+    flight_s = scenario.flight.observations * sensor.sampling_time_s
+    if longest > MAX_VISIT_FLIGHTS * flight_s or typical < MIN_READING_STEP_S:
+        slow = typical >= MIN_READING_STEP_S
         raise InputFileError(
-            f"{log.name}: consecutive readings in one cell are "
-            f"{float(np.median(np.diff(t)[same])):g} s apart (median), more than {MAX_READING_GAP:g} times the sensor's sampling time "
-            f"of {sensor.sampling_time_s:g} s, so no observation would hold even one reading: "
-            "the time column is read in seconds (times in milliseconds must be divided by "
-            "1000), or the scenario's [sensor] sample_interval_s and samples_per_observation "
+            f"{log.name}: " + (
+                f"one visit of a cell lasts {longest:g} s by the log's times (readings "
+                f"{typical:g} s apart), over {MAX_VISIT_FLIGHTS:g} times the whole flight's "
+                f"{flight_s:g} s of observations" if slow else
+                f"consecutive readings in one cell are {typical:g} s apart (median), under "
+                f"{MIN_READING_STEP_S:g} s: faster than any gas analyser")
+            + ": the time column is read in seconds ("
+            + ("times in milliseconds must be divided by 1000" if slow else
+               "times in minutes or hours must be multiplied by 60 or 3600")
+            + "), or the scenario's [sensor] sample_interval_s and samples_per_observation "
             "are not this sensor's")
     span = float(np.sum(dt))
-    if span <= 0:
-        return sensor.samples_per_observation
     per = sensor.sampling_time_s * dt.size / span
     if abs(per / sensor.samples_per_observation - 1.0) <= 0.1:
         return sensor.samples_per_observation      # the sensor's own rate, give or take
