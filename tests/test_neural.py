@@ -6,6 +6,7 @@ from the upwind start must reach the hotspot's plume peak and stay on the plume.
 """
 
 import json
+import os
 import re
 import signal
 import subprocess
@@ -839,3 +840,22 @@ def test_policy_says_when_its_path_is_one_flight_of_a_policy_that_reads_its_read
     # a fixed path, and a planner whose path does not depend on readings, say "path"
     assert main(["policy", "tomax", "--start", "downwind", "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["same_path_every_flight"] is True
+
+
+def test_the_torch_thread_count_holds_through_the_first_numba_parallel_kernel():
+    # numba's OpenMP pool, started by the dynamics' first parallel kernel, had set the
+    # process's OpenMP count (torch's too) back to every core: a training of --threads 1
+    # ran on two while run.json said 1. A fresh process: the pool starts once per process.
+    code = ("import torch\n"
+            "from fluxpilot.agents.networks import set_threads\n"
+            "from fluxpilot.config import PAPER\n"
+            "from fluxpilot.env.dynamics import SamplingDynamics\n"
+            "import numpy as np\n"
+            "set_threads(1)\n"
+            "SamplingDynamics(PAPER, 'crps').reset(64, np.random.default_rng(0))\n"
+            "print(torch.get_num_threads())\n")
+    env = {**os.environ, "NUMBA_NUM_THREADS": "2", "OMP_NUM_THREADS": "2"}
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
+                       timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "1"
