@@ -859,3 +859,11 @@ def test_the_torch_thread_count_holds_through_the_first_numba_parallel_kernel():
                        timeout=300)
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == "1"
+
+
+def test_a_final_reward_form_refuses_a_reward_that_scores_an_increment():
+    # kl-step with reward_form "final" had trained on the last observation's KL increment
+    for cls in (ppo.PPOConfig, dqn.DQNConfig):
+        with pytest.raises(ValueError, match=r"'kl-step' is the last observation's increment"):
+            cls(reward="kl-step", reward_form="final")
+        assert cls(reward="kl-step").reward_form == "sum"

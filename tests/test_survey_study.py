@@ -92,6 +92,11 @@ def test_the_same_seed_gives_the_same_study_and_a_rerun_keeps_the_trainings(stud
     third = run_study(tmp_path / "s", settings=_tiny(), show_progress=False)
     assert third["rows"] == data["rows"]
     assert weights.stat().st_mtime_ns == mtime
+    # and says so: its report had given the kept trainings 0 s each
+    assert [t["reused"] for t in third["training"].values()] == [True] * len(third["training"])
+    assert not any(t["reused"] for t in again["training"].values())
+    first = (tmp_path / "s" / "report.md").read_text().splitlines()[2]
+    assert "training ppo kept from an earlier run" in first and "ppo 0 s" not in first
     # a finished study is not overwritten without --force
     with pytest.raises(OutputExistsError, match="--force"):
         run_study(tmp_path / "s", settings=_tiny(), show_progress=False)

@@ -32,7 +32,7 @@ from fluxpilot.errors import FluxpilotError
 from fluxpilot.inference.scores import (crps_ensemble_from_log, crps_lognormal, entropy_lognormal,
                                        kl_normal)
 
-__all__ = ["REWARDS", "Belief", "Reward", "get_reward", "register_reward", "rewards_for"]
+__all__ = ["REWARDS", "STEP_REWARDS", "Belief", "Reward", "get_reward", "register_reward", "rewards_for"]
 
 
 @dataclass(frozen=True)
@@ -98,6 +98,11 @@ class Reward:
 
 
 REWARDS: dict[str, Reward] = {}
+
+STEP_REWARDS = ("kl-step",)
+"""Rewards that score an observation's increment of the belief, not the belief itself: their
+last value is not the flight's score (a neural agent's ``reward_form = "final"`` refuses
+them)."""
 
 
 def register_reward(name: str, description: str, *, needs_truth: bool,

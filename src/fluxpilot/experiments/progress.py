@@ -21,17 +21,21 @@ def format_duration(seconds: float) -> str:
     return f"{h}:{m:02d}:{s:02d}" if h else f"{m}:{s:02d}"
 
 
-def timings_line(started: str, finished: str, timings_s: dict) -> str:
+def timings_line(started: str, finished: str, timings_s: dict, reused=()) -> str:
     """The first line of a study's report: when it ran and where the time went.
 
     ``timings_s`` holds ``total``, ``evaluate``, ``figures`` and one ``train_<name>`` per
-    training, in seconds.
+    training, in seconds; ``reused``: the names of the trainings kept from an earlier run
+    (their time is not in the total, and is said so).
     """
     t = timings_s
+    kept = set(reused)
     return (f"Run {started} to {finished}; total wall time **{format_duration(t['total'])}** "
             f"({t['total']:.0f} s: training "
-            + ", ".join(f"{k.removeprefix('train_')} {v:.0f} s" for k, v in t.items()
-                        if k.startswith("train_"))
+            + ", ".join(f"{k.removeprefix('train_')} "
+                        + ("kept from an earlier run" if k.removeprefix("train_") in kept
+                           else f"{v:.0f} s")
+                        for k, v in t.items() if k.startswith("train_"))
             + f", evaluation {t['evaluate']:.0f} s, figures {t['figures']:.0f} s).")
 
 

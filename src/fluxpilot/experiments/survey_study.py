@@ -183,7 +183,8 @@ def run_study(out, *, settings: StudySettings | None = None, force: bool = False
 
 def _train(out: Path, name: str, agent: str, scenario: Scenario, config, force: bool,
            stream, show_progress: bool, stop: StopRequest):
-    """One training into runs/<name> (or the finished one kept); returns the loaded run."""
+    """One training into runs/<name> (or the finished one kept); returns the loaded run and
+    whether it was kept."""
     folder = RunFolder(out / "runs" / name)
     with folder.lock():
         start = open_neural_training(folder, agent, scenario=scenario, config=config,
@@ -202,7 +203,7 @@ def _train(out: Path, name: str, agent: str, scenario: Scenario, config, force: 
                 if type(exc).__name__ == "TrainingInterrupted":
                     raise StudyStopped(f"the training of {name} (checkpoint saved)") from None
                 raise
-    return load_run(folder.path)
+    return load_run(folder.path), bool(start.complete)
 
 
 def _study(out: Path, settings: StudySettings, force: bool, scenario: Scenario,
@@ -220,10 +221,11 @@ def _study(out: Path, settings: StudySettings, force: bool, scenario: Scenario,
     gen_name = f"ppo-{lo:g}-{hi:g}"
     if settings.generalisation is not None:
         trainings.append((gen_name, "ppo", seen, settings.generalisation))
-    runs = {}
+    runs, reused = {}, {}
     for name, agent, scen, cfg in trainings:
         t0 = time.perf_counter()
-        runs[name] = _train(out, name, agent, scen, cfg, force, stream, show_progress, stop)
+        runs[name], reused[name] = _train(out, name, agent, scen, cfg, force, stream,
+                                          show_progress, stop)
         timings[f"train_{name}"] = round(time.perf_counter() - t0, 2)
         if stop:
             raise StudyStopped("the trainings")
@@ -308,7 +310,8 @@ def _study(out: Path, settings: StudySettings, force: bool, scenario: Scenario,
     training = {n: {k: run.info.get(k) for k in ("agent", "reward", "episodes", "wall_time_s",
                                                  "episodes_per_s", "peak_rss_mb")}
                 | {"config": run.info.get("config"), "torch": run.info["versions"].get("torch"),
-                   "torch_threads": run.info["versions"].get("torch_threads")}
+                   "torch_threads": run.info["versions"].get("torch_threads"),
+                   "reused": reused[n]}
                 for n, run in runs.items()}
     data = {"scenario": scenario.name, "versions": versions(), "timings_s": timings,
             "settings": settings.to_dict(), "training": training, "started": started,
@@ -518,7 +521,8 @@ def _report(data: dict, fig_files: dict) -> str:
     lines = [
         "# fluxpilot survey study: neural policies against infotaxis",
         "",
-        timings_line(data["started"], data["finished"], t),
+        timings_line(data["started"], data["finished"], t,
+                     [n for n, v in data["training"].items() if v.get("reused")]),
         "",
         f"Scenario `{data['scenario']}`: the source at an unknown cell of the 10 x 10 grid "
         "(uniform prior), the wind from "

@@ -368,7 +368,9 @@ def _report(data: dict, fig_files: dict) -> str:
     lines = [
         "# fluxpilot reproduction of van Hove, Aalstad & Pirk (2023)",
         "",
-        timings_line(data["started"], data["finished"], t),
+        timings_line(data["started"], data["finished"], t,
+                     [n.removeprefix("rl-") for n, v in data["training"].items()
+                      if v.get("reused")]),
         "",
         f"Settings: {s['episodes']:,} training episodes per reward (batch {s['batch']}), "
         f"{s['flights']:,} flights per evaluation, true flux "
