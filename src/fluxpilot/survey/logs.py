@@ -833,9 +833,17 @@ def readings_per_observation(log: FlightLog, scenario: Scenario, cells=None) -> 
     sensor's sampling time (``samples_per_observation * sample_interval_s``) takes at the
     log's rate, so that an analyser logging at 1 Hz hovers 120 readings for the paper's
     120 s observation, not 12. The rate is the log's readings per second within its visits
-    of a cell (transit gaps between them left out; readings logged at one time stamp, as a
+    of a cell (transit gaps between them left out, and pauses within one, steps over
+    :data:`PAUSE_STEPS` times the median step; readings logged at one time stamp, as a
     fast analyser's whole-second stamps give, counted): a log needs two readings in a cell
     for it. ``cells``: the readings' cells ``(i, j)`` where the caller has them.
+
+    Raises
+    ------
+    InputFileError
+        Times that cannot be seconds: a visit of one cell longer than
+        :data:`MAX_VISIT_FLIGHTS` whole flights (milliseconds), or readings under
+        :data:`MIN_READING_STEP_S` apart (minutes or hours).
 
     Examples
     --------
