@@ -5,6 +5,7 @@ the same, only cheaper); they still fail when the agent does not learn: the gree
 from the upwind start must reach the hotspot's plume peak and stay on the plume.
 """
 
+import dataclasses
 import json
 import os
 import re
@@ -861,9 +862,21 @@ def test_the_torch_thread_count_holds_through_the_first_numba_parallel_kernel():
     assert r.stdout.strip() == "1"
 
 
-def test_a_final_reward_form_refuses_a_reward_that_scores_an_increment():
-    # kl-step with reward_form "final" had trained on the last observation's KL increment
+def test_a_final_reward_form_refuses_a_reward_that_scores_an_increment(tmp_path, capsys):
+    # kl-step with reward_form "final" had trained on the last observation's KL increment;
+    # a run trained so before still loads (it was trained as it says)
+    from fluxpilot.cli.main import main
+    from fluxpilot.experiments.neural import check_neural_config, folder_config
+
     for cls in (ppo.PPOConfig, dqn.DQNConfig):
-        with pytest.raises(ValueError, match=r"'kl-step' is the last observation's increment"):
-            cls(reward="kl-step", reward_form="final")
-        assert cls(reward="kl-step").reward_form == "sum"
+        cfg = cls(reward="kl-step", reward_form="final")
+        with pytest.raises(FluxpilotError, match=r"reward_form 'final' scores the last belief, "
+                           r"and kl-step is an observation's increment"):
+            check_neural_config(cfg, PAPER)
+        agent = "ppo" if cls is ppo.PPOConfig else "dqn"
+        data = dataclasses.asdict(cfg.resolved(PAPER))
+        assert folder_config(agent, data, "run.json", PAPER).reward_form == "final"
+    assert main(["train", "--agent", "ppo", "--reward", "kl-step", "--reward-form", "final",
+                 "--episodes", "128", "--out", str(tmp_path / "k"), "--quiet"]) == 2
+    assert "an observation's increment" in capsys.readouterr().err
+    assert not (tmp_path / "k").exists()

@@ -463,14 +463,34 @@ def test_a_pause_in_one_cell_is_not_the_logs_rate_and_times_in_the_wrong_unit_ar
         assert fieldlog.readings_per_observation(log, PAPER) == 120, gap
     # the README's 10 s sensor, or a 10 Hz analyser, with its times in milliseconds since
     # boot: every reading had been an observation of its own, and `next` ended the flight
-    for step, n in ((10_000, 12), (100, 600)):
-        rows = "".join(f"{step * k},250,750,10,600\n" for k in range(n))
-        ms = fieldlog.parse_log("time,x_m,y_m,z_m,co2_ppm\n" + rows, PAPER)
-        with pytest.raises(InputFileError, match=r"<flight log>: one visit of a cell lasts "
-                           rf"{step * (n - 1)} s by the log's times \(readings {step} s apart\), "
-                           r"over 2 times the whole flight's 1920 s of observations.*"
-                           r"milliseconds must be divided by 1000"):
-            fieldlog.group_readings(ms, PAPER)
+    rows = "".join(f"{10_000 * k},250,750,10,600\n" for k in range(12))
+    ms = fieldlog.parse_log("time,x_m,y_m,z_m,co2_ppm\n" + rows, PAPER)
+    with pytest.raises(InputFileError, match=r"<flight log>: consecutive readings in one cell "
+                       r"are 10000 s apart \(median\), over 2 times the sensor's sampling "
+                       r"time of 120 s.*milliseconds must be divided by 1000"):
+        fieldlog.group_readings(ms, PAPER)
+    rows = "".join(f"{100 * k},250,750,10,600\n" for k in range(600))
+    ms = fieldlog.parse_log("time,x_m,y_m,z_m,co2_ppm\n" + rows, PAPER)
+    with pytest.raises(InputFileError, match=r"<flight log>: one visit of a cell lasts 59900 s "
+                       r"by the log's times \(readings 100 s apart, the sensor's every 10 s\), "
+                       r"over 2 times the whole flight's 1920 s of observations.*"
+                       r"milliseconds must be divided by 1000"):
+        fieldlog.group_readings(ms, PAPER)
+    # a 1 Hz analyser in milliseconds, from its second reading: steps over two observations
+    rows = "".join(f"{1000 * k},250,750,10,600\n" for k in range(4))
+    ms = fieldlog.parse_log("time,x_m,y_m,z_m,co2_ppm\n" + rows, PAPER)
+    with pytest.raises(InputFileError, match=r"are 1000 s apart \(median\), over 2 times the "
+                       r"sensor's sampling time of 120 s.*milliseconds"):
+        fieldlog.group_readings(ms, PAPER)
+    # a hover of readings a second apart is seconds, however long (a 70-minute one, and a
+    # 20-minute warm-up before a flight of 30 s observations, had been refused)
+    fast = PAPER.replace(sensor=replace(PAPER.sensor, sample_interval_s=1.0,
+                                        samples_per_observation=30))
+    for scenario, minutes in ((PAPER, 70), (fast, 20)):
+        rows = "".join(f"{k},250,750,10,600\n" for k in range(60 * minutes))
+        log = fieldlog.parse_log("time,x_m,y_m,z_m,co2_ppm\n" + rows, scenario)
+        assert fieldlog.readings_per_observation(log, scenario) == (120 if scenario is PAPER
+                                                                   else 30)
     # ... and times in hours: 0.1 Hz read as 360 readings a second
     rows = "".join(f"{10 + k / 360},250,750,10,600\n" for k in range(60))
     hours = fieldlog.parse_log("time,x_m,y_m,z_m,co2_ppm\n" + rows, PAPER)

@@ -37,7 +37,7 @@ from fluxpilot.agents.networks import (NetworkPolicy, NeuralTrainingState, build
 from fluxpilot.agents.ppo import (TrainingInterrupted, default_encoder, draw_starts,
                                   finite_rewards, reward_dynamics)
 from fluxpilot.config.scenario import Scenario
-from fluxpilot.env.rewards import STEP_REWARDS, get_reward
+from fluxpilot.env.rewards import get_reward
 from fluxpilot.errors import FluxpilotError
 from fluxpilot.model.grid import pick_available
 
@@ -115,11 +115,6 @@ class DQNConfig:
             raise ValueError("`exploration_fraction` must be in (0, 1]")
         if self.reward_form not in ("sum", "final"):
             raise ValueError(f"`reward_form` must be 'sum' or 'final', got {self.reward_form!r}")
-        if self.reward_form == "final" and self.reward in STEP_REWARDS:
-            raise ValueError(f"`reward_form` = 'final' scores the last belief, and "
-                             f"{self.reward!r} is the last observation's increment, not a "
-                             "score of the belief: use reward_form 'sum' (its sum over the "
-                             "flight is the whole KL), or the reward kl")
         check_coefficients(self, {"max_grad_norm": "(0, inf)", "replay_ratio": "(0, inf)"})
         if self.reward_scale is not None:
             check_coefficients(self, {"reward_scale": "(0, inf)"})

@@ -70,7 +70,7 @@ from fluxpilot.agents.networks import (NetworkPolicy, NeuralTrainingState, build
                                        optimizer_arrays, set_threads, torch_generator)
 from fluxpilot.config.scenario import Scenario
 from fluxpilot.env.dynamics import Flights, SamplingDynamics
-from fluxpilot.env.rewards import STEP_REWARDS, get_reward
+from fluxpilot.env.rewards import get_reward
 from fluxpilot.errors import FluxpilotError
 from fluxpilot.model.grid import edge_cells
 
@@ -168,11 +168,6 @@ class PPOConfig:
             raise ValueError("`gamma` and `gae_lambda` must be in [0, 1]")
         if self.reward_form not in ("sum", "final"):
             raise ValueError(f"`reward_form` must be 'sum' or 'final', got {self.reward_form!r}")
-        if self.reward_form == "final" and self.reward in STEP_REWARDS:
-            raise ValueError(f"`reward_form` = 'final' scores the last belief, and "
-                             f"{self.reward!r} is the last observation's increment, not a "
-                             "score of the belief: use reward_form 'sum' (its sum over the "
-                             "flight is the whole KL), or the reward kl")
         check_coefficients(self, {"clip_coef": "(0, 1)", "ent_coef": "[0, inf)",
                                   "vf_coef": "(0, inf)", "max_grad_norm": "(0, inf)"})
         if self.reward_scale is not None:

@@ -64,10 +64,12 @@ MAX_THREADS = 256
 """Most torch threads a training may ask for."""
 
 
-def check_neural_config(config, scenario: Scenario):
+def check_neural_config(config, scenario: Scenario, *, new: bool = True):
     """The configuration resolved for ``scenario`` (its default encoder filled in), checked as
     a training would check it before writing anything: the reward scores the world's belief,
-    the encoder's parts exist there and the network can read its rows.
+    the encoder's parts exist there and the network can read its rows; for a ``new``
+    training (not a run folder's, which was trained as it says), also that a ``final``
+    reward form scores a belief, not an increment (:data:`~fluxpilot.env.rewards.STEP_REWARDS`).
 
     Raises
     ------
@@ -78,8 +80,14 @@ def check_neural_config(config, scenario: Scenario):
     from fluxpilot.agents.networks import check_network
     from fluxpilot.env.dynamics import check_reward
 
+    from fluxpilot.env.rewards import STEP_REWARDS
+
     config = config.resolved(scenario)
     check_reward(scenario, config.reward)
+    if new and config.reward_form == "final" and config.reward in STEP_REWARDS:
+        raise FluxpilotError(f"reward_form 'final' scores the last belief, and {config.reward} "
+                             "is an observation's increment: use reward_form 'sum' (summed, "
+                             "the whole KL), or the reward kl")
     check_network(config.network, Encoder(config.encoder, scenario))
     if config.threads > MAX_THREADS:
         # torch took 120 s for what 1 thread does in 1 s at 5,000, and crashed at 100,000
@@ -163,7 +171,7 @@ def folder_config(agent: str, data, where: str, scenario: Scenario):
     a hand-edited file is one line naming it, not a crash in torch."""
     config = config_from(agent, data, where)
     try:
-        check_neural_config(config, scenario)
+        check_neural_config(config, scenario, new=False)
     except (FluxpilotError, ValueError) as exc:
         raise InputFileError(f"{where}: invalid {agent} configuration for its scenario "
                              f"({str(exc)[:200]})") from None

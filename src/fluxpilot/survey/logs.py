@@ -108,7 +108,8 @@ from fluxpilot.files import write_text
 from fluxpilot.model.grid import cell_of
 from fluxpilot.survey.geo import lonlat_to_local
 
-__all__ = ["COLUMNS", "MAX_ALTITUDE_M", "MAX_LOG_SPAN_S", "MAX_PPM", "MAX_VISIT_FLIGHTS",
+__all__ = ["COLUMNS", "MAX_ALTITUDE_M", "MAX_LOG_SPAN_S", "MAX_PPM", "MAX_STEP_OBSERVATIONS",
+           "MAX_VISIT_FLIGHTS",
            "MAX_WIND_M_S", "MIN_READING_STEP_S", "MIN_SIGMA_PPM", "PAUSE_STEPS",
            "NEAR_FIELD_RATIO", "FlightLog", "NearField", "Observations",
            "format_log", "group_readings", "parse_log", "read_log",
@@ -194,14 +195,21 @@ PAUSE_STEPS = 3.0
 """Consecutive readings in one cell further apart than this many times their median step
 are a pause or a dropout, left out of the log's rate (:func:`readings_per_observation`)."""
 
+MAX_STEP_OBSERVATIONS = 2.0
+"""A log whose readings in a cell are (median) over this many observations' time
+(``sensor.sampling_time_s``) apart is refused: most likely its times are in milliseconds."""
+
 MAX_VISIT_FLIGHTS = 2.0
-"""A log whose longest visit of a cell (its pauses left out) lasts over this many times the
-whole flight's observations (``flight.observations x sensor.sampling_time_s``) is refused:
-most likely its times are in milliseconds."""
+"""A log whose readings in a cell are (median) further apart than the sensor's
+``sample_interval_s`` and whose longest visit of a cell (its pauses left out) lasts over
+this many times the whole flight's observations (``flight.observations x
+sensor.sampling_time_s``) is refused: most likely its times are a fast analyser's
+milliseconds."""
 
 MIN_READING_STEP_S = 0.01
 """A log whose readings in a cell are (median) under this many seconds apart, faster than
-any gas analyser, is refused: most likely its times are in minutes or hours."""
+any gas analyser, is refused: most likely its times are in hours (or minutes, of an
+analyser faster than 1.7 Hz)."""
 
 MAX_LOG_SPAN_S = 2 * 86400.0
 """Longest span (s) of a log's times given in seconds: one flight spans hours, and times
@@ -841,9 +849,11 @@ def readings_per_observation(log: FlightLog, scenario: Scenario, cells=None) -> 
     Raises
     ------
     InputFileError
-        Times that cannot be seconds: a visit of one cell longer than
-        :data:`MAX_VISIT_FLIGHTS` whole flights (milliseconds), or readings under
-        :data:`MIN_READING_STEP_S` apart (minutes or hours).
+        Times that cannot be seconds: readings in a cell over
+        :data:`MAX_STEP_OBSERVATIONS` observations' time apart, or further apart than the
+        sensor's interval over a visit longer than :data:`MAX_VISIT_FLIGHTS` whole flights
+        (milliseconds); readings under :data:`MIN_READING_STEP_S` apart (hours, or minutes
+        of a fast analyser).
 
     Examples
     --------
@@ -873,13 +883,22 @@ def readings_per_observation(log: FlightLog, scenario: Scenario, cells=None) -> 
     dt, visit = dt[kept], visit[kept]
     longest = float(np.bincount(visit, weights=dt).max())
     flight_s = scenario.flight.observations * sensor.sampling_time_s
-    if longest > MAX_VISIT_FLIGHTS * flight_s or typical < MIN_READING_STEP_S:
-        slow = typical >= MIN_READING_STEP_S
+    # milliseconds: steps longer than two observations' time, or longer than the sensor's
+    # interval over a visit longer than two whole flights (a fast analyser's); a long hover
+    # of readings a second or so apart is seconds, however long
+    apart = typical > MAX_STEP_OBSERVATIONS * sensor.sampling_time_s
+    slow = apart or (typical > sensor.sample_interval_s
+                     and longest > MAX_VISIT_FLIGHTS * flight_s)
+    if slow or typical < MIN_READING_STEP_S:
         raise InputFileError(
             f"{log.name}: " + (
+                f"consecutive readings in one cell are {typical:g} s apart (median), over "
+                f"{MAX_STEP_OBSERVATIONS:g} times the sensor's sampling time of "
+                f"{sensor.sampling_time_s:g} s" if apart else
                 f"one visit of a cell lasts {longest:g} s by the log's times (readings "
-                f"{typical:g} s apart), over {MAX_VISIT_FLIGHTS:g} times the whole flight's "
-                f"{flight_s:g} s of observations" if slow else
+                f"{typical:g} s apart, the sensor's every {sensor.sample_interval_s:g} s), over "
+                f"{MAX_VISIT_FLIGHTS:g} times the whole flight's {flight_s:g} s of "
+                "observations" if slow else
                 f"consecutive readings in one cell are {typical:g} s apart (median), under "
                 f"{MIN_READING_STEP_S:g} s: faster than any gas analyser")
             + ": the time column is read in seconds ("
