@@ -855,7 +855,8 @@ def open_training(folder: RunFolder, *, scenario: Scenario | None = None,
         folder.prepare(force=True)
         # a checkpoint that take_over could not read (damaged, or another run's) is nothing
         # --resume could continue either
-        why = ("; its checkpoint cannot be continued (unreadable, or another run's), so "
+        why = ("; starting it over with the settings given" if reuse_complete else
+               "; its checkpoint cannot be continued (unreadable, or another run's), so "
                "starting it over with the settings given" if contents.has_checkpoint else
                "; starting it over with the settings given (--resume would continue it with "
                "its own)")
