@@ -232,11 +232,10 @@ class SamplingDynamics:
         src = scenario.source
         if src.count != 1:
             raise FluxpilotError(f"scenario {scenario.name!r}: {src.count_written()}, but the "
-                                 "sampling "
-                                 "dynamics (and every command that flies, simulates or infers "
-                                 "a flight) take one source; several sources are inferred "
-                                 "from Python only, by fluxpilot.inference (esmda_vector, "
-                                 "the exact posterior over cell pairs)")
+                                 "sampling dynamics (and every command that flies, simulates "
+                                 "or infers a flight) take one source; several sources are "
+                                 "inferred from Python only, by fluxpilot.inference "
+                                 "(esmda_vector, the exact posterior over cell pairs)")
         self.candidates = np.array(scenario.candidate_cells, dtype=np.int64).reshape(-1, 2)
         self.exact_belief = not src.known        # the exact (location, flux) posterior
         self.reward = None if reward is None else check_reward(scenario, reward)

@@ -125,7 +125,8 @@ def build_footprint(scenario: Scenario) -> Footprint:
                    "flux); several are inferred from Python by fluxpilot.inference")
         else:
             why = ("its weather varies between flights" if scenario.weather.varies
-                   else "its source is not one at a known position") + "; every flight has its own"
+                   else "its source is not one at a known position")
+            why += "; every flight has its own"
         raise FluxpilotError(f"scenario {scenario.name!r} has no single concentration field: "
                              f"{why}")
     g = scenario.grid
