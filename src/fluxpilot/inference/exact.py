@@ -104,22 +104,30 @@ def sufficient_statistics(obs_ppm, footprint, *, background_ppm: float, obs_var,
 
 
 def background_posterior(obs_ppm, footprint, *, background_ppm: float, obs_var,
-                         background_sd_ppm: float, flux_mean: float, flux_var: float
-                         ) -> tuple[float, float]:
+                         background_sd_ppm: float, flux_mean, flux_var):
     """Posterior mean and sd of an unknown background (ppm) given the flux's posterior moments.
 
     Given the flux ``phi``, ``b`` is Gaussian with precision ``1/sb^2 + sum 1/R_i`` and mean
     ``(b0/sb^2 + sum (c_i - k_i phi)/R_i) / precision``; its mean and variance over the
     flux's posterior follow from the flux's mean and variance.
+
+    ``footprint`` (n_obs,) with ``flux_mean``, ``flux_var`` numbers gives two floats; one
+    footprint per candidate source, shape (n_obs, candidates), with ``flux_mean``,
+    ``flux_var`` shaped (candidates,) (each candidate's flux moments), gives two arrays
+    shaped (candidates,): the background were the source at each.
     """
     c = np.atleast_1d(np.asarray(obs_ppm, dtype=float))
-    k = np.broadcast_to(np.asarray(footprint, dtype=float), c.shape)
+    k = np.asarray(footprint, dtype=float)
+    k = np.broadcast_to(k, c.shape) if k.ndim <= 1 else k
     d = 1.0 / np.broadcast_to(np.asarray(obs_var, dtype=float), c.shape)
     sb = float(background_sd_ppm)
     prec = 1.0 / sb**2 + float(np.sum(d))
-    a = float(np.sum(d * k)) / prec
+    a = (float(np.sum(d * k)) if k.ndim <= 1 else np.sum(d[:, None] * k, axis=0)) / prec
     mean = (background_ppm / sb**2 + float(np.sum(d * c))) / prec - a * flux_mean
-    return mean, math.sqrt(1.0 / prec + a * a * flux_var)
+    sd = np.sqrt(1.0 / prec + a * a * flux_var)
+    if k.ndim <= 1:
+        return float(mean), float(sd)
+    return mean, sd
 
 
 @dataclass(frozen=True)

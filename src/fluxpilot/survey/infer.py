@@ -613,15 +613,15 @@ def infer_location(obs: Observations, scenario: Scenario) -> LocationInference:
     background = None
     sb = s.weather.background_sd_ppm
     if sb > 0:
-        # each candidate's background given its flux moments (background_posterior, for
-        # every candidate at once), mixed over the candidates by their probabilities
-        prec = 1.0 / sb**2 + float(np.sum(1.0 / R))
-        a = np.sum(np.asarray(obs.footprints, dtype=float) / R[:, None], axis=0) / prec
-        mean = (b / sb**2 + float(np.sum(c / R))) / prec - a * post.mean_flux[0]
-        var = 1.0 / prec + a * a * post.var_flux[0]
+        # each candidate's background given its flux moments, mixed over the candidates by
+        # their probabilities
+        mean, sd = background_posterior(c, obs.footprints, background_ppm=b, obs_var=R,
+                                        background_sd_ppm=sb, flux_mean=post.mean_flux[0],
+                                        flux_var=post.var_flux[0])
         w = post.p[0]
         m = float(np.sum(w * mean))
-        background = (m, math.sqrt(max(float(np.sum(w * (var + mean * mean))) - m * m, 0.0)))
+        background = (m, math.sqrt(max(float(np.sum(w * (sd * sd + mean * mean))) - m * m,
+                                       0.0)))
     return LocationInference(cells=cells, p=p_cell, flux=flux,
                              prior=FluxSummary.lognormal(p.log_mean, p.log_sd),
                              observations=len(obs), readings=int(np.sum(obs.readings)),
