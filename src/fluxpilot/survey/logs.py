@@ -109,10 +109,9 @@ from fluxpilot.model.grid import cell_of
 from fluxpilot.survey.geo import lonlat_to_local
 
 __all__ = ["COLUMNS", "MAX_ALTITUDE_M", "MAX_LOG_SPAN_S", "MAX_PPM", "MAX_STEP_OBSERVATIONS",
-           "MAX_VISIT_FLIGHTS",
-           "MAX_WIND_M_S", "MIN_READING_STEP_S", "MIN_SIGMA_PPM", "PAUSE_STEPS",
-           "NEAR_FIELD_RATIO", "FlightLog", "NearField", "Observations",
-           "format_log", "group_readings", "parse_log", "read_log",
+           "MAX_VISIT_FLIGHTS", "MAX_WIND_M_S", "MIN_READING_STEP_S", "MIN_SIGMA_PPM",
+           "PAUSE_STEPS", "NEAR_FIELD_RATIO", "FlightLog", "NearField", "Observations",
+           "format_log", "group_readings", "no_stability_class", "parse_log", "read_log",
            "readings_per_observation", "write_log"]
 
 MAX_PPM = 100_000.0
@@ -889,23 +888,25 @@ def readings_per_observation(log: FlightLog, scenario: Scenario, cells=None) -> 
     apart = typical > MAX_STEP_OBSERVATIONS * sensor.sampling_time_s
     slow = apart or (typical > sensor.sample_interval_s
                      and longest > MAX_VISIT_FLIGHTS * flight_s)
-    if slow or typical < MIN_READING_STEP_S:
-        raise InputFileError(
-            f"{log.name}: " + (
-                f"consecutive readings in one cell are {typical:g} s apart (median), over "
-                f"{MAX_STEP_OBSERVATIONS:g} times the sensor's sampling time of "
-                f"{sensor.sampling_time_s:g} s" if apart else
-                f"one visit of a cell lasts {longest:g} s by the log's times (readings "
-                f"{typical:g} s apart, the sensor's every {sensor.sample_interval_s:g} s), over "
-                f"{MAX_VISIT_FLIGHTS:g} times the whole flight's {flight_s:g} s of "
-                "observations" if slow else
-                f"consecutive readings in one cell are {typical:g} s apart (median), under "
-                f"{MIN_READING_STEP_S:g} s: faster than any gas analyser")
-            + ": the time column is read in seconds ("
-            + ("times in milliseconds must be divided by 1000" if slow else
+    if apart:
+        why = (f"consecutive readings in one cell are {typical:g} s apart (median), over "
+               f"{MAX_STEP_OBSERVATIONS:g} times the sensor's sampling time of "
+               f"{sensor.sampling_time_s:g} s")
+    elif slow:
+        why = (f"one visit of a cell lasts {longest:g} s by the log's times (readings "
+               f"{typical:g} s apart, the sensor's every {sensor.sample_interval_s:g} s), over "
+               f"{MAX_VISIT_FLIGHTS:g} times the whole flight's {flight_s:g} s of observations")
+    elif typical < MIN_READING_STEP_S:
+        why = (f"consecutive readings in one cell are {typical:g} s apart (median), under "
+               f"{MIN_READING_STEP_S:g} s: faster than any gas analyser")
+    else:
+        why = None
+    if why is not None:
+        fix = ("times in milliseconds must be divided by 1000" if slow else
                "times in minutes or hours must be multiplied by 60 or 3600")
-            + "), or the scenario's [sensor] sample_interval_s and samples_per_observation "
-            "are not this sensor's")
+        raise InputFileError(f"{log.name}: {why}: the time column is read in seconds ({fix}), "
+                             "or the scenario's [sensor] sample_interval_s and "
+                             "samples_per_observation are not this sensor's")
     span = float(np.sum(dt))
     per = sensor.sampling_time_s * dt.size / span
     if abs(per / sensor.samples_per_observation - 1.0) <= 0.1:
@@ -956,6 +957,14 @@ def shift_for_lag(log: FlightLog, lag_s: float) -> FlightLog:
                      at(log.temperature_c), at(log.pressure_hpa), log.line_name)
 
 
+def no_stability_class(weather) -> str:
+    """The refusal of a log under weather whose stability class varies between flights: a
+    log measures none, so the flight's is unknown."""
+    classes = ", ".join(STABILITY_LETTERS[c] for c in weather.stability.params)
+    return (f"the scenario's stability varies between flights ({classes}) and a log carries "
+            "no stability class: give weather.stability one class for this flight")
+
+
 def _reading_wind(log: FlightLog, scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
     """Wind speed (m/s) and from-direction (degrees, grid frame) at each reading, shape
     (readings,): the log's, or the scenario's steady wind when the log measured none."""
@@ -963,10 +972,7 @@ def _reading_wind(log: FlightLog, scenario: Scenario) -> tuple[np.ndarray, np.nd
 
     w, name, n = scenario.weather, log.name, len(log)
     if len(stability_classes(scenario)) > 1 and scenario.source.known:
-        classes = ", ".join(STABILITY_LETTERS[c] for c in w.stability.params)
-        raise InputFileError(f"{name}: the scenario's stability varies between flights "
-                             f"({classes}); a log carries no stability class: give "
-                             "weather.stability one class for this flight")
+        raise InputFileError(f"{name}: {no_stability_class(w)}")
     if log.wind_speed_m_s is None:
         if isinstance(w.wind_speed_m_s, Distribution) or isinstance(w.wind_direction_deg,
                                                                     Distribution):

@@ -21,7 +21,6 @@ import numpy as np
 
 from fluxpilot.agents.base import Policy
 from fluxpilot.config.scenario import Scenario
-from fluxpilot.config.stability import STABILITY_LETTERS
 from fluxpilot.env.dynamics import Observation
 from fluxpilot.errors import FluxpilotError, InputFileError
 from fluxpilot.inference.esmda import esmda_sequential, prior_log_ensemble
@@ -29,7 +28,7 @@ from fluxpilot.model.grid import (ACTIONS, DX, DY, HOVER, available_actions, cen
                                   is_transit, transit_target)
 from fluxpilot.model.weather import WeatherDraw, scenario_kernels
 from fluxpilot.survey.geo import local_to_lonlat
-from fluxpilot.survey.logs import Observations
+from fluxpilot.survey.logs import Observations, no_stability_class
 from fluxpilot.survey.simulate import observation_schedule
 
 __all__ = ["FlightPlan", "NextStep", "flight_observation", "flight_plan", "format_plan_csv", "next_step",
@@ -236,7 +235,7 @@ def flight_observation(obs: Observations, scenario: Scenario,
     """
     p, a = scenario.prior, scenario.assimilation
     x, y = (np.array([int(v)]) for v in obs.cell[-1])
-    per = obs.per_observation or scenario.sensor.samples_per_observation
+    per = _per_observation(obs, scenario)
     t = np.array([int(obs.flight_observations(per).sum()) - 1])
     horizon = scenario.flight.observations
     R = obs.sd_ppm**2
@@ -294,13 +293,17 @@ def _flight_weather(obs: Observations, scenario: Scenario, stability: int | None
         speed, direction = float(w.wind_speed_m_s), float(w.wind_direction_deg)
     if stability is None:
         if isinstance(w.stability, Distribution):
-            classes = ", ".join(STABILITY_LETTERS[c] for c in w.stability.params)
-            raise FluxpilotError(f"the scenario's stability varies between flights ({classes}) "
-                                 "and a log carries no stability class: give "
-                                 "weather.stability one class for this flight")
+            raise FluxpilotError(no_stability_class(w))
         stability = int(w.stability)
     return WeatherDraw(np.array([speed]), np.array([direction]),
                        np.array([int(stability)], dtype=np.int64))
+
+
+def _per_observation(obs: Observations, scenario: Scenario) -> int:
+    """Readings of a full observation in the log: those
+    :func:`~fluxpilot.survey.logs.group_readings` recorded, else (observations built
+    otherwise) the scenario sensor's."""
+    return obs.per_observation or scenario.sensor.samples_per_observation
 
 
 def _leaving(policy: Policy, obs: Observations, scenario: Scenario, per: int,
@@ -377,7 +380,7 @@ def next_step(policy: Policy, obs: Observations, scenario: Scenario, *,
         raise FluxpilotError("no observations yet: the flight starts at its first waypoint")
     budget = s.flight.observations
     x, y = (int(v) for v in obs.cell[-1])
-    per = obs.per_observation or s.sensor.samples_per_observation
+    per = _per_observation(obs, s)
     counted = obs.flight_observations(per)
     leaving, action = _leaving(policy, obs, s, per, rng)
     if leaving:
