@@ -453,60 +453,57 @@ def test_a_log_at_another_rate_is_cut_by_the_sensors_sampling_time():
     assert (st.observations, st.readings_missing) == (1, 0)
 
 
-def test_a_pause_in_one_cell_is_not_the_logs_rate_and_times_in_the_wrong_unit_are_refused():
+def _hover(times, scenario=PAPER):
+    """A log of readings at ``times`` (s) in one cell, (2, 7)."""
+    rows = "".join(f"{t},250,750,10,600\n" for t in times)
+    return fieldlog.parse_log("time,x_m,y_m,z_m,co2_ppm\n" + rows, scenario)
+
+
+@pytest.mark.parametrize("times, message", [
+    # the README's 10 s sensor, or a 10 Hz analyser, with its times in milliseconds since
+    # boot: every reading had been an observation of its own, and `next` ended the flight
+    ([10_000 * k for k in range(12)],
+     r"<flight log>: consecutive readings in one cell are 10000 s apart \(median\), over 2 "
+     r"times the sensor's sampling time of 120 s.*milliseconds must be divided by 1000"),
+    ([100 * k for k in range(600)],
+     r"<flight log>: one visit of a cell lasts 59900 s by the log's times \(readings 100 s "
+     r"apart, the sensor's every 10 s\), over 2 times the whole flight's 1920 s of "
+     r"observations.*milliseconds must be divided by 1000"),
+    # a 1 Hz analyser in milliseconds, from its second reading: steps over two observations
+    ([1000 * k for k in range(4)],
+     r"are 1000 s apart \(median\), over 2 times the sensor's sampling time of 120 s.*"
+     r"milliseconds"),
+    # ... and times in hours: 0.1 Hz read as 360 readings a second
+    ([10 + k / 360 for k in range(60)],
+     r"0.00277778 s apart \(median\), under 0.01 s: faster than any gas analyser.*minutes "
+     r"or hours must be multiplied"),
+])
+def test_times_in_the_wrong_unit_are_refused(times, message):
+    with pytest.raises(InputFileError, match=message):
+        fieldlog.group_readings(_hover(times), PAPER)
+
+
+def test_a_pause_in_one_cell_is_not_the_logs_rate_and_slow_or_long_logs_are_taken():
     # a 1 Hz analyser that landed in its cell for 10 minutes (a battery swap), or lost its
     # link for 200 s, and went on: the gap had counted in the rate (240 readings had read as
     # 34 per observation, a 200 s dropout as 72 of 300), and `next` landed an observation early
     for gap in (600, 200, 5):
-        rows = "".join(f"{t + gap * (t >= 120)},250,750,10,600\n" for t in range(240))
-        log = fieldlog.parse_log("time,x_m,y_m,z_m,co2_ppm\n" + rows, PAPER)
+        log = _hover([t + gap * (t >= 120) for t in range(240)])
         assert fieldlog.readings_per_observation(log, PAPER) == 120, gap
-    # the README's 10 s sensor, or a 10 Hz analyser, with its times in milliseconds since
-    # boot: every reading had been an observation of its own, and `next` ended the flight
-    rows = "".join(f"{10_000 * k},250,750,10,600\n" for k in range(12))
-    ms = fieldlog.parse_log("time,x_m,y_m,z_m,co2_ppm\n" + rows, PAPER)
-    with pytest.raises(InputFileError, match=r"<flight log>: consecutive readings in one cell "
-                       r"are 10000 s apart \(median\), over 2 times the sensor's sampling "
-                       r"time of 120 s.*milliseconds must be divided by 1000"):
-        fieldlog.group_readings(ms, PAPER)
-    rows = "".join(f"{100 * k},250,750,10,600\n" for k in range(600))
-    ms = fieldlog.parse_log("time,x_m,y_m,z_m,co2_ppm\n" + rows, PAPER)
-    with pytest.raises(InputFileError, match=r"<flight log>: one visit of a cell lasts 59900 s "
-                       r"by the log's times \(readings 100 s apart, the sensor's every 10 s\), "
-                       r"over 2 times the whole flight's 1920 s of observations.*"
-                       r"milliseconds must be divided by 1000"):
-        fieldlog.group_readings(ms, PAPER)
-    # a 1 Hz analyser in milliseconds, from its second reading: steps over two observations
-    rows = "".join(f"{1000 * k},250,750,10,600\n" for k in range(4))
-    ms = fieldlog.parse_log("time,x_m,y_m,z_m,co2_ppm\n" + rows, PAPER)
-    with pytest.raises(InputFileError, match=r"are 1000 s apart \(median\), over 2 times the "
-                       r"sensor's sampling time of 120 s.*milliseconds"):
-        fieldlog.group_readings(ms, PAPER)
     # a hover of readings a second apart is seconds, however long (a 70-minute one, and a
     # 20-minute warm-up before a flight of 30 s observations, had been refused)
     fast = PAPER.replace(sensor=replace(PAPER.sensor, sample_interval_s=1.0,
                                         samples_per_observation=30))
-    for scenario, minutes in ((PAPER, 70), (fast, 20)):
-        rows = "".join(f"{k},250,750,10,600\n" for k in range(60 * minutes))
-        log = fieldlog.parse_log("time,x_m,y_m,z_m,co2_ppm\n" + rows, scenario)
-        assert fieldlog.readings_per_observation(log, scenario) == (120 if scenario is PAPER
-                                                                   else 30)
-    # ... and times in hours: 0.1 Hz read as 360 readings a second
-    rows = "".join(f"{10 + k / 360},250,750,10,600\n" for k in range(60))
-    hours = fieldlog.parse_log("time,x_m,y_m,z_m,co2_ppm\n" + rows, PAPER)
-    with pytest.raises(InputFileError, match=r"0.00277778 s apart \(median\), under 0.01 s: "
-                       r"faster than any gas analyser.*minutes or hours must be multiplied"):
-        fieldlog.group_readings(hours, PAPER)
-    # a slow analyser, one averaged reading an observation, and a long hover are taken
-    for rows in ("".join(f"{120 * k},250,750,10,600\n" for k in range(3)),
-                 "".join(f"{k},250,750,10,600\n" for k in range(1200))):
-        log = fieldlog.parse_log("time,x_m,y_m,z_m,co2_ppm\n" + rows, PAPER)
-        assert len(fieldlog.group_readings(log, PAPER)) in (3, 10)
+    for scenario, minutes, per in ((PAPER, 70, 120), (fast, 20, 30)):
+        log = _hover(range(60 * minutes), scenario)
+        assert fieldlog.readings_per_observation(log, scenario) == per
+    # one averaged reading an observation, and a 20-minute hover at 1 Hz, are taken
+    assert len(fieldlog.group_readings(_hover([120 * k for k in range(3)]), PAPER)) == 3
+    assert len(fieldlog.group_readings(_hover(range(1200)), PAPER)) == 10
     # and in epoch milliseconds a flight spans weeks
-    rows = "".join(f"{1717236000000 + 10_000 * k},250,750,10,600\n" for k in range(192))
     with pytest.raises(InputFileError, match=r"<flight log>, line 193: time = '1717237910000' "
                        r"is not allowed: 22\.1 days after the first reading's time \(line 2\)"):
-        fieldlog.parse_log("time,x_m,y_m,z_m,co2_ppm\n" + rows, PAPER)
+        _hover([1717236000000 + 10_000 * k for k in range(192)])
 
 
 def test_next_step_of_a_fixed_path_is_its_next_cell_wherever_the_drone_is():
