@@ -713,6 +713,21 @@ def test_figures_use_the_papers_colours_names_and_hover_counts():
     assert len({str(ln.get_markevery()) for ln in lines[:3]}) == 3
 
 
+def test_learning_curves_are_normalised_by_the_returns_range_then_averaged():
+    # the paper's Fig. 2 (conventions.md): the range-normalised sum of rewards per episode,
+    # then its 1,000-episode moving average; one outlier episode sets the range, so the
+    # averaged curve stays well inside [0, 1] (averaging first would stretch it to fill it)
+    from fluxpilot.viz.figures import learning_curves_figure, moving_average
+
+    returns = np.r_[np.full(5000, -10.0), np.full(5000, -5.0)]
+    returns[7000] = 40.0
+    fig = learning_curves_figure({"r = -CRPS": returns}, window=1000, points=10000)
+    (line,) = fig.axes[0].get_lines()
+    want = moving_average((returns + 10.0) / 50.0, 1000)[999:]
+    np.testing.assert_allclose(line.get_ydata(), want, rtol=0, atol=1e-12)
+    assert line.get_ydata().max() < 0.2
+
+
 def test_hotspot_ladder_paths_take_k_hotspot_observations():
     from fluxpilot.experiments.vanhove2023 import hotspot_ladder_path
 

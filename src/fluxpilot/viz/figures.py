@@ -266,22 +266,23 @@ def learning_curves_figure(curves: dict, *, window: int = 1000, points: int = 30
                            ylabel: str | None = None) -> Figure:
     """Learning curves: the moving average of the sum of rewards per episode.
 
-    ``curves`` maps a label to the returns of every episode. Without ``ylabel`` each smoothed
-    curve is scaled to [0, 1] by its own minimum and maximum, so rewards of different units
-    share one axis; with it (curves of one reward) they are drawn as they are, in the units
-    the label names.
+    ``curves`` maps a label to the returns of every episode. Without ``ylabel`` each curve's
+    returns are first scaled to [0, 1] by their own minimum and maximum and then averaged, the
+    order of the paper's Fig. 2 ("the range normalized sum of rewards per episode ... a moving
+    average over 1,000 episodes is shown"), so rewards of different units share one axis; with
+    it (curves of one reward) they are drawn as they are, in the units the label names.
     """
     fig = Figure(figsize=(7.0, 4.2), layout="constrained")
     ax = fig.add_subplot()
     for i, (label, returns) in enumerate(curves.items()):
         r = np.asarray(returns, dtype=float)
+        if ylabel is None:
+            lo, hi = r.min(), r.max()
+            r = (r - lo) / (hi - lo) if hi > lo else np.zeros_like(r)
         m = moving_average(r, window)
         # the first window - 1 averages are over fewer episodes (noisier): left out where the
         # curve is long enough to show without them
         first = window - 1 if r.size > 4 * window else 0
-        if ylabel is None:
-            lo, hi = m[first:].min(), m[first:].max()
-            m = (m - lo) / (hi - lo) if hi > lo else np.zeros_like(m)
         step = max(1, r.size // points)
         ep = np.arange(1, r.size + 1)
         ax.plot(ep[first::step], m[first::step], color=PATH_COLOURS[i % len(PATH_COLOURS)], lw=1.4,
