@@ -243,6 +243,25 @@ def test_bad_shapes():
                        rng=np.random.default_rng(0))
 
 
+@pytest.mark.parametrize("bad", [dict(obs_ppm=[math.nan] * 4), dict(footprint=math.inf),
+                                 dict(obs_var=math.inf), dict(background_ppm=math.nan),
+                                 dict(alpha=math.inf)])
+def test_the_updates_refuse_data_that_is_not_finite(bad):
+    # each had passed a NaN into the ensemble (or, alpha = inf, returned the prior unchanged)
+    u = A.prior_log_ensemble(100.0, 3.0, 4, 20, np.random.default_rng(0))
+    kw = dict(obs_ppm=np.full(4, 600.0), footprint=0.8, background_ppm=400.0, obs_var=75.0)
+    kw.update(bad)
+    name = next(iter(bad))
+    with pytest.raises(ValueError, match=name):
+        A.esmda_update(u, kw.pop("obs_ppm"), kw.pop("footprint"), rng=np.random.default_rng(1),
+                       **kw)
+    kw = dict(obs_ppm=np.full((4, 2), 600.0), footprint=0.8, background_ppm=400.0, obs_var=75.0)
+    kw.update({k: (np.full((4, 2), v[0]) if k == "obs_ppm" else v) for k, v in bad.items()})
+    with pytest.raises(ValueError, match=name):
+        A.esmda_flight(u, kw.pop("obs_ppm"), kw.pop("footprint"), rng=np.random.default_rng(1),
+                       **kw)
+
+
 def test_exact_forms_refuse_inconsistent_sums_and_find_a_mode_far_below_the_prior():
     import math
 

@@ -182,6 +182,19 @@ def test_never_nan_near_the_source():
         assert np.all(np.isfinite(c)) and np.all(c >= 400.0)
 
 
+@pytest.mark.parametrize("bad", [dict(y=math.nan), dict(z=math.inf), dict(temperature=-5.0),
+                                 dict(pressure=0.0), dict(background_ppm=math.nan),
+                                 dict(source=(0.0, math.nan, 0.0))])
+def test_invalid_receptors_and_air_are_refused_not_read_as_background(bad):
+    # a NaN position failed every comparison and read 400 ppm; a temperature below 0 K gave
+    # a negative excess
+    kw = dict(x=100.0, y=0.0, z=0.0, source=(0.0, 0.0, 0.0), wind_speed=3.0,
+              wind_direction=270.0, stability=4)
+    assert plume.concentration_ppm(10.0, **kw) > 400.0
+    with pytest.raises(ValueError, match=next(iter(bad)).replace("_ppm", "")):
+        plume.concentration_ppm(10.0, **{**kw, **bad})
+
+
 def test_monotone_decay_along_the_axis_beyond_the_peak():
     kw = _paper_kwargs()
     xs, ys, _ = kw["source"]

@@ -203,6 +203,18 @@ def _as_flights(name: str, value, flights: int) -> np.ndarray:
     return np.ascontiguousarray(a)
 
 
+def _check_data(c: np.ndarray, k: np.ndarray, R: np.ndarray, background_ppm) -> None:
+    """Observations, footprints and the background finite, error variances finite and > 0:
+    a NaN or an infinity would otherwise pass through the update into the ensemble."""
+    for name, a in (("obs_ppm", c), ("footprint", k)):
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"`{name}` must be finite")
+    if not np.isfinite(background_ppm):
+        raise ValueError(f"`background_ppm` must be finite, got {background_ppm}")
+    if not np.all((R > 0) & np.isfinite(R)):
+        raise ValueError("`obs_var` must be finite and > 0")
+
+
 def _check_ensemble(log_flux) -> np.ndarray:
     u = np.asarray(log_flux, dtype=float)
     if u.ndim != 2 or u.shape[1] < 2:
@@ -218,8 +230,8 @@ def iteration_settings(iterations, alpha, max_steps) -> tuple[int, float, int]:
     if iterations < 1:
         raise ValueError(f"`iterations` must be >= 1, got {iterations}")
     alpha = float(iterations if alpha is None else alpha)
-    if not alpha > 0:
-        raise ValueError(f"`alpha` must be > 0, got {alpha}")
+    if not 0 < alpha < math.inf:
+        raise ValueError(f"`alpha` must be finite and > 0, got {alpha}")
     max_steps = int(max_steps)
     if max_steps < iterations:
         raise ValueError(f"`max_steps` must be >= iterations ({iterations}), got {max_steps}")
@@ -289,8 +301,7 @@ def esmda_update(log_flux, obs_ppm, footprint, *, background_ppm: float, obs_var
     R = _as_flights("obs_var", obs_var, flights)
     iterations, alpha, step_limit, max_steps = _settings(iterations, alpha, step_limit,
                                                          max_steps)
-    if np.any(~(R > 0)):
-        raise ValueError("`obs_var` must be > 0")
+    _check_data(c, k, R, float(background_ppm))
     if out is None:
         out = np.array(u, dtype=float, order="C", copy=True)
     else:
@@ -501,8 +512,9 @@ def esmda_flight(log_flux, obs_ppm, footprint, *, background_ppm: float, obs_var
                          f"got {c.shape}")
     k = np.broadcast_to(np.asarray(footprint, dtype=float), c.shape)
     R = np.broadcast_to(np.asarray(obs_var, dtype=float), c.shape)
-    if np.any(~(R > 0)):
-        raise ValueError("`obs_var` must be > 0")
+    _check_data(c, k, R, float(background_ppm))
+    if not 0 <= background_sd_ppm < math.inf:
+        raise ValueError(f"`background_sd_ppm` must be finite and >= 0, got {background_sd_ppm}")
     iterations, alpha, step_limit, max_steps = _settings(iterations, alpha, step_limit,
                                                          max_steps)
     n = c.shape[1]

@@ -143,8 +143,10 @@ def esmda_vector_update(params, predict: Callable[[np.ndarray], np.ndarray], obs
     F, M, P = theta.shape
     c = _flights("obs_ppm", obs_ppm, F)
     R = _flights("obs_var", obs_var, F)
-    if np.any(~(R > 0)):
-        raise ValueError("`obs_var` must be > 0")
+    if not np.all(np.isfinite(c)):
+        raise ValueError("`obs_ppm` must be finite")
+    if not np.all((R > 0) & np.isfinite(R)):
+        raise ValueError("`obs_var` must be finite and > 0")
     iterations, alpha, max_steps = iteration_settings(iterations, alpha, max_steps)
     lim = np.broadcast_to(np.asarray(step_limit, dtype=float), (P,))
     if np.any(~(lim >= 0)):
@@ -219,6 +221,8 @@ def esmda_known_cells(log_flux, obs_ppm, footprint, *, background_ppm: float, ob
         raise ValueError(f"`footprint` must be shaped (flights, K) = {(u.shape[0], u.shape[-1])} "
                          f"for `log_flux` {u.shape}, got {k.shape}")
     b = float(background_ppm)
+    if not (np.all(np.isfinite(k)) and np.isfinite(b)):
+        raise ValueError("`footprint` and `background_ppm` must be finite")
     return esmda_vector_update(u, lambda t: b + np.einsum("fk,fmk->fm", k, np.exp(t)), obs_ppm,
                                obs_var=obs_var, iterations=iterations, alpha=alpha, rng=rng,
                                step_limit=step_limit, max_steps=max_steps)

@@ -43,6 +43,10 @@ def gm3_to_ppm(concentration_g_m3, *, temperature: float = 298.15, pressure: flo
     >>> round(float(gm3_to_ppm(1.0, temperature=273.15, pressure=1e5)), 1)
     516.0
     """
+    for name, v in (("temperature", temperature), ("pressure", pressure),
+                    ("molar_mass", molar_mass)):
+        if not np.all(np.isfinite(v) & (np.asarray(v) > 0)):
+            raise ValueError(f"`{name}` must be finite and > 0 (K, Pa, g/mol), got {v!r}")
     return np.asarray(concentration_g_m3, dtype=float) * (
         GAS_CONSTANT * temperature / pressure / molar_mass * 1e6)
 
@@ -107,6 +111,7 @@ def concentration_ppm(emission_g_s, x, y, z, *, source, wind_speed, wind_directi
         ppm, shaped like the broadcast of the inputs. Receptors at, or upwind of, the source
         (downwind distance <= 0) read the background; the result is never NaN, and inf only
         where the plume's g m^-3 exceed floating point (an emission near 1e300 g/s).
+        Non-finite positions, a temperature, pressure or molar mass <= 0 raise ValueError.
 
     Examples
     --------
@@ -128,12 +133,18 @@ def concentration_ppm(emission_g_s, x, y, z, *, source, wind_speed, wind_directi
         xs, ys, zs = (float(v) for v in source)
     except (TypeError, ValueError):
         raise ValueError(f"`source` must be a tuple (xs, ys, zs) in m, got {source!r}") from None
+    if not np.isfinite([xs, ys, zs]).all():
+        raise ValueError(f"`source` must be finite (m), got {source!r}")
     q = np.asarray(emission_g_s, dtype=float)
     if not (np.all(np.isfinite(q)) and np.all(q >= 0)):
         raise ValueError("`emission_g_s` must be finite and >= 0 (g/s)")
-    c = plume_g_m3(q, np.asarray(x, dtype=float), np.asarray(y, dtype=float),
-                    np.asarray(z, dtype=float), xs, ys, zs, wind_speed, float(wind_direction),
-                    cls)
+    x, y, z = (np.asarray(v, dtype=float) for v in (x, y, z))
+    # a NaN position would otherwise fail every comparison and read as background
+    if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y)) and np.all(np.isfinite(z))):
+        raise ValueError("the receptor position `x`, `y`, `z` must be finite (m)")
+    if not np.all(np.isfinite(background_ppm)):
+        raise ValueError(f"`background_ppm` must be finite, got {background_ppm!r}")
+    c = plume_g_m3(q, x, y, z, xs, ys, zs, wind_speed, float(wind_direction), cls)
     return background_ppm + gm3_to_ppm(c, temperature=temperature, pressure=pressure,
                                        molar_mass=molar_mass)
 
