@@ -235,6 +235,10 @@ def test_the_tables_name_stability_classes_by_letter_and_ids_keep_their_numbers(
         .splitlines() if line.startswith("stability")}
     # the ids hash the class's number, as before the letters: cells computed then are found
     assert [c["cell"] for c in cells] == ["518e59c6f7c5258f", "72bc41b853d0730d"]
+    # a failed cell's line names the class as the file does (it had said "stability = 1")
+    from fluxpilot.cli.sweep import _describe_cell
+    assert [_describe_cell(c) for c in load_sweep(f).cells] == [
+        "tomax, weather.stability = A, seed 0", "tomax, weather.stability = F, seed 0"]
 
 
 def test_the_resolved_sweep_file_gives_the_same_cells(tiny, local_run):
@@ -304,6 +308,20 @@ def test_a_base_scenario_file_is_read_relative_to_the_sweep_file(tmp_path):
         assert (s.weather.stability, s.weather.wind_speed_m_s, s.sensor.noise_sd_ppm) == (
             4, 6.0, noise)
         assert s.weather.background_ppm == PAPER.weather.background_ppm
+
+
+def test_force_keeps_a_base_scenario_written_where_the_resolved_copy_goes(tmp_path, capsys):
+    # a hand-written base_scenario.toml inside --out had been replaced by the resolved one
+    proj = tmp_path / "proj"
+    proj.mkdir()
+    mine = '# my site: windy\n[weather]\nwind_speed_m_s = 6.0\n'
+    (proj / "base_scenario.toml").write_text(mine)
+    (proj / "s.toml").write_text('[sweep]\nbase = "base_scenario.toml"\n[axes]\n'
+                                 'agent = ["tomax"]\n[evaluation]\nflights = 2\n')
+    assert load_sweep(proj / "s.toml").base_file == str(proj / "base_scenario.toml")
+    assert _sweep(proj / "s.toml", "--out", proj, "--force", "--quiet") == 2
+    assert "base_scenario.toml is this command's input" in capsys.readouterr().err
+    assert (proj / "base_scenario.toml").read_text() == mine
 
 
 def test_a_survey_base_sweeps_worlds_drawn_per_flight(tmp_path):
@@ -578,7 +596,21 @@ def test_an_existing_foreign_folder_is_kept(tiny, tmp_path, capsys):
     (out / "notes.txt").write_text("mine")
     assert _sweep(tiny, "--out", out) == 2
     assert "--force" in capsys.readouterr().err
+    # --dry-run says what the run would: it had reported "0 done, 8 to run"
+    assert _sweep(tiny, "--out", out, "--dry-run") == 2
+    assert "holds no sweep" in capsys.readouterr().err
     assert sorted(p.name for p in out.iterdir()) == ["notes.txt"]
+
+
+def test_a_dry_run_on_another_sweeps_folder_is_refused_as_the_run_is(tiny, local_run, tmp_path,
+                                                                     capsys):
+    other = tmp_path / "other.toml"
+    other.write_text(Path(tiny).read_text().replace('name = "tiny"', 'name = "other"'))
+    for extra in (["--dry-run"], []):
+        assert _sweep(other, "--out", local_run, *extra) == 2
+        assert "holds the sweep 'tiny', not 'other'" in capsys.readouterr().err
+    assert _sweep(tiny, "--out", local_run, "--dry-run", "--force") == 0
+    assert "0 done in" in capsys.readouterr().out
 
 
 def test_the_progress_line_counts_done_running_failed_and_the_eta(monkeypatch):
@@ -636,7 +668,11 @@ BAD = {
                                ["training.flux_min = 250.0, training.flux_max = 200.0",
                                 "training.flux_max = 200.0 is not allowed"]),
     "missing base file": ('name = "tiny"', 'name = "tiny"\nbase = "nope.toml"',
-                          ["nope.toml", "not found"]),
+                          ["line 3: sweep.base = 'nope.toml'", "nor a scenario file",
+                           "relative to the sweep file"]),
+    # a misspelt built-in name had been read as a file beside the sweep: no did-you-mean
+    "misspelt built-in base": ('name = "tiny"', 'name = "tiny"\nbase = "papr"',
+                               ["line 3: sweep.base = 'papr'", "did you mean 'paper'?"]),
     "bad design": ('name = "tiny"', 'name = "tiny"\ndesign = "random"',
                    ["sweep.design = 'random'", "grid, one-at-a-time"]),
     "bad TOML": ("seed = [0, 1]", "seed = [0, 1", ["invalid TOML"]),
@@ -675,6 +711,17 @@ BAD = {
     "the starts as an axis": ("seed = [0, 1]", "seed = [0, 1]\nstarts = "
                               "[{upwind = [0, 9]}, {upwind = [1, 9]}]",
                               ["axes.starts = ", "axes.starts.upwind = [...]"]),
+    # planners the cell's world cannot fly had passed and failed in every run (exit 1)
+    "a planner of the survey in the paper's world": (
+        '"tomax"]', '"infotaxis"]', ["axes.agent = 'infotaxis'", "line 6",
+                                     "in the cell with weather.wind_speed_m_s = 2.0",
+                                     'source.location = "unknown"']),
+    "a planner of the paper in weather drawn per flight": (
+        '"tomax"]\nseed = [0, 1]\n\n[evaluation]',
+        '"optimal"]\nseed = [0, 1]\n\n[scenario]\n'
+        'weather.wind_direction_deg = { uniform = [300.0, 340.0] }\n\n[evaluation]',
+        ["axes.agent = 'optimal'", "line 6", "in the cell with weather.wind_speed_m_s = 2.0",
+         "it needs the paper's world"]),
     "a reward the world's belief cannot give": (
         'name = "tiny"', 'name = "tiny"\nbase = "survey"',
         ["axes.reward = 'crps'", "exact (location, flux) posterior", "crps-flux"]),
@@ -692,7 +739,7 @@ def test_a_bad_sweep_file_exits_2_with_one_line_before_anything_runs(case, tmp_p
     err = capsys.readouterr().err
     lines = err.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("fluxpilot sweep: error: "), err
-    assert str(f) in lines[0] or case == "missing base file", err
+    assert str(f) in lines[0], err
     for text in expected:
         assert text in lines[0], (case, lines[0])
     assert not out.exists()
@@ -755,6 +802,24 @@ def test_plot_of_a_done_sweep(tiny, local_run, tmp_path, capsys):
         vals = [float(r["final_crps_mean"]) for r in rows
                 if r["policy"] == "tomax" and float(r["weather.wind_speed_m_s"]) == x]
         assert m == pytest.approx(np.mean(vals)) and len(vals) == 2
+
+
+def test_the_plot_title_says_which_budgets_vary(tmp_path):
+    # it had described the first cell only: 10 flights at 100 though half flew 40 at 400,
+    # and the first trained agent's episodes for every agent
+    from fluxpilot.cli.sweep import _plot_title
+
+    f = tmp_path / "t.toml"
+    f.write_text('[sweep]\nname = "t"\n[axes]\nevaluation.flights = [10, 40]\n'
+                 'evaluation.flux = [100.0, 400.0]\nagent = ["tomax", "qlearning", "ppo"]\n'
+                 '[agents.qlearning]\nepisodes = 2000\n[agents.ppo]\nepisodes = 1024\n')
+    assert _plot_title(load_sweep(f)) == (
+        "sweep t: 10 to 40 flights from each of 3 starts, true flux as each cell's "
+        "evaluation.flux, 1 seed; trained qlearning 2,000, ppo 1,024 episodes")
+    f.write_text(TINY)
+    assert _plot_title(load_sweep(f)) == (
+        "sweep tiny: 50 flights from each of 2 starts at 250 mg m$^{-2}$ s$^{-1}$, 2 seeds; "
+        "trained 2,000 episodes")
 
 
 def test_error_bars_combine_seeds_and_flights():

@@ -21,8 +21,9 @@ __all__ = ["add_commands"]
 
 
 def _describe_cell(cell) -> str:
-    parts = [cell.policy] + [f"{k} = {v}" for k, v in cell.values] + [f"seed {cell.seed}"]
-    return ", ".join(parts)
+    from fluxpilot.experiments.sweep import values_text
+
+    return ", ".join(p for p in (cell.policy, values_text(cell.values), f"seed {cell.seed}") if p)
 
 
 def _engine_text(engine: dict) -> str:
@@ -36,18 +37,32 @@ def _engine_text(engine: dict) -> str:
 
 
 def _plot_title(sweep) -> str:
-    cell = sweep.cells[0]
-    s = cell.scenario
-    flux = s.evaluation.flux
-    truth = (", true fluxes from the prior" if flux == "prior"
-             else f" at {flux:g} mg m$^{{-2}}$ s$^{{-1}}$")
-    title = (f"sweep {sweep.name}: {s.evaluation.flights:,} flights from each of "
+    """The figure's title: the evaluation's budget and the trainings', as ranges or per agent
+    where the cells differ (an axis over evaluation.flights, agents of other budgets)."""
+    flights = sorted({c.scenario.evaluation.flights for c in sweep.cells})
+    fluxes = {c.scenario.evaluation.flux for c in sweep.cells}
+    flux = next(iter(fluxes))
+    if len(fluxes) > 1:
+        truth = ", true flux as each cell's evaluation.flux"
+    elif flux == "prior":
+        truth = ", true fluxes from the prior"
+    else:
+        truth = f" at {flux:g} mg m$^{{-2}}$ s$^{{-1}}$"
+    count = f"{flights[0]:,}" + (f" to {flights[-1]:,}" if len(flights) > 1 else "")
+    title = (f"sweep {sweep.name}: {count} flights from each of "
              f"{len(sweep.starts)} start{'s' if len(sweep.starts) > 1 else ''}{truth}, "
              f"{len(sweep.seeds)} seed{'s' if len(sweep.seeds) > 1 else ''}")
-    trained = [c.config for c in sweep.cells if c.config is not None
-               and hasattr(c.config, "episodes")]
-    if trained:
-        title += f"; trained {trained[0].episodes:,} episodes"
+    episodes: dict[str, set[int]] = {}
+    for c in sweep.cells:
+        if c.config is not None and hasattr(c.config, "episodes"):
+            episodes.setdefault(c.agent, set()).add(c.config.episodes)
+    every = set().union(*episodes.values()) if episodes else set()
+    if len(every) == 1:
+        title += f"; trained {every.pop():,} episodes"
+    elif every:
+        title += "; trained " + ", ".join(
+            f"{agent} {'/'.join(f'{n:,}' for n in sorted(ns))}" for agent, ns in episodes.items()
+        ) + " episodes"
     return title
 
 
@@ -76,17 +91,20 @@ def cmd_sweep(args) -> int:
     if args.force and not args.dry_run:
         from fluxpilot.files import check_input_kept
         check_input_kept(args.file, out, ("sweep.toml",), doing="sweep --force")
+        check_input_kept(sweep.base_file, out, ("base_scenario.toml",), doing="sweep --force")
     if args.plot:
         check_plot(args)               # PNG, PDF or SVG, writable: refused before any work
         if not sweep.axes:
             raise FluxpilotError("--plot draws the final CRPS against the sweep's scenario "
                                  "axes, and this sweep varies no scenario key")
     if args.dry_run:
-        from fluxpilot.experiments.sweep import done_cells
-        done = len(done_cells(sweep, out))
+        from fluxpilot.experiments.sweep import check_out, done_cells
+        check_out(out, sweep, args.force)    # the folder the run would refuse, refused here
+        done = 0 if args.force else len(done_cells(sweep, out))
         trainings = sum(c.trainable for c in sweep.cells)
         print(f"sweep {sweep.name}: {len(sweep)} cells ({trainings} with a training), "
-              f"{done} done in {out}, {len(sweep) - done} to run")
+              f"{done} done in {out}{' (--force computes every cell again)' if args.force else ''}"
+              f", {len(sweep) - done} to run")
         for a in sweep.axes:
             print(f"  {a.key}: {', '.join(str(v) for v in a.values)}")
         print(f"  agent: {', '.join(sweep.agents)}; reward: {', '.join(sweep.rewards)}; "
@@ -110,7 +128,7 @@ def cmd_sweep(args) -> int:
         print(f"  failed: cell {cid} ({_describe_cell(by_id[cid])}): {error}", file=sys.stderr)
     if report.failed:
         print(f"  {len(report.failed)} cell{'s' if len(report.failed) > 1 else ''} failed "
-              "(tracebacks in sweep.json); rerun the same command to retry "
+              "(details in sweep.json); rerun the same command to retry "
               f"{'them' if len(report.failed) > 1 else 'it'}", file=sys.stderr)
     if report.stale:
         print(f"note: {len(report.stale)} done cells were computed by another fluxpilot "

@@ -11,12 +11,13 @@ its plain data.
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import fields
 from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from fluxpilot.config.scenario import SECTIONS
+from fluxpilot.config.scenario import SECTIONS, TRUE_FLUX
 from fluxpilot.config.stability import STABILITY_LETTERS
 from fluxpilot.config.validation import Range
 from fluxpilot.errors import is_number
@@ -62,7 +63,15 @@ def combine_strata(stats: Sequence[tuple[float, float]]) -> tuple[float, float]:
 
 
 def axis_label(key: str) -> str:
-    """The x-axis label of a scenario key, with its unit (``weather.wind_speed_m_s [m/s]``)."""
+    """The x-axis label of a scenario key, with its unit (``weather.wind_speed_m_s [m/s]``;
+    exponents as matplotlib mathtext, ``mg m$^{-2}$ s$^{-1}$``). A key of names (a gas, a
+    source location) or of lists (cells) has no unit.
+
+    Examples
+    --------
+    >>> axis_label("evaluation.flux"), axis_label("gas.name")
+    ('evaluation.flux [mg m$^{-2}$ s$^{-1}$]', 'gas.name')
+    """
     if key == "weather.stability":
         return "weather.stability [Pasquill-Gifford class]"
     parts = key.split(".")
@@ -71,14 +80,23 @@ def axis_label(key: str) -> str:
     if parts[0] not in SECTIONS or len(parts) != 2:
         return key
     section, name = SECTIONS[parts[0]], parts[1]
+    if (parts[0], name) == ("evaluation", "flux"):   # a number or "prior": no Range field
+        return f"{key} [{_mathtext(TRUE_FLUX.unit)}]"
     lookup = "median" if (parts[0], name) == ("prior", "mode") else name
     f = {f.name: f for f in fields(section)}.get(lookup)
     rule = f.metadata.get("range") if f is not None else None
     if isinstance(rule, Range) and rule.unit:
-        return f"{key} [{rule.unit}]"
+        return f"{key} [{_mathtext(rule.unit)}]"
     if isinstance(rule, Range) and rule.integer:
         return f"{key} [count]"
+    if f is not None and (isinstance(f.default, (str, bool)) or "tuple" in str(f.type)):
+        return key                          # names, or lists of cells: no one unit
     return f"{key} [dimensionless]"
+
+
+def _mathtext(unit: str) -> str:
+    """``mg m^-2 s^-1`` -> ``mg m$^{-2}$ s$^{-1}$`` (drawn as superscripts)."""
+    return re.sub(r"\^(-?\d+)", r"$^{\1}$", unit)
 
 
 def sensitivity_panels(sweep: Sweep, records: Mapping[str, dict]) -> list[SensitivityPanel]:

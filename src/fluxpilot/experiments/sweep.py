@@ -109,10 +109,11 @@ from fluxpilot.files import (OutputExistsError, folder_lock, read_json, sha256_f
                              write_npz, write_text)
 from fluxpilot.model.footprint import build_footprint, scenario_footprint
 
-__all__ = ["AGENTS", "CELL_FORMAT", "Axis", "Cell", "CellInterrupted", "CellTask", "EXAMPLE_SWEEP", "Sweep",
-           "SweepInterrupted", "SweepReport", "TrainableAgent", "canonical", "cell_id", "done_cells", "load_sweep",
-           "run_cell", "run_sweep", "scenario_value", "sweep_from_mapping", "sweep_to_toml",
-           "table_rows", "warm_up"]
+__all__ = ["AGENTS", "CELL_FORMAT", "Axis", "Cell", "CellInterrupted", "CellTask",
+           "EXAMPLE_SWEEP", "Sweep", "SweepInterrupted", "SweepReport", "TrainableAgent",
+           "canonical", "cell_id", "check_out", "done_cells", "load_sweep", "run_cell",
+           "run_sweep", "scenario_value", "sweep_from_mapping", "sweep_to_toml", "table_rows",
+           "values_text", "warm_up"]
 
 CELL_FORMAT = 1
 """Version of what a cell computes and writes; part of its identity."""
@@ -299,6 +300,8 @@ class Sweep:
     agent_params: dict
     cells: tuple[Cell, ...]
     base_point: Scenario
+    base_file: str | None = None
+    """The scenario file ``sweep.base`` names (None for a built-in base)."""
 
     def __len__(self) -> int:
         return len(self.cells)
@@ -592,11 +595,20 @@ def sweep_from_mapping(data: Mapping[str, Any], *, file: str | None = None,
     if not isinstance(base_spec, str) or not base_spec:
         raise ScenarioError("sweep.base", base_spec, "must be a built-in scenario ("
                             + ", ".join(BUILTIN) + ") or a scenario file path")
+    base_file = None
     if base_spec in BUILTIN:
         base = BUILTIN[base_spec]
     else:
         p = Path(base_spec)
-        base = load_scenario(p if p.is_absolute() else Path(base_dir) / p)
+        p = p if p.is_absolute() else Path(base_dir) / p
+        if not p.exists():     # said at the sweep file's key, the same from any folder
+            import difflib
+            near = difflib.get_close_matches(base_spec, list(BUILTIN), n=1, cutoff=0.6)
+            raise ScenarioError("sweep.base", base_spec, f"is neither a built-in scenario "
+                                f"({', '.join(BUILTIN)}) nor a scenario file (no {p}; a path "
+                                "is read relative to the sweep file)"
+                                + (f"; did you mean '{near[0]}'?" if near else ""))
+        base, base_file = load_scenario(p), str(p)
 
     # -- fixed overrides, with [evaluation] flights and flux as scenario.evaluation.* --------
     overrides = _flatten(data.get("scenario", {}), section="scenario.")
@@ -741,6 +753,17 @@ def sweep_from_mapping(data: Mapping[str, Any], *, file: str | None = None,
             except ScenarioError as exc:
                 raise ScenarioError("evaluation.starts", st, exc.allowed) from None
         values = tuple((a.key, scenario_value(s, a.key)) for a in axes)
+        baselines = [a for a in agents if a not in AGENTS]
+        if baselines:              # a planner this world cannot fly is refused before any work
+            footprint = scenario_footprint(s)
+            for a in baselines:
+                try:
+                    get_policy(a, s, footprint)
+                except FluxpilotError as exc:
+                    shown = values_text(values)
+                    raise ScenarioError("axes.agent", a, (f"in the cell with {shown}" if shown
+                                                          else "in the base point")
+                                        + f": {exc}") from None
         for a in agents:
             for r in (rewards if a in AGENTS else [None]):
                 for seed in seeds:
@@ -765,7 +788,8 @@ def sweep_from_mapping(data: Mapping[str, Any], *, file: str | None = None,
     return Sweep(name=name, file=file, base=base, design=design, overrides=overrides,
                  axes=tuple(axes), agents=tuple(agents), rewards=tuple(rewards),
                  seeds=tuple(int(s) for s in seeds), starts=tuple(starts),
-                 agent_params=agent_params, cells=tuple(cells), base_point=base_point)
+                 agent_params=agent_params, cells=tuple(cells), base_point=base_point,
+                 base_file=base_file)
 
 
 def _points(axes: Sequence[Axis], design: str) -> list[dict[str, Any]]:
@@ -1151,7 +1175,7 @@ def done_cells(sweep: Sweep, out: str | os.PathLike) -> dict[str, dict]:
     return found
 
 
-def _check_out(out: Path, sweep: Sweep, force: bool) -> None:
+def check_out(out: Path, sweep: Sweep, force: bool) -> None:
     """The output folder may be used: missing, empty, or this sweep's (unless ``force``)."""
     if out.exists() and not out.is_dir():
         raise InputFileError(f"{out}: exists and is not a folder")
@@ -1294,7 +1318,7 @@ def run_sweep(sweep: Sweep, out: str | os.PathLike, *, jobs: int | None = None,
     try:
         if engine is not None:
             engine.connect()                # a bad address fails before anything is written
-        _check_out(out, sweep, force)
+        check_out(out, sweep, force)
         with folder_lock(out):
             try:
                 cells_dir.mkdir(exist_ok=True)
@@ -1366,6 +1390,11 @@ def _named(key: str, v):
     if key == "weather.stability" and isinstance(v, int) and v in STABILITY_LETTERS:
         return STABILITY_LETTERS[v]
     return v
+
+
+def values_text(values: Sequence[tuple[str, Any]]) -> str:
+    """A cell's axis values as the sweep file writes them: ``weather.stability = A, ...``."""
+    return ", ".join(f"{k} = {_csv_value(_named(k, v))}" for k, v in values)
 
 
 def _csv_value(v) -> str:
