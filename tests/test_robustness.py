@@ -250,6 +250,12 @@ def test_a_name_too_long_for_the_file_system_is_one_line(tmp_path):
     assert "too long" in err and len(err) < 600
     assert err.count("(") == err.count(")")     # the cut path's own parenthesis is closed
     _one_line_refusal(*_run(["policy", tmp_path / ("b" * 300), "--start", "upwind"])[::2])
+    # a run folder's name: the message had lost its closing parenthesis and said "5 bytes"
+    # of the folder below it
+    code, _, err = _run(["train", "--reward", "kl", "--episodes", "100", "--quiet",
+                         "--out", tmp_path / ("c" * 300)])
+    _one_line_refusal(code, err)
+    assert "(300 bytes; at most" in err and err.count("(") == err.count(")")
 
 
 def test_counts_that_cannot_fit_in_memory_are_refused_up_front(tmp_path):
@@ -267,6 +273,13 @@ def test_counts_that_cannot_fit_in_memory_are_refused_up_front(tmp_path):
                          "--quiet"])
     _one_line_refusal(code, err)
     assert "1000 x 1000 grid with 10000 observations" in err
+    # the planner's (time, cell) table is optimal's alone: grid keeps a path (it had been
+    # refused for a table it never holds; 230 MB measured)
+    code, _, err = _run(["policy", "optimal", "--start", "0,0", "--scenario", big])
+    _one_line_refusal(code, err)
+    assert "policy optimal on a 1000 x 1000 grid" in err
+    code, out, err = _run(["policy", "grid", "--start", "0,0", "--scenario", big, "--json"])
+    assert code == 0 and len(json.loads(out)["path"]) == 10000, err
 
 
 def test_a_long_evaluation_shows_its_progress():

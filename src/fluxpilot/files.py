@@ -63,8 +63,8 @@ def os_error(path, exc: OSError, doing: str = "cannot be written") -> InputFileE
     >>> str(os_error("out/a.png", PermissionError(13, "Permission denied")))
     'out/a.png: cannot be written (Permission denied)'
     """
-    if exc.errno == errno.ENAMETOOLONG:
-        name = Path(path).name
+    if exc.errno == errno.ENAMETOOLONG:   # the longest part: a folder above may be the one
+        name = max(Path(path).parts or ("",), key=lambda part: len(part.encode()))
         return InputFileError(f"{_shown(path)}: the name is too long for the file "
                               f"system ({len(name.encode())} bytes; at most "
                               f"{_name_max(path)} per file or folder name)")

@@ -74,18 +74,22 @@ class PolicyEntry:
     name: str
     description: str
     build: Callable[[Scenario, Footprint], Policy]
+    holds_table: bool = False
+    """Whether the policy keeps a (time, cell) table (as ``optimal`` does): memory checks
+    charge it for one."""
 
 
 POLICIES: dict[str, PolicyEntry] = {}
 """Policies by name."""
 
 
-def register_policy(name: str, description: str):
-    """Decorator adding a factory ``f(scenario, footprint) -> Policy`` to :data:`POLICIES`."""
+def register_policy(name: str, description: str, *, holds_table: bool = False):
+    """Decorator adding a factory ``f(scenario, footprint) -> Policy`` to :data:`POLICIES`
+    (``holds_table``: see :class:`PolicyEntry`)."""
     def deco(build):
         if name in POLICIES:
             raise ValueError(f"policy {name!r} is already registered")
-        POLICIES[name] = PolicyEntry(name, description, build)
+        POLICIES[name] = PolicyEntry(name, description, build, holds_table)
         return build
     return deco
 

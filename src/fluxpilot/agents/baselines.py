@@ -219,7 +219,8 @@ def _random(scenario: Scenario, footprint: Footprint):
     return RandomWalk()
 
 
-@register_policy("optimal", "the path of most information about the flux (dynamic program)")
+@register_policy("optimal", "the path of most information about the flux (dynamic program)",
+                 holds_table=True)
 def _optimal(scenario: Scenario, footprint: Footprint | None):
     if footprint is None:
         raise FluxpilotError("optimal plans on a known footprint: it needs the paper's world "

@@ -207,7 +207,7 @@ def resolve_policy_arg(spec: str, scenario_file: str | None):
     from fluxpilot.experiments.budget import require_memory, table_bytes
 
     scenario = None if scenario_file is None else load_scenario(scenario_file)
-    if scenario is not None and spec in POLICIES:  # planners hold (cell, time) tables
+    if scenario is not None and spec in POLICIES and POLICIES[spec].holds_table:
         g = scenario.grid
         require_memory(2 * table_bytes(scenario), f"policy {spec} on a {g.nx} x {g.ny} grid "
                        f"with {scenario.flight.observations} observations per flight")
@@ -529,8 +529,12 @@ def cmd_evaluate(args) -> int:
     start_name = args.start if args.start in s.starts else None
     flights = s.evaluation.flights if args.flights is None else args.flights
     flux = s.evaluation.flux if args.flux is None else args.flux
-    require_memory(evaluation_bytes(s, flights), f"evaluating {flights:,} flights of "
-                   f"{s.assimilation.members:,} members")
+    from fluxpilot.agents import POLICIES
+    # a (time, cell) table: optimal's, or a Q-learning run's
+    table = (POLICIES[args.policy].holds_table if args.policy in POLICIES
+             else resolved.run is not None and resolved.run.agent == "qlearning")
+    require_memory(evaluation_bytes(s, flights, planner=table), f"evaluating {flights:,} "
+                   f"flights of {s.assimilation.members:,} members")
     dyn = SamplingDynamics(s, reward=None, footprint=resolved.footprint)
     batch = evaluation_batch(s)
     policy, steps = resolved.policy, -(-flights // batch) * (dyn.horizon - 1)
@@ -658,7 +662,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="source flux in mg m^-2 s^-1 (default: the scenario's evaluation flux, 250)")
     p.add_argument("--json", action="store_true",
                    help='print {"flux": F, "field_ppm": [[...]]} indexed [x][y]')
-    p.add_argument("--plot", metavar="FILE.png", help="draw a heatmap to this PNG")
+    p.add_argument("--plot", metavar="FILE.png",
+                   help="draw a heatmap to this file (.png, .pdf or .svg)")
     p.add_argument("--force", action="store_true", help="overwrite an existing output file")
 
     p = sub.add_parser("scenario", help="print the fully resolved scenario as TOML")
@@ -722,7 +727,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="named start (upwind, crosswind, downwind) or cell indices X,Y")
     _add_scenario(p)
     p.add_argument("--flights", type=_positive_int, default=None,
-                   help="simulated flights (default 5000)")
+                   help="simulated flights (default: the scenario's evaluation.flights, "
+                        "5000 in the paper's)")
     p.add_argument("--flux", type=flux_or_prior, default=None,
                    help="true flux in mg m^-2 s^-1, or prior: drawn from the prior per flight "
                    "(default: the scenario's evaluation.flux, 250 in the paper)")
@@ -919,8 +925,11 @@ def _main(argv: list[str] | None, interrupted: StopRequest) -> int:
             os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
     except OSError as exc:  # a path the user gave that the system refuses (name too long...)
-        name = "" if exc.filename is None else f"{quote(str(exc.filename))[1:-1]}: "
-        print(f"fluxpilot {command}: error: {name}{exc.strerror or exc}", file=sys.stderr)
+        from fluxpilot.files import os_error
+
+        text = (str(exc.strerror or exc) if exc.filename is None
+                else str(os_error(exc.filename, exc, "the system refused it")))
+        print(f"fluxpilot {command}: error: {text}", file=sys.stderr)
         return 2
 
 

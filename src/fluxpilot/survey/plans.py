@@ -518,9 +518,12 @@ def read_path(spec: str) -> list[tuple[int, int]]:
     """
     p = Path(spec)
     try:
-        is_file = p.is_file()
+        is_file, is_dir = p.is_file(), p.is_dir()
     except OSError:           # a name too long for a file (a long inline path), say
-        is_file = False
+        is_file = is_dir = False
+    if is_dir:
+        raise InputFileError(f"{spec}: is a directory, not a path file (a plan's CSV or "
+                             "GeoJSON, a text file of cells) or cells x,y;x,y;...")
     if not is_file:
         if any(ch in spec for ch in "/\\") or spec.endswith((".csv", ".json", ".geojson", ".txt")):
             raise InputFileError(f"{spec}: path file not found")
