@@ -642,6 +642,10 @@ BAD = {
     "a value the scenario rejects": ("[2.0, 4.0]", "[2.0, -3.0]",
                                      ["axes.weather.wind_speed_m_s = -3.0", "line 5",
                                       ">= 0.1 and <= 50 (m/s)"]),
+    # the inline table's own line, not the [axes] header's
+    "a value in an inline table": ("weather.wind_speed_m_s = [2.0, 4.0]",
+                                   "weather = { wind_speed_m_s = [2.0, -3.0] }",
+                                   ["axes.weather.wind_speed_m_s = -3.0", "line 5"]),
     "a repeated value": ("[2.0, 4.0]", "[2.0, 2]", ["axes.weather.wind_speed_m_s = 2",
                                                     "same value"]),
     "unknown table": ("[axes]", "[axis]", ["axis", "did you mean 'axes'"]),

@@ -371,9 +371,16 @@ def scenario_value(scenario: Scenario, key: str):
 # -- reading a sweep file ---------------------------------------------------------------------
 
 def _locate(text: str, key: str) -> int | None:
-    """1-based line of a dotted key (``axes.weather.wind_speed_m_s``) in TOML text, whether
-    written under ``[axes]`` as a dotted key, under ``[axes.weather]``, or quoted; else the
-    line of the longest enclosing table header; None if neither is found."""
+    r"""1-based line of a dotted key (``axes.weather.wind_speed_m_s``) in TOML text, whether
+    written under ``[axes]`` as a dotted key, under ``[axes.weather]``, quoted, or in an
+    inline table (``weather = { wind_speed_m_s = [2, 4] }``); else the line of the longest
+    enclosing table header; None if neither is found.
+
+    Examples
+    --------
+    >>> _locate('[axes]\nweather = { wind_speed_m_s = [2, 99] }\n', "axes.weather.wind_speed_m_s")
+    2
+    """
     if not text or not key:
         return None
 
@@ -397,7 +404,15 @@ def _locate(text: str, key: str) -> int | None:
                 best, best_len = lineno, len(current)
             continue
         m = assign.match(line)
-        if m and current + split(m.group(1)) == target:
+        if not m:
+            continue
+        path = current + split(m.group(1))
+        if path == target:
+            return lineno
+        # an inline table, weather = { wind_speed_m_s = [2, 4] }: one line in TOML
+        rest = line[m.end():].split("#")[0]
+        if (path == target[:len(path)] and "{" in rest
+                and re.search(rf"(^|[{{,\s]){re.escape(target[len(path)])}\s*=", rest)):
             return lineno
     return best
 
