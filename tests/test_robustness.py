@@ -882,3 +882,75 @@ def test_a_checkpoint_of_another_run_is_started_over_without_pointing_at_resume(
     err = capsys.readouterr().err
     assert "its checkpoint cannot be continued (unreadable, or another run's)" in err
     assert "--resume would" not in err
+
+
+# -- the Python API refuses what the command line never passes it ------------------------------
+
+def test_a_training_state_of_another_scenario_or_a_longer_training_is_refused():
+    # its table had been trained on as it was: (10, 10, 16, 5) for an 8-observation flight
+    import dataclasses
+
+    from fluxpilot.agents.qlearning import QLearningConfig, train
+
+    cfg = dict(reward="kl", batch=500, epsilon_decay=0.999)
+    state = train(PAPER, QLearningConfig(episodes=1000, **cfg))
+    short = dataclasses.replace(PAPER, flight=dataclasses.replace(PAPER.flight, observations=8))
+    with pytest.raises(ValueError, match=r"shaped \(10, 10, 16, 5\), expected \(10, 10, 8, 5\)"):
+        train(short, QLearningConfig(episodes=2000, **cfg), state)
+    with pytest.raises(ValueError, match="1,000 episodes done, more than config.episodes = 500"):
+        train(PAPER, QLearningConfig(episodes=500, **cfg), state)
+    assert train(PAPER, QLearningConfig(episodes=1500, **cfg), state).episodes_done == 1500
+
+
+@pytest.mark.parametrize("kw", [dict(flights=0), dict(flights=-5), dict(flights=2.5),
+                                dict(batch=0)])
+def test_evaluate_refuses_counts_below_one(kw):
+    from fluxpilot.agents import get_policy
+    from fluxpilot.env.dynamics import SamplingDynamics
+    from fluxpilot.experiments.evaluation import evaluate
+
+    dyn = SamplingDynamics(PAPER, reward=None)
+    with pytest.raises(ValueError, match=f"`{next(iter(kw))}` must be an integer >= 1"):
+        evaluate(get_policy("tomax", PAPER, dyn.footprint), dyn, (0, 9),
+                 rng=np.random.default_rng(0), **{"flights": 5, **kw})
+
+
+def test_the_field_and_a_plan_refuse_what_no_flight_can_have():
+    from fluxpilot.model.footprint import concentration_field
+    from fluxpilot.survey.plans import flight_plan
+
+    for flux in (-1000.0, float("nan")):      # had given -416 ppm, or NaN everywhere
+        with pytest.raises(ValueError, match="`flux` must be finite and >= 0"):
+            concentration_field(PAPER, flux)
+    with pytest.raises(ValueError, match=r"cell \(12, 0\), observation 2 of the path, is off"):
+        flight_plan([(0, 0), (12, 0)], PAPER)   # had put a waypoint 250 m off the grid
+    with pytest.raises(ValueError, match="at least one observation cell"):
+        flight_plan([], PAPER)
+
+
+def test_inference_and_simulation_need_a_generator_or_a_seed():
+    # rng=None had drawn unseeded numbers: two calls, two answers
+    from fluxpilot.model.footprint import build_footprint
+    from fluxpilot.survey.infer import infer_flux
+    from fluxpilot.survey.logs import group_readings
+    from fluxpilot.survey.simulate import simulate_log
+
+    k = build_footprint(PAPER)
+    with pytest.raises(TypeError, match="`rng` is required"):
+        simulate_log([(2, 7)] * 3, PAPER, k, flux=250.0, rng=None)
+    obs = group_readings(simulate_log([(2, 7)] * 3, PAPER, k, flux=250.0, rng=1), PAPER)
+    with pytest.raises(TypeError, match="`rng` is required"):
+        infer_flux(obs, PAPER, rng=None)
+    assert infer_flux(obs, PAPER, rng=2).enkf.median == infer_flux(obs, PAPER, rng=2).enkf.median
+
+
+def test_the_survey_envs_info_names_its_centre_a_geometric_mean():
+    # exp(mean ln flux) of a mixture marginal is not its median (316.6 against 230.3 seen)
+    import gymnasium as gym
+
+    import fluxpilot.env  # noqa: F401
+
+    for env_id, median in (("fluxpilot/DroneFlux-v0", True), ("fluxpilot/DroneSurvey-v0", False)):
+        _, info = gym.make(env_id).reset(seed=0)
+        assert {"action_mask", "flux_geometric_mean", "log_flux_sd", "true_flux"} <= set(info)
+        assert ("flux_median" in info) is median

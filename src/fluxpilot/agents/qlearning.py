@@ -333,11 +333,22 @@ def train(scenario: Scenario, config: QLearningConfig, state: TrainingState | No
     TrainingDiverged
         When a batch leaves a non-finite value in the table (the rewards overflowed), with
         the state before that batch.
+    ValueError
+        ``state`` is not one of this scenario's trainings (its table's shape), or has more
+        episodes done than ``config.episodes``.
     """
     if state is None:
         state = new_training(scenario, config)
     dyn = SamplingDynamics(scenario, config.reward)
     nx, ny, horizon = dyn.nx, dyn.ny, dyn.horizon
+    # a state carried over from another scenario or a longer training: the kernels index
+    # the table without bounds checks
+    problem = q_table_problem(state.q, nx, ny, horizon)
+    if problem is not None:
+        raise ValueError(f"the training state's Q-table is {problem}")
+    if not 0 <= state.episodes_done <= config.episodes:
+        raise ValueError(f"the training state has {state.episodes_done:,} episodes done, more "
+                         f"than config.episodes = {config.episodes:,}")
     q, rng = state.q, state.rng
     returns = np.empty(config.episodes)
     returns[:state.episodes_done] = state.returns

@@ -6,6 +6,13 @@
 Registered under ``fluxpilot/DroneFlux-v0`` (and ``fluxpilot/DroneSurvey-v0``) on
 ``import fluxpilot.env``; ``gymnasium.make_vec("fluxpilot/DroneFlux-v0", num_envs=N)`` then
 returns the native batched :class:`DroneFluxVectorEnv`.
+
+Every ``info`` holds (one value per flight in the vector envs): ``action_mask`` (int8, the
+five moves, 1 = allowed), ``flux_geometric_mean`` (mg m^-2 s^-1, exp of the belief's mean
+ln flux), ``log_flux_sd`` (the belief's sd of ln flux) and ``true_flux`` (mg m^-2 s^-1);
+in ``DroneFlux-v0`` also ``flux_median``, the ensemble's lognormal fit's median (the same
+number). The survey's flux marginal, a mixture over the candidate cells, has no cheap
+median: ``fluxpilot.inference.location.flux_quantiles`` gives it.
 """
 
 from __future__ import annotations
@@ -133,9 +140,15 @@ def _checked(dyn: SamplingDynamics, state: Flights, r):
 
 
 def _info(dyn: SamplingDynamics, state: Flights) -> dict:
-    return {"action_mask": dyn.action_mask(state).astype(np.int8),
-            "flux_median": np.exp(state.mean), "log_flux_sd": state.sd.copy(),
+    """The step's info (module notes): the mask, the belief's centre and spread, the truth."""
+    info = {"action_mask": dyn.action_mask(state).astype(np.int8),
+            "flux_geometric_mean": np.exp(state.mean), "log_flux_sd": state.sd.copy(),
             "true_flux": state.true_flux.copy()}
+    if dyn.footprint is not None:
+        # the ensemble's lognormal fit: its median is exp(mean ln flux); a survey's flux
+        # marginal is a mixture over the cells, whose median is another number
+        info["flux_median"] = info["flux_geometric_mean"].copy()
+    return info
 
 
 def _first(batch):

@@ -61,6 +61,7 @@ def available_cpus() -> int:
 
 
 def dask_install_hint() -> str:
+    """The line that says how to install Dask, for a refusal of ``--dask`` without it."""
     return ("--dask needs the optional dependency dask[distributed]: pip install "
             "'fluxpilot[dask]' (or pip install 'dask[distributed]')")
 

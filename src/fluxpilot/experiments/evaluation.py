@@ -240,7 +240,15 @@ def evaluate(policy: Policy, dynamics: SamplingDynamics, start, *, flights: int 
     source : (int, int), optional
         The true source cell of an unknown-location scenario (default: the scenario's
         ``evaluation.source_cells``, else drawn per flight).
+
+    Raises
+    ------
+    ValueError
+        ``flights`` or ``batch`` is not an integer >= 1.
     """
+    for name, n in (("flights", flights), ("batch", batch)):
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+            raise ValueError(f"`{name}` must be an integer >= 1, got {n!r}")
     T = dynamics.horizon
     start = (int(start[0]), int(start[1]))
     sums = {m: np.zeros(T) for m in METRICS}

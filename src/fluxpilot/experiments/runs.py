@@ -136,6 +136,7 @@ def prepare_report_folder(out: Path, force: bool, ours: frozenset[str], what: st
 
 
 def utc_now() -> str:
+    """The time now in UTC, ISO 8601 to the second (``2026-12-15T14:40:59+00:00``)."""
     return datetime.now(timezone.utc).isoformat(timespec="seconds")
 
 

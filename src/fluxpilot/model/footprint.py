@@ -15,6 +15,8 @@ prior over thousands of candidate locations costs one plume call per weather sta
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass
 
 import numpy as np
@@ -72,8 +74,13 @@ class Footprint:
         return self.values[source][x, y]
 
     def field(self, flux, source: int = 0) -> np.ndarray:
-        """Noise-free concentration (ppm, background included) at every cell, shape (nx, ny)."""
-        return self.background_ppm + self.values[source] * float(flux)
+        """Noise-free concentration (ppm, background included) at every cell, shape (nx, ny),
+        of a flux (mg m^-2 s^-1) finite and >= 0 (ValueError otherwise, as
+        :func:`~fluxpilot.model.plume.concentration_ppm` refuses such an emission)."""
+        f = float(flux)
+        if not (math.isfinite(f) and f >= 0):
+            raise ValueError(f"`flux` must be finite and >= 0 (mg m^-2 s^-1), got {flux!r}")
+        return self.background_ppm + self.values[source] * f
 
     def hotspot(self, source: int = 0) -> tuple[int, int]:
         """Cell of highest sensitivity (the first such cell in row-major order)."""

@@ -304,6 +304,8 @@ def infer_flux(obs: Observations, scenario: Scenario, *,
     >>> res.exact.covers(250.0) and res.enkf.covers(250.0)
     True
     """
+    if rng is None:   # default_rng(None) would draw fresh, unrepeatable entropy
+        raise TypeError("`rng` is required: a numpy Generator or an integer seed")
     rng = np.random.default_rng(rng)
     s = scenario
     n = len(obs)

@@ -141,6 +141,15 @@ def flight_plan(cells, scenario: Scenario, *, rotation_deg: float = 0.0) -> Flig
     ([[0, 9], [1, 9], [1, 8]], [0.0, 140.0, 400.0], [120.0, 240.0, 120.0])
     """
     cells = np.asarray(cells, dtype=np.int64).reshape(-1, 2)
+    g = scenario.grid
+    if len(cells) == 0:
+        raise ValueError("a flight plan needs at least one observation cell")
+    off = np.flatnonzero((cells[:, 0] < 0) | (cells[:, 0] >= g.nx)
+                         | (cells[:, 1] < 0) | (cells[:, 1] >= g.ny))
+    if off.size:
+        x0, y0 = cells[off[0]]
+        raise ValueError(f"cell ({x0}, {y0}), observation {off[0] + 1} of the path, is off the "
+                         f"{g.nx} x {g.ny} grid")
     arrival, hover = observation_schedule(cells, scenario)
     new = np.ones(len(cells), dtype=bool)
     new[1:] = np.any(cells[1:] != cells[:-1], axis=1)

@@ -108,6 +108,8 @@ def simulate_log(cells, scenario: Scenario, footprint: Footprint | None, *, flux
     >>> len(log), log.time_s[:2].tolist(), float(log.x_m[0]), float(log.z_m[0])
     (24, [0.0, 10.0], 250.0, 10.0)
     """
+    if rng is None:   # default_rng(None) would draw fresh, unrepeatable entropy
+        raise TypeError("`rng` is required: a numpy Generator or an integer seed")
     rng = np.random.default_rng(rng)
     s = scenario
     flux = float(flux)
