@@ -647,6 +647,15 @@ def test_without_torch_the_neural_commands_say_how_to_install(tmp_path):
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert out.returncode == 2, out.stderr
     assert "pip install 'fluxpilot[deep]'" in out.stderr and len(out.stderr.splitlines()) == 1
+    # a sweep of ppo: the agent is refused, not a table the file never wrote (agents.ppo = {})
+    f = tmp_path / "s.toml"
+    f.write_text('[sweep]\nname = "s"\n[axes]\nagent = ["ppo", "tomax"]\n')
+    code = ("import sys; sys.modules['torch'] = None; from fluxpilot.cli import main; "
+            f"sys.exit(main(['sweep', {str(f)!r}, '--dry-run']))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 2, out.stderr
+    assert "line 4: axes.agent = 'ppo' is not allowed" in out.stderr
+    assert "pip install 'fluxpilot[deep]'" in out.stderr and "agents.ppo" not in out.stderr
 
 
 def test_the_main_commands_do_not_import_torch():

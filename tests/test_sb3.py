@@ -152,3 +152,14 @@ def test_the_adapters_attributes_and_methods_follow_sb3s_per_env_contract():
         env.env_method("close", indices=0)
     env.set_attr("x", 1)
     assert env.get_attr("x") == [1, 1, 1]
+
+
+def test_without_stable_baselines3_the_adapter_says_how_to_install_it(monkeypatch):
+    # it had been a bare ModuleNotFoundError, unlike the other optional extras
+    import importlib
+    import sys
+
+    monkeypatch.setitem(sys.modules, "stable_baselines3.common.vec_env.base_vec_env", None)
+    monkeypatch.delitem(sys.modules, "fluxpilot.env.sb3")
+    with pytest.raises(ImportError, match=r"pip install 'fluxpilot\[deep\]'"):
+        importlib.import_module("fluxpilot.env.sb3")

@@ -531,7 +531,8 @@ def add_commands(sub, command) -> None:
                    help="ES-MDA one observation at a time in flight order (the paper's scheme; "
                    "matches the exact posterior's width) instead of all at once")
     p.add_argument("--plot", metavar="FILE.png",
-                   help="draw prior vs posterior and the flight over the field (.png, .pdf or "
+                   help="draw prior vs posterior and the flight over the field (a source at an "
+                   "unknown cell: the posterior map of its cell) to this file (.png, .pdf or "
                    ".svg); the result is printed even when the figure cannot be written")
     p.add_argument("--force", action="store_true", help="overwrite an existing output file")
     _add_log_options(p)

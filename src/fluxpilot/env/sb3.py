@@ -27,7 +27,12 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-from stable_baselines3.common.vec_env.base_vec_env import VecEnv
+
+try:
+    from stable_baselines3.common.vec_env.base_vec_env import VecEnv
+except ImportError as exc:    # one line that says how, as the other optional extras do
+    raise ImportError("fluxpilot.env.sb3 needs Stable-Baselines3, which is not installed: "
+                      "pip install 'fluxpilot[deep]' (or pip install stable-baselines3)") from exc
 
 from fluxpilot.env.gym import DroneFluxVectorEnv, DroneSurveyVectorEnv
 

@@ -284,13 +284,16 @@ def _study(out: Path, settings: StudySettings, force: bool, scenario: Scenario,
         ylabel = f"return ({next(iter(rewards))[0]})"
     # one iteration's flights (4,096) per point, fewer for short (quick) trainings
     window = int(min(4096, max(64, min(len(c) for c in curves.values()) // 8)))
-    figures.save_figure(figures.learning_curves_figure(curves, window=window, ylabel=ylabel),
-                        out / "learning_curves.png", force=True)
     main_rows = [r for r in rows if r["range"] == "all"]
+    # one colour per policy in every figure of the report
+    colours = figures.label_colours([*curves, *(_label(r["policy"]) for r in main_rows)])
+    figures.save_figure(figures.learning_curves_figure(curves, window=window, ylabel=ylabel,
+                                                       colours=colours),
+                        out / "learning_curves.png", force=True)
     for sname in START_ORDER:
         by = {_label(r["policy"]): r["by_step"] for r in main_rows if r["start"] == sname}
         fig = metric_curves_figure(by, metrics=("crps", "p_true_cell", "location_error_m",
-                                                "coverage_90"),
+                                                "coverage_90"), colours=colours,
                                    title=f"survey scenario from {sname} "
                                    f"{tuple(scenario.starts[sname])}: mean over "
                                    f"{settings.curve_flights:,} flights after each observation")
@@ -413,8 +416,8 @@ def _example_worlds(policies: dict, scenario: Scenario, settings: StudySettings)
         dyn = SamplingDynamics(world, reward=None)
         flights = {_label(n): _fly_world(p, dyn, scenario.starts[sname], source, flux,
                                          settings.seed + k) for n, p in policies.items()}
-        worlds.append({"label": f"{sname}; wind from {d:.0f} deg, class {'ABCDEF'[cls - 1]}, "
-                                f"flux {flux:.0f}", "source": source,
+        worlds.append({"label": f"{sname}; wind from {d:.0f} deg, class {'ABCDEF'[cls - 1]},"
+                                f"\nflux {flux:.0f} mg m$^{{-2}}$ s$^{{-1}}$", "source": source,
                        "wind_direction_deg": d, "flights": flights})
     return worlds
 

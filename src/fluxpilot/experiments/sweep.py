@@ -530,6 +530,11 @@ def _config_error(agent: str, params: Mapping[str, Any], exc: Exception) -> Scen
     the file sets that key, so that the message points at its line; else on the agent's
     table."""
     text = str(exc)
+    from fluxpilot.agents.encoders import TorchMissing
+
+    if isinstance(exc, TorchMissing):
+        # nothing in the agent's table is wrong: the agent itself cannot run here
+        return ScenarioError("axes.agent", agent, text)
     # "`clip_coef` must be ...", about that field alone (not "`gamma` and `gae_lambda`...")
     named = re.fullmatch(r"`(\w+)` (must [^`]*)", text, flags=re.S)
     key = named.group(1) if named else next(

@@ -259,8 +259,10 @@ def _reproduce(out: Path, settings: ReproduceSettings, force: bool, scenario: Sc
     # -- 3. figures ------------------------------------------------------------------------------
     t0 = time.perf_counter()
     fig_files = {"learning_curves": "learning_curves.png", "crps_by_step": "crps_by_step.png"}
-    figures.save_figure(figures.learning_curves_figure(curves), out / fig_files["learning_curves"],
-                        force=True)
+    # one colour per policy in every figure of the report
+    colours = figures.label_colours([*curves, *(LABELS.get(p, p) for p, _ in results)])
+    figures.save_figure(figures.learning_curves_figure(curves, colours=colours),
+                        out / fig_files["learning_curves"], force=True)
     grid_res = results[("grid", "crosswind")]
     for reward in TRAINED:
         pname = f"rl-{reward}"
@@ -276,7 +278,8 @@ def _reproduce(out: Path, settings: ReproduceSettings, force: bool, scenario: Sc
         fig_files[f"paths_{reward}"] = f"paths_{reward}.png"
         figures.save_figure(fig, out / fig_files[f"paths_{reward}"], force=True)
     rows = [_row(r, pname, hotspot) for (pname, _), r in results.items()]
-    figures.save_figure(figures.crps_by_step_figure(rows, list(START_ORDER), labels=LABELS),
+    figures.save_figure(figures.crps_by_step_figure(rows, list(START_ORDER), labels=LABELS,
+                                                    colours=colours),
                         out / fig_files["crps_by_step"], force=True)
     timings["figures"] = round(time.perf_counter() - t0, 2)
     timings["total"] = round(time.perf_counter() - t_all, 2)

@@ -22,8 +22,8 @@ from fluxpilot.model.footprint import Footprint, build_footprint, plume_paramete
 from fluxpilot.model.plume import concentration_ppm, flux_to_emission
 
 __all__ = ["FIGURE_FORMATS", "crps_by_step_figure", "draw_field", "draw_path", "field_figure",
-           "figure_format", "learning_curves_figure", "moving_average", "path_figure",
-           "reward_figure", "save_figure"]
+           "figure_format", "label_colours", "learning_curves_figure", "moving_average",
+           "path_figure", "reward_figure", "save_figure"]
 
 PATH_COLOURS = ("#d95f02", "#1b9e77", "#7570b3", "#e7298a", "#66a61e", "#e6ab02")
 LINE_STYLES = ("-", "--", ":", "-.")
@@ -83,12 +83,13 @@ def _fine_field(scenario: Scenario, flux: float, n: int = 300):
 
 
 def plain_log_axis(axis) -> None:
-    """Label a log axis (``ax.yaxis``) with plain numbers, 40 rather than 4x10^1, the minor
-    ticks too where the axis spans less than about a decade."""
+    """Label a log axis (``ax.yaxis``) with plain numbers, 40 rather than 4x10^1, some minor
+    ticks too where the axis spans under two decades (a CRPS from 1.7 to 100 had shown only
+    10 and 100), every one under half a decade."""
     from matplotlib.ticker import LogFormatter
 
     axis.set_major_formatter(LogFormatter())
-    axis.set_minor_formatter(LogFormatter(minor_thresholds=(1, 0.4)))
+    axis.set_minor_formatter(LogFormatter(minor_thresholds=(2, 0.4)))
 
 
 def log_ticks(lo: float, hi: float, most: int = 7) -> list[float]:
@@ -150,7 +151,8 @@ def draw_field(ax, scenario: Scenario, flux: float, *, log: bool = False, colorb
     mesh = ax.pcolormesh(xe, ye, field.T, cmap="Reds", norm=norm, edgecolors="white",
                          linewidth=0.3)
     if colorbar:
-        cb = ax.figure.colorbar(mesh, ax=ax)
+        # as tall as a map wider than high (nx = 24, ny = 5 had a bar thrice its height)
+        cb = ax.figure.colorbar(mesh, ax=ax, shrink=min(1.0, max(0.3, g.ny / g.nx)))
         cb.set_label(f"{scenario.gas.name} concentration [ppm{', log scale' if log else ''}]")
         if log:  # plain numbers rather than 6x10^2 on a log scale
             cb.set_ticks(log_ticks(norm.vmin, norm.vmax))
@@ -165,8 +167,10 @@ def draw_field(ax, scenario: Scenario, flux: float, *, log: bool = False, colorb
             ax.clabel(cs, fmt={level: f"{level:.1f} ppm"}, fontsize=8)
             # what the line is, in the legend: where the plume first rises above the noise
             ax.plot([], [], color="0.3", lw=1.2, label="background + observation sd")
+    # under the path drawn over the map (lines are at zorder 2): a path's dot in the source's
+    # cell and its hover count stay visible
     ax.plot(scenario.source.x_m, scenario.source.y_m, marker="x", color="black", ms=9, mew=2,
-            ls="none", label="source")
+            ls="none", label="source", zorder=1.9)
     ax.set_xlim(0, g.nx * g.cell_size_m)
     ax.set_ylim(0, g.ny * g.cell_size_m)
     ax.set_aspect("equal")
@@ -262,8 +266,21 @@ def moving_average(x, window: int) -> np.ndarray:
     return (c[i] - c[lo]) / (i - lo)
 
 
+def label_colours(labels) -> dict[str, str]:
+    """One colour per label in order, matplotlib's ten defaults (``C0``, ``C1``, ...): a
+    report passes the same mapping to each of its figures, so that a policy keeps its colour
+    from the learning curves to the curves by observation.
+
+    Examples
+    --------
+    >>> label_colours(["PPO", "DQN", "PPO"])
+    {'PPO': 'C0', 'DQN': 'C1'}
+    """
+    return {name: f"C{i % 10}" for i, name in enumerate(dict.fromkeys(labels))}
+
+
 def learning_curves_figure(curves: dict, *, window: int = 1000, points: int = 3000,
-                           ylabel: str | None = None) -> Figure:
+                           ylabel: str | None = None, colours: dict | None = None) -> Figure:
     """Learning curves: the moving average of the sum of rewards per episode.
 
     ``curves`` maps a label to the returns of every episode. Without ``ylabel`` each curve's
@@ -271,7 +288,9 @@ def learning_curves_figure(curves: dict, *, window: int = 1000, points: int = 30
     order of the paper's Fig. 2 ("the range normalized sum of rewards per episode ... a moving
     average over 1,000 episodes is shown"), so rewards of different units share one axis; with
     it (curves of one reward) they are drawn as they are, in the units the label names.
+    ``colours`` maps labels to colours (default :func:`label_colours` in the curves' order).
     """
+    colours = {**label_colours(curves), **(colours or {})}
     fig = Figure(figsize=(7.0, 4.2), layout="constrained")
     ax = fig.add_subplot()
     for i, (label, returns) in enumerate(curves.items()):
@@ -285,7 +304,7 @@ def learning_curves_figure(curves: dict, *, window: int = 1000, points: int = 30
         first = window - 1 if r.size > 4 * window else 0
         step = max(1, r.size // points)
         ep = np.arange(1, r.size + 1)
-        ax.plot(ep[first::step], m[first::step], color=PATH_COLOURS[i % len(PATH_COLOURS)], lw=1.4,
+        ax.plot(ep[first::step], m[first::step], color=colours[label], lw=1.4,
                 ls=LINE_STYLES[i % len(LINE_STYLES)], label=label)
     ax.set_xlabel("episode")
     if ylabel is None:
@@ -352,19 +371,21 @@ def reward_figure(scenario: Scenario, title: str, paths: dict, grid_cells, poste
 
 
 def crps_by_step_figure(rows: list[dict], starts: list[str], *,
-                        labels: dict | None = None) -> Figure:
+                        labels: dict | None = None, colours: dict | None = None) -> Figure:
     """Mean CRPS after each observation, one panel per start, one line per policy.
 
     ``rows`` are dicts with keys ``policy``, ``start`` (name) and ``crps_by_step``;
     ``labels`` maps policy names to legend names (e.g. ``rl-kl`` to ``r = D_KL``). Trained
     policies (``rl-*``) are solid lines told apart by their markers, placed at different
     observations, so that policies flying the same path, whose lines coincide, stay visible.
+    ``colours`` maps legend names to colours (default :func:`label_colours` in the rows'
+    order).
     """
     labels = labels or {}
     fig = Figure(figsize=(4.2 * len(starts), 4.0), layout="constrained")
     axes = np.atleast_1d(fig.subplots(1, len(starts), sharey=True))
     policies = list(dict.fromkeys(r["policy"] for r in rows))
-    palette = [f"C{i}" for i in range(10)]  # matplotlib's ten distinct default colours
+    colours = {**label_colours(labels.get(p, p) for p in policies), **(colours or {})}
     rl = [p for p in policies if p.startswith("rl-")]
     others = [p for p in policies if p not in rl]
     dashes = ("--", "-.", ":", (0, (5, 1, 1, 1)), (0, (1, 3)))
@@ -372,10 +393,10 @@ def crps_by_step_figure(rows: list[dict], starts: list[str], *,
     for i, p in enumerate(policies):
         if p in rl:
             k = rl.index(p)
-            styles[p] = dict(color=palette[i % len(palette)], ls="-", marker=MARKERS[k % 6],
+            styles[p] = dict(color=colours[labels.get(p, p)], ls="-", marker=MARKERS[k % 6],
                              ms=5, markevery=(k, len(rl)), lw=1.5 + 0.8 * (len(rl) - 1 - k))
         else:
-            styles[p] = dict(color=palette[i % len(palette)],
+            styles[p] = dict(color=colours[labels.get(p, p)],
                              ls=dashes[others.index(p) % len(dashes)], lw=1.3)
     for ax, start in zip(axes, starts):
         for r in rows:

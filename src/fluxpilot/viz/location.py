@@ -13,7 +13,7 @@ from matplotlib.figure import Figure
 from matplotlib.ticker import MaxNLocator
 
 from fluxpilot.config.scenario import Scenario
-from fluxpilot.viz.figures import PATH_COLOURS, plain_log_axis
+from fluxpilot.viz.figures import PATH_COLOURS, label_colours, plain_log_axis
 
 __all__ = ["METRIC_LABELS", "location_maps_figure", "metric_curves_figure"]
 
@@ -73,21 +73,26 @@ def location_maps_figure(scenario: Scenario, cells, maps: dict, *, true_cell, ti
 
 
 def metric_curves_figure(curves: dict, *, metrics=("crps", "p_true_cell", "location_error_m",
-                                                   "coverage_90"), title: str = "") -> Figure:
+                                                   "coverage_90"), title: str = "",
+                         colours: dict | None = None) -> Figure:
     """Each metric after every observation, one line per policy.
 
     Parameters
     ----------
     curves : dict of str to dict of str to array_like
         Policy -> metric -> mean over flights after each observation.
+    colours : dict of str to colour, optional
+        Each policy's colour (default :func:`~fluxpilot.viz.figures.label_colours` in the
+        curves' order).
     """
+    colours = {**label_colours(curves), **(colours or {})}
     fig = Figure(figsize=(3.6 * len(metrics), 3.4), layout="constrained")
     axes = np.atleast_1d(fig.subplots(1, len(metrics)))
     styles = ("-", "--", "-.", ":")
     for ax, m in zip(axes, metrics):
         for i, (name, by) in enumerate(curves.items()):
             y = np.asarray(by[m], dtype=float)
-            ax.plot(np.arange(1, y.size + 1), y, color=f"C{i % 10}", ls=styles[i % 4], lw=1.5,
+            ax.plot(np.arange(1, y.size + 1), y, color=colours[name], ls=styles[i % 4], lw=1.5,
                     label=name)
         if m == "crps":
             ax.set_yscale("log")

@@ -67,6 +67,25 @@ def _source_positions(scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
     return (c[:, 0] + 0.5) * size, (c[:, 1] + 0.5) * size
 
 
+def _spread_repeats(obs: Observations, cell_size_m: float
+                    ) -> tuple[np.ndarray, np.ndarray, bool]:
+    """Where to draw each observation (m): at its position, except that the observations
+    of a cell visited more than once go round a ring of 0.3 cells about their positions,
+    the first at the top and on clockwise, so that none hides another (a hover's 12
+    observations had shown only the last). Also whether any cell was repeated."""
+    x, y = np.array(obs.x_m, dtype=float), np.array(obs.y_m, dtype=float)
+    cells = np.asarray(obs.cell).reshape(-1, 2)
+    _, group, counts = np.unique(cells, axis=0, return_inverse=True, return_counts=True)
+    group = group.reshape(-1)
+    repeated = bool(np.any(counts > 1))
+    for g in np.flatnonzero(counts > 1):
+        members = np.flatnonzero(group == g)
+        angle = 2 * np.pi * np.arange(members.size) / members.size
+        x[members] += 0.3 * cell_size_m * np.sin(angle)
+        y[members] += 0.3 * cell_size_m * np.cos(angle)
+    return x, y, repeated
+
+
 def inference_figure(scenario: Scenario, obs: Observations, result: Inference, *,
                      title: str = "", footprint: Footprint | None = None) -> Figure:
     """Left: the flight's observations over the field at the posterior median flux.
@@ -111,16 +130,21 @@ def inference_figure(scenario: Scenario, obs: Observations, result: Inference, *
         where = f"no one field to draw: {wind}"
     excess = np.asarray(obs.obs_ppm) - background
     ax0.plot(obs.x_m, obs.y_m, color="0.25", lw=1.0, alpha=0.8, label="flight")
-    sc = ax0.scatter(obs.x_m, obs.y_m, c=excess, cmap="viridis", s=36, edgecolors="black",
-                     linewidths=0.6, zorder=3, label="observations")
+    px, py, repeated = _spread_repeats(obs, scenario.grid.cell_size_m)
+    sc = ax0.scatter(px, py, c=excess, cmap="viridis", s=36, edgecolors="black",
+                     linewidths=0.6, zorder=3,
+                     label="observations" + ("\n(a cell's repeats around it)" if repeated
+                                             else ""))
     ax0.plot(obs.x_m[0], obs.y_m[0], marker="s", color="black", ms=8, ls="none", label="first")
     cb = fig.colorbar(sc, ax=ax0, location="left")
     cb.set_label("observed above background [ppm]" if result.background is None else
                  f"observed above background [ppm]\n(inferred: {background:.4g} ppm)")
     # wrapped by hand: matplotlib's wrap= breaks at the figure's edge, and a title centred
     # over the left panel then ran off the figure's left side
-    ax0.set_title(textwrap.fill(title or f"{plain(scenario.name)}: {len(obs)} observations; "
-                                f"{where}", 80), fontsize=9)
+    text = title or f"{plain(scenario.name)}: {len(obs)} observations; {where}"
+    # no break inside the unit (no-break spaces: textwrap breaks at ASCII ones only)
+    text = text.replace("mg m$^{-2}$ s$^{-1}$", "mg\u00a0m$^{-2}$\u00a0s$^{-1}$")
+    ax0.set_title(textwrap.fill(text, 80), fontsize=9)
     map_legend(ax0, fontsize=7)
 
     # -- prior vs posterior, per unit ln(flux)

@@ -9,7 +9,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from matplotlib import patheffects
 from matplotlib.colors import LogNorm
+from matplotlib.ticker import MaxNLocator
 from matplotlib.figure import Figure
 
 from fluxpilot.config.scenario import Scenario
@@ -48,16 +50,22 @@ def example_worlds_figure(scenario: Scenario, worlds: list[dict], *, title: str 
             ax.plot(*xy[0], marker="s", color="#1b9e77", ms=6, ls="none")
             sx, sy = ((np.asarray(world["source"], dtype=float) + 0.5) * c)
             ax.plot(sx, sy, marker="x", color="cyan", ms=9, mew=2.2, ls="none")
-            # the wind blows toward (sin(D - 180), cos(D - 180)): an arrow from the corner
+            # the wind blows toward (sin(D - 180), cos(D - 180)): an arrow in the corner no
+            # named start uses (the north-east; the upwind start's had hidden it under the
+            # path), outlined in white to show on dark cells
             d = math.radians(world["wind_direction_deg"] - 180.0)
             # one length for both components: the axes are equal, so a length per axis
             # would turn the arrow on a grid that is not square
-            x0, y0, length = 0.12 * g.nx * c, 0.88 * g.ny * c, 0.1 * min(g.nx, g.ny) * c
+            x0, y0, length = 0.85 * g.nx * c, 0.85 * g.ny * c, 0.1 * min(g.nx, g.ny) * c
             ax.annotate("", xy=(x0 + length * math.sin(d), y0 + length * math.cos(d)),
                         xytext=(x0, y0),
-                        arrowprops=dict(arrowstyle="->", color="#2166ac", lw=1.5))
+                        arrowprops=dict(arrowstyle="->", color="#2166ac", lw=1.5,
+                                        path_effects=[patheffects.withStroke(
+                                            linewidth=3.5, foreground="white")]))
             ax.set_title(f"{name}\n{f.get('text', '')}", fontsize=8)
             ax.set_aspect("equal")
+            # no tick at the right edge: it ran into the next panel's 0 ("1000 0")
+            ax.xaxis.set_major_locator(MaxNLocator(nbins=3, prune="upper"))
             if r == len(worlds) - 1:
                 ax.set_xlabel("x [m]")
             if k == 0:
