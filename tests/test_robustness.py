@@ -950,7 +950,66 @@ def test_the_survey_envs_info_names_its_centre_a_geometric_mean():
 
     import fluxpilot.env  # noqa: F401
 
-    for env_id, median in (("fluxpilot/DroneFlux-v0", True), ("fluxpilot/DroneSurvey-v0", False)):
-        _, info = gym.make(env_id).reset(seed=0)
+    from fluxpilot.config.toml import scenario_from_mapping
+
+    varying = scenario_from_mapping({"weather": {"wind_direction_deg": {"uniform": [300.0,
+                                                                               340.0]}}})
+    for env_id, kw, median in (("fluxpilot/DroneFlux-v0", {}, True),
+                               # a known source under weather drawn per flight: an ensemble
+                               ("fluxpilot/DroneFlux-v0", {"scenario": varying}, True),
+                               ("fluxpilot/DroneSurvey-v0", {}, False)):
+        _, info = gym.make(env_id, **kw).reset(seed=0)
         assert {"action_mask", "flux_geometric_mean", "log_flux_sd", "true_flux"} <= set(info)
         assert ("flux_median" in info) is median
+
+
+def test_a_sweep_checks_its_planners_worlds_without_building_their_tables(tmp_path, monkeypatch):
+    # the check had built optimal's (T, nx, ny) table for every point: 7.45 GiB on a
+    # 1000 x 1000 grid of 1000 observations, a traceback under a memory limit
+    import fluxpilot.agents.baselines as baselines
+    from fluxpilot.experiments.sweep import load_sweep
+
+    monkeypatch.setattr(baselines, "InformationOptimal",
+                        lambda *a, **k: pytest.fail("optimal's table was built"))
+    f = tmp_path / "s.toml"
+    f.write_text('[sweep]\nname = "big"\n[scenario]\ngrid.nx = 1000\ngrid.ny = 1000\n'
+                 'flight.observations = 1000\n[axes]\nweather.wind_speed_m_s = [2.0, 3.0]\n'
+                 'agent = ["optimal", "tomax"]\n')
+    assert len(load_sweep(f)) == 4
+
+
+def test_a_path_too_long_in_all_is_not_called_a_long_name():
+    from fluxpilot.files import os_error
+
+    err = OSError(errno.ENAMETOOLONG, os.strerror(errno.ENAMETOOLONG))
+    assert "the path is too long for the file system (4504 bytes)" in str(
+        os_error("x/../" * 900 + "run2", err))
+    assert "(300 bytes; at most" in str(os_error("a" * 300, err))
+
+
+def test_an_update_of_several_sources_refuses_a_prediction_that_is_not_finite():
+    from fluxpilot.inference.esmda_vector import esmda_sources
+
+    th = np.zeros((4, 50, 1, 3))
+    th[..., 0] = np.log(100.0) + np.random.default_rng(0).standard_normal((4, 50, 1))
+    th[..., 1:] = 500.0
+    with pytest.raises(ValueError, match="`predict` returned values that are not finite"):
+        esmda_sources(th, np.full(4, 600.0), lambda xy: np.full(xy.shape[:-1], 0.8),
+                      background_ppm=float("nan"), obs_var=75.0, rng=np.random.default_rng(1))
+
+
+def test_one_hundred_plain_iterations_are_not_a_capped_update():
+    # every observation takes its 100 iterations: they had all been counted "capped" and the
+    # evaluation called untrustworthy at the prior's median
+    import dataclasses
+
+    from fluxpilot.agents import get_policy
+    from fluxpilot.env.dynamics import SamplingDynamics
+    from fluxpilot.experiments.evaluation import evaluate
+
+    s = PAPER.replace(assimilation=dataclasses.replace(PAPER.assimilation, iterations=100,
+                                                       members=20))
+    dyn = SamplingDynamics(s, reward=None)
+    res = evaluate(get_policy("tomax", s, dyn.footprint), dyn, (9, 0), flights=8, flux=100.0,
+                   rng=np.random.default_rng(0))
+    assert res.capped == 0.0 and res.trusted

@@ -163,3 +163,14 @@ def test_without_stable_baselines3_the_adapter_says_how_to_install_it(monkeypatc
     monkeypatch.delitem(sys.modules, "fluxpilot.env.sb3")
     with pytest.raises(ImportError, match=r"pip install 'fluxpilot\[deep\]'"):
         importlib.import_module("fluxpilot.env.sb3")
+
+
+def test_a_dependency_of_stable_baselines3_that_fails_is_named_not_sb3():
+    # SB3 is installed but torch cannot be imported: the hint had said SB3 was missing
+    import subprocess
+    import sys
+
+    code = "import sys; sys.modules['torch'] = None; import fluxpilot.env.sb3"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode != 0 and "torch" in out.stderr.splitlines()[-1]
+    assert "fluxpilot[deep]" not in out.stderr.splitlines()[-1]

@@ -176,6 +176,18 @@ def test_an_ensemble_interval_holding_little_exact_probability_is_reported():
         assert not any("disagree" in w for w in res.warnings)
 
 
+def test_an_ensemble_too_coarse_for_a_tiny_noise_is_reported_as_such():
+    # a 0.001 ppm sensor: the exact posterior is a few thousandths wide, the ensemble's
+    # interval far wider though it holds it; the warning had blamed readings far from the
+    # prior and offered a step limit, which changes nothing
+    s = PAPER.replace(sensor=replace(PAPER.sensor, noise_sd_ppm=0.001))
+    res = infer.infer_flux(_observe(HOTSPOT, 250.0, seed=1, scenario=s), s, rng=5)
+    (hint,) = [w for w in res.warnings if "disagree" in w]
+    assert "100 members cannot resolve a posterior this narrow" in hint
+    assert "step_limit" not in hint and "far from what the prior expects" not in hint
+    assert " 250 to 250 " not in hint          # the digits that tell the bounds apart
+
+
 def test_readings_far_from_the_flight_altitude_are_reported():
     obs = _observe(HOTSPOT, 250.0, seed=1)
     assert not any("altitude" in w for w in infer.infer_flux(obs, PAPER, rng=0).warnings)

@@ -319,8 +319,9 @@ def test_force_keeps_a_base_scenario_written_where_the_resolved_copy_goes(tmp_pa
     (proj / "s.toml").write_text('[sweep]\nbase = "base_scenario.toml"\n[axes]\n'
                                  'agent = ["tomax"]\n[evaluation]\nflights = 2\n')
     assert load_sweep(proj / "s.toml").base_file == str(proj / "base_scenario.toml")
-    assert _sweep(proj / "s.toml", "--out", proj, "--force", "--quiet") == 2
-    assert "base_scenario.toml is this command's input" in capsys.readouterr().err
+    for extra in ("--quiet", "--dry-run"):         # the dry run says what the run would
+        assert _sweep(proj / "s.toml", "--out", proj, "--force", extra) == 2
+        assert "base_scenario.toml is this command's input" in capsys.readouterr().err
     assert (proj / "base_scenario.toml").read_text() == mine
 
 

@@ -65,6 +65,9 @@ def os_error(path, exc: OSError, doing: str = "cannot be written") -> InputFileE
     """
     if exc.errno == errno.ENAMETOOLONG:   # the longest part: a folder above may be the one
         name = max(Path(path).parts or ("",), key=lambda part: len(part.encode()))
+        if len(name.encode()) <= _name_max(path):     # short parts, too many of them
+            return InputFileError(f"{_shown(path)}: the path is too long for the file "
+                                  f"system ({len(str(path).encode())} bytes)")
         return InputFileError(f"{_shown(path)}: the name is too long for the file "
                               f"system ({len(name.encode())} bytes; at most "
                               f"{_name_max(path)} per file or folder name)")

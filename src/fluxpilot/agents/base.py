@@ -36,7 +36,8 @@ from fluxpilot.env.dynamics import Observation
 from fluxpilot.errors import FluxpilotError
 from fluxpilot.model.footprint import Footprint
 
-__all__ = ["POLICIES", "BasePolicy", "Policy", "PolicyEntry", "get_policy", "register_policy"]
+__all__ = ["POLICIES", "BasePolicy", "Policy", "PolicyEntry", "check_policy_world", "get_policy",
+           "register_policy"]
 
 
 @runtime_checkable
@@ -77,21 +78,35 @@ class PolicyEntry:
     holds_table: bool = False
     """Whether the policy keeps a (time, cell) table (as ``optimal`` does): memory checks
     charge it for one."""
+    world: Callable[[Scenario], None] | None = None
+    """Raises :class:`FluxpilotError` where the scenario's world is one the policy cannot fly
+    (:func:`check_policy_world`), without building it."""
 
 
 POLICIES: dict[str, PolicyEntry] = {}
 """Policies by name."""
 
 
-def register_policy(name: str, description: str, *, holds_table: bool = False):
+def register_policy(name: str, description: str, *, holds_table: bool = False,
+                    world: Callable[[Scenario], None] | None = None):
     """Decorator adding a factory ``f(scenario, footprint) -> Policy`` to :data:`POLICIES`
-    (``holds_table``: see :class:`PolicyEntry`)."""
+    (``holds_table``, ``world``: see :class:`PolicyEntry`)."""
     def deco(build):
         if name in POLICIES:
             raise ValueError(f"policy {name!r} is already registered")
-        POLICIES[name] = PolicyEntry(name, description, build, holds_table)
+        POLICIES[name] = PolicyEntry(name, description, build, holds_table, world)
         return build
     return deco
+
+
+def check_policy_world(name: str, scenario: Scenario) -> None:
+    """Refuse (:class:`FluxpilotError`) the registered policy ``name`` in a world it cannot
+    fly (``optimal`` where the weather varies, the infotaxis planners where the source is
+    known), as building it would, but without building its tables: a sweep checks every
+    point's planners before anything runs."""
+    entry = POLICIES.get(name)
+    if entry is not None and entry.world is not None:
+        entry.world(scenario)
 
 
 def get_policy(name: str, scenario: Scenario, footprint: Footprint) -> Policy:

@@ -39,7 +39,7 @@ from fluxpilot.config.scenario import Scenario
 from fluxpilot.env.dynamics import Observation
 from fluxpilot.errors import FluxpilotError
 from fluxpilot.model import grid as moves
-from fluxpilot.model.footprint import Footprint
+from fluxpilot.model.footprint import Footprint, scenario_footprint
 
 __all__ = ["GridSurvey", "InformationOptimal", "PathPolicy", "PlumeFollower", "RandomWalk",
            "toward"]
@@ -219,13 +219,20 @@ def _random(scenario: Scenario, footprint: Footprint):
     return RandomWalk()
 
 
-@register_policy("optimal", "the path of most information about the flux (dynamic program)",
-                 holds_table=True)
-def _optimal(scenario: Scenario, footprint: Footprint | None):
-    if footprint is None:
+def _needs_paper_world(scenario: Scenario) -> None:
+    """Refuse ``optimal`` where no one footprint is shared by every flight."""
+    if not scenario.paper_world:
         raise FluxpilotError("optimal plans on a known footprint: it needs the paper's world "
                              "(a known source under steady weather); in a survey use "
                              "infotaxis")
+
+
+@register_policy("optimal", "the path of most information about the flux (dynamic program)",
+                 holds_table=True, world=_needs_paper_world)
+def _optimal(scenario: Scenario, footprint: Footprint | None):
+    _needs_paper_world(scenario)
+    if footprint is None:        # the paper's world, but no footprint given
+        footprint = scenario_footprint(scenario)
     return InformationOptimal(scenario, footprint)
 
 
@@ -239,7 +246,15 @@ def _needs_unknown_source(name: str, scenario: Scenario) -> float:
     return scenario.sensor.observation_sd_ppm ** 2
 
 
-@register_policy("infotaxis", "greedy one-step expected information about (location, flux)")
+def _unknown_source_world(name: str):
+    """The world check of the planner ``name`` on the location posterior."""
+    def check(scenario: Scenario) -> None:
+        _needs_unknown_source(name, scenario)
+    return check
+
+
+@register_policy("infotaxis", "greedy one-step expected information about (location, flux)",
+                 world=_unknown_source_world("infotaxis"))
 def _infotaxis(scenario: Scenario, footprint: Footprint | None):
     return Infotaxis(_needs_unknown_source("infotaxis", scenario))
 
@@ -251,7 +266,8 @@ def grid_survey_reach(scenario: Scenario) -> int:
     return max(1, int(np.abs(np.diff(cells, axis=0)).sum(axis=1).max(initial=1)))
 
 
-@register_policy("infotaxis-hop", "infotaxis over every cell within the grid survey's hop")
+@register_policy("infotaxis-hop", "infotaxis over every cell within the grid survey's hop",
+                 world=_unknown_source_world("infotaxis-hop"))
 def _infotaxis_hop(scenario: Scenario, footprint: Footprint | None):
     return HopInfotaxis(_needs_unknown_source("infotaxis-hop", scenario),
                         grid_survey_reach(scenario), scenario.grid.ny)
@@ -261,11 +277,13 @@ PATH_HORIZON = 3
 """Moves ``infotaxis-path`` looks ahead (5^3 = 125 paths a step)."""
 
 
-@register_policy("infotaxis-path", "the first move of the most informative path of 3 moves")
+@register_policy("infotaxis-path", "the first move of the most informative path of 3 moves",
+                 world=_unknown_source_world("infotaxis-path"))
 def _infotaxis_path(scenario: Scenario, footprint: Footprint | None):
     return PathInfotaxis(_needs_unknown_source("infotaxis-path", scenario), PATH_HORIZON)
 
 
-@register_policy("infotaxis-global", "toward the cell of most expected information, anywhere")
+@register_policy("infotaxis-global", "toward the cell of most expected information, anywhere",
+                 world=_unknown_source_world("infotaxis-global"))
 def _infotaxis_global(scenario: Scenario, footprint: Footprint | None):
     return GlobalInfotaxis(_needs_unknown_source("infotaxis-global", scenario))

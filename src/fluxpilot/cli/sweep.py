@@ -88,7 +88,7 @@ def cmd_sweep(args) -> int:
                              "folder path")
     sweep = load_sweep(args.file)
     out = Path(args.out) if args.out else Path("sweeps") / sweep.name
-    if args.force and not args.dry_run:
+    if args.force:             # a dry run refuses what the run would
         from fluxpilot.files import check_input_kept
         check_input_kept(args.file, out, ("sweep.toml",), doing="sweep --force")
         check_input_kept(sweep.base_file, out, ("base_scenario.toml",), doing="sweep --force")

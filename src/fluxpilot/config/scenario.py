@@ -612,9 +612,11 @@ def start_reference(grid: Grid, source: Source) -> tuple[float, float]:
 
 def wind_starts(grid: Grid, source: Source, weather: Weather) -> dict[str, tuple[int, int]]:
     """Named starts on the grid's edge from the wind: ``upwind`` (the edge cell furthest
-    upwind of the source, along the wind), ``downwind`` (furthest downwind) and ``crosswind``
+    upwind of the source, along the wind; among those within a tenth of a cell of it, the
+    nearest the wind's line), ``downwind`` (furthest downwind, likewise) and ``crosswind``
     (furthest from the source across the wind among the edge cells at most one cell up or
-    down the wind from it). Ties go to the first cell in row-major order. The reference point
+    down the wind from it; within a tenth of a cell of that, the nearest level with the
+    source). Ties go to the first cell in row-major order. The reference point
     is the known source, else the grid's centre; a varying wind counts by its
     :func:`central_direction`.
 
@@ -622,6 +624,9 @@ def wind_starts(grid: Grid, source: Source, weather: Weather) -> dict[str, tuple
     --------
     >>> wind_starts(Grid(), Source(), Weather(wind_direction_deg=270.0))   # from the west
     {'upwind': (0, 8), 'downwind': (9, 8), 'crosswind': (1, 0)}
+    >>> wind_starts(Grid(), Source(x_m=450.0, y_m=450.0),
+    ...             Weather(wind_direction_deg=0.1))["upwind"]          # from the north
+    (4, 9)
     """
     c = grid.cell_size_m
     sx, sy = start_reference(grid, source)
@@ -635,10 +640,19 @@ def wind_starts(grid: Grid, source: Source, weather: Weather) -> dict[str, tuple
         return rx * ex + ry * ey, abs(rx * ey - ry * ex)
 
     ac = {cell: along_cross(cell) for cell in edge}
-    up = min(edge, key=lambda k: (round(ac[k][0], 9), round(ac[k][1], 9)))
-    down = max(edge, key=lambda k: (round(ac[k][0], 9), -round(ac[k][1], 9)))
+    # within a tenth of a cell of the furthest along the wind, the cell nearest the wind's
+    # line through the source: a wind 0.1 degrees off north had put the upwind start at the
+    # far corner, 450 m across the wind, for 1.6 m further upwind
+    lo = min(a for a, _ in ac.values())
+    hi = max(a for a, _ in ac.values())
+    up = min((k for k in edge if ac[k][0] <= lo + 0.1 * c),
+             key=lambda k: (round(ac[k][1], 9), round(ac[k][0], 9)))
+    down = min((k for k in edge if ac[k][0] >= hi - 0.1 * c),
+               key=lambda k: (round(ac[k][1], 9), -round(ac[k][0], 9)))
     near = [k for k in edge if abs(ac[k][0]) <= c] or edge
-    cross = max(near, key=lambda k: (round(ac[k][1], 9), -round(abs(ac[k][0]), 9)))
+    far = max(ac[k][1] for k in near)
+    cross = min((k for k in near if ac[k][1] >= far - 0.1 * c),
+                key=lambda k: (round(abs(ac[k][0]), 9), -round(ac[k][1], 9)))
     return {"upwind": up, "downwind": down, "crosswind": cross}
 
 

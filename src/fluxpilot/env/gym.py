@@ -10,9 +10,10 @@ returns the native batched :class:`DroneFluxVectorEnv`.
 Every ``info`` holds (one value per flight in the vector envs): ``action_mask`` (int8, the
 five moves, 1 = allowed), ``flux_geometric_mean`` (mg m^-2 s^-1, exp of the belief's mean
 ln flux), ``log_flux_sd`` (the belief's sd of ln flux) and ``true_flux`` (mg m^-2 s^-1);
-in ``DroneFlux-v0`` also ``flux_median``, the ensemble's lognormal fit's median (the same
-number). The survey's flux marginal, a mixture over the candidate cells, has no cheap
-median: ``fluxpilot.inference.location.flux_quantiles`` gives it.
+where the source is known (an ES-MDA ensemble: ``DroneFlux-v0``) also ``flux_median``, the
+ensemble's lognormal fit's median (the same number). The flux marginal of a source at an
+unknown cell (``DroneSurvey-v0``), a mixture over the candidate cells, has no cheap median:
+``fluxpilot.inference.location.flux_quantiles`` gives it.
 """
 
 from __future__ import annotations
@@ -144,9 +145,10 @@ def _info(dyn: SamplingDynamics, state: Flights) -> dict:
     info = {"action_mask": dyn.action_mask(state).astype(np.int8),
             "flux_geometric_mean": np.exp(state.mean), "log_flux_sd": state.sd.copy(),
             "true_flux": state.true_flux.copy()}
-    if dyn.footprint is not None:
-        # the ensemble's lognormal fit: its median is exp(mean ln flux); a survey's flux
-        # marginal is a mixture over the cells, whose median is another number
+    if dyn.scenario.source.known:
+        # an ES-MDA ensemble's lognormal fit: its median is exp(mean ln flux); the flux
+        # marginal of a source at an unknown cell is a mixture over the cells, whose median
+        # is another number
         info["flux_median"] = info["flux_geometric_mean"].copy()
     return info
 

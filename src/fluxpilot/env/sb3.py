@@ -31,6 +31,8 @@ import numpy as np
 try:
     from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 except ImportError as exc:    # one line that says how, as the other optional extras do
+    if not (exc.name or "").startswith("stable_baselines3"):
+        raise                 # installed, but something it needs failed: say that instead
     raise ImportError("fluxpilot.env.sb3 needs Stable-Baselines3, which is not installed: "
                       "pip install 'fluxpilot[deep]' (or pip install stable-baselines3)") from exc
 

@@ -306,7 +306,10 @@ def evaluate(policy: Policy, dynamics: SamplingDynamics, start, *, flights: int 
                             final_rmse=np.concatenate(rmse), final_log_mean=np.concatenate(lm),
                             final_log_sd=np.concatenate(ls), path=path,
                             restricted=float(np.mean(steps > dynamics.iterations)),
-                            capped=float(np.mean(steps >= MAX_STEPS)),
+                            # all the steps, and more than the plain iterations: 100
+                            # iterations of 100 steps are the plain update, not a cap
+                            capped=float(np.mean((steps >= MAX_STEPS)
+                                                 & (steps > dynamics.iterations))),
                             exact_crps=np.concatenate(exact_c) if exact_c else None,
                             truth_sds=None if flux == "prior" or dynamics.exact_belief else
                             (float(np.log(flux)) - prior.log_mean) / prior.log_sd,

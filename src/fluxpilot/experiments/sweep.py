@@ -89,6 +89,7 @@ from typing import Any, Callable, Mapping, Sequence, TextIO
 import numpy as np
 
 from fluxpilot.agents import POLICIES, get_policy
+from fluxpilot.agents.base import check_policy_world
 from fluxpilot.agents.qlearning import QLearningConfig, TrainingInterrupted
 from fluxpilot.config.distributions import Distribution
 from fluxpilot.config.scenario import BUILTIN, PAPER, SECTIONS, Scenario, resolve_start
@@ -773,12 +774,11 @@ def sweep_from_mapping(data: Mapping[str, Any], *, file: str | None = None,
             except ScenarioError as exc:
                 raise ScenarioError("evaluation.starts", st, exc.allowed) from None
         values = tuple((a.key, scenario_value(s, a.key)) for a in axes)
-        baselines = [a for a in agents if a not in AGENTS]
-        if baselines:              # a planner this world cannot fly is refused before any work
-            footprint = scenario_footprint(s)
-            for a in baselines:
+        # a planner this world cannot fly is refused before any work (its tables unbuilt)
+        for a in agents:
+            if a not in AGENTS:
                 try:
-                    get_policy(a, s, footprint)
+                    check_policy_world(a, s)
                 except FluxpilotError as exc:
                     shown = values_text(values)
                     raise ScenarioError("axes.agent", a, (f"in the cell with {shown}" if shown

@@ -168,6 +168,9 @@ def esmda_vector_update(params, predict: Callable[[np.ndarray], np.ndarray], obs
         if y.shape != (F, M):
             raise ValueError(f"`predict` must return shape (flights, members) = {(F, M)}, got "
                              f"{y.shape}")
+        if not np.all(np.isfinite(y)):   # a NaN footprint or background would pass into theta
+            raise ValueError("`predict` returned values that are not finite (a footprint or "
+                             "background that is not finite, or an overflowing flux)")
         dt = theta - theta.mean(axis=1, keepdims=True)
         dy = y - y.mean(axis=1, keepdims=True)
         cov = np.einsum("fmp,fm->fp", dt, dy) / M            # cov(theta, y): (F, P)

@@ -260,6 +260,20 @@ def _log_warnings(obs: Observations, scenario: Scenario) -> list[str]:
     return out
 
 
+def _interval(lo: float, hi: float) -> str:
+    """``lo to hi`` with the digits that tell them apart (``249.997 to 250.003``, not
+    ``250 to 250``), at least 4 significant ones.
+
+    Examples
+    --------
+    >>> _interval(16.41, 609.25), _interval(249.9971, 250.0032)
+    ('16.41 to 609.2', '249.997 to 250.003')
+    """
+    scale = max(abs(lo), abs(hi))
+    digits = 4 if hi <= lo or scale == 0 else max(4, math.ceil(math.log10(scale / (hi - lo))) + 1)
+    return f"{lo:.{min(digits, 15)}g} to {hi:.{min(digits, 15)}g}"
+
+
 def infer_flux(obs: Observations, scenario: Scenario, *,
                rng: np.random.Generator | int,
                sequential: bool = False) -> Inference:
@@ -380,19 +394,26 @@ def infer_flux(obs: Observations, scenario: Scenario, *,
     held = float(np.diff(np.interp(np.log([enkf.lower, enkf.upper]), post.log_flux,
                                    post.cdf()))[0])
     if held < HELD_MIN or enkf_width > 10.0 * width:
-        how = ("do not overlap" if enkf.upper < exact.lower or enkf.lower > exact.upper
-               else f"the ensemble's holds {held:.0%} of the exact posterior's probability"
-               if held < HELD_MIN else "the ensemble's is over 10 times wider")
-        warnings.append(f"ES-MDA and the exact posterior disagree (90% intervals "
-                        f"{enkf.lower:.4g} to {enkf.upper:.4g} and {exact.lower:.4g} to "
-                        f"{exact.upper:.4g} mg m^-2 s^-1: {how}): the ensemble's linear "
-                        "updates fail for readings this far from what the prior expects; use "
-                        "the exact posterior"
-                        # the restriction tames overshoots into the upper tail only
-                        + ("" if s.assimilation.step_limit > 0 or enkf.median < exact.median
-                           or exact.median < p.median
-                           else ", or restrict ES-MDA's steps (assimilation.step_limit = 3 in "
-                           "the scenario file)"))
+        intervals = (f"90% intervals {_interval(enkf.lower, enkf.upper)} and "
+                     f"{_interval(exact.lower, exact.upper)} mg m^-2 s^-1")
+        if held >= HELD_MIN:
+            # the ensemble holds the exact posterior, only far wider: its members cannot
+            # resolve a posterior this narrow (a tiny noise); no restriction of steps helps
+            warnings.append(f"ES-MDA and the exact posterior disagree ({intervals}: the "
+                            "ensemble's is over 10 times wider): its "
+                            f"{s.assimilation.members} members cannot resolve a posterior this "
+                            "narrow; use the exact posterior")
+        else:
+            how = ("do not overlap" if enkf.upper < exact.lower or enkf.lower > exact.upper
+                   else f"the ensemble's holds {held:.0%} of the exact posterior's probability")
+            warnings.append(f"ES-MDA and the exact posterior disagree ({intervals}: {how}): "
+                            "the ensemble's linear updates fail for readings this far from "
+                            "what the prior expects; use the exact posterior"
+                            # the restriction tames overshoots into the upper tail only
+                            + ("" if s.assimilation.step_limit > 0
+                               or enkf.median < exact.median or exact.median < p.median
+                               else ", or restrict ES-MDA's steps (assimilation.step_limit = "
+                               "3 in the scenario file)"))
     warnings[0:0] = units
     alt = s.grid.altitude_m
     dz = float(np.median(np.abs(np.asarray(obs.z_m) - alt)))
