@@ -435,6 +435,28 @@ def test_sigterm_writes_a_checkpoint_like_sigint(tmp_path):
     assert 0 < info["episodes_done"] < 400000
 
 
+def test_a_scenario_file_edited_while_the_run_trains_still_resumes(tmp_path):
+    # the checkpoint had hashed the edited file, which the next header wrote back: "Continue
+    # with --resume" was then refused for another scenario.toml
+    out = tmp_path / "run"
+    p = subprocess.Popen([sys.executable, "-m", "fluxpilot", "train", "--reward", "kl", "--out",
+                          str(out), "--episodes", "400000", "--batch", "1000",
+                          "--checkpoint-every", "1000", "--quiet"],
+                         stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 60
+    while not (out / "checkpoint.npz").exists() and time.time() < deadline:
+        time.sleep(0.05)
+    f = out / "scenario.toml"
+    f.write_text(f.read_text().replace("wind_speed_m_s = 4.0", "wind_speed_m_s = 7.0"))
+    time.sleep(0.3)                      # a few more checkpoints after the edit
+    p.send_signal(signal.SIGINT)
+    err = p.communicate(timeout=60)[1]
+    assert p.returncode == 130, err
+    assert "wind_speed_m_s = 4.0" in f.read_text()          # the run's own text, back
+    code, _, err = _run(["train", "--resume", "--out", out, "--episodes", "400000", "--quiet"])
+    assert code == 0, err
+
+
 def test_resume_without_a_checkpoint_trains_from_the_start(run_dir, tmp_path):
     folder = _unfinished(run_dir, tmp_path / "run", status="running", checkpoint=False)
     code, out, err = _run(["train", "--resume", "--out", folder, "--quiet"])
@@ -1013,3 +1035,47 @@ def test_one_hundred_plain_iterations_are_not_a_capped_update():
     res = evaluate(get_policy("tomax", s, dyn.footprint), dyn, (9, 0), flights=8, flux=100.0,
                    rng=np.random.default_rng(0))
     assert res.capped == 0.0 and res.trusted
+
+
+# -- standard streams and file systems that refuse writes -------------------------------------
+
+def _sh(cmd: str, cwd) -> subprocess.CompletedProcess:
+    return subprocess.run(["bash", "-c", cmd], cwd=cwd, capture_output=True, text=True,
+                          env={**os.environ, "PYTHONUNBUFFERED": "1"})
+
+
+def test_output_that_standard_output_cannot_take_is_an_error_not_a_cut_file(tmp_path):
+    # a full disk or a size limit had given exit 0 with the log cut short (unbuffered), or
+    # "Exception ignored ..." and status 120; a closed stdout, a traceback
+    fp = f"{sys.executable} -m fluxpilot"
+    r = _sh(f"ulimit -f 4; exec {fp} simulate grid --start upwind --flux 5 --out - > log.csv",
+            tmp_path)
+    assert r.returncode == 2 and "standard output: cannot be written (File too large)" in r.stderr
+    r = _sh(f"{fp} evaluate grid --start upwind --flights 20 --json > /dev/full", tmp_path)
+    assert r.returncode == 2 and "standard output: cannot be written" in r.stderr
+    assert "Exception ignored" not in r.stderr
+    r = _sh(f"{fp} plan grid --start upwind >&-", tmp_path)
+    assert r.returncode == 2 and "standard output is closed" in r.stderr, r.stderr
+    r = _sh(f"{fp} evaluate grid --start upwind --flights 20 --json | true", tmp_path)
+    assert r.returncode == 0 and r.stderr == ""                 # a reader gone: quiet
+
+
+def test_a_progress_line_that_cannot_be_written_does_not_stop_the_work():
+    from fluxpilot.experiments.progress import Progress
+
+    class Gone(io.StringIO):
+        def write(self, text):
+            raise BrokenPipeError(32, "Broken pipe")
+
+    bar = Progress(100, desc="train", stream=Gone(), enabled=True, interval=0.0)
+    bar.update(50)                        # had raised, ending a training at its first line
+    bar.update(100)
+    bar.close("done")
+    assert not bar.enabled
+
+
+def test_a_pdf_that_the_disk_cannot_take_is_one_line(tmp_path):
+    # the PDF backend had turned the write error into an AttributeError traceback
+    r = _sh(f"ulimit -f 8; exec {sys.executable} -m fluxpilot field --plot f.pdf", tmp_path)
+    assert r.returncode == 2 and "f.pdf: cannot be written (File too large)" in r.stderr
+    assert "Traceback" not in r.stderr and list(tmp_path.iterdir()) == []

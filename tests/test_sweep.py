@@ -878,3 +878,28 @@ def test_a_sweep_to_standard_output_is_refused(tmp_path, capsys, monkeypatch):
     assert main(["sweep", "s.toml", "--out", "-"]) == 2
     assert "--out -: a sweep's folder cannot go to standard output" in capsys.readouterr().err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["s.toml"]
+
+
+def test_a_cell_that_cannot_be_written_names_its_own_folder(tmp_path, monkeypatch):
+    # the message had named cells/.tmp-<id>.<pid>.<token>/cell.json, a folder removed since
+    import fluxpilot.experiments.sweep as sw
+    from fluxpilot.errors import InputFileError
+    from fluxpilot.experiments.sweep import CellTask, run_cell
+
+    f = tmp_path / "s.toml"
+    f.write_text('[sweep]\nname = "w"\n[axes]\nagent = ["tomax"]\n[evaluation]\nflights = 2\n'
+                 'starts = ["upwind"]\n')
+    cell = load_sweep(f).cells[0]
+    real = sw.write_json
+
+    def full(path, data, **kw):
+        if Path(path).name == "cell.json":
+            raise InputFileError(f"{path}: cannot be written (File too large)")
+        return real(path, data, **kw)
+
+    monkeypatch.setattr(sw, "write_json", full)
+    (tmp_path / "cells").mkdir()
+    res = run_cell(CellTask(cell, str(tmp_path / "cells")))
+    assert res["status"] == "failed"
+    assert f"{tmp_path / 'cells' / cell.id}/cell.json: cannot be written" in res["error"]
+    assert ".tmp-" not in res["error"] and list((tmp_path / "cells").iterdir()) == []

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import errno
 import importlib
 import json
 import math
@@ -782,7 +783,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         with interrupts_recorded(interrupted):
             try:
-                return _main(argv, interrupted)
+                return _flushed(_main(argv, interrupted))
             except Exception:  # an interrupt that surfaced as another error (raised inside
                 if not interrupted:  # a library, it can come out as the library's own)
                     raise
@@ -792,6 +793,57 @@ def main(argv: list[str] | None = None) -> int:
         term = isinstance(exc, Terminated) or interrupted.signum == signal.SIGTERM
         print(f"fluxpilot: {'terminated' if term else 'interrupted'}", file=sys.stderr)
         return 143 if term else 130
+
+
+def _quiet_stdout() -> None:
+    """Point file descriptor 1 at /dev/null, so that the interpreter's own flush at exit
+    cannot fail a second time ("Exception ignored ... BrokenPipeError", status 120)."""
+    with contextlib.suppress(OSError, ValueError, AttributeError):
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+
+
+def _flushed(status: int) -> int:
+    """``status``, once what the command printed has reached standard output: a full disk or
+    a file-size limit there is one line and status 2 (it had been an "Exception ignored" at
+    exit, status 120, the output cut short); a reader gone (``| head``) stays quiet."""
+    if sys.stdout is None:
+        return status
+    try:
+        sys.stdout.flush()
+    except BrokenPipeError:
+        _quiet_stdout()
+    except OSError as exc:
+        _quiet_stdout()
+        print(f"fluxpilot: error: standard output: cannot be written "
+              f"({exc.strerror or exc})", file=sys.stderr)
+        return 2 if status in (0, 3) else status
+    return status
+
+
+def write_stdout(text: str) -> None:
+    """Write a command's output (a log, a plan) to standard output whole: every byte, or a
+    :class:`FluxpilotError` (a closed stdout, a full disk, a file-size limit). Unbuffered
+    (``python -u``, ``PYTHONUNBUFFERED``), a text stream drops the rest of a short write
+    without a word; here the rest is written again until it is all out."""
+    out = sys.stdout
+    if out is None:
+        raise FluxpilotError("standard output is closed: give the output a file (--out FILE, "
+                             "or > FILE)")
+    try:
+        fd = out.fileno()
+    except (OSError, ValueError, AttributeError):   # captured (tests) or not a file
+        out.write(text)
+        return
+    try:
+        out.flush()
+        view = memoryview(text.encode(getattr(out, "encoding", None) or "utf-8"))
+        while view:
+            view = view[os.write(fd, view):]
+    except BrokenPipeError:
+        raise
+    except OSError as exc:
+        raise FluxpilotError(f"standard output: cannot be written ({exc.strerror or exc})"
+                             ) from None
 
 
 def console() -> int:
@@ -921,14 +973,17 @@ def _main(argv: list[str] | None, interrupted: StopRequest) -> int:
         print(f"fluxpilot {command}: {'terminated' if term else 'interrupted'}", file=sys.stderr)
         return 143 if term else 130
     except BrokenPipeError:  # e.g. piped into `head`: stop quietly, also at exit's flush
-        with contextlib.suppress(OSError, ValueError):
-            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        _quiet_stdout()
         return 0
     except OSError as exc:  # a path the user gave that the system refuses (name too long...)
         from fluxpilot.files import os_error
 
-        text = (str(exc.strerror or exc) if exc.filename is None
-                else str(os_error(exc.filename, exc, "the system refused it")))
+        text = (str(os_error(exc.filename, exc, "the system refused it"))
+                if exc.filename is not None
+                # no path: a write to the standard streams (a full disk, a size limit)
+                else f"standard output: cannot be written ({exc.strerror or exc})"
+                if exc.errno in (errno.ENOSPC, errno.EFBIG, errno.EIO, errno.EDQUOT)
+                else str(exc.strerror or exc))
         print(f"fluxpilot {command}: error: {text}", file=sys.stderr)
         return 2
 

@@ -90,7 +90,8 @@ def _read_log(args, s):
 # -- simulate ------------------------------------------------------------------------------
 
 def cmd_simulate(args) -> int:
-    from fluxpilot.cli.main import print_json, resolve_policy_arg, start_words, warn
+    from fluxpilot.cli.main import (print_json, resolve_policy_arg, start_words, warn,
+                                    write_stdout)
     from fluxpilot.config.scenario import resolve_start
     from fluxpilot.env.dynamics import SamplingDynamics
     from fluxpilot.errors import FluxpilotError
@@ -133,7 +134,7 @@ def cmd_simulate(args) -> int:
               f"{flight.wind_direction_deg[0]:.1f} degrees and a source in cell "
               f"{_cell(flight.source)}", file=sys.stderr)
     if to_stdout:
-        sys.stdout.write(format_log(log))
+        write_stdout(format_log(log))
     else:
         write_log(args.out, log, force=args.force)
     sensor = s.sensor
@@ -307,7 +308,7 @@ def _infer_location(args, s, obs) -> int:
 def cmd_plan(args) -> int:
     from fluxpilot.cli.main import (_warn_off_plume, _world_json, drawn_world, policy_flight,
                                     print_json, readings_note, resolve_policy_arg,
-                                    start_words)
+                                    start_words, write_stdout)
     from fluxpilot.config.scenario import resolve_start
     from fluxpilot.errors import FluxpilotError, ScenarioError
     from fluxpilot.files import check_writable, write_text
@@ -376,7 +377,7 @@ def cmd_plan(args) -> int:
             turned += (f"wind from {wind:g} degrees (grid frame) is a wind from "
                        f"{wrap_degrees(wind + args.rotation_deg):g} degrees true")
     if not args.out:
-        print(text, end="")
+        write_stdout(text)
         for line in (note, turned):
             if line:
                 print(line, file=sys.stderr)     # stdout holds the plan itself

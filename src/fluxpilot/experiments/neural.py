@@ -23,6 +23,8 @@ This module does not import torch; the agents do, when a run is trained or its p
 
 from __future__ import annotations
 
+import contextlib
+
 import json
 import math
 from dataclasses import dataclass
@@ -229,11 +231,14 @@ def _header(folder: RunFolder, agent: str, scenario: Scenario, config, *, status
     return info
 
 
-def _write_checkpoint(folder: RunFolder, agent: str, state, config, run_id: str) -> None:
+def _write_checkpoint(folder: RunFolder, agent: str, state, config, run_id: str,
+                      scenario_sha256: str | None = None) -> None:
+    """The resumable state; ``scenario_sha256`` as in :meth:`RunFolder.write_checkpoint`."""
     meta = {"agent": agent, "episodes_done": state.episodes_done,
             "wall_time_s": state.wall_time_s, "rng_state": state.rng.bit_generator.state,
             "config": config.to_dict(), "extra": state.extra, "run_id": run_id,
-            "scenario_sha256": sha256_file(folder.file("scenario.toml")), "written": utc_now()}
+            "scenario_sha256": scenario_sha256 or sha256_file(folder.file("scenario.toml")),
+            "written": utc_now()}
     write_npz(folder.file("checkpoint.npz"), force=True, returns=state.returns,
               meta=np.array(json.dumps(meta)), **{"a." + k: v for k, v in state.arrays.items()})
 
@@ -468,18 +473,22 @@ def run_neural_training(folder: RunFolder, agent: str, scenario: Scenario, confi
     with stop_on_signals(stop) as stop:
         folder.clear_strays()
         _header(folder, agent, scenario, config, status="running", run_id=run_id, extra=header)
+        sha = sha256_file(folder.file("scenario.toml"))   # the text this run wrote
+
+        def checkpoint(st):
+            _write_checkpoint(folder, agent, st, config, run_id, scenario_sha256=sha)
+
         try:
             state = module.train(scenario, config, state, progress=on_progress,
-                                 checkpoint=lambda st: _write_checkpoint(folder, agent, st,
-                                                                         config, run_id),
-                                 checkpoint_every=checkpoint_every, stop=stop)
+                                 checkpoint=checkpoint, checkpoint_every=checkpoint_every,
+                                 stop=stop)
             if progress is not None:
                 progress.close()
             arrays = _write_final(folder, agent, state)
         except module.TrainingInterrupted as exc:
             if progress is not None:
                 progress.close()
-            _write_checkpoint(folder, agent, exc.state, config, run_id)
+            checkpoint(exc.state)
             _header(folder, agent, scenario, config, status="interrupted", run_id=run_id,
                     extra=dict(header, episodes_done=exc.state.episodes_done,
                                interrupted=utc_now(), signal=stop.name or "KeyboardInterrupt"))
@@ -487,8 +496,9 @@ def run_neural_training(folder: RunFolder, agent: str, scenario: Scenario, confi
         except FluxpilotError as exc:
             if progress is not None:
                 progress.close()
-            _header(folder, agent, scenario, config, status="failed", run_id=run_id,
-                    extra=dict(header, failed=utc_now(), error=str(exc)[:500]))
+            with contextlib.suppress(FluxpilotError):   # the first error is the one to report
+                _header(folder, agent, scenario, config, status="failed", run_id=run_id,
+                        extra=dict(header, failed=utc_now(), error=str(exc)[:500]))
             raise
         eps_s = state.episodes_done / state.wall_time_s if state.wall_time_s > 0 else None
         info = _header(folder, agent, scenario, config, status="complete", run_id=run_id,

@@ -124,8 +124,7 @@ class Progress:
             self._first = (now, self.done)
         if now - self.last >= self.interval or self.done >= self.total:
             self.last = now
-            self.stream.write(self._line(fields, now))
-            self.stream.flush()
+            self._write(self._line(fields, now))
             self._open = self.tty
 
     def close(self, message: str | None = None) -> None:
@@ -133,11 +132,20 @@ class Progress:
         if not self.enabled:
             return
         if self._open:
-            self.stream.write("\n")
+            self._write("\n")
             self._open = False
         if message:
-            self.stream.write(message + "\n")
-        self.stream.flush()
+            self._write(message + "\n")
+
+    def _write(self, text: str) -> None:
+        """Write to the stream; where it cannot take it (a pipe whose reader left, a full
+        disk), the bar goes quiet and the work goes on: a progress line is never worth the
+        training it reports on (a broken pipe had stopped one midway)."""
+        try:
+            self.stream.write(text)
+            self.stream.flush()
+        except (OSError, ValueError, AttributeError):
+            self.enabled = False
 
 
 class ReportingPolicy:

@@ -397,15 +397,19 @@ class RunFolder:
         return info
 
     def write_checkpoint(self, state: TrainingState, config: QLearningConfig,
-                         run_id: str) -> None:
-        """Write the resumable state; a table with a non-finite value is refused."""
+                         run_id: str, scenario_sha256: str | None = None) -> None:
+        """Write the resumable state; a table with a non-finite value is refused.
+
+        ``scenario_sha256`` is that of the scenario.toml the run wrote (default: the file's
+        now): a file edited by hand while the run trains is written back with the next
+        header, and the checkpoint must name the run's text to be resumed."""
         problem = q_table_problem(state.q, *state.q.shape[:3])
         if problem is not None:
             raise TrainingDiverged(f"{self.path}: the Q-table is {problem}; not saved", state)
         meta = {"episodes_done": state.episodes_done, "wall_time_s": state.wall_time_s,
                 "rng_state": state.rng.bit_generator.state, "config": asdict(config),
                 "run_id": run_id,
-                "scenario_sha256": sha256_file(self.file("scenario.toml")),
+                "scenario_sha256": scenario_sha256 or sha256_file(self.file("scenario.toml")),
                 "written": utc_now()}
         write_npz(self.file("checkpoint.npz"), force=True, q=state.q, returns=state.returns,
                   meta=np.array(json.dumps(meta)))
@@ -908,9 +912,13 @@ def run_training(folder: RunFolder, scenario: Scenario, config: QLearningConfig,
     with stop_on_signals(stop) as stop:
         folder.clear_strays()
         folder.write_header(scenario, config, status="running", run_id=run_id, extra=header)
+        sha = sha256_file(folder.file("scenario.toml"))   # the text this run wrote
+
+        def checkpoint(st):
+            folder.write_checkpoint(st, config, run_id, scenario_sha256=sha)
+
         try:
-            state = train(scenario, config, state, progress=on_progress,
-                          checkpoint=lambda st: folder.write_checkpoint(st, config, run_id),
+            state = train(scenario, config, state, progress=on_progress, checkpoint=checkpoint,
                           checkpoint_every=checkpoint_every, stop=stop)
             if progress is not None:
                 progress.close()
@@ -918,7 +926,7 @@ def run_training(folder: RunFolder, scenario: Scenario, config: QLearningConfig,
         except TrainingInterrupted as exc:
             if progress is not None:
                 progress.close()
-            folder.write_checkpoint(exc.state, config, run_id)
+            checkpoint(exc.state)
             folder.write_header(scenario, config, status="interrupted", run_id=run_id,
                                 extra=dict(header, episodes_done=exc.state.episodes_done,
                                            interrupted=utc_now(),
@@ -928,9 +936,12 @@ def run_training(folder: RunFolder, scenario: Scenario, config: QLearningConfig,
             if progress is not None:
                 progress.close()
             done = exc.state.episodes_done if isinstance(exc, TrainingDiverged) else None
-            folder.write_header(scenario, config, status="failed", run_id=run_id,
-                                extra=dict(header, failed=utc_now(), error=str(exc)[:500],
-                                           episodes_done=done))
+            # the folder that refused a checkpoint may refuse run.json too: the first error
+            # is the one to report
+            with contextlib.suppress(FluxpilotError):
+                folder.write_header(scenario, config, status="failed", run_id=run_id,
+                                    extra=dict(header, failed=utc_now(), error=str(exc)[:500],
+                                               episodes_done=done))
             raise
         paths = {name: [list(c) for c in greedy_path(state.q, cell)[0]]
                  for name, cell in scenario.starts.items()}

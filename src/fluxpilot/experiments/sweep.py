@@ -1021,7 +1021,9 @@ def run_cell(task: CellTask) -> dict:
             "cell": round(time.perf_counter() - t_cell, 4)}}
     except Exception as exc:
         shutil.rmtree(tmp, ignore_errors=True)
-        return {"status": "failed", "error": f"{type(exc).__name__}: {exc}",
+        # the temporary folder is gone: name the cell's own (a full disk at cell.json)
+        error = f"{type(exc).__name__}: {exc}".replace(str(tmp), str(cells_dir / cell.id))
+        return {"status": "failed", "error": error,
                 "traceback": traceback.format_exc(),
                 "timings_s": {"cell": round(time.perf_counter() - t_cell, 4)}}
     except BaseException:      # Ctrl-C, SystemExit: leave nothing half written

@@ -323,16 +323,30 @@ def _marginal_kernel(info, score, p, mean_log, mu0, s0, log_y, probs, seeds, sam
         cdf = np.empty((C, _CAP))
         size = np.zeros(C, dtype=np.int64)      # 0: a cell left out
         work = np.empty((3, _CAP))
+        # a cell the flight has not yet seen (I = S = 0) has the prior's table, the same for
+        # every such cell: built once, the others read it through row[] (from the upwind
+        # corner most cells are unseen; their tables had been 60% of the scoring's time)
+        row = np.empty(C, dtype=np.int64)
+        pc = -1                                 # the first unseen cell with a table
         for c in range(C):
+            row[c] = c
             if p[f, c] > _TINY:
+                unseen = info[f, c] == 0.0 and score[f, c] == 0.0
+                if unseen and pc >= 0 and mean_log[f, c] == mean_log[f, pc]:
+                    row[c] = pc
+                    size[c] = size[pc]
+                    continue
                 size[c] = _table(info[f, c], score[f, c], mu0, s0, mean_log[f, c], grid[c],
                                  dens[c], cdf[c], work)
+                if unseen and pc < 0:
+                    pc = c
         # the CDF at the truth
         if log_y.shape[0] > 0:
             acc = 0.0
             for c in range(C):
                 if size[c]:
-                    acc += p[f, c] * _interp(log_y[f], grid[c], dens[c], cdf[c], size[c])
+                    rc = row[c]
+                    acc += p[f, c] * _interp(log_y[f], grid[rc], dens[rc], cdf[rc], size[c])
             cdf_out[f] = acc
         # quantiles by bisection on the mixture's CDF
         for k in range(probs.shape[0]):
@@ -340,14 +354,15 @@ def _marginal_kernel(info, score, p, mean_log, mu0, s0, log_y, probs, seeds, sam
             hi = -np.inf
             for c in range(C):
                 if size[c]:
-                    lo = min(lo, grid[c, 0])
-                    hi = max(hi, grid[c, size[c] - 1])
+                    lo = min(lo, grid[row[c], 0])
+                    hi = max(hi, grid[row[c], size[c] - 1])
             for _ in range(80):
                 mid = 0.5 * (lo + hi)
                 acc = 0.0
                 for c in range(C):
                     if size[c]:
-                        acc += p[f, c] * _interp(mid, grid[c], dens[c], cdf[c], size[c])
+                        rc = row[c]
+                        acc += p[f, c] * _interp(mid, grid[rc], dens[rc], cdf[rc], size[c])
                 if acc < probs[k]:
                     lo = mid
                 else:
@@ -371,7 +386,8 @@ def _marginal_kernel(info, score, p, mean_log, mu0, s0, log_y, probs, seeds, sam
                         lo = mid + 1
                     else:
                         hi = mid
-                draws_out[f, j] = _inverse(fr.next_uniform(s), grid[lo], dens[lo], cdf[lo],
+                rc = row[lo]
+                draws_out[f, j] = _inverse(fr.next_uniform(s), grid[rc], dens[rc], cdf[rc],
                                            size[lo])
 
 

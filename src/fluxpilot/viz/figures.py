@@ -62,8 +62,20 @@ def save_figure(fig: Figure, path, *, force: bool = False, dpi: int = 120):
     with atomic_path(path, force=force, suffix="." + fmt) as tmp:
         # a tight box: a long title or a wide colour bar's labels widen the picture rather
         # than being cut at its edge
-        fig.savefig(tmp, format=fmt, dpi=dpi, metadata=_METADATA[fmt], bbox_inches="tight",
-                    pad_inches=0.1)
+        try:
+            fig.savefig(tmp, format=fmt, dpi=dpi, metadata=_METADATA[fmt],
+                        bbox_inches="tight", pad_inches=0.1)
+        except OSError:
+            raise
+        except Exception as exc:
+            # the PDF backend, closing its file after a failed write (a full disk), raises
+            # its own error from the OSError: the OSError is what the user needs
+            cause = exc.__context__
+            while cause is not None and not isinstance(cause, OSError):
+                cause = cause.__context__
+            if cause is None:
+                raise
+            raise cause from None
     return path
 
 
