@@ -1054,8 +1054,12 @@ def test_output_that_standard_output_cannot_take_is_an_error_not_a_cut_file(tmp_
     r = _sh(f"{fp} evaluate grid --start upwind --flights 20 --json > /dev/full", tmp_path)
     assert r.returncode == 2 and "standard output: cannot be written" in r.stderr
     assert "Exception ignored" not in r.stderr
-    r = _sh(f"{fp} plan grid --start upwind >&-", tmp_path)
-    assert r.returncode == 2 and "standard output is closed" in r.stderr, r.stderr
+    # one write without a newline after it (scenario, sweep --example) had been cut silently
+    r = _sh(f"ulimit -f 1; exec {fp} sweep --example > s.toml", tmp_path)    # 1,266 bytes
+    assert r.returncode == 2 and "standard output: cannot be written" in r.stderr
+    for cmd in ("plan grid --start upwind", "evaluate grid --start upwind --flights 5 --json"):
+        r = _sh(f"{fp} {cmd} >&-", tmp_path)
+        assert r.returncode == 2 and "standard output is closed" in r.stderr, r.stderr
     r = _sh(f"{fp} evaluate grid --start upwind --flights 20 --json | true", tmp_path)
     assert r.returncode == 0 and r.stderr == ""                 # a reader gone: quiet
 
@@ -1072,6 +1076,27 @@ def test_a_progress_line_that_cannot_be_written_does_not_stop_the_work():
     bar.update(100)
     bar.close("done")
     assert not bar.enabled
+
+
+@pytest.mark.parametrize("buffered", [True, False])
+def test_a_standard_error_that_cannot_be_written_stops_no_work(tmp_path, buffered):
+    # a broken pipe on stderr had stopped a training (exit 0, run "running") or, buffered,
+    # turned a finished one into "Exception ignored" and exit status 120; a sweep stopped
+    # after its first progress line
+    unset = "env -u PYTHONUNBUFFERED " if buffered else ""
+    fp = f"{unset}{sys.executable} -m fluxpilot"
+    r = _sh(f"{fp} train --reward kl --episodes 12000 --batch 1000 --out r 2>&1 | head -c 1;"
+            " exit ${PIPESTATUS[0]}", tmp_path)
+    assert r.returncode == 0
+    assert json.loads((tmp_path / "r" / "run.json").read_text())["status"] == "complete"
+    (tmp_path / "s.toml").write_text('[sweep]\nname = "s"\n[axes]\n'
+                                     'weather.wind_speed_m_s = [2.0, 3.0, 4.0]\n'
+                                     'agent = ["tomax"]\n[evaluation]\nflights = 2\n')
+    r = _sh(f"{fp} sweep s.toml --out o --jobs 1 > so.txt 2> >(head -c 1 > /dev/null)",
+            tmp_path)
+    assert r.returncode == 0, r.stderr
+    info = json.loads((tmp_path / "o" / "sweep.json").read_text())
+    assert info["status"] == "complete" and len(list((tmp_path / "o" / "cells").iterdir())) == 3
 
 
 def test_a_pdf_that_the_disk_cannot_take_is_one_line(tmp_path):

@@ -883,8 +883,8 @@ def test_a_sweep_to_standard_output_is_refused(tmp_path, capsys, monkeypatch):
 def test_a_cell_that_cannot_be_written_names_its_own_folder(tmp_path, monkeypatch):
     # the message had named cells/.tmp-<id>.<pid>.<token>/cell.json, a folder removed since
     import fluxpilot.experiments.sweep as sw
-    from fluxpilot.errors import InputFileError
     from fluxpilot.experiments.sweep import CellTask, run_cell
+    from fluxpilot.files import os_error
 
     f = tmp_path / "s.toml"
     f.write_text('[sweep]\nname = "w"\n[axes]\nagent = ["tomax"]\n[evaluation]\nflights = 2\n'
@@ -894,12 +894,15 @@ def test_a_cell_that_cannot_be_written_names_its_own_folder(tmp_path, monkeypatc
 
     def full(path, data, **kw):
         if Path(path).name == "cell.json":
-            raise InputFileError(f"{path}: cannot be written (File too large)")
+            raise os_error(path, OSError(27, "File too large"))
         return real(path, data, **kw)
 
     monkeypatch.setattr(sw, "write_json", full)
-    (tmp_path / "cells").mkdir()
-    res = run_cell(CellTask(cell, str(tmp_path / "cells")))
-    assert res["status"] == "failed"
-    assert f"{tmp_path / 'cells' / cell.id}/cell.json: cannot be written" in res["error"]
-    assert ".tmp-" not in res["error"] and list((tmp_path / "cells").iterdir()) == []
+    for cells in (tmp_path / "cells", tmp_path / ("long-" * 25) / "cells"):
+        cells.mkdir(parents=True)
+        res = run_cell(CellTask(cell, str(cells)))
+        assert res["status"] == "failed"
+        assert ".tmp-" not in res["error"] and list(cells.iterdir()) == []
+        assert cell.id in res["error"] and "cell.json" in res["error"]
+    assert f"{tmp_path / 'cells' / cell.id}/cell.json: cannot be written" in run_cell(
+        CellTask(cell, str(tmp_path / "cells")))["error"]

@@ -31,7 +31,7 @@ from fluxpilot.errors import FluxpilotError, InputFileError, printable, quote
 
 __all__ = ["FolderLockedError", "OutputExistsError", "atomic_path", "check_input_kept",
            "check_writable", "folder_lock", "load_npz", "read_json", "sha256_file",
-           "write_bytes", "write_json", "write_npz", "write_text"]
+           "shown_path", "write_bytes", "write_json", "write_npz", "write_text"]
 
 MAX_ARRAY_BYTES = 8 * 2**30
 """Largest array (bytes, uncompressed) :func:`load_npz` reads unless told otherwise."""
@@ -66,16 +66,18 @@ def os_error(path, exc: OSError, doing: str = "cannot be written") -> InputFileE
     if exc.errno == errno.ENAMETOOLONG:   # the longest part: a folder above may be the one
         name = max(Path(path).parts or ("",), key=lambda part: len(part.encode()))
         if len(name.encode()) <= _name_max(path):     # short parts, too many of them
-            return InputFileError(f"{_shown(path)}: the path is too long for the file "
+            return InputFileError(f"{shown_path(path)}: the path is too long for the file "
                                   f"system ({len(str(path).encode())} bytes)")
-        return InputFileError(f"{_shown(path)}: the name is too long for the file "
+        return InputFileError(f"{shown_path(path)}: the name is too long for the file "
                               f"system ({len(name.encode())} bytes; at most "
                               f"{_name_max(path)} per file or folder name)")
     why = exc.strerror or str(exc) or type(exc).__name__
-    return InputFileError(f"{_shown(path)}: {doing} ({why[:200]})")
+    err = InputFileError(f"{shown_path(path)}: {doing} ({why[:200]})")
+    err.path, err.reason = Path(path), f"{doing} ({why[:200]})"   # to name another path
+    return err
 
 
-def _shown(path) -> str:
+def shown_path(path) -> str:
     """A path for a message: printable, and a long one cut in the middle (``quote``'s own
     cut ends in a parenthesis that a message's own would close)."""
     text = printable(str(path))
@@ -97,9 +99,9 @@ def check_input_kept(path, folder, names, *, doing: str) -> None:
     for name in names:
         dst = Path(folder) / name
         if dst.is_file() and os.path.samefile(path, dst):
-            raise FluxpilotError(f"{_shown(path)} is this command's input and {doing} would "
+            raise FluxpilotError(f"{shown_path(path)} is this command's input and {doing} would "
                                  f"replace it with its own {name}: copy it out of "
-                                 f"{_shown(folder)} first, or choose another --out")
+                                 f"{shown_path(folder)} first, or choose another --out")
 
 
 def _name_max(path) -> int:

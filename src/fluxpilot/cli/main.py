@@ -61,7 +61,7 @@ def print_json(obj) -> None:
     >>> print_json({"a": float("nan"), "b": [1.5, float("inf")], "c": np.float64(2)})
     {"a": null, "b": [1.5, null], "c": 2.0}
     """
-    print(json.dumps(_finite(obj), allow_nan=False))
+    write_stdout(json.dumps(_finite(obj), allow_nan=False) + "\n")
 
 
 def _finite(obj):
@@ -180,7 +180,7 @@ def cmd_scenario(args) -> int:
     if args.json:
         print_json(tomllib.loads(text))
     else:
-        print(text, end="")
+        write_stdout(text)
     return 0
 
 
@@ -780,6 +780,9 @@ def main(argv: list[str] | None = None) -> int:
     SIGINT/SIGTERM. Warnings, also numpy's and matplotlib's, go to stderr.
     """
     interrupted = StopRequest()
+    stderr = sys.stderr
+    if stderr is not None and not isinstance(stderr, _Forgiving):
+        sys.stderr = _Forgiving(stderr)
     try:
         with interrupts_recorded(interrupted):
             try:
@@ -793,6 +796,44 @@ def main(argv: list[str] | None = None) -> int:
         term = isinstance(exc, Terminated) or interrupted.signum == signal.SIGTERM
         print(f"fluxpilot: {'terminated' if term else 'interrupted'}", file=sys.stderr)
         return 143 if term else 130
+    finally:
+        sys.stderr = stderr
+
+
+class _Forgiving:
+    """Standard error that a command cannot be stopped by: once a write or a flush fails (a
+    pipe whose reader left, ``2>/dev/full``), later ones are dropped, and file descriptor 2
+    points at /dev/null so that the interpreter's flush at exit cannot fail either. Progress
+    lines, notes and warnings are never worth the work they report on (a broken pipe had
+    stopped trainings, sweeps and reproductions midway, or turned a finished one into exit
+    status 120)."""
+
+    def __init__(self, stream):
+        self._stream = stream
+        self._broken = False
+
+    def _fail(self) -> None:
+        self._broken = True
+        with contextlib.suppress(OSError, ValueError, AttributeError):
+            os.dup2(os.open(os.devnull, os.O_WRONLY), self._stream.fileno())
+
+    def write(self, text: str) -> int:
+        if not self._broken:
+            try:
+                return self._stream.write(text)
+            except (OSError, ValueError):
+                self._fail()
+        return len(text)
+
+    def flush(self) -> None:
+        if not self._broken:
+            try:
+                self._stream.flush()
+            except (OSError, ValueError):
+                self._fail()
+
+    def __getattr__(self, name):        # isatty, fileno, encoding, ... of the stream
+        return getattr(self._stream, name)
 
 
 def _quiet_stdout() -> None:
@@ -806,6 +847,8 @@ def _flushed(status: int) -> int:
     """``status``, once what the command printed has reached standard output: a full disk or
     a file-size limit there is one line and status 2 (it had been an "Exception ignored" at
     exit, status 120, the output cut short); a reader gone (``| head``) stays quiet."""
+    if sys.stderr is not None:
+        sys.stderr.flush()                      # _Forgiving: never raises
     if sys.stdout is None:
         return status
     try:
@@ -947,6 +990,9 @@ def _main(argv: list[str] | None, interrupted: StopRequest) -> int:
             print(f"fluxpilot: stopped by {interrupted.name} while starting", file=sys.stderr)
             return interrupted.exit_status
         command = args.command
+        if sys.stdout is None:       # `>&-`: print() would drop every result without a word
+            raise FluxpilotError("standard output is closed: give the output a file "
+                                 "(> FILE, or --out FILE where the command takes one)")
         blank = _blank_argument(argv, _takes_value(parser, command))
         if blank is not None:
             raise FluxpilotError(blank)

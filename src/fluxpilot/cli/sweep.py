@@ -75,7 +75,8 @@ def cmd_sweep(args) -> int:
         if args.file is not None:
             raise FluxpilotError("--example prints the built-in sweep file; give no FILE "
                                  "with it (fluxpilot sweep --example > sweep.toml)")
-        print(EXAMPLE_SWEEP, end="")
+        from fluxpilot.cli.main import write_stdout
+        write_stdout(EXAMPLE_SWEEP)
         return 0
     if args.file is None:
         raise FluxpilotError("give a sweep file: fluxpilot sweep FILE.toml (fluxpilot sweep "

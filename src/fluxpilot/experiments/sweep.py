@@ -106,8 +106,8 @@ from fluxpilot.experiments.neural import check_neural_config
 from fluxpilot.experiments.progress import format_duration
 from fluxpilot.experiments.runs import Run, RunFolder, load_run, run_training, utc_now, versions
 from fluxpilot.experiments.signals import stop_on_signals
-from fluxpilot.files import (OutputExistsError, folder_lock, read_json, sha256_file, write_json,
-                             write_npz, write_text)
+from fluxpilot.files import (OutputExistsError, folder_lock, read_json, sha256_file, shown_path,
+                             write_json, write_npz, write_text)
 from fluxpilot.model.footprint import build_footprint, scenario_footprint
 
 __all__ = ["AGENTS", "CELL_FORMAT", "Axis", "Cell", "CellInterrupted", "CellTask",
@@ -1022,7 +1022,14 @@ def run_cell(task: CellTask) -> dict:
     except Exception as exc:
         shutil.rmtree(tmp, ignore_errors=True)
         # the temporary folder is gone: name the cell's own (a full disk at cell.json)
-        error = f"{type(exc).__name__}: {exc}".replace(str(tmp), str(cells_dir / cell.id))
+        final = cells_dir / cell.id
+        where = getattr(exc, "path", None)
+        if isinstance(where, Path) and tmp in where.parents and hasattr(exc, "reason"):
+            # from os_error: rebuilt, for a long path is shown cut in the middle
+            error = (f"{type(exc).__name__}: {shown_path(final / where.relative_to(tmp))}: "
+                     f"{exc.reason}")
+        else:
+            error = f"{type(exc).__name__}: {exc}".replace(str(tmp), str(final))
         return {"status": "failed", "error": error,
                 "traceback": traceback.format_exc(),
                 "timings_s": {"cell": round(time.perf_counter() - t_cell, 4)}}
