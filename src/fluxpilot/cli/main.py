@@ -25,7 +25,7 @@ from fluxpilot.cli.argtypes import flux as _flux
 from fluxpilot.cli.argtypes import flux_or_prior
 from fluxpilot.cli.argtypes import positive_int as _positive_int
 from fluxpilot.cli.argtypes import seed as _seed
-from fluxpilot.errors import FluxpilotError, quote
+from fluxpilot.errors import FluxpilotError
 from fluxpilot.files import check_input_kept
 from fluxpilot.experiments.signals import (StopRequest, Terminated, interrupts_recorded,
                                            stop_on_signals)
