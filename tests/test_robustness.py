@@ -1060,8 +1060,28 @@ def test_output_that_standard_output_cannot_take_is_an_error_not_a_cut_file(tmp_
     for cmd in ("plan grid --start upwind", "evaluate grid --start upwind --flights 5 --json"):
         r = _sh(f"{fp} {cmd} >&-", tmp_path)
         assert r.returncode == 2 and "standard output is closed" in r.stderr, r.stderr
+    r = _sh(f"{fp} plan grid --start upwind --out p.csv >&-", tmp_path)   # results to a file
+    assert r.returncode == 0 and (tmp_path / "p.csv").stat().st_size > 0, r.stderr
     r = _sh(f"{fp} evaluate grid --start upwind --flights 20 --json | true", tmp_path)
     assert r.returncode == 0 and r.stderr == ""                 # a reader gone: quiet
+
+
+def test_a_callers_stderr_that_fails_is_left_as_the_caller_had_it(tmp_path):
+    # in-process: the wrapper had pointed the caller's own file descriptor at /dev/null
+    import contextlib
+
+    with open(tmp_path / "mine.log", "w") as mine:
+        class Failing(io.StringIO):
+            def write(self, text):
+                raise OSError(28, "No space left on device")
+
+            def fileno(self):
+                return mine.fileno()
+
+        with contextlib.redirect_stderr(Failing()):
+            assert main(["field", "--scenario", str(tmp_path / "none.toml")]) == 2
+        os.write(mine.fileno(), b"still mine\n")
+    assert (tmp_path / "mine.log").read_text() == "still mine\n"
 
 
 def test_a_progress_line_that_cannot_be_written_does_not_stop_the_work():

@@ -814,14 +814,17 @@ class _Forgiving:
 
     def _fail(self) -> None:
         self._broken = True
-        with contextlib.suppress(OSError, ValueError, AttributeError):
-            os.dup2(os.open(os.devnull, os.O_WRONLY), self._stream.fileno())
+        if self._stream is sys.__stderr__:    # never a descriptor that a caller passed in
+            with contextlib.suppress(OSError, ValueError, AttributeError):
+                os.dup2(os.open(os.devnull, os.O_WRONLY), self._stream.fileno())
 
     def write(self, text: str) -> int:
         if not self._broken:
             try:
                 return self._stream.write(text)
-            except (OSError, ValueError):
+            except UnicodeError:              # the text, not the stream: as print would
+                raise
+            except (OSError, ValueError):     # ValueError: a closed file
                 self._fail()
         return len(text)
 
@@ -879,7 +882,8 @@ def write_stdout(text: str) -> None:
         return
     try:
         out.flush()
-        view = memoryview(text.encode(getattr(out, "encoding", None) or "utf-8"))
+        view = memoryview(text.encode(getattr(out, "encoding", None) or "utf-8",
+                                      getattr(out, "errors", None) or "strict"))
         while view:
             view = view[os.write(fd, view):]
     except BrokenPipeError:
@@ -990,9 +994,13 @@ def _main(argv: list[str] | None, interrupted: StopRequest) -> int:
             print(f"fluxpilot: stopped by {interrupted.name} while starting", file=sys.stderr)
             return interrupted.exit_status
         command = args.command
-        if sys.stdout is None:       # `>&-`: print() would drop every result without a word
-            raise FluxpilotError("standard output is closed: give the output a file "
-                                 "(> FILE, or --out FILE where the command takes one)")
+        # `>&-`: print() would drop the results without a word; a command that writes them
+        # to a folder or to --out FILE only loses its summary line, and runs
+        if (sys.stdout is None and command not in ("train", "reproduce", "sweep")
+                and getattr(args, "out", None) in (None, "-")):
+            raise FluxpilotError("standard output is closed and this command prints its "
+                                 "results there: give it a file (> FILE"
+                                 + (", or --out FILE)" if hasattr(args, "out") else ")"))
         blank = _blank_argument(argv, _takes_value(parser, command))
         if blank is not None:
             raise FluxpilotError(blank)
