@@ -417,8 +417,8 @@ def test_an_interrupt_during_an_import_is_raised_when_the_import_is_over(tmp_pat
 
 # -- 5. no dead-end folders ------------------------------------------------------------------
 
-def test_sigterm_writes_a_checkpoint_like_sigint(tmp_path):
-    out = tmp_path / "run"
+def _training_past_its_first_checkpoint(out: Path) -> subprocess.Popen:
+    """A 400,000-episode training into ``out``, once its first checkpoint is written."""
     p = subprocess.Popen([sys.executable, "-m", "fluxpilot", "train", "--reward", "kl", "--out",
                           str(out), "--episodes", "400000", "--batch", "1000",
                           "--checkpoint-every", "1000", "--quiet"],
@@ -426,6 +426,12 @@ def test_sigterm_writes_a_checkpoint_like_sigint(tmp_path):
     deadline = time.time() + 60
     while not (out / "checkpoint.npz").exists() and time.time() < deadline:
         time.sleep(0.05)
+    return p
+
+
+def test_sigterm_writes_a_checkpoint_like_sigint(tmp_path):
+    out = tmp_path / "run"
+    p = _training_past_its_first_checkpoint(out)
     p.send_signal(signal.SIGTERM)
     err = p.communicate(timeout=60)[1]
     assert p.returncode == 143, err
@@ -439,13 +445,7 @@ def test_a_scenario_file_edited_while_the_run_trains_still_resumes(tmp_path):
     # the checkpoint had hashed the edited file, which the next header wrote back: "Continue
     # with --resume" was then refused for another scenario.toml
     out = tmp_path / "run"
-    p = subprocess.Popen([sys.executable, "-m", "fluxpilot", "train", "--reward", "kl", "--out",
-                          str(out), "--episodes", "400000", "--batch", "1000",
-                          "--checkpoint-every", "1000", "--quiet"],
-                         stderr=subprocess.PIPE, text=True)
-    deadline = time.time() + 60
-    while not (out / "checkpoint.npz").exists() and time.time() < deadline:
-        time.sleep(0.05)
+    p = _training_past_its_first_checkpoint(out)
     f = out / "scenario.toml"
     f.write_text(f.read_text().replace("wind_speed_m_s = 4.0", "wind_speed_m_s = 7.0"))
     time.sleep(0.3)                      # a few more checkpoints after the edit
