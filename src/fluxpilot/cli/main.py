@@ -815,8 +815,7 @@ class _Forgiving:
     def _fail(self) -> None:
         self._broken = True
         if self._stream is sys.__stderr__:    # never a descriptor that a caller passed in
-            with contextlib.suppress(OSError, ValueError, AttributeError):
-                os.dup2(os.open(os.devnull, os.O_WRONLY), self._stream.fileno())
+            _to_devnull(self._stream)
 
     def write(self, text: str) -> int:
         if not self._broken:
@@ -839,11 +838,20 @@ class _Forgiving:
         return getattr(self._stream, name)
 
 
-def _quiet_stdout() -> None:
-    """Point file descriptor 1 at /dev/null, so that the interpreter's own flush at exit
-    cannot fail a second time ("Exception ignored ... BrokenPipeError", status 120)."""
+def _to_devnull(stream) -> None:
+    """Point ``stream``'s file descriptor at /dev/null, so that the interpreter's own flush
+    at exit cannot fail a second time ("Exception ignored ... BrokenPipeError", status 120)."""
     with contextlib.suppress(OSError, ValueError, AttributeError):
-        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        null = os.open(os.devnull, os.O_WRONLY)
+        try:
+            os.dup2(null, stream.fileno())
+        finally:
+            os.close(null)
+
+
+def _unwritable(exc: OSError) -> str:
+    """The message of an output that standard output refused (a full disk, a size limit)."""
+    return f"standard output: cannot be written ({exc.strerror or exc})"
 
 
 def _flushed(status: int) -> int:
@@ -857,11 +865,10 @@ def _flushed(status: int) -> int:
     try:
         sys.stdout.flush()
     except BrokenPipeError:
-        _quiet_stdout()
+        _to_devnull(sys.stdout)
     except OSError as exc:
-        _quiet_stdout()
-        print(f"fluxpilot: error: standard output: cannot be written "
-              f"({exc.strerror or exc})", file=sys.stderr)
+        _to_devnull(sys.stdout)
+        print(f"fluxpilot: error: {_unwritable(exc)}", file=sys.stderr)
         return 2 if status in (0, 3) else status
     return status
 
@@ -889,8 +896,7 @@ def write_stdout(text: str) -> None:
     except BrokenPipeError:
         raise
     except OSError as exc:
-        raise FluxpilotError(f"standard output: cannot be written ({exc.strerror or exc})"
-                             ) from None
+        raise FluxpilotError(_unwritable(exc)) from None
 
 
 def console() -> int:
@@ -1027,7 +1033,7 @@ def _main(argv: list[str] | None, interrupted: StopRequest) -> int:
         print(f"fluxpilot {command}: {'terminated' if term else 'interrupted'}", file=sys.stderr)
         return 143 if term else 130
     except BrokenPipeError:  # e.g. piped into `head`: stop quietly, also at exit's flush
-        _quiet_stdout()
+        _to_devnull(sys.stdout)
         return 0
     except OSError as exc:  # a path the user gave that the system refuses (name too long...)
         from fluxpilot.files import os_error
@@ -1035,7 +1041,7 @@ def _main(argv: list[str] | None, interrupted: StopRequest) -> int:
         text = (str(os_error(exc.filename, exc, "the system refused it"))
                 if exc.filename is not None
                 # no path: a write to the standard streams (a full disk, a size limit)
-                else f"standard output: cannot be written ({exc.strerror or exc})"
+                else _unwritable(exc)
                 if exc.errno in (errno.ENOSPC, errno.EFBIG, errno.EIO, errno.EDQUOT)
                 else str(exc.strerror or exc))
         print(f"fluxpilot {command}: error: {text}", file=sys.stderr)
