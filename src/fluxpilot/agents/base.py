@@ -78,9 +78,9 @@ class PolicyEntry:
     holds_table: bool = False
     """Whether the policy keeps a (time, cell) table (as ``optimal`` does): memory checks
     charge it for one."""
-    world: Callable[[Scenario], None] | None = None
-    """Raises :class:`FluxpilotError` where the scenario's world is one the policy cannot fly
-    (:func:`check_policy_world`), without building it."""
+    world: Callable[[str, Scenario], None] | None = None
+    """``world(name, scenario)`` raises :class:`FluxpilotError` where the scenario's world is
+    one the policy cannot fly (:func:`check_policy_world`), without building it."""
 
 
 POLICIES: dict[str, PolicyEntry] = {}
@@ -88,7 +88,7 @@ POLICIES: dict[str, PolicyEntry] = {}
 
 
 def register_policy(name: str, description: str, *, holds_table: bool = False,
-                    world: Callable[[Scenario], None] | None = None):
+                    world: Callable[[str, Scenario], None] | None = None):
     """Decorator adding a factory ``f(scenario, footprint) -> Policy`` to :data:`POLICIES`
     (``holds_table``, ``world``: see :class:`PolicyEntry`)."""
     def deco(build):
@@ -106,7 +106,7 @@ def check_policy_world(name: str, scenario: Scenario) -> None:
     point's planners before anything runs."""
     entry = POLICIES.get(name)
     if entry is not None and entry.world is not None:
-        entry.world(scenario)
+        entry.world(entry.name, scenario)
 
 
 def get_policy(name: str, scenario: Scenario, footprint: Footprint) -> Policy:
@@ -115,11 +115,13 @@ def get_policy(name: str, scenario: Scenario, footprint: Footprint) -> Policy:
     Raises
     ------
     FluxpilotError
-        Unknown name; the message lists the registered ones.
+        Unknown name (the message lists the registered ones), or a world the policy cannot
+        fly (:func:`check_policy_world`).
     """
     try:
         entry = POLICIES[name]
     except KeyError:
         raise FluxpilotError(f"unknown policy {name!r}; choose one of: "
                              + ", ".join(POLICIES)) from None
+    check_policy_world(name, scenario)
     return entry.build(scenario, footprint)

@@ -219,10 +219,11 @@ def _random(scenario: Scenario, footprint: Footprint):
     return RandomWalk()
 
 
-def _needs_paper_world(scenario: Scenario) -> None:
-    """Refuse ``optimal`` where no one footprint is shared by every flight."""
+def _needs_paper_world(name: str, scenario: Scenario) -> None:
+    """Refuse a planner on one known footprint where no one footprint is shared by every
+    flight (the world check of ``optimal``; :func:`~fluxpilot.agents.base.get_policy` runs it)."""
     if not scenario.paper_world:
-        raise FluxpilotError("optimal plans on a known footprint: it needs the paper's world "
+        raise FluxpilotError(f"{name} plans on a known footprint: it needs the paper's world "
                              "(a known source under steady weather); in a survey use "
                              "infotaxis")
 
@@ -230,33 +231,29 @@ def _needs_paper_world(scenario: Scenario) -> None:
 @register_policy("optimal", "the path of most information about the flux (dynamic program)",
                  holds_table=True, world=_needs_paper_world)
 def _optimal(scenario: Scenario, footprint: Footprint | None):
-    _needs_paper_world(scenario)
     if footprint is None:        # the paper's world, but no footprint given
         footprint = scenario_footprint(scenario)
     return InformationOptimal(scenario, footprint)
 
 
-def _needs_unknown_source(name: str, scenario: Scenario) -> float:
-    """The scenario's observation variance (ppm^2), for a planner on the location posterior;
-    refused where the source's cell is known."""
+def _needs_unknown_source(name: str, scenario: Scenario) -> None:
+    """Refuse a planner on the location posterior where the source's cell is known (the
+    world check of the infotaxis planners)."""
     if scenario.source.known:
         raise FluxpilotError(f"{name} plans on a posterior over candidate cells: it needs a "
                              'source at an unknown cell (source.location = "unknown"); in '
                              "the paper's world use optimal")
+
+
+def _obs_var(scenario: Scenario) -> float:
+    """The scenario's observation variance (ppm^2), for a planner on the location posterior."""
     return scenario.sensor.observation_sd_ppm ** 2
 
 
-def _unknown_source_world(name: str):
-    """The world check of the planner ``name`` on the location posterior."""
-    def check(scenario: Scenario) -> None:
-        _needs_unknown_source(name, scenario)
-    return check
-
-
 @register_policy("infotaxis", "greedy one-step expected information about (location, flux)",
-                 world=_unknown_source_world("infotaxis"))
+                 world=_needs_unknown_source)
 def _infotaxis(scenario: Scenario, footprint: Footprint | None):
-    return Infotaxis(_needs_unknown_source("infotaxis", scenario))
+    return Infotaxis(_obs_var(scenario))
 
 
 def grid_survey_reach(scenario: Scenario) -> int:
@@ -267,9 +264,9 @@ def grid_survey_reach(scenario: Scenario) -> int:
 
 
 @register_policy("infotaxis-hop", "infotaxis over every cell within the grid survey's hop",
-                 world=_unknown_source_world("infotaxis-hop"))
+                 world=_needs_unknown_source)
 def _infotaxis_hop(scenario: Scenario, footprint: Footprint | None):
-    return HopInfotaxis(_needs_unknown_source("infotaxis-hop", scenario),
+    return HopInfotaxis(_obs_var(scenario),
                         grid_survey_reach(scenario), scenario.grid.ny)
 
 
@@ -278,12 +275,12 @@ PATH_HORIZON = 3
 
 
 @register_policy("infotaxis-path", "the first move of the most informative path of 3 moves",
-                 world=_unknown_source_world("infotaxis-path"))
+                 world=_needs_unknown_source)
 def _infotaxis_path(scenario: Scenario, footprint: Footprint | None):
-    return PathInfotaxis(_needs_unknown_source("infotaxis-path", scenario), PATH_HORIZON)
+    return PathInfotaxis(_obs_var(scenario), PATH_HORIZON)
 
 
 @register_policy("infotaxis-global", "toward the cell of most expected information, anywhere",
-                 world=_unknown_source_world("infotaxis-global"))
+                 world=_needs_unknown_source)
 def _infotaxis_global(scenario: Scenario, footprint: Footprint | None):
-    return GlobalInfotaxis(_needs_unknown_source("infotaxis-global", scenario))
+    return GlobalInfotaxis(_obs_var(scenario))
