@@ -55,6 +55,7 @@ from fluxpilot.kernels.fastmath import exp_into
 __all__ = [
     "TAIL_SDS",
     "Analysis",
+    "check_data",
     "esmda_flight",
     "esmda_sequential",
     "esmda_update",
@@ -203,15 +204,16 @@ def _as_flights(name: str, value, flights: int) -> np.ndarray:
     return np.ascontiguousarray(a)
 
 
-def _check_data(c: np.ndarray, k: np.ndarray, R: np.ndarray, background_ppm) -> None:
-    """Observations, footprints and the background finite, error variances finite and > 0:
-    a NaN or an infinity would otherwise pass through the update into the ensemble."""
-    for name, a in (("obs_ppm", c), ("footprint", k)):
+def check_data(obs_ppm=(), obs_var=None, footprint=(), background_ppm: float = 0.0) -> None:
+    """Observations, footprints and the background finite, error variances (where given)
+    finite and > 0 (ValueError naming the argument otherwise): a NaN or an infinity would
+    pass through an update into the ensemble. Shared by the scalar and the vector updates."""
+    for name, a in (("obs_ppm", obs_ppm), ("footprint", footprint)):
         if not np.all(np.isfinite(a)):
             raise ValueError(f"`{name}` must be finite")
     if not np.isfinite(background_ppm):
         raise ValueError(f"`background_ppm` must be finite, got {background_ppm}")
-    if not np.all((R > 0) & np.isfinite(R)):
+    if obs_var is not None and not np.all((np.asarray(obs_var) > 0) & np.isfinite(obs_var)):
         raise ValueError("`obs_var` must be finite and > 0")
 
 
@@ -301,7 +303,7 @@ def esmda_update(log_flux, obs_ppm, footprint, *, background_ppm: float, obs_var
     R = _as_flights("obs_var", obs_var, flights)
     iterations, alpha, step_limit, max_steps = _settings(iterations, alpha, step_limit,
                                                          max_steps)
-    _check_data(c, k, R, float(background_ppm))
+    check_data(c, R, k, float(background_ppm))
     if out is None:
         out = np.array(u, dtype=float, order="C", copy=True)
     else:
@@ -512,7 +514,7 @@ def esmda_flight(log_flux, obs_ppm, footprint, *, background_ppm: float, obs_var
                          f"got {c.shape}")
     k = np.broadcast_to(np.asarray(footprint, dtype=float), c.shape)
     R = np.broadcast_to(np.asarray(obs_var, dtype=float), c.shape)
-    _check_data(c, k, R, float(background_ppm))
+    check_data(c, R, k, float(background_ppm))
     if not 0 <= background_sd_ppm < math.inf:
         raise ValueError(f"`background_sd_ppm` must be finite and >= 0, got {background_sd_ppm}")
     iterations, alpha, step_limit, max_steps = _settings(iterations, alpha, step_limit,

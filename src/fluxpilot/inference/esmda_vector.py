@@ -35,7 +35,7 @@ from typing import Callable
 import numpy as np
 
 from fluxpilot.inference.esmda import (MAX_STEPS, STEP_LIMIT,  # the scalar update's defaults
-                                       iteration_settings)
+                                       check_data, iteration_settings)
 from fluxpilot.kernels import streams as fr
 
 __all__ = ["VectorAnalysis", "esmda_known_cells", "esmda_sources", "esmda_vector_update"]
@@ -143,10 +143,7 @@ def esmda_vector_update(params, predict: Callable[[np.ndarray], np.ndarray], obs
     F, M, P = theta.shape
     c = _flights("obs_ppm", obs_ppm, F)
     R = _flights("obs_var", obs_var, F)
-    if not np.all(np.isfinite(c)):
-        raise ValueError("`obs_ppm` must be finite")
-    if not np.all((R > 0) & np.isfinite(R)):
-        raise ValueError("`obs_var` must be finite and > 0")
+    check_data(c, R)
     iterations, alpha, max_steps = iteration_settings(iterations, alpha, max_steps)
     lim = np.broadcast_to(np.asarray(step_limit, dtype=float), (P,))
     if np.any(~(lim >= 0)):
@@ -224,8 +221,7 @@ def esmda_known_cells(log_flux, obs_ppm, footprint, *, background_ppm: float, ob
         raise ValueError(f"`footprint` must be shaped (flights, K) = {(u.shape[0], u.shape[-1])} "
                          f"for `log_flux` {u.shape}, got {k.shape}")
     b = float(background_ppm)
-    if not (np.all(np.isfinite(k)) and np.isfinite(b)):
-        raise ValueError("`footprint` and `background_ppm` must be finite")
+    check_data(footprint=k, background_ppm=b)   # the observations: in the update
     return esmda_vector_update(u, lambda t: b + np.einsum("fk,fmk->fm", k, np.exp(t)), obs_ppm,
                                obs_var=obs_var, iterations=iterations, alpha=alpha, rng=rng,
                                step_limit=step_limit, max_steps=max_steps)
