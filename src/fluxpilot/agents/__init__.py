@@ -3,7 +3,9 @@
 Holds :mod:`~fluxpilot.agents.base` (the protocol every policy acts through, and the registry
 by name), :mod:`~fluxpilot.agents.planners` (the information-optimal dynamic program, shortest
 paths, the survey lattice), :mod:`~fluxpilot.agents.baselines` (``grid``, ``tomax``,
-``random``, ``optimal``, a user's path), :mod:`~fluxpilot.agents.qlearning` (tabular
+``random``, ``optimal``, a user's path), :mod:`~fluxpilot.agents.infotaxis` (planners on a
+survey's belief: ``infotaxis``, ``infotaxis-hop``, ``infotaxis-path``, ``infotaxis-global``
+and the plume follower on the posterior), :mod:`~fluxpilot.agents.qlearning` (tabular
 Q-learning on the batched dynamics), and the neural agents: :mod:`~fluxpilot.agents.encoders`
 (observations as network inputs, by name), :mod:`~fluxpilot.agents.networks` (small torch
 networks, weights as plain arrays), :mod:`~fluxpilot.agents.ppo` and

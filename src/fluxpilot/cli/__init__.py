@@ -2,8 +2,9 @@
 
 Holds :mod:`~fluxpilot.cli.main` (the parser, ``field``, ``scenario``, ``train``, ``policy``,
 ``evaluate``, ``reproduce``), :mod:`~fluxpilot.cli.survey` (``simulate``, ``infer``, ``plan``,
-``next``), :mod:`~fluxpilot.cli.sweep` (``sweep``) and :mod:`~fluxpilot.cli.argtypes` (argparse
-value types).
+``next``), :mod:`~fluxpilot.cli.sweep` (``sweep``), :mod:`~fluxpilot.cli.neural` (``train --agent
+ppo|dqn``, ``reproduce --study survey``) and :mod:`~fluxpilot.cli.argtypes` (argparse value
+types).
 
 May import: every other part of fluxpilot (it is the top of the house), e.g.
 :mod:`fluxpilot.experiments`; nothing imports it.

@@ -9,7 +9,10 @@ seeds: cells, identity, resume, tables), :mod:`~fluxpilot.experiments.engines` (
 processes or a Dask cluster), :mod:`~fluxpilot.experiments.sensitivity` (a sweep's final CRPS
 against each axis), :mod:`~fluxpilot.experiments.neural` (run folders of the neural agents),
 :mod:`~fluxpilot.experiments.survey_study` (neural policies against infotaxis on the survey
-scenario) and :mod:`~fluxpilot.experiments.progress` (progress bars).
+scenario), :mod:`~fluxpilot.experiments.progress` (progress bars),
+:mod:`~fluxpilot.experiments.budget` (memory estimates, to refuse up front what cannot fit) and
+:mod:`~fluxpilot.experiments.signals` (SIGINT and SIGTERM as a flag that long work reads at
+its safe points).
 
 May import: :mod:`fluxpilot.viz`, :mod:`fluxpilot.survey`, :mod:`fluxpilot.agents`,
 :mod:`fluxpilot.env`, :mod:`fluxpilot.inference`, :mod:`fluxpilot.model`,
