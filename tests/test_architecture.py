@@ -85,6 +85,16 @@ def test_every_subpackage_says_what_it_holds_and_may_import():
 
 
 @pytest.mark.parametrize("package", SUBPACKAGES)
+def test_the_docstring_names_every_module_it_holds(package):
+    doc = ast.get_docstring(ast.parse((ROOT / package / "__init__.py").read_text())) or ""
+    holds = doc.split("May import:")[0]
+    modules = {p.stem for p in (ROOT / package).glob("*.py")} - {"__init__", "__main__"}
+    missing = sorted(m for m in modules
+                     if not re.search(rf"fluxpilot\.{package}\.{m}\b", holds))
+    assert not missing, f"fluxpilot.{package}'s __init__ docstring does not name {missing}"
+
+
+@pytest.mark.parametrize("package", SUBPACKAGES)
 def test_imports_stay_within_what_the_docstring_allows(package):
     if package == "cli":
         return                                   # the top: it may import everything
