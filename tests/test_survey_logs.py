@@ -115,6 +115,7 @@ BAD = [
     ("x_m;y_m;z_m;co2_ppm\n250;750;10;600\n", ["line 1", "separated by semicolons",
                                                "comma-separated"]),
     ("x_m\ty_m\tz_m\tco2_ppm\n250\t750\t10\t600\n", ["line 1", "separated by tabs"]),
+    (HEAD + "250,750,10,611,8\n", ["line 2", "5 cells", "has 4", "decimal commas (611,8"]),
     ("x_m,y_m,z_m,co2_ppm,temperature_c\n250,750,10,600,95\n",
      ["line 2", "temperature_c = '95'", "air temperature in degrees C, -80 to 60"]),
 ]
@@ -125,6 +126,11 @@ def test_bad_log_is_named_precisely(tmp_path, content, fragments):
     msg = _error(tmp_path, content)
     for f in fragments:
         assert f in msg, f"{f!r} not in {msg!r}"
+
+
+def test_decimal_comma_hint_only_where_no_decimal_point_is_written(tmp_path):
+    assert "decimal commas" not in _error(tmp_path, HEAD + "250,750,10,611.8,3\n")
+    assert "decimal commas" not in _error(tmp_path, HEAD + "250,750,10\n")
 
 
 def test_lat_lon_without_a_site_origin(tmp_path):

@@ -548,8 +548,16 @@ def parse_log(text: str, scenario: Scenario, *, name: str = "<flight log>",
                 names = [c.strip() for c in row]
                 continue
             if len(row) != len(cols):
+                # A spreadsheet in a decimal-comma locale writes 611,8 for 611.8, which
+                # splits each number in two: more cells than the header names, and no
+                # decimal point anywhere.
+                decimal = (not any("." in c for c in row)
+                           and any(a.strip().lstrip("+-").isdigit() and b.strip().isdigit()
+                                   for a, b in zip(row, row[1:])))
                 _fail(name, line, None, None, f"the row has {len(row)} cells, the header "
-                      f"(line {header_line}) has {len(cols)}: {', '.join(names)}")
+                      f"(line {header_line}) has {len(cols)}: {', '.join(names)}"
+                      + ("; if the log writes decimal commas (611,8 for 611.8), save it "
+                         "with decimal points" if len(row) > len(cols) and decimal else ""))
             rows.append((line, row))
     except csv.Error as exc:
         _fail(name, reader.line_num or None, None, None, f"not valid CSV ({exc})")
