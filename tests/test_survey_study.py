@@ -11,6 +11,8 @@ import pytest
 
 pytest.importorskip("torch")
 
+from fluxpilot.config.scenario import SURVEY  # noqa: E402
+from fluxpilot.config.toml import load_scenario  # noqa: E402
 from fluxpilot.files import OutputExistsError  # noqa: E402
 
 from fluxpilot.experiments.survey_study import (START_ORDER, StudySettings,  # noqa: E402
@@ -37,6 +39,8 @@ def test_the_study_writes_its_report_table_and_figures(study):
     for name in ("report.md", "table.csv", "results.json", "learning_curves.png",
                  "example_worlds.png", *(f"metrics_{s}.png" for s in START_ORDER)):
         assert (out / name).exists(), name
+    # the folder holds the scenario it studied, fully resolved
+    assert load_scenario(out / "scenario.toml") == SURVEY
     for png in out.glob("*.png"):
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", png
     for run in ("ppo", "dqn", "ppo-280-320"):

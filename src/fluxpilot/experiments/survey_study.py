@@ -9,6 +9,8 @@ directions loses on an unseen range, and writes a report folder::
     report.md              the table, the targets checked, the generalisation, the settings
     table.csv              one row per (policy, scenario range, start)
     results.json           settings, versions, timings, every row with its metrics by step
+    scenario.toml          the study's scenario, fully resolved (the generalisation run's
+                           narrower winds are in its own run folder)
     learning_curves.png    sum of rewards per episode of every training
     metrics_<start>.png    flux CRPS, P(true cell), location error, coverage by observation
     example_worlds.png     one flight of every policy in the same example worlds
@@ -45,6 +47,7 @@ from fluxpilot.agents import infotaxis as _infotaxis  # noqa: F401 - registers t
 from fluxpilot.agents.dqn import DQNConfig
 from fluxpilot.agents.ppo import PPOConfig
 from fluxpilot.config.scenario import SURVEY, Scenario
+from fluxpilot.config.toml import scenario_to_toml
 from fluxpilot.env.dynamics import SamplingDynamics
 from fluxpilot.experiments.evaluation import step_scores
 from fluxpilot.experiments.neural import open_neural_training, run_neural_training
@@ -159,7 +162,8 @@ class StudySettings:
                 "quick": self.quick_mode}
 
 
-_OURS = frozenset({"runs", "report.md", "table.csv", "results.json", "learning_curves.png",
+_OURS = frozenset({"runs", "report.md", "table.csv", "results.json", "scenario.toml",
+                   "learning_curves.png",
                    "example_worlds.png"} | {f"metrics_{s}.png" for s in START_ORDER})
 """What a study folder holds."""
 
@@ -321,6 +325,7 @@ def _study(out: Path, settings: StudySettings, force: bool, scenario: Scenario,
             "finished": utc_now(), "rows": rows, "generalisation_run": gen_name}
     data["targets"] = _targets(rows, settings, gen_name)
     data["summary"] = _summary_lines(data)
+    write_text(out / "scenario.toml", scenario_to_toml(scenario), force=True)
     write_json(out / "results.json", data, force=True)
     write_text(out / "table.csv", _table_csv(rows), force=True)
     write_text(out / "report.md", _report(data, fig_files), force=True)
@@ -601,5 +606,6 @@ def _report(data: dict, fig_files: dict) -> str:
                      f"{tr['wall_time_s']:.0f} | {tr['episodes_per_s']:,.0f} | "
                      f"{tr['torch']} ({tr['torch_threads']}) |")
     lines += ["", "Configurations: `results.json` (settings, training) and each run folder's "
-              "`run.json`.", ""]
+              f"`run.json`. The scenario is the `{data['scenario']}` scenario; its fully "
+              "resolved form is in `scenario.toml`.", ""]
     return "\n".join(lines)
