@@ -294,3 +294,43 @@ def test_a_resumed_run_keeps_the_scenario_text_its_checkpoint_names(tmp_path):
     other = PAPER.replace(weather=replace(PAPER.weather, wind_speed_m_s=5.0))
     folder.write_scenario(other, "r2")
     assert "wind_speed_m_s = 5.0" in (tmp_path / "scenario.toml").read_text()
+
+
+def test_the_path_note_sees_a_policy_that_departs_on_few_flights():
+    # a neural policy's path may differ on a few flights in ten; three more flights had
+    # missed it and `policy --json` had said "same_path_every_flight": true
+    from types import SimpleNamespace
+
+    from fluxpilot.agents.base import BasePolicy
+    from fluxpilot.cli.main import policy_flight, readings_note
+    from fluxpilot.config.scenario import PAPER
+    from fluxpilot.env.dynamics import SamplingDynamics
+    from fluxpilot.experiments.evaluation import fly_paths
+    from fluxpilot.model.footprint import build_footprint
+
+    class Rare(BasePolicy):
+        """Hovers, but steps +x once where its first reading made the belief's mean high."""
+        name = "rare"
+
+        def __init__(self, above):
+            self.above = above
+
+        def act(self, observation, action_mask, rng):
+            high = (observation.t == 0) & (observation.mean > self.above)
+            return np.where(high & action_mask[:, 0], 0, 4).astype(np.int64)
+
+    fp = build_footprint(PAPER)
+    start = (2, 7)
+    probe = SimpleNamespace(scenario=PAPER, footprint=fp, run=None)
+    dyn = SamplingDynamics(PAPER, reward=None, footprint=fp)
+    state = dyn.reset(400, np.random.default_rng(5), start=np.tile(start, (400, 1)), flux=250.0)
+    means = np.sort(dyn.observation(state).mean)
+    probe.policy = Rare(means[-12])         # about 3% of flights depart
+    flight = policy_flight(probe, start, seed=0)
+    # flights with the next three seeds fly the path shown; the batch does not
+    assert all(policy_flight(probe, start, s).cells == flight.cells for s in (1, 2, 3))
+    assert (fly_paths(probe.policy, dyn, start, 256, flux=250.0,
+                      rng=np.random.default_rng(1)) != np.asarray(flight.cells)).any()
+    assert "the policy acts on its readings" in readings_note(probe, start, flight, 0)
+    probe.policy = Rare(np.inf)             # never departs
+    assert readings_note(probe, start, policy_flight(probe, start, 0), 0) is None

@@ -242,20 +242,31 @@ def policy_flight(resolved, start, seed: int = 0):
                    rng=np.random.default_rng(seed))
 
 
+READINGS_FLIGHTS = 256
+"""Flights :func:`readings_note` flies to tell whether a policy's path depends on its
+readings. A neural agent's may differ on a few flights in ten, so a handful would often miss
+it; 256 flights of one batch cost about as much as a few single ones."""
+
+
 def readings_note(resolved, start, flight, seed: int) -> str | None:
     """In the paper's world, where every flight's world is the same: the line that says the
     path shown is one flight's, where a deterministic policy that acts on its readings (a
-    neural agent, infotaxis) flies another path on other readings; None where flights with
-    three other seeds fly the same path (a Q-table, a fixed path), or outside the paper's
-    world (:func:`drawn_world` says it there)."""
+    neural agent, infotaxis) flies another path on other readings; None where
+    :data:`READINGS_FLIGHTS` flights with other readings (seed + 1) all fly the path shown (a
+    Q-table, a fixed path), or outside the paper's world (:func:`drawn_world` says it there)."""
     from fluxpilot.agents.baselines import PathPolicy
+    from fluxpilot.env.dynamics import SamplingDynamics
+    from fluxpilot.experiments.evaluation import fly_paths
 
     policy = resolved.policy
     if (not resolved.scenario.paper_world or not policy.deterministic
             or isinstance(policy, PathPolicy)):
         return None
-    if all(np.array_equal(policy_flight(resolved, start, seed + k).cells, flight.cells)
-           for k in (1, 2, 3)):
+    dyn = SamplingDynamics(resolved.scenario, reward=None, footprint=resolved.footprint)
+    paths = fly_paths(policy, dyn, start, READINGS_FLIGHTS,
+                      flux=resolved.scenario.evaluation.flux,
+                      rng=np.random.default_rng(seed + 1))
+    if (paths == np.asarray(flight.cells)[None]).all():
         return None
     return (f"one flight, its readings drawn with seed {seed}: the policy acts on its readings, "
             "so another flight flies another path (`fluxpilot evaluate` flies many); in the "

@@ -21,7 +21,7 @@ from fluxpilot.inference.exact import crps_exact
 from fluxpilot.inference.marginal import crps_flux
 from fluxpilot.inference.scores import crps_ensemble_from_log
 
-__all__ = ["EvaluationResult", "SimulatedFlight", "evaluate", "fly_one", "rollout"]
+__all__ = ["EvaluationResult", "SimulatedFlight", "evaluate", "fly_one", "fly_paths", "rollout"]
 
 
 @dataclass(frozen=True)
@@ -366,6 +366,20 @@ class SimulatedFlight:
                           y_m=(self.source[1] + 0.5) * c, count=1, candidates=None,
                           candidate_mask=None)
         return replace(scenario, weather=w, source=src)
+
+
+def fly_paths(policy: Policy, dynamics: SamplingDynamics, start, flights: int, *, flux,
+              rng: np.random.Generator) -> np.ndarray:
+    """The cells that ``flights`` flights from ``start`` observe, flown closed loop as one
+    batch: shape (flights, T, 2). ``flux`` (mg m^-2 s^-1) is every flight's true flux, or
+    ``"prior"``: one draw from the prior per flight."""
+    if flights < 1:
+        raise ValueError(f"flights must be >= 1, got {flights}")
+    if flux == "prior":
+        p = dynamics.scenario.prior
+        flux = np.exp(p.log_mean + p.log_sd * rng.standard_normal(flights))
+    starts = np.tile(np.array([[int(start[0]), int(start[1])]]), (flights, 1))
+    return _fly(policy, dynamics, starts, flux, rng)[1]
 
 
 def fly_one(policy: Policy, dynamics: SamplingDynamics, start, *, flux,
