@@ -123,6 +123,50 @@ def test_a_feature_a_few_even_steps_wide_takes_the_sinh_rule_too():
     assert abs(post.mean_log[0, 0, 0] - m1) < 1e-4
 
 
+def _outer_quadrature(Iaa, Iab, Ibb, Sa, Sb):
+    """ln Z and the mean of u1 by an independent nested rule: for each u1 of a fine grid
+    (dense about ln(S_a / I_aa)), the u2 integral on its own fine grid."""
+    q = 1 / S0**2
+    c = math.log(Sa / Iaa)
+    lo, hi = MU0 - 14 * S0, max(MU0 + 14 * S0, c + 3)
+    u1 = np.unique(np.concatenate([np.linspace(lo, hi, 3001), c + np.linspace(-0.3, 0.3, 3001)]))
+    u2 = np.linspace(MU0 - 14 * S0, MU0 + 14 * S0, 20001)
+    x1, x2 = np.exp(u1)[:, None], np.exp(u2)[None]
+    g = (-0.5 * q * ((u1[:, None] - MU0) ** 2 + (u2[None] - MU0) ** 2) + Sa * x1 + Sb * x2
+         - 0.5 * (Iaa * x1 * x1 + 2 * Iab * x1 * x2 + Ibb * x2 * x2))
+    top = g.max()
+    h = np.trapezoid(np.exp(g - top), u2, axis=1)
+    z = np.trapezoid(h, u1)
+    return top + math.log(z) - math.log(2 * math.pi * S0**2), np.trapezoid(h * u1, u1) / z
+
+
+def test_a_sharp_source_1_peak_between_coarse_points_is_kept_in_either_order():
+    # one 1000 ppm reading with R = 75 and footprints 3e-5 and 1.5e-5: "source 1 alone"
+    # needs a flux of 3e7 (9 prior sds up), a peak 0.009 wide that both coarse grids of the
+    # outer range stepped over; ln Z came out 7.5 nats low, the flux on the wrong cell, and
+    # the answer changed with the cells' order (review of 2026-12-15)
+    for k in ([3e-5, 1.5e-5], [1.5e-5, 3e-5]):
+        I, S = np.zeros((1, 2, 2)), np.zeros((1, 2))
+        PP.add_observation_pairs(I, S, [k], [1000.0], 75.0)
+        post = PP.pair_posterior(I, S, **PRIOR)
+        ref = _outer_quadrature(I[0, 0, 0], I[0, 0, 1], I[0, 1, 1], S[0, 0], S[0, 1])
+        assert abs(post.log_evidence[0, 0] - ref[0]) < 1e-4
+        assert abs(post.mean_log[0, 0, 0] - ref[1]) < 1e-3
+    # three cells relabelled: the same pair probabilities
+    k = {"A": 3e-5, "B": 1.5e-5, "C": 2.2e-5}
+    got = []
+    for order in ("ABC", "CBA", "BAC"):
+        I, S = np.zeros((1, 3, 3)), np.zeros((1, 3))
+        PP.add_observation_pairs(I, S, [[k[c] for c in order]], [1000.0], 75.0)
+        post = PP.pair_posterior(I, S, **PRIOR)
+        got.append({"".join(sorted(order[a] + order[b])): p
+                    for (a, b), p in zip(post.pairs, post.p[0])})
+    for g in got[1:]:
+        for pair, p in got[0].items():
+            assert abs(g[pair] - p) < 1e-3, (pair, g[pair], p)
+    assert abs(got[0]["AB"] - 0.48) < 0.01 and abs(got[0]["BC"] - 0.018) < 0.002
+
+
 def test_without_cross_information_a_pair_factorises_into_two_sources():
     # disjoint footprints: I_ab = 0, so Z_ab = Z_a Z_b of the one-source posterior
     rng = np.random.default_rng(3)

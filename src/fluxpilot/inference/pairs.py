@@ -18,7 +18,9 @@ computed with the compiled one-source kernel at every outer node (its moments gi
 ``u_2`` and ``phi_2`` given ``u_1``). The outer rule is the trapezoid on ``outer`` points over
 the range where the outer integrand is within 40 nats of its maximum, found on two coarser
 grids of 64 points (from the prior's +-12 sd, widened to the data's ln(S_a / I_aa) + 5): robust
-to a bimodal outer integrand (one source takes the flux or the other). The points are even in
+to a bimodal outer integrand (one source takes the flux or the other). The integrand is also
+evaluated at the features below, which can be a hundredth wide, narrower than a coarse step,
+and a feature within 40 nats of the maximum stays in the range. The points are even in
 u_1, or, where the configurations with source 1 alone explaining the data make a feature
 in that range (sharpest early in a flight, when the information is nearly rank-1), even in
 t with ``u_1 = c + W sinh(t)`` about it (``_pair``). Cost: about ``(128 + outer)``
@@ -136,11 +138,45 @@ def _pair(Iaa, Iab, Ibb, Sa, Sb, mu0, s0, ghx, ghlw, glx, glw, nout, us, wts, Ii
     if Sa < 0.0:
         A = s0 * s0 * (-Sa * math.exp(mu0) + Iaa * math.exp(min(2.0 * mu0, 709.0)))
         lo = min(lo, mu0 - math.log1p(A) - 5.0)
+    # the features (below): where source 1 alone explains the data, phi_1 = S_a / I_aa, and
+    # where phi_2's conditional mean reaches 0, phi_1 = S_b / I_ab; each ln phi_1 and width
+    fc = np.full(2, np.nan)
+    fw = np.full(2, np.inf)
+    if Iaa > 0.0 and Sa > 0.0:
+        fc[0] = math.log(Sa / Iaa)
+        fw[0] = math.sqrt(Iaa) / Sa
+    if Ibb > 0.0 and Iab > 0.0 and Sb > 0.0:
+        fc[1] = math.log(Sb / Iab)
+        fw[1] = math.sqrt(Ibb) / Sb
     for _ in range(2):
         _uniform(us, lo, hi, _LEVEL)
         _outer(Iaa, Iab, Ibb, Sa, Sb, mu0, s0, ghx, ghlw, glx, glw, us, _LEVEL, Iin, Sin, rows,
                vals)
+        top = -np.inf
+        for j in range(_LEVEL):
+            top = max(top, vals[j])
         lo, hi = _span(vals, _LEVEL, lo, hi)
+    # The coarse grids step about 0.5 in u_1 and can step over a feature a hundredth wide,
+    # then narrow the range to the broad part without it (ln Z 7-15 nats low, the flux on
+    # the wrong source, the answer changing with the cells' order). The integrand is known
+    # at the features themselves: one within _TAIL of the top stays in the range.
+    n_f = 0
+    for k in range(2):
+        if np.isfinite(fc[k]):
+            us[n_f] = fc[k]
+            n_f += 1
+    if n_f > 0:
+        _outer(Iaa, Iab, Ibb, Sa, Sb, mu0, s0, ghx, ghlw, glx, glw, us, n_f, Iin, Sin, rows,
+               vals)
+        for j in range(n_f):
+            top = max(top, vals[j])
+        j = 0
+        for k in range(2):
+            if np.isfinite(fc[k]):
+                if vals[j] >= top - _TAIL:
+                    lo = min(lo, fc[k] - 10.0 * fw[k])
+                    hi = max(hi, fc[k] + 10.0 * fw[k])
+                j += 1
     # Where source 1 alone explains the data (phi_2 ~ 0, so the whole prior of u_2 is allowed)
     # the outer integrand can peak within a hundredth of a unit of u_1, next to the broad part
     # where source 2 explains it: with one observation (rank-1 information) a third of the
@@ -153,14 +189,11 @@ def _pair(Iaa, Iab, Ibb, Sa, Sb, mu0, s0, ghx, ghlw, glx, glw, nout, us, wts, Ii
     # step, a feature one to three steps wide was left to the even rule (ln Z 6e-3 off with
     # one observation, 6.5% of random pairs above 1e-4); now, against a brute force, ln Z is
     # within 4e-6 on 100 random pairs and the rank-1 cases (within 1e-11 on the narrowest).
-    c = np.nan
-    width = np.inf
-    if Iaa > 0.0 and Sa > 0.0:
-        c = math.log(Sa / Iaa)
-        width = math.sqrt(Iaa) / Sa
-    if Ibb > 0.0 and Iab > 0.0 and Sb > 0.0 and math.sqrt(Ibb) / Sb < width:
-        c = math.log(Sb / Iab)
-        width = math.sqrt(Ibb) / Sb
+    c = fc[0]
+    width = fw[0]
+    if fw[1] < width:
+        c = fc[1]
+        width = fw[1]
     step = (hi - lo) / (nout - 1)
     if lo < c < hi:
         W = 3.0 * width
