@@ -627,6 +627,47 @@ def test_hand_edited_checkpoint_counters_and_run_threads_are_one_line(tmp_path):
         load_run(done)
 
 
+def test_a_damaged_checkpoint_array_or_seed_is_one_line_naming_the_file(tmp_path):
+    # an optimiser step of -5 or shaped (3,), a moment missing, had ended in torch's
+    # tracebacks (exit 1) with the run marked failed; NaN weights or an extra array were
+    # refused as "ppo state", naming no file; a seed of -1 failed in numpy
+    folder = _interrupted_ppo(tmp_path / "b")
+    ck = tmp_path / "b" / "checkpoint.npz"
+    original = dict(np.load(ck))
+    meta = json.loads(str(original["meta"]))
+    status = json.loads((tmp_path / "b" / "run.json").read_text())["status"]
+    nan_bias = original["a.actor.1.bias"].copy()
+    nan_bias[0] = np.nan
+    cases = [({"a.opt.0.step": np.array(-5.0, np.float32)}, "opt.0.step must be one whole "
+              "number >= 1"),
+             ({"a.opt.0.step": np.ones(3, np.float32)}, "opt.0.step must be one whole number"),
+             ({"a.opt.0.step": np.array(2.5, np.float32)}, "opt.0.step must be one whole"),
+             ({"a.opt.0.exp_avg_sq": None}, "opt.0.exp_avg_sq is missing"),
+             ({"a.opt.0.exp_avg_sq": -np.abs(original["a.opt.0.exp_avg_sq"]) - 1},
+              "is negative"),
+             ({"a.opt.999.step": np.array(1.0, np.float32)}, "unexpected optimiser state"),
+             ({"a.actor.1.bias": nan_bias}, "actor.1.bias holds non-finite values"),
+             ({"a.actor.extra": np.zeros(2, np.float32)}, "unexpected array 'actor.extra'"),
+             ({"meta": np.array(json.dumps({**meta, "config": {**meta["config"], "seed": -1}}))},
+              "`seed` must be an integer >= 0, got -1")]
+    for change, fragment in cases:
+        arrays = {**original, **change}
+        np.savez(ck, **{k: v for k, v in arrays.items() if v is not None})
+        with folder.lock(), pytest.raises(FluxpilotError) as err:
+            open_neural_training(folder, "ppo", resume=True)
+        assert fragment in str(err.value) and str(ck) in str(err.value), str(err.value)
+    assert json.loads((tmp_path / "b" / "run.json").read_text())["status"] == status
+    # a run.json's configuration of the wrong type names the field
+    done = tmp_path / "a"
+    _train_into(done, "ppo", ppo.PPOConfig(episodes=512, flights=256))
+    info = json.loads((done / "run.json").read_text())
+    for key, bad in (("learning_rate", "x"), ("seed", None), ("seed", 0.5)):
+        (done / "run.json").write_text(json.dumps({**info, "config": {**info["config"],
+                                                                      key: bad}}))
+        with pytest.raises(InputFileError, match=f"`{key}`"):
+            load_run(done)
+
+
 def test_dqn_run_folder_and_policy(tmp_path):
     cfg = dqn.DQNConfig(episodes=512, flights=256, learning_starts=256, buffer_episodes=512)
     _train_into(tmp_path / "d", "dqn", cfg)

@@ -31,9 +31,10 @@ import numpy as np
 
 from fluxpilot.agents.encoders import Encoder, require_torch
 from fluxpilot.agents.networks import (NetworkPolicy, NeuralTrainingState, build_network,
-                                       check_coefficients, check_hidden, load_module_arrays,
-                                       load_optimizer_arrays, masked, module_arrays,
-                                       optimizer_arrays, set_threads, torch_generator)
+                                       check_coefficients, check_hidden, check_seed,
+                                       load_module_arrays, load_optimizer_arrays, masked,
+                                       module_arrays, optimizer_arrays, set_threads,
+                                       torch_generator)
 from fluxpilot.agents.ppo import (TrainingInterrupted, default_encoder, draw_starts,
                                   finite_rewards, reward_dynamics)
 from fluxpilot.config.scenario import Scenario
@@ -44,7 +45,7 @@ from fluxpilot.model.grid import pick_available
 torch = require_torch("the dqn agent")
 
 __all__ = ["DQNConfig", "DQNPolicy", "TrainingInterrupted", "build_networks", "dqn_policy",
-           "epsilon_at", "new_training", "train"]
+           "epsilon_at", "new_training", "restore", "train"]
 
 
 @dataclass(frozen=True)
@@ -105,14 +106,12 @@ class DQNConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"`{name}` must be an integer >= 1, got {v!r}")
-        if not 0 < self.learning_rate < 1:
-            raise ValueError(f"`learning_rate` must be in (0, 1), got {self.learning_rate}")
-        if not 0 <= self.gamma <= 1:   # also refuses nan
-            raise ValueError(f"`gamma` must be in [0, 1], got {self.gamma}")
-        if not 0 <= self.epsilon_end <= self.epsilon_start <= 1:
+        check_seed(self.seed)
+        check_coefficients(self, {"learning_rate": "(0, 1)", "gamma": "[0, 1]",
+                                  "epsilon_start": "[0, 1]", "epsilon_end": "[0, 1]",
+                                  "exploration_fraction": "(0, 1]"})
+        if not self.epsilon_end <= self.epsilon_start:
             raise ValueError("need 0 <= epsilon_end <= epsilon_start <= 1")
-        if not 0 < self.exploration_fraction <= 1:
-            raise ValueError("`exploration_fraction` must be in (0, 1]")
         if self.reward_form not in ("sum", "final"):
             raise ValueError(f"`reward_form` must be 'sum' or 'final', got {self.reward_form!r}")
         check_coefficients(self, {"max_grad_norm": "(0, inf)", "replay_ratio": "(0, inf)"})
@@ -194,6 +193,37 @@ def new_training(scenario: Scenario, config: DQNConfig) -> NeuralTrainingState:
                                extra={"updates": 0, "stored": 0})
 
 
+def restore(scenario: Scenario, config: DQNConfig, state: NeuralTrainingState,
+            where: str = "dqn state"):
+    """The encoder, the online and target networks, the Adam optimiser and the replay
+    buffer (copies) with ``state``'s arrays loaded, each checked as
+    :func:`fluxpilot.agents.ppo.restore` does; the buffer's floats finite, its actions moves.
+
+    Raises
+    ------
+    FluxpilotError
+        Naming ``where`` and the array.
+    """
+    config = config.resolved(scenario)
+    enc, q, target = build_networks(scenario, config, torch.Generator().manual_seed(0))
+    load_module_arrays(q, state.arrays, "q.", where=where)
+    load_module_arrays(target, state.arrays, "target.", where=where)
+    opt = torch.optim.Adam(q.parameters(), lr=config.learning_rate)
+    load_optimizer_arrays(opt, state.arrays, where=where)
+    buf = {}
+    for k, (shape, dtype) in _buffer_shapes(scenario, config).items():
+        a = state.arrays.get(k)
+        if a is None or a.shape != shape or a.dtype != dtype:
+            raise FluxpilotError(f"{where}: {k} is missing or not {np.dtype(dtype)} shaped "
+                                 f"{shape}")
+        if a.dtype.kind == "f" and not np.isfinite(a).all():
+            raise FluxpilotError(f"{where}: {k} holds non-finite values")
+        if k == "replay.action" and ((a < 0) | (a >= 5)).any():
+            raise FluxpilotError(f"{where}: {k} holds actions outside 0-4 (the five moves)")
+        buf[k[len("replay."):]] = a.copy()
+    return enc, q, target, opt, buf
+
+
 def train(scenario: Scenario, config: DQNConfig, state: NeuralTrainingState | None = None, *,
           progress: Callable[[int, dict], None] | None = None,
           checkpoint: Callable[[NeuralTrainingState], None] | None = None,
@@ -210,19 +240,7 @@ def train(scenario: Scenario, config: DQNConfig, state: NeuralTrainingState | No
     dyn, dyn_last = reward_dynamics(scenario, config.reward, config.reward_form)
     T = dyn.horizon - 1
     rng = state.rng
-    enc, q, target = build_networks(scenario, config, torch.Generator().manual_seed(0))
-    load_module_arrays(q, state.arrays, "q.", where="dqn state")
-    load_module_arrays(target, state.arrays, "target.", where="dqn state")
-    opt = torch.optim.Adam(q.parameters(), lr=config.learning_rate)
-    load_optimizer_arrays(opt, state.arrays, where="dqn state")
-    shapes = _buffer_shapes(scenario, config)
-    buf = {}
-    for k, (shape, dtype) in shapes.items():
-        a = state.arrays.get(k)
-        if a is None or a.shape != shape or a.dtype != dtype:
-            raise FluxpilotError(f"dqn state: {k} is missing or not {np.dtype(dtype)} shaped "
-                                 f"{shape}")
-        buf[k[len("replay."):]] = a.copy()
+    enc, q, target, opt, buf = restore(scenario, config, state)
     E = config.buffer_episodes
     returns = np.empty(config.episodes)
     returns[:state.episodes_done] = state.returns

@@ -42,8 +42,8 @@ torch = require_torch()
 nn = torch.nn
 
 __all__ = ["MAX_LAYERS", "MAX_WIDTH", "NETWORKS", "NetworkPolicy", "NeuralTrainingState",
-           "build_network", "check_hidden", "check_network",
-           "load_module_arrays", "load_optimizer_arrays", "masked", "module_arrays",
+           "build_network", "check_hidden", "check_network", "check_seed",
+           "ADAM_STATE", "load_module_arrays", "load_optimizer_arrays", "masked", "module_arrays",
            "optimizer_arrays", "set_threads", "torch_generator", "torch_info"]
 
 NETWORKS = {"mlp": "fully connected layers over the whole encoded row",
@@ -96,6 +96,19 @@ def check_coefficients(config, rules: dict[str, str]) -> None:
               and (v <= hi if rule[-1] == "]" else v < hi))
         if not ok:
             raise ValueError(f"`{name}` must be a finite number in {rule}, got {v!r}"[:200])
+
+
+def check_seed(seed) -> None:
+    """A configuration's ``seed``: an integer >= 0 (what :func:`numpy.random.default_rng`
+    takes; ``None`` would mean unseeded draws).
+
+    Raises
+    ------
+    ValueError
+        Naming the value.
+    """
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"`seed` must be an integer >= 0, got {seed!r}"[:200])
 
 
 def set_threads(threads: int) -> None:
@@ -256,26 +269,59 @@ def optimizer_arrays(opt: "torch.optim.Optimizer", prefix: str = "opt.") -> dict
     return out
 
 
+ADAM_STATE = ("step", "exp_avg", "exp_avg_sq")
+"""What Adam keeps per parameter once it has stepped (torch's names)."""
+
+
 def load_optimizer_arrays(opt: "torch.optim.Optimizer", arrays: dict[str, np.ndarray],
                           prefix: str = "opt.", where: str = "checkpoint") -> None:
-    """Restore what :func:`optimizer_arrays` saved into a freshly built optimiser, checking
-    every moment's shape against its parameter."""
+    """Restore what :func:`optimizer_arrays` saved into a freshly built optimiser (Adam),
+    checking every parameter's entry: all of :data:`ADAM_STATE` or none (never stepped),
+    ``step`` a whole number >= 1, the moments finite, of their parameter's shape and dtype,
+    the second one >= 0.
+
+    Raises
+    ------
+    FluxpilotError
+        Naming ``where`` and the array.
+    """
     sd = opt.state_dict()
     params = [p for g in opt.param_groups for p in g["params"]]
+    known = {f"{prefix}{i}.{k}" for i in range(len(params)) for k in ADAM_STATE}
+    extra = sorted(k for k in arrays if k.startswith(prefix) and k not in known)
+    if extra:
+        raise FluxpilotError(f"{where}: unexpected optimiser state {', '.join(extra)[:120]} "
+                             f"(the network has {len(params)} parameters, each with "
+                             f"{', '.join(ADAM_STATE)})")
     state = {}
     for i, p in enumerate(params):
-        keys = {k[len(f"{prefix}{i}."):]: v for k, v in arrays.items()
-                if k.startswith(f"{prefix}{i}.")}
-        if not keys:
+        names = {k: f"{prefix}{i}.{k}" for k in ADAM_STATE}
+        have = [k for k, n in names.items() if n in arrays]
+        if not have:
             continue                                        # never stepped
-        entry = {}
-        for k, v in keys.items():
-            if k in ("exp_avg", "exp_avg_sq") and tuple(v.shape) != tuple(p.shape):
-                raise FluxpilotError(f"{where}: optimiser state {prefix}{i}.{k} is shaped "
-                                     f"{v.shape}, its parameter {tuple(p.shape)}")
-            if v.dtype.kind == "f" and not np.isfinite(v).all():
-                raise FluxpilotError(f"{where}: optimiser state {prefix}{i}.{k} is not finite")
+        if len(have) < len(ADAM_STATE):
+            missing = [names[k] for k in ADAM_STATE if k not in have]
+            raise FluxpilotError(f"{where}: optimiser state {', '.join(missing)} is missing")
+        step = arrays[names["step"]]
+        if (step.shape != () or step.dtype.kind not in "fiu" or not np.isfinite(step)
+                or step < 1 or step != np.floor(step)):
+            raise FluxpilotError(f"{where}: optimiser state {names['step']} must be one whole "
+                                 f"number >= 1 (the steps taken), got {step.dtype} shaped "
+                                 f"{step.shape}" + (f" = {step.item()!r}" if step.size == 1
+                                                    else ""))
+        entry = {"step": torch.from_numpy(np.array(step, dtype=np.float32))}
+        dtype = str(p.dtype).replace("torch.", "")
+        for k in ("exp_avg", "exp_avg_sq"):
+            v = arrays[names[k]]
+            if tuple(v.shape) != tuple(p.shape) or str(v.dtype) != dtype:
+                raise FluxpilotError(f"{where}: optimiser state {names[k]} is {v.dtype} shaped "
+                                     f"{v.shape}, its parameter {dtype} {tuple(p.shape)}")
+            if not np.isfinite(v).all():
+                raise FluxpilotError(f"{where}: optimiser state {names[k]} is not finite")
             entry[k] = torch.from_numpy(np.array(v))
+        if (arrays[names["exp_avg_sq"]] < 0).any():
+            raise FluxpilotError(f"{where}: optimiser state {names['exp_avg_sq']} (a mean "
+                                 "square) is negative")
         state[i] = entry
     sd["state"] = state
     opt.load_state_dict(sd)

@@ -65,9 +65,10 @@ from fluxpilot.agents.clairvoyant import CLAIRVOYANT, ClairvoyantTeacher
 from fluxpilot.agents.encoders import Encoder, require_torch
 from fluxpilot.agents.infotaxis import hop_actions, hop_index, hop_mask, reach_offsets
 from fluxpilot.agents.networks import (NetworkPolicy, NeuralTrainingState, build_network,
-                                       check_coefficients, check_hidden, load_module_arrays,
-                                       load_optimizer_arrays, masked, module_arrays,
-                                       optimizer_arrays, set_threads, torch_generator)
+                                       check_coefficients, check_hidden, check_seed,
+                                       load_module_arrays, load_optimizer_arrays, masked,
+                                       module_arrays, optimizer_arrays, set_threads,
+                                       torch_generator)
 from fluxpilot.config.scenario import Scenario
 from fluxpilot.env.dynamics import Flights, SamplingDynamics
 from fluxpilot.env.rewards import get_reward
@@ -78,7 +79,7 @@ torch = require_torch("the ppo agent")
 
 __all__ = ["PPOConfig", "PPOPolicy", "TrainingInterrupted", "build_networks",
            "default_encoder", "draw_starts", "finite_rewards", "gae", "new_training", "ppo_policy",
-           "reward_dynamics", "train"]
+           "restore", "reward_dynamics", "train"]
 
 
 def default_encoder(scenario: Scenario) -> str:
@@ -162,10 +163,9 @@ class PPOConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"`{name}` must be an integer >= 1, got {v!r}")
-        if not 0 < self.learning_rate < 1:
-            raise ValueError(f"`learning_rate` must be in (0, 1), got {self.learning_rate}")
-        if not (0 <= self.gamma <= 1 and 0 <= self.gae_lambda <= 1):
-            raise ValueError("`gamma` and `gae_lambda` must be in [0, 1]")
+        check_seed(self.seed)
+        check_coefficients(self, {"learning_rate": "(0, 1)", "gamma": "[0, 1]",
+                                  "gae_lambda": "[0, 1]"})
         if self.reward_form not in ("sum", "final"):
             raise ValueError(f"`reward_form` must be 'sum' or 'final', got {self.reward_form!r}")
         check_coefficients(self, {"clip_coef": "(0, 1)", "ent_coef": "[0, inf)",
@@ -227,6 +227,29 @@ class TrainingInterrupted(Exception):
     def __init__(self, state: NeuralTrainingState):
         super().__init__(f"interrupted after {state.episodes_done} episodes")
         self.state = state
+
+
+def restore(scenario: Scenario, config: PPOConfig, state: NeuralTrainingState,
+            where: str = "ppo state"):
+    """The encoder, actor, critic and Adam optimiser with ``state``'s arrays loaded.
+
+    Every array is checked against what the configuration builds (names, shapes, dtypes,
+    finite values; the optimiser's as :func:`~fluxpilot.agents.networks.load_optimizer_arrays`
+    says), so a checkpoint's reader calls this first, with ``where`` its file.
+
+    Raises
+    ------
+    FluxpilotError
+        Naming ``where`` and the array.
+    """
+    config = config.resolved(scenario)
+    enc, actor, critic = build_networks(scenario, config, torch.Generator().manual_seed(0))
+    load_module_arrays(actor, state.arrays, "actor.", where=where)
+    load_module_arrays(critic, state.arrays, "critic.", where=where)
+    opt = torch.optim.Adam(list(actor.parameters()) + list(critic.parameters()),
+                           lr=config.learning_rate, eps=1e-5)
+    load_optimizer_arrays(opt, state.arrays, where=where)
+    return enc, actor, critic, opt
 
 
 def build_networks(scenario: Scenario, config: PPOConfig, generator):
@@ -383,9 +406,7 @@ def train(scenario: Scenario, config: PPOConfig, state: NeuralTrainingState | No
     offsets = reach_offsets(config.reach)
     A = len(offsets)                                      # the actor's actions
     rng = state.rng
-    enc, actor, critic = build_networks(scenario, config, torch.Generator().manual_seed(0))
-    load_module_arrays(actor, state.arrays, "actor.", where="ppo state")
-    load_module_arrays(critic, state.arrays, "critic.", where="ppo state")
+    enc, actor, critic, opt = restore(scenario, config, state)
     teacher = None
     if config.teacher is not None and state.episodes_done < config.teacher_episodes:
         if config.teacher == CLAIRVOYANT:
@@ -396,8 +417,6 @@ def train(scenario: Scenario, config: PPOConfig, state: NeuralTrainingState | No
             teacher = get_policy(config.teacher, scenario, dyn.footprint)
     privileged = isinstance(teacher, ClairvoyantTeacher)
     params = list(actor.parameters()) + list(critic.parameters())
-    opt = torch.optim.Adam(params, lr=config.learning_rate, eps=1e-5)
-    load_optimizer_arrays(opt, state.arrays, where="ppo state")
     returns = np.empty(config.episodes)
     returns[:state.episodes_done] = state.returns
     done = state.episodes_done

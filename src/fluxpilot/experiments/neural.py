@@ -291,9 +291,17 @@ def _read_checkpoint(folder: RunFolder, agent: str, scenario: Scenario, run_id: 
                                  f"{ref.shape} for this run's configuration")
     from fluxpilot.agents.networks import NeuralTrainingState
 
+    extra_arrays = sorted(k for k in arrays if k not in template and not k.startswith("opt."))
+    if extra_arrays:
+        raise InputFileError(f"{p}: unexpected array{'s' if len(extra_arrays) > 1 else ''} "
+                             f"{', '.join(repr(k) for k in extra_arrays)[:160]} for this run's "
+                             "configuration")
     state = NeuralTrainingState(arrays=arrays, returns=np.array(returns), episodes_done=done,
                                 rng=_rng_from(meta.get("rng_state"), bad),
                                 wall_time_s=float(wall), extra=extra)
+    # the networks and the optimiser built and loaded once, so that a damaged array is
+    # refused here, naming the file, before the run's folder is marked as running
+    agent_module(agent).restore(scenario, config, state, where=str(p))
     return state, config, ck_id if isinstance(ck_id, str) else (run_id or _new_run_id())
 
 
