@@ -63,6 +63,13 @@ def test_force_never_replaces_the_commands_own_input(tmp_path, capsys):
     assert main(["sweep", str(sweep), "--out", str(sweep.parent), "--force"]) == 2
     assert "is this command's input" in capsys.readouterr().err
     assert sweep.read_text().startswith("# mine")
+    # without --force, it had been taken for the start of a training and replaced (exit 0),
+    # whether it was the input or not
+    for given in (["--scenario", str(mine)], []):
+        assert main(["train", "--reward", "kl", *given, "--out", str(site), *SMALL]) == 2
+        err = capsys.readouterr().err
+        assert "folder holds files that are not a run's (scenario.toml)" in err, err
+        assert mine.read_text().startswith("# my notes") and sorted(site.iterdir()) == [mine]
 
 
 def test_a_refused_resume_leaves_no_folders(tmp_path, capsys):

@@ -325,6 +325,30 @@ def test_force_keeps_a_base_scenario_written_where_the_resolved_copy_goes(tmp_pa
     assert (proj / "base_scenario.toml").read_text() == mine
 
 
+def test_a_users_sweep_file_in_out_is_not_rewritten_without_force(tmp_path, capsys):
+    # `sweep OUT/sweep.toml --out OUT` with a hand-written file there had replaced its text
+    # (comments and all) by the resolved copy, exit 0
+    out = tmp_path / "out"
+    (tmp_path / "s.toml").write_text('[sweep]\nname = "t"\n[axes]\nagent = ["tomax"]\n'
+                                     '[evaluation]\nflights = 2\nstarts = ["upwind"]\n')
+    assert _sweep(tmp_path / "s.toml", "--out", out, "--quiet", "--jobs", "1") == 0
+    resolved = (out / "sweep.toml").read_text()
+    # the resolved copy resumes itself
+    assert _sweep(out / "sweep.toml", "--out", out, "--quiet", "--jobs", "1") == 0
+    assert (out / "sweep.toml").read_text() == resolved
+    mine = (tmp_path / "s.toml").read_text() + "# my note\n"
+    for name in ("sweep.toml", "base_scenario.toml"):
+        kept = (out / name).read_text()
+        theirs = mine if name == "sweep.toml" else "# my base\n"
+        (out / name).write_text(theirs)
+        for extra in ("--quiet", "--dry-run"):
+            assert _sweep(tmp_path / "s.toml", "--out", out, "--jobs", "1", extra) == 2
+            err = capsys.readouterr().err
+            assert f"{name}: is not the sweep's resolved copy" in err and "--force" in err
+        assert (out / name).read_text() == theirs
+        (out / name).write_text(kept)
+
+
 def test_a_survey_base_sweeps_worlds_drawn_per_flight(tmp_path):
     """The built-in survey scenario (weather per flight, a source at an unknown cell) has no
     single footprint: its cells evaluate with per-flight kernels instead of failing."""
@@ -700,7 +724,8 @@ BAD = {
     "a message about two fields stays on the table": (
         'agent = ["qlearning", "tomax"]\nseed = [0, 1]',
         'agent = ["ppo", "tomax"]\nseed = [0, 1]\n[agents.ppo]\nepisodes = 64\n'
-        'gamma = 0.99\ngae_lambda = 2.0', ["agents.ppo = {", "`gamma` and `gae_lambda`"]),
+        'gamma = 0.99\nteacher_episodes = 32', ["agents.ppo = {",
+                                                 "`teacher` and `teacher_episodes` go together"]),
     "a key quoted and dotted": ("weather.wind_speed_m_s = [2.0, 4.0]",
                                 'weather.wind_speed_m_s = [2.0, 4.0]\n'
                                 '"weather.wind_speed_m_s" = [3.0]',

@@ -172,6 +172,16 @@ def _expected_q_shape(scenario: Scenario) -> tuple[int, int, int, int]:
     return (g.nx, g.ny, scenario.flight.observations, 5)
 
 
+def _run_scenario(path: Path) -> bool:
+    """Whether ``path`` is a run's scenario.toml (its first line names the run), not a
+    user's scenario file that happens to be kept in the folder."""
+    try:
+        with open(path, "rb") as fh:
+            return fh.read(6) == b"# run "
+    except OSError:
+        return True             # unreadable: inspect the rest; loading it will say why
+
+
 @dataclass(frozen=True)
 class FolderContents:
     """What a run folder holds, as far as it can be read (:meth:`RunFolder.inspect`).
@@ -276,6 +286,9 @@ class RunFolder:
         except OSError as exc:
             raise InputFileError(f"{p}: cannot be read ({exc.strerror})") from None
         ours = [n for n in names if n in _FILES or _STRAY.match(n)]
+        if ("scenario.toml" in ours and "run.json" not in names
+                and not _run_scenario(p / "scenario.toml")):
+            ours.remove("scenario.toml")        # a user's scenario kept here, not a run's
         foreign = [n for n in names if n not in ours]
         info, problem = None, ""
         if "run.json" in names:
@@ -308,10 +321,11 @@ class RunFolder:
                 if not contents.ours:    # nothing of a run's: nothing to overwrite or resume
                     shown = ", ".join(contents.foreign[:3]) + (
                         ", ..." if len(contents.foreign) > 3 else "")
+                    kept = ("they are kept, but for scenario.toml, which the run's replaces"
+                            if "scenario.toml" in contents.foreign else "they are kept")
                     raise OutputExistsError(
                         f"{p}: folder holds files that are not a run's ({shown}); give "
-                        "another --out, or pass --force to write the run beside them (they "
-                        "are kept)")
+                        f"another --out, or pass --force to write the run beside them ({kept})")
                 if contents.complete:            # nothing left to resume
                     kept = " (the files that are not the run's are kept)" if contents.foreign \
                         else ""

@@ -106,8 +106,8 @@ from fluxpilot.experiments.neural import check_neural_config
 from fluxpilot.experiments.progress import format_duration
 from fluxpilot.experiments.runs import Run, RunFolder, load_run, run_training, utc_now, versions
 from fluxpilot.experiments.signals import stop_on_signals
-from fluxpilot.files import (OutputExistsError, folder_lock, read_json, sha256_file, shown_path,
-                             write_json, write_npz, write_text)
+from fluxpilot.files import (OutputExistsError, folder_lock, os_error, read_json, sha256_file,
+                             shown_path, write_json, write_npz, write_text)
 from fluxpilot.model.footprint import build_footprint, scenario_footprint
 
 __all__ = ["AGENTS", "CELL_FORMAT", "Axis", "Cell", "CellInterrupted", "CellTask",
@@ -1204,6 +1204,11 @@ def done_cells(sweep: Sweep, out: str | os.PathLike) -> dict[str, dict]:
     return found
 
 
+_RESOLVED_COPIES = {"sweep.toml": b"# fluxpilot sweep (resolved)",
+                    "base_scenario.toml": b"# fluxpilot scenario (fully resolved)"}
+"""The files a sweep rewrites in its folder, by the first line each begins with."""
+
+
 def check_out(out: Path, sweep: Sweep, force: bool) -> None:
     """The output folder may be used: missing, empty, or this sweep's (unless ``force``)."""
     if out.exists() and not out.is_dir():
@@ -1218,6 +1223,22 @@ def check_out(out: Path, sweep: Sweep, force: bool) -> None:
     if isinstance(info, dict) and info.get("name") not in (None, sweep.name):
         raise OutputExistsError(f"{out}: holds the sweep {str(info.get('name'))[:64]!r}, "
                                 f"not {sweep.name!r}; give another --out or pass --force")
+    # the resolved copies are rewritten by every run: a file of the user's under one of
+    # their names (a hand-written sweep file resumed from OUT) would lose its text
+    for name, header in _RESOLVED_COPIES.items():
+        p = out / name
+        try:
+            with open(p, "rb") as fh:
+                ours = fh.read(len(header)) == header
+        except FileNotFoundError:
+            continue
+        except OSError as exc:
+            raise os_error(p, exc, "cannot be read") from None
+        if not ours:
+            raise OutputExistsError(
+                f"{p}: is not the sweep's resolved copy (its first line is not "
+                f"{header.decode()!r}), and the sweep writes that copy there: keep your file "
+                f"outside {out}, or pass --force to replace it")
 
 
 def _remove_stale(cells_dir: Path) -> None:
