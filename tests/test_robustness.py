@@ -258,6 +258,50 @@ def test_a_name_too_long_for_the_file_system_is_one_line(tmp_path):
     assert "(300 bytes; at most" in err and err.count("(") == err.count(")")
 
 
+def _race_writer(folder, files, barrier, won):
+    from fluxpilot.files import OutputExistsError, write_text
+
+    for k in range(files):
+        barrier.wait()
+        try:
+            write_text(Path(folder) / f"f{k}.txt", f"writer {os.getpid()}\n")
+            won.put(k)
+        except OutputExistsError:
+            pass
+
+
+def test_of_two_writers_of_one_new_file_one_is_refused(tmp_path):
+    # a check that the name is free, then a rename: for 388 of 3,000 files both writers
+    # said they had written it, and the second's file had replaced the first's
+    import multiprocessing as mp
+    import queue
+
+    ctx = mp.get_context("fork")
+    barrier, won, files = ctx.Barrier(2), ctx.Queue(), 300
+    procs = [ctx.Process(target=_race_writer, args=(str(tmp_path), files, barrier, won))
+             for _ in range(2)]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join(60)                  # 300 small items: the queue's pipe holds them all
+        assert p.exitcode == 0
+    wins = []
+    with contextlib.suppress(queue.Empty):
+        while True:
+            wins.append(won.get(timeout=0.5))
+    assert sorted(wins) == list(range(files))       # each file written once, by one writer
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(f"f{k}.txt" for k in range(files))
+
+
+def test_a_dangling_link_is_an_existing_output(tmp_path):
+    # a symbolic link to nothing read as no file: replaced by the output without --force
+    (tmp_path / "field.png").symlink_to(tmp_path / "nowhere.png")
+    code, _, err = _run(["field", "--plot", tmp_path / "field.png"])
+    _one_line_refusal(code, err)
+    assert "already exists; pass --force" in err
+    assert (tmp_path / "field.png").is_symlink()
+
+
 def test_counts_that_cannot_fit_in_memory_are_refused_up_front(tmp_path):
     code, _, err = _run(["train", "--reward", "kl", "--episodes", str(10**12), "--out",
                          tmp_path / "r", "--quiet"])

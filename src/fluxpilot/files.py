@@ -124,7 +124,8 @@ def check_writable(path: str | os.PathLike, *, force: bool) -> Path:
     """
     p = Path(path)
     try:
-        exists, is_dir = p.exists(), p.is_dir()
+        # lexists: a dangling symbolic link is an existing name, replaced only with force
+        exists, is_dir = os.path.lexists(p), p.is_dir()
         parent = p.parent if str(p.parent) else Path(".")
         parent_ok = parent.is_dir()
     except OSError as exc:
@@ -144,6 +145,26 @@ def check_writable(path: str | os.PathLike, *, force: bool) -> Path:
     except OSError as exc:
         raise os_error(p, exc) from None
     return p
+
+
+def _place_new(tmp: Path, p: Path) -> None:
+    """Give ``tmp``'s file the name ``p`` only if no file has it, in one step: a hard link
+    fails where the name exists, so of two writers of one new file one is refused (a check
+    followed by a rename let both succeed, the second's file silently replacing the
+    first's). Where the file system has no hard links, the check and the rename."""
+    try:
+        os.link(tmp, p)
+        return
+    except FileExistsError:
+        raise OutputExistsError(f"{p}: appeared while writing; pass --force to overwrite it") \
+            from None
+    except OSError as exc:
+        if exc.errno not in (errno.EPERM, errno.ENOTSUP, errno.EOPNOTSUPP, errno.EMLINK,
+                             errno.ENOSYS, errno.EACCES):
+            raise
+    if os.path.lexists(p):
+        raise OutputExistsError(f"{p}: appeared while writing; pass --force to overwrite it")
+    os.replace(tmp, p)
 
 
 @contextlib.contextmanager
@@ -167,9 +188,10 @@ def atomic_path(path: str | os.PathLike, *, force: bool = False, suffix: str | N
     try:
         os.chmod(tmp_path, 0o666 & ~_UMASK)  # mkstemp makes 0600; outputs get the usual mode
         yield tmp_path
-        if not force and p.exists():
-            raise OutputExistsError(f"{p}: appeared while writing; pass --force to overwrite it")
-        os.replace(tmp_path, p)
+        if force:
+            os.replace(tmp_path, p)
+        else:
+            _place_new(tmp_path, p)
     except OSError as exc:
         if isinstance(exc, FluxpilotError):
             raise
