@@ -563,6 +563,31 @@ def test_sigterm_stops_after_the_running_cells(tmp_path, engine, request):
     assert sorted(p.name for p in (out / "cells").iterdir()) == sorted(info["computed"])
 
 
+def test_sigterm_to_the_process_group_leaves_the_running_cells_to_do(tmp_path):
+    # timeout, `kill -- -PGID` and batch schedulers signal every process of the job: the
+    # forkserver died of it, and its pool reported the running cells as workers that died
+    # ("killed, out of memory or crashed"), with the resource tracker's leak warnings
+    sweep = tmp_path / "term.toml"
+    sweep.write_text(KILL_SWEEP.replace("episodes = 6000", "episodes = 400000"))
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "fluxpilot", "sweep", str(sweep), "--out",
+                             str(out), "--jobs", "2"], start_new_session=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert _started(out, proc), "no cell started"
+        time.sleep(1.0)                                      # into the cells' training
+        os.killpg(proc.pid, signal.SIGTERM)
+        _, stderr = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+    assert proc.returncode == 143 and "stopped by SIGTERM" in stderr, stderr
+    assert "0 failed" in stderr and "died" not in stderr and "Warning" not in stderr, stderr
+    status = [r["status"] for r in _csv(out / "results.csv")]
+    assert set(status) <= {"pending", "done"} and "pending" in status, status
+    assert not list((out / "cells").glob(".tmp-*"))
+
+
 def _pid(_task) -> int:
     return os.getpid()
 

@@ -34,6 +34,7 @@ import concurrent.futures as cf
 import multiprocessing
 import os
 import re
+import signal
 import time
 import uuid
 from collections import deque
@@ -90,6 +91,11 @@ def _watch_parent(parent: int, initializer: Callable | None, initargs: tuple) ->
     sweep's own initializer."""
     import threading
 
+    # a SIGTERM to the sweep's whole process group (timeout, kill -- -PGID, a batch
+    # scheduler) reaches the workers too: stop the task as Ctrl-C does, not die as a crashed
+    # worker (a training inside takes the signal as its own stop request)
+    signal.signal(signal.SIGTERM, _interrupt)
+
     def watch():
         while _alive(parent):
             time.sleep(1.0)
@@ -98,6 +104,33 @@ def _watch_parent(parent: int, initializer: Callable | None, initargs: tuple) ->
     threading.Thread(target=watch, name="fluxpilot-parent-watch", daemon=True).start()
     if initializer is not None:
         initializer(*initargs)
+
+
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
+def _start_forkserver(context) -> None:
+    """Start the forkserver (where it is the start method) with SIGTERM ignored.
+
+    A SIGTERM to the process group would otherwise kill it, and each executor reads the
+    pipes it held as its worker's death: the running tasks were reported as workers that
+    died (while the workers, alive, went on and finished them). Workers forked from it set
+    their own SIGTERM handler (:func:`_watch_parent`).
+    """
+    if context.get_start_method() != "forkserver":
+        return
+    from multiprocessing import forkserver
+
+    try:
+        old = signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    except ValueError:                  # not the main thread: cannot change it here
+        forkserver.ensure_running()
+        return
+    try:
+        forkserver.ensure_running()
+    finally:
+        signal.signal(signal.SIGTERM, old)
 
 
 def _alive(pid: int) -> bool:
@@ -163,6 +196,7 @@ class LocalEngine:
     def _executor(self, slot: int) -> cf.ProcessPoolExecutor:
         ex = self._executors[slot]
         if ex is None:
+            _start_forkserver(self._context)
             ex = cf.ProcessPoolExecutor(max_workers=1, mp_context=self._context,
                                         initializer=_watch_parent,
                                         initargs=(os.getpid(), self.initializer,
