@@ -341,3 +341,22 @@ def test_the_path_note_sees_a_policy_that_departs_on_few_flights():
     assert "the policy acts on its readings" in readings_note(probe, start, flight, 0)
     probe.policy = Rare(np.inf)             # never departs
     assert readings_note(probe, start, policy_flight(probe, start, 0), 0) is None
+
+
+def test_a_run_being_trained_now_is_not_offered_a_resume(run_dir, tmp_path):
+    # `evaluate` on a folder another process trains said "continue it with fluxpilot train
+    # --resume", which that process's lock then refused
+    import shutil
+
+    from fluxpilot.errors import InputFileError
+    from fluxpilot.files import folder_lock
+
+    folder = tmp_path / "r"
+    shutil.copytree(run_dir, folder)
+    info = json.loads((folder / "run.json").read_text())
+    (folder / "run.json").write_text(json.dumps({**info, "status": "running"}))
+    with folder_lock(folder), pytest.raises(InputFileError, match="another fluxpilot "
+                                            "process is training it now .*wait for it"):
+        load_run(folder)
+    with pytest.raises(InputFileError, match="continue it with `fluxpilot train --resume"):
+        load_run(folder)

@@ -541,6 +541,27 @@ def test_a_long_inline_path_is_read_as_cells_not_as_a_file_name():
     assert read_path(";".join(f"{x},{y}" for x, y in cells)) == cells
 
 
+def test_a_path_is_read_from_a_pipe_or_a_fifo(tmp_path):
+    # `path:/dev/stdin`, `path:<(...)` and a FIFO were not regular files: "path file not
+    # found", or the FIFO's name read as inline cells
+    import threading
+
+    from fluxpilot.survey.plans import read_path
+
+    fifo = tmp_path / "cells"
+    os.mkfifo(fifo)
+    writer = threading.Thread(target=fifo.write_text, args=("0,9\n1,9\n1,8\n",),
+                              daemon=True)       # blocks until the FIFO is read
+    writer.start()
+    assert read_path(str(fifo)) == [(0, 9), (1, 9), (1, 8)]
+    writer.join(10)
+    r = subprocess.run([sys.executable, "-m", "fluxpilot", "policy", "path:/dev/stdin",
+                        "--start", "upwind", "--json"], input="0,9\n" + "1,9\n" * 15,
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["path"][:2] == [[0, 9], [1, 9]]
+
+
 def test_infer_sequential_is_as_narrow_as_the_exact_posterior(tmp_path):
     log = tmp_path / "hot.csv"
     assert _run(["simulate", "optimal", "--start", "upwind", "--flux", "250", "--seed", "4",

@@ -30,7 +30,7 @@ import numpy as np
 from fluxpilot.errors import FluxpilotError, InputFileError, printable, quote
 
 __all__ = ["FolderLockedError", "OutputExistsError", "atomic_path", "check_input_kept",
-           "check_writable", "folder_lock", "load_npz", "read_json", "sha256_file",
+           "check_writable", "folder_lock", "folder_locked", "load_npz", "read_json", "sha256_file",
            "shown_path", "write_bytes", "write_json", "write_npz", "write_text"]
 
 MAX_ARRAY_BYTES = 8 * 2**30
@@ -256,6 +256,24 @@ def folder_lock(path: str | os.PathLike) -> Iterator[Path]:
         yield p
     finally:
         os.close(fd)  # closing the descriptor releases the lock
+
+
+def folder_locked(path: str | os.PathLike) -> bool:
+    """Whether another process holds :func:`folder_lock` on the folder ``path`` now (False
+    where the folder cannot be opened or ``fcntl`` is missing). The probe takes a shared
+    lock for an instant and lets it go."""
+    try:
+        import fcntl
+        fd = os.open(path, os.O_RDONLY)
+    except (ImportError, OSError):
+        return False
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        return False
+    except OSError:
+        return True
+    finally:
+        os.close(fd)
 
 
 def write_bytes(path, data: bytes, *, force: bool = False) -> Path:

@@ -59,8 +59,8 @@ from fluxpilot.config.toml import load_scenario, scenario_to_toml
 from fluxpilot.errors import FluxpilotError, InputFileError, ScenarioError, quote
 from fluxpilot.experiments.progress import Progress
 from fluxpilot.experiments.signals import StopRequest, stop_on_signals
-from fluxpilot.files import (OutputExistsError, folder_lock, load_npz, read_json, sha256_file,
-                             write_json, write_npz, write_text)
+from fluxpilot.files import (OutputExistsError, folder_lock, folder_locked, load_npz, read_json,
+                             sha256_file, write_json, write_npz, write_text)
 from fluxpilot.model.footprint import Footprint
 
 __all__ = ["AGENT_KINDS", "REWARD_TITLES", "AgentKind", "FolderContents", "Run", "RunFolder",
@@ -676,6 +676,9 @@ def load_run(path: str | Path) -> Run:
         raise InputFileError(f"{p / 'run.json'}: agent = {quote(agent)} is not a known "
                              f"agent kind (known: {', '.join(AGENT_KINDS)})")
     if info.get("status", "complete") != "complete":
+        if folder_locked(p):
+            raise InputFileError(f"{p}: another fluxpilot process is training it now (status "
+                                 f"{quote(info.get('status'))}); wait for it to finish")
         flag = "" if agent == "qlearning" else f"--agent {agent} "
         raise InputFileError(f"{p}: its training did not finish (status "
                              f"{quote(info.get('status'))}); continue it with `fluxpilot train "

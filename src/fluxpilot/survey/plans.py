@@ -527,7 +527,9 @@ def read_path(spec: str) -> list[tuple[int, int]]:
     """
     p = Path(spec)
     try:
-        is_file, is_dir = p.is_file(), p.is_dir()
+        # any file but a folder: a pipe, a FIFO or /dev/stdin is read as a file too
+        is_dir = p.is_dir()
+        is_file = p.exists() and not is_dir
     except OSError:           # a name too long for a file (a long inline path), say
         is_file = is_dir = False
     if is_dir:
