@@ -360,3 +360,25 @@ def test_a_run_being_trained_now_is_not_offered_a_resume(run_dir, tmp_path):
         load_run(folder)
     with pytest.raises(InputFileError, match="continue it with `fluxpilot train --resume"):
         load_run(folder)
+
+
+def test_a_q_table_flies_one_path_in_every_drawn_world(tmp_path, capsys):
+    # in a scenario whose weather varies, `policy` called a Q-table's path "one sampled
+    # path" and same_path_every_flight false, though it acts on the cell and time only
+    s = tmp_path / "wx.toml"
+    s.write_text('[weather]\nwind_speed_m_s = { uniform = [3.0, 6.0] }\n'
+                 'stability = ["B", "C"]\n')
+    assert main(["train", "--reward", "kl", "--scenario", str(s), "--out", str(tmp_path / "q"),
+                 *SMALL]) == 0
+    capsys.readouterr()
+    paths = []
+    for seed in (0, 7):
+        assert main(["policy", str(tmp_path / "q"), "--start", "upwind", "--seed", str(seed),
+                     "--json"]) == 0
+        out = json.loads(capsys.readouterr().out)
+        assert out["same_path_every_flight"] is True and "world" not in out
+        paths.append(out["path"])
+    assert paths[0] == paths[1]
+    assert main(["policy", "tomax", "--start", "upwind", "--scenario", str(s), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["same_path_every_flight"] is False and out["world"]["stability"] in ("B", "C")

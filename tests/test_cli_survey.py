@@ -803,6 +803,38 @@ def test_a_survey_flight_is_logged_with_its_wind_and_inferred_with_its_stability
     code, _, err = _run(["infer", log, "--scenario", tmp_path / "k.toml"]) if (
         tmp_path / "k.toml").write_text('[weather]\nstability = ["B", "C"]\n') else (0, "", "")
     assert code == 2 and "stability varies between flights (B, C)" in err   # letters
+    assert "--stability" in err
+
+
+def test_a_known_source_under_a_varying_stability_takes_the_flights_class(tmp_path):
+    # simulate had not said which class the flight drew, nor infer and next taken one:
+    # a run trained on such a scenario could never give its next waypoint
+    s = tmp_path / "wx.toml"
+    s.write_text('[weather]\nwind_speed_m_s = { uniform = [3.0, 6.0] }\n'
+                 'stability = ["B", "C", "D"]\n')
+    log = tmp_path / "wx.csv"
+    code, out, err = _run(["simulate", "tomax", "--scenario", s, "--start", "upwind",
+                           "--flux", "250", "--seed", "3", "--out", log, "--json"])
+    assert code == 0, err
+    drew = json.loads(out)["world"]["stability"]
+    assert drew in "BCD" and f"in stability class {drew}" in err
+    code, out, err = _run(["infer", log, "--scenario", s, "--stability", drew, "--json"])
+    assert code == 0, err
+    lo, hi = json.loads(out)["exact"]["interval90"]
+    assert lo < 250 < hi
+    # the same readings read under the class the flight drew, by a fixed scenario
+    fixed = tmp_path / "fixed.toml"
+    fixed.write_text(s.read_text().replace('["B", "C", "D"]', f'"{drew}"'))
+    assert json.loads(_run(["infer", log, "--scenario", fixed, "--json"])[1])["exact"] == \
+        json.loads(out)["exact"]
+    part = tmp_path / "part.csv"
+    part.write_text("\n".join(log.read_text().splitlines()[:40]) + "\n")
+    code, out, err = _run(["next", "tomax", "--scenario", s, "--log", part,
+                           "--stability", drew, "--json"])
+    assert code == 0 and json.loads(out)["next_cell"] is not None, err
+    r = subprocess.run([sys.executable, "-m", "fluxpilot", "infer", str(log), "--scenario",
+                        str(s), "--stability", "G"], capture_output=True, text=True)
+    assert r.returncode == 2 and "--stability = 'G' is not allowed" in r.stderr
 
 
 @pytest.mark.parametrize("source, said", [

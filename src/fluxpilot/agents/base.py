@@ -21,7 +21,11 @@ interface, documented once here)::
     transit to a cell (``N_MOVES + i ny + j``).
 
 ``deterministic`` tells whether a policy's actions depend on ``rng`` (False for ``random``):
-evaluation and plans print a path only for deterministic ones.
+evaluation and plans print a path only for deterministic ones. ``cell_and_time_only`` (an
+optional attribute, False when absent) tells that ``act`` reads nothing of the observation but
+the cell and the observation index (a Q-table, a fixed path, the paper world's dynamic
+program): every flight from one start then flies the same path, whatever its readings or
+the world it drew.
 """
 
 from __future__ import annotations
@@ -59,6 +63,7 @@ class BasePolicy:
 
     name = "policy"
     deterministic = True
+    cell_and_time_only = False
 
     def reset(self, starts: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
         return np.asarray(starts, dtype=np.int64).reshape(-1, 2)

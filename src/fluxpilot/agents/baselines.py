@@ -63,6 +63,8 @@ class PathPolicy(BasePolicy):
         A cell off the grid, or a path of another length than the budget.
     """
 
+    cell_and_time_only = True
+
     def __init__(self, cells, scenario: Scenario, name: str = "path"):
         g, T = scenario.grid, scenario.flight.observations
         c = np.asarray(cells, dtype=np.int64).reshape(-1, 2)
@@ -192,6 +194,7 @@ class InformationOptimal(BasePolicy):
     ``k^2 / sigma^2`` of the flight, acted on closed loop from its value table."""
 
     name = "optimal"
+    cell_and_time_only = True          # its value table is over (time, cell)
 
     def __init__(self, scenario: Scenario, footprint: Footprint):
         w = footprint.of(0) ** 2 / scenario.sensor.observation_sd_ppm ** 2

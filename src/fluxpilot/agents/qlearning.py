@@ -252,6 +252,8 @@ class QTablePolicy(BasePolicy):
     name : str
     """
 
+    cell_and_time_only = True
+
     def __init__(self, q: np.ndarray, name: str = "qlearning"):
         self.q = np.ascontiguousarray(q, dtype=float)
         self.name = name

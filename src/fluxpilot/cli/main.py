@@ -254,13 +254,12 @@ def readings_note(resolved, start, flight, seed: int) -> str | None:
     neural agent, infotaxis) flies another path on other readings; None where
     :data:`READINGS_FLIGHTS` flights with other readings (seed + 1) all fly the path shown (a
     Q-table, a fixed path), or outside the paper's world (:func:`drawn_world` says it there)."""
-    from fluxpilot.agents.baselines import PathPolicy
     from fluxpilot.env.dynamics import SamplingDynamics
     from fluxpilot.experiments.evaluation import fly_paths
 
     policy = resolved.policy
     if (not resolved.scenario.paper_world or not policy.deterministic
-            or isinstance(policy, PathPolicy)):
+            or getattr(policy, "cell_and_time_only", False)):
         return None
     dyn = SamplingDynamics(resolved.scenario, reward=None, footprint=resolved.footprint)
     paths = fly_paths(policy, dyn, start, READINGS_FLIGHTS,
@@ -273,31 +272,47 @@ def readings_note(resolved, start, flight, seed: int) -> str | None:
             "field, ask `fluxpilot next` after each waypoint")
 
 
-def drawn_world(scenario, policy, flight, seed: int) -> str | None:
-    """Where a scenario draws each flight's world (a survey: weather, source): the line
-    that says which world one flight of it drew, and that its path is one sample; None in
-    the paper's world, where every flight's world is the same, and for a fixed path."""
-    from fluxpilot.agents.baselines import PathPolicy
+def world_words(scenario, flight) -> str:
+    """The world one flight drew, in words: its wind (the first and the last observation's
+    direction where it drifts), its stability class where the scenario's varies, and its
+    source's cell where that is unknown."""
+    from fluxpilot.config.distributions import Distribution
+    from fluxpilot.config.stability import STABILITY_LETTERS
 
-    if scenario.paper_world or isinstance(policy, PathPolicy):
-        return None
     d = flight.wind_direction_deg
     wind = (f"a wind of {flight.wind_speed_m_s[0]:.3g} m/s from {d[0]:.1f} degrees" if
             np.ptp(d) == 0 else f"a wind of {flight.wind_speed_m_s[0]:.3g} m/s from "
-            f"{d[0]:.1f} to {d[-1]:.1f} degrees")
-    drawn = "weather and source" if not scenario.source.known else "weather"
+            f"{d[0]:.1f} degrees at the first observation to {d[-1]:.1f} at the last")
+    if flight.stability is not None and isinstance(scenario.weather.stability, Distribution):
+        wind += f" in stability class {STABILITY_LETTERS[int(flight.stability)]}"
     where = (f", the source in cell {tuple(flight.source)}" if not scenario.source.known
              else "")
-    return (f"one flight in a world drawn with seed {seed} ({wind}{where}): the scenario "
+    return wind + where
+
+
+def drawn_world(scenario, policy, flight, seed: int) -> str | None:
+    """Where a scenario draws each flight's world (a survey: weather, source): the line
+    that says which world one flight of it drew, and that its path is one sample; None in
+    the paper's world, where every flight's world is the same, and for a policy that acts
+    on the cell and time only (a fixed path, a Q-table), whose path is every flight's."""
+    if scenario.paper_world or getattr(policy, "cell_and_time_only", False):
+        return None
+    drawn = "weather and source" if not scenario.source.known else "weather"
+    return (f"one flight in a world drawn with seed {seed} ({world_words(scenario, flight)}): "
+            "the scenario "
             f"draws each flight's {drawn}, and a policy that acts on its readings flies another "
             "path in another world; in the field, ask `fluxpilot next` after each waypoint")
 
 
 def _world_json(flight) -> dict:
     """The drawn world of one flight, for ``--json``."""
+    from fluxpilot.config.stability import STABILITY_LETTERS
+
     return {"source_cell": list(flight.source), "flux": flight.flux,
             "wind_speed_m_s": float(flight.wind_speed_m_s[0]),
-            "wind_direction_deg": [float(v) for v in flight.wind_direction_deg]}
+            "wind_direction_deg": [float(v) for v in flight.wind_direction_deg],
+            "stability": (None if flight.stability is None
+                          else STABILITY_LETTERS[int(flight.stability)])}
 
 
 def first_cell(policy, start) -> tuple[int, int]:

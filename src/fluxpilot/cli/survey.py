@@ -70,6 +70,27 @@ def _nonneg_seconds(text: str) -> float:
     return v
 
 
+def _with_stability(args, s):
+    """The scenario with ``--stability`` as the flight's one stability class, when given (a
+    log carries none; where the scenario's varies between flights, this flight's)."""
+    if getattr(args, "stability", None) is None:
+        return s
+    from dataclasses import replace
+    return s.replace(weather=replace(s.weather, stability=args.stability))
+
+
+def _stability(text: str) -> int:
+    import argparse
+
+    from fluxpilot.config.stability import parse_stability
+    from fluxpilot.errors import FluxpilotError
+
+    try:
+        return parse_stability(text, "--stability")
+    except FluxpilotError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
 def _with_lag(args, s):
     """The scenario with ``--lag-s`` as its sensor's inlet lag, when given."""
     lag = getattr(args, "lag_s", None)
@@ -90,8 +111,8 @@ def _read_log(args, s):
 # -- simulate ------------------------------------------------------------------------------
 
 def cmd_simulate(args) -> int:
-    from fluxpilot.cli.main import (print_json, resolve_policy_arg, start_words, warn,
-                                    write_stdout)
+    from fluxpilot.cli.main import (_world_json, print_json, resolve_policy_arg, start_words,
+                                    warn, world_words, write_stdout)
     from fluxpilot.config.scenario import resolve_start
     from fluxpilot.env.dynamics import SamplingDynamics
     from fluxpilot.errors import FluxpilotError
@@ -130,9 +151,8 @@ def cmd_simulate(args) -> int:
              "simulated: each reading is written where it was sampled, so infer this log "
              "with --lag-s 0")
     if not s.paper_world:
-        print(f"the flight drew a wind of {flight.wind_speed_m_s[0]:g} m/s from "
-              f"{flight.wind_direction_deg[0]:.1f} degrees and a source in cell "
-              f"{_cell(flight.source)}", file=sys.stderr)
+        # what infer and next cannot read from the log: the stability class above all
+        print(f"the flight drew {world_words(s, flight)}", file=sys.stderr)
     if to_stdout:
         write_stdout(format_log(log))
     else:
@@ -148,7 +168,8 @@ def cmd_simulate(args) -> int:
                     "start_cell": list(cells[0]), "scenario": s.name, "flux": args.flux,
                     "seed": args.seed,
                     "locations": len(cells), "readings": len(log),
-                    "path": [list(c) for c in cells]})
+                    "path": [list(c) for c in cells],
+                    **({} if s.paper_world else {"world": _world_json(flight)})})
     else:  # with --out -, stdout holds the log itself
         print(summary, file=sys.stderr if to_stdout else sys.stdout)
     return 0
@@ -205,7 +226,7 @@ def cmd_infer(args) -> int:
     from fluxpilot.survey.infer import infer_flux
     from fluxpilot.survey.logs import group_readings
 
-    s = _with_lag(args, _with_site(args, load_scenario(args.scenario)))
+    s = _with_stability(args, _with_lag(args, _with_site(args, load_scenario(args.scenario))))
     check_plot(args)
     log = _read_log(args, s)
     footprint = scenario_footprint(s)
@@ -435,7 +456,7 @@ def cmd_next(args) -> int:
     from fluxpilot.survey.plans import next_step
 
     resolved = resolve_policy_arg(args.policy, args.scenario)
-    s = _with_lag(args, _with_site(args, resolved.scenario))
+    s = _with_stability(args, _with_lag(args, _with_site(args, resolved.scenario)))
     obs = group_readings(_read_log(args, s), s)
     if len(obs):
         first = (int(obs.cell[0][0]), int(obs.cell[0][1]))
@@ -593,6 +614,10 @@ def _add_log_options(p) -> None:
     p.add_argument("--lag-s", type=_nonneg_seconds, default=None, metavar="S",
                    help="inlet lag: a reading logged at t was sampled where the drone was at "
                    "t - S (default: the scenario's sensor.inlet_lag_s, 0)")
+    p.add_argument("--stability", type=_stability, default=None, metavar="A-F",
+                   help="the flight's stability class (a log carries none): needed where the "
+                   "scenario's varies between flights and the source is known, e.g. the class "
+                   "`simulate` reports (default: the scenario's)")
 
 
 def _add_site_options(p) -> None:

@@ -970,7 +970,8 @@ def no_stability_class(weather) -> str:
     log measures none, so the flight's is unknown."""
     classes = ", ".join(STABILITY_LETTERS[c] for c in weather.stability.params)
     return (f"the scenario's stability varies between flights ({classes}) and a log carries "
-            "no stability class: give weather.stability one class for this flight")
+            "no stability class: give this flight's with --stability (e.g. the class "
+            "`fluxpilot simulate` reports it drew), or weather.stability one class")
 
 
 def _reading_wind(log: FlightLog, scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
