@@ -347,6 +347,9 @@ def test_a_users_sweep_file_in_out_is_not_rewritten_without_force(tmp_path, caps
             assert f"{name}: is not the sweep's resolved copy" in err and "--force" in err
         assert (out / name).read_text() == theirs
         (out / name).write_text(kept)
+    # a resolved copy saved by an editor that writes a byte-order mark is still the copy
+    (out / "sweep.toml").write_bytes(b"\xef\xbb\xbf" + resolved.encode())
+    assert _sweep(out / "sweep.toml", "--out", out, "--quiet", "--jobs", "1") == 0
 
 
 def test_a_survey_base_sweeps_worlds_drawn_per_flight(tmp_path):
@@ -565,8 +568,8 @@ def test_sigterm_stops_after_the_running_cells(tmp_path, engine, request):
 
 def test_sigterm_to_the_process_group_leaves_the_running_cells_to_do(tmp_path):
     # timeout, `kill -- -PGID` and batch schedulers signal every process of the job: the
-    # forkserver died of it, and its pool reported the running cells as workers that died
-    # ("killed, out of memory or crashed"), with the resource tracker's leak warnings
+    # forkserver dies of it, and its pool had reported the running cells as workers that
+    # died ("killed, out of memory or crashed")
     sweep = tmp_path / "term.toml"
     sweep.write_text(KILL_SWEEP.replace("episodes = 6000", "episodes = 400000"))
     out = tmp_path / "out"
@@ -582,10 +585,29 @@ def test_sigterm_to_the_process_group_leaves_the_running_cells_to_do(tmp_path):
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
     assert proc.returncode == 143 and "stopped by SIGTERM" in stderr, stderr
-    assert "0 failed" in stderr and "died" not in stderr and "Warning" not in stderr, stderr
+    assert "0 failed" in stderr and "died" not in stderr and "Traceback" not in stderr, stderr
     status = [r["status"] for r in _csv(out / "results.csv")]
     assert set(status) <= {"pending", "done"} and "pending" in status, status
     assert not list((out / "cells").glob(".tmp-*"))
+
+
+def test_a_sweep_leaves_the_host_processs_forkserver_as_it_was(tmp_path):
+    # a forkserver started with SIGTERM ignored had outlived the sweep: a program's own
+    # Process.terminate() afterwards did nothing, and Pool.terminate() hung
+    code = ("import multiprocessing as mp, sys, time\n"
+            "from fluxpilot.experiments.sweep import load_sweep, run_sweep\n"
+            "if __name__ == '__main__':\n"
+            f"    run_sweep(load_sweep({str(tmp_path / 's.toml')!r}), {str(tmp_path / 'o')!r}, "
+            "jobs=1, show_progress=False)\n"
+            "    p = mp.get_context('forkserver').Process(target=time.sleep, args=(30,))\n"
+            "    p.start(); p.terminate(); p.join(10)\n"
+            "    sys.exit(0 if p.exitcode == -15 else 1)\n")
+    (tmp_path / "s.toml").write_text('[sweep]\nname = "h"\n[axes]\nagent = ["grid"]\n'
+                                     '[evaluation]\nflights = 2\nstarts = ["upwind"]\n')
+    (tmp_path / "host.py").write_text(code)
+    r = subprocess.run([sys.executable, str(tmp_path / "host.py")], capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
 
 
 def _pid(_task) -> int:

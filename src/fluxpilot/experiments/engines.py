@@ -12,7 +12,9 @@ Both engines promise the same things, so that what a task computes cannot depend
 ran: a task is a plain picklable value, ``fn(task)`` runs in a worker process, and its return
 value (or exception) comes back as :class:`Completed`. A worker process that dies mid-task
 (killed, out of memory, a crash) loses only that task, reported as :class:`WorkerDied`; the
-other tasks go on.
+other tasks go on. Once ``stop()`` is true, a local worker that dies (a SIGINT or SIGTERM to
+the whole process group also reaches the workers and the forkserver) gives its task back as
+interrupted (a ``KeyboardInterrupt``), still to do.
 
 * :class:`LocalEngine` runs ``jobs`` processes of this machine, each a one-process
   :class:`concurrent.futures.ProcessPoolExecutor`, so that one dead process breaks only its
@@ -91,10 +93,12 @@ def _watch_parent(parent: int, initializer: Callable | None, initargs: tuple) ->
     sweep's own initializer."""
     import threading
 
-    # a SIGTERM to the sweep's whole process group (timeout, kill -- -PGID, a batch
-    # scheduler) reaches the workers too: stop the task as Ctrl-C does, not die as a crashed
-    # worker (a training inside takes the signal as its own stop request)
-    signal.signal(signal.SIGTERM, _interrupt)
+    # a SIGINT or SIGTERM to the sweep's whole process group (Ctrl-C, timeout, kill --
+    # -PGID, a batch scheduler) reaches the workers too: a task stops as Ctrl-C stops it (a
+    # training inside takes the signal as its own stop request), an idle worker exits
+    # without a traceback
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, _on_signal)
 
     def watch():
         while _alive(parent):
@@ -106,31 +110,23 @@ def _watch_parent(parent: int, initializer: Callable | None, initargs: tuple) ->
         initializer(*initargs)
 
 
-def _interrupt(signum, frame):
-    raise KeyboardInterrupt
+_BUSY = [False]
+"""Whether this worker process is running a task now (:func:`_call`)."""
 
 
-def _start_forkserver(context) -> None:
-    """Start the forkserver (where it is the start method) with SIGTERM ignored.
+def _on_signal(signum, frame):
+    if _BUSY[0]:
+        raise KeyboardInterrupt
+    os._exit(128 + signum)
 
-    A SIGTERM to the process group would otherwise kill it, and each executor reads the
-    pipes it held as its worker's death: the running tasks were reported as workers that
-    died (while the workers, alive, went on and finished them). Workers forked from it set
-    their own SIGTERM handler (:func:`_watch_parent`).
-    """
-    if context.get_start_method() != "forkserver":
-        return
-    from multiprocessing import forkserver
 
+def _call(fn: Callable, task):
+    """Run ``fn(task)`` in a local worker, marked busy for :func:`_on_signal`."""
+    _BUSY[0] = True
     try:
-        old = signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    except ValueError:                  # not the main thread: cannot change it here
-        forkserver.ensure_running()
-        return
-    try:
-        forkserver.ensure_running()
+        return fn(task)
     finally:
-        signal.signal(signal.SIGTERM, old)
+        _BUSY[0] = False
 
 
 def _alive(pid: int) -> bool:
@@ -196,7 +192,6 @@ class LocalEngine:
     def _executor(self, slot: int) -> cf.ProcessPoolExecutor:
         ex = self._executors[slot]
         if ex is None:
-            _start_forkserver(self._context)
             ex = cf.ProcessPoolExecutor(max_workers=1, mp_context=self._context,
                                         initializer=_watch_parent,
                                         initargs=(os.getpid(), self.initializer,
@@ -206,11 +201,11 @@ class LocalEngine:
 
     def _submit(self, slot: int, fn: Callable, task) -> cf.Future:
         try:
-            return self._executor(slot).submit(fn, task)
+            return self._executor(slot).submit(_call, fn, task)
         except cf.process.BrokenProcessPool:   # its process died between two tasks
             self._executors[slot].shutdown(wait=False, cancel_futures=True)
             self._executors[slot] = None
-            return self._executor(slot).submit(fn, task)
+            return self._executor(slot).submit(_call, fn, task)
 
     def run(self, fn: Callable, tasks: Sequence, *,
             stop: Callable[[], bool] | None = None) -> Iterator[Completed | None]:
@@ -241,11 +236,19 @@ class LocalEngine:
                         done = Completed(task, result=fut.result(), worker=f"local-{slot}")
                     except cf.process.BrokenProcessPool:
                         # only this slot's executor is broken: replace it, the others go on
+                        stopping = stop is not None and stop()
                         self._executors[slot].shutdown(wait=False, cancel_futures=True)
                         self._executors[slot] = None
-                        done = Completed(task, error=WorkerDied(
-                            "the worker process died while computing it (killed, out of "
-                            "memory or crashed)"), worker=f"local-{slot}")
+                        if stopping:
+                            # the signal that stopped us reached the process group: the
+                            # forkserver (whose pipes the executor reads) or a worker that
+                            # was starting died of it; the task is still to do
+                            done = Completed(task, error=KeyboardInterrupt(),
+                                             worker=f"local-{slot}")
+                        else:
+                            done = Completed(task, error=WorkerDied(
+                                "the worker process died while computing it (killed, out "
+                                "of memory or crashed)"), worker=f"local-{slot}")
                     except BaseException as exc:  # raised in the worker (or unpicklable)
                         done = Completed(task, error=exc, worker=f"local-{slot}")
                     self.running = len(busy)

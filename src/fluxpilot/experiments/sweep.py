@@ -1229,7 +1229,9 @@ def check_out(out: Path, sweep: Sweep, force: bool) -> None:
         p = out / name
         try:
             with open(p, "rb") as fh:
-                ours = fh.read(len(header)) == header
+                # a byte-order mark first, as some Windows editors write (parse_toml skips it)
+                ours = fh.read(len(header) + 3).removeprefix(b"\xef\xbb\xbf")[:len(header)] \
+                    == header
         except FileNotFoundError:
             continue
         except OSError as exc:
@@ -1237,8 +1239,9 @@ def check_out(out: Path, sweep: Sweep, force: bool) -> None:
         if not ours:
             raise OutputExistsError(
                 f"{p}: is not the sweep's resolved copy (its first line is not "
-                f"{header.decode()!r}), and the sweep writes that copy there: keep your file "
-                f"outside {out}, or pass --force to replace it")
+                f"{header.decode()!r}), and the sweep writes that copy there: move your file "
+                f"out of {out} (the cells done are kept), or pass --force, which replaces it "
+                "and computes every cell again")
 
 
 def _remove_stale(cells_dir: Path) -> None:
