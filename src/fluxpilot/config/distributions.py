@@ -26,6 +26,10 @@ from fluxpilot.errors import ScenarioError
 __all__ = ["KINDS", "MIN_NORMAL_MASS", "Distribution", "parse_distribution", "wrap_degrees"]
 
 
+def _toml_scalar(v) -> str:
+    return f'"{v}"' if isinstance(v, str) else repr(v)
+
+
 def wrap_degrees(x):
     """Angles (degrees) onto [0, 360), as a float or an array like ``x``.
 
@@ -122,6 +126,10 @@ def parse_distribution(key: str, value, rule: Range, *, circular: bool = False,
         if not params:
             fail(key, value, "an empty choice: give at least one value")
         vals = tuple(check(v, f"{key}.choice") for v in params)
+        if len(set(vals)) == 1:
+            # nothing varies, yet every command would treat the key as drawn per flight
+            fail(key, value, f"a choice of one value only: write the fixed value, "
+                             f"{key.rsplit('.', 1)[-1]} = {_toml_scalar(params[0])}")
         return Distribution("choice", vals, circular)
     if len(params) != 2:
         fail(key, value, f"{kind} takes two numbers: " + ("[low, high]" if kind == "uniform"
