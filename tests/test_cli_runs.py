@@ -370,7 +370,7 @@ def test_a_q_table_flies_one_path_in_every_drawn_world(tmp_path, capsys):
                  'stability = ["B", "C"]\n')
     assert main(["train", "--reward", "kl", "--scenario", str(s), "--out", str(tmp_path / "q"),
                  *SMALL]) == 0
-    capsys.readouterr()
+    assert "a Q-table over (cell, time) does not see" in capsys.readouterr().err
     paths = []
     for seed in (0, 7):
         assert main(["policy", str(tmp_path / "q"), "--start", "upwind", "--seed", str(seed),

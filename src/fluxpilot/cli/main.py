@@ -429,6 +429,11 @@ def cmd_train(args) -> int:
 
         SamplingDynamics(scenario, config.reward)   # refuse a reward or world now, not after
         # the folder has been prepared (or, with --force, a finished run there removed)
+        if not scenario.paper_world:
+            drawn = "weather" if scenario.source.known else "weather and source"
+            warn(args, f"the scenario draws each flight's {drawn}, which a Q-table over "
+                 "(cell, time) does not see: it learns one path for every flight (`fluxpilot "
+                 "train --agent ppo` sees them)")
     folder = RunFolder(args.out)
     command_line = "fluxpilot " + " ".join(sys.argv[1:]) if sys.argv else ""
     # SIGINT/SIGTERM from here on only ask the training to stop after its current batch
