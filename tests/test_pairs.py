@@ -167,6 +167,17 @@ def test_a_sharp_source_1_peak_between_coarse_points_is_kept_in_either_order():
     assert abs(got[0]["AB"] - 0.48) < 0.01 and abs(got[0]["BC"] - 0.018) < 0.002
 
 
+def test_a_reading_that_barely_informs_a_pair_keeps_the_outer_rule_fine():
+    # its features are hundreds of units wide: widening the outer range by their widths
+    # (a first version of the fix above) put the 96 points 20 apart, ln Z 10.7 nats low
+    I, S = np.zeros((1, 2, 2)), np.zeros((1, 2))
+    PP.add_observation_pairs(I, S, [[0.0064, 0.0902]], [0.0922], R)
+    post = PP.pair_posterior(I, S, **PRIOR)
+    ref = _outer_quadrature(I[0, 0, 0], I[0, 0, 1], I[0, 1, 1], S[0, 0], S[0, 1])
+    assert abs(post.log_evidence[0, 0] - ref[0]) < 1e-4
+    assert abs(post.mean_log[0, 0, 0] - ref[1]) < 1e-3
+
+
 def test_without_cross_information_a_pair_factorises_into_two_sources():
     # disjoint footprints: I_ab = 0, so Z_ab = Z_a Z_b of the one-source posterior
     rng = np.random.default_rng(3)

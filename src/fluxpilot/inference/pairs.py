@@ -155,14 +155,21 @@ def _pair(Iaa, Iab, Ibb, Sa, Sb, mu0, s0, ghx, ghlw, glx, glw, nout, us, wts, Ii
         top = -np.inf
         for j in range(_LEVEL):
             top = max(top, vals[j])
+        coarse = (hi - lo) / (_LEVEL - 1)
         lo, hi = _span(vals, _LEVEL, lo, hi)
     # The coarse grids step about 0.5 in u_1 and can step over a feature a hundredth wide,
     # then narrow the range to the broad part without it (ln Z 7-15 nats low, the flux on
     # the wrong source, the answer changing with the cells' order). The integrand is known
-    # at the features themselves: one within _TAIL of the top stays in the range.
+    # at the features themselves: one narrower than the last coarse step and not
+    # negligible against the rest stays in the range. (A wider one the coarse grids see; widening the range
+    # by its width, hundreds of units where a reading carries little signal, would leave
+    # the outer rule too coarse for the posterior.)
+    sharp = np.zeros(2, np.bool_)
+    for k in range(2):
+        sharp[k] = np.isfinite(fc[k]) and fw[k] < coarse
     n_f = 0
     for k in range(2):
-        if np.isfinite(fc[k]):
+        if sharp[k]:
             us[n_f] = fc[k]
             n_f += 1
     if n_f > 0:
@@ -172,8 +179,11 @@ def _pair(Iaa, Iab, Ibb, Sa, Sb, mu0, s0, ghx, ghlw, glx, glw, nout, us, wts, Ii
             top = max(top, vals[j])
         j = 0
         for k in range(2):
-            if np.isfinite(fc[k]):
-                if vals[j] >= top - _TAIL:
+            if sharp[k]:
+                # its mass against the broad part's, about exp(value - top) fw / coarse:
+                # one too light to matter would only pull the range (and the rule's points)
+                # away from the posterior
+                if vals[j] - top + math.log(fw[k] / coarse) >= -12.0:
                     lo = min(lo, fc[k] - 10.0 * fw[k])
                     hi = max(hi, fc[k] + 10.0 * fw[k])
                 j += 1
@@ -188,7 +198,11 @@ def _pair(Iaa, Iab, Ibb, Sa, Sb, mu0, s0, ghx, ghlw, glx, glw, nout, us, wts, Ii
     # trapezoid on a smooth integrand. Used only when the feature was narrower than the even
     # step, a feature one to three steps wide was left to the even rule (ln Z 6e-3 off with
     # one observation, 6.5% of random pairs above 1e-4); now, against a brute force, ln Z is
-    # within 4e-6 on 100 random pairs and the rank-1 cases (within 1e-11 on the narrowest).
+    # within 4e-6 on 100 random pairs and the rank-1 cases (within 1e-11 on the narrowest),
+    # and, with the sharp features kept in the range (above), within 2.1e-5 of an
+    # independent nested quadrature on the 400 random rank-1 pairs of a review (footprints
+    # 1e-6 to 1, readings 1 to 1e4 ppm, R 1 to 1000) where the range without them had been
+    # up to 23 nats low. Fluxes many prior sds above the median (1e5-1e6) are still off.
     c = fc[0]
     width = fw[0]
     if fw[1] < width:
