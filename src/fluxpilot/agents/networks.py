@@ -41,9 +41,9 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 torch = require_torch()
 nn = torch.nn
 
-__all__ = ["MAX_LAYERS", "MAX_WIDTH", "NETWORKS", "NetworkPolicy", "NeuralTrainingState",
-           "build_network", "check_hidden", "check_network", "check_seed",
-           "ADAM_STATE", "load_module_arrays", "load_optimizer_arrays", "masked", "module_arrays",
+__all__ = ["ADAM_STATE", "MAX_LAYERS", "MAX_WIDTH", "NETWORKS", "NetworkPolicy",
+           "NeuralTrainingState", "build_network", "check_hidden", "check_network", "check_seed",
+           "load_module_arrays", "load_optimizer_arrays", "masked", "module_arrays",
            "optimizer_arrays", "set_threads", "torch_generator", "torch_info"]
 
 NETWORKS = {"mlp": "fully connected layers over the whole encoded row",

@@ -19,10 +19,10 @@ computed with the compiled one-source kernel at every outer node (its moments gi
 the range where the outer integrand is within 40 nats of its maximum, found on two coarser
 grids of 64 points (from the prior's +-12 sd, widened to the data's ln(S_a / I_aa) + 5): robust
 to a bimodal outer integrand (one source takes the flux or the other). The integrand is also
-evaluated at the features below, which can be a hundredth wide, narrower than a coarse step,
-and a feature within 40 nats of the maximum stays in the range. The points are even in
-u_1, or, where the configurations with source 1 alone explaining the data make a feature
-in that range (sharpest early in a flight, when the information is nearly rank-1), even in
+evaluated at the features below, which can be a hundredth wide, narrower than a coarse step:
+such a feature stays in the range unless its mass is below e^-12 of the rest. The points are
+even in u_1, or, where the configurations with source 1 alone explaining the data make a
+feature in that range (sharpest early in a flight, when the information is nearly rank-1), even in
 t with ``u_1 = c + W sinh(t)`` about it (``_pair``). Cost: about ``(128 + outer)``
 one-source integrals per pair and flight, so ``C (C - 1) / 2`` pairs grow quadratically
 (``benchmarks/bench_location_gap.py --pairs`` measures it).
@@ -161,9 +161,9 @@ def _pair(Iaa, Iab, Ibb, Sa, Sb, mu0, s0, ghx, ghlw, glx, glw, nout, us, wts, Ii
     # then narrow the range to the broad part without it (ln Z 7-15 nats low, the flux on
     # the wrong source, the answer changing with the cells' order). The integrand is known
     # at the features themselves: one narrower than the last coarse step and not
-    # negligible against the rest stays in the range. (A wider one the coarse grids see; widening the range
-    # by its width, hundreds of units where a reading carries little signal, would leave
-    # the outer rule too coarse for the posterior.)
+    # negligible against the rest stays in the range. (A wider one the coarse grids see;
+    # widening the range by its width, hundreds of units where a reading carries little
+    # signal, would leave the outer rule too coarse for the posterior.)
     sharp = np.zeros(2, np.bool_)
     for k in range(2):
         sharp[k] = np.isfinite(fc[k]) and fw[k] < coarse
