@@ -404,9 +404,16 @@ def test_sigint_in_the_first_half_second_of_train_is_one_line(tmp_path):
         err = p.communicate(timeout=120)[1]
         assert p.returncode in (0, 130), err
         assert "Traceback" not in err and err.count("\n") <= 1, err
-        # whatever it left, a rerun of the same command finishes the training
+        # whatever it left, a rerun of the same command finishes the training (a training
+        # that finished before the signal, on an idle machine, is complete: kept as it is)
         r = _cli("train", "--reward", "kl", "--out", out, *SMALL)
-        assert r.returncode == 0 and "Traceback" not in r.stderr, r.stderr
+        if p.returncode == 0:
+            assert r.returncode == 2 and "holds a complete run" in r.stderr, r.stderr
+            from fluxpilot.experiments.runs import load_run
+
+            assert load_run(out).info["status"] == "complete"
+        else:
+            assert r.returncode == 0 and "Traceback" not in r.stderr, r.stderr
 
 
 def _python_module(tmp_path, name: str, code: str) -> subprocess.CompletedProcess:
