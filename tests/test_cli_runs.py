@@ -382,3 +382,17 @@ def test_a_q_table_flies_one_path_in_every_drawn_world(tmp_path, capsys):
     assert main(["policy", "tomax", "--start", "upwind", "--scenario", str(s), "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["same_path_every_flight"] is False and out["world"]["stability"] in ("B", "C")
+
+
+def test_a_start_named_after_a_wind_without_a_central_direction_warns(tmp_path, capsys):
+    # winds from 0 or 180 degrees: "upwind" was placed for 90 degrees, crosswind of both,
+    # without a word
+    s = tmp_path / "opp.toml"
+    s.write_text("[weather]\nwind_direction_deg = [0.0, 180.0]\n")
+    assert main(["policy", "tomax", "--start", "upwind", "--scenario", str(s)]) == 0
+    assert "wind directions have no central direction" in capsys.readouterr().err
+    assert main(["policy", "tomax", "--start", "2,3", "--scenario", str(s)]) == 0
+    assert "central direction" not in capsys.readouterr().err
+    assert main(["evaluate", "tomax", "--start", "upwind", "--scenario", "survey",
+                 "--flights", "8"]) == 0                     # 280-360 degrees: one
+    assert "central direction" not in capsys.readouterr().err

@@ -315,6 +315,29 @@ def _world_json(flight) -> dict:
                           else STABILITY_LETTERS[int(flight.stability)])}
 
 
+WIND_STARTS = ("upwind", "crosswind", "downwind")
+"""The starts a scenario places from its wind (:func:`~fluxpilot.config.scenario.wind_starts`)."""
+
+
+def named_start(args, scenario) -> tuple[int, int]:
+    """``--start`` as a cell (:func:`~fluxpilot.config.scenario.resolve_start`), with a
+    warning where a start named after the wind was placed for a central direction that the
+    flights' winds do not have (opposite winds, directions all round the circle)."""
+    from fluxpilot.config.scenario import (central_direction, direction_concentration,
+                                           resolve_start, wind_starts)
+
+    start = resolve_start(scenario, args.start)
+    name = str(args.start).strip()
+    w = scenario.weather
+    if name in WIND_STARTS and direction_concentration(w) < 0.1 and \
+            wind_starts(scenario.grid, scenario.source, w).get(name) == start:
+        warn(args, f"--start {name}: the scenario's wind directions have no central direction "
+             f"(mean resultant length {direction_concentration(w):.2f}), so {name} "
+             f"{start} is placed for a wind from {central_direction(w):.0f} degrees, which "
+             f"few flights draw; give the start as X,Y")
+    return start
+
+
 def first_cell(policy, start) -> tuple[int, int]:
     """The cell a policy's flights from ``start`` begin in: ``start``, or a fixed path's own
     first cell (``grid``, ``path:FILE``)."""
@@ -488,11 +511,9 @@ def cmd_train(args) -> int:
 
 @command("policy")
 def cmd_policy(args) -> int:
-    from fluxpilot.config.scenario import resolve_start
-
     resolved = resolve_policy_arg(args.policy, args.scenario)
     s, policy = resolved.scenario, resolved.policy
-    start = resolve_start(s, args.start)
+    start = named_start(args, s)
     flight = policy_flight(resolved, start, args.seed)
     cells = flight.cells
     world = drawn_world(s, policy, flight, args.seed)
@@ -549,7 +570,6 @@ def cmd_policy(args) -> int:
 
 @command("evaluate")
 def cmd_evaluate(args) -> int:
-    from fluxpilot.config.scenario import resolve_start
     from fluxpilot.env.dynamics import SamplingDynamics
     from fluxpilot.experiments.budget import evaluation_batch, evaluation_bytes, require_memory
     from fluxpilot.experiments.evaluation import evaluate
@@ -557,7 +577,7 @@ def cmd_evaluate(args) -> int:
 
     resolved = resolve_policy_arg(args.policy, args.scenario)
     s = resolved.scenario
-    start = resolve_start(s, args.start)
+    start = named_start(args, s)
     start_name = args.start if args.start in s.starts else None
     flights = s.evaluation.flights if args.flights is None else args.flights
     flux = s.evaluation.flux if args.flux is None else args.flux

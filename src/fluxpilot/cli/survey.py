@@ -111,9 +111,8 @@ def _read_log(args, s):
 # -- simulate ------------------------------------------------------------------------------
 
 def cmd_simulate(args) -> int:
-    from fluxpilot.cli.main import (_world_json, print_json, resolve_policy_arg, start_words,
-                                    warn, world_words, write_stdout)
-    from fluxpilot.config.scenario import resolve_start
+    from fluxpilot.cli.main import (_world_json, named_start, print_json, resolve_policy_arg,
+                                    start_words, warn, world_words, write_stdout)
     from fluxpilot.env.dynamics import SamplingDynamics
     from fluxpilot.errors import FluxpilotError
     from fluxpilot.experiments.budget import log_bytes, require_memory
@@ -124,7 +123,7 @@ def cmd_simulate(args) -> int:
 
     resolved = resolve_policy_arg(args.policy, args.scenario)
     s, policy = resolved.scenario, resolved.policy
-    start = resolve_start(s, args.start)
+    start = named_start(args, s)
     to_stdout = args.out == "-"
     if to_stdout and args.json:
         raise FluxpilotError("--json and --out - both want standard output: write the log to a "
@@ -327,10 +326,9 @@ def _infer_location(args, s, obs) -> int:
 # -- plan ----------------------------------------------------------------------------------
 
 def cmd_plan(args) -> int:
-    from fluxpilot.cli.main import (_warn_off_plume, _world_json, drawn_world, policy_flight,
-                                    print_json, readings_note, resolve_policy_arg,
-                                    start_words, write_stdout)
-    from fluxpilot.config.scenario import resolve_start
+    from fluxpilot.cli.main import (_warn_off_plume, _world_json, drawn_world, named_start,
+                                    policy_flight, print_json, readings_note,
+                                    resolve_policy_arg, start_words, write_stdout)
     from fluxpilot.errors import FluxpilotError, ScenarioError
     from fluxpilot.files import check_writable, write_text
     from fluxpilot.survey.missions import plan_kml, plan_qgc
@@ -340,7 +338,7 @@ def cmd_plan(args) -> int:
     args.format = plan_format(args.format, None if args.out == "-" else args.out)
     resolved = resolve_policy_arg(args.policy, args.scenario)
     s, policy = _with_site(args, resolved.scenario), resolved.policy
-    start = resolve_start(s, args.start)
+    start = named_start(args, s)
     if args.format in LONLAT_FORMATS and not s.site.has_origin:
         where = (f"the run's scenario ({args.policy}/scenario.toml)" if resolved.run is not None
                  else f"the scenario {s.name!r}")

@@ -43,6 +43,7 @@ __all__ = [
     "Training",
     "Weather",
     "central_direction",
+    "direction_concentration",
     "resolve_start",
     "start_reference",
     "wind_starts",
@@ -595,6 +596,35 @@ def central_direction(weather: Weather) -> float:
     s = sum(math.sin(math.radians(v)) for v in d.params)
     c = sum(math.cos(math.radians(v)) for v in d.params)
     return wrap_degrees(math.degrees(math.atan2(s, c)))
+
+
+def direction_concentration(weather: Weather) -> float:
+    """How well :func:`central_direction` describes the flights' winds: the mean resultant
+    length of the wind direction's distribution, 1 for a fixed wind, 0 where the directions
+    cancel (uniform over the whole circle, a choice of opposite winds). For a uniform of
+    width w (radians) sin(w/2) / (w/2), a wrapped normal of sd s exp(-s^2/2), a choice the
+    length of its directions' mean unit vector.
+
+    Examples
+    --------
+    >>> from fluxpilot.config.distributions import Distribution
+    >>> round(direction_concentration(Weather(wind_direction_deg=Distribution(
+    ...     "choice", (0.0, 180.0), True))), 12)
+    0.0
+    """
+    from fluxpilot.config.distributions import Distribution
+
+    d = weather.wind_direction_deg
+    if not isinstance(d, Distribution):
+        return 1.0
+    if d.kind == "uniform":
+        half = math.radians(d.params[1] - d.params[0]) / 2.0
+        return abs(math.sin(half)) / half if half > 0 else 1.0
+    if d.kind == "normal":
+        return math.exp(-math.radians(d.params[1]) ** 2 / 2.0)
+    s = sum(math.sin(math.radians(v)) for v in d.params)
+    c = sum(math.cos(math.radians(v)) for v in d.params)
+    return math.hypot(s, c) / len(d.params)
 
 
 def start_reference(grid: Grid, source: Source) -> tuple[float, float]:
