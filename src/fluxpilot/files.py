@@ -30,8 +30,9 @@ import numpy as np
 from fluxpilot.errors import FluxpilotError, InputFileError, printable, quote
 
 __all__ = ["FolderLockedError", "OutputExistsError", "atomic_path", "check_input_kept",
-           "check_writable", "folder_lock", "folder_locked", "load_npz", "read_json", "sha256_file",
-           "shown_path", "write_bytes", "write_json", "write_npz", "write_text"]
+           "begins_with", "check_writable", "folder_lock", "folder_locked", "load_npz",
+           "read_json", "sha256_file", "shown_path", "write_bytes", "write_json", "write_npz",
+           "write_text"]
 
 MAX_ARRAY_BYTES = 8 * 2**30
 """Largest array (bytes, uncompressed) :func:`load_npz` reads unless told otherwise."""
@@ -256,6 +257,20 @@ def folder_lock(path: str | os.PathLike) -> Iterator[Path]:
         yield p
     finally:
         os.close(fd)  # closing the descriptor releases the lock
+
+
+def begins_with(path: str | os.PathLike, header: bytes) -> bool:
+    """Whether the file ``path`` begins with ``header``, after a UTF-8 byte-order mark if
+    it has one (as some Windows editors write; the TOML reader skips it too): how a file
+    fluxpilot wrote, under its first line, is told from a user's of the same name.
+
+    Raises
+    ------
+    OSError
+        The file cannot be read (``FileNotFoundError`` where it is missing).
+    """
+    with open(path, "rb") as fh:
+        return fh.read(len(header) + 3).removeprefix(b"\xef\xbb\xbf")[:len(header)] == header
 
 
 def folder_locked(path: str | os.PathLike) -> bool:

@@ -7,7 +7,7 @@ import math
 import re
 
 __all__ = ["amsl_m", "decay", "flux", "flux_or_prior", "origin", "positive_float",
-           "positive_int", "rotation", "seed"]
+           "positive_int", "rotation", "seed", "stability"]
 
 
 def _shown(text: str) -> str:
@@ -143,3 +143,14 @@ def flux_or_prior(text: str):
     if text.strip().lower() == "prior":
         return "prior"
     return flux(text, prior=True)
+
+
+def stability(text: str) -> int:
+    """A Pasquill-Gifford class, ``A``-``F`` (or a class name, or 1-6), as its number."""
+    from fluxpilot.config.stability import parse_stability
+    from fluxpilot.errors import FluxpilotError
+
+    try:
+        return parse_stability(text, "--stability")
+    except FluxpilotError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None

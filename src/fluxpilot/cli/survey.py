@@ -23,6 +23,7 @@ from fluxpilot.cli.argtypes import flux as _flux
 from fluxpilot.cli.argtypes import origin as _origin
 from fluxpilot.cli.argtypes import rotation as _rotation
 from fluxpilot.cli.argtypes import seed as _seed
+from fluxpilot.cli.argtypes import stability as _stability
 
 __all__ = ["add_commands"]
 
@@ -77,18 +78,6 @@ def _with_stability(args, s):
         return s
     from dataclasses import replace
     return s.replace(weather=replace(s.weather, stability=args.stability))
-
-
-def _stability(text: str) -> int:
-    import argparse
-
-    from fluxpilot.config.stability import parse_stability
-    from fluxpilot.errors import FluxpilotError
-
-    try:
-        return parse_stability(text, "--stability")
-    except FluxpilotError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def _with_lag(args, s):

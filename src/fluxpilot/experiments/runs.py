@@ -59,8 +59,9 @@ from fluxpilot.config.toml import load_scenario, scenario_to_toml
 from fluxpilot.errors import FluxpilotError, InputFileError, ScenarioError, quote
 from fluxpilot.experiments.progress import Progress
 from fluxpilot.experiments.signals import StopRequest, stop_on_signals
-from fluxpilot.files import (OutputExistsError, folder_lock, folder_locked, load_npz, read_json,
-                             sha256_file, write_json, write_npz, write_text)
+from fluxpilot.files import (OutputExistsError, begins_with, folder_lock, folder_locked,
+                             load_npz, read_json, sha256_file, write_json, write_npz,
+                             write_text)
 from fluxpilot.model.footprint import Footprint
 
 __all__ = ["AGENT_KINDS", "REWARD_TITLES", "AgentKind", "FolderContents", "Run", "RunFolder",
@@ -176,8 +177,7 @@ def _run_scenario(path: Path) -> bool:
     """Whether ``path`` is a run's scenario.toml (its first line names the run), not a
     user's scenario file that happens to be kept in the folder."""
     try:
-        with open(path, "rb") as fh:
-            return fh.read(6) == b"# run "
+        return begins_with(path, b"# run ")
     except OSError:
         return True             # unreadable: inspect the rest; loading it will say why
 

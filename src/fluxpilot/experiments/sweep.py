@@ -106,8 +106,8 @@ from fluxpilot.experiments.neural import check_neural_config
 from fluxpilot.experiments.progress import format_duration
 from fluxpilot.experiments.runs import Run, RunFolder, load_run, run_training, utc_now, versions
 from fluxpilot.experiments.signals import stop_on_signals
-from fluxpilot.files import (OutputExistsError, folder_lock, os_error, read_json, sha256_file,
-                             shown_path, write_json, write_npz, write_text)
+from fluxpilot.files import (OutputExistsError, begins_with, folder_lock, os_error, read_json,
+                             sha256_file, shown_path, write_json, write_npz, write_text)
 from fluxpilot.model.footprint import build_footprint, scenario_footprint
 
 __all__ = ["AGENTS", "CELL_FORMAT", "Axis", "Cell", "CellInterrupted", "CellTask",
@@ -1228,10 +1228,7 @@ def check_out(out: Path, sweep: Sweep, force: bool) -> None:
     for name, header in _RESOLVED_COPIES.items():
         p = out / name
         try:
-            with open(p, "rb") as fh:
-                # a byte-order mark first, as some Windows editors write (parse_toml skips it)
-                ours = fh.read(len(header) + 3).removeprefix(b"\xef\xbb\xbf")[:len(header)] \
-                    == header
+            ours = begins_with(p, header)
         except FileNotFoundError:
             continue
         except OSError as exc:
