@@ -610,6 +610,25 @@ def test_a_sweep_leaves_the_host_processs_forkserver_as_it_was(tmp_path):
     assert r.returncode == 0, r.stderr
 
 
+def test_a_worker_signalled_while_idle_exits_quietly_and_while_busy_is_interrupted():
+    # a SIGINT/SIGTERM to the sweep's process group reaches every local worker: an idle one
+    # must exit without a traceback, a busy one stop its task as Ctrl-C stops it
+    code = ("import os, signal, sys, time\n"
+            "from fluxpilot.experiments.engines import _call, _on_signal\n"
+            "signal.signal(signal.SIGTERM, _on_signal)\n"
+            "def task(_):\n"
+            "    os.kill(os.getpid(), signal.SIGTERM); time.sleep(5)\n"
+            "try:\n"
+            "    _call(task, 0)\n"
+            "except KeyboardInterrupt:\n"
+            "    print('interrupted', flush=True)\n"
+            "os.kill(os.getpid(), signal.SIGTERM); time.sleep(5)\n"
+            "print('not reached')\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                       timeout=60)
+    assert (r.returncode, r.stdout, r.stderr) == (143, "interrupted\n", "")
+
+
 def _pid(_task) -> int:
     return os.getpid()
 
