@@ -260,3 +260,25 @@ def test_render_mode_none_is_taken_and_others_are_refused_by_name():
         gym.make("fluxpilot/DroneFlux-v0", flux="abc")
     with pytest.raises(ValueError, match="a true flux is a finite number > 0"):
         DroneFluxEnv(flux=-1.0)
+
+
+def test_reset_refuses_options_it_does_not_know_and_fixes_a_survey_source():
+    # a misspelt option (`strat`) had been dropped silently: a random start, no message
+    env = DroneFluxEnv()
+    for bad in ({"strat": "upwind"}, {"true_flux": 5.0}):
+        with pytest.raises(ValueError, match="the options are 'start', 'flux', 'source'"):
+            env.reset(seed=0, options=bad)
+    with pytest.raises(ValueError, match="this scenario's source is known"):
+        env.reset(seed=0, options={"source": (1, 8)})
+    survey = gym.make("fluxpilot/DroneSurvey-v0").unwrapped
+    cands = survey.dynamics.candidates
+    for cell in (cands[0], cands[-1]):
+        survey.reset(seed=0, options={"source": tuple(cell)})
+        assert cands[survey._state.source[0]].tolist() == cell.tolist()
+    venv = gym.make_vec("fluxpilot/DroneSurvey-v0", num_envs=3).unwrapped
+    venv.reset(seed=1, options={"source": cands[:3]})
+    venv.reset(options={"reset_mask": np.array([False, True, False]), "source": cands[5:8]})
+    assert cands[venv._state.source].tolist() == [cands[0].tolist(), cands[6].tolist(),
+                                                  cands[2].tolist()]
+    with pytest.raises(ValueError, match="'reset_mask'"):
+        venv.reset(options={"bogus": 1})

@@ -37,6 +37,10 @@ __all__ = ["DroneFluxEnv", "DroneFluxVectorEnv", "DroneSurveyEnv", "DroneSurveyV
            "RenderModeError", "register_envs"]
 
 ENV_ID = "fluxpilot/DroneFlux-v0"
+RESET_OPTIONS = ("start", "flux", "source")
+"""The keys ``reset(options=...)`` takes: a start (name or cell), a true flux (a number, one
+per flight, or ``"prior"``), a true source cell (x, y) of an unknown-location world (one,
+or one per flight); the vector envs also take ``reset_mask``. Any other key is refused."""
 SURVEY_ENV_ID = "fluxpilot/DroneSurvey-v0"
 
 
@@ -182,9 +186,23 @@ class _FlightsView:
 
     def _new_flights(self, n: int, options: dict, mask: np.ndarray | None = None) -> Flights:
         """``n`` new flights; ``mask``: (num_envs,) bool, the flights of the batch they
-        replace, whose own entries a per-flight ``flux`` (one per flight of the batch)
-        gives them."""
+        replace, whose own entries a per-flight ``flux`` or ``source`` (one per flight of the
+        batch) gives them."""
+        unknown = sorted(set(options) - set(RESET_OPTIONS), key=str)
+        if unknown:
+            raise ValueError(f"reset option {unknown[0]!r} is not known: the options are "
+                             + ", ".join(f"{k!r}" for k in RESET_OPTIONS)
+                             + (", 'reset_mask'" if isinstance(self, VectorEnv) else ""))
         start = _start_arg(self.scenario, options["start"]) if "start" in options else self._start
+        source = options.get("source")
+        if source is not None:
+            if not self.dynamics.exact_belief:
+                raise ValueError("reset option 'source' is for a source at an unknown cell "
+                                 "(DroneSurvey-v0 on a scenario with source.location = "
+                                 "\"unknown\"); this scenario's source is known")
+            source = np.asarray(source)
+            if mask is not None and source.ndim == 2 and source.shape[0] == mask.size:
+                source = source[mask]
         if "flux" in options:
             flux = _flux_arg(options["flux"])
             _warn_tail(self.dynamics, flux)
@@ -196,7 +214,7 @@ class _FlightsView:
         elif flux is not None and mask is not None and np.ndim(flux) == 1 \
                 and np.shape(flux)[0] == mask.size:
             flux = np.asarray(flux, dtype=float)[mask]
-        return self.dynamics.reset(n, self.np_random, start=start, flux=flux)
+        return self.dynamics.reset(n, self.np_random, start=start, flux=flux, source=source)
 
     def _obs(self) -> np.ndarray:
         s = self._state
@@ -232,8 +250,10 @@ class DroneFluxEnv(_FlightsView, gym.Env):
 
     ## Starting State
     A start cell uniform over the edge cells (or ``start=`` / ``options={"start": ...}``), a
-    true flux uniform on the scenario's training range (or ``flux=``), a fresh prior ensemble,
-    and the first observation at the start cell already assimilated (no reward for it).
+    true flux drawn as the scenario's training says, uniform on its range or from the prior
+    (or ``flux=`` / ``options={"flux": ...}``), a fresh prior ensemble, and the first
+    observation at the start cell already assimilated (no reward for it). ``reset`` takes
+    the options of :data:`RESET_OPTIONS` only.
 
     ## Episode End
     Terminated when t = observations - 1 (15 moves); never truncated.
@@ -419,8 +439,9 @@ class DroneSurveyEnv(_SurveyView, DroneFluxEnv):
 
     ## Starting State
     A start cell uniform over the edge cells (or ``start=``), the weather drawn, the source
-    cell uniform over the candidates, the true flux as the scenario's training says (or
-    ``flux=``, a number or ``"prior"``), the first observation assimilated (no reward).
+    cell uniform over the candidates (or ``options={"source": (x, y)}``, a candidate cell),
+    the true flux as the scenario's training says (or ``flux=``, a number or ``"prior"``),
+    the first observation assimilated (no reward).
 
     ## Episode End
     Terminated when t = observations - 1; never truncated.
