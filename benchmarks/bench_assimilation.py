@@ -75,7 +75,10 @@ def main() -> None:
           f"[min {min(kernel) * 1e3:.2f} ms over {len(kernel)} runs]")
     print(f"  plain numpy      : median {tn * 1e3:7.2f} ms  ({F / tn:12,.0f} flights/s)  "
           f"[over {len(numpy_t)} runs]")
-    print(f"  speed-up         : {tn / tk:.1f}x    target <= 15 ms: {'met' if tk <= 0.015 else 'NOT met'}")
+    # the target is for 4096 flights x 100 members: other sizes are not judged by it
+    target = ("met" if tk <= 0.015 else "NOT met") if (F, M) == (4096, 100) else \
+        "not judged (it is for 4096 x 100)"
+    print(f"  speed-up         : {tn / tk:.2f}x    target <= 15 ms: {target}")
 
 
 if __name__ == "__main__":

@@ -31,6 +31,7 @@ import numpy as np
 
 from fluxpilot.config.scenario import PAPER
 from fluxpilot.env.dynamics import SamplingDynamics
+from fluxpilot.errors import FluxpilotError
 from fluxpilot.experiments.evaluation import rollout
 from fluxpilot.experiments.policies import resolve_policy
 from fluxpilot.model.footprint import build_footprint
@@ -78,7 +79,10 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
     policies = [resolve_policy(n).policy for n in ("grid", "tomax", "optimal", "random")]
-    policies += [resolve_policy(r).policy for r in args.runs]
+    try:
+        policies += [resolve_policy(r).policy for r in args.runs]
+    except FluxpilotError as exc:
+        ap.error(str(exc))
     rng = np.random.default_rng(args.seed)
     n = args.flights
     tol = 1.96 * math.sqrt(0.9 * 0.1 / n)

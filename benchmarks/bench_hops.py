@@ -30,6 +30,7 @@ import numpy as np
 from fluxpilot.agents import get_policy
 from fluxpilot.agents.ppo import ppo_policy, train
 from fluxpilot.config import SURVEY
+from fluxpilot.errors import FluxpilotError
 from fluxpilot.env.dynamics import SamplingDynamics
 from fluxpilot.experiments.evaluation import evaluate
 from fluxpilot.experiments.survey_study import _ppo
@@ -53,7 +54,7 @@ def main() -> None:
         cfg = replace(_ppo(args.episodes), encoder="survey-hops", teacher="infotaxis-hop",
                       reach=3, reward=args.reward, starts=args.starts,
                       critic_truth=args.critic_truth, seed=0)
-    except ValueError as exc:
+    except (ValueError, FluxpilotError) as exc:
         ap.error(str(exc))
     t = time.perf_counter()
     state = train(SURVEY, cfg)

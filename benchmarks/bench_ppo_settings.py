@@ -38,6 +38,7 @@ from fluxpilot.agents import get_policy
 from fluxpilot.agents.ppo import ppo_policy, train
 from fluxpilot.config import SURVEY
 from fluxpilot.env.dynamics import SamplingDynamics
+from fluxpilot.errors import FluxpilotError
 from fluxpilot.experiments.evaluation import evaluate
 from fluxpilot.experiments.survey_study import START_ORDER, _evaluate_row, _ppo, _streams
 
@@ -90,7 +91,13 @@ def main() -> None:
     if any(k not in ("seed", "study") for k in kinds):
         ap.error(f"--streams must be seed, study or seed,study, got {args.streams!r}")
     if args.set is not None:
-        variants = {"custom": json.loads(args.set)}
+        try:
+            custom = json.loads(args.set)
+        except json.JSONDecodeError as exc:
+            ap.error(f"--set {args.set!r} is not JSON: {exc}")
+        if not isinstance(custom, dict):
+            ap.error(f"--set must be a JSON object of PPO settings, got {args.set!r}")
+        variants = {"custom": custom}
     else:
         unknown = [v for v in args.variants.split(",") if v not in VARIANTS]
         if unknown:
@@ -100,7 +107,7 @@ def main() -> None:
     for vname, changes in variants.items():   # every config checked before any flight
         try:   # --set '{"seed": 1}': another training
             configs[vname] = replace(_ppo(), **{"seed": 0, **changes})
-        except (TypeError, ValueError) as exc:
+        except (TypeError, ValueError, FluxpilotError) as exc:
             ap.error(f"variant {vname}: {exc}")
     dyn = SamplingDynamics(SURVEY, None)
 

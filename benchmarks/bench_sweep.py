@@ -111,7 +111,7 @@ def main() -> None:
             print("dask: not installed (pip install 'fluxpilot[dask]'); skipped")
             return
         with LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                          dashboard_address=None) as cluster:
+                          dashboard_address=":0") as cluster:
             runs = [_measure(sweep, Path(tmp) / f"dask{i}", dask=cluster.scheduler_address)
                     for i in range(args.repeats)]
             for i, r in enumerate(runs):
