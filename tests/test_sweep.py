@@ -1,6 +1,7 @@
 """`fluxpilot sweep`: cells, identity and seeds, engines (local processes and a real Dask
 cluster), resume, a killed worker, failed cells, bad files, the example and the figure."""
 
+import contextlib
 import csv
 import json
 import os
@@ -382,6 +383,14 @@ def _wait_for(path: Path, timeout: float = 30.0) -> None:
 @pytest.fixture()
 def dask_cluster(tmp_path):
     """A real scheduler and two one-thread workers on 127.0.0.1, stopped by pid."""
+    with _cluster(tmp_path) as (sched_file, _procs):
+        yield sched_file
+
+
+@contextlib.contextmanager
+def _cluster(tmp_path):
+    """The scheduler file of a scheduler and two one-thread workers on 127.0.0.1, and their
+    processes (the scheduler first); stopped by pid."""
     pytest.importorskip("distributed")
     dask = Path(sys.executable).with_name("dask")
     cmd = [str(dask)] if dask.exists() else [sys.executable, "-m", "distributed.cli.dask_spec"]
@@ -401,7 +410,7 @@ def dask_cluster(tmp_path):
         from distributed import Client
         with Client(scheduler_file=str(sched_file), timeout=30) as client:
             client.wait_for_workers(2, timeout=60)
-        yield sched_file
+        yield sched_file, procs
     finally:
         # the workers first, while their scheduler can still see them go; then the scheduler
         for group in (procs[1:], procs[:1]):
@@ -455,6 +464,21 @@ def test_a_scheduler_file_without_an_address_is_one_line_at_once(tiny, tmp_path,
     err = capsys.readouterr().err
     assert len(err.strip().splitlines()) == 1 and "scheduler file" in err, err
     assert time.perf_counter() - t < 5 and not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("address", ["http://127.0.0.1:39701", "tls://127.0.0.1:1"])
+def test_an_address_distributed_cannot_use_is_one_line_at_once(tiny, tmp_path, address):
+    # an unknown scheme, or TLS without its configuration, fails in distributed's Client
+    # before it connects: the half-built client's __del__ then waited 20 s and printed a
+    # traceback after the sweep's own line
+    pytest.importorskip("distributed")
+    t = time.perf_counter()
+    r = subprocess.run([sys.executable, "-m", "fluxpilot", "sweep", str(tiny), "--out",
+                        str(tmp_path / "o"), "--dask", address, "--quiet"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert "cannot connect" in r.stderr and not (tmp_path / "o").exists()
+    assert time.perf_counter() - t < 10
 
 
 def test_a_local_worker_sees_a_killed_unreaped_parent_as_gone():
@@ -559,8 +583,9 @@ def test_sigterm_stops_after_the_running_cells(tmp_path, engine, request):
     if engine == "local":
         assert status == ["done", "done", "pending"]         # the 2 running cells finished
         assert len(info["pending"]) == 1
-    else:   # the tasks the workers hold are waited for (a worker may hold a second one)
-        assert status.count("done") >= 1 and set(status) <= {"done", "pending"}
+    else:   # the running cells finish; one queued on a worker (the scheduler hands a
+        # worker more tasks than it has threads) had started after the signal and run too
+        assert 1 <= status.count("done") <= 2 and status.count("pending") >= 1, status
     assert len(done_cells(load_sweep(sweep), out)) == status.count("done")  # a rerun skips
     time.sleep(3)                                   # nothing goes on writing after the exit
     assert sorted(p.name for p in (out / "cells").iterdir()) == sorted(info["computed"])
@@ -589,6 +614,32 @@ def test_sigterm_to_the_process_group_leaves_the_running_cells_to_do(tmp_path):
     status = [r["status"] for r in _csv(out / "results.csv")]
     assert set(status) <= {"pending", "done"} and "pending" in status, status
     assert not list((out / "cells").glob(".tmp-*"))
+
+
+def test_a_lost_dask_scheduler_is_one_line_not_a_traceback(tmp_path):
+    # the scheduler stopped mid-sweep: distributed's FuturesCancelledError had escaped as an
+    # 85-line traceback with exit 1 ("some cells failed"), though none had
+    sweep = tmp_path / "lost.toml"
+    sweep.write_text(KILL_SWEEP.replace("episodes = 6000", "episodes = 400000"))
+    out = tmp_path / "out"
+    with _cluster(tmp_path) as (sched_file, procs):
+        proc = subprocess.Popen([sys.executable, "-m", "fluxpilot", "sweep", str(sweep),
+                                 "--out", str(out), "--dask", str(sched_file), "--quiet"],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            assert _started(out, proc), "no cell started"
+            os.kill(procs[0].pid, signal.SIGKILL)                  # the scheduler
+            _, stderr = proc.communicate(timeout=120)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+            for worker in procs[1:]:      # busy in their cells, they would take 10 s each
+                worker.kill()
+    assert proc.returncode == 2, stderr
+    assert "lost the connection to the Dask scheduler" in stderr, stderr
+    assert "Traceback" not in stderr and len(stderr.strip().splitlines()) == 1, stderr
+    assert {r["status"] for r in _csv(out / "results.csv")} == {"pending"}
+    assert json.loads((out / "sweep.json").read_text())["status"].startswith("stopped")
 
 
 def test_a_sweep_leaves_the_host_processs_forkserver_as_it_was(tmp_path):

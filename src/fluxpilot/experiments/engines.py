@@ -33,6 +33,7 @@ Neither engine retries a task that raised.
 from __future__ import annotations
 
 import concurrent.futures as cf
+import logging
 import multiprocessing
 import os
 import re
@@ -342,6 +343,7 @@ class DaskEngine:
         try:
             self.client = Client(address, timeout=self.timeout_s, set_as_default=False)
         except Exception as exc:   # distributed raises OSError, TimeoutError, AssertionError...
+            _abandon(exc)
             raise FluxpilotError(f"--dask {self.address}: cannot connect to a Dask scheduler "
                                  f"at {address} ({type(exc).__name__}: {str(exc)[:200]})"
                                  ) from None
@@ -370,21 +372,37 @@ class DaskEngine:
             stop: Callable[[], bool] | None = None) -> Iterator[Completed | None]:
         """Submit ``fn(task)`` for every task; yield each :class:`Completed` as it finishes
         (``KilledWorker`` and the like as its error), ``None`` on a quiet :data:`TICK_S`.
-        Once ``stop()`` is true the tasks no worker has taken are cancelled and those the
-        workers are processing are waited for, as the local engine does: a cancelled task
-        that went on running would write its cell after the sweep had let go of the folder.
+        Once ``stop()`` is true no task begins (those the scheduler still holds are
+        cancelled; one a worker holds returns without calling ``fn``, and is not yielded)
+        and the running ones are waited for, as the local engine does: a task that went on
+        running would write its cell after the sweep had let go of the folder.
 
         Tasks are keyed ``fluxpilot-<key>-<session>`` when a task has a ``key`` attribute,
-        so the scheduler's dashboard names them and two sweeps' tasks never merge."""
-        from distributed import wait
+        so the scheduler's dashboard names them and two sweeps' tasks never merge.
+
+        Raises
+        ------
+        FluxpilotError
+            The connection to the scheduler is lost (it stopped, or its machine went away):
+            the tasks its workers were running may still finish and write what they write.
+        """
+        from concurrent.futures import CancelledError
+
+        from distributed import Event, wait
 
         if self.client is None:
             self.start()
+        # the scheduler hands a worker more tasks than it has threads (its
+        # worker-saturation): those queued there cannot be told from the running ones, and
+        # a cancel does not stop a task that has begun, so every task first looks at this
+        # flag, and one that begins after the stop returns at once, computing nothing
+        flag = f"fluxpilot-stop-{self._session}"
         futures = {}
         for task in tasks:
             key = getattr(task, "key", None)
             fut = self.client.submit(
-                fn, task, key=None if key is None else f"fluxpilot-{key}-{self._session}",
+                _unless_stopped, fn, flag, task,
+                key=None if key is None else f"fluxpilot-{key}-{self._session}",
                 pure=False, retries=0)
             futures[fut] = task
         pending = set(futures)
@@ -395,6 +413,7 @@ class DaskEngine:
             while pending:
                 if not draining and stop is not None and stop():
                     draining = True
+                    Event(flag, client=self.client).set()
                     taken = {k for keys in self.client.processing().values() for k in keys}
                     # done since the last wait: yielded below, not cancelled
                     queued = [f for f in pending if not f.done() and f.key not in taken]
@@ -419,7 +438,9 @@ class DaskEngine:
                     self._pending = len(pending)
                     task = futures[fut]
                     if fut.status == "finished":
-                        yield Completed(task, result=fut.result())
+                        result = fut.result()
+                        if not (isinstance(result, str) and result == _NOT_STARTED):
+                            yield Completed(task, result=result)
                     else:
                         try:
                             exc = fut.exception()
@@ -427,15 +448,80 @@ class DaskEngine:
                             exc = e
                         yield Completed(task, error=exc if exc is not None else WorkerDied(
                             f"the task ended with status {fut.status!r}"))
+        except (CancelledError, OSError) as exc:
+            if self.client.status == "running" and not _connection_lost(exc):
+                raise
+            raise FluxpilotError(
+                f"--dask {self.address}: lost the connection to the Dask scheduler; the cells "
+                "its workers were running may still finish and be written after this exit "
+                "(run the sweep again to compute the rest: cells written are kept)") from None
         finally:
             self._pending = 0
-            if pending:
+            if pending and self.client.status == "running":
+                Event(flag, client=self.client).set()      # a second Ctrl-C, an error
                 self.client.cancel(list(pending))
 
     def close(self) -> None:
-        if self.client is not None:
+        if self.client is None:
+            return
+        if self.client.status == "running":
             self.client.close()
-            self.client = None
+        else:
+            # the scheduler is gone: closing cancels the client's attempts to reconnect,
+            # which distributed logs as an error with two tracebacks
+            log = logging.getLogger("distributed.client")
+            level = log.level
+            log.setLevel(logging.CRITICAL)
+            try:
+                self.client.close(timeout=self.timeout_s)
+            except Exception:   # best effort: the sweep has already said what happened
+                pass
+            finally:
+                log.setLevel(level)
+        self.client = None
+
+
+_NOT_STARTED = "fluxpilot: not started, the sweep had stopped"
+"""What :func:`_unless_stopped` returns for a task that began after the sweep stopped."""
+
+
+def _unless_stopped(fn: Callable, flag: str, task):
+    """A Dask task: ``fn(task)``, or :data:`_NOT_STARTED` if the sweep has set its stop
+    ``flag`` (a ``distributed.Event``) before the task began."""
+    from distributed import Event
+
+    if Event(flag).is_set():
+        return _NOT_STARTED
+    return fn(task)
+
+
+def _connection_lost(exc: BaseException) -> bool:
+    """Whether ``exc`` (from waiting on the sweep's futures) says the scheduler went away."""
+    groups = getattr(exc, "error_groups", None) or []
+    reasons = {getattr(g, "reason", None) for g in groups} | {getattr(exc, "reason", None)}
+    return "scheduler-connection-lost" in reasons
+
+
+def _abandon(exc: BaseException) -> None:
+    """Mark closed a ``distributed.Client`` whose constructor raised ``exc`` before it had
+    connected (an unknown scheme, TLS without its configuration, ucx without its library):
+    left as it is, its ``__del__`` waits twice the timeout for a loop that never ran, then
+    prints a traceback."""
+    from distributed import Client
+
+    tb = exc.__traceback__
+    while tb is not None:
+        obj = tb.tb_frame.f_locals.get("self")
+        if isinstance(obj, Client) and obj.status != "closed":
+            obj.status = "closed"
+            runner = getattr(obj, "_loop_runner", None)
+            if runner is not None:
+                try:
+                    runner.stop()
+                except Exception:   # best effort: the process goes on without it
+                    pass
+            return
+        tb = tb.tb_next
 
 
 def _scheduler_address(given: str) -> str:
