@@ -387,3 +387,27 @@ def _written(tmp_path, scenario):
     p = tmp_path / "written.toml"
     p.write_text(scenario_to_toml(scenario))
     return p
+
+
+def test_a_copy_of_the_resolved_file_with_another_wind_moves_its_starts(tmp_path):
+    # the resolved file had named the paper's starts as keys: a copy with the wind from
+    # 140 degrees kept upwind = [0, 9], inside the plume, where a short file moved it
+    from fluxpilot.config.scenario import Grid, Scenario, Weather
+
+    text = scenario_to_toml(PAPER)
+    assert "\nupwind = " not in text and "upwind = [0, 9]" in text          # a comment
+    copy = tmp_path / "copy.toml"
+    copy.write_text(text.replace("wind_direction_deg = 320.0", "wind_direction_deg = 140.0"))
+    short = tmp_path / "short.toml"
+    short.write_text("[weather]\nwind_direction_deg = 140.0\n")
+    moved = Scenario(weather=Weather(wind_direction_deg=140.0))
+    assert load_scenario(copy) == load_scenario(short) == moved
+    assert PAPER.replace(weather=Weather(wind_direction_deg=140.0)) == moved
+    assert moved.starts == {"upwind": (9, 0), "crosswind": (3, 9), "downwind": (0, 9)}
+    assert Scenario(grid=Grid(nx=5)).starts["downwind"][0] < 5   # had been refused: (9, 0)
+    # a start named on another cell stays put, in the file and through replace()
+    pinned = scenario_from_mapping({"starts": {"upwind": [1, 9]}})
+    text = scenario_to_toml(pinned)
+    assert "\nupwind = [1, 9]" in text
+    assert scenario_from_mapping(tomllib.loads(text)) == pinned
+    assert pinned.replace(weather=Weather(wind_direction_deg=140.0)).starts["upwind"] == (1, 9)

@@ -43,8 +43,11 @@ __all__ = [
     "Training",
     "Weather",
     "central_direction",
+    "PAPER_STARTS",
     "direction_concentration",
+    "moved_starts",
     "resolve_start",
+    "site_starts",
     "start_reference",
     "wind_starts",
 ]
@@ -437,8 +440,8 @@ class Site(Section):
         return self.origin_lat_deg is not None
 
 
-def _default_starts() -> dict[str, tuple[int, int]]:
-    return {"upwind": (0, 9), "crosswind": (0, 0), "downwind": (9, 0)}
+PAPER_STARTS = {"upwind": (0, 9), "crosswind": (0, 0), "downwind": (9, 0)}
+"""The paper's named starts (conventions.md), kept on the paper's site and wind."""
 
 
 _NAME_RE = re.compile(r"^[a-z][a-z0-9_-]{0,63}$")
@@ -461,8 +464,9 @@ class Scenario:
     training: Training = field(default_factory=Training)
     evaluation: Evaluation = field(default_factory=Evaluation)
     site: Site = field(default_factory=Site)
-    starts: Mapping[str, tuple[int, int]] = field(default_factory=_default_starts)
-    """Named start cells, e.g. ``upwind = [0, 9]``."""
+    starts: Mapping[str, tuple[int, int]] | None = None
+    """Named start cells, e.g. ``upwind = [0, 9]``; by default (None) those the site and
+    wind place (:func:`site_starts`): the paper's on the paper's site."""
 
     def __post_init__(self):
         if not isinstance(self.name, str) or not self.name or not self.name.isprintable():
@@ -513,6 +517,8 @@ class Scenario:
         elif self.evaluation.source_cells is not None:
             fail("evaluation.source_cells", [list(c) for c in self.evaluation.source_cells],
                  'belongs to location = "unknown": a known source\'s cell is its position')
+        if self.starts is None:
+            object.__setattr__(self, "starts", site_starts(g, src, self.weather))
         starts = {}
         if not isinstance(self.starts, Mapping):
             fail("starts", self.starts, "must be a table of name = [i, j]")
@@ -553,27 +559,15 @@ class Scenario:
         return self.source.known and self.source.count == 1 and not self.weather.varies
 
     def replace(self, **changes) -> "Scenario":
-        """A copy with whole sections replaced, e.g. ``s.replace(weather=Weather(...))``."""
+        """A copy with whole sections replaced, e.g. ``s.replace(weather=Weather(...))``.
+        Unless ``starts`` is given, the starts the old site and wind placed move with the
+        new ones (:func:`moved_starts`), as in a scenario file that changes them."""
+        if "starts" not in changes and changes.keys() & {"grid", "source", "weather"}:
+            changes["starts"] = moved_starts(
+                self.starts, (self.grid, self.source, self.weather),
+                tuple(changes.get(k, getattr(self, k)) for k in ("grid", "source", "weather")))
         return replace(self, **changes)
 
-
-PAPER = Scenario()
-"""The built-in ``paper`` scenario (van Hove et al. 2023, with the numbers of the authors'
-implementation: README, Conventions and choices)."""
-
-SURVEY = Scenario(
-    name="survey",
-    source=Source(location="unknown", candidates="grid"),
-    weather=Weather(wind_direction_deg={"uniform": [280.0, 360.0]}, stability=["B", "C", "D"]),
-    training=Training(source_flux="prior"),
-    evaluation=Evaluation(flux="prior"),
-)
-"""The built-in ``survey`` scenario: the paper's site and sensor, but a hotspot at an unknown
-cell of the grid (uniform prior), the wind from 280-360 degrees and stability B-D, drawn
-afresh for every flight, and true fluxes drawn from the prior."""
-
-BUILTIN = {"paper": PAPER, "survey": SURVEY}
-"""Scenarios by name, usable wherever a scenario file is."""
 
 SECTIONS = {"grid": Grid, "source": Source, "weather": Weather, "gas": Gas, "sensor": Sensor,
             "prior": Prior, "assimilation": Assimilation, "flight": Flight,
@@ -686,6 +680,44 @@ def wind_starts(grid: Grid, source: Source, weather: Weather) -> dict[str, tuple
     return {"upwind": up, "downwind": down, "crosswind": cross}
 
 
+def site_starts(grid: Grid, source: Source, weather: Weather) -> dict[str, tuple[int, int]]:
+    """The named starts a scenario that names none gets: the paper's (:data:`PAPER_STARTS`)
+    on the paper's site and wind, elsewhere the wind's (:func:`wind_starts`). The site is
+    what places the starts, the grid's cells and the source's reference point: another
+    flight altitude or release height keeps the paper's.
+
+    Examples
+    --------
+    >>> site_starts(Grid(), Source(), Weather())
+    {'upwind': (0, 9), 'crosswind': (0, 0), 'downwind': (9, 0)}
+    >>> site_starts(Grid(), Source(), Weather(wind_direction_deg=140.0))["upwind"]
+    (9, 0)
+    """
+    def site(g, s, w):
+        return g.nx, g.ny, g.cell_size_m, start_reference(g, s), central_direction(w)
+    if site(grid, source, weather) == site(Grid(), Source(), Weather()):
+        return dict(PAPER_STARTS)
+    placed = wind_starts(grid, source, weather)
+    return {name: placed[name] for name in PAPER_STARTS}      # listed in the paper's order
+
+
+def moved_starts(starts: Mapping[str, tuple[int, int]], before: tuple, after: tuple
+                 ) -> dict[str, tuple[int, int]]:
+    """``starts`` once the site and wind change from ``before`` to ``after`` (each ``(grid,
+    source, weather)``): a start where the old site placed it (:func:`site_starts`; any
+    start, where they are the paper's own) moves to where the new one places it; a start
+    put elsewhere stays. A scenario cannot tell a start named on the very cell its wind
+    gives from one the wind placed: both move."""
+    starts = dict(starts)
+    old = site_starts(*before)
+    derived = (set(starts) if starts == PAPER_STARTS else
+               {k for k, v in old.items() if starts.get(k) == v})
+    if derived:
+        new = site_starts(*after)
+        starts.update({k: new[k] for k in derived if k in new})
+    return starts
+
+
 def resolve_start(scenario: Scenario, start: str) -> tuple[int, int]:
     """Cell of a named start (``"upwind"``) or of ``"X,Y"`` cell indices.
 
@@ -707,3 +739,23 @@ def resolve_start(scenario: Scenario, start: str) -> tuple[int, int]:
         return i, j
     names = ", ".join(scenario.starts)
     raise ScenarioError("--start", text, f"must be one of {names} or cell indices X,Y")
+
+
+# the built-ins last: building one places its starts (site_starts, above)
+PAPER = Scenario()
+"""The built-in ``paper`` scenario (van Hove et al. 2023, with the numbers of the authors'
+implementation: README, Conventions and choices)."""
+
+SURVEY = Scenario(
+    name="survey",
+    source=Source(location="unknown", candidates="grid"),
+    weather=Weather(wind_direction_deg={"uniform": [280.0, 360.0]}, stability=["B", "C", "D"]),
+    training=Training(source_flux="prior"),
+    evaluation=Evaluation(flux="prior"),
+)
+"""The built-in ``survey`` scenario: the paper's site and sensor, but a hotspot at an unknown
+cell of the grid (uniform prior), the wind from 280-360 degrees and stability B-D, drawn
+afresh for every flight, and true fluxes drawn from the prior."""
+
+BUILTIN = {"paper": PAPER, "survey": SURVEY}
+"""Scenarios by name, usable wherever a scenario file is."""

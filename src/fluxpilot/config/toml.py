@@ -18,9 +18,8 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from fluxpilot.config.distributions import Distribution
-from fluxpilot.config.scenario import (BUILTIN, PAPER, SECTIONS, Prior, Scenario,
-                                      central_direction, source_position, start_reference,
-                                      wind_starts)
+from fluxpilot.config.scenario import (BUILTIN, PAPER, SECTIONS, Prior, Scenario, moved_starts,
+                                      site_starts, source_position)
 from fluxpilot.config.stability import STABILITY_LETTERS
 from fluxpilot.config.validation import Range, check_number, fail
 from fluxpilot.errors import ScenarioError
@@ -102,36 +101,18 @@ def scenario_from_mapping(data: Mapping[str, Any], base: Scenario = PAPER) -> Sc
             if key in given and given[key] != xy[n]:
                 fail(f"source.{key}", given[key], "known sources are given by x_m, y_m or by "
                      "cells, not both: leave x_m and y_m out beside cells")
-    starts = dict(base.starts)
     # starts the base did not name (the paper's, or the ones its own wind gave) follow the
     # site and wind: the paper's starts on the paper's site, elsewhere the wind's. A base
     # that named none had kept its own wind's, and a sweep over the wind flew "upwind" from
-    # a downwind cell; a start the base named stays where it put it, unless it named the
-    # very cell its wind gives (a loaded scenario cannot tell the two apart)
-    derived = (set(base.starts) if base.starts == PAPER.starts else
-               {k for k, v in _site_starts(base.grid, base.source, base.weather).items()
-                if base.starts.get(k) == v})
-    if derived:
-        new = _site_starts(*(changes.get(k, getattr(base, k))
-                             for k in ("grid", "source", "weather")))
-        starts.update({k: new[k] for k in derived if k in new})
+    # a downwind cell; a start the base named stays where it put it
+    starts = moved_starts(base.starts, (base.grid, base.source, base.weather),
+                          tuple(changes.get(k, getattr(base, k))
+                                for k in ("grid", "source", "weather")))
     value = data.get("starts", {})
     starts.update({k: tuple(v) if isinstance(v, list) else v for k, v in value.items()})
     if starts != base.starts:
         changes["starts"] = starts
     return replace(base, **changes)
-
-
-def _site_starts(grid, source, weather) -> dict[str, tuple[int, int]]:
-    """The starts a file that names none gets: the paper's on the paper's site and wind,
-    elsewhere the wind's (:func:`~fluxpilot.config.scenario.wind_starts`). The site is
-    what places the starts, the grid's cells and the source's reference point: another
-    flight altitude or release height keeps the paper's."""
-    def site(g, s, w):
-        return g.nx, g.ny, g.cell_size_m, start_reference(g, s), central_direction(w)
-    if site(grid, source, weather) == site(PAPER.grid, PAPER.source, PAPER.weather):
-        return dict(PAPER.starts)
-    return wind_starts(grid, source, weather)
 
 
 def _locate(text: str, key: str) -> int | None:
@@ -321,8 +302,17 @@ def scenario_to_toml(s: Scenario) -> str:
                     else _toml_value(v))
             lines.append(f"{f.name} = {text}")
         lines.append("")
+    # the starts the site and wind place are a comment, not keys: a copy of this file
+    # with another wind moves them, as a file that names none does (named here, they had
+    # stayed on the old wind's cells, and "upwind" flew from inside the plume)
+    placed = site_starts(s.grid, s.source, s.weather)
     lines.append("[starts]")
+    follow = [n for n, cell in s.starts.items() if placed.get(n) == cell]
+    if follow:
+        lines.append("# placed by the site and wind, and moved with them: "
+                     + ", ".join(f"{n} = {_toml_value(list(s.starts[n]))}" for n in follow))
     for name, cell in s.starts.items():
-        lines.append(f"{name} = {_toml_value(list(cell))}")
+        if name not in follow:
+            lines.append(f"{name} = {_toml_value(list(cell))}")
     lines.append("")
     return "\n".join(lines)
