@@ -74,9 +74,12 @@ class StudyStopped(Exception):
 
 
 def wind_range(scenario: Scenario, lo: float, hi: float) -> Scenario:
-    """``scenario`` with the wind direction drawn uniformly from [lo, hi) degrees."""
+    """``scenario`` with the wind direction drawn uniformly from [lo, hi) degrees, flown from
+    the same start cells: the generalisation compares one policy in two ranges of wind, not
+    two sets of starts."""
     return scenario.replace(weather=replace(scenario.weather,
-                                            wind_direction_deg={"uniform": [lo, hi]}))
+                                            wind_direction_deg={"uniform": [lo, hi]}),
+                            starts=scenario.starts)
 
 
 def _ppo(episodes: int = 400_000, teacher_episodes: int = 40_960) -> PPOConfig:
