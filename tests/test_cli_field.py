@@ -212,3 +212,24 @@ def test_the_example_worlds_wind_arrow_points_where_the_wind_blows_on_any_grid()
             (x1, y1), (x0, y0) = arrow.xy, arrow.xyann
             bearing = np.degrees(np.arctan2(x1 - x0, y1 - y0)) % 360
             assert bearing == pytest.approx((d + 180.0) % 360, abs=1e-6), d
+
+
+def test_warnings_name_the_scenarios_own_es_mda_settings(tmp_path, capsys):
+    # a tight step limit, or one iteration, had been blamed on "the prior's tail" and
+    # "readings this far from what the prior expects" for a truth of 250 (0.8 prior sds)
+    sl = tmp_path / "sl.toml"
+    sl.write_text("[assimilation]\nstep_limit = 0.5\n")
+    assert main(["evaluate", "grid", "--start", "upwind", "--flights", "50",
+                 "--scenario", str(sl)]) == 0
+    err = capsys.readouterr().err
+    assert "restricted its steps" in err and "assimilation.step_limit = 0.5" in err, err
+    assert "(the truth lies far in the prior's tail)" not in err
+    one = tmp_path / "one.toml"
+    one.write_text("[assimilation]\niterations = 1\n")
+    log = tmp_path / "f.csv"
+    assert main(["simulate", "tomax", "--start", "upwind", "--flux", "250", "--seed", "1",
+                 "--out", str(log), "--scenario", str(one)]) == 0
+    capsys.readouterr()
+    assert main(["infer", str(log), "--scenario", str(one)]) == 0
+    err = capsys.readouterr().err
+    assert "disagree" in err and "assimilation.iterations = 1" in err, err

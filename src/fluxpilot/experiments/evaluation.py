@@ -102,9 +102,13 @@ class EvaluationResult:
                        f"{self.capped:.1%} of flights: the truth lies too far from the prior for "
                        "the ensemble; its CRPS is not to be trusted")
         elif self.restricted > 0 and self.exact_crps is None:
-            out.append(f"ES-MDA restricted its steps in {self.restricted:.1%} of flights (the "
-                       "truth lies far in the prior's tail); compare with the exact posterior "
-                       "(evaluate --exact)")
+            # a limit under the suggested 3 restricts updates well inside the prior too
+            why = ("the truth lies far in the prior's tail" if self.step_limit >= 3 else
+                   f"the scenario's assimilation.step_limit = {self.step_limit:g} holds back "
+                   "any step of more than that in mean ln flux; 3 restricts only a truth far "
+                   "in the prior's tail")
+            out.append(f"ES-MDA restricted its steps in {self.restricted:.1%} of flights "
+                       f"({why}); compare with the exact posterior (evaluate --exact)")
         elif self._unrefereed_tail and lost == 0:
             side = "above" if self.truth_sds > 0 else "below"
             out.append(f"the true flux lies {abs(self.truth_sds):.1f} prior sds {side} the "

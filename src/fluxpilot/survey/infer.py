@@ -64,11 +64,11 @@ Design notes:
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 
-from fluxpilot.config.scenario import Scenario
+from fluxpilot.config.scenario import Assimilation, Scenario
 from fluxpilot.errors import FluxpilotError
 from fluxpilot.inference.esmda import esmda_flight, esmda_sequential, prior_log_ensemble
 from fluxpilot.inference.exact import (ExactPosterior, background_posterior, exact_posterior,
@@ -408,7 +408,8 @@ def infer_flux(obs: Observations, scenario: Scenario, *,
                    else f"the ensemble's holds {held:.0%} of the exact posterior's probability")
             warnings.append(f"ES-MDA and the exact posterior disagree ({intervals}: {how}): "
                             "the ensemble's linear updates fail for readings this far from "
-                            "what the prior expects; use the exact posterior"
+                            "what the prior expects" + _own_settings(s.assimilation)
+                            + "; use the exact posterior"
                             # the restriction tames overshoots into the upper tail only
                             + ("" if s.assimilation.step_limit > 0
                                or enkf.median < exact.median or exact.median < p.median
@@ -443,6 +444,19 @@ def infer_flux(obs: Observations, scenario: Scenario, *,
         raise FluxpilotError("the posterior could not be computed in floating point for these "
                              f"readings (ES-MDA {enkf}, exact {exact}); check the scenario")
     return res
+
+
+def _own_settings(assim: Assimilation) -> str:
+    """A warning's clause naming the ES-MDA settings that differ from the paper's (fewer
+    iterations, a tight step limit: they too part the ensemble from the exact posterior),
+    or nothing."""
+    paper = Assimilation()
+    changed = [f"assimilation.{f.name} = {getattr(assim, f.name)!r}" for f in fields(assim)
+               if getattr(assim, f.name) != getattr(paper, f.name)]
+    if not changed:
+        return ""
+    return (f", or with the scenario's own ES-MDA settings ({', '.join(changed)}; the "
+            "paper's are the defaults)")
 
 
 def _fit_warnings(c: np.ndarray, k: np.ndarray, R: np.ndarray, q50: float, s: Scenario,
