@@ -411,3 +411,17 @@ def test_a_copy_of_the_resolved_file_with_another_wind_moves_its_starts(tmp_path
     assert "\nupwind = [1, 9]" in text
     assert scenario_from_mapping(tomllib.loads(text)) == pinned
     assert pinned.replace(weather=Weather(wind_direction_deg=140.0)).starts["upwind"] == (1, 9)
+
+
+def test_a_resolved_file_with_known_cells_can_be_edited_in_one_value():
+    # the resolved file had written x_m, y_m and count beside cells: a copy with another
+    # cell size or other cells was refused for keys the tool itself had written
+    one = scenario_from_mapping({"source": {"cells": [[3, 4]]}})
+    text = scenario_to_toml(one)
+    assert scenario_from_mapping(tomllib.loads(text)) == one
+    finer = scenario_from_mapping(tomllib.loads(text.replace("cell_size_m = 100.0",
+                                                             "cell_size_m = 50.0")))
+    assert (finer.source.x_m, finer.source.y_m) == (175.0, 225.0)
+    two = scenario_from_mapping(tomllib.loads(text.replace("cells = [[3, 4]]",
+                                                           "cells = [[3, 4], [5, 5]]")))
+    assert two.source.count == 2

@@ -298,6 +298,11 @@ def scenario_to_toml(s: Scenario) -> str:
             v = getattr(obj, f.name)
             if v is None or (section == "source" and not obj.known and f.name in ("x_m", "y_m")):
                 continue
+            # known cells decide x_m, y_m and count: written too, a copy with other cells or
+            # another cell size was refused for keys the user never wrote
+            if (section == "source" and obj.known and obj.cells is not None
+                    and f.name in ("x_m", "y_m", "count")):
+                continue
             text = (_stability_toml(v) if (section, f.name) == ("weather", "stability")
                     else _toml_value(v))
             lines.append(f"{f.name} = {text}")
