@@ -425,3 +425,12 @@ def test_a_resolved_file_with_known_cells_can_be_edited_in_one_value():
     two = scenario_from_mapping(tomllib.loads(text.replace("cells = [[3, 4]]",
                                                            "cells = [[3, 4], [5, 5]]")))
     assert two.source.count == 2
+
+
+def test_a_key_given_twice_is_named(tmp_path):
+    # tomllib says "Cannot overwrite a value (at line 4, column 21)", naming no key
+    f = tmp_path / "dup.toml"
+    f.write_text('[weather]\nwind_speed_m_s = 3.0\nstability = "B"\nwind_speed_m_s = 4.0\n')
+    with pytest.raises(ScenarioError, match="the key wind_speed_m_s is given twice") as info:
+        load_scenario(f)
+    assert info.value.line == 4

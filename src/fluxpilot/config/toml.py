@@ -171,8 +171,16 @@ def parse_toml(text: str, *, file: str) -> dict:
     except tomllib.TOMLDecodeError as exc:
         msg = str(exc)
         m = re.search(r"line (\d+)", msg)
-        raise ScenarioError("", None, f"invalid TOML: {msg}", file=file,
-                            line=int(m.group(1)) if m else None) from None
+        line = int(m.group(1)) if m else None
+        if msg.startswith("Cannot overwrite a value") and line is not None:
+            # tomllib's words for a key given twice, naming neither the key nor the fault
+            lines = text.removeprefix("\ufeff").splitlines()
+            k = re.match(r"\s*([^=\s]+)\s*=", lines[line - 1]) if line <= len(lines) else None
+            if k:
+                raise ScenarioError(
+                    "", None, f"invalid TOML: the key {k.group(1)} is given twice in its "
+                    "table (a TOML key may be set once)", file=file, line=line) from None
+        raise ScenarioError("", None, f"invalid TOML: {msg}", file=file, line=line) from None
     except RecursionError:  # tomllib recurses once per nested array or inline table
         raise ScenarioError("", None, "is nested too deeply", file=file) from None
     except ValueError as exc:  # e.g. an integer literal over Python's 4300-digit limit
