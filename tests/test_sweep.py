@@ -1048,3 +1048,15 @@ def test_a_cell_that_cannot_be_written_names_its_own_folder(tmp_path, monkeypatc
         assert cell.id in res["error"] and "cell.json" in res["error"]
     assert f"{tmp_path / 'cells' / cell.id}/cell.json: cannot be written" in run_cell(
         CellTask(cell, str(tmp_path / "cells")))["error"]
+
+
+def test_cell_ids_hash_the_starts_and_known_cells_the_toml_leaves_out():
+    # the resolved TOML writes the wind's starts as a comment and leaves a known cell's
+    # x_m, y_m and count to the cells: the ids still hash them, as computed before
+    from fluxpilot.config.toml import scenario_from_mapping
+
+    cells = scenario_from_mapping({"source": {"cells": [[3, 4]]}})
+    wind = scenario_from_mapping({"weather": {"wind_direction_deg": 140.0}})
+    assert [cell_id(s, "tomax", None, 0, [("upwind", s.starts["upwind"])])
+            for s in (PAPER, cells, wind)] == ["363d723cd98b50f2", "5fe2b65ee12702c0",
+                                               "a9e4324f76802f3c"]

@@ -341,6 +341,12 @@ def _scenario_content(scenario: Scenario) -> dict:
         w["stability"] = parse_stability(w["stability"])
     elif isinstance(w.get("stability"), dict):
         w["stability"] = {k: [parse_stability(x) for x in v] for k, v in w["stability"].items()}
+    # likewise every start, and a known cell's x_m, y_m and count, which the TOML now leaves
+    # to the site and the cells (a copy with another wind or cell size moves them)
+    content["starts"] = {k: [int(v[0]), int(v[1])] for k, v in scenario.starts.items()}
+    src = scenario.source
+    if src.known and src.cells is not None:
+        content["source"].update(x_m=float(src.x_m), y_m=float(src.y_m), count=int(src.count))
     return content
 
 
