@@ -281,3 +281,21 @@ def test_plan_never_overwrites_a_mission_without_force(tmp_path):
     code, _, err = _run(argv)
     assert code == 2 and "--force" in err
     assert _run([*argv, "--force"])[0] == 0
+
+
+def test_plan_json_says_the_grid_is_turned_and_missions_are_not_read_back(tmp_path):
+    # --json had returned before the note: the world's wind read as a true bearing
+    out = tmp_path / "m.plan"
+    code, text, err = _run(["plan", "grid", "--start", "upwind", "--format", "qgc", "--origin",
+                            "59.94,10.72", "--rotation-deg", "30", "--out", out, "--json"])
+    assert code == 0, err
+    assert json.loads(text)["rotation_deg"] == 30.0
+    assert "is a wind from 350 degrees true" in err
+    kml = tmp_path / "m.kml"
+    assert _run(["plan", "grid", "--start", "upwind", "--origin", "59.94,10.72", "--out",
+                 kml])[0] == 0
+    # the QGroundControl mission had been called "not a flight plan GeoJSON", and the KML
+    # read as a list of cells
+    for mission, what in ((out, "QGroundControl mission"), (kml, "XML")):
+        code, _, err = _run(["policy", f"path:{mission}", "--start", "upwind"])
+        assert code == 2 and what in err and "not read back" in err, err

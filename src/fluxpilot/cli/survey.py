@@ -396,8 +396,11 @@ def cmd_plan(args) -> int:
         print_json({"out": args.out, "format": args.format, "policy": policy.name,
                     "start": list(start), "start_cell": list(cells[0]), "waypoints": len(plan),
                     "observations": int(plan.observations.sum()), "duration_s": float(total),
-                    "path": [list(c) for c in cells],
+                    "path": [list(c) for c in cells], "rotation_deg": args.rotation_deg,
                     **({} if world is None else {"world": _world_json(flight)})})
+        for line in (note, turned):     # the world's wind is in the grid frame: say so
+            if line:
+                print(line, file=sys.stderr)
         return 0
     print(f"flight plan of {args.policy} from {where}: {len(plan)} waypoints, "
           f"{int(plan.observations.sum())} observations, {total / 60:.1f} min -> {args.out}")

@@ -508,6 +508,10 @@ def _plan_geojson(data, name: str) -> list[tuple[int, int]]:
     return cells
 
 
+_READ_BACK = ("give the same plan as CSV or GeoJSON (fluxpilot plan --format csv or "
+              "--format geojson), or its cells x,y;x,y;...")
+
+
 def read_path(spec: str) -> list[tuple[int, int]]:
     """Observation cells of a path given as a file or as text.
 
@@ -549,7 +553,13 @@ def read_path(spec: str) -> list[tuple[int, int]]:
             data = json.loads(text)
         except (json.JSONDecodeError, RecursionError) as exc:
             raise InputFileError(f"{spec}: invalid JSON ({str(exc)[:80]})") from None
+        if isinstance(data, dict) and data.get("fileType") == "Plan":
+            raise InputFileError(f"{spec}: is a QGroundControl mission, which is not read "
+                                 f"back: {_READ_BACK}")
         return _plan_geojson(data, spec)
+    if head == "<":
+        raise InputFileError(f"{spec}: is XML (a KML mission?), which is not read back: "
+                             f"{_READ_BACK}")
     first = text.lstrip().splitlines()[0] if text.strip() else ""
     if "cell_x" in first:
         return _plan_csv(text, spec)
