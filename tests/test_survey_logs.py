@@ -474,3 +474,23 @@ def test_a_reading_in_the_near_field_of_the_source_is_named():
     assert nf.ratio == pytest.approx(k[30] / peak, rel=1e-9)
     warning = [w for w in infer_flux(obs, PAPER, rng=0).warnings if "diverges" in w]
     assert len(warning) == 1 and "line 32" in warning[0] and "1 reading sees" in warning[0]
+
+
+def test_a_repeated_mapped_column_is_named_the_same_whatever_the_hash_seed():
+    # a set's order had picked which repeated column the message named (PYTHONHASHSEED)
+    import os
+    import subprocess
+    import sys
+
+    code = ("from fluxpilot.errors import FluxpilotError\n"
+            "from fluxpilot.survey.logs import _mapped_header\n"
+            "cols = ['t', 'lat', 'lon', 'lat', 'lon', 'z', 'c']\n"
+            "try:\n"
+            "    _mapped_header(cols, 'f.csv', 1, {'time': 't', 'latitude_deg': 'lat',\n"
+            "                   'longitude_deg': 'lon', 'altitude_m': 'z', 'co2_ppm': 'c'})\n"
+            "except FluxpilotError as exc:\n"
+            "    print(exc)\n")
+    said = {subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                           env={**os.environ, "PYTHONHASHSEED": str(h)}).stdout
+            for h in range(4)}
+    assert len(said) == 1 and "'lat'" in said.pop()

@@ -433,8 +433,8 @@ def _mapped_header(cols: list[str], name: str, line: int,
     theirs = {ours: col.strip().lower() for ours, col in columns.items()}
     ours_of = {col: ours for ours, col in theirs.items()}
     mapped = [ours_of.get(c) for c in cols]
-    for col in set(cols) & set(ours_of):
-        if cols.count(col) > 1:
+    for col in cols:                   # the first repeated column, in the header's order
+        if col in ours_of and cols.count(col) > 1:
             _fail(name, line, "column", col, "appears twice in the header")
     degrees = any(c in mapped for c in _DEGREES) or not any(c in mapped for c in _METRES)
     needed = list(_DEGREES if degrees else _METRES) + ["co2_ppm"]
