@@ -166,3 +166,45 @@ def test_a_mask_of_the_wrong_shape_or_a_bad_noise_variance_is_refused():
     from fluxpilot.errors import FluxpilotError
     with pytest.raises(FluxpilotError, match="unknown cell"):
         get_policy("infotaxis-path", PAPER, None)
+
+
+def test_a_cell_of_huge_flux_variance_leaves_every_available_move_finite():
+    # the survey posterior gives a cell the data all but rule out a flux variance of 1e22
+    # and more: the pair terms' a d - b^2 had cancelled to 0, the path's information was
+    # -inf, and available moves were taken for masked ones
+    rng = np.random.default_rng(4)
+    obs, mask = _fake(rng)
+    post = obs.posterior
+    base = expected_information_paths(obs, R, 3, mask)
+    for p_odd in (1e-116, 1e-3):
+        p = post.p.copy()
+        p[:, 0] = p_odd
+        p /= p.sum(axis=1, keepdims=True)
+        mean, var = post.mean_flux.copy(), post.var_flux.copy()
+        mean[:, 0], var[:, 0] = 7e12, 3.7e22
+        odd = SimpleNamespace(**{**vars(obs), "posterior": SimpleNamespace(
+            p=p, mean_flux=mean, var_flux=var)})
+        gain = expected_information_paths(odd, R, 3, mask)
+        assert np.all(np.isfinite(gain[mask])) and np.all(np.isneginf(gain[~mask]))
+        if p_odd < 1e-12:       # negligible: the paths tell what they tell without it
+            q = p.copy()
+            q[:, 0] = 0.0
+            without = SimpleNamespace(**{**vars(obs), "posterior": SimpleNamespace(
+                p=q / q.sum(axis=1, keepdims=True), mean_flux=mean, var_flux=var)})
+            np.testing.assert_allclose(gain, expected_information_paths(without, R, 3, mask),
+                                       rtol=1e-9)
+    assert np.all(np.isfinite(base[mask]))
+
+
+def test_one_move_ahead_is_infotaxis_on_a_flown_survey_flight():
+    # the reviewer's state: a candidate of p 2.5e-116 and flux variance 3.7e22 had made +x
+    # and +y -inf at one move ahead, where infotaxis scores them 0.25 and 2e-6
+    dyn = SamplingDynamics(SURVEY, None)
+    rng = np.random.default_rng(11)
+    st = dyn.reset(4, rng, start=SURVEY.starts["crosswind"])
+    policy = get_policy("infotaxis", SURVEY, None)
+    for _ in range(7):
+        dyn.step(st, policy.act(dyn.observation(st), dyn.action_mask(st), rng), rng)
+    obs, mask = dyn.observation(st), dyn.action_mask(st)
+    one = np.where(mask, expected_information_gain(obs, R), -np.inf)
+    np.testing.assert_allclose(expected_information_paths(obs, R, 1, mask), one, rtol=1e-6)

@@ -73,6 +73,7 @@ __all__ = ["GlobalInfotaxis", "HopInfotaxis", "Infotaxis", "PathInfotaxis",
 
 _KEEP = 64          # components of the mixture kept for the pairwise estimator
 _PATH_KEEP = 32     # the same for a path's (one estimate per path, up to 5^H paths a step)
+_NEGLIGIBLE = 1e-12  # a path's candidate below this probability joins the unseen component
 
 
 @njit(inline="always")
@@ -169,7 +170,11 @@ def _path_info_at(kernels, f, rx, ry, L, cand, p, mean_phi, var_phi, R, nx, ny, 
             q += kh * kh
             if kh * mean_phi[f, c] >= floor:
                 seen = True
-        if not seen:
+        # a candidate of negligible probability joins the unseen component: the posterior
+        # gives such a cell a flux variance of up to 1e300, whose pair terms overflowed or
+        # cancelled to a zero determinant (the path's information then -inf), and its
+        # weight bounds what it could add
+        if not seen or p[f, c] < _NEGLIGIBLE:
             w[0] += p[f, c]
             continue
         kk[n] = q                                   # |k_c|^2
@@ -191,19 +196,44 @@ def _path_info_at(kernels, f, rx, ry, L, cand, p, mean_phi, var_phi, R, nx, ny, 
         for j in range(i, n):
             if w[j] <= 0.0:
                 continue
+            if i == j:                  # a distribution's Bhattacharyya coefficient with itself
+                e[i, i] = 1.0
+                continue
             kij = 0.0
+            gram = 0.0                  # |k_i|^2 |k_j|^2 - (k_i . k_j)^2, by Lagrange's identity
             for h in range(L):
                 kij += k[i, h] * k[j, h]
-            # the pair's mean covariance R I + U U^T: its determinant is R^(H-2) det(A),
-            # A = R I_2 + U^T U, and Woodbury turns the quadratic form into A's
-            a = R + r[i] * r[i] * kk[i]
-            d = R + r[j] * r[j] * kk[j]
-            b = r[i] * r[j] * kij
-            det = a * d - b * b
-            dd = m[i] * m[i] * kk[i] - 2.0 * m[i] * m[j] * kij + m[j] * m[j] * kk[j]
-            u1 = r[i] * (m[i] * kk[i] - m[j] * kij)
-            u2 = r[j] * (m[i] * kij - m[j] * kk[j])
-            quad = (dd - (d * u1 * u1 - 2.0 * b * u1 * u2 + a * u2 * u2) / det) / R
+                for g in range(h):
+                    t = k[i, h] * k[j, g] - k[i, g] * k[j, h]
+                    gram += t * t
+            # the pair's mean covariance R (I + U U^T), U = [r_i k_i, r_j k_j] / sqrt(R): its
+            # determinant is R^H det(I + S), S = U^T U, written as a sum of terms >= 0 (as
+            # a d - b^2 it had cancelled to 0 for a large flux variance)
+            si = r[i] * r[i] * kk[i] / R
+            sj = r[j] * r[j] * kk[j] / R
+            sij = r[i] * r[j] * kij / R
+            dets = r[i] * r[i] * r[j] * r[j] * gram / (R * R)       # det S
+            det = R * R * (1.0 + si + sj + dets)
+            # the means differ by m_i k_i - m_j k_j = sqrt(R) U c, c = (m_i / r_i, -m_j / r_j):
+            # the quadratic form is c^T S (I + S)^-1 c, summed over S's eigenvectors as
+            # terms >= 0 (Woodbury's difference of two large numbers had cancelled too)
+            disc = math.sqrt((si - sj) * (si - sj) + 4.0 * sij * sij)
+            l1 = 0.5 * (si + sj + disc)
+            l2 = dets / l1 if l1 > 0.0 else 0.0
+            if si >= sj:
+                v1, v2 = 0.5 * (si - sj + disc), sij
+            else:
+                v1, v2 = sij, 0.5 * (sj - si + disc)
+            norm = math.sqrt(v1 * v1 + v2 * v2)
+            if norm > 0.0:
+                v1, v2 = v1 / norm, v2 / norm
+            else:
+                v1, v2 = 1.0, 0.0
+            c1 = m[i] / r[i] if r[i] > 0.0 else 0.0       # the unseen component: 0, 0
+            c2 = -m[j] / r[j] if r[j] > 0.0 else 0.0
+            z1 = v1 * c1 + v2 * c2
+            z2 = -v2 * c1 + v1 * c2
+            quad = l1 / (1.0 + l1) * z1 * z1 + l2 / (1.0 + l2) * z2 * z2
             # exp(-D_B), D_B = quad / 8 + ln(det Sigma / sqrt(det Sigma_i det Sigma_j)) / 2
             e[i, j] = math.exp(-quad / 8.0 + 0.25 * (lg[i] + lg[j])) * (R / math.sqrt(det))
             e[j, i] = e[i, j]
