@@ -1,5 +1,6 @@
 """Scenario: paper defaults, TOML overrides, validation messages."""
 
+import json
 import math
 import tomllib
 
@@ -434,3 +435,27 @@ def test_a_key_given_twice_is_named(tmp_path):
     with pytest.raises(ScenarioError, match="the key wind_speed_m_s is given twice") as info:
         load_scenario(f)
     assert info.value.line == 4
+
+
+def test_starts_named_on_the_papers_cells_under_another_wind_stay_put(capsys):
+    # any starts equal to the paper's cells had been taken for placed ones: a change of the
+    # wind speed alone swapped a user's upwind and downwind
+    from dataclasses import replace
+
+    from fluxpilot.cli.main import main
+    from fluxpilot.config.scenario import PAPER_STARTS, Scenario, Weather
+    from fluxpilot.config.toml import scenario_to_dict
+
+    named = Scenario(weather=Weather(wind_direction_deg=140.0), starts=dict(PAPER_STARTS))
+    assert named.replace(weather=replace(named.weather, wind_speed_m_s=5.0)).starts == \
+        PAPER_STARTS
+    # the resolved scenario as data names every start (the TOML leaves the placed ones to
+    # a comment), and a known cell's position and count
+    cells = scenario_from_mapping({"source": {"cells": [[3, 4]]}})
+    data = scenario_to_dict(cells)
+    assert data["starts"] == {k: list(v) for k, v in cells.starts.items()}
+    assert set(data["starts"]) == {"upwind", "crosswind", "downwind"}
+    assert (data["source"]["x_m"], data["source"]["count"]) == (350.0, 1)
+    assert scenario_from_mapping(data) == cells
+    assert main(["scenario", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["starts"]["upwind"] == [0, 9]

@@ -156,9 +156,7 @@ def cmd_field(args) -> int:
 
 @command("scenario")
 def cmd_scenario(args) -> int:
-    import tomllib
-
-    from fluxpilot.config.toml import load_scenario, scenario_to_toml
+    from fluxpilot.config.toml import load_scenario, scenario_to_dict, scenario_to_toml
 
     if args.list:
         from fluxpilot.config.scenario import BUILTIN
@@ -168,7 +166,7 @@ def cmd_scenario(args) -> int:
                                  "resolved: give one of them")
 
         if args.json:
-            print_json({name: tomllib.loads(scenario_to_toml(s)) for name, s in BUILTIN.items()})
+            print_json({name: scenario_to_dict(s) for name, s in BUILTIN.items()})
             return 0
         for name, s in BUILTIN.items():
             where = ("known source" if s.source.known else
@@ -176,11 +174,11 @@ def cmd_scenario(args) -> int:
             print(f"{name:8} {where}; weather {'varies per flight' if s.weather.varies else 'steady'}; "
                   f"{s.flight.observations} observations of {s.grid.nx} x {s.grid.ny} cells")
         return 0
-    text = scenario_to_toml(load_scenario(args.scenario))
+    scenario = load_scenario(args.scenario)
     if args.json:
-        print_json(tomllib.loads(text))
+        print_json(scenario_to_dict(scenario))
     else:
-        write_stdout(text)
+        write_stdout(scenario_to_toml(scenario))
     return 0
 
 

@@ -710,8 +710,7 @@ def moved_starts(starts: Mapping[str, tuple[int, int]], before: tuple, after: tu
     gives from one the wind placed: both move."""
     starts = dict(starts)
     old = site_starts(*before)
-    derived = (set(starts) if starts == PAPER_STARTS else
-               {k for k, v in old.items() if starts.get(k) == v})
+    derived = {k for k, v in old.items() if starts.get(k) == v}
     if derived:
         new = site_starts(*after)
         starts.update({k: new[k] for k in derived if k in new})

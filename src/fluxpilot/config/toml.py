@@ -24,7 +24,7 @@ from fluxpilot.config.stability import STABILITY_LETTERS
 from fluxpilot.config.validation import Range, check_number, fail
 from fluxpilot.errors import ScenarioError
 
-__all__ = ["load_scenario", "scenario_from_mapping", "scenario_to_toml"]
+__all__ = ["load_scenario", "scenario_from_mapping", "scenario_to_dict", "scenario_to_toml"]
 
 _TOP_LEVEL = ("name", "starts", *SECTIONS)
 
@@ -288,6 +288,23 @@ def _stability_toml(v) -> str:
         (kind, params), = v.to_toml().items()
         return "{ " + f"{kind} = {_toml_value([STABILITY_LETTERS[int(c)] for c in params])}" + " }"
     return _toml_value(STABILITY_LETTERS[int(v)])
+
+
+def scenario_to_dict(s: Scenario) -> dict:
+    """The resolved scenario as data (``fluxpilot scenario --json``, a reproduction's
+    results.json): the keys of :func:`scenario_to_toml`, with every start and a known
+    cell's ``x_m``, ``y_m`` and ``count``, which the TOML leaves to the site and the cells.
+    :func:`scenario_from_mapping` reads it back.
+
+    >>> scenario_to_dict(PAPER)["starts"]
+    {'upwind': [0, 9], 'crosswind': [0, 0], 'downwind': [9, 0]}
+    """
+    data = tomllib.loads(scenario_to_toml(s))
+    data["starts"] = {k: [int(v[0]), int(v[1])] for k, v in s.starts.items()}
+    src = s.source
+    if src.known and src.cells is not None:
+        data["source"].update(x_m=float(src.x_m), y_m=float(src.y_m), count=int(src.count))
+    return data
 
 
 def scenario_to_toml(s: Scenario) -> str:

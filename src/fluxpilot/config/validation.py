@@ -14,12 +14,24 @@ The ranges are what the models can compute with (a cell of 1e300 m or a sensor n
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass, field, fields
 from typing import Mapping
 
 from fluxpilot.errors import ScenarioError, is_number
 
-__all__ = ["Range", "Section", "check_number", "fail", "number"]
+__all__ = ["Range", "Section", "check_number", "check_registry_name", "fail", "number"]
+
+_REGISTRY_NAME = re.compile(r"[a-z][a-z0-9_-]{0,63}")
+
+
+def check_registry_name(kind: str, name: object) -> None:
+    """Refuse (``ValueError``) a name a registry (rewards, policies) cannot hold: up to 64
+    lower-case letters, digits, ``-`` or ``_``, starting with a letter, as ``--reward`` and
+    ``--policy`` take them."""
+    if not isinstance(name, str) or not _REGISTRY_NAME.fullmatch(name):
+        raise ValueError(f"{kind} name {name!r} is not allowed: up to 64 lower-case letters, "
+                         "digits, '-' or '_', starting with a letter")
 
 def fail(key: str, value: object, allowed: str):
     """Raise the :class:`ScenarioError` of one bad key."""

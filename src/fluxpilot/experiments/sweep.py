@@ -77,7 +77,6 @@ import shutil
 import socket
 import sys
 import time
-import tomllib
 import traceback
 import types
 import typing
@@ -94,8 +93,8 @@ from fluxpilot.agents.qlearning import QLearningConfig, TrainingInterrupted
 from fluxpilot.config.distributions import Distribution
 from fluxpilot.config.scenario import BUILTIN, PAPER, SECTIONS, Scenario, resolve_start
 from fluxpilot.config.stability import STABILITY_LETTERS, parse_stability
-from fluxpilot.config.toml import (load_scenario, scenario_from_mapping, scenario_to_toml,
-                                   toml_string)
+from fluxpilot.config.toml import (load_scenario, scenario_from_mapping, scenario_to_dict,
+                                   scenario_to_toml, toml_string)
 from fluxpilot.env.dynamics import SamplingDynamics, check_reward
 from fluxpilot.env.rewards import REWARDS
 from fluxpilot.errors import FluxpilotError, InputFileError, ScenarioError, is_number, quote
@@ -333,7 +332,7 @@ def cell_id(scenario: Scenario, agent: str, config, seed: int, starts) -> str:
 
 
 def _scenario_content(scenario: Scenario) -> dict:
-    content = tomllib.loads(scenario_to_toml(scenario))
+    content = scenario_to_dict(scenario)
     # the TOML names a stability class by its letter; ids hash its number, as they did
     # before, so that cells computed then are still found
     w = content.get("weather", {})
@@ -341,12 +340,6 @@ def _scenario_content(scenario: Scenario) -> dict:
         w["stability"] = parse_stability(w["stability"])
     elif isinstance(w.get("stability"), dict):
         w["stability"] = {k: [parse_stability(x) for x in v] for k, v in w["stability"].items()}
-    # likewise every start, and a known cell's x_m, y_m and count, which the TOML now leaves
-    # to the site and the cells (a copy with another wind or cell size moves them)
-    content["starts"] = {k: [int(v[0]), int(v[1])] for k, v in scenario.starts.items()}
-    src = scenario.source
-    if src.known and src.cells is not None:
-        content["source"].update(x_m=float(src.x_m), y_m=float(src.y_m), count=int(src.count))
     return content
 
 

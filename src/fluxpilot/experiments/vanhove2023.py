@@ -40,7 +40,7 @@ from fluxpilot.agents import Policy, get_policy
 from fluxpilot.agents.baselines import PathPolicy
 from fluxpilot.agents.qlearning import QLearningConfig
 from fluxpilot.config.scenario import PAPER, Scenario
-from fluxpilot.config.toml import scenario_to_toml
+from fluxpilot.config.toml import scenario_to_dict, scenario_to_toml
 from fluxpilot.env.dynamics import SamplingDynamics
 from fluxpilot.experiments.evaluation import EvaluationResult, evaluate, rollout
 from fluxpilot.experiments.progress import Progress, timings_line
@@ -331,8 +331,7 @@ def _row(r: EvaluationResult, pname: str, hotspot: tuple[int, int]) -> dict:
 
 
 def _scenario_dict(s: Scenario) -> dict:
-    import tomllib
-    return tomllib.loads(scenario_to_toml(s))
+    return scenario_to_dict(s)
 
 
 def _table_csv(rows: list[dict]) -> str:
