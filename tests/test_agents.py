@@ -206,3 +206,20 @@ def test_closed_loop_random_walk_agrees_within_two_standard_errors(start):
     c = res.crps_summary
     assert abs(c["mean"] - old) <= 2 * np.hypot(c["sem"], old_sem)
     assert res.path is None
+
+
+def test_the_policy_registry_checks_names_factories_and_what_they_build():
+    from fluxpilot.agents.base import POLICIES, get_policy, register_policy
+    from fluxpilot.model.footprint import build_footprint
+
+    for bad in ("", "has space", 7):
+        with pytest.raises(ValueError, match="policy name"):
+            register_policy(bad, "x")
+    with pytest.raises(TypeError, match="register a factory"):
+        register_policy("test-int", "x")(42)
+    register_policy("test-none", "x")(lambda scenario, footprint: None)
+    try:
+        with pytest.raises(TypeError, match="its factory returned NoneType, not a Policy"):
+            get_policy("test-none", PAPER, build_footprint(PAPER))
+    finally:
+        POLICIES.pop("test-none")

@@ -396,3 +396,20 @@ def test_a_start_named_after_a_wind_without_a_central_direction_warns(tmp_path, 
     assert main(["evaluate", "tomax", "--start", "upwind", "--scenario", "survey",
                  "--flights", "8"]) == 0                     # 280-360 degrees: one
     assert "central direction" not in capsys.readouterr().err
+
+
+def test_a_run_trained_with_a_python_reward_says_it_is_not_registered(tmp_path, capsys):
+    # loading it in another process had said "invalid training configuration"
+    from fluxpilot.env.rewards import REWARDS, register_reward
+
+    register_reward("test-neg-sd", "x", needs_truth=False)(lambda b: -b.sd)
+    try:
+        assert main(["train", "--reward", "test-neg-sd", "--episodes", "1000", "--out",
+                     str(tmp_path / "run"), "--quiet"]) == 0
+        load_run(tmp_path / "run")
+    finally:
+        REWARDS.pop("test-neg-sd")
+    capsys.readouterr()
+    assert main(["evaluate", str(tmp_path / "run"), "--start", "upwind", "--flights", "5"]) == 2
+    err = capsys.readouterr().err
+    assert "reward 'test-neg-sd', which is not registered in this process" in err, err

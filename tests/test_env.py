@@ -282,3 +282,48 @@ def test_reset_refuses_options_it_does_not_know_and_fixes_a_survey_source():
                                                   cands[2].tolist()]
     with pytest.raises(ValueError, match="'reset_mask'"):
         venv.reset(options={"bogus": 1})
+
+
+def test_a_registered_reward_is_checked_and_sees_the_truth_only_if_it_says_so():
+    from fluxpilot.env.rewards import register_reward
+
+    for bad in ("", 3, "my reward"):               # names --reward could not take
+        with pytest.raises(ValueError, match="reward name"):
+            register_reward(bad, "x", needs_truth=False)
+    with pytest.raises(TypeError, match="register a function of a Belief"):
+        register_reward("test-int", "x", needs_truth=False)(42)
+    made = {"test-cheat": lambda b: -np.abs(b.mean - np.log(b.true_flux)),
+            "test-wide": lambda b: b.log_flux, "test-one": lambda b: 1.0,
+            "test-nan": lambda b: np.full(b.sd.shape, np.nan)}
+    for name, fn in made.items():
+        register_reward(name, "x", needs_truth=False)(fn)
+    try:
+        rng = np.random.default_rng(0)
+        dyn = SamplingDynamics(PAPER, "test-cheat")     # the truth is not handed to it
+        with pytest.raises(TypeError):
+            dyn.step(dyn.reset(7, rng), np.full(7, 4), rng)
+        for name, got in (("test-wide", r"shaped \(7, 100\)"), ("test-one", "one float")):
+            dyn = SamplingDynamics(PAPER, name)
+            with pytest.raises(ValueError, match=f"reward '{name}' returned .*{got}"):
+                dyn.step(dyn.reset(7, rng), np.full(7, 4), rng)
+        env = DroneFluxEnv(reward="test-nan")
+        env.reset(seed=0)
+        with pytest.raises(FloatingPointError, match="reward 'test-nan' is not finite .* "
+                           "whose beliefs are finite"):
+            env.step(4)
+        from fluxpilot.agents.qlearning import QLearningConfig, TrainingDiverged, train
+        with pytest.raises(TrainingDiverged, match="the reward 'test-nan' was not finite"):
+            train(PAPER, QLearningConfig(reward="test-nan", episodes=2000))
+    finally:
+        for name in made:
+            REWARDS.pop(name)
+
+
+def test_a_reset_that_resets_no_flight_still_checks_its_options():
+    venv = gym.make_vec("fluxpilot/DroneSurvey-v0", num_envs=4).unwrapped
+    venv.reset(seed=0)
+    with pytest.raises(ValueError, match="reset option 'strat' is not known"):
+        venv.reset(options={"reset_mask": np.zeros(4, bool), "strat": 1})
+    with pytest.raises(ValueError, match=r"shaped \(4, 2\); got shape \(4, 3\)"):
+        venv.reset(options={"reset_mask": np.array([1, 0, 1, 0], bool),
+                            "source": np.zeros((4, 3), int)})

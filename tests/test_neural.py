@@ -453,6 +453,19 @@ def ppo_run(tmp_path_factory):
     return path
 
 
+def test_a_neural_run_trained_with_a_python_reward_says_it_is_not_registered(tmp_path):
+    from fluxpilot.env.rewards import REWARDS, register_reward
+
+    register_reward("test-neg-sd", "x", needs_truth=False)(lambda b: -b.sd)
+    try:
+        _train_into(tmp_path / "r", "ppo", ppo.PPOConfig(episodes=256, flights=256,
+                                                         reward="test-neg-sd"))
+        load_run(tmp_path / "r")
+    finally:
+        REWARDS.pop("test-neg-sd")
+    with pytest.raises(InputFileError, match="which is not registered in this process"):
+        load_run(tmp_path / "r")
+
 def test_run_folder_round_trip_without_pickle(ppo_run):
     names = sorted(p.name for p in ppo_run.iterdir())
     assert names == ["learning_curve.npz", "run.json", "scenario.toml", "weights.npz"]
@@ -930,3 +943,22 @@ def test_a_final_reward_form_refuses_a_reward_that_scores_an_increment(tmp_path,
                  "--episodes", "128", "--out", str(tmp_path / "k"), "--quiet"]) == 2
     assert "an observation's increment" in capsys.readouterr().err
     assert not (tmp_path / "k").exists()
+
+
+@pytest.mark.parametrize("agent", ["ppo", "dqn"])
+def test_a_reward_that_is_not_finite_stops_the_training_naming_it(agent):
+    # every flight's reward nan had left PPO's update empty: an UnboundLocalError traceback
+    # from the CLI, and from Python a "trained" run that learned nothing
+    from fluxpilot.env.rewards import REWARDS, register_reward
+
+    register_reward("test-nan", "nan for every flight", needs_truth=False)(
+        lambda b: np.full(b.sd.shape, np.nan))
+    try:
+        module = ppo if agent == "ppo" else dqn
+        cfg = (ppo.PPOConfig(episodes=256, flights=256, reward="test-nan", seed=0)
+               if agent == "ppo" else dqn.DQNConfig(episodes=512, flights=256,
+                                                    learning_starts=256, reward="test-nan"))
+        with pytest.raises(FluxpilotError, match="the reward 'test-nan' was not finite"):
+            module.train(SMALL, cfg)
+    finally:
+        REWARDS.pop("test-nan")

@@ -36,6 +36,7 @@ from typing import Callable, Protocol, runtime_checkable
 import numpy as np
 
 from fluxpilot.config.scenario import Scenario
+from fluxpilot.config.validation import check_registry_name
 from fluxpilot.env.dynamics import Observation
 from fluxpilot.errors import FluxpilotError
 from fluxpilot.model.footprint import Footprint
@@ -95,8 +96,16 @@ POLICIES: dict[str, PolicyEntry] = {}
 def register_policy(name: str, description: str, *, holds_table: bool = False,
                     world: Callable[[str, Scenario], None] | None = None):
     """Decorator adding a factory ``f(scenario, footprint) -> Policy`` to :data:`POLICIES`
-    (``holds_table``, ``world``: see :class:`PolicyEntry`)."""
+    (``holds_table``, ``world``: see :class:`PolicyEntry`) under ``name`` (lower-case
+    letters, digits, ``-`` and ``_``, as ``--policy`` takes it). A registration lives in the
+    process that made it (:mod:`fluxpilot.env.rewards` notes): the ``fluxpilot`` commands and
+    a sweep's workers know only the policies registered when fluxpilot is imported."""
+    check_registry_name("policy", name)
+
     def deco(build):
+        if not callable(build):
+            raise TypeError(f"policy {name!r}: register a factory f(scenario, footprint) -> "
+                            f"Policy, got {build!r}")
         if name in POLICIES:
             raise ValueError(f"policy {name!r} is already registered")
         POLICIES[name] = PolicyEntry(name, description, build, holds_table, world)
@@ -129,4 +138,9 @@ def get_policy(name: str, scenario: Scenario, footprint: Footprint) -> Policy:
         raise FluxpilotError(f"unknown policy {name!r}; choose one of: "
                              + ", ".join(POLICIES)) from None
     check_policy_world(name, scenario)
-    return entry.build(scenario, footprint)
+    policy = entry.build(scenario, footprint)
+    if not isinstance(policy, Policy):
+        raise TypeError(f"policy {name!r}: its factory returned {type(policy).__name__}, "
+                        "not a Policy (name, deterministic, reset(starts, mask) and act(observation, "
+                        "action_mask, rng))")
+    return policy

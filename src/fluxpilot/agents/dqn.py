@@ -36,7 +36,7 @@ from fluxpilot.agents.networks import (NetworkPolicy, NeuralTrainingState, build
                                        module_arrays, optimizer_arrays, set_threads,
                                        torch_generator)
 from fluxpilot.agents.ppo import (TrainingInterrupted, default_encoder, draw_starts,
-                                  finite_rewards, reward_dynamics)
+                                  check_nonfinite, finite_rewards, reward_dynamics)
 from fluxpilot.config.scenario import Scenario
 from fluxpilot.env.rewards import get_reward
 from fluxpilot.errors import FluxpilotError
@@ -289,9 +289,12 @@ def train(scenario: Scenario, config: DQNConfig, state: NeuralTrainingState | No
                 actions[:, t] = np.where(u[0] < eps, explore, greedy)
                 r = (dyn_last if t == T - 1 else dyn).step(flights, actions[:, t], rng)
                 rewards[:, t] = 0.0 if r is None else r
+            belief_bad = skip.copy()
             rewards, bad = finite_rewards(rewards.T)
             rewards = rewards.T
             skip |= bad
+            check_nonfinite(skip, belief_bad, config.reward, done,
+                            builtin=get_reward(config.reward).builtin)
             if skip.any():        # left out of the buffer: they take no slot (ppo notes)
                 extra["nonfinite_flights"] = extra.get("nonfinite_flights", 0) + int(skip.sum())
             total = rewards.sum(axis=1)

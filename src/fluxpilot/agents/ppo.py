@@ -78,7 +78,7 @@ from fluxpilot.model.grid import edge_cells
 torch = require_torch("the ppo agent")
 
 __all__ = ["PPOConfig", "PPOPolicy", "TrainingInterrupted", "build_networks",
-           "default_encoder", "draw_starts", "finite_rewards", "gae", "new_training", "ppo_policy",
+           "check_nonfinite", "default_encoder", "draw_starts", "finite_rewards", "gae", "new_training", "ppo_policy",
            "restore", "reward_dynamics", "train"]
 
 
@@ -350,6 +350,36 @@ def finite_rewards(rewards: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.where(bad, 0.0, rewards), bad.any(axis=0)
 
 
+def check_nonfinite(skip: np.ndarray, belief_bad: np.ndarray, reward: str, done: int,
+                    builtin: bool = True) -> None:
+    """Refuse a batch in which more than 1% of the flights (and more than one) had a
+    non-finite belief or reward: ``skip`` (flights,) all of them, ``belief_bad`` those
+    whose belief itself was not finite. The rare flight the inference cannot resolve is
+    left out of the update (:func:`finite_rewards`); so many are a fault to report, not
+    to train around (a batch of them all had left the update empty).
+
+    Raises
+    ------
+    FluxpilotError
+        Naming the reward where one registered outside fluxpilot (``builtin`` false) gave
+        most of them for finite beliefs, else the inference.
+    """
+    n, k = skip.size, int(skip.sum())
+    if k <= max(1, n // 100):
+        return
+    own = int((skip & ~belief_bad).sum())
+    if not builtin and own > k // 2:
+        raise FluxpilotError(
+            f"the reward {reward!r} was not finite (nan or inf) for {own:,} of {n:,} flights "
+            f"in the batch after {done:,} episodes, whose beliefs were finite: a reward must "
+            "return finite numbers; nothing was learned from this batch")
+    raise FluxpilotError(
+        f"the belief of {k - own:,} of {n:,} flights in the batch after {done:,} episodes was "
+        "not finite: the inference cannot follow their true fluxes (training.flux_min, "
+        "training.flux_max or training.source_flux against the prior); nothing was learned "
+        "from this batch")
+
+
 def gae(rewards: np.ndarray, values: np.ndarray, gamma: float, lam: float) -> np.ndarray:
     """Generalised advantages of fixed-length episodes that end after the last step.
 
@@ -489,8 +519,11 @@ def train(scenario: Scenario, config: PPOConfig, state: NeuralTrainingState | No
                 flown = hop_actions(flights.x, flights.y, actions[t], offsets, dyn.ny)
                 r = (dyn_last if t == T - 1 else dyn).step(flights, flown, rng)
                 rewards[t] = 0.0 if r is None else r
+            belief_bad = skip.copy()
             rewards, bad = finite_rewards(rewards)
             skip |= bad
+            check_nonfinite(skip, belief_bad, config.reward, done,
+                            builtin=get_reward(config.reward).builtin)
             if skip.any():
                 extra["nonfinite_flights"] = extra.get("nonfinite_flights", 0) + int(skip.sum())
             total = rewards.sum(axis=0)

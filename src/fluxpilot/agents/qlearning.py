@@ -391,6 +391,16 @@ def train(scenario: Scenario, config: QLearningConfig, state: TrainingState | No
             if not (np.isfinite(q) | off_grid).all():  # a reward overflowed: stop here
                 bad = int((~np.isfinite(q) & ~off_grid).sum())
                 q, rng = q_before, rng_before
+                lost = ~np.isfinite(total)
+                if lost.any() and not dyn.reward.builtin \
+                        and np.isfinite(flights.mean[lost]).all() \
+                        and np.isfinite(flights.sd[lost]).all():
+                    raise TrainingDiverged(
+                        f"the Q-table took {bad:,} non-finite values in the batch after "
+                        f"episode {done:,}: the reward {config.reward!r} was not finite (nan "
+                        f"or inf) for {int(lost.sum()):,} flights whose beliefs are finite; a "
+                        "reward must return finite numbers. Nothing non-finite was saved",
+                        snapshot())
                 raise TrainingDiverged(
                     f"the Q-table took {bad:,} non-finite values in the batch after episode "
                     f"{done:,}: the rewards overflowed. The ensemble cannot follow true fluxes "

@@ -136,6 +136,12 @@ def _checked(dyn: SamplingDynamics, state: Flights, r):
     """The step's rewards; an error where they overflowed (a diverged ensemble)."""
     if r is not None and not np.all(np.isfinite(r)):
         bad = ~np.isfinite(r)
+        if not dyn.reward.builtin and np.isfinite(state.mean[bad]).all() \
+                and np.isfinite(state.sd[bad]).all():
+            raise FloatingPointError(
+                f"the reward {dyn.reward.name!r} is not finite (nan or inf) for "
+                f"{int(bad.sum())} of {r.size} flights, whose beliefs are finite: a reward "
+                "must return finite numbers")
         raise FloatingPointError(
             f"the reward of {int(bad.sum())} of {r.size} flights is not finite (true flux "
             f"{float(state.true_flux[np.flatnonzero(bad)[0]]):g}): the ensemble diverged far in "
@@ -184,25 +190,34 @@ class _FlightsView:
         d = self.dynamics
         return spaces.MultiDiscrete([d.nx, d.ny, d.horizon])
 
-    def _new_flights(self, n: int, options: dict, mask: np.ndarray | None = None) -> Flights:
-        """``n`` new flights; ``mask``: (num_envs,) bool, the flights of the batch they
-        replace, whose own entries a per-flight ``flux`` or ``source`` (one per flight of the
-        batch) gives them."""
+    def _check_options(self, options: dict) -> None:
+        """Refuse a ``reset`` option that is not one of :data:`RESET_OPTIONS`, or a source
+        where the scenario's is known (``reset_mask`` is the vector envs' own, taken out
+        before)."""
         unknown = sorted(set(options) - set(RESET_OPTIONS), key=str)
         if unknown:
             raise ValueError(f"reset option {unknown[0]!r} is not known: the options are "
                              + ", ".join(f"{k!r}" for k in RESET_OPTIONS)
                              + (", 'reset_mask'" if isinstance(self, VectorEnv) else ""))
+        if options.get("source") is not None and not self.dynamics.exact_belief:
+            raise ValueError("reset option 'source' is for a source at an unknown cell "
+                             "(DroneSurvey-v0 on a scenario with source.location = "
+                             "\"unknown\"); this scenario's source is known")
+
+    def _new_flights(self, n: int, options: dict, mask: np.ndarray | None = None) -> Flights:
+        """``n`` new flights; ``mask``: (num_envs,) bool, the flights of the batch they
+        replace, whose own entries a per-flight ``flux`` or ``source`` (one per flight of the
+        batch) gives them."""
+        self._check_options(options)
         start = _start_arg(self.scenario, options["start"]) if "start" in options else self._start
         source = options.get("source")
         if source is not None:
-            if not self.dynamics.exact_belief:
-                raise ValueError("reset option 'source' is for a source at an unknown cell "
-                                 "(DroneSurvey-v0 on a scenario with source.location = "
-                                 "\"unknown\"); this scenario's source is known")
             source = np.asarray(source)
-            if mask is not None and source.ndim == 2 and source.shape[0] == mask.size:
+            if mask is not None and source.ndim == 2 and source.shape == (mask.size, 2):
                 source = source[mask]
+            elif mask is not None and source.ndim == 2 and source.shape != (n, 2):
+                raise ValueError(f"`source` must be a cell (x, y) or one per flight of the "
+                                 f"batch, shaped ({mask.size}, 2); got shape {source.shape}")
         if "flux" in options:
             flux = _flux_arg(options["flux"])
             _warn_tail(self.dynamics, flux)
@@ -323,6 +338,7 @@ class DroneFluxVectorEnv(_FlightsView, VectorEnv):
         super().reset(seed=seed)
         options = dict(options or {})
         mask = options.pop("reset_mask", None)
+        self._check_options(options)         # also where the mask resets no flight
         if mask is None or self._state is None:
             self._state = self._new_flights(self.num_envs, options)
             self._autoreset[:] = False

@@ -2,11 +2,17 @@
 
 A reward is one function of the batch's :class:`Belief` after an observation, returning one
 value per flight (fluxes in mg m^-2 s^-1, so CRPS is in mg m^-2 s^-1 and KL, entropy in nats).
-Adding a reward is adding one decorated function here::
+Adding a reward is adding one decorated function, here or in a module of your own::
 
     @register_reward("my-reward", "what it rewards", needs_truth=False, needs="ensemble")
     def my_reward(b: Belief) -> np.ndarray:
-        return ...
+        return -b.sd                         # one number per flight, shape (flights,)
+
+A reward registered with ``needs_truth=False`` is given no truth (``b.true_flux`` and
+``b.source`` are None): it is then one a drone could compute in the field. A registration
+lives in the process that made it: Python that trains and evaluates in that process takes
+the name; the ``fluxpilot`` commands, a sweep's workers and a later process loading a run
+trained with it know only the rewards registered when fluxpilot is imported.
 
 The scale of a reward does not change the greedy policy it teaches.
 
@@ -23,11 +29,12 @@ the paper's quantities computed exactly instead of from the ensemble's lognormal
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Callable
 
 import numpy as np
 
+from fluxpilot.config.validation import check_registry_name
 from fluxpilot.errors import FluxpilotError
 from fluxpilot.inference.scores import (crps_ensemble_from_log, crps_lognormal, entropy_lognormal,
                                        kl_normal)
@@ -93,8 +100,32 @@ class Reward:
         return ("an ES-MDA ensemble of one known source's flux" if self.needs == "ensemble"
                 else "the exact (location, flux) posterior of a source at an unknown cell")
 
+    @property
+    def builtin(self) -> bool:
+        """Whether fluxpilot registers it (a non-finite value is then the inference's, not
+        the function's)."""
+        return getattr(self.fn, "__module__", None) == __name__
+
     def __call__(self, belief: Belief) -> np.ndarray:
-        return self.fn(belief)
+        """The reward of each flight, shape (flights,) float64. A reward registered with
+        ``needs_truth=False`` sees no truth (``true_flux`` and ``source`` are None), so that
+        it is what a drone in the field could compute; a result of another shape is a
+        ``ValueError`` naming the reward."""
+        if not self.needs_truth:
+            belief = replace(belief, true_flux=None, source=None)
+        r = self.fn(belief)
+        n = next((len(v) for v in (belief.mean, belief.sd, belief.true_flux, belief.source,
+                                   belief.log_flux) if v is not None), None)
+        a = None if r is None else np.asarray(r)
+        if n is None:                   # a belief of no arrays (a test's): nothing to count
+            return a
+        if a is None or a.shape != (n,) or not (np.issubdtype(a.dtype, np.floating)
+                                               or np.issubdtype(a.dtype, np.integer)):
+            got = ("None" if a is None else f"an array of {a.dtype} shaped {a.shape}"
+                   if a.ndim else f"one {type(r).__name__}")
+            raise ValueError(f"reward {self.name!r} returned {got}: a reward returns one "
+                             f"number per flight, an array shaped ({n},)")
+        return a.astype(np.float64, copy=False)
 
 
 REWARDS: dict[str, Reward] = {}
@@ -107,11 +138,19 @@ them)."""
 
 def register_reward(name: str, description: str, *, needs_truth: bool,
                     needs: str = "ensemble"):
-    """Decorator adding a reward function to :data:`REWARDS` under ``name``."""
+    """Decorator adding a reward function to :data:`REWARDS` under ``name`` (lower-case
+    letters, digits, ``-`` and ``_``, as ``--reward`` takes it). The function takes a
+    :class:`Belief` and returns an array shaped (flights,); one registered with
+    ``needs_truth=False`` is given no truth (module notes)."""
+    check_registry_name("reward", name)
     if needs not in ("ensemble", "posterior"):
         raise ValueError(f"`needs` must be 'ensemble' or 'posterior', got {needs!r}")
+    if not isinstance(needs_truth, bool):
+        raise ValueError(f"`needs_truth` must be True or False, got {needs_truth!r}")
 
     def deco(fn: Callable[[Belief], np.ndarray]):
+        if not callable(fn):
+            raise TypeError(f"reward {name!r}: register a function of a Belief, got {fn!r}")
         if name in REWARDS:
             raise ValueError(f"reward {name!r} is already registered")
         REWARDS[name] = Reward(name, description, needs_truth, fn, needs)

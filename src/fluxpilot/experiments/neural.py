@@ -37,6 +37,7 @@ from fluxpilot.errors import FluxpilotError, InputFileError, is_number, quote
 from fluxpilot.experiments.progress import Progress
 from fluxpilot.experiments.runs import (RUN_FORMAT, RunFolder, _check_sha, _folder_scenario,
                                         _new_run_id, _rng_from, check_agent,
+                                        check_registered_reward,
                                         check_complete_episodes, other_checkpoint, peak_rss_mb,
                                         take_over, utc_now, versions)
 from fluxpilot.experiments.signals import StopRequest, stop_on_signals
@@ -160,6 +161,7 @@ def config_from(agent: str, data, where: str):
     if not isinstance(data, dict):
         raise InputFileError(f"{where}: invalid training configuration (expected a table, "
                              f"got {quote(data)})")
+    check_registered_reward(data, where)
     try:
         return cls(**data)
     except (TypeError, ValueError, OverflowError, FluxpilotError) as exc:

@@ -141,10 +141,26 @@ def utc_now() -> str:
     return datetime.now(timezone.utc).isoformat(timespec="seconds")
 
 
+def check_registered_reward(data: dict, where: str) -> None:
+    """Refuse, naming the cause, a run configuration whose reward is a name no registry
+    entry of this process holds: one registered in Python by the program that trained it
+    (:func:`fluxpilot.env.rewards.register_reward`) is not registered in another process."""
+    from fluxpilot.env.rewards import REWARDS
+
+    name = data.get("reward")
+    if isinstance(name, str) and name not in REWARDS:
+        raise InputFileError(
+            f"{where}: the run was trained with the reward {name!r}, which is not registered "
+            "in this process: a reward registered in Python (fluxpilot.env.rewards."
+            "register_reward) must be registered again, by the same code, before the run is "
+            "loaded; the commands know " + ", ".join(REWARDS))
+
+
 def _config_from(data, where: str) -> QLearningConfig:
     if not isinstance(data, dict):
         raise InputFileError(f"{where}: invalid training configuration (expected a table, "
                              f"got {quote(data)})")
+    check_registered_reward(data, where)
     try:
         config = QLearningConfig(**data)
         _check_config(config)
