@@ -283,7 +283,8 @@ def test_plan_never_overwrites_a_mission_without_force(tmp_path):
     assert _run([*argv, "--force"])[0] == 0
 
 
-def test_plan_json_says_the_grid_is_turned_and_missions_are_not_read_back(tmp_path):
+def test_plan_json_says_the_grid_is_turned_and_missions_are_not_read_back(tmp_path,
+                                                                        monkeypatch):
     # --json had returned before the note: the world's wind read as a true bearing
     out = tmp_path / "m.plan"
     code, text, err = _run(["plan", "grid", "--start", "upwind", "--format", "qgc", "--origin",
@@ -299,3 +300,6 @@ def test_plan_json_says_the_grid_is_turned_and_missions_are_not_read_back(tmp_pa
     for mission, what in ((out, "QGroundControl mission"), (kml, "XML")):
         code, _, err = _run(["policy", f"path:{mission}", "--start", "upwind"])
         assert code == 2 and what in err and "not read back" in err, err
+    monkeypatch.chdir(tmp_path)           # a bare name: it had been read as cells
+    code, _, err = _run(["policy", "path:gone.kml", "--start", "upwind"])
+    assert code == 2 and "path file not found" in err, err

@@ -209,7 +209,10 @@ def test_random_rows_give_a_valid_log_or_a_clean_error(columns, rows):
 
 _valid_row = st.fixed_dictionaries({
     "x_m": st.floats(0, 999.99), "y_m": st.floats(0, 999.99), "z_m": st.floats(0.5, 120),
-    "co2_ppm": st.floats(0, 5000), "dt": st.floats(0, 60), "sigma_ppm": st.floats(0.5, 100)})
+    "co2_ppm": st.floats(0, 5000), "sigma_ppm": st.floats(0.5, 100),
+    # steps of 0 (one stamp) or of 0.01 s and more: faster is refused as no analyser's
+    # (documented); 0.012, for the stamps are written to the millisecond
+    "dt": st.one_of(st.just(0.0), st.floats(0.012, 60))})
 
 
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])

@@ -102,11 +102,15 @@ class EvaluationResult:
                        f"{self.capped:.1%} of flights: the truth lies too far from the prior for "
                        "the ensemble; its CRPS is not to be trusted")
         elif self.restricted > 0 and self.exact_crps is None:
-            # a limit under the suggested 3 restricts updates well inside the prior too
-            why = ("the truth lies far in the prior's tail" if self.step_limit >= 3 else
+            # far in the tail the plain update overshoots; nearer, the limit itself (tight,
+            # or a wide prior's large ordinary steps) is what holds the steps back
+            far = self.truth_sds is not None and abs(self.truth_sds) > TAIL_SDS
+            why = ("the truth lies far in the prior's tail" if far else
                    f"the scenario's assimilation.step_limit = {self.step_limit:g} holds back "
-                   "any step of more than that in mean ln flux; 3 restricts only a truth far "
-                   "in the prior's tail")
+                   "any step of more than that in mean ln flux"
+                   + ("" if self.truth_sds is None else
+                      f", here for a truth {abs(self.truth_sds):.1f} prior sds from the "
+                      "prior median"))
             out.append(f"ES-MDA restricted its steps in {self.restricted:.1%} of flights "
                        f"({why}); compare with the exact posterior (evaluate --exact)")
         elif self._unrefereed_tail and lost == 0:

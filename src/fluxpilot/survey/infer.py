@@ -64,7 +64,7 @@ Design notes:
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -447,12 +447,20 @@ def infer_flux(obs: Observations, scenario: Scenario, *,
 
 
 def _own_settings(assim: Assimilation) -> str:
-    """A warning's clause naming the ES-MDA settings that differ from the paper's (fewer
-    iterations, a tight step limit: they too part the ensemble from the exact posterior),
-    or nothing."""
+    """A warning's clause naming the scenario's ES-MDA settings that can part the ensemble
+    from the exact posterior more than the paper's do (fewer iterations or members, an
+    inflation other than the iteration count, a step limit under the suggested 3), or
+    nothing."""
     paper = Assimilation()
-    changed = [f"assimilation.{f.name} = {getattr(assim, f.name)!r}" for f in fields(assim)
-               if getattr(assim, f.name) != getattr(paper, f.name)]
+    changed = []
+    for name, worse in (("iterations", assim.iterations < paper.iterations),
+                        ("members", assim.members < paper.members),
+                        # the default inflation is the iteration count (sum 1/alpha = 1)
+                        ("inflation", assim.alpha != assim.iterations),
+                        ("step_limit", 0 < assim.step_limit < 3)):
+        if worse:
+            value = assim.alpha if name == "inflation" else getattr(assim, name)
+            changed.append(f"assimilation.{name} = {value!r}")
     if not changed:
         return ""
     return (f", or with the scenario's own ES-MDA settings ({', '.join(changed)}; the "
