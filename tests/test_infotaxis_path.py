@@ -81,6 +81,10 @@ def test_path_moves_are_every_sequence_first_move_slowest():
 def test_the_paths_information_is_the_mixture_estimator_with_full_matrices(horizon):
     rng = np.random.default_rng(horizon)
     obs, mask = _fake(rng)
+    _check_against_reference(obs, mask, horizon)
+
+
+def _check_against_reference(obs, mask, horizon):
     gain = expected_information_paths(obs, R, horizon, mask)
     post = obs.posterior
     for f in range(obs.size):
@@ -186,6 +190,11 @@ def test_a_cell_of_huge_flux_variance_leaves_every_available_move_finite():
             p=p, mean_flux=mean, var_flux=var)})
         gain = expected_information_paths(odd, R, 3, mask)
         assert np.all(np.isfinite(gain[mask])) and np.all(np.isneginf(gain[~mask]))
+        var[:, 0] = 1e200                       # squares of it overflow: still finite
+        huge = SimpleNamespace(**{**vars(obs), "posterior": SimpleNamespace(
+            p=p, mean_flux=mean, var_flux=var)})
+        assert np.all(np.isfinite(expected_information_paths(huge, R, 3, mask)[mask]))
+        var[:, 0] = 3.7e22
         if p_odd < 1e-12:       # negligible: the paths tell what they tell without it
             q = p.copy()
             q[:, 0] = 0.0
@@ -208,3 +217,16 @@ def test_one_move_ahead_is_infotaxis_on_a_flown_survey_flight():
     obs, mask = dyn.observation(st), dyn.action_mask(st)
     one = np.where(mask, expected_information_gain(obs, R), -np.inf)
     np.testing.assert_allclose(expected_information_paths(obs, R, 1, mask), one, rtol=1e-6)
+
+
+def test_a_cell_of_no_flux_variance_is_scored_as_the_full_matrices_score_it():
+    # a variance of 0 (or 1e-200) had set the means' difference to 0 in the pair terms:
+    # such a cell was taken for the unseen background
+    rng = np.random.default_rng(9)
+    obs, mask = _fake(rng)
+    for v in (0.0, 1e-200):
+        var = obs.posterior.var_flux.copy()
+        var[:, :3] = v
+        odd = SimpleNamespace(**{**vars(obs), "posterior": SimpleNamespace(
+            p=obs.posterior.p, mean_flux=obs.posterior.mean_flux, var_flux=var)})
+        _check_against_reference(odd, mask, 2)

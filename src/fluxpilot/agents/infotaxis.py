@@ -206,36 +206,50 @@ def _path_info_at(kernels, f, rx, ry, L, cand, p, mean_phi, var_phi, R, nx, ny, 
                 for g in range(h):
                     t = k[i, h] * k[j, g] - k[i, g] * k[j, h]
                     gram += t * t
-            # the pair's mean covariance R (I + U U^T), U = [r_i k_i, r_j k_j] / sqrt(R): its
-            # determinant is R^H det(I + S), S = U^T U, written as a sum of terms >= 0 (as
-            # a d - b^2 it had cancelled to 0 for a large flux variance)
-            si = r[i] * r[i] * kk[i] / R
-            sj = r[j] * r[j] * kk[j] / R
-            sij = r[i] * r[j] * kij / R
-            dets = r[i] * r[i] * r[j] * r[j] * gram / (R * R)       # det S
-            det = R * R * (1.0 + si + sj + dets)
-            # the means differ by m_i k_i - m_j k_j = sqrt(R) U c, c = (m_i / r_i, -m_j / r_j):
-            # the quadratic form is c^T S (I + S)^-1 c, summed over S's eigenvectors as
-            # terms >= 0 (Woodbury's difference of two large numbers had cancelled too)
-            disc = math.sqrt((si - sj) * (si - sj) + 4.0 * sij * sij)
-            l1 = 0.5 * (si + sj + disc)
-            l2 = dets / l1 if l1 > 0.0 else 0.0
-            if si >= sj:
-                v1, v2 = 0.5 * (si - sj + disc), sij
-            else:
-                v1, v2 = sij, 0.5 * (sj - si + disc)
-            norm = math.sqrt(v1 * v1 + v2 * v2)
-            if norm > 0.0:
-                v1, v2 = v1 / norm, v2 / norm
-            else:
+            # the pair's mean covariance is R I + U U^T, U = [r_i k_i, r_j k_j], and the means
+            # differ by m_i k_i - m_j k_j: all in the plane of k_i and k_j. In an orthonormal
+            # basis of it (from the first non-zero kernel, a = i or j), k_a = (n_a, 0) and
+            # k_b = (proj, res), so both the quadratic form and the determinant are sums of
+            # terms >= 0 over the 2 x 2 W W^T's eigenvectors: Woodbury's a d - b^2 and its
+            # quadratic form had cancelled for a large flux variance, a division by r for none
+            a, b = (i, j) if kk[i] > 0.0 else (j, i)
+            quad = 0.0
+            logdet = 0.0                         # ln det(R I + U U^T) - L ln R
+            if kk[a] > 0.0:
+                na = math.sqrt(kk[a])
+                proj = kij / na
+                res = math.sqrt(gram) / na
+                d1 = m[a] * na - m[b] * proj
+                d2 = -m[b] * res
+                ra2, rb2 = r[a] * r[a], r[b] * r[b]
+                g11 = ra2 * na * na + rb2 * proj * proj
+                g12 = rb2 * proj * res
+                g22 = rb2 * res * res
+                sc = max(g11, g22, abs(g12))
+                mu1 = mu2 = 0.0
                 v1, v2 = 1.0, 0.0
-            c1 = m[i] / r[i] if r[i] > 0.0 else 0.0       # the unseen component: 0, 0
-            c2 = -m[j] / r[j] if r[j] > 0.0 else 0.0
-            z1 = v1 * c1 + v2 * c2
-            z2 = -v2 * c1 + v1 * c2
-            quad = l1 / (1.0 + l1) * z1 * z1 + l2 / (1.0 + l2) * z2 * z2
+                if sc > 0.0:                     # scaled: squares of 1e300 overflow
+                    h11, h12, h22 = g11 / sc, g12 / sc, g22 / sc
+                    disc = math.sqrt((h11 - h22) * (h11 - h22) + 4.0 * h12 * h12)
+                    mu1 = 0.5 * (h11 + h22 + disc) * sc
+                    # det W W^T = (r_a r_b n_a res)^2, each factor kept below overflow
+                    t = r[a] * r[b] * na * res / math.sqrt(mu1)
+                    mu2 = t * t
+                    if h11 >= h22:
+                        v1, v2 = 0.5 * (h11 - h22 + disc), h12
+                    else:
+                        v1, v2 = h12, 0.5 * (h22 - h11 + disc)
+                    norm = math.sqrt(v1 * v1 + v2 * v2)
+                    if norm > 0.0:
+                        v1, v2 = v1 / norm, v2 / norm
+                    else:                        # W W^T a multiple of I: any basis
+                        v1, v2 = 1.0, 0.0
+                z1 = v1 * d1 + v2 * d2
+                z2 = -v2 * d1 + v1 * d2
+                quad = z1 * z1 / (R + mu1) + z2 * z2 / (R + mu2)
+                logdet = math.log1p(mu1 / R) + math.log1p(mu2 / R)
             # exp(-D_B), D_B = quad / 8 + ln(det Sigma / sqrt(det Sigma_i det Sigma_j)) / 2
-            e[i, j] = math.exp(-quad / 8.0 + 0.25 * (lg[i] + lg[j])) * (R / math.sqrt(det))
+            e[i, j] = math.exp(-quad / 8.0 + 0.25 * (lg[i] + lg[j]) - 0.5 * logdet)
             e[j, i] = e[i, j]
     return within + _mixture_information(w, e, n)
 
