@@ -141,6 +141,6 @@ def get_policy(name: str, scenario: Scenario, footprint: Footprint) -> Policy:
     policy = entry.build(scenario, footprint)
     if not isinstance(policy, Policy):
         raise TypeError(f"policy {name!r}: its factory returned {type(policy).__name__}, "
-                        "not a Policy (name, deterministic, reset(starts, mask) and act(observation, "
-                        "action_mask, rng))")
+                        "not a Policy (name, deterministic, reset(starts, mask) and "
+                        "act(observation, action_mask, rng))")
     return policy

@@ -78,8 +78,8 @@ from fluxpilot.model.grid import edge_cells
 torch = require_torch("the ppo agent")
 
 __all__ = ["PPOConfig", "PPOPolicy", "TrainingInterrupted", "build_networks",
-           "check_nonfinite", "default_encoder", "draw_starts", "finite_rewards", "gae", "new_training", "ppo_policy",
-           "restore", "reward_dynamics", "train"]
+           "check_nonfinite", "default_encoder", "draw_starts", "finite_rewards", "gae",
+           "new_training", "ppo_policy", "restore", "reward_dynamics", "train"]
 
 
 def default_encoder(scenario: Scenario) -> str:
@@ -374,10 +374,10 @@ def check_nonfinite(skip: np.ndarray, belief_bad: np.ndarray, reward: str, done:
             f"in the batch after {done:,} episodes, whose beliefs were finite: a reward must "
             "return finite numbers; nothing was learned from this batch")
     raise FluxpilotError(
-        f"the belief of {k - own:,} of {n:,} flights in the batch after {done:,} episodes was "
-        "not finite: the inference cannot follow their true fluxes (training.flux_min, "
-        "training.flux_max or training.source_flux against the prior); nothing was learned "
-        "from this batch")
+        f"{k:,} of {n:,} flights in the batch after {done:,} episodes had a belief or a "
+        f"reward ({reward!r}) that is not finite: the inference cannot follow their true "
+        "fluxes (training.flux_min, training.flux_max or training.source_flux against the "
+        "prior); nothing was learned from this batch")
 
 
 def gae(rewards: np.ndarray, values: np.ndarray, gamma: float, lam: float) -> np.ndarray:

@@ -704,10 +704,10 @@ def site_starts(grid: Grid, source: Source, weather: Weather) -> dict[str, tuple
 def moved_starts(starts: Mapping[str, tuple[int, int]], before: tuple, after: tuple
                  ) -> dict[str, tuple[int, int]]:
     """``starts`` once the site and wind change from ``before`` to ``after`` (each ``(grid,
-    source, weather)``): a start where the old site placed it (:func:`site_starts`; any
-    start, where they are the paper's own) moves to where the new one places it; a start
-    put elsewhere stays. A scenario cannot tell a start named on the very cell its wind
-    gives from one the wind placed: both move."""
+    source, weather)``): a start where the old site placed it (:func:`site_starts`) moves to
+    where the new one places it; a start put elsewhere stays (the paper's cells named under
+    another wind too). A scenario cannot tell a start named on the very cell its wind gives
+    from one the wind placed: both move."""
     starts = dict(starts)
     old = site_starts(*before)
     derived = {k for k, v in old.items() if starts.get(k) == v}

@@ -33,6 +33,7 @@ def check_registry_name(kind: str, name: object) -> None:
         raise ValueError(f"{kind} name {name!r} is not allowed: up to 64 lower-case letters, "
                          "digits, '-' or '_', starting with a letter")
 
+
 def fail(key: str, value: object, allowed: str):
     """Raise the :class:`ScenarioError` of one bad key."""
     raise ScenarioError(key, value, allowed)

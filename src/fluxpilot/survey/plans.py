@@ -540,7 +540,8 @@ def read_path(spec: str) -> list[tuple[int, int]]:
         raise InputFileError(f"{spec}: is a directory, not a path file (a plan's CSV or "
                              "GeoJSON, a text file of cells) or cells x,y;x,y;...")
     if not is_file:
-        if any(ch in spec for ch in "/\\") or spec.endswith((".csv", ".json", ".geojson", ".txt", ".plan", ".kml")):
+        if any(ch in spec for ch in "/\\") or spec.endswith(
+                (".csv", ".json", ".geojson", ".txt", ".plan", ".kml")):
             raise InputFileError(f"{spec}: path file not found")
         return _cells_text(spec, "path")
     try:
