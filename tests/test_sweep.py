@@ -1060,3 +1060,24 @@ def test_cell_ids_hash_the_starts_and_known_cells_the_toml_leaves_out():
     assert [cell_id(s, "tomax", None, 0, [("upwind", s.starts["upwind"])])
             for s in (PAPER, cells, wind)] == ["363d723cd98b50f2", "5fe2b65ee12702c0",
                                                "a9e4324f76802f3c"]
+
+
+def test_a_policy_registered_only_in_the_sweeps_process_is_a_cell_error_that_says_why(
+        tmp_path):
+    # the workers had said only "unknown policy 'test-mine'; choose one of: ..."
+    from fluxpilot.agents.base import POLICIES, get_policy, register_policy
+    from fluxpilot.experiments.sweep import run_sweep
+
+    register_policy("test-mine", "tomax under another name")(
+        lambda scenario, footprint: get_policy("tomax", scenario, footprint))
+    try:
+        f = tmp_path / "mine.toml"
+        f.write_text('[sweep]\nname = "mine"\n[axes]\nagent = ["test-mine", "tomax"]\n'
+                     '[evaluation]\nflights = 2\nstarts = ["upwind"]\n')
+        report = run_sweep(load_sweep(f), tmp_path / "out", jobs=1, show_progress=False)
+    finally:
+        POLICIES.pop("test-mine")
+    assert len(report.computed) == 1 and len(report.failed) == 1
+    error, = report.failed.values()
+    assert "policy 'test-mine' is not registered in this worker process" in error, error
+    assert "--preload" in error

@@ -958,6 +958,20 @@ def _move_into_place(tmp: Path, final: Path, replace: bool) -> None:
     shutil.rmtree(old, ignore_errors=True)
 
 
+def _check_registered(cell: Cell) -> None:
+    """Refuse, saying why, a cell whose policy or reward this process does not know: the
+    sweep's process took the name (registered there from Python), its workers did not."""
+    missing = ([f"policy {cell.agent!r}"] if not cell.trainable and cell.agent not in POLICIES
+               else []) + ([f"reward {cell.reward!r}"] if cell.reward is not None
+                           and cell.reward not in REWARDS else [])
+    if missing:
+        raise FluxpilotError(
+            f"the {' and '.join(missing)} is not registered in this worker process: one "
+            "registered from Python in the sweep's process reaches local workers when the "
+            "script registers it at its top level (they import it again), Dask workers when "
+            "they start with `dask worker --preload MODULE`")
+
+
 def run_cell(task: CellTask) -> dict:
     """Train (if the agent needs it) and evaluate one cell; write its folder; return its record.
 
@@ -971,6 +985,7 @@ def run_cell(task: CellTask) -> dict:
     cells_dir = Path(task.cells_dir)
     tmp = cells_dir / f".tmp-{cell.id}.{os.getpid()}.{os.urandom(3).hex()}"
     try:
+        _check_registered(cell)
         tmp.mkdir(parents=False)
         s = cell.scenario
         footprint = scenario_footprint(s)        # None in a survey: per-flight kernels
