@@ -293,8 +293,7 @@ def train(scenario: Scenario, config: DQNConfig, state: NeuralTrainingState | No
             rewards, bad = finite_rewards(rewards.T)
             rewards = rewards.T
             skip |= bad
-            check_nonfinite(skip, belief_bad, config.reward, done,
-                            builtin=get_reward(config.reward).builtin)
+            check_nonfinite(skip, belief_bad, get_reward(config.reward), done)
             if skip.any():        # left out of the buffer: they take no slot (ppo notes)
                 extra["nonfinite_flights"] = extra.get("nonfinite_flights", 0) + int(skip.sum())
             total = rewards.sum(axis=1)

@@ -71,7 +71,7 @@ from fluxpilot.agents.networks import (NetworkPolicy, NeuralTrainingState, build
                                        torch_generator)
 from fluxpilot.config.scenario import Scenario
 from fluxpilot.env.dynamics import Flights, SamplingDynamics
-from fluxpilot.env.rewards import get_reward
+from fluxpilot.env.rewards import Reward, get_reward
 from fluxpilot.errors import FluxpilotError
 from fluxpilot.model.grid import edge_cells
 
@@ -350,8 +350,8 @@ def finite_rewards(rewards: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.where(bad, 0.0, rewards), bad.any(axis=0)
 
 
-def check_nonfinite(skip: np.ndarray, belief_bad: np.ndarray, reward: str, done: int,
-                    builtin: bool = True) -> None:
+def check_nonfinite(skip: np.ndarray, belief_bad: np.ndarray, reward: Reward,
+                    done: int) -> None:
     """Refuse a batch in which more than 1% of the flights (and more than one) had a
     non-finite belief or reward: ``skip`` (flights,) all of them, ``belief_bad`` those
     whose belief itself was not finite. The rare flight the inference cannot resolve is
@@ -361,22 +361,22 @@ def check_nonfinite(skip: np.ndarray, belief_bad: np.ndarray, reward: str, done:
     Raises
     ------
     FluxpilotError
-        Naming the reward where one registered outside fluxpilot (``builtin`` false) gave
-        most of them for finite beliefs, else the inference.
+        Naming the reward where one registered outside fluxpilot (not ``reward.builtin``)
+        gave most of them for finite beliefs, else the inference.
     """
     n, k = skip.size, int(skip.sum())
     if k <= max(1, n // 100):
         return
     own = int((skip & ~belief_bad).sum())
-    if not builtin and own > k // 2:
+    if not reward.builtin and own > k // 2:
         raise FluxpilotError(
-            f"the reward {reward!r} was not finite (nan or inf) for {own:,} of {n:,} flights "
-            f"in the batch after {done:,} episodes, whose beliefs were finite: a reward must "
-            "return finite numbers; nothing was learned from this batch")
+            f"the reward {reward.name!r} was not finite (nan or inf) for {own:,} of {n:,} "
+            f"flights in the batch after {done:,} episodes, whose beliefs were finite: a reward "
+            "must return finite numbers; nothing was learned from this batch")
     raise FluxpilotError(
         f"{k:,} of {n:,} flights in the batch after {done:,} episodes had a belief or a "
-        f"reward ({reward!r}) that is not finite: the inference cannot follow their true "
-        "fluxes (training.flux_min, training.flux_max or training.source_flux against the "
+        f"reward ({reward.name!r}) that is not finite: the inference cannot follow their "
+        "true fluxes (training.flux_min, training.flux_max or training.source_flux against the "
         "prior); nothing was learned from this batch")
 
 
@@ -522,8 +522,7 @@ def train(scenario: Scenario, config: PPOConfig, state: NeuralTrainingState | No
             belief_bad = skip.copy()
             rewards, bad = finite_rewards(rewards)
             skip |= bad
-            check_nonfinite(skip, belief_bad, config.reward, done,
-                            builtin=get_reward(config.reward).builtin)
+            check_nonfinite(skip, belief_bad, get_reward(config.reward), done)
             if skip.any():
                 extra["nonfinite_flights"] = extra.get("nonfinite_flights", 0) + int(skip.sum())
             total = rewards.sum(axis=0)

@@ -392,9 +392,7 @@ def train(scenario: Scenario, config: QLearningConfig, state: TrainingState | No
                 bad = int((~np.isfinite(q) & ~off_grid).sum())
                 q, rng = q_before, rng_before
                 lost = ~np.isfinite(total)
-                if lost.any() and not dyn.reward.builtin \
-                        and np.isfinite(flights.mean[lost]).all() \
-                        and np.isfinite(flights.sd[lost]).all():
+                if lost.any() and dyn.reward.at_fault(flights.mean[lost], flights.sd[lost]):
                     raise TrainingDiverged(
                         f"the Q-table took {bad:,} non-finite values in the batch after "
                         f"episode {done:,}: the reward {config.reward!r} was not finite (nan "

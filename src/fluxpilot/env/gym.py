@@ -136,8 +136,7 @@ def _checked(dyn: SamplingDynamics, state: Flights, r):
     """The step's rewards; an error where they overflowed (a diverged ensemble)."""
     if r is not None and not np.all(np.isfinite(r)):
         bad = ~np.isfinite(r)
-        if not dyn.reward.builtin and np.isfinite(state.mean[bad]).all() \
-                and np.isfinite(state.sd[bad]).all():
+        if dyn.reward.at_fault(state.mean[bad], state.sd[bad]):
             raise FloatingPointError(
                 f"the reward {dyn.reward.name!r} is not finite (nan or inf) for "
                 f"{int(bad.sum())} of {r.size} flights, whose beliefs are finite: a reward "

@@ -106,6 +106,12 @@ class Reward:
         the function's)."""
         return getattr(self.fn, "__module__", None) == __name__
 
+    def at_fault(self, mean: np.ndarray, sd: np.ndarray) -> bool:
+        """Whether its non-finite values for beliefs of these ln-flux means and sds
+        (flights,) are the function's own: one registered outside fluxpilot, for beliefs
+        that are finite (fluxpilot's rewards overflow only where the ensemble diverged)."""
+        return not self.builtin and bool(np.isfinite(mean).all() and np.isfinite(sd).all())
+
     def __call__(self, belief: Belief) -> np.ndarray:
         """The reward of each flight, shape (flights,) float64. A reward registered with
         ``needs_truth=False`` sees no truth (``true_flux`` and ``source`` are None), so that

@@ -966,7 +966,8 @@ def _check_registered(cell: Cell) -> None:
                            and cell.reward not in REWARDS else [])
     if missing:
         raise FluxpilotError(
-            f"the {' and '.join(missing)} is not registered in this worker process: one "
+            f"the {' and '.join(missing)} {'is' if len(missing) == 1 else 'are'} not "
+            "registered in this worker process: one "
             "registered from Python in the sweep's process reaches local workers when the "
             "script registers it at its top level (they import it again), Dask workers when "
             "they start with `dask worker --preload MODULE`")
