@@ -139,7 +139,8 @@ def test_prior_validation_direct():
 def test_resolve_start():
     assert resolve_start(PAPER, "upwind") == (0, 9)
     assert resolve_start(PAPER, "3,4") == (3, 4)
-    with pytest.raises(ScenarioError, match="upwind, crosswind, downwind"):
+    # keyed by the argument, not the command line's flag (the CLI names --start itself)
+    with pytest.raises(ScenarioError, match="^start = 'sideways' .*upwind, crosswind, downwind"):
         resolve_start(PAPER, "sideways")
     with pytest.raises(ScenarioError, match="inside the grid"):
         resolve_start(PAPER, "10,0")

@@ -324,7 +324,12 @@ def named_start(args, scenario) -> tuple[int, int]:
     from fluxpilot.config.scenario import (central_direction, direction_concentration,
                                            resolve_start, wind_starts)
 
-    start = resolve_start(scenario, args.start)
+    from fluxpilot.errors import ScenarioError
+
+    try:
+        start = resolve_start(scenario, args.start)
+    except ScenarioError as exc:
+        raise ScenarioError("--start", exc.value, exc.allowed) from None
     name = str(args.start).strip()
     w = scenario.weather
     if name in WIND_STARTS and direction_concentration(w) < 0.1 and \

@@ -723,7 +723,8 @@ def resolve_start(scenario: Scenario, start: str) -> tuple[int, int]:
     Raises
     ------
     ScenarioError
-        Unknown name or a cell outside the grid; the message lists the valid names.
+        Unknown name or a cell outside the grid, keyed ``start``; the message lists the
+        valid names.
     """
     text = str(start).strip()
     if text in scenario.starts:
@@ -733,11 +734,11 @@ def resolve_start(scenario: Scenario, start: str) -> tuple[int, int]:
         i, j = int(m.group(1)), int(m.group(2))
         g = scenario.grid
         if not (0 <= i < g.nx and 0 <= j < g.ny):
-            raise ScenarioError("--start", text, f"the cell must be inside the grid: "
+            raise ScenarioError("start", text, f"the cell must be inside the grid: "
                                 f"0 <= X < {g.nx}, 0 <= Y < {g.ny}")
         return i, j
     names = ", ".join(scenario.starts)
-    raise ScenarioError("--start", text, f"must be one of {names} or cell indices X,Y")
+    raise ScenarioError("start", text, f"must be one of {names} or cell indices X,Y")
 
 
 # the built-ins last: building one places its starts (site_starts, above)

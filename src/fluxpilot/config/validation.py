@@ -5,7 +5,7 @@ A section of the scenario is a frozen dataclass whose numeric fields are declare
 :class:`Section` checks every such field once, when the section is built, and stores it as a
 float (or an int). One rule, one message style::
 
-    weather.wind_speed_m_s = -3.0 is not allowed: must be >= 0.1 (m/s)
+    weather.wind_speed_m_s = -3.0 is not allowed: must be a number >= 0.1 and <= 50 (m/s)
 
 The ranges are what the models can compute with (a cell of 1e300 m or a sensor noise of
 1e-300 ppm passes no physical test and overflows later), not what is typical.
