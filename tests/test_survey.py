@@ -611,6 +611,15 @@ def test_readings_in_a_mole_fraction_get_a_unit_hint():
     w = infer.infer_flux(mass, PAPER, rng=0).warnings[0]
     assert "mass concentration in mg m^-3" in w and "divide the concentration column by 1.799" in w
     assert not any("mg m^-3" in w for w in infer.infer_flux(obs, PAPER, rng=0).warnings)
+    # ppb of CH4 (background 1.9 ppm) pass the 100,000 ppm bound: a flux 3,200 times too
+    # high had come with "check the wind" only
+    ch4 = PAPER.replace(gas=replace(PAPER.gas, name="CH4", molar_mass_g_mol=16.04),
+                        weather=replace(PAPER.weather, background_ppm=1.9))
+    near = replace(obs, obs_ppm=1.9 + (obs.obs_ppm - 400.0) * 1e-3, sd_ppm=obs.sd_ppm * 1e-3)
+    assert not any("ppb" in w for w in infer.infer_flux(near, ch4, rng=0).warnings)
+    ppb = replace(near, obs_ppm=near.obs_ppm * 1e3, sd_ppm=near.sd_ppm * 1e3)
+    w = infer.infer_flux(ppb, ch4, rng=0).warnings
+    assert any(x.startswith("the readings look like ppb, not ppm") and "by 1000" in x for x in w)
     # a strong plume in ppm that the model fails to fit is no mass concentration
     strong = replace(obs, obs_ppm=obs.obs_ppm * 1.3)
     res = infer.infer_flux(strong, PAPER, rng=0)

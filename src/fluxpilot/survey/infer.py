@@ -526,6 +526,12 @@ def _fit_warnings(c: np.ndarray, k: np.ndarray, R: np.ndarray, q50: float, s: Sc
                      f"{s.weather.temperature_k - 273.15:.3g} C and "
                      f"{s.weather.pressure_pa / 100:.4g} hPa): divide the concentration "
                      f"column by {per_ppm:.4g}")
+    elif not fits and b > 0 and abs(math.log(max(low, 1e-300) / (1e3 * b))) < 0.15:
+        # ppb: a gas of a small background (CH4's 1.9 ppm, N2O's 0.33) passes the range
+        # check as ppb, where CO2's 400,000 does not
+        units.append(f"the readings look like ppb, not ppm (their lowest tenth at {low:.4g}, "
+                     f"a thousand times the scenario's background of {b:g} ppm): divide the "
+                     "concentration column by 1000")
     elif 1.0 <= level < 0.01 * b:
         units.append(f"the readings (median {level:.3g}) are far below the scenario's "
                      f"background of {b:g} ppm: check their unit (ppm expected, not % or "

@@ -37,7 +37,8 @@ take whole.
 Positions are given either as ``x_m, y_m, z_m`` or as ``lat, lon, alt_m``, not both. Every
 cell must hold a finite number (no ``nan``, ``inf`` or empty cell). The concentration bound
 of 100,000 ppm (10 % CO2, :data:`MAX_PPM`) is far above what a plume a few metres off the
-ground can give and catches values logged in the wrong unit (ppb for ppm, say).
+ground can give and catches CO2 logged in the wrong unit (ppb for ppm, say); ppb of a gas
+of a small background (CH4's 1.9 ppm) pass it, and ``infer`` warns of them instead.
 
 Projection. Latitude and longitude are turned into grid metres by a local equirectangular
 projection about the site origin ``(lat0, lon0)``, the grid's (0, 0) corner::
