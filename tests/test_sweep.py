@@ -708,7 +708,8 @@ def test_a_failed_cell_is_reported_and_the_others_go_on(tiny, local_run, tmp_pat
     (out / "cells" / bad).write_text("not a cell")          # its folder cannot be made
     assert _sweep(tiny, "--out", out, "--jobs", 2) == 1
     err = capsys.readouterr().err
-    assert f"failed: cell {bad}" in err and "not a complete cell folder" in err
+    assert f"failed: cell {bad}" in err and "is not a cell folder (a file or a link); remove it" in err
+    assert "--force" not in err          # which replaces cell folders only
     rows = _csv(out / "results.csv")
     assert [r["status"] for r in rows].count("done") == 7
     info = json.loads((out / "sweep.json").read_text())
@@ -1002,6 +1003,32 @@ def test_one_at_a_time_panels_hold_the_other_axes_at_the_base():
           if dict(c.values)["sensor.noise_sd_ppm"] == 30.0}
     np.testing.assert_array_equal(wind.lines[0].mean, [by[2.0], by[4.0], by[8.0]])
     assert noise.log_x and noise.xlabel == "sensor.noise_sd_ppm [ppm]"
+
+
+def test_a_grid_point_missing_some_of_its_other_axes_cells_is_left_out():
+    # with the (4 m/s, 60 ppm) cell failed, the 4 m/s point had been the 10 ppm cell alone
+    # and the 60 ppm point the 2 m/s cell alone: a rising trend drawn falling
+    data = {"axes": {"weather": {"wind_speed_m_s": [2.0, 4.0]}, "sensor": {
+                "noise_sd_ppm": [10.0, 60.0]}, "agent": ["tomax"]},
+            "evaluation": {"starts": ["upwind"], "flights": 10}}
+    sweep = sweep_from_mapping(data)
+    crps = {(2.0, 10.0): 0.3, (2.0, 60.0): 1.5, (4.0, 10.0): 0.5, (4.0, 60.0): 3.0}
+
+    def key(c):
+        v = dict(c.values)
+        return v["weather.wind_speed_m_s"], v["sensor.noise_sd_ppm"]
+    records = {c.id: {"summary": {"final_crps": {"mean": crps[key(c)], "sem": 0.1}}}
+               for c in sweep.cells}
+    wind, noise = sensitivity_panels(sweep, records)
+    np.testing.assert_allclose(wind.lines[0].mean, [0.9, 1.75])
+    assert wind.note == "mean over the other axes"
+    del records[next(c.id for c in sweep.cells if key(c) == (4.0, 60.0))]
+    wind, noise = sensitivity_panels(sweep, records)
+    np.testing.assert_array_equal(wind.lines[0].x, [2.0])
+    np.testing.assert_allclose(wind.lines[0].mean, [0.9])
+    np.testing.assert_array_equal(noise.lines[0].x, [10.0])
+    assert wind.note == ("mean over the other axes; 1 point left out: not all of its other "
+                         "axes' cells are done")
 
 
 def test_an_empty_sweep_file_is_refused(tmp_path):

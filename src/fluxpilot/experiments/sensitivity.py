@@ -3,7 +3,8 @@
 A point of a line is the mean over seeds of the cells' mean final CRPS (the flights of every
 start pooled), with a standard error from the seeds and the flights (:func:`combine_seeds`).
 In a one-at-a-time sweep the other axes are at the base scenario's values; in a grid the
-point averages over the other axes' combinations (a main effect, :func:`combine_strata`).
+point averages over the other axes' combinations (a main effect, :func:`combine_strata`);
+a point some of whose combinations are not done is left out, and its panel says so.
 The figure itself is :func:`fluxpilot.viz.sweep.sensitivity_figure`; this module computes
 its plain data.
 """
@@ -106,18 +107,24 @@ def sensitivity_panels(sweep: Sweep, records: Mapping[str, dict]) -> list[Sensit
     A point is the mean over seeds of the cells' mean final CRPS (flights of every start
     pooled) with the error of :func:`combine_seeds`. In a one-at-a-time sweep the other axes
     are at the base; in a grid, the point averages the other axes' combinations
-    (:func:`combine_strata`, a main effect).
+    (:func:`combine_strata`, a main effect), and a point some of whose combinations are not
+    done is left out (the panel's note counts them).
     """
     base_values = {a.key: scenario_value(sweep.base_point, a.key) for a in sweep.axes}
     panels = []
     for axis in sweep.axes:
         groups: dict[str, dict[Any, dict[tuple, list]]] = {}
+        # a grid point is a main effect only over all the other axes' combinations: one
+        # whose strata are not all done (cells failed, a sweep stopped) is left out, as a
+        # mean over some of them can turn a trend round
+        strata: dict[str, set] = {}
         for c in sweep.cells:
+            vals = dict(c.values)
+            others = tuple((k, canonical(v)) for k, v in vals.items() if k != axis.key)
+            strata.setdefault(c.policy, set()).add(others)
             rec = records.get(c.id)
             if rec is None:
                 continue
-            vals = dict(c.values)
-            others = tuple((k, canonical(v)) for k, v in vals.items() if k != axis.key)
             if sweep.design == "one-at-a-time" and any(
                     canonical(vals[k]) != canonical(base_values[k]) for k in vals
                     if k != axis.key):
@@ -140,7 +147,14 @@ def sensitivity_panels(sweep: Sweep, records: Mapping[str, dict]) -> list[Sensit
             ticks = (list(positions.values()), [str(list(x) if isinstance(x, tuple) else x)
                                                 for x in xs_all])
         lines = []
+        left_out = 0
         for policy, by_x in groups.items():
+            if sweep.design != "one-at-a-time":
+                whole = {x for x, v in by_x.items() if set(v) == strata[policy]}
+                left_out += len(by_x) - len(whole)
+                by_x = {x: by_x[x] for x in whole}
+                if not by_x:
+                    continue
             xs = sorted(by_x, key=_sort_key)
             stats = [combine_strata([combine_seeds([m for m, _ in v], [e for _, e in v])
                                      for v in by_x[x].values()]) for x in xs]
@@ -152,8 +166,13 @@ def sensitivity_panels(sweep: Sweep, records: Mapping[str, dict]) -> list[Sensit
                and max(lo_hi, default=1) / min(lo_hi, default=1) >= 10)
         note = ("other axes at the base" if sweep.design == "one-at-a-time"
                 else "mean over the other axes")
+        note = note if len(sweep.axes) > 1 else ""
+        if left_out:
+            note = (f"{note}; " if note else "") + (
+                f"{left_out} point{'s' if left_out > 1 else ''} left out: not all of "
+                f"{'their' if left_out > 1 else 'its'} other axes' cells are done")
         panels.append(SensitivityPanel(axis.key, axis_label(axis.key), lines, ticks=ticks,
-                                       log_x=log, note=note if len(sweep.axes) > 1 else ""))
+                                       log_x=log, note=note))
     return panels
 
 

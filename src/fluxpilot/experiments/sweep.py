@@ -950,8 +950,9 @@ def _move_into_place(tmp: Path, final: Path, replace: bool) -> None:
         shutil.rmtree(tmp, ignore_errors=True)
         return
     if not final.is_dir() or final.is_symlink():
-        raise InputFileError(f"{final}: exists and is not a complete cell folder; remove it "
-                             "(or pass --force to replace it)")
+        # not a folder (a file, a link): --force replaces cell folders only, so it is named
+        raise InputFileError(f"{final}: exists and is not a cell folder (a file or a link); "
+                             "remove it and rerun")
     old = final.with_name(f".old-{tmp.name[5:]}")
     os.rename(final, old)
     os.rename(tmp, final)
