@@ -701,6 +701,11 @@ def test_without_torch_the_neural_commands_say_how_to_install(tmp_path):
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert out.returncode == 2, out.stderr
     assert "pip install 'fluxpilot[deep]'" in out.stderr and len(out.stderr.splitlines()) == 1
+    # --hidden is checked as it is parsed, before the command was known: "fluxpilot ?:"
+    code = code.replace("'--quiet'", "'--quiet', '--hidden', '64,64'")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 2 and out.stderr.startswith("fluxpilot train: error: the neural"), \
+        out.stderr
     # a sweep of ppo: the agent is refused, not a table the file never wrote (agents.ppo = {})
     f = tmp_path / "s.toml"
     f.write_text('[sweep]\nname = "s"\n[axes]\nagent = ["ppo", "tomax"]\n')

@@ -1049,6 +1049,9 @@ def _main(argv: list[str] | None, interrupted: StopRequest) -> int:
         # signal is only recorded, and the stop is then reported as a stop at start-up
         with stop_on_signals(interrupted):
             parser = build_parser()
+            # named before parsing (the parser registers every command): an option's type
+            # can fail with a FluxpilotError as it is parsed (--hidden without torch)
+            command = argv[0] if argv and argv[0] in COMMANDS else "?"
             args = parser.parse_args(argv)
         if interrupted:
             print(f"fluxpilot: stopped by {interrupted.name} while starting", file=sys.stderr)
