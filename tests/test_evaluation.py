@@ -152,3 +152,21 @@ def test_the_scenarios_fixed_source_is_the_truth_of_every_flight_flown():
     free = SamplingDynamics(SURVEY, reward=None)
     assert len({fly_one(policy, free, (0, 9), flux=250.0, rng=np.random.default_rng(s)).source
                 for s in range(6)}) > 1
+
+
+def test_the_exact_referee_takes_a_footprint_whose_square_underflows():
+    # class A: the cell (0, 7) sees the source at 2.6e-266 ppm per unit flux, whose square is
+    # 0; the paper's world kept k (c - b) / R in the score without k^2 / R in the info, and
+    # --exact ended in "a `score` without `info`" (a traceback)
+    from dataclasses import replace
+
+    s = PAPER.replace(weather=replace(PAPER.weather, stability="A"))
+    k = build_footprint(s)
+    assert 0 < k.values[0, 0, 7] < 1e-150
+    from fluxpilot.agents.baselines import PathPolicy
+
+    path = PathPolicy([(0, 7)] * s.flight.observations, s)
+    res = evaluate(path, SamplingDynamics(s, reward=None, footprint=k), (0, 7), flights=20,
+                   rng=np.random.default_rng(0), exact=True)
+    # no information: the referee is the prior's CRPS, the same for every flight
+    assert np.all(np.isfinite(res.exact_crps)) and np.ptp(res.exact_crps) == 0.0

@@ -33,6 +33,7 @@ from fluxpilot.config.scenario import PAPER, Scenario
 from fluxpilot.env.rewards import Belief, Reward, get_reward, rewards_for
 from fluxpilot.errors import FluxpilotError
 from fluxpilot.inference import esmda
+from fluxpilot.inference.exact import usable_footprint
 from fluxpilot.model import grid as moves
 from fluxpilot.model import sensing
 from fluxpilot.model.footprint import Footprint, build_footprint
@@ -434,22 +435,21 @@ class SamplingDynamics:
         c = sensing.observe(state.true_flux, k, background_ppm=self.background,
                             sd_ppm=self.obs_sd, rng=rng)
         state.last_ppm = c
+        # a footprint whose square underflows would add to S what it cannot add to I (the
+        # paper's world keeps the sums for --exact too: a class-A edge cell's 2.6e-266)
+        k_sums = usable_footprint(k_all)
+        state.info += k_sums * k_sums / self.obs_var
+        state.score += k_sums * (c - self.background)[:, None] / self.obs_var
         if self.exact_belief:
-            from fluxpilot.inference.exact import usable_footprint
             from fluxpilot.inference.location import location_posterior
 
-            # a footprint whose square underflows would add to S what it cannot add to I
-            k_all = usable_footprint(k_all)
-        state.info += k_all * k_all / self.obs_var
-        state.score += k_all * (c - self.background)[:, None] / self.obs_var
-        if self.exact_belief:
             p = self.scenario.prior
             # only the candidates this observation's footprint reaches changed their sums:
             # the others keep their results (the same numbers as recomputing them)
             previous = state.posterior
             post = location_posterior(state.info, state.score, prior_log_mean=p.log_mean,
                                       prior_log_sd=p.log_sd, previous=previous,
-                                      changed=None if previous is None else k_all > 0)
+                                      changed=None if previous is None else k_sums > 0)
             state.posterior = post
             state.mean, state.sd = _marginal_moments(post)
             return
