@@ -131,6 +131,35 @@ def test_simulate_flux_beyond_the_log_format(tmp_path):
     assert code == 2 and "100000 ppm" in err and not (tmp_path / "x.csv").exists()
 
 
+def test_readings_clipped_at_0_ppm_are_warned_of_by_simulate_and_infer(tmp_path):
+    # a noise sd of 5,000 ppm over a 400 ppm background: 90 of 192 readings written as 0, a
+    # posterior (692 to 2,711) far above the true 250 and no word from either command
+    noisy = tmp_path / "noisy.toml"
+    noisy.write_text("[sensor]\nnoise_sd_ppm = 5000.0\n")
+    log = tmp_path / "noisy.csv"
+    code, _, err = _run(["simulate", "optimal", "--start", "upwind", "--flux", "250",
+                         "--scenario", noisy, "--out", log])
+    zeros = int(np.sum(fieldlog.parse_log(log.read_text(), PAPER).co2_ppm == 0.0))
+    assert code == 0 and zeros > 0
+    assert f"{zeros} of 192 readings fell below 0 ppm and are written as 0" in err
+    res = json.loads(_run(["infer", log, "--scenario", noisy, "--json"])[1])
+    assert any(w.startswith(f"{zeros} of 192 readings are exactly 0 ppm") for w in
+               res["warnings"])
+    clean = tmp_path / "clean.csv"
+    code, _, err = _run(["simulate", "optimal", "--start", "upwind", "--flux", "250",
+                         "--out", clean])
+    assert code == 0 and "0 ppm" not in err
+    assert not any("exactly 0 ppm" in w for w in
+                   json.loads(_run(["infer", clean, "--json"])[1])["warnings"])
+    # a background and noise that alone pass the log's limit are named, not the flux
+    loud = tmp_path / "loud.toml"
+    loud.write_text("[sensor]\nnoise_sd_ppm = 20000.0\n")
+    code, _, err = _run(["simulate", "optimal", "--start", "upwind", "--flux", "1e-6",
+                         "--scenario", loud, "--out", tmp_path / "x.csv"])
+    assert code == 2 and "sensor.noise_sd_ppm = 20000 give readings up to" in err
+    assert "flux = " not in err and not (tmp_path / "x.csv").exists()
+
+
 def test_simulate_bad_flag_values_exit_2():
     for bad in (["--flux", "-1"], ["--flux", "nan"], ["--seed", "-3"]):
         with pytest.raises(SystemExit) as info:

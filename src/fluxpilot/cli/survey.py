@@ -131,6 +131,12 @@ def cmd_simulate(args) -> int:
                        observed=flight.observed,
                        wind=None if s.paper_world else (flight.wind_speed_m_s,
                                                         flight.wind_direction_deg))
+    zeros = int(np.count_nonzero(log.co2_ppm == 0.0))
+    if zeros:
+        warn(args, f"{zeros} of {len(log)} readings fell below 0 ppm and are written as 0 "
+             f"(the sensor's noise sd of {s.sensor.noise_sd_ppm:g} ppm is not small against "
+             f"the background of {s.weather.background_ppm:g} ppm): the log's observations "
+             "are biased up, and infer's flux with them")
     if s.sensor.inlet_lag_s > 0:
         # the readings are the observations the policy saw, each where it was sampled: a
         # lagged log would need the plume along the transits, and infer would drop the

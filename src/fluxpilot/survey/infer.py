@@ -237,11 +237,17 @@ def _whole_flight_esmda(u, c, k, R, s: Scenario, rng, bounds):
 
 def _log_warnings(obs: Observations, scenario: Scenario) -> list[str]:
     """Warnings about how the log was flown, shared by the flux and the location inference:
-    readings in a source's near field, and observations in winds too light for a plume
-    (the log's measured wind, or the scenario's steady one that the plume used without it)."""
+    readings in a source's near field, readings at a floor of 0 ppm, and observations in
+    winds too light for a plume (the log's measured wind, or the scenario's steady one that
+    the plume used without it)."""
     from fluxpilot.config.distributions import Distribution
 
     out = [] if obs.near_field is None else [obs.near_field.describe()]
+    if obs.zero_readings:
+        out.append(f"{obs.zero_readings} of {int(np.sum(obs.readings))} readings are exactly "
+                   "0 ppm: a sensor (or simulate, with a background within a few noise sds "
+                   "of 0) that writes negative readings as 0 raises the observations' means, "
+                   "which the noise model takes as unclipped: the flux comes out too high")
     wind = obs.plume_wind()      # the wind the footprints were computed under
     steady = scenario.weather.wind_speed_m_s
     speed = (wind[0] if wind is not None else None if isinstance(steady, Distribution)

@@ -316,6 +316,9 @@ class Observations:
     plume_direction_deg: np.ndarray | None = None
     """The from-direction (degrees) the footprints were computed under, as ``plume_speed_m_s``."""
     per_observation: int | None = None
+    zero_readings: int = 0
+    """Readings of exactly 0 ppm: a sensor's (or ``simulate``'s) floor for negative ones,
+    which raises the means the noise model takes as unclipped (:func:`group_readings`)."""
 
     def __len__(self) -> int:
         return int(self.obs_ppm.size)
@@ -837,7 +840,7 @@ def group_readings(log: FlightLog, scenario: Scenario) -> Observations:
         z_m=np.bincount(obs, weights=log.z_m, minlength=m) / count,
         footprints=footprints, wind_speed_m_s=speed, wind_direction_deg=direction,
         near_field=near, plume_speed_m_s=plume_speed, plume_direction_deg=plume_dir,
-        per_observation=per,
+        per_observation=per, zero_readings=int(np.count_nonzero(log.co2_ppm == 0.0)),
     )
 
 

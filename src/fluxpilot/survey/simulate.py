@@ -62,7 +62,8 @@ def simulate_log(cells, scenario: Scenario, footprint: Footprint | None, *, flux
     ``b + k flux + e``, ``e ~ N(0, noise_sd^2)`` independent, at the cell centre and the flight
     altitude, timed by :func:`observation_schedule`. A sensor reports no negative
     concentration: readings below 0 ppm (possible only with a background within a few noise
-    sds of 0) are written as 0.
+    sds of 0) are written as 0, which raises the observations' means (``infer`` counts such
+    readings and warns; ``simulate`` too).
 
     A flight flown closed loop has already drawn its observations, and its policy chose its
     cells from them: given ``observed``, each observation's readings are drawn given their
@@ -98,7 +99,8 @@ def simulate_log(cells, scenario: Scenario, footprint: Footprint | None, *, flux
     Raises
     ------
     FluxpilotError
-        The flux would give readings above the log format's :data:`~fluxpilot.survey.logs.MAX_PPM`.
+        The flux (or the background and noise alone) would give readings above the log
+        format's :data:`~fluxpilot.survey.logs.MAX_PPM`.
 
     Examples
     --------
@@ -127,6 +129,12 @@ def simulate_log(cells, scenario: Scenario, footprint: Footprint | None, *, flux
             raise FluxpilotError(f"{observed.size} observed values for {k.size} observations")
     peak = (b + float(k.max(initial=0.0)) * flux if observed is None
             else float(observed.max(initial=b))) + 6.0 * noise
+    if not b + 6.0 * noise <= MAX_PPM:
+        # no flux helps: the background and the noise alone reach the log's limit
+        raise FluxpilotError(f"the scenario's weather.background_ppm = {b:g} and "
+                             f"sensor.noise_sd_ppm = {noise:g} give readings up to about "
+                             f"{b + 6.0 * noise:.0f} ppm (6 noise sds) at any flux, above the "
+                             f"flight log's limit of {MAX_PPM:g} ppm: lower either")
     if not peak <= MAX_PPM:
         raise FluxpilotError(f"flux = {flux:g} mg m^-2 s^-1 is not allowed: on this path it "
                              f"gives readings up to about {peak:.0f} ppm, above the flight log's "
