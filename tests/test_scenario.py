@@ -146,6 +146,25 @@ def test_resolve_start():
         resolve_start(PAPER, "10,0")
 
 
+def test_a_domain_beyond_where_the_dispersion_curves_widen_is_refused(tmp_path):
+    # 1000 cells of 10 km: class A's plume had risen with distance from 5,000 km and read
+    # background from 13,900 km (theta < 0)
+    import numpy as np
+
+    from fluxpilot.config.scenario import MAX_DOMAIN_M, Grid
+    from fluxpilot.model.dispersion import STABILITY_CLASSES, sigmas
+
+    x = np.linspace(1.0, MAX_DOMAIN_M * math.sqrt(2.0), 100_001)
+    for cls in STABILITY_CLASSES.values():
+        assert np.all(np.diff(sigmas(x, cls)[0]) > 0), cls.letter    # within every diagonal
+    assert Grid(nx=1000, ny=1, cell_size_m=1000.0).extent_m == (1e6, 1000.0)
+    p = tmp_path / "far.toml"
+    p.write_text("[grid]\nnx = 1000\nny = 1\ncell_size_m = 10000\n")
+    with pytest.raises(ScenarioError, match=r"far.toml, line 4: grid.cell_size_m = 10000.0 .*"
+                       r"at most 1,000 km a side \(it is 1000 cells x 10000 m = 10,000 km\)"):
+        load_scenario(p)
+
+
 def test_a_key_with_a_newline_is_a_one_line_error(tmp_path):
     p = tmp_path / "nl.toml"
     p.write_text('[weather]\n"wind\\nspeed" = 3\n')

@@ -53,6 +53,11 @@ __all__ = [
 ]
 
 
+MAX_DOMAIN_M = 1_000_000.0
+"""Longest side of a grid's domain (m): its diagonal, 1,414 km, stays short of where the ISC3
+sigma_y of class A stops growing (5,100 km; class B 9,200 km, the others 37,000 km)."""
+
+
 @dataclass(frozen=True)
 class Grid(Section):
     """Horizontal grid of square cells; cell (i, j) is centred at ((i+.5) cell, (j+.5) cell)."""
@@ -70,6 +75,14 @@ class Grid(Section):
     def _check(self):
         if self.nx * self.ny < 2:
             fail("grid.nx", self.nx, "the grid needs at least 2 cells (nx * ny >= 2)")
+        side = max(self.nx, self.ny) * self.cell_size_m
+        if side > MAX_DOMAIN_M:
+            # the ISC3 curves stop widening the plume thousands of km out (class A's
+            # sigma_y shrinks from 5,100 km): a domain's diagonal stays short of that
+            fail("grid.cell_size_m", self.cell_size_m,
+                 f"the domain must be at most {MAX_DOMAIN_M / 1e3:,.0f} km a side (it is "
+                 f"{max(self.nx, self.ny)} cells x {self.cell_size_m:g} m = {side / 1e3:,.0f} "
+                 "km): the dispersion curves do not describe a plume that far out")
 
     @property
     def extent_m(self) -> tuple[float, float]:
