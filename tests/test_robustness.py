@@ -741,6 +741,17 @@ def test_plan_and_next_warn_when_the_policy_never_reaches_the_plume(tmp_path):
     assert code == 0 and "never reaches the plume" in err
     code, _, err = _run(["plan", "optimal", "--start", "upwind"])
     assert code == 0 and "warning" not in err
+    # at 50 m/s no single observation's signal reaches the noise, but the 16 of the path
+    # together do (CRPS 84.7 -> 24.4): it had been told to "choose another start or policy"
+    windy = tmp_path / "windy.toml"
+    windy.write_text("[weather]\nwind_speed_m_s = 50.0\n")
+    code, _, err = _run(["plan", "optimal", "--start", "upwind", "--scenario", windy])
+    assert code == 0 and "warning" not in err
+    # and where no path can, it says so rather than send the user to another policy
+    windy.write_text("[weather]\nwind_speed_m_s = 50.0\n[sensor]\nnoise_sd_ppm = 2000.0\n")
+    code, _, err = _run(["plan", "optimal", "--start", "upwind", "--scenario", windy])
+    assert code == 0 and "never reaches the plume" in err and "no path can: 16 observations" in err
+    assert "another start" not in err
 
 
 def test_counts_take_the_thousands_separators_help_prints():

@@ -362,21 +362,29 @@ def start_words(name: str, start, first) -> str:
 
 
 def _warn_off_plume(args, resolved, cells, where: str) -> None:
-    """Warn when no observation of a path sees the plume: at the prior median flux, no
-    cell's expected signal reaches the observation noise sd (the test ``infer`` applies to
-    a flown log)."""
+    """Warn when a path's observations together do not see the plume: at the prior median
+    flux, their expected signals over the observation noise sd, added in quadrature (what a
+    flight's information adds up to), stay below 1; where even the grid's strongest cell,
+    observed throughout, stays below 1, no start or policy can, and the warning says so."""
     s = resolved.scenario
     c = np.asarray(cells, dtype=np.int64).reshape(-1, 2)
     if c.size == 0 or resolved.footprint is None:  # a survey: one plume per flight
         return
-    expected = resolved.footprint.at(c[:, 0], c[:, 1]) * s.prior.median
     sd = s.sensor.observation_sd_ppm
-    if not float(np.max(expected)) >= sd:
-        name = resolved.run.title if resolved.run is not None else resolved.policy.name
-        warn(args, f"the path of {name} {where} never reaches the plume: at the prior median "
-             f"flux ({s.prior.median:g} mg m^-2 s^-1) no observation's expected signal reaches "
-             f"the noise sd ({sd:.3g} ppm), so its flights cannot constrain the flux; choose "
-             "another start or policy")
+    snr = resolved.footprint.at(c[:, 0], c[:, 1]) * s.prior.median / sd
+    together = float(np.sqrt(np.sum(snr**2)))
+    if together >= 1.0:
+        return
+    name = resolved.run.title if resolved.run is not None else resolved.policy.name
+    best = float(np.max(resolved.footprint.values)) * s.prior.median / sd * math.sqrt(len(c))
+    remedy = ("choose another start or policy" if best >= 1.0 else
+              f"no path can: {len(c)} observations at the grid's strongest cell would reach "
+              f"{best:.2g} (a quieter sensor, longer observations or a lighter wind would "
+              "see more)")
+    warn(args, f"the path of {name} {where} never reaches the plume: at the prior median "
+         f"flux ({s.prior.median:g} mg m^-2 s^-1) its observations' expected signals, added "
+         f"in quadrature, reach {together:.2g} of the noise sd ({sd:.3g} ppm), so its "
+         f"flights cannot constrain the flux; {remedy}")
 
 
 def _train_config(args, base=None):
