@@ -223,3 +223,24 @@ def test_the_policy_registry_checks_names_factories_and_what_they_build():
             get_policy("test-none", PAPER, build_footprint(PAPER))
     finally:
         POLICIES.pop("test-none")
+
+
+def test_toward_a_map_broadcast_to_every_flight_copies_no_flights_by_cells_array():
+    # tomax in the paper's world broadcasts its one footprint to every flight; the argmax
+    # had reshaped the view into a (flights, cells) copy (37 GiB at 5,000 flights over
+    # 1000 x 1000 cells: a MemoryError traceback from evaluate)
+    import tracemalloc
+
+    from fluxpilot.agents.baselines import toward
+
+    rng = np.random.default_rng(3)
+    one = rng.random((300, 200))
+    F = 2000
+    x, y = rng.integers(0, 300, F), rng.integers(0, 200, F)
+    view = np.broadcast_to(one, (F,) + one.shape)
+    tracemalloc.start()
+    got = toward(view, x, y)
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert peak < 0.01 * F * one.size * 8
+    np.testing.assert_array_equal(got, toward(np.ascontiguousarray(view), x, y))

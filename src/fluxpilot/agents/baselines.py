@@ -129,7 +129,12 @@ def toward(bright: np.ndarray, x, y) -> np.ndarray:
     ndarray (flights,) int64
     """
     F, nx, ny = bright.shape
-    flat = bright.reshape(F, -1).argmax(axis=1)
+    if F and bright.strides[0] == 0:
+        # one map broadcast to every flight (the paper's world): reshaping it would copy
+        # a (flights, cells) array, 37 GiB for 5,000 flights over 1000 x 1000 cells
+        flat = np.full(F, int(bright[0].argmax()))
+    else:
+        flat = bright.reshape(F, -1).argmax(axis=1)
     tx, ty = flat // ny, flat % ny
     f = np.arange(F)
     ax = np.where(tx > x, 0, np.where(tx < x, 1, -1))           # the x move toward it
