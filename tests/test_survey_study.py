@@ -62,6 +62,11 @@ def test_the_study_writes_its_report_table_and_figures(study):
     assert "| CRPS / infotaxis-path |" in report
     # the generalisation loss says when it mixes in a smaller training budget
     assert "includes the smaller budget (256 training episodes against 512)" in report
+    # a quick study says what its budgets are against the full one's (it had said "a small
+    # budget" only, above a targets table of "no"s)
+    assert ("PPO trained 512 episodes (the full study 400,000), DQN 512 (150,000), 24 "
+            "flights per row (5,000): the neural policies, and the targets' verdicts, are not "
+            "representative.") in report
 
 
 def test_the_targets_follow_from_the_rows(study):

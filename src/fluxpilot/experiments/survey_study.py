@@ -510,6 +510,17 @@ def _summary_lines(data: dict) -> list[str]:
     return lines
 
 
+def _quick_words(s: dict) -> str:
+    """What a quick study's budgets are against the full one's (``s``: the settings' dict)."""
+    full = StudySettings()
+    dqn = s.get("dqn")
+    return (f"PPO trained {s['ppo']['episodes']:,} episodes (the full study "
+            f"{full.ppo.episodes:,})"
+            + (f", DQN {dqn['episodes']:,} ({full.dqn.episodes:,})" if dqn and full.dqn else "")
+            + f", {s['flights']:,} flights per row ({full.flights:,}): the neural policies, "
+            "and the targets' verdicts, are not representative.")
+
+
 def _table_csv(rows: list) -> str:
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
@@ -542,7 +553,8 @@ def _report(data: dict, fig_files: dict) -> str:
         + " degrees and stability B-D drawn for every flight, true fluxes from the prior. "
         f"{s['flights']:,} flights per row, paired by start (module notes), on held-out "
         f"seeds; trainings seeded {s['seed']}"
-        + (" — **quick mode: a small budget for a first look**." if s["quick"] else "."),
+        + (" — **quick mode: a small budget for a first look**. " + _quick_words(s)
+           if s["quick"] else "."),
         "",
         "## Final scores (after the 16th observation)",
         "",
