@@ -752,6 +752,23 @@ def test_plan_and_next_warn_when_the_policy_never_reaches_the_plume(tmp_path):
     code, _, err = _run(["plan", "optimal", "--start", "upwind", "--scenario", windy])
     assert code == 0 and "never reaches the plume" in err and "no path can: 16 observations" in err
     assert "another start" not in err
+    # next judges the one flight, flown part and plan's rest: the flown cells beside the
+    # whole plan had counted 32 observations, and a path plan warns of went quiet
+    windy.write_text("[sensor]\nnoise_sd_ppm = 1100.0\n")
+    code, _, err = _run(["plan", "optimal", "--start", "upwind", "--scenario", windy])
+    assert code == 0 and "reach 0.89 of the noise sd" in err
+    flown = tmp_path / "flown.csv"
+    assert _run(["simulate", "optimal", "--start", "upwind", "--flux", "100", "--scenario",
+                 windy, "--out", flown])[0] == 0
+    lines = flown.read_text().splitlines(keepends=True)
+    half = tmp_path / "half.csv"
+    half.write_text("".join(lines[:97]))                   # 8 of the 16 observations
+    for log in (flown, half):
+        code, _, err = _run(["next", "optimal", "--log", log, "--scenario", windy])
+        assert code == 0 and "reach 0.89 of the noise sd" in err, err
+    # a figure below 1 is never printed as 1 (0.998 had read "reach 1 of the noise sd")
+    code, _, err = _run(["plan", "random", "--start", "downwind"])
+    assert "reach 1 of" not in err
 
 
 def test_counts_take_the_thousands_separators_help_prints():

@@ -1027,8 +1027,24 @@ def test_a_grid_point_missing_some_of_its_other_axes_cells_is_left_out():
     np.testing.assert_array_equal(wind.lines[0].x, [2.0])
     np.testing.assert_allclose(wind.lines[0].mean, [0.9])
     np.testing.assert_array_equal(noise.lines[0].x, [10.0])
-    assert wind.note == ("mean over the other axes; 1 point left out: not all of its other "
-                         "axes' cells are done")
+    assert wind.note == ("mean over the other axes; 1 point left out: not all of its cells "
+                         "(seeds, other axes) are done")
+    # a seed missing: seed 1 scores 2 higher everywhere, and a 4 m/s point of seed 0 alone
+    # had drawn the rising trend (2.0, 2.2) falling (2.0, 1.2); one-at-a-time alike
+    for design in ("grid", "one-at-a-time"):
+        seeded = sweep_from_mapping({**data, "axes": {**data["axes"], "seed": [0, 1]},
+                                     "sweep": {"design": design}})
+        records = {c.id: {"summary": {"final_crps": {
+            "mean": 1.0 + 2.0 * c.seed + 0.2 * (key(c)[0] == 4.0), "sem": 0.1}}}
+            for c in seeded.cells}
+        wind = sensitivity_panels(seeded, records)[0]
+        np.testing.assert_allclose(wind.lines[0].mean, [2.0, 2.2])
+        for c in seeded.cells:
+            if c.seed == 1 and key(c)[0] == 4.0:
+                del records[c.id]
+        wind = sensitivity_panels(seeded, records)[0]
+        np.testing.assert_array_equal(wind.lines[0].x, [2.0])
+        assert "1 point left out" in wind.note
 
 
 def test_an_empty_sweep_file_is_refused(tmp_path):

@@ -377,13 +377,16 @@ def _warn_off_plume(args, resolved, cells, where: str) -> None:
         return
     name = resolved.run.title if resolved.run is not None else resolved.policy.name
     best = float(np.max(resolved.footprint.values)) * s.prior.median / sd * math.sqrt(len(c))
+
+    def short(v: float) -> str:      # below 1, never printed as 1
+        return min(f"{v:.2g}", "0.99", key=float)
     remedy = ("choose another start or policy" if best >= 1.0 else
               f"no path can: {len(c)} observations at the grid's strongest cell would reach "
-              f"{best:.2g} (a quieter sensor, longer observations or a lighter wind would "
+              f"{short(best)} (a quieter sensor, longer observations or a lighter wind would "
               "see more)")
     warn(args, f"the path of {name} {where} never reaches the plume: at the prior median "
          f"flux ({s.prior.median:g} mg m^-2 s^-1) its observations' expected signals, added "
-         f"in quadrature, reach {together:.2g} of the noise sd ({sd:.3g} ppm), so its "
+         f"in quadrature, reach {short(together)} of the noise sd ({sd:.3g} ppm), so its "
          f"flights cannot constrain the flux; {remedy}")
 
 

@@ -455,8 +455,12 @@ def cmd_next(args) -> int:
     s = _with_stability(args, _with_lag(args, _with_site(args, resolved.scenario)))
     obs = group_readings(_read_log(args, s), s)
     if len(obs):
+        # one flight's observations: those flown (the counted ones), then the plan's rest
+        # of the budget (the whole plan beside them had counted up to twice the budget)
         first = (int(obs.cell[0][0]), int(obs.cell[0][1]))
-        _warn_off_plume(args, resolved, np.concatenate([obs.cell, policy_path(resolved, first)]),
+        flown = np.asarray(obs.cell)[obs.flight_observations()][:s.flight.observations]
+        rest = np.asarray(policy_path(resolved, first)).reshape(-1, 2)[len(flown):]
+        _warn_off_plume(args, resolved, np.concatenate([flown, rest]),
                         f"from the flight's first cell {first}")
     st = next_step(resolved.policy, obs, s, rng=np.random.default_rng(INFER_SEED),
                    rotation_deg=args.rotation_deg)

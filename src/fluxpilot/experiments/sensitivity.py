@@ -4,7 +4,8 @@ A point of a line is the mean over seeds of the cells' mean final CRPS (the flig
 start pooled), with a standard error from the seeds and the flights (:func:`combine_seeds`).
 In a one-at-a-time sweep the other axes are at the base scenario's values; in a grid the
 point averages over the other axes' combinations (a main effect, :func:`combine_strata`);
-a point some of whose combinations are not done is left out, and its panel says so.
+a point some of whose cells (seeds, combinations) are not done is left out, and its panel
+says so.
 The figure itself is :func:`fluxpilot.viz.sweep.sensitivity_figure`; this module computes
 its plain data.
 """
@@ -107,30 +108,32 @@ def sensitivity_panels(sweep: Sweep, records: Mapping[str, dict]) -> list[Sensit
     A point is the mean over seeds of the cells' mean final CRPS (flights of every start
     pooled) with the error of :func:`combine_seeds`. In a one-at-a-time sweep the other axes
     are at the base; in a grid, the point averages the other axes' combinations
-    (:func:`combine_strata`, a main effect), and a point some of whose combinations are not
-    done is left out (the panel's note counts them).
+    (:func:`combine_strata`, a main effect). A point some of whose cells (seeds, the other
+    axes' combinations) are not done is left out; the panel's note counts them.
     """
     base_values = {a.key: scenario_value(sweep.base_point, a.key) for a in sweep.axes}
     panels = []
     for axis in sweep.axes:
         groups: dict[str, dict[Any, dict[tuple, list]]] = {}
-        # a grid point is a main effect only over all the other axes' combinations: one
-        # whose strata are not all done (cells failed, a sweep stopped) is left out, as a
-        # mean over some of them can turn a trend round
-        strata: dict[str, set] = {}
+        # a point is drawn only once all its cells are done (every other axes' combination
+        # in a grid, every seed): a mean over some of them (cells failed, a sweep stopped)
+        # can turn a trend round, the seeds' and strata's own effects taken for the axis's
+        wanted: dict[tuple, int] = {}
+        done: dict[tuple, int] = {}
         for c in sweep.cells:
             vals = dict(c.values)
-            others = tuple((k, canonical(v)) for k, v in vals.items() if k != axis.key)
-            strata.setdefault(c.policy, set()).add(others)
-            rec = records.get(c.id)
-            if rec is None:
-                continue
             if sweep.design == "one-at-a-time" and any(
                     canonical(vals[k]) != canonical(base_values[k]) for k in vals
                     if k != axis.key):
                 continue
+            others = tuple((k, canonical(v)) for k, v in vals.items() if k != axis.key)
             x = vals[axis.key]
             x = tuple(x) if isinstance(x, list) else x
+            wanted[c.policy, x] = wanted.get((c.policy, x), 0) + 1
+            rec = records.get(c.id)
+            if rec is None:
+                continue
+            done[c.policy, x] = done.get((c.policy, x), 0) + 1
             fc = rec["summary"]["final_crps"]
             groups.setdefault(c.policy, {}).setdefault(x, {}).setdefault(others, []).append(
                 (fc["mean"], fc["sem"]))
@@ -149,12 +152,11 @@ def sensitivity_panels(sweep: Sweep, records: Mapping[str, dict]) -> list[Sensit
         lines = []
         left_out = 0
         for policy, by_x in groups.items():
-            if sweep.design != "one-at-a-time":
-                whole = {x for x, v in by_x.items() if set(v) == strata[policy]}
-                left_out += len(by_x) - len(whole)
-                by_x = {x: by_x[x] for x in whole}
-                if not by_x:
-                    continue
+            whole = {x for x in by_x if done[policy, x] == wanted[policy, x]}
+            left_out += len(by_x) - len(whole)
+            by_x = {x: by_x[x] for x in whole}
+            if not by_x:
+                continue
             xs = sorted(by_x, key=_sort_key)
             stats = [combine_strata([combine_seeds([m for m, _ in v], [e for _, e in v])
                                      for v in by_x[x].values()]) for x in xs]
@@ -170,7 +172,7 @@ def sensitivity_panels(sweep: Sweep, records: Mapping[str, dict]) -> list[Sensit
         if left_out:
             note = (f"{note}; " if note else "") + (
                 f"{left_out} point{'s' if left_out > 1 else ''} left out: not all of "
-                f"{'their' if left_out > 1 else 'its'} other axes' cells are done")
+                f"{'their' if left_out > 1 else 'its'} cells (seeds, other axes) are done")
         panels.append(SensitivityPanel(axis.key, axis_label(axis.key), lines, ticks=ticks,
                                        log_x=log, note=note))
     return panels
