@@ -671,6 +671,26 @@ def test_an_unknown_background_is_inferred_with_the_flux():
         infer.infer_flux(shifted, unsure, rng=0, sequential=True)
 
 
+def test_one_candidate_cell_is_never_barely_constrained(tmp_path):
+    # its p, the stability classes' summed, is 1 - 1e-16: an entropy of 1e-16 above the
+    # bound 0.9 ln 1 = 0 had warned "barely constrained" (and failed --strict)
+    from fluxpilot.cli.main import main
+    from fluxpilot.config import SURVEY
+    from fluxpilot.config.toml import scenario_to_toml
+    from fluxpilot.survey.infer import infer_location
+
+    one = SURVEY.replace(source=replace(SURVEY.source, candidates=((5, 5),)))
+    f = tmp_path / "one.toml"
+    f.write_text(scenario_to_toml(one))
+    log = tmp_path / "one.csv"
+    assert main(["simulate", "grid", "--start", "crosswind", "--scenario", str(f), "--flux",
+                 "150", "--seed", "1", "--out", str(log)]) == 0
+    obs = fieldlog.group_readings(fieldlog.parse_log(log.read_text(), one), one)
+    res = infer_location(obs, one)
+    assert res.location_entropy < 1e-12
+    assert not any("barely constrained" in w for w in res.warnings), res.warnings
+
+
 def test_a_survey_log_gets_the_fit_and_unit_checks_and_its_inferred_background():
     # in a survey the location posterior had run none of the known source's checks: 2000 ppm
     # everywhere gave a confident 20,587 mg m^-2 s^-1 at (0, 9) and no warning, and a mole

@@ -654,7 +654,9 @@ def infer_location(obs: Observations, scenario: Scenario) -> LocationInference:
                         "expects a signal as large as its noise; the location is the prior's")
     p_cell = post.p[0].reshape(classes, C).sum(axis=0)         # the classes summed out
     H = float(-np.sum(np.where(p_cell > 0, p_cell * np.log(np.maximum(p_cell, 1e-300)), 0.0)))
-    if H > 0.9 * math.log(len(cells)):
+    # one candidate: the location is known (its p sums the classes' to 1 - 1e-16, an
+    # entropy of 1e-16 above the bound of 0)
+    if len(cells) > 1 and H > 0.9 * math.log(len(cells)):
         warnings.append(f"the location is barely constrained: its posterior's entropy is "
                         f"{H:.2f} nats of at most {math.log(len(cells)):.2f}")
     # the fit and unit checks of a known source, at the most probable (class, cell) and
