@@ -885,9 +885,22 @@ def test_infer_refuses_a_scenario_of_several_sources(tmp_path, source, said):
     code, out, err = _run(["evaluate", "tomax", "--scenario", scen, "--start", "0,0",
                            "--flights", "2"])
     assert code == 2 and out == "" and said.split(":")[0] in err and "take one source" in err
-    if source.startswith('location = "known"'):
-        code, out, err = _run(["field", "--scenario", scen])
-        assert code == 2 and "it has 2 sources" in err
+    # field names several sources for an unknown location too ("its source is not one at a
+    # known position; every flight has its own" had been said of count = 2)
+    code, out, err = _run(["field", "--scenario", scen])
+    assert code == 2 and f"it has 2 sources ({said.split(':')[0].split(' (')[0]}" in err
+    assert "every flight has its own" not in err
+    # scenario --json gives several cells no position (x_m, y_m had been the default's,
+    # where neither source is)
+    src = json.loads(_run(["scenario", "--scenario", scen, "--json"])[1])["source"]
+    assert src["count"] == 2 and "x_m" not in src and "y_m" not in src
+    # a sweep over them is refused before any cell runs (each had failed, "rerun to retry")
+    sweep = tmp_path / "sw.toml"
+    sweep.write_text(f'[sweep]\nname = "sw"\nbase = "{scen.name}"\n[axes]\nagent = ["grid"]\n'
+                     '[evaluation]\nflights = 5\n')
+    code, out, err = _run(["sweep", sweep, "--out", tmp_path / "o", "--quiet"])
+    assert code == 2 and "the base point: scenario 'two': " in err and "take one source" in err
+    assert not (tmp_path / "o").exists()
 
 
 def test_next_says_a_long_wait_in_plain_seconds(tmp_path):

@@ -48,6 +48,17 @@ def test_same_seed_same_numbers_input_untouched_and_bounds():
                             rng=np.random.default_rng(0))
     with pytest.raises(ValueError, match="obs_var"):
         esmda_vector_update(th, pred, np.zeros(8), obs_var=0.0, rng=np.random.default_rng(0))
+    # a step limit per parameter of the wrong length: numpy's broadcasting error had said
+    # nothing of the argument
+    with pytest.raises(ValueError, match=r"`step_limit` must be a number or shaped \(P,\) = "
+                       r"\(3,\), got shape \(2,\)"):
+        esmda_vector_update(th, pred, np.full(8, 450.0), obs_var=75.0,
+                            rng=np.random.default_rng(5), step_limit=[1.0, 2.0])
+    d = esmda_vector_update(th, pred, np.full(8, 450.0), obs_var=75.0,
+                            rng=np.random.default_rng(5), step_limit=[2.0])
+    e = esmda_vector_update(th, pred, np.full(8, 450.0), obs_var=75.0,
+                            rng=np.random.default_rng(5), step_limit=2.0)
+    np.testing.assert_array_equal(d.params, e.params)
 
 
 def test_restriction_limits_the_largest_component_move():

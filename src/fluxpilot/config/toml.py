@@ -292,8 +292,9 @@ def _stability_toml(v) -> str:
 
 def scenario_to_dict(s: Scenario) -> dict:
     """The resolved scenario as data (``fluxpilot scenario --json``, a reproduction's
-    results.json): the keys of :func:`scenario_to_toml`, with every start and a known
-    cell's ``x_m``, ``y_m`` and ``count``, which the TOML leaves to the site and the cells.
+    results.json): the keys of :func:`scenario_to_toml`, with every start and the known
+    cells' ``count`` (and one cell's ``x_m``, ``y_m``), which the TOML leaves to the site and
+    the cells.
     :func:`scenario_from_mapping` reads it back.
 
     >>> scenario_to_dict(PAPER)["starts"]
@@ -303,7 +304,9 @@ def scenario_to_dict(s: Scenario) -> dict:
     data["starts"] = {k: [int(v[0]), int(v[1])] for k, v in s.starts.items()}
     src = s.source
     if src.known and src.cells is not None:
-        data["source"].update(x_m=float(src.x_m), y_m=float(src.y_m), count=int(src.count))
+        data["source"]["count"] = int(src.count)
+        if src.count == 1:     # several cells have no one position (x_m, y_m kept the default)
+            data["source"].update(x_m=float(src.x_m), y_m=float(src.y_m))
     return data
 
 

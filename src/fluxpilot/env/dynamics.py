@@ -202,6 +202,23 @@ def _per_flight(name: str, value, flights: int, shape: tuple, dtype) -> np.ndarr
     return np.broadcast_to(a.astype(dtype), want)
 
 
+def check_one_source(scenario: Scenario) -> None:
+    """Refuse a scenario of several sources, which no flight is flown over.
+
+    Raises
+    ------
+    FluxpilotError
+        ``source.count`` (or the known ``source.cells``) is not one source.
+    """
+    src = scenario.source
+    if src.count != 1:
+        raise FluxpilotError(f"scenario {scenario.name!r}: {src.count_written()}, but the "
+                             "sampling dynamics (and every command that flies, simulates "
+                             "or infers a flight) take one source; several sources are "
+                             "inferred from Python only, by fluxpilot.inference "
+                             "(esmda_vector, the exact posterior over cell pairs)")
+
+
 class SamplingDynamics:
     """Batched dynamics of drone flights over one scenario.
 
@@ -231,12 +248,7 @@ class SamplingDynamics:
         self.horizon = scenario.flight.observations          # observations per flight
         self.paper_world = scenario.paper_world
         src = scenario.source
-        if src.count != 1:
-            raise FluxpilotError(f"scenario {scenario.name!r}: {src.count_written()}, but the "
-                                 "sampling dynamics (and every command that flies, simulates "
-                                 "or infers a flight) take one source; several sources are "
-                                 "inferred from Python only, by fluxpilot.inference "
-                                 "(esmda_vector, the exact posterior over cell pairs)")
+        check_one_source(scenario)
         self.candidates = np.array(scenario.candidate_cells, dtype=np.int64).reshape(-1, 2)
         self.exact_belief = not src.known        # the exact (location, flux) posterior
         self.reward = None if reward is None else check_reward(scenario, reward)

@@ -95,7 +95,7 @@ from fluxpilot.config.scenario import BUILTIN, PAPER, SECTIONS, Scenario, resolv
 from fluxpilot.config.stability import STABILITY_LETTERS, parse_stability
 from fluxpilot.config.toml import (load_scenario, scenario_from_mapping, scenario_to_dict,
                                    scenario_to_toml, toml_string)
-from fluxpilot.env.dynamics import SamplingDynamics, check_reward
+from fluxpilot.env.dynamics import SamplingDynamics, check_one_source, check_reward
 from fluxpilot.env.rewards import REWARDS
 from fluxpilot.errors import FluxpilotError, InputFileError, ScenarioError, is_number, quote
 from fluxpilot.experiments.engines import (Completed, DaskEngine, LocalEngine, WorkerDied,
@@ -761,6 +761,12 @@ def sweep_from_mapping(data: Mapping[str, Any], *, file: str | None = None,
     cells: list[Cell] = []
     trained = list(rewards) if any(a in AGENTS for a in agents) else []
     for s, content in scenarios.values():
+        try:                           # no flight is flown over several sources
+            check_one_source(s)
+        except FluxpilotError as exc:
+            shown = values_text(tuple((a.key, scenario_value(s, a.key)) for a in axes))
+            raise ScenarioError("", None, (f"the cell with {shown}" if shown
+                                           else "the base point") + f": {exc}") from None
         for r in trained:              # the reward must score the belief of the cell's world
             try:
                 check_reward(s, r)

@@ -145,7 +145,11 @@ def esmda_vector_update(params, predict: Callable[[np.ndarray], np.ndarray], obs
     R = _flights("obs_var", obs_var, F)
     check_data(c, R)
     iterations, alpha, max_steps = iteration_settings(iterations, alpha, max_steps)
-    lim = np.broadcast_to(np.asarray(step_limit, dtype=float), (P,))
+    lim = np.asarray(step_limit, dtype=float)
+    if lim.ndim > 1 or lim.size not in (1, P):
+        raise ValueError(f"`step_limit` must be a number or shaped (P,) = ({P},), got shape "
+                         f"{lim.shape}")
+    lim = np.broadcast_to(lim.reshape(-1), (P,))
     if np.any(~(lim >= 0)):
         raise ValueError(f"`step_limit` must be >= 0, got {step_limit!r}")
     restrict = bool(np.any(lim > 0))

@@ -127,9 +127,10 @@ def build_footprint(scenario: Scenario) -> Footprint:
     """
     if not scenario.paper_world:
         src = scenario.source
-        if src.known and src.count > 1 and not scenario.weather.varies:
-            why = (f"it has {src.count} sources, and a field is one source's (per unit "
-                   "flux); several are inferred from Python by fluxpilot.inference")
+        if src.count > 1:
+            why = (f"it has {src.count} sources ({src.count_written()}), and a field is one "
+                   "source's (per unit flux); several are inferred from Python by "
+                   "fluxpilot.inference")
         else:
             why = ("its weather varies between flights" if scenario.weather.varies
                    else "its source is not one at a known position")
