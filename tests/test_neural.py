@@ -604,11 +604,24 @@ def test_a_damaged_run_json_beside_a_checkpoint_still_resumes_bit_for_bit(tmp_pa
 
 def test_resume_episodes_that_the_runs_settings_refuse_are_one_line(tmp_path):
     # 1,100 episodes pass "at least the 1,024 done" but not "teacher_episodes (1,536) <=
-    # episodes": the config's ValueError came out as a traceback (exit 1)
+    # episodes": the config's ValueError came out as a traceback (exit 1); a checkpointed
+    # run now keeps its budget whatever --episodes says
     folder = _interrupted_ppo(tmp_path / "b", teacher="tomax", teacher_episodes=1536)
-    with folder.lock(), pytest.raises(InputFileError, match=r"--episodes 1,100 does not fit "
-                                      r"the run's settings: `teacher_episodes`"):
+    with folder.lock(), pytest.raises(InputFileError, match=r"--episodes 1,100 differs from "
+                                      r"the run's budget of 1,536: ppo's learning rate"):
         open_neural_training(folder, "ppo", resume=True, episodes=1100)
+
+
+def test_a_resumed_neural_training_keeps_its_budget(tmp_path):
+    # PPO's learning rate anneals over the budget and DQN's epsilon decays over a share of
+    # it: --resume --episodes 10x had sent DQN's epsilon from 0.27 back to 0.93
+    folder = _interrupted_ppo(tmp_path / "b")
+    with folder.lock():
+        with pytest.raises(InputFileError, match=r"--episodes 15,360 differs from the run's "
+                           r"budget of 1,536: .*leave --episodes out"):
+            open_neural_training(folder, "ppo", resume=True, episodes=15360)
+        same = open_neural_training(folder, "ppo", resume=True, episodes=1536)
+        assert same.config.episodes == 1536 and same.state.episodes_done == 1024
 
 
 def test_hand_edited_checkpoint_counters_and_run_threads_are_one_line(tmp_path):

@@ -6,7 +6,9 @@ target network copied from it every ``target_every`` gradient steps, a replay bu
 epsilon-greedy exploration decaying linearly, and the target
 ``y = r + gamma * Q_target(s', argmax_{a' available} Q_online(s', a'))`` (0 after the last
 move). Unavailable moves are masked in every argmax (the exploration draws among the
-available ones only).
+available ones only). Two departures from CleanRL's ``dqn.py``: the TD loss is Huber's
+(``smooth_l1_loss``, the error clipping of Mnih et al.; CleanRL takes the squared error), and
+the gradient's norm is clipped at ``max_grad_norm``.
 
 Batches. Every iteration resets ``flights`` new flights and flies them start to end
 together, epsilon-greedy on the online network, then stores the episodes in the buffer and

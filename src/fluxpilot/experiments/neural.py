@@ -372,7 +372,9 @@ def open_neural_training(folder: RunFolder, agent: str, *, scenario: Scenario | 
     """Decide, and prepare the folder for, how a neural training into ``folder`` begins.
 
     The caller holds the folder's lock. With ``resume``: the folder's own scenario and
-    configuration (``episodes`` may raise the budget), from its checkpoint or from episode 0.
+    configuration, from its checkpoint or from episode 0 (``episodes`` may set another budget
+    only for a run begun again from episode 0: the schedules of a checkpointed one are laid
+    over its own).
     Otherwise ``scenario`` and ``config`` are trained: an unfinished training of the same
     scenario and configuration is continued from its checkpoint, one without a (readable)
     checkpoint started over, one whose checkpoint is of other settings or a complete one
@@ -417,6 +419,15 @@ def open_neural_training(folder: RunFolder, agent: str, *, scenario: Scenario | 
             if state is not None and episodes < state.episodes_done:
                 raise InputFileError(f"--episodes {episodes:,} is below the "
                                      f"{state.episodes_done:,} episodes already trained")
+            if state is not None and episodes != cfg.episodes:
+                # another budget would bend the schedules mid-training: DQN's epsilon had
+                # gone from 0.27 back to 0.93 at the resume, a run neither of the two
+                scheduled = "learning rate" if agent == "ppo" else "exploration (epsilon)"
+                raise InputFileError(
+                    f"--episodes {episodes:,} differs from the run's budget of "
+                    f"{cfg.episodes:,}: {agent}'s {scheduled} is scheduled over its budget, so "
+                    "a training resumed from its checkpoint keeps it (leave --episodes out); "
+                    "train another run for another budget")
             try:
                 cfg = replace(cfg, episodes=episodes)
             except ValueError as exc:   # below the run's learning_starts or teacher_episodes
