@@ -2,6 +2,7 @@
 
 import json
 import math
+import re
 import tomllib
 
 import pytest
@@ -163,6 +164,35 @@ def test_a_domain_beyond_where_the_dispersion_curves_widen_is_refused(tmp_path):
     with pytest.raises(ScenarioError, match=r"far.toml, line 4: grid.cell_size_m = 10000.0 .*"
                        r"at most 1,000 km a side \(it is 1000 cells x 10000 m = 10,000 km\)"):
         load_scenario(p)
+
+
+def test_a_distribution_built_in_python_is_checked_as_its_toml_form():
+    # Distribution objects had been taken as given: speeds uniform on [-5, 3] flown (negative
+    # footprints), directions past 360 not wrapped, a class 9 read past the ISC3 tables, a
+    # normal far below 0.1 m/s drawn for ever
+    from fluxpilot.config.distributions import Distribution
+    from fluxpilot.config.scenario import SURVEY, Weather
+
+    for kw, said in [
+            (dict(wind_speed_m_s=Distribution("uniform", (-5.0, 3.0))),
+             "weather.wind_speed_m_s.uniform = -5.0 is not allowed"),
+            (dict(wind_speed_m_s=Distribution("normal", (-100.0, 1.0))),
+             "weather.wind_speed_m_s.normal = -100.0 is not allowed"),
+            (dict(stability=Distribution("choice", (2, 9))),
+             "weather.stability.choice = 9 is not allowed"),
+            (dict(stability=Distribution("uniform", (1.0, 6.0))),
+             "weather.stability = {'uniform': [1.0, 6.0]} is not allowed: a stability varies "
+             "as a list")]:
+        with pytest.raises(ScenarioError, match=re.escape(said)):
+            Weather(**kw)
+    w = Weather(wind_direction_deg=Distribution("uniform", (300.0, 400.0)))
+    assert w.wind_direction_deg.circular                    # drawn wrapped into [0, 360)
+    kept = SURVEY.weather
+    assert Weather(**{k: getattr(kept, k) for k in kept.__dataclass_fields__}) == kept
+    # a range across north written as it reads says how to write it
+    with pytest.raises(ScenarioError, match=re.escape("written past 360: [350, 370] (or "
+                                                      "[-10, 10])")):
+        Weather(wind_direction_deg={"uniform": [350.0, 10.0]})
 
 
 def test_a_key_with_a_newline_is_a_one_line_error(tmp_path):

@@ -137,8 +137,12 @@ def parse_distribution(key: str, value, rule: Range, *, circular: bool = False,
     a, b = (check_number(f"{key}.{kind}", v, Range()) for v in params)
     if kind == "uniform":
         if not a < b:
+            # directions: a range across north is written past 360 (or below 0)
+            across = (f"; a range of directions across north is written past 360: "
+                      f"[{a:g}, {b + 360.0:g}] (or [{a - 360.0:g}, {b:g}])"
+                      if circular and b < a else "")
             fail(key, value, f"an empty or reversed range: uniform needs low < high, got "
-                 f"[{a:g}, {b:g}]")
+                 f"[{a:g}, {b:g}]{across}")
         if circular:
             if b - a > 360.0 or not -360.0 <= a <= 360.0:
                 fail(key, value, "a range of directions spans at most 360 degrees, its low end "

@@ -243,13 +243,16 @@ class Weather(Section):
         from fluxpilot.config.distributions import Distribution, parse_distribution
 
         s = self.stability
+        if isinstance(s, Distribution):   # built in Python: checked as the TOML form is
+            s = s.to_toml()
+        given = s
         if isinstance(s, (list, tuple, Mapping)) and not isinstance(s, str):
             s = parse_distribution("weather.stability", s, Range(1, 6, integer=True),
                                    parse_value=lambda v, k: parse_stability(v, k))
             if s.kind != "choice":
-                fail("weather.stability", self.stability, "a stability varies as a list of "
+                fail("weather.stability", given, "a stability varies as a list of "
                      'classes, e.g. ["B", "C", "D"] or { choice = [2, 3] }')
-        elif not isinstance(s, Distribution):
+        else:
             s = parse_stability(s)
         object.__setattr__(self, "stability", s)
 

@@ -114,8 +114,10 @@ class Section:
                 continue
             key = f"{self._table}.{f.name}"
             if f.metadata.get("varies") and isinstance(v, (Mapping, list, tuple, Distribution)):
-                if not isinstance(v, Distribution):
-                    v = parse_distribution(key, v, rule, circular=f.metadata.get("circular"))
+                # a Distribution built in Python is checked as its TOML form is (a speed
+                # uniform on [-5, 3] had been flown, a normal far below 0.1 m/s hung)
+                v = parse_distribution(key, v.to_toml() if isinstance(v, Distribution) else v,
+                                       rule, circular=f.metadata.get("circular"))
                 object.__setattr__(self, f.name, v)
                 continue
             object.__setattr__(self, f.name, check_number(key, v, rule))
