@@ -622,6 +622,11 @@ def test_a_resumed_neural_training_keeps_its_budget(tmp_path):
             open_neural_training(folder, "ppo", resume=True, episodes=15360)
         same = open_neural_training(folder, "ppo", resume=True, episodes=1536)
         assert same.config.episodes == 1536 and same.state.episodes_done == 1024
+    # without an annealed learning rate nothing is laid over the budget: it may grow
+    flat = _interrupted_ppo(tmp_path / "c", anneal_lr=False)
+    with flat.lock():
+        more = open_neural_training(flat, "ppo", resume=True, episodes=3072)
+        assert more.config.episodes == 3072 and more.state.episodes_done == 1024
 
 
 def test_hand_edited_checkpoint_counters_and_run_threads_are_one_line(tmp_path):

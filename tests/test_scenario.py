@@ -193,6 +193,10 @@ def test_a_distribution_built_in_python_is_checked_as_its_toml_form():
     with pytest.raises(ScenarioError, match=re.escape("written past 360: [350, 370] (or "
                                                       "[-10, 10])")):
         Weather(wind_direction_deg={"uniform": [350.0, 10.0]})
+    for bad in ([350.0, -20.0], [370.0, 10.0]):       # no hint that is refused in turn
+        with pytest.raises(ScenarioError) as exc:
+            Weather(wind_direction_deg={"uniform": bad})
+        assert "past 360" not in str(exc.value)
 
 
 def test_a_key_with_a_newline_is_a_one_line_error(tmp_path):

@@ -1,14 +1,15 @@
 """Double deep Q-learning (DQN) of the flight path, on the batched dynamics.
 
-The algorithm is DQN (Mnih et al. 2015) with the double-Q target of van Hasselt, Guez &
-Silver (2016), as CleanRL writes it (``dqn.py``): an online network of action values, a
+The algorithm is DQN (Mnih et al. 2015) laid out as CleanRL writes it (``dqn.py``), with the
+double-Q target of van Hasselt, Guez & Silver (2016): an online network of action values, a
 target network copied from it every ``target_every`` gradient steps, a replay buffer,
 epsilon-greedy exploration decaying linearly, and the target
 ``y = r + gamma * Q_target(s', argmax_{a' available} Q_online(s', a'))`` (0 after the last
 move). Unavailable moves are masked in every argmax (the exploration draws among the
-available ones only). Two departures from CleanRL's ``dqn.py``: the TD loss is Huber's
-(``smooth_l1_loss``, the error clipping of Mnih et al.; CleanRL takes the squared error), and
-the gradient's norm is clipped at ``max_grad_norm``.
+available ones only). Three departures from CleanRL's ``dqn.py``: the double-Q target
+(CleanRL's is the target network's own max), the TD loss is Huber's (``smooth_l1_loss``, the
+error clipping of Mnih et al.; CleanRL takes the squared error), and the gradient's norm is
+clipped at ``max_grad_norm``.
 
 Batches. Every iteration resets ``flights`` new flights and flies them start to end
 together, epsilon-greedy on the online network, then stores the episodes in the buffer and

@@ -140,7 +140,7 @@ def parse_distribution(key: str, value, rule: Range, *, circular: bool = False,
             # directions: a range across north is written past 360 (or below 0)
             across = (f"; a range of directions across north is written past 360: "
                       f"[{a:g}, {b + 360.0:g}] (or [{a - 360.0:g}, {b:g}])"
-                      if circular and b < a else "")
+                      if circular and 0.0 <= b < a <= 360.0 else "")
             fail(key, value, f"an empty or reversed range: uniform needs low < high, got "
                  f"[{a:g}, {b:g}]{across}")
         if circular:

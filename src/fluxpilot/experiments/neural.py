@@ -365,6 +365,16 @@ class NeuralStart:
     complete: bool = False
 
 
+def _budget_schedule(agent: str, config) -> str | None:
+    """What of a configuration is scheduled over its episode budget (None: nothing): PPO's
+    learning rate with ``anneal_lr``, DQN's epsilon where it starts and ends apart."""
+    if agent == "ppo" and config.anneal_lr:
+        return "learning rate"
+    if agent == "dqn" and config.epsilon_start != config.epsilon_end:
+        return "exploration (epsilon)"
+    return None
+
+
 def open_neural_training(folder: RunFolder, agent: str, *, scenario: Scenario | None = None,
                          config=None, resume: bool = False, force: bool = False,
                          episodes: int | None = None, reuse_complete: bool = False
@@ -372,9 +382,8 @@ def open_neural_training(folder: RunFolder, agent: str, *, scenario: Scenario | 
     """Decide, and prepare the folder for, how a neural training into ``folder`` begins.
 
     The caller holds the folder's lock. With ``resume``: the folder's own scenario and
-    configuration, from its checkpoint or from episode 0 (``episodes`` may set another budget
-    only for a run begun again from episode 0: the schedules of a checkpointed one are laid
-    over its own).
+    configuration, from its checkpoint or from episode 0 (``episodes`` may set another budget,
+    except for a checkpointed run whose learning rate or epsilon is scheduled over its own).
     Otherwise ``scenario`` and ``config`` are trained: an unfinished training of the same
     scenario and configuration is continued from its checkpoint, one without a (readable)
     checkpoint started over, one whose checkpoint is of other settings or a complete one
@@ -419,10 +428,10 @@ def open_neural_training(folder: RunFolder, agent: str, *, scenario: Scenario | 
             if state is not None and episodes < state.episodes_done:
                 raise InputFileError(f"--episodes {episodes:,} is below the "
                                      f"{state.episodes_done:,} episodes already trained")
-            if state is not None and episodes != cfg.episodes:
-                # another budget would bend the schedules mid-training: DQN's epsilon had
+            scheduled = _budget_schedule(agent, cfg)
+            if state is not None and episodes != cfg.episodes and scheduled:
+                # another budget would bend the schedule mid-training: DQN's epsilon had
                 # gone from 0.27 back to 0.93 at the resume, a run neither of the two
-                scheduled = "learning rate" if agent == "ppo" else "exploration (epsilon)"
                 raise InputFileError(
                     f"--episodes {episodes:,} differs from the run's budget of "
                     f"{cfg.episodes:,}: {agent}'s {scheduled} is scheduled over its budget, so "
