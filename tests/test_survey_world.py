@@ -255,3 +255,34 @@ def test_the_joint_rewards_obey_the_entropy_kl_identity():
     np.testing.assert_allclose(rewards["location-entropy"], plogp, atol=1e-10)
     kl_location = plogp + np.log(p.shape[1])
     assert np.all(rewards["kl-joint"] >= kl_location - 1e-12) and np.all(kl_location >= -1e-12)
+
+
+def test_a_weather_draw_that_does_not_fit_is_refused_before_the_compiled_kernels():
+    # the kernels index the draw and the ISC3 tables unchecked: a draw of 1 for 5 points was
+    # a segmentation fault, of 3 speeds and 1 direction a bus error, class 9 a footprint of
+    # 0 and class 0 silently class F, a negative speed negative footprints
+    from fluxpilot.model.weather import WeatherDraw, footprints_at_points, offset_kernels
+
+    def points(draw, y=np.full(5, 750.0)):
+        return footprints_at_points(np.full(5, 250.0), y, np.full(5, 10.0), [[150.0, 850.0]],
+                                    draw, cell_size_m=100.0, source_z_m=0.0,
+                                    weather=PAPER.weather, molar_mass=44.01)
+
+    def kernels(draw):
+        return offset_kernels(PAPER.grid, draw, source_z_m=0.0, weather=PAPER.weather,
+                              molar_mass=44.01)
+
+    one = WeatherDraw(np.array([3.0]), np.array([270.0]), np.array([4]))
+    five = WeatherDraw(np.full(5, 3.0), np.full(5, 270.0), np.full(5, 4))
+    with pytest.raises(ValueError, match=r"one weather per point \(5\): got 1 speeds"):
+        points(one)
+    with pytest.raises(ValueError, match="x_m, y_m and z_m must be shaped"):
+        points(five, y=[750.0])
+    with pytest.raises(ValueError, match=r"per flight \(3\): got 3 speeds, 1 directions"):
+        kernels(WeatherDraw(np.full(3, 3.0), np.array([270.0]), np.array([4])))
+    for cls in (0, 9):
+        with pytest.raises(ValueError, match="integers 1-6"):
+            kernels(WeatherDraw(np.array([3.0]), np.array([270.0]), np.array([cls])))
+    with pytest.raises(ValueError, match="finite and > 0"):
+        kernels(WeatherDraw(np.array([-3.0]), np.array([270.0]), np.array([4])))
+    assert points(five).shape == (5, 1) and kernels(one).shape == (1, 19, 19)

@@ -158,6 +158,27 @@ def _kernels(nx, ny, cell, ox, oy, z, zs, q, ppm_per_gm3, speed, direction, stab
                                                             direction[f], cls, edges, a, b, cd)
 
 
+def _draw_arrays(draw: WeatherDraw, n: int, what: str):
+    """The draw's speed, direction and stability as the compiled kernels take them, checked:
+    they index the ISC3 tables and the points without bounds checks (a short draw read out of
+    bounds and crashed the interpreter; a class 9 read past the tables)."""
+    speed = np.ascontiguousarray(draw.wind_speed_m_s, dtype=float).reshape(-1)
+    direction = np.ascontiguousarray(draw.wind_direction_deg, dtype=float).reshape(-1)
+    stability = np.asarray(draw.stability)
+    if not all(v.size == n for v in (speed, direction, stability)):
+        raise ValueError(f"the WeatherDraw must hold one weather per {what} ({n}): got "
+                         f"{speed.size} speeds, {direction.size} directions and "
+                         f"{stability.size} stability classes")
+    if not (np.issubdtype(stability.dtype, np.integer)
+            and np.all((stability >= 1) & (stability <= 6))):
+        raise ValueError("the WeatherDraw's stability must be Pasquill-Gifford classes, "
+                         f"integers 1-6, got {np.unique(stability)[:6].tolist()}")
+    if not (np.all(np.isfinite(speed)) and np.all(speed > 0) and np.all(np.isfinite(direction))):
+        raise ValueError("the WeatherDraw's wind speeds must be finite and > 0 (m/s) and its "
+                         "directions finite (degrees)")
+    return speed, direction, np.ascontiguousarray(stability, dtype=np.int64).reshape(-1)
+
+
 def offset_kernels(grid: Grid, draw: WeatherDraw, *, source_z_m: float, weather: Weather,
                    molar_mass: float, source_offset_m: tuple[float, float] = (0.0, 0.0)
                    ) -> np.ndarray:
@@ -197,15 +218,14 @@ def offset_kernels(grid: Grid, draw: WeatherDraw, *, source_z_m: float, weather:
     True
     """
     n = len(draw)
+    speed, direction, stability = _draw_arrays(draw, n, "flight")
     out = np.empty((n, 2 * grid.nx - 1, 2 * grid.ny - 1))
     ppm_per_gm3 = float(gm3_to_ppm(1.0, temperature=weather.temperature_k,
                                    pressure=weather.pressure_pa, molar_mass=molar_mass))
     q = grid.cell_size_m ** 2 * 1e-3            # g/s of 1 mg m^-2 s^-1 over one cell
     ox, oy = (float(v) for v in source_offset_m)
     _kernels(grid.nx, grid.ny, grid.cell_size_m, ox, oy, grid.altitude_m, float(source_z_m), q,
-             ppm_per_gm3, np.ascontiguousarray(draw.wind_speed_m_s, dtype=float),
-             np.ascontiguousarray(draw.wind_direction_deg, dtype=float),
-             np.ascontiguousarray(draw.stability, dtype=np.int64), _EDGES, _A, _B, _CD, out)
+             ppm_per_gm3, speed, direction, stability, _EDGES, _A, _B, _CD, out)
     return out
 
 
@@ -242,17 +262,18 @@ def footprints_at_points(x_m, y_m, z_m, sources_m, draw: WeatherDraw, *, cell_si
     ndarray, shape (points, sources)
         ppm above background per mg m^-2 s^-1 of each source's flux.
     """
-    x = np.ascontiguousarray(x_m, dtype=float)
+    x, y, z = (np.ascontiguousarray(v, dtype=float).reshape(-1) for v in (x_m, y_m, z_m))
+    if not x.size == y.size == z.size:
+        raise ValueError(f"x_m, y_m and z_m must be shaped (points,) alike, got {x.size}, "
+                         f"{y.size} and {z.size} values")
+    speed, direction, stability = _draw_arrays(draw, x.size, "point")
     src = np.asarray(sources_m, dtype=float).reshape(-1, 2)
     out = np.empty((x.size, len(src)))
     ppm_per_gm3 = float(gm3_to_ppm(1.0, temperature=weather.temperature_k,
                                    pressure=weather.pressure_pa, molar_mass=molar_mass))
-    _points(x, np.ascontiguousarray(y_m, dtype=float), np.ascontiguousarray(z_m, dtype=float),
-            np.ascontiguousarray(src[:, 0]), np.ascontiguousarray(src[:, 1]), float(source_z_m),
-            cell_size_m ** 2 * 1e-3, ppm_per_gm3,
-            np.ascontiguousarray(draw.wind_speed_m_s, dtype=float),
-            np.ascontiguousarray(draw.wind_direction_deg, dtype=float),
-            np.ascontiguousarray(draw.stability, dtype=np.int64), _EDGES, _A, _B, _CD, out)
+    _points(x, y, z, np.ascontiguousarray(src[:, 0]), np.ascontiguousarray(src[:, 1]),
+            float(source_z_m), cell_size_m ** 2 * 1e-3, ppm_per_gm3, speed, direction,
+            stability, _EDGES, _A, _B, _CD, out)
     return out
 
 
