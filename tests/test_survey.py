@@ -597,6 +597,37 @@ def test_next_step_in_a_survey_world_sees_the_belief_and_weather_of_the_world():
                         rng=np.random.default_rng(0))
 
 
+def test_a_log_or_path_built_in_code_gets_the_readers_checks():
+    # a FlightLog made in Python skipped parse_log's: a nan position became cell
+    # -9223372036854775808 (the prior's answer), x = -50 cell -1; simulate_log wrapped a
+    # negative cell round to the far edge's readings ((2, -3) read the hotspot (2, 7))
+    from fluxpilot.model.footprint import build_footprint
+    from fluxpilot.survey.simulate import simulate_log
+
+    def log(**kw):
+        base = dict(x_m=np.full(12, 250.0), y_m=np.full(12, 750.0), z_m=np.full(12, 10.0),
+                    co2_ppm=np.full(12, 600.0))
+        return fieldlog.FlightLog(**{**base, **kw})
+    for kw, said in [(dict(x_m=np.full(12, np.nan)), "FlightLog.x_m must be finite"),
+                     (dict(sigma_ppm=np.zeros(12)), "FlightLog.sigma_ppm must be > 0"),
+                     (dict(co2_ppm=np.full(12, -1.0)), "FlightLog.co2_ppm must be >= 0"),
+                     (dict(y_m=np.full(3, 750.0)), r"FlightLog.y_m must be shaped \(readings,\)")]:
+        with pytest.raises(ValueError, match=said):
+            log(**kw)
+    with pytest.raises(FluxpilotError, match=r"reading 1: x = -50, y = 750, z = 10 m is "
+                       r"outside the domain \(0 <= x < 1000"):
+        fieldlog.group_readings(log(x_m=np.full(12, -50.0)), PAPER)
+    with pytest.raises(FluxpilotError, match=r"z = -500 m is outside the domain"):
+        fieldlog.group_readings(log(z_m=np.full(12, -500.0)), PAPER)
+    assert fieldlog.group_readings(log(co2_ppm=[600.0] * 12), PAPER).cell.tolist() == [[2, 7]]
+    K = build_footprint(PAPER)
+    for cells, said in [([(2, -3)], r"cell \(2, -3\), observation 1 of the path, is off"),
+                        ([(12, 7)], "is off the 10 x 10 grid"),
+                        ([(2.5, 7)], "integer cell indices")]:
+        with pytest.raises(ValueError, match=said):
+            simulate_log(cells, PAPER, K, flux=250.0, rng=1)
+
+
 def test_readings_in_a_mole_fraction_get_a_unit_hint():
     obs = _observe(HOTSPOT, 250.0, seed=2)
     frac = replace(obs, obs_ppm=obs.obs_ppm * 1e-6, sd_ppm=obs.sd_ppm * 1e-6)

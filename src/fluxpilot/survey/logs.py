@@ -187,6 +187,32 @@ class FlightLog:
     pressure_hpa: np.ndarray | None = None
     line_name: str = "line"
 
+    def __post_init__(self):
+        # the readers check every cell with its line; a log built in code gets the same
+        # rules here (a nan position had become cell -9223372036854775808 and the prior)
+        n = None
+        for name in ("co2_ppm", "x_m", "y_m", "z_m", "time_s", "sigma_ppm", "wind_speed_m_s",
+                     "wind_direction_deg", "temperature_c", "pressure_hpa"):
+            v = getattr(self, name)
+            if v is None:
+                continue
+            a = np.asarray(v, dtype=float)
+            n = a.size if n is None else n
+            if a.ndim != 1 or a.size != n:
+                raise ValueError(f"FlightLog.{name} must be shaped (readings,) like co2_ppm "
+                                 f"({n}), got shape {a.shape}")
+            if not np.all(np.isfinite(a)):
+                raise ValueError(f"FlightLog.{name} must be finite (reading "
+                                 f"{int(np.flatnonzero(~np.isfinite(a))[0]) + 1} is not)")
+            object.__setattr__(self, name, a)
+        for name, ok, what in (("co2_ppm", lambda a: a >= 0, ">= 0 (ppm)"),
+                               ("sigma_ppm", lambda a: a > 0, "> 0 (ppm)"),
+                               ("wind_speed_m_s", lambda a: a >= 0, ">= 0 (m/s)")):
+            a = getattr(self, name)
+            if a is not None and not np.all(ok(a)):
+                raise ValueError(f"FlightLog.{name} must be {what}: reading "
+                                 f"{int(np.flatnonzero(~ok(a))[0]) + 1} is {float(a[~ok(a)][0]):g}")
+
     def __len__(self) -> int:
         return int(self.co2_ppm.size)
 
@@ -784,8 +810,18 @@ def group_readings(log: FlightLog, scenario: Scenario) -> Observations:
                              "(known, or at one of the candidate cells); several sources are "
                              "inferred in Python by fluxpilot.inference (esmda_vector, the "
                              "exact posterior over cell pairs)")
-    log = shift_for_lag(log, scenario.sensor.inlet_lag_s)
     g = scenario.grid
+    W, H = g.extent_m
+    off = np.flatnonzero((log.x_m < 0) | (log.x_m >= W) | (log.y_m < 0) | (log.y_m >= H)
+                         | (log.z_m < 0))
+    if off.size:    # the readers refuse these with their line; a log built in code here
+        i = int(off[0])
+        where = f"{log.line_name} {int(log.line[i])}" if log.line is not None else \
+            f"reading {i + 1}"
+        raise InputFileError(f"{log.name}, {where}: x = {log.x_m[i]:g}, y = {log.y_m[i]:g}, "
+                             f"z = {log.z_m[i]:g} m is outside the domain (0 <= x < {W:g}, "
+                             f"0 <= y < {H:g} m, z >= 0 above the ground)")
+    log = shift_for_lag(log, scenario.sensor.inlet_lag_s)
     n = len(log)
     ci, cj = cell_of(log.x_m, log.y_m, cell_size_m=g.cell_size_m, nx=g.nx, ny=g.ny)
     sd = (np.full(n, scenario.sensor.noise_sd_ppm) if log.sigma_ppm is None

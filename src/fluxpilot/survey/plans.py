@@ -29,7 +29,7 @@ from fluxpilot.model.grid import (ACTIONS, DX, DY, HOVER, available_actions, cen
 from fluxpilot.model.weather import WeatherDraw, scenario_kernels
 from fluxpilot.survey.geo import local_to_lonlat
 from fluxpilot.survey.logs import Observations, no_stability_class
-from fluxpilot.survey.simulate import observation_schedule
+from fluxpilot.survey.simulate import checked_cells, observation_schedule
 
 __all__ = ["FlightPlan", "NextStep", "flight_observation", "flight_plan", "format_plan_csv", "next_step",
            "plan_geojson", "read_path"]
@@ -140,16 +140,9 @@ def flight_plan(cells, scenario: Scenario, *, rotation_deg: float = 0.0) -> Flig
     >>> plan.cell.tolist(), plan.arrival_s.tolist(), plan.hover_s.tolist()
     ([[0, 9], [1, 9], [1, 8]], [0.0, 140.0, 400.0], [120.0, 240.0, 120.0])
     """
-    cells = np.asarray(cells, dtype=np.int64).reshape(-1, 2)
-    g = scenario.grid
+    cells = checked_cells(cells, scenario)
     if len(cells) == 0:
         raise ValueError("a flight plan needs at least one observation cell")
-    off = np.flatnonzero((cells[:, 0] < 0) | (cells[:, 0] >= g.nx)
-                         | (cells[:, 1] < 0) | (cells[:, 1] >= g.ny))
-    if off.size:
-        x0, y0 = cells[off[0]]
-        raise ValueError(f"cell ({x0}, {y0}), observation {off[0] + 1} of the path, is off the "
-                         f"{g.nx} x {g.ny} grid")
     arrival, hover = observation_schedule(cells, scenario)
     new = np.ones(len(cells), dtype=bool)
     new[1:] = np.any(cells[1:] != cells[:-1], axis=1)

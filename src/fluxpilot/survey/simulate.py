@@ -20,12 +20,36 @@ from fluxpilot.model.footprint import Footprint
 from fluxpilot.model.grid import centre_of
 from fluxpilot.survey.logs import MAX_PPM, FlightLog
 
-__all__ = ["observation_schedule", "simulate_log"]
+__all__ = ["checked_cells", "observation_schedule", "simulate_log"]
 
 
 def _cell_centres(cells, scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
     c = np.asarray(cells, dtype=np.int64).reshape(-1, 2)
     return centre_of(c[:, 0], c[:, 1], cell_size_m=scenario.grid.cell_size_m)
+
+
+def checked_cells(cells, scenario: Scenario) -> np.ndarray:
+    """A path's observation cells as int64 ``(n, 2)``, each an integer cell of the grid.
+
+    Raises
+    ------
+    ValueError
+        A cell that is not two integers, or one off the grid (numpy would wrap a negative
+        index round to the far edge's readings).
+    """
+    raw = np.asarray(cells)
+    if raw.size and not (np.issubdtype(raw.dtype, np.integer) or (
+            np.issubdtype(raw.dtype, np.floating) and np.all(np.isfinite(raw))
+            and np.all(raw == np.round(raw)))):
+        raise ValueError(f"cells must be integer cell indices (i, j), got {raw.dtype} values")
+    c = raw.astype(np.int64).reshape(-1, 2)
+    g = scenario.grid
+    off = np.flatnonzero((c[:, 0] < 0) | (c[:, 0] >= g.nx) | (c[:, 1] < 0) | (c[:, 1] >= g.ny))
+    if off.size:
+        x0, y0 = c[off[0]]
+        raise ValueError(f"cell ({x0}, {y0}), observation {off[0] + 1} of the path, is off the "
+                         f"{g.nx} x {g.ny} grid")
+    return c
 
 
 def observation_schedule(cells, scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
@@ -101,6 +125,8 @@ def simulate_log(cells, scenario: Scenario, footprint: Footprint | None, *, flux
     FluxpilotError
         The flux (or the background and noise alone) would give readings above the log
         format's :data:`~fluxpilot.survey.logs.MAX_PPM`.
+    ValueError
+        A cell off the grid or not of integers (:func:`checked_cells`).
 
     Examples
     --------
@@ -118,7 +144,7 @@ def simulate_log(cells, scenario: Scenario, footprint: Footprint | None, *, flux
     if not (math.isfinite(flux) and flux > 0):
         raise FluxpilotError(f"flux = {flux!r} is not allowed: must be a number > 0 "
                              "(mg m^-2 s^-1)")
-    cells = np.asarray(cells, dtype=np.int64).reshape(-1, 2)
+    cells = checked_cells(cells, s)
     k = (footprint.at(cells[:, 0], cells[:, 1]) if k is None
          else np.asarray(k, dtype=float).reshape(-1))
     b = s.weather.background_ppm
