@@ -365,3 +365,27 @@ def test_the_sufficient_statistics_under_an_uncertain_background_stay_exact_and_
                            - a * sum(di * ei for di, ei in zip(d, e)) / den)
             assert info[j] == pytest.approx(float(exact_info), rel=1e-13)
             assert score[j] == pytest.approx(float(exact_score), rel=1e-12, abs=1e-15)
+
+
+@pytest.mark.parametrize("info, score, gsd", [(1e6, -1e11, 3.0), (1e12, -1e14, 30.0)])
+def test_the_exact_posterior_of_readings_far_below_the_background(info, score, gsd):
+    # written about its peak score/info < 0, the log-likelihood carried 1/2 score^2 / info
+    # (5e15 nats) at every node and rounded the flux's own nats away: a median 4% (12%) off
+    from fluxpilot.inference.exact import posterior_grids
+
+    mu0, s0 = math.log(100.0), math.log(gsd)
+    # the reference: a dense grid over ln flux of -1/2 info phi^2 + score phi (no
+    # cancellation for score < 0)
+    u = np.linspace(-80.0, mu0 + 8 * s0, 2_000_001)
+    lp = -0.5 * ((u - mu0) / s0) ** 2 - 0.5 * info * np.exp(2 * u) + score * np.exp(u)
+    d = np.exp(lp - lp.max())
+    cdf = np.cumsum(d) / d.sum()
+    median = math.exp(float(np.interp(0.5, cdf, u)))
+    k = math.sqrt(info)
+    ex = exact_posterior([400.0 + score / k], [k], background_ppm=400.0, obs_var=1.0,
+                         prior_median=100.0, prior_geometric_sd=gsd)
+    assert ex.median == pytest.approx(median, rel=2e-4, abs=0.0)
+    g, dens = posterior_grids([info], [score], prior_log_mean=mu0, prior_log_sd=s0)
+    c = np.cumsum(dens[0] * np.gradient(g[0]))
+    assert math.exp(float(np.interp(0.5, c / c[-1], g[0]))) == pytest.approx(median, rel=1e-2,
+                                                                         abs=0.0)

@@ -192,11 +192,19 @@ def _log_likelihood(phi, info, score):
     # -1/2 sum (c_i - b - k_i phi)^2 / R_i = -1/2 info (phi - score/info)^2 + const. Written
     # about its peak: -1/2 info phi^2 + score phi loses a nat to round-off once info phi^2
     # passes 1e15 (16 readings of a true 1e8), where the posterior is far narrower than that.
+    # A peak at or below 0 (readings below the background) is off the flux's support: there
+    # its constant 1/2 score^2 / info (5e15 nats for score -1e11, info 1e6) would round the
+    # flux's own few nats away, so such a likelihood is written as -1/2 info phi^2 + score
+    # phi, two terms <= 0 that cannot cancel (the constant differs, per flight, and cancels
+    # in the normalised posterior).
     # info = 0 (no footprint) means score = 0: a flat likelihood, peak 0.
     info = np.asarray(info, dtype=float)
+    score = np.asarray(score, dtype=float)
     peak = np.divide(score, info, out=np.zeros(np.broadcast(info, score).shape),
                      where=info > 0)
-    return -0.5 * info * (phi - peak) ** 2
+    with np.errstate(over="ignore", invalid="ignore"):   # the branch not taken may overflow
+        return np.where(peak > 0, -0.5 * info * (phi - peak) ** 2,
+                        -0.5 * info * phi**2 + score * phi)
 
 
 def _log_posterior(u, info, score, mu0, s0):
