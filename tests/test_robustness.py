@@ -1203,3 +1203,42 @@ def test_a_pdf_that_the_disk_cannot_take_is_one_line(tmp_path):
     r = _sh(f"ulimit -f 8; exec {sys.executable} -m fluxpilot field --plot f.pdf", tmp_path)
     assert r.returncode == 2 and "f.pdf: cannot be written (File too large)" in r.stderr
     assert "Traceback" not in r.stderr and list(tmp_path.iterdir()) == []
+
+
+def test_the_python_api_names_bad_arguments():
+    # from Python these had been AttributeErrors from inside a draw, silent answers (every
+    # member clipped to 0, a negative footprint assimilated, a CRPS of -84) or a refusal of
+    # numpy's own integers
+    from fluxpilot.config.scenario import PAPER, SURVEY, Grid, Scenario
+    from fluxpilot.errors import ScenarioError
+    from fluxpilot.env.dynamics import SamplingDynamics
+    from fluxpilot.inference.esmda import esmda_flight, esmda_update, prior_log_ensemble
+    from fluxpilot.inference.scores import crps_lognormal
+    from fluxpilot.model.weather import draw_weather
+
+    g = np.random.default_rng(0)
+    u = g.standard_normal((2, 50)) + 4.0
+    kw = dict(background_ppm=400.0, obs_var=75.0)
+    for call in (lambda r: esmda_update(u, [600, 600], [0.8, 0.8], rng=r, **kw),
+                 lambda r: prior_log_ensemble(100.0, 3.0, 2, 10, r),
+                 lambda r: draw_weather(SURVEY.weather, 3, r),
+                 lambda r: SamplingDynamics(PAPER, reward=None).reset(2, r)):
+        for bad in (5, None):
+            with pytest.raises(TypeError, match="`rng` must be a numpy.random.Generator"):
+                call(bad)
+    with pytest.raises(ValueError, match="`footprint` must be >= 0"):
+        esmda_update(u, [600, 600], [-0.8, 0.8], rng=g, **kw)
+    obs, k = np.full((2, 3), 600.0), np.full((2, 3), 0.8)
+    with pytest.raises(ValueError, match=r"`log_bounds` must be \(lo, hi\) with lo <= hi"):
+        esmda_flight(u, obs, k, rng=g, log_bounds=(10, 0), **kw)
+    with pytest.raises(ValueError, match="`log_flux` must be finite"):
+        esmda_flight(np.where(np.arange(50) == 3, np.nan, u), obs, k, rng=g, **kw)
+    with pytest.raises(ValueError, match="`sd_log` must be >= 0"):
+        crps_lognormal(np.log(100.0), -np.log(3.0), 250.0)
+    # sections of the wrong kind are named; numpy's scalars are numbers
+    with pytest.raises(ScenarioError, match="gas = 'Sensor' is not allowed: must be a Gas"):
+        Scenario(gas=PAPER.sensor)
+    with pytest.raises(ScenarioError, match=r"grid = \{'nx': 5\} is not allowed: must be a Grid"):
+        PAPER.replace(grid={"nx": 5})
+    assert Grid(nx=np.int64(5)).nx == 5 and Grid(cell_size_m=np.float32(50.0)).cell_size_m == 50
+    assert PAPER.replace(starts={**PAPER.starts, "a": (np.int64(1), 2)}).starts["a"] == (1, 2)

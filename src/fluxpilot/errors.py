@@ -7,6 +7,8 @@ array shape passed by code) stay ordinary ``ValueError``/``TypeError``.
 
 from __future__ import annotations
 
+import numbers
+
 MAX_QUOTED = 200
 """Characters of a bad value that an error message quotes at most."""
 
@@ -35,8 +37,10 @@ def is_number(value: object) -> bool:
     --------
     >>> is_number(3), is_number(2.5), is_number(True), is_number("3")
     (True, True, False, False)
+
+    numpy's scalars are numbers too (``numpy.int64(5)``, from Python: ``numbers.Real``).
     """
-    return isinstance(value, (int, float)) and not isinstance(value, bool)
+    return isinstance(value, numbers.Real) and not isinstance(value, bool)
 
 
 def _digits(value: int) -> int:

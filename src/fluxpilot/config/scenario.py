@@ -17,6 +17,7 @@ beside its field (:func:`~fluxpilot.config.validation.number`); a bad one raises
 from __future__ import annotations
 
 import math
+import numbers
 import re
 from dataclasses import dataclass, field, fields, replace
 from typing import Mapping
@@ -198,7 +199,8 @@ def _cell_list(key: str, cells):
         return None
     if (not isinstance(cells, (list, tuple)) or not cells
             or any(not isinstance(c, (list, tuple)) or len(c) != 2
-                   or any(isinstance(v, bool) or not isinstance(v, int) for v in c)
+                   or any(isinstance(v, bool) or not isinstance(v, numbers.Integral)
+                          for v in c)
                    for c in cells)):
         fail(key, cells, "must be a non-empty list of cells [[i, j], ...] of integers")
     out = tuple((int(c[0]), int(c[1])) for c in cells)
@@ -487,6 +489,12 @@ class Scenario:
     def __post_init__(self):
         if not isinstance(self.name, str) or not self.name or not self.name.isprintable():
             fail("name", self.name, "must be a non-empty printable string")
+        for key, cls in SECTIONS.items():     # Scenario(gas=PAPER.sensor) had been built
+            v = getattr(self, key)
+            if not isinstance(v, cls):
+                fail(key, v if not isinstance(v, Section) else type(v).__name__,
+                     f"must be a {cls.__name__} (fluxpilot.config.scenario.{cls.__name__}"
+                     f"(...)); a table of keys is read by scenario_from_mapping")
         g = self.grid
         xmax, ymax = g.extent_m
         src = self.source
@@ -543,7 +551,8 @@ class Scenario:
             if not isinstance(name, str) or not _NAME_RE.match(name):
                 fail(key, name, "a start name is up to 64 lower-case letters, digits, '-' or '_'")
             if (not isinstance(cell, (list, tuple)) or len(cell) != 2
-                    or any(isinstance(v, bool) or not isinstance(v, int) for v in cell)):
+                    or any(isinstance(v, bool) or not isinstance(v, numbers.Integral)
+                           for v in cell)):
                 fail(key, cell, "must be a cell index [i, j] of two integers")
             i, j = cell
             if not (0 <= i < g.nx and 0 <= j < g.ny):
@@ -578,6 +587,10 @@ class Scenario:
         """A copy with whole sections replaced, e.g. ``s.replace(weather=Weather(...))``.
         Unless ``starts`` is given, the starts the old site and wind placed move with the
         new ones (:func:`moved_starts`), as in a scenario file that changes them."""
+        for key in changes.keys() & SECTIONS.keys():   # before moved_starts reads them
+            if not isinstance(changes[key], SECTIONS[key]):
+                fail(key, changes[key], f"must be a {SECTIONS[key].__name__} "
+                     f"(fluxpilot.config.scenario.{SECTIONS[key].__name__}(...))")
         if "starts" not in changes and changes.keys() & {"grid", "source", "weather"}:
             changes["starts"] = moved_starts(
                 self.starts, (self.grid, self.source, self.weather),

@@ -34,6 +34,7 @@ from fluxpilot.env.rewards import Belief, Reward, get_reward, rewards_for
 from fluxpilot.errors import FluxpilotError
 from fluxpilot.inference import esmda
 from fluxpilot.inference.exact import usable_footprint
+from fluxpilot.kernels.streams import check_generator
 from fluxpilot.model import grid as moves
 from fluxpilot.model import sensing
 from fluxpilot.model.footprint import Footprint, build_footprint
@@ -288,6 +289,7 @@ class SamplingDynamics:
             True source cell of an unknown-location world (a candidate); default uniform over
             the candidates.
         """
+        check_generator(rng)
         n = int(flights)
         if start is None:
             cells = self.edges[rng.integers(0, len(self.edges), size=n)]

@@ -205,23 +205,28 @@ def _as_flights(name: str, value, flights: int) -> np.ndarray:
 
 
 def check_data(obs_ppm=(), obs_var=None, footprint=(), background_ppm: float = 0.0) -> None:
-    """Observations, footprints and the background finite, error variances (where given)
-    finite and > 0 (ValueError naming the argument otherwise): a NaN or an infinity would
+    """Observations, footprints and the background finite, footprints >= 0, error variances
+    (where given) finite and > 0 (ValueError naming the argument otherwise): a NaN or an infinity would
     pass through an update into the ensemble. Shared by the scalar and the vector updates."""
     for name, a in (("obs_ppm", obs_ppm), ("footprint", footprint)):
         if not np.all(np.isfinite(a)):
             raise ValueError(f"`{name}` must be finite")
+    # ppm per unit flux: a negative one is no plume (and had been assimilated as one)
+    if not np.all(np.asarray(footprint, dtype=float) >= 0):
+        raise ValueError("`footprint` must be >= 0 (ppm per mg m^-2 s^-1)")
     if not np.isfinite(background_ppm):
         raise ValueError(f"`background_ppm` must be finite, got {background_ppm}")
     if obs_var is not None and not np.all((np.asarray(obs_var) > 0) & np.isfinite(obs_var)):
         raise ValueError("`obs_var` must be finite and > 0")
 
 
-def _check_ensemble(log_flux) -> np.ndarray:
+def _check_ensemble(log_flux, finite: bool = True) -> np.ndarray:
     u = np.asarray(log_flux, dtype=float)
     if u.ndim != 2 or u.shape[1] < 2:
         raise ValueError("`log_flux` must be shaped (flights, members) with members >= 2, "
                          f"got shape {u.shape}")
+    if finite and not np.all(np.isfinite(u)):   # one member's nan had made the moments nan
+        raise ValueError("`log_flux` must be finite")
     return u
 
 
@@ -296,7 +301,9 @@ def esmda_update(log_flux, obs_ppm, footprint, *, background_ppm: float, obs_var
     >>> bool(np.all(np.abs(np.exp(a.mean) - 250.0) < 25.0))   # 400 + 0.8 * 250 = 600 ppm
     True
     """
-    u = _check_ensemble(log_flux)
+    # the batched dynamics' own ensembles: an overflowing one is theirs to report (a flight's
+    # non-finite belief), and a scan of every member would cost 2% of the update
+    u = _check_ensemble(log_flux, finite=False)
     flights, _ = u.shape
     c = _as_flights("obs_ppm", obs_ppm, flights)
     k = _as_flights("footprint", footprint, flights)
@@ -505,6 +512,11 @@ def esmda_flight(log_flux, obs_ppm, footprint, *, background_ppm: float, obs_var
     (5000.0, True)
     """
     u = _check_ensemble(log_flux).copy()
+    fr.check_generator(rng)
+    if log_bounds is not None and not (len(log_bounds) == 2 and
+                                       float(log_bounds[0]) <= float(log_bounds[1])):
+        # np.clip with lo > hi had put every member at hi
+        raise ValueError(f"`log_bounds` must be (lo, hi) with lo <= hi, got {log_bounds!r}")
     flights, members = u.shape
     c = np.asarray(obs_ppm, dtype=float)
     if c.ndim == 1:

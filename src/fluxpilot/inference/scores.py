@@ -157,6 +157,8 @@ def crps_lognormal(mean_log, sd_log, y):
     m = np.asarray(mean_log, dtype=float)
     s = np.asarray(sd_log, dtype=float)
     y = np.asarray(y, dtype=float)
+    if np.any(s < 0):     # a negative sd went through the closed form: -ln 3 scored -84.19
+        raise ValueError("`sd_log` must be >= 0")
     w = (np.log(y) - m) / s
     return (y * (2.0 * ndtr(w) - 1.0)
             - 2.0 * np.exp(m + 0.5 * s * s) * (ndtr(w - s) + ndtr(s / np.sqrt(2.0)) - 1.0))

@@ -18,7 +18,7 @@ import math
 import numpy as np
 from numba import njit, prange, uint64, float64, int64
 
-__all__ = ["draw_seeds", "normals_for_seeds", "standard_normal", "uniform"]
+__all__ = ["check_generator", "draw_seeds", "normals_for_seeds", "standard_normal", "uniform"]
 
 
 def _ziggurat_tables(n: int = 256, r: float = 3.6541528853610088, v: float = 0.00492867323399):
@@ -104,8 +104,19 @@ def next_below(s, n):
     return int64(((next_u64(s) >> uint64(32)) * uint64(n)) >> uint64(32))
 
 
+def check_generator(rng, name: str = "rng") -> None:
+    """Refuse anything but a ``numpy.random.Generator`` (TypeError naming the argument): the
+    package passes one generator down and never seeds a fresh one, so an int seed or None
+    here is a caller's mistake (it had been an AttributeError from inside the draw)."""
+    if not isinstance(rng, np.random.Generator):
+        raise TypeError(f"`{name}` must be a numpy.random.Generator, passed down from the "
+                        f"caller (numpy.random.default_rng(seed) once), got "
+                        f"{type(rng).__name__}")
+
+
 def draw_seeds(rng: np.random.Generator, n: int) -> np.ndarray:
     """``n`` independent 64-bit stream seeds drawn from ``rng``, shape (n,) uint64."""
+    check_generator(rng)
     return rng.integers(0, np.iinfo(np.uint64).max, size=n, dtype=np.uint64, endpoint=True)
 
 

@@ -23,6 +23,7 @@ from numba import njit, prange
 from fluxpilot.config.distributions import Distribution, wrap_degrees
 from fluxpilot.config.scenario import Grid, Scenario, Weather
 from fluxpilot.model.dispersion import STABILITY_CLASSES
+from fluxpilot.kernels.streams import check_generator
 from fluxpilot.model.plume import gm3_to_ppm
 
 __all__ = ["WeatherDraw", "draw_weather", "drift_direction", "footprints_at",
@@ -90,6 +91,7 @@ def draw_weather(weather: Weather, flights: int, rng: np.random.Generator) -> We
     >>> sorted(set(w.stability.tolist()))
     [2, 3, 4]
     """
+    check_generator(rng)
     n = int(flights)
     return WeatherDraw(_draw(weather.wind_speed_m_s, n, rng, 0.1, 50.0),
                        _draw(weather.wind_direction_deg, n, rng, 0.0, 360.0),
