@@ -1242,3 +1242,23 @@ def test_the_python_api_names_bad_arguments():
         PAPER.replace(grid={"nx": 5})
     assert Grid(nx=np.int64(5)).nx == 5 and Grid(cell_size_m=np.float32(50.0)).cell_size_m == 50
     assert PAPER.replace(starts={**PAPER.starts, "a": (np.int64(1), 2)}).starts["a"] == (1, 2)
+
+
+def test_the_python_api_checks_quote_what_was_given():
+    # a class 9 beside all six valid ones had been reported as "got [1, 2, 3, 4, 5, 6]", a
+    # cell 1e20 as -9223372036854775808 (the cast), and numpy's int64(4) refused as a class
+    from fluxpilot.config.scenario import PAPER, Weather
+    from fluxpilot.errors import ScenarioError
+    from fluxpilot.model.weather import WeatherDraw, offset_kernels
+    from fluxpilot.survey.simulate import checked_cells
+
+    draw = WeatherDraw(np.full(7, 3.0), np.full(7, 270.0), np.array([1, 2, 3, 4, 5, 6, 9]))
+    with pytest.raises(ValueError, match=r"integers 1-6, got \[9\] \(int64\)"):
+        offset_kernels(PAPER.grid, draw, source_z_m=0.0, weather=PAPER.weather,
+                       molar_mass=44.01)
+    with pytest.raises(ValueError, match=r"cell \(1e\+20, 7\), observation 1 of the path"):
+        checked_cells([(1e20, 7.0)], PAPER)
+    assert Weather(stability=np.int64(4)).stability == 4
+    assert Weather(stability=[np.int64(2), np.int64(3)]).stability.params == (2, 3)
+    with pytest.raises(ScenarioError, match="must be 1-6 or A-F"):
+        Weather(stability=10**400)

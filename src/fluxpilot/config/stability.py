@@ -6,6 +6,9 @@ The dispersion coefficients of each class are physics and live in
 
 from __future__ import annotations
 
+import math
+import numbers
+
 from fluxpilot.config.validation import fail
 
 __all__ = ["STABILITY_LETTERS", "STABILITY_NAMES", "parse_stability", "stability_label"]
@@ -35,9 +38,12 @@ def parse_stability(value, key: str = "weather.stability") -> int:
     """
     if isinstance(value, bool):
         fail(key, value, _ALLOWED)
-    if isinstance(value, int) and value in STABILITY_LETTERS:     # no float(): 1e400 as int
+    # numpy's integers and floats too; no float() of an int: 1e400 as int
+    if isinstance(value, numbers.Integral) and int(value) in STABILITY_LETTERS:
         return int(value)
-    if isinstance(value, float) and value.is_integer() and int(value) in STABILITY_LETTERS:
+    if (isinstance(value, numbers.Real) and not isinstance(value, numbers.Integral)
+            and math.isfinite(value) and float(value).is_integer()
+            and int(value) in STABILITY_LETTERS):
         return int(value)
     if isinstance(value, str) and value.strip().lower() in _LOOKUP:
         return _LOOKUP[value.strip().lower()]

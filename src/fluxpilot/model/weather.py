@@ -173,8 +173,10 @@ def _draw_arrays(draw: WeatherDraw, n: int, what: str):
                          f"{stability.size} stability classes")
     if not (np.issubdtype(stability.dtype, np.integer)
             and np.all((stability >= 1) & (stability <= 6))):
+        bad = stability if not np.issubdtype(stability.dtype, np.integer) else \
+            stability[(stability < 1) | (stability > 6)]
         raise ValueError("the WeatherDraw's stability must be Pasquill-Gifford classes, "
-                         f"integers 1-6, got {np.unique(stability)[:6].tolist()}")
+                         f"integers 1-6, got {np.unique(bad)[:6].tolist()} ({stability.dtype})")
     if not (np.all(np.isfinite(speed)) and np.all(speed > 0) and np.all(np.isfinite(direction))):
         raise ValueError("the WeatherDraw's wind speeds must be finite and > 0 (m/s) and its "
                          "directions finite (degrees)")

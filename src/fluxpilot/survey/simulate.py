@@ -42,14 +42,15 @@ def checked_cells(cells, scenario: Scenario) -> np.ndarray:
             np.issubdtype(raw.dtype, np.floating) and np.all(np.isfinite(raw))
             and np.all(raw == np.round(raw)))):
         raise ValueError(f"cells must be integer cell indices (i, j), got {raw.dtype} values")
-    c = raw.astype(np.int64).reshape(-1, 2)
+    r = raw.reshape(-1, 2)
     g = scenario.grid
-    off = np.flatnonzero((c[:, 0] < 0) | (c[:, 0] >= g.nx) | (c[:, 1] < 0) | (c[:, 1] >= g.ny))
+    # compared before the cast, which would turn 1e20 into -9223372036854775808
+    off = np.flatnonzero((r[:, 0] < 0) | (r[:, 0] >= g.nx) | (r[:, 1] < 0) | (r[:, 1] >= g.ny))
     if off.size:
-        x0, y0 = c[off[0]]
-        raise ValueError(f"cell ({x0}, {y0}), observation {off[0] + 1} of the path, is off the "
-                         f"{g.nx} x {g.ny} grid")
-    return c
+        x0, y0 = r[off[0]]
+        raise ValueError(f"cell ({x0:g}, {y0:g}), observation {off[0] + 1} of the path, is off "
+                         f"the {g.nx} x {g.ny} grid")
+    return r.astype(np.int64)
 
 
 def observation_schedule(cells, scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
