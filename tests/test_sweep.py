@@ -708,7 +708,8 @@ def test_a_failed_cell_is_reported_and_the_others_go_on(tiny, local_run, tmp_pat
     (out / "cells" / bad).write_text("not a cell")          # its folder cannot be made
     assert _sweep(tiny, "--out", out, "--jobs", 2) == 1
     err = capsys.readouterr().err
-    assert f"failed: cell {bad}" in err and "is not a cell folder (a file or a link); remove it" in err
+    assert f"failed: cell {bad}" in err
+    assert "is not a cell folder (a file or a link); remove it" in err
     assert "--force" not in err          # which replaces cell folders only
     rows = _csv(out / "results.csv")
     assert [r["status"] for r in rows].count("done") == 7

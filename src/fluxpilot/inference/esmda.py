@@ -206,8 +206,9 @@ def _as_flights(name: str, value, flights: int) -> np.ndarray:
 
 def check_data(obs_ppm=(), obs_var=None, footprint=(), background_ppm: float = 0.0) -> None:
     """Observations, footprints and the background finite, footprints >= 0, error variances
-    (where given) finite and > 0 (ValueError naming the argument otherwise): a NaN or an infinity would
-    pass through an update into the ensemble. Shared by the scalar and the vector updates."""
+    (where given) finite and > 0 (ValueError naming the argument otherwise): a NaN or an
+    infinity would pass through an update into the ensemble. Shared by the scalar and the
+    vector updates."""
     for name, a in (("obs_ppm", obs_ppm), ("footprint", footprint)):
         if not np.all(np.isfinite(a)):
             raise ValueError(f"`{name}` must be finite")

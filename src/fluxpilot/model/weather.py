@@ -22,8 +22,8 @@ from numba import njit, prange
 
 from fluxpilot.config.distributions import Distribution, wrap_degrees
 from fluxpilot.config.scenario import Grid, Scenario, Weather
-from fluxpilot.model.dispersion import STABILITY_CLASSES
 from fluxpilot.kernels.streams import check_generator
+from fluxpilot.model.dispersion import STABILITY_CLASSES
 from fluxpilot.model.plume import gm3_to_ppm
 
 __all__ = ["WeatherDraw", "draw_weather", "drift_direction", "footprints_at",
