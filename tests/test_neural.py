@@ -604,11 +604,12 @@ def test_a_damaged_run_json_beside_a_checkpoint_still_resumes_bit_for_bit(tmp_pa
 
 def test_resume_episodes_that_the_runs_settings_refuse_are_one_line(tmp_path):
     # 1,100 episodes pass "at least the 1,024 done" but not "teacher_episodes (1,536) <=
-    # episodes": the config's ValueError came out as a traceback (exit 1); a checkpointed
-    # run now keeps its budget whatever --episodes says
-    folder = _interrupted_ppo(tmp_path / "b", teacher="tomax", teacher_episodes=1536)
-    with folder.lock(), pytest.raises(InputFileError, match=r"--episodes 1,100 differs from "
-                                      r"the run's budget of 1,536: ppo's learning rate"):
+    # episodes": the config's ValueError came out as a traceback (exit 1). Without an
+    # annealed learning rate another budget is allowed, so the settings decide
+    folder = _interrupted_ppo(tmp_path / "b", teacher="tomax", teacher_episodes=1536,
+                              anneal_lr=False)
+    with folder.lock(), pytest.raises(InputFileError, match=r"--episodes 1,100 does not fit "
+                                      r"the run's settings: `teacher_episodes`"):
         open_neural_training(folder, "ppo", resume=True, episodes=1100)
 
 
