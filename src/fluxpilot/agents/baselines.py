@@ -71,7 +71,7 @@ class PathPolicy(BasePolicy):
         if len(c) != T:
             raise FluxpilotError(f"the path has {len(c)} observations; the scenario's flight "
                                  f"takes {T} (flight.observations): give exactly {T} cells")
-        off = (c[:, 0] < 0) | (c[:, 0] >= g.nx) | (c[:, 1] < 0) | (c[:, 1] >= g.ny)
+        off = moves.off_grid(c, g.nx, g.ny)
         if off.any():
             n = int(np.argmax(off))
             raise FluxpilotError(f"observation {n + 1} of the path, cell ({c[n, 0]}, {c[n, 1]}), "

@@ -295,8 +295,7 @@ class SamplingDynamics:
             cells = self.edges[rng.integers(0, len(self.edges), size=n)]
         else:
             cells = _per_flight("start", start, n, (2,), np.int64)
-            if np.any((cells[:, 0] < 0) | (cells[:, 0] >= self.nx) | (cells[:, 1] < 0)
-                       | (cells[:, 1] >= self.ny)):
+            if moves.off_grid(cells, self.nx, self.ny).any():
                 raise ValueError(f"start cells must lie in the {self.nx} x {self.ny} grid")
         s = self.scenario
         if flux is None:
@@ -339,8 +338,7 @@ class SamplingDynamics:
         if source is None:
             return rng.integers(0, len(self.candidates), size=n).astype(np.int64)
         cells = _per_flight("source", source, n, (2,), np.int64)
-        if np.any((cells[:, 0] < 0) | (cells[:, 0] >= self.nx) | (cells[:, 1] < 0)
-                  | (cells[:, 1] >= self.ny)):      # flattened, (0, 10) would be (1, 0)
+        if moves.off_grid(cells, self.nx, self.ny).any():   # flattened, (0, 10) would be (1, 0)
             raise ValueError(f"true source cells must lie in the {self.nx} x {self.ny} grid")
         flat = self.candidates[:, 0] * self.ny + self.candidates[:, 1]
         lookup = np.full(self.nx * self.ny, -1, np.int64)

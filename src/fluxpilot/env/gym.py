@@ -206,8 +206,7 @@ class _FlightsView:
     def _new_flights(self, n: int, options: dict, mask: np.ndarray | None = None) -> Flights:
         """``n`` new flights; ``mask``: (num_envs,) bool, the flights of the batch they
         replace, whose own entries a per-flight ``flux`` or ``source`` (one per flight of the
-        batch) gives them."""
-        self._check_options(options)
+        batch) gives them; the caller has checked ``options`` (:meth:`_check_options`)."""
         start = _start_arg(self.scenario, options["start"]) if "start" in options else self._start
         source = options.get("source")
         if source is not None:
@@ -292,7 +291,9 @@ class DroneFluxEnv(_FlightsView, gym.Env):
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
-        self._state = self._new_flights(1, options or {})
+        options = options or {}
+        self._check_options(options)
+        self._state = self._new_flights(1, options)
         return _first(self._obs()), {k: v[0] for k, v in _info(self.dynamics, self._state).items()}
 
     def step(self, action):
@@ -337,7 +338,7 @@ class DroneFluxVectorEnv(_FlightsView, VectorEnv):
         super().reset(seed=seed)
         options = dict(options or {})
         mask = options.pop("reset_mask", None)
-        self._check_options(options)         # also where the mask resets no flight
+        self._check_options(options)         # once, also where the mask resets no flight
         if mask is None or self._state is None:
             self._state = self._new_flights(self.num_envs, options)
             self._autoreset[:] = False

@@ -23,6 +23,7 @@ from numba import njit
 
 __all__ = ["ACTIONS", "DX", "DY", "HOVER", "N_MOVES", "available_actions", "available_at",
            "cell_centres", "cell_of", "centre_of", "edge_cells", "is_transit", "move",
+           "off_grid",
            "moved_at", "pick_available", "pick_available_at", "source_cell", "transit_action",
            "transit_target"]
 
@@ -34,6 +35,19 @@ DX = np.array([1, -1, 0, 0, 0], dtype=np.int64)
 """Change of ``i`` of each move."""
 DY = np.array([0, 0, 1, -1, 0], dtype=np.int64)
 """Change of ``j`` of each move."""
+
+
+def off_grid(cells, nx: int, ny: int) -> np.ndarray:
+    """Which of ``cells`` (array_like (n, 2), cell indices) lie off an ``nx`` x ``ny`` grid,
+    shape (n,) bool (numpy would wrap a negative index round to the far edge).
+
+    Examples
+    --------
+    >>> off_grid([(0, 0), (-1, 3), (9, 10)], 10, 10).tolist()
+    [False, True, True]
+    """
+    c = np.asarray(cells).reshape(-1, 2)
+    return (c[:, 0] < 0) | (c[:, 0] >= nx) | (c[:, 1] < 0) | (c[:, 1] >= ny)
 
 
 # -- moves -----------------------------------------------------------------------------------

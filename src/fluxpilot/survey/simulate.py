@@ -17,7 +17,7 @@ from fluxpilot.config.scenario import Scenario
 from fluxpilot.errors import FluxpilotError
 from fluxpilot.model import sensing
 from fluxpilot.model.footprint import Footprint
-from fluxpilot.model.grid import centre_of
+from fluxpilot.model.grid import centre_of, off_grid
 from fluxpilot.survey.logs import MAX_PPM, FlightLog
 
 __all__ = ["checked_cells", "observation_schedule", "simulate_log"]
@@ -45,7 +45,7 @@ def checked_cells(cells, scenario: Scenario) -> np.ndarray:
     r = raw.reshape(-1, 2)
     g = scenario.grid
     # compared before the cast, which would turn 1e20 into -9223372036854775808
-    off = np.flatnonzero((r[:, 0] < 0) | (r[:, 0] >= g.nx) | (r[:, 1] < 0) | (r[:, 1] >= g.ny))
+    off = np.flatnonzero(off_grid(r, g.nx, g.ny))
     if off.size:
         x0, y0 = r[off[0]]
         raise ValueError(f"cell ({x0:g}, {y0:g}), observation {off[0] + 1} of the path, is off "
