@@ -172,6 +172,45 @@ def test_a_mask_of_the_wrong_shape_or_a_bad_noise_variance_is_refused():
         get_policy("infotaxis-path", PAPER, None)
 
 
+def test_an_observation_whose_arrays_do_not_fit_is_refused_before_the_compiled_kernels():
+    # the kernels index the posterior, candidates, cells and kernels unchecked: a posterior of
+    # fewer flights, a candidate off the grid or kernels of fewer flights had read past them
+    from fluxpilot.agents.infotaxis import (expected_concentration, expected_information_hops,
+                                            expected_information_map)
+
+    obs, mask = _fake(np.random.default_rng(8), flights=4)
+    calls = (lambda o: expected_information_gain(o, R),
+             lambda o: expected_information_map(o, R),
+             lambda o: expected_information_hops(o, R, reach_offsets(2)),
+             lambda o: expected_information_paths(o, R, 2, mask),
+             expected_concentration)
+    post = obs.posterior
+    bad = {
+        r"posterior's `p` must be shaped \(flights, candidates\) = \(4, 20\)":
+            dict(posterior=SimpleNamespace(p=post.p[:2], mean_flux=post.mean_flux,
+                                           var_flux=post.var_flux)),
+        r"posterior's `var_flux` must be shaped":
+            dict(posterior=SimpleNamespace(p=post.p, mean_flux=post.mean_flux,
+                                           var_flux=post.var_flux[:, :5])),
+        r"`candidates` must be cells of the kernels' 10 x 10 grid":
+            dict(candidates=obs.candidates + 10),
+        r"`candidates` must be shaped \(candidates, 2\)": dict(candidates=obs.candidates[:, 0]),
+        r"`kernels` must be shaped \(flights, 2 nx - 1, 2 ny - 1\) with 4 flights":
+            dict(kernels=obs.kernels[:2]),
+        r"`x`, `y` must be 4 cells of the kernels' 10 x 10 grid": dict(x=obs.x + 10),
+        r"`t` must be shaped \(4,\)": dict(t=obs.t[:1]),
+    }
+    for message, change in bad.items():
+        wrong = SimpleNamespace(**{**vars(obs), **change})
+        for call in calls:
+            if "`t`" in message and call is not calls[3]:
+                continue                      # only the path planner reads the time
+            with pytest.raises(ValueError, match=message):
+                call(wrong)
+    for call in calls:                        # the fitting observation still plans
+        assert not np.any(np.isnan(call(obs)))
+
+
 def test_a_cell_of_huge_flux_variance_leaves_every_available_move_finite():
     # the survey posterior gives a cell the data all but rule out a flux variance of 1e22
     # and more: the pair terms' a d - b^2 had cancelled to 0, the path's information was

@@ -510,6 +510,19 @@ def test_bad_input_names_the_argument():
     post = L.location_posterior(I, S, **PRIOR)
     with pytest.raises(ValueError, match="footprint"):
         L.predictive_moments(post, np.zeros((2, 4)))
+    # a negative variance made the predictive variance smaller than the flux's share; a
+    # negative footprint added information no plume gives (both the running sums' whole say)
+    with pytest.raises(ValueError, match="`obs_var` must be a finite variance >= 0"):
+        L.predictive_moments(post, np.zeros((2, 3)), obs_var=-1.0)
+    with pytest.raises(ValueError, match="`footprint` must be finite and >= 0"):
+        L.predictive_moments(post, -np.ones((2, 3)))
+    for bad, name in (([[-0.5, 0.0, 0.0]] * 2, "footprint"), ([[np.nan, 0.0, 0.0]] * 2,
+                                                              "footprint")):
+        with pytest.raises(ValueError, match=f"`{name}` must be finite and >= 0"):
+            L.add_observation(I, S, bad, [10.0, 10.0], 25.0)
+    with pytest.raises(ValueError, match="`excess_ppm` must be finite"):
+        L.add_observation(I, S, np.ones((2, 3)), [np.nan, 10.0], 25.0)
+    assert not I.any() and not S.any()           # nothing was added before the refusal
 
 
 _KERNEL_HASH = """

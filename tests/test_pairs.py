@@ -209,3 +209,14 @@ def test_no_data_is_the_prior_and_bad_input():
         PP.pair_posterior(np.arange(4.0).reshape(1, 2, 2), np.zeros((1, 2)), **PRIOR)
     with pytest.raises(ValueError, match="at least 2"):
         PP.pair_posterior(np.zeros((1, 1, 1)), np.zeros((1, 1)), **PRIOR)
+    # a pair's block that is not positive semi-definite has no Gaussian likelihood: its
+    # integral grows without bound (the kernel's overflow had come back as the posterior)
+    info = np.array([[[1e-3, 2e-3, 0.0], [2e-3, 1e-3, 0.0], [0.0, 0.0, 1e-3]]])
+    with pytest.raises(ValueError, match=r"positive semi-definite .* flight 0, cells 0 and 1"):
+        PP.pair_posterior(info, np.array([[0.1, 0.1, 0.1]]), **PRIOR)
+    # sums of k k^T / R are, up to rounding, and pass (a rank-one block exactly at the bound)
+    I, S = np.zeros((1, 3, 3)), np.zeros((1, 3))
+    PP.add_observation_pairs(I, S, [[0.3, 0.7, 0.1]], [120.0], 75.0)
+    assert np.isclose(PP.pair_posterior(I, S, **PRIOR).p.sum(), 1.0)
+    with pytest.raises(ValueError, match="`footprint` must be finite and >= 0"):
+        PP.add_observation_pairs(I, S, [[0.3, -0.7, 0.1]], [120.0], 75.0)

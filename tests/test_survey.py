@@ -426,6 +426,34 @@ def test_a_hover_in_place_begun_counts_and_a_drone_leaving_does_not():
     assert (st.observations, st.readings_missing, st.passes, st.done) == (17, 0, 0, True)
 
 
+def test_readings_in_transit_on_the_way_to_the_next_waypoint_are_a_pass_not_an_observation():
+    # a log ending with readings logged between two waypoints of a hop had its last stretch
+    # counted as the observation being taken: `next` said to hover 110 s at the transit's
+    # cell and then skipped the planned waypoint (a review's grid survey, 2026-12-16)
+    from fluxpilot.agents.baselines import PathPolicy
+
+    cells = [(0, 1), (3, 1), (6, 1)] + [(6, 4)] * 13
+    policy = PathPolicy(cells, PAPER)
+    rows = "".join(f"{t * 10},{50 + 100 * x},{50 + 100 * y},10,400\n"
+                   for t, (x, y) in enumerate([(0, 1)] * 12 + [(3, 1)] * 12))
+    transit = "".join(f"{300 + 10 * i},{50 + 100 * x},150,10,400\n"
+                      for i, x in enumerate((4, 5)))
+    for tail, cell in ((transit[:transit.index("\n") + 1], (4, 1)), (transit, (5, 1))):
+        obs = fieldlog.group_readings(fieldlog.parse_log(
+            "time,x_m,y_m,z_m,co2_ppm\n" + rows + tail, PAPER), PAPER)
+        st = plans.next_step(policy, obs, PAPER, rng=np.random.default_rng(0))
+        assert (st.cell, st.observations, st.readings_missing) == (cell, 2, 0)
+        assert st.next_cell == (6, 1) and st.action == "transit"
+    # a reading at the target is its observation begun; one off the way still counts (the
+    # team flew elsewhere: only the log can say where the drone is)
+    for tail, cell, missing in (("300,650,150,10,400\n", (6, 1), 11),
+                                ("300,450,450,10,400\n", (4, 4), 11)):
+        obs = fieldlog.group_readings(fieldlog.parse_log(
+            "time,x_m,y_m,z_m,co2_ppm\n" + rows + tail, PAPER), PAPER)
+        st = plans.next_step(policy, obs, PAPER, rng=np.random.default_rng(0))
+        assert (st.cell, st.observations, st.readings_missing) == (cell, 3, missing)
+
+
 def test_a_log_at_another_rate_is_cut_by_the_sensors_sampling_time():
     # a 1 Hz analyser hovering the paper's 120 s gave 10 observations of 12 readings
     rows = "".join(f"{t},250,750,10,600\n" for t in range(120))

@@ -400,12 +400,9 @@ def _eig_map_kernel(kernels, cand, p, mean_phi, var_phi, R, nx, ny, out):
 
 def expected_information_map(observation: Observation, obs_var: float) -> np.ndarray:
     """Expected information (nats) of an observation at every cell, shape (flights, nx, ny)."""
-    post, K = observation.posterior, observation.kernels
-    nx, ny = (K.shape[1] + 1) // 2, (K.shape[2] + 1) // 2
+    K, cand, p, mean_phi, var_phi, nx, ny = _belief(observation)
     out = np.empty((observation.size, nx, ny))
-    _eig_map_kernel(K, observation.candidates, np.ascontiguousarray(post.p),
-                    np.ascontiguousarray(post.mean_flux), np.ascontiguousarray(post.var_flux),
-                    _noise_variance(obs_var), nx, ny, out)
+    _eig_map_kernel(K, cand, p, mean_phi, var_phi, _noise_variance(obs_var), nx, ny, out)
     return out
 
 
@@ -437,14 +434,14 @@ def expected_information_gain(observation: Observation, obs_var: float) -> np.nd
 def _gains(observation: Observation, obs_var: float, offsets: np.ndarray):
     """Expected information at each flight's cell + ``offsets`` ((flights, n), -inf off the
     grid) and the first best offset of each flight ((flights,) int64)."""
-    post, K = observation.posterior, observation.kernels
-    nx, ny = (K.shape[1] + 1) // 2, (K.shape[2] + 1) // 2
+    K, cand, p, mean_phi, var_phi, nx, ny = _belief(observation)
+    offsets = np.ascontiguousarray(offsets, dtype=np.int64)
+    if offsets.ndim != 2 or offsets.shape[1] != 2:
+        raise ValueError(f"`offsets` must be shaped (n, 2), got {offsets.shape}")
     gain = np.empty((observation.size, len(offsets)))
     best = np.empty(observation.size, np.int64)
-    _eig_reach_kernel(K, observation.x, observation.y, offsets, observation.candidates,
-                      np.ascontiguousarray(post.p), np.ascontiguousarray(post.mean_flux),
-                      np.ascontiguousarray(post.var_flux), _noise_variance(obs_var), nx, ny,
-                      gain, best)
+    _eig_reach_kernel(K, observation.x, observation.y, offsets, cand, p, mean_phi, var_phi,
+                      _noise_variance(obs_var), nx, ny, gain, best)
     return gain, best
 
 
@@ -455,6 +452,43 @@ def _noise_variance(obs_var) -> float:
     if not (v > 0 and math.isfinite(v)):
         raise ValueError(f"`obs_var` must be a finite noise variance > 0 (ppm^2), got {obs_var!r}")
     return v
+
+
+def _belief(observation: Observation):
+    """The arrays the compiled kernels index unchecked, checked to fit one another: the
+    kernels ``(flights, 2 nx - 1, 2 ny - 1)``, the candidate cells on that grid, the
+    posterior's ``p``, ``mean_flux``, ``var_flux`` ``(flights, candidates)`` and the flights'
+    cells on the grid; a ValueError naming the array otherwise (a mis-sized one had read out
+    of bounds). Returns ``(kernels, candidates, p, mean_flux, var_flux, nx, ny)``."""
+    K, cand, post = observation.kernels, observation.candidates, observation.posterior
+    F = observation.size
+    if K is None or cand is None or post is None:
+        raise ValueError("the observation needs `kernels`, `candidates` and `posterior` (a "
+                         "survey with a source at an unknown cell)")
+    K = np.asarray(K)
+    if K.ndim != 3 or K.shape[0] != F or K.shape[1] % 2 == 0 or K.shape[2] % 2 == 0:
+        raise ValueError(f"`kernels` must be shaped (flights, 2 nx - 1, 2 ny - 1) with "
+                         f"{F} flights, got {K.shape}")
+    nx, ny = (K.shape[1] + 1) // 2, (K.shape[2] + 1) // 2
+    cand = np.asarray(cand)
+    if cand.ndim != 2 or cand.shape[1] != 2 or cand.shape[0] < 1:
+        raise ValueError(f"`candidates` must be shaped (candidates, 2), got {cand.shape}")
+    if np.any((cand[:, 0] < 0) | (cand[:, 0] >= nx) | (cand[:, 1] < 0) | (cand[:, 1] >= ny)):
+        raise ValueError(f"`candidates` must be cells of the kernels' {nx} x {ny} grid")
+    arrays = [np.ascontiguousarray(getattr(post, name), dtype=float)
+              for name in ("p", "mean_flux", "var_flux")]
+    for name, a in zip(("p", "mean_flux", "var_flux"), arrays):
+        if a.shape != (F, cand.shape[0]):
+            raise ValueError(f"the posterior's `{name}` must be shaped (flights, candidates) "
+                             f"= {(F, cand.shape[0])}, got {a.shape}")
+    x, y = np.asarray(observation.x), np.asarray(observation.y)
+    if x.shape != (F,) or y.shape != (F,) or np.any((x < 0) | (x >= nx) | (y < 0) | (y >= ny)):
+        raise ValueError(f"the observation's cells `x`, `y` must be {F} cells of the kernels' "
+                         f"{nx} x {ny} grid")
+    if np.shape(observation.t) != (F,):
+        raise ValueError(f"the observation's `t` must be shaped ({F},), got "
+                         f"{np.shape(observation.t)}")
+    return (K, np.ascontiguousarray(cand, dtype=np.int64), *arrays, nx, ny)
 
 
 def expected_information_paths(observation: Observation, obs_var: float, horizon: int,
@@ -479,8 +513,7 @@ def expected_information_paths(observation: Observation, obs_var: float, horizon
         ``-inf`` for masked moves; with ``horizon = 1`` infotaxis's criterion (up to the
         components kept: ``_PATH_KEEP`` here, ``_KEEP`` there).
     """
-    post, K = observation.posterior, observation.kernels
-    nx, ny = (K.shape[1] + 1) // 2, (K.shape[2] + 1) // 2
+    K, cand, p, mean_phi, var_phi, nx, ny = _belief(observation)
     left = (observation.horizon - 1 - np.asarray(observation.t)).astype(np.int64)
     mask = np.asarray(action_mask)
     if mask.shape != (observation.size, N_MOVES):   # the kernel indexes it unchecked
@@ -491,9 +524,7 @@ def expected_information_paths(observation: Observation, obs_var: float, horizon
     gain = np.empty((observation.size, N_MOVES))
     _path_kernel(K, observation.x, observation.y, left,
                  np.ascontiguousarray(mask, dtype=np.bool_), _MOVES, path_moves(horizon),
-                 observation.candidates, np.ascontiguousarray(post.p),
-                 np.ascontiguousarray(post.mean_flux), np.ascontiguousarray(post.var_flux),
-                 _noise_variance(obs_var), nx, ny, gain)
+                 cand, p, mean_phi, var_phi, _noise_variance(obs_var), nx, ny, gain)
     return gain
 
 
@@ -521,14 +552,11 @@ def expected_concentration(observation: Observation) -> np.ndarray:
     A known source has no posterior over cells: a ValueError (``tomax`` takes its footprint
     instead).
     """
-    K = observation.kernels
-    nx, ny = (K.shape[1] + 1) // 2, (K.shape[2] + 1) // 2
-    post = observation.posterior
-    if post is None:               # a known source under the flight's weather
+    if observation.posterior is None:     # a known source under the flight's weather
         raise ValueError("expected_concentration needs a posterior over candidate cells")
+    K, cand, p, mean_phi, _, nx, ny = _belief(observation)
     out = np.empty((observation.size, nx, ny))
-    _expected_map(K, observation.candidates, np.ascontiguousarray(post.p * post.mean_flux),
-                  nx, ny, out)
+    _expected_map(K, cand, p * mean_phi, nx, ny, out)
     return out
 
 

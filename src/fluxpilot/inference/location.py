@@ -1190,6 +1190,12 @@ def _add_score(score, k, excess_ppm, obs_var) -> np.ndarray:
     R = np.broadcast_to(np.asarray(obs_var, dtype=float), (F,))
     if np.any(~(R > 0)):
         raise ValueError("`obs_var` must be > 0")
+    # a negative footprint would add information the plume cannot give (and the running
+    # sums are the whole belief: nothing downstream could tell)
+    if not np.all(k >= 0) or not np.all(np.isfinite(k)):
+        raise ValueError("`footprint` must be finite and >= 0 (ppm per mg m^-2 s^-1)")
+    if not np.all(np.isfinite(d)):
+        raise ValueError("`excess_ppm` must be finite")
     w = k / R[:, None]
     score += w * d[:, None]
     return w
@@ -1270,6 +1276,10 @@ def predictive_moments(post: LocationPosterior, footprint, *, obs_var=0.0):
         raise ValueError(f"`footprint` must be shaped (flights, C) = {(F, C)} or (flights, A, "
                          f"C), got {k.shape}")
     R = np.asarray(obs_var, dtype=float)
+    if not (np.all(R >= 0) and np.all(np.isfinite(R))):
+        raise ValueError("`obs_var` must be a finite variance >= 0 (ppm^2)")
+    if not (np.all(k >= 0) and np.all(np.isfinite(k))):
+        raise ValueError("`footprint` must be finite and >= 0 (ppm per mg m^-2 s^-1)")
     mean_cell = k * m
     var_cell = k * k * v
     mean = np.sum(p * mean_cell, axis=-1)

@@ -376,6 +376,19 @@ def pair_posterior(info, score, *, prior_log_mean: float, prior_log_sd: float,
         raise ValueError(f"`outer` must be >= 16, got {outer}")
     mu0, s0, logpi_c = _check_prior(prior_log_mean, prior_log_sd, log_prior, C)
     pairs = pair_cells(C)
+    Iaa = I[:, pairs[:, 0], pairs[:, 0]]
+    Iab = I[:, pairs[:, 0], pairs[:, 1]]
+    Ibb = I[:, pairs[:, 1], pairs[:, 1]]
+    # each pair's likelihood is a Gaussian in its two fluxes only where its 2 x 2 block is
+    # positive semi-definite (sums of k k^T / R are, up to rounding); otherwise the exact
+    # integral diverges and the quadrature's finite answer (a pair of I_ab = 2 I_aa = 2 I_bb
+    # had come out 0.1 % probable) is its truncation's. The tolerance lets sums rounded to
+    # six digits through (near-collinear ones exceed the bound by 2e-6 relatively)
+    outside = Iab * Iab > Iaa * Ibb * (1.0 + 1e-5) + 1e-300
+    if np.any(outside):
+        f, q = np.argwhere(outside)[0]
+        raise ValueError(f"`info` must be positive semi-definite (a sum of k k^T / R): flight "
+                         f"{f}, cells {pairs[q, 0]} and {pairs[q, 1]} have I_ab^2 > I_aa I_bb")
     lp = logpi_c[pairs[:, 0]] + logpi_c[pairs[:, 1]]
     fin = np.isfinite(lp)
     lp = lp - (lp[fin].max() + math.log(np.sum(np.exp(lp[fin] - lp[fin].max()))))
@@ -388,9 +401,6 @@ def pair_posterior(info, score, *, prior_log_mean: float, prior_log_sd: float,
     logp = a - logz
     p = np.exp(logp)
     Sa, Sb = S[:, pairs[:, 0]], S[:, pairs[:, 1]]
-    Iaa = I[:, pairs[:, 0], pairs[:, 0]]
-    Iab = I[:, pairs[:, 0], pairs[:, 1]]
-    Ibb = I[:, pairs[:, 1], pairs[:, 1]]
     e1, e2, v1, v2, e12 = out[..., 5], out[..., 6], out[..., 7], out[..., 8], out[..., 9]
     ell = Sa * e1 + Sb * e2 - 0.5 * (Iaa * (v1 + e1 * e1) + 2.0 * Iab * e12 + Ibb * (v2 + e2 * e2))
     with np.errstate(invalid="ignore"):

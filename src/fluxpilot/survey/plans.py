@@ -314,10 +314,12 @@ def _leaving(policy: Policy, obs: Observations, scenario: Scenario, per: int,
     begun, and the action it is leaving on (None where there is none to give).
 
     Leaving, for a few readings (under half a full observation's): once the budget is used
-    up, anywhere (the way home); in the cell of a full observation, where the policy, asked
-    at the flight's state after that one, moves on (it would hover for the next). The policy
-    is asked on a copy of ``rng``, so that an observation begun is stepped from the
-    generator as it would be without the question. A policy that draws its actions
+    up, anywhere (the way home); in the cell of the last full observation, where the policy,
+    asked at the flight's state after that one, moves on (it would hover for the next); on
+    the way of the transit the policy chose there, short of its target (readings logged in
+    transit, every short stretch since that observation between its cell and the target).
+    The policy is asked on a copy of ``rng``, so that an observation begun is stepped from
+    the generator as it would be without the question. A policy that draws its actions
     (``deterministic`` False) cannot be asked what it did: its readings count as an
     observation begun.
     """
@@ -327,13 +329,26 @@ def _leaving(policy: Policy, obs: Observations, scenario: Scenario, per: int,
     before = obs.head(n - 1)
     if int(before.flight_observations(per).sum()) >= scenario.flight.observations:
         return True, None      # the budget was used up: the drone can only be going home
-    if np.any(obs.cell[-1] != obs.cell[-2]) or not getattr(policy, "deterministic", False):
+    full = np.flatnonzero(2 * np.asarray(obs.readings) >= per)
+    if full.size == 0 or not getattr(policy, "deterministic", False):
         return False, None
+    j = int(full[-1])              # the last full observation: all after it are short
+    here = obs.cell[j]
     probe = copy.deepcopy(rng)
-    view = flight_observation(before, scenario, probe)
+    view = flight_observation(obs.head(j + 1), scenario, probe)
     mask = available_actions(view.x, view.y, scenario.grid.nx, scenario.grid.ny)
     a = int(policy.act(view, mask, probe)[0])
-    return (a != HOVER), (a if a != HOVER else None)
+    if np.all(obs.cell[j + 1:] == here):       # still in the cell of that observation
+        return (a != HOVER), (a if a != HOVER else None)
+    if not is_transit(a):
+        return False, None
+    target = np.array(transit_target(a, scenario.grid.ny), dtype=np.int64)
+    lo, hi = np.minimum(here, target), np.maximum(here, target)
+    since = obs.cell[j + 1:]
+    on_the_way = np.all((since >= lo) & (since <= hi))
+    if on_the_way and np.any(obs.cell[-1] != target):
+        return True, a             # in transit: the answer is to fly on to the target
+    return False, None
 
 
 def next_step(policy: Policy, obs: Observations, scenario: Scenario, *,
@@ -347,7 +362,9 @@ def next_step(policy: Policy, obs: Observations, scenario: Scenario, *,
     between waypoints (readings logged in transit) or the tail of a visit, which the belief
     assimilates and the flight's count leaves out. A few readings at the end in the cell of
     a full observation are the next one begun if the policy hovers there, the drone leaving
-    if it moves on (then the answer is that move), and after the budget the way home
+    if it moves on (then the answer is that move); a few on the way of the transit the
+    policy chose after its last full observation, short of the target, are the drone in
+    transit (the answer: fly on to the target); after the budget, the way home
     (:func:`_leaving`).
 
     Parameters
