@@ -37,6 +37,32 @@ def test_the_adapter_resets_finished_flights_at_once_like_sb3_expects():
     assert env.action_masks().shape == (3, 5)
 
 
+def test_the_adapters_infos_are_each_flights_as_a_single_env_gives_them():
+    # every info had been {} (the estimate and the truth of a finished flight lost to SB3's
+    # callbacks, where a DummyVecEnv of single envs passes them) and reset_infos never set
+    env = SB3VecEnv(num_envs=3, reward="crps", seed=0, start=(4, 4))
+    env.reset()
+    keys = {"action_mask", "flux_geometric_mean", "flux_median", "log_flux_sd", "true_flux"}
+    assert [set(i) for i in env.reset_infos] == [keys] * 3
+    single = gym.make("fluxpilot/DroneFlux-v0", start=(4, 4)).reset(seed=0)[1]
+    assert set(single) == keys
+    for t in range(15):
+        before = [dict(i) for i in env.reset_infos]
+        _, _, dones, infos = env.step(np.full(3, 4))
+        assert all(keys <= set(i) for i in infos)
+        assert all(isinstance(i["flux_median"], float) and i["action_mask"].shape == (5,)
+                   for i in infos)
+    assert dones.all()
+    # the final step's info is the finished flight's (its truth), reset_infos the new one's
+    assert [i["true_flux"] for i in infos] != [i["true_flux"] for i in env.reset_infos]
+    assert [i["true_flux"] for i in infos] == [i["true_flux"] for i in before]
+    # a fractional action is refused, as the native env refuses it (a cast had truncated
+    # 2.7 to move 2)
+    with pytest.raises(ValueError, match=r"actions must be ints in 0-4"):
+        env.step(np.array([0.9, 2.7, 1.0]))
+    env.step(np.array([0.0, 2.0, 1.0]))           # integral floats pass, as SB3 gives them
+
+
 def test_the_adapter_is_reproducible_by_seed():
     def returns(seed):
         env = SB3VecEnv(num_envs=4, reward="kl", seed=seed)

@@ -404,6 +404,39 @@ def test_the_plume_takes_the_readings_mean_wind_and_warns_in_near_calm_air():
     assert any("mean wind below 1 m/s" in w for w in infer_flux(bare, calm, rng=0).warnings)
 
 
+def test_a_wind_that_turned_over_a_steady_wind_log_is_warned_of_with_the_remedy():
+    # two flights of one day under 300 and 330 deg, logged as one: the plume at their mean
+    # 315 put the source at (1, 7) with p 1.000 and a flux 4 times the truth, and the only
+    # word was a chi-square misfit (a review's field day, 2026-12-16)
+    from fluxpilot.survey.infer import infer_flux
+
+    def obs_with(dirs, scenario=PAPER, per=12):
+        rows = "".join(f"250,750,10,600,4,{d}\n" for d in dirs for _ in range(per))
+        return fieldlog.group_readings(fieldlog.parse_log(
+            "x_m,y_m,z_m,co2_ppm,wind_speed_m_s,wind_direction_deg\n" + rows, scenario),
+            scenario)
+
+    turned = [w for w in infer_flux(obs_with([300] * 8 + [330] * 10), PAPER, rng=0).warnings
+              if "wind turned" in w]
+    assert len(turned) == 1 and "-17 to +13 deg from the one mean wind (317 deg)" in turned[0]
+    assert "18 observations, more than one flight's 16: several flights?" in turned[0]
+    assert "weather.direction_drift_deg > 0" in turned[0]
+    # across north it is the circular difference; a gusty 10 deg either way is not a turn
+    assert any("wind turned" in w for w in
+               infer_flux(obs_with([350, 30]), PAPER, rng=0).warnings)
+    assert not any("wind turned" in w for w in
+                   infer_flux(obs_with([355, 5, 10, 350]), PAPER, rng=0).warnings)
+    # a pass's few readings are gusts, not a turn; a drifting scenario has each its own
+    passes = fieldlog.group_readings(fieldlog.parse_log(
+        "x_m,y_m,z_m,co2_ppm,wind_speed_m_s,wind_direction_deg\n"
+        + "250,750,10,600,4,320\n" * 24 + "350,750,10,600,4,200\n" * 2, PAPER), PAPER)
+    assert passes.readings.tolist() == [12, 12, 2]
+    assert not any("wind turned" in w for w in infer_flux(passes, PAPER, rng=0).warnings)
+    drift = PAPER.replace(weather=replace(PAPER.weather, direction_drift_deg=5.0))
+    assert not any("wind turned" in w for w in
+                   infer_flux(obs_with([300, 330], drift), drift, rng=0).warnings)
+
+
 def test_observations_carry_the_plume_wind_that_the_figure_warnings_and_next_read():
     # the wind the footprints were computed under is kept with the observations, and the
     # field figure, the light-wind warning and next's flight weather all read that one

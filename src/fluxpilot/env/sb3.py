@@ -104,20 +104,31 @@ class SB3VecEnv(VecEnv):
         self._reset_seeds()
         self._reset_options()
         self._mask = info["action_mask"].astype(bool)
+        self.reset_infos = _info_rows(info, range(self.num_envs))
         return obs
 
     def step_async(self, actions: np.ndarray) -> None:
-        self._actions = np.asarray(actions, dtype=np.int64).reshape(self.num_envs)
+        a = np.asarray(actions)
+        if a.dtype.kind == "f" and np.any(a != np.round(a)):
+            # a cast would truncate them (2.7 became move 2); the native env refuses them
+            raise ValueError(f"actions must be ints in 0-4 (the action space), got "
+                             f"{a.reshape(-1)[:8].tolist()}")
+        self._actions = a.astype(np.int64).reshape(self.num_envs)
 
     def step_wait(self):
         obs, rewards, terminated, truncated, info = self.venv.step(self._actions)
         dones = terminated | truncated
-        infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
+        # each flight's info as a single env's (the finished flights' final values: the
+        # estimate, the truth), as SB3's callbacks and Monitor read them
+        infos = _info_rows(info, range(self.num_envs))
         if dones.any():
-            for i in np.flatnonzero(dones):
+            done = np.flatnonzero(dones)
+            for i in done:
                 infos[i]["terminal_observation"] = _row(obs, i)
                 infos[i]["TimeLimit.truncated"] = bool(truncated[i] and not terminated[i])
             obs, info = self.venv.reset(options={"reset_mask": dones})   # SB3: reset at once
+            for i, row in zip(done, _info_rows(info, done)):
+                self.reset_infos[i] = row
         self._mask = info["action_mask"].astype(bool)
         return obs, rewards.astype(np.float32), dones, infos
 
@@ -180,6 +191,14 @@ def _key(options: dict) -> str:
     """``options`` as a comparable text (their values may be tuples, lists or arrays)."""
     return repr(sorted((k, np.asarray(v).tolist() if not isinstance(v, str) else v)
                        for k, v in options.items()))
+
+
+def _info_rows(info: dict, flights) -> list[dict[str, Any]]:
+    """The native env's batched ``info`` as one dict per flight of ``flights``: the values a
+    single env's info holds (an action mask row, floats)."""
+    cols = {k: (v if v.ndim > 1 else v.tolist()) for k, v in info.items()}
+    return [{k: (v[i].copy() if isinstance(v, np.ndarray) else v[i]) for k, v in cols.items()}
+            for i in flights]
 
 
 def _row(obs, i: int):

@@ -42,6 +42,12 @@ Design notes:
   - the readings' median height is more than max(2 m, 20 %) away from ``grid.altitude_m``,
     the height the scenario's plans and policies fly at (the footprints are computed at the
     readings' own heights).
+  - *wind turned*: where the scenario holds the wind steady within a flight
+    (``weather.direction_drift_deg = 0``) the log's plume is computed under one mean wind;
+    a full observation whose measured mean direction is more than
+    :data:`~fluxpilot.survey.logs.WIND_TURN_DEG` from it (a wind that turned, or a log of
+    several flights) is reported, with the remedy (a direction drift > 0 gives each
+    observation its own measured wind).
   - *near field*: some readings see a candidate source's plume over
     :data:`~fluxpilot.survey.logs.NEAR_FIELD_RATIO` times more strongly than a waypoint
     (a cell centre at the flight altitude) ever does
@@ -74,7 +80,7 @@ from fluxpilot.inference.esmda import esmda_flight, esmda_sequential, prior_log_
 from fluxpilot.inference.exact import (ExactPosterior, background_posterior, exact_posterior,
                                        sufficient_statistics)
 from fluxpilot.model.plume import gm3_to_ppm
-from fluxpilot.survey.logs import CALM_WIND_M_S, LIGHT_WIND_M_S, Observations
+from fluxpilot.survey.logs import CALM_WIND_M_S, LIGHT_WIND_M_S, WIND_TURN_DEG, Observations
 
 __all__ = ["HELD_MIN", "MAX_ENSEMBLE_OBSERVATIONS", "SECONDS_PER_YEAR", "FluxSummary", "Inference",
            "LocationInference", "infer_location",
@@ -263,7 +269,33 @@ def _log_warnings(obs: Observations, scenario: Scenario) -> list[str]:
                        "Gaussian plume does not describe such near-calm air (no regulatory "
                        "model applies one), so the estimate may be off by more than its "
                        "interval says")
+    out.extend(_turned_wind(obs, scenario))
     return out
+
+
+def _turned_wind(obs: Observations, scenario: Scenario) -> list[str]:
+    """The *wind turned* warning (module notes), as a list of none or one."""
+    if (scenario.weather.direction_drift_deg > 0 or obs.wind_direction_deg is None
+            or obs.plume_direction_deg is None):
+        return []
+    per = obs.per_observation or scenario.sensor.samples_per_observation
+    full = 2 * np.asarray(obs.readings) >= per          # a pass's few readings are gusts
+    if full.sum() < 2:
+        return []
+    plume = float(obs.plume_direction_deg[0])
+    off = (np.asarray(obs.wind_direction_deg, dtype=float)[full] - plume + 180.0) % 360.0 - 180.0
+    if not np.max(np.abs(off)) > WIND_TURN_DEG:
+        return []
+    n, budget = int(full.sum()), scenario.flight.observations
+    several = (f"; the log holds {n} observations, more than one flight's {budget}: several "
+               "flights?" if n > budget else "")
+    return [f"the measured wind turned over the log: observations' mean directions lie "
+            f"{np.min(off):+.0f} to {np.max(off):+.0f} deg from the one mean wind "
+            f"({plume:.0f} deg) that the plume is computed under, as the scenario holds the "
+            f"wind steady within a flight (weather.direction_drift_deg = 0){several}. The "
+            "plume may fall on other cells than the readings saw: set "
+            "weather.direction_drift_deg > 0 to give each observation its own measured mean "
+            "wind, or infer the flights one by one"]
 
 
 def _interval(lo: float, hi: float) -> str:

@@ -136,6 +136,11 @@ _AIR = {"temperature_c": (-80.0, 60.0, "degrees C"), "pressure_hpa": (300.0, 110
 
 CALM_WIND_M_S = 0.1
 """The wind a calm observation is given for its plume (m/s): the scenario's lowest wind speed."""
+WIND_TURN_DEG = 15.0
+"""How far (degrees) a full observation's measured mean wind direction may lie from the one
+mean wind a steady-wind scenario computes the whole log's plume under before the inference
+(:mod:`fluxpilot.survey.infer`) warns: a few plume widths at the paper's class D (its
+sigma_y / x is 0.08 rad, 4.6 degrees), where the plume falls on other cells."""
 LIGHT_WIND_M_S = 1.0
 """Mean wind (m/s) below which the inference (:mod:`fluxpilot.survey.infer`) warns that the
 Gaussian plume does not hold (regulatory practice, the EPA's calms policy that ISC3 and
