@@ -233,3 +233,57 @@ def test_warnings_name_the_scenarios_own_es_mda_settings(tmp_path, capsys):
     assert main(["infer", str(log), "--scenario", str(one)]) == 0
     err = capsys.readouterr().err
     assert "disagree" in err and "assimilation.iterations = 1" in err, err
+
+
+def test_the_figures_refuse_what_they_cannot_draw_from_python():
+    # from Python the figures had drawn an off-grid path off the axes, dropped a third
+    # column, titled a map "after observation 0", or failed with numpy's IndexError
+    from fluxpilot.config import SURVEY
+    from fluxpilot.config.scenario import PAPER
+    from fluxpilot.viz.figures import (crps_by_step_figure, learning_curves_figure,
+                                       path_figure)
+    from fluxpilot.viz.location import location_maps_figure, metric_curves_figure
+    from fluxpilot.viz.worlds import example_worlds_figure
+
+    for cells, message in (([], "has no cells"), ([(15, 15)], "off the 10 x 10 grid"),
+                           ([(-3, 2)], "off the"), ([(1, 2, 3), (4, 5, 6)], r"shaped \(n, 2\)"),
+                           ([(1.5, 2)], "integer cell indices")):
+        with pytest.raises(ValueError, match=f"path 'a'.*{message}|path 'a' {message}"):
+            path_figure(PAPER, {"a": cells})
+    p = np.full((10, 10), 0.01)
+    with pytest.raises(ValueError, match=r"shaped \(nx, ny\) = \(10, 10\), got \(5, 5\)"):
+        location_maps_figure(PAPER, [(0, 0)] * 3, {1: np.full((5, 5), 0.04)}, true_cell=(1, 1))
+    with pytest.raises(ValueError, match=r"probabilities in \[0, 1\]"):
+        location_maps_figure(PAPER, [(0, 0)] * 3, {1: p * 500}, true_cell=(1, 1))
+    for step in (0, 4):
+        with pytest.raises(ValueError, match="observation numbers 1 to 3"):
+            location_maps_figure(PAPER, [(0, 0)] * 3, {step: p}, true_cell=(1, 1))
+    with pytest.raises(ValueError, match="`maps` is empty"):
+        location_maps_figure(PAPER, [(0, 0)] * 3, {}, true_cell=(1, 1))
+    with pytest.raises(ValueError, match="`true_cell`.*off"):
+        location_maps_figure(PAPER, [(0, 0)] * 3, {1: p}, true_cell=(10, 1))
+    with pytest.raises(ValueError, match="metrics among crps"):
+        metric_curves_figure({"a": {"crps": [1.0, 2.0]}}, metrics=("rmse",))
+    with pytest.raises(ValueError, match="the curves of 'a' have no p_true_cell"):
+        metric_curves_figure({"a": {"crps": [1.0, 2.0]}}, metrics=("crps", "p_true_cell"))
+    with pytest.raises(ValueError, match="`worlds` is empty"):
+        example_worlds_figure(SURVEY, [])
+    world = {"label": "w", "source": (4, 5), "wind_direction_deg": 300.0,
+             "flights": {"x": {"cells": [(0, 0)], "p": p}}}
+    other = {**world, "label": "v", "flights": {"y": {"cells": [(0, 0)], "p": p}}}
+    with pytest.raises(ValueError, match=r"same policies' flights \(\['x'\]\); 'v' holds"):
+        example_worlds_figure(SURVEY, [world, other])
+    with pytest.raises(ValueError, match="the posterior `p` of 'x' in 'w'"):
+        example_worlds_figure(SURVEY, [{**world, "flights": {"x": {"cells": [(0, 0)],
+                                                                   "p": p[:5]}}}])
+    for curves in ({}, {"a": []}, {"a": np.zeros((3, 4))}):
+        with pytest.raises(ValueError, match="curves|returns of 'a'"):
+            learning_curves_figure(curves, window=2)
+    with pytest.raises(ValueError, match="at least one start"):
+        crps_by_step_figure([{"policy": "grid", "start": "upwind", "crps_by_step": [1.0]}], [])
+    # a constant curve is drawn at mid-height and says so (at 0 it read as the worst)
+    fig = learning_curves_figure({"A": np.full(100, -3.0), "B": np.linspace(-10, 0, 100)},
+                                 window=10)
+    line = fig.axes[0].get_lines()[0]
+    assert line.get_label() == "A (constant -3)" and np.allclose(line.get_ydata(), 0.5)
+    example_worlds_figure(SURVEY, [world])             # a fitting world still draws

@@ -1004,6 +1004,15 @@ def test_one_at_a_time_panels_hold_the_other_axes_at_the_base():
           if dict(c.values)["sensor.noise_sd_ppm"] == 30.0}
     np.testing.assert_array_equal(wind.lines[0].mean, [by[2.0], by[4.0], by[8.0]])
     assert noise.log_x and noise.xlabel == "sensor.noise_sd_ppm [ppm]"
+    # an angle is never on a log axis: 10 -> 30 deg had been as wide as 30 -> 100
+    turn = sweep_from_mapping({"sweep": {"design": "one-at-a-time"},
+                               "axes": {"weather": {"wind_direction_deg": [10.0, 30.0, 100.0,
+                                                                           320.0]},
+                                        "agent": ["tomax"]},
+                               "evaluation": {"starts": ["upwind"], "flights": 10}})
+    records = {c.id: {"summary": {"final_crps": {"mean": 1.0, "sem": 0.1}}} for c in turn.cells}
+    (direction,) = sensitivity_panels(turn, records)
+    assert not direction.log_x
 
 
 def test_a_grid_point_missing_some_of_its_other_axes_cells_is_left_out():

@@ -164,7 +164,9 @@ def sensitivity_panels(sweep: Sweep, records: Mapping[str, dict]) -> list[Sensit
                                          np.array([s[0] for s in stats]),
                                          np.array([s[1] for s in stats])))
         lo_hi = [p for p in positions.values()]
-        log = (numeric and axis.key != "weather.stability" and min(lo_hi, default=0) > 0
+        # no log axis for a class or an angle (10 -> 30 deg as wide as 30 -> 100)
+        log = (numeric and axis.key != "weather.stability" and not axis.key.endswith("_deg")
+               and min(lo_hi, default=0) > 0
                and max(lo_hi, default=1) / min(lo_hi, default=1) >= 10)
         note = ("other axes at the base" if sweep.design == "one-at-a-time"
                 else "mean over the other axes")

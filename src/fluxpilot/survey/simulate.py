@@ -42,6 +42,10 @@ def checked_cells(cells, scenario: Scenario) -> np.ndarray:
             np.issubdtype(raw.dtype, np.floating) and np.all(np.isfinite(raw))
             and np.all(raw == np.round(raw)))):
         raise ValueError(f"cells must be integer cell indices (i, j), got {raw.dtype} values")
+    if raw.size and (raw.ndim != 2 or raw.shape[1] != 2):
+        # a reshape would pair the columns of (n, 3) cells across rows
+        raise ValueError(f"cells must be shaped (n, 2): one (i, j) per observation, got "
+                         f"shape {raw.shape}")
     r = raw.reshape(-1, 2)
     g = scenario.grid
     # compared before the cast, which would turn 1e20 into -9223372036854775808

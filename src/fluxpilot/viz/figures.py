@@ -191,17 +191,45 @@ def draw_field(ax, scenario: Scenario, flux: float, *, log: bool = False, colorb
     return mesh
 
 
-def map_legend(ax, *, fontsize: float):
+def map_legend(ax, *, fontsize: float, ncol: int = 4):
     """The legend of a map, below it: inside, it would hide the cells under it (a path's end
-    or the most probable cell in a corner)."""
+    or the most probable cell in a corner). At most ``ncol`` columns."""
     handles, labels = ax.get_legend_handles_labels()
     # a fixed distance below the axes (the tick labels, the x label and their pads at the
     # default 10 pt): a share of the axes' height put it over the label on a grid wider than
     # it is long
     below = offset_copy(ax.transAxes, fig=ax.figure, y=-36.0, units="points")
     return ax.legend(handles, labels, loc="upper center", bbox_to_anchor=(0.5, 0.0),
-                     bbox_transform=below, ncol=min(4, max(1, len(labels))), fontsize=fontsize,
+                     bbox_transform=below, ncol=min(ncol, max(1, len(labels))), fontsize=fontsize,
                      frameon=False)
+
+
+def path_cells(cells, scenario: Scenario, what: str = "the path") -> np.ndarray:
+    """A path's cells checked for drawing: int64 ``(n, 2)``, ``n >= 1``, each an integer cell
+    of the grid; a ValueError naming ``what`` otherwise (a line off the axes, a third column
+    dropped or cells between centres had been drawn without a word)."""
+    from fluxpilot.survey.simulate import checked_cells
+
+    try:
+        c = checked_cells(cells, scenario)
+    except ValueError as exc:
+        raise ValueError(f"{what}: {exc}") from None
+    if len(c) == 0:
+        raise ValueError(f"{what} has no cells: give at least one (i, j)")
+    return c
+
+
+def cell_map(p, scenario: Scenario, what: str) -> np.ndarray:
+    """A map of probabilities over the grid's cells checked for drawing: shape ``(nx, ny)``,
+    finite, in [0, 1]; a ValueError naming ``what`` otherwise."""
+    g = scenario.grid
+    a = np.asarray(p, dtype=float)
+    if a.shape != (g.nx, g.ny):
+        raise ValueError(f"{what} must be shaped (nx, ny) = ({g.nx}, {g.ny}), got {a.shape}")
+    if not (np.all(np.isfinite(a)) and a.min() >= 0.0 and a.max() <= 1.0 + 1e-9):
+        raise ValueError(f"{what} must hold probabilities in [0, 1], got values from "
+                         f"{np.nanmin(a):g} to {np.nanmax(a):g}")
+    return a
 
 
 def draw_path(ax, scenario: Scenario, cells: Sequence[Sequence[int]], *, colour: str, label: str,
@@ -215,7 +243,8 @@ def draw_path(ax, scenario: Scenario, cells: Sequence[Sequence[int]], *, colour:
     that the counts of several paths in one cell do not cover each other.
     """
     c = scenario.grid.cell_size_m
-    xy = (np.asarray(cells, dtype=float) + 0.5) * c + offset
+    cells = path_cells(cells, scenario, f"path {label!r}")
+    xy = (cells + 0.5) * c + offset
     ax.plot(xy[:, 0], xy[:, 1], color=colour, lw=lw, ls=ls, alpha=0.85, label=plain(label))
     ax.plot(xy[0, 0], xy[0, 1], marker="s", color=colour, ms=7, ls="none")
     if dots:
@@ -303,13 +332,23 @@ def learning_curves_figure(curves: dict, *, window: int = 1000, points: int = 30
     ``colours`` maps labels to colours (default :func:`label_colours` in the curves' order).
     """
     colours = {**label_colours(curves), **(colours or {})}
+    if not curves:
+        raise ValueError("`curves` is empty: give at least one label -> returns")
     fig = Figure(figsize=(7.0, 4.2), layout="constrained")
     ax = fig.add_subplot()
     for i, (label, returns) in enumerate(curves.items()):
         r = np.asarray(returns, dtype=float)
+        if r.ndim != 1 or r.size == 0 or not np.all(np.isfinite(r)):
+            raise ValueError(f"the returns of {label!r} must be a non-empty 1-D array of "
+                             f"finite numbers (one per episode), got shape {r.shape}")
+        name = label
         if ylabel is None:
             lo, hi = r.min(), r.max()
-            r = (r - lo) / (hi - lo) if hi > lo else np.zeros_like(r)
+            # a constant curve has no range: drawn at mid-height, said in the legend (at 0
+            # it read as the worst of the rewards)
+            r = (r - lo) / (hi - lo) if hi > lo else np.full_like(r, 0.5)
+            if not hi > lo:
+                name = f"{label} (constant {lo:.4g})"
         m = moving_average(r, window)
         # the first window - 1 averages are over fewer episodes (noisier): left out where the
         # curve is long enough to show without them
@@ -317,7 +356,7 @@ def learning_curves_figure(curves: dict, *, window: int = 1000, points: int = 30
         step = max(1, r.size // points)
         ep = np.arange(1, r.size + 1)
         ax.plot(ep[first::step], m[first::step], color=colours[label], lw=1.4,
-                ls=LINE_STYLES[i % len(LINE_STYLES)], label=label)
+                ls=LINE_STYLES[i % len(LINE_STYLES)], label=name)
     ax.set_xlabel("episode")
     if ylabel is None:
         ax.set_ylabel(f"range-normalised sum of rewards\n({window}-episode moving average)")
@@ -349,7 +388,7 @@ def reward_figure(scenario: Scenario, title: str, paths: dict, grid_cells, poste
     fig = Figure(figsize=(12.0, 4.8), layout="constrained")
     ax0, ax1 = fig.subplots(1, 2, width_ratios=[1.1, 1.0])
     draw_field(ax0, scenario, flux, log=True, footprint=footprint)
-    gx = (np.asarray(grid_cells, dtype=float) + 0.5) * scenario.grid.cell_size_m
+    gx = (path_cells(grid_cells, scenario, "`grid_cells`") + 0.5) * scenario.grid.cell_size_m
     ax0.plot(gx[:, 0], gx[:, 1], color="0.6", lw=1.2, label="grid path")
     ax0.plot(gx[:, 0], gx[:, 1], "o", color="0.5", ms=4)
     n = len(paths)
@@ -377,7 +416,9 @@ def reward_figure(scenario: Scenario, title: str, paths: dict, grid_cells, poste
     ax1.set_xlim(0, hi)
     ax1.set_xlabel(f"source flux [mg {scenario.gas.name} m$^{{-2}}$ s$^{{-1}}$]")
     ax1.set_ylabel("probability density [(mg m$^{-2}$ s$^{-1}$)$^{-1}$]")
-    ax1.set_title("prior and 10 flights' final posteriors (lognormal fits)")
+    shown = max((len(means) for means, _ in posteriors.values()), default=0)
+    ax1.set_title(f"prior and final posteriors of {shown} flight{'s' * (shown != 1)} per path "
+                  "(lognormal fits)")
     ax1.legend(loc="upper left", fontsize=8)
     return fig
 
@@ -394,6 +435,8 @@ def crps_by_step_figure(rows: list[dict], starts: list[str], *,
     order).
     """
     labels = labels or {}
+    if not starts or not rows:
+        raise ValueError("crps_by_step_figure needs at least one start and one row")
     fig = Figure(figsize=(4.2 * len(starts), 4.0), layout="constrained")
     axes = np.atleast_1d(fig.subplots(1, len(starts), sharey=True))
     policies = list(dict.fromkeys(r["policy"] for r in rows))

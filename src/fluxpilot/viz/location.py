@@ -13,7 +13,8 @@ from matplotlib.figure import Figure
 from matplotlib.ticker import MaxNLocator
 
 from fluxpilot.config.scenario import Scenario
-from fluxpilot.viz.figures import PATH_COLOURS, label_colours, plain_log_axis
+from fluxpilot.viz.figures import (PATH_COLOURS, cell_map, label_colours, path_cells,
+                                   plain_log_axis)
 
 __all__ = ["METRIC_LABELS", "location_maps_figure", "metric_curves_figure"]
 
@@ -44,14 +45,24 @@ def location_maps_figure(scenario: Scenario, cells, maps: dict, *, true_cell, ti
     """
     g = scenario.grid
     c = g.cell_size_m
+    cells = path_cells(cells, scenario, "`cells`")
+    path_cells([true_cell], scenario, "`true_cell`")
+    if not maps:
+        raise ValueError("`maps` is empty: give at least one observation number -> map")
+    maps = {step: cell_map(p, scenario, f"the map after observation {step}")
+            for step, p in maps.items()}
+    for step in maps:
+        if not (isinstance(step, (int, np.integer)) and 1 <= step <= len(cells)):
+            raise ValueError(f"`maps` keys are observation numbers 1 to {len(cells)} (the "
+                             f"path's), got {step!r}")
     xe, ye = np.arange(g.nx + 1) * c, np.arange(g.ny + 1) * c
     fig = Figure(figsize=(3.4 * len(maps) + 1.0, 3.6), layout="constrained")
     axes = np.atleast_1d(fig.subplots(1, len(maps), sharey=True))
-    xy = (np.asarray(cells, dtype=float) + 0.5) * c
+    xy = (cells + 0.5) * c
     norm = LogNorm(vmin=1e-4, vmax=1.0)
     mesh = None
     for ax, (step, p) in zip(axes, maps.items()):
-        mesh = ax.pcolormesh(xe, ye, np.clip(np.asarray(p).T, 1e-4, 1.0), cmap="magma_r",
+        mesh = ax.pcolormesh(xe, ye, np.clip(p.T, 1e-4, 1.0), cmap="magma_r",
                              norm=norm, edgecolors="white", linewidth=0.2)
         ax.plot(xy[:step, 0], xy[:step, 1], color=PATH_COLOURS[2], lw=1.6, marker="o", ms=3,
                 label="path so far")
@@ -86,6 +97,16 @@ def metric_curves_figure(curves: dict, *, metrics=("crps", "p_true_cell", "locat
         curves' order).
     """
     colours = {**label_colours(curves), **(colours or {})}
+    metrics = tuple(metrics)
+    unknown = [m for m in metrics if m not in METRIC_LABELS]
+    if not metrics or unknown or not curves:
+        raise ValueError(f"metric_curves_figure needs curves and metrics among "
+                         f"{', '.join(METRIC_LABELS)}; got metrics {list(metrics)}"
+                         + (" and no curves" if not curves else ""))
+    for name, by in curves.items():
+        missing = [m for m in metrics if m not in by]
+        if missing:
+            raise ValueError(f"the curves of {name!r} have no {', '.join(missing)}")
     fig = Figure(figsize=(3.6 * len(metrics), 3.4), layout="constrained")
     axes = np.atleast_1d(fig.subplots(1, len(metrics)))
     styles = ("-", "--", "-.", ":")

@@ -179,5 +179,7 @@ def inference_figure(scenario: Scenario, obs: Observations, result: Inference, *
     t = result.tonnes_per_year_per_flux
     ax1.set_title(f"posterior median {result.exact.median:.4g} mg m$^{{-2}}$ s$^{{-1}}$ = "
                   f"{result.exact.median * t:,.0f} t {scenario.gas.name}/yr", fontsize=9)
-    ax1.legend(loc="upper left", fontsize=7)
+    # below the panel, as the map's: inside, a peak in the left half of the axis (where the
+    # y limit puts the posterior's top) lay under it, with its median and intervals
+    map_legend(ax1, fontsize=7, ncol=2)
     return fig

@@ -15,6 +15,7 @@ from matplotlib.ticker import MaxNLocator
 from matplotlib.figure import Figure
 
 from fluxpilot.config.scenario import Scenario
+from fluxpilot.viz.figures import cell_map, path_cells
 
 __all__ = ["example_worlds_figure"]
 
@@ -34,7 +35,18 @@ def example_worlds_figure(scenario: Scenario, worlds: list[dict], *, title: str 
     g = scenario.grid
     c = g.cell_size_m
     xe, ye = np.arange(g.nx + 1) * c, np.arange(g.ny + 1) * c
+    if not worlds or not worlds[0]["flights"]:
+        raise ValueError("`worlds` is empty: give at least one world with one policy's flight")
     names = list(worlds[0]["flights"])
+    for world in worlds:
+        if list(world["flights"]) != names:
+            raise ValueError(f"every world must hold the same policies' flights ({names}); "
+                             f"{world['label']!r} holds {list(world['flights'])}")
+        path_cells([world["source"]], scenario, f"the source of {world['label']!r}")
+        for name, f in world["flights"].items():
+            where = f"{name!r} in {world['label']!r}"
+            path_cells(f["cells"], scenario, f"the cells of {where}")
+            cell_map(f["p"], scenario, f"the posterior `p` of {where}")
     fig = Figure(figsize=(2.7 * len(names) + 1.0, 2.8 * len(worlds) + 0.6), layout="constrained")
     axes = np.atleast_2d(fig.subplots(len(worlds), len(names), sharex=True, sharey=True))
     norm = LogNorm(vmin=1e-4, vmax=1.0)
