@@ -562,6 +562,19 @@ def test_truncated_or_corrupt_ulogs_end_in_readings_or_one_clean_error(tmp_path,
             assert np.isfinite(log.co2_ppm).all() and len(log) > 0
 
 
+def test_a_ulog_whose_definitions_end_in_a_message_cut_short_is_refused_not_hung(tmp_path):
+    # pyulog's recovery seeks back 2 + size bytes from a message that claims more bytes than
+    # are left, before the message began, and re-read them for ever: infer and next hung
+    import struct
+
+    header = formats.ULOG_MAGIC + b"\x01" + b"\0" * 8
+    p = tmp_path / "cut.ulg"
+    p.write_bytes(header + b"\0" * 30 + struct.pack("<HB", 50, ord("z")) + b"\0" * 20)
+    with pytest.raises(InputFileError, match=r"cut\.ulg: not a readable PX4 ULog file "
+                                             r"\(damaged: pyulog's recovery kept re-reading"):
+        formats.read_flight_log(p, SITE, ULOG_OPTIONS)
+
+
 def test_a_ulog_read_as_csv_says_what_it_is(tmp_path, flight):
     p = write_ulog(tmp_path / "f.log", ulog_topics(flight))
     with pytest.raises(InputFileError, match="is a PX4 ULog file, not a gasflux CSV"):

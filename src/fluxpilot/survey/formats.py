@@ -81,6 +81,9 @@ FORMATS = ("fluxpilot", "gasflux", "ulog")
 
 ULOG_MAGIC = b"ULog\x01\x12\x35"
 """First seven bytes of every ULog file (the ULog spec's file header)."""
+ULOG_READ_FACTOR = 64
+"""How many times over pyulog may read a ULog's bytes (at least 64 MiB in all) before the
+log is refused as damaged (:class:`_BoundedReader`)."""
 
 _GASFLUX_HEIGHTS = ("height_ato", "altitude_ato", "height")
 """GasFlux's name of the height column, newest first (``altitude_ato`` before 2024)."""
@@ -183,6 +186,31 @@ def _name_ok(v: str, key: str) -> bool:
     if key in _MAY_BE_EMPTY and v == "":
         return True
     return 0 < len(v) <= 200 and v.isprintable() and "," not in v and v.strip() == v
+
+
+class _RereadLoop(Exception):
+    """pyulog read far more than the file holds (not one of the errors pyulog catches)."""
+
+
+class _BoundedReader(io.BytesIO):
+    """The log's bytes, refusing to be read more than :data:`ULOG_READ_FACTOR` times over.
+
+    pyulog 1.3's corruption recovery seeks back ``2 + size`` bytes from a message that
+    claims more bytes than the file has left, which lands before the message began: it then
+    re-reads the same bytes for ever (a 69-byte file hung ``infer``). Recovering from a real
+    damaged region costs it up to one message size of reads per byte, so the budget is
+    generous; a log that exhausts it is refused as unreadable."""
+
+    def __init__(self, raw: bytes):
+        super().__init__(raw)
+        self._left = max(ULOG_READ_FACTOR * len(raw), 64 << 20)
+
+    def read(self, size=-1):
+        data = super().read(size)
+        self._left -= len(data) + 1
+        if self._left < 0:
+            raise _RereadLoop()
+        return data
 
 
 def _split_field(spec: str) -> tuple[str, str] | None:
@@ -442,7 +470,11 @@ def parse_ulog(raw: bytes, scenario: Scenario, options: LogOptions, *, name: str
     try:
         # pyulog reports skipped corrupt messages on stdout; keep them out of our output
         with contextlib.redirect_stdout(io.StringIO()):
-            ulog = ULog(io.BytesIO(raw))
+            ulog = ULog(_BoundedReader(raw))
+    except _RereadLoop:
+        raise InputFileError(f"{name}: not a readable PX4 ULog file (damaged: pyulog's "
+                             "recovery kept re-reading it, as it does for a message cut "
+                             "short; the file may be truncated)") from None
     except (ULogException, struct.error, ValueError, IndexError, KeyError, OverflowError,
             UnicodeDecodeError, MemoryError) as exc:
         raise InputFileError(f"{name}: not a readable PX4 ULog file "
