@@ -526,6 +526,7 @@ def test_evaluate_a_users_path_from_a_plan_file_or_text(tmp_path, run_dir):
     ("path:0,9;x", "is not 'x,y'"),
     ("path:missing/plan.csv", "path file not found"),
     ("path:.", ".: is a directory, not a path file"),      # had been read as cells
+    ("path:", "path: is empty: give a path file"),        # had been "is a directory"
 ])
 def test_a_bad_path_is_one_clear_line(spec, fragment):
     code, out, err = _run(["evaluate", spec, "--start", "upwind", "--flights", "5"])

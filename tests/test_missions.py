@@ -273,6 +273,15 @@ def test_bad_plan_flags_exit_2(extra, fragment):
     assert code == 2 and out == "" and fragment in err
 
 
+@pytest.mark.parametrize("fmt", ["csv", "kml", "geojson"])
+def test_the_home_altitude_of_a_plan_without_a_home_is_refused(fmt):
+    # it had been taken and the plan written byte for byte as without it
+    code, out, err = _run(["plan", "grid", "--start", "upwind", "--format", fmt, "--origin",
+                           "59.94,10.72", "--home-amsl-m", "300"])
+    assert code == 2 and out == "" and len(err.strip().splitlines()) == 1
+    assert f"--home-amsl-m sets a QGroundControl plan's home altitude; a {fmt} plan" in err
+
+
 def test_plan_never_overwrites_a_mission_without_force(tmp_path):
     out = tmp_path / "m.plan"
     argv = ["plan", "grid", "--start", "upwind", "--format", "qgc", "--origin", "59.94,10.72",

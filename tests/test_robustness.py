@@ -302,6 +302,18 @@ def test_a_dangling_link_is_an_existing_output(tmp_path):
     assert (tmp_path / "field.png").is_symlink()
 
 
+def test_a_file_where_an_outputs_folder_goes_is_named_as_a_file(tmp_path):
+    # "the folder afile does not exist" had sent the user looking for a missing folder
+    (tmp_path / "afile").write_text("x")
+    for out in (tmp_path / "afile" / "x.png", tmp_path / "afile" / "sub" / "x.png"):
+        code, _, err = _run(["field", "--plot", out])
+        _one_line_refusal(code, err)
+        assert f"{tmp_path / 'afile'} is a file, not a folder" in err
+    code, _, err = _run(["field", "--plot", tmp_path / "none" / "x.png"])
+    _one_line_refusal(code, err)
+    assert f"the folder {tmp_path / 'none'} does not exist" in err
+
+
 def test_counts_that_cannot_fit_in_memory_are_refused_up_front(tmp_path):
     code, _, err = _run(["train", "--reward", "kl", "--episodes", str(10**12), "--out",
                          tmp_path / "r", "--quiet"])

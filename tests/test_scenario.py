@@ -106,6 +106,10 @@ def test_unknown_key_did_you_mean(tmp_path):
     ('name = "t"\n\n[weather]\nstability = ["B",\n  "Q"]\n', 4),            # in a list
     ('name = "t"\n[weather]\nwind_direction_deg = { uniform = [280.0, 1000.0] }\n', 3),
     ('name = "t"\n[ "weather" ]\n"wind_speed_m_s" = -3\n', 3),                # quoted
+    # quoted keys of any characters (they had been put on their table's line)
+    ('[weather]\nstability = "C"\n[starts]\n"Bad!" = [1, 1]\n', 4),
+    ('name = "t"\n"Bad Name!" = 3\n[grid]\nnx = 3\n', 2),
+    ("[starts]\n'x y!' = [1, 1]\n", 2),
 ])
 def test_errors_in_dotted_keys_inline_tables_and_lists_name_their_line(tmp_path, text, line):
     # they named no line, or their table's

@@ -183,6 +183,16 @@ def test_a_gasflux_column_named_in_the_log_map_must_be_in_the_header(tmp_path, f
     assert f"the header has no column '{named}', which [log] {key} names" in str(exc.value)
 
 
+def test_one_column_named_for_two_of_ours_is_said_so(tmp_path, flight):
+    # latitude_column = "longitude" had been "missing column longitude (longitude)", a
+    # column the header has
+    path = tmp_path / "g.csv"
+    path.write_text(gasflux_text(flight))
+    with pytest.raises(InputFileError, match="the column longitude is named for both latitude "
+                                             "and longitude: name each of them its own"):
+        formats.read_flight_log(path, SITE, formats.LogOptions(latitude_column="longitude"))
+
+
 @pytest.mark.parametrize("column, value, fragment", [
     (1, "59.9x", "latitude = '59.9x' is not allowed: not a number"),
     (2, "", "longitude = '' is not allowed: the cell is empty"),
@@ -270,6 +280,9 @@ def test_log_options_from_a_toml_log_table(tmp_path):
     ("[log]\ngas_column = 3\n", "gas_column = 3 is not allowed: expected a string"),
     ("[log]\ngas_column = 'a,b'\n", "a column or topic name"),
     ("[site]\nx = 1\n", "needs a [log] table"),
+    # another table had been ignored without a word
+    ("[log]\ngas_column = 'co2'\n[other]\nx = 1\n",
+     "other is not allowed: a log options file holds one [log] table and nothing else"),
     ("[log\n", "not valid TOML"),
 ])
 def test_bad_log_options_are_one_line(tmp_path, text, fragment):

@@ -87,6 +87,11 @@ BAD = [
     ("x_m,y_m,z_m,lat,lon,alt_m,co2_ppm\n", ["line 1", "both", "lat, lon, alt_m"]),
     (HEAD + "250,750,10,500\n250,750,10,abc\n", ["line 3", "co2_ppm = 'abc'", "not a number",
                                                  "ppm, 0 to 100000"]),
+    # Python's float reads these as 611.8 and 400: a garbled cell, not a number
+    (HEAD + "250,750,10,6_1_1.8\n", ["line 2", "co2_ppm = '6_1_1.8'", "not a number"]),
+    (HEAD + "250,750,10,\u0664\u0660\u0660\n", ["line 2", "co2_ppm =", "not a number"]),
+    (HEAD + "\uff12\uff15\uff10,750,10,400\n", ["line 2", "x_m =", "not a number"]),
+    ("x_m,y_m,z_m,co2_ppm,time\n1,1,1,500,1_0\n", ["line 2", "time = '1_0'", "not a time"]),
     (HEAD + "250,750,10,nan\n", ["line 2", "co2_ppm = 'nan'", "must be finite"]),
     (HEAD + "250,inf,10,500\n", ["line 2", "y_m = 'inf'", "must be finite"]),
     (HEAD + "250,750,10,-3\n", ["line 2", "co2_ppm = '-3'", "0 to 100000"]),
@@ -345,6 +350,14 @@ def test_an_inlet_lag_puts_each_reading_where_its_air_was_sampled():
     with pytest.raises(InputFileError, match="needs the readings' times"):
         fieldlog.group_readings(fieldlog.parse_log("x_m,y_m,z_m,co2_ppm\n1,1,10,400\n", PAPER),
                                 lagged)
+    # times stored too coarsely for the lag: at 1e300 s, t - 3 == t, and every reading had
+    # been put at the last position (an estimate that "never crossed the plume")
+    far = replace(log, time_s=log.time_s + 1e300)
+    with pytest.raises(InputFileError, match=r"resolved only to .* too coarse for an inlet "
+                                             r"lag of 3 s: write the times as seconds since"):
+        fieldlog.shift_for_lag(far, 3.0)
+    epoch = replace(log, time_s=log.time_s + 1.7e9)     # Unix seconds resolve it
+    np.testing.assert_allclose(fieldlog.shift_for_lag(epoch, 3.0).x_m, shifted.x_m, atol=1e-5)
 
 
 def test_footprints_are_taken_where_the_readings_were():

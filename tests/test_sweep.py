@@ -818,6 +818,9 @@ BAD = {
     "missing base file": ('name = "tiny"', 'name = "tiny"\nbase = "nope.toml"',
                           ["line 3: sweep.base = 'nope.toml'", "nor a scenario file",
                            "relative to the sweep file"]),
+    # the folder's own error had named no sweep file, line or key
+    "a folder as the base": ('name = "tiny"', 'name = "tiny"\nbase = "."',
+                             ["line 3: sweep.base = '.'", "is a folder", "not a scenario file"]),
     # a misspelt built-in name had been read as a file beside the sweep: no did-you-mean
     "misspelt built-in base": ('name = "tiny"', 'name = "tiny"\nbase = "papr"',
                                ["line 3: sweep.base = 'papr'", "did you mean 'paper'?"]),

@@ -136,6 +136,11 @@ def check_writable(path: str | os.PathLike, *, force: bool) -> Path:
     if exists and not force:
         raise OutputExistsError(f"{p}: already exists; pass --force to overwrite it")
     if not parent_ok:
+        # a file where a folder of the path goes is not a folder that is missing
+        blocking = next((a for a in [parent, *parent.parents] if a.exists() and not a.is_dir()),
+                        None)
+        if blocking is not None:
+            raise InputFileError(f"{p}: {blocking} is a file, not a folder")
         raise InputFileError(f"{p}: the folder {parent} does not exist")
     if len(p.name.encode()) > _name_max(p):
         raise os_error(p, OSError(errno.ENAMETOOLONG, os.strerror(errno.ENAMETOOLONG)))

@@ -349,6 +349,11 @@ def cmd_plan(args) -> int:
     if args.json and not args.out:
         raise FluxpilotError("--json prints a summary of the plan written with --out FILE; "
                              "without --out the plan itself goes to standard output")
+    if args.home_amsl_m is not None and args.format != "qgc":
+        # the other formats have no home position: the option would change nothing
+        raise FluxpilotError(f"--home-amsl-m sets a QGroundControl plan's home altitude; a "
+                             f"{args.format} plan has none: leave it out, or write --format "
+                             "qgc (an --out ending in .plan)")
     if args.out:
         check_writable(args.out, force=args.force)
     flight = policy_flight(resolved, start)
@@ -360,7 +365,7 @@ def cmd_plan(args) -> int:
     plan = flight_plan(cells, s, rotation_deg=args.rotation_deg)
     if args.format == "qgc":
         text = json.dumps(plan_qgc(plan, s, rotation_deg=args.rotation_deg,
-                                   home_amsl_m=args.home_amsl_m), indent=1) + "\n"
+                                   home_amsl_m=args.home_amsl_m or 0.0), indent=1) + "\n"
     elif args.format == "kml":
         text = plan_kml(plan, s, rotation_deg=args.rotation_deg,
                         name=f"fluxpilot: {policy.name} from {where}",
@@ -579,7 +584,7 @@ def add_commands(sub, command) -> None:
                    help="with --out, print a summary of the plan (waypoints, duration) as JSON")
     p.add_argument("--force", action="store_true", help="overwrite an existing output file")
     _add_site_options(p)
-    p.add_argument("--home-amsl-m", type=_amsl_m, default=0.0, metavar="M",
+    p.add_argument("--home-amsl-m", type=_amsl_m, default=None, metavar="M",
                    help="qgc: altitude of the take-off point above sea level, for the "
                    "planned home position (default 0; waypoint altitudes are relative to home)")
     command("plan")(cmd_plan)

@@ -135,12 +135,16 @@ def _locate(text: str, key: str) -> int | None:
         return None
     # a whole line [name], [a.b] or [[name]] (an array of tables, which no scenario key is):
     # not a row [1, 1], of a list written one row per line
-    header = re.compile(r"^\s*\[\[?\s*([A-Za-z0-9_\-.\"' ]+?)\s*\]\]?\s*(#.*)?$")
-    assign = re.compile(r"^\s*([A-Za-z0-9_\-.\"' ]+?)\s*=")
+    # a key's parts: bare, or quoted with any characters ("Bad!" had matched no key, and its
+    # error was put on the table's line)
+    part = r"""(?:[A-Za-z0-9_\-]+|"(?:[^"\\]|\\.)*"|'[^']*')"""
+    key_re = rf"{part}(?:\s*\.\s*{part})*"
+    header = re.compile(rf"^\s*\[\[?\s*({key_re})\s*\]\]?\s*(#.*)?$")
+    assign = re.compile(rf"^\s*({key_re})\s*=")
     inline = re.compile(r"([A-Za-z0-9_\-]+)\s*=")
 
     def dotted(k: str) -> str:
-        return ".".join(p.strip().strip("\"'") for p in k.split("."))
+        return ".".join(p.strip("\"'") for p in re.findall(part, k))
 
     found: dict[str, int] = {}
     current = ""

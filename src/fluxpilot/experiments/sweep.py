@@ -628,6 +628,9 @@ def sweep_from_mapping(data: Mapping[str, Any], *, file: str | None = None,
                                 f"({', '.join(BUILTIN)}) nor a scenario file (no {p}; a path "
                                 "is read relative to the sweep file)"
                                 + (f"; did you mean '{near[0]}'?" if near else ""))
+        if p.is_dir():         # said at the key too: the folder's own error named no sweep
+            raise ScenarioError("sweep.base", base_spec, f"is a folder ({p}), not a scenario "
+                                "file (a path is read relative to the sweep file)")
         base, base_file = load_scenario(p), str(p)
 
     # -- fixed overrides, with [evaluation] flights and flux as scenario.evaluation.* --------

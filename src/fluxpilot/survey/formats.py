@@ -254,6 +254,10 @@ def load_log_options(path: str | os.PathLike, **overrides) -> LogOptions:
         if not isinstance(data.get("log"), dict):
             raise InputFileError(f"{shown}: needs a [log] table (keys: "
                                  f"{', '.join(f.name for f in fields(LogOptions))})")
+        other = [k for k in data if k != "log"]
+        if other:      # a table of another file, or a [log] key written above [log]
+            raise InputFileError(f"{shown}: {printable(other[0])[:80]} is not allowed: a log "
+                                 "options file holds one [log] table and nothing else")
         table = dict(data["log"])
         types = {f.name: f.type for f in fields(LogOptions)}
         for key, v in table.items():

@@ -467,6 +467,12 @@ def _mapped_header(cols: list[str], name: str, line: int,
                    columns: dict[str, str]) -> list[str | None]:
     theirs = {ours: col.strip().lower() for ours, col in columns.items()}
     ours_of = {col: ours for ours, col in theirs.items()}
+    if len(ours_of) < len(theirs):     # two of ours in one column: the other read as missing
+        col = next(c for c in theirs.values() if list(theirs.values()).count(c) > 1)
+        both = [ours for ours, c in theirs.items() if c == col]
+        _fail(name, line, None, None, f"the column {col} is named for both "
+              f"{_MEANING.get(both[0], both[0])} and {_MEANING.get(both[1], both[1])}: name "
+              "each of them its own column with the [log] table or the command's options")
     mapped = [ours_of.get(c) for c in cols]
     for col in cols:                   # the first repeated column, in the header's order
         if col in ours_of and cols.count(col) > 1:
@@ -493,13 +499,22 @@ def _wind_pair(cols, name: str, line: int, columns: dict[str, str]) -> None:
               "or neither")
 
 
+def _float(t: str) -> float:
+    """``float(t)`` for a number as a CSV writes one: Python's float also reads ``1_5_0`` as
+    150 and full-width or Arabic-Indic digits as ASCII ones, which a log's cell holding them
+    is garbled, not a number (a ValueError)."""
+    if "_" in t or not t.isascii():
+        raise ValueError(t)
+    return float(t)
+
+
 def _number(text: str, name: str, line: int, column: str, lo: float, hi: float,
             allowed: str) -> float:
     t = text.strip()
     if not t:
         _fail(name, line, column, text, f"the cell is empty; expected {allowed}")
     try:
-        v = float(t)
+        v = _float(t)
     except ValueError:
         _fail(name, line, column, t, f"not a number; expected {allowed}")
     if not math.isfinite(v):
@@ -516,7 +531,7 @@ def _time(text: str, name: str, line: int, column: str = "time"
     if not t:
         _fail(name, line, column, text, f"the cell is empty; expected {allowed}")
     try:
-        v = float(t)
+        v = _float(t)
     except ValueError:
         pass
     else:
@@ -990,6 +1005,13 @@ def shift_for_lag(log: FlightLog, lag_s: float) -> FlightLog:
         raise InputFileError(f"{log.name}: an inlet lag of {lag_s:g} s needs the readings' "
                              "times: the log has no time column")
     t = np.asarray(log.time_s, dtype=float)
+    # times far from 0 are stored coarsely: at 1e300 s, t - 5 == t, every reading was kept
+    # at its own time and the interpolation put them all at the last position
+    step = float(np.spacing(np.max(np.abs(t))))
+    if step > abs(lag_s) / 100:
+        raise InputFileError(f"{log.name}: times up to {np.max(np.abs(t)):g} s are resolved "
+                             f"only to {step:.3g} s, too coarse for an inlet lag of {lag_s:g} "
+                             "s: write the times as seconds since the flight's start")
     keep = t - lag_s >= t[0]
     if not keep.any():
         raise InputFileError(f"{log.name}: the inlet lag of {lag_s:g} s is longer than the "

@@ -539,6 +539,9 @@ def read_path(spec: str) -> list[tuple[int, int]]:
     >>> read_path("0,9;1,9;1,9")
     [(0, 9), (1, 9), (1, 9)]
     """
+    if not spec.strip():      # Path("") is the current folder: say what is missing instead
+        raise InputFileError("path: is empty: give a path file (a plan's CSV or GeoJSON, a "
+                             "text file of cells) or cells x,y;x,y;...")
     p = Path(spec)
     try:
         # any file but a folder: a pipe, a FIFO or /dev/stdin is read as a file too
