@@ -110,6 +110,7 @@ def test_unknown_key_did_you_mean(tmp_path):
     ('[weather]\nstability = "C"\n[starts]\n"Bad!" = [1, 1]\n', 4),
     ('name = "t"\n"Bad Name!" = 3\n[grid]\nnx = 3\n', 2),
     ("[starts]\n'x y!' = [1, 1]\n", 2),
+    ('[grid]\nnx = 10\n"a\\"b" = 1\n', 3), ('[grid]\nnx = 10\n"\\u0041x" = 1\n', 3),  # escapes
 ])
 def test_errors_in_dotted_keys_inline_tables_and_lists_name_their_line(tmp_path, text, line):
     # they named no line, or their table's

@@ -82,3 +82,13 @@ def test_crps_lognormal_matches_scoringrules_and_a_large_ensemble():
                                rtol=1e-12)
     ens = np.exp(np.random.default_rng(0).normal(np.log(100.0), np.log(3.0), 200_000))
     np.testing.assert_allclose(got, crps_ensemble(np.tile(ens, (5, 1)), y), rtol=5e-3)
+
+
+def test_a_lognormal_of_no_spread_is_a_point_mass_at_its_median():
+    # sd_log = 0 is allowed, and at y = e^m the closed form had been 0/0 = nan
+    y = np.array([50.0, 100.0, 250.0])
+    got = crps_lognormal(np.log(100.0), 0.0, y)
+    np.testing.assert_allclose(got, np.abs(y - 100.0), atol=1e-12)
+    np.testing.assert_allclose(got, crps_ensemble(np.full((3, 4), 100.0), y), atol=1e-12)
+    # the limit agrees: a tiny spread scores as the point mass
+    np.testing.assert_allclose(crps_lognormal(np.log(100.0), 1e-9, y), got, atol=1e-6)

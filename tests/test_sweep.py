@@ -1137,3 +1137,31 @@ def test_a_policy_registered_only_in_the_sweeps_process_is_a_cell_error_that_say
     error, = report.failed.values()
     assert "policy 'test-mine' is not registered in this worker process" in error, error
     assert "--preload" in error
+
+
+def test_a_cell_whose_evaluation_overflowed_writes_strict_json_and_warns(tmp_path, capsys):
+    # NaN had been written into results.json and cell.json (strict parsers, JavaScript's,
+    # refuse them), and the cell was "done" without a word: --strict exited 0
+    f = tmp_path / "nan.toml"
+    f.write_text('[sweep]\nname = "nan"\ndesign = "one-at-a-time"\n[axes]\n'
+                 'evaluation.flux = [250.0, 1e5]\nagent = ["tomax"]\nseed = [0]\n'
+                 '[evaluation]\nstarts = ["upwind"]\nflights = 10\n')
+    out = tmp_path / "o"
+
+    def strict(p):
+        return json.loads(p.read_text(), parse_constant=lambda c: pytest.fail(f"{c} in {p}"))
+
+    assert _sweep(f, "--jobs", "1", "--out", out, "--strict") == 3
+    err = capsys.readouterr().err
+    assert "warning: cell" in err and "evaluation.flux = 100000.0" in err
+    assert "start upwind: ES-MDA's ensemble overflowed floating point" in err
+    results = strict(out / "results.json")
+    bad = next(c for c in results["cells"] if c["values"]["evaluation.flux"] == 1e5)
+    assert bad["status"] == "done" and bad["summary"]["final_crps"]["mean"] is None
+    for cell in (out / "cells").iterdir():
+        strict(cell / "cell.json")
+    rows = (out / "results.csv").read_text()
+    # read back from their strict JSON the cells are done, not damaged, and the table the same
+    assert _sweep(f, "--jobs", "1", "--out", out) == 0
+    assert "2 done before, 0 computed" in capsys.readouterr().out
+    assert (out / "results.csv").read_text() == rows and ",nan," in rows

@@ -18,6 +18,7 @@ import contextlib
 import errno
 import hashlib
 import json
+import math
 import os
 import tempfile
 import zipfile
@@ -31,7 +32,7 @@ from fluxpilot.errors import FluxpilotError, InputFileError, printable, quote
 
 __all__ = ["FolderLockedError", "OutputExistsError", "atomic_path", "check_input_kept",
            "begins_with", "check_writable", "folder_lock", "folder_locked", "load_npz",
-           "read_json", "sha256_file", "shown_path", "write_bytes", "write_json", "write_npz",
+           "finite_json", "read_json", "sha256_file", "shown_path", "write_bytes", "write_json", "write_npz",
            "write_text"]
 
 MAX_ARRAY_BYTES = 8 * 2**30
@@ -308,6 +309,32 @@ def write_text(path, text: str, *, force: bool = False) -> Path:
     return write_bytes(path, text.encode("utf-8"), force=force)
 
 
+def finite_json(obj: Any) -> Any:
+    """``obj`` with every float that is not finite as None, numpy values as plain numbers
+    and lists, paths as text and keys as text: what strict JSON (RFC 8259) holds, which has
+    no NaN or Infinity (Python's json writes them, and strict parsers, JavaScript's and
+    jq's, refuse the file). Other objects are left for the encoder.
+
+    Examples
+    --------
+    >>> finite_json({"a": float("nan"), 1: [np.float64(2.5), np.inf], "p": Path("x")})
+    {'a': None, '1': [2.5, None], 'p': 'x'}
+    """
+    if isinstance(obj, float):            # np.float64 too, a float subclass
+        return float(obj) if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k if isinstance(k, str) else str(k): finite_json(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [finite_json(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return finite_json(obj.tolist())
+    if isinstance(obj, np.generic):
+        return finite_json(obj.item())
+    if isinstance(obj, Path):
+        return str(obj)
+    return obj
+
+
 def _jsonable(obj: Any):
     if isinstance(obj, np.ndarray):
         return obj.tolist()
@@ -319,8 +346,10 @@ def _jsonable(obj: Any):
 
 
 def write_json(path, data: Any, *, force: bool = False) -> Path:
-    """Atomically write ``data`` as indented JSON."""
-    return write_text(path, json.dumps(data, indent=2, default=_jsonable) + "\n", force=force)
+    """Atomically write ``data`` as indented strict JSON (:func:`finite_json`: a value that
+    is not finite is ``null``)."""
+    return write_text(path, json.dumps(finite_json(data), indent=2, default=_jsonable,
+                                       allow_nan=False) + "\n", force=force)
 
 
 def write_npz(path, *, force: bool = False, **arrays: np.ndarray) -> Path:

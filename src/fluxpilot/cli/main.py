@@ -26,7 +26,7 @@ from fluxpilot.cli.argtypes import flux_or_prior
 from fluxpilot.cli.argtypes import positive_int as _positive_int
 from fluxpilot.cli.argtypes import seed as _seed
 from fluxpilot.errors import FluxpilotError
-from fluxpilot.files import check_input_kept
+from fluxpilot.files import check_input_kept, finite_json
 from fluxpilot.experiments.signals import (StopRequest, Terminated, interrupts_recorded,
                                            stop_on_signals)
 
@@ -61,23 +61,7 @@ def print_json(obj) -> None:
     >>> print_json({"a": float("nan"), "b": [1.5, float("inf")], "c": np.float64(2)})
     {"a": null, "b": [1.5, null], "c": 2.0}
     """
-    write_stdout(json.dumps(_finite(obj), allow_nan=False) + "\n")
-
-
-def _finite(obj):
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {str(k): _finite(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_finite(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _finite(obj.tolist())
-    if isinstance(obj, np.generic):
-        return _finite(obj.item())
-    if isinstance(obj, (str, int, bool)) or obj is None:
-        return obj
-    return str(obj)
+    write_stdout(json.dumps(finite_json(obj), allow_nan=False, default=str) + "\n")
 
 
 LONG_EVALUATION = 10**9

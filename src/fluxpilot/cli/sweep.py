@@ -131,6 +131,15 @@ def cmd_sweep(args) -> int:
         print(f"  {len(report.failed)} cell{'s' if len(report.failed) > 1 else ''} failed "
               "(details in sweep.json); rerun the same command to retry "
               f"{'them' if len(report.failed) > 1 else 'it'}", file=sys.stderr)
+    from fluxpilot.cli.main import warn
+    from fluxpilot.experiments.sweep import cell_warnings
+
+    # an untrusted evaluation (an ensemble that overflowed: nan in results.csv) is said, and
+    # fails the sweep under --strict, as evaluate's own warning does
+    for cid, record in report.records.items():
+        said = cell_warnings(record)
+        if said:
+            warn(args, f"cell {cid} ({_describe_cell(by_id[cid])}): " + "; ".join(said))
     if report.stale:
         print(f"note: {len(report.stale)} done cells were computed by another fluxpilot "
               "version; --force recomputes every cell", file=sys.stderr)

@@ -76,7 +76,9 @@ class Distribution:
 
     @property
     def support(self) -> tuple[float, float]:
-        """Smallest and largest value a draw can take (before wrapping a circular one)."""
+        """Smallest and largest value of the distribution itself (before wrapping a circular
+        one): a normal's is unbounded, and the draws are then truncated to the key's
+        declared range (:func:`~fluxpilot.model.weather.draw_weather`)."""
         if self.kind == "uniform":
             return self.params[0], self.params[1]
         if self.kind == "choice":

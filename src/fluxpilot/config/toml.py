@@ -143,8 +143,16 @@ def _locate(text: str, key: str) -> int | None:
     assign = re.compile(rf"^\s*({key_re})\s*=")
     inline = re.compile(r"([A-Za-z0-9_\-]+)\s*=")
 
+    def unquoted(p: str) -> str:
+        if not p.startswith('"'):
+            return p.strip("'")
+        try:       # a basic string's escapes (\" or \u0041) as tomllib decodes them
+            return next(iter(tomllib.loads(f"{p} = 0")))
+        except (tomllib.TOMLDecodeError, StopIteration):
+            return p.strip('"')
+
     def dotted(k: str) -> str:
-        return ".".join(p.strip("\"'") for p in re.findall(part, k))
+        return ".".join(unquoted(p) for p in re.findall(part, k))
 
     found: dict[str, int] = {}
     current = ""

@@ -104,7 +104,7 @@ class SB3VecEnv(VecEnv):
         self._reset_seeds()
         self._reset_options()
         self._mask = info["action_mask"].astype(bool)
-        self.reset_infos = _info_rows(info, range(self.num_envs))
+        self.reset_infos = _info_rows(info)
         return obs
 
     def step_async(self, actions: np.ndarray) -> None:
@@ -120,7 +120,7 @@ class SB3VecEnv(VecEnv):
         dones = terminated | truncated
         # each flight's info as a single env's (the finished flights' final values: the
         # estimate, the truth), as SB3's callbacks and Monitor read them
-        infos = _info_rows(info, range(self.num_envs))
+        infos = _info_rows(info)
         if dones.any():
             done = np.flatnonzero(dones)
             for i in done:
@@ -193,12 +193,16 @@ def _key(options: dict) -> str:
                        for k, v in options.items()))
 
 
-def _info_rows(info: dict, flights) -> list[dict[str, Any]]:
-    """The native env's batched ``info`` as one dict per flight of ``flights``: the values a
-    single env's info holds (an action mask row, floats)."""
-    cols = {k: (v if v.ndim > 1 else v.tolist()) for k, v in info.items()}
-    return [{k: (v[i].copy() if isinstance(v, np.ndarray) else v[i]) for k, v in cols.items()}
-            for i in flights]
+def _info_rows(info: dict, flights=None) -> list[dict[str, Any]]:
+    """The native env's batched ``info`` as one dict per flight of ``flights`` (default all):
+    the values a single env's info holds (an action mask row, floats). The rows' masks are
+    views of the step's own mask array, which the env makes anew each step: no copy (the
+    rows cost about a tenth of the native step at 1024 flights)."""
+    keys = list(info)
+    cols = [list(v) if v.ndim > 1 else v.tolist() for v in info.values()]
+    if flights is None:
+        return [dict(zip(keys, row)) for row in zip(*cols)]
+    return [dict(zip(keys, [c[i] for c in cols])) for i in flights]
 
 
 def _row(obs, i: int):

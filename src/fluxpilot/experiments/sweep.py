@@ -105,8 +105,9 @@ from fluxpilot.experiments.neural import check_neural_config
 from fluxpilot.experiments.progress import format_duration
 from fluxpilot.experiments.runs import Run, RunFolder, load_run, run_training, utc_now, versions
 from fluxpilot.experiments.signals import stop_on_signals
-from fluxpilot.files import (OutputExistsError, begins_with, folder_lock, os_error, read_json,
-                             sha256_file, shown_path, write_json, write_npz, write_text)
+from fluxpilot.files import (OutputExistsError, begins_with, finite_json, folder_lock, os_error,
+                             read_json, sha256_file, shown_path, write_json, write_npz,
+                             write_text)
 from fluxpilot.model.footprint import build_footprint, scenario_footprint
 
 __all__ = ["AGENTS", "CELL_FORMAT", "Axis", "Cell", "CellInterrupted", "CellTask",
@@ -1162,12 +1163,15 @@ def _scores_complete(rec: dict) -> bool:
     if not (isinstance(s, dict) and isinstance(ev, dict) and isinstance(ev.get("starts"), dict)
             and ev["starts"]):
         return False
+    def score(v) -> bool:          # a number, or null: a score that was not finite
+        return v is None or is_number(v)
+
     fc = s.get("final_crps")
-    if not (isinstance(fc, dict) and all(is_number(fc.get(k)) for k in ("mean", "std", "sem"))
-            and is_number(s.get("final_rmse"))):
+    if not (isinstance(fc, dict) and all(k in fc and score(fc[k]) for k in ("mean", "std", "sem"))
+            and "final_rmse" in s and score(s["final_rmse"])):
         return False
     return all(isinstance(r, dict) and isinstance(r.get("final_crps"), dict)
-               and all(is_number(r["final_crps"].get(k)) for k in ("mean", "sem"))
+               and all(k in r["final_crps"] and score(r["final_crps"][k]) for k in ("mean", "sem"))
                for r in ev["starts"].values())
 
 
@@ -1181,8 +1185,24 @@ def _record_sha256(record: dict) -> str:
     """SHA-256 of a cell record's content, its own ``record_sha256`` aside: the tables read
     their scores from the record, so a record edited or damaged in place must not pass."""
     rest = {k: v for k, v in record.items() if k != "record_sha256"}
-    return hashlib.sha256(json.dumps(rest, sort_keys=True, separators=(",", ":"),
-                                     ensure_ascii=False).encode()).hexdigest()
+    # of the strict JSON the record is written as (a nan score is read back as null)
+    return hashlib.sha256(json.dumps(finite_json(rest), sort_keys=True, separators=(",", ":"),
+                                     ensure_ascii=False, allow_nan=False).encode()).hexdigest()
+
+
+def cell_warnings(record: dict) -> list[str]:
+    """What a done cell's evaluations warned of (their numbers not to be trusted: an
+    ensemble that overflowed, a truth far in the prior's tail), one line per start that
+    warned: ``start NAME: WARNING`` (its first; "+ N more" where it gave several)."""
+    out = []
+    for name, start in record.get("evaluation", {}).get("starts", {}).items():
+        said = list(start.get("warnings") or [])
+        if not said and not start.get("assimilation", {}).get("trusted", True):
+            said = ["its ES-MDA scores are not to be trusted"]
+        if said:
+            more = f" (+ {len(said) - 1} more)" if len(said) > 1 else ""
+            out.append(f"start {name}: {said[0]}{more}")
+    return out
 
 
 def _read_record(folder: Path) -> dict | None:
@@ -1496,17 +1516,24 @@ def table_rows(sweep: Sweep, records: Mapping[str, dict],
                "flux": c.scenario.evaluation.flux}
         if rec:
             s = rec["summary"]
-            row.update(final_crps_mean=s["final_crps"]["mean"],
-                       final_crps_std=s["final_crps"]["std"],
-                       final_crps_sem=s["final_crps"]["sem"], final_rmse_mean=s["final_rmse"])
+            row.update(final_crps_mean=_score(s["final_crps"]["mean"]),
+                       final_crps_std=_score(s["final_crps"]["std"]),
+                       final_crps_sem=_score(s["final_crps"]["sem"]),
+                       final_rmse_mean=_score(s["final_rmse"]))
             for st in sweep.starts:
                 fc = rec["evaluation"]["starts"][st]["final_crps"]
-                row[f"final_crps_mean[{st}]"] = fc["mean"]
-                row[f"final_crps_sem[{st}]"] = fc["sem"]
+                row[f"final_crps_mean[{st}]"] = _score(fc["mean"])
+                row[f"final_crps_sem[{st}]"] = _score(fc["sem"])
         elif c.id in failures:
             row["error"] = " ".join(str(failures[c.id]["error"]).split())[:300]
         rows.append(row)
     return rows
+
+
+def _score(v) -> float:
+    """A done cell's score: a number, nan where it was not finite (a record read back from
+    its strict JSON holds null there)."""
+    return float("nan") if v is None else v
 
 
 def _write_tables(out: Path, sweep: Sweep, records, failures) -> None:

@@ -145,7 +145,7 @@ def crps_lognormal(mean_log, sd_log, y):
 
     The closed form of Baran & Lerch (2015, QJRMS 141, 2289), with ``w = (ln y - m) / s``:
     :math:`y (2 \\Phi(w) - 1) - 2 e^{m + s^2/2} (\\Phi(w - s) + \\Phi(s / \\sqrt 2) - 1)`.
-    Arrays broadcast.
+    Arrays broadcast. With ``s = 0`` the distribution is a point mass at ``e^m``: ``|y - e^m|``.
 
     Examples
     --------
@@ -159,9 +159,12 @@ def crps_lognormal(mean_log, sd_log, y):
     y = np.asarray(y, dtype=float)
     if np.any(s < 0):     # a negative sd went through the closed form: -ln 3 scored -84.19
         raise ValueError("`sd_log` must be >= 0")
-    w = (np.log(y) - m) / s
-    return (y * (2.0 * ndtr(w) - 1.0)
-            - 2.0 * np.exp(m + 0.5 * s * s) * (ndtr(w - s) + ndtr(s / np.sqrt(2.0)) - 1.0))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        w = (np.log(y) - m) / s
+        crps = (y * (2.0 * ndtr(w) - 1.0)
+                - 2.0 * np.exp(m + 0.5 * s * s) * (ndtr(w - s) + ndtr(s / np.sqrt(2.0)) - 1.0))
+    # a point mass: w is +-inf (the form's limit) or, at y = e^m, 0/0
+    return np.where(s == 0, np.abs(y - np.exp(m)), crps)[()]
 
 
 def entropy_lognormal(mean_log, sd_log):

@@ -7,7 +7,7 @@ it are, on the WGS84 ellipsoid (the datum of GPS positions)::
     n = M (lat - lat0) pi / 180
 
 with ``N`` and ``M`` its radii of curvature at ``lat0`` (prime vertical and meridian: 6,394
-and 6,384 km at 60 degrees; one mean radius for both was 0.36-0.56 % off a geodesic). Against
+and 6,383 km at 60 degrees; one mean radius for both was 0.36-0.56 % off a geodesic). Against
 WGS84 geodesics (geographiclib), distances and bearings from the origin are within 0.03 % and
 0.05 degrees over 2 km, from the equator to 78 degrees (``tests/test_missions.py``); the
 east-west scale drifts with the latitude across the site (1.9 km north of the origin at 78
