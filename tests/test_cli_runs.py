@@ -32,6 +32,7 @@ def test_train_writes_a_complete_run_folder(run_dir):
     assert info["epsilon"]["decay"] == 0.999 and info["seed"] == 0
     assert info["episodes_per_s"] > 0 and info["wall_time_s"] > 0 and info["peak_rss_mb"] > 0
     assert {"numpy", "numba", "gymnasium", "fluxpilot", "python"} <= set(info["versions"])
+    assert info["versions"]["numba_threads"] >= 1     # the timings depend on it
     curve = load_npz(run_dir / "learning_curve.npz")["returns"]
     assert curve.shape == (3000,) and curve.dtype == np.float64
     run = load_run(run_dir)
@@ -197,6 +198,10 @@ def test_evaluate_json_has_the_documented_keys(run_dir, capsys):
         assert d["start"] == [0, 0] and d["flights"] == 200 and d["flux"] == 250.0
         assert len(d["crps_by_step"]) == 16
         assert (d["path"] is None) == (policy == "random")
+        assert d["seed"] == 0            # the default; flights of another seed differ
+    assert main(["evaluate", "random", "--start", "upwind", "--flights", "5", "--seed", "7",
+                 "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["seed"] == 7
     assert main(["evaluate", "sideways", "--start", "upwind"]) == 2
     assert "grid, tomax, random, optimal" in capsys.readouterr().err
 
@@ -243,8 +248,15 @@ def test_ctrl_c_leaves_a_resumable_checkpoint(tmp_path):
                  "--batch", "1000", "--seed", "3", "--epsilon-decay", "0.9999", "--quiet"]) == 0
     np.testing.assert_array_equal(load_run(out).arrays["q"], load_run(ref).arrays["q"])
     np.testing.assert_array_equal(load_run(out).learning_curve(), load_run(ref).learning_curve())
-    assert json.loads((out / "run.json").read_text())["status"] == "complete"
+    info = json.loads((out / "run.json").read_text())
+    assert info["status"] == "complete"
     assert not (out / "checkpoint.npz").exists()
+    # the run's sessions, the first's command the one that set the run up (the last alone,
+    # --resume, had been all that run.json kept)
+    first, resumed = info["sessions"]
+    assert first["command"] == info["sessions"][0]["command"] and "--reward entropy" in \
+        first["command"] and "--resume" in resumed["command"]
+    assert resumed["resumed_from"] == done == info["resumed_from"]
 
 
 def test_reproduce_quick_writes_every_promised_file(tmp_path):

@@ -456,7 +456,7 @@ def cmd_train(args) -> int:
                  "(cell, time) does not see: it learns one path for every flight (`fluxpilot "
                  "train --agent ppo` sees them)")
     folder = RunFolder(args.out)
-    command_line = "fluxpilot " + " ".join(sys.argv[1:]) if sys.argv else ""
+    command_line = args._command_line
     # SIGINT/SIGTERM from here on only ask the training to stop after its current batch
     with stop_on_signals(StopRequest()) as stop, folder.lock():
         start = open_training(folder, scenario=scenario, config=config, resume=args.resume,
@@ -606,7 +606,7 @@ def cmd_evaluate(args) -> int:
               f"posterior; scenario {s.name!r} (a source at an unknown cell) has no ensemble: "
               "its belief is the exact posterior", file=sys.stderr)
     if args.json:
-        print_json({**res.to_dict(), "start_cell": list(first)})
+        print_json({**res.to_dict(), "start_cell": list(first), "seed": args.seed})
         return 0
     c = res.crps_summary
     truth = ("drawn from the prior" if flux == "prior" else f"{flux:g} mg m^-2 s^-1")
@@ -1037,7 +1037,8 @@ def _takes_value(parser: argparse.ArgumentParser, command: str):
 
 def _main(argv: list[str] | None, interrupted: StopRequest) -> int:
     command = "?"
-    argv = _signed_pairs(sys.argv[1:] if argv is None else argv)
+    given = list(sys.argv[1:] if argv is None else argv)
+    argv = _signed_pairs(given)
     try:
         # building the parser imports most of fluxpilot and numba (interrupts_recorded would
         # hold a signal back until each import is over anyway): until the command runs a
@@ -1063,6 +1064,9 @@ def _main(argv: list[str] | None, interrupted: StopRequest) -> int:
         if blank is not None:
             raise FluxpilotError(blank)
         args._warnings = []
+        # what a run folder records as its command: this command line, also when main() is
+        # called from Python (sys.argv is then the caller's)
+        args._command_line = "fluxpilot " + " ".join(map(str, given))
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("default")
             try:

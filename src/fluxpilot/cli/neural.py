@@ -151,7 +151,7 @@ def cmd_train_neural(args) -> int:
         require_memory(training_bytes(config, scenario),
                        f"train --agent {agent} with {config.flights:,} flights an iteration")
     folder = RunFolder(args.out)
-    command_line = "fluxpilot " + " ".join(sys.argv[1:]) if sys.argv else ""
+    command_line = args._command_line
     with stop_on_signals(StopRequest()) as stop, folder.lock():
         start = open_neural_training(folder, agent, scenario=scenario, config=config,
                                      resume=args.resume, force=args.force,

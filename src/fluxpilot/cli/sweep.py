@@ -111,7 +111,7 @@ def cmd_sweep(args) -> int:
         print(f"  agent: {', '.join(sweep.agents)}; reward: {', '.join(sweep.rewards)}; "
               f"seed: {', '.join(map(str, sweep.seeds))}; design {sweep.design}")
         return 0
-    command = "fluxpilot " + " ".join(sys.argv[1:]) if sys.argv else ""
+    command = args._command_line
     try:
         report = run_sweep(sweep, out, jobs=args.jobs, dask=args.dask, force=args.force,
                            show_progress=not args.quiet, command=command)

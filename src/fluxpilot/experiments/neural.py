@@ -39,7 +39,7 @@ from fluxpilot.experiments.runs import (RUN_FORMAT, RunFolder, _check_sha, _fold
                                         _new_run_id, _rng_from, check_agent,
                                         check_registered_reward,
                                         check_complete_episodes, other_checkpoint, peak_rss_mb,
-                                        take_over, utc_now, versions)
+                                        session_header, take_over, utc_now, versions)
 from fluxpilot.experiments.signals import StopRequest, stop_on_signals
 from fluxpilot.files import load_npz, sha256_file, write_json, write_npz
 
@@ -492,9 +492,7 @@ def run_neural_training(folder: RunFolder, agent: str, scenario: Scenario, confi
     module = agent_module(agent)
     config = config.resolved(scenario)
     run_id = run_id or _new_run_id()
-    header = dict(started=utc_now(), command=command)
-    if state is not None and state.episodes_done:
-        header["resumed_from"] = state.episodes_done
+    header = session_header(folder, command, state, run_id)
 
     def on_progress(done, fields):
         if progress is not None:

@@ -82,14 +82,20 @@ REWARD_TITLES = {"crps": "r = -CRPS", "kl": "r = D_KL", "entropy": "r = -H",
 """The paper's names of the rewards, for legends and titles."""
 
 
-def versions() -> dict[str, str]:
-    """Versions of fluxpilot, Python and the numerical libraries, and the platform."""
-    out = {"python": sys.version.split()[0], "platform": platform.platform()}
+def versions() -> dict[str, str | int]:
+    """Versions of fluxpilot, Python and the numerical libraries, the platform, and the
+    compiled kernels' thread count (``numba_threads``: the timings depend on it, the numbers
+    do not)."""
+    import numba
+
+    out: dict[str, str | int] = {"python": sys.version.split()[0],
+                                 "platform": platform.platform()}
     for pkg in ("fluxpilot", "numpy", "scipy", "numba", "gymnasium", "matplotlib"):
         try:
             out[pkg] = version(pkg)
         except PackageNotFoundError:  # pragma: no cover
             out[pkg] = "not installed"
+    out["numba_threads"] = int(numba.get_num_threads())
     return out
 
 
@@ -904,6 +910,28 @@ def open_training(folder: RunFolder, *, scenario: Scenario | None = None,
     return TrainingStart(scenario, config)
 
 
+def session_header(folder: RunFolder, command: str, state, run_id: str) -> dict:
+    """run.json's record of this session: its start and command; a resumed run (``state``
+    with episodes done) also the episodes it resumed from and ``sessions``, every session of
+    the run in order (the first's command is the one that set the run up: the last alone,
+    ``--resume``, could not rebuild it in a new folder)."""
+    header = dict(started=utc_now(), command=command)
+    if state is None or not state.episodes_done:
+        return header
+    header["resumed_from"] = state.episodes_done
+    try:
+        prev = read_json(folder.file("run.json"))
+    except InputFileError:
+        prev = None
+    if isinstance(prev, dict) and prev.get("run_id") == run_id:
+        before = prev.get("sessions")
+        if not isinstance(before, list):
+            before = [{k: prev.get(k) for k in ("started", "command")}]
+        header["sessions"] = [*before, {"started": header["started"], "command": command,
+                                        "resumed_from": state.episodes_done}]
+    return header
+
+
 def run_training(folder: RunFolder, scenario: Scenario, config: QLearningConfig,
                  state: TrainingState | None = None, *, progress: Progress | None = None,
                  checkpoint_every: int = 100_000, command: str = "",
@@ -934,9 +962,7 @@ def run_training(folder: RunFolder, scenario: Scenario, config: QLearningConfig,
         The final state and the run.json content.
     """
     run_id = run_id or _new_run_id()
-    header = dict(started=utc_now(), command=command)
-    if state is not None and state.episodes_done:
-        header["resumed_from"] = state.episodes_done
+    header = session_header(folder, command, state, run_id)
 
     def on_progress(done, eps, recent):
         if progress is not None:
