@@ -431,9 +431,21 @@ def test_a_wind_that_turned_over_a_steady_wind_log_is_warned_of_with_the_remedy(
 
     turned = [w for w in infer_flux(obs_with([300] * 8 + [330] * 10), PAPER, rng=0).warnings
               if "wind turned" in w]
-    assert len(turned) == 1 and "-17 to +13 deg from the one mean wind (317 deg)" in turned[0]
-    assert "18 observations, more than one flight's 16: several flights?" in turned[0]
-    assert "weather.direction_drift_deg > 0" in turned[0]
+    assert len(turned) == 1 and ("averaged over 4 observations at a time, its direction lies "
+                                 "-17 to +13 deg from the one mean wind (317 deg)") in turned[0]
+    # several flights: each on its own (a drift would tie one stability class across them)
+    assert "18 observations, more than one flight's 16: if it is several flights, infer " \
+        "each flight's log on its own" in turned[0]
+    assert "direction_drift_deg > 0 in the scenario" not in turned[0]
+    # a turn within one flight: each observation its own wind
+    one = [w for w in infer_flux(obs_with([300] * 8 + [340] * 8), PAPER, rng=0).warnings
+           if "wind turned" in w]
+    assert len(one) == 1 and "Set weather.direction_drift_deg > 0 in the scenario" in one[0]
+    # gusts scatter where a turn persists: observation means 9 deg either way of a steady
+    # wind (12 readings of 30-degree gusts) had been a "turn" in 2 of 3 flights
+    gusty = 320 + np.resize([-18.0, 12.0, 3.0, -9.0, 16.0, -2.0, 7.0, -14.0], 16)
+    assert not any("wind turned" in w for w in
+                   infer_flux(obs_with(gusty), PAPER, rng=0).warnings)
     # across north it is the circular difference; a gusty 10 deg either way is not a turn
     assert any("wind turned" in w for w in
                infer_flux(obs_with([350, 30]), PAPER, rng=0).warnings)

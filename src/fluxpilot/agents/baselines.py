@@ -231,6 +231,12 @@ def _needs_paper_world(name: str, scenario: Scenario) -> None:
     """Refuse a planner on one known footprint where no one footprint is shared by every
     flight (the world check of ``optimal``; :func:`~fluxpilot.agents.base.get_policy` runs it)."""
     if not scenario.paper_world:
+        if scenario.source.known:    # a known source under weather that varies or drifts
+            raise FluxpilotError(f"{name} plans on a known footprint: it needs the paper's "
+                                 "world (a known source under steady weather), and this "
+                                 "scenario's weather varies between flights or drifts within "
+                                 "one (weather.direction_drift_deg > 0 or a distribution); "
+                                 "here use tomax, grid, a path or a trained policy")
         raise FluxpilotError(f"{name} plans on a known footprint: it needs the paper's world "
                              "(a known source under steady weather); in a survey use "
                              "infotaxis")
@@ -248,9 +254,11 @@ def _needs_unknown_source(name: str, scenario: Scenario) -> None:
     """Refuse a planner on the location posterior where the source's cell is known (the
     world check of the infotaxis planners)."""
     if scenario.source.known:
+        where = ("in the paper's world use optimal" if scenario.paper_world else
+                 "with a known source under varying weather use tomax, grid, a path or a "
+                 "trained policy")
         raise FluxpilotError(f"{name} plans on a posterior over candidate cells: it needs a "
-                             'source at an unknown cell (source.location = "unknown"); in '
-                             "the paper's world use optimal")
+                             f'source at an unknown cell (source.location = "unknown"); {where}')
 
 
 def _obs_var(scenario: Scenario) -> float:

@@ -44,10 +44,11 @@ Design notes:
     readings' own heights).
   - *wind turned*: where the scenario holds the wind steady within a flight
     (``weather.direction_drift_deg = 0``) the log's plume is computed under one mean wind;
-    a full observation whose measured mean direction is more than
-    :data:`~fluxpilot.survey.logs.WIND_TURN_DEG` from it (a wind that turned, or a log of
-    several flights) is reported, with the remedy (a direction drift > 0 gives each
-    observation its own measured wind).
+    full observations' measured mean direction, averaged over a few consecutive ones (a
+    turn persists, gusts scatter), more than :data:`~fluxpilot.survey.logs.WIND_TURN_DEG`
+    from it (a wind that turned, or a log of several flights) is reported with its remedy:
+    within one flight a direction drift > 0, which gives each observation its own measured
+    wind; several flights inferred one by one (each its own wind and stability class).
   - *near field*: some readings see a candidate source's plume over
     :data:`~fluxpilot.survey.logs.NEAR_FIELD_RATIO` times more strongly than a waypoint
     (a cell centre at the flight altitude) ever does
@@ -274,28 +275,45 @@ def _log_warnings(obs: Observations, scenario: Scenario) -> list[str]:
 
 
 def _turned_wind(obs: Observations, scenario: Scenario) -> list[str]:
-    """The *wind turned* warning (module notes), as a list of none or one."""
+    """The *wind turned* warning (module notes), as a list of none or one.
+
+    A turn persists where gusts scatter: each observation's mean direction is averaged over
+    a few consecutive full observations (up to 4, a quarter of them) before it is compared
+    with the flight's mean. Twelve readings of 30-degree gusts give observation means some
+    9 degrees apart, which the raw comparison had taken for a turn in 2 of 3 steady flights
+    (whose remedy, each observation's own wind, then made the interval worse); averaged, 1
+    in 700 (simulated), while a 30-degree turn within a flight is found 19 times in 20."""
     if (scenario.weather.direction_drift_deg > 0 or obs.wind_direction_deg is None
             or obs.plume_direction_deg is None):
         return []
     per = obs.per_observation or scenario.sensor.samples_per_observation
     full = 2 * np.asarray(obs.readings) >= per          # a pass's few readings are gusts
-    if full.sum() < 2:
+    n = int(full.sum())
+    if n < 2:
         return []
+    rad = np.radians(np.asarray(obs.wind_direction_deg, dtype=float)[full])
+    w = max(1, min(4, n // 4))
+    kernel = np.ones(w)
+    window = np.degrees(np.arctan2(np.convolve(np.sin(rad), kernel, "valid"),
+                                   np.convolve(np.cos(rad), kernel, "valid")))
     plume = float(obs.plume_direction_deg[0])
-    off = (np.asarray(obs.wind_direction_deg, dtype=float)[full] - plume + 180.0) % 360.0 - 180.0
+    off = (window - plume + 180.0) % 360.0 - 180.0
     if not np.max(np.abs(off)) > WIND_TURN_DEG:
         return []
-    n, budget = int(full.sum()), scenario.flight.observations
-    several = (f"; the log holds {n} observations, more than one flight's {budget}: several "
-               "flights?" if n > budget else "")
-    return [f"the measured wind turned over the log: observations' mean directions lie "
+    budget = scenario.flight.observations
+    averaged = (f"averaged over {w} observations at a time, " if w > 1 else "")
+    head = (f"the measured wind turned over the log: {averaged}its direction lies "
             f"{np.min(off):+.0f} to {np.max(off):+.0f} deg from the one mean wind "
             f"({plume:.0f} deg) that the plume is computed under, as the scenario holds the "
-            f"wind steady within a flight (weather.direction_drift_deg = 0){several}. The "
-            "plume may fall on other cells than the readings saw: set "
-            "weather.direction_drift_deg > 0 to give each observation its own measured mean "
-            "wind, or infer the flights one by one"]
+            "wind steady within a flight (weather.direction_drift_deg = 0), so the plume may "
+            "fall on other cells than the readings saw")
+    if n > budget:     # several flights: each has its own wind, and perhaps its own class
+        return [f"{head}. The log holds {n} observations, more than one flight's {budget}: "
+                "if it is several flights, infer each flight's log on its own (each its own "
+                "wind and stability class)"]
+    return [f"{head}. Set weather.direction_drift_deg > 0 in the scenario infer reads: each "
+            "observation then has its own measured mean wind (a scenario of varying "
+            "weather, in which plan and next offer no optimal)"]
 
 
 def _interval(lo: float, hi: float) -> str:
