@@ -163,6 +163,13 @@ def test_planners_refuse_a_world_they_cannot_plan_in():
     with pytest.raises(FluxpilotError, match="optimal"):
         from fluxpilot.model.footprint import build_footprint
         get_policy("infotaxis", PAPER, build_footprint(PAPER))
+    # a known source under varying weather: each had pointed at the other
+    from dataclasses import replace
+
+    drift = PAPER.replace(weather=replace(PAPER.weather, direction_drift_deg=5.0))
+    for name in ("optimal", "infotaxis"):
+        with pytest.raises(FluxpilotError, match="use tomax, grid, a path or a trained policy"):
+            get_policy(name, drift, None)
     with pytest.raises(FluxpilotError, match="crps-flux"):
         SamplingDynamics(SURVEY, reward="crps")
     with pytest.raises(FluxpilotError, match="crps, kl"):
