@@ -425,3 +425,41 @@ def test_a_run_trained_with_a_python_reward_says_it_is_not_registered(tmp_path, 
     assert main(["evaluate", str(tmp_path / "run"), "--start", "upwind", "--flights", "5"]) == 2
     err = capsys.readouterr().err
     assert "reward 'test-neg-sd', which is not registered in this process" in err, err
+
+
+def test_a_runs_sessions_keep_the_first_command_across_every_resume(tmp_path):
+    # a run resumed by the previous version (no sessions, its last resumed_from), or killed
+    # before its first checkpoint (a restart from episode 0 under the same id), had lost the
+    # command that set it up
+    from types import SimpleNamespace
+
+    from fluxpilot.experiments.runs import RunFolder, session_header
+
+    folder = RunFolder(tmp_path / "r")
+    folder.path.mkdir()
+    (folder.path / "run.json").write_text(json.dumps(
+        {"run_id": "abc", "started": "t1", "command": "fluxpilot train --resume",
+         "resumed_from": 5}))
+    h = session_header(folder, "fluxpilot train --resume --out r", SimpleNamespace(
+        episodes_done=9), "abc")
+    assert h["resumed_from"] == 9 and h["sessions"] == [
+        {"started": "t1", "command": "fluxpilot train --resume", "resumed_from": 5},
+        {"started": h["started"], "command": "fluxpilot train --resume --out r",
+         "resumed_from": 9}]
+    (folder.path / "run.json").write_text(json.dumps(
+        {"run_id": "abc", "started": "t0", "command": "fluxpilot train --reward kl"}))
+    h = session_header(folder, "fluxpilot train --resume", None, "abc")   # from episode 0
+    assert "resumed_from" not in h
+    assert [s["command"] for s in h["sessions"]] == ["fluxpilot train --reward kl",
+                                                     "fluxpilot train --resume"]
+    assert "sessions" not in session_header(folder, "x", None, "another run")
+
+
+def test_the_recorded_command_runs_as_given_with_spaces_in_a_path(tmp_path):
+    out = tmp_path / "run 1"
+    assert main(["train", "--reward", "kl", "--episodes", "1000", "--batch", "500", "--out",
+                 str(out), "--quiet"]) == 0
+    command = json.loads((out / "run.json").read_text())["command"]
+    import shlex
+
+    assert shlex.split(command)[-3:] == ["--out", str(out), "--quiet"]

@@ -1144,7 +1144,7 @@ def test_a_cell_whose_evaluation_overflowed_writes_strict_json_and_warns(tmp_pat
     # refuse them), and the cell was "done" without a word: --strict exited 0
     f = tmp_path / "nan.toml"
     f.write_text('[sweep]\nname = "nan"\ndesign = "one-at-a-time"\n[axes]\n'
-                 'evaluation.flux = [250.0, 1e5]\nagent = ["tomax"]\nseed = [0]\n'
+                 'evaluation.flux = [250.0, 1e5, 1e7]\nagent = ["tomax"]\nseed = [0]\n'
                  '[evaluation]\nstarts = ["upwind"]\nflights = 10\n')
     out = tmp_path / "o"
 
@@ -1161,7 +1161,20 @@ def test_a_cell_whose_evaluation_overflowed_writes_strict_json_and_warns(tmp_pat
     for cell in (out / "cells").iterdir():
         strict(cell / "cell.json")
     rows = (out / "results.csv").read_text()
+    assert ",inf," not in rows and ",nan," in rows     # 1e7 overflows to inf: nan, as read back
     # read back from their strict JSON the cells are done, not damaged, and the table the same
     assert _sweep(f, "--jobs", "1", "--out", out) == 0
-    assert "2 done before, 0 computed" in capsys.readouterr().out
-    assert (out / "results.csv").read_text() == rows and ",nan," in rows
+    assert "3 done before, 0 computed" in capsys.readouterr().out
+    assert (out / "results.csv").read_text() == rows
+    # a cell written before the files were strict JSON (NaN in it, its hash over that form)
+    # is done too, not computed again
+    from fluxpilot.experiments.sweep import _legacy_sha256
+
+    cell = out / "cells" / bad["cell"] / "cell.json"
+    rec = json.loads(cell.read_text())
+    rec["summary"]["final_crps"]["mean"] = float("nan")
+    rec["record_sha256"] = _legacy_sha256(rec)
+    cell.write_text(json.dumps(rec, indent=2))
+    assert "NaN" in cell.read_text()
+    assert _sweep(f, "--jobs", "1", "--out", out) == 0
+    assert "3 done before, 0 computed" in capsys.readouterr().out

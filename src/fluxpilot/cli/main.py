@@ -13,6 +13,7 @@ import importlib
 import json
 import math
 import os
+import shlex
 import signal
 import sys
 import warnings
@@ -1066,7 +1067,7 @@ def _main(argv: list[str] | None, interrupted: StopRequest) -> int:
         args._warnings = []
         # what a run folder records as its command: this command line, also when main() is
         # called from Python (sys.argv is then the caller's)
-        args._command_line = "fluxpilot " + " ".join(map(str, given))
+        args._command_line = shlex.join(["fluxpilot", *map(str, given)])
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("default")
             try:

@@ -916,19 +916,22 @@ def session_header(folder: RunFolder, command: str, state, run_id: str) -> dict:
     the run in order (the first's command is the one that set the run up: the last alone,
     ``--resume``, could not rebuild it in a new folder)."""
     header = dict(started=utc_now(), command=command)
-    if state is None or not state.episodes_done:
-        return header
-    header["resumed_from"] = state.episodes_done
+    done = state.episodes_done if state is not None else 0
+    if done:
+        header["resumed_from"] = done
     try:
-        prev = read_json(folder.file("run.json"))
+        prev = read_json(folder.file("run.json")) if folder.file("run.json").is_file() else None
     except InputFileError:
         prev = None
+    # the same run (its id is kept across resumes and takeovers, also one that restarts from
+    # episode 0 when it was killed before its first checkpoint); a new run has a new id
     if isinstance(prev, dict) and prev.get("run_id") == run_id:
         before = prev.get("sessions")
-        if not isinstance(before, list):
-            before = [{k: prev.get(k) for k in ("started", "command")}]
+        if not isinstance(before, list):     # written before sessions were kept: its last
+            before = [{k: prev[k] for k in ("started", "command", "resumed_from")
+                       if prev.get(k) is not None}]
         header["sessions"] = [*before, {"started": header["started"], "command": command,
-                                        "resumed_from": state.episodes_done}]
+                                        "resumed_from": done}]
     return header
 
 

@@ -1190,6 +1190,15 @@ def _record_sha256(record: dict) -> str:
                                      ensure_ascii=False, allow_nan=False).encode()).hexdigest()
 
 
+def _legacy_sha256(record: dict) -> str:
+    """:func:`_record_sha256` as it was taken before the cell files were strict JSON (over
+    JSON that wrote NaN and Infinity as such): such a cell whose scores were not finite is
+    still done, not computed again."""
+    rest = {k: v for k, v in record.items() if k != "record_sha256"}
+    return hashlib.sha256(json.dumps(rest, sort_keys=True, separators=(",", ":"),
+                                     ensure_ascii=False).encode()).hexdigest()
+
+
 def cell_warnings(record: dict) -> list[str]:
     """What a done cell's evaluations warned of (their numbers not to be trusted: an
     ensemble that overflowed, a truth far in the prior's tail), one line per start that
@@ -1221,7 +1230,8 @@ def _read_record(folder: Path) -> dict | None:
     if not (isinstance(rec, dict) and rec.get("kind") == "fluxpilot sweep cell"
             and rec.get("id") == folder.name and _scores_complete(rec)):
         return None
-    if "record_sha256" in rec and rec["record_sha256"] != _record_sha256(rec):
+    if "record_sha256" in rec and rec["record_sha256"] not in (_record_sha256(rec),
+                                                                _legacy_sha256(rec)):
         return None
     files = rec.get("files")
     if files is None:
@@ -1531,9 +1541,10 @@ def table_rows(sweep: Sweep, records: Mapping[str, dict],
 
 
 def _score(v) -> float:
-    """A done cell's score: a number, nan where it was not finite (a record read back from
-    its strict JSON holds null there)."""
-    return float("nan") if v is None else v
+    """A done cell's score: a number, nan where it is not finite (a record read back from
+    its strict JSON holds null there, one just computed inf or nan): the same table either
+    way."""
+    return v if v is not None and math.isfinite(v) else float("nan")
 
 
 def _write_tables(out: Path, sweep: Sweep, records, failures) -> None:
