@@ -1155,6 +1155,7 @@ def test_a_cell_whose_evaluation_overflowed_writes_strict_json_and_warns(tmp_pat
     err = capsys.readouterr().err
     assert "warning: cell" in err and "evaluation.flux = 100000.0" in err
     assert "start upwind: ES-MDA's ensemble overflowed floating point" in err
+    assert "RuntimeWarning" not in err        # numpy's own words had reached stderr too
     results = strict(out / "results.json")
     bad = next(c for c in results["cells"] if c["values"]["evaluation.flux"] == 1e5)
     assert bad["status"] == "done" and bad["summary"]["final_crps"]["mean"] is None

@@ -148,8 +148,10 @@ class EvaluationResult:
 
 
 def _summary(c: np.ndarray) -> dict[str, float]:
-    return {"mean": float(c.mean()), "std": float(c.std(ddof=1)) if c.size > 1 else 0.0,
-            "sem": float(c.std(ddof=1) / np.sqrt(c.size)) if c.size > 1 else 0.0}
+    # scores that overflowed are said by the result's warnings: not numpy's as well
+    with np.errstate(invalid="ignore", over="ignore"):
+        return {"mean": float(c.mean()), "std": float(c.std(ddof=1)) if c.size > 1 else 0.0,
+                "sem": float(c.std(ddof=1) / np.sqrt(c.size)) if c.size > 1 else 0.0}
 
 
 def _fly(policy: Policy, dyn: SamplingDynamics, starts: np.ndarray, flux, rng,
@@ -285,8 +287,9 @@ def evaluate(policy: Policy, dynamics: SamplingDynamics, start, *, flights: int 
         for m in METRICS:
             finals[m].append(last[m])
         if state.posterior is None:
-            rmse.append(np.sqrt(np.mean((np.exp(state.log_flux) - state.true_flux[:, None]) ** 2,
-                                        axis=1)))
+            with np.errstate(over="ignore", invalid="ignore"):   # an ensemble that overflowed
+                rmse.append(np.sqrt(np.mean((np.exp(state.log_flux)
+                                             - state.true_flux[:, None]) ** 2, axis=1)))
         else:
             post, y = state.posterior, state.true_flux
             with np.errstate(over="ignore"):   # a candidate of negligible p may hold inf

@@ -935,11 +935,13 @@ def _summary(results: Mapping[str, EvaluationResult]) -> dict:
     error of the mean over starts, sqrt(sum_k sem_k^2) / K (starts differ systematically)."""
     crps = np.concatenate([r.final_crps for r in results.values()])
     sems = np.array([r.crps_summary["sem"] for r in results.values()])
-    return {"final_crps": {"mean": float(crps.mean()),
-                           "std": float(crps.std(ddof=1)) if crps.size > 1 else 0.0,
-                           "sem": float(np.sqrt(np.sum(sems**2)) / len(sems))},
-            "final_rmse": float(np.concatenate([r.final_rmse for r in results.values()]).mean()),
-            "flights": int(crps.size)}
+    with np.errstate(invalid="ignore", over="ignore"):   # overflowed scores: the cell warns
+        return {"final_crps": {"mean": float(crps.mean()),
+                               "std": float(crps.std(ddof=1)) if crps.size > 1 else 0.0,
+                               "sem": float(np.sqrt(np.sum(sems**2)) / len(sems))},
+                "final_rmse": float(np.concatenate([r.final_rmse
+                                                    for r in results.values()]).mean()),
+                "flights": int(crps.size)}
 
 
 def _move_into_place(tmp: Path, final: Path, replace: bool) -> None:

@@ -278,11 +278,13 @@ def _turned_wind(obs: Observations, scenario: Scenario) -> list[str]:
     """The *wind turned* warning (module notes), as a list of none or one.
 
     A turn persists where gusts scatter: each observation's mean direction is averaged over
-    a few consecutive full observations (up to 4, a quarter of them) before it is compared
-    with the flight's mean. Twelve readings of 30-degree gusts give observation means some
-    9 degrees apart, which the raw comparison had taken for a turn in 2 of 3 steady flights
-    (whose remedy, each observation's own wind, then made the interval worse); averaged, 1
-    in 700 (simulated), while a 30-degree turn within a flight is found 19 times in 20."""
+    a few consecutive full observations (up to 4, half of them in a short log) before it is
+    compared with the flight's mean. Twelve readings of 30-degree gusts give observation
+    means some 9 degrees apart, which the raw comparison had taken for a turn in 2 of 3
+    steady flights (whose remedy, each observation's own wind, then made the interval
+    worse); averaged, about 1 in 1,000 flights of 16 observations and at most 2 in 100 of 2
+    to 5 (simulated), while a 30-degree turn within a flight of 16 is found 19 times in 20
+    (a short log's, less often)."""
     if (scenario.weather.direction_drift_deg > 0 or obs.wind_direction_deg is None
             or obs.plume_direction_deg is None):
         return []
@@ -292,7 +294,7 @@ def _turned_wind(obs: Observations, scenario: Scenario) -> list[str]:
     if n < 2:
         return []
     rad = np.radians(np.asarray(obs.wind_direction_deg, dtype=float)[full])
-    w = max(1, min(4, n // 4))
+    w = max(1, min(4, (n + 1) // 2))
     kernel = np.ones(w)
     window = np.degrees(np.arctan2(np.convolve(np.sin(rad), kernel, "valid"),
                                    np.convolve(np.cos(rad), kernel, "valid")))
