@@ -912,9 +912,11 @@ def open_training(folder: RunFolder, *, scenario: Scenario | None = None,
 
 def session_header(folder: RunFolder, command: str, state, run_id: str) -> dict:
     """run.json's record of this session: its start and command; a resumed run (``state``
-    with episodes done) also the episodes it resumed from and ``sessions``, every session of
-    the run in order (the first's command is the one that set the run up: the last alone,
-    ``--resume``, could not rebuild it in a new folder)."""
+    with episodes done) also the episodes it resumed from; a run that continues one in
+    ``folder`` (``run_id`` the run.json's there: a resume, a takeover, a restart from
+    episode 0) also ``sessions``, every session of the run in order (the first's command is
+    the one that set the run up: the last alone, ``--resume``, could not rebuild it in a new
+    folder)."""
     header = dict(started=utc_now(), command=command)
     done = state.episodes_done if state is not None else 0
     if done:
