@@ -314,6 +314,27 @@ def test_a_file_where_an_outputs_folder_goes_is_named_as_a_file(tmp_path):
     assert f"the folder {tmp_path / 'none'} does not exist" in err
 
 
+def test_an_output_replaced_with_force_keeps_its_mode_and_odd_environments_work(tmp_path):
+    # --force had made a private (0600) output world-readable; a stdout that cannot encode a
+    # non-ASCII name, or an MPLBACKEND named wrongly, had failed with a traceback
+    import os
+    import stat
+
+    out = tmp_path / "f.png"
+    assert _run(["field", "--plot", out])[0] == 0
+    out.chmod(0o600)
+    assert _run(["field", "--plot", out, "--force"])[0] == 0
+    assert stat.S_IMODE(out.stat().st_mode) == 0o600
+    env = dict(os.environ, PYTHONIOENCODING="ascii", MPLBACKEND="nonexistent")
+    scen = tmp_path / "site.toml"
+    scen.write_text('name = "Ørsted-nord"\n')
+    r = subprocess.run([sys.executable, "-m", "fluxpilot", "field", "--scenario", str(scen),
+                        "--plot", str(tmp_path / "ø.png")], env=env, capture_output=True,
+                       text=True, encoding="utf-8", errors="replace", timeout=120)
+    assert r.returncode == 0 and "Traceback" not in r.stderr, r.stderr
+    assert (tmp_path / "ø.png").is_file()
+
+
 def test_counts_that_cannot_fit_in_memory_are_refused_up_front(tmp_path):
     code, _, err = _run(["train", "--reward", "kl", "--episodes", str(10**12), "--out",
                          tmp_path / "r", "--quiet"])

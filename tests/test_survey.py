@@ -454,6 +454,59 @@ def test_readings_in_transit_on_the_way_to_the_next_waypoint_are_a_pass_not_an_o
         assert (st.cell, st.observations, st.readings_missing) == (cell, 3, missing)
 
 
+def test_a_pass_before_the_last_waypoint_is_not_the_way_home():
+    # after 15 of 16 observations a transit reading had counted as the 15th-and-a-half
+    # observation "taken", so the budget looked used: the next reading was the way home and
+    # the drone was told to take its last observation on the way (a review's field loop)
+    from fluxpilot.agents.baselines import PathPolicy
+
+    policy = PathPolicy([(0, 9)] * 15 + [(3, 9)], PAPER)
+    rows = "".join(f"{t * 10},50,950,10,400\n" for t in range(15 * 12))
+
+    def step(tail):
+        obs = fieldlog.group_readings(fieldlog.parse_log(
+            "time,x_m,y_m,z_m,co2_ppm\n" + rows + tail, PAPER), PAPER)
+        return plans.next_step(policy, obs, PAPER, rng=np.random.default_rng(0))
+
+    for tail in ("1800,150,950,10,400\n", "1800,150,950,10,400\n1810,250,950,10,400\n"):
+        st = step(tail)
+        assert (st.observations, st.done, st.next_cell, st.action) == (15, False, (3, 9),
+                                                                       "transit")
+    st = step("1800,150,950,10,400\n" + "".join(f"{1810 + 10 * i},350,950,10,400\n"
+                                                 for i in range(3)))
+    assert (st.observations, st.readings_missing, st.done) == (16, 9, True)
+    # a next_step given observations of another scenario's grid says so (the policy had
+    # indexed past its table)
+    big = PAPER.replace(grid=replace(PAPER.grid, nx=20, ny=20))
+    far = fieldlog.group_readings(fieldlog.parse_log(
+        "time,x_m,y_m,z_m,co2_ppm\n" + "".join(f"{t * 10},1550,1550,10,400\n"
+                                                  for t in range(12)), big), big)
+    with pytest.raises(FluxpilotError, match=r"cell \(15, 15\), outside the scenario's 10 x 10"):
+        plans.next_step(policy, far, PAPER, rng=np.random.default_rng(0))
+
+
+def test_the_field_apis_refuse_empty_logs_and_bad_lags_and_footprints():
+    # numpy's IndexError, a "lag longer than the log" for nan, a negative lag taken, and
+    # numpy's broadcast error for a k of the wrong length
+    empty = np.array([])
+    with pytest.raises(InputFileError, match="no readings"):
+        fieldlog.group_readings(fieldlog.FlightLog(empty, empty, empty, empty), PAPER)
+    log = fieldlog.parse_log("time,x_m,y_m,z_m,co2_ppm\n0,50,50,10,400\n10,150,50,10,400\n",
+                             PAPER)
+    for lag in (float("nan"), -5.0, float("inf")):
+        with pytest.raises(InputFileError, match="inlet lag must be a finite number"):
+            fieldlog.shift_for_lag(log, lag)
+    k = build_footprint(PAPER)
+    for kw, message in ((dict(k=[0.1]), "`k` must be one finite footprint"),
+                        (dict(k=[0.1, np.nan]), "`k` must be one finite footprint"),
+                        (dict(footprint=None), "needs the source's `footprint`")):
+        with pytest.raises(ValueError, match=message):
+            simulate.simulate_log([(0, 0), (1, 0)], PAPER, kw.pop("footprint", k), flux=250.0,
+                                  rng=0, **kw)
+    with pytest.raises(ValueError, match="`cells` is empty"):
+        simulate.simulate_log([], PAPER, k, flux=250.0, rng=0)
+
+
 def test_a_log_at_another_rate_is_cut_by_the_sensors_sampling_time():
     # a 1 Hz analyser hovering the paper's 120 s gave 10 observations of 12 readings
     rows = "".join(f"{t},250,750,10,600\n" for t in range(120))

@@ -110,6 +110,10 @@ BAD = [
      ["line 3", "time = '5'", "earlier than the reading before it (line 2)"]),
     ("x_m,y_m,z_m,co2_ppm,time\n1,1,1,500,10\n1,1,1,500,2024-06-01T10:00:00\n",
      ["line 3", "time = '2024-06-01T10:00:00'", "one form"]),
+    # a local clock set back an hour (the end of daylight saving) in times without a zone
+    ("x_m,y_m,z_m,co2_ppm,time\n1,1,1,500,2024-11-03T01:59:50\n1,1,1,500,2024-11-03T01:00:00\n",
+     ["line 3", "earlier than the reading before it", "read as one clock",
+      "log UTC times or times with their offset"]),
     ("x_m,y_m,z_m,co2_ppm,time\n1,1,1,500,yesterday\n", ["line 2", "time = 'yesterday'",
                                                          "ISO 8601"]),
     ("x_m,y_m,z_m,co2_ppm,time\n1,1,1,500,2024-06-01T10:00:00\n1,1,1,500,2024-06-01T10:00:10Z\n",

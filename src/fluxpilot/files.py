@@ -20,6 +20,7 @@ import hashlib
 import json
 import math
 import os
+import stat
 import tempfile
 import zipfile
 import zlib
@@ -193,7 +194,13 @@ def atomic_path(path: str | os.PathLike, *, force: bool = False, suffix: str | N
         raise os_error(p, exc) from None
     tmp_path = Path(tmp)
     try:
-        os.chmod(tmp_path, 0o666 & ~_UMASK)  # mkstemp makes 0600; outputs get the usual mode
+        # mkstemp makes 0600; outputs get the usual mode, and a file replaced (--force) keeps
+        # its own (a private one had become world-readable)
+        mode = 0o666 & ~_UMASK
+        with contextlib.suppress(OSError):
+            if force and p.is_file():
+                mode = stat.S_IMODE(p.stat().st_mode)
+        os.chmod(tmp_path, mode)
         yield tmp_path
         if force:
             os.replace(tmp_path, p)

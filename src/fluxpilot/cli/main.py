@@ -964,8 +964,19 @@ def console() -> int:
       meets the default action. The command's work is over by then, so both are ignored
       from there on (SIGKILL still ends the process).
 
+    Two more of the process's environment are set here: a standard output that cannot encode
+    every character (``PYTHONIOENCODING=ascii``, a C locale outside UTF-8 mode) writes a
+    non-ASCII file or scenario name as a backslash escape, as standard error does, instead of
+    failing with a traceback after the outputs are written; and ``MPLBACKEND`` is set to
+    ``agg``, since the figures are drawn without pyplot and a backend named wrongly there had
+    failed every ``--plot``.
+
     Programs that call fluxpilot in-process use :func:`main`, which changes no handler.
     """
+    with contextlib.suppress(AttributeError, ValueError, OSError):
+        if (sys.stdout.encoding or "").lower().replace("-", "").replace("_", "") != "utf8":
+            sys.stdout.reconfigure(errors="backslashreplace")
+    os.environ["MPLBACKEND"] = "agg"
     status = None
     try:
         status = main()

@@ -720,9 +720,16 @@ def parse_log(text: str, scenario: Scenario, *, name: str = "<flight log>",
         back = np.flatnonzero(np.diff(time_s) < 0)
         if back.size:
             r = int(back[0]) + 1
+            # times without a zone are one wall clock (no daylight saving): a clock set back
+            # an hour in the flight reads as an hour back
+            dst = (kind == "iso" and not any(aware)
+                   and abs(time_s[r] - time_s[r - 1] + 3600.0) < 600.0)
             _fail(name, int(lines[r]), label["time"], rows[r][1][idx["time"]].strip(),
                   f"earlier than the reading before it (line {int(lines[r - 1])}); rows must "
-                  "be in the order the readings were taken")
+                  "be in the order the readings were taken"
+                  + ("; ISO times without a time zone are read as one clock, so a local "
+                     "clock set back an hour (the end of daylight saving) reads so: log UTC "
+                     "times or times with their offset" if dst else ""))
         if kind == "seconds" and time_s[-1] - time_s[0] > MAX_LOG_SPAN_S:
             _fail(name, int(lines[-1]), label["time"], rows[-1][1][idx["time"]].strip(),
                   f"{(time_s[-1] - time_s[0]) / 86400:.3g} days after the first reading's "
@@ -830,6 +837,8 @@ def group_readings(log: FlightLog, scenario: Scenario) -> Observations:
                              "(known, or at one of the candidate cells); several sources are "
                              "inferred in Python by fluxpilot.inference (esmda_vector, the "
                              "exact posterior over cell pairs)")
+    if len(log) == 0:      # the readers refuse an empty log; one built in code here
+        raise InputFileError(f"{log.name}: no readings: a flight log needs at least one")
     g = scenario.grid
     W, H = g.extent_m
     off = np.flatnonzero((log.x_m < 0) | (log.x_m >= W) | (log.y_m < 0) | (log.y_m >= H)
@@ -999,6 +1008,10 @@ def shift_for_lag(log: FlightLog, lag_s: float) -> FlightLog:
     >>> shift_for_lag(log, 5.0).x_m.tolist()     # the readings at 10 and 20 s, sampled at 5, 15
     [5.0, 15.0]
     """
+    if not (isinstance(lag_s, (int, float, np.integer, np.floating))
+            and math.isfinite(lag_s) and lag_s >= 0):
+        raise InputFileError(f"{log.name}: the inlet lag must be a finite number of seconds "
+                             f">= 0, got {lag_s!r}")
     if not lag_s:
         return log
     if log.time_s is None:

@@ -25,7 +25,7 @@ from fluxpilot.env.dynamics import Observation
 from fluxpilot.errors import FluxpilotError, InputFileError
 from fluxpilot.inference.esmda import esmda_sequential, prior_log_ensemble
 from fluxpilot.model.grid import (ACTIONS, DX, DY, HOVER, available_actions, centre_of,
-                                  is_transit, transit_target)
+                                  is_transit, off_grid, transit_target)
 from fluxpilot.model.weather import WeatherDraw, scenario_kernels
 from fluxpilot.survey.geo import local_to_lonlat
 from fluxpilot.survey.logs import Observations, no_stability_class
@@ -326,8 +326,11 @@ def _leaving(policy: Policy, obs: Observations, scenario: Scenario, per: int,
     n = len(obs)
     if n < 2 or 2 * int(obs.readings[-1]) >= per:
         return False, None
-    before = obs.head(n - 1)
-    if int(before.flight_observations(per).sum()) >= scenario.flight.observations:
+    # the full observations before the last stretch: a short one among them is a pass or a
+    # tail (counting the one before the last as being taken had read a transit reading after
+    # 15 of 16 as the way home, and skipped the last waypoint)
+    used = int(np.sum(2 * np.asarray(obs.readings[:-1]) >= per))
+    if used >= scenario.flight.observations:
         return True, None      # the budget was used up: the drone can only be going home
     full = np.flatnonzero(2 * np.asarray(obs.readings) >= per)
     if full.size == 0 or not getattr(policy, "deterministic", False):
@@ -397,6 +400,13 @@ def next_step(policy: Policy, obs: Observations, scenario: Scenario, *,
     n = len(obs)
     if n < 1:
         raise FluxpilotError("no observations yet: the flight starts at its first waypoint")
+    off = off_grid(np.asarray(obs.cell).reshape(-1, 2), g.nx, g.ny)
+    if off.any():       # grouped under another scenario's grid: a policy would index past it
+        i = int(np.argmax(off))
+        cx, cy = (int(v) for v in obs.cell[i])
+        raise FluxpilotError(f"observation {i + 1} is at cell ({cx}, {cy}), outside the "
+                             f"scenario's {g.nx} x {g.ny} grid: group the log under the "
+                             "scenario next plans in")
     budget = s.flight.observations
     x, y = (int(v) for v in obs.cell[-1])
     per = _per_observation(obs, s)

@@ -150,8 +150,16 @@ def simulate_log(cells, scenario: Scenario, footprint: Footprint | None, *, flux
         raise FluxpilotError(f"flux = {flux!r} is not allowed: must be a number > 0 "
                              "(mg m^-2 s^-1)")
     cells = checked_cells(cells, s)
+    if len(cells) == 0:
+        raise ValueError("`cells` is empty: a flight has at least one observation cell")
+    if k is None and footprint is None:
+        raise ValueError("simulate_log needs the source's `footprint` (a Footprint) or its "
+                         "footprint `k` at each observation")
     k = (footprint.at(cells[:, 0], cells[:, 1]) if k is None
          else np.asarray(k, dtype=float).reshape(-1))
+    if k.shape != (len(cells),) or not (np.all(np.isfinite(k)) and np.all(k >= 0)):
+        raise ValueError(f"`k` must be one finite footprint >= 0 per observation cell "
+                         f"({len(cells)}; ppm per mg m^-2 s^-1), got shape {k.shape}")
     b = s.weather.background_ppm
     noise = s.sensor.noise_sd_ppm
     if observed is not None:
