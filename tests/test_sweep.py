@@ -1169,12 +1169,12 @@ def test_a_cell_whose_evaluation_overflowed_writes_strict_json_and_warns(tmp_pat
     assert (out / "results.csv").read_text() == rows
     # a cell written before the files were strict JSON (NaN in it, its hash over that form)
     # is done too, not computed again
-    from fluxpilot.experiments.sweep import _legacy_sha256
+    from fluxpilot.experiments.sweep import _record_sha256
 
     cell = out / "cells" / bad["cell"] / "cell.json"
     rec = json.loads(cell.read_text())
     rec["summary"]["final_crps"]["mean"] = float("nan")
-    rec["record_sha256"] = _legacy_sha256(rec)
+    rec["record_sha256"] = _record_sha256(rec, strict=False)
     cell.write_text(json.dumps(rec, indent=2))
     assert "NaN" in cell.read_text()
     assert _sweep(f, "--jobs", "1", "--out", out) == 0

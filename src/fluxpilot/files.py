@@ -342,20 +342,16 @@ def finite_json(obj: Any) -> Any:
     return obj
 
 
-def _jsonable(obj: Any):
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, Path):
-        return str(obj)
+def _unserialisable(obj: Any):
+    """The encoder's fallback: what :func:`finite_json` left is no JSON value (it has turned
+    arrays, numpy scalars and paths into ones already)."""
     raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
 
 
 def write_json(path, data: Any, *, force: bool = False) -> Path:
     """Atomically write ``data`` as indented strict JSON (:func:`finite_json`: a value that
     is not finite is ``null``)."""
-    return write_text(path, json.dumps(finite_json(data), indent=2, default=_jsonable,
+    return write_text(path, json.dumps(finite_json(data), indent=2, default=_unserialisable,
                                        allow_nan=False) + "\n", force=force)
 
 

@@ -1183,22 +1183,18 @@ def _cell_files(folder: Path) -> dict[str, str]:
             for f in sorted(folder.rglob("*")) if f.is_file() and f.name != "cell.json"}
 
 
-def _record_sha256(record: dict) -> str:
+def _record_sha256(record: dict, *, strict: bool = True) -> str:
     """SHA-256 of a cell record's content, its own ``record_sha256`` aside: the tables read
-    their scores from the record, so a record edited or damaged in place must not pass."""
-    rest = {k: v for k, v in record.items() if k != "record_sha256"}
-    # of the strict JSON the record is written as (a nan score is read back as null)
-    return hashlib.sha256(json.dumps(finite_json(rest), sort_keys=True, separators=(",", ":"),
-                                     ensure_ascii=False, allow_nan=False).encode()).hexdigest()
+    their scores from the record, so a record edited or damaged in place must not pass.
 
-
-def _legacy_sha256(record: dict) -> str:
-    """:func:`_record_sha256` as it was taken before the cell files were strict JSON (over
-    JSON that wrote NaN and Infinity as such): such a cell whose scores were not finite is
-    still done, not computed again."""
+    Taken over the strict JSON the record is written as (a nan score is read back as null);
+    ``strict=False`` as it was taken before the cell files were strict JSON (NaN and
+    Infinity written as such), so that such a cell whose scores were not finite is still
+    done, not computed again."""
     rest = {k: v for k, v in record.items() if k != "record_sha256"}
-    return hashlib.sha256(json.dumps(rest, sort_keys=True, separators=(",", ":"),
-                                     ensure_ascii=False).encode()).hexdigest()
+    return hashlib.sha256(json.dumps(finite_json(rest) if strict else rest, sort_keys=True,
+                                     separators=(",", ":"), ensure_ascii=False,
+                                     allow_nan=not strict).encode()).hexdigest()
 
 
 def cell_warnings(record: dict) -> list[str]:
@@ -1232,8 +1228,8 @@ def _read_record(folder: Path) -> dict | None:
     if not (isinstance(rec, dict) and rec.get("kind") == "fluxpilot sweep cell"
             and rec.get("id") == folder.name and _scores_complete(rec)):
         return None
-    if "record_sha256" in rec and rec["record_sha256"] not in (_record_sha256(rec),
-                                                                _legacy_sha256(rec)):
+    if "record_sha256" in rec and rec["record_sha256"] not in (
+            _record_sha256(rec), _record_sha256(rec, strict=False)):
         return None
     files = rec.get("files")
     if files is None:

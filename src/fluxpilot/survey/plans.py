@@ -324,15 +324,15 @@ def _leaving(policy: Policy, obs: Observations, scenario: Scenario, per: int,
     observation begun.
     """
     n = len(obs)
-    if n < 2 or 2 * int(obs.readings[-1]) >= per:
+    is_full = 2 * np.asarray(obs.readings) >= per
+    if n < 2 or is_full[-1]:
         return False, None
     # the full observations before the last stretch: a short one among them is a pass or a
     # tail (counting the one before the last as being taken had read a transit reading after
     # 15 of 16 as the way home, and skipped the last waypoint)
-    used = int(np.sum(2 * np.asarray(obs.readings[:-1]) >= per))
-    if used >= scenario.flight.observations:
+    if int(is_full.sum()) >= scenario.flight.observations:
         return True, None      # the budget was used up: the drone can only be going home
-    full = np.flatnonzero(2 * np.asarray(obs.readings) >= per)
+    full = np.flatnonzero(is_full)
     if full.size == 0 or not getattr(policy, "deterministic", False):
         return False, None
     j = int(full[-1])              # the last full observation: all after it are short
