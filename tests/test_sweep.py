@@ -388,9 +388,10 @@ def dask_cluster(tmp_path):
 
 
 @contextlib.contextmanager
-def _cluster(tmp_path):
-    """The scheduler file of a scheduler and two one-thread workers on 127.0.0.1, and their
-    processes (the scheduler first); stopped by pid."""
+def _cluster(tmp_path, workers: int = 2, worker_env: dict | None = None):
+    """The scheduler file of a scheduler and ``workers`` one-thread workers on 127.0.0.1
+    (with ``worker_env`` as their environment), and their processes (the scheduler first);
+    stopped by pid."""
     pytest.importorskip("distributed")
     dask = Path(sys.executable).with_name("dask")
     cmd = [str(dask)] if dask.exists() else [sys.executable, "-m", "distributed.cli.dask_spec"]
@@ -402,14 +403,14 @@ def _cluster(tmp_path):
              "--scheduler-file", str(sched_file)], cwd=tmp_path,
             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
         _wait_for(sched_file)
-        for _ in range(2):
+        for _ in range(workers):
             procs.append(subprocess.Popen(
                 [*cmd, "worker", "--scheduler-file", str(sched_file), "--nthreads", "1",
                  "--no-nanny", "--no-dashboard", "--host", "127.0.0.1"], cwd=tmp_path,
-                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=worker_env))
         from distributed import Client
         with Client(scheduler_file=str(sched_file), timeout=30) as client:
-            client.wait_for_workers(2, timeout=60)
+            client.wait_for_workers(workers, timeout=60)
         yield sched_file, procs
     finally:
         # the workers first, while their scheduler can still see them go; then the scheduler
@@ -434,6 +435,38 @@ def test_a_dask_cluster_gives_the_same_table(tiny, local_run, dask_cluster, tmp_
     info = json.loads((out / "sweep.json").read_text())
     assert info["engine"]["kind"] == "dask" and info["engine"]["workers"] == 2
     assert len({t["worker"] for t in info["timings_s"].values()}) == 2   # both worked
+
+
+def test_a_worker_without_fluxpilot_is_one_line_and_changes_nothing(tiny, local_run,
+                                                                   tmp_path, capsys):
+    # the worker cannot even load the check (a traceback, exit 1), and the refused run had
+    # already rewritten a finished sweep's tables and resolved copy, or left a folder of
+    # pending rows where there had been none
+    blocker = tmp_path / "blocker"
+    blocker.mkdir()
+    (blocker / "sitecustomize.py").write_text(
+        "import sys\n"
+        "class _NoFluxpilot:\n"
+        "    def find_spec(self, name, path=None, target=None):\n"
+        "        if name == 'fluxpilot' or name.startswith('fluxpilot.'):\n"
+        "            raise ModuleNotFoundError(f'No module named {name!r}')\n"
+        "sys.meta_path.insert(0, _NoFluxpilot())\n")
+    env = {**os.environ, "PYTHONPATH": str(blocker)}
+    done = tmp_path / "done"
+    shutil.copytree(local_run, done)
+    before = {p.relative_to(done): p.read_bytes() for p in done.rglob("*") if p.is_file()}
+    wider = tmp_path / "wider.toml"
+    wider.write_text(tiny.read_text().replace("[2.0, 4.0]", "[2.0, 4.0, 8.0]"))
+    with _cluster(tmp_path, workers=1, worker_env=env) as (sched_file, _procs):
+        capsys.readouterr()
+        assert _sweep(wider, "--out", done, "--dask", sched_file) == 2
+        err = capsys.readouterr().err
+        assert _sweep(tiny, "--out", tmp_path / "new", "--dask", sched_file) == 2
+    assert len(err.strip().splitlines()) == 1, err
+    assert "worker tcp://127.0.0.1:" in err and "ModuleNotFoundError" in err, err
+    after = {p.relative_to(done): p.read_bytes() for p in done.rglob("*") if p.is_file()}
+    assert after == before
+    assert not (tmp_path / "new").exists()
 
 
 def test_two_sweeps_on_one_cluster_each_write_their_own_cells(tiny, local_run, dask_cluster,
@@ -464,6 +497,18 @@ def test_a_scheduler_file_without_an_address_is_one_line_at_once(tiny, tmp_path,
     err = capsys.readouterr().err
     assert len(err.strip().splitlines()) == 1 and "scheduler file" in err, err
     assert time.perf_counter() - t < 5 and not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("given, why", [
+    (".", "a folder"), ("tcp://127.0.0.1:1/", "not an address of that form"),
+    ("tcp://127.0.0.1:port", "not an address of that form"), ("sched.json", "no such file")])
+def test_a_dask_value_that_is_neither_address_nor_file_says_which(tiny, tmp_path, capsys,
+                                                                  given, why):
+    pytest.importorskip("distributed")
+    assert _sweep(tiny, "--out", tmp_path / "o", "--dask", given) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and err.rstrip().endswith(f"({why})"), err
+    assert not (tmp_path / "o").exists()
 
 
 @pytest.mark.parametrize("address", ["http://127.0.0.1:39701", "tls://127.0.0.1:1"])

@@ -359,14 +359,28 @@ class DaskEngine:
         :class:`FluxpilotError`."""
         self.connect()
         if self.check is not None:
-            problems = self.client.run(self.check, *self.check_args)
-            bad = {w: p for w, p in problems.items() if isinstance(p, str)}
-            if bad:
-                worker, problem = sorted(bad.items())[0]
-                self.close()
-                raise FluxpilotError(f"--dask {self.address}: worker {worker}: {problem}")
+            self._refuse(self.client.run(self.check, *self.check_args, on_error="return"))
         if self.initializer is not None:
-            self.initialized = self.client.run(self.initializer, *self.initargs)
+            self.initialized = self._refuse(
+                self.client.run(self.initializer, *self.initargs, on_error="return"))
+
+    def _refuse(self, answers: dict) -> dict:
+        """``answers`` (worker -> what :meth:`check` or the initializer returned there);
+        the first worker's problem, a text or an exception, raises :class:`FluxpilotError`.
+
+        A worker without fluxpilot, or with one that fails to import, cannot even load the
+        check: it answers with that exception, not with the check's words.
+        """
+        bad = {w: p for w, p in answers.items()
+               if isinstance(p, (str, BaseException))}
+        if not bad:
+            return answers
+        worker, problem = sorted(bad.items(), key=lambda kv: kv[0])[0]
+        if isinstance(problem, BaseException):
+            problem = (f"{type(problem).__name__}: {str(problem)[:200]} (every worker needs "
+                       "the sweep's fluxpilot installed, importable from its Python)")
+        self.close()
+        raise FluxpilotError(f"--dask {self.address}: worker {worker}: {problem}")
 
     def run(self, fn: Callable, tasks: Sequence, *,
             stop: Callable[[], bool] | None = None) -> Iterator[Completed | None]:
@@ -540,8 +554,11 @@ def _scheduler_address(given: str) -> str:
     if not path.is_file():
         if _ADDRESS.match(given):
             return given
+        why = ("a folder" if path.is_dir()
+               else "not an address of that form" if "://" in given or ":" in given
+               else "no such file")
         raise FluxpilotError(f"--dask {given}: give the scheduler's address (tcp://host:8786) "
-                             "or the path of its scheduler file (no such file)")
+                             f"or the path of its scheduler file ({why})")
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, ValueError) as exc:

@@ -1422,9 +1422,20 @@ def run_sweep(sweep: Sweep, out: str | os.PathLike, *, jobs: int | None = None,
         if engine is not None:
             engine.connect()                # a bad address fails before anything is written
         check_out(out, sweep, force)
+        new = [p for p in (out, cells_dir) if not p.exists()]
         with folder_lock(out):
+            cells_dir.mkdir(exist_ok=True)
+            if engine is not None:
+                # the workers (their fluxpilot, the folder they must see) are checked before
+                # anything is written: a refused run leaves a finished sweep's tables as
+                # they were, and no folder where there was none
+                try:
+                    engine.start()
+                except BaseException:
+                    for p in reversed(new):
+                        _remove_empty(p)
+                    raise
             try:
-                cells_dir.mkdir(exist_ok=True)
                 _remove_stale(cells_dir)
                 write_text(out / "base_scenario.toml", scenario_to_toml(sweep.base),
                            force=True)
@@ -1452,9 +1463,16 @@ def run_sweep(sweep: Sweep, out: str | os.PathLike, *, jobs: int | None = None,
                        stale=stale)
 
 
+def _remove_empty(path: Path) -> None:
+    """Remove the folder ``path`` if it is empty (best effort)."""
+    try:
+        path.rmdir()
+    except OSError:
+        pass
+
+
 def _run_cells(engine, session: _Session, todo: Sequence[Cell], cells_dir: Path, force: bool,
                stream: TextIO | None, show_progress: bool) -> None:
-    engine.start()
     session.engine = engine.describe()
     bar = _Progress(session.sweep.name, len(session.sweep), len(session.done), stream=stream,
                     enabled=show_progress)
