@@ -2,6 +2,7 @@
 evaluation with the same numbers as the open-loop evaluation of fluxpilot 0.1."""
 
 import itertools
+import re
 
 import numpy as np
 import pytest
@@ -223,6 +224,49 @@ def test_the_policy_registry_checks_names_factories_and_what_they_build():
             get_policy("test-none", PAPER, build_footprint(PAPER))
     finally:
         POLICIES.pop("test-none")
+
+
+def test_a_policy_whose_reset_returns_no_cells_is_named_not_flown_from_the_edge(capsys):
+    # the README had listed `reset(starts, mask)` without saying it returns the first cells:
+    # such a policy's flights began at cells drawn over the grid's edge in `evaluate` from
+    # Python, and `main` raised numpy's IndexError
+    from fluxpilot.agents.base import POLICIES, BasePolicy, register_policy
+    from fluxpilot.cli.main import main
+    from fluxpilot.errors import FluxpilotError
+    from fluxpilot.experiments.evaluation import evaluate
+    from fluxpilot.env.dynamics import SamplingDynamics
+
+    class Hover(BasePolicy):
+        name = "test-hover"
+
+        def __init__(self, returns):
+            self.returns = returns
+
+        def reset(self, starts, mask=None):
+            return self.returns(starts)
+
+        def act(self, observation, action_mask, rng):
+            return np.zeros(action_mask.shape[0], dtype=np.int64)
+
+    dyn = SamplingDynamics(PAPER)
+    for returns, words in ((lambda s: None, "None"),
+                           (lambda s: s[:, :1], "int64 shaped (1, 1)"),
+                           (lambda s: s + 0.5, "float64 shaped (1, 2)")):
+        with pytest.raises(FluxpilotError, match=re.escape(f"'test-hover': reset(starts) "
+                                                            f"returned {words}")):
+            evaluate(Hover(returns), dyn, (0, 9), flights=1, rng=np.random.default_rng(0))
+    res = evaluate(Hover(lambda s: s * 1.0), dyn, (0, 9), flights=3,
+                   rng=np.random.default_rng(0))
+    assert res.path[0] == (0, 9)               # integral floats are cells
+
+    register_policy("test-hover", "x")(lambda scenario, footprint: Hover(lambda s: None))
+    try:
+        capsys.readouterr()
+        assert main(["evaluate", "test-hover", "--start", "upwind", "--flights", "10"]) == 2
+        err = capsys.readouterr().err
+        assert len(err.strip().splitlines()) == 1 and "returned None" in err, err
+    finally:
+        POLICIES.pop("test-hover")
 
 
 def test_toward_a_map_broadcast_to_every_flight_copies_no_flights_by_cells_array():

@@ -41,8 +41,8 @@ from fluxpilot.env.dynamics import Observation
 from fluxpilot.errors import FluxpilotError
 from fluxpilot.model.footprint import Footprint
 
-__all__ = ["POLICIES", "BasePolicy", "Policy", "PolicyEntry", "check_policy_world", "get_policy",
-           "register_policy"]
+__all__ = ["POLICIES", "BasePolicy", "Policy", "PolicyEntry", "check_policy_world",
+           "first_cells", "get_policy", "register_policy"]
 
 
 @runtime_checkable
@@ -72,6 +72,29 @@ class BasePolicy:
     def act(self, observation: Observation, action_mask: np.ndarray,
             rng: np.random.Generator) -> np.ndarray:  # pragma: no cover - abstract
         raise NotImplementedError
+
+
+def first_cells(policy: Policy, starts: np.ndarray) -> np.ndarray:
+    """``policy.reset(starts)`` for flights beginning at ``starts`` (flights, 2), checked:
+    the cells of their first observation, (flights, 2) int64.
+
+    Raises
+    ------
+    FluxpilotError
+        The policy returned anything else (a user's ``reset`` that returns nothing would
+        otherwise have its flights begin at cells drawn over the grid's edge).
+    """
+    starts = np.asarray(starts, dtype=np.int64).reshape(-1, 2)
+    first = policy.reset(starts)
+    arr = None if first is None else np.asarray(first)
+    if (arr is None or arr.shape != starts.shape or arr.dtype.kind not in "iu"
+            and not (arr.dtype.kind == "f" and np.all(arr == np.round(arr)))):
+        got = "None" if arr is None else f"{arr.dtype} shaped {arr.shape}"
+        raise FluxpilotError(
+            f"policy {getattr(policy, 'name', type(policy).__name__)!r}: reset(starts) "
+            f"returned {got}; it must return the cells of the flights' first observation, "
+            f"integers shaped {starts.shape} (BasePolicy.reset returns the starts)")
+    return arr.astype(np.int64)
 
 
 @dataclass(frozen=True)

@@ -329,7 +329,9 @@ def named_start(args, scenario) -> tuple[int, int]:
 def first_cell(policy, start) -> tuple[int, int]:
     """The cell a policy's flights from ``start`` begin in: ``start``, or a fixed path's own
     first cell (``grid``, ``path:FILE``)."""
-    first = np.asarray(policy.reset(np.array([start], dtype=np.int64)))[0]
+    from fluxpilot.agents.base import first_cells
+
+    first = first_cells(policy, np.array([start], dtype=np.int64))[0]
     return int(first[0]), int(first[1])
 
 

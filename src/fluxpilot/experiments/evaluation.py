@@ -13,7 +13,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from fluxpilot.agents.base import Policy
+from fluxpilot.agents.base import Policy, first_cells
 from fluxpilot.config.scenario import Scenario
 from fluxpilot.env.dynamics import Flights, SamplingDynamics
 from fluxpilot.inference.esmda import MAX_STEPS, TAIL_SDS
@@ -163,7 +163,7 @@ def _fly(policy: Policy, dyn: SamplingDynamics, starts: np.ndarray, flux, rng,
     if source is None and fixed is not None and dyn.exact_belief:
         source = fixed[0]     # every evaluation's truth, not only evaluate's
     n = len(starts)
-    first = policy.reset(starts)
+    first = first_cells(policy, starts)
     state = dyn.reset(n, rng, start=first, flux=flux, source=source)
     cells = np.empty((n, dyn.horizon, 2), dtype=np.int64)
     cells[:, 0, 0], cells[:, 0, 1] = state.x, state.y

@@ -43,6 +43,7 @@ from typing import TextIO
 import numpy as np
 
 from fluxpilot.agents import get_policy
+from fluxpilot.agents.base import first_cells
 from fluxpilot.agents import infotaxis as _infotaxis  # noqa: F401 - registers the planners
 from fluxpilot.agents.dqn import DQNConfig
 from fluxpilot.agents.ppo import PPOConfig
@@ -362,7 +363,7 @@ def _evaluate_row(policy, dyn: SamplingDynamics, start, flights: int, curve_flig
     every observation. Returns the row's final metrics (mean, sem) and curves."""
     p = dyn.scenario.prior
     truth = np.exp(p.log_mean + p.log_sd * rng.standard_normal(flights))
-    first = policy.reset(np.tile(np.asarray(start, dtype=np.int64), (flights, 1)))
+    first = first_cells(policy, np.tile(np.asarray(start, dtype=np.int64), (flights, 1)))
     state = dyn.reset(flights, rng, start=first, flux=truth)
     sub = np.arange(flights) < curve_flights
     curves = {m: [] for m in METRICS}
@@ -393,7 +394,7 @@ def _evaluate_row(policy, dyn: SamplingDynamics, start, flights: int, curve_flig
 def _fly_world(policy, dyn: SamplingDynamics, start, source, flux: float, seed: int):
     """One flight of ``policy`` in a fixed world: its cells and final location posterior."""
     rng = np.random.default_rng(seed)
-    first = policy.reset(np.array([start]))
+    first = first_cells(policy, np.array([start]))
     state = dyn.reset(1, rng, start=first, flux=flux, source=source)
     cells = [(int(state.x[0]), int(state.y[0]))]
     for _ in range(1, dyn.horizon):
