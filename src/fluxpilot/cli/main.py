@@ -731,7 +731,8 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Train a Q-table (or, with --agent ppo|dqn, a neural "
                        "policy) on synthetic flights; writes a run folder (scenario.toml, "
                        "run.json, q_table.npz or weights.npz, learning_curve.npz).")
-    p.add_argument("--reward", choices=list(REWARDS), default=None, help="reward by name")
+    p.add_argument("--reward", choices=list(REWARDS), default=None,
+                   help="reward by name (required unless --resume, which takes the run's own)")
     _add_scenario(p)
     p.add_argument("--episodes", type=_positive_int, default=None,
                    help="training episodes (default 1,500,000 for qlearning; ppo and dqn "
