@@ -145,6 +145,19 @@ def test_a_dollar_in_a_scenario_name_is_drawn_as_it_is(tmp_path, capsys):
     assert fig.axes[0].get_title().startswith("site \\$\\foo\\$ 2:")
 
 
+def test_field_of_a_varying_weather_names_the_keys_that_vary(tmp_path, capsys):
+    # it had said only that "its weather varies between flights"
+    f = tmp_path / "gusty.toml"
+    f.write_text('[weather]\nwind_speed_m_s = { uniform = [2.0, 8.0] }\n'
+                 'direction_drift_deg = 3\n')
+    assert main(["field", "--scenario", str(f)]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1, err
+    assert ("weather.wind_speed_m_s and weather.direction_drift_deg vary" in err
+            and "one value of weather.wind_speed_m_s and weather.direction_drift_deg = 0"
+            in err), err
+
+
 def test_policy_plot_in_a_drawn_world_draws_that_worlds_field(tmp_path, capsys):
     # the survey's weather and source are drawn per flight: --plot was refused after the
     # flight ("no single concentration field") though the text output worked

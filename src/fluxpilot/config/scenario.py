@@ -264,11 +264,16 @@ class Weather(Section):
     @property
     def varies(self) -> bool:
         """Whether the weather differs between flights or within one."""
+        return bool(self.varying_keys())
+
+    def varying_keys(self) -> list[str]:
+        """The keys that make the weather vary, e.g. ``["weather.wind_speed_m_s"]``: those
+        drawn for every flight, and ``weather.direction_drift_deg`` where it is above 0."""
         from fluxpilot.config.distributions import Distribution
 
-        return self.direction_drift_deg > 0 or any(
-            isinstance(getattr(self, k), Distribution)
-            for k in ("wind_speed_m_s", "wind_direction_deg", "stability"))
+        keys = [f"weather.{k}" for k in ("wind_speed_m_s", "wind_direction_deg", "stability")
+                if isinstance(getattr(self, k), Distribution)]
+        return keys + (["weather.direction_drift_deg"] if self.direction_drift_deg > 0 else [])
 
 
 @dataclass(frozen=True)

@@ -132,9 +132,15 @@ def build_footprint(scenario: Scenario) -> Footprint:
                    "source's (per unit flux); several are inferred from Python by "
                    "fluxpilot.inference")
         else:
-            why = ("its weather varies between flights" if scenario.weather.varies
-                   else "its source is not one at a known position")
-            why += "; every flight has its own"
+            keys = scenario.weather.varying_keys()
+            drawn = [k for k in keys if k != "weather.direction_drift_deg"]
+            needs = ([f"one value of {' and '.join(drawn)}"] if drawn else []) + (
+                ["weather.direction_drift_deg = 0"] if len(drawn) < len(keys) else [])
+            why = (f"{' and '.join(keys)} {'vary' if len(keys) > 1 else 'varies'} between "
+                   "flights or within one, and every flight has its own (a field needs "
+                   f"{' and '.join(needs)})" if keys
+                   else "its source is not one at a known position, and every flight has "
+                   "its own")
         raise FluxpilotError(f"scenario {scenario.name!r} has no single concentration field: "
                              f"{why}")
     g = scenario.grid
