@@ -23,6 +23,18 @@ def run_dir(tmp_path_factory):
     return out
 
 
+def test_a_run_given_another_scenario_is_told_which_key_differs(run_dir, tmp_path, capsys):
+    # both files named "paper": the message had read as 'paper' differing from 'paper'
+    assert main(["scenario"]) == 0
+    text = capsys.readouterr().out.replace("observations = 16", "observations = 32")
+    f = tmp_path / "ob32.toml"
+    f.write_text(text)
+    assert main(["evaluate", str(run_dir), "--start", "upwind", "--flights", "5",
+                 "--scenario", str(f)]) == 2
+    err = capsys.readouterr().err
+    assert "(flight.observations: 16 in the run, 32 given)" in err, err
+
+
 def test_train_writes_a_complete_run_folder(run_dir):
     names = sorted(p.name for p in run_dir.iterdir())
     assert names == ["learning_curve.npz", "q_table.npz", "run.json", "scenario.toml"]

@@ -322,6 +322,26 @@ def scenario_to_dict(s: Scenario) -> dict:
     return data
 
 
+def scenario_differences(a: Scenario, b: Scenario) -> list[tuple[str, Any, Any]]:
+    """The keys whose values differ between ``a`` and ``b``, as ``(key, value in a, value
+    in b)`` in the order :func:`scenario_to_dict` writes them (``name`` included).
+
+    >>> b = scenario_from_mapping({"flight": {"observations": 32}})
+    >>> scenario_differences(PAPER, b)
+    [('flight.observations', 16, 32)]
+    """
+    da, db = scenario_to_dict(a), scenario_to_dict(b)
+    out = []
+    for key in dict.fromkeys([*da, *db]):
+        va, vb = da.get(key), db.get(key)
+        if isinstance(va, dict) and isinstance(vb, dict):
+            out += [(f"{key}.{k}", va.get(k), vb.get(k)) for k in dict.fromkeys([*va, *vb])
+                    if va.get(k) != vb.get(k)]
+        elif va != vb:
+            out.append((key, va, vb))
+    return out
+
+
 def scenario_to_toml(s: Scenario) -> str:
     """The fully resolved scenario as TOML text; :func:`load_scenario` reads it back equal.
 

@@ -18,6 +18,7 @@ from pathlib import Path
 from fluxpilot.agents import POLICIES, Policy, get_policy
 from fluxpilot.agents.baselines import PathPolicy
 from fluxpilot.config.scenario import PAPER, Scenario
+from fluxpilot.config.toml import scenario_differences
 from fluxpilot.errors import FluxpilotError
 from fluxpilot.experiments.runs import Run, load_run
 from fluxpilot.model.footprint import Footprint, scenario_footprint
@@ -35,6 +36,12 @@ class ResolvedPolicy:
     footprint: Footprint | None
     """The paper world's shared footprint; ``None`` in a survey (one kernel per flight)."""
     run: Run | None = None
+
+
+def _shown(v) -> str:
+    """A scenario value in a message: TOML-like, at most 40 characters."""
+    text = "none" if v is None else repr(v) if isinstance(v, str) else str(v)
+    return text if len(text) <= 40 else text[:37] + "..."
 
 
 def resolve_policy(spec: str, scenario: Scenario | None = None,
@@ -67,8 +74,13 @@ def resolve_policy(spec: str, scenario: Scenario | None = None,
     if p.is_dir() or any(sep in spec for sep in ("/", "\\")):
         run = load_run(p)
         if scenario is not None and scenario != run.scenario:
+            diff = scenario_differences(run.scenario, scenario)
+            what = "; ".join(f"{k}: {_shown(a)} in the run, {_shown(b)} given"
+                             for k, a, b in diff[:3])
+            more = f"; {len(diff) - 3} more" if len(diff) > 3 else ""
             raise FluxpilotError(f"{p}: the run was trained on scenario {run.scenario.name!r}, "
-                                 "which differs from the --scenario given; leave --scenario out")
+                                 "which differs from the --scenario given"
+                                 f"{f' ({what}{more})' if what else ''}; leave --scenario out")
         k = footprint or scenario_footprint(run.scenario)
         return ResolvedPolicy(run.policy(k), run.scenario, k, run)
     raise FluxpilotError(f"unknown policy {spec[:80]!r}: give a run folder written by "
