@@ -8,8 +8,8 @@ receptor paths, a true cell and flux drawn from the prior) x 100 candidate cells
 the same run: the compiled kernel recomputing every candidate, the compiled kernel recomputing
 only the candidates the observation's footprint touches (``previous=``, ``changed=k > 0``:
 the same numbers; what the survey dynamics do every step), the same with :func:`~fluxpilot.inference.location.changed_cells` at
-``rtol=1e-14`` (candidates the footprint only grazes keep their results), and the plain numpy
-reference. Peak memory is what ``tracemalloc`` sees beyond the inputs (numpy's
+``rtol=1e-14`` (candidates the footprint only grazes keep their results), once more with
+choosing those candidates timed too (``+ choosing``), and the plain numpy reference. Peak memory is what ``tracemalloc`` sees beyond the inputs (numpy's
 allocations; the kernel's own scratch is a few kB per thread).
 
 Accuracy (``--accuracy``): every per-candidate quantity against brute-force quadrature (a
@@ -114,6 +114,9 @@ def speed(args) -> None:
                 post = L.location_posterior(I1, S1, **PRIOR, previous=before, changed=touched)
             elif method == "incr. 1e-14":
                 post = L.location_posterior(I1, S1, **PRIOR, previous=before, changed=grazed)
+            elif method == "+ choosing":     # the same, with choosing them timed too
+                chosen = L.changed_cells(I, S, k, excess, R, **PRIOR, rtol=1e-14)
+                post = L.location_posterior(I1, S1, **PRIOR, previous=before, changed=chosen)
             else:
                 post = L.location_posterior_reference(I1, S1, **PRIOR)
             reward = post.kl - before.kl
@@ -123,7 +126,7 @@ def speed(args) -> None:
         return run
 
     results = {}
-    for method in ("full", "incremental", "incr. 1e-14", "numpy"):
+    for method in ("full", "incremental", "incr. 1e-14", "+ choosing", "numpy"):
         reps = args.repeats if method != "numpy" else max(2, args.repeats // 3)
         (post, reward), t, cpu = _timed(step(method), reps)
         results[method] = post

@@ -1,12 +1,15 @@
 """Benchmark: PPO (and DQN) training on the paper scenario beside the tabular agent, same run.
 
 Each training is ``fluxpilot train`` in a fresh process; the episodes/s are the training
-loop's own measurement (run.json), so start-up and imports are not counted. With
+loop's own measurement (run.json), so start-up and imports are not counted. A short
+training of each agent first, not timed, compiles the kernels (numba caches them on disk), so
+a fresh checkout's first timed run does not pay for compilation. With
 ``--evaluate`` the trained PPO policy and the optimal planner are then flown from every named
 start (5,000 flights each, the same seed for both) and their final CRPS compared.
 
     python benchmarks/bench_neural.py [--ppo-episodes 300000] [--q-episodes 1500000]
                                       [--dqn-episodes 0] [--repeats 1] [--evaluate]
+                                      [--keep DIR [--force]]
 
 Targets (issue 10): PPO training >= 5,000 episodes/s on the 2-core reference machine; the PPO
 policy's final CRPS within 5% of the optimal planner's from each named start.
@@ -25,9 +28,9 @@ import time
 from pathlib import Path
 
 
-def _train(args: list[str], folder: Path) -> dict:
+def _train(args: list[str], folder: Path, force: bool = False) -> dict:
     cmd = [sys.executable, "-m", "fluxpilot", "train", *args, "--out", str(folder),
-           "--quiet", "--force"]
+           "--quiet", *(["--force"] if force else [])]
     t = time.perf_counter()
     r = subprocess.run(cmd, capture_output=True, text=True)
     if r.returncode != 0:
@@ -46,7 +49,10 @@ def main() -> None:
     ap.add_argument("--reward", default="crps")
     ap.add_argument("--evaluate", action="store_true")
     ap.add_argument("--flights", type=int, default=5000)
-    ap.add_argument("--keep", metavar="DIR", help="keep the run folders here")
+    ap.add_argument("--keep", metavar="DIR", help="keep the run folders here (DIR/ppo, "
+                    "DIR/qlearning, DIR/dqn; the repeats DIR/ppo-2 ...)")
+    ap.add_argument("--force", action="store_true",
+                    help="replace run folders that exist in --keep's DIR")
     args = ap.parse_args()
     print(f"{os.cpu_count()} CPUs; load average {os.getloadavg()[0]:.1f} at the start")
     jobs = [("ppo", ["--agent", "ppo", "--episodes", str(args.ppo_episodes)])]
@@ -56,10 +62,14 @@ def main() -> None:
         jobs.append(("dqn", ["--agent", "dqn", "--episodes", str(args.dqn_episodes)]))
     tmp = tempfile.TemporaryDirectory()
     root = Path(args.keep) if args.keep else Path(tmp.name)
+    for name, flags in jobs:      # compiles (or loads) the kernels; not timed
+        warm = [*flags[:-1], "16384" if name == "dqn" else "4096"]   # flags end with episodes
+        _train(["--reward", args.reward, *warm], Path(tmp.name) / f"warm-{name}")
     results: dict[str, list[dict]] = {name: [] for name, _ in jobs}
     for rep in range(args.repeats):
         for name, flags in jobs:
-            results[name].append(_train(["--reward", args.reward, *flags], root / name))
+            folder = root / (name if rep == 0 else f"{name}-{rep + 1}")
+            results[name].append(_train(["--reward", args.reward, *flags], folder, args.force))
     for name, runs in results.items():
         eps = statistics.median(r["eps"] for r in runs)
         each = ", ".join(f"{r['eps']:,.0f}" for r in runs)

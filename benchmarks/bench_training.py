@@ -3,7 +3,9 @@
 For each reward, runs ``fluxpilot train`` for N episodes and for N/10 episodes, each in its own
 process, and prints the episodes/s measured by the training loop (from run.json), the
 process's wall time and its peak resident memory, and the ratio of the two training times
-(10 means the cost is linear in the number of episodes).
+(10 means the cost is linear in the number of episodes). A short training of each reward
+first, not timed, compiles the kernels (numba caches them on disk): otherwise a fresh
+checkout's N/10 run would mostly time compilation.
 
     python benchmarks/bench_training.py [--episodes 1500000] [--rewards crps kl entropy]
 
@@ -51,6 +53,7 @@ def main() -> None:
           f"{args.episodes // 10:,}")
     with tempfile.TemporaryDirectory() as tmp:
         for reward in args.rewards:
+            _run(reward, 2 * args.batch, args.batch, Path(tmp) / f"{reward}-warm-up")
             small = _run(reward, args.episodes // 10, args.batch, Path(tmp) / f"{reward}-small")
             full = _run(reward, args.episodes, args.batch, Path(tmp) / f"{reward}-full")
             ok = full["train_s"] <= 90.0 * args.episodes / 1_500_000 and full["rss_mb"] <= 1024
