@@ -76,6 +76,8 @@ def test_stability_names(value, expected):
     ("[prior]\nmode = 200\n", "prior.mode", "< prior.median"),
     ("[weather]\nwind_speed_m_s = \"fast\"\n", "weather.wind_speed_m_s", "number"),
     ("[grid]\nnx = 2.5\n", "grid.nx", "integer"),
+    ("[grid]\nnx = 2\nny = 2\n[source]\nlocation = \"unknown\"\n"
+     "candidate_mask = [[0, 0], [0, 0]]\n", "source.candidate_mask", "selects no cell"),
     ("[training]\nflux_min = 300\nflux_max = 200\n", "training.flux_max", ">= training.flux_min"),
 ])
 def test_bad_values_name_key_value_and_line(tmp_path, text, key, fragment):

@@ -173,6 +173,9 @@ class Source(Section):
                     or any(v not in (0, 1) or isinstance(v, float) for r in m for v in r)):
                 fail("source.candidate_mask", m, "must be a rectangular list of lists of "
                      "0 and 1, indexed [i][j]")
+            if not any(v for r in m for v in r):
+                fail("source.candidate_mask", m, "selects no cell: mark each cell the "
+                     "source may be in with 1")
             object.__setattr__(self, "candidate_mask", tuple(tuple(int(v) for v in r) for r in m))
 
     @property
