@@ -9,6 +9,7 @@ import dataclasses
 import json
 import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -30,7 +31,7 @@ from fluxpilot.experiments.neural import (open_neural_training,  # noqa: E402
                                           run_neural_training)
 from fluxpilot.experiments.runs import RunFolder, load_run  # noqa: E402
 from fluxpilot.experiments.signals import StopRequest  # noqa: E402
-from fluxpilot.files import sha256_file, write_npz  # noqa: E402
+from fluxpilot.files import OutputExistsError, sha256_file, write_npz  # noqa: E402
 
 SMALL = PAPER.replace(assimilation=Assimilation(members=25))
 PEAK = (2, 7)                       # the paper's plume peaks there (604 ppm at 250)
@@ -549,6 +550,26 @@ def _interrupted_ppo(path, **settings) -> RunFolder:
             run_neural_training(folder, "ppo", SMALL, cfg, None, checkpoint_every=512,
                                 run_id=start.run_id, stop=_StopAfter(2))
     return folder
+
+
+def test_a_studys_own_neural_training_of_other_settings_is_refused(ppo_run, tmp_path):
+    # the survey study's rerun with other settings had trained its finished (and
+    # checkpointed) trainings again without a word
+    other = ppo.PPOConfig(episodes=1024, flights=512, seed=6)
+    done = RunFolder(shutil.copytree(ppo_run, tmp_path / "done"))
+    with done.lock():
+        with pytest.raises(OutputExistsError, match=r"holds a complete training of other "
+                           r"settings than those given \(seed 5, not 6\)"):
+            open_neural_training(done, "ppo", scenario=SMALL, config=other,
+                                 reuse_complete=True)
+        same = open_neural_training(done, "ppo", scenario=SMALL, config=ppo.PPOConfig(
+            episodes=1024, flights=512, seed=5), reuse_complete=True)
+        assert same.complete
+    half = _interrupted_ppo(tmp_path / "half")
+    before = (tmp_path / "half" / "checkpoint.npz").read_bytes()
+    with half.lock(), pytest.raises(OutputExistsError, match="episodes 1536, not 1024"):
+        open_neural_training(half, "ppo", scenario=SMALL, config=other, reuse_complete=True)
+    assert (tmp_path / "half" / "checkpoint.npz").read_bytes() == before
 
 
 def test_an_interrupted_neural_training_is_kept_from_a_qlearning_train(tmp_path, capsys):

@@ -571,18 +571,32 @@ def test_a_rerun_with_other_settings_keeps_an_unfinished_checkpoint(run_dir, tmp
     assert json.loads((folder / "run.json").read_text())["reward"] == "entropy"
 
 
-def test_a_reproductions_own_folder_redoes_a_training_of_other_settings(run_dir, tmp_path):
-    # `reproduce` keeps what fits its settings and redoes the rest (--quick after a full run)
+def test_a_studys_own_training_of_other_settings_is_kept_unless_forced(run_dir, tmp_path):
+    # a rerun of an interrupted reproduction with another --seed (or --quick after a full
+    # run) had trained its finished and checkpointed trainings again without a word, under
+    # a note saying "finished trainings are kept"
     from fluxpilot.agents.qlearning import QLearningConfig
     from fluxpilot.config.scenario import PAPER
     from fluxpilot.experiments.runs import RunFolder, open_training
+    from fluxpilot.files import OutputExistsError
 
+    other = QLearningConfig(reward="entropy", episodes=1000, batch=500)
     folder = RunFolder(_unfinished(run_dir, tmp_path / "run"))
+    before = (tmp_path / "run" / "checkpoint.npz").read_bytes()
+    with folder.lock(), pytest.raises(OutputExistsError,
+                                      match=r"of other settings than those given \(reward "):
+        open_training(folder, scenario=PAPER, config=other, reuse_complete=True)
+    assert (tmp_path / "run" / "checkpoint.npz").read_bytes() == before
     with folder.lock():
-        start = open_training(folder, scenario=PAPER, config=QLearningConfig(
-            reward="entropy", episodes=1000, batch=500), reuse_complete=True)
+        start = open_training(folder, scenario=PAPER, config=other, reuse_complete=True,
+                              force=True)
     assert start.state is None and not start.complete
     assert not (tmp_path / "run" / "checkpoint.npz").exists()
+    done = RunFolder(_copy(run_dir, tmp_path / "done"))
+    with done.lock(), pytest.raises(OutputExistsError, match="holds a complete training of "
+                                    "other settings than those given .reward 'kl', not "
+                                    "'entropy'.*pass --force to start it over"):
+        open_training(done, scenario=PAPER, config=other, reuse_complete=True)
 
 
 def test_another_agents_training_is_not_resumed_as_ours(run_dir, tmp_path):
@@ -944,14 +958,40 @@ def test_an_interrupted_reproduction_keeps_its_finished_trainings(tmp_path, monk
                               stop=stop)
     monkeypatch.setattr(vanhove2023, "run_training", real)
     assert not [p for p in out.iterdir() if p.name != "runs"]
+    # ... and the old trainings went at once: the plain command had continued with the old
+    # kl and entropy runs the forced one had not reached yet, beside its new crps run
+    assert not (out / "runs" / "rl-kl" / "run.json").exists()
     data = vanhove2023.reproduce(out, settings=settings, show_progress=False)
-    assert [t["reused"] for t in data["training"].values()] == [True, True, True]
+    assert [t["reused"] for t in data["training"].values()] == [True, False, False]
     # --force removes the study's own files by name, nothing else in the folder
     (out / "holiday_photo.png").write_bytes(b"x")
     from fluxpilot.experiments.runs import prepare_report_folder
 
     prepare_report_folder(out, True, vanhove2023._OUTPUTS, "reproduction")
     assert sorted(p.name for p in out.iterdir()) == ["holiday_photo.png", "runs"]
+
+
+def test_a_signal_while_the_reproduction_draws_stops_it_before_the_report(tmp_path,
+                                                                          monkeypatch):
+    # the figures stage never looked at the stop: a Ctrl-C there was swallowed, the report
+    # written and the exit status 0
+    from fluxpilot.agents.qlearning import QLearningConfig
+    from fluxpilot.experiments import vanhove2023
+    from fluxpilot.experiments.signals import StopRequest
+
+    settings = vanhove2023.ReproduceSettings(QLearningConfig(episodes=1000, batch=500),
+                                             flights=10)
+    stop, real = StopRequest(), vanhove2023.figures.save_figure
+
+    def save_then_sigint(*args, **kw):
+        real(*args, **kw)
+        stop.set(signal.SIGINT)
+
+    monkeypatch.setattr(vanhove2023.figures, "save_figure", save_then_sigint)
+    out = tmp_path / "rep"
+    with pytest.raises(vanhove2023.ReproductionStopped, match="during the figures"):
+        vanhove2023.reproduce(out, settings=settings, show_progress=False, stop=stop)
+    assert not (out / "report.md").exists() and not (out / "table.csv").exists()
 
 
 def test_a_second_ctrl_c_while_the_checkpoint_is_written_does_not_escape(tmp_path,

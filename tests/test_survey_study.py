@@ -60,6 +60,9 @@ def test_the_study_writes_its_report_table_and_figures(study):
     report = (out / "report.md").read_text()
     assert "infotaxis" in report and "![" in report and "total wall time" in report
     assert "| CRPS / infotaxis-path |" in report
+    # the curves' last points are not the table's (a subset of the flights): said in the
+    # report, not only in the figures' titles
+    assert "means over the first 8 of each row's 24 flights" in report
     # the generalisation loss says when it mixes in a smaller training budget
     assert "includes the smaller budget (256 training episodes against 512)" in report
     # a quick study says what its budgets are against the full one's (it had said "a small

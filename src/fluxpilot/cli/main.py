@@ -807,8 +807,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "episodes and 300 flights (about a minute)")
     p.add_argument("--seed", type=_seed, default=0, help="random seed (default 0)")
     p.add_argument("--force", action="store_true",
-                   help="start over in an existing report folder (by default a folder of an "
-                   "unfinished reproduction is continued: its finished trainings are kept)")
+                   help="start over in an existing report folder, clearing its trainings "
+                   "(by default a folder of an unfinished reproduction is continued: its "
+                   "finished trainings are kept, and one of other settings is refused)")
     p.add_argument("--quiet", action="store_true", help="no progress output")
     p.add_argument("--json", action="store_true",
                    help="print the table (every policy and start) as JSON")

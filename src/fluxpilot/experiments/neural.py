@@ -38,8 +38,9 @@ from fluxpilot.experiments.progress import Progress
 from fluxpilot.experiments.runs import (RUN_FORMAT, RunFolder, _check_sha, _folder_scenario,
                                         _new_run_id, _rng_from, check_agent,
                                         check_registered_reward,
-                                        check_complete_episodes, other_checkpoint, peak_rss_mb,
-                                        session_header, take_over, utc_now, versions)
+                                        check_complete_episodes, other_checkpoint,
+                                        other_study_training, peak_rss_mb, session_header,
+                                        settings_differences, take_over, utc_now, versions)
 from fluxpilot.experiments.signals import StopRequest, stop_on_signals
 from fluxpilot.files import load_npz, sha256_file, write_json, write_npz
 
@@ -387,8 +388,9 @@ def open_neural_training(folder: RunFolder, agent: str, *, scenario: Scenario | 
     Otherwise ``scenario`` and ``config`` are trained: an unfinished training of the same
     scenario and configuration is continued from its checkpoint, one without a (readable)
     checkpoint started over, one whose checkpoint is of other settings or a complete one
-    refused unless ``force`` (``reuse_complete``, a reproduction's own folder: a complete one
-    kept when it is the same training, and any other trained again).
+    refused unless ``force`` (``reuse_complete``, a study's own folder: a complete one kept
+    when it is the same training; one of other settings, complete or checkpointed, refused
+    unless ``force``, and a broken one trained again).
     """
     from dataclasses import replace
 
@@ -448,16 +450,20 @@ def open_neural_training(folder: RunFolder, agent: str, *, scenario: Scenario | 
         raise TypeError("open_neural_training needs scenario and config unless resume is true")
     config = config.resolved(scenario)
     if reuse_complete and contents.complete and not force:
-        try:
-            from fluxpilot.experiments.runs import load_run
+        from fluxpilot.experiments.runs import load_run
 
+        try:
             run = load_run(folder.path)
-            if run.agent == agent and run.scenario == scenario and run.config == config:
-                return NeuralStart(scenario, config, run_id=info.get("run_id"), complete=True,
-                                   note=f"{folder.path}: complete training reused")
         except FluxpilotError:
-            pass
-        force = True                  # another or a broken training in our own folder: redo it
+            run = None
+        if run is not None and run.agent == agent and run.scenario == scenario \
+                and run.config == config:
+            return NeuralStart(scenario, config, run_id=info.get("run_id"), complete=True,
+                               note=f"{folder.path}: complete training reused")
+        if run is not None:
+            raise other_study_training(folder, "a complete training", settings_differences(
+                run.scenario, run.config, scenario, config))
+        force = True                  # a broken training in our own folder: redo it
     if contents.unfinished and not force and contents.has_checkpoint:
         def read(scen):
             theirs = info.get("agent", "qlearning") if info is not None else agent

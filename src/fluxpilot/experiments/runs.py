@@ -65,8 +65,9 @@ from fluxpilot.files import (OutputExistsError, begins_with, folder_lock, folder
 from fluxpilot.model.footprint import Footprint
 
 __all__ = ["AGENT_KINDS", "REWARD_TITLES", "AgentKind", "FolderContents", "Run", "RunFolder",
-           "TrainingStart", "load_run", "open_training", "peak_rss_mb", "prepare_report_folder",
-           "run_training", "utc_now", "versions"]
+           "TrainingStart", "clear_trainings", "load_run", "open_training", "peak_rss_mb",
+           "prepare_report_folder", "run_training", "settings_differences", "utc_now",
+           "versions"]
 
 RUN_FORMAT = 3
 """3: run.json holds the run's id and its files' SHA-256. 2: run.json names its agent kind.
@@ -112,9 +113,9 @@ def prepare_report_folder(out: Path, force: bool, ours: frozenset[str], what: st
     A folder that holds a finished study (``report.md``) or files that are not a study's
     (not named in ``ours``; dot files are the temporary files of atomic writes) is refused
     unless ``force``. With ``force`` the old report files go first, those named in ``ours``
-    and no other (``runs/`` stays: its trainings redo themselves), so that a forced study
-    stopped half-way leaves an unfinished folder, which the plain command continues, not a
-    finished report beside new runs.
+    and no other (``runs/`` stays: the study clears its own trainings there,
+    :func:`clear_trainings`), so that a forced study stopped half-way leaves an unfinished
+    folder, which the plain command continues, not a finished report beside new runs.
 
     Raises
     ------
@@ -140,6 +141,18 @@ def prepare_report_folder(out: Path, force: bool, ours: frozenset[str], what: st
                 "--force starts over)")
     out.mkdir(parents=True, exist_ok=True)
     return note
+
+
+def clear_trainings(out: Path, names) -> None:
+    """Remove fluxpilot's files from the study trainings ``out/runs/<name>`` that exist
+    (``--force``: the study starts over at once; had they waited for their turn to be
+    redone, a forced study stopped half-way would have left the old ones for the plain
+    command to continue with, beside the new). Other files in them are left."""
+    for name in names:
+        folder = RunFolder(out / "runs" / name)
+        if folder.path.is_dir():
+            with folder.lock():
+                folder.prepare(force=True)
 
 
 def utc_now() -> str:
@@ -780,14 +793,45 @@ def other_checkpoint(folder: RunFolder, contents, episodes: int, *, theirs: str 
                              "continues it with its own, --force starts over with those given")
 
 
+def settings_differences(scenario: Scenario, config, asked_scenario: Scenario, asked_config,
+                         limit: int = 3) -> str:
+    """What differs between a training's ``scenario`` and ``config`` and those asked for,
+    in words (``seed 0, not 1; weather.wind_speed_m_s 4.0, not 6.0``): at most ``limit``
+    items, then how many more."""
+    from dataclasses import fields, is_dataclass
+
+    from fluxpilot.config.toml import scenario_differences
+
+    items = [f"{k} {a!r}, not {b!r}"
+             for k, a, b in scenario_differences(scenario, asked_scenario)]
+    if type(config) is not type(asked_config):
+        items.append(f"a {type(config).__name__}, not a {type(asked_config).__name__}")
+    elif is_dataclass(config):
+        items += [f"{f.name} {getattr(config, f.name)!r}, not {getattr(asked_config, f.name)!r}"
+                  for f in fields(config)
+                  if getattr(config, f.name) != getattr(asked_config, f.name)]
+    more = f"; {len(items) - limit} more" if len(items) > limit else ""
+    return "; ".join(items[:limit]) + more
+
+
+def other_study_training(folder: RunFolder, held: str, differences: str) -> OutputExistsError:
+    """The refusal to discard a study's own training (``held``: "a complete training", "an
+    interrupted training ...") of other settings than those the study now asks for."""
+    return OutputExistsError(
+        f"{folder.path}: holds {held} of other settings than those given "
+        f"({differences or 'its files differ'}); run the study with the settings it was "
+        "begun with to continue it, or pass --force to start it over")
+
+
 def take_over(folder: RunFolder, contents, scenario: Scenario, config, read, *,
               own: bool = False) -> tuple | None:
     """An unfinished folder's checkpoint when a training of ``scenario`` and ``config`` is
     asked for: ``(state, run_id, note)`` to continue it when it is of the same scenario and
     settings, None when it cannot be read (nothing there to keep); any other checkpoint is
-    refused (:func:`other_checkpoint`), unless the folder is a reproduction's own (``own``:
-    its trainings are redone as its settings say, as a complete one of other settings is).
-    ``read(folder_scenario)`` gives ``(state, config, run_id)``."""
+    refused (:func:`other_checkpoint`; in a study's own folder, ``own``,
+    :func:`other_study_training`: a rerun with other settings, a mistyped ``--seed``, must
+    not discard its work unasked). ``read(folder_scenario)`` gives ``(state, config,
+    run_id)``."""
     try:
         scen = _folder_scenario(folder, contents.info)
         state, base, run_id = read(scen)
@@ -799,7 +843,8 @@ def take_over(folder: RunFolder, contents, scenario: Scenario, config, read, *,
         return None                                       # a broken checkpoint
     if scen != scenario or base != config:
         if own:
-            return None
+            raise other_study_training(folder, contents.describe(),
+                                       settings_differences(scen, base, scenario, config))
         raise other_checkpoint(folder, contents, state.episodes_done)
     folder.clear_strays()
     return state, run_id, (f"{folder.path}: holds {contents.describe()} of the same scenario "
@@ -829,8 +874,9 @@ def open_training(folder: RunFolder, *, scenario: Scenario | None = None,
     trained: a folder whose training did not finish is taken over, continued from its
     checkpoint when that is of the same scenario and settings, started over when it has no
     (readable) checkpoint; one whose checkpoint is of other settings, or a complete one, is
-    refused unless ``force`` (``reuse_complete``, a reproduction's own folder: a complete one
-    is kept when it is the same training, and any other trained again).
+    refused unless ``force`` (``reuse_complete``, a study's own folder: a complete one is
+    kept when it is the same training; one of other settings, complete or checkpointed, is
+    refused unless ``force``, and a broken one trained again).
 
     Raises
     ------
@@ -878,13 +924,15 @@ def open_training(folder: RunFolder, *, scenario: Scenario | None = None,
     if reuse_complete and contents.complete and not force:
         try:
             run = load_run(folder.path)
-            if run.scenario == scenario and run.config == config:
-                return TrainingStart(scenario, config, run_id=info.get("run_id"),
-                                     complete=True,
-                                     note=f"{folder.path}: complete training reused")
         except FluxpilotError:
-            pass
-        force = True  # a different or broken training in our own folder: redo it
+            run = None
+        if run is not None and run.scenario == scenario and run.config == config:
+            return TrainingStart(scenario, config, run_id=info.get("run_id"), complete=True,
+                                 note=f"{folder.path}: complete training reused")
+        if run is not None:
+            raise other_study_training(folder, "a complete training", settings_differences(
+                run.scenario, run.config, scenario, config))
+        force = True  # a broken training in our own folder is no result: redo it
     if contents.unfinished and not force:
         theirs = info.get("agent", "qlearning") if isinstance(info, dict) else "qlearning"
         if contents.has_checkpoint and theirs != "qlearning" and not reuse_complete:

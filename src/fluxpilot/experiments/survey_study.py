@@ -27,7 +27,8 @@ flight would take most of the study's time).
 
 An interrupted study is continued by running the same command again: finished trainings
 are kept (same settings and scenario), an interrupted one goes on from its checkpoint, and
-the evaluation is redone. ``--force`` starts over.
+the evaluation is redone; a training of other settings is refused, not discarded.
+``--force`` starts over (the old trainings cleared at once).
 """
 
 from __future__ import annotations
@@ -53,8 +54,8 @@ from fluxpilot.env.dynamics import SamplingDynamics
 from fluxpilot.experiments.evaluation import step_scores
 from fluxpilot.experiments.neural import open_neural_training, run_neural_training
 from fluxpilot.experiments.progress import Progress, timings_line
-from fluxpilot.experiments.runs import (RunFolder, load_run, prepare_report_folder, utc_now,
-                                        versions)
+from fluxpilot.experiments.runs import (RunFolder, clear_trainings, load_run,
+                                        prepare_report_folder, utc_now, versions)
 from fluxpilot.experiments.signals import StopRequest, stop_on_signals
 from fluxpilot.files import folder_lock, write_json, write_text
 
@@ -184,9 +185,28 @@ def run_study(out, *, settings: StudySettings | None = None, force: bool = False
     out = Path(out)
     with stop_on_signals(stop) as stop, folder_lock(out):
         note = prepare_report_folder(out, force, _OURS, "study")
+        if force:
+            clear_trainings(out, [t[0] for t in _trainings(settings, scenario)])
         if note and show_progress:
             print(note, file=stream or sys.stderr)
         return _study(out, settings, force, scenario, stream, show_progress, stop)
+
+
+def _generalisation_name(settings: StudySettings) -> str:
+    lo, hi = settings.train_range
+    return f"ppo-{lo:g}-{hi:g}"
+
+
+def _trainings(settings: StudySettings, scenario: Scenario) -> list[tuple]:
+    """The study's trainings: ``(folder name, agent, scenario, config)``."""
+    out = [("ppo", "ppo", scenario, settings.ppo)]
+    if settings.dqn is not None:
+        out.append(("dqn", "dqn", scenario, settings.dqn))
+    if settings.generalisation is not None:
+        lo, hi = settings.train_range
+        out.append((_generalisation_name(settings), "ppo", wind_range(scenario, lo, hi),
+                    settings.generalisation))
+    return out
 
 
 def _train(out: Path, name: str, agent: str, scenario: Scenario, config, force: bool,
@@ -221,16 +241,11 @@ def _study(out: Path, settings: StudySettings, force: bool, scenario: Scenario,
     started = utc_now()
 
     # -- 1. train (or keep the finished trainings of an earlier attempt) ------------------------
-    trainings = [("ppo", "ppo", scenario, settings.ppo)]
-    if settings.dqn is not None:
-        trainings.append(("dqn", "dqn", scenario, settings.dqn))
     lo, hi = settings.train_range
     seen = wind_range(scenario, lo, hi)
-    gen_name = f"ppo-{lo:g}-{hi:g}"
-    if settings.generalisation is not None:
-        trainings.append((gen_name, "ppo", seen, settings.generalisation))
+    gen_name = _generalisation_name(settings)
     runs, reused = {}, {}
-    for name, agent, scen, cfg in trainings:
+    for name, agent, scen, cfg in _trainings(settings, scenario):
         t0 = time.perf_counter()
         runs[name], reused[name] = _train(out, name, agent, scen, cfg, force, stream,
                                           show_progress, stop)
@@ -316,6 +331,8 @@ def _study(out: Path, settings: StudySettings, force: bool, scenario: Scenario,
     fig_files["example_worlds"] = "example_worlds.png"
     timings["figures"] = round(time.perf_counter() - t0, 2)
     timings["total"] = round(time.perf_counter() - t_all, 2)
+    if stop:    # a signal while drawing: no report
+        raise StudyStopped("the figures")
 
     # -- 4. report -------------------------------------------------------------------------------
     training = {n: {k: run.info.get(k) for k in ("agent", "reward", "episodes", "wall_time_s",
@@ -611,6 +628,13 @@ def _report(data: dict, fig_files: dict) -> str:
                          f"{v['loss_vs_trained_on_all']:+.1%} | {v['p_true_cell_unseen']:.3f} / "
                          f"{v['p_true_cell_trained_on_all']:.3f} |")
     lines += ["", "## Figures", "", f"![learning curves]({fig_files['learning_curves']})", ""]
+    n_curve = min(s["curve_flights"], s["flights"])
+    if n_curve < s["flights"]:
+        lines += [f"The metrics by observation are means over the first {n_curve:,} of each "
+                  f"row's {s['flights']:,} flights (the flux CRPS costs about as much as "
+                  "flying, so every observation of every flight is not scored); their last "
+                  "points differ from the table's final values, over all the flights, by "
+                  "that sampling, and can rank two close policies the other way.", ""]
     for st in START_ORDER:
         lines += [f"![metrics from {st}]({fig_files[f'metrics_{st}']})", ""]
     lines += [f"![example worlds]({fig_files['example_worlds']})", "", "## Trainings", "",

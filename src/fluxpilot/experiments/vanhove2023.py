@@ -14,7 +14,8 @@ policy from the three named starts, and writes a report folder::
 An interrupted reproduction (Ctrl-C, SIGTERM, a killed process) is continued by running the
 same command again: its finished trainings are kept (same settings and scenario, checked by
 the run folders' hashes), an interrupted one goes on from its checkpoint, and the evaluation
-is redone (it takes seconds). ``--force`` starts over.
+is redone (it takes seconds); a training of other settings is refused, not discarded.
+``--force`` starts over (the old trainings cleared at once).
 
 Besides the paper's rows the report measures a *hotspot ladder* from every start: the tomax
 route flown so that it takes exactly k observations in the hotspot cell (it waits at the
@@ -44,9 +45,9 @@ from fluxpilot.config.toml import scenario_to_dict, scenario_to_toml
 from fluxpilot.env.dynamics import SamplingDynamics
 from fluxpilot.experiments.evaluation import EvaluationResult, evaluate, rollout
 from fluxpilot.experiments.progress import Progress, timings_line
-from fluxpilot.experiments.runs import (REWARD_TITLES, RunFolder, load_run, open_training,
-                                        prepare_report_folder, run_training, utc_now,
-                                        versions)
+from fluxpilot.experiments.runs import (REWARD_TITLES, RunFolder, clear_trainings, load_run,
+                                        open_training, prepare_report_folder, run_training,
+                                        utc_now, versions)
 from fluxpilot.experiments.signals import StopRequest, stop_on_signals
 from fluxpilot.files import folder_lock, write_json, write_text
 from fluxpilot.model.footprint import build_footprint
@@ -89,7 +90,8 @@ _OUTPUTS = frozenset({"runs", "report.md", "table.csv", "results.json", "scenari
 
 
 class ReproductionStopped(Exception):
-    """SIGINT or SIGTERM outside a training (between trainings, during the evaluation)."""
+    """SIGINT or SIGTERM outside a training (between trainings, during the evaluation or
+    the figures)."""
 
     def __init__(self, stage: str):
         super().__init__(f"stopped during {stage}")
@@ -168,6 +170,8 @@ def reproduce(out, *, settings: ReproduceSettings | None = None, force: bool = F
     out = Path(out)
     with stop_on_signals(stop) as stop, folder_lock(out):
         note = prepare_report_folder(out, force, _OUTPUTS, "reproduction")
+        if force:
+            clear_trainings(out, [f"rl-{reward}" for reward in TRAINED])
         if note and show_progress:
             print(note, file=stream or sys.stderr)
         return _reproduce(out, settings, force, scenario, stream, show_progress, stop)
@@ -283,6 +287,8 @@ def _reproduce(out: Path, settings: ReproduceSettings, force: bool, scenario: Sc
                         out / fig_files["crps_by_step"], force=True)
     timings["figures"] = round(time.perf_counter() - t0, 2)
     timings["total"] = round(time.perf_counter() - t_all, 2)
+    if stop:    # a signal while drawing: no report (it had been written, exit 0)
+        raise ReproductionStopped("the figures")
 
     # -- 4. report -------------------------------------------------------------------------------
     data = {"scenario": _scenario_dict(scenario), "versions": versions(), "timings_s": timings,
