@@ -409,17 +409,36 @@ def test_a_non_finite_crps_is_not_trusted():
 
 
 def test_evaluate_shows_a_bar_only_when_the_evaluation_is_long(monkeypatch, capsys):
-    # the command's own decision, not a bar built by the test: over the threshold of
-    # member-observations a plain progress line (TERM=dumb), under it none
+    # the command's own decision, not a bar built by the test: past the delay a plain
+    # progress line (TERM=dumb), before it none. The delay had been a count of
+    # member-observations, which left a planner's 40 s survey evaluation silent
     import re
 
     cli = sys.modules["fluxpilot.cli.main"]       # the module (fluxpilot.cli.main is main())
     monkeypatch.setenv("TERM", "dumb")
-    monkeypatch.setattr(cli, "LONG_EVALUATION", 30 * 100 * 16)
     assert cli.main(["evaluate", "grid", "--start", "upwind", "--flights", "30"]) == 0
-    assert re.search(r"evaluate: \d+/\d+ steps", capsys.readouterr().err)
-    assert cli.main(["evaluate", "grid", "--start", "upwind", "--flights", "29"]) == 0
     assert "steps" not in capsys.readouterr().err
+    monkeypatch.setattr(cli, "EVALUATION_BAR_DELAY_S", 0.0)
+    assert cli.main(["evaluate", "infotaxis", "--scenario", "survey", "--start", "upwind",
+                     "--flights", "30"]) == 0
+    assert re.search(r"evaluate: \d+/\d+ steps", capsys.readouterr().err)
+
+
+def test_a_bar_on_a_narrow_terminal_drops_its_count_before_its_fields(monkeypatch):
+    # at 80 columns a training's bar had never shown epsilon or the mean reward
+    from fluxpilot.experiments.progress import Progress
+
+    class Tty(io.StringIO):
+        def isatty(self):
+            return True
+
+    monkeypatch.setenv("TERM", "xterm")
+    monkeypatch.setenv("COLUMNS", "80")
+    bar = Progress(1_500_000, desc="train kl", unit="ep", stream=Tty())
+    bar._first, bar.done = (bar.t0, 0), 176_128          # 33,296 episodes/s after 5.29 s
+    line = bar._line({"eps": "0.994", "reward": "4.256"}, bar.t0 + 5.29).strip("\r")
+    assert "eps 0.994  reward 4.256" in line and "|" in line and "ETA" in line, line
+    assert len(line.replace("\x1b[K", "")) <= 79
 
 
 def test_sigint_in_the_first_half_second_of_train_is_one_line(tmp_path):

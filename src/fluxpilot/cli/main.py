@@ -65,9 +65,8 @@ def print_json(obj) -> None:
     write_stdout(json.dumps(finite_json(obj), allow_nan=False, default=str) + "\n")
 
 
-LONG_EVALUATION = 10**9
-"""Member-observations (flights x members x observations) from which ``evaluate`` shows a
-progress bar: about 10 s of work and more."""
+EVALUATION_BAR_DELAY_S = 3.0
+"""Seconds an ``evaluate`` runs before its progress bar shows."""
 
 
 def warn(args, message: str) -> None:
@@ -593,15 +592,16 @@ def cmd_evaluate(args) -> int:
     policy, steps = resolved.policy, -(-flights // batch) * (dyn.horizon - 1)
     first = first_cell(policy, start)
     where = start_words(args.start, start, first)
-    # a bar on stderr when the work is long (about 1e9 member-observations: ~10 s and more)
-    long = flights * s.assimilation.members * dyn.horizon >= LONG_EVALUATION
-    bar = Progress(steps, desc="evaluate", unit="steps", enabled=long and not args.quiet)
-    if long:
-        policy = ReportingPolicy(policy, bar)
-    res = evaluate(policy, dyn, start, flights=flights, flux=flux,
-                   rng=np.random.default_rng(args.seed), start_name=start_name,
-                   exact=args.exact, batch=batch)     # evaluation.source_cells: the truth
-    bar.close()
+    # a bar on stderr once the work has run EVALUATION_BAR_DELAY_S: how long it takes
+    # depends on the policy (a planner), the belief and --exact, not on the counts alone
+    bar = Progress(steps, desc="evaluate", unit="steps", enabled=not args.quiet,
+                   delay=EVALUATION_BAR_DELAY_S)
+    try:
+        res = evaluate(ReportingPolicy(policy, bar), dyn, start, flights=flights, flux=flux,
+                       rng=np.random.default_rng(args.seed), start_name=start_name,
+                       exact=args.exact, batch=batch)   # evaluation.source_cells: the truth
+    finally:
+        bar.close()        # an interrupt's message then begins its own line
     for w in res.warnings():
         warn(args, w)
     if args.exact and dyn.exact_belief:

@@ -48,10 +48,13 @@ class Progress:
     on one with ``TERM=dumb`` (no cursor control), one plain line every ``interval`` seconds
     and at the end. Extra fields (epsilon, mean
     reward, ...) are passed to :meth:`update` as keywords and printed as ``key value``.
+    With ``delay`` nothing is printed until the work has run that many seconds (work whose
+    length is not known beforehand shows a bar only when it is long).
     """
 
     def __init__(self, total: int, *, desc: str, unit: str = "it", stream: TextIO | None = None,
-                 interval: float | None = None, start: int = 0, enabled: bool = True):
+                 interval: float | None = None, start: int = 0, enabled: bool = True,
+                 delay: float = 0.0):
         self.total = max(int(total), 1)
         self.desc = desc
         self.unit = unit
@@ -65,6 +68,7 @@ class Progress:
             self.tty = False
         self.interval = interval if interval is not None else (0.2 if self.tty else 5.0)
         self.start_count = int(start)
+        self.delay = float(delay)
         self.t0 = time.perf_counter()
         self.last = -float("inf")
         self.done = int(start)
@@ -101,10 +105,13 @@ class Progress:
 
     def _fit(self, pct: float, counts: str, timing: str, extra: str) -> str:
         """The bar's line in at most the terminal's width - 1 columns: the bar shrinks (to 8)
-        or goes before the timing, and the timing before the count."""
+        or goes first; then the count (the percentage says as much), then the extra fields,
+        then the timing, then the count."""
         columns = shutil.get_terminal_size((80, 24)).columns - 1
-        tails = (f" {pct:5.1f}% {counts}  {timing}{extra}", f" {pct:5.1f}% {counts}  {timing}",
-                 f" {pct:5.1f}% {counts}", f" {pct:5.1f}%")
+        tails = (f" {pct:5.1f}% {counts}  {timing}{extra}", f" {pct:5.1f}%  {timing}{extra}",
+                 f" {pct:5.1f}% {counts}  {timing}", f" {pct:5.1f}% {counts}", f" {pct:5.1f}%")
+        if not extra:
+            tails = tails[2:]
         for tail in tails:
             width = min(24, columns - len(self.desc) - len(tail) - 3)
             if width >= 8:
@@ -122,6 +129,8 @@ class Progress:
         now = time.perf_counter()
         if self._first is None:
             self._first = (now, self.done)
+        if now - self.t0 < self.delay:
+            return
         if now - self.last >= self.interval or self.done >= self.total:
             self.last = now
             self._write(self._line(fields, now))
