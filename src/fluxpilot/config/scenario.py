@@ -225,11 +225,10 @@ class Weather(Section):
     _table = "weather"
     wind_speed_m_s: float = number(4.0, lo=0.1, hi=50.0, unit="m/s", varies=True)
     """Wind speed (m/s); the Gaussian plume needs a wind."""
-    wind_direction_deg: float = number(320.0, lo=0.0, hi=360.0,
+    wind_direction_deg: float = number(320.0, lo=0.0, hi=360.0, hi_open=True,
                                        unit="degrees clockwise from north", varies=True,
                                        circular=True)
-    """Direction the wind blows from, degrees clockwise from north (+y), in [0, 360): 360,
-    as weather reports write a north wind, is kept as 0."""
+    """Direction the wind blows from, degrees clockwise from north (+y), in [0, 360)."""
     stability: int = 2
     """Pasquill-Gifford stability class 1-6 (A very unstable ... F very stable), or a list."""
     background_ppm: float = number(400.0, lo=0.0, hi=100_000.0, unit="ppm")
@@ -248,8 +247,6 @@ class Weather(Section):
     def _check(self):
         from fluxpilot.config.distributions import Distribution, parse_distribution
 
-        if not isinstance(self.wind_direction_deg, Distribution) and self.wind_direction_deg == 360:
-            object.__setattr__(self, "wind_direction_deg", 0.0)
         s = self.stability
         if isinstance(s, Distribution):   # built in Python: checked as the TOML form is
             s = s.to_toml()
