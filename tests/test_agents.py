@@ -268,6 +268,17 @@ def test_a_policy_whose_reset_returns_no_cells_is_named_not_flown_from_the_edge(
     finally:
         POLICIES.pop("test-hover")
 
+    class StartsOnly(Hover):            # a reset without the optional mask
+        def reset(self, starts):
+            return np.asarray(starts, dtype=np.int64)
+
+    register_policy("test-starts-only", "x")(lambda scenario, footprint: StartsOnly(None))
+    try:
+        assert main(["evaluate", "test-starts-only", "--start", "upwind", "--flights", "10",
+                     "--json"]) == 0
+    finally:
+        POLICIES.pop("test-starts-only")
+
 
 def test_toward_a_map_broadcast_to_every_flight_copies_no_flights_by_cells_array():
     # tomax in the paper's world broadcasts its one footprint to every flight; the argmax

@@ -154,8 +154,11 @@ def test_field_of_a_varying_weather_names_the_keys_that_vary(tmp_path, capsys):
     err = capsys.readouterr().err
     assert len(err.strip().splitlines()) == 1, err
     assert ("weather.wind_speed_m_s and weather.direction_drift_deg vary" in err
-            and "one value of weather.wind_speed_m_s and weather.direction_drift_deg = 0"
+            and "needs one value of weather.wind_speed_m_s; weather.direction_drift_deg = 0)"
             in err), err
+    # all it needs, the source's position too: it had named the weather only
+    assert main(["field", "--scenario", "survey"]) == 2
+    assert 'and weather.stability; source.location = "known")' in capsys.readouterr().err
 
 
 def test_policy_plot_in_a_drawn_world_draws_that_worlds_field(tmp_path, capsys):

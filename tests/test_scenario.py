@@ -65,7 +65,9 @@ def test_stability_names(value, expected):
     ("[weather]\nstability = 7\n", "weather.stability", "1-6 or A-F"),
     ("[weather]\nstability = \"G\"\n", "weather.stability", "1-6 or A-F"),
     ("[weather]\nwind_speed_m_s = 0\n", "weather.wind_speed_m_s", ">= 0.1"),
-    ("[weather]\nwind_direction_deg = 360\n", "weather.wind_direction_deg", "< 360"),
+    ("[weather]\nwind_direction_deg = 360\n", "weather.wind_direction_deg",
+     "< 360 (degrees clockwise from north; a north wind, which weather reports write as 360, "
+     "is 0)"),
     ("[weather]\nwind_direction_deg = -1\n", "weather.wind_direction_deg", ">= 0"),
     ("[source]\nx_m = 5000\n", "source.x_m", "inside the domain"),
     ("[starts]\nupwind = [10, 9]\n", "starts.upwind", "inside the grid"),
@@ -78,6 +80,8 @@ def test_stability_names(value, expected):
     ("[grid]\nnx = 2.5\n", "grid.nx", "integer"),
     ("[grid]\nnx = 2\nny = 2\n[source]\nlocation = \"unknown\"\n"
      "candidate_mask = [[0, 0], [0, 0]]\n", "source.candidate_mask", "selects no cell"),
+    ("[grid]\nnx = 3\nny = 3\n[source]\nlocation = \"unknown\"\n"
+     "candidate_mask = [[0, 0], [0, 0]]\n", "source.candidate_mask", "shaped like the grid"),
     ("[training]\nflux_min = 300\nflux_max = 200\n", "training.flux_max", ">= training.flux_min"),
 ])
 def test_bad_values_name_key_value_and_line(tmp_path, text, key, fragment):

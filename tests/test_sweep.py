@@ -461,7 +461,7 @@ def test_a_worker_without_fluxpilot_is_one_line_and_changes_nothing(tiny, local_
         capsys.readouterr()
         assert _sweep(wider, "--out", done, "--dask", sched_file) == 2
         err = capsys.readouterr().err
-        assert _sweep(tiny, "--out", tmp_path / "new", "--dask", sched_file) == 2
+        assert _sweep(tiny, "--out", tmp_path / "new" / "a" / "b", "--dask", sched_file) == 2
     assert len(err.strip().splitlines()) == 1, err
     assert "worker tcp://127.0.0.1:" in err and "ModuleNotFoundError" in err, err
     after = {p.relative_to(done): p.read_bytes() for p in done.rglob("*") if p.is_file()}

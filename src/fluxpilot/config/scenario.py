@@ -173,9 +173,6 @@ class Source(Section):
                     or any(v not in (0, 1) or isinstance(v, float) for r in m for v in r)):
                 fail("source.candidate_mask", m, "must be a rectangular list of lists of "
                      "0 and 1, indexed [i][j]")
-            if not any(v for r in m for v in r):
-                fail("source.candidate_mask", m, "selects no cell: mark each cell the "
-                     "source may be in with 1")
             object.__setattr__(self, "candidate_mask", tuple(tuple(int(v) for v in r) for r in m))
 
     @property
@@ -227,7 +224,9 @@ class Weather(Section):
     """Wind speed (m/s); the Gaussian plume needs a wind."""
     wind_direction_deg: float = number(320.0, lo=0.0, hi=360.0, hi_open=True,
                                        unit="degrees clockwise from north", varies=True,
-                                       circular=True)
+                                       circular=True,
+                                       note="a north wind, which weather reports write as "
+                                       "360, is 0")
     """Direction the wind blows from, degrees clockwise from north (+y), in [0, 360)."""
     stability: int = 2
     """Pasquill-Gifford stability class 1-6 (A very unstable ... F very stable), or a list."""
@@ -532,6 +531,9 @@ class Scenario:
             if (len(m), len(m[0])) != (g.nx, g.ny):
                 fail("source.candidate_mask", f"{len(m)} x {len(m[0])}",
                      f"must be shaped like the grid, {g.nx} x {g.ny}, indexed [i][j]")
+            if not any(v for r in m for v in r):
+                fail("source.candidate_mask", [list(r) for r in m], "selects no cell: mark "
+                     "each cell the source may be in with 1")
         if not src.known:
             n = len(self.candidate_cells)
             if n < src.count:

@@ -49,6 +49,8 @@ class Range:
     hi_open: bool = False
     integer: bool = False
     unit: str = ""
+    note: str = ""
+    """Said after the range in a refusal (the unit alone labels figures' axes)."""
 
     def describe(self) -> str:
         parts = []
@@ -58,7 +60,8 @@ class Range:
             parts.append(f"{'<' if self.hi_open else '<='} {self.hi:g}")
         what = "an integer" if self.integer else "a number"
         return (f"must be {what} " + " and ".join(parts) if parts else f"must be {what}") + (
-            f" ({self.unit})" if self.unit else "")
+            f" ({self.unit}{'; ' + self.note if self.note else ''})" if self.unit
+            else f" ({self.note})" if self.note else "")
 
 
 def check_number(key: str, value, rule: Range):
@@ -81,13 +84,14 @@ def check_number(key: str, value, rule: Range):
 
 def number(default, *, lo=None, hi=None, lo_open=False, hi_open=False, integer=False,
            unit: str = "", optional: bool = False, varies: bool = False,
-           circular: bool = False):
+           circular: bool = False, note: str = ""):
     """A dataclass field holding a number of the given range (``None`` allowed if optional).
 
     ``varies``: the key may instead hold a distribution over flights
-    (:mod:`fluxpilot.config.distributions`); ``circular``: its values are degrees on a circle.
+    (:mod:`fluxpilot.config.distributions`); ``circular``: its values are degrees on a circle;
+    ``note``: said after the range when a value is refused.
     """
-    rule = Range(lo, hi, lo_open, hi_open, integer, unit)
+    rule = Range(lo, hi, lo_open, hi_open, integer, unit, note)
     return field(default=default, metadata={"range": rule, "optional": optional,
                                             "varies": varies, "circular": circular})
 

@@ -174,6 +174,9 @@ class ReportingPolicy:
         return getattr(self._policy, name)
 
     def reset(self, starts, mask=None):
+        # a policy may take the starts alone (as callers without a mask call it)
+        if mask is None:
+            return self._policy.reset(starts)
         return self._policy.reset(starts, mask)
 
     def act(self, observation, action_mask, rng):

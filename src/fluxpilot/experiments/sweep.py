@@ -1422,7 +1422,7 @@ def run_sweep(sweep: Sweep, out: str | os.PathLike, *, jobs: int | None = None,
         if engine is not None:
             engine.connect()                # a bad address fails before anything is written
         check_out(out, sweep, force)
-        new = [p for p in (out, cells_dir) if not p.exists()]
+        new = [p for p in (*reversed(out.parents), out, cells_dir) if not p.exists()]
         with folder_lock(out):
             cells_dir.mkdir(exist_ok=True)
             if engine is not None:

@@ -135,10 +135,11 @@ def build_footprint(scenario: Scenario) -> Footprint:
             keys = scenario.weather.varying_keys()
             drawn = [k for k in keys if k != "weather.direction_drift_deg"]
             needs = ([f"one value of {' and '.join(drawn)}"] if drawn else []) + (
-                ["weather.direction_drift_deg = 0"] if len(drawn) < len(keys) else [])
+                ["weather.direction_drift_deg = 0"] if len(drawn) < len(keys) else []) + (
+                [] if src.known else ['source.location = "known"'])
             why = (f"{' and '.join(keys)} {'vary' if len(keys) > 1 else 'varies'} between "
                    "flights or within one, and every flight has its own (a field needs "
-                   f"{' and '.join(needs)})" if keys
+                   f"{'; '.join(needs)})" if keys
                    else "its source is not one at a known position, and every flight has "
                    "its own")
         raise FluxpilotError(f"scenario {scenario.name!r} has no single concentration field: "
