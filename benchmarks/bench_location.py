@@ -4,12 +4,13 @@ Speed: 4096 survey flights (the ``survey`` scenario's weather drawn per flight, 
 receptor paths, a true cell and flux drawn from the prior) x 100 candidate cells, after
 ``--steps`` observations. Timed: one more observation, i.e. the running sums' update
 (:func:`~fluxpilot.inference.location.add_observation`), the posterior and a reward from it
-(the information gain ``KL_t - KL_{t-1}`` of the joint posterior from the prior), four ways in
+(the information gain ``KL_t - KL_{t-1}`` of the joint posterior from the prior), five ways in
 the same run: the compiled kernel recomputing every candidate, the compiled kernel recomputing
 only the candidates the observation's footprint touches (``previous=``, ``changed=k > 0``:
 the same numbers; what the survey dynamics do every step), the same with :func:`~fluxpilot.inference.location.changed_cells` at
 ``rtol=1e-14`` (candidates the footprint only grazes keep their results), once more with
-choosing those candidates timed too (``+ choosing``), and the plain numpy reference. Peak memory is what ``tracemalloc`` sees beyond the inputs (numpy's
+choosing those candidates timed too (``+ choosing``), and the plain numpy reference. Peak
+memory is what ``tracemalloc`` sees beyond the inputs (numpy's
 allocations; the kernel's own scratch is a few kB per thread).
 
 Accuracy (``--accuracy``): every per-candidate quantity against brute-force quadrature (a

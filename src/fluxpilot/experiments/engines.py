@@ -362,17 +362,19 @@ class DaskEngine:
             self._refuse(self.client.run(self.check, *self.check_args, on_error="return"))
         if self.initializer is not None:
             self.initialized = self._refuse(
-                self.client.run(self.initializer, *self.initargs, on_error="return"))
+                self.client.run(self.initializer, *self.initargs, on_error="return"),
+                texts=False)
 
-    def _refuse(self, answers: dict) -> dict:
+    def _refuse(self, answers: dict, texts: bool = True) -> dict:
         """``answers`` (worker -> what :meth:`check` or the initializer returned there);
-        the first worker's problem, a text or an exception, raises :class:`FluxpilotError`.
+        the first worker's problem, an exception or (``texts``: the check's) a text, raises
+        :class:`FluxpilotError`.
 
         A worker without fluxpilot, or with one that fails to import, cannot even load the
         check: it answers with that exception, not with the check's words.
         """
         bad = {w: p for w, p in answers.items()
-               if isinstance(p, (str, BaseException))}
+               if isinstance(p, BaseException) or texts and isinstance(p, str)}
         if not bad:
             return answers
         worker, problem = sorted(bad.items(), key=lambda kv: kv[0])[0]
