@@ -377,7 +377,8 @@ class DaskEngine:
                if isinstance(p, BaseException) or texts and isinstance(p, str)}
         if not bad:
             return answers
-        worker, problem = sorted(bad.items(), key=lambda kv: kv[0])[0]
+        worker = min(bad)
+        problem = bad[worker]
         if isinstance(problem, BaseException):
             problem = (f"{type(problem).__name__}: {str(problem)[:200]} (every worker needs "
                        "the sweep's fluxpilot installed, importable from its Python)")

@@ -46,7 +46,7 @@ from dataclasses import asdict, dataclass, field
 from datetime import datetime, timezone
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
-from typing import Iterator
+from typing import Iterator, Sequence
 
 import numpy as np
 
@@ -65,9 +65,8 @@ from fluxpilot.files import (OutputExistsError, begins_with, folder_lock, folder
 from fluxpilot.model.footprint import Footprint
 
 __all__ = ["AGENT_KINDS", "REWARD_TITLES", "AgentKind", "FolderContents", "Run", "RunFolder",
-           "TrainingStart", "clear_trainings", "load_run", "open_training", "peak_rss_mb",
-           "prepare_report_folder", "run_training", "settings_differences", "utc_now",
-           "versions"]
+           "TrainingStart", "load_run", "open_training", "peak_rss_mb", "prepare_report_folder",
+           "run_training", "settings_differences", "utc_now", "versions"]
 
 RUN_FORMAT = 3
 """3: run.json holds the run's id and its files' SHA-256. 2: run.json names its agent kind.
@@ -106,16 +105,18 @@ def peak_rss_mb() -> float:
     return kb / 1024.0 if sys.platform != "darwin" else kb / 2**20
 
 
-def prepare_report_folder(out: Path, force: bool, ours: frozenset[str], what: str) -> str:
+def prepare_report_folder(out: Path, force: bool, ours: frozenset[str], what: str, *,
+                          trainings: Sequence[str] = ()) -> str:
     """Make a study's report folder ready (``fluxpilot reproduce``); returns a note when an
     unfinished study in it is continued.
 
     A folder that holds a finished study (``report.md``) or files that are not a study's
     (not named in ``ours``; dot files are the temporary files of atomic writes) is refused
     unless ``force``. With ``force`` the old report files go first, those named in ``ours``
-    and no other (``runs/`` stays: the study clears its own trainings there,
-    :func:`clear_trainings`), so that a forced study stopped half-way leaves an unfinished
-    folder, which the plain command continues, not a finished report beside new runs.
+    and no other, and fluxpilot's files of the study's own ``trainings`` (``runs/<name>``;
+    anything else under ``runs/`` stays), so that a forced study stopped half-way leaves an
+    unfinished folder, which the plain command continues, not a finished report beside new
+    runs, nor the old trainings it had not reached yet beside the new ones.
 
     Raises
     ------
@@ -132,6 +133,11 @@ def prepare_report_folder(out: Path, force: bool, ours: frozenset[str], what: st
         for n in names:
             if n != "runs" and n in ours and (out / n).is_file():
                 (out / n).unlink()
+        for name in trainings:
+            folder = RunFolder(out / "runs" / name)
+            if folder.path.is_dir():
+                with folder.lock():
+                    folder.prepare(force=True)
     elif names:
         foreign = [n for n in names if n not in ours and not n.startswith(".")]
         if "report.md" in names or foreign:
@@ -141,18 +147,6 @@ def prepare_report_folder(out: Path, force: bool, ours: frozenset[str], what: st
                 "--force starts over)")
     out.mkdir(parents=True, exist_ok=True)
     return note
-
-
-def clear_trainings(out: Path, names) -> None:
-    """Remove fluxpilot's files from the study trainings ``out/runs/<name>`` that exist
-    (``--force``: the study starts over at once; had they waited for their turn to be
-    redone, a forced study stopped half-way would have left the old ones for the plain
-    command to continue with, beside the new). Other files in them are left."""
-    for name in names:
-        folder = RunFolder(out / "runs" / name)
-        if folder.path.is_dir():
-            with folder.lock():
-                folder.prepare(force=True)
 
 
 def utc_now() -> str:

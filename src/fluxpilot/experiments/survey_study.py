@@ -54,8 +54,8 @@ from fluxpilot.env.dynamics import SamplingDynamics
 from fluxpilot.experiments.evaluation import step_scores
 from fluxpilot.experiments.neural import open_neural_training, run_neural_training
 from fluxpilot.experiments.progress import Progress, timings_line
-from fluxpilot.experiments.runs import (RunFolder, clear_trainings, load_run,
-                                        prepare_report_folder, utc_now, versions)
+from fluxpilot.experiments.runs import (RunFolder, load_run, prepare_report_folder, utc_now,
+                                        versions)
 from fluxpilot.experiments.signals import StopRequest, stop_on_signals
 from fluxpilot.files import folder_lock, write_json, write_text
 
@@ -184,9 +184,8 @@ def run_study(out, *, settings: StudySettings | None = None, force: bool = False
     settings = settings or StudySettings()
     out = Path(out)
     with stop_on_signals(stop) as stop, folder_lock(out):
-        note = prepare_report_folder(out, force, _OURS, "study")
-        if force:
-            clear_trainings(out, [t[0] for t in _trainings(settings, scenario)])
+        note = prepare_report_folder(out, force, _OURS, "study",
+                                     trainings=[t[0] for t in _trainings(settings, scenario)])
         if note and show_progress:
             print(note, file=stream or sys.stderr)
         return _study(out, settings, force, scenario, stream, show_progress, stop)

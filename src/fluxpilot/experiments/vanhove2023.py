@@ -45,9 +45,9 @@ from fluxpilot.config.toml import scenario_to_dict, scenario_to_toml
 from fluxpilot.env.dynamics import SamplingDynamics
 from fluxpilot.experiments.evaluation import EvaluationResult, evaluate, rollout
 from fluxpilot.experiments.progress import Progress, timings_line
-from fluxpilot.experiments.runs import (REWARD_TITLES, RunFolder, clear_trainings, load_run,
-                                        open_training, prepare_report_folder, run_training,
-                                        utc_now, versions)
+from fluxpilot.experiments.runs import (REWARD_TITLES, RunFolder, load_run, open_training,
+                                        prepare_report_folder, run_training, utc_now,
+                                        versions)
 from fluxpilot.experiments.signals import StopRequest, stop_on_signals
 from fluxpilot.files import folder_lock, write_json, write_text
 from fluxpilot.model.footprint import build_footprint
@@ -169,9 +169,8 @@ def reproduce(out, *, settings: ReproduceSettings | None = None, force: bool = F
     settings = settings or ReproduceSettings()
     out = Path(out)
     with stop_on_signals(stop) as stop, folder_lock(out):
-        note = prepare_report_folder(out, force, _OUTPUTS, "reproduction")
-        if force:
-            clear_trainings(out, [f"rl-{reward}" for reward in TRAINED])
+        note = prepare_report_folder(out, force, _OUTPUTS, "reproduction",
+                                     trainings=[f"rl-{reward}" for reward in TRAINED])
         if note and show_progress:
             print(note, file=stream or sys.stderr)
         return _reproduce(out, settings, force, scenario, stream, show_progress, stop)
