@@ -802,7 +802,7 @@ def test_a_dry_run_on_another_sweeps_folder_is_refused_as_the_run_is(tiny, local
     assert "0 done in" in capsys.readouterr().out
 
 
-def test_the_progress_line_counts_done_running_failed_and_the_eta(monkeypatch):
+def test_the_progress_line_counts_done_running_failed_the_rate_and_the_eta(monkeypatch):
     import io
 
     from fluxpilot.experiments import sweep as sweep_module
@@ -815,9 +815,9 @@ def test_the_progress_line_counts_done_running_failed_and_the_eta(monkeypatch):
     bar.update(4, 2, 1)                 # 3 finished in 10 s, 5 left: 16.7 s
     bar.update(9, 0, 1)
     assert buf.getvalue().splitlines() == [
-        "sweep x: 2/10 cells done, 2 running, 0 failed; ETA ?",
-        "sweep x: 4/10 cells done, 2 running, 1 failed; ETA 0:17",
-        "sweep x: 9/10 cells done, 0 running, 1 failed; ETA 0:00"]
+        "sweep x: 2/10 cells done, 2 running, 0 failed; ? cells/min, ETA ?",
+        "sweep x: 4/10 cells done, 2 running, 1 failed; 18 cells/min, ETA 0:17",
+        "sweep x: 9/10 cells done, 0 running, 1 failed; 24 cells/min, ETA 0:00"]
 
 
 # -- bad sweep files --------------------------------------------------------------------------

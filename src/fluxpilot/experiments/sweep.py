@@ -1117,8 +1117,9 @@ class SweepInterrupted(KeyboardInterrupt):
 
 
 class _Progress:
-    """``sweep NAME: 12/72 cells done, 2 running, 1 failed; ETA 3:12`` (a bar on a terminal,
-    a line every ``interval`` s elsewhere)."""
+    """``sweep NAME: 12/72 cells done, 2 running, 1 failed; 4.5 cells/min, ETA 3:12`` (a
+    line redrawn on a terminal, a line every ``interval`` s elsewhere). The rate counts the
+    cells finished in this session, failed ones included, over its time so far."""
 
     def __init__(self, name: str, total: int, done_before: int, *, stream: TextIO | None,
                  enabled: bool, interval: float | None = None):
@@ -1142,8 +1143,13 @@ class _Progress:
         finished = done - self.before + failed
         left = self.total - done - failed
         eta = (now - self.t0) / finished * left if finished > 0 else math.inf
+        # per minute: a cell takes seconds to minutes, so cells/s would read 0.0x
+        per_min = 60.0 * finished / (now - self.t0) if finished > 0 and now > self.t0 else None
+        rate = ("?" if per_min is None else f"{per_min:,.0f}" if per_min >= 10
+                else f"{per_min:.2g}")
         line = (f"sweep {self.name}: {done}/{self.total} cells done, {running} running, "
-                f"{failed} failed; ETA {format_duration(eta) if left else '0:00'}")
+                f"{failed} failed; {rate} cells/min, "
+                f"ETA {format_duration(eta) if left else '0:00'}")
         if self.tty:
             width = shutil.get_terminal_size((100, 24)).columns
             self.stream.write("\r" + line[:max(width - 1, 20)] + "\x1b[K")
