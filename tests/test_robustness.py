@@ -1013,6 +1013,39 @@ def test_a_signal_while_the_reproduction_draws_stops_it_before_the_report(tmp_pa
     assert not (out / "report.md").exists() and not (out / "table.csv").exists()
 
 
+def test_a_signal_during_a_survey_evaluation_row_stops_it_after_the_step():
+    # the survey study looked at the stop only between rows: one infotaxis-path row of 5,000
+    # flights runs about 40 s, all that time without an answer to Ctrl-C
+    from fluxpilot.agents import get_policy
+    from fluxpilot.config.scenario import SURVEY
+    from fluxpilot.env.dynamics import SamplingDynamics
+    from fluxpilot.experiments import survey_study
+    from fluxpilot.experiments.signals import StopRequest
+
+    stop, grid = StopRequest(), get_policy("grid", SURVEY, None)
+    steps = []
+
+    class SigintAtTheSecondStep:
+        def reset(self, starts, mask=None):
+            return grid.reset(starts, mask)
+
+        def act(self, observation, mask, rng):
+            steps.append(1)
+            if len(steps) == 2:
+                stop.set(signal.SIGINT)
+            return grid.act(observation, mask, rng)
+
+    dyn = SamplingDynamics(SURVEY, reward=None)
+    rng, scoring = survey_study._streams(0, "upwind")
+    with pytest.raises(survey_study.StudyStopped, match="during the evaluation"):
+        survey_study._evaluate_row(SigintAtTheSecondStep(), dyn, SURVEY.starts["upwind"], 8, 4,
+                                   rng, scoring, stop)
+    assert len(steps) == 2 < dyn.horizon - 1
+    # without a stop the row is flown to its end
+    row = survey_study._evaluate_row(grid, dyn, SURVEY.starts["upwind"], 8, 4, rng, scoring)
+    assert len(row["by_step"]["crps"]) == dyn.horizon
+
+
 def test_a_second_ctrl_c_while_the_checkpoint_is_written_does_not_escape(tmp_path,
                                                                         monkeypatch):
     # the flaky failure of test_ctrl_c_leaves_a_resumable_checkpoint, made certain: SIGINT

@@ -5,7 +5,7 @@ be, which may be halfway through writing a checkpoint or inside the ``except`` b
 handles an earlier interrupt. While :func:`stop_on_signals` is active, SIGINT (Ctrl-C) and
 SIGTERM (``kill``, a batch scheduler's time limit) only record that a stop was asked for;
 the work asks :meth:`StopRequest.__bool__` at its own safe points (after each training batch,
-after each evaluation row) and stops there, with its files consistent. The previous handlers
+after each evaluation row or step) and stops there, with its files consistent. The previous handlers
 come back on exit.
 
 A signal that the process inherited as ignored (``nohup``, a background job of a

@@ -179,7 +179,8 @@ def run_study(out, *, settings: StudySettings | None = None, force: bool = False
     """Train, evaluate, draw and report the survey study; returns results.json's content.
 
     While it runs, SIGINT and SIGTERM only set ``stop``: a training stops after its current
-    iteration with a checkpoint, the evaluation at its next row; then :class:`StudyStopped`.
+    iteration with a checkpoint, the evaluation after its current step; then
+    :class:`StudyStopped`.
     """
     settings = settings or StudySettings()
     out = Path(out)
@@ -275,14 +276,15 @@ def _study(out: Path, settings: StudySettings, force: bool, scenario: Scenario,
         dyn = SamplingDynamics(scen, reward=None)
         for sname in START_ORDER:
             rng, scoring = _streams(settings.seed, sname, rname)
-            row = _evaluate_row(policies[pname], dyn, scen.starts[sname], flights,
-                                min(settings.curve_flights, flights), rng, scoring)
+            try:
+                row = _evaluate_row(policies[pname], dyn, scen.starts[sname], flights,
+                                    min(settings.curve_flights, flights), rng, scoring, stop)
+            except StudyStopped:
+                bar.close()
+                raise
             rows.append({"policy": pname, "range": rname, "wind_deg": ranges[rname],
                          "start": sname, **row})
             bar.update(len(rows))
-            if stop:
-                bar.close()
-                raise StudyStopped("the evaluation")
     bar.close()
     timings["evaluate"] = round(time.perf_counter() - t0, 2)
 
@@ -373,10 +375,13 @@ def _streams(seed: int, start: str, range_name: str = "all"):
 
 
 def _evaluate_row(policy, dyn: SamplingDynamics, start, flights: int, curve_flights: int,
-                  rng: np.random.Generator, scoring: np.random.Generator) -> dict:
+                  rng: np.random.Generator, scoring: np.random.Generator,
+                  stop: StopRequest | None = None) -> dict:
     """Fly ``flights`` flights closed loop from ``start`` (true fluxes from the prior) and
     score them: every flight after its last observation, the first ``curve_flights`` after
-    every observation. Returns the row's final metrics (mean, sem) and curves."""
+    every observation. Returns the row's final metrics (mean, sem) and curves. ``stop`` is
+    checked after every step (a planner's row of 5,000 flights takes tens of seconds):
+    :class:`StudyStopped` when it is set."""
     p = dyn.scenario.prior
     truth = np.exp(p.log_mean + p.log_sd * rng.standard_normal(flights))
     first = first_cells(policy, np.tile(np.asarray(start, dtype=np.int64), (flights, 1)))
@@ -391,6 +396,8 @@ def _evaluate_row(policy, dyn: SamplingDynamics, start, flights: int, curve_flig
     for t in range(1, dyn.horizon):
         record(step_scores(dyn, state.select(sub), scoring))
         dyn.step(state, policy.act(dyn.observation(state), dyn.action_mask(state), rng), rng)
+        if stop:
+            raise StudyStopped("the evaluation")
     final = step_scores(dyn, state, scoring)
     last = {m: v[sub] for m, v in final.items()}
     record(last)
