@@ -803,6 +803,27 @@ def test_one_candidate_cell_is_never_barely_constrained(tmp_path):
     assert not any("barely constrained" in w for w in res.warnings), res.warnings
 
 
+@pytest.mark.parametrize("flux, warned", [(0.01, True), (500.0, False)])
+def test_a_survey_log_that_leaves_the_flux_at_its_prior_says_so(tmp_path, flux, warned):
+    # at an unknown cell only the location's entropy was checked: a log that saw no plume
+    # left the flux marginal at the prior without the known source's "cannot constrain"
+    from fluxpilot.cli.main import main
+    from fluxpilot.config import SURVEY
+    from fluxpilot.survey.infer import infer_location
+
+    log = tmp_path / "s.csv"
+    assert main(["simulate", "grid", "--start", "crosswind", "--scenario", "survey", "--flux",
+                 str(flux), "--seed", "0", "--out", str(log)]) == 0
+    res = infer_location(fieldlog.group_readings(fieldlog.parse_log(log.read_text(), SURVEY),
+                                                 SURVEY), SURVEY)
+    said = [w for w in res.warnings if "cannot constrain the flux" in w]
+    assert bool(said) is warned, res.warnings
+    width = np.log(res.flux.upper / res.flux.lower) / np.log(res.prior.upper / res.prior.lower)
+    assert bool(width >= 0.9) is warned
+    if warned:
+        assert f"is {100 * width:.0f}% as wide as the prior's" in said[0]
+
+
 def test_a_survey_log_gets_the_fit_and_unit_checks_and_its_inferred_background():
     # in a survey the location posterior had run none of the known source's checks: 2000 ppm
     # everywhere gave a confident 20,587 mg m^-2 s^-1 at (0, 9) and no warning, and a mole

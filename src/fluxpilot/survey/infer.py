@@ -29,7 +29,8 @@ Design notes:
     posterior's median flux, ``k_i * median``, reaches its noise sd. Otherwise the log never
     saw the plume and the posterior is essentially the prior.
   - *constrained*: the exact posterior's 90 % interval of ln flux is less than 90 % as wide
-    as the prior's (the data narrowed it by at least 10 %).
+    as the prior's (the data narrowed it by at least 10 %). At an unknown cell, the same test
+    on the flux marginal (a mixture over the cells).
   - *model fits*: the chi-square of the observations at the exact posterior median,
     ``sum ((c_i - b - k_i m) / sd_i)^2``, is below its 99.9 % point for ``n`` degrees of
     freedom. A misfit (readings far below background, a plume far stronger than any flux
@@ -704,6 +705,14 @@ def infer_location(obs: Observations, scenario: Scenario) -> LocationInference:
         warnings.append("the log never crossed the plume of any candidate cell: at the "
                         f"posterior median flux ({float(q50):.4g} mg m^-2 s^-1) no observation "
                         "expects a signal as large as its noise; the location is the prior's")
+    # the known source's test on the marginal: a log that leaves the flux at its prior had
+    # warned only about the location
+    width = math.log(float(q95)) - math.log(float(q05))
+    if width >= 0.9 * 2.0 * _Z95 * p.log_sd:
+        warnings.append(
+            "the data cannot constrain the flux: its marginal's 90% interval is "
+            f"{100 * width / (2 * _Z95 * p.log_sd):.0f}% as wide as the prior's (in log "
+            "flux); the estimate is essentially the prior")
     p_cell = post.p[0].reshape(classes, C).sum(axis=0)         # the classes summed out
     H = float(-np.sum(np.where(p_cell > 0, p_cell * np.log(np.maximum(p_cell, 1e-300)), 0.0)))
     # one candidate: the location is known (its p sums the classes' to 1 - 1e-16, an
