@@ -19,8 +19,9 @@ from fluxpilot.cli.main import main
 from fluxpilot.experiments.runs import load_run
 from fluxpilot.experiments.sensitivity import combine_seeds, combine_strata, sensitivity_panels
 from fluxpilot.errors import ScenarioError
-from fluxpilot.experiments.sweep import (EXAMPLE_SWEEP, _record_sha256, cell_id, done_cells,
-                                         load_sweep, sweep_from_mapping, sweep_to_toml)
+from fluxpilot.experiments.sweep import (EXAMPLE_SWEEP, _record_sha256, cell_flights, cell_id,
+                                         done_cells, load_sweep, sweep_from_mapping,
+                                         sweep_to_toml)
 from fluxpilot.config import PAPER, scenario_to_toml
 
 # 8 cells: 2 wind speeds x (qlearning, tomax) x 2 seeds, each a second or less
@@ -1031,8 +1032,48 @@ def test_error_bars_combine_seeds_and_flights():
             assert se >= means.std(ddof=1) / np.sqrt(n) - 1e-12
     # identical seeds: only the flights' error remains
     assert combine_seeds([3.0, 3.0, 3.0, 3.0], [0.4] * 4) == (3.0, pytest.approx(0.2))
-    # strata: the error of a mean of independent means
-    assert combine_strata([(1.0, 0.3), (2.0, 0.4), (3.0, 0.0)])[1] == pytest.approx(0.5 / 3)
+    # strata without their flights: the bound that holds however they correlate
+    assert combine_strata([(1.0, 0.3), (2.0, 0.4), (3.0, 0.0)])[1] == pytest.approx(0.7 / 3)
+
+
+def test_grid_error_bars_pair_the_other_axes_flight_by_flight(tmp_path):
+    # the other axes' combinations fly the same flights, but their means were combined as if
+    # independent, sqrt(sum se^2) / K: 1.3 to 1.5 times too small in paper-scenario grids
+    f = tmp_path / "g.toml"
+    f.write_text('[sweep]\nname = "g"\n[axes]\nweather.wind_speed_m_s = [2.0, 4.0]\n'
+                 'sensor.noise_sd_ppm = [10.0, 30.0, 60.0]\nagent = ["tomax"]\n'
+                 'seed = [0, 1]\n[evaluation]\nstarts = ["upwind", "downwind"]\n'
+                 'flights = 20\n')
+    out = tmp_path / "o"
+    assert _sweep(f, "--out", out, "--jobs", 1) == 0
+    sweep = load_sweep(f)
+    records = done_cells(sweep, out)
+    flights = cell_flights(out, records)
+    paired = sensitivity_panels(sweep, records, flights)
+    bound = sensitivity_panels(sweep, records)
+    for panel, loose in zip(paired, bound):
+        line, = panel.lines
+        for i, x in enumerate(line.x):
+            means, sems, strata = [], [], []
+            for seed in (0, 1):
+                cells = [c for c in sweep.cells
+                         if c.seed == seed and dict(c.values)[panel.key] == x]
+                assert len(cells) == (3 if panel.key.startswith("weather") else 2)
+                by_start = [np.mean([flights[c.id][n] for c in cells], axis=0)
+                            for n in ("upwind", "downwind")]
+                means.append(np.concatenate(by_start).mean())
+                sems.append(np.sqrt(sum(v.var(ddof=1) / v.size for v in by_start)) / 2)
+                strata.append([records[c.id]["summary"]["final_crps"] for c in cells])
+            assert line.mean[i] == pytest.approx(np.mean(means))
+            assert line.err[i] == pytest.approx(max(np.std(means, ddof=1) / np.sqrt(2),
+                                                    np.sqrt(np.mean(np.square(sems)) / 2)))
+            # the old error, the strata as if independent, is the smaller
+            per = [combine_seeds([s[k]["mean"] for s in strata], [s[k]["sem"] for s in strata])
+                   for k in range(len(strata[0]))]
+            assert line.err[i] > np.sqrt(sum(e**2 for _, e in per)) / len(per)
+            # without the flights, the bound: never below the paired error
+            assert loose.lines[0].mean[i] == pytest.approx(line.mean[i])
+            assert loose.lines[0].err[i] >= line.err[i] - 1e-12
 
 
 def test_one_at_a_time_panels_hold_the_other_axes_at_the_base():

@@ -147,10 +147,12 @@ def cmd_sweep(args) -> int:
         if not report.records:
             raise FluxpilotError("--plot: no cell is done, nothing to draw")
         from fluxpilot.experiments.sensitivity import sensitivity_panels
+        from fluxpilot.experiments.sweep import cell_flights
         from fluxpilot.viz.figures import save_figure
         from fluxpilot.viz.sweep import sensitivity_figure
 
-        fig = sensitivity_figure(sensitivity_panels(sweep, report.records),
+        flights = cell_flights(report.out, report.records)
+        fig = sensitivity_figure(sensitivity_panels(sweep, report.records, flights),
                                  title=_plot_title(sweep))
         save_figure(fig, args.plot, force=args.force)
         print(f"wrote {args.plot}")

@@ -3,9 +3,11 @@
 A point of a line is the mean over seeds of the cells' mean final CRPS (the flights of every
 start pooled), with a standard error from the seeds and the flights (:func:`combine_seeds`).
 In a one-at-a-time sweep the other axes are at the base scenario's values; in a grid the
-point averages over the other axes' combinations (a main effect, :func:`combine_strata`);
-a point some of whose cells (seeds, combinations) are not done is left out, and its panel
-says so.
+point averages over the other axes' combinations (a main effect). Those combinations fly the
+same flights (common random numbers), so their means are correlated, strongly where an axis
+changes the scores little: the error of their mean comes from the flight-by-flight means
+(:func:`paired_strata`), else from the bound of :func:`combine_strata`. A point some of whose
+cells (seeds, combinations) are not done is left out, and its panel says so.
 The figure itself is :func:`fluxpilot.viz.sweep.sensitivity_figure`; this module computes
 its plain data.
 """
@@ -26,7 +28,8 @@ from fluxpilot.errors import is_number
 from fluxpilot.experiments.sweep import Sweep, canonical, scenario_value
 from fluxpilot.viz.sweep import SensitivityLine, SensitivityPanel
 
-__all__ = ["axis_label", "combine_seeds", "combine_strata", "sensitivity_panels"]
+__all__ = ["axis_label", "combine_seeds", "combine_strata", "paired_strata",
+           "sensitivity_panels"]
 
 
 def combine_seeds(means: Sequence[float], sems: Sequence[float]) -> tuple[float, float]:
@@ -52,16 +55,51 @@ def combine_seeds(means: Sequence[float], sems: Sequence[float]) -> tuple[float,
 
 
 def combine_strata(stats: Sequence[tuple[float, float]]) -> tuple[float, float]:
-    """Mean of K stratum means (the other axes' combinations) and its error sqrt(sum se^2)/K.
+    """Mean of K stratum means (the other axes' combinations) and a bound of its error,
+    sum(se) / K, which holds however the strata correlate.
+
+    The strata of a sweep fly the same flights, so their means are positively correlated
+    and sqrt(sum se^2) / K, their error if independent, is too small (by 1.3 to 1.5 times in
+    the paper scenario's grids); :func:`paired_strata` gives the error itself where the
+    flights are at hand.
 
     Examples
     --------
     >>> combine_strata([(2.0, 0.3), (4.0, 0.4)])
-    (3.0, 0.25)
+    (3.0, 0.35)
     """
     m = np.array([s[0] for s in stats], dtype=float)
     e = np.array([s[1] for s in stats], dtype=float)
-    return float(m.mean()), float(math.sqrt(float(np.sum(e**2))) / len(e))
+    return float(m.mean()), float(e.mean())
+
+
+def paired_strata(strata: Sequence[Mapping[str, np.ndarray]]) -> tuple[float, float] | None:
+    """Mean final CRPS of K strata flown on the same flights, and its standard error.
+
+    Each stratum maps a start's name to its flights' final CRPS, shape (flights,). The mean
+    of the K strata is taken flight by flight (flight i of every stratum flew the same draws),
+    so the error of those means holds the strata's correlation: per start sd / sqrt(flights),
+    then over the starts sqrt(sum_k sem_k^2) / n_starts, as a cell's own summary. Pairing by
+    flight is sound whether or not the strata correlate. None where the strata's starts or
+    flight counts differ (no flight-by-flight pairing).
+
+    Examples
+    --------
+    >>> a = {"upwind": np.array([1.0, 3.0])}; b = {"upwind": np.array([2.0, 4.0])}
+    >>> paired_strata([a, b])            # the strata move together: only the flights vary
+    (2.5, 1.0)
+    """
+    first = strata[0]
+    if any(set(s) != set(first) or any(np.shape(s[k]) != np.shape(first[k]) for k in first)
+           for s in strata):
+        return None
+    per_start = [np.mean([np.asarray(s[k], dtype=float) for s in strata], axis=0)
+                 for k in first]
+    with np.errstate(invalid="ignore", over="ignore"):   # overflowed scores: the cells warn
+        sems = [float(a.std(ddof=1) / math.sqrt(a.size)) if a.size > 1 else 0.0
+                for a in per_start]
+        return (float(np.concatenate(per_start).mean()),
+                float(math.sqrt(sum(e**2 for e in sems)) / len(sems)))
 
 
 def axis_label(key: str) -> str:
@@ -101,15 +139,20 @@ def _mathtext(unit: str) -> str:
     return re.sub(r"\^(-?\d+)", r"$^{\1}$", unit)
 
 
-def sensitivity_panels(sweep: Sweep, records: Mapping[str, dict]) -> list[SensitivityPanel]:
+def sensitivity_panels(sweep: Sweep, records: Mapping[str, dict],
+                       flights: Mapping[str, Mapping[str, np.ndarray]] | None = None
+                       ) -> list[SensitivityPanel]:
     """The data of the sensitivity figure: final CRPS against each scenario axis, one line
     per policy, from the done cells.
 
     A point is the mean over seeds of the cells' mean final CRPS (flights of every start
     pooled) with the error of :func:`combine_seeds`. In a one-at-a-time sweep the other axes
-    are at the base; in a grid, the point averages the other axes' combinations
-    (:func:`combine_strata`, a main effect). A point some of whose cells (seeds, the other
-    axes' combinations) are not done is left out; the panel's note counts them.
+    are at the base; in a grid, the point averages the other axes' combinations (a main
+    effect): per seed by :func:`paired_strata` where ``flights`` (cell id -> start -> final
+    CRPS of every flight, :func:`~fluxpilot.experiments.sweep.cell_flights`) holds the
+    point's cells, else with the bound of :func:`combine_strata`. A point some of whose cells
+    (seeds, the other axes' combinations) are not done is left out; the panel's note counts
+    them.
     """
     base_values = {a.key: scenario_value(sweep.base_point, a.key) for a in sweep.axes}
     panels = []
@@ -136,7 +179,7 @@ def sensitivity_panels(sweep: Sweep, records: Mapping[str, dict]) -> list[Sensit
             done[c.policy, x] = done.get((c.policy, x), 0) + 1
             fc = rec["summary"]["final_crps"]
             groups.setdefault(c.policy, {}).setdefault(x, {}).setdefault(others, []).append(
-                (fc["mean"], fc["sem"]))
+                (c.seed, c.id, fc["mean"], fc["sem"]))
         xs_all = sorted({x for g in groups.values() for x in g}, key=_sort_key)
         numeric = all(is_number(x) for x in xs_all)
         if axis.key == "weather.stability":
@@ -158,8 +201,7 @@ def sensitivity_panels(sweep: Sweep, records: Mapping[str, dict]) -> list[Sensit
             if not by_x:
                 continue
             xs = sorted(by_x, key=_sort_key)
-            stats = [combine_strata([combine_seeds([m for m, _ in v], [e for _, e in v])
-                                     for v in by_x[x].values()]) for x in xs]
+            stats = [_point(list(by_x[x].values()), flights) for x in xs]
             lines.append(SensitivityLine(policy, np.array([positions[x] for x in xs]),
                                          np.array([s[0] for s in stats]),
                                          np.array([s[1] for s in stats])))
@@ -178,6 +220,20 @@ def sensitivity_panels(sweep: Sweep, records: Mapping[str, dict]) -> list[Sensit
         panels.append(SensitivityPanel(axis.key, axis_label(axis.key), lines, ticks=ticks,
                                        log_x=log, note=note))
     return panels
+
+
+def _point(strata: list[list[tuple]], flights) -> tuple[float, float]:
+    """Mean and error of a point from its strata, each a list of (seed, id, mean, sem) by
+    seed: paired by flight within each seed where every cell's flights are at hand."""
+    seeds = [[e[0] for e in v] for v in strata]
+    if flights is not None and all(s == seeds[0] for s in seeds) and all(
+            e[1] in flights for v in strata for e in v):
+        per_seed = [paired_strata([flights[v[j][1]] for v in strata])
+                    for j in range(len(seeds[0]))]
+        if all(p is not None for p in per_seed):
+            return combine_seeds([p[0] for p in per_seed], [p[1] for p in per_seed])
+    return combine_strata([combine_seeds([e[2] for e in v], [e[3] for e in v])
+                           for v in strata])
 
 
 def _sort_key(x):

@@ -106,13 +106,14 @@ from fluxpilot.experiments.progress import format_duration
 from fluxpilot.experiments.runs import Run, RunFolder, load_run, run_training, utc_now, versions
 from fluxpilot.experiments.signals import stop_on_signals
 from fluxpilot.files import (OutputExistsError, begins_with, finite_json, folder_lock, os_error,
-                             read_json, sha256_file, shown_path, write_json, write_npz,
-                             write_text)
+                             load_npz, read_json, sha256_file, shown_path, write_json,
+                             write_npz, write_text)
 from fluxpilot.model.footprint import build_footprint, scenario_footprint
 
 __all__ = ["AGENTS", "CELL_FORMAT", "Axis", "Cell", "CellInterrupted", "CellTask",
            "EXAMPLE_SWEEP", "Sweep", "SweepInterrupted", "SweepReport", "TrainableAgent",
-           "canonical", "cell_id", "check_out", "done_cells", "load_sweep", "run_cell",
+           "canonical", "cell_flights", "cell_id", "check_out", "done_cells", "load_sweep",
+           "run_cell",
            "run_sweep", "scenario_value", "sweep_from_mapping", "sweep_to_toml", "table_rows",
            "values_text", "warm_up"]
 
@@ -1260,6 +1261,18 @@ def done_cells(sweep: Sweep, out: str | os.PathLike) -> dict[str, dict]:
         rec = _read_record(cells_dir / c.id)
         if rec is not None:
             found[c.id] = rec
+    return found
+
+
+def cell_flights(out: str | os.PathLike, ids) -> dict[str, dict[str, np.ndarray]]:
+    """Every flight's final CRPS of the done cells ``ids`` in the folder ``out`` (their
+    ``evaluation.npz``, read without pickle): id -> start name -> (flights,) array."""
+    cells_dir = Path(out) / "cells"
+    found = {}
+    for cid in ids:
+        arrays = load_npz(cells_dir / cid / "evaluation.npz")
+        found[cid] = {str(name): np.asarray(crps, dtype=float)
+                      for name, crps in zip(arrays["starts"], arrays["final_crps"])}
     return found
 
 
