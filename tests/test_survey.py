@@ -744,6 +744,35 @@ def test_readings_in_a_mole_fraction_get_a_unit_hint():
     assert not res.model_fits and not any("mg m^-3" in w for w in res.warnings)
 
 
+def test_an_uncertain_background_that_absorbs_a_wrong_unit_is_flagged(tmp_path):
+    # mg m^-3 of CO2 under background_sd_ppm = 50: the inferred background (706 ppm, 6 prior
+    # sds out) soaked up the offset, the model fitted, and a flux 1.8 times too high came
+    # with no warning, the unit check running only on a misfit
+    obs = _observe(HOTSPOT, 250.0, seed=2)
+    unsure = PAPER.replace(weather=replace(PAPER.weather, background_sd_ppm=50.0))
+    mass = replace(obs, obs_ppm=obs.obs_ppm * 1.799, sd_ppm=obs.sd_ppm * 1.799)
+    res = infer.infer_flux(mass, unsure, rng=0)
+    assert res.model_fits and res.exact.median > 400.0
+    assert "mass concentration in mg m^-3" in res.warnings[0]
+    far = [w for w in res.warnings if "prior sds from weather.background_ppm = 400" in w]
+    assert len(far) == 1 and "imply a background of 7" in far[0], res.warnings
+    # ppm readings whose background is 2 prior sds off are not: no warning at all
+    off = replace(obs, obs_ppm=obs.obs_ppm + 100.0)
+    assert infer.infer_flux(off, unsure, rng=0).warnings == ()
+    # and the same for a survey log (its checks are at the most probable cell)
+    from fluxpilot.cli.main import main
+    from fluxpilot.config import SURVEY
+
+    at = SURVEY.replace(weather=replace(SURVEY.weather, background_sd_ppm=50.0))
+    log = tmp_path / "s.csv"
+    assert main(["simulate", "grid", "--start", "crosswind", "--scenario", "survey", "--flux",
+                 "250", "--seed", "0", "--out", str(log)]) == 0
+    s_obs = fieldlog.group_readings(fieldlog.parse_log(log.read_text(), at), at)
+    assert not any("prior sds" in x for x in infer.infer_location(s_obs, at).warnings)
+    w = infer.infer_location(replace(s_obs, obs_ppm=s_obs.obs_ppm * 1.799), at).warnings
+    assert any("mass concentration in mg m^-3" in x for x in w), w
+
+
 def test_sequential_es_mda_and_next_take_the_scenarios_step_limit():
     # infer --sequential and next assimilated with the library's default step limit whatever
     # the scenario said; the paper scenario's update is the conventions' plain one (no

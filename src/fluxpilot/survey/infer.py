@@ -34,7 +34,10 @@ Design notes:
   - *model fits*: the chi-square of the observations at the exact posterior median,
     ``sum ((c_i - b - k_i m) / sd_i)^2``, is below its 99.9 % point for ``n`` degrees of
     freedom. A misfit (readings far below background, a plume far stronger than any flux
-    the prior allows, a wrong wind) is reported; the numbers stay finite.
+    the prior allows, a wrong wind) is reported; the numbers stay finite. An uncertain
+    background inferred over :data:`BACKGROUND_SDS` prior sds from its prior mean is
+    reported too, and the readings' unit checked as for a misfit (the background can absorb
+    a wrong unit while the model fits).
   - ES-MDA and the exact posterior *disagree* when the ensemble's 90 % interval holds less
     than :data:`HELD_MIN` of the exact posterior's probability (it should hold about 0.9;
     intervals that do not overlap hold none) or is over 10 times wider than the exact one
@@ -84,8 +87,8 @@ from fluxpilot.inference.exact import (ExactPosterior, background_posterior, exa
 from fluxpilot.model.plume import gm3_to_ppm
 from fluxpilot.survey.logs import CALM_WIND_M_S, LIGHT_WIND_M_S, WIND_TURN_DEG, Observations
 
-__all__ = ["HELD_MIN", "MAX_ENSEMBLE_OBSERVATIONS", "SECONDS_PER_YEAR", "FluxSummary", "Inference",
-           "LocationInference", "infer_location",
+__all__ = ["BACKGROUND_SDS", "HELD_MIN", "MAX_ENSEMBLE_OBSERVATIONS", "SECONDS_PER_YEAR",
+           "FluxSummary", "Inference", "LocationInference", "infer_location",
            "flux_to_tonnes_per_year", "infer_flux"]
 
 SECONDS_PER_YEAR = 31_557_600.0
@@ -97,6 +100,10 @@ HELD_MIN = 0.5
 as disagreeing. On 16 hotspot observations of the paper scenario (30 logs per flux) a sound
 ensemble held at least 0.63 from a true flux of 30 up (a median of 0.98 at 100); at a true 5,
 a median of 0.55 and as little as 0.33."""
+BACKGROUND_SDS = 4.0
+"""An inferred background further than this many prior sds from ``weather.background_ppm``
+is warned of (the readings' unit or calibration, or the prior, is wrong), and the readings'
+unit is checked as for a misfit."""
 _Z95 = 1.6448536269514722  # standard normal 95 % quantile: the 90 % interval is mu +- _Z95 s
 _LOG_RANGE_SD = 12.0       # prior sds either side of the prior median kept by both methods
 
@@ -559,6 +566,16 @@ def _fit_warnings(c: np.ndarray, k: np.ndarray, R: np.ndarray, q50: float, s: Sc
         at = f"{at} and the background it implies" if sb > 0 else at
         warnings.append(f"the plume model does not fit the readings (chi-square {chi2:.4g} for "
                         f"{n} observations at {at}){hint}")
+    # an uncertain background can absorb a wrong unit (mg m^-3 of CO2 read as ppm fitted
+    # with a background of 700 +- 9 ppm under a prior of 400 +- 50, the flux 1.8 times too
+    # high): one far out in its prior's tail is as suspect as a misfit
+    far = sb > 0 and abs(fitted - b) > BACKGROUND_SDS * sb
+    if fits and far:
+        warnings.append(f"the readings imply a background of {fitted:.4g} ppm at {at}, "
+                        f"{abs(fitted - b) / sb:.1f} prior sds from weather.background_ppm = "
+                        f"{b:g} (sd {sb:g}): check the readings' unit and calibration and the "
+                        "background's prior")
+    suspect = not fits or far
     units: list[str] = []
     level = float(np.median(c))
     low = float(np.quantile(c, 0.1))
@@ -575,7 +592,7 @@ def _fit_warnings(c: np.ndarray, k: np.ndarray, R: np.ndarray, q50: float, s: Sc
         units.append(f"the readings look like {what}, not ppm (median {level:.3g}, "
                      f"against a background of {b:g} ppm): {example}; multiply the "
                      f"concentration column by {scale}")
-    elif (not fits and b > 0 and abs(math.log(per_ppm)) > 0.3
+    elif (suspect and b > 0 and abs(math.log(per_ppm)) > 0.3
           and abs(math.log(max(low, 1e-300) / (b * per_ppm))) < 0.15):
         # (where a ppm is about a mg m^-3, as CO2's is at 4-6 km, the two cannot be told)
         # a mass concentration: clean air (the lowest tenth) at the background's mg m^-3
@@ -585,7 +602,7 @@ def _fit_warnings(c: np.ndarray, k: np.ndarray, R: np.ndarray, q50: float, s: Sc
                      f"{s.weather.temperature_k - 273.15:.3g} C and "
                      f"{s.weather.pressure_pa / 100:.4g} hPa): divide the concentration "
                      f"column by {per_ppm:.4g}")
-    elif not fits and b > 0 and abs(math.log(max(low, 1e-300) / (1e3 * b))) < 0.15:
+    elif suspect and b > 0 and abs(math.log(max(low, 1e-300) / (1e3 * b))) < 0.15:
         # ppb: a gas of a small background (CH4's 1.9 ppm, N2O's 0.33) passes the range
         # check as ppb, where CO2's 400,000 does not
         units.append(f"the readings look like ppb, not ppm (their lowest tenth at {low:.4g}, "
