@@ -245,6 +245,47 @@ def test_heights_below_the_take_off_point_with_its_height_above_the_ground(tmp_p
         formats.LogOptions(takeoff_height_m=-1.0)
 
 
+def test_a_log_without_the_wind_a_varying_scenario_needs_is_told_what_its_format_adds(
+        tmp_path, flight):
+    # every format had been told to "add the columns wind_speed_m_s and wind_direction_deg":
+    # a GasFlux reader ignores such columns (the same error again), and a ULog has none
+    from fluxpilot.config.distributions import Distribution
+
+    varying = SITE.replace(weather=dataclasses.replace(
+        SITE.weather, wind_direction_deg=Distribution("uniform", (300.0, 340.0), True)))
+    rows = [r.split(",") for r in gasflux_text(flight).splitlines()]
+    p = tmp_path / "nowind.csv"
+    p.write_text("\n".join(",".join(r[:4] + r[6:]) for r in rows) + "\n")
+    u = write_ulog(tmp_path / "nowind.ulg", ulog_topics(flight, wind=None))
+    ours = tmp_path / "ours.csv"
+    fieldlog.write_log(ours, flight)
+    for path, options, said in [
+            (p, None, "add GasFlux's columns windspeed and winddir (or name the log's with "
+                      "[log] wind_speed_column and wind_dir_column)"),
+            (u, ULOG_OPTIONS, "log PX4's wind estimate (the topic wind, or the one [log] "
+                              "wind_topic names)"),
+            (ours, None, "add the columns wind_speed_m_s and wind_direction_deg")]:
+        log = formats.read_flight_log(path, varying, options)
+        with pytest.raises(InputFileError, match=re.escape(said)):
+            fieldlog.group_readings(log, varying)
+    # a GasFlux log with the wind is read
+    g = tmp_path / "wind.csv"
+    g.write_text(gasflux_text(flight))
+    assert len(fieldlog.group_readings(formats.read_flight_log(g, varying), varying)) == 6
+
+
+def test_ulog_heights_below_the_take_off_point_name_the_ulog_key(tmp_path, flight):
+    # the hint had been GasFlux's [log] takeoff_height_m, which a ULog then refused
+    low = flight.__class__(**{**flight.__dict__, "z_m": flight.z_m - 15.0})
+    p = write_ulog(tmp_path / "low.ulg", ulog_topics(low))
+    with pytest.raises(InputFileError, match=r"unless \[log\] ground_alt_m gives the "
+                                             r"ground's altitude") as err:
+        formats.read_flight_log(p, SITE, ULOG_OPTIONS)
+    assert "takeoff_height_m" not in str(err.value)
+    o = dataclasses.replace(ULOG_OPTIONS, ground_alt_m=GROUND_AMSL_M - 15.0)
+    np.testing.assert_allclose(formats.read_flight_log(p, SITE, o).z_m, flight.z_m, atol=1e-4)
+
+
 # -- format detection and options ------------------------------------------------------------
 
 @pytest.mark.parametrize("name, head, expected", [

@@ -409,7 +409,7 @@ def read_flight_log(path: str | os.PathLike, scenario: Scenario,
         columns = gasflux_columns(_header_cells(text), options, scenario, shown)
         offset = options.takeoff_height_m
     return parse_log(text, scenario, name=shown, columns=columns, rotation_deg=rotation_deg,
-                     height_offset_m=offset)
+                     height_offset_m=offset, log_format=fmt)
 
 
 def _check_applies(options: LogOptions, fmt: str, shown: str) -> None:
@@ -541,7 +541,8 @@ def parse_ulog(raw: bytes, scenario: Scenario, options: LogOptions, *, name: str
         table.update(wind_speed_m_s=speed, wind_direction_deg=direction)
     text = _table_text(table, columns)
     try:
-        log = parse_log(text, scenario, name=name, columns=columns, rotation_deg=rotation_deg)
+        log = parse_log(text, scenario, name=name, columns=columns, rotation_deg=rotation_deg,
+                        log_format="ulog")
     except InputFileError as exc:
         raise InputFileError(_samples_not_lines(str(exc), name, topic, kept, t)) from None
     return dataclasses.replace(log, line=kept.astype(np.int64) + 1, line_name=f"{topic} sample")

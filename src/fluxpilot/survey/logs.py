@@ -109,8 +109,8 @@ from fluxpilot.files import write_text
 from fluxpilot.model.grid import cell_of
 from fluxpilot.survey.geo import lonlat_to_local
 
-__all__ = ["COLUMNS", "MAX_ALTITUDE_M", "MAX_LOG_SPAN_S", "MAX_PPM", "MAX_STEP_OBSERVATIONS",
-           "MAX_VISIT_FLIGHTS", "MAX_WIND_M_S", "MIN_READING_STEP_S", "MIN_SIGMA_PPM",
+__all__ = ["COLUMNS", "LOG_HINTS", "MAX_ALTITUDE_M", "MAX_LOG_SPAN_S", "MAX_PPM",
+           "MAX_STEP_OBSERVATIONS", "MAX_VISIT_FLIGHTS", "MAX_WIND_M_S", "MIN_READING_STEP_S", "MIN_SIGMA_PPM",
            "PAUSE_STEPS", "NEAR_FIELD_RATIO", "FlightLog", "NearField", "Observations",
            "format_log", "group_readings", "no_stability_class", "parse_log", "read_log",
            "readings_per_observation", "write_log"]
@@ -119,6 +119,18 @@ MAX_PPM = 100_000.0
 """Highest concentration (ppm) a log may hold; 10 % by volume."""
 MIN_SIGMA_PPM = 0.001
 """Smallest noise sd (ppm) a reading may claim; no CO2 sensor is better."""
+LOG_HINTS = {
+    "fluxpilot": {"wind": "add the columns wind_speed_m_s and wind_direction_deg",
+                  "height": ""},
+    "gasflux": {"wind": "add GasFlux's columns windspeed and winddir (or name the log's with "
+                        "[log] wind_speed_column and wind_dir_column)",
+                "height": "a take-off point above the ground: [log] takeoff_height_m"},
+    "ulog": {"wind": "log PX4's wind estimate (the topic wind, or the one [log] wind_topic "
+                     "names)",
+             "height": "heights are above the take-off point (home_position) unless "
+                       "[log] ground_alt_m gives the ground's altitude"},
+}
+"""What a log of each format can add or change, for messages: its wind, its heights."""
 MAX_ALTITUDE_M = 1000.0
 """Highest reading height above ground (m) a log may hold."""
 
@@ -176,6 +188,9 @@ class FlightLog:
     line_name : str
         What ``line`` counts, for messages: ``"line"`` (of a CSV file), or a ULog's gas
         topic and ``"sample"`` (``"sensor_gas sample"``).
+    log_format : str
+        The file's format (``"fluxpilot"``, ``"gasflux"``, ``"ulog"``: :data:`LOG_HINTS`), for
+        messages that say what to add to it.
     """
 
     x_m: np.ndarray
@@ -191,6 +206,7 @@ class FlightLog:
     temperature_c: np.ndarray | None = None
     pressure_hpa: np.ndarray | None = None
     line_name: str = "line"
+    log_format: str = "fluxpilot"
 
     def __post_init__(self):
         # the readers check every cell with its line; a log built in code gets the same
@@ -546,7 +562,7 @@ def _time(text: str, name: str, line: int, column: str = "time"
 
 def parse_log(text: str, scenario: Scenario, *, name: str = "<flight log>",
               columns: dict[str, str] | None = None, rotation_deg: float = 0.0,
-              height_offset_m: float = 0.0) -> FlightLog:
+              height_offset_m: float = 0.0, log_format: str = "fluxpilot") -> FlightLog:
     """Parse and validate the text of a flight log (see the module notes for the format).
 
     Parameters
@@ -568,6 +584,9 @@ def parse_log(text: str, scenario: Scenario, *, name: str = "<flight log>",
     height_offset_m : float
         Added to every height the log gives (m): for heights above a take-off point that
         far above the ground. The sum must lie within 0 to :data:`MAX_ALTITUDE_M`.
+    log_format : str
+        The format ``text`` was read from, a key of :data:`LOG_HINTS`: messages say what
+        that format's file can change (GasFlux's take-off height, a ULog's ground altitude).
 
     Raises
     ------
@@ -638,8 +657,8 @@ def parse_log(text: str, scenario: Scenario, *, name: str = "<flight log>",
     heights = (f"a height above ground in m, 0 to {MAX_ALTITUDE_M:g}" if not height_offset_m else
                f"a height above the take-off point, which is {height_offset_m:g} m above the "
                f"ground, in m, {-height_offset_m:g} to {MAX_ALTITUDE_M - height_offset_m:g}")
-    if columns is not None and not height_offset_m:
-        heights += " (a take-off point above the ground: [log] takeoff_height_m)"
+    if not height_offset_m and LOG_HINTS[log_format]["height"]:
+        heights += f" ({LOG_HINTS[log_format]['height']})"
     for r, (line, row) in enumerate(rows):
         lines[r] = line
         if degrees:
@@ -738,7 +757,7 @@ def parse_log(text: str, scenario: Scenario, *, name: str = "<flight log>",
                   "microseconds by 1e6)")
     return FlightLog(x, y, z, c, time_s, sigma, lines, name,
                      None if wind is None else wind[0], None if wind is None else wind[1],
-                     air.get("temperature_c"), air.get("pressure_hpa"))
+                     air.get("temperature_c"), air.get("pressure_hpa"), log_format=log_format)
 
 
 def read_log(path: str | os.PathLike, scenario: Scenario) -> FlightLog:
@@ -1042,7 +1061,8 @@ def shift_for_lag(log: FlightLog, lag_s: float) -> FlightLog:
         direction = wrap_degrees(np.degrees(np.arctan2(at(np.sin(rad)), at(np.cos(rad)))))
     return FlightLog(at(log.x_m), at(log.y_m), at(log.z_m), sel["co2_ppm"], sel["time_s"],
                      sel["sigma_ppm"], sel["line"], log.name, at(log.wind_speed_m_s), direction,
-                     at(log.temperature_c), at(log.pressure_hpa), log.line_name)
+                     at(log.temperature_c), at(log.pressure_hpa), log.line_name,
+                     log.log_format)
 
 
 def no_stability_class(weather) -> str:
@@ -1066,8 +1086,8 @@ def _reading_wind(log: FlightLog, scenario: Scenario) -> tuple[np.ndarray, np.nd
         if isinstance(w.wind_speed_m_s, Distribution) or isinstance(w.wind_direction_deg,
                                                                     Distribution):
             raise InputFileError(f"{name}: the scenario's wind varies between flights and the "
-                                 "log measured none: add the columns wind_speed_m_s and "
-                                 "wind_direction_deg, or give the scenario the flight's wind")
+                                 f"log measured none: {LOG_HINTS[log.log_format]['wind']}, "
+                                 "or give the scenario the flight's wind")
         speed = np.full(n, float(w.wind_speed_m_s))
         direction = np.full(n, float(w.wind_direction_deg))
     else:
