@@ -1002,6 +1002,32 @@ def test_plot_of_a_done_sweep(tiny, local_run, tmp_path, capsys):
         assert m == pytest.approx(np.mean(vals)) and len(vals) == 2
 
 
+def test_a_rerun_that_retries_a_failed_cell_redraws_its_own_plot(tiny, local_run, tmp_path,
+                                                                 capsys):
+    # "rerun the same command to retry it" was refused: the plot the failed run had drawn
+    # existed, and only --force (every cell computed again) replaced it
+    out, png = tmp_path / "retry", tmp_path / "retry.png"
+    shutil.copytree(local_run, out)
+    victim = load_sweep(tiny).cells[0].id
+    shutil.rmtree(out / "cells" / victim)
+    (out / "cells" / victim).write_text("x")           # the cell fails: not a folder
+    assert _sweep(tiny, "--out", out, "--plot", png) == 1
+    assert "rerun the same command to retry it" in capsys.readouterr().err
+    first = png.read_bytes()
+    (out / "cells" / victim).unlink()
+    assert _sweep(tiny, "--out", out, "--plot", png) == 0
+    assert f"wrote {png}" in capsys.readouterr().out and png.read_bytes() != first
+    # a figure changed since, or one the sweep never drew, is not replaced
+    png.write_bytes(first + b"edited")
+    assert _sweep(tiny, "--out", out, "--plot", png) == 2
+    assert "already exists" in capsys.readouterr().err
+    assert png.read_bytes() == first + b"edited"
+    other = tmp_path / "mine.png"
+    other.write_bytes(b"a user's picture")
+    assert _sweep(tiny, "--out", out, "--plot", other) == 2
+    assert other.read_bytes() == b"a user's picture"
+
+
 def test_the_plot_title_says_which_budgets_vary(tmp_path):
     # it had described the first cell only: 10 flights at 100 though half flew 40 at 400,
     # and the first trained agent's episodes for every agent

@@ -166,15 +166,15 @@ def cmd_scenario(args) -> int:
     return 0
 
 
-def check_plot(args) -> None:
+def check_plot(args, *, replace: bool | None = None) -> None:
     """Refuse a ``--plot`` path before any work: its extension must name PNG, PDF or SVG and
-    its folder must take the file."""
+    its folder must take the file (an existing one only with ``--force``, or ``replace``)."""
     if getattr(args, "plot", None):
         from fluxpilot.files import check_writable
         from fluxpilot.viz.figures import figure_format
 
         figure_format(args.plot)
-        check_writable(args.plot, force=args.force)
+        check_writable(args.plot, force=args.force if replace is None else replace)
 
 
 def _format_path(path) -> str:

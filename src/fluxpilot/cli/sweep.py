@@ -93,8 +93,12 @@ def cmd_sweep(args) -> int:
         from fluxpilot.files import check_input_kept
         check_input_kept(args.file, out, ("sweep.toml",), doing="sweep --force")
         check_input_kept(sweep.base_file, out, ("base_scenario.toml",), doing="sweep --force")
+    # a figure this sweep drew of this folder, unchanged since, is its own output: a rerun
+    # that retries a failed cell redraws it, as it rewrites results.csv
+    from fluxpilot.experiments.sweep import own_plot
+    redraw = bool(args.plot) and (args.force or own_plot(out, args.plot))
     if args.plot:
-        check_plot(args)               # PNG, PDF or SVG, writable: refused before any work
+        check_plot(args, replace=redraw)   # PNG, PDF or SVG, writable: refused before any work
         if not sweep.axes:
             raise FluxpilotError("--plot draws the final CRPS against the sweep's scenario "
                                  "axes, and this sweep varies no scenario key")
@@ -154,7 +158,9 @@ def cmd_sweep(args) -> int:
         flights = cell_flights(report.out, report.records)
         fig = sensitivity_figure(sensitivity_panels(sweep, report.records, flights),
                                  title=_plot_title(sweep))
-        save_figure(fig, args.plot, force=args.force)
+        save_figure(fig, args.plot, force=redraw)
+        from fluxpilot.experiments.sweep import record_plot
+        record_plot(out, args.plot)
         print(f"wrote {args.plot}")
     return 1 if report.failed else 0
 

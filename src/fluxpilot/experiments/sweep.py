@@ -51,6 +51,8 @@ Output folder::
     results.csv           one row per cell, in the sweep's order (no timings: the same table
                           whatever the engine)
     results.json          the same with every cell's full evaluation
+    plots.json            the figures ``--plot`` drew of this folder (path -> SHA-256): a
+                          rerun redraws one that is unchanged without --force
     cells/<id>/           one folder per cell, written in cells/.tmp-<id>.<pid>.<token>/ and
                           renamed into place when complete: for a trainable agent an ordinary
                           run folder (scenario.toml, run.json, q_table.npz, ...), for a baseline
@@ -113,7 +115,7 @@ from fluxpilot.model.footprint import build_footprint, scenario_footprint
 __all__ = ["AGENTS", "CELL_FORMAT", "Axis", "Cell", "CellInterrupted", "CellTask",
            "EXAMPLE_SWEEP", "Sweep", "SweepInterrupted", "SweepReport", "TrainableAgent",
            "canonical", "cell_flights", "cell_id", "check_out", "done_cells", "load_sweep",
-           "run_cell",
+           "own_plot", "record_plot", "run_cell",
            "run_sweep", "scenario_value", "sweep_from_mapping", "sweep_to_toml", "table_rows",
            "values_text", "warm_up"]
 
@@ -1274,6 +1276,35 @@ def cell_flights(out: str | os.PathLike, ids) -> dict[str, dict[str, np.ndarray]
         found[cid] = {str(name): np.asarray(crps, dtype=float)
                       for name, crps in zip(arrays["starts"], arrays["final_crps"])}
     return found
+
+
+def _plots(out: Path) -> dict:
+    f = out / "plots.json"
+    try:
+        data = read_json(f) if f.is_file() else {}
+    except InputFileError:
+        return {}                 # damaged: no plot is taken for the sweep's own
+    plots = data.get("plots") if isinstance(data, dict) else None
+    return plots if isinstance(plots, dict) else {}
+
+
+def own_plot(out: str | os.PathLike, path: str | os.PathLike) -> bool:
+    """Whether ``path`` is a figure that ``--plot`` drew of the sweep folder ``out`` and that
+    is unchanged since (its SHA-256 in ``plots.json``): the sweep's own output, which a rerun
+    (a failed cell retried) may redraw without ``--force``."""
+    p = Path(path)
+    sha = _plots(Path(out)).get(os.path.realpath(p))
+    return (isinstance(sha, str) and p.is_file() and not p.is_symlink()
+            and sha256_file(p) == sha)
+
+
+def record_plot(out: str | os.PathLike, path: str | os.PathLike) -> None:
+    """Record in ``out/plots.json`` that ``path``, as it is now, is a figure of the sweep."""
+    out = Path(out)
+    plots = dict(_plots(out))
+    plots[os.path.realpath(path)] = sha256_file(path)
+    write_json(out / "plots.json", {"kind": "fluxpilot sweep plots", "plots": plots},
+               force=True)
 
 
 _RESOLVED_COPIES = {"sweep.toml": b"# fluxpilot sweep (resolved)",
