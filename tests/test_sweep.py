@@ -780,6 +780,37 @@ def test_one_sweep_process_per_folder(tiny, local_run, tmp_path, capsys):
     assert _sweep(tiny, "--out", out) == 0   # the lock dies with its holder
 
 
+def test_a_changed_sweep_file_that_shares_no_cell_is_refused(tiny, local_run, tmp_path,
+                                                             capsys):
+    # the same name with evaluation.flights 50 -> 20 had replaced the folder's results.csv,
+    # results.json and sweep.toml with another sweep's, without a word or --force
+    out = tmp_path / "changed"
+    shutil.copytree(local_run, out)
+    before = {n: (out / n).read_bytes() for n in ("results.csv", "results.json", "sweep.toml")}
+    fewer = tmp_path / "fewer.toml"
+    fewer.write_text(Path(tiny).read_text().replace("flights = 50", "flights = 20"))
+    for extra in (["--dry-run"], []):
+        assert _sweep(fewer, "--out", out, *extra) == 2
+        err = capsys.readouterr().err
+        assert ("holds 8 done cells of the sweep 'tiny' with other settings (evaluation.flights:"
+                " 50 in the folder's sweep, 20 given)") in err and "--force" in err
+    assert {n: (out / n).read_bytes() for n in before} == before
+    # a sweep extended (a seed more) or narrowed (a value fewer) shares cells: it runs
+    more = tmp_path / "more.toml"
+    more.write_text(Path(tiny).read_text().replace("seed = [0, 1]", "seed = [0, 1, 2]"))
+    assert _sweep(more, "--out", out, "--dry-run") == 0
+    assert "8 done in" in capsys.readouterr().out
+    narrow = tmp_path / "narrow.toml"
+    narrow.write_text(Path(tiny).read_text().replace("[2.0, 4.0]", "[2.0]"))
+    assert _sweep(narrow, "--out", out) == 0
+    assert len(_csv(out / "results.csv")) == 4
+    # ... after which the folder's sweep is the narrow one, which the first still extends
+    assert _sweep(tiny, "--out", out) == 0 and len(_csv(out / "results.csv")) == 8
+    # --force computes the changed sweep there
+    assert _sweep(fewer, "--out", out, "--force", "--jobs", 2) == 0
+    assert {r["flights"] for r in _csv(out / "results.csv")} == {"20"}
+
+
 def test_an_existing_foreign_folder_is_kept(tiny, tmp_path, capsys):
     out = tmp_path / "foreign"
     out.mkdir()

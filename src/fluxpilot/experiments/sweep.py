@@ -95,8 +95,8 @@ from fluxpilot.agents.qlearning import QLearningConfig, TrainingInterrupted
 from fluxpilot.config.distributions import Distribution
 from fluxpilot.config.scenario import BUILTIN, PAPER, SECTIONS, Scenario, resolve_start
 from fluxpilot.config.stability import STABILITY_LETTERS, parse_stability
-from fluxpilot.config.toml import (load_scenario, scenario_from_mapping, scenario_to_dict,
-                                   scenario_to_toml, toml_string)
+from fluxpilot.config.toml import (load_scenario, scenario_differences, scenario_from_mapping,
+                                   scenario_to_dict, scenario_to_toml, toml_string)
 from fluxpilot.env.dynamics import SamplingDynamics, check_one_source, check_reward
 from fluxpilot.env.rewards import REWARDS
 from fluxpilot.errors import FluxpilotError, InputFileError, ScenarioError, is_number, quote
@@ -1342,6 +1342,56 @@ def check_out(out: Path, sweep: Sweep, force: bool) -> None:
                 f"{header.decode()!r}), and the sweep writes that copy there: move your file "
                 f"out of {out} (the cells done are kept), or pass --force, which replaces it "
                 "and computes every cell again")
+    _check_same_sweep(out, sweep)
+
+
+def _check_same_sweep(out: Path, sweep: Sweep) -> None:
+    """Refuse a sweep that shares no cell with the one the folder holds (its resolved
+    ``sweep.toml``) while that one has cells done: a changed setting (evaluation.flights,
+    the base scenario, an agent's budget) would put another sweep's table over the folder's.
+    A sweep extended or narrowed (values, seeds, agents added or dropped) shares cells."""
+    try:
+        old = load_sweep(out / "sweep.toml")
+    except (FluxpilotError, OSError):
+        return                     # none, or damaged: the run rewrites it
+    if {c.id for c in old.cells} & {c.id for c in sweep.cells}:
+        return
+    done = done_cells(old, out)
+    if not done:
+        return
+    changed = _changed_settings(old, sweep)
+    shown = "; ".join(changed[:3]) + (f"; {len(changed) - 3} more" if len(changed) > 3 else "")
+    raise OutputExistsError(
+        f"{out}: holds {len(done)} done cell{'s' if len(done) > 1 else ''} of the sweep "
+        f"{sweep.name!r} with other settings ({shown or 'its axes'}), and this file shares "
+        "no cell with it, so its table would replace theirs: give another --out, or pass "
+        "--force (the old cells stay under cells/)")
+
+
+def _changed_settings(old: Sweep, new: Sweep) -> list[str]:
+    """What differs between two sweeps besides their axes' values, as 'key: a in the
+    folder's sweep, b given' (the scenario's keys as in scenario files)."""
+    out = [f"{k}: {a!r} in the folder's sweep, {b!r} given"
+           for k, a, b in scenario_differences(old.base_point, new.base_point) if k != "name"]
+    for key, a, b in (("design", old.design, new.design), ("starts", old.starts, new.starts),
+                      ("axes", [x.key for x in old.axes], [x.key for x in new.axes])):
+        if a != b:
+            out.append(f"{key}: {list(a) if isinstance(a, tuple) else a!r} in the folder's "
+                       f"sweep, {list(b) if isinstance(b, tuple) else b!r} given")
+    def configs(sw: Sweep) -> dict[str, dict]:      # each agent's resolved budget
+        found: dict[str, dict] = {}
+        for c in sw.cells:
+            if c.config is not None and c.agent not in found:
+                found[c.agent] = {k: v for k, v in asdict(c.config).items()
+                                  if k not in ("seed", "reward")}
+        return found
+
+    ca, cb = configs(old), configs(new)
+    for agent in ca.keys() & cb.keys():
+        a, b = ca[agent], cb[agent]
+        out += [f"agents.{agent}.{k}: {a.get(k)!r} in the folder's sweep, {b.get(k)!r} given"
+                for k in dict.fromkeys([*a, *b]) if a.get(k) != b.get(k)]
+    return out
 
 
 def _remove_stale(cells_dir: Path) -> None:
