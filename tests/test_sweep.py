@@ -726,6 +726,27 @@ def test_a_worker_signalled_while_idle_exits_quietly_and_while_busy_is_interrupt
     assert (r.returncode, r.stdout, r.stderr) == (143, "interrupted\n", "")
 
 
+def test_a_starting_worker_unpickles_nothing_heavy_before_its_signal_handlers():
+    # the sweep's initializer came as a function: unpickling it imported the sweep module
+    # (numba, the kernels: seconds) before the handlers were in place, and a Ctrl-C in that
+    # window printed a worker's 45-line traceback. It now comes by name
+    import pickle
+
+    from fluxpilot.experiments.engines import LocalEngine
+    from fluxpilot.experiments.sweep import warm_up
+
+    args = LocalEngine(1, initializer=warm_up, initargs=(1, ())).worker_initargs()
+    assert args[1:] == ("fluxpilot.experiments.sweep:warm_up", (1, ()))
+    code = ("import pickle, sys\n"
+            "from fluxpilot.experiments.engines import _watch_parent\n"
+            f"pickle.loads({pickle.dumps(args)!r})\n"
+            "print(sorted(m for m in sys.modules if m.startswith(('numba', 'numpy', "
+            "'fluxpilot.experiments.sweep'))))\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                       timeout=60)
+    assert (r.returncode, r.stdout.strip(), r.stderr) == (0, "[]", "")
+
+
 def _pid(_task) -> int:
     return os.getpid()
 

@@ -87,11 +87,16 @@ class Completed:
     worker: str | None = None
 
 
-def _watch_parent(parent: int, initializer: Callable | None, initargs: tuple) -> None:
+def _watch_parent(parent: int, initializer: str | None, initargs: tuple) -> None:
     """A local worker's initializer: exit when the sweep process ``parent`` is gone (killed
     by SIGKILL or the OOM killer, it cannot stop its workers; under forkserver they are not
     its children, and one would otherwise live on, blocked on its queue), then run the
-    sweep's own initializer."""
+    sweep's own initializer, ``initializer`` ("module:function").
+
+    The initializer comes by name and is imported only once the signal handlers are in
+    place: as a function it was unpickled, importing its module (numba and the kernels,
+    seconds), before this ran, and a Ctrl-C then printed a worker's traceback."""
+    import importlib
     import threading
 
     # a SIGINT or SIGTERM to the sweep's whole process group (Ctrl-C, timeout, kill --
@@ -108,7 +113,11 @@ def _watch_parent(parent: int, initializer: Callable | None, initargs: tuple) ->
 
     threading.Thread(target=watch, name="fluxpilot-parent-watch", daemon=True).start()
     if initializer is not None:
-        initializer(*initargs)
+        module, _, name = initializer.partition(":")
+        fn = importlib.import_module(module)
+        for part in name.split("."):
+            fn = getattr(fn, part)
+        fn(*initargs)
 
 
 _BUSY = [False]
@@ -195,10 +204,16 @@ class LocalEngine:
         if ex is None:
             ex = cf.ProcessPoolExecutor(max_workers=1, mp_context=self._context,
                                         initializer=_watch_parent,
-                                        initargs=(os.getpid(), self.initializer,
-                                                  self.initargs))
+                                        initargs=self.worker_initargs())
             self._executors[slot] = ex
         return ex
+
+    def worker_initargs(self) -> tuple:
+        """What a worker process unpickles before its signal handlers are in place: this
+        process's pid, the initializer by name ("module:function") and its arguments."""
+        init = self.initializer
+        ref = None if init is None else f"{init.__module__}:{init.__qualname__}"
+        return os.getpid(), ref, self.initargs
 
     def _submit(self, slot: int, fn: Callable, task) -> cf.Future:
         try:
