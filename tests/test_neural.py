@@ -500,6 +500,17 @@ def test_weights_of_the_wrong_shape_are_refused(ppo_run, tmp_path):
     with pytest.raises(InputFileError, match=r"actor.0.net.0.weight is float32 shaped "
                                              r"\(64, 30\), expected float32 shaped \(64, 38\)"):
         load_run(bad)
+    # a deeper network than the file's: all its missing arrays counted (the list had been
+    # cut to three without a word)
+    deep = tmp_path / "deep"
+    shutil.copytree(ppo_run, deep)
+    info = json.loads((deep / "run.json").read_text())
+    info["config"]["hidden"] = [*info["config"]["hidden"], 64]
+    (deep / "run.json").write_text(json.dumps(info))
+    with pytest.raises(InputFileError, match=r"missing actor\.0\.net\.4\.bias, "
+                       r"actor\.0\.net\.4\.weight, critic\.0\.net\.4\.bias and 1 more; "
+                       r"unexpected none\)"):
+        load_run(deep)
 
 
 class _StopAfter(StopRequest):
@@ -569,6 +580,15 @@ def test_a_studys_own_neural_training_of_other_settings_is_refused(ppo_run, tmp_
     before = (tmp_path / "half" / "checkpoint.npz").read_bytes()
     with half.lock(), pytest.raises(OutputExistsError, match="episodes 1536, not 1024"):
         open_neural_training(half, "ppo", scenario=SMALL, config=other, reuse_complete=True)
+    assert (tmp_path / "half" / "checkpoint.npz").read_bytes() == before
+    # a plain train's take-over names what differs too: it had said "at episode 1,024 of
+    # another scenario or other settings" only
+    with half.lock(), pytest.raises(OutputExistsError, match=(
+            r"holds an interrupted training \(1,024 episodes, a checkpoint\) of other "
+            r"settings than those given \(episodes 1536, not 1024; seed 6, not 7\)")) as err:
+        open_neural_training(half, "ppo", scenario=SMALL,
+                             config=dataclasses.replace(other, seed=7))
+    assert "at episode" not in str(err.value)
     assert (tmp_path / "half" / "checkpoint.npz").read_bytes() == before
 
 

@@ -575,7 +575,9 @@ def test_a_rerun_with_other_settings_keeps_an_unfinished_checkpoint(run_dir, tmp
     before = (folder / "checkpoint.npz").read_bytes()
     code, _, err = _run(["train", "--reward", "entropy", "--out", folder, *SMALL])
     _one_line_refusal(code, err)
-    assert "episode 500 of another scenario or other settings" in err
+    # naming what differs: it had said "of another scenario or other settings" only
+    assert ("(500 episodes, a checkpoint) of other settings than those given (reward "
+            "'kl', not 'entropy')") in err
     assert "--resume continues it" in err and "--force starts over" in err
     assert (folder / "checkpoint.npz").read_bytes() == before
     code, _, err = _run(["train", "--agent", "ppo", "--reward", "crps", "--out", folder,

@@ -331,9 +331,13 @@ def load_neural(agent: str, p: Path, info: dict, scenario: Scenario):
     missing = sorted(set(expected) - set(z))
     extra = sorted(set(z) - set(expected))
     if missing or extra:
+        def names(keys):               # the first three, and how many more
+            return ("none" if not keys else ", ".join(keys[:3])
+                    + (f" and {len(keys) - 3} more" if len(keys) > 3 else ""))
+
         raise InputFileError(f"{p / 'weights.npz'}: its arrays are not those of the run's "
-                             f"{agent} network (missing {missing[:3] or 'none'}, unexpected "
-                             f"{extra[:3] or 'none'})")
+                             f"{agent} network (missing {names(missing)}; unexpected "
+                             f"{names(extra)})")
     for k, ref in expected.items():
         a = z[k]
         if a.shape != ref.shape or a.dtype != ref.dtype:
@@ -468,8 +472,7 @@ def open_neural_training(folder: RunFolder, agent: str, *, scenario: Scenario | 
         def read(scen):
             theirs = info.get("agent", "qlearning") if info is not None else agent
             if theirs != agent:                           # kept, not read as ours
-                raise other_checkpoint(folder, contents, int(info.get("episodes_done", 0)),
-                                       theirs=theirs, agent=agent)
+                raise other_checkpoint(folder, contents, theirs=theirs, agent=agent)
             return _read_checkpoint(folder, agent, scen,
                                     info.get("run_id") if info is not None else None)
 

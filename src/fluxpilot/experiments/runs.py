@@ -773,18 +773,20 @@ def check_agent(folder: RunFolder, info: dict, agent: str) -> None:
                              f"agent, not {agent}: resume it with --agent {theirs}"[:300])
 
 
-def other_checkpoint(folder: RunFolder, contents, episodes: int, *, theirs: str | None = None,
-                     agent: str | None = None) -> OutputExistsError:
-    """The refusal to discard an unfinished training's checkpoint of other settings, or of
-    another agent kind (``theirs``, when a training of ``agent`` is asked for)."""
+def other_checkpoint(folder: RunFolder, contents, *, differences: str = "",
+                     theirs: str | None = None, agent: str | None = None) -> OutputExistsError:
+    """The refusal to discard an unfinished training's checkpoint of other settings (what
+    differs in words, :func:`settings_differences`), or of another agent kind (``theirs``,
+    when a training of ``agent`` is asked for)."""
     if theirs is not None and theirs != agent:
         shown = quote(str(theirs))[:40]
         return OutputExistsError(f"{folder.path}: holds {contents.describe()} of the {shown} "
                                  f"agent; fluxpilot train --agent {shown} --resume continues "
                                  f"it, --force starts over with a {agent} training")
-    return OutputExistsError(f"{folder.path}: holds {contents.describe()} at episode "
-                             f"{episodes:,} of another scenario or other settings; --resume "
-                             "continues it with its own, --force starts over with those given")
+    return OutputExistsError(f"{folder.path}: holds {contents.describe()} of other settings "
+                             f"than those given ({differences or 'its files differ'}); "
+                             "--resume continues it with its own, --force starts over with "
+                             "those given")
 
 
 def settings_differences(scenario: Scenario, config, asked_scenario: Scenario, asked_config,
@@ -839,7 +841,8 @@ def take_over(folder: RunFolder, contents, scenario: Scenario, config, read, *,
         if own:
             raise other_study_training(folder, contents.describe(),
                                        settings_differences(scen, base, scenario, config))
-        raise other_checkpoint(folder, contents, state.episodes_done)
+        raise other_checkpoint(folder, contents,
+                               differences=settings_differences(scen, base, scenario, config))
     folder.clear_strays()
     return state, run_id, (f"{folder.path}: holds {contents.describe()} of the same scenario "
                            f"and settings; continuing it from episode "
@@ -931,7 +934,7 @@ def open_training(folder: RunFolder, *, scenario: Scenario | None = None,
         theirs = info.get("agent", "qlearning") if isinstance(info, dict) else "qlearning"
         if contents.has_checkpoint and theirs != "qlearning" and not reuse_complete:
             # its checkpoint is no Q-table: read as one it would fail and be wiped
-            raise other_checkpoint(folder, contents, 0, theirs=theirs, agent="qlearning")
+            raise other_checkpoint(folder, contents, theirs=theirs, agent="qlearning")
         if contents.has_checkpoint:
             kept = take_over(folder, contents, scenario, config, lambda scen: (
                 folder.read_checkpoint(scen, run_id=info.get("run_id") if info else None)),
