@@ -299,3 +299,34 @@ def test_toward_a_map_broadcast_to_every_flight_copies_no_flights_by_cells_array
     tracemalloc.stop()
     assert peak < 0.01 * F * one.size * 8
     np.testing.assert_array_equal(got, toward(np.ascontiguousarray(view), x, y))
+
+
+def test_a_table_policy_flown_outside_its_world_is_refused():
+    # from Python a Q-table of the paper world flown on a 20 x 20 grid, or 30 observations,
+    # read past its table in a compiled kernel: paths that changed from run to run, then a
+    # segfault; the planners clipped the cells into their 10 x 10 tables
+    from fluxpilot.agents.qlearning import QTablePolicy, greedy_path, new_q_table
+    from fluxpilot.config.scenario import Flight, Grid
+
+    q = new_q_table(10, 10, 16)
+    k = build_footprint(PAPER)
+    rng = np.random.default_rng(0)
+    big = SamplingDynamics(PAPER.replace(grid=Grid(nx=20, ny=20)), None)
+    longer = SamplingDynamics(PAPER.replace(flight=Flight(observations=30)), None)
+    for policy, dyn, start, said in [
+            (QTablePolicy(q), big, (15, 15), r"the Q-table was built for a 10 x 10 grid of "
+                                              r"16 observations, and a flight is at cell "
+                                              r"\(15, 15\) at step 0"),
+            (QTablePolicy(q), longer, (0, 9), r"at step 16"),
+            (get_policy("optimal", PAPER, k), big, (0, 19), r"optimal was built for a 10 x 10"),
+            (get_policy("tomax", PAPER, k), big, (15, 15), r"tomax was built for a 10 x 10 grid,")]:
+        with pytest.raises(ValueError, match=said):
+            evaluate(policy, dyn, start, flights=4, rng=rng)
+    with pytest.raises(ValueError, match=r"cell \(100000, 0\)"):
+        greedy_path(q, (100000, 0))
+    with pytest.raises(ValueError, match=r"cell \(-1, 0\)"):
+        greedy_path(q, (-1, 0))
+    # inside its world nothing changes
+    assert len(greedy_path(q, (0, 9))[0]) == 16
+    assert evaluate(QTablePolicy(q), SamplingDynamics(PAPER, None), (0, 9), flights=4,
+                    rng=rng).final_crps.shape == (4,)

@@ -41,7 +41,8 @@ from fluxpilot.env.dynamics import Observation
 from fluxpilot.errors import FluxpilotError
 from fluxpilot.model.footprint import Footprint
 
-__all__ = ["POLICIES", "BasePolicy", "Policy", "PolicyEntry", "check_policy_world",
+__all__ = ["POLICIES", "BasePolicy", "Policy", "PolicyEntry", "check_in_table",
+           "check_policy_world",
            "first_cells", "get_policy", "register_policy"]
 
 
@@ -134,6 +135,29 @@ def register_policy(name: str, description: str, *, holds_table: bool = False,
         POLICIES[name] = PolicyEntry(name, description, build, holds_table, world)
         return build
     return deco
+
+
+def check_in_table(name: str, shape: tuple[int, ...], x, y, t=None) -> None:
+    """Refuse (ValueError) flights outside the world a table was built for: ``shape`` is
+    (nx, ny) or (nx, ny, observations), ``x, y, t`` (flights,) the flights' cells and
+    steps. A table indexed there reads another cell's entries (numpy wraps negative
+    indices, a compiled kernel reads past the end: paths that change from run to run, or a
+    crash), so a policy of one scenario flown in a larger world, or a longer flight, is
+    an error."""
+    nx, ny = shape[:2]
+    x, y = np.asarray(x), np.asarray(y)
+    bad = (x < 0) | (x >= nx) | (y < 0) | (y >= ny)
+    if len(shape) > 2 and t is not None:
+        bad = bad | (np.asarray(t) < 0) | (np.asarray(t) >= shape[2])
+    if np.any(bad):
+        i = int(np.argmax(np.atleast_1d(bad)))
+        at = f"cell ({int(np.atleast_1d(x)[i])}, {int(np.atleast_1d(y)[i])})"
+        if t is not None:
+            at += f" at step {int(np.atleast_1d(t)[i])}"
+        steps = f" of {shape[2]} observations" if len(shape) > 2 else ""
+        raise ValueError(f"{name} was built for a {nx} x {ny} grid{steps}, and a flight is at "
+                         f"{at}: a policy flies the world it was built for (build it on "
+                         "this scenario; a run, with its own scenario)")
 
 
 def check_policy_world(name: str, scenario: Scenario) -> None:

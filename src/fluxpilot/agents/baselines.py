@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from fluxpilot.agents.base import BasePolicy, register_policy
+from fluxpilot.agents.base import BasePolicy, check_in_table, register_policy
 from fluxpilot.agents.infotaxis import (GlobalInfotaxis, HopInfotaxis, Infotaxis,
                                         PathInfotaxis, expected_concentration)
 from fluxpilot.agents.planners import best_move, grid_survey_cells, information_values
@@ -173,6 +173,7 @@ class PlumeFollower(BasePolicy):
     def act(self, observation: Observation, action_mask, rng):
         x, y = observation.x, observation.y
         if self.k is not None:
+            check_in_table("tomax", self.k.shape, x, y)
             bright = np.broadcast_to(self.k, (observation.size,) + self.k.shape)
         elif observation.posterior is not None:
             bright = expected_concentration(observation)
@@ -206,7 +207,9 @@ class InformationOptimal(BasePolicy):
         self.values = information_values(w, scenario.flight.observations)   # (T, nx, ny)
 
     def act(self, observation: Observation, action_mask, rng):
-        t_next = np.minimum(observation.t + 1, self.values.shape[0] - 1)
+        T, nx, ny = self.values.shape
+        check_in_table("optimal", (nx, ny, T), observation.x, observation.y, observation.t)
+        t_next = np.minimum(observation.t + 1, T - 1)
         if np.all(t_next == t_next[0]):   # a batch steps together: one table slice
             return best_move(self.values[t_next[0]], observation.x, observation.y, action_mask)
         return best_move(self.values[t_next], observation.x, observation.y, action_mask)

@@ -29,7 +29,7 @@ from typing import Callable
 import numpy as np
 from numba import njit
 
-from fluxpilot.agents.base import BasePolicy
+from fluxpilot.agents.base import BasePolicy, check_in_table
 from fluxpilot.config.scenario import Scenario
 from fluxpilot.env.dynamics import Observation, SamplingDynamics
 from fluxpilot.env.rewards import get_reward
@@ -223,8 +223,12 @@ def _update(q, x, y, t, a, r, x2, y2, lr, gamma, nx, ny, horizon, sums, counts):
 
 
 def greedy_action(q: np.ndarray, x, y, t) -> np.ndarray:
-    """Greedy available action for each (x, y, t), ties to the lowest index, shape (n,)."""
+    """Greedy available action for each (x, y, t), ties to the lowest index, shape (n,).
+
+    Raises ValueError for a cell or step outside the table (the compiled kernel does not
+    check its indices: it would read other memory)."""
     x, y, t = (np.atleast_1d(np.asarray(v, dtype=np.int64)) for v in (x, y, t))
+    check_in_table("the Q-table", q.shape[:3], x, y, t)
     out = np.empty(x.shape[0], dtype=np.int64)
     _greedy_kernel(np.ascontiguousarray(q), x, y, t, q.shape[0], q.shape[1], out)
     return out
