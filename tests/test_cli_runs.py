@@ -475,3 +475,25 @@ def test_the_recorded_command_runs_as_given_with_spaces_in_a_path(tmp_path):
     import shlex
 
     assert shlex.split(command)[-3:] == ["--out", str(out), "--quiet"]
+
+
+def test_a_training_into_a_complete_run_without_prepare_is_refused(tmp_path):
+    # from Python, run_training on a folder holding a complete run (prepare not called) had
+    # overwritten its q_table.npz and run.json without a word
+    from fluxpilot.agents.qlearning import QLearningConfig
+    from fluxpilot.config import PAPER
+    from fluxpilot.experiments.runs import RunFolder, run_training
+    from fluxpilot.files import OutputExistsError
+
+    folder = RunFolder(tmp_path / "run")
+    folder.prepare(force=False)
+    cfg = QLearningConfig(episodes=500, batch=250, seed=1)
+    run_training(folder, PAPER, cfg)
+    before = (tmp_path / "run" / "q_table.npz").read_bytes()
+    with pytest.raises(OutputExistsError, match=r"holds a complete run; prepare the folder "
+                                                r"first \(RunFolder.prepare\(force=True\)"):
+        run_training(folder, PAPER, QLearningConfig(episodes=500, batch=250, seed=2))
+    assert (tmp_path / "run" / "q_table.npz").read_bytes() == before
+    folder.prepare(force=True)
+    run_training(folder, PAPER, QLearningConfig(episodes=500, batch=250, seed=2))
+    assert (tmp_path / "run" / "q_table.npz").read_bytes() != before

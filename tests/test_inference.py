@@ -389,3 +389,35 @@ def test_the_exact_posterior_of_readings_far_below_the_background(info, score, g
     c = np.cumsum(dens[0] * np.gradient(g[0]))
     assert math.exp(float(np.interp(0.5, c / c[-1], g[0]))) == pytest.approx(median, rel=1e-2,
                                                                          abs=0.0)
+
+
+@pytest.mark.parametrize("kw, said", [
+    ({"prior_geometric_sd": 1.0}, r"`prior_geometric_sd` must be a finite number > 1, not 1.0"),
+    ({"prior_geometric_sd": 0.5}, r"> 1, not 0.5"),           # had given a median of 248.6
+    ({"footprint": [-0.8]}, r"`footprint` must be >= 0"),      # assimilated as a plume
+    ({"prior_median": 0.0}, r"`prior_median` must be a finite number > 0"),
+    ({"points": 1}, r"`points` must be at least 2"),
+    ({"obs_ppm": [[600.0]]}, r"shape \(n,\), not \(1, 1\)"),
+    ({"footprint": [0.8, 0.5]}, r"of the shape of `obs_ppm`, \(1,\)"),
+])
+def test_the_exact_posterior_refuses_what_the_prior_and_the_ensemble_refuse(kw, said):
+    args = {"obs_ppm": [600.0], "footprint": [0.8], "background_ppm": 400.0, "obs_var": 75.0,
+            "prior_median": 100.0, "prior_geometric_sd": 3.0, **kw}
+    with pytest.raises(ValueError, match=said):
+        exact_posterior(args.pop("obs_ppm"), args.pop("footprint"), **args)
+
+
+def test_a_footprint_refuses_cells_off_its_grid_and_unknown_sources():
+    # numpy had wrapped (-1, 0) round to the far edge's (9, 0)
+    fp = build_footprint(PAPER)
+    for call, said in [(lambda: fp.at(-1, 0), r"cell \(-1, 0\) is off the 10 x 10 grid"),
+                       (lambda: fp.at(np.array([1, 2]), np.array([3, 12])), r"cell \(2, 12\)"),
+                       (lambda: fp.at(2.5, 7), "integer indices"),
+                       (lambda: fp.of(1), r"an index 0 to 0 of the footprint's 1 source"),
+                       (lambda: fp.at(2, 7, source=-1), "an index 0 to 0")]:
+        with pytest.raises(ValueError, match=said):
+            call()
+    assert fp.at(2, 7) == fp.values[0, 2, 7] and fp.at(np.array([[2]]), [[7]]).shape == (1, 1)
+    from fluxpilot.model.footprint import Footprint
+    with pytest.raises(ValueError, match="finite and >= 0"):
+        Footprint(-fp.values, 400.0)

@@ -92,3 +92,17 @@ def test_a_lognormal_of_no_spread_is_a_point_mass_at_its_median():
     np.testing.assert_allclose(got, crps_ensemble(np.full((3, 4), 100.0), y), atol=1e-12)
     # the limit agrees: a tiny spread scores as the point mass
     np.testing.assert_allclose(crps_lognormal(np.log(100.0), 1e-9, y), got, atol=1e-6)
+
+
+def test_negative_spreads_and_fluxes_are_refused():
+    # entropy had scored a log-sd of -0.5 as +0.5, kl_normal returned nan with a warning,
+    # crps_lognormal nan at a flux of -1
+    for call in (lambda: entropy_lognormal(5.0, -0.5), lambda: kl_normal(1.0, -0.5, 0.0, 1.0),
+                 lambda: kl_normal(1.0, 0.5, 0.0, -1.0), lambda: crps_lognormal(5.0, 0.5, -1.0)):
+        with pytest.raises(ValueError, match="must be >= 0"):
+            call()
+    # at 0 the closed form is the lognormal's CRPS there, E|X| - E|X - X'| / 2
+    m, s = 1.0, 0.5
+    mean = np.exp(m + s * s / 2)
+    spread = 2 * mean * (2 * stats.norm.cdf(s / np.sqrt(2)) - 1)      # E|X - X'|
+    assert float(crps_lognormal(m, s, 0.0)) == pytest.approx(mean - spread / 2)

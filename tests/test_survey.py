@@ -709,6 +709,19 @@ def test_a_log_or_path_built_in_code_gets_the_readers_checks():
             simulate_log(cells, PAPER, K, flux=250.0, rng=1)
 
 
+def test_simulating_given_observations_refuses_one_that_is_not_finite():
+    # a nan had been blamed on the flux: "gives readings up to about nan ppm"
+    from fluxpilot.errors import FluxpilotError
+
+    k = build_footprint(PAPER)
+    with pytest.raises(FluxpilotError, match=r"observed value 2 is nan: the observations' "
+                                             r"means must be finite"):
+        simulate.simulate_log([(2, 7), (2, 6)], PAPER, k, flux=250.0, rng=1,
+                              observed=[600.0, float("nan")])
+    log = simulate.simulate_log([(2, 7)], PAPER, k, flux=250.0, rng=1, observed=[600.0])
+    assert log.co2_ppm.mean() == pytest.approx(600.0)
+
+
 def test_readings_in_a_mole_fraction_get_a_unit_hint():
     obs = _observe(HOTSPOT, 250.0, seed=2)
     frac = replace(obs, obs_ppm=obs.obs_ppm * 1e-6, sd_ppm=obs.sd_ppm * 1e-6)

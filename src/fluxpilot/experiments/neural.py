@@ -39,7 +39,8 @@ from fluxpilot.experiments.runs import (RUN_FORMAT, RunFolder, _check_sha, _fold
                                         _new_run_id, _rng_from, check_agent,
                                         check_registered_reward,
                                         check_complete_episodes, other_checkpoint,
-                                        other_study_training, peak_rss_mb, session_header,
+                                        other_study_training, peak_rss_mb, refuse_complete,
+                                        session_header,
                                         settings_differences, take_over, utc_now, versions)
 from fluxpilot.experiments.signals import StopRequest, stop_on_signals
 from fluxpilot.files import load_npz, sha256_file, write_json, write_npz
@@ -500,6 +501,7 @@ def run_neural_training(folder: RunFolder, agent: str, scenario: Scenario, confi
     """
     module = agent_module(agent)
     config = config.resolved(scenario)
+    refuse_complete(folder)
     run_id = run_id or _new_run_id()
     header = session_header(folder, command, state, run_id)
 

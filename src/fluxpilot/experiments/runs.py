@@ -982,6 +982,14 @@ def session_header(folder: RunFolder, command: str, state, run_id: str) -> dict:
     return header
 
 
+def refuse_complete(folder: RunFolder) -> None:
+    """Refuse to train into a folder that holds a complete run: from Python a training
+    begun without :meth:`RunFolder.prepare` had overwritten it without a word."""
+    if folder.inspect().complete:
+        raise OutputExistsError(f"{folder.path}: holds a complete run; prepare the folder "
+                                "first (RunFolder.prepare(force=True) replaces it)")
+
+
 def run_training(folder: RunFolder, scenario: Scenario, config: QLearningConfig,
                  state: TrainingState | None = None, *, progress: Progress | None = None,
                  checkpoint_every: int = 100_000, command: str = "",
@@ -1011,6 +1019,7 @@ def run_training(folder: RunFolder, scenario: Scenario, config: QLearningConfig,
     (TrainingState, dict)
         The final state and the run.json content.
     """
+    refuse_complete(folder)
     run_id = run_id or _new_run_id()
     header = session_header(folder, command, state, run_id)
 

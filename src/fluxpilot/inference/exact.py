@@ -241,14 +241,33 @@ def exact_posterior(obs_ppm, footprint, *, background_ppm: float, obs_var, prior
     (100.0, 1.0986)
     """
     c = np.atleast_1d(np.asarray(obs_ppm, dtype=float))
-    k = np.broadcast_to(np.asarray(footprint, dtype=float), c.shape)
-    R = np.broadcast_to(np.asarray(obs_var, dtype=float), c.shape)
+    if c.ndim != 1:
+        raise ValueError(f"`obs_ppm` must be one flight's observations, shape (n,), not "
+                         f"{c.shape}")
+    try:
+        k = np.broadcast_to(np.asarray(footprint, dtype=float), c.shape)
+        R = np.broadcast_to(np.asarray(obs_var, dtype=float), c.shape)
+    except ValueError:
+        raise ValueError(f"`footprint` and `obs_var` must be numbers or of the shape of "
+                         f"`obs_ppm`, {c.shape}") from None
+    # the checks Prior and the ES-MDA make: a geometric sd of 1 or less is no prior (nan, or
+    # a wrong posterior at 0.5), a negative footprint no plume
+    if not (math.isfinite(prior_median) and prior_median > 0):
+        raise ValueError(f"`prior_median` must be a finite number > 0, not {prior_median!r}")
+    if not (math.isfinite(prior_geometric_sd) and prior_geometric_sd > 1):
+        raise ValueError(f"`prior_geometric_sd` must be a finite number > 1, not "
+                         f"{prior_geometric_sd!r}")
+    if int(points) < 2:
+        raise ValueError(f"`points` must be at least 2, not {points!r}")
     mu0 = math.log(prior_median)
     s0 = math.log(prior_geometric_sd)
     if c.size == 0:
         raise ValueError("no observations: `obs_ppm` is empty")
     if not (np.all(np.isfinite(c)) and np.all(np.isfinite(k))):
         raise ValueError("`obs_ppm` and `footprint` must be finite")
+    if np.any(k < 0):
+        raise ValueError("`footprint` must be >= 0 (ppm per mg m^-2 s^-1): a negative one is "
+                         "no plume")
     if not (np.all(np.isfinite(R)) and np.all(R > 0)):
         raise ValueError("`obs_var` must be finite and > 0")
     info, score = sufficient_statistics(c, k, background_ppm=background_ppm, obs_var=R,

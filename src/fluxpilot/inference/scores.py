@@ -137,11 +137,13 @@ def kl_normal(mean_q, sd_q, mean_p, sd_p):
     0.5
     """
     mq, sq, mp, sp = (np.asarray(a, dtype=float) for a in (mean_q, sd_q, mean_p, sd_p))
+    if np.any(sq < 0) or np.any(sp < 0):     # nan with a warning, or a wrong number
+        raise ValueError("`sd_q` and `sd_p` must be >= 0")
     return np.log(sp / sq) + (sq**2 + (mq - mp) ** 2) / (2.0 * sp**2) - 0.5
 
 
 def crps_lognormal(mean_log, sd_log, y):
-    """CRPS of a lognormal with log-mean ``m`` and log-sd ``s`` at ``y > 0`` (units of ``y``).
+    """CRPS of a lognormal with log-mean ``m`` and log-sd ``s`` at ``y >= 0`` (units of ``y``).
 
     The closed form of Baran & Lerch (2015, QJRMS 141, 2289), with ``w = (ln y - m) / s``:
     :math:`y (2 \\Phi(w) - 1) - 2 e^{m + s^2/2} (\\Phi(w - s) + \\Phi(s / \\sqrt 2) - 1)`.
@@ -159,6 +161,8 @@ def crps_lognormal(mean_log, sd_log, y):
     y = np.asarray(y, dtype=float)
     if np.any(s < 0):     # a negative sd went through the closed form: -ln 3 scored -84.19
         raise ValueError("`sd_log` must be >= 0")
+    if np.any(y < 0):     # a flux below 0 is none a lognormal scores (it gave nan)
+        raise ValueError("`y` must be >= 0")
     with np.errstate(divide="ignore", invalid="ignore"):
         w = (np.log(y) - m) / s
         crps = (y * (2.0 * ndtr(w) - 1.0)
@@ -182,4 +186,6 @@ def entropy_lognormal(mean_log, sd_log):
     """
     m = np.asarray(mean_log, dtype=float)
     s = np.asarray(sd_log, dtype=float)
+    if np.any(s < 0):     # s**2 had scored -0.5 as +0.5
+        raise ValueError("`sd_log` must be >= 0")
     return m + 0.5 * np.log(2.0 * np.pi * np.e * s**2)

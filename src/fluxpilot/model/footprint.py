@@ -53,6 +53,8 @@ class Footprint:
             v = v[None]
         if v.ndim != 3:
             raise ValueError(f"`values` must be shaped (sources, nx, ny), got {v.shape}")
+        if not (np.all(np.isfinite(v)) and np.all(v >= 0)):
+            raise ValueError("`values` must be finite and >= 0 (ppm per mg m^-2 s^-1)")
         v.setflags(write=False)
         object.__setattr__(self, "values", v)
 
@@ -65,13 +67,34 @@ class Footprint:
         """Grid shape ``(nx, ny)``."""
         return int(self.values.shape[1]), int(self.values.shape[2])
 
+    def _source(self, source) -> int:
+        if isinstance(source, bool) or not isinstance(source, (int, np.integer)) or not (
+                0 <= source < self.sources):
+            raise ValueError(f"`source` must be an index 0 to {self.sources - 1} of the "
+                             f"footprint's {self.sources} source(s), not {source!r}")
+        return int(source)
+
     def of(self, source: int = 0) -> np.ndarray:
-        """The (nx, ny) footprint of one source."""
-        return self.values[source]
+        """The (nx, ny) footprint of one source (an index 0 to sources - 1)."""
+        return self.values[self._source(source)]
 
     def at(self, x, y, source: int = 0) -> np.ndarray:
-        """Footprint at cells ``(x, y)`` (int arrays of any shape) of one source."""
-        return self.values[source][x, y]
+        """Footprint at cells ``(x, y)`` (int arrays of any shape) of one source.
+
+        Raises ValueError for cells that are not integers or are off the grid (numpy would
+        wrap a negative index round to the far edge's value)."""
+        k = self.values[self._source(source)]
+        x, y = np.asarray(x), np.asarray(y)
+        if not (np.issubdtype(x.dtype, np.integer) and np.issubdtype(y.dtype, np.integer)):
+            raise ValueError(f"cells must be integer indices, not {x.dtype} and {y.dtype}")
+        nx, ny = k.shape
+        off = (x < 0) | (x >= nx) | (y < 0) | (y >= ny)
+        if np.any(off):
+            i = np.unravel_index(int(np.argmax(off)), off.shape) if off.ndim else ()
+            raise ValueError(f"cell ({int(np.broadcast_to(x, off.shape)[i])}, "
+                             f"{int(np.broadcast_to(y, off.shape)[i])}) is off the "
+                             f"{nx} x {ny} grid")
+        return k[x, y]
 
     def field(self, flux, source: int = 0) -> np.ndarray:
         """Noise-free concentration (ppm, background included) at every cell, shape (nx, ny),

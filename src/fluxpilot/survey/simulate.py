@@ -166,6 +166,10 @@ def simulate_log(cells, scenario: Scenario, footprint: Footprint | None, *, flux
         observed = np.asarray(observed, dtype=float).reshape(-1)
         if observed.shape != k.shape:
             raise FluxpilotError(f"{observed.size} observed values for {k.size} observations")
+        if not np.all(np.isfinite(observed)):
+            i = int(np.argmax(~np.isfinite(observed)))
+            raise FluxpilotError(f"observed value {i + 1} is {float(observed[i])!r}: the "
+                                 "observations' means must be finite (ppm)")
     peak = (b + float(k.max(initial=0.0)) * flux if observed is None
             else float(observed.max(initial=b))) + 6.0 * noise
     if not b + 6.0 * noise <= MAX_PPM:
