@@ -524,3 +524,16 @@ def test_starts_named_on_the_papers_cells_under_another_wind_stay_put(capsys):
     assert scenario_from_mapping(data) == cells
     assert main(["scenario", "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["starts"]["upwind"] == [0, 9]
+
+
+def test_a_key_not_given_is_said_to_be_not_set_not_none(tmp_path):
+    # "site.origin_lon_deg = None is not allowed": the user had given no value to quote
+    f = tmp_path / "s1.toml"
+    f.write_text("[site]\norigin_lat_deg = 59.94\n")
+    with pytest.raises(ScenarioError, match=r"site.origin_lon_deg is not set: give both "
+                                            r"site.origin_lat_deg and site.origin_lon_deg"):
+        load_scenario(f)
+    # a value given is still quoted
+    f.write_text("[site]\norigin_lat_deg = 95.0\norigin_lon_deg = 10.0\n")
+    with pytest.raises(ScenarioError, match=r"site.origin_lat_deg = 95.0 is not allowed"):
+        load_scenario(f)

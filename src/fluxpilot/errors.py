@@ -93,6 +93,8 @@ class ScenarioError(FluxpilotError, ValueError):
             if self.line is not None:
                 where += f", line {self.line}"
             where += ": "
+        if self.key and self.value is None:     # a key not given: no value to quote
+            return f"{where}{printable(self.key)} is not set: {printable(self.allowed)}"
         if self.key:
             return (f"{where}{printable(self.key)} = {quote(self.value)} is not allowed: "
                     f"{printable(self.allowed)}")

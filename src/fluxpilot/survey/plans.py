@@ -46,7 +46,8 @@ class FlightPlan:
     cell : ndarray of int
         Grid cell ``(i, j)``.
     x_m, y_m, z_m : ndarray
-        Cell centre (m, x east and y north of the grid corner) and the flight altitude.
+        Cell centre (m along the grid's x and y axes from its corner: east and north when
+        the grid is not turned, ``--rotation-deg`` 0) and the flight altitude.
     arrival_s, hover_s : ndarray
         Arrival time from the start (s) and the time to hover there (s).
     observations : ndarray of int
