@@ -387,6 +387,11 @@ def test_plan_geojson_to_a_file_with_force(tmp_path, run_dir):
     # without --format, the extension names the format (it had written CSV into plan.geojson)
     assert _run(["plan", run_dir, "--start", "downwind", "--out", out, "--force"])[0] == 0
     assert json.loads(out.read_text())["features"][0]["properties"]["start_cell"] == [9, 0]
+    # the layout its positions were computed for, which infer and next need again
+    assert _run(["plan", run_dir, "--start", "upwind", "--out", out, "--force",
+                 "--rotation-deg", "30"])[0] == 0
+    props = json.loads(out.read_text())["features"][0]["properties"]
+    assert (props["rotation_deg"], props["origin_lat_deg"]) == (30.0, 59.94)
 
 
 @pytest.mark.parametrize("name, fmt, head", [

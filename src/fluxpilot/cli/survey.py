@@ -375,7 +375,10 @@ def cmd_plan(args) -> int:
     elif args.format == "geojson":
         props = {"policy": policy.name, "start": args.start, "start_cell": list(cells[0]),
                  "scenario": s.name, "speed_m_s": s.flight.speed_m_s,
-                 "hover_s_per_observation": s.sensor.sampling_time_s}
+                 "hover_s_per_observation": s.sensor.sampling_time_s,
+                 # the layout the positions need: infer and next want them again
+                 "origin_lat_deg": s.site.origin_lat_deg,
+                 "origin_lon_deg": s.site.origin_lon_deg, "rotation_deg": args.rotation_deg}
         if resolved.run is not None:
             props.update(run=str(args.policy), reward=getattr(resolved.run.config, "reward", None))
         text = json.dumps(plan_geojson(plan, props), indent=1) + "\n"
