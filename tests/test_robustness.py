@@ -8,6 +8,7 @@ moments) is ``benchmarks/bench_interrupts.py``; the fuzzer is ``benchmarks/bench
 """
 
 import contextlib
+import dataclasses
 import errno
 import fcntl
 import io
@@ -335,6 +336,73 @@ def test_an_output_replaced_with_force_keeps_its_mode_and_odd_environments_work(
     assert (tmp_path / "ø.png").is_file()
 
 
+SURVEY_GRID = ('[grid]\nnx = {n}\nny = {n}\ncell_size_m = 10.0\n[source]\n'
+               'location = "unknown"\ncandidates = "grid"\n[weather]\n'
+               'wind_direction_deg = {{ uniform = [280.0, 360.0] }}\n'
+               'stability = ["B", "C", "D"]\n[training]\nsource_flux = "prior"\n'
+               '[evaluation]\nflux = "prior"\n')
+
+
+def test_a_large_survey_world_is_budgeted_with_its_kernels_and_beliefs(tmp_path):
+    # the estimates counted the ensembles only: 32.5 MiB for a 100 x 100 survey whose
+    # flights' kernels and location sums took 5.6 GiB, and a 300 x 300 one ended in
+    # numpy's MemoryError traceback (evaluate) or one beside a "running" folder (train)
+    from fluxpilot.config.toml import load_scenario
+    from fluxpilot.experiments import budget
+
+    f = tmp_path / "sv300.toml"
+    f.write_text(SURVEY_GRID.format(n=300))
+    s = load_scenario(f)
+    per = budget.survey_flight_bytes(s)
+    assert per == 2 * 599 * 599 * 8 + 24 * 8 * 90_000
+    # an evaluation steps fewer flights at a time instead: 256 MiB of them
+    assert budget.evaluation_batch(s) == 2**28 // per == 11
+    assert budget.evaluation_bytes(s, 5000) < 2**29
+    assert budget.survey_flight_bytes(load_scenario("paper")) == 0
+    # a training cannot: refused, and nothing made
+    code, _, err = _run(["train", "--reward", "crps-flux", "--scenario", f, "--episodes", "5000",
+                         "--out", tmp_path / "t", "--quiet"])
+    _one_line_refusal(code, err)
+    assert "4,096 flights of 100 members a batch, on a 300 x 300 grid" in err
+    assert not (tmp_path / "t").exists()
+    # the measured peak of a 60 x 60 survey's flights (tracemalloc over a reset and three
+    # steps: 22 float64 per candidate, 639 kB a flight) is within the bound
+    small = s.replace(grid=dataclasses.replace(s.grid, nx=60, ny=60))
+    assert 639_337 <= budget.survey_flight_bytes(small) <= 2 * 639_337
+
+
+def test_a_survey_log_whose_footprints_cannot_fit_is_refused(tmp_path, monkeypatch):
+    # infer on a long log over many candidates had run out of memory in footprints_at_points
+    f = tmp_path / "sv.toml"
+    f.write_text(SURVEY_GRID.format(n=20))
+    log = tmp_path / "sv.csv"
+    assert _run(["simulate", "grid", "--scenario", f, "--start", "upwind", "--flux", "250",
+                 "--out", log])[0] == 0
+    from fluxpilot.experiments import budget
+
+    monkeypatch.setattr(budget, "available_bytes", lambda: 2**20)
+    code, _, err = _run(["infer", log, "--scenario", f])
+    _one_line_refusal(code, err)
+    assert ("sv.csv: the footprints of its 192 readings at 400 candidate cell(s) x 3 "
+            "stability class(es) would need about 5.3 MiB of memory") in err
+
+
+def test_an_allocation_that_fails_anyway_is_one_line(monkeypatch):
+    # a process memory limit (ulimit -v), which the estimates do not read, had ended in
+    # numpy's MemoryError traceback
+    import importlib
+
+    cli_main = importlib.import_module("fluxpilot.cli.main")
+
+    def scenario(args):
+        raise MemoryError("Unable to allocate 13.4 GiB for an array with shape (5000, 599, 599)")
+
+    monkeypatch.setitem(cli_main.COMMANDS, "scenario", scenario)
+    code, out, err = _run(["scenario"])
+    _one_line_refusal(code, err)
+    assert "error: out of memory (Unable to allocate 13.4 GiB" in err and out == ""
+
+
 def test_counts_that_cannot_fit_in_memory_are_refused_up_front(tmp_path):
     code, _, err = _run(["train", "--reward", "kl", "--episodes", str(10**12), "--out",
                          tmp_path / "r", "--quiet"])
@@ -350,6 +418,11 @@ def test_counts_that_cannot_fit_in_memory_are_refused_up_front(tmp_path):
                          "--quiet"])
     _one_line_refusal(code, err)
     assert "1000 x 1000 grid with 10000 observations" in err
+    # a neural training's learning curve is counted: it had ended in a traceback
+    code, _, err = _run(["train", "--agent", "ppo", "--reward", "crps", "--episodes",
+                         str(10**12), "--out", tmp_path / "n", "--quiet"])
+    _one_line_refusal(code, err)
+    assert "for 1,000,000,000,000 episodes" in err and not (tmp_path / "n").exists()
     # the planner's (time, cell) table is optimal's alone: grid keeps a path (it had been
     # refused for a table it never holds; 230 MB measured)
     code, _, err = _run(["policy", "optimal", "--start", "0,0", "--scenario", big])

@@ -576,6 +576,21 @@ def test_times_in_the_wrong_unit_are_refused(times, message):
         fieldlog.group_readings(_hover(times), PAPER)
 
 
+def test_a_100_hz_or_faster_sensor_that_the_scenario_names_is_read():
+    # simulate's 100 Hz log (times 0.000, 0.010, ... whose steps come out 0.0099999...) was
+    # refused as "0.01 s apart (median), under 0.01 s"; a scenario's 1 kHz one as well
+    for dt in (0.01, 0.001):
+        s = PAPER.replace(sensor=replace(PAPER.sensor, sample_interval_s=dt,
+                                         samples_per_observation=1000))
+        log = simulate.simulate_log([(2, 7), (2, 6)], s, build_footprint(s), flux=250.0,
+                                    rng=1)
+        log = fieldlog.parse_log(fieldlog.format_log(log), s)
+        assert fieldlog.readings_per_observation(log, s) == 1000, dt
+    # times in hours at the scenario's 0.1 Hz are still refused
+    with pytest.raises(InputFileError, match="under 0.01 s: faster than any gas analyser"):
+        fieldlog.group_readings(_hover([10 + k / 360 for k in range(60)]), PAPER)
+
+
 def test_a_pause_in_one_cell_is_not_the_logs_rate_and_slow_or_long_logs_are_taken():
     # a 1 Hz analyser that landed in its cell for 10 minutes (a battery swap), or lost its
     # link for 200 s, and went on: the gap had counted in the rate (240 readings had read as

@@ -445,9 +445,10 @@ def cmd_train(args) -> int:
         scenario = load_scenario(args.scenario)
         config = _train_config(args)
         require_memory(training_bytes(scenario, config.episodes, config.batch),
-                       f"training {config.episodes:,} episodes on a {scenario.grid.nx} x "
-                       f"{scenario.grid.ny} grid with {scenario.flight.observations} "
-                       "observations per flight")
+                       f"training {config.episodes:,} episodes, {config.batch:,} flights of "
+                       f"{scenario.assimilation.members:,} members a batch, on a "
+                       f"{scenario.grid.nx} x {scenario.grid.ny} grid with "
+                       f"{scenario.flight.observations} observations per flight")
         from fluxpilot.env.dynamics import SamplingDynamics
 
         SamplingDynamics(scenario, config.reward)   # refuse a reward or world now, not after
@@ -582,11 +583,19 @@ def cmd_evaluate(args) -> int:
     flights = s.evaluation.flights if args.flights is None else args.flights
     flux = s.evaluation.flux if args.flux is None else args.flux
     from fluxpilot.agents import POLICIES
-    # a (time, cell) table: optimal's, or a Q-learning run's
-    table = (POLICIES[args.policy].holds_table if args.policy in POLICIES
-             else resolved.run is not None and resolved.run.agent == "qlearning")
-    require_memory(evaluation_bytes(s, flights, planner=table), f"evaluating {flights:,} "
-                   f"flights of {s.assimilation.members:,} members")
+    # a (time, cell) table: optimal's values (nx ny T), a Q-table (nx ny T 5), or a
+    # registered table policy's (taken as large as a Q-table)
+    g, T = s.grid, s.flight.observations
+    table = (g.nx * g.ny * T if args.policy == "optimal"
+             else g.nx * g.ny * T * 5 if (POLICIES[args.policy].holds_table
+                                          if args.policy in POLICIES
+                                          else resolved.run is not None
+                                          and resolved.run.agent == "qlearning") else 0)
+    survey = "" if s.paper_world else " (each with its plume kernel and belief)"
+    require_memory(evaluation_bytes(s, flights, table_values=table),
+                   f"evaluating {flights:,} flights of {s.assimilation.members:,} members"
+                   f"{survey} on a {g.nx} x {g.ny} grid of {T:,} observations"
+                   + (" with the policy's table of cells and steps" if table else ""))
     dyn = SamplingDynamics(s, reward=None, footprint=resolved.footprint)
     batch = evaluation_batch(s)
     policy, steps = resolved.policy, -(-flights // batch) * (dyn.horizon - 1)
@@ -1107,6 +1116,17 @@ def _main(argv: list[str] | None, interrupted: StopRequest) -> int:
     except BrokenPipeError:  # e.g. piped into `head`: stop quietly, also at exit's flush
         _to_devnull(sys.stdout)
         return 0
+    except MemoryError as exc:
+        # what the up-front estimates miss (a process memory limit, ulimit -v, which they do
+        # not read; other work taking memory meanwhile): a line, not numpy's traceback
+        from fluxpilot.experiments.budget import available_bytes, format_bytes
+
+        what = " ".join(str(exc).split())[:300] or "an allocation failed"
+        print(f"fluxpilot {command}: error: out of memory ({what}); "
+              f"{format_bytes(available_bytes())} is available: ask for less (fewer flights, "
+              "episodes, readings or candidate cells, a smaller grid) or free memory",
+              file=sys.stderr)
+        return 2
     except OSError as exc:  # a path the user gave that the system refuses (name too long...)
         from fluxpilot.files import os_error
 

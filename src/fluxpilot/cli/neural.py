@@ -112,6 +112,17 @@ def _check_resume(given: dict, base) -> None:
                                  f"resumed ({getattr(base, key)}); leave it out to resume")
 
 
+def _require_training_memory(agent: str, config, scenario) -> None:
+    from fluxpilot.experiments.budget import require_memory
+    from fluxpilot.experiments.neural import training_bytes
+
+    survey = "" if scenario.paper_world else " (each with its plume kernel and belief)"
+    require_memory(training_bytes(config, scenario),
+                   f"train --agent {agent} for {config.episodes:,} episodes with "
+                   f"{config.flights:,} flights an iteration{survey} on a {scenario.grid.nx} "
+                   f"x {scenario.grid.ny} grid")
+
+
 def cmd_train_neural(args) -> int:
     """``fluxpilot train --agent ppo|dqn``: train into a run folder (as Q-learning does)."""
     from fluxpilot.cli.main import check_train_args, print_json
@@ -145,11 +156,7 @@ def cmd_train_neural(args) -> int:
         except (ValueError, FluxpilotError) as exc:
             raise FluxpilotError(f"train --agent {agent}: {exc}") from None
         config = check_neural_config(config, scenario)
-        from fluxpilot.experiments.budget import require_memory
-        from fluxpilot.experiments.neural import training_bytes
-
-        require_memory(training_bytes(config, scenario),
-                       f"train --agent {agent} with {config.flights:,} flights an iteration")
+        _require_training_memory(agent, config, scenario)
     folder = RunFolder(args.out)
     command_line = args._command_line
     with stop_on_signals(StopRequest()) as stop, folder.lock():
@@ -167,6 +174,8 @@ def cmd_train_neural(args) -> int:
                             "trained": False})
             return 0
         scenario, config, state = start.scenario, start.config, start.state
+        if args.resume:                  # the run's own budget: checked as a new one is
+            _require_training_memory(agent, config, scenario)
         done0 = 0 if state is None else state.episodes_done
         bar = Progress(config.episodes, desc=f"train {agent} {config.reward}", unit="ep",
                        start=done0, enabled=not args.quiet)

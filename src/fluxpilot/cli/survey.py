@@ -90,11 +90,20 @@ def _with_lag(args, s):
 
 
 def _read_log(args, s):
-    """The flight log of ``args.log`` in any format (:func:`fluxpilot.survey.formats.read_flight_log`)."""
+    """The flight log of ``args.log`` in any format
+    (:func:`fluxpilot.survey.formats.read_flight_log`), refused when the footprints of its
+    readings at every candidate would not fit in memory."""
+    from fluxpilot.experiments.budget import location_log_bytes, require_memory
     from fluxpilot.survey.formats import load_log_options, read_flight_log
+    from fluxpilot.survey.logs import stability_classes
     options = load_log_options(args.log_map, format=args.format, gas_column=args.gas_column,
                                gas_field=args.gas_field)
-    return read_flight_log(args.log, s, options, rotation_deg=args.rotation_deg)
+    log = read_flight_log(args.log, s, options, rotation_deg=args.rotation_deg)
+    classes, cells = len(stability_classes(s)), len(s.candidate_cells)
+    require_memory(location_log_bytes(s, len(log), classes),
+                   f"{log.name}: the footprints of its {len(log):,} readings at {cells:,} "
+                   f"candidate cell(s) x {classes} stability class(es)")
+    return log
 
 
 # -- simulate ------------------------------------------------------------------------------

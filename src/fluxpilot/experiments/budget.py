@@ -15,8 +15,14 @@ training            learning curve and its checkpoint copy (8 + 8 bytes per epis
                     Q-table and its copies (4 x nx ny T 5 x 8 bytes); one batch's
                     ensembles (batch x members x 8 bytes, a few arrays)
 evaluation          per flight: scores and fits (10 x 8 bytes, twice while the batches are
-                    joined); one batch's ensembles and cells; a planner's (cell, time)
+                    joined); one batch's ensembles and cells, and in a survey world its
+                    flights' plume kernels and location beliefs; a planner's (cell, time)
                     tables
+survey world        per flight of a batch: its plume offset kernel ((2 nx - 1)(2 ny - 1) x 8
+                    bytes, twice) and, for a source at an unknown cell, 24 x 8 bytes per
+                    candidate (its sums and posterior: 22 measured at a step's peak)
+a survey log        per reading: its footprint at every (stability class, candidate) (8
+                    bytes each, three times: the footprints, their sums, a temporary)
 a simulated log     per reading: position, time and value (5 x 8 bytes) and ~60 bytes of
                     CSV text
 ==================  =================================================================
@@ -30,12 +36,15 @@ from fluxpilot.config.scenario import Scenario
 from fluxpilot.errors import FluxpilotError
 
 __all__ = ["MemoryBudgetError", "available_bytes", "evaluation_batch", "evaluation_bytes",
-           "format_bytes", "log_bytes", "require_memory", "table_bytes", "training_bytes"]
+           "format_bytes", "location_log_bytes", "log_bytes", "require_memory",
+           "survey_flight_bytes", "table_bytes", "training_bytes"]
 
 _ENSEMBLE_ARRAYS = 8
 """(flights, members) float64 arrays alive at once in a step of the dynamics (an upper bound)."""
 _EVALUATION_ENSEMBLE_VALUES = 2**22
 """flights x members of one evaluation batch at most (32 MiB per array)."""
+_EVALUATION_SURVEY_BYTES = 2**28
+"""The survey world's per-flight arrays of one evaluation batch at most (256 MiB)."""
 
 
 class MemoryBudgetError(FluxpilotError, MemoryError):
@@ -94,29 +103,57 @@ def table_bytes(scenario: Scenario) -> int:
     return int(g.nx) * int(g.ny) * int(scenario.flight.observations) * 5 * 8
 
 
+def survey_flight_bytes(scenario: Scenario) -> int:
+    """Bytes per flight that a survey world (weather that varies, or a source at an unknown
+    cell) holds beside the ensemble (module notes); 0 in the paper's world, whose one
+    footprint every flight shares."""
+    if scenario.paper_world:
+        return 0
+    g = scenario.grid
+    kernel = (2 * int(g.nx) - 1) * (2 * int(g.ny) - 1) * 8
+    candidates = 1 if scenario.source.known else len(scenario.candidate_cells)
+    return 2 * kernel + 24 * 8 * candidates
+
+
 def training_bytes(scenario: Scenario, episodes: int, batch: int) -> int:
     """Upper bound of the memory a Q-learning training holds (module notes)."""
     flights = min(int(batch), int(episodes))
-    ensembles = flights * int(scenario.assimilation.members) * 8 * _ENSEMBLE_ARRAYS
+    ensembles = flights * (int(scenario.assimilation.members) * 8 * _ENSEMBLE_ARRAYS
+                           + survey_flight_bytes(scenario))
     return 16 * int(episodes) + 4 * table_bytes(scenario) + ensembles
 
 
 def evaluation_batch(scenario: Scenario) -> int:
     """Flights that step together in an evaluation: 8192, fewer for large ensembles so that
-    one batch's (flights, members) arrays stay at 32 MiB each."""
-    return max(1, min(8192, _EVALUATION_ENSEMBLE_VALUES // int(scenario.assimilation.members)))
+    one batch's (flights, members) arrays stay at 32 MiB each, and for a large survey world
+    so that its flights' kernels and beliefs stay at 256 MiB."""
+    n = min(8192, _EVALUATION_ENSEMBLE_VALUES // int(scenario.assimilation.members))
+    per_flight = survey_flight_bytes(scenario)
+    if per_flight:
+        n = min(n, _EVALUATION_SURVEY_BYTES // per_flight)
+    return max(1, n)
 
 
-def evaluation_bytes(scenario: Scenario, flights: int, *, planner: bool = True) -> int:
-    """Upper bound of the memory an evaluation of ``flights`` flights holds (module notes);
-    ``planner`` adds a (cell, time) table policy such as ``optimal`` or a Q-table."""
-    n = min(int(flights), evaluation_batch(scenario))
+def evaluation_bytes(scenario: Scenario, flights: int, *, table_values: int = 0,
+                     batch: int | None = None) -> int:
+    """Upper bound of the memory an evaluation of ``flights`` flights holds (module notes),
+    ``batch`` at a time (default :func:`evaluation_batch`); ``table_values`` counts the
+    float64 entries of a table policy (a Q-table's nx ny T 5, ``optimal``'s nx ny T), held
+    twice while it is built."""
+    n = min(int(flights), evaluation_batch(scenario) if batch is None else int(batch))
     T = int(scenario.flight.observations)
-    per_batch = n * int(scenario.assimilation.members) * 8 * _ENSEMBLE_ARRAYS + n * T * 16
+    per_batch = n * (int(scenario.assimilation.members) * 8 * _ENSEMBLE_ARRAYS + T * 16
+                     + survey_flight_bytes(scenario))
     # 10 arrays of 8 bytes per flight (5 metrics, RMSE, 2 log moments, steps, exact CRPS),
     # each held twice while the batches' pieces are concatenated (measured: 125 MiB for
     # 1e6 flights of 2 members, where 32 bytes a flight had said 34)
-    return 160 * int(flights) + 8 * T + per_batch + (2 * table_bytes(scenario) if planner else 0)
+    return 160 * int(flights) + 8 * T + per_batch + 16 * int(table_values)
+
+
+def location_log_bytes(scenario: Scenario, readings: int, classes: int) -> int:
+    """Upper bound of the memory the location posterior of a survey log of ``readings``
+    readings holds under ``classes`` stability classes (module notes)."""
+    return 3 * 8 * int(readings) * int(classes) * len(scenario.candidate_cells)
 
 
 def log_bytes(scenario: Scenario, locations: int) -> int:

@@ -140,8 +140,9 @@ def _check_teacher(config, scenario: Scenario) -> None:
 def training_bytes(config, scenario: Scenario) -> int:
     """A lower bound of the memory a neural training holds at once: one iteration's rollout
     (float32 features, the actions' masks and logits, a few scalars per transition, twice for
-    the minibatch copies) and the flights' beliefs (as an evaluation of that many flights),
-    plus DQN's replay of ``buffer_episodes`` episodes."""
+    the minibatch copies), the flights' beliefs (as an evaluation of that many flights, in
+    one batch), DQN's replay of ``buffer_episodes`` episodes, and the learning curve and its
+    checkpoint copy (8 + 8 bytes per episode)."""
     from fluxpilot.agents.encoders import Encoder
     from fluxpilot.agents.infotaxis import reach_offsets
     from fluxpilot.experiments.budget import evaluation_bytes
@@ -151,8 +152,8 @@ def training_bytes(config, scenario: Scenario) -> int:
     actions = len(reach_offsets(getattr(config, "reach", 1)))
     per_transition = 4 * features + 5 * actions + 48
     episodes = int(config.flights) + int(getattr(config, "buffer_episodes", 0))
-    return (2 * episodes * T * per_transition
-            + evaluation_bytes(scenario, config.flights, planner=False))
+    return (2 * episodes * T * per_transition + 16 * int(config.episodes)
+            + evaluation_bytes(scenario, config.flights, batch=config.flights))
 
 
 def config_from(agent: str, data, where: str):

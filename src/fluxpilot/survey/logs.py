@@ -110,7 +110,8 @@ from fluxpilot.model.grid import cell_of
 from fluxpilot.survey.geo import lonlat_to_local
 
 __all__ = ["COLUMNS", "LOG_HINTS", "MAX_ALTITUDE_M", "MAX_LOG_SPAN_S", "MAX_PPM",
-           "MAX_STEP_OBSERVATIONS", "MAX_VISIT_FLIGHTS", "MAX_WIND_M_S", "MIN_READING_STEP_S", "MIN_SIGMA_PPM",
+           "MAX_STEP_OBSERVATIONS", "MAX_VISIT_FLIGHTS", "MAX_WIND_M_S", "MIN_READING_STEP_S",
+           "MIN_SIGMA_PPM",
            "PAUSE_STEPS", "NEAR_FIELD_RATIO", "FlightLog", "NearField", "Observations",
            "format_log", "group_readings", "no_stability_class", "parse_log", "read_log",
            "readings_per_observation", "write_log"]
@@ -254,9 +255,10 @@ sensor.sampling_time_s``) is refused: most likely its times are a fast analyser'
 milliseconds."""
 
 MIN_READING_STEP_S = 0.01
-"""A log whose readings in a cell are (median) under this many seconds apart, faster than
-any gas analyser, is refused: most likely its times are in hours (or minutes, of an
-analyser faster than 1.7 Hz)."""
+"""A log whose readings in a cell are (median) under this many seconds apart (or under the
+scenario's ``sensor.sample_interval_s`` where that is shorter), faster than any gas
+analyser, is refused: most likely its times are in hours (or minutes, of an analyser faster
+than 1.7 Hz)."""
 
 MAX_LOG_SPAN_S = 2 * 86400.0
 """Longest span (s) of a log's times given in seconds: one flight spans hours, and times
@@ -984,6 +986,9 @@ def readings_per_observation(log: FlightLog, scenario: Scenario, cells=None) -> 
     apart = typical > MAX_STEP_OBSERVATIONS * sensor.sampling_time_s
     slow = apart or (typical > sensor.sample_interval_s
                      and longest > MAX_VISIT_FLIGHTS * flight_s)
+    # the least step a sensor logs: MIN_READING_STEP_S, or the scenario's faster interval;
+    # with a margin, so that 0.01 s written as 0.009999999999990905 passes
+    fastest = min(MIN_READING_STEP_S, sensor.sample_interval_s)
     if apart:
         why = (f"consecutive readings in one cell are {typical:g} s apart (median), over "
                f"{MAX_STEP_OBSERVATIONS:g} times the sensor's sampling time of "
@@ -992,9 +997,11 @@ def readings_per_observation(log: FlightLog, scenario: Scenario, cells=None) -> 
         why = (f"one visit of a cell lasts {longest:g} s by the log's times (readings "
                f"{typical:g} s apart, the sensor's every {sensor.sample_interval_s:g} s), over "
                f"{MAX_VISIT_FLIGHTS:g} times the whole flight's {flight_s:g} s of observations")
-    elif typical < MIN_READING_STEP_S:
+    elif typical < fastest * (1.0 - 1e-3):
         why = (f"consecutive readings in one cell are {typical:g} s apart (median), under "
-               f"{MIN_READING_STEP_S:g} s: faster than any gas analyser")
+               f"{fastest:g} s: faster than any gas analyser" + (
+                   "" if fastest == MIN_READING_STEP_S else
+                   " and the scenario's sensor.sample_interval_s"))
     else:
         why = None
     if why is not None:
