@@ -330,3 +330,15 @@ def test_a_table_policy_flown_outside_its_world_is_refused():
     assert len(greedy_path(q, (0, 9))[0]) == 16
     assert evaluate(QTablePolicy(q), SamplingDynamics(PAPER, None), (0, 9), flights=4,
                     rng=rng).final_crps.shape == (4,)
+
+
+def test_planners_on_several_sources_name_the_source_count():
+    # optimal had said the (steady) weather varies, and the infotaxis planners suggested
+    # tomax, grid or a path, each of which is refused for the source count too
+    from dataclasses import replace
+
+    two = PAPER.replace(name="two", source=replace(PAPER.source, cells=((1, 8), (5, 5))))
+    for name in ("optimal", "infotaxis", "infotaxis-hop"):
+        with pytest.raises(FluxpilotError, match=r"source.cells = \[\[1, 8\], \[5, 5\]\] \(2 "
+                                                  r"known sources\).*take one source"):
+            get_policy(name, two, None)

@@ -433,6 +433,12 @@ def test_plan_and_policy_in_a_survey_name_the_world_their_one_flight_drew(tmp_pa
     kw.write_text('name = "kw"\n[weather]\nwind_speed_m_s = { uniform = [2.0, 8.0] }\n')
     code, stdout, _ = _run(["policy", "tomax", "--scenario", kw, "--start", "upwind"])
     assert "draws each flight's weather, and" in stdout and "source in cell" not in stdout
+    # a steady wind over a source at an unknown cell: only the source (it had said "weather
+    # and source", as if the file's wind were ignored)
+    ks = tmp_path / "ks.toml"
+    ks.write_text('name = "ks"\n[source]\nlocation = "unknown"\n')
+    code, stdout, _ = _run(["policy", "tomax", "--scenario", ks, "--start", "upwind"])
+    assert "draws each flight's source, and" in stdout
     # a fixed path is the same in every world; the paper's world is one world
     for argv in (["plan", "grid", "--scenario", "survey", "--start", "upwind"],
                  ["plan", "tomax", "--start", "upwind"], ["policy", "tomax", "--start", "upwind"]):

@@ -1027,3 +1027,22 @@ def test_a_reward_that_is_not_finite_stops_the_training_naming_it(agent):
             module.train(SMALL, cfg)
     finally:
         REWARDS.pop("test-nan")
+
+
+def test_a_neural_training_of_several_sources_is_refused_before_the_folder(ppo_run, tmp_path,
+                                                                          capsys):
+    # the source count was found inside the training, after the folder was prepared: exit 2
+    # left a "failed" run folder, and with --force removed a finished run's weights
+    from fluxpilot.cli.main import main
+
+    two = tmp_path / "two.toml"
+    two.write_text('name = "two-known"\n[source]\ncells = [[1, 8], [5, 5]]\n')
+    kept = shutil.copytree(ppo_run, tmp_path / "kept")
+    before = {p.name: p.read_bytes() for p in kept.iterdir()}
+    for agent, out, extra in (("ppo", kept, ["--force"]), ("dqn", tmp_path / "new", [])):
+        assert main(["train", "--agent", agent, "--reward", "kl", "--episodes", "9000",
+                     "--flights", "32", "--scenario", str(two), "--out", str(out), "--quiet",
+                     *extra]) == 2
+        assert "source.cells = [[1, 8], [5, 5]] (2 known sources)" in capsys.readouterr().err
+    assert {p.name: p.read_bytes() for p in kept.iterdir()} == before
+    assert not (tmp_path / "new").exists()

@@ -36,7 +36,7 @@ from fluxpilot.agents.infotaxis import (GlobalInfotaxis, HopInfotaxis, Infotaxis
                                         PathInfotaxis, expected_concentration)
 from fluxpilot.agents.planners import best_move, grid_survey_cells, information_values
 from fluxpilot.config.scenario import Scenario
-from fluxpilot.env.dynamics import Observation
+from fluxpilot.env.dynamics import Observation, check_one_source
 from fluxpilot.errors import FluxpilotError
 from fluxpilot.model import grid as moves
 from fluxpilot.model.footprint import Footprint, scenario_footprint
@@ -233,6 +233,7 @@ def _random(scenario: Scenario, footprint: Footprint):
 def _needs_paper_world(name: str, scenario: Scenario) -> None:
     """Refuse a planner on one known footprint where no one footprint is shared by every
     flight (the world check of ``optimal``; :func:`~fluxpilot.agents.base.get_policy` runs it)."""
+    check_one_source(scenario)       # several sources: no planner flies them, whatever the weather
     if not scenario.paper_world:
         if scenario.source.known:    # a known source under weather that varies or drifts
             raise FluxpilotError(f"{name} plans on a known footprint: it needs the paper's "
@@ -256,6 +257,7 @@ def _optimal(scenario: Scenario, footprint: Footprint | None):
 def _needs_unknown_source(name: str, scenario: Scenario) -> None:
     """Refuse a planner on the location posterior where the source's cell is known (the
     world check of the infotaxis planners)."""
+    check_one_source(scenario)
     if scenario.source.known:
         where = ("in the paper's world use optimal" if scenario.paper_world else
                  "with a known source under varying weather use tomax, grid, a path or a "

@@ -272,6 +272,15 @@ def world_words(scenario, flight) -> str:
     return wind + where
 
 
+def drawn_parts(scenario) -> str:
+    """What a survey scenario draws for each flight, in words: "weather", "source" or
+    "weather and source" (a steady wind over a source at an unknown cell draws the source
+    only)."""
+    parts = (["weather"] if scenario.weather.varying_keys() else []) + (
+        ["source"] if not scenario.source.known else [])
+    return " and ".join(parts) or "weather"
+
+
 def drawn_world(scenario, policy, flight, seed: int) -> str | None:
     """Where a scenario draws each flight's world (a survey: weather, source): the line
     that says which world one flight of it drew, and that its path is one sample; None in
@@ -279,7 +288,7 @@ def drawn_world(scenario, policy, flight, seed: int) -> str | None:
     on the cell and time only (a fixed path, a Q-table), whose path is every flight's."""
     if scenario.paper_world or getattr(policy, "cell_and_time_only", False):
         return None
-    drawn = "weather and source" if not scenario.source.known else "weather"
+    drawn = drawn_parts(scenario)
     return (f"one flight in a world drawn with seed {seed} ({world_words(scenario, flight)}): "
             "the scenario "
             f"draws each flight's {drawn}, and a policy that acts on its readings flies another "
@@ -454,8 +463,8 @@ def cmd_train(args) -> int:
         SamplingDynamics(scenario, config.reward)   # refuse a reward or world now, not after
         # the folder has been prepared (or, with --force, a finished run there removed)
         if not scenario.paper_world:
-            drawn = "weather" if scenario.source.known else "weather and source"
-            warn(args, f"the scenario draws each flight's {drawn}, which a Q-table over "
+            warn(args, f"the scenario draws each flight's {drawn_parts(scenario)}, which a "
+                 "Q-table over "
                  "(cell, time) does not see: it learns one path for every flight (`fluxpilot "
                  "train --agent ppo` sees them)")
     folder = RunFolder(args.out)

@@ -83,10 +83,11 @@ def check_neural_config(config, scenario: Scenario, *, new: bool = True):
     """
     from fluxpilot.agents.encoders import Encoder
     from fluxpilot.agents.networks import check_network
-    from fluxpilot.env.dynamics import check_reward
+    from fluxpilot.env.dynamics import check_one_source, check_reward
 
     from fluxpilot.env.rewards import STEP_REWARDS
 
+    check_one_source(scenario)      # before any folder is prepared (or a run there removed)
     config = config.resolved(scenario)
     check_reward(scenario, config.reward)
     if new and config.reward_form == "final" and config.reward in STEP_REWARDS:
