@@ -497,3 +497,27 @@ def test_a_training_into_a_complete_run_without_prepare_is_refused(tmp_path):
     folder.prepare(force=True)
     run_training(folder, PAPER, QLearningConfig(episodes=500, batch=250, seed=2))
     assert (tmp_path / "run" / "q_table.npz").read_bytes() != before
+
+
+def test_a_plume_above_pure_gas_and_training_fluxes_in_the_tail_are_warned_of(tmp_path,
+                                                                               capsys):
+    # field printed a peak of 5.6e11 ppm and evaluate a near-perfect CRPS without a word; a
+    # training on fluxes 3.6 prior sds out learned from overflowing rewards as silently
+    near = tmp_path / "near.toml"
+    near.write_text("[grid]\naltitude_m = 0.0\n[source]\nx_m = 149.999\ny_m = 850.001\n")
+    for argv in (["field", "--scenario", str(near)],
+                 ["evaluate", "tomax", "--start", "upwind", "--flights", "5", "--scenario",
+                  str(near)]):
+        assert main(argv) == 0
+        err = capsys.readouterr().err
+        assert "warning: the plume reaches 5.61e+11 ppm in cell (1, 8)" in err, argv
+    assert main(["field"]) == 0 and "warning" not in capsys.readouterr().err
+    tail = tmp_path / "tail.toml"
+    tail.write_text("[training]\nflux_min = 1000.0\nflux_max = 5000.0\n")
+    assert main(["train", "--reward", "crps", "--episodes", "500", "--batch", "250",
+                 "--scenario", str(tail), "--out", str(tmp_path / "r"), "--quiet"]) == 0
+    assert ("warning: training.flux_max = 5000 lies 3.6 prior sds above the prior median "
+            "(100)") in capsys.readouterr().err
+    assert main(["train", "--reward", "crps", "--episodes", "500", "--batch", "250",
+                 "--out", str(tmp_path / "p"), "--quiet"]) == 0
+    assert "warning" not in capsys.readouterr().err

@@ -104,6 +104,25 @@ def _shown_flux(scenario, flux) -> tuple[float, str]:
     return float(flux), f"{float(flux):g} mg m^-2 s^-1"
 
 
+PURE_GAS_PPM = 1e6
+"""A mixing ratio cannot exceed 10^6 ppm: a plume above it is the point source's singularity."""
+
+
+def warn_unphysical(args, scenario, footprint, flux: float) -> None:
+    """Warn where the noise-free plume at ``flux`` (mg m^-2 s^-1) exceeds pure gas somewhere:
+    close to a source at the flight altitude the point-source plume diverges, and every
+    number computed there (a field, a near-perfect score) is the singularity's."""
+    k = footprint.of(0)
+    i, j = np.unravel_index(int(np.argmax(k)), k.shape)
+    peak = scenario.weather.background_ppm + float(k[i, j]) * float(flux)
+    if peak > PURE_GAS_PPM:
+        warn(args, f"the plume reaches {peak:.3g} ppm in cell ({i}, {j}) at a flux of "
+             f"{float(flux):g} mg m^-2 s^-1, above pure gas (1e6 ppm): the point-source plume "
+             "diverges at a source this close to a cell centre at the flight altitude (raise "
+             "grid.altitude_m or source.z_m, or move the source); numbers there are not "
+             "physical")
+
+
 @command("field")
 def cmd_field(args) -> int:
     from fluxpilot.config.toml import load_scenario
@@ -116,6 +135,7 @@ def cmd_field(args) -> int:
                            else args.flux)
     footprint = build_footprint(scenario)
     field = footprint.field(flux)
+    warn_unphysical(args, scenario, footprint, flux)
     if args.plot:
         from fluxpilot.viz.figures import field_figure, save_figure
         save_figure(field_figure(scenario, flux, footprint=footprint), args.plot,
@@ -462,6 +482,10 @@ def cmd_train(args) -> int:
 
         SamplingDynamics(scenario, config.reward)   # refuse a reward or world now, not after
         # the folder has been prepared (or, with --force, a finished run there removed)
+        from fluxpilot.experiments.runs import training_tail_warning
+        tail = training_tail_warning(scenario)
+        if tail:
+            warn(args, tail)
         if not scenario.paper_world:
             warn(args, f"the scenario draws each flight's {drawn_parts(scenario)}, which a "
                  "Q-table over "
@@ -606,6 +630,8 @@ def cmd_evaluate(args) -> int:
                    f"{survey} on a {g.nx} x {g.ny} grid of {T:,} observations"
                    + (" with the policy's table of cells and steps" if table else ""))
     dyn = SamplingDynamics(s, reward=None, footprint=resolved.footprint)
+    if dyn.footprint is not None:        # the paper's world: one footprint, known before
+        warn_unphysical(args, s, dyn.footprint, s.prior.median if flux == "prior" else flux)
     batch = evaluation_batch(s)
     policy, steps = resolved.policy, -(-flights // batch) * (dyn.horizon - 1)
     first = first_cell(policy, start)

@@ -157,6 +157,11 @@ def cmd_train_neural(args) -> int:
             raise FluxpilotError(f"train --agent {agent}: {exc}") from None
         config = check_neural_config(config, scenario)
         _require_training_memory(agent, config, scenario)
+        from fluxpilot.cli.main import warn
+        from fluxpilot.experiments.runs import training_tail_warning
+        tail = training_tail_warning(scenario)
+        if tail:
+            warn(args, tail)
     folder = RunFolder(args.out)
     command_line = args._command_line
     with stop_on_signals(StopRequest()) as stop, folder.lock():

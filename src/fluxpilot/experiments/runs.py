@@ -982,6 +982,31 @@ def session_header(folder: RunFolder, command: str, state, run_id: str) -> dict:
     return header
 
 
+def training_tail_warning(scenario: Scenario) -> str | None:
+    """The warning for training fluxes far in the prior's tail, where the ensemble's linear
+    updates fail and the rewards stop meaning anything (as evaluate and the environments
+    warn of such a truth); None where they lie within
+    :data:`~fluxpilot.inference.esmda.TAIL_SDS` prior sds, are drawn from the prior, the
+    belief is exact (a source at an unknown cell) or the steps are restricted."""
+    from fluxpilot.inference.esmda import TAIL_SDS
+
+    tr, p = scenario.training, scenario.prior
+    if (tr.source_flux != "uniform" or not scenario.source.known
+            or scenario.assimilation.step_limit > 0):
+        return None
+    sds = [(math.log(f) - p.log_mean) / p.log_sd for f in (tr.flux_min, tr.flux_max)]
+    far = max(sds, key=abs)
+    if abs(far) <= TAIL_SDS:
+        return None
+    flux = tr.flux_max if far is sds[1] else tr.flux_min
+    return (f"training.flux_{'max' if far is sds[1] else 'min'} = {flux:g} lies "
+            f"{abs(far):.1f} prior sds {'above' if far > 0 else 'below'} the prior median "
+            f"({p.median:g}), where ES-MDA's linear updates fail: the rewards the agent "
+            "learns from stop meaning anything"
+            + ("; assimilation.step_limit = 3 in the scenario restricts the steps, or widen "
+               "the prior" if far > 0 else "; widen the prior"))
+
+
 def refuse_complete(folder: RunFolder) -> None:
     """Refuse to train into a folder that holds a complete run: from Python a training
     begun without :meth:`RunFolder.prepare` had overwritten it without a word."""
