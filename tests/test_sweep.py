@@ -737,6 +737,11 @@ def test_a_starting_worker_unpickles_nothing_heavy_before_its_signal_handlers():
 
     args = LocalEngine(1, initializer=warm_up, initargs=(1, ())).worker_initargs()
     assert args[1:] == ("fluxpilot.experiments.sweep:warm_up", (1, ()))
+    # any other callable (a partial, an object) still comes pickled, as it did
+    import functools
+
+    part = functools.partial(warm_up, 1)
+    assert LocalEngine(1, initializer=part).worker_initargs()[1] is part
     code = ("import pickle, sys\n"
             "from fluxpilot.experiments.engines import _watch_parent\n"
             f"pickle.loads({pickle.dumps(args)!r})\n"
@@ -816,6 +821,11 @@ def test_a_changed_sweep_file_that_shares_no_cell_is_refused(tiny, local_run, tm
         assert ("holds 8 done cells of the sweep 'tiny' with other settings (evaluation.flights:"
                 " 50 in the folder's sweep, 20 given)") in err and "--force" in err
     assert {n: (out / n).read_bytes() for n in before} == before
+    # seeds or values replaced share no cell but change no setting: they run as before
+    other = tmp_path / "other_seeds.toml"
+    other.write_text(Path(tiny).read_text().replace("seed = [0, 1]", "seed = [5]"))
+    assert _sweep(other, "--out", out, "--dry-run") == 0
+    assert "0 done in" in capsys.readouterr().out
     # a sweep extended (a seed more) or narrowed (a value fewer) shares cells: it runs
     more = tmp_path / "more.toml"
     more.write_text(Path(tiny).read_text().replace("seed = [0, 1]", "seed = [0, 1, 2]"))

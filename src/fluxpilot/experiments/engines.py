@@ -87,15 +87,16 @@ class Completed:
     worker: str | None = None
 
 
-def _watch_parent(parent: int, initializer: str | None, initargs: tuple) -> None:
+def _watch_parent(parent: int, initializer: str | Callable | None, initargs: tuple) -> None:
     """A local worker's initializer: exit when the sweep process ``parent`` is gone (killed
     by SIGKILL or the OOM killer, it cannot stop its workers; under forkserver they are not
     its children, and one would otherwise live on, blocked on its queue), then run the
-    sweep's own initializer, ``initializer`` ("module:function").
+    sweep's own initializer, ``initializer`` ("module:function", or a callable).
 
-    The initializer comes by name and is imported only once the signal handlers are in
-    place: as a function it was unpickled, importing its module (numba and the kernels,
-    seconds), before this ran, and a Ctrl-C then printed a worker's traceback."""
+    A module-level function comes by name and is imported only once the signal handlers are
+    in place: as a function it was unpickled, importing its module (numba and the kernels,
+    seconds), before this ran, and a Ctrl-C then printed a worker's traceback. Any other
+    callable (a partial, an object) comes pickled, as before."""
     import importlib
     import threading
 
@@ -112,12 +113,14 @@ def _watch_parent(parent: int, initializer: str | None, initargs: tuple) -> None
         os._exit(1)
 
     threading.Thread(target=watch, name="fluxpilot-parent-watch", daemon=True).start()
-    if initializer is not None:
+    if isinstance(initializer, str):
         module, _, name = initializer.partition(":")
         fn = importlib.import_module(module)
         for part in name.split("."):
             fn = getattr(fn, part)
         fn(*initargs)
+    elif initializer is not None:
+        initializer(*initargs)
 
 
 _BUSY = [False]
@@ -210,9 +213,14 @@ class LocalEngine:
 
     def worker_initargs(self) -> tuple:
         """What a worker process unpickles before its signal handlers are in place: this
-        process's pid, the initializer by name ("module:function") and its arguments."""
+        process's pid, the initializer (by name, "module:function", where it is a
+        module-level function; else itself) and its arguments."""
+        import inspect
+
         init = self.initializer
-        ref = None if init is None else f"{init.__module__}:{init.__qualname__}"
+        by_name = (inspect.isfunction(init) and "<" not in init.__qualname__
+                   and "." not in init.__qualname__)
+        ref = f"{init.__module__}:{init.__qualname__}" if by_name else init
         return os.getpid(), ref, self.initargs
 
     def _submit(self, slot: int, fn: Callable, task) -> cf.Future:

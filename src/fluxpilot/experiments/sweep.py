@@ -1346,35 +1346,38 @@ def check_out(out: Path, sweep: Sweep, force: bool) -> None:
 
 
 def _check_same_sweep(out: Path, sweep: Sweep) -> None:
-    """Refuse a sweep that shares no cell with the one the folder holds (its resolved
-    ``sweep.toml``) while that one has cells done: a changed setting (evaluation.flights,
-    the base scenario, an agent's budget) would put another sweep's table over the folder's.
-    A sweep extended or narrowed (values, seeds, agents added or dropped) shares cells."""
+    """Refuse a sweep of other settings than the one the folder holds (its resolved
+    ``sweep.toml``: evaluation.flights, the base scenario, the design, the starts, an
+    agent's budget) that shares no cell with it while that one has cells done: its table
+    would replace the folder's. A sweep whose axes' values, seeds or agents change (added,
+    dropped or replaced) runs, as does one that shares cells."""
     try:
         old = load_sweep(out / "sweep.toml")
     except (FluxpilotError, OSError):
         return                     # none, or damaged: the run rewrites it
     if {c.id for c in old.cells} & {c.id for c in sweep.cells}:
         return
+    changed = _changed_settings(old, sweep)
+    if not changed:
+        return
     done = done_cells(old, out)
     if not done:
         return
-    changed = _changed_settings(old, sweep)
     shown = "; ".join(changed[:3]) + (f"; {len(changed) - 3} more" if len(changed) > 3 else "")
     raise OutputExistsError(
         f"{out}: holds {len(done)} done cell{'s' if len(done) > 1 else ''} of the sweep "
-        f"{sweep.name!r} with other settings ({shown or 'its axes'}), and this file shares "
-        "no cell with it, so its table would replace theirs: give another --out, or pass "
-        "--force (the old cells stay under cells/)")
+        f"{sweep.name!r} with other settings ({shown}), and this file shares no cell with "
+        "it, so its table would replace theirs: give another --out, or pass --force (the "
+        "old cells stay under cells/)")
 
 
 def _changed_settings(old: Sweep, new: Sweep) -> list[str]:
-    """What differs between two sweeps besides their axes' values, as 'key: a in the
-    folder's sweep, b given' (the scenario's keys as in scenario files)."""
+    """What differs between two sweeps besides their axes (keys and values), seeds and
+    agents, as 'key: a in the folder's sweep, b given' (the scenario's keys as in scenario
+    files)."""
     out = [f"{k}: {a!r} in the folder's sweep, {b!r} given"
            for k, a, b in scenario_differences(old.base_point, new.base_point) if k != "name"]
-    for key, a, b in (("design", old.design, new.design), ("starts", old.starts, new.starts),
-                      ("axes", [x.key for x in old.axes], [x.key for x in new.axes])):
+    for key, a, b in (("design", old.design, new.design), ("starts", old.starts, new.starts)):
         if a != b:
             out.append(f"{key}: {list(a) if isinstance(a, tuple) else a!r} in the folder's "
                        f"sweep, {list(b) if isinstance(b, tuple) else b!r} given")
