@@ -1381,6 +1381,7 @@ def _changed_settings(old: Sweep, new: Sweep) -> list[str]:
         if a != b:
             out.append(f"{key}: {list(a) if isinstance(a, tuple) else a!r} in the folder's "
                        f"sweep, {list(b) if isinstance(b, tuple) else b!r} given")
+
     def configs(sw: Sweep) -> dict[str, dict]:      # each agent's resolved budget
         found: dict[str, dict] = {}
         for c in sw.cells:
@@ -1390,7 +1391,7 @@ def _changed_settings(old: Sweep, new: Sweep) -> list[str]:
         return found
 
     ca, cb = configs(old), configs(new)
-    for agent in ca.keys() & cb.keys():
+    for agent in [a for a in ca if a in cb]:        # in the folder's order, every run
         a, b = ca[agent], cb[agent]
         out += [f"agents.{agent}.{k}: {a.get(k)!r} in the folder's sweep, {b.get(k)!r} given"
                 for k in dict.fromkeys([*a, *b]) if a.get(k) != b.get(k)]

@@ -659,8 +659,9 @@ def parse_log(text: str, scenario: Scenario, *, name: str = "<flight log>",
     heights = (f"a height above ground in m, 0 to {MAX_ALTITUDE_M:g}" if not height_offset_m else
                f"a height above the take-off point, which is {height_offset_m:g} m above the "
                f"ground, in m, {-height_offset_m:g} to {MAX_ALTITUDE_M - height_offset_m:g}")
-    if not height_offset_m and LOG_HINTS[log_format]["height"]:
-        heights += f" ({LOG_HINTS[log_format]['height']})"
+    hints = LOG_HINTS.get(log_format, LOG_HINTS["fluxpilot"])
+    if not height_offset_m and hints["height"]:
+        heights += f" ({hints['height']})"
     for r, (line, row) in enumerate(rows):
         lines[r] = line
         if degrees:
@@ -1092,8 +1093,9 @@ def _reading_wind(log: FlightLog, scenario: Scenario) -> tuple[np.ndarray, np.nd
     if log.wind_speed_m_s is None:
         if isinstance(w.wind_speed_m_s, Distribution) or isinstance(w.wind_direction_deg,
                                                                     Distribution):
+            hint = LOG_HINTS.get(log.log_format, LOG_HINTS["fluxpilot"])["wind"]
             raise InputFileError(f"{name}: the scenario's wind varies between flights and the "
-                                 f"log measured none: {LOG_HINTS[log.log_format]['wind']}, "
+                                 f"log measured none: {hint}, "
                                  "or give the scenario the flight's wind")
         speed = np.full(n, float(w.wind_speed_m_s))
         direction = np.full(n, float(w.wind_direction_deg))
