@@ -40,6 +40,7 @@ from fluxpilot.config.validation import check_registry_name
 from fluxpilot.env.dynamics import Observation
 from fluxpilot.errors import FluxpilotError
 from fluxpilot.model.footprint import Footprint
+from fluxpilot.model.grid import off_grid
 
 __all__ = ["POLICIES", "BasePolicy", "Policy", "PolicyEntry", "check_in_table",
            "check_policy_world",
@@ -145,15 +146,16 @@ def check_in_table(name: str, shape: tuple[int, ...], x, y, t=None) -> None:
     crash), so a policy of one scenario flown in a larger world, or a longer flight, is
     an error."""
     nx, ny = shape[:2]
-    x, y = np.asarray(x), np.asarray(y)
-    bad = (x < 0) | (x >= nx) | (y < 0) | (y >= ny)
+    x, y = np.atleast_1d(x), np.atleast_1d(y)
+    bad = off_grid(np.column_stack((x, y)), nx, ny)
     if len(shape) > 2 and t is not None:
-        bad = bad | (np.asarray(t) < 0) | (np.asarray(t) >= shape[2])
+        t = np.atleast_1d(t)
+        bad = bad | (t < 0) | (t >= shape[2])
     if np.any(bad):
-        i = int(np.argmax(np.atleast_1d(bad)))
-        at = f"cell ({int(np.atleast_1d(x)[i])}, {int(np.atleast_1d(y)[i])})"
+        i = int(np.argmax(bad))
+        at = f"cell ({int(x[i])}, {int(y[i])})"
         if t is not None:
-            at += f" at step {int(np.atleast_1d(t)[i])}"
+            at += f" at step {int(t[i])}"
         steps = f" of {shape[2]} observations" if len(shape) > 2 else ""
         raise ValueError(f"{name} was built for a {nx} x {ny} grid{steps}, and a flight is at "
                          f"{at}: a policy flies the world it was built for (build it on "

@@ -602,6 +602,22 @@ def cmd_policy(args) -> int:
     return 0
 
 
+def _table_values(name: str, resolved, scenario) -> int:
+    """The float64 entries of the (cell, time) table a policy holds: optimal's values
+    (nx ny T), a Q-learning run's table or another registered table policy's (taken as large
+    as a Q-table, nx ny T 5); 0 for a policy without one."""
+    from fluxpilot.agents import POLICIES
+
+    g, T = scenario.grid, scenario.flight.observations
+    if name == "optimal":
+        return g.nx * g.ny * T
+    if name in POLICIES:
+        holds = POLICIES[name].holds_table
+    else:
+        holds = resolved.run is not None and resolved.run.agent == "qlearning"
+    return g.nx * g.ny * T * 5 if holds else 0
+
+
 @command("evaluate")
 def cmd_evaluate(args) -> int:
     from fluxpilot.env.dynamics import SamplingDynamics
@@ -615,15 +631,8 @@ def cmd_evaluate(args) -> int:
     start_name = args.start if args.start in s.starts else None
     flights = s.evaluation.flights if args.flights is None else args.flights
     flux = s.evaluation.flux if args.flux is None else args.flux
-    from fluxpilot.agents import POLICIES
-    # a (time, cell) table: optimal's values (nx ny T), a Q-table (nx ny T 5), or a
-    # registered table policy's (taken as large as a Q-table)
     g, T = s.grid, s.flight.observations
-    table = (g.nx * g.ny * T if args.policy == "optimal"
-             else g.nx * g.ny * T * 5 if (POLICIES[args.policy].holds_table
-                                          if args.policy in POLICIES
-                                          else resolved.run is not None
-                                          and resolved.run.agent == "qlearning") else 0)
+    table = _table_values(args.policy, resolved, s)
     survey = "" if s.paper_world else " (each with its plume kernel and belief)"
     require_memory(evaluation_bytes(s, flights, table_values=table),
                    f"evaluating {flights:,} flights of {s.assimilation.members:,} members"

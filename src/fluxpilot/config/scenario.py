@@ -22,6 +22,8 @@ import re
 from dataclasses import dataclass, field, fields, replace
 from typing import Mapping
 
+import numpy as np
+
 from fluxpilot.config.stability import parse_stability
 from fluxpilot.config.validation import Range, Section, fail, number
 from fluxpilot.errors import ScenarioError
@@ -344,6 +346,11 @@ class Prior(Section):
     def mode(self) -> float:
         """Prior mode (mg m^-2 s^-1)."""
         return self.median * math.exp(-self.log_sd**2)
+
+    def sds(self, flux):
+        """How many prior sds of ln flux ``flux`` (mg m^-2 s^-1, > 0; a number or an array)
+        lies above the prior median (below: negative): ``(ln flux - log_mean) / log_sd``."""
+        return (np.log(flux) - self.log_mean) / self.log_sd
 
 
 @dataclass(frozen=True)

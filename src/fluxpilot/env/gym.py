@@ -18,7 +18,6 @@ unknown cell (``DroneSurvey-v0``), a mixture over the candidate cells, has no ch
 
 from __future__ import annotations
 
-import math
 import warnings
 
 import gymnasium as gym
@@ -120,8 +119,9 @@ def _warn_tail(dyn: SamplingDynamics, flux) -> None:
             or dyn.scenario.assimilation.step_limit > 0:
         return
     p = dyn.scenario.prior
-    far = np.ravel(flux)[np.argmax(np.abs(np.log(np.ravel(flux)) - p.log_mean))]
-    sds = (math.log(far) - p.log_mean) / p.log_sd
+    every = p.sds(np.ravel(flux))
+    i = int(np.argmax(np.abs(every)))
+    far, sds = float(np.ravel(flux)[i]), float(every[i])
     if abs(sds) > TAIL_SDS:
         warnings.warn(f"flux = {far:g} lies {abs(sds):.1f} prior sds "
                       f"{'above' if sds > 0 else 'below'} the prior median ({p.median:g}), "

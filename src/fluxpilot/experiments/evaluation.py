@@ -323,7 +323,7 @@ def evaluate(policy: Policy, dynamics: SamplingDynamics, start, *, flights: int 
                                                  & (steps > dynamics.iterations))),
                             exact_crps=np.concatenate(exact_c) if exact_c else None,
                             truth_sds=None if flux == "prior" or dynamics.exact_belief else
-                            (float(np.log(flux)) - prior.log_mean) / prior.log_sd,
+                            float(prior.sds(flux)),
                             step_limit=float(dynamics.scenario.assimilation.step_limit),
                             scenario=dynamics.scenario.name,
                             final={m: final[m] for m in METRICS[1:]},

@@ -8,7 +8,7 @@ import sys
 import time
 from typing import TextIO
 
-__all__ = ["Progress", "ReportingPolicy", "format_duration", "timings_line"]
+__all__ = ["Progress", "ReportingPolicy", "format_duration", "format_rate", "timings_line"]
 
 
 def format_duration(seconds: float) -> str:
@@ -19,6 +19,17 @@ def format_duration(seconds: float) -> str:
     h, rem = divmod(s, 3600)
     m, s = divmod(rem, 60)
     return f"{h}:{m:02d}:{s:02d}" if h else f"{m}:{s:02d}"
+
+
+def format_rate(rate: float) -> str:
+    """A rate for a progress line: ``?`` when unknown (NaN), whole numbers from 10 (and 0),
+    two significant digits below (an evaluation's rows, a sweep's cells: seconds each).
+
+    >>> format_rate(float("nan")), format_rate(8328.4), format_rate(4.53), format_rate(0.0)
+    ('?', '8,328', '4.5', '0')
+    """
+    return ("?" if rate != rate else f"{rate:,.0f}" if rate >= 10 or rate == 0
+            else f"{rate:.2g}")
 
 
 def timings_line(started: str, finished: str, timings_s: dict, reused=()) -> str:
@@ -95,10 +106,7 @@ class Progress:
         pct = 100.0 * self.done / self.total
         extra = "".join(f"  {k} {v}" for k, v in fields.items())
         counts = f"{self.done:,}/{self.total:,} {self.unit}"
-        # below 10 units/s two significant digits (an evaluation's rows take seconds each)
-        shown = ("?" if rate != rate else f"{rate:,.0f}" if rate >= 10 or rate == 0
-                 else f"{rate:.2g}")
-        timing = f"{shown} {self.unit}/s  ETA {format_duration(eta)}"
+        timing = f"{format_rate(rate)} {self.unit}/s  ETA {format_duration(eta)}"
         if self.tty:
             return "\r" + self._fit(pct, counts, timing, extra) + "\x1b[K"
         return f"{self.desc}: {counts} ({pct:.0f}%), {timing}{extra}\n"

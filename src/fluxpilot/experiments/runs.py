@@ -994,12 +994,12 @@ def training_tail_warning(scenario: Scenario) -> str | None:
     if (tr.source_flux != "uniform" or not scenario.source.known
             or scenario.assimilation.step_limit > 0):
         return None
-    sds = [(math.log(f) - p.log_mean) / p.log_sd for f in (tr.flux_min, tr.flux_max)]
-    far = max(sds, key=abs)
+    ends = {"min": tr.flux_min, "max": tr.flux_max}
+    end = max(ends, key=lambda k: abs(p.sds(ends[k])))
+    flux, far = ends[end], float(p.sds(ends[end]))
     if abs(far) <= TAIL_SDS:
         return None
-    flux = tr.flux_max if far is sds[1] else tr.flux_min
-    return (f"training.flux_{'max' if far is sds[1] else 'min'} = {flux:g} lies "
+    return (f"training.flux_{end} = {flux:g} lies "
             f"{abs(far):.1f} prior sds {'above' if far > 0 else 'below'} the prior median "
             f"({p.median:g}), where ES-MDA's linear updates fail: the rewards the agent "
             "learns from stop meaning anything"

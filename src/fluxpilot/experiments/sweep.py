@@ -104,7 +104,7 @@ from fluxpilot.experiments.engines import (Completed, DaskEngine, LocalEngine, W
                                            available_cpus)
 from fluxpilot.experiments.evaluation import EvaluationResult, evaluate
 from fluxpilot.experiments.neural import check_neural_config
-from fluxpilot.experiments.progress import format_duration
+from fluxpilot.experiments.progress import format_duration, format_rate
 from fluxpilot.experiments.runs import Run, RunFolder, load_run, run_training, utc_now, versions
 from fluxpilot.experiments.signals import stop_on_signals
 from fluxpilot.files import (OutputExistsError, begins_with, finite_json, folder_lock, os_error,
@@ -1147,11 +1147,10 @@ class _Progress:
         left = self.total - done - failed
         eta = (now - self.t0) / finished * left if finished > 0 else math.inf
         # per minute: a cell takes seconds to minutes, so cells/s would read 0.0x
-        per_min = 60.0 * finished / (now - self.t0) if finished > 0 and now > self.t0 else None
-        rate = ("?" if per_min is None else f"{per_min:,.0f}" if per_min >= 10
-                else f"{per_min:.2g}")
+        per_min = (60.0 * finished / (now - self.t0) if finished > 0 and now > self.t0
+                   else math.nan)
         line = (f"sweep {self.name}: {done}/{self.total} cells done, {running} running, "
-                f"{failed} failed; {rate} cells/min, "
+                f"{failed} failed; {format_rate(per_min)} cells/min, "
                 f"ETA {format_duration(eta) if left else '0:00'}")
         if self.tty:
             width = shutil.get_terminal_size((100, 24)).columns

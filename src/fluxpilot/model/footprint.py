@@ -23,7 +23,7 @@ import numpy as np
 
 from fluxpilot.config.scenario import Grid, Scenario, Weather
 from fluxpilot.errors import FluxpilotError
-from fluxpilot.model.grid import cell_centres
+from fluxpilot.model.grid import cell_centres, off_grid
 from fluxpilot.model.plume import concentration_ppm, flux_to_emission
 
 __all__ = ["Footprint", "build_footprint", "candidate_footprints", "concentration_field",
@@ -88,11 +88,11 @@ class Footprint:
         if not (np.issubdtype(x.dtype, np.integer) and np.issubdtype(y.dtype, np.integer)):
             raise ValueError(f"cells must be integer indices, not {x.dtype} and {y.dtype}")
         nx, ny = k.shape
-        off = (x < 0) | (x >= nx) | (y < 0) | (y >= ny)
+        bx, by = np.broadcast_arrays(x, y)
+        off = off_grid(np.column_stack((bx.ravel(), by.ravel())), nx, ny)
         if np.any(off):
-            i = np.unravel_index(int(np.argmax(off)), off.shape) if off.ndim else ()
-            raise ValueError(f"cell ({int(np.broadcast_to(x, off.shape)[i])}, "
-                             f"{int(np.broadcast_to(y, off.shape)[i])}) is off the "
+            i = int(np.argmax(off))
+            raise ValueError(f"cell ({int(bx.flat[i])}, {int(by.flat[i])}) is off the "
                              f"{nx} x {ny} grid")
         return k[x, y]
 
