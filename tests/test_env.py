@@ -327,3 +327,26 @@ def test_a_reset_that_resets_no_flight_still_checks_its_options():
     with pytest.raises(ValueError, match=r"shaped \(4, 2\); got shape \(4, 3\)"):
         venv.reset(options={"reset_mask": np.array([1, 0, 1, 0], bool),
                             "source": np.zeros((4, 3), int)})
+
+
+def test_drone_flux_warns_of_a_world_drawn_per_flight_that_its_observation_hides():
+    # (x, y, t) hides the weather a varying scenario draws: an agent learns one path for every
+    # flight, scored under winds it cannot see; DroneSurvey-v0's observation shows them
+    import warnings
+
+    from fluxpilot.config.toml import scenario_from_mapping
+    from fluxpilot.env.gym import DroneSurveyEnv, DroneSurveyVectorEnv
+
+    varying = scenario_from_mapping({"weather": {"wind_speed_m_s": {"uniform": [2.0, 8.0]}}})
+    for make in (lambda: DroneFluxEnv(scenario=varying),
+                 lambda: DroneFluxVectorEnv(3, scenario=varying),
+                 lambda: gym.make("fluxpilot/DroneFlux-v0", scenario="survey",
+                                          reward="kl-joint")):
+        with pytest.warns(UserWarning, match=r"draws each flight's weather.*DroneSurvey-v0"):
+            make()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        DroneFluxEnv()                                 # the paper's world: nothing drawn
+        DroneSurveyEnv(scenario=varying, reward="crps")
+        DroneSurveyVectorEnv(2)
+    assert varying.drawn_per_flight == "weather" and PAPER.drawn_per_flight is None

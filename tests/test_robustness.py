@@ -1259,7 +1259,12 @@ def test_the_survey_envs_info_names_its_centre_a_geometric_mean():
                                # a known source under weather drawn per flight: an ensemble
                                ("fluxpilot/DroneFlux-v0", {"scenario": varying}, True),
                                ("fluxpilot/DroneSurvey-v0", {}, False)):
-        _, info = gym.make(env_id, **kw).reset(seed=0)
+        if kw:      # DroneFlux-v0's (x, y, t) does not show the weather drawn
+            with pytest.warns(UserWarning, match="draws each flight's weather"):
+                env = gym.make(env_id, **kw)
+        else:
+            env = gym.make(env_id, **kw)
+        _, info = env.reset(seed=0)
         assert {"action_mask", "flux_geometric_mean", "log_flux_sd", "true_flux"} <= set(info)
         assert ("flux_median" in info) is median
 

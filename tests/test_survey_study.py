@@ -123,3 +123,29 @@ def test_an_out_named_reproduction_is_taken_as_given(tmp_path, monkeypatch, caps
     assert main(["reproduce", "--study", "survey", "--out", "reproduction", "--quick"]) == 2
     assert "reproduction: exists and is not a folder" in capsys.readouterr().err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["reproduction"]
+
+
+@pytest.mark.parametrize("direction, arc", [({"normal": [320.0, 10.0]}, [0.0, 360.0]),
+                                            ({"uniform": [350.0, 370.0]}, [350.0, 370.0]),
+                                            ({"choice": [300.0, 330.0, 350.0]}, [300.0, 350.0]),
+                                            ({"choice": [350.0, 10.0, 5.0]}, [350.0, 370.0])])
+def test_a_study_of_any_declared_wind_draws_its_example_worlds_and_labels_its_range(direction,
+                                                                                     arc):
+    # the example worlds took every direction as a uniform's [lo, hi]: a normal raised "high -
+    # low < 0" after the whole study had run, a range across north drew 368 degrees
+    from fluxpilot.experiments.survey_study import _example_worlds, _range_of, _world_words
+
+    sc = SURVEY.replace(weather=replace(SURVEY.weather, wind_direction_deg=direction,
+                                        wind_speed_m_s={"uniform": [2.0, 6.0]}))
+    worlds = _example_worlds({}, sc, StudySettings(examples=6, dqn=None, generalisation=None))
+    d = np.array([w["wind_direction_deg"] for w in worlds])
+    assert len(worlds) == 6 and np.all((d >= 0) & (d < 360))
+    if "choice" in direction:
+        assert set(d) <= set(direction["choice"])
+    assert _range_of(sc) == arc
+    words = _world_words(sc)
+    assert "the wind speed and stability B-D drawn for every flight" in words
+    assert words.startswith("the source at an unknown cell of the 10 x 10 grid (uniform prior)")
+    assert _world_words(SURVEY) == ("the source at an unknown cell of the 10 x 10 grid (uniform "
+                                    "prior), the wind from 280-360 degrees and stability B-D "
+                                    "drawn for every flight")

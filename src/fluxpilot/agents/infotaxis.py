@@ -14,7 +14,7 @@ splits exactly as ``I(c, phi; y) = I(phi; y | c) + I(c; y)``:
 
 * ``I(phi; y | c) = sum_c p_c ln(v_c / R) / 2``, exact for the Gaussian predictive, not for
   the lognormal-based one it stands for: against the exact posterior it is an upper bound
-  (3.48 nats against a true 2.56 for one candidate under the prior with k = 1);
+  (3.48 nats against a true 2.57 for one candidate under the prior with k = 1);
 * ``I(c; y)``, the information about the location, is the mutual information of a Gaussian
   mixture, estimated by the pairwise Bhattacharyya estimator of Kolchinsky & Tracey (2017,
   Entropy 19, 361): ``-sum_i p_i ln sum_j p_j exp(-D_B(i, j))``, a lower bound. On survey
@@ -22,7 +22,11 @@ splits exactly as ``I(c, phi; y) = I(phi; y | c) + I(c; y)``:
   ranking of moves, not the value, is what the planners use.
 
 So the sum bounds the true ``I(c, phi; y)`` neither way (1.36 against 0.92 nats in one
-state, 0.036 against 0.065 in another; a review's Monte-Carlo checks, 2026-12-14).
+state, 0.036 against 0.065 in another; a review's Monte-Carlo checks, 2026-12-14), and the
+ranking is approximate too: against the exact one-step information (quadrature of the
+predictive, 2026-12-16) 8 of 134 informative moves on the survey scenario were not the best
+one, losing 0.0003 nats a move on average and at most 17% of the best move's information
+(39% in one state of a 6 x 4 grid: 0.117 against hovering's 0.191 nats).
 
 Candidates whose predictive is the background alone (``k_r(c) E[phi|c]`` below 1e-3 noise
 sd) are merged into one component; of the rest the 64 most probable are kept (the pairwise

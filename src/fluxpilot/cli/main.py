@@ -296,9 +296,7 @@ def drawn_parts(scenario) -> str:
     """What a survey scenario draws for each flight, in words: "weather", "source" or
     "weather and source" (a steady wind over a source at an unknown cell draws the source
     only)."""
-    parts = (["weather"] if scenario.weather.varying_keys() else []) + (
-        ["source"] if not scenario.source.known else [])
-    return " and ".join(parts) or "weather"
+    return scenario.drawn_per_flight or "weather"
 
 
 def drawn_world(scenario, policy, flight, seed: int) -> str | None:

@@ -600,6 +600,15 @@ class Scenario:
         where the ensemble (ES-MDA) belief and the paper's rewards apply."""
         return self.source.known and self.source.count == 1 and not self.weather.varies
 
+    @property
+    def drawn_per_flight(self) -> str | None:
+        """What the scenario draws anew for each flight, in words: ``"weather"``, ``"source"``
+        or ``"weather and source"``; None where every flight's world is the same (the paper's,
+        or known sources under steady weather)."""
+        parts = (["weather"] if self.weather.varying_keys() else []) + (
+            ["source"] if not self.source.known else [])
+        return " and ".join(parts) or None
+
     def replace(self, **changes) -> "Scenario":
         """A copy with whole sections replaced, e.g. ``s.replace(weather=Weather(...))``.
         Unless ``starts`` is given, the starts the old site and wind placed move with the

@@ -181,6 +181,13 @@ class _FlightsView:
         self._start = _start_arg(self.scenario, start)
         self._flux = _flux_arg(flux)
         _warn_tail(self.dynamics, self._flux)
+        drawn = self.scenario.drawn_per_flight
+        if drawn and not isinstance(self, _SurveyView):
+            # an agent would learn one path for every flight, scored in worlds it cannot see
+            warnings.warn(f"the scenario draws each flight's {drawn}, which DroneFlux-v0's "
+                          "observation (x, y, t) does not show: fluxpilot/DroneSurvey-v0 "
+                          "(SB3VecEnv(survey=True)) observes the weather and the belief",
+                          UserWarning, stacklevel=3)
         self.render_mode = None
         self._state: Flights | None = None
         return spaces.Discrete(5), self._single_space()

@@ -48,9 +48,12 @@ from fluxpilot.agents.base import first_cells
 from fluxpilot.agents import infotaxis as _infotaxis  # noqa: F401 - registers the planners
 from fluxpilot.agents.dqn import DQNConfig
 from fluxpilot.agents.ppo import PPOConfig
+from fluxpilot.config.distributions import Distribution
 from fluxpilot.config.scenario import SURVEY, Scenario
+from fluxpilot.config.stability import STABILITY_LETTERS
 from fluxpilot.config.toml import scenario_to_toml
 from fluxpilot.env.dynamics import SamplingDynamics
+from fluxpilot.model.weather import draw_weather
 from fluxpilot.experiments.evaluation import step_scores
 from fluxpilot.experiments.neural import open_neural_training, run_neural_training
 from fluxpilot.experiments.progress import Progress, timings_line
@@ -350,13 +353,55 @@ def _study(out: Path, settings: StudySettings, force: bool, scenario: Scenario,
     write_text(out / "scenario.toml", scenario_to_toml(scenario), force=True)
     write_json(out / "results.json", data, force=True)
     write_text(out / "table.csv", _table_csv(rows), force=True)
-    write_text(out / "report.md", _report(data, fig_files), force=True)
+    write_text(out / "report.md", _report(data, fig_files, _world_words(scenario)),
+               force=True)
     return data
 
 
 def _range_of(scenario: Scenario) -> list:
+    """The arc ``[lo, hi]`` degrees of the scenario's wind directions (``hi`` past 360 where
+    it crosses north), for the table's wind_lo_deg / wind_hi_deg: a uniform's own range, a
+    choice's smallest arc holding every value, a normal's whole circle."""
     d = scenario.weather.wind_direction_deg
-    return list(getattr(d, "params", [d, d]))
+    if not isinstance(d, Distribution):
+        return [d, d]
+    if d.kind == "uniform":
+        return list(d.params)
+    if d.kind == "normal":
+        return [0.0, 360.0]
+    v = np.sort(np.mod(np.asarray(d.params, dtype=float), 360.0))
+    gaps = np.diff(np.append(v, v[0] + 360.0))
+    k = int(np.argmax(gaps))          # the arc starts after the widest gap between values
+    lo = float(v[(k + 1) % len(v)])
+    return [lo, lo + 360.0 - float(gaps[k])]
+
+
+def _world_words(scenario: Scenario) -> str:
+    """The report's words for the scenario's world: the source's prior, the weather drawn."""
+    g, w = scenario.grid, scenario.weather
+    n = len(scenario.candidate_cells)
+    prior = "uniform prior" + ("" if n == g.nx * g.ny else f" over {n} candidate cells")
+    d = w.wind_direction_deg
+    if not isinstance(d, Distribution):
+        wind = f"the wind from {d:g} degrees"
+    elif d.kind == "choice":
+        wind = "the wind from one of " + ", ".join(f"{v:g}" for v in d.params) + " degrees"
+    elif d.kind == "normal":
+        wind = f"the wind from normal({d.params[0]:g}, sd {d.params[1]:g}) degrees"
+    else:
+        wind = "the wind from " + "-".join(f"{v:g}" for v in d.params) + " degrees"
+    st = w.stability
+    if isinstance(st, Distribution):
+        c = sorted({int(v) for v in st.params})
+        letters = "".join(STABILITY_LETTERS[v] for v in c)
+        stab = (f"stability {letters[0]}-{letters[-1]}" if len(c) > 2 and c == list(
+            range(c[0], c[-1] + 1)) else "stability " + ", ".join(letters))
+    else:
+        stab = f"stability {STABILITY_LETTERS[int(st)]}"
+    speeds = isinstance(w.wind_speed_m_s, Distribution)
+    return (f"the source at an unknown cell of the {g.nx} x {g.ny} grid ({prior}), {wind}"
+            + (", the wind speed" if speeds else "") + f" and {stab}"
+            + (" drawn for every flight" if w.varies else ""))
 
 
 def _label(name: str) -> str:
@@ -435,12 +480,11 @@ def _example_worlds(policies: dict, scenario: Scenario, settings: StudySettings)
     worlds = []
     for k in range(settings.examples):
         sname = START_ORDER[k % len(START_ORDER)]
-        d = float(rng.uniform(*_range_of(scenario))) if scenario.weather.varies else float(
-            scenario.weather.wind_direction_deg)
-        stab = scenario.weather.stability
-        cls = int(rng.choice(stab.params)) if hasattr(stab, "params") else int(stab)
+        w = draw_weather(scenario.weather, 1, rng)   # any distribution the file allows
+        d, cls = float(w.wind_direction_deg[0]), int(w.stability[0])
         world = scenario.replace(weather=replace(scenario.weather, wind_direction_deg=d,
-                                                 stability=cls))
+                                                 stability=cls,
+                                                 wind_speed_m_s=float(w.wind_speed_m_s[0])))
         cand = np.array(scenario.candidate_cells)
         source = tuple(int(v) for v in cand[rng.integers(len(cand))])
         flux = float(np.exp(scenario.prior.log_mean + scenario.prior.log_sd *
@@ -559,7 +603,8 @@ def _table_csv(rows: list) -> str:
     return buf.getvalue()
 
 
-def _report(data: dict, fig_files: dict) -> str:
+def _report(data: dict, fig_files: dict, world: str) -> str:
+    """report.md from results.json's ``data``; ``world`` is :func:`_world_words`'s."""
     rows = data["rows"]
     s = data["settings"]
     t = data["timings_s"]
@@ -570,11 +615,7 @@ def _report(data: dict, fig_files: dict) -> str:
         timings_line(data["started"], data["finished"], t,
                      [n for n, v in data["training"].items() if v.get("reused")]),
         "",
-        f"Scenario `{data['scenario']}`: the source at an unknown cell of the 10 x 10 grid "
-        "(uniform prior), the wind from "
-        + "-".join(f"{v:g}" for v in _find(rows, rows[0]["policy"], "all",
-                                           START_ORDER[0])["wind_deg"])
-        + " degrees and stability B-D drawn for every flight, true fluxes from the prior. "
+        f"Scenario `{data['scenario']}`: {world}, true fluxes from the prior. "
         f"{s['flights']:,} flights per row, paired by start (module notes), on held-out "
         f"seeds; trainings seeded {s['seed']}"
         + (" — **quick mode: a small budget for a first look**. " + _quick_words(s)
