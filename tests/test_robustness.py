@@ -1467,3 +1467,47 @@ def test_the_python_api_checks_quote_what_was_given():
     assert Weather(stability=[np.int64(2), np.int64(3)]).stability.params == (2, 3)
     with pytest.raises(ScenarioError, match="must be 1-6 or A-F"):
         Weather(stability=10**400)
+
+
+@pytest.mark.parametrize("argv, said", [
+    (["field", "--force"], "--force overwrites the --plot file"),
+    (["policy", "tomax", "--start", "upwind", "--force"], "--force overwrites the --plot file"),
+    (["plan", "grid", "--start", "upwind", "--force"], "--force overwrites the --out file"),
+    (["sweep", "--example", "--out", "x"], "--out would do nothing"),
+    (["sweep", "--example", "--jobs", "3", "--dry-run"], "--jobs, --dry-run would do nothing"),
+    (["sweep", "--example", "--jobs", "100000000"], "--jobs"),
+    (["train", "--agent", "ppo", "--reward", "kl", "--epochs", "101", "--episodes", "64"],
+     "`epochs` must be at most 100"),
+])
+def test_an_option_that_would_do_nothing_or_never_end_is_refused(argv, said, tmp_path,
+                                                                  monkeypatch):
+    # these ran to exit 0 doing nothing (--force without an output, sweep --example with a
+    # run's options), or started a PPO iteration of 1e8 passes that Ctrl-C could not stop
+    pytest.importorskip("torch")
+    monkeypatch.chdir(tmp_path)
+    code, out, err = _run(argv)
+    assert code == 2 and said in err and len(err.strip().splitlines()) == 1, err
+    assert out == "" and list(tmp_path.iterdir()) == []
+
+
+def test_a_sweep_refuses_a_huge_jobs_count_by_name():
+    # [None] * 1e12 workers ended in "out of memory ... (fewer flights, episodes ...)"
+    from fluxpilot.errors import FluxpilotError
+    from fluxpilot.experiments.engines import MAX_JOBS, LocalEngine
+
+    with pytest.raises(FluxpilotError, match=f"--jobs must be from 1 to {MAX_JOBS}"):
+        LocalEngine(10**12)
+    assert LocalEngine(MAX_JOBS).slots == MAX_JOBS
+
+
+def test_neural_configs_bound_the_work_of_one_iteration():
+    pytest.importorskip("torch")
+    from fluxpilot.agents.dqn import MAX_REPLAY_RATIO, DQNConfig
+    from fluxpilot.agents.ppo import MAX_EPOCHS, PPOConfig
+
+    assert PPOConfig(epochs=MAX_EPOCHS).epochs == MAX_EPOCHS
+    with pytest.raises(ValueError, match="`epochs` must be at most"):
+        PPOConfig(epochs=10**8)
+    assert DQNConfig(replay_ratio=MAX_REPLAY_RATIO).replay_ratio == MAX_REPLAY_RATIO
+    with pytest.raises(ValueError, match="`replay_ratio` must be at most"):
+        DQNConfig(replay_ratio=1e9)

@@ -90,6 +90,11 @@ def default_encoder(scenario: Scenario) -> str:
     return "survey" if not scenario.source.known else "cell+time+weather+flux"
 
 
+MAX_EPOCHS = 100
+"""Most passes over one iteration's flights: a stop (Ctrl-C) is honoured between
+iterations, so an iteration must end; PPO's usual 3-10 passes are far below it."""
+
+
 @dataclass(frozen=True)
 class PPOConfig:
     """Hyperparameters of one PPO training."""
@@ -163,6 +168,9 @@ class PPOConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"`{name}` must be an integer >= 1, got {v!r}")
+        if self.epochs > MAX_EPOCHS:
+            raise ValueError(f"`epochs` must be at most {MAX_EPOCHS} (passes over one "
+                             f"iteration's flights), got {self.epochs}")
         check_seed(self.seed)
         check_coefficients(self, {"learning_rate": "(0, 1)", "gamma": "[0, 1]",
                                   "gae_lambda": "[0, 1]"})

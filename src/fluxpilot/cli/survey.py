@@ -363,6 +363,9 @@ def cmd_plan(args) -> int:
         raise FluxpilotError(f"--home-amsl-m sets a QGroundControl plan's home altitude; a "
                              f"{args.format} plan has none: leave it out, or write --format "
                              "qgc (an --out ending in .plan)")
+    if args.force and not args.out:
+        raise FluxpilotError("--force overwrites the --out file; without --out the plan goes "
+                             "to standard output")
     if args.out:
         check_writable(args.out, force=args.force)
     flight = policy_flight(resolved, start)

@@ -75,6 +75,15 @@ def cmd_sweep(args) -> int:
         if args.file is not None:
             raise FluxpilotError("--example prints the built-in sweep file; give no FILE "
                                  "with it (fluxpilot sweep --example > sweep.toml)")
+        given = [flag for flag, v in (("--jobs", args.jobs), ("--dask", args.dask),
+                                      ("--out", args.out), ("--force", args.force),
+                                      ("--plot", args.plot), ("--dry-run", args.dry_run))
+                 if v not in (None, False)]
+        if given:        # it runs nothing, so they would do nothing
+            raise FluxpilotError(f"--example prints the built-in sweep file and runs nothing: "
+                                 f"{', '.join(given)} would do nothing with it (fluxpilot "
+                                 "sweep --example > sweep.toml, then fluxpilot sweep "
+                                 "sweep.toml ...)")
         from fluxpilot.cli.main import write_stdout
         write_stdout(EXAMPLE_SWEEP)
         return 0

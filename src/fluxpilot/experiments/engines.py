@@ -160,6 +160,10 @@ def _start_method() -> str:
     return "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
 
 
+MAX_JOBS = 1024
+"""Most local worker processes: one a CPU is the default, and far more only share them."""
+
+
 class LocalEngine:
     """``jobs`` worker processes on this machine.
 
@@ -177,8 +181,9 @@ class LocalEngine:
 
     def __init__(self, jobs: int, *, initializer: Callable | None = None,
                  initargs: tuple = ()):
-        if int(jobs) < 1:
-            raise FluxpilotError(f"--jobs must be >= 1, got {jobs}")
+        if not 1 <= int(jobs) <= MAX_JOBS:
+            raise FluxpilotError(f"--jobs must be from 1 to {MAX_JOBS} (worker processes; "
+                                 f"this machine has {available_cpus()} CPUs), got {jobs}")
         self.jobs = int(jobs)
         self.initializer = initializer
         self.initargs = tuple(initargs)
