@@ -521,3 +521,35 @@ def test_a_plume_above_pure_gas_and_training_fluxes_in_the_tail_are_warned_of(tm
     assert main(["train", "--reward", "crps", "--episodes", "500", "--batch", "250",
                  "--out", str(tmp_path / "p"), "--quiet"]) == 0
     assert "warning" not in capsys.readouterr().err
+
+
+
+def test_a_writer_waits_out_a_readers_probe_and_a_reader_names_the_writer(tmp_path):
+    # a reader's folder_locked probe (load_run on a run not complete) holds a shared lock for
+    # an instant; a trainer's lock attempt in that instant had been refused, naming a writer
+    # that did not exist (47 of 3000 attempts beside a polling notebook). flock locks belong
+    # to open files, so one process's two descriptors stand for two processes here.
+    import fcntl
+    import os
+    import threading
+
+    from fluxpilot.errors import InputFileError
+    from fluxpilot.files import LOCK_PATIENCE_S, FolderLockedError, folder_lock
+
+    folder = tmp_path / "run"
+    folder.mkdir()
+    fd = os.open(folder, os.O_RDONLY)
+    fcntl.flock(fd, fcntl.LOCK_SH)        # a probe in the way, let go 0.1 s later
+    threading.Timer(0.1, os.close, (fd,)).start()
+    with folder_lock(folder):
+        # meanwhile a reader is told who is writing, not that the folder is broken
+        with pytest.raises(InputFileError, match="another fluxpilot process is writing it now "
+                                                 r"\(its run.json, scenario.toml not yet"):
+            load_run(folder)
+        t0 = time.monotonic()
+        with pytest.raises(FolderLockedError, match="another fluxpilot process is writing"):
+            with folder_lock(folder):     # a real second writer is still refused
+                pass
+        assert time.monotonic() - t0 >= LOCK_PATIENCE_S
+    with pytest.raises(InputFileError, match="not a complete fluxpilot run folder"):
+        load_run(folder)

@@ -22,6 +22,7 @@ import math
 import os
 import stat
 import tempfile
+import time
 import zipfile
 import zlib
 from pathlib import Path
@@ -235,12 +236,17 @@ def sha256_file(path) -> str:
     return h.hexdigest()
 
 
+LOCK_PATIENCE_S = 0.5
+"""How long :func:`folder_lock` retries a lock held by another process before refusing."""
+
+
 @contextlib.contextmanager
 def folder_lock(path: str | os.PathLike) -> Iterator[Path]:
     """Hold an exclusive lock on the folder ``path`` (created if missing) while inside.
 
     A second process that asks for the same folder's lock gets :class:`FolderLockedError`
-    at once, so two runs can never write their files into one folder. The lock is the
+    (after retrying for :data:`LOCK_PATIENCE_S`, far longer than the instant a reader's
+    :func:`folder_locked` probe holds a shared lock), so two runs can never write their files into one folder. The lock is the
     operating system's (``flock`` on the folder itself): it leaves no file behind and dies
     with its process, even one killed by SIGKILL. Where ``fcntl`` is missing (Windows) the
     folder is not locked.
@@ -262,11 +268,18 @@ def folder_lock(path: str | os.PathLike) -> Iterator[Path]:
     except OSError as exc:
         raise os_error(p, exc, "cannot be opened") from None
     try:
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            raise FolderLockedError(f"{p}: another fluxpilot process is writing this folder; "
-                                    "wait for it to finish or choose another folder") from None
+        deadline = time.monotonic() + LOCK_PATIENCE_S
+        while True:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except OSError:
+                # a reader's probe holds a shared lock for an instant; a writer for its run
+                if time.monotonic() >= deadline:
+                    raise FolderLockedError(f"{p}: another fluxpilot process is writing this "
+                                            "folder; wait for it to finish or choose another "
+                                            "folder") from None
+                time.sleep(0.01)
         yield p
     finally:
         os.close(fd)  # closing the descriptor releases the lock

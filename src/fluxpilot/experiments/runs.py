@@ -694,6 +694,9 @@ def load_run(path: str | Path) -> Run:
                                  + (f": give the folder that holds it, {held}" if held else ""))
         raise InputFileError(f"{p}: not a run folder (no such folder)")
     missing = [n for n in ("run.json", "scenario.toml") if not (p / n).exists()]
+    if missing and folder_locked(p):   # a training replacing the folder has not written them
+        raise InputFileError(f"{p}: another fluxpilot process is writing it now (its "
+                             f"{', '.join(missing)} not yet written); wait for it to finish")
     if missing:
         raise InputFileError(f"{p}: not a complete fluxpilot run folder (missing "
                              f"{', '.join(missing)})")
@@ -725,6 +728,9 @@ def load_run(path: str | Path) -> Run:
     try:
         config, arrays = AGENT_KINDS[agent].load(p, info, scenario)
     except FileNotFoundError as exc:
+        if folder_locked(p):
+            raise InputFileError(f"{p}: another fluxpilot process is writing it now ({exc}); "
+                                 "wait for it to finish") from None
         raise InputFileError(f"{p}: not a complete run folder ({exc})") from None
     return Run(p, scenario, agent, config, arrays, info)
 
