@@ -5,6 +5,7 @@ import contextlib
 import csv
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -1353,3 +1354,34 @@ def test_a_cell_whose_evaluation_overflowed_writes_strict_json_and_warns(tmp_pat
     assert "NaN" in cell.read_text()
     assert _sweep(f, "--jobs", "1", "--out", out) == 0
     assert "3 done before, 0 computed" in capsys.readouterr().out
+
+
+def test_one_at_a_time_refuses_an_axis_the_base_draws_per_flight():
+    # the survey base draws the stability (B, C, D) and the direction: its base cell had no
+    # value on the axis, and results.json failed ("not JSON serialisable: Distribution")
+    # after every cell had been computed
+    for key, values, drawn in (("stability", ["A", "F"], '{choice = ["B", "C", "D"]}'),
+                               ("wind_direction_deg", [350.0, 10.0],
+                                "{uniform = [280.0, 360.0]}")):
+        data = {"sweep": {"base": "survey", "design": "one-at-a-time"},
+                "axes": {"weather": {key: values}, "agent": ["grid"]},
+                "evaluation": {"starts": ["upwind"], "flights": 10}}
+        with pytest.raises(ScenarioError, match=re.escape(f"drawn per flight ({drawn})")):
+            sweep_from_mapping(data)
+        data["sweep"]["design"] = "grid"          # every cell sets it: nothing drawn there
+        assert len(sweep_from_mapping(data)) == 2
+
+
+def test_a_sweep_warns_of_qlearning_cells_blind_to_their_worlds(tmp_path, capsys):
+    # train warns of it; a sweep's training is the same and had said nothing, even --strict
+    f = tmp_path / "s.toml"
+    f.write_text('[sweep]\nname = "blind"\nbase = "survey"\n[axes]\nagent = ["qlearning", '
+                 '"grid"]\nreward = ["crps-flux"]\n[agents.qlearning]\nepisodes = 1000\n'
+                 '[evaluation]\nflights = 10\n')
+    assert main(["sweep", str(f), "--out", str(tmp_path / "o"), "--dry-run", "--strict"]) == 3
+    err = capsys.readouterr().err
+    assert ("1 qlearning cell trains on worlds that draw each flight's weather and source, "
+            "which a Q-table over (cell, time) does not see") in err
+    f.write_text(f.read_text().replace('base = "survey"', 'base = "paper"').replace(
+        "crps-flux", "kl"))
+    assert main(["sweep", str(f), "--out", str(tmp_path / "o"), "--dry-run", "--strict"]) == 0

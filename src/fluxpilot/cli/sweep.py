@@ -111,6 +111,14 @@ def cmd_sweep(args) -> int:
         if not sweep.axes:
             raise FluxpilotError("--plot draws the final CRPS against the sweep's scenario "
                                  "axes, and this sweep varies no scenario key")
+    from fluxpilot.cli.main import warn
+    blind = [c for c in sweep.cells if c.agent == "qlearning" and c.scenario.drawn_per_flight]
+    if blind:      # as train warns: the table learns one path for every flight's world
+        drawn = sorted({c.scenario.drawn_per_flight for c in blind})
+        warn(args, f"{len(blind)} qlearning cell{'s train' if len(blind) > 1 else ' trains'} on "
+             f"worlds that draw each flight's {' or '.join(drawn)}, which a Q-table over "
+             "(cell, time) does not see: it learns one path for every flight (agent ppo "
+             "sees them)")
     if args.dry_run:
         from fluxpilot.experiments.sweep import check_out, done_cells
         check_out(out, sweep, args.force)    # the folder the run would refuse, refused here
@@ -144,7 +152,6 @@ def cmd_sweep(args) -> int:
         print(f"  {len(report.failed)} cell{'s' if len(report.failed) > 1 else ''} failed "
               "(details in sweep.json); rerun the same command to retry "
               f"{'them' if len(report.failed) > 1 else 'it'}", file=sys.stderr)
-    from fluxpilot.cli.main import warn
     from fluxpilot.experiments.sweep import cell_warnings
 
     # an untrusted evaluation (an ensemble that overflowed: nan in results.csv) is said, and

@@ -700,6 +700,13 @@ def sweep_from_mapping(data: Mapping[str, Any], *, file: str | None = None,
                                     "sweep), or sweep over the values themselves")
             resolved.append(value)
         _distinct(where, values, resolved)
+        at_base = scenario_value(base_point, key)
+        if design == "one-at-a-time" and isinstance(at_base, Distribution):
+            # the base cell would sit on the axis at a distribution, no point of its line
+            raise ScenarioError(where, values, f"one-at-a-time flies the base point, whose "
+                                f"{key} is drawn per flight ({_distribution_words(key, at_base)}"
+                                f"), not a value of the axis: use design = \"grid\", or a base "
+                                f"scenario file that fixes {key}")
         axes.append(Axis(key, tuple(values)))
 
     agents = special.get("agent", ["qlearning"])
@@ -824,6 +831,12 @@ def sweep_from_mapping(data: Mapping[str, Any], *, file: str | None = None,
                  base_file=base_file)
 
 
+def _distribution_words(key: str, d: Distribution) -> str:
+    """A distribution as a scenario file writes it, e.g. ``{choice = ["B", "C", "D"]}``."""
+    vals = [_named(key, int(v)) if key == "weather.stability" else v for v in d.params]
+    return f"{{{d.kind} = {_toml_value(vals)}}}"
+
+
 def _points(axes: Sequence[Axis], design: str) -> list[dict[str, Any]]:
     """The scenario points: every combination (grid), or the base point followed by each
     axis's values with the other axes at the base (one-at-a-time)."""
@@ -904,10 +917,13 @@ def _evaluation_rng(seed: int, start) -> np.random.Generator:
     return np.random.default_rng(ss)
 
 
-def warm_up(threads: int | None = None, agents: Sequence[str] = ()) -> float:
+def warm_up(threads: int | None = None, agents: Sequence[str] = (),
+            planners: Sequence[str] = ()) -> float:
     """Load the compiled kernels of training and evaluation, and the modules of the trainable
     ``agents`` (torch for the neural ones), in this process: once per worker, so that no
-    cell's own time includes it. With ``threads``, numba's parallel kernels run on that many
+    cell's own time includes it (a cold cache compiles them: minutes in a survey world).
+    ``planners`` (policy names) are flown too, two flights each on the built-in survey
+    where they can act there. With ``threads``, numba's parallel kernels run on that many
     threads. Returns the seconds it took.
 
     A failure here is left to the cells, which report it as their own error.
@@ -928,6 +944,15 @@ def warm_up(threads: int | None = None, agents: Sequence[str] = ()) -> float:
                  rng=np.random.default_rng(0))
         for name in agents:
             importlib.import_module(AGENTS[name].config_path.split(":")[0])
+        if planners:
+            survey = SamplingDynamics(BUILTIN["survey"], reward=None)
+        for name in planners:
+            try:
+                check_policy_world(name, survey.scenario)
+            except FluxpilotError:
+                continue
+            evaluate(get_policy(name, survey.scenario, None), survey, (0, 0), flights=2,
+                     flux=250.0, rng=np.random.default_rng(0))
     except Exception:  # noqa: BLE001 - an optimisation only; the cells report the error
         pass
     return time.perf_counter() - t0
@@ -1406,16 +1431,19 @@ def _remove_stale(cells_dir: Path) -> None:
 
 def _engine(jobs: int | None, dask: str | None, cells_dir: Path, todo: Sequence[Cell]):
     agents = tuple(sorted({c.agent for c in todo if c.trainable}))
+    # the planners of cells off the paper's world (their kernels differ from its own)
+    planners = tuple(sorted({c.agent for c in todo if not c.trainable
+                             and not c.scenario.paper_world}))
     if dask is not None:
         import fluxpilot
-        return DaskEngine(dask, initializer=warm_up, initargs=(None, agents),
+        return DaskEngine(dask, initializer=warm_up, initargs=(None, agents, planners),
                           check=_worker_check,
                           check_args=(str(cells_dir.resolve()), fluxpilot.__version__))
     cpus = available_cpus()
     n = jobs if jobs is not None else cpus     # a worker process starts with its first cell
     # the cells are the parallel work: numba's kernels get the CPUs left per worker (1 when
     # there are as many workers as CPUs, which is fastest for small batches on a busy machine)
-    return LocalEngine(n, initializer=warm_up, initargs=(max(1, cpus // n), agents))
+    return LocalEngine(n, initializer=warm_up, initargs=(max(1, cpus // n), agents, planners))
 
 
 @dataclass
