@@ -342,3 +342,56 @@ def test_planners_on_several_sources_name_the_source_count():
         with pytest.raises(FluxpilotError, match=r"source.cells = \[\[1, 8\], \[5, 5\]\] \(2 "
                                                   r"known sources\).*take one source"):
             get_policy(name, two, None)
+
+
+def test_a_policy_or_reward_that_breaks_its_contract_is_one_line_and_fails_the_run(
+        tmp_path, capsys, monkeypatch):
+    # a reward shaped (n, 1), an act() returning None or floats: tracebacks through the
+    # command line, and the training's run.json left "running" (then "continue it with
+    # --resume", which cannot work)
+    import json
+
+    from fluxpilot.agents.base import POLICIES, BasePolicy, register_policy
+    from fluxpilot.cli.main import main
+    from fluxpilot.env.rewards import REWARDS, register_reward
+
+    class Returns(BasePolicy):
+        def __init__(self, name, value):
+            self.name, self.value = name, value
+
+        def act(self, observation, action_mask, rng):
+            return self.value if self.value is None else np.full(len(action_mask), self.value)
+
+    register_reward("test-2d", "x", needs_truth=True)(lambda b: np.zeros((len(b.mean), 1)))
+    for name, value in (("test-none", None), ("test-float", 4.0)):
+        register_policy(name, "x")(lambda s, k, n=name, v=value: Returns(n, v))
+    monkeypatch.chdir(tmp_path)
+    try:
+        assert main(["train", "--reward", "test-2d", "--episodes", "600", "--batch", "300",
+                     "--out", "r", "--quiet"]) == 2
+        assert "reward 'test-2d' returned an array of float64 shaped (300, 1)" in \
+            capsys.readouterr().err
+        assert json.loads((tmp_path / "r" / "run.json").read_text())["status"] == "failed"
+        for name, got in (("test-none", "None"), ("test-float", "float64 (5,)")):
+            assert main(["evaluate", name, "--start", "upwind", "--flights", "5"]) == 2
+            err = capsys.readouterr().err
+            assert (f"policy '{name}': its act() before observation 1: `actions` must be "
+                    f"integers shaped (5,), got {got}") in err and err.count("\n") == 1
+    finally:
+        REWARDS.pop("test-2d")
+        POLICIES.pop("test-none")
+        POLICIES.pop("test-float")
+
+
+def test_a_policy_named_like_a_run_folder_here_is_refused_as_ambiguous(tmp_path, monkeypatch):
+    # `fluxpilot train --out grid` then `evaluate grid` flew the built-in grid path
+    from fluxpilot.errors import FluxpilotError
+    from fluxpilot.experiments.policies import resolve_policy
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "grid").mkdir()
+    assert resolve_policy("grid").policy.name == "grid"       # a folder, not a run: fine
+    (tmp_path / "grid" / "run.json").write_text("{}")
+    with pytest.raises(FluxpilotError, match="names both the policy grid and the run folder "
+                                             "grid/ here: write ./grid"):
+        resolve_policy("grid")

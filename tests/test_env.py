@@ -300,7 +300,8 @@ def test_a_registered_reward_is_checked_and_sees_the_truth_only_if_it_says_so():
     try:
         rng = np.random.default_rng(0)
         dyn = SamplingDynamics(PAPER, "test-cheat")     # the truth is not handed to it
-        with pytest.raises(TypeError):
+        with pytest.raises(ValueError, match="registered with needs_truth=False, so its "
+                           "belief's true_flux and source are None"):
             dyn.step(dyn.reset(7, rng), np.full(7, 4), rng)
         for name, got in (("test-wide", r"shaped \(7, 100\)"), ("test-one", "one float")):
             dyn = SamplingDynamics(PAPER, name)

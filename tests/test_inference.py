@@ -421,3 +421,23 @@ def test_a_footprint_refuses_cells_off_its_grid_and_unknown_sources():
     from fluxpilot.model.footprint import Footprint
     with pytest.raises(ValueError, match="finite and >= 0"):
         Footprint(-fp.values, 400.0)
+
+
+def test_the_exact_posterior_runs_on_numpy_1_26_which_has_trapz_not_trapezoid():
+    # requirements allow numpy 1.26, whose integral is np.trapz: infer had raised
+    # AttributeError there
+    import subprocess
+    import sys
+
+    code = ("import numpy as np\nt = np.trapezoid\ndel np.trapezoid\nnp.trapz = t\n"
+            "from fluxpilot.inference.exact import exact_posterior\n"
+            "p = exact_posterior([410.0, 420.0], [0.05, 0.1], background_ppm=400.0, "
+            "obs_var=4.0, prior_median=100.0, prior_geometric_sd=3.0)\n"
+            "print(round(float(p.median), 6))\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    from fluxpilot.inference.exact import exact_posterior
+
+    p = exact_posterior([410.0, 420.0], [0.05, 0.1], background_ppm=400.0, obs_var=4.0,
+                        prior_median=100.0, prior_geometric_sd=3.0)
+    assert float(r.stdout) == round(float(p.median), 6)

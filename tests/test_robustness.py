@@ -363,7 +363,7 @@ def test_a_large_survey_world_is_budgeted_with_its_kernels_and_beliefs(tmp_path)
     code, _, err = _run(["train", "--reward", "crps-flux", "--scenario", f, "--episodes", "5000",
                          "--out", tmp_path / "t", "--quiet"])
     _one_line_refusal(code, err)
-    assert "4,096 flights of 100 members a batch, on a 300 x 300 grid" in err
+    assert "4,096 flights a batch, on a 300 x 300 grid" in err    # no ensemble there
     assert not (tmp_path / "t").exists()
     # the measured peak of a 60 x 60 survey's flights (tracemalloc over a reset and three
     # steps: 22 float64 per candidate, 639 kB a flight) is within the bound
@@ -1511,3 +1511,16 @@ def test_neural_configs_bound_the_work_of_one_iteration():
     assert DQNConfig(replay_ratio=MAX_REPLAY_RATIO).replay_ratio == MAX_REPLAY_RATIO
     with pytest.raises(ValueError, match="`replay_ratio` must be at most"):
         DQNConfig(replay_ratio=1e9)
+
+
+def test_an_unused_ensemble_size_does_not_change_a_survey_evaluation():
+    # members 1000 had halved the survey's batch (4194 flights, not 8192), and so changed its
+    # random streams and numbers (CRPS 69.76 against 68.39), though a source at an unknown
+    # cell has no ensemble
+    from fluxpilot.config.scenario import SURVEY
+    from fluxpilot.experiments.budget import ensemble_members, evaluation_batch, evaluation_bytes
+
+    many = SURVEY.replace(assimilation=dataclasses.replace(SURVEY.assimilation, members=1000))
+    assert ensemble_members(many) == 0 and evaluation_batch(many) == evaluation_batch(SURVEY)
+    assert evaluation_bytes(many, 5000) == evaluation_bytes(SURVEY, 5000)
+    assert ensemble_members(PAPER) == 100

@@ -1385,3 +1385,35 @@ def test_a_sweep_warns_of_qlearning_cells_blind_to_their_worlds(tmp_path, capsys
     f.write_text(f.read_text().replace('base = "survey"', 'base = "paper"').replace(
         "crps-flux", "kl"))
     assert main(["sweep", str(f), "--out", str(tmp_path / "o"), "--dry-run", "--strict"]) == 0
+
+
+
+def test_a_cells_evaluation_steps_as_evaluate_does_and_only_changed_cells_change_ids(
+        tmp_path):
+    # the sweep had stepped every cell's flights 8192 at a time: a 300 x 300 survey cell
+    # asked for 13.4 GiB where `evaluate` steps 11 flights at a time; the ids of cells at the
+    # full batch (most) are the ids computed before
+    from fluxpilot.agents import get_policy
+    from fluxpilot.env.dynamics import SamplingDynamics
+    from fluxpilot.experiments.budget import evaluation_batch
+    from fluxpilot.experiments.evaluation import evaluate
+    from fluxpilot.experiments.sweep import CellTask, _evaluation_rng, run_cell
+    from fluxpilot.model.footprint import build_footprint
+
+    starts = [("upwind", (0, 9))]
+    assert cell_id(PAPER, "tomax", None, 0, starts) == "363d723cd98b50f2"    # as before
+    sweep = sweep_from_mapping({"scenario": {"flight": {"observations": 3}},
+                                "axes": {"assimilation": {"members": [100, 3000]},
+                                         "agent": ["tomax"]},
+                                "evaluation": {"starts": ["upwind"], "flights": 1500}})
+    small, large = sweep.cells
+    assert evaluation_batch(small.scenario) == 8192
+    assert evaluation_batch(large.scenario) == 2**22 // 3000 < 1500
+    (tmp_path / "cells").mkdir()
+    rec = run_cell(CellTask(large, str(tmp_path / "cells")))["record"]
+    s = large.scenario
+    direct = evaluate(get_policy("tomax", s, build_footprint(s)),
+                      SamplingDynamics(s, reward=None), (0, 9), flights=1500,
+                      rng=_evaluation_rng(0, (0, 9)), batch=evaluation_batch(s))
+    got = rec["evaluation"]["starts"]["upwind"]["final_crps"]["mean"]
+    assert got == direct.crps_summary["mean"]

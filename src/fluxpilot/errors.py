@@ -60,6 +60,24 @@ class FluxpilotError(Exception):
     """Base class of the errors caused by user input (files, flags, values)."""
 
 
+class ContractError(FluxpilotError, ValueError):
+    """A registered reward or a policy returned what its contract does not allow (a shape,
+    a type): the user's code is at fault, and the message names the reward or policy.
+    ``of`` says what broke it: ``"reward"`` or ``"actions"`` (a policy's, or a caller's of
+    ``step``)."""
+
+    def __init__(self, message: str, of: str = "reward"):
+        super().__init__(message)
+        self.of = of
+
+
+class PolicyTypeError(ContractError, TypeError):
+    """A registered policy's factory built something that is not a Policy."""
+
+    def __init__(self, message: str):
+        super().__init__(message, of="policy")
+
+
 class ScenarioError(FluxpilotError, ValueError):
     """A scenario value or file is not allowed.
 

@@ -38,7 +38,7 @@ import numpy as np
 from fluxpilot.config.scenario import Scenario
 from fluxpilot.config.validation import check_registry_name
 from fluxpilot.env.dynamics import Observation
-from fluxpilot.errors import FluxpilotError
+from fluxpilot.errors import FluxpilotError, PolicyTypeError
 from fluxpilot.model.footprint import Footprint
 from fluxpilot.model.grid import off_grid
 
@@ -122,9 +122,13 @@ def register_policy(name: str, description: str, *, holds_table: bool = False,
                     world: Callable[[str, Scenario], None] | None = None):
     """Decorator adding a factory ``f(scenario, footprint) -> Policy`` to :data:`POLICIES`
     (``holds_table``, ``world``: see :class:`PolicyEntry`) under ``name`` (lower-case
-    letters, digits, ``-`` and ``_``, as ``--policy`` takes it). A registration lives in the
-    process that made it (:mod:`fluxpilot.env.rewards` notes): the ``fluxpilot`` commands and
-    a sweep's workers know only the policies registered when fluxpilot is imported."""
+    letters, digits, ``-`` and ``_``, as ``--policy`` takes it). ``footprint`` is the
+    paper world's shared :class:`~fluxpilot.model.footprint.Footprint`, and None outside it
+    (:attr:`Scenario.paper_world`), where each flight carries its own plume kernel: a
+    factory there must not need one (or refuse the world with ``world``). A registration
+    lives in the process that made it (:mod:`fluxpilot.env.rewards` notes): the
+    ``fluxpilot`` commands and a sweep's workers know only the policies registered when
+    fluxpilot is imported."""
     check_registry_name("policy", name)
 
     def deco(build):
@@ -189,7 +193,7 @@ def get_policy(name: str, scenario: Scenario, footprint: Footprint) -> Policy:
     check_policy_world(name, scenario)
     policy = entry.build(scenario, footprint)
     if not isinstance(policy, Policy):
-        raise TypeError(f"policy {name!r}: its factory returned {type(policy).__name__}, "
-                        "not a Policy (name, deterministic, reset(starts, mask) and "
-                        "act(observation, action_mask, rng))")
+        raise PolicyTypeError(f"policy {name!r}: its factory returned "
+                              f"{type(policy).__name__}, not a Policy (name, deterministic, "
+                              "reset(starts, mask) and act(observation, action_mask, rng))")
     return policy

@@ -255,16 +255,22 @@ it; 256 flights of one batch cost about as much as a few single ones."""
 
 def readings_note(resolved, start, flight, seed: int) -> str | None:
     """In the paper's world, where every flight's world is the same: the line that says the
-    path shown is one flight's, where a deterministic policy that acts on its readings (a
-    neural agent, infotaxis) flies another path on other readings; None where
+    path shown is one flight's, where the policy draws its moves at random, or where a
+    deterministic policy that acts on its readings (a neural agent) flies another path on
+    other readings; None where
     :data:`READINGS_FLIGHTS` flights with other readings (seed + 1) all fly the path shown (a
     Q-table, a fixed path), or outside the paper's world (:func:`drawn_world` says it there)."""
     from fluxpilot.env.dynamics import SamplingDynamics
     from fluxpilot.experiments.evaluation import fly_paths
 
     policy = resolved.policy
-    if (not resolved.scenario.paper_world or not policy.deterministic
-            or getattr(policy, "cell_and_time_only", False)):
+    if not resolved.scenario.paper_world:
+        return None
+    if not policy.deterministic:
+        return (f"one flight, its moves drawn with seed {seed}: the policy draws its moves at "
+                "random, so another flight flies another path (`fluxpilot evaluate` flies "
+                "many)")
+    if getattr(policy, "cell_and_time_only", False):
         return None
     dyn = SamplingDynamics(resolved.scenario, reward=None, footprint=resolved.footprint)
     paths = fly_paths(policy, dyn, start, READINGS_FLIGHTS,
@@ -475,8 +481,8 @@ def cmd_train(args) -> int:
         scenario = load_scenario(args.scenario)
         config = _train_config(args)
         require_memory(training_bytes(scenario, config.episodes, config.batch),
-                       f"training {config.episodes:,} episodes, {config.batch:,} flights of "
-                       f"{scenario.assimilation.members:,} members a batch, on a "
+                       f"training {config.episodes:,} episodes, {config.batch:,} flights"
+                       f"{_of_members(scenario)} a batch, on a "
                        f"{scenario.grid.nx} x {scenario.grid.ny} grid with "
                        f"{scenario.flight.observations} observations per flight")
         from fluxpilot.env.dynamics import SamplingDynamics
@@ -603,6 +609,15 @@ def cmd_policy(args) -> int:
     return 0
 
 
+def _of_members(scenario) -> str:
+    """The words ``of M members`` for flights that carry an ensemble (none over a source
+    at an unknown cell)."""
+    from fluxpilot.experiments.budget import ensemble_members
+
+    m = ensemble_members(scenario)
+    return f" of {m:,} members" if m else ""
+
+
 def _table_values(name: str, resolved, scenario) -> int:
     """The float64 entries of the (cell, time) table a policy holds: optimal's values
     (nx ny T), a Q-learning run's table or another registered table policy's (taken as large
@@ -636,8 +651,7 @@ def cmd_evaluate(args) -> int:
     table = _table_values(args.policy, resolved, s)
     survey = "" if s.paper_world else " (each with its plume kernel and belief)"
     require_memory(evaluation_bytes(s, flights, table_values=table),
-                   f"evaluating {flights:,} flights of {s.assimilation.members:,} members"
-                   f"{survey} on a {g.nx} x {g.ny} grid of {T:,} observations"
+                   f"evaluating {flights:,} flights{_of_members(s)}{survey} on a {g.nx} x {g.ny} grid of {T:,} observations"
                    + (" with the policy's table of cells and steps" if table else ""))
     dyn = SamplingDynamics(s, reward=None, footprint=resolved.footprint)
     if dyn.footprint is not None:        # the paper's world: one footprint, known before

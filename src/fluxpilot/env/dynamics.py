@@ -31,7 +31,7 @@ import numpy as np
 
 from fluxpilot.config.scenario import PAPER, Scenario
 from fluxpilot.env.rewards import Belief, Reward, get_reward, rewards_for
-from fluxpilot.errors import FluxpilotError
+from fluxpilot.errors import ContractError, FluxpilotError
 from fluxpilot.inference import esmda
 from fluxpilot.inference.exact import usable_footprint
 from fluxpilot.kernels.streams import check_generator
@@ -366,18 +366,23 @@ class SamplingDynamics:
 
         Raises
         ------
-        ValueError
-            An action outside ``0 .. n_actions - 1`` or a batch of the wrong shape.
+        ContractError
+            An action outside ``0 .. n_actions - 1`` or a batch of the wrong shape (a
+            ``ValueError`` too).
         """
+        if actions is None:
+            raise ContractError(f"`actions` must be integers shaped ({state.size},), got None",
+                                of="actions")
         a = np.asarray(actions)
         if a.shape != (state.size,) or not np.issubdtype(a.dtype, np.integer):
-            raise ValueError(f"`actions` must be integers shaped ({state.size},), got "
-                             f"{a.dtype} {a.shape}")
+            raise ContractError(f"`actions` must be integers shaped ({state.size},), got "
+                                f"{a.dtype} {a.shape}", of="actions")
         a = a.astype(np.int64, copy=False)
         if np.any((a < 0) | (a >= self.n_actions)):
-            raise ValueError("actions must be 0-4 (" + ", ".join(
+            raise ContractError("actions must be 0-4 (" + ", ".join(
                 f"{i} {n}" for i, n in enumerate(moves.ACTIONS)) + f") or transits "
-                f"{moves.N_MOVES}-{self.n_actions - 1} (model.grid.transit_action)")
+                f"{moves.N_MOVES}-{self.n_actions - 1} (model.grid.transit_action)",
+                of="actions")
         transit = moves.is_transit(a)
         m = np.where(transit, moves.HOVER, a)
         ok = self.action_mask(state)[np.arange(state.size), m]

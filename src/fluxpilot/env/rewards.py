@@ -35,7 +35,7 @@ from typing import Callable
 import numpy as np
 
 from fluxpilot.config.validation import check_registry_name
-from fluxpilot.errors import FluxpilotError
+from fluxpilot.errors import ContractError, FluxpilotError
 from fluxpilot.inference.scores import (crps_ensemble_from_log, crps_lognormal, entropy_lognormal,
                                        kl_normal)
 
@@ -116,10 +116,19 @@ class Reward:
         """The reward of each flight, shape (flights,) float64. A reward registered with
         ``needs_truth=False`` sees no truth (``true_flux`` and ``source`` are None), so that
         it is what a drone in the field could compute; a result of another shape is a
-        ``ValueError`` naming the reward."""
+        :class:`~fluxpilot.errors.ContractError` (a ``ValueError``) naming the reward."""
         if not self.needs_truth:
             belief = replace(belief, true_flux=None, source=None)
-        r = self.fn(belief)
+            try:
+                r = self.fn(belief)
+            except (TypeError, AttributeError) as exc:
+                # most likely it read the truth it was registered without
+                raise ContractError(
+                    f"reward {self.name!r} raised {type(exc).__name__}: {exc}; it was "
+                    "registered with needs_truth=False, so its belief's true_flux and "
+                    "source are None") from exc
+        else:
+            r = self.fn(belief)
         n = next((len(v) for v in (belief.mean, belief.sd, belief.true_flux, belief.source,
                                    belief.log_flux) if v is not None), None)
         a = None if r is None else np.asarray(r)
@@ -129,7 +138,7 @@ class Reward:
                                                or np.issubdtype(a.dtype, np.integer)):
             got = ("None" if a is None else f"an array of {a.dtype} shaped {a.shape}"
                    if a.ndim else f"one {type(r).__name__}")
-            raise ValueError(f"reward {self.name!r} returned {got}: a reward returns one "
+            raise ContractError(f"reward {self.name!r} returned {got}: a reward returns one "
                              f"number per flight, an array shaped ({n},)")
         return a.astype(np.float64, copy=False)
 
@@ -146,8 +155,9 @@ def register_reward(name: str, description: str, *, needs_truth: bool,
                     needs: str = "ensemble"):
     """Decorator adding a reward function to :data:`REWARDS` under ``name`` (lower-case
     letters, digits, ``-`` and ``_``, as ``--reward`` takes it). The function takes a
-    :class:`Belief` and returns an array shaped (flights,); one registered with
-    ``needs_truth=False`` is given no truth (module notes)."""
+    :class:`Belief` and returns a finite number per flight, an array shaped (flights,) (a
+    nan or inf stops a training); one registered with ``needs_truth=False`` is given no
+    truth (module notes)."""
     check_registry_name("reward", name)
     if needs not in ("ensemble", "posterior"):
         raise ValueError(f"`needs` must be 'ensemble' or 'posterior', got {needs!r}")

@@ -35,9 +35,9 @@ import os
 from fluxpilot.config.scenario import Scenario
 from fluxpilot.errors import FluxpilotError
 
-__all__ = ["MemoryBudgetError", "available_bytes", "evaluation_batch", "evaluation_bytes",
-           "format_bytes", "location_log_bytes", "log_bytes", "require_memory",
-           "survey_flight_bytes", "table_bytes", "training_bytes"]
+__all__ = ["MemoryBudgetError", "available_bytes", "ensemble_members", "evaluation_batch",
+           "evaluation_bytes", "format_bytes", "location_log_bytes", "log_bytes",
+           "require_memory", "survey_flight_bytes", "table_bytes", "training_bytes"]
 
 _ENSEMBLE_ARRAYS = 8
 """(flights, members) float64 arrays alive at once in a step of the dynamics (an upper bound)."""
@@ -118,16 +118,25 @@ def survey_flight_bytes(scenario: Scenario) -> int:
 def training_bytes(scenario: Scenario, episodes: int, batch: int) -> int:
     """Upper bound of the memory a Q-learning training holds (module notes)."""
     flights = min(int(batch), int(episodes))
-    ensembles = flights * (int(scenario.assimilation.members) * 8 * _ENSEMBLE_ARRAYS
+    ensembles = flights * (ensemble_members(scenario) * 8 * _ENSEMBLE_ARRAYS
                            + survey_flight_bytes(scenario))
     return 16 * int(episodes) + 4 * table_bytes(scenario) + ensembles
+
+
+def ensemble_members(scenario: Scenario) -> int:
+    """Members of each flight's ES-MDA ensemble: ``assimilation.members`` where the source is
+    known, 0 where it is at an unknown cell (the exact posterior, no ensemble)."""
+    return int(scenario.assimilation.members) if scenario.source.known else 0
 
 
 def evaluation_batch(scenario: Scenario) -> int:
     """Flights that step together in an evaluation: 8192, fewer for large ensembles so that
     one batch's (flights, members) arrays stay at 32 MiB each, and for a large survey world
-    so that its flights' kernels and beliefs stay at 256 MiB."""
-    n = min(8192, _EVALUATION_ENSEMBLE_VALUES // int(scenario.assimilation.members))
+    so that its flights' kernels and beliefs stay at 256 MiB. An unused key
+    (``assimilation.members`` over a source at an unknown cell) changes nothing: the batch
+    sets the random streams, so the numbers."""
+    members = ensemble_members(scenario)
+    n = min(8192, _EVALUATION_ENSEMBLE_VALUES // members) if members else 8192
     per_flight = survey_flight_bytes(scenario)
     if per_flight:
         n = min(n, _EVALUATION_SURVEY_BYTES // per_flight)
@@ -142,7 +151,7 @@ def evaluation_bytes(scenario: Scenario, flights: int, *, table_values: int = 0,
     twice while it is built."""
     n = min(int(flights), evaluation_batch(scenario) if batch is None else int(batch))
     T = int(scenario.flight.observations)
-    per_batch = n * (int(scenario.assimilation.members) * 8 * _ENSEMBLE_ARRAYS + T * 16
+    per_batch = n * (ensemble_members(scenario) * 8 * _ENSEMBLE_ARRAYS + T * 16
                      + survey_flight_bytes(scenario))
     # 10 arrays of 8 bytes per flight (5 metrics, RMSE, 2 log moments, steps, exact CRPS),
     # each held twice while the batches' pieces are concatenated (measured: 125 MiB for

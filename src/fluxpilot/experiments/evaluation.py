@@ -16,6 +16,7 @@ import numpy as np
 from fluxpilot.agents.base import Policy, first_cells
 from fluxpilot.config.scenario import Scenario
 from fluxpilot.env.dynamics import Flights, SamplingDynamics
+from fluxpilot.errors import ContractError
 from fluxpilot.inference.esmda import MAX_STEPS, TAIL_SDS
 from fluxpilot.inference.exact import crps_exact
 from fluxpilot.inference.marginal import crps_flux
@@ -171,7 +172,14 @@ def _fly(policy: Policy, dyn: SamplingDynamics, starts: np.ndarray, flux, rng,
         on_step(state)
     for t in range(1, dyn.horizon):
         actions = policy.act(dyn.observation(state), dyn.action_mask(state), rng)
-        dyn.step(state, actions, rng)
+        try:
+            dyn.step(state, actions, rng)
+        except ContractError as exc:
+            if exc.of != "actions":
+                raise
+            name = getattr(policy, "name", type(policy).__name__)
+            raise ContractError(f"policy {name!r}: its act() before observation {t}: {exc}",
+                                of="actions") from None
         cells[:, t, 0], cells[:, t, 1] = state.x, state.y
         if on_step is not None:
             on_step(state)
@@ -241,6 +249,10 @@ def evaluate(policy: Policy, dynamics: SamplingDynamics, start, *, flights: int 
     flux : float or "prior"
         True flux (mg m^-2 s^-1), or ``"prior"``: drawn from the prior for every flight.
     rng : numpy.random.Generator
+        One stream for the flights and their scores: in a survey world the CRPS of the
+        flux marginal after every observation draws from it (:func:`step_scores`), so a
+        loop of ``reset``/``step`` flies the same flights only if it calls
+        :func:`step_scores` after the reset and after every step, as evaluate does.
     batch : int
         Flights stepping together (memory bound only; results do not depend on it beyond
         the random streams).

@@ -66,6 +66,11 @@ def resolve_policy(spec: str, scenario: Scenario | None = None,
             raise FluxpilotError(f"{source}: {exc}") from None
         k = footprint or scenario_footprint(s)
         return ResolvedPolicy(policy, s, k)
+    if spec in POLICIES and (Path(spec) / "run.json").is_file():
+        # a run trained into ./grid would otherwise be the built-in grid without a word
+        raise FluxpilotError(f"{spec!r} names both the policy {spec} and the run folder "
+                             f"{spec}/ here: write ./{spec} for the run folder, or run from "
+                             "another folder for the policy")
     if spec in POLICIES:
         s = scenario or PAPER
         k = footprint or scenario_footprint(s)

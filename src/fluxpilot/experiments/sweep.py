@@ -102,6 +102,7 @@ from fluxpilot.env.rewards import REWARDS
 from fluxpilot.errors import FluxpilotError, InputFileError, ScenarioError, is_number, quote
 from fluxpilot.experiments.engines import (Completed, DaskEngine, LocalEngine, WorkerDied,
                                            available_cpus)
+from fluxpilot.experiments.budget import evaluation_batch
 from fluxpilot.experiments.evaluation import EvaluationResult, evaluate
 from fluxpilot.experiments.neural import check_neural_config
 from fluxpilot.experiments.progress import format_duration, format_rate
@@ -121,6 +122,9 @@ __all__ = ["AGENTS", "CELL_FORMAT", "Axis", "Cell", "CellInterrupted", "CellTask
 
 CELL_FORMAT = 1
 """Version of what a cell computes and writes; part of its identity."""
+_FULL_BATCH = 8192
+"""``evaluate``'s default batch, which every cell's evaluation used before it took
+:func:`~fluxpilot.experiments.budget.evaluation_batch`'s."""
 _EVALUATION_STREAM = 1
 """First word of the spawn key of the evaluation flights' seed sequence (training: none)."""
 _TABLES = ("sweep", "scenario", "axes", "evaluation", "agents")
@@ -332,7 +336,8 @@ def cell_id(scenario: Scenario, agent: str, config, seed: int, starts) -> str:
     >>> a == cell_id(PAPER, "tomax", None, 1, [("upwind", (0, 9))])
     False
     """
-    return _cell_id(_scenario_content(scenario), agent, config, seed, starts)
+    return _cell_id(_scenario_content(scenario), agent, config, seed, starts,
+                    evaluation_batch(scenario))
 
 
 def _scenario_content(scenario: Scenario) -> dict:
@@ -347,10 +352,15 @@ def _scenario_content(scenario: Scenario) -> dict:
     return content
 
 
-def _cell_id(content: dict, agent: str, config, seed: int, starts) -> str:
+def _cell_id(content: dict, agent: str, config, seed: int, starts, batch: int) -> str:
     what = {"cell_format": CELL_FORMAT, "scenario": content, "agent": agent,
             "config": None if config is None else asdict(config), "seed": int(seed),
             "starts": [[n, int(c[0]), int(c[1])] for n, c in starts]}
+    if batch != _FULL_BATCH:
+        # the flights step evaluation_batch at a time (a large ensemble or survey world),
+        # as `evaluate` steps them, which draws other flights than the cells computed
+        # before at 8192: those are computed again, the others keep their ids
+        what["batch"] = int(batch)
     return hashlib.sha256(canonical(what).encode()).hexdigest()[:16]
 
 
@@ -813,7 +823,8 @@ def sweep_from_mapping(data: Mapping[str, Any], *, file: str | None = None,
                         except (ValueError, FluxpilotError) as exc:
                             raise _config_error(a, agent_params.get(a, {}), exc) from None
                     label = AGENTS[a].label(config) if a in AGENTS else a
-                    cid = _cell_id(content, a, config, seed, resolved_starts)
+                    cid = _cell_id(content, a, config, seed, resolved_starts,
+                                   evaluation_batch(s))
                     cells.append(Cell(cid, len(cells), values, a, r, int(seed), config, s,
                                       tuple(resolved_starts), label))
     ids = [c.id for c in cells]
@@ -1045,7 +1056,7 @@ def run_cell(task: CellTask) -> dict:
         dyn = SamplingDynamics(s, reward=None, footprint=footprint)
         results = {name: evaluate(policy, dyn, start, flights=s.evaluation.flights,
                                   flux=s.evaluation.flux, rng=_evaluation_rng(cell.seed, start),
-                                  start_name=name)
+                                  start_name=name, batch=evaluation_batch(s))
                    for name, start in cell.starts}
         timings["evaluate"] = round(time.perf_counter() - t0, 4)
         write_npz(tmp / "evaluation.npz", starts=np.array(list(results)),

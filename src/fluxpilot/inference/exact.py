@@ -17,6 +17,9 @@ import numpy as np
 __all__ = ["FOOTPRINT_FLOOR", "ExactPosterior", "background_posterior", "crps_exact",
            "exact_posterior", "posterior_grids", "sufficient_statistics", "usable_footprint"]
 
+# numpy >= 2.0 names it trapezoid; numpy 1.26, which the requirements allow, trapz
+_trapezoid = getattr(np, "trapezoid", None) or np.trapz
+
 
 FOOTPRINT_FLOOR = 1e-150
 """Footprints below this (ppm per mg m^-2 s^-1) enter the running sums as 0
@@ -170,7 +173,7 @@ class ExactPosterior:
         return float(self.quantile(0.5))
 
     def _expect(self, g) -> float:
-        return float(np.trapezoid(g * self.density, self.log_flux))
+        return float(_trapezoid(g * self.density, self.log_flux))
 
     @property
     def mean(self) -> float:
@@ -292,7 +295,7 @@ def exact_posterior(obs_ppm, footprint, *, background_ppm: float, obs_var, prior
         hi = grid[min(keep[-1] + 1, grid.size - 1)] + step
         grid = np.linspace(lo, hi, int(points))
     dens = np.exp(lp - lp.max())
-    dens /= np.trapezoid(dens, grid)
+    dens /= _trapezoid(dens, grid)
     return ExactPosterior(grid, dens)
 
 
@@ -381,7 +384,7 @@ def posterior_grids(info, score, *, prior_log_mean: float, prior_log_sd: float,
     u = a + (b - a) * np.linspace(0.0, 1.0, int(points))[None, :]
     lp = _log_post_batch(u, info, score, mu0, s0)
     dens = np.exp(lp - lp.max(axis=1, keepdims=True))
-    dens /= np.trapezoid(dens, u, axis=1)[:, None]
+    dens /= _trapezoid(dens, u, axis=1)[:, None]
     return u, dens
 
 

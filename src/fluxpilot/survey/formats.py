@@ -456,10 +456,13 @@ def parse_ulog(raw: bytes, scenario: Scenario, options: LogOptions, *, name: str
     """
     try:
         from pyulog import ULog
-        from pyulog.exceptions import ULogException
     except ImportError:
         raise InputFileError(f"{name}: reading PX4 ULog files needs the pyulog package: "
                              "pip install 'fluxpilot[ulog]' (or pip install pyulog)") from None
+    try:
+        from pyulog.exceptions import ULogException
+    except ImportError:       # pyulog < 1.3 has no such module: its errors are the others
+        ULogException = struct.error
     o = options
     if o.gas_field is None:
         raise InputFileError(f"{name}: a ULog needs the topic and field of the gas reading: "
