@@ -135,3 +135,28 @@ def test_field_use_does_not_load_gymnasium_or_matplotlib():
             "print(sorted(m for m in ('gymnasium', 'matplotlib', 'torch') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
+
+
+def test_a_read_only_install_and_home_cache_the_kernels_in_the_temporary_folder(tmp_path,
+                                                                                 monkeypatch):
+    # numba raised at import ("cannot cache function ...: no locator available"), so every
+    # command, --version too, was a traceback in a read-only image run with HOME=/
+    import os
+    import tempfile
+
+    import fluxpilot
+
+    home = tmp_path / "cache"
+    monkeypatch.delenv("NUMBA_CACHE_DIR", raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(home))
+    assert fluxpilot._numba_cache_dir() is None        # an install numba can write beside
+    writable = {os.path.dirname(fluxpilot.__file__): False, str(home / "numba"): False}
+    real = os.access
+    monkeypatch.setattr(os, "access", lambda p, mode: writable.get(str(p), real(p, mode)))
+    assert fluxpilot._numba_cache_dir().startswith(os.path.join(tempfile.gettempdir(),
+                                                                "fluxpilot-numba-"))
+    writable[str(home / "numba")] = True                 # numba's own user-wide cache
+    assert fluxpilot._numba_cache_dir() is None
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path / "mine"))   # the user's choice
+    writable[str(home / "numba")] = False
+    assert fluxpilot._numba_cache_dir() is None

@@ -1524,3 +1524,32 @@ def test_an_unused_ensemble_size_does_not_change_a_survey_evaluation():
     assert ensemble_members(many) == 0 and evaluation_batch(many) == evaluation_batch(SURVEY)
     assert evaluation_bytes(many, 5000) == evaluation_bytes(SURVEY, 5000)
     assert ensemble_members(PAPER) == 100
+
+
+def test_a_librarys_deprecation_of_another_library_is_not_a_warning_of_ours(monkeypatch):
+    # matplotlib 3.8 under pyparsing 3.3: eleven "'parseAll' argument is deprecated" lines
+    # on every figure, and --strict exit 3
+    import warnings
+
+    import importlib
+
+    cli = importlib.import_module("fluxpilot.cli.main")
+
+    def noisy(args):
+        warnings.warn_explicit("'parseAll' argument is deprecated", DeprecationWarning,
+                               "/somewhere/site-packages/matplotlib/_mathtext.py", 1)
+        return 0
+
+    monkeypatch.setitem(cli.COMMANDS, "field", noisy)
+    code, _, err = _run(["field", "--strict"])
+    assert code == 0 and err == ""
+
+    def ours(args):
+        warnings.warn_explicit("a warning of ours", DeprecationWarning, cli.__file__, 1)
+        warnings.warn_explicit("a library's runtime warning", RuntimeWarning,
+                               "/somewhere/site-packages/numpy/x.py", 1)
+        return 0
+
+    monkeypatch.setitem(cli.COMMANDS, "field", ours)
+    code, _, err = _run(["field", "--strict"])
+    assert code == 3 and "a warning of ours" in err and "runtime warning" in err

@@ -27,6 +27,38 @@ meets its handler, not a traceback). The Gymnasium environments are registered w
 __all__ = ["PAPER", "FluxpilotError", "Scenario", "ScenarioError", "__version__",
            "load_scenario"]
 
+import os as _os
+
+
+def _numba_cache_dir() -> str | None:
+    """Where numba must cache the kernels, or None where it can itself: every kernel is
+    compiled with ``cache=True``, and numba raises at import when neither the install (a
+    read-only image) nor the user's cache folder (a home that cannot be written, as when
+    an image is run as another user) takes the cache. Then a folder of the temporary
+    directory does, unless ``NUMBA_CACHE_DIR`` says where."""
+    if _os.environ.get("NUMBA_CACHE_DIR") or _os.access(_os.path.dirname(__file__), _os.W_OK):
+        return None
+    user = _os.path.join(_os.environ.get("XDG_CACHE_HOME")
+                         or _os.path.join(_os.path.expanduser("~"), ".cache"), "numba")
+    try:
+        _os.makedirs(user, exist_ok=True)
+        if _os.access(user, _os.W_OK):
+            return None
+    except OSError:
+        pass
+    import tempfile
+
+    return _os.path.join(tempfile.gettempdir(), f"fluxpilot-numba-{getattr(_os, 'getuid', int)()}")
+
+
+_cache = _numba_cache_dir()
+if _cache is not None:
+    _os.environ["NUMBA_CACHE_DIR"] = _cache    # read when numba is imported
+    import sys as _sys
+
+    if "numba" in _sys.modules:                 # imported before fluxpilot: tell it now
+        _sys.modules["numba"].config.CACHE_DIR = _cache
+
 _LAZY = {"PAPER": "fluxpilot.config", "Scenario": "fluxpilot.config",
          "load_scenario": "fluxpilot.config", "FluxpilotError": "fluxpilot.errors",
          "ScenarioError": "fluxpilot.errors"}

@@ -609,6 +609,15 @@ def cmd_policy(args) -> int:
     return 0
 
 
+def _library_deprecation(w: warnings.WarningMessage) -> bool:
+    """Whether a caught warning is one library's deprecation of another's use of it (e.g.
+    pyparsing's of matplotlib 3.8's calls): nothing the user can act on, and under
+    ``--strict`` no reason to fail a command whose numbers it does not touch."""
+    here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    return (issubclass(w.category, (DeprecationWarning, PendingDeprecationWarning))
+            and not os.path.abspath(str(w.filename)).startswith(here + os.sep))
+
+
 def _of_members(scenario) -> str:
     """The words ``of M members`` for flights that carry an ensemble (none over a source
     at an unknown cell)."""
@@ -651,7 +660,8 @@ def cmd_evaluate(args) -> int:
     table = _table_values(args.policy, resolved, s)
     survey = "" if s.paper_world else " (each with its plume kernel and belief)"
     require_memory(evaluation_bytes(s, flights, table_values=table),
-                   f"evaluating {flights:,} flights{_of_members(s)}{survey} on a {g.nx} x {g.ny} grid of {T:,} observations"
+                   f"evaluating {flights:,} flights{_of_members(s)}{survey} on a {g.nx} x "
+                   f"{g.ny} grid of {T:,} observations"
                    + (" with the policy's table of cells and steps" if table else ""))
     dyn = SamplingDynamics(s, reward=None, footprint=resolved.footprint)
     if dyn.footprint is not None:        # the paper's world: one footprint, known before
@@ -1157,7 +1167,7 @@ def _main(argv: list[str] | None, interrupted: StopRequest) -> int:
                 status = COMMANDS[command](args)
             finally:
                 for text in dict.fromkeys(f"{w.message} ({w.category.__name__})"
-                                          for w in caught):
+                                          for w in caught if not _library_deprecation(w)):
                     warn(args, text)
         if status == 0 and args._warnings and getattr(args, "strict", False):
             print(f"fluxpilot {command}: {len(args._warnings)} warning(s) under --strict: exit "
