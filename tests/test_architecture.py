@@ -153,8 +153,14 @@ def test_a_read_only_install_and_home_cache_the_kernels_in_the_temporary_folder(
     writable = {os.path.dirname(fluxpilot.__file__): False, str(home / "numba"): False}
     real = os.access
     monkeypatch.setattr(os, "access", lambda p, mode: writable.get(str(p), real(p, mode)))
-    assert fluxpilot._numba_cache_dir().startswith(os.path.join(tempfile.gettempdir(),
-                                                                "fluxpilot-numba-"))
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    own = tmp_path / f"fluxpilot-numba-{os.getuid()}"
+    assert fluxpilot._numba_cache_dir() == str(own)
+    assert own.stat().st_mode & 0o777 == 0o700
+    own.chmod(0o777)            # a folder others may write (or another user's): not trusted,
+    other = fluxpilot._numba_cache_dir()     # numba's index files being pickles
+    assert other != str(own) and os.path.basename(other).startswith("fluxpilot-numba-")
+    assert os.stat(other).st_mode & 0o777 == 0o700
     writable[str(home / "numba")] = True                 # numba's own user-wide cache
     assert fluxpilot._numba_cache_dir() is None
     monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path / "mine"))   # the user's choice

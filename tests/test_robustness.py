@@ -1477,7 +1477,7 @@ def test_the_python_api_checks_quote_what_was_given():
     (["sweep", "--example", "--jobs", "3", "--dry-run"], "--jobs, --dry-run would do nothing"),
     (["sweep", "--example", "--jobs", "100000000"], "--jobs"),
     (["train", "--agent", "ppo", "--reward", "kl", "--epochs", "101", "--episodes", "64"],
-     "`epochs` must be at most 100"),
+     "`epochs` = 101 is not allowed: at most 100"),
 ])
 def test_an_option_that_would_do_nothing_or_never_end_is_refused(argv, said, tmp_path,
                                                                   monkeypatch):
@@ -1500,17 +1500,21 @@ def test_a_sweep_refuses_a_huge_jobs_count_by_name():
     assert LocalEngine(MAX_JOBS).slots == MAX_JOBS
 
 
-def test_neural_configs_bound_the_work_of_one_iteration():
+def test_new_neural_trainings_bound_the_work_of_one_iteration():
+    # a run trained before the bound (epochs 101) is still loaded: only new trainings refuse
     pytest.importorskip("torch")
     from fluxpilot.agents.dqn import MAX_REPLAY_RATIO, DQNConfig
     from fluxpilot.agents.ppo import MAX_EPOCHS, PPOConfig
+    from fluxpilot.errors import FluxpilotError
+    from fluxpilot.experiments.neural import check_neural_config
 
-    assert PPOConfig(epochs=MAX_EPOCHS).epochs == MAX_EPOCHS
-    with pytest.raises(ValueError, match="`epochs` must be at most"):
-        PPOConfig(epochs=10**8)
-    assert DQNConfig(replay_ratio=MAX_REPLAY_RATIO).replay_ratio == MAX_REPLAY_RATIO
-    with pytest.raises(ValueError, match="`replay_ratio` must be at most"):
-        DQNConfig(replay_ratio=1e9)
+    check_neural_config(PPOConfig(epochs=MAX_EPOCHS), PAPER)
+    check_neural_config(DQNConfig(replay_ratio=MAX_REPLAY_RATIO), PAPER)
+    for config, said in ((PPOConfig(epochs=10**8), "`epochs` = 100000000 is not allowed"),
+                         (DQNConfig(replay_ratio=1e9), "`replay_ratio` = 1000000000.0 is not")):
+        with pytest.raises(FluxpilotError, match=said):
+            check_neural_config(config, PAPER)
+        check_neural_config(config, PAPER, new=False)      # a run folder's, as trained
 
 
 def test_an_unused_ensemble_size_does_not_change_a_survey_evaluation():

@@ -146,6 +146,9 @@ def test_a_study_of_any_declared_wind_draws_its_example_worlds_and_labels_its_ra
     words = _world_words(sc)
     assert "the wind speed and stability B-D drawn for every flight" in words
     assert words.startswith("the source at an unknown cell of the 10 x 10 grid (uniform prior)")
+    fixed = SURVEY.replace(weather=replace(SURVEY.weather, wind_direction_deg=direction,
+                                           stability="C"))
+    assert _world_words(fixed).endswith(" drawn for every flight, stability C")
     assert _world_words(SURVEY) == ("the source at an unknown cell of the 10 x 10 grid (uniform "
                                     "prior), the wind from 280-360 degrees and stability B-D "
                                     "drawn for every flight")

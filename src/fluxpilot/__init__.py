@@ -35,7 +35,9 @@ def _numba_cache_dir() -> str | None:
     compiled with ``cache=True``, and numba raises at import when neither the install (a
     read-only image) nor the user's cache folder (a home that cannot be written, as when
     an image is run as another user) takes the cache. Then a folder of the temporary
-    directory does, unless ``NUMBA_CACHE_DIR`` says where."""
+    directory does, unless ``NUMBA_CACHE_DIR`` says where: this user's own
+    ``fluxpilot-numba-UID`` (mode 0700), or where another user holds that name (numba's
+    index files are pickles, which must not come from them) a fresh private one."""
     if _os.environ.get("NUMBA_CACHE_DIR") or _os.access(_os.path.dirname(__file__), _os.W_OK):
         return None
     user = _os.path.join(_os.environ.get("XDG_CACHE_HOME")
@@ -46,10 +48,19 @@ def _numba_cache_dir() -> str | None:
             return None
     except OSError:
         pass
+    import stat
     import tempfile
 
-    return _os.path.join(tempfile.gettempdir(), f"fluxpilot-numba-{getattr(_os, 'getuid', int)()}")
-
+    uid = getattr(_os, "getuid", int)()
+    path = _os.path.join(tempfile.gettempdir(), f"fluxpilot-numba-{uid}")
+    try:
+        _os.makedirs(path, mode=0o700, exist_ok=True)
+        st = _os.lstat(path)
+        if stat.S_ISDIR(st.st_mode) and st.st_uid == uid and not st.st_mode & 0o077:
+            return path
+    except OSError:
+        pass
+    return tempfile.mkdtemp(prefix="fluxpilot-numba-")
 
 _cache = _numba_cache_dir()
 if _cache is not None:

@@ -52,8 +52,10 @@ __all__ = ["DQNConfig", "DQNPolicy", "TrainingInterrupted", "build_networks", "d
 
 
 MAX_REPLAY_RATIO = 100.0
-"""Most transitions learned from per transition flown: a stop (Ctrl-C) is honoured between
-iterations, so an iteration's gradient steps must end; DQN's usual ratios are 0.25-8."""
+"""Most transitions learned from per transition flown that a new training may ask for
+(:func:`~fluxpilot.experiments.neural.check_neural_config`): a stop (Ctrl-C) is honoured
+between iterations, so an iteration's gradient steps must end; DQN's usual ratios are
+0.25-8."""
 
 
 @dataclass(frozen=True)
@@ -123,9 +125,6 @@ class DQNConfig:
         if self.reward_form not in ("sum", "final"):
             raise ValueError(f"`reward_form` must be 'sum' or 'final', got {self.reward_form!r}")
         check_coefficients(self, {"max_grad_norm": "(0, inf)", "replay_ratio": "(0, inf)"})
-        if self.replay_ratio > MAX_REPLAY_RATIO:
-            raise ValueError(f"`replay_ratio` must be at most {MAX_REPLAY_RATIO:g} (transitions "
-                             f"learned from per transition flown), got {self.replay_ratio!r}")
         if self.reward_scale is not None:
             check_coefficients(self, {"reward_scale": "(0, inf)"})
         ls = self.learning_starts

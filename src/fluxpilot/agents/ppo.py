@@ -91,8 +91,9 @@ def default_encoder(scenario: Scenario) -> str:
 
 
 MAX_EPOCHS = 100
-"""Most passes over one iteration's flights: a stop (Ctrl-C) is honoured between
-iterations, so an iteration must end; PPO's usual 3-10 passes are far below it."""
+"""Most passes over one iteration's flights a new training may ask for
+(:func:`~fluxpilot.experiments.neural.check_neural_config`): a stop (Ctrl-C) is honoured
+between iterations, so an iteration must end; PPO's usual 3-10 passes are far below it."""
 
 
 @dataclass(frozen=True)
@@ -168,9 +169,6 @@ class PPOConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"`{name}` must be an integer >= 1, got {v!r}")
-        if self.epochs > MAX_EPOCHS:
-            raise ValueError(f"`epochs` must be at most {MAX_EPOCHS} (passes over one "
-                             f"iteration's flights), got {self.epochs}")
         check_seed(self.seed)
         check_coefficients(self, {"learning_rate": "(0, 1)", "gamma": "[0, 1]",
                                   "gae_lambda": "[0, 1]"})

@@ -364,8 +364,9 @@ def cmd_plan(args) -> int:
                              f"{args.format} plan has none: leave it out, or write --format "
                              "qgc (an --out ending in .plan)")
     if args.force and not args.out:
-        raise FluxpilotError("--force overwrites the --out file; without --out the plan goes "
-                             "to standard output")
+        raise FluxpilotError("--force overwrites the --out file; the plan goes to standard "
+                             "output here (no --out, or --out -), which has nothing to "
+                             "overwrite: leave --force out")
     if args.out:
         check_writable(args.out, force=args.force)
     flight = policy_flight(resolved, start)

@@ -74,7 +74,10 @@ def check_neural_config(config, scenario: Scenario, *, new: bool = True):
     a training would check it before writing anything: the reward scores the world's belief,
     the encoder's parts exist there and the network can read its rows; for a ``new``
     training (not a run folder's, which was trained as it says), also that a ``final``
-    reward form scores a belief, not an increment (:data:`~fluxpilot.env.rewards.STEP_REWARDS`).
+    reward form scores a belief, not an increment (:data:`~fluxpilot.env.rewards.STEP_REWARDS`),
+    and that one iteration's work ends (PPO's ``epochs`` at most
+    :data:`~fluxpilot.agents.ppo.MAX_EPOCHS`, DQN's ``replay_ratio`` at most
+    :data:`~fluxpilot.agents.dqn.MAX_REPLAY_RATIO`: a stop waits for it).
 
     Raises
     ------
@@ -95,6 +98,8 @@ def check_neural_config(config, scenario: Scenario, *, new: bool = True):
                              "is an observation's increment: use reward_form 'sum' (summed, "
                              "the whole KL), or the reward kl")
     check_network(config.network, Encoder(config.encoder, scenario))
+    if new:
+        _check_iteration_work(config)
     if config.threads > MAX_THREADS:
         # torch took 120 s for what 1 thread does in 1 s at 5,000, and crashed at 100,000
         raise FluxpilotError(f"`threads` = {config.threads} is not allowed: at most "
@@ -107,6 +112,23 @@ def check_neural_config(config, scenario: Scenario, *, new: bool = True):
                              f"grid the farthest cell is {far} cells away, so at most {far}")
     _check_teacher(config, scenario)
     return config
+
+
+def _check_iteration_work(config) -> None:
+    """Refuse a new training whose one iteration would not end in reasonable time."""
+    from fluxpilot.agents.dqn import MAX_REPLAY_RATIO
+    from fluxpilot.agents.ppo import MAX_EPOCHS
+
+    epochs = getattr(config, "epochs", None)
+    if epochs is not None and epochs > MAX_EPOCHS:
+        raise FluxpilotError(f"`epochs` = {epochs} is not allowed: at most {MAX_EPOCHS} "
+                             "(passes over one iteration's flights; a stop waits for the "
+                             "iteration's end)")
+    ratio = getattr(config, "replay_ratio", None)
+    if ratio is not None and ratio > MAX_REPLAY_RATIO:
+        raise FluxpilotError(f"`replay_ratio` = {ratio!r} is not allowed: at most "
+                             f"{MAX_REPLAY_RATIO:g} (transitions learned from per transition "
+                             "flown; a stop waits for the iteration's end)")
 
 
 def _check_teacher(config, scenario: Scenario) -> None:

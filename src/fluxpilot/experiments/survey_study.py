@@ -398,10 +398,17 @@ def _world_words(scenario: Scenario) -> str:
             range(c[0], c[-1] + 1)) else "stability " + ", ".join(letters))
     else:
         stab = f"stability {STABILITY_LETTERS[int(st)]}"
-    speeds = isinstance(w.wind_speed_m_s, Distribution)
-    return (f"the source at an unknown cell of the {g.nx} x {g.ny} grid ({prior}), {wind}"
-            + (", the wind speed" if speeds else "") + f" and {stab}"
-            + (" drawn for every flight" if w.varies else ""))
+    parts = [(wind, isinstance(d, Distribution)),
+             ("the wind speed", isinstance(w.wind_speed_m_s, Distribution)),
+             (stab, isinstance(st, Distribution))]
+    drawn = [p for p, varies in parts if varies]
+    fixed = [p for p, varies in parts[::2] if not varies]    # a fixed speed goes unsaid
+    words = list(fixed)
+    if drawn:
+        listed = ", ".join(drawn[:-1]) + " and " + drawn[-1] if len(drawn) > 1 else drawn[0]
+        words.insert(0, listed + " drawn for every flight")
+    return (f"the source at an unknown cell of the {g.nx} x {g.ny} grid ({prior}), "
+            + ", ".join(words))
 
 
 def _label(name: str) -> str:
