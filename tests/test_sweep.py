@@ -1417,3 +1417,45 @@ def test_a_cells_evaluation_steps_as_evaluate_does_and_only_changed_cells_change
                       rng=_evaluation_rng(0, (0, 9)), batch=evaluation_batch(s))
     got = rec["evaluation"]["starts"]["upwind"]["final_crps"]["mean"]
     assert got == direct.crps_summary["mean"]
+
+
+@pytest.mark.parametrize("text, said", [
+    # the same cell twice had been two strata: the sem 0.105 where one start gives 0.148
+    ('[axes]\nagent = ["tomax"]\n[evaluation]\nflights = 20\nstarts = ["upwind", "0,9"]\n',
+     "line 5: evaluation.starts = ['upwind', '0,9'] is not allowed: 'upwind' and '0,9' are "
+     "the same cell (0, 9): its flights would count twice"),
+    # a start the base does not have: a KeyError traceback
+    ('[axes]\nagent = ["tomax"]\nstarts.upwnid = [[0, 9], [0, 8]]\n',
+     "line 3: axes.starts.upwnid = [[0, 9], [0, 8]] is not allowed: an axis moves one of the "
+     "base's starts (upwind, crosswind, downwind)"),
+    # trainings that cannot fit: the run had made its folder, then failed the cell
+    ('[axes]\nagent = ["qlearning"]\n[agents.qlearning]\nepisodes = 1000000000000\n',
+     "training 1,000,000,000,000 episodes, 4,096 flights a batch would need about 14.6 TiB"),
+    # a BOM had cost the line
+    ('\ufeff[sweep]\nname = "t"\ndesign = "grd"\n[axes]\nagent = ["tomax"]\n',
+     "line 3: sweep.design = 'grd' is not allowed"),
+])
+def test_a_sweep_file_is_refused_in_one_line_naming_its_line(text, said, tmp_path, capsys):
+    f = tmp_path / "s.toml"
+    f.write_text(text, encoding="utf-8")
+    assert main(["sweep", str(f), "--dry-run", "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert said in err and err.count("\n") == 1, err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["s.toml"]
+
+
+def test_a_dry_run_refuses_the_folders_the_run_would_and_names_a_bad_default_name(tmp_path,
+                                                                                   capsys):
+    f = tmp_path / "ok.toml"
+    f.write_text('[axes]\nagent = ["tomax"]\n[evaluation]\nflights = 20\n')
+    (tmp_path / "afile").write_text("x")
+    (tmp_path / "dangling").symlink_to(tmp_path / "nowhere")
+    for out, said in ((tmp_path / "afile" / "sub", "afile is not a folder"),
+                      (tmp_path / "dangling", "exists and is not a folder (a link to nothing)")):
+        assert main(["sweep", str(f), "--dry-run", "--out", str(out)]) == 2
+        assert said in capsys.readouterr().err
+    bad = tmp_path / "_x.toml"          # its default name begins with "_"
+    bad.write_text(f.read_text())
+    assert main(["sweep", str(bad), "--dry-run", "--out", str(tmp_path / "o")]) == 2
+    assert ("the file's name gives the sweep's default name '_x', which is not one"
+            in capsys.readouterr().err)

@@ -133,6 +133,7 @@ def _locate(text: str, key: str) -> int | None:
     """
     if not key:
         return None
+    text = text.removeprefix("\ufeff")    # as the reader skips it: line 1 is the BOM's line
     # a whole line [name], [a.b] or [[name]] (an array of tables, which no scenario key is):
     # not a row [1, 1], of a list written one row per line
     # a key's parts: bare, or quoted with any characters ("Bad!" had matched no key, and its

@@ -163,8 +163,9 @@ class TrainableAgent:
         What to install when the config's module cannot be imported.
     check : callable(config, scenario), optional
         Raises (``ValueError``, ``FluxpilotError``) where the config cannot train in the
-        cell's world (an unknown network or encoder part), so that the sweep file is refused
-        when it is read rather than every such cell failing when it runs.
+        cell's world (an unknown network or encoder part, a training that would not fit in
+        memory), so that the sweep file is refused when it is read rather than every such
+        cell failing when it runs.
     """
 
     name: str
@@ -202,6 +203,25 @@ def _train_qlearning(folder: RunFolder, scenario: Scenario, config: QLearningCon
     return load_run(folder.path)
 
 
+def _check_qlearning(config, scenario: Scenario) -> None:
+    """A Q-learning cell's training fits in memory (as ``fluxpilot train`` checks)."""
+    from fluxpilot.experiments.budget import require_memory, training_bytes
+
+    require_memory(training_bytes(scenario, config.episodes, config.batch),
+                   f"training {config.episodes:,} episodes, {config.batch:,} flights a batch")
+
+
+def _check_neural(config, scenario: Scenario) -> None:
+    """A PPO or DQN cell's configuration trains in the cell's world and fits in memory."""
+    from fluxpilot.experiments.budget import require_memory
+    from fluxpilot.experiments.neural import training_bytes
+
+    config = check_neural_config(config, scenario)
+    require_memory(training_bytes(config, scenario),
+                   f"training {config.episodes:,} episodes with {config.flights:,} flights "
+                   "an iteration")
+
+
 def _train_neural(folder: RunFolder, scenario: Scenario, config, command: str, *,
                   agent: str) -> Run:
     from fluxpilot.experiments.neural import agent_module, run_neural_training
@@ -219,17 +239,17 @@ AGENTS: dict[str, TrainableAgent] = {
     "qlearning": TrainableAgent(
         "qlearning", "tabular Q-learning (fluxpilot train)",
         "fluxpilot.agents.qlearning:QLearningConfig", train=_train_qlearning,
-        label=lambda config: f"rl-{config.reward}"),
+        label=lambda config: f"rl-{config.reward}", check=_check_qlearning),
     "ppo": TrainableAgent(
         "ppo", "PPO, a neural policy (fluxpilot train --agent ppo)",
         "fluxpilot.agents.ppo:PPOConfig", train=functools.partial(_train_neural, agent="ppo"),
         label=lambda config: f"ppo-{config.reward}", install="pip install 'fluxpilot[deep]'",
-        check=check_neural_config),
+        check=_check_neural),
     "dqn": TrainableAgent(
         "dqn", "DQN, a neural Q-function (fluxpilot train --agent dqn)",
         "fluxpilot.agents.dqn:DQNConfig", train=functools.partial(_train_neural, agent="dqn"),
         label=lambda config: f"dqn-{config.reward}", install="pip install 'fluxpilot[deep]'",
-        check=check_neural_config),
+        check=_check_neural),
 }
 """Trainable agent kinds by name: a new kind is one entry. The registered baselines
 (:data:`fluxpilot.agents.POLICIES`) need none."""
@@ -397,6 +417,7 @@ def _locate(text: str, key: str) -> int | None:
     """
     if not text or not key:
         return None
+    text = text.removeprefix("\ufeff")    # as the reader skips it
 
     def split(k: str) -> list[str]:
         out = []
@@ -619,9 +640,14 @@ def sweep_from_mapping(data: Mapping[str, Any], *, file: str | None = None,
     head = dict(data.get("sweep", {}))
     _check_table(head, "sweep.", ("name", "base", "design"))
     name = head.get("name", re.sub(r"[^A-Za-z0-9_.-]", "-", default_name) or "sweep")
+    rule = ("a sweep name is 1-64 letters, digits, '.', '_' or '-', beginning with a letter "
+            "or digit (it names the output folder)")
+    if "name" not in head and not _NAME_RE.match(name):
+        raise ScenarioError("sweep.name", None, f"the file's name gives the sweep's default "
+                            f"name {name!r}, which is not one: {rule}; give [sweep] name = "
+                            "\"...\"")
     if not isinstance(name, str) or not _NAME_RE.match(name):
-        raise ScenarioError("sweep.name", name, "a sweep name is 1-64 letters, digits, '.', '_' "
-                            "or '-' (it names the output folder)")
+        raise ScenarioError("sweep.name", name, rule)
     design = head.get("design", "grid")
     if design not in _DESIGNS:
         raise ScenarioError("sweep.design", design, f"must be one of {', '.join(_DESIGNS)}")
@@ -693,6 +719,10 @@ def sweep_from_mapping(data: Mapping[str, Any], *, file: str | None = None,
         if key in overrides:
             raise ScenarioError(where, values, f"is also a fixed override (scenario.{key}); "
                                 "give it once")
+        if key.startswith("starts.") and key.split(".", 1)[1] not in base_point.starts:
+            # a start of its own on every cell, which no evaluation flies unless it is named
+            raise ScenarioError(where, values, "an axis moves one of the base's starts ("
+                                + ", ".join(base_point.starts) + "); this one it has not")
         resolved = []
         for v in values:       # each value alone on the base point: clear per-value errors
             try:
@@ -710,8 +740,8 @@ def sweep_from_mapping(data: Mapping[str, Any], *, file: str | None = None,
                                     "sweep), or sweep over the values themselves")
             resolved.append(value)
         _distinct(where, values, resolved)
-        at_base = scenario_value(base_point, key)
-        if design == "one-at-a-time" and isinstance(at_base, Distribution):
+        at_base = scenario_value(base_point, key) if design == "one-at-a-time" else None
+        if isinstance(at_base, Distribution):
             # the base cell would sit on the axis at a distribution, no point of its line
             raise ScenarioError(where, values, f"one-at-a-time flies the base point, whose "
                                 f"{key} is drawn per flight ({_distribution_words(key, at_base)}"
@@ -802,6 +832,15 @@ def sweep_from_mapping(data: Mapping[str, Any], *, file: str | None = None,
                 resolved_starts.append((st, tuple(resolve_start(s, st))))
             except ScenarioError as exc:
                 raise ScenarioError("evaluation.starts", st, exc.allowed) from None
+        seen: dict[tuple, str] = {}
+        for st, c in resolved_starts:
+            if c in seen:       # the same flights twice, taken for two independent strata
+                shown = values_text(tuple((a.key, scenario_value(s, a.key)) for a in axes))
+                raise ScenarioError("evaluation.starts", starts,
+                                    f"{seen[c]!r} and {st!r} are the same cell {c}"
+                                    + (f" in the cell with {shown}" if shown else "")
+                                    + ": its flights would count twice; give it once")
+            seen[c] = st
         values = tuple((a.key, scenario_value(s, a.key)) for a in axes)
         # a planner this world cannot fly is refused before any work (its tables unbuilt)
         for a in agents:
@@ -1349,9 +1388,20 @@ _RESOLVED_COPIES = {"sweep.toml": b"# fluxpilot sweep (resolved)",
 
 def check_out(out: Path, sweep: Sweep, force: bool) -> None:
     """The output folder may be used: missing, empty, or this sweep's (unless ``force``)."""
+    if out.is_symlink() and not out.exists():
+        raise InputFileError(f"{out}: exists and is not a folder (a link to nothing)")
     if out.exists() and not out.is_dir():
         raise InputFileError(f"{out}: exists and is not a folder")
-    if not out.is_dir() or force or not any(out.iterdir()):
+    if not out.exists():
+        # the first existing folder above must take it (a dry run refuses what the run would)
+        above = next((p for p in out.absolute().parents if p.exists()), None)
+        if above is not None and not above.is_dir():
+            raise InputFileError(f"{out}: cannot create the folder ({above} is not a folder)")
+        if above is not None and not os.access(above, os.W_OK | os.X_OK):
+            raise InputFileError(f"{out}: cannot create the folder ({above} cannot be "
+                                 "written)")
+        return
+    if force or not any(out.iterdir()):
         return
     record = out / "sweep.json"
     if not record.exists():
