@@ -62,6 +62,7 @@ def _numba_cache_dir() -> str | None:
         pass
     return tempfile.mkdtemp(prefix="fluxpilot-numba-")
 
+
 _cache = _numba_cache_dir()
 if _cache is not None:
     _os.environ["NUMBA_CACHE_DIR"] = _cache    # read when numba is imported

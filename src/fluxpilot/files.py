@@ -246,10 +246,10 @@ def folder_lock(path: str | os.PathLike) -> Iterator[Path]:
 
     A second process that asks for the same folder's lock gets :class:`FolderLockedError`
     (after retrying for :data:`LOCK_PATIENCE_S`, far longer than the instant a reader's
-    :func:`folder_locked` probe holds a shared lock), so two runs can never write their files into one folder. The lock is the
-    operating system's (``flock`` on the folder itself): it leaves no file behind and dies
-    with its process, even one killed by SIGKILL. Where ``fcntl`` is missing (Windows) the
-    folder is not locked.
+    :func:`folder_locked` probe holds a shared lock), so two runs can never write their
+    files into one folder. The lock is the operating system's (``flock`` on the folder
+    itself): it leaves no file behind and dies with its process, even one killed by SIGKILL.
+    Where ``fcntl`` is missing (Windows) the folder is not locked.
     """
     p = Path(path)
     try:

@@ -139,7 +139,7 @@ class Reward:
             got = ("None" if a is None else f"an array of {a.dtype} shaped {a.shape}"
                    if a.ndim else f"one {type(r).__name__}")
             raise ContractError(f"reward {self.name!r} returned {got}: a reward returns one "
-                             f"number per flight, an array shaped ({n},)")
+                                f"number per flight, an array shaped ({n},)")
         return a.astype(np.float64, copy=False)
 
 
