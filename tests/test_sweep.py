@@ -1459,3 +1459,17 @@ def test_a_dry_run_refuses_the_folders_the_run_would_and_names_a_bad_default_nam
     assert main(["sweep", str(bad), "--dry-run", "--out", str(tmp_path / "o")]) == 2
     assert ("the file's name gives the sweep's default name '_x', which is not one"
             in capsys.readouterr().err)
+
+
+def test_a_reward_axis_no_cell_reads_and_a_nan_epsilon_are_named(tmp_path, capsys):
+    # rewards beside planners only were accepted and ignored; a nan epsilon_start had been
+    # blamed on epsilon_decay, which the file never set
+    f = tmp_path / "s.toml"
+    for text, said in (('[axes]\nagent = ["tomax"]\nreward = ["crps", "kl"]\n',
+                        "axes.reward = ['crps', 'kl'] is not allowed: is read by no cell"),
+                       ('[axes]\nagent = ["qlearning"]\n[agents.qlearning]\nepisodes = 10\n'
+                        'epsilon_start = nan\n', "epsilon_start nan")):
+        f.write_text(text)
+        assert main(["sweep", str(f), "--dry-run", "--out", str(tmp_path / "o")]) == 2
+        err = capsys.readouterr().err
+        assert said in err and "epsilon_decay" not in err, err

@@ -87,13 +87,17 @@ class QLearningConfig:
             v = getattr(self, key)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not 1 <= v <= hi:
                 raise ValueError(f"`{key}` must be an integer from 1 to {hi:,}, got {v!r}")
+        if not 0 <= self.epsilon_min <= self.epsilon_start <= 1:
+            # before the default decay, which is derived from epsilon_start (a nan there
+            # had been blamed on epsilon_decay, a key the user never set)
+            raise ValueError("need 0 <= epsilon_min <= epsilon_start <= 1, got "
+                             f"epsilon_min {self.epsilon_min!r}, epsilon_start "
+                             f"{self.epsilon_start!r}")
         if self.epsilon_decay is None:
             object.__setattr__(self, "epsilon_decay", decay_reaching(
                 DEFAULT_FINAL_EPSILON, self.episodes, self.epsilon_start))
         if not 0 < self.epsilon_decay <= 1:
             raise ValueError(f"`epsilon_decay` must be in (0, 1], got {self.epsilon_decay}")
-        if not 0 <= self.epsilon_min <= self.epsilon_start <= 1:
-            raise ValueError("need 0 <= epsilon_min <= epsilon_start <= 1")
         if not 0 < self.learning_rate <= 1:
             raise ValueError(f"`learning_rate` must be in (0, 1], got {self.learning_rate}")
         if not 0 <= self.gamma <= 1:   # also refuses nan

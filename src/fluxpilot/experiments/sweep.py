@@ -756,6 +756,12 @@ def sweep_from_mapping(data: Mapping[str, Any], *, file: str | None = None,
             raise ScenarioError("axes.agent", a, "unknown agent; choose from "
                                 + ", ".join(known))
     rewards = special.get("reward", ["crps"])
+    if rewards != ["crps"] and not any(a in AGENTS for a in agents):
+        # as an [agents.X] table no cell reads: a reward only a training uses (the default,
+        # which the resolved copy writes, is no choice of the user's)
+        raise ScenarioError("axes.reward", rewards, "is read by no cell: no agent of this "
+                            f"sweep trains ({', '.join(AGENTS)} do), and the others fly the "
+                            "same path whatever the reward; leave it out")
     for r in rewards:
         if not isinstance(r, str) or r not in REWARDS:
             raise ScenarioError("axes.reward", r, "unknown reward; choose from "
