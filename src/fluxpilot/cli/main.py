@@ -189,8 +189,9 @@ def cmd_scenario(args) -> int:
 def check_plot(args, *, replace: bool | None = None) -> None:
     """Refuse a ``--plot`` path before any work: its extension must name PNG, PDF or SVG and
     its folder must take the file (an existing one only with ``--force``, or ``replace``)."""
-    if replace is None and getattr(args, "force", False) and not getattr(args, "plot", None):
-        # field, policy and infer write nothing else: --force alone would do nothing
+    if getattr(args, "force", False) and not getattr(args, "plot", None):
+        # field, policy and infer write nothing else: --force alone would do nothing (a
+        # sweep, whose --force recomputes its cells, calls this only with a --plot)
         raise FluxpilotError("--force overwrites the --plot file; give --plot FILE with it")
     if getattr(args, "plot", None):
         from fluxpilot.files import check_writable
