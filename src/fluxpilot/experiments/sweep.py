@@ -808,6 +808,7 @@ def sweep_from_mapping(data: Mapping[str, Any], *, file: str | None = None,
     _distinct("evaluation.starts", starts, starts)
 
     # -- every cell, validated ----------------------------------------------------------------
+    _check_cell_count(axes, design, agents, rewards, seeds)
     scenarios: dict[str, tuple[Scenario, dict]] = {}
     for point in _points(axes, design):
         try:
@@ -891,6 +892,28 @@ def _distribution_words(key: str, d: Distribution) -> str:
     """A distribution as a scenario file writes it, e.g. ``{choice = ["B", "C", "D"]}``."""
     vals = [_named(key, int(v)) if key == "weather.stability" else v for v in d.params]
     return f"{{{d.kind} = {_toml_value(vals)}}}"
+
+
+MAX_CELLS = 20_000
+"""The most cells one sweep file may give. Each cell trains or evaluates thousands of flights,
+so more is a mistyped axis more often than a plan; and validating every cell (a scenario each)
+takes ~0.5 ms and ~11 kB a cell before anything runs. Split a larger study into several files."""
+
+
+def _check_cell_count(axes: Sequence[Axis], design: str, agents: Sequence[str],
+                      rewards: Sequence[str], seeds: Sequence[int]) -> None:
+    """Refuse a sweep of more than :data:`MAX_CELLS` cells before any scenario is built."""
+    sizes = [len(a.values) for a in axes]
+    points = math.prod(sizes) if design == "grid" else 1 + sum(sizes)
+    per_point = sum(len(rewards) if a in AGENTS else 1 for a in agents) * len(seeds)
+    n = points * per_point
+    if n > MAX_CELLS:
+        shown = " x ".join(f"{a.key} ({len(a.values)})" for a in axes) or "the base point"
+        raise ScenarioError("", None,
+                            f"the axes give {n:,} cells ({points:,} scenario points from {shown}, "
+                            f"times {per_point} agent, reward and seed cells each); a sweep "
+                            f"has at most {MAX_CELLS:,}: give fewer values, or split it into "
+                            "several sweep files")
 
 
 def _points(axes: Sequence[Axis], design: str) -> list[dict[str, Any]]:
