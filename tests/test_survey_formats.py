@@ -775,6 +775,23 @@ def test_origin_on_the_command_line_stands_in_for_the_site(tmp_path, flight):
     assert code == 0, err
 
 
+@pytest.mark.parametrize("flags, named", [
+    (["--origin", "59.94,10.72"], "--origin"),
+    (["--rotation-deg", "30"], "--rotation-deg"),
+    (["--origin", "59.94,10.72", "--rotation-deg", "30"], "--origin and --rotation-deg")])
+def test_site_options_on_a_log_in_metres_are_refused_not_ignored(tmp_path, flags, named):
+    # they had been taken and done nothing: the log's positions are grid metres already
+    p = tmp_path / "m.csv"
+    code, out, err = _run(["simulate", "tomax", "--start", "upwind", "--flux", "2",
+                           "--out", p])
+    assert code == 0, err
+    assert "x_m" in p.read_text().splitlines()[0]
+    code, out, err = _run(["infer", p, *flags, "--json"])
+    assert code == 2 and out == "" and err.count("\n") == 1, err
+    assert f"{named} place readings given in lat/lon" in err and "leave " + named in err
+    assert _run(["infer", p, "--json"])[0] == 0
+
+
 # -- the README's examples of the formats ------------------------------------------------------
 
 def _readme_block(after: str, lang: str) -> str:

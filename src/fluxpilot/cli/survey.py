@@ -232,6 +232,12 @@ def cmd_infer(args) -> int:
     s = _with_stability(args, _with_lag(args, _with_site(args, load_scenario(args.scenario))))
     check_plot(args)
     log = _read_log(args, s)
+    unused = [f for f, given in (("--origin", args.origin is not None),
+                                 ("--rotation-deg", args.rotation_deg != 0.0)) if given]
+    if unused and not log.geographic:    # they would be taken and do nothing
+        raise FluxpilotError(f"{log.name}: {' and '.join(unused)} place readings given in "
+                             "lat/lon on the grid, and this log's positions are already grid "
+                             "metres (x_m, y_m): leave " + " and ".join(unused) + " out")
     footprint = scenario_footprint(s)
     obs = group_readings(log, s)
     if not s.source.known:

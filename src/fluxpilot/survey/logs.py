@@ -192,6 +192,9 @@ class FlightLog:
     log_format : str
         The file's format (``"fluxpilot"``, ``"gasflux"``, ``"ulog"``: :data:`LOG_HINTS`), for
         messages that say what to add to it.
+    geographic : bool
+        Whether the file gave the positions as ``lat``/``lon`` (turned into grid metres by
+        the site origin and rotation), not as ``x_m``/``y_m``.
     """
 
     x_m: np.ndarray
@@ -208,6 +211,7 @@ class FlightLog:
     pressure_hpa: np.ndarray | None = None
     line_name: str = "line"
     log_format: str = "fluxpilot"
+    geographic: bool = False
 
     def __post_init__(self):
         # the readers check every cell with its line; a log built in code gets the same
@@ -760,7 +764,8 @@ def parse_log(text: str, scenario: Scenario, *, name: str = "<flight log>",
                   "microseconds by 1e6)")
     return FlightLog(x, y, z, c, time_s, sigma, lines, name,
                      None if wind is None else wind[0], None if wind is None else wind[1],
-                     air.get("temperature_c"), air.get("pressure_hpa"), log_format=log_format)
+                     air.get("temperature_c"), air.get("pressure_hpa"), log_format=log_format,
+                     geographic=degrees)
 
 
 def read_log(path: str | os.PathLike, scenario: Scenario) -> FlightLog:
@@ -1070,7 +1075,7 @@ def shift_for_lag(log: FlightLog, lag_s: float) -> FlightLog:
     return FlightLog(at(log.x_m), at(log.y_m), at(log.z_m), sel["co2_ppm"], sel["time_s"],
                      sel["sigma_ppm"], sel["line"], log.name, at(log.wind_speed_m_s), direction,
                      at(log.temperature_c), at(log.pressure_hpa), log.line_name,
-                     log.log_format)
+                     log.log_format, log.geographic)
 
 
 def no_stability_class(weather) -> str:
