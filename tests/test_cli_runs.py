@@ -553,3 +553,65 @@ def test_a_writer_waits_out_a_readers_probe_and_a_reader_names_the_writer(tmp_pa
         assert time.monotonic() - t0 >= LOCK_PATIENCE_S
     with pytest.raises(InputFileError, match="not a complete fluxpilot run folder"):
         load_run(folder)
+
+
+
+def _interrupted_qlearning(path, **settings):
+    """A Q-learning run folder (kl, 4,000 episodes of 500) stopped, as by SIGINT, after
+    1,000 episodes with its checkpoint written."""
+    from fluxpilot.agents.qlearning import QLearningConfig, TrainingInterrupted
+    from fluxpilot.config import PAPER
+    from fluxpilot.experiments.runs import RunFolder, open_training, run_training
+    from fluxpilot.experiments.signals import StopRequest
+
+    class StopAfter(StopRequest):           # asked before every batch: stop at the third
+        def __init__(self):
+            super().__init__()
+            self.asked = 0
+
+        def __call__(self):
+            self.asked += 1
+            if self.asked > 2:
+                self.set(signal.SIGINT)
+            return super().__call__()
+
+    cfg = QLearningConfig(reward="kl", episodes=4000, batch=500, **settings)
+    folder = RunFolder(path)
+    with folder.lock():
+        start = open_training(folder, scenario=PAPER, config=cfg)
+        with pytest.raises(TrainingInterrupted):
+            run_training(folder, PAPER, cfg, run_id=start.run_id, stop=StopAfter())
+    assert json.loads((path / "run.json").read_text())["episodes_done"] == 1000
+    return folder
+
+
+def test_a_resumed_qlearning_training_keeps_the_budget_its_default_decay_is_laid_over(
+        tmp_path, capsys):
+    # the default epsilon decays over the budget: --resume --episodes 20,000 of a 600,000
+    # run had kept the old decay without a word (epsilon 0.93 at the last episode, not 0.1)
+    from dataclasses import replace
+
+    from fluxpilot.agents.qlearning import QLearningConfig
+    from fluxpilot.experiments.runs import open_training
+
+    folder = _interrupted_qlearning(tmp_path / "r")
+    before = {p.name: p.read_bytes() for p in folder.path.iterdir()}
+    assert main(["train", "--resume", "--out", str(folder.path), "--episodes", "2000",
+                 "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "--episodes 2,000 differs from the run's budget of 4,000: its epsilon decays " \
+        "over that budget (the default --epsilon-decay 0.9994243755)" in err, err
+    assert err.count("\n") == 1
+    assert {p.name: p.read_bytes() for p in folder.path.iterdir()} == before
+    # before any checkpoint the training starts again, with the new budget's own decay
+    (folder.path / "checkpoint.npz").unlink()
+    with folder.lock():
+        again = open_training(folder, resume=True,
+                              merge=lambda base: replace(base, episodes=2000))
+    assert again.state is None
+    assert again.config.epsilon_decay == QLearningConfig(episodes=2000).epsilon_decay
+    # a decay given as a rate is no budget's: such a run resumes under another
+    rate = _interrupted_qlearning(tmp_path / "g", epsilon_decay=0.999)
+    assert main(["train", "--resume", "--out", str(rate.path), "--episodes", "2000",
+                 "--quiet"]) == 0
+    assert json.loads((rate.path / "run.json").read_text())["status"] == "complete"

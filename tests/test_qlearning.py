@@ -138,3 +138,14 @@ def test_learning_happens_greedy_path_reaches_the_hotspot_and_hovers():
     assert cells[4:9] == [(2, 7)] * 5         # hovering at first
     # the learning curve rises: late episodes earn more than early ones
     assert st.returns[-10_000:].mean() > st.returns[:10_000].mean()
+
+
+@pytest.mark.parametrize("start", [0.0, 0.05, 0.1])
+def test_a_start_at_or_below_the_default_final_epsilon_does_not_decay(start):
+    # a start of 0 had divided by zero (a traceback from a sweep's --dry-run), one of 0.05
+    # been refused for an `epsilon_decay` of 1.0035 the user never set
+    cfg = QLearningConfig(episodes=1000, epsilon_start=start, epsilon_min=0.0)
+    assert cfg.epsilon_decay == 1.0 and not cfg.budget_schedule
+    np.testing.assert_allclose(epsilon_at([0, 999], cfg), [start, start])
+    assert QLearningConfig(episodes=1000).budget_schedule
+    assert not QLearningConfig(episodes=1000, epsilon_decay=0.999).budget_schedule

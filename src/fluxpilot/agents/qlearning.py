@@ -78,7 +78,8 @@ class QLearningConfig:
     epsilon_min: float = 0.01
     epsilon_decay: float | None = None
     """Per-episode factor of the exploration rate; default: epsilon reaches
-    :data:`DEFAULT_FINAL_EPSILON` (0.1) at the last episode (0.9999984649 for 1.5 million)."""
+    :data:`DEFAULT_FINAL_EPSILON` (0.1) at the last episode (0.9999984649 for 1.5 million),
+    and stays at ``epsilon_start`` (1.0) when that is 0.1 or less."""
     seed: int = 0
 
     def __post_init__(self):
@@ -94,14 +95,29 @@ class QLearningConfig:
                              f"epsilon_min {self.epsilon_min!r}, epsilon_start "
                              f"{self.epsilon_start!r}")
         if self.epsilon_decay is None:
-            object.__setattr__(self, "epsilon_decay", decay_reaching(
-                DEFAULT_FINAL_EPSILON, self.episodes, self.epsilon_start))
+            object.__setattr__(self, "epsilon_decay", self.default_decay())
         if not 0 < self.epsilon_decay <= 1:
             raise ValueError(f"`epsilon_decay` must be in (0, 1], got {self.epsilon_decay}")
         if not 0 < self.learning_rate <= 1:
             raise ValueError(f"`learning_rate` must be in (0, 1], got {self.learning_rate}")
         if not 0 <= self.gamma <= 1:   # also refuses nan
             raise ValueError(f"`gamma` must be in [0, 1], got {self.gamma}")
+
+    def default_decay(self) -> float:
+        """The decay that takes epsilon from ``epsilon_start`` to
+        :data:`DEFAULT_FINAL_EPSILON` at the last of ``episodes``; 1.0 (no decay) from a start
+        already at or below it, which a decay could only raise (a start of 0 had divided by
+        zero, one of 0.05 been refused for a decay of 1.0035 the user never set)."""
+        if self.epsilon_start <= DEFAULT_FINAL_EPSILON:
+            return 1.0
+        return decay_reaching(DEFAULT_FINAL_EPSILON, self.episodes, self.epsilon_start)
+
+    @property
+    def budget_schedule(self) -> bool:
+        """Whether ``epsilon_decay`` is the default for this budget, so that another number
+        of episodes would want another decay."""
+        return self.epsilon_start > DEFAULT_FINAL_EPSILON and \
+            self.epsilon_decay == self.default_decay()
 
 
 def epsilon_at(episode, config: QLearningConfig):

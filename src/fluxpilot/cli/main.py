@@ -822,7 +822,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--epsilon-decay", type=_decay, default=None,
                    help="per-episode exploration decay: epsilon = max(0.01, decay**episode) "
                    f"(default: reach {DEFAULT_FINAL_EPSILON} at the last episode, 0.9999984649 "
-                   "for 1.5 million; 0.99999693 reaches 0.01 there)")
+                   "for 1.5 million; 0.99999693 reaches 0.01 there). --resume keeps the run's; "
+                   "the default one refuses another --episodes once a checkpoint exists")
     p.add_argument("--out", metavar="DIR", default=None,
                    help="run folder (default runs/REWARD-seedS; runs/AGENT-REWARD-seedS for ppo "
                    "and dqn)")

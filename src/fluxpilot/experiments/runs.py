@@ -42,7 +42,7 @@ import re
 import resource
 import sys
 import uuid
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from datetime import datetime, timezone
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
@@ -919,6 +919,17 @@ def open_training(folder: RunFolder, *, scenario: Scenario | None = None,
         if state is not None and cfg.episodes < state.episodes_done:
             raise InputFileError(f"--episodes {cfg.episodes:,} is below the "
                                  f"{state.episodes_done:,} episodes already trained")
+        if cfg.episodes != base.episodes and base.budget_schedule:
+            if state is not None:
+                # the default epsilon decays over the budget: resumed under another, it had
+                # kept the old one's decay (epsilon 0.93 at the end of a budget cut to 20,000)
+                raise InputFileError(
+                    f"--episodes {cfg.episodes:,} differs from the run's budget of "
+                    f"{base.episodes:,}: its epsilon decays over that budget (the default "
+                    f"--epsilon-decay {base.epsilon_decay:.10g}), so a training resumed from "
+                    "its checkpoint keeps it (leave --episodes out); train another run for "
+                    "another budget")
+            cfg = replace(cfg, epsilon_decay=None)     # from episode 0: the new budget's own
         folder.clear_strays()
         return TrainingStart(scen, cfg, state, run_id or _new_run_id(), note)
 
