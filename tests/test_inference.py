@@ -1,6 +1,7 @@
 """ES-MDA against its numpy reference and the exact posterior; the exact posterior itself."""
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -304,6 +305,20 @@ def test_crps_exact_of_a_sharp_posterior_is_the_normal_closed_form(z):
     np.testing.assert_allclose(got, want, rtol=5e-3)
 
 
+@pytest.mark.parametrize("gsd, rtol", [(3.0, 5e-5), (10.0, 1e-4), (1000.0, 1e-3)])
+def test_crps_exact_of_an_uninformed_flight_is_the_lognormal_closed_form(gsd, rtol):
+    # with no information the posterior is the prior: 801 nodes had scored it 0.5% high at a
+    # prior geometric sd of 1000 (4e-4 at 10), the trapezoid's second-order bias
+    from fluxpilot.inference.exact import crps_exact
+    from fluxpilot.inference.scores import crps_lognormal
+
+    truth = np.array([3.0, 100.0, 250.0, 1e4])
+    got = crps_exact(np.zeros(4), np.zeros(4), truth, prior_log_mean=np.log(100.0),
+                     prior_log_sd=np.log(gsd))
+    want = crps_lognormal(np.log(100.0), np.log(gsd), truth)
+    np.testing.assert_allclose(got, want, rtol=rtol)
+
+
 @pytest.mark.parametrize("flux", [1e6, 1e7, 1e8, 1e9])
 def test_exact_forms_follow_a_posterior_far_sharper_than_their_first_grid(flux):
     # 16 noise-free readings of a huge source: the posterior is N(flux, 2.706^2) in the
@@ -441,3 +456,30 @@ def test_the_exact_posterior_runs_on_numpy_1_26_which_has_trapz_not_trapezoid():
     p = exact_posterior([410.0, 420.0], [0.05, 0.1], background_ppm=400.0, obs_var=4.0,
                         prior_median=100.0, prior_geometric_sd=3.0)
     assert float(r.stdout) == round(float(p.median), 6)
+
+
+@pytest.mark.parametrize("call, said", [
+    # a negative or nan background sd had been a known background; a nan background an
+    # IndexError; a nan prior median a nan belief without a word
+    (lambda: _posterior(background_sd_ppm=-5.0), "`background_sd_ppm` must be a finite"),
+    (lambda: _posterior(background_sd_ppm=float("nan")), "`background_sd_ppm` must be"),
+    (lambda: _posterior(background_ppm=float("nan")), "`background_ppm` must be a finite"),
+    (lambda: _posterior(background_ppm=float("inf")), "`background_ppm` must be a finite"),
+    (lambda: _ensemble(float("nan"), 3.0), "`median` must be a finite number > 0, not nan"),
+    (lambda: _ensemble(0.0, 3.0), "`median` must be a finite number > 0, not 0.0"),
+    (lambda: _ensemble(100.0, 0.5), "`geometric_sd` must be a finite number > 1, not 0.5"),
+])
+def test_the_exact_posterior_and_the_prior_ensemble_refuse_what_they_cannot_mean(call, said):
+    with pytest.raises(ValueError, match=re.escape(said)):
+        call()
+
+
+def _posterior(**kw):
+    from fluxpilot.inference.exact import exact_posterior
+    return exact_posterior([430.0, 450.0], [0.8, 0.1], **{"background_ppm": 400.0, **kw},
+                           obs_var=75.0, prior_median=100.0, prior_geometric_sd=3.0)
+
+
+def _ensemble(median, gsd):
+    from fluxpilot.inference.esmda import prior_log_ensemble
+    return prior_log_ensemble(median, gsd, 1, 5, np.random.default_rng(0))

@@ -907,3 +907,15 @@ def test_a_survey_log_gets_the_fit_and_unit_checks_and_its_inferred_background()
     assert res.background is not None and res.model_fits
     assert 400.0 < res.background[0] < 431.0 and 0.0 < res.background[1] < 20.0
     assert infer_location(log(430.0), SURVEY).background is None
+
+
+def test_a_disagreement_names_more_members_than_the_papers_too():
+    # more members had passed for a remedy: a large ensemble samples the lognormal prior's
+    # heavy tail, and the whole-flight interval widened 4.8 times the exact one's at 100,000
+    from fluxpilot.config.scenario import Assimilation
+    from fluxpilot.survey.infer import _own_settings
+
+    assert _own_settings(Assimilation()) == ""
+    for members in (50, 1000):
+        assert f"assimilation.members = {members}" in _own_settings(Assimilation(members=members))
+    assert "assimilation.iterations = 2" in _own_settings(Assimilation(iterations=2, inflation=2))

@@ -359,7 +359,11 @@ class Assimilation(Section):
 
     _table = "assimilation"
     members: int = number(100, lo=2, hi=100_000, integer=True)
-    """Ensemble members."""
+    """Ensemble members. More than the paper's 100 do not bring ES-MDA nearer the exact
+    posterior: a large ensemble samples the lognormal prior's heavy tail of flux, which
+    dominates the linear update's covariances (on 16 hotspot observations at a true 250, the
+    sequential 90 % interval is 0.99 times the exact one's width at 100 members, 1.83 times
+    at 100,000)."""
     iterations: int = number(4, lo=1, hi=100, integer=True)
     """ES-MDA iterations per observation (at most 100: the step budget of one observation's
     update, :data:`fluxpilot.inference.esmda.MAX_STEPS`)."""

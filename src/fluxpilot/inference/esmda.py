@@ -104,6 +104,10 @@ def prior_log_ensemble(median: float, geometric_sd: float, flights: int, members
 
     ``u = ln(median) + ln(geometric_sd) z`` with ``z ~ N(0, 1)``; fluxes in mg m^-2 s^-1.
     """
+    if not (math.isfinite(median) and median > 0):   # a nan had given a nan belief
+        raise ValueError(f"`median` must be a finite number > 0, not {median!r}")
+    if not (math.isfinite(geometric_sd) and geometric_sd > 1):   # as Prior's
+        raise ValueError(f"`geometric_sd` must be a finite number > 1, not {geometric_sd!r}")
     z = fr.standard_normal(rng, (int(flights), int(members)))
     return math.log(median) + math.log(geometric_sd) * z
 

@@ -82,6 +82,12 @@ def sufficient_statistics(obs_ppm, footprint, *, background_ppm: float, obs_var,
     >>> round(float(info), 5), round(float(score), 3)
     (0.00057, 0.023)
     """
+    if not math.isfinite(float(background_ppm)):
+        raise ValueError(f"`background_ppm` must be a finite number, not {background_ppm!r}")
+    if not (math.isfinite(float(background_sd_ppm)) and float(background_sd_ppm) >= 0):
+        # a negative or nan sd had been taken silently for a known background
+        raise ValueError("`background_sd_ppm` must be a finite number >= 0 (0: known), not "
+                         f"{background_sd_ppm!r}")
     c = np.atleast_1d(np.asarray(obs_ppm, dtype=float))
     k = usable_footprint(footprint)
     k = k.reshape(c.size, -1) if k.ndim else np.full((c.size, 1), float(k))
@@ -389,14 +395,18 @@ def posterior_grids(info, score, *, prior_log_mean: float, prior_log_sd: float,
 
 
 def crps_exact(info, score, truth, *, prior_log_mean: float, prior_log_sd: float,
-               points: int = 801, chunk: int = 2048) -> np.ndarray:
+               points: int = 3201, chunk: int = 512) -> np.ndarray:
     """CRPS (mg m^-2 s^-1) of each flight's exact posterior of the flux against the truth.
 
     ``CRPS = int (F(x) - 1{x >= y})^2 dx`` over the flux ``x``, by the trapezoidal rule on the
     grids of :func:`posterior_grids`, split at the truth ``y`` (the integrand jumps there;
     across the jump the rule would be first order), the grid's edges 40 nats below the
-    maximum where the tails contribute nothing measurable. Done in chunks of ``chunk``
-    flights.
+    maximum where the tails contribute nothing measurable. The rule is second order and
+    biased high: against the lognormal closed form of an uninformed flight, at truths from 1
+    to 1e5, relative errors are at most 2e-5 (prior geometric sd 3), 4e-5 (10) and 3e-4
+    (1000) at the default 3,201 points, a sixteenth of those at 801, which had scored
+    flights under wide priors 0.5 % high; about 1e-5 on an informed flight. Done in chunks
+    of ``chunk`` flights.
 
     Parameters
     ----------

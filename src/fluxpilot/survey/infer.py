@@ -514,13 +514,14 @@ def infer_flux(obs: Observations, scenario: Scenario, *,
 
 def _own_settings(assim: Assimilation) -> str:
     """A warning's clause naming the scenario's ES-MDA settings that can part the ensemble
-    from the exact posterior more than the paper's do (fewer iterations or members, an
-    inflation other than the iteration count, a step limit under the suggested 3), or
+    from the exact posterior more than the paper's do (fewer iterations, other members than
+    the paper's 100 (more are no nearer: :class:`~fluxpilot.config.scenario.Assimilation`),
+    an inflation other than the iteration count, a step limit under the suggested 3), or
     nothing."""
     paper = Assimilation()
     changed = []
     for name, worse in (("iterations", assim.iterations < paper.iterations),
-                        ("members", assim.members < paper.members),
+                        ("members", assim.members != paper.members),
                         # the default inflation is the iteration count (sum 1/alpha = 1)
                         ("inflation", assim.alpha != assim.iterations),
                         ("step_limit", 0 < assim.step_limit < 3)):
