@@ -428,6 +428,13 @@ def test_plan_and_policy_in_a_survey_name_the_world_their_one_flight_drew(tmp_pa
     assert len(world["source_cell"]) == 2 and world["wind_speed_m_s"] > 0
     code, stdout, _ = _run(["policy", "tomax", "--scenario", "survey", "--start", "upwind"])
     assert stdout.startswith("one sampled path of tomax") and "world drawn" in stdout
+    # the world named is simulate's with that seed and the flux drawn: the flux's draw had
+    # shifted the stream, and no command flew the world the plan named
+    code, stdout, err = _run(["simulate", "tomax", "--scenario", "survey", "--start", "upwind",
+                              "--flux", repr(world["flux"]), "--seed", "0", "--out",
+                              tmp_path / "s.csv", "--json"])
+    assert code == 0, err
+    assert json.loads(stdout)["world"] == world
     # a known source under weather drawn per flight: only the weather is drawn
     kw = tmp_path / "kw.toml"
     kw.write_text('name = "kw"\n[weather]\nwind_speed_m_s = { uniform = [2.0, 8.0] }\n')
@@ -513,6 +520,22 @@ def test_next_json_and_a_baseline_policy(tmp_path, flight):
     code, out, _ = _run(["next", "tomax", "--log", long])
     assert code == 0 and "20 observations, more than the flight's 16" in out
     assert "return and land" in out
+
+
+def test_next_warns_of_the_wind_as_infer_does(tmp_path, flight):
+    # next steers by infer's footprints and had said nothing of a near-calm wind that infer
+    # warns of (nor exited 3 under --strict)
+    lines = flight.read_text().splitlines()
+    calm = tmp_path / "calm.csv"
+    calm.write_text("\n".join([lines[0] + ",wind_speed_m_s,wind_direction_deg"]
+                              + [row + ",0.5,320" for row in lines[1:1 + 3 * 12]]) + "\n")
+    said = "3 of 3 observations had a mean wind below"
+    for command in (["infer", calm], ["next", "tomax", "--log", calm]):
+        code, out, err = _run(command)
+        assert code == 0 and said in err, (command, err)
+        assert _run([*command, "--strict"])[0] == 3
+    code, out, err = _run(["next", "tomax", "--log", calm, "--json"])
+    assert code == 0 and said in err and json.loads(out)["observations"] == 3
 
 
 def test_evaluate_a_users_path_from_a_plan_file_or_text(tmp_path, run_dir):

@@ -474,7 +474,9 @@ def plan_format(given: str | None, out: str | None) -> str:
 # -- next ----------------------------------------------------------------------------------
 
 def cmd_next(args) -> int:
-    from fluxpilot.cli.main import _warn_off_plume, policy_path, print_json, resolve_policy_arg
+    from fluxpilot.cli.main import (_warn_off_plume, policy_path, print_json, resolve_policy_arg,
+                                    warn)
+    from fluxpilot.survey.infer import log_warnings
     from fluxpilot.survey.logs import group_readings
     from fluxpilot.survey.plans import next_step
 
@@ -482,6 +484,9 @@ def cmd_next(args) -> int:
     s = _with_stability(args, _with_lag(args, _with_site(args, resolved.scenario)))
     obs = group_readings(_read_log(args, s), s)
     if len(obs):
+        # the plume the belief steers by is infer's: the same doubts about how it was flown
+        for w in log_warnings(obs, s):
+            warn(args, w)
         # one flight's observations: those flown (the counted ones), then the plan's rest
         # of the budget (the whole plan beside them had counted up to twice the budget)
         first = (int(obs.cell[0][0]), int(obs.cell[0][1]))

@@ -410,11 +410,14 @@ def fly_one(policy: Policy, dynamics: SamplingDynamics, start, *, flux,
     """Fly one flight closed loop and record what its log needs (:class:`SimulatedFlight`).
 
     In the paper's world the weather is the scenario's and the footprint its one footprint's;
-    in a survey both are the flight's own draw.
+    in a survey both are the flight's own draw. ``flux="prior"`` draws the flux from a
+    generator spawned from ``rng``, which leaves ``rng``'s own stream as it was: the flight
+    is then the one that flux given as a number flies with the same ``rng`` (the world that
+    ``plan`` names with seed S is ``simulate --seed S --flux F``'s).
     """
     if flux == "prior":
         p = dynamics.scenario.prior
-        flux = float(np.exp(p.log_mean + p.log_sd * rng.standard_normal()))
+        flux = float(np.exp(p.log_mean + p.log_sd * rng.spawn(1)[0].standard_normal()))
     k, observed, speed, direction, stability = [], [], [], [], []
     w = dynamics.scenario.weather
 

@@ -89,7 +89,7 @@ from fluxpilot.survey.logs import CALM_WIND_M_S, LIGHT_WIND_M_S, WIND_TURN_DEG, 
 
 __all__ = ["BACKGROUND_SDS", "HELD_MIN", "MAX_ENSEMBLE_OBSERVATIONS", "SECONDS_PER_YEAR",
            "FluxSummary", "Inference", "LocationInference", "infer_location",
-           "flux_to_tonnes_per_year", "infer_flux"]
+           "flux_to_tonnes_per_year", "infer_flux", "log_warnings"]
 
 SECONDS_PER_YEAR = 31_557_600.0
 """Seconds in a Julian year (365.25 days), for t per year."""
@@ -250,8 +250,9 @@ def _whole_flight_esmda(u, c, k, R, s: Scenario, rng, bounds):
     return esmda_flight(u, c1[None, :], k1[None, :], obs_var=R1[None, :], **kw)
 
 
-def _log_warnings(obs: Observations, scenario: Scenario) -> list[str]:
-    """Warnings about how the log was flown, shared by the flux and the location inference:
+def log_warnings(obs: Observations, scenario: Scenario) -> list[str]:
+    """Warnings about how the log was flown, shared by the flux and the location inference
+    and by ``next``, which steers by the same footprints:
     readings in a source's near field, readings at a floor of 0 ppm, and observations in
     winds too light for a plume (the log's measured wind, or the scenario's steady one that
     the plume used without it)."""
@@ -489,7 +490,7 @@ def infer_flux(obs: Observations, scenario: Scenario, *,
                         f"flight altitude of {alt:g} m (grid.altitude_m): the footprints are "
                         "computed at the readings' heights, but the scenario's plans and "
                         "policies fly at that altitude")
-    warnings.extend(_log_warnings(obs, s))
+    warnings.extend(log_warnings(obs, s))
     background = None
     if sb > 0:
         phi = post.flux
@@ -747,7 +748,7 @@ def infer_location(obs: Observations, scenario: Scenario) -> LocationInference:
         float(np.exp(post.mean_log[0, best])), s,
         at="the most probable cell and its posterior median flux")
     warnings = units + warnings + misfit
-    warnings.extend(_log_warnings(obs, s))
+    warnings.extend(log_warnings(obs, s))
     background = None
     sb = s.weather.background_sd_ppm
     if sb > 0:
