@@ -537,3 +537,24 @@ def test_a_key_not_given_is_said_to_be_not_set_not_none(tmp_path):
     f.write_text("[site]\norigin_lat_deg = 95.0\norigin_lon_deg = 10.0\n")
     with pytest.raises(ScenarioError, match=r"site.origin_lat_deg = 95.0 is not allowed"):
         load_scenario(f)
+
+
+def test_a_gas_named_sets_its_molar_mass_and_another_gas_needs_one(tmp_path):
+    # `name = "CH4"` had been a label only: CO2's 44.01 stayed, and every CH4 flux came out
+    # 44.01 / 16.04 = 2.74 times too high, without a word
+    ch4 = scenario_from_mapping({"gas": {"name": "CH4"}})
+    assert ch4.gas.molar_mass_g_mol == 16.04
+    assert scenario_from_mapping({"gas": {"name": "ch4"}}).gas.molar_mass_g_mol == 16.04
+    assert PAPER.gas.molar_mass_g_mol == 44.01
+    f = tmp_path / "ch4.toml"
+    f.write_text(scenario_to_toml(ch4))
+    assert load_scenario(f) == ch4
+    propane = scenario_from_mapping({"gas": {"name": "C3H8", "molar_mass_g_mol": 44.1}})
+    assert propane.gas.molar_mass_g_mol == 44.1
+    with pytest.raises(ScenarioError, match=r"gas.molar_mass_g_mol is not set: give the molar "
+                       r"mass of 'C3H8' \(g/mol\); it is known by name for CO2, CH4"):
+        scenario_from_mapping({"gas": {"name": "C3H8"}})
+    f.write_text('[gas]\nname = "CH4"\nmolar_mass_g_mol = 44.01\n')
+    with pytest.raises(ScenarioError, match=r"ch4.toml, line 3: gas.molar_mass_g_mol = 44.01 "
+                       r"is not allowed: CH4's molar mass is 16.04 g/mol"):
+        load_scenario(f)

@@ -32,6 +32,7 @@ __all__ = [
     "BUILTIN",
     "PAPER",
     "SURVEY",
+    "MOLAR_MASSES_G_MOL",
     "SECTIONS",
     "Assimilation",
     "Evaluation",
@@ -277,19 +278,38 @@ class Weather(Section):
         return keys + (["weather.direction_drift_deg"] if self.direction_drift_deg > 0 else [])
 
 
+MOLAR_MASSES_G_MOL = {"CO2": 44.01, "CH4": 16.04, "N2O": 44.01, "CO": 28.01, "NH3": 17.03,
+                      "H2S": 34.08, "SF6": 146.06, "H2O": 18.02}
+"""Molar masses (g/mol) of the gases :class:`Gas` knows by name (case aside); another gas
+needs its ``molar_mass_g_mol``."""
+
+
 @dataclass(frozen=True)
 class Gas(Section):
     """The emitted gas."""
 
     _table = "gas"
     name: str = "CO2"
-    """Name shown in outputs."""
-    molar_mass_g_mol: float = number(44.01, lo=1.0, hi=1000.0, unit="g/mol")
-    """Molar mass (g/mol)."""
+    """Name shown in outputs; a name of :data:`MOLAR_MASSES_G_MOL` sets the molar mass."""
+    molar_mass_g_mol: float = number(None, lo=1.0, hi=1000.0, unit="g/mol", optional=True)
+    """Molar mass (g/mol); default: the named gas's (44.01 for CO2, the paper's)."""
 
     def _check(self):
         if not isinstance(self.name, str) or not self.name or not self.name.isprintable():
             fail("gas.name", self.name, "must be a non-empty printable string")
+        known = MOLAR_MASSES_G_MOL.get(self.name.upper())
+        given = self.molar_mass_g_mol
+        # the name had been a label only: `name = "CH4"` kept CO2's 44.01 and put every flux
+        # 2.74 times too high
+        if given is None:
+            if known is None:
+                fail("gas.molar_mass_g_mol", None, f"give the molar mass of {self.name!r} "
+                     f"(g/mol); it is known by name for "
+                     f"{', '.join(MOLAR_MASSES_G_MOL)} only")
+            object.__setattr__(self, "molar_mass_g_mol", known)
+        elif known is not None and abs(given / known - 1.0) > 0.01:
+            fail("gas.molar_mass_g_mol", given, f"{self.name}'s molar mass is {known:g} g/mol: "
+                 "correct it, or leave it out (a gas of another name needs its own)")
 
 
 @dataclass(frozen=True)

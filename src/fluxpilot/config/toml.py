@@ -18,8 +18,8 @@ from pathlib import Path
 from typing import Any, Mapping
 
 from fluxpilot.config.distributions import Distribution
-from fluxpilot.config.scenario import (BUILTIN, PAPER, SECTIONS, Prior, Scenario, moved_starts,
-                                      site_starts, source_position)
+from fluxpilot.config.scenario import (BUILTIN, PAPER, SECTIONS, Gas, Prior, Scenario,
+                                      moved_starts, site_starts, source_position)
 from fluxpilot.config.stability import STABILITY_LETTERS
 from fluxpilot.config.validation import Range, check_number, fail
 from fluxpilot.errors import ScenarioError
@@ -88,6 +88,8 @@ def scenario_from_mapping(data: Mapping[str, Any], base: Scenario = PAPER) -> Sc
             kwargs[key] = v
         if cls is Prior:
             kwargs = _prior_kwargs(value, kwargs)
+        if cls is Gas and "name" in value and "molar_mass_g_mol" not in value:
+            kwargs["molar_mass_g_mol"] = None     # the named gas's, not the base's
         changes[section] = cls(**kwargs)
     given = data.get("source")
     src = changes.get("source", base.source)
