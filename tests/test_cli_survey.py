@@ -946,3 +946,48 @@ def test_next_says_a_long_wait_in_plain_seconds(tmp_path):
     code, out, err = _run(["next", "tomax", "--scenario", scen, "--log", log])
     assert code == 0, err
     assert "118 more of its 120 readings (1180 s)" in out
+
+
+def test_infers_table_parts_its_columns_at_any_size():
+    # an 11-character median (167,710,025 t/yr of a log in ppb) had run into the mean
+    from types import SimpleNamespace
+
+    from fluxpilot.cli.survey import _summary_row
+    big = SimpleNamespace(median=167_710_025.0, mean=167_710_025.0, lower=1.6e8, upper=1.7e8)
+    row = _summary_row("ES-MDA", "t CH4/yr", big, 1.0)
+    assert row.split()[3:5] == ["167,710,025", "167,710,025"], row
+    small = SimpleNamespace(median=250.1, mean=250.1, lower=245.7, upper=254.4)
+    assert _summary_row("exact", "mg m^-2 s^-1", small, 1.0) == \
+        "exact   mg m^-2 s^-1              250.1      250.1   245.7 to 254.4"
+
+
+def test_field_and_policy_show_a_quiet_gas_to_its_noise(tmp_path):
+    # a methane analyser's 0.0014 ppm: 0.1 ppm had shown its background in every cell and
+    # the noise sd as "0.00 ppm"
+    f = tmp_path / "ch4.toml"
+    f.write_text('[gas]\nname = "CH4"\n[weather]\nbackground_ppm = 1.9\n'
+                 '[sensor]\nnoise_sd_ppm = 0.005\n')
+    code, out, _ = _run(["field", "--scenario", f, "--flux", "0.01"])
+    assert code == 0
+    assert "peak 1.9224 ppm in cell (2, 7)" in out and "noise sd 0.00144 ppm" in out
+    assert " 1.9012 " in out
+    code, out, _ = _run(["policy", "tomax", "--start", "2,7", "--scenario", f])
+    assert code == 0 and "cell (2, 7)  " in out and ".0000 ppm" not in out.splitlines()[1][-12:]
+    # the paper's field reads as before
+    code, out, _ = _run(["field"])
+    assert "peak 604.1 ppm in cell (2, 7); background 400 ppm; observation noise sd 8.66 ppm" \
+        in out
+
+
+def test_simulate_writes_a_precise_sensors_readings_to_its_noise(tmp_path):
+    # the sensor floor is 1 ppt for N2O and CH4 analysers; readings written to 1e-4 ppm had
+    # been a misfit of chi-square 24,000 for a 1e-6 ppm sensor
+    f = tmp_path / "fine.toml"
+    f.write_text("[sensor]\nnoise_sd_ppm = 0.000001\n")
+    log = tmp_path / "fine.csv"
+    code, _, err = _run(["simulate", "optimal", "--scenario", f, "--start", "upwind", "--flux",
+                         "250", "--seed", "1", "--out", log])
+    assert code == 0, err
+    assert len(log.read_text().splitlines()[1].split(",")[-1].split(".")[1]) == 8
+    code, out, err = _run(["infer", log, "--scenario", f, "--json"])
+    assert code == 0 and json.loads(out)["model_fits"], err

@@ -73,7 +73,7 @@ def test_stability_names(value, expected):
     ("[starts]\nupwind = [10, 9]\n", "starts.upwind", "inside the grid"),
     ("[assimilation]\nmembers = 1\n", "assimilation.members", ">= 2"),
     ("[assimilation]\niterations = 0\n", "assimilation.iterations", ">= 1"),
-    ("[sensor]\nnoise_sd_ppm = 0\n", "sensor.noise_sd_ppm", ">= 0.001"),
+    ("[sensor]\nnoise_sd_ppm = 0\n", "sensor.noise_sd_ppm", ">= 1e-06"),
     ("[prior]\nmedian = -5\n", "prior.median", ">= 1e-06"),
     ("[prior]\nmode = 200\n", "prior.mode", "< prior.median"),
     ("[weather]\nwind_speed_m_s = \"fast\"\n", "weather.wind_speed_m_s", "number"),

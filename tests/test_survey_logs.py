@@ -119,7 +119,7 @@ BAD = [
     ("x_m,y_m,z_m,co2_ppm,time\n1,1,1,500,2024-06-01T10:00:00\n1,1,1,500,2024-06-01T10:00:10Z\n",
      ["line 3", "time zone"]),
     ("x_m,y_m,z_m,co2_ppm,sigma_ppm\n1,1,1,500,0\n", ["line 2", "sigma_ppm = '0'",
-                                                       "0.001 to 100000"]),
+                                                       "1e-06 to 100000"]),
     (",x_m,y_m,z_m,co2_ppm\n", ["line 1", "column 1 of the header has no name"]),
     ("x_m;y_m;z_m;co2_ppm\n250;750;10;600\n", ["line 1", "separated by semicolons",
                                                "comma-separated"]),

@@ -84,14 +84,23 @@ def _add_scenario(p: argparse.ArgumentParser) -> None:
                    "scenario, the only one a run accepts)")
 
 
-def _format_table(field: np.ndarray) -> str:
+def display_decimals(scenario) -> int:
+    """Decimals that show a concentration (ppm) to a tenth of one observation's noise sd or
+    finer: 1 for the paper's 8.66 ppm, 4 for a methane analyser's 0.0014 ppm, which 0.1 ppm
+    had shown as its background everywhere."""
+    sd = scenario.sensor.observation_sd_ppm
+    return int(min(max(1, math.ceil(-math.log10(sd)) + 1), 9))
+
+
+def _format_table(field: np.ndarray, decimals: int = 1) -> str:
     """Field as text: rows are y (north at the top), columns x, values in ppm."""
     nx, ny = field.shape
-    width = max(7, len(f"{field.max():.1f}") + 1)
+    width = max(7, len(f"{field.max():.{decimals}f}") + 1)
     head = "y\\x " + "".join(f"{i:>{width}d}" for i in range(nx))
     lines = [head]
     for j in range(ny - 1, -1, -1):
-        lines.append(f"{j:>3d} " + "".join(f"{field[i, j]:>{width}.1f}" for i in range(nx)))
+        lines.append(f"{j:>3d} " + "".join(f"{field[i, j]:>{width}.{decimals}f}"
+                                           for i in range(nx)))
     return "\n".join(lines)
 
 
@@ -149,10 +158,11 @@ def cmd_field(args) -> int:
               f"z = {g.altitude_m:g} m for a source flux of {at}")
         print(f"cells of {g.cell_size_m:g} m; cell (x, y) is centred at ((x+0.5), (y+0.5)) x "
               f"{g.cell_size_m:g} m; source in cell {source_cell(scenario)}")
-        print(_format_table(field))
-        print(f"peak {field[i, j]:.1f} ppm in cell ({i}, {j}); background "
+        d = display_decimals(scenario)
+        print(_format_table(field, d))
+        print(f"peak {field[i, j]:.{d}f} ppm in cell ({i}, {j}); background "
               f"{scenario.weather.background_ppm:g} ppm; observation noise sd "
-              f"{scenario.sensor.observation_sd_ppm:.2f} ppm")
+              f"{scenario.sensor.observation_sd_ppm:.3g} ppm")
         if args.plot:
             print(f"wrote {args.plot}")
     return 0
@@ -602,9 +612,11 @@ def cmd_policy(args) -> int:
     else:
         flux, at = _shown_flux(s, s.evaluation.flux)
         field = resolved.footprint.field(flux)
-        print(f"  obs  0: cell {cells[0]}  {field[cells[0]]:7.1f} ppm at {at}")
+        d = display_decimals(s)
+        w = max(7, len(f"{field.max():.{d}f}"))
+        print(f"  obs  0: cell {cells[0]}  {field[cells[0]]:{w}.{d}f} ppm at {at}")
         for t, (a, c) in enumerate(zip(actions, cells[1:]), start=1):
-            print(f"  obs {t:2d}: {a:>7} -> cell {c}  {field[c]:7.1f} ppm")
+            print(f"  obs {t:2d}: {a:>7} -> cell {c}  {field[c]:{w}.{d}f} ppm")
     if args.plot:
         print(f"wrote {args.plot}")
     return 0

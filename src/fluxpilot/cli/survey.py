@@ -41,6 +41,15 @@ def _num(v: float) -> str:
     return f"{v:.3e}"
 
 
+def _summary_row(label: str, unit: str, summary, factor: float) -> str:
+    """One row of ``infer``'s table: median, mean and 90% interval of ``summary`` times
+    ``factor``, under the header's ``median`` and ``mean``; a space always parts the columns
+    (an 11-character median, 167,710,025, had run into the mean)."""
+    return (f"{label:8}{unit:<20} {_num(summary.median * factor):>10} "
+            f"{_num(summary.mean * factor):>10}   {_num(summary.lower * factor)} to "
+            f"{_num(summary.upper * factor)}")
+
+
 def _cell(c) -> str:
     return f"({int(c[0])}, {int(c[1])})"
 
@@ -116,7 +125,7 @@ def cmd_simulate(args) -> int:
     from fluxpilot.experiments.budget import log_bytes, require_memory
     from fluxpilot.experiments.evaluation import fly_one
     from fluxpilot.files import check_writable
-    from fluxpilot.survey.logs import format_log, write_log
+    from fluxpilot.survey.logs import format_log, ppm_decimals, write_log
     from fluxpilot.survey.simulate import simulate_log
 
     resolved = resolve_policy_arg(args.policy, args.scenario)
@@ -156,10 +165,11 @@ def cmd_simulate(args) -> int:
     if not s.paper_world:
         # what infer and next cannot read from the log: the stability class above all
         print(f"the flight drew {world_words(s, flight)}", file=sys.stderr)
+    decimals = ppm_decimals(s.sensor.noise_sd_ppm)
     if to_stdout:
-        write_stdout(format_log(log))
+        write_stdout(format_log(log, decimals))
     else:
-        write_log(args.out, log, force=args.force)
+        write_log(args.out, log, force=args.force, decimals=decimals)
     sensor = s.sensor
     where = start_words(args.start, start, cells[0])
     summary = (f"simulated {policy.name} from {where} over scenario {s.name} at a "
@@ -210,9 +220,7 @@ def _infer_text(args, s, res) -> str:
              f"{'':29}{'median':>10}{'mean':>11}   90% credible interval"]
     for label, summary in (("exact", res.exact), ("ES-MDA", res.enkf), ("prior", res.prior)):
         for unit, f in (("mg m^-2 s^-1", 1.0), (f"t {s.gas.name}/yr", t)):
-            lines.append(f"{label:8}{unit:<21}{_num(summary.median * f):>10}"
-                         f"{_num(summary.mean * f):>11}   {_num(summary.lower * f)} to "
-                         f"{_num(summary.upper * f)}")
+            lines.append(_summary_row(label, unit, summary, f))
             label = ""
     if res.background is not None:
         lines.append(f"background, inferred: {res.background[0]:.2f} +- {res.background[1]:.2f} "
@@ -317,9 +325,7 @@ def _infer_location(args, s, obs) -> int:
         print(f"{'':29}{'median':>10}{'mean':>11}   90% credible interval")
         for label, summary in (("flux", res.flux), ("prior", res.prior)):
             for unit, f in (("mg m^-2 s^-1", 1.0), (f"t {s.gas.name}/yr", t)):
-                print(f"{label:8}{unit:<21}{_num(summary.median * f):>10}"
-                      f"{_num(summary.mean * f):>11}   {_num(summary.lower * f)} to "
-                      f"{_num(summary.upper * f)}")
+                print(_summary_row(label, unit, summary, f))
                 label = ""
         if res.background is not None:
             print(f"background, inferred: {res.background[0]:.2f} +- {res.background[1]:.2f} "

@@ -317,7 +317,7 @@ class Sensor(Section):
     """Concentration sensor; one observation is the mean of several readings at one place."""
 
     _table = "sensor"
-    noise_sd_ppm: float = number(30.0, lo=0.001, hi=100_000.0, unit="ppm")
+    noise_sd_ppm: float = number(30.0, lo=1e-6, hi=100_000.0, unit="ppm")
     """Standard deviation of one reading's noise (ppm)."""
     samples_per_observation: int = number(12, lo=1, hi=100_000, integer=True)
     """Readings averaged into one observation."""

@@ -113,13 +113,14 @@ __all__ = ["COLUMNS", "LOG_HINTS", "MAX_ALTITUDE_M", "MAX_LOG_SPAN_S", "MAX_PPM"
            "MAX_STEP_OBSERVATIONS", "MAX_VISIT_FLIGHTS", "MAX_WIND_M_S", "MIN_READING_STEP_S",
            "MIN_SIGMA_PPM",
            "PAUSE_STEPS", "NEAR_FIELD_RATIO", "FlightLog", "NearField", "Observations",
-           "format_log", "group_readings", "no_stability_class", "parse_log", "read_log",
-           "readings_per_observation", "write_log"]
+           "format_log", "group_readings", "no_stability_class", "parse_log", "ppm_decimals",
+           "read_log", "readings_per_observation", "write_log"]
 
 MAX_PPM = 100_000.0
 """Highest concentration (ppm) a log may hold; 10 % by volume."""
-MIN_SIGMA_PPM = 0.001
-"""Smallest noise sd (ppm) a reading may claim; no CO2 sensor is better."""
+MIN_SIGMA_PPM = 1e-6
+"""Smallest noise sd (ppm) a reading may claim, 1 ppt: laser analysers of N2O and CH4 are
+rated below 1 ppb (0.001 ppm, the CO2 sensors' floor, had refused them)."""
 LOG_HINTS = {
     "fluxpilot": {"wind": "add the columns wind_speed_m_s and wind_direction_deg",
                   "height": ""},
@@ -1200,12 +1201,24 @@ def stability_classes(scenario: Scenario) -> tuple[int, ...]:
     return tuple(int(v) for v in s.params) if isinstance(s, Distribution) else (int(s),)
 
 
-def format_log(log: FlightLog) -> str:
+def ppm_decimals(noise_sd_ppm: float) -> int:
+    """Decimals that write readings of a sensor of this noise sd (ppm) to a hundredth of it
+    or finer, and never fewer than 4 (a 1e-6 ppm analyser's readings had been rounded to
+    1e-4 ppm, a misfit of chi-square 24,000).
+
+    >>> ppm_decimals(30.0), ppm_decimals(0.0003), ppm_decimals(1e-6)
+    (4, 6, 8)
+    """
+    return int(max(4, math.ceil(2.0 - math.log10(noise_sd_ppm))))
+
+
+def format_log(log: FlightLog, decimals: int = 4) -> str:
     """The log as CSV text in metres: ``x_m,y_m,z_m[,time][,sigma_ppm][,wind_speed_m_s,
     wind_direction_deg][,temperature_c][,pressure_hpa],co2_ppm``.
 
-    Positions to the millimetre, times to the millisecond, concentrations to 1e-4 ppm, wind
-    to 1e-3 m/s and 1e-3 degrees, temperature to 1e-3 C and pressure to 1e-3 hPa.
+    Positions to the millimetre, times to the millisecond, concentrations and noise sds to
+    ``decimals`` decimals of a ppm (:func:`ppm_decimals` for the sensor's), wind to 1e-3 m/s
+    and 1e-3 degrees, temperature to 1e-3 C and pressure to 1e-3 hPa.
     """
     wind = log.wind_speed_m_s is not None and log.wind_direction_deg is not None
     air = {c: getattr(log, c) for c in _AIR if getattr(log, c) is not None}
@@ -1218,21 +1231,23 @@ def format_log(log: FlightLog) -> str:
         if log.time_s is not None:
             cells.append(f"{log.time_s[r]:.3f}")
         if log.sigma_ppm is not None:
-            cells.append(f"{log.sigma_ppm[r]:.4f}")
+            cells.append(f"{log.sigma_ppm[r]:.{decimals}f}")
         if wind:
             cells += [f"{log.wind_speed_m_s[r]:.3f}", f"{log.wind_direction_deg[r]:.3f}"]
         cells += [f"{v[r]:.3f}" for v in air.values()]
-        cells.append(f"{log.co2_ppm[r]:.4f}")
+        cells.append(f"{log.co2_ppm[r]:.{decimals}f}")
         out.append(",".join(cells))
     return "\n".join(out) + "\n"
 
 
-def write_log(path: str | os.PathLike, log: FlightLog, *, force: bool = False) -> Path:
-    """Write ``log`` as CSV (:func:`format_log`) atomically; never overwrite without ``force``.
+def write_log(path: str | os.PathLike, log: FlightLog, *, force: bool = False,
+              decimals: int = 4) -> Path:
+    """Write ``log`` as CSV (:func:`format_log`, concentrations to ``decimals`` decimals)
+    atomically; never overwrite without ``force``.
 
     Raises
     ------
     OutputExistsError
         ``path`` exists and ``force`` is false.
     """
-    return write_text(path, format_log(log), force=force)
+    return write_text(path, format_log(log, decimals), force=force)
