@@ -131,6 +131,50 @@ def test_map_legends_clear_the_x_label_on_a_grid_wider_than_long():
         assert "background + observation sd" in labels     # the isoline, said
 
 
+def test_the_isolines_label_stays_inside_a_narrow_map():
+    # matplotlib's placement put "408.7 ppm" where the line meets the edge of a 14 x 5 map,
+    # and the axes cut it to "408.7 p"
+    from dataclasses import replace
+
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    from fluxpilot.config.scenario import PAPER
+    from fluxpilot.viz.figures import field_figure
+
+    for nx, ny, where, wind in ((14, 5, (125.0, 175.0), 250.0), (5, 14, (125.0, 625.0), 20.0),
+                                (10, 10, None, None)):
+        s = PAPER
+        if where is not None:
+            s = s.replace(grid=replace(s.grid, nx=nx, ny=ny, cell_size_m=50.0),
+                          source=replace(s.source, x_m=where[0], y_m=where[1]),
+                          weather=replace(s.weather, wind_direction_deg=wind))
+        fig = field_figure(s, 250.0)
+        FigureCanvasAgg(fig).draw()
+        ax = fig.axes[0]
+        labels = [t for t in ax.texts if t.get_text().endswith(" ppm")]
+        assert len(labels) == 1 and labels[0].get_text() == "408.7 ppm"
+        box, inside = labels[0].get_window_extent(), ax.get_window_extent()
+        assert inside.x0 <= box.x0 and box.x1 <= inside.x1 and inside.y0 <= box.y0 and \
+            box.y1 <= inside.y1, (nx, ny, box, inside)
+
+
+def test_a_probability_maps_floor_is_read_as_at_most_its_value():
+    # cells of p < 1e-30, many exactly 0, were drawn in the colour the bar labelled 10^-4
+    import numpy as np
+
+    from fluxpilot.config.scenario import SURVEY
+    from fluxpilot.viz.location import location_maps_figure
+
+    p = np.zeros((SURVEY.grid.nx, SURVEY.grid.ny))
+    p[0, 0] = p[1, 0] = 0.5
+    fig = location_maps_figure(SURVEY, [(0, 0), (1, 0)], {2: p}, true_cell=(0, 0))
+    fig.canvas.draw()
+    cbar = fig.axes[-1]
+    labels = [t.get_text() for t in cbar.get_yticklabels()]
+    assert labels[0] == r"$\leq 10^{-4}$" and labels[-1] == "1", labels
+    assert cbar._colorbar.extend == "min"                    # the open end's triangle
+
+
 def test_a_dollar_in_a_scenario_name_is_drawn_as_it_is(tmp_path, capsys):
     # matplotlib read $...$ in a name as math: a traceback for "$\foo$", "a 5*and*6" for
     # "a $5 and $6"

@@ -84,14 +84,6 @@ def _add_scenario(p: argparse.ArgumentParser) -> None:
                    "scenario, the only one a run accepts)")
 
 
-def display_decimals(scenario) -> int:
-    """Decimals that show a concentration (ppm) to a tenth of one observation's noise sd or
-    finer: 1 for the paper's 8.66 ppm, 4 for a methane analyser's 0.0014 ppm, which 0.1 ppm
-    had shown as its background everywhere."""
-    sd = scenario.sensor.observation_sd_ppm
-    return int(min(max(1, math.ceil(-math.log10(sd)) + 1), 9))
-
-
 def _format_table(field: np.ndarray, decimals: int = 1) -> str:
     """Field as text: rows are y (north at the top), columns x, values in ppm."""
     nx, ny = field.shape
@@ -158,7 +150,7 @@ def cmd_field(args) -> int:
               f"z = {g.altitude_m:g} m for a source flux of {at}")
         print(f"cells of {g.cell_size_m:g} m; cell (x, y) is centred at ((x+0.5), (y+0.5)) x "
               f"{g.cell_size_m:g} m; source in cell {source_cell(scenario)}")
-        d = display_decimals(scenario)
+        d = scenario.sensor.display_decimals
         print(_format_table(field, d))
         print(f"peak {field[i, j]:.{d}f} ppm in cell ({i}, {j}); background "
               f"{scenario.weather.background_ppm:g} ppm; observation noise sd "
@@ -612,7 +604,7 @@ def cmd_policy(args) -> int:
     else:
         flux, at = _shown_flux(s, s.evaluation.flux)
         field = resolved.footprint.field(flux)
-        d = display_decimals(s)
+        d = s.sensor.display_decimals
         w = max(7, len(f"{field.max():.{d}f}"))
         print(f"  obs  0: cell {cells[0]}  {field[cells[0]]:{w}.{d}f} ppm at {at}")
         for t, (a, c) in enumerate(zip(actions, cells[1:]), start=1):

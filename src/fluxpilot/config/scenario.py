@@ -337,6 +337,14 @@ class Sensor(Section):
         """Time spent at one observation location (s)."""
         return self.samples_per_observation * self.sample_interval_s
 
+    @property
+    def display_decimals(self) -> int:
+        """Decimals that show a concentration (ppm) to a tenth of one observation's noise sd
+        or finer, at least 1: 1 for the paper's 8.66 ppm, 4 for a methane analyser's
+        0.0014 ppm, which 0.1 ppm had shown as its background everywhere."""
+        sd = self.observation_sd_ppm
+        return int(min(max(1, math.ceil(-math.log10(sd)) + 1), 9))
+
 
 @dataclass(frozen=True)
 class Prior(Section):

@@ -104,6 +104,21 @@ def plain_log_axis(axis) -> None:
     axis.set_minor_formatter(LogFormatter(minor_thresholds=(2, 0.4)))
 
 
+PROBABILITY_FLOOR = 1e-4
+"""The least probability a map of cells draws in its own colour; below it, the floor's."""
+
+
+def floor_ticks(cb) -> None:
+    """Ticks of a probability colour bar on a log scale from :data:`PROBABILITY_FLOOR` to 1,
+    the floor's read as "<= 1e-4": the cells drawn there are mostly far below it, many exactly
+    0, and a plain 10^-4 had said they were that."""
+    ticks = [10.0 ** e for e in range(round(math.log10(PROBABILITY_FLOOR)), 1)]
+    cb.set_ticks(ticks)
+    cb.set_ticklabels([r"$\leq 10^{%d}$" % round(math.log10(ticks[0]))]
+                      + [r"$10^{%d}$" % round(math.log10(t)) for t in ticks[1:-1]] + ["1"])
+    cb.minorticks_off()
+
+
 def log_ticks(lo: float, hi: float, most: int = 7) -> list[float]:
     """Ticks for a log colour bar from ``lo`` to ``hi`` (> 0): evenly spaced ones where the
     range is under a decade (a background of 400 ppm to a plume of 1,000: 500, 600, ...),
@@ -147,6 +162,18 @@ def plain(text: str) -> str:
     return str(text).replace("$", r"\$")
 
 
+def _inmost_point(cs, g) -> tuple[float, float]:
+    """The point of the contour ``cs`` farthest inside the grid's domain (m), for its label:
+    matplotlib's own placement put it where the line meets the edge of a narrow map, and
+    the axes cut it ("408.7 p")."""
+    pts = np.concatenate([seg for seg in cs.allsegs[0] if len(seg)])
+    w, h = g.nx * g.cell_size_m, g.ny * g.cell_size_m
+    inside = np.minimum(np.minimum(pts[:, 0], w - pts[:, 0]) / w,
+                        np.minimum(pts[:, 1], h - pts[:, 1]) / h)
+    x, y = pts[int(np.argmax(inside))]
+    return float(x), float(y)
+
+
 def draw_field(ax, scenario: Scenario, flux: float, *, log: bool = False, colorbar: bool = True,
                isoline: bool = True, footprint: Footprint | None = None):
     """Draw the noise-free field at ``flux`` (mg m^-2 s^-1) as cells on ``ax`` (axes in m).
@@ -176,7 +203,8 @@ def draw_field(ax, scenario: Scenario, flux: float, *, log: bool = False, colorb
         X, Y, C = _fine_field(scenario, flux)
         if C.max() > level:
             cs = ax.contour(X, Y, C, levels=[level], colors="0.3", linewidths=1.2)
-            ax.clabel(cs, fmt={level: f"{level:.1f} ppm"}, fontsize=8)
+            ax.clabel(cs, fmt={level: f"{level:.{scenario.sensor.display_decimals}f} ppm"},
+                      fontsize=8, manual=[_inmost_point(cs, g)])
             # what the line is, in the legend: where the plume first rises above the noise
             ax.plot([], [], color="0.3", lw=1.2, label="background + observation sd")
     # under the path drawn over the map (lines are at zorder 2): a path's dot in the source's

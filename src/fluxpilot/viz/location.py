@@ -13,8 +13,8 @@ from matplotlib.figure import Figure
 from matplotlib.ticker import MaxNLocator
 
 from fluxpilot.config.scenario import Scenario
-from fluxpilot.viz.figures import (PATH_COLOURS, cell_map, label_colours, path_cells,
-                                   plain_log_axis)
+from fluxpilot.viz.figures import (PATH_COLOURS, PROBABILITY_FLOOR, cell_map, floor_ticks,
+                                   label_colours, path_cells, plain_log_axis)
 
 __all__ = ["METRIC_LABELS", "location_maps_figure", "metric_curves_figure"]
 
@@ -56,13 +56,15 @@ def location_maps_figure(scenario: Scenario, cells, maps: dict, *, true_cell, ti
             raise ValueError(f"`maps` keys are observation numbers 1 to {len(cells)} (the "
                              f"path's), got {step!r}")
     xe, ye = np.arange(g.nx + 1) * c, np.arange(g.ny + 1) * c
-    fig = Figure(figsize=(3.4 * len(maps) + 1.0, 3.6), layout="constrained")
+    # the height follows the maps' shape (a 14 x 5 grid had a thin strip under its title)
+    fig = Figure(figsize=(3.4 * len(maps) + 1.0, 0.9 + 2.7 * min(1.5, max(0.6, g.ny / g.nx))),
+                 layout="constrained")
     axes = np.atleast_1d(fig.subplots(1, len(maps), sharey=True))
     xy = (cells + 0.5) * c
-    norm = LogNorm(vmin=1e-4, vmax=1.0)
+    norm = LogNorm(vmin=PROBABILITY_FLOOR, vmax=1.0)
     mesh = None
     for ax, (step, p) in zip(axes, maps.items()):
-        mesh = ax.pcolormesh(xe, ye, np.clip(p.T, 1e-4, 1.0), cmap="magma_r",
+        mesh = ax.pcolormesh(xe, ye, np.clip(p.T, PROBABILITY_FLOOR, 1.0), cmap="magma_r",
                              norm=norm, edgecolors="white", linewidth=0.2)
         ax.plot(xy[:step, 0], xy[:step, 1], color=PATH_COLOURS[2], lw=1.6, marker="o", ms=3,
                 label="path so far")
@@ -76,7 +78,9 @@ def location_maps_figure(scenario: Scenario, cells, maps: dict, *, true_cell, ti
     # below the maps: inside one it hid the cells under it (the mark in a corner)
     fig.legend(*axes[0].get_legend_handles_labels(), loc="outside lower center", ncol=2,
                fontsize=7, frameon=False)
-    cb = fig.colorbar(mesh, ax=axes.tolist(), shrink=0.85)
+    # open below: the cells under the floor (most, many exactly 0) are drawn in its colour
+    cb = fig.colorbar(mesh, ax=axes.tolist(), shrink=0.85, extend="min")
+    floor_ticks(cb)
     cb.set_label("posterior probability of the source's cell")
     if title:
         fig.suptitle(title, fontsize=10)

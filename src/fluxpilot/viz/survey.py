@@ -136,7 +136,8 @@ def inference_figure(scenario: Scenario, obs: Observations, result: Inference, *
                      label="observations" + ("\n(a cell's repeats around it)" if repeated
                                              else ""))
     ax0.plot(obs.x_m[0], obs.y_m[0], marker="s", color="black", ms=8, ls="none", label="first")
-    cb = fig.colorbar(sc, ax=ax0, location="left")
+    g = scenario.grid      # as tall as the map, as draw_field's bar (a 14 x 5 grid: thrice)
+    cb = fig.colorbar(sc, ax=ax0, location="left", shrink=min(1.0, max(0.3, g.ny / g.nx)))
     cb.set_label("observed above background [ppm]" if result.background is None else
                  f"observed above background [ppm]\n(inferred: {background:.4g} ppm)")
     # wrapped by hand: matplotlib's wrap= breaks at the figure's edge, and a title centred

@@ -15,7 +15,7 @@ from matplotlib.ticker import MaxNLocator
 from matplotlib.figure import Figure
 
 from fluxpilot.config.scenario import Scenario
-from fluxpilot.viz.figures import cell_map, path_cells
+from fluxpilot.viz.figures import PROBABILITY_FLOOR, cell_map, floor_ticks, path_cells
 
 __all__ = ["example_worlds_figure"]
 
@@ -49,13 +49,13 @@ def example_worlds_figure(scenario: Scenario, worlds: list[dict], *, title: str 
             cell_map(f["p"], scenario, f"the posterior `p` of {where}")
     fig = Figure(figsize=(2.7 * len(names) + 1.0, 2.8 * len(worlds) + 0.6), layout="constrained")
     axes = np.atleast_2d(fig.subplots(len(worlds), len(names), sharex=True, sharey=True))
-    norm = LogNorm(vmin=1e-4, vmax=1.0)
+    norm = LogNorm(vmin=PROBABILITY_FLOOR, vmax=1.0)
     mesh = None
     for r, world in enumerate(worlds):
         for k, name in enumerate(names):
             ax = axes[r, k]
             f = world["flights"][name]
-            mesh = ax.pcolormesh(xe, ye, np.clip(np.asarray(f["p"]).T, 1e-4, 1.0),
+            mesh = ax.pcolormesh(xe, ye, np.clip(np.asarray(f["p"]).T, PROBABILITY_FLOOR, 1.0),
                                  cmap="magma_r", norm=norm, edgecolors="white", linewidth=0.15)
             xy = (np.asarray(f["cells"], dtype=float) + 0.5) * c
             ax.plot(xy[:, 0], xy[:, 1], color="#1b9e77", lw=1.6, marker="o", ms=2.5)
@@ -64,7 +64,8 @@ def example_worlds_figure(scenario: Scenario, worlds: list[dict], *, title: str 
             ax.plot(sx, sy, marker="x", color="cyan", ms=9, mew=2.2, ls="none")
             # the wind blows toward (sin(D - 180), cos(D - 180)): an arrow in the corner no
             # named start uses (the north-east; the upwind start's had hidden it under the
-            # path), outlined in white to show on dark cells
+            # path), outlined in white to show on dark cells, and under the paths (the grid
+            # survey's turns at cell (8, 8), which it had covered)
             d = math.radians(world["wind_direction_deg"] - 180.0)
             # one length for both components: the axes are equal, so a length per axis
             # would turn the arrow on a grid that is not square
@@ -73,7 +74,8 @@ def example_worlds_figure(scenario: Scenario, worlds: list[dict], *, title: str 
                         xytext=(x0, y0),
                         arrowprops=dict(arrowstyle="->", color="#2166ac", lw=1.5,
                                         path_effects=[patheffects.withStroke(
-                                            linewidth=3.5, foreground="white")]))
+                                            linewidth=3.5, foreground="white")]),
+                        zorder=1.5)
             ax.set_title(f"{name}\n{f.get('text', '')}", fontsize=8)
             ax.set_aspect("equal")
             # no tick at the right edge: it ran into the next panel's 0 ("1000 0")
@@ -82,7 +84,8 @@ def example_worlds_figure(scenario: Scenario, worlds: list[dict], *, title: str 
                 ax.set_xlabel("x [m]")
             if k == 0:
                 ax.set_ylabel(f"{world['label']}\ny [m]", fontsize=8)
-    cb = fig.colorbar(mesh, ax=axes.ravel().tolist(), shrink=0.8)
+    cb = fig.colorbar(mesh, ax=axes.ravel().tolist(), shrink=0.8, extend="min")
+    floor_ticks(cb)
     cb.set_label("final posterior probability of the source's cell")
     if title:
         fig.suptitle(title, fontsize=10)
