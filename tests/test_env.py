@@ -27,6 +27,9 @@ def test_reset_distribution_and_first_observation():
     st = dyn.reset(36000, np.random.default_rng(0))
     assert np.all(st.t == 0)
     assert st.true_flux.min() >= 200 and st.true_flux.max() <= 300
+    # uniform on [200, 300] (conventions.md, Episode): bounds alone had passed U(200, 250)
+    from scipy import stats
+    assert stats.kstest(st.true_flux, "uniform", args=(200.0, 100.0)).pvalue > 1e-3
     cells, counts = np.unique(np.stack([st.x, st.y], 1), axis=0, return_counts=True)
     assert len(cells) == 36
     # chi-square for uniformity over the 36 edge cells (df = 35; 99.9 % quantile 66.6)

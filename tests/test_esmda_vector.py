@@ -112,3 +112,18 @@ def test_positions_as_parameters_move_toward_the_source():
                            bounds_m=[[0.0, 400.0], [0.0, 0.0]]).params.reshape(F, M, 1, 3)
     x_mean = th[..., 1].mean(axis=(1, 2))
     assert np.median(np.abs(x_mean - 150.0)) < 40.0
+
+
+def test_restriction_holds_the_component_that_would_move_most():
+    # two components seen ten times apart: the one the data move most is the one held to
+    # the step limit (the test above has two equal components, where max and min agree)
+    rng = np.random.default_rng(4)
+    u = A.prior_log_ensemble(100.0, 3.0, 16, 200, rng).reshape(16, 100, 2)
+    k = np.broadcast_to([0.4, 0.04], (16, 2))
+    c = np.full(16, 400.0 + 0.4 * 1e5)                # far in the prior's tail
+    held = esmda_known_cells(u, c, k, background_ppm=400.0, obs_var=75.0, iterations=1,
+                             alpha=1.0, max_steps=100, rng=np.random.default_rng(1),
+                             step_limit=1.0)
+    moved = np.abs(held.mean - u.mean(axis=1))         # (flights, components)
+    assert np.all(moved[:, 0] > moved[:, 1])           # the first is the one held
+    assert np.all(moved[:, 0] <= 1.5 * held.steps)     # about one step limit per step

@@ -1,6 +1,7 @@
 """Closed-loop evaluation: ES-MDA against the exact posterior, also far in the prior's tail."""
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -170,3 +171,27 @@ def test_the_exact_referee_takes_a_footprint_whose_square_underflows():
                    rng=np.random.default_rng(0), exact=True)
     # no information: the referee is the prior's CRPS, the same for every flight
     assert np.all(np.isfinite(res.exact_crps)) and np.ptp(res.exact_crps) == 0.0
+
+
+def test_the_reported_spread_is_the_flights_sample_std_and_its_sem():
+    # conventions.md reports the mean and standard deviation over the flights; only the
+    # keys had been checked, and a std 10% off passed every test
+    res = evaluate(get_policy("tomax", PAPER, K), DYN, PAPER.starts["upwind"], flights=50,
+                   rng=np.random.default_rng(4))
+    c = res.final_crps
+    n = c.size
+    std = math.sqrt(sum((v - c.mean()) ** 2 for v in c) / (n - 1))
+    assert res.crps_summary["mean"] == pytest.approx(sum(c) / n, rel=1e-12)
+    assert res.crps_summary["std"] == pytest.approx(std, rel=1e-12)
+    assert res.crps_summary["sem"] == pytest.approx(std / math.sqrt(n), rel=1e-12)
+
+
+def test_the_paper_agreement_rule():
+    # |ours - paper| <= 3 x (our sem (+) the paper's std / sqrt(5000)) + 0.05 for rounding
+    from fluxpilot.experiments.vanhove2023 import _agreement
+
+    combined = math.hypot(0.19, 13.4 / math.sqrt(5000))
+    edge = 3 * combined + 0.05
+    assert _agreement(20.3 + edge - 1e-9, 0.19, (20.3, 13.4))[0]
+    ok, z = _agreement(20.3 - edge - 1e-6, 0.19, (20.3, 13.4))
+    assert not ok and z == pytest.approx((edge + 1e-6) / combined)

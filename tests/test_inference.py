@@ -483,3 +483,20 @@ def _posterior(**kw):
 def _ensemble(median, gsd):
     from fluxpilot.inference.esmda import prior_log_ensemble
     return prior_log_ensemble(median, gsd, 1, 5, np.random.default_rng(0))
+
+
+def test_one_update_is_the_textbook_gain_with_moments_over_n():
+    # conventions.md: covariances with 1/N (ddof 0), perturbed observations c + sqrt(alpha R)
+    # z. Every property test had passed ddof 1 in the kernel and the reference together
+    from fluxpilot.inference.esmda import esmda_update_reference
+
+    u, z = [3.9, 4.6, 5.3], [0.3, -1.1, 0.8]
+    c, k, b, R = 600.0, 0.8, 400.0, 75.0
+    y = [b + k * math.exp(v) for v in u]
+    mu, my = sum(u) / 3, sum(y) / 3
+    cov = sum((ui - mu) * (yi - my) for ui, yi in zip(u, y)) / 3
+    var = sum((yi - my) ** 2 for yi in y) / 3
+    want = [ui + cov / (var + R) * (c + math.sqrt(R) * zi - yi) for ui, yi, zi in zip(u, y, z)]
+    got = esmda_update_reference(np.array([u]), c, k, background_ppm=b, obs_var=R,
+                                 iterations=1, normals=np.array([[z]]), step_limit=0.0)
+    np.testing.assert_allclose(got.log_flux[0], want, rtol=1e-13)

@@ -149,3 +149,14 @@ def test_a_start_at_or_below_the_default_final_epsilon_does_not_decay(start):
     np.testing.assert_allclose(epsilon_at([0, 999], cfg), [start, start])
     assert QLearningConfig(episodes=1000).budget_schedule
     assert not QLearningConfig(episodes=1000, epsilon_decay=0.999).budget_schedule
+
+
+def test_the_default_configuration_is_the_conventions():
+    # conventions.md, Q-learning: gamma = 1, learning rate 0.1, epsilon from 1 down (floor
+    # 0.01), 1.5 million episodes; no test had pinned learning_rate or gamma, and every
+    # rl-* row of `reproduce` trains with these defaults
+    cfg = QLearningConfig()
+    assert (cfg.learning_rate, cfg.gamma, cfg.epsilon_start, cfg.epsilon_min, cfg.episodes) \
+        == (0.1, 1.0, 1.0, 0.01, 1_500_000)
+    # the observation error variance R = s_obs^2 = 30^2 / 12 = 75 ppm^2
+    assert SamplingDynamics(PAPER, reward=None).obs_var == pytest.approx(75.0, rel=1e-12)
