@@ -1432,7 +1432,8 @@ def test_a_cells_evaluation_steps_as_evaluate_does_and_only_changed_cells_change
     ('[axes]\nagent = ["qlearning"]\n[agents.qlearning]\nepisodes = 1000000000000\n',
      "training 1,000,000,000,000 episodes, 4,096 flights a batch would need about 14.6 TiB"),
     # no cap: a ~64,000-cell grid spent 34 s and 730 MB validating before it was refused
-    ('[sweep]\ndesign = "grid"\n[axes]\nagent = ["tomax", "grid"]\nseed = [' + ", ".join(map(str, range(40))) + ']\n'
+    ('[sweep]\ndesign = "grid"\n[axes]\nagent = ["tomax", "grid"]\n'
+     'seed = [' + ", ".join(map(str, range(40))) + ']\n'
      '[axes.weather]\nwind_speed_m_s = [' + ", ".join(f"{v / 10}" for v in range(10, 60))
      + ']\nstability = ["A", "B", "C", "D", "E", "F"]\n',
      "s.toml: the axes give 24,000 cells (300 scenario points from weather.wind_speed_m_s "
