@@ -128,7 +128,7 @@ def test_map_legends_clear_the_x_label_on_a_grid_wider_than_long():
         assert ax.get_legend().get_window_extent().y1 <= \
             ax.xaxis.label.get_window_extent().y0, (nx, ny)
         labels = [t.get_text() for t in ax.get_legend().get_texts()]
-        assert "background + observation sd" in labels     # the isoline, said
+        assert "background + observation sd (408.7 ppm)" in labels     # the isoline, said
 
 
 def test_the_isolines_label_stays_inside_a_narrow_map():
@@ -156,6 +156,15 @@ def test_the_isolines_label_stays_inside_a_narrow_map():
         box, inside = labels[0].get_window_extent(), ax.get_window_extent()
         assert inside.x0 <= box.x0 and box.x1 <= inside.x1 and inside.y0 <= box.y0 and \
             box.y1 <= inside.y1, (nx, ny, box, inside)
+    # a map two cells high has no room for it (it ran past the top): the legend says it
+    s = PAPER.replace(grid=replace(PAPER.grid, nx=12, ny=2),
+                      source=replace(PAPER.source, x_m=50.0, y_m=50.0),
+                      weather=replace(PAPER.weather, wind_direction_deg=225.0))
+    fig = field_figure(s, 250.0)
+    FigureCanvasAgg(fig).draw()
+    assert not [t for t in fig.axes[0].texts if t.get_text().endswith(" ppm")]
+    assert "background + observation sd (408.7 ppm)" in \
+        [t.get_text() for t in fig.axes[0].get_legend().get_texts()]
 
 
 def test_a_probability_maps_floor_is_read_as_at_most_its_value():

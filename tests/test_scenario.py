@@ -554,6 +554,10 @@ def test_a_gas_named_sets_its_molar_mass_and_another_gas_needs_one(tmp_path):
     with pytest.raises(ScenarioError, match=r"gas.molar_mass_g_mol is not set: give the molar "
                        r"mass of 'C3H8' \(g/mol\); it is known by name for CO2, CH4"):
         scenario_from_mapping({"gas": {"name": "C3H8"}})
+    # the base's own gas named again keeps the base's mass (a sweep's gas.name axis over a
+    # custom base gas had been refused); another name takes its own
+    assert scenario_from_mapping({"gas": {"name": "c3h8"}}, propane).gas.molar_mass_g_mol == 44.1
+    assert scenario_from_mapping({"gas": {"name": "CH4"}}, propane).gas.molar_mass_g_mol == 16.04
     f.write_text('[gas]\nname = "CH4"\nmolar_mass_g_mol = 44.01\n')
     with pytest.raises(ScenarioError, match=r"ch4.toml, line 3: gas.molar_mass_g_mol = 44.01 "
                        r"is not allowed: CH4's molar mass is 16.04 g/mol"):

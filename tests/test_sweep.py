@@ -1439,6 +1439,14 @@ def test_a_cells_evaluation_steps_as_evaluate_does_and_only_changed_cells_change
      "s.toml: the axes give 24,000 cells (300 scenario points from weather.wind_speed_m_s "
      "(50) x weather.stability (6), times 80 agent, reward and seed cells each); a sweep has at "
      "most 20,000"),
+    # one-at-a-time: 100 speeds, one of them the base's, x 201 seeds; the base's speed is the
+    # base point again (20,100 cells, not 20,301)
+    ('[sweep]\ndesign = "one-at-a-time"\n[axes]\nagent = ["grid"]\n'
+     'seed = [' + ", ".join(map(str, range(201))) + ']\n'
+     '[axes.weather]\nwind_speed_m_s = [' + ", ".join(f"{v / 10}" for v in range(10, 110))
+     + ']\n',
+     "s.toml: the axes give 20,100 cells (100 scenario points from the base point and "
+     "weather.wind_speed_m_s (100), times 201 agent, reward and seed cells each)"),
     # a BOM had cost the line
     ('\ufeff[sweep]\nname = "t"\ndesign = "grd"\n[axes]\nagent = ["tomax"]\n',
      "line 3: sweep.design = 'grd' is not allowed"),

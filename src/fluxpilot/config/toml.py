@@ -88,8 +88,9 @@ def scenario_from_mapping(data: Mapping[str, Any], base: Scenario = PAPER) -> Sc
             kwargs[key] = v
         if cls is Prior:
             kwargs = _prior_kwargs(value, kwargs)
-        if cls is Gas and "name" in value and "molar_mass_g_mol" not in value:
-            kwargs["molar_mass_g_mol"] = None     # the named gas's, not the base's
+        if cls is Gas and "molar_mass_g_mol" not in value and \
+                str(value.get("name", current.name)).upper() != current.name.upper():
+            kwargs["molar_mass_g_mol"] = None     # another gas's, not the base's
         changes[section] = cls(**kwargs)
     given = data.get("source")
     src = changes.get("source", base.source)

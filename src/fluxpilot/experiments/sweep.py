@@ -808,7 +808,9 @@ def sweep_from_mapping(data: Mapping[str, Any], *, file: str | None = None,
     _distinct("evaluation.starts", starts, starts)
 
     # -- every cell, validated ----------------------------------------------------------------
-    _check_cell_count(axes, design, agents, rewards, seeds)
+    if design == "grid":       # before building a product of points; exact after
+        _check_cell_count(math.prod(len(a.values) for a in axes), design, axes, agents,
+                          rewards, seeds)
     scenarios: dict[str, tuple[Scenario, dict]] = {}
     for point in _points(axes, design):
         try:
@@ -819,6 +821,7 @@ def sweep_from_mapping(data: Mapping[str, Any], *, file: str | None = None,
         content = _scenario_content(s)
         # one-at-a-time: an axis value equal to the base's gives the base point again
         scenarios.setdefault(canonical(content), (s, content))
+    _check_cell_count(len(scenarios), design, axes, agents, rewards, seeds)
     cells: list[Cell] = []
     trained = list(rewards) if any(a in AGENTS for a in agents) else []
     for s, content in scenarios.values():
@@ -900,15 +903,16 @@ so more is a mistyped axis more often than a plan; and validating every cell (a 
 takes ~0.5 ms and ~11 kB a cell before anything runs. Split a larger study into several files."""
 
 
-def _check_cell_count(axes: Sequence[Axis], design: str, agents: Sequence[str],
+def _check_cell_count(points: int, design: str, axes: Sequence[Axis], agents: Sequence[str],
                       rewards: Sequence[str], seeds: Sequence[int]) -> None:
-    """Refuse a sweep of more than :data:`MAX_CELLS` cells before any scenario is built."""
-    sizes = [len(a.values) for a in axes]
-    points = math.prod(sizes) if design == "grid" else 1 + sum(sizes)
+    """Refuse a sweep of more than :data:`MAX_CELLS` cells: ``points`` scenario points times
+    the agent, reward and seed cells of each."""
     per_point = sum(len(rewards) if a in AGENTS else 1 for a in agents) * len(seeds)
     n = points * per_point
     if n > MAX_CELLS:
-        shown = " x ".join(f"{a.key} ({len(a.values)})" for a in axes) or "the base point"
+        sizes = [f"{a.key} ({len(a.values)})" for a in axes]
+        shown = (" x ".join(sizes) if design == "grid"
+                 else "the base point and " + ", ".join(sizes)) if sizes else "the base point"
         raise ScenarioError("", None,
                             f"the axes give {n:,} cells ({points:,} scenario points from {shown}, "
                             f"times {per_point} agent, reward and seed cells each); a sweep "

@@ -18,7 +18,7 @@ column        unit     meaning
 ``co2_ppm``   ppm      the reading (background included), ``0 <= co2_ppm <= 100000``
 ``time``      s or ISO optional: seconds (any origin) or ISO 8601 (``2024-06-01T10:15:00Z``);
                        never decreasing; all rows in the same form
-``sigma_ppm`` ppm      optional: noise sd of this reading, ``0.001 <= sigma_ppm <= 100000``
+``sigma_ppm`` ppm      optional: noise sd of this reading, ``1e-6 <= sigma_ppm <= 100000``
 ============= ======== =======================================================================
 
 Optional wind measured at each reading, both or neither: ``wind_speed_m_s`` (m/s, 0 to 50)

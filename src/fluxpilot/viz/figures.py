@@ -162,6 +162,11 @@ def plain(text: str) -> str:
     return str(text).replace("$", r"\$")
 
 
+MIN_LABELLED_CELLS = 4
+"""A map fewer cells across than this, either way, has no room for the isoline's own label
+(it ran past a 12 x 2 map's top edge): the legend alone gives its ppm."""
+
+
 def _inmost_point(cs, g) -> tuple[float, float]:
     """The point of the contour ``cs`` farthest inside the grid's domain (m), for its label:
     matplotlib's own placement put it where the line meets the edge of a narrow map, and
@@ -203,10 +208,11 @@ def draw_field(ax, scenario: Scenario, flux: float, *, log: bool = False, colorb
         X, Y, C = _fine_field(scenario, flux)
         if C.max() > level:
             cs = ax.contour(X, Y, C, levels=[level], colors="0.3", linewidths=1.2)
-            ax.clabel(cs, fmt={level: f"{level:.{scenario.sensor.display_decimals}f} ppm"},
-                      fontsize=8, manual=[_inmost_point(cs, g)])
+            text = f"{level:.{scenario.sensor.display_decimals}f} ppm"
+            if min(g.nx, g.ny) >= MIN_LABELLED_CELLS:
+                ax.clabel(cs, fmt={level: text}, fontsize=8, manual=[_inmost_point(cs, g)])
             # what the line is, in the legend: where the plume first rises above the noise
-            ax.plot([], [], color="0.3", lw=1.2, label="background + observation sd")
+            ax.plot([], [], color="0.3", lw=1.2, label=f"background + observation sd ({text})")
     # under the path drawn over the map (lines are at zorder 2): a path's dot in the source's
     # cell and its hover count stay visible
     ax.plot(scenario.source.x_m, scenario.source.y_m, marker="x", color="black", ms=9, mew=2,
