@@ -545,6 +545,9 @@ def test_a_gas_named_sets_its_molar_mass_and_another_gas_needs_one(tmp_path):
     ch4 = scenario_from_mapping({"gas": {"name": "CH4"}})
     assert ch4.gas.molar_mass_g_mol == 16.04
     assert scenario_from_mapping({"gas": {"name": "ch4"}}).gas.molar_mass_g_mol == 16.04
+    assert scenario_from_mapping({"gas": {"name": "Methane"}}).gas.molar_mass_g_mol == 16.04
+    assert scenario_from_mapping({"gas": {"name": "nitrous  oxide"}}).gas.molar_mass_g_mol \
+        == 44.01
     assert PAPER.gas.molar_mass_g_mol == 44.01
     f = tmp_path / "ch4.toml"
     f.write_text(scenario_to_toml(ch4))

@@ -32,6 +32,7 @@ __all__ = [
     "BUILTIN",
     "PAPER",
     "SURVEY",
+    "GAS_NAMES",
     "MOLAR_MASSES_G_MOL",
     "SECTIONS",
     "Assimilation",
@@ -280,8 +281,13 @@ class Weather(Section):
 
 MOLAR_MASSES_G_MOL = {"CO2": 44.01, "CH4": 16.04, "N2O": 44.01, "CO": 28.01, "NH3": 17.03,
                       "H2S": 34.08, "SF6": 146.06, "H2O": 18.02}
-"""Molar masses (g/mol) of the gases :class:`Gas` knows by name (case aside); another gas
-needs its ``molar_mass_g_mol``."""
+"""Molar masses (g/mol) of the gases :class:`Gas` knows by name (case aside; also by the
+English names of :data:`GAS_NAMES`); another gas needs its ``molar_mass_g_mol``."""
+GAS_NAMES = {"CARBON DIOXIDE": "CO2", "METHANE": "CH4", "NITROUS OXIDE": "N2O",
+             "CARBON MONOXIDE": "CO", "AMMONIA": "NH3", "HYDROGEN SULFIDE": "H2S",
+             "HYDROGEN SULPHIDE": "H2S", "SULFUR HEXAFLUORIDE": "SF6",
+             "SULPHUR HEXAFLUORIDE": "SF6", "WATER VAPOUR": "H2O", "WATER VAPOR": "H2O"}
+"""English names of the gases of :data:`MOLAR_MASSES_G_MOL`, upper case."""
 
 
 @dataclass(frozen=True)
@@ -297,7 +303,8 @@ class Gas(Section):
     def _check(self):
         if not isinstance(self.name, str) or not self.name or not self.name.isprintable():
             fail("gas.name", self.name, "must be a non-empty printable string")
-        known = MOLAR_MASSES_G_MOL.get(self.name.upper())
+        upper = " ".join(self.name.upper().split())
+        known = MOLAR_MASSES_G_MOL.get(GAS_NAMES.get(upper, upper))
         given = self.molar_mass_g_mol
         # the name had been a label only: `name = "CH4"` kept CO2's 44.01 and put every flux
         # 2.74 times too high
