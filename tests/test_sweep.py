@@ -1419,6 +1419,14 @@ def test_a_cells_evaluation_steps_as_evaluate_does_and_only_changed_cells_change
     assert got == direct.crps_summary["mean"]
 
 
+def _many_cells(design: str, agents: str, seeds: int, speeds: int, more: str = "") -> str:
+    """A sweep file of ``seeds`` seeds and ``speeds`` wind speeds from 1.0 m/s by 0.1."""
+    return (f'[sweep]\ndesign = "{design}"\n[axes]\nagent = [{agents}]\n'
+            f'seed = [{", ".join(map(str, range(seeds)))}]\n[axes.weather]\n'
+            f'wind_speed_m_s = [{", ".join(f"{v / 10}" for v in range(10, 10 + speeds))}]\n'
+            f"{more}\n")
+
+
 @pytest.mark.parametrize("text, said", [
     # the same cell twice had been two strata: the sem 0.105 where one start gives 0.148
     ('[axes]\nagent = ["tomax"]\n[evaluation]\nflights = 20\nstarts = ["upwind", "0,9"]\n',
@@ -1432,19 +1440,13 @@ def test_a_cells_evaluation_steps_as_evaluate_does_and_only_changed_cells_change
     ('[axes]\nagent = ["qlearning"]\n[agents.qlearning]\nepisodes = 1000000000000\n',
      "training 1,000,000,000,000 episodes, 4,096 flights a batch would need about 14.6 TiB"),
     # no cap: a ~64,000-cell grid spent 34 s and 730 MB validating before it was refused
-    ('[sweep]\ndesign = "grid"\n[axes]\nagent = ["tomax", "grid"]\n'
-     'seed = [' + ", ".join(map(str, range(40))) + ']\n'
-     '[axes.weather]\nwind_speed_m_s = [' + ", ".join(f"{v / 10}" for v in range(10, 60))
-     + ']\nstability = ["A", "B", "C", "D", "E", "F"]\n',
+    (_many_cells("grid", '"tomax", "grid"', 40, 50, 'stability = ["A", "B", "C", "D", "E", "F"]'),
      "s.toml: the axes give 24,000 cells (300 scenario points from weather.wind_speed_m_s "
      "(50) x weather.stability (6), times 80 agent, reward and seed cells each); a sweep has at "
      "most 20,000"),
     # one-at-a-time: 100 speeds, one of them the base's, x 201 seeds; the base's speed is the
     # base point again (20,100 cells, not 20,301)
-    ('[sweep]\ndesign = "one-at-a-time"\n[axes]\nagent = ["grid"]\n'
-     'seed = [' + ", ".join(map(str, range(201))) + ']\n'
-     '[axes.weather]\nwind_speed_m_s = [' + ", ".join(f"{v / 10}" for v in range(10, 110))
-     + ']\n',
+    (_many_cells("one-at-a-time", '"grid"', 201, 100),
      "s.toml: the axes give 20,100 cells (100 scenario points from the base point and "
      "weather.wind_speed_m_s (100), times 201 agent, reward and seed cells each)"),
     # a BOM had cost the line
