@@ -1557,3 +1557,87 @@ def test_a_librarys_deprecation_of_another_library_is_not_a_warning_of_ours(monk
     monkeypatch.setitem(cli.COMMANDS, "field", ours)
     code, _, err = _run(["field", "--strict"])
     assert code == 3 and "a warning of ours" in err and "runtime warning" in err
+
+
+def _decoy_run(path: Path) -> dict:
+    """A folder of files that must survive, and their bytes."""
+    path.mkdir(parents=True)
+    for name in ("run.json", "scenario.toml", "q_table.npz", "notes.txt"):
+        (path / name).write_text(f"theirs: {name}\n")
+    return {p.name: p.read_bytes() for p in path.iterdir()}
+
+
+def test_a_studys_trainings_and_a_sweeps_cells_behind_links_are_refused(tmp_path):
+    # reproduce --force through runs/rl-kl -> another project's run had deleted its files,
+    # and a sweep with cells -> elsewhere removed every .tmp-* / .old-* folder there
+    from fluxpilot.errors import FluxpilotError
+    from fluxpilot.experiments.runs import prepare_report_folder
+    from fluxpilot.experiments.sweep import check_out, sweep_from_mapping
+
+    theirs = _decoy_run(tmp_path / "outside" / "myrun")
+    for link in ("runs/rl-kl", "runs"):
+        out = tmp_path / f"handed-{link.replace('/', '-')}"
+        (out / link).parent.mkdir(parents=True, exist_ok=True)
+        target = tmp_path / "outside" / ("myrun" if link.endswith("kl") else "")
+        (out / link).symlink_to(target, target_is_directory=True)
+        for force in (True, False):
+            with pytest.raises(FluxpilotError, match=r"is a link \(to .*\), and fluxpilot "
+                               r"writes the reproduction's trainings there"):
+                prepare_report_folder(out, force, frozenset({"report.md", "runs"}),
+                                      "reproduction", trainings=["rl-kl"])
+    assert {p.name: p.read_bytes() for p in (tmp_path / "outside" / "myrun").iterdir()} == theirs
+    work = tmp_path / "outside" / "work"
+    (work / ".tmp-draft").mkdir(parents=True)
+    out = tmp_path / "sweep"
+    out.mkdir()
+    (out / "cells").symlink_to(work, target_is_directory=True)
+    sweep = sweep_from_mapping({"axes": {"agent": ["tomax"]},
+                                "evaluation": {"starts": ["upwind"], "flights": 10}})
+    for force in (True, False):
+        with pytest.raises(FluxpilotError, match=r"cells: is a link .* the sweep's cells"):
+            check_out(out, sweep, force)
+    assert (work / ".tmp-draft").is_dir()
+
+
+def test_a_handed_over_folder_cannot_make_fluxpilot_read_outside_or_forever(tmp_path,
+                                                                           monkeypatch, capsys):
+    # cell.json's "../" names had outside files opened and hashed; a run's scenario.toml
+    # linked out had its lines printed; a link to /dev/zero was hashed or read forever
+    from fluxpilot.config.toml import read_text
+    from fluxpilot.errors import FluxpilotError
+    from fluxpilot.experiments import sweep as sw
+    from fluxpilot.files import sha256_file
+
+    cell = tmp_path / "cells" / "abc"
+    cell.mkdir(parents=True)
+    (cell / "evaluation.npz").write_bytes(b"x")
+    secret = tmp_path / "secret.txt"
+    secret.write_text("token")
+    for name in ("../../secret.txt", str(secret)):
+        rec = {"kind": "fluxpilot sweep cell", "id": "abc",
+               "files": {"evaluation.npz": sha256_file(cell / "evaluation.npz"),
+                         name: sha256_file(secret)}}
+        (cell / "cell.json").write_text(json.dumps(rec))
+        opened = []
+        monkeypatch.setattr(sw, "sha256_file", lambda p: opened.append(str(p)) or sha256_file(p))
+        assert sw._read_record(cell) is None                 # damaged: computed again
+        assert not any("secret" in p for p in opened), opened
+    with pytest.raises(FluxpilotError, match="is not a regular file"):
+        sha256_file("/dev/zero")
+    with pytest.raises(FluxpilotError, match="is larger than 16 MiB"):
+        read_text("/dev/zero")
+    run = tmp_path / "run"
+    assert main(["train", "--reward", "kl", "--episodes", "100", "--batch", "50", "--out",
+                 str(run), "--quiet"]) == 0
+    (run / "scenario.toml").unlink()
+    (run / "scenario.toml").symlink_to(secret)
+    assert main(["evaluate", str(run), "--start", "upwind", "--flights", "2"]) == 2
+    err = capsys.readouterr().err
+    assert "scenario.toml" in err and "token" not in err and err.count("\n") == 1
+    # without the SHA-256s of run.json (a run of fluxpilot 0.1) the link itself is refused
+    info = json.loads((run / "run.json").read_text())
+    info.pop("sha256", None)
+    (run / "run.json").write_text(json.dumps(info))
+    with pytest.raises(FluxpilotError, match="its scenario.toml is a link"):
+        from fluxpilot.experiments.runs import RunFolder, _folder_scenario
+        _folder_scenario(RunFolder(run), info)

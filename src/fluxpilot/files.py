@@ -34,7 +34,8 @@ from fluxpilot.errors import FluxpilotError, InputFileError, printable, quote
 
 __all__ = ["FolderLockedError", "OutputExistsError", "atomic_path", "check_input_kept",
            "begins_with", "check_writable", "folder_lock", "folder_locked", "load_npz",
-           "finite_json", "read_json", "sha256_file", "shown_path", "write_bytes", "write_json",
+           "finite_json", "read_json", "refuse_links", "sha256_file", "shown_path", "write_bytes",
+           "write_json",
            "write_npz", "write_text"]
 
 MAX_ARRAY_BYTES = 8 * 2**30
@@ -113,6 +114,19 @@ def _name_max(path) -> int:
         return os.pathconf(Path(path).parent if str(Path(path).parent) else ".", "PC_NAME_MAX")
     except (OSError, ValueError):
         return 255
+
+
+def refuse_links(paths, what: str) -> None:
+    """Raise :class:`OutputExistsError` where one of ``paths`` is a symbolic link: a folder
+    fluxpilot writes, replaces or cleans inside an output folder (a study's ``runs/<name>``,
+    a sweep's ``cells``) must be its own, or ``--force`` would clear, and a rerun replace,
+    files of the link's target elsewhere (another project's run had lost its tables).
+    ``what`` says what the path is for."""
+    for p in map(Path, paths):
+        if p.is_symlink():
+            raise OutputExistsError(f"{p}: is a link (to {os.readlink(p)}), and fluxpilot "
+                                    f"writes {what} there, replacing and removing files: "
+                                    "remove the link, or give another --out")
 
 
 def check_writable(path: str | os.PathLike, *, force: bool) -> Path:
@@ -225,6 +239,9 @@ def sha256_file(path) -> str:
         The file cannot be read.
     """
     h = hashlib.sha256()
+    if os.path.exists(path) and not os.path.isfile(path):
+        # a link to /dev/zero in a handed-over folder had been hashed forever
+        raise InputFileError(f"{path}: is not a regular file")
     try:
         with open(path, "rb") as fh:
             for chunk in iter(lambda: fh.read(1 << 20), b""):

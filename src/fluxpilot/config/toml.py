@@ -206,11 +206,18 @@ def parse_toml(text: str, *, file: str) -> dict:
         raise ScenarioError("", None, f"invalid TOML: {why}"[:300], file=file) from None
 
 
+MAX_TOML_BYTES = 16 * 2**20
+"""Largest scenario or sweep file read (bytes): a base of /dev/zero had been read until the
+memory ran out."""
+
+
 def read_text(path: str | os.PathLike, what: str = "scenario") -> str:
-    """UTF-8 text of a file, with missing, unreadable and non-UTF-8 files as ScenarioError."""
+    """UTF-8 text of a file, with missing, unreadable, non-UTF-8 and over-large (above
+    :data:`MAX_TOML_BYTES`; a pipe is read too) files as ScenarioError."""
     shown = str(path)
     try:
-        raw = Path(path).read_bytes()
+        with open(path, "rb") as fh:
+            raw = fh.read(MAX_TOML_BYTES + 1)
     except FileNotFoundError:
         raise ScenarioError("", None, f"{what} file not found", file=shown) from None
     except IsADirectoryError:
@@ -218,6 +225,9 @@ def read_text(path: str | os.PathLike, what: str = "scenario") -> str:
                             file=shown) from None
     except OSError as exc:
         raise ScenarioError("", None, f"cannot be read ({exc.strerror})", file=shown) from None
+    if len(raw) > MAX_TOML_BYTES:
+        raise ScenarioError("", None, f"is larger than {MAX_TOML_BYTES // 2**20} MiB: not a "
+                            f"{what} TOML file", file=shown)
     try:
         return raw.decode("utf-8")
     except UnicodeDecodeError as exc:

@@ -60,8 +60,8 @@ from fluxpilot.errors import FluxpilotError, InputFileError, ScenarioError, quot
 from fluxpilot.experiments.progress import Progress
 from fluxpilot.experiments.signals import StopRequest, stop_on_signals
 from fluxpilot.files import (OutputExistsError, begins_with, folder_lock, folder_locked,
-                             load_npz, read_json, sha256_file, write_json, write_npz,
-                             write_text)
+                             load_npz, read_json, refuse_links, sha256_file, write_json,
+                             write_npz, write_text)
 from fluxpilot.model.footprint import Footprint
 
 __all__ = ["AGENT_KINDS", "REWARD_TITLES", "AgentKind", "FolderContents", "Run", "RunFolder",
@@ -127,6 +127,8 @@ def prepare_report_folder(out: Path, force: bool, ours: frozenset[str], what: st
     """
     if out.exists() and not out.is_dir():
         raise InputFileError(f"{out}: exists and is not a folder")
+    refuse_links([out / "runs"] + [out / "runs" / name for name in trainings],
+                 f"the {what}'s trainings")
     names = sorted(e.name for e in out.iterdir()) if out.is_dir() else []
     note = ""
     if force:
@@ -762,6 +764,10 @@ class TrainingStart:
 
 
 def _folder_scenario(folder: RunFolder, info: dict | None) -> Scenario:
+    if folder.file("scenario.toml").is_symlink():
+        # a link out of a handed-over folder had its target read, and its lines shown
+        raise InputFileError(f"{folder.path}: its scenario.toml is a link; a run folder's "
+                             "files are its own: copy the scenario in")
     if info is not None:
         _check_sha(folder.path, info, "scenario.toml")
     try:

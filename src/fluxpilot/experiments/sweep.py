@@ -109,8 +109,8 @@ from fluxpilot.experiments.progress import format_duration, format_rate
 from fluxpilot.experiments.runs import Run, RunFolder, load_run, run_training, utc_now, versions
 from fluxpilot.experiments.signals import stop_on_signals
 from fluxpilot.files import (OutputExistsError, begins_with, finite_json, folder_lock, os_error,
-                             load_npz, read_json, sha256_file, shown_path, write_json,
-                             write_npz, write_text)
+                             load_npz, read_json, refuse_links, sha256_file, shown_path,
+                             write_json, write_npz, write_text)
 from fluxpilot.model.footprint import build_footprint, scenario_footprint
 
 __all__ = ["AGENTS", "CELL_FORMAT", "Axis", "Cell", "CellInterrupted", "CellTask",
@@ -1353,6 +1353,11 @@ def _read_record(folder: Path) -> dict | None:
     if not (isinstance(files, dict) and "evaluation.npz" in files):
         return None
     for name, sha in files.items():
+        # a path in the folder, as _cell_files writes it: "../x" or "/x" had had files
+        # outside the sweep opened and hashed
+        parts = Path(str(name)).parts
+        if not parts or Path(str(name)).is_absolute() or ".." in parts:
+            return None
         f = folder / str(name)
         if not (isinstance(sha, str) and f.is_file() and not f.is_symlink()
                 and sha256_file(f) == sha):
@@ -1425,6 +1430,7 @@ def check_out(out: Path, sweep: Sweep, force: bool) -> None:
         raise InputFileError(f"{out}: exists and is not a folder (a link to nothing)")
     if out.exists() and not out.is_dir():
         raise InputFileError(f"{out}: exists and is not a folder")
+    refuse_links([out / "cells"], "the sweep's cells")
     if not out.exists():
         # the first existing folder above must take it (a dry run refuses what the run would)
         above = next((p for p in out.absolute().parents if p.exists()), None)

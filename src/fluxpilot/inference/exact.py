@@ -235,10 +235,17 @@ def exact_posterior(obs_ppm, footprint, *, background_ppm: float, obs_var, prior
     ----------
     obs_ppm, footprint : array_like, shape (n_obs,)
         Observations (ppm) and unit footprints of their cells (ppm per mg m^-2 s^-1).
+    background_ppm : float
+        The background (ppm), or its prior mean where ``background_sd_ppm > 0``.
     obs_var : float or array_like, shape (n_obs,)
         Error variance of each observation (ppm^2).
     prior_median, prior_geometric_sd : float
         Lognormal prior (mg m^-2 s^-1).
+    points : int
+        Nodes of the final grid of ln(flux).
+    background_sd_ppm : float
+        Prior sd of an uncertain background (ppm), integrated out in closed form
+        (:func:`sufficient_statistics`); 0: known.
 
     Examples
     --------
@@ -343,6 +350,10 @@ def posterior_grids(info, score, *, prior_log_mean: float, prior_log_sd: float,
         ``sum k_i^2 / R_i`` ((ppm per mg m^-2 s^-1)^2 / ppm^2) and ``sum k_i (c_i - b) / R_i``.
     prior_log_mean, prior_log_sd : float
         The lognormal prior of the flux, in ln(mg m^-2 s^-1).
+    points : int
+        Nodes of each flight's final grid.
+    coarse : int
+        Nodes of each coarse pass.
 
     Returns
     -------
@@ -411,8 +422,15 @@ def crps_exact(info, score, truth, *, prior_log_mean: float, prior_log_sd: float
     Parameters
     ----------
     info, score : array_like, shape (flights,)
+        Each flight's sufficient statistics (:func:`posterior_grids`).
     truth : float or array_like, shape (flights,)
         True flux (mg m^-2 s^-1).
+    prior_log_mean, prior_log_sd : float
+        The lognormal prior of the flux, in ln(mg m^-2 s^-1).
+    points : int
+        Nodes of each flight's grid (above).
+    chunk : int
+        Flights evaluated together (memory: about 10 arrays of ``chunk x points`` floats).
 
     Returns
     -------

@@ -45,11 +45,12 @@ decreasing, and ``g`` has at most two modes: one left of ``u_-`` and one right o
 ``[min(mu0, ln(S/I)), max(mu0, ln(S/I))]`` for ``S > 0``, and in ``[mu0 - ln(1 + A), mu0]``,
 ``A = s0^2 (|S| e^{mu0} + I e^{2 mu0})``, for ``S <= 0`` (then ``g`` is concave): each mode
 is bracketed on an interval where ``g'`` is monotone, and a Newton step leaving the bracket is
-replaced by bisection. Where two modes both carry mass (log masses within
-:data:`MODE_GAP` nats) or the inflection point next to the mode is within :data:`SHOULDER`
-nats of it (a shoulder the Gaussian shape would miss), the integral is instead a composite
-8-point Gauss-Legendre rule over the range where ``g`` is within 40 nats of its maximum, with
-panels two of the narrowest mode's widths wide (at most :data:`MAX_PANELS`). ``I = 0`` (no
+replaced by bisection. Where a second mode carries mass (``g`` there within 36 nats of its
+maximum), an inflection point's ``g`` is within those 36 nats (a shoulder the Gaussian shape
+would miss), or ``e^g`` departs from a Gaussian at 3 sigma by more than :data:`DELTA` nats,
+the integral is instead the segment rule: :data:`SEGMENT_NODES`-point Gauss-Legendre on each
+of at most 5 segments, split at the modes and inflection points, over the range where ``g``
+is within 36 nats of its maximum (its ends found within a window of 30 to 50). ``I = 0`` (no
 footprint yet) is the prior exactly, whatever ``S``; a footprint whose square would underflow
 enters the sums as 0 (:func:`add_observation`, :data:`~fluxpilot.inference.exact.FOOTPRINT_FLOOR`),
 so that ``I`` never loses what ``S`` keeps.

@@ -260,6 +260,12 @@ def footprints_at_points(x_m, y_m, z_m, sources_m, draw: WeatherDraw, *, cell_si
         The weather at each point (``len(draw) == points``).
     cell_size_m : float
         The cell a source's flux is spread over (m).
+    source_z_m : float
+        The sources' release height (m above ground).
+    weather : Weather
+        Its air temperature (K) and pressure (Pa) turn g m^-3 into ppm.
+    molar_mass : float
+        Of the gas (g/mol).
 
     Returns
     -------
