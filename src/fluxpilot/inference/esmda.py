@@ -475,6 +475,8 @@ def esmda_flight(log_flux, obs_ppm, footprint, *, background_ppm: float, obs_var
         Prior ensemble of ln(flux), flux in mg m^-2 s^-1.
     obs_ppm, footprint : array_like, shape (flights, n_obs)
         Observations (ppm) and the unit footprints of their cells (ppm per mg m^-2 s^-1).
+    background_ppm : float
+        The background concentration (ppm).
     obs_var : float or array_like, shape (flights, n_obs)
         Error variance of each observation (ppm^2); observations are independent.
     iterations, alpha, rng
