@@ -1626,6 +1626,17 @@ def test_a_handed_over_folder_cannot_make_fluxpilot_read_outside_or_forever(tmp_
         sha256_file("/dev/zero")
     with pytest.raises(FluxpilotError, match="is larger than 16 MiB"):
         read_text("/dev/zero")
+    from fluxpilot.files import load_npz
+    from fluxpilot.survey.formats import load_log_options
+    with pytest.raises(FluxpilotError, match="is larger than 16 MiB: not a log options"):
+        load_log_options("/dev/zero")
+    # an old run (format 1, no SHA-256s) reads its tables without a hash: a FIFO had blocked
+    fifo = tmp_path / "fifo.npz"
+    os.mkfifo(fifo)
+    with pytest.raises(FluxpilotError, match="is not a regular file"):
+        load_npz(fifo)
+    with pytest.raises(FluxpilotError, match="is not a regular file"):
+        load_npz("/dev/zero")
     run = tmp_path / "run"
     assert main(["train", "--reward", "kl", "--episodes", "100", "--batch", "50", "--out",
                  str(run), "--quiet"]) == 0
@@ -1641,3 +1652,5 @@ def test_a_handed_over_folder_cannot_make_fluxpilot_read_outside_or_forever(tmp_
     with pytest.raises(FluxpilotError, match="its scenario.toml is a link"):
         from fluxpilot.experiments.runs import RunFolder, _folder_scenario
         _folder_scenario(RunFolder(run), info)
+    assert main(["policy", str(run), "--start", "upwind"]) == 2     # loading it, too
+    assert "its scenario.toml is a link" in capsys.readouterr().err

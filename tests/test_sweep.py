@@ -1419,12 +1419,14 @@ def test_a_cells_evaluation_steps_as_evaluate_does_and_only_changed_cells_change
     assert got == direct.crps_summary["mean"]
 
 
-def _many_cells(design: str, agents: str, seeds: int, speeds: int, more: str = "") -> str:
-    """A sweep file of ``seeds`` seeds and ``speeds`` wind speeds from 1.0 m/s by 0.1."""
+def _many_cells(design: str, agents: str, seeds: int, speeds: int, more: str = "",
+                per_m_s: int = 10) -> str:
+    """A sweep file of ``seeds`` seeds and ``speeds`` wind speeds from 1.0 m/s by
+    1 / ``per_m_s``."""
+    values = ", ".join(f"{v / per_m_s}" for v in range(per_m_s, per_m_s + speeds))
     return (f'[sweep]\ndesign = "{design}"\n[axes]\nagent = [{agents}]\n'
             f'seed = [{", ".join(map(str, range(seeds)))}]\n[axes.weather]\n'
-            f'wind_speed_m_s = [{", ".join(f"{v / 10}" for v in range(10, 10 + speeds))}]\n'
-            f"{more}\n")
+            f"wind_speed_m_s = [{values}]\n{more}\n")
 
 
 @pytest.mark.parametrize("text, said", [
@@ -1447,8 +1449,12 @@ def _many_cells(design: str, agents: str, seeds: int, speeds: int, more: str = "
     # one-at-a-time: 100 speeds, one of them the base's, x 201 seeds; the base's speed is the
     # base point again (20,100 cells, not 20,301)
     (_many_cells("one-at-a-time", '"grid"', 201, 100),
-     "s.toml: the axes give 20,100 cells (100 scenario points from the base point and "
+     "s.toml: the axes give at least 20,100 cells (100 scenario points from the base point and "
      "weather.wind_speed_m_s (100), times 201 agent, reward and seed cells each)"),
+    # one at a time, refused before its points are built (at least 1 + 24,999 of them)
+    (_many_cells("one-at-a-time", '"grid"', 1, 25000, per_m_s=1000),
+     "s.toml: the axes give at least 25,000 cells (25,000 scenario points from the base "
+     "point and weather.wind_speed_m_s (25000), times 1 agent"),
     # a BOM had cost the line
     ('\ufeff[sweep]\nname = "t"\ndesign = "grd"\n[axes]\nagent = ["tomax"]\n',
      "line 3: sweep.design = 'grd' is not allowed"),

@@ -433,6 +433,9 @@ def load_npz(path, *, max_bytes: int = MAX_ARRAY_BYTES) -> dict[str, np.ndarray]
         or corrupt (a bad CRC), an array of Python objects, or a member over ``max_bytes``.
     """
     p = Path(path)
+    if p.exists() and not (p.is_file() or p.is_dir()):
+        # a FIFO would block, /dev/zero be read until the memory ran out
+        raise InputFileError(f"{p}: is not a regular file, expected an .npz array file")
     try:
         fh = open(p, "rb")
     except FileNotFoundError:

@@ -808,9 +808,11 @@ def sweep_from_mapping(data: Mapping[str, Any], *, file: str | None = None,
     _distinct("evaluation.starts", starts, starts)
 
     # -- every cell, validated ----------------------------------------------------------------
-    if design == "grid":       # before building a product of points; exact after
-        _check_cell_count(math.prod(len(a.values) for a in axes), design, axes, agents,
-                          rewards, seeds)
+    # before building the points, their least number (a grid's product; one at a time, an
+    # axis's values but one may be the base's); exact after
+    least = (math.prod(len(a.values) for a in axes) if design == "grid"
+             else 1 + sum(len(a.values) - 1 for a in axes))
+    _check_cell_count(least, design, axes, agents, rewards, seeds, at_least=design != "grid")
     scenarios: dict[str, tuple[Scenario, dict]] = {}
     for point in _points(axes, design):
         try:
@@ -904,9 +906,10 @@ takes ~0.5 ms and ~11 kB a cell before anything runs. Split a larger study into 
 
 
 def _check_cell_count(points: int, design: str, axes: Sequence[Axis], agents: Sequence[str],
-                      rewards: Sequence[str], seeds: Sequence[int]) -> None:
-    """Refuse a sweep of more than :data:`MAX_CELLS` cells: ``points`` scenario points times
-    the agent, reward and seed cells of each."""
+                      rewards: Sequence[str], seeds: Sequence[int], *,
+                      at_least: bool = False) -> None:
+    """Refuse a sweep of more than :data:`MAX_CELLS` cells: ``points`` scenario points (or
+    at least that many) times the agent, reward and seed cells of each."""
     per_point = sum(len(rewards) if a in AGENTS else 1 for a in agents) * len(seeds)
     n = points * per_point
     if n > MAX_CELLS:
@@ -914,7 +917,8 @@ def _check_cell_count(points: int, design: str, axes: Sequence[Axis], agents: Se
         shown = (" x ".join(sizes) if design == "grid"
                  else "the base point and " + ", ".join(sizes)) if sizes else "the base point"
         raise ScenarioError("", None,
-                            f"the axes give {n:,} cells ({points:,} scenario points from {shown}, "
+                            f"the axes give {'at least ' if at_least else ''}{n:,} cells "
+                            f"({points:,} scenario points from {shown}, "
                             f"times {per_point} agent, reward and seed cells each); a sweep "
                             f"has at most {MAX_CELLS:,}: give fewer values, or split it into "
                             "several sweep files")

@@ -70,6 +70,7 @@ import numpy as np
 
 from fluxpilot.config.distributions import wrap_degrees
 from fluxpilot.config.scenario import Scenario
+from fluxpilot.config.toml import MAX_TOML_BYTES
 from fluxpilot.errors import InputFileError, is_number, printable, quote
 from fluxpilot.survey.logs import FlightLog, _decode, _read_bytes, parse_log
 
@@ -244,13 +245,19 @@ def load_log_options(path: str | os.PathLike, **overrides) -> LogOptions:
     if path is not None:
         shown = printable(str(path))
         try:
-            data = tomllib.loads(Path(path).read_text(encoding="utf-8-sig"))
+            with open(path, "rb") as fh:      # at most MAX_TOML_BYTES (a /dev/zero link)
+                raw = fh.read(MAX_TOML_BYTES + 1)
+            data = (None if len(raw) > MAX_TOML_BYTES
+                    else tomllib.loads(raw.decode("utf-8-sig")))
         except FileNotFoundError:
             raise InputFileError(f"{shown}: log options file not found") from None
         except (OSError, UnicodeDecodeError) as exc:
             raise InputFileError(f"{shown}: cannot be read as UTF-8 text ({exc})") from None
         except (tomllib.TOMLDecodeError, RecursionError, ValueError) as exc:
             raise InputFileError(f"{shown}: not valid TOML ({str(exc)[:120]})") from None
+        if data is None:
+            raise InputFileError(f"{shown}: is larger than {MAX_TOML_BYTES // 2**20} MiB: not "
+                                 "a log options TOML file")
         if not isinstance(data.get("log"), dict):
             raise InputFileError(f"{shown}: needs a [log] table (keys: "
                                  f"{', '.join(f.name for f in fields(LogOptions))})")
