@@ -64,7 +64,6 @@ import re
 import struct
 import tomllib
 from dataclasses import dataclass, fields
-from pathlib import Path
 
 import numpy as np
 
