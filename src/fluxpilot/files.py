@@ -34,9 +34,8 @@ from fluxpilot.errors import FluxpilotError, InputFileError, printable, quote
 
 __all__ = ["FolderLockedError", "OutputExistsError", "atomic_path", "check_input_kept",
            "begins_with", "check_writable", "folder_lock", "folder_locked", "load_npz",
-           "finite_json", "read_json", "refuse_links", "sha256_file", "shown_path", "write_bytes",
-           "write_json",
-           "write_npz", "write_text"]
+           "finite_json", "read_json", "refuse_links", "sha256_file", "shown_path",
+           "write_bytes", "write_json", "write_npz", "write_text"]
 
 MAX_ARRAY_BYTES = 8 * 2**30
 """Largest array (bytes, uncompressed) :func:`load_npz` reads unless told otherwise."""

@@ -78,8 +78,8 @@ class QLearningConfig:
     epsilon_min: float = 0.01
     epsilon_decay: float | None = None
     """Per-episode factor of the exploration rate; default: epsilon reaches
-    :data:`DEFAULT_FINAL_EPSILON` (0.1) at the last episode (0.9999984649 for 1.5 million),
-    and stays at ``epsilon_start`` (1.0) when that is 0.1 or less."""
+    :data:`DEFAULT_FINAL_EPSILON` (0.1) at the last episode (0.9999984649 for 1.5 million);
+    1.0 (no decay) where ``epsilon_start`` is 0.1 or less."""
     seed: int = 0
 
     def __post_init__(self):

@@ -296,7 +296,8 @@ class Gas(Section):
 
     _table = "gas"
     name: str = "CO2"
-    """Name shown in outputs; a name of :data:`MOLAR_MASSES_G_MOL` sets the molar mass."""
+    """Name shown in outputs; a name of :data:`MOLAR_MASSES_G_MOL` or :data:`GAS_NAMES` sets
+    the molar mass."""
     molar_mass_g_mol: float = number(None, lo=1.0, hi=1000.0, unit="g/mol", optional=True)
     """Molar mass (g/mol); default: the named gas's (44.01 for CO2, the paper's)."""
 
@@ -312,7 +313,8 @@ class Gas(Section):
             if known is None:
                 fail("gas.molar_mass_g_mol", None, f"give the molar mass of {self.name!r} "
                      f"(g/mol); it is known by name for "
-                     f"{', '.join(MOLAR_MASSES_G_MOL)} only")
+                     f"{', '.join(MOLAR_MASSES_G_MOL)} only (or their English names, such "
+                     "as methane)")
             object.__setattr__(self, "molar_mass_g_mol", known)
         elif known is not None and abs(given / known - 1.0) > 0.01:
             fail("gas.molar_mass_g_mol", given, f"{self.name}'s molar mass is {known:g} g/mol: "
