@@ -722,12 +722,7 @@ def load_run(path: str | Path) -> Run:
         raise InputFileError(f"{p / 'run.json'}: format = {quote(fmt)[:40]} is not one this "
                              f"fluxpilot reads (1 to {RUN_FORMAT}); a newer fluxpilot wrote it, "
                              "or the file was edited")
-    _check_own_scenario(p)
-    _check_sha(p, info, "scenario.toml")
-    try:
-        scenario = load_scenario(p / "scenario.toml")
-    except ScenarioError as exc:
-        raise InputFileError(f"{p}: its scenario.toml is invalid: {exc}") from None
+    scenario = _folder_scenario(RunFolder(p), info)
     try:
         config, arrays = AGENT_KINDS[agent].load(p, info, scenario)
     except FileNotFoundError as exc:
@@ -764,23 +759,20 @@ class TrainingStart:
     complete: bool = False
 
 
-def _check_own_scenario(path: Path) -> None:
-    """Refuse a run folder's scenario.toml that is a link or not a regular file: a link out
-    of a handed-over folder had its target read and its lines shown, a FIFO blocked."""
-    f = path / "scenario.toml"
+def _folder_scenario(folder: RunFolder, info: dict | None) -> Scenario:
+    """A run folder's scenario.toml, checked against ``info``'s SHA-256 where it has one. One
+    that is a link or not a regular file is refused: a link out of a handed-over folder had
+    its target read and its lines shown, a FIFO blocked."""
+    f = folder.file("scenario.toml")
     if f.is_symlink():
-        raise InputFileError(f"{path}: its scenario.toml is a link; a run folder's files are "
-                             "its own: copy the scenario in")
+        raise InputFileError(f"{folder.path}: its scenario.toml is a link; a run folder's "
+                             "files are its own: copy the scenario in")
     if f.exists() and not f.is_file():
         raise InputFileError(f"{f}: is not a regular file")
-
-
-def _folder_scenario(folder: RunFolder, info: dict | None) -> Scenario:
-    _check_own_scenario(folder.path)
     if info is not None:
         _check_sha(folder.path, info, "scenario.toml")
     try:
-        return load_scenario(folder.file("scenario.toml"))
+        return load_scenario(f)
     except ScenarioError as exc:
         raise InputFileError(f"{folder.path}: its scenario.toml is invalid: {exc}") from None
 
