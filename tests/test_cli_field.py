@@ -184,6 +184,21 @@ def test_a_probability_maps_floor_is_read_as_at_most_its_value():
     assert cbar._colorbar.extend == "min"                    # the open end's triangle
 
 
+def test_location_maps_count_the_observations_of_a_hovered_cell():
+    # a hover drew one dot over another: the maps did not show that the drone stayed
+    import numpy as np
+
+    from fluxpilot.config.scenario import SURVEY
+    from fluxpilot.viz.location import location_maps_figure
+
+    p = np.zeros((SURVEY.grid.nx, SURVEY.grid.ny))
+    p[1, 0] = 1.0
+    cells = [(0, 0), (1, 0), (1, 0), (1, 0), (2, 0)]
+    fig = location_maps_figure(SURVEY, cells, {1: p, 3: p, 5: p}, true_cell=(1, 0))
+    texts = [[t.get_text() for t in ax.texts] for ax in fig.axes[:3]]
+    assert texts == [[], ["\u00d72"], ["\u00d73"]]           # the counts of the path so far
+
+
 def test_a_dollar_in_a_scenario_name_is_drawn_as_it_is(tmp_path, capsys):
     # matplotlib read $...$ in a name as math: a traceback for "$\foo$", "a 5*and*6" for
     # "a $5 and $6"

@@ -284,14 +284,22 @@ def draw_path(ax, scenario: Scenario, cells: Sequence[Sequence[int]], *, colour:
     if dots:
         ax.plot(xy[:, 0], xy[:, 1], marker="o", color=colour, ms=4, ls="none")
     if hovers:
-        cells_t = [tuple(int(v) for v in cell) for cell in cells]
-        row = hover_slot % 3
-        for cell in dict.fromkeys(cells_t):
-            n = cells_t.count(cell)
-            if n > 1:
-                ax.text((cell[0] + 0.06) * c, (cell[1] + 0.94 - 0.31 * row) * c, f"\u00d7{n}",
-                        color=colour, fontsize=7, fontweight="bold", ha="left", va="top",
-                        bbox=dict(boxstyle="round,pad=0.08", fc="white", ec="none", alpha=0.8))
+        draw_hover_counts(ax, cells, c, colour=colour, slot=hover_slot)
+
+
+def draw_hover_counts(ax, cells: np.ndarray, cell_size_m: float, *, colour: str, slot: int = 0):
+    """Write ``xn`` in every cell that ``cells`` (int ``(n, 2)``) observes ``n > 1`` times, in
+    ``colour``, on line ``slot`` (0-2, top to bottom) of the cell: a dot drawn over a dot does
+    not show that the drone hovered there."""
+    c = cell_size_m
+    cells_t = [tuple(int(v) for v in cell) for cell in cells]
+    row = slot % 3
+    for cell in dict.fromkeys(cells_t):
+        n = cells_t.count(cell)
+        if n > 1:
+            ax.text((cell[0] + 0.06) * c, (cell[1] + 0.94 - 0.31 * row) * c, f"\u00d7{n}",
+                    color=colour, fontsize=7, fontweight="bold", ha="left", va="top",
+                    bbox=dict(boxstyle="round,pad=0.08", fc="white", ec="none", alpha=0.8))
 
 
 def field_figure(scenario: Scenario, flux: float, *, footprint: Footprint | None = None

@@ -13,8 +13,9 @@ from matplotlib.figure import Figure
 from matplotlib.ticker import MaxNLocator
 
 from fluxpilot.config.scenario import Scenario
-from fluxpilot.viz.figures import (PATH_COLOURS, PROBABILITY_FLOOR, cell_map, floor_ticks,
-                                   label_colours, path_cells, plain_log_axis)
+from fluxpilot.viz.figures import (PATH_COLOURS, PROBABILITY_FLOOR, cell_map,
+                                   draw_hover_counts, floor_ticks, label_colours, path_cells,
+                                   plain_log_axis)
 
 __all__ = ["METRIC_LABELS", "location_maps_figure", "metric_curves_figure"]
 
@@ -69,6 +70,7 @@ def location_maps_figure(scenario: Scenario, cells, maps: dict, *, true_cell, ti
         ax.plot(xy[:step, 0], xy[:step, 1], color=PATH_COLOURS[2], lw=1.6, marker="o", ms=3,
                 label="path so far")
         ax.plot(*xy[0], marker="s", color=PATH_COLOURS[2], ms=6, ls="none")
+        draw_hover_counts(ax, cells[:step], c, colour=PATH_COLOURS[2])
         ax.plot((true_cell[0] + 0.5) * c, (true_cell[1] + 0.5) * c, marker="x", color="cyan",
                 ms=10, mew=2.5, ls="none", label=mark)
         ax.set_title(f"after observation {step}", fontsize=9)
