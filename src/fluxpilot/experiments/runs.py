@@ -1058,6 +1058,14 @@ def run_training(folder: RunFolder, scenario: Scenario, config: QLearningConfig,
         Prepared (:meth:`RunFolder.prepare`) and locked by the caller.
     state : TrainingState, optional
         Resume from this state (a checkpoint); default a fresh training.
+    progress : Progress, optional
+        Updated after every batch with the episodes done, epsilon and the recent reward;
+        default silent.
+    checkpoint_every : int
+        Episodes between checkpoints, each at the first batch's end past a multiple of it;
+        the finished training writes its final files instead of a last checkpoint.
+    command : str
+        The command line to record in run.json (``""`` from Python).
     run_id : str, optional
         The run's id (kept across resumes); default a new one.
     stop : StopRequest, optional
