@@ -272,6 +272,11 @@ def test_infer_plot_draws_the_field_under_the_wind_the_inference_used(tmp_path):
     assert field_scenario(drift, no_wind)[0].weather == PAPER.weather
     two = PAPER.replace(source=PAPER.source.__class__(cells=[[5, 5], [7, 2]]))
     assert field_scenario(two, no_wind) == (None, "the scenario has several sources")
+    # a turned grid: the wind in the grid frame, as the axes are, and its true bearing (a
+    # log's 350 degrees had read "from 320 deg" with nothing to say the grid was turned 30)
+    words = field_scenario(PAPER, no_wind, rotation_deg=30.0)[1]
+    assert words == "the scenario's wind, 4 m/s from 320 deg in the grid frame (350 deg true)"
+    assert field_scenario(PAPER, no_wind)[1] == "the scenario's wind, 4 m/s from 320 deg"
 
 
 def test_lag_flag_is_the_scenarios_inlet_lag(tmp_path, flight):

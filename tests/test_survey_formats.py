@@ -225,8 +225,9 @@ def test_a_gasflux_log_outside_the_domain_or_missing_a_column(tmp_path, flight):
     p.write_text(gasflux_text(flight))
     with pytest.raises(InputFileError, match=r"line 2: latitude, longitude = .*outside the domain"):
         formats.read_flight_log(p, far)
-    with pytest.raises(InputFileError, match="no site origin.*--origin"):
+    with pytest.raises(InputFileError, match="no site origin.*--origin") as err:
         formats.read_flight_log(p, PAPER)
+    assert "x_m" not in str(err.value)        # a GasFlux CSV has no such columns to give
 
 
 def test_heights_below_the_take_off_point_with_its_height_above_the_ground(tmp_path, flight):
@@ -790,6 +791,21 @@ def test_site_options_on_a_log_in_metres_are_refused_not_ignored(tmp_path, flags
     assert code == 2 and out == "" and err.count("\n") == 1, err
     assert f"{named} place readings given in lat/lon" in err and "leave " + named in err
     assert _run(["infer", p, "--json"])[0] == 0
+
+
+def test_next_refuses_a_rotation_that_would_turn_nothing(tmp_path):
+    # a metre log and no site origin: the rotation turned no reading and no printed lon/lat,
+    # and was taken without a word where infer refuses it
+    p = tmp_path / "m.csv"
+    assert _run(["simulate", "tomax", "--start", "upwind", "--flux", "250", "--out", p])[0] == 0
+    p.write_text("".join(p.read_text().splitlines(keepends=True)[:37]))
+    code, out, err = _run(["next", "tomax", "--log", p, "--rotation-deg", "10"])
+    assert code == 2 and out == "" and err.count("\n") == 1, err
+    assert "no site origin" in err and "--origin LAT,LON" in err
+    # with an origin the rotation turns the waypoint's lon/lat: taken
+    code, out, err = _run(["next", "tomax", "--log", p, "--rotation-deg", "10", "--origin",
+                           "59.94,10.72"])
+    assert code == 0 and "(lon 10." in out, err
 
 
 # -- the README's examples of the formats ------------------------------------------------------

@@ -145,6 +145,7 @@ def test_decimal_comma_hint_only_where_no_decimal_point_is_written(tmp_path):
 def test_lat_lon_without_a_site_origin(tmp_path):
     msg = _error(tmp_path, "lat,lon,alt_m,co2_ppm\n59.9,10.7,10,500\n")
     assert "line 1" in msg and "no site origin" in msg and "origin_lat_deg" in msg
+    assert msg.endswith("or give x_m, y_m, z_m")          # our own CSV can
 
 
 def test_lat_lon_outside_the_domain(tmp_path):

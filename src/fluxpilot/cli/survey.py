@@ -256,7 +256,8 @@ def cmd_infer(args) -> int:
         from fluxpilot.viz.figures import save_figure
         from fluxpilot.viz.survey import inference_figure
         try:
-            save_figure(inference_figure(s, obs, res, footprint=footprint), args.plot,
+            save_figure(inference_figure(s, obs, res, footprint=footprint,
+                                         rotation_deg=args.rotation_deg), args.plot,
                         force=args.force)
         except FluxpilotError as exc:
             plot_error = exc
@@ -482,13 +483,22 @@ def plan_format(given: str | None, out: str | None) -> str:
 def cmd_next(args) -> int:
     from fluxpilot.cli.main import (_warn_off_plume, policy_path, print_json, resolve_policy_arg,
                                     warn)
+    from fluxpilot.errors import FluxpilotError
     from fluxpilot.survey.infer import log_warnings
     from fluxpilot.survey.logs import group_readings
     from fluxpilot.survey.plans import next_step
 
     resolved = resolve_policy_arg(args.policy, args.scenario)
     s = _with_stability(args, _with_lag(args, _with_site(args, resolved.scenario)))
-    obs = group_readings(_read_log(args, s), s)
+    log = _read_log(args, s)
+    if args.rotation_deg and not (log.geographic or s.site.has_origin):
+        # infer refuses it on such a log; here it would only turn a lon/lat never printed
+        raise FluxpilotError(f"{log.name}: --rotation-deg places readings given in lat/lon "
+                             "on the grid and turns the next waypoint's lon/lat, and this "
+                             "log's positions are grid metres (x_m, y_m) with no site origin: "
+                             "give --origin LAT,LON for the waypoint in lon/lat, or leave "
+                             "--rotation-deg out")
+    obs = group_readings(log, s)
     if len(obs):
         # the plume the belief steers by is infer's: the same doubts about how it was flown
         for w in log_warnings(obs, s):

@@ -648,8 +648,9 @@ def parse_log(text: str, scenario: Scenario, *, name: str = "<flight log>",
         lat_lon = ", ".join((columns or {}).get(c, c) for c in ("lat", "lon"))
         _fail(name, header_line, None, None, f"positions are given as {lat_lon} but the "
               f"scenario {scenario.name!r} has no site origin: add [site] origin_lat_deg and "
-              "origin_lon_deg to the scenario file (or give --origin LAT,LON), or give x_m, "
-              "y_m, z_m")
+              "origin_lon_deg to the scenario file (or give --origin LAT,LON)"
+              # only our own CSV can carry grid metres instead
+              + (", or give x_m, y_m, z_m" if log_format == "fluxpilot" else ""))
     idx = {c: n for n, c in enumerate(cols) if c is not None}
     label = {c: (columns or {}).get(c, c) for c in COLUMNS}   # the file's names, for messages
     n = len(rows)
@@ -679,9 +680,11 @@ def parse_log(text: str, scenario: Scenario, *, name: str = "<flight log>",
                                              heights)
         else:
             a[r] = _number(row[idx["x_m"]], name, line, label["x_m"], -math.inf, math.inf,
-                           f"metres east of the grid corner, 0 <= x_m < {xmax:g}")
+                           f"metres along the grid's x axis from its (0, 0) corner (east "
+                           f"on a grid not turned), 0 <= x_m < {xmax:g}")
             b[r] = _number(row[idx["y_m"]], name, line, label["y_m"], -math.inf, math.inf,
-                           f"metres north of the grid corner, 0 <= y_m < {ymax:g}")
+                           f"metres along the grid's y axis from its (0, 0) corner (north "
+                           f"on a grid not turned), 0 <= y_m < {ymax:g}")
             for col, v, hi in (("x_m", a[r], xmax), ("y_m", b[r], ymax)):
                 if not 0 <= v < hi:
                     _fail(name, line, label[col], row[idx[col]].strip(), f"outside the domain; "

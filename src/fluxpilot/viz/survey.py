@@ -23,8 +23,13 @@ from fluxpilot.viz.figures import PATH_COLOURS, draw_field, map_legend, plain
 __all__ = ["field_scenario", "inference_figure"]
 
 
-def field_scenario(scenario: Scenario, obs: Observations) -> tuple[Scenario | None, str]:
+def field_scenario(scenario: Scenario, obs: Observations, *, rotation_deg: float = 0.0
+                   ) -> tuple[Scenario | None, str]:
     """The scenario whose field the figure draws under the flight, and its wind in words.
+
+    The wind is the grid frame's, as the axes are; on a grid turned ``rotation_deg`` from
+    north the words give its true bearing too (a log's 350 degrees read "320 deg" before,
+    with nothing to say that it was turned 30).
 
     Where the log carries the wind, the inference computed the plume under it
     (:meth:`~fluxpilot.survey.logs.Observations.plume_wind`: the flight's mean, or each
@@ -49,6 +54,9 @@ def field_scenario(scenario: Scenario, obs: Observations) -> tuple[Scenario | No
         words = "the log's mean wind, {:.3g} m/s from {:.0f} deg"
     w = replace(w, **changes)
     drawn = replace(scenario, weather=w)
+    if rotation_deg:
+        words += (f" in the grid frame ({wrap_degrees(w.wind_direction_deg + rotation_deg):.0f}"
+                  " deg true)")
     if drawn.paper_world:
         return drawn, words.format(w.wind_speed_m_s, w.wind_direction_deg)
     if not (scenario.source.known and scenario.source.count == 1):
@@ -87,7 +95,8 @@ def _spread_repeats(obs: Observations, cell_size_m: float
 
 
 def inference_figure(scenario: Scenario, obs: Observations, result: Inference, *,
-                     title: str = "", footprint: Footprint | None = None) -> Figure:
+                     title: str = "", footprint: Footprint | None = None,
+                     rotation_deg: float = 0.0) -> Figure:
     """Left: the flight's observations over the field at the posterior median flux.
     Right: prior, exact posterior and ES-MDA ensemble of the flux, with their 90 % intervals.
 
@@ -100,12 +109,15 @@ def inference_figure(scenario: Scenario, obs: Observations, result: Inference, *
         The assimilated observations (positions in m, observed ppm).
     result : Inference
         From :func:`fluxpilot.survey.infer.infer_flux` on ``obs``.
+    rotation_deg : float
+        The grid's bearing from north (degrees) where the log was placed by lat/lon: the
+        title gives the wind's true bearing beside the grid frame's.
     """
     fig = Figure(figsize=(12.0, 4.8), layout="constrained")
     ax0, ax1 = fig.subplots(1, 2, width_ratios=[1.1, 1.0])
 
     # -- the flight over the field, under the wind the inference used
-    drawn, wind = field_scenario(scenario, obs)
+    drawn, wind = field_scenario(scenario, obs, rotation_deg=rotation_deg)
     # an uncertain background was inferred with the flux: the field and the excesses are
     # drawn over its posterior mean, as the inference modelled the readings
     background = (scenario.weather.background_ppm if result.background is None
