@@ -68,6 +68,24 @@ def _with_site(args, s):
     return s.replace(site=Site(origin_lat_deg=args.origin[0], origin_lon_deg=args.origin[1]))
 
 
+def _warn_plane(args, s) -> None:
+    """Warn where the local plane about the site origin misplaces the grid's corners by more
+    than :data:`~fluxpilot.survey.geo.PLANE_TOLERANCE_CELLS`: a log's lat/lon or a plan's
+    waypoints are that far off there (a 50 km grid at 60 degrees, 665 m, without a word)."""
+    from fluxpilot.cli.main import warn
+    from fluxpilot.survey.geo import PLANE_TOLERANCE_CELLS, plane_error_m
+
+    g = s.grid
+    err = plane_error_m(s.site, g.extent_m, rotation_deg=args.rotation_deg)
+    if err > PLANE_TOLERANCE_CELLS * g.cell_size_m:
+        w, h = g.extent_m
+        warn(args, f"the grid spans {w / 1000:.3g} x {h / 1000:.3g} km: the local plane about "
+             f"the site origin puts its far corners up to {err:.3g} m "
+             f"({err / g.cell_size_m:.2g} cells) from their WGS84 positions, and lat/lon "
+             "there are read and written that far off; survey such a site as grids of a few "
+             "km, each with its own origin")
+
+
 def _nonneg_seconds(text: str) -> float:
     import argparse
 
@@ -246,6 +264,8 @@ def cmd_infer(args) -> int:
         raise FluxpilotError(f"{log.name}: {' and '.join(unused)} place readings given in "
                              "lat/lon on the grid, and this log's positions are already grid "
                              "metres (x_m, y_m): leave " + " and ".join(unused) + " out")
+    if log.geographic:
+        _warn_plane(args, s)
     footprint = scenario_footprint(s)
     obs = group_readings(log, s)
     if not s.source.known:
@@ -389,6 +409,8 @@ def cmd_plan(args) -> int:
     where = start_words(args.start, start, cells[0])
     _warn_off_plume(args, resolved, cells, f"from {where}")
     plan = flight_plan(cells, s, rotation_deg=args.rotation_deg)
+    if s.site.has_origin:
+        _warn_plane(args, s)
     if args.format == "qgc":
         text = json.dumps(plan_qgc(plan, s, rotation_deg=args.rotation_deg,
                                    home_amsl_m=args.home_amsl_m or 0.0), indent=1) + "\n"
@@ -498,6 +520,8 @@ def cmd_next(args) -> int:
                              "log's positions are grid metres (x_m, y_m) with no site origin: "
                              "give --origin LAT,LON for the waypoint in lon/lat, or leave "
                              "--rotation-deg out")
+    if log.geographic or s.site.has_origin:     # lat/lon read, or the waypoint's printed
+        _warn_plane(args, s)
     obs = group_readings(log, s)
     if len(obs):
         # the plume the belief steers by is infer's: the same doubts about how it was flown

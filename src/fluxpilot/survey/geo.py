@@ -34,7 +34,8 @@ import numpy as np
 from fluxpilot.config.scenario import Site
 from fluxpilot.errors import FluxpilotError
 
-__all__ = ["WGS84_A_M", "WGS84_F", "local_to_lonlat", "lonlat_to_local", "radii_m"]
+__all__ = ["PLANE_TOLERANCE_CELLS", "WGS84_A_M", "WGS84_F", "local_to_lonlat",
+           "lonlat_to_local", "plane_error_m", "radii_m"]
 
 WGS84_A_M = 6_378_137.0
 """WGS84 semi-major axis (m)."""
@@ -135,6 +136,51 @@ def local_to_lonlat(x_m, y_m, site: Site, *, rotation_deg: float = 0.0
     dlon = np.degrees(east / r_east)
     lon = (site.origin_lon_deg + dlon + 180.0) % 360.0 - 180.0
     return lon, lat
+
+
+PLANE_TOLERANCE_CELLS = 0.1
+"""The plane's misplacement (in cells) past which the commands warn: a tenth of a cell moves
+only readings near a cell's edge into its neighbour."""
+
+
+def plane_error_m(site: Site, extent_m: tuple[float, float], *, rotation_deg: float = 0.0
+                  ) -> float:
+    """How far (m) the local plane puts the grid's worst corner from its WGS84 position.
+
+    The plane takes the east-west scale at the origin's latitude: a point ``e`` metres east
+    at latitude ``lat`` lies ``e |1 - N cos(lat) / (N0 cos(lat0))|`` from its place on the
+    ground (first order in the grid's size; the other terms are second order). That is
+    tan(lat0) times the grid's northward reach over the earth's radius, times its eastward
+    reach: 0.27 m on a 1 km grid at 60 degrees, 665 m on a 49.5 km one. The worst point of a
+    rectangle is a corner.
+
+    Parameters
+    ----------
+    site : Site
+        Its origin is the grid's (0, 0) corner.
+    extent_m : (float, float)
+        The grid's size along x and y (m).
+    rotation_deg : float
+        Bearing of the grid's +y axis (degrees clockwise from north).
+
+    Examples
+    --------
+    >>> site = Site(origin_lat_deg=60.0, origin_lon_deg=10.0)
+    >>> round(plane_error_m(site, (1000.0, 1000.0)), 2)
+    0.27
+    >>> round(plane_error_m(site, (49500.0, 49500.0)))
+    665
+    """
+    _need_origin(site)
+    w, h = (float(v) for v in extent_m)
+    x = np.array([0.0, w, 0.0, w])
+    y = np.array([0.0, 0.0, h, h])
+    lon, lat = local_to_lonlat(x, y, site, rotation_deg=rotation_deg)
+    c, s = _cos_sin(rotation_deg)
+    east = x * c + y * s
+    r0 = radii_m(site.origin_lat_deg)[0]
+    scale = np.array([radii_m(float(v))[0] for v in lat]) / r0
+    return float(np.max(np.abs(east) * np.abs(1.0 - scale)))
 
 
 def _cos_sin(rotation_deg: float) -> tuple[float, float]:
