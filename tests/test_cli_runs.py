@@ -615,3 +615,28 @@ def test_a_resumed_qlearning_training_keeps_the_budget_its_default_decay_is_laid
     assert main(["train", "--resume", "--out", str(rate.path), "--episodes", "2000",
                  "--quiet"]) == 0
     assert json.loads((rate.path / "run.json").read_text())["status"] == "complete"
+
+
+def test_a_0_1_run_folder_loads_and_one_out_of_todays_bounds_says_why_not(run_dir, tmp_path,
+                                                                          capsys):
+    # 0.1 wrote run.json without agent, run id or SHA-256s (format 1) and took values the
+    # bounds now refuse (iterations up to 1000): its refusal had not said what to do
+    import shutil
+
+    old = tmp_path / "old"
+    shutil.copytree(run_dir, old)
+    info = json.loads((old / "run.json").read_text())
+    for key in ("agent", "run_id", "sha256"):
+        info.pop(key)
+    info.update(format=1, versions=dict(info["versions"], fluxpilot="0.1.0"))
+    (old / "run.json").write_text(json.dumps(info))
+    assert main(["evaluate", str(old), "--start", "upwind", "--flights", "5"]) == 0
+    capsys.readouterr()
+    text = (old / "scenario.toml").read_text()
+    assert text.count("iterations = 4\n") == 1
+    (old / "scenario.toml").write_text(text.replace("iterations = 4\n", "iterations = 120\n"))
+    assert main(["evaluate", str(old), "--start", "upwind", "--flights", "5"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "assimilation.iterations = 120" in err, err
+    assert "written by an older fluxpilot (run.json format 1, version 0.1.0)" in err
+    assert "train it again with a value allowed now" in err

@@ -342,7 +342,8 @@ def test_bad_log_leaves_no_plot_and_names_the_line(tmp_path):
 ])
 def test_infer_bad_scenario_or_a_log_outside_its_domain(tmp_path, toml, fragment):
     log = tmp_path / "log.csv"
-    log.write_text("x_m,y_m,z_m,co2_ppm\n250,750,10,600\n750,750,10,410\n")
+    # off the grid between readings on it (at the end, the flight home: left out)
+    log.write_text("x_m,y_m,z_m,co2_ppm\n250,750,10,600\n750,750,10,410\n250,750,10,600\n")
     assert _run(["infer", log])[0] == 0
     s = tmp_path / "s.toml"
     s.write_text(toml)

@@ -433,6 +433,27 @@ def test_a_ulog_gives_the_readings_of_our_csv(tmp_path, flight):
     np.testing.assert_allclose(a.obs_ppm, b.obs_ppm, rtol=1e-6)
 
 
+def test_a_ulog_armed_off_the_grid_is_read_from_its_first_sample_on_it(tmp_path, flight):
+    # the drone took off 30 m west of the grid: its first airborne samples lie off it, and
+    # the whole log had been refused (a ULog cannot be trimmed by hand)
+    n = 3
+    off = fieldlog.FlightLog(
+        np.concatenate([np.full(n, -30.0), flight.x_m]), np.concatenate([np.full(n, flight.y_m[0]),
+                                                                        flight.y_m]),
+        np.concatenate([np.full(n, 5.0), flight.z_m]),
+        np.concatenate([np.full(n, 401.0), flight.co2_ppm]),
+        time_s=np.concatenate([10.0 * np.arange(n), flight.time_s + 10.0 * n]))
+    p = write_ulog(tmp_path / "off.ulg", ulog_topics(off))
+    log = formats.read_flight_log(p, SITE, ULOG_OPTIONS)
+    assert log.left_out == (n, 0) and len(log) == len(flight)
+    np.testing.assert_allclose(log.x_m, flight.x_m, atol=1e-6)
+    # the gas samples' own numbers, past the ground's and the flight to the grid
+    np.testing.assert_array_equal(log.line, np.arange(len(flight)) + GROUND_READINGS + n + 1)
+    assert f"{n} readings off the grid are left out" in log.describe_left_out()
+    assert f"before sensor_gas sample {GROUND_READINGS + n + 1} (the first" in \
+        log.describe_left_out()
+
+
 def test_ulog_heights_from_home_from_the_first_fix_or_as_given(tmp_path, flight):
     p = write_ulog(tmp_path / "f.ulg", ulog_topics(flight, home=False, wind=None))
     log = formats.read_flight_log(p, SITE, ULOG_OPTIONS)       # the first fix: on the ground

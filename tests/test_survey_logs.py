@@ -149,10 +149,30 @@ def test_lat_lon_without_a_site_origin(tmp_path):
 
 
 def test_lat_lon_outside_the_domain(tmp_path):
-    msg = _error(tmp_path, "lat,lon,alt_m,co2_ppm\n59.9467,10.7244,10,500\n59.95,10.80,10,500\n",
+    on = "59.9467,10.7244,10,500\n"
+    msg = _error(tmp_path, "lat,lon,alt_m,co2_ppm\n" + on + "59.95,10.80,10,500\n" + on,
                  scenario=SITE)
     assert "line 3" in msg and "lat, lon = (59.95, 10.8)" in msg and "outside the domain" in msg
-    assert "0 <= x < 1000" in msg
+    assert "0 <= x < 1000" in msg and "comes after line 2, on the grid" in msg
+    msg = _error(tmp_path, "lat,lon,alt_m,co2_ppm\n59.95,10.80,10,500\n", scenario=SITE)
+    assert "line 2" in msg and "outside the domain" in msg and "comes after" not in msg
+
+
+def test_the_flight_to_and_from_the_launch_point_is_left_out(tmp_path):
+    # a PX4 log is armed wherever the launch point is: readings off the grid before the
+    # first on it and after the last had the whole log refused
+    on = [f"59.94{k:02d},10.72{k:02d},10,{500 + k}\n" for k in range(10, 14)]
+    p = tmp_path / "l.csv"
+    p.write_text("lat,lon,alt_m,co2_ppm\n" + "59.9395,10.7195,2,400\n" * 2 + "".join(on)
+                 + "59.9395,10.7195,3,401\n")
+    log = fieldlog.read_log(p, SITE)
+    assert len(log) == 4 and log.left_out == (2, 1)
+    assert log.line.tolist() == [4, 5, 6, 7] and log.co2_ppm.tolist() == [510, 511, 512, 513]
+    assert log.describe_left_out() == (f"{p}: 3 readings off the grid are left out as the "
+                                       "flight to and from the launch point: 2 before line 4 "
+                                       "(the first on the grid) and 1 after line 7 (the last)")
+    p.write_text("lat,lon,alt_m,co2_ppm\n" + "".join(on))
+    assert fieldlog.read_log(p, SITE).describe_left_out() is None
     msg = _error(tmp_path, "lat,lon,alt_m,co2_ppm\n91,10.7,10,500\n", scenario=SITE)
     assert "lat = '91'" in msg and "-90 to 90" in msg
 

@@ -126,6 +126,9 @@ def _read_log(args, s):
     options = load_log_options(args.log_map, format=args.format, gas_column=args.gas_column,
                                gas_field=args.gas_field)
     log = read_flight_log(args.log, s, options, rotation_deg=args.rotation_deg)
+    if log.describe_left_out():
+        from fluxpilot.cli.main import warn
+        warn(args, log.describe_left_out())
     classes, cells = len(stability_classes(s)), len(s.candidate_cells)
     require_memory(location_log_bytes(s, len(log), classes),
                    f"{log.name}: the footprints of its {len(log):,} readings at {cells:,} "

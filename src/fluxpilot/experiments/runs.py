@@ -774,7 +774,22 @@ def _folder_scenario(folder: RunFolder, info: dict | None) -> Scenario:
     try:
         return load_scenario(f)
     except ScenarioError as exc:
-        raise InputFileError(f"{folder.path}: its scenario.toml is invalid: {exc}") from None
+        recorded = (info or {}).get("versions")
+        written = recorded.get("fluxpilot") if isinstance(recorded, dict) else None
+        try:
+            now = version("fluxpilot")
+        except PackageNotFoundError:  # pragma: no cover
+            now = None
+        old = info is not None and (info.get("format") != RUN_FORMAT or written != now)
+        # 0.1 took values this version's bounds refuse (iterations up to 1000, winds under
+        # 0.1 m/s): such a run cannot be used here, and the message must say what can
+        raise InputFileError(
+            f"{folder.path}: its scenario.toml is invalid: {exc}"
+            + (f"; the run was written by an older fluxpilot (run.json format "
+               f"{info.get('format')!r}, version {written or 'not recorded'}), whose bounds "
+               "were wider: this version cannot evaluate, plan with or resume it; train it "
+               "again with a value allowed now, or use it with the version that wrote it"
+               if old else "")) from None
 
 
 def check_agent(folder: RunFolder, info: dict, agent: str) -> None:

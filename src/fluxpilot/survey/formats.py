@@ -554,7 +554,10 @@ def parse_ulog(raw: bytes, scenario: Scenario, options: LogOptions, *, name: str
                         log_format="ulog")
     except InputFileError as exc:
         raise InputFileError(_samples_not_lines(str(exc), name, topic, kept, t)) from None
-    return dataclasses.replace(log, line=kept.astype(np.int64) + 1, line_name=f"{topic} sample")
+    # the table's line L (its header is line 1) is the gas sample kept[L - 2]; the reader
+    # may have left out the flight to and from the grid at either end
+    return dataclasses.replace(log, line=kept.astype(np.int64)[log.line - 2] + 1,
+                               line_name=f"{topic} sample")
 
 
 def _dataset(ulog, topic: str, name: str):

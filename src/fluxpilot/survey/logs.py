@@ -196,6 +196,9 @@ class FlightLog:
     geographic : bool
         Whether the file gave the positions as ``lat``/``lon`` (turned into grid metres by
         the site origin and rotation), not as ``x_m``/``y_m``.
+    left_out : (int, int)
+        Readings the file holds off the grid before its first reading on it and after its
+        last (the flight to and from the launch point), which the reader left out.
     """
 
     x_m: np.ndarray
@@ -213,6 +216,7 @@ class FlightLog:
     line_name: str = "line"
     log_format: str = "fluxpilot"
     geographic: bool = False
+    left_out: tuple[int, int] = (0, 0)
 
     def __post_init__(self):
         # the readers check every cell with its line; a log built in code gets the same
@@ -242,6 +246,21 @@ class FlightLog:
 
     def __len__(self) -> int:
         return int(self.co2_ppm.size)
+
+    def describe_left_out(self) -> str | None:
+        """The readings off the grid left out at the log's ends (:attr:`left_out`), in words
+        for a warning; ``None`` where there were none."""
+        before, after = self.left_out
+        if not (before or after):
+            return None
+        on = ((f"{self.line_name} {int(self.line[0])}", f"{self.line_name} {int(self.line[-1])}")
+              if self.line is not None else ("the first reading kept", "the last"))
+        parts = ([f"{before} before {on[0]} (the first on the grid)"] if before else []) + \
+                ([f"{after} after {on[1]} (the last)"] if after else [])
+        n = before + after
+        return (f"{self.name}: {n} reading{'s' if n > 1 else ''} off the grid "
+                f"{'are' if n > 1 else 'is'} left out as the "
+                f"flight to and from the launch point: {' and '.join(parts)}")
 
 
 PAUSE_STEPS = 3.0
@@ -685,11 +704,6 @@ def parse_log(text: str, scenario: Scenario, *, name: str = "<flight log>",
             b[r] = _number(row[idx["y_m"]], name, line, label["y_m"], -math.inf, math.inf,
                            f"metres along the grid's y axis from its (0, 0) corner (north "
                            f"on a grid not turned), 0 <= y_m < {ymax:g}")
-            for col, v, hi in (("x_m", a[r], xmax), ("y_m", b[r], ymax)):
-                if not 0 <= v < hi:
-                    _fail(name, line, label[col], row[idx[col]].strip(), f"outside the domain; "
-                          f"expected 0 <= {col} < {hi:g} (the grid is {g.nx} x {g.ny} "
-                          f"cells of {g.cell_size_m:g} m)")
             z[r] = height_offset_m + _number(row[idx["z_m"]], name, line, label["z_m"],
                                              -height_offset_m, MAX_ALTITUDE_M - height_offset_m,
                                              heights)
@@ -719,23 +733,42 @@ def parse_log(text: str, scenario: Scenario, *, name: str = "<flight log>",
                       f"{'ISO 8601' if kind == 'iso' else 'seconds'}: use one form for all rows")
             times.append(t)
     if degrees:
-        lat, lon = a, b
-        x, y = lonlat_to_local(lat, lon, scenario.site, rotation_deg=rotation_deg)
-        outside = ~((x >= 0) & (x < xmax) & (y >= 0) & (y < ymax))
-        if outside.any():
-            r = int(np.argmax(outside))
-            turned = f" (grid turned {rotation_deg:g} degrees)" if rotation_deg else ""
-            _fail(name, int(lines[r]), f"{label['lat']}, {label['lon']}",
-                  (float(lat[r]), float(lon[r])),
-                  f"outside the domain: x = {x[r]:.1f} m and y = {y[r]:.1f} m from the site "
-                  f"origin ({scenario.site.origin_lat_deg:g}, {scenario.site.origin_lon_deg:g})"
-                  f"{turned}; expected 0 <= x < {xmax:g} and 0 <= y < {ymax:g} m")
+        x, y = lonlat_to_local(a, b, scenario.site, rotation_deg=rotation_deg)
         if wind is not None and rotation_deg:
             # a measured wind's direction is from true north; the plume model's is from the
             # grid's +y axis, which points at the bearing rotation_deg
             wind[1] = wrap_degrees(wind[1] - rotation_deg)
     else:
         x, y = a, b
+    inside = (x >= 0) & (x < xmax) & (y >= 0) & (y < ymax)
+    # the flight from the launch point to the grid and back: readings off the grid before
+    # the first on it and after the last (a PX4 log has them wherever the drone was armed)
+    first = int(np.argmax(inside))
+    last = n - 1 - int(np.argmax(inside[::-1]))
+    off = np.flatnonzero(~inside[first:last + 1]) + first if inside.any() else np.array([0])
+    if off.size:
+        r = int(off[0])
+        why = ("" if not inside.any() else "; readings off the grid are left out only before "
+               "the first reading on it and after the last (the flight to and from the launch "
+               f"point), and this one comes after line {int(lines[first])}, on the grid")
+        if degrees:
+            turned = f" (grid turned {rotation_deg:g} degrees)" if rotation_deg else ""
+            _fail(name, int(lines[r]), f"{label['lat']}, {label['lon']}",
+                  (float(a[r]), float(b[r])),
+                  f"outside the domain: x = {x[r]:.1f} m and y = {y[r]:.1f} m from the site "
+                  f"origin ({scenario.site.origin_lat_deg:g}, {scenario.site.origin_lon_deg:g})"
+                  f"{turned}; expected 0 <= x < {xmax:g} and 0 <= y < {ymax:g} m" + why)
+        col, hi = ("x_m", xmax) if not 0 <= x[r] < xmax else ("y_m", ymax)
+        _fail(name, int(lines[r]), label[col], rows[r][1][idx[col]].strip(), f"outside the "
+              f"domain; expected 0 <= {col} < {hi:g} (the grid is {g.nx} x {g.ny} cells of "
+              f"{g.cell_size_m:g} m)" + why)
+    keep = slice(first, last + 1)
+    left_out = (first, n - 1 - last)
+    x, y, z, c, lines = x[keep], y[keep], z[keep], c[keep], lines[keep]
+    sigma = None if sigma is None else sigma[keep]
+    wind = None if wind is None else wind[:, keep]
+    air = {col: v[keep] for col, v in air.items()}
+    rows, times = rows[keep], times[keep]
     time_s = None
     if times:
         if kind == "iso":
@@ -769,7 +802,7 @@ def parse_log(text: str, scenario: Scenario, *, name: str = "<flight log>",
     return FlightLog(x, y, z, c, time_s, sigma, lines, name,
                      None if wind is None else wind[0], None if wind is None else wind[1],
                      air.get("temperature_c"), air.get("pressure_hpa"), log_format=log_format,
-                     geographic=degrees)
+                     geographic=degrees, left_out=left_out)
 
 
 def read_log(path: str | os.PathLike, scenario: Scenario) -> FlightLog:
@@ -1079,7 +1112,7 @@ def shift_for_lag(log: FlightLog, lag_s: float) -> FlightLog:
     return FlightLog(at(log.x_m), at(log.y_m), at(log.z_m), sel["co2_ppm"], sel["time_s"],
                      sel["sigma_ppm"], sel["line"], log.name, at(log.wind_speed_m_s), direction,
                      at(log.temperature_c), at(log.pressure_hpa), log.line_name,
-                     log.log_format, log.geographic)
+                     log.log_format, log.geographic, log.left_out)
 
 
 def no_stability_class(weather) -> str:
