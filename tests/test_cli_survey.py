@@ -997,3 +997,23 @@ def test_simulate_writes_a_precise_sensors_readings_to_its_noise(tmp_path):
     assert len(log.read_text().splitlines()[1].split(",")[-1].split(".")[1]) == 8
     code, out, err = _run(["infer", log, "--scenario", f, "--json"])
     assert code == 0 and json.loads(out)["model_fits"], err
+
+
+def test_next_says_when_its_waypoint_hangs_on_a_stability_class_the_log_cannot_tell(tmp_path):
+    # the survey's classes B-D, none told by five observations far from the plume: next
+    # steered by the most probable (D 0.35 against B 0.32) without a word, and the flight's
+    # own class gave another cell
+    log = tmp_path / "s.csv"
+    assert _run(["simulate", "infotaxis", "--scenario", "survey", "--start", "upwind",
+                 "--flux", "300", "--seed", "3", "--out", log])[0] == 0
+    log.write_text("".join(log.read_text().splitlines(keepends=True)[:61]))
+    code, out, err = _run(["next", "infotaxis", "--scenario", "survey", "--log", log])
+    assert code == 0 and "hangs on the stability class" in err, err
+    found = re.findall(r"([A-F]) ([0-9.]+): cell \((\d+), (\d+)\)", err)
+    assert [c for c, *_ in found] == ["B", "C", "D"] and len({f[2:] for f in found}) > 1
+    best = max(found, key=lambda f: float(f[1]))
+    assert f"-> cell ({best[2]}, {best[3]})" in out          # the most probable class's
+    for c, _, i, j in found:                                  # each as --stability gives it
+        code, out, err = _run(["next", "infotaxis", "--scenario", "survey", "--log", log,
+                               "--stability", c])
+        assert code == 0 and f"-> cell ({i}, {j})" in out and "hangs on" not in err, err

@@ -400,7 +400,9 @@ def _warn_off_plume(args, resolved, cells, where: str) -> None:
     together = float(np.sqrt(np.sum(snr**2)))
     if together >= 1.0:
         return
-    name = resolved.run.title if resolved.run is not None else resolved.policy.name
+    # the policy's own name, as policy, evaluate and next print it: the run's legend title
+    # (r = -CRPS) named a Q-learning run and a PPO run on one reward alike
+    name = resolved.policy.name
     best = float(np.max(resolved.footprint.values)) * s.prior.median / sd * math.sqrt(len(c))
 
     def short(v: float) -> str:      # below 1, never printed as 1

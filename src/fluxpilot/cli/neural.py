@@ -56,7 +56,8 @@ def add_train_flags(p: argparse.ArgumentParser) -> None:
     g.add_argument("--encoder", default=None,
                    help="observation encoder: " + ", ".join(ENCODERS) + ", or parts joined "
                    "with '+' (" + ", ".join(PARTS) + "); default paper in the paper's world, "
-                   "survey in a survey")
+                   "survey with the source at an unknown cell, cell+time+weather+flux with "
+                   "a known source under varying weather")
     g.add_argument("--network", choices=("mlp", "cnn"), default=None,
                    help="network body (default mlp)")
     g.add_argument("--hidden", type=_hidden, default=None, metavar="W,W",

@@ -68,6 +68,36 @@ def _with_site(args, s):
     return s.replace(site=Site(origin_lat_deg=args.origin[0], origin_lon_deg=args.origin[1]))
 
 
+def _warn_class_doubt(args, policy, log, obs, s, step) -> None:
+    """Warn where ``next``'s waypoint hangs on a stability class the log cannot tell: the
+    most probable under :data:`~fluxpilot.survey.plans.CLASS_DOUBT`, and another class
+    (of those at 1% or more) giving another next cell. It steers by the most probable, and
+    a near coin flip had set the waypoint without a word."""
+    from dataclasses import replace
+
+    from fluxpilot.cli.main import warn
+    from fluxpilot.config.stability import STABILITY_LETTERS
+    from fluxpilot.survey.logs import group_readings
+    from fluxpilot.survey.plans import CLASS_DOUBT, next_step, stability_probabilities
+
+    classes, p = stability_probabilities(obs, s)
+    if len(classes) < 2 or p.max() >= CLASS_DOUBT or step.done:
+        return
+    cells = {}
+    for c, pc in zip(classes, p):
+        if pc >= 0.01:
+            one = s.replace(weather=replace(s.weather, stability=c))
+            cells[c] = next_step(policy, group_readings(log, one), one,
+                                 rng=np.random.default_rng(INFER_SEED),
+                                 rotation_deg=args.rotation_deg).next_cell
+    if len(set(cells.values())) > 1:
+        odds = "; ".join(f"{STABILITY_LETTERS[c]} {pc:.2f}: cell {_cell(cells[c])}"
+                         for c, pc in zip(classes, p) if c in cells)
+        warn(args, f"the next waypoint hangs on the stability class, which the log cannot "
+             f"tell ({odds}): the most probable one's is given; give the class observed on "
+             "site with --stability A-F")
+
+
 def _warn_plane(args, s) -> None:
     """Warn where the local plane about the site origin misplaces the grid's corners by more
     than :data:`~fluxpilot.survey.geo.PLANE_TOLERANCE_CELLS`: a log's lat/lon or a plan's
@@ -539,6 +569,8 @@ def cmd_next(args) -> int:
                         f"from the flight's first cell {first}")
     st = next_step(resolved.policy, obs, s, rng=np.random.default_rng(INFER_SEED),
                    rotation_deg=args.rotation_deg)
+    if len(obs) and not s.source.known:
+        _warn_class_doubt(args, resolved.policy, log, obs, s, st)
     per = st.per_observation
     if args.json:
         print_json({
@@ -692,7 +724,9 @@ def _add_log_options(p) -> None:
     p.add_argument("--stability", type=_stability, default=None, metavar="A-F",
                    help="the flight's stability class (a log carries none): needed where the "
                    "scenario's varies between flights and the source is known, e.g. the class "
-                   "`simulate` reports (default: the scenario's)")
+                   "`simulate` reports; at an unknown cell infer sums the classes out and "
+                   "next steers by the most probable, warning where another would move the "
+                   "waypoint (default: the scenario's)")
 
 
 def _add_site_options(p) -> None:

@@ -31,8 +31,13 @@ from fluxpilot.survey.geo import local_to_lonlat
 from fluxpilot.survey.logs import Observations, no_stability_class
 from fluxpilot.survey.simulate import checked_cells, observation_schedule
 
-__all__ = ["FlightPlan", "NextStep", "flight_observation", "flight_plan", "format_plan_csv", "next_step",
-           "plan_geojson", "read_path"]
+__all__ = ["CLASS_DOUBT", "FlightPlan", "NextStep", "flight_observation", "flight_plan",
+           "format_plan_csv", "next_step", "plan_geojson", "read_path",
+           "stability_probabilities"]
+
+CLASS_DOUBT = 0.9
+"""``next`` warns where the most probable stability class of a log (source at an unknown
+cell) is below this probability: the waypoint may hang on the class."""
 
 
 @dataclass(frozen=True)
@@ -254,22 +259,10 @@ def flight_observation(obs: Observations, scenario: Scenario,
             return view
         weather = _flight_weather(obs, scenario, None)
         return replace(view, weather=weather, kernels=scenario_kernels(scenario, weather))
-    from fluxpilot.inference.exact import sufficient_statistics
     from fluxpilot.inference.location import location_posterior
-    from fluxpilot.survey.logs import stability_classes
 
-    info, score = sufficient_statistics(obs.obs_ppm, obs.footprints,
-                                        background_ppm=scenario.weather.background_ppm,
-                                        obs_var=R,
-                                        background_sd_ppm=scenario.weather.background_sd_ppm)
-    classes = stability_classes(scenario)
-    C = len(scenario.candidate_cells)
-    info, score = np.reshape(info, (len(classes), C)), np.reshape(score, (len(classes), C))
-    cls = 0
-    if len(classes) > 1:
-        joint = location_posterior(info.reshape(1, -1), score.reshape(1, -1),
-                                   prior_log_mean=p.log_mean, prior_log_sd=p.log_sd)
-        cls = int(np.argmax(joint.p[0].reshape(len(classes), C).sum(axis=1)))
+    classes, info, score = _class_statistics(obs, scenario)
+    cls = int(np.argmax(_class_probabilities(info, score, scenario)))
     post = location_posterior(info[cls][None, :], score[cls][None, :],
                               prior_log_mean=p.log_mean, prior_log_sd=p.log_sd)
     weather = _flight_weather(obs, scenario, classes[cls])
@@ -277,6 +270,54 @@ def flight_observation(obs: Observations, scenario: Scenario,
                        post.marginal_sd_log, np.array([p.log_mean]), np.array([p.log_sd]),
                        weather, scenario_kernels(scenario, weather),
                        np.array(scenario.candidate_cells, dtype=np.int64).reshape(-1, 2), post)
+
+
+def stability_probabilities(obs: Observations, scenario: Scenario
+                            ) -> tuple[tuple[int, ...], np.ndarray]:
+    """How probable each stability class the scenario allows is after a log's observations,
+    with the source at an unknown cell: the classes (numbers, 1 = A) and their posterior
+    probabilities, shape ``(classes,)``, the location and the flux summed out under the
+    scenario's prior (classes equally probable a priori). A known source has no such
+    posterior: a ValueError.
+
+    :func:`flight_observation` steers by the most probable class; where it is near a coin
+    flip the waypoint hangs on which, and only the class observed on site settles it.
+    """
+    if scenario.source.known:
+        raise ValueError("stability_probabilities: the source is known; the class is the "
+                         "flight's (--stability), not inferred")
+    classes, info, score = _class_statistics(obs, scenario)
+    return classes, _class_probabilities(info, score, scenario)
+
+
+def _class_statistics(obs: Observations, scenario: Scenario
+                      ) -> tuple[tuple[int, ...], np.ndarray, np.ndarray]:
+    """The scenario's stability classes and the exact posterior's sufficient statistics of
+    the observations at every (class, candidate cell): ``info``, ``score`` shaped
+    ``(classes, candidates)``."""
+    from fluxpilot.inference.exact import sufficient_statistics
+    from fluxpilot.survey.logs import stability_classes
+
+    info, score = sufficient_statistics(obs.obs_ppm, obs.footprints,
+                                        background_ppm=scenario.weather.background_ppm,
+                                        obs_var=obs.sd_ppm**2,
+                                        background_sd_ppm=scenario.weather.background_sd_ppm)
+    classes = stability_classes(scenario)
+    C = len(scenario.candidate_cells)
+    return classes, np.reshape(info, (len(classes), C)), np.reshape(score, (len(classes), C))
+
+
+def _class_probabilities(info: np.ndarray, score: np.ndarray, scenario: Scenario) -> np.ndarray:
+    """P(class | observations), shape ``(classes,)``: the joint (class, cell) posterior's
+    marginal (one class: ``[1.0]``)."""
+    from fluxpilot.inference.location import location_posterior
+
+    if info.shape[0] == 1:
+        return np.ones(1)
+    p = scenario.prior
+    joint = location_posterior(info.reshape(1, -1), score.reshape(1, -1),
+                               prior_log_mean=p.log_mean, prior_log_sd=p.log_sd)
+    return joint.p[0].reshape(info.shape).sum(axis=1)
 
 
 def _flight_weather(obs: Observations, scenario: Scenario, stability: int | None
