@@ -640,3 +640,21 @@ def test_a_0_1_run_folder_loads_and_one_out_of_todays_bounds_says_why_not(run_di
     assert err.count("\n") == 1 and "assimilation.iterations = 120" in err, err
     assert "written by an older fluxpilot (run.json format 1, version 0.1.0)" in err
     assert "train it again with a value allowed now" in err
+
+
+def test_runs_that_differ_only_in_their_starts_are_told_of_the_wind_placed_starts():
+    # a 0.1 run of a file without [starts] kept the paper's cells; the same file now places
+    # them by the wind, and the refusal had read as if the user had changed settings
+    from fluxpilot.agents.qlearning import QLearningConfig
+    from fluxpilot.config import PAPER
+    from fluxpilot.experiments.runs import settings_differences
+
+    turned = PAPER.replace(starts={"upwind": (0, 0), "crosswind": (9, 5), "downwind": (9, 9)})
+    cfg = QLearningConfig()
+    text = settings_differences(PAPER, cfg, turned, cfg)
+    assert text.startswith("starts.upwind [0, 9], not [0, 0]")
+    assert "placed by the wind since fluxpilot 0.2" in text
+    other = turned.replace(flight=turned.flight.__class__(observations=8))
+    assert "placed by the wind" not in settings_differences(PAPER, cfg, other, cfg)
+    assert "placed by the wind" not in settings_differences(
+        PAPER, cfg, turned, QLearningConfig(seed=3))

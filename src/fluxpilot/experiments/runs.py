@@ -826,8 +826,11 @@ def settings_differences(scenario: Scenario, config, asked_scenario: Scenario, a
 
     from fluxpilot.config.toml import scenario_differences
 
-    items = [f"{k} {a!r}, not {b!r}"
-             for k, a, b in scenario_differences(scenario, asked_scenario)]
+    diffs = scenario_differences(scenario, asked_scenario)
+    items = [f"{k} {a!r}, not {b!r}" for k, a, b in diffs]
+    # a 0.1 run of a file without [starts] kept the paper's cells, which this version puts
+    # by the wind: the same file reads as other settings, and the message must say why
+    starts_only = bool(diffs) and all(k.startswith("starts.") for k, _, _ in diffs)
     if type(config) is not type(asked_config):
         items.append(f"a {type(config).__name__}, not a {type(asked_config).__name__}")
     elif is_dataclass(config):
@@ -835,7 +838,10 @@ def settings_differences(scenario: Scenario, config, asked_scenario: Scenario, a
                   for f in fields(config)
                   if getattr(config, f.name) != getattr(asked_config, f.name)]
     more = f"; {len(items) - limit} more" if len(items) > limit else ""
-    return "; ".join(items[:limit]) + more
+    why = (" (where a scenario file names no [starts], the named starts are placed by the "
+           "wind since fluxpilot 0.2, and 0.1 kept the paper's cells: name them in [starts] "
+           "to match the run)" if starts_only and len(items) == len(diffs) else "")
+    return "; ".join(items[:limit]) + more + why
 
 
 def other_study_training(folder: RunFolder, held: str, differences: str) -> OutputExistsError:
