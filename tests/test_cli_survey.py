@@ -999,6 +999,19 @@ def test_simulate_writes_a_precise_sensors_readings_to_its_noise(tmp_path):
     assert code == 0 and json.loads(out)["model_fits"], err
 
 
+def test_infer_json_lists_every_warning_printed(tmp_path):
+    # the reader's warnings (here, the flight from the launch point left out) were printed
+    # on stderr but missing from --json's list, which held only the inference's
+    log = tmp_path / "m.csv"
+    assert _run(["simulate", "tomax", "--start", "upwind", "--flux", "250", "--out", log])[0] == 0
+    head, *rows = log.read_text().splitlines(keepends=True)
+    log.write_text(head + "-20.000,950.000,2.000,-10.000,405.0\n" + "".join(rows))
+    code, out, err = _run(["infer", log, "--json"])
+    warned = [line.split("warning: ", 1)[1] for line in err.splitlines()]
+    assert code == 0 and len(warned) == 1 and "1 reading off the grid is left out" in warned[0]
+    assert json.loads(out)["warnings"] == warned
+
+
 def test_next_says_when_its_waypoint_hangs_on_a_stability_class_the_log_cannot_tell(tmp_path):
     # the survey's classes B-D, none told by five observations far from the plume: next
     # steered by the most probable (D 0.35 against B 0.32) without a word, and the flight's

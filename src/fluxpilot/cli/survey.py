@@ -254,7 +254,8 @@ def _infer_json(args, s, obs, res) -> dict:
             "enkf": res.enkf.as_dict(t), "exact": res.exact.as_dict(t),
             "prior": res.prior.as_dict(t), "crossed_plume": res.crossed_plume,
             "constrained": res.constrained, "model_fits": res.model_fits,
-            "chi_square": res.chi_square, "warnings": list(res.warnings),
+            # every warning printed: the reader's (readings left out, the plane) too
+            "chi_square": res.chi_square, "warnings": list(args._warnings),
             "plot": getattr(args, "plot", None)}
 
 
@@ -368,7 +369,7 @@ def _infer_location(args, s, obs) -> int:
                     "background_ppm": (None if res.background is None else
                                        {"mean": res.background[0], "sd": res.background[1]}),
                     "model_fits": res.model_fits, "chi_square": res.chi_square,
-                    "warnings": list(res.warnings),
+                    "warnings": list(args._warnings),
                     "plot": None if plot_error or not args.plot else args.plot})
     else:
         print(f"{args.log}: {res.readings} readings averaged into {res.observations} "
