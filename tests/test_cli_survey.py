@@ -1026,6 +1026,10 @@ def test_next_says_when_its_waypoint_hangs_on_a_stability_class_the_log_cannot_t
     assert [c for c, *_ in found] == ["B", "C", "D"] and len({f[2:] for f in found}) > 1
     best = max(found, key=lambda f: float(f[1]))
     assert f"-> cell ({best[2]}, {best[3]})" in out          # the most probable class's
+    data = json.loads(_run(["next", "infotaxis", "--scenario", "survey", "--log", log,
+                            "--json"])[1])
+    assert data["next_cell"] == [int(best[2]), int(best[3])]
+    assert any("hangs on the stability class" in w for w in data["warnings"])
     for c, _, i, j in found:                                  # each as --stability gives it
         code, out, err = _run(["next", "infotaxis", "--scenario", "survey", "--log", log,
                                "--stability", c])

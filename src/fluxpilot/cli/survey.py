@@ -581,7 +581,8 @@ def cmd_next(args) -> int:
             "readings_missing": st.readings_missing, "wait_s": st.wait_s, "done": st.done,
             "action": st.action, "next_cell": None if st.next_cell is None else list(st.next_cell),
             "x_m": st.x_m, "y_m": st.y_m, "z_m": st.z_m, "lon": st.lon, "lat": st.lat,
-            "transit_s": st.transit_s, "hover_s": st.hover_s})
+            "transit_s": st.transit_s, "hover_s": st.hover_s,
+            "warnings": list(args._warnings)})
         return 0
     count = (f"{st.observations} of {st.budget} observations so far" if st.observations <=
              st.budget else f"{st.observations} observations, more than the flight's "
