@@ -1,6 +1,7 @@
 """`fluxpilot train`, `policy`, `evaluate` and `reproduce` on the command line."""
 
 import json
+import re
 import signal
 import subprocess
 import sys
@@ -640,6 +641,12 @@ def test_a_0_1_run_folder_loads_and_one_out_of_todays_bounds_says_why_not(run_di
     assert err.count("\n") == 1 and "assimilation.iterations = 120" in err, err
     assert "written by an older fluxpilot (run.json format 1, version 0.1.0)" in err
     assert "train it again with a value allowed now" in err
+    # one written by a newer fluxpilot is not called older
+    info["versions"]["fluxpilot"] = "9.1.0"
+    (old / "run.json").write_text(json.dumps(info))
+    assert main(["evaluate", str(old), "--start", "upwind", "--flights", "5"]) == 2
+    err = capsys.readouterr().err
+    assert "written by fluxpilot 9.1.0, newer than this" in err and "an older" not in err, err
 
 
 def test_runs_that_differ_only_in_their_starts_are_told_of_the_wind_placed_starts():
@@ -649,12 +656,56 @@ def test_runs_that_differ_only_in_their_starts_are_told_of_the_wind_placed_start
     from fluxpilot.config import PAPER
     from fluxpilot.experiments.runs import settings_differences
 
-    turned = PAPER.replace(starts={"upwind": (0, 0), "crosswind": (9, 5), "downwind": (9, 9)})
+    from fluxpilot.config.scenario import site_starts
+
+    w200 = PAPER.replace(weather=PAPER.weather.__class__(wind_direction_deg=200.0))
+    turned = w200.replace(starts=site_starts(w200.grid, w200.source, w200.weather))
+    old = w200.replace(starts=dict(PAPER.starts))             # what 0.1 kept
     cfg = QLearningConfig()
-    text = settings_differences(PAPER, cfg, turned, cfg)
-    assert text.startswith("starts.upwind [0, 9], not [0, 0]")
+    text = settings_differences(old, cfg, turned, cfg)
+    assert text.startswith("starts.upwind [0, 9], not ")
     assert "placed by the wind since fluxpilot 0.2" in text
     other = turned.replace(flight=turned.flight.__class__(observations=8))
-    assert "placed by the wind" not in settings_differences(PAPER, cfg, other, cfg)
+    assert "placed by the wind" not in settings_differences(old, cfg, other, cfg)
     assert "placed by the wind" not in settings_differences(
-        PAPER, cfg, turned, QLearningConfig(seed=3))
+        old, cfg, turned, QLearningConfig(seed=3))
+    # starts named in both files: no 0.1 story to tell
+    mine = turned.replace(starts={"upwind": (1, 9), "crosswind": (0, 0), "downwind": (9, 0)})
+    assert "placed by the wind" not in settings_differences(old, cfg, mine, cfg)
+
+
+def test_evaluate_and_infer_print_a_small_fluxs_scores_and_background_in_digits(tmp_path,
+                                                                               capsys):
+    # a methane site's CRPS of ~5e-5 printed as 0.000 (every policy perfect) and its
+    # inferred background 1.8997 +- 0.0003 ppm as 1.90 +- 0.00
+    site = tmp_path / "ch4.toml"
+    site.write_text('name = "landfill"\n[gas]\nname = "CH4"\n[weather]\nbackground_ppm = 1.9\n'
+                    "background_sd_ppm = 0.02\n[sensor]\nnoise_sd_ppm = 0.002\n[prior]\n"
+                    "median = 0.5\n[training]\nflux_min = 0.3\nflux_max = 1.0\n[evaluation]\n"
+                    "flux = 0.6\n")
+    assert main(["evaluate", "optimal", "--scenario", str(site), "--start", "upwind",
+                 "--flights", "50"]) == 0
+    out = capsys.readouterr().out
+    crps = re.search(r"final CRPS  (\S+) \+- (\S+) \(sem\)  std (\S+)", out).groups()
+    assert all(float(v) > 0 for v in crps) and len(crps[0].split(".")[1]) == 6, out
+    steps = out.split("after each observation:\n")[1].split("\n")[0].split()
+    assert len(steps) == 16 and all(float(v) > 0 for v in steps), out
+    log = tmp_path / "c.csv"
+    assert main(["simulate", "optimal", "--scenario", str(site), "--start", "upwind",
+                 "--flux", "0.6", "--out", str(log)]) == 0
+    capsys.readouterr()
+    assert main(["infer", str(log), "--scenario", str(site)]) == 0
+    line = capsys.readouterr().out.splitlines()[-1]
+    mean, sd = re.search(r"background, inferred: (\S+) \+- (\S+) ppm", line).groups()
+    assert float(sd) > 0 and len(mean.split(".")[1]) == 5, line
+
+
+def test_a_diverging_training_names_its_cause_without_numpys_warnings(tmp_path, capsys):
+    # a belief collapsed to sd 0 gave "divide by zero encountered in divide (RuntimeWarning)"
+    # before the refusal that says what went wrong
+    site = tmp_path / "dv.toml"
+    site.write_text("[sensor]\nnoise_sd_ppm = 0.002\n[prior]\nmedian = 0.5\n")
+    assert main(["train", "--reward", "kl", "--scenario", str(site), "--episodes", "1000",
+                 "--batch", "500", "--out", str(tmp_path / "dv"), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "the rewards overflowed" in err and "RuntimeWarning" not in err, err

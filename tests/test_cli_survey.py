@@ -1006,7 +1006,7 @@ def test_infer_json_lists_every_warning_printed(tmp_path):
     assert _run(["simulate", "tomax", "--start", "upwind", "--flux", "250", "--out", log])[0] == 0
     head, *rows = log.read_text().splitlines(keepends=True)
     log.write_text(head + "-20.000,950.000,2.000,-10.000,405.0\n" + "".join(rows))
-    code, out, err = _run(["infer", log, "--json"])
+    code, out, err = _run(["infer", log, "--json", "--trim-off-grid"])
     warned = [line.split("warning: ", 1)[1] for line in err.splitlines()]
     assert code == 0 and len(warned) == 1 and "1 reading off the grid is left out" in warned[0]
     assert json.loads(out)["warnings"] == warned

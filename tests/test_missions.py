@@ -314,33 +314,37 @@ def test_plan_json_says_the_grid_is_turned_and_missions_are_not_read_back(tmp_pa
     assert code == 2 and "path file not found" in err, err
 
 
-@pytest.mark.parametrize("lat0, rotation", [(60.0, 0.0), (-45.0, 0.0), (70.0, 90.0)])
-def test_the_planes_error_estimate_against_geodesics(lat0, rotation):
-    # the plane's east-west scale is the origin's: along the grid's far edge the ground
-    # distance between its corners falls short by what plane_error_m says
+@pytest.mark.parametrize("lat0, rotation, size", [(60.0, 0.0, 50_000.0), (60.0, 45.0, 10_000.0),
+                                                (-45.0, 30.0, 20_000.0), (70.0, 90.0, 5_000.0)])
+def test_the_planes_error_estimate_against_geodesics(lat0, rotation, size):
+    # where distance and bearing from the origin along WGS84 put the grid's points, against
+    # the plane's: the worst is what plane_error_m says (it had left out the parallels'
+    # bend, and a grid turned 45 degrees had half its error)
     from fluxpilot.survey.geo import local_to_lonlat, plane_error_m
 
     site = Site(origin_lat_deg=lat0, origin_lon_deg=10.0)
-    w = h = 50_000.0
-    # the edge that runs east-west furthest from the origin's latitude (turned 90 degrees,
-    # the grid's +x axis points south)
-    a, b = ((0.0, h), (w, h)) if rotation == 0.0 else ((w, 0.0), (w, h))
-    (lon_a, lon_b), (lat_a, lat_b) = local_to_lonlat(*np.array([a, b]).T, site,
-                                                     rotation_deg=rotation)
-    short = w - _metres(lat_a, lon_a, lat_b, lon_b)
-    assert plane_error_m(site, (w, h), rotation_deg=rotation) == pytest.approx(abs(short),
-                                                                               rel=0.05)
+    t = np.linspace(0.0, size, 21)
+    x, y = (v.ravel() for v in np.meshgrid(t, t))
+    lon, lat = local_to_lonlat(x, y, site, rotation_deg=rotation)
+    c, s = np.cos(np.radians(rotation)), np.sin(np.radians(rotation))
+    worst = 0.0
+    for xi, yi, lo, la in zip(x, y, lon, lat):
+        g = Geodesic.WGS84.Inverse(lat0, 10.0, la, lo)
+        e, n = g["s12"] * np.sin(np.radians(g["azi1"])), g["s12"] * np.cos(np.radians(g["azi1"]))
+        worst = max(worst, float(np.hypot(e * c - n * s - xi, e * s + n * c - yi)))
+    assert plane_error_m(site, (size, size), rotation_deg=rotation) == pytest.approx(worst,
+                                                                                     rel=0.02)
 
 
 def test_grids_too_large_for_the_local_plane_are_warned_of(tmp_path):
-    # a 50 km grid of 1 km cells at 60 degrees: waypoints 679 m off with no word
+    # a 50 km grid of 1 km cells at 60 degrees: waypoints 759 m off with no word
     big = tmp_path / "big.toml"
     big.write_text('name = "big"\n[grid]\nnx = 50\nny = 50\ncell_size_m = 1000.0\n'
                    "[source]\nx_m = 1500.0\ny_m = 48500.0\n[flight]\nobservations = 2\n")
     code, _, err = _run(["plan", "path:0,49;49,49", "--scenario", big, "--start", "0,49",
                          "--origin", "60,10", "--out", tmp_path / "big.csv"])
-    assert code == 0 and "the grid spans 50 x 50 km" in err and "679 m (0.68 cells)" in err, err
-    # the paper's 1 km grid, even at 78 degrees: 0.74 m, under a tenth of its 100 m cells
+    assert code == 0 and "the grid spans 50 x 50 km" in err and "759 m (0.76 cells)" in err, err
+    # the paper's 1 km grid, even at 78 degrees: 0.78 m, under a tenth of its 100 m cells
     code, _, err = _run(["plan", "grid", "--start", "upwind", "--origin", "78,10",
                          "--rotation-deg", "30", "--out", tmp_path / "paper.csv"])
     assert code == 0 and "grid spans" not in err, err

@@ -760,6 +760,13 @@ def test_readings_in_a_mole_fraction_get_a_unit_hint():
     ppb = replace(near, obs_ppm=near.obs_ppm * 1e3, sd_ppm=near.sd_ppm * 1e3)
     w = infer.infer_flux(ppb, ch4, rng=0).warnings
     assert any(x.startswith("the readings look like ppb, not ppm") and "by 1000" in x for x in w)
+    # and CH4 as a mole fraction or in %: the check had asked for a background of 100 ppm
+    for scale, what, example in ((1e-6, "a mole fraction", "1.9e-06 is 1.9 ppm"),
+                                 (1e-4, "a percentage", "0.00019 % is 1.9 ppm")):
+        odd = replace(near, obs_ppm=near.obs_ppm * scale, sd_ppm=near.sd_ppm * scale)
+        w = infer.infer_flux(odd, ch4, rng=0).warnings
+        assert any(x.startswith(f"the readings look like {what}, not ppm") and example in x
+                   and f"by {1 / scale:.0e}".replace("e+0", "e") in x for x in w), w
     # a strong plume in ppm that the model fails to fit is no mass concentration
     strong = replace(obs, obs_ppm=obs.obs_ppm * 1.3)
     res = infer.infer_flux(strong, PAPER, rng=0)

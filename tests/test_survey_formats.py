@@ -135,6 +135,13 @@ def test_gasflux_header_variants_and_the_gas_column(tmp_path, flight):
     p.write_text(text)
     ch4 = formats.read_flight_log(p, SITE, formats.LogOptions(gas_column="ch4"))
     np.testing.assert_array_equal(ch4.co2_ppm, 1.95)
+    # a scenario's gas named in English finds GasFlux's column by formula: "methane" had
+    # looked for a column named methane
+    from dataclasses import replace
+
+    methane = SITE.replace(gas=replace(SITE.gas, name="methane", molar_mass_g_mol=None))
+    assert methane.gas.formula == "CH4" and SITE.gas.formula == "CO2"
+    np.testing.assert_array_equal(formats.read_flight_log(p, methane).co2_ppm, 1.95)
 
 
 def test_a_gasflux_log_without_wind_has_none(tmp_path, flight):
@@ -444,7 +451,11 @@ def test_a_ulog_armed_off_the_grid_is_read_from_its_first_sample_on_it(tmp_path,
         np.concatenate([np.full(n, 401.0), flight.co2_ppm]),
         time_s=np.concatenate([10.0 * np.arange(n), flight.time_s + 10.0 * n]))
     p = write_ulog(tmp_path / "off.ulg", ulog_topics(off))
-    log = formats.read_flight_log(p, SITE, ULOG_OPTIONS)
+    with pytest.raises(InputFileError, match=rf"sensor_gas sample {GROUND_READINGS + 1} .* "
+                       rf"before sensor_gas sample {GROUND_READINGS + n + 1} \(t = .*\), the "
+                       "first on it"):
+        formats.read_flight_log(p, SITE, ULOG_OPTIONS)
+    log = formats.read_flight_log(p, SITE, ULOG_OPTIONS, trim_off_grid=True)
     assert log.left_out == (n, 0) and len(log) == len(flight)
     np.testing.assert_allclose(log.x_m, flight.x_m, atol=1e-6)
     # the gas samples' own numbers, past the ground's and the flight to the grid

@@ -165,14 +165,18 @@ def test_the_flight_to_and_from_the_launch_point_is_left_out(tmp_path):
     p = tmp_path / "l.csv"
     p.write_text("lat,lon,alt_m,co2_ppm\n" + "59.9395,10.7195,2,400\n" * 2 + "".join(on)
                  + "59.9395,10.7195,3,401\n")
-    log = fieldlog.read_log(p, SITE)
+    # refused unless told: a wrong origin or rotation puts a flight's ends off the grid too
+    with pytest.raises(InputFileError, match=r"line 2: .* all come before line 4, the first "
+                       r"on it and after line 7, the last, .*--trim-off-grid"):
+        fieldlog.read_log(p, SITE)
+    log = fieldlog.read_log(p, SITE, trim_off_grid=True)
     assert len(log) == 4 and log.left_out == (2, 1)
     assert log.line.tolist() == [4, 5, 6, 7] and log.co2_ppm.tolist() == [510, 511, 512, 513]
     assert log.describe_left_out() == (f"{p}: 3 readings off the grid are left out as the "
                                        "flight to and from the launch point: 2 before line 4 "
                                        "(the first on the grid) and 1 after line 7 (the last)")
     p.write_text("lat,lon,alt_m,co2_ppm\n" + "".join(on))
-    assert fieldlog.read_log(p, SITE).describe_left_out() is None
+    assert fieldlog.read_log(p, SITE, trim_off_grid=True).describe_left_out() is None
     msg = _error(tmp_path, "lat,lon,alt_m,co2_ppm\n91,10.7,10,500\n", scenario=SITE)
     assert "lat = '91'" in msg and "-90 to 90" in msg
 

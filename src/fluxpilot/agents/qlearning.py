@@ -406,8 +406,11 @@ def train(scenario: Scenario, config: QLearningConfig, state: TrainingState | No
                 # -- act: epsilon-greedy on the current table
                 u = rng.random((2, n))
                 _select_actions(q, x, y, tt, eps, u[0], u[1], nx, ny, action)
-                # -- step: move, observe, assimilate, reward
-                r = dyn.step(flights, action, rng)
+                # -- step: move, observe, assimilate, reward (a collapsed belief's reward is
+                # inf or nan; the batch's check below names the cause, where numpy's
+                # "divide by zero" had named nothing the user could act on)
+                with np.errstate(divide="ignore", over="ignore", invalid="ignore"):
+                    r = dyn.step(flights, action, rng)
                 total += r
                 # -- learn: TD updates of this step's state-action pairs
                 _update(q, x, y, tt, action, r, flights.x, flights.y, config.learning_rate,

@@ -109,6 +109,23 @@ PURE_GAS_PPM = 1e6
 """A mixing ratio cannot exceed 10^6 ppm: a plume above it is the point source's singularity."""
 
 
+def flux_text(v: float, decimals: int, prior_median: float) -> str:
+    """A flux-sized number (mg m^-2 s^-1, e.g. a CRPS) to the paper's ``decimals`` where the
+    prior median is 100 or more, one more for each power of ten below that (a methane site's
+    CRPS of 2.3e-4 had printed as 0.000, as if every policy were perfect), and in exponent
+    form from 1e6 on (a runaway score had printed 136 digits).
+
+    Examples
+    --------
+    >>> flux_text(1.7604, 3, 100.0), flux_text(2.27e-4, 3, 0.5), flux_text(2.2e135, 3, 0.5)
+    ('1.760', '0.000227', '2.2e+135')
+    """
+    if not math.isfinite(v) or abs(v) >= 1e6:
+        return f"{v:.4g}"
+    extra = max(0, 2 - math.floor(math.log10(prior_median))) if prior_median > 0 else 0
+    return f"{v:.{decimals + extra}f}"
+
+
 def warn_unphysical(args, scenario, footprint, flux: float) -> None:
     """Warn where the noise-free plume at ``flux`` (mg m^-2 s^-1) exceeds pure gas somewhere:
     close to a source at the flight altitude the point-source plume diverges, and every
@@ -700,13 +717,16 @@ def cmd_evaluate(args) -> int:
     truth = ("drawn from the prior" if flux == "prior" else f"{flux:g} mg m^-2 s^-1")
     print(f"policy {res.policy} from {where}: {flights} flights, true flux "
           f"{truth}, scenario {s.name}")
-    print(f"  final CRPS  {c['mean']:.3f} +- {c['sem']:.3f} (sem)  std {c['std']:.3f} "
+
+    def fx(v: float, decimals: int = 3) -> str:
+        return flux_text(v, decimals, s.prior.median)
+    print(f"  final CRPS  {fx(c['mean'])} +- {fx(c['sem'])} (sem)  std {fx(c['std'])} "
           "mg m^-2 s^-1")
-    print(f"  final RMSE  {res.final_rmse.mean():.3f} mg m^-2 s^-1 "
+    print(f"  final RMSE  {fx(float(res.final_rmse.mean()))} mg m^-2 s^-1 "
           f"({'posterior' if dyn.exact_belief else 'ensemble members'} vs truth)")
     if res.exact_crps is not None:
         e = res.summary("exact_crps")
-        print(f"  exact posterior CRPS  {e['mean']:.3f} +- {e['sem']:.3f} "
+        print(f"  exact posterior CRPS  {fx(e['mean'])} +- {fx(e['sem'])} "
               f"(sem) mg m^-2 s^-1; ES-MDA / exact = {c['mean'] / e['mean']:.3f}")
     if not s.source.known:
         for m, label in (("p_true_cell", "P(true cell)"), ("map_correct", "MAP cell right"),
@@ -715,7 +735,7 @@ def cmd_evaluate(args) -> int:
             v = res.summary(m)
             print(f"  {label:20} {v['mean']:.3f} +- {v['sem']:.3f} (sem)")
     print("  mean CRPS after each observation:")
-    print("    " + " ".join(f"{v:.2f}" for v in res.crps_by_step))
+    print("    " + " ".join(fx(float(v), 2) for v in res.crps_by_step))
     if res.path is not None:
         print(f"  path: {_format_path(res.path)}")
     else:

@@ -101,7 +101,7 @@ def _warn_class_doubt(args, policy, log, obs, s, step) -> None:
 def _warn_plane(args, s) -> None:
     """Warn where the local plane about the site origin misplaces the grid's corners by more
     than :data:`~fluxpilot.survey.geo.PLANE_TOLERANCE_CELLS`: a log's lat/lon or a plan's
-    waypoints are that far off there (a 50 km grid at 60 degrees, 665 m, without a word)."""
+    waypoints are that far off there (a 50 km grid at 60 degrees, 759 m, without a word)."""
     from fluxpilot.cli.main import warn
     from fluxpilot.survey.geo import PLANE_TOLERANCE_CELLS, plane_error_m
 
@@ -112,8 +112,8 @@ def _warn_plane(args, s) -> None:
         warn(args, f"the grid spans {w / 1000:.3g} x {h / 1000:.3g} km: the local plane about "
              f"the site origin puts its far corners up to {err:.3g} m "
              f"({err / g.cell_size_m:.2g} cells) from their WGS84 positions, and lat/lon "
-             "there are read and written that far off; survey such a site as grids of a few "
-             "km, each with its own origin")
+             "there are read and written that far off; survey such a site as smaller grids, "
+             "each with its own origin")
 
 
 def _nonneg_seconds(text: str) -> float:
@@ -155,7 +155,8 @@ def _read_log(args, s):
     from fluxpilot.survey.logs import stability_classes
     options = load_log_options(args.log_map, format=args.format, gas_column=args.gas_column,
                                gas_field=args.gas_field)
-    log = read_flight_log(args.log, s, options, rotation_deg=args.rotation_deg)
+    log = read_flight_log(args.log, s, options, rotation_deg=args.rotation_deg,
+                          trim_off_grid=args.trim_off_grid)
     if log.describe_left_out():
         from fluxpilot.cli.main import warn
         warn(args, log.describe_left_out())
@@ -275,10 +276,16 @@ def _infer_text(args, s, res) -> str:
             lines.append(_summary_row(label, unit, summary, f))
             label = ""
     if res.background is not None:
-        lines.append(f"background, inferred: {res.background[0]:.2f} +- {res.background[1]:.2f} "
-                     f"ppm (prior {s.weather.background_ppm:g} +- "
-                     f"{s.weather.background_sd_ppm:g} ppm)")
+        lines.append(_background_line(res.background, s))
     return "\n".join(lines)  # the warnings go to stderr (cmd_infer)
+
+
+def _background_line(background, s) -> str:
+    """The inferred background (mean, sd ppm) in words, to the sensor's display decimals
+    and at least 2: a methane analyser's 1.93012 +- 0.00018 ppm had printed as 1.93 +- 0.00."""
+    d = max(2, s.sensor.display_decimals)
+    return (f"background, inferred: {background[0]:.{d}f} +- {background[1]:.{d}f} ppm (prior "
+            f"{s.weather.background_ppm:g} +- {s.weather.background_sd_ppm:g} ppm)")
 
 
 def cmd_infer(args) -> int:
@@ -383,9 +390,7 @@ def _infer_location(args, s, obs) -> int:
                 print(_summary_row(label, unit, summary, f))
                 label = ""
         if res.background is not None:
-            print(f"background, inferred: {res.background[0]:.2f} +- {res.background[1]:.2f} "
-                  f"ppm (prior {s.weather.background_ppm:g} +- "
-                  f"{s.weather.background_sd_ppm:g} ppm)")
+            print(_background_line(res.background, s))
         if args.plot and plot_error is None:
             print(f"wrote {args.plot}")
     sys.stdout.flush()
@@ -723,6 +728,11 @@ def _add_log_options(p) -> None:
     p.add_argument("--lag-s", type=_nonneg_seconds, default=None, metavar="S",
                    help="inlet lag: a reading logged at t was sampled where the drone was at "
                    "t - S (default: the scenario's sensor.inlet_lag_s, 0)")
+    p.add_argument("--trim-off-grid", action="store_true",
+                   help="leave out the readings off the grid before the log's first reading "
+                   "on it and after its last (the flight to and from a launch point off the "
+                   "grid), with a warning; without it they are refused, since a wrong "
+                   "--origin, --rotation-deg or grid puts readings off it too")
     p.add_argument("--stability", type=_stability, default=None, metavar="A-F",
                    help="the flight's stability class (a log carries none): needed where the "
                    "scenario's varies between flights and the source is known, e.g. the class "

@@ -320,6 +320,14 @@ class Gas(Section):
             fail("gas.molar_mass_g_mol", given, f"{self.name}'s molar mass is {known:g} g/mol: "
                  "correct it, or leave it out (a gas of another name needs its own)")
 
+    @property
+    def formula(self) -> str:
+        """The gas's formula where :attr:`name` is one of :data:`GAS_NAMES` (``"methane"``
+        -> ``"CH4"``), else the name as given: what other programs name its column (a
+        GasFlux CSV's ``ch4``)."""
+        upper = " ".join(self.name.upper().split())
+        return GAS_NAMES.get(upper, self.name)
+
 
 @dataclass(frozen=True)
 class Sensor(Section):

@@ -780,16 +780,27 @@ def _folder_scenario(folder: RunFolder, info: dict | None) -> Scenario:
             now = version("fluxpilot")
         except PackageNotFoundError:  # pragma: no cover
             now = None
-        old = info is not None and (info.get("format") != RUN_FORMAT or written != now)
+        fmt = info.get("format") if info is not None else None
+        w, v = _version_key(written), _version_key(now)
+        newer = w is not None and v is not None and w > v
+        older = info is not None and not newer and (
+            (isinstance(fmt, int) and fmt < RUN_FORMAT) or (w is not None and v is not None
+                                                            and w < v))
         # 0.1 took values this version's bounds refuse (iterations up to 1000, winds under
         # 0.1 m/s): such a run cannot be used here, and the message must say what can
-        raise InputFileError(
-            f"{folder.path}: its scenario.toml is invalid: {exc}"
-            + (f"; the run was written by an older fluxpilot (run.json format "
-               f"{info.get('format')!r}, version {written or 'not recorded'}), whose bounds "
-               "were wider: this version cannot evaluate, plan with or resume it; train it "
-               "again with a value allowed now, or use it with the version that wrote it"
-               if old else "")) from None
+        why = (f"; the run was written by an older fluxpilot (run.json format {fmt!r}, "
+               f"version {written or 'not recorded'}), whose bounds were wider: this version "
+               "cannot evaluate, plan with or resume it; train it again with a value allowed "
+               "now, or use it with the version that wrote it" if older else
+               f"; the run was written by fluxpilot {written}, newer than this {now}: use it "
+               "with that version" if newer else "")
+        raise InputFileError(f"{folder.path}: its scenario.toml is invalid: {exc}{why}") from None
+
+
+def _version_key(text) -> tuple[int, ...] | None:
+    """``"0.2.0"`` -> ``(0, 2, 0)``, to order versions; None for what names none."""
+    parts = re.findall(r"\d+", text) if isinstance(text, str) else []
+    return tuple(int(p) for p in parts[:3]) if parts else None
 
 
 def check_agent(folder: RunFolder, info: dict, agent: str) -> None:
@@ -830,7 +841,12 @@ def settings_differences(scenario: Scenario, config, asked_scenario: Scenario, a
     items = [f"{k} {a!r}, not {b!r}" for k, a, b in diffs]
     # a 0.1 run of a file without [starts] kept the paper's cells, which this version puts
     # by the wind: the same file reads as other settings, and the message must say why
-    starts_only = bool(diffs) and all(k.startswith("starts.") for k, _, _ in diffs)
+    from fluxpilot.config.scenario import PAPER_STARTS, site_starts
+
+    a_ = asked_scenario
+    starts_only = (bool(diffs) and all(k.startswith("starts.") for k, _, _ in diffs)
+                   and dict(scenario.starts) == PAPER_STARTS
+                   and dict(a_.starts) == site_starts(a_.grid, a_.source, a_.weather))
     if type(config) is not type(asked_config):
         items.append(f"a {type(config).__name__}, not a {type(asked_config).__name__}")
     elif is_dataclass(config):

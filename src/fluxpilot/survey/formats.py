@@ -347,7 +347,8 @@ def gasflux_columns(header: list[str], options: LogOptions, scenario: Scenario,
     height = o.height_column or next((h for h in _GASFLUX_HEIGHTS if h in header),
                                      _GASFLUX_HEIGHTS[0])
     columns = {"lat": o.latitude_column, "lon": o.longitude_column, "alt_m": height,
-               "co2_ppm": o.gas_column or scenario.gas.name.lower()}
+               # GasFlux names its gas columns by formula: ch4, also for "methane"
+               "co2_ppm": o.gas_column or scenario.gas.formula.lower()}
     no_wind = "" in (o.wind_speed_column, o.wind_dir_column)   # the wind left out
     for ours, key in _GASFLUX_OPTIONAL.items():
         col = getattr(o, key)
@@ -372,8 +373,8 @@ def gasflux_columns(header: list[str], options: LogOptions, scenario: Scenario,
 
 
 def read_flight_log(path: str | os.PathLike, scenario: Scenario,
-                    options: LogOptions | None = None, *, rotation_deg: float = 0.0
-                    ) -> FlightLog:
+                    options: LogOptions | None = None, *, rotation_deg: float = 0.0,
+                    trim_off_grid: bool = False) -> FlightLog:
     """Read and validate a flight log in any of :data:`FORMATS` (see the module notes).
 
     Parameters
@@ -387,6 +388,10 @@ def read_flight_log(path: str | os.PathLike, scenario: Scenario,
     rotation_deg : float
         Bearing of the grid's +y axis (degrees clockwise from north) chosen when the flight
         was planned (:mod:`fluxpilot.survey.geo`).
+    trim_off_grid : bool
+        Leave out the readings off the grid at the log's two ends (the flight to and from
+        a launch point off the grid; :func:`~fluxpilot.survey.logs.parse_log`); refused
+        without it.
 
     Returns
     -------
@@ -405,7 +410,8 @@ def read_flight_log(path: str | os.PathLike, scenario: Scenario,
     fmt = options.format or detect_format(path, raw)
     _check_applies(options, fmt, shown)
     if fmt == "ulog":
-        return parse_ulog(raw, scenario, options, name=shown, rotation_deg=rotation_deg)
+        return parse_ulog(raw, scenario, options, name=shown, rotation_deg=rotation_deg,
+                          trim_off_grid=trim_off_grid)
     if raw.startswith(ULOG_MAGIC):
         raise InputFileError(f"{shown}: is a PX4 ULog file, not a {fmt} CSV; read it with "
                              "--format ulog (or leave --format out)")
@@ -415,7 +421,7 @@ def read_flight_log(path: str | os.PathLike, scenario: Scenario,
         columns = gasflux_columns(_header_cells(text), options, scenario, shown)
         offset = options.takeoff_height_m
     return parse_log(text, scenario, name=shown, columns=columns, rotation_deg=rotation_deg,
-                     height_offset_m=offset, log_format=fmt)
+                     height_offset_m=offset, log_format=fmt, trim_off_grid=trim_off_grid)
 
 
 def _check_applies(options: LogOptions, fmt: str, shown: str) -> None:
@@ -434,7 +440,7 @@ def _check_applies(options: LogOptions, fmt: str, shown: str) -> None:
 # -- ULog ------------------------------------------------------------------------------------
 
 def parse_ulog(raw: bytes, scenario: Scenario, options: LogOptions, *, name: str,
-               rotation_deg: float = 0.0) -> FlightLog:
+               rotation_deg: float = 0.0, trim_off_grid: bool = False) -> FlightLog:
     """The gas readings of a PX4 ULog file with their positions (see the module notes).
 
     Parameters
@@ -446,6 +452,8 @@ def parse_ulog(raw: bytes, scenario: Scenario, options: LogOptions, *, name: str
         ``max_fix_gap_s``.
     name : str
         The file, for messages.
+    rotation_deg, trim_off_grid
+        As for :func:`read_flight_log`.
 
     Returns
     -------
@@ -551,7 +559,7 @@ def parse_ulog(raw: bytes, scenario: Scenario, options: LogOptions, *, name: str
     text = _table_text(table, columns)
     try:
         log = parse_log(text, scenario, name=name, columns=columns, rotation_deg=rotation_deg,
-                        log_format="ulog")
+                        log_format="ulog", trim_off_grid=trim_off_grid)
     except InputFileError as exc:
         raise InputFileError(_samples_not_lines(str(exc), name, topic, kept, t)) from None
     # the table's line L (its header is line 1) is the gas sample kept[L - 2]; the reader

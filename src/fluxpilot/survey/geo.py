@@ -145,14 +145,16 @@ only readings near a cell's edge into its neighbour."""
 
 def plane_error_m(site: Site, extent_m: tuple[float, float], *, rotation_deg: float = 0.0
                   ) -> float:
-    """How far (m) the local plane puts the grid's worst corner from its WGS84 position.
+    """How far (m) the local plane puts the grid's worst point from where distances and
+    bearings from the origin along WGS84 put it (the measure of the module notes).
 
-    The plane takes the east-west scale at the origin's latitude: a point ``e`` metres east
-    at latitude ``lat`` lies ``e |1 - N cos(lat) / (N0 cos(lat0))|`` from its place on the
-    ground (first order in the grid's size; the other terms are second order). That is
-    tan(lat0) times the grid's northward reach over the earth's radius, times its eastward
-    reach: 0.27 m on a 1 km grid at 60 degrees, 665 m on a 49.5 km one. The worst point of a
-    rectangle is a corner.
+    Two terms of first order in the grid's size, at right angles (the others are second
+    order). The plane takes the east-west scale at the origin's latitude: a point ``e``
+    metres east at latitude ``lat`` lies ``e |1 - N cos(lat) / (N0 cos(lat0))|`` east or
+    west of its place; and it draws a parallel as a straight line, where from the origin
+    it bends ``e^2 tan(lat0) / (2 N0)`` north of the geodesic. Together: 0.30 m on a 1 km
+    grid at 60 degrees, 759 m on a 50 km one (679 m and 340 m). The worst point lies on
+    the grid's edge, which is searched.
 
     Parameters
     ----------
@@ -167,20 +169,23 @@ def plane_error_m(site: Site, extent_m: tuple[float, float], *, rotation_deg: fl
     --------
     >>> site = Site(origin_lat_deg=60.0, origin_lon_deg=10.0)
     >>> round(plane_error_m(site, (1000.0, 1000.0)), 2)
-    0.27
-    >>> round(plane_error_m(site, (49500.0, 49500.0)))
-    665
+    0.3
+    >>> round(plane_error_m(site, (50000.0, 50000.0)))
+    759
     """
     _need_origin(site)
     w, h = (float(v) for v in extent_m)
-    x = np.array([0.0, w, 0.0, w])
-    y = np.array([0.0, 0.0, h, h])
-    lon, lat = local_to_lonlat(x, y, site, rotation_deg=rotation_deg)
+    t = np.linspace(0.0, 1.0, 33)
+    x = np.concatenate([t * w, np.full_like(t, w), t * w, np.zeros_like(t)])
+    y = np.concatenate([np.zeros_like(t), t * h, np.full_like(t, h), t * h])
+    _, lat = local_to_lonlat(x, y, site, rotation_deg=rotation_deg)
     c, s = _cos_sin(rotation_deg)
     east = x * c + y * s
     r0 = radii_m(site.origin_lat_deg)[0]
     scale = np.array([radii_m(float(v))[0] for v in lat]) / r0
-    return float(np.max(np.abs(east) * np.abs(1.0 - scale)))
+    n0 = r0 / math.cos(math.radians(site.origin_lat_deg))    # the prime vertical radius
+    bend = east**2 * abs(math.tan(math.radians(site.origin_lat_deg))) / (2.0 * n0)
+    return float(np.max(np.hypot(east * (1.0 - scale), bend)))
 
 
 def _cos_sin(rotation_deg: float) -> tuple[float, float]:

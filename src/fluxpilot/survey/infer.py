@@ -585,15 +585,21 @@ def _fit_warnings(c: np.ndarray, k: np.ndarray, R: np.ndarray, q50: float, s: Sc
     per_ppm = 1e3 / float(gm3_to_ppm(1.0, temperature=s.weather.temperature_k,
                                      pressure=s.weather.pressure_pa,
                                      molar_mass=s.gas.molar_mass_g_mol))
-    if 0 < level < 1.0 and b >= 100.0:
-        # a mole fraction (0.0004) or a percentage (0.04 %): the scale that brings the
-        # readings nearer the background
-        percent = abs(math.log(level * 1e4 / b)) < abs(math.log(level * 1e6 / b))
-        what, example, scale = (("a percentage", "0.04 % is 400 ppm", "1e4") if percent else
-                                ("a mole fraction", "0.0004 is 400 ppm", "1e6"))
+    # a mole fraction (0.0004 of CO2) or a percentage (0.04 %): below 1 no CO2-sized
+    # background's reading in ppm can be; for a gas of a small background (CH4's 1.9 ppm
+    # is 1.9e-6) the misfit and clean air (the lowest tenth) at that scale tell it
+    near = ({scale: abs(math.log(max(low, 1e-300) * scale / b)) < 0.15 for scale in (1e6, 1e4)}
+            if b > 0 else {})
+    fraction = 0 < level < 1.0 and b >= 100.0
+    if fraction or (suspect and any(near.values())):
+        # the scale that brings the readings nearer the background
+        percent = (abs(math.log(level * 1e4 / b)) < abs(math.log(level * 1e6 / b))
+                   if fraction else near[1e4])
+        what, scale = ("a percentage", 1e4) if percent else ("a mole fraction", 1e6)
         units.append(f"the readings look like {what}, not ppm (median {level:.3g}, "
-                     f"against a background of {b:g} ppm): {example}; multiply the "
-                     f"concentration column by {scale}")
+                     f"against a background of {b:g} ppm): {b / scale:.3g}"
+                     f"{' %' if percent else ''} is {b:g} ppm; multiply the concentration "
+                     f"column by {scale:.0e}".replace("e+0", "e"))
     elif (suspect and b > 0 and abs(math.log(per_ppm)) > 0.3
           and abs(math.log(max(low, 1e-300) / (b * per_ppm))) < 0.15):
         # (where a ppm is about a mg m^-3, as CO2's is at 4-6 km, the two cannot be told)

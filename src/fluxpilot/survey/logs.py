@@ -198,7 +198,8 @@ class FlightLog:
         the site origin and rotation), not as ``x_m``/``y_m``.
     left_out : (int, int)
         Readings the file holds off the grid before its first reading on it and after its
-        last (the flight to and from the launch point), which the reader left out.
+        last (the flight to and from the launch point), which the reader left out where
+        told to (``trim_off_grid``).
     """
 
     x_m: np.ndarray
@@ -588,7 +589,8 @@ def _time(text: str, name: str, line: int, column: str = "time"
 
 def parse_log(text: str, scenario: Scenario, *, name: str = "<flight log>",
               columns: dict[str, str] | None = None, rotation_deg: float = 0.0,
-              height_offset_m: float = 0.0, log_format: str = "fluxpilot") -> FlightLog:
+              height_offset_m: float = 0.0, log_format: str = "fluxpilot",
+              trim_off_grid: bool = False) -> FlightLog:
     """Parse and validate the text of a flight log (see the module notes for the format).
 
     Parameters
@@ -613,6 +615,12 @@ def parse_log(text: str, scenario: Scenario, *, name: str = "<flight log>",
     log_format : str
         The format ``text`` was read from, a key of :data:`LOG_HINTS`: messages say what
         that format's file can change (GasFlux's take-off height, a ULog's ground altitude).
+    trim_off_grid : bool
+        Leave out the readings off the grid before the first reading on it and after the
+        last (the flight to and from a launch point off the grid; :attr:`FlightLog.left_out`
+        counts them). Without it they are refused, as a reading off the grid between
+        readings on it always is: a wrong rotation, origin or scenario grid puts readings
+        off the grid too, and is better stopped than half used.
 
     Raises
     ------
@@ -746,11 +754,22 @@ def parse_log(text: str, scenario: Scenario, *, name: str = "<flight log>",
     first = int(np.argmax(inside))
     last = n - 1 - int(np.argmax(inside[::-1]))
     off = np.flatnonzero(~inside[first:last + 1]) + first if inside.any() else np.array([0])
+    ends = inside.any() and not off.size and (first > 0 or last < n - 1)
+    if ends and not trim_off_grid:
+        off = np.array([0 if first > 0 else last + 1])
     if off.size:
         r = int(off[0])
-        why = ("" if not inside.any() else "; readings off the grid are left out only before "
-               "the first reading on it and after the last (the flight to and from the launch "
-               f"point), and this one comes after line {int(lines[first])}, on the grid")
+        why = ("" if not inside.any() else
+               "; the readings off the grid all come " + " and ".join(
+                   ([f"before line {int(lines[first])}, the first on it"] if first else [])
+                   + ([f"after line {int(lines[last])}, the last"] if last < n - 1 else []))
+               + ", as the flight to and from a launch point off the grid would: check the "
+               "site's origin and "
+               "rotation and the scenario's grid, and if that is what they are, leave them "
+               "out with --trim-off-grid" if ends else
+               "; readings off the grid are left out (--trim-off-grid) only before the first "
+               "reading on it and after the last (the flight to and from a launch point), and "
+               f"this one comes after line {int(lines[first])}, on the grid")
         if degrees:
             turned = f" (grid turned {rotation_deg:g} degrees)" if rotation_deg else ""
             _fail(name, int(lines[r]), f"{label['lat']}, {label['lon']}",
@@ -805,7 +824,8 @@ def parse_log(text: str, scenario: Scenario, *, name: str = "<flight log>",
                      geographic=degrees, left_out=left_out)
 
 
-def read_log(path: str | os.PathLike, scenario: Scenario) -> FlightLog:
+def read_log(path: str | os.PathLike, scenario: Scenario, *, trim_off_grid: bool = False
+             ) -> FlightLog:
     """Read and validate a flight log file; see :func:`parse_log`.
 
     Raises
@@ -813,7 +833,8 @@ def read_log(path: str | os.PathLike, scenario: Scenario) -> FlightLog:
     InputFileError
         Missing, unreadable or not UTF-8, or any problem :func:`parse_log` finds.
     """
-    return parse_log(_decode(_read_bytes(path), str(path)), scenario, name=str(path))
+    return parse_log(_decode(_read_bytes(path), str(path)), scenario, name=str(path),
+                     trim_off_grid=trim_off_grid)
 
 
 def _read_bytes(path: str | os.PathLike) -> bytes:
