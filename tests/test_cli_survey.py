@@ -1034,3 +1034,21 @@ def test_next_says_when_its_waypoint_hangs_on_a_stability_class_the_log_cannot_t
         code, out, err = _run(["next", "infotaxis", "--scenario", "survey", "--log", log,
                                "--stability", c])
         assert code == 0 and f"-> cell ({i}, {j})" in out and "hangs on" not in err, err
+
+
+def test_a_location_posterior_beyond_double_precision_is_refused_in_one_line(tmp_path):
+    # a 1e-5 ppm sensor over a 300 ppm plume: infer gave P(3, 6) 0.999 where a 60-digit
+    # computation gives 0.649; 99,000 ppm at a far candidate's edge gave NaN everywhere
+    tiny = tmp_path / "tiny.toml"
+    tiny.write_text('name = "tiny"\n[source]\nlocation = "unknown"\n[weather]\n'
+                    'wind_direction_deg = 320.0\nstability = "C"\n[sensor]\nnoise_sd_ppm = 1e-5\n')
+    log = tmp_path / "one.csv"
+    log.write_text("x_m,y_m,z_m,co2_ppm\n" + "450,550,10,700\n" * 12)
+    code, out, err = _run(["infer", log, "--scenario", tiny])
+    assert code == 2 and out == "" and err.count("\n") == 1, err
+    assert "lost in double precision" in err and "give the sensor's realistic noise" in err
+    far = tmp_path / "far.toml"
+    far.write_text(tiny.read_text().replace("1e-5", "1.0"))
+    log.write_text("x_m,y_m,z_m,co2_ppm\n" + "245.4,0.0,10,99000\n" * 12)
+    code, out, err = _run(["infer", log, "--scenario", far, "--json"])
+    assert code == 2 and out == "" and "overflow double precision" in err, err

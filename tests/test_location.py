@@ -552,3 +552,34 @@ def test_a_freshly_compiled_kernel_and_its_cached_copy_agree_to_the_bit(tmp_path
                            text=True, check=True).stdout for _ in range(2)]
     assert any((tmp_path / "numba").rglob("*.nbi"))             # the second run loaded it
     assert runs[0] == runs[1] and len(runs[0].strip()) == 64
+
+
+def test_sums_beyond_double_precision_are_refused_not_answered_wrong():
+    # one observation, two candidates: as the noise shrinks the answer tends to the prior's
+    # density at ln(e / k), and beyond a chi-square of ~1e13 the cells' few nats were lost
+    # (at sd 1e-7 the code gave [1.6e-28, 1] for [0.645, 0.355])
+    import math
+
+    from fluxpilot.errors import PrecisionError
+    from fluxpilot.inference.location import SIGNAL_LIMIT
+
+    k, e = np.array([0.5, 0.25]), 100.0
+    mu0, s0 = math.log(100.0), math.log(3.0)
+    z = (np.log(e / k) - mu0) / s0
+    theory = np.exp(-z**2 / 2) / np.exp(-z**2 / 2).sum()
+    for sd in (1e-1, 1e-3, 1e-4):
+        post = L.location_posterior((k * k / sd**2)[None], (k * e / sd**2)[None],
+                                  prior_log_mean=mu0, prior_log_sd=s0)
+        np.testing.assert_allclose(post.p[0], theory, atol=1e-6)
+    assert (e / 1e-5) ** 2 > SIGNAL_LIMIT
+    for sd in (1e-5, 1e-7):       # 1e-7 had swapped them: [1.6e-28, 1]
+        with pytest.raises(PrecisionError, match=r"chi-square of 1e\+\d+ .*candidate 0 "
+                           r"\(flight 0\), which another candidate nearly matches"):
+            L.location_posterior((k * k / sd**2)[None], (k * e / sd**2)[None],
+                                 prior_log_mean=mu0, prior_log_sd=s0)
+    # a candidate seen so faintly that only a flux of 1e155 explains it: every probability
+    # had become NaN
+    info = np.array([[16 * 0.5**2 / 6.25, 16 * 1.01e-150**2 / 6.25]])
+    score = np.array([[16 * 0.5 * 1e5 / 6.25, 16 * 1.01e-150 * 1e5 / 6.25]])
+    with pytest.raises(PrecisionError, match=r"candidate 1 .* flux of 9.9e\+154"):
+        L.location_posterior(info, score, prior_log_mean=mu0, prior_log_sd=s0)

@@ -78,6 +78,12 @@ class PolicyTypeError(ContractError, TypeError):
         super().__init__(message, of="policy")
 
 
+class PrecisionError(FluxpilotError, ValueError):
+    """Numbers the exact posteriors cannot compute in double precision: the data's signal is
+    so large against the noise, or a candidate so weak against the data, that the result
+    would be wrong; the message says what in the input makes it so."""
+
+
 class ScenarioError(FluxpilotError, ValueError):
     """A scenario value or file is not allowed.
 

@@ -86,6 +86,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit, prange
 
+from fluxpilot.errors import PrecisionError
 from fluxpilot.inference.exact import usable_footprint
 from fluxpilot.kernels.fastmath import exp_into
 
@@ -100,6 +101,8 @@ __all__ = [
     "location_posterior",
     "location_posterior_reference",
     "predictive_moments",
+    "RATIO_LIMIT",
+    "SIGNAL_LIMIT",
 ]
 
 NODES = 16
@@ -1001,6 +1004,91 @@ def _check_sums(info, score) -> tuple[np.ndarray, np.ndarray]:
     return np.ascontiguousarray(I), np.ascontiguousarray(S)
 
 
+SIGNAL_LIMIT = 1e12
+"""Largest ``S^2 / I`` (the best fit's chi-square against a zero flux, one candidate's) of a
+flight in which another candidate comes near the best (:func:`_check_resolution`): its log evidence
+carries that many nats, and cells' differences of a few nats are lost beyond it in double
+precision (two cells' probabilities were 1e-5 off at 1e12, 1e-3 at 1e14, 0.09 at 1e16 and
+wrong at 1e18, against a 60-digit computation). A cell far ahead of the others (or far
+behind) is unaffected: a 16-reading flight of a source of 1e9 is 1e17, and exact. A CH4
+laser's 0.002 ppm over 20 observations of 100 ppm is 3e12."""
+RATIO_LIMIT = 1e154
+"""Largest ``S / I`` (the flux, mg m^-2 s^-1, that would explain a candidate's data) taken:
+``e^{2u}`` overflows past 1.34e154, which had made every probability NaN. With footprints
+floored at 1e-150 (:data:`~fluxpilot.inference.exact.FOOTPRINT_FLOOR`) it takes readings over
+10,000 ppm above the background at a candidate's far edge to pass it."""
+
+
+@njit(cache=True, parallel=True, fastmath=_FAST)
+def _past_limits(I, S, signal, ratio, out):
+    """Per flight, whether a candidate seen (``I > 0``, ``S > 0``) has ``S^2 / I > signal``
+    (``out[f, 0]``) or ``S / I > ratio`` (``out[f, 1]``), by products, not quotients: the
+    checks cost a fraction of a millisecond of a 4096-flight step's ~46 ms."""
+    F, C = I.shape
+    for f in prange(F):
+        a, b = 0, 0
+        for c in range(C):
+            seen = (I[f, c] > 0.0) & (S[f, c] > 0.0)
+            a |= seen & (S[f, c] * S[f, c] > signal * I[f, c])
+            b |= seen & (S[f, c] > ratio * I[f, c])
+        out[f, 0] = a
+        out[f, 1] = b
+
+
+def _limits(I: np.ndarray, S: np.ndarray) -> np.ndarray:
+    """:func:`_past_limits` of the sums: bool (flights, 2), past :data:`SIGNAL_LIMIT` and
+    :data:`RATIO_LIMIT`."""
+    out = np.zeros((I.shape[0], 2), dtype=np.bool_)
+    _past_limits(np.ascontiguousarray(I), np.ascontiguousarray(S), SIGNAL_LIMIT, RATIO_LIMIT,
+                 out)
+    return out
+
+
+def _quotients(I_f: np.ndarray, S_f: np.ndarray, power: int) -> np.ndarray:
+    """One flight's ``S^power / I`` over its candidates seen, -inf elsewhere."""
+    seen = (I_f > 0) & (S_f > 0)
+    return np.where(seen, S_f**power / np.where(seen, I_f, 1.0), -np.inf)
+
+
+def _check_ratio(I: np.ndarray, S: np.ndarray, past: np.ndarray) -> None:
+    """Refuse sums whose integrals overflow (:data:`RATIO_LIMIT`; ``past`` from
+    :func:`_limits`) with a :class:`~fluxpilot.errors.PrecisionError` naming the flight and
+    candidate."""
+    if past[:, 1].any():
+        f = int(np.argmax(past[:, 1]))
+        q = _quotients(I[f], S[f], 1)
+        c = int(np.argmax(q))
+        raise PrecisionError(
+            f"candidate {c} (flight {f}) sees the readings so faintly that only a flux of "
+            f"{q[c]:.3g} mg m^-2 s^-1 would explain them there, beyond {RATIO_LIMIT:g}, "
+            "where its integrals overflow double precision: readings this far above the "
+            "background at a plume's far edge cannot be inferred (check the readings' unit "
+            "and the background)")
+
+
+def _check_resolution(I: np.ndarray, S: np.ndarray, past: np.ndarray, log_z: np.ndarray,
+                      logpi: np.ndarray) -> None:
+    """Refuse a posterior in which two candidates are within reach of each other while one
+    has a log evidence past :data:`SIGNAL_LIMIT` (``past`` from :func:`_limits`): its
+    rounding (about 2e-15 of ``S^2 / I`` nats, and 7 more for a probability of 1e-3) may
+    have moved or even swapped them (at ``S^2 / I`` = 1e18, [0.645, 0.355] had come out
+    [1.6e-28, 1]). ``log_z``: each candidate's ln Z, shaped like ``I``."""
+    for f in np.flatnonzero(past[:, 0]):
+        chi2 = _quotients(I[f], S[f], 2)
+        w = log_z[f] + logpi
+        near = (np.nanmax(w) - w) < 7.0 + 2e-15 * chi2.max()
+        if near.sum() >= 2:
+            c = int(np.argmax(np.where(near, chi2, -np.inf)))
+            raise PrecisionError(
+                f"the data's signal reaches a chi-square of {chi2[c]:.3g} against a zero flux "
+                f"at candidate {c} (flight {f}), which another candidate nearly matches: "
+                f"beyond {SIGNAL_LIMIT:g} the location posterior's differences between such "
+                "cells are lost in double precision and its numbers would be wrong. The "
+                "noise sd is too small against the readings' excess over the background "
+                "(sensor.noise_sd_ppm, or a log's sigma_ppm): give the sensor's realistic "
+                "noise, model error included")
+
+
 def _check_prior(prior_log_mean, prior_log_sd, log_prior, C) -> tuple[float, float, np.ndarray]:
     mu0, s0 = float(prior_log_mean), float(prior_log_sd)
     if not math.isfinite(mu0):
@@ -1080,6 +1168,8 @@ def location_posterior(info, score, *, prior_log_mean: float, prior_log_sd: floa
     (array([0.25, 0.25, 0.25, 0.25]), 0.0)
     """
     I, S = _check_sums(info, score)
+    past = _limits(I, S)
+    _check_ratio(I, S, past)
     F, C = I.shape
     mu0, s0, logpi = _check_prior(prior_log_mean, prior_log_sd, log_prior, C)
     rules = _rules(nodes, segment_nodes)
@@ -1102,6 +1192,7 @@ def location_posterior(info, score, *, prior_log_mean: float, prior_log_sd: floa
     p = np.empty((F, C))
     fl = np.empty((F, 6))
     _location_kernel(I, S, logpi, mu0, s0, *rules, incremental, mask, old, cells, p, fl)
+    _check_resolution(I, S, past, cells[0], logpi)
     return _result(cells, p, fl, settings, logpi)
 
 
@@ -1136,6 +1227,8 @@ def location_posterior_reference(info, score, *, prior_log_mean: float, prior_lo
     the benchmark: vectorised over flights and candidates, ``chunk`` candidates at a time
     (peak memory about ``chunk * 5 * segment_nodes * 80`` bytes beside the result)."""
     I, S = _check_sums(info, score)
+    past = _limits(I, S)
+    _check_ratio(I, S, past)
     F, C = I.shape
     mu0, s0, logpi = _check_prior(prior_log_mean, prior_log_sd, log_prior, C)
     rules = _rules(nodes, segment_nodes)
@@ -1147,6 +1240,7 @@ def location_posterior_reference(info, score, *, prior_log_mean: float, prior_lo
     cells = np.ascontiguousarray(rows.T.reshape(6, F, C))
     cells[0] -= _HALF_LOG_2PI + math.log(s0)
     p, fl = _summaries_reference(cells, logpi, mu0, s0)
+    _check_resolution(I, S, past, cells[0], logpi)
     return _result(cells, p, fl, (mu0, s0, int(nodes), int(segment_nodes)), logpi)
 
 
@@ -1505,6 +1599,7 @@ def _marginal_kernel(info, score, logpi, mu0, s0, ghx, ghlw, glx, glw, xs, qs, y
 def _marginal(info, score, prior_log_mean, prior_log_sd, log_prior, nodes, segment_nodes,
               xs=None, qs=None, ylog=None):
     I, S = _check_sums(info, score)
+    _check_ratio(I, S, _limits(I, S))
     F, C = I.shape
     mu0, s0, logpi = _check_prior(prior_log_mean, prior_log_sd, log_prior, C)
     rules = _rules(nodes, segment_nodes)
