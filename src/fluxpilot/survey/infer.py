@@ -75,12 +75,13 @@ Design notes:
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from fluxpilot.config.scenario import Assimilation, Scenario
-from fluxpilot.errors import FluxpilotError
+from fluxpilot.errors import FluxpilotError, PrecisionError
 from fluxpilot.inference.esmda import esmda_flight, esmda_sequential, prior_log_ensemble
 from fluxpilot.inference.exact import (ExactPosterior, background_posterior, exact_posterior,
                                        sufficient_statistics)
@@ -677,6 +678,21 @@ class LocationInference:
         return m
 
 
+def _name_candidates(message: str, cells: np.ndarray, scenario: Scenario) -> str:
+    """A location kernel's message about "candidate N (flight 0)" of one log's sums (class
+    major over the scenario's stability classes) as the cell and class it is."""
+    from fluxpilot.config.stability import STABILITY_LETTERS
+    from fluxpilot.survey.logs import stability_classes
+
+    classes = stability_classes(scenario)
+
+    def name(m: re.Match) -> str:
+        k, c = divmod(int(m.group(1)), len(cells))
+        cls = f", stability class {STABILITY_LETTERS[classes[k]]}" if len(classes) > 1 else ""
+        return f"candidate cell ({int(cells[c][0])}, {int(cells[c][1])}){cls}"
+    return re.sub(r"candidate (\d+),? ?(?:\(flight 0\))?", name, message)
+
+
 def infer_location(obs: Observations, scenario: Scenario) -> LocationInference:
     """The exact posterior over (location, flux) of one flight's observations.
 
@@ -719,7 +735,10 @@ def infer_location(obs: Observations, scenario: Scenario) -> LocationInference:
     cells = np.array(s.candidate_cells, dtype=np.int64).reshape(-1, 2)
     C = len(cells)
     classes = I.shape[1] // C      # the stability classes the scenario allows, class-major
-    post = location_posterior(I, S, prior_log_mean=p.log_mean, prior_log_sd=p.log_sd)
+    try:
+        post = location_posterior(I, S, prior_log_mean=p.log_mean, prior_log_sd=p.log_sd)
+    except PrecisionError as exc:      # the kernel's indices, in the log's words
+        raise PrecisionError(_name_candidates(str(exc), cells, s)) from None
     q05, q50, q95 = flux_quantiles(post, I, S, [0.05, 0.5, 0.95], prior_log_mean=p.log_mean,
                                    prior_log_sd=p.log_sd)[0]
     flux = FluxSummary(median=float(q50), mean=float(post.marginal_mean_flux[0]),
