@@ -1054,3 +1054,6 @@ def test_a_location_posterior_beyond_double_precision_is_refused_in_one_line(tmp
     code, out, err = _run(["infer", log, "--scenario", far, "--json"])
     assert code == 2 and out == "" and "overflow double precision" in err, err
     assert re.search(r"candidate cell \(\d+, \d+\) sees the readings", err), err
+    code, out, err = _run(["next", "infotaxis", "--scenario", far, "--log", log])
+    assert code == 2 and out == "" and err.count("\n") == 1, err
+    assert re.search(r"candidate cell \(\d+, \d+\) sees the readings", err), err

@@ -90,7 +90,7 @@ from fluxpilot.survey.logs import CALM_WIND_M_S, LIGHT_WIND_M_S, WIND_TURN_DEG, 
 
 __all__ = ["BACKGROUND_SDS", "HELD_MIN", "MAX_ENSEMBLE_OBSERVATIONS", "SECONDS_PER_YEAR",
            "FluxSummary", "Inference", "LocationInference", "infer_location",
-           "flux_to_tonnes_per_year", "infer_flux", "log_warnings"]
+           "flux_to_tonnes_per_year", "infer_flux", "log_warnings", "name_candidates"]
 
 SECONDS_PER_YEAR = 31_557_600.0
 """Seconds in a Julian year (365.25 days), for t per year."""
@@ -678,13 +678,10 @@ class LocationInference:
         return m
 
 
-def _name_candidates(message: str, cells: np.ndarray, scenario: Scenario) -> str:
+def name_candidates(message: str, cells: np.ndarray, classes: tuple[int, ...]) -> str:
     """A location kernel's message about "candidate N (flight 0)" of one log's sums (class
-    major over the scenario's stability classes) as the cell and class it is."""
+    major over ``classes``, the stability class numbers) as the cell and class it is."""
     from fluxpilot.config.stability import STABILITY_LETTERS
-    from fluxpilot.survey.logs import stability_classes
-
-    classes = stability_classes(scenario)
 
     def name(m: re.Match) -> str:
         k, c = divmod(int(m.group(1)), len(cells))
@@ -738,7 +735,8 @@ def infer_location(obs: Observations, scenario: Scenario) -> LocationInference:
     try:
         post = location_posterior(I, S, prior_log_mean=p.log_mean, prior_log_sd=p.log_sd)
     except PrecisionError as exc:      # the kernel's indices, in the log's words
-        raise PrecisionError(_name_candidates(str(exc), cells, s)) from None
+        from fluxpilot.survey.logs import stability_classes
+        raise PrecisionError(name_candidates(str(exc), cells, stability_classes(s))) from None
     q05, q50, q95 = flux_quantiles(post, I, S, [0.05, 0.5, 0.95], prior_log_mean=p.log_mean,
                                    prior_log_sd=p.log_sd)[0]
     flux = FluxSummary(median=float(q50), mean=float(post.marginal_mean_flux[0]),
