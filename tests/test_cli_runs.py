@@ -698,6 +698,17 @@ def test_evaluate_and_infer_print_a_small_fluxs_scores_and_background_in_digits(
     line = capsys.readouterr().out.splitlines()[-1]
     mean, sd = re.search(r"background, inferred: (\S+) \+- (\S+) ppm", line).groups()
     assert float(sd) > 0 and len(mean.split(".")[1]) == 5, line
+    # the log's own sigma_ppm sets the decimals where it has one: 0.001 ppm readings under a
+    # 30 ppm sensor's scenario had printed 400.00 +- 0.00
+    rows = log.read_text().splitlines()
+    log.write_text("\n".join([rows[0] + ",sigma_ppm"]
+                             + [r.rsplit(",", 1)[0] + ",400.0003,0.001" for r in rows[1:]]) + "\n")
+    bgs = tmp_path / "bgs.toml"
+    bgs.write_text('name = "bgs"\n[weather]\nbackground_sd_ppm = 5.0\n')
+    assert main(["infer", str(log), "--scenario", str(bgs)]) == 0
+    line = capsys.readouterr().out.splitlines()[-1]
+    mean, sd = re.search(r"background, inferred: (\S+) \+- (\S+) ppm", line).groups()
+    assert float(sd) > 0 and len(mean.split(".")[1]) == 5, line
 
 
 def test_a_diverging_training_names_its_cause_without_numpys_warnings(tmp_path, capsys):

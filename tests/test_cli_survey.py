@@ -1046,7 +1046,7 @@ def test_a_location_posterior_beyond_double_precision_is_refused_in_one_line(tmp
     log.write_text("x_m,y_m,z_m,co2_ppm\n" + "450,550,10,700\n" * 12)
     code, out, err = _run(["infer", log, "--scenario", tiny])
     assert code == 2 and out == "" and err.count("\n") == 1, err
-    assert "lost in double precision" in err and "give the sensor's realistic noise" in err
+    assert "rounding in double precision moves" in err and "give the sensor's realistic noise" in err
     assert re.search(r"at candidate cell \(\d+, \d+\), which another", err), err   # not indices
     far = tmp_path / "far.toml"
     far.write_text(tiny.read_text().replace("1e-5", "1.0"))
@@ -1057,3 +1057,9 @@ def test_a_location_posterior_beyond_double_precision_is_refused_in_one_line(tmp
     code, out, err = _run(["next", "infotaxis", "--scenario", far, "--log", log])
     assert code == 2 and out == "" and err.count("\n") == 1, err
     assert re.search(r"candidate cell \(\d+, \d+\) sees the readings", err), err
+    # a clean-air log of that quiet sensor is fine: next had been refused for the rest of
+    # the flight it simulated for a warning surveys never give
+    log.write_text("x_m,y_m,z_m,co2_ppm\n" + "50,950,10,400.00002\n" * 12)
+    assert _run(["infer", log, "--scenario", tiny])[0] == 0
+    code, out, err = _run(["next", "infotaxis", "--scenario", tiny, "--log", log])
+    assert code == 0 and "next: " in out, err

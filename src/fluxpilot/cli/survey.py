@@ -99,7 +99,7 @@ def _warn_class_doubt(args, policy, log, obs, s, step) -> None:
 
 
 def _warn_plane(args, s) -> None:
-    """Warn where the local plane about the site origin misplaces the grid's corners by more
+    """Warn where the local plane about the site origin misplaces the grid's points by more
     than :data:`~fluxpilot.survey.geo.PLANE_TOLERANCE_CELLS`: a log's lat/lon or a plan's
     waypoints are that far off there (a 50 km grid at 60 degrees, 759 m, without a word)."""
     from fluxpilot.cli.main import warn
@@ -110,7 +110,7 @@ def _warn_plane(args, s) -> None:
     if err > PLANE_TOLERANCE_CELLS * g.cell_size_m:
         w, h = g.extent_m
         warn(args, f"the grid spans {w / 1000:.3g} x {h / 1000:.3g} km: the local plane about "
-             f"the site origin puts its far corners up to {err:.3g} m "
+             f"the site origin puts its points up to {err:.3g} m "
              f"({err / g.cell_size_m:.2g} cells) from their WGS84 positions, and lat/lon "
              "there are read and written that far off; survey such a site as smaller grids, "
              "each with its own origin")
@@ -260,7 +260,7 @@ def _infer_json(args, s, obs, res) -> dict:
             "plot": getattr(args, "plot", None)}
 
 
-def _infer_text(args, s, res) -> str:
+def _infer_text(args, s, obs, res) -> str:
     t = res.tonnes_per_year_per_flux
     g, a = s.grid, s.assimilation
     lines = [f"{args.log}: {res.readings} readings averaged into {res.observations} "
@@ -276,14 +276,17 @@ def _infer_text(args, s, res) -> str:
             lines.append(_summary_row(label, unit, summary, f))
             label = ""
     if res.background is not None:
-        lines.append(_background_line(res.background, s))
+        lines.append(_background_line(res.background, s, obs))
     return "\n".join(lines)  # the warnings go to stderr (cmd_infer)
 
 
-def _background_line(background, s) -> str:
-    """The inferred background (mean, sd ppm) in words, to the sensor's display decimals
-    and at least 2: a methane analyser's 1.93012 +- 0.00018 ppm had printed as 1.93 +- 0.00."""
-    d = max(2, s.sensor.display_decimals)
+def _background_line(background, s, obs) -> str:
+    """The inferred background (mean, sd ppm) in words, to a tenth of the quietest
+    observation's noise sd (the log's ``sigma_ppm`` where it has one, else the sensor's) and
+    at least 2 decimals: a methane analyser's 1.93012 +- 0.00018 ppm had printed as
+    1.93 +- 0.00."""
+    sd = float(np.min(obs.sd_ppm))
+    d = int(min(max(2, math.ceil(-math.log10(sd)) + 1), 9))
     return (f"background, inferred: {background[0]:.{d}f} +- {background[1]:.{d}f} ppm (prior "
             f"{s.weather.background_ppm:g} +- {s.weather.background_sd_ppm:g} ppm)")
 
@@ -329,7 +332,7 @@ def cmd_infer(args) -> int:
         out["plot"] = None if plot_error or not args.plot else args.plot
         print_json(out)
     else:
-        print(_infer_text(args, s, res))
+        print(_infer_text(args, s, obs, res))
         if args.plot and plot_error is None:
             print(f"wrote {args.plot}")
     sys.stdout.flush()
@@ -390,7 +393,7 @@ def _infer_location(args, s, obs) -> int:
                 print(_summary_row(label, unit, summary, f))
                 label = ""
         if res.background is not None:
-            print(_background_line(res.background, s))
+            print(_background_line(res.background, s, obs))
         if args.plot and plot_error is None:
             print(f"wrote {args.plot}")
     sys.stdout.flush()
@@ -566,8 +569,11 @@ def cmd_next(args) -> int:
         # the plume the belief steers by is infer's: the same doubts about how it was flown
         for w in log_warnings(obs, s):
             warn(args, w)
+    if len(obs) and resolved.footprint is not None:
         # one flight's observations: those flown (the counted ones), then the plan's rest
-        # of the budget (the whole plan beside them had counted up to twice the budget)
+        # of the budget (the whole plan beside them had counted up to twice the budget);
+        # a survey has no one plume to warn of, and its simulated rest of the flight had
+        # been flown for nothing (and refused where its posterior was past double precision)
         first = (int(obs.cell[0][0]), int(obs.cell[0][1]))
         flown = np.asarray(obs.cell)[obs.flight_observations()][:s.flight.observations]
         rest = np.asarray(policy_path(resolved, first)).reshape(-1, 2)[len(flown):]

@@ -1004,14 +1004,14 @@ def _check_sums(info, score) -> tuple[np.ndarray, np.ndarray]:
     return np.ascontiguousarray(I), np.ascontiguousarray(S)
 
 
-SIGNAL_LIMIT = 1e12
+SIGNAL_LIMIT = 1e13
 """Largest ``S^2 / I`` (the best fit's chi-square against a zero flux, one candidate's) of a
-flight in which another candidate comes near the best (:func:`_check_resolution`): its log evidence
-carries that many nats, and cells' differences of a few nats are lost beyond it in double
-precision (two cells' probabilities were 1e-5 off at 1e12, 1e-3 at 1e14, 0.09 at 1e16 and
-wrong at 1e18, against a 60-digit computation). A cell far ahead of the others (or far
-behind) is unaffected: a 16-reading flight of a source of 1e9 is 1e17, and exact. A CH4
-laser's 0.002 ppm over 20 observations of 100 ppm is 3e12."""
+flight in which another candidate comes near the best (:func:`_check_resolution`): its log
+evidence carries that many nats, and rounding moves cells' probabilities by about 1e-17 of
+it (against a 60-digit computation: 4e-7 at 1e12, 1e-4 at 1e13, 1e-3 at 1e14, 0.09 at 1e16;
+at 1e18 two cells had swapped). A cell far ahead of the others (or far behind) is
+unaffected: a 16-reading flight of a source of 1e9 is 1e17, and exact. A 0.1 ppm CO2 sensor
+over a 3 % plume, or a 1 ppb CH4 analyser over 300 ppm, is 1e12."""
 RATIO_LIMIT = 1e154
 """Largest ``S / I`` (the flux, mg m^-2 s^-1, that would explain a candidate's data) taken:
 ``e^{2u}`` overflows past 1.34e154, which had made every probability NaN. With footprints
@@ -1082,11 +1082,11 @@ def _check_resolution(I: np.ndarray, S: np.ndarray, past: np.ndarray, log_z: np.
             raise PrecisionError(
                 f"the data's signal reaches a chi-square of {chi2[c]:.3g} against a zero flux "
                 f"at candidate {c} (flight {f}), which another candidate nearly matches: "
-                f"beyond {SIGNAL_LIMIT:g} the location posterior's differences between such "
-                "cells are lost in double precision and its numbers would be wrong. The "
-                "noise sd is too small against the readings' excess over the background "
-                "(sensor.noise_sd_ppm, or a log's sigma_ppm): give the sensor's realistic "
-                "noise, model error included")
+                f"beyond {SIGNAL_LIMIT:g} rounding in double precision moves such cells' "
+                "probabilities by 1e-4 and more (0.09 at 1e16). The noise sd is too small "
+                "against the observations' excess over the background (sensor.noise_sd_ppm "
+                "or a log's sigma_ppm; the flights a command simulates take the scenario's): "
+                "give the sensor's realistic noise, model error included")
 
 
 def _check_prior(prior_log_mean, prior_log_sd, log_prior, C) -> tuple[float, float, np.ndarray]:
