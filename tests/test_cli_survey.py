@@ -1046,7 +1046,8 @@ def test_a_location_posterior_beyond_double_precision_is_refused_in_one_line(tmp
     log.write_text("x_m,y_m,z_m,co2_ppm\n" + "450,550,10,700\n" * 12)
     code, out, err = _run(["infer", log, "--scenario", tiny])
     assert code == 2 and out == "" and err.count("\n") == 1, err
-    assert "rounding in double precision moves" in err and "give the sensor's realistic noise" in err
+    assert "rounding in double precision moves" in err
+    assert "give the sensor's realistic noise" in err
     assert re.search(r"at candidate cell \(\d+, \d+\), which another", err), err   # not indices
     far = tmp_path / "far.toml"
     far.write_text(tiny.read_text().replace("1e-5", "1.0"))
