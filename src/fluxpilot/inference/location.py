@@ -1147,6 +1147,12 @@ def location_posterior(info, score, *, prior_log_mean: float, prior_log_sd: floa
     LocationPosterior
         Inputs are not modified.
 
+    Raises
+    ------
+    PrecisionError
+        Sums past what double precision resolves (:data:`SIGNAL_LIMIT` with two candidates
+        within reach of each other, or :data:`RATIO_LIMIT`): a refusal, not wrong numbers.
+
     Examples
     --------
     Three candidates, one observation that only the first one sees (footprint 0.8 ppm per
