@@ -278,8 +278,7 @@ def flight_observation(obs: Observations, scenario: Scenario,
     weather = _flight_weather(obs, scenario, classes[cls])
     return Observation(x, y, t, horizon, np.empty((1, 0)), post.marginal_mean_log,
                        post.marginal_sd_log, np.array([p.log_mean]), np.array([p.log_sd]),
-                       weather, scenario_kernels(scenario, weather),
-                       np.array(scenario.candidate_cells, dtype=np.int64).reshape(-1, 2), post)
+                       weather, scenario_kernels(scenario, weather), cells, post)
 
 
 def stability_probabilities(obs: Observations, scenario: Scenario
