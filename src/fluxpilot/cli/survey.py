@@ -83,9 +83,10 @@ def _warn_class_doubt(args, policy, log, obs, s, step) -> None:
     classes, p = stability_probabilities(obs, s)
     if len(classes) < 2 or p.max() >= CLASS_DOUBT or step.done:
         return
-    cells = {}
+    best = classes[int(np.argmax(p))]
+    cells = {best: step.next_cell}          # next_step steered by the most probable class
     for c, pc in zip(classes, p):
-        if pc >= 0.01:
+        if pc >= 0.01 and c != best:
             one = s.replace(weather=replace(s.weather, stability=c))
             cells[c] = next_step(policy, group_readings(log, one), one,
                                  rng=np.random.default_rng(INFER_SEED),
@@ -285,8 +286,9 @@ def _background_line(background, s, obs) -> str:
     observation's noise sd (the log's ``sigma_ppm`` where it has one, else the sensor's) and
     at least 2 decimals: a methane analyser's 1.93012 +- 0.00018 ppm had printed as
     1.93 +- 0.00."""
-    sd = float(np.min(obs.sd_ppm))
-    d = int(min(max(2, math.ceil(-math.log10(sd)) + 1), 9))
+    from fluxpilot.config.scenario import tenth_decimals
+
+    d = tenth_decimals(float(np.min(obs.sd_ppm)), at_least=2)
     return (f"background, inferred: {background[0]:.{d}f} +- {background[1]:.{d}f} ppm (prior "
             f"{s.weather.background_ppm:g} +- {s.weather.background_sd_ppm:g} ppm)")
 

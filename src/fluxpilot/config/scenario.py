@@ -54,6 +54,7 @@ __all__ = [
     "resolve_start",
     "site_starts",
     "start_reference",
+    "tenth_decimals",
     "wind_starts",
 ]
 
@@ -304,8 +305,8 @@ class Gas(Section):
     def _check(self):
         if not isinstance(self.name, str) or not self.name or not self.name.isprintable():
             fail("gas.name", self.name, "must be a non-empty printable string")
-        upper = " ".join(self.name.upper().split())
-        known = MOLAR_MASSES_G_MOL.get(GAS_NAMES.get(upper, upper))
+        key = _gas_key(self.name)
+        known = MOLAR_MASSES_G_MOL.get(GAS_NAMES.get(key, key))
         given = self.molar_mass_g_mol
         # the name had been a label only: `name = "CH4"` kept CO2's 44.01 and put every flux
         # 2.74 times too high
@@ -325,8 +326,23 @@ class Gas(Section):
         """The gas's formula where :attr:`name` is one of :data:`GAS_NAMES` (``"methane"``
         -> ``"CH4"``), else the name as given: what other programs name its column (a
         GasFlux CSV's ``ch4``)."""
-        upper = " ".join(self.name.upper().split())
-        return GAS_NAMES.get(upper, self.name)
+        return GAS_NAMES.get(_gas_key(self.name), self.name)
+
+
+def _gas_key(name: str) -> str:
+    """A gas name as :data:`MOLAR_MASSES_G_MOL` and :data:`GAS_NAMES` spell their keys: upper
+    case, single spaces."""
+    return " ".join(name.upper().split())
+
+
+def tenth_decimals(sd_ppm: float, *, at_least: int = 1) -> int:
+    """Decimals that show a concentration (ppm) to a tenth of ``sd_ppm`` or finer, at least
+    ``at_least`` and at most 9.
+
+    >>> tenth_decimals(8.66), tenth_decimals(0.0014), tenth_decimals(8.66, at_least=2)
+    (1, 4, 2)
+    """
+    return int(min(max(at_least, math.ceil(-math.log10(sd_ppm)) + 1), 9))
 
 
 @dataclass(frozen=True)
@@ -359,8 +375,7 @@ class Sensor(Section):
         """Decimals that show a concentration (ppm) to a tenth of one observation's noise sd
         or finer, at least 1: 1 for the paper's 8.66 ppm, 4 for a methane analyser's
         0.0014 ppm, which 0.1 ppm had shown as its background everywhere."""
-        sd = self.observation_sd_ppm
-        return int(min(max(1, math.ceil(-math.log10(sd)) + 1), 9))
+        return tenth_decimals(self.observation_sd_ppm)
 
 
 @dataclass(frozen=True)

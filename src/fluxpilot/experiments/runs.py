@@ -843,10 +843,10 @@ def settings_differences(scenario: Scenario, config, asked_scenario: Scenario, a
     # by the wind: the same file reads as other settings, and the message must say why
     from fluxpilot.config.scenario import PAPER_STARTS, site_starts
 
-    a_ = asked_scenario
+    g, src, w = asked_scenario.grid, asked_scenario.source, asked_scenario.weather
     starts_only = (bool(diffs) and all(k.startswith("starts.") for k, _, _ in diffs)
                    and dict(scenario.starts) == PAPER_STARTS
-                   and dict(a_.starts) == site_starts(a_.grid, a_.source, a_.weather))
+                   and dict(asked_scenario.starts) == site_starts(g, src, w))
     if type(config) is not type(asked_config):
         items.append(f"a {type(config).__name__}, not a {type(asked_config).__name__}")
     elif is_dataclass(config):

@@ -759,17 +759,19 @@ def parse_log(text: str, scenario: Scenario, *, name: str = "<flight log>",
         off = np.array([0 if first > 0 else last + 1])
     if off.size:
         r = int(off[0])
-        why = ("" if not inside.any() else
-               "; the readings off the grid all come " + " and ".join(
-                   ([f"before line {int(lines[first])}, the first on it"] if first else [])
-                   + ([f"after line {int(lines[last])}, the last"] if last < n - 1 else []))
-               + ", as the flight to and from a launch point off the grid would: check the "
-               "site's origin and "
-               "rotation and the scenario's grid, and if that is what they are, leave them "
-               "out with --trim-off-grid" if ends else
-               "; readings off the grid are left out (--trim-off-grid) only before the first "
-               "reading on it and after the last (the flight to and from a launch point), and "
-               f"this one comes after line {int(lines[first])}, on the grid")
+        if not inside.any():
+            why = ""
+        elif ends:
+            sides = ([f"before line {int(lines[first])}, the first on it"] if first else []) + \
+                    ([f"after line {int(lines[last])}, the last"] if last < n - 1 else [])
+            why = (f"; the readings off the grid all come {' and '.join(sides)}, as the flight "
+                   "to and from a launch point off the grid would: check the site's origin "
+                   "and rotation and the scenario's grid, and if that is what they are, leave "
+                   "them out with --trim-off-grid")
+        else:
+            why = ("; readings off the grid are left out (--trim-off-grid) only before the "
+                   "first reading on it and after the last (the flight to and from a launch "
+                   f"point), and this one comes after line {int(lines[first])}, on the grid")
         if degrees:
             turned = f" (grid turned {rotation_deg:g} degrees)" if rotation_deg else ""
             _fail(name, int(lines[r]), f"{label['lat']}, {label['lon']}",
