@@ -354,3 +354,21 @@ def test_drone_flux_warns_of_a_world_drawn_per_flight_that_its_observation_hides
         DroneSurveyEnv(scenario=varying, reward="crps")
         DroneSurveyVectorEnv(2)
     assert varying.drawn_per_flight == "weather" and PAPER.drawn_per_flight is None
+
+
+def test_reward_none_is_the_default_reward_not_a_reward_of_zero():
+    # the dynamics read reward=None as "step without a reward" (evaluation); through a
+    # Gymnasium view a learner would have seen 0 on every step
+    from fluxpilot.env.gym import DroneSurveyVectorEnv
+
+    for make in (lambda r: DroneFluxVectorEnv(4, reward=r),
+                 lambda r: DroneSurveyVectorEnv(4, reward=r)):
+        env_none, env_default = make(None), make(make(None).default_reward)
+        assert env_none.dynamics.reward.name == env_default.dynamics.reward.name
+        rewards = []
+        for env in (env_none, env_default):
+            env.reset(seed=3)
+            rewards.append(np.stack([env.step(np.full(4, 4))[1] for _ in range(3)]))
+        np.testing.assert_array_equal(rewards[0], rewards[1])
+        assert np.any(rewards[0] != 0.0)
+    assert gym.make("fluxpilot/DroneFlux-v0", reward=None).unwrapped.dynamics.reward.name == "crps"

@@ -174,10 +174,15 @@ class _FlightsView:
     observation of a batch (the paper's ``(x, y, t)``; the survey's is a dict)."""
 
     default_scenario = None
+    default_reward = "crps"
 
-    def _configure(self, scenario, reward: str, start, flux) -> tuple[spaces.Space, spaces.Space]:
+    def _configure(self, scenario, reward: str | None, start,
+                   flux) -> tuple[spaces.Space, spaces.Space]:
         self.scenario = _scenario_arg(self.default_scenario if scenario is None else scenario)
-        self.dynamics = SamplingDynamics(self.scenario, reward)
+        # None is the view's default, never "no reward": the dynamics read None as a batch
+        # stepped without one (evaluation), which a learner would see as a reward of 0
+        self.dynamics = SamplingDynamics(self.scenario,
+                                         self.default_reward if reward is None else reward)
         self._start = _start_arg(self.scenario, start)
         self._flux = _flux_arg(flux)
         _warn_tail(self.dynamics, self._flux)
@@ -279,7 +284,8 @@ class DroneFluxEnv(_FlightsView, gym.Env):
     Terminated when t = observations - 1 (15 moves); never truncated.
 
     ## Arguments
-    ``scenario`` (Scenario, TOML path or None for the paper's), ``reward`` (str), ``start``
+    ``scenario`` (Scenario, TOML path or None for the paper's), ``reward`` (str; None for
+    the default ``crps``), ``start``
     (name, (x, y) or None), ``flux`` (a number > 0, ``"prior"`` or None; a truth more than
     ``TAIL_SDS`` = 2.5 prior sds from the prior median warns, for the plain ES-MDA update
     fails there, and a reward that overflows raises ``FloatingPointError``),
@@ -291,7 +297,7 @@ class DroneFluxEnv(_FlightsView, gym.Env):
 
     metadata = {"render_modes": []}
 
-    def __init__(self, scenario=None, reward: str = "crps", start=None, flux=None,
+    def __init__(self, scenario=None, reward: str | None = "crps", start=None, flux=None,
                  render_mode=None):
         _render_arg(render_mode)
         self.action_space, self.observation_space = self._configure(scenario, reward, start, flux)
@@ -329,7 +335,7 @@ class DroneFluxVectorEnv(_FlightsView, VectorEnv):
 
     metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": []}
 
-    def __init__(self, num_envs: int = 1, scenario=None, reward: str = "crps", start=None,
+    def __init__(self, num_envs: int = 1, scenario=None, reward: str | None = "crps", start=None,
                  flux=None, render_mode=None):
         _render_arg(render_mode)
         if int(num_envs) < 1:
@@ -396,6 +402,7 @@ class _SurveyView(_FlightsView):
     """The survey's observation: cell, time, the flight's weather and a summary of the belief."""
 
     default_scenario = "survey"
+    default_reward = "kl-joint"
 
     def _single_space(self) -> spaces.Space:
         d = self.dynamics
@@ -456,7 +463,9 @@ class DroneSurveyEnv(_SurveyView, DroneFluxEnv):
     | flux | mean and sd of ln(flux) under the flux marginal (flux in mg m^-2 s^-1) | Box(2,) |
 
     ## Rewards
-    By name: ``kl-joint`` (default), ``entropy-joint``, ``crps-flux``, ``location``,
+    By name: ``kl-joint`` (default, also for ``reward=None``), ``entropy-joint``,
+    ``crps-flux`` (estimated from 256 draws of the flux marginal: unbiased, its sd about
+    6% of its value), ``location``,
     ``location-entropy`` (:mod:`fluxpilot.env.rewards`). A scenario with a known source
     takes the paper's rewards instead.
 
@@ -477,7 +486,7 @@ class DroneSurveyEnv(_SurveyView, DroneFluxEnv):
     * v0: issue 9's survey world.
     """
 
-    def __init__(self, scenario=None, reward: str = "kl-joint", start=None, flux=None,
+    def __init__(self, scenario=None, reward: str | None = "kl-joint", start=None, flux=None,
                  render_mode=None):
         super().__init__(scenario, reward, start, flux, render_mode)
 
@@ -486,6 +495,6 @@ class DroneSurveyVectorEnv(_SurveyView, DroneFluxVectorEnv):
     """``num_envs`` survey flights stepping together (the native vector env of
     ``fluxpilot/DroneSurvey-v0``); autoreset ``NEXT_STEP`` as :class:`DroneFluxVectorEnv`."""
 
-    def __init__(self, num_envs: int = 1, scenario=None, reward: str = "kl-joint", start=None,
-                 flux=None, render_mode=None):
+    def __init__(self, num_envs: int = 1, scenario=None, reward: str | None = "kl-joint",
+                 start=None, flux=None, render_mode=None):
         super().__init__(num_envs, scenario, reward, start, flux, render_mode)

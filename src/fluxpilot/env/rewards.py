@@ -215,7 +215,8 @@ def kl_step_reward(b: Belief) -> np.ndarray:
 # -- the exact (location, flux) posterior of a source at an unknown cell ------------------------
 
 @register_reward("crps-flux", "-CRPS of the flux marginal of the exact (location, flux) posterior "
-                 "against the true flux (mg m^-2 s^-1)", needs_truth=True, needs="posterior")
+                 "against the true flux (mg m^-2 s^-1), estimated from 256 draws of the marginal "
+                 "(unbiased; sd 5-8% of the value)", needs_truth=True, needs="posterior")
 def crps_flux_reward(b: Belief) -> np.ndarray:
     from fluxpilot.inference.marginal import crps_flux
 

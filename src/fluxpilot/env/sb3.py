@@ -75,8 +75,6 @@ class SB3VecEnv(VecEnv):
     def __init__(self, num_envs: int = 16, scenario=None, reward: str | None = None,
                  start=None, flux=None, *, survey: bool = False, seed: int | None = None):
         cls = DroneSurveyVectorEnv if survey else DroneFluxVectorEnv
-        if reward is None:
-            reward = "kl-joint" if survey else "crps"
         self.venv = cls(num_envs, scenario=scenario, reward=reward, start=start, flux=flux)
         self.render_mode = None
         super().__init__(int(num_envs), self.venv.single_observation_space,
