@@ -465,7 +465,7 @@ class DroneSurveyEnv(_SurveyView, DroneFluxEnv):
     ## Rewards
     By name: ``kl-joint`` (default, also for ``reward=None``), ``entropy-joint``,
     ``crps-flux`` (estimated from 256 draws of the flux marginal: unbiased, its sd about
-    6% of its value), ``location``,
+    9% of its value), ``location``,
     ``location-entropy`` (:mod:`fluxpilot.env.rewards`). A scenario with a known source
     takes the paper's rewards instead.
 
