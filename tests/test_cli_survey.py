@@ -1064,3 +1064,51 @@ def test_a_location_posterior_beyond_double_precision_is_refused_in_one_line(tmp
     assert _run(["infer", log, "--scenario", tiny])[0] == 0
     code, out, err = _run(["next", "infotaxis", "--scenario", tiny, "--log", log])
     assert code == 0 and "next: " in out, err
+
+
+def test_infer_table_numbers_take_their_digits_from_the_value_as_rounded():
+    from fluxpilot.cli.survey import _num
+
+    # 99.99999999999977 had shown as 100.00 beside the prior's 100.0
+    assert _num(99.99999999999977) == "100.0"
+    assert _num(9.99996) == "10.00"
+    assert _num(100.0) == "100.0" and _num(16.41234) == "16.41" and _num(0.0) == "0"
+    assert _num(999_999_999.9) == "1,000,000,000" and _num(1234.5) == "1,234"
+
+
+def test_every_json_output_lists_every_warning_printed(tmp_path):
+    # evaluate's "warnings" had held only the evaluation's own: a plume above pure gas,
+    # warned on stderr (and exit 3 under --strict), was missing from it
+    low = tmp_path / "low.toml"
+    low.write_text('name = "low"\n[source]\nx_m = 249.5\ny_m = 750.5\nz_m = 10.0\n')
+    code, out, err = _run(["evaluate", "tomax", "--scenario", low, "--start", "upwind",
+                           "--flights", "10", "--json", "--quiet"])
+    assert code == 0 and "above pure gas" in err
+    said = json.loads(out)["warnings"]
+    assert said and any("above pure gas" in w for w in said)
+    assert len(said) == err.count("warning:")
+    hover = "path:" + ";".join(["0,9"] * 16)           # never reaches the plume: a warning
+    for argv in (["policy", hover, "--start", "0,9"],
+                 ["plan", hover, "--start", "0,9", "--out", tmp_path / "p.csv"],
+                 ["simulate", hover, "--start", "0,9", "--flux", "250", "--out",
+                  tmp_path / "s.csv"]):
+        code, out, err = _run([*argv, "--json"])
+        assert code == 0, err
+        printed = [" ".join(line.split("warning: ", 1)[1].split())
+                   for line in err.splitlines() if "warning: " in line]
+        assert json.loads(out)["warnings"] == printed, argv
+        assert printed or argv[0] == "simulate"
+
+
+def test_json_outputs_hold_no_lone_surrogates_for_a_file_name_of_odd_bytes(tmp_path):
+    # a byte that is not UTF-8 in a file name had reached the JSON as a lone surrogate
+    # ("\udcff"), which RFC 8259 leaves undefined and strict parsers refuse
+    code, _, err = _run(["simulate", "grid", "--start", "upwind", "--flux", "250", "--out",
+                         tmp_path / "f.csv"])
+    assert code == 0, err
+    odd = os.path.join(os.fsencode(tmp_path), b"bad\xff.csv")
+    os.rename(tmp_path / "f.csv", odd)
+    code, out, err = _run(["infer", os.fsdecode(odd), "--json"])
+    assert code == 0, err
+    out.encode("utf-8")                        # a lone surrogate cannot be encoded
+    assert json.loads(out)["log"].endswith("bad\\xff.csv")

@@ -348,3 +348,15 @@ def test_grids_too_large_for_the_local_plane_are_warned_of(tmp_path):
     code, _, err = _run(["plan", "grid", "--start", "upwind", "--origin", "78,10",
                          "--rotation-deg", "30", "--out", tmp_path / "paper.csv"])
     assert code == 0 and "grid spans" not in err, err
+
+
+def test_a_geojson_plan_names_its_start_as_the_other_outputs_do(tmp_path):
+    # "start" had been the command line's text (" 0, 9" or "upwind"); elsewhere it is a cell
+    for start, name in (("upwind", "upwind"), (" 0, 9", None)):
+        out = tmp_path / f"p{name}.geojson"
+        code, _, err = _run(["plan", "grid", "--start", start, "--format", "geojson",
+                             "--origin", "59.94,10.72", "--out", out])
+        assert code == 0, err
+        props = json.loads(out.read_text())["features"][0]["properties"]
+        assert props["start"] == [0, 9] and props["start_name"] == name
+        assert props["start_cell"] == [1, 1]       # the grid path's own first cell

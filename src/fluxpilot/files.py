@@ -359,7 +359,8 @@ def finite_json(obj: Any) -> Any:
     if isinstance(obj, float):            # np.float64 too, a float subclass
         return float(obj) if math.isfinite(obj) else None
     if isinstance(obj, dict):
-        return {k if isinstance(k, str) else str(k): finite_json(v) for k, v in obj.items()}
+        return {finite_json(k if isinstance(k, str) else str(k)): finite_json(v)
+                for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
         return [finite_json(v) for v in obj]
     if isinstance(obj, np.ndarray):
@@ -367,8 +368,30 @@ def finite_json(obj: Any) -> Any:
     if isinstance(obj, np.generic):
         return finite_json(obj.item())
     if isinstance(obj, Path):
-        return str(obj)
+        obj = str(obj)
+    if isinstance(obj, str) and not obj.isascii():
+        return _unicode_text(obj)
     return obj
+
+
+def _unicode_text(text: str) -> str:
+    """``text`` without lone surrogates, which RFC 8259 leaves undefined (serde_json refuses
+    them): a file name's undecodable byte, which Python reads as ``\\udcff``, as ``\\xff``.
+
+    Examples
+    --------
+    >>> _unicode_text("bad\\udcff.csv"), _unicode_text("Å.csv")
+    ('bad\\\\xff.csv', 'Å.csv')
+    """
+    try:
+        text.encode("utf-8")
+        return text
+    except UnicodeEncodeError:
+        pass
+    try:
+        return text.encode("utf-8", "surrogateescape").decode("utf-8", "backslashreplace")
+    except UnicodeEncodeError:       # a surrogate no file name's bytes give
+        return text.encode("utf-8", "backslashreplace").decode("utf-8")
 
 
 def _unserialisable(obj: Any):

@@ -609,6 +609,7 @@ def cmd_policy(args) -> int:
                        reward=getattr(resolved.run.config, "reward", None))
         if world is not None:
             out["world"] = _world_json(flight)
+        out["warnings"] = list(args._warnings)
         print_json(out)
         return 0
     print(f"{what} of {policy.name} from {where}:")
@@ -711,7 +712,9 @@ def cmd_evaluate(args) -> int:
               f"posterior; scenario {s.name!r} (a source at an unknown cell) has no ensemble: "
               "its belief is the exact posterior", file=sys.stderr)
     if args.json:
-        print_json({**res.to_dict(), "start_cell": list(first), "seed": args.seed})
+        # every warning printed, the command's own (a plume above pure gas) as the evaluation's
+        print_json({**res.to_dict(), "start_cell": list(first), "seed": args.seed,
+                    "warnings": list(args._warnings)})
         return 0
     c = res.crps_summary
     truth = ("drawn from the prior" if flux == "prior" else f"{flux:g} mg m^-2 s^-1")

@@ -37,6 +37,11 @@ def _num(v: float) -> str:
         return str(v)
     if v == 0 or 1e-3 <= abs(v) < 1e9:
         digits = 0 if v == 0 else max(0, 3 - math.floor(math.log10(abs(v))))
+        # from the value as rounded: 99.99999 shows as 100.0, not 100.00, a digit more than
+        # its neighbours
+        r = float(f"{v:.4g}")
+        if r != 0:
+            digits = max(0, 3 - math.floor(math.log10(abs(r))))
         return f"{v:,.{digits}f}"
     return f"{v:.3e}"
 
@@ -235,7 +240,8 @@ def cmd_simulate(args) -> int:
                     "seed": args.seed,
                     "locations": len(cells), "readings": len(log),
                     "path": [list(c) for c in cells],
-                    **({} if s.paper_world else {"world": _world_json(flight)})})
+                    **({} if s.paper_world else {"world": _world_json(flight)}),
+                    "warnings": list(args._warnings)})
     else:  # with --out -, stdout holds the log itself
         print(summary, file=sys.stderr if to_stdout else sys.stdout)
     return 0
@@ -465,7 +471,9 @@ def cmd_plan(args) -> int:
                         f"grid turned "
                         f"{args.rotation_deg:g} degrees from north")
     elif args.format == "geojson":
-        props = {"policy": policy.name, "start": args.start, "start_cell": list(cells[0]),
+        props = {"policy": policy.name, "start": list(start),
+                 "start_name": args.start if args.start in s.starts else None,
+                 "start_cell": list(cells[0]),
                  "scenario": s.name, "speed_m_s": s.flight.speed_m_s,
                  "hover_s_per_observation": s.sensor.sampling_time_s,
                  # the layout the positions need: infer and next want them again
@@ -503,7 +511,8 @@ def cmd_plan(args) -> int:
                     "start": list(start), "start_cell": list(cells[0]), "waypoints": len(plan),
                     "observations": int(plan.observations.sum()), "duration_s": float(total),
                     "path": [list(c) for c in cells], "rotation_deg": args.rotation_deg,
-                    **({} if world is None else {"world": _world_json(flight)})})
+                    **({} if world is None else {"world": _world_json(flight)}),
+                    "warnings": list(args._warnings)})
         for line in (note, turned):     # the world's wind is in the grid frame: say so
             if line:
                 print(line, file=sys.stderr)
