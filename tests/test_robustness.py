@@ -1027,8 +1027,13 @@ def test_an_interrupted_reproduction_keeps_its_finished_trainings(tmp_path, monk
     monkeypatch.setattr(vanhove2023, "run_training", real)
     table = (out / "runs" / "rl-crps" / "q_table.npz").read_bytes()
     assert not (out / "runs" / "rl-kl").exists() and not (out / "report.md").exists()
-    data = vanhove2023.reproduce(out, settings=settings, show_progress=False)  # run it again
+    data = vanhove2023.reproduce(out, settings=settings, show_progress=False,  # run it again
+                                 command="fluxpilot reproduce --quick --seed 3")
     assert [t["reused"] for t in data["training"].values()] == [True, False, False]
+    # the trainings record the command line that set them up, not a bare "fluxpilot
+    # reproduce", which trains the paper's 1.5 M episodes
+    info = json.loads((out / "runs" / "rl-kl" / "run.json").read_text())
+    assert info["command"] == "fluxpilot reproduce --quick --seed 3 (reward kl)"
     # common random numbers: from one start every policy flies the same flights and noise,
     # so tomax and optimal, where they fly one path (from downwind and crosswind), score
     # the same to the bit
@@ -1654,3 +1659,35 @@ def test_a_handed_over_folder_cannot_make_fluxpilot_read_outside_or_forever(tmp_
         _folder_scenario(RunFolder(run), info)
     assert main(["policy", str(run), "--start", "upwind"]) == 2     # loading it, too
     assert "its scenario.toml is a link" in capsys.readouterr().err
+
+
+def test_a_study_folder_keeps_a_users_files_under_its_names_and_drops_its_own_strays(tmp_path):
+    # a user's scenario.toml and table.csv in a folder without runs/ had been taken for an
+    # unfinished reproduction and overwritten without --force; a killed write's temporary
+    # file stayed beside the finished report, --force or not
+    from fluxpilot.experiments import survey_study, vanhove2023
+    from fluxpilot.experiments.runs import prepare_report_folder
+    from fluxpilot.files import OutputExistsError
+
+    for k, ours in enumerate((vanhove2023._OUTPUTS, survey_study._OURS)):
+        out = tmp_path / f"u{k}"
+        out.mkdir()
+        (out / "scenario.toml").write_text('name = "mysite"\n')
+        (out / "table.csv").write_text("my,own,table\n")
+        with pytest.raises(OutputExistsError, match="without the runs/ folder of its "
+                           "trainings, not an unfinished"):
+            prepare_report_folder(out, False, ours, "study")
+        (out / "runs").mkdir()            # runs/ beside a scenario fluxpilot did not write
+        with pytest.raises(OutputExistsError, match="a scenario.toml that fluxpilot did not"):
+            prepare_report_folder(out, False, ours, "study")
+        assert (out / "scenario.toml").read_text() == 'name = "mysite"\n'
+        (out / "scenario.toml").write_text("# fluxpilot scenario (fully resolved)\nname = 'p'\n")
+        stray, other = out / ".table.csv.1g45bzru.csv", out / ".keepme"
+        stray.write_bytes(b"")
+        other.write_bytes(b"x")
+        assert "continuing the unfinished study" in prepare_report_folder(out, False, ours,
+                                                                          "study")
+        assert not stray.exists() and other.exists()
+        stray.write_bytes(b"")
+        prepare_report_folder(out, True, ours, "study")
+        assert sorted(p.name for p in out.iterdir()) == [".keepme", "runs"]

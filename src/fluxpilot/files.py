@@ -42,6 +42,21 @@ MAX_ARRAY_BYTES = 8 * 2**30
 _TMP_PREFIX_CHARS = 64  # of the destination's name in a temporary file's name
 
 
+def temporary_of(name: str, targets) -> bool:
+    """Whether the file name ``name`` is the temporary file that an atomic write of one of
+    the file names ``targets`` (:func:`atomic_path`: ``.NAME.XXXXXXXX.ext``), or a
+    writability probe, leaves behind when its process is killed.
+
+    Examples
+    --------
+    >>> temporary_of(".table.csv.1g45bzru.csv", {"table.csv"}), temporary_of(".git", {"a"})
+    (True, False)
+    """
+    return name.startswith(".") and (
+        name.startswith(".fluxpilot-probe.")
+        or any(name.startswith(f".{t[:_TMP_PREFIX_CHARS]}.") for t in targets))
+
+
 def _current_umask() -> int:
     mask = os.umask(0)
     os.umask(mask)

@@ -790,7 +790,7 @@ def cmd_reproduce(args) -> int:
     stop = StopRequest()
     try:
         data = reproduce(out, settings=settings, force=args.force, show_progress=not args.quiet,
-                         stop=stop)
+                         stop=stop, command=args._command_line)
     except (TrainingInterrupted, ReproductionStopped) as exc:
         what = (f"during training after {exc.state.episodes_done:,} episodes (checkpoint saved)"
                 if isinstance(exc, TrainingInterrupted) else f"during {exc.stage}")

@@ -231,7 +231,7 @@ def cmd_reproduce_survey(args) -> int:
     stop = StopRequest()
     try:
         data = run_study(out, settings=settings, force=args.force,
-                         show_progress=not args.quiet, stop=stop)
+                         show_progress=not args.quiet, stop=stop, command=args._command_line)
     except StudyStopped as exc:
         return report_stopped(stop, f"during {exc.stage}", out, args.force)
     if report_written(args, data, out, "survey study"):

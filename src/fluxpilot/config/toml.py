@@ -27,6 +27,9 @@ from fluxpilot.errors import ScenarioError
 __all__ = ["load_scenario", "scenario_from_mapping", "scenario_to_dict", "scenario_to_toml"]
 
 _TOP_LEVEL = ("name", "starts", *SECTIONS)
+SCENARIO_HEADER = "# fluxpilot scenario (fully resolved)"
+"""The first line of :func:`scenario_to_toml`'s text: how a folder tells its written
+scenario from a user's file of the same name."""
 
 
 def _unknown(key: str, value, candidates) -> None:
@@ -364,7 +367,7 @@ def scenario_to_toml(s: Scenario) -> str:
     >>> scenario_from_mapping(tomllib.loads(scenario_to_toml(PAPER))) == PAPER
     True
     """
-    lines = ["# fluxpilot scenario (fully resolved)", f"name = {_toml_value(s.name)}", ""]
+    lines = [SCENARIO_HEADER, f"name = {_toml_value(s.name)}", ""]
     for section in SECTIONS:
         obj = getattr(s, section)
         lines.append(f"[{section}]")

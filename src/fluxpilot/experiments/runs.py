@@ -55,13 +55,13 @@ from fluxpilot.agents.qlearning import (QLearningConfig, QTablePolicy, TrainingD
                                         TrainingInterrupted, TrainingState, greedy_path,
                                         q_table_problem, train)
 from fluxpilot.config.scenario import Scenario
-from fluxpilot.config.toml import load_scenario, scenario_to_toml
+from fluxpilot.config.toml import SCENARIO_HEADER, load_scenario, scenario_to_toml
 from fluxpilot.errors import FluxpilotError, InputFileError, ScenarioError, quote
 from fluxpilot.experiments.progress import Progress
 from fluxpilot.experiments.signals import StopRequest, stop_on_signals
 from fluxpilot.files import (OutputExistsError, begins_with, folder_lock, folder_locked,
-                             load_npz, read_json, refuse_links, sha256_file, write_json,
-                             write_npz, write_text)
+                             load_npz, read_json, refuse_links, sha256_file, temporary_of,
+                             write_json, write_npz, write_text)
 from fluxpilot.model.footprint import Footprint
 
 __all__ = ["AGENT_KINDS", "REWARD_TITLES", "AgentKind", "FolderContents", "Run", "RunFolder",
@@ -111,12 +111,16 @@ def prepare_report_folder(out: Path, force: bool, ours: frozenset[str], what: st
     unfinished study in it is continued.
 
     A folder that holds a finished study (``report.md``) or files that are not a study's
-    (not named in ``ours``; dot files are the temporary files of atomic writes) is refused
-    unless ``force``. With ``force`` the old report files go first, those named in ``ours``
-    and no other, and fluxpilot's files of the study's own ``trainings`` (``runs/<name>``;
-    anything else under ``runs/`` stays), so that a forced study stopped half-way leaves an
-    unfinished folder, which the plain command continues, not a finished report beside new
-    runs, nor the old trainings it had not reached yet beside the new ones.
+    is refused unless ``force``. A study's files are named in ``ours``, and an unfinished
+    study's come with its ``runs/`` (its trainings come first), its ``scenario.toml`` under
+    fluxpilot's resolved header: a user's scenario, table or figure kept under one of those
+    names in a folder without them is not overwritten. With ``force`` the old report files
+    go first, those named in ``ours`` and no other, and fluxpilot's files of the study's
+    own ``trainings`` (``runs/<name>``; anything else under ``runs/`` stays), so that a
+    forced study stopped half-way leaves an unfinished folder, which the plain command
+    continues, not a finished report beside new runs, nor the old trainings it had not
+    reached yet beside the new ones. Either way the temporary files that a killed study's
+    atomic writes left (``.table.csv.*``) go; other dot files stay.
 
     Raises
     ------
@@ -131,6 +135,8 @@ def prepare_report_folder(out: Path, force: bool, ours: frozenset[str], what: st
                  f"the {what}'s trainings")
     names = sorted(e.name for e in out.iterdir()) if out.is_dir() else []
     note = ""
+    strays = [n for n in names if temporary_of(n, ours) and (out / n).is_file()]
+    names = [n for n in names if n not in strays]
     if force:
         for n in names:
             if n != "runs" and n in ours and (out / n).is_file():
@@ -145,10 +151,31 @@ def prepare_report_folder(out: Path, force: bool, ours: frozenset[str], what: st
         if "report.md" in names or foreign:
             raise OutputExistsError(f"{out}: folder exists and is not empty; pass --force to "
                                     f"overwrite the {what} in it")
+        kept = [n for n in names if n in ours and n != "runs"]
+        if "runs" not in names and kept:
+            why = f"{', '.join(kept)} without the runs/ folder of its trainings"
+        elif "scenario.toml" in kept and not _begins(out / "scenario.toml", SCENARIO_HEADER):
+            why = "a scenario.toml that fluxpilot did not write (no resolved header)"
+        else:
+            why = ""
+        if why:
+            raise OutputExistsError(
+                f"{out}: holds {why}, not an unfinished {what}: give another --out, or pass "
+                f"--force to overwrite those files with the {what}'s")
         note = (f"{out}: continuing the unfinished {what} in it (finished trainings are kept; "
                 "--force starts over)")
+    for n in strays:
+        with contextlib.suppress(OSError):
+            (out / n).unlink()
     out.mkdir(parents=True, exist_ok=True)
     return note
+
+
+def _begins(path: Path, header: str) -> bool:
+    try:
+        return begins_with(path, header.encode())
+    except OSError:
+        return True             # unreadable: the study's own write will say why
 
 
 def utc_now() -> str:

@@ -178,12 +178,14 @@ _OURS = frozenset({"runs", "report.md", "table.csv", "results.json", "scenario.t
 
 def run_study(out, *, settings: StudySettings | None = None, force: bool = False,
               scenario: Scenario = SURVEY, stream: TextIO | None = None,
-              show_progress: bool = True, stop: StopRequest | None = None) -> dict:
+              show_progress: bool = True, stop: StopRequest | None = None,
+              command: str = "fluxpilot reproduce --study survey") -> dict:
     """Train, evaluate, draw and report the survey study; returns results.json's content.
 
     While it runs, SIGINT and SIGTERM only set ``stop``: a training stops after its current
     iteration with a checkpoint, the evaluation after its current step; then
-    :class:`StudyStopped`.
+    :class:`StudyStopped`. ``command`` is the command line each training's run folder
+    records, with the training's name.
     """
     settings = settings or StudySettings()
     out = Path(out)
@@ -192,7 +194,7 @@ def run_study(out, *, settings: StudySettings | None = None, force: bool = False
                                      trainings=[t[0] for t in _trainings(settings, scenario)])
         if note and show_progress:
             print(note, file=stream or sys.stderr)
-        return _study(out, settings, force, scenario, stream, show_progress, stop)
+        return _study(out, settings, force, scenario, stream, show_progress, stop, command)
 
 
 def _generalisation_name(settings: StudySettings) -> str:
@@ -213,7 +215,7 @@ def _trainings(settings: StudySettings, scenario: Scenario) -> list[tuple]:
 
 
 def _train(out: Path, name: str, agent: str, scenario: Scenario, config, force: bool,
-           stream, show_progress: bool, stop: StopRequest):
+           stream, show_progress: bool, stop: StopRequest, command: str):
     """One training into runs/<name> (or the finished one kept); returns the loaded run and
     whether it was kept."""
     folder = RunFolder(out / "runs" / name)
@@ -228,8 +230,8 @@ def _train(out: Path, name: str, agent: str, scenario: Scenario, config, force: 
                            start=0 if start.state is None else start.state.episodes_done)
             try:
                 run_neural_training(folder, agent, start.scenario, start.config, start.state,
-                                    progress=bar, command=f"fluxpilot reproduce --study survey "
-                                    f"({name})", run_id=start.run_id, stop=stop)
+                                    progress=bar, command=f"{command} ({name})",
+                                    run_id=start.run_id, stop=stop)
             except Exception as exc:
                 if type(exc).__name__ == "TrainingInterrupted":
                     raise StudyStopped(f"the training of {name} (checkpoint saved)") from None
@@ -238,7 +240,8 @@ def _train(out: Path, name: str, agent: str, scenario: Scenario, config, force: 
 
 
 def _study(out: Path, settings: StudySettings, force: bool, scenario: Scenario,
-           stream: TextIO | None, show_progress: bool, stop: StopRequest) -> dict:
+           stream: TextIO | None, show_progress: bool, stop: StopRequest,
+           command: str) -> dict:
     t_all = time.perf_counter()
     timings: dict[str, float] = {}
     started = utc_now()
@@ -251,7 +254,7 @@ def _study(out: Path, settings: StudySettings, force: bool, scenario: Scenario,
     for name, agent, scen, cfg in _trainings(settings, scenario):
         t0 = time.perf_counter()
         runs[name], reused[name] = _train(out, name, agent, scen, cfg, force, stream,
-                                          show_progress, stop)
+                                          show_progress, stop, command)
         timings[f"train_{name}"] = round(time.perf_counter() - t0, 2)
         if stop:
             raise StudyStopped("the trainings")

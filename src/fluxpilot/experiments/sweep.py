@@ -95,8 +95,9 @@ from fluxpilot.agents.qlearning import QLearningConfig, TrainingInterrupted
 from fluxpilot.config.distributions import Distribution
 from fluxpilot.config.scenario import BUILTIN, PAPER, SECTIONS, Scenario, resolve_start
 from fluxpilot.config.stability import STABILITY_LETTERS, parse_stability
-from fluxpilot.config.toml import (load_scenario, scenario_differences, scenario_from_mapping,
-                                   scenario_to_dict, scenario_to_toml, toml_string)
+from fluxpilot.config.toml import (SCENARIO_HEADER, load_scenario, scenario_differences,
+                                   scenario_from_mapping, scenario_to_dict, scenario_to_toml,
+                                   toml_string)
 from fluxpilot.env.dynamics import SamplingDynamics, check_one_source, check_reward
 from fluxpilot.env.rewards import REWARDS
 from fluxpilot.errors import FluxpilotError, InputFileError, ScenarioError, is_number, quote
@@ -1424,7 +1425,7 @@ def record_plot(out: str | os.PathLike, path: str | os.PathLike) -> None:
 
 
 _RESOLVED_COPIES = {"sweep.toml": b"# fluxpilot sweep (resolved)",
-                    "base_scenario.toml": b"# fluxpilot scenario (fully resolved)"}
+                    "base_scenario.toml": SCENARIO_HEADER.encode()}
 """The files a sweep rewrites in its folder, by the first line each begins with."""
 
 

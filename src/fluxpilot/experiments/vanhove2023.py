@@ -158,13 +158,16 @@ def hotspot_ladder_path(route, hotspot, observations: int, k: int) -> list[tuple
 
 def reproduce(out, *, settings: ReproduceSettings | None = None, force: bool = False,
               scenario: Scenario = PAPER, stream: TextIO | None = None,
-              show_progress: bool = True, stop: StopRequest | None = None) -> dict:
+              show_progress: bool = True, stop: StopRequest | None = None,
+              command: str = "fluxpilot reproduce") -> dict:
     """Train, evaluate, draw and report; returns the content of results.json.
 
     Continues an unfinished reproduction in ``out`` (module notes) unless ``force``. While
     it runs, SIGINT and SIGTERM only set ``stop``: a training stops after its batch with a
     checkpoint (:class:`~fluxpilot.agents.qlearning.TrainingInterrupted`), and elsewhere the
-    work stops at the next row (:class:`ReproductionStopped`).
+    work stops at the next row (:class:`ReproductionStopped`). ``command`` is the command
+    line each training's run folder records (``fluxpilot reproduce --quick ...`` from the
+    command line), with the reward it trained.
     """
     settings = settings or ReproduceSettings()
     out = Path(out)
@@ -173,11 +176,12 @@ def reproduce(out, *, settings: ReproduceSettings | None = None, force: bool = F
                                      trainings=[f"rl-{reward}" for reward in TRAINED])
         if note and show_progress:
             print(note, file=stream or sys.stderr)
-        return _reproduce(out, settings, force, scenario, stream, show_progress, stop)
+        return _reproduce(out, settings, force, scenario, stream, show_progress, stop, command)
 
 
 def _reproduce(out: Path, settings: ReproduceSettings, force: bool, scenario: Scenario,
-               stream: TextIO | None, show_progress: bool, stop: StopRequest) -> dict:
+               stream: TextIO | None, show_progress: bool, stop: StopRequest,
+               command: str) -> dict:
     t_all = time.perf_counter()
     timings: dict[str, float] = {}
     started = utc_now()
@@ -206,7 +210,7 @@ def _reproduce(out: Path, settings: ReproduceSettings, force: bool, scenario: Sc
                                stream=stream, enabled=show_progress,
                                start=0 if start.state is None else start.state.episodes_done)
                 state, info = run_training(folder, scenario, cfg, start.state, progress=bar,
-                                           command=f"fluxpilot reproduce (reward {reward})",
+                                           command=f"{command} (reward {reward})",
                                            run_id=start.run_id, stop=stop)
                 returns = state.returns
                 run = load_run(folder.path)
