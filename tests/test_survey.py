@@ -119,7 +119,7 @@ def test_a_log_that_never_crosses_the_plume_is_flagged_and_gives_the_prior():
 
 
 @pytest.mark.parametrize("value, warning", [
-    (0.0, "below the scenario's background"),        # far below background
+    (0.0, "below the background"),                   # far below background
     (50_000.0, "does not fit"),                       # far above anything the prior expects
     (400.0, None),                                    # all identical, at background
     (1000.0, "does not fit"),                         # all identical, everywhere
@@ -926,3 +926,34 @@ def test_a_disagreement_names_more_members_than_the_papers_too():
     for members in (50, 1000):
         assert f"assimilation.members = {members}" in _own_settings(Assimilation(members=members))
     assert "assimilation.iterations = 2" in _own_settings(Assimilation(iterations=2, inflation=2))
+
+
+def test_a_misfit_names_the_sensor_where_the_clean_air_readings_show_its_fault():
+    # a noise 3 times the scenario's, or a -30 ppm offset, on a log across the plume had
+    # been told to "check the wind, the source position and the prior": the plume pulled
+    # the readings' mean above the background, which alone had pointed at the calibration
+    path = [(0, 9), (1, 9), (1, 8), (1, 7)] + [(2, 7)] * 6 + [(3, 7), (2, 7), (2, 6), (2, 6),
+                                                              (2, 7), (2, 6)]
+    noisy = PAPER.replace(sensor=replace(PAPER.sensor, noise_sd_ppm=90.0))
+    turned = PAPER.replace(weather=replace(PAPER.weather, wind_direction_deg=340.0))
+    said = {}
+    for name, world, offset in (("honest", PAPER, 0.0), ("noise", noisy, 0.0),
+                                ("offset", PAPER, -30.0), ("wind", turned, 0.0)):
+        hints = []
+        for seed in range(6):
+            log = simulate.simulate_log(path, world, build_footprint(world), flux=250.0,
+                                        rng=seed)
+            log = replace(log, co2_ppm=log.co2_ppm + offset)
+            res = infer.infer_flux(fieldlog.group_readings(log, PAPER), PAPER, rng=0)
+            hints += [w for w in res.warnings if "does not fit" in w]
+        said[name] = hints
+    assert said["honest"] == []
+    assert len(said["noise"]) >= 4 and all("check the sensor's noise (sensor.noise_sd_ppm"
+                                           in w for w in said["noise"])
+    assert len(said["offset"]) == 6 and all("expects clean air average" in w and "below the "
+                                            "background of 400 ppm" in w and "calibration" in w
+                                            for w in said["offset"])
+    # a plume the model misplaces only raises readings: never blamed on the sensor's noise
+    # or a low calibration
+    assert len(said["wind"]) >= 4 and not any("noise" in w or "below" in w
+                                              for w in said["wind"])

@@ -34,7 +34,11 @@ Design notes:
   - *model fits*: the chi-square of the observations at the exact posterior median,
     ``sum ((c_i - b - k_i m) / sd_i)^2``, is below its 99.9 % point for ``n`` degrees of
     freedom. A misfit (readings far below background, a plume far stronger than any flux
-    the prior allows, a wrong wind) is reported; the numbers stay finite. An uncertain
+    the prior allows, a wind direction or source position that misplaces the plume) is
+    reported, with what to check from the clean-air observations (:func:`_misfit_hint`);
+    the numbers stay finite. A wrong wind speed or stability class is not reported: the
+    plume scales as flux / speed, and a narrower plume fits nearly as well as a stronger
+    source, so the readings cannot (or barely) tell them from the scenario's. An uncertain
     background inferred over :data:`BACKGROUND_SDS` prior sds from its prior mean is
     reported too, and the readings' unit checked as for a misfit (the background can absorb
     a wrong unit while the model fits).
@@ -453,7 +457,7 @@ def infer_flux(obs: Observations, scenario: Scenario, *,
             "the data cannot constrain the flux: the posterior's 90% interval is "
             f"{100 * width / (2 * _Z95 * p.log_sd):.0f}% as wide as the prior's (in log "
             "flux); the estimate is essentially the prior")
-    fits, chi2, misfit, units = _fit_warnings(c, k, R, q50, s)
+    fits, chi2, misfit, units = _fit_warnings(c, k, R, q50, s, scatter=_scatter(obs))
     warnings.extend(misfit)
     enkf_width = math.log(enkf.upper) - math.log(enkf.lower)
     # the exact posterior's probability of the ensemble's 90 % interval: a sound interval holds
@@ -536,14 +540,70 @@ def _own_settings(assim: Assimilation) -> str:
             "paper's are the defaults)")
 
 
+CLEAN_AIR_SIGNAL = 0.1
+"""An observation whose expected plume signal at the fitted flux is under this fraction of
+its noise sd reads clean air: the readings there tell the sensor's offset and noise from
+the plume model's faults."""
+
+
+def _misfit_hint(c: np.ndarray, signal: np.ndarray, R: np.ndarray, b: float, fitted: float,
+                 scatter: tuple[np.ndarray, np.ndarray] | None = None) -> str:
+    """What a misfit's warning tells the user to check, from the clean-air observations.
+
+    ``c``: (observations,) ppm; ``signal``: (observations,) their expected plume signal at
+    the fitted flux, ppm; ``R``: their noise variances, ppm^2; ``b``: the scenario's
+    background and ``fitted`` the one fitted (ppm); ``scatter``: (observations,) each
+    observation's :attr:`~fluxpilot.survey.logs.Observations.scatter_chi2` and its degrees
+    of freedom (readings - 1). Among the observations that read clean air
+    (:data:`CLEAN_AIR_SIGNAL`), readings scattering about their means past the 99.9 % point
+    point at the sensor's noise, whatever the plume model; means below the background (by
+    over 3 sems) at the calibration, for a plume the model misplaced (a wrong wind or
+    source) can only raise them; means above it at either. Else the plume's settings, the
+    inlet lag or a drift.
+    """
+    from scipy import stats
+
+    clean = signal < CLEAN_AIR_SIGNAL * np.sqrt(R)
+    where = f"the {int(clean.sum())} observations where the plume model expects clean air"
+    if scatter is not None and clean.any():
+        chi2, dof = float(np.sum(scatter[0][clean])), int(np.sum(scatter[1][clean]))
+        if dof >= 5 and stats.chi2.sf(chi2, dof) < 1e-3:
+            return (f"; the readings of {where} scatter {math.sqrt(chi2 / dof):.2g} times as "
+                    "far about their means as their noise sds allow: check the sensor's noise "
+                    "(sensor.noise_sd_ppm, or the log's sigma_ppm)")
+    if clean.any():
+        w = 1.0 / R[clean]
+        dev = float(np.sum(w * (c[clean] - fitted)) / np.sum(w))   # ppm
+        sem = float(1.0 / np.sqrt(np.sum(w)))
+        if dev < -3.0 * sem:
+            return (f"; {where} average {-dev:.3g} ppm below the background of {fitted:.6g} "
+                    "ppm: check weather.background_ppm and the sensor's calibration and drift")
+        if dev > 3.0 * sem:
+            return (f"; {where} average {dev:.3g} ppm above the background of {fitted:.6g} "
+                    "ppm: a plume where the model has none (check the wind and the source "
+                    "position in the scenario) or the sensor's calibration")
+    return ("; check the wind, the source position and the prior in the scenario, the inlet "
+            "lag (sensor.inlet_lag_s) between the positions and the readings, and the "
+            "sensor's drift")
+
+
+def _scatter(obs: Observations) -> tuple[np.ndarray, np.ndarray] | None:
+    """Each observation's readings' scatter chi-square and its degrees of freedom."""
+    if obs.scatter_chi2 is None:
+        return None
+    return np.asarray(obs.scatter_chi2, dtype=float), np.asarray(obs.readings) - 1
+
+
 def _fit_warnings(c: np.ndarray, k: np.ndarray, R: np.ndarray, q50: float, s: Scenario,
-                  at: str = "the posterior median") -> tuple[bool, float, list[str], list[str]]:
+                  at: str = "the posterior median", scatter=None
+                  ) -> tuple[bool, float, list[str], list[str]]:
     """Whether the plume model fits the readings, and what to say where it does not.
 
     ``c``: (observations,) the observations (ppm); ``k``: (observations,) the footprint
     they are fitted with (ppm per mg m^-2 s^-1; in a survey, the most probable cell's);
     ``R``: (observations,) their noise variances (ppm^2); ``q50``: the flux (mg m^-2 s^-1)
-    they are fitted at, which ``at`` names in the warning. Returns ``fits``, the
+    they are fitted at, which ``at`` names in the warning; ``scatter`` as
+    :func:`_misfit_hint`'s. Returns ``fits``, the
     chi-square, the misfit's warning (if any) and the warnings about the readings' unit,
     which go first.
     """
@@ -561,11 +621,7 @@ def _fit_warnings(c: np.ndarray, k: np.ndarray, R: np.ndarray, q50: float, s: Sc
     chi2 = float(np.sum(((c - fitted - k * q50) / sd) ** 2))
     fits = bool(stats.chi2.sf(chi2, n) >= 1e-3)
     if not fits:
-        mean_dev = float(np.sum((c - b) / R) / np.sum(1.0 / R))
-        hint = (f"; the readings average {-mean_dev:.3g} ppm below the scenario's background of "
-                f"{b:g} ppm: check weather.background_ppm and the sensor's calibration"
-                if mean_dev < -3.0 * float(1.0 / np.sqrt(np.sum(1.0 / R))) else
-                "; check the wind, the source position and the prior in the scenario")
+        hint = _misfit_hint(c, k * q50, R, b, fitted, scatter)
         at = f"{at} and the background it implies" if sb > 0 else at
         warnings.append(f"the plume model does not fit the readings (chi-square {chi2:.4g} for "
                         f"{n} observations at {at}){hint}")
@@ -769,7 +825,7 @@ def infer_location(obs: Observations, scenario: Scenario) -> LocationInference:
     fits, chi2, misfit, units = _fit_warnings(
         c, np.asarray(obs.footprints, dtype=float)[:, best], R,
         float(np.exp(post.mean_log[0, best])), s,
-        at="the most probable cell and its posterior median flux")
+        at="the most probable cell and its posterior median flux", scatter=_scatter(obs))
     warnings = units + warnings + misfit
     warnings.extend(log_warnings(obs, s))
     background = None

@@ -393,6 +393,11 @@ class Observations:
     zero_readings: int = 0
     """Readings of exactly 0 ppm: a sensor's (or ``simulate``'s) floor for negative ones,
     which raises the means the noise model takes as unclipped (:func:`group_readings`)."""
+    scatter_chi2: np.ndarray | None = None
+    """(observations,) the sum over each observation's readings of ((reading - the
+    observation's mean) / the reading's sd)^2: where the noise model holds, a chi-square of
+    ``readings - 1`` degrees of freedom, whatever the plume model (in clean air it measures
+    the sensor's noise). None where not built by :func:`group_readings`."""
 
     def __len__(self) -> int:
         return int(self.obs_ppm.size)
@@ -981,9 +986,10 @@ def group_readings(log: FlightLog, scenario: Scenario) -> Observations:
                    for j in range(kr.shape[1])], axis=1) / sw[:, None]
     k = kk[:, 0]
     footprints = None if scenario.source.known else kk
+    mean = np.bincount(obs, weights=w * log.co2_ppm, minlength=m) / sw
     return Observations(
         cell=cell,
-        obs_ppm=np.bincount(obs, weights=w * log.co2_ppm, minlength=m) / sw,
+        obs_ppm=mean,
         sd_ppm=1.0 / np.sqrt(sw),
         footprint=k,
         readings=count.astype(np.int64),
@@ -993,6 +999,7 @@ def group_readings(log: FlightLog, scenario: Scenario) -> Observations:
         footprints=footprints, wind_speed_m_s=speed, wind_direction_deg=direction,
         near_field=near, plume_speed_m_s=plume_speed, plume_direction_deg=plume_dir,
         per_observation=per, zero_readings=int(np.count_nonzero(log.co2_ppm == 0.0)),
+        scatter_chi2=np.bincount(obs, weights=w * (log.co2_ppm - mean[obs]) ** 2, minlength=m),
     )
 
 
