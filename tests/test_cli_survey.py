@@ -1098,6 +1098,19 @@ def test_every_json_output_lists_every_warning_printed(tmp_path):
                    for line in err.splitlines() if "warning: " in line]
         assert json.loads(out)["warnings"] == printed, argv
         assert printed or argv[0] == "simulate"
+    # field and train had printed (and counted, for --strict) warnings their JSON lacked
+    near = tmp_path / "near.toml"
+    near.write_text("[grid]\naltitude_m = 0.0\n[source]\nx_m = 149.999\ny_m = 850.001\n")
+    tail = tmp_path / "tail.toml"
+    tail.write_text("[training]\nflux_min = 1000.0\nflux_max = 5000.0\n")
+    for argv in (["field", "--scenario", near],
+                 ["train", "--reward", "crps", "--episodes", "500", "--batch", "250",
+                  "--scenario", tail, "--out", tmp_path / "tail", "--quiet"]):
+        code, out, err = _run([*argv, "--json"])
+        assert code == 0, err
+        printed = [" ".join(line.split("warning: ", 1)[1].split())
+                   for line in err.splitlines() if "warning: " in line]
+        assert printed and json.loads(out)["warnings"] == printed, argv
 
 
 def test_json_outputs_hold_no_lone_surrogates_for_a_file_name_of_odd_bytes(tmp_path):
@@ -1112,3 +1125,20 @@ def test_json_outputs_hold_no_lone_surrogates_for_a_file_name_of_odd_bytes(tmp_p
     assert code == 0, err
     out.encode("utf-8")                        # a lone surrogate cannot be encoded
     assert json.loads(out)["log"].endswith("bad\\xff.csv")
+
+
+def test_a_precise_sensors_simulated_log_fits_when_read_back(tmp_path):
+    # the wind columns had been written to 1e-3 degrees whatever the sensor: a 1e-5 ppm
+    # sensor resolves that rounding, and infer said the model's own log did not fit
+    text = subprocess.run([sys.executable, "-m", "fluxpilot", "scenario", "--scenario",
+                           "survey"], capture_output=True, text=True, check=True).stdout
+    assert text.count("noise_sd_ppm = 30.0") == 1
+    scen = tmp_path / "precise.toml"
+    scen.write_text(text.replace("noise_sd_ppm = 30.0", "noise_sd_ppm = 1e-05"))
+    log = tmp_path / "pr.csv"
+    code, _, err = _run(["simulate", "infotaxis", "--scenario", scen, "--start", "upwind",
+                         "--flux", "250", "--seed", "3", "--out", log])
+    assert code == 0, err
+    code, out, err = _run(["infer", log, "--scenario", scen, "--json"])
+    assert code == 0 and json.loads(out)["model_fits"], err
+    assert "does not fit" not in err

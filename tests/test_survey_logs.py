@@ -167,8 +167,16 @@ def test_the_flight_to_and_from_the_launch_point_is_left_out(tmp_path):
                  + "59.9395,10.7195,3,401\n")
     # refused unless told: a wrong origin or rotation puts a flight's ends off the grid too
     with pytest.raises(InputFileError, match=r"line 2: .* all come before line 4, the first "
-                       r"on it and after line 7, the last, .*--trim-off-grid"):
+                       r"on it and after line 7, the last, .*check the site's origin and "
+                       r"rotation .*--trim-off-grid"):
         fieldlog.read_log(p, SITE)
+    # a log in grid metres has no origin or rotation to blame
+    m = tmp_path / "m.csv"
+    m.write_text(HEAD + "-50,150,10,400\n" + "150,150,10,400\n" * 3)
+    with pytest.raises(InputFileError, match=r"check the log's x_m and y_m and the scenario's "
+                       r"grid") as info:
+        fieldlog.read_log(m, PAPER)
+    assert "origin" not in str(info.value)
     log = fieldlog.read_log(p, SITE, trim_off_grid=True)
     assert len(log) == 4 and log.left_out == (2, 1)
     assert log.line.tolist() == [4, 5, 6, 7] and log.co2_ppm.tolist() == [510, 511, 512, 513]

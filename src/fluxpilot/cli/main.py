@@ -159,7 +159,7 @@ def cmd_field(args) -> int:
         save_figure(field_figure(scenario, flux, footprint=footprint), args.plot,
                     force=args.force)
     if args.json:
-        print_json({"flux": flux, "field_ppm": field})
+        print_json({"flux": flux, "field_ppm": field, "warnings": list(args._warnings)})
     else:
         i, j = np.unravel_index(field.argmax(), field.shape)
         g = scenario.grid
@@ -530,7 +530,8 @@ def cmd_train(args) -> int:
             print(start.note, file=sys.stderr if args.json or not start.complete else sys.stdout)
         if start.complete:
             if args.json:
-                print_json({"run": str(folder.path), "status": "complete", "trained": False})
+                print_json({"run": str(folder.path), "status": "complete", "trained": False,
+                            "warnings": list(args._warnings)})
             return 0
         scenario, config, state = start.scenario, start.config, start.state
         if args.resume:
@@ -558,7 +559,8 @@ def cmd_train(args) -> int:
                         "reward": config.reward, "episodes": state.episodes_done,
                         "wall_time_s": info["wall_time_s"],
                         "episodes_per_s": info["episodes_per_s"],
-                        "peak_rss_mb": info["peak_rss_mb"], "greedy_paths": paths})
+                        "peak_rss_mb": info["peak_rss_mb"], "greedy_paths": paths,
+                        "warnings": list(args._warnings)})
         else:
             print(f"trained {config.reward!r}: {state.episodes_done:,} episodes in "
                   f"{format_duration(state.wall_time_s)} ({eps_s:,.0f} episodes/s, measured); "
@@ -762,7 +764,8 @@ def report_written(args, data: dict, out, what: str) -> bool:
 
     if args.json:
         print_json({"report": str(out / "report.md"), "timings_s": data["timings_s"],
-                    "settings": data["settings"], "rows": data["rows"]})
+                    "settings": data["settings"], "rows": data["rows"],
+                    "warnings": list(args._warnings)})
         return True
     total = data["timings_s"]["total"]
     print(f"{what} written to {out}/report.md in {format_duration(total)} ({total:.0f} s)")

@@ -177,7 +177,7 @@ def cmd_train_neural(args) -> int:
         if start.complete:
             if json_out:
                 print_json({"run": str(folder.path), "agent": agent, "status": "complete",
-                            "trained": False})
+                            "trained": False, "warnings": list(args._warnings)})
             return 0
         scenario, config, state = start.scenario, start.config, start.state
         if args.resume:                  # the run's own budget: checked as a new one is
@@ -203,7 +203,8 @@ def cmd_train_neural(args) -> int:
                     "reward": config.reward, "episodes": state.episodes_done,
                     "wall_time_s": info["wall_time_s"], "episodes_per_s": info["episodes_per_s"],
                     "peak_rss_mb": info["peak_rss_mb"], "torch": info["versions"]["torch"],
-                    "torch_threads": info["versions"]["torch_threads"], "greedy_paths": paths})
+                    "torch_threads": info["versions"]["torch_threads"], "greedy_paths": paths,
+                    "warnings": list(args._warnings)})
         return 0
     eps_s = info["episodes_per_s"] or 0.0
     print(f"trained {agent} {config.reward!r} ({config.encoder} encoder, {config.network} "

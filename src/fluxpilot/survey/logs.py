@@ -769,10 +769,12 @@ def parse_log(text: str, scenario: Scenario, *, name: str = "<flight log>",
         elif ends:
             sides = ([f"before line {int(lines[first])}, the first on it"] if first else []) + \
                     ([f"after line {int(lines[last])}, the last"] if last < n - 1 else [])
+            # a log in grid metres has no origin or rotation to get wrong
+            check = ("the site's origin and rotation" if degrees else "the log's x_m and y_m")
             why = (f"; the readings off the grid all come {' and '.join(sides)}, as the flight "
-                   "to and from a launch point off the grid would: check the site's origin "
-                   "and rotation and the scenario's grid, and if that is what they are, leave "
-                   "them out with --trim-off-grid")
+                   f"to and from a launch point off the grid would: check {check} and the "
+                   "scenario's grid, and if that is what they are, leave them out with "
+                   "--trim-off-grid")
         else:
             why = ("; readings off the grid are left out (--trim-off-grid) only before the "
                    "first reading on it and after the last (the flight to and from a launch "
@@ -1283,9 +1285,12 @@ def format_log(log: FlightLog, decimals: int = 4) -> str:
     wind_direction_deg][,temperature_c][,pressure_hpa],co2_ppm``.
 
     Positions to the millimetre, times to the millisecond, concentrations and noise sds to
-    ``decimals`` decimals of a ppm (:func:`ppm_decimals` for the sensor's), wind to 1e-3 m/s
-    and 1e-3 degrees, temperature to 1e-3 C and pressure to 1e-3 hPa.
+    ``decimals`` decimals of a ppm (:func:`ppm_decimals` for the sensor's), wind to one
+    decimal fewer of a m/s and a degree, at least 3 (a sensor of 1e-5 ppm resolves a plume
+    turned by the 0.0005 degrees of a rounding to 1e-3), temperature to 1e-3 C and pressure
+    to 1e-3 hPa.
     """
+    wd = max(3, int(decimals) - 1)
     wind = log.wind_speed_m_s is not None and log.wind_direction_deg is not None
     air = {c: getattr(log, c) for c in _AIR if getattr(log, c) is not None}
     cols = ["x_m", "y_m", "z_m"] + (["time"] if log.time_s is not None else []) + \
@@ -1299,7 +1304,7 @@ def format_log(log: FlightLog, decimals: int = 4) -> str:
         if log.sigma_ppm is not None:
             cells.append(f"{log.sigma_ppm[r]:.{decimals}f}")
         if wind:
-            cells += [f"{log.wind_speed_m_s[r]:.3f}", f"{log.wind_direction_deg[r]:.3f}"]
+            cells += [f"{log.wind_speed_m_s[r]:.{wd}f}", f"{log.wind_direction_deg[r]:.{wd}f}"]
         cells += [f"{v[r]:.3f}" for v in air.values()]
         cells.append(f"{log.co2_ppm[r]:.{decimals}f}")
         out.append(",".join(cells))
