@@ -222,6 +222,13 @@ def test_the_policy_registry_checks_names_factories_and_what_they_build():
     try:
         with pytest.raises(TypeError, match="its factory returned NoneType, not a Policy"):
             get_policy("test-none", PAPER, build_footprint(PAPER))
+        # a notebook cell run again: refused unless replace=True; fluxpilot's own never
+        with pytest.raises(ValueError, match="already registered: pass replace=True"):
+            register_policy("test-none", "x")(lambda scenario, footprint: None)
+        register_policy("test-none", "y", replace=True)(lambda scenario, footprint: None)
+        assert POLICIES["test-none"].description == "y"
+        with pytest.raises(ValueError, match="one of fluxpilot's own"):
+            register_policy("tomax", "x", replace=True)(lambda scenario, footprint: None)
     finally:
         POLICIES.pop("test-none")
 

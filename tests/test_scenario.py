@@ -5,6 +5,7 @@ import math
 import re
 import tomllib
 
+import numpy as np
 import pytest
 
 from fluxpilot.errors import ScenarioError
@@ -565,3 +566,36 @@ def test_a_gas_named_sets_its_molar_mass_and_another_gas_needs_one(tmp_path):
     with pytest.raises(ScenarioError, match=r"ch4.toml, line 3: gas.molar_mass_g_mol = 44.01 "
                        r"is not allowed: CH4's molar mass is 16.04 g/mol"):
         load_scenario(f)
+
+
+def test_a_scenarios_starts_cannot_change_the_shared_built_in():
+    # `starts` was a plain dict of the frozen scenario: a start added to
+    # load_scenario("paper") reached every later caller in the process
+    import pickle
+
+    s = load_scenario("paper")
+    with pytest.raises(TypeError, match="use scenario.replace"):
+        s.starts["corner"] = (9, 9)
+    with pytest.raises(TypeError):
+        s.starts.update(corner=(9, 9))
+    assert "corner" not in load_scenario("paper").starts
+    assert pickle.loads(pickle.dumps(s)) == s
+    assert s.replace(starts={**s.starts, "corner": (9, 9)}).starts["corner"] == (9, 9)
+
+
+def test_numpy_numbers_in_a_mapping_are_taken_as_pythons():
+    # np.arange(8, 17, 8) as a sweep axis passed the checks, then the run failed writing
+    # sweep.toml with a traceback and left a half-written folder
+    from fluxpilot.experiments.sweep import sweep_from_mapping, sweep_to_toml
+
+    sweep = sweep_from_mapping({
+        "sweep": {"name": "np"},
+        "axes": {"agent": ["tomax"], "flight.observations": list(np.arange(8, 17, 8)),
+                 "seed": [np.int64(0)]},
+        "scenario": {"weather": {"wind_speed_m_s": np.float32(5.0)}},
+        "evaluation": {"flights": np.int64(10), "starts": ["upwind"]}})
+    text = sweep_to_toml(sweep)
+    assert "flight.observations = [8, 16]" in text and "seed = [0]" in text
+    assert len(sweep.cells) == 2
+    s = scenario_from_mapping({"flight": {"observations": np.int64(8)}})
+    assert s.flight.observations == 8 and type(s.flight.observations) is int

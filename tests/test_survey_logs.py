@@ -592,3 +592,31 @@ def test_a_repeated_mapped_column_is_named_the_same_whatever_the_hash_seed():
                            env={**os.environ, "PYTHONHASHSEED": str(h)}).stdout
             for h in range(4)}
     assert len(said) == 1 and "'lat'" in said.pop()
+
+
+def test_the_first_observations_carry_their_own_readings_diagnostics():
+    # head(n) kept the whole log's zero readings and near-field reading: infer warned of
+    # "12 of 24 readings exactly 0 ppm" and of a line it never used
+    text = (HEAD + "250,750,10,600\n" * 12 + "350,750,10,450\n" * 12 + "450,750,10,0\n" * 12
+            + "160,840,1,900\n")
+    obs = fieldlog.group_readings(fieldlog.parse_log(text, PAPER), PAPER)
+    assert obs.zero_readings == 12 and obs.near_field is not None
+    first = obs.head(2)
+    assert first.zero_readings == 0 and first.near_field is None
+    assert obs.head(3).zero_readings == 12 and obs.head(3).near_field is None
+    assert obs.head(4).near_field == obs.near_field
+
+
+def test_a_column_mapping_says_a_column_of_our_name_needs_mapping_too():
+    site = PAPER.replace(site=Site(origin_lat_deg=59.94, origin_lon_deg=10.72))
+    with pytest.raises(InputFileError, match=r"\(header: Latitude, longitude, alt_m, co2\); "
+                       r"with a column mapping only the columns it names are read: map "
+                       r'alt_m = "alt_m" too; .*\(columns= in Python\)'):
+        fieldlog.parse_log("Latitude,longitude,alt_m,co2\n59.9467,10.7245,10,600\n", site,
+                           columns={"lat": "latitude", "lon": "longitude", "co2_ppm": "co2"})
+
+
+def test_read_path_takes_a_path_object(tmp_path):
+    p = tmp_path / "cells.txt"
+    p.write_text("0,9;1,9\n")
+    assert plans.read_path(p) == plans.read_path(str(p)) == [(0, 9), (1, 9)]

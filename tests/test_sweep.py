@@ -1497,3 +1497,22 @@ def test_a_reward_axis_no_cell_reads_and_a_nan_epsilon_are_named(tmp_path, capsy
         assert main(["sweep", str(f), "--dry-run", "--out", str(tmp_path / "o")]) == 2
         err = capsys.readouterr().err
         assert said in err and "epsilon_decay" not in err, err
+
+
+def test_a_sweep_from_a_script_piped_on_stdin_is_refused_before_it_starts(tmp_path):
+    # the workers import the main script again: from `python -` every cell had failed as
+    # "the worker process died (killed, out of memory or crashed)"
+    sweep = tmp_path / "sw.toml"
+    sweep.write_text('[sweep]\nname = "t"\n[axes]\nagent = ["tomax"]\n'
+                     '[evaluation]\nflights = 10\nstarts = ["upwind"]\n')
+    script = ("from fluxpilot.experiments.sweep import load_sweep, run_sweep\n"
+              "from fluxpilot.errors import FluxpilotError\n"
+              "try:\n"
+              f"    run_sweep(load_sweep({str(sweep)!r}), {str(tmp_path / 'out')!r}, jobs=1)\n"
+              "except FluxpilotError as exc:\n"
+              "    print('refused:', exc)\n")
+    done = subprocess.run([sys.executable, "-"], input=script, capture_output=True, text=True,
+                          timeout=120)
+    assert "refused: the sweep's worker processes import the main script again, <stdin>" \
+        in done.stdout, done.stdout + done.stderr
+    assert not (tmp_path / "out").exists()

@@ -36,7 +36,7 @@ from typing import Callable, Protocol, runtime_checkable
 import numpy as np
 
 from fluxpilot.config.scenario import Scenario
-from fluxpilot.config.validation import check_registry_name
+from fluxpilot.config.validation import check_registry_name, check_replace
 from fluxpilot.env.dynamics import Observation
 from fluxpilot.errors import FluxpilotError, PolicyTypeError
 from fluxpilot.model.footprint import Footprint
@@ -119,7 +119,8 @@ POLICIES: dict[str, PolicyEntry] = {}
 
 
 def register_policy(name: str, description: str, *, holds_table: bool = False,
-                    world: Callable[[str, Scenario], None] | None = None):
+                    world: Callable[[str, Scenario], None] | None = None,
+                    replace: bool = False):
     """Decorator adding a factory ``f(scenario, footprint) -> Policy`` to :data:`POLICIES`
     (``holds_table``, ``world``: see :class:`PolicyEntry`) under ``name`` (lower-case
     letters, digits, ``-`` and ``_``, as ``--policy`` takes it). ``footprint`` is the
@@ -128,7 +129,8 @@ def register_policy(name: str, description: str, *, holds_table: bool = False,
     factory there must not need one (or refuse the world with ``world``). A registration
     lives in the process that made it (:mod:`fluxpilot.env.rewards` notes): the
     ``fluxpilot`` commands and a sweep's workers know only the policies registered when
-    fluxpilot is imported."""
+    fluxpilot is imported. A name already registered is refused unless ``replace`` (a
+    notebook cell run again); fluxpilot's own are never replaced."""
     check_registry_name("policy", name)
 
     def deco(build):
@@ -136,7 +138,7 @@ def register_policy(name: str, description: str, *, holds_table: bool = False,
             raise TypeError(f"policy {name!r}: register a factory f(scenario, footprint) -> "
                             f"Policy, got {build!r}")
         if name in POLICIES:
-            raise ValueError(f"policy {name!r} is already registered")
+            check_replace("policy", name, POLICIES[name].build, replace)
         POLICIES[name] = PolicyEntry(name, description, build, holds_table, world)
         return build
     return deco

@@ -53,6 +53,7 @@ __all__ = [
     "moved_starts",
     "resolve_start",
     "site_starts",
+    "Starts",
     "start_reference",
     "tenth_decimals",
     "wind_starts",
@@ -639,7 +640,7 @@ class Scenario:
             if not (0 <= i < g.nx and 0 <= j < g.ny):
                 fail(key, list(cell), f"must be inside the grid: 0 <= i < {g.nx}, 0 <= j < {g.ny}")
             starts[name] = (int(i), int(j))
-        object.__setattr__(self, "starts", starts)
+        object.__setattr__(self, "starts", Starts(starts))
 
     @property
     def candidate_cells(self) -> tuple[tuple[int, int], ...]:
@@ -751,6 +752,32 @@ def start_reference(grid: Grid, source: Source) -> tuple[float, float]:
         (i, j), = source.cells
         return (i + 0.5) * c, (j + 0.5) * c
     return grid.nx * c / 2.0, grid.ny * c / 2.0
+
+
+class Starts(dict):
+    """A scenario's named starts, ``name -> (i, j)``: a dict that refuses changes, as the
+    frozen scenario that holds it does (the built-in scenarios are shared by every caller
+    in the process: a start added to one had reached every later ``load_scenario("paper")``).
+
+    Examples
+    --------
+    >>> s = Starts({"upwind": (0, 9)})
+    >>> s == {"upwind": (0, 9)}, dict(s, corner=(9, 9))["corner"]
+    (True, (9, 9))
+    >>> s["corner"] = (9, 9)
+    Traceback (most recent call last):
+    ...
+    TypeError: a scenario's starts cannot change: use scenario.replace(starts={...})
+    """
+
+    def _refuse(self, *args, **kwargs):
+        raise TypeError("a scenario's starts cannot change: use scenario.replace(starts={...})")
+
+    __setitem__ = __delitem__ = __ior__ = _refuse
+    clear = pop = popitem = setdefault = update = _refuse
+
+    def __reduce__(self):                  # pickle (worker processes) without __setitem__
+        return (Starts, (dict(self),))
 
 
 def wind_starts(grid: Grid, source: Source, weather: Weather) -> dict[str, tuple[int, int]]:

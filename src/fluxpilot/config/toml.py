@@ -17,6 +17,8 @@ from dataclasses import fields, replace
 from pathlib import Path
 from typing import Any, Mapping
 
+import numpy as np
+
 from fluxpilot.config.distributions import Distribution
 from fluxpilot.config.scenario import (BUILTIN, PAPER, SECTIONS, Gas, Prior, Scenario,
                                       moved_starts, site_starts, source_position)
@@ -60,14 +62,36 @@ def _prior_kwargs(value: Mapping, kwargs: dict) -> dict:
     return kwargs
 
 
+def plain_values(data: Any) -> Any:
+    """``data`` with numpy numbers and arrays as Python's (nested mappings, lists and tuples
+    too): what a mapping built in Python may hold where TOML holds ints, floats and lists
+    (``np.arange(8, 17, 8)`` as an axis had passed the checks, then failed to be written).
+
+    Examples
+    --------
+    >>> plain_values({"a": [np.int64(8), np.float32(0.5)], "b": np.arange(2)})
+    {'a': [8, 0.5], 'b': [0, 1]}
+    """
+    if isinstance(data, np.generic):
+        return data.item()
+    if isinstance(data, np.ndarray):
+        return data.tolist()
+    if isinstance(data, Mapping):
+        return {k: plain_values(v) for k, v in data.items()}
+    if isinstance(data, (list, tuple)):
+        return type(data)(plain_values(v) for v in data)
+    return data
+
+
 def scenario_from_mapping(data: Mapping[str, Any], base: Scenario = PAPER) -> Scenario:
     """Build a scenario from a nested mapping (as read from TOML) overriding ``base``.
 
     ``prior.mode`` may replace ``prior.geometric_sd``. Unknown keys are rejected with a
-    did-you-mean suggestion.
+    did-you-mean suggestion. Numpy numbers are taken as Python's (:func:`plain_values`).
     """
     if not isinstance(data, Mapping):
         raise ScenarioError("", data, "a scenario must be a table of tables")
+    data = plain_values(data)
     changes: dict[str, Any] = {}
     for section, value in data.items():
         if section not in _TOP_LEVEL:

@@ -16,11 +16,12 @@ from __future__ import annotations
 import math
 import re
 from dataclasses import dataclass, field, fields
-from typing import Mapping
+from typing import Callable, Mapping
 
 from fluxpilot.errors import ScenarioError, is_number
 
-__all__ = ["Range", "Section", "check_number", "check_registry_name", "fail", "number"]
+__all__ = ["Range", "Section", "check_number", "check_registry_name", "check_replace", "fail",
+           "number"]
 
 _REGISTRY_NAME = re.compile(r"[a-z][a-z0-9_-]{0,63}")
 
@@ -130,3 +131,13 @@ class Section:
     def _check(self) -> None:
         """Rules across fields; nothing by default."""
 
+
+def check_replace(kind: str, name: str, registered: Callable, replace: bool) -> None:
+    """Refuse (ValueError) to register ``name`` again unless ``replace``, and never over
+    one of fluxpilot's own (``registered``, the function it holds, is fluxpilot's)."""
+    if getattr(registered, "__module__", "").startswith("fluxpilot."):
+        raise ValueError(f"{kind} {name!r} is one of fluxpilot's own: register yours under "
+                         "another name")
+    if not replace:
+        raise ValueError(f"{kind} {name!r} is already registered: pass replace=True to "
+                         "register it again (a notebook cell run again)")

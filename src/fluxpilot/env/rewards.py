@@ -34,7 +34,7 @@ from typing import Callable
 
 import numpy as np
 
-from fluxpilot.config.validation import check_registry_name
+from fluxpilot.config.validation import check_registry_name, check_replace
 from fluxpilot.errors import ContractError, FluxpilotError
 from fluxpilot.inference.scores import (crps_ensemble_from_log, crps_lognormal, entropy_lognormal,
                                        kl_normal)
@@ -152,12 +152,13 @@ them)."""
 
 
 def register_reward(name: str, description: str, *, needs_truth: bool,
-                    needs: str = "ensemble"):
+                    needs: str = "ensemble", replace: bool = False):
     """Decorator adding a reward function to :data:`REWARDS` under ``name`` (lower-case
     letters, digits, ``-`` and ``_``, as ``--reward`` takes it). The function takes a
     :class:`Belief` and returns a finite number per flight, an array shaped (flights,) (a
     nan or inf stops a training); one registered with ``needs_truth=False`` is given no
-    truth (module notes)."""
+    truth (module notes). A name already registered is refused unless ``replace`` (a
+    notebook cell run again); fluxpilot's own are never replaced."""
     check_registry_name("reward", name)
     if needs not in ("ensemble", "posterior"):
         raise ValueError(f"`needs` must be 'ensemble' or 'posterior', got {needs!r}")
@@ -168,7 +169,7 @@ def register_reward(name: str, description: str, *, needs_truth: bool,
         if not callable(fn):
             raise TypeError(f"reward {name!r}: register a function of a Belief, got {fn!r}")
         if name in REWARDS:
-            raise ValueError(f"reward {name!r} is already registered")
+            check_replace("reward", name, REWARDS[name].fn, replace)
         REWARDS[name] = Reward(name, description, needs_truth, fn, needs)
         return fn
     return deco

@@ -38,6 +38,7 @@ import multiprocessing
 import os
 import re
 import signal
+import sys
 import time
 import uuid
 from collections import deque
@@ -202,7 +203,18 @@ class LocalEngine:
                 "cpus": available_cpus()}
 
     def connect(self) -> None:
-        """Nothing to connect to."""
+        """Nothing to connect to; refuses a main script the workers cannot import again.
+
+        A worker process (``forkserver`` or ``spawn``) runs the main script's top level
+        again to find what it registered; a script piped on standard input (``python -``,
+        ``__file__ == "<stdin>"``) is no file, and every cell had failed as a dead worker.
+        """
+        main = sys.modules.get("__main__")
+        path = getattr(main, "__file__", None)
+        if isinstance(path, str) and not os.path.isfile(path):
+            raise FluxpilotError(f"the sweep's worker processes import the main script again, "
+                                 f"{path}, which is not a file (a script piped on standard "
+                                 "input?): save the script to a file and run that")
 
     def start(self) -> None:
         """Nothing to start: a worker process starts with its first task."""

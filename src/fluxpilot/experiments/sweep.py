@@ -95,9 +95,9 @@ from fluxpilot.agents.qlearning import QLearningConfig, TrainingInterrupted
 from fluxpilot.config.distributions import Distribution
 from fluxpilot.config.scenario import BUILTIN, PAPER, SECTIONS, Scenario, resolve_start
 from fluxpilot.config.stability import STABILITY_LETTERS, parse_stability
-from fluxpilot.config.toml import (SCENARIO_HEADER, load_scenario, scenario_differences,
-                                   scenario_from_mapping, scenario_to_dict, scenario_to_toml,
-                                   toml_string)
+from fluxpilot.config.toml import (SCENARIO_HEADER, load_scenario, plain_values,
+                                   scenario_differences, scenario_from_mapping, scenario_to_dict,
+                                   scenario_to_toml, toml_string)
 from fluxpilot.env.dynamics import SamplingDynamics, check_one_source, check_reward
 from fluxpilot.env.rewards import REWARDS
 from fluxpilot.errors import FluxpilotError, InputFileError, ScenarioError, is_number, quote
@@ -631,9 +631,11 @@ def load_sweep(path: str | os.PathLike) -> Sweep:
 
 def sweep_from_mapping(data: Mapping[str, Any], *, file: str | None = None,
                        base_dir: str | os.PathLike = ".", default_name: str = "sweep") -> Sweep:
-    """Build and validate a sweep from a mapping (as read from a sweep TOML file)."""
+    """Build and validate a sweep from a mapping (as read from a sweep TOML file; numpy
+    numbers are taken as Python's, :func:`~fluxpilot.config.toml.plain_values`)."""
     if not isinstance(data, Mapping):
         raise ScenarioError("", data, "a sweep must be a table of tables")
+    data = plain_values(data)
     _check_table(data, "", _TABLES)
     for t in _TABLES:
         if t in data and not isinstance(data[t], Mapping):

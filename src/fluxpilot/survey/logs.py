@@ -95,7 +95,7 @@ import io
 import math
 import os
 import sys
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, field, fields, replace
 from datetime import datetime
 from pathlib import Path
 
@@ -316,6 +316,9 @@ class NearField:
     line_name : str
         What ``line`` counts (:attr:`FlightLog.line_name`): ``"line"``, or a ULog's
         ``"TOPIC sample"``.
+    flagged : dict of ndarray or None
+        Every such reading's ``observation`` index, ``ratio``, ``x_m``, ``y_m``, ``z_m`` and
+        ``line`` (-1 for none), shape (readings,): what :meth:`head` cuts.
     """
 
     readings: int
@@ -325,6 +328,26 @@ class NearField:
     z_m: float
     line: int | None
     line_name: str = "line"
+    flagged: dict | None = field(default=None, compare=False, repr=False)
+
+    @classmethod
+    def of(cls, flagged: dict, line_name: str = "line") -> "NearField | None":
+        """The near field of the readings ``flagged`` (as the attribute); None if none."""
+        if not flagged["ratio"].size:
+            return None
+        r = int(np.argmax(flagged["ratio"]))
+        line = int(flagged["line"][r])
+        return cls(readings=int(flagged["ratio"].size), ratio=float(flagged["ratio"][r]),
+                   x_m=float(flagged["x_m"][r]), y_m=float(flagged["y_m"][r]),
+                   z_m=float(flagged["z_m"][r]), line=None if line < 0 else line,
+                   line_name=line_name, flagged=flagged)
+
+    def head(self, n: int) -> "NearField | None":
+        """The near field of the readings in the first ``n`` observations (None if none)."""
+        if self.flagged is None:
+            return self
+        keep = self.flagged["observation"] < n
+        return NearField.of({k: v[keep] for k, v in self.flagged.items()}, self.line_name)
 
     def describe(self) -> str:
         """The warning, in words."""
@@ -393,6 +416,9 @@ class Observations:
     zero_readings: int = 0
     """Readings of exactly 0 ppm: a sensor's (or ``simulate``'s) floor for negative ones,
     which raises the means the noise model takes as unclipped (:func:`group_readings`)."""
+    zero_counts: np.ndarray | None = None
+    """(observations,) how many of each observation's readings are exactly 0 ppm (they sum
+    to ``zero_readings``). None where not built by :func:`group_readings`."""
     scatter_chi2: np.ndarray | None = None
     """(observations,) the sum over each observation's readings of ((reading - the
     observation's mean) / the reading's sd)^2: where the noise model holds, a chi-square of
@@ -435,8 +461,12 @@ class Observations:
         """The first ``n`` observations (the flight as it was after them)."""
         def cut(v):
             return v[:n] if isinstance(v, np.ndarray) else v
-        return replace(self, **{f.name: cut(getattr(self, f.name)) for f in fields(self)
-                                if f.name != "near_field"})
+        out = {f.name: cut(getattr(self, f.name)) for f in fields(self)}
+        # the readings' diagnostics of the observations kept, not the whole log's
+        out["near_field"] = None if self.near_field is None else self.near_field.head(n)
+        if self.zero_counts is not None:
+            out["zero_readings"] = int(self.zero_counts[:n].sum())
+        return replace(self, **out)
 
     def plume_wind(self) -> tuple[np.ndarray, np.ndarray] | None:
         """Speed (m/s) and from-direction (degrees) per observation of the plume the
@@ -471,7 +501,7 @@ def _header(row: list[str], name: str, line: int,
     that ``columns`` does not name, ignored)."""
     cols = [c.strip().lower() for c in row]
     if columns is not None:
-        return _mapped_header(cols, name, line, columns)
+        return _mapped_header(cols, name, line, columns, shown=[c.strip() for c in row])
     allowed = ", ".join(COLUMNS)
     for n, col in enumerate(cols, start=1):
         if not col:
@@ -511,8 +541,10 @@ def _separator_hint(cols: list[str]) -> str:
     return ""
 
 
-def _mapped_header(cols: list[str], name: str, line: int,
-                   columns: dict[str, str]) -> list[str | None]:
+def _mapped_header(cols: list[str], name: str, line: int, columns: dict[str, str],
+                   shown: list[str] | None = None) -> list[str | None]:
+    """As :func:`_header` where ``columns`` maps our names to the log's (lower-cased
+    ``cols``; ``shown``: the header as the file writes it, for the messages)."""
     theirs = {ours: col.strip().lower() for ours, col in columns.items()}
     ours_of = {col: ours for ours, col in theirs.items()}
     if len(ours_of) < len(theirs):     # two of ours in one column: the other read as missing
@@ -530,10 +562,14 @@ def _mapped_header(cols: list[str], name: str, line: int,
     missing = [c for c in needed if c not in mapped]
     if missing:
         what = ", ".join(f"{columns.get(c, c)} ({_MEANING[c]})" for c in missing)
+        # a column of our own name is read only where the mapping names it too
+        own = [c for c in missing if c not in columns and c in cols]
+        hint = ("; with a column mapping only the columns it names are read: map "
+                + ", ".join(f"{c} = \"{c}\"" for c in own) + " too") if own else ""
         _fail(name, line, None, None, f"missing column{'s' if len(missing) > 1 else ''} "
-              f"{what} (header: {', '.join(cols)}); "
+              f"{what} (header: {', '.join(shown or cols)}){hint}; "
               + (_separator_hint(cols)[2:] or "name the columns with the [log] table or the "
-                 "command's options"))
+                 "command's options (columns= in Python)"))
     _wind_pair(mapped, name, line, columns)
     return mapped
 
@@ -1001,6 +1037,7 @@ def group_readings(log: FlightLog, scenario: Scenario) -> Observations:
         footprints=footprints, wind_speed_m_s=speed, wind_direction_deg=direction,
         near_field=near, plume_speed_m_s=plume_speed, plume_direction_deg=plume_dir,
         per_observation=per, zero_readings=int(np.count_nonzero(log.co2_ppm == 0.0)),
+        zero_counts=np.bincount(obs, weights=log.co2_ppm == 0.0, minlength=m).astype(np.int64),
         scatter_chi2=np.bincount(obs, weights=w * (log.co2_ppm - mean[obs]) ** 2, minlength=m),
     )
 
@@ -1252,13 +1289,11 @@ def _near_field(log: FlightLog, scenario: Scenario, kr: np.ndarray, obs: np.ndar
     seen = kr * scenario.prior.median >= sd[:, None]
     ratio = np.where(seen, ratio, 0.0).max(axis=1)            # (readings,)
     flagged = ratio > NEAR_FIELD_RATIO
-    if not flagged.any():
-        return None
-    r = int(np.argmax(ratio))
-    return NearField(readings=int(flagged.sum()), ratio=float(ratio[r]),
-                     x_m=float(log.x_m[r]), y_m=float(log.y_m[r]), z_m=float(log.z_m[r]),
-                     line=None if log.line is None else int(log.line[r]),
-                     line_name=log.line_name)
+    lines = (np.full(len(log), -1, dtype=np.int64) if log.line is None
+             else np.asarray(log.line, dtype=np.int64))
+    return NearField.of({"observation": obs[flagged], "ratio": ratio[flagged],
+                         "x_m": log.x_m[flagged], "y_m": log.y_m[flagged],
+                         "z_m": log.z_m[flagged], "line": lines[flagged]}, log.line_name)
 
 
 def stability_classes(scenario: Scenario) -> tuple[int, ...]:

@@ -14,6 +14,7 @@ import csv
 import io
 import json
 import math
+import os
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -583,10 +584,11 @@ _READ_BACK = ("give the same plan as CSV or GeoJSON (fluxpilot plan --format csv
               "--format geojson), or its cells x,y;x,y;...")
 
 
-def read_path(spec: str) -> list[tuple[int, int]]:
+def read_path(spec: str | os.PathLike) -> list[tuple[int, int]]:
     """Observation cells of a path given as a file or as text.
 
-    ``spec`` is a file written by ``fluxpilot plan`` (CSV with ``cell_x``, ``cell_y`` and
+    ``spec`` (text or a ``Path``) is a file written by ``fluxpilot plan`` (CSV with
+    ``cell_x``, ``cell_y`` and
     ``observations``, or GeoJSON), a text file of cells, or the cells themselves as
     ``x,y;x,y;...``. A waypoint of ``k`` observations gives ``k`` cells.
 
@@ -600,6 +602,7 @@ def read_path(spec: str) -> list[tuple[int, int]]:
     >>> read_path("0,9;1,9;1,9")
     [(0, 9), (1, 9), (1, 9)]
     """
+    spec = os.fspath(spec)
     if not spec.strip():      # Path("") is the current folder: say what is missing instead
         raise InputFileError("path: is empty: give a path file (a plan's CSV or GeoJSON, a "
                              "text file of cells) or cells x,y;x,y;...")
