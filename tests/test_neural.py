@@ -838,7 +838,8 @@ def test_cli_train_ppo_then_policy_evaluate_and_resume(tmp_path, capsys):
     assert main(["train", "--agent", "ppo", "--resume", "--out", str(out), "--json"]) == 0
     done = capsys.readouterr()
     assert json.loads(done.out) == {"run": str(out), "agent": "ppo", "status": "complete",
-                                    "trained": False} and "already complete" in done.err
+                                    "trained": False, "warnings": []}
+    assert "already complete" in done.err
     # a complete run cannot be extended (no checkpoint) nor resumed as another reward
     assert main(["train", "--agent", "ppo", "--resume", "--out", str(out), "--quiet",
                  "--episodes", "1024"]) == 2
