@@ -229,8 +229,12 @@ def test_the_policy_registry_checks_names_factories_and_what_they_build():
         assert POLICIES["test-none"].description == "y"
         with pytest.raises(ValueError, match="one of fluxpilot's own"):
             register_policy("tomax", "x", replace=True)(lambda scenario, footprint: None)
+        # a name of the user's wrapping fluxpilot's factory is the user's to replace
+        for _ in range(2):
+            register_policy("test-grid", "alias", replace=True)(POLICIES["grid"].build)
     finally:
         POLICIES.pop("test-none")
+        POLICIES.pop("test-grid", None)
 
 
 def test_a_policy_whose_reset_returns_no_cells_is_named_not_flown_from_the_edge(capsys):

@@ -1142,3 +1142,24 @@ def test_a_precise_sensors_simulated_log_fits_when_read_back(tmp_path):
     code, out, err = _run(["infer", log, "--scenario", scen, "--json"])
     assert code == 0 and json.loads(out)["model_fits"], err
     assert "does not fit" not in err
+
+
+def test_a_python_warning_during_a_command_is_in_its_json(tmp_path):
+    # warnings.warn from a registered reward was printed and counted only after the
+    # command had printed its JSON, whose "warnings" then said []
+    import warnings as pywarnings
+
+    from fluxpilot.env.rewards import REWARDS, register_reward
+
+    @register_reward("test-warns", "x", needs_truth=False, replace=True)
+    def warns(b):
+        pywarnings.warn("my reward: sd clipped")
+        return np.zeros_like(np.asarray(b.sd))
+    try:
+        code, out, err = _run(["train", "--reward", "test-warns", "--episodes", "500",
+                               "--batch", "250", "--out", tmp_path / "r", "--json", "--quiet"])
+    finally:
+        REWARDS.pop("test-warns")
+    assert code == 0, err
+    assert json.loads(out)["warnings"] == ["my reward: sd clipped (UserWarning)"]
+    assert err.count("my reward: sd clipped") == 1

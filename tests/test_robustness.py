@@ -1665,6 +1665,7 @@ def test_a_study_folder_keeps_a_users_files_under_its_names_and_drops_its_own_st
     # a user's scenario.toml and table.csv in a folder without runs/ had been taken for an
     # unfinished reproduction and overwritten without --force; a killed write's temporary
     # file stayed beside the finished report, --force or not
+    from fluxpilot.config.toml import scenario_to_toml
     from fluxpilot.experiments import survey_study, vanhove2023
     from fluxpilot.experiments.runs import prepare_report_folder
     from fluxpilot.files import OutputExistsError
@@ -1677,17 +1678,25 @@ def test_a_study_folder_keeps_a_users_files_under_its_names_and_drops_its_own_st
         with pytest.raises(OutputExistsError, match="without the runs/ folder of its "
                            "trainings, not an unfinished"):
             prepare_report_folder(out, False, ours, "study")
-        (out / "runs").mkdir()            # runs/ beside a scenario fluxpilot did not write
-        with pytest.raises(OutputExistsError, match="a scenario.toml that fluxpilot did not"):
-            prepare_report_folder(out, False, ours, "study")
-        assert (out / "scenario.toml").read_text() == 'name = "mysite"\n'
-        (out / "scenario.toml").write_text("# fluxpilot scenario (fully resolved)\nname = 'p'\n")
+        # runs/ beside a scenario of the user's, one `fluxpilot scenario` wrote among them
+        # (its header is the study's own)
+        (out / "runs").mkdir()
+        theirs = scenario_to_toml(PAPER.replace(name="mysite"))
+        ours_text = {"scenario.toml": scenario_to_toml(PAPER)}
+        for text in ('name = "mysite"\n', theirs):
+            (out / "scenario.toml").write_text(text)
+            with pytest.raises(OutputExistsError, match="scenario.toml unlike the study's own"):
+                prepare_report_folder(out, False, ours, "study", expected=ours_text)
+            assert (out / "scenario.toml").read_text() == text
+        (out / "scenario.toml").write_text(ours_text["scenario.toml"])
         stray, other = out / ".table.csv.1g45bzru.csv", out / ".keepme"
-        stray.write_bytes(b"")
-        other.write_bytes(b"x")
-        assert "continuing the unfinished study" in prepare_report_folder(out, False, ours,
-                                                                          "study")
-        assert not stray.exists() and other.exists()
+        swap = out / ".scenario.toml.swp"              # an editor's: not a write of ours
+        for f in (stray, other, swap):
+            f.write_bytes(b"x")
+        assert "continuing the unfinished study" in prepare_report_folder(
+            out, False, ours, "study", expected=ours_text)
+        assert not stray.exists() and other.exists() and swap.exists()
         stray.write_bytes(b"")
         prepare_report_folder(out, True, ours, "study")
-        assert sorted(p.name for p in out.iterdir()) == [".keepme", "runs"]
+        assert sorted(p.name for p in out.iterdir()) == [".keepme", ".scenario.toml.swp",
+                                                          "runs"]

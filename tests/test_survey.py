@@ -938,7 +938,8 @@ def test_a_misfit_names_the_sensor_where_the_clean_air_readings_show_its_fault()
     turned = PAPER.replace(weather=replace(PAPER.weather, wind_direction_deg=340.0))
     said = {}
     for name, world, offset in (("honest", PAPER, 0.0), ("noise", noisy, 0.0),
-                                ("offset", PAPER, -30.0), ("wind", turned, 0.0)):
+                                ("offset", PAPER, -30.0), ("ambient", PAPER, 25.0),
+                                ("wind", turned, 0.0)):
         hints = []
         for seed in range(6):
             log = simulate.simulate_log(path, world, build_footprint(world), flux=250.0,
@@ -953,7 +954,24 @@ def test_a_misfit_names_the_sensor_where_the_clean_air_readings_show_its_fault()
     assert len(said["offset"]) == 6 and all("expects clean air average" in w and "below the "
                                             "background of 400 ppm" in w and "calibration" in w
                                             for w in said["offset"])
-    # a plume the model misplaces only raises readings: never blamed on the sensor's noise
-    # or a low calibration
-    assert len(said["wind"]) >= 4 and not any("noise" in w or "below" in w
+    # the site's ambient level above the scenario's background: even over the clean air
+    assert len(said["ambient"]) == 6 and all("above the background of 400 ppm: check "
+                                             "weather.background_ppm" in w
+                                             for w in said["ambient"])
+    # a plume the model misplaces only raises readings, and unevenly: never blamed on the
+    # sensor's noise or the background
+    assert len(said["wind"]) >= 4 and not any("noise" in w or "below" in w or "ambient" in w
                                               for w in said["wind"])
+
+
+def test_a_misfit_from_an_inlet_lag_names_the_lag_not_the_sensors_noise():
+    # the clean-air hovers just after the plume carry its air: their readings scatter, and
+    # the hint had told the user to raise sensor.noise_sd_ppm, which was right
+    quiet = PAPER.replace(sensor=replace(PAPER.sensor, noise_sd_ppm=2.0))
+    path = [(3, 6), (6, 9), (4, 5), (7, 8)] * 4
+    log = simulate.simulate_log(path, quiet, build_footprint(quiet), flux=250.0, rng=1)
+    lagged = replace(log, co2_ppm=np.r_[log.co2_ppm[:1].repeat(2), log.co2_ppm[:-2]])
+    res = infer.infer_flux(fieldlog.group_readings(lagged, quiet), quiet, rng=0)
+    said = [w for w in res.warnings if "does not fit" in w]
+    assert said and "check the inlet lag (sensor.inlet_lag_s)" in said[0]
+    assert "sensor.noise_sd_ppm" not in said[0]

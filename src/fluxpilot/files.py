@@ -20,6 +20,7 @@ import hashlib
 import json
 import math
 import os
+import re
 import stat
 import tempfile
 import time
@@ -44,17 +45,22 @@ _TMP_PREFIX_CHARS = 64  # of the destination's name in a temporary file's name
 
 def temporary_of(name: str, targets) -> bool:
     """Whether the file name ``name`` is the temporary file that an atomic write of one of
-    the file names ``targets`` (:func:`atomic_path`: ``.NAME.XXXXXXXX.ext``), or a
-    writability probe, leaves behind when its process is killed.
+    the file names ``targets`` (:func:`atomic_path`: ``.NAME.XXXXXXXX.ext``, mkstemp's 8
+    random characters), or a writability probe, leaves behind when its process is killed;
+    an editor's ``.NAME.swp`` is not.
 
     Examples
     --------
     >>> temporary_of(".table.csv.1g45bzru.csv", {"table.csv"}), temporary_of(".git", {"a"})
     (True, False)
+    >>> temporary_of(".scenario.toml.swp", {"scenario.toml"})
+    False
     """
-    return name.startswith(".") and (
-        name.startswith(".fluxpilot-probe.")
-        or any(name.startswith(f".{t[:_TMP_PREFIX_CHARS]}.") for t in targets))
+    if re.fullmatch(r"\.fluxpilot-probe\.[a-z0-9_]{8}", name):
+        return True
+    return any(re.fullmatch(re.escape(f".{t[:_TMP_PREFIX_CHARS]}.") + r"[a-z0-9_]{8}"
+                            + re.escape(Path(t).suffix[:16] or ".tmp"), name)
+               for t in targets)
 
 
 def _current_umask() -> int:

@@ -36,7 +36,8 @@ from typing import Callable, Protocol, runtime_checkable
 import numpy as np
 
 from fluxpilot.config.scenario import Scenario
-from fluxpilot.config.validation import check_registry_name, check_replace
+from fluxpilot.config.validation import (check_registry_name, check_replace,
+                                         registered_by_fluxpilot)
 from fluxpilot.env.dynamics import Observation
 from fluxpilot.errors import FluxpilotError, PolicyTypeError
 from fluxpilot.model.footprint import Footprint
@@ -116,6 +117,7 @@ class PolicyEntry:
 
 POLICIES: dict[str, PolicyEntry] = {}
 """Policies by name."""
+_OWN: set[str] = set()          # the names fluxpilot registered
 
 
 def register_policy(name: str, description: str, *, holds_table: bool = False,
@@ -132,14 +134,17 @@ def register_policy(name: str, description: str, *, holds_table: bool = False,
     fluxpilot is imported. A name already registered is refused unless ``replace`` (a
     notebook cell run again); fluxpilot's own are never replaced."""
     check_registry_name("policy", name)
+    own = registered_by_fluxpilot()
 
     def deco(build):
         if not callable(build):
             raise TypeError(f"policy {name!r}: register a factory f(scenario, footprint) -> "
                             f"Policy, got {build!r}")
         if name in POLICIES:
-            check_replace("policy", name, POLICIES[name].build, replace)
+            check_replace("policy", name, name in _OWN, replace)
         POLICIES[name] = PolicyEntry(name, description, build, holds_table, world)
+        if own:
+            _OWN.add(name)
         return build
     return deco
 

@@ -77,6 +77,22 @@ def warn(args, message: str) -> None:
     print(f"fluxpilot {args.command}: warning: {text}", file=sys.stderr)
 
 
+def warnings_said(args) -> list[str]:
+    """Every warning the command has printed, for its ``--json``: Python warnings caught so
+    far (a library's, a registered reward's) are printed first, not only at the end, where
+    the JSON would have missed them."""
+    caught = getattr(args, "_caught", None)
+    if caught is not None:
+        said = args._caught_said
+        for w in caught[args._caught_seen:]:
+            text = f"{w.message} ({w.category.__name__})"
+            if text not in said and not _library_deprecation(w):
+                said.add(text)
+                warn(args, text)
+        args._caught_seen = len(caught)
+    return list(args._warnings)
+
+
 def _add_scenario(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", metavar="FILE.toml|NAME", default=None,
                    help="scenario file overriding the built-in paper scenario, or a built-in "
@@ -159,7 +175,7 @@ def cmd_field(args) -> int:
         save_figure(field_figure(scenario, flux, footprint=footprint), args.plot,
                     force=args.force)
     if args.json:
-        print_json({"flux": flux, "field_ppm": field, "warnings": list(args._warnings)})
+        print_json({"flux": flux, "field_ppm": field, "warnings": warnings_said(args)})
     else:
         i, j = np.unravel_index(field.argmax(), field.shape)
         g = scenario.grid
@@ -531,7 +547,7 @@ def cmd_train(args) -> int:
         if start.complete:
             if args.json:
                 print_json({"run": str(folder.path), "status": "complete", "trained": False,
-                            "warnings": list(args._warnings)})
+                            "warnings": warnings_said(args)})
             return 0
         scenario, config, state = start.scenario, start.config, start.state
         if args.resume:
@@ -560,7 +576,7 @@ def cmd_train(args) -> int:
                         "wall_time_s": info["wall_time_s"],
                         "episodes_per_s": info["episodes_per_s"],
                         "peak_rss_mb": info["peak_rss_mb"], "greedy_paths": paths,
-                        "warnings": list(args._warnings)})
+                        "warnings": warnings_said(args)})
         else:
             print(f"trained {config.reward!r}: {state.episodes_done:,} episodes in "
                   f"{format_duration(state.wall_time_s)} ({eps_s:,.0f} episodes/s, measured); "
@@ -611,7 +627,7 @@ def cmd_policy(args) -> int:
                        reward=getattr(resolved.run.config, "reward", None))
         if world is not None:
             out["world"] = _world_json(flight)
-        out["warnings"] = list(args._warnings)
+        out["warnings"] = warnings_said(args)
         print_json(out)
         return 0
     print(f"{what} of {policy.name} from {where}:")
@@ -716,7 +732,7 @@ def cmd_evaluate(args) -> int:
     if args.json:
         # every warning printed, the command's own (a plume above pure gas) as the evaluation's
         print_json({**res.to_dict(), "start_cell": list(first), "seed": args.seed,
-                    "warnings": list(args._warnings)})
+                    "warnings": warnings_said(args)})
         return 0
     c = res.crps_summary
     truth = ("drawn from the prior" if flux == "prior" else f"{flux:g} mg m^-2 s^-1")
@@ -765,7 +781,7 @@ def report_written(args, data: dict, out, what: str) -> bool:
     if args.json:
         print_json({"report": str(out / "report.md"), "timings_s": data["timings_s"],
                     "settings": data["settings"], "rows": data["rows"],
-                    "warnings": list(args._warnings)})
+                    "warnings": warnings_said(args)})
         return True
     total = data["timings_s"]["total"]
     print(f"{what} written to {out}/report.md in {format_duration(total)} ({total:.0f} s)")
@@ -1197,12 +1213,11 @@ def _main(argv: list[str] | None, interrupted: StopRequest) -> int:
         args._command_line = shlex.join(["fluxpilot", *map(str, given)])
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("default")
+            args._caught, args._caught_seen, args._caught_said = caught, 0, set()
             try:
                 status = COMMANDS[command](args)
             finally:
-                for text in dict.fromkeys(f"{w.message} ({w.category.__name__})"
-                                          for w in caught if not _library_deprecation(w)):
-                    warn(args, text)
+                warnings_said(args)
         if status == 0 and args._warnings and getattr(args, "strict", False):
             print(f"fluxpilot {command}: {len(args._warnings)} warning(s) under --strict: exit "
                   "status 3", file=sys.stderr)

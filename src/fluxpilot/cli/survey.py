@@ -177,7 +177,8 @@ def _read_log(args, s):
 
 def cmd_simulate(args) -> int:
     from fluxpilot.cli.main import (_world_json, named_start, print_json, resolve_policy_arg,
-                                    start_words, warn, world_words, write_stdout)
+                                    start_words, warn, warnings_said, world_words,
+                                    write_stdout)
     from fluxpilot.env.dynamics import SamplingDynamics
     from fluxpilot.errors import FluxpilotError
     from fluxpilot.experiments.budget import log_bytes, require_memory
@@ -241,7 +242,7 @@ def cmd_simulate(args) -> int:
                     "locations": len(cells), "readings": len(log),
                     "path": [list(c) for c in cells],
                     **({} if s.paper_world else {"world": _world_json(flight)}),
-                    "warnings": list(args._warnings)})
+                    "warnings": warnings_said(args)})
     else:  # with --out -, stdout holds the log itself
         print(summary, file=sys.stderr if to_stdout else sys.stdout)
     return 0
@@ -250,6 +251,7 @@ def cmd_simulate(args) -> int:
 # -- infer ---------------------------------------------------------------------------------
 
 def _infer_json(args, s, obs, res) -> dict:
+    from fluxpilot.cli.main import warnings_said
     t = res.tonnes_per_year_per_flux
     return {"log": args.log, "scenario": s.name, "readings": res.readings,
             "observations": res.observations, "method": res.method,
@@ -263,7 +265,7 @@ def _infer_json(args, s, obs, res) -> dict:
             "prior": res.prior.as_dict(t), "crossed_plume": res.crossed_plume,
             "constrained": res.constrained, "model_fits": res.model_fits,
             # every warning printed: the reader's (readings left out, the plane) too
-            "chi_square": res.chi_square, "warnings": list(args._warnings),
+            "chi_square": res.chi_square, "warnings": warnings_said(args),
             "plot": getattr(args, "plot", None)}
 
 
@@ -351,7 +353,7 @@ def cmd_infer(args) -> int:
 
 def _infer_location(args, s, obs) -> int:
     """``infer`` for a source at an unknown cell: the location posterior beside the flux."""
-    from fluxpilot.cli.main import print_json, warn
+    from fluxpilot.cli.main import print_json, warn, warnings_said
     from fluxpilot.errors import FluxpilotError
     from fluxpilot.survey.infer import infer_location
 
@@ -387,7 +389,7 @@ def _infer_location(args, s, obs) -> int:
                     "background_ppm": (None if res.background is None else
                                        {"mean": res.background[0], "sd": res.background[1]}),
                     "model_fits": res.model_fits, "chi_square": res.chi_square,
-                    "warnings": list(args._warnings),
+                    "warnings": warnings_said(args),
                     "plot": None if plot_error or not args.plot else args.plot})
     else:
         print(f"{args.log}: {res.readings} readings averaged into {res.observations} "
@@ -415,7 +417,8 @@ def _infer_location(args, s, obs) -> int:
 def cmd_plan(args) -> int:
     from fluxpilot.cli.main import (_warn_off_plume, _world_json, drawn_world, named_start,
                                     policy_flight, print_json, readings_note,
-                                    resolve_policy_arg, start_words, write_stdout)
+                                    resolve_policy_arg, start_words, warnings_said,
+                                    write_stdout)
     from fluxpilot.errors import FluxpilotError, ScenarioError
     from fluxpilot.files import check_writable, write_text
     from fluxpilot.survey.missions import plan_kml, plan_qgc
@@ -512,7 +515,7 @@ def cmd_plan(args) -> int:
                     "observations": int(plan.observations.sum()), "duration_s": float(total),
                     "path": [list(c) for c in cells], "rotation_deg": args.rotation_deg,
                     **({} if world is None else {"world": _world_json(flight)}),
-                    "warnings": list(args._warnings)})
+                    "warnings": warnings_said(args)})
         for line in (note, turned):     # the world's wind is in the grid frame: say so
             if line:
                 print(line, file=sys.stderr)
@@ -557,7 +560,7 @@ def plan_format(given: str | None, out: str | None) -> str:
 
 def cmd_next(args) -> int:
     from fluxpilot.cli.main import (_warn_off_plume, policy_path, print_json, resolve_policy_arg,
-                                    warn)
+                                    warn, warnings_said)
     from fluxpilot.errors import FluxpilotError
     from fluxpilot.survey.infer import log_warnings
     from fluxpilot.survey.logs import group_readings
@@ -604,7 +607,7 @@ def cmd_next(args) -> int:
             "action": st.action, "next_cell": None if st.next_cell is None else list(st.next_cell),
             "x_m": st.x_m, "y_m": st.y_m, "z_m": st.z_m, "lon": st.lon, "lat": st.lat,
             "transit_s": st.transit_s, "hover_s": st.hover_s,
-            "warnings": list(args._warnings)})
+            "warnings": warnings_said(args)})
         return 0
     count = (f"{st.observations} of {st.budget} observations so far" if st.observations <=
              st.budget else f"{st.observations} observations, more than the flight's "

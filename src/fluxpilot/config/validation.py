@@ -15,13 +15,14 @@ from __future__ import annotations
 
 import math
 import re
+import sys
 from dataclasses import dataclass, field, fields
-from typing import Callable, Mapping
+from typing import Mapping
 
 from fluxpilot.errors import ScenarioError, is_number
 
 __all__ = ["Range", "Section", "check_number", "check_registry_name", "check_replace", "fail",
-           "number"]
+           "number", "registered_by_fluxpilot"]
 
 _REGISTRY_NAME = re.compile(r"[a-z][a-z0-9_-]{0,63}")
 
@@ -132,10 +133,17 @@ class Section:
         """Rules across fields; nothing by default."""
 
 
-def check_replace(kind: str, name: str, registered: Callable, replace: bool) -> None:
+def registered_by_fluxpilot(depth: int = 2) -> bool:
+    """Whether the code ``depth`` frames up (a ``register_*`` call's caller) is fluxpilot's
+    own: its registrations are the built-in names, which ``replace=True`` never replaces."""
+    name = sys._getframe(depth).f_globals.get("__name__", "")
+    return name == "fluxpilot" or name.startswith("fluxpilot.")
+
+
+def check_replace(kind: str, name: str, own: bool, replace: bool) -> None:
     """Refuse (ValueError) to register ``name`` again unless ``replace``, and never over
-    one of fluxpilot's own (``registered``, the function it holds, is fluxpilot's)."""
-    if getattr(registered, "__module__", "").startswith("fluxpilot."):
+    one of fluxpilot's own (``own``: fluxpilot registered it)."""
+    if own:
         raise ValueError(f"{kind} {name!r} is one of fluxpilot's own: register yours under "
                          "another name")
     if not replace:

@@ -34,7 +34,8 @@ from typing import Callable
 
 import numpy as np
 
-from fluxpilot.config.validation import check_registry_name, check_replace
+from fluxpilot.config.validation import (check_registry_name, check_replace,
+                                         registered_by_fluxpilot)
 from fluxpilot.errors import ContractError, FluxpilotError
 from fluxpilot.inference.scores import (crps_ensemble_from_log, crps_lognormal, entropy_lognormal,
                                        kl_normal)
@@ -144,6 +145,7 @@ class Reward:
 
 
 REWARDS: dict[str, Reward] = {}
+_OWN: set[str] = set()          # the names fluxpilot registered
 
 STEP_REWARDS = ("kl-step",)
 """Rewards that score an observation's increment of the belief, not the belief itself: their
@@ -164,13 +166,16 @@ def register_reward(name: str, description: str, *, needs_truth: bool,
         raise ValueError(f"`needs` must be 'ensemble' or 'posterior', got {needs!r}")
     if not isinstance(needs_truth, bool):
         raise ValueError(f"`needs_truth` must be True or False, got {needs_truth!r}")
+    own = registered_by_fluxpilot()
 
     def deco(fn: Callable[[Belief], np.ndarray]):
         if not callable(fn):
             raise TypeError(f"reward {name!r}: register a function of a Belief, got {fn!r}")
         if name in REWARDS:
-            check_replace("reward", name, REWARDS[name].fn, replace)
+            check_replace("reward", name, name in _OWN, replace)
         REWARDS[name] = Reward(name, description, needs_truth, fn, needs)
+        if own:
+            _OWN.add(name)
         return fn
     return deco
 
@@ -227,7 +232,8 @@ def crps_flux_reward(b: Belief) -> np.ndarray:
 
 @register_reward("crps-flux-gain", "CRPS of the flight's flux prior minus that of the flux "
                  "marginal, both against the true flux (mg m^-2 s^-1): crps-flux plus a term of "
-                 "the truth alone", needs_truth=True, needs="posterior")
+                 "the truth alone (as noisy as crps-flux, a 256-draw estimate)",
+                 needs_truth=True, needs="posterior")
 def crps_flux_gain_reward(b: Belief) -> np.ndarray:
     # the prior's CRPS depends on the true flux only, not on where the drone flew: the same
     # best policy as crps-flux, a baseline meant to take the size of the true flux out of the

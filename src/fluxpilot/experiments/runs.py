@@ -46,7 +46,7 @@ from dataclasses import asdict, dataclass, field, replace
 from datetime import datetime, timezone
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
-from typing import Iterator, Sequence
+from typing import Iterator, Mapping, Sequence
 
 import numpy as np
 
@@ -55,7 +55,7 @@ from fluxpilot.agents.qlearning import (QLearningConfig, QTablePolicy, TrainingD
                                         TrainingInterrupted, TrainingState, greedy_path,
                                         q_table_problem, train)
 from fluxpilot.config.scenario import Scenario
-from fluxpilot.config.toml import SCENARIO_HEADER, load_scenario, scenario_to_toml
+from fluxpilot.config.toml import load_scenario, scenario_to_toml
 from fluxpilot.errors import FluxpilotError, InputFileError, ScenarioError, quote
 from fluxpilot.experiments.progress import Progress
 from fluxpilot.experiments.signals import StopRequest, stop_on_signals
@@ -106,15 +106,18 @@ def peak_rss_mb() -> float:
 
 
 def prepare_report_folder(out: Path, force: bool, ours: frozenset[str], what: str, *,
-                          trainings: Sequence[str] = ()) -> str:
+                          trainings: Sequence[str] = (),
+                          expected: Mapping[str, str] | None = None) -> str:
     """Make a study's report folder ready (``fluxpilot reproduce``); returns a note when an
     unfinished study in it is continued.
 
     A folder that holds a finished study (``report.md``) or files that are not a study's
     is refused unless ``force``. A study's files are named in ``ours``, and an unfinished
-    study's come with its ``runs/`` (its trainings come first), its ``scenario.toml`` under
-    fluxpilot's resolved header: a user's scenario, table or figure kept under one of those
-    names in a folder without them is not overwritten. With ``force`` the old report files
+    study's come with its ``runs/`` (its trainings come first), and hold what ``expected``
+    says (``{"scenario.toml": its text}``: the study writes it again word for word): a
+    user's scenario, table or figure kept under one of those names in a folder without
+    ``runs/``, or a scenario of their own beside it (``fluxpilot scenario``'s, whose header
+    is the study's), is not overwritten. With ``force`` the old report files
     go first, those named in ``ours`` and no other, and fluxpilot's files of the study's
     own ``trainings`` (``runs/<name>``; anything else under ``runs/`` stays), so that a
     forced study stopped half-way leaves an unfinished folder, which the plain command
@@ -154,10 +157,11 @@ def prepare_report_folder(out: Path, force: bool, ours: frozenset[str], what: st
         kept = [n for n in names if n in ours and n != "runs"]
         if "runs" not in names and kept:
             why = f"{', '.join(kept)} without the runs/ folder of its trainings"
-        elif "scenario.toml" in kept and not _begins(out / "scenario.toml", SCENARIO_HEADER):
-            why = "a scenario.toml that fluxpilot did not write (no resolved header)"
         else:
-            why = ""
+            differ = [n for n in kept if n in (expected or {})
+                      and _text_of(out / n) not in (None, expected[n])]
+            why = (f"{', '.join(differ)} unlike the {what}'s own (a file of yours?)"
+                   if differ else "")
         if why:
             raise OutputExistsError(
                 f"{out}: holds {why}, not an unfinished {what}: give another --out, or pass "
@@ -171,11 +175,14 @@ def prepare_report_folder(out: Path, force: bool, ours: frozenset[str], what: st
     return note
 
 
-def _begins(path: Path, header: str) -> bool:
+def _text_of(path: Path) -> str | None:
+    """The text of a small file, None if it cannot be read (the study's write says why)."""
     try:
-        return begins_with(path, header.encode())
-    except OSError:
-        return True             # unreadable: the study's own write will say why
+        if path.stat().st_size > 16 * 2**20:
+            return ""
+        return path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError):
+        return None
 
 
 def utc_now() -> str:

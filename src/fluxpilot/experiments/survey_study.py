@@ -191,7 +191,8 @@ def run_study(out, *, settings: StudySettings | None = None, force: bool = False
     out = Path(out)
     with stop_on_signals(stop) as stop, folder_lock(out):
         note = prepare_report_folder(out, force, _OURS, "study",
-                                     trainings=[t[0] for t in _trainings(settings, scenario)])
+                                     trainings=[t[0] for t in _trainings(settings, scenario)],
+                                     expected={"scenario.toml": scenario_to_toml(scenario)})
         if note and show_progress:
             print(note, file=stream or sys.stderr)
         return _study(out, settings, force, scenario, stream, show_progress, stop, command)

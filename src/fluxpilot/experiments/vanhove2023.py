@@ -173,7 +173,8 @@ def reproduce(out, *, settings: ReproduceSettings | None = None, force: bool = F
     out = Path(out)
     with stop_on_signals(stop) as stop, folder_lock(out):
         note = prepare_report_folder(out, force, _OUTPUTS, "reproduction",
-                                     trainings=[f"rl-{reward}" for reward in TRAINED])
+                                     trainings=[f"rl-{reward}" for reward in TRAINED],
+                                     expected={"scenario.toml": scenario_to_toml(scenario)})
         if note and show_progress:
             print(note, file=stream or sys.stderr)
         return _reproduce(out, settings, force, scenario, stream, show_progress, stop, command)

@@ -36,9 +36,10 @@ Design notes:
     freedom. A misfit (readings far below background, a plume far stronger than any flux
     the prior allows, a wind direction or source position that misplaces the plume) is
     reported, with what to check from the clean-air observations (:func:`_misfit_hint`);
-    the numbers stay finite. A wrong wind speed or stability class is not reported: the
-    plume scales as flux / speed, and a narrower plume fits nearly as well as a stronger
-    source, so the readings cannot (or barely) tell them from the scenario's. An uncertain
+    the numbers stay finite. A wrong wind speed is not reported: the plume scales as flux /
+    speed, so the readings cannot tell it from a stronger source; a wrong stability class
+    (a narrower or wider plume) a noisy sensor barely sees, a precise one as a misfit. An
+    uncertain
     background inferred over :data:`BACKGROUND_SDS` prior sds from its prior mean is
     reported too, and the readings' unit checked as for a misfit (the background can absorb
     a wrong unit while the model fits).
@@ -550,41 +551,68 @@ def _misfit_hint(c: np.ndarray, signal: np.ndarray, R: np.ndarray, b: float, fit
                  scatter: tuple[np.ndarray, np.ndarray] | None = None) -> str:
     """What a misfit's warning tells the user to check, from the clean-air observations.
 
-    ``c``: (observations,) ppm; ``signal``: (observations,) their expected plume signal at
-    the fitted flux, ppm; ``R``: their noise variances, ppm^2; ``b``: the scenario's
-    background and ``fitted`` the one fitted (ppm); ``scatter``: (observations,) each
-    observation's :attr:`~fluxpilot.survey.logs.Observations.scatter_chi2` and its degrees
-    of freedom (readings - 1). Among the observations that read clean air
-    (:data:`CLEAN_AIR_SIGNAL`), readings scattering about their means past the 99.9 % point
-    point at the sensor's noise, whatever the plume model; means below the background (by
-    over 3 sems) at the calibration, for a plume the model misplaced (a wrong wind or
-    source) can only raise them; means above it at either. Else the plume's settings, the
-    inlet lag or a drift.
+    ``c``: (observations,) ppm in flight order; ``signal``: (observations,) their expected
+    plume signal at the fitted flux, ppm; ``R``: their noise variances, ppm^2; ``b``: the
+    scenario's background and ``fitted`` the one fitted (ppm); ``scatter``: (observations,)
+    each observation's :attr:`~fluxpilot.survey.logs.Observations.scatter_chi2` and its
+    degrees of freedom (readings - 1). Among the observations that read clean air
+    (:data:`CLEAN_AIR_SIGNAL`):
+
+    - readings scattering about their means past the 99.9 % point point at the sensor's
+      noise where the observation before read clean air too, and at an inlet lag where only
+      the observations just after the plume scatter (its air carried into the next hover);
+    - means below the background (by over 3 sems) point at the background or the
+      calibration, for a plume the model misplaced can only raise them;
+    - means above it, evenly (their scatter about their own mean within the noise), point at
+      the background or the calibration too, unevenly at a plume the model misplaced (the
+      wind, the stability class, the source).
+
+    Else the plume's settings, the inlet lag or a drift.
     """
     from scipy import stats
 
     clean = signal < CLEAN_AIR_SIGNAL * np.sqrt(R)
-    where = f"the {int(clean.sum())} observations where the plume model expects clean air"
-    if scatter is not None and clean.any():
-        chi2, dof = float(np.sum(scatter[0][clean])), int(np.sum(scatter[1][clean]))
+    n = int(clean.sum())
+    where = f"the {n} observations where the plume model expects clean air"
+
+    def scatters(rows: np.ndarray) -> float | None:
+        """The readings' scatter over their noise (a ratio of sds) where it is past the
+        99.9 % point in the observations ``rows``, else None."""
+        chi2, dof = float(np.sum(scatter[0][rows])), int(np.sum(scatter[1][rows]))
         if dof >= 5 and stats.chi2.sf(chi2, dof) < 1e-3:
-            return (f"; the readings of {where} scatter {math.sqrt(chi2 / dof):.2g} times as "
-                    "far about their means as their noise sds allow: check the sensor's noise "
+            return math.sqrt(chi2 / dof)
+        return None
+    if scatter is not None and n:
+        after_clean = clean & np.r_[True, clean[:-1]]
+        ratio = scatters(after_clean)
+        if ratio is not None:
+            return (f"; the readings of {where} scatter {ratio:.2g} times as far about their "
+                    "means as their noise sds allow: check the sensor's noise "
                     "(sensor.noise_sd_ppm, or the log's sigma_ppm)")
-    if clean.any():
+        ratio = scatters(clean)
+        if ratio is not None:
+            return (f"; the readings of {where} scatter {ratio:.2g} times as far about their "
+                    "means as their noise sds allow where the plume was just before: check "
+                    "the inlet lag (sensor.inlet_lag_s), which carries its air into the next "
+                    "hover")
+    if n:
         w = 1.0 / R[clean]
-        dev = float(np.sum(w * (c[clean] - fitted)) / np.sum(w))   # ppm
-        sem = float(1.0 / np.sqrt(np.sum(w)))
-        if dev < -3.0 * sem:
-            return (f"; {where} average {-dev:.3g} ppm below the background of {fitted:.6g} "
-                    "ppm: check weather.background_ppm and the sensor's calibration and drift")
+        level = float(np.sum(w * c[clean]) / np.sum(w))
+        dev, sem = level - fitted, float(1.0 / np.sqrt(np.sum(w)))     # ppm
+        uneven = n >= 2 and stats.chi2.sf(float(np.sum(w * (c[clean] - level) ** 2)),
+                                          n - 1) < 1e-3
+        if abs(dev) > 3.0 * sem and not (dev > 0 and uneven):
+            return (f"; {where} average {abs(dev):.3g} ppm {'below' if dev < 0 else 'above'} "
+                    f"the background of {fitted:.6g} ppm: check weather.background_ppm (the "
+                    "site's ambient level) and the sensor's calibration and drift")
         if dev > 3.0 * sem:
             return (f"; {where} average {dev:.3g} ppm above the background of {fitted:.6g} "
-                    "ppm: a plume where the model has none (check the wind and the source "
-                    "position in the scenario) or the sensor's calibration")
-    return ("; check the wind, the source position and the prior in the scenario, the inlet "
-            "lag (sensor.inlet_lag_s) between the positions and the readings, and the "
-            "sensor's drift")
+                    "ppm, unevenly: a plume where the model has none (check the wind, the "
+                    "stability class and the source position in the scenario) or the "
+                    "sensor's drift")
+    return ("; check the wind, the stability class, the source position and the prior in the "
+            "scenario, the inlet lag (sensor.inlet_lag_s) between the positions and the "
+            "readings, and the sensor's drift")
 
 
 def _scatter(obs: Observations) -> tuple[np.ndarray, np.ndarray] | None:
