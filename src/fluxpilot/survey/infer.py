@@ -547,13 +547,14 @@ its noise sd reads clean air: the readings there tell the sensor's offset and no
 the plume model's faults."""
 
 
-def _misfit_hint(c: np.ndarray, signal: np.ndarray, R: np.ndarray, b: float, fitted: float,
+def _misfit_hint(c: np.ndarray, signal: np.ndarray, R: np.ndarray, fitted: float,
                  scatter: tuple[np.ndarray, np.ndarray] | None = None) -> str:
     """What a misfit's warning tells the user to check, from the clean-air observations.
 
     ``c``: (observations,) ppm in flight order; ``signal``: (observations,) their expected
-    plume signal at the fitted flux, ppm; ``R``: their noise variances, ppm^2; ``b``: the
-    scenario's background and ``fitted`` the one fitted (ppm); ``scatter``: (observations,)
+    plume signal at the fitted flux, ppm; ``R``: their noise variances, ppm^2; ``fitted``:
+    the background they are fitted with (ppm: the scenario's, or the one an uncertain
+    background implies); ``scatter``: (observations,)
     each observation's :attr:`~fluxpilot.survey.logs.Observations.scatter_chi2` and its
     degrees of freedom (readings - 1). Among the observations that read clean air
     (:data:`CLEAN_AIR_SIGNAL`):
@@ -582,6 +583,7 @@ def _misfit_hint(c: np.ndarray, signal: np.ndarray, R: np.ndarray, b: float, fit
         if dof >= 5 and stats.chi2.sf(chi2, dof) < 1e-3:
             return math.sqrt(chi2 / dof)
         return None
+
     if scatter is not None and n:
         after_clean = clean & np.r_[True, clean[:-1]]
         ratio = scatters(after_clean)
@@ -649,7 +651,7 @@ def _fit_warnings(c: np.ndarray, k: np.ndarray, R: np.ndarray, q50: float, s: Sc
     chi2 = float(np.sum(((c - fitted - k * q50) / sd) ** 2))
     fits = bool(stats.chi2.sf(chi2, n) >= 1e-3)
     if not fits:
-        hint = _misfit_hint(c, k * q50, R, b, fitted, scatter)
+        hint = _misfit_hint(c, k * q50, R, fitted, scatter)
         at = f"{at} and the background it implies" if sb > 0 else at
         warnings.append(f"the plume model does not fit the readings (chi-square {chi2:.4g} for "
                         f"{n} observations at {at}){hint}")
