@@ -720,3 +720,24 @@ def test_a_diverging_training_names_its_cause_without_numpys_warnings(tmp_path, 
                  "--batch", "500", "--out", str(tmp_path / "dv"), "--quiet"]) == 2
     err = capsys.readouterr().err
     assert "the rewards overflowed" in err and "RuntimeWarning" not in err, err
+
+
+def test_a_newer_fluxpilots_run_is_not_resumed_or_taken_over(run_dir, tmp_path, capsys):
+    # a run.json of format 4 with a status this version does not know: `policy` had sent the
+    # user to `train --resume`, which retrained it from episode 0 and rewrote it as format 3
+    import shutil
+
+    newer = tmp_path / "newer"
+    shutil.copytree(run_dir, newer)
+    info = json.loads((newer / "run.json").read_text())
+    info.update(format=4, status="paused")
+    (newer / "run.json").write_text(json.dumps(info))
+    before = {p.name: p.read_bytes() for p in newer.iterdir()}
+    for argv in (["policy", str(newer), "--start", "upwind"],
+                 ["train", "--resume", "--out", str(newer), "--quiet"],
+                 ["train", "--reward", "kl", "--out", str(newer), *SMALL],
+                 ["train", "--agent", "ppo", "--resume", "--out", str(newer), "--quiet"]):
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert "format = 4 is not one this fluxpilot reads (1 to 3); a newer fluxpilot" in err
+    assert {p.name: p.read_bytes() for p in newer.iterdir()} == before

@@ -856,3 +856,17 @@ def test_the_readmes_gasflux_and_log_map_examples_read(tmp_path):
     m = tmp_path / "log.toml"
     m.write_text(_readme_block("#### Column and topic names", "toml"))
     assert formats.load_log_options(m).gas_field == "sensor_gas.co2_ppm"
+
+
+def test_a_bad_flag_value_is_blamed_on_the_flag_not_the_log_map_file(tmp_path):
+    # --gas-field nodot with --log-map m.toml had been reported as m.toml's [log] gas_field,
+    # a key the file does not have; and the name rule left out what it checks
+    m = tmp_path / "m.toml"
+    m.write_text("[log]\nmax_fix_gap_s = 2.0\n")
+    with pytest.raises(InputFileError) as info:
+        formats.load_log_options(m, format="ulog", gas_field="nodot")
+    assert str(info.value).startswith("--gas-field (or [log] gas_field) = 'nodot'")
+    m.write_text('[log]\ngas_column = "co2 "\n')
+    with pytest.raises(InputFileError, match=r"m.toml: \[log\] gas_column = 'co2 ' is not "
+                       r"allowed: .* without commas or spaces at its ends"):
+        formats.load_log_options(m)

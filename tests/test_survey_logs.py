@@ -620,3 +620,17 @@ def test_read_path_takes_a_path_object(tmp_path):
     p = tmp_path / "cells.txt"
     p.write_text("0,9;1,9\n")
     assert plans.read_path(p) == plans.read_path(str(p)) == [(0, 9), (1, 9)]
+
+
+def test_a_plan_csv_with_blank_lines_names_the_right_line(tmp_path):
+    # the reader skips blank rows, which a count of rows had taken for lines (line 3 for
+    # line 4), and a blank first line had been read as an empty header ("no column cell_x")
+    p = tmp_path / "p.csv"
+    p.write_text("waypoint,cell_x,cell_y,observations\n0,1,1,1\n\n1,2,x,1\n")
+    with pytest.raises(InputFileError, match=r"p.csv, line 4: cell_x, cell_y and observations"):
+        plans.read_path(p)
+    p.write_text("\nwaypoint,cell_x,cell_y,observations\n0,1,1,2\n")
+    assert plans.read_path(p) == [(1, 1), (1, 1)]
+    p.write_text("\n\nwaypoint,cell_x\n0,1\n")
+    with pytest.raises(InputFileError, match=r"p.csv, line 3: no column cell_y"):
+        plans.read_path(p)

@@ -211,7 +211,7 @@ class PPOConfig:
         """
         known = scenario.paper_world or scenario.source.known
         if self.critic_truth and known:
-            raise FluxpilotError("critic_truth (--critic-truth) needs a survey scenario with "
+            raise FluxpilotError("critic_truth (train --critic-truth) needs a survey scenario with "
                                  "the source at an unknown cell; the truth it shows is the "
                                  "source's cell")
         if self.teacher == CLAIRVOYANT and known:

@@ -36,7 +36,7 @@ from fluxpilot.config.scenario import Scenario
 from fluxpilot.errors import FluxpilotError, InputFileError, is_number, quote
 from fluxpilot.experiments.progress import Progress
 from fluxpilot.experiments.runs import (RUN_FORMAT, RunFolder, _check_sha, _folder_scenario,
-                                        _new_run_id, _rng_from, check_agent,
+                                        _new_run_id, _rng_from, check_agent, check_format,
                                         check_registered_reward,
                                         check_complete_episodes, other_checkpoint,
                                         other_study_training, peak_rss_mb, refuse_complete,
@@ -95,8 +95,8 @@ def check_neural_config(config, scenario: Scenario, *, new: bool = True):
     check_reward(scenario, config.reward)
     if new and config.reward_form == "final" and config.reward in STEP_REWARDS:
         raise FluxpilotError(f"reward_form 'final' scores the last belief, and {config.reward} "
-                             "is an observation's increment: use reward_form 'sum' (summed, "
-                             "the whole KL), or the reward kl")
+                             "is an observation's increment: use reward_form 'sum' "
+                             "(--reward-form sum; summed, the whole KL), or the reward kl")
     check_network(config.network, Encoder(config.encoder, scenario))
     if new:
         _check_iteration_work(config)
@@ -156,8 +156,9 @@ def _check_teacher(config, scenario: Scenario) -> None:
     hops = int(getattr(teacher, "reach", 1))     # the policies that hop say how far
     if hops > config.reach:
         raise FluxpilotError(f"teacher {name!r} hops up to {hops} cells and the actor's reach "
-                             f"is {config.reach}: raise the reach to {hops} (--reach {hops}), "
-                             "or name a teacher that stays within it")
+                             f"is {config.reach}: raise the reach to {hops} (train --reach "
+                             f"{hops}, or reach = {hops} in a sweep's agent table), or name a "
+                             "teacher that stays within it")
 
 
 def training_bytes(config, scenario: Scenario) -> int:
@@ -425,6 +426,8 @@ def open_neural_training(folder: RunFolder, agent: str, *, scenario: Scenario | 
 
     contents = folder.inspect()
     info = contents.info
+    if info is not None and (resume or not force):
+        check_format(folder.file("run.json"), info)
     if info is not None and resume:
         check_agent(folder, info, agent)
     if info is not None and info.get("agent", "qlearning") != agent and not force and \

@@ -743,6 +743,7 @@ def load_run(path: str | Path) -> Run:
     if not isinstance(agent, str) or agent not in AGENT_KINDS:
         raise InputFileError(f"{p / 'run.json'}: agent = {quote(agent)} is not a known "
                              f"agent kind (known: {', '.join(AGENT_KINDS)})")
+    check_format(p / "run.json", info)        # before the status: a newer run's may be new
     if info.get("status", "complete") != "complete":
         if folder_locked(p):
             raise InputFileError(f"{p}: another fluxpilot process is training it now (status "
@@ -751,11 +752,6 @@ def load_run(path: str | Path) -> Run:
         raise InputFileError(f"{p}: its training did not finish (status "
                              f"{quote(info.get('status'))}); continue it with `fluxpilot train "
                              f"{flag}--resume --out {p}`")
-    fmt = info.get("format", 1)
-    if isinstance(fmt, bool) or not isinstance(fmt, int) or not 1 <= fmt <= RUN_FORMAT:
-        raise InputFileError(f"{p / 'run.json'}: format = {quote(fmt)[:40]} is not one this "
-                             f"fluxpilot reads (1 to {RUN_FORMAT}); a newer fluxpilot wrote it, "
-                             "or the file was edited")
     scenario = _folder_scenario(RunFolder(p), info)
     try:
         config, arrays = AGENT_KINDS[agent].load(p, info, scenario)
@@ -943,6 +939,18 @@ def check_complete_episodes(folder: RunFolder, trained: int, asked: int | None) 
                              "folder with those episodes")
 
 
+def check_format(where: Path, info: dict) -> None:
+    """Refuse (InputFileError) a run.json whose ``format`` this fluxpilot does not read: a
+    newer fluxpilot's run, which loading would misread and a resume or takeover would
+    train over."""
+    fmt = info.get("format", 1)
+    if isinstance(fmt, bool) or not isinstance(fmt, int) or not 1 <= fmt <= RUN_FORMAT:
+        raise InputFileError(f"{where}: format = {quote(fmt)[:40]} is not one this fluxpilot "
+                             f"reads (1 to {RUN_FORMAT}); a newer fluxpilot wrote it, or the "
+                             "file was edited: use that version (train --force here replaces "
+                             "the run)")
+
+
 def open_training(folder: RunFolder, *, scenario: Scenario | None = None,
                   config: QLearningConfig | None = None, resume: bool = False,
                   force: bool = False, merge=None, reuse_complete: bool = False
@@ -967,6 +975,8 @@ def open_training(folder: RunFolder, *, scenario: Scenario | None = None,
     """
     contents = folder.inspect()
     info = contents.info
+    if info is not None and (resume or not force):
+        check_format(folder.file("run.json"), info)
     if resume:
         if info is not None:
             check_agent(folder, info, "qlearning")

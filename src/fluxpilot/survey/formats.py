@@ -161,7 +161,8 @@ class LogOptions:
             v = getattr(self, f.name)
             if isinstance(v, str) and f.name != "format" and not _name_ok(v, f.name):
                 raise InputFileError(f"[log] {f.name} = {quote(v)} is not allowed: a column or "
-                                     "topic name is printable text of 1 to 200 characters")
+                                     "topic name is printable text of 1 to 200 characters, "
+                                     "without commas or spaces at its ends")
         if self.ground_alt_m is not None and not (math.isfinite(self.ground_alt_m)
                                                   and -500.0 <= self.ground_alt_m <= 9000.0):
             raise InputFileError(f"[log] ground_alt_m = {quote(self.ground_alt_m)} is not "
@@ -285,7 +286,17 @@ def load_log_options(path: str | os.PathLike, **overrides) -> LogOptions:
                 except OverflowError:
                     raise InputFileError(f"{shown}: [log] {key} = {quote(v)} is not allowed: "
                                          "too large") from None
-    table.update({k: v for k, v in overrides.items() if v is not None})
+    given = {k: v for k, v in overrides.items() if v is not None}
+    try:
+        LogOptions(**given)
+    except InputFileError as exc:
+        # the command line's value, not the file's: name its flag, and not the file
+        text = str(exc)
+        for key in given:
+            text = text.replace(f"[log] {key} =", f"--{key.replace('_', '-')} (or [log] {key}) =",
+                                1)
+        raise InputFileError(text) from None
+    table.update(given)
     try:
         return LogOptions(**table)
     except InputFileError as exc:

@@ -535,14 +535,19 @@ def _whole(v) -> int:
 
 
 def _plan_csv(text: str, name: str) -> list[tuple[int, int]]:
-    reader = csv.DictReader(io.StringIO(text))
+    # the header is the first line that is not blank, and a row's line its file's: the
+    # reader skips blank rows, which a count of rows read had taken for lines
+    body = text.lstrip("\r\n")
+    skipped = text[:len(text) - len(body)].count("\n")
+    reader = csv.DictReader(io.StringIO(body))
     missing = [c for c in ("cell_x", "cell_y") if c not in (reader.fieldnames or [])]
     if missing:
-        raise InputFileError(f"{name}, line 1: no column {', '.join(missing)}; a plan written "
-                             "by `fluxpilot plan` has cell_x, cell_y and observations")
-    rows = list(reader)
+        raise InputFileError(f"{name}, line {skipped + 1}: no column {', '.join(missing)}; a "
+                             "plan written by `fluxpilot plan` has cell_x, cell_y and "
+                             "observations")
     cells = []
-    for n, row in enumerate(rows, start=2):
+    for row in reader:
+        n = skipped + reader.line_num
         try:
             c = (int(row["cell_x"]), int(row["cell_y"]))
             k = int(row.get("observations") or 1)
