@@ -599,3 +599,13 @@ def test_numpy_numbers_in_a_mapping_are_taken_as_pythons():
     assert len(sweep.cells) == 2
     s = scenario_from_mapping({"flight": {"observations": np.int64(8)}})
     assert s.flight.observations == 8 and type(s.flight.observations) is int
+
+
+def test_a_position_written_beside_an_unknown_location_is_refused_even_at_the_default():
+    # x_m = 150.0 is the dataclass default: it had been dropped without a word
+    for key, value in (("x_m", 150.0), ("y_m", 850.0), ("x_m", 250.0)):
+        with pytest.raises(ScenarioError, match=rf"source.{key} = {value} is not allowed: a "
+                           r"position belongs to location = \"known\""):
+            scenario_from_mapping({"source": {"location": "unknown", key: value}})
+    survey = load_scenario("survey")
+    assert scenario_from_mapping(tomllib.loads(scenario_to_toml(survey)), base=PAPER) == survey

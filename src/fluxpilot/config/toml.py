@@ -121,6 +121,13 @@ def scenario_from_mapping(data: Mapping[str, Any], base: Scenario = PAPER) -> Sc
         changes[section] = cls(**kwargs)
     given = data.get("source")
     src = changes.get("source", base.source)
+    if isinstance(given, Mapping) and not src.known:
+        # written, even at the default the dataclass cannot tell from none
+        for key in ("x_m", "y_m"):
+            if key in given:
+                fail(f"source.{key}", given[key], 'a position belongs to location = "known"; '
+                     "an unknown location's sources sit at candidate cells: leave x_m and "
+                     "y_m out")
     if isinstance(given, Mapping) and src.known and src.cells is not None:
         if "count" in given and given["count"] != len(src.cells):
             fail("source.count", given["count"], f"source.cells gives {len(src.cells)} known "
