@@ -1516,3 +1516,64 @@ def test_a_sweep_from_a_script_piped_on_stdin_is_refused_before_it_starts(tmp_pa
     assert "refused: the sweep's worker processes import the main script again, <stdin>" \
         in done.stdout, done.stdout + done.stderr
     assert not (tmp_path / "out").exists()
+
+
+def test_the_dask_engine_lets_go_of_each_finished_task(dask_cluster):
+    # finished futures were held until the sweep ended: a worker lost later took their
+    # results with it, and the scheduler computed those cells again, writing them after
+    # the sweep had exited
+    import operator
+
+    from fluxpilot.experiments.engines import DaskEngine
+
+    engine = DaskEngine(str(dask_cluster))
+    try:
+        engine.connect()
+        engine.start()
+        run = engine.run(operator.neg, [1, 2, 3])
+        first = next(done for done in run if done is not None)
+        assert first.result == -first.task
+        deadline = time.monotonic() + 10
+        while len(engine.client.futures) > 2 and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert len(engine.client.futures) <= 2
+        rest = [done for done in run if done is not None]
+        assert sorted(d.result for d in [first, *rest]) == [-3, -2, -1]
+    finally:
+        engine.close()
+
+
+def test_a_dask_worker_is_checked_with_every_task_not_only_at_the_start(dask_cluster,
+                                                                         tmp_path):
+    # a worker that joined after the sweep checked the cluster (an adaptive one) computed
+    # cells with another fluxpilot without a word: the check now runs with each task
+    import operator
+
+    from fluxpilot.experiments.engines import DaskEngine
+    from fluxpilot.experiments.sweep import _worker_check
+
+    engine = DaskEngine(str(dask_cluster))
+    try:
+        engine.connect()
+        engine.start()                       # no check yet: as a worker that joined later
+        engine.check, engine.check_args = _worker_check, (str(tmp_path), "9.9.9")
+        done = [d for d in engine.run(operator.neg, [1, 2]) if d is not None]
+        assert len(done) == 2 and all(d.error is not None for d in done)
+        assert all(re.search(r"worker tcp://127\.0\.0\.1:\d+: runs fluxpilot \S+, the sweep "
+                             r"9\.9\.9", str(d.error)) for d in done), [str(d.error) for d in done]
+    finally:
+        engine.close()
+
+
+def test_a_failed_cells_error_is_kept_whole_in_the_tables(tiny):
+    # cut at 300 characters, a PrecisionError had lost its remedy mid-sentence, unmarked
+    from fluxpilot.experiments.sweep import table_rows
+
+    sweep = load_sweep(tiny)
+    cid = sweep.cells[0].id
+    long = "PrecisionError: " + "the noise sd is too small " * 20 + "give the realistic noise"
+    row = next(r for r in table_rows(sweep, {}, {cid: {"error": long}}) if r["cell"] == cid)
+    assert row["error"] == long and len(long) > 300
+    longer = "x" * 3000
+    row = next(r for r in table_rows(sweep, {}, {cid: {"error": longer}}) if r["cell"] == cid)
+    assert len(row["error"]) == 2000 and row["error"].endswith("...")

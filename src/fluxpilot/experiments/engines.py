@@ -458,7 +458,7 @@ class DaskEngine:
         for task in tasks:
             key = getattr(task, "key", None)
             fut = self.client.submit(
-                _unless_stopped, fn, flag, task,
+                _unless_stopped, fn, flag, task, self.check, self.check_args,
                 key=None if key is None else f"fluxpilot-{key}-{self._session}",
                 pure=False, retries=0)
             futures[fut] = task
@@ -493,18 +493,25 @@ class DaskEngine:
                 for fut in finished:
                     pending.discard(fut)
                     self._pending = len(pending)
-                    task = futures[fut]
+                    task = futures.pop(fut)
+                    done = None
                     if fut.status == "finished":
                         result = fut.result()
                         if not (isinstance(result, str) and result == _NOT_STARTED):
-                            yield Completed(task, result=result)
+                            done = Completed(task, result=result)
                     else:
                         try:
                             exc = fut.exception()
                         except BaseException as e:  # cancelled futures raise here
                             exc = e
-                        yield Completed(task, error=exc if exc is not None else WorkerDied(
+                        done = Completed(task, error=exc if exc is not None else WorkerDied(
                             f"the task ended with status {fut.status!r}"))
+                    # let go of a finished task's result: held, a worker lost later takes it
+                    # with it and the scheduler computes the cell again, writing it after
+                    # the sweep has let go of the folder
+                    fut.release()
+                    if done is not None:
+                        yield done
         except (CancelledError, OSError) as exc:
             if self.client.status == "running" and not _connection_lost(exc):
                 raise
@@ -542,13 +549,19 @@ _NOT_STARTED = "fluxpilot: not started, the sweep had stopped"
 """What :func:`_unless_stopped` returns for a task that began after the sweep stopped."""
 
 
-def _unless_stopped(fn: Callable, flag: str, task):
+def _unless_stopped(fn: Callable, flag: str, task, check: Callable | None = None,
+                    check_args: tuple = ()):
     """A Dask task: ``fn(task)``, or :data:`_NOT_STARTED` if the sweep has set its stop
-    ``flag`` (a ``distributed.Event``) before the task began."""
-    from distributed import Event
+    ``flag`` (a ``distributed.Event``) before the task began. The engine's ``check`` runs
+    first on the worker, which may have joined after the sweep checked the others (an
+    adaptive cluster's): a problem it names fails the task, naming the worker."""
+    from distributed import Event, get_worker
 
     if Event(flag).is_set():
         return _NOT_STARTED
+    problem = None if check is None else check(*check_args)
+    if problem:
+        raise FluxpilotError(f"worker {get_worker().address}: {problem}")
     return fn(task)
 
 

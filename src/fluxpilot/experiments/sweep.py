@@ -1789,7 +1789,10 @@ def table_rows(sweep: Sweep, records: Mapping[str, dict],
                 row[f"final_crps_mean[{st}]"] = _score(fc["mean"])
                 row[f"final_crps_sem[{st}]"] = _score(fc["sem"])
         elif c.id in failures:
-            row["error"] = " ".join(str(failures[c.id]["error"]).split())[:300]
+            # whole, as the command line prints an error (a cut at 300 had dropped the
+            # remedy of a PrecisionError), and marked where even that is too long
+            text = " ".join(str(failures[c.id]["error"]).split())
+            row["error"] = text if len(text) <= 2000 else text[:1997] + "..."
         rows.append(row)
     return rows
 
