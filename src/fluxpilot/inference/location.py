@@ -1066,6 +1066,16 @@ def _check_ratio(I: np.ndarray, S: np.ndarray, past: np.ndarray) -> None:
             "and the background)")
 
 
+def _checked_sums(info, score) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`_check_sums`, then the overflow refusal (:func:`_check_ratio`): the sums ``I``,
+    ``S`` and :func:`_limits`' flags, which :func:`_check_resolution` takes after the
+    kernel."""
+    I, S = _check_sums(info, score)
+    past = _limits(I, S)
+    _check_ratio(I, S, past)
+    return I, S, past
+
+
 def _check_resolution(I: np.ndarray, S: np.ndarray, past: np.ndarray, log_z: np.ndarray,
                       logpi: np.ndarray) -> None:
     """Refuse a posterior in which two candidates are within reach of each other while one
@@ -1173,9 +1183,7 @@ def location_posterior(info, score, *, prior_log_mean: float, prior_log_sd: floa
     >>> post.p[0], round(float(post.kl[0]), 12)
     (array([0.25, 0.25, 0.25, 0.25]), 0.0)
     """
-    I, S = _check_sums(info, score)
-    past = _limits(I, S)
-    _check_ratio(I, S, past)
+    I, S, past = _checked_sums(info, score)
     F, C = I.shape
     mu0, s0, logpi = _check_prior(prior_log_mean, prior_log_sd, log_prior, C)
     rules = _rules(nodes, segment_nodes)
@@ -1232,9 +1240,7 @@ def location_posterior_reference(info, score, *, prior_log_mean: float, prior_lo
     """:func:`location_posterior` written in plain numpy (the same algorithm), for tests and
     the benchmark: vectorised over flights and candidates, ``chunk`` candidates at a time
     (peak memory about ``chunk * 5 * segment_nodes * 80`` bytes beside the result)."""
-    I, S = _check_sums(info, score)
-    past = _limits(I, S)
-    _check_ratio(I, S, past)
+    I, S, past = _checked_sums(info, score)
     F, C = I.shape
     mu0, s0, logpi = _check_prior(prior_log_mean, prior_log_sd, log_prior, C)
     rules = _rules(nodes, segment_nodes)
@@ -1604,8 +1610,7 @@ def _marginal_kernel(info, score, logpi, mu0, s0, ghx, ghlw, glx, glw, xs, qs, y
 
 def _marginal(info, score, prior_log_mean, prior_log_sd, log_prior, nodes, segment_nodes,
               xs=None, qs=None, ylog=None):
-    I, S = _check_sums(info, score)
-    _check_ratio(I, S, _limits(I, S))
+    I, S, _ = _checked_sums(info, score)
     F, C = I.shape
     mu0, s0, logpi = _check_prior(prior_log_mean, prior_log_sd, log_prior, C)
     rules = _rules(nodes, segment_nodes)

@@ -79,9 +79,11 @@ Design notes:
 
 from __future__ import annotations
 
+import contextlib
 import math
 import re
 from dataclasses import dataclass, field
+from typing import Iterator
 
 import numpy as np
 
@@ -91,11 +93,13 @@ from fluxpilot.inference.esmda import esmda_flight, esmda_sequential, prior_log_
 from fluxpilot.inference.exact import (ExactPosterior, background_posterior, exact_posterior,
                                        sufficient_statistics)
 from fluxpilot.model.plume import gm3_to_ppm
-from fluxpilot.survey.logs import CALM_WIND_M_S, LIGHT_WIND_M_S, WIND_TURN_DEG, Observations
+from fluxpilot.survey.logs import (CALM_WIND_M_S, LIGHT_WIND_M_S, WIND_TURN_DEG, Observations,
+                                   stability_classes)
 
 __all__ = ["BACKGROUND_SDS", "HELD_MIN", "MAX_ENSEMBLE_OBSERVATIONS", "SECONDS_PER_YEAR",
            "FluxSummary", "Inference", "LocationInference", "infer_location",
-           "flux_to_tonnes_per_year", "infer_flux", "log_warnings", "name_candidates"]
+           "candidates_named", "flux_to_tonnes_per_year", "infer_flux", "log_warnings",
+           "name_candidates"]
 
 SECONDS_PER_YEAR = 31_557_600.0
 """Seconds in a Julian year (365.25 days), for t per year."""
@@ -776,6 +780,17 @@ def name_candidates(message: str, cells: np.ndarray, classes: tuple[int, ...]) -
     return re.sub(r"candidate (\d+),? ?(?:\(flight 0\))?", name, message)
 
 
+@contextlib.contextmanager
+def candidates_named(cells: np.ndarray, classes: tuple[int, ...]) -> Iterator[None]:
+    """Within it, a location kernel's :class:`~fluxpilot.errors.PrecisionError` about one
+    log's sums names the candidates' cells and classes (:func:`name_candidates`), not the
+    kernel's indices."""
+    try:
+        yield
+    except PrecisionError as exc:
+        raise PrecisionError(name_candidates(str(exc), cells, classes)) from None
+
+
 def infer_location(obs: Observations, scenario: Scenario) -> LocationInference:
     """The exact posterior over (location, flux) of one flight's observations.
 
@@ -818,11 +833,8 @@ def infer_location(obs: Observations, scenario: Scenario) -> LocationInference:
     cells = np.array(s.candidate_cells, dtype=np.int64).reshape(-1, 2)
     C = len(cells)
     classes = I.shape[1] // C      # the stability classes the scenario allows, class-major
-    try:
+    with candidates_named(cells, stability_classes(s)):
         post = location_posterior(I, S, prior_log_mean=p.log_mean, prior_log_sd=p.log_sd)
-    except PrecisionError as exc:      # the kernel's indices, in the log's words
-        from fluxpilot.survey.logs import stability_classes
-        raise PrecisionError(name_candidates(str(exc), cells, stability_classes(s))) from None
     q05, q50, q95 = flux_quantiles(post, I, S, [0.05, 0.5, 0.95], prior_log_mean=p.log_mean,
                                    prior_log_sd=p.log_sd)[0]
     flux = FluxSummary(median=float(q50), mean=float(post.marginal_mean_flux[0]),

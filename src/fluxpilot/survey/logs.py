@@ -1025,6 +1025,7 @@ def group_readings(log: FlightLog, scenario: Scenario) -> Observations:
     k = kk[:, 0]
     footprints = None if scenario.source.known else kk
     mean = np.bincount(obs, weights=w * log.co2_ppm, minlength=m) / sw
+    zeros = np.bincount(obs, weights=log.co2_ppm == 0.0, minlength=m).astype(np.int64)
     return Observations(
         cell=cell,
         obs_ppm=mean,
@@ -1036,8 +1037,7 @@ def group_readings(log: FlightLog, scenario: Scenario) -> Observations:
         z_m=np.bincount(obs, weights=log.z_m, minlength=m) / count,
         footprints=footprints, wind_speed_m_s=speed, wind_direction_deg=direction,
         near_field=near, plume_speed_m_s=plume_speed, plume_direction_deg=plume_dir,
-        per_observation=per, zero_readings=int(np.count_nonzero(log.co2_ppm == 0.0)),
-        zero_counts=np.bincount(obs, weights=log.co2_ppm == 0.0, minlength=m).astype(np.int64),
+        per_observation=per, zero_readings=int(zeros.sum()), zero_counts=zeros,
         scatter_chi2=np.bincount(obs, weights=w * (log.co2_ppm - mean[obs]) ** 2, minlength=m),
     )
 

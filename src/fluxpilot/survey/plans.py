@@ -262,20 +262,15 @@ def flight_observation(obs: Observations, scenario: Scenario,
         return replace(view, weather=weather, kernels=scenario_kernels(scenario, weather))
     from fluxpilot.inference.location import location_posterior
 
-    from fluxpilot.errors import PrecisionError
-    from fluxpilot.survey.infer import name_candidates
+    from fluxpilot.survey.infer import candidates_named
 
     classes, info, score = _class_statistics(obs, scenario)
     cells = np.array(scenario.candidate_cells, dtype=np.int64).reshape(-1, 2)
-    try:
+    with candidates_named(cells, classes):      # the kernel's indices, in the log's words
         cls = int(np.argmax(_class_probabilities(info, score, scenario)))
-    except PrecisionError as exc:      # the kernel's indices, in the log's words
-        raise PrecisionError(name_candidates(str(exc), cells, classes)) from None
-    try:
+    with candidates_named(cells, (classes[cls],)):
         post = location_posterior(info[cls][None, :], score[cls][None, :],
                                   prior_log_mean=p.log_mean, prior_log_sd=p.log_sd)
-    except PrecisionError as exc:
-        raise PrecisionError(name_candidates(str(exc), cells, (classes[cls],))) from None
     weather = _flight_weather(obs, scenario, classes[cls])
     return Observation(x, y, t, horizon, np.empty((1, 0)), post.marginal_mean_log,
                        post.marginal_sd_log, np.array([p.log_mean]), np.array([p.log_sd]),
