@@ -84,6 +84,7 @@ def test_stability_names(value, expected):
     ("[grid]\nnx = 3\nny = 3\n[source]\nlocation = \"unknown\"\n"
      "candidate_mask = [[0, 0], [0, 0]]\n", "source.candidate_mask", "shaped like the grid"),
     ("[training]\nflux_min = 300\nflux_max = 200\n", "training.flux_max", ">= training.flux_min"),
+    ("[training]\nflux_min = 500\n", "training.flux_min", "<= training.flux_max (300, its"),
 ])
 def test_bad_values_name_key_value_and_line(tmp_path, text, key, fragment):
     p = tmp_path / "bad.toml"

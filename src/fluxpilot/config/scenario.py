@@ -477,8 +477,15 @@ class Training(Section):
 
     def _check(self):
         if self.flux_max < self.flux_min:
+            # Blame the bound that was moved: flux_min = 500 written alone must not be told
+            # about a flux_max it never wrote (the default 300).
+            default_max = next(f.default for f in fields(self) if f.name == "flux_max")
+            if self.flux_max == default_max:
+                fail("training.flux_min", self.flux_min,
+                     f"must be <= training.flux_max ({self.flux_max:g}, its default unless "
+                     "set): raise training.flux_max too")
             fail("training.flux_max", self.flux_max,
-                 f"must be >= training.flux_min ({self.flux_min})")
+                 f"must be >= training.flux_min ({self.flux_min:g})")
         if self.source_flux not in FLUX_DRAWS:
             fail("training.source_flux", self.source_flux,
                  'must be "uniform" (flux_min to flux_max) or "prior"')

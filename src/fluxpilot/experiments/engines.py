@@ -55,6 +55,10 @@ TICK_S = 0.5
 """Longest wait for a result before :meth:`run` yields a tick (``None``) for progress."""
 _ADDRESS = re.compile(r"^(?:[a-z][a-z0-9+.-]*://)?[^\s/]+:\d+$")
 """A scheduler address: ``tcp://host:8786``, ``tls://[::1]:8786`` or ``host:8786``."""
+_HOST = re.compile(r"^(?:\[[0-9a-fA-F:]+\]|[A-Za-z0-9.-]+)$")
+"""A host without a port, after a scheme (``tcp://node01``)."""
+_BARE_HOST = re.compile(r"^(?:\d{1,3}(?:\.\d{1,3}){3}|localhost|\[[0-9a-fA-F:]+\])$")
+"""A host that cannot be a file's name even without a scheme (``127.0.0.1``, ``[::1]``)."""
 
 
 def available_cpus() -> int:
@@ -610,7 +614,10 @@ def _scheduler_address(given: str) -> str:
     if not path.is_file():
         if _ADDRESS.match(given):
             return given
+        host = given.split("://", 1)[-1]
         why = ("a folder" if path.is_dir()
+               else f"no port: tcp://{host}:8786 if the scheduler has the default one"
+               if _HOST.match(host) and ("://" in given or _BARE_HOST.match(host))
                else "not an address of that form" if "://" in given or ":" in given
                else "no such file")
         raise FluxpilotError(f"--dask {given}: give the scheduler's address (tcp://host:8786) "
