@@ -596,8 +596,9 @@ def test_a_killed_worker_loses_only_its_cell(tmp_path):
     assert rows[lost]["status"] == "failed" and "died" in rows[lost]["error"]
     assert [r["status"] for c, r in rows.items() if c != lost] == ["done", "done"]
     assert not (out / "cells" / lost).exists()
+    assert not list((out / "cells").glob(".tmp-*"))      # the dead worker's half cell
     kept = {c: (out / "cells" / c / "cell.json").stat().st_mtime_ns for c in rows if c != lost}
-    # the rerun computes the lost cell only, and cleans up the dead worker's folder
+    # the rerun computes the lost cell only
     assert _sweep(sweep, "--out", out, "--jobs", 2) == 0
     assert json.loads((out / "sweep.json").read_text())["computed"] == [lost]
     assert {c: (out / "cells" / c / "cell.json").stat().st_mtime_ns for c in kept} == kept

@@ -1681,6 +1681,10 @@ def run_sweep(sweep: Sweep, out: str | os.PathLike, *, jobs: int | None = None,
                 session.write(tables=False)
                 if engine is not None:
                     _run_cells(engine, session, todo, cells_dir, force, stream, show_progress)
+                    if engine.kind == "local":
+                        # every local worker has finished or died: a folder left is a dead
+                        # attempt's (a Dask worker the scheduler lost may still be writing)
+                        _remove_stale(cells_dir)
                 session.status = "failed cells" if session.failures else "complete"
             except BaseException as exc:
                 session.status = ("interrupted" if isinstance(exc, KeyboardInterrupt)
