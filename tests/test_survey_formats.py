@@ -276,6 +276,16 @@ def test_a_log_without_the_wind_a_varying_scenario_needs_is_told_what_its_format
         log = formats.read_flight_log(path, varying, options)
         with pytest.raises(InputFileError, match=re.escape(said)):
             fieldlog.group_readings(log, varying)
+    # a drift within the flight needs the measured wind too: the steady wind had been taken
+    # for every observation without a word (a median of 115-284 for a true 250)
+    drifting = SITE.replace(weather=dataclasses.replace(SITE.weather, direction_drift_deg=5.0))
+    for path, options, said in [(p, None, "add GasFlux's columns windspeed and winddir"),
+                                (ours, None, "add the columns wind_speed_m_s")]:
+        log = formats.read_flight_log(path, drifting, options)
+        with pytest.raises(InputFileError, match=r"drifts within a flight \(weather\."
+                           r"direction_drift_deg = 5\) and the log measured none: "
+                           + re.escape(said)):
+            fieldlog.group_readings(log, drifting)
     # a GasFlux log with the wind is read
     g = tmp_path / "wind.csv"
     g.write_text(gasflux_text(flight))

@@ -946,8 +946,9 @@ def group_readings(log: FlightLog, scenario: Scenario) -> Observations:
     Raises
     ------
     InputFileError
-        The scenario's weather varies between flights and the log measured no wind, or its
-        stability varies (a log carries no stability class), or it has several sources.
+        The scenario's weather varies between flights, or its direction drifts within one,
+        and the log measured no wind, or its stability varies (a log carries no stability
+        class), or it has several sources.
 
     Examples
     --------
@@ -1202,12 +1203,19 @@ def _reading_wind(log: FlightLog, scenario: Scenario) -> tuple[np.ndarray, np.nd
     if len(stability_classes(scenario)) > 1 and scenario.source.known:
         raise InputFileError(f"{name}: {no_stability_class(w)}")
     if log.wind_speed_m_s is None:
+        hint = LOG_HINTS.get(log.log_format, LOG_HINTS["fluxpilot"])["wind"]
         if isinstance(w.wind_speed_m_s, Distribution) or isinstance(w.wind_direction_deg,
                                                                     Distribution):
-            hint = LOG_HINTS.get(log.log_format, LOG_HINTS["fluxpilot"])["wind"]
             raise InputFileError(f"{name}: the scenario's wind varies between flights and the "
                                  f"log measured none: {hint}, "
                                  "or give the scenario the flight's wind")
+        if w.direction_drift_deg > 0:
+            # the steady wind in every observation would be a drift of 0: a silent misfit
+            raise InputFileError(f"{name}: the scenario's wind direction drifts within a "
+                                 f"flight (weather.direction_drift_deg = "
+                                 f"{w.direction_drift_deg:g}) and the log measured none: "
+                                 f"{hint}, or set weather.direction_drift_deg = 0 to take "
+                                 "the scenario's steady wind for the whole flight")
         speed = np.full(n, float(w.wind_speed_m_s))
         direction = np.full(n, float(w.wind_direction_deg))
     else:
