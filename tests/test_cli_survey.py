@@ -452,6 +452,17 @@ def test_plan_and_policy_in_a_survey_name_the_world_their_one_flight_drew(tmp_pa
     ks.write_text('name = "ks"\n[source]\nlocation = "unknown"\n')
     code, stdout, _ = _run(["policy", "tomax", "--scenario", ks, "--start", "upwind"])
     assert "draws each flight's source, and" in stdout
+    # evaluation.source_cells fixes every evaluation flight's source: it had said "weather and
+    # source" though every flight's was (6, 3)
+    fixed = "\n[evaluation]\nsource_cells = [[6, 3]]\n"
+    kf = tmp_path / "kf.toml"
+    kf.write_text('name = "kf"\n[weather]\nwind_speed_m_s = { uniform = [2.0, 8.0] }\n'
+                  '[source]\nlocation = "unknown"' + fixed)
+    code, stdout, _ = _run(["policy", "tomax", "--scenario", kf, "--start", "upwind"])
+    assert "draws each flight's weather, and" in stdout and "the source in cell (6, 3)" in stdout
+    ks.write_text(ks.read_text() + fixed)
+    code, stdout, err = _run(["policy", "tomax", "--scenario", ks, "--start", "upwind"])
+    assert code == 0 and "world drawn" not in stdout + err, err
     # a fixed path is the same in every world; the paper's world is one world
     for argv in (["plan", "grid", "--scenario", "survey", "--start", "upwind"],
                  ["plan", "tomax", "--start", "upwind"], ["policy", "tomax", "--start", "upwind"]):

@@ -352,6 +352,10 @@ def drawn_world(scenario, policy, flight, seed: int) -> str | None:
     if scenario.paper_world or getattr(policy, "cell_and_time_only", False):
         return None
     drawn = drawn_parts(scenario)
+    if scenario.evaluation.source_cells is not None:    # every evaluation flight's truth
+        drawn = drawn.replace(" and source", "")
+        if drawn == "source":       # a steady wind over a fixed cell: nothing is drawn
+            return None
     return (f"one flight in a world drawn with seed {seed} ({world_words(scenario, flight)}): "
             "the scenario "
             f"draws each flight's {drawn}, and a policy that acts on its readings flies another "
