@@ -204,6 +204,8 @@ def test_infer_json_reports_both_posteriors_in_both_units(flight):
         t = data[key]["t_per_year"]
         assert t["median"] == pytest.approx(data[key]["median"] * 315.576)
     assert data["crossed_plume"] and data["constrained"] and data["warnings"] == []
+    assert data["weather"] == {"wind_speed_m_s": [4.0] * 16, "wind_direction_deg": [320.0] * 16,
+                               "stability": "B"}
 
 
 def test_infer_warns_when_the_log_never_crossed_the_plume(tmp_path):
@@ -432,6 +434,20 @@ def test_plan_and_policy_in_a_survey_name_the_world_their_one_flight_drew(tmp_pa
                             "--out", out, "--force", "--json"])
     world = json.loads(stdout)["world"]
     assert len(world["source_cell"]) == 2 and world["wind_speed_m_s"] > 0
+    # the files that go to the field say which world they were planned in (only stdout had)
+    for fmt in ("geojson", "kml"):
+        f = tmp_path / f"p.{fmt}"
+        assert _run(["plan", "tomax", "--scenario", "survey", "--start", "upwind", "--out", f,
+                     "--origin", "59.94,10.72"])[0] == 0
+        text = f.read_text()
+        if fmt == "geojson":
+            assert json.loads(text)["features"][0]["properties"]["world"] == world
+        else:
+            assert f"the source in cell {tuple(world['source_cell'])} (grid frame)" in text
+    g = tmp_path / "g.geojson"             # a fixed path is every world's
+    assert _run(["plan", "grid", "--scenario", "survey", "--start", "upwind", "--out", g,
+                 "--origin", "59.94,10.72"])[0] == 0
+    assert "world" not in json.loads(g.read_text())["features"][0]["properties"]
     code, stdout, _ = _run(["policy", "tomax", "--scenario", "survey", "--start", "upwind"])
     assert stdout.startswith("one sampled path of tomax") and "world drawn" in stdout
     # the world named is simulate's with that seed and the flux drawn: the flux's draw had
@@ -880,6 +896,16 @@ def test_a_survey_flight_is_logged_with_its_wind_and_inferred_with_its_stability
     assert code == 0, err
     d = json.loads(out)
     assert len(d["location"]["top"]) == 10 and abs(sum(map(sum, d["location"]["p"])) - 1) < 1e-9
+    # the weather the footprints took: the log's wind, and the classes summed out with their
+    # probabilities (it had said neither, in text or JSON)
+    wind = [r.split(",") for r in log.read_text().splitlines()]
+    i = wind[0].index("wind_direction_deg")
+    assert d["weather"]["wind_direction_deg"] == pytest.approx([float(wind[1][i])] * 16,
+                                                               abs=1e-9)
+    assert sorted(d["weather"]["stability"]) == ["B", "C", "D"]
+    assert sum(d["weather"]["stability"].values()) == pytest.approx(1.0)
+    assert "stability classes (summed out):  B 0." in _run(["infer", log, "--scenario",
+                                                           "survey"])[1]
     # a known source under a varying stability cannot be inferred from a log: it says so
     code, _, err = _run(["infer", log, "--scenario", tmp_path / "k.toml"]) if (
         tmp_path / "k.toml").write_text('[weather]\nstability = ["B", "C"]\n') else (0, "", "")

@@ -258,7 +258,7 @@ def _infer_json(args, s, obs, res) -> dict:
             "step_limit": s.assimilation.step_limit,
             "background_ppm": (None if res.background is None else
                                {"mean": res.background[0], "sd": res.background[1]}),
-            "source_cell": list(source_cell(s)),
+            "source_cell": list(source_cell(s)), "weather": _weather_json(s, obs),
             "cell_area_m2": s.grid.cell_size_m ** 2, "unit": "mg m^-2 s^-1",
             "mass_unit": f"t {s.gas.name} per year", "t_per_year_per_unit_flux": t,
             "enkf": res.enkf.as_dict(t), "exact": res.exact.as_dict(t),
@@ -267,6 +267,29 @@ def _infer_json(args, s, obs, res) -> dict:
             # every warning printed: the reader's (readings left out, the plane) too
             "chi_square": res.chi_square, "warnings": warnings_said(args),
             "plot": getattr(args, "plot", None)}
+
+
+def _weather_json(s, obs) -> dict:
+    """The weather ``infer``'s footprints were computed under, for ``--json``: each
+    observation's wind (m/s; from-direction in degrees, grid frame) and the stability class
+    (its letter; at an unknown cell where the scenario allows several, each one's posterior
+    probability, the location and flux summed out)."""
+    from fluxpilot.config.stability import STABILITY_LETTERS
+    from fluxpilot.survey.logs import stability_classes
+    from fluxpilot.survey.plans import stability_probabilities
+
+    n, wind = len(obs), obs.plume_wind()
+    if wind is None:        # the log measured none: the scenario's steady wind
+        wind = (np.full(n, float(s.weather.wind_speed_m_s)),
+                np.full(n, float(s.weather.wind_direction_deg)))
+    classes = stability_classes(s)
+    if len(classes) == 1:
+        stability = STABILITY_LETTERS[classes[0]]
+    else:
+        classes, p = stability_probabilities(obs, s)
+        stability = {STABILITY_LETTERS[c]: float(q) for c, q in zip(classes, p)}
+    return {"wind_speed_m_s": [float(v) for v in wind[0]],
+            "wind_direction_deg": [float(v) for v in wind[1]], "stability": stability}
 
 
 def _infer_text(args, s, obs, res) -> str:
@@ -377,6 +400,7 @@ def _infer_location(args, s, obs) -> int:
             plot_error = exc
     for w in res.warnings:
         warn(args, w)
+    weather = _weather_json(s, obs)
     if args.json:
         print_json({"log": args.log, "scenario": s.name, "readings": res.readings,
                     "observations": res.observations, "method": "exact (location, flux)",
@@ -388,6 +412,7 @@ def _infer_location(args, s, obs) -> int:
                                  "p": res.map_of(s.grid.nx, s.grid.ny).tolist()},
                     "background_ppm": (None if res.background is None else
                                        {"mean": res.background[0], "sd": res.background[1]}),
+                    "weather": weather,
                     "model_fits": res.model_fits, "chi_square": res.chi_square,
                     "warnings": warnings_said(args),
                     "plot": None if plot_error or not args.plot else args.plot})
@@ -397,6 +422,9 @@ def _infer_location(args, s, obs) -> int:
               f"{len(res.cells)} candidate cells")
         print("most probable source cells:  " + "  ".join(
             f"{_cell(c)} {q:.3f}" for c, q in res.top(5)))
+        if isinstance(weather["stability"], dict):     # summed out: say how they weigh
+            print("stability classes (summed out):  " + "  ".join(
+                f"{k} {q:.3f}" for k, q in weather["stability"].items()))
         print(f"{'':29}{'median':>10}{'mean':>11}   90% credible interval")
         for label, summary in (("flux", res.flux), ("prior", res.prior)):
             for unit, f in (("mg m^-2 s^-1", 1.0), (f"t {s.gas.name}/yr", t)):
@@ -418,7 +446,7 @@ def cmd_plan(args) -> int:
     from fluxpilot.cli.main import (_warn_off_plume, _world_json, drawn_world, named_start,
                                     policy_flight, print_json, readings_note,
                                     resolve_policy_arg, start_words, warnings_said,
-                                    write_stdout)
+                                    world_words, write_stdout)
     from fluxpilot.errors import FluxpilotError, ScenarioError
     from fluxpilot.files import check_writable, write_text
     from fluxpilot.survey.missions import plan_kml, plan_qgc
@@ -472,7 +500,9 @@ def cmd_plan(args) -> int:
                         name=f"fluxpilot: {policy.name} from {where}",
                         description=f"scenario {s.name}, start cell {tuple(cells[0])}, "
                         f"grid turned "
-                        f"{args.rotation_deg:g} degrees from north")
+                        f"{args.rotation_deg:g} degrees from north"
+                        # the file that goes to the field says which world it was planned in
+                        + ("" if world is None else f"; {world_words(s, flight)} (grid frame)"))
     elif args.format == "geojson":
         props = {"policy": policy.name, "start": list(start),
                  "start_name": args.start if args.start in s.starts else None,
@@ -484,6 +514,8 @@ def cmd_plan(args) -> int:
                  "origin_lon_deg": s.site.origin_lon_deg, "rotation_deg": args.rotation_deg}
         if resolved.run is not None:
             props.update(run=str(args.policy), reward=getattr(resolved.run.config, "reward", None))
+        if world is not None:           # one drawn flight's plan: which world (grid frame)
+            props["world"] = _world_json(flight)
         text = json.dumps(plan_geojson(plan, props), indent=1) + "\n"
     else:
         text = format_plan_csv(plan)
