@@ -80,7 +80,9 @@ def best_move(values_next: np.ndarray, x, y, mask: np.ndarray) -> np.ndarray:
 def plan_information_path(weights, start, observations: int) -> list[tuple[int, int]]:
     """Path of one-cell moves (or hovers) maximising the summed per-cell weights.
 
-    The first observation is at ``start``; ties go to the lowest action index (+x, -x, +y, -y,
+    ``weights`` is shaped ``(nx, ny)`` (one per grid cell, any unit: the path maximises their
+    sum over its ``observations`` cells, a cell counted each time it is observed). The first
+    observation is at ``start``; ties go to the lowest action index (+x, -x, +y, -y,
     hover), as for the trained policies.
 
     Examples

@@ -255,7 +255,8 @@ def greedy_action(q: np.ndarray, x, y, t) -> np.ndarray:
 
 
 def greedy_path(q: np.ndarray, start) -> tuple[list[tuple[int, int]], list[str]]:
-    """Greedy flight from ``start``: the cells of all observations and the actions' names."""
+    """Greedy flight from ``start`` (cell ``(x, y)``) on a Q-table ``q`` shaped
+    ``(nx, ny, observations, 5)``: the cells of all observations and the actions' names."""
     nx, ny, horizon, _ = q.shape
     x, y = (int(v) for v in start)
     cells, actions = [(x, y)], []

@@ -123,7 +123,8 @@ def lognormal_fit(ensemble):
 
 
 def kl_normal(mean_q, sd_q, mean_p, sd_p):
-    """KL divergence KL(q || p) between two normal distributions (nats).
+    """KL divergence KL(q || p) between two normal distributions (nats); the arrays
+    broadcast together.
 
     Applied to the normal fits of ln(flux) it is the KL between the two lognormal fits:
 
@@ -172,7 +173,8 @@ def crps_lognormal(mean_log, sd_log, y):
 
 
 def entropy_lognormal(mean_log, sd_log):
-    """Differential entropy (nats) of a lognormal with log-mean ``m`` and log-sd ``s``.
+    """Differential entropy (nats) of a lognormal with log-mean ``m`` and log-sd ``s`` (arrays
+    broadcast together).
 
     :math:`H = m + \\tfrac12 \\ln(2 \\pi e s^2)`, for the flux in mg m^-2 s^-1. H falls when the
     median falls as well as when the spread does.

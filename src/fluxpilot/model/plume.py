@@ -52,7 +52,12 @@ def gm3_to_ppm(concentration_g_m3, *, temperature: float = 298.15, pressure: flo
 
 
 def plume_g_m3(q, x, y, z, xs, ys, zs, wind_speed, wind_direction, cls):
-    """Mass concentration (g m^-3) of the plume; no checks (:func:`concentration_ppm` checks)."""
+    """Mass concentration (g m^-3) of the plume; no checks (:func:`concentration_ppm` checks).
+
+    ``q`` the source's emission (g s^-1); receptor ``x, y, z`` and source ``xs, ys, zs`` in
+    metres (arrays broadcast together); ``wind_speed`` m s^-1; ``wind_direction`` the degrees
+    the wind blows from, clockwise from +y; ``cls`` a
+    :class:`~fluxpilot.model.dispersion.StabilityClass` (its ISC3 curves)."""
     # Unit vector the wind blows toward; D is where it blows from, clockwise from +y.
     to = np.deg2rad(wind_direction - 180.0)
     ex, ey = np.sin(to), np.cos(to)
