@@ -195,3 +195,17 @@ def test_the_paper_agreement_rule():
     assert _agreement(20.3 + edge - 1e-9, 0.19, (20.3, 13.4))[0]
     ok, z = _agreement(20.3 - edge - 1e-6, 0.19, (20.3, 13.4))
     assert not ok and z == pytest.approx((edge + 1e-6) / combined)
+
+
+def test_the_dynamics_reward_does_not_change_an_evaluation():
+    # crps-flux draws 256 samples a step from the flights' rng: evaluate had given 66.37
+    # instead of 73.62 on 30 survey flights when handed the training's dynamics
+    from fluxpilot.config.scenario import SURVEY
+
+    pol = get_policy("tomax", SURVEY, None)
+    res = [evaluate(pol, SamplingDynamics(SURVEY, reward), (0, 9), flights=12,
+                    rng=np.random.default_rng(0))
+           for reward in (None, "kl-joint", "crps-flux")]
+    for r in res[1:]:
+        np.testing.assert_array_equal(r.final_crps, res[0].final_crps)
+        np.testing.assert_array_equal(r.final["p_true_cell"], res[0].final["p_true_cell"])

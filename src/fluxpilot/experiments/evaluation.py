@@ -9,6 +9,7 @@ together, each with its own prior draw and observation noise, exactly as in trai
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -160,6 +161,11 @@ def _fly(policy: Policy, dyn: SamplingDynamics, starts: np.ndarray, flux, rng,
     """Fly one batch closed loop; ``on_step(state)`` after every observation. Returns the
     final state and the cells of every observation, shape (flights, T, 2). The true source
     is ``source``, else the scenario's ``evaluation.source_cells``, else drawn per flight."""
+    if dyn.reward is not None:
+        # nothing here reads the reward, and one that draws from rng (crps-flux) would shift
+        # every later flight: the same seed flies the same flights whatever the dynamics pay
+        dyn = copy.copy(dyn)
+        dyn.reward = None
     fixed = dyn.scenario.evaluation.source_cells
     if source is None and fixed is not None and dyn.exact_belief:
         source = fixed[0]     # every evaluation's truth, not only evaluate's
@@ -240,7 +246,8 @@ def evaluate(policy: Policy, dynamics: SamplingDynamics, start, *, flights: int 
     ----------
     policy : Policy
     dynamics : SamplingDynamics
-        The scenario's dynamics (its reward is not used).
+        The scenario's dynamics (its reward is neither paid nor drawn for: the numbers are
+        the same whatever reward it carries).
     start : (int, int)
         Start cell.
     flights : int
