@@ -476,9 +476,20 @@ def test_plan_and_policy_in_a_survey_name_the_world_their_one_flight_drew(tmp_pa
                   '[source]\nlocation = "unknown"' + fixed)
     code, stdout, _ = _run(["policy", "tomax", "--scenario", kf, "--start", "upwind"])
     assert "draws each flight's weather, and" in stdout and "the source in cell (6, 3)" in stdout
+    code, _, err = _run(["simulate", "tomax", "--scenario", kf, "--start", "upwind", "--flux",
+                         "250", "--out", tmp_path / "kf.csv"])
+    assert "the flight drew a wind of" in err and "(6, 3) (evaluation.source_cells)" in err
+    # with a steady wind too, every flight's world is the same, but not every flight's path:
+    # the readings steer tomax (nothing had been said, and its path called every flight's)
     ks.write_text(ks.read_text() + fixed)
     code, stdout, err = _run(["policy", "tomax", "--scenario", ks, "--start", "upwind"])
     assert code == 0 and "world drawn" not in stdout + err, err
+    assert "its readings drawn with seed 0: the policy acts on its readings" in stdout
+    code, stdout, _ = _run(["policy", "tomax", "--scenario", ks, "--start", "upwind", "--json"])
+    assert json.loads(stdout)["same_path_every_flight"] is False
+    code, _, err = _run(["simulate", "tomax", "--scenario", ks, "--start", "upwind", "--flux",
+                         "250", "--out", tmp_path / "ks.csv"])
+    assert "every flight's world: a wind of 4 m/s from 320.0 degrees" in err
     # a fixed path is the same in every world; the paper's world is one world
     for argv in (["plan", "grid", "--scenario", "survey", "--start", "upwind"],
                  ["plan", "tomax", "--start", "upwind"], ["policy", "tomax", "--start", "upwind"]):

@@ -505,7 +505,10 @@ def test_a_scheduler_file_without_an_address_is_one_line_at_once(tiny, tmp_path,
     (".", "a folder"), ("tcp://127.0.0.1:1/", "not an address of that form"),
     ("tcp://127.0.0.1:port", "not an address of that form"), ("sched.json", "no such file"),
     ("127.0.0.1", "no port: tcp://127.0.0.1:8786 if the scheduler has the default one"),
-    ("tcp://node01", "no port: tcp://node01:8786 if the scheduler has the default one")])
+    ("tcp://node01", "no port: tcp://node01:8786 if the scheduler has the default one"),
+    ("localhost", "no port: tcp://localhost:8786 if the scheduler has the default one"),
+    ("[::1]", "no port: tcp://[::1]:8786 if the scheduler has the default one"),
+    ("tls://localhost", "no port: tls://localhost:8786 if the scheduler has the default one")])
 def test_a_dask_value_that_is_neither_address_nor_file_says_which(tiny, tmp_path, capsys,
                                                                   given, why):
     pytest.importorskip("distributed")

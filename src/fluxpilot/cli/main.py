@@ -290,17 +290,19 @@ it; 256 flights of one batch cost about as much as a few single ones."""
 
 
 def readings_note(resolved, start, flight, seed: int) -> str | None:
-    """In the paper's world, where every flight's world is the same: the line that says the
+    """Where every flight's world is the same (the paper's; a steady wind over the source
+    ``evaluation.source_cells`` fixes): the line that says the
     path shown is one flight's, where the policy draws its moves at random, or where a
     deterministic policy that acts on its readings (a neural agent) flies another path on
     other readings; None where
     :data:`READINGS_FLIGHTS` flights with other readings (seed + 1) all fly the path shown (a
-    Q-table, a fixed path), or outside the paper's world (:func:`drawn_world` says it there)."""
+    Q-table, a fixed path), or where each flight draws its world (:func:`drawn_world` says it
+    there)."""
     from fluxpilot.env.dynamics import SamplingDynamics
     from fluxpilot.experiments.evaluation import fly_paths
 
     policy = resolved.policy
-    if not resolved.scenario.paper_world:
+    if evaluation_draws(resolved.scenario) is not None:
         return None
     if not policy.deterministic:
         return (f"one flight, its moves drawn with seed {seed}: the policy draws its moves at "
@@ -332,9 +334,20 @@ def world_words(scenario, flight) -> str:
             f"{d[0]:.1f} degrees at the first observation to {d[-1]:.1f} at the last")
     if flight.stability is not None and isinstance(scenario.weather.stability, Distribution):
         wind += f" in stability class {STABILITY_LETTERS[int(flight.stability)]}"
-    where = (f", the source in cell {tuple(flight.source)}" if not scenario.source.known
-             else "")
+    where = ("" if scenario.source.known else f", the source in cell {tuple(flight.source)}"
+             + (" (evaluation.source_cells)" if scenario.evaluation.source_cells else ""))
     return wind + where
+
+
+def evaluation_draws(scenario) -> str | None:
+    """What each evaluation flight of a scenario (``policy``, ``plan``, ``simulate``,
+    ``evaluate``) draws anew, in words: "weather", "source" or "weather and source"; None
+    where every one flies the same world (the paper's, or a steady wind over a source
+    ``evaluation.source_cells`` fixes)."""
+    parts = (["weather"] if scenario.weather.varying_keys() else []) + (
+        ["source"] if not scenario.source.known and scenario.evaluation.source_cells is None
+        else [])
+    return " and ".join(parts) or None
 
 
 def drawn_parts(scenario) -> str:
@@ -346,16 +359,12 @@ def drawn_parts(scenario) -> str:
 
 def drawn_world(scenario, policy, flight, seed: int) -> str | None:
     """Where a scenario draws each flight's world (a survey: weather, source): the line
-    that says which world one flight of it drew, and that its path is one sample; None in
-    the paper's world, where every flight's world is the same, and for a policy that acts
-    on the cell and time only (a fixed path, a Q-table), whose path is every flight's."""
-    if scenario.paper_world or getattr(policy, "cell_and_time_only", False):
-        return None
-    drawn = drawn_parts(scenario)
-    if scenario.evaluation.source_cells is not None:    # every evaluation flight's truth
-        drawn = drawn.replace(" and source", "")
-        if drawn == "source":       # a steady wind over a fixed cell: nothing is drawn
-            return None
+    that says which world one flight of it drew, and that its path is one sample; None
+    where every flight's world is the same (:func:`evaluation_draws`), and for a policy that
+    acts on the cell and time only (a fixed path, a Q-table), whose path is every flight's."""
+    drawn = evaluation_draws(scenario)
+    if drawn is None or getattr(policy, "cell_and_time_only", False):
+        return None     # readings_note says whether the readings change the path
     return (f"one flight in a world drawn with seed {seed} ({world_words(scenario, flight)}): "
             "the scenario "
             f"draws each flight's {drawn}, and a policy that acts on its readings flies another "

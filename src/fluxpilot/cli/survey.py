@@ -176,9 +176,9 @@ def _read_log(args, s):
 # -- simulate ------------------------------------------------------------------------------
 
 def cmd_simulate(args) -> int:
-    from fluxpilot.cli.main import (_world_json, named_start, print_json, resolve_policy_arg,
-                                    start_words, warn, warnings_said, world_words,
-                                    write_stdout)
+    from fluxpilot.cli.main import (_world_json, evaluation_draws, named_start, print_json,
+                                    resolve_policy_arg, start_words, warn, warnings_said,
+                                    world_words, write_stdout)
     from fluxpilot.env.dynamics import SamplingDynamics
     from fluxpilot.errors import FluxpilotError
     from fluxpilot.experiments.budget import log_bytes, require_memory
@@ -223,7 +223,8 @@ def cmd_simulate(args) -> int:
              "with --lag-s 0")
     if not s.paper_world:
         # what infer and next cannot read from the log: the stability class above all
-        print(f"the flight drew {world_words(s, flight)}", file=sys.stderr)
+        print(("the flight drew " if evaluation_draws(s) else "every flight's world: ")
+              + world_words(s, flight), file=sys.stderr)
     decimals = ppm_decimals(s.sensor.noise_sd_ppm)
     if to_stdout:
         write_stdout(format_log(log, decimals))

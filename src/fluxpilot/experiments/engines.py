@@ -614,9 +614,10 @@ def _scheduler_address(given: str) -> str:
     if not path.is_file():
         if _ADDRESS.match(given):
             return given
-        host = given.split("://", 1)[-1]
+        scheme, _, host = given.rpartition("://")
         why = ("a folder" if path.is_dir()
-               else f"no port: tcp://{host}:8786 if the scheduler has the default one"
+               else f"no port: {scheme or 'tcp'}://{host}:8786 if the scheduler has the "
+               "default one"
                if _HOST.match(host) and ("://" in given or _BARE_HOST.match(host))
                else "not an address of that form" if "://" in given or ":" in given
                else "no such file")
