@@ -257,7 +257,7 @@ def test_a_policy_whose_reset_returns_no_cells_is_named_not_flown_from_the_edge(
             return self.returns(starts)
 
         def act(self, observation, action_mask, rng):
-            return np.zeros(action_mask.shape[0], dtype=np.int64)
+            return np.full(action_mask.shape[0], 4, dtype=np.int64)
 
     dyn = SamplingDynamics(PAPER)
     for returns, words in ((lambda s: None, "None"),
@@ -269,6 +269,13 @@ def test_a_policy_whose_reset_returns_no_cells_is_named_not_flown_from_the_edge(
     res = evaluate(Hover(lambda s: s * 1.0), dyn, (0, 9), flights=3,
                    rng=np.random.default_rng(0))
     assert res.path[0] == (0, 9)               # integral floats are cells
+    # a first cell off the grid names the policy (it had been the dynamics' bare "start
+    # cells must lie in the 10 x 10 grid", of a start that was on it)
+    with pytest.raises(FluxpilotError, match=re.escape("'test-hover': reset(starts) returned "
+                                                       "the cell (-1, 9) for the flight "
+                                                       "starting at (0, 9), off the 10 x 10")):
+        evaluate(Hover(lambda s: s - [1, 0]), dyn, (0, 9), flights=2,
+                 rng=np.random.default_rng(0))
 
     register_policy("test-hover", "x")(lambda scenario, footprint: Hover(lambda s: None))
     try:
@@ -406,3 +413,28 @@ def test_a_policy_named_like_a_run_folder_here_is_refused_as_ambiguous(tmp_path,
     with pytest.raises(FluxpilotError, match="names both the policy grid and the run folder "
                                              "grid/ here: write ./grid"):
         resolve_policy("grid")
+
+
+def test_a_move_the_mask_forbids_is_refused_naming_the_policy():
+    # the dynamics fly a forbidden move as a hover (Gymnasium's random actions): evaluate had
+    # scored an always -x policy from (0, 0) as a hovering one (CRPS 83.7), without a word
+    from fluxpilot.agents.base import BasePolicy
+    from fluxpilot.env.dynamics import SamplingDynamics
+    from fluxpilot.errors import ContractError
+    from fluxpilot.experiments.evaluation import evaluate
+
+    class West(BasePolicy):
+        name = "test-west"
+
+        def act(self, observation, action_mask, rng):
+            action_mask[:] = True           # its own copy: the check reads the dynamics'
+            return np.ones(action_mask.shape[0], dtype=np.int64)
+
+    dyn = SamplingDynamics(PAPER, None)
+    with pytest.raises(ContractError, match=re.escape(
+            "policy 'test-west': its act() before observation 1: flight 0 chose -x, which its "
+            "action mask forbids")):
+        evaluate(West(), dyn, (0, 0), flights=3, rng=np.random.default_rng(0))
+    # from the east edge -x is a move: it flies to x = 0, then is refused there
+    with pytest.raises(ContractError, match="before observation 10: flight 0 chose -x"):
+        evaluate(West(), dyn, (9, 0), flights=3, rng=np.random.default_rng(0))

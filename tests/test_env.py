@@ -372,3 +372,21 @@ def test_reward_none_is_the_default_reward_not_a_reward_of_zero():
         np.testing.assert_array_equal(rewards[0], rewards[1])
         assert np.any(rewards[0] != 0.0)
     assert gym.make("fluxpilot/DroneFlux-v0", reward=None).unwrapped.dynamics.reward.name == "crps"
+
+
+def test_reset_refuses_a_source_cell_where_the_source_is_known_and_a_bad_count():
+    # evaluate(..., source=(99, 99)) in the paper's world had given the same numbers as
+    # without it; reset(-2) numpy's "negative dimensions are not allowed"
+    from fluxpilot.agents import get_policy
+    from fluxpilot.experiments.evaluation import evaluate
+
+    dyn = SamplingDynamics(PAPER, None)
+    with pytest.raises(ValueError, match=r"`source` = \(3, 3\) is the true cell of a source "
+                                         r"at an unknown cell; this scenario's source is known"):
+        dyn.reset(2, np.random.default_rng(0), source=(3, 3))
+    with pytest.raises(ValueError, match="source is known"):
+        evaluate(get_policy("tomax", PAPER, dyn.footprint), dyn, (0, 9), flights=2,
+                 rng=np.random.default_rng(0), source=(7, 1))
+    for n in (-2, 0, 2.5, True):
+        with pytest.raises(ValueError, match=r"`flights` must be an integer >= 1"):
+            dyn.reset(n, np.random.default_rng(0))

@@ -1047,3 +1047,31 @@ def test_a_neural_training_of_several_sources_is_refused_before_the_folder(ppo_r
         assert "source.cells = [[1, 8], [5, 5]] (2 known sources)" in capsys.readouterr().err
     assert {p.name: p.read_bytes() for p in kept.iterdir()} == before
     assert not (tmp_path / "new").exists()
+
+
+def test_a_teacher_that_chooses_an_invalid_or_forbidden_action_is_named():
+    # an action of 999 had been told it "flew further than the actor's reach (1 cells)", and
+    # a move off the grid was cloned as if chosen (the dynamics fly it as a hover)
+    from fluxpilot.agents.base import POLICIES, BasePolicy, register_policy
+    from fluxpilot.errors import ContractError
+
+    class Fixed(BasePolicy):
+        def __init__(self, action):
+            self.action, self.name = action, f"test-teacher-{action}"
+
+        def act(self, observation, action_mask, rng):
+            return np.full(action_mask.shape[0], self.action, dtype=np.int64)
+
+    for action, said in ((999, "actions must be 0-4"), (1, "chose -x, which its action mask "
+                                                           "forbids")):
+        register_policy(f"test-teacher-{action}", "x")(
+            lambda scenario, footprint, a=action: Fixed(a))
+        try:
+            cfg = ppo.PPOConfig(episodes=64, flights=64, seed=0, hidden=(8, 8),
+                                teacher=f"test-teacher-{action}", teacher_episodes=64,
+                                starts="named")
+            with pytest.raises(ContractError, match=rf"teacher 'test-teacher-{action}': its "
+                                                    rf"act\(\) before observation \d+: .*{said}"):
+                ppo.train(SMALL, cfg)
+        finally:
+            POLICIES.pop(f"test-teacher-{action}")

@@ -39,9 +39,9 @@ from fluxpilot.config.scenario import Scenario
 from fluxpilot.config.validation import (check_registry_name, check_replace,
                                          registered_by_fluxpilot)
 from fluxpilot.env.dynamics import Observation
-from fluxpilot.errors import FluxpilotError, PolicyTypeError
+from fluxpilot.errors import ContractError, FluxpilotError, PolicyTypeError
 from fluxpilot.model.footprint import Footprint
-from fluxpilot.model.grid import off_grid
+from fluxpilot.model.grid import ACTIONS, off_grid
 
 __all__ = ["POLICIES", "BasePolicy", "Policy", "PolicyEntry", "check_in_table",
            "check_policy_world",
@@ -77,15 +77,18 @@ class BasePolicy:
         raise NotImplementedError
 
 
-def first_cells(policy: Policy, starts: np.ndarray) -> np.ndarray:
+def first_cells(policy: Policy, starts: np.ndarray, grid: tuple[int, int] | None = None
+                ) -> np.ndarray:
     """``policy.reset(starts)`` for flights beginning at ``starts`` (flights, 2), checked:
-    the cells of their first observation, (flights, 2) int64.
+    the cells of their first observation, (flights, 2) int64, within ``grid`` ``(nx, ny)``
+    where given.
 
     Raises
     ------
     FluxpilotError
         The policy returned anything else (a user's ``reset`` that returns nothing would
-        otherwise have its flights begin at cells drawn over the grid's edge).
+        otherwise have its flights begin at cells drawn over the grid's edge), or a cell off
+        ``grid``.
     """
     starts = np.asarray(starts, dtype=np.int64).reshape(-1, 2)
     first = policy.reset(starts)
@@ -97,7 +100,39 @@ def first_cells(policy: Policy, starts: np.ndarray) -> np.ndarray:
             f"policy {getattr(policy, 'name', type(policy).__name__)!r}: reset(starts) "
             f"returned {got}; it must return the cells of the flights' first observation, "
             f"integers shaped {starts.shape} (BasePolicy.reset returns the starts)")
-    return arr.astype(np.int64)
+    arr = arr.astype(np.int64)
+    if grid is not None and off_grid(arr, *grid).any():
+        i = int(np.flatnonzero(off_grid(arr, *grid))[0])
+        raise FluxpilotError(
+            f"policy {getattr(policy, 'name', type(policy).__name__)!r}: reset(starts) "
+            f"returned the cell {tuple(int(v) for v in arr[i])} for the flight starting at "
+            f"{tuple(int(v) for v in starts[i])}, off the {grid[0]} x {grid[1]} grid")
+    return arr
+
+
+def refuse_forbidden(actions, mask: np.ndarray) -> None:
+    """Refuse a batch of actions (flights,) that holds a move (0-4) its flight's ``mask``
+    ((flights, 5) bool, :meth:`SamplingDynamics.action_mask`) forbids: the dynamics fly an
+    unavailable move as a hover (for Gymnasium's random actions), which would score a
+    policy for a choice it did not make. A batch of another shape or type is left to the
+    dynamics' own checks.
+
+    Raises
+    ------
+    ContractError
+        A forbidden move, naming the first flight that chose one (``of="actions"``).
+    """
+    a = np.asarray(actions)
+    if a.shape != (mask.shape[0],) or not np.issubdtype(a.dtype, np.integer):
+        return
+    move = (a >= 0) & (a < mask.shape[1])
+    bad = np.flatnonzero(move & ~mask[np.arange(a.size), np.where(move, a, 0)])
+    if bad.size:
+        i = int(bad[0])
+        raise ContractError(f"flight {i} chose {ACTIONS[int(a[i])]}, which its action mask "
+                            "forbids (it leads off the grid): act() must return a move the "
+                            "mask allows (the dynamics would fly it as a hover)",
+                            of="actions")
 
 
 @dataclass(frozen=True)

@@ -61,6 +61,7 @@ from typing import Callable, Literal
 
 import numpy as np
 
+from fluxpilot.agents.base import refuse_forbidden
 from fluxpilot.agents.clairvoyant import CLAIRVOYANT, ClairvoyantTeacher
 from fluxpilot.agents.encoders import Encoder, require_torch
 from fluxpilot.agents.infotaxis import hop_actions, hop_index, hop_mask, reach_offsets
@@ -72,7 +73,7 @@ from fluxpilot.agents.networks import (NetworkPolicy, NeuralTrainingState, build
 from fluxpilot.config.scenario import Scenario
 from fluxpilot.env.dynamics import Flights, SamplingDynamics
 from fluxpilot.env.rewards import Reward, get_reward
-from fluxpilot.errors import FluxpilotError
+from fluxpilot.errors import ContractError, FluxpilotError
 from fluxpilot.model.grid import edge_cells
 
 torch = require_torch("the ppo agent")
@@ -502,8 +503,16 @@ def train(scenario: Scenario, config: PPOConfig, state: NeuralTrainingState | No
                     truth[t] = truth_features(dyn, flights)
                 masks[t] = hop_mask(flights.x, flights.y, offsets, dyn.nx, dyn.ny)
                 if imitate:
+                    mask = dyn.action_mask(flights)
                     flown = (teacher.moves(flights) if privileged
-                             else teacher.act(o, dyn.action_mask(flights), rng))
+                             else teacher.act(o, mask.copy(), rng))
+                    try:        # an invalid action is the teacher's fault, not the reach's
+                        refuse_forbidden(flown, mask)
+                        dyn.destinations(flights, flown)
+                    except ContractError as exc:
+                        raise ContractError(f"teacher {config.teacher!r}: its act() before "
+                                            f"observation {t + 1}: {exc}",
+                                            of="actions") from None
                     actions[t] = hop_index(flights.x, flights.y, flown, offsets, dyn.ny)
                     if (actions[t] < 0).any():
                         raise FluxpilotError(f"teacher {config.teacher!r} flew further than the "

@@ -288,9 +288,23 @@ class SamplingDynamics:
         source : (int, int) or ndarray (flights, 2), optional
             True source cell of an unknown-location world (a candidate); default uniform over
             the candidates.
+
+        Raises
+        ------
+        ValueError
+            ``flights`` is not an integer >= 1, a start is off the grid, a flux is not a
+            finite number > 0, or ``source`` is given where the source is known.
         """
         check_generator(rng)
+        if isinstance(flights, bool) or not isinstance(flights, (int, np.integer)) or flights < 1:
+            raise ValueError(f"`flights` must be an integer >= 1, got {flights!r}")
         n = int(flights)
+        if source is not None and not self.exact_belief:
+            # it would be ignored: a user moving the source would get the same numbers
+            raise ValueError(f"`source` = {source!r} is the true cell of a source at an unknown "
+                             "cell; this scenario's source is known (source.x_m, source.y_m "
+                             "place it): leave `source` out, or give the scenario "
+                             'location = "unknown"')
         if start is None:
             cells = self.edges[rng.integers(0, len(self.edges), size=n)]
         else:

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from fluxpilot.agents.base import Policy, first_cells
+from fluxpilot.agents.base import Policy, first_cells, refuse_forbidden
 from fluxpilot.config.scenario import Scenario
 from fluxpilot.env.dynamics import Flights, SamplingDynamics
 from fluxpilot.errors import ContractError
@@ -170,15 +170,17 @@ def _fly(policy: Policy, dyn: SamplingDynamics, starts: np.ndarray, flux, rng,
     if source is None and fixed is not None and dyn.exact_belief:
         source = fixed[0]     # every evaluation's truth, not only evaluate's
     n = len(starts)
-    first = first_cells(policy, starts)
+    first = first_cells(policy, starts, (dyn.nx, dyn.ny))
     state = dyn.reset(n, rng, start=first, flux=flux, source=source)
     cells = np.empty((n, dyn.horizon, 2), dtype=np.int64)
     cells[:, 0, 0], cells[:, 0, 1] = state.x, state.y
     if on_step is not None:
         on_step(state)
     for t in range(1, dyn.horizon):
-        actions = policy.act(dyn.observation(state), dyn.action_mask(state), rng)
+        mask = dyn.action_mask(state)
+        actions = policy.act(dyn.observation(state), mask.copy(), rng)   # its own to change
         try:
+            refuse_forbidden(actions, mask)
             dyn.step(state, actions, rng)
         except ContractError as exc:
             if exc.of != "actions":
