@@ -9,7 +9,7 @@ from fluxpilot.config.scenario import PAPER
 from fluxpilot.env.dynamics import SamplingDynamics
 from fluxpilot.env.gym import DroneFluxEnv, DroneFluxVectorEnv  # importing registers the env
 from fluxpilot.env.rewards import REWARDS, get_reward
-from fluxpilot.errors import FluxpilotError
+from fluxpilot.errors import ContractError, FluxpilotError
 from fluxpilot.inference.scores import crps_ensemble, entropy_lognormal, kl_normal
 from fluxpilot.model.grid import available_actions, edge_cells
 
@@ -312,7 +312,8 @@ def test_a_registered_reward_is_checked_and_sees_the_truth_only_if_it_says_so():
                 dyn.step(dyn.reset(7, rng), np.full(7, 4), rng)
         env = DroneFluxEnv(reward="test-nan")
         env.reset(seed=0)
-        with pytest.raises(FloatingPointError, match="reward 'test-nan' is not finite .* "
+        # a ContractError as the README says (a FloatingPointError is not a ValueError)
+        with pytest.raises(ContractError, match="reward 'test-nan' is not finite .* "
                            "whose beliefs are finite"):
             env.step(4)
         from fluxpilot.agents.qlearning import QLearningConfig, TrainingDiverged, train

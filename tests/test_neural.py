@@ -1017,17 +1017,28 @@ def test_a_reward_that_is_not_finite_stops_the_training_naming_it(agent):
     # from the CLI, and from Python a "trained" run that learned nothing
     from fluxpilot.env.rewards import REWARDS, register_reward
 
+    # one flight's nan had passed (the 1% the inference may lose), its return recorded as
+    # 0, a perfect episode of a reward <= 0
+    def one_nan(b):
+        r = -b.sd.copy()
+        r[0] = np.nan
+        return r
+
     register_reward("test-nan", "nan for every flight", needs_truth=False)(
         lambda b: np.full(b.sd.shape, np.nan))
+    register_reward("test-one-nan", "nan for the first flight", needs_truth=False)(one_nan)
     try:
         module = ppo if agent == "ppo" else dqn
-        cfg = (ppo.PPOConfig(episodes=256, flights=256, reward="test-nan", seed=0)
-               if agent == "ppo" else dqn.DQNConfig(episodes=512, flights=256,
-                                                    learning_starts=256, reward="test-nan"))
-        with pytest.raises(FluxpilotError, match="the reward 'test-nan' was not finite"):
-            module.train(SMALL, cfg)
+        for name, said in (("test-nan", "256 of 256"), ("test-one-nan", "1 of 256")):
+            cfg = (ppo.PPOConfig(episodes=256, flights=256, reward=name, seed=0)
+                   if agent == "ppo" else dqn.DQNConfig(episodes=512, flights=256,
+                                                        learning_starts=256, reward=name))
+            with pytest.raises(FluxpilotError, match=f"the reward '{name}' was not finite "
+                                                     rf"\(nan or inf\) for {said} flights"):
+                module.train(SMALL, cfg)
     finally:
         REWARDS.pop("test-nan")
+        REWARDS.pop("test-one-nan")
 
 
 def test_a_neural_training_of_several_sources_is_refused_before_the_folder(ppo_run, tmp_path,

@@ -359,27 +359,30 @@ def finite_rewards(rewards: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def check_nonfinite(skip: np.ndarray, belief_bad: np.ndarray, reward: Reward,
                     done: int) -> None:
-    """Refuse a batch in which more than 1% of the flights (and more than one) had a
-    non-finite belief or reward: ``skip`` (flights,) all of them, ``belief_bad`` those
-    whose belief itself was not finite. The rare flight the inference cannot resolve is
-    left out of the update (:func:`finite_rewards`); so many are a fault to report, not
-    to train around (a batch of them all had left the update empty).
+    """Refuse a batch in which a reward registered outside fluxpilot (not
+    ``reward.builtin``) was not finite for a finite belief, or more than 1% of the flights
+    (and more than one) had a non-finite belief or reward: ``skip`` (flights,) all of them,
+    ``belief_bad`` those whose belief itself was not finite. The rare flight the inference
+    cannot resolve is left out of the update (:func:`finite_rewards`); so many are a fault
+    to report, not to train around (a batch of them all had left the update empty).
 
     Raises
     ------
     FluxpilotError
-        Naming the reward where one registered outside fluxpilot (not ``reward.builtin``)
-        gave most of them for finite beliefs, else the inference.
+        Naming the reward where a registered one gave any for finite beliefs, else the
+        inference.
     """
     n, k = skip.size, int(skip.sum())
-    if k <= max(1, n // 100):
-        return
     own = int((skip & ~belief_bad).sum())
-    if not reward.builtin and own > k // 2:
+    # a registered reward's own nan stops the training at once, as in Q-learning: taken as a
+    # return of 0 it had been a perfect episode of a reward that is <= 0
+    if not reward.builtin and own > 0:
         raise FluxpilotError(
             f"the reward {reward.name!r} was not finite (nan or inf) for {own:,} of {n:,} "
             f"flights in the batch after {done:,} episodes, whose beliefs were finite: a reward "
             "must return finite numbers; nothing was learned from this batch")
+    if k <= max(1, n // 100):
+        return
     raise FluxpilotError(
         f"{k:,} of {n:,} flights in the batch after {done:,} episodes had a belief or a "
         f"reward ({reward.name!r}) that is not finite: the inference cannot follow their "

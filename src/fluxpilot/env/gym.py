@@ -27,7 +27,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from fluxpilot.config.scenario import Scenario, resolve_start
-from fluxpilot.errors import ScenarioError
+from fluxpilot.errors import ContractError, ScenarioError
 from fluxpilot.config.toml import load_scenario
 from fluxpilot.env.dynamics import Flights, SamplingDynamics
 from fluxpilot.inference.esmda import TAIL_SDS
@@ -133,11 +133,14 @@ def _warn_tail(dyn: SamplingDynamics, flux) -> None:
 
 
 def _checked(dyn: SamplingDynamics, state: Flights, r):
-    """The step's rewards; an error where they overflowed (a diverged ensemble)."""
+    """The step's rewards; a :class:`ContractError` where a registered reward was not finite
+    for finite beliefs, a ``FloatingPointError`` where they overflowed (a diverged
+    ensemble)."""
     if r is not None and not np.all(np.isfinite(r)):
         bad = ~np.isfinite(r)
         if dyn.reward.at_fault(state.mean[bad], state.sd[bad]):
-            raise FloatingPointError(
+            # the user's code is at fault, as for a reward of the wrong shape
+            raise ContractError(
                 f"the reward {dyn.reward.name!r} is not finite (nan or inf) for "
                 f"{int(bad.sum())} of {r.size} flights, whose beliefs are finite: a reward "
                 "must return finite numbers")
