@@ -1086,3 +1086,19 @@ def test_a_teacher_that_chooses_an_invalid_or_forbidden_action_is_named():
                 ppo.train(SMALL, cfg)
         finally:
             POLICIES.pop(f"test-teacher-{action}")
+
+
+def test_a_network_flown_outside_the_world_it_was_trained_in_is_refused():
+    # the encoder's one-hot clipped x = 6..9 to 5: a 6 x 8 policy flew the paper's grid
+    # seeing other cells, without a word (a Q-table had refused)
+    from fluxpilot.config.scenario import Grid, Source
+
+    small = PAPER.replace(grid=Grid(nx=6, ny=8), source=Source(x_m=250.0, y_m=550.0))
+    cfg = ppo.PPOConfig(episodes=64, flights=64, seed=0, hidden=(8, 8))
+    pol = ppo.ppo_policy(small, cfg, ppo.train(small, cfg).arrays)
+    dyn = SamplingDynamics(PAPER, None)
+    with pytest.raises(ValueError, match=r"was built for a 6 x 8 grid of 16 observations, and "
+                                         r"a flight is at cell \(9, 9\) at step 0"):
+        evaluate(pol, dyn, (9, 9), flights=4, rng=np.random.default_rng(0))
+    assert evaluate(pol, SamplingDynamics(small, None), (5, 7), flights=4,
+                    rng=np.random.default_rng(0)).flights == 4

@@ -316,6 +316,9 @@ class Encoder:
         self.channels = len(maps)
         self.size = sum(p.width for p in self.parts)
         self._nx, self._ny = scenario.grid.nx, scenario.grid.ny
+        self.world = (scenario.grid.nx, scenario.grid.ny, scenario.flight.observations)
+        """(nx, ny, observations) of the scenario it encodes: a one-hot cell or step clips
+        outside them (a network flies the world it was trained in)."""
 
     def __call__(self, observation: Observation) -> np.ndarray:
         """The rows of a batch, shape (flights, size) float32 (module notes)."""

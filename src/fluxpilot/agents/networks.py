@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from fluxpilot.agents.base import BasePolicy
+from fluxpilot.agents.base import BasePolicy, check_in_table
 from fluxpilot.agents.encoders import Encoder, require_torch
 from fluxpilot.env.dynamics import Observation
 from fluxpilot.errors import FluxpilotError
@@ -396,6 +396,10 @@ class NetworkPolicy(BasePolicy):
         self.grid = grid
 
     def act(self, observation: Observation, action_mask, rng):
+        # another grid's cells, or a longer flight's steps, would be encoded as this one's
+        # edge (a one-hot clips): refused, as for a Q-table
+        check_in_table(self.name, self.encoder.world, observation.x, observation.y,
+                       observation.t)
         if self.threads is not None:
             set_threads(self.threads)
         x = self.encoder(observation)
