@@ -215,6 +215,11 @@ def test_evaluate_json_has_the_documented_keys(run_dir, capsys):
     assert main(["evaluate", "random", "--start", "upwind", "--flights", "5", "--seed", "7",
                  "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["seed"] == 7
+    # one flight of random agrees with itself: it had printed that flight's cells as the path
+    assert main(["evaluate", "random", "--start", "upwind", "--flights", "1", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["path"] is None
+    assert main(["evaluate", "random", "--start", "upwind", "--flights", "1"]) == 0
+    assert "path: drawn at random for every flight" in capsys.readouterr().out
     assert main(["evaluate", "sideways", "--start", "upwind"]) == 2
     assert "grid, tomax, random, optimal" in capsys.readouterr().err
 

@@ -772,6 +772,8 @@ def cmd_evaluate(args) -> int:
     print("    " + " ".join(fx(float(v), 2) for v in res.crps_by_step))
     if res.path is not None:
         print(f"  path: {_format_path(res.path)}")
+    elif not policy.deterministic:
+        print("  path: drawn at random for every flight (the policy draws its moves)")
     else:
         print("  path: different for every flight")
     return 0

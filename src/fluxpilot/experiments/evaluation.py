@@ -329,6 +329,9 @@ def evaluate(policy: Policy, dynamics: SamplingDynamics, start, *, flights: int 
         first = cells[0] if first is None else first
         same = same and bool(np.all(cells == first))
         done += n
+    # a policy that draws its moves has no path, even where its flights happened to agree
+    # (one flight, say)
+    same = same and getattr(policy, "deterministic", True)
     path = [(int(x), int(y)) for x, y in first] if same else None
     steps = np.concatenate(steps)
     final = {m: np.concatenate(v) for m, v in finals.items()}
