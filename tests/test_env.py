@@ -161,6 +161,9 @@ def test_the_vector_env_takes_only_its_action_space():
     for bad in ([104, 5], [-1, 0], [0.5, 1]):
         with pytest.raises(ValueError, match="ints in 0-4"):
             venv.step(np.array(bad))
+    # a batch of another size: numpy's "cannot reshape array of size 3 into shape (2,)"
+    with pytest.raises(ValueError, match=r"one per environment, 2, got 3 \(shaped \(3,\)\)"):
+        venv.step(np.array([0, 1, 2]))
     obs = venv.step(np.array([0.0, 2.0]))[0]          # whole numbers of any dtype are moves
     assert obs[:, :2].tolist() == [[1, 0], [0, 1]]
     # per-flight true fluxes as an array

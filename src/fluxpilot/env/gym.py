@@ -370,7 +370,11 @@ class DroneFluxVectorEnv(_FlightsView, VectorEnv):
     def step(self, actions):
         if self._state is None:
             raise RuntimeError("call reset() before step()")
-        actions = np.asarray(actions).reshape(self.num_envs)
+        actions = np.asarray(actions)
+        if actions.size != self.num_envs:
+            raise ValueError(f"actions must be one per environment, {self.num_envs}, got "
+                             f"{actions.size} (shaped {actions.shape})")
+        actions = actions.reshape(self.num_envs)
         if not np.issubdtype(actions.dtype, np.number) or np.any(
                 (actions < 0) | (actions > 4) | (actions != np.floor(actions))):
             # the dynamics read 5.. as transits to any cell: not this space's actions
