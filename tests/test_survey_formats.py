@@ -880,3 +880,31 @@ def test_a_bad_flag_value_is_blamed_on_the_flag_not_the_log_map_file(tmp_path):
     with pytest.raises(InputFileError, match=r"m.toml: \[log\] gas_column = 'co2 ' is not "
                        r"allowed: .* without commas or spaces at its ends"):
         formats.load_log_options(m)
+
+
+@pytest.mark.parametrize("spelt, default, key", [
+    ("windspeed (m/s)", "windspeed", "wind_speed_column"),
+    ("Wind_Dir [deg]", "winddir", "wind_dir_column"),
+    ("temperature [C]", "temperature", "temperature_column"),
+    ("pressure_hpa", "pressure", "pressure_column"),
+    ("Timestamp (UTC)", "timestamp", "time_column")])
+def test_a_gasflux_column_spelt_another_way_is_named_not_left_out(tmp_path, flight, spelt,
+                                                                   default, key):
+    # a header with units in its names had been read without its wind, air or times, the
+    # plume under the scenario's: 249.0 for a log whose own wind gave 327.8, no warning
+    text = gasflux_text(flight, wind=(6.0, 320.0))
+    head, rest = text.split("\n", 1)
+    p = tmp_path / "units.csv"
+    p.write_text(head.replace(default, spelt, 1) + "\n" + rest)
+    with pytest.raises(InputFileError, match=re.escape(
+            f"the header has '{spelt.lower()}', not GasFlux's '{default}'") + ".*" + re.escape(
+            f"name it with [log] {key} = '{spelt.lower()}'")):
+        formats.read_flight_log(p, SITE)
+    # named, it is read as the default was
+    named = formats.read_flight_log(p, SITE, formats.LogOptions(**{key: spelt}))
+    plain = tmp_path / "plain.csv"
+    plain.write_text(text)
+    ref = formats.read_flight_log(plain, SITE)
+    for field in ("wind_speed_m_s", "wind_direction_deg", "temperature_c", "pressure_hpa",
+                  "time_s"):
+        np.testing.assert_array_equal(getattr(named, field), getattr(ref, field))

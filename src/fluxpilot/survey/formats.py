@@ -99,6 +99,12 @@ _FLAGS = {"gas_column": "--gas-column", "gas_field": "--gas-field"}
 _GASFLUX_OPTIONAL = {"time": "time_column", "wind_speed_m_s": "wind_speed_column",
                      "wind_direction_deg": "wind_dir_column",
                      "temperature_c": "temperature_column", "pressure_hpa": "pressure_column"}
+_GASFLUX_WHAT = {"time": "readings' times", "wind_speed_m_s": "wind speed",
+                 "wind_direction_deg": "wind direction", "temperature_c": "air temperature",
+                 "pressure_hpa": "air pressure"}
+_UNIT_TAIL = re.compile(r"^[a-z]{0,4}$")
+"""What may follow an optional column's default name in a header cell that is taken for it
+(``windspeed (m/s)``, ``pressure_hpa``, ``Timestamp UTC``): a unit's letters or none."""
 _WIND_TOPICS = ("wind", "wind_estimate")
 """PX4's wind estimate topic, newest name first (``wind_estimate`` before PX4 1.14), both
 with ``windspeed_north`` and ``windspeed_east``: tried in turn when ``wind_topic`` is
@@ -367,7 +373,9 @@ def gasflux_columns(header: list[str], options: LogOptions, scenario: Scenario,
             continue
         if col.lower() in header:
             columns[ours] = col
-        elif col != getattr(default, key):
+        elif col == getattr(default, key):
+            _refuse_near_name(header, col, ours, key, name)
+        else:
             near = difflib.get_close_matches(col.lower(), header, n=1, cutoff=0.6)
             hint = f"; did you mean '{near[0]}'?" if near else ""
             raise InputFileError(f"{name}: the header has no column {quote(col)}, which [log] "
@@ -381,6 +389,29 @@ def gasflux_columns(header: list[str], options: LogOptions, scenario: Scenario,
                              "both its speed and direction, or read the log without it (the "
                              f"plume then takes the scenario's) with [log] {key} = \"\"")
     return columns
+
+
+def _refuse_near_name(header: list[str], default: str, ours: str, key: str, name: str) -> None:
+    """Refuse a GasFlux header whose cell spells an optional column's ``default`` name
+    another way (``wind speed (m/s)``, ``temperature [C]``, ``pressure_hpa``): a reader
+    taking only the default name would leave the log's wind, air or times out without a
+    word, and the plume would take the scenario's in their place.
+
+    Raises
+    ------
+    InputFileError
+        Naming the cell and the ``[log]`` key that takes it, or leaves the column out.
+    """
+    want = re.sub(r"[^a-z0-9]", "", default.lower())
+    for cell in header:
+        bare = re.sub(r"[^a-z0-9]", "", re.sub(r"[(\[].*?[)\]]", "", cell))
+        if bare.startswith(want) and _UNIT_TAIL.match(bare[len(want):]):
+            what = _GASFLUX_WHAT[ours]
+            raise InputFileError(
+                f"{name}: the header has {quote(cell)}, not GasFlux's {default!r}, the "
+                f"{what} this reader takes: name it with [log] {key} = {quote(cell)}, or "
+                f"leave the {what} out with [log] {key} = \"\"" + (
+                    " (the plume then takes the scenario's)" if ours != "time" else ""))
 
 
 def read_flight_log(path: str | os.PathLike, scenario: Scenario,
