@@ -194,6 +194,12 @@ def test_readings_far_from_the_flight_altitude_are_reported():
     high = replace(obs, z_m=np.full(len(obs), 40.0))
     res = infer.infer_flux(high, PAPER, rng=0)
     assert any("30 m away from the scenario's flight altitude of 10 m" in w for w in res.warnings)
+    # 40 m is a height one might fly; 110 m (100 m of ground above sea level) says what it
+    # likely is: the flux had come out at 4e14 with only the ensemble's disagreement said
+    assert not any("above sea level" in w for w in res.warnings)
+    asl = infer.infer_flux(replace(obs, z_m=obs.z_m + 100.0), PAPER, rng=0)
+    assert any("about 100 m away" in w and "altitudes above sea level, subtract the ground's"
+               in w for w in asl.warnings)
 
 
 @settings(max_examples=100, deadline=None)

@@ -499,7 +499,11 @@ def infer_flux(obs: Observations, scenario: Scenario, *,
         warnings.append(f"the readings were taken about {dz:.3g} m away from the scenario's "
                         f"flight altitude of {alt:g} m (grid.altitude_m): the footprints are "
                         "computed at the readings' heights, but the scenario's plans and "
-                        "policies fly at that altitude")
+                        "policies fly at that altitude"
+                        # GPS altitude in place of height: tens of metres up, a flux 1e14
+                        + ("; if the log's heights are altitudes above sea level, subtract "
+                           "the ground's: a log's heights are above the ground"
+                           if np.median(obs.z_m) - alt > max(50.0, 4 * alt) else ""))
     warnings.extend(log_warnings(obs, s))
     background = None
     if sb > 0:
