@@ -634,3 +634,32 @@ def test_a_plan_csv_with_blank_lines_names_the_right_line(tmp_path):
     p.write_text("\n\nwaypoint,cell_x\n0,1\n")
     with pytest.raises(InputFileError, match=r"p.csv, line 3: no column cell_y"):
         plans.read_path(p)
+
+
+@pytest.mark.parametrize("text, said", [
+    # a second header line where two logs were joined: "'x_m' is not a number" alone
+    ("x_m,y_m,z_m,co2_ppm\n250,750,10,600\nx_m,y_m,z_m,co2_ppm\n250,750,10,600\n",
+     "line 3: x_m = 'x_m' is not allowed: not a number; expected metres along the grid's x "
+     "axis"),
+    ("time,x_m,y_m,z_m,co2_ppm\n0,250,750,10,600\ntime,250,750,10,600\n",
+     "the line repeats the header (logs joined end to end?): remove it"),
+    # a CO2 log in ppb: the range alone had not said which unit
+    ("x_m,y_m,z_m,co2_ppm\n250,750,10,405158.2\n",
+     "; a reading in ppb is 1000 times its ppm: divide the column by 1000"),
+    # a time of day without its date
+    ("time,x_m,y_m,z_m,co2_ppm\n23:50:00,250,750,10,600\n",
+     "not a time; expected seconds (a finite number) or an ISO 8601 time such as "
+     "2024-06-01T10:15:00Z; a time of day needs its date (2024-06-01T23:50:00)"),
+    # seconds of the day passing midnight: "rows must be in the order" of rows that were
+    ("time,x_m,y_m,z_m,co2_ppm\n86390,250,750,10,600\n0,250,750,10,600\n",
+     "seconds of the day start again at midnight: add 86400 to the readings after it"),
+    # a comma ending the header line
+    ("x_m,y_m,z_m,co2_ppm,\n250,750,10,600,\n",
+     "column 5 of the header has no name (allowed columns: x_m, y_m, z_m, lat, lon, alt_m, "
+     "co2_ppm, time, sigma_ppm, wind_speed_m_s, wind_direction_deg, temperature_c, "
+     "pressure_hpa); a comma at the end of the header line makes an empty last column"),
+])
+def test_field_equipment_mistakes_are_named(text, said):
+    with pytest.raises(InputFileError) as err:
+        fieldlog.parse_log(text, PAPER, name="f.csv")
+    assert said in str(err.value), str(err.value)

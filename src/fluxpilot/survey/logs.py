@@ -94,6 +94,7 @@ import difflib
 import io
 import math
 import os
+import re
 import sys
 from dataclasses import dataclass, field, fields, replace
 from datetime import datetime
@@ -506,7 +507,9 @@ def _header(row: list[str], name: str, line: int,
     for n, col in enumerate(cols, start=1):
         if not col:
             _fail(name, line, None, None, f"column {n} of the header has no name "
-                  f"(allowed columns: {allowed})")
+                  f"(allowed columns: {allowed})" + (
+                      "; a comma at the end of the header line makes an empty last column: "
+                      "remove it" if n == len(cols) else ""))
         if col not in COLUMNS:
             near = difflib.get_close_matches(col, COLUMNS, n=1, cutoff=0.6)
             hint = _separator_hint(cols) or (f"; did you mean '{near[0]}'?" if near else "")
@@ -593,19 +596,30 @@ def _float(t: str) -> float:
 
 
 def _number(text: str, name: str, line: int, column: str, lo: float, hi: float,
-            allowed: str) -> float:
+            allowed: str, above: str = "") -> float:
+    """The number in one cell, within [lo, hi]; ``above`` is said after a value over ``hi``
+    (a likely unit)."""
     t = text.strip()
     if not t:
         _fail(name, line, column, text, f"the cell is empty; expected {allowed}")
     try:
         v = _float(t)
     except ValueError:
-        _fail(name, line, column, t, f"not a number; expected {allowed}")
+        _fail(name, line, column, t, f"not a number; expected {allowed}"
+              + _repeated_header(t, column))
     if not math.isfinite(v):
         _fail(name, line, column, t, f"must be finite; expected {allowed}")
     if v < lo or v > hi:
-        _fail(name, line, column, t, f"out of range; expected {allowed}")
+        _fail(name, line, column, t, f"out of range; expected {allowed}"
+              + (above if v > hi else ""))
     return v
+
+
+def _repeated_header(text: str, column: str) -> str:
+    """The hint for a cell that holds its column's own name: a header line again, as where
+    logs were joined end to end."""
+    return ("; the line repeats the header (logs joined end to end?): remove it"
+            if text.strip().lower() == column.strip().lower() else "")
 
 
 def _time(text: str, name: str, line: int, column: str = "time"
@@ -625,7 +639,10 @@ def _time(text: str, name: str, line: int, column: str = "time"
     try:
         return "iso", datetime.fromisoformat(t)
     except ValueError:
-        _fail(name, line, column, t, f"not a time; expected {allowed}")
+        clock = re.fullmatch(r"\d{1,2}:\d{2}(:\d{2}(\.\d+)?)?", t)
+        _fail(name, line, column, t, f"not a time; expected {allowed}"
+              + ("; a time of day needs its date (2024-06-01T" + t + ")" if clock else "")
+              + _repeated_header(t, column))
 
 
 def parse_log(text: str, scenario: Scenario, *, name: str = "<flight log>",
@@ -757,7 +774,8 @@ def parse_log(text: str, scenario: Scenario, *, name: str = "<flight log>",
                                              -height_offset_m, MAX_ALTITUDE_M - height_offset_m,
                                              heights)
         c[r] = _number(row[idx["co2_ppm"]], name, line, label["co2_ppm"], 0, MAX_PPM,
-                       f"a concentration in ppm, 0 to {MAX_PPM:g}")
+                       f"a concentration in ppm, 0 to {MAX_PPM:g}",
+                       "; a reading in ppb is 1000 times its ppm: divide the column by 1000")
         if sigma is not None:
             sigma[r] = _number(row[idx["sigma_ppm"]], name, line, label["sigma_ppm"],
                                MIN_SIGMA_PPM, MAX_PPM,
@@ -851,12 +869,17 @@ def parse_log(text: str, scenario: Scenario, *, name: str = "<flight log>",
             # an hour in the flight reads as an hour back
             dst = (kind == "iso" and not any(aware)
                    and abs(time_s[r] - time_s[r - 1] + 3600.0) < 600.0)
+            # seconds of the day start again at midnight
+            midnight = (kind == "seconds" and time_s[r - 1] < 86400.0
+                        and abs(time_s[r] - time_s[r - 1] + 86400.0) < 3600.0)
             _fail(name, int(lines[r]), label["time"], rows[r][1][idx["time"]].strip(),
                   f"earlier than the reading before it (line {int(lines[r - 1])}); rows must "
                   "be in the order the readings were taken"
                   + ("; ISO times without a time zone are read as one clock, so a local "
                      "clock set back an hour (the end of daylight saving) reads so: log UTC "
-                     "times or times with their offset" if dst else ""))
+                     "times or times with their offset" if dst else "")
+                  + ("; seconds of the day start again at midnight: add 86400 to the "
+                     "readings after it, or log ISO times with their date" if midnight else ""))
         if kind == "seconds" and time_s[-1] - time_s[0] > MAX_LOG_SPAN_S:
             _fail(name, int(lines[-1]), label["time"], rows[-1][1][idx["time"]].strip(),
                   f"{(time_s[-1] - time_s[0]) / 86400:.3g} days after the first reading's "
