@@ -394,3 +394,15 @@ def test_reset_refuses_a_source_cell_where_the_source_is_known_and_a_bad_count()
     for n in (-2, 0, 2.5, True):
         with pytest.raises(ValueError, match=r"`flights` must be an integer >= 1"):
             dyn.reset(n, np.random.default_rng(0))
+
+
+def test_the_survey_view_of_a_known_source_defaults_to_the_papers_reward():
+    # its docstring said a known source "takes the paper's rewards instead", and reward=None
+    # (the default) had refused the paper's scenario with kl-joint's posterior over cells
+    from fluxpilot.env.gym import DroneSurveyEnv
+
+    env = DroneSurveyEnv(scenario="paper")
+    assert env.dynamics.reward.name == "crps"
+    env.reset(seed=0)
+    assert np.isfinite(env.step(4)[1])
+    assert DroneSurveyEnv().dynamics.reward.name == "kl-joint"

@@ -436,6 +436,13 @@ def train(scenario: Scenario, config: PPOConfig, state: NeuralTrainingState | No
     TrainingInterrupted
         On a stop request or a KeyboardInterrupt, with the state after the last completed
         iteration.
+    ContractError
+        A teacher's action the mask forbids or outside the actions (a ``FluxpilotError``).
+    FluxpilotError
+        A batch that cannot be learned from: a registered reward not finite, too many
+        beliefs the inference could not follow (:func:`check_nonfinite`), a loss or
+        gradient not finite, a teacher beyond the actor's reach. No state comes with it:
+        the last checkpoint (``checkpoint``) is the state to resume from.
     """
     config = config.resolved(scenario)
     set_threads(config.threads)

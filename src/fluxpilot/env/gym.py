@@ -179,13 +179,18 @@ class _FlightsView:
     default_scenario = None
     default_reward = "crps"
 
+    def _default_reward(self) -> str:
+        """The reward ``reward=None`` names: the view's, or the paper's ``crps`` where the
+        scenario's source is known (the survey's scores a posterior over cells)."""
+        return self.default_reward if not self.scenario.source.known else "crps"
+
     def _configure(self, scenario, reward: str | None, start,
                    flux) -> tuple[spaces.Space, spaces.Space]:
         self.scenario = _scenario_arg(self.default_scenario if scenario is None else scenario)
         # None is the view's default, never "no reward": the dynamics read None as a batch
         # stepped without one (evaluation), which a learner would see as a reward of 0
         self.dynamics = SamplingDynamics(self.scenario,
-                                         self.default_reward if reward is None else reward)
+                                         self._default_reward() if reward is None else reward)
         self._start = _start_arg(self.scenario, start)
         self._flux = _flux_arg(flux)
         _warn_tail(self.dynamics, self._flux)
@@ -473,8 +478,8 @@ class DroneSurveyEnv(_SurveyView, DroneFluxEnv):
     By name: ``kl-joint`` (default, also for ``reward=None``), ``entropy-joint``,
     ``crps-flux`` (estimated from 256 draws of the flux marginal: unbiased, its sd about
     9% of its value), ``location``,
-    ``location-entropy`` (:mod:`fluxpilot.env.rewards`). A scenario with a known source
-    takes the paper's rewards instead.
+    ``location-entropy``, ``crps-flux-gain`` (:mod:`fluxpilot.env.rewards`). A scenario with
+    a known source takes the paper's rewards instead (``crps`` for ``reward=None``).
 
     ## Starting State
     A start cell uniform over the edge cells (or ``start=``), the weather drawn, the source
@@ -493,7 +498,7 @@ class DroneSurveyEnv(_SurveyView, DroneFluxEnv):
     * v0: issue 9's survey world.
     """
 
-    def __init__(self, scenario=None, reward: str | None = "kl-joint", start=None, flux=None,
+    def __init__(self, scenario=None, reward: str | None = None, start=None, flux=None,
                  render_mode=None):
         super().__init__(scenario, reward, start, flux, render_mode)
 
@@ -502,6 +507,6 @@ class DroneSurveyVectorEnv(_SurveyView, DroneFluxVectorEnv):
     """``num_envs`` survey flights stepping together (the native vector env of
     ``fluxpilot/DroneSurvey-v0``); autoreset ``NEXT_STEP`` as :class:`DroneFluxVectorEnv`."""
 
-    def __init__(self, num_envs: int = 1, scenario=None, reward: str | None = "kl-joint",
+    def __init__(self, num_envs: int = 1, scenario=None, reward: str | None = None,
                  start=None, flux=None, render_mode=None):
         super().__init__(num_envs, scenario, reward, start, flux, render_mode)

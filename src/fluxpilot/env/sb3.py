@@ -53,7 +53,8 @@ class SB3VecEnv(VecEnv):
         built-in survey).
     reward : str, optional
         Reward by name; default ``crps`` (the paper's world), ``kl-joint`` with
-        ``survey=True`` (as the Gymnasium environments).
+        ``survey=True`` where the source is at an unknown cell (as the Gymnasium
+        environments).
     start, flux
         Fixed start cell / true flux, as for the Gymnasium environments (default drawn).
     survey : bool
