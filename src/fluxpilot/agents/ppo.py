@@ -428,6 +428,8 @@ def train(scenario: Scenario, config: PPOConfig, state: NeuralTrainingState | No
         Called after every iteration with ``{"return": mean recent return, ...}``.
     checkpoint : callable(NeuralTrainingState), optional
         Called with a consistent state about every ``checkpoint_every`` episodes.
+    checkpoint_every : int
+        Episodes between checkpoints (100,000 by default).
     stop : callable() -> bool, optional
         Asked before every iteration; true stops the training there.
 

@@ -347,6 +347,8 @@ def train(scenario: Scenario, config: QLearningConfig, state: TrainingState | No
         Called after every batch.
     checkpoint : callable(TrainingState), optional
         Called with a consistent state about every ``checkpoint_every`` episodes.
+    checkpoint_every : int
+        Episodes between checkpoints (100,000 by default).
     stop : callable() -> bool, optional
         Asked before every batch; when it returns true the training stops there. A caller
         whose signal handlers only set a flag (:func:`fluxpilot.experiments.signals.stop_on_signals`)

@@ -252,6 +252,8 @@ def evaluate(policy: Policy, dynamics: SamplingDynamics, start, *, flights: int 
         the same whatever reward it carries).
     start : (int, int)
         Start cell.
+    start_name : str, optional
+        The start's name (``upwind``), kept in the result for its tables.
     flights : int
         Number of flights (each with its own prior, noise and, in a survey, weather and
         source cell).

@@ -1633,6 +1633,10 @@ def run_sweep(sweep: Sweep, out: str | os.PathLike, *, jobs: int | None = None,
         Recompute every cell, replacing its folder; write into a non-empty foreign folder.
     stream : text stream, optional
         Where the progress line goes (stderr by default).
+    show_progress : bool
+        Draw the progress line at all.
+    command : str
+        The command line that ran the sweep, recorded in its trainings' run folders.
 
     Returns
     -------
