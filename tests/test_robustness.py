@@ -259,6 +259,25 @@ def test_a_name_too_long_for_the_file_system_is_one_line(tmp_path):
     assert "(300 bytes; at most" in err and err.count("(") == err.count(")")
 
 
+def test_output_names_of_any_bytes_slashes_and_wide_characters(tmp_path):
+    # a name with a byte that is not UTF-8 had crashed every single-file output with a
+    # UnicodeEncodeError traceback; "plans/" had written a file named plans; a 252-byte name
+    # of 4-byte characters had been "too long" (its temporary file's name was over 255)
+    odd = tmp_path / os.fsdecode(b"\xff.png")
+    code, _, err = _run(["field", "--plot", odd])
+    assert code == 0 and odd.is_file(), err
+    long_odd = tmp_path / os.fsdecode(b"\xff" * 300)
+    _one_line_refusal(*_run(["train", "--reward", "kl", "--episodes", "100", "--quiet",
+                             "--out", long_odd])[::2])
+    code, _, err = _run(["plan", "grid", "--start", "upwind", "--out", f"{tmp_path}/plans/"])
+    _one_line_refusal(code, err)
+    assert "ends in '/', which names a folder" in err and not (tmp_path / "plans").exists()
+    wide = tmp_path / ("\U0001F332" * 62 + ".csv")              # 252 bytes
+    code, _, err = _run(["plan", "grid", "--start", "upwind", "--out", wide])
+    assert code == 0 and wide.is_file(), err
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([odd.name, wide.name])
+
+
 def _race_writer(folder, files, barrier, won):
     from fluxpilot.files import OutputExistsError, write_text
 

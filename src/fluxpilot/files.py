@@ -43,6 +43,16 @@ MAX_ARRAY_BYTES = 8 * 2**30
 _TMP_PREFIX_CHARS = 64  # of the destination's name in a temporary file's name
 
 
+def _tmp_prefix(name: str) -> str:
+    """The start of ``name`` a temporary file's name repeats: at most
+    :data:`_TMP_PREFIX_CHARS` characters and as many bytes (a name of 4-byte characters,
+    itself under 255 bytes, had made a temporary name over the limit)."""
+    head = name[:_TMP_PREFIX_CHARS]
+    while len(os.fsencode(head)) > _TMP_PREFIX_CHARS:
+        head = head[:-1]
+    return head
+
+
 def temporary_of(name: str, targets) -> bool:
     """Whether the file name ``name`` is the temporary file that an atomic write of one of
     the file names ``targets`` (:func:`atomic_path`: ``.NAME.XXXXXXXX.ext``, mkstemp's 8
@@ -58,7 +68,7 @@ def temporary_of(name: str, targets) -> bool:
     """
     if re.fullmatch(r"\.fluxpilot-probe\.[a-z0-9_]{8}", name):
         return True
-    return any(re.fullmatch(re.escape(f".{t[:_TMP_PREFIX_CHARS]}.") + r"[a-z0-9_]{8}"
+    return any(re.fullmatch(re.escape(f".{_tmp_prefix(t)}.") + r"[a-z0-9_]{8}"
                             + re.escape(Path(t).suffix[:16] or ".tmp"), name)
                for t in targets)
 
@@ -89,12 +99,13 @@ def os_error(path, exc: OSError, doing: str = "cannot be written") -> InputFileE
     'out/a.png: cannot be written (Permission denied)'
     """
     if exc.errno == errno.ENAMETOOLONG:   # the longest part: a folder above may be the one
-        name = max(Path(path).parts or ("",), key=lambda part: len(part.encode()))
-        if len(name.encode()) <= _name_max(path):     # short parts, too many of them
+        # fsencode: a name's undecodable bytes are surrogates, which encode() refuses
+        name = max(Path(path).parts or ("",), key=lambda part: len(os.fsencode(part)))
+        if len(os.fsencode(name)) <= _name_max(path):     # short parts, too many of them
             return InputFileError(f"{shown_path(path)}: the path is too long for the file "
-                                  f"system ({len(str(path).encode())} bytes)")
+                                  f"system ({len(os.fsencode(str(path)))} bytes)")
         return InputFileError(f"{shown_path(path)}: the name is too long for the file "
-                              f"system ({len(name.encode())} bytes; at most "
+                              f"system ({len(os.fsencode(name))} bytes; at most "
                               f"{_name_max(path)} per file or folder name)")
     why = exc.strerror or str(exc) or type(exc).__name__
     err = InputFileError(f"{shown_path(path)}: {doing} ({why[:200]})")
@@ -161,6 +172,10 @@ def check_writable(path: str | os.PathLike, *, force: bool) -> Path:
         ``path`` is a folder, its folder is missing, not writable, or the name is too long.
     """
     p = Path(path)
+    if isinstance(path, str) and path.endswith(("/", os.sep)) and not p.is_dir():
+        # pathlib drops the slash: "plans/" would have become a file named plans
+        raise InputFileError(f"{shown_path(path)}: ends in '/', which names a folder, and this "
+                             "writes a file: give the file's name")
     try:
         # lexists: a dangling symbolic link is an existing name, replaced only with force
         exists, is_dir = os.path.lexists(p), p.is_dir()
@@ -179,7 +194,7 @@ def check_writable(path: str | os.PathLike, *, force: bool) -> Path:
         if blocking is not None:
             raise InputFileError(f"{p}: {blocking} is a file, not a folder")
         raise InputFileError(f"{p}: the folder {parent} does not exist")
-    if len(p.name.encode()) > _name_max(p):
+    if len(os.fsencode(p.name)) > _name_max(p):
         raise os_error(p, OSError(errno.ENAMETOOLONG, os.strerror(errno.ENAMETOOLONG)))
     try:  # the folder must take a new file (permissions, read-only file systems)
         fd, probe = tempfile.mkstemp(prefix=".fluxpilot-probe.", dir=parent)
@@ -222,7 +237,7 @@ def atomic_path(path: str | os.PathLike, *, force: bool = False, suffix: str | N
     p = check_writable(path, force=force)
     parent = p.parent if str(p.parent) else Path(".")
     try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{p.name[:_TMP_PREFIX_CHARS]}.",
+        fd, tmp = tempfile.mkstemp(prefix=f".{_tmp_prefix(p.name)}.",
                                    suffix=suffix or p.suffix[:16] or ".tmp", dir=parent)
         os.close(fd)
     except OSError as exc:
