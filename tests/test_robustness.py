@@ -1719,3 +1719,31 @@ def test_a_study_folder_keeps_a_users_files_under_its_names_and_drops_its_own_st
         prepare_report_folder(out, True, ours, "study")
         assert sorted(p.name for p in out.iterdir()) == [".keepme", ".scenario.toml.swp",
                                                           "runs"]
+
+
+def test_force_does_not_replace_the_commands_own_input(tmp_path, run_dir):
+    # simulate --out onto its --scenario, plan --out into the run folder it flies and infer
+    # --plot onto its log had replaced them under --force (a run then failed to load)
+    site = tmp_path / "site.toml"
+    site.write_text("[weather]\nwind_speed_m_s = 5.0\n")
+    kept = site.read_text()
+    code, _, err = _run(["simulate", "tomax", "--scenario", site, "--start", "upwind",
+                         "--flux", "250", "--out", site, "--force"])
+    _one_line_refusal(code, err)
+    assert "is this command's input (its --scenario)" in err and site.read_text() == kept
+    run = tmp_path / "run"
+    shutil.copytree(run_dir, run)
+    before = (run / "scenario.toml").read_bytes()
+    code, _, err = _run(["plan", run, "--start", "upwind", "--out", run / "scenario.toml",
+                         "--force", "--format", "csv"])
+    _one_line_refusal(code, err)
+    assert "is in the run folder" in err and (run / "scenario.toml").read_bytes() == before
+    log = tmp_path / "log.png"
+    assert _run(["simulate", "tomax", "--start", "upwind", "--flux", "250", "--out", log])[0] == 0
+    text = log.read_text()
+    code, _, err = _run(["infer", log, "--plot", log, "--force"])
+    _one_line_refusal(code, err)
+    assert "(its log)" in err and log.read_text() == text
+    # a new file, or one that is not an input, is written as before
+    assert _run(["plan", run, "--start", "upwind", "--out", tmp_path / "p.csv"])[0] == 0
+    assert _run(["plan", run, "--start", "upwind", "--out", tmp_path / "p.csv", "--force"])[0] == 0

@@ -17,6 +17,7 @@ import shlex
 import signal
 import sys
 import warnings
+from pathlib import Path
 from typing import Callable
 
 import numpy as np
@@ -233,7 +234,35 @@ def check_plot(args, *, replace: bool | None = None) -> None:
         from fluxpilot.viz.figures import figure_format
 
         figure_format(args.plot)
+        check_not_an_input(args, args.plot)
         check_writable(args.plot, force=args.force if replace is None else replace)
+
+
+_INPUTS = (("scenario", "its --scenario"), ("log", "its log"), ("log_map", "its --log-map"))
+"""The attributes of a command's arguments that name a file it reads, with their words."""
+
+
+def check_not_an_input(args, out) -> None:
+    """Refuse an output ``out`` that is a file the command reads: its ``--scenario``, its
+    log, its ``--log-map``, the file of a ``path:FILE`` policy, or a file of the run folder
+    it flies. ``--force`` would replace the input with the output (a trained run's
+    scenario.toml had become a plan, and the run could no longer be loaded)."""
+    if not out or out == "-" or not os.path.lexists(out):
+        return          # a new name replaces nothing
+    inputs = [(getattr(args, key, None), words) for key, words in _INPUTS]
+    policy = getattr(args, "policy", None)
+    if isinstance(policy, str) and policy.startswith("path:"):
+        inputs.append((policy[5:], "its policy's path file"))
+    elif isinstance(policy, str) and os.path.isdir(policy):
+        inside = Path(out).resolve().parent
+        if inside == Path(policy).resolve():
+            raise FluxpilotError(f"{out}: is in the run folder {policy} this command flies: "
+                                 "--force would replace one of its files; choose another name")
+    for given, words in inputs:
+        if (isinstance(given, (str, os.PathLike)) and os.path.isfile(given)
+                and os.path.samefile(given, out)):
+            raise FluxpilotError(f"{out}: is this command's input ({words}): --force would "
+                                 "replace it; choose another name")
 
 
 def _format_path(path) -> str:

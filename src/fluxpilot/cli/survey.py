@@ -176,9 +176,9 @@ def _read_log(args, s):
 # -- simulate ------------------------------------------------------------------------------
 
 def cmd_simulate(args) -> int:
-    from fluxpilot.cli.main import (_world_json, evaluation_draws, named_start, print_json,
-                                    resolve_policy_arg, start_words, warn, warnings_said,
-                                    world_words, write_stdout)
+    from fluxpilot.cli.main import (_world_json, check_not_an_input, evaluation_draws,
+                                    named_start, print_json, resolve_policy_arg, start_words,
+                                    warn, warnings_said, world_words, write_stdout)
     from fluxpilot.env.dynamics import SamplingDynamics
     from fluxpilot.errors import FluxpilotError
     from fluxpilot.experiments.budget import log_bytes, require_memory
@@ -195,6 +195,7 @@ def cmd_simulate(args) -> int:
         raise FluxpilotError("--json and --out - both want standard output: write the log to a "
                              "file, or leave --json out")
     if not to_stdout:
+        check_not_an_input(args, args.out)
         check_writable(args.out, force=args.force)
     require_memory(log_bytes(s, s.flight.observations), f"a log of {s.flight.observations:,} "
                    f"locations x {s.sensor.samples_per_observation:,} readings")
@@ -444,10 +445,10 @@ def _infer_location(args, s, obs) -> int:
 # -- plan ----------------------------------------------------------------------------------
 
 def cmd_plan(args) -> int:
-    from fluxpilot.cli.main import (_warn_off_plume, _world_json, drawn_world, named_start,
-                                    policy_flight, print_json, readings_note,
-                                    resolve_policy_arg, start_words, warnings_said,
-                                    world_words, write_stdout)
+    from fluxpilot.cli.main import (_warn_off_plume, _world_json, check_not_an_input,
+                                    drawn_world, named_start, policy_flight, print_json,
+                                    readings_note, resolve_policy_arg, start_words,
+                                    warnings_said, world_words, write_stdout)
     from fluxpilot.errors import FluxpilotError, ScenarioError
     from fluxpilot.files import check_writable, write_text
     from fluxpilot.survey.missions import plan_kml, plan_qgc
@@ -483,6 +484,7 @@ def cmd_plan(args) -> int:
                              "output here (no --out, or --out -), which has nothing to "
                              "overwrite: leave --force out")
     if args.out:
+        check_not_an_input(args, args.out)
         check_writable(args.out, force=args.force)
     flight = policy_flight(resolved, start)
     cells = flight.cells
