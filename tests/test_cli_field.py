@@ -371,3 +371,31 @@ def test_the_figures_refuse_what_they_cannot_draw_from_python():
     line = fig.axes[0].get_lines()[0]
     assert line.get_label() == "A (constant -3)" and np.allclose(line.get_ydata(), 0.5)
     example_worlds_figure(SURVEY, [world])             # a fitting world still draws
+
+
+def test_the_inference_figure_zooms_on_a_narrow_posterior_and_ends_its_axis_at_its_tails():
+    # an informative flight's posterior (246.8-259.1) had been a spike a few pixels wide on
+    # the prior's decades; a flight that saw nothing had an axis from 1e-3 to 1e6
+    from fluxpilot.config.scenario import PAPER
+    from fluxpilot.model.footprint import build_footprint
+    from fluxpilot.survey.infer import infer_flux
+    from fluxpilot.survey.logs import format_log, group_readings, parse_log
+    from fluxpilot.survey.simulate import simulate_log
+    from fluxpilot.viz.survey import inference_figure
+
+    fp = build_footprint(PAPER)
+    for cells, zoomed in (([(9, 0)] + [(2, 7)] * 15, True), ([(9, 0)] * 16, False)):
+        log = simulate_log(cells, PAPER, fp, flux=250.0, rng=1)
+        obs = group_readings(parse_log(format_log(log), PAPER), PAPER)
+        res = infer_flux(obs, PAPER, rng=0)
+        fig = inference_figure(PAPER, obs, res)
+        flux_ax = fig.axes[1]
+        insets = [a for a in fig.axes[1].child_axes if a.get_title().startswith("zoom")]
+        assert bool(insets) == zoomed
+        if zoomed:
+            lo, hi = insets[0].get_xlim()
+            assert lo < res.exact.lower < res.exact.upper < hi < 2 * res.exact.upper
+        left, right = flux_ax.get_xlim()
+        p = PAPER.prior        # within a decade of the prior's 4 sds
+        assert left > np.exp(p.log_mean - 4 * p.log_sd) / 10
+        assert right < np.exp(p.log_mean + 4 * p.log_sd) * 10

@@ -164,8 +164,11 @@ def inference_figure(scenario: Scenario, obs: Observations, result: Inference, *
     p = scenario.prior
     post = result.posterior
     ens = np.asarray(result.ensemble_log_flux)
-    lo = min(p.log_mean - 4 * p.log_sd, post.log_flux[0], ens.min())
-    hi = max(p.log_mean + 4 * p.log_sd, post.log_flux[-1], ens.max())
+    # the posterior's grid reaches far into its tails (a flight that saw nothing: 1e-3 to
+    # 1e6): the axis ends where its density is a thousandth of its peak
+    seen = post.log_flux[post.density >= 1e-3 * float(post.density.max())]
+    lo = min(p.log_mean - 4 * p.log_sd, seen[0], ens.min())
+    hi = max(p.log_mean + 4 * p.log_sd, seen[-1], ens.max())
     u = np.linspace(lo, hi, 2000)
     prior_density = (np.exp(-0.5 * ((u - p.log_mean) / p.log_sd) ** 2)
                      / (p.log_sd * np.sqrt(2 * np.pi)))
@@ -180,7 +183,7 @@ def inference_figure(scenario: Scenario, obs: Observations, result: Inference, *
                                   (result.enkf, PATH_COLOURS[1], "ES-MDA")):
         ax1.axvspan(summary.lower, summary.upper, color=colour, alpha=0.12,
                     label=f"90% interval, {name}")
-        ax1.axvline(summary.median, color=colour, ls="--", lw=1.2)
+        ax1.axvline(summary.median, color=colour, ls="--", lw=1.2, label=f"median, {name}")
     ax1.set_xscale("log")
     ax1.set_xlim(np.exp(lo), np.exp(hi))
     # log densities: a posterior a hundred times narrower than the prior stays readable
@@ -192,7 +195,42 @@ def inference_figure(scenario: Scenario, obs: Observations, result: Inference, *
     t = result.tonnes_per_year_per_flux
     ax1.set_title(f"posterior median {result.exact.median:.4g} mg m$^{{-2}}$ s$^{{-1}}$ = "
                   f"{result.exact.median * t:,.0f} t {scenario.gas.name}/yr", fontsize=9)
+    _zoom_posterior(ax1, post, ens, result, bins, per_member, hi - lo)
     # below the panel, as the map's: inside, a peak in the left half of the axis (where the
     # y limit puts the posterior's top) lay under it, with its median and intervals
     map_legend(ax1, fontsize=7, ncol=2)
     return fig
+
+
+ZOOM_BELOW = 0.05
+"""An informative flight's posterior spans less of the prior's log axis than this (its 90%
+intervals): the flux panel gets an inset on a linear axis around it."""
+
+
+def _zoom_posterior(ax, post, ens: np.ndarray, result: Inference, bins: np.ndarray,
+                    per_member: float, log_span: float) -> None:
+    """Where the posteriors' 90% intervals cover under :data:`ZOOM_BELOW` of the panel's
+    ln-flux span (``log_span``), an inset over them on a linear flux axis: on the prior's
+    decades they are a spike a few pixels wide (246.8-259.1 on 1.5-7,000)."""
+    lower = min(result.exact.lower, result.enkf.lower)
+    upper = max(result.exact.upper, result.enkf.upper)
+    if np.log(upper / lower) >= ZOOM_BELOW * log_span:
+        return
+    pad = 0.6 * (upper - lower)
+    a, b = max(lower - pad, 0.0), upper + pad
+    # in the upper corner away from the spike (the prior's peak lies lower, near the middle)
+    left, right = ax.get_xlim()
+    at = np.log(result.exact.median / left) / np.log(right / left)
+    inset = ax.inset_axes([0.03 if at > 0.5 else 0.63, 0.56, 0.34, 0.38])
+    inside = (post.flux >= a) & (post.flux <= b)
+    inset.plot(post.flux[inside], post.density[inside], color=PATH_COLOURS[0], lw=1.5)
+    inset.hist(np.exp(ens), bins=np.exp(bins), weights=np.full(ens.size, per_member),
+               color=PATH_COLOURS[1], alpha=0.45)
+    for summary, colour in ((result.exact, PATH_COLOURS[0]), (result.enkf, PATH_COLOURS[1])):
+        inset.axvspan(summary.lower, summary.upper, color=colour, alpha=0.12)
+        inset.axvline(summary.median, color=colour, ls="--", lw=1.0)
+    inset.set_xlim(a, b)
+    inset.set_ylim(0, None)
+    inset.tick_params(labelsize=6)
+    inset.set_title("zoom (linear flux axis)", fontsize=7)
+    inset.set_xlabel("mg m$^{-2}$ s$^{-1}$", fontsize=6, labelpad=1)
