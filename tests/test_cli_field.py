@@ -399,3 +399,27 @@ def test_the_inference_figure_zooms_on_a_narrow_posterior_and_ends_its_axis_at_i
         p = PAPER.prior        # within a decade of the prior's 4 sds
         assert left > np.exp(p.log_mean - 4 * p.log_sd) / 10
         assert right < np.exp(p.log_mean + 4 * p.log_sd) * 10
+
+
+def test_hover_counts_leave_the_cell_centre_and_the_legend_names_every_mark():
+    # three counts down the middle of the hotspot's cell had hidden where the paths arrive;
+    # the start square and the observation dots had no legend entry; the field figure's
+    # linear colours had shown only the hotspot of a 400-20,000 ppm field
+    from fluxpilot.config.scenario import PAPER
+    from fluxpilot.viz.figures import field_figure, path_figure
+
+    paths = {"a": [(0, 9), (1, 9), (1, 8), (2, 8)] + [(2, 7)] * 12,
+             "b": [(0, 0)] + [(2, 7)] * 15, "c": [(9, 0)] + [(2, 7)] * 15}
+    ax = path_figure(PAPER, paths).axes[0]
+    counts = [t for t in ax.texts if t.get_text().startswith("\u00d7")]
+    assert len(counts) == 3
+    c = PAPER.grid.cell_size_m
+    for t in counts:          # each in a corner band of the cell (2, 7), away from its centre
+        x, y = t.get_position()
+        fx, fy = x / c - 2, y / c - 7
+        assert min(fx, 1 - fx) < 0.1 and min(fy, 1 - fy) < 0.1, (fx, fy)
+    assert len({t.get_position() for t in counts}) == 3
+    labels = ax.get_legend().get_texts()
+    assert {"start", "observations"} <= {t.get_text() for t in labels}
+    fig = field_figure(PAPER, 25000.0)
+    assert any("log scale" in a.get_ylabel() for a in fig.axes)

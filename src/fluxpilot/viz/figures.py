@@ -273,33 +273,52 @@ def draw_path(ax, scenario: Scenario, cells: Sequence[Sequence[int]], *, colour:
 
     ``offset`` (m) shifts the line so that paths sharing cells stay visible side by side;
     ``hovers`` writes, in the path's colour, the number of observations taken in every cell
-    it observes more than once (``x6``), on line ``hover_slot`` of the cell (top to bottom) so
-    that the counts of several paths in one cell do not cover each other.
+    it observes more than once (``x6``), in corner ``hover_slot`` of the cell
+    (:func:`draw_hover_counts`) so that the counts of several paths in one cell do not cover
+    each other.
     """
     c = scenario.grid.cell_size_m
     cells = path_cells(cells, scenario, f"path {label!r}")
     xy = (cells + 0.5) * c + offset
-    ax.plot(xy[:, 0], xy[:, 1], color=colour, lw=lw, ls=ls, alpha=0.85, label=plain(label))
-    ax.plot(xy[0, 0], xy[0, 1], marker="s", color=colour, ms=7, ls="none")
+    ax.plot(xy[:, 0], xy[:, 1], color=colour, lw=lw, ls=ls, alpha=0.85, label=plain(label),
+            zorder=4)
+    ax.plot(xy[0, 0], xy[0, 1], marker="s", color=colour, ms=7, ls="none", zorder=4.5)
     if dots:
-        ax.plot(xy[:, 0], xy[:, 1], marker="o", color=colour, ms=4, ls="none")
+        ax.plot(xy[:, 0], xy[:, 1], marker="o", color=colour, ms=4, ls="none", zorder=4.5)
     if hovers:
         draw_hover_counts(ax, cells, c, colour=colour, slot=hover_slot)
 
 
 def draw_hover_counts(ax, cells: np.ndarray, cell_size_m: float, *, colour: str, slot: int = 0):
     """Write ``xn`` in every cell that ``cells`` (int ``(n, 2)``) observes ``n > 1`` times, in
-    ``colour``, on line ``slot`` (0-2, top to bottom) of the cell: a dot drawn over a dot does
-    not show that the drone hovered there."""
+    ``colour``, in corner ``slot`` (0-2: top left, top right, bottom left) of the cell: a dot
+    drawn over a dot does not show that the drone hovered there. The corners leave the
+    cell's centre, where the paths arrive, free (three lines down its middle had hidden
+    them)."""
     c = cell_size_m
     cells_t = [tuple(int(v) for v in cell) for cell in cells]
-    row = slot % 3
+    (fx, ha), (fy, va) = _HOVER_CORNERS[slot % 3]
     for cell in dict.fromkeys(cells_t):
         n = cells_t.count(cell)
         if n > 1:
-            ax.text((cell[0] + 0.06) * c, (cell[1] + 0.94 - 0.31 * row) * c, f"\u00d7{n}",
-                    color=colour, fontsize=7, fontweight="bold", ha="left", va="top",
-                    bbox=dict(boxstyle="round,pad=0.08", fc="white", ec="none", alpha=0.8))
+            ax.text((cell[0] + fx) * c, (cell[1] + fy) * c, f"\u00d7{n}",
+                    color=colour, fontsize=6, fontweight="bold", ha=ha, va=va,
+                    bbox=dict(boxstyle="round,pad=0.04", fc="white", ec="none", alpha=0.8),
+                    zorder=5)
+
+
+_HOVER_CORNERS = (((0.05, "left"), (0.95, "top")), ((0.95, "right"), (0.95, "top")),
+                  ((0.05, "left"), (0.05, "bottom")))
+"""Where :func:`draw_hover_counts` writes a count of slot 0, 1, 2 in a cell (a share of the
+cell from its lower left corner, and the text's alignment)."""
+
+
+def _marker_legend(ax, dots: bool = False) -> None:
+    """Legend entries for the marks every path shares: its start square and, with
+    ``dots``, its observations' dots (drawn in each path's colour)."""
+    ax.plot([], [], marker="s", color="0.35", ms=7, ls="none", label="start")
+    if dots:
+        ax.plot([], [], marker="o", color="0.35", ms=4, ls="none", label="observations")
 
 
 def field_figure(scenario: Scenario, flux: float, *, footprint: Footprint | None = None
@@ -307,7 +326,8 @@ def field_figure(scenario: Scenario, flux: float, *, footprint: Footprint | None
     """Heatmap of the concentration field at ``flux`` with the source and the noise isoline."""
     fig = Figure(figsize=(6.4, 5.2), layout="constrained")
     ax = fig.add_subplot()
-    draw_field(ax, scenario, flux, footprint=footprint)
+    # log colours, as a path's map: a field of 400 to 20,000 ppm had shown its hotspot alone
+    draw_field(ax, scenario, flux, log=True, footprint=footprint)
     ax.set_title(f"{plain(scenario.name)}: field at {flux:g} mg m$^{{-2}}$ s$^{{-1}}$, "
                  f"z = {scenario.grid.altitude_m:g} m")
     map_legend(ax, fontsize=8)
@@ -328,9 +348,10 @@ def path_figure(scenario: Scenario, paths: dict, *, title: str = "", flux: float
         draw_path(ax, scenario, cells, colour=PATH_COLOURS[i % len(PATH_COLOURS)], label=label,
                   dots=True, offset=(i - (len(paths) - 1) / 2) * 0.06 * scenario.grid.cell_size_m,
                   ls=LINE_STYLES[i % len(LINE_STYLES)], hover_slot=i)
+    _marker_legend(ax, dots=True)
     ax.set_title(f"{title or plain(scenario.name) + ': flight paths'}\nover the field at "
                  f"{flux:.4g} mg m$^{{-2}}$ s$^{{-1}}$", fontsize=10)
-    map_legend(ax, fontsize=8)
+    map_legend(ax, fontsize=8, ncol=3)      # four columns were wider than the figure
     return fig
 
 
@@ -438,6 +459,7 @@ def reward_figure(scenario: Scenario, title: str, paths: dict, grid_cells, poste
         draw_path(ax0, scenario, cells, colour=colours[label], label=label,
                   offset=(i - (n - 1) / 2) * 0.08 * scenario.grid.cell_size_m,
                   ls=LINE_STYLES[i % len(LINE_STYLES)], hover_slot=i)
+    _marker_legend(ax0)
     ax0.set_title(title)
     map_legend(ax0, fontsize=7)
 
@@ -454,7 +476,9 @@ def reward_figure(scenario: Scenario, title: str, paths: dict, grid_cells, poste
         for j, (m, s) in enumerate(zip(means, sds)):
             y = stats.lognorm.pdf(x, s=max(s, 1e-6), scale=np.exp(m))
             peak = max(peak, float(np.nanmax(y)))
-            ax1.plot(x, y, color=colour, alpha=0.45, lw=1, label=label if j == 0 else None)
+            # dotted: the grid's grey had been hard to tell from a start's colour
+            ax1.plot(x, y, color=colour, alpha=0.45, lw=1, label=label if j == 0 else None,
+                     ls=":" if label == "grid path" else "-")
     ax1.set_xlim(0, hi)
     ax1.set_xlabel(f"source flux [mg {scenario.gas.name} m$^{{-2}}$ s$^{{-1}}$]")
     ax1.set_ylabel("probability density [(mg m$^{-2}$ s$^{-1}$)$^{-1}$]")
