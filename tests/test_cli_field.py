@@ -395,6 +395,7 @@ def test_the_inference_figure_zooms_on_a_narrow_posterior_and_ends_its_axis_at_i
         if zoomed:
             lo, hi = insets[0].get_xlim()
             assert lo < res.exact.lower < res.exact.upper < hi < 2 * res.exact.upper
+            assert len(insets[0].get_yticks()) == 0      # no labels over the panel's axis
         left, right = flux_ax.get_xlim()
         p = PAPER.prior        # within a decade of the prior's 4 sds
         assert left > np.exp(p.log_mean - 4 * p.log_sd) / 10
@@ -423,3 +424,17 @@ def test_hover_counts_leave_the_cell_centre_and_the_legend_names_every_mark():
     assert {"start", "observations"} <= {t.get_text() for t in labels}
     fig = field_figure(PAPER, 25000.0)
     assert any("log scale" in a.get_ylabel() for a in fig.axes)
+
+
+def test_log_colours_without_a_background_start_four_decades_below_the_peak():
+    # background_ppm = 0 had put the log scale's floor at 1e-6 ppm: cells of no signal red
+    from dataclasses import replace
+
+    from fluxpilot.config.scenario import PAPER
+    from fluxpilot.model.footprint import build_footprint
+    from fluxpilot.viz.figures import field_figure
+
+    s = PAPER.replace(weather=replace(PAPER.weather, background_ppm=0.0))
+    peak = float(build_footprint(s).field(250.0).max())
+    mesh = field_figure(s, 250.0).axes[0].collections[0]
+    assert mesh.norm.vmin == pytest.approx(peak * 1e-4) and mesh.norm.vmax == pytest.approx(peak)

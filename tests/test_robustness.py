@@ -1747,3 +1747,15 @@ def test_force_does_not_replace_the_commands_own_input(tmp_path, run_dir):
     # a new file, or one that is not an input, is written as before
     assert _run(["plan", run, "--start", "upwind", "--out", tmp_path / "p.csv"])[0] == 0
     assert _run(["plan", run, "--start", "upwind", "--out", tmp_path / "p.csv", "--force"])[0] == 0
+
+
+def test_a_folder_named_like_a_baseline_is_not_taken_for_a_run_by_the_input_guard(
+        tmp_path, monkeypatch):
+    # `plan grid --out grid/plan.csv --force` had been refused as writing into "the run
+    # folder grid", though a folder without run.json flies the baseline
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "grid").mkdir()
+    for _ in range(2):
+        code, _, err = _run(["plan", "grid", "--start", "upwind", "--out", "grid/plan.csv",
+                             "--force"])
+        assert code == 0, err

@@ -902,6 +902,14 @@ def test_a_gasflux_column_spelt_another_way_is_named_not_left_out(tmp_path, flig
         formats.read_flight_log(p, SITE)
     # named, it is read as the default was
     named = formats.read_flight_log(p, SITE, formats.LogOptions(**{key: spelt}))
+    # another quantity of the same stem (a CPU's temperature, a gust) is not the column:
+    # it is left out, as before, not refused with advice that would read it as the air's
+    if default in ("temperature", "pressure"):
+        other = tmp_path / "other.csv"
+        other.write_text(head.replace(default, default + "_cpu", 1) + "\n" + rest)
+        log = formats.read_flight_log(other, SITE)
+        assert getattr(log, "temperature_c" if default == "temperature" else "pressure_hpa") \
+            is None
     plain = tmp_path / "plain.csv"
     plain.write_text(text)
     ref = formats.read_flight_log(plain, SITE)

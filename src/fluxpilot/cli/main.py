@@ -253,7 +253,8 @@ def check_not_an_input(args, out) -> None:
     policy = getattr(args, "policy", None)
     if isinstance(policy, str) and policy.startswith("path:"):
         inputs.append((policy[5:], "its policy's path file"))
-    elif isinstance(policy, str) and os.path.isdir(policy):
+    elif isinstance(policy, str) and os.path.isfile(os.path.join(policy, "run.json")):
+        # a run folder (a folder of a baseline's name without run.json flies the baseline)
         inside = Path(out).resolve().parent
         if inside == Path(policy).resolve():
             raise FluxpilotError(f"{out}: is in the run folder {policy} this command flies: "

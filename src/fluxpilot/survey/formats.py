@@ -102,9 +102,13 @@ _GASFLUX_OPTIONAL = {"time": "time_column", "wind_speed_m_s": "wind_speed_column
 _GASFLUX_WHAT = {"time": "readings' times", "wind_speed_m_s": "wind speed",
                  "wind_direction_deg": "wind direction", "temperature_c": "air temperature",
                  "pressure_hpa": "air pressure"}
-_UNIT_TAIL = re.compile(r"^[a-z]{0,4}$")
-"""What may follow an optional column's default name in a header cell that is taken for it
-(``windspeed (m/s)``, ``pressure_hpa``, ``Timestamp UTC``): a unit's letters or none."""
+_UNIT_TAILS = {"time": ("", "utc", "gmt", "z", "local"), "wind_speed_m_s": ("", "ms", "mps"),
+               "wind_direction_deg": ("", "deg", "degree", "degrees"),
+               "temperature_c": ("", "c", "degc", "celsius"),
+               "pressure_hpa": ("", "hpa", "mbar", "mb")}
+"""What may follow an optional column's default name (separators and bracketed units
+dropped) in a header cell taken for it: ``windspeed (m/s)``, ``pressure_hpa``, ``Timestamp
+UTC``; a CPU's ``temperature_cpu`` or a gust's ``windspeed_max`` is another quantity."""
 _WIND_TOPICS = ("wind", "wind_estimate")
 """PX4's wind estimate topic, newest name first (``wind_estimate`` before PX4 1.14), both
 with ``windspeed_north`` and ``windspeed_east``: tried in turn when ``wind_topic`` is
@@ -405,7 +409,7 @@ def _refuse_near_name(header: list[str], default: str, ours: str, key: str, name
     want = re.sub(r"[^a-z0-9]", "", default.lower())
     for cell in header:
         bare = re.sub(r"[^a-z0-9]", "", re.sub(r"[(\[].*?[)\]]", "", cell))
-        if bare.startswith(want) and _UNIT_TAIL.match(bare[len(want):]):
+        if bare.startswith(want) and bare[len(want):] in _UNIT_TAILS[ours]:
             what = _GASFLUX_WHAT[ours]
             raise InputFileError(
                 f"{name}: the header has {quote(cell)}, not GasFlux's {default!r}, the "

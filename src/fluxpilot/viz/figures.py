@@ -191,7 +191,10 @@ def draw_field(ax, scenario: Scenario, flux: float, *, log: bool = False, colorb
     xe = np.arange(g.nx + 1) * g.cell_size_m
     ye = np.arange(g.ny + 1) * g.cell_size_m
     bg = scenario.weather.background_ppm
-    norm = LogNorm(vmin=max(bg, 1e-6), vmax=max(field.max(), bg * 1.001 + 1e-6)) if log else None
+    # no background (background_ppm = 0): four decades below the peak, not 1e-6 ppm, or a
+    # cell of no signal is coloured as if it had some
+    low = bg if bg > 0 else max(float(field.max()) * 1e-4, 1e-6)
+    norm = LogNorm(vmin=low, vmax=max(field.max(), low * 1.001 + 1e-6)) if log else None
     mesh = ax.pcolormesh(xe, ye, field.T, cmap="Reds", norm=norm, edgecolors="white",
                          linewidth=0.3)
     if colorbar:

@@ -232,5 +232,6 @@ def _zoom_posterior(ax, post, ens: np.ndarray, result: Inference, bins: np.ndarr
     inset.set_xlim(a, b)
     inset.set_ylim(0, None)
     inset.tick_params(labelsize=6)
+    inset.set_yticks([])        # its labels had printed over the panel's own axis
     inset.set_title("zoom (linear flux axis)", fontsize=7)
     inset.set_xlabel("mg m$^{-2}$ s$^{-1}$", fontsize=6, labelpad=1)
