@@ -610,6 +610,43 @@ def test_an_interrupt_during_an_import_is_raised_when_the_import_is_over(tmp_pat
     assert r.stdout.strip() == "raised after the import: True SIGINT", r.stdout + r.stderr
 
 
+def test_an_interrupt_inside_numba_or_llvmlite_is_raised_once_back_in_our_code(tmp_path):
+    # raised in llvmlite's callbacks from C while numba compiled a kernel, it was reported
+    # as "Exception ignored" and the command went on to exit 0 (or freeing the half-built
+    # module segfaulted); a frame of those packages is stood in for by its module name
+    code = ("import os, signal, sys, time\n"
+            "from fluxpilot.experiments.signals import interrupts_recorded\n"
+            "g = {'__name__': 'llvmlite.binding.shim', 'os': os, 'signal': signal, "
+            "'time': time}\n"
+            "exec('def busy():\\n    os.kill(os.getpid(), signal.SIGINT)\\n"
+            "    t = time.perf_counter()\\n    while time.perf_counter() - t < 0.3:\\n"
+            "        pass\\n    return True\\n', g)\n"
+            "done = False\n"
+            "try:\n    with interrupts_recorded() as request:\n        done = g['busy']()\n"
+            "        time.sleep(5)\n    print('not raised')\nexcept KeyboardInterrupt:\n"
+            "    print('raised after the compiler:', done, request.name)\n")
+    r = _python_module(tmp_path, "compiler_interrupt", code)
+    assert r.stdout.strip() == "raised after the compiler: True SIGINT", r.stdout + r.stderr
+
+
+def test_an_interrupt_right_after_a_temporary_file_is_made_leaves_no_file(tmp_path):
+    # a SIGINT between making the writability probe (or the atomic write's temporary file)
+    # and the code that removes it had left .fluxpilot-probe.XXXXXXXX in the output folder
+    (tmp_path / "o").mkdir()
+    for prefix in ("probe", ".p.csv."):
+        code = ("import os, signal, tempfile\nimport fluxpilot.files as F\n"
+                "real = tempfile.mkstemp\n"
+                "def mk(*a, **k):\n    r = real(*a, **k)\n"
+                f"    if {prefix!r} in k.get('prefix', ''):\n"
+                "        os.kill(os.getpid(), signal.SIGINT)\n    return r\n"
+                "F.tempfile.mkstemp = mk\nfrom fluxpilot.cli.main import main\n"
+                f"print(main(['plan', 'grid', '--start', 'upwind', '--out', "
+                f"{str(tmp_path / 'o' / 'p.csv')!r}]))\n")
+        r = _python_module(tmp_path, f"held_{prefix.strip('.').replace('.', '_')}", code)
+        assert r.stdout.strip() == "130", r.stdout + r.stderr
+        assert list((tmp_path / "o").iterdir()) == [], r.stderr
+
+
 # -- 5. no dead-end folders ------------------------------------------------------------------
 
 def _training_past_its_first_checkpoint(out: Path) -> subprocess.Popen:

@@ -21,6 +21,7 @@ import json
 import math
 import os
 import re
+import signal
 import stat
 import tempfile
 import time
@@ -197,12 +198,28 @@ def check_writable(path: str | os.PathLike, *, force: bool) -> Path:
     if len(os.fsencode(p.name)) > _name_max(p):
         raise os_error(p, OSError(errno.ENAMETOOLONG, os.strerror(errno.ENAMETOOLONG)))
     try:  # the folder must take a new file (permissions, read-only file systems)
-        fd, probe = tempfile.mkstemp(prefix=".fluxpilot-probe.", dir=parent)
-        os.close(fd)
-        os.unlink(probe)
+        with _signals_held():        # a Ctrl-C between the two had left the probe behind
+            fd, probe = tempfile.mkstemp(prefix=".fluxpilot-probe.", dir=parent)
+            os.close(fd)
+            os.unlink(probe)
     except OSError as exc:
         raise os_error(p, exc) from None
     return p
+
+
+@contextlib.contextmanager
+def _signals_held() -> Iterator[None]:
+    """SIGINT and SIGTERM held back for a few system calls (delivered at the end): an
+    interrupt between making a temporary file and the ``try`` that removes it would leave
+    the file in the user's folder. Where threads cannot mask signals, nothing is held."""
+    if not hasattr(signal, "pthread_sigmask"):
+        yield
+        return
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
 
 def _place_new(tmp: Path, p: Path) -> None:
@@ -236,14 +253,16 @@ def atomic_path(path: str | os.PathLike, *, force: bool = False, suffix: str | N
     """
     p = check_writable(path, force=force)
     parent = p.parent if str(p.parent) else Path(".")
+    tmp_path = None
     try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{_tmp_prefix(p.name)}.",
-                                   suffix=suffix or p.suffix[:16] or ".tmp", dir=parent)
-        os.close(fd)
-    except OSError as exc:
-        raise os_error(p, exc) from None
-    tmp_path = Path(tmp)
-    try:
+        with _signals_held():     # the file is made and known to the finally below at once
+            try:
+                fd, tmp = tempfile.mkstemp(prefix=f".{_tmp_prefix(p.name)}.",
+                                           suffix=suffix or p.suffix[:16] or ".tmp", dir=parent)
+                os.close(fd)
+            except OSError as exc:
+                raise os_error(p, exc) from None
+            tmp_path = Path(tmp)
         # mkstemp makes 0600; outputs get the usual mode, and a file replaced (--force) keeps
         # its own (a private one had become world-readable)
         mode = 0o666 & ~_UMASK
@@ -261,8 +280,9 @@ def atomic_path(path: str | os.PathLike, *, force: bool = False, suffix: str | N
             raise
         raise os_error(p, exc) from None
     finally:
-        with contextlib.suppress(OSError):
-            tmp_path.unlink()
+        if tmp_path is not None:
+            with contextlib.suppress(OSError):
+                tmp_path.unlink()
 
 
 def sha256_file(path) -> str:

@@ -105,10 +105,12 @@ def interrupts_recorded(request: StopRequest | None = None) -> Iterator[StopRequ
     knows such an exception for what it is. Only handlers at their defaults, on the main
     thread, are replaced; the previous ones come back.
 
-    A signal that lands while a module is being imported is raised only once the import is
-    over: inside the import system the exception could be swallowed (a weakref callback of the
-    module lock reports it as "Exception ignored" and the command goes on as if no signal had
-    come) or leave a module half-initialised. Until then the signal is delivered again every
+    A signal that lands while a module is being imported, or inside llvmlite while numba
+    compiles or loads a kernel, is raised only once that is over: inside the import system the exception could
+    be swallowed (a weakref callback of the module lock reports it as "Exception ignored" and
+    the command goes on as if no signal had come) or leave a module half-initialised, and
+    inside llvmlite's callbacks from C it was swallowed the same way, or freeing the half-done
+    compilation crashed the process. Until then the signal is delivered again every
     ``RETRY_S`` seconds.
     """
     request = StopRequest() if request is None else request
@@ -118,7 +120,7 @@ def interrupts_recorded(request: StopRequest | None = None) -> Iterator[StopRequ
 
     def handler(signum, frame):
         request.set(signum)
-        if _importing(frame):
+        if _held_back(frame):
             _deliver_again(signum, active)
             return
         raise Terminated() if signum == signal.SIGTERM else KeyboardInterrupt()
@@ -137,11 +139,23 @@ RETRY_S = 0.05
 """Seconds between deliveries of a signal that :func:`interrupts_recorded` holds back."""
 
 
-def _importing(frame) -> bool:
+_COMPILERS = ("llvmlite",)
+"""Packages whose frames a signal must not raise in: numba compiling or loading a kernel
+calls Python from C (llvmlite's ctypes callbacks), where an exception is reported as
+"Exception ignored" and the command went on to exit 0, or freeing the half-built
+compilation segfaulted (3 of 40 interrupts of a first ``evaluate`` went one of these ways;
+0 of 40 held back here). numba's own frames are not held: a chain of compilations returns to ours only after
+seconds (Ctrl-C took 4-7 s to stop a first run, against 0.2 s)."""
+
+
+def _held_back(frame) -> bool:
     """Whether the interrupted ``frame`` runs inside an import (the import system's frames are
-    the frozen ``importlib._bootstrap`` modules, also for an ``import`` statement)."""
+    the frozen ``importlib._bootstrap`` modules, also for an ``import`` statement) or inside
+    llvmlite (:data:`_COMPILERS`)."""
     while frame is not None:
         if frame.f_code.co_filename.startswith("<frozen importlib"):
+            return True
+        if str(frame.f_globals.get("__name__", "")).partition(".")[0] in _COMPILERS:
             return True
         frame = frame.f_back
     return False
