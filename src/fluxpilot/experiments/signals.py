@@ -106,12 +106,12 @@ def interrupts_recorded(request: StopRequest | None = None) -> Iterator[StopRequ
     thread, are replaced; the previous ones come back.
 
     A signal that lands while a module is being imported, or inside llvmlite while numba
-    compiles or loads a kernel, is raised only once that is over: inside the import system the exception could
-    be swallowed (a weakref callback of the module lock reports it as "Exception ignored" and
-    the command goes on as if no signal had come) or leave a module half-initialised, and
-    inside llvmlite's callbacks from C it was swallowed the same way, or freeing the half-done
-    compilation crashed the process. Until then the signal is delivered again every
-    ``RETRY_S`` seconds.
+    compiles or loads a kernel, is raised only once that is over: inside the import system
+    the exception could be swallowed (a weakref callback of the module lock reports it as
+    "Exception ignored" and the command goes on as if no signal had come) or leave a module
+    half-initialised, and inside llvmlite's callbacks from C it was swallowed the same way,
+    or freeing the half-done compilation crashed the process. Until then the signal is
+    delivered again every ``RETRY_S`` seconds.
     """
     request = StopRequest() if request is None else request
     if threading.current_thread() is not threading.main_thread():
@@ -144,8 +144,8 @@ _COMPILERS = ("llvmlite",)
 calls Python from C (llvmlite's ctypes callbacks), where an exception is reported as
 "Exception ignored" and the command went on to exit 0, or freeing the half-built
 compilation segfaulted (3 of 40 interrupts of a first ``evaluate`` went one of these ways;
-0 of 40 held back here). numba's own frames are not held: a chain of compilations returns to ours only after
-seconds (Ctrl-C took 4-7 s to stop a first run, against 0.2 s)."""
+0 of 40 held back here). numba's own frames are not held: a chain of compilations returns
+to ours only after seconds (Ctrl-C took 4-7 s to stop a first run, against 0.2 s)."""
 
 
 def _held_back(frame) -> bool:
