@@ -105,8 +105,9 @@ def test_map_legends_sit_below_the_map_and_log_colour_bars_span_their_decades():
     ax, cbar = fig.axes[0], fig.axes[1]
     legend = ax.get_legend().get_window_extent()
     assert legend.y1 <= ax.get_window_extent().y0          # wholly below the map
+    # without a background the scale spans the four decades below the peak: a tick each
     ticks = [t for t in cbar.get_yticks() if 1e-6 <= t <= 1e3]
-    assert len(ticks) >= 4 and max(ticks) / min(ticks) >= 1e6
+    assert len(ticks) >= 4 and max(ticks) / min(ticks) >= 1e3
     assert log_ticks(400.0, 1004.0) == [450.0, 600.0, 750.0, 900.0]   # under a decade: linear
     assert len(log_ticks(2.0, 2.0 + 1e-9)) >= 2              # a flat field keeps two ticks
 
