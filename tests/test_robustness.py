@@ -601,32 +601,36 @@ def test_an_interrupt_during_an_import_is_raised_when_the_import_is_over(tmp_pat
     (tmp_path / "slow_module.py").write_text(
         "import os, signal, time\nos.kill(os.getpid(), signal.SIGINT)\n"
         "t = time.perf_counter()\nwhile time.perf_counter() - t < 0.3:\n    pass\nDONE = True\n")
-    code = ("import sys, time\nfrom fluxpilot.experiments.signals import interrupts_recorded\n"
-            "try:\n    with interrupts_recorded() as request:\n        import slow_module\n"
+    said = _raised_after(tmp_path, "import_interrupt", "", "import slow_module",
+                         "sys.modules['slow_module'].DONE")
+    assert said == "raised after: True SIGINT", said
+
+
+def _raised_after(tmp_path, name: str, setup: str, body: str, shown: str) -> str:
+    """What a script prints that runs ``body`` (which sends itself SIGINT) under
+    interrupts_recorded, then sleeps: "raised after: <shown> SIGNAL" where the interrupt came
+    once ``body`` was over, "not raised" where it never came; stderr beside it otherwise."""
+    code = ("import os, signal, sys, time\n"
+            "from fluxpilot.experiments.signals import interrupts_recorded\n" + setup +
+            "try:\n    with interrupts_recorded() as request:\n        " + body + "\n"
             "        time.sleep(5)\n    print('not raised')\nexcept KeyboardInterrupt:\n"
-            "    print('raised after the import:', sys.modules['slow_module'].DONE, "
-            "request.name)\n")
-    r = _python_module(tmp_path, "import_interrupt", code)
-    assert r.stdout.strip() == "raised after the import: True SIGINT", r.stdout + r.stderr
+            "    print('raised after:', " + shown + ", request.name)\n")
+    r = _python_module(tmp_path, name, code)
+    return r.stdout.strip() + ("" if r.stdout.strip() else r.stderr)
 
 
 def test_an_interrupt_inside_numba_or_llvmlite_is_raised_once_back_in_our_code(tmp_path):
     # raised in llvmlite's callbacks from C while numba compiled a kernel, it was reported
     # as "Exception ignored" and the command went on to exit 0 (or freeing the half-built
     # module segfaulted); a frame of those packages is stood in for by its module name
-    code = ("import os, signal, sys, time\n"
-            "from fluxpilot.experiments.signals import interrupts_recorded\n"
-            "g = {'__name__': 'llvmlite.binding.shim', 'os': os, 'signal': signal, "
-            "'time': time}\n"
-            "exec('def busy():\\n    os.kill(os.getpid(), signal.SIGINT)\\n"
-            "    t = time.perf_counter()\\n    while time.perf_counter() - t < 0.3:\\n"
-            "        pass\\n    return True\\n', g)\n"
-            "done = False\n"
-            "try:\n    with interrupts_recorded() as request:\n        done = g['busy']()\n"
-            "        time.sleep(5)\n    print('not raised')\nexcept KeyboardInterrupt:\n"
-            "    print('raised after the compiler:', done, request.name)\n")
-    r = _python_module(tmp_path, "compiler_interrupt", code)
-    assert r.stdout.strip() == "raised after the compiler: True SIGINT", r.stdout + r.stderr
+    setup = ("g = {'__name__': 'llvmlite.binding.shim', 'os': os, 'signal': signal, "
+             "'time': time}\n"
+             "exec('def busy():\\n    os.kill(os.getpid(), signal.SIGINT)\\n"
+             "    t = time.perf_counter()\\n    while time.perf_counter() - t < 0.3:\\n"
+             "        pass\\n    return True\\n', g)\n"
+             "done = False\n")
+    said = _raised_after(tmp_path, "compiler_interrupt", setup, "done = g['busy']()", "done")
+    assert said == "raised after: True SIGINT", said
 
 
 def test_an_interrupt_right_after_a_temporary_file_is_made_leaves_no_file(tmp_path):

@@ -101,8 +101,9 @@ def first_cells(policy: Policy, starts: np.ndarray, grid: tuple[int, int] | None
             f"returned {got}; it must return the cells of the flights' first observation, "
             f"integers shaped {starts.shape} (BasePolicy.reset returns the starts)")
     arr = arr.astype(np.int64)
-    if grid is not None and off_grid(arr, *grid).any():
-        i = int(np.flatnonzero(off_grid(arr, *grid))[0])
+    off = np.flatnonzero(off_grid(arr, *grid)) if grid is not None else ()
+    if len(off):
+        i = int(off[0])
         raise FluxpilotError(
             f"policy {getattr(policy, 'name', type(policy).__name__)!r}: reset(starts) "
             f"returned the cell {tuple(int(v) for v in arr[i])} for the flight starting at "

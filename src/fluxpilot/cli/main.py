@@ -374,10 +374,7 @@ def evaluation_draws(scenario) -> str | None:
     ``evaluate``) draws anew, in words: "weather", "source" or "weather and source"; None
     where every one flies the same world (the paper's, or a steady wind over a source
     ``evaluation.source_cells`` fixes)."""
-    parts = (["weather"] if scenario.weather.varying_keys() else []) + (
-        ["source"] if not scenario.source.known and scenario.evaluation.source_cells is None
-        else [])
-    return " and ".join(parts) or None
+    return scenario.drawn_words(evaluation=True)
 
 
 def drawn_parts(scenario) -> str:

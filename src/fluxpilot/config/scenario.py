@@ -677,8 +677,15 @@ class Scenario:
         """What the scenario draws anew for each flight, in words: ``"weather"``, ``"source"``
         or ``"weather and source"``; None where every flight's world is the same (the paper's,
         or known sources under steady weather)."""
+        return self.drawn_words()
+
+    def drawn_words(self, *, evaluation: bool = False) -> str | None:
+        """:attr:`drawn_per_flight`; with ``evaluation``, for an evaluation flight, whose
+        source ``evaluation.source_cells`` fixes where it is set."""
+        drawn_source = not self.source.known and not (
+            evaluation and self.evaluation.source_cells is not None)
         parts = (["weather"] if self.weather.varying_keys() else []) + (
-            ["source"] if not self.source.known else [])
+            ["source"] if drawn_source else [])
         return " and ".join(parts) or None
 
     def replace(self, **changes) -> "Scenario":

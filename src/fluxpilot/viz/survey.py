@@ -173,17 +173,9 @@ def inference_figure(scenario: Scenario, obs: Observations, result: Inference, *
     prior_density = (np.exp(-0.5 * ((u - p.log_mean) / p.log_sd) ** 2)
                      / (p.log_sd * np.sqrt(2 * np.pi)))
     ax1.plot(np.exp(u), prior_density, color="black", lw=2, label="prior")
-    ax1.plot(post.flux, post.density, color=PATH_COLOURS[0], lw=2, label="exact posterior")
     span = max(float(np.ptp(ens)), 0.01 * p.log_sd)   # a collapsed ensemble still gets bins
     bins = np.linspace(ens.min() - 0.05 * span, ens.max() + 0.05 * span, 26)
-    per_member = 1.0 / (ens.size * (bins[1] - bins[0]))   # histogram per unit ln(flux)
-    ax1.hist(np.exp(ens), bins=np.exp(bins), weights=np.full(ens.size, per_member),
-             color=PATH_COLOURS[1], alpha=0.45, label=f"ES-MDA ensemble ({ens.size} members)")
-    for summary, colour, name in ((result.exact, PATH_COLOURS[0], "exact"),
-                                  (result.enkf, PATH_COLOURS[1], "ES-MDA")):
-        ax1.axvspan(summary.lower, summary.upper, color=colour, alpha=0.12,
-                    label=f"90% interval, {name}")
-        ax1.axvline(summary.median, color=colour, ls="--", lw=1.2, label=f"median, {name}")
+    _draw_posteriors(ax1, post, ens, result, bins, labelled=True)
     ax1.set_xscale("log")
     ax1.set_xlim(np.exp(lo), np.exp(hi))
     # log densities: a posterior a hundred times narrower than the prior stays readable
@@ -195,7 +187,7 @@ def inference_figure(scenario: Scenario, obs: Observations, result: Inference, *
     t = result.tonnes_per_year_per_flux
     ax1.set_title(f"posterior median {result.exact.median:.4g} mg m$^{{-2}}$ s$^{{-1}}$ = "
                   f"{result.exact.median * t:,.0f} t {scenario.gas.name}/yr", fontsize=9)
-    _zoom_posterior(ax1, post, ens, result, bins, per_member, hi - lo)
+    _zoom_posterior(ax1, post, ens, result, bins, hi - lo)
     # below the panel, as the map's: inside, a peak in the left half of the axis (where the
     # y limit puts the posterior's top) lay under it, with its median and intervals
     map_legend(ax1, fontsize=7, ncol=2)
@@ -207,8 +199,31 @@ ZOOM_BELOW = 0.05
 intervals): the flux panel gets an inset on a linear axis around it."""
 
 
+def _draw_posteriors(ax, post, ens: np.ndarray, result: Inference, bins: np.ndarray, *,
+                     labelled: bool, lw: float = 2.0, median_lw: float = 1.2, flux=None,
+                     density=None) -> None:
+    """The exact posterior (its ``flux`` and ``density``, default all of ``post``'s), the
+    ES-MDA ensemble ``ens`` (ln flux) as a histogram over ``bins`` (ln flux), per unit
+    ln(flux), and both 90% intervals and medians; with legend labels where ``labelled``."""
+    def named(text):
+        return text if labelled else None
+
+    ax.plot(post.flux if flux is None else flux, post.density if density is None else density,
+            color=PATH_COLOURS[0], lw=lw, label=named("exact posterior"))
+    per_member = 1.0 / (ens.size * (bins[1] - bins[0]))   # histogram per unit ln(flux)
+    ax.hist(np.exp(ens), bins=np.exp(bins), weights=np.full(ens.size, per_member),
+            color=PATH_COLOURS[1], alpha=0.45, label=named(f"ES-MDA ensemble ({ens.size} "
+                                                           "members)"))
+    for summary, colour, name in ((result.exact, PATH_COLOURS[0], "exact"),
+                                  (result.enkf, PATH_COLOURS[1], "ES-MDA")):
+        ax.axvspan(summary.lower, summary.upper, color=colour, alpha=0.12,
+                   label=named(f"90% interval, {name}"))
+        ax.axvline(summary.median, color=colour, ls="--", lw=median_lw,
+                   label=named(f"median, {name}"))
+
+
 def _zoom_posterior(ax, post, ens: np.ndarray, result: Inference, bins: np.ndarray,
-                    per_member: float, log_span: float) -> None:
+                    log_span: float) -> None:
     """Where the posteriors' 90% intervals cover under :data:`ZOOM_BELOW` of the panel's
     ln-flux span (``log_span``), an inset over them on a linear flux axis: on the prior's
     decades they are a spike a few pixels wide (246.8-259.1 on 1.5-7,000)."""
@@ -223,12 +238,8 @@ def _zoom_posterior(ax, post, ens: np.ndarray, result: Inference, bins: np.ndarr
     at = np.log(result.exact.median / left) / np.log(right / left)
     inset = ax.inset_axes([0.03 if at > 0.5 else 0.63, 0.56, 0.34, 0.38])
     inside = (post.flux >= a) & (post.flux <= b)
-    inset.plot(post.flux[inside], post.density[inside], color=PATH_COLOURS[0], lw=1.5)
-    inset.hist(np.exp(ens), bins=np.exp(bins), weights=np.full(ens.size, per_member),
-               color=PATH_COLOURS[1], alpha=0.45)
-    for summary, colour in ((result.exact, PATH_COLOURS[0]), (result.enkf, PATH_COLOURS[1])):
-        inset.axvspan(summary.lower, summary.upper, color=colour, alpha=0.12)
-        inset.axvline(summary.median, color=colour, ls="--", lw=1.0)
+    _draw_posteriors(inset, post, ens, result, bins, labelled=False, lw=1.5, median_lw=1.0,
+                     flux=post.flux[inside], density=post.density[inside])
     inset.set_xlim(a, b)
     inset.set_ylim(0, None)
     inset.tick_params(labelsize=6)
