@@ -990,6 +990,25 @@ def test_help_shows_a_single_percent_sign():
     assert "%%" not in r.stdout
 
 
+def test_an_unknown_option_is_blamed_on_its_command_and_its_help():
+    # argparse reports leftovers from the top parser: "fluxpilot: error ... see `fluxpilot
+    # --help`", a page that lists no command's options
+    for argv, command in ((["field", "--bogus"], "field"), (["field", "extra"], "field"),
+                          (["next", "tomax", "--log", "x.csv", "--sequential"], "next")):
+        with pytest.raises(SystemExit) as exit_, contextlib.redirect_stderr(io.StringIO()) as e:
+            main(argv)
+        err = e.getvalue()
+        assert exit_.value.code == 2 and err.startswith(f"fluxpilot {command}: error: unrecog")
+        assert f"see `fluxpilot {command} --help`" in err
+
+
+def test_scenario_help_offers_a_run_folder_only_where_one_is_taken():
+    for command, takes_run in (("field", False), ("scenario", False), ("infer", False),
+                               ("evaluate", True), ("plan", True), ("next", True)):
+        help_text = " ".join(_cli(command, "--help").stdout.split())
+        assert ("a run folder's own scenario" in help_text) is takes_run, command
+
+
 def test_argparse_refusals_are_one_line():
     r = _cli("train", "--episodes", "many")
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "usage" not in r.stderr

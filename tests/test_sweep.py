@@ -861,6 +861,18 @@ def test_an_existing_foreign_folder_is_kept(tiny, tmp_path, capsys):
     assert sorted(p.name for p in out.iterdir()) == ["notes.txt"]
 
 
+def test_a_dry_run_refuses_the_jobs_and_scheduler_the_run_would(tiny, tmp_path, capsys):
+    out = tmp_path / "dry"
+    for extra, said in ((["--jobs", 100000], "--jobs must be from 1 to 1024"),
+                        (["--dask", tmp_path / "none.json"], "(no such file)"),
+                        (["--dask", "tcp://node01"], "no port")):
+        assert _sweep(tiny, "--out", out, "--dry-run", *extra) == 2   # it had said 0
+        assert said in capsys.readouterr().err
+    assert not out.exists()
+    # an address of the right form is not connected to
+    assert _sweep(tiny, "--out", out, "--dry-run", "--dask", "tcp://127.0.0.1:1") == 0
+
+
 def test_a_dry_run_on_another_sweeps_folder_is_refused_as_the_run_is(tiny, local_run, tmp_path,
                                                                      capsys):
     other = tmp_path / "other.toml"

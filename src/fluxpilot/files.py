@@ -24,6 +24,7 @@ import re
 import signal
 import stat
 import tempfile
+import threading
 import time
 import zipfile
 import zlib
@@ -211,15 +212,33 @@ def check_writable(path: str | os.PathLike, *, force: bool) -> Path:
 def _signals_held() -> Iterator[None]:
     """SIGINT and SIGTERM held back for a few system calls (delivered at the end): an
     interrupt between making a temporary file and the ``try`` that removes it would leave
-    the file in the user's folder. Where threads cannot mask signals, nothing is held."""
-    if not hasattr(signal, "pthread_sigmask"):
-        yield
-        return
-    old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+    the file in the user's folder.
+
+    Masking this thread is not enough: the kernel hands a process's signal to any thread
+    that does not mask it (OpenBLAS's workers), and Python then runs the handler in the
+    main thread at once. So on the main thread the Python handlers are also replaced by a
+    recorder for the block, and what it recorded is raised again after it.
+    """
+    held = (signal.SIGINT, signal.SIGTERM)
+    got: list[int] = []
+    previous = {}
+    if threading.current_thread() is threading.main_thread():
+        for s in held:
+            h = signal.getsignal(s)
+            if h is not None and h is not signal.SIG_IGN:   # None: from C, not restorable
+                previous[s] = h
+                signal.signal(s, lambda signum, frame: got.append(signum))
+    mask = (signal.pthread_sigmask(signal.SIG_BLOCK, set(held))
+            if hasattr(signal, "pthread_sigmask") else None)
     try:
         yield
     finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+        for s, h in previous.items():
+            signal.signal(s, h)
+        if mask is not None:
+            signal.pthread_sigmask(signal.SIG_SETMASK, mask)
+        if got:
+            signal.raise_signal(got[0])
 
 
 def _place_new(tmp: Path, p: Path) -> None:

@@ -94,11 +94,14 @@ def warnings_said(args) -> list[str]:
     return list(args._warnings)
 
 
-def _add_scenario(p: argparse.ArgumentParser) -> None:
+def add_scenario(p: argparse.ArgumentParser, *, run: bool) -> None:
+    """Add ``--scenario`` to ``p``; ``run``: the command also takes a run folder, whose own
+    scenario is then the default (and the only one it accepts)."""
     p.add_argument("--scenario", metavar="FILE.toml|NAME", default=None,
                    help="scenario file overriding the built-in paper scenario, or a built-in "
-                   "scenario by name (paper, survey; default: paper, or a run folder's own "
-                   "scenario, the only one a run accepts)")
+                   "scenario by name (paper, survey; default: paper"
+                   + (", or a run folder's own scenario, the only one a run accepts)" if run
+                      else ")"))
 
 
 def _format_table(field: np.ndarray, decimals: int = 1) -> str:
@@ -879,7 +882,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
 
     p = sub.add_parser("field", help="print or plot a scenario's noise-free concentration field")
-    _add_scenario(p)
+    add_scenario(p, run=False)
     p.add_argument("--flux", type=_flux, default=None,
                    help="source flux in mg m^-2 s^-1 (default: the scenario's evaluation flux, 250)")
     p.add_argument("--json", action="store_true",
@@ -889,7 +892,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true", help="overwrite an existing output file")
 
     p = sub.add_parser("scenario", help="print the fully resolved scenario as TOML")
-    _add_scenario(p)
+    add_scenario(p, run=False)
     p.add_argument("--list", action="store_true", help="list the built-in scenarios by name")
     p.add_argument("--json", action="store_true", help="print it as one JSON object instead")
 
@@ -902,7 +905,7 @@ def build_parser() -> argparse.ArgumentParser:
                        "run.json, q_table.npz or weights.npz, learning_curve.npz).")
     p.add_argument("--reward", choices=list(REWARDS), default=None,
                    help="reward by name (required unless --resume, which takes the run's own)")
-    _add_scenario(p)
+    add_scenario(p, run=True)
     p.add_argument("--episodes", type=_positive_int, default=None,
                    help="training episodes (default 1,500,000 for qlearning; ppo and dqn "
                    "300,000 in the paper's world, ppo 400,000 and dqn 200,000 in a survey)")
@@ -936,7 +939,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("policy", metavar="POLICY", help=policy_help)
     p.add_argument("--start", required=True,
                    help="named start (upwind, crosswind, downwind) or cell indices X,Y")
-    _add_scenario(p)
+    add_scenario(p, run=True)
     p.add_argument("--seed", type=_seed, default=0,
                    help="random seed of the simulated flight (default 0)")
     p.add_argument("--json", action="store_true", help="print the path as JSON")
@@ -949,7 +952,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("policy", metavar="POLICY", help=policy_help)
     p.add_argument("--start", required=True,
                    help="named start (upwind, crosswind, downwind) or cell indices X,Y")
-    _add_scenario(p)
+    add_scenario(p, run=True)
     p.add_argument("--flights", type=_positive_int, default=None,
                    help="simulated flights (default: the scenario's evaluation.flights, "
                         "5000 in the paper's)")
@@ -1207,11 +1210,16 @@ def _blank_argument(argv: list, takes_value) -> str | None:
     return None
 
 
+def _command_parser(parser: argparse.ArgumentParser, command: str) -> argparse.ArgumentParser:
+    """The subparser of ``command``."""
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    return sub.choices[command]
+
+
 def _takes_value(parser: argparse.ArgumentParser, command: str):
     """``takes_value`` of :func:`_blank_argument` for ``command``'s options (a flag such as
     ``--strict`` takes none, and ``--`` ends the options)."""
-    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
-    options = sub.choices[command]._option_string_actions
+    options = _command_parser(parser, command)._option_string_actions
 
     def takes(token: str) -> bool:
         hits = [act for opt, act in options.items()
@@ -1234,7 +1242,10 @@ def _main(argv: list[str] | None, interrupted: StopRequest) -> int:
             # named before parsing (the parser registers every command): an option's type
             # can fail with a FluxpilotError as it is parsed (--hidden without torch)
             command = argv[0] if argv and argv[0] in COMMANDS else "?"
-            args = parser.parse_args(argv)
+            args, extra = parser.parse_known_args(argv)
+            if extra:      # blamed on the command, whose --help lists its options
+                _command_parser(parser, args.command).error(
+                    f"unrecognized arguments: {' '.join(extra)}")
         if interrupted:
             print(f"fluxpilot: stopped by {interrupted.name} while starting", file=sys.stderr)
             return interrupted.exit_status

@@ -685,9 +685,7 @@ def add_commands(sub, command) -> None:
     from fluxpilot.agents import POLICIES
 
     start_help = "named start of the scenario (upwind, crosswind, downwind) or cell indices X,Y"
-    scenario_help = ("scenario file overriding the built-in paper scenario, or a built-in name "
-                     "(paper, survey; default: paper, or a run folder's own scenario, the only "
-                     "one a run accepts)")
+    from fluxpilot.cli.main import add_scenario
     policy_help = ("a run folder written by `fluxpilot train`, path:FILE (a plan or cells "
                    "x,y;x,y;...), or a baseline: " + ", ".join(POLICIES))
 
@@ -704,7 +702,7 @@ def add_commands(sub, command) -> None:
     p.add_argument("--out", required=True, metavar="LOG.csv",
                    help="flight log to write (- for standard output)")
     p.add_argument("--force", action="store_true", help="overwrite an existing output file")
-    p.add_argument("--scenario", metavar="FILE.toml|NAME", default=None, help=scenario_help)
+    add_scenario(p, run=True)
     p.add_argument("--json", action="store_true",
                    help="print what was simulated (path, readings) as JSON")
     command("simulate")(cmd_simulate)
@@ -716,7 +714,7 @@ def add_commands(sub, command) -> None:
                        "per year.")
     p.add_argument("log", metavar="LOG.csv",
                    help="flight log (see the README's Field use); - reads standard input")
-    p.add_argument("--scenario", metavar="FILE.toml|NAME", default=None, help=scenario_help)
+    add_scenario(p, run=False)
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.add_argument("--sequential", action="store_true",
                    help="ES-MDA one observation at a time in flight order (the paper's scheme; "
@@ -736,7 +734,7 @@ def add_commands(sub, command) -> None:
                        "scenario's [site] or --origin), GeoJSON, a QGroundControl .plan "
                        "mission or a KML for Google Earth.")
     p.add_argument("policy", metavar="POLICY", help=policy_help)
-    p.add_argument("--scenario", metavar="FILE.toml|NAME", default=None, help=scenario_help)
+    add_scenario(p, run=True)
     p.add_argument("--start", required=True, metavar="NAME|X,Y", help=start_help)
     p.add_argument("--format", choices=tuple(PLAN_FORMATS), default=None,
                    help="csv, geojson, qgc (a QGroundControl .plan mission) or kml (Google "
@@ -760,7 +758,7 @@ def add_commands(sub, command) -> None:
     p.add_argument("policy", metavar="POLICY", help=policy_help)
     p.add_argument("--log", required=True, metavar="LOG.csv",
                    help="the flight's log so far (- reads standard input)")
-    p.add_argument("--scenario", metavar="FILE.toml|NAME", default=None, help=scenario_help)
+    add_scenario(p, run=True)
     p.add_argument("--json", action="store_true", help="print the next waypoint as JSON")
     _add_log_options(p)
     _add_site_options(p)

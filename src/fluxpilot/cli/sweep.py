@@ -120,8 +120,13 @@ def cmd_sweep(args) -> int:
              "(cell, time) does not see: it learns one path for every flight (agent ppo "
              "sees them)")
     if args.dry_run:
+        from fluxpilot.experiments.engines import check_address, check_jobs
         from fluxpilot.experiments.sweep import check_out, done_cells
         check_out(out, sweep, args.force)    # the folder the run would refuse, refused here
+        if args.jobs is not None:
+            check_jobs(args.jobs)
+        if args.dask is not None:       # its form only: a dry run connects to nothing
+            check_address(args.dask)
         done = 0 if args.force else len(done_cells(sweep, out))
         trainings = sum(c.trainable for c in sweep.cells)
         print(f"sweep {sweep.name}: {len(sweep)} cells ({trainings} with a training), "
@@ -216,6 +221,7 @@ def add_commands(sub, command) -> None:
     p.add_argument("--example", action="store_true",
                    help="print the built-in example sweep (wind, stability, noise, budget)")
     p.add_argument("--dry-run", action="store_true",
-                   help="validate the file and count the cells to run; run nothing")
+                   help="validate the file, --jobs and the form of --dask, and count the "
+                   "cells to run; run nothing (and connect to no scheduler)")
     p.add_argument("--quiet", action="store_true", help="no progress line")
     command("sweep")(cmd_sweep)

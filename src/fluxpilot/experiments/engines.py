@@ -169,6 +169,37 @@ MAX_JOBS = 1024
 """Most local worker processes: one a CPU is the default, and far more only share them."""
 
 
+def check_jobs(jobs: int) -> int:
+    """``jobs`` local worker processes as an int, from 1 to :data:`MAX_JOBS`.
+
+    Raises
+    ------
+    FluxpilotError
+        Out of that range.
+    """
+    if not 1 <= int(jobs) <= MAX_JOBS:
+        raise FluxpilotError(f"--jobs must be from 1 to {MAX_JOBS} (worker processes; "
+                             f"this machine has {available_cpus()} CPUs), got {jobs}")
+    return int(jobs)
+
+
+def check_address(address: str) -> str:
+    """The scheduler address ``--dask`` names, checked as far as it can be without
+    connecting: Dask is installed, and ``address`` is an address or a scheduler file with
+    one (what a sweep's dry run refuses before the run would).
+
+    Raises
+    ------
+    FluxpilotError
+        Dask missing, or no address.
+    """
+    try:
+        import distributed  # noqa: F401
+    except ImportError:
+        raise FluxpilotError(dask_install_hint()) from None
+    return _scheduler_address(str(address))
+
+
 class LocalEngine:
     """``jobs`` worker processes on this machine.
 
@@ -186,10 +217,7 @@ class LocalEngine:
 
     def __init__(self, jobs: int, *, initializer: Callable | None = None,
                  initargs: tuple = ()):
-        if not 1 <= int(jobs) <= MAX_JOBS:
-            raise FluxpilotError(f"--jobs must be from 1 to {MAX_JOBS} (worker processes; "
-                                 f"this machine has {available_cpus()} CPUs), got {jobs}")
-        self.jobs = int(jobs)
+        self.jobs = check_jobs(jobs)
         self.initializer = initializer
         self.initargs = tuple(initargs)
         self._executors: list[cf.ProcessPoolExecutor | None] = [None] * self.jobs
