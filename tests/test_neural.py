@@ -991,6 +991,27 @@ def test_the_torch_thread_count_holds_through_the_first_numba_parallel_kernel():
     assert r.stdout.strip() == "1"
 
 
+def test_a_training_and_a_policy_set_the_callers_torch_threads_back():
+    # set_threads is process-wide: after a training or one neural evaluation from Python, a
+    # user's own torch work had gone on with one thread
+    import torch
+
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        for module, cfg in ((ppo, ppo.PPOConfig(episodes=64, flights=32)),
+                            (dqn, dqn.DQNConfig(episodes=64, flights=32, learning_starts=32,
+                                                buffer_episodes=64))):
+            st = module.train(PAPER, cfg)
+            assert torch.get_num_threads() == 2
+        st = ppo.train(PAPER, ppo.PPOConfig(episodes=64, flights=32))
+        evaluate(ppo.ppo_policy(PAPER, ppo.PPOConfig(), st.arrays), SamplingDynamics(PAPER, None),
+                 (0, 0), flights=4, rng=np.random.default_rng(0))
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
+
+
 def test_a_final_reward_form_refuses_a_reward_that_scores_an_increment(tmp_path, capsys):
     # kl-step with reward_form "final" had trained on the last observation's KL increment;
     # a run trained so before still loads (it was trained as it says)

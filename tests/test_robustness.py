@@ -14,6 +14,7 @@ import fcntl
 import io
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -376,8 +377,13 @@ def test_a_large_survey_world_is_budgeted_with_its_kernels_and_beliefs(tmp_path)
     assert per == 2 * 599 * 599 * 8 + 24 * 8 * 90_000
     # an evaluation steps fewer flights at a time instead: 256 MiB of them
     assert budget.evaluation_batch(s) == 2**28 // per == 11
-    assert budget.evaluation_bytes(s, 5000) < 2**29
+    # beside the flights, each thread of the flux scoring holds up to a table a candidate
+    import numba
+
+    assert budget.scoring_bytes(s) == numba.get_num_threads() * 3 * 259 * 8 * 90_000
+    assert budget.evaluation_bytes(s, 5000) < 2**29 + budget.scoring_bytes(s)
     assert budget.survey_flight_bytes(load_scenario("paper")) == 0
+    assert budget.scoring_bytes(load_scenario("paper")) == 0
     # a training cannot: refused, and nothing made
     code, _, err = _run(["train", "--reward", "crps-flux", "--scenario", f, "--episodes", "5000",
                          "--out", tmp_path / "t", "--quiet"])
@@ -420,6 +426,84 @@ def test_an_allocation_that_fails_anyway_is_one_line(monkeypatch):
     code, out, err = _run(["scenario"])
     _one_line_refusal(code, err)
     assert "error: out of memory (Unable to allocate 13.4 GiB" in err and out == ""
+
+
+def test_the_flux_scorings_tables_are_in_the_evaluations_budget(tmp_path, monkeypatch):
+    # 6.2 KB a candidate in each thread had been left out: a 600 x 600 survey's evaluation
+    # estimated at 0.5 GiB took 0.5 GiB more a thread, and ended in a traceback under a
+    # memory limit
+    from fluxpilot.experiments import budget
+
+    f = tmp_path / "sv600.toml"
+    f.write_text(SURVEY_GRID.format(n=600))
+    monkeypatch.setattr(budget, "available_bytes", lambda: 2**30 + 2**29)
+    monkeypatch.setattr(budget, "scoring_bytes", lambda s: 2 * 3 * 259 * 8 * 360_000)
+    code, _, err = _run(["evaluate", "grid", "--scenario", f, "--start", "upwind",
+                         "--flights", "1"])
+    _one_line_refusal(code, err)
+    assert "would need about" in err and "1.5 GiB is available" in err
+
+
+def test_a_compiled_kernels_failed_allocation_is_one_line(tmp_path, monkeypatch):
+    # numba hands a kernel's MemoryError on as a SystemError ("returned a result with an
+    # exception set"): a traceback and exit 1, and train left run.json "running"
+    import importlib
+
+    cli_main = importlib.import_module("fluxpilot.cli.main")
+    runs = importlib.import_module("fluxpilot.experiments.runs")
+
+    def kernel_failed(*args, **kwargs):
+        try:
+            raise MemoryError("Allocation failed (probably too large).")
+        except MemoryError as exc:
+            raise SystemError("CPUDispatcher(<function _marginal_kernel>) returned a result "
+                              "with an exception set") from exc
+
+    monkeypatch.setattr(runs, "train", kernel_failed)
+    code, out, err = _run(["train", "--reward", "kl", "--episodes", "100", "--out",
+                           tmp_path / "r", "--quiet"])
+    _one_line_refusal(code, err)
+    assert "error: out of memory (Allocation failed (probably too large).)" in err
+    info = json.loads((tmp_path / "r" / "run.json").read_text())
+    assert info["status"] == "failed" and "Allocation failed" in info["error"]
+    # another SystemError is a bug, and stays one
+    monkeypatch.setitem(cli_main.COMMANDS, "scenario",
+                        lambda args: (_ for _ in ()).throw(SystemError("a bug")))
+    with pytest.raises(SystemError, match="a bug"):
+        _run(["scenario"])
+
+
+def test_every_fluxpilot_exception_pickles_whole():
+    # ScenarioError (and the others whose __init__ takes more than a message) could not be
+    # unpickled: a process pool whose worker raised one broke or hung
+    import importlib
+    import inspect
+    import pickle
+    import pkgutil
+    import types
+
+    import fluxpilot
+    from fluxpilot.agents.qlearning import TrainingDiverged
+    from fluxpilot.errors import ScenarioError, reduce_exception
+
+    classes = set()
+    for m in pkgutil.walk_packages(fluxpilot.__path__, "fluxpilot."):
+        if m.name.endswith("__main__") or m.name.startswith("fluxpilot.env.sb3"):
+            continue
+        for c in vars(importlib.import_module(m.name)).values():
+            if (inspect.isclass(c) and issubclass(c, BaseException)
+                    and c.__module__.startswith("fluxpilot")):
+                classes.add(c)
+    assert len(classes) > 15
+    own_init = [c for c in classes
+                if any("__init__" in k.__dict__ for k in c.__mro__
+                       if k.__module__.startswith("fluxpilot"))]
+    assert all(c.__reduce__ is reduce_exception for c in own_init), own_init
+    e = pickle.loads(pickle.dumps(ScenarioError("grid.nx", 0, "1 to 1000", file="s.toml",
+                                                line=4)))
+    assert str(e) == "s.toml, line 4: grid.nx = 0 is not allowed: 1 to 1000" and e.line == 4
+    e = pickle.loads(pickle.dumps(TrainingDiverged("diverged", types.SimpleNamespace(n=3))))
+    assert str(e) == "diverged" and e.state.n == 3
 
 
 def test_counts_that_cannot_fit_in_memory_are_refused_up_front(tmp_path):
@@ -1012,6 +1096,32 @@ def test_scenario_help_offers_a_run_folder_only_where_one_is_taken():
 def test_argparse_refusals_are_one_line():
     r = _cli("train", "--episodes", "many")
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "usage" not in r.stderr
+
+
+def test_a_large_grids_small_probabilities_are_not_printed_as_zero(tmp_path):
+    # three decimals read "P(true cell) 0.000 +- 0.000" for every policy from 50 x 50 on
+    f = tmp_path / "sv50.toml"
+    f.write_text(SURVEY_GRID.format(n=50))
+    code, out, _ = _run(["evaluate", "tomax", "--scenario", f, "--start", "upwind",
+                         "--flights", "4"])
+    assert code == 0
+    p = re.search(r"P\(true cell\)\s+(\S+) \+- (\S+)", out)
+    assert p and float(p.group(1)) > 0 and p.group(1) != "0.000", out
+
+
+def test_a_large_grids_maps_draw_no_cell_edges():
+    # white edges of 0.2-0.3 pt covered cells a pixel or two wide: a 200 x 200 grid's map was
+    # white, and its one probable cell could not be seen
+    from fluxpilot.viz.figures import field_figure
+    from fluxpilot.viz.location import location_maps_figure
+
+    for n, edged in ((10, True), (61, False)):
+        s = PAPER.replace(grid=dataclasses.replace(PAPER.grid, nx=n, ny=n))
+        mesh = field_figure(s, 250.0).axes[0].collections[0]
+        assert bool(mesh.get_linewidth()[0] > 0) is edged, n
+        p = np.full((n, n), 1.0 / n**2)
+        fig = location_maps_figure(s, np.array([[0, 0], [1, 0]]), {2: p}, true_cell=(1, 1))
+        assert bool(fig.axes[0].collections[0].get_linewidth()[0] > 0) is edged, n
 
 
 def test_figures_use_the_papers_colours_names_and_hover_counts():

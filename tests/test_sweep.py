@@ -873,6 +873,19 @@ def test_a_dry_run_refuses_the_jobs_and_scheduler_the_run_would(tiny, tmp_path, 
     assert _sweep(tiny, "--out", out, "--dry-run", "--dask", "tcp://127.0.0.1:1") == 0
 
 
+def test_a_base_point_of_two_sources_names_its_line_and_planners_no_reward(tmp_path, capsys):
+    f = tmp_path / "two.toml"
+    f.write_text('[sweep]\nname = "two"\nbase = "survey"\n\n[scenario]\nsource.count = 2\n'
+                 '\n[axes]\nagent = ["tomax", "infotaxis"]\n')
+    assert _sweep(f, "--out", tmp_path / "o", "--dry-run") == 2
+    assert "two.toml, line 6: scenario.source.count = 2 is not allowed: the sampling" in \
+        capsys.readouterr().err                                  # it had named no line
+    f.write_text(f.read_text().replace("count = 2", "count = 1"))
+    assert _sweep(f, "--out", tmp_path / "o", "--dry-run") == 0
+    # the planners' cells have no reward (crps, said before, is refused in a survey)
+    assert "  agent: tomax, infotaxis; seed: 0; design grid" in capsys.readouterr().out
+
+
 def test_a_dry_run_on_another_sweeps_folder_is_refused_as_the_run_is(tiny, local_run, tmp_path,
                                                                      capsys):
     other = tmp_path / "other.toml"

@@ -56,8 +56,45 @@ def printable(text: str) -> str:
     return text if text.isprintable() else text.encode("unicode_escape").decode("ascii")
 
 
+def _rebuilt(cls, args: tuple, attributes: dict) -> BaseException:
+    """The exception of ``cls`` that :func:`reduce_exception` took apart."""
+    exc = cls.__new__(cls, *args)
+    exc.args = args
+    exc.__dict__.update(attributes)
+    return exc
+
+
+def reduce_exception(exc: BaseException):
+    """``__reduce__`` of an exception whose ``__init__`` takes other arguments than its
+    ``args`` (its message): pickle's default calls ``cls(*args)``, which fails there, and
+    a process pool whose worker raised one broke (``BrokenProcessPool``) or hung instead of
+    handing the error back. It is rebuilt without ``__init__``, its attributes as they were.
+
+    Examples
+    --------
+    >>> import pickle
+    >>> e = pickle.loads(pickle.dumps(ScenarioError("flight.observations", 0, "1 to 10000")))
+    >>> e.key, e.value, str(e)
+    ('flight.observations', 0, 'flight.observations = 0 is not allowed: 1 to 10000')
+    """
+    return _rebuilt, (type(exc), exc.args, dict(exc.__dict__))
+
+
+def out_of_memory(exc: BaseException) -> MemoryError | None:
+    """The ``MemoryError`` that ``exc`` is or carries: a compiled (numba) kernel's failed
+    allocation comes out as a ``SystemError`` ("returned a result with an exception set")
+    caused by it. None for any other exception."""
+    if isinstance(exc, MemoryError):
+        return exc
+    if isinstance(exc, SystemError) and isinstance(exc.__cause__, MemoryError):
+        return exc.__cause__
+    return None
+
+
 class FluxpilotError(Exception):
     """Base class of the errors caused by user input (files, flags, values)."""
+
+    __reduce__ = reduce_exception
 
 
 class ContractError(FluxpilotError, ValueError):

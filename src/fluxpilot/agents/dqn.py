@@ -36,7 +36,7 @@ from fluxpilot.agents.encoders import Encoder, require_torch
 from fluxpilot.agents.networks import (NetworkPolicy, NeuralTrainingState, build_network,
                                        check_coefficients, check_hidden, check_seed,
                                        load_module_arrays, load_optimizer_arrays, masked,
-                                       module_arrays, optimizer_arrays, set_threads,
+                                       module_arrays, optimizer_arrays, set_threads, threads_kept,
                                        torch_generator)
 from fluxpilot.agents.ppo import (TrainingInterrupted, default_encoder, draw_starts,
                                   check_nonfinite, finite_rewards, reward_dynamics)
@@ -106,7 +106,8 @@ class DQNConfig:
     seed: int = 0
     """Seed of the run's one generator."""
     threads: int = 1
-    """torch CPU threads."""
+    """torch CPU threads (while it trains or its policy acts; torch's own count is set back
+    afterwards)."""
 
     def __post_init__(self):
         object.__setattr__(self, "hidden", check_hidden(self.hidden))
@@ -234,6 +235,7 @@ def restore(scenario: Scenario, config: DQNConfig, state: NeuralTrainingState,
     return enc, q, target, opt, buf
 
 
+@threads_kept
 def train(scenario: Scenario, config: DQNConfig, state: NeuralTrainingState | None = None, *,
           progress: Callable[[int, dict], None] | None = None,
           checkpoint: Callable[[NeuralTrainingState], None] | None = None,

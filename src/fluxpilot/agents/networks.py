@@ -22,6 +22,7 @@ PyTorch is imported by this module: import it only where a neural agent is used
 from __future__ import annotations
 
 import copy
+import functools
 import math
 import os
 from dataclasses import dataclass, field
@@ -44,7 +45,7 @@ nn = torch.nn
 __all__ = ["ADAM_STATE", "MAX_LAYERS", "MAX_WIDTH", "NETWORKS", "NetworkPolicy",
            "NeuralTrainingState", "build_network", "check_hidden", "check_network", "check_seed",
            "load_module_arrays", "load_optimizer_arrays", "masked", "module_arrays",
-           "optimizer_arrays", "set_threads", "torch_generator", "torch_info"]
+           "optimizer_arrays", "set_threads", "threads_kept", "torch_generator", "torch_info"]
 
 NETWORKS = {"mlp": "fully connected layers over the whole encoded row",
             "cnn": "two 3x3 convolutions over the maps (8 and 16 channels, the second of "
@@ -127,9 +128,25 @@ def set_threads(threads: int) -> None:
         torch.set_num_threads(threads)
 
 
-def torch_info() -> dict:
-    """The torch version and thread count, for run.json."""
-    return {"torch": torch.__version__, "torch_threads": torch.get_num_threads()}
+def threads_kept(fn):
+    """``fn`` with torch's thread count put back afterwards as it was before: :func:`set_threads`
+    is process-wide, and a user's own torch work in the same process had gone on with one
+    thread after a training or an evaluation of a neural policy (setting it back costs
+    ~15 us, against ~250 us for one forward pass of a batch)."""
+    @functools.wraps(fn)
+    def kept(*args, **kwargs):
+        before = torch.get_num_threads()
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            if torch.get_num_threads() != before:
+                torch.set_num_threads(before)
+    return kept
+
+
+def torch_info(threads: int) -> dict:
+    """The torch version and the ``threads`` a training ran on, for run.json."""
+    return {"torch": torch.__version__, "torch_threads": int(threads)}
 
 
 def torch_generator(rng: np.random.Generator) -> "torch.Generator":
@@ -395,6 +412,7 @@ class NetworkPolicy(BasePolicy):
         self.offsets = offsets
         self.grid = grid
 
+    @threads_kept
     def act(self, observation: Observation, action_mask, rng):
         # another grid's cells, or a longer flight's steps, would be encoded as this one's
         # edge (a one-hot clips): refused, as for a Q-table

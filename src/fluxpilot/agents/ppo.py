@@ -68,12 +68,12 @@ from fluxpilot.agents.infotaxis import hop_actions, hop_index, hop_mask, reach_o
 from fluxpilot.agents.networks import (NetworkPolicy, NeuralTrainingState, build_network,
                                        check_coefficients, check_hidden, check_seed,
                                        load_module_arrays, load_optimizer_arrays, masked,
-                                       module_arrays, optimizer_arrays, set_threads,
+                                       module_arrays, optimizer_arrays, set_threads, threads_kept,
                                        torch_generator)
 from fluxpilot.config.scenario import Scenario
 from fluxpilot.env.dynamics import Flights, SamplingDynamics
 from fluxpilot.env.rewards import Reward, get_reward
-from fluxpilot.errors import ContractError, FluxpilotError
+from fluxpilot.errors import ContractError, FluxpilotError, reduce_exception
 from fluxpilot.model.grid import edge_cells
 
 torch = require_torch("the ppo agent")
@@ -161,7 +161,8 @@ class PPOConfig:
     seed: int = 0
     """Seed of the run's one generator."""
     threads: int = 1
-    """torch CPU threads (1 measured fastest for these small networks on 2 cores)."""
+    """torch CPU threads while it trains or its policy acts, torch's own count set back
+    afterwards (1 measured fastest for these small networks on 2 cores)."""
 
     def __post_init__(self):
         object.__setattr__(self, "hidden", check_hidden(self.hidden))
@@ -230,6 +231,8 @@ class PPOConfig:
 class TrainingInterrupted(Exception):
     """Raised by :func:`train` on Ctrl-C or a stop request, with the state at the last
     completed iteration."""
+
+    __reduce__ = reduce_exception      # pickled whole: its __init__ takes no message
 
     def __init__(self, state: NeuralTrainingState):
         super().__init__(f"interrupted after {state.episodes_done} episodes")
@@ -411,6 +414,7 @@ def gae(rewards: np.ndarray, values: np.ndarray, gamma: float, lam: float) -> np
     return adv
 
 
+@threads_kept
 def train(scenario: Scenario, config: PPOConfig, state: NeuralTrainingState | None = None, *,
           progress: Callable[[int, dict], None] | None = None,
           checkpoint: Callable[[NeuralTrainingState], None] | None = None,

@@ -33,7 +33,7 @@ from fluxpilot.agents.base import BasePolicy, check_in_table
 from fluxpilot.config.scenario import Scenario
 from fluxpilot.env.dynamics import Observation, SamplingDynamics
 from fluxpilot.env.rewards import get_reward
-from fluxpilot.errors import FluxpilotError
+from fluxpilot.errors import FluxpilotError, reduce_exception
 from fluxpilot.model.grid import (ACTIONS, available_actions, available_at, moved_at,
                                   pick_available_at)
 
@@ -304,6 +304,8 @@ class TrainingState:
 class TrainingInterrupted(Exception):
     """Raised by :func:`train` on Ctrl-C or a stop request, carrying the state at the last
     completed batch."""
+
+    __reduce__ = reduce_exception      # pickled whole: its __init__ takes no message
 
     def __init__(self, state: TrainingState):
         super().__init__(f"interrupted after {state.episodes_done} episodes")

@@ -70,6 +70,19 @@ EVALUATION_BAR_DELAY_S = 3.0
 """Seconds an ``evaluate`` runs before its progress bar shows."""
 
 
+def probability_text(p: float) -> str:
+    """A probability in three decimals, or in two significant digits below 0.0005, where
+    three decimals read 0.000 (a 200 x 200 grid's uniform prior is 2.5e-05 a cell).
+
+    Examples
+    --------
+    >>> probability_text(0.91234), probability_text(2.5e-05), probability_text(0.0)
+    ('0.912', '2.5e-05', '0.000')
+    """
+    p = float(p)
+    return f"{p:.2g}" if 0 < abs(p) < 0.0005 else f"{p:.3f}"
+
+
 def warn(args, message: str) -> None:
     """Print ``fluxpilot COMMAND: warning: MESSAGE`` on stderr and count it (``--strict``
     turns a command that warned into exit status 3)."""
@@ -797,7 +810,8 @@ def cmd_evaluate(args) -> int:
                          ("location_error_m", "location error m"),
                          ("coverage_90", "90% interval covers")):
             v = res.summary(m)
-            print(f"  {label:20} {v['mean']:.3f} +- {v['sem']:.3f} (sem)")
+            shown = probability_text if m == "p_true_cell" else "{:.3f}".format
+            print(f"  {label:20} {shown(v['mean'])} +- {shown(v['sem'])} (sem)")
     print("  mean CRPS after each observation:")
     print("    " + " ".join(fx(float(v), 2) for v in res.crps_by_step))
     if res.path is not None:
@@ -1287,9 +1301,14 @@ def _main(argv: list[str] | None, interrupted: StopRequest) -> int:
     except BrokenPipeError:  # e.g. piped into `head`: stop quietly, also at exit's flush
         _to_devnull(sys.stdout)
         return 0
-    except MemoryError as exc:
+    except (MemoryError, SystemError) as exc:
         # what the up-front estimates miss (a process memory limit, ulimit -v, which they do
-        # not read; other work taking memory meanwhile): a line, not numpy's traceback
+        # not read; other work taking memory meanwhile): a line, not numpy's traceback. A
+        # compiled kernel's failed allocation comes out as numba's SystemError around it
+        from fluxpilot.errors import out_of_memory
+        if out_of_memory(exc) is None:
+            raise
+        exc = out_of_memory(exc)
         from fluxpilot.experiments.budget import available_bytes, format_bytes
 
         what = " ".join(str(exc).split())[:300] or "an allocation failed"

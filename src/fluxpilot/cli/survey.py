@@ -422,8 +422,9 @@ def _infer_location(args, s, obs) -> int:
         print(f"{args.log}: {res.readings} readings averaged into {res.observations} "
               f"observations; scenario {s.name}; the source at one of "
               f"{len(res.cells)} candidate cells")
+        from fluxpilot.cli.main import probability_text
         print("most probable source cells:  " + "  ".join(
-            f"{_cell(c)} {q:.3f}" for c, q in res.top(5)))
+            f"{_cell(c)} {probability_text(q)}" for c, q in res.top(5)))
         if isinstance(weather["stability"], dict):     # summed out: say how they weigh
             print("stability classes (summed out):  " + "  ".join(
                 f"{k} {q:.3f}" for k, q in weather["stability"].items()))

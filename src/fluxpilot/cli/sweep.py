@@ -134,7 +134,9 @@ def cmd_sweep(args) -> int:
               f", {len(sweep) - done} to run")
         for a in sweep.axes:
             print(f"  {a.key}: {', '.join(str(v) for v in a.values)}")
-        print(f"  agent: {', '.join(sweep.agents)}; reward: {', '.join(sweep.rewards)}; "
+        # a planner's cell has no reward (its column is empty): none is said without a training
+        rewards = f"reward: {', '.join(sweep.rewards)}; " if trainings else ""
+        print(f"  agent: {', '.join(sweep.agents)}; {rewards}"
               f"seed: {', '.join(map(str, sweep.seeds))}; design {sweep.design}")
         return 0
     command = args._command_line

@@ -213,11 +213,14 @@ def check_one_source(scenario: Scenario) -> None:
     """
     src = scenario.source
     if src.count != 1:
-        raise FluxpilotError(f"scenario {scenario.name!r}: {src.count_written()}, but the "
-                             "sampling dynamics (and every command that flies, simulates "
-                             "or infers a flight) take one source; several sources are "
-                             "inferred from Python only, by fluxpilot.inference "
-                             "(esmda_vector, the exact posterior over cell pairs)")
+        raise FluxpilotError(f"scenario {scenario.name!r}: {src.count_written()}, but "
+                             + ONE_SOURCE)
+
+
+ONE_SOURCE = ("the sampling dynamics (and every command that flies, simulates or infers a "
+              "flight) take one source; several sources are inferred from Python only, by "
+              "fluxpilot.inference (esmda_vector, the exact posterior over cell pairs)")
+"""What :func:`check_one_source` says is allowed."""
 
 
 class SamplingDynamics:

@@ -20,7 +20,9 @@ evaluation          per flight: scores and fits (10 x 8 bytes, twice while the b
                     tables
 survey world        per flight of a batch: its plume offset kernel ((2 nx - 1)(2 ny - 1) x 8
                     bytes, twice) and, for a source at an unknown cell, 24 x 8 bytes per
-                    candidate (its sums and posterior: 22 measured at a step's peak)
+                    candidate (its sums and posterior: 22 measured at a step's peak); and
+                    per thread of the flux scoring (:mod:`fluxpilot.inference.marginal`)
+                    at most one table per candidate (3 x 259 x 8 bytes)
 a survey log        per reading: its footprint at every (stability class, candidate) (8
                     bytes each, three times: the footprints, their sums, a temporary)
 a simulated log     per reading: position, time and value (5 x 8 bytes) and ~60 bytes of
@@ -37,7 +39,7 @@ from fluxpilot.errors import FluxpilotError
 
 __all__ = ["MemoryBudgetError", "available_bytes", "ensemble_members", "evaluation_batch",
            "evaluation_bytes", "format_bytes", "location_log_bytes", "log_bytes",
-           "require_memory", "survey_flight_bytes", "table_bytes", "training_bytes"]
+           "require_memory", "scoring_bytes", "survey_flight_bytes", "table_bytes", "training_bytes"]
 
 _ENSEMBLE_ARRAYS = 8
 """(flights, members) float64 arrays alive at once in a step of the dynamics (an upper bound)."""
@@ -115,12 +117,24 @@ def survey_flight_bytes(scenario: Scenario) -> int:
     return 2 * kernel + 24 * 8 * candidates
 
 
+def scoring_bytes(scenario: Scenario) -> int:
+    """Upper bound of the scratch the flux marginal's scoring holds for a source at an
+    unknown cell: one table per candidate in each of numba's threads (a flight each), 0
+    for a known source (module notes)."""
+    if scenario.source.known:
+        return 0
+    import numba
+
+    from fluxpilot.inference.marginal import TABLE_BYTES
+    return int(numba.get_num_threads()) * TABLE_BYTES * len(scenario.candidate_cells)
+
+
 def training_bytes(scenario: Scenario, episodes: int, batch: int) -> int:
     """Upper bound of the memory a Q-learning training holds (module notes)."""
     flights = min(int(batch), int(episodes))
     ensembles = flights * (ensemble_members(scenario) * 8 * _ENSEMBLE_ARRAYS
                            + survey_flight_bytes(scenario))
-    return 16 * int(episodes) + 4 * table_bytes(scenario) + ensembles
+    return 16 * int(episodes) + 4 * table_bytes(scenario) + ensembles + scoring_bytes(scenario)
 
 
 def ensemble_members(scenario: Scenario) -> int:
@@ -156,7 +170,8 @@ def evaluation_bytes(scenario: Scenario, flights: int, *, table_values: int = 0,
     # 10 arrays of 8 bytes per flight (5 metrics, RMSE, 2 log moments, steps, exact CRPS),
     # each held twice while the batches' pieces are concatenated (measured: 125 MiB for
     # 1e6 flights of 2 members, where 32 bytes a flight had said 34)
-    return 160 * int(flights) + 8 * T + per_batch + 16 * int(table_values)
+    return (160 * int(flights) + 8 * T + per_batch + 16 * int(table_values)
+            + scoring_bytes(scenario))
 
 
 def location_log_bytes(scenario: Scenario, readings: int, classes: int) -> int:

@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from fluxpilot.config.scenario import Scenario
-from fluxpilot.errors import FluxpilotError, InputFileError, is_number, quote
+from fluxpilot.errors import FluxpilotError, InputFileError, is_number, out_of_memory, quote
 from fluxpilot.experiments.progress import Progress
 from fluxpilot.experiments.runs import (RUN_FORMAT, RunFolder, _check_sha, _folder_scenario,
                                         _new_run_id, _rng_from, check_agent, check_format,
@@ -253,7 +253,7 @@ def _header(folder: RunFolder, agent: str, scenario: Scenario, config, *, status
         "scenario": "scenario.toml",
         "sha256": {"scenario.toml": sha256_file(folder.file("scenario.toml")),
                    **(arrays or {})},
-        "versions": {**versions(), **torch_info()},
+        "versions": {**versions(), **torch_info(config.threads)},
     }
     info.update(extra or {})
     write_json(folder.file("run.json"), info, force=True)
@@ -559,12 +559,12 @@ def run_neural_training(folder: RunFolder, agent: str, scenario: Scenario, confi
                     extra=dict(header, episodes_done=exc.state.episodes_done,
                                interrupted=utc_now(), signal=stop.name or "KeyboardInterrupt"))
             raise
-        except FluxpilotError as exc:
+        except Exception as exc:     # also out of memory, or a bug: not "running" for ever
             if progress is not None:
                 progress.close()
             with contextlib.suppress(FluxpilotError):   # the first error is the one to report
                 _header(folder, agent, scenario, config, status="failed", run_id=run_id,
-                        extra=dict(header, failed=utc_now(), error=str(exc)[:500]))
+                        extra=dict(header, failed=utc_now(), error=str(out_of_memory(exc) or exc)[:500]))
             raise
         eps_s = state.episodes_done / state.wall_time_s if state.wall_time_s > 0 else None
         info = _header(folder, agent, scenario, config, status="complete", run_id=run_id,

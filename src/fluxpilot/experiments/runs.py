@@ -56,7 +56,7 @@ from fluxpilot.agents.qlearning import (QLearningConfig, QTablePolicy, TrainingD
                                         q_table_problem, train)
 from fluxpilot.config.scenario import Scenario
 from fluxpilot.config.toml import load_scenario, scenario_to_toml
-from fluxpilot.errors import FluxpilotError, InputFileError, ScenarioError, quote
+from fluxpilot.errors import FluxpilotError, InputFileError, ScenarioError, out_of_memory, quote
 from fluxpilot.experiments.progress import Progress
 from fluxpilot.experiments.signals import StopRequest, stop_on_signals
 from fluxpilot.files import (OutputExistsError, begins_with, folder_lock, folder_locked,
@@ -1188,7 +1188,7 @@ def run_training(folder: RunFolder, scenario: Scenario, config: QLearningConfig,
                                            interrupted=utc_now(),
                                            signal=stop.name or "KeyboardInterrupt"))
             raise
-        except FluxpilotError as exc:
+        except Exception as exc:     # also out of memory, or a bug: not "running" for ever
             if progress is not None:
                 progress.close()
             done = exc.state.episodes_done if isinstance(exc, TrainingDiverged) else None
@@ -1196,7 +1196,7 @@ def run_training(folder: RunFolder, scenario: Scenario, config: QLearningConfig,
             # is the one to report
             with contextlib.suppress(FluxpilotError):
                 folder.write_header(scenario, config, status="failed", run_id=run_id,
-                                    extra=dict(header, failed=utc_now(), error=str(exc)[:500],
+                                    extra=dict(header, failed=utc_now(), error=str(out_of_memory(exc) or exc)[:500],
                                                episodes_done=done))
             raise
         paths = {name: [list(c) for c in greedy_path(state.q, cell)[0]]

@@ -52,6 +52,7 @@ from fluxpilot.config.distributions import Distribution
 from fluxpilot.config.scenario import SURVEY, Scenario
 from fluxpilot.config.stability import STABILITY_LETTERS
 from fluxpilot.config.toml import scenario_to_toml
+from fluxpilot.errors import reduce_exception
 from fluxpilot.env.dynamics import SamplingDynamics
 from fluxpilot.model.weather import draw_weather
 from fluxpilot.experiments.evaluation import step_scores
@@ -72,6 +73,8 @@ METRICS = ("crps", "p_true_cell", "map_correct", "location_error_m", "coverage_9
 
 class StudyStopped(Exception):
     """SIGINT or SIGTERM during the study (a training keeps its checkpoint)."""
+
+    __reduce__ = reduce_exception      # pickled whole: its __init__ takes no message
 
     def __init__(self, stage: str):
         super().__init__(f"stopped during {stage}")

@@ -98,9 +98,11 @@ from fluxpilot.config.stability import STABILITY_LETTERS, parse_stability
 from fluxpilot.config.toml import (SCENARIO_HEADER, load_scenario, plain_values,
                                    scenario_differences, scenario_from_mapping, scenario_to_dict,
                                    scenario_to_toml, toml_string)
-from fluxpilot.env.dynamics import SamplingDynamics, check_one_source, check_reward
+from fluxpilot.env.dynamics import (ONE_SOURCE, SamplingDynamics, check_one_source,
+                                    check_reward)
 from fluxpilot.env.rewards import REWARDS
-from fluxpilot.errors import FluxpilotError, InputFileError, ScenarioError, is_number, quote
+from fluxpilot.errors import (FluxpilotError, InputFileError, ScenarioError, is_number, quote,
+                              reduce_exception)
 from fluxpilot.experiments.engines import (Completed, DaskEngine, LocalEngine, WorkerDied,
                                            available_cpus)
 from fluxpilot.experiments.budget import evaluation_batch
@@ -834,6 +836,10 @@ def sweep_from_mapping(data: Mapping[str, Any], *, file: str | None = None,
             check_one_source(s)
         except FluxpilotError as exc:
             shown = values_text(tuple((a.key, scenario_value(s, a.key)) for a in axes))
+            given = [k for k in ("source.count", "source.cells") if k in overrides]
+            if not shown and given:     # the sweep file's own key, named with its line
+                raise ScenarioError(f"scenario.{given[0]}", overrides[given[0]],
+                                    ONE_SOURCE) from None
             raise ScenarioError("", None, (f"the cell with {shown}" if shown
                                            else "the base point") + f": {exc}") from None
         for r in trained:              # the reward must score the belief of the cell's world
@@ -1227,6 +1233,8 @@ class SweepInterrupted(KeyboardInterrupt):
 
     ``exit_status`` is the shell's 128 + signal number (130, 143).
     """
+
+    __reduce__ = reduce_exception      # pickled whole: its __init__ takes no message
 
     def __init__(self, signal_name: str, exit_status: int):
         super().__init__(f"stopped by {signal_name}")

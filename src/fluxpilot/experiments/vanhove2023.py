@@ -43,6 +43,7 @@ from fluxpilot.agents.qlearning import QLearningConfig
 from fluxpilot.config.scenario import PAPER, Scenario
 from fluxpilot.config.toml import scenario_to_dict, scenario_to_toml
 from fluxpilot.env.dynamics import SamplingDynamics
+from fluxpilot.errors import reduce_exception
 from fluxpilot.experiments.evaluation import EvaluationResult, evaluate, rollout
 from fluxpilot.experiments.progress import Progress, timings_line
 from fluxpilot.experiments.runs import (REWARD_TITLES, RunFolder, load_run, open_training,
@@ -92,6 +93,8 @@ _OUTPUTS = frozenset({"runs", "report.md", "table.csv", "results.json", "scenari
 class ReproductionStopped(Exception):
     """SIGINT or SIGTERM outside a training (between trainings, during the evaluation or
     the figures)."""
+
+    __reduce__ = reduce_exception      # pickled whole: its __init__ takes no message
 
     def __init__(self, stage: str):
         super().__init__(f"stopped during {stage}")

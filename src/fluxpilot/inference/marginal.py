@@ -58,6 +58,9 @@ NODES = 129
 MODE_NODES = 65
 """Nodes added over +- ``_MODE_SPAN`` widths of each of a component's (at most two) modes."""
 _CAP = NODES + 2 * MODE_NODES
+TABLE_BYTES = 3 * _CAP * 8
+"""Bytes of one candidate's table (nodes, densities, CDF): the scoring holds one per candidate
+in each thread."""
 _MODE_SPAN = 10.0     # a mode's widths (1 / sqrt(-g'')) its fine nodes cover either side
 _DROP = 46.0          # nats below the top where a component's table ends (e^-46 = 1e-20)
 _TINY = 1e-8

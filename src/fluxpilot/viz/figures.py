@@ -195,8 +195,8 @@ def draw_field(ax, scenario: Scenario, flux: float, *, log: bool = False, colorb
     # cell of no signal is coloured as if it had some
     low = bg if bg > 0 else max(float(field.max()) * 1e-4, 1e-6)
     norm = LogNorm(vmin=low, vmax=max(field.max(), low * 1.001 + 1e-6)) if log else None
-    mesh = ax.pcolormesh(xe, ye, field.T, cmap="Reds", norm=norm, edgecolors="white",
-                         linewidth=0.3)
+    mesh = ax.pcolormesh(xe, ye, field.T, cmap="Reds", norm=norm,
+                         **cell_edges(g.nx, g.ny, 0.3))
     if colorbar:
         # as tall as a map wider than high (nx = 24, ny = 5 had a bar thrice its height)
         cb = ax.figure.colorbar(mesh, ax=ax, shrink=min(1.0, max(0.3, g.ny / g.nx)))
@@ -290,6 +290,19 @@ def draw_path(ax, scenario: Scenario, cells: Sequence[Sequence[int]], *, colour:
         ax.plot(xy[:, 0], xy[:, 1], marker="o", color=colour, ms=4, ls="none", zorder=4.5)
     if hovers:
         draw_hover_counts(ax, cells, c, colour=colour, slot=hover_slot)
+
+
+EDGED_CELLS = 60
+"""Most cells across a map whose cells get white edges: beyond, a cell is a few pixels wide
+and its edges hid it (a 200 x 200 grid's map was white, its one probable cell unseen)."""
+
+
+def cell_edges(nx: int, ny: int, linewidth: float) -> dict:
+    """``pcolormesh`` keywords for a map of ``nx`` x ``ny`` cells: white edges of ``linewidth``
+    points, none over :data:`EDGED_CELLS` cells across."""
+    if max(int(nx), int(ny)) > EDGED_CELLS:
+        return {"edgecolors": "none", "linewidth": 0.0}
+    return {"edgecolors": "white", "linewidth": linewidth}
 
 
 def draw_hover_counts(ax, cells: np.ndarray, cell_size_m: float, *, colour: str, slot: int = 0):

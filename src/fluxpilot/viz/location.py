@@ -13,7 +13,7 @@ from matplotlib.figure import Figure
 from matplotlib.ticker import MaxNLocator
 
 from fluxpilot.config.scenario import Scenario
-from fluxpilot.viz.figures import (PATH_COLOURS, PROBABILITY_FLOOR, cell_map,
+from fluxpilot.viz.figures import (PATH_COLOURS, PROBABILITY_FLOOR, cell_edges, cell_map,
                                    draw_hover_counts, floor_ticks, label_colours, path_cells,
                                    plain_log_axis)
 
@@ -66,7 +66,7 @@ def location_maps_figure(scenario: Scenario, cells, maps: dict, *, true_cell, ti
     mesh = None
     for ax, (step, p) in zip(axes, maps.items()):
         mesh = ax.pcolormesh(xe, ye, np.clip(p.T, PROBABILITY_FLOOR, 1.0), cmap="magma_r",
-                             norm=norm, edgecolors="white", linewidth=0.2)
+                             norm=norm, **cell_edges(g.nx, g.ny, 0.2))
         ax.plot(xy[:step, 0], xy[:step, 1], color=PATH_COLOURS[2], lw=1.6, marker="o", ms=3,
                 label="path so far")
         ax.plot(*xy[0], marker="s", color=PATH_COLOURS[2], ms=6, ls="none")

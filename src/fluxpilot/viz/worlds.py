@@ -15,7 +15,8 @@ from matplotlib.ticker import MaxNLocator
 from matplotlib.figure import Figure
 
 from fluxpilot.config.scenario import Scenario
-from fluxpilot.viz.figures import PROBABILITY_FLOOR, cell_map, floor_ticks, path_cells
+from fluxpilot.viz.figures import (PROBABILITY_FLOOR, cell_edges, cell_map, floor_ticks,
+                                   path_cells)
 
 __all__ = ["example_worlds_figure"]
 
@@ -56,7 +57,7 @@ def example_worlds_figure(scenario: Scenario, worlds: list[dict], *, title: str 
             ax = axes[r, k]
             f = world["flights"][name]
             mesh = ax.pcolormesh(xe, ye, np.clip(np.asarray(f["p"]).T, PROBABILITY_FLOOR, 1.0),
-                                 cmap="magma_r", norm=norm, edgecolors="white", linewidth=0.15)
+                                 cmap="magma_r", norm=norm, **cell_edges(g.nx, g.ny, 0.15))
             xy = (np.asarray(f["cells"], dtype=float) + 0.5) * c
             ax.plot(xy[:, 0], xy[:, 1], color="#1b9e77", lw=1.6, marker="o", ms=2.5)
             ax.plot(*xy[0], marker="s", color="#1b9e77", ms=6, ls="none")
