@@ -220,3 +220,39 @@ def test_no_data_is_the_prior_and_bad_input():
     assert np.isclose(PP.pair_posterior(I, S, **PRIOR).p.sum(), 1.0)
     with pytest.raises(ValueError, match="`footprint` must be finite and >= 0"):
         PP.add_observation_pairs(I, S, [[0.3, -0.7, 0.1]], [120.0], 75.0)
+
+
+@pytest.mark.parametrize("R_precise", [1e-4, 1e-6])
+def test_precise_data_resolve_the_narrow_outer_peak(R_precise):
+    # a 0.01 ppm sensor makes the outer peak 4e-5 wide in u_1: two coarse grids had left a
+    # range the final rule put one or two points on (sd 1e3 times too small, the mean a GLS
+    # sd off, ln Z up to 44 nats low). The prior is negligible there: the posterior is the
+    # generalised least squares Gaussian in the fluxes.
+    rng = np.random.default_rng(5)
+    k = rng.uniform(0.05, 1.0, (14, 2))
+    phi = np.array([300.0, 200.0])
+    I, S = np.zeros((1, 2, 2)), np.zeros((1, 2))
+    for kr in k:
+        y = kr @ phi + math.sqrt(R_precise) * rng.standard_normal()
+        PP.add_observation_pairs(I, S, kr[None], [y], R_precise)
+    post = PP.pair_posterior(I, S, **PRIOR)
+    cov = np.linalg.inv(I[0])
+    gls, sd = cov @ S[0], np.sqrt(np.diag(cov))
+    np.testing.assert_allclose(post.sd_flux[0, 0], sd, rtol=2e-3)
+    assert np.all(np.abs(post.mean_flux[0, 0] - gls) < 0.05 * sd)
+    # against the Gaussian's own evidence (the prior's log density at the peak, and the
+    # volume of the peak in u, are what the prior adds)
+    u = np.log(gls)
+    lz = (0.5 * S[0] @ gls + 0.5 * np.log(np.linalg.det(2 * np.pi * cov)) - u.sum()
+          - 0.5 * ((u - MU0) ** 2).sum() / S0**2 - np.log(2 * np.pi * S0**2))
+    assert abs(post.log_evidence[0, 0] - lz) < 1e-3
+
+
+def test_data_past_double_precision_are_refused():
+    from fluxpilot.errors import PrecisionError
+
+    I, S = np.zeros((1, 2, 2)), np.zeros((1, 2))
+    for kr in ([0.8, 0.1], [0.2, 0.9], [0.5, 0.5]):     # a 1e-7 ppm sensor: chi-square 1e19
+        PP.add_observation_pairs(I, S, [kr], [np.dot(kr, [300.0, 200.0])], 1e-14)
+    with pytest.raises(PrecisionError, match=r"chi-square of .* at cell \d \(flight 0\)"):
+        PP.pair_posterior(I, S, **PRIOR)

@@ -17,8 +17,11 @@ With independent priors ``u_j = ln phi_j ~ N(mu0, s0^2)``, the integral over ``u
 computed with the compiled one-source kernel at every outer node (its moments give those of
 ``u_2`` and ``phi_2`` given ``u_1``). The outer rule is the trapezoid on ``outer`` points over
 the range where the outer integrand is within 40 nats of its maximum, found on two coarser
-grids of 64 points (from the prior's +-12 sd, widened to the data's ln(S_a / I_aa) + 5): robust
-to a bimodal outer integrand (one source takes the flux or the other). The integrand is also
+grids of 64 points (from the prior's +-12 sd, widened to the data's ln(S_a / I_aa) + 5), and
+more while that range holds fewer than 3 of a grid's points (precise data: each narrows it
+about 30 times): robust to a bimodal outer integrand (one source takes the flux or the other).
+Data whose chi-square against a zero flux passes 1e13 at a cell are refused
+(``PrecisionError``): rounding then takes the evidences' and moments' digits. The integrand is also
 evaluated at the features below, which can be a hundredth wide, narrower than a coarse step:
 such a feature stays in the range unless its mass is below e^-12 of the rest. The points are
 even in u_1, or, where the configurations with source 1 alone explaining the data make a
@@ -41,12 +44,15 @@ import numpy as np
 from numba import njit, prange
 
 from fluxpilot.inference.exact import usable_footprint
-from fluxpilot.inference.location import _add_score, _check_prior, _cells_row, _rules, NODES
+from fluxpilot.errors import PrecisionError
+from fluxpilot.inference.location import (NODES, SIGNAL_LIMIT, _add_score, _check_prior,
+                                          _check_ratio, _cells_row, _limits, _rules)
 
 __all__ = ["PairPosterior", "add_observation_pairs", "pair_posterior", "pair_cells"]
 
 _LEVEL = 64                      # points of each coarse outer grid
 _TAIL = 40.0                     # nats: the outer range
+_PASSES = 12                     # coarse outer grids at most (two unless the peak is narrow)
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 
 
@@ -109,7 +115,8 @@ def _uniform(us, lo, hi, n):
 
 @njit(inline="always")
 def _span(vals, n, lo, hi):
-    """The range of the points within _TAIL of the maximum, widened by one step each side."""
+    """The range of the points within _TAIL of the maximum, widened by one step each side,
+    and how many points are in it."""
     top = -np.inf
     for j in range(n):
         if vals[j] > top:
@@ -121,7 +128,7 @@ def _span(vals, n, lo, hi):
             first = min(first, j)
             last = max(last, j)
     step = (hi - lo) / (n - 1)
-    return lo + (first - 1) * step, lo + (last + 1) * step
+    return lo + (first - 1) * step, lo + (last + 1) * step, last - first + 1
 
 
 @njit(cache=True, error_model="numpy")
@@ -148,7 +155,12 @@ def _pair(Iaa, Iab, Ibb, Sa, Sb, mu0, s0, ghx, ghlw, glx, glw, nout, us, wts, Ii
     if Ibb > 0.0 and Iab > 0.0 and Sb > 0.0:
         fc[1] = math.log(Sb / Iab)
         fw[1] = math.sqrt(Ibb) / Sb
-    for _ in range(2):
+    # Two coarse grids, then more while the integrand's top 40 nats fall within fewer than 3
+    # of a grid's points: precise data (a 0.01 ppm sensor) make the outer peak 4e-5 wide in
+    # u_1, where two grids had left a range of 3e-2 and the final rule put one or two points
+    # on it (sd 1e3 times too small, the mean a GLS sd off, ln Z up to 44 nats low). Each
+    # grid narrows the range about 30 times, to the peak's width.
+    for it in range(_PASSES):
         _uniform(us, lo, hi, _LEVEL)
         _outer(Iaa, Iab, Ibb, Sa, Sb, mu0, s0, ghx, ghlw, glx, glw, us, _LEVEL, Iin, Sin, rows,
                vals)
@@ -156,7 +168,9 @@ def _pair(Iaa, Iab, Ibb, Sa, Sb, mu0, s0, ghx, ghlw, glx, glw, nout, us, wts, Ii
         for j in range(_LEVEL):
             top = max(top, vals[j])
         coarse = (hi - lo) / (_LEVEL - 1)
-        lo, hi = _span(vals, _LEVEL, lo, hi)
+        lo, hi, kept = _span(vals, _LEVEL, lo, hi)
+        if it >= 1 and kept >= 3:
+            break
     # The coarse grids step about 0.5 in u_1 and can step over a feature a hundredth wide,
     # then narrow the range to the broad part without it (ln Z 7-15 nats low, the flux on
     # the wrong source, the answer changing with the cells' order). The integrand is known
@@ -281,6 +295,33 @@ def _pairs_kernel(info, score, pairs, mu0, s0, ghx, ghlw, glx, glw, nout, out):
                 out[f, k, j] = res[j]
 
 
+def _check_precision(Icc: np.ndarray, S: np.ndarray) -> None:
+    """Refuse sums that double precision cannot integrate: a cell whose data alone reach a
+    chi-square ``S^2 / I`` past :data:`~fluxpilot.inference.location.SIGNAL_LIMIT` against a
+    zero flux (a pair's log evidence then carries over 1e13 nats, and its moments and KL
+    lose to rounding what they hold: at 1e18 the sds came out 0 and the KL -123), or whose
+    flux ``S / I`` passes :data:`~fluxpilot.inference.location.RATIO_LIMIT`. ``Icc``: the
+    information matrices' diagonals, (flights, C).
+
+    Raises
+    ------
+    PrecisionError
+        Naming the flight and the cell.
+    """
+    past = _limits(Icc, S)
+    _check_ratio(Icc, S, past)
+    if past[:, 0].any():
+        f = int(np.argmax(past[:, 0]))
+        chi2 = np.where(Icc[f] > 0, S[f] ** 2 / np.where(Icc[f] > 0, Icc[f], 1.0), 0.0)
+        c = int(np.argmax(chi2))
+        raise PrecisionError(
+            f"the data's signal reaches a chi-square of {chi2[c]:.3g} against a zero flux at "
+            f"cell {c} (flight {f}): beyond {SIGNAL_LIMIT:g} a pair's evidence, moments and KL "
+            "lose their digits to rounding in double precision. The noise variance is too "
+            "small against the observations' excess over the background: give the sensor's "
+            "realistic noise, model error included")
+
+
 def pair_cells(C: int) -> np.ndarray:
     """The ``C (C - 1) / 2`` unordered pairs ``(a, b)``, ``a < b``, shape (P, 2) int.
 
@@ -348,6 +389,14 @@ def pair_posterior(info, score, *, prior_log_mean: float, prior_log_sd: float,
     -------
     PairPosterior
 
+    Raises
+    ------
+    PrecisionError
+        Data so precise against their signal that double precision cannot integrate them
+        (:func:`_check_precision`).
+    ValueError
+        Sums of the wrong shape, not finite, not symmetric positive semi-definite.
+
     Examples
     --------
     Two cells seen by one observation each, each explaining 200 ppm with footprint 0.8:
@@ -389,6 +438,7 @@ def pair_posterior(info, score, *, prior_log_mean: float, prior_log_sd: float,
         f, q = np.argwhere(outside)[0]
         raise ValueError(f"`info` must be positive semi-definite (a sum of k k^T / R): flight "
                          f"{f}, cells {pairs[q, 0]} and {pairs[q, 1]} have I_ab^2 > I_aa I_bb")
+    _check_precision(np.diagonal(I, axis1=1, axis2=2), S)
     lp = logpi_c[pairs[:, 0]] + logpi_c[pairs[:, 1]]
     fin = np.isfinite(lp)
     lp = lp - (lp[fin].max() + math.log(np.sum(np.exp(lp[fin] - lp[fin].max()))))
