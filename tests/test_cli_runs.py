@@ -52,6 +52,19 @@ def test_train_writes_a_complete_run_folder(run_dir):
     assert run.arrays["q"].shape == (10, 10, 16, 5)
 
 
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="Linux resets the peak")
+def test_a_trainings_peak_memory_is_its_own_not_the_processs(tmp_path):
+    # a study trains several in one process: each had recorded the highest of all before it
+    import resource
+
+    big = np.ones(60_000_000)          # 458 MiB resident, then freed
+    big = None                                                         # noqa: F841
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    assert main(["train", "--reward", "kl", "--out", str(tmp_path / "r"), *SMALL]) == 0
+    info = json.loads((tmp_path / "r" / "run.json").read_text())
+    assert 0 < info["peak_rss_mb"] < before - 300
+
+
 def test_train_refuses_to_overwrite(run_dir, capsys):
     before = (run_dir / "q_table.npz").read_bytes()
     assert main(["train", "--reward", "kl", "--out", str(run_dir), *SMALL]) == 2
@@ -282,6 +295,8 @@ def test_reproduce_quick_writes_every_promised_file(tmp_path):
     r = subprocess.run([sys.executable, "-m", "fluxpilot", "reproduce", "--quick", "--out",
                         str(out), "--quiet"], capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr
+    # the terminal's table is said to be the quick mode's, as the report says
+    assert "quick mode: small budgets for a first look" in r.stdout
     for name in ("report.md", "table.csv", "results.json", "scenario.toml",
                  "learning_curves.png", "paths_crps.png", "paths_kl.png", "paths_entropy.png",
                  "crps_by_step.png"):

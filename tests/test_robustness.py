@@ -1109,6 +1109,22 @@ def test_a_large_grids_small_probabilities_are_not_printed_as_zero(tmp_path):
     assert p and float(p.group(1)) > 0 and p.group(1) != "0.000", out
 
 
+def test_a_learning_curves_teacher_episodes_are_drawn_apart_from_the_policys():
+    # PPO's first teacher_episodes are flown by infotaxis (cloned): they had been drawn as
+    # PPO's early returns, the moving average straddling the switch
+    from fluxpilot.viz.figures import learning_curves_figure
+
+    r = np.r_[np.full(400, -1.0), np.full(600, -3.0)]
+    fig = learning_curves_figure({"ppo": r, "dqn": np.full(1000, -2.0)}, window=50,
+                                 ylabel="return", taught={"ppo": 400})
+    ax = fig.axes[0]
+    labels = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert labels[0] == "ppo (faint: its first 400 episodes, flown by the teacher)"
+    faint, own = ax.lines[0], ax.lines[1]
+    assert faint.get_alpha() == 0.4 and faint.get_xdata().max() <= 400
+    assert own.get_xdata().min() > 400 and np.allclose(own.get_ydata(), -3.0)
+
+
 def test_a_large_grids_maps_draw_no_cell_edges():
     # white edges of 0.2-0.3 pt covered cells a pixel or two wide: a 200 x 200 grid's map was
     # white, and its one probable cell could not be seen

@@ -844,6 +844,9 @@ def report_written(args, data: dict, out, what: str) -> bool:
         return True
     total = data["timings_s"]["total"]
     print(f"{what} written to {out}/report.md in {format_duration(total)} ({total:.0f} s)")
+    if data["settings"].get("quick"):     # as the report says: these are not its figures
+        print("quick mode: small budgets for a first look; the numbers below are not the "
+              "full study's (run it without --quick)")
     return False
 
 

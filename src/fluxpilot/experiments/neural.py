@@ -40,6 +40,7 @@ from fluxpilot.experiments.runs import (RUN_FORMAT, RunFolder, _check_sha, _fold
                                         check_registered_reward,
                                         check_complete_episodes, other_checkpoint,
                                         other_study_training, peak_rss_mb, refuse_complete,
+                                        reset_peak_rss,
                                         session_header,
                                         settings_differences, take_over, utc_now, versions)
 from fluxpilot.experiments.signals import StopRequest, stop_on_signals
@@ -538,6 +539,7 @@ def run_neural_training(folder: RunFolder, agent: str, scenario: Scenario, confi
 
     with stop_on_signals(stop) as stop:
         folder.clear_strays()
+        reset_peak_rss()
         _header(folder, agent, scenario, config, status="running", run_id=run_id, extra=header)
         sha = sha256_file(folder.file("scenario.toml"))   # the text this run wrote
 

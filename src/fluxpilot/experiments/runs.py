@@ -100,9 +100,20 @@ def versions() -> dict[str, str | int]:
 
 
 def peak_rss_mb() -> float:
-    """Peak resident memory of this process so far (MiB; Linux reports KiB)."""
+    """Peak resident memory of this process since :func:`reset_peak_rss` (else since it
+    started), MiB; Linux reports KiB."""
     kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     return kb / 1024.0 if sys.platform != "darwin" else kb / 2**20
+
+
+def reset_peak_rss() -> None:
+    """Count the peak resident memory again from now (Linux, ``/proc/self/clear_refs``), so
+    that a training's run.json records its own peak: a study trains several in one process,
+    and each had recorded the highest of all before it (the survey study's generalisation
+    PPO repeated the DQN's 874 MiB). Where the system cannot, the count goes on."""
+    with contextlib.suppress(OSError):
+        with open("/proc/self/clear_refs", "w", encoding="ascii") as fh:
+            fh.write("5")
 
 
 def prepare_report_folder(out: Path, force: bool, ours: frozenset[str], what: str, *,
@@ -1130,8 +1141,10 @@ def run_training(folder: RunFolder, scenario: Scenario, config: QLearningConfig,
     While it runs, SIGINT and SIGTERM only set ``stop`` (:func:`stop_on_signals`); the
     training stops after its current batch, saves that state as the checkpoint, marks
     run.json "interrupted" and raises :class:`TrainingInterrupted`. An error (a diverging
-    table) marks run.json "failed" with the message, keeps the last good checkpoint and
-    propagates. The previous signal handlers are back when it returns.
+    table, memory) marks run.json "failed" with the message, keeps the last good checkpoint
+    and propagates. The previous signal handlers are back when it returns. The process's
+    peak-memory count starts again with the training (:func:`reset_peak_rss`), so that
+    run.json's ``peak_rss_mb`` is the training's.
 
     Parameters
     ----------
@@ -1167,6 +1180,7 @@ def run_training(folder: RunFolder, scenario: Scenario, config: QLearningConfig,
 
     with stop_on_signals(stop) as stop:
         folder.clear_strays()
+        reset_peak_rss()
         folder.write_header(scenario, config, status="running", run_id=run_id, extra=header)
         sha = sha256_file(folder.file("scenario.toml"))   # the text this run wrote
 

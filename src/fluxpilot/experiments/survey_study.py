@@ -321,8 +321,11 @@ def _study(out: Path, settings: StudySettings, force: bool, scenario: Scenario,
     main_rows = [r for r in rows if r["range"] == "all"]
     # one colour per policy in every figure of the report
     colours = figures.label_colours([*curves, *(_label(r["policy"]) for r in main_rows)])
+    # a teacher's flights (infotaxis, cloned) are the first of a PPO curve, not PPO's own
+    taught = {_label(n): (run.info.get("config") or {}).get("teacher_episodes", 0)
+              for n, run in runs.items() if (run.info.get("config") or {}).get("teacher")}
     figures.save_figure(figures.learning_curves_figure(curves, window=window, ylabel=ylabel,
-                                                       colours=colours),
+                                                       colours=colours, taught=taught),
                         out / "learning_curves.png", force=True)
     for sname in START_ORDER:
         by = {_label(r["policy"]): r["by_step"] for r in main_rows if r["start"] == sname}

@@ -400,7 +400,8 @@ def label_colours(labels) -> dict[str, str]:
 
 
 def learning_curves_figure(curves: dict, *, window: int = 1000, points: int = 3000,
-                           ylabel: str | None = None, colours: dict | None = None) -> Figure:
+                           ylabel: str | None = None, colours: dict | None = None,
+                           taught: dict | None = None) -> Figure:
     """Learning curves: the moving average of the sum of rewards per episode.
 
     ``curves`` maps a label to the returns of every episode. Without ``ylabel`` each curve's
@@ -409,7 +410,11 @@ def learning_curves_figure(curves: dict, *, window: int = 1000, points: int = 30
     average over 1,000 episodes is shown"), so rewards of different units share one axis; with
     it (curves of one reward) they are drawn as they are, in the units the label names.
     ``colours`` maps labels to colours (default :func:`label_colours` in the curves' order).
+    ``taught`` maps a label to its first episodes flown by a teacher (PPO's ``teacher``), not
+    by the policy: drawn dotted and averaged apart from the policy's own, and said in the
+    legend (they had read as the policy's early returns).
     """
+    taught = {k: int(v) for k, v in (taught or {}).items() if v}
     colours = {**label_colours(curves), **(colours or {})}
     if not curves:
         raise ValueError("`curves` is empty: give at least one label -> returns")
@@ -428,14 +433,22 @@ def learning_curves_figure(curves: dict, *, window: int = 1000, points: int = 30
             r = (r - lo) / (hi - lo) if hi > lo else np.full_like(r, 0.5)
             if not hi > lo:
                 name = f"{label} (constant {lo:.4g})"
-        m = moving_average(r, window)
-        # the first window - 1 averages are over fewer episodes (noisier): left out where the
-        # curve is long enough to show without them
-        first = window - 1 if r.size > 4 * window else 0
+        n_t = min(taught.get(label, 0), r.size)
         step = max(1, r.size // points)
         ep = np.arange(1, r.size + 1)
-        ax.plot(ep[first::step], m[first::step], color=colours[label], lw=1.4,
-                ls=LINE_STYLES[i % len(LINE_STYLES)], label=name)
+        ls = LINE_STYLES[i % len(LINE_STYLES)]
+        # the first window - 1 averages are over fewer episodes (noisier): left out where the
+        # curve is long enough to show without them
+        if n_t:
+            mt = moving_average(r[:n_t], window)
+            first = window - 1 if n_t > 4 * window else 0
+            ax.plot(ep[:n_t][first::step], mt[first::step], color=colours[label], lw=1.0,
+                    ls=ls, alpha=0.4)
+            name = f"{name} (faint: its first {n_t:,} episodes, flown by the teacher)"
+        m = moving_average(r[n_t:], window)
+        first = window - 1 if m.size > 4 * window else 0
+        ax.plot(ep[n_t:][first::step], m[first::step], color=colours[label], lw=1.4, ls=ls,
+                label=name)
     ax.set_xlabel("episode")
     if ylabel is None:
         ax.set_ylabel(f"range-normalised sum of rewards\n({window}-episode moving average)")
