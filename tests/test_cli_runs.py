@@ -57,8 +57,7 @@ def test_a_trainings_peak_memory_is_its_own_not_the_processs(tmp_path):
     # a study trains several in one process: each had recorded the highest of all before it
     import resource
 
-    big = np.ones(60_000_000)          # 458 MiB resident, then freed
-    big = None                                                         # noqa: F841
+    np.ones(60_000_000).sum()          # 458 MiB resident, then freed
     before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     assert main(["train", "--reward", "kl", "--out", str(tmp_path / "r"), *SMALL]) == 0
     info = json.loads((tmp_path / "r" / "run.json").read_text())
