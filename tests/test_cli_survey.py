@@ -1211,3 +1211,23 @@ def test_a_python_warning_during_a_command_is_in_its_json(tmp_path):
     assert code == 0, err
     assert json.loads(out)["warnings"] == ["my reward: sd clipped (UserWarning)"]
     assert err.count("my reward: sd clipped") == 1
+
+
+def test_a_precise_sensors_log_keeps_the_wind_it_was_simulated_in(tmp_path):
+    # the wind columns had one decimal fewer than the readings (3 at 0.01 ppm): 3.5696728 m/s
+    # written 3.570 moved the flux by 1e-4 of itself, and the exact 90% interval
+    # [250.0183, 250.0200] missed the true 250 (in 9 of 10 such flights); its table had read
+    # "250.0 to 250.0"
+    f = tmp_path / "kw.toml"
+    f.write_text('[weather]\nwind_speed_m_s = { uniform = [2.0, 8.0] }\n'
+                 'wind_direction_deg = { normal = [320.0, 15.0] }\nstability = ["B", "C", "D"]\n'
+                 '[sensor]\nnoise_sd_ppm = 0.01\n')
+    log = tmp_path / "cv.csv"
+    assert _run(["simulate", "tomax", "--start", "upwind", "--flux", "250", "--seed", "2",
+                 "--scenario", f, "--out", log])[0] == 0
+    code, out, _ = _run(["infer", log, "--scenario", f, "--stability", "C", "--json"])
+    lo, hi = json.loads(out)["exact"]["interval90"]
+    assert code == 0 and lo < 250.0 < hi and hi - lo < 0.01
+    code, out, _ = _run(["infer", log, "--scenario", f, "--stability", "C"])
+    row = next(line for line in out.splitlines() if line.startswith("exact"))
+    assert re.search(r"249\.99\d\d to 250\.00\d\d$", row), row

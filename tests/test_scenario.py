@@ -504,6 +504,35 @@ def test_a_key_given_twice_is_named(tmp_path):
     assert info.value.line == 4
 
 
+@pytest.mark.parametrize("text, line, said", [
+    # an unquoted class letter, a unit after a number: tomllib's "Invalid value" and
+    # "Expected newline or end of document after a statement" named no key
+    ('[weather]\nstability = D\n', 2, 'stability = D: text goes in quotes (stability = "D")'),
+    ('[weather]\nwind_speed_m_s = 4 m/s\n', 2,
+     "wind_speed_m_s = 4 m/s: a key takes one value: a number alone"),
+    # a value, then a table of the same name: "given twice" (it was not), or a Python tuple
+    ('[weather]\nstability = "D"\nstability.choice = ["B", "C"]\n', 3,
+     "stability.choice sets stability again, which an earlier line set"),
+    ('weather.wind_speed_m_s = 6.0\n[weather]\nstability = "B"\n', 2,
+     "the table [weather] was already set above"),
+    # a dotted distribution's bad range: its error had been put on the [weather] line
+    ('# site\n\n[weather]\nstability = "B"\nwind_speed_m_s.uniform = [8.0, 2.0]\n', 5,
+     "an empty or reversed range"),
+    # a name that is no plain word is quoted: it had read as the key it resembles
+    ('[weather]\n"wind_speed_m_s " = 6.0\n', 2, "'weather.wind_speed_m_s ' = 6.0 is not allowed"),
+    ('"weather.wind_speed_m_s" = 6.0\n', 1, "a quoted key with a dot is one name"),
+    # 0.995% had read "only 1% ... at least 1%"
+    ('[weather]\nwind_speed_m_s = { normal = [25.0, 2000.0] }\n', 2,
+     "only 0.9953% of this normal"),
+])
+def test_a_scenario_authors_slips_are_named_in_words(tmp_path, text, line, said):
+    f = tmp_path / "slip.toml"
+    f.write_text(text)
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(f)
+    assert said in str(info.value) and info.value.line == line, str(info.value)
+
+
 def test_starts_named_on_the_papers_cells_under_another_wind_stay_put(capsys):
     # any starts equal to the paper's cells had been taken for placed ones: a change of the
     # wind speed alone swapped a user's upwind and downwind

@@ -8,6 +8,7 @@ array shape passed by code) stay ordinary ``ValueError``/``TypeError``.
 from __future__ import annotations
 
 import numbers
+import re
 
 MAX_QUOTED = 200
 """Characters of a bad value that an error message quotes at most."""
@@ -154,10 +155,14 @@ class ScenarioError(FluxpilotError, ValueError):
             if self.line is not None:
                 where += f", line {self.line}"
             where += ": "
+        # a key that is no plain dotted name is quoted: "wind_speed_m_s " (a space) had read
+        # as the key it resembles
+        key = (self.key if re.fullmatch(r"[\w\-\[\]]+(\.[\w\-\[\]]+)*", self.key, re.ASCII)
+               else repr(self.key))
         if self.key and self.value is None:     # a key not given: no value to quote
-            return f"{where}{printable(self.key)} is not set: {printable(self.allowed)}"
+            return f"{where}{printable(key)} is not set: {printable(self.allowed)}"
         if self.key:
-            return (f"{where}{printable(self.key)} = {quote(self.value)} is not allowed: "
+            return (f"{where}{printable(key)} = {quote(self.value)} is not allowed: "
                     f"{printable(self.allowed)}")
         return f"{where}{printable(self.allowed)}"
 

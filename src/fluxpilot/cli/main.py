@@ -146,17 +146,23 @@ def flux_text(v: float, decimals: int, prior_median: float) -> str:
     """A flux-sized number (mg m^-2 s^-1, e.g. a CRPS) to the paper's ``decimals`` where the
     prior median is 100 or more, one more for each power of ten below that (a methane site's
     CRPS of 2.3e-4 had printed as 0.000, as if every policy were perfect), and in exponent
-    form from 1e6 on (a runaway score had printed 136 digits).
+    form from 1e6 on (a runaway score had printed 136 digits); a smaller value keeps two
+    significant digits (a precise sensor's CRPS of 6.4e-06 had printed as 0.000).
 
     Examples
     --------
     >>> flux_text(1.7604, 3, 100.0), flux_text(2.27e-4, 3, 0.5), flux_text(2.2e135, 3, 0.5)
     ('1.760', '0.000227', '2.2e+135')
+    >>> flux_text(6.436e-06, 3, 100.0), flux_text(0.0, 3, 100.0)
+    ('0.0000064', '0.000')
     """
     if not math.isfinite(v) or abs(v) >= 1e6:
         return f"{v:.4g}"
     extra = max(0, 2 - math.floor(math.log10(prior_median))) if prior_median > 0 else 0
-    return f"{v:.{decimals + extra}f}"
+    digits = decimals + extra
+    if v != 0:
+        digits = min(15, max(digits, 1 - math.floor(math.log10(abs(v)))))
+    return f"{v:.{digits}f}"
 
 
 def warn_unphysical(args, scenario, footprint, flux: float) -> None:

@@ -31,8 +31,13 @@ INFER_SEED = 0
 """Seed of the ES-MDA ensemble of ``fluxpilot infer``, so that a log always gives one answer."""
 
 
-def _num(v: float) -> str:
-    """About four significant digits, thousands separated, no exponent for 1e-3 <= |v| < 1e9."""
+def _num(v: float, width: float | None = None) -> str:
+    """About four significant digits, thousands separated, no exponent for 1e-3 <= |v| < 1e9;
+    with ``width`` (an interval's), decimals enough to give it two significant digits.
+
+    >>> _num(250.00431), _num(250.00431, width=0.0031), _num(78894.2, width=0.83)
+    ('250.0', '250.0043', '78,894.20')
+    """
     if not math.isfinite(v):
         return str(v)
     if v == 0 or 1e-3 <= abs(v) < 1e9:
@@ -42,17 +47,22 @@ def _num(v: float) -> str:
         r = float(f"{v:.4g}")
         if r != 0:
             digits = max(0, 3 - math.floor(math.log10(abs(r))))
+        if width is not None and math.isfinite(width) and width > 0:
+            # a precise sensor's interval had read "250.0 to 250.0"
+            digits = min(12, max(digits, 1 - math.floor(math.log10(width))))
         return f"{v:,.{digits}f}"
     return f"{v:.3e}"
 
 
 def _summary_row(label: str, unit: str, summary, factor: float) -> str:
     """One row of ``infer``'s table: median, mean and 90% interval of ``summary`` times
-    ``factor``, under the header's ``median`` and ``mean``; a space always parts the columns
-    (an 11-character median, 167,710,025, had run into the mean)."""
-    return (f"{label:8}{unit:<20} {_num(summary.median * factor):>10} "
-            f"{_num(summary.mean * factor):>10}   {_num(summary.lower * factor)} to "
-            f"{_num(summary.upper * factor)}")
+    ``factor``, under the header's ``median`` and ``mean``, to the decimals that the
+    interval's width needs; a space always parts the columns (an 11-character median,
+    167,710,025, had run into the mean)."""
+    w = (summary.upper - summary.lower) * factor
+    return (f"{label:8}{unit:<20} {_num(summary.median * factor, w):>10} "
+            f"{_num(summary.mean * factor, w):>10}   {_num(summary.lower * factor, w)} to "
+            f"{_num(summary.upper * factor, w)}")
 
 
 def _cell(c) -> str:

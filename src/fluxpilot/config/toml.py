@@ -34,10 +34,16 @@ SCENARIO_HEADER = "# fluxpilot scenario (fully resolved)"
 scenario from a user's file of the same name."""
 
 
-def _unknown(key: str, value, candidates) -> None:
-    parts = key.rsplit(".", 1)
-    near = difflib.get_close_matches(parts[-1], list(candidates), n=1, cutoff=0.6)
-    hint = f"; did you mean '{(parts[0] + '.' if len(parts) > 1 else '') + near[0]}'?" if near else ""
+def _unknown(name: str, value, candidates, section: str = "") -> None:
+    """Refuse the unknown key ``name`` of ``section`` (``""``: the top level). A name that
+    is not a plain word is shown quoted: ``"wind_speed_m_s "`` (a space) or a quoted
+    ``"weather.wind_speed_m_s"`` (one name with a dot) had read as the key they resemble."""
+    key = f"{section}.{name}" if section else name     # ScenarioError quotes it
+    near = difflib.get_close_matches(name.strip(), list(candidates), n=1, cutoff=0.6)
+    hint = f"; did you mean '{(section + '.' if section else '') + near[0]}'?" if near else ""
+    if "." in name and name.split(".")[0].strip() in candidates:
+        hint = (f"; a quoted key with a dot is one name: write {name} unquoted (or under "
+                f"[{name.split('.')[0].strip()}])")
     raise ScenarioError(key, value, "unknown key" + hint +
                         f" (allowed: {', '.join(sorted(candidates))})")
 
@@ -111,7 +117,7 @@ def scenario_from_mapping(data: Mapping[str, Any], base: Scenario = PAPER) -> Sc
         kwargs = {f.name: getattr(current, f.name) for f in fields(cls)}
         for key, v in value.items():
             if key not in allowed:
-                _unknown(f"{section}.{key}", v, allowed)
+                _unknown(key, v, allowed, section)
             kwargs[key] = v
         if cls is Prior:
             kwargs = _prior_kwargs(value, kwargs)
@@ -167,6 +173,9 @@ def _locate(text: str, key: str) -> int | None:
     6
     >>> _locate('name = "a"\n[[grid]]\nnx = 3\n', "grid")
     2
+    >>> _locate('[weather]\nstability = "B"\nwind_speed_m_s.uniform = [8.0, 2.0]\n',
+    ...         "weather.wind_speed_m_s")
+    3
     """
     if not key:
         return None
@@ -203,13 +212,57 @@ def _locate(text: str, key: str) -> int | None:
         m = assign.match(line)
         if m:
             full = (current + "." if current else "") + dotted(m.group(1))
-            found.setdefault(full, lineno)
+            # and the tables a dotted key makes: wind_speed_m_s.uniform = [8, 2] sets
+            # wind_speed_m_s here (its error had been put on the [weather] line)
+            names = full.split(".")
+            for n in range(len(current.split(".")) + 1 if current else 1, len(names) + 1):
+                found.setdefault(".".join(names[:n]), lineno)
             for sub in inline.findall(line[m.end():].split("#")[0]):
                 found.setdefault(f"{full}.{sub}", lineno)
     parts = key.split(".")
     for n in range(len(parts), 0, -1):
         if ".".join(parts[:n]) in found:
             return found[".".join(parts[:n])]
+    return None
+
+
+def _toml_words(msg: str, line: str) -> str | None:
+    """tomllib's error ``msg`` about ``line`` in words that name the key and say what TOML
+    allows, for the slips a scenario's author makes (an unquoted class letter, a unit after a
+    number, a key set twice); None for another error.
+
+    Examples
+    --------
+    >>> _toml_words("Invalid value (at line 2, column 13)", "stability = D")
+    'stability = D: text goes in quotes (stability = "D")'
+    >>> _toml_words("Expected newline or end of document after a statement (at line 2, "
+    ...             "column 20)", "wind_speed_m_s = 4 m/s  # m/s")
+    'wind_speed_m_s = 4 m/s: a key takes one value: a number alone, in the unit its name says (no unit after it), a "quoted text", a [list] or a { table }'
+    """
+    m = re.match(r"\s*(\[+[^\]]*\]+|[^=#]*?)\s*(?:=\s*(.*?))?\s*(#.*)?$", line)
+    key, value = (m.group(1).strip(), (m.group(2) or "").strip()) if m else ("", "")
+    if not key:
+        return None
+    if msg.startswith("Invalid value"):
+        if re.fullmatch(r"[A-Za-z][\w\- ]*", value):
+            return f'{key} = {value}: text goes in quotes ({key} = "{value}")'
+        return (f"{key} = {value}: not a TOML value (a number, a \"quoted text\", a [list] or "
+                "a { table })")
+    if msg.startswith("Expected newline or end of document after a statement") and value:
+        return (f"{key} = {value}: a key takes one value: a number alone, in the unit its name "
+                "says (no unit after it), a \"quoted text\", a [list] or a { table }")
+    if msg.startswith(("Cannot overwrite a value", "Cannot declare", "Cannot mutate")):
+        # tomllib's words name neither the key nor the fault (a Python tuple, at most)
+        name = key.strip("[] ")
+        if key.startswith("["):
+            return (f"the table {key} was already set above (as a [table], by dotted keys or "
+                    "as a value): give it once, with all its keys under it")
+        if "." not in name:
+            return f"the key {name} is given twice in its table (a TOML key may be set once)"
+        parent = name.rsplit(".", 1)[0]
+        return (f"{name} sets {parent} again, which an earlier line set: a name is set once in "
+                "TOML, as a value, an inline table, a [table] or dotted keys (a distribution "
+                f"in one place: {parent} = {{ choice = [...] }})")
     return None
 
 
@@ -222,15 +275,11 @@ def parse_toml(text: str, *, file: str) -> dict:
         msg = str(exc)
         m = re.search(r"line (\d+)", msg)
         line = int(m.group(1)) if m else None
-        if msg.startswith("Cannot overwrite a value") and line is not None:
-            # tomllib's words for a key given twice, naming neither the key nor the fault
-            lines = text.removeprefix("\ufeff").splitlines()
-            k = re.match(r"\s*([^=\s]+)\s*=", lines[line - 1]) if line <= len(lines) else None
-            if k:
-                raise ScenarioError(
-                    "", None, f"invalid TOML: the key {k.group(1)} is given twice in its "
-                    "table (a TOML key may be set once)", file=file, line=line) from None
-        raise ScenarioError("", None, f"invalid TOML: {msg}", file=file, line=line) from None
+        lines = text.removeprefix("\ufeff").splitlines()
+        said = (_toml_words(msg, lines[line - 1]) if line is not None and line <= len(lines)
+                else None)
+        raise ScenarioError("", None, f"invalid TOML: {said or msg}", file=file,
+                            line=line) from None
     except RecursionError:  # tomllib recurses once per nested array or inline table
         raise ScenarioError("", None, "is nested too deeply", file=file) from None
     except ValueError as exc:  # e.g. an integer literal over Python's 4300-digit limit
@@ -293,7 +342,8 @@ def load_scenario(path: str | os.PathLike | None) -> Scenario:
         near = difflib.get_close_matches(shown, list(BUILTIN), n=1, cutoff=0.6)
         hint = f"; did you mean '{near[0]}'?" if near else ""
         raise ScenarioError("", None, f"is neither a scenario file nor a built-in scenario "
-                            f"({names}){hint}", file=shown)
+                            f"({names}){hint}",
+                            file=shown if shown.strip() == shown else repr(shown))
     text = read_text(path)
     data = parse_toml(text, file=shown)
     try:

@@ -417,6 +417,9 @@ def _locate(text: str, key: str) -> int | None:
     --------
     >>> _locate('[axes]\nweather = { wind_speed_m_s = [2, 99] }\n', "axes.weather.wind_speed_m_s")
     2
+    >>> _locate('[scenario]\nx = 1\nweather.wind_speed_m_s.uniform = [8, 2]\n',
+    ...         "scenario.weather.wind_speed_m_s")
+    3
     """
     if not text or not key:
         return None
@@ -445,7 +448,8 @@ def _locate(text: str, key: str) -> int | None:
         if not m:
             continue
         path = current + split(m.group(1))
-        if path == target:
+        # the key itself, or a dotted key inside it (wind_direction_deg.uniform = [10, 5])
+        if path[:len(target)] == target:
             return lineno
         # an inline table, weather = { wind_speed_m_s = [2, 4] }: one line in TOML
         rest = line[m.end():].split("#")[0]

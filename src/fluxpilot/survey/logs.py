@@ -1351,12 +1351,15 @@ def format_log(log: FlightLog, decimals: int = 4) -> str:
     wind_direction_deg][,temperature_c][,pressure_hpa],co2_ppm``.
 
     Positions to the millimetre, times to the millisecond, concentrations and noise sds to
-    ``decimals`` decimals of a ppm (:func:`ppm_decimals` for the sensor's), wind to one
-    decimal fewer of a m/s and a degree, at least 3 (a sensor of 1e-5 ppm resolves a plume
-    turned by the 0.0005 degrees of a rounding to 1e-3), temperature to 1e-3 C and pressure
-    to 1e-3 hPa.
+    ``decimals`` decimals of a ppm (:func:`ppm_decimals` for the sensor's), and what scales
+    the plume (wind speed and direction, temperature, pressure) to three decimals more of a
+    m/s, a degree, a C and a hPa. The plume's error from their rounding is relative (it
+    scales as 1 / U), the readings' noise absolute: at one decimal fewer than the readings
+    (3 at 0.01 ppm) a 2.51389 m/s wind written 2.514 moved the flux by 1e-4 of itself, many
+    posterior sds of a precise analyser (the exact 90% interval missed the truth in 9 of 10
+    simulated flights); at three more it is below a hundredth of one.
     """
-    wd = max(3, int(decimals) - 1)
+    wd = int(decimals) + 3
     wind = log.wind_speed_m_s is not None and log.wind_direction_deg is not None
     air = {c: getattr(log, c) for c in _AIR if getattr(log, c) is not None}
     cols = ["x_m", "y_m", "z_m"] + (["time"] if log.time_s is not None else []) + \
@@ -1371,7 +1374,7 @@ def format_log(log: FlightLog, decimals: int = 4) -> str:
             cells.append(f"{log.sigma_ppm[r]:.{decimals}f}")
         if wind:
             cells += [f"{log.wind_speed_m_s[r]:.{wd}f}", f"{log.wind_direction_deg[r]:.{wd}f}"]
-        cells += [f"{v[r]:.3f}" for v in air.values()]
+        cells += [f"{v[r]:.{wd}f}" for v in air.values()]
         cells.append(f"{log.co2_ppm[r]:.{decimals}f}")
         out.append(",".join(cells))
     return "\n".join(out) + "\n"
