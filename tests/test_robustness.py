@@ -499,6 +499,9 @@ def test_every_fluxpilot_exception_pickles_whole():
                 if any("__init__" in k.__dict__ for k in c.__mro__
                        if k.__module__.startswith("fluxpilot"))]
     assert all(c.__reduce__ is reduce_exception for c in own_init), own_init
+    for c in classes - set(own_init):       # a message alone (MemoryBudgetError had failed)
+        e = pickle.loads(pickle.dumps(c("a message")))
+        assert type(e) is c and str(e) == "a message", c
     e = pickle.loads(pickle.dumps(ScenarioError("grid.nx", 0, "1 to 1000", file="s.toml",
                                                 line=4)))
     assert str(e) == "s.toml, line 4: grid.nx = 0 is not allowed: 1 to 1000" and e.line == 4
@@ -715,6 +718,23 @@ def test_an_interrupt_inside_numba_or_llvmlite_is_raised_once_back_in_our_code(t
              "done = False\n")
     said = _raised_after(tmp_path, "compiler_interrupt", setup, "done = g['busy']()", "done")
     assert said == "raised after: True SIGINT", said
+
+
+def test_holding_signals_swaps_no_handler_and_gives_the_mask_back():
+    # handlers swapped for the block had been left swallowing SIGTERM (and both signals
+    # masked) when a second Ctrl-C came while they were put back
+    from fluxpilot import files
+
+    def state():
+        return (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM),
+                signal.pthread_sigmask(signal.SIG_BLOCK, []))
+
+    before = state()
+    with files._signals_held():
+        assert files.signals_held_now()
+        assert state()[:2] == before[:2]
+        assert {signal.SIGINT, signal.SIGTERM} <= state()[2]
+    assert state() == before and not files.signals_held_now()
 
 
 def test_an_interrupt_right_after_a_temporary_file_is_made_leaves_no_file(tmp_path):
@@ -1078,12 +1098,14 @@ def test_an_unknown_option_is_blamed_on_its_command_and_its_help():
     # argparse reports leftovers from the top parser: "fluxpilot: error ... see `fluxpilot
     # --help`", a page that lists no command's options
     for argv, command in ((["field", "--bogus"], "field"), (["field", "extra"], "field"),
-                          (["next", "tomax", "--log", "x.csv", "--sequential"], "next")):
+                          (["next", "tomax", "--log", "x.csv", "--sequential"], "next"),
+                          (["--bogus", "field"], "")):      # fluxpilot's own, before it
         with pytest.raises(SystemExit) as exit_, contextlib.redirect_stderr(io.StringIO()) as e:
             main(argv)
         err = e.getvalue()
-        assert exit_.value.code == 2 and err.startswith(f"fluxpilot {command}: error: unrecog")
-        assert f"see `fluxpilot {command} --help`" in err
+        name = f"fluxpilot {command}".strip()
+        assert exit_.value.code == 2 and err.startswith(f"{name}: error: unrecog")
+        assert f"see `{name} --help`" in err
 
 
 def test_scenario_help_offers_a_run_folder_only_where_one_is_taken():

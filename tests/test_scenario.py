@@ -507,7 +507,8 @@ def test_a_key_given_twice_is_named(tmp_path):
 @pytest.mark.parametrize("text, line, said", [
     # an unquoted class letter, a unit after a number: tomllib's "Invalid value" and
     # "Expected newline or end of document after a statement" named no key
-    ('[weather]\nstability = D\n', 2, 'stability = D: text goes in quotes (stability = "D")'),
+    ('[weather]\nstability = D\n', 2, 'stability = D: not a TOML value: a number is written in '
+     'digits, text in quotes (stability = "D")'),
     ('[weather]\nwind_speed_m_s = 4 m/s\n', 2,
      "wind_speed_m_s = 4 m/s: a key takes one value: a number alone"),
     # a value, then a table of the same name: "given twice" (it was not), or a Python tuple
@@ -521,9 +522,19 @@ def test_a_key_given_twice_is_named(tmp_path):
     # a name that is no plain word is quoted: it had read as the key it resembles
     ('[weather]\n"wind_speed_m_s " = 6.0\n', 2, "'weather.wind_speed_m_s ' = 6.0 is not allowed"),
     ('"weather.wind_speed_m_s" = 6.0\n', 1, "a quoted key with a dot is one name"),
-    # 0.995% had read "only 1% ... at least 1%"
+    # 0.995% had read "only 1% ... at least 1%", 0.99998% "only 1.%"
     ('[weather]\nwind_speed_m_s = { normal = [25.0, 2000.0] }\n', 2,
-     "only 0.9953% of this normal"),
+     "only 0.995% of this normal"),
+    ('[weather]\nwind_speed_m_s = { normal = [25.0, 1990.709676] }\n', 2,
+     "only 0.99998% of this normal"),
+    # a dotted key given twice is given twice (it had been said to set its table again)
+    ('weather.wind_speed_m_s = 3.0\nweather.wind_speed_m_s = 4.0\n', 2,
+     "the key weather.wind_speed_m_s is given twice"),
+    # a list's continuation line is no key = value: tomllib's own words
+    ('[weather]\nstability = ["B",\n  D]\n', 3, "invalid TOML: Invalid value"),
+    # tomllib counts lines by "\n" alone; a comment may hold U+2028
+    ('# note \u2028 here\n[weather]\nstability = D\n', 3, 'text in quotes (stability = "D")'),
+    ('[weather]\n"a=b" = D\n', 2, '"a=b" = D: not a TOML value'),
 ])
 def test_a_scenario_authors_slips_are_named_in_words(tmp_path, text, line, said):
     f = tmp_path / "slip.toml"

@@ -70,6 +70,8 @@ def reduce_exception(exc: BaseException):
     ``args`` (its message): pickle's default calls ``cls(*args)``, which fails there, and
     a process pool whose worker raised one broke (``BrokenProcessPool``) or hung instead of
     handing the error back. It is rebuilt without ``__init__``, its attributes as they were.
+    A class whose ``__init__`` is the built-in one keeps pickle's default (``cls(*args)``):
+    ``MemoryError.__new__`` refuses to make a subclass's instance (``MemoryBudgetError``).
 
     Examples
     --------
@@ -78,7 +80,11 @@ def reduce_exception(exc: BaseException):
     >>> e.key, e.value, str(e)
     ('flight.observations', 0, 'flight.observations = 0 is not allowed: 1 to 10000')
     """
-    return _rebuilt, (type(exc), exc.args, dict(exc.__dict__))
+    cls = type(exc)
+    if all("__init__" not in k.__dict__ for k in cls.__mro__
+           if k.__module__.startswith("fluxpilot")):
+        return cls, exc.args, dict(exc.__dict__)
+    return _rebuilt, (cls, exc.args, dict(exc.__dict__))
 
 
 def out_of_memory(exc: BaseException) -> MemoryError | None:

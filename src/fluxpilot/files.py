@@ -208,37 +208,53 @@ def check_writable(path: str | os.PathLike, *, force: bool) -> Path:
     return p
 
 
+_HELD = [0]
+"""Blocks of :func:`_signals_held` the main thread is in (a list: changed in place)."""
+_DEFERRED: list[int] = []
+"""Signals a handler deferred (:func:`defer_signal`) until the block is over."""
+
+
+def signals_held_now() -> bool:
+    """Whether the main thread is in :func:`_signals_held`: a signal handler that raises
+    (the command line's) defers its signal (:func:`defer_signal`) instead."""
+    return _HELD[0] > 0
+
+
+def defer_signal(signum: int) -> None:
+    """Raise ``signum`` again as soon as the :func:`_signals_held` block is over."""
+    _DEFERRED.append(int(signum))
+
+
 @contextlib.contextmanager
 def _signals_held() -> Iterator[None]:
     """SIGINT and SIGTERM held back for a few system calls (delivered at the end): an
     interrupt between making a temporary file and the ``try`` that removes it would leave
     the file in the user's folder.
 
-    Masking this thread is not enough: the kernel hands a process's signal to any thread
-    that does not mask it (OpenBLAS's workers), and Python then runs the handler in the
-    main thread at once. So on the main thread the Python handlers are also replaced by a
-    recorder for the block, and what it recorded is raised again after it.
+    This thread's mask holds them back from it; but the kernel hands a process's signal to
+    any thread that does not mask it (OpenBLAS's workers), and Python then runs the handler
+    in the main thread at once. So the block is also counted (:func:`signals_held_now`), and
+    the command line's handler holds the signal until it is over
+    (:func:`fluxpilot.experiments.signals.interrupts_recorded`) and has it raised again as
+    the block ends. No handler is swapped: a second signal while one was put back had left
+    the other swallowed and both masked.
     """
-    held = (signal.SIGINT, signal.SIGTERM)
-    got: list[int] = []
-    previous = {}
-    if threading.current_thread() is threading.main_thread():
-        for s in held:
-            h = signal.getsignal(s)
-            if h is not None and h is not signal.SIG_IGN:   # None: from C, not restorable
-                previous[s] = h
-                signal.signal(s, lambda signum, frame: got.append(signum))
-    mask = (signal.pthread_sigmask(signal.SIG_BLOCK, set(held))
+    main = threading.current_thread() is threading.main_thread()
+    mask = (signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
             if hasattr(signal, "pthread_sigmask") else None)
+    if main:
+        _HELD[0] += 1
     try:
         yield
     finally:
-        for s, h in previous.items():
-            signal.signal(s, h)
+        if main:
+            _HELD[0] -= 1
         if mask is not None:
             signal.pthread_sigmask(signal.SIG_SETMASK, mask)
-        if got:
-            signal.raise_signal(got[0])
+        if main and not _HELD[0] and _DEFERRED:
+            signum = _DEFERRED[0]
+            _DEFERRED.clear()
+            signal.raise_signal(signum)
 
 
 def _place_new(tmp: Path, p: Path) -> None:

@@ -1267,7 +1267,9 @@ def _main(argv: list[str] | None, interrupted: StopRequest) -> int:
             command = argv[0] if argv and argv[0] in COMMANDS else "?"
             args, extra = parser.parse_known_args(argv)
             if extra:      # blamed on the command, whose --help lists its options
-                _command_parser(parser, args.command).error(
+                before = argv[:argv.index(args.command)] if args.command in argv else []
+                (parser if any(a in before for a in extra)
+                 else _command_parser(parser, args.command)).error(
                     f"unrecognized arguments: {' '.join(extra)}")
         if interrupted:
             print(f"fluxpilot: stopped by {interrupted.name} while starting", file=sys.stderr)

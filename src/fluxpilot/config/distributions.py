@@ -171,9 +171,11 @@ def parse_distribution(key: str, value, rule: Range, *, circular: bool = False,
                     - math.erf((lo - a) / (b * math.sqrt(2.0))))
     if inside < MIN_NORMAL_MASS:
         # digits enough to show it below the minimum (0.995% had read "only 1% ... at least 1%")
+        digits = 2
         shown = f"{100 * inside:.2g}"
-        if float(shown) >= 100 * MIN_NORMAL_MASS:
-            shown = f"{100 * inside:.4f}".rstrip("0")
+        while float(shown) >= 100 * MIN_NORMAL_MASS and digits < 15:
+            digits += 1
+            shown = f"{100 * inside:.{digits}g}"
         fail(key, value, f"only {shown}% of this normal lies in the key's range "
              f"({rule.describe().removeprefix('must be a number ')}), where draws are kept: "
              f"give an sd that keeps at least {100 * MIN_NORMAL_MASS:g}% in it")

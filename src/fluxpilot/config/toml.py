@@ -35,15 +35,17 @@ scenario from a user's file of the same name."""
 
 
 def _unknown(name: str, value, candidates, section: str = "") -> None:
-    """Refuse the unknown key ``name`` of ``section`` (``""``: the top level). A name that
-    is not a plain word is shown quoted: ``"wind_speed_m_s "`` (a space) or a quoted
-    ``"weather.wind_speed_m_s"`` (one name with a dot) had read as the key they resemble."""
+    """Refuse the unknown key ``name`` of ``section`` (``""``: the top level). A name with
+    other characters than a plain dotted key's is shown quoted (``"wind_speed_m_s "``, a
+    space, had read as the key it resembles), and a quoted name with a dot in it
+    (``"weather.wind_speed_m_s"``: one name) is said to be one."""
     key = f"{section}.{name}" if section else name     # ScenarioError quotes it
     near = difflib.get_close_matches(name.strip(), list(candidates), n=1, cutoff=0.6)
     hint = f"; did you mean '{(section + '.' if section else '') + near[0]}'?" if near else ""
     if "." in name and name.split(".")[0].strip() in candidates:
+        table = ".".join(p for p in (section, *name.split(".")[:-1]) if p)
         hint = (f"; a quoted key with a dot is one name: write {name} unquoted (or under "
-                f"[{name.split('.')[0].strip()}])")
+                f"[{table}])")
     raise ScenarioError(key, value, "unknown key" + hint +
                         f" (allowed: {', '.join(sorted(candidates))})")
 
@@ -226,43 +228,73 @@ def _locate(text: str, key: str) -> int | None:
     return None
 
 
-def _toml_words(msg: str, line: str) -> str | None:
-    """tomllib's error ``msg`` about ``line`` in words that name the key and say what TOML
-    allows, for the slips a scenario's author makes (an unquoted class letter, a unit after a
-    number, a key set twice); None for another error.
+_KEY_PART = r"""(?:[A-Za-z0-9_\-]+|"(?:[^"\\]|\\.)*"|'[^']*')"""
+_KEY = rf"{_KEY_PART}(?:\s*\.\s*{_KEY_PART})*"
+
+
+def _without_comment(text: str) -> str:
+    """``text`` up to a ``#`` that is not inside a quoted string, stripped."""
+    quote_char = None
+    for i, ch in enumerate(text):
+        if quote_char:
+            if ch == quote_char:
+                quote_char = None
+        elif ch in "\"'":
+            quote_char = ch
+        elif ch == "#":
+            return text[:i].strip()
+    return text.strip()
+
+
+def _toml_words(msg: str, lines: list[str], line: int) -> str | None:
+    """tomllib's error ``msg`` about line ``line`` (1-based) of ``lines`` in words that name
+    the key and say what TOML allows, for the slips a scenario's author makes (an unquoted
+    class letter, a unit after a number, a key set twice); None for another error, or a
+    line that is no ``key = value`` or ``[table]`` (the continuation of a list).
 
     Examples
     --------
-    >>> _toml_words("Invalid value (at line 2, column 13)", "stability = D")
-    'stability = D: text goes in quotes (stability = "D")'
-    >>> _toml_words("Expected newline or end of document after a statement (at line 2, "
-    ...             "column 20)", "wind_speed_m_s = 4 m/s  # m/s")
-    'wind_speed_m_s = 4 m/s: a key takes one value: a number alone, in the unit its name says (no unit after it), a "quoted text", a [list] or a { table }'
+    >>> _toml_words("Invalid value (at line 2, column 13)", ["[weather]", "stability = D"],
+    ...             2)[-32:]
+    'text in quotes (stability = "D")'
+    >>> _toml_words("Expected newline or end of document after a statement (at line 1, "
+    ...             "column 20)", ["wind_speed_m_s = 4 m/s  # m/s"], 1)[:61]
+    'wind_speed_m_s = 4 m/s: a key takes one value: a number alone'
     """
-    m = re.match(r"\s*(\[+[^\]]*\]+|[^=#]*?)\s*(?:=\s*(.*?))?\s*(#.*)?$", line)
-    key, value = (m.group(1).strip(), (m.group(2) or "").strip()) if m else ("", "")
-    if not key:
+    if not 1 <= line <= len(lines):
         return None
+    text = lines[line - 1].rstrip("\r")
+    header = re.match(rf"\s*(\[\[?\s*{_KEY}\s*\]\]?)", text)
+    assign = re.match(rf"\s*({_KEY})\s*=(.*)$", text)
+    if msg.startswith(("Cannot overwrite a value", "Cannot declare", "Cannot mutate")):
+        # tomllib's words name neither the key nor the fault (a Python tuple, at most)
+        if header:
+            return (f"the table {header.group(1)} was already set above (as a [table], by "
+                    "dotted keys or as a value): give it once, with all its keys under it")
+        if not assign:
+            return None
+        key = assign.group(1)
+        again = re.compile(rf"\s*{re.escape(key)}\s*=")
+        parts = re.findall(_KEY_PART, key)
+        if any(again.match(earlier) for earlier in lines[:line - 1]) or len(parts) == 1:
+            return f"the key {key} is given twice in its table (a TOML key may be set once)"
+        parent = ".".join(parts[:-1])
+        return (f"{key} sets {parent} again, which an earlier line set as a value or an "
+                "inline table: a name is set once in TOML, as a value, an inline table, a "
+                f"[table] or dotted keys (a distribution in one place: {parent} = "
+                "{ choice = [...] })")
+    if not assign:
+        return None
+    key, value = assign.group(1), _without_comment(assign.group(2))
     if msg.startswith("Invalid value"):
         if re.fullmatch(r"[A-Za-z][\w\- ]*", value):
-            return f'{key} = {value}: text goes in quotes ({key} = "{value}")'
+            return (f"{key} = {value}: not a TOML value: a number is written in digits, text "
+                    f'in quotes ({key} = "{value}")')
         return (f"{key} = {value}: not a TOML value (a number, a \"quoted text\", a [list] or "
                 "a { table })")
     if msg.startswith("Expected newline or end of document after a statement") and value:
         return (f"{key} = {value}: a key takes one value: a number alone, in the unit its name "
                 "says (no unit after it), a \"quoted text\", a [list] or a { table }")
-    if msg.startswith(("Cannot overwrite a value", "Cannot declare", "Cannot mutate")):
-        # tomllib's words name neither the key nor the fault (a Python tuple, at most)
-        name = key.strip("[] ")
-        if key.startswith("["):
-            return (f"the table {key} was already set above (as a [table], by dotted keys or "
-                    "as a value): give it once, with all its keys under it")
-        if "." not in name:
-            return f"the key {name} is given twice in its table (a TOML key may be set once)"
-        parent = name.rsplit(".", 1)[0]
-        return (f"{name} sets {parent} again, which an earlier line set: a name is set once in "
-                "TOML, as a value, an inline table, a [table] or dotted keys (a distribution "
-                f"in one place: {parent} = {{ choice = [...] }})")
     return None
 
 
@@ -275,9 +307,9 @@ def parse_toml(text: str, *, file: str) -> dict:
         msg = str(exc)
         m = re.search(r"line (\d+)", msg)
         line = int(m.group(1)) if m else None
-        lines = text.removeprefix("\ufeff").splitlines()
-        said = (_toml_words(msg, lines[line - 1]) if line is not None and line <= len(lines)
-                else None)
+        # tomllib counts "\n" alone (splitlines also splits on U+2028, which a comment holds)
+        lines = text.removeprefix("\ufeff").split("\n")
+        said = _toml_words(msg, lines, line) if line is not None else None
         raise ScenarioError("", None, f"invalid TOML: {said or msg}", file=file,
                             line=line) from None
     except RecursionError:  # tomllib recurses once per nested array or inline table

@@ -564,9 +564,10 @@ def run_neural_training(folder: RunFolder, agent: str, scenario: Scenario, confi
         except Exception as exc:     # also out of memory, or a bug: not "running" for ever
             if progress is not None:
                 progress.close()
+            error = str(out_of_memory(exc) or exc)[:500]    # a kernel's, not numba's words
             with contextlib.suppress(FluxpilotError):   # the first error is the one to report
                 _header(folder, agent, scenario, config, status="failed", run_id=run_id,
-                        extra=dict(header, failed=utc_now(), error=str(out_of_memory(exc) or exc)[:500]))
+                        extra=dict(header, failed=utc_now(), error=error))
             raise
         eps_s = state.episodes_done / state.wall_time_s if state.wall_time_s > 0 else None
         info = _header(folder, agent, scenario, config, status="complete", run_id=run_id,

@@ -1206,11 +1206,12 @@ def run_training(folder: RunFolder, scenario: Scenario, config: QLearningConfig,
             if progress is not None:
                 progress.close()
             done = exc.state.episodes_done if isinstance(exc, TrainingDiverged) else None
+            error = str(out_of_memory(exc) or exc)[:500]    # a kernel's, not numba's words
             # the folder that refused a checkpoint may refuse run.json too: the first error
             # is the one to report
             with contextlib.suppress(FluxpilotError):
                 folder.write_header(scenario, config, status="failed", run_id=run_id,
-                                    extra=dict(header, failed=utc_now(), error=str(out_of_memory(exc) or exc)[:500],
+                                    extra=dict(header, failed=utc_now(), error=error,
                                                episodes_done=done))
             raise
         paths = {name: [list(c) for c in greedy_path(state.q, cell)[0]]

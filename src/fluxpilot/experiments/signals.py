@@ -21,6 +21,8 @@ import signal
 import threading
 from typing import Iterator
 
+from fluxpilot.files import defer_signal, signals_held_now
+
 __all__ = ["EXIT_STATUS", "StopRequest", "Terminated", "interrupts_recorded",
            "stop_on_signals"]
 
@@ -105,13 +107,14 @@ def interrupts_recorded(request: StopRequest | None = None) -> Iterator[StopRequ
     knows such an exception for what it is. Only handlers at their defaults, on the main
     thread, are replaced; the previous ones come back.
 
-    A signal that lands while a module is being imported, or inside llvmlite while numba
-    compiles or loads a kernel, is raised only once that is over: inside the import system
-    the exception could be swallowed (a weakref callback of the module lock reports it as
-    "Exception ignored" and the command goes on as if no signal had come) or leave a module
-    half-initialised, and inside llvmlite's callbacks from C it was swallowed the same way,
-    or freeing the half-done compilation crashed the process. Until then the signal is
-    delivered again every ``RETRY_S`` seconds.
+    A signal that lands while a module is being imported, inside llvmlite while numba
+    compiles or loads a kernel, or while a temporary output file is being made
+    (:func:`fluxpilot.files.signals_held_now`), is raised only once that is over: inside the
+    import system the exception could be swallowed (a weakref callback of the module lock
+    reports it as "Exception ignored" and the command goes on as if no signal had come) or
+    leave a module half-initialised, inside llvmlite's callbacks from C it was swallowed the
+    same way, or freeing the half-done compilation crashed the process, and a temporary file
+    was left behind. Until then the signal is delivered again every ``RETRY_S`` seconds.
     """
     request = StopRequest() if request is None else request
     if threading.current_thread() is not threading.main_thread():
@@ -120,6 +123,9 @@ def interrupts_recorded(request: StopRequest | None = None) -> Iterator[StopRequ
 
     def handler(signum, frame):
         request.set(signum)
+        if signals_held_now():        # raised again as the block ends
+            defer_signal(signum)
+            return
         if _held_back(frame):
             _deliver_again(signum, active)
             return
