@@ -720,9 +720,9 @@ def test_an_interrupt_inside_numba_or_llvmlite_is_raised_once_back_in_our_code(t
     assert said == "raised after: True SIGINT", said
 
 
-def test_holding_signals_swaps_no_handler_and_gives_the_mask_back():
-    # handlers swapped for the block had been left swallowing SIGTERM (and both signals
-    # masked) when a second Ctrl-C came while they were put back
+def test_holding_signals_gives_every_handler_and_the_mask_back(monkeypatch):
+    # a second Ctrl-C as SIGINT's handler was put back had left SIGTERM's recorder in place
+    # (swallowing every later SIGTERM) and both signals masked
     from fluxpilot import files
 
     def state():
@@ -732,9 +732,59 @@ def test_holding_signals_swaps_no_handler_and_gives_the_mask_back():
     before = state()
     with files._signals_held():
         assert files.signals_held_now()
-        assert state()[:2] == before[:2]
         assert {signal.SIGINT, signal.SIGTERM} <= state()[2]
     assert state() == before and not files.signals_held_now()
+    real = signal.signal
+    calls = []
+
+    def interrupted(s, h):          # a signal that was waiting raises as soon as SIGINT's is in
+        calls.append(s)
+        real(s, h)
+        if len(calls) == 1:
+            raise KeyboardInterrupt
+    monkeypatch.setattr(files.signal, "signal", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        files._put_back([(signal.SIGINT, before[0]), (signal.SIGTERM, before[1])])
+    assert calls == [signal.SIGINT, signal.SIGTERM]
+
+
+def test_a_signal_held_back_is_raised_once_and_not_carried_to_a_later_block(tmp_path):
+    # the second of two signals raised out of the mask's restore, before the first was taken
+    # from the deferred list: a later block, in a process whose handler was gone, raised a
+    # KeyboardInterrupt nobody sent; and outside the command line (Python's own handler) a
+    # Ctrl-C in the block was not held at all, leaving the temporary file
+    code = (
+        "import os, signal, threading, time\n"
+        "from fluxpilot import files\n"
+        "from fluxpilot.experiments.signals import interrupts_recorded\n"
+        "h = threading.Thread(target=threading.Event().wait, daemon=True); h.start()\n"
+        "def spin(t):\n    e = time.time() + t\n    while time.time() < e:\n        pass\n"
+        "raised = 0\n"
+        "with interrupts_recorded():\n"
+        "    try:\n"
+        "        with files._signals_held():\n"
+        "            signal.pthread_kill(h.ident, signal.SIGINT); spin(0.05)\n"
+        "            signal.pthread_kill(threading.main_thread().ident, signal.SIGINT)\n"
+        "            spin(0.05)\n"
+        "    except KeyboardInterrupt:\n"
+        "        raised += 1\n"
+        "    spin(0.2)\n"
+        "print('deferred', files._DEFERRED, 'raised', raised)\n"
+        "with files._signals_held():\n"
+        "    pass\n"
+        "print('later block quiet')\n"
+        "os.mkdir('out')\n"
+        "try:\n"
+        "    with files._signals_held():\n"
+        "        signal.pthread_kill(h.ident, signal.SIGINT); spin(0.05)\n"
+        "        open('out/tmp', 'w').close()\n"
+        "        made = True\n"
+        "except KeyboardInterrupt:\n"
+        "    print('plain python: raised after the block', made)\n")
+    r = _python_module(tmp_path, "held_twice", code)
+    assert r.stdout.splitlines() == ["deferred [] raised 1", "later block quiet",
+                                     "plain python: raised after the block True"], \
+        r.stdout + r.stderr
 
 
 def test_an_interrupt_right_after_a_temporary_file_is_made_leaves_no_file(tmp_path):

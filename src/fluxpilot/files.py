@@ -215,8 +215,8 @@ _DEFERRED: list[int] = []
 
 
 def signals_held_now() -> bool:
-    """Whether the main thread is in :func:`_signals_held`: a signal handler that raises
-    (the command line's) defers its signal (:func:`defer_signal`) instead."""
+    """Whether the main thread is in :func:`_signals_held`: a signal handler marked
+    ``defers_held`` (the command line's) then defers its signal (:func:`defer_signal`)."""
     return _HELD[0] > 0
 
 
@@ -233,28 +233,57 @@ def _signals_held() -> Iterator[None]:
 
     This thread's mask holds them back from it; but the kernel hands a process's signal to
     any thread that does not mask it (OpenBLAS's workers), and Python then runs the handler
-    in the main thread at once. So the block is also counted (:func:`signals_held_now`), and
-    the command line's handler holds the signal until it is over
-    (:func:`fluxpilot.experiments.signals.interrupts_recorded`) and has it raised again as
-    the block ends. No handler is swapped: a second signal while one was put back had left
-    the other swallowed and both masked.
+    in the main thread at once. So on the main thread the block is also counted
+    (:func:`signals_held_now`): a handler that defers by itself (``defers_held``, the
+    command line's) records the signal with :func:`defer_signal`, and any other (Python's
+    ``default_int_handler``) is replaced by a recorder for the block. What was recorded is
+    raised again as the outermost block ends, once, after the handlers and the mask are back
+    (each put back even if a signal raises meanwhile: a second Ctrl-C as one was put back
+    had left SIGTERM swallowed and both masked).
     """
     main = threading.current_thread() is threading.main_thread()
-    mask = (signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
-            if hasattr(signal, "pthread_sigmask") else None)
-    if main:
-        _HELD[0] += 1
+    got: list[int] = []
+    previous: list[tuple[int, Any]] = []
+    mask = None
     try:
+        if hasattr(signal, "pthread_sigmask"):
+            mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+        if main:
+            _HELD[0] += 1
+            for s in (signal.SIGINT, signal.SIGTERM):
+                h = signal.getsignal(s)
+                # one installed from C (None) cannot be put back; an ignored one stays so
+                if h is not None and h is not signal.SIG_IGN and not getattr(h, "defers_held",
+                                                                              False):
+                    previous.append((s, h))
+                    signal.signal(s, lambda signum, frame: got.append(signum))
         yield
     finally:
         if main:
             _HELD[0] -= 1
-        if mask is not None:
-            signal.pthread_sigmask(signal.SIG_SETMASK, mask)
-        if main and not _HELD[0] and _DEFERRED:
-            signum = _DEFERRED[0]
-            _DEFERRED.clear()
-            signal.raise_signal(signum)
+        outermost = main and not _HELD[0]
+        try:
+            _put_back(previous)
+        finally:
+            pending = got + _DEFERRED if outermost else []
+            if outermost:
+                _DEFERRED.clear()
+            try:
+                if mask is not None:
+                    signal.pthread_sigmask(signal.SIG_SETMASK, mask)
+            finally:
+                if pending:
+                    signal.raise_signal(pending[0])
+
+
+def _put_back(handlers: list) -> None:
+    """Install each ``(signal, handler)`` of ``handlers``, all of them even if one of them
+    raises as soon as it is installed (a signal that was waiting)."""
+    if handlers:
+        try:
+            signal.signal(*handlers[0])
+        finally:
+            _put_back(handlers[1:])
 
 
 def _place_new(tmp: Path, p: Path) -> None:

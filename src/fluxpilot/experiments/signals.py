@@ -88,6 +88,7 @@ def stop_on_signals(request: StopRequest | None = None,
 
     def handler(signum, frame):
         request.set(signum)
+    handler.defers_held = True        # it only records: nothing to hold back
 
     with _handlers(handler, {s: lambda old: old is not signal.SIG_IGN for s in signals}):
         yield request
@@ -130,6 +131,7 @@ def interrupts_recorded(request: StopRequest | None = None) -> Iterator[StopRequ
             _deliver_again(signum, active)
             return
         raise Terminated() if signum == signal.SIGTERM else KeyboardInterrupt()
+    handler.defers_held = True        # fluxpilot.files._signals_held needs no recorder
 
     active = threading.Event()
     active.set()
