@@ -787,6 +787,55 @@ def test_a_signal_held_back_is_raised_once_and_not_carried_to_a_later_block(tmp_
         r.stdout + r.stderr
 
 
+def test_held_signals_nested_two_kinds_and_one_as_the_block_starts(tmp_path):
+    # a signal in a nested block had been dropped, a SIGTERM after a SIGINT in one block
+    # lost, and one raised as the block set the mask had left the thread masked for good
+    # and the block count at -1 (every later block then held nothing)
+    code = (
+        "import signal, sys, threading, time\n"
+        "from fluxpilot import files\n"
+        "h = threading.Thread(target=threading.Event().wait, daemon=True); h.start()\n"
+        "def spin(t):\n    e = time.time() + t\n    while time.time() < e:\n        pass\n"
+        "def state():\n"
+        "    return (signal.pthread_sigmask(signal.SIG_BLOCK, []), files._HELD[0],\n"
+        "            list(files._DEFERRED))\n"
+        "before = state()\n"
+        "try:\n"
+        "    with files._signals_held():\n"
+        "        with files._signals_held():\n"
+        "            signal.pthread_kill(h.ident, signal.SIGINT); spin(0.05)\n"
+        "except KeyboardInterrupt:\n"
+        "    print('nested: raised')\n"
+        "terms = []\n"
+        "signal.signal(signal.SIGTERM, lambda s, f: terms.append(s))\n"
+        "try:\n"
+        "    with files._signals_held():\n"
+        "        signal.pthread_kill(h.ident, signal.SIGINT); spin(0.05)\n"
+        "        signal.pthread_kill(h.ident, signal.SIGTERM); spin(0.05)\n"
+        "except KeyboardInterrupt:\n"
+        "    print('two kinds: raised, SIGTERM handled', len(terms))\n"
+        "signal.signal(signal.SIGTERM, signal.SIG_DFL)\n"
+        "fired = []\n"
+        "def prof(frame, event, arg):\n"
+        "    if (event == 'c_return' and getattr(arg, '__name__', '') == 'pthread_sigmask'\n"
+        "            and len(fired) == 1):\n"
+        "        signal.pthread_kill(h.ident, signal.SIGINT); time.sleep(0.02)\n"
+        "    if event == 'c_return' and getattr(arg, '__name__', '') == 'pthread_sigmask':\n"
+        "        fired.append(1)\n"
+        "sys.setprofile(prof)\n"
+        "try:\n"
+        "    with files._signals_held():\n"
+        "        sys.setprofile(None)\n"
+        "except KeyboardInterrupt:\n"
+        "    sys.setprofile(None)\n"
+        "    print('as it starts: raised')\n"
+        "print('state kept', state() == before)\n")
+    r = _python_module(tmp_path, "held_kinds", code)
+    assert r.stdout.splitlines() == ["nested: raised", "two kinds: raised, SIGTERM handled 1",
+                                     "as it starts: raised", "state kept True"], \
+        r.stdout + r.stderr
+
+
 def test_an_interrupt_right_after_a_temporary_file_is_made_leaves_no_file(tmp_path):
     # a SIGINT between making the writability probe (or the atomic write's temporary file)
     # and the code that removes it had left .fluxpilot-probe.XXXXXXXX in the output folder

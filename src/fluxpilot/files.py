@@ -236,44 +236,64 @@ def _signals_held() -> Iterator[None]:
     in the main thread at once. So on the main thread the block is also counted
     (:func:`signals_held_now`): a handler that defers by itself (``defers_held``, the
     command line's) records the signal with :func:`defer_signal`, and any other (Python's
-    ``default_int_handler``) is replaced by a recorder for the block. What was recorded is
-    raised again as the outermost block ends, once, after the handlers and the mask are back
-    (each put back even if a signal raises meanwhile: a second Ctrl-C as one was put back
-    had left SIGTERM swallowed and both masked).
+    ``default_int_handler``) is replaced by a recorder for the block (a nested block keeps
+    it). What was recorded is raised again as the outermost block ends, each signal once,
+    after the handlers and the mask are back as they were (each put back even if a signal
+    raises meanwhile: a second Ctrl-C as one was put back had left SIGTERM swallowed and
+    both masked).
     """
     main = threading.current_thread() is threading.main_thread()
+    held = {signal.SIGINT, signal.SIGTERM}
+    masks = hasattr(signal, "pthread_sigmask")
+    # before the try: a handler raising here has changed nothing yet (one raising while the
+    # mask was set, before the old mask was known, had left the thread masked for good)
+    old_mask = signal.pthread_sigmask(signal.SIG_BLOCK, ()) if masks else None
+    level = _HELD[0]
     got: list[int] = []
+
+    def record(signum, frame):
+        got.append(signum)
+    record.defers_held = True          # a nested block leaves it in place
     previous: list[tuple[int, Any]] = []
-    mask = None
     try:
-        if hasattr(signal, "pthread_sigmask"):
-            mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+        if masks:
+            signal.pthread_sigmask(signal.SIG_BLOCK, held)
         if main:
-            _HELD[0] += 1
+            _HELD[0] = level + 1
             for s in (signal.SIGINT, signal.SIGTERM):
                 h = signal.getsignal(s)
                 # one installed from C (None) cannot be put back; an ignored one stays so
                 if h is not None and h is not signal.SIG_IGN and not getattr(h, "defers_held",
                                                                               False):
                     previous.append((s, h))
-                    signal.signal(s, lambda signum, frame: got.append(signum))
+                    signal.signal(s, record)
         yield
     finally:
         if main:
-            _HELD[0] -= 1
-        outermost = main and not _HELD[0]
+            _HELD[0] = level
         try:
             _put_back(previous)
         finally:
-            pending = got + _DEFERRED if outermost else []
-            if outermost:
+            if main and not level:          # the outermost block: what it held, once each
+                pending = list(dict.fromkeys(got + _DEFERRED))
                 _DEFERRED.clear()
+            else:
+                pending = []
+                _DEFERRED.extend(got)
             try:
-                if mask is not None:
-                    signal.pthread_sigmask(signal.SIG_SETMASK, mask)
+                if masks:
+                    signal.pthread_sigmask(signal.SIG_SETMASK, old_mask)
             finally:
-                if pending:
-                    signal.raise_signal(pending[0])
+                _raise_each(pending)
+
+
+def _raise_each(signals: list) -> None:
+    """Raise each of ``signals`` in this thread, all of them even if a handler raises."""
+    if signals:
+        try:
+            signal.raise_signal(signals[0])
+        finally:
+            _raise_each(signals[1:])
 
 
 def _put_back(handlers: list) -> None:
