@@ -449,7 +449,8 @@ def _locate(text: str, key: str) -> int | None:
             continue
         path = current + split(m.group(1))
         # the key itself, or a dotted key inside it (wind_direction_deg.uniform = [10, 5])
-        if path[:len(target)] == target:
+        # where no [table] header names it
+        if path == target or (path[:len(target)] == target and best_len < len(target)):
             return lineno
         # an inline table, weather = { wind_speed_m_s = [2, 4] }: one line in TOML
         rest = line[m.end():].split("#")[0]
