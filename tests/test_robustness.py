@@ -748,17 +748,22 @@ def test_holding_signals_gives_every_handler_and_the_mask_back(monkeypatch):
     assert calls == [signal.SIGINT, signal.SIGTERM]
 
 
+_HELD_PRELUDE = (
+    "import os, signal, sys, threading, time\n"
+    "from fluxpilot import files\n"
+    "h = threading.Thread(target=threading.Event().wait, daemon=True); h.start()\n"
+    "def spin(t):\n    e = time.time() + t\n    while time.time() < e:\n        pass\n")
+"""The start of the held-signal scripts: a helper thread (the kernel may hand it a signal
+meant for the process, as an OpenBLAS worker) and a busy wait that runs bytecode."""
+
+
 def test_a_signal_held_back_is_raised_once_and_not_carried_to_a_later_block(tmp_path):
     # the second of two signals raised out of the mask's restore, before the first was taken
     # from the deferred list: a later block, in a process whose handler was gone, raised a
     # KeyboardInterrupt nobody sent; and outside the command line (Python's own handler) a
     # Ctrl-C in the block was not held at all, leaving the temporary file
-    code = (
-        "import os, signal, threading, time\n"
-        "from fluxpilot import files\n"
+    code = _HELD_PRELUDE + (
         "from fluxpilot.experiments.signals import interrupts_recorded\n"
-        "h = threading.Thread(target=threading.Event().wait, daemon=True); h.start()\n"
-        "def spin(t):\n    e = time.time() + t\n    while time.time() < e:\n        pass\n"
         "raised = 0\n"
         "with interrupts_recorded():\n"
         "    try:\n"
@@ -791,11 +796,7 @@ def test_held_signals_nested_two_kinds_and_one_as_the_block_starts(tmp_path):
     # a signal in a nested block had been dropped, a SIGTERM after a SIGINT in one block
     # lost, and one raised as the block set the mask had left the thread masked for good
     # and the block count at -1 (every later block then held nothing)
-    code = (
-        "import signal, sys, threading, time\n"
-        "from fluxpilot import files\n"
-        "h = threading.Thread(target=threading.Event().wait, daemon=True); h.start()\n"
-        "def spin(t):\n    e = time.time() + t\n    while time.time() < e:\n        pass\n"
+    code = _HELD_PRELUDE + (
         "def state():\n"
         "    return (signal.pthread_sigmask(signal.SIG_BLOCK, []), files._HELD[0],\n"
         "            list(files._DEFERRED))\n"

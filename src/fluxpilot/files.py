@@ -284,26 +284,23 @@ def _signals_held() -> Iterator[None]:
                 if masks:
                     signal.pthread_sigmask(signal.SIG_SETMASK, old_mask)
             finally:
-                _raise_each(pending)
+                _each(signal.raise_signal, pending)
 
 
-def _raise_each(signals: list) -> None:
-    """Raise each of ``signals`` in this thread, all of them even if a handler raises."""
-    if signals:
+def _each(call, items: list) -> None:
+    """``call(item)`` for every item, all of them even if one raises (a signal handler run
+    by it: the first exception propagates once all are done)."""
+    if items:
         try:
-            signal.raise_signal(signals[0])
+            call(items[0])
         finally:
-            _raise_each(signals[1:])
+            _each(call, items[1:])
 
 
 def _put_back(handlers: list) -> None:
     """Install each ``(signal, handler)`` of ``handlers``, all of them even if one of them
     raises as soon as it is installed (a signal that was waiting)."""
-    if handlers:
-        try:
-            signal.signal(*handlers[0])
-        finally:
-            _put_back(handlers[1:])
+    _each(lambda item: signal.signal(*item), handlers)
 
 
 def _place_new(tmp: Path, p: Path) -> None:

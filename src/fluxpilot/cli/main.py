@@ -1317,9 +1317,10 @@ def _main(argv: list[str] | None, interrupted: StopRequest) -> int:
         # not read; other work taking memory meanwhile): a line, not numpy's traceback. A
         # compiled kernel's failed allocation comes out as numba's SystemError around it
         from fluxpilot.errors import out_of_memory
-        if out_of_memory(exc) is None:
+        memory = out_of_memory(exc)
+        if memory is None:
             raise
-        exc = out_of_memory(exc)
+        exc = memory
         from fluxpilot.experiments.budget import available_bytes, format_bytes
 
         what = " ".join(str(exc).split())[:300] or "an allocation failed"

@@ -193,11 +193,16 @@ def check_address(address: str) -> str:
     FluxpilotError
         Dask missing, or no address.
     """
+    _require_distributed()
+    return _scheduler_address(str(address))
+
+
+def _require_distributed() -> None:
+    """Refuse, with how to install it, where Dask's ``distributed`` is missing."""
     try:
         import distributed  # noqa: F401
     except ImportError:
         raise FluxpilotError(dask_install_hint()) from None
-    return _scheduler_address(str(address))
 
 
 class LocalEngine:
@@ -365,10 +370,7 @@ class DaskEngine:
     def __init__(self, address: str, *, initializer: Callable | None = None,
                  initargs: tuple = (), check: Callable | None = None, check_args: tuple = (),
                  timeout_s: float = 10.0):
-        try:
-            import distributed  # noqa: F401
-        except ImportError:
-            raise FluxpilotError(dask_install_hint()) from None
+        _require_distributed()
         self.address = str(address)
         self.initializer = initializer
         self.initargs = tuple(initargs)
