@@ -19,6 +19,7 @@ import time
 import numba
 import numpy as np
 
+from fluxpilot.cli import argtypes
 from fluxpilot.config.scenario import PAPER
 from fluxpilot.inference import esmda as A
 from fluxpilot.model.footprint import build_footprint
@@ -39,11 +40,14 @@ def _numpy_version(u, c, k, rng, iterations, alpha, R):
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--flights", type=int, default=4096)
-    ap.add_argument("--members", type=int, default=100)
-    ap.add_argument("--repeats", type=int, default=50)
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--flights", type=argtypes.positive_int, default=4096)
+    ap.add_argument("--members", type=argtypes.positive_int, default=100)
+    ap.add_argument("--repeats", type=argtypes.positive_int, default=50)
+    ap.add_argument("--seed", type=argtypes.seed, default=0)
     args = ap.parse_args()
+    if args.members < 2:
+        ap.error(f"--members must be at least 2 (an ensemble's spread needs two), got "
+                 f"{args.members}")
 
     rng = np.random.default_rng(args.seed)
     F, M = args.flights, args.members

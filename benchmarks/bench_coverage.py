@@ -29,6 +29,7 @@ import time
 
 import numpy as np
 
+from fluxpilot.cli import argtypes
 from fluxpilot.config.scenario import PAPER
 from fluxpilot.env.dynamics import SamplingDynamics
 from fluxpilot.errors import FluxpilotError
@@ -75,8 +76,9 @@ def coverage(policies, flights: int, *, truth: str, rng: np.random.Generator) ->
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("runs", nargs="*", metavar="RUN", help="trained run folders to include")
-    ap.add_argument("--flights", type=int, default=1000, help="flights per setting (1000 or more for the binomial band the README quotes)")
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--flights", type=argtypes.positive_int, default=1000,
+                    help="flights per setting (1000 or more for the binomial band the README quotes)")
+    ap.add_argument("--seed", type=argtypes.seed, default=0)
     args = ap.parse_args()
     policies = [resolve_policy(n).policy for n in ("grid", "tomax", "optimal", "random")]
     try:

@@ -20,6 +20,7 @@ from dataclasses import replace
 
 import numpy as np
 
+from fluxpilot.cli import argtypes
 from fluxpilot.config.scenario import PAPER
 from fluxpilot.model.footprint import build_footprint
 from fluxpilot.survey.infer import infer_flux
@@ -32,7 +33,7 @@ FLUXES = "5,20,50,100,250,500,1000,2000,5000,20000"
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--flights", type=int, default=40)
+    ap.add_argument("--flights", type=argtypes.positive_int, default=40)
     ap.add_argument("--fluxes", default=FLUXES, help="comma-separated true fluxes")
     args = ap.parse_args()
     fluxes = [float(v) for v in args.fluxes.split(",") if v.strip()]

@@ -13,6 +13,10 @@ import os
 import statistics
 import subprocess
 import sys
+from pathlib import Path
+
+from fluxpilot.cli import argtypes
+
 OLD = r'''
 import time, numpy as np, json
 from fluxpilot.evaluation import evaluate
@@ -46,15 +50,25 @@ print(json.dumps(out))
 '''
 ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
 ap.add_argument("--baseline-src", required=True, help="src folder of a fluxpilot 0.1 checkout")
-ap.add_argument("--repeats", type=int, default=3)
+ap.add_argument("--repeats", type=argtypes.positive_int, default=3)
 args = ap.parse_args()
+# without a 0.1 tree at --baseline-src the child would import the installed (new) fluxpilot
+if not (Path(args.baseline_src) / "fluxpilot" / "policies.py").is_file():
+    ap.error(f"--baseline-src {args.baseline_src}: no fluxpilot 0.1 there (expected "
+             f"fluxpilot/policies.py in it; see this script's docstring)")
 runs = {"old": [], "new": []}
 for rep in range(args.repeats):
     for kind, code in (("old", OLD), ("new", NEW)):
         env = dict(os.environ)
         if kind == "old":
             env["PYTHONPATH"] = args.baseline_src
-        r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True)
+        r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+        if r.returncode != 0:
+            what = f"fluxpilot 0.1 from {args.baseline_src}" if kind == "old" else "this fluxpilot"
+            last = (r.stderr.strip().splitlines() or ["(no output)"])[-1]
+            print(f"error: the timing run of {what} failed (exit {r.returncode}): {last}",
+                  file=sys.stderr)
+            sys.exit(2)
         runs[kind].append(json.loads(r.stdout.strip().splitlines()[-1]))
 keys = list(runs["old"][0])
 print(f"{'policy/start':20s} {'0.1 open loop':>14s} {'closed loop':>12s} {'ratio':>6s}  (median of {len(runs['old'])} runs, ms per 5000 flights)")

@@ -47,6 +47,7 @@ from numba import njit, prange
 
 from fluxpilot.agents import get_policy
 from fluxpilot.agents.base import BasePolicy
+from fluxpilot.cli import argtypes
 from fluxpilot.config import SURVEY
 from fluxpilot.env.dynamics import SamplingDynamics
 from fluxpilot.experiments.evaluation import evaluate
@@ -205,8 +206,9 @@ def check() -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--flights", type=int, default=2000, help="flights per (policy, start)")
-    ap.add_argument("--seed", type=int, default=777, help="the evaluation's streams")
+    ap.add_argument("--flights", type=argtypes.positive_int, default=2000,
+                    help="flights per (policy, start)")
+    ap.add_argument("--seed", type=argtypes.seed, default=777, help="the evaluation's streams")
     ap.add_argument("--check", action="store_true", help="only check the quadrature")
     args = ap.parse_args()
     if args.check:

@@ -63,6 +63,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from fluxpilot.cli import argtypes
+
 FAMILIES = ("toml", "csv", "cli", "runs")
 CASE_TIMEOUT_S = 90
 _NAN_TEXT = re.compile(r"(?<![A-Za-z_])(nan|inf|infinity)(?![A-Za-z_])", re.IGNORECASE)
@@ -749,12 +751,13 @@ def make_templates(folder: Path) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--cases", type=int, default=2000)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--subprocess-every", type=int, default=25)
-    ap.add_argument("--case", type=int, default=None, help="replay one case, verbosely")
-    ap.add_argument("--show-refusals", type=int, default=0, metavar="N",
+    ap.add_argument("--cases", type=argtypes.positive_int, default=2000)
+    ap.add_argument("--seed", type=argtypes.seed, default=0)
+    ap.add_argument("--workers", type=argtypes.positive_int, default=2)
+    ap.add_argument("--subprocess-every", type=argtypes.positive_int, default=25)
+    ap.add_argument("--case", type=argtypes.non_negative_int, default=None,
+                    help="replay one case, verbosely")
+    ap.add_argument("--show-refusals", type=argtypes.non_negative_int, default=0, metavar="N",
                     help="print N refusal messages (a sample, to read what users would see)")
     ap.add_argument("--worker", nargs=3, metavar=("INDICES", "TEMPLATES", "RESULTS"),
                     help=argparse.SUPPRESS)

@@ -25,6 +25,7 @@ import numpy as np
 
 from fluxpilot.agents import get_policy
 from fluxpilot.agents.ppo import PPOConfig, ppo_policy, train
+from fluxpilot.cli import argtypes
 from fluxpilot.config import SURVEY
 from fluxpilot.env.dynamics import SamplingDynamics
 from fluxpilot.experiments.runs import load_run
@@ -35,7 +36,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("study", type=Path, help="a finished `fluxpilot reproduce --study survey` "
                     "folder")
-    ap.add_argument("--flights", type=int, default=2000, help="flights per (policy, start)")
+    ap.add_argument("--flights", type=argtypes.positive_int, default=2000,
+                    help="flights per (policy, start)")
     args = ap.parse_args()
     if not (args.study / "results.json").is_file():
         ap.error(f"{args.study}: not a finished `fluxpilot reproduce --study survey` folder "

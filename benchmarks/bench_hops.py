@@ -29,6 +29,7 @@ import numpy as np
 
 from fluxpilot.agents import get_policy
 from fluxpilot.agents.ppo import ppo_policy, train
+from fluxpilot.cli import argtypes
 from fluxpilot.config import SURVEY
 from fluxpilot.errors import FluxpilotError
 from fluxpilot.env.dynamics import SamplingDynamics
@@ -38,9 +39,9 @@ from fluxpilot.experiments.survey_study import _ppo
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--episodes", type=int, default=150_000)
-    ap.add_argument("--flights", type=int, default=2000)
-    ap.add_argument("--seed", type=int, default=777, help="the evaluation's streams")
+    ap.add_argument("--episodes", type=argtypes.positive_int, default=150_000)
+    ap.add_argument("--flights", type=argtypes.positive_int, default=2000)
+    ap.add_argument("--seed", type=argtypes.seed, default=777, help="the evaluation's streams")
     ap.add_argument("--reward", default="crps-flux", help="the training's final reward")
     ap.add_argument("--starts", choices=("edges", "named"), default="edges",
                     help="where the training flights start")

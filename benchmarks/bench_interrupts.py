@@ -33,6 +33,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from fluxpilot.cli import argtypes
+
 TRAIN = ["train", "--reward", "kl", "--episodes", "20000", "--batch", "1000",
          "--checkpoint-every", "2000", "--epsilon-decay", "0.9998", "--seed", "5", "--quiet"]
 
@@ -99,10 +101,12 @@ def _pair(folder: Path) -> tuple[bool, str]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--trials", type=int, default=10, help="trials per signal (default 10)")
-    ap.add_argument("--pairs", type=int, default=3, help="concurrent --force pairs (default 3)")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--max-delay", type=float, default=None,
+    ap.add_argument("--trials", type=argtypes.positive_int, default=10,
+                    help="trials per signal (default 10)")
+    ap.add_argument("--pairs", type=argtypes.positive_int, default=3,
+                    help="concurrent --force pairs (default 3)")
+    ap.add_argument("--seed", type=argtypes.seed, default=0)
+    ap.add_argument("--max-delay", type=argtypes.positive_float, default=None,
                     help="latest signal, s after the start (default: 1.1 x the reference "
                     "training's process time, so that some land in its last writes)")
     args = ap.parse_args()

@@ -32,6 +32,7 @@ import tracemalloc
 
 import numpy as np
 
+from fluxpilot.cli import argtypes
 from fluxpilot.config import SURVEY
 from fluxpilot.inference import location as L
 from fluxpilot.model.weather import draw_weather, footprints_at, scenario_kernels
@@ -233,12 +234,12 @@ def accuracy(args) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--flights", type=int, default=4096)
-    ap.add_argument("--steps", type=int, default=8)
-    ap.add_argument("--repeats", type=int, default=7)
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--flights", type=argtypes.positive_int, default=4096)
+    ap.add_argument("--steps", type=argtypes.positive_int, default=8)
+    ap.add_argument("--repeats", type=argtypes.positive_int, default=7)
+    ap.add_argument("--seed", type=argtypes.seed, default=0)
     ap.add_argument("--accuracy", action="store_true")
-    ap.add_argument("--cells", type=int, default=1500)
+    ap.add_argument("--cells", type=argtypes.positive_int, default=1500)
     args = ap.parse_args()
     accuracy(args) if args.accuracy else speed(args)
 

@@ -39,6 +39,7 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from bench_location import MU0, PRIOR, S0, SURVEY, survey_flights  # noqa: E402
 
+from fluxpilot.cli import argtypes  # noqa: E402
 from fluxpilot.inference import location as L  # noqa: E402
 from fluxpilot.inference.esmda_vector import esmda_sources  # noqa: E402
 from fluxpilot.inference.pairs import add_observation_pairs, pair_posterior  # noqa: E402
@@ -161,12 +162,15 @@ def pairs_cost(args) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--flights", type=int, default=500)
-    ap.add_argument("--steps", type=int, default=16)
-    ap.add_argument("--members", type=int, default=200)
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--flights", type=argtypes.positive_int, default=500)
+    ap.add_argument("--steps", type=argtypes.positive_int, default=16)
+    ap.add_argument("--members", type=argtypes.positive_int, default=200)
+    ap.add_argument("--seed", type=argtypes.seed, default=0)
     ap.add_argument("--pairs", action="store_true")
     args = ap.parse_args()
+    if args.members < 2:
+        ap.error(f"--members must be at least 2 (an ensemble's spread needs two), got "
+                 f"{args.members}")
     pairs_cost(args) if args.pairs else gap(args)
 
 

@@ -27,6 +27,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from fluxpilot.cli import argtypes
+
 
 def _train(args: list[str], folder: Path, force: bool = False) -> dict:
     cmd = [sys.executable, "-m", "fluxpilot", "train", *args, "--out", str(folder),
@@ -42,13 +44,13 @@ def _train(args: list[str], folder: Path, force: bool = False) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--ppo-episodes", type=int, default=300_000)
-    ap.add_argument("--q-episodes", type=int, default=1_500_000)
-    ap.add_argument("--dqn-episodes", type=int, default=0)
-    ap.add_argument("--repeats", type=int, default=1)
+    ap.add_argument("--ppo-episodes", type=argtypes.positive_int, default=300_000)
+    ap.add_argument("--q-episodes", type=argtypes.positive_int, default=1_500_000)
+    ap.add_argument("--dqn-episodes", type=argtypes.non_negative_int, default=0)
+    ap.add_argument("--repeats", type=argtypes.positive_int, default=1)
     ap.add_argument("--reward", default="crps")
     ap.add_argument("--evaluate", action="store_true")
-    ap.add_argument("--flights", type=int, default=5000)
+    ap.add_argument("--flights", type=argtypes.positive_int, default=5000)
     ap.add_argument("--keep", metavar="DIR", help="keep the run folders here (DIR/ppo, "
                     "DIR/qlearning, DIR/dqn; the repeats DIR/ppo-2 ...)")
     ap.add_argument("--force", action="store_true",

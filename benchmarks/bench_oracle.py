@@ -33,6 +33,7 @@ import numpy as np
 from fluxpilot.agents import get_policy
 from fluxpilot.agents.base import BasePolicy
 from fluxpilot.agents.clairvoyant import ClairvoyantTeacher
+from fluxpilot.cli import argtypes
 from fluxpilot.config import SURVEY
 from fluxpilot.env.dynamics import SamplingDynamics
 from fluxpilot.experiments.evaluation import evaluate
@@ -66,10 +67,11 @@ class Clairvoyant(BasePolicy):
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--flights", type=int, default=1000, help="flights per (policy, start)")
+    ap.add_argument("--flights", type=argtypes.positive_int, default=1000,
+                    help="flights per (policy, start)")
     ap.add_argument("--horizons", default="1,2,3", help="comma-separated clairvoyant horizons")
     ap.add_argument("--starts", default=",".join(START_ORDER), help="named starts")
-    ap.add_argument("--seed", type=int, default=777, help="the evaluation's streams")
+    ap.add_argument("--seed", type=argtypes.seed, default=777, help="the evaluation's streams")
     ap.add_argument("--run", default=None, help="also fly this run folder's policy")
     ap.add_argument("--no-path", action="store_true", help="leave infotaxis-path out")
     args = ap.parse_args()

@@ -17,6 +17,7 @@ import argparse
 import numpy as np
 
 from fluxpilot.agents import get_policy
+from fluxpilot.cli import argtypes
 from fluxpilot.config.scenario import PAPER
 from fluxpilot.env.dynamics import SamplingDynamics
 from fluxpilot.experiments.evaluation import rollout
@@ -28,8 +29,8 @@ from fluxpilot.model.footprint import build_footprint
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--flights", type=int, default=1000)
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--flights", type=argtypes.positive_int, default=1000)
+    ap.add_argument("--seed", type=argtypes.seed, default=0)
     args = ap.parse_args()
     s = PAPER
     footprint = build_footprint(s)

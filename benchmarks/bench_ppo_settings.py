@@ -36,6 +36,7 @@ import numpy as np
 
 from fluxpilot.agents import get_policy
 from fluxpilot.agents.ppo import ppo_policy, train
+from fluxpilot.cli import argtypes
 from fluxpilot.config import SURVEY
 from fluxpilot.env.dynamics import SamplingDynamics
 from fluxpilot.errors import FluxpilotError
@@ -78,11 +79,11 @@ def main() -> None:
                     help="comma-separated names: " + ", ".join(VARIANTS))
     ap.add_argument("--set", default=None, metavar="JSON",
                     help="one variant given as PPOConfig fields, instead of --variants")
-    ap.add_argument("--flights", type=int, default=2000,
+    ap.add_argument("--flights", type=argtypes.positive_int, default=2000,
                     help="flights per (policy, start) on the --seed streams")
-    ap.add_argument("--study-flights", type=int, default=5000,
+    ap.add_argument("--study-flights", type=argtypes.positive_int, default=5000,
                     help="flights per (policy, start) on the study's streams")
-    ap.add_argument("--seed", type=int, default=777, help="the evaluation's streams")
+    ap.add_argument("--seed", type=argtypes.seed, default=777, help="the evaluation's streams")
     ap.add_argument("--streams", default="seed",
                     help="seed: one stream of --seed per start (paired differences); study: "
                     "the survey study's own flights; seed,study: both, one training")

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from fluxpilot.agents import get_policy
+from fluxpilot.cli import argtypes
 from fluxpilot.config import SURVEY
 from fluxpilot.env.dynamics import SamplingDynamics
 from fluxpilot.experiments.evaluation import METRICS, evaluate, step_scores
@@ -56,9 +57,11 @@ def one_flight_maps(policy, dyn, start, rng, steps=(1, 4, 8, 16)):
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--flights", type=int, default=5000)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--out", default="survey-figures")
+    ap.add_argument("--flights", type=argtypes.positive_int, default=5000)
+    ap.add_argument("--seed", type=argtypes.seed, default=0)
+    ap.add_argument("--out", default="survey-figures",
+                    help="folder for the two figures (default: survey-figures)")
+    ap.add_argument("--force", action="store_true", help="replace figures already in --out")
     ap.add_argument("--policies", default=",".join(POLICIES),
                     help="comma-separated policies (default: all); each keeps its random "
                     "streams whichever others run")
@@ -67,9 +70,14 @@ def main() -> None:
     unknown = sorted(set(names) - set(POLICIES))
     if unknown:
         ap.error(f"unknown policies {unknown}; choose from {', '.join(POLICIES)}")
+    out = Path(args.out)
+    figures = (out / "location_maps.png", out / "metric_curves.png")
+    there = [str(f) for f in figures if f.exists()]
+    if there and not args.force:
+        ap.error(f"{', '.join(there)} already there; pass --force to replace, or choose "
+                 f"another --out")
     s = SURVEY
     dyn = SamplingDynamics(s, reward=None)
-    out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(args.seed)
     children = rng.spawn(len(POLICIES) * len(s.starts))
@@ -119,10 +127,10 @@ def main() -> None:
     save_figure(location_maps_figure(s, cells, maps, true_cell=src,
                                      title="infotaxis from downwind: the location posterior of "
                                      "a flight that finds its source"),
-                out / "location_maps.png", force=True)
+                figures[0], force=args.force)
     save_figure(metric_curves_figure(curves, title="survey scenario, mean over the three "
-                                     "starts"), out / "metric_curves.png", force=True)
-    print(f"figures: {out / 'location_maps.png'}, {out / 'metric_curves.png'}")
+                                     "starts"), figures[1], force=args.force)
+    print(f"figures: {figures[0]}, {figures[1]}")
 
 
 if __name__ == "__main__":

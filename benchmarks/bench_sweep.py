@@ -33,6 +33,7 @@ import tempfile  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
+from fluxpilot.cli import argtypes  # noqa: E402
 from fluxpilot.experiments.engines import LocalEngine  # noqa: E402
 from fluxpilot.experiments.sweep import run_sweep, sweep_from_mapping  # noqa: E402
 
@@ -81,9 +82,10 @@ def _local_noop(n: int) -> float:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--episodes", type=int, default=20_000, help="training episodes per cell")
-    ap.add_argument("--flights", type=int, default=200, help="flights per start")
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--episodes", type=argtypes.positive_int, default=20_000,
+                    help="training episodes per cell")
+    ap.add_argument("--flights", type=argtypes.positive_int, default=200, help="flights per start")
+    ap.add_argument("--repeats", type=argtypes.positive_int, default=3)
     ap.add_argument("--no-dask", action="store_true")
     args = ap.parse_args()
     sweep = _sweep(args.episodes, args.flights)
@@ -111,7 +113,7 @@ def main() -> None:
             print("dask: not installed (pip install 'fluxpilot[dask]'); skipped")
             return
         with LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                          dashboard_address=":0") as cluster:
+                          dashboard_address="127.0.0.1:0") as cluster:
             runs = [_measure(sweep, Path(tmp) / f"dask{i}", dask=cluster.scheduler_address)
                     for i in range(args.repeats)]
             for i, r in enumerate(runs):

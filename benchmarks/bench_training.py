@@ -24,6 +24,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from fluxpilot.cli import argtypes
+
 
 def _run(reward: str, episodes: int, batch: int, folder: Path) -> dict:
     cmd = [sys.executable, "-c",
@@ -45,8 +47,8 @@ def _run(reward: str, episodes: int, batch: int, folder: Path) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--episodes", type=int, default=1_500_000)
-    ap.add_argument("--batch", type=int, default=4096)
+    ap.add_argument("--episodes", type=argtypes.positive_int, default=1_500_000)
+    ap.add_argument("--batch", type=argtypes.positive_int, default=4096)
     ap.add_argument("--rewards", nargs="+", default=["crps", "kl", "entropy"])
     args = ap.parse_args()
     print(f"{os.cpu_count()} CPUs; batch {args.batch}; episodes {args.episodes:,} and "

@@ -18,6 +18,7 @@ import numpy as np
 
 from fluxpilot.agents import get_policy
 from fluxpilot.agents.qlearning import QLearningConfig, QTablePolicy, train
+from fluxpilot.cli import argtypes
 from fluxpilot.config.scenario import PAPER, Weather
 from fluxpilot.env.dynamics import SamplingDynamics
 from fluxpilot.experiments.evaluation import evaluate
@@ -25,9 +26,9 @@ from fluxpilot.experiments.evaluation import evaluate
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--episodes", type=int, default=300_000)
-    ap.add_argument("--flights", type=int, default=5000)
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--episodes", type=argtypes.positive_int, default=300_000)
+    ap.add_argument("--flights", type=argtypes.positive_int, default=5000)
+    ap.add_argument("--seed", type=argtypes.seed, default=0)
     args = ap.parse_args()
     varying = PAPER.replace(name="paper-varying-wind",
                             weather=Weather(wind_direction_deg={"uniform": [280.0, 360.0]}))

@@ -6,8 +6,8 @@ import argparse
 import math
 import re
 
-__all__ = ["amsl_m", "decay", "flux", "flux_or_prior", "origin", "positive_float",
-           "positive_int", "rotation", "seed", "stability"]
+__all__ = ["amsl_m", "decay", "flux", "flux_or_prior", "non_negative_int", "origin",
+           "positive_float", "positive_int", "rotation", "seed", "stability"]
 
 
 def _shown(text: str) -> str:
@@ -51,6 +51,17 @@ def positive_int(text: str) -> int:
                                          f"1,500,000), got {_shown(text)}") from None
     if v < 1:
         raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {_shown(text)}")
+    return v
+
+
+def non_negative_int(text: str) -> int:
+    """An integer >= 0 (a count where 0 means none); separators as in :func:`positive_int`."""
+    try:
+        v = _integer(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {_shown(text)}") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {_shown(text)}")
     return v
 
 
