@@ -77,7 +77,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("runs", nargs="*", metavar="RUN", help="trained run folders to include")
     ap.add_argument("--flights", type=argtypes.positive_int, default=1000,
-                    help="flights per setting (1000 or more for the binomial band the README quotes)")
+                    help="flights per setting (1000 or more for the binomial band the README "
+                    "quotes)")
     ap.add_argument("--seed", type=argtypes.seed, default=0)
     args = ap.parse_args()
     policies = [resolve_policy(n).policy for n in ("grid", "tomax", "optimal", "random")]
