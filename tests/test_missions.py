@@ -249,6 +249,45 @@ def test_a_grid_past_the_pole_is_refused_before_any_file(tmp_path):
                              "--origin", "89.9,10", "--format", fmt, "--out", out])
         assert code == 2 and not out.exists(), err
         assert "past the pole" in err and "Traceback" not in err
+    # the South Pole's side is said with its sign (it had read "latitude 90.2610")
+    code, _, err = _run(["plan", "grid", "--start", "upwind", "--scenario", scen,
+                         "--origin", "-89.9,10", "--rotation-deg", "180"])
+    assert code == 2 and "reaches latitude -90." in err, err
+
+
+def test_a_qgc_plan_across_the_antimeridian_has_no_fence_and_says_so(tmp_path):
+    # PX4's point-in-polygon test in plain longitude read the outline across 180 degrees as
+    # the rest of the world: 0 of 16 waypoints inside, and the mission refused
+    out = tmp_path / "fiji.plan"
+    code, _, err = _run(["plan", "grid", "--start", "0,0", "--origin", "-16.5,179.995",
+                         "--out", out])
+    assert code == 0, err
+    doc = json.loads(out.read_text())
+    assert doc["geoFence"]["polygons"] == []
+    assert "crosses the 180th meridian: the plan has no geofence" in err
+    lons = [i["params"][5] for i in doc["mission"]["items"] if i["command"] == 16]
+    assert min(lons) < -179.99 and max(lons) > 179.99       # the waypoints are on both sides
+    # a grid beside the meridian keeps its fence, and no word is said
+    code, _, err = _run(["plan", "grid", "--start", "0,0", "--origin", "-16.5,179.9",
+                         "--out", tmp_path / "near.plan"])
+    assert code == 0 and "180th" not in err
+    assert len(json.loads((tmp_path / "near.plan").read_text())["geoFence"]["polygons"]) == 1
+
+
+def test_a_qgc_plan_at_zero_metres_is_refused_before_any_file(tmp_path):
+    # PX4 rejects a take-off that is not above home ("Takeoff altitude below home altitude!")
+    scen = tmp_path / "z0.toml"
+    scen.write_text("[grid]\naltitude_m = 0.0\n")
+    out = tmp_path / "z0.plan"
+    code, _, err = _run(["plan", "grid", "--start", "0,0", "--scenario", scen,
+                         "--origin", "59.94,10.72", "--out", out])
+    assert code == 2 and not out.exists(), err
+    assert "grid.altitude_m" in err and "PX4 rejects a take-off at 0 m" in err
+    assert len(err.strip().splitlines()) == 1
+    # the formats with no take-off still write a ground-level plan
+    code, _, err = _run(["plan", "grid", "--start", "0,0", "--scenario", scen,
+                         "--origin", "59.94,10.72", "--out", tmp_path / "z0.kml"])
+    assert code == 0, err
 
 
 @pytest.mark.parametrize("fmt", ["qgc", "kml", "geojson"])

@@ -458,7 +458,7 @@ def _infer_location(args, s, obs) -> int:
 def cmd_plan(args) -> int:
     from fluxpilot.cli.main import (_warn_off_plume, _world_json, check_not_an_input,
                                     drawn_world, named_start, policy_flight, print_json,
-                                    readings_note, resolve_policy_arg, start_words,
+                                    readings_note, resolve_policy_arg, start_words, warn,
                                     warnings_said, world_words, write_stdout)
     from fluxpilot.errors import FluxpilotError, ScenarioError
     from fluxpilot.files import check_writable, write_text
@@ -507,8 +507,13 @@ def cmd_plan(args) -> int:
     if s.site.has_origin:
         _warn_plane(args, s)
     if args.format == "qgc":
-        text = json.dumps(plan_qgc(plan, s, rotation_deg=args.rotation_deg,
-                                   home_amsl_m=args.home_amsl_m or 0.0), indent=1) + "\n"
+        doc = plan_qgc(plan, s, rotation_deg=args.rotation_deg,
+                       home_amsl_m=args.home_amsl_m or 0.0)
+        if not doc["geoFence"]["polygons"]:
+            warn(args, "the grid crosses the 180th meridian: the plan has no geofence, since "
+                 "PX4 tests a fence polygon in plain longitude and would read the grid's "
+                 "outline as the rest of the world; draw one in QGroundControl if you need it")
+        text = json.dumps(doc, indent=1) + "\n"
     elif args.format == "kml":
         text = plan_kml(plan, s, rotation_deg=args.rotation_deg,
                         name=f"fluxpilot: {policy.name} from {where}",

@@ -129,7 +129,8 @@ def local_to_lonlat(x_m, y_m, site: Site, *, rotation_deg: float = 0.0
     if np.any(np.abs(lat) > 90.0):
         # a local plane this near the pole: the points have no latitude; a plan there
         # would send the drone to latitude 90.07
-        raise FluxpilotError(f"the grid reaches latitude {float(np.max(np.abs(lat))):.4f}, past "
+        far = float(lat.flat[np.argmax(np.abs(lat))])
+        raise FluxpilotError(f"the grid reaches latitude {far:.4f}, past "
                              f"the pole, from the site origin ({site.origin_lat_deg:g}, "
                              f"{site.origin_lon_deg:g}): a grid this near the pole cannot be "
                              "laid out on the local plane; move the origin or shrink the grid")

@@ -27,7 +27,8 @@ command  MAV_CMD                  params (param1..4, lat, lon, alt)
 Positions are in ``frame`` 3 (MAV_FRAME_GLOBAL_RELATIVE_ALT, ``AltitudeMode`` 1): the
 altitude is the plan's height above ground, flown as height above the take-off point, which
 assumes a flat site and a take-off from the ground. The ``geoFence`` holds one inclusion
-polygon, the grid's outline, and ``rallyPoints`` none.
+polygon, the grid's outline (none for a grid across the 180th meridian, which PX4's fence
+test cannot take), and ``rallyPoints`` none.
 
 KML
 ---
@@ -44,10 +45,12 @@ import xml.etree.ElementTree as ET
 import numpy as np
 
 from fluxpilot.config.scenario import Scenario
+from fluxpilot.errors import ScenarioError
 from fluxpilot.survey.geo import local_to_lonlat
 from fluxpilot.survey.plans import FlightPlan
 
-__all__ = ["KML_NAMESPACE", "MAV_CMD", "grid_outline", "plan_kml", "plan_qgc"]
+__all__ = ["KML_NAMESPACE", "MAV_CMD", "crosses_antimeridian", "grid_outline", "plan_kml",
+           "plan_qgc"]
 
 KML_NAMESPACE = "http://www.opengis.net/kml/2.2"
 """The KML 2.2 namespace."""
@@ -90,6 +93,19 @@ def grid_outline(scenario: Scenario, *, rotation_deg: float = 0.0
     return local_to_lonlat(x, y, scenario.site, rotation_deg=rotation_deg)
 
 
+def crosses_antimeridian(lon_deg) -> bool:
+    """Whether a small shape's longitudes (degrees in [-180, 180)) straddle the 180th
+    meridian: they then span more than half the circle.
+
+    Examples
+    --------
+    >>> crosses_antimeridian([179.995, -179.9956]), crosses_antimeridian([10.0, 10.01])
+    (True, False)
+    """
+    lon = np.asarray(lon_deg, dtype=float)
+    return bool(lon.max() - lon.min() > 180.0)
+
+
 def _item(jump_id: int, command: int, frame: int, params: list, altitude: float | None = None
           ) -> dict:
     item = {"autoContinue": True, "command": command, "doJumpId": jump_id, "frame": frame,
@@ -126,6 +142,8 @@ def plan_qgc(plan: FlightPlan, scenario: Scenario, *, rotation_deg: float = 0.0,
     ------
     ValueError
         The plan has no lon/lat.
+    ScenarioError
+        The plan flies at 0 m: PX4 rejects a mission whose take-off is not above home.
 
     Examples
     --------
@@ -141,6 +159,13 @@ def plan_qgc(plan: FlightPlan, scenario: Scenario, *, rotation_deg: float = 0.0,
     lat = [round(float(v), 7) for v in plan.lat]
     lon = [round(float(v), 7) for v in plan.lon]
     z = [round(float(v), 3) for v in plan.z_m]
+    if z[0] <= 0.0:
+        # PX4's feasibility check ("Takeoff altitude below home altitude!") refuses the
+        # upload: a file that no autopilot takes is refused here instead
+        raise ScenarioError("grid.altitude_m", scenario.grid.altitude_m,
+                            "a height above 0 m for a QGroundControl plan: its take-off "
+                            "climbs to the flight height above home, and PX4 rejects a "
+                            "take-off at 0 m")
     speed = float(scenario.flight.speed_m_s)
     items = [_item(1, MAV_CMD["NAV_TAKEOFF"], _FRAME_RELATIVE,
                    [0, 0, 0, None, lat[0], lon[0], z[0]], z[0]),
@@ -154,10 +179,14 @@ def plan_qgc(plan: FlightPlan, scenario: Scenario, *, rotation_deg: float = 0.0,
     fence_lon, fence_lat = grid_outline(scenario, rotation_deg=rotation_deg)
     fence = [[round(float(a), 7), round(float(o), 7)]
              for a, o in zip(fence_lat[:-1], fence_lon[:-1])]
+    # PX4 tests a fence polygon in plain longitude: an outline across the 180th meridian
+    # would read as the rest of the world, and every waypoint as outside it
+    polygons = ([] if crosses_antimeridian(fence_lon) else
+                [{"inclusion": True, "polygon": fence, "version": 1}])
     return {
         "fileType": "Plan",
         "geoFence": {"circles": [],
-                     "polygons": [{"inclusion": True, "polygon": fence, "version": 1}],
+                     "polygons": polygons,
                      "version": 2},
         "groundStation": ground_station,
         "mission": {"cruiseSpeed": speed, "firmwareType": _MAV_AUTOPILOT_PX4,
