@@ -229,6 +229,17 @@ def test_the_policy_registry_checks_names_factories_and_what_they_build():
         assert POLICIES["test-none"].description == "y"
         with pytest.raises(ValueError, match="one of fluxpilot's own"):
             register_policy("tomax", "x", replace=True)(lambda scenario, footprint: None)
+        # the trainable agents' names: a policy "qlearning" had been flown by evaluate and
+        # hidden by the sweep's agent of that name (which trained Q-learning)
+        from fluxpilot.agents.base import RESERVED_NAMES
+        from fluxpilot.agents.clairvoyant import CLAIRVOYANT
+        from fluxpilot.experiments.sweep import AGENTS
+
+        assert set(AGENTS) | {CLAIRVOYANT} == set(RESERVED_NAMES)
+        for name in RESERVED_NAMES:
+            with pytest.raises(ValueError, match=f"policy name '{name}' is taken"):
+                register_policy(name, "x", replace=True)
+            assert name not in POLICIES
         # a name of the user's wrapping fluxpilot's factory is the user's to replace
         for _ in range(2):
             register_policy("test-grid", "alias", replace=True)(POLICIES["grid"].build)

@@ -27,8 +27,8 @@ from fluxpilot.config.scenario import PAPER, SURVEY, Assimilation  # noqa: E402
 from fluxpilot.env.dynamics import SamplingDynamics  # noqa: E402
 from fluxpilot.errors import FluxpilotError, InputFileError  # noqa: E402
 from fluxpilot.experiments.evaluation import evaluate, rollout  # noqa: E402
-from fluxpilot.experiments.neural import (open_neural_training,  # noqa: E402
-                                          run_neural_training)
+from fluxpilot.experiments.neural import (check_neural_config,  # noqa: E402
+                                          open_neural_training, run_neural_training)
 from fluxpilot.experiments.runs import RunFolder, load_run  # noqa: E402
 from fluxpilot.experiments.signals import StopRequest  # noqa: E402
 from fluxpilot.files import OutputExistsError, sha256_file, write_npz  # noqa: E402
@@ -224,8 +224,9 @@ def test_ppo_imitates_the_clairvoyant_teacher_from_its_belief():
     assert cloned_share > untrained_share + 0.15, (cloned_share, untrained_share)
     with pytest.raises(FluxpilotError, match="unknown cell"):
         ppo.new_training(SMALL, ppo.PPOConfig(teacher="clairvoyant", teacher_episodes=256))
-    with pytest.raises(ValueError, match="'clairvoyant'"):
-        ppo.PPOConfig(teacher="clairvoyance", teacher_episodes=10)
+    with pytest.raises(FluxpilotError, match="or 'clairvoyant', got 'clairvoyance'"):
+        ppo.train(SURVEY, ppo.PPOConfig(reward="location", teacher="clairvoyance",
+                                        teacher_episodes=10))
 
 
 def test_hop_actions_index_and_mask_round_trip():
@@ -355,8 +356,14 @@ def test_layer_widths_are_checked_as_the_hidden_flag_checks_them(hidden):
 def test_a_teacher_must_fly_moves_and_come_with_episodes():
     with pytest.raises(ValueError, match="go together"):
         ppo.PPOConfig(teacher="infotaxis")
-    with pytest.raises(ValueError, match="registered policy"):
-        ppo.PPOConfig(teacher="infotax", teacher_episodes=10)
+    # an unknown teacher is refused where it would fly (a finished run's is never flown)
+    unknown = ppo.PPOConfig(episodes=256, flights=256, teacher="infotax", teacher_episodes=10)
+    with pytest.raises(FluxpilotError, match="registered policy .* got 'infotax'"):
+        ppo.train(SMALL, unknown)
+    with pytest.raises(FluxpilotError, match="registered policy .* got 'infotax'"):
+        check_neural_config(unknown, SMALL)
+    with pytest.raises(ValueError, match="a policy's name"):
+        ppo.PPOConfig(teacher=3, teacher_episodes=10)
     with pytest.raises(ValueError, match="from 0 to `episodes`"):
         ppo.PPOConfig(episodes=100, teacher="infotaxis", teacher_episodes=200)
     cfg = ppo.PPOConfig(episodes=256, flights=256, teacher="grid", teacher_episodes=256)
@@ -466,6 +473,26 @@ def test_a_neural_run_trained_with_a_python_reward_says_it_is_not_registered(tmp
         REWARDS.pop("test-neg-sd")
     with pytest.raises(InputFileError, match="which is not registered in this process"):
         load_run(tmp_path / "r")
+
+def test_a_run_taught_by_a_python_policy_loads_without_it(tmp_path):
+    # its config had been called "invalid" in a process without the registration, although
+    # the finished weights never fly the teacher again
+    from fluxpilot.agents import get_policy
+    from fluxpilot.agents.base import POLICIES, register_policy
+
+    register_policy("test-tomax-teacher", "x")(lambda s, k: get_policy("tomax", s, k))
+    try:
+        _train_into(tmp_path / "t", "ppo", ppo.PPOConfig(episodes=512, flights=256,
+                                                         teacher="test-tomax-teacher",
+                                                         teacher_episodes=256))
+    finally:
+        POLICIES.pop("test-tomax-teacher")
+    run = load_run(tmp_path / "t")
+    assert run.config.teacher == "test-tomax-teacher"
+    r = evaluate(run.policy(), SamplingDynamics(run.scenario, None), (0, 0), flights=8,
+                 rng=np.random.default_rng(0))
+    assert r.flights == 8
+
 
 def test_run_folder_round_trip_without_pickle(ppo_run):
     names = sorted(p.name for p in ppo_run.iterdir())

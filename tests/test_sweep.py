@@ -1549,6 +1549,25 @@ def test_a_sweep_from_a_script_piped_on_stdin_is_refused_before_it_starts(tmp_pa
     assert not (tmp_path / "out").exists()
 
 
+def test_a_sweep_at_a_scripts_top_level_is_named_in_the_workers_that_import_it(tmp_path):
+    # each worker, importing the script again, started the sweep again and met the first
+    # one's lock ("another fluxpilot process is writing this folder"), unexplained
+    (tmp_path / "sw.toml").write_text('[sweep]\nname = "t"\n[axes]\nagent = ["tomax"]\n'
+                                      '[evaluation]\nflights = 10\nstarts = ["upwind"]\n')
+    (tmp_path / "script.py").write_text(
+        "from fluxpilot.cli.main import main\n"
+        "rc = main(['sweep', 'sw.toml', '--jobs', '1', '--out', 'out', '--quiet'])\n"
+        "print('rc', rc)\n")
+    done = subprocess.run([sys.executable, "script.py"], cwd=tmp_path, capture_output=True,
+                          text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert ("a sweep's worker process, importing the main script again, reached this sweep at "
+            "the script's top level: start the sweep under `if __name__ == \"__main__\":`"
+            in done.stderr), done.stderr
+    assert "another fluxpilot process" not in done.stderr
+    assert done.stdout.splitlines()[-1] == "rc 0"     # the worker went on, and the cell ran
+
+
 def test_the_dask_engine_lets_go_of_each_finished_task(dask_cluster):
     # finished futures were held until the sweep ended: a worker lost later took their
     # results with it, and the scheduler computed those cells again, writing them after

@@ -43,9 +43,9 @@ from fluxpilot.errors import ContractError, FluxpilotError, PolicyTypeError
 from fluxpilot.model.footprint import Footprint
 from fluxpilot.model.grid import ACTIONS, off_grid
 
-__all__ = ["POLICIES", "BasePolicy", "Policy", "PolicyEntry", "check_in_table",
-           "check_policy_world",
-           "first_cells", "get_policy", "register_policy"]
+__all__ = ["POLICIES", "RESERVED_NAMES", "BasePolicy", "Policy", "PolicyEntry",
+           "check_in_table", "check_policy_world", "first_cells", "get_policy",
+           "register_policy"]
 
 
 @runtime_checkable
@@ -156,6 +156,12 @@ POLICIES: dict[str, PolicyEntry] = {}
 _OWN: set[str] = set()          # the names fluxpilot registered
 
 
+RESERVED_NAMES = ("qlearning", "ppo", "dqn", "clairvoyant")
+"""Names no policy may be registered under: the trainable agents (``train --agent``, a
+sweep's ``agent`` axis, where they would hide a policy of that name) and the clairvoyant
+teacher (``--teacher clairvoyant``)."""
+
+
 def register_policy(name: str, description: str, *, holds_table: bool = False,
                     world: Callable[[str, Scenario], None] | None = None,
                     replace: bool = False):
@@ -170,6 +176,10 @@ def register_policy(name: str, description: str, *, holds_table: bool = False,
     fluxpilot is imported. A name already registered is refused unless ``replace`` (a
     notebook cell run again); fluxpilot's own are never replaced."""
     check_registry_name("policy", name)
+    if name in RESERVED_NAMES:
+        raise ValueError(f"policy name {name!r} is taken: {', '.join(RESERVED_NAMES)} name "
+                         "fluxpilot's trainable agents (train --agent, a sweep's agent axis) "
+                         "and its privileged teacher; register yours under another name")
     own = registered_by_fluxpilot()
 
     def deco(build):

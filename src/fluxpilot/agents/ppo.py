@@ -79,7 +79,7 @@ from fluxpilot.model.grid import edge_cells
 torch = require_torch("the ppo agent")
 
 __all__ = ["PPOConfig", "PPOPolicy", "TrainingInterrupted", "build_networks",
-           "check_nonfinite", "default_encoder", "draw_starts", "finite_rewards", "gae",
+           "check_nonfinite", "check_teacher_name", "default_encoder", "draw_starts", "finite_rewards", "gae",
            "new_training", "ppo_policy", "restore", "reward_dynamics", "train"]
 
 
@@ -195,12 +195,12 @@ class PPOConfig:
         if (self.teacher is None) != (t == 0):
             raise ValueError("`teacher` and `teacher_episodes` go together: name a policy and "
                              "give it episodes, or neither")
-        if self.teacher is not None:
-            from fluxpilot.agents import POLICIES
-
-            if self.teacher not in POLICIES and self.teacher != CLAIRVOYANT:
-                raise ValueError(f"`teacher` must be a registered policy ({', '.join(POLICIES)}) "
-                                 f"or {CLAIRVOYANT!r}, got {self.teacher!r}")
+        # whether the name is registered is checked where the teacher flies (the training,
+        # check_teacher): a finished run whose teacher was registered in Python loads
+        # without it, for its weights never need the teacher again
+        if self.teacher is not None and not (isinstance(self.teacher, str) and self.teacher):
+            raise ValueError(f"`teacher` must be a policy's name or {CLAIRVOYANT!r}, got "
+                             f"{self.teacher!r}")
 
     def resolved(self, scenario: Scenario) -> "PPOConfig":
         """The configuration with the scenario's default encoder filled in.
@@ -237,6 +237,18 @@ class TrainingInterrupted(Exception):
     def __init__(self, state: NeuralTrainingState):
         super().__init__(f"interrupted after {state.episodes_done} episodes")
         self.state = state
+
+
+def check_teacher_name(name: str) -> None:
+    """Refuse (:class:`FluxpilotError`) a teacher that is neither a policy registered in this
+    process nor the clairvoyant one, before it flies."""
+    from fluxpilot.agents import POLICIES
+
+    if name not in POLICIES and name != CLAIRVOYANT:
+        raise FluxpilotError(f"`teacher` must be a registered policy ({', '.join(POLICIES)}) "
+                             f"or {CLAIRVOYANT!r}, got {name!r} (a policy registered in "
+                             "Python must be registered again, by the same code, before a "
+                             "training it teaches starts or resumes)")
 
 
 def restore(scenario: Scenario, config: PPOConfig, state: NeuralTrainingState,
@@ -467,6 +479,7 @@ def train(scenario: Scenario, config: PPOConfig, state: NeuralTrainingState | No
         else:
             from fluxpilot.agents import get_policy
 
+            check_teacher_name(config.teacher)
             teacher = get_policy(config.teacher, scenario, dyn.footprint)
     privileged = isinstance(teacher, ClairvoyantTeacher)
     params = list(actor.parameters()) + list(critic.parameters())

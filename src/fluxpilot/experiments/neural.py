@@ -111,7 +111,8 @@ def check_neural_config(config, scenario: Scenario, *, new: bool = True):
     if getattr(config, "reach", 1) > far:
         raise FluxpilotError(f"`reach` = {config.reach} is not allowed: on a {g.nx} x {g.ny} "
                              f"grid the farthest cell is {far} cells away, so at most {far}")
-    _check_teacher(config, scenario)
+    if new:             # a run's own teacher is checked where a resumed training flies it
+        _check_teacher(config, scenario)
     return config
 
 
@@ -137,12 +138,13 @@ def _check_teacher(config, scenario: Scenario) -> None:
     refused), and a hop further than the actor's reach refused, before any folder or work."""
     from fluxpilot.agents import get_policy
     from fluxpilot.agents.clairvoyant import CLAIRVOYANT
-    from fluxpilot.agents.ppo import start_cells
+    from fluxpilot.agents.ppo import check_teacher_name, start_cells
     from fluxpilot.model.footprint import build_footprint
 
     name = getattr(config, "teacher", None)
     if name is None or name == CLAIRVOYANT:
         return
+    check_teacher_name(name)
     # the footprint as the dynamics hold it: one for the paper's world, else per flight
     teacher = get_policy(name, scenario,
                          build_footprint(scenario) if scenario.paper_world else None)

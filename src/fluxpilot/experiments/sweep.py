@@ -1665,7 +1665,16 @@ def run_sweep(sweep: Sweep, out: str | os.PathLike, *, jobs: int | None = None,
         and the tables of the cells done so far written.
     """
     import fluxpilot
+    import multiprocessing
 
+    if getattr(multiprocessing.current_process(), "_inheriting", False):
+        # a worker process (spawn, forkserver) running the main script's top level again,
+        # as it does to find the script's registrations: a sweep started there would start
+        # again in every worker, and each met the first one's folder lock
+        raise FluxpilotError("a sweep's worker process, importing the main script again, "
+                             "reached this sweep at the script's top level: start the sweep "
+                             "under `if __name__ == \"__main__\":` (registrations stay at "
+                             "the top level, where the workers see them)")
     out = Path(out)
     cells_dir = out / "cells"
     done = {} if force else done_cells(sweep, out)
