@@ -79,8 +79,9 @@ from fluxpilot.model.grid import edge_cells
 torch = require_torch("the ppo agent")
 
 __all__ = ["PPOConfig", "PPOPolicy", "TrainingInterrupted", "build_networks",
-           "check_nonfinite", "check_teacher_name", "default_encoder", "draw_starts", "finite_rewards", "gae",
-           "new_training", "ppo_policy", "restore", "reward_dynamics", "train"]
+           "check_nonfinite", "check_teacher_name", "default_encoder", "draw_starts",
+           "finite_rewards", "gae", "new_training", "ppo_policy", "restore",
+           "reward_dynamics", "train"]
 
 
 def default_encoder(scenario: Scenario) -> str:
