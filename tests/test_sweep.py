@@ -1345,6 +1345,55 @@ def test_a_policy_registered_only_in_the_sweeps_process_is_a_cell_error_that_say
     assert "--preload" in error
 
 
+def test_a_rerun_keeping_a_plug_ins_cells_says_that_its_code_is_not_in_their_ids(tmp_path):
+    # a rerun after the plug-in's code changed had kept its old numbers without a word
+    (tmp_path / "sw.toml").write_text('[sweep]\nname = "t"\n[axes]\n'
+                                      'agent = ["test-mine", "tomax"]\n'
+                                      '[evaluation]\nflights = 4\nstarts = ["upwind"]\n')
+    (tmp_path / "script.py").write_text(
+        "from fluxpilot.agents import get_policy\n"
+        "from fluxpilot.agents.base import register_policy\n"
+        "register_policy('test-mine', 'x')(lambda s, k: get_policy('tomax', s, k))\n"
+        "if __name__ == '__main__':\n"
+        "    from fluxpilot.cli.main import main\n"
+        "    print('rc', main(['sweep', 'sw.toml', '--jobs', '1', '--out', 'out', '--quiet']))\n")
+    said = []
+    for _ in range(2):
+        done = subprocess.run([sys.executable, "script.py"], cwd=tmp_path, capture_output=True,
+                              text=True, timeout=300)
+        assert done.stdout.splitlines()[-1] == "rc 0", done.stdout + done.stderr
+        said.append(done.stderr)
+    assert "registered in Python" not in said[0]
+    assert ("note: cells of policy 'test-mine' (registered in Python) were done before and are "
+            "kept: a cell's id holds a plug-in's name, not its code" in said[1]), said[1]
+
+
+def test_plugins_of_names_a_cells_registered_policy_reward_and_teacher():
+    from fluxpilot.agents import get_policy
+    from fluxpilot.agents.base import POLICIES, register_policy
+    from fluxpilot.env.rewards import REWARDS, register_reward
+    from fluxpilot.experiments.sweep import plugins_of, sweep_from_mapping
+
+    register_policy("test-own", "x")(lambda s, k: get_policy("tomax", s, k))
+    register_policy("test-alias", "fluxpilot's factory")(POLICIES["grid"].build)
+    register_reward("test-r", "x", needs_truth=False)(lambda b: -b.sd)
+    try:
+        sw = sweep_from_mapping({"axes": {"agent": ["qlearning", "ppo", "test-own",
+                                                    "test-alias", "grid"],
+                                          "reward": ["test-r", "crps"]},
+                                 "agents": {"qlearning": {"episodes": 10},
+                                            "ppo": {"episodes": 512, "teacher": "test-own",
+                                                    "teacher_episodes": 256}}})
+        said = {(c.agent, c.reward): plugins_of(c) for c in sw.cells}
+    finally:
+        POLICIES.pop("test-own"), POLICIES.pop("test-alias"), REWARDS.pop("test-r")
+    assert said == {("qlearning", "test-r"): ["reward 'test-r'"], ("qlearning", "crps"): [],
+                    ("ppo", "test-r"): ["policy 'test-own'", "reward 'test-r'"],
+                    ("ppo", "crps"): ["policy 'test-own'"],
+                    ("test-own", None): ["policy 'test-own'"], ("test-alias", None): [],
+                    ("grid", None): []}
+
+
 def test_a_cell_whose_evaluation_overflowed_writes_strict_json_and_warns(tmp_path, capsys):
     # NaN had been written into results.json and cell.json (strict parsers, JavaScript's,
     # refuse them), and the cell was "done" without a word: --strict exited 0

@@ -150,6 +150,14 @@ class PolicyEntry:
     """``world(name, scenario)`` raises :class:`FluxpilotError` where the scenario's world is
     one the policy cannot fly (:func:`check_policy_world`), without building it."""
 
+    @property
+    def builtin(self) -> bool:
+        """Whether its factory is fluxpilot's code (a name of the user's for one of
+        fluxpilot's factories too): what a sweep's cell id does not cover is a plug-in's
+        code."""
+        module = getattr(self.build, "__module__", None) or ""
+        return module == "fluxpilot" or module.startswith("fluxpilot.")
+
 
 POLICIES: dict[str, PolicyEntry] = {}
 """Policies by name."""

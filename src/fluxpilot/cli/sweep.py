@@ -170,6 +170,11 @@ def cmd_sweep(args) -> int:
     if report.stale:
         print(f"note: {len(report.stale)} done cells were computed by another fluxpilot "
               "version; --force recomputes every cell", file=sys.stderr)
+    if report.plugins_kept:
+        print(f"note: cells of {', '.join(report.plugins_kept)} (registered in Python) were "
+              "done before and are kept: a cell's id holds a plug-in's name, not its code, so "
+              "after changing the code pass --force (or another --out) to compute them again",
+              file=sys.stderr)
     if args.plot:
         if not report.records:
             raise FluxpilotError("--plot: no cell is done, nothing to draw")

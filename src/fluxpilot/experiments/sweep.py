@@ -119,7 +119,7 @@ from fluxpilot.model.footprint import build_footprint, scenario_footprint
 __all__ = ["AGENTS", "CELL_FORMAT", "Axis", "Cell", "CellInterrupted", "CellTask",
            "EXAMPLE_SWEEP", "Sweep", "SweepInterrupted", "SweepReport", "TrainableAgent",
            "canonical", "cell_flights", "cell_id", "check_out", "done_cells", "load_sweep",
-           "own_plot", "record_plot", "run_cell",
+           "own_plot", "plugins_of", "record_plot", "run_cell",
            "run_sweep", "scenario_value", "sweep_from_mapping", "sweep_to_toml", "table_rows",
            "values_text", "warm_up"]
 
@@ -1100,6 +1100,22 @@ def _move_into_place(tmp: Path, final: Path, replace: bool) -> None:
     shutil.rmtree(old, ignore_errors=True)
 
 
+def plugins_of(cell: Cell) -> list[str]:
+    """The policies and rewards of ``cell`` registered from outside fluxpilot (its agent,
+    reward, PPO teacher), as ``"policy 'name'"`` / ``"reward 'name'"``: code its id does not
+    hash."""
+    said = []
+    for name in ([] if cell.trainable else [cell.agent]) + [getattr(cell.config, "teacher",
+                                                                    None)]:
+        entry = POLICIES.get(name) if name is not None else None
+        if entry is not None and not entry.builtin:
+            said.append(f"policy {name!r}")
+    reward = REWARDS.get(cell.reward) if cell.reward is not None else None
+    if reward is not None and not reward.builtin:
+        said.append(f"reward {cell.reward!r}")
+    return said
+
+
 def _check_registered(cell: Cell) -> None:
     """Refuse, saying why, a cell whose policy or reward this process does not know: the
     sweep's process took the name (registered there from Python), its workers did not."""
@@ -1231,6 +1247,9 @@ class SweepReport:
     engine: dict
     stale: list[str] = field(default_factory=list)
     """Done cells computed by another fluxpilot version."""
+    plugins_kept: list[str] = field(default_factory=list)
+    """The registered plug-ins (``"policy 'mine'"``, ``"reward 'r'"``) whose cells were done
+    before and kept: a cell's id holds a plug-in's name, not its code."""
 
 
 class SweepInterrupted(KeyboardInterrupt):
@@ -1723,12 +1742,14 @@ def run_sweep(sweep: Sweep, out: str | os.PathLike, *, jobs: int | None = None,
             engine.close()
     stale = [i for i, r in done.items()
              if r.get("versions", {}).get("fluxpilot") != fluxpilot.__version__]
+    by_id = {c.id: c for c in sweep.cells}
+    kept = sorted({p for i in done_before if i in by_id for p in plugins_of(by_id[i])})
     return SweepReport(out=out, sweep=sweep, done_before=done_before,
                        computed=session.computed,
                        failed={k: v["error"] for k, v in session.failures.items()},
                        pending=session.pending, records=done,
                        wall_s=time.perf_counter() - session.t0, engine=session.engine,
-                       stale=stale)
+                       stale=stale, plugins_kept=kept)
 
 
 def _remove_empty(path: Path) -> None:
