@@ -300,7 +300,8 @@ def test_a_registered_reward_is_checked_and_sees_the_truth_only_if_it_says_so():
         register_reward("test-int", "x", needs_truth=False)(42)
     made = {"test-cheat": lambda b: -np.abs(b.mean - np.log(b.true_flux)),
             "test-wide": lambda b: b.log_flux, "test-one": lambda b: 1.0,
-            "test-nan": lambda b: np.full(b.sd.shape, np.nan)}
+            "test-nan": lambda b: np.full(b.sd.shape, np.nan),
+            "test-typo": lambda b: -b.sdd}
     for name, fn in made.items():
         register_reward(name, "x", needs_truth=False)(fn)
     try:
@@ -309,6 +310,11 @@ def test_a_registered_reward_is_checked_and_sees_the_truth_only_if_it_says_so():
         with pytest.raises(ValueError, match="registered with needs_truth=False, so its "
                            "belief's true_flux and source are None"):
             dyn.step(dyn.reset(7, rng), np.full(7, 4), rng)
+        # the function's own bug is its own, not blamed on the truth it does not see
+        dyn = SamplingDynamics(PAPER, "test-typo")
+        with pytest.raises(AttributeError, match="no attribute 'sdd'") as raised:
+            dyn.step(dyn.reset(7, rng), np.full(7, 4), rng)
+        assert "needs_truth" not in str(raised.value)
         for name, got in (("test-wide", r"shaped \(7, 100\)"), ("test-one", "one float")):
             dyn = SamplingDynamics(PAPER, name)
             with pytest.raises(ValueError, match=f"reward '{name}' returned .*{got}"):

@@ -123,7 +123,9 @@ class Reward:
             try:
                 r = self.fn(belief)
             except (TypeError, AttributeError) as exc:
-                # most likely it read the truth it was registered without
+                if "NoneType" not in str(exc):
+                    raise               # the function's own bug, not the truth withheld
+                # it read the truth it was registered without
                 raise ContractError(
                     f"reward {self.name!r} raised {type(exc).__name__}: {exc}; it was "
                     "registered with needs_truth=False, so its belief's true_flux and "
