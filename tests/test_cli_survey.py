@@ -917,6 +917,22 @@ def test_a_survey_flight_is_logged_with_its_wind_and_inferred_with_its_stability
     assert sum(d["weather"]["stability"].values()) == pytest.approx(1.0)
     assert "stability classes (summed out):  B 0." in _run(["infer", log, "--scenario",
                                                            "survey"])[1]
+    # a class the choice lists twice is twice as probable a priori, and said once, with both
+    # entries' share (the second B had overwritten the first: B 0.498, D 0.005)
+    from fluxpilot.config.toml import scenario_to_toml
+    from fluxpilot.config import SURVEY
+
+    for name, classes in (("bd", '["B", "D"]'), ("bbd", '["B", "B", "D"]')):
+        (tmp_path / f"{name}.toml").write_text(scenario_to_toml(SURVEY).replace(
+            'stability = { choice = ["B", "C", "D"] }', f"stability = {classes}"))
+    odds = {}
+    for name in ("bd", "bbd"):
+        code, out, err = _run(["infer", log, "--scenario", tmp_path / f"{name}.toml", "--json"])
+        assert code == 0, err
+        p = json.loads(out)["weather"]["stability"]
+        assert sorted(p) == ["B", "D"] and sum(p.values()) == pytest.approx(1.0)
+        odds[name] = p["B"] / p["D"]
+    assert odds["bbd"] == pytest.approx(2 * odds["bd"], rel=1e-9)
     # a known source under a varying stability cannot be inferred from a log: it says so
     code, _, err = _run(["infer", log, "--scenario", tmp_path / "k.toml"]) if (
         tmp_path / "k.toml").write_text('[weather]\nstability = ["B", "C"]\n') else (0, "", "")

@@ -267,7 +267,9 @@ def flight_observation(obs: Observations, scenario: Scenario,
     classes, info, score = _class_statistics(obs, scenario)
     cells = np.array(scenario.candidate_cells, dtype=np.int64).reshape(-1, 2)
     with candidates_named(cells, classes):      # the kernel's indices, in the log's words
-        cls = int(np.argmax(_class_probabilities(info, score, scenario)))
+        distinct, p_class = _by_class(classes, _class_probabilities(info, score, scenario))
+    # a class the choice lists twice has its rows twice (the same ones): the first serves
+    cls = classes.index(distinct[int(np.argmax(p_class))])
     with candidates_named(cells, (classes[cls],)):
         post = location_posterior(info[cls][None, :], score[cls][None, :],
                                   prior_log_mean=p.log_mean, prior_log_sd=p.log_sd)
@@ -282,7 +284,8 @@ def stability_probabilities(obs: Observations, scenario: Scenario
     """How probable each stability class the scenario allows is after a log's observations,
     with the source at an unknown cell: the classes (numbers, 1 = A) and their posterior
     probabilities, shape ``(classes,)``, the location and the flux summed out under the
-    scenario's prior (classes equally probable a priori). A known source has no such
+    scenario's prior (each entry of the choice equally probable a priori, so a class listed
+    twice twice as probable; each class is returned once). A known source has no such
     posterior: a ValueError.
 
     :func:`flight_observation` steers by the most probable class; where it is near a coin
@@ -292,7 +295,19 @@ def stability_probabilities(obs: Observations, scenario: Scenario
         raise ValueError("stability_probabilities: the source is known; the class is the "
                          "flight's (--stability), not inferred")
     classes, info, score = _class_statistics(obs, scenario)
-    return classes, _class_probabilities(info, score, scenario)
+    return _by_class(classes, _class_probabilities(info, score, scenario))
+
+
+def _by_class(classes: tuple[int, ...], p: np.ndarray) -> tuple[tuple[int, ...], np.ndarray]:
+    """The probabilities ``p`` of a choice's entries summed by class: each class once, in
+    the order the choice first names it.
+
+    >>> _by_class((2, 2, 4), np.array([0.25, 0.25, 0.5]))
+    ((2, 4), array([0.5, 0.5]))
+    """
+    distinct = tuple(dict.fromkeys(classes))
+    summed = np.array([p[[i for i, c in enumerate(classes) if c == d]].sum() for d in distinct])
+    return distinct, summed
 
 
 def _class_statistics(obs: Observations, scenario: Scenario
