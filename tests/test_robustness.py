@@ -1969,6 +1969,13 @@ def test_a_handed_over_folder_cannot_make_fluxpilot_read_outside_or_forever(tmp_
         load_npz(fifo)
     with pytest.raises(FluxpilotError, match="is not a regular file"):
         load_npz("/dev/zero")
+    # run.json, sweep.json, cell.json: a FIFO had blocked for good, /dev/zero filled the memory
+    from fluxpilot.files import read_json
+    json_fifo = tmp_path / "fifo.json"
+    os.mkfifo(json_fifo)
+    for bad in (json_fifo, "/dev/zero"):
+        with pytest.raises(FluxpilotError, match="is not a regular file, expected a JSON file"):
+            read_json(bad)
     run = tmp_path / "run"
     assert main(["train", "--reward", "kl", "--episodes", "100", "--batch", "50", "--out",
                  str(run), "--quiet"]) == 0

@@ -552,12 +552,24 @@ def write_npz(path, *, force: bool = False, **arrays: np.ndarray) -> Path:
     return Path(path)
 
 
+MAX_JSON_BYTES = 256 * 2**20
+"""Largest JSON file read (a 20,000-cell sweep's results.json is a few tens of MiB)."""
+
+
 def read_json(path) -> Any:
-    """Read a JSON file; a missing, malformed or too deeply nested file raises
+    """Read a JSON file; a missing, malformed, too deeply nested or too large file, or one
+    that is no regular file (a FIFO would block, ``/dev/zero`` fill the memory), raises
     :class:`InputFileError`."""
     p = Path(path)
+    if p.exists() and not (p.is_file() or p.is_dir()):
+        raise InputFileError(f"{p}: is not a regular file, expected a JSON file")
     try:
-        return json.loads(p.read_text(encoding="utf-8"))
+        with open(p, "rb") as fh:
+            raw = fh.read(MAX_JSON_BYTES + 1)
+        if len(raw) > MAX_JSON_BYTES:
+            raise InputFileError(f"{p}: is larger than {MAX_JSON_BYTES // 2**20} MiB, "
+                                 "not a JSON file fluxpilot wrote")
+        return json.loads(raw.decode("utf-8"))
     except FileNotFoundError:
         raise InputFileError(f"{p}: not found") from None
     except (OSError, UnicodeDecodeError) as exc:
