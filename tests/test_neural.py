@@ -716,6 +716,17 @@ def test_hand_edited_checkpoint_counters_and_run_threads_are_one_line(tmp_path):
     np.savez(ck, **{**original, "meta": np.array(json.dumps(edited))})
     with folder.lock(), pytest.raises(InputFileError, match="extra.iterations"):
         open_neural_training(folder, "ppo", resume=True)
+    # a counter the training reads, missing or past the episodes done: a DQN's resume had
+    # crashed on KeyError 'stored', a PPO's fixed another reward scale mid-training
+    for extra, fragment in (({k: v for k, v in meta["extra"].items() if k != "reward_scale"},
+                             "'extra' has no reward_scale"),
+                            ({}, "'extra' has no iterations, reward_scale"),
+                            ({**meta["extra"], "iterations": 10**30},
+                             "extra.iterations = 1000000000000000000000000000000 is not "
+                             "allowed: a count, an integer from 0 to 1,024")):
+        np.savez(ck, **{**original, "meta": np.array(json.dumps({**meta, "extra": extra}))})
+        with folder.lock(), pytest.raises(InputFileError, match=re.escape(fragment)):
+            open_neural_training(folder, "ppo", resume=True)
     # a complete run whose run.json asks for a billion threads
     done = tmp_path / "a"
     _train_into(done, "ppo", ppo.PPOConfig(episodes=512, flights=256))

@@ -215,21 +215,34 @@ def folder_config(agent: str, data, where: str, scenario: Scenario):
 _EXTRA_COUNTS = ("iterations", "updates", "stored", "nonfinite_flights")
 
 
-def _check_extra(extra, bad: str) -> dict:
-    """A checkpoint's ``extra`` table: the agents' counters (integers >= 0) and the reward
-    scale they fixed at the first batch (a finite number > 0)."""
+_EXTRA_NEEDED = {"ppo": ("iterations",), "dqn": ("updates", "stored")}
+_PER_EPISODE = ("iterations", "stored", "nonfinite_flights")   # at most one per episode
+
+
+def _check_extra(extra, bad: str, agent: str, done: int) -> dict:
+    """A checkpoint's ``extra`` table after ``done`` episodes: the agents' counters
+    (integers >= 0; those counted per episode at most ``done``) and the reward scale they
+    fixed at the first batch (a finite number > 0), each one the training reads present:
+    a missing one had crashed DQN's resume (KeyError) and made PPO fix another scale."""
     if not isinstance(extra, dict):
         raise InputFileError(f"{bad} ('extra' is not a table)")
+    needed = _EXTRA_NEEDED[agent] + (("reward_scale",) if done > 0 else ())
+    missing = [k for k in needed if k not in extra]
+    if missing:
+        raise InputFileError(f"{bad} ('extra' has no {', '.join(missing)})")
     for k, v in extra.items():
         if k in _EXTRA_COUNTS:
-            ok = isinstance(v, int) and not isinstance(v, bool) and v >= 0
+            ok = (isinstance(v, int) and not isinstance(v, bool)
+                  and 0 <= v <= (done if k in _PER_EPISODE else 2**62))
         elif k == "reward_scale":
             ok = is_number(v) and math.isfinite(v) and v > 0
         else:
             raise InputFileError(f"{bad} ('extra' has an unknown key {quote(k)[:40]})")
         if not ok:
             raise InputFileError(f"{bad} (extra.{k} = {quote(v)[:40]} is not allowed: "
-                                 + ("a count, an integer >= 0)" if k in _EXTRA_COUNTS else
+                                 + (f"a count, an integer from 0 to {done:,}, the episodes "
+                                    "done)" if k in _PER_EPISODE else
+                                    "a count, an integer >= 0)" if k in _EXTRA_COUNTS else
                                     "a finite number > 0)"))
     return extra
 
@@ -300,7 +313,7 @@ def _read_checkpoint(folder: RunFolder, agent: str, scenario: Scenario, run_id: 
     wall = meta.get("wall_time_s", 0.0)
     if isinstance(wall, bool) or not isinstance(wall, (int, float)) or not 0 <= wall < 1e10:
         raise InputFileError(f"{bad} (wall_time_s = {quote(wall)})")
-    extra = _check_extra(meta.get("extra", {}), bad)
+    extra = _check_extra(meta.get("extra", {}), bad, agent, done)
     returns = z["returns"]
     if returns.dtype != np.float64 or returns.shape != (done,) or not np.isfinite(returns).all():
         raise InputFileError(f"{p}: 'returns' is {returns.dtype} shaped {returns.shape}, "
