@@ -125,6 +125,33 @@ def test_a_complete_run_is_not_offered_a_resume(tmp_path, capsys):
         "run's are kept)" in err and "--resume" not in err
 
 
+@pytest.mark.parametrize("agent", ["qlearning", "ppo"])
+def test_a_finished_table_beside_a_lost_run_json_is_not_overwritten_without_force(
+        agent, tmp_path, capsys):
+    # a truncated or deleted run.json had let a plain train replace the trained table or
+    # weights, with another seed or reward, as "an unfinished training"
+    out = tmp_path / "run"
+    flags = ["--agent", agent, "--reward", "kl", "--episodes", "512", "--out", str(out),
+             "--quiet"] + (["--batch", "256"] if agent == "qlearning" else [])
+    assert main(["train", *flags]) == 0
+    table = "q_table.npz" if agent == "qlearning" else "weights.npz"
+    trained = (out / table).read_bytes()
+    for damage in ("truncate", "delete"):
+        if damage == "truncate":
+            text = (out / "run.json").read_text()
+            (out / "run.json").write_text(text[:len(text) // 2])
+        else:
+            (out / "run.json").unlink()
+        capsys.readouterr()
+        assert main(["train", *flags, "--seed", "7"]) == 2
+        err = capsys.readouterr().err
+        assert f"holds a training's {table}, and " in err and "pass --force" in err, err
+        assert ("is unreadable" if damage == "truncate" else "it has no run.json") in err
+        assert (out / table).read_bytes() == trained
+    assert main(["train", *flags, "--seed", "7", "--force"]) == 0
+    assert (out / table).read_bytes() != trained
+
+
 def test_a_folder_of_other_files_is_not_offered_a_resume(tmp_path, capsys):
     (tmp_path / "notes.txt").write_text("field notes")
     assert main(["train", "--reward", "kl", "--episodes", "100", "--out", str(tmp_path)]) == 2

@@ -40,6 +40,7 @@ from fluxpilot.experiments.runs import (RUN_FORMAT, RunFolder, _check_sha, _fold
                                         check_registered_reward,
                                         check_complete_episodes, other_checkpoint,
                                         other_study_training, peak_rss_mb, refuse_complete,
+                                        refuse_untold,
                                         reset_peak_rss,
                                         session_header,
                                         settings_differences, take_over, utc_now, versions)
@@ -512,6 +513,8 @@ def open_neural_training(folder: RunFolder, agent: str, *, scenario: Scenario | 
             raise other_study_training(folder, "a complete training", settings_differences(
                 run.scenario, run.config, scenario, config))
         force = True                  # a broken training in our own folder: redo it
+    if not force and not reuse_complete:
+        refuse_untold(folder, contents)
     if contents.unfinished and not force and contents.has_checkpoint:
         def read(scen):
             theirs = info.get("agent", "qlearning") if info is not None else agent

@@ -304,6 +304,13 @@ class FolderContents:
         """Holds only fluxpilot's files, and not a complete training."""
         return not self.foreign and bool(self.ours) and not self.complete
 
+    @property
+    def untold(self) -> bool:
+        """Holds a training's final table or weights beside a run.json that is missing or
+        unreadable: whether the training finished cannot be told, so it may be a complete
+        run."""
+        return self.has_table and self.status in ("unreadable", "none")
+
     def describe(self) -> str:
         """E.g. ``an interrupted training (12,000 episodes, a checkpoint)``."""
         st = self.status
@@ -1046,6 +1053,8 @@ def open_training(folder: RunFolder, *, scenario: Scenario | None = None,
             raise other_study_training(folder, "a complete training", settings_differences(
                 run.scenario, run.config, scenario, config))
         force = True  # a broken training in our own folder is no result: redo it
+    if not force and not reuse_complete:
+        refuse_untold(folder, contents)
     if contents.unfinished and not force:
         theirs = info.get("agent", "qlearning") if isinstance(info, dict) else "qlearning"
         if contents.has_checkpoint and theirs != "qlearning" and not reuse_complete:
@@ -1069,6 +1078,19 @@ def open_training(folder: RunFolder, *, scenario: Scenario | None = None,
                              f"{folder.path}: holds {contents.describe()}{why}")
     folder.prepare(force=force)
     return TrainingStart(scenario, config)
+
+
+def refuse_untold(folder: RunFolder, contents: FolderContents) -> None:
+    """Refuse (:class:`OutputExistsError`) to take over a folder whose table or weights may
+    be a complete run's (:attr:`FolderContents.untold`): a damaged or deleted run.json had
+    let a plain ``train`` replace a finished training without ``--force``."""
+    if contents.untold:
+        table = "q_table.npz" if folder.file("q_table.npz").exists() else "weights.npz"
+        why = (f"its run.json is unreadable ({contents.problem})" if contents.problem
+               else "it has no run.json")
+        raise OutputExistsError(f"{folder.path}: holds a training's {table}, and {why}, so "
+                                "whether that training finished cannot be told: pass --force "
+                                "to overwrite it, or give another --out")
 
 
 def session_header(folder: RunFolder, command: str, state, run_id: str) -> dict:
