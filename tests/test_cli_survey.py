@@ -67,6 +67,33 @@ def test_simulate_writes_the_raw_readings(flight):
     np.testing.assert_allclose(np.diff(log.time_s[:12]), 10.0)   # 0.1 Hz
 
 
+def test_a_last_line_without_its_line_end_is_left_out_and_said(tmp_path, flight):
+    # a log read while it is written (next, in flight) ends in a line cut short: 608.8192
+    # read as 60 had moved the flux from 249 to 193 with nothing said
+    lines = flight.read_text().splitlines(keepends=True)
+    whole, cut = tmp_path / "whole.csv", tmp_path / "cut.csv"
+    whole.write_text("".join(lines[:61]))
+    cut.write_text("".join(lines[:61]) + lines[61][:-5])
+    assert lines[61][:-5].count(",") == 4                   # the cut is inside its ppm value
+    done = {}
+    for p in (whole, cut):
+        code, out, err = _run(["infer", p, "--json"])
+        assert code == 0, err
+        done[p.name] = json.loads(out)
+    assert done["cut.csv"]["exact"] == done["whole.csv"]["exact"]
+    assert done["cut.csv"]["readings"] == done["whole.csv"]["readings"] == 60
+    said = "cut.csv, line 62: has no line end, as a line still being written has"
+    assert any(said in w for w in done["cut.csv"]["warnings"]), done["cut.csv"]["warnings"]
+    assert not done["whole.csv"]["warnings"]
+    code, out, err = _run(["next", "optimal", "--log", cut])
+    assert code == 0 and said in err, err
+    # a header and one unended reading: no readings, and why
+    one = tmp_path / "one.csv"
+    one.write_text(lines[0] + lines[1].rstrip("\n"))
+    code, _, err = _run(["infer", one])
+    assert code == 2 and "its one reading, line 2, has no line end" in err, err
+
+
 def test_simulate_is_reproducible_and_never_overwrites_without_force(tmp_path, flight):
     p = tmp_path / "again.csv"
     assert _run(["simulate", "optimal", "--start", "upwind", "--flux", "250", "--seed", "3",

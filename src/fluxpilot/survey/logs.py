@@ -201,6 +201,10 @@ class FlightLog:
         Readings the file holds off the grid before its first reading on it and after its
         last (the flight to and from the launch point), which the reader left out where
         told to (``trim_off_grid``).
+    cut_line : int or None
+        The file's last line, left out for having no line end: a log still being written
+        (``next`` reads one in flight) or copied part-way ends in a line cut short, whose
+        last number may be cut (608.8192 read as 60).
     """
 
     x_m: np.ndarray
@@ -219,6 +223,7 @@ class FlightLog:
     log_format: str = "fluxpilot"
     geographic: bool = False
     left_out: tuple[int, int] = (0, 0)
+    cut_line: int | None = None
 
     def __post_init__(self):
         # the readers check every cell with its line; a log built in code gets the same
@@ -250,19 +255,26 @@ class FlightLog:
         return int(self.co2_ppm.size)
 
     def describe_left_out(self) -> str | None:
-        """The readings off the grid left out at the log's ends (:attr:`left_out`), in words
-        for a warning; ``None`` where there were none."""
+        """The readings left out at the log's ends, in words for a warning: those off the
+        grid (:attr:`left_out`) and a last line without a line end (:attr:`cut_line`);
+        ``None`` where there were none."""
+        said = []
+        if self.cut_line is not None:
+            said.append(f"{self.name}, line {self.cut_line}: has no line end, as a line still "
+                        "being written has, so its reading is left out (its last number may "
+                        "be cut short); if the line is whole, end the file with a line break")
         before, after = self.left_out
-        if not (before or after):
-            return None
-        on = ((f"{self.line_name} {int(self.line[0])}", f"{self.line_name} {int(self.line[-1])}")
-              if self.line is not None else ("the first reading kept", "the last"))
-        parts = ([f"{before} before {on[0]} (the first on the grid)"] if before else []) + \
-                ([f"{after} after {on[1]} (the last)"] if after else [])
-        n = before + after
-        return (f"{self.name}: {n} reading{'s' if n > 1 else ''} off the grid "
-                f"{'are' if n > 1 else 'is'} left out as the "
-                f"flight to and from the launch point: {' and '.join(parts)}")
+        if before or after:
+            on = ((f"{self.line_name} {int(self.line[0])}",
+                   f"{self.line_name} {int(self.line[-1])}")
+                  if self.line is not None else ("the first reading kept", "the last"))
+            parts = ([f"{before} before {on[0]} (the first on the grid)"] if before else []) \
+                + ([f"{after} after {on[1]} (the last)"] if after else [])
+            n = before + after
+            said.append(f"{self.name}: {n} reading{'s' if n > 1 else ''} off the grid "
+                        f"{'are' if n > 1 else 'is'} left out as the "
+                        f"flight to and from the launch point: {' and '.join(parts)}")
+        return "; ".join(said) or None
 
 
 PAUSE_STEPS = 3.0
@@ -694,6 +706,7 @@ def parse_log(text: str, scenario: Scenario, *, name: str = "<flight log>",
     """
     if text.startswith("\ufeff"):
         text = text[1:]
+    text, cut_line = _without_cut_line(text)
     g = scenario.grid
     reader = csv.reader(io.StringIO(text, newline=""), strict=True)
     cols: list[str] | None = None
@@ -727,7 +740,9 @@ def parse_log(text: str, scenario: Scenario, *, name: str = "<flight log>",
               "(e.g. x_m,y_m,z_m,co2_ppm) and one row per reading")
     if not rows:
         _fail(name, None, None, None, f"the log has a header (line {header_line}) but no "
-              "readings")
+              "readings" + (f": its one reading, line {cut_line}, has no line end, as a "
+                            "line still being written has (end the file with a line break "
+                            "if the line is whole)" if cut_line is not None else ""))
     degrees = "lat" in cols
     if degrees and not scenario.site.has_origin:
         lat_lon = ", ".join((columns or {}).get(c, c) for c in ("lat", "lon"))
@@ -889,7 +904,26 @@ def parse_log(text: str, scenario: Scenario, *, name: str = "<flight log>",
     return FlightLog(x, y, z, c, time_s, sigma, lines, name,
                      None if wind is None else wind[0], None if wind is None else wind[1],
                      air.get("temperature_c"), air.get("pressure_hpa"), log_format=log_format,
-                     geographic=degrees, left_out=left_out)
+                     geographic=degrees, left_out=left_out, cut_line=cut_line)
+
+
+def _without_cut_line(text: str) -> tuple[str, int | None]:
+    """``text`` without a last line that has no line end (after at least one that has),
+    and that line's 1-based number (None when every line ends): a log read while it is
+    written ends in a line cut short.
+
+    >>> _without_cut_line("a,b\\n1,2\\n1,6"), _without_cut_line("a,b\\r\\n1,2\\r\\n")
+    (('a,b\\n1,2\\n', 3), ('a,b\\r\\n1,2\\r\\n', None))
+    """
+    if not text or text[-1] in "\r\n":
+        return text, None
+    start = max(text.rfind("\n"), text.rfind("\r")) + 1
+    if start == 0 or not text[start:].strip():
+        return text, None
+    head = text[:start]
+    # line breaks as csv counts them: \r\n, \n or \r
+    breaks = head.count("\n") + head.count("\r") - head.count("\r\n")
+    return head, breaks + 1
 
 
 def read_log(path: str | os.PathLike, scenario: Scenario, *, trim_off_grid: bool = False
@@ -1205,7 +1239,7 @@ def shift_for_lag(log: FlightLog, lag_s: float) -> FlightLog:
     return FlightLog(at(log.x_m), at(log.y_m), at(log.z_m), sel["co2_ppm"], sel["time_s"],
                      sel["sigma_ppm"], sel["line"], log.name, at(log.wind_speed_m_s), direction,
                      at(log.temperature_c), at(log.pressure_hpa), log.line_name,
-                     log.log_format, log.geographic, log.left_out)
+                     log.log_format, log.geographic, log.left_out, log.cut_line)
 
 
 def no_stability_class(weather) -> str:
