@@ -1345,6 +1345,32 @@ def test_a_policy_registered_only_in_the_sweeps_process_is_a_cell_error_that_say
     assert "--preload" in error
 
 
+def test_a_damaged_or_lost_sweep_json_keeps_the_done_cells(tmp_path, capsys):
+    # sweep.json records the sessions only; damaged or deleted, it had left --force (every
+    # cell computed again) as the one way on
+    f = tmp_path / "s.toml"
+    f.write_text('[sweep]\nname = "t"\n[axes]\nagent = ["tomax", "grid"]\n'
+                 '[evaluation]\nflights = 4\nstarts = ["upwind"]\n')
+    out = tmp_path / "o"
+    assert _sweep(f, "--jobs", "1", "--out", out) == 0
+    table = (out / "results.csv").read_text()
+    for damage in ("", "{\"name\": ", None):
+        if damage is None:
+            (out / "sweep.json").unlink()
+        else:
+            (out / "sweep.json").write_text(damage)
+        capsys.readouterr()
+        assert _sweep(f, "--jobs", "1", "--out", out) == 0
+        assert "2 done before, 0 computed" in capsys.readouterr().out
+        assert (out / "results.csv").read_text() == table
+        assert json.loads((out / "sweep.json").read_text())["name"] == "t"   # rewritten
+    # a damaged record without the resolved copy beside it is still refused, naming its line
+    (out / "sweep.json").write_text("")
+    (out / "sweep.toml").unlink()
+    assert _sweep(f, "--jobs", "1", "--out", out) == 2
+    assert "sweep.json, line 1: invalid JSON" in capsys.readouterr().err
+
+
 def test_a_rerun_keeping_a_plug_ins_cells_says_that_its_code_is_not_in_their_ids(tmp_path):
     # a rerun after the plug-in's code changed had kept its old numbers without a word
     (tmp_path / "sw.toml").write_text('[sweep]\nname = "t"\n[axes]\n'

@@ -1482,10 +1482,25 @@ def check_out(out: Path, sweep: Sweep, force: bool) -> None:
     if force or not any(out.iterdir()):
         return
     record = out / "sweep.json"
-    if not record.exists():
-        raise OutputExistsError(f"{out}: folder exists, is not empty and holds no sweep; "
-                                "give another --out or pass --force")
-    info = read_json(record)
+    try:
+        info = read_json(record) if record.exists() else None
+        damaged = None
+    except InputFileError as exc:
+        info, damaged = None, exc
+    if info is None:
+        # sweep.json only records the sessions (rewritten by every run): a damaged or lost
+        # one had left the done cells reachable only by --force, which computes them
+        # again; the folder's resolved sweep.toml says whose sweep it is
+        try:
+            info = {"name": load_sweep(out / "sweep.toml").name} if begins_with(
+                out / "sweep.toml", _RESOLVED_COPIES["sweep.toml"]) else None
+        except (FluxpilotError, OSError):
+            info = None
+        if info is None and damaged is not None:
+            raise damaged
+        if info is None:
+            raise OutputExistsError(f"{out}: folder exists, is not empty and holds no sweep; "
+                                    "give another --out or pass --force")
     if isinstance(info, dict) and info.get("name") not in (None, sweep.name):
         raise OutputExistsError(f"{out}: holds the sweep {str(info.get('name'))[:64]!r}, "
                                 f"not {sweep.name!r}; give another --out or pass --force")
