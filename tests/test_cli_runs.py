@@ -152,6 +152,21 @@ def test_a_finished_table_beside_a_lost_run_json_is_not_overwritten_without_forc
     assert (out / table).read_bytes() != trained
 
 
+def test_a_resume_without_its_scenario_says_what_it_needs_and_what_is_there(tmp_path,
+                                                                            capsys):
+    # it had said "no run.json, scenario.toml or checkpoint.npz" beside the run.json
+    out = tmp_path / "run"
+    assert main(["train", "--reward", "kl", "--episodes", "500", "--batch", "250", "--out",
+                 str(out), "--quiet"]) == 0
+    (out / "scenario.toml").unlink()
+    (out / "q_table.npz").unlink()
+    capsys.readouterr()
+    assert main(["train", "--resume", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "nothing to resume (it needs scenario.toml and a readable run.json or " \
+        "checkpoint.npz) (a training without its q_table.npz" in err, err
+
+
 def test_a_folder_of_other_files_is_not_offered_a_resume(tmp_path, capsys):
     (tmp_path / "notes.txt").write_text("field notes")
     assert main(["train", "--reward", "kl", "--episodes", "100", "--out", str(tmp_path)]) == 2

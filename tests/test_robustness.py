@@ -957,6 +957,17 @@ def test_a_studys_own_training_of_other_settings_is_kept_unless_forced(run_dir, 
         open_training(done, scenario=PAPER, config=other, reuse_complete=True)
 
 
+def test_a_reproduction_of_other_settings_is_refused_without_saying_it_continues(run_dir,
+                                                                                  tmp_path):
+    # "continuing the unfinished reproduction in it" had come first, then the refusal
+    out = tmp_path / "rq"
+    (out / "runs").mkdir(parents=True)
+    _copy(run_dir, out / "runs" / "rl-crps")
+    code, _, err = _run(["reproduce", "--quick", "--out", out])
+    _one_line_refusal(code, err)
+    assert "other settings than those given" in err and "continuing" not in err
+
+
 def test_another_agents_training_is_not_resumed_as_ours(run_dir, tmp_path):
     folder = _unfinished(run_dir, tmp_path / "run")
     code, _, err = _run(["train", "--agent", "ppo", "--resume", "--out", folder])

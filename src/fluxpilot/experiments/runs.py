@@ -1006,9 +1006,10 @@ def open_training(folder: RunFolder, *, scenario: Scenario | None = None,
                                  note=f"{folder.path}: training is already complete; nothing "
                                       "to resume")
         if not contents.exists or contents.empty or "scenario.toml" not in contents.ours:
-            raise InputFileError(f"{folder.path}: nothing to resume (no run.json, scenario.toml "
-                                 "or checkpoint.npz); run the same command without --resume "
-                                 "to start the training")
+            held = f" ({contents.describe()})" if contents.exists and not contents.empty else ""
+            raise InputFileError(f"{folder.path}: nothing to resume (it needs scenario.toml "
+                                 f"and a readable run.json or checkpoint.npz){held}; run the "
+                                 "same command without --resume to start the training")
         scen = _folder_scenario(folder, info)
         run_id = info.get("run_id") if info else None
         if contents.has_checkpoint:

@@ -196,9 +196,8 @@ def run_study(out, *, settings: StudySettings | None = None, force: bool = False
         note = prepare_report_folder(out, force, _OURS, "study",
                                      trainings=[t[0] for t in _trainings(settings, scenario)],
                                      expected={"scenario.toml": scenario_to_toml(scenario)})
-        if note and show_progress:
-            print(note, file=stream or sys.stderr)
-        return _study(out, settings, force, scenario, stream, show_progress, stop, command)
+        return _study(out, settings, force, scenario, stream, show_progress, stop, command,
+                      note if show_progress else "")
 
 
 def _generalisation_name(settings: StudySettings) -> str:
@@ -219,13 +218,15 @@ def _trainings(settings: StudySettings, scenario: Scenario) -> list[tuple]:
 
 
 def _train(out: Path, name: str, agent: str, scenario: Scenario, config, force: bool,
-           stream, show_progress: bool, stop: StopRequest, command: str):
+           stream, show_progress: bool, stop: StopRequest, command: str, note: str = ""):
     """One training into runs/<name> (or the finished one kept); returns the loaded run and
-    whether it was kept."""
+    whether it was kept. ``note`` is printed once its folder is taken."""
     folder = RunFolder(out / "runs" / name)
     with folder.lock():
         start = open_neural_training(folder, agent, scenario=scenario, config=config,
                                      force=force, reuse_complete=True)
+        if note:
+            print(note, file=stream or sys.stderr)
         if start.note and show_progress:
             print(start.note, file=stream or sys.stderr)
         if not start.complete:
@@ -245,7 +246,7 @@ def _train(out: Path, name: str, agent: str, scenario: Scenario, config, force: 
 
 def _study(out: Path, settings: StudySettings, force: bool, scenario: Scenario,
            stream: TextIO | None, show_progress: bool, stop: StopRequest,
-           command: str) -> dict:
+           command: str, note: str = "") -> dict:
     t_all = time.perf_counter()
     timings: dict[str, float] = {}
     started = utc_now()
@@ -257,8 +258,11 @@ def _study(out: Path, settings: StudySettings, force: bool, scenario: Scenario,
     runs, reused = {}, {}
     for name, agent, scen, cfg in _trainings(settings, scenario):
         t0 = time.perf_counter()
+        # the "continuing" note waits for the first training's folder to be taken: one of
+        # other settings (another --seed) is refused there, and had followed the note
         runs[name], reused[name] = _train(out, name, agent, scen, cfg, force, stream,
-                                          show_progress, stop, command)
+                                          show_progress, stop, command, note)
+        note = ""
         timings[f"train_{name}"] = round(time.perf_counter() - t0, 2)
         if stop:
             raise StudyStopped("the trainings")

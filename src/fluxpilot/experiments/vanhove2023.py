@@ -178,14 +178,13 @@ def reproduce(out, *, settings: ReproduceSettings | None = None, force: bool = F
         note = prepare_report_folder(out, force, _OUTPUTS, "reproduction",
                                      trainings=[f"rl-{reward}" for reward in TRAINED],
                                      expected={"scenario.toml": scenario_to_toml(scenario)})
-        if note and show_progress:
-            print(note, file=stream or sys.stderr)
-        return _reproduce(out, settings, force, scenario, stream, show_progress, stop, command)
+        return _reproduce(out, settings, force, scenario, stream, show_progress, stop, command,
+                          note if show_progress else "")
 
 
 def _reproduce(out: Path, settings: ReproduceSettings, force: bool, scenario: Scenario,
                stream: TextIO | None, show_progress: bool, stop: StopRequest,
-               command: str) -> dict:
+               command: str, note: str = "") -> dict:
     t_all = time.perf_counter()
     timings: dict[str, float] = {}
     started = utc_now()
@@ -204,6 +203,11 @@ def _reproduce(out: Path, settings: ReproduceSettings, force: bool, scenario: Sc
         with folder.lock():
             start = open_training(folder, scenario=scenario, config=cfg, force=force,
                                   reuse_complete=True)
+            # the "continuing" note once the first training's folder is taken: one of other
+            # settings (another --seed) is refused there, and had followed the note
+            if note:
+                print(note, file=err)
+                note = ""
             if start.note and show_progress:
                 print(start.note, file=err)
             if start.complete:
