@@ -101,9 +101,9 @@ def _pair(folder: Path) -> tuple[bool, str]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--trials", type=argtypes.positive_int, default=10,
+    ap.add_argument("--trials", type=argtypes.non_negative_int, default=10,
                     help="trials per signal (default 10)")
-    ap.add_argument("--pairs", type=argtypes.positive_int, default=3,
+    ap.add_argument("--pairs", type=argtypes.non_negative_int, default=3,
                     help="concurrent --force pairs (default 3)")
     ap.add_argument("--seed", type=argtypes.seed, default=0)
     ap.add_argument("--max-delay", type=argtypes.positive_float, default=None,

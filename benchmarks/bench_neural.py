@@ -45,7 +45,8 @@ def _train(args: list[str], folder: Path, force: bool = False) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--ppo-episodes", type=argtypes.positive_int, default=300_000)
-    ap.add_argument("--q-episodes", type=argtypes.positive_int, default=1_500_000)
+    ap.add_argument("--q-episodes", type=argtypes.non_negative_int, default=1_500_000,
+                    help="0: no Q-learning beside PPO")
     ap.add_argument("--dqn-episodes", type=argtypes.non_negative_int, default=0)
     ap.add_argument("--repeats", type=argtypes.positive_int, default=1)
     ap.add_argument("--reward", default="crps")

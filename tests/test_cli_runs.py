@@ -150,6 +150,12 @@ def test_a_finished_table_beside_a_lost_run_json_is_not_overwritten_without_forc
         assert (out / table).read_bytes() == trained
     assert main(["train", *flags, "--seed", "7", "--force"]) == 0
     assert (out / table).read_bytes() != trained
+    # a run.json whose status fluxpilot does not write is said so (not "no run.json")
+    info = json.loads((out / "run.json").read_text())
+    (out / "run.json").write_text(json.dumps({**info, "status": "paused"}))
+    capsys.readouterr()
+    assert main(["train", *flags]) == 2
+    assert "its run.json's status 'paused' is none fluxpilot writes" in capsys.readouterr().err
 
 
 def test_a_resume_without_its_scenario_says_what_it_needs_and_what_is_there(tmp_path,

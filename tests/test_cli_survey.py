@@ -92,6 +92,11 @@ def test_a_last_line_without_its_line_end_is_left_out_and_said(tmp_path, flight)
     one.write_text(lines[0] + lines[1].rstrip("\n"))
     code, _, err = _run(["infer", one])
     assert code == 2 and "its one reading, line 2, has no line end" in err, err
+    # the last break inside a quoted field is no line end: the record is whole
+    quoted = fieldlog.parse_log('x,y,z,c,note\n250,750,10,612.5,ok\n250,750,10,598,"two\nlines"',
+                                PAPER, columns={"x_m": "x", "y_m": "y", "z_m": "z",
+                                                "co2_ppm": "c"})
+    assert len(quoted) == 2 and quoted.cut_line is None
 
 
 def test_simulate_is_reproducible_and_never_overwrites_without_force(tmp_path, flight):

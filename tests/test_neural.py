@@ -492,6 +492,19 @@ def test_a_run_taught_by_a_python_policy_loads_without_it(tmp_path):
     r = evaluate(run.policy(), SamplingDynamics(run.scenario, None), (0, 0), flights=8,
                  rng=np.random.default_rng(0))
     assert r.flights == 8
+    # stopped while the teacher still flies: a resume without it is refused before the run's
+    # files are touched (the training had marked the interrupted run failed)
+    register_policy("test-tomax-teacher", "x")(lambda s, k: get_policy("tomax", s, k))
+    try:
+        folder = _interrupted_ppo(tmp_path / "i", teacher="test-tomax-teacher",
+                                  teacher_episodes=1536)
+    finally:
+        POLICIES.pop("test-tomax-teacher")
+    before = (tmp_path / "i" / "run.json").read_bytes()
+    with folder.lock(), pytest.raises(FluxpilotError, match="got 'test-tomax-teacher' .a "
+                                                            "policy registered in Python"):
+        open_neural_training(folder, "ppo", resume=True)
+    assert (tmp_path / "i" / "run.json").read_bytes() == before
 
 
 def test_run_folder_round_trip_without_pickle(ppo_run):

@@ -1987,6 +1987,12 @@ def test_a_handed_over_folder_cannot_make_fluxpilot_read_outside_or_forever(tmp_
     for bad in (json_fifo, "/dev/zero"):
         with pytest.raises(FluxpilotError, match="is not a regular file, expected a JSON file"):
             read_json(bad)
+    big = tmp_path / "big.json"
+    with open(big, "wb") as fh:
+        fh.truncate(257 * 2**20)            # sparse: no disk used
+    with pytest.raises(FluxpilotError, match=r"big.json: is larger than 256 MiB, not a JSON "
+                                             r"file fluxpilot wrote$"):
+        read_json(big)
     run = tmp_path / "run"
     assert main(["train", "--reward", "kl", "--episodes", "100", "--batch", "50", "--out",
                  str(run), "--quiet"]) == 0

@@ -1364,6 +1364,16 @@ def test_a_damaged_or_lost_sweep_json_keeps_the_done_cells(tmp_path, capsys):
         assert "2 done before, 0 computed" in capsys.readouterr().out
         assert (out / "results.csv").read_text() == table
         assert json.loads((out / "sweep.json").read_text())["name"] == "t"   # rewritten
+    # a folder of the user's holding copies of the resolved files (no cells/) is no sweep's:
+    # its results.csv had been replaced without --force
+    proj = tmp_path / "proj"
+    proj.mkdir()
+    for name in ("sweep.toml", "base_scenario.toml"):
+        (proj / name).write_bytes((out / name).read_bytes())
+    (proj / "results.csv").write_text("my,data\n")
+    assert _sweep(proj / "sweep.toml", "--jobs", "1", "--out", proj) == 2
+    assert "holds no sweep" in capsys.readouterr().err
+    assert (proj / "results.csv").read_text() == "my,data\n"
     # a damaged record without the resolved copy beside it is still refused, naming its line
     (out / "sweep.json").write_text("")
     (out / "sweep.toml").unlink()

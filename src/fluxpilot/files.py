@@ -570,6 +570,8 @@ def read_json(path) -> Any:
             raise InputFileError(f"{p}: is larger than {MAX_JSON_BYTES // 2**20} MiB, "
                                  "not a JSON file fluxpilot wrote")
         return json.loads(raw.decode("utf-8"))
+    except InputFileError:
+        raise
     except FileNotFoundError:
         raise InputFileError(f"{p}: not found") from None
     except (OSError, UnicodeDecodeError) as exc:

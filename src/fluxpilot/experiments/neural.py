@@ -493,6 +493,11 @@ def open_neural_training(folder: RunFolder, agent: str, *, scenario: Scenario | 
             except ValueError as exc:   # below the run's learning_starts or teacher_episodes
                 raise InputFileError(f"--episodes {episodes:,} does not fit the run's "
                                      f"settings: {exc}") from None
+        teacher = getattr(cfg, "teacher", None)
+        if teacher is not None and (state is None or state.episodes_done < cfg.teacher_episodes):
+            # it flies again: a name this process has not registered is refused here, before
+            # the run's files are touched (in the training it had marked the run failed)
+            agent_module(agent).check_teacher_name(teacher)
         folder.clear_strays()
         return NeuralStart(scen, cfg, state, run_id or _new_run_id(), note)
     if scenario is None or config is None:

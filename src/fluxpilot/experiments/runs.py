@@ -1088,7 +1088,9 @@ def refuse_untold(folder: RunFolder, contents: FolderContents) -> None:
     if contents.untold:
         table = "q_table.npz" if folder.file("q_table.npz").exists() else "weights.npz"
         why = (f"its run.json is unreadable ({contents.problem})" if contents.problem
-               else "it has no run.json")
+               else "it has no run.json" if contents.info is None
+               else f"its run.json's status {quote(contents.info.get('status'))} is none "
+                    "fluxpilot writes")
         raise OutputExistsError(f"{folder.path}: holds a training's {table}, and {why}, so "
                                 "whether that training finished cannot be told: pass --force "
                                 "to overwrite it, or give another --out")

@@ -1490,10 +1490,11 @@ def check_out(out: Path, sweep: Sweep, force: bool) -> None:
     if info is None:
         # sweep.json only records the sessions (rewritten by every run): a damaged or lost
         # one had left the done cells reachable only by --force, which computes them
-        # again; the folder's resolved sweep.toml says whose sweep it is
+        # again; the folder's resolved sweep.toml beside its cells/ says whose sweep it is
         try:
-            info = {"name": load_sweep(out / "sweep.toml").name} if begins_with(
-                out / "sweep.toml", _RESOLVED_COPIES["sweep.toml"]) else None
+            info = {"name": load_sweep(out / "sweep.toml").name} if (
+                (out / "cells").is_dir()
+                and begins_with(out / "sweep.toml", _RESOLVED_COPIES["sweep.toml"])) else None
         except (FluxpilotError, OSError):
             info = None
         if info is None and damaged is not None:

@@ -921,6 +921,8 @@ def _without_cut_line(text: str) -> tuple[str, int | None]:
     if start == 0 or not text[start:].strip():
         return text, None
     head = text[:start]
+    if head.count('"') % 2:
+        return text, None       # that break is inside a quoted field: the record spans it
     # line breaks as csv counts them: \r\n, \n or \r
     breaks = head.count("\n") + head.count("\r") - head.count("\r\n")
     return head, breaks + 1
