@@ -64,6 +64,9 @@ def test_an_ensemble_that_overflows_floating_point_is_reported():
     assert 0 < lost.mean() < 1 and not res.trusted
     w = [x for x in res.warnings() if "overflowed" in x]
     assert w and f"in {lost.mean():.1%} of flights" in w[0] and "step_limit = 3" in w[0]
+    # those flights have no interval: their coverage is unknown, not a miss (it had read 0)
+    cover = res.final["coverage_90"]
+    assert np.isnan(cover[lost]).all() and np.isfinite(cover[~lost]).all()
     held = evaluate(get_policy("tomax", PAPER, K), DYN3, PAPER.starts["upwind"], flights=200,
                     flux=1e5, rng=np.random.default_rng(1))
     assert np.isfinite(held.final_crps).all() and not any("overflowed" in x

@@ -218,10 +218,13 @@ def step_scores(dyn: SamplingDynamics, state: Flights, rng: np.random.Generator
     if post is None:
         crps = crps_ensemble_from_log(state.log_flux, truth)
         below = np.mean(state.log_flux < np.log(truth)[:, None], axis=1)
-        cover = (below >= 0.05) & (below <= 0.95)
+        cover = ((below >= 0.05) & (below <= 0.95)).astype(float)
+        # an overflowed ensemble has no interval: its coverage is unknown, as its CRPS is (it
+        # had counted as a miss, a firm 0 beside a null CRPS)
+        cover[~np.isfinite(crps)] = np.nan
         ones = np.ones(n)
         return {"crps": crps, "p_true_cell": ones, "map_correct": ones,
-                "location_error_m": np.zeros(n), "coverage_90": cover.astype(float)}
+                "location_error_m": np.zeros(n), "coverage_90": cover}
     p = post.p
     c = dyn.candidates
     cell = dyn.scenario.grid.cell_size_m
@@ -235,7 +238,8 @@ def step_scores(dyn: SamplingDynamics, state: Flights, rng: np.random.Generator
             "p_true_cell": p[np.arange(n), state.source],
             "map_correct": (np.argmax(p, axis=1) == state.source).astype(float),
             "location_error_m": err,
-            "coverage_90": ((level >= 0.05) & (level <= 0.95)).astype(float)}
+            "coverage_90": np.where(np.isfinite(level),
+                                    (level >= 0.05) & (level <= 0.95), np.nan)}
 
 
 def evaluate(policy: Policy, dynamics: SamplingDynamics, start, *, flights: int = 5000,
