@@ -99,6 +99,18 @@ def test_a_last_line_without_its_line_end_is_left_out_and_said(tmp_path, flight)
     assert len(quoted) == 2 and quoted.cut_line is None
 
 
+def test_every_commands_json_names_its_start(tmp_path):
+    # policy, plan and simulate had given start and start_cell, but no start_name
+    for start, name in (("upwind", "upwind"), ("3,4", None)):
+        for cmd in (["policy", "tomax"], ["plan", "tomax", "--out", tmp_path / "p.csv"],
+                    ["simulate", "tomax", "--flux", "250", "--out", tmp_path / "s.csv"],
+                    ["evaluate", "tomax", "--flights", "2"]):
+            code, out, err = _run([*cmd, "--start", start, "--json", "--force"][
+                :None if cmd[0] in ("plan", "simulate") else -1])
+            assert code == 0, err
+            assert json.loads(out)["start_name"] == name, cmd
+
+
 def test_simulate_is_reproducible_and_never_overwrites_without_force(tmp_path, flight):
     p = tmp_path / "again.csv"
     assert _run(["simulate", "optimal", "--start", "upwind", "--flux", "250", "--seed", "3",

@@ -435,6 +435,12 @@ WIND_STARTS = ("upwind", "crosswind", "downwind")
 """The starts a scenario places from its wind (:func:`~fluxpilot.config.scenario.wind_starts`)."""
 
 
+def start_name(args, scenario) -> str | None:
+    """``--start``'s name where it names one of the scenario's starts (``upwind``), else
+    None (a cell given as X,Y): the ``start_name`` of every command's JSON."""
+    return args.start if args.start in scenario.starts else None
+
+
 def named_start(args, scenario) -> tuple[int, int]:
     """``--start`` as a cell (:func:`~fluxpilot.config.scenario.resolve_start`), with a
     warning where a start named after the wind was placed for a central direction that the
@@ -680,7 +686,8 @@ def cmd_policy(args) -> int:
                               footprint=resolved.footprint)
         save_figure(fig, args.plot, force=args.force)
     if args.json:
-        out = {"policy": policy.name, "start": list(start), "start_cell": list(cells[0]),
+        out = {"policy": policy.name, "start": list(start),
+               "start_name": start_name(args, s), "start_cell": list(cells[0]),
                "deterministic": policy.deterministic,
                "same_path_every_flight": what == "path", "path": [list(c) for c in cells],
                "actions": actions}
@@ -758,7 +765,7 @@ def cmd_evaluate(args) -> int:
     resolved = resolve_policy_arg(args.policy, args.scenario)
     s = resolved.scenario
     start = named_start(args, s)
-    start_name = args.start if args.start in s.starts else None
+    name = start_name(args, s)
     flights = s.evaluation.flights if args.flights is None else args.flights
     flux = s.evaluation.flux if args.flux is None else args.flux
     g, T = s.grid, s.flight.observations
@@ -781,7 +788,7 @@ def cmd_evaluate(args) -> int:
                    delay=EVALUATION_BAR_DELAY_S)
     try:
         res = evaluate(ReportingPolicy(policy, bar), dyn, start, flights=flights, flux=flux,
-                       rng=np.random.default_rng(args.seed), start_name=start_name,
+                       rng=np.random.default_rng(args.seed), start_name=name,
                        exact=args.exact, batch=batch)   # evaluation.source_cells: the truth
     finally:
         bar.close()        # an interrupt's message then begins its own line

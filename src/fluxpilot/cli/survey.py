@@ -187,8 +187,9 @@ def _read_log(args, s):
 
 def cmd_simulate(args) -> int:
     from fluxpilot.cli.main import (_world_json, check_not_an_input, evaluation_draws,
-                                    named_start, print_json, resolve_policy_arg, start_words,
-                                    warn, warnings_said, world_words, write_stdout)
+                                    named_start, print_json, resolve_policy_arg, start_name,
+                                    start_words, warn, warnings_said, world_words,
+                                    write_stdout)
     from fluxpilot.env.dynamics import SamplingDynamics
     from fluxpilot.errors import FluxpilotError
     from fluxpilot.experiments.budget import log_bytes, require_memory
@@ -249,7 +250,8 @@ def cmd_simulate(args) -> int:
                f"{1 / sensor.sample_interval_s:g} Hz = {len(log)} readings -> {args.out}")
     if args.json and not to_stdout:
         print_json({"out": args.out, "policy": policy.name, "start": list(start),
-                    "start_cell": list(cells[0]), "scenario": s.name, "flux": args.flux,
+                    "start_name": start_name(args, s), "start_cell": list(cells[0]),
+                    "scenario": s.name, "flux": args.flux,
                     "seed": args.seed,
                     "locations": len(cells), "readings": len(log),
                     "path": [list(c) for c in cells],
@@ -458,8 +460,9 @@ def _infer_location(args, s, obs) -> int:
 def cmd_plan(args) -> int:
     from fluxpilot.cli.main import (_warn_off_plume, _world_json, check_not_an_input,
                                     drawn_world, named_start, policy_flight, print_json,
-                                    readings_note, resolve_policy_arg, start_words, warn,
-                                    warnings_said, world_words, write_stdout)
+                                    readings_note, resolve_policy_arg, start_name,
+                                    start_words, warn, warnings_said, world_words,
+                                    write_stdout)
     from fluxpilot.errors import FluxpilotError, ScenarioError
     from fluxpilot.files import check_writable, write_text
     from fluxpilot.survey.missions import plan_kml, plan_qgc
@@ -524,7 +527,7 @@ def cmd_plan(args) -> int:
                         + ("" if world is None else f"; {world_words(s, flight)} (grid frame)"))
     elif args.format == "geojson":
         props = {"policy": policy.name, "start": list(start),
-                 "start_name": args.start if args.start in s.starts else None,
+                 "start_name": start_name(args, s),
                  "start_cell": list(cells[0]),
                  "scenario": s.name, "speed_m_s": s.flight.speed_m_s,
                  "hover_s_per_observation": s.sensor.sampling_time_s,
@@ -562,7 +565,8 @@ def cmd_plan(args) -> int:
     total = plan.arrival_s[-1] + plan.hover_s[-1]
     if args.json:
         print_json({"out": args.out, "format": args.format, "policy": policy.name,
-                    "start": list(start), "start_cell": list(cells[0]), "waypoints": len(plan),
+                    "start": list(start), "start_name": start_name(args, s),
+                    "start_cell": list(cells[0]), "waypoints": len(plan),
                     "observations": int(plan.observations.sum()), "duration_s": float(total),
                     "path": [list(c) for c in cells], "rotation_deg": args.rotation_deg,
                     **({} if world is None else {"world": _world_json(flight)}),
