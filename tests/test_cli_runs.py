@@ -113,8 +113,13 @@ def test_a_complete_run_is_not_offered_a_resume(tmp_path, capsys):
     # --resume on it says "already complete; nothing to resume"
     out = str(tmp_path / "run")
     flags = ["--reward", "kl", "--episodes", "500", "--batch", "250", "--out", out, "--quiet"]
-    assert main(["train", *flags]) == 0
-    capsys.readouterr()
+    assert main(["train", *flags, "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)     # the same keys as a neural agent's
+    assert info["agent"] == "qlearning" and info["trained"] is True
+    assert main(["train", "--resume", "--out", out, "--json"]) == 0
+    assert json.loads(capsys.readouterr().out) == {"run": out, "agent": "qlearning",
+                                                   "status": "complete", "trained": False,
+                                                   "warnings": []}
     assert main(["train", *flags]) == 2
     err = capsys.readouterr().err
     assert "holds a complete run; pass --force to overwrite it" in err and "--resume" not in err

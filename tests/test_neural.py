@@ -879,6 +879,7 @@ def test_cli_train_ppo_then_policy_evaluate_and_resume(tmp_path, capsys):
                  "--json"]) == 0
     info = json.loads(capsys.readouterr().out)
     assert info["agent"] == "ppo" and info["episodes"] == 512 and info["torch_threads"] == 1
+    assert info["trained"] is True
     assert set(info["greedy_paths"]) == {"upwind", "crosswind", "downwind"}
     assert main(["policy", str(out), "--start", "upwind", "--json"]) == 0
     assert len(json.loads(capsys.readouterr().out)["path"]) == 16

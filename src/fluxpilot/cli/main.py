@@ -614,7 +614,8 @@ def cmd_train(args) -> int:
             print(start.note, file=sys.stderr if args.json or not start.complete else sys.stdout)
         if start.complete:
             if args.json:
-                print_json({"run": str(folder.path), "status": "complete", "trained": False,
+                print_json({"run": str(folder.path), "agent": "qlearning",
+                            "status": "complete", "trained": False,
                             "warnings": warnings_said(args)})
             return 0
         scenario, config, state = start.scenario, start.config, start.state
@@ -639,8 +640,9 @@ def cmd_train(args) -> int:
         paths = info["greedy_paths"]
         eps_s = info["episodes_per_s"] or 0.0
         if getattr(args, "json", False):
-            print_json({"run": str(folder.path), "status": info["status"],
-                        "reward": config.reward, "episodes": state.episodes_done,
+            print_json({"run": str(folder.path), "agent": "qlearning", "status": info["status"],
+                        "trained": True, "reward": config.reward,
+                        "episodes": state.episodes_done,
                         "wall_time_s": info["wall_time_s"],
                         "episodes_per_s": info["episodes_per_s"],
                         "peak_rss_mb": info["peak_rss_mb"], "greedy_paths": paths,

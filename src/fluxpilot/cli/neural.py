@@ -200,7 +200,7 @@ def cmd_train_neural(args) -> int:
     paths = info["greedy_paths"]
     if getattr(args, "json", False):
         print_json({"run": str(folder.path), "agent": agent, "status": info["status"],
-                    "reward": config.reward, "episodes": state.episodes_done,
+                    "trained": True, "reward": config.reward, "episodes": state.episodes_done,
                     "wall_time_s": info["wall_time_s"], "episodes_per_s": info["episodes_per_s"],
                     "peak_rss_mb": info["peak_rss_mb"], "torch": info["versions"]["torch"],
                     "torch_threads": info["versions"]["torch_threads"], "greedy_paths": paths,
