@@ -341,6 +341,7 @@ def _row(r: EvaluationResult, pname: str, hotspot: tuple[int, int]) -> dict:
            "hotspot_observations": (None if r.path is None else
                                     sum(tuple(p) == hotspot for p in r.path))}
     pub = PUBLISHED.get((pname, r.start_name))
+    row["published"] = None     # every row has the key: null where the paper gives no figure
     if pub is not None:
         ok, z = _agreement(c["mean"], c["sem"], pub)
         row["published"] = {"mean": pub[0], "std": pub[1], "agrees": ok, "distance_sem": z}
