@@ -99,6 +99,33 @@ def test_a_last_line_without_its_line_end_is_left_out_and_said(tmp_path, flight)
     assert len(quoted) == 2 and quoted.cut_line is None
 
 
+def test_a_drift_over_a_cell_edge_mid_hover_stays_in_its_visit(tmp_path, flight):
+    # two readings of observation 2 drifted 60 m into the next cell: the visit was cut into
+    # 5 | 2 | 5 readings, none counted, so next stepped the policy one observation behind
+    # (15 of 16, and a 17th waypoint asked for) and infer read 18 observations
+    lines = flight.read_text().splitlines(keepends=True)
+    for i in (18, 19):
+        cells = lines[i].split(",")
+        cells[0] = f"{float(cells[0]) + 60:.3f}"
+        lines[i] = ",".join(cells)
+    drift = tmp_path / "drift.csv"
+    drift.write_text("".join(lines))
+    code, out, err = _run(["next", "optimal", "--log", drift, "--json"])
+    assert code == 0, err
+    step = json.loads(out)
+    assert step["observations"] == 16 and step["done"] and step["uncounted_observations"] == 0
+    code, out, err = _run(["infer", drift, "--json"])
+    assert code == 0 and json.loads(out)["observations"] == 16, err
+    # asked mid-observation, the waypoint is said to be the readings-so-far one
+    part = tmp_path / "part.csv"
+    part.write_text("".join(lines[:21]))
+    code, out, err = _run(["next", "optimal", "--log", part])
+    assert code == 0 and "first finish observation 2 at cell (1, 9): 4 more" in out, out
+    assert "may choose otherwise once observation 2 is finished; ask again then" in out
+    code, out, err = _run(["next", "optimal", "--log", part, "--json"])
+    assert json.loads(out)["provisional"] is True
+
+
 def test_every_commands_json_names_its_start(tmp_path):
     # policy, plan and simulate had given start and start_cell, but no start_name
     for start, name in (("upwind", "upwind"), ("3,4", None)):

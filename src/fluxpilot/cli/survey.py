@@ -659,6 +659,8 @@ def cmd_next(args) -> int:
             "observations": st.observations, "budget": st.budget, "cell": list(st.cell),
             "uncounted_observations": st.passes, "readings_per_observation": per,
             "readings_missing": st.readings_missing, "wait_s": st.wait_s, "done": st.done,
+            # the waypoint of an unfinished observation's readings so far: ask again
+            "provisional": bool(st.readings_missing) and not st.done,
             "action": st.action, "next_cell": None if st.next_cell is None else list(st.next_cell),
             "x_m": st.x_m, "y_m": st.y_m, "z_m": st.z_m, "lon": st.lon, "lat": st.lat,
             "transit_s": st.transit_s, "hover_s": st.hover_s,
@@ -687,6 +689,11 @@ def cmd_next(args) -> int:
     print(f"next: {st.action} -> cell {_cell(st.next_cell)} at {where}")
     print(f"  fly {st.transit_s:g} s, then hover {st.hover_s:g} s ({per} readings) for "
           f"observation {st.observations + 1} of {st.budget}")
+    if st.readings_missing:
+        # a policy that reads the belief steers by readings still to come (infotaxis changed
+        # its answer in 4 of 48 such asks once the observation was whole)
+        print(f"  (from the readings so far: a policy that reads the belief may choose "
+              f"otherwise once observation {st.observations} is finished; ask again then)")
     return 0
 
 

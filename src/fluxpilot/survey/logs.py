@@ -1049,6 +1049,7 @@ def group_readings(log: FlightLog, scenario: Scenario) -> Observations:
     # observation index of every reading: a new one at each change of cell, and every
     # full observation's readings within a visit
     per = readings_per_observation(log, scenario, (ci, cj))
+    ci, cj = _drift_returned(ci, cj, per)
     new_visit = np.ones(n, dtype=bool)
     new_visit[1:] = (ci[1:] != ci[:-1]) | (cj[1:] != cj[:-1])
     visit = np.cumsum(new_visit) - 1
@@ -1100,6 +1101,40 @@ def group_readings(log: FlightLog, scenario: Scenario) -> Observations:
         per_observation=per, zero_readings=int(zeros.sum()), zero_counts=zeros,
         scatter_chi2=np.bincount(obs, weights=w * (log.co2_ppm - mean[obs]) ** 2, minlength=m),
     )
+
+
+def _drift_returned(ci: np.ndarray, cj: np.ndarray, per: int) -> tuple[np.ndarray, np.ndarray]:
+    """The readings' cells (readings,) with a brief drift out of a visit given back to it:
+    readings in other cells, fewer than half an observation's ``per`` in all, between two
+    stretches in the same cell. A hover whose position crossed the cell's edge for a few
+    readings had been cut into three short visits, none counted as an observation, so
+    ``next`` stepped the policy one observation behind. Each reading keeps its own position
+    for its footprint; only the visit it belongs to changes.
+
+    >>> c, _ = _drift_returned(np.array([1, 1, 1, 2, 2, 1, 1, 1, 3]), np.zeros(9, int), 12)
+    >>> c.tolist()
+    [1, 1, 1, 1, 1, 1, 1, 1, 3]
+    """
+    n = ci.size
+    change = np.flatnonzero((ci[1:] != ci[:-1]) | (cj[1:] != cj[:-1])) + 1
+    start = np.concatenate(([0], change))
+    end = np.concatenate((change, [n]))
+    if start.size < 3:
+        return ci, cj
+    ci, cj = ci.copy(), cj.copy()
+    i = 0
+    while i < start.size - 2:
+        home = (ci[start[i]], cj[start[i]])
+        away, j = 0, i + 1
+        while j < start.size and 2 * away < per and (ci[start[j]], cj[start[j]]) != home:
+            away += end[j] - start[j]
+            j += 1
+        if j < start.size and j > i + 1 and 2 * away < per:
+            ci[start[i + 1]:start[j]], cj[start[i + 1]:start[j]] = home
+            i = j
+        else:
+            i += 1
+    return ci, cj
 
 
 def readings_per_observation(log: FlightLog, scenario: Scenario, cells=None) -> int:
