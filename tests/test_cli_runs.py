@@ -117,9 +117,8 @@ def test_a_complete_run_is_not_offered_a_resume(tmp_path, capsys):
     info = json.loads(capsys.readouterr().out)     # the same keys as a neural agent's
     assert info["agent"] == "qlearning" and info["trained"] is True
     assert main(["train", "--resume", "--out", out, "--json"]) == 0
-    assert json.loads(capsys.readouterr().out) == {"run": out, "agent": "qlearning",
-                                                   "status": "complete", "trained": False,
-                                                   "warnings": []}
+    # the complete folder's answer: the same keys, from its run.json (it had held five)
+    assert json.loads(capsys.readouterr().out) == {**info, "trained": False}
     assert main(["train", *flags]) == 2
     err = capsys.readouterr().err
     assert "holds a complete run; pass --force to overwrite it" in err and "--resume" not in err

@@ -116,19 +116,22 @@ def test_a_drift_over_a_cell_edge_mid_hover_stays_in_its_visit(tmp_path, flight)
     assert step["observations"] == 16 and step["done"] and step["uncounted_observations"] == 0
     code, out, err = _run(["infer", drift, "--json"])
     assert code == 0 and json.loads(out)["observations"] == 16, err
-    # asked mid-observation, the waypoint is said to be the readings-so-far one
+    # asked mid-observation, the waypoint of a policy that reads the belief is said to be
+    # the readings-so-far one; a fixed path's (optimal: cell and step only) cannot change
     part = tmp_path / "part.csv"
     part.write_text("".join(lines[:21]))
-    code, out, err = _run(["next", "optimal", "--log", part])
-    assert code == 0 and "first finish observation 2 at cell (1, 9): 4 more" in out, out
-    assert "may choose otherwise once observation 2 is finished; ask again then" in out
-    code, out, err = _run(["next", "optimal", "--log", part, "--json"])
-    assert json.loads(out)["provisional"] is True
+    for policy, provisional in (("tomax", True), ("optimal", False)):
+        code, out, err = _run(["next", policy, "--log", part])
+        assert code == 0 and "first finish observation 2 at cell (1, 9): 4 more" in out, out
+        said = "may choose otherwise once observation 2 is finished; ask again then" in out
+        assert said is provisional, (policy, out)
+        code, out, err = _run(["next", policy, "--log", part, "--json"])
+        assert json.loads(out)["provisional"] is provisional
 
 
 def test_every_commands_json_names_its_start(tmp_path):
     # policy, plan and simulate had given start and start_cell, but no start_name
-    for start, name in (("upwind", "upwind"), ("3,4", None)):
+    for start, name in (("upwind", "upwind"), ("upwind ", "upwind"), ("3,4", None)):
         for cmd in (["policy", "tomax"], ["plan", "tomax", "--out", tmp_path / "p.csv"],
                     ["simulate", "tomax", "--flux", "250", "--out", tmp_path / "s.csv"],
                     ["evaluate", "tomax", "--flights", "2"]):

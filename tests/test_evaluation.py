@@ -64,9 +64,12 @@ def test_an_ensemble_that_overflows_floating_point_is_reported():
     assert 0 < lost.mean() < 1 and not res.trusted
     w = [x for x in res.warnings() if "overflowed" in x]
     assert w and f"in {lost.mean():.1%} of flights" in w[0] and "step_limit = 3" in w[0]
-    # those flights have no interval: their coverage is unknown, not a miss (it had read 0)
+    # an ensemble that is not finite in ln flux has no interval: its coverage is unknown,
+    # not a miss (it had read 0); one finite there but past exp's range is a miss
     cover = res.final["coverage_90"]
-    assert np.isnan(cover[lost]).all() and np.isfinite(cover[~lost]).all()
+    unknown = np.isnan(cover)
+    assert unknown.any() and not unknown[~lost].any()
+    assert set(cover[~unknown].tolist()) <= {0.0, 1.0} and (cover[lost & ~unknown] == 0).all()
     held = evaluate(get_policy("tomax", PAPER, K), DYN3, PAPER.starts["upwind"], flights=200,
                     flux=1e5, rng=np.random.default_rng(1))
     assert np.isfinite(held.final_crps).all() and not any("overflowed" in x

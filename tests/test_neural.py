@@ -878,6 +878,7 @@ def test_cli_train_ppo_then_policy_evaluate_and_resume(tmp_path, capsys):
     assert main(["train", "--agent", "ppo", "--reward", "kl", "--out", str(out), *flags,
                  "--json"]) == 0
     info = json.loads(capsys.readouterr().out)
+    trained = info
     assert info["agent"] == "ppo" and info["episodes"] == 512 and info["torch_threads"] == 1
     assert info["trained"] is True
     assert set(info["greedy_paths"]) == {"upwind", "crosswind", "downwind"}
@@ -889,8 +890,7 @@ def test_cli_train_ppo_then_policy_evaluate_and_resume(tmp_path, capsys):
     assert "already complete" in capsys.readouterr().out
     assert main(["train", "--agent", "ppo", "--resume", "--out", str(out), "--json"]) == 0
     done = capsys.readouterr()
-    assert json.loads(done.out) == {"run": str(out), "agent": "ppo", "status": "complete",
-                                    "trained": False, "warnings": []}
+    assert json.loads(done.out) == {**trained, "trained": False}
     assert "already complete" in done.err
     # a complete run cannot be extended (no checkpoint) nor resumed as another reward
     assert main(["train", "--agent", "ppo", "--resume", "--out", str(out), "--quiet",

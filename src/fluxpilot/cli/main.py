@@ -435,10 +435,26 @@ WIND_STARTS = ("upwind", "crosswind", "downwind")
 """The starts a scenario places from its wind (:func:`~fluxpilot.config.scenario.wind_starts`)."""
 
 
+def training_json(run, info: dict, agent: str, *, trained: bool, warnings: list) -> dict:
+    """``train --json``'s object from a run's record (``run.json``'s content): the same keys
+    for every agent, and for a folder whose training was already complete (``trained``
+    false) as for one trained now."""
+    out = {"run": str(run), "agent": agent, "status": info.get("status"), "trained": trained,
+           "reward": info.get("reward"), "episodes": info.get("episodes_done"),
+           "wall_time_s": info.get("wall_time_s"), "episodes_per_s": info.get("episodes_per_s"),
+           "peak_rss_mb": info.get("peak_rss_mb"), "greedy_paths": info.get("greedy_paths")}
+    if agent != "qlearning":
+        versions = info.get("versions") or {}
+        out.update(torch=versions.get("torch"), torch_threads=versions.get("torch_threads"))
+    out["warnings"] = warnings
+    return out
+
+
 def start_name(args, scenario) -> str | None:
     """``--start``'s name where it names one of the scenario's starts (``upwind``), else
     None (a cell given as X,Y): the ``start_name`` of every command's JSON."""
-    return args.start if args.start in scenario.starts else None
+    name = str(args.start).strip()      # as resolve_start reads it
+    return name if name in scenario.starts else None
 
 
 def named_start(args, scenario) -> tuple[int, int]:
@@ -614,9 +630,11 @@ def cmd_train(args) -> int:
             print(start.note, file=sys.stderr if args.json or not start.complete else sys.stdout)
         if start.complete:
             if args.json:
-                print_json({"run": str(folder.path), "agent": "qlearning",
-                            "status": "complete", "trained": False,
-                            "warnings": warnings_said(args)})
+                from fluxpilot.files import read_json
+
+                print_json(training_json(folder.path, read_json(folder.file("run.json")),
+                                         "qlearning", trained=False,
+                                         warnings=warnings_said(args)))
             return 0
         scenario, config, state = start.scenario, start.config, start.state
         if args.resume:
@@ -640,13 +658,8 @@ def cmd_train(args) -> int:
         paths = info["greedy_paths"]
         eps_s = info["episodes_per_s"] or 0.0
         if getattr(args, "json", False):
-            print_json({"run": str(folder.path), "agent": "qlearning", "status": info["status"],
-                        "trained": True, "reward": config.reward,
-                        "episodes": state.episodes_done,
-                        "wall_time_s": info["wall_time_s"],
-                        "episodes_per_s": info["episodes_per_s"],
-                        "peak_rss_mb": info["peak_rss_mb"], "greedy_paths": paths,
-                        "warnings": warnings_said(args)})
+            print_json(training_json(folder.path, info, "qlearning", trained=True,
+                                     warnings=warnings_said(args)))
         else:
             print(f"trained {config.reward!r}: {state.episodes_done:,} episodes in "
                   f"{format_duration(state.wall_time_s)} ({eps_s:,.0f} episodes/s, measured); "

@@ -126,7 +126,8 @@ def _require_training_memory(agent: str, config, scenario) -> None:
 
 def cmd_train_neural(args) -> int:
     """``fluxpilot train --agent ppo|dqn``: train into a run folder (as Q-learning does)."""
-    from fluxpilot.cli.main import check_train_args, print_json, warnings_said
+    from fluxpilot.cli.main import check_train_args, print_json, training_json, warnings_said
+    from fluxpilot.files import read_json
     from fluxpilot.config.toml import load_scenario
     from fluxpilot.experiments.neural import (agent_module, default_episodes,
                                               open_neural_training, run_neural_training)
@@ -176,8 +177,8 @@ def cmd_train_neural(args) -> int:
             print(start.note, file=sys.stdout if start.complete and not json_out else sys.stderr)
         if start.complete:
             if json_out:
-                print_json({"run": str(folder.path), "agent": agent, "status": "complete",
-                            "trained": False, "warnings": warnings_said(args)})
+                print_json(training_json(folder.path, read_json(folder.file("run.json")),
+                                         agent, trained=False, warnings=warnings_said(args)))
             return 0
         scenario, config, state = start.scenario, start.config, start.state
         if args.resume:                  # the run's own budget: checked as a new one is
@@ -199,12 +200,8 @@ def cmd_train_neural(args) -> int:
             return stop.exit_status or 130
     paths = info["greedy_paths"]
     if getattr(args, "json", False):
-        print_json({"run": str(folder.path), "agent": agent, "status": info["status"],
-                    "trained": True, "reward": config.reward, "episodes": state.episodes_done,
-                    "wall_time_s": info["wall_time_s"], "episodes_per_s": info["episodes_per_s"],
-                    "peak_rss_mb": info["peak_rss_mb"], "torch": info["versions"]["torch"],
-                    "torch_threads": info["versions"]["torch_threads"], "greedy_paths": paths,
-                    "warnings": warnings_said(args)})
+        print_json(training_json(folder.path, info, agent, trained=True,
+                                 warnings=warnings_said(args)))
         return 0
     eps_s = info["episodes_per_s"] or 0.0
     print(f"trained {agent} {config.reward!r} ({config.encoder} encoder, {config.network} "

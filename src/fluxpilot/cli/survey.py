@@ -653,14 +653,17 @@ def cmd_next(args) -> int:
     if len(obs) and not s.source.known:
         _warn_class_doubt(args, resolved.policy, log, obs, s, st)
     per = st.per_observation
+    # the waypoint of an unfinished observation's readings so far may change once it is
+    # whole, unless the policy reads only the cell and the step (a table, a fixed path)
+    provisional = (bool(st.readings_missing) and not st.done
+                   and not getattr(resolved.policy, "cell_and_time_only", False))
     if args.json:
         print_json({
             "log": args.log, "policy": resolved.policy.name, "readings": int(obs.readings.sum()),
             "observations": st.observations, "budget": st.budget, "cell": list(st.cell),
             "uncounted_observations": st.passes, "readings_per_observation": per,
             "readings_missing": st.readings_missing, "wait_s": st.wait_s, "done": st.done,
-            # the waypoint of an unfinished observation's readings so far: ask again
-            "provisional": bool(st.readings_missing) and not st.done,
+            "provisional": provisional,
             "action": st.action, "next_cell": None if st.next_cell is None else list(st.next_cell),
             "x_m": st.x_m, "y_m": st.y_m, "z_m": st.z_m, "lon": st.lon, "lat": st.lat,
             "transit_s": st.transit_s, "hover_s": st.hover_s,
@@ -689,7 +692,7 @@ def cmd_next(args) -> int:
     print(f"next: {st.action} -> cell {_cell(st.next_cell)} at {where}")
     print(f"  fly {st.transit_s:g} s, then hover {st.hover_s:g} s ({per} readings) for "
           f"observation {st.observations + 1} of {st.budget}")
-    if st.readings_missing:
+    if provisional:
         # a policy that reads the belief steers by readings still to come (infotaxis changed
         # its answer in 4 of 48 such asks once the observation was whole)
         print(f"  (from the readings so far: a policy that reads the belief may choose "

@@ -219,9 +219,10 @@ def step_scores(dyn: SamplingDynamics, state: Flights, rng: np.random.Generator
         crps = crps_ensemble_from_log(state.log_flux, truth)
         below = np.mean(state.log_flux < np.log(truth)[:, None], axis=1)
         cover = ((below >= 0.05) & (below <= 0.95)).astype(float)
-        # an overflowed ensemble has no interval: its coverage is unknown, as its CRPS is (it
-        # had counted as a miss, a firm 0 beside a null CRPS)
-        cover[~np.isfinite(crps)] = np.nan
+        # an ensemble with members that are not finite in ln flux has no interval: its
+        # coverage is unknown, as its CRPS is (it had counted as a miss, beside a null CRPS).
+        # One finite in ln flux but past exp's range has one, wholly above the truth: a miss
+        cover[~np.isfinite(state.log_flux).all(axis=1)] = np.nan
         ones = np.ones(n)
         return {"crps": crps, "p_true_cell": ones, "map_correct": ones,
                 "location_error_m": np.zeros(n), "coverage_90": cover}
