@@ -196,8 +196,8 @@ class PPOConfig:
         if (self.teacher is None) != (t == 0):
             raise ValueError("`teacher` and `teacher_episodes` go together: name a policy and "
                              "give it episodes, or neither")
-        # whether the name is registered is checked where the teacher flies (the training,
-        # check_teacher): a finished run whose teacher was registered in Python loads
+        # whether the name is registered is checked where the teacher flies (a training or
+        # a resume, check_teacher_name): a finished run whose teacher was registered in Python loads
         # without it, for its weights never need the teacher again
         if self.teacher is not None and not (isinstance(self.teacher, str) and self.teacher):
             raise ValueError(f"`teacher` must be a policy's name or {CLAIRVOYANT!r}, got "

@@ -40,9 +40,7 @@ from fluxpilot.experiments.runs import (RUN_FORMAT, RunFolder, _check_sha, _fold
                                         check_registered_reward,
                                         check_complete_episodes, other_checkpoint,
                                         other_study_training, peak_rss_mb, refuse_complete,
-                                        refuse_untold,
-                                        reset_peak_rss,
-                                        session_header,
+                                        refuse_untold, reset_peak_rss, session_header,
                                         settings_differences, take_over, utc_now, versions)
 from fluxpilot.experiments.signals import StopRequest, stop_on_signals
 from fluxpilot.files import load_npz, sha256_file, write_json, write_npz
