@@ -129,6 +129,30 @@ def test_a_drift_over_a_cell_edge_mid_hover_stays_in_its_visit(tmp_path, flight)
         assert json.loads(out)["provisional"] is provisional
 
 
+def test_heights_away_from_the_altitude_are_said_at_an_unknown_cell_and_by_next(tmp_path):
+    # the altitude check was the known source's alone: a survey log 350 m up (heights above
+    # sea level) was blamed on the wind or the source, and next steered on it without a word
+    log = tmp_path / "sv.csv"
+    assert _run(["simulate", "infotaxis", "--scenario", "survey", "--start", "downwind",
+                 "--flux", "250", "--seed", "6", "--out", log])[0] == 0
+    lines = log.read_text().splitlines(keepends=True)
+    z = lines[0].split(",").index("z_m")
+    for i in range(1, len(lines)):
+        cells = lines[i].split(",")
+        cells[z] = f"{float(cells[z]) + 350:.3f}"
+        lines[i] = ",".join(cells)
+    high = tmp_path / "high.csv"
+    high.write_text("".join(lines))
+    said = "about 350 m away from the scenario's flight altitude of 10 m"
+    code, out, err = _run(["infer", high, "--scenario", "survey", "--json"])
+    assert code == 0 and any(said in w and "above sea level" in w
+                             for w in json.loads(out)["warnings"]), out
+    part = tmp_path / "part.csv"
+    part.write_text("".join(lines[:85]))
+    code, out, err = _run(["next", "infotaxis", "--scenario", "survey", "--log", part])
+    assert code == 0 and said in err, err
+
+
 def test_every_commands_json_names_its_start(tmp_path):
     # policy, plan and simulate had given start and start_cell, but no start_name
     for start, name in (("upwind", "upwind"), ("upwind ", "upwind"), ("3,4", None)):

@@ -194,12 +194,19 @@ def test_readings_far_from_the_flight_altitude_are_reported():
     high = replace(obs, z_m=np.full(len(obs), 40.0))
     res = infer.infer_flux(high, PAPER, rng=0)
     assert any("30 m away from the scenario's flight altitude of 10 m" in w for w in res.warnings)
-    # 40 m is a height one might fly; 110 m (100 m of ground above sea level) says what it
-    # likely is: the flux had come out at 4e14 with only the ensemble's disagreement said
-    assert not any("above sea level" in w for w in res.warnings)
-    asl = infer.infer_flux(replace(obs, z_m=obs.z_m + 100.0), PAPER, rng=0)
-    assert any("about 100 m away" in w and "altitudes above sea level, subtract the ground's"
-               in w for w in asl.warnings)
+    # heights above the altitude say what they may be (heights above sea level at a site 35 m
+    # up had been told only that the footprints allow for them: a flux 94 times too high),
+    # and that the flux is only as right as they are
+    said = next(w for w in res.warnings if "altitude of 10 m" in w)
+    assert "the flux is only as right as those heights" in said
+    assert "altitudes above sea level need the ground's subtracted" in said
+    # a posterior wider than the prior is not "essentially the prior" (a misfit or a
+    # mixture over cells); one about as wide is
+    assert infer._prior_words(2.0 * 1.645, 1.0) == "the estimate is essentially the prior"
+    assert "wider than the prior's" in infer._prior_words(1.78 * 2.0 * 1.645, 1.0)
+    low = infer.infer_flux(replace(obs, z_m=np.full(len(obs), 4.0)), PAPER, rng=0)
+    said = next(w for w in low.warnings if "altitude of 10 m" in w)
+    assert "6 m away" in said and "sea level" not in said
 
 
 @settings(max_examples=100, deadline=None)

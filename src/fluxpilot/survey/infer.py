@@ -260,15 +260,47 @@ def _whole_flight_esmda(u, c, k, R, s: Scenario, rng, bounds):
     return esmda_flight(u, c1[None, :], k1[None, :], obs_var=R1[None, :], **kw)
 
 
+def _prior_words(width: float, prior_log_sd: float) -> str:
+    """What an unconstrained posterior of 90% width ``width`` (in ln flux) is: near the
+    prior, or wider than it, which no data that fit the model give (a mixture over cells
+    or a misfit: 178% of the prior's width had been called "essentially the prior")."""
+    if width <= 1.1 * 2.0 * _Z95 * prior_log_sd:
+        return "the estimate is essentially the prior"
+    return ("it is wider than the prior's, which readings that fit the model do not give: "
+            "see the other warnings")
+
+
+def _height_warnings(obs: Observations, scenario: Scenario) -> list[str]:
+    """A log flown away from the scenario's altitude: the footprints are computed at the
+    readings' heights, so the flux is only as right as they are (2 m too high moved a
+    paper flight's flux by 11 %, outside its interval; heights above sea level at a site
+    35 m up, 94 times)."""
+    alt = scenario.grid.altitude_m
+    z = np.asarray(obs.z_m, dtype=float)
+    dz = float(np.median(np.abs(z - alt)))
+    if dz <= max(2.0, 0.2 * alt):
+        return []
+    return [f"the readings were taken about {dz:.3g} m away from the scenario's flight "
+            f"altitude of {alt:g} m (grid.altitude_m): the footprints are computed at the "
+            "readings' heights, so the flux is only as right as those heights (a log's "
+            "heights are above the ground"
+            # GPS altitude in place of height: a flux tens to 1e14 times too high
+            + ("; altitudes above sea level need the ground's subtracted"
+               if np.median(z) > alt else "")
+            + "), and the scenario's plans and policies fly at that altitude"]
+
+
 def log_warnings(obs: Observations, scenario: Scenario) -> list[str]:
     """Warnings about how the log was flown, shared by the flux and the location inference
     and by ``next``, which steers by the same footprints:
-    readings in a source's near field, readings at a floor of 0 ppm, and observations in
+    readings in a source's near field, readings away from the flight altitude (their heights
+    set the footprints), readings at a floor of 0 ppm, and observations in
     winds too light for a plume (the log's measured wind, or the scenario's steady one that
     the plume used without it)."""
     from fluxpilot.config.distributions import Distribution
 
     out = [] if obs.near_field is None else [obs.near_field.describe()]
+    out.extend(_height_warnings(obs, scenario))
     if obs.zero_readings:
         out.append(f"{obs.zero_readings} of {int(np.sum(obs.readings))} readings are exactly "
                    "0 ppm: a sensor (or simulate, with a background within a few noise sds "
@@ -461,7 +493,7 @@ def infer_flux(obs: Observations, scenario: Scenario, *,
         warnings.append(
             "the data cannot constrain the flux: the posterior's 90% interval is "
             f"{100 * width / (2 * _Z95 * p.log_sd):.0f}% as wide as the prior's (in log "
-            "flux); the estimate is essentially the prior")
+            "flux); " + _prior_words(width, p.log_sd))
     fits, chi2, misfit, units = _fit_warnings(c, k, R, q50, s, scatter=_scatter(obs))
     warnings.extend(misfit)
     enkf_width = math.log(enkf.upper) - math.log(enkf.lower)
@@ -493,17 +525,6 @@ def infer_flux(obs: Observations, scenario: Scenario, *,
                                else ", or restrict ES-MDA's steps (assimilation.step_limit = "
                                "3 in the scenario file)"))
     warnings[0:0] = units
-    alt = s.grid.altitude_m
-    dz = float(np.median(np.abs(np.asarray(obs.z_m) - alt)))
-    if dz > max(2.0, 0.2 * alt):
-        warnings.append(f"the readings were taken about {dz:.3g} m away from the scenario's "
-                        f"flight altitude of {alt:g} m (grid.altitude_m): the footprints are "
-                        "computed at the readings' heights, but the scenario's plans and "
-                        "policies fly at that altitude"
-                        # GPS altitude in place of height: tens of metres up, a flux 1e14
-                        + ("; if the log's heights are altitudes above sea level, subtract "
-                           "the ground's: a log's heights are above the ground"
-                           if np.median(obs.z_m) - alt > max(50.0, 4 * alt) else ""))
     warnings.extend(log_warnings(obs, s))
     background = None
     if sb > 0:
@@ -856,7 +877,7 @@ def infer_location(obs: Observations, scenario: Scenario) -> LocationInference:
         warnings.append(
             "the data cannot constrain the flux: its marginal's 90% interval is "
             f"{100 * width / (2 * _Z95 * p.log_sd):.0f}% as wide as the prior's (in log "
-            "flux); the estimate is essentially the prior")
+            "flux); " + _prior_words(width, p.log_sd))
     p_cell = post.p[0].reshape(classes, C).sum(axis=0)         # the classes summed out
     H = float(-np.sum(np.where(p_cell > 0, p_cell * np.log(np.maximum(p_cell, 1e-300)), 0.0)))
     # one candidate: the location is known (its p sums the classes' to 1 - 1e-16, an
