@@ -50,7 +50,9 @@ Design notes:
     outside what the prior expects.
   - the readings' median height is more than max(2 m, 20 %) away from ``grid.altitude_m``,
     the height the scenario's plans and policies fly at (the footprints are computed at the
-    readings' own heights).
+    readings' own heights, so the flux is only as right as they are; above it, the
+    warning reminds that heights above sea level need the ground's subtracted). Every
+    path says it: a known source, an unknown cell and ``next`` (:func:`log_warnings`).
   - *wind turned*: where the scenario holds the wind steady within a flight
     (``weather.direction_drift_deg = 0``) the log's plume is computed under one mean wind;
     full observations' measured mean direction, averaged over a few consecutive ones (a
