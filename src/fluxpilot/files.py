@@ -552,6 +552,14 @@ def write_npz(path, *, force: bool = False, **arrays: np.ndarray) -> Path:
     return Path(path)
 
 
+def _refuse_special(p: Path, expected: str) -> None:
+    """Refuse (:class:`InputFileError`) a path that exists and is neither a regular file nor
+    a folder (whose read says so itself): a FIFO would block, ``/dev/zero`` be read until
+    the memory ran out."""
+    if p.exists() and not (p.is_file() or p.is_dir()):
+        raise InputFileError(f"{p}: is not a regular file, expected {expected}")
+
+
 MAX_JSON_BYTES = 256 * 2**20
 """Largest JSON file read (a 20,000-cell sweep's results.json is a few tens of MiB)."""
 
@@ -561,8 +569,7 @@ def read_json(path) -> Any:
     that is no regular file (a FIFO would block, ``/dev/zero`` fill the memory), raises
     :class:`InputFileError`."""
     p = Path(path)
-    if p.exists() and not (p.is_file() or p.is_dir()):
-        raise InputFileError(f"{p}: is not a regular file, expected a JSON file")
+    _refuse_special(p, "a JSON file")
     try:
         with open(p, "rb") as fh:
             raw = fh.read(MAX_JSON_BYTES + 1)
@@ -606,9 +613,7 @@ def load_npz(path, *, max_bytes: int = MAX_ARRAY_BYTES) -> dict[str, np.ndarray]
         or corrupt (a bad CRC), an array of Python objects, or a member over ``max_bytes``.
     """
     p = Path(path)
-    if p.exists() and not (p.is_file() or p.is_dir()):
-        # a FIFO would block, /dev/zero be read until the memory ran out
-        raise InputFileError(f"{p}: is not a regular file, expected an .npz array file")
+    _refuse_special(p, "an .npz array file")
     try:
         fh = open(p, "rb")
     except FileNotFoundError:
