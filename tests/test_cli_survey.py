@@ -680,6 +680,40 @@ def test_next_warns_of_the_wind_as_infer_does(tmp_path, flight):
     assert code == 0 and said in err and json.loads(out)["observations"] == 3
 
 
+def _scaled_readings(src: Path, dst: Path, factor: float, rows: int) -> Path:
+    """The first ``rows`` readings of the log ``src`` with their concentrations times factor."""
+    lines = src.read_text().splitlines()
+    c = lines[0].split(",").index("co2_ppm")
+    out = [lines[0]]
+    for row in lines[1:1 + rows]:
+        cells = row.split(",")
+        cells[c] = f"{float(cells[c]) * factor:.3f}"
+        out.append(",".join(cells))
+    dst.write_text("\n".join(out) + "\n")
+    return dst
+
+
+@pytest.mark.parametrize("scenario, policy", [("paper", "tomax"), ("survey", "infotaxis")])
+def test_next_says_what_infer_says_of_the_readings_unit_and_the_models_fit(tmp_path, scenario,
+                                                                           policy):
+    # next ran none of infer's fit and unit checks: a log in mg m^-3 (CO2's 1.799 per ppm)
+    # steered the belief (the survey's infotaxis turned -x where the ppm log turns +x) silently
+    log = tmp_path / "log.csv"
+    assert _run(["simulate", policy, "--scenario", scenario, "--start", "upwind",
+                 "--flux", "250", "--seed", "1", "--out", log])[0] == 0
+    mg = _scaled_readings(log, tmp_path / "mg.csv", 1.799, 6 * 12)
+    ok = _scaled_readings(log, tmp_path / "ok.csv", 1.0, 6 * 12)
+    command = ["next", policy, "--scenario", scenario, "--json", "--log"]
+    code, out, err = _run([*command, mg])
+    said = json.loads(out)["warnings"]
+    assert code == 0 and any("mass concentration in mg m^-3" in w and "divide the "
+                             "concentration column by 1.799" in w for w in said), said
+    assert any(w.startswith("the plume model does not fit the readings") for w in said), said
+    assert _run([*command, mg, "--strict"])[0] == 3
+    code, out, err = _run([*command, ok])
+    assert code == 0 and json.loads(out)["warnings"] == [], err
+
+
 def test_evaluate_a_users_path_from_a_plan_file_or_text(tmp_path, run_dir):
     plan = tmp_path / "plan.csv"
     assert _run(["plan", run_dir, "--start", "upwind", "--out", plan])[0] == 0

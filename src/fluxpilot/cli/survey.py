@@ -617,7 +617,7 @@ def cmd_next(args) -> int:
     from fluxpilot.cli.main import (_warn_off_plume, policy_path, print_json, resolve_policy_arg,
                                     warn, warnings_said)
     from fluxpilot.errors import FluxpilotError
-    from fluxpilot.survey.infer import log_warnings
+    from fluxpilot.survey.infer import fit_warnings, log_warnings
     from fluxpilot.survey.logs import group_readings
     from fluxpilot.survey.plans import next_step
 
@@ -635,8 +635,10 @@ def cmd_next(args) -> int:
         _warn_plane(args, s)
     obs = group_readings(log, s)
     if len(obs):
-        # the plume the belief steers by is infer's: the same doubts about how it was flown
-        for w in log_warnings(obs, s):
+        # the plume the belief steers by is infer's: the same doubts about the readings'
+        # unit, the model's fit and how the log was flown (a log in mg m^-3 had steered
+        # silently); readings that infer refuses, next refuses in infer's words
+        for w in fit_warnings(obs, s) + log_warnings(obs, s):
             warn(args, w)
     if len(obs) and resolved.footprint is not None:
         # one flight's observations: those flown (the counted ones), then the plan's rest

@@ -100,8 +100,8 @@ from fluxpilot.survey.logs import (CALM_WIND_M_S, LIGHT_WIND_M_S, WIND_TURN_DEG,
 
 __all__ = ["BACKGROUND_SDS", "HELD_MIN", "MAX_ENSEMBLE_OBSERVATIONS", "SECONDS_PER_YEAR",
            "FluxSummary", "Inference", "LocationInference", "infer_location",
-           "candidates_named", "flux_to_tonnes_per_year", "infer_flux", "log_warnings",
-           "name_candidates"]
+           "candidates_named", "fit_warnings", "flux_to_tonnes_per_year", "infer_flux",
+           "log_warnings", "name_candidates"]
 
 SECONDS_PER_YEAR = 31_557_600.0
 """Seconds in a Julian year (365.25 days), for t per year."""
@@ -240,6 +240,31 @@ def _compressed(c, k, R, b, sb: float = 0.0):
     if not info > 0:   # no observation sees the plume: nothing to assimilate
         return np.array([b]), np.array([0.0]), np.array([1.0])
     return np.array([b + score / info]), np.array([1.0]), np.array([1.0 / info])
+
+
+def _exact(c: np.ndarray, k: np.ndarray, R: np.ndarray, s: Scenario
+           ) -> tuple[ExactPosterior, tuple[float, float, float]]:
+    """The exact posterior of a known source's flux and its 5 %, 50 % and 95 % quantiles
+    (mg m^-2 s^-1), from the observations ``c`` (ppm), footprints ``k`` (ppm per
+    mg m^-2 s^-1) and noise variances ``R`` (ppm^2), all (observations,).
+
+    Raises FluxpilotError where the posterior lies beyond the prior's +-12 sd."""
+    p = s.prior
+    try:
+        post = exact_posterior(c, k, background_ppm=s.weather.background_ppm, obs_var=R,
+                               prior_median=p.median, prior_geometric_sd=p.geometric_sd,
+                               background_sd_ppm=s.weather.background_sd_ppm)
+        q = tuple(float(v) for v in post.quantile([0.05, 0.5, 0.95]))
+        ok = math.isfinite(post.mean) and 0 < q[0] <= q[1] <= q[2] < math.inf
+    except (IndexError, ValueError, ZeroDivisionError, FloatingPointError):
+        ok = False   # no node of the quadrature grid is within reach of the likelihood's peak
+    if not ok:
+        raise FluxpilotError(
+            "the readings and the scenario's prior are incompatible: the posterior lies beyond "
+            f"the prior's +-12 sd (median {p.median:g}, geometric sd {p.geometric_sd:g} "
+            "mg m^-2 s^-1), where the quadrature cannot follow it; check prior.median and "
+            "prior.geometric_sd")
+    return post, q
 
 
 def _whole_flight_esmda(u, c, k, R, s: Scenario, rng, bounds):
@@ -450,19 +475,7 @@ def infer_flux(obs: Observations, scenario: Scenario, *,
                              "whole-flight update takes the shared background into account) or "
                              "set weather.background_sd_ppm = 0")
     # -- exact posterior by quadrature
-    try:
-        post = exact_posterior(c, k, background_ppm=b, obs_var=R, prior_median=p.median,
-                               prior_geometric_sd=p.geometric_sd, background_sd_ppm=sb)
-        q05, q50, q95 = (float(v) for v in post.quantile([0.05, 0.5, 0.95]))
-        ok = math.isfinite(post.mean) and 0 < q05 <= q50 <= q95 < math.inf
-    except (IndexError, ValueError, ZeroDivisionError, FloatingPointError):
-        ok = False   # no node of the quadrature grid is within reach of the likelihood's peak
-    if not ok:
-        raise FluxpilotError(
-            "the readings and the scenario's prior are incompatible: the posterior lies beyond "
-            f"the prior's +-12 sd (median {p.median:g}, geometric sd {p.geometric_sd:g} "
-            "mg m^-2 s^-1), where the quadrature cannot follow it; check prior.median and "
-            "prior.geometric_sd")
+    post, (q05, q50, q95) = _exact(c, k, R, s)
     exact = FluxSummary(median=q50, mean=post.mean, lower=q05, upper=q95)
 
     # -- whole-flight ES-MDA (API names -> the paper's: c, k, R)
@@ -818,6 +831,64 @@ def candidates_named(cells: np.ndarray, classes: tuple[int, ...]) -> Iterator[No
         raise PrecisionError(name_candidates(str(exc), cells, classes)) from None
 
 
+def _location_posterior(obs: Observations, s: Scenario):
+    """The exact (class, cell, flux) posterior of the observations (infer_location) and
+    their information and score sums, each (1, classes x candidates)."""
+    from fluxpilot.inference.location import location_posterior
+
+    p = s.prior
+    R = np.asarray(obs.sd_ppm, dtype=float) ** 2
+    info, score = sufficient_statistics(obs.obs_ppm, obs.footprints,
+                                        background_ppm=s.weather.background_ppm, obs_var=R,
+                                        background_sd_ppm=s.weather.background_sd_ppm)
+    I, S = np.asarray(info)[None, :], np.asarray(score)[None, :]
+    cells = np.array(s.candidate_cells, dtype=np.int64).reshape(-1, 2)
+    with candidates_named(cells, stability_classes(s)):
+        post = location_posterior(I, S, prior_log_mean=p.log_mean, prior_log_sd=p.log_sd)
+    return post, I, S
+
+
+def _location_fit(obs: Observations, s: Scenario, post) -> tuple[bool, float, list[str],
+                                                                   list[str]]:
+    """:func:`_fit_warnings` of a source at an unknown cell: the known source's fit and
+    unit checks at the most probable (class, cell) of the location posterior ``post`` and
+    its conditional median flux (where that candidate misfits, so do the others)."""
+    best = int(np.argmax(post.p[0]))
+    return _fit_warnings(
+        np.asarray(obs.obs_ppm, dtype=float), np.asarray(obs.footprints, dtype=float)[:, best],
+        np.asarray(obs.sd_ppm, dtype=float) ** 2, float(np.exp(post.mean_log[0, best])), s,
+        at="the most probable cell and its posterior median flux", scatter=_scatter(obs))
+
+
+def fit_warnings(obs: Observations, scenario: Scenario) -> list[str]:
+    """The warnings about the readings' unit and the plume model's fit that :func:`infer_flux`
+    and :func:`infer_location` give (module notes: *model fits*, *units*), alone, for a
+    flight still being flown (``next``): a log in mg m^-3 or a plume the model does not
+    describe misleads the belief a policy steers by as it biases the flux. A known source's
+    are tested at the exact posterior's median, an unknown one's at the most probable
+    (class, cell) and its median. Not the warnings that an unfinished flight expects (the
+    plume not yet crossed, the flux not yet constrained).
+
+    Raises
+    ------
+    FluxpilotError
+        No observations, or readings so far from a known source's prior that its posterior
+        lies beyond the prior's +-12 sd (as infer_flux).
+    """
+    if len(obs) < 1:
+        raise FluxpilotError("no observations to assimilate")
+    if obs.footprints is not None:
+        post, _, _ = _location_posterior(obs, scenario)
+        _, _, misfit, units = _location_fit(obs, scenario, post)
+    else:
+        c = np.asarray(obs.obs_ppm, dtype=float)
+        k = np.asarray(obs.footprint, dtype=float)
+        R = np.asarray(obs.sd_ppm, dtype=float) ** 2
+        _, (_, q50, _) = _exact(c, k, R, scenario)
+        _, _, misfit, units = _fit_warnings(c, k, R, q50, scenario, scatter=_scatter(obs))
+    return units + misfit
+
+
 def infer_location(obs: Observations, scenario: Scenario) -> LocationInference:
     """The exact posterior over (location, flux) of one flight's observations.
 
@@ -844,7 +915,6 @@ def infer_location(obs: Observations, scenario: Scenario) -> LocationInference:
     >>> res.top(1)[0][0], res.top(1)[0][1] > 0.99
     ((1, 8), True)
     """
-    from fluxpilot.inference.location import location_posterior
     from fluxpilot.inference.marginal import flux_quantiles
 
     if len(obs) < 1:
@@ -854,14 +924,10 @@ def infer_location(obs: Observations, scenario: Scenario) -> LocationInference:
     s, p = scenario, scenario.prior
     b = s.weather.background_ppm
     R = np.asarray(obs.sd_ppm, dtype=float) ** 2
-    info, score = sufficient_statistics(obs.obs_ppm, obs.footprints, background_ppm=b,
-                                        obs_var=R, background_sd_ppm=s.weather.background_sd_ppm)
-    I, S = np.asarray(info)[None, :], np.asarray(score)[None, :]
+    post, I, S = _location_posterior(obs, s)
     cells = np.array(s.candidate_cells, dtype=np.int64).reshape(-1, 2)
     C = len(cells)
     classes = I.shape[1] // C      # the stability classes the scenario allows, class-major
-    with candidates_named(cells, stability_classes(s)):
-        post = location_posterior(I, S, prior_log_mean=p.log_mean, prior_log_sd=p.log_sd)
     q05, q50, q95 = flux_quantiles(post, I, S, [0.05, 0.5, 0.95], prior_log_mean=p.log_mean,
                                    prior_log_sd=p.log_sd)[0]
     flux = FluxSummary(median=float(q50), mean=float(post.marginal_mean_flux[0]),
@@ -887,14 +953,8 @@ def infer_location(obs: Observations, scenario: Scenario) -> LocationInference:
     if len(cells) > 1 and H > 0.9 * math.log(len(cells)):
         warnings.append(f"the location is barely constrained: its posterior's entropy is "
                         f"{H:.2f} nats of at most {math.log(len(cells)):.2f}")
-    # the fit and unit checks of a known source, at the most probable (class, cell) and
-    # its conditional median flux: where that candidate misfits, so do the others
     c = np.asarray(obs.obs_ppm, dtype=float)
-    best = int(np.argmax(post.p[0]))
-    fits, chi2, misfit, units = _fit_warnings(
-        c, np.asarray(obs.footprints, dtype=float)[:, best], R,
-        float(np.exp(post.mean_log[0, best])), s,
-        at="the most probable cell and its posterior median flux", scatter=_scatter(obs))
+    fits, chi2, misfit, units = _location_fit(obs, s, post)
     warnings = units + warnings + misfit
     warnings.extend(log_warnings(obs, s))
     background = None
