@@ -774,6 +774,30 @@ def test_a_bad_plan_file_is_one_clear_error(tmp_path, name, content, fragment):
     assert str(info.value).startswith(str(p))
 
 
+def test_a_path_file_behind_a_folder_without_permission_is_not_called_missing(tmp_path,
+                                                                            monkeypatch):
+    # Path.is_dir raises PermissionError for a file in a folder the user cannot enter; read
+    # as a name too long for a file, it was said to be "path file not found"
+    import errno
+    import pathlib
+
+    plan = tmp_path / "locked" / "plan.csv"
+    plan.parent.mkdir()
+    plan.write_text("cell_x,cell_y,observations\n0,9,1\n")
+    real = pathlib.Path.is_dir
+
+    def is_dir(self):
+        if self.name == "plan.csv":
+            raise PermissionError(errno.EACCES, "Permission denied", str(self))
+        return real(self)
+
+    monkeypatch.setattr(pathlib.Path, "is_dir", is_dir)
+    code, _, err = _run(["simulate", f"path:{plan}", "--start", "0,9", "--flux", "100",
+                         "--out", tmp_path / "sim.csv"])
+    assert code == 2 and "plan.csv: cannot be read (Permission denied)" in err, err
+    assert not (tmp_path / "sim.csv").exists()
+
+
 def test_a_long_inline_path_is_read_as_cells_not_as_a_file_name():
     from fluxpilot.survey.plans import read_path
 

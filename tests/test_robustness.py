@@ -957,6 +957,79 @@ def test_a_studys_own_training_of_other_settings_is_kept_unless_forced(run_dir, 
         open_training(done, scenario=PAPER, config=other, reuse_complete=True)
 
 
+def _unreadable(monkeypatch, target: Path) -> None:
+    """open() of ``target`` raises PermissionError, as a file of mode 000 does to a user who
+    is not root (the suite may run as root, whom chmod does not stop)."""
+    import builtins
+
+    real = builtins.open
+
+    def guarded(file, *args, **kw):
+        if isinstance(file, (str, os.PathLike)) and Path(file).resolve() == target.resolve():
+            raise PermissionError(errno.EACCES, "Permission denied", str(file))
+        return real(file, *args, **kw)
+
+    monkeypatch.setattr(builtins, "open", guarded)
+
+
+def test_a_studys_complete_training_it_cannot_read_now_is_refused_not_deleted(run_dir, tmp_path,
+                                                                              monkeypatch):
+    # a rerun of the reproduction read an unreadable q_table.npz (no permission, out of
+    # memory) as a damaged training, and deleted the complete training without a word
+    from fluxpilot.experiments.runs import RunFolder, load_run, open_training
+    from fluxpilot.errors import InputFileError
+
+    done = RunFolder(_copy(run_dir, tmp_path / "done"))
+    run = load_run(done.path)
+    before = sorted(p.name for p in done.path.iterdir())
+    _unreadable(monkeypatch, done.path / "q_table.npz")
+    with done.lock(), pytest.raises(InputFileError,
+                                    match=r"q_table.npz: cannot be read \(Permission denied"):
+        open_training(done, scenario=run.scenario, config=run.config, reuse_complete=True)
+    assert sorted(p.name for p in done.path.iterdir()) == before
+
+
+def test_a_checkpoint_that_cannot_be_read_now_is_refused_not_started_over(run_dir, tmp_path,
+                                                                          monkeypatch):
+    # plain train had taken it for a broken checkpoint and started the training over
+    folder = _unfinished(run_dir, tmp_path / "run")
+    before = (folder / "checkpoint.npz").read_bytes()
+    _unreadable(monkeypatch, folder / "checkpoint.npz")
+    code, _, err = _run(["train", "--reward", "kl", "--out", folder, *SMALL])
+    assert code == 2 and "checkpoint.npz: cannot be read (Permission denied)" in err, err
+    monkeypatch.undo()
+    assert (folder / "checkpoint.npz").read_bytes() == before
+    assert json.loads((folder / "run.json").read_text())["status"] == "interrupted"
+
+
+def test_running_out_of_memory_reading_an_npz_is_not_called_a_damaged_file(tmp_path,
+                                                                         monkeypatch):
+    # load_npz had caught MemoryError as "not a readable .npz array file": a sound
+    # checkpoint or Q-table was called damaged (and a study's replaced). A header that
+    # claims more than its member holds, numpy's own cause of it, is refused before reading
+    from fluxpilot.errors import InputFileError
+    from fluxpilot.files import load_npz
+
+    np.savez(tmp_path / "a.npz", q=np.zeros(3))
+
+    def no_memory(*args, **kw):
+        raise MemoryError("Unable to allocate 8 GiB")
+
+    monkeypatch.setattr(np.lib.format, "read_array", no_memory)
+    with pytest.raises(MemoryError):
+        load_npz(tmp_path / "a.npz")
+    monkeypatch.undo()
+    header = io.BytesIO()
+    np.lib.format.write_array_header_1_0(header, {"descr": "<f8", "fortran_order": False,
+                                                  "shape": (10**11,)})
+    with zipfile.ZipFile(tmp_path / "lie.npz", "w") as z:
+        z.writestr("q.npy", header.getvalue() + bytes(16))
+    with pytest.raises(InputFileError, match=r"lie.npz: not a readable .npz array file \(its "
+                       r"header's shape \(100000000000,\) of float64 needs 800,000,000,000 "
+                       "bytes, and the member holds 144"):
+        load_npz(tmp_path / "lie.npz")
+
+
 def test_a_reproduction_of_other_settings_is_refused_without_saying_it_continues(run_dir,
                                                                                   tmp_path):
     # "continuing the unfinished reproduction in it" had come first, then the refusal

@@ -591,6 +591,22 @@ def read_json(path) -> Any:
         raise InputFileError(f"{p}: invalid JSON ({str(exc)[:200]})") from None
 
 
+def _check_npy_size(member, size: int) -> None:
+    """Refuse (ValueError) an ``.npy`` member whose header's shape holds more bytes than the
+    member's ``size``: numpy allocates the whole array before it reads, so a damaged header
+    would run the memory out (745 GiB asked for by a 144-byte member) rather than fail."""
+    fmt = np.lib.format
+    read = {(1, 0): fmt.read_array_header_1_0, (2, 0): fmt.read_array_header_2_0}.get(
+        fmt.read_magic(member))
+    if read is None:          # a format numpy has no public header reader for: read_array's
+        return
+    shape, _, dtype = read(member)
+    need = math.prod(shape) * dtype.itemsize
+    if need > size:
+        raise ValueError(f"its header's shape {shape} of {dtype} needs {need:,} bytes, and "
+                         f"the member holds {size:,}")
+
+
 def load_npz(path, *, max_bytes: int = MAX_ARRAY_BYTES) -> dict[str, np.ndarray]:
     """Read all arrays of an ``.npz`` archive without pickle.
 
@@ -639,14 +655,18 @@ def load_npz(path, *, max_bytes: int = MAX_ARRAY_BYTES) -> dict[str, np.ndarray]
                             f"{p}: array {quote(info.filename[:-4])} holds {info.file_size:,} "
                             f"bytes, more than the {max_bytes:,} this file may hold")
                     with zf.open(info) as member:
+                        _check_npy_size(member, info.file_size)
+                    with zf.open(info) as member:
                         out[info.filename[:-4]] = np.lib.format.read_array(
                             member, allow_pickle=False)
             return out
         except InputFileError:
             raise
+        # not MemoryError: a header that claims more than its member holds is refused above,
+        # so running out of memory is the machine's, and the command says so (a sound
+        # checkpoint had been called damaged, and replaced)
         except (zipfile.BadZipFile, zlib.error, EOFError, ValueError, OSError, RuntimeError,
-                NotImplementedError, MemoryError, RecursionError, SyntaxError, TypeError
-                ) as exc:
+                NotImplementedError, RecursionError, SyntaxError, TypeError) as exc:
             why = str(exc).splitlines()[0][:160] if str(exc) else type(exc).__name__
             if isinstance(exc, ValueError) and "pickle" in why:
                 why = "it holds Python objects, which fluxpilot never loads"

@@ -502,8 +502,9 @@ def open_neural_training(folder: RunFolder, agent: str, *, scenario: Scenario | 
         raise TypeError("open_neural_training needs scenario and config unless resume is true")
     config = config.resolved(scenario)
     if reuse_complete and contents.complete and not force:
-        from fluxpilot.experiments.runs import load_run
+        from fluxpilot.experiments.runs import load_run, refuse_unreadable
 
+        refuse_unreadable(folder.path)
         try:
             run = load_run(folder.path)
         except FluxpilotError:

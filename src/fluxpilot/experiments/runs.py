@@ -60,8 +60,8 @@ from fluxpilot.errors import FluxpilotError, InputFileError, ScenarioError, out_
 from fluxpilot.experiments.progress import Progress
 from fluxpilot.experiments.signals import StopRequest, stop_on_signals
 from fluxpilot.files import (OutputExistsError, begins_with, folder_lock, folder_locked,
-                             load_npz, read_json, refuse_links, sha256_file, temporary_of,
-                             write_json, write_npz, write_text)
+                             load_npz, os_error, read_json, refuse_links, sha256_file,
+                             temporary_of, write_json, write_npz, write_text)
 from fluxpilot.model.footprint import Footprint
 
 __all__ = ["AGENT_KINDS", "REWARD_TITLES", "AgentKind", "FolderContents", "Run", "RunFolder",
@@ -917,6 +917,25 @@ def other_study_training(folder: RunFolder, held: str, differences: str) -> Outp
         "begun with to continue it, or pass --force to start it over")
 
 
+def refuse_unreadable(path: Path) -> None:
+    """Refuse (:class:`InputFileError`, naming the file and what the system said) a run
+    folder's file that is there and cannot be opened now (no permission, an I/O error). A
+    training whose files cannot be read as a training's is replaced as damaged; one that
+    cannot be read at all may be sound (a complete training had been deleted, a checkpoint
+    started over)."""
+    for name in _FILES:
+        f = path / name
+        try:
+            if not f.is_file():     # missing, a folder, a FIFO: the readers say so
+                continue
+            with open(f, "rb") as fh:
+                fh.read(1)
+        except FileNotFoundError:
+            continue
+        except OSError as exc:
+            raise os_error(f, exc, "cannot be read") from None
+
+
 def take_over(folder: RunFolder, contents, scenario: Scenario, config, read, *,
               own: bool = False) -> tuple | None:
     """An unfinished folder's checkpoint when a training of ``scenario`` and ``config`` is
@@ -926,6 +945,7 @@ def take_over(folder: RunFolder, contents, scenario: Scenario, config, read, *,
     :func:`other_study_training`: a rerun with other settings, a mistyped ``--seed``, must
     not discard its work unasked). ``read(folder_scenario)`` gives ``(state, config,
     run_id)``."""
+    refuse_unreadable(folder.path)
     try:
         scen = _folder_scenario(folder, contents.info)
         state, base, run_id = read(scen)
@@ -1043,6 +1063,7 @@ def open_training(folder: RunFolder, *, scenario: Scenario | None = None,
     if scenario is None or config is None:
         raise TypeError("open_training needs scenario and config unless resume is true")
     if reuse_complete and contents.complete and not force:
+        refuse_unreadable(folder.path)
         try:
             run = load_run(folder.path)
         except FluxpilotError:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import copy
 import csv
+import errno
 import io
 import json
 import math
@@ -24,6 +25,7 @@ from fluxpilot.agents.base import Policy
 from fluxpilot.config.scenario import Scenario
 from fluxpilot.env.dynamics import Observation
 from fluxpilot.errors import FluxpilotError, InputFileError
+from fluxpilot.files import os_error
 from fluxpilot.inference.esmda import esmda_sequential, prior_log_ensemble
 from fluxpilot.model.grid import (ACTIONS, DX, DY, HOVER, available_actions, centre_of,
                                   is_transit, off_grid, transit_target)
@@ -626,8 +628,10 @@ def read_path(spec: str | os.PathLike) -> list[tuple[int, int]]:
         # any file but a folder: a pipe, a FIFO or /dev/stdin is read as a file too
         is_dir = p.is_dir()
         is_file = p.exists() and not is_dir
-    except OSError:           # a name too long for a file (a long inline path), say
-        is_file = is_dir = False
+    except OSError as exc:
+        if exc.errno != errno.ENAMETOOLONG:   # a folder on the way without permission, say
+            raise os_error(spec, exc, "cannot be read") from None
+        is_file = is_dir = False        # a name too long for a file: a long inline path
     if is_dir:
         raise InputFileError(f"{spec}: is a directory, not a path file (a plan's CSV or "
                              "GeoJSON, a text file of cells) or cells x,y;x,y;...")
