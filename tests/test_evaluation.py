@@ -70,6 +70,9 @@ def test_an_ensemble_that_overflows_floating_point_is_reported():
     unknown = np.isnan(cover)
     assert unknown.any() and not unknown[~lost].any()
     assert set(cover[~unknown].tolist()) <= {0.0, 1.0} and (cover[lost & ~unknown] == 0).all()
+    # an ensemble finite in ln flux past exp's range keeps its interval and is a miss (not
+    # unknown): there are such flights here, so the line above is no empty test
+    assert (lost & ~unknown).any()
     held = evaluate(get_policy("tomax", PAPER, K), DYN3, PAPER.starts["upwind"], flights=200,
                     flux=1e5, rng=np.random.default_rng(1))
     assert np.isfinite(held.final_crps).all() and not any("overflowed" in x
@@ -215,3 +218,31 @@ def test_the_dynamics_reward_does_not_change_an_evaluation():
     for r in res[1:]:
         np.testing.assert_array_equal(r.final_crps, res[0].final_crps)
         np.testing.assert_array_equal(r.final["p_true_cell"], res[0].final["p_true_cell"])
+
+
+def test_a_fractional_start_or_a_flux_array_is_refused_and_a_start_name_is_taken():
+    # evaluate, rollout and fly_paths truncated (2.9, 7.9) to (2, 7), which the dynamics
+    # and the Gymnasium views refuse; a name or one flux per flight failed deep in numpy
+    from fluxpilot.experiments.evaluation import fly_one, fly_paths, rollout
+
+    k = build_footprint(PAPER)
+    dyn = SamplingDynamics(PAPER, footprint=k, reward="crps")
+    pol = get_policy("grid", PAPER, k)
+    named = evaluate(pol, dyn, "upwind", flights=8, rng=np.random.default_rng(1))
+    cell = evaluate(pol, dyn, PAPER.starts["upwind"], flights=8, rng=np.random.default_rng(1))
+    assert named.start == cell.start and np.array_equal(named.final_crps, cell.final_crps)
+    rng = np.random.default_rng(1)
+    for call in (lambda: evaluate(pol, dyn, (2.9, 7.9), flights=4, rng=rng),
+                 lambda: rollout(pol, dyn, (2.5, 7.5), flux=250.0, rng=rng),
+                 lambda: fly_paths(pol, dyn, (12, 3), 2, flux=250.0, rng=rng),
+                 lambda: fly_one(pol, dyn, "uphill", flux=250.0, rng=rng)):
+        with pytest.raises(ValueError, match="`start`"):
+            call()
+    with pytest.raises(ValueError, match="`flux` must be one number"):
+        evaluate(pol, dyn, (0, 9), flights=4, flux=np.full(4, 250.0), rng=rng)
+    with pytest.raises(ValueError, match="`flux` must be a number .* or 'prior', got 'prio'"):
+        fly_one(pol, dyn, (0, 9), flux="prio", rng=rng)
+    with pytest.raises(ValueError, match="`flights` must be an integer >= 1, got 2.5"):
+        fly_paths(pol, dyn, (0, 9), 2.5, flux=250.0, rng=rng)
+    paths = fly_paths(pol, dyn, (0, 9), 3, flux=np.array([100.0, 200.0, 300.0]), rng=rng)
+    assert paths.shape == (3, PAPER.flight.observations, 2)

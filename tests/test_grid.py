@@ -51,3 +51,33 @@ def test_cells_centres_and_transits():
     tx, ty = g.transit_target(a, 10)
     assert tx.tolist() == [3, 9] and ty.tolist() == [4, 0]
     assert len(g.edge_cells(10, 10)) == 36 and len(g.edge_cells(1, 5)) == 5
+
+
+def test_footprints_of_cells_off_the_grid_or_fractional_are_refused_not_wrapped():
+    # an offset kernel's index wrapped round a source off the grid (a nonzero footprint where
+    # the plume is 0) and truncated a fractional cell to its neighbour's
+    from fluxpilot.agents.planners import plan_information_path
+    from fluxpilot.model.footprint import candidate_footprints
+    from fluxpilot.model.weather import footprints_at
+
+    K = np.arange(19 * 19, dtype=float).reshape(19, 19)
+    assert candidate_footprints(K, [(2, 3)])[0, 2, 3] == K[9, 9]
+    for cells, said in (([(12, 3)], r"holds \(12, 3\), off the 10 x 10 grid"),
+                        ([(-1, 3)], r"holds \(-1, 3\), off"),
+                        ([(2.9, 3.9)], "must hold integer cell indices")):
+        with pytest.raises(ValueError, match=said):
+            candidate_footprints(K, cells)
+        with pytest.raises(ValueError, match=said):
+            footprints_at(K[None], np.array([0]), np.array([0]), cells)
+    with pytest.raises(ValueError, match="receptor cells"):
+        footprints_at(K[None], np.array([10]), np.array([0]), [(2, 3)])
+    w = np.zeros((3, 3))
+    w[2, 2] = 1.0
+    assert plan_information_path(w, (0, 2), 4) == [(0, 2), (1, 2), (2, 2), (2, 2)]
+    bad = w.copy()
+    bad[0, 0] = np.nan                  # argmax had flown to the NaN cell
+    with pytest.raises(ValueError, match="non-finite"):
+        plan_information_path(bad, (0, 2), 4)
+    for start in ((7, 7), (-1, 2), (0.9, 2.9)):
+        with pytest.raises(ValueError, match="`start`"):
+            plan_information_path(w, start, 4)

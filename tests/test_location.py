@@ -583,3 +583,56 @@ def test_sums_beyond_double_precision_are_refused_not_answered_wrong():
     score = np.array([[16 * 0.5 * 1e5 / 6.25, 16 * 1.01e-150 * 1e5 / 6.25]])
     with pytest.raises(PrecisionError, match=r"candidate 1 .* flux of 9.9e\+154"):
         L.location_posterior(info, score, prior_log_mean=mu0, prior_log_sd=s0)
+
+
+def test_running_sums_of_another_dtype_or_read_only_are_refused_before_either_is_written():
+    # float32 sums were updated in place without a word, and a 0.1 ppm sensor's most
+    # probable cell swapped (0.69 / 0.31 became 0.08 / 0.92); a read-only or int info had
+    # taken the score's update and then failed, so a retry counted it twice
+    from fluxpilot.inference.pairs import add_observation_pairs
+
+    p = {}
+    for dt in (np.float64, np.float32):
+        I, S, rng = np.zeros((1, 2), dt), np.zeros((1, 2), dt), np.random.default_rng(0)
+        try:
+            for t in range(16):
+                k = np.array([[0.5 + 0.01 * t, 0.5 + 0.01001 * t]])
+                L.add_observation(I, S, k, [250.0 * k[0, 0] + rng.normal(0, 0.1)], 0.01)
+        except TypeError as exc:
+            assert "`info` must be a writeable float64 numpy array" in str(exc)
+            assert dt is np.float32 and not S.any()
+            continue
+        p[dt] = L.location_posterior(I, S, prior_log_mean=math.log(100.0),
+                                     prior_log_sd=math.log(3.0)).p[0]
+    assert list(p) == [np.float64] and p[np.float64][0] > 0.6
+    ro = np.zeros((1, 2))
+    ro.flags.writeable = False
+    for info, score in ((ro, np.zeros((1, 2))), (np.zeros((1, 2), np.int64), np.zeros((1, 2))),
+                        (np.zeros((1, 2)), [[0.0, 0.0]])):
+        with pytest.raises(TypeError, match="must be a writeable float64 numpy array"):
+            L.add_observation(info, score, [[0.5, 0.0]], [10.0], 25.0)
+        if isinstance(score, np.ndarray):
+            assert not score.any()
+    S = np.zeros((1, 2))
+    with pytest.raises(TypeError, match="`info` must be a writeable float64"):
+        add_observation_pairs(np.zeros((1, 2, 2), np.float32), S, [[0.5, 0.2]], [10.0], 25.0)
+    assert not S.any()
+
+
+def test_sufficient_statistics_refuse_footprints_of_another_shape_and_a_bad_variance():
+    # a reshape had read 4 footprints of 2 observations as 2 candidates' (k = 0.5, 0.7)
+    # and a transposed (candidates, observations) matrix scrambled; a negative variance
+    # gave a negative information
+    from fluxpilot.inference.exact import sufficient_statistics
+
+    kw = dict(background_ppm=400.0, obs_var=75.0)
+    info, score = sufficient_statistics([420.0, 420.0], [0.5, 0.6], **kw)
+    assert info == pytest.approx((0.25 + 0.36) / 75) and score == pytest.approx(22 / 75)
+    for k in ([0.5, 0.6, 0.7, 0.8], np.ones((3, 2)), np.ones((2, 2, 1))):
+        with pytest.raises(ValueError, match=r"`footprint` must be shaped \(n_obs,\) or "):
+            sufficient_statistics([420.0, 420.0], k, **kw)
+    for var in (-75.0, 0.0, np.nan, [75.0, 0.0]):
+        with pytest.raises(ValueError, match="`obs_var` must be finite and > 0"):
+            sufficient_statistics([420.0, 420.0], [0.5, 0.6], background_ppm=400.0,
+                                  obs_var=var)
+    assert sufficient_statistics(420.0, 0.5, **kw)[0] == pytest.approx(0.25 / 75)

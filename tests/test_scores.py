@@ -106,3 +106,15 @@ def test_negative_spreads_and_fluxes_are_refused():
     mean = np.exp(m + s * s / 2)
     spread = 2 * mean * (2 * stats.norm.cdf(s / np.sqrt(2)) - 1)      # E|X - X'|
     assert float(crps_lognormal(m, s, 0.0)) == pytest.approx(mean - spread / 2)
+
+
+def test_crps_from_log_is_nan_past_exps_range_as_the_exp_is():
+    # the fast exp saturates at exp(709): a member at a log of 710 had scored a finite
+    # 9.1e306, which a crps reward passes on, where crps_ensemble(np.exp(...)) is nan
+    from fluxpilot.inference.scores import crps_ensemble_from_log
+
+    with np.errstate(over="ignore", invalid="ignore"):
+        assert np.isnan(crps_ensemble(np.exp([0.0, 710.0, 1.0]), 2.0))
+    out = crps_ensemble_from_log([[0.0, 710.0, 1.0], [0.0, 709.0, 1.0]], 2.0)
+    assert np.isnan(out[0]) and out[1] == pytest.approx(
+        float(crps_ensemble(np.exp([0.0, 709.0, 1.0]), 2.0)), rel=1e-12)

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from fluxpilot.model.grid import DX, DY, available_actions, move
+from fluxpilot.model.grid import DX, DY, available_actions, grid_cells, move
 
 __all__ = ["best_move", "grid_survey_cells", "information_values", "plan_information_path",
            "shortest_path_to"]
@@ -94,9 +94,13 @@ def plan_information_path(weights, start, observations: int) -> list[tuple[int, 
     [(0, 2), (1, 2), (2, 2), (2, 2)]
     """
     w = np.asarray(weights, dtype=float)
+    if w.ndim != 2 or not np.all(np.isfinite(w)):
+        # argmax takes a NaN for the largest weight: the path had flown to it
+        raise ValueError(f"`weights` must be a finite array shaped (nx, ny), got shape "
+                         f"{w.shape}" + ("" if w.ndim != 2 else " with non-finite values"))
     nx, ny = w.shape
     value = information_values(w, observations)
-    x, y = (np.array([int(v)]) for v in start)
+    x, y = (np.array([v]) for v in grid_cells(start, nx, ny, "start")[0])
     path = [(int(x[0]), int(y[0]))]
     for t in range(1, int(observations)):
         a = best_move(value[t], x, y, available_actions(x, y, nx, ny))

@@ -29,9 +29,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fluxpilot.config.scenario import PAPER, Scenario
+from fluxpilot.config.scenario import PAPER, Scenario, resolve_start
 from fluxpilot.env.rewards import Belief, Reward, get_reward, rewards_for
-from fluxpilot.errors import ContractError, FluxpilotError
+from fluxpilot.errors import ContractError, FluxpilotError, ScenarioError
 from fluxpilot.inference import esmda
 from fluxpilot.inference.exact import usable_footprint
 from fluxpilot.kernels.streams import check_generator
@@ -41,7 +41,7 @@ from fluxpilot.model.footprint import Footprint, build_footprint
 from fluxpilot.model.weather import (WeatherDraw, draw_weather, drift_direction, footprints_at,
                                      scenario_kernels)
 
-__all__ = ["Flights", "Observation", "SamplingDynamics", "check_reward"]
+__all__ = ["Flights", "Observation", "SamplingDynamics", "check_reward", "start_cell"]
 
 
 @dataclass
@@ -201,6 +201,27 @@ def _per_flight(name: str, value, flights: int, shape: tuple, dtype) -> np.ndarr
     if np.issubdtype(np.dtype(dtype), np.integer) and not np.issubdtype(a.dtype, np.integer):
         raise ValueError(f"`{name}` must hold integer cell indices, got {a.dtype} values")
     return np.broadcast_to(a.astype(dtype), want)
+
+
+def start_cell(scenario: Scenario, start) -> tuple[int, int]:
+    """A start's name (``"upwind"``, :func:`~fluxpilot.config.scenario.resolve_start`) or
+    cell ``(x, y)`` of two integers inside the grid, as its cell; a ValueError naming the
+    argument otherwise (a fractional cell had been truncated to another start's flights)."""
+    if isinstance(start, str):
+        try:
+            return resolve_start(scenario, start)
+        except ScenarioError as exc:
+            raise ValueError(f"`start` = {start!r} is not allowed: {exc.allowed}") from None
+    a = np.asarray(start)
+    g = scenario.grid
+    if a.shape != (2,) or not np.issubdtype(a.dtype, np.integer):
+        raise ValueError(f"`start` must be a start's name ({', '.join(scenario.starts)}) or a "
+                         f"cell (x, y) of two integers, got {start!r}")
+    x, y = int(a[0]), int(a[1])
+    if not (0 <= x < g.nx and 0 <= y < g.ny):
+        raise ValueError(f"`start` = ({x}, {y}) must be inside the grid: 0 <= x < {g.nx}, "
+                         f"0 <= y < {g.ny}")
+    return x, y
 
 
 def check_one_source(scenario: Scenario) -> None:

@@ -26,10 +26,10 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from fluxpilot.config.scenario import Scenario, resolve_start
-from fluxpilot.errors import ContractError, ScenarioError
+from fluxpilot.config.scenario import Scenario
+from fluxpilot.errors import ContractError
 from fluxpilot.config.toml import load_scenario
-from fluxpilot.env.dynamics import Flights, SamplingDynamics
+from fluxpilot.env.dynamics import Flights, SamplingDynamics, start_cell
 from fluxpilot.inference.esmda import TAIL_SDS
 
 __all__ = ["DroneFluxEnv", "DroneFluxVectorEnv", "DroneSurveyEnv", "DroneSurveyVectorEnv",
@@ -62,24 +62,8 @@ def _scenario_arg(scenario) -> Scenario:
 
 
 def _start_arg(scenario: Scenario, start):
-    """A start's name or cell ``(x, y)`` as its cell; a ValueError naming the argument."""
-    if start is None:
-        return None
-    if isinstance(start, str):
-        try:
-            return resolve_start(scenario, start)
-        except ScenarioError as exc:
-            raise ValueError(f"`start` = {start!r} is not allowed: {exc.allowed}") from None
-    a = np.asarray(start)
-    g = scenario.grid
-    if a.shape != (2,) or not np.issubdtype(a.dtype, np.integer):
-        raise ValueError(f"`start` must be a start's name ({', '.join(scenario.starts)}) or a "
-                         f"cell (x, y) of two integers, got {start!r}")
-    x, y = int(a[0]), int(a[1])
-    if not (0 <= x < g.nx and 0 <= y < g.ny):
-        raise ValueError(f"`start` = ({x}, {y}) must be inside the grid: 0 <= x < {g.nx}, "
-                         f"0 <= y < {g.ny}")
-    return x, y
+    """A start's name or cell ``(x, y)`` as its cell (:func:`start_cell`), None as None."""
+    return None if start is None else start_cell(scenario, start)
 
 
 class RenderModeError(ValueError, TypeError):

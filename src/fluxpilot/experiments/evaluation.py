@@ -16,7 +16,7 @@ import numpy as np
 
 from fluxpilot.agents.base import Policy, first_cells, refuse_forbidden
 from fluxpilot.config.scenario import Scenario
-from fluxpilot.env.dynamics import Flights, SamplingDynamics
+from fluxpilot.env.dynamics import Flights, SamplingDynamics, start_cell
 from fluxpilot.errors import ContractError
 from fluxpilot.inference.esmda import MAX_STEPS, TAIL_SDS
 from fluxpilot.inference.exact import crps_exact
@@ -255,8 +255,8 @@ def evaluate(policy: Policy, dynamics: SamplingDynamics, start, *, flights: int 
     dynamics : SamplingDynamics
         The scenario's dynamics (its reward is neither paid nor drawn for: the numbers are
         the same whatever reward it carries).
-    start : (int, int)
-        Start cell.
+    start : (int, int) or str
+        Start cell, or a start's name (:func:`~fluxpilot.env.dynamics.start_cell`).
     start_name : str, optional
         The start's name (``upwind``), kept in the result for its tables.
     flights : int
@@ -282,13 +282,15 @@ def evaluate(policy: Policy, dynamics: SamplingDynamics, start, *, flights: int 
     Raises
     ------
     ValueError
-        ``flights`` or ``batch`` is not an integer >= 1.
+        ``flights`` or ``batch`` is not an integer >= 1, ``start`` no cell of the grid or
+        start's name, ``flux`` neither a number nor ``"prior"``.
     """
     for name, n in (("flights", flights), ("batch", batch)):
         if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
             raise ValueError(f"`{name}` must be an integer >= 1, got {n!r}")
+    _check_flux(flux)
     T = dynamics.horizon
-    start = (int(start[0]), int(start[1]))
+    start = start_cell(dynamics.scenario, start)
     sums = {m: np.zeros(T) for m in METRICS}
     finals = {m: [] for m in METRICS}
     rmse, lm, ls, steps, exact_c = [], [], [], [], []
@@ -361,6 +363,19 @@ def evaluate(policy: Policy, dynamics: SamplingDynamics, start, *, flights: int 
                             by_step={m: sums[m] / flights for m in METRICS[1:]})
 
 
+def _check_flux(flux, *, per_flight: bool = False) -> bool:
+    """Whether ``flux`` is ``"prior"`` (drawn per flight); a ValueError unless it is that or
+    a number (mg m^-2 s^-1), or with ``per_flight`` an array of them (one per flight)."""
+    if isinstance(flux, str):
+        if flux != "prior":
+            raise ValueError(f"`flux` must be a number (mg m^-2 s^-1) or 'prior', got {flux!r}")
+        return True
+    if np.ndim(flux) and not per_flight:
+        raise ValueError(f"`flux` must be one number (mg m^-2 s^-1) for every flight or "
+                         f"'prior', got an array of shape {np.shape(flux)}")
+    return False
+
+
 def rollout(policy: Policy, dynamics: SamplingDynamics, start, *, flux,
             rng: np.random.Generator) -> list[tuple[int, int]]:
     """The observation cells of one simulated flight of ``policy`` from ``start``.
@@ -368,10 +383,11 @@ def rollout(policy: Policy, dynamics: SamplingDynamics, start, *, flux,
     For a policy that acts on the cell and time only (every baseline but ``random``, a
     Q-table) this is its path whatever the noise; otherwise one sample of it.
     """
-    if flux == "prior":
+    if _check_flux(flux):
         p = dynamics.scenario.prior
         flux = float(np.exp(p.log_mean + p.log_sd * rng.standard_normal()))
-    _, cells = _fly(policy, dynamics, np.array([[int(start[0]), int(start[1])]]), flux, rng)
+    _, cells = _fly(policy, dynamics, np.array([start_cell(dynamics.scenario, start)]), flux,
+                    rng)
     return [(int(x), int(y)) for x, y in cells[0]]
 
 
@@ -413,14 +429,14 @@ class SimulatedFlight:
 def fly_paths(policy: Policy, dynamics: SamplingDynamics, start, flights: int, *, flux,
               rng: np.random.Generator) -> np.ndarray:
     """The cells that ``flights`` flights from ``start`` observe, flown closed loop as one
-    batch: shape (flights, T, 2). ``flux`` (mg m^-2 s^-1) is every flight's true flux, or
-    ``"prior"``: one draw from the prior per flight."""
-    if flights < 1:
-        raise ValueError(f"flights must be >= 1, got {flights}")
-    if flux == "prior":
+    batch: shape (flights, T, 2). ``flux`` (mg m^-2 s^-1) is every flight's true flux, one
+    per flight (shape (flights,)), or ``"prior"``: one draw from the prior per flight."""
+    if isinstance(flights, bool) or not isinstance(flights, (int, np.integer)) or flights < 1:
+        raise ValueError(f"`flights` must be an integer >= 1, got {flights!r}")
+    if _check_flux(flux, per_flight=True):
         p = dynamics.scenario.prior
         flux = np.exp(p.log_mean + p.log_sd * rng.standard_normal(flights))
-    starts = np.tile(np.array([[int(start[0]), int(start[1])]]), (flights, 1))
+    starts = np.tile(np.array([start_cell(dynamics.scenario, start)]), (flights, 1))
     return _fly(policy, dynamics, starts, flux, rng)[1]
 
 
@@ -434,7 +450,7 @@ def fly_one(policy: Policy, dynamics: SamplingDynamics, start, *, flux,
     is then the one that flux given as a number flies with the same ``rng`` (the world that
     ``plan`` names with seed S is ``simulate --seed S --flux F``'s).
     """
-    if flux == "prior":
+    if _check_flux(flux):
         p = dynamics.scenario.prior
         flux = float(np.exp(p.log_mean + p.log_sd * rng.spawn(1)[0].standard_normal()))
     k, observed, speed, direction, stability = [], [], [], [], []
@@ -451,8 +467,8 @@ def fly_one(policy: Policy, dynamics: SamplingDynamics, start, *, flux,
             direction.append(float(state.weather.wind_direction_deg[0]))
             stability.append(int(state.weather.stability[0]))
 
-    state, cells = _fly(policy, dynamics, np.array([[int(start[0]), int(start[1])]]), flux,
-                        rng, record)
+    state, cells = _fly(policy, dynamics, np.array([start_cell(dynamics.scenario, start)]),
+                        flux, rng, record)
     src = dynamics.candidates[state.source[0]] if dynamics.exact_belief else \
         dynamics.candidates[0]
     return SimulatedFlight([(int(x), int(y)) for x, y in cells[0]], np.array(k),

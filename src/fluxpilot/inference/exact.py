@@ -90,8 +90,16 @@ def sufficient_statistics(obs_ppm, footprint, *, background_ppm: float, obs_var,
                          f"{background_sd_ppm!r}")
     c = np.atleast_1d(np.asarray(obs_ppm, dtype=float))
     k = usable_footprint(footprint)
+    if c.ndim != 1 or k.ndim > 2 or (k.ndim and k.shape[0] != c.size):
+        # a reshape had taken 4 footprints of 2 observations as 2 candidates', and a
+        # (candidates, observations) matrix scrambled
+        raise ValueError(f"`footprint` must be shaped (n_obs,) or (n_obs, candidates) for "
+                         f"`obs_ppm` of shape (n_obs,), got {k.shape} and {c.shape}")
     k = k.reshape(c.size, -1) if k.ndim else np.full((c.size, 1), float(k))
-    d = 1.0 / np.broadcast_to(np.asarray(obs_var, dtype=float), c.shape)[:, None]
+    R = np.broadcast_to(np.asarray(obs_var, dtype=float), c.shape)
+    if not np.all((R > 0) & np.isfinite(R)):
+        raise ValueError("`obs_var` must be finite and > 0 (ppm^2)")
+    d = 1.0 / R[:, None]
     e = (c - float(background_ppm))[:, None]
     info = np.sum(d * k * k, axis=0)
     score = np.sum(d * k * e, axis=0)

@@ -1280,6 +1280,7 @@ def add_observation(info, score, footprint, excess_ppm, obs_var) -> None:
     >>> I, S
     (array([[0.01, 0.  ]]), array([[0.2, 0. ]]))
     """
+    _check_running_sums(info, score)
     k = usable_footprint(footprint)
     if k.shape != info.shape or score.shape != info.shape:
         raise ValueError(f"`footprint` {k.shape}, `info` {info.shape} and `score` "
@@ -1287,6 +1288,21 @@ def add_observation(info, score, footprint, excess_ppm, obs_var) -> None:
     w = _add_score(score, k, excess_ppm, obs_var)
     w *= k
     info += w
+
+
+def _check_running_sums(info, score) -> None:
+    """Refuse (TypeError) running sums that cannot take an update in place: both must be
+    writeable float64 numpy arrays, checked before either is written. In float32 the sums of
+    a 0.1 ppm sensor lose the digits that tell cells apart (the most probable cell had
+    changed); a sum that refuses the write after the other took it counts the observation
+    twice when it is added again. Shared with the pair sums."""
+    for name, a in (("info", info), ("score", score)):
+        if not isinstance(a, np.ndarray) or a.dtype != np.float64 or not a.flags.writeable:
+            what = (type(a).__name__ if not isinstance(a, np.ndarray) else
+                    f"an array of {a.dtype}" if a.dtype != np.float64 else
+                    "a read-only array")
+            raise TypeError(f"`{name}` must be a writeable float64 numpy array (the running "
+                            f"sums are updated in place), got {what}")
 
 
 def _add_score(score, k, excess_ppm, obs_var) -> np.ndarray:

@@ -46,7 +46,8 @@ from numba import njit, prange
 from fluxpilot.inference.exact import usable_footprint
 from fluxpilot.errors import PrecisionError
 from fluxpilot.inference.location import (NODES, SIGNAL_LIMIT, _add_score, _check_prior,
-                                          _check_ratio, _cells_row, _limits, _rules)
+                                          _check_ratio, _check_running_sums, _cells_row,
+                                          _limits, _rules)
 
 __all__ = ["PairPosterior", "add_observation_pairs", "pair_posterior", "pair_cells"]
 
@@ -355,6 +356,7 @@ def add_observation_pairs(info, score, footprint, excess_ppm, obs_var) -> None:
     >>> I[0].tolist(), S[0].tolist()
     ([[0.01, 0.004], [0.004, 0.0016]], [0.2, 0.08])
     """
+    _check_running_sums(info, score)
     k = usable_footprint(footprint)
     F, C = score.shape
     if k.shape != (F, C) or info.shape != (F, C, C):

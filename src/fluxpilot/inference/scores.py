@@ -15,6 +15,9 @@ __all__ = ["crps_ensemble", "crps_ensemble_from_log", "crps_lognormal", "entropy
            "kl_normal", "lognormal_fit"]
 
 
+_LOG_MAX = float(np.log(np.finfo(float).max))   # 709.78: exp overflows to inf above it
+
+
 @njit(parallel=True, cache=True)
 def _crps_sorted_rows(xs, y, take_exp, out):
     # xs: (F, M) sorted along members (of log-values when take_exp); y: (F,)
@@ -22,6 +25,11 @@ def _crps_sorted_rows(xs, y, take_exp, out):
     inv_m2 = 1.0 / (M * M)
     for f in prange(F):
         x = np.empty(M)
+        if take_exp and xs[f, M - 1] > _LOG_MAX:
+            # exp_into saturates at exp(709): the member's own exp is inf, and the score
+            # is numpy's nan (inf - inf), not a finite -9e306 a reward would pass on
+            out[f] = np.nan
+            continue
         if take_exp:
             exp_into(xs[f], x, np.empty(M, dtype=np.int64))
         else:
@@ -96,7 +104,8 @@ def crps_ensemble_from_log(log_ensemble, observation):
 
     Equal to ``crps_ensemble(np.exp(log_ensemble), observation)``, but sorts the logs (exp is
     monotone) and exponentiates inside the compiled pass: the form the ``crps`` reward uses on
-    (flights, members) log-flux ensembles.
+    (flights, members) log-flux ensembles. A member past exp's range (a log above 709.78)
+    gives nan, as the exp's inf does there.
 
     Examples
     --------

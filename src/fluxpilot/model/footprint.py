@@ -23,7 +23,7 @@ import numpy as np
 
 from fluxpilot.config.scenario import Grid, Scenario, Weather
 from fluxpilot.errors import FluxpilotError
-from fluxpilot.model.grid import cell_centres, off_grid
+from fluxpilot.model.grid import cell_centres, grid_cells, off_grid
 from fluxpilot.model.plume import concentration_ppm, flux_to_emission
 
 __all__ = ["Footprint", "build_footprint", "candidate_footprints", "concentration_field",
@@ -203,6 +203,7 @@ def candidate_footprints(kernel: np.ndarray, cells) -> np.ndarray:
     ----------
     kernel : ndarray, shape (2 nx - 1, 2 ny - 1)
     cells : array_like of int, shape (sources, 2)
+        Cells of the kernel's grid (a ValueError for one off it, or fractional).
 
     Returns
     -------
@@ -211,7 +212,7 @@ def candidate_footprints(kernel: np.ndarray, cells) -> np.ndarray:
     """
     kx, ky = kernel.shape
     nx, ny = (kx + 1) // 2, (ky + 1) // 2
-    cells = np.asarray(cells, dtype=np.int64).reshape(-1, 2)
+    cells = grid_cells(cells, nx, ny)
     ii = np.arange(nx)[None, :] - cells[:, :1] + nx - 1          # (sources, nx)
     jj = np.arange(ny)[None, :] - cells[:, 1:] + ny - 1          # (sources, ny)
     return kernel[ii[:, :, None], jj[:, None, :]]

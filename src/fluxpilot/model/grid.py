@@ -22,8 +22,8 @@ import numpy as np
 from numba import njit
 
 __all__ = ["ACTIONS", "DX", "DY", "HOVER", "N_MOVES", "available_actions", "available_at",
-           "cell_centres", "cell_of", "centre_of", "edge_cells", "is_transit", "move",
-           "off_grid",
+           "cell_centres", "cell_of", "centre_of", "edge_cells", "grid_cells", "is_transit",
+           "move", "off_grid",
            "moved_at", "pick_available", "pick_available_at", "source_cell", "transit_action",
            "transit_target"]
 
@@ -48,6 +48,28 @@ def off_grid(cells, nx: int, ny: int) -> np.ndarray:
     """
     c = np.asarray(cells).reshape(-1, 2)
     return (c[:, 0] < 0) | (c[:, 0] >= nx) | (c[:, 1] < 0) | (c[:, 1] >= ny)
+
+
+def grid_cells(cells, nx: int, ny: int, name: str = "cells") -> np.ndarray:
+    """``cells`` (array_like (n, 2) or (2,), integer cell indices) as an int64 array (n, 2),
+    or a ValueError naming ``name`` where one is fractional or off the ``nx`` x ``ny`` grid
+    (an index into an offset kernel would wrap round it, or truncate to another cell).
+
+    Examples
+    --------
+    >>> grid_cells([(0, 9), (2, 7)], 10, 10).tolist()
+    [[0, 9], [2, 7]]
+    """
+    c = np.asarray(cells)
+    if c.size and not np.issubdtype(c.dtype, np.integer):
+        raise ValueError(f"`{name}` must hold integer cell indices, got {c.dtype} values")
+    c = c.astype(np.int64).reshape(-1, 2)
+    off = off_grid(c, nx, ny)
+    if off.any():
+        x, y = (int(v) for v in c[int(np.argmax(off))])
+        raise ValueError(f"`{name}` holds ({x}, {y}), off the {nx} x {ny} grid: 0 <= x < "
+                         f"{nx}, 0 <= y < {ny}")
+    return c
 
 
 # -- moves -----------------------------------------------------------------------------------

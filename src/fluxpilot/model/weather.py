@@ -24,6 +24,7 @@ from fluxpilot.config.distributions import Distribution, wrap_degrees
 from fluxpilot.config.scenario import Grid, Scenario, Weather
 from fluxpilot.kernels.streams import check_generator
 from fluxpilot.model.dispersion import STABILITY_CLASSES
+from fluxpilot.model.grid import grid_cells
 from fluxpilot.model.plume import gm3_to_ppm
 
 __all__ = ["WeatherDraw", "draw_weather", "drift_direction", "footprints_at",
@@ -297,7 +298,8 @@ def footprints_at(kernels: np.ndarray, x, y, sources) -> np.ndarray:
     x, y : ndarray (flights,) int
         Receptor cells.
     sources : ndarray (candidates, 2) int
-        Source cells.
+        Source cells (a ValueError for one off the grid, or fractional, as for a receptor:
+        the kernel's index would wrap round it).
 
     Returns
     -------
@@ -306,9 +308,12 @@ def footprints_at(kernels: np.ndarray, x, y, sources) -> np.ndarray:
     """
     F, kx, ky = kernels.shape
     nx, ny = (kx + 1) // 2, (ky + 1) // 2
-    s = np.asarray(sources, dtype=np.int64).reshape(-1, 2)
-    di = np.asarray(x)[:, None] - s[None, :, 0] + nx - 1
-    dj = np.asarray(y)[:, None] - s[None, :, 1] + ny - 1
+    s = grid_cells(sources, nx, ny, "sources")
+    x, y = np.asarray(x), np.asarray(y)
+    if x.size and (x.min() < 0 or x.max() >= nx or y.min() < 0 or y.max() >= ny):
+        raise ValueError(f"receptor cells `x`, `y` must be on the {nx} x {ny} grid")
+    di = x[:, None] - s[None, :, 0] + nx - 1
+    dj = y[:, None] - s[None, :, 1] + ny - 1
     return kernels[np.arange(F)[:, None], di, dj]
 
 
