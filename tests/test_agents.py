@@ -449,3 +449,34 @@ def test_a_move_the_mask_forbids_is_refused_naming_the_policy():
     # from the east edge -x is a move: it flies to x = 0, then is refused there
     with pytest.raises(ContractError, match="before observation 10: flight 0 chose -x"):
         evaluate(West(), dyn, (9, 0), flights=3, rng=np.random.default_rng(0))
+
+
+def test_a_batch_with_a_single_forbidden_move_is_refused_naming_that_flight():
+    # one flight's forbidden move is as much a fault as several: a check that waited for two
+    # had let the lone one be flown (and scored) as a hover
+    from fluxpilot.agents.base import refuse_forbidden
+    from fluxpilot.errors import ContractError
+
+    mask = np.stack([available_actions(x, 0, 10, 10) for x in (0, 5, 5)])
+    assert not mask[0, 1] and mask[1:, 1].all()           # -x is forbidden at x = 0 only
+    with pytest.raises(ContractError, match=re.escape("flight 0 chose -x, which its action "
+                                                      "mask forbids")):
+        refuse_forbidden(np.array([1, 1, 1]), mask)
+    refuse_forbidden(np.array([0, 1, 1]), mask)           # all legal: nothing said
+
+
+def test_builtin_is_fluxpilots_package_not_a_name_that_starts_like_it():
+    # a plug-in package "fluxpilot_contrib" is not fluxpilot's code: a prefix test had taken
+    # its policies for built-ins, left out of what a sweep's cell id must cover
+    from fluxpilot.agents.base import PolicyEntry
+
+    def entry(module):
+        def f(scenario, footprint):
+            return None
+        f.__module__ = module
+        return PolicyEntry("test-x", "x", f)
+
+    assert not entry("fluxpilot_contrib").builtin
+    assert not entry("fluxpilotx.agents").builtin
+    assert entry("fluxpilot.agents.x").builtin and entry("fluxpilot").builtin
+    assert POLICIES["grid"].builtin

@@ -1175,3 +1175,51 @@ def test_a_network_flown_outside_the_world_it_was_trained_in_is_refused():
         evaluate(pol, dyn, (9, 9), flights=4, rng=np.random.default_rng(0))
     assert evaluate(pol, SamplingDynamics(small, None), (5, 7), flights=4,
                     rng=np.random.default_rng(0)).flights == 4
+
+
+def test_a_batch_with_a_few_percent_of_nonfinite_beliefs_stops_the_training():
+    # the inference may lose the rare flight (1%, or one); 10 of 256 (4%) is a fault of the
+    # flux range against the prior, and had gone on training around it silently
+    from fluxpilot.env.rewards import get_reward
+
+    reward = get_reward("crps")
+    assert reward.builtin
+    bad = np.zeros(256, bool)
+    bad[:10] = True
+    with pytest.raises(FluxpilotError, match=r"10 of 256 flights in the batch after 512 "
+                                             r"episodes had a belief or a reward \('crps'\) "
+                                             r"that is not finite: the inference cannot follow "
+                                             r"their true fluxes"):
+        ppo.check_nonfinite(bad, bad, reward, 512)
+    one = np.zeros(256, bool)
+    one[3] = True
+    ppo.check_nonfinite(one, one, reward, 512)            # the rare lost flight is left out
+
+
+def test_a_checkpoint_counting_more_iterations_than_episodes_done_is_refused(tmp_path):
+    # a PPO iteration trains at least one episode: iterations = done + 1 is a hand-edited or
+    # damaged counter, refused as one line, not taken for any count up to 2**62
+    cfg = ppo.PPOConfig(episodes=256, flights=64, seed=0, hidden=(8, 8))
+    folder = RunFolder(tmp_path / "b")
+    with folder.lock():
+        start = open_neural_training(folder, "ppo", scenario=SMALL, config=cfg)
+        with pytest.raises(ppo.TrainingInterrupted):
+            run_neural_training(folder, "ppo", SMALL, cfg, None, checkpoint_every=64,
+                                run_id=start.run_id, stop=_StopAfter(1))
+    ck = tmp_path / "b" / "checkpoint.npz"
+    original = dict(np.load(ck))
+    meta = json.loads(str(original["meta"]))
+    with folder.lock():
+        done = open_neural_training(folder, "ppo", resume=True).state.episodes_done
+    assert 0 < done < 256
+    for iterations, refused in ((done, False), (done + 1, True)):
+        extra = {**meta["extra"], "iterations": iterations}
+        np.savez(ck, **{**original, "meta": np.array(json.dumps({**meta, "extra": extra}))})
+        with folder.lock():
+            if not refused:
+                open_neural_training(folder, "ppo", resume=True)
+                continue
+            with pytest.raises(InputFileError, match=re.escape(
+                    f"extra.iterations = {done + 1} is not allowed: a count, an integer from "
+                    f"0 to {done:,}, the episodes done")):
+                open_neural_training(folder, "ppo", resume=True)

@@ -988,3 +988,55 @@ def test_a_misfit_from_an_inlet_lag_names_the_lag_not_the_sensors_noise():
     said = [w for w in res.warnings if "does not fit" in w]
     assert said and "check the inlet lag (sensor.inlet_lag_s)" in said[0]
     assert "sensor.noise_sd_ppm" not in said[0]
+
+
+def test_a_class_listed_twice_does_not_shift_which_class_the_policy_flies_in():
+    # with B listed twice the classes are (B, B, D) but their probabilities (B, D): the most
+    # probable class's index among the distinct ones had been read in the list, B for D
+    from fluxpilot.config import SURVEY
+
+    s = SURVEY.replace(weather=replace(SURVEY.weather, stability=["B", "B", "D"]))
+    d = SURVEY.replace(weather=replace(SURVEY.weather, stability="D"))
+    _, log = _survey_log(d, "infotaxis", seed=3)
+    obs = fieldlog.group_readings(_first(log, 14 * s.sensor.samples_per_observation), s)
+    classes, p = plans.stability_probabilities(obs, s)
+    assert classes == (2, 4) and p[1] > 0.7            # D, the log's own class, most probable
+    view = plans.flight_observation(obs, s, np.random.default_rng(0))
+    assert view.weather.stability.tolist() == [4]
+
+
+def test_a_log_flown_a_few_metres_off_the_altitude_is_warned_of():
+    # 3 m above a 10 m altitude moves the flux well outside its interval (2 m had moved it
+    # 11 %): the warning starts past max(2 m, 20 % of the altitude), not only past half of it
+    log = simulate.simulate_log(HOTSPOT, PAPER, build_footprint(PAPER), flux=250.0,
+                                rng=np.random.default_rng(1))
+
+    def warnings_at(z):
+        flown = replace(log, z_m=np.full(len(log), z))
+        parsed = fieldlog.parse_log(fieldlog.format_log(flown), PAPER, name="sim.csv")
+        return infer.log_warnings(fieldlog.group_readings(parsed, PAPER), PAPER)
+
+    said = [w for w in warnings_at(13.0) if "altitude" in w]
+    assert len(said) == 1 and "about 3 m away from the scenario's flight altitude of 10 m" \
+        in said[0], said
+    assert not any("altitude" in w for w in warnings_at(11.5))
+
+
+def test_next_warns_of_a_stability_class_that_is_only_70_percent_sure(tmp_path, capsys):
+    # the class doubt is any most probable class under CLASS_DOUBT (0.9) whose rival gives
+    # another waypoint: C at 0.70 against D at 0.24 steers the drone by a coin weighted 3:1
+    from fluxpilot.cli.main import main
+    from fluxpilot.config import SURVEY
+
+    _, log = _survey_log(SURVEY, "infotaxis", seed=0)
+    head = _first(log, 9 * SURVEY.sensor.samples_per_observation)
+    path = tmp_path / "s.csv"
+    path.write_text(fieldlog.format_log(head))
+    classes, p = plans.stability_probabilities(
+        fieldlog.group_readings(fieldlog.read_log(path, SURVEY), SURVEY), SURVEY)
+    assert classes == (2, 3, 4) and 0.65 < p.max() < 0.85 < plans.CLASS_DOUBT
+    capsys.readouterr()
+    assert main(["next", "infotaxis", "--scenario", "survey", "--log", str(path)]) == 0
+    err = capsys.readouterr().err
+    assert "the next waypoint hangs on the stability class, which the log cannot tell" in err, \
+        err

@@ -663,3 +663,33 @@ def test_field_equipment_mistakes_are_named(text, said):
     with pytest.raises(InputFileError) as err:
         fieldlog.parse_log(text, PAPER, name="f.csv")
     assert said in str(err.value), str(err.value)
+
+
+def test_a_repeated_header_in_capitals_is_named_as_a_repeated_header():
+    # the header's names are read whatever their case (X_m is x_m): a repeated header of a
+    # logger that writes capitals had been told only "'X_m' is not a number"
+    text = ("Time,X_m,Y_m,Z_m,CO2_ppm\n0,250,750,10,600\n"
+            "Time,X_m,Y_m,Z_m,CO2_ppm\n5,250,750,10,600\n")
+    with pytest.raises(InputFileError) as err:
+        fieldlog.parse_log(text, PAPER, name="f.csv")
+    assert "line 3: x_m = 'X_m' is not allowed" in str(err.value), str(err.value)
+    assert "the line repeats the header (logs joined end to end?): remove it" in \
+        str(err.value), str(err.value)
+
+
+def test_seconds_of_the_day_passing_midnight_minutes_apart_are_named():
+    # 86000 s then 100 s is 500 s later over midnight, not only the last seconds of the day:
+    # the hint covers a step back of about a day (within an hour)
+    text = "time,x_m,y_m,z_m,co2_ppm\n86000,250,750,10,600\n100,250,750,10,600\n"
+    with pytest.raises(InputFileError) as err:
+        fieldlog.parse_log(text, PAPER, name="f.csv")
+    assert "seconds of the day start again at midnight: add 86400 to the readings after it" \
+        in str(err.value), str(err.value)
+
+
+def test_a_time_of_day_without_seconds_is_told_it_needs_its_date():
+    # loggers write hh:mm as often as hh:mm:ss: "23:50" had been told only "not a time"
+    text = "time,x_m,y_m,z_m,co2_ppm\n23:50,250,750,10,600\n"
+    with pytest.raises(InputFileError) as err:
+        fieldlog.parse_log(text, PAPER, name="f.csv")
+    assert "a time of day needs its date (2024-06-01T23:50)" in str(err.value), str(err.value)
