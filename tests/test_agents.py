@@ -480,3 +480,28 @@ def test_builtin_is_fluxpilots_package_not_a_name_that_starts_like_it():
     assert not entry("fluxpilotx.agents").builtin
     assert entry("fluxpilot.agents.x").builtin and entry("fluxpilot").builtin
     assert POLICIES["grid"].builtin
+
+
+def test_a_path_of_fractional_or_misshapen_cells_is_refused_not_cut_or_repaired():
+    # a cast had cut 2.7 to 2, a reshape paired an (8, 4) array's columns across rows
+    with pytest.raises(FluxpilotError, match="must be integer cell indices"):
+        PathPolicy(np.column_stack([np.full(16, 2.7), np.full(16, 7.0)]), PAPER)
+    with pytest.raises(FluxpilotError, match=r"shaped \(observations, 2\).*got shape \(8, 4\)"):
+        PathPolicy(np.zeros((8, 4), dtype=int), PAPER)
+    with pytest.raises(FluxpilotError, match=r"cell \(1e\+20, 0\), leaves the grid"):
+        PathPolicy([(1e20, 0)] * 16, PAPER)
+    whole = PathPolicy(np.column_stack([np.full(16, 2.0), np.full(16, 7.0)]), PAPER)
+    assert whole.cells.dtype == np.int64 and whole.cells[0].tolist() == [2, 7]
+
+
+def test_tomax_without_a_footprint_builds_the_paper_worlds_as_optimal_does():
+    # it had built, then failed on its first act with 'NoneType' has no attribute 'shape'
+    from fluxpilot.model.footprint import build_footprint
+
+    dyn = SamplingDynamics(PAPER, reward="crps")
+    state = dyn.reset(3, np.random.default_rng(0), start=(0, 9), flux=250.0)
+    mask = available_actions(state.x, state.y, PAPER.grid.nx, PAPER.grid.ny)
+    own = get_policy("tomax", PAPER, None).act(dyn.observation(state), mask, None)
+    given = get_policy("tomax", PAPER, build_footprint(PAPER)).act(dyn.observation(state), mask,
+                                                                  None)
+    assert np.array_equal(own, given)

@@ -412,3 +412,20 @@ def test_the_survey_view_of_a_known_source_defaults_to_the_papers_reward():
     env.reset(seed=0)
     assert np.isfinite(env.step(4)[1])
     assert DroneSurveyEnv().dynamics.reward.name == "kl-joint"
+
+
+def test_a_reset_mask_of_indices_a_bool_flux_and_a_flux_string_are_refused():
+    # np.asarray(mask, dtype=bool) had read the indices [0, 2, 1, 3] as "all but the first";
+    # True had flown a true flux of 1 and "250" been read as 250
+    env = DroneFluxVectorEnv(num_envs=4)
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="reset_mask must be booleans"):
+        env.reset(options={"reset_mask": [0, 2, 1, 3]})
+    env.reset(options={"reset_mask": np.array([True, False, True, False])})
+    dyn = SamplingDynamics(PAPER, reward="crps")
+    for flux in (True, "250", np.array([True, False])):
+        with pytest.raises(ValueError, match="`flux` must be a number > 0"):
+            DroneFluxVectorEnv(num_envs=2, flux=flux)
+        with pytest.raises(ValueError, match="`flux` must be a number > 0"):
+            dyn.reset(2, np.random.default_rng(0), flux=flux)
+    assert dyn.reset(2, np.random.default_rng(0), flux=np.int64(3)).true_flux.tolist() == [3, 3]

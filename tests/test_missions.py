@@ -399,3 +399,23 @@ def test_a_geojson_plan_names_its_start_as_the_other_outputs_do(tmp_path):
         props = json.loads(out.read_text())["features"][0]["properties"]
         assert props["start"] == [0, 9] and props["start_name"] == name
         assert props["start_cell"] == [1, 1]       # the grid path's own first cell
+
+
+def test_a_mission_draws_its_fence_with_its_plans_own_rotation():
+    # plan_qgc's rotation_deg defaulted to 0 whatever the plan was turned by: a plan turned
+    # 90 degrees had none of its waypoints inside its geofence; a NaN home altitude wrote NaN
+    from dataclasses import replace
+
+    from matplotlib.path import Path as Polygon
+
+    s = replace(PAPER, site=Site(origin_lat_deg=60.0, origin_lon_deg=10.0))
+    plan = flight_plan([(0, 9), (1, 9), (2, 8), (2, 7)], s, rotation_deg=90.0)
+    assert plan.rotation_deg == 90.0
+    fence = plan_qgc(plan, s)["geoFence"]["polygons"][0]["polygon"]
+    assert all(Polygon(fence).contains_point((la, lo)) for la, lo in zip(plan.lat, plan.lon))
+    assert plan_qgc(plan, s, rotation_deg=90.0) == plan_qgc(plan, s)
+    for write in (plan_qgc, plan_kml):
+        with pytest.raises(ValueError, match=r"`rotation_deg` = 0 is not the plan's own 90"):
+            write(plan, s, rotation_deg=0.0)
+    with pytest.raises(ValueError, match="`home_amsl_m` must be a finite altitude"):
+        plan_qgc(plan, s, home_amsl_m=float("nan"))

@@ -160,3 +160,13 @@ def test_the_default_configuration_is_the_conventions():
         == (0.1, 1.0, 1.0, 0.01, 1_500_000)
     # the observation error variance R = s_obs^2 = 30^2 / 12 = 75 ppm^2
     assert SamplingDynamics(PAPER, reward=None).obs_var == pytest.approx(75.0, rel=1e-12)
+
+
+def test_a_q_table_policy_refuses_a_table_without_five_moves():
+    # the compiled greedy pass reads (x, y, t, action) without bounds checks: a table of
+    # three actions had been read into the next time step's entries
+    from fluxpilot.agents.qlearning import QTablePolicy
+
+    for shape in ((10, 10, 16, 3), (10, 10, 16), (10, 10, 0, 5)):
+        with pytest.raises(ValueError, match=r"`q` must be shaped \(nx, ny, T, 5\)"):
+            QTablePolicy(np.zeros(shape))

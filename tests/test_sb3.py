@@ -200,3 +200,16 @@ def test_a_dependency_of_stable_baselines3_that_fails_is_named_not_sb3():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert out.returncode != 0 and "torch" in out.stderr.splitlines()[-1]
     assert "fluxpilot[deep]" not in out.stderr.splitlines()[-1]
+
+
+def test_sb3_actions_that_are_booleans_or_too_few_are_refused():
+    # astype(int64) had read booleans as moves 0 and 1; three actions for four envs failed
+    # in numpy's reshape
+    env = SB3VecEnv(num_envs=4)
+    env.reset()
+    with pytest.raises(ValueError, match="actions must be ints in 0-4"):
+        env.step_async(np.array([True, False, True, False]))
+    with pytest.raises(ValueError, match=r"actions must be one per environment \(4\), got 3"):
+        env.step_async(np.full(3, 4))
+    env.step_async(np.full(4, 4))
+    assert env.step_wait()[0].shape[0] == 4

@@ -1040,3 +1040,19 @@ def test_next_warns_of_a_stability_class_that_is_only_70_percent_sure(tmp_path, 
     err = capsys.readouterr().err
     assert "the next waypoint hangs on the stability class, which the log cannot tell" in err, \
         err
+
+
+def test_infer_flux_refuses_observations_of_a_source_at_an_unknown_cell():
+    # it had used the first candidate's footprint: the prior for a plume seen 12 times at
+    # another candidate, and a false "never crossed the plume"
+    from fluxpilot.config import scenario_from_mapping
+    from fluxpilot.errors import FluxpilotError
+    from fluxpilot.survey.infer import infer_flux, infer_location
+    from fluxpilot.survey.logs import group_readings, parse_log
+
+    s = scenario_from_mapping({"source": {"location": "unknown",
+                                          "candidates": [[6, 3], [1, 8]]}})
+    obs = group_readings(parse_log("x_m,y_m,z_m,co2_ppm\n" + "250,750,10,600\n" * 12, s), s)
+    with pytest.raises(FluxpilotError, match="unknown cell: use infer_location"):
+        infer_flux(obs, s, rng=0)
+    assert infer_location(obs, s).top(1)[0][0] == (1, 8)

@@ -693,3 +693,34 @@ def test_a_time_of_day_without_seconds_is_told_it_needs_its_date():
     with pytest.raises(InputFileError) as err:
         fieldlog.parse_log(text, PAPER, name="f.csv")
     assert "a time of day needs its date (2024-06-01T23:50)" in str(err.value), str(err.value)
+
+
+def test_a_log_built_in_code_gets_the_readers_air_ranges_and_its_wind_in_pairs():
+    # a pressure in Pa given as hPa had made the flux 100 times too high, a temperature in K
+    # as degrees C 1.9 times too low; a wind speed without its direction failed deep in
+    # group_readings, a direction alone was dropped
+    n = 3
+    base = dict(x_m=np.full(n, 250.0), y_m=np.full(n, 750.0), z_m=np.full(n, 10.0),
+                co2_ppm=np.full(n, 600.0))
+    with pytest.raises(ValueError, match="pressure_hpa must be the air pressure in hPa, 300 "
+                       "to 1100: reading 1 is 101325"):
+        fieldlog.FlightLog(**base, pressure_hpa=np.full(n, 101325.0))
+    with pytest.raises(ValueError, match="temperature_c must be the air temperature in "
+                       "degrees C, -80 to 60: reading 1 is 298.15"):
+        fieldlog.FlightLog(**base, temperature_c=np.full(n, 298.15))
+    for wind in ("wind_speed_m_s", "wind_direction_deg"):
+        with pytest.raises(ValueError, match="wind_speed_m_s and wind_direction_deg go "
+                           "together"):
+            fieldlog.FlightLog(**base, **{wind: np.full(n, 3.0)})
+    with pytest.raises(ValueError, match=r"co2_ppm must be shaped \(readings,\), got shape"):
+        fieldlog.FlightLog(250.0, 750.0, 10.0, 600.0)
+    assert len(fieldlog.FlightLog(**base, temperature_c=np.full(n, 20.0),
+                         pressure_hpa=np.full(n, 1000.0))) == n
+
+
+def test_parse_log_names_bytes_and_a_scenarios_name_passed_for_its_arguments():
+    text = "x_m,y_m,z_m,co2_ppm\n250,750,10,600\n"
+    with pytest.raises(TypeError, match="decode bytes first"):
+        fieldlog.parse_log(text.encode(), PAPER)
+    with pytest.raises(TypeError, match="load a named one with fluxpilot.config.load_scenario"):
+        fieldlog.parse_log(text, "paper")

@@ -67,15 +67,27 @@ class PathPolicy(BasePolicy):
 
     def __init__(self, cells, scenario: Scenario, name: str = "path"):
         g, T = scenario.grid, scenario.flight.observations
-        c = np.asarray(cells, dtype=np.int64).reshape(-1, 2)
-        if len(c) != T:
-            raise FluxpilotError(f"the path has {len(c)} observations; the scenario's flight "
+        raw = np.asarray(cells)
+        if raw.size and not (np.issubdtype(raw.dtype, np.integer) or (
+                np.issubdtype(raw.dtype, np.floating) and np.all(np.isfinite(raw))
+                and np.all(raw == np.round(raw)))):
+            # a cast had cut 2.7 down to 2
+            raise FluxpilotError(f"the path's cells must be integer cell indices (x, y), got "
+                                 f"{raw.dtype} values")
+        if raw.size and (raw.ndim != 2 or raw.shape[1] != 2):
+            # a reshape had paired an (8, 4) array's columns across rows
+            raise FluxpilotError(f"the path's cells must be shaped (observations, 2): one "
+                                 f"(x, y) per observation, got shape {raw.shape}")
+        if len(raw) != T:
+            raise FluxpilotError(f"the path has {len(raw)} observations; the scenario's flight "
                                  f"takes {T} (flight.observations): give exactly {T} cells")
-        off = moves.off_grid(c, g.nx, g.ny)
+        off = moves.off_grid(raw, g.nx, g.ny)        # before the cast, which wraps 1e20
         if off.any():
             n = int(np.argmax(off))
-            raise FluxpilotError(f"observation {n + 1} of the path, cell ({c[n, 0]}, {c[n, 1]}), "
-                                 f"leaves the grid: 0 <= x < {g.nx}, 0 <= y < {g.ny}")
+            raise FluxpilotError(f"observation {n + 1} of the path, cell ({raw[n, 0]:g}, "
+                                 f"{raw[n, 1]:g}), leaves the grid: 0 <= x < {g.nx}, "
+                                 f"0 <= y < {g.ny}")
+        c = raw.astype(np.int64)
         self.cells = c
         self.name = name
         self._ny = g.ny
@@ -222,6 +234,8 @@ def _grid(scenario: Scenario, footprint: Footprint):
 
 @register_policy("tomax", "follow the plume to the cell of highest expected concentration")
 def _tomax(scenario: Scenario, footprint: Footprint | None):
+    if footprint is None:        # the paper's world, but no footprint given (as optimal)
+        footprint = scenario_footprint(scenario)
     return PlumeFollower(footprint, scenario.candidate_cells[0])
 
 

@@ -280,7 +280,13 @@ class QTablePolicy(BasePolicy):
     cell_and_time_only = True
 
     def __init__(self, q: np.ndarray, name: str = "qlearning"):
-        self.q = np.ascontiguousarray(q, dtype=float)
+        q = np.ascontiguousarray(q, dtype=float)
+        # the compiled greedy pass indexes (x, y, t, action) without bounds checks: a table
+        # of 3 actions had been read into the next time step's entries, one of 1 past its end
+        if q.ndim != 4 or q.shape[3] != 5 or 0 in q.shape:
+            raise ValueError(f"`q` must be shaped (nx, ny, T, 5): one value per cell, "
+                             f"observation and move, got shape {q.shape}")
+        self.q = q
         self.name = name
 
     def act(self, observation: Observation, action_mask, rng):

@@ -343,6 +343,10 @@ class SamplingDynamics:
             else:
                 true_flux = rng.uniform(tr.flux_min, tr.flux_max, size=n)
         else:
+            if np.asarray(flux).dtype.kind not in "iuf":
+                # True had flown a flux of 1, "250" been read as 250
+                raise ValueError(f"`flux` must be a number > 0 (mg m^-2 s^-1) or one per "
+                                 f"flight, got {flux!r}")
             true_flux = _per_flight("flux", flux, n, (), float).copy()
             ok = np.isfinite(true_flux) & (true_flux > 0)
             if not ok.all():     # a prior's draws may pass the command line's 1e9 cap

@@ -85,6 +85,10 @@ def _flux_arg(flux):
     one per flight, whose count the dynamics check)."""
     if flux is None or (isinstance(flux, str) and flux == "prior"):
         return flux
+    if isinstance(flux, (str, bytes, bool, np.bool_)) or np.asarray(flux).dtype.kind in "bUSO":
+        # True had flown a flux of 1, "250" been read as 250
+        raise ValueError(f"`flux` must be a number > 0 (mg m^-2 s^-1) or one per flight, "
+                         f"\"prior\" or None, got {flux!r}")
     try:
         v = np.asarray(flux, dtype=float)
     except (TypeError, ValueError):
@@ -348,7 +352,12 @@ class DroneFluxVectorEnv(_FlightsView, VectorEnv):
             self._state = self._new_flights(self.num_envs, options)
             self._autoreset[:] = False
         else:
-            mask = np.asarray(mask, dtype=bool)
+            raw = np.asarray(mask)
+            if raw.dtype != bool:
+                # a cast had read the indices [0, 2, 1, 3] as "every flight but the first"
+                raise ValueError(f"reset_mask must be booleans, one per environment (which "
+                                 f"to reset), got {raw.dtype} values")
+            mask = raw
             if mask.shape != (self.num_envs,):
                 raise ValueError(f"reset_mask must be shaped ({self.num_envs},)")
             if mask.any():

@@ -108,10 +108,14 @@ class SB3VecEnv(VecEnv):
 
     def step_async(self, actions: np.ndarray) -> None:
         a = np.asarray(actions)
-        if a.dtype.kind == "f" and np.any(a != np.round(a)):
-            # a cast would truncate them (2.7 became move 2); the native env refuses them
+        if (a.dtype.kind == "f" and np.any(a != np.round(a))) or a.dtype.kind not in "iuf":
+            # a cast would truncate them (2.7 became move 2) or read booleans as moves 0
+            # and 1; the native env refuses them
             raise ValueError(f"actions must be ints in 0-4 (the action space), got "
                              f"{a.reshape(-1)[:8].tolist()}")
+        if a.size != self.num_envs:
+            raise ValueError(f"actions must be one per environment ({self.num_envs}), got "
+                             f"{a.size}")
         self._actions = a.astype(np.int64).reshape(self.num_envs)
 
     def step_wait(self):

@@ -461,6 +461,10 @@ def infer_flux(obs: Observations, scenario: Scenario, *,
     n = len(obs)
     if n < 1:
         raise FluxpilotError("no observations to assimilate")
+    if obs.footprints is not None or not s.source.known:
+        # obs.footprint is then the first candidate's: the flux of a source in cell (0, 0)
+        # (or wherever the list starts), the prior where the plume was elsewhere
+        raise FluxpilotError("the scenario's source is at an unknown cell: use infer_location")
     lo, hi = _prior_range(s)
     p, b = s.prior, s.weather.background_ppm
     c = np.asarray(obs.obs_ppm, dtype=float)

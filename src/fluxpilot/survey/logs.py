@@ -235,6 +235,9 @@ class FlightLog:
             if v is None:
                 continue
             a = np.asarray(v, dtype=float)
+            if n is None and a.ndim != 1:
+                raise ValueError(f"FlightLog.{name} must be shaped (readings,), got shape "
+                                 f"{a.shape}")
             n = a.size if n is None else n
             if a.ndim != 1 or a.size != n:
                 raise ValueError(f"FlightLog.{name} must be shaped (readings,) like co2_ppm "
@@ -250,6 +253,19 @@ class FlightLog:
             if a is not None and not np.all(ok(a)):
                 raise ValueError(f"FlightLog.{name} must be {what}: reading "
                                  f"{int(np.flatnonzero(~ok(a))[0]) + 1} is {float(a[~ok(a)][0]):g}")
+        # the readers' ranges of the air: a pressure in Pa given as hPa had made the flux
+        # 100 times too high, a temperature in K as degrees C 1.9 times too low
+        for name, (lo, hi, unit) in _AIR.items():
+            a = getattr(self, name)
+            bad = None if a is None else np.flatnonzero((a < lo) | (a > hi))
+            if bad is not None and bad.size:
+                raise ValueError(f"FlightLog.{name} must be the {_MEANING[name]} in {unit}, "
+                                 f"{lo:g} to {hi:g}: reading {int(bad[0]) + 1} is "
+                                 f"{float(a[bad[0]]):g}")
+        if (self.wind_speed_m_s is None) != (self.wind_direction_deg is None):
+            # a speed alone had failed deep in group_readings, a direction alone been dropped
+            raise ValueError("FlightLog.wind_speed_m_s and wind_direction_deg go together: "
+                             "give both (the measured wind) or neither (the scenario's)")
 
     def __len__(self) -> int:
         return int(self.co2_ppm.size)
@@ -696,6 +712,9 @@ def parse_log(text: str, scenario: Scenario, *, name: str = "<flight log>",
     ------
     InputFileError
         Naming ``name``, the 1-based line, the column, the value and what is allowed.
+    TypeError
+        ``text`` is not a str (bytes: decode them) or ``scenario`` not a Scenario (a
+        name: :func:`~fluxpilot.config.load_scenario`).
 
     Examples
     --------
@@ -704,6 +723,14 @@ def parse_log(text: str, scenario: Scenario, *, name: str = "<flight log>",
     >>> len(log), float(log.co2_ppm.mean())
     (2, 605.25)
     """
+    if not isinstance(text, str):
+        raise TypeError(f"`text` must be the log's text (str), got {type(text).__name__}"
+                        + ("; decode bytes first, e.g. data.decode('utf-8-sig')"
+                           if isinstance(text, (bytes, bytearray)) else ""))
+    if not isinstance(scenario, Scenario):
+        raise TypeError(f"`scenario` must be a Scenario, got {type(scenario).__name__}"
+                        + ("; load a named one with fluxpilot.config.load_scenario"
+                           if isinstance(scenario, str) else ""))
     if text.startswith("\ufeff"):
         text = text[1:]
     text, cut_line = _without_cut_line(text)

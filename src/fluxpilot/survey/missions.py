@@ -40,6 +40,7 @@ Altitudes are ``relativeToGround``.
 
 from __future__ import annotations
 
+import math
 import xml.etree.ElementTree as ET
 
 import numpy as np
@@ -115,7 +116,18 @@ def _item(jump_id: int, command: int, frame: int, params: list, altitude: float 
     return item
 
 
-def plan_qgc(plan: FlightPlan, scenario: Scenario, *, rotation_deg: float = 0.0,
+def _plan_rotation(plan: FlightPlan, rotation_deg: float | None) -> float:
+    """The plan's rotation (degrees); a ValueError where ``rotation_deg`` is given and
+    another: the outline would be turned away from the waypoints."""
+    own = float(getattr(plan, "rotation_deg", 0.0))
+    if rotation_deg is not None and float(rotation_deg) != own:
+        raise ValueError(f"`rotation_deg` = {rotation_deg:g} is not the plan's own "
+                         f"{own:g} degrees (flight_plan's rotation_deg): its waypoints' lon/lat "
+                         "were turned by that; leave rotation_deg out")
+    return own
+
+
+def plan_qgc(plan: FlightPlan, scenario: Scenario, *, rotation_deg: float | None = None,
              home_amsl_m: float = 0.0, ground_station: str = "fluxpilot") -> dict:
     """A flight plan as a QGroundControl Plan file (JSON object; see the module notes).
 
@@ -130,8 +142,10 @@ def plan_qgc(plan: FlightPlan, scenario: Scenario, *, rotation_deg: float = 0.0,
         origin, turned by ``rotation_deg``).
     scenario : Scenario
         Gives the speed and the grid for the geofence.
-    rotation_deg : float
-        Bearing of the grid's +y axis (degrees clockwise from north), as for the plan.
+    rotation_deg : float, optional
+        Bearing of the grid's +y axis (degrees clockwise from north): the plan's own
+        (:attr:`FlightPlan.rotation_deg`), which another is refused for (the geofence drawn
+        turned otherwise had held none of the waypoints).
     home_amsl_m : float
         Altitude of the take-off point above mean sea level (m), for the planned home
         position shown by QGroundControl; the mission's altitudes are relative to home.
@@ -141,7 +155,8 @@ def plan_qgc(plan: FlightPlan, scenario: Scenario, *, rotation_deg: float = 0.0,
     Raises
     ------
     ValueError
-        The plan has no lon/lat.
+        The plan has no lon/lat, ``rotation_deg`` is not the plan's, or ``home_amsl_m`` is
+        not finite.
     ScenarioError
         The plan flies at 0 m: PX4 rejects a mission whose take-off is not above home.
 
@@ -156,6 +171,9 @@ def plan_qgc(plan: FlightPlan, scenario: Scenario, *, rotation_deg: float = 0.0,
     [(22, 0), (178, 1), (16, 120.0), (16, 240.0), (20, 0)]
     """
     _need_lonlat(plan)
+    rotation_deg = _plan_rotation(plan, rotation_deg)
+    if not math.isfinite(float(home_amsl_m)):        # strict JSON has no NaN
+        raise ValueError(f"`home_amsl_m` must be a finite altitude (m), got {home_amsl_m!r}")
     lat = [round(float(v), 7) for v in plan.lat]
     lon = [round(float(v), 7) for v in plan.lon]
     z = [round(float(v), 3) for v in plan.z_m]
@@ -211,7 +229,7 @@ def _coords(lon, lat, alt) -> str:
                     for o, a, z in zip(lon, lat, alt))
 
 
-def plan_kml(plan: FlightPlan, scenario: Scenario, *, rotation_deg: float = 0.0,
+def plan_kml(plan: FlightPlan, scenario: Scenario, *, rotation_deg: float | None = None,
              name: str = "fluxpilot flight plan", description: str = "") -> str:
     """A flight plan as KML 2.2 text for Google Earth (see the module notes).
 
@@ -221,15 +239,16 @@ def plan_kml(plan: FlightPlan, scenario: Scenario, *, rotation_deg: float = 0.0,
         With lon/lat.
     scenario : Scenario
         Gives the grid's outline.
-    rotation_deg : float
-        Bearing of the grid's +y axis (degrees clockwise from north), as for the plan.
+    rotation_deg : float, optional
+        Bearing of the grid's +y axis (degrees clockwise from north): the plan's own, which
+        another is refused for (as :func:`plan_qgc`).
     name, description : str
         Of the KML document.
 
     Raises
     ------
     ValueError
-        The plan has no lon/lat.
+        The plan has no lon/lat, or ``rotation_deg`` is not the plan's.
 
     Examples
     --------
@@ -243,6 +262,7 @@ def plan_kml(plan: FlightPlan, scenario: Scenario, *, rotation_deg: float = 0.0,
     2
     """
     _need_lonlat(plan)
+    rotation_deg = _plan_rotation(plan, rotation_deg)
     ET.register_namespace("", KML_NAMESPACE)
     root = ET.Element(f"{{{KML_NAMESPACE}}}kml")
     doc = _kml(root, "Document")

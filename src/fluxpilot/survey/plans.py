@@ -62,6 +62,9 @@ class FlightPlan:
         Observations to take at the waypoint (``hover_s / sampling_time_s``).
     lon, lat : ndarray or None
         WGS84 degrees, when the scenario has a site origin.
+    rotation_deg : float
+        Bearing of the grid's +y axis (degrees clockwise from north) the lon/lat were turned
+        by; the mission writers draw the grid's outline with it.
     """
 
     cell: np.ndarray
@@ -73,6 +76,7 @@ class FlightPlan:
     observations: np.ndarray
     lon: np.ndarray | None = None
     lat: np.ndarray | None = None
+    rotation_deg: float = 0.0
 
     def __len__(self) -> int:
         return int(self.arrival_s.size)
@@ -164,7 +168,8 @@ def flight_plan(cells, scenario: Scenario, *, rotation_deg: float = 0.0) -> Flig
     z = np.full(x.size, scenario.grid.altitude_m)
     return FlightPlan(cell=cells[first], x_m=x, y_m=y, z_m=z,
                       arrival_s=arrival[first], hover_s=np.bincount(way, weights=hover),
-                      observations=np.bincount(way).astype(np.int64), lon=lon, lat=lat)
+                      observations=np.bincount(way).astype(np.int64), lon=lon, lat=lat,
+                      rotation_deg=float(rotation_deg))
 
 
 @dataclass(frozen=True)
