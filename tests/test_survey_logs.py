@@ -724,3 +724,52 @@ def test_parse_log_names_bytes_and_a_scenarios_name_passed_for_its_arguments():
         fieldlog.parse_log(text.encode(), PAPER)
     with pytest.raises(TypeError, match="load a named one with fluxpilot.config.load_scenario"):
         fieldlog.parse_log(text, "paper")
+
+
+def _simulated_text(seed: int = 3) -> str:
+    from fluxpilot.model.footprint import build_footprint
+    from fluxpilot.survey.simulate import simulate_log
+
+    cells = [(0, 9), (1, 9), (1, 8), (2, 8), (2, 7), (2, 7)] + [(3, 7)] * 10
+    log = simulate_log(cells, PAPER, build_footprint(PAPER), flux=250.0, rng=seed)
+    return fieldlog.format_log(log, decimals=fieldlog.ppm_decimals(PAPER.sensor.noise_sd_ppm))
+
+
+def test_readings_repeated_by_a_stuck_sensor_or_a_doubled_logger_are_warned_of():
+    # 30 identical readings over the plume had given a flux of 24 for a true 250, warned
+    # only that the log never crossed the plume; rows written twice halve the interval
+    from fluxpilot.survey.infer import infer_flux
+
+    text = _simulated_text()
+    lines = text.splitlines(keepends=True)
+    assert fieldlog.group_readings(fieldlog.parse_log(text, PAPER), PAPER).repeats is None
+    c = lines[0].strip().split(",").index("co2_ppm")
+    stuck = lines[:1] + [lines[i] if not 61 <= i < 91 else ",".join(
+        lines[i].rstrip("\n").split(",")[:c] + [lines[60].rstrip("\n").split(",")[c]]
+        + lines[i].rstrip("\n").split(",")[c + 1:]) + "\n" for i in range(1, len(lines))]
+    obs = fieldlog.group_readings(fieldlog.parse_log("".join(stuck), PAPER, name="s.csv"),
+                                  PAPER)
+    rep = obs.repeats
+    assert (rep.readings, rep.run, rep.first_line, rep.last_line) == (30, 31, 61, 91)
+    said = [w for w in infer_flux(obs, PAPER, rng=0).warnings if "repeat the reading" in w]
+    assert len(said) == 1 and "the longest run 31 readings of" in said[0] \
+        and "lines 61 to 91" in said[0]
+    # the flight as it was after five observations (lines 2 to 61) holds only the run's first
+    # reading, after six (to line 73) twelve of its repeats
+    assert obs.head(5).repeats is None
+    assert (obs.head(6).repeats.readings, obs.head(6).repeats.last_line) == (12, 73)
+    doubled = lines[:1] + [row for row in lines[1:] for _ in (0, 1)]
+    rep = fieldlog.group_readings(fieldlog.parse_log("".join(doubled), PAPER), PAPER).repeats
+    assert rep.readings == len(lines) - 1 and rep.run == 2
+
+
+def test_repeats_a_coarse_sensor_writes_are_not_taken_for_a_stuck_one():
+    # a sensor of sd 0.5 ppm written to whole ppm repeats its readings often, by chance
+    from fluxpilot.model.footprint import build_footprint
+    from fluxpilot.survey.simulate import simulate_log
+
+    s = replace(PAPER, sensor=replace(PAPER.sensor, noise_sd_ppm=0.5))
+    log = simulate_log([(3, 7)] * 16, s, build_footprint(s), flux=250.0, rng=1)
+    text = fieldlog.format_log(log, decimals=0)
+    obs = fieldlog.group_readings(fieldlog.parse_log(text, s), s)
+    assert obs.repeats is None and np.any(np.diff(fieldlog.parse_log(text, s).co2_ppm) == 0)

@@ -65,6 +65,10 @@ Design notes:
     (a cell centre at the flight altitude) ever does
     (:class:`~fluxpilot.survey.logs.NearField`): close to a ground-level source the
     point-source plume diverges and those readings decide the estimate.
+  - *repeats*: readings that repeat the one before them exactly, in runs too long (or too
+    many in all) for new readings of the log's noise at its resolution
+    (:class:`~fluxpilot.survey.logs.Repeats`): a stuck sensor, a logger faster than its
+    sensor, rows written twice.
   - *units*: readings that look like a mole fraction or a percentage (a median below 1
     against a background of 100 ppm or more), or, when the model does not fit, a mass
     concentration in mg m^-3 (their lowest tenth within 15 % of the background's mg m^-3 at
@@ -320,13 +324,16 @@ def _height_warnings(obs: Observations, scenario: Scenario) -> list[str]:
 def log_warnings(obs: Observations, scenario: Scenario) -> list[str]:
     """Warnings about how the log was flown, shared by the flux and the location inference
     and by ``next``, which steers by the same footprints:
-    readings in a source's near field, readings away from the flight altitude (their heights
-    set the footprints), readings at a floor of 0 ppm, and observations in
+    readings in a source's near field, readings that repeat the one before them in runs too
+    long for new readings (a stuck sensor), readings away from the flight altitude (their
+    heights set the footprints), readings at a floor of 0 ppm, and observations in
     winds too light for a plume (the log's measured wind, or the scenario's steady one that
     the plume used without it)."""
     from fluxpilot.config.distributions import Distribution
 
     out = [] if obs.near_field is None else [obs.near_field.describe()]
+    if obs.repeats is not None:
+        out.append(obs.repeats.describe())
     out.extend(_height_warnings(obs, scenario))
     if obs.zero_readings:
         out.append(f"{obs.zero_readings} of {int(np.sum(obs.readings))} readings are exactly "

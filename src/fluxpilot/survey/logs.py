@@ -113,7 +113,8 @@ from fluxpilot.survey.geo import lonlat_to_local
 __all__ = ["COLUMNS", "LOG_HINTS", "MAX_ALTITUDE_M", "MAX_LOG_SPAN_S", "MAX_PPM",
            "MAX_STEP_OBSERVATIONS", "MAX_VISIT_FLIGHTS", "MAX_WIND_M_S", "MIN_READING_STEP_S",
            "MIN_SIGMA_PPM",
-           "PAUSE_STEPS", "NEAR_FIELD_RATIO", "FlightLog", "NearField", "Observations",
+           "PAUSE_STEPS", "NEAR_FIELD_RATIO", "REPEAT_CHANCE", "FlightLog", "NearField",
+           "Observations", "Repeats",
            "format_log", "group_readings", "no_stability_class", "parse_log", "ppm_decimals",
            "read_log", "readings_per_observation", "write_log"]
 
@@ -392,6 +393,133 @@ class NearField:
                 f"fix?) or leave {'it' if one else 'them'} out")
 
 
+REPEAT_CHANCE = 1e-6
+"""Readings that repeat the one before them exactly are warned of (:class:`Repeats`) where
+the chance of so many repeats in a run, for new readings of the log's noise at its
+resolution, times the log's readings, is below this."""
+
+
+@dataclass(frozen=True)
+class Repeats:
+    """Readings that repeat the reading before them exactly, in runs too long for a sensor's
+    new readings (:func:`group_readings`).
+
+    A reading of noise sd ``sd`` written at a resolution of ``q`` ppm equals the one before
+    it with a chance of at most ``q / (sd sqrt(2 pi))`` (the largest probability of a bin of
+    a normal density; a plume only spreads the readings further), so ``r`` readings in a row
+    at most that to the power ``r - 1``. A run whose chance, times the log's readings, is
+    below :data:`REPEAT_CHANCE` is a sensor that stopped updating; so are more repeats in all
+    than that chance allows (binomially, at the largest chance of a repeat): a logger faster
+    than its sensor, or rows written twice: the noise model counts each as a new reading, so the
+    interval comes out too narrow (and a stuck value biases the flux). The resolution is the
+    smallest gap between the log's distinct readings (at least the true one, which keeps the
+    test conservative); a log of fewer than two distinct readings is not tested. Readings of
+    exactly 0 ppm are a floor, warned of on their own.
+
+    Attributes
+    ----------
+    readings : int
+        How many readings repeat the one before them within such runs.
+    run : int
+        Readings in the longest such run (its first included).
+    value : float
+        Their reading (ppm).
+    first_line, last_line : int or None
+        The longest run's lines in the log's file (None for a log made in code).
+    resolution_ppm, sd_ppm : float
+        The log's resolution and the run's noise sd, for the warning.
+    line_name : str
+        What the lines count (:attr:`FlightLog.line_name`).
+    flagged : dict of ndarray or None
+        Each repeat's ``observation`` index, ``run`` (the index of its run's first reading),
+        ``line`` (-1 for none), ``first_line`` (its run's) and ``value``: what :meth:`head`
+        cuts.
+    """
+
+    readings: int
+    run: int
+    value: float
+    first_line: int | None
+    last_line: int | None
+    resolution_ppm: float
+    sd_ppm: float
+    line_name: str = "line"
+    flagged: dict | None = field(default=None, compare=False, repr=False)
+
+    @classmethod
+    def of(cls, flagged: dict, resolution_ppm: float, sd_ppm: float,
+           line_name: str = "line") -> "Repeats | None":
+        """The repeats ``flagged`` (as the attribute); None if none."""
+        if not flagged["run"].size:
+            return None
+        runs, counts = np.unique(flagged["run"], return_counts=True)
+        longest = runs[int(np.argmax(counts))]
+        at = np.flatnonzero(flagged["run"] == longest)
+        first, last = int(flagged["first_line"][at[0]]), int(flagged["line"][at[-1]])
+        return cls(readings=int(flagged["run"].size), run=int(at.size) + 1,
+                   value=float(flagged["value"][at[0]]),
+                   first_line=None if first < 0 else first, last_line=None if last < 0 else last,
+                   resolution_ppm=resolution_ppm, sd_ppm=sd_ppm, line_name=line_name,
+                   flagged=flagged)
+
+    def head(self, n: int) -> "Repeats | None":
+        """The repeats in the first ``n`` observations (None if none)."""
+        if self.flagged is None:
+            return self
+        keep = self.flagged["observation"] < n
+        return Repeats.of({k: v[keep] for k, v in self.flagged.items()}, self.resolution_ppm,
+                          self.sd_ppm, self.line_name)
+
+    def describe(self) -> str:
+        """The warning, in words."""
+        where = (f", {self.line_name}s {self.first_line} to {self.last_line}"
+                 if self.first_line is not None else "")
+        return (f"{self.readings} readings repeat the reading before them exactly (the longest "
+                f"run {self.run} readings of {self.value:.6g} ppm{where}): new readings of a "
+                f"noise sd of {self.sd_ppm:.3g} ppm, written to {self.resolution_ppm:.3g} ppm "
+                "or finer, all but never do. A sensor that stopped updating, a logger faster "
+                "than its sensor or rows written twice repeat them, and the noise model counts "
+                "each as a new reading: the interval comes out too narrow (a stuck value also "
+                "biases the flux). Leave the repeats out, or log at the sensor's own rate")
+
+
+def _repeats(log: "FlightLog", sd: np.ndarray, obs: np.ndarray) -> Repeats | None:
+    """:class:`Repeats` of a log's readings (in the order logged), each of noise sd ``sd``
+    (readings,) and in observation ``obs`` (readings,)."""
+    from scipy import stats
+
+    c = np.asarray(log.co2_ppm, dtype=float)
+    distinct = np.unique(c)
+    if distinct.size < 2:
+        return None
+    q = float(np.min(np.diff(distinct)))
+    same = np.zeros(c.size, dtype=bool)
+    same[1:] = (c[1:] == c[:-1]) & (c[1:] != 0.0)
+    if not same.any():
+        return None
+    # each run's first reading: where a repeat follows a reading that is none
+    start = np.flatnonzero(same & ~np.concatenate(([False], same[:-1]))) - 1
+    run_of = np.maximum.accumulate(np.where(~same, np.arange(c.size), 0))
+    # ln of the chance of each repeat under the noise model, summed over its run
+    ln_p = np.log(np.minimum(1.0, q / (sd * math.sqrt(2.0 * math.pi))))
+    ln_run = np.bincount(run_of[same], weights=ln_p[same], minlength=c.size)
+    bad = ln_run[start] + math.log(c.size) < math.log(REPEAT_CHANCE)
+    flagged = same & np.isin(run_of, start[bad])
+    # short runs, too many of them: every row written twice is 1 repeat in 2 readings
+    if stats.binom.sf(int(same.sum()) - 1, c.size - 1,
+                      math.exp(float(ln_p.max()))) < REPEAT_CHANCE:
+        flagged = same
+    if not flagged.any():
+        return None
+    lines = (np.full(c.size, -1, dtype=np.int64) if log.line is None
+             else np.asarray(log.line, dtype=np.int64))
+    runs = run_of[flagged]
+    sd_run = float(np.median(sd[flagged]))
+    return Repeats.of({"observation": obs[flagged], "run": runs, "line": lines[flagged],
+                       "first_line": lines[runs], "value": c[flagged]}, q, sd_run,
+                      log.line_name)
+
+
 @dataclass(frozen=True)
 class Observations:
     """Readings averaged per waypoint visit; all arrays shape (observations,).
@@ -448,6 +576,8 @@ class Observations:
     zero_counts: np.ndarray | None = None
     """(observations,) how many of each observation's readings are exactly 0 ppm (they sum
     to ``zero_readings``). None where not built by :func:`group_readings`."""
+    repeats: Repeats | None = None
+    """Readings that repeat the one before them in runs too long for new readings."""
     scatter_chi2: np.ndarray | None = None
     """(observations,) the sum over each observation's readings of ((reading - the
     observation's mean) / the reading's sd)^2: where the noise model holds, a chi-square of
@@ -493,6 +623,7 @@ class Observations:
         out = {f.name: cut(getattr(self, f.name)) for f in fields(self)}
         # the readings' diagnostics of the observations kept, not the whole log's
         out["near_field"] = None if self.near_field is None else self.near_field.head(n)
+        out["repeats"] = None if self.repeats is None else self.repeats.head(n)
         if self.zero_counts is not None:
             out["zero_readings"] = int(self.zero_counts[:n].sum())
         return replace(self, **out)
@@ -1126,6 +1257,7 @@ def group_readings(log: FlightLog, scenario: Scenario) -> Observations:
         footprints=footprints, wind_speed_m_s=speed, wind_direction_deg=direction,
         near_field=near, plume_speed_m_s=plume_speed, plume_direction_deg=plume_dir,
         per_observation=per, zero_readings=int(zeros.sum()), zero_counts=zeros,
+        repeats=_repeats(log, sd, obs),
         scatter_chi2=np.bincount(obs, weights=w * (log.co2_ppm - mean[obs]) ** 2, minlength=m),
     )
 
