@@ -166,3 +166,38 @@ def test_a_read_only_install_and_home_cache_the_kernels_in_the_temporary_folder(
     monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path / "mine"))   # the user's choice
     writable[str(home / "numba")] = False
     assert fluxpilot._numba_cache_dir() is None
+
+
+def test_an_unwritable_numba_cache_dir_or_an_empty_xdg_cache_home_falls_back(tmp_path,
+                                                                              monkeypatch):
+    # a NUMBA_CACHE_DIR that cannot be written had turned the fallback off: every command,
+    # --help too, ended in numba's "no locator available" traceback at import; an empty
+    # XDG_CACHE_HOME, which numba reads as the relative folder ./numba, had the kernels
+    # written into the folder the command ran in (a traceback where that was read-only)
+    import atexit
+    import os
+    import tempfile
+
+    import fluxpilot
+
+    real = os.access
+    pkg = os.path.dirname(fluxpilot.__file__)
+    blocked = {pkg, str(tmp_path / "shared")}
+    (tmp_path / "shared").mkdir()
+    monkeypatch.setattr(os, "access", lambda p, mode: False if str(p) in blocked
+                        else real(p, mode))
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    own = str(tmp_path / f"fluxpilot-numba-{os.getuid()}")
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path / "shared"))
+    with pytest.warns(RuntimeWarning, match="shared cannot be written"):
+        assert fluxpilot._numba_cache_dir() == own
+    monkeypatch.delenv("NUMBA_CACHE_DIR")
+    monkeypatch.setenv("XDG_CACHE_HOME", "")
+    monkeypatch.chdir(tmp_path)
+    assert fluxpilot._numba_cache_dir() == own and not (tmp_path / "numba").exists()
+    # a private folder (another user holds the name) serves no later run: removed at exit
+    os.chmod(own, 0o777)
+    registered = []
+    monkeypatch.setattr(atexit, "register", lambda *a, **kw: registered.append(a))
+    private = fluxpilot._numba_cache_dir()
+    assert private != own and registered and registered[0][1] == private

@@ -37,17 +37,30 @@ def _numba_cache_dir() -> str | None:
     an image is run as another user) takes the cache. Then a folder of the temporary
     directory does, unless ``NUMBA_CACHE_DIR`` says where: this user's own
     ``fluxpilot-numba-UID`` (mode 0700), or where another user holds that name (numba's
-    index files are pickles, which must not come from them) a fresh private one."""
-    if _os.environ.get("NUMBA_CACHE_DIR") or _os.access(_os.path.dirname(__file__), _os.W_OK):
-        return None
-    user = _os.path.join(_os.environ.get("XDG_CACHE_HOME")
-                         or _os.path.join(_os.path.expanduser("~"), ".cache"), "numba")
-    try:
-        _os.makedirs(user, exist_ok=True)
-        if _os.access(user, _os.W_OK):
+    index files are pickles, which must not come from them) a fresh private one, removed
+    at exit. A ``NUMBA_CACHE_DIR`` that cannot be written (numba raises at import for it
+    too, even where the install could take the cache) is replaced by that folder, with a
+    warning."""
+    import warnings
+
+    asked = _os.environ.get("NUMBA_CACHE_DIR")
+    if asked:
+        if _writable(asked):
             return None
-    except OSError:
-        pass
+        warnings.warn(f"NUMBA_CACHE_DIR={asked} cannot be written, which numba needs of its "
+                      "kernel cache: fluxpilot caches its kernels in the temporary directory "
+                      "instead", RuntimeWarning, stacklevel=2)
+    elif _os.access(_os.path.dirname(__file__), _os.W_OK):
+        return None
+    else:
+        # numba's own user folder; an empty XDG_CACHE_HOME it reads as the relative path
+        # "numba", in whatever folder the command runs in
+        xdg = _os.environ.get("XDG_CACHE_HOME")
+        base = (_os.path.join(_os.path.expanduser("~"), ".cache") if xdg is None else xdg)
+        if _os.path.isabs(base) and _writable(_os.path.join(base, "numba")):
+            return None
+    import atexit
+    import shutil
     import stat
     import tempfile
 
@@ -60,7 +73,19 @@ def _numba_cache_dir() -> str | None:
             return path
     except OSError:
         pass
-    return tempfile.mkdtemp(prefix="fluxpilot-numba-")
+    private = tempfile.mkdtemp(prefix="fluxpilot-numba-")
+    # nothing of it can serve a later run: a folder left per run would pile up
+    atexit.register(shutil.rmtree, private, ignore_errors=True)
+    return private
+
+
+def _writable(path: str) -> bool:
+    """Whether the folder ``path`` exists, or can be made, and can be written."""
+    try:
+        _os.makedirs(path, exist_ok=True)
+    except OSError:
+        return False
+    return _os.access(path, _os.W_OK)
 
 
 _cache = _numba_cache_dir()
