@@ -591,15 +591,17 @@ def test_folder_checkpoint_resume_is_bit_identical(tmp_path):
     assert not (tmp_path / "b" / "checkpoint.npz").exists()
 
 
-def _interrupted_ppo(path, **settings) -> RunFolder:
-    """A PPO run folder stopped after 1,024 of 1,536 episodes, its checkpoint written."""
-    cfg = ppo.PPOConfig(episodes=1536, flights=512, seed=6, **settings)
+def _interrupted_ppo(path, *, cfg=None, every: int = 512, stops: int = 2,
+                     **settings) -> RunFolder:
+    """A PPO run folder stopped at its ``stops``-th checkpoint every ``every`` episodes, the
+    checkpoint written: by default after 1,024 of 1,536 episodes."""
+    cfg = cfg or ppo.PPOConfig(episodes=1536, flights=512, seed=6, **settings)
     folder = RunFolder(path)
     with folder.lock():
         start = open_neural_training(folder, "ppo", scenario=SMALL, config=cfg)
         with pytest.raises(ppo.TrainingInterrupted):
-            run_neural_training(folder, "ppo", SMALL, cfg, None, checkpoint_every=512,
-                                run_id=start.run_id, stop=_StopAfter(2))
+            run_neural_training(folder, "ppo", SMALL, cfg, None, checkpoint_every=every,
+                                run_id=start.run_id, stop=_StopAfter(stops))
     return folder
 
 
@@ -1199,13 +1201,8 @@ def test_a_batch_with_a_few_percent_of_nonfinite_beliefs_stops_the_training():
 def test_a_checkpoint_counting_more_iterations_than_episodes_done_is_refused(tmp_path):
     # a PPO iteration trains at least one episode: iterations = done + 1 is a hand-edited or
     # damaged counter, refused as one line, not taken for any count up to 2**62
-    cfg = ppo.PPOConfig(episodes=256, flights=64, seed=0, hidden=(8, 8))
-    folder = RunFolder(tmp_path / "b")
-    with folder.lock():
-        start = open_neural_training(folder, "ppo", scenario=SMALL, config=cfg)
-        with pytest.raises(ppo.TrainingInterrupted):
-            run_neural_training(folder, "ppo", SMALL, cfg, None, checkpoint_every=64,
-                                run_id=start.run_id, stop=_StopAfter(1))
+    folder = _interrupted_ppo(tmp_path / "b", every=64, stops=1, cfg=ppo.PPOConfig(
+        episodes=256, flights=64, seed=0, hidden=(8, 8)))
     ck = tmp_path / "b" / "checkpoint.npz"
     original = dict(np.load(ck))
     meta = json.loads(str(original["meta"]))
