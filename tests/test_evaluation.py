@@ -244,5 +244,8 @@ def test_a_fractional_start_or_a_flux_array_is_refused_and_a_start_name_is_taken
         fly_one(pol, dyn, (0, 9), flux="prio", rng=rng)
     with pytest.raises(ValueError, match="`flights` must be an integer >= 1, got 2.5"):
         fly_paths(pol, dyn, (0, 9), 2.5, flux=250.0, rng=rng)
+    # a start of whole floats and a flux array of one flight's, as before
+    assert rollout(pol, dyn, (0.0, 9.0), flux=np.array([250.0]), rng=rng) == rollout(
+        pol, dyn, (0, 9), flux=250.0, rng=rng)
     paths = fly_paths(pol, dyn, (0, 9), 3, flux=np.array([100.0, 200.0, 300.0]), rng=rng)
     assert paths.shape == (3, PAPER.flight.observations, 2)

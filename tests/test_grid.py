@@ -69,6 +69,9 @@ def test_footprints_of_cells_off_the_grid_or_fractional_are_refused_not_wrapped(
             candidate_footprints(K, cells)
         with pytest.raises(ValueError, match=said):
             footprints_at(K[None], np.array([0]), np.array([0]), cells)
+    with pytest.raises(ValueError, match=r"must be shaped \(n, 2\).*got shape \(1, 4\)"):
+        candidate_footprints(K, [[1, 2, 3, 4]])      # a reshape had made it two sources
+    assert candidate_footprints(K, np.array([[2.0, 3.0]]))[0, 2, 3] == K[9, 9]   # whole floats
     with pytest.raises(ValueError, match="receptor cells"):
         footprints_at(K[None], np.array([10]), np.array([0]), [(2, 3)])
     w = np.zeros((3, 3))
@@ -78,6 +81,7 @@ def test_footprints_of_cells_off_the_grid_or_fractional_are_refused_not_wrapped(
     bad[0, 0] = np.nan                  # argmax had flown to the NaN cell
     with pytest.raises(ValueError, match="non-finite"):
         plan_information_path(bad, (0, 2), 4)
-    for start in ((7, 7), (-1, 2), (0.9, 2.9)):
+    for start in ((7, 7), (-1, 2), (0.9, 2.9), (0, 2, 1, 1)):
         with pytest.raises(ValueError, match="`start`"):
             plan_information_path(w, start, 4)
+    assert plan_information_path(w, (0.0, 2.0), 4)[-1] == (2, 2)

@@ -60,7 +60,8 @@ class PathPolicy(BasePolicy):
     Raises
     ------
     FluxpilotError
-        A cell off the grid, or a path of another length than the budget.
+        A cell off the grid or not of whole indices, cells not shaped (observations, 2), or
+        a path of another length than the budget.
     """
 
     cell_and_time_only = True

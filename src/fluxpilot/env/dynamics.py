@@ -214,14 +214,16 @@ def start_cell(scenario: Scenario, start) -> tuple[int, int]:
             raise ValueError(f"`start` = {start!r} is not allowed: {exc.allowed}") from None
     a = np.asarray(start)
     g = scenario.grid
-    if a.shape != (2,) or not np.issubdtype(a.dtype, np.integer):
+    whole = np.issubdtype(a.dtype, np.integer) or (
+        np.issubdtype(a.dtype, np.floating) and bool(np.all(np.isfinite(a)))
+        and bool(np.all(a == np.round(a))))
+    if a.shape != (2,) or not whole:
         raise ValueError(f"`start` must be a start's name ({', '.join(scenario.starts)}) or a "
                          f"cell (x, y) of two integers, got {start!r}")
-    x, y = int(a[0]), int(a[1])
-    if not (0 <= x < g.nx and 0 <= y < g.ny):
-        raise ValueError(f"`start` = ({x}, {y}) must be inside the grid: 0 <= x < {g.nx}, "
-                         f"0 <= y < {g.ny}")
-    return x, y
+    if not (0 <= a[0] < g.nx and 0 <= a[1] < g.ny):     # before the cast, which wraps 1e20
+        raise ValueError(f"`start` = ({a[0]:g}, {a[1]:g}) must be inside the grid: 0 <= x < "
+                         f"{g.nx}, 0 <= y < {g.ny}")
+    return int(a[0]), int(a[1])
 
 
 def check_one_source(scenario: Scenario) -> None:

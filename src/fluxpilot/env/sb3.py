@@ -110,7 +110,7 @@ class SB3VecEnv(VecEnv):
         a = np.asarray(actions)
         if (a.dtype.kind == "f" and np.any(a != np.round(a))) or a.dtype.kind not in "iuf":
             # a cast would truncate them (2.7 became move 2) or read booleans as moves 0
-            # and 1; the native env refuses them
+            # and 1; the native vector env refuses them
             raise ValueError(f"actions must be ints in 0-4 (the action space), got "
                              f"{a.reshape(-1)[:8].tolist()}")
         if a.size != self.num_envs:

@@ -288,7 +288,7 @@ def evaluate(policy: Policy, dynamics: SamplingDynamics, start, *, flights: int 
     for name, n in (("flights", flights), ("batch", batch)):
         if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
             raise ValueError(f"`{name}` must be an integer >= 1, got {n!r}")
-    _check_flux(flux)
+    flux = _flux_arg(flux)
     T = dynamics.horizon
     start = start_cell(dynamics.scenario, start)
     sums = {m: np.zeros(T) for m in METRICS}
@@ -363,17 +363,20 @@ def evaluate(policy: Policy, dynamics: SamplingDynamics, start, *, flights: int 
                             by_step={m: sums[m] / flights for m in METRICS[1:]})
 
 
-def _check_flux(flux, *, per_flight: bool = False) -> bool:
-    """Whether ``flux`` is ``"prior"`` (drawn per flight); a ValueError unless it is that or
-    a number (mg m^-2 s^-1), or with ``per_flight`` an array of them (one per flight)."""
+def _flux_arg(flux, *, per_flight: bool = False):
+    """``flux`` checked: ``"prior"`` (drawn per flight), a number (mg m^-2 s^-1; an array of
+    one as its number), or with ``per_flight`` an array of one per flight; a ValueError
+    otherwise."""
     if isinstance(flux, str):
         if flux != "prior":
             raise ValueError(f"`flux` must be a number (mg m^-2 s^-1) or 'prior', got {flux!r}")
-        return True
+        return flux
+    if np.ndim(flux) and np.size(flux) == 1:
+        return float(np.asarray(flux).reshape(()))
     if np.ndim(flux) and not per_flight:
-        raise ValueError(f"`flux` must be one number (mg m^-2 s^-1) for every flight or "
-                         f"'prior', got an array of shape {np.shape(flux)}")
-    return False
+        raise ValueError(f"`flux` must be one number (mg m^-2 s^-1) or 'prior', got an array "
+                         f"of shape {np.shape(flux)}")
+    return flux
 
 
 def rollout(policy: Policy, dynamics: SamplingDynamics, start, *, flux,
@@ -383,7 +386,8 @@ def rollout(policy: Policy, dynamics: SamplingDynamics, start, *, flux,
     For a policy that acts on the cell and time only (every baseline but ``random``, a
     Q-table) this is its path whatever the noise; otherwise one sample of it.
     """
-    if _check_flux(flux):
+    flux = _flux_arg(flux)
+    if flux == "prior":
         p = dynamics.scenario.prior
         flux = float(np.exp(p.log_mean + p.log_sd * rng.standard_normal()))
     _, cells = _fly(policy, dynamics, np.array([start_cell(dynamics.scenario, start)]), flux,
@@ -433,7 +437,8 @@ def fly_paths(policy: Policy, dynamics: SamplingDynamics, start, flights: int, *
     per flight (shape (flights,)), or ``"prior"``: one draw from the prior per flight."""
     if isinstance(flights, bool) or not isinstance(flights, (int, np.integer)) or flights < 1:
         raise ValueError(f"`flights` must be an integer >= 1, got {flights!r}")
-    if _check_flux(flux, per_flight=True):
+    flux = _flux_arg(flux, per_flight=True)
+    if isinstance(flux, str):
         p = dynamics.scenario.prior
         flux = np.exp(p.log_mean + p.log_sd * rng.standard_normal(flights))
     starts = np.tile(np.array([start_cell(dynamics.scenario, start)]), (flights, 1))
@@ -450,7 +455,8 @@ def fly_one(policy: Policy, dynamics: SamplingDynamics, start, *, flux,
     is then the one that flux given as a number flies with the same ``rng`` (the world that
     ``plan`` names with seed S is ``simulate --seed S --flux F``'s).
     """
-    if _check_flux(flux):
+    flux = _flux_arg(flux)
+    if flux == "prior":
         p = dynamics.scenario.prior
         flux = float(np.exp(p.log_mean + p.log_sd * rng.spawn(1)[0].standard_normal()))
     k, observed, speed, direction, stability = [], [], [], [], []

@@ -51,25 +51,35 @@ def off_grid(cells, nx: int, ny: int) -> np.ndarray:
 
 
 def grid_cells(cells, nx: int, ny: int, name: str = "cells") -> np.ndarray:
-    """``cells`` (array_like (n, 2) or (2,), integer cell indices) as an int64 array (n, 2),
-    or a ValueError naming ``name`` where one is fractional or off the ``nx`` x ``ny`` grid
-    (an index into an offset kernel would wrap round it, or truncate to another cell).
+    """``cells`` (array_like (n, 2), or (2,) for one; integer cell indices, or floats of
+    whole values) as an int64 array (n, 2), or a ValueError naming ``name`` where one is
+    fractional or off the ``nx`` x ``ny`` grid (an index into an offset kernel would wrap
+    round it, or truncate to another cell), or the array is shaped otherwise (a reshape
+    would pair an (n, 4) array's columns across rows).
 
     Examples
     --------
     >>> grid_cells([(0, 9), (2, 7)], 10, 10).tolist()
     [[0, 9], [2, 7]]
+    >>> grid_cells((2.0, 7.0), 10, 10).tolist()
+    [[2, 7]]
     """
     c = np.asarray(cells)
-    if c.size and not np.issubdtype(c.dtype, np.integer):
-        raise ValueError(f"`{name}` must hold integer cell indices, got {c.dtype} values")
-    c = c.astype(np.int64).reshape(-1, 2)
-    off = off_grid(c, nx, ny)
+    if c.size and not (np.issubdtype(c.dtype, np.integer) or (
+            np.issubdtype(c.dtype, np.floating) and np.all(np.isfinite(c))
+            and np.all(c == np.round(c)))):
+        raise ValueError(f"`{name}` must hold integer cell indices, got {c.dtype} values"
+                         + (" that are not whole" if c.dtype.kind == "f" else ""))
+    if c.size and not (c.shape == (2,) or (c.ndim == 2 and c.shape[1] == 2)):
+        raise ValueError(f"`{name}` must be shaped (n, 2), one (x, y) per cell, or (2,) for "
+                         f"one, got shape {c.shape}")
+    c = c.reshape(-1, 2)
+    off = off_grid(c, nx, ny)           # before the cast, which would wrap 1e20
     if off.any():
-        x, y = (int(v) for v in c[int(np.argmax(off))])
-        raise ValueError(f"`{name}` holds ({x}, {y}), off the {nx} x {ny} grid: 0 <= x < "
+        x, y = (float(v) for v in c[int(np.argmax(off))])
+        raise ValueError(f"`{name}` holds ({x:g}, {y:g}), off the {nx} x {ny} grid: 0 <= x < "
                          f"{nx}, 0 <= y < {ny}")
-    return c
+    return c.astype(np.int64)
 
 
 # -- moves -----------------------------------------------------------------------------------

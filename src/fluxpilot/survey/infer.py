@@ -442,8 +442,9 @@ def infer_flux(obs: Observations, scenario: Scenario, *,
     Raises
     ------
     FluxpilotError
-        No observations, or readings so far from the prior that the posterior lies beyond the
-        prior's +-12 sd.
+        No observations, observations of a source at an unknown cell (those are
+        :func:`infer_location`'s), or readings so far from the prior that the posterior lies
+        beyond the prior's +-12 sd.
 
     Examples
     --------
