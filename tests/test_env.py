@@ -429,3 +429,20 @@ def test_a_reset_mask_of_indices_a_bool_flux_and_a_flux_string_are_refused():
         with pytest.raises(ValueError, match="`flux` must be a number > 0"):
             dyn.reset(2, np.random.default_rng(0), flux=flux)
     assert dyn.reset(2, np.random.default_rng(0), flux=np.int64(3)).true_flux.tolist() == [3, 3]
+
+
+def test_the_envs_warnings_name_the_users_line_and_a_bool_action_is_refused():
+    # a fixed stacklevel had named fluxpilot's sb3.py or gymnasium's registration.py when the
+    # env was built by SB3VecEnv or gym.make; step(True) had flown move 1
+    from fluxpilot.env.sb3 import SB3VecEnv
+
+    for build in (lambda: DroneFluxEnv(flux=1e5), lambda: SB3VecEnv(2, flux=3e5),
+                  lambda: gym.make("fluxpilot/DroneFlux-v0", flux=2e5)):
+        with pytest.warns(UserWarning, match="prior sds above") as said:
+            build()
+        assert [w.filename for w in said if "prior sds" in str(w.message)] == [__file__]
+    env = DroneFluxEnv()
+    env.reset(seed=0)
+    for action in (True, np.True_):
+        with pytest.raises(ValueError, match="action must be an int in 0-4"):
+            env.step(action)

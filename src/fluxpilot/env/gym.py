@@ -18,6 +18,7 @@ unknown cell (``DroneSurvey-v0``), a mixture over the candidate cells, has no ch
 
 from __future__ import annotations
 
+import os
 import warnings
 
 import gymnasium as gym
@@ -101,6 +102,21 @@ def _flux_arg(flux):
     return float(v) if v.ndim == 0 else v
 
 
+def _callers_level() -> int:
+    """The ``stacklevel`` of a warning from the caller of this function's caller that names
+    the first frame outside fluxpilot, gymnasium and Stable-Baselines3: the user's line, whether the env was
+    built directly, by ``gym.make`` or by ``SB3VecEnv`` (a fixed level had named fluxpilot's
+    or gymnasium's own line there; SB3's too, for its ``make_vec_env``)."""
+    import sys
+
+    ours = tuple(os.path.dirname(os.path.abspath(m.__file__)) for m in (
+        sys.modules["fluxpilot"], gym, sys.modules.get("stable_baselines3")) if m is not None)
+    frame, level = sys._getframe(2), 2
+    while frame is not None and os.path.abspath(frame.f_code.co_filename).startswith(ours):
+        frame, level = frame.f_back, level + 1
+    return level
+
+
 def _warn_tail(dyn: SamplingDynamics, flux) -> None:
     """Warn where an ensemble is asked to follow a truth far in the prior's tail."""
     if flux is None or isinstance(flux, str) or dyn.exact_belief \
@@ -117,7 +133,7 @@ def _warn_tail(dyn: SamplingDynamics, flux) -> None:
                       "anything (under the paper's prior a mean CRPS of 1,671 at 2,000, inf "
                       "kl rewards from 1e4)"
                       + ("; assimilation.step_limit = 3 in the scenario restricts the steps"
-                         if sds > 0 else ""), UserWarning, stacklevel=4)
+                         if sds > 0 else ""), UserWarning, stacklevel=_callers_level())
 
 
 def _checked(dyn: SamplingDynamics, state: Flights, r):
@@ -188,7 +204,7 @@ class _FlightsView:
             warnings.warn(f"the scenario draws each flight's {drawn}, which DroneFlux-v0's "
                           "observation (x, y, t) does not show: fluxpilot/DroneSurvey-v0 "
                           "(SB3VecEnv(survey=True)) observes the weather and the belief",
-                          UserWarning, stacklevel=3)
+                          UserWarning, stacklevel=_callers_level())
         self.render_mode = None
         self._state: Flights | None = None
         return spaces.Discrete(5), self._single_space()
@@ -308,7 +324,8 @@ class DroneFluxEnv(_FlightsView, gym.Env):
     def step(self, action):
         if self._state is None:
             raise RuntimeError("call reset() before step()")
-        if not self.action_space.contains(action):
+        if isinstance(action, (bool, np.bool_)) or not self.action_space.contains(action):
+            # True is an int to Python, and had been flown as move 1 (-x)
             raise ValueError(f"action must be an int in 0-4, got {action!r}")
         if self.dynamics.terminated(self._state)[0]:
             raise RuntimeError("the flight has ended; call reset()")
