@@ -399,6 +399,57 @@ def test_lag_flag_is_the_scenarios_inlet_lag(tmp_path, flight):
     assert code == 2 and out == "" and err.count("\n") == 1 and "no time column" in err
 
 
+def test_next_under_an_inlet_lag_puts_the_drone_at_its_last_fix(tmp_path):
+    # the lag places each reading where the drone was S s before it was logged; next had put
+    # the drone there too: at a cell it only crossed in transit, told to fly 20 s to the cell
+    # it was hovering in; a log shorter than the lag was refused as bad input
+    log = tmp_path / "g.csv"
+    assert _run(["simulate", "grid", "--start", "upwind", "--flux", "250", "--seed", "1",
+                 "--out", log])[0] == 0
+    rows = log.read_text().splitlines()
+    c = rows[0].split(",").index("co2_ppm")
+    cells = [r.split(",") for r in rows[1:]]
+    for i in range(len(cells) - 1, 2, -1):     # the air of 30 s (3 readings) before
+        cells[i][c] = cells[i - 3][c]
+    part = tmp_path / "part.csv"     # 5 observations, then 2 readings at the 6th cell
+    part.write_text("\n".join([rows[0]] + [",".join(r) for r in cells[:62]]) + "\n")
+    x, y = (float(v) for v in cells[61][:2])
+    here = [int(x // 100), int(y // 100)]
+    code, out, err = _run(["next", "grid", "--log", part, "--lag-s", "30", "--json"])
+    st = json.loads(out)
+    assert code == 0 and st["cell"] == here and st["in_the_inlet"] and st["observations"] == 6
+    assert (st["readings_missing"], st["wait_s"]) == (12, 120.0 + 30.0 - 10.0), st
+    code, text, _ = _run(["next", "grid", "--log", part, "--lag-s", "30"])
+    assert f"the drone is at cell ({here[0]}, {here[1]})" in text and "still in the inlet" in text
+    two = tmp_path / "two.csv"
+    two.write_text("\n".join(rows[:3]) + "\n")
+    code, out, err = _run(["next", "grid", "--log", two, "--lag-s", "15", "--json"])
+    st = json.loads(out)
+    assert code == 0 and st["readings_missing"] == 12 and st["wait_s"] == 120.0 + 15.0 - 10.0
+    assert st["next_cell"] is None and st["in_the_inlet"]
+    code, out, _ = _run(["next", "grid", "--log", part, "--json"])      # no lag: as before
+    assert code == 0 and not json.loads(out)["in_the_inlet"]
+
+
+def test_flag_combinations_are_refused_or_named_as_their_siblings_are(tmp_path, flight):
+    # simulate --out - --force had been accepted without a word (plan refuses it); --format
+    # ulog on a CSV asked for --gas-field and --origin before saying it is no ULog; a lag set
+    # in the scenario was refused for a log without times naming neither its key nor --lag-s
+    code, out, err = _run(["simulate", "grid", "--start", "upwind", "--flux", "250", "--out",
+                           "-", "--force"])
+    assert code == 2 and out == "" and "leave --force out" in err
+    code, _, err = _run(["infer", flight, "--format", "ulog"])
+    assert code == 2 and "not a PX4 ULog file" in err, err
+    rows = Path(flight).read_text().splitlines()
+    keep = [i for i, c in enumerate(rows[0].split(",")) if c != "time"]
+    notime = tmp_path / "notime.csv"
+    notime.write_text("\n".join(",".join(r.split(",")[i] for i in keep) for r in rows) + "\n")
+    lag = tmp_path / "lag.toml"
+    lag.write_text("[sensor]\ninlet_lag_s = 5\n")
+    code, _, err = _run(["infer", notime, "--scenario", lag])
+    assert code == 2 and "(the lag is sensor.inlet_lag_s, or --lag-s: 0 for none)" in err
+
+
 def test_simulate_says_it_does_not_model_the_inlet_lag(tmp_path):
     # a scenario's lag had been left out of the simulated log silently, and infer had then
     # shifted its readings (192 readings into 46 observations instead of 16)

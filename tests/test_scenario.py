@@ -650,3 +650,18 @@ def test_a_position_written_beside_an_unknown_location_is_refused_even_at_the_de
             scenario_from_mapping({"source": {"location": "unknown", key: value}})
     survey = load_scenario("survey")
     assert scenario_from_mapping(tomllib.loads(scenario_to_toml(survey)), base=PAPER) == survey
+
+
+def test_a_builtin_name_that_is_also_a_file_here_is_refused_as_ambiguous(tmp_path,
+                                                                        monkeypatch):
+    # --scenario paper had loaded the built-in scenario over a file ./paper without a word
+    from fluxpilot.config.toml import load_scenario
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "survey").mkdir()               # a folder of that name is no scenario file
+    assert load_scenario("survey").name == "survey"
+    (tmp_path / "paper").write_text('name = "mine"\n[prior]\nmedian = 300.0\n')
+    with pytest.raises(ScenarioError, match=r"names both the built-in scenario paper and the "
+                       r"file paper here: write \./paper"):
+        load_scenario("paper")
+    assert load_scenario("./paper").name == "mine"

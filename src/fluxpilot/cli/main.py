@@ -711,6 +711,7 @@ def cmd_policy(args) -> int:
                        reward=getattr(resolved.run.config, "reward", None))
         if world is not None:
             out["world"] = _world_json(flight)
+        out["plot"] = args.plot
         out["warnings"] = warnings_said(args)
         print_json(out)
         return 0

@@ -205,6 +205,10 @@ def cmd_simulate(args) -> int:
     if to_stdout and args.json:
         raise FluxpilotError("--json and --out - both want standard output: write the log to a "
                              "file, or leave --json out")
+    if to_stdout and args.force:     # as plan refuses it
+        raise FluxpilotError("--force overwrites the --out file; --out - writes the log to "
+                             "standard output, which has nothing to overwrite: leave --force "
+                             "out")
     if not to_stdout:
         check_not_an_input(args, args.out)
         check_writable(args.out, force=args.force)
@@ -269,7 +273,7 @@ def _infer_json(args, s, obs, res) -> dict:
     t = res.tonnes_per_year_per_flux
     return {"log": args.log, "scenario": s.name, "readings": res.readings,
             "observations": res.observations, "method": res.method,
-            "step_limit": s.assimilation.step_limit,
+            "step_limit": s.assimilation.step_limit, **_placed_json(args, s),
             "background_ppm": (None if res.background is None else
                                {"mean": res.background[0], "sd": res.background[1]}),
             "source_cell": list(source_cell(s)), "weather": _weather_json(s, obs),
@@ -281,6 +285,19 @@ def _infer_json(args, s, obs, res) -> dict:
             # every warning printed: the reader's (readings left out, the plane) too
             "chi_square": res.chi_square, "warnings": warnings_said(args),
             "plot": getattr(args, "plot", None)}
+
+
+def _origin_json(s) -> dict | None:
+    """The site origin the lon/lat were read or written with, for ``--json``."""
+    return ({"lat_deg": s.site.origin_lat_deg, "lon_deg": s.site.origin_lon_deg}
+            if s.site.has_origin else None)
+
+
+def _placed_json(args, s) -> dict:
+    """How ``infer`` placed the readings, for ``--json``: the inlet lag (s), the grid's
+    rotation (degrees) and the site origin."""
+    return {"inlet_lag_s": s.sensor.inlet_lag_s, "rotation_deg": args.rotation_deg,
+            "origin": _origin_json(s)}
 
 
 def _weather_json(s, obs) -> dict:
@@ -418,7 +435,7 @@ def _infer_location(args, s, obs) -> int:
     if args.json:
         print_json({"log": args.log, "scenario": s.name, "readings": res.readings,
                     "observations": res.observations, "method": "exact (location, flux)",
-                    "unit": "mg m^-2 s^-1", "mass_unit": f"t {s.gas.name} per year",
+                    **_placed_json(args, s), "unit": "mg m^-2 s^-1", "mass_unit": f"t {s.gas.name} per year",
                     "t_per_year_per_unit_flux": t, "flux": res.flux.as_dict(t),
                     "prior": res.prior.as_dict(t),
                     "location": {"top": [{"cell": list(c), "p": q} for c, q in res.top(10)],
@@ -569,6 +586,8 @@ def cmd_plan(args) -> int:
                     "start_cell": list(cells[0]), "waypoints": len(plan),
                     "observations": int(plan.observations.sum()), "duration_s": float(total),
                     "path": [list(c) for c in cells], "rotation_deg": args.rotation_deg,
+                    "origin": _origin_json(s),
+                    "home_amsl_m": getattr(args, "home_amsl_m", None),
                     **({} if world is None else {"world": _world_json(flight)}),
                     "warnings": warnings_said(args)})
         for line in (note, turned):     # the world's wind is in the grid frame: say so
@@ -633,6 +652,9 @@ def cmd_next(args) -> int:
                              "--rotation-deg out")
     if log.geographic or s.site.has_origin:     # lat/lon read, or the waypoint's printed
         _warn_plane(args, s)
+    drone = _drone_under_lag(log, s)
+    if drone is not None and drone[2]:
+        return _all_in_the_inlet(args, s, drone)
     obs = group_readings(log, s)
     if len(obs):
         # the plume the belief steers by is infer's: the same doubts about the readings'
@@ -651,7 +673,9 @@ def cmd_next(args) -> int:
         _warn_off_plume(args, resolved, np.concatenate([flown, rest]),
                         f"from the flight's first cell {first}")
     st = next_step(resolved.policy, obs, s, rng=np.random.default_rng(INFER_SEED),
-                   rotation_deg=args.rotation_deg)
+                   rotation_deg=args.rotation_deg,
+                   drone=None if drone is None else drone[:2])
+    moved_on = drone is not None and tuple(st.cell) != tuple(int(v) for v in obs.cell[-1])
     if len(obs) and not s.source.known:
         _warn_class_doubt(args, resolved.policy, log, obs, s, st)
     per = st.per_observation
@@ -669,6 +693,7 @@ def cmd_next(args) -> int:
             "action": st.action, "next_cell": None if st.next_cell is None else list(st.next_cell),
             "x_m": st.x_m, "y_m": st.y_m, "z_m": st.z_m, "lon": st.lon, "lat": st.lat,
             "transit_s": st.transit_s, "hover_s": st.hover_s,
+            "inlet_lag_s": s.sensor.inlet_lag_s, "in_the_inlet": moved_on,
             "warnings": warnings_said(args)})
         return 0
     count = (f"{st.observations} of {st.budget} observations so far" if st.observations <=
@@ -682,6 +707,10 @@ def cmd_next(args) -> int:
               f"waypoints, under half an observation's {per}; after an observation before "
               "leaving; or after the flight's last observation) "
               f"{'is' if one else 'are'} assimilated, not counted as observations")
+    if moved_on:
+        print(f"  the readings logged are the air of {s.sensor.inlet_lag_s:g} s before (the "
+              f"inlet lag): those of cell {_cell(st.cell)}, where the last position fix is, "
+              "are still in the inlet")
     if st.readings_missing:
         print(f"first finish observation {st.observations} at cell {_cell(st.cell)}: "
               f"{st.readings_missing} more of its {per} readings ({st.wait_s:.4g} s)")
@@ -699,6 +728,50 @@ def cmd_next(args) -> int:
         # its answer in 4 of 48 such asks once the observation was whole)
         print(f"  (from the readings so far: a policy that reads the belief may choose "
               f"otherwise once observation {st.observations} is finished; ask again then)")
+    return 0
+
+
+def _drone_under_lag(log, s) -> tuple[tuple[int, int], float, bool] | None:
+    """Under an inlet lag (``sensor.inlet_lag_s``, ``--lag-s``) in a log with times: the
+    cell of the last position fix, the seconds since the drone arrived in it, and whether
+    the log is shorter than the lag (no reading's air sampled at a fix yet); None without a
+    lag (the readings' own positions say where the drone is)."""
+    from fluxpilot.model.grid import cell_of
+
+    if not s.sensor.inlet_lag_s or log.time_s is None or not len(log):
+        return None
+    g = s.grid
+    ci, cj = cell_of(log.x_m, log.y_m, cell_size_m=g.cell_size_m, nx=g.nx, ny=g.ny)
+    t = np.asarray(log.time_s, dtype=float)
+    here = (ci == ci[-1]) & (cj == cj[-1])
+    first = int(np.flatnonzero(~here)[-1]) + 1 if not here.all() else 0
+    return ((int(ci[-1]), int(cj[-1])), float(t[-1] - t[first]),
+            bool(t[-1] - t[0] < s.sensor.inlet_lag_s))
+
+
+def _all_in_the_inlet(args, s, drone) -> int:
+    """``next`` on a log shorter than the inlet lag: the drone's first observation, none of
+    its readings in (an error before: "the inlet lag is longer than the whole log")."""
+    from fluxpilot.cli.main import print_json, warnings_said
+
+    (x, y), since, _ = drone
+    per = s.sensor.samples_per_observation
+    wait = max(0.0, s.sensor.sampling_time_s + s.sensor.inlet_lag_s - since)
+    if args.json:
+        print_json({
+            "log": args.log, "policy": args.policy, "readings": 0, "observations": 1,
+            "budget": s.flight.observations, "cell": [x, y], "uncounted_observations": 0,
+            "readings_per_observation": per, "readings_missing": per, "wait_s": wait,
+            "done": False, "provisional": False, "action": None, "next_cell": None,
+            "x_m": None, "y_m": None, "z_m": None, "lon": None, "lat": None,
+            "transit_s": None, "hover_s": None, "inlet_lag_s": s.sensor.inlet_lag_s,
+            "in_the_inlet": True, "warnings": warnings_said(args)})
+        return 0
+    print(f"{args.log}: the drone is at cell {_cell((x, y))}; every reading logged is still "
+          f"air of before its first position fix (an inlet lag of {s.sensor.inlet_lag_s:g} "
+          "s)")
+    print(f"first finish observation 1 at cell {_cell((x, y))}: all {per} of its readings "
+          f"({wait:.4g} s); then ask again for the next waypoint")
     return 0
 
 

@@ -358,11 +358,18 @@ def load_scenario(path: str | os.PathLike | None) -> Scenario:
     Raises
     ------
     ScenarioError
-        Unreadable file, bad TOML (with its line) or a bad key or value (with its line).
+        Unreadable file, bad TOML (with its line) or a bad key or value (with its line), or
+        a built-in name that is also a file in the current folder.
     """
     if path is None:
         return PAPER
     if str(path) in BUILTIN:
+        if Path(path).is_file():
+            # a file of that name here would otherwise be passed over for the built-in one
+            # without a word (as the policies refuse a run folder named like a baseline)
+            raise ScenarioError("", None, f"names both the built-in scenario {path} and the "
+                                f"file {path} here: write ./{path} for the file, or run from "
+                                "another folder for the built-in one", file=str(path))
         return BUILTIN[str(path)]
     shown = str(path)
     names = ", ".join(BUILTIN)

@@ -224,7 +224,7 @@ def kl_step_reward(b: Belief) -> np.ndarray:
 
 @register_reward("crps-flux", "-CRPS of the flux marginal of the exact (location, flux) posterior "
                  "against the true flux (mg m^-2 s^-1), estimated from 256 draws of the marginal "
-                 "(unbiased; sd about 9% of the value)", needs_truth=True, needs="posterior")
+                 "(unbiased; sd about 7% of the value)", needs_truth=True, needs="posterior")
 def crps_flux_reward(b: Belief) -> np.ndarray:
     from fluxpilot.inference.marginal import crps_flux
 

@@ -524,6 +524,9 @@ def parse_ulog(raw: bytes, scenario: Scenario, options: LogOptions, *, name: str
     except ImportError:       # pyulog < 1.3 has no such module: its errors are the others
         ULogException = struct.error
     o = options
+    if not raw.startswith(ULOG_MAGIC):     # before asking for the flags a ULog needs
+        raise InputFileError(f"{name}: not a PX4 ULog file (it does not start with the ULog "
+                             "header bytes)")
     if o.gas_field is None:
         raise InputFileError(f"{name}: a ULog needs the topic and field of the gas reading: "
                              "give --gas-field TOPIC.FIELD (or [log] gas_field)")
@@ -531,9 +534,6 @@ def parse_ulog(raw: bytes, scenario: Scenario, options: LogOptions, *, name: str
         raise InputFileError(f"{name}: a ULog gives positions as latitude and longitude, but "
                              f"the scenario {scenario.name!r} has no site origin: add [site] "
                              "origin_lat_deg and origin_lon_deg, or give --origin LAT,LON")
-    if not raw.startswith(ULOG_MAGIC):
-        raise InputFileError(f"{name}: not a PX4 ULog file (it does not start with the ULog "
-                             "header bytes)")
     try:
         # pyulog reports skipped corrupt messages on stdout; keep them out of our output
         with contextlib.redirect_stdout(io.StringIO()):

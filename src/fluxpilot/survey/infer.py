@@ -18,8 +18,9 @@ Design notes:
   ensemble's sd more than its quantiles; ``benchmarks/bench_coverage.py`` measures both.)
   With ``sequential=True`` the observations are assimilated one at a time in flight order
   (:func:`~fluxpilot.inference.esmda.esmda_sequential`), the paper's scheme, which matches
-  the exact posterior's width where the whole-flight update with 4 iterations stays wider
-  (1.3 to 2.4 times on hotspot flights, median 1.8).
+  the exact posterior's width on hotspot flights (median ratio 0.99; 1.22 on a grid
+  survey) where the whole-flight update with 4 iterations stays wider (1.3 to 2.4 times on
+  hotspot flights, median 1.8).
 * **Units.** Fluxes in mg m^-2 s^-1 over the source cell; as a mass rate of the gas
   ``flux * cell_size_m**2 * 1e-9 t/mg * 31,557,600 s/yr`` (Julian year), in t per year:
   250 mg m^-2 s^-1 over a 100 m x 100 m cell is 78,894 t CO2 per year.

@@ -155,8 +155,9 @@ CALM_WIND_M_S = 0.1
 WIND_TURN_DEG = 15.0
 """How far (degrees) a full observation's measured mean wind direction may lie from the one
 mean wind a steady-wind scenario computes the whole log's plume under before the inference
-(:mod:`fluxpilot.survey.infer`) warns: a few plume widths at the paper's class D (its
-sigma_y / x is 0.08 rad, 4.6 degrees), where the plume falls on other cells."""
+(:mod:`fluxpilot.survey.infer`) warns: a few plume widths at class D (its sigma_y / x is
+0.08 rad, 4.6 degrees), where the plume falls on other cells; in the paper's class B (0.19
+rad, 11 degrees) about 1.4."""
 LIGHT_WIND_M_S = 1.0
 """Mean wind (m/s) below which the inference (:mod:`fluxpilot.survey.infer`) warns that the
 Gaussian plume does not hold (regulatory practice, the EPA's calms policy that ISC3 and
@@ -1408,7 +1409,8 @@ def shift_for_lag(log: FlightLog, lag_s: float) -> FlightLog:
         return log
     if log.time_s is None:
         raise InputFileError(f"{log.name}: an inlet lag of {lag_s:g} s needs the readings' "
-                             "times: the log has no time column")
+                             "times: the log has no time column (the lag is "
+                             "sensor.inlet_lag_s, or --lag-s: 0 for none)")
     t = np.asarray(log.time_s, dtype=float)
     # times far from 0 are stored coarsely: at 1e300 s, t - 5 == t, every reading was kept
     # at its own time and the interpolation put them all at the last position

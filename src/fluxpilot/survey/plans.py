@@ -424,7 +424,8 @@ def _leaving(policy: Policy, obs: Observations, scenario: Scenario, per: int,
 
 
 def next_step(policy: Policy, obs: Observations, scenario: Scenario, *,
-              rng: np.random.Generator, rotation_deg: float = 0.0) -> NextStep:
+              rng: np.random.Generator, rotation_deg: float = 0.0,
+              drone: tuple[tuple[int, int], float] | None = None) -> NextStep:
     """Next waypoint of an ongoing flight: the policy's action at the flight's state.
 
     The policy sees what it would have seen in flight: the cell of the last observation, its
@@ -449,6 +450,13 @@ def next_step(policy: Policy, obs: Observations, scenario: Scenario, *,
         For the belief's ensemble and for policies that act at random.
     rotation_deg : float
         Bearing of the grid's +y axis (degrees clockwise from north), for ``lon``/``lat``.
+    drone : ((int, int), float), optional
+        Under an inlet lag (``obs`` grouped with ``sensor.inlet_lag_s``): the cell of the
+        log's last position fix and the seconds since the drone arrived there. Where it is
+        another cell than the last observation's, the drone has moved on and its readings
+        there are still in the inlet: the answer is that cell's observation, all of its
+        readings missing, ready ``sampling_time_s + inlet_lag_s`` after the arrival (the
+        readings of the last visit before it, under half an observation's, a pass).
 
     Examples
     --------
@@ -479,6 +487,8 @@ def next_step(policy: Policy, obs: Observations, scenario: Scenario, *,
     budget = s.flight.observations
     x, y = (int(v) for v in obs.cell[-1])
     per = _per_observation(obs, s)
+    if drone is not None and tuple(int(v) for v in drone[0]) != (x, y):
+        return _moved_on(policy, obs, s, per, rng, drone, rotation_deg)
     counted = obs.flight_observations(per)
     leaving, action = _leaving(policy, obs, s, per, rng)
     if leaving:
@@ -503,6 +513,16 @@ def next_step(policy: Policy, obs: Observations, scenario: Scenario, *,
     else:
         view = flight_observation(obs, s, rng)
         a = int(policy.act(view, mask, rng)[0])
+    return _waypoint(policy, a, mask, (x, y), s, rotation_deg,
+                     n=n, missing=missing, wait=wait, per=per, passes=passes)
+
+
+def _waypoint(policy: Policy, a: int, mask: np.ndarray, at: tuple[int, int], s: Scenario,
+              rotation_deg: float, *, n: int, missing: int, wait: float, per: int,
+              passes: int) -> NextStep:
+    """The :class:`NextStep` of the policy's action ``a`` from cell ``at``."""
+    g = s.grid
+    x, y = at
     if is_transit(a):
         tx, ty = transit_target(a, g.ny)
         nx_, ny_, name = int(tx), int(ty), "transit"
@@ -519,9 +539,36 @@ def next_step(policy: Policy, obs: Observations, scenario: Scenario, *,
         lo, la = local_to_lonlat(cx, cy, s.site, rotation_deg=rotation_deg)
         lon, lat = float(lo), float(la)
     transit = math.hypot(nx_ - x, ny_ - y) * g.cell_size_m / s.flight.speed_m_s
-    return NextStep(n, budget, (x, y), missing, False, name, (nx_, ny_), float(cx),
-                    float(cy), g.altitude_m, lon, lat, float(transit),
+    return NextStep(n, s.flight.observations, (x, y), missing, False, name, (nx_, ny_),
+                    float(cx), float(cy), g.altitude_m, lon, lat, float(transit),
                     s.sensor.sampling_time_s, wait, per, passes)
+
+
+def _moved_on(policy: Policy, obs: Observations, s: Scenario, per: int,
+              rng: np.random.Generator, drone: tuple[tuple[int, int], float],
+              rotation_deg: float) -> NextStep:
+    """:func:`next_step` where the drone's last fix is in another cell than the last
+    observation's (the readings there still in the inlet): that cell's observation, begun,
+    and the waypoint after it from the belief so far (provisional, as for an observation
+    begun: its readings will change it)."""
+    (ax, ay), since = (int(drone[0][0]), int(drone[0][1])), float(drone[1])
+    g = s.grid
+    if off_grid(np.array([[ax, ay]]), g.nx, g.ny).any():
+        raise FluxpilotError(f"the drone's last fix is at cell ({ax}, {ay}), outside the "
+                             f"scenario's {g.nx} x {g.ny} grid")
+    counted = 2 * np.asarray(obs.readings) >= per     # the last visit is no longer being taken
+    n, budget = int(counted.sum()), s.flight.observations
+    passes = int(len(obs) - n)
+    wait = max(0.0, s.sensor.sampling_time_s + s.sensor.inlet_lag_s - since)
+    if n >= budget:
+        return NextStep(n, budget, (ax, ay), 0, True, wait_s=0.0, per_observation=per,
+                        passes=passes)
+    view = replace(flight_observation(obs, s, rng), x=np.array([ax]), y=np.array([ay]),
+                   t=np.array([n]))
+    mask = available_actions(np.array([ax]), np.array([ay]), g.nx, g.ny)
+    a = int(policy.act(view, mask, rng)[0])
+    return _waypoint(policy, a, mask, (ax, ay), s, rotation_deg, n=n + 1, missing=per,
+                     wait=wait, per=per, passes=passes)
 
 
 def _cells_text(text: str, name: str) -> list[tuple[int, int]]:
