@@ -2,6 +2,7 @@
 subpackages form no circle, and numerics never import files, the command line or plots."""
 
 import ast
+import os
 import pathlib
 import re
 import subprocess
@@ -189,8 +190,9 @@ def test_an_unwritable_numba_cache_dir_or_an_empty_xdg_cache_home_falls_back(tmp
     monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
     own = str(tmp_path / f"fluxpilot-numba-{os.getuid()}")
     monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path / "shared"))
-    with pytest.warns(RuntimeWarning, match="shared cannot be written"):
-        assert fluxpilot._numba_cache_dir() == own
+    monkeypatch.setattr(fluxpilot, "_cache_note", None)
+    assert fluxpilot._numba_cache_dir() == own
+    assert "shared cannot be written" in fluxpilot._cache_note
     monkeypatch.delenv("NUMBA_CACHE_DIR")
     monkeypatch.setenv("XDG_CACHE_HOME", "")
     monkeypatch.chdir(tmp_path)
@@ -201,3 +203,17 @@ def test_an_unwritable_numba_cache_dir_or_an_empty_xdg_cache_home_falls_back(tmp
     monkeypatch.setattr(atexit, "register", lambda *a, **kw: registered.append(a))
     private = fluxpilot._numba_cache_dir()
     assert private != own and registered and registered[0][1] == private
+
+
+def test_the_commands_say_an_unwritable_numba_cache_dir_as_their_own_warning(tmp_path):
+    # a raw Python warning at import had named fluxpilot's own line, and --strict and --json
+    # had not seen it (exit 0, "warnings": [])
+    env = {**os.environ, "NUMBA_CACHE_DIR": "/proc/fluxpilot-no-such-cache"}
+    out = subprocess.run([sys.executable, "-m", "fluxpilot", "scenario", "--strict"],
+                         capture_output=True, text=True, env=env, cwd=tmp_path)
+    said = "NUMBA_CACHE_DIR=/proc/fluxpilot-no-such-cache cannot be written"
+    assert out.returncode == 3 and out.stderr.count(said) == 1
+    assert out.stderr.startswith(f"fluxpilot scenario: warning: {said}"), out.stderr
+    out = subprocess.run([sys.executable, "-c", "import fluxpilot"], capture_output=True,
+                         text=True, env=env, cwd=tmp_path)
+    assert out.stderr.startswith("<string>:1: RuntimeWarning: " + said), out.stderr

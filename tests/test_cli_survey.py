@@ -431,6 +431,23 @@ def test_next_under_an_inlet_lag_puts_the_drone_at_its_last_fix(tmp_path):
     assert code == 0 and not json.loads(out)["in_the_inlet"]
 
 
+def test_next_under_an_inlet_lag_in_transit_flies_on_to_the_waypoint(tmp_path):
+    # a first version took a fix on the way for a new observation begun there: the pilot
+    # was told to hover 140 s over (2, 1), off the grid path, and (3, 1) never flown
+    rows, t = ["x_m,y_m,z_m,time,co2_ppm"], 0
+    for i in range(12):
+        rows.append(f"150,150,10,{t},{400 + i / 100:.2f}")
+        t += 10
+    rows += [f"175,150,10,{t},401.1", f"225,150,10,{t + 10},401.2"]   # on the way to (3, 1)
+    log = tmp_path / "transit.csv"
+    log.write_text("\n".join(rows) + "\n")
+    for lag in ("0", "20"):
+        code, out, err = _run(["next", "grid", "--log", log, "--lag-s", lag, "--json"])
+        st = json.loads(out)
+        assert code == 0 and st["next_cell"] == [3, 1] and not st["in_the_inlet"], (lag, st)
+    assert st["drone_cell"] == [2, 1]
+
+
 def test_flag_combinations_are_refused_or_named_as_their_siblings_are(tmp_path, flight):
     # simulate --out - --force had been accepted without a word (plan refuses it); --format
     # ulog on a CSV asked for --gas-field and --origin before saying it is no ULog; a lag set

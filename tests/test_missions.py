@@ -419,3 +419,17 @@ def test_a_mission_draws_its_fence_with_its_plans_own_rotation():
             write(plan, s, rotation_deg=0.0)
     with pytest.raises(ValueError, match="`home_amsl_m` must be a finite altitude"):
         plan_qgc(plan, s, home_amsl_m=float("nan"))
+
+
+def test_plan_json_says_the_origin_and_the_home_altitude_the_mission_holds(tmp_path):
+    # --json had left out the origin, and said null for the home altitude 0 the file holds
+    out = tmp_path / "p.plan"
+    code, text, err = _run(["plan", "grid", "--start", "upwind", "--out", out,
+                            "--origin", "59.94,10.72", "--json"])
+    said = json.loads(text)
+    assert code == 0 and said["home_amsl_m"] == 0.0, err
+    assert said["origin"] == {"lat_deg": 59.94, "lon_deg": 10.72}
+    assert json.loads(out.read_text())["mission"]["plannedHomePosition"][2] == 0.0
+    code, text, _ = _run(["plan", "grid", "--start", "upwind", "--out", tmp_path / "p.kml",
+                          "--origin", "59.94,10.72", "--json"])
+    assert code == 0 and json.loads(text)["home_amsl_m"] is None       # a KML has none

@@ -773,3 +773,22 @@ def test_repeats_a_coarse_sensor_writes_are_not_taken_for_a_stuck_one():
     text = fieldlog.format_log(log, decimals=0)
     obs = fieldlog.group_readings(fieldlog.parse_log(text, s), s)
     assert obs.repeats is None and np.any(np.diff(fieldlog.parse_log(text, s).co2_ppm) == 0)
+
+
+def test_repeats_of_a_sensor_quieter_than_its_stated_noise_are_not_taken_for_a_stuck_one():
+    # a stated sd of 1 ppm for a sensor of 0.3 written to 0.1 ppm (a tenth of its readings
+    # repeat by chance) had been warned of in 10 of 10 logs at 1 Hz as a stuck sensor
+    s = replace(PAPER, sensor=replace(PAPER.sensor, noise_sd_ppm=1.0))
+    rng = np.random.default_rng(0)
+    rows, t = ["x_m,y_m,z_m,time,co2_ppm"], 0.0
+    for i in range(10):
+        for _ in range(120):
+            rows.append(f"{i * 100 + 50},950,10,{t:.1f},{420 + rng.normal(0, 0.3):.1f}")
+            t += 1.0
+        t += 20.0
+    obs = fieldlog.group_readings(fieldlog.parse_log("\n".join(rows) + "\n", s), s)
+    assert obs.repeats is None
+    stuck = rows[:200] + [",".join(r.split(",")[:4] + ["421.7"]) for r in rows[200:260]] \
+        + rows[260:]                       # 60 readings frozen at one value
+    obs = fieldlog.group_readings(fieldlog.parse_log("\n".join(stuck) + "\n", s), s)
+    assert obs.repeats is not None and obs.repeats.run == 60

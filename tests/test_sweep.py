@@ -1712,3 +1712,15 @@ def test_a_failed_cells_error_is_kept_whole_in_the_tables(tiny):
     longer = "x" * 3000
     row = next(r for r in table_rows(sweep, {}, {cid: {"error": longer}}) if r["cell"] == cid)
     assert len(row["error"]) == 2000 and row["error"].endswith("...")
+
+
+def test_a_sweep_base_named_like_a_builtin_beside_a_file_of_that_name_is_refused(tmp_path):
+    # --scenario refuses it; the sweep's base had taken the built-in without a word
+    from fluxpilot.experiments.sweep import load_sweep
+
+    (tmp_path / "paper").write_text('name = "mine"\n')
+    f = tmp_path / "s.toml"
+    f.write_text('[sweep]\nbase = "paper"\n[axes]\nreward = ["kl"]\n')
+    with pytest.raises(ScenarioError, match="names both the built-in scenario paper and the "
+                       "file"):
+        load_sweep(f)

@@ -40,16 +40,15 @@ def _numba_cache_dir() -> str | None:
     index files are pickles, which must not come from them) a fresh private one, removed
     at exit. A ``NUMBA_CACHE_DIR`` that cannot be written (numba raises at import for it
     too, even where the install could take the cache) is replaced by that folder, with a
-    warning."""
-    import warnings
-
+    warning (:data:`_cache_note`)."""
+    global _cache_note
     asked = _os.environ.get("NUMBA_CACHE_DIR")
     if asked:
         if _writable(asked):
             return None
-        warnings.warn(f"NUMBA_CACHE_DIR={asked} cannot be written, which numba needs of its "
-                      "kernel cache: fluxpilot caches its kernels in the temporary directory "
-                      "instead", RuntimeWarning, stacklevel=2)
+        _cache_note = (f"NUMBA_CACHE_DIR={asked} cannot be written, which numba needs of its "
+                       "kernel cache: fluxpilot caches its kernels in the temporary directory "
+                       "instead")
     elif _os.access(_os.path.dirname(__file__), _os.W_OK):
         return None
     else:
@@ -88,7 +87,20 @@ def _writable(path: str) -> bool:
     return _os.access(path, _os.W_OK)
 
 
+_cache_note: str | None = None
+"""Why the kernel cache is not where ``NUMBA_CACHE_DIR`` asked: a warning at import, which
+the ``fluxpilot`` command says as its own (``--strict``, ``--json``)."""
 _cache = _numba_cache_dir()
+if _cache_note is not None:
+    import sys as _sys
+
+    # run as the command (the script, or python -m fluxpilot while it is found): the
+    # command says it in its own words; from Python, at the importer's line
+    if not (_os.path.basename(_sys.argv[0] if _sys.argv else "") == "fluxpilot"
+            or _sys.argv[:1] == ["-m"]):
+        import warnings as _warnings
+
+        _warnings.warn(_cache_note, RuntimeWarning, stacklevel=2)
 if _cache is not None:
     _os.environ["NUMBA_CACHE_DIR"] = _cache    # read when numba is imported
     import sys as _sys

@@ -1315,6 +1315,10 @@ def _main(argv: list[str] | None, interrupted: StopRequest) -> int:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("default")
             args._caught, args._caught_seen, args._caught_said = caught, 0, set()
+            import fluxpilot
+
+            if fluxpilot._cache_note:        # said at import, before the command's words
+                warn(args, fluxpilot._cache_note)
             try:
                 status = COMMANDS[command](args)
             finally:

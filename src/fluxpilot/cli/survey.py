@@ -587,7 +587,8 @@ def cmd_plan(args) -> int:
                     "observations": int(plan.observations.sum()), "duration_s": float(total),
                     "path": [list(c) for c in cells], "rotation_deg": args.rotation_deg,
                     "origin": _origin_json(s),
-                    "home_amsl_m": getattr(args, "home_amsl_m", None),
+                    # the home altitude a QGroundControl plan holds (0 unless given)
+                    "home_amsl_m": (args.home_amsl_m or 0.0) if args.format == "qgc" else None,
                     **({} if world is None else {"world": _world_json(flight)}),
                     "warnings": warnings_said(args)})
         for line in (note, turned):     # the world's wind is in the grid frame: say so
@@ -654,7 +655,7 @@ def cmd_next(args) -> int:
         _warn_plane(args, s)
     drone = _drone_under_lag(log, s)
     if drone is not None and drone[2]:
-        return _all_in_the_inlet(args, s, drone)
+        return _all_in_the_inlet(args, s, log, resolved.policy.name, drone)
     obs = group_readings(log, s)
     if len(obs):
         # the plume the belief steers by is infer's: the same doubts about the readings'
@@ -675,7 +676,8 @@ def cmd_next(args) -> int:
     st = next_step(resolved.policy, obs, s, rng=np.random.default_rng(INFER_SEED),
                    rotation_deg=args.rotation_deg,
                    drone=None if drone is None else drone[:2])
-    moved_on = drone is not None and tuple(st.cell) != tuple(int(v) for v in obs.cell[-1])
+    moved_on = (drone is not None and not st.done
+                and tuple(st.cell) != tuple(int(v) for v in obs.cell[-1]))
     if len(obs) and not s.source.known:
         _warn_class_doubt(args, resolved.policy, log, obs, s, st)
     per = st.per_observation
@@ -694,13 +696,15 @@ def cmd_next(args) -> int:
             "x_m": st.x_m, "y_m": st.y_m, "z_m": st.z_m, "lon": st.lon, "lat": st.lat,
             "transit_s": st.transit_s, "hover_s": st.hover_s,
             "inlet_lag_s": s.sensor.inlet_lag_s, "in_the_inlet": moved_on,
+            # under a lag, where the last position fix is (the readings' cells lag behind)
+            "drone_cell": None if drone is None else list(drone[0]),
             "warnings": warnings_said(args)})
         return 0
     count = (f"{st.observations} of {st.budget} observations so far" if st.observations <=
              st.budget else f"{st.observations} observations, more than the flight's "
              f"{st.budget}")
     print(f"{args.log}: {int(obs.readings.sum())} readings, {count}; the drone is at cell "
-          f"{_cell(st.cell)}")
+          f"{_cell(st.cell if drone is None else drone[0])}")
     if st.passes:
         one = st.passes == 1
         print(f"  {st.passes} stretch{'' if one else 'es'} of readings (in transit between "
@@ -749,23 +753,24 @@ def _drone_under_lag(log, s) -> tuple[tuple[int, int], float, bool] | None:
             bool(t[-1] - t[0] < s.sensor.inlet_lag_s))
 
 
-def _all_in_the_inlet(args, s, drone) -> int:
+def _all_in_the_inlet(args, s, log, policy: str, drone) -> int:
     """``next`` on a log shorter than the inlet lag: the drone's first observation, none of
     its readings in (an error before: "the inlet lag is longer than the whole log")."""
     from fluxpilot.cli.main import print_json, warnings_said
+    from fluxpilot.survey.logs import readings_per_observation
 
     (x, y), since, _ = drone
-    per = s.sensor.samples_per_observation
+    per = readings_per_observation(log, s)         # at the log's own rate, as next counts
     wait = max(0.0, s.sensor.sampling_time_s + s.sensor.inlet_lag_s - since)
     if args.json:
         print_json({
-            "log": args.log, "policy": args.policy, "readings": 0, "observations": 1,
+            "log": args.log, "policy": policy, "readings": 0, "observations": 1,
             "budget": s.flight.observations, "cell": [x, y], "uncounted_observations": 0,
             "readings_per_observation": per, "readings_missing": per, "wait_s": wait,
             "done": False, "provisional": False, "action": None, "next_cell": None,
             "x_m": None, "y_m": None, "z_m": None, "lon": None, "lat": None,
             "transit_s": None, "hover_s": None, "inlet_lag_s": s.sensor.inlet_lag_s,
-            "in_the_inlet": True, "warnings": warnings_said(args)})
+            "in_the_inlet": True, "drone_cell": [x, y], "warnings": warnings_said(args)})
         return 0
     print(f"{args.log}: the drone is at cell {_cell((x, y))}; every reading logged is still "
           f"air of before its first position fix (an inlet lag of {s.sensor.inlet_lag_s:g} "

@@ -667,6 +667,10 @@ def sweep_from_mapping(data: Mapping[str, Any], *, file: str | None = None,
                             + ", ".join(BUILTIN) + ") or a scenario file path")
     base_file = None
     if base_spec in BUILTIN:
+        if (Path(base_dir) / base_spec).is_file():      # as --scenario refuses it
+            raise ScenarioError("sweep.base", base_spec, f"names both the built-in scenario "
+                                f"{base_spec} and the file {Path(base_dir) / base_spec}: write "
+                                f"./{base_spec} for the file, or rename it")
         base = BUILTIN[base_spec]
     else:
         p = Path(base_spec)

@@ -411,11 +411,13 @@ class Repeats:
     at most that to the power ``r - 1``. A run whose chance, times the log's readings, is
     below :data:`REPEAT_CHANCE` is a sensor that stopped updating; so are more repeats in all
     than that chance allows (binomially, at the largest chance of a repeat): a logger faster
-    than its sensor, or rows written twice: the noise model counts each as a new reading, so the
-    interval comes out too narrow (and a stuck value biases the flux). The resolution is the
-    smallest gap between the log's distinct readings (at least the true one, which keeps the
-    test conservative); a log of fewer than two distinct readings is not tested. Readings of
-    exactly 0 ppm are a floor, warned of on their own.
+    than its sensor, or rows written twice: the noise model counts each as a new reading, so
+    the interval comes out too narrow (and a stuck value biases the flux). The noise is the
+    stated one, or the readings' own scatter within their observations where that is less (a
+    stated sd above the sensor's would make its chance repeats look stuck). The resolution
+    is the smallest gap between the log's distinct readings (at least the true one, which
+    keeps the test conservative); a log of fewer than two distinct readings is not tested.
+    Readings of exactly 0 ppm are a floor, warned of on their own.
 
     Attributes
     ----------
@@ -501,6 +503,14 @@ def _repeats(log: "FlightLog", sd: np.ndarray, obs: np.ndarray) -> Repeats | Non
     # each run's first reading: where a repeat follows a reading that is none
     start = np.flatnonzero(same & ~np.concatenate(([False], same[:-1]))) - 1
     run_of = np.maximum.accumulate(np.where(~same, np.arange(c.size), 0))
+    # the readings' own scatter where it is below the stated noise: a noise sd set above a
+    # sensor's (1 ppm for one of 0.3 written to 0.1 ppm, which repeats a tenth of its
+    # readings) had called its repeats a stuck sensor. Successive readings of one
+    # observation differ by sqrt(2) sd; the repeats themselves are left out of it
+    step = np.diff(c)[obs[1:] == obs[:-1]]
+    step = step[step != 0.0]
+    if step.size >= 10:
+        sd = np.minimum(sd, math.sqrt(float(np.mean(step * step)) / 2.0))
     # ln of the chance of each repeat under the noise model, summed over its run
     ln_p = np.log(np.minimum(1.0, q / (sd * math.sqrt(2.0 * math.pi))))
     ln_run = np.bincount(run_of[same], weights=ln_p[same], minlength=c.size)

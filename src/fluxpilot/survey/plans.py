@@ -453,10 +453,11 @@ def next_step(policy: Policy, obs: Observations, scenario: Scenario, *,
     drone : ((int, int), float), optional
         Under an inlet lag (``obs`` grouped with ``sensor.inlet_lag_s``): the cell of the
         log's last position fix and the seconds since the drone arrived there. Where it is
-        another cell than the last observation's, the drone has moved on and its readings
+        the cell the answer would send the drone to, the drone has arrived and its readings
         there are still in the inlet: the answer is that cell's observation, all of its
         readings missing, ready ``sampling_time_s + inlet_lag_s`` after the arrival (the
-        readings of the last visit before it, under half an observation's, a pass).
+        readings of the last visit before it, under half an observation's, a pass). On the
+        way there, or drifted elsewhere, the answer from the readings stands.
 
     Examples
     --------
@@ -487,8 +488,6 @@ def next_step(policy: Policy, obs: Observations, scenario: Scenario, *,
     budget = s.flight.observations
     x, y = (int(v) for v in obs.cell[-1])
     per = _per_observation(obs, s)
-    if drone is not None and tuple(int(v) for v in drone[0]) != (x, y):
-        return _moved_on(policy, obs, s, per, rng, drone, rotation_deg)
     counted = obs.flight_observations(per)
     leaving, action = _leaving(policy, obs, s, per, rng)
     if leaving:
@@ -513,8 +512,14 @@ def next_step(policy: Policy, obs: Observations, scenario: Scenario, *,
     else:
         view = flight_observation(obs, s, rng)
         a = int(policy.act(view, mask, rng)[0])
-    return _waypoint(policy, a, mask, (x, y), s, rotation_deg,
-                     n=n, missing=missing, wait=wait, per=per, passes=passes)
+    st = _waypoint(policy, a, mask, (x, y), s, rotation_deg,
+                   n=n, missing=missing, wait=wait, per=per, passes=passes)
+    at = None if drone is None else tuple(int(v) for v in drone[0])
+    if at is not None and at != (x, y) and at == st.next_cell:
+        # the drone is already where the policy sends it: arrived, its readings there
+        # still in the inlet (on the way, or drifted elsewhere, the answer stands)
+        return _moved_on(policy, obs, s, per, rng, drone, rotation_deg)
+    return st
 
 
 def _waypoint(policy: Policy, a: int, mask: np.ndarray, at: tuple[int, int], s: Scenario,
