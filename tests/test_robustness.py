@@ -538,7 +538,11 @@ def test_counts_that_cannot_fit_in_memory_are_refused_up_front(tmp_path):
     assert code == 0 and len(json.loads(out)["path"]) == 10000, err
 
 
-def test_a_long_evaluation_shows_its_progress():
+def test_a_long_evaluation_shows_its_progress(monkeypatch):
+    # a terminal with cursor control and room for the count, whatever the machine running
+    # the suite has (under TERM=dumb the bar prints plain lines, by design)
+    monkeypatch.setenv("TERM", "xterm")
+    monkeypatch.setenv("COLUMNS", "80")
     from fluxpilot.agents import get_policy
     from fluxpilot.env.dynamics import SamplingDynamics
     from fluxpilot.experiments.budget import evaluation_batch
