@@ -418,14 +418,15 @@ def test_next_under_an_inlet_lag_puts_the_drone_at_its_last_fix(tmp_path):
     code, out, err = _run(["next", "grid", "--log", part, "--lag-s", "30", "--json"])
     st = json.loads(out)
     assert code == 0 and st["cell"] == here and st["in_the_inlet"] and st["observations"] == 6
-    assert (st["readings_missing"], st["wait_s"]) == (12, 120.0 + 30.0 - 10.0), st
+    # its last reading, taken 110 s after the arrival, is logged 30 s later: 10 s are gone
+    assert (st["readings_missing"], st["wait_s"]) == (12, 110.0 + 30.0 - 10.0), st
     code, text, _ = _run(["next", "grid", "--log", part, "--lag-s", "30"])
     assert f"the drone is at cell ({here[0]}, {here[1]})" in text and "still in the inlet" in text
     two = tmp_path / "two.csv"
     two.write_text("\n".join(rows[:3]) + "\n")
     code, out, err = _run(["next", "grid", "--log", two, "--lag-s", "15", "--json"])
     st = json.loads(out)
-    assert code == 0 and st["readings_missing"] == 12 and st["wait_s"] == 120.0 + 15.0 - 10.0
+    assert code == 0 and st["readings_missing"] == 12 and st["wait_s"] == 110.0 + 15.0 - 10.0
     assert st["next_cell"] is None and st["in_the_inlet"]
     code, out, _ = _run(["next", "grid", "--log", part, "--json"])      # no lag: as before
     assert code == 0 and not json.loads(out)["in_the_inlet"]
@@ -446,6 +447,45 @@ def test_next_under_an_inlet_lag_in_transit_flies_on_to_the_waypoint(tmp_path):
         st = json.loads(out)
         assert code == 0 and st["next_cell"] == [3, 1] and not st["in_the_inlet"], (lag, st)
     assert st["drone_cell"] == [2, 1]
+
+
+def test_next_under_an_inlet_lag_flies_from_the_drones_cell_and_reads_the_logs_rate(tmp_path):
+    # the drone at (2, 2) had been sent "-y -> (2, 0), fly 20 s", a move from the readings'
+    # cell (2, 1), 40 s away in fact; and the lag had cut the log's 12 readings of 120 s to 10
+    from dataclasses import replace
+
+    from fluxpilot.config.scenario import BUILTIN
+    from fluxpilot.survey.logs import group_readings, read_log
+
+    log = tmp_path / "info.csv"
+    assert _run(["simulate", "infotaxis", "--scenario", "survey", "--start", "upwind",
+                 "--flux", "250", "--seed", "2", "--out", log])[0] == 0
+    rows = log.read_text().splitlines()
+    c = rows[0].split(",").index("co2_ppm")
+    cells = [r.split(",") for r in rows[1:]]
+    for i in range(len(cells) - 1, 1, -1):     # the air of 20 s (2 readings) before
+        cells[i][c] = cells[i - 2][c]
+    lagged = [rows[0]] + [",".join(r) for r in cells]
+    s = replace(BUILTIN["survey"], sensor=replace(BUILTIN["survey"].sensor, inlet_lag_s=20.0))
+    part = tmp_path / "part.csv"
+    part.write_text("\n".join(lagged) + "\n")
+    assert group_readings(read_log(part, s), s).per_observation == 12
+    speed, size = s.flight.speed_m_s, s.grid.cell_size_m
+    elsewhere = 0
+    for n in range(124, 137):
+        part.write_text("\n".join(lagged[:n]) + "\n")
+        code, out, err = _run(["next", "infotaxis", "--scenario", "survey", "--log", part,
+                               "--lag-s", "20", "--json"])
+        st = json.loads(out)
+        assert code == 0, err
+        if st["done"]:
+            continue
+        (dx, dy), (tx, ty) = st["drone_cell"], st["next_cell"]
+        assert st["transit_s"] == pytest.approx(math.hypot(tx - dx, ty - dy) * size / speed)
+        if st["drone_cell"] != st["cell"] and not st["in_the_inlet"]:
+            elsewhere += 1
+            assert st["provisional"], st
+    assert elsewhere
 
 
 def test_flag_combinations_are_refused_or_named_as_their_siblings_are(tmp_path, flight):

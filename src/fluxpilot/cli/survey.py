@@ -683,7 +683,11 @@ def cmd_next(args) -> int:
     per = st.per_observation
     # the waypoint of an unfinished observation's readings so far may change once it is
     # whole, unless the policy reads only the cell and the step (a table, a fixed path)
-    provisional = (bool(st.readings_missing) and not st.done
+    # (under a lag also where the drone is elsewhere than the readings: S s of them are
+    # still in the inlet)
+    provisional = ((bool(st.readings_missing) or (drone is not None and not moved_on and
+                                                   tuple(drone[0]) != tuple(st.cell)))
+                   and not st.done
                    and not getattr(resolved.policy, "cell_and_time_only", False))
     if args.json:
         print_json({
@@ -761,7 +765,7 @@ def _all_in_the_inlet(args, s, log, policy: str, drone) -> int:
 
     (x, y), since, _ = drone
     per = readings_per_observation(log, s)         # at the log's own rate, as next counts
-    wait = max(0.0, s.sensor.sampling_time_s + s.sensor.inlet_lag_s - since)
+    wait = max(0.0, s.sensor.inlet_lag_s + (per - 1) * s.sensor.sampling_time_s / per - since)
     if args.json:
         print_json({
             "log": args.log, "policy": policy, "readings": 0, "observations": 1,

@@ -1209,6 +1209,11 @@ def group_readings(log: FlightLog, scenario: Scenario) -> Observations:
         raise InputFileError(f"{log.name}, {where}: x = {log.x_m[i]:g}, y = {log.y_m[i]:g}, "
                              f"z = {log.z_m[i]:g} m is outside the domain (0 <= x < {W:g}, "
                              f"0 <= y < {H:g} m, z >= 0 above the ground)")
+    # the log's rate from where it was logged: shifted by a lag, a transit's first readings
+    # fall back into the cell before, whose visit then spans the transit's gap (12 readings
+    # of 120 s had been read as 10)
+    lagged = bool(scenario.sensor.inlet_lag_s)
+    per = readings_per_observation(log, scenario) if lagged else None
     log = shift_for_lag(log, scenario.sensor.inlet_lag_s)
     n = len(log)
     ci, cj = cell_of(log.x_m, log.y_m, cell_size_m=g.cell_size_m, nx=g.nx, ny=g.ny)
@@ -1217,7 +1222,7 @@ def group_readings(log: FlightLog, scenario: Scenario) -> Observations:
     w = 1.0 / sd**2
     # observation index of every reading: a new one at each change of cell, and every
     # full observation's readings within a visit
-    per = readings_per_observation(log, scenario, (ci, cj))
+    per = per if lagged else readings_per_observation(log, scenario, (ci, cj))
     ci, cj = _drift_returned(ci, cj, per)
     new_visit = np.ones(n, dtype=bool)
     new_visit[1:] = (ci[1:] != ci[:-1]) | (cj[1:] != cj[:-1])

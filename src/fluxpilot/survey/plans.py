@@ -455,9 +455,10 @@ def next_step(policy: Policy, obs: Observations, scenario: Scenario, *,
         log's last position fix and the seconds since the drone arrived there. Where it is
         the cell the answer would send the drone to, the drone has arrived and its readings
         there are still in the inlet: the answer is that cell's observation, all of its
-        readings missing, ready ``sampling_time_s + inlet_lag_s`` after the arrival (the
-        readings of the last visit before it, under half an observation's, a pass). On the
-        way there, or drifted elsewhere, the answer from the readings stands.
+        readings missing, its last one logged ``inlet_lag_s`` after the hover's last reading
+        (the readings of the last visit before it, under half an observation's, a pass). On
+        the way there, or elsewhere, the target from the readings stands, flown from the
+        drone's cell.
 
     Examples
     --------
@@ -515,10 +516,20 @@ def next_step(policy: Policy, obs: Observations, scenario: Scenario, *,
     st = _waypoint(policy, a, mask, (x, y), s, rotation_deg,
                    n=n, missing=missing, wait=wait, per=per, passes=passes)
     at = None if drone is None else tuple(int(v) for v in drone[0])
-    if at is not None and at != (x, y) and at == st.next_cell:
-        # the drone is already where the policy sends it: arrived, its readings there
-        # still in the inlet (on the way, or drifted elsewhere, the answer stands)
-        return _moved_on(policy, obs, s, per, rng, drone, rotation_deg)
+    if at is not None and at != (x, y):
+        if at == st.next_cell:
+            # the drone is already where the policy sends it: arrived, its readings there
+            # still in the inlet
+            return _moved_on(policy, obs, s, per, rng, drone, rotation_deg)
+        # on the way there, or elsewhere: the same target, flown from where the drone is
+        # (the move and its time had been the readings' cell's)
+        ax, ay = at
+        tx, ty = st.next_cell
+        step = (tx - ax, ty - ay)
+        name = next((ACTIONS[k] for k in range(len(ACTIONS))
+                     if (int(DX[k]), int(DY[k])) == step), "transit")
+        return replace(st, action=name, transit_s=float(
+            math.hypot(tx - ax, ty - ay) * g.cell_size_m / s.flight.speed_m_s))
     return st
 
 
@@ -564,7 +575,8 @@ def _moved_on(policy: Policy, obs: Observations, s: Scenario, per: int,
     counted = 2 * np.asarray(obs.readings) >= per     # the last visit is no longer being taken
     n, budget = int(counted.sum()), s.flight.observations
     passes = int(len(obs) - n)
-    wait = max(0.0, s.sensor.sampling_time_s + s.sensor.inlet_lag_s - since)
+    # its last reading, sampled one interval before the hover's end, is logged S s later
+    wait = max(0.0, s.sensor.inlet_lag_s + (per - 1) * s.sensor.sampling_time_s / per - since)
     if n >= budget:
         return NextStep(n, budget, (ax, ay), 0, True, wait_s=0.0, per_observation=per,
                         passes=passes)
