@@ -435,7 +435,8 @@ def _infer_location(args, s, obs) -> int:
     if args.json:
         print_json({"log": args.log, "scenario": s.name, "readings": res.readings,
                     "observations": res.observations, "method": "exact (location, flux)",
-                    **_placed_json(args, s), "unit": "mg m^-2 s^-1", "mass_unit": f"t {s.gas.name} per year",
+                    **_placed_json(args, s), "unit": "mg m^-2 s^-1",
+                    "mass_unit": f"t {s.gas.name} per year",
                     "t_per_year_per_unit_flux": t, "flux": res.flux.as_dict(t),
                     "prior": res.prior.as_dict(t),
                     "location": {"top": [{"cell": list(c), "p": q} for c, q in res.top(10)],

@@ -104,9 +104,9 @@ def _flux_arg(flux):
 
 def _callers_level() -> int:
     """The ``stacklevel`` of a warning from the caller of this function's caller that names
-    the first frame outside fluxpilot, gymnasium and Stable-Baselines3: the user's line, whether the env was
-    built directly, by ``gym.make`` or by ``SB3VecEnv`` (a fixed level had named fluxpilot's
-    or gymnasium's own line there; SB3's too, for its ``make_vec_env``)."""
+    the first frame outside fluxpilot, gymnasium and Stable-Baselines3: the user's line,
+    whether the env was built directly, by ``gym.make``, by ``SB3VecEnv`` or by SB3's
+    ``make_vec_env`` (a fixed level had named fluxpilot's or gymnasium's own line there)."""
     import sys
 
     ours = tuple(os.path.dirname(os.path.abspath(m.__file__)) for m in (
