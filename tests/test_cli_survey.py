@@ -488,6 +488,21 @@ def test_next_under_an_inlet_lag_flies_from_the_drones_cell_and_reads_the_logs_r
     assert elsewhere
 
 
+def test_json_records_how_the_readings_were_placed_and_the_plot_written(tmp_path, flight):
+    # infer --json had left out the lag, rotation and origin its numbers depend on; policy
+    # --json the plot it wrote
+    said = json.loads(_run(["infer", flight, "--lag-s", "5", "--json"])[1])
+    assert (said["inlet_lag_s"], said["rotation_deg"], said["origin"]) == (5.0, 0.0, None)
+    sv = tmp_path / "sv.csv"
+    assert _run(["simulate", "grid", "--scenario", "survey", "--start", "upwind", "--flux",
+                 "250", "--out", sv])[0] == 0
+    said = json.loads(_run(["infer", sv, "--scenario", "survey", "--json"])[1])
+    assert said["inlet_lag_s"] == 0.0 and said["origin"] is None
+    plot = tmp_path / "pol.png"
+    code, out, _ = _run(["policy", "grid", "--start", "upwind", "--json", "--plot", plot])
+    assert code == 0 and json.loads(out)["plot"] == str(plot) and plot.exists()
+
+
 def test_flag_combinations_are_refused_or_named_as_their_siblings_are(tmp_path, flight):
     # simulate --out - --force had been accepted without a word (plan refuses it); --format
     # ulog on a CSV asked for --gas-field and --origin before saying it is no ULog; a lag set
