@@ -69,9 +69,7 @@ class PathPolicy(BasePolicy):
     def __init__(self, cells, scenario: Scenario, name: str = "path"):
         g, T = scenario.grid, scenario.flight.observations
         raw = np.asarray(cells)
-        if raw.size and not (np.issubdtype(raw.dtype, np.integer) or (
-                np.issubdtype(raw.dtype, np.floating) and np.all(np.isfinite(raw))
-                and np.all(raw == np.round(raw)))):
+        if not moves.whole_indices(raw):
             # a cast had cut 2.7 down to 2
             raise FluxpilotError(f"the path's cells must be integer cell indices (x, y), got "
                                  f"{raw.dtype} values")

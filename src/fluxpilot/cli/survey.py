@@ -677,8 +677,6 @@ def cmd_next(args) -> int:
     st = next_step(resolved.policy, obs, s, rng=np.random.default_rng(INFER_SEED),
                    rotation_deg=args.rotation_deg,
                    drone=None if drone is None else drone[:2])
-    moved_on = (drone is not None and not st.done
-                and tuple(st.cell) != tuple(int(v) for v in obs.cell[-1]))
     if len(obs) and not s.source.known:
         _warn_class_doubt(args, resolved.policy, log, obs, s, st)
     per = st.per_observation
@@ -686,8 +684,8 @@ def cmd_next(args) -> int:
     # whole, unless the policy reads only the cell and the step (a table, a fixed path)
     # (under a lag also where the drone is elsewhere than the readings: S s of them are
     # still in the inlet)
-    provisional = ((bool(st.readings_missing) or (drone is not None and not moved_on and
-                                                   tuple(drone[0]) != tuple(st.cell)))
+    provisional = ((bool(st.readings_missing)
+                    or (drone is not None and tuple(drone[0]) != tuple(st.cell)))
                    and not st.done
                    and not getattr(resolved.policy, "cell_and_time_only", False))
     if args.json:
@@ -700,7 +698,7 @@ def cmd_next(args) -> int:
             "action": st.action, "next_cell": None if st.next_cell is None else list(st.next_cell),
             "x_m": st.x_m, "y_m": st.y_m, "z_m": st.z_m, "lon": st.lon, "lat": st.lat,
             "transit_s": st.transit_s, "hover_s": st.hover_s,
-            "inlet_lag_s": s.sensor.inlet_lag_s, "in_the_inlet": moved_on,
+            "inlet_lag_s": s.sensor.inlet_lag_s, "in_the_inlet": st.in_the_inlet,
             # under a lag, where the last position fix is (the readings' cells lag behind)
             "drone_cell": None if drone is None else list(drone[0]),
             "warnings": warnings_said(args)})
@@ -716,7 +714,7 @@ def cmd_next(args) -> int:
               f"waypoints, under half an observation's {per}; after an observation before "
               "leaving; or after the flight's last observation) "
               f"{'is' if one else 'are'} assimilated, not counted as observations")
-    if moved_on:
+    if st.in_the_inlet:
         print(f"  the readings logged are the air of {s.sensor.inlet_lag_s:g} s before (the "
               f"inlet lag): those of cell {_cell(st.cell)}, where the last position fix is, "
               "are still in the inlet")
@@ -763,10 +761,11 @@ def _all_in_the_inlet(args, s, log, policy: str, drone) -> int:
     its readings in (an error before: "the inlet lag is longer than the whole log")."""
     from fluxpilot.cli.main import print_json, warnings_said
     from fluxpilot.survey.logs import readings_per_observation
+    from fluxpilot.survey.plans import inlet_wait
 
     (x, y), since, _ = drone
     per = readings_per_observation(log, s)         # at the log's own rate, as next counts
-    wait = max(0.0, s.sensor.inlet_lag_s + (per - 1) * s.sensor.sampling_time_s / per - since)
+    wait = inlet_wait(s, per, since)
     if args.json:
         print_json({
             "log": args.log, "policy": policy, "readings": 0, "observations": 1,

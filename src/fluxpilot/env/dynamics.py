@@ -214,10 +214,7 @@ def start_cell(scenario: Scenario, start) -> tuple[int, int]:
             raise ValueError(f"`start` = {start!r} is not allowed: {exc.allowed}") from None
     a = np.asarray(start)
     g = scenario.grid
-    whole = np.issubdtype(a.dtype, np.integer) or (
-        np.issubdtype(a.dtype, np.floating) and bool(np.all(np.isfinite(a)))
-        and bool(np.all(a == np.round(a))))
-    if a.shape != (2,) or not whole:
+    if a.shape != (2,) or not moves.whole_indices(a):
         raise ValueError(f"`start` must be a start's name ({', '.join(scenario.starts)}) or a "
                          f"cell (x, y) of two integers, got {start!r}")
     if not (0 <= a[0] < g.nx and 0 <= a[1] < g.ny):     # before the cast, which wraps 1e20

@@ -502,13 +502,9 @@ def open_neural_training(folder: RunFolder, agent: str, *, scenario: Scenario | 
         raise TypeError("open_neural_training needs scenario and config unless resume is true")
     config = config.resolved(scenario)
     if reuse_complete and contents.complete and not force:
-        from fluxpilot.experiments.runs import load_run, refuse_unreadable
+        from fluxpilot.experiments.runs import readable_complete_run
 
-        refuse_unreadable(folder.path)
-        try:
-            run = load_run(folder.path)
-        except FluxpilotError:
-            run = None
+        run = readable_complete_run(folder)
         if run is not None and run.agent == agent and run.scenario == scenario \
                 and run.config == config:
             return NeuralStart(scenario, config, run_id=info.get("run_id"), complete=True,

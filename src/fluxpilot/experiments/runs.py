@@ -936,6 +936,17 @@ def refuse_unreadable(path: Path) -> None:
             raise os_error(f, exc, "cannot be read") from None
 
 
+def readable_complete_run(folder: RunFolder) -> Run | None:
+    """A complete folder's run for a study's rerun to reuse, or None where its files do not
+    read as one (a damaged training, which the study trains again); a file that cannot be
+    read now is refused (:func:`refuse_unreadable`), not taken for damaged."""
+    refuse_unreadable(folder.path)
+    try:
+        return load_run(folder.path)
+    except FluxpilotError:
+        return None
+
+
 def take_over(folder: RunFolder, contents, scenario: Scenario, config, read, *,
               own: bool = False) -> tuple | None:
     """An unfinished folder's checkpoint when a training of ``scenario`` and ``config`` is
@@ -1063,11 +1074,7 @@ def open_training(folder: RunFolder, *, scenario: Scenario | None = None,
     if scenario is None or config is None:
         raise TypeError("open_training needs scenario and config unless resume is true")
     if reuse_complete and contents.complete and not force:
-        refuse_unreadable(folder.path)
-        try:
-            run = load_run(folder.path)
-        except FluxpilotError:
-            run = None
+        run = readable_complete_run(folder)
         if run is not None and run.scenario == scenario and run.config == config:
             return TrainingStart(scenario, config, run_id=info.get("run_id"), complete=True,
                                  note=f"{folder.path}: complete training reused")

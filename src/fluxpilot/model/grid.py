@@ -23,7 +23,7 @@ from numba import njit
 
 __all__ = ["ACTIONS", "DX", "DY", "HOVER", "N_MOVES", "available_actions", "available_at",
            "cell_centres", "cell_of", "centre_of", "edge_cells", "grid_cells", "is_transit",
-           "move", "off_grid",
+           "move", "off_grid", "whole_indices",
            "moved_at", "pick_available", "pick_available_at", "source_cell", "transit_action",
            "transit_target"]
 
@@ -50,6 +50,20 @@ def off_grid(cells, nx: int, ny: int) -> np.ndarray:
     return (c[:, 0] < 0) | (c[:, 0] >= nx) | (c[:, 1] < 0) | (c[:, 1] >= ny)
 
 
+def whole_indices(a: np.ndarray) -> bool:
+    """Whether the array ``a`` holds cell indices: integers, or finite floats of whole values
+    such as 2.0 (an empty one does), which a cast to int takes without cutting a fraction.
+
+    Examples
+    --------
+    >>> whole_indices(np.array([2.0, 7.0])), whole_indices(np.array([2.7, 7.0]))
+    (True, False)
+    """
+    return bool(a.size == 0 or np.issubdtype(a.dtype, np.integer) or (
+        np.issubdtype(a.dtype, np.floating) and np.all(np.isfinite(a))
+        and np.all(a == np.round(a))))
+
+
 def grid_cells(cells, nx: int, ny: int, name: str = "cells") -> np.ndarray:
     """``cells`` (array_like (n, 2), or (2,) for one; integer cell indices, or floats of
     whole values) as an int64 array (n, 2), or a ValueError naming ``name`` where one is
@@ -65,9 +79,7 @@ def grid_cells(cells, nx: int, ny: int, name: str = "cells") -> np.ndarray:
     [[2, 7]]
     """
     c = np.asarray(cells)
-    if c.size and not (np.issubdtype(c.dtype, np.integer) or (
-            np.issubdtype(c.dtype, np.floating) and np.all(np.isfinite(c))
-            and np.all(c == np.round(c)))):
+    if not whole_indices(c):
         raise ValueError(f"`{name}` must hold integer cell indices, got {c.dtype} values"
                          + (" that are not whole" if c.dtype.kind == "f" else ""))
     if c.size and not (c.shape == (2,) or (c.ndim == 2 and c.shape[1] == 2)):

@@ -35,7 +35,7 @@ from fluxpilot.survey.logs import Observations, no_stability_class
 from fluxpilot.survey.simulate import checked_cells, observation_schedule
 
 __all__ = ["CLASS_DOUBT", "FlightPlan", "NextStep", "flight_observation", "flight_plan",
-           "format_plan_csv", "next_step", "plan_geojson", "read_path",
+           "format_plan_csv", "inlet_wait", "next_step", "plan_geojson", "read_path",
            "stability_probabilities"]
 
 CLASS_DOUBT = 0.9
@@ -221,6 +221,9 @@ class NextStep:
     passes: int = 0
     """Observations the flight does not count: passes between waypoints and visits' tails
     (:meth:`~fluxpilot.survey.logs.Observations.flight_observations`)."""
+    in_the_inlet: bool = False
+    """Under an inlet lag: the observation at ``cell``, where the drone has arrived, has all
+    its readings still in the inlet (:func:`next_step`'s ``drone``)."""
 
 
 def flight_observation(obs: Observations, scenario: Scenario,
@@ -575,8 +578,7 @@ def _moved_on(policy: Policy, obs: Observations, s: Scenario, per: int,
     counted = 2 * np.asarray(obs.readings) >= per     # the last visit is no longer being taken
     n, budget = int(counted.sum()), s.flight.observations
     passes = int(len(obs) - n)
-    # its last reading, sampled one interval before the hover's end, is logged S s later
-    wait = max(0.0, s.sensor.inlet_lag_s + (per - 1) * s.sensor.sampling_time_s / per - since)
+    wait = inlet_wait(s, per, since)
     if n >= budget:
         return NextStep(n, budget, (ax, ay), 0, True, wait_s=0.0, per_observation=per,
                         passes=passes)
@@ -584,8 +586,15 @@ def _moved_on(policy: Policy, obs: Observations, s: Scenario, per: int,
                    t=np.array([n]))
     mask = available_actions(np.array([ax]), np.array([ay]), g.nx, g.ny)
     a = int(policy.act(view, mask, rng)[0])
-    return _waypoint(policy, a, mask, (ax, ay), s, rotation_deg, n=n + 1, missing=per,
-                     wait=wait, per=per, passes=passes)
+    return replace(_waypoint(policy, a, mask, (ax, ay), s, rotation_deg, n=n + 1, missing=per,
+                             wait=wait, per=per, passes=passes), in_the_inlet=True)
+
+
+def inlet_wait(s: Scenario, per: int, since: float) -> float:
+    """Seconds until the observation at a cell the drone reached ``since`` seconds ago has
+    all ``per`` readings logged under the inlet lag ``sensor.inlet_lag_s``: its last
+    reading, sampled one interval before the hover's end, is logged the lag later."""
+    return max(0.0, s.sensor.inlet_lag_s + (per - 1) * s.sensor.sampling_time_s / per - since)
 
 
 def _cells_text(text: str, name: str) -> list[tuple[int, int]]:

@@ -17,7 +17,7 @@ from fluxpilot.config.scenario import Scenario
 from fluxpilot.errors import FluxpilotError
 from fluxpilot.model import sensing
 from fluxpilot.model.footprint import Footprint
-from fluxpilot.model.grid import centre_of, off_grid
+from fluxpilot.model.grid import centre_of, off_grid, whole_indices
 from fluxpilot.survey.logs import MAX_PPM, FlightLog
 
 __all__ = ["checked_cells", "observation_schedule", "simulate_log"]
@@ -38,9 +38,7 @@ def checked_cells(cells, scenario: Scenario) -> np.ndarray:
         index round to the far edge's readings).
     """
     raw = np.asarray(cells)
-    if raw.size and not (np.issubdtype(raw.dtype, np.integer) or (
-            np.issubdtype(raw.dtype, np.floating) and np.all(np.isfinite(raw))
-            and np.all(raw == np.round(raw)))):
+    if not whole_indices(raw):
         raise ValueError(f"cells must be integer cell indices (i, j), got {raw.dtype} values")
     if raw.size and (raw.ndim != 2 or raw.shape[1] != 2):
         # a reshape would pair the columns of (n, 3) cells across rows
