@@ -288,7 +288,10 @@ def esmda_update(log_flux, obs_ppm, footprint, *, background_ppm: float, obs_var
         ``log_flux`` itself, for an in-place update).
     step_limit : float
         Largest move of the members' mean ln(flux) per iteration before the step is
-        restricted (module notes); 0 turns the restriction off.
+        restricted (module notes); 0 turns the restriction off. The default,
+        :data:`STEP_LIMIT` (3), is not the paper's update: its conventions have no such rule,
+        so pass 0 for it (as every command does, from ``assimilation.step_limit = 0``). The
+        two agree bit for bit unless an observation lies far in the prior's tail.
     max_steps : int
         Most iterations one observation may take (>= ``iterations``).
 
@@ -386,7 +389,8 @@ def esmda_update_reference(log_flux, obs_ppm, footprint, *, background_ppm: floa
 def esmda_sequential(log_flux, obs_ppm, footprint, *, background_ppm: float, obs_var,
                      iterations: int = 4, alpha: float | None = None,
                      rng: np.random.Generator, step_limit: float = STEP_LIMIT) -> Analysis:
-    """Assimilate each flight's observations one at a time, in order (the paper's scheme).
+    """Assimilate each flight's observations one at a time, in order (the paper's scheme,
+    with ``step_limit=0``).
 
     Each observation is one :func:`esmda_update`; its posterior is the next prior.
 
@@ -491,7 +495,7 @@ def esmda_flight(log_flux, obs_ppm, footprint, *, background_ppm: float, obs_var
         As in :func:`esmda_update`, with one inflation for all of a flight's observations:
         an iteration that would move the members' mean ln(flux) by more than
         ``step_limit`` gets the inflation that moves it by exactly that much; 0 is plain
-        ES-MDA.
+        ES-MDA (the default, 3, is not).
 
     Returns
     -------
