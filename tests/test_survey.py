@@ -393,6 +393,39 @@ def test_next_step_counts_hovers_not_the_readings_logged_in_transit():
     assert (st.observations, st.cell) == (4, (2, 8)) and st.readings_missing > 0
 
 
+def test_a_transit_as_long_as_half_the_hover_does_not_make_a_second_observation():
+    # 1 Hz, 30 s hovers, 20 s transits (a methane survey's): the readings on the way in
+    # complete a cell's observation early, and the hover's last ten with the ten on the way
+    # out had made a second one, so `next` counted every waypoint twice and sent the drone
+    # home halfway through the flight
+    s = PAPER.replace(sensor=replace(PAPER.sensor, samples_per_observation=30,
+                                     sample_interval_s=1.0),
+                      flight=replace(PAPER.flight, speed_m_s=5.0))
+    policy = QTablePolicy(new_q_table(10, 10, 16))
+    cells = [(0, 9), (1, 9), (2, 9), (3, 9), (4, 9), (5, 9), (6, 9), (7, 9)]
+    log = _continuous_log(cells, s, every_s=1.0)
+    arrive = plans.flight_plan(cells, s).arrival_s
+    for k in (3, 7):     # flown up to the arrival at waypoint k: k hovers done, one begun
+        obs = fieldlog.group_readings(_head(log, int(np.searchsorted(log.time_s, arrive[k]))),
+                                      s)
+        assert obs.per_observation == 30
+        st = plans.next_step(policy, obs, s, rng=np.random.default_rng(0))
+        assert (st.observations, st.cell, st.done) == (k + 1, cells[k], False)
+        assert 0 < st.readings_missing < 30      # the readings on the way in joined it
+    # a hover point's own readings are held, wherever in the cell it is and however the fix
+    # wanders; the way in and out is not
+    obs = fieldlog.group_readings(log, s)
+    assert int(obs.full().sum()) == len(cells)    # the last tail: next asks the policy
+    assert (obs.held <= obs.readings).all() and obs.held.sum() >= 30 * len(cells)
+    small = PAPER.replace(grid=replace(PAPER.grid, cell_size_m=10.0),   # radius 5 m, not 1
+                          source=replace(PAPER.source, x_m=15.0, y_m=85.0))
+    rng = np.random.default_rng(1)
+    fix = np.clip(rng.normal(0.0, 1.5, (24, 2)), -4.5, 4.5) + [15.0, 95.0]
+    jitter = fieldlog.group_readings(fieldlog.parse_log("x_m,y_m,z_m,co2_ppm\n" + "".join(
+        f"{x:.2f},{y:.2f},10,400\n" for x, y in fix), small), small)
+    assert jitter.readings.tolist() == [12, 12] and jitter.held.tolist() == [12, 12]
+
+
 def test_a_hover_in_place_begun_counts_and_a_drone_leaving_does_not():
     # a few readings after a full observation in the same cell: the next observation there
     # begun if the policy hovers, the drone leaving if it moves on (a rule without the

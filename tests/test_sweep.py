@@ -913,6 +913,13 @@ def test_the_progress_line_counts_done_running_failed_the_rate_and_the_eta(monke
         "sweep x: 2/10 cells done, 2 running, 0 failed; ? cells/min, ETA ?",
         "sweep x: 4/10 cells done, 2 running, 1 failed; 18 cells/min, ETA 0:17",
         "sweep x: 9/10 cells done, 0 running, 1 failed; 24 cells/min, ETA 0:00"]
+    # a Dask cluster that lost every worker: it had said "1 running" for ever
+    clock = iter([100.0, 100.0])
+    buf = io.StringIO()
+    bar = sweep_module._Progress("x", 10, 2, stream=buf, enabled=True, interval=0)
+    bar.update(2, 0, 0, workers=False)
+    assert buf.getvalue() == ("sweep x: 2/10 cells done, 0 running, 0 failed; ? cells/min, "
+                              "ETA ?; no workers: waiting for the cluster to start some\n")
 
 
 # -- bad sweep files --------------------------------------------------------------------------
@@ -1273,6 +1280,14 @@ def test_an_empty_sweep_file_is_refused(tmp_path):
         p.write_text(text)
         with pytest.raises(ScenarioError, match="empty.toml: the sweep file is empty"):
             load_sweep(p)
+    # nor do empty tables, or a name alone: [axes] with nothing under it had run the paper's
+    # 1.5-million-episode training (about 38 minutes here) without a word
+    for text in ("[axes]\n", '[sweep]\nname = "x"\n', '[sweep]\nbase = "paper"\n[axes]\n'
+                 "[scenario]\n[agents]\n"):
+        p = tmp_path / "bare.toml"
+        p.write_text(text)
+        with pytest.raises(ScenarioError, match="bare.toml: the sweep file sets no axis"):
+            load_sweep(p)
 
 
 def test_a_sweep_to_standard_output_is_refused(tmp_path, capsys, monkeypatch):
@@ -1557,6 +1572,13 @@ def _many_cells(design: str, agents: str, seeds: int, speeds: int, more: str = "
     # trainings that cannot fit: the run had made its folder, then failed the cell
     ('[axes]\nagent = ["qlearning"]\n[agents.qlearning]\nepisodes = 1000000000000\n',
      "training 1,000,000,000,000 episodes, 4,096 flights a batch would need about 14.6 TiB"),
+    # a planner's tables, as evaluate refuses them: the cell had failed on numpy's
+    # MemoryError, telling the user to rerun to retry
+    ('[scenario]\ngrid.nx = 1000\ngrid.ny = 1000\nflight.observations = 10000\n'
+     'source.x_m = 150\nsource.y_m = 850\n[axes]\nagent = ["optimal"]\n[evaluation]\n'
+     'starts = ["0,0"]\nflights = 10\n',
+     "line 8: axes.agent = 'optimal' is not allowed: in the base point: policy optimal on a "
+     "1000 x 1000 grid with 10000 observations per flight would need about 745.1 GiB"),
     # no cap: a ~64,000-cell grid spent 34 s and 730 MB validating before it was refused
     (_many_cells("grid", '"tomax", "grid"', 40, 50, 'stability = ["A", "B", "C", "D", "E", "F"]'),
      "s.toml: the axes give 24,000 cells (300 scenario points from weather.wind_speed_m_s "

@@ -297,14 +297,11 @@ def resolve_policy_arg(spec: str, scenario_file: str | None):
     from fluxpilot.config.toml import load_scenario
     from fluxpilot.experiments.policies import resolve_policy
 
-    from fluxpilot.agents import POLICIES
-    from fluxpilot.experiments.budget import require_memory, table_bytes
+    from fluxpilot.experiments.budget import require_policy_memory
 
     scenario = None if scenario_file is None else load_scenario(scenario_file)
-    if scenario is not None and spec in POLICIES and POLICIES[spec].holds_table:
-        g = scenario.grid
-        require_memory(2 * table_bytes(scenario), f"policy {spec} on a {g.nx} x {g.ny} grid "
-                       f"with {scenario.flight.observations} observations per flight")
+    if scenario is not None:
+        require_policy_memory(spec, scenario)
     return resolve_policy(spec, scenario)
 
 

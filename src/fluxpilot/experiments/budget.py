@@ -39,7 +39,7 @@ from fluxpilot.errors import FluxpilotError
 
 __all__ = ["MemoryBudgetError", "available_bytes", "ensemble_members", "evaluation_batch",
            "evaluation_bytes", "format_bytes", "location_log_bytes", "log_bytes",
-           "require_memory", "scoring_bytes", "survey_flight_bytes", "table_bytes",
+           "require_memory", "require_policy_memory", "scoring_bytes", "survey_flight_bytes", "table_bytes",
            "training_bytes"]
 
 _ENSEMBLE_ARRAYS = 8
@@ -98,6 +98,19 @@ def require_memory(needed: int, what: str) -> None:
     if needed > have:
         raise MemoryBudgetError(f"{what} would need about {format_bytes(needed)} of memory; "
                                 f"{format_bytes(have)} is available")
+
+
+def require_policy_memory(name: str, scenario: Scenario) -> None:
+    """Refuse (:class:`MemoryBudgetError`) the registered policy ``name`` where it holds
+    tables (a planner's values, ``holds_table``) and two of them would not fit in memory:
+    ``evaluate`` and a sweep's points are refused before any work, not failed by numpy."""
+    from fluxpilot.agents import POLICIES
+
+    entry = POLICIES.get(name)
+    if entry is not None and entry.holds_table:
+        g = scenario.grid
+        require_memory(2 * table_bytes(scenario), f"policy {name} on a {g.nx} x {g.ny} grid "
+                       f"with {scenario.flight.observations} observations per flight")
 
 
 def table_bytes(scenario: Scenario) -> int:

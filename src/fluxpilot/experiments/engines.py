@@ -387,7 +387,8 @@ class DaskEngine:
 
     @property
     def slots(self) -> int:
-        """Worker threads of the cluster (as of the last look)."""
+        """Worker threads of the cluster (as of the last look; 0 where it has lost them
+        all)."""
         return self._threads
 
     @property
@@ -519,7 +520,9 @@ class DaskEngine:
                 except TimeoutError:
                     finished = set()
                 if time.monotonic() - last_look > 10:  # workers come and go
-                    self._threads = max(1, sum(self.client.nthreads().values()))
+                    # none: the cluster lost them all (a batch job's walltime); the tasks
+                    # wait for new ones, and none is running (it had said 1 for ever)
+                    self._threads = sum(self.client.nthreads().values())
                     last_look = time.monotonic()
                 if not finished:
                     yield None

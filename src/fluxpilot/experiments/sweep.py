@@ -105,7 +105,7 @@ from fluxpilot.errors import (FluxpilotError, InputFileError, ScenarioError, is_
                               reduce_exception)
 from fluxpilot.experiments.engines import (Completed, DaskEngine, LocalEngine, WorkerDied,
                                            available_cpus)
-from fluxpilot.experiments.budget import evaluation_batch
+from fluxpilot.experiments.budget import evaluation_batch, require_policy_memory
 from fluxpilot.experiments.evaluation import EvaluationResult, evaluate
 from fluxpilot.experiments.neural import check_neural_config
 from fluxpilot.experiments.progress import format_duration, format_rate
@@ -622,11 +622,16 @@ def load_sweep(path: str | os.PathLike) -> Sweep:
     shown = str(path)
     text = read_text(path, what="sweep")
     data = parse_toml(text, file=shown)
-    if not data:
+    if all(t in _TABLES and (t == "sweep" or data[t] == {}) for t in data):
         # every key has a default, so an empty file was the paper's whole 1.5-million-episode
-        # training in every cell: almost surely a file written wrong, not a wish
-        raise ScenarioError("", None, "the sweep file is empty (no tables or keys); "
-                            "fluxpilot sweep --example prints one to start from", file=shown)
+        # training in every cell: almost surely a file written wrong, not a wish. So is one
+        # of empty tables, or of a name alone ([axes] with nothing under it had run it)
+        raise ScenarioError("", None, "the sweep file " + (
+            "is empty (no tables or keys)" if not data else "sets no axis, scenario key, "
+            "evaluation or agent setting (every table it has is empty, or holds only the "
+            "sweep's name, base or design): its one cell would be the base point's "
+            "1.5-million-episode Q-learning training; give [axes] their values")
+            + "; fluxpilot sweep --example prints one to start from", file=shown)
     try:
         return sweep_from_mapping(data, file=shown, base_dir=Path(path).parent,
                                   default_name=Path(path).stem)
@@ -877,6 +882,7 @@ def sweep_from_mapping(data: Mapping[str, Any], *, file: str | None = None,
             if a not in AGENTS:
                 try:
                     check_policy_world(a, s)
+                    require_policy_memory(a, s)      # as evaluate refuses it
                 except FluxpilotError as exc:
                     shown = values_text(values)
                     raise ScenarioError("axes.agent", a, (f"in the cell with {shown}" if shown
@@ -1287,7 +1293,8 @@ class _Progress:
         self.last = -math.inf
         self._open = False
 
-    def update(self, done: int, running: int, failed: int, *, force: bool = False) -> None:
+    def update(self, done: int, running: int, failed: int, *, force: bool = False,
+               workers: bool = True) -> None:
         if not self.enabled:
             return
         now = time.perf_counter()
@@ -1302,7 +1309,8 @@ class _Progress:
                    else math.nan)
         line = (f"sweep {self.name}: {done}/{self.total} cells done, {running} running, "
                 f"{failed} failed; {format_rate(per_min)} cells/min, "
-                f"ETA {format_duration(eta) if left else '0:00'}")
+                f"ETA {format_duration(eta) if left else '0:00'}"
+                + ("" if workers else "; no workers: waiting for the cluster to start some"))
         if self.tty:
             width = shutil.get_terminal_size((100, 24)).columns
             self.stream.write("\r" + line[:max(width - 1, 20)] + "\x1b[K")
@@ -1795,7 +1803,7 @@ def _run_cells(engine, session: _Session, todo: Sequence[Cell], cells_dir: Path,
                     if ev is not None:
                         session.collect(ev)
                     bar.update(len(session.done), engine.running, len(session.failures),
-                               force=ev is not None and bar.tty)
+                               force=ev is not None and bar.tty, workers=engine.slots > 0)
         finally:
             bar.update(len(session.done), 0, len(session.failures), force=True)
             bar.close()

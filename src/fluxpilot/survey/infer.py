@@ -375,7 +375,7 @@ def _turned_wind(obs: Observations, scenario: Scenario) -> list[str]:
             or obs.plume_direction_deg is None):
         return []
     per = obs.per_observation or scenario.sensor.samples_per_observation
-    full = 2 * np.asarray(obs.readings) >= per          # a pass's few readings are gusts
+    full = obs.full(per)          # a pass's few readings are gusts
     n = int(full.sum())
     if n < 2:
         return []

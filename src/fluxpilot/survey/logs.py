@@ -57,9 +57,9 @@ paper), so a drone that hovers for three observations gives three. A log with ti
 reads at another rate than ``sensor.sample_interval_s`` is cut by the sensor's sampling time
 instead: an observation holds the readings that time takes at the log's rate
 (:func:`readings_per_observation`; 120 at 1 Hz for the paper's 120 s). A visit of under half
-an observation's readings that the drone left (a reading logged in transit between
-waypoints), or the tail of a visit after its full observations (the readings a drone
-logs before it leaves), stays an observation for the inference, but the flight does not
+an observation's readings at its hover point (:attr:`Observations.held`) that the drone
+left (readings logged in transit between waypoints), or the tail of a visit after its full
+observations (the readings a drone logs before it leaves), stays an observation for the inference, but the flight does not
 count it among its observations (:meth:`Observations.flight_observations`). An observation
 is the
 inverse-variance weighted mean of its readings, with sd ``sensor_sd / sqrt(n)`` when the
@@ -111,7 +111,8 @@ from fluxpilot.model.grid import cell_of
 from fluxpilot.survey.geo import lonlat_to_local
 
 __all__ = ["COLUMNS", "LOG_HINTS", "MAX_ALTITUDE_M", "MAX_LOG_SPAN_S", "MAX_PPM",
-           "MAX_STEP_OBSERVATIONS", "MAX_VISIT_FLIGHTS", "MAX_WIND_M_S", "MIN_READING_STEP_S",
+           "MAX_STEP_OBSERVATIONS", "MAX_VISIT_FLIGHTS", "HOVER_RADIUS_CELLS",
+           "HOVER_RADIUS_MIN_M", "MAX_WIND_M_S", "MIN_READING_STEP_S",
            "MIN_SIGMA_PPM",
            "PAUSE_STEPS", "NEAR_FIELD_RATIO", "REPEAT_CHANCE", "FlightLog", "NearField",
            "Observations", "Repeats",
@@ -309,6 +310,16 @@ MAX_VISIT_FLIGHTS = 2.0
 this many times the whole flight's observations (``flight.observations x
 sensor.sampling_time_s``) is refused: most likely its times are a fast analyser's
 milliseconds."""
+
+HOVER_RADIUS_CELLS = 0.1
+"""Readings further than this many cell sizes (and :data:`HOVER_RADIUS_MIN_M`) from their
+visit's hover point (the median of the visit's positions) were logged in transit, on the way
+into or out of the cell (:attr:`Observations.held`): 10 m of the paper's 100 m cells, where
+a hovering drone's position fix wanders a metre or two, and a drone at 5 m/s crosses in 2 s."""
+HOVER_RADIUS_MIN_M = 5.0
+"""The least hover radius (m): a satellite fix without correction wanders about 1.5 m (sd,
+each axis) about a hover, which a tenth of a small cell would cut into transit readings (1
+in 250 of such readings is further than 5 m)."""
 
 MIN_READING_STEP_S = 0.01
 """A log whose readings in a cell are (median) under this many seconds apart (or under the
@@ -581,6 +592,12 @@ class Observations:
     plume_direction_deg: np.ndarray | None = None
     """The from-direction (degrees) the footprints were computed under, as ``plume_speed_m_s``."""
     per_observation: int | None = None
+    held: np.ndarray | None = None
+    """(observations,) int: the readings of each that were logged at its visit's hover point
+    (within :data:`HOVER_RADIUS_CELLS`, at least :data:`HOVER_RADIUS_MIN_M`, of the visit's
+    median position), not on the way in or
+    out: what makes an observation one of the flight's (:meth:`full`). None where not built
+    by :func:`group_readings` (then ``readings``)."""
     zero_readings: int = 0
     """Readings of exactly 0 ppm: a sensor's (or ``simulate``'s) floor for negative ones,
     which raises the means the noise model takes as unclipped (:func:`group_readings`)."""
@@ -598,12 +615,31 @@ class Observations:
     def __len__(self) -> int:
         return int(self.obs_ppm.size)
 
+    def full(self, per: int | None = None) -> np.ndarray:
+        """Which observations hold at least half a full one's hover readings, bool shape
+        (observations,): ``2 held >= per`` (``per`` default ``per_observation``).
+
+        A sensor that logs through the transits logs on the way into and out of a cell. The
+        readings on the way in join the visit's first observation, so it completes early;
+        its hover's last readings then fall into the visit's tail, with those on the way
+        out. Counted by all its readings, that tail had made a second observation whenever
+        the transit took half the hover's time (1 Hz, 30 s hovers, 20 s transits): ``next``
+        counted every waypoint twice and sent the drone home halfway. Only readings at the
+        hover point count (:attr:`held`).
+        """
+        per = per if per is not None else self.per_observation
+        if per is None:
+            raise ValueError("full needs per (readings of a full observation)")
+        held = self.readings if self.held is None else self.held
+        return 2 * np.asarray(held) >= per
+
     def flight_observations(self, per: int | None = None) -> np.ndarray:
         """Which observations the flight counts among its own, bool shape (observations,).
 
         A visit's observations are cut from its first reading, so a short one (under half a
-        full observation's readings, ``per``, default ``per_observation``) is a whole visit
-        or a visit's tail. Before the last observation neither counts: a short visit is a
+        full observation's hover readings, ``per``, default ``per_observation``:
+        :meth:`full`) is a whole visit or a visit's tail. Before the last observation
+        neither counts: a short visit is a
         pass between waypoints (readings logged in transit), a tail the readings a drone
         logs after its observation before it leaves. The last observation counts: it is the
         one being taken (whether a short tail there is the next observation begun or the
@@ -619,10 +655,9 @@ class Observations:
         >>> obs.readings.tolist(), obs.flight_observations().tolist()
         ([12, 1, 12, 2], [True, False, True, True])
         """
-        per = per if per is not None else self.per_observation
-        if per is None:
+        if per is None and self.per_observation is None:
             raise ValueError("flight_observations needs per (readings of a full observation)")
-        counted = 2 * np.asarray(self.readings) >= per
+        counted = self.full(per)
         if counted.size:
             counted[-1] = True
         return counted
@@ -1261,6 +1296,10 @@ def group_readings(log: FlightLog, scenario: Scenario) -> Observations:
     footprints = None if scenario.source.known else kk
     mean = np.bincount(obs, weights=w * log.co2_ppm, minlength=m) / sw
     zeros = np.bincount(obs, weights=log.co2_ppm == 0.0, minlength=m).astype(np.int64)
+    held = np.bincount(obs, weights=_at_hover(log.x_m, log.y_m, visit, visit_start,
+                                              max(HOVER_RADIUS_CELLS * g.cell_size_m,
+                                                  HOVER_RADIUS_MIN_M)),
+                       minlength=m).astype(np.int64)
     return Observations(
         cell=cell,
         obs_ppm=mean,
@@ -1272,10 +1311,35 @@ def group_readings(log: FlightLog, scenario: Scenario) -> Observations:
         z_m=np.bincount(obs, weights=log.z_m, minlength=m) / count,
         footprints=footprints, wind_speed_m_s=speed, wind_direction_deg=direction,
         near_field=near, plume_speed_m_s=plume_speed, plume_direction_deg=plume_dir,
-        per_observation=per, zero_readings=int(zeros.sum()), zero_counts=zeros,
+        per_observation=per, held=held, zero_readings=int(zeros.sum()), zero_counts=zeros,
         repeats=_repeats(log, sd, obs),
         scatter_chi2=np.bincount(obs, weights=w * (log.co2_ppm - mean[obs]) ** 2, minlength=m),
     )
+
+
+def _at_hover(x: np.ndarray, y: np.ndarray, visit: np.ndarray, visit_start: np.ndarray,
+              radius_m: float) -> np.ndarray:
+    """Whether each reading (readings,) was logged within ``radius_m`` of its visit's hover
+    point: the median of the visit's positions, x and y apart (most of a hovering visit's
+    readings; a pass's middle stretch, under half an observation's at a drone's speed).
+
+    ``visit`` (readings,) is each reading's visit, nondecreasing; ``visit_start`` the index
+    of each visit's first reading.
+
+    >>> v = np.array([0, 0, 0, 0, 0, 1, 1])
+    >>> _at_hover(np.array([40., 50, 50, 51, 70, 0, 9]), np.zeros(7), v, np.array([0, 5]),
+    ...           10.0).tolist()
+    [True, True, True, True, False, True, True]
+    """
+    n = x.size
+    count = np.diff(np.append(visit_start, n))
+    lo, hi = visit_start + (count - 1) // 2, visit_start + count // 2
+
+    def median(a):      # sorted within each visit: visits are runs of the readings' order
+        a = a[np.lexsort((a, visit))]
+        return 0.5 * (a[lo] + a[hi])
+
+    return np.hypot(x - median(x)[visit], y - median(y)[visit]) <= radius_m
 
 
 def _drift_returned(ci: np.ndarray, cj: np.ndarray, per: int) -> tuple[np.ndarray, np.ndarray]:

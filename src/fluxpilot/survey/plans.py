@@ -396,7 +396,7 @@ def _leaving(policy: Policy, obs: Observations, scenario: Scenario, per: int,
     observation begun.
     """
     n = len(obs)
-    is_full = 2 * np.asarray(obs.readings) >= per
+    is_full = obs.full(per)
     if n < 2 or is_full[-1]:
         return False, None
     # the full observations before the last stretch: a short one among them is a pass or a
@@ -575,7 +575,7 @@ def _moved_on(policy: Policy, obs: Observations, s: Scenario, per: int,
     if off_grid(np.array([[ax, ay]]), g.nx, g.ny).any():
         raise FluxpilotError(f"the drone's last fix is at cell ({ax}, {ay}), outside the "
                              f"scenario's {g.nx} x {g.ny} grid")
-    counted = 2 * np.asarray(obs.readings) >= per     # the last visit is no longer being taken
+    counted = obs.full(per)     # the last visit is no longer being taken
     n, budget = int(counted.sum()), s.flight.observations
     passes = int(len(obs) - n)
     wait = inlet_wait(s, per, since)
