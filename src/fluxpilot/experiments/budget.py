@@ -39,7 +39,8 @@ from fluxpilot.errors import FluxpilotError
 
 __all__ = ["MemoryBudgetError", "available_bytes", "ensemble_members", "evaluation_batch",
            "evaluation_bytes", "format_bytes", "location_log_bytes", "log_bytes",
-           "require_memory", "require_policy_memory", "scoring_bytes", "survey_flight_bytes", "table_bytes",
+           "require_memory", "require_policy_memory", "scoring_bytes", "survey_flight_bytes",
+           "table_bytes",
            "training_bytes"]
 
 _ENSEMBLE_ARRAYS = 8

@@ -59,10 +59,9 @@ instead: an observation holds the readings that time takes at the log's rate
 (:func:`readings_per_observation`; 120 at 1 Hz for the paper's 120 s). A visit of under half
 an observation's readings at its hover point (:attr:`Observations.held`) that the drone
 left (readings logged in transit between waypoints), or the tail of a visit after its full
-observations (the readings a drone logs before it leaves), stays an observation for the inference, but the flight does not
-count it among its observations (:meth:`Observations.flight_observations`). An observation
-is the
-inverse-variance weighted mean of its readings, with sd ``sensor_sd / sqrt(n)`` when the
+observations (the readings a drone logs before it leaves), stays an observation for the
+inference, but the flight does not count it among its observations
+(:meth:`Observations.flight_observations`). An observation is the inverse-variance weighted mean of its readings, with sd ``sensor_sd / sqrt(n)`` when the
 log has no ``sigma_ppm`` (``1 / sqrt(sum 1 / sigma_i^2)`` when it has). Its footprint is the
 same weighted mean of its readings' footprints, each the plume at the reading's own position
 and height under the mean of the winds the log measured with the flight's readings (speed,
