@@ -62,7 +62,8 @@ left (readings logged in transit between waypoints), or the tail of a visit afte
 observations (the readings a drone logs before it leaves), stays an observation for the
 inference, but the flight does not count it among its observations
 (:meth:`Observations.flight_observations`). An observation is the inverse-variance
-weighted mean of its readings, with sd ``sensor_sd / sqrt(n)`` when the log has no ``sigma_ppm`` (``1 / sqrt(sum 1 / sigma_i^2)`` when it has). Its footprint is the
+weighted mean of its readings, with sd ``sensor_sd / sqrt(n)`` when the log has no
+``sigma_ppm`` (``1 / sqrt(sum 1 / sigma_i^2)`` when it has). Its footprint is the
 same weighted mean of its readings' footprints, each the plume at the reading's own position
 and height under the mean of the winds the log measured with the flight's readings (speed,
 and the circular mean of direction; the scenario's wind when it measured none), floored at
