@@ -813,6 +813,13 @@ def test_readings_in_a_mole_fraction_get_a_unit_hint():
         w = infer.infer_flux(odd, ch4, rng=0).warnings
         assert any(x.startswith(f"the readings look like {what}, not ppm") and example in x
                    and f"by {1 / scale:.0e}".replace("e+0", "e") in x for x in w), w
+    # N2O in ppm under CO2's default background (400): no percentage of it, which had
+    # been "multiply by 1e4" (to 3,300 ppm), but the background named
+    n2o = PAPER.replace(gas=replace(PAPER.gas, name="N2O"))
+    w = infer.infer_flux(replace(near, obs_ppm=near.obs_ppm * 0.335 / 1.9), n2o, rng=0).warnings
+    assert not any("percentage" in x or "mole fraction" in x for x in w), w
+    assert any("far below the scenario's background of 400 ppm" in x and "weather.background_"
+               "ppm (400 ppm, its default, is CO2's, not N2O's)" in x for x in w), w
     # a strong plume in ppm that the model fails to fit is no mass concentration
     strong = replace(obs, obs_ppm=obs.obs_ppm * 1.3)
     res = infer.infer_flux(strong, PAPER, rng=0)

@@ -71,7 +71,8 @@ Design notes:
     (:class:`~fluxpilot.survey.logs.Repeats`): a stuck sensor, a logger faster than its
     sensor, rows written twice.
   - *units*: readings that look like a mole fraction or a percentage (a median below 1
-    against a background of 100 ppm or more), or, when the model does not fit, a mass
+    against a background of 100 ppm or more, which 1e6 or 1e4 brings within a factor e of
+    it; else "far below the background", which names ``weather.background_ppm``), or, when the model does not fit, a mass
     concentration in mg m^-3 (their lowest tenth within 15 % of the background's mg m^-3 at
     the scenario's temperature and pressure), say which factor brings them to ppm.
 
@@ -734,7 +735,10 @@ def _fit_warnings(c: np.ndarray, k: np.ndarray, R: np.ndarray, q50: float, s: Sc
     # is 1.9e-6) the misfit and clean air (the lowest tenth) at that scale tell it
     near = ({scale: abs(math.log(max(low, 1e-300) * scale / b)) < 0.15 for scale in (1e6, 1e4)}
             if b > 0 else {})
-    fraction = 0 < level < 1.0 and b >= 100.0
+    # a scale must bring them near the background: N2O's 0.33 ppm read against the 400 of
+    # a scenario that kept CO2's default had been told to multiply by 1e4 (to 3,300 ppm)
+    fraction = (0 < level < 1.0 and b >= 100.0
+                and min(abs(math.log(level * scale / b)) for scale in (1e4, 1e6)) < 1.0)
     if fraction or (suspect and any(near.values())):
         # the scale that brings the readings nearer the background
         percent = (abs(math.log(level * 1e4 / b)) < abs(math.log(level * 1e6 / b))
@@ -760,10 +764,12 @@ def _fit_warnings(c: np.ndarray, k: np.ndarray, R: np.ndarray, q50: float, s: Sc
         units.append(f"the readings look like ppb, not ppm (their lowest tenth at {low:.4g}, "
                      f"a thousand times the scenario's background of {b:g} ppm): divide the "
                      "concentration column by 1000")
-    elif 1.0 <= level < 0.01 * b:
+    elif 0 < level < 0.01 * b:
         units.append(f"the readings (median {level:.3g}) are far below the scenario's "
                      f"background of {b:g} ppm: check their unit (ppm expected, not % or "
-                     "mg m^-3) and weather.background_ppm")
+                     "mg m^-3) and weather.background_ppm"
+                     + (f" (400 ppm, its default, is CO2's, not {s.gas.name}'s)"
+                        if b == 400.0 and s.gas.formula != "CO2" else ""))
     return fits, chi2, warnings, units
 
 
