@@ -831,8 +831,10 @@ def add_commands(sub, command) -> None:
     add_scenario(p, run=False)
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.add_argument("--sequential", action="store_true",
-                   help="ES-MDA one observation at a time in flight order (the paper's scheme; "
-                   "matches the exact posterior's width) instead of all at once")
+                   help="ES-MDA one observation at a time in flight order (the paper's scheme: "
+                   "about the exact posterior's width on hotspot flights, but its median moves "
+                   "with the ensemble's sampling, and its 90%% interval held 84 of 100 "
+                   "simulated methane flights' truths) instead of all at once")
     p.add_argument("--plot", metavar="FILE.png",
                    help="draw prior vs posterior and the flight over the field (a source at an "
                    "unknown cell: the posterior map of its cell) to this file (.png, .pdf or "
