@@ -21,8 +21,8 @@ DYN3 = SamplingDynamics(RESTRICTED, reward=None, footprint=K)
 
 @pytest.mark.parametrize("flux", [250.0, 1000.0, 2000.0, 5000.0, 1e4])
 def test_es_mda_stays_within_10_percent_of_the_exact_posterior_in_the_tail(flux):
-    # with assimilation.step_limit = 3; unrestricted (the paper's update), 2000 gave a mean
-    # CRPS of 1812 and 1e4 one of 4e23
+    # with assimilation.step_limit = 3; unrestricted (the paper's update), 2000 gives a mean
+    # CRPS of 4,808 on these flights and 1e4 one of 4e23
     res = evaluate(get_policy("optimal", PAPER, K), DYN3, PAPER.starts["upwind"], flights=300,
                    flux=flux, rng=np.random.default_rng(1), exact=True)
     enkf, exact = res.final_crps.mean(), res.exact_crps.mean()
@@ -81,8 +81,8 @@ def test_an_ensemble_that_overflows_floating_point_is_reported():
 
 @pytest.mark.parametrize("flux, side", [(5.0, "below"), (2000.0, "above")])
 def test_a_truth_far_in_the_tail_is_not_trusted_without_the_exact_posterior(flux, side):
-    # 2.7 prior sds either side: the plain update's CRPS (1,671 at 2,000, 1,000 times the
-    # exact posterior's) looked as sound as any before
+    # 2.7 prior sds either side: the plain update's CRPS (thousands at 2,000, 1,000 times
+    # the exact posterior's) looked as sound as any before
     kw = dict(flights=100, flux=flux)
     res = evaluate(get_policy("tomax", PAPER, K), DYN, PAPER.starts["upwind"],
                    rng=np.random.default_rng(1), **kw)

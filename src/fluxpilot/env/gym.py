@@ -130,8 +130,8 @@ def _warn_tail(dyn: SamplingDynamics, flux) -> None:
         warnings.warn(f"flux = {far:g} lies {abs(sds):.1f} prior sds "
                       f"{'above' if sds > 0 else 'below'} the prior median ({p.median:g}), "
                       "where ES-MDA's linear updates fail: rewards and beliefs stop meaning "
-                      "anything (under the paper's prior a mean CRPS of 1,671 at 2,000, inf "
-                      "kl rewards from 1e4)"
+                      "anything (under the paper's prior a mean CRPS of 4,233 at 2,000 from "
+                      "upwind, inf kl rewards from 1e4)"
                       + ("; assimilation.step_limit = 3 in the scenario restricts the steps"
                          if sds > 0 else ""), UserWarning, stacklevel=_callers_level())
 
