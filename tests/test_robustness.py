@@ -291,6 +291,63 @@ def _race_writer(folder, files, barrier, won):
             pass
 
 
+def test_a_sweeps_two_tables_are_put_in_place_together_or_not_at_all(tmp_path, monkeypatch):
+    # results.csv had been written, then results.json: a full disk between them left the
+    # new csv beside the old json, two sweeps' tables and nothing to tell
+    from fluxpilot.errors import InputFileError
+    from fluxpilot.experiments import sweep as sweep_module
+
+    spec = tmp_path / "s.toml"
+    spec.write_text('[axes]\nagent = ["grid", "tomax"]\n[evaluation]\nflights = 10\n')
+    sw = sweep_module.load_sweep(spec)
+    out = tmp_path / "out"
+    out.mkdir()
+    for name in ("results.csv", "results.json"):
+        (out / name).write_text("old\n")
+    real = Path.write_bytes
+
+    def full(self, data):
+        if self.name.startswith(".results.json"):
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real(self, data)
+
+    monkeypatch.setattr(Path, "write_bytes", full)
+    with pytest.raises(InputFileError, match="results.json: cannot be written .No space"):
+        sweep_module._write_tables(out, sw, {}, {})
+    assert sorted(p.name for p in out.iterdir()) == ["results.csv", "results.json"]
+    assert all((out / n).read_text() == "old\n" for n in ("results.csv", "results.json"))
+    monkeypatch.setattr(Path, "write_bytes", real)
+    sweep_module._write_tables(out, sw, {}, {})
+    rows = (out / "results.csv").read_text().splitlines()
+    assert len(rows) == 3 and len(json.loads((out / "results.json").read_text())["cells"]) == 2
+
+
+def test_a_full_kernel_cache_is_named_not_called_standard_output(monkeypatch, capsys):
+    # numba's cache write fails without a file name, which the command had called
+    # "standard output: cannot be written" whatever its output
+    import importlib
+
+    cli_main = importlib.import_module("fluxpilot.cli.main")
+    where = os.path.join("site-packages", "numba", "core", "caching.py")
+    scope = {"errno": errno}
+    exec(compile("def save(filepath):\n    raise OSError(errno.ENOSPC, 'No space left on "
+                 "device')\n", where, "exec"), scope)
+
+    def full_cache(*args, **kw):
+        scope["save"]("/cache/kernels_0/f.nbi")
+
+    monkeypatch.setattr(cli_main, "resolve_policy_arg", full_cache)
+    assert main(["evaluate", "grid", "--start", "upwind", "--flights", "1"]) == 2
+    err = capsys.readouterr().err
+    assert err == ("fluxpilot evaluate: error: /cache/kernels_0: the kernel cache cannot be "
+                   "written (No space left on device), which numba needs as it compiles: free "
+                   "space there, or set NUMBA_CACHE_DIR to a folder with room\n")
+    monkeypatch.setattr(cli_main, "resolve_policy_arg", lambda *a: (_ for _ in ()).throw(
+        OSError(errno.ENOSPC, "No space left on device")))
+    assert main(["evaluate", "grid", "--start", "upwind", "--flights", "1"]) == 2
+    assert "error: standard output: cannot be written" in capsys.readouterr().err
+
+
 def test_of_two_writers_of_one_new_file_one_is_refused(tmp_path):
     # a check that the name is free, then a rename: for 388 of 3,000 files both writers
     # said they had written it, and the second's file had replaced the first's
@@ -1695,8 +1752,12 @@ def test_a_sweep_checks_its_planners_worlds_without_building_their_tables(tmp_pa
     import fluxpilot.agents.baselines as baselines
     from fluxpilot.experiments.sweep import load_sweep
 
+    import fluxpilot.experiments.budget as budget
+
     monkeypatch.setattr(baselines, "InformationOptimal",
                         lambda *a, **k: pytest.fail("optimal's table was built"))
+    # a machine where the tables fit (their size is checked, not built: test_sweep.py)
+    monkeypatch.setattr(budget, "available_bytes", lambda: 2**50)
     f = tmp_path / "s.toml"
     f.write_text('[sweep]\nname = "big"\n[scenario]\ngrid.nx = 1000\ngrid.ny = 1000\n'
                  'flight.observations = 1000\n[axes]\nweather.wind_speed_m_s = [2.0, 3.0]\n'

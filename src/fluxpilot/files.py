@@ -37,8 +37,9 @@ from fluxpilot.errors import FluxpilotError, InputFileError, printable, quote
 
 __all__ = ["FolderLockedError", "OutputExistsError", "atomic_path", "check_input_kept",
            "begins_with", "check_writable", "folder_lock", "folder_locked", "load_npz",
-           "finite_json", "read_json", "refuse_links", "sha256_file", "shown_path",
-           "write_bytes", "write_json", "write_npz", "write_text"]
+           "finite_json", "json_text", "read_json", "refuse_links", "sha256_file",
+           "shown_path", "write_bytes", "write_json", "write_npz", "write_text",
+           "write_texts"]
 
 MAX_ARRAY_BYTES = 8 * 2**30
 """Largest array (bytes, uncompressed) :func:`load_npz` reads unless told otherwise."""
@@ -537,11 +538,27 @@ def _unserialisable(obj: Any):
     raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
 
 
+def json_text(data: Any) -> str:
+    """``data`` as indented strict JSON (:func:`finite_json`: a value that is not finite is
+    ``null``), with a final newline."""
+    return json.dumps(finite_json(data), indent=2, default=_unserialisable,
+                      allow_nan=False) + "\n"
+
+
 def write_json(path, data: Any, *, force: bool = False) -> Path:
-    """Atomically write ``data`` as indented strict JSON (:func:`finite_json`: a value that
-    is not finite is ``null``)."""
-    return write_text(path, json.dumps(finite_json(data), indent=2, default=_unserialisable,
-                                       allow_nan=False) + "\n", force=force)
+    """Atomically write ``data`` as indented strict JSON (:func:`json_text`)."""
+    return write_text(path, json_text(data), force=force)
+
+
+def write_texts(texts: dict, *, force: bool = False) -> None:
+    """Atomically write UTF-8 texts ``{path: text}`` that belong together: every one is
+    written before any is put in place, so a full disk or a size limit leaves all the old
+    files (a sweep's ``results.csv`` new beside its ``results.json`` old had described two
+    sweeps without a word)."""
+    with contextlib.ExitStack() as stack:
+        tmps = [(stack.enter_context(atomic_path(p, force=force)), t) for p, t in texts.items()]
+        for tmp, text in tmps:
+            tmp.write_bytes(text.encode("utf-8"))
 
 
 def write_npz(path, *, force: bool = False, **arrays: np.ndarray) -> Path:

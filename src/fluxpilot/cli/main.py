@@ -1124,6 +1124,33 @@ def _unwritable(exc: OSError) -> str:
     return f"standard output: cannot be written ({exc.strerror or exc})"
 
 
+def _numba_cache_folder(exc: BaseException) -> str | None:
+    """The folder of numba's kernel cache where ``exc`` arose writing a kernel there (its
+    error names no file), else None."""
+    tb = exc.__traceback__
+    folder = None
+    while tb is not None:
+        code = tb.tb_frame.f_code
+        if code.co_filename.endswith(os.path.join("numba", "core", "caching.py")):
+            path = tb.tb_frame.f_locals.get("filepath") or tb.tb_frame.f_locals.get("tmpname")
+            if isinstance(path, str):
+                folder = os.path.dirname(path)
+        tb = tb.tb_next
+    return folder
+
+
+def _unwritten(exc: OSError) -> str:
+    """The message of a write that failed without naming its file (a full disk, a size
+    limit): numba's kernel cache, or standard output. A full cache disk had been called
+    "standard output: cannot be written", whatever the output."""
+    folder = _numba_cache_folder(exc)
+    if folder is None:
+        return _unwritable(exc)
+    return (f"{folder}: the kernel cache cannot be written ({exc.strerror or exc}), which "
+            "numba needs as it compiles: free space there, or set NUMBA_CACHE_DIR to a "
+            "folder with room")
+
+
 def _flushed(status: int) -> int:
     """``status``, once what the command printed has reached standard output: a full disk or
     a file-size limit there is one line and status 2 (it had been an "Exception ignored" at
@@ -1358,8 +1385,8 @@ def _main(argv: list[str] | None, interrupted: StopRequest) -> int:
 
         text = (str(os_error(exc.filename, exc, "the system refused it"))
                 if exc.filename is not None
-                # no path: a write to the standard streams (a full disk, a size limit)
-                else _unwritable(exc)
+                # no path: a write to the standard streams or numba's cache (a full disk)
+                else _unwritten(exc)
                 if exc.errno in (errno.ENOSPC, errno.EFBIG, errno.EIO, errno.EDQUOT)
                 else str(exc.strerror or exc))
         print(f"fluxpilot {command}: error: {text}", file=sys.stderr)

@@ -111,9 +111,10 @@ from fluxpilot.experiments.neural import check_neural_config
 from fluxpilot.experiments.progress import format_duration, format_rate
 from fluxpilot.experiments.runs import Run, RunFolder, load_run, run_training, utc_now, versions
 from fluxpilot.experiments.signals import stop_on_signals
-from fluxpilot.files import (OutputExistsError, begins_with, finite_json, folder_lock, os_error,
-                             load_npz, read_json, refuse_links, sha256_file, shown_path,
-                             write_json, write_npz, write_text)
+from fluxpilot.files import (OutputExistsError, begins_with, finite_json, folder_lock,
+                             json_text, load_npz, os_error, read_json, refuse_links,
+                             sha256_file, shown_path, write_json, write_npz, write_text,
+                             write_texts)
 from fluxpilot.model.footprint import build_footprint, scenario_footprint
 
 __all__ = ["AGENTS", "CELL_FORMAT", "Axis", "Cell", "CellInterrupted", "CellTask",
@@ -1891,7 +1892,6 @@ def _write_tables(out: Path, sweep: Sweep, records, failures) -> None:
     w.writerow(cols)
     for r in rows:
         w.writerow([_csv_value(_named(k, r.get(k))) for k in cols])
-    write_text(out / "results.csv", buf.getvalue(), force=True)
     cells = []
     for c, row in zip(sweep.cells, rows):
         rec = records.get(c.id)
@@ -1903,9 +1903,10 @@ def _write_tables(out: Path, sweep: Sweep, records, failures) -> None:
                       "summary": rec["summary"] if rec else None,
                       "evaluation": rec["evaluation"] if rec else None,
                       "error": row.get("error")})
-    write_json(out / "results.json", {"format": CELL_FORMAT, "sweep": sweep.name,
-                                      "design": sweep.design, "columns": cols,
-                                      "cells": cells}, force=True)
+    write_texts({out / "results.csv": buf.getvalue(),
+                 out / "results.json": json_text({"format": CELL_FORMAT, "sweep": sweep.name,
+                                                  "design": sweep.design, "columns": cols,
+                                                  "cells": cells})}, force=True)
 
 
 # -- the built-in example ---------------------------------------------------------------------
