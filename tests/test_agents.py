@@ -243,9 +243,79 @@ def test_the_policy_registry_checks_names_factories_and_what_they_build():
         # a name of the user's wrapping fluxpilot's factory is the user's to replace
         for _ in range(2):
             register_policy("test-grid", "alias", replace=True)(POLICIES["grid"].build)
+        # a trained agent's label: a sweep's table and plot had merged the two policies
+        for name in ("rl-crps", "ppo-kl", "dqn-x"):
+            with pytest.raises(ValueError, match="begins as a trained agent's label"):
+                register_policy(name, "x")
+        # a factory of one argument, or one returning the class: tracebacks from the insides
+        with pytest.raises(TypeError, match="does not take .scenario, footprint."):
+            register_policy("test-one", "x")(lambda scenario: None)
+        assert "test-one" not in POLICIES
+        from fluxpilot.agents.base import BasePolicy
+
+        class Hover(BasePolicy):
+            name, deterministic = "test-class", True
+
+            def act(self, observation, action_mask, rng):
+                return np.full(len(action_mask), 4)
+
+        register_policy("test-class", "x")(lambda scenario, footprint: Hover)
+        with pytest.raises(TypeError, match="its factory returned the class Hover, not an "
+                           "instance of it"):
+            get_policy("test-class", PAPER, build_footprint(PAPER))
     finally:
         POLICIES.pop("test-none")
         POLICIES.pop("test-grid", None)
+        POLICIES.pop("test-class", None)
+
+
+def test_a_policy_or_reward_cannot_change_the_flights_state_it_is_shown():
+    # a policy's `x = obs.x; x += 2` (a missing copy) had moved the drones onto the hotspot
+    # (a CRPS of 1.6 for a hover's 85), a reward's in-place centring the belief itself
+    from fluxpilot.agents.base import BasePolicy
+    from fluxpilot.env.dynamics import SamplingDynamics
+    from fluxpilot.env.rewards import REWARDS, register_reward
+    from fluxpilot.experiments.evaluation import evaluate
+    from fluxpilot.model.footprint import build_footprint
+
+    class Jumps(BasePolicy):
+        name, deterministic = "test-jumps", True
+
+        def act(self, observation, action_mask, rng):
+            x = observation.x
+            x += 2
+            return np.full(len(action_mask), 4)
+
+    k = build_footprint(PAPER)
+    with pytest.raises(ValueError, match="read-only"):
+        evaluate(Jumps(), SamplingDynamics(PAPER, reward=None, footprint=k), (0, 7),
+                 flights=5, rng=np.random.default_rng(0))
+
+    def centres(b):
+        z = b.log_flux
+        z -= b.mean[:, None]
+        return -b.sd
+
+    register_reward("test-centres", "x", needs_truth=False)(centres)
+    try:
+        dyn = SamplingDynamics(PAPER, reward="test-centres", footprint=k)
+        state = dyn.reset(4, np.random.default_rng(0), start=(0, 7))
+        with pytest.raises(ValueError, match="read-only"):
+            dyn.step(state, np.full(4, 4), np.random.default_rng(1))
+    finally:
+        REWARDS.pop("test-centres")
+    # a reward of the right shape and the wrong number type is told the type
+    from fluxpilot.errors import ContractError
+
+    register_reward("test-bool", "x", needs_truth=False)(lambda b: b.sd > 0)
+    try:
+        dyn = SamplingDynamics(PAPER, reward="test-bool", footprint=k)
+        state = dyn.reset(4, np.random.default_rng(0), start=(0, 7))
+        with pytest.raises(ContractError, match=r"an array of real numbers \(floats or "
+                           r"integers\) shaped \(4,\)"):
+            dyn.step(state, np.full(4, 4), np.random.default_rng(1))
+    finally:
+        REWARDS.pop("test-bool")
 
 
 def test_a_policy_whose_reset_returns_no_cells_is_named_not_flown_from_the_edge(capsys):

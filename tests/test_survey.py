@@ -394,8 +394,8 @@ def test_next_step_counts_hovers_not_the_readings_logged_in_transit():
 
 
 def test_a_transit_as_long_as_half_the_hover_does_not_make_a_second_observation():
-    # 1 Hz, 30 s hovers, 20 s transits (a methane survey's): the readings on the way in
-    # complete a cell's observation early, and the hover's last ten with the ten on the way
+    # 1 Hz, 30 s hovers, 20 s transits (a methane survey's): the readings on the way in had
+    # completed a cell's observation early, and the hover's last ten with the ten on the way
     # out had made a second one, so `next` counted every waypoint twice and sent the drone
     # home halfway through the flight
     s = PAPER.replace(sensor=replace(PAPER.sensor, samples_per_observation=30,
@@ -411,7 +411,10 @@ def test_a_transit_as_long_as_half_the_hover_does_not_make_a_second_observation(
         assert obs.per_observation == 30
         st = plans.next_step(policy, obs, s, rng=np.random.default_rng(0))
         assert (st.observations, st.cell, st.done) == (k + 1, cells[k], False)
-        assert 0 < st.readings_missing < 30      # the readings on the way in joined it
+        # the readings on the way in joined it, but are not the hover's: they had made it
+        # complete ten readings early (before the hover, the median of the way in is taken
+        # for the hover point: a few of them count)
+        assert 25 <= st.readings_missing <= 30
     # a hover point's own readings are held, wherever in the cell it is and however the fix
     # wanders; the way in and out is not
     obs = fieldlog.group_readings(log, s)

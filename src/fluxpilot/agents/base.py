@@ -165,6 +165,8 @@ _OWN: set[str] = set()          # the names fluxpilot registered
 
 
 RESERVED_NAMES = ("qlearning", "ppo", "dqn", "clairvoyant")
+TRAINED_LABELS = ("rl-", "ppo-", "dqn-")
+"""How a trained agent's label begins (``rl-crps``, ``ppo-kl``): no policy name may."""
 """Names no policy may be registered under: the trainable agents (``train --agent``, a
 sweep's ``agent`` axis, where they would hide a policy of that name) and the clairvoyant
 teacher (``--teacher clairvoyant``)."""
@@ -180,20 +182,31 @@ def register_policy(name: str, description: str, *, holds_table: bool = False,
     (:attr:`Scenario.paper_world`), where each flight carries its own plume kernel: a
     factory there must not need one (or refuse the world with ``world``). A registration
     lives in the process that made it (:mod:`fluxpilot.env.rewards` notes): the
-    ``fluxpilot`` commands and a sweep's workers know only the policies registered when
-    fluxpilot is imported. A name already registered is refused unless ``replace`` (a
-    notebook cell run again); fluxpilot's own are never replaced."""
+    ``fluxpilot`` commands know only the policies registered when fluxpilot is imported, a
+    sweep's workers those its script registers at its top level. A name already registered
+    is refused unless ``replace`` (a notebook cell run again); fluxpilot's own are never
+    replaced, and none is taken under a trained agent's label (``rl-``, ``ppo-``, ``dqn-``
+    and a reward), which a sweep's tables and plot would merge with the agent's."""
     check_registry_name("policy", name)
     if name in RESERVED_NAMES:
         raise ValueError(f"policy name {name!r} is taken: {', '.join(RESERVED_NAMES)} name "
                          "fluxpilot's trainable agents (train --agent, a sweep's agent axis) "
                          "and its privileged teacher; register yours under another name")
+    if name.startswith(TRAINED_LABELS):
+        raise ValueError(f"policy name {name!r} begins as a trained agent's label "
+                         f"({', '.join(p + '<reward>' for p in TRAINED_LABELS)}): a sweep's "
+                         "tables and plot would merge the two; register yours under another "
+                         "name")
     own = registered_by_fluxpilot()
 
     def deco(build):
         if not callable(build):
             raise TypeError(f"policy {name!r}: register a factory f(scenario, footprint) -> "
                             f"Policy, got {build!r}")
+        if not _takes_two(build):       # a one-argument factory had failed as a traceback
+            raise TypeError(f"policy {name!r}: its factory {build!r} does not take "
+                            "(scenario, footprint): register a factory f(scenario, footprint) "
+                            "-> Policy")
         if name in POLICIES:
             check_replace("policy", name, name in _OWN, replace)
         POLICIES[name] = PolicyEntry(name, description, build, holds_table, world)
@@ -253,8 +266,25 @@ def get_policy(name: str, scenario: Scenario, footprint: Footprint) -> Policy:
                              + ", ".join(POLICIES)) from None
     check_policy_world(name, scenario)
     policy = entry.build(scenario, footprint)
-    if not isinstance(policy, Policy):
-        raise PolicyTypeError(f"policy {name!r}: its factory returned "
-                              f"{type(policy).__name__}, not a Policy (name, deterministic, "
-                              "reset(starts, mask) and act(observation, action_mask, rng))")
+    if isinstance(policy, type) or not isinstance(policy, Policy):
+        # a class passes the protocol's check (it has the methods), then failed in reset
+        got = (f"the class {policy.__name__}, not an instance of it"
+               if isinstance(policy, type) else f"{type(policy).__name__}, not a Policy")
+        raise PolicyTypeError(f"policy {name!r}: its factory returned {got} (name, "
+                              "deterministic, reset(starts, mask) and act(observation, "
+                              "action_mask, rng))")
     return policy
+
+
+def _takes_two(build: Callable) -> bool:
+    """Whether ``build`` can be called with two positional arguments (scenario,
+    footprint); True where Python cannot tell (a builtin's signature)."""
+    import inspect
+
+    try:
+        inspect.signature(build).bind(None, None)
+    except TypeError:
+        return False
+    except ValueError:      # no signature to read
+        return True
+    return True

@@ -127,9 +127,20 @@ class Flights:
         return Flights(**{k: take(getattr(self, k)) for k in self.__dataclass_fields__})
 
 
+def _read_only(a):
+    """A read-only view of an array (anything else as it is): what a policy or a reward is
+    handed of the flights' state, which they had been able to change in place (a policy's
+    ``x = obs.x; x += 2`` had moved the drones onto the hotspot, a CRPS of 1.6 for 85)."""
+    if isinstance(a, np.ndarray):
+        a = a.view()
+        a.flags.writeable = False
+    return a
+
+
 @dataclass(frozen=True)
 class Observation:
-    """What a policy may see of a batch of flights (views into the state; do not modify).
+    """What a policy may see of a batch of flights (read-only views into the state: writing
+    to one raises numpy's "assignment destination is read-only").
 
     Attributes
     ----------
@@ -391,11 +402,12 @@ class SamplingDynamics:
 
     # -- what a policy sees ------------------------------------------------------------------
     def observation(self, state: Flights) -> Observation:
-        """The policy's view of ``state`` (no copies, no truth)."""
-        return Observation(state.x, state.y, state.t, self.horizon, state.log_flux, state.mean,
-                           state.sd, state.prior_mean, state.prior_sd, state.weather,
-                           state.kernels, self.candidates if self.exact_belief else None,
-                           state.posterior)
+        """The policy's view of ``state`` (read-only views, no copies, no truth)."""
+        v = _read_only
+        return Observation(v(state.x), v(state.y), v(state.t), self.horizon, v(state.log_flux),
+                           v(state.mean), v(state.sd), v(state.prior_mean), v(state.prior_sd),
+                           state.weather, v(state.kernels),
+                           self.candidates if self.exact_belief else None, state.posterior)
 
     def action_mask(self, state: Flights) -> np.ndarray:
         """Available moves of every flight, shape (flights, 5) bool."""
@@ -466,9 +478,11 @@ class SamplingDynamics:
         if self.reward is None:
             return None
         p = self.scenario.prior
-        return self.reward(Belief(state.log_flux, state.mean, state.sd, previous_mean,
-                                  previous_sd, state.prior_mean, state.prior_sd, state.true_flux,
-                                  state.posterior, state.source, state.info, state.score,
+        v = _read_only
+        return self.reward(Belief(v(state.log_flux), v(state.mean), v(state.sd),
+                                  v(previous_mean), v(previous_sd), v(state.prior_mean),
+                                  v(state.prior_sd), v(state.true_flux), state.posterior,
+                                  v(state.source), v(state.info), v(state.score),
                                   (p.log_mean, p.log_sd), rng))
 
     def terminated(self, state: Flights) -> np.ndarray:

@@ -11,8 +11,10 @@ Adding a reward is adding one decorated function, here or in a module of your ow
 A reward registered with ``needs_truth=False`` is given no truth (``b.true_flux`` and
 ``b.source`` are None): it is then one a drone could compute in the field. A registration
 lives in the process that made it: Python that trains and evaluates in that process takes
-the name; the ``fluxpilot`` commands, a sweep's workers and a later process loading a run
-trained with it know only the rewards registered when fluxpilot is imported.
+the name, and so do a sweep's workers where the script registers it at its top level (they
+import the script again: README, "Sweeps"); the ``fluxpilot`` commands and a later process
+loading a run trained with it know only the rewards registered when fluxpilot is
+imported.
 
 The scale of a reward does not change the greedy policy it teaches.
 
@@ -141,8 +143,11 @@ class Reward:
                                                or np.issubdtype(a.dtype, np.integer)):
             got = ("None" if a is None else f"an array of {a.dtype} shaped {a.shape}"
                    if a.ndim else f"one {type(r).__name__}")
+            # the number type named where the shape was right (bool, complex, object)
+            kind = (" of real numbers (floats or integers)" if a is not None and a.shape == (n,)
+                    else "")
             raise ContractError(f"reward {self.name!r} returned {got}: a reward returns one "
-                                f"number per flight, an array shaped ({n},)")
+                                f"number per flight, an array{kind} shaped ({n},)")
         return a.astype(np.float64, copy=False)
 
 

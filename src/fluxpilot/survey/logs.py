@@ -619,13 +619,13 @@ class Observations:
         """Which observations hold at least half a full one's hover readings, bool shape
         (observations,): ``2 held >= per`` (``per`` default ``per_observation``).
 
-        A sensor that logs through the transits logs on the way into and out of a cell. The
-        readings on the way in join the visit's first observation, so it completes early;
-        its hover's last readings then fall into the visit's tail, with those on the way
-        out. Counted by all its readings, that tail had made a second observation whenever
-        the transit took half the hover's time (1 Hz, 30 s hovers, 20 s transits): ``next``
-        counted every waypoint twice and sent the drone home halfway. Only readings at the
-        hover point count (:attr:`held`).
+        A sensor that logs through the transits logs on the way into and out of a cell:
+        those readings join the visit's first and last observations
+        (:func:`group_readings` cuts a visit by its hover readings), but only readings at
+        the hover point count (:attr:`held`). Cut and counted by all its readings, the way in
+        had completed the first early, and the hover's end with the way out had made a
+        second whenever the transit took half the hover's time (1 Hz, 30 s hovers, 20 s
+        transits): ``next`` counted every waypoint twice and sent the drone home halfway.
         """
         per = per if per is not None else self.per_observation
         if per is None:
@@ -1186,8 +1186,10 @@ def group_readings(log: FlightLog, scenario: Scenario) -> Observations:
     """Average the readings of each waypoint visit into observations (module notes).
 
     Consecutive readings in the same grid cell form a visit, cut into observations of at
-    most ``scenario.sensor.samples_per_observation`` readings (the sensor's sampling time's
-    worth where the log's times read at another rate: :func:`readings_per_observation`).
+    most ``scenario.sensor.samples_per_observation`` readings at its hover point (the
+    sensor's sampling time's worth where the log's times read at another rate:
+    :func:`readings_per_observation`); those logged on the way in join the first, those on
+    the way out the last (:attr:`Observations.held`).
     Weights are ``1 / sigma^2`` (equal without ``sigma_ppm``).
 
     Footprints are taken where the readings were: each reading's unit footprint is the plume
@@ -1263,8 +1265,15 @@ def group_readings(log: FlightLog, scenario: Scenario) -> Observations:
     new_visit[1:] = (ci[1:] != ci[:-1]) | (cj[1:] != cj[:-1])
     visit = np.cumsum(new_visit) - 1
     visit_start = np.flatnonzero(new_visit)
-    within = np.arange(n) - visit_start[visit]
-    new_obs = new_visit | (within % per == 0)
+    # a visit's observations are cut by the readings at its hover point: those logged on
+    # the way in join the first, those on the way out the last. Cut by all its readings, the
+    # way in had filled the first early and left the hover's end, with the way out, for a
+    # second (`next` counted every waypoint twice once a transit took half a hover's time)
+    at_hover = _at_hover(log.x_m, log.y_m, visit, visit_start,
+                         max(HOVER_RADIUS_CELLS * g.cell_size_m, HOVER_RADIUS_MIN_M))
+    before = np.cumsum(at_hover) - at_hover                  # hover readings before each
+    within = before - before[visit_start][visit]
+    new_obs = new_visit | (at_hover & (within > 0) & (within % per == 0))
     obs = np.cumsum(new_obs) - 1
     m = int(obs[-1]) + 1
     sw = np.bincount(obs, weights=w, minlength=m)
@@ -1296,10 +1305,7 @@ def group_readings(log: FlightLog, scenario: Scenario) -> Observations:
     footprints = None if scenario.source.known else kk
     mean = np.bincount(obs, weights=w * log.co2_ppm, minlength=m) / sw
     zeros = np.bincount(obs, weights=log.co2_ppm == 0.0, minlength=m).astype(np.int64)
-    held = np.bincount(obs, weights=_at_hover(log.x_m, log.y_m, visit, visit_start,
-                                              max(HOVER_RADIUS_CELLS * g.cell_size_m,
-                                                  HOVER_RADIUS_MIN_M)),
-                       minlength=m).astype(np.int64)
+    held = np.bincount(obs, weights=at_hover, minlength=m).astype(np.int64)
     return Observations(
         cell=cell,
         obs_ppm=mean,
