@@ -12,7 +12,9 @@ interface, documented once here)::
     Flights ``mask`` (all when ``None``) begin at ``starts`` (flights, 2). Returns the cells
     of their first observation, shape (flights, 2): normally the starts themselves; a survey
     pattern flies to its first waypoint before it observes. Stateful policies forget the
-    flights being reset.
+    flights being reset; ``next`` (:func:`fluxpilot.survey.plans.next_step`) asks a policy
+    at a log's state without replaying the flight, so it needs one that reads its step and
+    cell from the observation.
 ``act(observation, action_mask, rng) -> actions``
     ``observation`` is the :class:`~fluxpilot.env.dynamics.Observation` of the batch (cell,
     observation index, belief; never the truth), ``action_mask`` (flights, 5) bool the
