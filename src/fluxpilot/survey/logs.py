@@ -595,8 +595,8 @@ class Observations:
     held: np.ndarray | None = None
     """(observations,) int: the readings of each that were logged at its visit's hover point
     (within :data:`HOVER_RADIUS_CELLS`, at least :data:`HOVER_RADIUS_MIN_M`, of the visit's
-    median position), not on the way in or
-    out: what makes an observation one of the flight's (:meth:`full`). None where not built
+    median position, or drifted across a cell edge and back: :func:`_drift_returned`), not
+    on the way in or out: what makes an observation one of the flight's (:meth:`full`). None where not built
     by :func:`group_readings` (then ``readings``)."""
     zero_readings: int = 0
     """Readings of exactly 0 ppm: a sensor's (or ``simulate``'s) floor for negative ones,
@@ -1260,7 +1260,9 @@ def group_readings(log: FlightLog, scenario: Scenario) -> Observations:
     # observation index of every reading: a new one at each change of cell, and every
     # full observation's readings within a visit
     per = per if lagged else readings_per_observation(log, scenario, (ci, cj))
+    drifted = (ci, cj)
     ci, cj = _drift_returned(ci, cj, per)
+    drifted = (drifted[0] != ci) | (drifted[1] != cj)    # hover readings, given back
     new_visit = np.ones(n, dtype=bool)
     new_visit[1:] = (ci[1:] != ci[:-1]) | (cj[1:] != cj[:-1])
     visit = np.cumsum(new_visit) - 1
@@ -1269,8 +1271,8 @@ def group_readings(log: FlightLog, scenario: Scenario) -> Observations:
     # the way in join the first, those on the way out the last. Cut by all its readings, the
     # way in had filled the first early and left the hover's end, with the way out, for a
     # second (`next` counted every waypoint twice once a transit took half a hover's time)
-    at_hover = _at_hover(log.x_m, log.y_m, visit, visit_start,
-                         max(HOVER_RADIUS_CELLS * g.cell_size_m, HOVER_RADIUS_MIN_M))
+    at_hover = drifted | _at_hover(log.x_m, log.y_m, visit, visit_start,
+                                   max(HOVER_RADIUS_CELLS * g.cell_size_m, HOVER_RADIUS_MIN_M))
     before = np.cumsum(at_hover) - at_hover                  # hover readings before each
     within = before - before[visit_start][visit]
     new_obs = new_visit | (at_hover & (within > 0) & (within % per == 0))
