@@ -330,18 +330,20 @@ def test_a_full_kernel_cache_is_named_not_called_standard_output(monkeypatch, ca
     cli_main = importlib.import_module("fluxpilot.cli.main")
     where = os.path.join("site-packages", "numba", "core", "caching.py")
     scope = {"errno": errno}
+    # the index's writer (filepath) and the data's (_save_data's path), as numba names them
     exec(compile("def save(filepath):\n    raise OSError(errno.ENOSPC, 'No space left on "
-                 "device')\n", where, "exec"), scope)
-
-    def full_cache(*args, **kw):
-        scope["save"]("/cache/kernels_0/f.nbi")
-
-    monkeypatch.setattr(cli_main, "resolve_policy_arg", full_cache)
-    assert main(["evaluate", "grid", "--start", "upwind", "--flights", "1"]) == 2
-    err = capsys.readouterr().err
-    assert err == ("fluxpilot evaluate: error: /cache/kernels_0: the kernel cache cannot be "
-                   "written (No space left on device), which numba needs as it compiles: free "
-                   "space there, or set NUMBA_CACHE_DIR to a folder with room\n")
+                 "device')\ndef _save_data(self, name, data):\n    path = name\n    raise "
+                 "OSError(errno.EFBIG, 'File too large')\n", where, "exec"), scope)
+    for call, why in ((lambda: scope["save"]("/cache/kernels_0/f.nbi"),
+                       "No space left on device"),
+                      (lambda: scope["_save_data"](None, "/cache/kernels_0/f.nbc", b""),
+                       "File too large")):
+        monkeypatch.setattr(cli_main, "resolve_policy_arg", lambda *a, c=call: c())
+        assert main(["evaluate", "grid", "--start", "upwind", "--flights", "1"]) == 2
+        err = capsys.readouterr().err
+        assert err == ("fluxpilot evaluate: error: /cache/kernels_0: the kernel cache cannot "
+                       f"be written ({why}), which numba needs as it compiles: free space "
+                       "there, or set NUMBA_CACHE_DIR to a folder with room\n")
     monkeypatch.setattr(cli_main, "resolve_policy_arg", lambda *a: (_ for _ in ()).throw(
         OSError(errno.ENOSPC, "No space left on device")))
     assert main(["evaluate", "grid", "--start", "upwind", "--flights", "1"]) == 2

@@ -411,10 +411,9 @@ def test_a_transit_as_long_as_half_the_hover_does_not_make_a_second_observation(
         assert obs.per_observation == 30
         st = plans.next_step(policy, obs, s, rng=np.random.default_rng(0))
         assert (st.observations, st.cell, st.done) == (k + 1, cells[k], False)
-        # the readings on the way in joined it, but are not the hover's: they had made it
-        # complete ten readings early (before the hover, the median of the way in is taken
-        # for the hover point: a few of them count)
-        assert 25 <= st.readings_missing <= 30
+        # the readings on the way in joined it; before the hover's outnumber them, the way
+        # in is taken for the hover (its median and spread), so they count, as they did
+        assert 20 <= st.readings_missing <= 30
     # a hover point's own readings are held, wherever in the cell it is and however the fix
     # wanders; the way in and out is not
     obs = fieldlog.group_readings(log, s)
@@ -427,6 +426,17 @@ def test_a_transit_as_long_as_half_the_hover_does_not_make_a_second_observation(
     jitter = fieldlog.group_readings(fieldlog.parse_log("x_m,y_m,z_m,co2_ppm\n" + "".join(
         f"{x:.2f},{y:.2f},10,400\n" for x, y in fix), small), small)
     assert jitter.readings.tolist() == [12, 12] and jitter.held.tolist() == [12, 12]
+    # a fix wandering 5 m (sd) about a hover of 16 observations in 100 m cells, all in one
+    # cell: a fixed 10 m radius had left out 1 reading in 11, and next asked for more
+    # hovering, observation after observation (14 of 16 at the end)
+    s1 = PAPER.replace(sensor=replace(PAPER.sensor, samples_per_observation=120,
+                                      sample_interval_s=1.0))
+    fix = rng.normal(0.0, 5.0, (16 * 120, 2)) + [250.0, 750.0]
+    wander = fieldlog.group_readings(fieldlog.parse_log("time,x_m,y_m,z_m,co2_ppm\n" + "".join(
+        f"{t},{x:.2f},{y:.2f},10,600\n" for t, (x, y) in enumerate(fix)), s1), s1)
+    assert wander.full().sum() == 16 and (wander.held >= 119).all()
+    st = plans.next_step(policy, wander, s1, rng=np.random.default_rng(0))
+    assert (st.observations, st.done, st.readings_missing) == (16, True, 0)
 
 
 def test_a_hover_in_place_begun_counts_and_a_drone_leaving_does_not():

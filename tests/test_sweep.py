@@ -1288,6 +1288,15 @@ def test_an_empty_sweep_file_is_refused(tmp_path):
         p.write_text(text)
         with pytest.raises(ScenarioError, match="bare.toml: the sweep file sets no axis"):
             load_sweep(p)
+    # a key that is not one is still named at its line, not called nothing
+    for text, said in (('[sweep]\nname = "w"\nseeds = [0, 1]\n', "line 3: sweep.seeds"),
+                       ("sweep = 5\n", "line 1: sweep = 5 is not allowed: must be a table"),
+                       ("[axis]\n", "axis")):
+        p = tmp_path / "bare.toml"
+        p.write_text(text)
+        with pytest.raises(ScenarioError, match=said) as err:
+            load_sweep(p)
+        assert "sets no axis" not in str(err.value)
 
 
 def test_a_sweep_to_standard_output_is_refused(tmp_path, capsys, monkeypatch):

@@ -167,11 +167,11 @@ _OWN: set[str] = set()          # the names fluxpilot registered
 
 
 RESERVED_NAMES = ("qlearning", "ppo", "dqn", "clairvoyant")
-TRAINED_LABELS = ("rl-", "ppo-", "dqn-")
-"""How a trained agent's label begins (``rl-crps``, ``ppo-kl``): no policy name may."""
 """Names no policy may be registered under: the trainable agents (``train --agent``, a
 sweep's ``agent`` axis, where they would hide a policy of that name) and the clairvoyant
 teacher (``--teacher clairvoyant``)."""
+TRAINED_LABELS = ("rl-", "ppo-", "dqn-")
+"""How a trained agent's label begins (``rl-crps``, ``ppo-kl``): no policy name may."""
 
 
 def register_policy(name: str, description: str, *, holds_table: bool = False,

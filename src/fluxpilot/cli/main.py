@@ -1132,7 +1132,9 @@ def _numba_cache_folder(exc: BaseException) -> str | None:
     while tb is not None:
         code = tb.tb_frame.f_code
         if code.co_filename.endswith(os.path.join("numba", "core", "caching.py")):
-            path = tb.tb_frame.f_locals.get("filepath") or tb.tb_frame.f_locals.get("tmpname")
+            # the index's writer holds filepath (or tmpname), the data's _save_data path
+            local = tb.tb_frame.f_locals
+            path = local.get("filepath") or local.get("tmpname") or local.get("path")
             if isinstance(path, str):
                 folder = os.path.dirname(path)
         tb = tb.tb_next

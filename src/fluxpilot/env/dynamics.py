@@ -139,8 +139,9 @@ def _read_only(a):
 
 @dataclass(frozen=True)
 class Observation:
-    """What a policy may see of a batch of flights (read-only views into the state: writing
-    to one raises numpy's "assignment destination is read-only").
+    """What a policy may see of a batch of flights (views into the state: its arrays here
+    are read-only, a write raises numpy's "assignment destination is read-only"; the
+    ``weather`` and ``posterior`` objects are the state's own: do not modify them).
 
     Attributes
     ----------
@@ -407,7 +408,7 @@ class SamplingDynamics:
         return Observation(v(state.x), v(state.y), v(state.t), self.horizon, v(state.log_flux),
                            v(state.mean), v(state.sd), v(state.prior_mean), v(state.prior_sd),
                            state.weather, v(state.kernels),
-                           self.candidates if self.exact_belief else None, state.posterior)
+                           v(self.candidates) if self.exact_belief else None, state.posterior)
 
     def action_mask(self, state: Flights) -> np.ndarray:
         """Available moves of every flight, shape (flights, 5) bool."""

@@ -623,7 +623,8 @@ def load_sweep(path: str | os.PathLike) -> Sweep:
     shown = str(path)
     text = read_text(path, what="sweep")
     data = parse_toml(text, file=shown)
-    if all(t in _TABLES and (t == "sweep" or data[t] == {}) for t in data):
+    if all(t in _TABLES and (data[t] == {} or t == "sweep" and isinstance(data[t], Mapping)
+                             and set(data[t]) <= {"name", "base", "design"}) for t in data):
         # every key has a default, so an empty file was the paper's whole 1.5-million-episode
         # training in every cell: almost surely a file written wrong, not a wish. So is one
         # of empty tables, or of a name alone ([axes] with nothing under it had run it)

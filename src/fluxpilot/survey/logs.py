@@ -1327,17 +1327,21 @@ def group_readings(log: FlightLog, scenario: Scenario) -> Observations:
 
 def _at_hover(x: np.ndarray, y: np.ndarray, visit: np.ndarray, visit_start: np.ndarray,
               radius_m: float) -> np.ndarray:
-    """Whether each reading (readings,) was logged within ``radius_m`` of its visit's hover
-    point: the median of the visit's positions, x and y apart (most of a hovering visit's
-    readings; a pass's middle stretch, under half an observation's at a drone's speed).
+    """Whether each reading (readings,) was logged during its visit's hover: from the
+    visit's first reading within ``radius_m`` of its hover point (the median of the visit's
+    positions, x and y apart) to its last; those before are the way in, those after the way
+    out (a pass's middle stretch counts, under half an observation's at a drone's speed).
+    Within the hover every reading counts, however far its fix wanders (a radius test of
+    each had left out 1 reading in 11 of a fix wandering 5 m, sd, and asked for more
+    hovering, observation after observation).
 
     ``visit`` (readings,) is each reading's visit, nondecreasing; ``visit_start`` the index
     of each visit's first reading.
 
-    >>> v = np.array([0, 0, 0, 0, 0, 1, 1])
-    >>> _at_hover(np.array([40., 50, 50, 51, 70, 0, 9]), np.zeros(7), v, np.array([0, 5]),
-    ...           10.0).tolist()
-    [True, True, True, True, False, True, True]
+    >>> v = np.array([0, 0, 0, 0, 0, 0, 1, 1])
+    >>> _at_hover(np.array([10., 45, 50, 70, 51, 90, 0, 9]), np.zeros(8), v,
+    ...           np.array([0, 6]), 10.0).tolist()
+    [False, True, True, True, True, False, True, True]
     """
     n = x.size
     count = np.diff(np.append(visit_start, n))
@@ -1347,7 +1351,11 @@ def _at_hover(x: np.ndarray, y: np.ndarray, visit: np.ndarray, visit_start: np.n
         a = a[np.lexsort((a, visit))]
         return 0.5 * (a[lo] + a[hi])
 
-    return np.hypot(x - median(x)[visit], y - median(y)[visit]) <= radius_m
+    near = np.hypot(x - median(x)[visit], y - median(y)[visit]) <= radius_m
+    i = np.arange(n)
+    first = np.minimum.reduceat(np.where(near, i, n), visit_start)
+    last = np.maximum.reduceat(np.where(near, i, -1), visit_start)
+    return (i >= first[visit]) & (i <= last[visit])
 
 
 def _drift_returned(ci: np.ndarray, cj: np.ndarray, per: int) -> tuple[np.ndarray, np.ndarray]:
