@@ -593,11 +593,12 @@ class Observations:
     """The from-direction (degrees) the footprints were computed under, as ``plume_speed_m_s``."""
     per_observation: int | None = None
     held: np.ndarray | None = None
-    """(observations,) int: the readings of each that were logged at its visit's hover point
-    (within :data:`HOVER_RADIUS_CELLS`, at least :data:`HOVER_RADIUS_MIN_M`, of the visit's
-    median position, or drifted across a cell edge and back: :func:`_drift_returned`), not
-    on the way in or out: what makes an observation one of the flight's (:meth:`full`). None where not built
-    by :func:`group_readings` (then ``readings``)."""
+    """(observations,) int: the readings of each that were logged during its visit's hover
+    (from the visit's first reading within :data:`HOVER_RADIUS_CELLS`, at least
+    :data:`HOVER_RADIUS_MIN_M`, of its median position to its last: :func:`_at_hover`; and
+    those that drifted across a cell edge and back, :func:`_drift_returned`), not on the
+    way in or out: what makes an observation one of the flight's (:meth:`full`). None where
+    not built by :func:`group_readings` (then ``readings``)."""
     zero_readings: int = 0
     """Readings of exactly 0 ppm: a sensor's (or ``simulate``'s) floor for negative ones,
     which raises the means the noise model takes as unclipped (:func:`group_readings`)."""
