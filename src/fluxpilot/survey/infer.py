@@ -73,8 +73,9 @@ Design notes:
   - *units*: readings that look like a mole fraction or a percentage (a median below 1
     against a background of 100 ppm or more, which 1e6 or 1e4 brings within a factor e of
     it; else "far below the background", which names ``weather.background_ppm``), or,
-    when the model does not fit, a mass concentration in mg m^-3 (their lowest tenth within 15 % of the background's mg m^-3 at
-    the scenario's temperature and pressure), say which factor brings them to ppm.
+    when the model does not fit, a mass concentration in mg m^-3 (their lowest tenth
+    within 15 % of the background's mg m^-3 at the scenario's temperature and pressure),
+    say which factor brings them to ppm.
 
 * **Many observations.** Above :data:`MAX_ENSEMBLE_OBSERVATIONS` observations (the ES-MDA
   solve is cubic in their number), or when the solve is singular in floating point (a prior
