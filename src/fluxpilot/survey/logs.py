@@ -312,10 +312,11 @@ sensor.sampling_time_s``) is refused: most likely its times are a fast analyser'
 milliseconds."""
 
 HOVER_RADIUS_CELLS = 0.1
-"""Readings further than this many cell sizes (and :data:`HOVER_RADIUS_MIN_M`) from their
-visit's hover point (the median of the visit's positions) were logged in transit, on the way
-into or out of the cell (:attr:`Observations.held`): 10 m of the paper's 100 m cells, where
-a hovering drone's position fix wanders a metre or two, and a drone at 5 m/s crosses in 2 s."""
+"""A visit's hover runs from its first reading within this many cell sizes (and
+:data:`HOVER_RADIUS_MIN_M`) of its hover point (the median of the visit's positions) to its
+last; the readings before and after were logged on the way into and out of the cell
+(:attr:`Observations.held`): 10 m of the paper's 100 m cells, where a hovering drone's
+position fix wanders a metre or two, and a drone at 5 m/s crosses in 2 s."""
 HOVER_RADIUS_MIN_M = 5.0
 """The least hover radius (m): a satellite fix without correction wanders about 1.5 m (sd,
 each axis) about a hover, which a tenth of a small cell would cut into transit readings (1
