@@ -617,6 +617,12 @@ class Observations:
     def __len__(self) -> int:
         return int(self.obs_ppm.size)
 
+    @property
+    def hover_readings(self) -> np.ndarray:
+        """(observations,) int: :attr:`held`, or ``readings`` where the observations were
+        not built by :func:`group_readings`."""
+        return np.asarray(self.readings if self.held is None else self.held)
+
     def full(self, per: int | None = None) -> np.ndarray:
         """Which observations hold at least half a full one's hover readings, bool shape
         (observations,): ``2 held >= per`` (``per`` default ``per_observation``).
@@ -632,15 +638,14 @@ class Observations:
         per = per if per is not None else self.per_observation
         if per is None:
             raise ValueError("full needs per (readings of a full observation)")
-        held = self.readings if self.held is None else self.held
-        return 2 * np.asarray(held) >= per
+        return 2 * self.hover_readings >= per
 
     def flight_observations(self, per: int | None = None) -> np.ndarray:
         """Which observations the flight counts among its own, bool shape (observations,).
 
-        A visit's observations are cut from its first reading, so a short one (under half a
-        full observation's hover readings, ``per``, default ``per_observation``:
-        :meth:`full`) is a whole visit or a visit's tail. Before the last observation
+        A visit's observations are cut from its first reading by its hover readings, so a
+        short one (under half a full observation's hover readings, ``per``, default
+        ``per_observation``: :meth:`full`) is a whole visit or a visit's tail. Before the last observation
         neither counts: a short visit is a
         pass between waypoints (readings logged in transit), a tail the readings a drone
         logs after its observation before it leaves. The last observation counts: it is the

@@ -500,9 +500,8 @@ def next_step(policy: Policy, obs: Observations, scenario: Scenario, *,
     n = int(counted.sum())
     # a tail after the last full observation is not one being taken: nothing is missing;
     # nor is a rate read from time stamps good to a reading or two of a long observation
-    # the readings at the hover point: those logged on the way in are not the hover's
-    held = obs.readings if obs.held is None else obs.held
-    missing = max(0, per - int(held[-1])) if counted[-1] else 0
+    # the hover's readings: those logged on the way in are not the hover's
+    missing = max(0, per - int(obs.hover_readings[-1])) if counted[-1] else 0
     if missing <= 0.02 * per or n > budget:
         # nor is an observation past the budget one to finish: the log holds more than the
         # flight (a longer flight, or another scenario's log), which next says
