@@ -645,10 +645,10 @@ class Observations:
 
         A visit's observations are cut from its first reading by its hover readings, so a
         short one (under half a full observation's hover readings, ``per``, default
-        ``per_observation``: :meth:`full`) is a whole visit or a visit's tail. Before the last observation
-        neither counts: a short visit is a
-        pass between waypoints (readings logged in transit), a tail the readings a drone
-        logs after its observation before it leaves. The last observation counts: it is the
+        ``per_observation``: :meth:`full`) is a whole visit or a visit's tail. Before the
+        last observation neither counts: a short visit is a pass between waypoints
+        (readings logged in transit), a tail the readings a drone logs after its
+        observation before it leaves. The last observation counts: it is the
         one being taken (whether a short tail there is the next observation begun or the
         drone leaving, only the policy can say: :func:`~fluxpilot.survey.plans.next_step`
         asks it). The inference keeps them all.
