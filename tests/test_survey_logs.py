@@ -792,3 +792,88 @@ def test_repeats_of_a_sensor_quieter_than_its_stated_noise_are_not_taken_for_a_s
         + rows[260:]                       # 60 readings frozen at one value
     obs = fieldlog.group_readings(fieldlog.parse_log("\n".join(stuck) + "\n", s), s)
     assert obs.repeats is not None and obs.repeats.run == 60
+
+
+def _rows(text: str) -> tuple[str, list[list[str]]]:
+    lines = text.splitlines()
+    return lines[0] + "\n", [row.split(",") for row in lines[1:]]
+
+
+def _text(head: str, rows: list[list[str]]) -> str:
+    return head + "".join(",".join(r) + "\n" for r in rows)
+
+
+def test_a_position_fix_that_jumps_away_and_back_is_named_and_a_clean_one_is_not():
+    # each reading's footprint is taken at its logged position: 6 readings of 192 logged
+    # 500 m off their hover for one reading each had moved a flux of 250 to 261 (interval
+    # 256 to 266) with no word; a dropout written as (0, 0), once a hover, to 273
+    from fluxpilot.survey.infer import infer_flux
+
+    head, rows = _rows(_simulated_text())
+    clean = fieldlog.group_readings(fieldlog.parse_log(_text(head, rows), PAPER), PAPER)
+    assert clean.jumps is None
+    rows[78][1] = "250.000"                          # line 80, hovering at y = 750 m
+    rows[98][:2] = rows[99][:2] = ["0", "0"]         # lines 100 and 101, hovering at (350, 750)
+    obs = fieldlog.group_readings(fieldlog.parse_log(_text(head, rows), PAPER, name="j.csv"),
+                                  PAPER)
+    assert (obs.jumps.kind, obs.jumps.readings, obs.jumps.lines) == \
+        ("jump", 3, ((80, 80), (100, 101)))
+    assert obs.jumps.size_m == pytest.approx(float(np.hypot(350.0, 750.0)))
+    said = [w for w in infer_flux(obs, PAPER, rng=0).warnings if "a GPS glitch" in w]
+    assert len(said) == 1 and said[0].startswith("3 readings (lines 80, 100 to 101) lie up "
+                                                 "to 828 m from the readings either side")
+    assert "faster than 10 m/s (2 times flight.speed_m_s)" in said[0]
+    # the flight as it was: after the 7th observation (lines 2 to 85) the first alone
+    assert obs.head(6).jumps is None and obs.head(7).jumps.lines == ((80, 80),)
+    # a fix wandering 1.5 m (sd) at 10 Hz, and a transit logged every 10 s at 5 m/s, are
+    # neither: their neighbours do not lie together, or lie within 10 m
+    rng = np.random.default_rng(0)
+    t = np.arange(3000) / 10.0
+    x, y = 250.0 + rng.normal(0.0, 1.5, t.size), 750.0 + rng.normal(0.0, 1.5, t.size)
+    x[1500:] += 5.0 * (t[1500:] - t[1500])           # then the way to the next cells
+    wander = fieldlog.FlightLog(x.clip(0, 999), y, np.full(t.size, 10.0),
+                                np.full(t.size, 420.0), time_s=t)
+    assert fieldlog.group_readings(wander, PAPER).jumps is None
+
+
+def test_readings_on_the_ground_count_toward_no_observation_and_are_named():
+    # a battery swap on the ground (5 minutes at 0 m, the clock running) in a CSV log had
+    # made `next` count 3 observations more than were flown (8 of 16, not 5)
+    from fluxpilot.survey.infer import log_warnings
+
+    head, rows = _rows(_simulated_text())
+    flown = rows[:60]
+    swap = [[*rows[35][:2], "0", f"{float(rows[35][3]) + 10.0 * (k + 1):.3f}", "400.5"]
+            for k in range(30)]
+    later = [[*r[:3], f"{float(r[3]) + 300.0:.3f}", r[4]] for r in rows[36:60]]
+    text = _text(head, rows[:36] + swap + later)
+    obs = fieldlog.group_readings(fieldlog.parse_log(text, PAPER, name="s.csv"), PAPER)
+    before = fieldlog.group_readings(fieldlog.parse_log(_text(head, flown), PAPER), PAPER)
+    assert int(obs.flight_observations().sum()) == int(before.flight_observations().sum()) == 5
+    assert before.grounded is None
+    g = obs.grounded
+    assert (g.kind, g.readings, g.lines, g.size_m) == ("ground", 30, ((38, 67),), 10.0)
+    said = [w for w in log_warnings(obs, PAPER) if "above the ground" in w]
+    assert len(said) == 1 and said[0].startswith(
+        "30 readings (lines 38 to 67) were logged under 1 m above the ground, where the "
+        "flight flies at about 10 m")
+    # a log flown at 2 m has no ground readings to tell from its own; one all on the ground
+    # so far (before take-off) is told by the scenario's altitude, 10 m
+    low_rows = [[*r[:2], "0.5" if i % 12 == 5 else "2", *r[3:]] for i, r in enumerate(flown)]
+    assert fieldlog.group_readings(fieldlog.parse_log(_text(head, low_rows), PAPER),
+                                   PAPER).grounded is None
+    warm = fieldlog.group_readings(fieldlog.parse_log(_text(head, swap), PAPER), PAPER)
+    assert warm.grounded.readings == 30 and not warm.flight_observations()[:-1].any()
+
+
+def test_a_clock_a_little_slow_under_a_long_warm_up_is_read_in_seconds():
+    # 400 readings on the ground at the launch cell (67 minutes, over two flights' time),
+    # 10.01 s apart against the sensor's 10 s, had been refused as milliseconds
+    rows = "".join(f"{10.01 * k:.2f},50,950,10,400\n" for k in range(400))
+    log = fieldlog.parse_log("time,x_m,y_m,z_m,co2_ppm\n" + rows, PAPER)
+    assert fieldlog.readings_per_observation(log, PAPER) == 12
+    # the milliseconds of a 10 Hz analyser are still refused
+    rows = "".join(f"{100 * k},50,950,10,400\n" for k in range(600))
+    with pytest.raises(InputFileError, match="milliseconds must be divided by 1000"):
+        fieldlog.readings_per_observation(
+            fieldlog.parse_log("time,x_m,y_m,z_m,co2_ppm\n" + rows, PAPER), PAPER)

@@ -70,6 +70,11 @@ Design notes:
     many in all) for new readings of the log's noise at its resolution
     (:class:`~fluxpilot.survey.logs.Repeats`): a stuck sensor, a logger faster than its
     sensor, rows written twice.
+  - *strays* (:class:`~fluxpilot.survey.logs.Strays`): readings whose position fix jumped
+    away from the readings either side and back faster than the scenario's drone flies (a
+    GPS glitch, a dropout written as (0, 0)), and readings logged on the ground in a log
+    that flies higher (a landing, a battery swap), which count toward no observation of
+    the flight's.
   - *units*: readings that look like a mole fraction or a percentage (a median below 1
     against a background of 100 ppm or more, which 1e6 or 1e4 brings within a factor e of
     it; else "far below the background", which names ``weather.background_ppm``), or,
@@ -337,6 +342,7 @@ def log_warnings(obs: Observations, scenario: Scenario) -> list[str]:
     out = [] if obs.near_field is None else [obs.near_field.describe()]
     if obs.repeats is not None:
         out.append(obs.repeats.describe())
+    out.extend(v.describe() for v in (obs.jumps, obs.grounded) if v is not None)
     out.extend(_height_warnings(obs, scenario))
     if obs.zero_readings:
         out.append(f"{obs.zero_readings} of {int(np.sum(obs.readings))} readings are exactly "

@@ -114,8 +114,8 @@ __all__ = ["COLUMNS", "LOG_HINTS", "MAX_ALTITUDE_M", "MAX_LOG_SPAN_S", "MAX_PPM"
            "MAX_STEP_OBSERVATIONS", "MAX_VISIT_FLIGHTS", "HOVER_RADIUS_CELLS",
            "HOVER_RADIUS_MIN_M", "MAX_WIND_M_S", "MIN_READING_STEP_S",
            "MIN_SIGMA_PPM",
-           "PAUSE_STEPS", "NEAR_FIELD_RATIO", "REPEAT_CHANCE", "FlightLog", "NearField",
-           "Observations", "Repeats",
+           "PAUSE_STEPS", "NEAR_FIELD_RATIO", "REPEAT_CHANCE", "GROUND_M", "JUMP_SPEED_RATIO",
+           "FlightLog", "NearField", "Observations", "Repeats", "Strays",
            "format_log", "group_readings", "no_stability_class", "parse_log", "ppm_decimals",
            "read_log", "readings_per_observation", "write_log"]
 
@@ -305,8 +305,8 @@ MAX_STEP_OBSERVATIONS = 2.0
 (``sensor.sampling_time_s``) apart is refused: most likely its times are in milliseconds."""
 
 MAX_VISIT_FLIGHTS = 2.0
-"""A log whose readings in a cell are (median) further apart than the sensor's
-``sample_interval_s`` and whose longest visit of a cell (its pauses left out) lasts over
+"""A log whose readings in a cell are (median) over twice the sensor's
+``sample_interval_s`` apart and whose longest visit of a cell (its pauses left out) lasts over
 this many times the whole flight's observations (``flight.observations x
 sensor.sampling_time_s``) is refused: most likely its times are a fast analyser's
 milliseconds."""
@@ -404,6 +404,193 @@ class NearField:
                 f"diverges, so {'it decides' if one else 'they decide'} the estimate; check "
                 f"{'its position' if one else 'their positions'} (a stray GPS or altitude "
                 f"fix?) or leave {'it' if one else 'them'} out")
+
+
+GROUND_M = 1.0
+"""A reading logged under this height (m) above the ground, in a log whose readings above it
+fly (median; where none is, the scenario's ``grid.altitude_m``) at least 4 times as high, was
+taken on the ground (before take-off, a landing, a
+battery swap) or has an altitude fix that dropped out to 0 (:class:`Strays`)."""
+
+JUMP_SPEED_RATIO = 2.0
+"""A run of up to :data:`JUMP_RUN` readings whose positions lie away from the readings either
+side of it, which lie together, and reached and left at over this many times the scenario's
+``flight.speed_m_s`` (and over :data:`JUMP_MIN_CELLS` of a cell, at least
+:data:`JUMP_MIN_M`), is a position fix that jumped: a GPS glitch, or a dropout written as a
+position such as (0, 0) (:class:`Strays`)."""
+JUMP_RUN = 3
+"""The longest run of readings (consecutive) taken for one jump of the position fix."""
+JUMP_MIN_CELLS = 0.25
+"""A jump's least distance from the readings either side, in cells (:data:`JUMP_SPEED_RATIO`)."""
+JUMP_MIN_M = 10.0
+"""A jump's least distance (m): a fix without correction wanders about 1.5 m (sd, each axis),
+which at 10 Hz moves faster than any drone."""
+
+
+@dataclass(frozen=True)
+class Strays:
+    """Readings whose logged positions the flight's observations should not take as they are
+    (:func:`group_readings`), of one of two kinds:
+
+    ``"ground"``
+        Readings under :data:`GROUND_M` above the ground in a log that flies at least 4
+        times as high (its readings above it, median; where none is, the scenario's
+        ``grid.altitude_m``): a drone on the ground (before take-off, after a landing, during a
+        battery swap) logs readings that would count as observations of the cell it stands
+        in, so ``next`` counted a 5-minute swap as 3 waypoints flown. They are kept in the
+        inference (their footprints are computed at the heights they give) but are not
+        hover readings (:attr:`Observations.held`): they count toward no observation of the
+        flight's.
+    ``"jump"``
+        Runs of up to :data:`JUMP_RUN` readings that lie away from the readings either side
+        of them, which lie together, at a speed no drone of the scenario flies
+        (:data:`JUMP_SPEED_RATIO`): a GPS glitch, or a dropout written as (0, 0). Each
+        reading's footprint is taken where the log says it was, so 6 such readings of 192,
+        500 m off for one reading each, had moved a flux of 250 to 261 (90 % interval 256 to
+        266) without a word. They are kept as logged; the warning names them.
+
+    Attributes
+    ----------
+    kind : str
+        ``"ground"`` or ``"jump"``.
+    readings : int
+        How many readings.
+    lines : tuple of (int, int)
+        The first and last line of each of the first few runs of consecutive lines they
+        are on in the log's file (empty for a log made in code).
+    size_m : float
+        The flight's median height above :data:`GROUND_M` (``"ground"``), or the largest
+        jump's distance from the readings either side (``"jump"``), m.
+    line_name : str
+        What the lines count (:attr:`FlightLog.line_name`).
+    flagged : dict of ndarray or None
+        Each reading's ``observation`` index, ``line`` (-1 for none) and ``size_m`` (as the
+        attribute, per reading): what :meth:`head` cuts.
+    """
+
+    kind: str
+    readings: int
+    lines: tuple
+    size_m: float
+    line_name: str = "line"
+    flagged: dict | None = field(default=None, compare=False, repr=False)
+    fastest_m_s: float = math.nan
+    """The speed a jump is reached and left faster than (``"jump"``), m/s."""
+
+    SHOWN = 4
+    """Runs of lines a warning names."""
+
+    @classmethod
+    def of(cls, kind: str, flagged: dict, line_name: str = "line",
+           fastest_m_s: float = math.nan) -> "Strays | None":
+        """The strays ``flagged`` (as the attribute); None if none."""
+        if not flagged["line"].size:
+            return None
+        at = flagged["line"][flagged["line"] >= 0]
+        cut = np.flatnonzero(np.diff(at) != 1) + 1
+        lines = tuple((int(r[0]), int(r[-1])) for r in np.split(at, cut)[:cls.SHOWN]
+                      if r.size)
+        size = (float(np.median(flagged["size_m"])) if kind == "ground"
+                else float(np.max(flagged["size_m"])))
+        return cls(kind=kind, readings=int(flagged["line"].size), lines=lines, size_m=size,
+                   line_name=line_name, flagged=flagged, fastest_m_s=fastest_m_s)
+
+    def head(self, n: int) -> "Strays | None":
+        """The strays in the first ``n`` observations (None if none)."""
+        if self.flagged is None:
+            return self
+        keep = self.flagged["observation"] < n
+        return Strays.of(self.kind, {k: v[keep] for k, v in self.flagged.items()},
+                         self.line_name, self.fastest_m_s)
+
+    def describe(self) -> str:
+        """The warning, in words."""
+        one = self.readings == 1
+        n = f"{self.readings} reading{'' if one else 's'}"
+        where = ""
+        if self.lines:
+            shown = ", ".join(str(a) if a == b else f"{a} to {b}" for a, b in self.lines)
+            more = self.readings - sum(b - a + 1 for a, b in self.lines)
+            many = len(self.lines) > 1 or self.lines[0][0] != self.lines[0][1]
+            where = (f" ({self.line_name}{'s' if many else ''} {shown}"
+                     + (f" and {more} more" if more else "") + ")")
+        if self.kind == "ground":
+            return (f"{n}{where} {'was' if one else 'were'} logged under {GROUND_M:g} m above "
+                    f"the ground, where the flight flies at about {self.size_m:.3g} m: a drone "
+                    "on the ground (before take-off, a landing, a battery swap) or an altitude "
+                    f"fix that dropped out to 0. {'It counts' if one else 'They count'} toward "
+                    "none of the flight's observations, and the footprints are computed at the "
+                    f"height{'' if one else 's'} given; leave {'it' if one else 'them'} out if "
+                    "the drone was flying")
+        return (f"{n}{where} {'lies' if one else 'lie'} up to {self.size_m:.3g} m from the "
+                f"readings either side, which lie together, reached and left faster than "
+                f"{self.fastest_m_s:.3g} m/s ({JUMP_SPEED_RATIO:g} times flight.speed_m_s): a GPS "
+                "glitch, or a dropout written as a position such as (0, 0)? The footprints are "
+                f"computed where the log says, so {'it moves' if one else 'they move'} the "
+                f"flux: correct {'its position' if one else 'their positions'} or leave "
+                f"{'it' if one else 'them'} out")
+
+
+def _strays(kind: str, flagged: np.ndarray, size_m, log: "FlightLog", obs: np.ndarray,
+            fastest_m_s: float = math.nan) -> Strays | None:
+    """:class:`Strays` of ``kind`` of the readings ``flagged`` (readings,) bool, in
+    observations ``obs`` (readings,); ``size_m`` a float or (readings,)."""
+    lines = (np.full(len(log), -1, dtype=np.int64) if log.line is None
+             else np.asarray(log.line, dtype=np.int64))
+    size = np.broadcast_to(np.asarray(size_m, dtype=float), flagged.shape)
+    return Strays.of(kind, {"observation": obs[flagged], "line": lines[flagged],
+                            "size_m": size[flagged]}, log.line_name, fastest_m_s)
+
+
+def _grounded(z: np.ndarray, altitude_m: float) -> tuple[np.ndarray, float]:
+    """Which readings (readings,) of heights ``z`` (m) were logged on the ground
+    (:class:`Strays`, ``"ground"``), and the flight's height (m): the median of those above
+    :data:`GROUND_M`, or where none is (a log so far all before take-off) the scenario's
+    ``altitude_m``."""
+    up = z >= GROUND_M
+    height = float(np.median(z[up])) if up.any() else float(altitude_m)
+    return (z < GROUND_M) & (height >= 4.0 * GROUND_M), height
+
+
+def _jumps(log: "FlightLog", scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
+    """Which readings (readings,) of ``log`` are a jump of the position fix (:class:`Strays`,
+    ``"jump"``), and each one's least distance (m) from the readings either side of its run.
+
+    Without times, readings are taken ``sensor.sample_interval_s`` apart."""
+    p = np.stack([log.x_m, log.y_m, log.z_m], axis=1)
+    n = p.shape[0]
+    t = (np.arange(n) * scenario.sensor.sample_interval_s if log.time_s is None
+         else np.asarray(log.time_s, dtype=float))
+    least = max(JUMP_MIN_CELLS * scenario.grid.cell_size_m, JUMP_MIN_M)
+    fastest = JUMP_SPEED_RATIO * scenario.flight.speed_m_s
+    jump = np.zeros(n, dtype=bool)
+    size = np.zeros(n)
+    for run in range(1, JUMP_RUN + 1):
+        if n < run + 2:
+            break
+        m = n - run - 1                      # runs starting at readings 1 .. m
+        a, b = p[:m], p[run + 1:]            # the readings before and after each run
+        dist = np.full(m, np.inf)
+        for k in range(run):
+            r = p[1 + k:1 + k + m]
+            dist = np.minimum(dist, np.minimum(np.linalg.norm(r - a, axis=1),
+                                               np.linalg.norm(r - b, axis=1)))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            # reached and left: the step into the run, and out of it
+            v_in = np.linalg.norm(p[1:1 + m] - a, axis=1) / (t[1:1 + m] - t[:m])
+            v_out = (np.linalg.norm(b - p[run:run + m], axis=1)
+                     / (t[run + 1:] - t[run:run + m]))
+        # a step of 0 s (one time stamp) or less is as fast as any
+        v_in, v_out = np.nan_to_num(v_in, nan=np.inf), np.nan_to_num(v_out, nan=np.inf)
+        v_in[t[1:1 + m] <= t[:m]] = np.inf
+        v_out[t[run + 1:] <= t[run:run + m]] = np.inf
+        hit = ((dist > least) & (np.linalg.norm(a - b, axis=1) < 0.5 * dist)
+               & (v_in > fastest) & (v_out > fastest))
+        for k in range(run):
+            jump[1 + k:1 + k + m] |= hit
+            size[1 + k:1 + k + m] = np.where(hit, np.maximum(size[1 + k:1 + k + m], dist),
+                                             size[1 + k:1 + k + m])
+    return jump, size
 
 
 REPEAT_CHANCE = 1e-6
@@ -608,6 +795,11 @@ class Observations:
     to ``zero_readings``). None where not built by :func:`group_readings`."""
     repeats: Repeats | None = None
     """Readings that repeat the one before them in runs too long for new readings."""
+    grounded: Strays | None = None
+    """Readings logged on the ground, which no observation counts among its hover readings
+    (:class:`Strays`, ``"ground"``), if any."""
+    jumps: Strays | None = None
+    """Readings whose position fix jumped away and back (:class:`Strays`, ``"jump"``), if any."""
     scatter_chi2: np.ndarray | None = None
     """(observations,) the sum over each observation's readings of ((reading - the
     observation's mean) / the reading's sd)^2: where the noise model holds, a chi-square of
@@ -677,6 +869,9 @@ class Observations:
         # the readings' diagnostics of the observations kept, not the whole log's
         out["near_field"] = None if self.near_field is None else self.near_field.head(n)
         out["repeats"] = None if self.repeats is None else self.repeats.head(n)
+        for name in ("grounded", "jumps"):
+            v = getattr(self, name)
+            out[name] = None if v is None else v.head(n)
         if self.zero_counts is not None:
             out["zero_readings"] = int(self.zero_counts[:n].sum())
         return replace(self, **out)
@@ -1258,8 +1453,14 @@ def group_readings(log: FlightLog, scenario: Scenario) -> Observations:
     # of 120 s had been read as 10)
     lagged = bool(scenario.sensor.inlet_lag_s)
     per = readings_per_observation(log, scenario) if lagged else None
+    # jumps of the fix where the log has them, on its own lines (the lag interpolates them
+    # into the readings after); the readings the lag drops at the start are its first
+    jump, jump_m = _jumps(log, scenario)
+    raw = len(log)
     log = shift_for_lag(log, scenario.sensor.inlet_lag_s)
     n = len(log)
+    jump, jump_m = jump[raw - n:], jump_m[raw - n:]
+    ground, height = _grounded(log.z_m, g.altitude_m)
     ci, cj = cell_of(log.x_m, log.y_m, cell_size_m=g.cell_size_m, nx=g.nx, ny=g.ny)
     sd = (np.full(n, scenario.sensor.noise_sd_ppm) if log.sigma_ppm is None
           else np.asarray(log.sigma_ppm, dtype=float))
@@ -1280,6 +1481,7 @@ def group_readings(log: FlightLog, scenario: Scenario) -> Observations:
     # second (`next` counted every waypoint twice once a transit took half a hover's time)
     at_hover = drifted | _at_hover(log.x_m, log.y_m, visit, visit_start,
                                    max(HOVER_RADIUS_CELLS * g.cell_size_m, HOVER_RADIUS_MIN_M))
+    at_hover &= ~ground         # a drone on the ground observes nothing of the flight's
     before = np.cumsum(at_hover) - at_hover                  # hover readings before each
     within = before - before[visit_start][visit]
     new_obs = new_visit | (at_hover & (within > 0) & (within % per == 0))
@@ -1328,6 +1530,9 @@ def group_readings(log: FlightLog, scenario: Scenario) -> Observations:
         near_field=near, plume_speed_m_s=plume_speed, plume_direction_deg=plume_dir,
         per_observation=per, held=held, zero_readings=int(zeros.sum()), zero_counts=zeros,
         repeats=_repeats(log, sd, obs),
+        grounded=_strays("ground", ground, height, log, obs),
+        jumps=_strays("jump", jump, jump_m, log, obs,
+                      JUMP_SPEED_RATIO * scenario.flight.speed_m_s),
         scatter_chi2=np.bincount(obs, weights=w * (log.co2_ppm - mean[obs]) ** 2, minlength=m),
     )
 
@@ -1416,8 +1621,8 @@ def readings_per_observation(log: FlightLog, scenario: Scenario, cells=None) -> 
     ------
     InputFileError
         Times that cannot be seconds: readings in a cell over
-        :data:`MAX_STEP_OBSERVATIONS` observations' time apart, or further apart than the
-        sensor's interval over a visit longer than :data:`MAX_VISIT_FLIGHTS` whole flights
+        :data:`MAX_STEP_OBSERVATIONS` observations' time apart, or over twice the sensor's
+        interval apart in a visit longer than :data:`MAX_VISIT_FLIGHTS` whole flights
         (milliseconds); readings under :data:`MIN_READING_STEP_S` apart (hours, or minutes
         of a fast analyser).
 
@@ -1453,7 +1658,9 @@ def readings_per_observation(log: FlightLog, scenario: Scenario, cells=None) -> 
     # interval over a visit longer than two whole flights (a fast analyser's); a long hover
     # of readings a second or so apart is seconds, however long
     apart = typical > MAX_STEP_OBSERVATIONS * sensor.sampling_time_s
-    slow = apart or (typical > sensor.sample_interval_s
+    # twice the interval: a clock 0.1 % slow (10.01 s steps) under an hour's warm-up on the
+    # ground had been told to divide its times by 1000
+    slow = apart or (typical > 2.0 * sensor.sample_interval_s
                      and longest > MAX_VISIT_FLIGHTS * flight_s)
     # the least step a sensor logs: MIN_READING_STEP_S, or the scenario's faster interval;
     # with a margin, so that 0.01 s written as 0.009999999999990905 passes
