@@ -249,3 +249,28 @@ def test_a_fractional_start_or_a_flux_array_is_refused_and_a_start_name_is_taken
         pol, dyn, (0, 9), flux=250.0, rng=rng)
     paths = fly_paths(pol, dyn, (0, 9), 3, flux=np.array([100.0, 200.0, 300.0]), rng=rng)
     assert paths.shape == (3, PAPER.flight.observations, 2)
+
+
+def test_the_commonest_path_is_reported_where_the_flights_part():
+    # 1,999 of 2,000 flights on one path had been "path: different for every flight"
+    from fluxpilot.agents.base import BasePolicy
+
+    class Strays(BasePolicy):
+        """Hovers, but a flight whose belief's mean lies far above the prior's flies +x."""
+        name = "test-strays"
+
+        def act(self, observation, action_mask, rng):
+            far = observation.mean > observation.prior_mean + 1.0 * observation.prior_sd
+            return np.where(far & action_mask[:, 0], 0, 4)
+
+    dyn = SamplingDynamics(PAPER, None)
+    res = evaluate(Strays(), dyn, (2, 7), flights=60, rng=np.random.default_rng(0),
+                   flux="prior", batch=25)            # in the plume, beside the source
+    assert res.path is None and 30 < res.commonest_flights < 60
+    assert res.commonest_path == [(2, 7)] * PAPER.flight.observations
+    d = res.to_dict()
+    assert d["commonest_path"][0] == [2, 7] and d["commonest_path_flights"] == \
+        res.commonest_flights
+    same = evaluate(get_policy("grid", PAPER, K), dyn, (0, 9), flights=5,
+                    rng=np.random.default_rng(0))
+    assert same.commonest_path == same.path and same.commonest_flights == 5

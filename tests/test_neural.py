@@ -772,6 +772,13 @@ def test_a_damaged_checkpoint_array_or_seed_is_one_line_naming_the_file(tmp_path
              ({"a.opt.0.exp_avg_sq": -np.abs(original["a.opt.0.exp_avg_sq"]) - 1},
               "is negative"),
              ({"a.opt.999.step": np.array(1.0, np.float32)}, "unexpected optimiser state"),
+             # stripped of its optimiser, or of one parameter's, it had resumed as a fresh
+             # Adam without a word, 0.175 off the uninterrupted run's weights
+             ({k: None for k in original if k.startswith("a.opt.")}, "optimiser state "
+              "opt.0.step and the rest of parameter 0's are missing, though the training has "
+              "stepped: the checkpoint is damaged"),
+             ({k: None for k in original if k.startswith("a.opt.3.")}, "parameter 3's are "
+              "missing"),
              ({"a.actor.1.bias": nan_bias}, "actor.1.bias holds non-finite values"),
              ({"a.actor.extra": np.zeros(2, np.float32)}, "unexpected array 'actor.extra'"),
              ({"meta": np.array(json.dumps({**meta, "config": {**meta["config"], "seed": -1}}))},
@@ -792,6 +799,14 @@ def test_a_damaged_checkpoint_array_or_seed_is_one_line_naming_the_file(tmp_path
                                                                       key: bad}}))
         with pytest.raises(InputFileError, match=f"`{key}`"):
             load_run(done)
+    # an encoder of the same width, its parts in another order, had flown the weights on the
+    # wrong inputs without a word (CRPS 35.8 for 6.1)
+    (done / "run.json").write_text(json.dumps({**info, "config": {**info["config"],
+                                                                  "encoder": "flux+time+cell"}}))
+    with pytest.raises(InputFileError, match=re.escape(
+            "run.json: config.encoder = 'flux+time+cell' builds 'flux+time+cell' (38 "
+            "features), but the run was trained on 'cell+time+flux' (38 features")):
+        load_run(done)
 
 
 def test_dqn_run_folder_and_policy(tmp_path):

@@ -220,7 +220,8 @@ def restore(scenario: Scenario, config: DQNConfig, state: NeuralTrainingState,
     load_module_arrays(q, state.arrays, "q.", where=where)
     load_module_arrays(target, state.arrays, "target.", where=where)
     opt = torch.optim.Adam(q.parameters(), lr=config.learning_rate)
-    load_optimizer_arrays(opt, state.arrays, where=where)
+    load_optimizer_arrays(opt, state.arrays, where=where,
+                          stepped=state.extra.get("updates", 0) > 0)
     buf = {}
     for k, (shape, dtype) in _buffer_shapes(scenario, config).items():
         a = state.arrays.get(k)

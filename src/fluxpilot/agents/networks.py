@@ -291,11 +291,17 @@ ADAM_STATE = ("step", "exp_avg", "exp_avg_sq")
 
 
 def load_optimizer_arrays(opt: "torch.optim.Optimizer", arrays: dict[str, np.ndarray],
-                          prefix: str = "opt.", where: str = "checkpoint") -> None:
+                          prefix: str = "opt.", where: str = "checkpoint",
+                          stepped: bool | None = None) -> None:
     """Restore what :func:`optimizer_arrays` saved into a freshly built optimiser (Adam),
     checking every parameter's entry: all of :data:`ADAM_STATE` or none (never stepped),
     ``step`` a whole number >= 1, the moments finite, of their parameter's shape and dtype,
     the second one >= 0.
+
+    ``stepped``: whether the training has taken an optimiser step (its checkpoint counts
+    them); then every parameter must hold its state, for every step updates all of them (a
+    checkpoint stripped of its optimiser had resumed as a fresh Adam, 0.175 off the
+    uninterrupted weights, without a word); ``False``: none may. ``None``: either.
 
     Raises
     ------
@@ -314,6 +320,13 @@ def load_optimizer_arrays(opt: "torch.optim.Optimizer", arrays: dict[str, np.nda
     for i, p in enumerate(params):
         names = {k: f"{prefix}{i}.{k}" for k in ADAM_STATE}
         have = [k for k, n in names.items() if n in arrays]
+        if stepped is not None and bool(have) != stepped:
+            raise FluxpilotError(
+                f"{where}: " + (f"optimiser state {names['step']} and the rest of parameter "
+                                f"{i}'s are missing, though the training has stepped"
+                                if stepped else f"optimiser state {names['step']} is there, "
+                                "though the training has taken no step")
+                + ": the checkpoint is damaged (delete it, or train again with --force)")
         if not have:
             continue                                        # never stepped
         if len(have) < len(ADAM_STATE):

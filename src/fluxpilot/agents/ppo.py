@@ -271,7 +271,8 @@ def restore(scenario: Scenario, config: PPOConfig, state: NeuralTrainingState,
     load_module_arrays(critic, state.arrays, "critic.", where=where)
     opt = torch.optim.Adam(list(actor.parameters()) + list(critic.parameters()),
                            lr=config.learning_rate, eps=1e-5)
-    load_optimizer_arrays(opt, state.arrays, where=where)
+    load_optimizer_arrays(opt, state.arrays, where=where,
+                          stepped=state.extra.get("iterations", 0) > 0)
     return enc, actor, critic, opt
 
 

@@ -844,6 +844,11 @@ def cmd_evaluate(args) -> int:
         print(f"  path: {_format_path(res.path)}")
     elif not policy.deterministic:
         print("  path: drawn at random for every flight (the policy draws its moves)")
+    elif res.commonest_flights > 1:
+        # 1,999 of 2,000 flights on one path had been "different for every flight"
+        print(f"  path: not the same for every flight; the commonest, flown by "
+              f"{res.commonest_flights:,} of {res.flights:,}: "
+              f"{_format_path(res.commonest_path)}")
     else:
         print("  path: different for every flight")
     return 0

@@ -10,6 +10,7 @@ together, each with its own prior draw and observation noise, exactly as in trai
 from __future__ import annotations
 
 import copy
+from collections import Counter
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -32,7 +33,9 @@ class EvaluationResult:
 
     ``crps`` is in mg m^-2 s^-1; ``crps_by_step[t]`` is the mean CRPS after observation t+1.
     ``path`` is the cells of the observations when every flight flew the same path (a
-    deterministic policy), else ``None``. ``restricted`` and ``capped`` are the shares of
+    deterministic policy), else ``None``; ``commonest_path`` the path most flights flew
+    (the first of those in sorted order where several tie), by ``commonest_flights`` of
+    them. ``restricted`` and ``capped`` are the shares of
     flights whose ES-MDA restricted its steps (the data far in the prior's tail) or used
     all its steps for an observation; ``exact_crps`` (when asked for) the CRPS of each
     flight's exact posterior, the referee of the ensemble's. ``truth_sds`` is how many prior
@@ -51,6 +54,8 @@ class EvaluationResult:
     final_log_mean: np.ndarray        # (flights,) normal fit of the final ln(flux) ensemble
     final_log_sd: np.ndarray
     path: list[tuple[int, int]] | None
+    commonest_path: list[tuple[int, int]] | None = None
+    commonest_flights: int = 0
     restricted: float = 0.0
     capped: float = 0.0
     exact_crps: np.ndarray | None = None  # (flights,)
@@ -136,6 +141,9 @@ class EvaluationResult:
              "final_rmse": float(self.final_rmse.mean()),
              "crps_by_step": [float(v) for v in self.crps_by_step],
              "path": None if self.path is None else [list(c) for c in self.path],
+             "commonest_path": (None if self.commonest_path is None
+                                else [list(c) for c in self.commonest_path]),
+             "commonest_path_flights": self.commonest_flights,
              "assimilation": {"restricted_flights": self.restricted,
                               "capped_flights": self.capped, "truth_prior_sds": self.truth_sds,
                               "trusted": self.trusted},
@@ -295,6 +303,7 @@ def evaluate(policy: Policy, dynamics: SamplingDynamics, start, *, flights: int 
     finals = {m: [] for m in METRICS}
     rmse, lm, ls, steps, exact_c = [], [], [], [], []
     first, same = None, True
+    flown = Counter()                  # each path (observations x 2 cells, flattened): flights
     step = [0]
     last = {}
 
@@ -337,11 +346,16 @@ def evaluate(policy: Policy, dynamics: SamplingDynamics, start, *, flights: int 
                                       prior_log_sd=prior.log_sd))
         first = cells[0] if first is None else first
         same = same and bool(np.all(cells == first))
+        rows, counts = np.unique(cells.reshape(n, -1), axis=0, return_counts=True)
+        for row, k in zip(rows, counts):
+            flown[tuple(int(v) for v in row)] += int(k)
         done += n
     # a policy that draws its moves has no path, even where its flights happened to agree
     # (one flight, say)
     same = same and getattr(policy, "deterministic", True)
     path = [(int(x), int(y)) for x, y in first] if same else None
+    top, top_flights = max(flown.items(), key=lambda kv: kv[1])   # the first of the ties
+    commonest = list(zip(top[0::2], top[1::2]))
     steps = np.concatenate(steps)
     final = {m: np.concatenate(v) for m, v in finals.items()}
     return EvaluationResult(policy=policy.name, start=start, start_name=start_name,
@@ -349,6 +363,7 @@ def evaluate(policy: Policy, dynamics: SamplingDynamics, start, *, flights: int 
                             final_crps=final["crps"], crps_by_step=sums["crps"] / flights,
                             final_rmse=np.concatenate(rmse), final_log_mean=np.concatenate(lm),
                             final_log_sd=np.concatenate(ls), path=path,
+                            commonest_path=commonest, commonest_flights=top_flights,
                             restricted=float(np.mean(steps > dynamics.iterations)),
                             # all the steps, and more than the plain iterations: 100
                             # iterations of 100 steps are the plain update, not a cap

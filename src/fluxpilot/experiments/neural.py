@@ -361,7 +361,21 @@ def _write_final(folder: RunFolder, agent: str, state) -> dict[str, str]:
 def load_neural(agent: str, p: Path, info: dict, scenario: Scenario):
     """Configuration and weights of a complete ``ppo`` / ``dqn`` run folder, every array
     checked by name, shape and dtype against the network of its configuration."""
+    from fluxpilot.agents.encoders import Encoder
+
     config = folder_config(agent, info.get("config"), str(p / "run.json"), scenario)
+    # the network is rebuilt from the configuration's encoder name; the features it was
+    # trained on are recorded beside it (an edited name of the same width, its parts in
+    # another order, had flown the weights on the wrong inputs: CRPS 35.8 for 6.1)
+    recorded = info.get("encoder")
+    if isinstance(recorded, dict) and "spec" in recorded:
+        enc = Encoder(config.encoder, scenario)
+        if (recorded.get("spec"), recorded.get("features")) != (enc.spec, enc.size):
+            raise InputFileError(
+                f"{p / 'run.json'}: config.encoder = {config.encoder!r} builds "
+                f"{enc.spec!r} ({enc.size} features), but the run was trained on "
+                f"{recorded.get('spec')!r} ({recorded.get('features')} features, "
+                "encoder.spec): the file was edited; restore its encoder")
     _check_sha(p, info, "weights.npz")
     if not (p / "weights.npz").exists():
         raise InputFileError(f"{p}: not a complete run folder (no weights.npz)")
