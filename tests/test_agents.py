@@ -575,3 +575,47 @@ def test_tomax_without_a_footprint_builds_the_paper_worlds_as_optimal_does():
     given = get_policy("tomax", PAPER, build_footprint(PAPER)).act(dyn.observation(state), mask,
                                                                   None)
     assert np.array_equal(own, given)
+
+
+@pytest.mark.parametrize("world", ["paper", "survey"])
+def test_every_array_a_policy_or_reward_is_shown_is_read_only(world):
+    # the views had covered the arrays a first test wrote to; a reward's `b.mean -= 1` moved
+    # the flights' belief (off by a factor of e), `b.info -= 1` set the exact posterior's
+    # information, a policy's `obs.candidates += 1` shifted the dynamics' candidate cells
+    from dataclasses import fields
+
+    from fluxpilot.agents.base import BasePolicy
+    from fluxpilot.config.scenario import SURVEY
+    from fluxpilot.env.rewards import REWARDS, register_reward
+
+    s = PAPER if world == "paper" else SURVEY
+    seen = {}
+
+    class Looks(BasePolicy):
+        name = "test-looks"
+
+        def act(self, observation, action_mask, rng):
+            seen["observation"] = observation
+            return np.full(len(action_mask), 4)
+
+    def looks(b):
+        seen["belief"] = b
+        return -np.asarray(b.sd)
+
+    register_reward("test-looks", "x", needs_truth=False,
+                    needs="ensemble" if world == "paper" else "posterior")(looks)
+    try:
+        dyn = SamplingDynamics(s, reward="test-looks")
+        rng = np.random.default_rng(0)
+        state = dyn.reset(3, rng, start=(0, 0))
+        policy = Looks()
+        dyn.step(state, policy.act(dyn.observation(state), dyn.action_mask(state), rng), rng)
+    finally:
+        REWARDS.pop("test-looks")
+    for what in ("observation", "belief"):
+        shown = {f.name: getattr(seen[what], f.name) for f in fields(seen[what])}
+        arrays = {k: v for k, v in shown.items() if isinstance(v, np.ndarray)}
+        assert len(arrays) >= 6, sorted(arrays)
+        writeable = sorted(k for k, v in arrays.items() if v.flags.writeable)
+        assert not writeable, f"{what}: {writeable} can be written to"
+    assert world == "paper" or isinstance(seen["observation"].candidates, np.ndarray)

@@ -833,6 +833,14 @@ def test_readings_in_a_mole_fraction_get_a_unit_hint():
     assert not any("percentage" in x or "mole fraction" in x for x in w), w
     assert any("far below the scenario's background of 400 ppm" in x and "weather.background_"
                "ppm (400 ppm, its default, is CO2's, not N2O's)" in x for x in w), w
+    # ... which a background of the gas's own is not told; CO2 in % off by a 30 % gain is
+    # still a percentage (either scale may bring the readings near the background)
+    w = infer.infer_flux(replace(near, obs_ppm=near.obs_ppm * 0.005), ch4, rng=0).warnings
+    assert any("far below the scenario's background of 1.9 ppm" in x for x in w), w
+    assert not any("its default" in x for x in w), w
+    gain = replace(obs, obs_ppm=obs.obs_ppm * 1.3e-4, sd_ppm=obs.sd_ppm * 1.3e-4)
+    w = infer.infer_flux(gain, PAPER, rng=0).warnings
+    assert any(x.startswith("the readings look like a percentage, not ppm") for x in w), w
     # a strong plume in ppm that the model fails to fit is no mass concentration
     strong = replace(obs, obs_ppm=obs.obs_ppm * 1.3)
     res = infer.infer_flux(strong, PAPER, rng=0)
@@ -1109,3 +1117,61 @@ def test_infer_flux_refuses_observations_of_a_source_at_an_unknown_cell():
     with pytest.raises(FluxpilotError, match="unknown cell: use infer_location"):
         infer_flux(obs, s, rng=0)
     assert infer_location(obs, s).top(1)[0][0] == (1, 8)
+
+
+def _continuous(waypoints, hover=30, speed=5.0):
+    """A 1 Hz log that reads through the transits: ``hover`` readings at each waypoint's
+    centre, then the straight way to the next at ``speed`` m/s (100 m cells)."""
+    pts, prev = [], None
+    for cx, cy in waypoints:
+        c = np.array([100.0 * cx + 50, 100.0 * cy + 50])
+        if prev is not None:
+            k = int(round(np.hypot(*(c - prev)) / speed))
+            pts += [prev + (c - prev) * j / k for j in range(1, k)]
+        pts += [c] * hover
+        prev = c
+    p = np.array(pts)
+    return fieldlog.FlightLog(p[:, 0], p[:, 1], np.full(len(p), 10.0), np.full(len(p), 400.0),
+                              time_s=np.arange(len(p), dtype=float))
+
+
+def _head_log(log, n):
+    return fieldlog.FlightLog(log.x_m[:n], log.y_m[:n], log.z_m[:n], log.co2_ppm[:n],
+                              time_s=log.time_s[:n])
+
+
+def test_a_log_read_through_three_cell_hops_counts_its_hovers_and_no_pass():
+    # pins the counting by hover readings (within 10 m of a visit's hover point): counted
+    # by all its readings, every cell a hop crosses (20 readings of 30) had been an
+    # observation, and next had sent the drone home halfway
+    s = PAPER.replace(sensor=replace(PAPER.sensor, sample_interval_s=1.0,
+                                     samples_per_observation=30))
+    log = _continuous([(0, 9), (3, 9), (3, 6)])
+    obs = fieldlog.group_readings(log, s)
+    assert obs.cell.tolist() == [[0, 9], [0, 9], [1, 9], [2, 9], [3, 9], [3, 9], [3, 8], [3, 7],
+                                 [3, 6], [3, 6]]
+    # the way out within 10 m (2 readings at 5 m/s) is the hover's; the way in joins it
+    assert obs.readings.tolist() == [30, 9, 20, 20, 38, 12, 20, 20, 37, 2]
+    assert obs.held.tolist() == [30, 2, 4, 4, 30, 4, 4, 4, 30, 2]
+    assert int(obs.full().sum()) == 3
+    # 10 s into the second hover: 2 readings of the way in and 10 of the hover are held
+    policy = QTablePolicy(new_q_table(10, 10, 16))
+    for scenario, extra in ((s, 0), (s.replace(sensor=replace(s.sensor, inlet_lag_s=5.0)), 5)):
+        st = plans.next_step(policy, fieldlog.group_readings(_head_log(log, 99 + extra),
+                                                             scenario),
+                             scenario, rng=np.random.default_rng(0))
+        assert (st.observations, st.readings_missing) == (2, 18)
+
+
+def test_a_hover_whose_fix_jumped_halfway_is_still_a_hover():
+    # 6 readings at x = 230 m and 6 at 262 m have their median at 246 m, 16 m from each: the
+    # hover had been counted as a pass and next sent the drone back to cell (2, 7)
+    mid = "230,750,10,400\n" * 6 + "262,750,10,400\n" * 6
+    text = "x_m,y_m,z_m,co2_ppm\n" + "150,750,10,400\n" * 12 + mid + "350,750,10,400\n" * 12
+    obs = fieldlog.group_readings(fieldlog.parse_log(text, PAPER), PAPER)
+    assert obs.held.tolist() == [12, 6, 12] and obs.full().all()
+    # a fast pass's readings tens of metres apart stay a pass
+    text = ("x_m,y_m,z_m,co2_ppm\n" + "150,750,10,400\n" * 12 + "210,750,10,400\n"
+            "260,750,10,400\n" + "350,750,10,400\n" * 12)
+    obs = fieldlog.group_readings(fieldlog.parse_log(text, PAPER), PAPER)
+    assert obs.held.tolist() == [12, 0, 12] and obs.full().tolist() == [True, False, True]

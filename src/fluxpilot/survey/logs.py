@@ -1545,7 +1545,12 @@ def _at_hover(x: np.ndarray, y: np.ndarray, visit: np.ndarray, visit_start: np.n
     out (a pass's middle stretch counts, under half an observation's at a drone's speed).
     Within the hover every reading counts, however far its fix wanders (a radius test of
     each had left out 1 reading in 11 of a fix wandering 5 m, sd, and asked for more
-    hovering, observation after observation).
+    hovering, observation after observation). A visit with no reading that near its median
+    (a hover whose fix jumped halfway, 6 readings at x = 230 m and 6 at 262 m, about a
+    median of 246 m) takes the reading nearest the median for its hover point where that
+    many of its readings lie about it (at least 2, and a quarter of the visit's, so that a
+    fast pass's readings, tens of metres apart, stay a pass): it had been counted as a
+    pass, and ``next`` sent the drone back to the waypoint it had flown.
 
     ``visit`` (readings,) is each reading's visit, nondecreasing; ``visit_start`` the index
     of each visit's first reading.
@@ -1563,8 +1568,18 @@ def _at_hover(x: np.ndarray, y: np.ndarray, visit: np.ndarray, visit_start: np.n
         a = a[np.lexsort((a, visit))]
         return 0.5 * (a[lo] + a[hi])
 
-    near = np.hypot(x - median(x)[visit], y - median(y)[visit]) <= radius_m
+    d = np.hypot(x - median(x)[visit], y - median(y)[visit])
+    near = d <= radius_m
     i = np.arange(n)
+    lost = ~np.logical_or.reduceat(near, visit_start)
+    if lost.any():
+        # the first of each visit's readings nearest its median
+        nearest = np.minimum.reduceat(np.where(d == np.minimum.reduceat(d, visit_start)[visit],
+                                               i, n), visit_start)
+        about = np.hypot(x - x[nearest][visit], y - y[nearest][visit]) <= radius_m
+        held = np.add.reduceat(about.astype(np.int64), visit_start)
+        lost &= (held >= 2) & (4 * held >= count)
+        near = np.where(lost[visit], about, near)
     first = np.minimum.reduceat(np.where(near, i, n), visit_start)
     last = np.maximum.reduceat(np.where(near, i, -1), visit_start)
     return (i >= first[visit]) & (i <= last[visit])
