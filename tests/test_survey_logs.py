@@ -834,6 +834,12 @@ def test_a_position_fix_that_jumps_away_and_back_is_named_and_a_clean_one_is_not
     wander = fieldlog.FlightLog(x.clip(0, 999), y, np.full(t.size, 10.0),
                                 np.full(t.size, 420.0), time_s=t)
     assert fieldlog.group_readings(wander, PAPER).jumps is None
+    # nor are observations of 3 readings on a diagonal path, logged without times (taken
+    # 10 s apart: 141 m in 10 s), which had been told they were glitches
+    three = PAPER.replace(sensor=replace(PAPER.sensor, samples_per_observation=3))
+    text = HEAD + "".join(f"{p},10,420\n" * 3 for p in ("150,150", "250,250") * 2)
+    obs = fieldlog.group_readings(fieldlog.parse_log(text, three), three)
+    assert obs.cell.tolist() == [[1, 1], [2, 2], [1, 1], [2, 2]] and obs.jumps is None
 
 
 def test_readings_on_the_ground_count_toward_no_observation_and_are_named():
@@ -857,13 +863,23 @@ def test_readings_on_the_ground_count_toward_no_observation_and_are_named():
     assert len(said) == 1 and said[0].startswith(
         "30 readings (lines 38 to 67) were logged under 1 m above the ground, where the "
         "flight flies at about 10 m")
-    # a log flown at 2 m has no ground readings to tell from its own; one all on the ground
-    # so far (before take-off) is told by the scenario's altitude, 10 m
+    # a flight at 2 m has no ground readings to tell from its own; one all on the ground so
+    # far (before take-off), or with one reading of its climb at 2 m (which had switched the
+    # test off), is told by the scenario's altitude, 10 m
+    low = PAPER.replace(grid=replace(PAPER.grid, altitude_m=2.0))
     low_rows = [[*r[:2], "0.5" if i % 12 == 5 else "2", *r[3:]] for i, r in enumerate(flown)]
-    assert fieldlog.group_readings(fieldlog.parse_log(_text(head, low_rows), PAPER),
-                                   PAPER).grounded is None
-    warm = fieldlog.group_readings(fieldlog.parse_log(_text(head, swap), PAPER), PAPER)
-    assert warm.grounded.readings == 30 and not warm.flight_observations()[:-1].any()
+    assert fieldlog.group_readings(fieldlog.parse_log(_text(head, low_rows), low),
+                                   low).grounded is None
+    climb = [*swap[-1][:2], "2", f"{float(swap[-1][3]) + 10:.3f}", "400"]
+    for rows_ in (swap, swap + [climb]):
+        warm = fieldlog.group_readings(fieldlog.parse_log(_text(head, rows_), PAPER), PAPER)
+        assert warm.grounded.readings == 30 and not warm.flight_observations()[:-1].any()
+    # a landing at home after the first observations is not an observation being taken
+    home = [[*rows[0][:2], "0", f"{float(rows[35][3]) + 40.0 + 10.0 * k:.3f}", "400.5"]
+            for k in range(20)]
+    obs = fieldlog.group_readings(fieldlog.parse_log(_text(head, rows[:36] + home), PAPER),
+                                  PAPER)
+    assert obs.flight_observations().tolist() == [True, True, True, False]
 
 
 def test_a_clock_a_little_slow_under_a_long_warm_up_is_read_in_seconds():

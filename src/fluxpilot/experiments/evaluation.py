@@ -34,8 +34,8 @@ class EvaluationResult:
     ``crps`` is in mg m^-2 s^-1; ``crps_by_step[t]`` is the mean CRPS after observation t+1.
     ``path`` is the cells of the observations when every flight flew the same path (a
     deterministic policy), else ``None``; ``commonest_path`` the path most flights flew
-    (the first of those in sorted order where several tie), by ``commonest_flights`` of
-    them. ``restricted`` and ``capped`` are the shares of
+    (where several tie, the first met: of the earliest batch, in sorted order within it),
+    by ``commonest_flights`` of them. ``restricted`` and ``capped`` are the shares of
     flights whose ES-MDA restricted its steps (the data far in the prior's tail) or used
     all its steps for an observation; ``exact_crps`` (when asked for) the CRPS of each
     flight's exact posterior, the referee of the ensemble's. ``truth_sds`` is how many prior

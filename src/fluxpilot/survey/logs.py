@@ -408,8 +408,8 @@ class NearField:
 
 GROUND_M = 1.0
 """A reading logged under this height (m) above the ground, in a log whose readings above it
-fly (median; where none is, the scenario's ``grid.altitude_m``) at least 4 times as high, was
-taken on the ground (before take-off, a landing, a
+fly (median, or the scenario's ``grid.altitude_m`` where that is higher) at least 4 times as
+high, was taken on the ground (before take-off, a landing, a
 battery swap) or has an altitude fix that dropped out to 0 (:class:`Strays`)."""
 
 JUMP_SPEED_RATIO = 2.0
@@ -434,9 +434,9 @@ class Strays:
 
     ``"ground"``
         Readings under :data:`GROUND_M` above the ground in a log that flies at least 4
-        times as high (its readings above it, median; where none is, the scenario's
-        ``grid.altitude_m``): a drone on the ground (before take-off, after a landing, during a
-        battery swap) logs readings that would count as observations of the cell it stands
+        times as high (its readings above it, median, or the scenario's
+        ``grid.altitude_m`` where that is higher): a drone on the ground (before take-off,
+        after a landing, during a battery swap) logs readings that would count as observations of the cell it stands
         in, so ``next`` counted a 5-minute swap as 3 waypoints flown. They are kept in the
         inference (their footprints are computed at the heights they give) but are not
         hover readings (:attr:`Observations.held`): they count toward no observation of the
@@ -545,18 +545,22 @@ def _strays(kind: str, flagged: np.ndarray, size_m, log: "FlightLog", obs: np.nd
 def _grounded(z: np.ndarray, altitude_m: float) -> tuple[np.ndarray, float]:
     """Which readings (readings,) of heights ``z`` (m) were logged on the ground
     (:class:`Strays`, ``"ground"``), and the flight's height (m): the median of those above
-    :data:`GROUND_M`, or where none is (a log so far all before take-off) the scenario's
-    ``altitude_m``."""
+    :data:`GROUND_M`, or the scenario's ``altitude_m`` where that is higher (a log so far
+    all before take-off, or the first readings of the climb: one at 2 m had switched the
+    test off)."""
     up = z >= GROUND_M
-    height = float(np.median(z[up])) if up.any() else float(altitude_m)
+    height = max(float(np.median(z[up])) if up.any() else 0.0, float(altitude_m))
     return (z < GROUND_M) & (height >= 4.0 * GROUND_M), height
 
 
-def _jumps(log: "FlightLog", scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
+def _jumps(log: "FlightLog", scenario: Scenario, per: int) -> tuple[np.ndarray, np.ndarray]:
     """Which readings (readings,) of ``log`` are a jump of the position fix (:class:`Strays`,
     ``"jump"``), and each one's least distance (m) from the readings either side of its run.
 
-    Without times, readings are taken ``sensor.sample_interval_s`` apart."""
+    Without times, readings are taken ``sensor.sample_interval_s`` apart. A run of half an
+    observation's ``per`` readings or more is a hover, whatever its speed (a log without
+    times of 3-reading observations on a diagonal path had been told its waypoints were
+    GPS glitches)."""
     p = np.stack([log.x_m, log.y_m, log.z_m], axis=1)
     n = p.shape[0]
     t = (np.arange(n) * scenario.sensor.sample_interval_s if log.time_s is None
@@ -566,7 +570,7 @@ def _jumps(log: "FlightLog", scenario: Scenario) -> tuple[np.ndarray, np.ndarray
     jump = np.zeros(n, dtype=bool)
     size = np.zeros(n)
     for run in range(1, JUMP_RUN + 1):
-        if n < run + 2:
+        if n < run + 2 or 2 * run >= per:
             break
         m = n - run - 1                      # runs starting at readings 1 .. m
         a, b = p[:m], p[run + 1:]            # the readings before and after each run
@@ -843,7 +847,9 @@ class Observations:
         observation before it leaves. The last observation counts: it is the
         one being taken (whether a short tail there is the next observation begun or the
         drone leaving, only the policy can say: :func:`~fluxpilot.survey.plans.next_step`
-        asks it). The inference keeps them all.
+        asks it), unless all its readings were logged on the ground after the flight's
+        first observations (:attr:`grounded`: a landing, a battery swap). The inference
+        keeps them all.
 
         Examples
         --------
@@ -858,7 +864,14 @@ class Observations:
             raise ValueError("flight_observations needs per (readings of a full observation)")
         counted = self.full(per)
         if counted.size:
-            counted[-1] = True
+            # unless it was logged on the ground after the flight's first observations (a
+            # landing away from the waypoints, a battery swap at home), which had been
+            # counted as one more waypoint flown
+            g = self.grounded
+            on_ground = (g is not None and g.flagged is not None and counted[:-1].any()
+                         and int(np.sum(g.flagged["observation"] == counted.size - 1))
+                         == int(self.readings[-1]))
+            counted[-1] = not on_ground
         return counted
 
     def head(self, n: int) -> "Observations":
@@ -1453,13 +1466,9 @@ def group_readings(log: FlightLog, scenario: Scenario) -> Observations:
     # of 120 s had been read as 10)
     lagged = bool(scenario.sensor.inlet_lag_s)
     per = readings_per_observation(log, scenario) if lagged else None
-    # jumps of the fix where the log has them, on its own lines (the lag interpolates them
-    # into the readings after); the readings the lag drops at the start are its first
-    jump, jump_m = _jumps(log, scenario)
-    raw = len(log)
+    raw = log
     log = shift_for_lag(log, scenario.sensor.inlet_lag_s)
     n = len(log)
-    jump, jump_m = jump[raw - n:], jump_m[raw - n:]
     ground, height = _grounded(log.z_m, g.altitude_m)
     ci, cj = cell_of(log.x_m, log.y_m, cell_size_m=g.cell_size_m, nx=g.nx, ny=g.ny)
     sd = (np.full(n, scenario.sensor.noise_sd_ppm) if log.sigma_ppm is None
@@ -1468,6 +1477,10 @@ def group_readings(log: FlightLog, scenario: Scenario) -> Observations:
     # observation index of every reading: a new one at each change of cell, and every
     # full observation's readings within a visit
     per = per if lagged else readings_per_observation(log, scenario, (ci, cj))
+    # jumps of the fix where the log has them, on its own lines (the lag interpolates them
+    # into the readings after); the readings the lag drops at the start are its first
+    jump, jump_m = _jumps(raw, scenario, per)
+    jump, jump_m = jump[len(raw) - n:], jump_m[len(raw) - n:]
     drifted = (ci, cj)
     ci, cj = _drift_returned(ci, cj, per)
     drifted = (drifted[0] != ci) | (drifted[1] != cj)    # hover readings, given back
