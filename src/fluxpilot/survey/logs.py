@@ -436,11 +436,11 @@ class Strays:
         Readings under :data:`GROUND_M` above the ground in a log that flies at least 4
         times as high (its readings above it, median, or the scenario's
         ``grid.altitude_m`` where that is higher): a drone on the ground (before take-off,
-        after a landing, during a battery swap) logs readings that would count as observations of the cell it stands
-        in, so ``next`` counted a 5-minute swap as 3 waypoints flown. They are kept in the
-        inference (their footprints are computed at the heights they give) but are not
-        hover readings (:attr:`Observations.held`): they count toward no observation of the
-        flight's.
+        after a landing, during a battery swap) logs readings that would count as
+        observations of the cell it stands in, so ``next`` counted a 5-minute swap as 3
+        waypoints flown. They are kept in the inference (their footprints are computed at
+        the heights they give) but are not hover readings (:attr:`Observations.held`): they
+        count toward no observation of the flight's.
     ``"jump"``
         Runs of up to :data:`JUMP_RUN` readings that lie away from the readings either side
         of them, which lie together, at a speed no drone of the scenario flies
