@@ -409,8 +409,8 @@ class NearField:
 GROUND_M = 1.0
 """A reading logged under this height (m) above the ground, in a log whose readings above it
 fly (median, or the scenario's ``grid.altitude_m`` where that is higher) at least 4 times as
-high, was taken on the ground (before take-off, a landing, a
-battery swap) or has an altitude fix that dropped out to 0 (:class:`Strays`)."""
+high, was taken on the ground (before take-off, a landing, a battery swap) or has an
+altitude fix that dropped out to 0 (:class:`Strays`)."""
 
 JUMP_SPEED_RATIO = 2.0
 """A run of up to :data:`JUMP_RUN` readings whose positions lie away from the readings either
@@ -459,8 +459,9 @@ class Strays:
         The first and last line of each of the first few runs of consecutive lines they
         are on in the log's file (empty for a log made in code).
     size_m : float
-        The flight's median height above :data:`GROUND_M` (``"ground"``), or the largest
-        jump's distance from the readings either side (``"jump"``), m.
+        The flight's height (``"ground"``: the median of its readings above
+        :data:`GROUND_M`, or the scenario's ``grid.altitude_m`` where that is higher), or
+        the largest jump's distance from the readings either side (``"jump"``), m.
     line_name : str
         What the lines count (:attr:`FlightLog.line_name`).
     flagged : dict of ndarray or None
@@ -1682,12 +1683,12 @@ def readings_per_observation(log: FlightLog, scenario: Scenario, cells=None) -> 
     dt, visit = dt[kept], visit[kept]
     longest = float(np.bincount(visit, weights=dt).max())
     flight_s = scenario.flight.observations * sensor.sampling_time_s
-    # milliseconds: steps longer than two observations' time, or longer than the sensor's
-    # interval over a visit longer than two whole flights (a fast analyser's); a long hover
-    # of readings a second or so apart is seconds, however long
+    # milliseconds: steps longer than two observations' time, or over twice the sensor's
+    # interval in a visit longer than two whole flights (a fast analyser's); a long hover of
+    # readings a second or so apart is seconds, however long. Twice: a clock 0.1 % slow
+    # (10.01 s steps) under an hour's warm-up on the ground had been told to divide its
+    # times by 1000
     apart = typical > MAX_STEP_OBSERVATIONS * sensor.sampling_time_s
-    # twice the interval: a clock 0.1 % slow (10.01 s steps) under an hour's warm-up on the
-    # ground had been told to divide its times by 1000
     slow = apart or (typical > 2.0 * sensor.sample_interval_s
                      and longest > MAX_VISIT_FLIGHTS * flight_s)
     # the least step a sensor logs: MIN_READING_STEP_S, or the scenario's faster interval;
