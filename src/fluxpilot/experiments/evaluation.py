@@ -302,7 +302,6 @@ def evaluate(policy: Policy, dynamics: SamplingDynamics, start, *, flights: int 
     sums = {m: np.zeros(T) for m in METRICS}
     finals = {m: [] for m in METRICS}
     rmse, lm, ls, steps, exact_c = [], [], [], [], []
-    first, same = None, True
     flown = Counter()                  # each path (observations x 2 cells, flattened): flights
     step = [0]
     last = {}
@@ -344,18 +343,16 @@ def evaluate(policy: Policy, dynamics: SamplingDynamics, start, *, flights: int 
             exact_c.append(crps_exact(state.info, state.score, state.true_flux,
                                       prior_log_mean=prior.log_mean,
                                       prior_log_sd=prior.log_sd))
-        first = cells[0] if first is None else first
-        same = same and bool(np.all(cells == first))
         rows, counts = np.unique(cells.reshape(n, -1), axis=0, return_counts=True)
         for row, k in zip(rows, counts):
             flown[tuple(int(v) for v in row)] += int(k)
         done += n
-    # a policy that draws its moves has no path, even where its flights happened to agree
-    # (one flight, say)
-    same = same and getattr(policy, "deterministic", True)
-    path = [(int(x), int(y)) for x, y in first] if same else None
     top, top_flights = max(flown.items(), key=lambda kv: kv[1])   # the first of the ties
     commonest = list(zip(top[0::2], top[1::2]))
+    # one path for every flight; a policy that draws its moves has none, even where its
+    # flights happened to agree (one flight, say)
+    same = len(flown) == 1 and getattr(policy, "deterministic", True)
+    path = commonest if same else None
     steps = np.concatenate(steps)
     final = {m: np.concatenate(v) for m, v in finals.items()}
     return EvaluationResult(policy=policy.name, start=start, start_name=start_name,

@@ -532,12 +532,17 @@ class Strays:
                 f"{'it' if one else 'them'} out")
 
 
+def _lines(log: "FlightLog") -> np.ndarray:
+    """Each reading's line in its file (readings,) int64, -1 for a log made in code."""
+    return (np.full(len(log), -1, dtype=np.int64) if log.line is None
+            else np.asarray(log.line, dtype=np.int64))
+
+
 def _strays(kind: str, flagged: np.ndarray, size_m, log: "FlightLog", obs: np.ndarray,
             fastest_m_s: float = math.nan) -> Strays | None:
     """:class:`Strays` of ``kind`` of the readings ``flagged`` (readings,) bool, in
     observations ``obs`` (readings,); ``size_m`` a float or (readings,)."""
-    lines = (np.full(len(log), -1, dtype=np.int64) if log.line is None
-             else np.asarray(log.line, dtype=np.int64))
+    lines = _lines(log)
     size = np.broadcast_to(np.asarray(size_m, dtype=float), flagged.shape)
     return Strays.of(kind, {"observation": obs[flagged], "line": lines[flagged],
                             "size_m": size[flagged]}, log.line_name, fastest_m_s)
@@ -580,21 +585,18 @@ def _jumps(log: "FlightLog", scenario: Scenario, per: int) -> tuple[np.ndarray, 
             r = p[1 + k:1 + k + m]
             dist = np.minimum(dist, np.minimum(np.linalg.norm(r - a, axis=1),
                                                np.linalg.norm(r - b, axis=1)))
+        # reached and left: the step into the run, and out of it; a step of 0 s (one time
+        # stamp) or less is as fast as any
+        dt_in, dt_out = t[1:1 + m] - t[:m], t[run + 1:] - t[run:run + m]
         with np.errstate(divide="ignore", invalid="ignore"):
-            # reached and left: the step into the run, and out of it
-            v_in = np.linalg.norm(p[1:1 + m] - a, axis=1) / (t[1:1 + m] - t[:m])
-            v_out = (np.linalg.norm(b - p[run:run + m], axis=1)
-                     / (t[run + 1:] - t[run:run + m]))
-        # a step of 0 s (one time stamp) or less is as fast as any
-        v_in, v_out = np.nan_to_num(v_in, nan=np.inf), np.nan_to_num(v_out, nan=np.inf)
-        v_in[t[1:1 + m] <= t[:m]] = np.inf
-        v_out[t[run + 1:] <= t[run:run + m]] = np.inf
+            v_in = np.where(dt_in > 0, np.linalg.norm(p[1:1 + m] - a, axis=1) / dt_in, np.inf)
+            v_out = np.where(dt_out > 0, np.linalg.norm(b - p[run:run + m], axis=1) / dt_out,
+                             np.inf)
         hit = ((dist > least) & (np.linalg.norm(a - b, axis=1) < 0.5 * dist)
                & (v_in > fastest) & (v_out > fastest))
         for k in range(run):
             jump[1 + k:1 + k + m] |= hit
-            size[1 + k:1 + k + m] = np.where(hit, np.maximum(size[1 + k:1 + k + m], dist),
-                                             size[1 + k:1 + k + m])
+            size[1 + k:1 + k + m] = np.maximum(size[1 + k:1 + k + m], np.where(hit, dist, 0.0))
     return jump, size
 
 
@@ -726,8 +728,7 @@ def _repeats(log: "FlightLog", sd: np.ndarray, obs: np.ndarray) -> Repeats | Non
         flagged = same
     if not flagged.any():
         return None
-    lines = (np.full(c.size, -1, dtype=np.int64) if log.line is None
-             else np.asarray(log.line, dtype=np.int64))
+    lines = _lines(log)
     runs = run_of[flagged]
     sd_run = float(np.median(sd[flagged]))
     return Repeats.of({"observation": obs[flagged], "run": runs, "line": lines[flagged],
@@ -1890,8 +1891,7 @@ def _near_field(log: FlightLog, scenario: Scenario, kr: np.ndarray, obs: np.ndar
     seen = kr * scenario.prior.median >= sd[:, None]
     ratio = np.where(seen, ratio, 0.0).max(axis=1)            # (readings,)
     flagged = ratio > NEAR_FIELD_RATIO
-    lines = (np.full(len(log), -1, dtype=np.int64) if log.line is None
-             else np.asarray(log.line, dtype=np.int64))
+    lines = _lines(log)
     return NearField.of({"observation": obs[flagged], "ratio": ratio[flagged],
                          "x_m": log.x_m[flagged], "y_m": log.y_m[flagged],
                          "z_m": log.z_m[flagged], "line": lines[flagged]}, log.line_name)
