@@ -1051,6 +1051,63 @@ def test_a_misfit_from_an_inlet_lag_names_the_lag_not_the_sensors_noise():
     assert "sensor.noise_sd_ppm" not in said[0]
 
 
+def _with_sentinel(text: str) -> tuple[str, int]:
+    """A log's text with its highest reading replaced by 9999 ppm (a logger's missing
+    value), and that reading's line."""
+    rows = text.splitlines()
+    col = rows[0].split(",").index("co2_ppm")
+    top = max(range(1, len(rows)), key=lambda r: float(rows[r].split(",")[col]))
+    cells = rows[top].split(",")
+    cells[col] = "9999"
+    rows[top] = ",".join(cells)
+    return "\n".join(rows) + "\n", top + 1
+
+
+def test_a_misfit_of_one_sentinel_reading_names_its_line_not_the_wind(tmp_path):
+    # one reading of 9999 ppm (a logger's missing value) in the plume had moved a flux of
+    # 250 to 330 without a line named, and the hint sent the user to the wind and the source
+    from fluxpilot.cli.main import main
+    from fluxpilot.config import SURVEY
+
+    path = [(0, 9), (1, 9), (1, 8), (1, 7)] + [(2, 7)] * 6 + [(3, 7), (2, 7), (2, 6), (2, 6),
+                                                              (2, 7), (2, 6)]
+    log = simulate.simulate_log(path, PAPER, build_footprint(PAPER), flux=250.0, rng=0)
+    text, line = _with_sentinel(fieldlog.format_log(log))
+    obs = fieldlog.group_readings(fieldlog.parse_log(text, PAPER, name="f.csv"), PAPER)
+    res = infer.infer_flux(obs, PAPER, rng=0)
+    said = [w for w in res.warnings if "does not fit" in w]
+    assert len(said) == 1 and "check the wind" not in said[0]
+    o = int(np.flatnonzero((obs.lines[:, 0] <= line) & (obs.lines[:, 1] >= line))[0])
+    first, last = obs.lines[o]
+    assert (f"observation {o + 1} (cell ({obs.cell[o][0]}, {obs.cell[o][1]}), lines {first} "
+            f"to {last}) alone makes the misfit") in said[0]
+    assert f"pulled by a reading of 9999 ppm on line {line}: a sentinel" in said[0]
+    # the flux without that observation, as the warning says (the estimate takes it in)
+    refit = float(said[0].split(" for 15 observations, at ")[1].split(" mg")[0])
+    assert abs(refit - 250.0) < 15.0 and res.exact.median > 300.0
+    readings = log.co2_ppm[first - 2:last - 1]          # line 2 is the first reading
+    assert obs.median_ppm[o] == pytest.approx(float(np.median(np.where(
+        readings == readings.max(), 9999.0, readings))))
+    assert (obs.farthest_ppm[o], obs.farthest_line[o]) == (9999.0, line)
+    # ``next``'s warnings name it too
+    assert [w for w in infer.fit_warnings(obs, PAPER) if "does not fit" in w] == said
+    # in a survey whose plume one observation saw, its mean fits some cell: the source had
+    # been put at the wrong one (probability 0.999) and the flux at 619, without a word
+    out = tmp_path / "s.csv"
+    assert main(["simulate", "grid", "--start", "crosswind", "--scenario", "survey", "--flux",
+                 "250", "--seed", "0", "--out", str(out)]) == 0
+    text, line = _with_sentinel(out.read_text())
+    obs = fieldlog.group_readings(fieldlog.parse_log(text, SURVEY, name="s.csv"), SURVEY)
+    res = infer.infer_location(obs, SURVEY)
+    assert res.model_fits
+    assert obs.spikes.kind == "spike" and obs.spikes.lines == ((line, line),)
+    said = [w for w in infer.log_warnings(obs, SURVEY) if "sentinel" in w]
+    assert len(said) == 1 and said[0].startswith(f"1 reading (line {line}) lies up to ")
+    assert "(9999 ppm against " in said[0] and "correct it or leave it out" in said[0]
+    assert fieldlog.group_readings(fieldlog.parse_log(out.read_text(), SURVEY),
+                                   SURVEY).spikes is None
+
+
 def test_a_class_listed_twice_does_not_shift_which_class_the_policy_flies_in():
     # with B listed twice the classes are (B, B, D) but their probabilities (B, D): the most
     # probable class's index among the distinct ones had been read in the list, B for D

@@ -818,7 +818,7 @@ def test_a_position_fix_that_jumps_away_and_back_is_named_and_a_clean_one_is_not
                                   PAPER)
     assert (obs.jumps.kind, obs.jumps.readings, obs.jumps.lines) == \
         ("jump", 3, ((80, 80), (100, 101)))
-    assert obs.jumps.size_m == pytest.approx(float(np.hypot(350.0, 750.0)))
+    assert obs.jumps.size == pytest.approx(float(np.hypot(350.0, 750.0)))
     said = [w for w in infer_flux(obs, PAPER, rng=0).warnings if "a GPS glitch" in w]
     assert len(said) == 1 and said[0].startswith("3 readings (lines 80, 100 to 101) lie up "
                                                  "to 828 m from the readings either side")
@@ -842,6 +842,131 @@ def test_a_position_fix_that_jumps_away_and_back_is_named_and_a_clean_one_is_not
     assert obs.cell.tolist() == [[1, 1], [2, 2], [1, 1], [2, 2]] and obs.jumps is None
 
 
+def _made(points, t=None, z=None) -> "fieldlog.FlightLog":
+    """A log made in code at ``points`` (x, y) m, 400 ppm, at 10 m unless ``z``."""
+    p = np.asarray(points, dtype=float)
+    return fieldlog.FlightLog(p[:, 0], p[:, 1], np.full(len(p), 10.0) if z is None else
+                              np.asarray(z, dtype=float), np.full(len(p), 400.0),
+                              time_s=None if t is None else np.asarray(t, dtype=float))
+
+
+_HOVER = [(350.0, 750.0)]
+# an L-shaped transit at 12 m/s logged every 10 s: straight, then round a corner
+_L_TRANSIT = ([(50.0, 950.0)] * 12 + [(50.0 + 120 * k, 950.0) for k in range(1, 7)]
+              + [(770.0, 950.0 - 120 * k) for k in range(1, 5)] + [(770.0, 470.0)] * 12)
+
+
+@pytest.mark.parametrize("points, t, expected", [
+    # a dropout to (0, 0) of 3 readings (the longest run taken), without times
+    (_HOVER * 12 + [(0.0, 0.0)] * 3 + _HOVER * 12, None, (3, 827.6)),
+    # at 1 Hz, one fix 40 m and one 28 m off: over a quarter of a cell, and over 10 m
+    (_HOVER * 30 + [(390.0, 750.0)] + _HOVER * 30, np.arange(61.0), (1, 40.0)),
+    (_HOVER * 30 + [(378.0, 750.0)] + _HOVER * 30, np.arange(61.0), (1, 28.0)),
+    # a fast drone's corner: its neighbours do not lie together
+    (_L_TRANSIT, 10.0 * np.arange(len(_L_TRANSIT)), None),
+    # 150 m off, reached after a 60 s gap in the log (or left after one): a drone could
+    (_HOVER * 12 + [(500.0, 750.0)] + _HOVER * 12,
+     np.r_[10.0 * np.arange(12), 170.0, 180.0 + 10.0 * np.arange(12)], None),
+    (_HOVER * 12 + [(500.0, 750.0)] + _HOVER * 12,
+     np.r_[10.0 * np.arange(12), 120.0, 180.0 + 10.0 * np.arange(12)], None),
+    # (0, 0) written with the reading before's time stamp: a step of 0 s is as fast as any
+    (_HOVER * 12 + [(0.0, 0.0)] + _HOVER * 12,
+     np.r_[10.0 * np.arange(12), 110.0, 120.0 + 10.0 * np.arange(12)], (1, 827.6)),
+    # two glitches of different sizes: the warning's "up to" is the larger
+    (_HOVER * 12 + [(350.0, 250.0)] + _HOVER * 12 + [(0.0, 0.0)] + _HOVER * 12, None,
+     (2, 827.6)),
+])
+def test_jumps_of_the_fix_pinned_on_small_cases(points, t, expected):
+    # found unpinned by mutation testing: the run length, the least distance, the
+    # neighbours lying together, both steps fast, a 0 s step, the largest size
+    j = fieldlog.group_readings(_made(points, t), PAPER).jumps
+    assert (None if j is None else (j.readings, round(j.size, 1))) == expected
+    if j is not None:
+        assert j.lines == ()                     # a log made in code has no lines to name
+        assert j.describe().startswith(f"{j.readings} reading{'s' if j.readings > 1 else ''} "
+                                       "lie")
+
+
+def test_jumps_pinned_against_the_lag_the_hover_half_and_milliseconds():
+    # observations of 6 readings, without times, hopping diagonally half an observation
+    # (3 readings): a hover, whatever its speed, not a glitch
+    six = PAPER.replace(sensor=replace(PAPER.sensor, samples_per_observation=6))
+    hops = ([(150.0, 150.0)] * 6 + [(250.0, 250.0)] * 3) * 2 + [(150.0, 150.0)] * 6
+    assert fieldlog.group_readings(_made(hops), six).jumps is None
+    # under a 20 s inlet lag the jump is named on its own line (22), not where the lag moves
+    lag = PAPER.replace(sensor=replace(PAPER.sensor, inlet_lag_s=20.0))
+    rows = [f"{10 * k},350,750,10,400" for k in range(40)]
+    rows[20] = "200,0,0,10,400"
+    text = "time,x_m,y_m,z_m,co2_ppm\n" + "\n".join(rows) + "\n"
+    obs = fieldlog.group_readings(fieldlog.parse_log(text, lag, name="g.csv"), lag)
+    assert obs.jumps.lines == ((22, 22),)
+    # a 20 Hz analyser's milliseconds (steps of 50) are refused, as 10 Hz's (100) are
+    rows = "".join(f"{50 * k},50,950,10,400\n" for k in range(600))
+    with pytest.raises(InputFileError, match="readings 50 s apart"):
+        fieldlog.readings_per_observation(
+            fieldlog.parse_log("time,x_m,y_m,z_m,co2_ppm\n" + rows, PAPER), PAPER)
+    # a log all on the ground so far (before take-off) is taking its first observation
+    warm = fieldlog.group_readings(_made([(50.0, 950.0)] * 30, z=np.zeros(30)), PAPER)
+    assert warm.flight_observations().tolist() == [True]
+    # a hover whose fix sits in four clusters of 3 readings, 25 m apart: a quarter of its
+    # readings about the reading nearest its median make it a hover
+    clusters = ([(150.0, 750.0)] * 12 + [(x, 750.0) for x in (225.0, 250.0, 275.0, 290.0)
+                                          for _ in range(3)] + [(350.0, 750.0)] * 12)
+    assert fieldlog.group_readings(_made(clusters), PAPER).held.tolist() == [12, 3, 12]
+    # "under 1 m": readings at 1.0 m are flown; the flight's height is that of its readings
+    # at 1 m or more (30 m here, against the scenario's 10), not of all above 0
+    assert fieldlog.group_readings(_made(_HOVER * 48, z=[10.0] * 24 + [1.0] * 12 + [10.0] * 12),
+                                   PAPER).grounded is None
+    g = fieldlog.group_readings(_made([(50.0, 950.0)] * 100 + _HOVER * 24,
+                                      z=[0.3] * 100 + [30.0] * 24), PAPER).grounded
+    assert (g.readings, g.size) == (100, 30.0)
+
+
+def test_a_hover_reading_far_from_its_observations_others_is_named_a_spike():
+    # a sentinel such as 9999 ppm for a missing value is averaged into its observation's
+    # mean; only the misfit could tell, and in a survey one observation's mean fits some cell
+    from fluxpilot.survey.infer import log_warnings
+
+    head, rows = _rows(_simulated_text())
+    clean = fieldlog.group_readings(fieldlog.parse_log(_text(head, rows), PAPER), PAPER)
+    assert clean.spikes is None
+    rows[40][4] = "9999"                             # line 42, in the 4th observation
+    rows[44][4] = "99999"                            # line 46, in the same
+    obs = fieldlog.group_readings(fieldlog.parse_log(_text(head, rows), PAPER, name="s.csv"),
+                                  PAPER)
+    sp = obs.spikes
+    assert (sp.kind, sp.readings, sp.lines) == ("spike", 2, ((42, 42), (46, 46)))
+    values = np.array([float(r[4]) for r in rows[36:48]])    # lines 38 to 49
+    median = float(np.median(values))
+    spread = max(PAPER.sensor.noise_sd_ppm, 1.4826 * float(np.median(np.abs(values - median))))
+    assert sp.size == pytest.approx((99999.0 - median) / spread)
+    said = [w for w in log_warnings(obs, PAPER) if "sentinel" in w]
+    assert len(said) == 1 and said[0].startswith("2 readings (lines 42, 46) lie up to ")
+    assert f"(99999 ppm against {median:.5g} ppm)" in said[0]
+    assert obs.head(3).spikes is None and obs.head(4).spikes.readings == 2
+    # a hover of 2 readings has no median one spike cannot move; one of 3 has
+    two = PAPER.replace(sensor=replace(PAPER.sensor, samples_per_observation=2))
+    text = HEAD + "150,950,10,420\n150,950,10,9999\n" + "250,950,10,420\n" * 2
+    assert fieldlog.group_readings(fieldlog.parse_log(text, two), two).spikes is None
+    three = PAPER.replace(sensor=replace(PAPER.sensor, samples_per_observation=3))
+    text = HEAD + "150,950,10,420\n150,950,10,9999\n150,950,10,421\n"
+    assert fieldlog.group_readings(fieldlog.parse_log(text, three), three).spikes.lines == \
+        ((3, 3),)
+    # nor are the readings on the way in: a plume crossed in transit (at 10 Hz, 5 m/s)
+    # differs from the hover's, as its footprints do; nor a hover's noise at 10 Hz
+    rng = np.random.default_rng(0)
+    t = np.arange(1270) / 10.0                        # 7 s in, 120 s hovering at 10 Hz
+    x = np.minimum(205.0 + 5.0 * t, 250.0)
+    c = 420.0 + rng.normal(0.0, 5.0, t.size) + np.where(x < 230.0, 600.0, 0.0)
+    quiet = PAPER.replace(sensor=replace(PAPER.sensor, noise_sd_ppm=5.0,
+                                         samples_per_observation=1200, sample_interval_s=0.1))
+    way_in = fieldlog.FlightLog(x, np.full(t.size, 750.0), np.full(t.size, 10.0), c, time_s=t)
+    obs = fieldlog.group_readings(way_in, quiet)
+    assert obs.readings.tolist() == [1270] and obs.spikes is None
+    assert fieldlog.group_readings(replace(way_in, co2_ppm=np.r_[c[:-1], 600.0]),
+                                   quiet).spikes.readings == 1
+
+
 def test_readings_on_the_ground_count_toward_no_observation_and_are_named():
     # a battery swap on the ground (5 minutes at 0 m, the clock running) in a CSV log had
     # made `next` count 3 observations more than were flown (8 of 16, not 5)
@@ -858,7 +983,7 @@ def test_readings_on_the_ground_count_toward_no_observation_and_are_named():
     assert int(obs.flight_observations().sum()) == int(before.flight_observations().sum()) == 5
     assert before.grounded is None
     g = obs.grounded
-    assert (g.kind, g.readings, g.lines, g.size_m) == ("ground", 30, ((38, 67),), 10.0)
+    assert (g.kind, g.readings, g.lines, g.size) == ("ground", 30, ((38, 67),), 10.0)
     said = [w for w in log_warnings(obs, PAPER) if "above the ground" in w]
     assert len(said) == 1 and said[0].startswith(
         "30 readings (lines 38 to 67) were logged under 1 m above the ground, where the "

@@ -74,7 +74,8 @@ Design notes:
     away from the readings either side and back faster than the scenario's drone flies (a
     GPS glitch, a dropout written as (0, 0)), and readings logged on the ground in a log
     that flies higher (a landing, a battery swap), which count toward no observation of
-    the flight's.
+    the flight's, and hover readings far from their observation's others (a sentinel such
+    as 9999 ppm, a glitch).
   - *units*: readings that look like a mole fraction or a percentage (a median below 1
     against a background of 100 ppm or more, which 1e6 or 1e4 brings within a factor e of
     it; else "far below the background", which names ``weather.background_ppm``), or,
@@ -342,7 +343,7 @@ def log_warnings(obs: Observations, scenario: Scenario) -> list[str]:
     out = [] if obs.near_field is None else [obs.near_field.describe()]
     if obs.repeats is not None:
         out.append(obs.repeats.describe())
-    out.extend(v.describe() for v in (obs.jumps, obs.grounded) if v is not None)
+    out.extend(v.describe() for v in (obs.spikes, obs.jumps, obs.grounded) if v is not None)
     out.extend(_height_warnings(obs, scenario))
     if obs.zero_readings:
         out.append(f"{obs.zero_readings} of {int(np.sum(obs.readings))} readings are exactly "
@@ -530,7 +531,7 @@ def infer_flux(obs: Observations, scenario: Scenario, *,
             "the data cannot constrain the flux: the posterior's 90% interval is "
             f"{100 * width / (2 * _Z95 * p.log_sd):.0f}% as wide as the prior's (in log "
             "flux); " + _prior_words(width, p.log_sd))
-    fits, chi2, misfit, units = _fit_warnings(c, k, R, q50, s, scatter=_scatter(obs))
+    fits, chi2, misfit, units = _fit_warnings(c, k, R, q50, s, obs=obs)
     warnings.extend(misfit)
     enkf_width = math.log(enkf.upper) - math.log(enkf.lower)
     # the exact posterior's probability of the ensemble's 90 % interval: a sound interval holds
@@ -682,6 +683,61 @@ def _misfit_hint(c: np.ndarray, signal: np.ndarray, R: np.ndarray, fitted: float
             "readings, and the sensor's drift")
 
 
+def _one_observation(c: np.ndarray, k: np.ndarray, R: np.ndarray, fitted: float,
+                     obs: Observations) -> str:
+    """The misfit's hint where one observation alone makes it, else "".
+
+    ``c``, ``k``, ``R`` as :func:`_fit_warnings`'; ``fitted`` the background (ppm). The
+    flux is refitted by weighted least squares (at least 0) without each observation in
+    turn: where the readings fit nowhere with them all but do, at the 99.9 % point,
+    without one that carries at least 3/4 of the chi-square, that one is named, with the
+    reading farthest from its median where that moved its mean (a sentinel such as 9999 ppm
+    for a missing value in one reading had moved a flux of 250 to 330 mg m^-2 s^-1, and the
+    warning had sent the user to check the wind, the stability class and the source). A
+    noise 3 times the scenario's raises every observation's share, and is left to the
+    other hints.
+    """
+    from scipy import stats
+
+    n = c.size
+    if n < 3 or obs.median_ppm is None:
+        return ""
+    w, d = 1.0 / R, c - fitted
+    skd, skk, sdd = np.sum(w * k * d), np.sum(w * k * k), np.sum(w * d * d)
+
+    def chi2(kd, kk, dd):
+        """The least chi-square over fluxes of at least 0 of sums of weighted k d, k k, d d."""
+        with np.errstate(divide="ignore", invalid="ignore"):
+            q = np.where(kk > 0, np.maximum(kd / kk, 0.0), 0.0)
+        return dd - 2.0 * q * kd + q * q * kk, q
+
+    whole = float(chi2(skd, skk, sdd)[0])
+    if stats.chi2.sf(whole, n - 1) >= 1e-3:
+        return ""                    # the prior, not one observation, keeps them from fitting
+    without, q = chi2(skd - w * k * d, skk - w * k * k, sdd - w * d * d)
+    o = int(np.argmin(without))
+    if 4.0 * without[o] > whole or stats.chi2.sf(float(without[o]), n - 2) < 1e-3:
+        return ""
+    name = obs.line_name
+    first, last = (int(v) for v in obs.lines[o])
+    where = (f", {name}s {first} to {last}" if first >= 0 and last > first
+             else f", {name} {first}" if first >= 0 else "")
+    i, j = (int(v) for v in obs.cell[o])
+    head = (f"; observation {o + 1} (cell ({i}, {j}){where}) alone makes the misfit: without "
+            f"it the chi-square is {float(without[o]):.3g} for {n - 1} observations, at "
+            f"{float(q[o]):.4g} mg m^-2 s^-1")
+    med, far = float(obs.median_ppm[o]), float(obs.farthest_ppm[o])
+    line = int(obs.farthest_line[o])
+    if abs(c[o] - med) > 3.0 * math.sqrt(R[o]):
+        return (head + f". Its readings' mean, {c[o]:.5g} ppm, lies far from their median of "
+                f"{med:.5g} ppm, pulled by a reading of {far:.5g} ppm"
+                + (f" on {name} {line}" if line >= 0 else "")
+                + ": a sentinel for a missing value, or a glitch? Correct it or leave it out")
+    return (head + ": check its readings (the sensor's calibration and drift, the inlet "
+            "lag), its position and its time, and the plume there (the wind, the stability "
+            "class, the source position)")
+
+
 def _scatter(obs: Observations) -> tuple[np.ndarray, np.ndarray] | None:
     """Each observation's readings' scatter chi-square and its degrees of freedom."""
     if obs.scatter_chi2 is None:
@@ -690,15 +746,15 @@ def _scatter(obs: Observations) -> tuple[np.ndarray, np.ndarray] | None:
 
 
 def _fit_warnings(c: np.ndarray, k: np.ndarray, R: np.ndarray, q50: float, s: Scenario,
-                  at: str = "the posterior median", scatter=None
+                  at: str = "the posterior median", obs: Observations | None = None
                   ) -> tuple[bool, float, list[str], list[str]]:
     """Whether the plume model fits the readings, and what to say where it does not.
 
     ``c``: (observations,) the observations (ppm); ``k``: (observations,) the footprint
     they are fitted with (ppm per mg m^-2 s^-1; in a survey, the most probable cell's);
     ``R``: (observations,) their noise variances (ppm^2); ``q50``: the flux (mg m^-2 s^-1)
-    they are fitted at, which ``at`` names in the warning; ``scatter`` as
-    :func:`_misfit_hint`'s. Returns ``fits``, the
+    they are fitted at, which ``at`` names in the warning; ``obs`` the observations they
+    are (for :func:`_one_observation` and :func:`_misfit_hint`'s scatter). Returns ``fits``, the
     chi-square, the misfit's warning (if any) and the warnings about the readings' unit,
     which go first.
     """
@@ -716,7 +772,8 @@ def _fit_warnings(c: np.ndarray, k: np.ndarray, R: np.ndarray, q50: float, s: Sc
     chi2 = float(np.sum(((c - fitted - k * q50) / sd) ** 2))
     fits = bool(stats.chi2.sf(chi2, n) >= 1e-3)
     if not fits:
-        hint = _misfit_hint(c, k * q50, R, fitted, scatter)
+        hint = ((_one_observation(c, k, R, fitted, obs) if obs is not None else "")
+                or _misfit_hint(c, k * q50, R, fitted, None if obs is None else _scatter(obs)))
         at = f"{at} and the background it implies" if sb > 0 else at
         warnings.append(f"the plume model does not fit the readings (chi-square {chi2:.4g} for "
                         f"{n} observations at {at}){hint}")
@@ -883,7 +940,7 @@ def _location_fit(obs: Observations, s: Scenario, post) -> tuple[bool, float, li
     return _fit_warnings(
         np.asarray(obs.obs_ppm, dtype=float), np.asarray(obs.footprints, dtype=float)[:, best],
         np.asarray(obs.sd_ppm, dtype=float) ** 2, float(np.exp(post.mean_log[0, best])), s,
-        at="the most probable cell and its posterior median flux", scatter=_scatter(obs))
+        at="the most probable cell and its posterior median flux", obs=obs)
 
 
 def fit_warnings(obs: Observations, scenario: Scenario) -> list[str]:
@@ -911,7 +968,7 @@ def fit_warnings(obs: Observations, scenario: Scenario) -> list[str]:
         k = np.asarray(obs.footprint, dtype=float)
         R = np.asarray(obs.sd_ppm, dtype=float) ** 2
         _, (_, q50, _) = _exact(c, k, R, scenario)
-        _, _, misfit, units = _fit_warnings(c, k, R, q50, scenario, scatter=_scatter(obs))
+        _, _, misfit, units = _fit_warnings(c, k, R, q50, scenario, obs=obs)
     return units + misfit
 
 

@@ -425,12 +425,19 @@ JUMP_MIN_CELLS = 0.25
 JUMP_MIN_M = 10.0
 """A jump's least distance (m): a fix without correction wanders about 1.5 m (sd, each axis),
 which at 10 Hz moves faster than any drone."""
+SPIKE_SDS = 10.0
+"""A hover reading this many sds (its noise sd, or its hover's spread where wider: 1.4826
+times the median absolute deviation) from the median of its observation's hover readings
+is a spike (:class:`Strays`): no noise the scenario's sensor makes, where the plume model
+holds the concentration at a hover point steady."""
+SPIKE_MIN_READINGS = 3
+"""Hover readings an observation needs for a median that one spike cannot move."""
 
 
 @dataclass(frozen=True)
 class Strays:
-    """Readings whose logged positions the flight's observations should not take as they are
-    (:func:`group_readings`), of one of two kinds:
+    """Readings the flight's observations should not take as they are logged
+    (:func:`group_readings`), of one of three kinds:
 
     ``"ground"``
         Readings under :data:`GROUND_M` above the ground in a log that flies at least 4
@@ -448,31 +455,42 @@ class Strays:
         reading's footprint is taken where the log says it was, so 6 such readings of 192,
         500 m off for one reading each, had moved a flux of 250 to 261 (90 % interval 256 to
         266) without a word. They are kept as logged; the warning names them.
+    ``"spike"``
+        Hover readings over :data:`SPIKE_SDS` sds from the median of their observation's
+        hover readings (of at least :data:`SPIKE_MIN_READINGS`): a sentinel for a missing
+        value (9999 ppm), a glitch, or a puff of the plume that its average does not
+        describe. One 9999 ppm reading in a survey's only plume observation had put the
+        source at the wrong cell with probability 0.999 and a flux of 619 for 250, the
+        model fitting (one observation's mean can fit some cell). They are kept as logged;
+        the warning names them. Readings on the way in or out of a hover are not tested
+        (their footprints differ from the hover's).
 
     Attributes
     ----------
     kind : str
-        ``"ground"`` or ``"jump"``.
+        ``"ground"``, ``"jump"`` or ``"spike"``.
     readings : int
         How many readings.
     lines : tuple of (int, int)
         The first and last line of each of the first few runs of consecutive lines they
         are on in the log's file (empty for a log made in code).
-    size_m : float
+    size : float
         The flight's height (``"ground"``: the median of its readings above
         :data:`GROUND_M`, or the scenario's ``grid.altitude_m`` where that is higher), or
-        the largest jump's distance from the readings either side (``"jump"``), m.
+        the largest jump's distance from the readings either side (``"jump"``), m; the
+        largest spike's distance from its median in sds (``"spike"``).
     line_name : str
         What the lines count (:attr:`FlightLog.line_name`).
     flagged : dict of ndarray or None
-        Each reading's ``observation`` index, ``line`` (-1 for none) and ``size_m`` (as the
-        attribute, per reading): what :meth:`head` cuts.
+        Each reading's ``observation`` index, ``line`` (-1 for none) and ``size`` (as the
+        attribute, per reading), and for spikes its ``ppm`` and its hover's ``median_ppm``:
+        what :meth:`head` cuts.
     """
 
     kind: str
     readings: int
     lines: tuple
-    size_m: float
+    size: float
     line_name: str = "line"
     flagged: dict | None = field(default=None, compare=False, repr=False)
     fastest_m_s: float = math.nan
@@ -491,9 +509,9 @@ class Strays:
         cut = np.flatnonzero(np.diff(at) != 1) + 1
         lines = tuple((int(r[0]), int(r[-1])) for r in np.split(at, cut)[:cls.SHOWN]
                       if r.size)
-        size = (float(np.median(flagged["size_m"])) if kind == "ground"
-                else float(np.max(flagged["size_m"])))
-        return cls(kind=kind, readings=int(flagged["line"].size), lines=lines, size_m=size,
+        size = (float(np.median(flagged["size"])) if kind == "ground"
+                else float(np.max(flagged["size"])))
+        return cls(kind=kind, readings=int(flagged["line"].size), lines=lines, size=size,
                    line_name=line_name, flagged=flagged, fastest_m_s=fastest_m_s)
 
     def head(self, n: int) -> "Strays | None":
@@ -517,13 +535,24 @@ class Strays:
                      + (f" and {more} more" if more else "") + ")")
         if self.kind == "ground":
             return (f"{n}{where} {'was' if one else 'were'} logged under {GROUND_M:g} m above "
-                    f"the ground, where the flight flies at about {self.size_m:.3g} m: a drone "
+                    f"the ground, where the flight flies at about {self.size:.3g} m: a drone "
                     "on the ground (before take-off, a landing, a battery swap) or an altitude "
                     f"fix that dropped out to 0. {'It counts' if one else 'They count'} toward "
                     "none of the flight's observations, and the footprints are computed at the "
                     f"height{'' if one else 's'} given; leave {'it' if one else 'them'} out if "
                     "the drone was flying")
-        return (f"{n}{where} {'lies' if one else 'lie'} up to {self.size_m:.3g} m from the "
+        if self.kind == "spike":
+            top = int(np.argmax(self.flagged["size"]))
+            ppm, median = self.flagged["ppm"][top], self.flagged["median_ppm"][top]
+            return (f"{n}{where} {'lies' if one else 'lie'} up to {self.size:.3g} sds (the "
+                    "noise sd, or the hover's spread where wider) from the median of "
+                    f"{'its' if one else 'their'} observation's hover readings ({ppm:.5g} "
+                    f"ppm against {median:.5g} ppm): a sentinel for a missing value, a glitch, or "
+                    "a puff of the plume? The observation averages "
+                    f"{'it' if one else 'them'} in, so {'it moves' if one else 'they move'} "
+                    f"the flux (and a survey's source cell): correct {'it' if one else 'them'}"
+                    f" or leave {'it' if one else 'them'} out")
+        return (f"{n}{where} {'lies' if one else 'lie'} up to {self.size:.3g} m from the "
                 f"readings either side, which lie together, reached and left faster than "
                 f"{self.fastest_m_s:.3g} m/s ({JUMP_SPEED_RATIO:g} times flight.speed_m_s): a GPS "
                 "glitch, or a dropout written as a position such as (0, 0)? The footprints are "
@@ -538,14 +567,44 @@ def _lines(log: "FlightLog") -> np.ndarray:
             else np.asarray(log.line, dtype=np.int64))
 
 
-def _strays(kind: str, flagged: np.ndarray, size_m, log: "FlightLog", obs: np.ndarray,
-            fastest_m_s: float = math.nan) -> Strays | None:
+def _strays(kind: str, flagged: np.ndarray, size, log: "FlightLog", obs: np.ndarray,
+            fastest_m_s: float = math.nan, **more: np.ndarray) -> Strays | None:
     """:class:`Strays` of ``kind`` of the readings ``flagged`` (readings,) bool, in
-    observations ``obs`` (readings,); ``size_m`` a float or (readings,)."""
+    observations ``obs`` (readings,); ``size`` a float or (readings,); ``more`` further
+    (readings,) arrays to keep of them (:attr:`Strays.flagged`)."""
     lines = _lines(log)
-    size = np.broadcast_to(np.asarray(size_m, dtype=float), flagged.shape)
+    size = np.broadcast_to(np.asarray(size, dtype=float), flagged.shape)
     return Strays.of(kind, {"observation": obs[flagged], "line": lines[flagged],
-                            "size_m": size[flagged]}, log.line_name, fastest_m_s)
+                            "size": size[flagged], **{k: v[flagged] for k, v in more.items()}},
+                     log.line_name, fastest_m_s)
+
+
+def _spikes(c: np.ndarray, sd: np.ndarray, hover: np.ndarray, obs: np.ndarray,
+            first: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Which readings (readings,) are spikes (:class:`Strays`, ``"spike"``), each reading's
+    distance from its observation's hover median in sds, and that median (ppm).
+
+    ``c``: (readings,) ppm; ``sd``: their noise sds; ``hover``: which are hover readings;
+    ``obs``: each one's observation, nondecreasing; ``first``: each observation's first
+    reading. Only hover readings are tested and counted."""
+    m = first.size
+    n = np.bincount(obs, weights=hover, minlength=m).astype(np.int64)
+
+    def medians(v):
+        """Each observation's median of ``v`` over its hover readings (nan where none); the
+        others sort after them, as nan."""
+        v = np.where(hover, v, np.nan)
+        s = v[np.lexsort((v, obs))]
+        lo, hi = first + np.maximum(n - 1, 0) // 2, first + n // 2
+        return np.where(n > 0, 0.5 * (s[lo] + s[hi]), np.nan)
+
+    median = medians(c)[obs]
+    dev = np.abs(c - median)
+    spread = np.maximum(1.4826 * medians(dev)[obs], sd)
+    with np.errstate(invalid="ignore"):
+        size = np.where(hover, dev / spread, 0.0)
+    spike = hover & (n[obs] >= SPIKE_MIN_READINGS) & (size > SPIKE_SDS)
+    return spike, size, median
 
 
 def _grounded(z: np.ndarray, altitude_m: float) -> tuple[np.ndarray, float]:
@@ -806,11 +865,28 @@ class Observations:
     (:class:`Strays`, ``"ground"``), if any."""
     jumps: Strays | None = None
     """Readings whose position fix jumped away and back (:class:`Strays`, ``"jump"``), if any."""
+    spikes: Strays | None = None
+    """Hover readings far from the rest of their observation's (:class:`Strays`,
+    ``"spike"``), if any."""
     scatter_chi2: np.ndarray | None = None
     """(observations,) the sum over each observation's readings of ((reading - the
     observation's mean) / the reading's sd)^2: where the noise model holds, a chi-square of
     ``readings - 1`` degrees of freedom, whatever the plume model (in clean air it measures
     the sensor's noise). None where not built by :func:`group_readings`."""
+    lines: np.ndarray | None = None
+    """(observations, 2) int: the first and last line of each observation's readings in the
+    log's file (:attr:`line_name`; -1 for a log made in code). None where not built by
+    :func:`group_readings`."""
+    median_ppm: np.ndarray | None = None
+    """(observations,) the median of each observation's readings (ppm), beside the weighted
+    mean ``obs_ppm`` that one sentinel such as 9999 ppm moves (:attr:`farthest_ppm`)."""
+    farthest_ppm: np.ndarray | None = None
+    """(observations,) the reading of each observation farthest from its median (ppm):
+    what the misfit's warning names where one observation alone makes it."""
+    farthest_line: np.ndarray | None = None
+    """(observations,) int: that reading's line (-1 for a log made in code)."""
+    line_name: str = "line"
+    """What the lines count (:attr:`FlightLog.line_name`)."""
 
     def __len__(self) -> int:
         return int(self.obs_ppm.size)
@@ -884,7 +960,7 @@ class Observations:
         # the readings' diagnostics of the observations kept, not the whole log's
         out["near_field"] = None if self.near_field is None else self.near_field.head(n)
         out["repeats"] = None if self.repeats is None else self.repeats.head(n)
-        for name in ("grounded", "jumps"):
+        for name in ("grounded", "jumps", "spikes"):
             v = getattr(self, name)
             out[name] = None if v is None else v.head(n)
         if self.zero_counts is not None:
@@ -1532,6 +1608,14 @@ def group_readings(log: FlightLog, scenario: Scenario) -> Observations:
     mean = np.bincount(obs, weights=w * log.co2_ppm, minlength=m) / sw
     zeros = np.bincount(obs, weights=log.co2_ppm == 0.0, minlength=m).astype(np.int64)
     held = np.bincount(obs, weights=at_hover, minlength=m).astype(np.int64)
+    # an observation's readings are consecutive (``obs`` is nondecreasing): its median and
+    # its reading farthest from it, sorted within each observation
+    c = np.asarray(log.co2_ppm, dtype=float)
+    by_value = c[np.lexsort((c, obs))]
+    median = 0.5 * (by_value[first + (count - 1) // 2] + by_value[first + count // 2])
+    far = np.lexsort((np.abs(c - median[obs]), obs))[first + count - 1]
+    lines = _lines(log)
+    spike, spike_sds, spike_median = _spikes(c, sd, at_hover, obs, first)
     return Observations(
         cell=cell,
         obs_ppm=mean,
@@ -1548,7 +1632,10 @@ def group_readings(log: FlightLog, scenario: Scenario) -> Observations:
         grounded=_strays("ground", ground, height, log, obs),
         jumps=_strays("jump", jump, jump_m, log, obs,
                       JUMP_SPEED_RATIO * scenario.flight.speed_m_s),
+        spikes=_strays("spike", spike, spike_sds, log, obs, ppm=c, median_ppm=spike_median),
         scatter_chi2=np.bincount(obs, weights=w * (log.co2_ppm - mean[obs]) ** 2, minlength=m),
+        lines=np.stack([lines[first], lines[first + count - 1]], axis=1), median_ppm=median,
+        farthest_ppm=c[far], farthest_line=lines[far], line_name=log.line_name,
     )
 
 
