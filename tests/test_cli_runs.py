@@ -296,6 +296,14 @@ def test_evaluate_text(capsys):
     assert "from its own first cell (1, 1) (a fixed path: --start upwind does not apply)" in out
     assert main(["policy", "optimal", "--start", "upwind"]) == 0
     assert "path of optimal from upwind (0, 9):" in capsys.readouterr().out
+    # and plan, whose CSV goes to standard output: it had said nothing there
+    assert main(["plan", "grid", "--start", "upwind"]) == 0
+    out, err = capsys.readouterr()
+    assert out.startswith("waypoint,") and err == (
+        "flight plan of grid from its own first cell (1, 1) (a fixed path: --start upwind "
+        "does not apply)\n")
+    assert main(["plan", "tomax", "--start", "upwind"]) == 0
+    assert capsys.readouterr().err == ""
     for command in (["policy"], ["evaluate", "--flights", "20"]):     # and in JSON
         assert main([command[0], "grid", "--start", "upwind", *command[1:], "--json"]) == 0
         d = json.loads(capsys.readouterr().out)

@@ -271,6 +271,11 @@ def test_the_commonest_path_is_reported_where_the_flights_part():
     d = res.to_dict()
     assert d["commonest_path"][0] == [2, 7] and d["commonest_path_flights"] == \
         res.commonest_flights
+    # two flights on two paths: no one path, and of the tied paths the first met (the
+    # batch's paths in sorted order: hovering before moving +x)
+    two = evaluate(Strays(), dyn, (2, 7), flights=2, rng=np.random.default_rng(3), flux="prior")
+    assert two.path is None and two.commonest_flights == 1
+    assert two.commonest_path == [(2, 7)] * PAPER.flight.observations
     same = evaluate(get_policy("grid", PAPER, K), dyn, (0, 9), flights=5,
                     rng=np.random.default_rng(0))
     assert same.commonest_path == same.path and same.commonest_flights == 5

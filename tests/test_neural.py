@@ -809,6 +809,37 @@ def test_a_damaged_checkpoint_array_or_seed_is_one_line_naming_the_file(tmp_path
         load_run(done)
 
 
+def test_optimiser_state_must_match_whether_the_training_stepped(tmp_path):
+    # a DQN checkpoint stripped of its optimiser after it had stepped resumed as a fresh
+    # Adam (as PPO's had: found unpinned by mutation testing), and state beside a training
+    # that took no step was let through
+    cfg = dqn.DQNConfig(episodes=1024, flights=256, learning_starts=256, buffer_episodes=512,
+                        seed=6)
+    folder = RunFolder(tmp_path / "d")
+    with folder.lock():
+        start = open_neural_training(folder, "dqn", scenario=SMALL, config=cfg)
+        with pytest.raises(dqn.TrainingInterrupted):
+            run_neural_training(folder, "dqn", SMALL, cfg, None, checkpoint_every=512,
+                                run_id=start.run_id, stop=_StopAfter(1))
+    ck = tmp_path / "d" / "checkpoint.npz"
+    original = dict(np.load(ck))
+    assert json.loads(str(original["meta"]))["extra"]["updates"] > 0
+    np.savez(ck, **{k: v for k, v in original.items() if ".opt." not in k})
+    with folder.lock(), pytest.raises(FluxpilotError, match="are missing, though the training "
+                                                            "has stepped"):
+        open_neural_training(folder, "dqn", resume=True)
+    # a PPO checkpoint whose meta says no iteration was taken, its optimiser state there
+    ppo_folder = _interrupted_ppo(tmp_path / "p")
+    ck = tmp_path / "p" / "checkpoint.npz"
+    original = dict(np.load(ck))
+    meta = json.loads(str(original["meta"]))
+    meta["extra"]["iterations"] = 0
+    np.savez(ck, **{**original, "meta": np.array(json.dumps(meta))})
+    with ppo_folder.lock(), pytest.raises(FluxpilotError, match="is there, though the "
+                                                                "training has taken no step"):
+        open_neural_training(ppo_folder, "ppo", resume=True)
+
+
 def test_dqn_run_folder_and_policy(tmp_path):
     cfg = dqn.DQNConfig(episodes=512, flights=256, learning_starts=256, buffer_episodes=512)
     _train_into(tmp_path / "d", "dqn", cfg)

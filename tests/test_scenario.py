@@ -51,13 +51,47 @@ def test_partial_override(tmp_path):
     assert s.starts["north"] == (5, 9) and s.starts["upwind"] == (0, 9)
 
 
+def test_a_file_without_a_name_is_named_after_itself(tmp_path):
+    # it had kept the base's name: every output of a changed scenario said "paper"
+    p = tmp_path / "alt0.toml"
+    p.write_text("[grid]\naltitude_m = 0.0\n")
+    s = load_scenario(p)
+    assert s.name == "alt0" and s.grid.altitude_m == 0.0
+    assert load_scenario(p).replace(name="paper") == PAPER.replace(
+        grid=PAPER.grid.__class__(**{**PAPER.grid.__dict__, "altitude_m": 0.0}))
+    p.write_text('name = "paper"\n[grid]\naltitude_m = 0.0\n')
+    assert load_scenario(p).name == "paper"           # a name given is kept
+    assert scenario_from_mapping({"grid": {"altitude_m": 0.0}}).name == "paper"
+
+
+def test_an_inflation_that_does_not_spend_the_update_is_warned_of():
+    # ES-MDA is the Bayesian update only where sum 1/alpha is 1: inflation 100 with 4
+    # iterations had given an interval 7 times the exact one's width without a word
+    from fluxpilot.config.scenario import Assimilation
+
+    with pytest.warns(UserWarning, match=r"inflation = 100 with assimilation.iterations = 4: "
+                      r"the iterations' 1/inflation sum to 0.04, not 1, .* wider than the "
+                      "posterior"):
+        Assimilation(inflation=100.0)
+    with pytest.warns(UserWarning, match=r"sum to 4, not 1, .* narrower than the posterior"):
+        scenario_from_mapping({"assimilation": {"inflation": 1.0}})
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for kwargs in ({}, {"inflation": 4.0}, {"iterations": 2, "inflation": 2.0},
+                       {"iterations": 3, "inflation": 3}):
+            Assimilation(**kwargs)
+
+
 def test_prior_by_mode():
     s = scenario_from_mapping({"prior": {"median": 100.0, "mode": 100 * math.exp(-math.log(3) ** 2)}})
     assert s.prior.geometric_sd == pytest.approx(3.0, rel=1e-12)
 
 
 @pytest.mark.parametrize("value, expected", [(1, 1), (6, 6), ("A", 1), ("f", 6), ("neutral", 4),
-                                             (3.0, 3)])
+                                             (3.0, 3), ("Very  Stable", 6),
+                                             (" slightly\tunstable ", 3)])
 def test_stability_names(value, expected):
     assert parse_stability(value) == expected
 
@@ -469,7 +503,8 @@ def test_a_copy_of_the_resolved_file_with_another_wind_moves_its_starts(tmp_path
     short = tmp_path / "short.toml"
     short.write_text("[weather]\nwind_direction_deg = 140.0\n")
     moved = Scenario(weather=Weather(wind_direction_deg=140.0))
-    assert load_scenario(copy) == load_scenario(short) == moved
+    # (a file without a name is named after itself)
+    assert load_scenario(copy) == load_scenario(short).replace(name="paper") == moved
     assert PAPER.replace(weather=Weather(wind_direction_deg=140.0)) == moved
     assert moved.starts == {"upwind": (9, 0), "crosswind": (3, 9), "downwind": (0, 9)}
     assert Scenario(grid=Grid(nx=5)).starts["downwind"][0] < 5   # had been refused: (9, 0)

@@ -575,7 +575,11 @@ def cmd_plan(args) -> int:
                        f"{wrap_degrees(wind + args.rotation_deg):g} degrees true")
     if not args.out:
         write_stdout(text)
-        for line in (note, turned):
+        # a fixed path's own first cell, as the summary with --out names it: a start that
+        # does not apply had gone without a word where the plan went to standard output
+        moved = (None if tuple(int(v) for v in cells[0]) == tuple(int(v) for v in start)
+                 else f"flight plan of {args.policy} from {where}")
+        for line in (moved, note, turned):
             if line:
                 print(line, file=sys.stderr)     # stdout holds the plan itself
         return 0

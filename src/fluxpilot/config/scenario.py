@@ -19,6 +19,7 @@ from __future__ import annotations
 import math
 import numbers
 import re
+import warnings
 from dataclasses import dataclass, field, fields, replace
 from typing import Mapping
 
@@ -441,6 +442,20 @@ class Assimilation(Section):
     def alpha(self) -> float:
         """Inflation used in every iteration."""
         return float(self.iterations) if self.inflation is None else self.inflation
+
+    def _check(self) -> None:
+        # ES-MDA is the Bayesian update only where sum 1/alpha over the iterations is 1:
+        # inflation 100 with 4 iterations had given an interval 7 times the exact one's
+        # width, 1 one too narrow, without a word (the two overlapped)
+        spent = self.iterations / self.alpha
+        if abs(spent - 1.0) > 1e-9:
+            warnings.warn(
+                f"assimilation.inflation = {self.alpha:g} with assimilation.iterations = "
+                f"{self.iterations}: the iterations' 1/inflation sum to {spent:.3g}, not 1, "
+                f"so ES-MDA assimilates each observation {spent:.3g} times over (its "
+                f"ensemble {'wider' if spent < 1 else 'narrower'} than the posterior); set "
+                "inflation = iterations, or leave it out, for the ES-MDA posterior (the exact "
+                "posterior is unaffected)", UserWarning, stacklevel=2)
 
 
 @dataclass(frozen=True)

@@ -45,8 +45,11 @@ def parse_stability(value, key: str = "weather.stability") -> int:
             and math.isfinite(value) and float(value).is_integer()
             and int(value) in STABILITY_LETTERS):
         return int(value)
-    if isinstance(value, str) and value.strip().lower() in _LOOKUP:
-        return _LOOKUP[value.strip().lower()]
+    # inner spaces collapsed, as a gas's name's are: "Very  Stable" had been refused with
+    # a message that showed it as "Very Stable", the name it lists as allowed
+    name = " ".join(value.split()).lower() if isinstance(value, str) else None
+    if name in _LOOKUP:
+        return _LOOKUP[name]
     fail(key, value, _ALLOWED)
 
 

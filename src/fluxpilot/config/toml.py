@@ -385,6 +385,11 @@ def load_scenario(path: str | os.PathLike | None) -> Scenario:
                             file=shown if shown.strip() == shown else repr(shown))
     text = read_text(path)
     data = parse_toml(text, file=shown)
+    stem = Path(path).stem
+    if isinstance(data, Mapping) and "name" not in data and stem and stem.isprintable():
+        # a file without a name had kept the base's, "paper", in every output of a
+        # scenario it had changed: named after the file instead
+        data = {"name": stem, **data}
     try:
         return scenario_from_mapping(data)
     except ScenarioError as exc:
