@@ -1081,14 +1081,14 @@ def test_a_misfit_of_one_sentinel_reading_names_its_line_not_the_wind(tmp_path):
     first, last = obs.lines[o]
     assert (f"observation {o + 1} (cell ({obs.cell[o][0]}, {obs.cell[o][1]}), lines {first} "
             f"to {last}) alone makes the misfit") in said[0]
-    assert f"pulled by a reading of 9999 ppm on line {line}: a sentinel" in said[0]
+    assert (f"It holds 1 reading of a value that loggers write for a missing one (9999 ppm on "
+            f"line {line}): leave it out") in said[0]
     # the flux without that observation, as the warning says (the estimate takes it in)
     refit = float(said[0].split(" for 15 observations, at ")[1].split(" mg")[0])
     assert abs(refit - 250.0) < 15.0 and res.exact.median > 300.0
     readings = log.co2_ppm[first - 2:last - 1]          # line 2 is the first reading
-    assert obs.median_ppm[o] == pytest.approx(float(np.median(np.where(
-        readings == readings.max(), 9999.0, readings))))
-    assert (obs.farthest_ppm[o], obs.farthest_line[o]) == (9999.0, line)
+    other = readings[readings != readings.max()]
+    assert obs.sentinels.flagged["median_ppm"][0] == pytest.approx(float(np.median(other)))
     # ``next``'s warnings name it too
     assert [w for w in infer.fit_warnings(obs, PAPER) if "does not fit" in w] == said
     # in a survey whose plume one observation saw, its mean fits some cell: the source had
@@ -1100,12 +1100,28 @@ def test_a_misfit_of_one_sentinel_reading_names_its_line_not_the_wind(tmp_path):
     obs = fieldlog.group_readings(fieldlog.parse_log(text, SURVEY, name="s.csv"), SURVEY)
     res = infer.infer_location(obs, SURVEY)
     assert res.model_fits
-    assert obs.spikes.kind == "spike" and obs.spikes.lines == ((line, line),)
-    said = [w for w in infer.log_warnings(obs, SURVEY) if "sentinel" in w]
-    assert len(said) == 1 and said[0].startswith(f"1 reading (line {line}) lies up to ")
-    assert "(9999 ppm against " in said[0] and "correct it or leave it out" in said[0]
+    assert obs.sentinels.kind == "sentinel" and obs.sentinels.lines == ((line, line),)
+    said = [w for w in infer.log_warnings(obs, SURVEY) if "missing reading" in w]
+    assert len(said) == 1 and said[0].startswith(
+        f"1 reading (line {line}) holds a value that loggers write for a missing reading "
+        "(9999 ppm, ")
+    assert "from the median of its observation's other readings" in said[0]
+    assert said[0].endswith("(and a survey's source cell): leave it out")
     assert fieldlog.group_readings(fieldlog.parse_log(out.read_text(), SURVEY),
-                                   SURVEY).spikes is None
+                                   SURVEY).sentinels is None
+    # one observation without a sentinel is not blamed: a wind 3 degrees off, on a precise
+    # sensor, misfits most where the plume is strongest, and leaving that observation out
+    # gave 224.9 for 250 without a word
+    quiet = PAPER.replace(sensor=replace(PAPER.sensor, noise_sd_ppm=2.0,
+                                         samples_per_observation=1200, sample_interval_s=0.1),
+                          flight=replace(PAPER.flight, observations=8))
+    turned = quiet.replace(weather=replace(quiet.weather, wind_direction_deg=317.0))
+    log = simulate.simulate_log([(0, 0), (2, 7), (9, 9), (4, 5), (0, 4), (6, 3), (9, 5), (5, 9)],
+                                quiet, build_footprint(quiet), flux=250.0, rng=0)
+    said = [w for w in infer.infer_flux(fieldlog.group_readings(log, turned), turned,
+                                        rng=0).warnings if "does not fit" in w]
+    assert len(said) == 1 and "alone makes the misfit" not in said[0]
+    assert "check the wind, the stability class, the source position" in said[0]
 
 
 def test_a_class_listed_twice_does_not_shift_which_class_the_policy_flies_in():

@@ -922,49 +922,60 @@ def test_jumps_pinned_against_the_lag_the_hover_half_and_milliseconds():
     assert (g.readings, g.size) == (100, 30.0)
 
 
-def test_a_hover_reading_far_from_its_observations_others_is_named_a_spike():
-    # a sentinel such as 9999 ppm for a missing value is averaged into its observation's
-    # mean; only the misfit could tell, and in a survey one observation's mean fits some cell
+def test_a_sentinel_value_far_from_its_observations_others_is_named():
+    # a logger's 9999 ppm for a missing reading is averaged into its observation's mean;
+    # only the misfit could tell, and in a survey one observation's mean fits some cell
     from fluxpilot.survey.infer import log_warnings
 
     head, rows = _rows(_simulated_text())
     clean = fieldlog.group_readings(fieldlog.parse_log(_text(head, rows), PAPER), PAPER)
-    assert clean.spikes is None
+    assert clean.sentinels is None
     rows[40][4] = "9999"                             # line 42, in the 4th observation
-    rows[44][4] = "99999"                            # line 46, in the same
+    rows[44][4] = "65535"                            # line 46, in the same
     obs = fieldlog.group_readings(fieldlog.parse_log(_text(head, rows), PAPER, name="s.csv"),
                                   PAPER)
-    sp = obs.spikes
-    assert (sp.kind, sp.readings, sp.lines) == ("spike", 2, ((42, 42), (46, 46)))
-    values = np.array([float(r[4]) for r in rows[36:48]])    # lines 38 to 49
-    median = float(np.median(values))
+    sp = obs.sentinels
+    assert (sp.kind, sp.readings, sp.lines) == ("sentinel", 2, ((42, 42), (46, 46)))
+    values = np.array([float(r[4]) for r in rows[36:48] if r[4] not in ("9999", "65535")])
+    median = float(np.median(values))                # its other readings': lines 38 to 49
     spread = max(PAPER.sensor.noise_sd_ppm, 1.4826 * float(np.median(np.abs(values - median))))
-    assert sp.size == pytest.approx((99999.0 - median) / spread)
-    said = [w for w in log_warnings(obs, PAPER) if "sentinel" in w]
-    assert len(said) == 1 and said[0].startswith("2 readings (lines 42, 46) lie up to ")
-    assert f"(99999 ppm against {median:.5g} ppm)" in said[0]
-    assert obs.head(3).spikes is None and obs.head(4).spikes.readings == 2
-    # a hover of 2 readings has no median one spike cannot move; one of 3 has
+    assert sp.size == pytest.approx((65535.0 - median) / spread)
+    said = [w for w in log_warnings(obs, PAPER) if "missing reading" in w]
+    assert len(said) == 1 and said[0].startswith(
+        "2 readings (lines 42, 46) hold values that loggers write for a missing reading "
+        f"(65535 ppm, {sp.size:.3g} sds from the median of the farthest one's observation's "
+        f"other readings, {median:.5g} ppm;")
+    assert said[0].endswith("leave them out")
+    assert obs.head(3).sentinels is None and obs.head(4).sentinels.readings == 2
+    # the median needs 2 other readings
     two = PAPER.replace(sensor=replace(PAPER.sensor, samples_per_observation=2))
     text = HEAD + "150,950,10,420\n150,950,10,9999\n" + "250,950,10,420\n" * 2
-    assert fieldlog.group_readings(fieldlog.parse_log(text, two), two).spikes is None
+    assert fieldlog.group_readings(fieldlog.parse_log(text, two), two).sentinels is None
     three = PAPER.replace(sensor=replace(PAPER.sensor, samples_per_observation=3))
-    text = HEAD + "150,950,10,420\n150,950,10,9999\n150,950,10,421\n"
-    assert fieldlog.group_readings(fieldlog.parse_log(text, three), three).spikes.lines == \
+    text = HEAD + "150,950,10,420\n150,950,10,999.9\n150,950,10,421\n"
+    assert fieldlog.group_readings(fieldlog.parse_log(text, three), three).sentinels.lines == \
         ((3, 3),)
-    # nor are the readings on the way in: a plume crossed in transit (at 10 Hz, 5 m/s)
-    # differs from the hover's, as its footprints do; nor a hover's noise at 10 Hz
+    # a reading of 999 ppm in a plume whose readings spread widely is a reading
+    text = HEAD + "".join(f"150,950,10,{v}\n" for v in (600, 999, 750, 500, 820, 690))
+    assert fieldlog.group_readings(fieldlog.parse_log(text, three), three).sentinels is None
+
+
+@pytest.mark.parametrize("kind", ["lognormal", "puffs"])
+def test_a_turbulent_plume_is_no_sentinel(kind):
+    # a plume's puffs lie hundreds of sds from a mostly-clean hover's median, and lognormal
+    # fluctuations tens: a test of every reading's distance had warned of 205 honest readings
+    # of a CH4 log and told the user to leave them out (the flux then 1,300 times too low)
+    from fluxpilot.survey.infer import log_warnings
+
+    log = fieldlog.parse_log(_simulated_text(), PAPER)
     rng = np.random.default_rng(0)
-    t = np.arange(1270) / 10.0                        # 7 s in, 120 s hovering at 10 Hz
-    x = np.minimum(205.0 + 5.0 * t, 250.0)
-    c = 420.0 + rng.normal(0.0, 5.0, t.size) + np.where(x < 230.0, 600.0, 0.0)
-    quiet = PAPER.replace(sensor=replace(PAPER.sensor, noise_sd_ppm=5.0,
-                                         samples_per_observation=1200, sample_interval_s=0.1))
-    way_in = fieldlog.FlightLog(x, np.full(t.size, 750.0), np.full(t.size, 10.0), c, time_s=t)
-    obs = fieldlog.group_readings(way_in, quiet)
-    assert obs.readings.tolist() == [1270] and obs.spikes is None
-    assert fieldlog.group_readings(replace(way_in, co2_ppm=np.r_[c[:-1], 600.0]),
-                                   quiet).spikes.readings == 1
+    excess = log.co2_ppm - PAPER.weather.background_ppm
+    factor = (rng.lognormal(-0.5, 1.0, excess.size) if kind == "lognormal"
+              else np.where(rng.random(excess.size) < 0.3, 1 / 0.3, 0.0))
+    rough = replace(log, co2_ppm=np.maximum(PAPER.weather.background_ppm + excess * factor, 0.0))
+    obs = fieldlog.group_readings(rough, PAPER)
+    assert obs.sentinels is None
+    assert not any("missing reading" in w for w in log_warnings(obs, PAPER))
 
 
 def test_readings_on_the_ground_count_toward_no_observation_and_are_named():

@@ -313,6 +313,70 @@ def test_a_base_scenario_file_is_read_relative_to_the_sweep_file(tmp_path):
         assert s.weather.background_ppm == PAPER.weather.background_ppm
 
 
+def test_a_renamed_base_file_without_a_name_keeps_its_cells(tmp_path, capsys):
+    # a scenario file without a name is named after itself, but a sweep's base keeps the
+    # paper's: the cells' ids hash the name, and renaming the file had computed every cell
+    # again, without a word (the folder's check of other settings passed the name over)
+    (tmp_path / "site.toml").write_text("[weather]\nwind_speed_m_s = 6.0\n")
+    (tmp_path / "site2.toml").write_text("[weather]\nwind_speed_m_s = 6.0\n")
+    body = ('\n[axes]\nsensor.noise_sd_ppm = [10.0, 30.0]\nagent = ["tomax"]\n'
+            '[evaluation]\nstarts = ["upwind"]\nflights = 4\n')
+    for n in ("", "2"):
+        (tmp_path / f"sw{n}.toml").write_text(f'[sweep]\nname = "nm"\nbase = "site{n}.toml"'
+                                              + body)
+    a, b = load_sweep(tmp_path / "sw.toml"), load_sweep(tmp_path / "sw2.toml")
+    assert a.base.name == "paper" and [c.id for c in a.cells] == [c.id for c in b.cells]
+    out = tmp_path / "out"
+    assert _sweep(tmp_path / "sw.toml", "--out", out, "--jobs", 1) == 0
+    assert _sweep(tmp_path / "sw2.toml", "--out", out, "--jobs", 1) == 0
+    assert "2 done before, 0 computed" in capsys.readouterr().out
+    # a base of another name shares no cell: refused, naming the name
+    (tmp_path / "site3.toml").write_text('name = "west"\n[weather]\nwind_speed_m_s = 6.0\n')
+    (tmp_path / "sw3.toml").write_text('[sweep]\nname = "nm"\nbase = "site3.toml"' + body)
+    assert _sweep(tmp_path / "sw3.toml", "--out", out, "--jobs", 1) == 2
+    assert "(name: 'paper' in the folder's sweep, 'west' given)" in capsys.readouterr().err
+
+
+def test_an_inflation_axis_labels_its_base_point_with_the_iterations(tmp_path):
+    # the base point's inflation, left at its default, had been labelled None (a plot's
+    # axis drawn categorical: 4, 100, None)
+    from fluxpilot.experiments.sweep import scenario_value
+
+    assert scenario_value(PAPER, "assimilation.inflation") == 4.0
+    f = tmp_path / "sw.toml"
+    f.write_text('[sweep]\ndesign = "one-at-a-time"\n[axes]\nagent = ["tomax"]\n'
+                 'assimilation.inflation = [2.0, 4.0]\n')
+    with pytest.warns(UserWarning, match="sum to 2, not 1"):
+        sweep = load_sweep(f)
+    assert [dict(c.values)["assimilation.inflation"] for c in sweep.cells] == [4.0, 2.0, 4.0]
+
+
+def test_an_interrupted_connection_to_a_scheduler_names_no_folder(tiny, tmp_path, capsys,
+                                                                  monkeypatch):
+    # Ctrl-C while the client connected: 20 s in its __del__, a traceback, and a message
+    # that pointed at a folder the sweep had not made
+    import distributed
+
+    from fluxpilot.experiments.engines import DaskEngine
+
+    class Interrupted(distributed.Client):
+        def __init__(self, *args, **kwargs):
+            self.status = "connecting"
+            raise KeyboardInterrupt
+
+        def __del__(self):
+            assert self.status == "closed"        # abandoned, not left to wait
+
+    monkeypatch.setattr(distributed, "Client", Interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        DaskEngine("tcp://127.0.0.1:1").connect()
+    out = tmp_path / "never"
+    assert _sweep(tiny, "--out", out, "--dask", "tcp://127.0.0.1:1") == 130
+    assert capsys.readouterr().err == ("fluxpilot sweep: interrupted; no cell was done; rerun "
+                                       "the same command to start\n")
+    assert not (out / "results.csv").exists()
+
+
 def test_force_keeps_a_base_scenario_written_where_the_resolved_copy_goes(tmp_path, capsys):
     # a hand-written base_scenario.toml inside --out had been replaced by the resolved one
     proj = tmp_path / "proj"

@@ -145,8 +145,12 @@ def cmd_sweep(args) -> int:
                            show_progress=not args.quiet, command=command)
     except KeyboardInterrupt as exc:    # SweepInterrupted: SIGINT or SIGTERM
         why = f"stopped by {exc.signal_name}" if hasattr(exc, "signal_name") else "interrupted"
-        print(f"fluxpilot sweep: {why}; the cells done so far are in {out} (see "
-              f"{out}/results.csv); rerun the same command to continue", file=sys.stderr)
+        # before the folder's table (while connecting to a scheduler) no cell is done: the
+        # message had pointed at a folder that did not exist
+        print(f"fluxpilot sweep: {why}; " + (
+            f"the cells done so far are in {out} (see {out}/results.csv); rerun the same "
+            "command to continue" if (out / "results.csv").is_file() else
+            "no cell was done; rerun the same command to start"), file=sys.stderr)
         return getattr(exc, "exit_status", 130)
     print(f"sweep {sweep.name}: {len(sweep)} cells: {len(report.done_before)} done before, "
           f"{len(report.computed)} computed, {len(report.failed)} failed, in "

@@ -446,7 +446,7 @@ class Assimilation(Section):
     def _check(self) -> None:
         # ES-MDA is the Bayesian update only where sum 1/alpha over the iterations is 1:
         # inflation 100 with 4 iterations had given an interval 7 times the exact one's
-        # width, 1 one too narrow, without a word (the two overlapped)
+        # width (inflation 1, one too narrow) without a word: the two overlapped
         spent = self.iterations / self.alpha
         if abs(spent - 1.0) > 1e-9:
             warnings.warn(

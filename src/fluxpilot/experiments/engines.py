@@ -417,8 +417,12 @@ class DaskEngine:
         address = _scheduler_address(self.address)
         try:
             self.client = Client(address, timeout=self.timeout_s, set_as_default=False)
-        except Exception as exc:   # distributed raises OSError, TimeoutError, AssertionError...
+        except BaseException as exc:   # OSError, TimeoutError, AssertionError...; Ctrl-C
             _abandon(exc)
+            if not isinstance(exc, Exception):
+                # interrupted while connecting: abandoned, not left to a __del__ that had
+                # waited 20 s and printed a traceback
+                raise
             raise FluxpilotError(f"--dask {self.address}: cannot connect to a Dask scheduler "
                                  f"at {address} ({type(exc).__name__}: {str(exc)[:200]})"
                                  ) from None

@@ -396,13 +396,18 @@ _AXIS_EXAMPLES = {"weather": "wind_speed_m_s", "sensor": "noise_sd_ppm", "grid":
 
 def scenario_value(scenario: Scenario, key: str):
     """The resolved value of a dotted scenario key (``weather.stability`` -> 2, the class's
-    number; tables show its letter)."""
+    number; tables show its letter; ``assimilation.inflation`` left at its default, the
+    iterations)."""
     parts = key.split(".")
     if parts[0] == "starts":
         return list(scenario.starts[parts[1]])
     obj = scenario
     for p in parts:
         obj = getattr(obj, p)
+    if obj is None and key == "assimilation.inflation":
+        # the default, the iterations: an axis's base point had been labelled None, and its
+        # plot drawn categorical (4, 100, None)
+        return scenario.assimilation.alpha
     return obj
 
 
@@ -692,7 +697,9 @@ def sweep_from_mapping(data: Mapping[str, Any], *, file: str | None = None,
         if p.is_dir():         # said at the key too: the folder's own error named no sweep
             raise ScenarioError("sweep.base", base_spec, f"is a folder ({p}), not a scenario "
                                 "file (a path is read relative to the sweep file)")
-        base, base_file = load_scenario(p), str(p)
+        # named as before (the paper's name where the file gives none): the cells' ids hash
+        # it, so a renamed file would have computed every cell again
+        base, base_file = load_scenario(p, name_from_file=False), str(p)
 
     # -- fixed overrides, with [evaluation] flights and flux as scenario.evaluation.* --------
     overrides = _flatten(data.get("scenario", {}), section="scenario.")
@@ -1568,8 +1575,10 @@ def _changed_settings(old: Sweep, new: Sweep) -> list[str]:
     """What differs between two sweeps besides their axes (keys and values), seeds and
     agents, as 'key: a in the folder's sweep, b given' (the scenario's keys as in scenario
     files)."""
+    # the name too: the cells' ids hash it, so another name had computed every cell again
+    # without a word
     out = [f"{k}: {a!r} in the folder's sweep, {b!r} given"
-           for k, a, b in scenario_differences(old.base_point, new.base_point) if k != "name"]
+           for k, a, b in scenario_differences(old.base_point, new.base_point)]
     for key, a, b in (("design", old.design, new.design), ("starts", old.starts, new.starts)):
         if a != b:
             out.append(f"{key}: {list(a) if isinstance(a, tuple) else a!r} in the folder's "

@@ -74,8 +74,8 @@ Design notes:
     away from the readings either side and back faster than the scenario's drone flies (a
     GPS glitch, a dropout written as (0, 0)), and readings logged on the ground in a log
     that flies higher (a landing, a battery swap), which count toward no observation of
-    the flight's, and hover readings far from their observation's others (a sentinel such
-    as 9999 ppm, a glitch).
+    the flight's, and readings of a value loggers write for a missing one (9999 ppm) far
+    from their observation's others.
   - *units*: readings that look like a mole fraction or a percentage (a median below 1
     against a background of 100 ppm or more, which 1e6 or 1e4 brings within a factor e of
     it; else "far below the background", which names ``weather.background_ppm``), or,
@@ -175,9 +175,12 @@ class FluxSummary:
     def ensemble(cls, log_flux) -> "FluxSummary":
         """Summary of an ensemble of ln(flux): its members' median, mean and 5 %, 95 % quantiles."""
         u = np.asarray(log_flux, dtype=float)
-        q05, q50, q95 = np.quantile(u, [0.05, 0.5, 0.95])
-        return cls(median=math.exp(q50), mean=float(np.mean(np.exp(u))), lower=math.exp(q05),
-                   upper=math.exp(q95))
+        # an ensemble the linear updates threw past ln flux 709 (a 9999 ppm sentinel in a
+        # CH4 log, assimilated one observation at a time) is inf, not an OverflowError
+        with np.errstate(over="ignore"):
+            q05, q50, q95 = (float(v) for v in np.exp(np.quantile(u, [0.05, 0.5, 0.95])))
+            mean = float(np.mean(np.exp(u)))
+        return cls(median=q50, mean=mean, lower=q05, upper=q95)
 
     def covers(self, flux: float) -> bool:
         """Whether ``flux`` lies inside the 90 % interval."""
@@ -343,7 +346,7 @@ def log_warnings(obs: Observations, scenario: Scenario) -> list[str]:
     out = [] if obs.near_field is None else [obs.near_field.describe()]
     if obs.repeats is not None:
         out.append(obs.repeats.describe())
-    out.extend(v.describe() for v in (obs.spikes, obs.jumps, obs.grounded) if v is not None)
+    out.extend(v.describe() for v in (obs.sentinels, obs.jumps, obs.grounded) if v is not None)
     out.extend(_height_warnings(obs, scenario))
     if obs.zero_readings:
         out.append(f"{obs.zero_readings} of {int(np.sum(obs.readings))} readings are exactly "
@@ -579,6 +582,14 @@ def infer_flux(obs: Observations, scenario: Scenario, *,
                     ensemble_log_flux=ens, posterior=post, chi_square=chi2,
                     method="sequential" if sequential else "whole-flight",
                     background=background)
+    if exact._finite() and not (enkf._finite() and np.all(np.isfinite(ens))):
+        raise FluxpilotError(
+            "ES-MDA's ensemble overflowed (its members' ln flux past 709: the linear updates "
+            "diverged for readings this far from what the prior expects), where the exact "
+            f"posterior's median is {exact.median:.4g} mg m^-2 s^-1 (90% {exact.lower:.4g} to "
+            f"{exact.upper:.4g}): check the readings (a sentinel such as 9999 ppm) and the "
+            "scenario, or restrict ES-MDA's steps (assimilation.step_limit = 3 in the "
+            "scenario file)")
     if not (enkf._finite() and exact._finite() and np.all(np.isfinite(ens))):
         raise FluxpilotError("the posterior could not be computed in floating point for these "
                              f"readings (ES-MDA {enkf}, exact {exact}); check the scenario")
@@ -685,22 +696,23 @@ def _misfit_hint(c: np.ndarray, signal: np.ndarray, R: np.ndarray, fitted: float
 
 def _one_observation(c: np.ndarray, k: np.ndarray, R: np.ndarray, fitted: float,
                      obs: Observations) -> str:
-    """The misfit's hint where one observation alone makes it, else "".
+    """The misfit's hint where one observation holding a sentinel alone makes it, else "".
 
     ``c``, ``k``, ``R`` as :func:`_fit_warnings`'; ``fitted`` the background (ppm). The
     flux is refitted by weighted least squares (at least 0) without each observation in
     turn: where the readings fit nowhere with them all but do, at the 99.9 % point,
-    without one that carries at least 3/4 of the chi-square, that one is named, with the
-    reading farthest from its median where that moved its mean (a sentinel such as 9999 ppm
-    for a missing value in one reading had moved a flux of 250 to 330 mg m^-2 s^-1, and the
-    warning had sent the user to check the wind, the stability class and the source). A
-    noise 3 times the scenario's raises every observation's share, and is left to the
-    other hints.
+    without one that carries at least 3/4 of the chi-square and holds a sentinel
+    (:attr:`~fluxpilot.survey.logs.Observations.sentinels`), that one is named with its
+    sentinel (a 9999 ppm for a missing reading had moved a flux of 250 to 330 mg m^-2 s^-1,
+    and the warning had sent the user to check the wind, the stability class and the
+    source). One observation without a sentinel is not blamed: a wind 3 degrees off, on a
+    precise sensor, misfits most where the plume is strongest, and leaving that observation
+    out gave 224 for 250 without a word.
     """
     from scipy import stats
 
-    n = c.size
-    if n < 3 or obs.median_ppm is None:
+    n, sentinels = c.size, obs.sentinels
+    if n < 3 or sentinels is None or sentinels.flagged is None:
         return ""
     w, d = 1.0 / R, c - fitted
     skd, skk, sdd = np.sum(w * k * d), np.sum(w * k * k), np.sum(w * d * d)
@@ -716,7 +728,9 @@ def _one_observation(c: np.ndarray, k: np.ndarray, R: np.ndarray, fitted: float,
         return ""                    # the prior, not one observation, keeps them from fitting
     without, q = chi2(skd - w * k * d, skk - w * k * k, sdd - w * d * d)
     o = int(np.argmin(without))
-    if 4.0 * without[o] > whole or stats.chi2.sf(float(without[o]), n - 2) < 1e-3:
+    held = sentinels.flagged["observation"] == o
+    if (not held.any() or 4.0 * without[o] > whole
+            or stats.chi2.sf(float(without[o]), n - 2) < 1e-3):
         return ""
     name = obs.line_name
     first, last = (int(v) for v in obs.lines[o])
@@ -726,16 +740,15 @@ def _one_observation(c: np.ndarray, k: np.ndarray, R: np.ndarray, fitted: float,
     head = (f"; observation {o + 1} (cell ({i}, {j}){where}) alone makes the misfit: without "
             f"it the chi-square is {float(without[o]):.3g} for {n - 1} observations, at "
             f"{float(q[o]):.4g} mg m^-2 s^-1")
-    med, far = float(obs.median_ppm[o]), float(obs.farthest_ppm[o])
-    line = int(obs.farthest_line[o])
-    if abs(c[o] - med) > 3.0 * math.sqrt(R[o]):
-        return (head + f". Its readings' mean, {c[o]:.5g} ppm, lies far from their median of "
-                f"{med:.5g} ppm, pulled by a reading of {far:.5g} ppm"
-                + (f" on {name} {line}" if line >= 0 else "")
-                + ": a sentinel for a missing value, or a glitch? Correct it or leave it out")
-    return (head + ": check its readings (the sensor's calibration and drift, the inlet "
-            "lag), its position and its time, and the plume there (the wind, the stability "
-            "class, the source position)")
+    k_held = int(held.sum())
+    ppm = float(sentinels.flagged["ppm"][held][0])
+    line = int(sentinels.flagged["line"][held][0])
+    one = k_held == 1
+    return (head + f". It holds {k_held} reading{'' if one else 's'} of a value that loggers "
+            f"write for a missing one ({ppm:.6g} ppm"
+            + (f" on {name} {line}" if line >= 0 else "")
+            + ("" if one else ", the first")
+            + f"): leave {'it' if one else 'them'} out")
 
 
 def _scatter(obs: Observations) -> tuple[np.ndarray, np.ndarray] | None:

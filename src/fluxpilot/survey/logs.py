@@ -425,13 +425,16 @@ JUMP_MIN_CELLS = 0.25
 JUMP_MIN_M = 10.0
 """A jump's least distance (m): a fix without correction wanders about 1.5 m (sd, each axis),
 which at 10 Hz moves faster than any drone."""
-SPIKE_SDS = 10.0
-"""A hover reading this many sds (its noise sd, or its hover's spread where wider: 1.4826
-times the median absolute deviation) from the median of its observation's hover readings
-is a spike (:class:`Strays`): no noise the scenario's sensor makes, where the plume model
-holds the concentration at a hover point steady."""
-SPIKE_MIN_READINGS = 3
-"""Hover readings an observation needs for a median that one spike cannot move."""
+SENTINEL_SDS = 10.0
+"""A reading of a value loggers write for a missing one (:func:`sentinel_values`) this many
+sds (its noise sd, or its observation's spread where wider: 1.4826 times the median absolute
+deviation) from the median of its observation's other readings is a sentinel
+(:class:`Strays`). Only such values are tested: a plume's puffs and lognormal fluctuations
+lie tens of sds from a hover's median too, and belong in its mean."""
+SENTINEL_MIN_READINGS = 2
+"""Other readings an observation needs for the median a sentinel is tested against."""
+SENTINEL_INTEGERS = (32767.0, 65535.0)
+"""The largest 16-bit integers, which loggers write for a missing value as they do nines."""
 
 
 @dataclass(frozen=True)
@@ -455,20 +458,19 @@ class Strays:
         reading's footprint is taken where the log says it was, so 6 such readings of 192,
         500 m off for one reading each, had moved a flux of 250 to 261 (90 % interval 256 to
         266) without a word. They are kept as logged; the warning names them.
-    ``"spike"``
-        Hover readings over :data:`SPIKE_SDS` sds from the median of their observation's
-        hover readings (of at least :data:`SPIKE_MIN_READINGS`): a sentinel for a missing
-        value (9999 ppm), a glitch, or a puff of the plume that its average does not
-        describe. One 9999 ppm reading in a survey's only plume observation had put the
-        source at the wrong cell with probability 0.999 and a flux of 619 for 250, the
-        model fitting (one observation's mean can fit some cell). They are kept as logged;
-        the warning names them. Readings on the way in or out of a hover are not tested
-        (their footprints differ from the hover's).
+    ``"sentinel"``
+        Readings of a value loggers write for a missing one (all nines, 32767, 65535:
+        :func:`sentinel_values`) over :data:`SENTINEL_SDS` sds from the median of their
+        observation's other readings (at least :data:`SENTINEL_MIN_READINGS`). One 9999 ppm
+        reading in a survey's only plume observation had put the source at the wrong cell
+        with probability 0.999 and a flux of 619 for 250, the model fitting (one
+        observation's mean can fit some cell). They are kept as logged; the warning names
+        them.
 
     Attributes
     ----------
     kind : str
-        ``"ground"``, ``"jump"`` or ``"spike"``.
+        ``"ground"``, ``"jump"`` or ``"sentinel"``.
     readings : int
         How many readings.
     lines : tuple of (int, int)
@@ -478,13 +480,13 @@ class Strays:
         The flight's height (``"ground"``: the median of its readings above
         :data:`GROUND_M`, or the scenario's ``grid.altitude_m`` where that is higher), or
         the largest jump's distance from the readings either side (``"jump"``), m; the
-        largest spike's distance from its median in sds (``"spike"``).
+        farthest sentinel's distance from its median in sds (``"sentinel"``).
     line_name : str
         What the lines count (:attr:`FlightLog.line_name`).
     flagged : dict of ndarray or None
         Each reading's ``observation`` index, ``line`` (-1 for none) and ``size`` (as the
-        attribute, per reading), and for spikes its ``ppm`` and its hover's ``median_ppm``:
-        what :meth:`head` cuts.
+        attribute, per reading), and for sentinels its ``ppm`` and the ``median_ppm`` of its
+        observation's other readings: what :meth:`head` cuts.
     """
 
     kind: str
@@ -541,17 +543,18 @@ class Strays:
                     "none of the flight's observations, and the footprints are computed at the "
                     f"height{'' if one else 's'} given; leave {'it' if one else 'them'} out if "
                     "the drone was flying")
-        if self.kind == "spike":
+        if self.kind == "sentinel":
             top = int(np.argmax(self.flagged["size"]))
             ppm, median = self.flagged["ppm"][top], self.flagged["median_ppm"][top]
-            return (f"{n}{where} {'lies' if one else 'lie'} up to {self.size:.3g} sds (the "
-                    "noise sd, or the hover's spread where wider) from the median of "
-                    f"{'its' if one else 'their'} observation's hover readings ({ppm:.5g} "
-                    f"ppm against {median:.5g} ppm): a sentinel for a missing value, a glitch, or "
-                    "a puff of the plume? The observation averages "
+            whose = "its" if one else "the farthest one's"
+            return (f"{n}{where} {'holds a value' if one else 'hold values'} that loggers "
+                    f"write for a missing reading ({ppm:.6g} ppm, {self.size:.3g} sds from "
+                    f"the median of {whose} observation's "
+                    f"other readings, {median:.5g} ppm; an sd is the noise sd, or the "
+                    "observation's spread where wider). The observation averages "
                     f"{'it' if one else 'them'} in, so {'it moves' if one else 'they move'} "
-                    f"the flux (and a survey's source cell): correct {'it' if one else 'them'}"
-                    f" or leave {'it' if one else 'them'} out")
+                    "the flux (and a survey's source cell): leave "
+                    f"{'it' if one else 'them'} out")
         return (f"{n}{where} {'lies' if one else 'lie'} up to {self.size:.3g} m from the "
                 f"readings either side, which lie together, reached and left faster than "
                 f"{self.fastest_m_s:.3g} m/s ({JUMP_SPEED_RATIO:g} times flight.speed_m_s): a GPS "
@@ -579,32 +582,60 @@ def _strays(kind: str, flagged: np.ndarray, size, log: "FlightLog", obs: np.ndar
                      log.line_name, fastest_m_s)
 
 
-def _spikes(c: np.ndarray, sd: np.ndarray, hover: np.ndarray, obs: np.ndarray,
-            first: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Which readings (readings,) are spikes (:class:`Strays`, ``"spike"``), each reading's
-    distance from its observation's hover median in sds, and that median (ppm).
+def sentinel_values(c) -> np.ndarray:
+    """Whether each value (ppm) is one loggers write for a missing reading: all nines, at
+    least two before the point (99, 9999, 99999, 999.9, 9999.99), or one of
+    :data:`SENTINEL_INTEGERS`. Bool, the shape of ``c``.
 
-    ``c``: (readings,) ppm; ``sd``: their noise sds; ``hover``: which are hover readings;
-    ``obs``: each one's observation, nondecreasing; ``first``: each observation's first
-    reading. Only hover readings are tested and counted."""
-    m = first.size
-    n = np.bincount(obs, weights=hover, minlength=m).astype(np.int64)
+    Examples
+    --------
+    >>> sentinel_values([9999.0, 999.9, 99.0, 65535.0, 990.0, 1000.0, 9.0, 412.3]).tolist()
+    [True, True, True, True, False, False, False, False]
+    """
+    c = np.asarray(c, dtype=float)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        # all nines: 10^a - 10^b with b <= 0 (9999 = 10^4 - 1, 999.9 = 10^3 - 0.1)
+        gap = 10.0 ** np.ceil(np.log10(np.where(c > 0, c, 1.0))) - c
+        e = np.log10(gap)
+        nines = (c >= 99.0) & (gap > 0) & (gap <= 1.0 + 1e-9) & (np.abs(e - np.round(e)) < 1e-6)
+    return nines | np.isin(c, SENTINEL_INTEGERS)
+
+
+def _sentinels(c: np.ndarray, sd: np.ndarray, obs: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Which readings (readings,) are sentinels (:class:`Strays`, ``"sentinel"``), each
+    one's distance in sds from the median of its observation's other readings, and that
+    median (ppm); 0 and nan for the others.
+
+    ``c``: (readings,) ppm; ``sd``: their noise sds; ``obs``: each one's observation. Only
+    the observations that hold a sentinel value are sorted."""
+    n = c.size
+    flagged, size, median = np.zeros(n, dtype=bool), np.zeros(n), np.full(n, np.nan)
+    value = sentinel_values(c)
+    if not value.any():
+        return flagged, size, median
+    rows = np.flatnonzero(np.isin(obs, obs[value]))       # those observations' readings
+    _, g = np.unique(obs[rows], return_inverse=True)
+    other = ~value[rows]
+    count = np.bincount(g, weights=other).astype(np.int64)
+    start = np.cumsum(np.bincount(g)) - np.bincount(g)
 
     def medians(v):
-        """Each observation's median of ``v`` over its hover readings (nan where none); the
-        others sort after them, as nan."""
-        v = np.where(hover, v, np.nan)
-        s = v[np.lexsort((v, obs))]
-        lo, hi = first + np.maximum(n - 1, 0) // 2, first + n // 2
-        return np.where(n > 0, 0.5 * (s[lo] + s[hi]), np.nan)
+        """Each observation's median of ``v`` over its other readings (the sentinel values
+        sort after them, as nan)."""
+        v = np.where(other, v, np.nan)
+        s = v[np.lexsort((v, g))]
+        lo, hi = start + np.maximum(count - 1, 0) // 2, start + count // 2
+        return np.where(count > 0, 0.5 * (s[lo] + s[hi]), np.nan)
 
-    median = medians(c)[obs]
-    dev = np.abs(c - median)
-    spread = np.maximum(1.4826 * medians(dev)[obs], sd)
+    m = medians(c[rows])[g]
+    dev = np.abs(c[rows] - m)
+    spread = np.maximum(1.4826 * medians(dev)[g], sd[rows])
     with np.errstate(invalid="ignore"):
-        size = np.where(hover, dev / spread, 0.0)
-    spike = hover & (n[obs] >= SPIKE_MIN_READINGS) & (size > SPIKE_SDS)
-    return spike, size, median
+        far = dev / spread
+    hit = value[rows] & (count[g] >= SENTINEL_MIN_READINGS) & (far > SENTINEL_SDS)
+    flagged[rows], size[rows], median[rows] = hit, np.where(hit, far, 0.0), m
+    return flagged, size, median
 
 
 def _grounded(z: np.ndarray, altitude_m: float) -> tuple[np.ndarray, float]:
@@ -865,9 +896,9 @@ class Observations:
     (:class:`Strays`, ``"ground"``), if any."""
     jumps: Strays | None = None
     """Readings whose position fix jumped away and back (:class:`Strays`, ``"jump"``), if any."""
-    spikes: Strays | None = None
-    """Hover readings far from the rest of their observation's (:class:`Strays`,
-    ``"spike"``), if any."""
+    sentinels: Strays | None = None
+    """Readings of a value loggers write for a missing one, far from their observation's
+    others (:class:`Strays`, ``"sentinel"``), if any."""
     scatter_chi2: np.ndarray | None = None
     """(observations,) the sum over each observation's readings of ((reading - the
     observation's mean) / the reading's sd)^2: where the noise model holds, a chi-square of
@@ -877,14 +908,6 @@ class Observations:
     """(observations, 2) int: the first and last line of each observation's readings in the
     log's file (:attr:`line_name`; -1 for a log made in code). None where not built by
     :func:`group_readings`."""
-    median_ppm: np.ndarray | None = None
-    """(observations,) the median of each observation's readings (ppm), beside the weighted
-    mean ``obs_ppm`` that one sentinel such as 9999 ppm moves (:attr:`farthest_ppm`)."""
-    farthest_ppm: np.ndarray | None = None
-    """(observations,) the reading of each observation farthest from its median (ppm):
-    what the misfit's warning names where one observation alone makes it."""
-    farthest_line: np.ndarray | None = None
-    """(observations,) int: that reading's line (-1 for a log made in code)."""
     line_name: str = "line"
     """What the lines count (:attr:`FlightLog.line_name`)."""
 
@@ -960,7 +983,7 @@ class Observations:
         # the readings' diagnostics of the observations kept, not the whole log's
         out["near_field"] = None if self.near_field is None else self.near_field.head(n)
         out["repeats"] = None if self.repeats is None else self.repeats.head(n)
-        for name in ("grounded", "jumps", "spikes"):
+        for name in ("grounded", "jumps", "sentinels"):
             v = getattr(self, name)
             out[name] = None if v is None else v.head(n)
         if self.zero_counts is not None:
@@ -1608,14 +1631,8 @@ def group_readings(log: FlightLog, scenario: Scenario) -> Observations:
     mean = np.bincount(obs, weights=w * log.co2_ppm, minlength=m) / sw
     zeros = np.bincount(obs, weights=log.co2_ppm == 0.0, minlength=m).astype(np.int64)
     held = np.bincount(obs, weights=at_hover, minlength=m).astype(np.int64)
-    # an observation's readings are consecutive (``obs`` is nondecreasing): its median and
-    # its reading farthest from it, sorted within each observation
-    c = np.asarray(log.co2_ppm, dtype=float)
-    by_value = c[np.lexsort((c, obs))]
-    median = 0.5 * (by_value[first + (count - 1) // 2] + by_value[first + count // 2])
-    far = np.lexsort((np.abs(c - median[obs]), obs))[first + count - 1]
     lines = _lines(log)
-    spike, spike_sds, spike_median = _spikes(c, sd, at_hover, obs, first)
+    sentinel, sentinel_sds, sentinel_median = _sentinels(log.co2_ppm, sd, obs)
     return Observations(
         cell=cell,
         obs_ppm=mean,
@@ -1632,10 +1649,11 @@ def group_readings(log: FlightLog, scenario: Scenario) -> Observations:
         grounded=_strays("ground", ground, height, log, obs),
         jumps=_strays("jump", jump, jump_m, log, obs,
                       JUMP_SPEED_RATIO * scenario.flight.speed_m_s),
-        spikes=_strays("spike", spike, spike_sds, log, obs, ppm=c, median_ppm=spike_median),
+        sentinels=_strays("sentinel", sentinel, sentinel_sds, log, obs, ppm=log.co2_ppm,
+                          median_ppm=sentinel_median),
         scatter_chi2=np.bincount(obs, weights=w * (log.co2_ppm - mean[obs]) ** 2, minlength=m),
-        lines=np.stack([lines[first], lines[first + count - 1]], axis=1), median_ppm=median,
-        farthest_ppm=c[far], farthest_line=lines[far], line_name=log.line_name,
+        lines=np.stack([lines[first], lines[first + count - 1]], axis=1),
+        line_name=log.line_name,
     )
 
 
