@@ -64,6 +64,20 @@ def test_a_file_without_a_name_is_named_after_itself(tmp_path):
     assert scenario_from_mapping({"grid": {"altitude_m": 0.0}}).name == "paper"
 
 
+@pytest.mark.parametrize("text, fragment", [
+    ('stability = "D"\n', "unknown key; stability is a key of the table [weather]: write it "
+                           "below [weather]"),
+    ("noise_sd_ppm = 2.0\n[weather]\n", "a key of the table [sensor]"),
+    ('base = "survey"\n', "unknown key; base belongs to sweep files, under [sweep]"),
+])
+def test_a_key_above_every_table_names_its_table(tmp_path, text, fragment):
+    # it had been only "unknown key" with the list of tables
+    p = tmp_path / "top.toml"
+    p.write_text(text)
+    with pytest.raises(ScenarioError, match=re.escape(fragment)):
+        load_scenario(p)
+
+
 def test_an_inflation_that_does_not_spend_the_update_is_warned_of():
     # ES-MDA is the Bayesian update only where sum 1/alpha is 1: inflation 100 with 4
     # iterations had given an interval 7 times the exact one's width without a word

@@ -46,6 +46,16 @@ def _unknown(name: str, value, candidates, section: str = "") -> None:
         table = ".".join(p for p in (section, *name.split(".")[:-1]) if p)
         hint = (f"; a quoted key with a dot is one name: write {name} unquoted (or under "
                 f"[{table}])")
+    elif not section:
+        # a table's key written above every table ("stability" with no [weather]), or a
+        # sweep file's key in a scenario file, had been only "unknown key"
+        tables = [t for t, cls in SECTIONS.items() if name in {f.name for f in fields(cls)}]
+        if tables:
+            hint = (f"; {name} is a key of the table {' and '.join(f'[{t}]' for t in tables)}:"
+                    f" write it below [{tables[0]}]")
+        elif name == "base":
+            hint = ("; base belongs to sweep files, under [sweep] (a scenario file "
+                    "overrides the paper scenario)")
     raise ScenarioError(key, value, "unknown key" + hint +
                         f" (allowed: {', '.join(sorted(candidates))})")
 
