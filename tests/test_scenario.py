@@ -51,19 +51,6 @@ def test_partial_override(tmp_path):
     assert s.starts["north"] == (5, 9) and s.starts["upwind"] == (0, 9)
 
 
-def test_a_file_without_a_name_is_named_after_itself(tmp_path):
-    # it had kept the base's name: every output of a changed scenario said "paper"
-    p = tmp_path / "alt0.toml"
-    p.write_text("[grid]\naltitude_m = 0.0\n")
-    s = load_scenario(p)
-    assert s.name == "alt0" and s.grid.altitude_m == 0.0
-    assert load_scenario(p).replace(name="paper") == PAPER.replace(
-        grid=PAPER.grid.__class__(**{**PAPER.grid.__dict__, "altitude_m": 0.0}))
-    p.write_text('name = "paper"\n[grid]\naltitude_m = 0.0\n')
-    assert load_scenario(p).name == "paper"           # a name given is kept
-    assert scenario_from_mapping({"grid": {"altitude_m": 0.0}}).name == "paper"
-
-
 @pytest.mark.parametrize("text, fragment", [
     ('stability = "D"\n', "unknown key; stability is a key of the table [weather]: write it "
                            "below [weather]"),
@@ -517,8 +504,7 @@ def test_a_copy_of_the_resolved_file_with_another_wind_moves_its_starts(tmp_path
     short = tmp_path / "short.toml"
     short.write_text("[weather]\nwind_direction_deg = 140.0\n")
     moved = Scenario(weather=Weather(wind_direction_deg=140.0))
-    # (a file without a name is named after itself)
-    assert load_scenario(copy) == load_scenario(short).replace(name="paper") == moved
+    assert load_scenario(copy) == load_scenario(short) == moved
     assert PAPER.replace(weather=Weather(wind_direction_deg=140.0)) == moved
     assert moved.starts == {"upwind": (9, 0), "crosswind": (3, 9), "downwind": (0, 9)}
     assert Scenario(grid=Grid(nx=5)).starts["downwind"][0] < 5   # had been refused: (9, 0)

@@ -1082,7 +1082,8 @@ def test_a_misfit_of_one_sentinel_reading_names_its_line_not_the_wind(tmp_path):
     assert (f"observation {o + 1} (cell ({obs.cell[o][0]}, {obs.cell[o][1]}), lines {first} "
             f"to {last}) alone makes the misfit") in said[0]
     assert (f"It holds 1 reading of a value that loggers write for a missing one (9999 ppm on "
-            f"line {line}): leave it out") in said[0]
+            f"line {line}): leave it out where the logger wrote it for a missing reading") \
+        in said[0]
     # the flux without that observation, as the warning says (the estimate takes it in)
     refit = float(said[0].split(" for 15 observations, at ")[1].split(" mg")[0])
     assert abs(refit - 250.0) < 15.0 and res.exact.median > 300.0
@@ -1106,7 +1107,8 @@ def test_a_misfit_of_one_sentinel_reading_names_its_line_not_the_wind(tmp_path):
         f"1 reading (line {line}) holds a value that loggers write for a missing reading "
         "(9999 ppm, ")
     assert "from the median of its observation's other readings" in said[0]
-    assert said[0].endswith("(and a survey's source cell): leave it out")
+    assert said[0].endswith("(and a survey's source cell): leave it out where the logger "
+                            "wrote it for a missing reading")
     assert fieldlog.group_readings(fieldlog.parse_log(out.read_text(), SURVEY),
                                    SURVEY).sentinels is None
     # one observation without a sentinel is not blamed: a wind 3 degrees off, on a precise

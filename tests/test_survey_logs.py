@@ -945,7 +945,7 @@ def test_a_sentinel_value_far_from_its_observations_others_is_named():
         "2 readings (lines 42, 46) hold values that loggers write for a missing reading "
         f"(65535 ppm, {sp.size:.3g} sds from the median of the farthest one's observation's "
         f"other readings, {median:.5g} ppm;")
-    assert said[0].endswith("leave them out")
+    assert said[0].endswith("leave them out where the logger wrote them for a missing reading")
     assert obs.head(3).sentinels is None and obs.head(4).sentinels.readings == 2
     # the median needs 2 other readings
     two = PAPER.replace(sensor=replace(PAPER.sensor, samples_per_observation=2))
@@ -955,9 +955,10 @@ def test_a_sentinel_value_far_from_its_observations_others_is_named():
     text = HEAD + "150,950,10,420\n150,950,10,999.9\n150,950,10,421\n"
     assert fieldlog.group_readings(fieldlog.parse_log(text, three), three).sentinels.lines == \
         ((3, 3),)
-    # a reading of 999 ppm in a plume whose readings spread widely is a reading
-    text = HEAD + "".join(f"150,950,10,{v}\n" for v in (600, 999, 750, 500, 820, 690))
-    assert fieldlog.group_readings(fieldlog.parse_log(text, three), three).sentinels is None
+    # 999 ppm is a reading (an integer-ppm logger reads it in a plume now and then), even
+    # far from a hover's others
+    text = HEAD + "".join(f"150,950,10,{v}\n" for v in [400] * 12 + [999])
+    assert fieldlog.group_readings(fieldlog.parse_log(text, PAPER), PAPER).sentinels is None
 
 
 @pytest.mark.parametrize("kind", ["lognormal", "puffs"])

@@ -314,9 +314,9 @@ def test_a_base_scenario_file_is_read_relative_to_the_sweep_file(tmp_path):
 
 
 def test_a_renamed_base_file_without_a_name_keeps_its_cells(tmp_path, capsys):
-    # a scenario file without a name is named after itself, but a sweep's base keeps the
-    # paper's: the cells' ids hash the name, and renaming the file had computed every cell
-    # again, without a word (the folder's check of other settings passed the name over)
+    # the cells' ids hash the scenario's name: a renamed file keeps the paper's and its
+    # cells; a base of another name computes them all again, which the folder's check of
+    # other settings had let through without a word (it passed the name over)
     (tmp_path / "site.toml").write_text("[weather]\nwind_speed_m_s = 6.0\n")
     (tmp_path / "site2.toml").write_text("[weather]\nwind_speed_m_s = 6.0\n")
     body = ('\n[axes]\nsensor.noise_sd_ppm = [10.0, 30.0]\nagent = ["tomax"]\n'

@@ -449,13 +449,14 @@ class Assimilation(Section):
         # width (inflation 1, one too narrow) without a word: the two overlapped
         spent = self.iterations / self.alpha
         if abs(spent - 1.0) > 1e-9:
+            # stacklevel 4: _check, __post_init__, the dataclass's __init__, its caller
             warnings.warn(
                 f"assimilation.inflation = {self.alpha:g} with assimilation.iterations = "
                 f"{self.iterations}: the iterations' 1/inflation sum to {spent:.3g}, not 1, "
                 f"so ES-MDA assimilates each observation {spent:.3g} times over (its "
                 f"ensemble {'wider' if spent < 1 else 'narrower'} than the posterior); set "
                 "inflation = iterations, or leave it out, for the ES-MDA posterior (the exact "
-                "posterior is unaffected)", UserWarning, stacklevel=2)
+                "posterior is unaffected)", UserWarning, stacklevel=4)
 
 
 @dataclass(frozen=True)

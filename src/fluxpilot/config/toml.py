@@ -360,12 +360,12 @@ def read_text(path: str | os.PathLike, what: str = "scenario") -> str:
                             file=shown) from None
 
 
-def load_scenario(path: str | os.PathLike | None, *, name_from_file: bool = True) -> Scenario:
+def load_scenario(path: str | os.PathLike | None) -> Scenario:
     """Load a scenario: ``None`` gives :data:`PAPER`, a built-in name (``"paper"``,
     ``"survey"``, :data:`~fluxpilot.config.scenario.BUILTIN`) that scenario, anything else a
-    TOML file. A file without a ``name`` is named after itself (its stem), unless
-    ``name_from_file`` is False (then it keeps the paper's: a sweep's base, whose cells'
-    ids hash the name, and whose folders hold cells computed under "paper").
+    TOML file (without a ``name``, it keeps the paper's: a run or a sweep's cell records
+    its scenario's name, and a name taken from the file would tell two copies of one
+    scenario apart).
 
     Raises
     ------
@@ -397,12 +397,6 @@ def load_scenario(path: str | os.PathLike | None, *, name_from_file: bool = True
                             file=shown if shown.strip() == shown else repr(shown))
     text = read_text(path)
     data = parse_toml(text, file=shown)
-    stem = Path(path).stem
-    if (name_from_file and isinstance(data, Mapping) and "name" not in data and stem
-            and stem.isprintable()):
-        # a file without a name had kept the base's, "paper", in every output of a
-        # scenario it had changed: named after the file instead
-        data = {"name": stem, **data}
     try:
         return scenario_from_mapping(data)
     except ScenarioError as exc:

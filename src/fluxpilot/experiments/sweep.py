@@ -697,9 +697,7 @@ def sweep_from_mapping(data: Mapping[str, Any], *, file: str | None = None,
         if p.is_dir():         # said at the key too: the folder's own error named no sweep
             raise ScenarioError("sweep.base", base_spec, f"is a folder ({p}), not a scenario "
                                 "file (a path is read relative to the sweep file)")
-        # named as before (the paper's name where the file gives none): the cells' ids hash
-        # it, so a renamed file would have computed every cell again
-        base, base_file = load_scenario(p, name_from_file=False), str(p)
+        base, base_file = load_scenario(p), str(p)
 
     # -- fixed overrides, with [evaluation] flights and flux as scenario.evaluation.* --------
     overrides = _flatten(data.get("scenario", {}), section="scenario.")

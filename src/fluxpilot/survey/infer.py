@@ -588,8 +588,9 @@ def infer_flux(obs: Observations, scenario: Scenario, *,
             "diverged for readings this far from what the prior expects), where the exact "
             f"posterior's median is {exact.median:.4g} mg m^-2 s^-1 (90% {exact.lower:.4g} to "
             f"{exact.upper:.4g}): check the readings (a sentinel such as 9999 ppm) and the "
-            "scenario, or restrict ES-MDA's steps (assimilation.step_limit = 3 in the "
-            "scenario file)")
+            "scenario" + ("" if s.assimilation.step_limit > 0 else
+                          ", or restrict ES-MDA's steps (assimilation.step_limit = 3 in the "
+                          "scenario file)"))
     if not (enkf._finite() and exact._finite() and np.all(np.isfinite(ens))):
         raise FluxpilotError("the posterior could not be computed in floating point for these "
                              f"readings (ES-MDA {enkf}, exact {exact}); check the scenario")
@@ -748,7 +749,8 @@ def _one_observation(c: np.ndarray, k: np.ndarray, R: np.ndarray, fitted: float,
             f"write for a missing one ({ppm:.6g} ppm"
             + (f" on {name} {line}" if line >= 0 else "")
             + ("" if one else ", the first")
-            + f"): leave {'it' if one else 'them'} out")
+            + f"): leave {'it' if one else 'them'} out where the logger wrote "
+            f"{'it' if one else 'them'} for a missing reading")
 
 
 def _scatter(obs: Observations) -> tuple[np.ndarray, np.ndarray] | None:

@@ -459,7 +459,7 @@ class Strays:
         500 m off for one reading each, had moved a flux of 250 to 261 (90 % interval 256 to
         266) without a word. They are kept as logged; the warning names them.
     ``"sentinel"``
-        Readings of a value loggers write for a missing one (all nines, 32767, 65535:
+        Readings of a value loggers write for a missing one (four nines, 32767, 65535:
         :func:`sentinel_values`) over :data:`SENTINEL_SDS` sds from the median of their
         observation's other readings (at least :data:`SENTINEL_MIN_READINGS`). One 9999 ppm
         reading in a survey's only plume observation had put the source at the wrong cell
@@ -554,7 +554,8 @@ class Strays:
                     "observation's spread where wider). The observation averages "
                     f"{'it' if one else 'them'} in, so {'it moves' if one else 'they move'} "
                     "the flux (and a survey's source cell): leave "
-                    f"{'it' if one else 'them'} out")
+                    f"{'it' if one else 'them'} out where the logger wrote "
+                    f"{'it' if one else 'them'} for a missing reading")
         return (f"{n}{where} {'lies' if one else 'lie'} up to {self.size:.3g} m from the "
                 f"readings either side, which lie together, reached and left faster than "
                 f"{self.fastest_m_s:.3g} m/s ({JUMP_SPEED_RATIO:g} times flight.speed_m_s): a GPS "
@@ -583,21 +584,25 @@ def _strays(kind: str, flagged: np.ndarray, size, log: "FlightLog", obs: np.ndar
 
 
 def sentinel_values(c) -> np.ndarray:
-    """Whether each value (ppm) is one loggers write for a missing reading: all nines, at
-    least two before the point (99, 9999, 99999, 999.9, 9999.99), or one of
-    :data:`SENTINEL_INTEGERS`. Bool, the shape of ``c``.
+    """Whether each value (ppm) is one loggers write for a missing reading: four nines or
+    more, at least two before the point (9999, 99999, 999.9, 99.99), or one of
+    :data:`SENTINEL_INTEGERS`. Bool, the shape of ``c``. Not 999: an integer-ppm logger
+    reads it in a plume now and then.
 
     Examples
     --------
-    >>> sentinel_values([9999.0, 999.9, 99.0, 65535.0, 990.0, 1000.0, 9.0, 412.3]).tolist()
+    >>> sentinel_values([9999.0, 999.9, 99.99, 65535.0, 999.0, 9990.0, 1e4, 412.3]).tolist()
     [True, True, True, True, False, False, False, False]
     """
     c = np.asarray(c, dtype=float)
     with np.errstate(divide="ignore", invalid="ignore"):
-        # all nines: 10^a - 10^b with b <= 0 (9999 = 10^4 - 1, 999.9 = 10^3 - 0.1)
-        gap = 10.0 ** np.ceil(np.log10(np.where(c > 0, c, 1.0))) - c
-        e = np.log10(gap)
-        nines = (c >= 99.0) & (gap > 0) & (gap <= 1.0 + 1e-9) & (np.abs(e - np.round(e)) < 1e-6)
+        # all nines: 10^a - 10^b with b <= 0 (9999 = 10^4 - 1, 999.9 = 10^3 - 0.1), a - b of
+        # them
+        a = np.ceil(np.log10(np.where(c > 0, c, 1.0)))
+        gap = 10.0 ** a - c
+        b = np.log10(gap)
+        nines = ((c >= 99.0) & (gap > 0) & (gap <= 1.0 + 1e-9)
+                 & (np.abs(b - np.round(b)) < 1e-6) & (a - np.round(b) >= 4))
     return nines | np.isin(c, SENTINEL_INTEGERS)
 
 
