@@ -1,6 +1,7 @@
 """Field numerics: simulated readings, inference from a log (ES-MDA and exact), plans, next step."""
 
 import math
+import re
 from dataclasses import replace
 
 import numpy as np
@@ -1124,6 +1125,29 @@ def test_a_misfit_of_one_sentinel_reading_names_its_line_not_the_wind(tmp_path):
                                         rng=0).warnings if "does not fit" in w]
     assert len(said) == 1 and "alone makes the misfit" not in said[0]
     assert "check the wind, the stability class, the source position" in said[0]
+
+
+def test_an_ensemble_that_overflows_is_one_line_naming_the_exact_median():
+    # a 9999 ppm in a CH4 log, assimilated one observation at a time, threw the members past
+    # ln flux 709: an OverflowError traceback where the exact posterior was finite
+    from fluxpilot.config import scenario_from_mapping
+
+    ch4 = scenario_from_mapping({
+        "gas": {"name": "CH4"}, "weather": {"background_ppm": 1.9},
+        "sensor": {"noise_sd_ppm": 0.002, "samples_per_observation": 120,
+                   "sample_interval_s": 1.0}, "prior": {"median": 1.0}})
+    cells = [(1, 1), (3, 1), (6, 1), (8, 1), (8, 3), (6, 3), (3, 3), (1, 3), (1, 6), (3, 6),
+             (6, 6), (8, 6), (8, 8), (6, 8), (3, 8), (1, 8)]
+    log = simulate.simulate_log(cells, ch4, build_footprint(ch4), flux=1.0, rng=0)
+    obs = fieldlog.group_readings(
+        replace(log, co2_ppm=np.where(np.arange(len(log)) == 298, 9999.0, log.co2_ppm)), ch4)
+    exact = infer.infer_flux(obs, ch4, rng=0).exact
+    with pytest.raises(FluxpilotError, match=re.escape(
+            f"ES-MDA's ensemble overflowed (its members' ln flux past 709: the linear updates "
+            f"diverged for readings this far from what the prior expects), where the exact "
+            f"posterior's median is {exact.median:.4g} mg m^-2 s^-1")) as err:
+        infer.infer_flux(obs, ch4, rng=0, sequential=True)
+    assert "assimilation.step_limit = 3" in str(err.value)
 
 
 def test_a_class_listed_twice_does_not_shift_which_class_the_policy_flies_in():
