@@ -288,6 +288,20 @@ def test_evaluate_json_has_the_documented_keys(run_dir, capsys):
     assert "grid, tomax, random, optimal" in capsys.readouterr().err
 
 
+def test_a_runs_own_scenario_gives_its_warnings_at_training_only(tmp_path, capsys):
+    # an inflation that does not spend the update is warned of where the scenario is given;
+    # a run accepts no other, and policy and plan of it had failed --strict on that advice
+    f = tmp_path / "infl.toml"
+    f.write_text('name = "infl"\n[assimilation]\ninflation = 100.0\n')
+    out = tmp_path / "run"
+    assert main(["train", "--reward", "crps", "--scenario", str(f), "--episodes", "64",
+                 "--batch", "64", "--out", str(out), "--quiet"]) == 0
+    assert "sum to 0.04, not 1" in capsys.readouterr().err
+    for command in (["policy", str(out)], ["plan", str(out)]):
+        assert main([*command, "--start", "upwind"]) == 0
+        assert "sum to 0.04" not in capsys.readouterr().err
+
+
 def test_evaluate_text(capsys):
     assert main(["evaluate", "grid", "--start", "upwind", "--flights", "300", "--seed", "1"]) == 0
     out = capsys.readouterr().out

@@ -56,6 +56,7 @@ def test_partial_override(tmp_path):
                            "below [weather]"),
     ("noise_sd_ppm = 2.0\n[weather]\n", "a key of the table [sensor]"),
     ('base = "survey"\n', "unknown key; base belongs to sweep files, under [sweep]"),
+    ("mode = 50.0\n", "mode is a key of the table [prior]"),
 ])
 def test_a_key_above_every_table_names_its_table(tmp_path, text, fragment):
     # it had been only "unknown key" with the list of tables
@@ -82,7 +83,8 @@ def test_an_inflation_that_does_not_spend_the_update_is_warned_of():
         warnings.simplefilter("error")
         for kwargs in ({}, {"inflation": 4.0}, {"iterations": 2, "inflation": 2.0},
                        {"iterations": 3, "inflation": 3}):
-            Assimilation(**kwargs)
+            # the default itself: one scenario (a sweep's axis at 4.0 had been a second cell)
+            assert Assimilation(**kwargs) == Assimilation(iterations=kwargs.get("iterations", 4))
 
 
 def test_prior_by_mode():

@@ -1145,9 +1145,10 @@ def test_an_ensemble_that_overflows_is_one_line_naming_the_exact_median():
     with pytest.raises(FluxpilotError, match=re.escape(
             f"ES-MDA's ensemble overflowed (its members' ln flux past 709: the linear updates "
             f"diverged for readings this far from what the prior expects), where the exact "
-            f"posterior's median is {exact.median:.4g} mg m^-2 s^-1")) as err:
+            f"posterior's median is {exact.median:.6g} mg m^-2 s^-1")) as err:
         infer.infer_flux(obs, ch4, rng=0, sequential=True)
-    assert "assimilation.step_limit = 3" in str(err.value)
+    assert "check the readings (1 reading of a value that loggers write for a missing one)" \
+        in str(err.value) and "assimilation.step_limit = 3" in str(err.value)
 
 
 def test_a_class_listed_twice_does_not_shift_which_class_the_policy_flies_in():

@@ -945,7 +945,12 @@ def test_a_sentinel_value_far_from_its_observations_others_is_named():
         "2 readings (lines 42, 46) hold values that loggers write for a missing reading "
         f"(65535 ppm, {sp.size:.3g} sds from the median of the farthest one's observation's "
         f"other readings, {median:.5g} ppm;")
+    assert "The observation averages them in" in said[0]
     assert said[0].endswith("leave them out where the logger wrote them for a missing reading")
+    rows[44][4], rows[100][4] = rows[43][4], "9999.00"     # lines 46 and 102: two observations
+    two = fieldlog.group_readings(fieldlog.parse_log(_text(head, rows), PAPER), PAPER).sentinels
+    assert two.lines == ((42, 42), (102, 102))
+    assert "Their observations average them in" in two.describe()
     assert obs.head(3).sentinels is None and obs.head(4).sentinels.readings == 2
     # the median needs 2 other readings
     two = PAPER.replace(sensor=replace(PAPER.sensor, samples_per_observation=2))

@@ -348,7 +348,8 @@ def test_an_inflation_axis_labels_its_base_point_with_the_iterations(tmp_path):
                  'assimilation.inflation = [2.0, 4.0]\n')
     with pytest.warns(UserWarning, match="sum to 2, not 1"):
         sweep = load_sweep(f)
-    assert [dict(c.values)["assimilation.inflation"] for c in sweep.cells] == [4.0, 2.0, 4.0]
+    # and its 4.0, the default itself, is the base point's cell, computed once
+    assert [dict(c.values)["assimilation.inflation"] for c in sweep.cells] == [4.0, 2.0]
 
 
 def test_an_interrupted_connection_to_a_scheduler_names_no_folder(tiny, tmp_path, capsys,

@@ -444,6 +444,10 @@ class Assimilation(Section):
         return float(self.iterations) if self.inflation is None else self.inflation
 
     def _check(self) -> None:
+        if self.inflation is not None and float(self.inflation) == float(self.iterations):
+            # the default itself: one scenario, one cell of a sweep (an inflation axis's 4.0
+            # had been computed twice, beside its base point's default)
+            object.__setattr__(self, "inflation", None)
         # ES-MDA is the Bayesian update only where sum 1/alpha over the iterations is 1:
         # inflation 100 with 4 iterations had given an interval 7 times the exact one's
         # width (inflation 1, one too narrow) without a word: the two overlapped

@@ -49,7 +49,8 @@ def _unknown(name: str, value, candidates, section: str = "") -> None:
     elif not section:
         # a table's key written above every table ("stability" with no [weather]), or a
         # sweep file's key in a scenario file, had been only "unknown key"
-        tables = [t for t, cls in SECTIONS.items() if name in {f.name for f in fields(cls)}]
+        tables = [t for t, cls in SECTIONS.items()
+                  if name in {f.name for f in fields(cls)} | ({"mode"} if cls is Prior else set())]
         if tables:
             hint = (f"; {name} is a key of the table {' and '.join(f'[{t}]' for t in tables)}:"
                     f" write it below [{tables[0]}]")

@@ -42,6 +42,7 @@ import re
 import resource
 import sys
 import uuid
+import warnings
 from dataclasses import asdict, dataclass, field, replace
 from datetime import datetime, timezone
 from importlib.metadata import PackageNotFoundError, version
@@ -820,7 +821,12 @@ def _folder_scenario(folder: RunFolder, info: dict | None) -> Scenario:
     if info is not None:
         _check_sha(folder.path, info, "scenario.toml")
     try:
-        return load_scenario(f)
+        with warnings.catch_warnings():
+            # the scenario's own warnings (an inflation that does not spend the update) were
+            # given when it was trained; a run accepts no other, so policy and plan of it had
+            # failed --strict on advice no one could follow
+            warnings.simplefilter("ignore", UserWarning)
+            return load_scenario(f)
     except ScenarioError as exc:
         recorded = (info or {}).get("versions")
         written = recorded.get("fluxpilot") if isinstance(recorded, dict) else None

@@ -586,8 +586,8 @@ def infer_flux(obs: Observations, scenario: Scenario, *,
         raise FluxpilotError(
             "ES-MDA's ensemble overflowed (its members' ln flux past 709: the linear updates "
             "diverged for readings this far from what the prior expects), where the exact "
-            f"posterior's median is {exact.median:.4g} mg m^-2 s^-1 (90% {exact.lower:.4g} to "
-            f"{exact.upper:.4g}): check the readings (a sentinel such as 9999 ppm) and the "
+            f"posterior's median is {exact.median:.6g} mg m^-2 s^-1 (90% {exact.lower:.6g} to "
+            f"{exact.upper:.6g}): check the readings ({_sentinel_words(obs)}) and the "
             "scenario" + ("" if s.assimilation.step_limit > 0 else
                           ", or restrict ES-MDA's steps (assimilation.step_limit = 3 in the "
                           "scenario file)"))
@@ -695,6 +695,17 @@ def _misfit_hint(c: np.ndarray, signal: np.ndarray, R: np.ndarray, fitted: float
             "readings, and the sensor's drift")
 
 
+def _sentinel_words(obs: Observations) -> str:
+    """The log's sentinels in a few words (:attr:`~fluxpilot.survey.logs.Observations.sentinels`:
+    how many, and the first one's line), or what to look for where it has none."""
+    v = obs.sentinels
+    if v is None:
+        return "a sentinel such as 9999 ppm"
+    where = f" on {v.line_name} {v.lines[0][0]}" if v.lines else ""
+    return (f"{v.readings} reading{'s' if v.readings > 1 else ''} of a value that loggers "
+            f"write for a missing one{where}{', the first' if v.readings > 1 and where else ''}")
+
+
 def _one_observation(c: np.ndarray, k: np.ndarray, R: np.ndarray, fitted: float,
                      obs: Observations) -> str:
     """The misfit's hint where one observation holding a sentinel alone makes it, else "".
@@ -745,8 +756,9 @@ def _one_observation(c: np.ndarray, k: np.ndarray, R: np.ndarray, fitted: float,
     ppm = float(sentinels.flagged["ppm"][held][0])
     line = int(sentinels.flagged["line"][held][0])
     one = k_held == 1
-    return (head + f". It holds {k_held} reading{'' if one else 's'} of a value that loggers "
-            f"write for a missing one ({ppm:.6g} ppm"
+    return (head + f". It holds {k_held} reading{'' if one else 's'} of "
+            f"{'a value' if one else 'values'} that loggers write for a missing one "
+            f"({ppm:.6g} ppm"
             + (f" on {name} {line}" if line >= 0 else "")
             + ("" if one else ", the first")
             + f"): leave {'it' if one else 'them'} out where the logger wrote "

@@ -547,11 +547,14 @@ class Strays:
             top = int(np.argmax(self.flagged["size"]))
             ppm, median = self.flagged["ppm"][top], self.flagged["median_ppm"][top]
             whose = "its" if one else "the farthest one's"
+            averages = ("The observation averages"
+                        if np.unique(self.flagged["observation"]).size == 1
+                        else "Their observations average")
             return (f"{n}{where} {'holds a value' if one else 'hold values'} that loggers "
                     f"write for a missing reading ({ppm:.6g} ppm, {self.size:.3g} sds from "
                     f"the median of {whose} observation's "
                     f"other readings, {median:.5g} ppm; an sd is the noise sd, or the "
-                    "observation's spread where wider). The observation averages "
+                    f"observation's spread where wider). {averages} "
                     f"{'it' if one else 'them'} in, so {'it moves' if one else 'they move'} "
                     "the flux (and a survey's source cell): leave "
                     f"{'it' if one else 'them'} out where the logger wrote "
