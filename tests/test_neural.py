@@ -596,11 +596,17 @@ def _interrupted_ppo(path, *, cfg=None, every: int = 512, stops: int = 2,
     """A PPO run folder stopped at its ``stops``-th checkpoint every ``every`` episodes, the
     checkpoint written: by default after 1,024 of 1,536 episodes."""
     cfg = cfg or ppo.PPOConfig(episodes=1536, flights=512, seed=6, **settings)
+    return _interrupted(path, "ppo", cfg, every=every, stops=stops)
+
+
+def _interrupted(path, agent: str, cfg, *, every: int = 512, stops: int = 2) -> RunFolder:
+    """A run folder of ``agent`` stopped at its ``stops``-th checkpoint every ``every``
+    episodes, the checkpoint written."""
     folder = RunFolder(path)
     with folder.lock():
-        start = open_neural_training(folder, "ppo", scenario=SMALL, config=cfg)
+        start = open_neural_training(folder, agent, scenario=SMALL, config=cfg)
         with pytest.raises(ppo.TrainingInterrupted):
-            run_neural_training(folder, "ppo", SMALL, cfg, None, checkpoint_every=every,
+            run_neural_training(folder, agent, SMALL, cfg, None, checkpoint_every=every,
                                 run_id=start.run_id, stop=_StopAfter(stops))
     return folder
 
@@ -815,12 +821,7 @@ def test_optimiser_state_must_match_whether_the_training_stepped(tmp_path):
     # that took no step was let through
     cfg = dqn.DQNConfig(episodes=1024, flights=256, learning_starts=256, buffer_episodes=512,
                         seed=6)
-    folder = RunFolder(tmp_path / "d")
-    with folder.lock():
-        start = open_neural_training(folder, "dqn", scenario=SMALL, config=cfg)
-        with pytest.raises(dqn.TrainingInterrupted):
-            run_neural_training(folder, "dqn", SMALL, cfg, None, checkpoint_every=512,
-                                run_id=start.run_id, stop=_StopAfter(1))
+    folder = _interrupted(tmp_path / "d", "dqn", cfg, stops=1)
     ck = tmp_path / "d" / "checkpoint.npz"
     original = dict(np.load(ck))
     assert json.loads(str(original["meta"]))["extra"]["updates"] > 0

@@ -459,7 +459,7 @@ class Strays:
         500 m off for one reading each, had moved a flux of 250 to 261 (90 % interval 256 to
         266) without a word. They are kept as logged; the warning names them.
     ``"sentinel"``
-        Readings of a value loggers write for a missing one (four nines, 32767, 65535:
+        Readings of a value loggers write for a missing one (four nines or more, 32767, 65535:
         :func:`sentinel_values`) over :data:`SENTINEL_SDS` sds from the median of their
         observation's other readings (at least :data:`SENTINEL_MIN_READINGS`). One 9999 ppm
         reading in a survey's only plume observation had put the source at the wrong cell
