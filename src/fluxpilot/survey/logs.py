@@ -586,6 +586,17 @@ def _strays(kind: str, flagged: np.ndarray, size, log: "FlightLog", obs: np.ndar
                      log.line_name, fastest_m_s)
 
 
+def _run_medians(v: np.ndarray, run: np.ndarray, start: np.ndarray,
+                 count: np.ndarray) -> np.ndarray:
+    """The median of ``v`` (readings,) over each run of ``run`` (nondecreasing: the
+    readings' visits or observations), from the run's first reading ``start``: of its
+    ``count`` smallest values, nan where ``count`` is 0 (values to pass over are given as
+    nan, which sort after the others)."""
+    s = v[np.lexsort((v, run))]
+    lo, hi = start + np.maximum(count - 1, 0) // 2, start + count // 2
+    return np.where(count > 0, 0.5 * (s[lo] + s[hi]), np.nan)
+
+
 def sentinel_values(c) -> np.ndarray:
     """Whether each value (ppm) is one loggers write for a missing reading: four nines or
     more, at least two before the point (9999, 99999, 999.9, 99.99), or one of
@@ -626,15 +637,12 @@ def _sentinels(c: np.ndarray, sd: np.ndarray, obs: np.ndarray
     _, g = np.unique(obs[rows], return_inverse=True)
     other = ~value[rows]
     count = np.bincount(g, weights=other).astype(np.int64)
-    start = np.cumsum(np.bincount(g)) - np.bincount(g)
+    readings = np.bincount(g)
+    start = np.cumsum(readings) - readings
 
     def medians(v):
-        """Each observation's median of ``v`` over its other readings (the sentinel values
-        sort after them, as nan)."""
-        v = np.where(other, v, np.nan)
-        s = v[np.lexsort((v, g))]
-        lo, hi = start + np.maximum(count - 1, 0) // 2, start + count // 2
-        return np.where(count > 0, 0.5 * (s[lo] + s[hi]), np.nan)
+        """Each observation's median of ``v`` over its other readings."""
+        return _run_medians(np.where(other, v, np.nan), g, start, count)
 
     m = medians(c[rows])[g]
     dev = np.abs(c[rows] - m)
@@ -1690,13 +1698,8 @@ def _at_hover(x: np.ndarray, y: np.ndarray, visit: np.ndarray, visit_start: np.n
     """
     n = x.size
     count = np.diff(np.append(visit_start, n))
-    lo, hi = visit_start + (count - 1) // 2, visit_start + count // 2
-
-    def median(a):      # sorted within each visit: visits are runs of the readings' order
-        a = a[np.lexsort((a, visit))]
-        return 0.5 * (a[lo] + a[hi])
-
-    d = np.hypot(x - median(x)[visit], y - median(y)[visit])
+    d = np.hypot(x - _run_medians(x, visit, visit_start, count)[visit],
+                 y - _run_medians(y, visit, visit_start, count)[visit])
     near = d <= radius_m
     i = np.arange(n)
     lost = ~np.logical_or.reduceat(near, visit_start)
