@@ -73,8 +73,9 @@ def test_an_inflation_that_does_not_spend_the_update_is_warned_of():
 
     with pytest.warns(UserWarning, match=r"inflation = 100 with assimilation.iterations = 4: "
                       r"the iterations' 1/inflation sum to 0.04, not 1, .* wider than the "
-                      "posterior"):
+                      "posterior") as said:
         Assimilation(inflation=100.0)
+    assert said[0].filename == __file__              # the line that gave it, not scenario.py
     with pytest.warns(UserWarning, match=r"sum to 4, not 1, .* narrower than the posterior"):
         scenario_from_mapping({"assimilation": {"inflation": 1.0}})
     import warnings

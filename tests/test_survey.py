@@ -1127,6 +1127,57 @@ def test_a_misfit_of_one_sentinel_reading_names_its_line_not_the_wind(tmp_path):
     assert "check the wind, the stability class, the source position" in said[0]
 
 
+def _one_sentinel_in_16(first: float, lines0=(2, 13)):
+    """``_one_observation``'s hint on 16 readings alternating 11.5, 8.5 ppm (k 1, R 1 ppm^2,
+    background 0) but the first, ``first`` ppm, whose observation holds a 9999 on line 5."""
+    from types import SimpleNamespace
+
+    c = 10.0 + np.array([1.5, -1.5] * 8)
+    c[0] = first
+    lines = np.array([[2 + 12 * i, 13 + 12 * i] for i in range(16)])
+    lines[0] = lines0
+    obs = SimpleNamespace(
+        sentinels=SimpleNamespace(flagged={"observation": np.array([0]),
+                                           "ppm": np.array([9999.0]), "line": np.array([5])}),
+        lines=lines, cell=np.array([[i, 0] for i in range(16)]), line_name="line")
+    return infer._one_observation(c, np.ones(16), np.ones(16), 0.0, obs)
+
+
+def test_one_observation_is_blamed_only_where_it_carries_three_quarters_of_the_misfit():
+    # at 17 ppm the first observation carries 58 % of the chi-square (80.9, 33.6 without
+    # it): naming it alone would send the user to a reading that is not the misfit
+    assert _one_sentinel_in_16(17.0) == ""
+    said = _one_sentinel_in_16(25.0)
+    assert said.startswith("; observation 1 (cell (0, 0), lines 2 to 13) alone makes the "
+                           "misfit: without it the chi-square is 33.6 for 15 observations")
+    assert "(9999 ppm on line 5)" in said
+    assert "(cell (0, 0), line 5) alone" in _one_sentinel_in_16(25.0, lines0=(5, 5))
+
+
+def test_sentinel_words_name_a_first_one_only_where_there_are_lines():
+    from types import SimpleNamespace
+
+    def words(readings, lines):
+        return infer._sentinel_words(SimpleNamespace(sentinels=SimpleNamespace(
+            readings=readings, lines=lines, line_name="line")))
+
+    assert words(2, ()) == "2 readings of a value that loggers write for a missing one"
+    assert words(2, ((7, 7), (9, 9))) == ("2 readings of a value that loggers write for a "
+                                          "missing one on line 7, the first")
+    assert words(1, ((7, 7),)) == "1 reading of a value that loggers write for a missing one "\
+        "on line 7"
+
+
+def test_an_ensemble_past_ln_flux_709_is_summarised_without_a_warning():
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        s = infer.FluxSummary.ensemble([800.0, 0.0, 1.0, 2.0])
+    assert s.mean == math.inf and s.median == pytest.approx(math.exp(1.5))
+    assert math.isfinite(s.upper) and s.lower == pytest.approx(math.exp(0.15))
+
+
 def test_an_ensemble_that_overflows_is_one_line_naming_the_exact_median():
     # a 9999 ppm in a CH4 log, assimilated one observation at a time, threw the members past
     # ln flux 709: an OverflowError traceback where the exact posterior was finite

@@ -966,6 +966,18 @@ def test_a_sentinel_value_far_from_its_observations_others_is_named():
     assert fieldlog.group_readings(fieldlog.parse_log(text, PAPER), PAPER).sentinels is None
 
 
+def test_only_nines_just_under_a_power_of_ten_are_sentinels():
+    # 99990 and 999990 ppm are CH4 readings near a leak, and 9999.02 one of a two-decimal
+    # logger: telling the user to leave them out would lose honest readings
+    values = [99990.0, 999990.0, 9999.02, 9999.5, 99.9, 9998.0, 99999.0, 999.99, 32767.0]
+    assert fieldlog.sentinel_values(values).tolist() == [False] * 6 + [True] * 3
+    # the median of an odd count of other readings is the middle one
+    four = PAPER.replace(sensor=replace(PAPER.sensor, samples_per_observation=4))
+    text = HEAD + "".join(f"150,950,10,{v}\n" for v in (420, 9999, 430, 421))
+    sp = fieldlog.group_readings(fieldlog.parse_log(text, four), four).sentinels
+    assert sp.lines == ((3, 3),) and sp.flagged["median_ppm"].tolist() == [421.0]
+
+
 @pytest.mark.parametrize("kind", ["lognormal", "puffs"])
 def test_a_turbulent_plume_is_no_sentinel(kind):
     # a plume's puffs lie hundreds of sds from a mostly-clean hover's median, and lognormal

@@ -342,7 +342,8 @@ def test_an_inflation_axis_labels_its_base_point_with_the_iterations(tmp_path):
     # axis drawn categorical: 4, 100, None)
     from fluxpilot.experiments.sweep import scenario_value
 
-    assert scenario_value(PAPER, "assimilation.inflation") == 4.0
+    value = scenario_value(PAPER, "assimilation.inflation")
+    assert value == 4.0 and isinstance(value, float)     # "4.0" beside 2.0, not "4"
     f = tmp_path / "sw.toml"
     f.write_text('[sweep]\ndesign = "one-at-a-time"\n[axes]\nagent = ["tomax"]\n'
                  'assimilation.inflation = [2.0, 4.0]\n')
