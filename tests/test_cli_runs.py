@@ -109,6 +109,15 @@ def test_a_refused_resume_leaves_no_folders(tmp_path, capsys):
     assert "--out is given an empty value ('')" in capsys.readouterr().err
 
 
+def test_one_episode_is_counted_in_the_singular_at_its_rate(tmp_path, capsys):
+    # "1 episodes in 0:02 (0 episodes/s, measured)"
+    assert main(["train", "--reward", "kl", "--episodes", "1", "--batch", "1", "--quiet",
+                 "--out", str(tmp_path / "run")]) == 0
+    said = re.search(r"'kl': 1 episode in \S+ \((\S+) episodes/s, measured\)",
+                     capsys.readouterr().out)
+    assert said and float(said.group(1)) > 0, said
+
+
 def test_a_complete_run_is_not_offered_a_resume(tmp_path, capsys):
     # --resume on it says "already complete; nothing to resume"
     out = str(tmp_path / "run")
@@ -173,8 +182,8 @@ def test_a_resume_without_its_scenario_says_what_it_needs_and_what_is_there(tmp_
     capsys.readouterr()
     assert main(["train", "--resume", "--out", str(out)]) == 2
     err = capsys.readouterr().err
-    assert "nothing to resume (it needs scenario.toml and a readable run.json or " \
-        "checkpoint.npz) (a training without its q_table.npz" in err, err
+    assert "nothing to resume: it needs a run's scenario.toml and a readable run.json or " \
+        "checkpoint.npz, and it holds a training without its q_table.npz" in err, err
 
 
 def test_a_folder_of_other_files_is_not_offered_a_resume(tmp_path, capsys):
@@ -182,6 +191,12 @@ def test_a_folder_of_other_files_is_not_offered_a_resume(tmp_path, capsys):
     assert main(["train", "--reward", "kl", "--episodes", "100", "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err
     assert "holds files that are not a run's (notes.txt)" in err and "--resume" not in err
+    # --resume had called it "the start of a training, no run.json yet (no checkpoint)"
+    for agent in ("qlearning", "ppo"):
+        assert main(["train", "--agent", agent, "--resume", "--out", str(tmp_path)]) == 2
+        assert f"{tmp_path}: nothing to resume: it needs a run's scenario.toml and a readable " \
+            "run.json or checkpoint.npz, and it holds only files that are not a run's: " \
+            "notes.txt; run the same command without --resume" in capsys.readouterr().err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt"]
 
 

@@ -630,6 +630,7 @@ def test_evaluate_edges_one_flight_a_flux_past_the_range_and_exact_without_an_en
     code, out, err = _run(["evaluate", "tomax", "--start", "upwind", "--flights", "1",
                            "--exact", "--strict"])
     assert code == 0 and "nan" not in out and err == "", err
+    assert ": 1 flight, true flux" in out                        # not "1 flights"
     # a true flux beyond evaluation.flux's range overflowed the scores to a NaN exit 0
     r = _cli("evaluate", "tomax", "--start", "upwind", "--flux", "1e308")
     _one_line_refusal(r.returncode, r.stderr)
@@ -1224,6 +1225,54 @@ def test_a_slow_progress_shows_its_rate_in_two_digits(monkeypatch):
     assert "1/33 rows (3%), ? rows/s  ETA ?" in stream.getvalue()   # one row: no pace yet
     bar.update(6)
     assert "0.2 rows/s" in stream.getvalue() and "ETA 2:15" in stream.getvalue()
+
+
+def test_a_first_batch_that_is_long_in_coming_is_said_once(monkeypatch):
+    # a survey evaluation on a fresh kernel cache had printed nothing for over 100 s: the
+    # kernels compile inside its first step, before the bar's first update
+    import threading
+
+    from fluxpilot.experiments import progress
+
+    monkeypatch.setenv("TERM", "dumb")
+    monkeypatch.setattr(progress, "WAITING_NOTE_S", 0.05)
+    stream = io.StringIO()
+    bar = progress.Progress(10, desc="evaluate", unit="steps", stream=stream, interval=0.0,
+                            waiting=progress.FIRST_BATCH_NOTE)
+    deadline = time.monotonic() + 10.0
+    while not stream.getvalue() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert stream.getvalue() == ("evaluate: the first batch is still running (on a first run "
+                                 "after an install, the numerical kernels compile in it: a "
+                                 "minute or two)\n")
+    bar.update(10)
+    bar.close()
+    assert stream.getvalue().count("\n") == 2 and "10/10 steps" in stream.getvalue()
+    # said only where no update has come, and never after the bar is closed
+    for came in (True, False):
+        stream = io.StringIO()
+        bar = progress.Progress(10, desc="x", stream=stream, interval=0.0, waiting="late")
+        bar.update(1) if came else bar.close()
+        time.sleep(0.2)
+        assert "late" not in stream.getvalue()
+    # evaluate and train give it (the first step held back)
+    from fluxpilot.agents import baselines
+
+    slow = baselines.GridSurvey.act
+
+    held = [0.3]
+
+    def act(self, *args):
+        time.sleep(held.pop() if held else 0.0)        # the first step only
+        return slow(self, *args)
+
+    monkeypatch.setattr(baselines.GridSurvey, "act", act)
+    monkeypatch.setattr(sys.modules["fluxpilot.cli.main"], "EVALUATION_BAR_DELAY_S", 0.01)
+    said = io.StringIO()
+    monkeypatch.setattr(sys, "stderr", said)
+    assert main(["evaluate", "grid", "--start", "upwind", "--flights", "4"]) == 0
+    assert said.getvalue().startswith("evaluate: the first batch is still running")
+    assert threading.active_count() < 50                # each bar's timer is gone
 
 
 def test_dash_is_stdin_for_logs_and_stdout_for_out(monkeypatch, tmp_path):

@@ -582,7 +582,8 @@ def cmd_train(args) -> int:
     from fluxpilot.agents.qlearning import TrainingInterrupted
     from fluxpilot.config.toml import load_scenario
     from fluxpilot.experiments.budget import require_memory, training_bytes
-    from fluxpilot.experiments.progress import Progress, format_duration
+    from fluxpilot.experiments.progress import (FIRST_BATCH_NOTE, Progress, format_duration,
+                                                format_rate)
     from fluxpilot.experiments.runs import RunFolder, open_training, run_training
 
     if args.agent in ("ppo", "dqn"):
@@ -639,7 +640,7 @@ def cmd_train(args) -> int:
                            f"training {config.episodes:,} episodes")
         done0 = 0 if state is None else state.episodes_done
         bar = Progress(config.episodes, desc=f"train {config.reward}", unit="ep", start=done0,
-                       enabled=not args.quiet)
+                       enabled=not args.quiet, waiting=FIRST_BATCH_NOTE)
         try:
             state, info = run_training(folder, scenario, config, state, progress=bar,
                                        checkpoint_every=args.checkpoint_every,
@@ -658,8 +659,10 @@ def cmd_train(args) -> int:
             print_json(training_json(folder.path, info, "qlearning", trained=True,
                                      warnings=warnings_said(args)))
         else:
-            print(f"trained {config.reward!r}: {state.episodes_done:,} episodes in "
-                  f"{format_duration(state.wall_time_s)} ({eps_s:,.0f} episodes/s, measured); "
+            n = state.episodes_done
+            print(f"trained {config.reward!r}: {n:,} episode{'' if n == 1 else 's'} in "
+                  f"{format_duration(state.wall_time_s)} ({format_rate(eps_s)} episodes/s, "
+                  "measured); "
                   f"peak memory {info['peak_rss_mb']:.0f} MiB -> {Path(folder.path)}")
             for name, cells in paths.items():
                 print(f"  greedy path from {name:>9} {tuple(cells[0])}: "
@@ -773,7 +776,7 @@ def cmd_evaluate(args) -> int:
     from fluxpilot.env.dynamics import SamplingDynamics
     from fluxpilot.experiments.budget import evaluation_batch, evaluation_bytes, require_memory
     from fluxpilot.experiments.evaluation import evaluate
-    from fluxpilot.experiments.progress import Progress, ReportingPolicy
+    from fluxpilot.experiments.progress import FIRST_BATCH_NOTE, Progress, ReportingPolicy
 
     resolved = resolve_policy_arg(args.policy, args.scenario)
     s = resolved.scenario
@@ -798,7 +801,7 @@ def cmd_evaluate(args) -> int:
     # a bar on stderr once the work has run EVALUATION_BAR_DELAY_S: how long it takes
     # depends on the policy (a planner), the belief and --exact, not on the counts alone
     bar = Progress(steps, desc="evaluate", unit="steps", enabled=not args.quiet,
-                   delay=EVALUATION_BAR_DELAY_S)
+                   delay=EVALUATION_BAR_DELAY_S, waiting=FIRST_BATCH_NOTE)
     try:
         res = evaluate(ReportingPolicy(policy, bar), dyn, start, flights=flights, flux=flux,
                        rng=np.random.default_rng(args.seed), start_name=name,
@@ -818,7 +821,8 @@ def cmd_evaluate(args) -> int:
         return 0
     c = res.crps_summary
     truth = ("drawn from the prior" if flux == "prior" else f"{flux:g} mg m^-2 s^-1")
-    print(f"policy {res.policy} from {where}: {flights} flights, true flux "
+    print(f"policy {res.policy} from {where}: {flights} flight{'' if flights == 1 else 's'}, "
+          "true flux "
           f"{truth}, scenario {s.name}")
 
     def fx(v: float, decimals: int = 3) -> str:

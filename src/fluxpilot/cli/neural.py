@@ -131,7 +131,8 @@ def cmd_train_neural(args) -> int:
     from fluxpilot.config.toml import load_scenario
     from fluxpilot.experiments.neural import (agent_module, default_episodes,
                                               open_neural_training, run_neural_training)
-    from fluxpilot.experiments.progress import Progress, format_duration
+    from fluxpilot.experiments.progress import (FIRST_BATCH_NOTE, Progress, format_duration,
+                                                format_rate)
     from fluxpilot.experiments.runs import RunFolder
     from fluxpilot.experiments.signals import StopRequest, stop_on_signals
 
@@ -185,7 +186,7 @@ def cmd_train_neural(args) -> int:
             _require_training_memory(agent, config, scenario)
         done0 = 0 if state is None else state.episodes_done
         bar = Progress(config.episodes, desc=f"train {agent} {config.reward}", unit="ep",
-                       start=done0, enabled=not args.quiet)
+                       start=done0, enabled=not args.quiet, waiting=FIRST_BATCH_NOTE)
         try:
             state, info = run_neural_training(folder, agent, scenario, config, state,
                                               progress=bar,
@@ -205,8 +206,9 @@ def cmd_train_neural(args) -> int:
         return 0
     eps_s = info["episodes_per_s"] or 0.0
     print(f"trained {agent} {config.reward!r} ({config.encoder} encoder, {config.network} "
-          f"{'x'.join(map(str, config.hidden))}): {state.episodes_done:,} episodes in "
-          f"{format_duration(state.wall_time_s)} ({eps_s:,.0f} episodes/s, measured, "
+          f"{'x'.join(map(str, config.hidden))}): {state.episodes_done:,} "
+          f"episode{'' if state.episodes_done == 1 else 's'} in "
+          f"{format_duration(state.wall_time_s)} ({format_rate(eps_s)} episodes/s, measured, "
           f"{info['versions']['torch_threads']} torch thread(s)); peak memory "
           f"{info['peak_rss_mb']:.0f} MiB -> {Path(folder.path)}")
     for name, cells in paths.items():

@@ -36,7 +36,7 @@ from fluxpilot.config.scenario import Scenario
 from fluxpilot.errors import FluxpilotError, InputFileError, is_number, out_of_memory, quote
 from fluxpilot.experiments.progress import Progress
 from fluxpilot.experiments.runs import (RUN_FORMAT, RunFolder, _check_sha, _folder_scenario,
-                                        _new_run_id, _rng_from, check_agent, check_format,
+                                        _new_run_id, _nothing_to_resume, _rng_from, check_agent, check_format,
                                         check_registered_reward,
                                         check_complete_episodes, other_checkpoint,
                                         other_study_training, peak_rss_mb, refuse_complete,
@@ -467,10 +467,7 @@ def open_neural_training(folder: RunFolder, agent: str, *, scenario: Scenario | 
         # an unreadable run.json beside a checkpoint: the checkpoint records the settings
         if (not contents.exists or "scenario.toml" not in contents.ours
                 or (info is None and not contents.has_checkpoint)):
-            held = f" ({contents.describe()})" if contents.exists and not contents.empty else ""
-            raise InputFileError(f"{folder.path}: nothing to resume (it needs scenario.toml and "
-                                 f"a readable run.json or checkpoint.npz){held}; run the same "
-                                 "command without --resume to start the training")
+            raise InputFileError(_nothing_to_resume(folder, contents))
         scen = _folder_scenario(folder, info)
         if info is not None and contents.complete and info.get("status") == "complete":
             cfg = folder_config(agent, info.get("config"), str(folder.file("run.json")), scen)

@@ -5,10 +5,19 @@ from __future__ import annotations
 import os
 import shutil
 import sys
+import threading
 import time
 from typing import TextIO
 
-__all__ = ["Progress", "ReportingPolicy", "format_duration", "format_rate", "timings_line"]
+__all__ = ["FIRST_BATCH_NOTE", "Progress", "ReportingPolicy", "format_duration", "format_rate", "timings_line"]
+
+FIRST_BATCH_NOTE = ("the first batch is still running (on a first run after an install, the "
+                    "numerical kernels compile in it: a minute or two)")
+"""A long command's ``waiting`` note (:class:`Progress`)."""
+
+WAITING_NOTE_S = 5.0
+"""Seconds (or the bar's ``delay``, where longer) after which a bar given ``waiting`` says so
+if no unit of work has been reported yet."""
 
 
 def format_duration(seconds: float) -> str:
@@ -60,12 +69,15 @@ class Progress:
     and at the end. Extra fields (epsilon, mean
     reward, ...) are passed to :meth:`update` as keywords and printed as ``key value``.
     With ``delay`` nothing is printed until the work has run that many seconds (work whose
-    length is not known beforehand shows a bar only when it is long).
+    length is not known beforehand shows a bar only when it is long). With ``waiting``, that
+    text is printed once, after :data:`WAITING_NOTE_S` (or ``delay``) seconds, where no
+    :meth:`update` has come by then: a first run compiles the kernels inside the first unit
+    of work, and a survey's evaluation had sat silent for over 100 s.
     """
 
     def __init__(self, total: int, *, desc: str, unit: str = "it", stream: TextIO | None = None,
                  interval: float | None = None, start: int = 0, enabled: bool = True,
-                 delay: float = 0.0):
+                 delay: float = 0.0, waiting: str | None = None):
         self.total = max(int(total), 1)
         self.desc = desc
         self.unit = unit
@@ -85,6 +97,26 @@ class Progress:
         self.done = int(start)
         self._first: tuple[float, int] | None = None   # (time, count) of the first update
         self._open = False
+        self._lock = threading.RLock()         # the waiting note's thread writes too
+        self._timer = None
+        if enabled and waiting:
+            self._timer = threading.Timer(max(self.delay, WAITING_NOTE_S), self._waiting,
+                                          args=(waiting,))
+            self._timer.daemon = True
+            self._timer.start()
+
+    def _waiting(self, note: str) -> None:
+        """Print ``note`` where no update has come yet (the timer's thread)."""
+        with self._lock:
+            if self._first is not None or not self.enabled or self._timer is None:
+                return
+            text = f"{self.desc}: {note}"
+            if self.tty:
+                columns = max(shutil.get_terminal_size((80, 24)).columns - 1, 1)
+                self._write("\r" + text[:columns] + "\x1b[K")
+                self._open = True
+            else:
+                self._write(text + "\n")
 
     def rate(self, now: float | None = None) -> float:
         """Units per second since the first update: the time before it (imports, loading
@@ -146,23 +178,28 @@ class Progress:
 
     def close(self, message: str | None = None) -> None:
         """End the bar's line; print ``message`` if given."""
-        if not self.enabled:
-            return
-        if self._open:
-            self._write("\n")
-            self._open = False
-        if message:
-            self._write(message + "\n")
+        with self._lock:
+            if self._timer is not None:
+                self._timer.cancel()
+                self._timer = None
+            if not self.enabled:
+                return
+            if self._open:
+                self._write("\n")
+                self._open = False
+            if message:
+                self._write(message + "\n")
 
     def _write(self, text: str) -> None:
         """Write to the stream; where it cannot take it (a pipe whose reader left, a full
         disk), the bar goes quiet and the work goes on: a progress line is never worth the
         training it reports on (a broken pipe had stopped one midway)."""
-        try:
-            self.stream.write(text)
-            self.stream.flush()
-        except (OSError, ValueError, AttributeError):
-            self.enabled = False
+        with self._lock:
+            try:
+                self.stream.write(text)
+                self.stream.flush()
+            except (OSError, ValueError, AttributeError):
+                self.enabled = False
 
 
 class ReportingPolicy:

@@ -314,6 +314,9 @@ class FolderContents:
 
     def describe(self) -> str:
         """E.g. ``an interrupted training (12,000 episodes, a checkpoint)``."""
+        if not self.ours:
+            shown = ", ".join(self.foreign[:3]) + (", ..." if len(self.foreign) > 3 else "")
+            return f"only files that are not a run's: {shown}"
         st = self.status
         what = {"running": "a training that was stopped without a word (status running: "
                            "killed, or its machine went down)",
@@ -327,6 +330,15 @@ class FolderContents:
             parts.append(f"{done:,} episodes")
         parts.append("a checkpoint" if self.has_checkpoint else "no checkpoint")
         return f"{what} ({', '.join(parts)})"
+
+
+def _nothing_to_resume(folder: "RunFolder", contents: FolderContents) -> str:
+    """The refusal of a --resume where the folder holds no run's scenario.toml."""
+    held = (f", and it holds {contents.describe()}" if contents.exists and not contents.empty
+            else "")
+    return (f"{folder.path}: nothing to resume: it needs a run's scenario.toml and a readable "
+            f"run.json or checkpoint.npz{held}; run the same command without --resume to "
+            "start the training")
 
 
 class RunFolder:
@@ -1043,10 +1055,7 @@ def open_training(folder: RunFolder, *, scenario: Scenario | None = None,
                                  note=f"{folder.path}: training is already complete; nothing "
                                       "to resume")
         if not contents.exists or contents.empty or "scenario.toml" not in contents.ours:
-            held = f" ({contents.describe()})" if contents.exists and not contents.empty else ""
-            raise InputFileError(f"{folder.path}: nothing to resume (it needs scenario.toml "
-                                 f"and a readable run.json or checkpoint.npz){held}; run the "
-                                 "same command without --resume to start the training")
+            raise InputFileError(_nothing_to_resume(folder, contents))
         scen = _folder_scenario(folder, info)
         run_id = info.get("run_id") if info else None
         if contents.has_checkpoint:
