@@ -504,6 +504,61 @@ def test_ulog_gas_before_the_first_fix_is_left_out(tmp_path, flight):
     # no land detector: the ground readings stay (heights 0), the one without a fix goes
     assert len(log) == len(flight) + GROUND_READINGS
     assert log.line[0] == 2
+    # and is told of: the log has no land detector to put it on the ground
+    assert log.unfixed == (1, 0) and "1 before sensor_gas sample 2 (the first with a " \
+        "position)" in log.describe_left_out()
+
+
+def test_ulog_samples_in_flight_past_the_last_fix_are_left_out_with_a_warning(tmp_path,
+                                                                              flight):
+    # a GPS lost for the last third of a flight had cut the log short without a word:
+    # `next` put the drone at its last fix's cell, `infer` averaged 9 observations of 16
+    plain = formats.read_flight_log(write_ulog(tmp_path / "f.ulg", ulog_topics(flight)), SITE,
+                                    ULOG_OPTIONS)
+    assert plain.unfixed == (0, 0) and plain.describe_left_out() is None
+    topics = ulog_topics(flight)
+    fields, rows = topics["vehicle_global_position"]
+    cut = float(flight.time_s[47])
+    topics["vehicle_global_position"] = (fields, [r for r in rows if r[0] <= _us(cut)])
+    p = write_ulog(tmp_path / "lost.ulg", topics)
+    log = formats.read_flight_log(p, SITE, ULOG_OPTIONS)
+    assert len(log) == 48 and log.unfixed == (0, len(flight) - 48)
+    last = 48 + GROUND_READINGS
+    assert log.describe_left_out() == (
+        f"{p}: {len(flight) - 48} sensor_gas samples lie further than max_fix_gap_s outside "
+        "the position fixes, not on the ground as far as the log tells, and are left out for "
+        f"want of a position (a GPS lost?): {len(flight) - 48} after sensor_gas sample {last} "
+        "(the last)")
+    # those the land detector puts on the ground are not counted: landed 100 s after the cut
+    fields, rows = topics["vehicle_land_detected"]
+    topics["vehicle_land_detected"] = (fields, rows + [(_us(cut + 100.0), True)])
+    log = formats.read_flight_log(write_ulog(tmp_path / "landed.ulg", topics), SITE,
+                                  ULOG_OPTIONS)
+    flown = int(np.sum((flight.time_s > cut + 1.0) & (flight.time_s < cut + 100.0)))
+    assert 0 < flown < len(flight) - 48 and log.unfixed == (0, flown)
+
+
+def test_a_ulog_fix_without_finite_values_is_no_fix(tmp_path, flight):
+    # a NaN longitude, unwrapped, had carried into every later sample's, and the error named
+    # a sample whose own fixes were fine
+    ref = formats.read_flight_log(write_ulog(tmp_path / "f.ulg", ulog_topics(flight)), SITE,
+                                  ULOG_OPTIONS)
+    topics = ulog_topics(flight, home=False)
+    fields, rows = topics["vehicle_global_position"]
+    rows = [list(r) for r in rows]
+    rows[0][3] = np.nan                                  # the first fix's alt: no ground
+    for k, i in enumerate((100, 400, 900)):              # a lat, a lon, an alt in flight
+        rows[i][1 + k] = np.nan
+    topics["vehicle_global_position"] = (fields, [tuple(r) for r in rows])
+    log = formats.read_flight_log(write_ulog(tmp_path / "nan.ulg", topics), SITE, ULOG_OPTIONS)
+    assert len(log) == len(ref) and log.unfixed == (0, 0)
+    for f in ("x_m", "y_m", "z_m"):
+        np.testing.assert_allclose(getattr(log, f), getattr(ref, f), atol=1e-4)
+    topics["vehicle_global_position"] = (fields, [(r[0], np.nan, *r[2:]) for r in rows])
+    with pytest.raises(InputFileError, match=r"vehicle_global_position needs at least two fixes "
+                       r"with finite lat, lon and alt and increasing timestamps \(it has 0 of "
+                       rf"{len(rows)}\)"):
+        formats.read_flight_log(write_ulog(tmp_path / "none.ulg", topics), SITE, ULOG_OPTIONS)
 
 
 def test_a_bad_ulog_value_names_the_sample_and_its_time(tmp_path, flight):
@@ -916,3 +971,12 @@ def test_a_gasflux_column_spelt_another_way_is_named_not_left_out(tmp_path, flig
     for field in ("wind_speed_m_s", "wind_direction_deg", "temperature_c", "pressure_hpa",
                   "time_s"):
         np.testing.assert_array_equal(getattr(named, field), getattr(ref, field))
+    # and the advice's other way, the column left out, is taken (time_column = "" had been
+    # refused as no name)
+    m = tmp_path / "m.toml"
+    m.write_text(f'[log]\n{key} = ""\n')
+    left = formats.read_flight_log(p, SITE, formats.load_log_options(m))
+    ours = {"wind_speed_column": "wind_speed_m_s", "wind_dir_column": "wind_direction_deg",
+            "temperature_column": "temperature_c", "pressure_column": "pressure_hpa",
+            "time_column": "time_s"}[key]
+    assert getattr(left, ours) is None and len(left) == len(ref)

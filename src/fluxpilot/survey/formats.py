@@ -34,7 +34,9 @@ Formats (:data:`FORMATS`)
     ``alt`` minus the ground's altitude: ``ground_alt_m`` when given, else the log's
     ``home_position.alt`` (the take-off point), else the first position fix's (an error
     when PX4's land detector says that fix was taken in the air). Gas samples
-    before the first or after the last position fix are left out (they have no position);
+    before the first or after the last position fix are left out (they have no position),
+    with a warning for those more than ``max_fix_gap_s`` from the fixes and not on the ground
+    (:attr:`~fluxpilot.survey.logs.FlightLog.unfixed`: a GPS lost for the end of a flight);
     so are those taken on the ground (PX4's ``vehicle_land_detected.landed``, when logged);
     one between two fixes further apart than ``max_fix_gap_s`` (1 s) is an error. When the
     log has PX4's ``wind`` estimate (``wind_estimate`` before PX4 1.14; ``windspeed_north``,
@@ -189,8 +191,8 @@ class LogOptions:
 
 
 # the names that may be "": the log is read without that column or topic
-_MAY_BE_EMPTY = ("wind_topic", "wind_speed_column", "wind_dir_column", "temperature_column",
-                 "pressure_column")
+_MAY_BE_EMPTY = ("wind_topic", "time_column", "wind_speed_column", "wind_dir_column",
+                 "temperature_column", "pressure_column")
 
 
 def _name_ok(v: str, key: str) -> bool:
@@ -556,13 +558,21 @@ def parse_ulog(raw: bytes, scenario: Scenario, options: LogOptions, *, name: str
         if f not in pos.data:
             raise InputFileError(f"{name}: topic {o.position_topic} has no field {f}; a "
                                  "position topic needs lat, lon (degrees) and alt (m)")
-    t_pos = pos.data["timestamp"].astype(np.float64) / 1e6
+    # a fix without a finite lat, lon and alt is no fix: the samples around it are placed
+    # by the fixes either side, as across any gap (a NaN lon had carried, unwrapped, into
+    # every later sample's longitude, and the error named a sample whose fixes were fine)
+    fixed = np.isfinite(pos.data["lat"]) & np.isfinite(pos.data["lon"]) & np.isfinite(
+        pos.data["alt"])
+    fix = {k: pos.data[k][fixed].astype(np.float64) for k in ("timestamp", "lat", "lon", "alt")}
+    t_pos = fix["timestamp"] / 1e6
     t_gas = gas.data["timestamp"].astype(np.float64) / 1e6
     if t_pos.size < 2 or np.any(np.diff(t_pos) <= 0):
-        bad = int(np.argmax(np.diff(t_pos) <= 0)) + 2 if t_pos.size >= 2 else 1
+        bad = (int(np.flatnonzero(fixed)[np.argmax(np.diff(t_pos) <= 0) + 1]) + 1
+               if t_pos.size >= 2 else None)
         raise InputFileError(f"{name}: {o.position_topic} needs at least two fixes with "
-                             f"increasing timestamps (sample {bad} is not after the one "
-                             "before it)")
+                             "finite lat, lon and alt and increasing timestamps "
+                             + (f"(sample {bad} is not after the one before it)" if bad else
+                                f"(it has {t_pos.size} of {fixed.size})"))
 
     # gas samples with a position: inside the fixes' time span, not in a long gap
     kept = np.flatnonzero((t_gas >= t_pos[0]) & (t_gas <= t_pos[-1]))
@@ -570,6 +580,11 @@ def parse_ulog(raw: bytes, scenario: Scenario, options: LogOptions, *, name: str
         raise InputFileError(f"{name}: no {topic} sample falls within the {o.position_topic} "
                              f"fixes ({t_pos[0]:.3f} s to {t_pos[-1]:.3f} s since boot); the "
                              f"gas samples run from {t_gas.min():.3f} s to {t_gas.max():.3f} s")
+    # those taken in flight well beyond the fixes: told, not dropped without a word
+    outside = np.flatnonzero((t_gas < t_pos[0] - o.max_fix_gap_s)
+                             | (t_gas > t_pos[-1] + o.max_fix_gap_s))
+    away = outside[_airborne(ulog, t_gas[outside])]
+    unfixed = (int(np.sum(t_gas[away] < t_pos[0])), int(np.sum(t_gas[away] > t_pos[-1])))
     flying = _airborne(ulog, t_gas[kept])
     if not flying.any():
         raise InputFileError(f"{name}: every {topic} sample with a position was taken on the "
@@ -586,11 +601,11 @@ def parse_ulog(raw: bytes, scenario: Scenario, options: LogOptions, *, name: str
                              f"no position: {o.position_topic} has no fix from "
                              f"{t_pos[after[r] - 1]:.3f} s to {t_pos[after[r]]:.3f} s, longer "
                              f"than max_fix_gap_s = {o.max_fix_gap_s:g} s")
-    lat = np.interp(t, t_pos, pos.data["lat"].astype(np.float64))
-    lon_unwrapped = np.unwrap(pos.data["lon"].astype(np.float64), period=360.0)
+    lat = np.interp(t, t_pos, fix["lat"])
+    lon_unwrapped = np.unwrap(fix["lon"], period=360.0)
     lon = (np.interp(t, t_pos, lon_unwrapped) + 180.0) % 360.0 - 180.0
-    ground = _ground_alt_m(ulog, pos, o, name)
-    height = np.interp(t, t_pos, pos.data["alt"].astype(np.float64)) - ground
+    ground = _ground_alt_m(ulog, t_pos[0], fix["alt"][0], o, name)
+    height = np.interp(t, t_pos, fix["alt"]) - ground
 
     columns = {"time": f"{topic}.timestamp", "lat": f"{o.position_topic}.lat",
                "lon": f"{o.position_topic}.lon",
@@ -611,7 +626,7 @@ def parse_ulog(raw: bytes, scenario: Scenario, options: LogOptions, *, name: str
     # the table's line L (its header is line 1) is the gas sample kept[L - 2]; the reader
     # may have left out the flight to and from the grid at either end
     return dataclasses.replace(log, line=kept.astype(np.int64)[log.line - 2] + 1,
-                               line_name=f"{topic} sample")
+                               line_name=f"{topic} sample", unfixed=unfixed)
 
 
 def _dataset(ulog, topic: str, name: str):
@@ -648,17 +663,18 @@ def _airborne(ulog, t: np.ndarray) -> np.ndarray:
     return (last < 0) | (landed[np.maximum(last, 0)] == 0)
 
 
-def _ground_alt_m(ulog, pos, options: LogOptions, name: str) -> float:
+def _ground_alt_m(ulog, t0: float, alt0: float, options: LogOptions, name: str) -> float:
     """The ground's altitude (m above mean sea level): ``ground_alt_m``, else the take-off
-    point (``home_position.alt``), else the first fix's, unless PX4's land detector says
-    that fix was taken in the air (then the heights cannot be told: an error)."""
+    point (``home_position.alt``), else the first fix's (``alt0`` m at ``t0`` s since
+    boot), unless PX4's land detector says that fix was taken in the air (then the heights
+    cannot be told: an error)."""
     if options.ground_alt_m is not None:
         return options.ground_alt_m
     with contextlib.suppress(KeyError, IndexError, ValueError):
         home = ulog.get_dataset("home_position").data["alt"]
         if home.size and math.isfinite(float(home[0])):
             return float(home[0])
-    t0 = float(pos.data["timestamp"][0]) / 1e6
+    t0 = float(t0)
     detector = _land_detector(ulog)
     if detector is not None:
         tl, landed = detector
@@ -670,8 +686,7 @@ def _ground_alt_m(ulog, pos, options: LogOptions, name: str) -> float:
                 f"(t = {t0:.3f} s) was taken in the air (vehicle_land_detected), so the "
                 "ground's altitude is unknown and with it every reading's height: give "
                 "[log] ground_alt_m, the take-off point's altitude above sea level in m")
-    first = float(pos.data["alt"][0])
-    return first if math.isfinite(first) else 0.0
+    return float(alt0)
 
 
 WIND_GAP_S = 10.0

@@ -208,6 +208,10 @@ class FlightLog:
         The file's last line, left out for having no line end: a log still being written
         (``next`` reads one in flight) or copied part-way ends in a line cut short, whose
         last number may be cut (608.8192 read as 60).
+    unfixed : (int, int)
+        A ULog's gas samples more than ``max_fix_gap_s`` before its first position fix and
+        after its last, and not on the ground as far as its land detector tells, which the
+        reader left out for having no position (a GPS lost for the end of a flight).
     """
 
     x_m: np.ndarray
@@ -227,6 +231,7 @@ class FlightLog:
     geographic: bool = False
     left_out: tuple[int, int] = (0, 0)
     cut_line: int | None = None
+    unfixed: tuple[int, int] = (0, 0)
 
     def __post_init__(self):
         # the readers check every cell with its line; a log built in code gets the same
@@ -275,8 +280,8 @@ class FlightLog:
 
     def describe_left_out(self) -> str | None:
         """The readings left out at the log's ends, in words for a warning: those off the
-        grid (:attr:`left_out`) and a last line without a line end (:attr:`cut_line`);
-        ``None`` where there were none."""
+        grid (:attr:`left_out`), a last line without a line end (:attr:`cut_line`) and
+        samples without a position fix (:attr:`unfixed`); ``None`` where there were none."""
         said = []
         if self.cut_line is not None:
             said.append(f"{self.name}, line {self.cut_line}: has no line end, as a line still "
@@ -293,6 +298,21 @@ class FlightLog:
             said.append(f"{self.name}: {n} reading{'s' if n > 1 else ''} off the grid "
                         f"{'are' if n > 1 else 'is'} left out as the "
                         f"flight to and from the launch point: {' and '.join(parts)}")
+        before, after = self.unfixed
+        if before or after:
+            # a GPS lost for the flight's end had cut it short without a word: `next` put
+            # the drone at its last fix's cell, and `infer` averaged 9 observations of 16
+            on = ((f"{self.line_name} {int(self.line[0])}",
+                   f"{self.line_name} {int(self.line[-1])}")
+                  if self.line is not None else ("the first reading kept", "the last"))
+            parts = ([f"{before} before {on[0]} (the first with a position)"] if before
+                     else []) + ([f"{after} after {on[1]} (the last)"] if after else [])
+            n = before + after
+            said.append(f"{self.name}: {n} {self.line_name}{'s' if n > 1 else ''} "
+                        f"{'lie' if n > 1 else 'lies'} further than max_fix_gap_s outside the "
+                        f"position fixes, not on the ground as far as the log tells, and "
+                        f"{'are' if n > 1 else 'is'} left out for want of a position (a GPS "
+                        f"lost?): {' and '.join(parts)}")
         return "; ".join(said) or None
 
 
@@ -1892,7 +1912,7 @@ def shift_for_lag(log: FlightLog, lag_s: float) -> FlightLog:
     return FlightLog(at(log.x_m), at(log.y_m), at(log.z_m), sel["co2_ppm"], sel["time_s"],
                      sel["sigma_ppm"], sel["line"], log.name, at(log.wind_speed_m_s), direction,
                      at(log.temperature_c), at(log.pressure_hpa), log.line_name,
-                     log.log_format, log.geographic, log.left_out, log.cut_line)
+                     log.log_format, log.geographic, log.left_out, log.cut_line, log.unfixed)
 
 
 def no_stability_class(weather) -> str:
