@@ -80,6 +80,11 @@ def test_an_inflation_that_does_not_spend_the_update_is_warned_of():
         scenario_from_mapping({"assimilation": {"inflation": 1.0}})
     import warnings
 
+    # a file refused for another key gives its error alone (a warning had come before it)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(ScenarioError, match="grid.nx"):
+            scenario_from_mapping({"assimilation": {"inflation": 1}, "grid": {"nx": 10 ** 30}})
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         for kwargs in ({}, {"inflation": 4.0}, {"iterations": 2, "inflation": 2.0},

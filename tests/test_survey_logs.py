@@ -156,6 +156,13 @@ def test_lat_lon_outside_the_domain(tmp_path):
     assert "0 <= x < 1000" in msg and "comes after line 2, on the grid" in msg
     msg = _error(tmp_path, "lat,lon,alt_m,co2_ppm\n59.95,10.80,10,500\n", scenario=SITE)
     assert "line 2" in msg and "outside the domain" in msg and "comes after" not in msg
+    # no reading on the grid at all: said, as is what --trim-off-grid can do with it
+    assert msg.endswith("; no reading of the log lies on the grid (a drone still on its way in "
+                        "has none yet): check the site's origin and rotation and the "
+                        "scenario's grid")
+    text = "lat,lon,alt_m,co2_ppm\n59.95,10.80,10,500\n"
+    with pytest.raises(InputFileError, match="lies on the grid, so --trim-off-grid leaves none "):
+        fieldlog.parse_log(text, SITE, trim_off_grid=True)
 
 
 def test_the_flight_to_and_from_the_launch_point_is_left_out(tmp_path):

@@ -13,6 +13,7 @@ import math
 import os
 import re
 import tomllib
+import warnings
 from dataclasses import fields, replace
 from pathlib import Path
 from typing import Any, Mapping
@@ -107,7 +108,20 @@ def scenario_from_mapping(data: Mapping[str, Any], base: Scenario = PAPER) -> Sc
 
     ``prior.mode`` may replace ``prior.geometric_sd``. Unknown keys are rejected with a
     did-you-mean suggestion. Numpy numbers are taken as Python's (:func:`plain_values`).
+    A section's warning (an inflation that does not spend the update) is given once the
+    whole scenario is valid: a file refused for another key gives its error alone, not a
+    warning before it.
     """
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        scenario = _scenario_from_mapping(data, base)
+    for w in caught:
+        warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
+    return scenario
+
+
+def _scenario_from_mapping(data: Mapping[str, Any], base: Scenario) -> Scenario:
+    """:func:`scenario_from_mapping`, its warnings given as they come."""
     if not isinstance(data, Mapping):
         raise ScenarioError("", data, "a scenario must be a table of tables")
     data = plain_values(data)

@@ -1389,13 +1389,16 @@ def parse_log(text: str, scenario: Scenario, *, name: str = "<flight log>",
         off = np.array([0 if first > 0 else last + 1])
     if off.size:
         r = int(off[0])
+        # a log in grid metres has no origin or rotation to get wrong
+        check = ("the site's origin and rotation" if degrees else "the log's x_m and y_m")
         if not inside.any():
-            why = ""
+            why = (f"; no reading of the log lies on the grid"
+                   + (", so --trim-off-grid leaves none" if trim_off_grid else "")
+                   + f" (a drone still on its way in has none yet): check {check} and the "
+                   "scenario's grid")
         elif ends:
             sides = ([f"before line {int(lines[first])}, the first on it"] if first else []) + \
                     ([f"after line {int(lines[last])}, the last"] if last < n - 1 else [])
-            # a log in grid metres has no origin or rotation to get wrong
-            check = ("the site's origin and rotation" if degrees else "the log's x_m and y_m")
             why = (f"; the readings off the grid all come {' and '.join(sides)}, as the flight "
                    f"to and from a launch point off the grid would: check {check} and the "
                    "scenario's grid, and if that is what they are, leave them out with "
