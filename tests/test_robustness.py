@@ -1227,7 +1227,7 @@ def test_a_slow_progress_shows_its_rate_in_two_digits(monkeypatch):
     assert "0.2 rows/s" in stream.getvalue() and "ETA 2:15" in stream.getvalue()
 
 
-def test_a_first_batch_that_is_long_in_coming_is_said_once(monkeypatch):
+def test_a_first_batch_that_is_long_in_coming_is_said_once(monkeypatch, tmp_path):
     # a survey evaluation on a fresh kernel cache had printed nothing for over 100 s: the
     # kernels compile inside its first step, before the bar's first update
     import threading
@@ -1248,13 +1248,25 @@ def test_a_first_batch_that_is_long_in_coming_is_said_once(monkeypatch):
     bar.update(10)
     bar.close()
     assert stream.getvalue().count("\n") == 2 and "10/10 steps" in stream.getvalue()
-    # said only where no update has come, and never after the bar is closed
+    # said only where no update has come, and never after the bar is closed, whose timer
+    # ends with it
     for came in (True, False):
         stream = io.StringIO()
         bar = progress.Progress(10, desc="x", stream=stream, interval=0.0, waiting="late")
+        timer = bar._timer
         bar.update(1) if came else bar.close()
         time.sleep(0.2)
         assert "late" not in stream.getvalue()
+        bar.close()
+        timer.join(1.0)
+        assert not timer.is_alive()
+    monkeypatch.setattr(progress, "WAITING_NOTE_S", 60.0)
+    bar = progress.Progress(10, desc="x", stream=io.StringIO(), waiting="late")
+    timer = bar._timer
+    bar.close()
+    timer.join(1.0)
+    assert not timer.is_alive()                 # cancelled, not left to wait its minute
+    monkeypatch.setattr(progress, "WAITING_NOTE_S", 0.05)
     # evaluate and train give it (the first step held back)
     from fluxpilot.agents import baselines
 
@@ -1272,7 +1284,26 @@ def test_a_first_batch_that_is_long_in_coming_is_said_once(monkeypatch):
     monkeypatch.setattr(sys, "stderr", said)
     assert main(["evaluate", "grid", "--start", "upwind", "--flights", "4"]) == 0
     assert said.getvalue().startswith("evaluate: the first batch is still running")
-    assert threading.active_count() < 50                # each bar's timer is gone
+    # and train, each agent: its first batch held back the same way
+    from fluxpilot.env.dynamics import SamplingDynamics
+
+    reset = SamplingDynamics.reset
+
+    def slow_reset(self, *args, **kwargs):
+        time.sleep(held.pop() if held else 0.0)
+        return reset(self, *args, **kwargs)
+
+    monkeypatch.setattr(SamplingDynamics, "reset", slow_reset)
+    for agent, flags in (("qlearning", ["--episodes", "1", "--batch", "1"]),
+                         ("ppo", ["--episodes", "512", "--flights", "256"])):
+        held[:] = [0.3]
+        said.seek(0)
+        said.truncate()
+        assert main(["train", "--agent", agent, "--reward", "kl", *flags, "--out",
+                     str(tmp_path / agent)]) == 0, said.getvalue()
+        assert said.getvalue().startswith("train ") and "the first batch is still running " \
+            "(on a first run after an install" in said.getvalue().splitlines()[0]
+    assert not [t for t in threading.enumerate() if isinstance(t, threading.Timer)]
 
 
 def test_dash_is_stdin_for_logs_and_stdout_for_out(monkeypatch, tmp_path):

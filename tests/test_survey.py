@@ -942,6 +942,40 @@ def test_one_candidate_cell_is_never_barely_constrained(tmp_path):
     assert not any("barely constrained" in w for w in res.warnings), res.warnings
 
 
+def test_a_survey_log_of_one_cell_or_far_from_the_prior_says_the_prior_picked_the_cell(
+        tmp_path):
+    # a flux 1e4 times the prior's: infotaxis-hop hovered at its start for the whole flight
+    # (halving the flux's variance beat any move), and infer gave (8, 1) P 0.999 for the
+    # true (5, 5) and a flux of 76,603 for 1e6, 76,599 to 76,607, without a word
+    from fluxpilot.cli.main import main
+    from fluxpilot.config import scenario_from_mapping
+    from fluxpilot.config.toml import scenario_to_toml
+    from fluxpilot.survey.infer import infer_location
+
+    mid = scenario_from_mapping({"name": "mid", "source": {"location": "unknown"},
+                                 "evaluation": {"source_cells": [[5, 5]]}})
+    f = tmp_path / "mid.toml"
+    f.write_text(scenario_to_toml(mid))
+
+    def warnings_of(policy, flux):
+        log = tmp_path / f"{policy}.csv"
+        assert main(["simulate", policy, "--start", "downwind", "--scenario", str(f), "--flux",
+                     str(flux), "--out", str(log), "--force"]) == 0
+        obs = fieldlog.group_readings(fieldlog.parse_log(log.read_text(), mid), mid)
+        res = infer_location(obs, mid)
+        return res, [w for w in res.warnings if "one cell" in w or "prior sds" in w]
+
+    res, said = warnings_of("infotaxis-hop", 1e6)
+    assert res.top(1)[0][0] != (5, 5) and len(said) == 2, res.warnings
+    assert said[0].startswith("every observation was taken at one cell, (9, 0): readings at "
+                              "one cell fit a source at any candidate with some flux")
+    z = (math.log(res.flux.median) - mid.prior.log_mean) / mid.prior.log_sd
+    assert said[1].startswith(f"the flux's posterior median, {res.flux.median:.4g} mg m^-2 "
+                              f"s^-1, lies {z:.1f} prior sds above the prior median, 100: ")
+    # a flight over the grid at a flux the prior allows: neither
+    assert warnings_of("grid", 250)[1] == []
+
+
 @pytest.mark.parametrize("flux, warned", [(0.01, True), (500.0, False)])
 def test_a_survey_log_that_leaves_the_flux_at_its_prior_says_so(tmp_path, flux, warned):
     # at an unknown cell only the location's entropy was checked: a log that saw no plume

@@ -505,8 +505,13 @@ def test_ulog_gas_before_the_first_fix_is_left_out(tmp_path, flight):
     assert len(log) == len(flight) + GROUND_READINGS
     assert log.line[0] == 2
     # and is told of: the log has no land detector to put it on the ground
-    assert log.unfixed == (1, 0) and "1 before sensor_gas sample 2 (the first with a " \
-        "position)" in log.describe_left_out()
+    assert log.unfixed == (1, 0) and log.describe_left_out().endswith(": 1 before the first fix")
+    # where the land detector's first say is "landed", one before it is on the ground too
+    topics = ulog_topics(flight)
+    fields, rows = topics["sensor_gas"]
+    topics["sensor_gas"] = (fields, [(_us(-30.0), 400.0, 1.9)] + rows)
+    log = formats.read_flight_log(write_ulog(tmp_path / "g.ulg", topics), SITE, ULOG_OPTIONS)
+    assert log.unfixed == (0, 0) and log.describe_left_out() is None
 
 
 def test_ulog_samples_in_flight_past_the_last_fix_are_left_out_with_a_warning(tmp_path,
@@ -523,12 +528,10 @@ def test_ulog_samples_in_flight_past_the_last_fix_are_left_out_with_a_warning(tm
     p = write_ulog(tmp_path / "lost.ulg", topics)
     log = formats.read_flight_log(p, SITE, ULOG_OPTIONS)
     assert len(log) == 48 and log.unfixed == (0, len(flight) - 48)
-    last = 48 + GROUND_READINGS
     assert log.describe_left_out() == (
         f"{p}: {len(flight) - 48} sensor_gas samples lie further than max_fix_gap_s outside "
         "the position fixes, not on the ground as far as the log tells, and are left out for "
-        f"want of a position (a GPS lost?): {len(flight) - 48} after sensor_gas sample {last} "
-        "(the last)")
+        f"want of a position (a GPS lost?): {len(flight) - 48} after the last fix")
     # those the land detector puts on the ground are not counted: landed 100 s after the cut
     fields, rows = topics["vehicle_land_detected"]
     topics["vehicle_land_detected"] = (fields, rows + [(_us(cut + 100.0), True)])
@@ -554,6 +557,13 @@ def test_a_ulog_fix_without_finite_values_is_no_fix(tmp_path, flight):
     assert len(log) == len(ref) and log.unfixed == (0, 0)
     for f in ("x_m", "y_m", "z_m"):
         np.testing.assert_allclose(getattr(log, f), getattr(ref, f), atol=1e-4)
+    # a gap of fixes without a position: the log has fixes there, so not "no fix"
+    topics["vehicle_global_position"] = (fields, [
+        (r[0], r[1], r[2], np.nan, *r[4:]) if _us(100.0) <= r[0] <= _us(103.0) else tuple(r)
+        for r in rows[1:]])
+    with pytest.raises(InputFileError, match=r"no position: vehicle_global_position has no fix "
+                       r"with finite lat, lon and alt from 159\.500 s to 163\.500 s"):
+        formats.read_flight_log(write_ulog(tmp_path / "alt.ulg", topics), SITE, ULOG_OPTIONS)
     topics["vehicle_global_position"] = (fields, [(r[0], np.nan, *r[2:]) for r in rows])
     with pytest.raises(InputFileError, match=r"vehicle_global_position needs at least two fixes "
                        r"with finite lat, lon and alt and increasing timestamps \(it has 0 of "

@@ -647,10 +647,13 @@ def cmd_train(args) -> int:
                                        command=command_line, run_id=start.run_id, stop=stop)
         except TrainingInterrupted as exc:
             why = f"stopped by {stop.name}" if stop else "interrupted"
-            print(f"fluxpilot train: {why} after {exc.state.episodes_done:,} episodes; "
+            n = exc.state.episodes_done
+            print(f"fluxpilot train: {why} after {n:,} episode{'' if n == 1 else 's'}; "
                   f"checkpoint saved. Continue with: fluxpilot train --resume --out "
                   f"{folder.path}", file=sys.stderr)
             return stop.exit_status or 130
+        finally:
+            bar.close()     # where the training failed before taking it: no note after
         # the summary too is printed with the signals deferred: an interrupt now must not
         # report a complete training as interrupted
         paths = info["greedy_paths"]

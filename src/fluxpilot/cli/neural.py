@@ -195,10 +195,13 @@ def cmd_train_neural(args) -> int:
                                               stop=stop)
         except module.TrainingInterrupted as exc:
             why = f"stopped by {stop.name}" if stop else "interrupted"
-            print(f"fluxpilot train: {why} after {exc.state.episodes_done:,} episodes; "
+            n = exc.state.episodes_done
+            print(f"fluxpilot train: {why} after {n:,} episode{'' if n == 1 else 's'}; "
                   f"checkpoint saved. Continue with: fluxpilot train --agent {agent} --resume "
                   f"--out {folder.path}", file=sys.stderr)
             return stop.exit_status or 130
+        finally:
+            bar.close()     # where the training failed before taking it: no note after
     paths = info["greedy_paths"]
     if getattr(args, "json", False):
         print_json(training_json(folder.path, info, agent, trained=True,

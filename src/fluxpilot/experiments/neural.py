@@ -36,7 +36,7 @@ from fluxpilot.config.scenario import Scenario
 from fluxpilot.errors import FluxpilotError, InputFileError, is_number, out_of_memory, quote
 from fluxpilot.experiments.progress import Progress
 from fluxpilot.experiments.runs import (RUN_FORMAT, RunFolder, _check_sha, _folder_scenario,
-                                        _new_run_id, _nothing_to_resume, _rng_from, check_agent, check_format,
+                                        _new_run_id, _nothing_to_resume, rate_value, _rng_from, check_agent, check_format,
                                         check_registered_reward,
                                         check_complete_episodes, other_checkpoint,
                                         other_study_training, peak_rss_mb, refuse_complete,
@@ -603,7 +603,7 @@ def run_neural_training(folder: RunFolder, agent: str, scenario: Scenario, confi
                        arrays=arrays, extra=dict(
             header, finished=utc_now(), episodes_done=state.episodes_done,
             wall_time_s=round(state.wall_time_s, 3),
-            episodes_per_s=None if eps_s is None else round(eps_s, 1),
+            episodes_per_s=rate_value(eps_s),
             peak_rss_mb=round(peak_rss_mb(), 1), reward_scale=state.extra.get("reward_scale"),
             greedy_paths=_paths(agent, scenario, config, state)))
         folder.file("checkpoint.npz").unlink(missing_ok=True)

@@ -110,13 +110,9 @@ class Progress:
         with self._lock:
             if self._first is not None or not self.enabled or self._timer is None:
                 return
-            text = f"{self.desc}: {note}"
-            if self.tty:
-                columns = max(shutil.get_terminal_size((80, 24)).columns - 1, 1)
-                self._write("\r" + text[:columns] + "\x1b[K")
-                self._open = True
-            else:
-                self._write(text + "\n")
+            # a whole line, on a terminal too (cut to its width, it had lost its reason):
+            # the bar then begins below it
+            self._write(f"{self.desc}: {note}\n")
 
     def rate(self, now: float | None = None) -> float:
         """Units per second since the first update: the time before it (imports, loading

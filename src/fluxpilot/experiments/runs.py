@@ -332,6 +332,18 @@ class FolderContents:
         return f"{what} ({', '.join(parts)})"
 
 
+def rate_value(per_s: float | None) -> float | None:
+    """A rate (per second) as run.json keeps it: 0.1 per s from 10, three significant digits
+    below (a first run's training, its kernels compiling, had been kept as 0.0 episodes/s).
+
+    >>> rate_value(8328.44), rate_value(0.01934), rate_value(None)
+    (8328.4, 0.0193, None)
+    """
+    if per_s is None:
+        return None
+    return round(per_s, 1) if per_s >= 10 else float(f"{per_s:.3g}")
+
+
 def _nothing_to_resume(folder: "RunFolder", contents: FolderContents) -> str:
     """The refusal of a --resume where the folder holds no run's scenario.toml."""
     held = (f", and it holds {contents.describe()}" if contents.exists and not contents.empty
@@ -1289,7 +1301,7 @@ def run_training(folder: RunFolder, scenario: Scenario, config: QLearningConfig,
                                    arrays=arrays, extra=dict(
             header, finished=utc_now(), episodes_done=state.episodes_done,
             wall_time_s=round(state.wall_time_s, 3),
-            episodes_per_s=None if eps_s is None else round(eps_s, 1),
+            episodes_per_s=rate_value(eps_s),
             peak_rss_mb=round(peak_rss_mb(), 1), greedy_paths=paths))
         folder.file("checkpoint.npz").unlink(missing_ok=True)
     return state, info

@@ -597,10 +597,15 @@ def parse_ulog(raw: bytes, scenario: Scenario, options: LogOptions, *, name: str
     long_gap = (gap > o.max_fix_gap_s) & (t != t_pos[after]) & (t != t_pos[after - 1])
     if long_gap.any():
         r = int(np.argmax(long_gap))
+        a, b = t_pos[after[r] - 1], t_pos[after[r]]
+        t_all = pos.data["timestamp"].astype(np.float64) / 1e6
+        # the log has messages there, but without a position: said, not "no fix"
+        finite = (" with finite lat, lon and alt"
+                  if np.any(~fixed & (t_all > a) & (t_all < b)) else "")
         raise InputFileError(f"{name}, {topic} sample {int(kept[r]) + 1} (t = {t[r]:.3f} s): "
-                             f"no position: {o.position_topic} has no fix from "
-                             f"{t_pos[after[r] - 1]:.3f} s to {t_pos[after[r]]:.3f} s, longer "
-                             f"than max_fix_gap_s = {o.max_fix_gap_s:g} s")
+                             f"no position: {o.position_topic} has no fix{finite} from "
+                             f"{a:.3f} s to {b:.3f} s, longer than max_fix_gap_s = "
+                             f"{o.max_fix_gap_s:g} s")
     lat = np.interp(t, t_pos, fix["lat"])
     lon_unwrapped = np.unwrap(fix["lon"], period=360.0)
     lon = (np.interp(t, t_pos, lon_unwrapped) + 180.0) % 360.0 - 180.0
@@ -654,13 +659,15 @@ def _land_detector(ulog) -> tuple[np.ndarray, np.ndarray] | None:
 
 def _airborne(ulog, t: np.ndarray) -> np.ndarray:
     """Whether the vehicle was flying at times ``t`` (s): PX4's last ``landed`` flag before
-    each, True where the log has no ``vehicle_land_detected`` yet."""
+    each, its first before the first (as for the ground's altitude: a sample logged before
+    it had been taken for one in flight, and warned of as without a position fix); True
+    where the log has no ``vehicle_land_detected``."""
     detector = _land_detector(ulog)
     if detector is None:
         return np.ones(t.size, dtype=bool)
     tl, landed = detector
     last = np.searchsorted(tl, t, side="right") - 1
-    return (last < 0) | (landed[np.maximum(last, 0)] == 0)
+    return landed[np.maximum(last, 0)] == 0
 
 
 def _ground_alt_m(ulog, t0: float, alt0: float, options: LogOptions, name: str) -> float:

@@ -129,6 +129,10 @@ BACKGROUND_SDS = 4.0
 """An inferred background further than this many prior sds from ``weather.background_ppm``
 is warned of (the readings' unit or calibration, or the prior, is wrong), and the readings'
 unit is checked as for a misfit."""
+PRIOR_CONFLICT_SDS = 4.0
+"""A source at an unknown cell: a flux posterior median further than this many prior sds of
+ln flux from the prior median is warned of (the prior gives it odds of 3e-5), since where the
+readings leave the location open it is the flux prior that picks the cell."""
 _Z95 = 1.6448536269514722  # standard normal 95 % quantile: the 90 % interval is mu +- _Z95 s
 _LOG_RANGE_SD = 12.0       # prior sds either side of the prior median kept by both methods
 
@@ -1063,6 +1067,24 @@ def infer_location(obs: Observations, scenario: Scenario) -> LocationInference:
     if len(cells) > 1 and H > 0.9 * math.log(len(cells)):
         warnings.append(f"the location is barely constrained: its posterior's entropy is "
                         f"{H:.2f} nats of at most {math.log(len(cells)):.2f}")
+    # a planner that never left its start (a flux far above the prior: hovering to halve
+    # the flux's variance was worth more than any move) gave P 0.999 to the wrong cell, and
+    # a flux of 76,603 for 1e6 with a 90% interval 0.01% wide, without a word
+    visited = np.unique(np.asarray(obs.cell, dtype=np.int64).reshape(-1, 2), axis=0)
+    if len(cells) > 1 and len(visited) == 1:
+        i, j = (int(v) for v in visited[0])
+        warnings.append(f"every observation was taken at one cell, ({i}, {j}): readings at "
+                        "one cell fit a source at any candidate with some flux, so the "
+                        "location comes from the flux prior alone (the candidate that "
+                        "explains them with a flux nearest the prior's); observe at other "
+                        "cells to tell the candidates apart")
+    z = (math.log(float(q50)) - p.log_mean) / p.log_sd if q50 > 0 else -math.inf
+    if len(cells) > 1 and abs(z) > PRIOR_CONFLICT_SDS:
+        warnings.append(f"the flux's posterior median, {float(q50):.4g} mg m^-2 s^-1, lies "
+                        f"{abs(z):.1f} prior sds {'above' if z > 0 else 'below'} the prior "
+                        f"median, {math.exp(p.log_mean):.4g}: the prior all but rules it out, "
+                        "and where the readings leave the location open it is the prior that "
+                        "picks the cell; check prior.median and prior.geometric_sd")
     c = np.asarray(obs.obs_ppm, dtype=float)
     fits, chi2, misfit, units = _location_fit(obs, s, post)
     warnings = units + warnings + misfit

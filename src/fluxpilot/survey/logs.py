@@ -302,11 +302,10 @@ class FlightLog:
         if before or after:
             # a GPS lost for the flight's end had cut it short without a word: `next` put
             # the drone at its last fix's cell, and `infer` averaged 9 observations of 16
-            on = ((f"{self.line_name} {int(self.line[0])}",
-                   f"{self.line_name} {int(self.line[-1])}")
-                  if self.line is not None else ("the first reading kept", "the last"))
-            parts = ([f"{before} before {on[0]} (the first with a position)"] if before
-                     else []) + ([f"{after} after {on[1]} (the last)"] if after else [])
+            # the first and last fixes, not readings: those kept may be trimmed off the grid
+            parts = ([f"{before} before the first fix"] if before else []) + \
+                ([f"{after} after the last" if before else f"{after} after the last fix"]
+                 if after else [])
             n = before + after
             said.append(f"{self.name}: {n} {self.line_name}{'s' if n > 1 else ''} "
                         f"{'lie' if n > 1 else 'lies'} further than max_fix_gap_s outside the "
@@ -1392,7 +1391,7 @@ def parse_log(text: str, scenario: Scenario, *, name: str = "<flight log>",
         # a log in grid metres has no origin or rotation to get wrong
         check = ("the site's origin and rotation" if degrees else "the log's x_m and y_m")
         if not inside.any():
-            why = (f"; no reading of the log lies on the grid"
+            why = ("; no reading of the log lies on the grid"
                    + (", so --trim-off-grid leaves none" if trim_off_grid else "")
                    + f" (a drone still on its way in has none yet): check {check} and the "
                    "scenario's grid")
