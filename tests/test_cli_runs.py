@@ -113,9 +113,22 @@ def test_one_episode_is_counted_in_the_singular_at_its_rate(tmp_path, capsys):
     # "1 episodes in 0:02 (0 episodes/s, measured)"
     assert main(["train", "--reward", "kl", "--episodes", "1", "--batch", "1", "--quiet",
                  "--out", str(tmp_path / "run")]) == 0
+    from fluxpilot.experiments.progress import format_rate
+
     said = re.search(r"'kl': 1 episode in \S+ \((\S+) episodes/s, measured\)",
                      capsys.readouterr().out)
-    assert said and float(said.group(1)) > 0, said
+    kept = json.loads((tmp_path / "run" / "run.json").read_text())["episodes_per_s"]
+    assert said and kept > 0 and said.group(1) == format_rate(kept), said
+    # an empty folder holds nothing to name
+    (tmp_path / "empty").mkdir()
+    assert main(["train", "--resume", "--out", str(tmp_path / "empty")]) == 2
+    assert "nothing to resume: it needs a run's scenario.toml and a readable run.json or " \
+        "checkpoint.npz; run the same command" in capsys.readouterr().err
+    for k in range(3):
+        (tmp_path / "empty" / f"note{k}.txt").write_text("mine")
+    assert main(["train", "--resume", "--out", str(tmp_path / "empty")]) == 2
+    assert "holds only files that are not a run's: note0.txt, note1.txt, note2.txt; run" \
+        in capsys.readouterr().err
 
 
 def test_a_complete_run_is_not_offered_a_resume(tmp_path, capsys):

@@ -505,7 +505,20 @@ def test_ulog_gas_before_the_first_fix_is_left_out(tmp_path, flight):
     assert len(log) == len(flight) + GROUND_READINGS
     assert log.line[0] == 2
     # and is told of: the log has no land detector to put it on the ground
-    assert log.unfixed == (1, 0) and log.describe_left_out().endswith(": 1 before the first fix")
+    assert log.unfixed == (1, 0) and log.describe_left_out() == (
+        f"{tmp_path / 'f.ulg'}: 1 sensor_gas sample lies further than max_fix_gap_s outside "
+        "the position fixes, not on the ground as far as the log tells, and is left out for "
+        "want of a position (a GPS lost?): 1 before the first fix")
+    assert dataclasses.replace(log, unfixed=(2, 3)).describe_left_out().endswith(
+        "5 sensor_gas samples lie further than max_fix_gap_s outside the position fixes, not "
+        "on the ground as far as the log tells, and are left out for want of a position (a "
+        "GPS lost?): 2 before the first fix and 3 after the last")
+    # one within max_fix_gap_s of the first fix is not told of (it is only just before it)
+    topics = ulog_topics(flight, landed=False)
+    fields, rows = topics["vehicle_global_position"]
+    topics["vehicle_global_position"] = (fields, [r for r in rows if r[0] >= _us(-4.6)])
+    log = formats.read_flight_log(write_ulog(tmp_path / "h.ulg", topics), SITE, ULOG_OPTIONS)
+    assert len(log) == len(flight) + GROUND_READINGS - 1 and log.unfixed == (0, 0)
     # where the land detector's first say is "landed", one before it is on the ground too
     topics = ulog_topics(flight)
     fields, rows = topics["sensor_gas"]
@@ -564,6 +577,18 @@ def test_a_ulog_fix_without_finite_values_is_no_fix(tmp_path, flight):
     with pytest.raises(InputFileError, match=r"no position: vehicle_global_position has no fix "
                        r"with finite lat, lon and alt from 159\.500 s to 163\.500 s"):
         formats.read_flight_log(write_ulog(tmp_path / "alt.ulg", topics), SITE, ULOG_OPTIONS)
+    # the first finite fix is the ground's only where it was taken on the ground
+    topics["vehicle_global_position"] = (fields, [
+        (r[0], np.nan, *r[2:]) if r[0] < _us(3.0) else tuple(r) for r in rows])
+    with pytest.raises(InputFileError, match=r"its first vehicle_global_position fix \(t = "
+                       r"63\.000 s\) was taken in the air"):
+        formats.read_flight_log(write_ulog(tmp_path / "air.ulg", topics), SITE, ULOG_OPTIONS)
+    # a repeated time stamp is named by its sample in the topic, the NaN fixes counted
+    twice = [tuple(r) for r in rows]
+    twice[50] = (twice[49][0], *twice[50][1:])
+    topics["vehicle_global_position"] = (fields, twice)
+    with pytest.raises(InputFileError, match=r"\(sample 51 is not after the one before it\)"):
+        formats.read_flight_log(write_ulog(tmp_path / "twice.ulg", topics), SITE, ULOG_OPTIONS)
     topics["vehicle_global_position"] = (fields, [(r[0], np.nan, *r[2:]) for r in rows])
     with pytest.raises(InputFileError, match=r"vehicle_global_position needs at least two fixes "
                        r"with finite lat, lon and alt and increasing timestamps \(it has 0 of "

@@ -116,6 +116,7 @@ def scenario_from_mapping(data: Mapping[str, Any], base: Scenario = PAPER) -> Sc
         warnings.simplefilter("always")
         scenario = _scenario_from_mapping(data, base)
     for w in caught:
+        # given on every call, not once per place: the catch above resets the registries
         warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
     return scenario
 

@@ -327,7 +327,7 @@ class FolderContents:
         done = (self.info or {}).get("episodes_done")
         parts = []
         if isinstance(done, int) and not isinstance(done, bool):
-            parts.append(f"{done:,} episodes")
+            parts.append(f"{done:,} episode{'' if done == 1 else 's'}")
         parts.append("a checkpoint" if self.has_checkpoint else "no checkpoint")
         return f"{what} ({', '.join(parts)})"
 
@@ -336,8 +336,8 @@ def rate_value(per_s: float | None) -> float | None:
     """A rate (per second) as run.json keeps it: 0.1 per s from 10, three significant digits
     below (a first run's training, its kernels compiling, had been kept as 0.0 episodes/s).
 
-    >>> rate_value(8328.44), rate_value(0.01934), rate_value(None)
-    (8328.4, 0.0193, None)
+    >>> rate_value(8328.44), rate_value(5.678), rate_value(0.01934), rate_value(None)
+    (8328.4, 5.68, 0.0193, None)
     """
     if per_s is None:
         return None
