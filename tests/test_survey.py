@@ -974,6 +974,17 @@ def test_a_survey_log_of_one_cell_or_far_from_the_prior_says_the_prior_picked_th
                               f"s^-1, lies {z:.1f} prior sds above the prior median, 100: ")
     # a flight over the grid at a flux the prior allows: neither
     assert warnings_of("grid", 250)[1] == []
+    # evaluate says it of the truth: its numbers (P(true cell) 4.7e-08) had come without one
+    from fluxpilot.agents import get_policy
+    from fluxpilot.experiments.evaluation import evaluate
+
+    for flux, warned in ((1e6, True), (300.0, False)):
+        res = evaluate(get_policy("tomax", mid, None), SamplingDynamics(mid, None),
+                       mid.starts["downwind"], flights=2, flux=flux,
+                       rng=np.random.default_rng(0))
+        said = [w for w in res.warnings() if "prior sds" in w]
+        assert bool(said) is warned, res.warnings()
+    assert said == [] and res.location_truth_sds == pytest.approx(mid.prior.sds(300.0))
 
 
 @pytest.mark.parametrize("flux, warned", [(0.01, True), (500.0, False)])

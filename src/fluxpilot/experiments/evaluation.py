@@ -21,6 +21,7 @@ from fluxpilot.env.dynamics import Flights, SamplingDynamics, start_cell
 from fluxpilot.errors import ContractError
 from fluxpilot.inference.esmda import MAX_STEPS, TAIL_SDS
 from fluxpilot.inference.exact import crps_exact
+from fluxpilot.inference.location import PRIOR_CONFLICT_SDS
 from fluxpilot.inference.marginal import crps_flux
 from fluxpilot.inference.scores import crps_ensemble_from_log
 
@@ -61,6 +62,8 @@ class EvaluationResult:
     exact_crps: np.ndarray | None = None  # (flights,)
     truth_sds: float | None = None
     step_limit: float = 0.0           # the scenario's assimilation.step_limit
+    # a source at an unknown cell: the true flux's prior sds from the prior median
+    location_truth_sds: float | None = None
     scenario: str = ""
     final: dict = field(default_factory=dict)      # metric -> (flights,), after the last obs
     by_step: dict = field(default_factory=dict)    # metric -> (observations,) mean over flights
@@ -129,6 +132,13 @@ class EvaluationResult:
                           else ": an overshoot, which assimilation.step_limit = 3 restricts")
                        + (", too high and too narrow" if side == "below" else "") +
                        "); compare with the exact posterior (evaluate --exact)")
+        z = self.location_truth_sds
+        if z is not None and abs(z) > PRIOR_CONFLICT_SDS:
+            out.append(f"the true flux lies {abs(z):.1f} prior sds {'above' if z > 0 else 'below'}"
+                       " the prior median: where the readings leave the location open, the "
+                       "flux prior picks the cell (the candidate that explains them with a flux "
+                       "nearest the prior's), and a planner may never leave its start (at 8.4 "
+                       "sds, infotaxis-hop hovered there for the whole flight)")
         if self.exact_crps is not None and not self.trusted and self.capped == 0:
             out.append(f"the ensemble's mean CRPS {self.final_crps.mean():.4g} is more than 10% "
                        f"above the exact posterior's {self.exact_crps.mean():.4g}")
@@ -370,6 +380,9 @@ def evaluate(policy: Policy, dynamics: SamplingDynamics, start, *, flights: int 
                             truth_sds=None if flux == "prior" or dynamics.exact_belief else
                             float(prior.sds(flux)),
                             step_limit=float(dynamics.scenario.assimilation.step_limit),
+                            location_truth_sds=(float(prior.sds(flux)) if flux != "prior"
+                                                and not dynamics.scenario.source.known
+                                                else None),
                             scenario=dynamics.scenario.name,
                             final={m: final[m] for m in METRICS[1:]},
                             by_step={m: sums[m] / flights for m in METRICS[1:]})

@@ -90,7 +90,16 @@ from fluxpilot.errors import PrecisionError
 from fluxpilot.inference.exact import usable_footprint
 from fluxpilot.kernels.fastmath import exp_into
 
+PRIOR_CONFLICT_SDS = 4.0
+"""A source at an unknown cell: a flux further than this many prior sds of ln flux from the
+prior median (odds of 3e-5 under the prior) is warned of, by ``infer`` for its posterior
+median and by ``evaluate`` for the truth, since where the readings leave the location open
+it is the flux prior that picks the cell: at a true flux of 1e6 under the survey prior (8.4
+sds), ``infotaxis-hop`` hovered at its start for the whole flight, and the posterior gave
+the wrong cell P 0.999."""
+
 __all__ = [
+    "PRIOR_CONFLICT_SDS",
     "LocationPosterior",
     "add_observation",
     "cell_integrals",

@@ -129,10 +129,6 @@ BACKGROUND_SDS = 4.0
 """An inferred background further than this many prior sds from ``weather.background_ppm``
 is warned of (the readings' unit or calibration, or the prior, is wrong), and the readings'
 unit is checked as for a misfit."""
-PRIOR_CONFLICT_SDS = 4.0
-"""A source at an unknown cell: a flux posterior median further than this many prior sds of
-ln flux from the prior median is warned of (the prior gives it odds of 3e-5), since where the
-readings leave the location open it is the flux prior that picks the cell."""
 _Z95 = 1.6448536269514722  # standard normal 95 % quantile: the 90 % interval is mu +- _Z95 s
 _LOG_RANGE_SD = 12.0       # prior sds either side of the prior median kept by both methods
 
@@ -1029,6 +1025,7 @@ def infer_location(obs: Observations, scenario: Scenario) -> LocationInference:
     >>> res.top(1)[0][0], res.top(1)[0][1] > 0.99
     ((1, 8), True)
     """
+    from fluxpilot.inference.location import PRIOR_CONFLICT_SDS
     from fluxpilot.inference.marginal import flux_quantiles
 
     if len(obs) < 1:
