@@ -967,13 +967,37 @@ def test_a_survey_log_of_one_cell_or_far_from_the_prior_says_the_prior_picked_th
 
     res, said = warnings_of("infotaxis-hop", 1e6)
     assert res.top(1)[0][0] != (5, 5) and len(said) == 2, res.warnings
-    assert said[0].startswith("every observation was taken at one cell, (9, 0): readings at "
-                              "one cell fit a source at any candidate with some flux")
+    assert said[0].startswith("every observation was taken at one cell, (9, 0), whose "
+                              "readings 99 candidate cells fit alike (within a chi-square of 4 "
+                              "of the best), each with its own flux: the flux prior picks")
     z = (math.log(res.flux.median) - mid.prior.log_mean) / mid.prior.log_sd
     assert said[1].startswith(f"the flux's posterior median, {res.flux.median:.4g} mg m^-2 "
                               f"s^-1, lies {z:.1f} prior sds above the prior median, 100: ")
     # a flight over the grid at a flux the prior allows: neither
     assert warnings_of("grid", 250)[1] == []
+    # one cell whose readings only one candidate explains (the other not upwind): the
+    # readings decide, whatever the prior (a warning on the cells flown had said otherwise)
+    two = scenario_from_mapping({"source": {"location": "unknown",
+                                            "candidates": [[1, 8], [6, 3]]}})
+    log = fieldlog.parse_log("x_m,y_m,z_m,co2_ppm\n" + "250,750,10,600\n" * 12, two)
+    res = infer_location(fieldlog.group_readings(log, two), two)
+    assert res.top(1)[0][0] == (1, 8) and not any("one cell" in w for w in res.warnings)
+    # nor where a turning wind swept the plume over the one cell: then it tells the cells
+    # apart, and (5, 5) gets P 1.000 under any prior
+    turning = scenario_from_mapping({
+        "name": "turning", "source": {"location": "unknown"},
+        "weather": {"stability": "C", "direction_drift_deg": 40.0},
+        "evaluation": {"source_cells": [[5, 5]]}})
+    f = tmp_path / "turning.toml"
+    f.write_text(scenario_to_toml(turning))
+    plan = tmp_path / "one.txt"
+    plan.write_text(";".join(["6,4"] * 16) + "\n")
+    log = tmp_path / "turning.csv"
+    assert main(["simulate", f"path:{plan}", "--start", "upwind", "--scenario", str(f), "--flux",
+                 "2000", "--seed", "3", "--out", str(log)]) == 0
+    res = infer_location(fieldlog.group_readings(fieldlog.parse_log(log.read_text(), turning),
+                                                 turning), turning)
+    assert res.top(1)[0][0] == (5, 5) and not any("one cell" in w for w in res.warnings)
     # evaluate says it of the truth: its numbers (P(true cell) 4.7e-08) had come without one
     from fluxpilot.agents import get_policy
     from fluxpilot.experiments.evaluation import evaluate

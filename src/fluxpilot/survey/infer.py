@@ -958,6 +958,23 @@ def _location_posterior(obs: Observations, s: Scenario):
     return post, I, S
 
 
+def _equally_fitting_cells(I, S, cells: np.ndarray, classes: int) -> int:
+    """How many candidate cells fit the observations within a chi-square of 4 of the best
+    fit: the readings cannot tell those apart, and the flux prior picks among them.
+
+    ``I``, ``S``: the observations' information and score sums (:func:`_location_posterior`,
+    (1, classes x cells)); each candidate's least chi-square over fluxes of at least 0 is
+    the same sum less S^2 / I where S > 0. One cell's readings under one wind fit every
+    candidate upwind of it alike; where one candidate alone lies upwind, or a turning wind
+    swept the plume over the cell, the readings decide, and a warning on the count of cells
+    flown had called those the prior's."""
+    i, s_ = np.asarray(I, dtype=float)[0], np.asarray(S, dtype=float)[0]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        gain = np.where((i > 0) & (s_ > 0), s_ * s_ / i, 0.0)
+    best = gain.reshape(classes, len(cells)).max(axis=0)     # each cell's best class
+    return int(np.sum(best > best.max() - 4.0))
+
+
 def _location_fit(obs: Observations, s: Scenario, post) -> tuple[bool, float, list[str],
                                                                    list[str]]:
     """:func:`_fit_warnings` of a source at an unknown cell: the known source's fit and
@@ -1069,12 +1086,14 @@ def infer_location(obs: Observations, scenario: Scenario) -> LocationInference:
     # a flux of 76,603 for 1e6 with a 90% interval 0.01% wide, without a word
     visited = np.unique(np.asarray(obs.cell, dtype=np.int64).reshape(-1, 2), axis=0)
     if len(cells) > 1 and len(visited) == 1:
-        i, j = (int(v) for v in visited[0])
-        warnings.append(f"every observation was taken at one cell, ({i}, {j}): readings at "
-                        "one cell fit a source at any candidate with some flux, so the "
-                        "location comes from the flux prior alone (the candidate that "
-                        "explains them with a flux nearest the prior's); observe at other "
-                        "cells to tell the candidates apart")
+        alike = _equally_fitting_cells(I, S, cells, classes)
+        if alike > 1:
+            i, j = (int(v) for v in visited[0])
+            warnings.append(f"every observation was taken at one cell, ({i}, {j}), whose "
+                            f"readings {alike} candidate cells fit alike (within a chi-square "
+                            "of 4 of the best), each with its own flux: the flux prior picks "
+                            "among them (the one whose flux lies nearest the prior's); "
+                            "observe at other cells to tell them apart")
     z = (math.log(float(q50)) - p.log_mean) / p.log_sd if q50 > 0 else -math.inf
     if len(cells) > 1 and abs(z) > PRIOR_CONFLICT_SDS:
         warnings.append(f"the flux's posterior median, {float(q50):.4g} mg m^-2 s^-1, lies "
