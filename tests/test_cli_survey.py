@@ -278,6 +278,11 @@ def test_infer_text(flight):
     assert lines[3].startswith("exact   mg m^-2 s^-1") and lines[4].split()[:2] == ["t", "CO2/yr"]
     assert lines[5].startswith("ES-MDA  mg m^-2 s^-1") and lines[7].startswith("prior")
     assert not any(line.startswith("warning") for line in lines)
+    # one observation in the singular (it had said "12 readings averaged into 1 observations")
+    one = Path(flight).parent / "one.csv"
+    one.write_text("".join(Path(flight).read_text().splitlines(True)[:13]))
+    code, out, err = _run(["infer", str(one)])
+    assert code == 0 and out.startswith(f"{one}: 12 readings averaged into 1 observation; "), err
     assert lines[1].endswith("ES-MDA 100 members x 4 iterations")
 
 

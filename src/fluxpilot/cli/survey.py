@@ -162,6 +162,12 @@ def _with_lag(args, s):
     return s.replace(sensor=replace(s.sensor, inlet_lag_s=lag))
 
 
+def _averaged(readings: int, observations: int) -> str:
+    """``12 readings averaged into 1 observation``, in the singular where one."""
+    return (f"{readings} reading{'' if readings == 1 else 's'} averaged into {observations} "
+            f"observation{'' if observations == 1 else 's'}")
+
+
 def _read_log(args, s):
     """The flight log of ``args.log`` in any format
     (:func:`fluxpilot.survey.formats.read_flight_log`), refused when the footprints of its
@@ -326,8 +332,7 @@ def _weather_json(s, obs) -> dict:
 def _infer_text(args, s, obs, res) -> str:
     t = res.tonnes_per_year_per_flux
     g, a = s.grid, s.assimilation
-    lines = [f"{args.log}: {res.readings} readings averaged into {res.observations} "
-             f"observations; scenario {s.name}",
+    lines = [f"{args.log}: {_averaged(res.readings, res.observations)}; scenario {s.name}",
              f"source cell {source_cell(s)} of {g.cell_size_m:g} m x {g.cell_size_m:g} m; prior "
              f"median {s.prior.median:g} mg m^-2 s^-1, geometric sd {s.prior.geometric_sd:.3g}; "
              f"ES-MDA {a.members} members x {a.iterations} iterations"
@@ -449,8 +454,8 @@ def _infer_location(args, s, obs) -> int:
                     "warnings": warnings_said(args),
                     "plot": None if plot_error or not args.plot else args.plot})
     else:
-        print(f"{args.log}: {res.readings} readings averaged into {res.observations} "
-              f"observations; scenario {s.name}; the source at one of "
+        print(f"{args.log}: {_averaged(res.readings, res.observations)}; scenario {s.name}; "
+              "the source at one of "
               f"{len(res.cells)} candidate cells")
         from fluxpilot.cli.main import probability_text
         print("most probable source cells:  " + "  ".join(
