@@ -36,12 +36,13 @@ from fluxpilot.config.scenario import Scenario
 from fluxpilot.errors import FluxpilotError, InputFileError, is_number, out_of_memory, quote
 from fluxpilot.experiments.progress import Progress
 from fluxpilot.experiments.runs import (RUN_FORMAT, RunFolder, _check_sha, _folder_scenario,
-                                        _new_run_id, _nothing_to_resume, rate_value, _rng_from, check_agent, check_format,
-                                        check_registered_reward,
+                                        _new_run_id, _nothing_to_resume, _rng_from,
+                                        check_agent, check_format, check_registered_reward,
                                         check_complete_episodes, other_checkpoint,
                                         other_study_training, peak_rss_mb, refuse_complete,
                                         refuse_untold, reset_peak_rss, session_header,
-                                        settings_differences, take_over, utc_now, versions)
+                                        rate_value, settings_differences, take_over, utc_now,
+                                        versions)
 from fluxpilot.experiments.signals import StopRequest, stop_on_signals
 from fluxpilot.files import load_npz, sha256_file, write_json, write_npz
 

@@ -9,7 +9,8 @@ import threading
 import time
 from typing import TextIO
 
-__all__ = ["FIRST_BATCH_NOTE", "Progress", "ReportingPolicy", "format_duration", "format_rate", "timings_line"]
+__all__ = ["FIRST_BATCH_NOTE", "Progress", "ReportingPolicy", "format_duration", "format_rate",
+           "timings_line"]
 
 FIRST_BATCH_NOTE = ("the first batch is still running (on a first run after an install, the "
                     "numerical kernels compile in it: a minute or two)")
