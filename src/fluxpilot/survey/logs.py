@@ -301,8 +301,8 @@ class FlightLog:
         before, after = self.unfixed
         if before or after:
             # a GPS lost for the flight's end had cut it short without a word: `next` put
-            # the drone at its last fix's cell, and `infer` averaged 9 observations of 16
-            # the first and last fixes, not readings: those kept may be trimmed off the grid
+            # the drone at its last fix's cell, and `infer` averaged 9 observations of 16.
+            # Counted from the fixes, not the readings kept, which may be trimmed off the grid
             parts = ([f"{before} before the first fix"] if before else []) + \
                 ([f"{after} after the last" if before else f"{after} after the last fix"]
                  if after else [])
