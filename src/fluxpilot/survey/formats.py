@@ -580,12 +580,12 @@ def parse_ulog(raw: bytes, scenario: Scenario, options: LogOptions, *, name: str
         raise InputFileError(f"{name}: no {topic} sample falls within the {o.position_topic} "
                              f"fixes ({t_pos[0]:.3f} s to {t_pos[-1]:.3f} s since boot); the "
                              f"gas samples run from {t_gas.min():.3f} s to {t_gas.max():.3f} s")
+    airborne = _airborne(ulog, t_gas)        # the land detector read once, for every sample
     # those taken in flight well beyond the fixes: told, not dropped without a word
-    outside = np.flatnonzero((t_gas < t_pos[0] - o.max_fix_gap_s)
-                             | (t_gas > t_pos[-1] + o.max_fix_gap_s))
-    away = outside[_airborne(ulog, t_gas[outside])]
-    unfixed = (int(np.sum(t_gas[away] < t_pos[0])), int(np.sum(t_gas[away] > t_pos[-1])))
-    flying = _airborne(ulog, t_gas[kept])
+    away = airborne & ((t_gas < t_pos[0] - o.max_fix_gap_s)
+                       | (t_gas > t_pos[-1] + o.max_fix_gap_s))
+    unfixed = (int(np.sum(away & (t_gas < t_pos[0]))), int(np.sum(away & (t_gas > t_pos[-1]))))
+    flying = airborne[kept]
     if not flying.any():
         raise InputFileError(f"{name}: every {topic} sample with a position was taken on the "
                              "ground (vehicle_land_detected.landed); a survey log needs "
