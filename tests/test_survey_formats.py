@@ -596,6 +596,89 @@ def test_a_ulog_fix_without_finite_values_is_no_fix(tmp_path, flight):
         formats.read_flight_log(write_ulog(tmp_path / "none.ulg", topics), SITE, ULOG_OPTIONS)
 
 
+FLAGS = [("bool", "lat_lon_valid"), ("bool", "alt_valid"), ("bool", "dead_reckoning")]
+
+
+def _flagged(topics, flags) -> dict:
+    """``topics`` with PX4's validity and dead-reckoning flags on each position fix:
+    ``flags(t_s)`` gives a fix at flight time ``t_s`` its (lat_lon_valid, alt_valid,
+    dead_reckoning)."""
+    fields, rows = topics["vehicle_global_position"]
+    return {**topics, "vehicle_global_position": (fields + FLAGS, [
+        (*r, *flags(r[0] / 1e6 - BOOT_S)) for r in rows])}
+
+
+def test_a_ulog_fix_its_estimator_marks_invalid_is_no_fix(tmp_path, flight):
+    # newer PX4s go on publishing a drifting position, lat_lon_valid false, once a lost GPS
+    # outlasts the estimator's dead reckoning; it had been taken without a word
+    ref = formats.read_flight_log(write_ulog(tmp_path / "f.ulg", ulog_topics(flight)), SITE,
+                                  ULOG_OPTIONS)
+    topics = ulog_topics(flight)
+    valid = formats.read_flight_log(write_ulog(tmp_path / "v.ulg", _flagged(
+        topics, lambda t: (True, True, False))), SITE, ULOG_OPTIONS)
+    for f in ("x_m", "y_m", "z_m"):
+        np.testing.assert_array_equal(getattr(valid, f), getattr(ref, f))
+    assert valid.describe_left_out() is None
+    # a fix every 1.5 s marked invalid, its lat and lon or its alt off by far: read as if
+    # the log had not got it
+    fields, rows = topics["vehicle_global_position"]
+    gone = {**topics, "vehicle_global_position": (fields, rows[::3] + rows[2::3])}
+    gone["vehicle_global_position"][1].sort()
+    without = formats.read_flight_log(write_ulog(tmp_path / "gone.ulg", gone), SITE,
+                                      ULOG_OPTIONS)
+    for which in (0, 1):
+        off = [(r[0], r[1] + 0.01 * (which == 0), r[2] - 0.01 * (which == 0),
+                r[3] + 80.0 * (which == 1), *r[4:]) if k % 3 == 1 else r
+               for k, r in enumerate(rows)]
+        bad = _flagged({**topics, "vehicle_global_position": (fields, off)}, lambda t: (
+            which == 1 or round((t + 10.0) / 0.5) % 3 != 1,
+            which == 0 or round((t + 10.0) / 0.5) % 3 != 1, False))
+        log = formats.read_flight_log(write_ulog(tmp_path / f"bad{which}.ulg", bad), SITE,
+                                      ULOG_OPTIONS)
+        assert len(log) == len(ref)
+        for f in ("x_m", "y_m", "z_m"):
+            np.testing.assert_array_equal(getattr(log, f), getattr(without, f))
+    # a stretch of invalid fixes is a gap, named as one of fixes the log has
+    gap = _flagged(topics, lambda t: (not 100.0 <= t <= 103.0, True, False))
+    with pytest.raises(InputFileError, match=r"no position: vehicle_global_position has no fix "
+                       r"with finite, valid lat, lon and alt from 159\.500 s to 163\.500 s"):
+        formats.read_flight_log(write_ulog(tmp_path / "gap.ulg", gap), SITE, ULOG_OPTIONS)
+    none = _flagged(topics, lambda t: (False, True, False))
+    with pytest.raises(InputFileError, match=r"needs at least two fixes with finite, valid lat, "
+                       r"lon and alt and increasing timestamps \(it has 0 of"):
+        formats.read_flight_log(write_ulog(tmp_path / "none.ulg", none), SITE, ULOG_OPTIONS)
+
+
+def test_ulog_readings_placed_by_dead_reckoned_fixes_are_kept_with_a_warning(tmp_path, flight):
+    topics = _flagged(ulog_topics(flight), lambda t: (True, True, 100.0 <= t <= 140.0))
+    p = write_ulog(tmp_path / "dr.ulg", topics)
+    log = formats.read_flight_log(p, SITE, ULOG_OPTIONS)
+    assert len(log) == len(flight)
+    # the readings at 100, 110 and 140 s lie on such fixes; the one at 150 s does not, nor
+    # the one at 90 s, whose fix after (90.5 s) is not dead-reckoned
+    assert log.dead_reckoned == tuple(GROUND_READINGS + k + 1 for k in (10, 11, 12))
+    assert log.describe_left_out() == (
+        f"{p}: 3 readings (sensor_gas samples 14 to 16) are placed by positions the flight "
+        "controller dead-reckoned (dead_reckoning: no GPS or other aid), which drift: check "
+        "where they were taken")
+    one = formats.read_flight_log(write_ulog(tmp_path / "one.ulg", _flagged(
+        ulog_topics(flight), lambda t: (True, True, 109.6 < t < 110.4))), SITE, ULOG_OPTIONS)
+    assert one.dead_reckoned == (15,) and one.describe_left_out().endswith(
+        "1 reading (sensor_gas sample 15) is placed by positions the flight controller "
+        "dead-reckoned (dead_reckoning: no GPS or other aid), which drift: check where they "
+        "were taken")
+    # a fix before a reading gives it its position with some weight (fixes at 109.7 and
+    # 110.4 s); none where the reading lies on the fix after it (at 109.5 and 110 s)
+    for fix_s, dead, expected in ((0.7, (109.6, 109.8), (15,)), (0.5, (109.4, 109.6), ())):
+        near = formats.read_flight_log(write_ulog(tmp_path / "near.ulg", _flagged(
+            ulog_topics(flight, fix_s=fix_s), lambda t: (True, True, dead[0] < t < dead[1]))),
+            SITE, ULOG_OPTIONS)
+        assert near.dead_reckoned == expected
+    # an inlet lag keeps the samples' numbers
+    shifted = fieldlog.shift_for_lag(log, 5.0)
+    assert shifted.dead_reckoned == log.dead_reckoned
+
+
 def test_a_bad_ulog_value_names_the_sample_and_its_time(tmp_path, flight):
     gas = flight.co2_ppm.copy()
     gas[7] = np.nan

@@ -38,7 +38,11 @@ Formats (:data:`FORMATS`)
     with a warning for those more than ``max_fix_gap_s`` from the fixes and not on the ground
     (:attr:`~fluxpilot.survey.logs.FlightLog.unfixed`: a GPS lost for the end of a flight);
     so are those taken on the ground (PX4's ``vehicle_land_detected.landed``, when logged);
-    one between two fixes further apart than ``max_fix_gap_s`` (1 s) is an error. When the
+    one between two fixes further apart than ``max_fix_gap_s`` (1 s) is an error. A fix
+    without a finite ``lat``, ``lon`` and ``alt`` is no fix, nor is one its estimator marks
+    invalid (:data:`VALIDITY_FIELDS`, where the topic has them); readings placed by a fix
+    marked ``dead_reckoning`` are kept, and counted
+    (:attr:`~fluxpilot.survey.logs.FlightLog.dead_reckoned`). When the
     log has PX4's ``wind`` estimate (``wind_estimate`` before PX4 1.14; ``windspeed_north``,
     ``windspeed_east``, m/s), or the topic ``wind_topic`` names, which must be there, its speed
     and direction are kept with the readings (interpolated across gaps of up to
@@ -563,6 +567,13 @@ def parse_ulog(raw: bytes, scenario: Scenario, options: LogOptions, *, name: str
     # every later sample's longitude, and the error named a sample whose fixes were fine)
     fixed = np.isfinite(pos.data["lat"]) & np.isfinite(pos.data["lon"]) & np.isfinite(
         pos.data["alt"])
+    # nor is one its estimator marks invalid: PX4's EKF2 (where its message has the flags)
+    # goes on publishing positions, lat_lon_valid false, once a lost GPS outlasts its dead
+    # reckoning; they drift, and had been taken without a word
+    flags = [f for f in VALIDITY_FIELDS if f in pos.data]
+    for f in flags:
+        fixed &= pos.data[f] != 0
+    good = f"finite{', valid' if flags else ''} lat, lon and alt"
     fix = {k: pos.data[k][fixed].astype(np.float64) for k in ("timestamp", "lat", "lon", "alt")}
     t_pos = fix["timestamp"] / 1e6
     t_gas = gas.data["timestamp"].astype(np.float64) / 1e6
@@ -570,7 +581,7 @@ def parse_ulog(raw: bytes, scenario: Scenario, options: LogOptions, *, name: str
         bad = (int(np.flatnonzero(fixed)[np.argmax(np.diff(t_pos) <= 0) + 1]) + 1
                if t_pos.size >= 2 else None)
         raise InputFileError(f"{name}: {o.position_topic} needs at least two fixes with "
-                             "finite lat, lon and alt and increasing timestamps "
+                             f"{good} and increasing timestamps "
                              + (f"(sample {bad} is not after the one before it)" if bad else
                                 f"(it has {t_pos.size} of {fixed.size})"))
 
@@ -600,12 +611,17 @@ def parse_ulog(raw: bytes, scenario: Scenario, options: LogOptions, *, name: str
         a, b = t_pos[after[r] - 1], t_pos[after[r]]
         t_all = pos.data["timestamp"].astype(np.float64) / 1e6
         # the log has messages there, but without a position: said, not "no fix"
-        finite = (" with finite lat, lon and alt"
-                  if np.any(~fixed & (t_all > a) & (t_all < b)) else "")
+        finite = f" with {good}" if np.any(~fixed & (t_all > a) & (t_all < b)) else ""
         raise InputFileError(f"{name}, {topic} sample {int(kept[r]) + 1} (t = {t[r]:.3f} s): "
                              f"no position: {o.position_topic} has no fix{finite} from "
                              f"{a:.3f} s to {b:.3f} s, longer than max_fix_gap_s = "
                              f"{o.max_fix_gap_s:g} s")
+    # placed (with any weight) by a fix the estimator dead-reckoned: it drifts, so told of
+    reckoned = np.zeros(t.size, dtype=bool)
+    if "dead_reckoning" in pos.data:
+        dr = pos.data["dead_reckoning"][fixed] != 0
+        w = (t - t_pos[after - 1]) / gap                     # the weight of the fix after
+        reckoned = (dr[after - 1] & (w < 1.0)) | (dr[after] & (w > 0.0))
     lat = np.interp(t, t_pos, fix["lat"])
     lon_unwrapped = np.unwrap(fix["lon"], period=360.0)
     lon = (np.interp(t, t_pos, lon_unwrapped) + 180.0) % 360.0 - 180.0
@@ -630,8 +646,13 @@ def parse_ulog(raw: bytes, scenario: Scenario, options: LogOptions, *, name: str
         raise InputFileError(_samples_not_lines(str(exc), name, topic, kept, t)) from None
     # the table's line L (its header is line 1) is the gas sample kept[L - 2]; the reader
     # may have left out the flight to and from the grid at either end
-    return dataclasses.replace(log, line=kept.astype(np.int64)[log.line - 2] + 1,
-                               line_name=f"{topic} sample", unfixed=unfixed)
+    line = kept.astype(np.int64)[log.line - 2] + 1
+    return dataclasses.replace(log, line=line, line_name=f"{topic} sample", unfixed=unfixed,
+                               dead_reckoned=tuple(line[reckoned[log.line - 2]].tolist()))
+
+
+VALIDITY_FIELDS = ("lat_lon_valid", "alt_valid")
+"""A ULog position topic's flags (newer PX4s log them) whose false leaves a fix no fix."""
 
 
 def _dataset(ulog, topic: str, name: str):

@@ -212,6 +212,9 @@ class FlightLog:
         A ULog's gas samples more than ``max_fix_gap_s`` before its first position fix and
         after its last, and not on the ground as far as its land detector tells, which the
         reader left out for having no position (a GPS lost for the end of a flight).
+    dead_reckoned : tuple of int
+        The :attr:`line` of each reading a ULog placed by a position its estimator marked
+        dead-reckoned (``dead_reckoning``: no GPS or other aid, so drifting), in order.
     """
 
     x_m: np.ndarray
@@ -232,6 +235,7 @@ class FlightLog:
     left_out: tuple[int, int] = (0, 0)
     cut_line: int | None = None
     unfixed: tuple[int, int] = (0, 0)
+    dead_reckoned: tuple[int, ...] = ()
 
     def __post_init__(self):
         # the readers check every cell with its line; a log built in code gets the same
@@ -281,7 +285,8 @@ class FlightLog:
     def describe_left_out(self) -> str | None:
         """The readings left out at the log's ends, in words for a warning: those off the
         grid (:attr:`left_out`), a last line without a line end (:attr:`cut_line`) and
-        samples without a position fix (:attr:`unfixed`); ``None`` where there were none."""
+        samples without a position fix (:attr:`unfixed`); and those kept at a dead-reckoned
+        position (:attr:`dead_reckoned`); ``None`` where there were none."""
         said = []
         if self.cut_line is not None:
             said.append(f"{self.name}, line {self.cut_line}: has no line end, as a line still "
@@ -312,6 +317,17 @@ class FlightLog:
                         f"position fixes, not on the ground as far as the log tells, and "
                         f"{'are' if n > 1 else 'is'} left out for want of a position (a GPS "
                         f"lost?): {' and '.join(parts)}")
+        if self.dead_reckoned:
+            # a GPS lost mid-flight: the estimator dead-reckons for seconds before it marks
+            # its positions invalid, and they drift meanwhile
+            n, first, last = (len(self.dead_reckoned), self.dead_reckoned[0],
+                              self.dead_reckoned[-1])
+            which = (f"{self.line_name} {first}" if n == 1 else
+                     f"{self.line_name}s {first} to {last}")
+            said.append(f"{self.name}: {n} reading{'s' if n > 1 else ''} ({which}) "
+                        f"{'are' if n > 1 else 'is'} placed by positions the flight "
+                        "controller dead-reckoned (dead_reckoning: no GPS or other aid), "
+                        "which drift: check where they were taken")
         return "; ".join(said) or None
 
 
@@ -1914,7 +1930,8 @@ def shift_for_lag(log: FlightLog, lag_s: float) -> FlightLog:
     return FlightLog(at(log.x_m), at(log.y_m), at(log.z_m), sel["co2_ppm"], sel["time_s"],
                      sel["sigma_ppm"], sel["line"], log.name, at(log.wind_speed_m_s), direction,
                      at(log.temperature_c), at(log.pressure_hpa), log.line_name,
-                     log.log_format, log.geographic, log.left_out, log.cut_line, log.unfixed)
+                     log.log_format, log.geographic, log.left_out, log.cut_line, log.unfixed,
+                     log.dead_reckoned)
 
 
 def no_stability_class(weather) -> str:
