@@ -162,8 +162,16 @@ def test_the_vector_env_takes_only_its_action_space():
         with pytest.raises(ValueError, match="ints in 0-4"):
             venv.step(np.array(bad))
     # a batch of another size: numpy's "cannot reshape array of size 3 into shape (2,)"
-    with pytest.raises(ValueError, match=r"one per environment, 2, got 3 \(shaped \(3,\)\)"):
+    with pytest.raises(ValueError, match=r"one per environment, shaped \(2,\), got 3 shaped "
+                       r"\(3,\)"):
         venv.step(np.array([0, 1, 2]))
+    # nor is one of the right size and another shape flown flattened, each move to a flight
+    venv4 = DroneFluxVectorEnv(num_envs=4, start=(0, 0), flux=250.0)
+    venv4.reset(seed=0)
+    for bad in (np.array([[0, 1], [2, 3]]), np.zeros((1, 4), dtype=int)):
+        with pytest.raises(ValueError, match=r"shaped \(4,\), got 4 shaped \((2, 2|1, 4)\)"):
+            venv4.step(bad)
+    assert venv4.step(np.zeros((4, 1), dtype=int))[0].shape == (4, 3)
     obs = venv.step(np.array([0.0, 2.0]))[0]          # whole numbers of any dtype are moves
     assert obs[:, :2].tolist() == [[1, 0], [0, 1]]
     # per-flight true fluxes as an array

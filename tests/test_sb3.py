@@ -211,5 +211,7 @@ def test_sb3_actions_that_are_booleans_or_too_few_are_refused():
         env.step_async(np.array([True, False, True, False]))
     with pytest.raises(ValueError, match=r"actions must be one per environment \(4\), got 3"):
         env.step_async(np.full(3, 4))
+    with pytest.raises(ValueError, match=r"one per environment \(4\), got 4 shaped \(2, 2\)"):
+        env.step_async(np.full((2, 2), 4))
     env.step_async(np.full(4, 4))
     assert env.step_wait()[0].shape[0] == 4

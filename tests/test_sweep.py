@@ -1821,3 +1821,73 @@ def test_a_sweep_base_named_like_a_builtin_beside_a_file_of_that_name_is_refused
     with pytest.raises(ScenarioError, match="names both the built-in scenario paper and the "
                        "file"):
         load_sweep(f)
+
+
+def test_a_sweep_warns_as_train_and_evaluate_of_its_cells_worlds(tmp_path, capsys):
+    # evaluate --start upwind warns where the winds have no central direction, and train
+    # of training fluxes far in the prior's tail; the sweep flew and trained such cells
+    # without a word, and --strict exited 0
+    base = tmp_path / "allround.toml"
+    base.write_text('name = "allround"\n[source]\nlocation = "unknown"\ncandidates = "grid"\n'
+                    '[weather]\nwind_direction_deg = { uniform = [0.0, 360.0] }\n'
+                    'stability = ["B", "C", "D"]\n')
+    f = tmp_path / "s.toml"
+    f.write_text('[sweep]\nname = "allround"\nbase = "allround.toml"\n[axes]\n'
+                 'weather.wind_speed_m_s = [3.0, 4.0]\nagent = ["tomax"]\n[evaluation]\n'
+                 'starts = ["upwind", "0,0"]\nflights = 4\n')
+    assert main(["sweep", str(f), "--out", str(tmp_path / "o"), "--dry-run", "--strict"]) == 3
+    err = capsys.readouterr().err
+    assert err.count("warning:") == 1 and (
+        "2 cells (the first: tomax, weather.wind_speed_m_s = 3.0, seed 0): evaluation.starts "
+        "'upwind': the scenario's wind directions have no central direction (mean resultant "
+        "length 0.00), so upwind (4, 0) is placed for a wind from 180 degrees, which few "
+        'flights draw; give the start as "X,Y"') in err
+    f.write_text(f.read_text().replace('"upwind", ', ""))
+    assert main(["sweep", str(f), "--out", str(tmp_path / "o"), "--dry-run", "--strict"]) == 0
+    f.write_text('[sweep]\nname = "tail"\nbase = "paper"\n[scenario]\n'
+                 'training.flux_min = 20000.0\ntraining.flux_max = 30000.0\n'
+                 'evaluation.flux = 250.0\n[axes]\nagent = ["qlearning", "tomax"]\n'
+                 'reward = ["crps"]\n[agents.qlearning]\nepisodes = 512\nbatch = 512\n')
+    assert main(["sweep", str(f), "--out", str(tmp_path / "t"), "--dry-run", "--strict"]) == 3
+    err = capsys.readouterr().err
+    assert err.count("warning:") == 1 and (
+        "cell (rl-crps, seed 0): training.flux_max = 30000 lies 5.2 prior sds above the prior "
+        "median (100), where ES-MDA's linear updates fail") in err
+
+
+def test_a_fixed_paths_cells_say_where_its_flights_began(tmp_path, capsys):
+    # grid flies from its own first cell (1, 1) whatever the start: its records had named
+    # starts its flights never saw, and its columns per start looked like starts
+    f = tmp_path / "s.toml"
+    f.write_text('[sweep]\nname = "fixed"\nbase = "paper"\n[axes]\nagent = ["grid", "tomax"]\n'
+                 '[evaluation]\nstarts = ["upwind", "downwind"]\nflights = 20\n')
+    assert _sweep(f, "--out", tmp_path / "o", "--jobs", 1) == 0
+    cells = json.loads((tmp_path / "o" / "results.json").read_text())["cells"]
+    starts = {c["agent"]: c["evaluation"]["starts"] for c in cells}
+    assert [s["start_cell"] for s in starts["grid"].values()] == [[1, 1], [1, 1]]
+    assert [s["start_cell"] for s in starts["tomax"].values()] == [
+        s["start"] for s in starts["tomax"].values()]
+    err = capsys.readouterr().err
+    assert err.count("note: ") == 1 and (
+        "note: grid flies a fixed path from its own first cell (1, 1) whatever the start: its "
+        "columns for downwind, upwind are flights of that one path under other draws "
+        "(start_cell in results.json)") in err
+
+
+def test_a_base_scenario_of_two_sources_is_blamed_not_the_first_cells_values(tmp_path,
+                                                                             capsys):
+    (tmp_path / "two.toml").write_text('name = "twohot"\n[source]\nlocation = "unknown"\n'
+                                       'candidates = "grid"\ncount = 2\n')
+    f = tmp_path / "s.toml"
+    f.write_text('[sweep]\nname = "two"\nbase = "two.toml"\n[axes]\n'
+                 'weather.wind_speed_m_s = [2.0, 3.0]\nagent = ["tomax"]\n')
+    assert _sweep(f, "--out", tmp_path / "o", "--dry-run") == 2
+    err = capsys.readouterr().err
+    assert f"the base scenario {tmp_path / 'two.toml'}: " in err and "2.0" not in err
+    # an axis of its own is blamed with its values, as before
+    f.write_text(f.read_text().replace("weather.wind_speed_m_s = [2.0, 3.0]",
+                                       "source.count = [1, 2]").replace("count = 2\n", ""))
+    (tmp_path / "two.toml").write_text((tmp_path / "two.toml").read_text().replace(
+        "count = 2\n", ""))
+    assert _sweep(f, "--out", tmp_path / "o", "--dry-run") == 2
+    assert "the cell with source.count = 2: " in capsys.readouterr().err

@@ -428,10 +428,6 @@ def _world_json(flight) -> dict:
                           else STABILITY_LETTERS[int(flight.stability)])}
 
 
-WIND_STARTS = ("upwind", "crosswind", "downwind")
-"""The starts a scenario places from its wind (:func:`~fluxpilot.config.scenario.wind_starts`)."""
-
-
 def training_json(run, info: dict, agent: str, *, trained: bool, warnings: list) -> dict:
     """``train --json``'s object from a run's record (``run.json``'s content): the same keys
     for every agent, and for a folder whose training was already complete (``trained``
@@ -457,10 +453,8 @@ def start_name(args, scenario) -> str | None:
 def named_start(args, scenario) -> tuple[int, int]:
     """``--start`` as a cell (:func:`~fluxpilot.config.scenario.resolve_start`), with a
     warning where a start named after the wind was placed for a central direction that the
-    flights' winds do not have (opposite winds, directions all round the circle)."""
-    from fluxpilot.config.scenario import (central_direction, direction_concentration,
-                                           resolve_start, wind_starts)
-
+    flights' winds do not have (:func:`~fluxpilot.config.scenario.wind_start_caveat`)."""
+    from fluxpilot.config.scenario import resolve_start, wind_start_caveat
     from fluxpilot.errors import ScenarioError
 
     try:
@@ -468,13 +462,9 @@ def named_start(args, scenario) -> tuple[int, int]:
     except ScenarioError as exc:
         raise ScenarioError("--start", exc.value, exc.allowed) from None
     name = str(args.start).strip()
-    w = scenario.weather
-    if name in WIND_STARTS and direction_concentration(w) < 0.1 and \
-            wind_starts(scenario.grid, scenario.source, w).get(name) == start:
-        warn(args, f"--start {name}: the scenario's wind directions have no central direction "
-             f"(mean resultant length {direction_concentration(w):.2f}), so {name} "
-             f"{start} is placed for a wind from {central_direction(w):.0f} degrees, which "
-             f"few flights draw; give the start as X,Y")
+    caveat = wind_start_caveat(scenario, name, start)
+    if caveat:
+        warn(args, f"--start {name}: {caveat}; give the start as X,Y")
     return start
 
 

@@ -119,6 +119,7 @@ def cmd_sweep(args) -> int:
              f"worlds that draw each flight's {' or '.join(drawn)}, which a Q-table over "
              "(cell, time) does not see: it learns one path for every flight (agent ppo "
              "sees them)")
+    _warn_as_train_and_evaluate(args, sweep)
     if args.dry_run:
         from fluxpilot.experiments.engines import check_address, check_jobs
         from fluxpilot.experiments.sweep import check_out, done_cells
@@ -171,6 +172,7 @@ def cmd_sweep(args) -> int:
         said = cell_warnings(record)
         if said:
             warn(args, f"cell {cid} ({_describe_cell(by_id[cid])}): " + "; ".join(said))
+    _note_fixed_paths(report.records)
     if report.stale:
         print(f"note: {len(report.stale)} done cells were computed by another fluxpilot "
               "version; --force recomputes every cell", file=sys.stderr)
@@ -195,6 +197,48 @@ def cmd_sweep(args) -> int:
         record_plot(out, args.plot)
         print(f"wrote {args.plot}")
     return 1 if report.failed else 0
+
+
+def _warn_as_train_and_evaluate(args, sweep) -> None:
+    """The warnings ``train`` and ``evaluate`` give of a cell's world, given once for all the
+    cells that share one: training fluxes far in the prior's tail, and a start named after a
+    wind without a central direction (the sweep had flown both without a word)."""
+    from fluxpilot.cli.main import warn
+    from fluxpilot.config.scenario import wind_start_caveat
+    from fluxpilot.experiments.runs import training_tail_warning
+
+    said: dict[str, list] = {}
+    for c in sweep.cells:
+        tail = training_tail_warning(c.scenario) if c.trainable else None
+        if tail:
+            said.setdefault(tail, []).append(c)
+        for name, cell in c.starts:
+            caveat = wind_start_caveat(c.scenario, name, cell)
+            if caveat:
+                said.setdefault(f"evaluation.starts {name!r}: {caveat}; give the start as "
+                                '"X,Y"', []).append(c)
+    for words, cells in said.items():
+        n = len(cells)
+        which = (f"cell ({_describe_cell(cells[0])})" if n == 1 else
+                 f"{n} cells (the first: {_describe_cell(cells[0])})")
+        warn(args, f"{which}: {words}")
+
+
+def _note_fixed_paths(records: dict) -> None:
+    """Say of a policy that flew from its own first cell whatever the start (a fixed path:
+    ``grid``, ``path:FILE``) that its columns per start are one path's flights, not starts
+    (its records had named starts its flights never saw)."""
+    fixed: dict[str, tuple] = {}
+    for record in records.values():
+        for name, ev in record.get("evaluation", {}).get("starts", {}).items():
+            cell = ev.get("start_cell")
+            if cell is not None and list(cell) != list(ev.get("start", cell)):
+                fixed.setdefault(record.get("policy"), (tuple(cell), []))[1].append(name)
+    for policy, (cell, names) in fixed.items():
+        names = sorted(set(names))
+        print(f"note: {policy} flies a fixed path from its own first cell {cell} whatever the "
+              f"start: its columns for {', '.join(names)} are flights of that one path under "
+              "other draws (start_cell in results.json)", file=sys.stderr)
 
 
 def add_commands(sub, command) -> None:

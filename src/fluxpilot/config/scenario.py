@@ -57,6 +57,8 @@ __all__ = [
     "Starts",
     "start_reference",
     "tenth_decimals",
+    "WIND_STARTS",
+    "wind_start_caveat",
     "wind_starts",
 ]
 
@@ -812,6 +814,26 @@ class Starts(dict):
 
     def __reduce__(self):                  # pickle (worker processes) without __setitem__
         return (Starts, (dict(self),))
+
+
+WIND_STARTS = ("upwind", "crosswind", "downwind")
+"""The starts a scenario places from its wind (:func:`wind_starts`)."""
+
+
+def wind_start_caveat(scenario: "Scenario", name: str, start) -> str | None:
+    """Why the start ``name`` at ``start`` (a cell) misleads, in words for a warning: a start
+    named after the wind, placed by :func:`wind_starts` for a central direction that the
+    flights' winds do not have (mean resultant length under 0.1: opposite winds, directions
+    all round the circle); None where it is not so, or the scenario's own ``[starts]`` put
+    the name elsewhere."""
+    w = scenario.weather
+    start = (int(start[0]), int(start[1]))
+    if name not in WIND_STARTS or direction_concentration(w) >= 0.1 or \
+            wind_starts(scenario.grid, scenario.source, w).get(name) != start:
+        return None
+    return (f"the scenario's wind directions have no central direction (mean resultant "
+            f"length {direction_concentration(w):.2f}), so {name} {start} is placed for a "
+            f"wind from {central_direction(w):.0f} degrees, which few flights draw")
 
 
 def wind_starts(grid: Grid, source: Source, weather: Weather) -> dict[str, tuple[int, int]]:

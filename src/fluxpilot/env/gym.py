@@ -386,10 +386,12 @@ class DroneFluxVectorEnv(_FlightsView, VectorEnv):
         if self._state is None:
             raise RuntimeError("call reset() before step()")
         actions = np.asarray(actions)
-        if actions.size != self.num_envs:
-            raise ValueError(f"actions must be one per environment, {self.num_envs}, got "
-                             f"{actions.size} (shaped {actions.shape})")
-        actions = actions.reshape(self.num_envs)
+        n = self.num_envs
+        # a (2, 2) array for 4 flights had been flown flattened, each move to some flight
+        if actions.shape not in ((n,), (n, 1)) and not (n == 1 and actions.ndim == 0):
+            raise ValueError(f"actions must be one per environment, shaped ({n},), got "
+                             f"{actions.size} shaped {actions.shape}")
+        actions = actions.reshape(n)
         if not np.issubdtype(actions.dtype, np.number) or np.any(
                 (actions < 0) | (actions > 4) | (actions != np.floor(actions))):
             # the dynamics read 5.. as transits to any cell: not this space's actions

@@ -113,9 +113,11 @@ class SB3VecEnv(VecEnv):
             # and 1; the native vector env refuses them
             raise ValueError(f"actions must be ints in 0-4 (the action space), got "
                              f"{a.reshape(-1)[:8].tolist()}")
-        if a.size != self.num_envs:
-            raise ValueError(f"actions must be one per environment ({self.num_envs}), got "
-                             f"{a.size}")
+        n = self.num_envs
+        if a.shape not in ((n,), (n, 1)) and not (n == 1 and a.ndim == 0):
+            # a (2, 2) array for 4 flights had been flown flattened
+            raise ValueError(f"actions must be one per environment ({n}), got {a.size} "
+                             f"shaped {a.shape}")
         self._actions = a.astype(np.int64).reshape(self.num_envs)
 
     def step_wait(self):

@@ -70,6 +70,14 @@ class EvaluationResult:
     extra: dict = field(default_factory=dict)
 
     @property
+    def start_cell(self) -> tuple[int, int]:
+        """Where the flights began: :attr:`start`, or a fixed path's own first cell (``grid``,
+        ``path:FILE`` fly theirs whatever the start)."""
+        if not self.commonest_path:
+            return self.start
+        return int(self.commonest_path[0][0]), int(self.commonest_path[0][1])
+
+    @property
     def crps_summary(self) -> dict[str, float]:
         return _summary(self.final_crps)
 
@@ -147,7 +155,8 @@ class EvaluationResult:
     def to_dict(self) -> dict:
         """The JSON form of ``fluxpilot evaluate --json``."""
         d = {"policy": self.policy, "start": list(self.start), "start_name": self.start_name,
-             "flights": self.flights, "flux": self.flux, "final_crps": self.crps_summary,
+             "start_cell": list(self.start_cell), "flights": self.flights, "flux": self.flux,
+             "final_crps": self.crps_summary,
              "final_rmse": float(self.final_rmse.mean()),
              "crps_by_step": [float(v) for v in self.crps_by_step],
              "path": None if self.path is None else [list(c) for c in self.path],

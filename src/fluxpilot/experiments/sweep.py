@@ -858,9 +858,14 @@ def sweep_from_mapping(data: Mapping[str, Any], *, file: str | None = None,
         except FluxpilotError as exc:
             shown = values_text(tuple((a.key, scenario_value(s, a.key)) for a in axes))
             given = [k for k in ("source.count", "source.cells") if k in overrides]
-            if not shown and given:     # the sweep file's own key, named with its line
-                raise ScenarioError(f"scenario.{given[0]}", overrides[given[0]],
-                                    ONE_SOURCE) from None
+            if not {a.key for a in axes} & {"source.count", "source.cells"}:
+                # not an axis's doing: blamed on the first cell's values, it had named a
+                # wind speed; the sweep file's own key is named with its line
+                if given:
+                    raise ScenarioError(f"scenario.{given[0]}", overrides[given[0]],
+                                        ONE_SOURCE) from None
+                raise ScenarioError("", None, f"the base scenario "
+                                    f"{base_file or repr(base.name)}: {exc}") from None
             raise ScenarioError("", None, (f"the cell with {shown}" if shown
                                            else "the base point") + f": {exc}") from None
         for r in trained:              # the reward must score the belief of the cell's world
