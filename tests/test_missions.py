@@ -2,6 +2,7 @@
 structure, for the plan's positions and times, and for a grid turned at plan time."""
 
 import contextlib
+import dataclasses
 import io
 import json
 import math
@@ -433,3 +434,75 @@ def test_plan_json_says_the_origin_and_the_home_altitude_the_mission_holds(tmp_p
     code, text, _ = _run(["plan", "grid", "--start", "upwind", "--out", tmp_path / "p.kml",
                           "--origin", "59.94,10.72", "--json"])
     assert code == 0 and json.loads(text)["home_amsl_m"] is None       # a KML has none
+
+
+@pytest.mark.parametrize("per, interval, hold", [(5, 0.05, 0.25), (1, 0.04, 0.04),
+                                                 (12, 10.0, 120.0)])
+def test_a_missions_hold_is_never_shorter_than_its_observations(tmp_path, per, interval, hold):
+    # rounded to 0.1 s, a 0.25 s hover had been 0.2 s (the drone left before its last
+    # reading) and 0.04 s none at all
+    s = SITE.replace(sensor=dataclasses.replace(SITE.sensor, samples_per_observation=per,
+                                                sample_interval_s=interval))
+    plan = flight_plan([(0, 9), (1, 9)], s)
+    doc = plan_qgc(plan, s)
+    holds = [i["params"][0] for i in doc["mission"]["items"]
+             if i["command"] == MAV_CMD["NAV_WAYPOINT"]]
+    assert holds == [hold, hold]
+    from fluxpilot.survey.plans import format_plan_csv, plan_geojson
+    text = f"{hold:.1f}" if hold == 120.0 else f"{hold:.3f}"
+    assert [r.split(",")[-2] for r in format_plan_csv(plan).splitlines()[1:]] == [text, text]
+    assert [f["properties"]["hover_s"] for f in plan_geojson(plan)["features"][1:]] == [hold] * 2
+    root = ET.fromstring(plan_kml(plan, s))
+    marks = root.findall(f".//{KML}Folder/{KML}Placemark")
+    assert f"hover {hold:g} s" in marks[0].find(f"{KML}description").text
+    assert [d.text for d in root.iter(f"{KML}value")][2] == text
+
+
+def test_a_plans_totals_count_the_way_back_to_the_first_waypoint(tmp_path):
+    # the summary, the KML and --json gave the survey's time alone: a battery sized on it
+    # came up short by the return to launch the .plan flies
+    out = tmp_path / "g.kml"
+    code, text, err = _run(["plan", "grid", "--start", "upwind", "--origin", "59.94,10.72",
+                            "--out", out])
+    assert code == 0, err
+    words = ("16 waypoints, 16 observations, 43.7 min at 5 m/s; 700 m back to the first "
+             "waypoint (2.3 min more)")
+    assert f": {words} -> {out}" in text
+    assert root_description(out) == words
+    code, text, _ = _run(["plan", "grid", "--start", "upwind", "--origin", "59.94,10.72",
+                          "--out", tmp_path / "g.geojson", "--json"])
+    assert json.loads(text)["return_m"] == pytest.approx(700.0)
+    line = json.loads((tmp_path / "g.geojson").read_text())["features"][0]["properties"]
+    assert line["return_m"] == 700.0 and line["duration_s"] == pytest.approx(43.7 * 60, abs=3)
+    from fluxpilot.survey.missions import plan_words
+    assert plan_words(flight_plan([(2, 7)], SITE), SITE) == (
+        "1 waypoint, 1 observation, 2.0 min at 5 m/s")
+
+
+def root_description(kml_path) -> str:
+    root = ET.fromstring(kml_path.read_text())
+    return root.find(f".//{KML}Document/{KML}Placemark/{KML}description").text
+
+
+def test_a_geojson_path_across_the_antimeridian_is_cut_there(tmp_path):
+    # RFC 7946 3.1.9: a line across 180 degrees is drawn the long way round the globe
+    out = tmp_path / "fiji.geojson"
+    code, _, err = _run(["plan", "grid", "--start", "0,0", "--origin", "-16.5,179.995",
+                         "--out", out])
+    assert code == 0, err
+    doc = json.loads(out.read_text())
+    geometry = doc["features"][0]["geometry"]
+    assert geometry["type"] == "MultiLineString" and len(geometry["coordinates"]) > 2
+    for part in geometry["coordinates"]:
+        lons = [p[0] for p in part]
+        assert max(abs(b - a) for a, b in zip(lons[:-1], lons[1:])) < 1.0
+    for a, b in zip(geometry["coordinates"][:-1], geometry["coordinates"][1:]):
+        assert abs(a[-1][0]) == 180.0 and b[0][0] == -a[-1][0] and a[-1][1] == b[0][1]
+    # the waypoints, read back by their cells, are the plan's still
+    points = [f["geometry"]["coordinates"] for f in doc["features"][1:]]
+    assert [p for part in geometry["coordinates"] for p in part
+            if abs(p[0]) != 180.0] == points
+    code, _, err = _run(["plan", "grid", "--start", "0,0", "--origin", "-16.5,179.9",
+                         "--out", tmp_path / "near.geojson"])
+    near = json.loads((tmp_path / "near.geojson").read_text())["features"][0]["geometry"]
+    assert code == 0 and near["type"] == "LineString"

@@ -589,12 +589,13 @@ def cmd_plan(args) -> int:
                 print(line, file=sys.stderr)     # stdout holds the plan itself
         return 0
     write_text(args.out, text, force=args.force)
-    total = plan.arrival_s[-1] + plan.hover_s[-1]
+    total = plan.duration_s
     if args.json:
         print_json({"out": args.out, "format": args.format, "policy": policy.name,
                     "start": list(start), "start_name": start_name(args, s),
                     "start_cell": list(cells[0]), "waypoints": len(plan),
                     "observations": int(plan.observations.sum()), "duration_s": float(total),
+                    "return_m": plan.return_m,
                     "path": [list(c) for c in cells], "rotation_deg": args.rotation_deg,
                     "origin": _origin_json(s),
                     # the home altitude a QGroundControl plan holds (0 unless given)
@@ -605,8 +606,8 @@ def cmd_plan(args) -> int:
             if line:
                 print(line, file=sys.stderr)
         return 0
-    print(f"flight plan of {args.policy} from {where}: {len(plan)} waypoints, "
-          f"{int(plan.observations.sum())} observations, {total / 60:.1f} min -> {args.out}")
+    from fluxpilot.survey.missions import plan_words
+    print(f"flight plan of {args.policy} from {where}: {plan_words(plan, s)} -> {args.out}")
     for line in (note, turned):
         if line:
             print(line)

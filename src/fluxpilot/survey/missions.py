@@ -48,9 +48,10 @@ import numpy as np
 from fluxpilot.config.scenario import Scenario
 from fluxpilot.errors import ScenarioError
 from fluxpilot.survey.geo import local_to_lonlat
-from fluxpilot.survey.plans import FlightPlan
+from fluxpilot.survey.plans import FlightPlan, hold_s, seconds_text
 
 __all__ = ["KML_NAMESPACE", "MAV_CMD", "crosses_antimeridian", "grid_outline", "plan_kml",
+           "plan_words",
            "plan_qgc"]
 
 KML_NAMESPACE = "http://www.opengis.net/kml/2.2"
@@ -190,7 +191,7 @@ def plan_qgc(plan: FlightPlan, scenario: Scenario, *, rotation_deg: float | None
              _item(2, MAV_CMD["DO_CHANGE_SPEED"], _FRAME_MISSION, [1, speed, -1, 0, 0, 0, 0])]
     for w in range(len(plan)):
         items.append(_item(len(items) + 1, MAV_CMD["NAV_WAYPOINT"], _FRAME_RELATIVE,
-                           [round(float(plan.hover_s[w]), 1), 0, 0, None, lat[w], lon[w], z[w]],
+                           [hold_s(plan.hover_s[w]), 0, 0, None, lat[w], lon[w], z[w]],
                            z[w]))
     items.append(_item(len(items) + 1, MAV_CMD["NAV_RETURN_TO_LAUNCH"], _FRAME_MISSION,
                        [0, 0, 0, 0, 0, 0, 0]))
@@ -215,6 +216,20 @@ def plan_qgc(plan: FlightPlan, scenario: Scenario, *, rotation_deg: float | None
         "rallyPoints": {"points": [], "version": 2},
         "version": 1,
     }
+
+
+def plan_words(plan: FlightPlan, scenario: Scenario) -> str:
+    """A plan's totals in words: ``16 waypoints, 16 observations, 43.7 min at 5 m/s; 700 m
+    back to the first waypoint (2.3 min more)`` (the way back left out where it is none)."""
+    v = scenario.flight.speed_m_s
+    n, k = len(plan), int(plan.observations.sum())
+    words = (f"{n} waypoint{'' if n == 1 else 's'}, {k} observation{'' if k == 1 else 's'}, "
+             f"{plan.duration_s / 60:.1f} min at {v:g} m/s")
+    if plan.return_m >= 0.05:
+        # a battery sized on the survey alone had come up short by the return to launch
+        words += (f"; {plan.return_m:.0f} m back to the first waypoint "
+                  f"({plan.return_m / v / 60:.1f} min more)")
+    return words
 
 
 def _kml(parent: ET.Element, tag: str, text: str | None = None, **attrib) -> ET.Element:
@@ -274,11 +289,9 @@ def plan_kml(plan: FlightPlan, scenario: Scenario, *, rotation_deg: float | None
         _kml(line_style, "color", colour)      # aabbggrr: opaque red, opaque white
         _kml(line_style, "width", width)
 
-    total = float(plan.arrival_s[-1] + plan.hover_s[-1])
     path = _kml(doc, "Placemark")
     _kml(path, "name", "path")
-    _kml(path, "description", f"{len(plan)} waypoints, {int(plan.observations.sum())} "
-         f"observations, {total / 60:.1f} min at {scenario.flight.speed_m_s:g} m/s")
+    _kml(path, "description", plan_words(plan, scenario))
     _kml(path, "styleUrl", "#path")
     lon, lat, z = plan.lon, plan.lat, plan.z_m
     if len(plan) == 1:                       # a LineString needs two positions
@@ -308,12 +321,13 @@ def plan_kml(plan: FlightPlan, scenario: Scenario, *, rotation_deg: float | None
         mark = _kml(folder, "Placemark")
         _kml(mark, "name", str(w))
         _kml(mark, "description", f"cell {cell}: arrive at {plan.arrival_s[w]:.0f} s, hover "
-             f"{plan.hover_s[w]:.0f} s ({k} observation{'s' if k != 1 else ''}) at "
+             f"{hold_s(plan.hover_s[w]):g} s ({k} observation{'s' if k != 1 else ''}) at "
              f"{plan.z_m[w]:g} m above ground")
         data = _kml(mark, "ExtendedData")
         for key, value in (("cell", f"{cell[0]},{cell[1]}"),
                            ("arrival_s", f"{plan.arrival_s[w]:.1f}"),
-                           ("hover_s", f"{plan.hover_s[w]:.1f}"), ("observations", str(k))):
+                           ("hover_s", seconds_text(plan.hover_s[w])),
+                           ("observations", str(k))):
             _kml(_kml(data, "Data", name=key), "value", value)
         point = _kml(mark, "Point")
         _kml(point, "altitudeMode", "relativeToGround")

@@ -34,9 +34,9 @@ from fluxpilot.survey.geo import local_to_lonlat
 from fluxpilot.survey.logs import Observations, no_stability_class
 from fluxpilot.survey.simulate import checked_cells, observation_schedule
 
-__all__ = ["CLASS_DOUBT", "FlightPlan", "NextStep", "flight_observation", "flight_plan",
-           "format_plan_csv", "inlet_wait", "next_step", "plan_geojson", "read_path",
-           "stability_probabilities"]
+__all__ = ["CLASS_DOUBT", "FlightPlan", "NextStep", "antimeridian_parts", "flight_observation",
+           "flight_plan", "format_plan_csv", "hold_s", "inlet_wait", "next_step",
+           "plan_geojson", "read_path", "seconds_text", "stability_probabilities"]
 
 CLASS_DOUBT = 0.9
 """``next`` warns where the most probable stability class of a log (source at an unknown
@@ -81,6 +81,33 @@ class FlightPlan:
     def __len__(self) -> int:
         return int(self.arrival_s.size)
 
+    @property
+    def duration_s(self) -> float:
+        """From the first waypoint's arrival to the last one's end (s): the way back is
+        :attr:`return_m`."""
+        return float(self.arrival_s[-1] + self.hover_s[-1])
+
+    @property
+    def return_m(self) -> float:
+        """The straight way back from the last waypoint to the first (m), which a mission's
+        return to launch flies (the take-off point is the first waypoint), at the flight
+        altitude; its climb and landing are the autopilot's."""
+        return float(math.hypot(self.x_m[-1] - self.x_m[0], self.y_m[-1] - self.y_m[0]))
+
+
+def hold_s(hover_s: float) -> float:
+    """A hover time as a mission writes it (s): rounded up to the millisecond, never below
+    the time the observations take (rounded to 0.1 s, 0.25 s had been 0.2 s: the drone left
+    before its last reading, and 0.04 s had been no hover at all)."""
+    return math.ceil(round(float(hover_s) * 1000.0, 6)) / 1000.0
+
+
+def seconds_text(t_s: float) -> str:
+    """A plan's time in a table: to 0.1 s where that is exact (``120.0``), else to the
+    millisecond, rounded up (:func:`hold_s`)."""
+    t = hold_s(t_s)
+    return f"{t:.1f}" if abs(t * 10.0 - round(t * 10.0)) < 1e-6 else f"{t:.3f}"
+
 
 def format_plan_csv(plan: FlightPlan) -> str:
     """A flight plan as CSV text, one row per waypoint.
@@ -98,7 +125,7 @@ def format_plan_csv(plan: FlightPlan) -> str:
                  f"{plan.x_m[w]:.3f}", f"{plan.y_m[w]:.3f}", f"{plan.z_m[w]:.3f}"]
         if geo:
             cells += [f"{plan.lon[w]:.7f}", f"{plan.lat[w]:.7f}"]
-        cells += [f"{plan.arrival_s[w]:.1f}", f"{plan.hover_s[w]:.1f}",
+        cells += [f"{plan.arrival_s[w]:.1f}", seconds_text(plan.hover_s[w]),
                   str(int(plan.observations[w]))]
         out.append(",".join(cells))
     return "\n".join(out) + "\n"
@@ -108,7 +135,10 @@ def plan_geojson(plan: FlightPlan, properties: dict | None = None) -> dict:
     """A flight plan as a GeoJSON (RFC 7946) FeatureCollection in WGS84 lon/lat.
 
     The first feature is the path, a ``LineString`` through the waypoints (its properties:
-    ``properties`` plus the totals); then one ``Point`` per waypoint with ``index``,
+    ``properties`` plus the totals: ``waypoints``, ``observations``, ``duration_s``,
+    ``return_m``), cut at the 180th meridian into a ``MultiLineString`` where it crosses it
+    (RFC 7946, 3.1.9: viewers draw a line across it the long way round the globe); then one
+    ``Point`` per waypoint with ``index``,
     ``cell``, ``x_m``, ``y_m``, ``z_m`` (height above ground), ``arrival_s``, ``hover_s`` and
     ``observations``.
 
@@ -121,11 +151,14 @@ def plan_geojson(plan: FlightPlan, properties: dict | None = None) -> dict:
         raise ValueError("the plan has no lon/lat: its scenario has no site origin")
     coords = [[round(float(lo), 7), round(float(la), 7)] for lo, la in zip(plan.lon, plan.lat)]
     line = coords if len(coords) > 1 else coords * 2   # a LineString needs two positions
-    total = float(plan.arrival_s[-1] + plan.hover_s[-1])
-    features = [{"type": "Feature", "geometry": {"type": "LineString", "coordinates": line},
+    parts = antimeridian_parts(line)
+    geometry = ({"type": "LineString", "coordinates": line} if len(parts) == 1 else
+                {"type": "MultiLineString", "coordinates": parts})
+    features = [{"type": "Feature", "geometry": geometry,
                  "properties": dict(properties or {}, waypoints=len(plan),
                                     observations=int(plan.observations.sum()),
-                                    duration_s=round(total, 1))}]
+                                    duration_s=round(plan.duration_s, 1),
+                                    return_m=round(plan.return_m, 1))}]
     for w in range(len(plan)):
         features.append({"type": "Feature",
                          "geometry": {"type": "Point", "coordinates": coords[w]},
@@ -135,9 +168,32 @@ def plan_geojson(plan: FlightPlan, properties: dict | None = None) -> dict:
                                         "y_m": round(float(plan.y_m[w]), 3),
                                         "z_m": round(float(plan.z_m[w]), 3),
                                         "arrival_s": round(float(plan.arrival_s[w]), 1),
-                                        "hover_s": round(float(plan.hover_s[w]), 1),
+                                        "hover_s": hold_s(plan.hover_s[w]),
                                         "observations": int(plan.observations[w])}})
     return {"type": "FeatureCollection", "features": features}
+
+
+def antimeridian_parts(coords: list) -> list[list]:
+    """A line's ``[lon, lat]`` positions cut where a step crosses the 180th meridian (a
+    longitude step over 180 degrees: the short way round), each cut ending and starting on
+    it at the latitude where the step crosses it; one part where none does.
+
+    Examples
+    --------
+    >>> antimeridian_parts([[179.0, 10.0], [-179.0, 12.0]])
+    [[[179.0, 10.0], [180.0, 11.0]], [[-180.0, 11.0], [-179.0, 12.0]]]
+    """
+    parts = [[list(coords[0])]]
+    for (lo0, la0), (lo1, la1) in zip(coords[:-1], coords[1:]):
+        step = lo1 - lo0
+        if abs(step) > 180.0:
+            edge = 180.0 if step < 0 else -180.0        # the side the line leaves by
+            f = (edge - lo0) / (step + (360.0 if step < 0 else -360.0))
+            lat = round(la0 + f * (la1 - la0), 7)
+            parts[-1].append([edge, lat])
+            parts.append([[-edge, lat]])
+        parts[-1].append([lo1, la1])
+    return parts
 
 
 def flight_plan(cells, scenario: Scenario, *, rotation_deg: float = 0.0) -> FlightPlan:
