@@ -279,3 +279,28 @@ def test_the_commonest_path_is_reported_where_the_flights_part():
     same = evaluate(get_policy("grid", PAPER, K), dyn, (0, 9), flights=5,
                     rng=np.random.default_rng(0))
     assert same.commonest_path == same.path and same.commonest_flights == 5
+
+
+def test_the_start_cell_is_where_most_flights_began():
+    # taken from the commonest path, it had named the cell one flight of ten began in
+    # where every path differed and the tie went to the lowest
+    from fluxpilot.agents.base import BasePolicy
+
+    class OneElsewhere(BasePolicy):
+        name, deterministic = "one-elsewhere", False
+
+        def reset(self, starts, mask=None):
+            s = np.asarray(starts, dtype=np.int64).reshape(-1, 2).copy()
+            s[0] = (0, 0)
+            return s
+
+        def act(self, obs, mask, rng):
+            return np.array([rng.choice(np.flatnonzero(r)) for r in np.asarray(mask)[:, :4]])
+
+    r = evaluate(OneElsewhere(), SamplingDynamics(PAPER), (4, 9), flights=10,
+                 rng=np.random.default_rng(0), batch=10)
+    assert r.commonest_path[0] == (0, 0) and r.commonest_flights == 1
+    assert r.start_cell == (4, 9) and r.to_dict()["start_cell"] == [4, 9]
+    grid = evaluate(get_policy("grid", PAPER, K), SamplingDynamics(PAPER), (4, 9), flights=4,
+                    rng=np.random.default_rng(0))
+    assert grid.to_dict()["start_cell"] == [1, 1] and grid.to_dict()["start"] == [4, 9]

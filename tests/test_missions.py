@@ -506,3 +506,9 @@ def test_a_geojson_path_across_the_antimeridian_is_cut_there(tmp_path):
                          "--out", tmp_path / "near.geojson"])
     near = json.loads((tmp_path / "near.geojson").read_text())["features"][0]["geometry"]
     assert code == 0 and near["type"] == "LineString"
+    # a waypoint on the meridian itself (rounded to 180) cuts no part of one point repeated
+    from fluxpilot.survey.plans import antimeridian_parts
+    parts = antimeridian_parts([[-179.5, 0.0], [180.0, 1.0], [-179.5, 2.0]])
+    assert parts == [[[-179.5, 0.0], [-180.0, 1.0]], [[-180.0, 1.0], [-179.5, 2.0]]]
+    assert antimeridian_parts([[180.0, 0.0], [-180.0, 0.001]]) == [[[-180.0, 0.0],
+                                                                    [-180.0, 0.001]]]

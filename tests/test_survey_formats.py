@@ -674,9 +674,28 @@ def test_ulog_readings_placed_by_dead_reckoned_fixes_are_kept_with_a_warning(tmp
             ulog_topics(flight, fix_s=fix_s), lambda t: (True, True, dead[0] < t < dead[1]))),
             SITE, ULOG_OPTIONS)
         assert near.dead_reckoned == expected
-    # an inlet lag keeps the samples' numbers
-    shifted = fieldlog.shift_for_lag(log, 5.0)
-    assert shifted.dead_reckoned == log.dead_reckoned
+    # under an inlet lag a reading sits where the drone was 5 s before: the one at 150 s
+    # is placed between those at 140 (dead-reckoned) and 150 s; it had kept the numbers
+    assert fieldlog.shift_for_lag(log, 5.0).dead_reckoned == (14, 15, 16, 17)
+    assert fieldlog.shift_for_lag(log, 0.0).dead_reckoned == (14, 15, 16)
+    # stretches apart are named apart (it had said "2 readings (samples 14 to 58)")
+    for lines, words in (((14, 15, 16, 58), "sensor_gas samples 14 to 16 and 58"),
+                         ((1, 3, 5, 7, 9, 10), "sensor_gas samples 1, 3, 5 and 2 more stretches")):
+        assert f"({words}) are placed by" in dataclasses.replace(
+            log, dead_reckoned=lines).describe_left_out()
+
+
+def test_infer_names_the_readings_its_inlet_lag_places_at_dead_reckoned_positions(
+        tmp_path, flight, site_toml):
+    # the warning had named the readings as logged, not as the lag places them
+    p = write_ulog(tmp_path / "dr.ulg", _flagged(ulog_topics(flight), lambda t: (
+        True, True, 100.0 <= t <= 140.0)))
+    for lag, said in ((None, "3 readings (sensor_gas samples 14 to 16)"),
+                      (5.0, "4 readings (sensor_gas samples 14 to 17)")):
+        code, _, err = _run(["infer", p, "--scenario", site_toml, "--gas-field",
+                             "sensor_gas.co2_ppm", *(["--lag-s", lag] if lag else [])])
+        assert code == 0, err
+        assert f"{said} are placed by positions the flight controller" in err
 
 
 def test_a_bad_ulog_value_names_the_sample_and_its_time(tmp_path, flight):

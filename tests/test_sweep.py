@@ -1842,7 +1842,10 @@ def test_a_sweep_warns_as_train_and_evaluate_of_its_cells_worlds(tmp_path, capsy
         "'upwind': the scenario's wind directions have no central direction (mean resultant "
         "length 0.00), so upwind (4, 0) is placed for a wind from 180 degrees, which few "
         'flights draw; give the start as "X,Y"') in err
-    f.write_text(f.read_text().replace('"upwind", ', ""))
+    f.write_text(f.read_text().replace('"upwind", ', '" upwind", '))   # read as upwind
+    assert main(["sweep", str(f), "--out", str(tmp_path / "o"), "--dry-run", "--strict"]) == 3
+    assert "so upwind (4, 0) is placed for a wind from 180" in capsys.readouterr().err
+    f.write_text(f.read_text().replace('" upwind", ', ""))
     assert main(["sweep", str(f), "--out", str(tmp_path / "o"), "--dry-run", "--strict"]) == 0
     f.write_text('[sweep]\nname = "tail"\nbase = "paper"\n[scenario]\n'
                  'training.flux_min = 20000.0\ntraining.flux_max = 30000.0\n'

@@ -179,9 +179,16 @@ def _read_log(args, s):
                                gas_field=args.gas_field)
     log = read_flight_log(args.log, s, options, rotation_deg=args.rotation_deg,
                           trim_off_grid=args.trim_off_grid)
-    if log.describe_left_out():
+    told = log
+    if log.dead_reckoned and s.sensor.inlet_lag_s:
+        # the readings the lag places at a dead-reckoned position, as the estimate takes them
+        from dataclasses import replace
+
+        from fluxpilot.survey.logs import shift_for_lag
+        told = replace(log, dead_reckoned=shift_for_lag(log, s.sensor.inlet_lag_s).dead_reckoned)
+    if told.describe_left_out():
         from fluxpilot.cli.main import warn
-        warn(args, log.describe_left_out())
+        warn(args, told.describe_left_out())
     classes, cells = len(stability_classes(s)), len(s.candidate_cells)
     require_memory(location_log_bytes(s, len(log), classes),
                    f"{log.name}: the footprints of its {len(log):,} readings at {cells:,} "

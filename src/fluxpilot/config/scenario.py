@@ -827,7 +827,7 @@ def wind_start_caveat(scenario: "Scenario", name: str, start) -> str | None:
     all round the circle); None where it is not so, or the scenario's own ``[starts]`` put
     the name elsewhere."""
     w = scenario.weather
-    start = (int(start[0]), int(start[1]))
+    name, start = str(name).strip(), (int(start[0]), int(start[1]))   # as resolve_start
     if name not in WIND_STARTS or direction_concentration(w) >= 0.1 or \
             wind_starts(scenario.grid, scenario.source, w).get(name) != start:
         return None

@@ -64,18 +64,13 @@ class EvaluationResult:
     step_limit: float = 0.0           # the scenario's assimilation.step_limit
     # a source at an unknown cell: the true flux's prior sds from the prior median
     location_truth_sds: float | None = None
+    # the cell most flights began in: a fixed path's own first cell (grid, path:FILE fly
+    # theirs whatever the start); None: the start
+    start_cell: tuple[int, int] | None = None
     scenario: str = ""
     final: dict = field(default_factory=dict)      # metric -> (flights,), after the last obs
     by_step: dict = field(default_factory=dict)    # metric -> (observations,) mean over flights
     extra: dict = field(default_factory=dict)
-
-    @property
-    def start_cell(self) -> tuple[int, int]:
-        """Where the flights began: :attr:`start`, or a fixed path's own first cell (``grid``,
-        ``path:FILE`` fly theirs whatever the start)."""
-        if not self.commonest_path:
-            return self.start
-        return int(self.commonest_path[0][0]), int(self.commonest_path[0][1])
 
     @property
     def crps_summary(self) -> dict[str, float]:
@@ -155,7 +150,8 @@ class EvaluationResult:
     def to_dict(self) -> dict:
         """The JSON form of ``fluxpilot evaluate --json``."""
         d = {"policy": self.policy, "start": list(self.start), "start_name": self.start_name,
-             "start_cell": list(self.start_cell), "flights": self.flights, "flux": self.flux,
+             "start_cell": list(self.start if self.start_cell is None else self.start_cell),
+             "flights": self.flights, "flux": self.flux,
              "final_crps": self.crps_summary,
              "final_rmse": float(self.final_rmse.mean()),
              "crps_by_step": [float(v) for v in self.crps_by_step],
@@ -367,6 +363,10 @@ def evaluate(policy: Policy, dynamics: SamplingDynamics, start, *, flights: int 
             flown[tuple(int(v) for v in row)] += int(k)
         done += n
     top, top_flights = max(flown.items(), key=lambda kv: kv[1])   # the first of the ties
+    began: Counter = Counter()
+    for p, k in flown.items():          # a path's own ties may begin in a cell few others do
+        began[(int(p[0]), int(p[1]))] += k
+    began_in = max(began.items(), key=lambda kv: kv[1])[0]
     commonest = list(zip(top[0::2], top[1::2]))
     # one path for every flight; a policy that draws its moves has none, even where its
     # flights happened to agree (one flight, say)
@@ -380,6 +380,7 @@ def evaluate(policy: Policy, dynamics: SamplingDynamics, start, *, flights: int 
                             final_rmse=np.concatenate(rmse), final_log_mean=np.concatenate(lm),
                             final_log_sd=np.concatenate(ls), path=path,
                             commonest_path=commonest, commonest_flights=top_flights,
+                            start_cell=began_in,
                             restricted=float(np.mean(steps > dynamics.iterations)),
                             # all the steps, and more than the plain iterations: 100
                             # iterations of 100 steps are the plain update, not a cap

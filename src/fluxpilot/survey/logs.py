@@ -320,15 +320,30 @@ class FlightLog:
         if self.dead_reckoned:
             # a GPS lost mid-flight: the estimator dead-reckons for seconds before it marks
             # its positions invalid, and they drift meanwhile
-            n, first, last = (len(self.dead_reckoned), self.dead_reckoned[0],
-                              self.dead_reckoned[-1])
-            which = (f"{self.line_name} {first}" if n == 1 else
-                     f"{self.line_name}s {first} to {last}")
-            said.append(f"{self.name}: {n} reading{'s' if n > 1 else ''} ({which}) "
+            n = len(self.dead_reckoned)
+            said.append(f"{self.name}: {n} reading{'s' if n > 1 else ''} "
+                        f"({_stretches(self.dead_reckoned, self.line_name)}) "
                         f"{'are' if n > 1 else 'is'} placed by positions the flight "
                         "controller dead-reckoned (dead_reckoning: no GPS or other aid), "
                         "which drift: check where they were taken")
         return "; ".join(said) or None
+
+
+def _stretches(lines, line_name: str) -> str:
+    """Line numbers in words, consecutive ones as stretches: ``sensor_gas samples 14 to 16
+    and 58`` (the first three stretches and a count of the rest where there are more)."""
+    lines = [int(v) for v in lines]
+    runs = [[lines[0], lines[0]]]
+    for v in lines[1:]:
+        if v == runs[-1][1] + 1:
+            runs[-1][1] = v
+        else:
+            runs.append([v, v])
+    words = [f"{a} to {b}" if b > a else f"{a}" for a, b in runs]
+    if len(words) > 4:
+        words = words[:3] + [f"{len(words) - 3} more stretches"]
+    said = words[0] if len(words) == 1 else ", ".join(words[:-1]) + " and " + words[-1]
+    return f"{line_name}{'s' if len(lines) > 1 else ''} {said}"
 
 
 PAUSE_STEPS = 3.0
@@ -1923,6 +1938,12 @@ def shift_for_lag(log: FlightLog, lag_s: float) -> FlightLog:
 
     sel = {name: (None if getattr(log, name) is None else np.asarray(getattr(log, name))[keep])
            for name in ("co2_ppm", "time_s", "sigma_ppm", "line")}
+    reckoned = log.dead_reckoned
+    if reckoned and log.line is not None:
+        # each reading now sits where the drone was lag_s before: dead-reckoned where a
+        # reading it is placed between (with any weight) was
+        dr = at(np.isin(np.asarray(log.line), reckoned).astype(float))
+        reckoned = tuple(int(v) for v in sel["line"][dr > 0])
     direction = None
     if log.wind_direction_deg is not None:   # interpolate the direction on the circle
         rad = np.radians(log.wind_direction_deg)
@@ -1931,7 +1952,7 @@ def shift_for_lag(log: FlightLog, lag_s: float) -> FlightLog:
                      sel["sigma_ppm"], sel["line"], log.name, at(log.wind_speed_m_s), direction,
                      at(log.temperature_c), at(log.pressure_hpa), log.line_name,
                      log.log_format, log.geographic, log.left_out, log.cut_line, log.unfixed,
-                     log.dead_reckoned)
+                     reckoned)
 
 
 def no_stability_class(weather) -> str:

@@ -152,7 +152,7 @@ def plan_geojson(plan: FlightPlan, properties: dict | None = None) -> dict:
     coords = [[round(float(lo), 7), round(float(la), 7)] for lo, la in zip(plan.lon, plan.lat)]
     line = coords if len(coords) > 1 else coords * 2   # a LineString needs two positions
     parts = antimeridian_parts(line)
-    geometry = ({"type": "LineString", "coordinates": line} if len(parts) == 1 else
+    geometry = ({"type": "LineString", "coordinates": parts[0]} if len(parts) == 1 else
                 {"type": "MultiLineString", "coordinates": parts})
     features = [{"type": "Feature", "geometry": geometry,
                  "properties": dict(properties or {}, waypoints=len(plan),
@@ -176,23 +176,31 @@ def plan_geojson(plan: FlightPlan, properties: dict | None = None) -> dict:
 def antimeridian_parts(coords: list) -> list[list]:
     """A line's ``[lon, lat]`` positions cut where a step crosses the 180th meridian (a
     longitude step over 180 degrees: the short way round), each cut ending and starting on
-    it at the latitude where the step crosses it; one part where none does.
+    it at the latitude where the step crosses it; one part where none does. A waypoint on
+    the meridian itself (a longitude rounded to 180) gives no part of no length.
 
     Examples
     --------
     >>> antimeridian_parts([[179.0, 10.0], [-179.0, 12.0]])
     [[[179.0, 10.0], [180.0, 11.0]], [[-180.0, 11.0], [-179.0, 12.0]]]
+    >>> antimeridian_parts([[-180.0, 0.0], [179.5, 1.0]])
+    [[[180.0, 0.0], [179.5, 1.0]]]
     """
     parts = [[list(coords[0])]]
     for (lo0, la0), (lo1, la1) in zip(coords[:-1], coords[1:]):
         step = lo1 - lo0
         if abs(step) > 180.0:
             edge = 180.0 if step < 0 else -180.0        # the side the line leaves by
-            f = (edge - lo0) / (step + (360.0 if step < 0 else -360.0))
+            across = step + (360.0 if step < 0 else -360.0)
+            f = (edge - lo0) / across if across else 0.0
             lat = round(la0 + f * (la1 - la0), 7)
             parts[-1].append([edge, lat])
             parts.append([[-edge, lat]])
         parts[-1].append([lo1, la1])
+    if len(parts) > 1:
+        # cut at a waypoint on the meridian, a part is one point repeated: invalid to GEOS
+        parts = [p for p in ([q for k, q in enumerate(part) if k == 0 or q != part[k - 1]]
+                             for part in parts) if len(p) > 1] or [list(map(list, coords))]
     return parts
 
 
