@@ -1288,7 +1288,8 @@ def test_infer_refuses_a_scenario_of_several_sources(tmp_path, source, said):
     sweep.write_text(f'[sweep]\nname = "sw"\nbase = "{scen.name}"\n[axes]\nagent = ["grid"]\n'
                      '[evaluation]\nflights = 5\n')
     code, out, err = _run(["sweep", sweep, "--out", tmp_path / "o", "--quiet"])
-    assert code == 2 and "the base point: scenario 'two': " in err and "take one source" in err
+    assert code == 2 and f"the base scenario {scen}: scenario 'two': " in err and \
+        "take one source" in err
     assert not (tmp_path / "o").exists()
 
 

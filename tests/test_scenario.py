@@ -708,3 +708,28 @@ def test_a_builtin_name_that_is_also_a_file_here_is_refused_as_ambiguous(tmp_pat
                        r"file paper here: write \./paper"):
         load_scenario("paper")
     assert load_scenario("./paper").name == "mine"
+
+
+def test_winds_below_one_metre_per_second_are_warned_of(tmp_path, capsys):
+    # evaluate scored a 0.1 m/s wind 40 times better than the paper's without a word, where
+    # infer said the Gaussian plume does not hold below 1 m/s
+    import warnings
+
+    from fluxpilot.cli.main import main
+
+    for wind, said in ((0.5, "= 0.5 m/s is below 1 m/s"),
+                       ({"uniform": [0.5, 3.0]}, "= {uniform = [0.5, 3.0]} draws 20% of the "
+                                                 "flights' winds below 1 m/s"),
+                       ({"choice": [0.5, 0.8]}, "= {choice = [0.5, 0.8]} draws every flight's wind"),
+                       ({"normal": [1.0, 0.2]}, "= {normal = [1.0, 0.2]} draws 50% of the flights'")):
+        with pytest.warns(UserWarning, match=re.escape(f"weather.wind_speed_m_s {said}")):
+            scenario_from_mapping({"weather": {"wind_speed_m_s": wind}})
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        for wind in (1.0, {"uniform": [0.99, 10.0]}, {"normal": [4.0, 1.0]}, {"choice": [1, 2]}):
+            scenario_from_mapping({"weather": {"wind_speed_m_s": wind}})
+    f = tmp_path / "calm.toml"
+    f.write_text('name = "calm"\n[weather]\nwind_speed_m_s = 0.1\n')
+    assert main(["evaluate", "tomax", "--start", "upwind", "--flights", "4", "--scenario",
+                 str(f), "--strict"]) == 3
+    assert "a Gaussian plume does not describe the air" in capsys.readouterr().err

@@ -57,6 +57,9 @@ __all__ = [
     "Starts",
     "start_reference",
     "tenth_decimals",
+    "CALM_SHARE",
+    "LIGHT_WIND_M_S",
+    "calm_share",
     "WIND_STARTS",
     "wind_start_caveat",
     "wind_starts",
@@ -268,6 +271,21 @@ class Weather(Section):
         else:
             s = parse_stability(s)
         object.__setattr__(self, "stability", s)
+        calm = calm_share(self.wind_speed_m_s)
+        if calm >= CALM_SHARE:
+            # evaluate had scored a 0.1 m/s wind 40 times better than the paper's without a
+            # word; only infer said the plume does not hold there
+            v = self.wind_speed_m_s
+            given = (f"= {v:g} m/s is" if not hasattr(v, "kind") else
+                     f"= {{{v.kind} = {list(v.params)}}} draws "
+                     + (f"{calm:.0%} of the flights' winds" if calm < 1.0 else
+                        "every flight's wind"))
+            # stacklevel 4: _check, __post_init__, the dataclass's __init__, its caller
+            warnings.warn(
+                f"weather.wind_speed_m_s {given} below {LIGHT_WIND_M_S:g} m/s, where a "
+                "Gaussian plume does not describe the air (no regulatory model applies one): "
+                "the flights simulated there, and their scores, hold for the model, not for "
+                "such near-calm air", UserWarning, stacklevel=4)
 
     @property
     def varies(self) -> bool:
@@ -293,6 +311,43 @@ GAS_NAMES = {"CARBON DIOXIDE": "CO2", "METHANE": "CH4", "NITROUS OXIDE": "N2O",
              "HYDROGEN SULPHIDE": "H2S", "SULFUR HEXAFLUORIDE": "SF6",
              "SULPHUR HEXAFLUORIDE": "SF6", "WATER VAPOUR": "H2O", "WATER VAPOR": "H2O"}
 """English names of the gases of :data:`MOLAR_MASSES_G_MOL`, upper case."""
+
+
+LIGHT_WIND_M_S = 1.0
+"""Mean wind (m/s) below which a Gaussian plume does not hold (regulatory practice, the
+EPA's calms policy that ISC3 and AERMOD follow, models no plume below 1 m/s): a scenario
+whose winds fall there is warned of, and so is a log's observation
+(:mod:`fluxpilot.survey.infer`)."""
+CALM_SHARE = 0.01
+"""Least share of a scenario's flights with a wind below :data:`LIGHT_WIND_M_S` that it is
+warned of."""
+
+
+def calm_share(speed) -> float:
+    """The share of flights whose wind speed (a value or a
+    :class:`~fluxpilot.config.distributions.Distribution`, m/s) is below
+    :data:`LIGHT_WIND_M_S`: a normal's as drawn, truncated to the key's 0.1 to 50 m/s.
+
+    Examples
+    --------
+    >>> from fluxpilot.config.distributions import Distribution
+    >>> calm_share(0.5), calm_share(4.0), calm_share(Distribution("uniform", (0.5, 3.0)))
+    (1.0, 0.0, 0.2)
+    """
+    kind = getattr(speed, "kind", None)
+    if kind is None:
+        return float(float(speed) < LIGHT_WIND_M_S)
+    p = speed.params
+    if kind == "uniform":
+        lo, hi = float(p[0]), float(p[1])
+        return float(min(max((LIGHT_WIND_M_S - lo) / (hi - lo), 0.0), 1.0)) if hi > lo else \
+            float(lo < LIGHT_WIND_M_S)
+    if kind == "choice":
+        return float(np.mean([float(v) < LIGHT_WIND_M_S for v in p]))
+    def cdf(v):
+        return 0.5 * math.erfc(-(v - float(p[0])) / (float(p[1]) * math.sqrt(2.0)))
+    inside = cdf(50.0) - cdf(0.1)
+    return float((cdf(LIGHT_WIND_M_S) - cdf(0.1)) / inside) if inside > 0 else 0.0
 
 
 @dataclass(frozen=True)

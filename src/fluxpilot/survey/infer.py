@@ -102,13 +102,13 @@ from typing import Iterator
 
 import numpy as np
 
-from fluxpilot.config.scenario import Assimilation, Scenario
+from fluxpilot.config.scenario import LIGHT_WIND_M_S, Assimilation, Scenario
 from fluxpilot.errors import FluxpilotError, PrecisionError
 from fluxpilot.inference.esmda import esmda_flight, esmda_sequential, prior_log_ensemble
 from fluxpilot.inference.exact import (ExactPosterior, background_posterior, exact_posterior,
                                        sufficient_statistics)
 from fluxpilot.model.plume import gm3_to_ppm
-from fluxpilot.survey.logs import (CALM_WIND_M_S, LIGHT_WIND_M_S, WIND_TURN_DEG, Observations,
+from fluxpilot.survey.logs import (CALM_WIND_M_S, WIND_TURN_DEG, Observations,
                                    stability_classes)
 
 __all__ = ["BACKGROUND_SDS", "HELD_MIN", "MAX_ENSEMBLE_OBSERVATIONS", "SECONDS_PER_YEAR",

@@ -159,10 +159,6 @@ mean wind a steady-wind scenario computes the whole log's plume under before the
 (:mod:`fluxpilot.survey.infer`) warns: a few plume widths at class D (its sigma_y / x is
 0.08 rad, 4.6 degrees), where the plume falls on other cells; in the paper's class B (0.19
 rad, 11 degrees) about 1.4."""
-LIGHT_WIND_M_S = 1.0
-"""Mean wind (m/s) below which the inference (:mod:`fluxpilot.survey.infer`) warns that the
-Gaussian plume does not hold (regulatory practice, the EPA's calms policy that ISC3 and
-AERMOD follow, models no plume below 1 m/s)."""
 
 
 @dataclass(frozen=True)
