@@ -720,8 +720,10 @@ def test_winds_below_one_metre_per_second_are_warned_of(tmp_path, capsys):
     for wind, said in ((0.5, "= 0.5 m/s is below 1 m/s"),
                        ({"uniform": [0.5, 3.0]}, "= {uniform = [0.5, 3.0]} draws 20% of the "
                                                  "flights' winds below 1 m/s"),
-                       ({"choice": [0.5, 0.8]}, "= {choice = [0.5, 0.8]} draws every flight's wind"),
-                       ({"normal": [1.0, 0.2]}, "= {normal = [1.0, 0.2]} draws 50% of the flights'")):
+                       ({"choice": [0.5, 0.8]},
+                        "= {choice = [0.5, 0.8]} draws every flight's wind"),
+                       ({"normal": [1.0, 0.2]},
+                        "= {normal = [1.0, 0.2]} draws 50% of the flights'")):
         with pytest.warns(UserWarning, match=re.escape(f"weather.wind_speed_m_s {said}")):
             scenario_from_mapping({"weather": {"wind_speed_m_s": wind}})
     with warnings.catch_warnings():
