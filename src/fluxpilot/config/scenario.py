@@ -344,7 +344,8 @@ def calm_share(speed) -> float:
             float(lo < LIGHT_WIND_M_S)
     if kind == "choice":
         return float(np.mean([float(v) < LIGHT_WIND_M_S for v in p]))
-    def cdf(v):
+
+    def cdf(v):                 # the normal's, of the wind speed (m/s)
         return 0.5 * math.erfc(-(v - float(p[0])) / (float(p[1]) * math.sqrt(2.0)))
     inside = cdf(50.0) - cdf(0.1)
     return float((cdf(LIGHT_WIND_M_S) - cdf(0.1)) / inside) if inside > 0 else 0.0

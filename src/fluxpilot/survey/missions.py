@@ -51,8 +51,7 @@ from fluxpilot.survey.geo import local_to_lonlat
 from fluxpilot.survey.plans import FlightPlan, hold_s, seconds_text
 
 __all__ = ["KML_NAMESPACE", "MAV_CMD", "crosses_antimeridian", "grid_outline", "plan_kml",
-           "plan_words",
-           "plan_qgc"]
+           "plan_qgc", "plan_words"]
 
 KML_NAMESPACE = "http://www.opengis.net/kml/2.2"
 """The KML 2.2 namespace."""
