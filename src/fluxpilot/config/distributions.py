@@ -23,7 +23,8 @@ from typing import Mapping
 from fluxpilot.config.validation import Range, check_number, fail
 from fluxpilot.errors import ScenarioError
 
-__all__ = ["KINDS", "MIN_NORMAL_MASS", "Distribution", "parse_distribution", "wrap_degrees"]
+__all__ = ["KINDS", "MIN_NORMAL_MASS", "Distribution", "normal_mass", "parse_distribution",
+           "wrap_degrees"]
 
 
 def _toml_scalar(v) -> str:
@@ -51,6 +52,17 @@ KINDS = ("uniform", "normal", "choice")
 MIN_NORMAL_MASS = 0.01
 """Least probability a truncated normal must keep in its key's range (draws outside are
 drawn again: with 1 % kept, 100 tries a value on average)."""
+
+
+def normal_mass(mean: float, sd: float, lo: float, hi: float) -> float:
+    """The probability a normal of ``mean`` and ``sd`` puts between ``lo`` and ``hi`` (either
+    may be infinite).
+
+    >>> round(normal_mass(0.0, 1.0, -1.0, 1.0), 4)
+    0.6827
+    """
+    r = sd * math.sqrt(2.0)
+    return 0.5 * (math.erf((hi - mean) / r) - math.erf((lo - mean) / r))
 
 
 @dataclass(frozen=True)
@@ -167,8 +179,7 @@ def parse_distribution(key: str, value, rule: Range, *, circular: bool = False,
     # take for ever (sd 1e12 m/s for a wind speed of at most 50)
     lo = -math.inf if rule.lo is None else rule.lo
     hi = math.inf if rule.hi is None else rule.hi
-    inside = 0.5 * (math.erf((hi - a) / (b * math.sqrt(2.0)))
-                    - math.erf((lo - a) / (b * math.sqrt(2.0))))
+    inside = normal_mass(a, b, lo, hi)
     if inside < MIN_NORMAL_MASS:
         # digits enough to show it below the minimum (0.995% had read "only 1% ... at least 1%")
         digits = 2

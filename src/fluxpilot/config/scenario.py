@@ -326,7 +326,7 @@ warned of."""
 def calm_share(speed) -> float:
     """The share of flights whose wind speed (a value or a
     :class:`~fluxpilot.config.distributions.Distribution`, m/s) is below
-    :data:`LIGHT_WIND_M_S`: a normal's as drawn, truncated to the key's 0.1 to 50 m/s.
+    :data:`LIGHT_WIND_M_S`: a normal's as drawn, truncated to the key's range.
 
     Examples
     --------
@@ -344,11 +344,12 @@ def calm_share(speed) -> float:
             float(lo < LIGHT_WIND_M_S)
     if kind == "choice":
         return float(np.mean([float(v) < LIGHT_WIND_M_S for v in p]))
+    from fluxpilot.config.distributions import normal_mass
 
-    def cdf(v):                 # the normal's, of the wind speed (m/s)
-        return 0.5 * math.erfc(-(v - float(p[0])) / (float(p[1]) * math.sqrt(2.0)))
-    inside = cdf(50.0) - cdf(0.1)
-    return float((cdf(LIGHT_WIND_M_S) - cdf(0.1)) / inside) if inside > 0 else 0.0
+    rule = next(f for f in fields(Weather) if f.name == "wind_speed_m_s").metadata["range"]
+    m, sd = float(p[0]), float(p[1])
+    inside = normal_mass(m, sd, rule.lo, rule.hi)      # the draws kept
+    return normal_mass(m, sd, rule.lo, LIGHT_WIND_M_S) / inside if inside > 0 else 0.0
 
 
 @dataclass(frozen=True)

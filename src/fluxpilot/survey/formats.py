@@ -616,12 +616,12 @@ def parse_ulog(raw: bytes, scenario: Scenario, options: LogOptions, *, name: str
                              f"no position: {o.position_topic} has no fix{finite} from "
                              f"{a:.3f} s to {b:.3f} s, longer than max_fix_gap_s = "
                              f"{o.max_fix_gap_s:g} s")
-    # placed (with any weight) by a fix the estimator dead-reckoned: it drifts, so told of
+    # placed (with any weight, as the positions are interpolated) by a fix the estimator
+    # dead-reckoned: it drifts, so told of
     reckoned = np.zeros(t.size, dtype=bool)
     if "dead_reckoning" in pos.data:
-        dr = pos.data["dead_reckoning"][fixed] != 0
-        w = (t - t_pos[after - 1]) / gap                     # the weight of the fix after
-        reckoned = (dr[after - 1] & (w < 1.0)) | (dr[after] & (w > 0.0))
+        dr = (pos.data["dead_reckoning"][fixed] != 0).astype(np.float64)
+        reckoned = np.interp(t, t_pos, dr) > 0
     lat = np.interp(t, t_pos, fix["lat"])
     lon_unwrapped = np.unwrap(fix["lon"], period=360.0)
     lon = (np.interp(t, t_pos, lon_unwrapped) + 180.0) % 360.0 - 180.0
