@@ -1252,7 +1252,10 @@ def test_a_known_source_under_a_varying_stability_takes_the_flights_class(tmp_pa
     assert code == 0 and json.loads(out)["next_cell"] is not None, err
     r = subprocess.run([sys.executable, "-m", "fluxpilot", "infer", str(log), "--scenario",
                         str(s), "--stability", "G"], capture_output=True, text=True)
-    assert r.returncode == 2 and "--stability = 'G' is not allowed" in r.stderr
+    # refused as the other flags are, "argument --stability: expected ..., got 'G'" (it had
+    # repeated the flag: "argument --stability: --stability = 'G' is not allowed")
+    assert r.returncode == 2 and "argument --stability: expected a class A-F" in r.stderr
+    assert "got 'G'" in r.stderr and "--stability =" not in r.stderr
 
 
 @pytest.mark.parametrize("source, said", [

@@ -434,6 +434,23 @@ def test_configs_refuse_bad_values():
         dqn.DQNConfig(episodes=4096)
 
 
+@pytest.mark.parametrize("flags, said", [
+    (["--teacher-episodes", "5"], "--teacher and --teacher-episodes go together"),
+    (["--learning-rate", "2"], "--learning-rate must be a finite number in (0, 1), got 2.0"),
+    (["--flights", "2", "--minibatches", "4"], "--minibatches (4) must not exceed --flights (2)"),
+    (["--threads", "300"], "--threads 300 is not allowed")])
+def test_train_refusals_name_the_command_lines_flags(tmp_path, capsys, flags, said):
+    # they had named the configuration's fields (`learning_rate`, `teacher_episodes`), and
+    # the minibatches refusal neither value
+    from fluxpilot.cli.main import main
+
+    out = tmp_path / "run"
+    assert main(["train", "--agent", "ppo", "--reward", "crps", "--episodes", "100",
+                 "--out", str(out), *flags]) == 2
+    err = capsys.readouterr().err
+    assert said in err and "`" not in err and not out.exists()
+
+
 def test_ppo_last_iteration_with_fewer_rows_than_minibatches():
     # 33 episodes of 32 flights: the last iteration has 1 flight, 15 rows, < 32 minibatches;
     # every minibatch must hold a row (no NaN entropy, no step on an empty batch)
@@ -893,7 +910,7 @@ def test_the_main_commands_do_not_import_torch():
     (["--agent", "ppo", "--flights", "1000000000"], "would need about"),
     (["--agent", "dqn", "--flights", "50000000", "--episodes", "100000000"], "would need about"),
     (["--agent", "ppo", "--reach", "1000"], "at most 18"),
-    (["--agent", "ppo", "--threads", "5000"], "`threads` = 5000 is not allowed: at most 256"),
+    (["--agent", "ppo", "--threads", "5000"], "--threads 5000 is not allowed: at most 256"),
     (["--agent", "dqn", "--threads", "100000", "--episodes", "9000"], "at most 256"),
     # a teacher for the wrong world, or one that hops past the actor's reach: refused after
     # the folder was written (the second after 54 s of training)
@@ -961,7 +978,8 @@ def test_cli_train_ppo_then_policy_evaluate_and_resume(tmp_path, capsys):
     assert not (tmp_path / "z").exists()
     assert main(["train", "--agent", "dqn", "--reward", "kl", "--reach", "3",
                  "--out", str(tmp_path / "w")]) == 2
-    assert "flags of --agent ppo" in capsys.readouterr().err
+    # the flag given, not all six PPO flags
+    assert "error: --reach is a flag of --agent ppo, not dqn\n" in capsys.readouterr().err
     assert main(["train", "--reward", "kl", "--reach", "3", "--out", str(tmp_path / "u")]) == 2
     assert "give --agent ppo\n" in capsys.readouterr().err       # not dqn: it has no reach
     assert main(["train", "--agent", "ppo", "--reward", "kl", "--critic-truth",

@@ -188,7 +188,8 @@ class PPOConfig:
         if self.critic_truth and self.network != "mlp":
             raise ValueError(f"`critic_truth` needs the mlp network, not {self.network!r}")
         if self.flights < self.minibatches:
-            raise ValueError("`minibatches` must not exceed `flights`")
+            raise ValueError(f"`minibatches` ({self.minibatches:,}) must not exceed `flights` "
+                             f"({self.flights:,})")
         t = self.teacher_episodes
         if isinstance(t, bool) or not isinstance(t, int) or not 0 <= t <= self.episodes:
             raise ValueError(f"`teacher_episodes` must be an integer from 0 to `episodes`, "

@@ -158,10 +158,13 @@ def flux_or_prior(text: str):
 
 def stability(text: str) -> int:
     """A Pasquill-Gifford class, ``A``-``F`` (or a class name, or 1-6), as its number."""
-    from fluxpilot.config.stability import parse_stability
+    from fluxpilot.config.stability import STABILITY_LETTERS, STABILITY_NAMES, parse_stability
     from fluxpilot.errors import FluxpilotError
 
     try:
         return parse_stability(text, "--stability")
-    except FluxpilotError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
+    except FluxpilotError:
+        classes = ", ".join(f"{STABILITY_LETTERS[n]} = {n} {STABILITY_NAMES[n]}"
+                            for n in STABILITY_LETTERS)
+        raise argparse.ArgumentTypeError(f"expected a class A-F, 1-6 or its name ({classes}), "
+                                         f"got {_shown(text)}") from None

@@ -931,7 +931,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--flux", type=_flux, default=None,
                    help="source flux in mg m^-2 s^-1 (default: the scenario's evaluation flux, 250)")
     p.add_argument("--json", action="store_true",
-                   help='print {"flux": F, "field_ppm": [[...]]} indexed [x][y]')
+                   help='print {"flux": F, "field_ppm": [[...]], "warnings": [...]}, field_ppm '
+                   'indexed [x][y]')
     p.add_argument("--plot", metavar="FILE.png",
                    help="draw a heatmap to this file (.png, .pdf or .svg)")
     p.add_argument("--force", action="store_true", help="overwrite an existing output file")

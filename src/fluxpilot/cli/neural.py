@@ -106,6 +106,15 @@ def _given(args) -> dict:
     return out
 
 
+def _flag_words(text: str) -> str:
+    """A configuration's refusal in the command line's words: `learning_rate` -> --learning-rate
+    (the configuration, also a sweep file's ``[agent]`` table, names its fields)."""
+    for field in (*NEURAL_FLAGS.values(), "episodes", "seed", "reward"):
+        flag = "--" + field.replace("_", "-")
+        text = text.replace(f"`{field}` = ", f"{flag} ").replace(f"`{field}`", flag)
+    return text
+
+
 def _check_resume(given: dict, base) -> None:
     for key, value in given.items():
         if key != "episodes" and getattr(base, key) != value:
@@ -142,9 +151,11 @@ def cmd_train_neural(args) -> int:
             raise FluxpilotError(f"--{flag.replace('_', '-')} is a qlearning flag; --agent "
                                  f"{agent} takes --flights and --learning-rate instead")
     check_train_args(args, f"runs/{agent}-{{reward}}-seed{{seed}}")
-    if agent != "ppo" and any(getattr(args, f) is not None for f in PPO_FLAGS):
-        raise FluxpilotError("--teacher, --teacher-episodes, --reach, --critic-truth, --epochs "
-                             "and --minibatches are flags of --agent ppo")
+    ppo_only = [f"--{f.replace('_', '-')}" for f in PPO_FLAGS if getattr(args, f) is not None]
+    if agent != "ppo" and ppo_only:
+        raise FluxpilotError(f"{' and '.join(ppo_only)} "
+                             f"{'is a flag' if len(ppo_only) == 1 else 'are flags'} of --agent "
+                             f"ppo, not {agent}")
     module = agent_module(agent)                        # imports torch, or says how to install it
     cls = module.PPOConfig if agent == "ppo" else module.DQNConfig
     given = _given(args)
@@ -155,10 +166,9 @@ def cmd_train_neural(args) -> int:
         from fluxpilot.experiments.neural import check_neural_config
 
         try:
-            config = cls(**given)
+            config = check_neural_config(cls(**given), scenario)
         except (ValueError, FluxpilotError) as exc:
-            raise FluxpilotError(f"train --agent {agent}: {exc}") from None
-        config = check_neural_config(config, scenario)
+            raise FluxpilotError(f"train --agent {agent}: {_flag_words(str(exc))}") from None
         _require_training_memory(agent, config, scenario)
         from fluxpilot.cli.main import warn
         from fluxpilot.experiments.runs import training_tail_warning

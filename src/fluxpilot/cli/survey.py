@@ -919,8 +919,9 @@ def _add_log_options(p) -> None:
                    "on it and after its last (the flight to and from a launch point off the "
                    "grid), with a warning; without it they are refused, since a wrong "
                    "--origin, --rotation-deg or grid puts readings off it too")
-    p.add_argument("--stability", type=_stability, default=None, metavar="A-F",
-                   help="the flight's stability class (a log carries none): needed where the "
+    p.add_argument("--stability", type=_stability, default=None, metavar="CLASS",
+                   help="the flight's stability class, A-F, 1-6 or a name such as neutral (a "
+                   "log carries none): needed where the "
                    "scenario's varies between flights and the source is known, e.g. the class "
                    "`simulate` reports; at an unknown cell infer sums the classes out and "
                    "next steers by the most probable, warning where another would move the "
