@@ -437,6 +437,36 @@ def test_next_under_an_inlet_lag_puts_the_drone_at_its_last_fix(tmp_path):
     assert code == 0 and not json.loads(out)["in_the_inlet"]
 
 
+def test_next_under_a_lag_longer_than_a_hover_and_a_transit_counts_by_the_drones_fixes(
+        tmp_path):
+    # grid's path (1, 1), (3, 1), (6, 1), (8, 1), (8, 3), (6, 3): the drone hovers at (8, 3)
+    # from 660 s, asked at 710 s. Under a lag of 150 s (8, 1)'s readings are partly logged,
+    # and it had counted observation 4 at (8, 3); under 200 s none are, and it had sent the
+    # drone back to (8, 1), a waypoint it had flown
+    from fluxpilot.model.footprint import build_footprint
+    from fluxpilot.survey.logs import FlightLog, format_log
+    from fluxpilot.survey.simulate import simulate_log
+
+    f = simulate_log([(1, 1), (3, 1), (6, 1), (8, 1), (8, 3), (6, 3)], PAPER,
+                     build_footprint(PAPER), flux=250.0, rng=7)
+    part = tmp_path / "part.csv"
+    part.write_text(format_log(FlightLog(f.x_m[:50], f.y_m[:50], f.z_m[:50], f.co2_ppm[:50],
+                                         f.time_s[:50]), 4))
+    for lag, unread in (("30", []), ("150", []), ("200", [[8, 1]]), ("300", [[8, 1]])):
+        code, out, err = _run(["next", "grid", "--log", part, "--lag-s", lag, "--json"])
+        st = json.loads(out)
+        assert code == 0, err
+        assert (st["observations"], st["cell"], st["drone_cell"], st["next_cell"],
+                st["in_the_inlet"], st["unread_cells"]) == (5, [8, 3], [8, 3], [6, 3], True,
+                                                            unread), (lag, st)
+        said = [w for w in st["warnings"] if "none of its readings logged yet" in w]
+        assert len(said) == len(unread)
+    assert said[0].endswith("under an inlet lag of 300 s the drone has hovered at cell (8, 1) "
+                            "since the newest reading's air was sampled, none of its readings "
+                            "logged yet: the observations are counted by the drone's position "
+                            "fixes, and the next waypoint steers by a belief without them")
+
+
 def test_next_under_an_inlet_lag_in_transit_flies_on_to_the_waypoint(tmp_path):
     # a first version took a fix on the way for a new observation begun there: the pilot
     # was told to hover 140 s over (2, 1), off the grid path, and (3, 1) never flown

@@ -698,6 +698,31 @@ def test_infer_names_the_readings_its_inlet_lag_places_at_dead_reckoned_position
         assert f"{said} are placed by positions the flight controller" in err
 
 
+def test_next_under_a_lag_warns_of_a_drone_placed_by_a_dead_reckoned_fix(
+        tmp_path, flight, site_toml):
+    # under a lag next puts the drone at its last reading's own fix, which no reading is
+    # placed by yet: a dead-reckoned one had set the drone's cell without a word (the
+    # warning names the readings the lag places at such fixes, here none)
+    end = flight.time_s[-1]
+    p = write_ulog(tmp_path / "dr.ulg", _flagged(ulog_topics(flight), lambda t: (
+        True, True, t >= end - 2.0)))
+    last = int(formats.read_flight_log(p, SITE, ULOG_OPTIONS).line[-1])
+    args = ["next", "grid", "--log", p, "--scenario", site_toml, "--gas-field",
+            "sensor_gas.co2_ppm", "--json"]
+    code, out, err = _run(args + ["--lag-s", "20"])
+    assert code == 0, err
+    said = [w for w in json.loads(out)["warnings"] if "dead-reckoned" in w]
+    assert said == [f"{p}: the drone's position, the fix of its last reading (sensor_gas sample "
+                    f"{last}), is one the flight controller dead-reckoned (dead_reckoning: no "
+                    "GPS or other aid), which drifts: check that the drone is at cell "
+                    f"{tuple(json.loads(out)['drone_cell'])}, where the next waypoint is flown "
+                    "from"]
+    # without a lag the last reading is placed by that fix, and its warning says so
+    code, out, err = _run(args)
+    said = [w for w in json.loads(out)["warnings"] if "dead-reckoned" in w]
+    assert code == 0 and len(said) == 1 and f"(sensor_gas sample {last}) is placed" in said[0]
+
+
 def test_a_bad_ulog_value_names_the_sample_and_its_time(tmp_path, flight):
     gas = flight.co2_ppm.copy()
     gas[7] = np.nan

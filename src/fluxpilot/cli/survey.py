@@ -672,6 +672,14 @@ def cmd_next(args) -> int:
     if log.geographic or s.site.has_origin:     # lat/lon read, or the waypoint's printed
         _warn_plane(args, s)
     drone = _drone_under_lag(log, s)
+    if drone is not None and log.dead_reckoned and log.line is not None \
+            and int(log.line[-1]) in log.dead_reckoned:
+        # the lag places the readings elsewhere, and the warning names those; the drone is
+        # placed by the last reading's own fix, which no reading may be placed by yet
+        warn(args, f"{log.name}: the drone's position, the fix of its last reading "
+             f"({log.line_name} {int(log.line[-1])}), is one the flight controller "
+             "dead-reckoned (dead_reckoning: no GPS or other aid), which drifts: check that "
+             f"the drone is at cell {_cell(drone[0])}, where the next waypoint is flown from")
     if drone is not None and drone[2]:
         return _all_in_the_inlet(args, s, log, resolved.policy.name, drone)
     obs = group_readings(log, s)
@@ -693,7 +701,16 @@ def cmd_next(args) -> int:
                         f"from the flight's first cell {first}")
     st = next_step(resolved.policy, obs, s, rng=np.random.default_rng(INFER_SEED),
                    rotation_deg=args.rotation_deg,
-                   drone=None if drone is None else drone[:2])
+                   drone=None if drone is None else drone[:2],
+                   trace=None if drone is None else drone[3])
+    if st.unread:
+        cells = " and ".join(_cell(c) for c in st.unread)
+        warn(args, f"{log.name}: under an inlet lag of {s.sensor.inlet_lag_s:g} s the drone "
+             f"has hovered at cell{'s' if len(st.unread) > 1 else ''} {cells} since the "
+             "newest reading's air was sampled, none of "
+             f"{'their' if len(st.unread) > 1 else 'its'} readings logged yet: the "
+             "observations are counted by the drone's position fixes, and the next waypoint "
+             "steers by a belief without them")
     if len(obs) and not s.source.known:
         _warn_class_doubt(args, resolved.policy, log, obs, s, st)
     per = st.per_observation
@@ -718,6 +735,7 @@ def cmd_next(args) -> int:
             "inlet_lag_s": s.sensor.inlet_lag_s, "in_the_inlet": st.in_the_inlet,
             # under a lag, where the last position fix is (the readings' cells lag behind)
             "drone_cell": None if drone is None else list(drone[0]),
+            "unread_cells": [list(c) for c in st.unread],
             "warnings": warnings_said(args)})
         return 0
     count = (f"{st.observations} of {st.budget} observations so far" if st.observations <=
@@ -755,11 +773,12 @@ def cmd_next(args) -> int:
     return 0
 
 
-def _drone_under_lag(log, s) -> tuple[tuple[int, int], float, bool] | None:
+def _drone_under_lag(log, s) -> tuple[tuple[int, int], float, bool, tuple] | None:
     """Under an inlet lag (``sensor.inlet_lag_s``, ``--lag-s``) in a log with times: the
-    cell of the last position fix, the seconds since the drone arrived in it, and whether
-    the log is shorter than the lag (no reading's air sampled at a fix yet); None without a
-    lag (the readings' own positions say where the drone is)."""
+    cell of the last position fix, the seconds since the drone arrived in it, whether the
+    log is shorter than the lag (no reading's air sampled at a fix yet), and the drone's
+    visits by its fixes, ``(cell, first s, last s)`` in time order (``next_step``'s
+    ``trace``); None without a lag (the readings' own positions say where the drone is)."""
     from fluxpilot.model.grid import cell_of
 
     if not s.sensor.inlet_lag_s or log.time_s is None or not len(log):
@@ -769,8 +788,12 @@ def _drone_under_lag(log, s) -> tuple[tuple[int, int], float, bool] | None:
     t = np.asarray(log.time_s, dtype=float)
     here = (ci == ci[-1]) & (cj == cj[-1])
     first = int(np.flatnonzero(~here)[-1]) + 1 if not here.all() else 0
+    starts = np.flatnonzero(np.r_[True, (np.diff(ci) != 0) | (np.diff(cj) != 0)])
+    ends = np.r_[starts[1:] - 1, len(t) - 1]
+    trace = tuple(((int(ci[a]), int(cj[a])), float(t[a]), float(t[b]))
+                  for a, b in zip(starts, ends))
     return ((int(ci[-1]), int(cj[-1])), float(t[-1] - t[first]),
-            bool(t[-1] - t[0] < s.sensor.inlet_lag_s))
+            bool(t[-1] - t[0] < s.sensor.inlet_lag_s), trace)
 
 
 def _all_in_the_inlet(args, s, log, policy: str, drone) -> int:
@@ -780,7 +803,7 @@ def _all_in_the_inlet(args, s, log, policy: str, drone) -> int:
     from fluxpilot.survey.logs import readings_per_observation
     from fluxpilot.survey.plans import inlet_wait
 
-    (x, y), since, _ = drone
+    (x, y), since = drone[:2]
     per = readings_per_observation(log, s)         # at the log's own rate, as next counts
     wait = inlet_wait(s, per, since)
     if args.json:

@@ -288,6 +288,11 @@ class NextStep:
     in_the_inlet: bool = False
     """Under an inlet lag: the observation at ``cell``, where the drone has arrived, has all
     its readings still in the inlet (:func:`next_step`'s ``drone``)."""
+    unread: tuple[tuple[int, int], ...] = ()
+    """Under an inlet lag longer than a hover and a transit: the cells the drone has hovered
+    at since the newest reading's air was sampled, all their readings still in the inlet,
+    counted among :attr:`observations` by its position fixes (:func:`next_step`'s
+    ``trace``)."""
 
 
 def flight_observation(obs: Observations, scenario: Scenario,
@@ -492,7 +497,9 @@ def _leaving(policy: Policy, obs: Observations, scenario: Scenario, per: int,
 
 def next_step(policy: Policy, obs: Observations, scenario: Scenario, *,
               rng: np.random.Generator, rotation_deg: float = 0.0,
-              drone: tuple[tuple[int, int], float] | None = None) -> NextStep:
+              drone: tuple[tuple[int, int], float] | None = None,
+              trace: tuple[tuple[tuple[int, int], float, float], ...] | None = None
+              ) -> NextStep:
     """Next waypoint of an ongoing flight: the policy's action at the flight's state.
 
     The policy sees what it would have seen in flight: the cell of the last observation, its
@@ -526,6 +533,14 @@ def next_step(policy: Policy, obs: Observations, scenario: Scenario, *,
         (the readings of the last visit before it, under half an observation's, a pass). On
         the way there, or elsewhere, the target from the readings stands, flown from the
         drone's cell.
+    trace : tuple of ((int, int), float, float), optional
+        With ``drone``: the drone's visits by its own position fixes, ``(cell, first s, last
+        s)`` in time order, the last the one it is on. A lag longer than a hover and a
+        transit leaves the readings more than a waypoint behind the drone: the visits it
+        hovered (half an observation's time) after the newest reading's air was sampled
+        count as observations begun, their readings in the inlet (:attr:`NextStep.unread`),
+        and a visit it hovered and left, its readings partly logged, as one taken; the
+        answer is then the observation where the drone is and the waypoint after it.
 
     Examples
     --------
@@ -585,10 +600,13 @@ def next_step(policy: Policy, obs: Observations, scenario: Scenario, *,
                    n=n, missing=missing, wait=wait, per=per, passes=passes)
     at = None if drone is None else tuple(int(v) for v in drone[0])
     if at is not None and at != (x, y):
-        if at == st.next_cell:
-            # the drone is already where the policy sends it: arrived, its readings there
-            # still in the inlet
-            return _moved_on(policy, obs, s, per, rng, drone, rotation_deg)
+        left, unread = (False, ()) if trace is None else _unread_visits(trace, (x, y), s)
+        if at == st.next_cell or unread:
+            # the drone is already where the policy sends it, or further (a lag longer than
+            # a hover and a transit: it had been sent back to a waypoint it had flown):
+            # arrived, its readings there still in the inlet
+            return _moved_on(policy, obs, s, per, rng, drone, rotation_deg, left=left,
+                             unread=unread)
         # on the way there, or elsewhere: the same target, flown from where the drone is
         # (the move and its time had been the readings' cell's)
         ax, ay = at
@@ -628,31 +646,54 @@ def _waypoint(policy: Policy, a: int, mask: np.ndarray, at: tuple[int, int], s: 
                     s.sensor.sampling_time_s, wait, per, passes)
 
 
+def _unread_visits(trace, last: tuple[int, int], s: Scenario
+                   ) -> tuple[bool, tuple[tuple[int, int], ...]]:
+    """Under an inlet lag, from the drone's visits by its fixes (:func:`next_step`'s
+    ``trace``): whether it hovered at ``last``, the readings' last cell, in the visit the
+    newest reading's air was sampled in, and the cells it hovered at after that air (half
+    an observation's time or more: a transit crosses a cell in a fraction of it)."""
+    half = 0.5 * s.sensor.sampling_time_s
+    air = trace[-1][2] - s.sensor.inlet_lag_s       # when the newest reading's air was taken
+    before = [v for v in trace[:-1] if v[1] <= air]
+    left = bool(before) and tuple(before[-1][0]) == tuple(last) and \
+        before[-1][2] - before[-1][1] >= half
+    g = s.grid
+    unread = tuple((int(c[0]), int(c[1])) for c, t0, t1 in trace[:-1]
+                   if t0 > air and t1 - t0 >= half and 0 <= c[0] < g.nx and 0 <= c[1] < g.ny)
+    return left, unread
+
+
 def _moved_on(policy: Policy, obs: Observations, s: Scenario, per: int,
               rng: np.random.Generator, drone: tuple[tuple[int, int], float],
-              rotation_deg: float) -> NextStep:
+              rotation_deg: float, *, left: bool = False,
+              unread: tuple[tuple[int, int], ...] = ()) -> NextStep:
     """:func:`next_step` where the drone's last fix is in another cell than the last
     observation's (the readings there still in the inlet): that cell's observation, begun,
     and the waypoint after it from the belief so far (provisional, as for an observation
-    begun: its readings will change it)."""
+    begun: its readings will change it). ``left``: the drone hovered at the last
+    observation's cell, whose readings are partly logged (a pass by its readings alone);
+    ``unread``: the cells it hovered at since, none of their readings logged."""
     (ax, ay), since = (int(drone[0][0]), int(drone[0][1])), float(drone[1])
     g = s.grid
     if off_grid(np.array([[ax, ay]]), g.nx, g.ny).any():
         raise FluxpilotError(f"the drone's last fix is at cell ({ax}, {ay}), outside the "
                              f"scenario's {g.nx} x {g.ny} grid")
     counted = obs.full(per)     # the last visit is no longer being taken
-    n, budget = int(counted.sum()), s.flight.observations
-    passes = int(len(obs) - n)
+    if left:
+        counted[-1] = True
+    passes = int(len(obs) - counted.sum())
+    n, budget = int(counted.sum()) + len(unread), s.flight.observations
     wait = inlet_wait(s, per, since)
     if n >= budget:
         return NextStep(n, budget, (ax, ay), 0, True, wait_s=0.0, per_observation=per,
-                        passes=passes)
+                        passes=passes, unread=unread)
     view = replace(flight_observation(obs, s, rng), x=np.array([ax]), y=np.array([ay]),
                    t=np.array([n]))
     mask = available_actions(np.array([ax]), np.array([ay]), g.nx, g.ny)
     a = int(policy.act(view, mask, rng)[0])
     return replace(_waypoint(policy, a, mask, (ax, ay), s, rotation_deg, n=n + 1, missing=per,
-                             wait=wait, per=per, passes=passes), in_the_inlet=True)
+                             wait=wait, per=per, passes=passes), in_the_inlet=True,
+                   unread=unread)
 
 
 def inlet_wait(s: Scenario, per: int, since: float) -> float:
