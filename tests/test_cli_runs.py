@@ -449,6 +449,26 @@ def test_a_resumed_run_keeps_the_scenario_text_its_checkpoint_names(tmp_path):
     assert "wind_speed_m_s = 5.0" in (tmp_path / "scenario.toml").read_text()
 
 
+def test_a_run_folder_reading_its_scenario_back_does_not_warn_of_it_again(tmp_path):
+    # the scenario's warnings are given where it is made (train, the sweep's process); a
+    # cell trained by a sweep's local worker read its scenario.toml back and printed the
+    # light-wind warning again, raw, among the progress lines, uncounted by --strict
+    import warnings
+
+    from fluxpilot.config import PAPER
+    from fluxpilot.experiments.runs import RunFolder
+
+    with pytest.warns(UserWarning, match="below 1 m/s"):
+        calm = PAPER.replace(weather=PAPER.weather.__class__(wind_speed_m_s=0.8))
+    folder = RunFolder(tmp_path)
+    folder.write_scenario(calm, "r1")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        folder.write_scenario(calm, "r1")
+        folder.write_scenario(PAPER, "r1")
+    assert "wind_speed_m_s = 4.0" in (tmp_path / "scenario.toml").read_text()
+
+
 def test_the_path_note_sees_a_policy_that_departs_on_few_flights():
     # a neural policy's path may differ on a few flights in ten; three more flights had
     # missed it and `policy --json` had said "same_path_every_flight": true

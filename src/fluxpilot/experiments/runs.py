@@ -478,8 +478,12 @@ class RunFolder:
                   "SHA-256, and a run whose file was edited does not load\n")
         if f.is_file():
             try:
-                same = (f.read_text(encoding="utf-8").startswith(header)
-                        and load_scenario(str(f)) == scenario)
+                with warnings.catch_warnings():
+                    # the scenario's own warnings were given where it was made; read back
+                    # here, a sweep's local worker had printed them again, raw, mid-progress
+                    warnings.simplefilter("ignore", UserWarning)
+                    same = (f.read_text(encoding="utf-8").startswith(header)
+                            and load_scenario(str(f)) == scenario)
             except (OSError, UnicodeDecodeError, FluxpilotError):
                 same = False
             if same:
