@@ -467,6 +467,64 @@ def test_next_under_a_lag_longer_than_a_hover_and_a_transit_counts_by_the_drones
                             "fixes, and the next waypoint steers by a belief without them")
 
 
+def _flown(cells, until_s, *, speed=5.0, hover_s=120.0, every_s=1.0):
+    """A log of hovers at the cells' centres and transits between them, a reading every
+    ``every_s`` through both (a sensor that logs all the way), up to ``until_s``."""
+    from fluxpilot.survey.logs import FlightLog
+
+    xs, ys, ts, t = [], [], [], 0.0
+    for k, (i, j) in enumerate(cells):
+        cx, cy = 100 * i + 50.0, 100 * j + 50.0
+        for dt in np.arange(0.0, hover_s, every_s):
+            xs.append(cx), ys.append(cy), ts.append(t + dt)
+        t += hover_s
+        if k + 1 < len(cells):
+            nx, ny = 100 * cells[k + 1][0] + 50.0, 100 * cells[k + 1][1] + 50.0
+            fly = math.hypot(nx - cx, ny - cy) / speed
+            for dt in np.arange(0.0, fly, every_s):
+                xs.append(cx + dt / fly * (nx - cx)), ys.append(cy + dt / fly * (ny - cy))
+                ts.append(t + dt)
+            t += fly
+    keep = np.array(ts) <= until_s
+    n = int(keep.sum())
+    return FlightLog(np.array(xs)[keep], np.array(ys)[keep], np.full(n, 10.0),
+                     np.full(n, 420.0), np.array(ts)[keep])
+
+
+GRID_CELLS = [(1, 1), (3, 1), (6, 1), (8, 1), (8, 3)]   # grid's path from (1, 1)
+
+
+@pytest.mark.parametrize("cells, until, lag, speed, every, policy, expected", [
+    # a visit's tail after its full observation is not an observation partly logged
+    (GRID_CELLS, 380, 100, 5.0, 1.0, "grid",
+     (3, [6, 1], [8, 1], [])),
+    # a cell crossed slowly (67 s at 1.5 m/s) is not a hover: only its hover point holds
+    (GRID_CELLS, 300, 160, 1.5, 1.0, "grid", (2, [3, 1], [6, 1], [])),
+    (GRID_CELLS, 600, 250, 1.5, 1.0, "grid", (3, [6, 1], [8, 1], [])),
+    # in transit from (8, 3) to (6, 3), a reading every 10 s, the last at (7, 3), where the
+    # lag places it too: not back in a cell, but on the way (fly on)
+    (GRID_CELLS + [(6, 3)], 800, 5, 5.0, 10.0, "grid", (5, [7, 3], [6, 3], [])),
+    # back at the readings' last cell after a waypoint flown meanwhile: the observation
+    # there is the third (it had said the first, then fly to (2, 1), flown)
+    ([(1, 1), (2, 1), (1, 1), (1, 2), (1, 3)], 310, 250, 5.0, 1.0,
+     "path:1,1;2,1;1,1;1,2;1,3;1,4;1,5;1,6;1,7;1,8;2,8;3,8;4,8;5,8;6,8;7,8",
+     (3, [1, 1], [1, 2], [[2, 1]]))])
+def test_next_under_a_long_lag_tells_hovers_from_transits_tails_and_returns(
+        tmp_path, cells, until, lag, speed, every, policy, expected):
+    from fluxpilot.survey.logs import format_log
+
+    scenario = tmp_path / "s.toml"
+    scenario.write_text(f"[flight]\nspeed_m_s = {speed}\n")
+    log = tmp_path / "log.csv"
+    log.write_text(format_log(_flown(cells, until, speed=speed, every_s=every), 4))
+    code, out, err = _run(["next", policy, "--log", log, "--scenario", scenario, "--lag-s",
+                           str(lag), "--json"])
+    st = json.loads(out)
+    assert code == 0, err
+    assert (st["observations"], st["drone_cell"], st["next_cell"], st["unread_cells"]) == \
+        expected, st
+
+
 def test_next_under_an_inlet_lag_in_transit_flies_on_to_the_waypoint(tmp_path):
     # a first version took a fix on the way for a new observation begun there: the pilot
     # was told to hover 140 s over (2, 1), off the grid path, and (3, 1) never flown

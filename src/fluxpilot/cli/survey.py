@@ -777,9 +777,10 @@ def _drone_under_lag(log, s) -> tuple[tuple[int, int], float, bool, tuple] | Non
     """Under an inlet lag (``sensor.inlet_lag_s``, ``--lag-s``) in a log with times: the
     cell of the last position fix, the seconds since the drone arrived in it, whether the
     log is shorter than the lag (no reading's air sampled at a fix yet), and the drone's
-    visits by its fixes, ``(cell, first s, last s)`` in time order (``next_step``'s
+    visits by its fixes (:func:`~fluxpilot.survey.logs.drone_visits`, ``next_step``'s
     ``trace``); None without a lag (the readings' own positions say where the drone is)."""
     from fluxpilot.model.grid import cell_of
+    from fluxpilot.survey.logs import drone_visits
 
     if not s.sensor.inlet_lag_s or log.time_s is None or not len(log):
         return None
@@ -788,12 +789,8 @@ def _drone_under_lag(log, s) -> tuple[tuple[int, int], float, bool, tuple] | Non
     t = np.asarray(log.time_s, dtype=float)
     here = (ci == ci[-1]) & (cj == cj[-1])
     first = int(np.flatnonzero(~here)[-1]) + 1 if not here.all() else 0
-    starts = np.flatnonzero(np.r_[True, (np.diff(ci) != 0) | (np.diff(cj) != 0)])
-    ends = np.r_[starts[1:] - 1, len(t) - 1]
-    trace = tuple(((int(ci[a]), int(cj[a])), float(t[a]), float(t[b]))
-                  for a, b in zip(starts, ends))
     return ((int(ci[-1]), int(cj[-1])), float(t[-1] - t[first]),
-            bool(t[-1] - t[0] < s.sensor.inlet_lag_s), trace)
+            bool(t[-1] - t[0] < s.sensor.inlet_lag_s), drone_visits(log, s))
 
 
 def _all_in_the_inlet(args, s, log, policy: str, drone) -> int:

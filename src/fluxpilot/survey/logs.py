@@ -116,8 +116,8 @@ __all__ = ["COLUMNS", "LOG_HINTS", "MAX_ALTITUDE_M", "MAX_LOG_SPAN_S", "MAX_PPM"
            "MIN_SIGMA_PPM",
            "PAUSE_STEPS", "NEAR_FIELD_RATIO", "REPEAT_CHANCE", "GROUND_M", "JUMP_SPEED_RATIO",
            "FlightLog", "NearField", "Observations", "Repeats", "Strays",
-           "format_log", "group_readings", "no_stability_class", "parse_log", "ppm_decimals",
-           "read_log", "readings_per_observation", "write_log"]
+           "drone_visits", "format_log", "group_readings", "no_stability_class", "parse_log",
+           "ppm_decimals", "read_log", "readings_per_observation", "write_log"]
 
 MAX_PPM = 100_000.0
 """Highest concentration (ppm) a log may hold; 10 % by volume."""
@@ -1886,6 +1886,51 @@ def readings_per_observation(log: FlightLog, scenario: Scenario, cells=None) -> 
     if abs(per / sensor.samples_per_observation - 1.0) <= 0.1:
         return sensor.samples_per_observation      # the sensor's own rate, give or take
     return max(1, int(round(per)))
+
+
+def drone_visits(log: FlightLog, scenario: Scenario
+                 ) -> tuple[tuple[tuple[int, int], float, float, float], ...]:
+    """The drone's visits by its own position fixes, the readings' positions as logged
+    (under an inlet lag, where the drone was, not where their air was sampled):
+    ``(cell, first s, last s, held s)`` in time order, ``held`` the time between its first
+    and last reading at the visit's hover point (as :func:`group_readings` finds a hover:
+    within the hover radius of the visit's median position), so that a cell crossed in
+    transit, however slowly, holds for seconds where a hover holds for its observation.
+
+    Raises
+    ------
+    ValueError
+        The log has no times.
+
+    Examples
+    --------
+    >>> from fluxpilot.config.scenario import PAPER
+    >>> rows = [f"150,150,10,{10 * k},400" for k in range(12)]
+    >>> rows += ["175,150,10,120,400", "225,150,10,130,400", "250,150,10,140,400"]
+    >>> drone_visits(parse_log("x_m,y_m,z_m,time,co2_ppm\\n" + "\\n".join(rows) + "\\n", PAPER),
+    ...              PAPER)
+    (((1, 1), 0.0, 120.0, 110.0), ((2, 1), 130.0, 140.0, 0.0))
+    """
+    if log.time_s is None:
+        raise ValueError("drone_visits needs the log's times")
+    g = scenario.grid
+    ci, cj = cell_of(log.x_m, log.y_m, cell_size_m=g.cell_size_m, nx=g.nx, ny=g.ny)
+    ci, cj = _drift_returned(ci, cj, readings_per_observation(log, scenario, (ci, cj)))
+    n = ci.size
+    new = np.ones(n, dtype=bool)
+    new[1:] = (ci[1:] != ci[:-1]) | (cj[1:] != cj[:-1])
+    start = np.flatnonzero(new)
+    visit = np.cumsum(new) - 1
+    at = _at_hover(log.x_m, log.y_m, visit, start,
+                   max(HOVER_RADIUS_CELLS * g.cell_size_m, HOVER_RADIUS_MIN_M))
+    i = np.arange(n)
+    first = np.minimum.reduceat(np.where(at, i, n - 1), start)
+    last = np.maximum.reduceat(np.where(at, i, 0), start)
+    t = np.asarray(log.time_s, dtype=float)
+    held = np.where(np.logical_or.reduceat(at, start), t[last] - t[first], 0.0)
+    end = np.r_[start[1:] - 1, n - 1]
+    return tuple(((int(ci[a]), int(cj[a])), float(t[a]), float(t[b]), float(h))
+                 for a, b, h in zip(start, end, held))
 
 
 def shift_for_lag(log: FlightLog, lag_s: float) -> FlightLog:

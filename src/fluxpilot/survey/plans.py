@@ -498,7 +498,7 @@ def _leaving(policy: Policy, obs: Observations, scenario: Scenario, per: int,
 def next_step(policy: Policy, obs: Observations, scenario: Scenario, *,
               rng: np.random.Generator, rotation_deg: float = 0.0,
               drone: tuple[tuple[int, int], float] | None = None,
-              trace: tuple[tuple[tuple[int, int], float, float], ...] | None = None
+              trace: tuple[tuple[tuple[int, int], float, float, float], ...] | None = None
               ) -> NextStep:
     """Next waypoint of an ongoing flight: the policy's action at the flight's state.
 
@@ -533,14 +533,17 @@ def next_step(policy: Policy, obs: Observations, scenario: Scenario, *,
         (the readings of the last visit before it, under half an observation's, a pass). On
         the way there, or elsewhere, the target from the readings stands, flown from the
         drone's cell.
-    trace : tuple of ((int, int), float, float), optional
+    trace : tuple of ((int, int), float, float, float), optional
         With ``drone``: the drone's visits by its own position fixes, ``(cell, first s, last
-        s)`` in time order, the last the one it is on. A lag longer than a hover and a
+        s, held s)`` in time order, the last the one it is on
+        (:func:`~fluxpilot.survey.logs.drone_visits`). A lag longer than a hover and a
         transit leaves the readings more than a waypoint behind the drone: the visits it
-        hovered (half an observation's time) after the newest reading's air was sampled
-        count as observations begun, their readings in the inlet (:attr:`NextStep.unread`),
-        and a visit it hovered and left, its readings partly logged, as one taken; the
-        answer is then the observation where the drone is and the waypoint after it.
+        held at their hover point for half an observation's time after the newest reading's
+        air was sampled count as observations, their readings in the inlet
+        (:attr:`NextStep.unread`), and the visit that air is from, held for longer than the
+        readings' full observations there and left, as one taken; the answer is then the
+        observation where the drone is (also back in the readings' last cell, after such
+        visits) and the waypoint after it.
 
     Examples
     --------
@@ -599,9 +602,10 @@ def next_step(policy: Policy, obs: Observations, scenario: Scenario, *,
     st = _waypoint(policy, a, mask, (x, y), s, rotation_deg,
                    n=n, missing=missing, wait=wait, per=per, passes=passes)
     at = None if drone is None else tuple(int(v) for v in drone[0])
-    if at is not None and at != (x, y):
-        left, unread = (False, ()) if trace is None else _unread_visits(trace, (x, y), s)
-        if at == st.next_cell or unread:
+    back = at == (x, y) and trace is not None and _back(trace, (x, y), s)
+    if at is not None and (at != (x, y) or back):
+        left, unread = (False, ()) if trace is None else _unread_visits(trace, obs, per, s)
+        if at == st.next_cell or unread or back:
             # the drone is already where the policy sends it, or further (a lag longer than
             # a hover and a transit: it had been sent back to a waypoint it had flown):
             # arrived, its readings there still in the inlet
@@ -646,20 +650,38 @@ def _waypoint(policy: Policy, a: int, mask: np.ndarray, at: tuple[int, int], s: 
                     s.sensor.sampling_time_s, wait, per, passes)
 
 
-def _unread_visits(trace, last: tuple[int, int], s: Scenario
+def _back(trace, last: tuple[int, int], s: Scenario) -> bool:
+    """Whether the drone, in the readings' ``last`` cell, is back there: its visit began
+    after the newest reading's air was sampled, which an earlier visit of that cell holds
+    (it flew elsewhere meanwhile, and had been sent on to a waypoint flown). A reading the
+    lag places in a cell it was crossing is no visit: its air is the visit before's."""
+    air = trace[-1][2] - s.sensor.inlet_lag_s
+    before = [v for v in trace[:-1] if v[1] <= air]
+    return trace[-1][1] > air and bool(before) and tuple(before[-1][0]) == tuple(last)
+
+
+def _unread_visits(trace, obs: Observations, per: int, s: Scenario
                    ) -> tuple[bool, tuple[tuple[int, int], ...]]:
     """Under an inlet lag, from the drone's visits by its fixes (:func:`next_step`'s
-    ``trace``): whether it hovered at ``last``, the readings' last cell, in the visit the
-    newest reading's air was sampled in, and the cells it hovered at after that air (half
-    an observation's time or more: a transit crosses a cell in a fraction of it)."""
-    half = 0.5 * s.sensor.sampling_time_s
+    ``trace``): whether the readings' last observation, short of a full one, is one the
+    drone took whole and left (the visit the newest reading's air is from held its hover
+    point for half an observation's time beyond the readings' full observations of it:
+    not a visit's tail), and the cells whose hover point it held for half an
+    observation's time after that air (a transit crosses a cell's in seconds)."""
+    T = s.sensor.sampling_time_s
     air = trace[-1][2] - s.sensor.inlet_lag_s       # when the newest reading's air was taken
     before = [v for v in trace[:-1] if v[1] <= air]
-    left = bool(before) and tuple(before[-1][0]) == tuple(last) and \
-        before[-1][2] - before[-1][1] >= half
+    last = tuple(int(v) for v in obs.cell[-1])
+    full = obs.full(per)
+    left = False
+    if before and tuple(before[-1][0]) == last and not full[-1]:
+        j, taken = len(obs) - 2, 0          # the readings' full observations of that visit
+        while j >= 0 and tuple(int(v) for v in obs.cell[j]) == last:
+            taken, j = taken + int(full[j]), j - 1
+        left = before[-1][3] - taken * T >= 0.5 * T
     g = s.grid
-    unread = tuple((int(c[0]), int(c[1])) for c, t0, t1 in trace[:-1]
-                   if t0 > air and t1 - t0 >= half and 0 <= c[0] < g.nx and 0 <= c[1] < g.ny)
+    unread = tuple((int(c[0]), int(c[1])) for c, t0, t1, held in trace[:-1]
+                   if t0 > air and held >= 0.5 * T and 0 <= c[0] < g.nx and 0 <= c[1] < g.ny)
     return left, unread
 
 
@@ -679,8 +701,7 @@ def _moved_on(policy: Policy, obs: Observations, s: Scenario, per: int,
         raise FluxpilotError(f"the drone's last fix is at cell ({ax}, {ay}), outside the "
                              f"scenario's {g.nx} x {g.ny} grid")
     counted = obs.full(per)     # the last visit is no longer being taken
-    if left:
-        counted[-1] = True
+    counted[-1] |= left
     passes = int(len(obs) - counted.sum())
     n, budget = int(counted.sum()) + len(unread), s.flight.observations
     wait = inlet_wait(s, per, since)
