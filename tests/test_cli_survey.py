@@ -525,6 +525,27 @@ def test_next_under_a_long_lag_tells_hovers_from_transits_tails_and_returns(
         expected, st
 
 
+def test_next_under_a_lag_on_the_flights_last_observation_says_return(tmp_path):
+    # arrived at the 16th waypoint, its readings in the inlet: finish it, then return and
+    # land (it had sent the drone on to "observation 17 of 16"), as without a lag
+    cells = [(1, j) for j in range(1, 9)] + [(2, j) for j in range(8, 0, -1)]
+    log = tmp_path / "log.csv"
+    from fluxpilot.survey.logs import format_log
+
+    log.write_text(format_log(_flown(cells, 15 * 140 + 5, every_s=10.0), 4))
+    path = "path:" + ";".join(f"{i},{j}" for i, j in cells)
+    for lag in ("10", "150"):
+        code, out, err = _run(["next", path, "--log", log, "--lag-s", lag, "--json"])
+        st = json.loads(out)
+        assert code == 0, err
+        assert (st["observations"], st["drone_cell"], st["done"], st["next_cell"],
+                st["readings_missing"], st["in_the_inlet"]) == (16, [2, 1], True, None, 12,
+                                                                True), (lag, st)
+    code, text, _ = _run(["next", path, "--log", log, "--lag-s", "10"])
+    assert "first finish observation 16 at cell (2, 1): 12 more of its 12 readings" in text
+    assert "the flight's 16 observations are taken: return and land" in text
+
+
 def test_next_under_an_inlet_lag_in_transit_flies_on_to_the_waypoint(tmp_path):
     # a first version took a fix on the way for a new observation begun there: the pilot
     # was told to hover 140 s over (2, 1), off the grid path, and (3, 1) never flown

@@ -708,6 +708,11 @@ def _moved_on(policy: Policy, obs: Observations, s: Scenario, per: int,
     if n >= budget:
         return NextStep(n, budget, (ax, ay), 0, True, wait_s=0.0, per_observation=per,
                         passes=passes, unread=unread)
+    if n + 1 == budget:
+        # the drone's observation is the flight's last: finish it, then return (it had been
+        # sent on to observation 17 of 16)
+        return NextStep(n + 1, budget, (ax, ay), per, True, wait_s=wait, per_observation=per,
+                        passes=passes, in_the_inlet=True, unread=unread)
     view = replace(flight_observation(obs, s, rng), x=np.array([ax]), y=np.array([ay]),
                    t=np.array([n]))
     mask = available_actions(np.array([ax]), np.array([ay]), g.nx, g.ny)
