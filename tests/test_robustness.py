@@ -2040,7 +2040,7 @@ def test_the_python_api_checks_quote_what_was_given():
     (["sweep", "--example", "--jobs", "3", "--dry-run"], "--jobs, --dry-run would do nothing"),
     (["sweep", "--example", "--jobs", "100000000"], "--jobs"),
     (["train", "--agent", "ppo", "--reward", "kl", "--epochs", "101", "--episodes", "64"],
-     "`epochs` = 101 is not allowed: at most 100"),
+     "--epochs 101 is not allowed: at most 100"),
 ])
 def test_an_option_that_would_do_nothing_or_never_end_is_refused(argv, said, tmp_path,
                                                                   monkeypatch):

@@ -108,7 +108,7 @@ def _given(args) -> dict:
 
 def _flag_words(text: str) -> str:
     """A configuration's refusal in the command line's words: `learning_rate` -> --learning-rate
-    (the configuration, also a sweep file's ``[agent]`` table, names its fields)."""
+    (the configuration names its fields, as a sweep file's ``[agents.ppo]`` table does)."""
     for field in (*NEURAL_FLAGS.values(), "episodes", "seed", "reward"):
         flag = "--" + field.replace("_", "-")
         text = text.replace(f"`{field}` = ", f"{flag} ").replace(f"`{field}`", flag)

@@ -650,14 +650,22 @@ def _waypoint(policy: Policy, a: int, mask: np.ndarray, at: tuple[int, int], s: 
                     s.sensor.sampling_time_s, wait, per, passes)
 
 
+def _air_visit(trace, s: Scenario) -> tuple[float, tuple | None]:
+    """When the newest reading's air was sampled (s; the last fix's time less the inlet
+    lag), and the drone's visit then (:func:`next_step`'s ``trace``; None before the
+    first), the one it is on left out."""
+    air = trace[-1][2] - s.sensor.inlet_lag_s
+    before = [v for v in trace[:-1] if v[1] <= air]
+    return air, (before[-1] if before else None)
+
+
 def _back(trace, last: tuple[int, int], s: Scenario) -> bool:
     """Whether the drone, in the readings' ``last`` cell, is back there: its visit began
     after the newest reading's air was sampled, which an earlier visit of that cell holds
     (it flew elsewhere meanwhile, and had been sent on to a waypoint flown). A reading the
     lag places in a cell it was crossing is no visit: its air is the visit before's."""
-    air = trace[-1][2] - s.sensor.inlet_lag_s
-    before = [v for v in trace[:-1] if v[1] <= air]
-    return trace[-1][1] > air and bool(before) and tuple(before[-1][0]) == tuple(last)
+    air, then = _air_visit(trace, s)
+    return trace[-1][1] > air and then is not None and tuple(then[0]) == tuple(last)
 
 
 def _unread_visits(trace, obs: Observations, per: int, s: Scenario
@@ -669,16 +677,15 @@ def _unread_visits(trace, obs: Observations, per: int, s: Scenario
     not a visit's tail), and the cells whose hover point it held for half an
     observation's time after that air (a transit crosses a cell's in seconds)."""
     T = s.sensor.sampling_time_s
-    air = trace[-1][2] - s.sensor.inlet_lag_s       # when the newest reading's air was taken
-    before = [v for v in trace[:-1] if v[1] <= air]
+    air, then = _air_visit(trace, s)
     last = tuple(int(v) for v in obs.cell[-1])
     full = obs.full(per)
     left = False
-    if before and tuple(before[-1][0]) == last and not full[-1]:
+    if then is not None and tuple(then[0]) == last and not full[-1]:
         j, taken = len(obs) - 2, 0          # the readings' full observations of that visit
         while j >= 0 and tuple(int(v) for v in obs.cell[j]) == last:
             taken, j = taken + int(full[j]), j - 1
-        left = before[-1][3] - taken * T >= 0.5 * T
+        left = then[3] - taken * T >= 0.5 * T
     g = s.grid
     unread = tuple((int(c[0]), int(c[1])) for c, t0, t1, held in trace[:-1]
                    if t0 > air and held >= 0.5 * T and 0 <= c[0] < g.nx and 0 <= c[1] < g.ny)
