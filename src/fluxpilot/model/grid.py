@@ -22,7 +22,7 @@ import numpy as np
 from numba import njit
 
 __all__ = ["ACTIONS", "DX", "DY", "HOVER", "N_MOVES", "available_actions", "available_at",
-           "cell_centres", "cell_of", "centre_of", "edge_cells", "grid_cells", "is_transit",
+           "cell_centres", "cell_of", "cell_runs", "centre_of", "edge_cells", "grid_cells", "is_transit",
            "move", "off_grid", "whole_indices",
            "moved_at", "pick_available", "pick_available_at", "source_cell", "transit_action",
            "transit_target"]
@@ -246,6 +246,24 @@ def cell_of(x, y, *, cell_size_m: float, nx: int | None = None, ny: int | None =
     if ny is not None:
         j = np.minimum(j, ny - 1)
     return i, j
+
+
+def cell_runs(i, j) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The runs of one cell in a sequence of cells ``(i, j)`` (n,): a drone's visits in its
+    readings' cells, a plan's waypoints in its observations'. Returns ``(new, run, start)``:
+    whether each item begins a run (n,), its run's index (n,), and each run's first item
+    (runs,).
+
+    Examples
+    --------
+    >>> new, run, start = cell_runs(np.array([1, 1, 2, 2, 1]), np.zeros(5, int))
+    >>> new.tolist(), run.tolist(), start.tolist()
+    ([True, False, True, False, True], [0, 0, 1, 1, 2], [0, 2, 4])
+    """
+    i, j = np.asarray(i), np.asarray(j)
+    new = np.ones(i.size, dtype=bool)
+    new[1:] = (i[1:] != i[:-1]) | (j[1:] != j[:-1])
+    return new, np.cumsum(new) - 1, np.flatnonzero(new)
 
 
 def source_cell(scenario) -> tuple[int, int]:

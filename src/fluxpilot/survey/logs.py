@@ -107,7 +107,7 @@ from fluxpilot.config.scenario import Scenario
 from fluxpilot.config.stability import STABILITY_LETTERS
 from fluxpilot.errors import InputFileError
 from fluxpilot.files import write_text
-from fluxpilot.model.grid import cell_of
+from fluxpilot.model.grid import cell_of, cell_runs
 from fluxpilot.survey.geo import lonlat_to_local
 
 __all__ = ["COLUMNS", "LOG_HINTS", "MAX_ALTITUDE_M", "MAX_LOG_SPAN_S", "MAX_PPM",
@@ -1650,16 +1650,12 @@ def group_readings(log: FlightLog, scenario: Scenario) -> Observations:
     drifted = (ci, cj)
     ci, cj = _drift_returned(ci, cj, per)
     drifted = (drifted[0] != ci) | (drifted[1] != cj)    # hover readings, given back
-    new_visit = np.ones(n, dtype=bool)
-    new_visit[1:] = (ci[1:] != ci[:-1]) | (cj[1:] != cj[:-1])
-    visit = np.cumsum(new_visit) - 1
-    visit_start = np.flatnonzero(new_visit)
+    new_visit, visit, visit_start = cell_runs(ci, cj)
     # a visit's observations are cut by the readings at its hover point: those logged on
     # the way in join the first, those on the way out the last. Cut by all its readings, the
     # way in had filled the first early and left the hover's end, with the way out, for a
     # second (`next` counted every waypoint twice once a transit took half a hover's time)
-    at_hover = drifted | _at_hover(log.x_m, log.y_m, visit, visit_start,
-                                   max(HOVER_RADIUS_CELLS * g.cell_size_m, HOVER_RADIUS_MIN_M))
+    at_hover = drifted | _at_hover(log.x_m, log.y_m, visit, visit_start, _hover_radius_m(g))
     at_hover &= ~ground         # a drone on the ground observes nothing of the flight's
     before = np.cumsum(at_hover) - at_hover                  # hover readings before each
     within = before - before[visit_start][visit]
@@ -1722,6 +1718,12 @@ def group_readings(log: FlightLog, scenario: Scenario) -> Observations:
     )
 
 
+def _hover_radius_m(grid) -> float:
+    """The hover radius (m) on ``grid``: :data:`HOVER_RADIUS_CELLS` of its cell, at least
+    :data:`HOVER_RADIUS_MIN_M`."""
+    return max(HOVER_RADIUS_CELLS * grid.cell_size_m, HOVER_RADIUS_MIN_M)
+
+
 def _at_hover(x: np.ndarray, y: np.ndarray, visit: np.ndarray, visit_start: np.ndarray,
               radius_m: float) -> np.ndarray:
     """Whether each reading (readings,) was logged during its visit's hover: from the
@@ -1777,10 +1779,8 @@ def _drift_returned(ci: np.ndarray, cj: np.ndarray, per: int) -> tuple[np.ndarra
     >>> c.tolist()
     [1, 1, 1, 1, 1, 1, 1, 1, 3]
     """
-    n = ci.size
-    change = np.flatnonzero((ci[1:] != ci[:-1]) | (cj[1:] != cj[:-1])) + 1
-    start = np.concatenate(([0], change))
-    end = np.concatenate((change, [n]))
+    _, _, start = cell_runs(ci, cj)
+    end = np.append(start[1:], ci.size)
     if start.size < 3:
         return ci, cj
     ci, cj = ci.copy(), cj.copy()
@@ -1917,12 +1917,8 @@ def drone_visits(log: FlightLog, scenario: Scenario
     ci, cj = cell_of(log.x_m, log.y_m, cell_size_m=g.cell_size_m, nx=g.nx, ny=g.ny)
     ci, cj = _drift_returned(ci, cj, readings_per_observation(log, scenario, (ci, cj)))
     n = ci.size
-    new = np.ones(n, dtype=bool)
-    new[1:] = (ci[1:] != ci[:-1]) | (cj[1:] != cj[:-1])
-    start = np.flatnonzero(new)
-    visit = np.cumsum(new) - 1
-    at = _at_hover(log.x_m, log.y_m, visit, start,
-                   max(HOVER_RADIUS_CELLS * g.cell_size_m, HOVER_RADIUS_MIN_M))
+    _, visit, start = cell_runs(ci, cj)
+    at = _at_hover(log.x_m, log.y_m, visit, start, _hover_radius_m(g))
     i = np.arange(n)
     first = np.minimum.reduceat(np.where(at, i, n - 1), start)
     last = np.maximum.reduceat(np.where(at, i, 0), start)

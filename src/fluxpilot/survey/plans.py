@@ -27,8 +27,8 @@ from fluxpilot.env.dynamics import Observation
 from fluxpilot.errors import FluxpilotError, InputFileError
 from fluxpilot.files import os_error
 from fluxpilot.inference.esmda import esmda_sequential, prior_log_ensemble
-from fluxpilot.model.grid import (ACTIONS, DX, DY, HOVER, available_actions, centre_of,
-                                  is_transit, off_grid, transit_target)
+from fluxpilot.model.grid import (ACTIONS, DX, DY, HOVER, available_actions, cell_runs,
+                                  centre_of, is_transit, off_grid, transit_target)
 from fluxpilot.model.weather import WeatherDraw, scenario_kernels
 from fluxpilot.survey.geo import local_to_lonlat
 from fluxpilot.survey.logs import Observations, no_stability_class
@@ -221,10 +221,7 @@ def flight_plan(cells, scenario: Scenario, *, rotation_deg: float = 0.0) -> Flig
     if len(cells) == 0:
         raise ValueError("a flight plan needs at least one observation cell")
     arrival, hover = observation_schedule(cells, scenario)
-    new = np.ones(len(cells), dtype=bool)
-    new[1:] = np.any(cells[1:] != cells[:-1], axis=1)
-    way = np.cumsum(new) - 1
-    first = np.flatnonzero(new)
+    _, way, first = cell_runs(cells[:, 0], cells[:, 1])
     x, y = centre_of(cells[first, 0], cells[first, 1], cell_size_m=scenario.grid.cell_size_m)
     lon = lat = None
     if scenario.site.has_origin:
