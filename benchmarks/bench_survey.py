@@ -84,6 +84,7 @@ def main() -> None:
     rows, curves = [], {}
     print(f"survey scenario, {args.flights} flights per (policy, start), true fluxes from the "
           "prior, seed {args.seed}".replace("{args.seed}", str(args.seed)))
+    print("flux CRPS in mg m^-2 s^-1, location error in m, s: each row's wall time")
     head = (f"{'policy':>16} {'start':>9} {'flux CRPS':>16} {'P(true cell)':>15} "
             f"{'MAP right':>11} {'loc. error m':>14} {'cover 90%':>10} {'s':>6}")
     print(head)

@@ -42,7 +42,8 @@ def main() -> None:
     dyn = SamplingDynamics(varying, reward=None)
     policies = dict(tables, **{"tomax (sees the wind)": get_policy("tomax", varying, None)})
     rng = np.random.default_rng(args.seed)
-    print(f"{args.flights} flights per start, true flux 250, wind from U(280, 360) degrees")
+    print(f"{args.flights} flights per start, true flux 250 mg m^-2 s^-1, wind from U(280, 360) "
+          "degrees; final CRPS in mg m^-2 s^-1")
     print(f"{'policy':>42} " + " ".join(f"{s:>15}" for s in varying.starts))
     for name, pol in policies.items():
         cells = []

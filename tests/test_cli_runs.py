@@ -666,6 +666,27 @@ def test_a_plume_above_pure_gas_and_training_fluxes_in_the_tail_are_warned_of(tm
 
 
 
+def test_a_plume_no_flight_can_see_is_warned_of_before_training_and_evaluation(tmp_path,
+                                                                              capsys):
+    # a plume 1000 m below the drone, or one blown off the grid from its corner, had been
+    # trained on and scored (the prior's CRPS, 85.28) without a word
+    unseen = "warning: no flight can see the plume: at the prior median flux (100 mg m^-2 s^-1)"
+    for body in ("[grid]\naltitude_m = 1000.0\n", "[source]\nx_m = 0.0\ny_m = 0.0\n"):
+        f = tmp_path / "s.toml"
+        f.write_text(body)
+        assert main(["evaluate", "grid", "--start", "upwind", "--flights", "5", "--scenario",
+                     str(f), "--quiet", "--json"]) == 0
+        out, err = capsys.readouterr()
+        assert unseen in err and any(w.startswith(unseen[9:]) for w in
+                                     json.loads(out)["warnings"]), body
+        assert main(["train", "--reward", "crps", "--episodes", "500", "--batch", "250",
+                     "--scenario", str(f), "--out", str(tmp_path / body[1:5]), "--quiet",
+                     "--force"]) == 0
+        assert unseen in capsys.readouterr().err, body
+    assert main(["evaluate", "grid", "--start", "upwind", "--flights", "5", "--quiet"]) == 0
+    assert "warning" not in capsys.readouterr().err
+
+
 def test_a_writer_waits_out_a_readers_probe_and_a_reader_names_the_writer(tmp_path):
     # a reader's folder_locked probe (load_run on a run not complete) holds a shared lock for
     # an instant; a trainer's lock attempt in that instant had been refused, naming a writer

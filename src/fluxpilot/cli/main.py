@@ -495,6 +495,8 @@ def _warn_off_plume(args, resolved, cells, where: str) -> None:
     flux, their expected signals over the observation noise sd, added in quadrature (what a
     flight's information adds up to), stay below 1; where even the grid's strongest cell,
     observed throughout, stays below 1, no start or policy can, and the warning says so."""
+    from fluxpilot.experiments.runs import strongest_signal
+
     s = resolved.scenario
     c = np.asarray(cells, dtype=np.int64).reshape(-1, 2)
     if c.size == 0 or resolved.footprint is None:  # a survey: one plume per flight
@@ -507,7 +509,7 @@ def _warn_off_plume(args, resolved, cells, where: str) -> None:
     # the policy's own name, as policy, evaluate and next print it: the run's legend title
     # (r = -CRPS) named a Q-learning run and a PPO run on one reward alike
     name = resolved.policy.name
-    best = float(np.max(resolved.footprint.values)) * s.prior.median / sd * math.sqrt(len(c))
+    best = strongest_signal(s, resolved.footprint, len(c))
 
     def short(v: float) -> str:      # below 1, never printed as 1
         return min(f"{v:.2g}", "0.99", key=float)
@@ -599,10 +601,9 @@ def cmd_train(args) -> int:
 
         SamplingDynamics(scenario, config.reward)   # refuse a reward or world now, not after
         # the folder has been prepared (or, with --force, a finished run there removed)
-        from fluxpilot.experiments.runs import training_tail_warning
-        tail = training_tail_warning(scenario)
-        if tail:
-            warn(args, tail)
+        from fluxpilot.experiments.runs import training_warnings
+        for w in training_warnings(scenario):
+            warn(args, w)
         if not scenario.paper_world:
             warn(args, f"the scenario draws each flight's {drawn_parts(scenario)}, which a "
                  "Q-table over "
@@ -770,6 +771,7 @@ def cmd_evaluate(args) -> int:
     from fluxpilot.experiments.budget import evaluation_batch, evaluation_bytes, require_memory
     from fluxpilot.experiments.evaluation import evaluate
     from fluxpilot.experiments.progress import FIRST_BATCH_NOTE, Progress, ReportingPolicy
+    from fluxpilot.experiments.runs import unseen_plume_warning
 
     resolved = resolve_policy_arg(args.policy, args.scenario)
     s = resolved.scenario
@@ -787,6 +789,9 @@ def cmd_evaluate(args) -> int:
     dyn = SamplingDynamics(s, reward=None, footprint=resolved.footprint)
     if dyn.footprint is not None:        # the paper's world: one footprint, known before
         warn_unphysical(args, s, dyn.footprint, s.prior.median if flux == "prior" else flux)
+    unseen = unseen_plume_warning(s, dyn.footprint)
+    if unseen:
+        warn(args, unseen)
     batch = evaluation_batch(s)
     policy, steps = resolved.policy, -(-flights // batch) * (dyn.horizon - 1)
     first = first_cell(policy, start)

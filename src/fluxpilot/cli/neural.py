@@ -171,10 +171,9 @@ def cmd_train_neural(args) -> int:
             raise FluxpilotError(f"train --agent {agent}: {_flag_words(str(exc))}") from None
         _require_training_memory(agent, config, scenario)
         from fluxpilot.cli.main import warn
-        from fluxpilot.experiments.runs import training_tail_warning
-        tail = training_tail_warning(scenario)
-        if tail:
-            warn(args, tail)
+        from fluxpilot.experiments.runs import training_warnings
+        for w in training_warnings(scenario):
+            warn(args, w)
     folder = RunFolder(args.out)
     command_line = args._command_line
     with stop_on_signals(StopRequest()) as stop, folder.lock():

@@ -1207,6 +1207,58 @@ def training_tail_warning(scenario: Scenario) -> str | None:
                "the prior" if far > 0 else "; widen the prior"))
 
 
+def strongest_signal(scenario: Scenario, footprint, observations: int | None = None
+                     ) -> float:
+    """What a whole flight at the grid's strongest cell would see of the plume at the prior
+    median flux: its observations' expected signals (ppm) over the observation noise sd,
+    added in quadrature (``sqrt(observations)`` times one observation's). Below 1, no path
+    can constrain the flux.
+
+    ``footprint``: :class:`~fluxpilot.model.footprint.Footprint` of one source, shape
+    (1, nx, ny), ppm per mg m^-2 s^-1; ``observations``: the flight's
+    (``flight.observations`` unless given).
+
+    >>> from fluxpilot.config.scenario import PAPER
+    >>> from fluxpilot.model.footprint import build_footprint
+    >>> round(strongest_signal(PAPER, build_footprint(PAPER)), 1)
+    37.7
+    """
+    s = scenario
+    n = s.flight.observations if observations is None else observations
+    return (float(np.max(footprint.values)) * s.prior.median / s.sensor.observation_sd_ppm
+            * math.sqrt(n))
+
+
+def unseen_plume_warning(scenario: Scenario, footprint) -> str | None:
+    """The warning for a scenario whose plume no flight can see (:func:`strongest_signal`
+    below 1: a plume far above or below the flight altitude, blown off the grid, or cells
+    far larger than it), where training and evaluation score the prior alone; None where
+    some cell sees it, or the world draws a plume per flight (``footprint`` None)."""
+    if footprint is None:
+        return None
+    best = strongest_signal(scenario, footprint)
+    if best >= 1.0:
+        return None
+    s = scenario
+    return (f"no flight can see the plume: at the prior median flux "
+            f"({s.prior.median:g} mg m^-2 s^-1) all {s.flight.observations} observations at "
+            f"the grid's strongest cell would see {min(f'{best:.2g}', '0.99', key=float)} of "
+            f"the noise sd ({s.sensor.observation_sd_ppm:.3g} ppm), added in quadrature: "
+            "every flight's belief stays the prior (check grid.altitude_m, the source's "
+            "position and height against the wind, and grid.cell_size_m)")
+
+
+def training_warnings(scenario: Scenario) -> list[str]:
+    """What a training on ``scenario`` should warn of before it begins, in words
+    (:func:`training_tail_warning`, :func:`unseen_plume_warning`): a run that learns from
+    rewards that mean nothing is hours lost."""
+    from fluxpilot.model.footprint import build_footprint
+
+    footprint = build_footprint(scenario) if scenario.paper_world else None
+    said = (training_tail_warning(scenario), unseen_plume_warning(scenario, footprint))
+    return [w for w in said if w]
+
+
 def refuse_complete(folder: RunFolder) -> None:
     """Refuse to train into a folder that holds a complete run: from Python a training
     begun without :meth:`RunFolder.prepare` had overwritten it without a word."""
