@@ -264,6 +264,12 @@ def test_a_flux_far_in_the_tail_warns_and_an_overflowing_reward_raises():
 def test_render_mode_none_is_taken_and_others_are_refused_by_name():
     env = gym.make("fluxpilot/DroneFlux-v0", render_mode=None)
     assert env.unwrapped.render_mode is None
+    # render() under None renders nothing, as Gymnasium's convention has it: it had raised
+    # NotImplementedError, through the checker's wrapper and from the vector env alike
+    env.reset(seed=0)
+    assert env.render() is None and env.unwrapped.render() is None
+    vec = gym.make_vec("fluxpilot/DroneFlux-v0", num_envs=2)
+    assert vec.render() is None
     with pytest.raises(ValueError, match="`render_mode` = 'human' is not available"):
         gym.make("fluxpilot/DroneFlux-v0", render_mode="human")
     # also a TypeError: Stable-Baselines3 asks an env id for "rgb_array" and falls back

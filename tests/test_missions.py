@@ -197,6 +197,25 @@ def test_missions_need_longitude_and_latitude():
             export(plan, PAPER)
 
 
+def test_missions_refuse_a_scenario_that_is_not_the_plans():
+    # another site origin had drawn the geofence 111 km from every waypoint (a degree of
+    # latitude), another grid the outline elsewhere, in a file that looked valid
+    here = dataclasses.replace(PAPER, site=Site(origin_lat_deg=59.94, origin_lon_deg=10.72))
+    north = dataclasses.replace(here, site=Site(origin_lat_deg=60.94, origin_lon_deg=10.72))
+    coarse = dataclasses.replace(here, grid=dataclasses.replace(here.grid, cell_size_m=200.0))
+    plan = flight_plan(PATH, here)
+    for export in (plan_qgc, plan_kml):
+        export(plan, here)
+        with pytest.raises(ValueError, match=r"made for another site; give the scenario"):
+            export(plan, north)
+        with pytest.raises(ValueError, match=r"10 x 10 grid of 200 m cells: the plan was made "
+                                             "for another grid"):
+            export(plan, coarse)
+    # across the 180th meridian the longitudes wrap: the plan's own site is still its own
+    east = dataclasses.replace(PAPER, site=Site(origin_lat_deg=45.0, origin_lon_deg=179.9995))
+    assert plan_qgc(flight_plan([(0, 9), (9, 9)], east), east)["mission"]["items"]
+
+
 # -- the command line ------------------------------------------------------------------------
 
 def test_plan_qgc_and_kml_from_the_command_line(tmp_path):
@@ -388,6 +407,10 @@ def test_grids_too_large_for_the_local_plane_are_warned_of(tmp_path):
     code, _, err = _run(["plan", "grid", "--start", "upwind", "--origin", "78,10",
                          "--rotation-deg", "30", "--out", tmp_path / "paper.csv"])
     assert code == 0 and "grid spans" not in err, err
+    # one cell is "1 cell", not "1 cells"
+    code, _, err = _run(["plan", "grid", "--start", "upwind", "--origin", "89.9,10",
+                         "--out", tmp_path / "pole.csv"])
+    assert code == 0 and "(1 cell) from their WGS84 positions" in err, err
 
 
 def test_a_geojson_plan_names_its_start_as_the_other_outputs_do(tmp_path):

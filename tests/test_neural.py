@@ -890,7 +890,7 @@ def test_without_torch_the_neural_commands_say_how_to_install(tmp_path):
             f"sys.exit(main(['sweep', {str(f)!r}, '--dry-run']))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert out.returncode == 2, out.stderr
-    assert "line 4: axes.agent = 'ppo' is not allowed" in out.stderr
+    assert 'line 4: axes.agent = "ppo" is not allowed' in out.stderr
     assert "pip install 'fluxpilot[deep]'" in out.stderr and "agents.ppo" not in out.stderr
 
 

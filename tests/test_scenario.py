@@ -347,6 +347,32 @@ def test_bad_varying_keys_name_key_value_and_line(tmp_path, text, key, fragment)
     assert fragment in str(err) and err.line is not None and err.line >= 2
 
 
+@pytest.mark.parametrize("text, said", [
+    # a file's value is quoted as the file wrote it, not as Python holds it: "= True",
+    # "= datetime.date(1979, 5, 27)", "= (1.5, 0)" and a list as the {'choice': [4.0]} the
+    # checks made of it had been quoted
+    ("[weather]\nwind_speed_m_s = true\n", "weather.wind_speed_m_s = true is not allowed"),
+    ("[weather]\nwind_speed_m_s = 1979-05-27\n",
+     "weather.wind_speed_m_s = 1979-05-27 is not allowed"),
+    ("[weather]\nwind_speed_m_s = '4.0'\n", 'weather.wind_speed_m_s = "4.0" is not allowed'),
+    ("[weather]\nwind_speed_m_s = [4.0]\n", "weather.wind_speed_m_s = [4.0] is not allowed"),
+    ("[weather]\nstability = { uniform = [1.0, 6.0] }\n",
+     "weather.stability = { uniform = [1.0, 6.0] } is not allowed"),
+    ("[starts]\nfar = [1.5, 0]\n", "starts.far = [1.5, 0] is not allowed"),
+    ("[wether]\nwind_speed_m_s = 4.0\n", "wether = { wind_speed_m_s = 4.0 } is not allowed"),
+    # the mask itself, not its shape in words ('1 x 1') as if it were the value
+    ("[source]\nlocation = 'unknown'\ncandidate_mask = [[1]]\n",
+     "source.candidate_mask = [[1]] is not allowed: must be shaped like the grid, 10 x 10, "
+     "indexed [i][j] (this one is 1 x 1)"),
+])
+def test_a_files_bad_value_is_quoted_as_the_file_wrote_it(tmp_path, text, said):
+    p = tmp_path / "bad.toml"
+    p.write_text(text)
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(p)
+    assert said in str(info.value), str(info.value)
+
+
 def test_varying_weather_and_candidates_from_a_file(tmp_path):
     p = tmp_path / "s.toml"
     p.write_text('[weather]\nwind_speed_m_s = { normal = [4.0, 1.0] }\n'

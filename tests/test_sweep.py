@@ -294,7 +294,7 @@ def test_the_neural_agents_are_sweep_agents_too(tmp_path):
     assert [c.id for c in load_sweep(tmp_path / "out" / "sweep.toml").cells] == [
         ppo.id, dqn.id]
     f.write_text(f.read_text().replace('"final"', '"last"'))
-    with pytest.raises(ScenarioError, match="agents.ppo.reward_form = 'last'.*'sum', 'final'"):
+    with pytest.raises(ScenarioError, match="agents.ppo.reward_form = \"last\".*'sum', 'final'"):
         load_sweep(f)
 
 
@@ -1006,19 +1006,20 @@ BAD = {
     "a repeated value": ("[2.0, 4.0]", "[2.0, 2]", ["axes.weather.wind_speed_m_s = 2",
                                                     "same value"]),
     "unknown table": ("[axes]", "[axis]", ["axis", "did you mean 'axes'"]),
-    "unknown agent": ('"tomax"]', '"sarsa"]', ["axes.agent = 'sarsa'", "qlearning, ppo, dqn, grid"]),
+    "unknown agent": ('"tomax"]', '"sarsa"]',
+                      ['axes.agent = "sarsa"', "qlearning, ppo, dqn, grid"]),
     "unknown reward": ("seed = [0, 1]", 'seed = [0, 1]\nreward = ["mse"]',
-                       ["axes.reward = 'mse'", "crps"]),
+                       ['axes.reward = "mse"', "crps"]),
     "bad seed": ("seed = [0, 1]", "seed = [0, -1]",
                  ["axes.seed = -1", "an integer, 0 to 2**63 - 1"]),
     "not a list": ("seed = [0, 1]", "seed = 3", ["axes.seed = 3", "a list of values"]),
     "bad agent setting": ("episodes = 2000", 'episodes = "many"',
-                          ["agents.qlearning.episodes = 'many'", "must be int", "line 14"]),
+                          ['agents.qlearning.episodes = "many"', "must be int", "line 14"]),
     "unknown agent setting": ("episodes = 2000", "episodez = 2000",
                               ["agents.qlearning.episodez", "did you mean"]),
     "reward given to an agent": ("episodes = 2000", 'reward = "kl"',
                                  ["agents.qlearning.reward", "axes.reward"]),
-    "unknown start": ('"downwind"]', '"sideways"]', ["evaluation.starts = 'sideways'",
+    "unknown start": ('"downwind"]', '"sideways"]', ['evaluation.starts = "sideways"',
                                                     "upwind, crosswind, downwind"]),
     "bad flights": ("flights = 50", "flights = 0", ["evaluation.flights = 0", ">= 1"]),
     "a key in two places": ("[evaluation]", "[scenario]\nweather.wind_speed_m_s = 3.0\n"
@@ -1029,16 +1030,16 @@ BAD = {
                                ["training.flux_min = 250.0, training.flux_max = 200.0",
                                 "training.flux_max = 200.0 is not allowed"]),
     "missing base file": ('name = "tiny"', 'name = "tiny"\nbase = "nope.toml"',
-                          ["line 3: sweep.base = 'nope.toml'", "nor a scenario file",
+                          ['line 3: sweep.base = "nope.toml"', "nor a scenario file",
                            "relative to the sweep file"]),
     # the folder's own error had named no sweep file, line or key
     "a folder as the base": ('name = "tiny"', 'name = "tiny"\nbase = "."',
-                             ["line 3: sweep.base = '.'", "is a folder", "not a scenario file"]),
+                             ['line 3: sweep.base = "."', "is a folder", "not a scenario file"]),
     # a misspelt built-in name had been read as a file beside the sweep: no did-you-mean
     "misspelt built-in base": ('name = "tiny"', 'name = "tiny"\nbase = "papr"',
-                               ["line 3: sweep.base = 'papr'", "did you mean 'paper'?"]),
+                               ['line 3: sweep.base = "papr"', "did you mean 'paper'?"]),
     "bad design": ('name = "tiny"', 'name = "tiny"\ndesign = "random"',
-                   ["sweep.design = 'random'", "grid, one-at-a-time"]),
+                   ['sweep.design = "random"', "grid, one-at-a-time"]),
     "bad TOML": ("seed = [0, 1]", "seed = [0, 1", ["invalid TOML"]),
     "a distribution as an axis value": ("[2.0, 4.0]", "[{ uniform = [1.0, 2.0] }, 4.0]",
                                         ["axes.weather.wind_speed_m_s", "not a distribution"]),
@@ -1051,7 +1052,7 @@ BAD = {
     "an unknown network": ('agent = ["qlearning", "tomax"]\nseed = [0, 1]',
                            'agent = ["ppo", "tomax"]\nseed = [0, 1]\n[agents.ppo]\n'
                            'episodes = 64\nnetwork = "bogus"',
-                           ["agents.ppo.network = 'bogus'", "mlp, cnn", "line 10"]),
+                           ['agents.ppo.network = "bogus"', "mlp, cnn", "line 10"]),
     # read, checked and never used: a sweep of baselines and ppo's table (issue note)
     "a table for an agent not swept": ('agent = ["qlearning", "tomax"]', 'agent = ["tomax"]',
                                        ["agents.qlearning", "sets an agent the sweep does not "
@@ -1078,18 +1079,18 @@ BAD = {
                               ["axes.starts = ", "axes.starts.upwind = [...]"]),
     # planners the cell's world cannot fly had passed and failed in every run (exit 1)
     "a planner of the survey in the paper's world": (
-        '"tomax"]', '"infotaxis"]', ["axes.agent = 'infotaxis'", "line 6",
+        '"tomax"]', '"infotaxis"]', ['axes.agent = "infotaxis"', "line 6",
                                      "in the cell with weather.wind_speed_m_s = 2.0",
                                      'source.location = "unknown"']),
     "a planner of the paper in weather drawn per flight": (
         '"tomax"]\nseed = [0, 1]\n\n[evaluation]',
         '"optimal"]\nseed = [0, 1]\n\n[scenario]\n'
         'weather.wind_direction_deg = { uniform = [300.0, 340.0] }\n\n[evaluation]',
-        ["axes.agent = 'optimal'", "line 6", "in the cell with weather.wind_speed_m_s = 2.0",
+        ['axes.agent = "optimal"', "line 6", "in the cell with weather.wind_speed_m_s = 2.0",
          "it needs the paper's world"]),
     "a reward the world's belief cannot give": (
         'name = "tiny"', 'name = "tiny"\nbase = "survey"',
-        ["axes.reward = 'crps'", "exact (location, flux) posterior", "crps-flux"]),
+        ['axes.reward = "crps"', "exact (location, flux) posterior", "crps-flux"]),
 }
 
 
@@ -1638,7 +1639,8 @@ def _many_cells(design: str, agents: str, seeds: int, speeds: int, more: str = "
 @pytest.mark.parametrize("text, said", [
     # the same cell twice had been two strata: the sem 0.105 where one start gives 0.148
     ('[axes]\nagent = ["tomax"]\n[evaluation]\nflights = 20\nstarts = ["upwind", "0,9"]\n',
-     "line 5: evaluation.starts = ['upwind', '0,9'] is not allowed: 'upwind' and '0,9' are "
+     'line 5: evaluation.starts = ["upwind", "0,9"] is not allowed: '
+     "'upwind' and '0,9' are "
      "the same cell (0, 9): its flights would count twice"),
     # a start the base does not have: a KeyError traceback
     ('[axes]\nagent = ["tomax"]\nstarts.upwnid = [[0, 9], [0, 8]]\n',
@@ -1652,7 +1654,7 @@ def _many_cells(design: str, agents: str, seeds: int, speeds: int, more: str = "
     ('[scenario]\ngrid.nx = 1000\ngrid.ny = 1000\nflight.observations = 10000\n'
      'source.x_m = 150\nsource.y_m = 850\n[axes]\nagent = ["optimal"]\n[evaluation]\n'
      'starts = ["0,0"]\nflights = 10\n',
-     "line 8: axes.agent = 'optimal' is not allowed: in the base point: policy optimal on a "
+     'line 8: axes.agent = "optimal" is not allowed: in the base point: policy optimal on a '
      "1000 x 1000 grid with 10000 observations per flight would need about 745.1 GiB"),
     # no cap: a ~64,000-cell grid spent 34 s and 730 MB validating before it was refused
     (_many_cells("grid", '"tomax", "grid"', 40, 50, 'stability = ["A", "B", "C", "D", "E", "F"]'),
@@ -1670,7 +1672,7 @@ def _many_cells(design: str, agents: str, seeds: int, speeds: int, more: str = "
      "point and weather.wind_speed_m_s (25000), times 1 agent"),
     # a BOM had cost the line
     ('\ufeff[sweep]\nname = "t"\ndesign = "grd"\n[axes]\nagent = ["tomax"]\n',
-     "line 3: sweep.design = 'grd' is not allowed"),
+     'line 3: sweep.design = "grd" is not allowed'),
 ])
 def test_a_sweep_file_is_refused_in_one_line_naming_its_line(text, said, tmp_path, capsys):
     f = tmp_path / "s.toml"
@@ -1703,7 +1705,7 @@ def test_a_reward_axis_no_cell_reads_and_a_nan_epsilon_are_named(tmp_path, capsy
     # blamed on epsilon_decay, which the file never set
     f = tmp_path / "s.toml"
     for text, said in (('[axes]\nagent = ["tomax"]\nreward = ["crps", "kl"]\n',
-                        "axes.reward = ['crps', 'kl'] is not allowed: is read by no cell"),
+                        'axes.reward = ["crps", "kl"] is not allowed: is read by no cell'),
                        ('[axes]\nagent = ["qlearning"]\n[agents.qlearning]\nepisodes = 10\n'
                         'epsilon_start = nan\n', "epsilon_start nan")):
         f.write_text(text)

@@ -7,6 +7,9 @@ array shape passed by code) stay ordinary ``ValueError``/``TypeError``.
 
 from __future__ import annotations
 
+import datetime
+import json
+import math
 import numbers
 import re
 
@@ -26,8 +29,45 @@ def quote(value: object) -> str:
     """
     if isinstance(value, int) and not isinstance(value, bool) and abs(value) >= 10 ** 300:
         return f"<an integer of {len(str(abs(value))) if abs(value) < 10 ** 4000 else _digits(value)} digits>"
-    text = repr(value)
+    return _cut(repr(value))
+
+
+def _cut(text: str) -> str:
     return text if len(text) <= MAX_QUOTED else text[:MAX_QUOTED - 20] + f"... ({len(text)} chars)"
+
+
+def toml_quote(value: object) -> str:
+    """``value`` as a TOML file writes it, on one line, cut as :func:`quote` cuts: what a
+    message about a scenario or sweep file quotes (``true``, not ``True``; a date as
+    written, not ``datetime.date(1979, 5, 27)``; ``[1.5, 0]``, not a tuple); what TOML
+    cannot write, as :func:`quote` gives it.
+
+    Examples
+    --------
+    >>> print(toml_quote([True, "B", 1.5, (1, 2)]), toml_quote({"uniform": [1.0, 6.0]}))
+    [true, "B", 1.5, [1, 2]] { uniform = [1.0, 6.0] }
+    >>> print(toml_quote(datetime.date(1979, 5, 27)), toml_quote(float("-inf")))
+    1979-05-27 -inf
+    """
+    def text(v) -> str:
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, int) and abs(v) < 10 ** 300:
+            return str(v)
+        if isinstance(v, float):
+            return repr(v) if math.isfinite(v) else str(v)
+        if isinstance(v, str):
+            return json.dumps(v, ensure_ascii=False)
+        if isinstance(v, (datetime.date, datetime.time)):
+            return v.isoformat()
+        if isinstance(v, (list, tuple)):
+            return "[" + ", ".join(text(x) for x in v) + "]"
+        if isinstance(v, dict):
+            return "{ " + ", ".join(
+                f"{k if re.fullmatch(r'[A-Za-z0-9_-]+', str(k)) else json.dumps(str(k))} = "
+                f"{text(x)}" for k, x in v.items()) + " }"
+        return quote(v)
+    return _cut(text(value))
 
 
 def is_number(value: object) -> bool:
@@ -168,7 +208,9 @@ class ScenarioError(FluxpilotError, ValueError):
         if self.key and self.value is None:     # a key not given: no value to quote
             return f"{where}{printable(key)} is not set: {printable(self.allowed)}"
         if self.key:
-            return (f"{where}{printable(key)} = {quote(self.value)} is not allowed: "
+            # a value from a file as the file spells it; from code or a flag, as Python does
+            shown = toml_quote(self.value) if self.file is not None else quote(self.value)
+            return (f"{where}{printable(key)} = {printable(shown)} is not allowed: "
                     f"{printable(self.allowed)}")
         return f"{where}{printable(self.allowed)}"
 

@@ -125,9 +125,10 @@ def _warn_plane(args, s) -> None:
     err = plane_error_m(s.site, g.extent_m, rotation_deg=args.rotation_deg)
     if err > PLANE_TOLERANCE_CELLS * g.cell_size_m:
         w, h = g.extent_m
+        cells = f"{err / g.cell_size_m:.2g}"
         warn(args, f"the grid spans {w / 1000:.3g} x {h / 1000:.3g} km: the local plane about "
              f"the site origin puts its points up to {err:.3g} m "
-             f"({err / g.cell_size_m:.2g} cells) from their WGS84 positions, and lat/lon "
+             f"({cells} cell{'' if cells == '1' else 's'}) from their WGS84 positions, and lat/lon "
              "there are read and written that far off; survey such a site as smaller grids, "
              "each with its own origin")
 

@@ -126,27 +126,28 @@ def parse_distribution(key: str, value, rule: Range, *, circular: bool = False,
     """
     forms = ("{ uniform = [low, high] }, { normal = [mean, sd] }, { choice = [v1, v2, ...] } "
              "or a list of values")
+    given = value       # what a message quotes: the list as written, not the choice made of it
     if isinstance(value, (list, tuple)):
         value = {"choice": list(value)}
     if not isinstance(value, Mapping) or len(value) != 1:
-        fail(key, value, f"must be a number or a distribution: {forms}")
+        fail(key, given, f"must be a number or a distribution: {forms}")
     (kind, params), = value.items()
     if kind not in KINDS:
-        fail(key, value, f"unknown distribution {str(kind)[:40]!r}; write {forms}")
+        fail(key, given, f"unknown distribution {str(kind)[:40]!r}; write {forms}")
     if not isinstance(params, (list, tuple)):
-        fail(key, value, f"{kind} takes a list: {forms}")
+        fail(key, given, f"{kind} takes a list: {forms}")
     check = parse_value or (lambda v, k: check_number(k, v, rule))
     if kind == "choice":
         if not params:
-            fail(key, value, "an empty choice: give at least one value")
+            fail(key, given, "an empty choice: give at least one value")
         vals = tuple(check(v, f"{key}.choice") for v in params)
         if len(set(vals)) == 1:
             # nothing varies, yet every command would treat the key as drawn per flight
-            fail(key, value, f"a choice of one value only: write the fixed value, "
+            fail(key, given, f"a choice of one value only: write the fixed value, "
                              f"{key.rsplit('.', 1)[-1]} = {_toml_scalar(params[0])}")
         return Distribution("choice", vals, circular)
     if len(params) != 2:
-        fail(key, value, f"{kind} takes two numbers: " + ("[low, high]" if kind == "uniform"
+        fail(key, given, f"{kind} takes two numbers: " + ("[low, high]" if kind == "uniform"
                                                            else "[mean, sd]"))
     a, b = (check_number(f"{key}.{kind}", v, Range()) for v in params)
     if kind == "uniform":
@@ -155,21 +156,21 @@ def parse_distribution(key: str, value, rule: Range, *, circular: bool = False,
             across = (f"; a range of directions across north is written past 360: "
                       f"[{a:g}, {b + 360.0:g}] (or [{a - 360.0:g}, {b:g}])"
                       if circular and 0.0 <= b < a <= 360.0 else "")
-            fail(key, value, f"an empty or reversed range: uniform needs low < high, got "
+            fail(key, given, f"an empty or reversed range: uniform needs low < high, got "
                  f"[{a:g}, {b:g}]{across}")
         if circular:
             if b - a > 360.0 or not -360.0 <= a <= 360.0:
-                fail(key, value, "a range of directions spans at most 360 degrees, its low end "
+                fail(key, given, "a range of directions spans at most 360 degrees, its low end "
                      "within -360 to 360 (draws are wrapped into [0, 360))")
         else:
             check_number(f"{key}.uniform", a, rule)
             check_number(f"{key}.uniform", b, rule)
         return Distribution("uniform", (a, b), circular)
     if not b > 0:
-        fail(key, value, f"normal needs a standard deviation > 0, got {b:g}")
+        fail(key, given, f"normal needs a standard deviation > 0, got {b:g}")
     if circular:
         if b > 180.0:
-            fail(key, value, "a circular normal's sd is at most 180 degrees")
+            fail(key, given, "a circular normal's sd is at most 180 degrees")
         return Distribution("normal", (wrap_degrees(a), b), circular)
     try:
         check_number(f"{key}.normal", a, rule)
@@ -187,7 +188,7 @@ def parse_distribution(key: str, value, rule: Range, *, circular: bool = False,
         while float(shown) >= 100 * MIN_NORMAL_MASS and digits < 15:
             digits += 1
             shown = f"{100 * inside:.{digits}g}"
-        fail(key, value, f"only {shown}% of this normal lies in the key's range "
+        fail(key, given, f"only {shown}% of this normal lies in the key's range "
              f"({rule.describe().removeprefix('must be a number ')}), where draws are kept: "
              f"give an sd that keeps at least {100 * MIN_NORMAL_MASS:g}% in it")
     return Distribution("normal", (a, b), circular)

@@ -687,8 +687,9 @@ class Scenario:
         if src.candidate_mask is not None:
             m = src.candidate_mask
             if (len(m), len(m[0])) != (g.nx, g.ny):
-                fail("source.candidate_mask", f"{len(m)} x {len(m[0])}",
-                     f"must be shaped like the grid, {g.nx} x {g.ny}, indexed [i][j]")
+                fail("source.candidate_mask", [list(r) for r in m],
+                     f"must be shaped like the grid, {g.nx} x {g.ny}, indexed [i][j] (this one "
+                     f"is {len(m)} x {len(m[0])})")
             if not any(v for r in m for v in r):
                 fail("source.candidate_mask", [list(r) for r in m], "selects no cell: mark "
                      "each cell the source may be in with 1")

@@ -209,6 +209,12 @@ class _FlightsView:
         self._state: Flights | None = None
         return spaces.Discrete(5), self._single_space()
 
+    def render(self) -> None:
+        """Nothing: these views draw nothing (``render_mode`` None only), and by Gymnasium's
+        convention a ``render()`` under None renders nothing (it had raised
+        ``NotImplementedError`` to code that calls it every episode)."""
+        return None
+
     def _single_space(self) -> spaces.Space:
         d = self.dynamics
         return spaces.MultiDiscrete([d.nx, d.ny, d.horizon])

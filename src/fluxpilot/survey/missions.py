@@ -47,6 +47,7 @@ import numpy as np
 
 from fluxpilot.config.scenario import Scenario
 from fluxpilot.errors import ScenarioError
+from fluxpilot.model.grid import centre_of, off_grid
 from fluxpilot.survey.geo import local_to_lonlat
 from fluxpilot.survey.plans import FlightPlan, hold_s, seconds_text
 
@@ -116,14 +117,32 @@ def _item(jump_id: int, command: int, frame: int, params: list, altitude: float 
     return item
 
 
-def _plan_rotation(plan: FlightPlan, rotation_deg: float | None) -> float:
+def _plan_rotation(plan: FlightPlan, scenario: Scenario, rotation_deg: float | None) -> float:
     """The plan's rotation (degrees); a ValueError where ``rotation_deg`` is given and
-    another: the outline would be turned away from the waypoints."""
+    another (the outline would be turned away from the waypoints), or where ``scenario`` is
+    not the plan's: another grid or site origin had drawn the geofence elsewhere, 111 km
+    from every waypoint for a degree of latitude, in a file that looked valid."""
     own = float(getattr(plan, "rotation_deg", 0.0))
     if rotation_deg is not None and float(rotation_deg) != own:
         raise ValueError(f"`rotation_deg` = {rotation_deg:g} is not the plan's own "
                          f"{own:g} degrees (flight_plan's rotation_deg): its waypoints' lon/lat "
                          "were turned by that; leave rotation_deg out")
+    g, site = scenario.grid, scenario.site
+    c = np.asarray(plan.cell, dtype=np.int64).reshape(-1, 2)
+    x, y = centre_of(c[:, 0], c[:, 1], cell_size_m=g.cell_size_m)
+    if (off_grid(c, g.nx, g.ny).any() or not np.allclose(x, plan.x_m, rtol=0, atol=1e-6)
+            or not np.allclose(y, plan.y_m, rtol=0, atol=1e-6)):
+        raise ValueError(f"the plan's waypoints are not its cells' centres on the scenario's "
+                         f"{g.nx} x {g.ny} grid of {g.cell_size_m:g} m cells: the plan was made "
+                         "for another grid; give the scenario it was made for")
+    lon, lat = local_to_lonlat(plan.x_m, plan.y_m, site, rotation_deg=own)
+    if (not np.allclose(lat, plan.lat, rtol=0, atol=1e-9)
+            or not np.allclose((np.asarray(lon) - plan.lon + 180.0) % 360.0 - 180.0, 0.0,
+                               rtol=0, atol=1e-9)):
+        raise ValueError(f"the plan's lon/lat are not its waypoints' about the scenario's site "
+                         f"origin (lat {site.origin_lat_deg:g}, lon {site.origin_lon_deg:g}): "
+                         "the plan was made for another site; give the scenario it was made "
+                         "for")
     return own
 
 
@@ -171,7 +190,7 @@ def plan_qgc(plan: FlightPlan, scenario: Scenario, *, rotation_deg: float | None
     [(22, 0), (178, 1), (16, 120.0), (16, 240.0), (20, 0)]
     """
     _need_lonlat(plan)
-    rotation_deg = _plan_rotation(plan, rotation_deg)
+    rotation_deg = _plan_rotation(plan, scenario, rotation_deg)
     if not math.isfinite(float(home_amsl_m)):        # strict JSON has no NaN
         raise ValueError(f"`home_amsl_m` must be a finite altitude (m), got {home_amsl_m!r}")
     lat = [round(float(v), 7) for v in plan.lat]
@@ -276,7 +295,7 @@ def plan_kml(plan: FlightPlan, scenario: Scenario, *, rotation_deg: float | None
     2
     """
     _need_lonlat(plan)
-    rotation_deg = _plan_rotation(plan, rotation_deg)
+    rotation_deg = _plan_rotation(plan, scenario, rotation_deg)
     ET.register_namespace("", KML_NAMESPACE)
     root = ET.Element(f"{{{KML_NAMESPACE}}}kml")
     doc = _kml(root, "Document")
