@@ -1858,6 +1858,15 @@ def test_a_sweep_warns_as_train_and_evaluate_of_its_cells_worlds(tmp_path, capsy
     assert err.count("warning:") == 1 and (
         "cell (rl-crps, seed 0): training.flux_max = 30000 lies 5.2 prior sds above the prior "
         "median (100), where ES-MDA's linear updates fail") in err
+    # a plume no flight can see, as train and evaluate warn of it: the sweep had scored the
+    # prior at 1000 m without a word (once for the cells of that point, none for the other)
+    f.write_text('[sweep]\nname = "high"\nbase = "paper"\n[axes]\nagent = ["grid", "tomax"]\n'
+                 '"grid.altitude_m" = [10.0, 1000.0]\n')
+    assert main(["sweep", str(f), "--out", str(tmp_path / "h"), "--dry-run", "--strict"]) == 3
+    err = capsys.readouterr().err
+    assert err.count("warning:") == 1 and (
+        "2 cells (the first: grid, grid.altitude_m = 1000.0, seed 0): no flight can see the "
+        "plume") in err
 
 
 def test_a_fixed_paths_cells_say_where_its_flights_began(tmp_path, capsys):

@@ -201,17 +201,26 @@ def cmd_sweep(args) -> int:
 
 def _warn_as_train_and_evaluate(args, sweep) -> None:
     """The warnings ``train`` and ``evaluate`` give of a cell's world, given once for all the
-    cells that share one: training fluxes far in the prior's tail, and a start named after a
-    wind without a central direction (the sweep had flown both without a word)."""
+    cells that share one: training fluxes far in the prior's tail, a plume no flight can
+    see, and a start named after a wind without a central direction (the sweep had flown
+    them without a word)."""
     from fluxpilot.cli.main import warn
     from fluxpilot.config.scenario import wind_start_caveat
-    from fluxpilot.experiments.runs import training_tail_warning
+    from fluxpilot.experiments.runs import training_tail_warning, unseen_plume_warning
+    from fluxpilot.model.footprint import build_footprint
 
     said: dict[str, list] = {}
+    unseen: dict[int, str | None] = {}          # by scenario point: the cells share them
     for c in sweep.cells:
         tail = training_tail_warning(c.scenario) if c.trainable else None
         if tail:
             said.setdefault(tail, []).append(c)
+        s = c.scenario
+        if id(s) not in unseen:
+            unseen[id(s)] = (unseen_plume_warning(s, build_footprint(s)) if s.paper_world
+                             else None)
+        if unseen[id(s)]:
+            said.setdefault(unseen[id(s)], []).append(c)
         for name, cell in c.starts:
             caveat = wind_start_caveat(c.scenario, name, cell)
             if caveat:
