@@ -670,7 +670,8 @@ def test_a_plume_no_flight_can_see_is_warned_of_before_training_and_evaluation(t
                                                                               capsys):
     # a plume 1000 m below the drone, or one blown off the grid from its corner, had been
     # trained on and scored (the prior's CRPS, 85.28) without a word
-    unseen = "warning: no flight can see the plume: at the prior median flux (100 mg m^-2 s^-1)"
+    unseen = ("warning: no flight can see the plume: even at the prior's 99.9th percentile flux "
+              "(2981 mg m^-2 s^-1)")
     for body in ("[grid]\naltitude_m = 1000.0\n", "[source]\nx_m = 0.0\ny_m = 0.0\n"):
         f = tmp_path / "s.toml"
         f.write_text(body)
@@ -685,6 +686,12 @@ def test_a_plume_no_flight_can_see_is_warned_of_before_training_and_evaluation(t
         assert unseen in capsys.readouterr().err, body
     assert main(["evaluate", "grid", "--start", "upwind", "--flights", "5", "--quiet"]) == 0
     assert "warning" not in capsys.readouterr().err
+    # a weak plume is no unseen one: 10 m cells see 0.81 of the noise sd at the prior median,
+    # and their flights bring the CRPS from 84.6 to 72.1
+    f.write_text("[grid]\ncell_size_m = 10.0\n[source]\nx_m = 15.0\ny_m = 85.0\n")
+    assert main(["evaluate", "grid", "--start", "upwind", "--flights", "5", "--quiet",
+                 "--scenario", str(f)]) == 0
+    assert "see the plume" not in capsys.readouterr().err
 
 
 def test_a_writer_waits_out_a_readers_probe_and_a_reader_names_the_writer(tmp_path):

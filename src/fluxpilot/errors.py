@@ -49,6 +49,10 @@ def toml_quote(value: object) -> str:
     >>> print(toml_quote(datetime.date(1979, 5, 27)), toml_quote(float("-inf")))
     1979-05-27 -inf
     """
+    def key(k) -> str:           # bare where TOML allows it, else quoted as typed
+        k = str(k)
+        return k if re.fullmatch(r"[A-Za-z0-9_-]+", k) else json.dumps(k, ensure_ascii=False)
+
     def text(v) -> str:
         if isinstance(v, bool):
             return "true" if v else "false"
@@ -63,9 +67,7 @@ def toml_quote(value: object) -> str:
         if isinstance(v, (list, tuple)):
             return "[" + ", ".join(text(x) for x in v) + "]"
         if isinstance(v, dict):
-            return "{ " + ", ".join(
-                f"{k if re.fullmatch(r'[A-Za-z0-9_-]+', str(k)) else json.dumps(str(k))} = "
-                f"{text(x)}" for k, x in v.items()) + " }"
+            return "{ " + ", ".join(f"{key(k)} = {text(x)}" for k, x in v.items()) + " }"
         return quote(v)
     return _cut(text(value))
 

@@ -47,6 +47,7 @@ from dataclasses import asdict, dataclass, field, replace
 from datetime import datetime, timezone
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
+from statistics import NormalDist
 from typing import Iterator, Mapping, Sequence
 
 import numpy as np
@@ -1207,12 +1208,12 @@ def training_tail_warning(scenario: Scenario) -> str | None:
                "the prior" if far > 0 else "; widen the prior"))
 
 
-def strongest_signal(scenario: Scenario, footprint, observations: int | None = None
-                     ) -> float:
-    """What a whole flight at the grid's strongest cell would see of the plume at the prior
-    median flux: its observations' expected signals (ppm) over the observation noise sd,
-    added in quadrature (``sqrt(observations)`` times one observation's). Below 1, no path
-    can constrain the flux.
+def strongest_signal(scenario: Scenario, footprint, observations: int | None = None,
+                     flux: float | None = None) -> float:
+    """What a whole flight at the grid's strongest cell would see of the plume at ``flux``
+    (mg m^-2 s^-1; the prior median unless given): its observations' expected signals (ppm)
+    over the observation noise sd, added in quadrature (``sqrt(observations)`` times one
+    observation's).
 
     ``footprint``: :class:`~fluxpilot.model.footprint.Footprint` of one source, shape
     (1, nx, ny), ppm per mg m^-2 s^-1; ``observations``: the flight's
@@ -1225,27 +1226,39 @@ def strongest_signal(scenario: Scenario, footprint, observations: int | None = N
     """
     s = scenario
     n = s.flight.observations if observations is None else observations
-    return (float(np.max(footprint.values)) * s.prior.median / s.sensor.observation_sd_ppm
-            * math.sqrt(n))
+    q = s.prior.median if flux is None else flux
+    return float(np.max(footprint.values)) * q / s.sensor.observation_sd_ppm * math.sqrt(n)
+
+
+UNSEEN_PRIOR_QUANTILE = 0.999
+"""The prior quantile of the flux at which :func:`unseen_plume_warning` asks whether any
+flight could see the plume: where even a flux that high stays under the noise, the prior is
+all any flight ends with. At the prior median the test had warned of 10 m cells (0.81 of
+the noise sd), whose flights bring the CRPS from 84.6 to 72.1."""
 
 
 def unseen_plume_warning(scenario: Scenario, footprint) -> str | None:
-    """The warning for a scenario whose plume no flight can see (:func:`strongest_signal`
-    below 1: a plume far above or below the flight altitude, blown off the grid, or cells
-    far larger than it), where training and evaluation score the prior alone; None where
-    some cell sees it, or the world draws a plume per flight (``footprint`` None)."""
+    """The warning for a scenario whose plume no flight can see: a whole flight at the
+    grid's strongest cell sees under the noise sd (:func:`strongest_signal`) even at the
+    prior's :data:`UNSEEN_PRIOR_QUANTILE` flux (a plume far above or below the flight
+    altitude, blown off the grid), where training and evaluation score the prior alone;
+    None where a cell sees it, or the world draws a plume per flight (``footprint`` None).
+    """
     if footprint is None:
         return None
-    best = strongest_signal(scenario, footprint)
+    p = scenario.prior
+    high = math.exp(p.log_mean + NormalDist().inv_cdf(UNSEEN_PRIOR_QUANTILE) * p.log_sd)
+    best = strongest_signal(scenario, footprint, flux=high)
     if best >= 1.0:
         return None
     s = scenario
-    return (f"no flight can see the plume: at the prior median flux "
-            f"({s.prior.median:g} mg m^-2 s^-1) all {s.flight.observations} observations at "
-            f"the grid's strongest cell would see {min(f'{best:.2g}', '0.99', key=float)} of "
-            f"the noise sd ({s.sensor.observation_sd_ppm:.3g} ppm), added in quadrature: "
-            "every flight's belief stays the prior (check grid.altitude_m, the source's "
-            "position and height against the wind, and grid.cell_size_m)")
+    return (f"no flight can see the plume: even at the prior's "
+            f"{100 * UNSEEN_PRIOR_QUANTILE:g}th percentile flux ({high:.4g} mg m^-2 s^-1) all "
+            f"{s.flight.observations} observations at the grid's strongest cell would see "
+            f"{min(f'{best:.2g}', '0.99', key=float)} of the noise sd "
+            f"({s.sensor.observation_sd_ppm:.3g} ppm), added in quadrature: every flight's "
+            "belief stays the prior (check grid.altitude_m, the source's position and height "
+            "against the wind, and grid.cell_size_m)")
 
 
 def training_warnings(scenario: Scenario) -> list[str]:
