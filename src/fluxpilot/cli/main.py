@@ -520,7 +520,7 @@ def _warn_off_plume(args, resolved, cells, where: str) -> None:
     warn(args, f"the path of {name} {where} never reaches the plume: at the prior median "
          f"flux ({s.prior.median:g} mg m^-2 s^-1) its observations' expected signals, added "
          f"in quadrature, reach {short(together)} of the noise sd ({sd:.3g} ppm), so its "
-         f"flights cannot constrain the flux; {remedy}")
+         f"flights constrain the flux little, if at all; {remedy}")
 
 
 def _train_config(args, base=None):
