@@ -688,6 +688,17 @@ def test_infer_bad_scenario_or_a_log_outside_its_domain(tmp_path, toml, fragment
     assert code == 2 and fragment in err and out == "", err
 
 
+def test_infer_shows_the_priors_geometric_sd_as_given(tmp_path):
+    # 1.001 had shown as "geometric sd 1", a value the scenario refuses, and 1000 as 1e+03
+    log = tmp_path / "log.csv"
+    log.write_text("x_m,y_m,z_m,co2_ppm\n250,750,10,600\n250,750,10,600\n")
+    s = tmp_path / "s.toml"
+    for gsd in ("1.001", "1000"):
+        s.write_text(f"[prior]\ngeometric_sd = {gsd}\n")
+        code, out, err = _run(["infer", log, "--scenario", s])
+        assert code == 0 and f"geometric sd {gsd}; ES-MDA" in out, out + err
+
+
 def test_bad_input_exits_2_without_a_traceback_in_a_real_process(tmp_path):
     p = tmp_path / "binary.csv"
     p.write_bytes(b"x_m,y_m,z_m,co2_ppm\n\x89PNG\r\n\x1a\n\x00\x00")

@@ -203,6 +203,17 @@ def test_whole_flight_esmda_refuses_bad_settings():
             A.esmda_flight(u, [[401.0]], [[1.0]], **kw, **bad)
 
 
+
+def test_whole_flight_esmda_says_why_its_covariance_is_singular_and_what_to_do():
+    # 16 readings of 1e5 ppm under 1e-12 ppm^2 noise: numpy's bare "Singular matrix" had
+    # reached the caller; the message now names the cause and the one-observation route
+    u = A.prior_log_ensemble(100.0, 3.0, flights=1, members=100, rng=np.random.default_rng(1))
+    with pytest.raises(np.linalg.LinAlgError, match=r"singular in floating point: .*"
+                                                    r"sufficient_statistics"):
+        A.esmda_flight(u, np.full((1, 16), 1e5), np.full((1, 16), 0.05), background_ppm=400.0,
+                       obs_var=1e-12, rng=np.random.default_rng(0))
+
+
 def test_exact_posterior_against_adaptive_quadrature():
     obs = np.array([420.0, 455.0, 610.0])
     kk = np.array([K[3, 6], K[2, 6], K[2, 7]])

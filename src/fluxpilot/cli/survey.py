@@ -342,7 +342,7 @@ def _infer_text(args, s, obs, res) -> str:
     g, a = s.grid, s.assimilation
     lines = [f"{args.log}: {_averaged(res.readings, res.observations)}; scenario {s.name}",
              f"source cell {source_cell(s)} of {g.cell_size_m:g} m x {g.cell_size_m:g} m; prior "
-             f"median {s.prior.median:g} mg m^-2 s^-1, geometric sd {s.prior.geometric_sd:.3g}; "
+             f"median {s.prior.median:g} mg m^-2 s^-1, geometric sd {s.prior.geometric_sd:g}; "
              f"ES-MDA {a.members} members x {a.iterations} iterations"
              + (f", steps limited to {a.step_limit:g} in ln flux" if a.step_limit > 0 else "")
              + (", one observation at a time" if res.method == "sequential" else ""),

@@ -466,6 +466,22 @@ def _flight_inflation(c_uy, c_yy, Sigma, d, a0, step_limit):
     return np.where(need, hi, a0)
 
 
+def _solve(S: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``S^-1 b`` for the flights' ``S`` (F, n, n) and ``b`` (F, n, M), or a LinAlgError
+    that says why ``S`` is singular and what to do instead (numpy's "Singular matrix" alone
+    had reached the caller of :func:`esmda_flight`)."""
+    try:
+        return np.linalg.solve(S, b)
+    except np.linalg.LinAlgError:
+        raise np.linalg.LinAlgError(
+            "ES-MDA's innovation covariance is singular in floating point: one flux makes the "
+            "predicted readings' covariance rank one, and the observation noise (obs_var) is "
+            "too small beside it (under 1e-16 of the readings' spread) to make it invertible; "
+            "assimilate the flight as one observation carrying all its information "
+            "(inference.exact.sufficient_statistics: the reading b + score / info with "
+            "footprint 1 and variance 1 / info), as fluxpilot infer does") from None
+
+
 def esmda_flight(log_flux, obs_ppm, footprint, *, background_ppm: float, obs_var,
                  iterations: int = 4, alpha: float | None = None,
                  rng: np.random.Generator, log_bounds: tuple[float, float] | None = None,
@@ -501,6 +517,12 @@ def esmda_flight(log_flux, obs_ppm, footprint, *, background_ppm: float, obs_var
     -------
     Analysis
         With ``steps`` the iterations each flight took.
+
+    Raises
+    ------
+    numpy.linalg.LinAlgError
+        The noise is too small beside the readings' spread to invert (:func:`_solve` says
+        what to assimilate instead).
 
     Examples
     --------
@@ -568,7 +590,7 @@ def esmda_flight(log_flux, obs_ppm, footprint, *, background_ppm: float, obs_var
         if background_sd_ppm > 0:     # the shared background error, one draw per member
             z0 = rng.standard_normal((flights, 1, members))
             innov = innov + np.sqrt(a)[:, None, None] * background_sd_ppm * z0
-        step = np.einsum("fn,fnm->fm", c_uy, np.linalg.solve(S, innov))
+        step = np.einsum("fn,fnm->fm", c_uy, _solve(S, innov))
         u = np.where(active[:, None], u + step, u)
         if log_bounds is not None:
             u = np.clip(u, *log_bounds)
