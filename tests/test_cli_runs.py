@@ -670,9 +670,12 @@ def test_a_plume_no_flight_can_see_is_warned_of_before_training_and_evaluation(t
                                                                               capsys):
     # a plume 1000 m below the drone, or one blown off the grid from its corner, had been
     # trained on and scored (the prior's CRPS, 85.28) without a word
-    unseen = ("warning: no flight can see the plume: even at the prior's 99.9th percentile flux "
-              "(2981 mg m^-2 s^-1)")
-    for body in ("[grid]\naltitude_m = 1000.0\n", "[source]\nx_m = 0.0\ny_m = 0.0\n"):
+    unseen = ("warning: no flight can see the plume: even at the prior's 90th percentile flux "
+              "(408.7 mg m^-2 s^-1)")
+    # 300 m: 0.045 of the noise sd at the prior median, 0.18 at its 90th percentile; the
+    # flights end at the prior's CRPS (a test at the 99.9th percentile had let it pass)
+    for body in ("[grid]\naltitude_m = 1000.0\n", "[source]\nx_m = 0.0\ny_m = 0.0\n",
+                 "[grid]\naltitude_m = 300.0\n"):
         f = tmp_path / "s.toml"
         f.write_text(body)
         assert main(["evaluate", "grid", "--start", "upwind", "--flights", "5", "--scenario",
@@ -691,6 +694,16 @@ def test_a_plume_no_flight_can_see_is_warned_of_before_training_and_evaluation(t
     f.write_text("[grid]\ncell_size_m = 10.0\n[source]\nx_m = 15.0\ny_m = 85.0\n")
     assert main(["evaluate", "grid", "--start", "upwind", "--flights", "5", "--quiet",
                  "--scenario", str(f)]) == 0
+    assert "see the plume" not in capsys.readouterr().err
+    # nor is one the flights' own true flux lights: 0.12 of the noise sd at the prior's 90th
+    # percentile, 29 at a true 100,000 (whose CRPS falls 20-fold)
+    f.write_text("[grid]\naltitude_m = 30.0\ncell_size_m = 10.0\n[source]\nx_m = 15.0\n"
+                 "y_m = 85.0\n")
+    assert main(["evaluate", "grid", "--start", "upwind", "--flights", "5", "--quiet",
+                 "--scenario", str(f)]) == 0
+    assert unseen in capsys.readouterr().err
+    assert main(["evaluate", "grid", "--start", "upwind", "--flights", "5", "--quiet",
+                 "--scenario", str(f), "--flux", "100000"]) == 0
     assert "see the plume" not in capsys.readouterr().err
 
 

@@ -688,12 +688,28 @@ def test_infer_bad_scenario_or_a_log_outside_its_domain(tmp_path, toml, fragment
     assert code == 2 and fragment in err and out == "", err
 
 
-def test_infer_shows_the_priors_geometric_sd_as_given(tmp_path):
+def test_a_flux_in_conflict_with_a_narrow_prior_is_not_called_the_prior(tmp_path):
+    # a marginal as wide as a geometric sd of 1.01 allows, 11.9 prior sds from its median,
+    # had been "essentially the prior" beside the conflict's own warning
+    s = tmp_path / "g.toml"
+    s.write_text('[weather]\nwind_speed_m_s = 6.0\nwind_direction_deg = 270.0\n'
+                 'stability = "D"\n[source]\nlocation = "unknown"\n'
+                 'candidates = [[1, 8], [6, 3], [2, 2]]\n[prior]\nmedian = 100.0\n'
+                 'geometric_sd = 1.01\n')
+    log = tmp_path / "g.csv"
+    assert _run(["simulate", "infotaxis", "--scenario", s, "--start", "upwind", "--flux",
+                 "250", "--out", log])[0] == 0
+    code, _, err = _run(["infer", log, "--scenario", s])
+    assert code == 0 and "lies 11.9 prior sds above the prior median" in err, err
+    assert "cannot constrain" not in err and "essentially the prior" not in err, err
+
+
+def test_infer_never_shows_the_priors_geometric_sd_as_1(tmp_path):
     # 1.001 had shown as "geometric sd 1", a value the scenario refuses, and 1000 as 1e+03
     log = tmp_path / "log.csv"
     log.write_text("x_m,y_m,z_m,co2_ppm\n250,750,10,600\n250,750,10,600\n")
     s = tmp_path / "s.toml"
-    for gsd in ("1.001", "1000"):
+    for gsd in ("1.001", "1000", "1.0000001"):
         s.write_text(f"[prior]\ngeometric_sd = {gsd}\n")
         code, out, err = _run(["infer", log, "--scenario", s])
         assert code == 0 and f"geometric sd {gsd}; ES-MDA" in out, out + err

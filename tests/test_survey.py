@@ -938,7 +938,9 @@ def test_one_candidate_cell_is_never_barely_constrained(tmp_path):
                  "150", "--seed", "1", "--out", str(log)]) == 0
     obs = fieldlog.group_readings(fieldlog.parse_log(log.read_text(), one), one)
     res = infer_location(obs, one)
-    assert res.location_entropy < 1e-12
+    assert 0.0 <= res.location_entropy < 1e-12
+    # never -0.0, which --json had printed as "entropy_nats": -0.0
+    assert math.copysign(1.0, res.location_entropy) == 1.0
     assert not any("barely constrained" in w for w in res.warnings), res.warnings
 
 

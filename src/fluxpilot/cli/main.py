@@ -789,7 +789,7 @@ def cmd_evaluate(args) -> int:
     dyn = SamplingDynamics(s, reward=None, footprint=resolved.footprint)
     if dyn.footprint is not None:        # the paper's world: one footprint, known before
         warn_unphysical(args, s, dyn.footprint, s.prior.median if flux == "prior" else flux)
-    unseen = unseen_plume_warning(s, dyn.footprint)
+    unseen = unseen_plume_warning(s, dyn.footprint, () if flux == "prior" else (flux,))
     if unseen:
         warn(args, unseen)
     batch = evaluation_batch(s)

@@ -338,11 +338,14 @@ def _weather_json(s, obs) -> dict:
 
 
 def _infer_text(args, s, obs, res) -> str:
+    from fluxpilot.survey.infer import geometric_sd_text
+
     t = res.tonnes_per_year_per_flux
     g, a = s.grid, s.assimilation
     lines = [f"{args.log}: {_averaged(res.readings, res.observations)}; scenario {s.name}",
              f"source cell {source_cell(s)} of {g.cell_size_m:g} m x {g.cell_size_m:g} m; prior "
-             f"median {s.prior.median:g} mg m^-2 s^-1, geometric sd {s.prior.geometric_sd:g}; "
+             f"median {s.prior.median:g} mg m^-2 s^-1, geometric sd "
+             f"{geometric_sd_text(s.prior.geometric_sd)}; "
              f"ES-MDA {a.members} members x {a.iterations} iterations"
              + (f", steps limited to {a.step_limit:g} in ln flux" if a.step_limit > 0 else "")
              + (", one observation at a time" if res.method == "sequential" else ""),

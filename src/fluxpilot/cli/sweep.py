@@ -206,7 +206,8 @@ def _warn_as_train_and_evaluate(args, sweep) -> None:
     them without a word)."""
     from fluxpilot.cli.main import warn
     from fluxpilot.config.scenario import wind_start_caveat
-    from fluxpilot.experiments.runs import training_tail_warning, unseen_plume_warning
+    from fluxpilot.experiments.runs import (scenario_truths, training_tail_warning,
+                                            unseen_plume_warning)
     from fluxpilot.model.footprint import build_footprint
 
     said: dict[str, list] = {}
@@ -217,8 +218,8 @@ def _warn_as_train_and_evaluate(args, sweep) -> None:
             said.setdefault(tail, []).append(c)
         s = c.scenario
         if id(s) not in unseen:
-            unseen[id(s)] = (unseen_plume_warning(s, build_footprint(s)) if s.paper_world
-                             else None)
+            unseen[id(s)] = (unseen_plume_warning(s, build_footprint(s), scenario_truths(s))
+                             if s.paper_world else None)
         if unseen[id(s)]:
             said.setdefault(unseen[id(s)], []).append(c)
         for name, cell in c.starts:

@@ -1230,35 +1230,50 @@ def strongest_signal(scenario: Scenario, footprint, observations: int | None = N
     return float(np.max(footprint.values)) * q / s.sensor.observation_sd_ppm * math.sqrt(n)
 
 
-UNSEEN_PRIOR_QUANTILE = 0.999
+UNSEEN_PRIOR_QUANTILE = 0.9
 """The prior quantile of the flux at which :func:`unseen_plume_warning` asks whether any
-flight could see the plume: where even a flux that high stays under the noise, the prior is
-all any flight ends with. At the prior median the test had warned of 10 m cells (0.81 of
-the noise sd), whose flights bring the CRPS from 84.6 to 72.1."""
+flight could see the plume. At the prior median it had warned of 10 m cells (0.81 of the
+noise sd there), whose flights bring the CRPS from 84.6 to 72.1; at the 99.9th percentile
+it missed a 300 m altitude (0.045 at the median, 0.18 at this quantile), whose flights end
+at the prior's CRPS."""
 
 
-def unseen_plume_warning(scenario: Scenario, footprint) -> str | None:
+def unseen_plume_warning(scenario: Scenario, footprint, fluxes=()) -> str | None:
     """The warning for a scenario whose plume no flight can see: a whole flight at the
     grid's strongest cell sees under the noise sd (:func:`strongest_signal`) even at the
-    prior's :data:`UNSEEN_PRIOR_QUANTILE` flux (a plume far above or below the flight
-    altitude, blown off the grid), where training and evaluation score the prior alone;
-    None where a cell sees it, or the world draws a plume per flight (``footprint`` None).
-    """
+    prior's :data:`UNSEEN_PRIOR_QUANTILE` flux, or at the largest of ``fluxes`` (the true
+    fluxes of the flights, mg m^-2 s^-1) where that is higher (a plume far above or below
+    the flight altitude, blown off the grid), where training and evaluation score the prior
+    alone; None where a cell sees it, or the world draws a plume per flight (``footprint``
+    None)."""
     if footprint is None:
         return None
     p = scenario.prior
     high = math.exp(p.log_mean + NormalDist().inv_cdf(UNSEEN_PRIOR_QUANTILE) * p.log_sd)
-    best = strongest_signal(scenario, footprint, flux=high)
+    truth = max((float(f) for f in fluxes), default=0.0)
+    flux = max(high, truth)
+    best = strongest_signal(scenario, footprint, flux=flux)
     if best >= 1.0:
         return None
     s = scenario
-    return (f"no flight can see the plume: even at the prior's "
-            f"{100 * UNSEEN_PRIOR_QUANTILE:g}th percentile flux ({high:.4g} mg m^-2 s^-1) all "
+    which = (f"the prior's {100 * UNSEEN_PRIOR_QUANTILE:g}th percentile flux" if flux == high
+             else "the flights' true flux")
+    return (f"no flight can see the plume: even at {which} ({flux:.4g} mg m^-2 s^-1) all "
             f"{s.flight.observations} observations at the grid's strongest cell would see "
             f"{min(f'{best:.2g}', '0.99', key=float)} of the noise sd "
-            f"({s.sensor.observation_sd_ppm:.3g} ppm), added in quadrature: every flight's "
-            "belief stays the prior (check grid.altitude_m, the source's position and height "
-            "against the wind, and grid.cell_size_m)")
+            f"({s.sensor.observation_sd_ppm:.3g} ppm), added in quadrature: the flights learn "
+            "next to nothing of the flux, their beliefs stay near the prior (check "
+            "grid.altitude_m, the source's position and height against the wind, and "
+            "grid.cell_size_m)")
+
+
+def scenario_truths(scenario: Scenario) -> tuple[float, ...]:
+    """The true fluxes a scenario's own training and evaluation fly (mg m^-2 s^-1): its
+    uniform training range's top and a fixed evaluation flux; none where they are drawn from
+    the prior."""
+    tr, ev = scenario.training, scenario.evaluation
+    return tuple(f for f in (tr.flux_max if tr.source_flux == "uniform" else None,
+                             None if ev.flux == "prior" else ev.flux) if f is not None)
 
 
 def training_warnings(scenario: Scenario) -> list[str]:
@@ -1268,7 +1283,8 @@ def training_warnings(scenario: Scenario) -> list[str]:
     from fluxpilot.model.footprint import build_footprint
 
     footprint = build_footprint(scenario) if scenario.paper_world else None
-    said = (training_tail_warning(scenario), unseen_plume_warning(scenario, footprint))
+    said = (training_tail_warning(scenario),
+            unseen_plume_warning(scenario, footprint, scenario_truths(scenario)))
     return [w for w in said if w]
 
 

@@ -113,8 +113,8 @@ from fluxpilot.survey.logs import (CALM_WIND_M_S, WIND_TURN_DEG, Observations,
 
 __all__ = ["BACKGROUND_SDS", "HELD_MIN", "MAX_ENSEMBLE_OBSERVATIONS", "SECONDS_PER_YEAR",
            "FluxSummary", "Inference", "LocationInference", "infer_location",
-           "candidates_named", "fit_warnings", "flux_to_tonnes_per_year", "infer_flux",
-           "log_warnings", "name_candidates"]
+           "candidates_named", "fit_warnings", "flux_to_tonnes_per_year", "geometric_sd_text",
+           "infer_flux", "log_warnings", "name_candidates"]
 
 SECONDS_PER_YEAR = 31_557_600.0
 """Seconds in a Julian year (365.25 days), for t per year."""
@@ -277,7 +277,8 @@ def _exact(c: np.ndarray, k: np.ndarray, R: np.ndarray, s: Scenario
     if not ok:
         raise FluxpilotError(
             "the readings and the scenario's prior are incompatible: the posterior lies beyond "
-            f"the prior's +-12 sd (median {p.median:g}, geometric sd {p.geometric_sd:g} "
+            f"the prior's +-12 sd (median {p.median:g}, geometric sd "
+            f"{geometric_sd_text(p.geometric_sd)} "
             "mg m^-2 s^-1), where the quadrature cannot follow it; check prior.median and "
             "prior.geometric_sd")
     return post, q
@@ -301,6 +302,17 @@ def _whole_flight_esmda(u, c, k, R, s: Scenario, rng, bounds):
             pass
     c1, k1, R1 = _compressed(c, k, R, s.weather.background_ppm, sb)
     return esmda_flight(u, c1[None, :], k1[None, :], obs_var=R1[None, :], **kw)
+
+
+def geometric_sd_text(gsd: float) -> str:
+    """A geometric sd in six digits, or as many as it takes not to read as 1 (which the
+    scenario refuses): 1.001 had been shown as 1.
+
+    >>> geometric_sd_text(3.0), geometric_sd_text(1.0000001), geometric_sd_text(1000.0)
+    ('3', '1.0000001', '1000')
+    """
+    text = f"{gsd:g}"
+    return text if float(text) > 1.0 else f"{gsd:.15g}"
 
 
 def _prior_words(width: float, prior_log_sd: float) -> str:
@@ -1069,13 +1081,18 @@ def infer_location(obs: Observations, scenario: Scenario) -> LocationInference:
     # the known source's test on the marginal: a log that leaves the flux at its prior had
     # warned only about the location
     width = math.log(float(q95)) - math.log(float(q05))
-    if width >= 0.9 * 2.0 * _Z95 * p.log_sd:
+    z = (math.log(float(q50)) - p.log_mean) / p.log_sd if q50 > 0 else -math.inf
+    conflict = len(cells) > 1 and abs(z) > PRIOR_CONFLICT_SDS
+    # a marginal as wide as a narrow prior's but 11.9 prior sds from it had been called
+    # "essentially the prior" beside the conflict's own warning, which names the cause
+    if width >= 0.9 * 2.0 * _Z95 * p.log_sd and not conflict:
         warnings.append(
             "the data cannot constrain the flux: its marginal's 90% interval is "
             f"{100 * width / (2 * _Z95 * p.log_sd):.0f}% as wide as the prior's (in log "
             "flux); " + _prior_words(width, p.log_sd))
     p_cell = post.p[0].reshape(classes, C).sum(axis=0)         # the classes summed out
     H = float(-np.sum(np.where(p_cell > 0, p_cell * np.log(np.maximum(p_cell, 1e-300)), 0.0)))
+    H = H if H > 0.0 else 0.0      # a certain cell: 0, not the -0.0 --json had printed
     # one candidate: the location is known (its p sums the classes' to 1 - 1e-16, an
     # entropy of 1e-16 above the bound of 0)
     if len(cells) > 1 and H > 0.9 * math.log(len(cells)):
@@ -1094,8 +1111,7 @@ def infer_location(obs: Observations, scenario: Scenario) -> LocationInference:
                             "of 4 of the best), each with its own flux: the flux prior picks "
                             "among them (the one whose flux lies nearest the prior's); "
                             "observe at other cells to tell them apart")
-    z = (math.log(float(q50)) - p.log_mean) / p.log_sd if q50 > 0 else -math.inf
-    if len(cells) > 1 and abs(z) > PRIOR_CONFLICT_SDS:
+    if conflict:
         warnings.append(f"the flux's posterior median, {float(q50):.4g} mg m^-2 s^-1, lies "
                         f"{abs(z):.1f} prior sds {'above' if z > 0 else 'below'} the prior "
                         f"median, {math.exp(p.log_mean):.4g}: the prior all but rules it out, "
