@@ -23,8 +23,7 @@ from numba import njit
 
 __all__ = ["ACTIONS", "DX", "DY", "HOVER", "N_MOVES", "available_actions", "available_at",
            "cell_centres", "cell_of", "cell_runs", "centre_of", "edge_cells", "grid_cells",
-           "is_transit",
-           "move", "off_grid", "whole_indices",
+           "is_transit", "move", "off_grid", "whole_indices",
            "moved_at", "pick_available", "pick_available_at", "source_cell", "transit_action",
            "transit_target"]
 

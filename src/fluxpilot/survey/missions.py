@@ -117,7 +117,7 @@ def _item(jump_id: int, command: int, frame: int, params: list, altitude: float 
     return item
 
 
-def _plan_rotation(plan: FlightPlan, scenario: Scenario, rotation_deg: float | None) -> float:
+def _plan_frame(plan: FlightPlan, scenario: Scenario, rotation_deg: float | None) -> float:
     """The plan's rotation (degrees); a ValueError where ``rotation_deg`` is given and
     another (the outline would be turned away from the waypoints), or where ``scenario`` is
     not the plan's: another grid or site origin had drawn the geofence elsewhere, 111 km
@@ -190,7 +190,7 @@ def plan_qgc(plan: FlightPlan, scenario: Scenario, *, rotation_deg: float | None
     [(22, 0), (178, 1), (16, 120.0), (16, 240.0), (20, 0)]
     """
     _need_lonlat(plan)
-    rotation_deg = _plan_rotation(plan, scenario, rotation_deg)
+    rotation_deg = _plan_frame(plan, scenario, rotation_deg)
     if not math.isfinite(float(home_amsl_m)):        # strict JSON has no NaN
         raise ValueError(f"`home_amsl_m` must be a finite altitude (m), got {home_amsl_m!r}")
     lat = [round(float(v), 7) for v in plan.lat]
@@ -295,7 +295,7 @@ def plan_kml(plan: FlightPlan, scenario: Scenario, *, rotation_deg: float | None
     2
     """
     _need_lonlat(plan)
-    rotation_deg = _plan_rotation(plan, scenario, rotation_deg)
+    rotation_deg = _plan_frame(plan, scenario, rotation_deg)
     ET.register_namespace("", KML_NAMESPACE)
     root = ET.Element(f"{{{KML_NAMESPACE}}}kml")
     doc = _kml(root, "Document")
