@@ -599,10 +599,10 @@ def cmd_train(args) -> int:
                        f"{scenario.flight.observations} observations per flight")
         from fluxpilot.env.dynamics import SamplingDynamics
 
-        SamplingDynamics(scenario, config.reward)   # refuse a reward or world now, not after
-        # the folder has been prepared (or, with --force, a finished run there removed)
+        dyn = SamplingDynamics(scenario, config.reward)   # refuse a reward or world now, not
+        # after the folder has been prepared (or, with --force, a finished run there removed)
         from fluxpilot.experiments.runs import training_warnings
-        for w in training_warnings(scenario):
+        for w in training_warnings(scenario, dyn.footprint):
             warn(args, w)
         if not scenario.paper_world:
             warn(args, f"the scenario draws each flight's {drawn_parts(scenario)}, which a "

@@ -1276,13 +1276,15 @@ def scenario_truths(scenario: Scenario) -> tuple[float, ...]:
                              None if ev.flux == "prior" else ev.flux) if f is not None)
 
 
-def training_warnings(scenario: Scenario) -> list[str]:
+def training_warnings(scenario: Scenario, footprint=None) -> list[str]:
     """What a training on ``scenario`` should warn of before it begins, in words
     (:func:`training_tail_warning`, :func:`unseen_plume_warning`): a run that learns from
-    rewards that mean nothing is hours lost."""
+    rewards that mean nothing is hours lost. ``footprint``: the scenario's, where the caller
+    has built it (built here otherwise, in the paper's world)."""
     from fluxpilot.model.footprint import build_footprint
 
-    footprint = build_footprint(scenario) if scenario.paper_world else None
+    if footprint is None and scenario.paper_world:
+        footprint = build_footprint(scenario)
     said = (training_tail_warning(scenario),
             unseen_plume_warning(scenario, footprint, scenario_truths(scenario)))
     return [w for w in said if w]
