@@ -149,6 +149,13 @@ def test_a_complete_run_is_not_offered_a_resume(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "holds a complete run; pass --force to overwrite it (the files that are not the " \
         "run's are kept)" in err and "--resume" not in err
+    # a table that no longer loads is not "already complete" (exit 0; policy refused it)
+    table = tmp_path / "run" / "q_table.npz"
+    table.write_bytes(table.read_bytes()[:100])
+    assert main(["train", "--resume", "--out", out]) == 2
+    err = capsys.readouterr().err
+    assert "q_table.npz" in err and "its outputs do not load: train it again with `fluxpilot " \
+        f"train --force --out {out}` and its settings" in err, err
 
 
 @pytest.mark.parametrize("agent", ["qlearning", "ppo"])

@@ -9,6 +9,7 @@ import re
 import subprocess
 import sys
 import tempfile
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -942,6 +943,48 @@ def test_next_warns_of_the_wind_as_infer_does(tmp_path, flight):
         assert _run([*command, "--strict"])[0] == 3
     code, out, err = _run(["next", "tomax", "--log", calm, "--json"])
     assert code == 0 and said in err and json.loads(out)["observations"] == 3
+
+
+def test_a_wind_column_in_km_per_hour_is_warned_of(tmp_path, flight):
+    # the paper's 4 m/s written as 14.4 (km/h) gave a flux 3.5 times too high, interval and
+    # all, without a word: a faster wind and a larger flux fit the readings alike
+    lines = flight.read_text().splitlines()
+    said = "a wind column in km/h reads 3.6 times its m/s"
+    medians = {}
+    for speed in ("4.0", "7.78", "14.4"):
+        log = tmp_path / f"wind_{speed}.csv"
+        log.write_text("\n".join([lines[0] + ",wind_speed_m_s,wind_direction_deg"]
+                                 + [row + f",{speed},320" for row in lines[1:]]) + "\n")
+        code, out, err = _run(["infer", log, "--json"])
+        assert code == 0, err
+        medians[speed] = json.loads(out)["exact"]["median"]
+        assert (said in err) == (speed == "14.4"), (speed, err)   # knots (7.78) are not
+        if speed == "14.4":
+            assert "measured winds (median 14.4 m/s) are 3.6 times the scenario's" in err
+            assert _run(["next", "tomax", "--log", log, "--strict"])[0] == 3
+    assert 3.5 < medians["14.4"] / medians["4.0"] < 3.7
+
+
+def test_winds_a_scenario_draws_are_not_taken_for_km_per_hour():
+    # a distribution's flights are warned of only above every wind it draws
+    from types import SimpleNamespace
+
+    from fluxpilot.config.toml import scenario_from_mapping
+    from fluxpilot.survey.infer import _wind_units
+
+    def warned(wind, measured):
+        with warnings.catch_warnings():      # N(4, 3) draws 7% of its winds below 1 m/s
+            warnings.simplefilter("ignore", UserWarning)
+            scenario = scenario_from_mapping({"weather": {"wind_speed_m_s": wind}})
+        obs = SimpleNamespace(wind_speed_m_s=np.full(4, measured))
+        return bool(_wind_units(obs, scenario))
+
+    assert not warned({"uniform": [2.0, 8.0]}, 8.0) and warned({"uniform": [2.0, 8.0]}, 14.4)
+    assert not warned({"normal": [4.0, 3.0]}, 12.9) and warned({"normal": [4.0, 3.0]}, 14.4)
+    assert not warned({"choice": [3.0, 4.0, 12.0]}, 12.0) and warned({"choice": [3.0, 4.0,
+                                                                                  12.0]}, 12.5)
+    assert not warned(4.0, 9.9) and warned(4.0, 10.0)
+    assert _wind_units(SimpleNamespace(wind_speed_m_s=None), PAPER) == []
 
 
 def _scaled_readings(src: Path, dst: Path, factor: float, rows: int) -> Path:

@@ -440,7 +440,11 @@ def test_a_footprint_refuses_cells_off_its_grid_and_unknown_sources():
                        (lambda: fp.at(np.array([1, 2]), np.array([3, 12])), r"cell \(2, 12\)"),
                        (lambda: fp.at(2.5, 7), "integer indices"),
                        (lambda: fp.of(1), r"an index 0 to 0 of the footprint's 1 source"),
-                       (lambda: fp.at(2, 7, source=-1), "an index 0 to 0")]:
+                       (lambda: fp.at(2, 7, source=-1), "an index 0 to 0"),
+                       # field and hotspot had taken -1 for the last source, True for [1]
+                       (lambda: fp.field(1.0, -1), "an index 0 to 0"),
+                       (lambda: fp.field(1.0, True), "not True"),
+                       (lambda: fp.hotspot(1), "an index 0 to 0")]:
         with pytest.raises(ValueError, match=said):
             call()
     assert fp.at(2, 7) == fp.values[0, 2, 7] and fp.at(np.array([[2]]), [[7]]).shape == (1, 1)

@@ -1285,3 +1285,58 @@ def test_a_checkpoint_counting_more_iterations_than_episodes_done_is_refused(tmp
                     f"extra.iterations = {done + 1} is not allowed: a count, an integer from "
                     f"0 to {done:,}, the episodes done")):
                 open_neural_training(folder, "ppo", resume=True)
+
+
+def test_resume_of_a_complete_run_loads_its_outputs_first(ppo_run, tmp_path, capsys):
+    # a truncated weights.npz had been "already complete; nothing to resume", exit 0, where
+    # policy refused it; a run.json without a status was trained again, then refused as
+    # complete; one without its weights was "a training without its q_table.npz"
+    from fluxpilot.cli.main import main
+
+    def resume(folder):
+        code = main(["train", "--resume", "--agent", "ppo", "--out", str(folder), "--quiet"])
+        return code, capsys.readouterr()
+
+    same = tmp_path / "same"
+    shutil.copytree(ppo_run, same)
+    code, said = resume(same)
+    assert code == 0 and "training is already complete" in said.out, said
+    cut = tmp_path / "cut"
+    shutil.copytree(ppo_run, cut)
+    data = (cut / "weights.npz").read_bytes()
+    (cut / "weights.npz").write_bytes(data[:len(data) // 2])
+    code, said = resume(cut)
+    assert code == 2 and "weights.npz" in said.err and "the run.json records the training " \
+        f"complete, but its outputs do not load: train it again with `fluxpilot train " \
+        f"--agent ppo --force --out {cut}`" in said.err, said.err
+    bare = tmp_path / "bare"
+    shutil.copytree(ppo_run, bare)
+    info = json.loads((bare / "run.json").read_text())
+    del info["status"]
+    (bare / "run.json").write_text(json.dumps(info))
+    code, said = resume(bare)
+    assert code == 0 and "training is already complete" in said.out, said
+    (bare / "weights.npz").unlink()
+    info["status"] = "complete"
+    (bare / "run.json").write_text(json.dumps(info))
+    assert resume(bare)[1].err.count("a training without its weights.npz") == 1
+
+
+def test_a_run_json_whose_agent_is_not_its_configs_says_so(ppo_run, tmp_path, capsys):
+    # "invalid dqn configuration (DQNConfig.__init__() got an unexpected keyword argument
+    # 'anneal_lr')" had been all a PPO run edited to agent = dqn was told
+    from fluxpilot.cli.main import main
+
+    for agent, said in (("dqn", "which a dqn training's has not, and is a ppo training's: "
+                                "the run.json's agent (read as 'dqn') does not match it; set "
+                                "\"agent\" to 'ppo'"),
+                        (None, "which a qlearning training's has not, and is a ppo "
+                               "training's: the run.json's agent (read as 'qlearning')")):
+        bad = tmp_path / str(agent)
+        shutil.copytree(ppo_run, bad)
+        info = json.loads((bad / "run.json").read_text())
+        info.pop("agent") if agent is None else info.update(agent=agent)
+        (bad / "run.json").write_text(json.dumps(info))
+        assert main(["policy", str(bad), "--start", "upwind"]) == 2
+        err = capsys.readouterr().err
+        assert said in err and "its config holds 'anneal_lr'" in err, err

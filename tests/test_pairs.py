@@ -218,6 +218,10 @@ def test_no_data_is_the_prior_and_bad_input():
     I, S = np.zeros((1, 3, 3)), np.zeros((1, 3))
     PP.add_observation_pairs(I, S, [[0.3, 0.7, 0.1]], [120.0], 75.0)
     assert np.isclose(PP.pair_posterior(I, S, **PRIOR).p.sum(), 1.0)
+    # one cell left possible is no pair of two (numpy's "zero-size array" before)
+    with pytest.raises(ValueError, match="`log_prior` leaves 1 possible cell: two sources"):
+        PP.pair_posterior(I, S, **PRIOR, log_prior=[0.0, -np.inf, -np.inf])
+    assert np.isclose(PP.pair_posterior(I, S, **PRIOR, log_prior=[0.0, 0.0, -np.inf]).p[0, 0], 1.0)
     with pytest.raises(ValueError, match="`footprint` must be finite and >= 0"):
         PP.add_observation_pairs(I, S, [[0.3, -0.7, 0.1]], [120.0], 75.0)
 

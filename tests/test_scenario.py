@@ -761,3 +761,33 @@ def test_winds_below_one_metre_per_second_are_warned_of(tmp_path, capsys):
     assert main(["evaluate", "tomax", "--start", "upwind", "--flights", "4", "--scenario",
                  str(f), "--strict"]) == 3
     assert "a Gaussian plume does not describe the air" in capsys.readouterr().err
+
+
+def test_fluxpilots_own_python_warnings_print_as_the_commands_own(tmp_path, capsys):
+    # the scenario's warnings reached the command line as "... air (UserWarning)", in words
+    # for simulated flights also where infer had read a field log
+    import fluxpilot
+    from fluxpilot.cli.main import main
+
+    f = tmp_path / "calm.toml"
+    f.write_text('name = "calm"\n[weather]\nwind_speed_m_s = 0.3\n')
+    with pytest.warns(fluxpilot.FluxpilotWarning, match="fluxes inferred with it"):
+        load_scenario(f)
+    assert main(["scenario", "--scenario", str(f)]) == 0
+    err = capsys.readouterr().err
+    assert err.endswith("hold for the model, not for such near-calm air\n"), err
+    assert err.count("warning:") == 1
+
+
+def test_known_cells_are_as_many_as_a_count_allows(tmp_path):
+    # 17 known cells had loaded, and their `scenario --json` (count = 17) had not read back
+    from fluxpilot.config.toml import scenario_to_dict
+
+    cells = [[i, j] for i in range(5) for j in range(4)]
+    s = scenario_from_mapping({"source": {"cells": cells[:16]}})
+    assert scenario_from_mapping(json.loads(json.dumps(scenario_to_dict(s)))) == s
+    f = tmp_path / "k17.toml"
+    f.write_text(f"[source]\ncells = {cells[:17]}\n")
+    with pytest.raises(ScenarioError, match=r"k17.toml, line 2: source.cells = \[\[0, 0\], .*"
+                                            r"lists 17 known sources: at most 16, as source.c"):
+        load_scenario(f)

@@ -650,6 +650,16 @@ def test_a_plan_csv_with_blank_lines_names_the_right_line(tmp_path):
      "axis"),
     ("time,x_m,y_m,z_m,co2_ppm\n0,250,750,10,600\ntime,250,750,10,600\n",
      "the line repeats the header (logs joined end to end?): remove it"),
+    # two logs joined, each beginning with a byte-order mark: "'\ufeffx_m' is not a number"
+    ("\ufeffx_m,y_m,z_m,co2_ppm\n250,750,10,600\n\ufeffx_m,y_m,z_m,co2_ppm\n",
+     "the line repeats the header (logs joined end to end?): remove it"),
+    ("x_m,y_m,z_m,co2_ppm\n250,750,10,600\n\ufeff250,750,10,600\n",
+     "< 1000; the cell begins with a byte-order mark (U+FEFF), as a file's first line does "
+     "(logs joined end to end?): remove it"),
+    # a note written into the log ("the row has 1 cells")
+    ("x_m,y_m,z_m,co2_ppm\n250,750,10,600\n# battery swap\n250,750,10,600\n",
+     "line 3: the row has 1 cell, the header (line 1) has 4: x_m, y_m, z_m, co2_ppm; a "
+     "comment line is not part of a flight log: remove it"),
     # a CO2 log in ppb: the range alone had not said which unit
     ("x_m,y_m,z_m,co2_ppm\n250,750,10,405158.2\n",
      "; a reading in ppb is 1000 times its ppm: divide the column by 1000"),
@@ -670,6 +680,24 @@ def test_field_equipment_mistakes_are_named(text, said):
     with pytest.raises(InputFileError) as err:
         fieldlog.parse_log(text, PAPER, name="f.csv")
     assert said in str(err.value), str(err.value)
+
+
+def test_a_log_saved_as_utf16_is_told_to_be_saved_as_utf8(tmp_path):
+    # Windows' "Unicode text": only "byte 0xff ... is not UTF-8 text", or "a NUL byte"
+    text = "x_m,y_m,z_m,co2_ppm\n250,750,10,600\n"
+    for encoding, said in (("utf-16", "byte 0xff at offset 0 is not UTF-8 text"),
+                           ("utf-16-le", "contains a NUL byte"),
+                           ("utf-16-be", "contains a NUL byte")):
+        p = tmp_path / f"{encoding}.csv"
+        p.write_bytes(text.encode(encoding))
+        with pytest.raises(InputFileError) as err:
+            fieldlog.read_log(p, PAPER)
+        assert said in str(err.value) and str(err.value).endswith(
+            "; it looks like UTF-16 text: save it as UTF-8"), str(err.value)
+    p.write_bytes(b"x_m,y_m,z_m,co2_ppm\n250,750,10,\xb5\n")       # Latin-1, not UTF-16
+    with pytest.raises(InputFileError) as err:
+        fieldlog.read_log(p, PAPER)
+    assert "UTF-16" not in str(err.value)
 
 
 def test_a_repeated_header_in_capitals_is_named_as_a_repeated_header():

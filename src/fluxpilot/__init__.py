@@ -24,8 +24,8 @@ meets its handler, not a traceback). The Gymnasium environments are registered w
 :mod:`fluxpilot.env` is imported.
 """
 
-__all__ = ["PAPER", "FluxpilotError", "Scenario", "ScenarioError", "__version__",
-           "load_scenario"]
+__all__ = ["PAPER", "FluxpilotError", "FluxpilotWarning", "Scenario", "ScenarioError",
+           "__version__", "load_scenario"]
 
 import os as _os
 
@@ -110,7 +110,7 @@ if _cache is not None:
 
 _LAZY = {"PAPER": "fluxpilot.config", "Scenario": "fluxpilot.config",
          "load_scenario": "fluxpilot.config", "FluxpilotError": "fluxpilot.errors",
-         "ScenarioError": "fluxpilot.errors"}
+         "ScenarioError": "fluxpilot.errors", "FluxpilotWarning": "fluxpilot.errors"}
 
 
 def __getattr__(name: str):

@@ -146,6 +146,13 @@ class FluxpilotError(Exception):
     __reduce__ = reduce_exception
 
 
+class FluxpilotWarning(UserWarning):
+    """A warning fluxpilot gives about the user's input (a scenario's near-calm wind, an
+    inflation that spends the observations more than once), raised with ``warnings.warn``
+    from the library; the command line prints it as one of its own warnings, without a
+    category name (a registered reward's own ``UserWarning`` keeps one)."""
+
+
 class ContractError(FluxpilotError, ValueError):
     """A registered reward or a policy returned what its contract does not allow (a shape,
     a type): the user's code is at fault, and the message names the reward or policy.

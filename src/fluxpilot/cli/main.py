@@ -27,7 +27,7 @@ from fluxpilot.cli.argtypes import flux as _flux
 from fluxpilot.cli.argtypes import flux_or_prior
 from fluxpilot.cli.argtypes import positive_int as _positive_int
 from fluxpilot.cli.argtypes import seed as _seed
-from fluxpilot.errors import FluxpilotError
+from fluxpilot.errors import FluxpilotError, FluxpilotWarning
 from fluxpilot.files import check_input_kept, finite_json
 from fluxpilot.experiments.signals import (StopRequest, Terminated, interrupts_recorded,
                                            stop_on_signals)
@@ -99,7 +99,9 @@ def warnings_said(args) -> list[str]:
     if caught is not None:
         said = args._caught_said
         for w in caught[args._caught_seen:]:
-            text = f"{w.message} ({w.category.__name__})"
+            # fluxpilot's own words need no category; a library's or a reward's show theirs
+            text = (str(w.message) if issubclass(w.category, FluxpilotWarning)
+                    else f"{w.message} ({w.category.__name__})")
             if text not in said and not _library_deprecation(w):
                 said.add(text)
                 warn(args, text)

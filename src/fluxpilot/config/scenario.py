@@ -27,7 +27,7 @@ import numpy as np
 
 from fluxpilot.config.stability import parse_stability
 from fluxpilot.config.validation import Range, Section, fail, number
-from fluxpilot.errors import ScenarioError
+from fluxpilot.errors import FluxpilotWarning, ScenarioError
 
 __all__ = [
     "BUILTIN",
@@ -58,6 +58,7 @@ __all__ = [
     "start_reference",
     "tenth_decimals",
     "CALM_SHARE",
+    "MAX_SOURCES",
     "LIGHT_WIND_M_S",
     "calm_share",
     "WIND_STARTS",
@@ -104,6 +105,8 @@ class Grid(Section):
 
 
 LOCATIONS = ("known", "unknown")
+MAX_SOURCES = 16
+"""The most sources a scenario holds: ``source.count``, or known ``cells``."""
 
 
 @dataclass(frozen=True)
@@ -126,7 +129,7 @@ class Source(Section):
     """North of the grid's (0, 0) corner (m), a known single source."""
     z_m: float = number(0.0, lo=0.0, hi=1000.0, unit="m")
     """Release height above ground (m)."""
-    count: int = number(1, lo=1, hi=16, integer=True)
+    count: int = number(1, lo=1, hi=MAX_SOURCES, integer=True)
     """Number of sources K (unknown location); known sources count their ``cells``."""
     cells: tuple | None = None
     """Known sources at these cell centres ``[[i, j], ...]`` (instead of x_m, y_m)."""
@@ -153,6 +156,11 @@ class Source(Section):
                     fail(f"source.{key}", getattr(self, key), "candidates belong to "
                          'location = "unknown"; a known source is x_m, y_m or cells')
             if self.cells is not None:
+                if len(self.cells) > MAX_SOURCES:
+                    # 17 cells had loaded, and their scenario --json (count = 17) had not
+                    fail("source.cells", [list(c) for c in self.cells], f"lists "
+                         f"{len(self.cells)} known sources: at most {MAX_SOURCES}, as "
+                         "source.count")
                 # (a count written beside the cells that contradicts them is refused where
                 # the file is read: here it may be a copy's, left from other cells)
                 object.__setattr__(self, "count", len(self.cells))
@@ -284,8 +292,8 @@ class Weather(Section):
             warnings.warn(
                 f"weather.wind_speed_m_s {given} below {LIGHT_WIND_M_S:g} m/s, where a "
                 "Gaussian plume does not describe the air (no regulatory model applies one): "
-                "the flights simulated there, and their scores, hold for the model, not for "
-                "such near-calm air", UserWarning, stacklevel=4)
+                "flights simulated or scored there, and fluxes inferred with it, hold for the "
+                "model, not for such near-calm air", FluxpilotWarning, stacklevel=4)
 
     @property
     def varies(self) -> bool:
@@ -519,7 +527,7 @@ class Assimilation(Section):
                 f"so ES-MDA assimilates each observation {spent:.3g} times over (its "
                 f"ensemble {'wider' if spent < 1 else 'narrower'} than the posterior); set "
                 "inflation = iterations, or leave it out, for the ES-MDA posterior (the exact "
-                "posterior is unaffected)", UserWarning, stacklevel=4)
+                "posterior is unaffected)", FluxpilotWarning, stacklevel=4)
 
 
 @dataclass(frozen=True)

@@ -28,7 +28,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from fluxpilot.config.scenario import Scenario
-from fluxpilot.errors import ContractError
+from fluxpilot.errors import ContractError, FluxpilotWarning
 from fluxpilot.config.toml import load_scenario
 from fluxpilot.env.dynamics import Flights, SamplingDynamics, start_cell
 from fluxpilot.inference.esmda import TAIL_SDS
@@ -133,7 +133,7 @@ def _warn_tail(dyn: SamplingDynamics, flux) -> None:
                       "anything (under the paper's prior a mean CRPS of 4,233 at 2,000 from "
                       "upwind, inf kl rewards from 1e4)"
                       + ("; assimilation.step_limit = 3 in the scenario restricts the steps"
-                         if sds > 0 else ""), UserWarning, stacklevel=_callers_level())
+                         if sds > 0 else ""), FluxpilotWarning, stacklevel=_callers_level())
 
 
 def _checked(dyn: SamplingDynamics, state: Flights, r):
@@ -204,7 +204,7 @@ class _FlightsView:
             warnings.warn(f"the scenario draws each flight's {drawn}, which DroneFlux-v0's "
                           "observation (x, y, t) does not show: fluxpilot/DroneSurvey-v0 "
                           "(SB3VecEnv(survey=True)) observes the weather and the belief",
-                          UserWarning, stacklevel=_callers_level())
+                          FluxpilotWarning, stacklevel=_callers_level())
         self.render_mode = None
         self._state: Flights | None = None
         return spaces.Discrete(5), self._single_space()

@@ -36,13 +36,13 @@ from fluxpilot.config.scenario import Scenario
 from fluxpilot.errors import FluxpilotError, InputFileError, is_number, out_of_memory, quote
 from fluxpilot.experiments.progress import Progress
 from fluxpilot.experiments.runs import (RUN_FORMAT, RunFolder, _check_sha, _folder_scenario,
-                                        _new_run_id, _nothing_to_resume, _rng_from,
-                                        check_agent, check_format, check_registered_reward,
-                                        check_complete_episodes, other_checkpoint,
-                                        other_study_training, peak_rss_mb, refuse_complete,
-                                        refuse_untold, reset_peak_rss, session_header,
-                                        rate_value, settings_differences, take_over, utc_now,
-                                        versions)
+                                        _new_run_id, _nothing_to_resume, _rng_from, check_agent,
+                                        check_complete_outputs, check_config_keys, check_format,
+                                        check_registered_reward, check_complete_episodes,
+                                        other_checkpoint, other_study_training, peak_rss_mb,
+                                        refuse_complete, refuse_untold, reset_peak_rss,
+                                        session_header, rate_value, settings_differences,
+                                        take_over, utc_now, versions)
 from fluxpilot.experiments.signals import StopRequest, stop_on_signals
 from fluxpilot.files import load_npz, sha256_file, write_json, write_npz
 
@@ -192,6 +192,7 @@ def config_from(agent: str, data, where: str):
         raise InputFileError(f"{where}: invalid training configuration (expected a table, "
                              f"got {quote(data)})")
     check_registered_reward(data, where)
+    check_config_keys(data, agent, where)
     try:
         return cls(**data)
     except (TypeError, ValueError, OverflowError, FluxpilotError) as exc:
@@ -470,9 +471,12 @@ def open_neural_training(folder: RunFolder, agent: str, *, scenario: Scenario | 
                 or (info is None and not contents.has_checkpoint)):
             raise InputFileError(_nothing_to_resume(folder, contents))
         scen = _folder_scenario(folder, info)
-        if info is not None and contents.complete and info.get("status") == "complete":
+        # a run.json without a status is complete, as policy and evaluate read it (it had
+        # been trained again here, then refused as complete, in two contradictory lines)
+        if info is not None and contents.complete:
             cfg = folder_config(agent, info.get("config"), str(folder.file("run.json")), scen)
             check_complete_episodes(folder, cfg.episodes, episodes)
+            check_complete_outputs(folder, info, scen, agent)
             return NeuralStart(scen, cfg, complete=True,
                                note=f"{folder.path}: training is already complete; nothing "
                                     "to resume")

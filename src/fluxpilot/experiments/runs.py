@@ -218,11 +218,36 @@ def check_registered_reward(data: dict, where: str) -> None:
             "loaded; the commands know " + ", ".join(REWARDS))
 
 
+def check_config_keys(data: dict, agent: str, where: str) -> None:
+    """Refuse a run.json ``config`` with keys the ``agent``'s configuration has not, naming
+    the agent whose configuration they are, if one's is: a PPO run whose ``agent`` was
+    edited to dqn (or removed, read as fluxpilot 0.1's Q-learning) had been told only
+    "DQNConfig.__init__() got an unexpected keyword argument 'anneal_lr'"."""
+    from dataclasses import fields
+
+    from fluxpilot.agents.dqn import DQNConfig
+    from fluxpilot.agents.ppo import PPOConfig
+
+    known = {kind: {f.name for f in fields(cls)} for kind, cls in
+             (("qlearning", QLearningConfig), ("ppo", PPOConfig), ("dqn", DQNConfig))}
+    unknown = sorted(str(k) for k in set(data) - known[agent])
+    if not unknown:
+        return
+    fits = [kind for kind, names in known.items() if kind != agent and set(data) <= names]
+    shown = ", ".join(map(quote, unknown[:3])) + (", ..." if len(unknown) > 3 else "")
+    raise InputFileError(
+        f"{where}: its config holds {shown}, which a {agent} training's has not"
+        + (f", and is a {fits[0]} training's: the run.json's agent (read as {agent!r}) does "
+           f"not match it; set \"agent\" to {fits[0]!r}" if fits else
+           "; the file was edited: restore it, or train the run again"))
+
+
 def _config_from(data, where: str) -> QLearningConfig:
     if not isinstance(data, dict):
         raise InputFileError(f"{where}: invalid training configuration (expected a table, "
                              f"got {quote(data)})")
     check_registered_reward(data, where)
+    check_config_keys(data, "qlearning", where)
     try:
         config = QLearningConfig(**data)
         _check_config(config)
@@ -324,7 +349,10 @@ class FolderContents:
                 "interrupted": "an interrupted training", "failed": "a failed training",
                 "unreadable": f"an unreadable run.json ({self.problem})",
                 "none": "the start of a training, no run.json yet",
-                "complete": "a training without its q_table.npz"}[st]
+                # a neural run's table is its weights (a PPO folder had been told q_table.npz)
+                "complete": "a training without its "
+                            + ("q_table.npz" if (self.info or {}).get("agent", "qlearning")
+                               == "qlearning" else "weights.npz")}[st]
         done = (self.info or {}).get("episodes_done")
         parts = []
         if isinstance(done, int) and not isinstance(done, bool):
@@ -763,6 +791,30 @@ def _neural():
     return neural
 
 
+def check_complete_outputs(folder: RunFolder, info: dict, scenario: Scenario, agent: str
+                           ) -> None:
+    """Load a complete run's outputs as :func:`load_run` does (every array by name, shape
+    and dtype, every file by its SHA-256), so that ``train --resume`` does not call a
+    folder whose weights or Q-table no longer load complete (it had, with exit status 0,
+    for a truncated ``weights.npz`` that ``policy`` then refused).
+
+    Raises
+    ------
+    InputFileError
+        An output missing, unreadable, edited or of the wrong shape; the message names the
+        file and says how to train the run again.
+    """
+    try:
+        AGENT_KINDS[agent].load(folder.path, info, scenario)
+    except (FileNotFoundError, InputFileError) as exc:
+        flag = "" if agent == "qlearning" else f"--agent {agent} "
+        raise InputFileError(
+            f"{exc if isinstance(exc, InputFileError) else f'{folder.path}: {exc}'}; the "
+            "run.json records the training complete, but its outputs do not load: train it "
+            f"again with `fluxpilot train {flag}--force --out {folder.path}` and its settings"
+            ) from None
+
+
 def load_run(path: str | Path) -> Run:
     """Load a completed run folder of any agent kind; anything that is not one raises
     :class:`InputFileError`."""
@@ -1068,7 +1120,9 @@ def open_training(folder: RunFolder, *, scenario: Scenario | None = None,
             cfg = _config_from(info["config"], str(folder.file("run.json")))
             if merge is not None:         # refuses a flag that differs from the run's
                 check_complete_episodes(folder, cfg.episodes, merge(cfg).episodes)
-            return TrainingStart(_folder_scenario(folder, info), cfg, complete=True,
+            scen = _folder_scenario(folder, info)
+            check_complete_outputs(folder, info, scen, "qlearning")
+            return TrainingStart(scen, cfg, complete=True,
                                  note=f"{folder.path}: training is already complete; nothing "
                                       "to resume")
         if not contents.exists or contents.empty or "scenario.toml" not in contents.ours:

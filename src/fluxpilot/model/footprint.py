@@ -103,11 +103,12 @@ class Footprint:
         f = float(flux)
         if not (math.isfinite(f) and f >= 0):
             raise ValueError(f"`flux` must be finite and >= 0 (mg m^-2 s^-1), got {flux!r}")
-        return self.background_ppm + self.values[source] * f
+        # checked as of() checks: -1 had given the last source's field, True a (1, nx, ny)
+        return self.background_ppm + self.values[self._source(source)] * f
 
     def hotspot(self, source: int = 0) -> tuple[int, int]:
         """Cell of highest sensitivity (the first such cell in row-major order)."""
-        k = self.values[source]
+        k = self.values[self._source(source)]
         i, j = np.unravel_index(int(np.argmax(k)), k.shape)
         return int(i), int(j)
 

@@ -352,7 +352,8 @@ def log_warnings(obs: Observations, scenario: Scenario) -> list[str]:
     long for new readings (a stuck sensor), readings away from the flight altitude (their
     heights set the footprints), readings at a floor of 0 ppm, and observations in
     winds too light for a plume (the log's measured wind, or the scenario's steady one that
-    the plume used without it)."""
+    the plume used without it), and a measured wind so much faster than the scenario's that
+    its column may be in km/h."""
     from fluxpilot.config.distributions import Distribution
 
     out = [] if obs.near_field is None else [obs.near_field.describe()]
@@ -380,8 +381,55 @@ def log_warnings(obs: Observations, scenario: Scenario) -> list[str]:
                        "Gaussian plume does not describe such near-calm air (no regulatory "
                        "model applies one), so the estimate may be off by more than its "
                        "interval says")
+    out.extend(_wind_units(obs, scenario))
     out.extend(_turned_wind(obs, scenario))
     return out
+
+
+WIND_UNIT_RATIO = 2.5
+"""A log's median measured wind this many times the scenario's typical one or more, and
+above any wind the scenario draws, is warned of as a column in another unit (km/h reads
+3.6 times its m/s)."""
+
+
+def _typical_wind(speed) -> tuple[float, float]:
+    """The scenario's typical wind speed and the most it draws (m/s): a steady wind is
+    both; a distribution's middle is a uniform's midpoint, a normal's mean or a choice's
+    median value, and its top a uniform's or a choice's largest or a normal's mean + 3 sd."""
+    from fluxpilot.config.distributions import Distribution
+
+    if not isinstance(speed, Distribution):
+        return float(speed), float(speed)
+    if speed.kind == "normal":
+        return float(speed.params[0]), float(speed.params[0] + 3.0 * speed.params[1])
+    middle = np.median(speed.params) if speed.kind == "choice" else np.mean(speed.params)
+    return float(middle), float(speed.support[1])
+
+
+def _wind_units(obs: Observations, scenario: Scenario) -> list[str]:
+    """A measured wind far stronger than the scenario's, as a list of none or one warning.
+
+    The footprints use the log's wind, and a larger flux makes up for a faster wind exactly
+    (the plume is proportional to flux / speed), so no misfit shows it: a 4 m/s wind
+    written in km/h had given a flux 3.5 times too high, and its interval, without a word.
+    Knots (1.94 times) and mph (2.24) are named but not caught: a flight's wind can differ
+    from the scenario's guess by that much."""
+    from fluxpilot.config.distributions import Distribution
+
+    if obs.wind_speed_m_s is None:
+        return []
+    speed = scenario.weather.wind_speed_m_s
+    typical, top = _typical_wind(speed)
+    measured = float(np.median(obs.wind_speed_m_s))
+    if measured < WIND_UNIT_RATIO * typical or measured <= top:
+        return []
+    return [f"the log's measured winds (median {measured:.3g} m/s) are {measured / typical:.2g} "
+            f"times the scenario's weather.wind_speed_m_s ({typical:g} m/s"
+            + (" in the middle)" if isinstance(speed, Distribution) else ")")
+            + ": a wind column in km/h reads 3.6 times its m/s (mph 2.24, knots 1.94), and "
+            "the flux then comes out as many times too high, interval and all (a faster "
+            "wind and a larger flux fit the readings alike); if the column is in m/s, the "
+            "scenario's wind is not this flight's (the footprints use the log's)"]
 
 
 def _turned_wind(obs: Observations, scenario: Scenario) -> list[str]:

@@ -1200,9 +1200,13 @@ def _number(text: str, name: str, line: int, column: str, lo: float, hi: float,
 
 def _repeated_header(text: str, column: str) -> str:
     """The hint for a cell that holds its column's own name: a header line again, as where
-    logs were joined end to end."""
-    return ("; the line repeats the header (logs joined end to end?): remove it"
-            if text.strip().lower() == column.strip().lower() else "")
+    logs were joined end to end; or a cell that begins with a byte-order mark, as the first
+    line of each joined file does (the header's hint had been missed for it)."""
+    t = text.strip()
+    if t.lstrip("\ufeff").lower() == column.strip().lower():
+        return "; the line repeats the header (logs joined end to end?): remove it"
+    return ("; the cell begins with a byte-order mark (U+FEFF), as a file's first line does "
+            "(logs joined end to end?): remove it" if t.startswith("\ufeff") else "")
 
 
 def _time(text: str, name: str, line: int, column: str = "time"
@@ -1310,10 +1314,13 @@ def parse_log(text: str, scenario: Scenario, *, name: str = "<flight log>",
                 decimal = (not any("." in c for c in row)
                            and any(a.strip().lstrip("+-").isdigit() and b.strip().isdigit()
                                    for a, b in zip(row, row[1:])))
-                _fail(name, line, None, None, f"the row has {len(row)} cells, the header "
+                _fail(name, line, None, None, f"the row has {len(row)} "
+                      f"cell{'s' if len(row) != 1 else ''}, the header "
                       f"(line {header_line}) has {len(cols)}: {', '.join(names)}"
                       + ("; if the log writes decimal commas (611,8 for 611.8), save it "
-                         "with decimal points" if len(row) > len(cols) and decimal else ""))
+                         "with decimal points" if len(row) > len(cols) and decimal else "")
+                      + ("; a comment line is not part of a flight log: remove it"
+                         if row[0].lstrip().startswith("#") else ""))
             rows.append((line, row))
     except csv.Error as exc:
         _fail(name, reader.line_num or None, None, None, f"not valid CSV ({exc})")
@@ -1555,12 +1562,22 @@ def _decode(raw: bytes, shown: str) -> str:
         line = raw[:exc.start].count(b"\n") + 1
         raise InputFileError(f"{shown}, line {line}: byte {raw[exc.start]:#04x} at offset "
                              f"{exc.start} is not UTF-8 text; a flight log is a UTF-8 CSV "
-                             "file") from None
+                             "file" + _utf16(raw)) from None
     if "\x00" in text:
         line = text[:text.index("\x00")].count("\n") + 1
         raise InputFileError(f"{shown}, line {line}: contains a NUL byte; a flight log is a "
-                             "UTF-8 CSV text file")
+                             "UTF-8 CSV text file" + _utf16(raw))
     return text
+
+
+def _utf16(raw: bytes) -> str:
+    """The hint for a file in UTF-16 (as Windows tools save "Unicode text"): its byte-order
+    mark, or a NUL in every other byte of ASCII text."""
+    head = raw[:200]
+    odd = head[1::2] if head[:1] != b"\x00" else head[0::2]
+    utf16 = (head[:2] in (b"\xff\xfe", b"\xfe\xff")
+             or (len(head) >= 8 and odd.count(0) == len(odd)))
+    return "; it looks like UTF-16 text: save it as UTF-8" if utf16 else ""
 
 
 def group_readings(log: FlightLog, scenario: Scenario) -> Observations:
