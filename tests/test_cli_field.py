@@ -401,6 +401,14 @@ def test_the_inference_figure_zooms_on_a_narrow_posterior_and_ends_its_axis_at_i
         p = PAPER.prior        # within a decade of the prior's 4 sds
         assert left > np.exp(p.log_mean - 4 * p.log_sd) / 10
         assert right < np.exp(p.log_mean + 4 * p.log_sd) * 10
+    # a small leak over small cells: 0.3156 t/yr had been titled "0 t CO2/yr"
+    from dataclasses import replace
+
+    m = res.exact.median
+    for per_flux, said in ((0.01 / m, "= 0.01 t CO2/yr"), (1234.5 / m, "= 1,234 t CO2/yr"),
+                           (0.31559 / m, "= 0.3156 t CO2/yr")):
+        fig = inference_figure(PAPER, obs, replace(res, tonnes_per_year_per_flux=per_flux))
+        assert said in fig.axes[1].get_title(), fig.axes[1].get_title()
 
 
 def test_hover_counts_leave_the_cell_centre_and_the_legend_names_every_mark():

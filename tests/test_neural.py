@@ -1110,6 +1110,25 @@ def test_the_torch_thread_count_holds_through_the_first_numba_parallel_kernel():
     assert r.stdout.strip() == "1"
 
 
+def test_a_users_torch_thread_count_holds_through_the_first_numba_parallel_kernel():
+    # the pool, started by the first simulated flight after a run's policy was built, had
+    # set a user's own torch.set_num_threads(3) to its own count (2 here)
+    code = ("import torch\n"
+            "torch.set_num_threads(3)\n"
+            "import fluxpilot.agents.networks\n"      # what a run's policy() imports
+            "from fluxpilot.config import PAPER\n"
+            "from fluxpilot.env.dynamics import SamplingDynamics\n"
+            "import numpy as np\n"
+            "before = torch.get_num_threads()\n"      # torch's pool up before numba's
+            "SamplingDynamics(PAPER, 'crps').reset(64, np.random.default_rng(0))\n"
+            "print(before, torch.get_num_threads())\n")
+    env = {**os.environ, "NUMBA_NUM_THREADS": "2", "OMP_NUM_THREADS": "2"}
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
+                       timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split() == ["3", "3"]
+
+
 def test_a_training_and_a_policy_set_the_callers_torch_threads_back():
     # set_threads is process-wide: after a training or one neural evaluation from Python, a
     # user's own torch work had gone on with one thread

@@ -797,6 +797,26 @@ def test_simulating_given_observations_refuses_one_that_is_not_finite():
     assert log.co2_ppm.mean() == pytest.approx(600.0)
 
 
+def test_mg_per_cubic_metre_is_told_at_the_logs_own_air():
+    # a log at 795 hPa and 12 C, in mg m^-3, had been checked at the scenario's sea level
+    # (1.799 mg m^-3 per ppm, not the air's 1.476): no unit hint, only "check the background"
+    from fluxpilot.model.plume import gm3_to_ppm
+    from fluxpilot.survey.logs import format_log, group_readings, parse_log
+
+    log = simulate.simulate_log([(9, 0)] * 4 + [(2, 7)] * 12, PAPER, build_footprint(PAPER),
+                                flux=250.0, rng=1)
+    n = len(log.co2_ppm)
+    per = 1e3 / float(gm3_to_ppm(1.0, temperature=285.15, pressure=79500.0, molar_mass=44.01))
+    high = replace(log, co2_ppm=log.co2_ppm * per, temperature_c=np.full(n, 12.0),
+                   pressure_hpa=np.full(n, 795.0))
+    obs = group_readings(parse_log(format_log(high), PAPER), PAPER)
+    np.testing.assert_allclose(obs.air_factor, (285.15 / 298.15) * (1013.25 / 795.0))
+    said = [w for w in infer.infer_flux(obs, PAPER, rng=0).warnings if "mg m^-3" in w]
+    assert said and f"at the log's air temperature and pressure): divide the concentration " \
+        f"column by {per:.4g}" in said[0], said
+    assert obs.head(3).air_factor.shape == (3,)
+
+
 def test_readings_in_a_mole_fraction_get_a_unit_hint():
     obs = _observe(HOTSPOT, 250.0, seed=2)
     frac = replace(obs, obs_ppm=obs.obs_ppm * 1e-6, sd_ppm=obs.sd_ppm * 1e-6)

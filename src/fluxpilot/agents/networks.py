@@ -42,6 +42,22 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 torch = require_torch()
 nn = torch.nn
 
+
+def _start_numba_pool() -> None:
+    """Start numba's thread pool now and keep torch's thread count as it was: the pool sets
+    the process's OpenMP count (torch's too) when it starts, on the first parallel kernel,
+    which the dynamics reach after a policy was built; a user's torch.set_num_threads(3)
+    had become numba's count after the first simulated flight, and stayed so."""
+    import numba
+
+    before = torch.get_num_threads()
+    numba.get_num_threads()             # launches the pool
+    if torch.get_num_threads() != before:
+        torch.set_num_threads(before)
+
+
+_start_numba_pool()
+
 __all__ = ["ADAM_STATE", "MAX_LAYERS", "MAX_WIDTH", "NETWORKS", "NetworkPolicy",
            "NeuralTrainingState", "build_network", "check_hidden", "check_network", "check_seed",
            "load_module_arrays", "load_optimizer_arrays", "masked", "module_arrays",

@@ -25,7 +25,14 @@ from fluxpilot.inference.location import PRIOR_CONFLICT_SDS
 from fluxpilot.inference.marginal import crps_flux
 from fluxpilot.inference.scores import crps_ensemble_from_log
 
-__all__ = ["EvaluationResult", "SimulatedFlight", "evaluate", "fly_one", "fly_paths", "rollout"]
+__all__ = ["TAIL_RAISE", "EvaluationResult", "SimulatedFlight", "evaluate", "fly_one",
+           "fly_paths", "rollout"]
+
+TAIL_RAISE = 0.1
+"""Truths drawn from the prior: by how much (a fraction) the flights over
+:data:`~fluxpilot.inference.esmda.TAIL_SDS` prior sds out may raise the mean final CRPS of
+the others before the ES-MDA scores are not trusted (as a mean CRPS over 10 % above the
+exact posteriors' is not)."""
 
 
 @dataclass(frozen=True)
@@ -64,6 +71,8 @@ class EvaluationResult:
     step_limit: float = 0.0           # the scenario's assimilation.step_limit
     # a source at an unknown cell: the true flux's prior sds from the prior median
     location_truth_sds: float | None = None
+    # truths drawn from the prior (ES-MDA's belief): each flight's prior sds from the median
+    truths_sds: np.ndarray | None = None
     # the cell most flights began in: a fixed path's own first cell (grid, path:FILE fly
     # theirs whatever the start); None: the start
     start_cell: tuple[int, int] | None = None
@@ -88,7 +97,8 @@ class EvaluationResult:
         finite, no flight used up its steps, and their mean CRPS is within 10 % of the exact
         posteriors' when those were computed, else the truth lies within
         :data:`~fluxpilot.inference.esmda.TAIL_SDS` prior sds of the prior median (beyond,
-        the linear updates may fail unseen)."""
+        the linear updates may fail unseen), or, for truths drawn from the prior, the flights
+        beyond raise the mean CRPS by at most :data:`TAIL_RAISE`."""
         if self.capped > 0 or not np.isfinite(self.final_crps).all() or self._unrefereed_tail:
             return False
         return bool(self.exact_crps is None
@@ -97,7 +107,22 @@ class EvaluationResult:
     @property
     def _unrefereed_tail(self) -> bool:
         return (self.exact_crps is None and self.truth_sds is not None
-                and abs(self.truth_sds) > TAIL_SDS)
+                and abs(self.truth_sds) > TAIL_SDS) or self._tail_raise is not None
+
+    @property
+    def _tail_raise(self) -> tuple[float, float] | None:
+        """``(mean CRPS without, with)`` the flights whose truth, drawn from the prior, lies
+        over :data:`~fluxpilot.inference.esmda.TAIL_SDS` prior sds from the median, where
+        those flights raise it by more than :data:`TAIL_RAISE` (None otherwise, where the
+        truths are not drawn, or where the exact posterior referees the ensemble's): 13
+        flights of 1,000 had raised a mean CRPS of 1.9 to 18.5, which was called trusted."""
+        if self.truths_sds is None or self.exact_crps is not None:
+            return None
+        tail = np.abs(self.truths_sds) > TAIL_SDS
+        if not tail.any() or tail.all() or not np.isfinite(self.final_crps).all():
+            return None
+        bulk, every = float(self.final_crps[~tail].mean()), float(self.final_crps.mean())
+        return (bulk, every) if every > (1.0 + TAIL_RAISE) * bulk else None
 
     def warnings(self) -> list[str]:
         """Sentences on what the numbers cannot be trusted for (empty when all is well)."""
@@ -126,7 +151,7 @@ class EvaluationResult:
                       "prior median"))
             out.append(f"ES-MDA restricted its steps in {self.restricted:.1%} of flights "
                        f"({why}); compare with the exact posterior (evaluate --exact)")
-        elif self._unrefereed_tail and lost == 0:
+        elif self._unrefereed_tail and lost == 0 and self.truths_sds is None:
             side = "above" if self.truth_sds > 0 else "below"
             out.append(f"the true flux lies {abs(self.truth_sds):.1f} prior sds {side} the "
                        "prior median, where ES-MDA's linear updates can fail unnoticed "
@@ -135,6 +160,14 @@ class EvaluationResult:
                           else ": an overshoot, which assimilation.step_limit = 3 restricts")
                        + (", too high and too narrow" if side == "below" else "") +
                        "); compare with the exact posterior (evaluate --exact)")
+        if self._tail_raise is not None:
+            tail = np.abs(self.truths_sds) > TAIL_SDS
+            bulk, every = self._tail_raise
+            out.append(f"{int(tail.sum())} of {tail.size} flights drew a true flux over "
+                       f"{TAIL_SDS:g} prior sds from the prior median, where ES-MDA's linear "
+                       f"updates can fail unnoticed, and they raise the mean CRPS from "
+                       f"{bulk:.4g} (without them) to {every:.4g}: compare with the exact "
+                       "posterior (evaluate --exact)")
         z = self.location_truth_sds
         if z is not None and abs(z) > PRIOR_CONFLICT_SDS:
             out.append(f"the true flux lies {abs(z):.1f} prior sds {'above' if z > 0 else 'below'}"
@@ -316,7 +349,7 @@ def evaluate(policy: Policy, dynamics: SamplingDynamics, start, *, flights: int 
     start = start_cell(dynamics.scenario, start)
     sums = {m: np.zeros(T) for m in METRICS}
     finals = {m: [] for m in METRICS}
-    rmse, lm, ls, steps, exact_c = [], [], [], [], []
+    rmse, lm, ls, steps, exact_c, drawn = [], [], [], [], [], []
     flown = Counter()                  # each path (observations x 2 cells, flattened): flights
     step = [0]
     last = {}
@@ -333,8 +366,12 @@ def evaluate(policy: Policy, dynamics: SamplingDynamics, start, *, flights: int 
     while done < flights:
         n = min(batch, flights - done)
         step[0] = 0
-        truth = (np.exp(prior.log_mean + prior.log_sd * rng.standard_normal(n))
-                 if flux == "prior" else flux)
+        if flux == "prior":
+            z = rng.standard_normal(n)
+            drawn.append(z)
+            truth = np.exp(prior.log_mean + prior.log_sd * z)
+        else:
+            truth = flux
         state, cells = _fly(policy, dynamics, np.tile(start, (n, 1)), truth, rng, score,
                             source)
         for m in METRICS:
@@ -390,6 +427,8 @@ def evaluate(policy: Policy, dynamics: SamplingDynamics, start, *, flights: int 
                             truth_sds=None if flux == "prior" or dynamics.exact_belief else
                             float(prior.sds(flux)),
                             step_limit=float(dynamics.scenario.assimilation.step_limit),
+                            truths_sds=(np.concatenate(drawn) if drawn
+                                        and not dynamics.exact_belief else None),
                             location_truth_sds=(float(prior.sds(flux)) if flux != "prior"
                                                 and not dynamics.scenario.source.known
                                                 else None),

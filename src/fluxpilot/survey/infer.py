@@ -877,10 +877,12 @@ def _fit_warnings(c: np.ndarray, k: np.ndarray, R: np.ndarray, q50: float, s: Sc
     units: list[str] = []
     level = float(np.median(c))
     low = float(np.quantile(c, 0.1))
-    # mg m^-3 of the gas per ppm at the scenario's air
+    # mg m^-3 of the gas per ppm at the readings' air: the log's where it has the columns
+    # (at 795 hPa the scenario's sea level had missed mg m^-3 and blamed the background)
+    air = 1.0 if obs is None or obs.air_factor is None else float(np.median(obs.air_factor))
     per_ppm = 1e3 / float(gm3_to_ppm(1.0, temperature=s.weather.temperature_k,
                                      pressure=s.weather.pressure_pa,
-                                     molar_mass=s.gas.molar_mass_g_mol))
+                                     molar_mass=s.gas.molar_mass_g_mol)) / air
     # a mole fraction (0.0004 of CO2) or a percentage (0.04 %): below 1 no CO2-sized
     # background's reading in ppm can be; for a gas of a small background (CH4's 1.9 ppm
     # is 1.9e-6) the misfit and clean air (the lowest tenth) at that scale tell it
@@ -906,9 +908,10 @@ def _fit_warnings(c: np.ndarray, k: np.ndarray, R: np.ndarray, q50: float, s: Sc
         units.append(f"the readings look like a mass concentration in mg m^-3, not ppm "
                      f"(their lowest tenth at {low:.4g}, where the background of {b:g} ppm "
                      f"is {b * per_ppm:.4g} mg m^-3 of {s.gas.name} at "
-                     f"{s.weather.temperature_k - 273.15:.3g} C and "
-                     f"{s.weather.pressure_pa / 100:.4g} hPa): divide the concentration "
-                     f"column by {per_ppm:.4g}")
+                     + (f"{s.weather.temperature_k - 273.15:.3g} C and "
+                        f"{s.weather.pressure_pa / 100:.4g} hPa" if air == 1.0 else
+                        "the log's air temperature and pressure")
+                     + f"): divide the concentration column by {per_ppm:.4g}")
     elif suspect and b > 0 and abs(math.log(max(low, 1e-300) / (1e3 * b))) < 0.15:
         # ppb: a gas of a small background (CH4's 1.9 ppm, N2O's 0.33) passes the range
         # check as ppb, where CO2's 400,000 does not

@@ -937,6 +937,10 @@ class Observations:
     where the log has none (:func:`group_readings`). None where not built by it."""
     plume_direction_deg: np.ndarray | None = None
     """The from-direction (degrees) the footprints were computed under, as ``plume_speed_m_s``."""
+    air_factor: np.ndarray | None = None
+    """(observations,) the mean over each observation's readings of ppm per g m^-3 at their
+    air over the scenario's, ``(T / T_s)(p_s / p)`` (:func:`_air_factor`; 1 where the log
+    has neither column); None where not built by :func:`group_readings`."""
     per_observation: int | None = None
     held: np.ndarray | None = None
     """(observations,) int: the readings of each that were logged during its visit's hover
@@ -1700,7 +1704,8 @@ def group_readings(log: FlightLog, scenario: Scenario) -> Observations:
         plume_speed, plume_dir = np.full(m, plume_speed[0]), np.full(m, plume_dir[0])
     wind = plume_speed[obs], plume_dir[obs]
     kr = _footprints(log.x_m, log.y_m, log.z_m, *wind, scenario)   # (readings, sources)
-    kr *= _air_factor(log, scenario)[:, None]
+    air = _air_factor(log, scenario)
+    kr *= air[:, None]
     near = _near_field(log, scenario, kr, obs, sd, plume_speed, plume_dir)
     kk = np.stack([np.bincount(obs, weights=w * kr[:, j], minlength=m)
                    for j in range(kr.shape[1])], axis=1) / sw[:, None]
@@ -1722,7 +1727,7 @@ def group_readings(log: FlightLog, scenario: Scenario) -> Observations:
         z_m=np.bincount(obs, weights=log.z_m, minlength=m) / count,
         footprints=footprints, wind_speed_m_s=speed, wind_direction_deg=direction,
         near_field=near, plume_speed_m_s=plume_speed, plume_direction_deg=plume_dir,
-        per_observation=per, held=held, zero_readings=int(zeros.sum()), zero_counts=zeros,
+        air_factor=np.bincount(obs, weights=air, minlength=m) / count, per_observation=per, held=held, zero_readings=int(zeros.sum()), zero_counts=zeros,
         repeats=_repeats(log, sd, obs),
         grounded=_strays("ground", ground, height, log, obs),
         jumps=_strays("jump", jump, jump_m, log, obs,

@@ -184,9 +184,12 @@ def inference_figure(scenario: Scenario, obs: Observations, result: Inference, *
     ax1.set_ylim(1e-3 * float(prior_density.max()), 3.0 * peak)
     ax1.set_xlabel(f"source flux [mg {scenario.gas.name} m$^{{-2}}$ s$^{{-1}}$]")
     ax1.set_ylabel("probability density per unit ln(flux)")
-    t = result.tonnes_per_year_per_flux
+    tonnes = result.exact.median * result.tonnes_per_year_per_flux
+    # four significant digits below 1,000 t/yr: a small leak over 10 m cells, 0.3156 t/yr,
+    # had been titled "0 t CH4/yr"
     ax1.set_title(f"posterior median {result.exact.median:.4g} mg m$^{{-2}}$ s$^{{-1}}$ = "
-                  f"{result.exact.median * t:,.0f} t {scenario.gas.name}/yr", fontsize=9)
+                  f"{f'{tonnes:,.0f}' if tonnes >= 1000 else f'{tonnes:.4g}'} t "
+                  f"{scenario.gas.name}/yr", fontsize=9)
     _zoom_posterior(ax1, post, ens, result, bins, hi - lo)
     # below the panel, as the map's: inside, a peak in the left half of the axis (where the
     # y limit puts the posterior's top) lay under it, with its median and intervals
