@@ -965,6 +965,26 @@ def test_a_wind_column_in_km_per_hour_is_warned_of(tmp_path, flight):
     assert 3.5 < medians["14.4"] / medians["4.0"] < 3.7
 
 
+def test_every_commands_json_names_its_scenario_and_the_seed_it_drew_with(tmp_path, flight):
+    # evaluate, simulate and infer gave "scenario"; policy, plan, next and train did not,
+    # nor policy and train their seed
+    lines = flight.read_text().splitlines()
+    part = tmp_path / "part.csv"
+    part.write_text("\n".join(lines[:40]) + "\n")
+    for argv, seed in ((["field"], None),
+                       (["policy", "tomax", "--start", "upwind", "--seed", "5"], 5),
+                       (["plan", "tomax", "--start", "upwind", "--out", tmp_path / "p.csv"],
+                        None),
+                       (["next", "tomax", "--log", part], None),
+                       (["train", "--reward", "kl", "--episodes", "500", "--batch", "250",
+                         "--seed", "3", "--out", tmp_path / "run", "--quiet"], 3)):
+        code, out, err = _run([*argv, "--json"])
+        assert code == 0, err
+        data = json.loads(out)
+        assert data["scenario"] == "paper", (argv[0], data)
+        assert data.get("seed") == seed, (argv[0], data)
+
+
 def test_winds_a_scenario_draws_are_not_taken_for_km_per_hour():
     # a distribution's flights are warned of only above every wind it draws
     from types import SimpleNamespace

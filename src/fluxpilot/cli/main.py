@@ -200,7 +200,8 @@ def cmd_field(args) -> int:
         save_figure(field_figure(scenario, flux, footprint=footprint), args.plot,
                     force=args.force)
     if args.json:
-        print_json({"flux": flux, "field_ppm": field, "warnings": warnings_said(args)})
+        print_json({"flux": flux, "field_ppm": field, "scenario": scenario.name,
+                    "warnings": warnings_said(args)})
     else:
         i, j = np.unravel_index(field.argmax(), field.shape)
         g = scenario.grid
@@ -430,11 +431,15 @@ def _world_json(flight) -> dict:
                           else STABILITY_LETTERS[int(flight.stability)])}
 
 
-def training_json(run, info: dict, agent: str, *, trained: bool, warnings: list) -> dict:
+def training_json(run, info: dict, agent: str, *, trained: bool, warnings: list,
+                  scenario=None) -> dict:
     """``train --json``'s object from a run's record (``run.json``'s content): the same keys
     for every agent, and for a folder whose training was already complete (``trained``
-    false) as for one trained now."""
+    false) as for one trained now; ``scenario`` the run's (its name is given, as every
+    command's JSON gives it)."""
+    config = info.get("config") if isinstance(info.get("config"), dict) else {}
     out = {"run": str(run), "agent": agent, "status": info.get("status"), "trained": trained,
+           "scenario": None if scenario is None else scenario.name, "seed": config.get("seed"),
            "reward": info.get("reward"), "episodes": info.get("episodes_done"),
            "wall_time_s": info.get("wall_time_s"), "episodes_per_s": info.get("episodes_per_s"),
            "peak_rss_mb": info.get("peak_rss_mb"), "greedy_paths": info.get("greedy_paths")}
@@ -625,7 +630,7 @@ def cmd_train(args) -> int:
 
                 print_json(training_json(folder.path, read_json(folder.file("run.json")),
                                          "qlearning", trained=False,
-                                         warnings=warnings_said(args)))
+                                         warnings=warnings_said(args), scenario=start.scenario))
             return 0
         scenario, config, state = start.scenario, start.config, start.state
         if args.resume:
@@ -653,7 +658,7 @@ def cmd_train(args) -> int:
         eps_s = info["episodes_per_s"] or 0.0
         if getattr(args, "json", False):
             print_json(training_json(folder.path, info, "qlearning", trained=True,
-                                     warnings=warnings_said(args)))
+                                     warnings=warnings_said(args), scenario=scenario))
         else:
             n = state.episodes_done
             print(f"trained {config.reward!r}: {n:,} episode{'' if n == 1 else 's'} in "
@@ -697,8 +702,9 @@ def cmd_policy(args) -> int:
                               footprint=resolved.footprint)
         save_figure(fig, args.plot, force=args.force)
     if args.json:
-        out = {"policy": policy.name, "start": list(start),
-               "start_name": start_name(args, s), "start_cell": list(cells[0]),
+        out = {"policy": policy.name, "scenario": s.name, "seed": args.seed,
+               "start": list(start), "start_name": start_name(args, s),
+               "start_cell": list(cells[0]),
                "deterministic": policy.deterministic,
                "same_path_every_flight": what == "path", "path": [list(c) for c in cells],
                "actions": actions}

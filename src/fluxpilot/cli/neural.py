@@ -188,7 +188,8 @@ def cmd_train_neural(args) -> int:
         if start.complete:
             if json_out:
                 print_json(training_json(folder.path, read_json(folder.file("run.json")),
-                                         agent, trained=False, warnings=warnings_said(args)))
+                                         agent, trained=False, warnings=warnings_said(args),
+                                         scenario=start.scenario))
             return 0
         scenario, config, state = start.scenario, start.config, start.state
         if args.resume:                  # the run's own budget: checked as a new one is
@@ -214,7 +215,7 @@ def cmd_train_neural(args) -> int:
     paths = info["greedy_paths"]
     if getattr(args, "json", False):
         print_json(training_json(folder.path, info, agent, trained=True,
-                                 warnings=warnings_said(args)))
+                                 warnings=warnings_said(args), scenario=scenario))
         return 0
     eps_s = info["episodes_per_s"] or 0.0
     print(f"trained {agent} {config.reward!r} ({config.encoder} encoder, {config.network} "

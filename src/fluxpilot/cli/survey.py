@@ -603,7 +603,7 @@ def cmd_plan(args) -> int:
     total = plan.duration_s
     if args.json:
         print_json({"out": args.out, "format": args.format, "policy": policy.name,
-                    "start": list(start), "start_name": start_name(args, s),
+                    "scenario": s.name, "start": list(start), "start_name": start_name(args, s),
                     "start_cell": list(cells[0]), "waypoints": len(plan),
                     "observations": int(plan.observations.sum()), "duration_s": float(total),
                     "return_m": plan.return_m,
@@ -728,7 +728,8 @@ def cmd_next(args) -> int:
                    and not getattr(resolved.policy, "cell_and_time_only", False))
     if args.json:
         print_json({
-            "log": args.log, "policy": resolved.policy.name, "readings": int(obs.readings.sum()),
+            "log": args.log, "scenario": s.name, "policy": resolved.policy.name,
+            "readings": int(obs.readings.sum()),
             "observations": st.observations, "budget": st.budget, "cell": list(st.cell),
             "uncounted_observations": st.passes, "readings_per_observation": per,
             "readings_missing": st.readings_missing, "wait_s": st.wait_s, "done": st.done,
@@ -809,7 +810,8 @@ def _all_in_the_inlet(args, s, log, policy: str, drone) -> int:
     wait = inlet_wait(s, per, since)
     if args.json:
         print_json({
-            "log": args.log, "policy": policy, "readings": 0, "observations": 1,
+            "log": args.log, "scenario": s.name, "policy": policy, "readings": 0,
+            "observations": 1,
             "budget": s.flight.observations, "cell": [x, y], "uncounted_observations": 0,
             "readings_per_observation": per, "readings_missing": per, "wait_s": wait,
             "done": False, "provisional": False, "action": None, "next_cell": None,
