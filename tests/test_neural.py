@@ -1091,31 +1091,19 @@ def test_policy_says_when_its_path_is_one_flight_of_a_policy_that_reads_its_read
     assert json.loads(capsys.readouterr().out)["same_path_every_flight"] is True
 
 
-def test_the_torch_thread_count_holds_through_the_first_numba_parallel_kernel():
+@pytest.mark.parametrize("setting, printed", [
     # numba's OpenMP pool, started by the dynamics' first parallel kernel, had set the
     # process's OpenMP count (torch's too) back to every core: a training of --threads 1
-    # ran on two while run.json said 1. A fresh process: the pool starts once per process.
-    code = ("import torch\n"
-            "from fluxpilot.agents.networks import set_threads\n"
-            "from fluxpilot.config import PAPER\n"
-            "from fluxpilot.env.dynamics import SamplingDynamics\n"
-            "import numpy as np\n"
-            "set_threads(1)\n"
-            "SamplingDynamics(PAPER, 'crps').reset(64, np.random.default_rng(0))\n"
-            "print(torch.get_num_threads())\n")
-    env = {**os.environ, "NUMBA_NUM_THREADS": "2", "OMP_NUM_THREADS": "2"}
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
-                       timeout=300)
-    assert r.returncode == 0, r.stderr
-    assert r.stdout.strip() == "1"
-
-
-def test_a_users_torch_thread_count_holds_through_the_first_numba_parallel_kernel():
-    # the pool, started by the first simulated flight after a run's policy was built, had
-    # set a user's own torch.set_num_threads(3) to its own count (2 here)
-    code = ("import torch\n"
-            "torch.set_num_threads(3)\n"
-            "import fluxpilot.agents.networks\n"      # what a run's policy() imports
+    # ran on two while run.json said 1
+    ("from fluxpilot.agents.networks import set_threads\nset_threads(1)\n", ["1", "1"]),
+    # and, started by the first simulated flight after a run's policy was built, a user's
+    # own torch.set_num_threads(3) to its own count (2 here)
+    ("torch.set_num_threads(3)\nimport fluxpilot.agents.networks\n", ["3", "3"]),
+])
+def test_the_torch_thread_count_holds_through_the_first_numba_parallel_kernel(setting,
+                                                                               printed):
+    # a fresh process: the pool starts once per process
+    code = ("import torch\n" + setting +
             "from fluxpilot.config import PAPER\n"
             "from fluxpilot.env.dynamics import SamplingDynamics\n"
             "import numpy as np\n"
@@ -1126,7 +1114,7 @@ def test_a_users_torch_thread_count_holds_through_the_first_numba_parallel_kerne
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
                        timeout=300)
     assert r.returncode == 0, r.stderr
-    assert r.stdout.split() == ["3", "3"]
+    assert r.stdout.split() == printed
 
 
 def test_a_training_and_a_policy_set_the_callers_torch_threads_back():
