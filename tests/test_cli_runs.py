@@ -154,8 +154,9 @@ def test_a_complete_run_is_not_offered_a_resume(tmp_path, capsys):
     table.write_bytes(table.read_bytes()[:100])
     assert main(["train", "--resume", "--out", out]) == 2
     err = capsys.readouterr().err
-    assert "q_table.npz" in err and "its outputs do not load: train it again with `fluxpilot " \
-        f"train --force --out {out}` and its settings" in err, err
+    assert "q_table.npz" in err and "its outputs do not load; it was trained by `fluxpilot " \
+        f"train --reward kl --episodes 500 --batch 250 --out {out} --quiet --json`, which with " \
+        "--force, and without --resume, trains it again)" in err, err
 
 
 @pytest.mark.parametrize("agent", ["qlearning", "ppo"])

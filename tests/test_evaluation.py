@@ -104,33 +104,31 @@ def test_a_truth_far_in_the_tail_is_not_trusted_without_the_exact_posterior(flux
     assert held.restricted == 0 and w and "step_limit" not in w[0]
 
 
-def test_truths_drawn_from_the_prior_into_its_tail_are_said_when_they_raise_the_mean():
+def test_truths_drawn_from_the_prior_into_its_tail_are_not_trusted_unrefereed():
     # 13 of 1,000 prior draws over 2.5 sds out raised a mean CRPS of 1.9 to 18.5 (sd 516),
-    # which was called trusted with no word
+    # which was called trusted with no word; as a fixed truth there is not trusted, neither
+    # is a drawn one, whose CRPS cannot tell a failed update from a wide posterior
     policy = get_policy("tomax", PAPER, K)
     res = evaluate(policy, DYN, PAPER.starts["upwind"], flights=1000, flux="prior",
                    rng=np.random.default_rng(0))
     tail = np.abs(res.truths_sds) > 2.5
     bulk, every = res.final_crps[~tail].mean(), res.final_crps.mean()
-    assert every > 1.1 * bulk and not res.trusted
+    assert every > 5 * bulk and not res.trusted
     said = [w for w in res.warnings() if "flights drew a true flux" in w]
     assert said == [f"{tail.sum()} of 1000 flights drew a true flux over 2.5 prior sds from "
-                    "the prior median, where ES-MDA's linear updates can fail unnoticed, and "
-                    f"they raise the mean CRPS from {bulk:.4g} (without them) to {every:.4g}: "
-                    "compare with the exact posterior (evaluate --exact)"]
+                    "the prior median, where ES-MDA's linear updates can fail unnoticed (the "
+                    f"mean CRPS is {every:.4g} with them, {bulk:.4g} without): compare with "
+                    "the exact posterior (evaluate --exact)"]
     assert res.to_dict()["assimilation"]["trusted"] is False
     # the same flights refereed by the exact posterior: its comparison decides
     refereed = evaluate(policy, DYN, PAPER.starts["upwind"], flights=1000, flux="prior",
                         rng=np.random.default_rng(0), exact=True)
     assert not any("flights drew a true flux" in w for w in refereed.warnings())
     np.testing.assert_array_equal(refereed.final_crps, res.final_crps)
-    # five draws below the median whose scores are the others' are no reason to distrust
-    # the mean (they carry 11% of it, as five flights of 100 may)
-    few = evaluate(policy, DYN, PAPER.starts["upwind"], flights=100, flux="prior",
-                   rng=np.random.default_rng(20))
-    tail = np.abs(few.truths_sds) > 2.5
-    assert tail.sum() == 5 and few.final_crps.mean() < 1.1 * few.final_crps[~tail].mean()
-    assert few.trusted and few.warnings() == []
+    # no draw beyond: no word (seed 4's 50 flights all lie within 2.5 sds)
+    few = evaluate(policy, DYN, PAPER.starts["upwind"], flights=50, flux="prior",
+                   rng=np.random.default_rng(4))
+    assert np.abs(few.truths_sds).max() <= 2.5 and few.trusted and few.warnings() == []
 
 
 def test_training_far_in_the_tail_gives_a_finite_table():

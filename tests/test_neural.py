@@ -904,6 +904,26 @@ def test_the_main_commands_do_not_import_torch():
     assert out.stdout.strip() == "ok", out.stderr
 
 
+def test_a_qlearning_run_is_read_without_torch(tmp_path, capsys):
+    # the check of run.json's config keys had imported the neural agents for every run:
+    # without torch no Q-learning folder could be read (policy, evaluate, --resume)
+    from fluxpilot.cli.main import main
+
+    run = tmp_path / "q"
+    assert main(["train", "--reward", "kl", "--episodes", "500", "--batch", "250", "--out",
+                 str(run), "--quiet"]) == 0
+    capsys.readouterr()
+    code = ("import sys; sys.modules['torch'] = None\n"
+            "from fluxpilot.cli.main import main\n"
+            f"r = {str(run)!r}\n"
+            "print(main(['policy', r, '--start', 'upwind']),\n"
+            "      main(['evaluate', r, '--start', 'upwind', '--flights', '4']),\n"
+            "      main(['train', '--resume', '--out', r]))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=300)
+    assert out.stdout.split()[-3:] == ["0", "0", "0"], out.stderr
+
+
 # -- the command line ------------------------------------------------------------------------
 
 @pytest.mark.parametrize("flags, fragment", [
@@ -1313,9 +1333,9 @@ def test_resume_of_a_complete_run_loads_its_outputs_first(ppo_run, tmp_path, cap
     data = (cut / "weights.npz").read_bytes()
     (cut / "weights.npz").write_bytes(data[:len(data) // 2])
     code, said = resume(cut)
-    assert code == 2 and "weights.npz" in said.err and "the run.json records the training " \
-        f"complete, but its outputs do not load: train it again with `fluxpilot train " \
-        f"--agent ppo --force --out {cut}`" in said.err, said.err
+    # (trained from Python, the run records no command to give)
+    assert code == 2 and "weights.npz" in said.err and said.err.endswith(
+        "(the run.json records the training complete, but its outputs do not load)\n"), said.err
     bare = tmp_path / "bare"
     shutil.copytree(ppo_run, bare)
     info = json.loads((bare / "run.json").read_text())

@@ -694,10 +694,12 @@ def test_a_log_saved_as_utf16_is_told_to_be_saved_as_utf8(tmp_path):
             fieldlog.read_log(p, PAPER)
         assert said in str(err.value) and str(err.value).endswith(
             "; it looks like UTF-16 text: save it as UTF-8"), str(err.value)
-    p.write_bytes(b"x_m,y_m,z_m,co2_ppm\n250,750,10,\xb5\n")       # Latin-1, not UTF-16
-    with pytest.raises(InputFileError) as err:
-        fieldlog.read_log(p, PAPER)
-    assert "UTF-16" not in str(err.value)
+    for raw in (b"x_m,y_m,z_m,co2_ppm\n250,750,10,\xb5\n",      # Latin-1, not UTF-16
+                bytes(4096)):                                     # a zeroed file
+        p.write_bytes(raw)
+        with pytest.raises(InputFileError) as err:
+            fieldlog.read_log(p, PAPER)
+        assert "UTF-16" not in str(err.value), str(err.value)
 
 
 def test_a_repeated_header_in_capitals_is_named_as_a_repeated_header():

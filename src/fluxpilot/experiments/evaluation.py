@@ -25,14 +25,8 @@ from fluxpilot.inference.location import PRIOR_CONFLICT_SDS
 from fluxpilot.inference.marginal import crps_flux
 from fluxpilot.inference.scores import crps_ensemble_from_log
 
-__all__ = ["TAIL_RAISE", "EvaluationResult", "SimulatedFlight", "evaluate", "fly_one",
-           "fly_paths", "rollout"]
+__all__ = ["EvaluationResult", "SimulatedFlight", "evaluate", "fly_one", "fly_paths", "rollout"]
 
-TAIL_RAISE = 0.1
-"""Truths drawn from the prior: by how much (a fraction) the flights over
-:data:`~fluxpilot.inference.esmda.TAIL_SDS` prior sds out may raise the mean final CRPS of
-the others before the ES-MDA scores are not trusted (as a mean CRPS over 10 % above the
-exact posteriors' is not)."""
 
 
 @dataclass(frozen=True)
@@ -97,8 +91,8 @@ class EvaluationResult:
         finite, no flight used up its steps, and their mean CRPS is within 10 % of the exact
         posteriors' when those were computed, else the truth lies within
         :data:`~fluxpilot.inference.esmda.TAIL_SDS` prior sds of the prior median (beyond,
-        the linear updates may fail unseen), or, for truths drawn from the prior, the flights
-        beyond raise the mean CRPS by at most :data:`TAIL_RAISE`."""
+        the linear updates may fail unseen), or, for truths drawn from the prior, none of
+        them lies beyond."""
         if self.capped > 0 or not np.isfinite(self.final_crps).all() or self._unrefereed_tail:
             return False
         return bool(self.exact_crps is None
@@ -107,22 +101,20 @@ class EvaluationResult:
     @property
     def _unrefereed_tail(self) -> bool:
         return (self.exact_crps is None and self.truth_sds is not None
-                and abs(self.truth_sds) > TAIL_SDS) or self._tail_raise is not None
+                and abs(self.truth_sds) > TAIL_SDS) or self._drawn_tail > 0
 
     @property
-    def _tail_raise(self) -> tuple[float, float] | None:
-        """``(mean CRPS without, with)`` the flights whose truth, drawn from the prior, lies
-        over :data:`~fluxpilot.inference.esmda.TAIL_SDS` prior sds from the median, where
-        those flights raise it by more than :data:`TAIL_RAISE` (None otherwise, where the
-        truths are not drawn, or where the exact posterior referees the ensemble's): 13
-        flights of 1,000 had raised a mean CRPS of 1.9 to 18.5, which was called trusted."""
+    def _drawn_tail(self) -> int:
+        """The flights whose truth, drawn from the prior, lies over
+        :data:`~fluxpilot.inference.esmda.TAIL_SDS` prior sds from the median, unrefereed
+        (0 where the truths are not drawn or the exact posterior referees the ensemble's),
+        as a fixed truth there is not trusted: 13 flights of 1,000 had raised a mean CRPS of
+        1.9 to 18.5, which was called trusted. Their CRPS cannot tell a failed update from a
+        wide posterior (it is in flux units, large for a large truth either way): only the
+        exact posterior can, so each such flight counts."""
         if self.truths_sds is None or self.exact_crps is not None:
-            return None
-        tail = np.abs(self.truths_sds) > TAIL_SDS
-        if not tail.any() or tail.all() or not np.isfinite(self.final_crps).all():
-            return None
-        bulk, every = float(self.final_crps[~tail].mean()), float(self.final_crps.mean())
-        return (bulk, every) if every > (1.0 + TAIL_RAISE) * bulk else None
+            return 0
+        return int(np.count_nonzero(np.abs(self.truths_sds) > TAIL_SDS))
 
     def warnings(self) -> list[str]:
         """Sentences on what the numbers cannot be trusted for (empty when all is well)."""
@@ -160,13 +152,13 @@ class EvaluationResult:
                           else ": an overshoot, which assimilation.step_limit = 3 restricts")
                        + (", too high and too narrow" if side == "below" else "") +
                        "); compare with the exact posterior (evaluate --exact)")
-        if self._tail_raise is not None:
+        if self._drawn_tail and lost == 0:
             tail = np.abs(self.truths_sds) > TAIL_SDS
-            bulk, every = self._tail_raise
+            every, bulk = float(self.final_crps.mean()), float(self.final_crps[~tail].mean())
             out.append(f"{int(tail.sum())} of {tail.size} flights drew a true flux over "
                        f"{TAIL_SDS:g} prior sds from the prior median, where ES-MDA's linear "
-                       f"updates can fail unnoticed, and they raise the mean CRPS from "
-                       f"{bulk:.4g} (without them) to {every:.4g}: compare with the exact "
+                       "updates can fail unnoticed (the mean CRPS is "
+                       f"{every:.4g} with them, {bulk:.4g} without): compare with the exact "
                        "posterior (evaluate --exact)")
         z = self.location_truth_sds
         if z is not None and abs(z) > PRIOR_CONFLICT_SDS:

@@ -35,6 +35,7 @@ runs never mix their files.
 from __future__ import annotations
 
 import contextlib
+import importlib
 import json
 import math
 import platform
@@ -222,18 +223,30 @@ def check_config_keys(data: dict, agent: str, where: str) -> None:
     """Refuse a run.json ``config`` with keys the ``agent``'s configuration has not, naming
     the agent whose configuration they are, if one's is: a PPO run whose ``agent`` was
     edited to dqn (or removed, read as fluxpilot 0.1's Q-learning) had been told only
-    "DQNConfig.__init__() got an unexpected keyword argument 'anneal_lr'"."""
+    "DQNConfig.__init__() got an unexpected keyword argument 'anneal_lr'". The neural
+    agents' configurations are looked at only then, and only where torch (an optional
+    extra, which their modules import) is installed."""
     from dataclasses import fields
 
-    from fluxpilot.agents.dqn import DQNConfig
-    from fluxpilot.agents.ppo import PPOConfig
+    def names(kind: str) -> set:
+        if kind == "qlearning":
+            return {f.name for f in fields(QLearningConfig)}
+        module = importlib.import_module(f"fluxpilot.agents.{kind}")
+        return {f.name for f in fields(module.PPOConfig if kind == "ppo" else module.DQNConfig)}
 
-    known = {kind: {f.name for f in fields(cls)} for kind, cls in
-             (("qlearning", QLearningConfig), ("ppo", PPOConfig), ("dqn", DQNConfig))}
-    unknown = sorted(str(k) for k in set(data) - known[agent])
+    unknown = sorted(str(k) for k in set(data) - names(agent))
     if not unknown:
         return
-    fits = [kind for kind, names in known.items() if kind != agent and set(data) <= names]
+    from fluxpilot.agents.encoders import TorchMissing
+
+    fits = []
+    for kind in ("qlearning", "ppo", "dqn"):
+        if kind != agent:
+            try:
+                if set(data) <= names(kind):
+                    fits.append(kind)
+            except TorchMissing:     # no torch: no neural run is named
+                pass
     shown = ", ".join(map(quote, unknown[:3])) + (", ..." if len(unknown) > 3 else "")
     raise InputFileError(
         f"{where}: its config holds {shown}, which a {agent} training's has not"
@@ -807,11 +820,14 @@ def check_complete_outputs(folder: RunFolder, info: dict, scenario: Scenario, ag
     try:
         AGENT_KINDS[agent].load(folder.path, info, scenario)
     except (FileNotFoundError, InputFileError) as exc:
-        flag = "" if agent == "qlearning" else f"--agent {agent} "
+        # the command it was trained by, which a bare `train --force --out` is not (it
+        # needs the reward, and the run's other flags)
+        command = info.get("command")
         raise InputFileError(
-            f"{exc if isinstance(exc, InputFileError) else f'{folder.path}: {exc}'}; the "
-            "run.json records the training complete, but its outputs do not load: train it "
-            f"again with `fluxpilot train {flag}--force --out {folder.path}` and its settings"
+            f"{exc if isinstance(exc, InputFileError) else f'{folder.path}: {exc}'} (the "
+            "run.json records the training complete, but its outputs do not load"
+            + (f"; it was trained by `{command}`, which with --force, and without --resume, "
+               "trains it again" if isinstance(command, str) and command else "") + ")"
             ) from None
 
 

@@ -1578,9 +1578,10 @@ def _utf16(raw: bytes) -> str:
     """The hint for a file in UTF-16 (as Windows tools save "Unicode text"): its byte-order
     mark, or a NUL in every other byte of ASCII text."""
     head = raw[:200]
-    odd = head[1::2] if head[:1] != b"\x00" else head[0::2]
+    text, odd = (head[0::2], head[1::2]) if head[:1] != b"\x00" else (head[1::2], head[0::2])
+    # (a file of NUL bytes alone, zeroed or corrupt, is none)
     utf16 = (head[:2] in (b"\xff\xfe", b"\xfe\xff")
-             or (len(head) >= 8 and odd.count(0) == len(odd)))
+             or (len(head) >= 8 and odd.count(0) == len(odd) and text.count(0) == 0))
     return "; it looks like UTF-16 text: save it as UTF-8" if utf16 else ""
 
 
