@@ -28,7 +28,6 @@ from fluxpilot.inference.scores import crps_ensemble_from_log
 __all__ = ["EvaluationResult", "SimulatedFlight", "evaluate", "fly_one", "fly_paths", "rollout"]
 
 
-
 @dataclass(frozen=True)
 class EvaluationResult:
     """Scores of ``flights`` flights of one policy from one start.
