@@ -134,12 +134,9 @@ def set_threads(threads: int) -> None:
     threads = int(threads)
     if threads < 1:
         raise ValueError(f"`threads` must be >= 1, got {threads}")
-    # numba's OpenMP threading layer sets the process's OpenMP thread count, which torch
-    # shares, when its pool starts on the first parallel kernel: started here first, it
-    # cannot undo the count below (torch had trained on all cores while run.json said 1)
-    import numba
-
-    numba.get_num_threads()
+    # numba's pool, which sets the process's OpenMP count (torch's too) when it starts, was
+    # started at this module's import (_start_numba_pool): it cannot undo the count below
+    # (torch had trained on all cores while run.json said 1)
     if torch.get_num_threads() != threads:
         torch.set_num_threads(threads)
 

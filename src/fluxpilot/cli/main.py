@@ -432,14 +432,13 @@ def _world_json(flight) -> dict:
 
 
 def training_json(run, info: dict, agent: str, *, trained: bool, warnings: list,
-                  scenario=None) -> dict:
+                  scenario) -> dict:
     """``train --json``'s object from a run's record (``run.json``'s content): the same keys
     for every agent, and for a folder whose training was already complete (``trained``
-    false) as for one trained now; ``scenario`` the run's (its name is given, as every
-    command's JSON gives it)."""
+    false) as for one trained now; ``scenario`` the run's, whose name it gives."""
     config = info.get("config") if isinstance(info.get("config"), dict) else {}
     out = {"run": str(run), "agent": agent, "status": info.get("status"), "trained": trained,
-           "scenario": None if scenario is None else scenario.name, "seed": config.get("seed"),
+           "scenario": scenario.name, "seed": config.get("seed"),
            "reward": info.get("reward"), "episodes": info.get("episodes_done"),
            "wall_time_s": info.get("wall_time_s"), "episodes_per_s": info.get("episodes_per_s"),
            "peak_rss_mb": info.get("peak_rss_mb"), "greedy_paths": info.get("greedy_paths")}

@@ -92,7 +92,8 @@ class EvaluationResult:
         :data:`~fluxpilot.inference.esmda.TAIL_SDS` prior sds of the prior median (beyond,
         the linear updates may fail unseen), or, for truths drawn from the prior, none of
         them lies beyond."""
-        if self.capped > 0 or not np.isfinite(self.final_crps).all() or self._unrefereed_tail:
+        if (self.capped > 0 or not np.isfinite(self.final_crps).all() or self._unrefereed_tail
+                or self._drawn_tail):
             return False
         return bool(self.exact_crps is None
                     or self.final_crps.mean() <= 1.1 * self.exact_crps.mean())
@@ -100,7 +101,7 @@ class EvaluationResult:
     @property
     def _unrefereed_tail(self) -> bool:
         return (self.exact_crps is None and self.truth_sds is not None
-                and abs(self.truth_sds) > TAIL_SDS) or self._drawn_tail > 0
+                and abs(self.truth_sds) > TAIL_SDS)
 
     @property
     def _drawn_tail(self) -> int:
@@ -142,7 +143,7 @@ class EvaluationResult:
                       "prior median"))
             out.append(f"ES-MDA restricted its steps in {self.restricted:.1%} of flights "
                        f"({why}); compare with the exact posterior (evaluate --exact)")
-        elif self._unrefereed_tail and lost == 0 and self.truths_sds is None:
+        elif self._unrefereed_tail and lost == 0:
             side = "above" if self.truth_sds > 0 else "below"
             out.append(f"the true flux lies {abs(self.truth_sds):.1f} prior sds {side} the "
                        "prior median, where ES-MDA's linear updates can fail unnoticed "

@@ -426,9 +426,10 @@ def pair_posterior(info, score, *, prior_log_mean: float, prior_log_sd: float,
     if outer < 16:
         raise ValueError(f"`outer` must be >= 16, got {outer}")
     mu0, s0, logpi_c = _check_prior(prior_log_mean, prior_log_sd, log_prior, C)
-    if np.count_nonzero(np.isfinite(logpi_c)) < 2:    # no pair of distinct cells is left
-        raise ValueError(f"`log_prior` leaves {np.count_nonzero(np.isfinite(logpi_c))} "
-                         "possible cell: two sources need at least 2 finite entries")
+    possible = int(np.count_nonzero(np.isfinite(logpi_c)))
+    if possible < 2:            # no pair of distinct cells is left (none is refused above)
+        raise ValueError(f"`log_prior` leaves {possible} possible cell: two sources need at "
+                         "least 2 finite entries")
     pairs = pair_cells(C)
     Iaa = I[:, pairs[:, 0], pairs[:, 0]]
     Iab = I[:, pairs[:, 0], pairs[:, 1]]
