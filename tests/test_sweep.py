@@ -1521,6 +1521,35 @@ def test_plugins_of_names_a_cells_registered_policy_reward_and_teacher():
                     ("grid", None): []}
 
 
+def test_a_tail_warning_names_the_command_that_referees_the_cell(tmp_path, capsys):
+    # the evaluation's "(evaluate --exact)" had reached the sweep's warning, a flag the sweep
+    # has not: it names the evaluate command of the cell's own folder instead, which runs
+    f = tmp_path / "tail.toml"
+    f.write_text('[sweep]\nname = "tail"\n[axes]\nagent = ["tomax"]\nseed = [0]\n'
+                 '[scenario]\nevaluation.flux = 3000.0\n'
+                 '[evaluation]\nstarts = ["upwind"]\nflights = 10\n')
+    out = tmp_path / "o"
+    assert _sweep(f, "--jobs", "1", "--out", out) == 0
+    err = capsys.readouterr().err
+    (cid,) = [c.name for c in (out / "cells").iterdir()]
+    command = (f"fluxpilot evaluate tomax --scenario {out / 'cells' / cid / 'scenario.toml'} "
+               "--start upwind --exact")
+    assert "3.1 prior sds above" in err and f"(`{command}`)" in err
+    assert "(evaluate --exact)" not in err
+    assert main(command.split()[1:] + ["--quiet", "--flights", "5"]) == 0
+    assert "exact posterior" in capsys.readouterr().out
+
+
+def test_the_referee_command_of_a_trained_cell_is_its_run_folder(tmp_path):
+    from fluxpilot.cli.sweep import _exact_command
+
+    class Cell:
+        agent = "qlearning"
+
+    assert _exact_command(tmp_path / "my cells" / "ab", Cell(), "downwind") == (
+        f"fluxpilot evaluate '{tmp_path / 'my cells' / 'ab'}' --start downwind --exact")
+
+
 def test_a_cell_whose_evaluation_overflowed_writes_strict_json_and_warns(tmp_path, capsys):
     # NaN had been written into results.json and cell.json (strict parsers, JavaScript's,
     # refuse them), and the cell was "done" without a word: --strict exited 0

@@ -11,6 +11,8 @@ and 143 after SIGTERM, once the running cells have finished (no new one starts).
 
 from __future__ import annotations
 
+import functools
+import shlex
 import sys
 from pathlib import Path
 
@@ -24,6 +26,16 @@ def _describe_cell(cell) -> str:
     from fluxpilot.experiments.sweep import values_text
 
     return ", ".join(p for p in (cell.policy, values_text(cell.values), f"seed {cell.seed}") if p)
+
+
+def _exact_command(folder: Path, cell, start: str) -> str:
+    """The command that scores the exact posterior of ``cell`` (its folder ``folder``) from
+    ``start``: a trained cell is a run folder, a baseline's holds its scenario.toml."""
+    from fluxpilot.experiments.sweep import AGENTS
+
+    where = ([str(folder)] if cell.agent in AGENTS
+             else [cell.agent, "--scenario", str(folder / "scenario.toml")])
+    return shlex.join(["fluxpilot", "evaluate", *where, "--start", start, "--exact"])
 
 
 def _engine_text(engine: dict) -> str:
@@ -169,7 +181,8 @@ def cmd_sweep(args) -> int:
     # an untrusted evaluation (an ensemble that overflowed: nan in results.csv) is said, and
     # fails the sweep under --strict, as evaluate's own warning does
     for cid, record in report.records.items():
-        said = cell_warnings(record)
+        said = cell_warnings(record, functools.partial(_exact_command, out / "cells" / cid,
+                                                       by_id[cid]))
         if said:
             warn(args, f"cell {cid} ({_describe_cell(by_id[cid])}): " + "; ".join(said))
     _note_fixed_paths(report.records)

@@ -1376,13 +1376,18 @@ def _record_sha256(record: dict, *, strict: bool = True) -> str:
                                      allow_nan=not strict).encode()).hexdigest()
 
 
-def cell_warnings(record: dict) -> list[str]:
+def cell_warnings(record: dict, exact: Callable[[str], str] | None = None) -> list[str]:
     """What a done cell's evaluations warned of (their numbers not to be trusted: an
     ensemble that overflowed, a truth far in the prior's tail), one line per start that
-    warned: ``start NAME: WARNING`` (its first; "+ N more" where it gave several)."""
+    warned: ``start NAME: WARNING`` (its first; "+ N more" where it gave several).
+
+    ``exact(NAME)``, where given, is the command that scores the exact posterior from start
+    NAME: it replaces the evaluation's "(evaluate --exact)", a flag a sweep has not."""
     out = []
     for name, start in record.get("evaluation", {}).get("starts", {}).items():
         said = list(start.get("warnings") or [])
+        if exact is not None:
+            said = [w.replace("(evaluate --exact)", f"(`{exact(name)}`)") for w in said]
         if not said and not start.get("assimilation", {}).get("trusted", True):
             said = ["its ES-MDA scores are not to be trusted"]
         if said:
