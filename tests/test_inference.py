@@ -422,7 +422,7 @@ def test_the_exact_posterior_of_readings_far_below_the_background(info, score, g
     ({"prior_geometric_sd": 0.5}, r"> 1, not 0.5"),           # had given a median of 248.6
     ({"footprint": [-0.8]}, r"`footprint` must be >= 0"),      # assimilated as a plume
     ({"prior_median": 0.0}, r"`prior_median` must be a finite number > 0"),
-    ({"points": 1}, r"`points` must be at least 2"),
+    ({"points": 1}, r"`points` must be an integer >= 2, got 1"),
     ({"obs_ppm": [[600.0]]}, r"shape \(n,\), not \(1, 1\)"),
     ({"footprint": [0.8, 0.5]}, r"of the shape of `obs_ppm`, \(1,\)"),
 ])

@@ -245,12 +245,74 @@ def test_wind_direction_convention():
     (dict(stability=7), "stability"), (dict(stability=2.0), "stability"),
     (dict(wind_speed=0.0), "wind_speed"), (dict(wind_speed=-1.0), "wind_speed"),
     (dict(source=(1.0, 2.0)), "source"),
+    # a temperature in degrees C and a pressure in hPa had passed (> 0): ppm 12 times too low
+    # and 100 times too high
+    (dict(temperature=25.0), r"`temperature` must be the air's temperature in K, 150 to 350, "
+                             r"got 25.0 \(in degrees C\? add 273.15\)"),
+    (dict(pressure=1013.0), r"`pressure` must be .* in Pa, 10000 to 120000, got 1013.0 "
+                            r"\(in hPa\? multiply by 100\)"),
+    (dict(temperature=1000.0), r"150 to 350, got 1000.0$"),
+    (dict(source=(0.0, 0.0, -5.0)), r"release height `source\[2\]` must be >= 0 m"),
+    (dict(z=-10.0), r"receptor height `z` must be >= 0 m \(above ground\), got -10"),
+    (dict(wind_direction=np.array([270.0, 280.0])), "`wind_direction` must be one number"),
+    (dict(background_ppm="four hundred"), "`background_ppm` must be a number"),
 ])
 def test_bad_arguments(bad, match):
     kw = dict(source=(0.0, 0.0, 0.0), wind_speed=4.0, wind_direction=0.0, stability=4)
     kw.update(bad)
+    z = kw.pop("z", 0.0)
     with pytest.raises(ValueError, match=match):
-        plume.concentration_ppm(10.0, 0.0, -100.0, 0.0, **kw)
+        plume.concentration_ppm(10.0, 0.0, -100.0, z, **kw)
+
+
+def test_the_air_ranges_are_the_scenarios():
+    # the plume's own check and the scenario's keys take the same air
+    from fluxpilot.config import scenario_from_mapping
+    from fluxpilot.config.scenario import AIR_PRESSURE_PA, AIR_TEMPERATURE_K
+    from fluxpilot.errors import ScenarioError
+
+    kw = dict(source=(0.0, 0.0, 0.0), wind_speed=4.0, wind_direction=0.0, stability=4)
+    for t, p, out in zip(AIR_TEMPERATURE_K, AIR_PRESSURE_PA, (0.99, 1.01)):
+        scenario_from_mapping({"weather": {"temperature_k": t, "pressure_pa": p}})
+        plume.concentration_ppm(10.0, 0.0, -100.0, 0.0, temperature=t, pressure=p, **kw)
+        for key, air in (("temperature", dict(temperature=t * out)),
+                         ("pressure", dict(pressure=p * out))):
+            with pytest.raises(ScenarioError, match=f"weather.{key}"):
+                scenario_from_mapping({"weather": {f"{key}_{'k' if key[0] == 't' else 'pa'}":
+                                                   air[key]}})
+            with pytest.raises(ValueError, match=f"`{key}` must be the air's"):
+                plume.concentration_ppm(10.0, 0.0, -100.0, 0.0, **air, **kw)
+
+
+def test_sensing_refuses_what_it_would_turn_into_wrong_readings():
+    # a (flights, 1) footprint against (flights,) fluxes had broadcast to (flights, flights)
+    # mismatched pairs; negative footprints, NaN fluxes and noise had passed
+    from fluxpilot.model.sensing import observe, raw_readings
+
+    g = np.random.default_rng(0)
+    kw = dict(background_ppm=400.0, sd_ppm=1.0, rng=g)
+    with pytest.raises(ValueError, match=r"`true_flux` must be shaped like `footprint` \(3, 1\)"):
+        observe(np.full(3, 250.0), np.full((3, 1), 0.1), **kw)
+    assert observe(250.0, np.full(3, 0.1), **kw).shape == (3,)      # one flux for all
+    for flux, k, key in ((250.0, -0.1, "footprint"), (np.nan, 0.1, "true_flux"),
+                         (-1.0, 0.1, "true_flux")):
+        with pytest.raises(ValueError, match=f"`{key}` must be finite and >= 0"):
+            observe(flux, k, **kw)
+    with pytest.raises(ValueError, match="`sd_ppm` must be finite and >= 0, got nan"):
+        observe(250.0, 0.1, background_ppm=400.0, sd_ppm=np.nan, rng=g)
+    rw = dict(background_ppm=400.0, noise_sd_ppm=1.0, rng=g)
+    assert raw_readings(250.0, [0.1, 0.2], samples=3, **rw).shape == (2, 3)
+    for args, err, match in (
+            ((250.0, 0.1), ValueError, r"`footprint` must be shaped \(locations,\)"),
+            (([250.0], [0.1]), ValueError, "`true_flux` must be one number"),
+            ((250.0, [-0.1]), ValueError, "`footprint` must be finite and >= 0")):
+        with pytest.raises(err, match=match):
+            raw_readings(*args, samples=3, **rw)
+    with pytest.raises(ValueError, match="`samples` must be an integer >= 1, got 2.9"):
+        raw_readings(250.0, [0.1], samples=2.9, **rw)      # had given 2 readings
+    with pytest.raises(TypeError, match="`rng` must be a numpy.random.Generator"):
+        raw_readings(250.0, [0.1], samples=3, background_ppm=400.0, noise_sd_ppm=1.0,
+                     rng=np.random.RandomState(0))
 
 
 def test_other_scenario_footprint_moves_with_the_wind():

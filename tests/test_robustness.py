@@ -1795,13 +1795,76 @@ def test_inference_and_simulation_need_a_generator_or_a_seed():
     from fluxpilot.survey.logs import group_readings
     from fluxpilot.survey.simulate import simulate_log
 
+    import random
+
     k = build_footprint(PAPER)
-    with pytest.raises(TypeError, match="`rng` is required"):
+    with pytest.raises(TypeError, match="`rng` must be .* got None .a seed is required"):
         simulate_log([(2, 7)] * 3, PAPER, k, flux=250.0, rng=None)
     obs = group_readings(simulate_log([(2, 7)] * 3, PAPER, k, flux=250.0, rng=1), PAPER)
-    with pytest.raises(TypeError, match="`rng` is required"):
+    with pytest.raises(TypeError, match="`rng` must be .* got None .a seed is required"):
         infer_flux(obs, PAPER, rng=None)
+    # numpy's "SeedSequence expects int or sequence of ints" had named no argument
+    for bad in (random.Random(0), 3.0, -1, True):
+        with pytest.raises(TypeError, match=r"`rng` must be a numpy.random.Generator or an "
+                                            r"integer seed >= 0, got (Random|float|int|bool)"):
+            infer_flux(obs, PAPER, rng=bad)
+        with pytest.raises(TypeError, match="`rng` must be a numpy.random.Generator or an"):
+            simulate_log([(2, 7)] * 3, PAPER, k, flux=250.0, rng=bad)
+    assert (infer_flux(obs, PAPER, rng=np.int64(2)).enkf.median
+            == infer_flux(obs, PAPER, rng=np.random.default_rng(2)).enkf.median)
     assert infer_flux(obs, PAPER, rng=2).enkf.median == infer_flux(obs, PAPER, rng=2).enkf.median
+
+
+def test_a_scenario_name_where_a_scenario_goes_says_how_to_load_one():
+    # "'str' object has no attribute 'paper_world'" (or 'grid', 'source') had come from inside
+    from fluxpilot.config import load_scenario
+    from fluxpilot.env.dynamics import SamplingDynamics
+    from fluxpilot.model.footprint import build_footprint, concentration_field
+    from fluxpilot.survey.infer import infer_flux, infer_location
+    from fluxpilot.survey.logs import group_readings
+    from fluxpilot.survey.simulate import simulate_log
+
+    k = build_footprint(PAPER)
+    log = simulate_log([(2, 7)] * 3, PAPER, k, flux=250.0, rng=1)
+    obs = group_readings(log, PAPER)
+    for call in (lambda: build_footprint("paper"), lambda: concentration_field("paper", 250.0),
+                 lambda: simulate_log([(2, 7)], "paper", k, flux=250.0, rng=1),
+                 lambda: group_readings(log, "paper"), lambda: infer_flux(obs, "paper", rng=4),
+                 lambda: infer_location(obs, "survey"), lambda: SamplingDynamics("paper")):
+        with pytest.raises(TypeError, match=r"`scenario` must be a fluxpilot Scenario "
+                                            r"\(fluxpilot.load_scenario\('(paper|survey)'\) "
+                                            r"gives it\), got str"):
+            call()
+    assert load_scenario(PAPER) is PAPER               # had been "expected str, ... not Scenario"
+    # a FlightLog before group_readings had met "'FlightLog' object has no attribute ..."
+    for call in (lambda: infer_flux(log, PAPER, rng=4), lambda: infer_location(log, PAPER)):
+        with pytest.raises(TypeError, match=r"`obs` must be the Observations of a flight "
+                                            r"\(group_readings\(log, scenario\) averages"):
+            call()
+    with pytest.raises(TypeError, match=r"`log` must be a FlightLog \(read_log"):
+        group_readings(obs, PAPER)
+
+
+def test_counts_that_are_not_whole_numbers_are_refused_not_cut():
+    # int() had made 2.7 flights 2, and 2.5 ES-MDA iterations 2 (another inflation budget)
+    from fluxpilot.inference.esmda import esmda_update, prior_log_ensemble
+    from fluxpilot.inference.exact import exact_posterior, posterior_grids
+
+    g = np.random.default_rng(0)
+    assert prior_log_ensemble(100.0, 3.0, np.int64(2), 5, g).shape == (2, 5)
+    for flights, members, key in ((2.7, 5, "flights"), (-1, 5, "flights"), (2, 0, "members")):
+        with pytest.raises(ValueError, match=f"`{key}` must be an integer >= 1"):
+            prior_log_ensemble(100.0, 3.0, flights, members, g)
+    u = prior_log_ensemble(100.0, 3.0, 2, 8, g)
+    kw = dict(background_ppm=400.0, obs_var=75.0, rng=g)
+    for bad, key in ((dict(iterations=2.5), "iterations"), (dict(max_steps=6.0), "max_steps")):
+        with pytest.raises(ValueError, match=f"`{key}` must be an integer >= 1, got"):
+            esmda_update(u, np.full(2, 420.0), np.full(2, 0.1), **kw, **bad)
+    ex = dict(background_ppm=400.0, obs_var=75.0, prior_median=100.0, prior_geometric_sd=3.0)
+    with pytest.raises(ValueError, match="`points` must be an integer >= 2, got 3.5"):
+        exact_posterior(np.array([420.0]), np.array([0.1]), points=3.5, **ex)
+    with pytest.raises(ValueError, match="`coarse` must be an integer >= 2, got 1"):
+        posterior_grids([1.0], [1.0], prior_log_mean=4.6, prior_log_sd=1.1, coarse=1)
 
 
 def test_the_survey_envs_info_names_its_centre_a_geometric_mean():

@@ -86,6 +86,26 @@ def is_number(value: object) -> bool:
     return isinstance(value, numbers.Real) and not isinstance(value, bool)
 
 
+def check_count(value: object, name: str, lo: int = 1) -> int:
+    """``value`` as an int where it is a whole number >= ``lo`` (numpy's ints too), else a
+    ValueError naming ``name``: ``int()`` had turned a 2.7 into 2 flights, or 2.5 ES-MDA
+    iterations into 2, without a word.
+
+    Examples
+    --------
+    >>> check_count(3, "flights")
+    3
+    >>> check_count(2.5, "iterations")
+    Traceback (most recent call last):
+    ...
+    ValueError: `iterations` must be an integer >= 1, got 2.5
+    """
+    if (isinstance(value, (bool, float)) or not isinstance(value, numbers.Integral)
+            or value < lo):
+        raise ValueError(f"`{name}` must be an integer >= {lo}, got {quote(value)}")
+    return int(value)
+
+
 def _digits(value: int) -> int:
     # str() refuses integers over 4300 digits; count them from the bit length instead
     n = abs(value)

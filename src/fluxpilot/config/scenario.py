@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 import numbers
+import os
 import re
 import warnings
 from dataclasses import dataclass, field, fields, replace
@@ -30,6 +31,8 @@ from fluxpilot.config.validation import Range, Section, fail, number
 from fluxpilot.errors import FluxpilotWarning, ScenarioError
 
 __all__ = [
+    "AIR_PRESSURE_PA",
+    "AIR_TEMPERATURE_K",
     "BUILTIN",
     "PAPER",
     "SURVEY",
@@ -61,6 +64,7 @@ __all__ = [
     "MAX_SOURCES",
     "LIGHT_WIND_M_S",
     "calm_share",
+    "check_scenario",
     "WIND_STARTS",
     "wind_start_caveat",
     "wind_starts",
@@ -107,6 +111,11 @@ class Grid(Section):
 LOCATIONS = ("known", "unknown")
 MAX_SOURCES = 16
 """The most sources a scenario holds: ``source.count``, or known ``cells``."""
+AIR_TEMPERATURE_K = (150.0, 350.0)
+"""The air temperatures (K) a scenario and the plume accept: a temperature in degrees C lies
+below."""
+AIR_PRESSURE_PA = (10_000.0, 120_000.0)
+"""The air pressures (Pa) a scenario and the plume accept: a pressure in hPa lies below."""
 
 
 @dataclass(frozen=True)
@@ -255,9 +264,11 @@ class Weather(Section):
     background_sd_ppm: float = number(0.0, lo=0.0, hi=10_000.0, unit="ppm")
     """Prior sd of the background in field inference (``infer``): 0 takes it as known (the
     paper); above 0 it is a parameter inferred with the flux, integrated out exactly."""
-    temperature_k: float = number(298.15, lo=150.0, hi=350.0, unit="K")
+    temperature_k: float = number(298.15, lo=AIR_TEMPERATURE_K[0], hi=AIR_TEMPERATURE_K[1],
+                                  unit="K")
     """Air temperature (K)."""
-    pressure_pa: float = number(101325.0, lo=10_000.0, hi=120_000.0, unit="Pa")
+    pressure_pa: float = number(101325.0, lo=AIR_PRESSURE_PA[0], hi=AIR_PRESSURE_PA[1],
+                                unit="Pa")
     """Air pressure (Pa)."""
     direction_drift_deg: float = number(0.0, lo=0.0, hi=90.0, unit="degrees per observation")
     """Standard deviation of the change of the wind direction between consecutive
@@ -983,6 +994,19 @@ def moved_starts(starts: Mapping[str, tuple[int, int]], before: tuple, after: tu
         new = site_starts(*after)
         starts.update({k: new[k] for k in derived if k in new})
     return starts
+
+
+def check_scenario(scenario, name: str = "scenario") -> Scenario:
+    """``scenario`` itself if it is a :class:`Scenario`; anything else (a built-in name, a
+    file's path) is a TypeError that says how to get one: the numerics take the object, and
+    a name had failed deep inside with "'str' object has no attribute 'grid'"."""
+    if isinstance(scenario, Scenario):
+        return scenario
+    hint = (f"fluxpilot.load_scenario({scenario!r}) gives it"
+            if isinstance(scenario, (str, os.PathLike)) else
+            "fluxpilot.load_scenario(NAME or FILE.toml) gives one")
+    raise TypeError(f"`{name}` must be a fluxpilot Scenario ({hint}), got "
+                    f"{type(scenario).__name__}")
 
 
 def resolve_start(scenario: Scenario, start: str) -> tuple[int, int]:

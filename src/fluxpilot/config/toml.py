@@ -376,10 +376,10 @@ def read_text(path: str | os.PathLike, what: str = "scenario") -> str:
                             file=shown) from None
 
 
-def load_scenario(path: str | os.PathLike | None) -> Scenario:
-    """Load a scenario: ``None`` gives :data:`PAPER`, a built-in name (``"paper"``,
-    ``"survey"``, :data:`~fluxpilot.config.scenario.BUILTIN`) that scenario, anything else a
-    TOML file (without a ``name``, it keeps the paper's: a run or a sweep's cell records
+def load_scenario(path: str | os.PathLike | Scenario | None) -> Scenario:
+    """Load a scenario: ``None`` gives :data:`PAPER`, a Scenario itself, a built-in name
+    (``"paper"``, ``"survey"``, :data:`~fluxpilot.config.scenario.BUILTIN`) that scenario,
+    anything else a TOML file (without a ``name``, it keeps the paper's: a run or a sweep's cell records
     its scenario's name, and a name taken from the file would tell two copies of one
     scenario apart).
 
@@ -391,6 +391,8 @@ def load_scenario(path: str | os.PathLike | None) -> Scenario:
     """
     if path is None:
         return PAPER
+    if isinstance(path, Scenario):
+        return path    # already loaded: passing one on is no mistake to fail on
     if str(path) in BUILTIN:
         if Path(path).is_file():
             # a file of that name here would otherwise be passed over for the built-in one

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fluxpilot.config.scenario import PAPER, Scenario, resolve_start
+from fluxpilot.config.scenario import PAPER, Scenario, check_scenario, resolve_start
 from fluxpilot.env.rewards import Belief, Reward, get_reward, rewards_for
 from fluxpilot.errors import ContractError, FluxpilotError, ScenarioError
 from fluxpilot.inference import esmda
@@ -278,7 +278,7 @@ class SamplingDynamics:
 
     def __init__(self, scenario: Scenario = PAPER, reward: str | None = "crps", *,
                  footprint: Footprint | None = None):
-        self.scenario = scenario
+        self.scenario = scenario = check_scenario(scenario)
         g = scenario.grid
         self.nx, self.ny = g.nx, g.ny
         self.horizon = scenario.flight.observations          # observations per flight

@@ -49,6 +49,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit, prange
 
+from fluxpilot.errors import check_count
 from fluxpilot.kernels import streams as fr
 from fluxpilot.kernels.fastmath import exp_into
 
@@ -108,7 +109,8 @@ def prior_log_ensemble(median: float, geometric_sd: float, flights: int, members
         raise ValueError(f"`median` must be a finite number > 0, not {median!r}")
     if not (math.isfinite(geometric_sd) and geometric_sd > 1):   # as Prior's
         raise ValueError(f"`geometric_sd` must be a finite number > 1, not {geometric_sd!r}")
-    z = fr.standard_normal(rng, (int(flights), int(members)))
+    z = fr.standard_normal(rng, (check_count(flights, "flights"),
+                                 check_count(members, "members")))
     return math.log(median) + math.log(geometric_sd) * z
 
 
@@ -238,13 +240,11 @@ def _check_ensemble(log_flux, finite: bool = True) -> np.ndarray:
 def iteration_settings(iterations, alpha, max_steps) -> tuple[int, float, int]:
     """ES-MDA's iteration settings, checked: iterations >= 1, the inflation > 0 (default:
     the iterations), a step budget of at least the iterations. ValueError otherwise."""
-    iterations = int(iterations)
-    if iterations < 1:
-        raise ValueError(f"`iterations` must be >= 1, got {iterations}")
+    iterations = check_count(iterations, "iterations")
     alpha = float(iterations if alpha is None else alpha)
     if not 0 < alpha < math.inf:
         raise ValueError(f"`alpha` must be finite and > 0, got {alpha}")
-    max_steps = int(max_steps)
+    max_steps = check_count(max_steps, "max_steps")
     if max_steps < iterations:
         raise ValueError(f"`max_steps` must be >= iterations ({iterations}), got {max_steps}")
     return iterations, alpha, max_steps

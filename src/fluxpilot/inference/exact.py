@@ -14,6 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from fluxpilot.errors import check_count
+
 __all__ = ["FOOTPRINT_FLOOR", "ExactPosterior", "background_posterior", "crps_exact",
            "exact_posterior", "posterior_grids", "sufficient_statistics", "usable_footprint"]
 
@@ -281,8 +283,7 @@ def exact_posterior(obs_ppm, footprint, *, background_ppm: float, obs_var, prior
     if not (math.isfinite(prior_geometric_sd) and prior_geometric_sd > 1):
         raise ValueError(f"`prior_geometric_sd` must be a finite number > 1, not "
                          f"{prior_geometric_sd!r}")
-    if int(points) < 2:
-        raise ValueError(f"`points` must be at least 2, not {points!r}")
+    points = check_count(points, "points", 2)
     mu0 = math.log(prior_median)
     s0 = math.log(prior_geometric_sd)
     if c.size == 0:
@@ -375,6 +376,7 @@ def posterior_grids(info, score, *, prior_log_mean: float, prior_log_sd: float,
     if np.any((info == 0) & (score != 0)):
         raise ValueError("a `score` without `info`: both are sums over the same footprints "
                          "(k (c - b) / R and k^2 / R), so info = 0 means score = 0")
+    points, coarse = check_count(points, "points", 2), check_count(coarse, "coarse", 2)
     mu0, s0 = float(prior_log_mean), float(prior_log_sd)
     lo = np.full(info.shape, mu0 - 12 * s0)
     hi = np.full(info.shape, mu0 + 12 * s0)

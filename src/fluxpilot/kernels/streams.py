@@ -114,6 +114,19 @@ def check_generator(rng, name: str = "rng") -> None:
                         f"{type(rng).__name__}")
 
 
+def seeded_generator(rng, name: str = "rng") -> np.random.Generator:
+    """``rng`` itself, or ``numpy.random.default_rng(rng)`` for an integer seed; anything else
+    (None, which would draw fresh, unrepeatable entropy; a float; ``random.Random``) is a
+    TypeError naming the argument (numpy's "SeedSequence expects int" had named none)."""
+    if isinstance(rng, np.random.Generator):
+        return rng
+    if isinstance(rng, (int, np.integer)) and not isinstance(rng, (bool, np.bool_)) and rng >= 0:
+        return np.random.default_rng(int(rng))
+    raise TypeError(f"`{name}` must be a numpy.random.Generator or an integer seed >= 0, got "
+                    + ("None (a seed is required: the same seed gives the same numbers)"
+                       if rng is None else f"{type(rng).__name__} {rng!r}"))
+
+
 def draw_seeds(rng: np.random.Generator, n: int) -> np.ndarray:
     """``n`` independent 64-bit stream seeds drawn from ``rng``, shape (n,) uint64."""
     check_generator(rng)

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fluxpilot.config.scenario import Grid, Scenario, Weather
+from fluxpilot.config.scenario import Grid, Scenario, Weather, check_scenario
 from fluxpilot.errors import FluxpilotError
 from fluxpilot.model.grid import cell_centres, grid_cells, off_grid
 from fluxpilot.model.plume import concentration_ppm, flux_to_emission
@@ -149,6 +149,7 @@ def build_footprint(scenario: Scenario) -> Footprint:
     >>> k.values.shape, k.hotspot()
     ((1, 10, 10), (2, 7))
     """
+    check_scenario(scenario)
     if not scenario.paper_world:
         src = scenario.source
         if src.count > 1:
@@ -229,5 +230,6 @@ def concentration_field(scenario: Scenario, flux_mg_m2_s: float,
     >>> round(float(concentration_field(PAPER, 250.0).max()))
     604
     """
+    check_scenario(scenario)
     k = build_footprint(scenario) if footprint is None else footprint
     return k.field(flux_mg_m2_s)

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from fluxpilot.config.scenario import AIR_PRESSURE_PA, AIR_TEMPERATURE_K
 from fluxpilot.model.dispersion import check_stability, sigmas
 
 __all__ = ["GAS_CONSTANT", "concentration_ppm", "flux_to_emission", "gm3_to_ppm", "plume_g_m3"]
@@ -43,10 +44,18 @@ def gm3_to_ppm(concentration_g_m3, *, temperature: float = 298.15, pressure: flo
     >>> round(float(gm3_to_ppm(1.0, temperature=273.15, pressure=1e5)), 1)
     516.0
     """
-    for name, v in (("temperature", temperature), ("pressure", pressure),
-                    ("molar_mass", molar_mass)):
-        if not np.all(np.isfinite(v) & (np.asarray(v) > 0)):
-            raise ValueError(f"`{name}` must be finite and > 0 (K, Pa, g/mol), got {v!r}")
+    if not np.all(np.isfinite(molar_mass) & (np.asarray(molar_mass) > 0)):
+        raise ValueError(f"`molar_mass` must be finite and > 0 (g/mol), got {molar_mass!r}")
+    # a temperature in degrees C or a pressure in hPa had passed (> 0), the ppm 12 times too
+    # low or 100 times too high
+    for name, v, (lo, hi), unit, hint in (
+            ("temperature", temperature, AIR_TEMPERATURE_K, "K", "degrees C? add 273.15"),
+            ("pressure", pressure, AIR_PRESSURE_PA, "Pa", "hPa? multiply by 100")):
+        a = np.asarray(v, dtype=float)
+        if not np.all(np.isfinite(a) & (a >= lo) & (a <= hi)):
+            low = bool(np.any(a < lo))
+            raise ValueError(f"`{name}` must be the air's {name} in {unit}, {lo:g} to {hi:g}, "
+                             f"got {v!r}" + (f" (in {hint})" if low else ""))
     return np.asarray(concentration_g_m3, dtype=float) * (
         GAS_CONSTANT * temperature / pressure / molar_mass * 1e6)
 
@@ -116,7 +125,9 @@ def concentration_ppm(emission_g_s, x, y, z, *, source, wind_speed, wind_directi
         ppm, shaped like the broadcast of the inputs. Receptors at, or upwind of, the source
         (downwind distance <= 0) read the background; the result is never NaN, and inf only
         where the plume's g m^-3 exceed floating point (an emission near 1e300 g/s).
-        Non-finite positions, a temperature, pressure or molar mass <= 0 raise ValueError.
+        Non-finite positions, a receptor or source below ground (``z`` or ``zs`` < 0), a
+        temperature or pressure outside a scenario's range (150-350 K, 10,000-120,000 Pa)
+        or a molar mass <= 0 raise ValueError.
 
     Examples
     --------
@@ -129,7 +140,8 @@ def concentration_ppm(emission_g_s, x, y, z, *, source, wind_speed, wind_directi
     1.92e-05
     """
     cls = check_stability(stability)
-    wind_speed = float(wind_speed)
+    wind_speed, wind_direction = (_number(v, name) for v, name in (
+        (wind_speed, "wind_speed"), (wind_direction, "wind_direction")))
     if not (np.isfinite(wind_speed) and wind_speed > 0):
         raise ValueError(f"`wind_speed` must be a finite number > 0, got {wind_speed!r}")
     if not np.isfinite(wind_direction):
@@ -140,6 +152,9 @@ def concentration_ppm(emission_g_s, x, y, z, *, source, wind_speed, wind_directi
         raise ValueError(f"`source` must be a tuple (xs, ys, zs) in m, got {source!r}") from None
     if not np.isfinite([xs, ys, zs]).all():
         raise ValueError(f"`source` must be finite (m), got {source!r}")
+    if zs < 0:
+        raise ValueError(f"the release height `source[2]` must be >= 0 m (above ground), "
+                         f"got {zs!r}")
     q = np.asarray(emission_g_s, dtype=float)
     if not (np.all(np.isfinite(q)) and np.all(q >= 0)):
         raise ValueError("`emission_g_s` must be finite and >= 0 (g/s)")
@@ -147,11 +162,29 @@ def concentration_ppm(emission_g_s, x, y, z, *, source, wind_speed, wind_directi
     # a NaN position would otherwise fail every comparison and read as background
     if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y)) and np.all(np.isfinite(z))):
         raise ValueError("the receptor position `x`, `y`, `z` must be finite (m)")
-    if not np.all(np.isfinite(background_ppm)):
+    # the reflection term mirrors a receptor below ground, which had read as one above it
+    if np.any(z < 0):
+        raise ValueError(f"the receptor height `z` must be >= 0 m (above ground), got "
+                         f"{float(z.min()):g}")
+    try:
+        background = np.asarray(background_ppm, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"`background_ppm` must be a number (ppm), got {background_ppm!r}") \
+            from None
+    if not np.all(np.isfinite(background)):
         raise ValueError(f"`background_ppm` must be finite, got {background_ppm!r}")
-    c = plume_g_m3(q, x, y, z, xs, ys, zs, wind_speed, float(wind_direction), cls)
-    return background_ppm + gm3_to_ppm(c, temperature=temperature, pressure=pressure,
+    c = plume_g_m3(q, x, y, z, xs, ys, zs, wind_speed, wind_direction, cls)
+    return background + gm3_to_ppm(c, temperature=temperature, pressure=pressure,
                                        molar_mass=molar_mass)
+
+
+def _number(v, name: str) -> float:
+    """``v`` as one float, or a ValueError naming ``name`` (an array of directions had
+    failed with numpy's "truth value of an array is ambiguous")."""
+    try:
+        return float(v)
+    except (TypeError, ValueError):
+        raise ValueError(f"`{name}` must be one number, got {v!r}") from None
 
 
 def flux_to_emission(flux_mg_m2_s, cell_size_m: float):

@@ -10,6 +10,6 @@ waypoint of an ongoing flight) and :mod:`~fluxpilot.survey.missions` (a plan as 
 QGroundControl mission or a KML for Google Earth).
 
 May import: :mod:`fluxpilot.agents`, :mod:`fluxpilot.env`, :mod:`fluxpilot.inference`,
-:mod:`fluxpilot.model`, :mod:`fluxpilot.config`, :mod:`fluxpilot.files`,
-:mod:`fluxpilot.errors`. Not the command line, run folders or plots.
+:mod:`fluxpilot.model`, :mod:`fluxpilot.kernels`, :mod:`fluxpilot.config`,
+:mod:`fluxpilot.files`, :mod:`fluxpilot.errors`. Not the command line, run folders or plots.
 """

@@ -102,9 +102,10 @@ from typing import Iterator
 
 import numpy as np
 
-from fluxpilot.config.scenario import LIGHT_WIND_M_S, Assimilation, Scenario
+from fluxpilot.config.scenario import LIGHT_WIND_M_S, Assimilation, Scenario, check_scenario
 from fluxpilot.errors import FluxpilotError, PrecisionError
 from fluxpilot.inference.esmda import esmda_flight, esmda_sequential, prior_log_ensemble
+from fluxpilot.kernels.streams import seeded_generator
 from fluxpilot.inference.exact import (ExactPosterior, background_posterior, exact_posterior,
                                        sufficient_statistics)
 from fluxpilot.model.plume import gm3_to_ppm
@@ -490,6 +491,15 @@ def _interval(lo: float, hi: float) -> str:
     return f"{lo:.{min(digits, 15)}g} to {hi:.{min(digits, 15)}g}"
 
 
+def _check_observations(obs) -> None:
+    """A TypeError where ``obs`` is not :class:`Observations`: a FlightLog given before
+    :func:`group_readings` had failed with "'FlightLog' object has no attribute
+    'footprints'"."""
+    if not isinstance(obs, Observations):
+        raise TypeError("`obs` must be the Observations of a flight (group_readings(log, "
+                        f"scenario) averages a FlightLog into them), got {type(obs).__name__}")
+
+
 def infer_flux(obs: Observations, scenario: Scenario, *,
                rng: np.random.Generator | int,
                sequential: bool = False) -> Inference:
@@ -535,10 +545,9 @@ def infer_flux(obs: Observations, scenario: Scenario, *,
     >>> res.exact.covers(250.0) and res.enkf.covers(250.0)
     True
     """
-    if rng is None:   # default_rng(None) would draw fresh, unrepeatable entropy
-        raise TypeError("`rng` is required: a numpy Generator or an integer seed")
-    rng = np.random.default_rng(rng)
-    s = scenario
+    rng = seeded_generator(rng)
+    s = check_scenario(scenario)
+    _check_observations(obs)
     n = len(obs)
     if n < 1:
         raise FluxpilotError("no observations to assimilate")
@@ -1108,6 +1117,8 @@ def infer_location(obs: Observations, scenario: Scenario) -> LocationInference:
     from fluxpilot.inference.location import PRIOR_CONFLICT_SDS
     from fluxpilot.inference.marginal import flux_quantiles
 
+    check_scenario(scenario)
+    _check_observations(obs)
     if len(obs) < 1:
         raise FluxpilotError("no observations to assimilate")
     if obs.footprints is None:

@@ -103,7 +103,7 @@ from pathlib import Path
 import numpy as np
 
 from fluxpilot.config.distributions import wrap_degrees
-from fluxpilot.config.scenario import Scenario
+from fluxpilot.config.scenario import Scenario, check_scenario
 from fluxpilot.config.stability import STABILITY_LETTERS
 from fluxpilot.errors import InputFileError
 from fluxpilot.files import write_text
@@ -1627,6 +1627,10 @@ def group_readings(log: FlightLog, scenario: Scenario) -> Observations:
     >>> obs.cell.tolist(), obs.readings.tolist(), [round(float(s), 3) for s in obs.sd_ppm]
     ([[2, 7], [3, 7]], [12, 1], [8.66, 30.0])
     """
+    check_scenario(scenario)
+    if not isinstance(log, FlightLog):
+        raise TypeError(f"`log` must be a FlightLog (read_log(PATH, scenario) reads one), got "
+                        f"{type(log).__name__}")
     if scenario.source.count != 1:
         # the footprints below are one source's (or one candidate's); a second source's
         # plume would be credited to the first

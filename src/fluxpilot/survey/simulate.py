@@ -13,9 +13,10 @@ import math
 
 import numpy as np
 
-from fluxpilot.config.scenario import Scenario
+from fluxpilot.config.scenario import Scenario, check_scenario
 from fluxpilot.errors import FluxpilotError
 from fluxpilot.model import sensing
+from fluxpilot.kernels.streams import seeded_generator
 from fluxpilot.model.footprint import Footprint
 from fluxpilot.model.grid import centre_of, off_grid, whole_indices
 from fluxpilot.survey.logs import MAX_PPM, FlightLog
@@ -139,10 +140,8 @@ def simulate_log(cells, scenario: Scenario, footprint: Footprint | None, *, flux
     >>> len(log), log.time_s[:2].tolist(), float(log.x_m[0]), float(log.z_m[0])
     (24, [0.0, 10.0], 250.0, 10.0)
     """
-    if rng is None:   # default_rng(None) would draw fresh, unrepeatable entropy
-        raise TypeError("`rng` is required: a numpy Generator or an integer seed")
-    rng = np.random.default_rng(rng)
-    s = scenario
+    rng = seeded_generator(rng)
+    s = check_scenario(scenario)
     flux = float(flux)
     if not (math.isfinite(flux) and flux > 0):
         raise FluxpilotError(f"flux = {flux!r} is not allowed: must be a number > 0 "
