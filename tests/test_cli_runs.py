@@ -399,6 +399,65 @@ def test_ctrl_c_leaves_a_resumable_checkpoint(tmp_path):
     assert resumed["resumed_from"] == done == info["resumed_from"]
 
 
+@pytest.mark.parametrize("signum, status, said", [(signal.SIGINT, 130, "interrupted"),
+                                                    (signal.SIGTERM, 143, "terminated")])
+def test_a_stop_while_the_lock_is_awaited_cancels_a_forced_training(
+        run_dir, tmp_path, monkeypatch, capsys, signum, status, said):
+    # a Ctrl-C while `train --force` waited for its folder's lock (another run held it) had
+    # still had the finished run removed and a 0-episode checkpoint written in its place
+    import contextlib
+    import os
+    import shutil
+
+    from fluxpilot.experiments.runs import RunFolder
+
+    out = tmp_path / "kl"
+    shutil.copytree(run_dir, out)
+    before = {f.name: f.read_bytes() for f in out.iterdir()}
+    lock = RunFolder.lock
+
+    @contextlib.contextmanager
+    def awaited(self):
+        os.kill(os.getpid(), signum)          # arrives while the lock is awaited
+        with lock(self) as held:
+            yield held
+
+    monkeypatch.setattr(RunFolder, "lock", awaited)
+    assert main(["train", "--reward", "kl", "--out", str(out), "--force", *SMALL]) == status
+    assert f"fluxpilot train: {said} before it changed anything" in capsys.readouterr().err
+    assert {f.name: f.read_bytes() for f in out.iterdir()} == before
+
+
+@pytest.mark.parametrize("study", ["paper", "survey"])
+def test_a_stop_before_a_forced_study_begins_keeps_the_old_one(tmp_path, monkeypatch, capsys,
+                                                               study):
+    # the same for `reproduce --force`: the old trainings had been cleared for a stop
+    import contextlib
+    import importlib
+    import os
+
+    module = importlib.import_module("fluxpilot.experiments."
+                                     + ("vanhove2023" if study == "paper" else "survey_study"))
+    out = tmp_path / "study"
+    (out / "runs" / "rl-crps").mkdir(parents=True)
+    (out / "report.md").write_text("an old study\n")
+    (out / "runs" / "rl-crps" / "run.json").write_text("{}")
+    lock = module.folder_lock
+
+    @contextlib.contextmanager
+    def awaited(path):
+        os.kill(os.getpid(), signal.SIGINT)
+        with lock(path) as held:
+            yield held
+
+    monkeypatch.setattr(module, "folder_lock", awaited)
+    assert main(["reproduce", "--study", study, "--quick", "--out", str(out), "--force",
+                 "--quiet"]) == 130
+    assert "interrupted before it changed anything" in capsys.readouterr().err
+    assert (out / "report.md").read_text() == "an old study\n"
+    assert (out / "runs" / "rl-crps" / "run.json").read_text() == "{}"
+
+
 def test_reproduce_quick_writes_every_promised_file(tmp_path):
     out = tmp_path / "rep"
     r = subprocess.run([sys.executable, "-m", "fluxpilot", "reproduce", "--quick", "--out",

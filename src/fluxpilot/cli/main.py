@@ -619,6 +619,7 @@ def cmd_train(args) -> int:
     command_line = args._command_line
     # SIGINT/SIGTERM from here on only ask the training to stop after its current batch
     with stop_on_signals(StopRequest()) as stop, folder.lock():
+        stop.cancel_if_set()     # a stop while the lock was awaited: --force removes nothing
         start = open_training(folder, scenario=scenario, config=config, resume=args.resume,
                               force=args.force, merge=lambda base: _train_config(args, base))
         if start.note:
@@ -1375,7 +1376,9 @@ def _main(argv: list[str] | None, interrupted: StopRequest) -> int:
         return 2
     except KeyboardInterrupt as exc:
         term = isinstance(exc, Terminated)
-        print(f"fluxpilot {command}: {'terminated' if term else 'interrupted'}", file=sys.stderr)
+        when = f" {exc.args[0]}" if exc.args and isinstance(exc.args[0], str) else ""
+        print(f"fluxpilot {command}: {'terminated' if term else 'interrupted'}{when}",
+              file=sys.stderr)
         return 143 if term else 130
     except BrokenPipeError:  # e.g. piped into `head`: stop quietly, also at exit's flush
         _to_devnull(sys.stdout)

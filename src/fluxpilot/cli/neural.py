@@ -177,6 +177,7 @@ def cmd_train_neural(args) -> int:
     folder = RunFolder(args.out)
     command_line = args._command_line
     with stop_on_signals(StopRequest()) as stop, folder.lock():
+        stop.cancel_if_set()     # a stop while the lock was awaited: --force removes nothing
         start = open_neural_training(folder, agent, scenario=scenario, config=config,
                                      resume=args.resume, force=args.force,
                                      episodes=args.episodes if args.resume else None)

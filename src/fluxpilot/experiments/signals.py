@@ -58,6 +58,15 @@ class StopRequest:
         if self.signum is None:
             self.signum = int(signum)
 
+    def cancel_if_set(self) -> None:
+        """Raise ``KeyboardInterrupt`` (:class:`Terminated` for SIGTERM) where a stop has
+        come before the work began, so that the command ends before it changes anything: a
+        Ctrl-C while ``train --force`` waited for its folder's lock had still had the
+        finished run there removed, and an empty checkpoint written in its place."""
+        if self.signum is not None:
+            exc = Terminated if self.signum == signal.SIGTERM else KeyboardInterrupt
+            raise exc("before it changed anything")
+
 
 @contextlib.contextmanager
 def stop_on_signals(request: StopRequest | None = None,
