@@ -1521,6 +1521,28 @@ def test_plugins_of_names_a_cells_registered_policy_reward_and_teacher():
                     ("grid", None): []}
 
 
+@pytest.mark.parametrize("force", [False, True])
+def test_a_stopped_sweep_says_how_to_continue_it(tiny, tmp_path, monkeypatch, capsys, force):
+    # after --force, "rerun the same command to continue" had computed every cell again
+    import fluxpilot.experiments.sweep as sweeps
+
+    out = tmp_path / "o"
+    out.mkdir()
+    (out / "results.csv").write_text("cell,status\n")
+
+    def stopped(*args, **kwargs):
+        raise sweeps.SweepInterrupted("SIGINT", 130)
+
+    monkeypatch.setattr(sweeps, "run_sweep", stopped)
+    assert _sweep(tiny, "--out", out, "--jobs", "1", *(["--force"] if force else [])) == 130
+    err = capsys.readouterr().err
+    assert f"stopped by SIGINT; the cells done so far are in {out}" in err
+    assert ("rerun it without --force to continue (that keeps every done cell, those of "
+            "before this run among them), or with --force to compute every cell again"
+            in err) == force
+    assert ("rerun the same command to continue" in err) != force
+
+
 def test_a_tail_warning_names_the_command_that_referees_the_cell(tmp_path, capsys):
     # the evaluation's "(evaluate --exact)" had reached the sweep's warning, a flag the sweep
     # has not: it names the evaluate command of the cell's own folder instead, which runs

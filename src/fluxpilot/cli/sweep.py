@@ -160,9 +160,14 @@ def cmd_sweep(args) -> int:
         why = f"stopped by {exc.signal_name}" if hasattr(exc, "signal_name") else "interrupted"
         # before the folder's table (while connecting to a scheduler) no cell is done: the
         # message had pointed at a folder that did not exist
+        # after --force the same command would compute again the cells this run did: the
+        # plain one continues, and keeps the cells of before that it had not reached yet
+        again = ("rerun it without --force to continue (that keeps every done cell, those "
+                 "of before this run among them), or with --force to compute every cell "
+                 "again" if args.force else "rerun the same command to continue")
         print(f"fluxpilot sweep: {why}; " + (
-            f"the cells done so far are in {out} (see {out}/results.csv); rerun the same "
-            "command to continue" if (out / "results.csv").is_file() else
+            f"the cells done so far are in {out} (see {out}/results.csv); {again}"
+            if (out / "results.csv").is_file() else
             "no cell was done; rerun the same command to start"), file=sys.stderr)
         return getattr(exc, "exit_status", 130)
     print(f"sweep {sweep.name}: {len(sweep)} cells: {len(report.done_before)} done before, "
