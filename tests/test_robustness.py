@@ -1211,6 +1211,39 @@ def test_the_progress_bar_fits_the_terminal_and_is_plain_on_a_dumb_one(monkeypat
     assert stream.getvalue().endswith("\n")
 
 
+def test_the_progress_bar_measures_the_terminal_it_draws_on(monkeypatch):
+    # shutil measures stdout's terminal: with stdout redirected (--json > out.json), a bar
+    # on a 40-column terminal's stderr had been drawn 80 wide, and every redraw wrapped
+    import fcntl
+    import pty
+    import struct
+    import termios
+
+    from fluxpilot.experiments.progress import Progress
+
+    monkeypatch.delenv("COLUMNS", raising=False)
+    monkeypatch.setenv("TERM", "xterm")
+    leader, follower = pty.openpty()
+    try:
+        fcntl.ioctl(follower, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 40, 0, 0))
+        with open(follower, "w", closefd=False) as tty:
+            bar = Progress(1_500_000, desc="train entropy", unit="ep", stream=tty)
+            bar.update(750_000, eps="0.316", reward="-12.3456")
+            bar.close()
+        text = os.read(leader, 4096).decode()
+    finally:
+        os.close(leader)
+        os.close(follower)
+    line = text.split("\r")[1].split("\x1b[K")[0]
+    assert 10 < len(line) < 40, line
+    from fluxpilot.experiments.progress import terminal_columns
+
+    monkeypatch.setenv("COLUMNS", "55")                 # where set, as shutil reads it
+    assert terminal_columns(io.StringIO()) == 55
+    monkeypatch.delenv("COLUMNS")
+    assert terminal_columns(io.StringIO(), 100) >= 1   # no descriptor: shutil's fallback
+
+
 def test_a_slow_progress_shows_its_rate_in_two_digits(monkeypatch):
     from fluxpilot.experiments import progress
 

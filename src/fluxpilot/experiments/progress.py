@@ -10,7 +10,7 @@ import time
 from typing import TextIO
 
 __all__ = ["FIRST_BATCH_NOTE", "Progress", "ReportingPolicy", "format_duration", "format_rate",
-           "timings_line"]
+           "terminal_columns", "timings_line"]
 
 FIRST_BATCH_NOTE = ("the first batch is still running (on a first run after an install, the "
                     "numerical kernels compile in it: a minute or two)")
@@ -19,6 +19,24 @@ FIRST_BATCH_NOTE = ("the first batch is still running (on a first run after an i
 WAITING_NOTE_S = 5.0
 """Seconds (or the bar's ``delay``, where longer) after which a bar given ``waiting`` says so
 if no unit of work has been reported yet."""
+
+
+def terminal_columns(stream: TextIO, fallback: int = 80) -> int:
+    """The width of the terminal ``stream`` draws on: ``COLUMNS`` where set (as
+    ``shutil.get_terminal_size`` reads it), else the stream's own terminal's, else
+    ``fallback``. The bar is drawn on stderr, and ``shutil`` measures stdout's: with stdout
+    redirected (``--json > out.json``) it had been 80 columns on a 40-column terminal, and
+    every redraw wrapped."""
+    try:
+        columns = int(os.environ.get("COLUMNS", ""))
+    except ValueError:
+        columns = 0
+    if columns > 0:
+        return columns
+    try:
+        return os.get_terminal_size(stream.fileno()).columns
+    except (AttributeError, OSError, ValueError):   # no descriptor (StringIO), not a terminal
+        return shutil.get_terminal_size((fallback, 24)).columns
 
 
 def format_duration(seconds: float) -> str:
@@ -64,7 +82,7 @@ class Progress:
     """Report progress of ``total`` units of work on ``stream`` (stderr by default).
 
     On a terminal, a bar redrawn at most every 0.2 s with count, rate and ETA, never wider
-    than the terminal (``shutil.get_terminal_size``: the bar shrinks, then the extra fields
+    than the terminal (:func:`terminal_columns`: the bar shrinks, then the extra fields
     go, so that a narrow window never wraps it into a cascade); off a terminal (CI, logs) or
     on one with ``TERM=dumb`` (no cursor control), one plain line every ``interval`` seconds
     and at the end. Extra fields (epsilon, mean
@@ -144,7 +162,7 @@ class Progress:
         """The bar's line in at most the terminal's width - 1 columns: the bar shrinks (to 8)
         or goes first; then the count (the percentage says as much), then the extra fields,
         then the timing, then the count."""
-        columns = shutil.get_terminal_size((80, 24)).columns - 1
+        columns = terminal_columns(self.stream) - 1
         tails = (f" {pct:5.1f}% {counts}  {timing}{extra}", f" {pct:5.1f}%  {timing}{extra}",
                  f" {pct:5.1f}% {counts}  {timing}", f" {pct:5.1f}% {counts}", f" {pct:5.1f}%")
         if not extra:

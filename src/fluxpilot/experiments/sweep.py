@@ -108,7 +108,7 @@ from fluxpilot.experiments.engines import (Completed, DaskEngine, LocalEngine, W
 from fluxpilot.experiments.budget import evaluation_batch, require_policy_memory
 from fluxpilot.experiments.evaluation import EvaluationResult, evaluate
 from fluxpilot.experiments.neural import check_neural_config
-from fluxpilot.experiments.progress import format_duration, format_rate
+from fluxpilot.experiments.progress import format_duration, format_rate, terminal_columns
 from fluxpilot.experiments.runs import Run, RunFolder, load_run, run_training, utc_now, versions
 from fluxpilot.experiments.signals import stop_on_signals
 from fluxpilot.files import (OutputExistsError, begins_with, finite_json, folder_lock,
@@ -1324,7 +1324,7 @@ class _Progress:
                 f"ETA {format_duration(eta) if left else '0:00'}"
                 + ("" if workers else "; no workers: waiting for the cluster to start some"))
         if self.tty:
-            width = shutil.get_terminal_size((100, 24)).columns
+            width = terminal_columns(self.stream, 100)
             self.stream.write("\r" + line[:max(width - 1, 20)] + "\x1b[K")
             self._open = True
         else:
