@@ -765,6 +765,33 @@ def test_plan_geojson_to_a_file_with_force(tmp_path, run_dir):
     assert (props["rotation_deg"], props["origin_lat_deg"]) == (30.0, 59.94)
 
 
+@pytest.mark.parametrize("command", ["plan", "simulate"])
+def test_a_signal_after_the_file_is_written_leaves_a_success(tmp_path, monkeypatch, command):
+    # a SIGINT in the summary after the file was complete had exited 130, and a script's
+    # rerun was then refused by the file it had written
+    import signal
+
+    import fluxpilot.files
+    import fluxpilot.survey.logs
+
+    module, name = ((fluxpilot.files, "write_text") if command == "plan"
+                    else (fluxpilot.survey.logs, "write_log"))
+    write = getattr(module, name)
+
+    def written(*args, **kwargs):
+        write(*args, **kwargs)
+        os.kill(os.getpid(), signal.SIGINT)
+
+    monkeypatch.setattr(module, name, written)
+    out = tmp_path / "out.csv"
+    argv = (["plan", "tomax", "--start", "upwind", "--out", out] if command == "plan" else
+            ["simulate", "tomax", "--start", "upwind", "--flux", "250", "--out", out])
+    code, said, err = _run(argv)
+    assert code == 0, err
+    assert f"fluxpilot {command}: SIGINT arrived after {out} was written; it is complete" in err
+    assert f"-> {out}" in said and out.is_file()
+
+
 @pytest.mark.parametrize("name, fmt, head", [
     ("p.kml", None, "<?xml"), ("p.plan", None, "{"), ("p.json", None, "{"),
     ("p.txt", None, "waypoint,"), ("p.dat", "geojson", "{"), ("P.CSV", None, "waypoint,"),

@@ -91,6 +91,19 @@ def warn(args, message: str) -> None:
     print(f"fluxpilot {args.command}: warning: {text}", file=sys.stderr)
 
 
+@contextlib.contextmanager
+def finishing(args, out: str):
+    """Write ``out`` and print the summary inside: a SIGINT or SIGTERM is only recorded, and
+    said to have come after ``out`` was written (exit 0), as a training's is. One in the
+    summary after the file was complete had exited 130, and a script's rerun was then
+    refused by the file it had written."""
+    with stop_on_signals(StopRequest()) as late:
+        yield
+    if late:
+        print(f"fluxpilot {args.command}: {late.name} arrived after {out} was written; it is "
+              "complete", file=sys.stderr)
+
+
 def warnings_said(args) -> list[str]:
     """Every warning the command has printed, for its ``--json``: Python warnings caught so
     far (a library's, a registered reward's) are printed first, not only at the end, where

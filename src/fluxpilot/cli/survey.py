@@ -200,9 +200,8 @@ def _read_log(args, s):
 # -- simulate ------------------------------------------------------------------------------
 
 def cmd_simulate(args) -> int:
-    from fluxpilot.cli.main import (_world_json, check_not_an_input, evaluation_draws,
-                                    named_start, print_json, resolve_policy_arg, start_name,
-                                    start_words, warn, warnings_said, world_words,
+    from fluxpilot.cli.main import (check_not_an_input, evaluation_draws, finishing,
+                                    named_start, resolve_policy_arg, warn, world_words,
                                     write_stdout)
     from fluxpilot.env.dynamics import SamplingDynamics
     from fluxpilot.errors import FluxpilotError
@@ -258,8 +257,17 @@ def cmd_simulate(args) -> int:
     decimals = ppm_decimals(s.sensor.noise_sd_ppm)
     if to_stdout:
         write_stdout(format_log(log, decimals))
-    else:
+        return _simulated(args, s, policy, start, cells, log, flight, to_stdout)
+    with finishing(args, args.out):
         write_log(args.out, log, force=args.force, decimals=decimals)
+        return _simulated(args, s, policy, start, cells, log, flight, to_stdout)
+
+
+def _simulated(args, s, policy, start, cells, log, flight, to_stdout: bool) -> int:
+    """``simulate``'s summary of the log it wrote."""
+    from fluxpilot.cli.main import (_world_json, print_json, start_name, start_words,
+                                    warnings_said)
+
     sensor = s.sensor
     where = start_words(args.start, start, cells[0])
     summary = (f"simulated {policy.name} from {where} over scenario {s.name} at a "
@@ -493,10 +501,9 @@ def _infer_location(args, s, obs) -> int:
 
 def cmd_plan(args) -> int:
     from fluxpilot.cli.main import (_warn_off_plume, _world_json, check_not_an_input,
-                                    drawn_world, named_start, policy_flight, print_json,
+                                    drawn_world, finishing, named_start, policy_flight,
                                     readings_note, resolve_policy_arg, start_name,
-                                    start_words, warn, warnings_said, world_words,
-                                    write_stdout)
+                                    start_words, warn, world_words, write_stdout)
     from fluxpilot.errors import FluxpilotError, ScenarioError
     from fluxpilot.files import check_writable, write_text
     from fluxpilot.survey.missions import plan_kml, plan_qgc
@@ -599,7 +606,16 @@ def cmd_plan(args) -> int:
             if line:
                 print(line, file=sys.stderr)     # stdout holds the plan itself
         return 0
-    write_text(args.out, text, force=args.force)
+    with finishing(args, args.out):
+        write_text(args.out, text, force=args.force)
+        return _planned(args, s, policy, start, cells, plan, world, flight, where, note,
+                        turned)
+
+
+def _planned(args, s, policy, start, cells, plan, world, flight, where, note, turned) -> int:
+    """``plan``'s summary of the plan it wrote to ``--out``."""
+    from fluxpilot.cli.main import _world_json, print_json, start_name, warnings_said
+
     total = plan.duration_s
     if args.json:
         print_json({"out": args.out, "format": args.format, "policy": policy.name,
