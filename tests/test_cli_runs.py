@@ -458,6 +458,22 @@ def test_a_stop_before_a_forced_study_begins_keeps_the_old_one(tmp_path, monkeyp
     assert (out / "runs" / "rl-crps" / "run.json").read_text() == "{}"
 
 
+def test_a_folder_of_other_files_is_not_called_a_reproduction(tmp_path, capsys):
+    # "pass --force to overwrite the reproduction in it": there was none, and --force keeps
+    # the user's files
+    out = tmp_path / "mine"
+    out.mkdir()
+    (out / "notes.txt").write_text("mine\n")
+    assert main(["reproduce", "--quick", "--out", str(out), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert (f"{out}: folder holds files that are not a reproduction's (notes.txt): give "
+            "another --out, or pass --force to write the reproduction beside them (they are "
+            "kept)") in err
+    (out / "report.md").write_text("old\n")
+    assert main(["reproduce", "--quick", "--out", str(out), "--quiet"]) == 2
+    assert "pass --force to overwrite the reproduction in it" in capsys.readouterr().err
+
+
 def test_reproduce_quick_writes_every_promised_file(tmp_path):
     out = tmp_path / "rep"
     r = subprocess.run([sys.executable, "-m", "fluxpilot", "reproduce", "--quick", "--out",

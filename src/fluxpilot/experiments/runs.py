@@ -165,9 +165,16 @@ def prepare_report_folder(out: Path, force: bool, ours: frozenset[str], what: st
                     folder.prepare(force=True)
     elif names:
         foreign = [n for n in names if n not in ours and not n.startswith(".")]
-        if "report.md" in names or foreign:
+        if "report.md" in names:
             raise OutputExistsError(f"{out}: folder exists and is not empty; pass --force to "
                                     f"overwrite the {what} in it")
+        if foreign:
+            # no study is there to overwrite, and --force keeps such files: say both
+            shown = ", ".join(foreign[:3]) + (f" and {len(foreign) - 3} more"
+                                              if len(foreign) > 3 else "")
+            raise OutputExistsError(f"{out}: folder holds files that are not a {what}'s "
+                                    f"({shown}): give another --out, or pass --force to "
+                                    f"write the {what} beside them (they are kept)")
         kept = [n for n in names if n in ours and n != "runs"]
         if "runs" not in names and kept:
             why = f"{', '.join(kept)} without the runs/ folder of its trainings"
