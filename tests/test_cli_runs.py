@@ -338,6 +338,18 @@ def test_a_runs_own_scenario_gives_its_warnings_at_training_only(tmp_path, capsy
         assert "sum to 0.04" not in capsys.readouterr().err
 
 
+def test_evaluate_flights_have_one_ceiling_on_the_command_line_and_in_files(tmp_path, capsys):
+    # --flights 20,000,000 had run (an ETA of 26 min) where evaluation.flights = 2e7 in a
+    # file was refused, its bound printed as 1e+07
+    assert main(["evaluate", "tomax", "--start", "upwind", "--flights", "20,000,000"]) == 2
+    assert ("--flights 20,000,000 is more than the 10,000,000 flights an evaluation flies"
+            in capsys.readouterr().err)
+    f = tmp_path / "many.toml"
+    f.write_text("[evaluation]\nflights = 20000000\n")
+    assert main(["evaluate", "tomax", "--start", "upwind", "--scenario", str(f)]) == 2
+    assert "must be an integer >= 1 and <= 10,000,000" in capsys.readouterr().err
+
+
 def test_evaluate_text(capsys):
     assert main(["evaluate", "grid", "--start", "upwind", "--flights", "300", "--seed", "1"]) == 0
     out = capsys.readouterr().out

@@ -57,13 +57,25 @@ class Range:
     def describe(self) -> str:
         parts = []
         if self.lo is not None:
-            parts.append(f"{'>' if self.lo_open else '>='} {self.lo:g}")
+            parts.append(f"{'>' if self.lo_open else '>='} {_bound(self.lo)}")
         if self.hi is not None:
-            parts.append(f"{'<' if self.hi_open else '<='} {self.hi:g}")
+            parts.append(f"{'<' if self.hi_open else '<='} {_bound(self.hi)}")
         what = "an integer" if self.integer else "a number"
         return (f"must be {what} " + " and ".join(parts) if parts else f"must be {what}") + (
             f" ({self.unit}{'; ' + self.note if self.note else ''})" if self.unit
             else f" ({self.note})" if self.note else "")
+
+
+def _bound(v: float) -> str:
+    """A range's end as a refusal writes it: ``:g``, but a whole number of a million and
+    more in full (``10,000,000``, not ``1e+07``: a count's ceiling read as a float).
+
+    >>> _bound(150.0), _bound(0.1), _bound(10_000_000), _bound(1e300)
+    ('150', '0.1', '10,000,000', '1e+300')
+    """
+    if 1e6 <= abs(v) < 1e16 and float(v).is_integer():
+        return f"{int(v):,}"
+    return f"{v:g}"
 
 
 def check_number(key: str, value, rule: Range):
