@@ -574,8 +574,8 @@ def test_counts_that_cannot_fit_in_memory_are_refused_up_front(tmp_path):
     _one_line_refusal(code, err)
     assert "would need about 14.6 TiB" in err and not (tmp_path / "r").exists()
     code, _, err = _run(["evaluate", "grid", "--start", "upwind", "--flights", str(10**19)])
-    _one_line_refusal(code, err)
-    assert "would need about" in err
+    _one_line_refusal(code, err)        # (an evaluation steps its flights in batches)
+    assert "is more than the 10,000,000 flights an evaluation flies" in err
     big = tmp_path / "big.toml"
     big.write_text("[grid]\nnx = 1000\nny = 1000\n[source]\nx_m = 150.0\ny_m = 850.0\n"
                    "[flight]\nobservations = 10000\n")
