@@ -195,7 +195,9 @@ def test_closed_loop_gives_the_numbers_of_the_open_loop_release(spec, start):
     dyn = SamplingDynamics(r.scenario, reward=None, footprint=r.footprint)
     res = evaluate(r.policy, dyn, r.scenario.starts[start], flights=300,
                    rng=np.random.default_rng(5))
-    assert float(res.final_crps.mean()) == V010[(spec, start)]
+    # to the last ulps: numpy's and numba's vectorised sums differ in the last bit between
+    # CPUs (an AMD EPYC without AVX-512 gave 53.32426067734226 for the release's ...225)
+    assert float(res.final_crps.mean()) == pytest.approx(V010[(spec, start)], rel=1e-14, abs=0)
     assert res.path is not None and len(res.path) == 16
 
 

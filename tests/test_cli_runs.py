@@ -465,9 +465,25 @@ def test_a_stop_before_a_forced_study_begins_keeps_the_old_one(tmp_path, monkeyp
     monkeypatch.setattr(module, "folder_lock", awaited)
     assert main(["reproduce", "--study", study, "--quick", "--out", str(out), "--force",
                  "--quiet"]) == 130
-    assert "interrupted before it changed anything" in capsys.readouterr().err
+    assert (f"fluxpilot reproduce: stopped by SIGINT before it changed anything: {out} is as "
+            "it was") in capsys.readouterr().err
     assert (out / "report.md").read_text() == "an old study\n"
     assert (out / "runs" / "rl-crps" / "run.json").read_text() == "{}"
+
+
+def test_a_study_whose_stop_came_before_it_raises_its_own_stop(tmp_path):
+    # from Python the study's own exception, as its docstring promises (a bare
+    # KeyboardInterrupt had come out)
+    from fluxpilot.experiments.signals import StopRequest
+    from fluxpilot.experiments.survey_study import StudyStopped, run_study
+    from fluxpilot.experiments.vanhove2023 import ReproductionStopped, reproduce
+
+    for study, stopped in ((reproduce, ReproductionStopped), (run_study, StudyStopped)):
+        stop = StopRequest()
+        stop.set(signal.SIGTERM)
+        with pytest.raises(stopped, match="stopped during start") as info:
+            study(tmp_path / study.__name__, force=True, stop=stop, show_progress=False)
+        assert info.value.stage == "start"
 
 
 def test_a_folder_of_other_files_is_not_called_a_reproduction(tmp_path, capsys):
@@ -481,6 +497,13 @@ def test_a_folder_of_other_files_is_not_called_a_reproduction(tmp_path, capsys):
     assert (f"{out}: folder holds files that are not a reproduction's (notes.txt): give "
             "another --out, or pass --force to write the reproduction beside them (they are "
             "kept)") in err
+    # the files --force would overwrite beside them are named too
+    (out / "table.csv").write_text("my,own,table\n")
+    (out / "scenario.toml").write_text("name = 'mine'\n")
+    (out / "runs").mkdir()
+    assert main(["reproduce", "--quick", "--out", str(out), "--quiet"]) == 2
+    assert ("(they are kept; scenario.toml and table.csv are overwritten; the reproduction's "
+            "trainings in runs/ start over)") in capsys.readouterr().err
     (out / "report.md").write_text("old\n")
     assert main(["reproduce", "--quick", "--out", str(out), "--quiet"]) == 2
     assert "pass --force to overwrite the reproduction in it" in capsys.readouterr().err

@@ -765,31 +765,36 @@ def test_plan_geojson_to_a_file_with_force(tmp_path, run_dir):
     assert (props["rotation_deg"], props["origin_lat_deg"]) == (30.0, 59.94)
 
 
-@pytest.mark.parametrize("command", ["plan", "simulate"])
-def test_a_signal_after_the_file_is_written_leaves_a_success(tmp_path, monkeypatch, command):
+@pytest.mark.parametrize("command, to", [("plan", "file"), ("simulate", "file"),
+                                         ("simulate", "stdout")])
+def test_a_signal_after_the_output_is_written_leaves_a_success(tmp_path, monkeypatch,
+                                                                 command, to):
     # a SIGINT in the summary after the file was complete had exited 130, and a script's
     # rerun was then refused by the file it had written
     import signal
 
-    import fluxpilot.files
-    import fluxpilot.survey.logs
+    import fluxpilot.cli.survey as cli
 
-    module, name = ((fluxpilot.files, "write_text") if command == "plan"
-                    else (fluxpilot.survey.logs, "write_log"))
-    write = getattr(module, name)
+    name = "_planned" if command == "plan" else "_simulated"
+    summary = getattr(cli, name)
 
-    def written(*args, **kwargs):
-        write(*args, **kwargs)
-        os.kill(os.getpid(), signal.SIGINT)
+    def interrupted(*args, **kwargs):
+        os.kill(os.getpid(), signal.SIGINT)        # as the summary begins
+        return summary(*args, **kwargs)
 
-    monkeypatch.setattr(module, name, written)
+    monkeypatch.setattr(cli, name, interrupted)
     out = tmp_path / "out.csv"
-    argv = (["plan", "tomax", "--start", "upwind", "--out", out] if command == "plan" else
-            ["simulate", "tomax", "--start", "upwind", "--flux", "250", "--out", out])
+    target = "-" if to == "stdout" else out
+    argv = (["plan", "tomax", "--start", "upwind", "--out", target] if command == "plan" else
+            ["simulate", "tomax", "--start", "upwind", "--flux", "250", "--out", target])
     code, said, err = _run(argv)
     assert code == 0, err
-    assert f"fluxpilot {command}: SIGINT arrived after {out} was written; it is complete" in err
-    assert f"-> {out}" in said and out.is_file()
+    what = "the log on standard output" if to == "stdout" else str(out)
+    assert f"fluxpilot {command}: SIGINT arrived after {what} was written; it is complete" in err
+    if to == "file":
+        assert f"-> {out}" in said and out.is_file()
+    else:
+        assert said.startswith("x_m,y_m,z_m,time,co2_ppm\n") and len(said.splitlines()) == 193
 
 
 @pytest.mark.parametrize("name, fmt, head", [

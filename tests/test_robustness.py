@@ -1844,7 +1844,9 @@ def test_inference_and_simulation_need_a_generator_or_a_seed():
         with pytest.raises(TypeError, match="`rng` must be a numpy.random.Generator or an"):
             simulate_log([(2, 7)] * 3, PAPER, k, flux=250.0, rng=bad)
     assert (infer_flux(obs, PAPER, rng=np.int64(2)).enkf.median
-            == infer_flux(obs, PAPER, rng=np.random.default_rng(2)).enkf.median)
+            == infer_flux(obs, PAPER, rng=np.random.default_rng(2)).enkf.median
+            == infer_flux(obs, PAPER, rng=np.random.SeedSequence(2)).enkf.median
+            == infer_flux(obs, PAPER, rng=np.random.PCG64(2)).enkf.median)
     assert infer_flux(obs, PAPER, rng=2).enkf.median == infer_flux(obs, PAPER, rng=2).enkf.median
 
 

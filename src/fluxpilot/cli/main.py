@@ -93,10 +93,11 @@ def warn(args, message: str) -> None:
 
 @contextlib.contextmanager
 def finishing(args, out: str):
-    """Write ``out`` and print the summary inside: a SIGINT or SIGTERM is only recorded, and
-    said to have come after ``out`` was written (exit 0), as a training's is. One in the
-    summary after the file was complete had exited 130, and a script's rerun was then
-    refused by the file it had written."""
+    """Print the summary of the output ``out`` written inside: a SIGINT or SIGTERM is only
+    recorded, and said to have come after ``out`` was written (exit 0), as a training's is.
+    One in the summary after the file was complete had exited 130, and a script's rerun was
+    then refused by the file it had written. (One in the write itself still stops it: the
+    atomic write leaves no file.)"""
     with stop_on_signals(StopRequest()) as late:
         yield
     if late:
@@ -893,6 +894,10 @@ def cmd_evaluate(args) -> int:
 
 def report_stopped(stop, what: str, out, force: bool = False) -> int:
     """A study stopped before its report: say so and how to continue; the exit status."""
+    if what == "during start":      # before the folder was touched
+        print(f"fluxpilot reproduce: {'stopped by ' + stop.name if stop else 'interrupted'} "
+              f"before it changed anything: {out} is as it was", file=sys.stderr)
+        return stop.exit_status or 130
     again = "it again without --force" if force else "the same command again"
     print(f"fluxpilot reproduce: {'stopped by ' + stop.name if stop else 'interrupted'} "
           f"{what}; no report was written. Run {again} to continue: the "

@@ -255,11 +255,12 @@ def cmd_simulate(args) -> int:
         print(("the flight drew " if evaluation_draws(s) else "every flight's world: ")
               + world_words(s, flight), file=sys.stderr)
     decimals = ppm_decimals(s.sensor.noise_sd_ppm)
+    # a signal in the write stops it (no file); one after it is said, and the log stands
     if to_stdout:
         write_stdout(format_log(log, decimals))
-        return _simulated(args, s, policy, start, cells, log, flight, to_stdout)
-    with finishing(args, args.out):
+    else:
         write_log(args.out, log, force=args.force, decimals=decimals)
+    with finishing(args, "the log on standard output" if to_stdout else args.out):
         return _simulated(args, s, policy, start, cells, log, flight, to_stdout)
 
 
@@ -602,12 +603,13 @@ def cmd_plan(args) -> int:
         # does not apply had gone without a word where the plan went to standard output
         moved = (None if tuple(int(v) for v in cells[0]) == tuple(int(v) for v in start)
                  else f"flight plan of {args.policy} from {where}")
-        for line in (moved, note, turned):
-            if line:
-                print(line, file=sys.stderr)     # stdout holds the plan itself
+        with finishing(args, "the plan on standard output"):
+            for line in (moved, note, turned):
+                if line:
+                    print(line, file=sys.stderr)     # stdout holds the plan itself
         return 0
+    write_text(args.out, text, force=args.force)
     with finishing(args, args.out):
-        write_text(args.out, text, force=args.force)
         return _planned(args, s, policy, start, cells, plan, world, flight, where, note,
                         turned)
 

@@ -169,12 +169,18 @@ def prepare_report_folder(out: Path, force: bool, ours: frozenset[str], what: st
             raise OutputExistsError(f"{out}: folder exists and is not empty; pass --force to "
                                     f"overwrite the {what} in it")
         if foreign:
-            # no study is there to overwrite, and --force keeps such files: say both
+            # --force keeps such files, and overwrites those of the study's names beside
+            # them: say both
             shown = ", ".join(foreign[:3]) + (f" and {len(foreign) - 3} more"
                                               if len(foreign) > 3 else "")
+            named = [n for n in names if n in ours and n != "runs"]
+            lost = ([f"{' and '.join(named)} {'are' if len(named) > 1 else 'is'} overwritten"]
+                    if named else []) + (
+                [f"the {what}'s trainings in runs/ start over"] if "runs" in names else [])
             raise OutputExistsError(f"{out}: folder holds files that are not a {what}'s "
                                     f"({shown}): give another --out, or pass --force to "
-                                    f"write the {what} beside them (they are kept)")
+                                    f"write the {what} beside them (they are kept"
+                                    + "".join(f"; {x}" for x in lost) + ")")
         kept = [n for n in names if n in ours and n != "runs"]
         if "runs" not in names and kept:
             why = f"{', '.join(kept)} without the runs/ folder of its trainings"

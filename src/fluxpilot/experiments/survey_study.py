@@ -193,7 +193,8 @@ def run_study(out, *, settings: StudySettings | None = None, force: bool = False
     settings = settings or StudySettings()
     out = Path(out)
     with stop_on_signals(stop) as stop, folder_lock(out):
-        stop.cancel_if_set()     # before --force removes the old study's files
+        if stop:     # it came while the lock was awaited: --force has removed nothing yet
+            raise StudyStopped("start")
         note = prepare_report_folder(out, force, _OURS, "study",
                                      trainings=[t[0] for t in _trainings(settings, scenario)],
                                      expected={"scenario.toml": scenario_to_toml(scenario)})

@@ -175,7 +175,8 @@ def reproduce(out, *, settings: ReproduceSettings | None = None, force: bool = F
     settings = settings or ReproduceSettings()
     out = Path(out)
     with stop_on_signals(stop) as stop, folder_lock(out):
-        stop.cancel_if_set()     # before --force removes the old study's files
+        if stop:     # it came while the lock was awaited: --force has removed nothing yet
+            raise ReproductionStopped("start")
         note = prepare_report_folder(out, force, _OUTPUTS, "reproduction",
                                      trainings=[f"rl-{reward}" for reward in TRAINED],
                                      expected={"scenario.toml": scenario_to_toml(scenario)})

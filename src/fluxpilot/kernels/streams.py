@@ -115,13 +115,16 @@ def check_generator(rng, name: str = "rng") -> None:
 
 
 def seeded_generator(rng, name: str = "rng") -> np.random.Generator:
-    """``rng`` itself, or ``numpy.random.default_rng(rng)`` for an integer seed; anything else
+    """``rng`` itself, or ``numpy.random.default_rng(rng)`` for an integer seed (or a
+    ``SeedSequence`` or bit generator); anything else
     (None, which would draw fresh, unrepeatable entropy; a float; ``random.Random``) is a
     TypeError naming the argument (numpy's "SeedSequence expects int" had named none)."""
     if isinstance(rng, np.random.Generator):
         return rng
     if isinstance(rng, (int, np.integer)) and not isinstance(rng, (bool, np.bool_)) and rng >= 0:
         return np.random.default_rng(int(rng))
+    if isinstance(rng, (np.random.SeedSequence, np.random.BitGenerator)):
+        return np.random.default_rng(rng)          # seeded too, as default_rng takes them
     raise TypeError(f"`{name}` must be a numpy.random.Generator or an integer seed >= 0, got "
                     + ("None (a seed is required: the same seed gives the same numbers)"
                        if rng is None else f"{type(rng).__name__} {rng!r}"))

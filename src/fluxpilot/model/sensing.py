@@ -24,7 +24,7 @@ def observe(true_flux, footprint, *, background_ppm: float, sd_ppm: float,
     Parameters
     ----------
     true_flux : array_like, shape (flights,)
-        True source flux of each flight (mg m^-2 s^-1), >= 0; or one for all.
+        True source flux of each flight (mg m^-2 s^-1), >= 0; or one number for all.
     footprint : array_like, shape (flights,)
         Unit footprint of each flight's current cell (ppm per mg m^-2 s^-1), >= 0.
     background_ppm : float
