@@ -1,5 +1,7 @@
 """Suite-wide setup."""
 
+import contextlib
+import os
 import signal
 
 import pytest
@@ -21,3 +23,23 @@ def deliverable_ctrl_c():
     yield
     if previous is signal.SIG_IGN:
         signal.signal(signal.SIGINT, previous)
+
+
+@pytest.fixture
+def stop_while_locking(monkeypatch):
+    """``stop_while_locking(signum)``: from then on ``RunFolder.lock`` sends ``signum`` to
+    this process as the lock is awaited (a Ctrl-C while another run holds the folder)."""
+    from fluxpilot.experiments.runs import RunFolder
+
+    lock = RunFolder.lock
+
+    def install(signum=signal.SIGINT):
+        @contextlib.contextmanager
+        def awaited(self):
+            os.kill(os.getpid(), signum)
+            with lock(self) as held:
+                yield held
+
+        monkeypatch.setattr(RunFolder, "lock", awaited)
+
+    return install

@@ -414,27 +414,15 @@ def test_ctrl_c_leaves_a_resumable_checkpoint(tmp_path):
 @pytest.mark.parametrize("signum, status, said", [(signal.SIGINT, 130, "interrupted"),
                                                     (signal.SIGTERM, 143, "terminated")])
 def test_a_stop_while_the_lock_is_awaited_cancels_a_forced_training(
-        run_dir, tmp_path, monkeypatch, capsys, signum, status, said):
+        run_dir, tmp_path, stop_while_locking, capsys, signum, status, said):
     # a Ctrl-C while `train --force` waited for its folder's lock (another run held it) had
     # still had the finished run removed and a 0-episode checkpoint written in its place
-    import contextlib
-    import os
     import shutil
-
-    from fluxpilot.experiments.runs import RunFolder
 
     out = tmp_path / "kl"
     shutil.copytree(run_dir, out)
     before = {f.name: f.read_bytes() for f in out.iterdir()}
-    lock = RunFolder.lock
-
-    @contextlib.contextmanager
-    def awaited(self):
-        os.kill(os.getpid(), signum)          # arrives while the lock is awaited
-        with lock(self) as held:
-            yield held
-
-    monkeypatch.setattr(RunFolder, "lock", awaited)
+    stop_while_locking(signum)
     assert main(["train", "--reward", "kl", "--out", str(out), "--force", *SMALL]) == status
     assert f"fluxpilot train: {said} before it changed anything" in capsys.readouterr().err
     assert {f.name: f.read_bytes() for f in out.iterdir()} == before

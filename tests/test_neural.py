@@ -1370,26 +1370,15 @@ def test_a_run_json_whose_agent_is_not_its_configs_says_so(ppo_run, tmp_path, ca
 
 
 def test_a_stop_while_the_lock_is_awaited_cancels_a_forced_neural_training(
-        ppo_run, tmp_path, monkeypatch, capsys):
+        ppo_run, tmp_path, stop_while_locking, capsys):
     # as for a Q-table: `train --agent ppo --force` had removed the finished weights for a
     # Ctrl-C that came while it waited for the folder's lock
-    import contextlib
-
     from fluxpilot.cli.main import main
-    from fluxpilot.experiments.runs import RunFolder
 
     out = tmp_path / "ppo"
     shutil.copytree(ppo_run, out)
     before = {f.name: f.read_bytes() for f in out.iterdir()}
-    lock = RunFolder.lock
-
-    @contextlib.contextmanager
-    def awaited(self):
-        os.kill(os.getpid(), signal.SIGINT)
-        with lock(self) as held:
-            yield held
-
-    monkeypatch.setattr(RunFolder, "lock", awaited)
+    stop_while_locking(signal.SIGINT)
     assert main(["train", "--agent", "ppo", "--reward", "crps", "--out", str(out), "--force",
                  "--episodes", "1024", "--quiet"]) == 130
     assert "fluxpilot train: interrupted before it changed anything" in capsys.readouterr().err

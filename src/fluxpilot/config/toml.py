@@ -379,9 +379,9 @@ def read_text(path: str | os.PathLike, what: str = "scenario") -> str:
 def load_scenario(path: str | os.PathLike | Scenario | None) -> Scenario:
     """Load a scenario: ``None`` gives :data:`PAPER`, a Scenario itself, a built-in name
     (``"paper"``, ``"survey"``, :data:`~fluxpilot.config.scenario.BUILTIN`) that scenario,
-    anything else a TOML file (without a ``name``, it keeps the paper's: a run or a sweep's cell records
-    its scenario's name, and a name taken from the file would tell two copies of one
-    scenario apart).
+    anything else a TOML file (without a ``name``, it keeps the paper's: a run or a sweep's
+    cell records its scenario's name, and a name taken from the file would tell two copies
+    of one scenario apart).
 
     Raises
     ------
