@@ -688,15 +688,6 @@ def cmd_train(args) -> int:
     return 0
 
 
-def _flights_range():
-    """The range of a scenario's ``evaluation.flights``, which ``--flights`` keeps too."""
-    from dataclasses import fields as dataclass_fields
-
-    from fluxpilot.config.scenario import Evaluation
-
-    return next(f for f in dataclass_fields(Evaluation) if f.name == "flights").metadata["range"]
-
-
 @command("policy")
 def cmd_policy(args) -> int:
     resolved = resolve_policy_arg(args.policy, args.scenario)
@@ -809,7 +800,10 @@ def cmd_evaluate(args) -> int:
     start = named_start(args, s)
     name = start_name(args, s)
     flights = s.evaluation.flights if args.flights is None else args.flights
-    most = _flights_range().hi
+    from fluxpilot.config.scenario import Evaluation
+    from fluxpilot.config.validation import field_range
+
+    most = field_range(Evaluation, "flights").hi
     if flights > most:    # one ceiling, given here or as the scenario's evaluation.flights
         raise FluxpilotError(f"--flights {flights:,} is more than the {int(most):,} flights "
                              "an evaluation flies (evaluation.flights allows as many): "

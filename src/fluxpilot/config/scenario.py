@@ -27,7 +27,7 @@ from typing import Mapping
 import numpy as np
 
 from fluxpilot.config.stability import parse_stability
-from fluxpilot.config.validation import Range, Section, fail, number
+from fluxpilot.config.validation import Range, Section, fail, field_range, number
 from fluxpilot.errors import FluxpilotWarning, ScenarioError
 
 __all__ = [
@@ -365,7 +365,7 @@ def calm_share(speed) -> float:
         return float(np.mean([float(v) < LIGHT_WIND_M_S for v in p]))
     from fluxpilot.config.distributions import normal_mass
 
-    rule = next(f for f in fields(Weather) if f.name == "wind_speed_m_s").metadata["range"]
+    rule = field_range(Weather, "wind_speed_m_s")
     m, sd = float(p[0]), float(p[1])
     inside = normal_mass(m, sd, rule.lo, rule.hi)      # the draws kept
     return normal_mass(m, sd, rule.lo, LIGHT_WIND_M_S) / inside if inside > 0 else 0.0

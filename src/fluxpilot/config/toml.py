@@ -24,7 +24,7 @@ from fluxpilot.config.distributions import Distribution
 from fluxpilot.config.scenario import (BUILTIN, PAPER, SECTIONS, Gas, Prior, Scenario,
                                       moved_starts, site_starts, source_position)
 from fluxpilot.config.stability import STABILITY_LETTERS
-from fluxpilot.config.validation import Range, check_number, fail
+from fluxpilot.config.validation import Range, check_number, fail, field_range
 from fluxpilot.errors import ScenarioError
 
 __all__ = ["load_scenario", "scenario_from_mapping", "scenario_to_dict", "scenario_to_toml"]
@@ -73,7 +73,7 @@ def _prior_kwargs(value: Mapping, kwargs: dict) -> dict:
     if not mode < median:
         fail("prior.mode", mode, f"must be < prior.median ({median:g}) for a lognormal")
     gsd = math.exp(math.sqrt(math.log(median / mode)))
-    hi = next(f for f in fields(Prior) if f.name == "geometric_sd").metadata["range"].hi
+    hi = field_range(Prior, "geometric_sd").hi
     if not gsd <= hi:        # reported as the key the user wrote, not the one derived from it
         fail("prior.mode", mode, f"gives a geometric sd of {gsd:.4g}, above its {hi:g}: must "
              f"be >= {median * math.exp(-math.log(hi) ** 2):.4g} for prior.median = "

@@ -22,7 +22,7 @@ from typing import Mapping
 from fluxpilot.errors import ScenarioError, is_number
 
 __all__ = ["Range", "Section", "check_number", "check_registry_name", "check_replace", "fail",
-           "number", "registered_by_fluxpilot"]
+           "field_range", "number", "registered_by_fluxpilot"]
 
 _REGISTRY_NAME = re.compile(r"[a-z][a-z0-9_-]{0,63}")
 
@@ -108,6 +108,13 @@ def number(default, *, lo=None, hi=None, lo_open=False, hi_open=False, integer=F
     rule = Range(lo, hi, lo_open, hi_open, integer, unit, note)
     return field(default=default, metadata={"range": rule, "optional": optional,
                                             "varies": varies, "circular": circular})
+
+
+def field_range(section: type, name: str) -> Range:
+    """The :class:`Range` that :func:`number` declared for field ``name`` of the table class
+    ``section`` (``field_range(Evaluation, "flights").hi``): a bound said or checked elsewhere
+    is the key's own."""
+    return next(f for f in fields(section) if f.name == name).metadata["range"]
 
 
 class Section:

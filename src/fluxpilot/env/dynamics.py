@@ -31,7 +31,7 @@ import numpy as np
 
 from fluxpilot.config.scenario import PAPER, Scenario, check_scenario, resolve_start
 from fluxpilot.env.rewards import Belief, Reward, get_reward, rewards_for
-from fluxpilot.errors import ContractError, FluxpilotError, ScenarioError
+from fluxpilot.errors import ContractError, FluxpilotError, ScenarioError, check_count
 from fluxpilot.inference import esmda
 from fluxpilot.inference.exact import usable_footprint
 from fluxpilot.kernels.streams import check_generator
@@ -331,9 +331,7 @@ class SamplingDynamics:
             finite number > 0, or ``source`` is given where the source is known.
         """
         check_generator(rng)
-        if isinstance(flights, bool) or not isinstance(flights, (int, np.integer)) or flights < 1:
-            raise ValueError(f"`flights` must be an integer >= 1, got {flights!r}")
-        n = int(flights)
+        n = check_count(flights, "flights")
         if source is not None and not self.exact_belief:
             # it would be ignored: a user moving the source would get the same numbers
             raise ValueError(f"`source` = {source!r} is the true cell of a source at an unknown "

@@ -18,7 +18,7 @@ import numpy as np
 from fluxpilot.agents.base import Policy, first_cells, refuse_forbidden
 from fluxpilot.config.scenario import Scenario
 from fluxpilot.env.dynamics import Flights, SamplingDynamics, start_cell
-from fluxpilot.errors import ContractError
+from fluxpilot.errors import ContractError, check_count
 from fluxpilot.inference.esmda import MAX_STEPS, TAIL_SDS
 from fluxpilot.inference.exact import crps_exact
 from fluxpilot.inference.location import PRIOR_CONFLICT_SDS
@@ -334,8 +334,7 @@ def evaluate(policy: Policy, dynamics: SamplingDynamics, start, *, flights: int 
         start's name, ``flux`` neither a number nor ``"prior"``.
     """
     for name, n in (("flights", flights), ("batch", batch)):
-        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
-            raise ValueError(f"`{name}` must be an integer >= 1, got {n!r}")
+        check_count(n, name)
     flux = _flux_arg(flux)
     T = dynamics.horizon
     start = start_cell(dynamics.scenario, start)
@@ -501,8 +500,7 @@ def fly_paths(policy: Policy, dynamics: SamplingDynamics, start, flights: int, *
     """The cells that ``flights`` flights from ``start`` observe, flown closed loop as one
     batch: shape (flights, T, 2). ``flux`` (mg m^-2 s^-1) is every flight's true flux, one
     per flight (shape (flights,)), or ``"prior"``: one draw from the prior per flight."""
-    if isinstance(flights, bool) or not isinstance(flights, (int, np.integer)) or flights < 1:
-        raise ValueError(f"`flights` must be an integer >= 1, got {flights!r}")
+    check_count(flights, "flights")
     flux = _flux_arg(flux, per_flight=True)
     if isinstance(flux, str):
         p = dynamics.scenario.prior
