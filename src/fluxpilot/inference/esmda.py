@@ -144,6 +144,7 @@ def _esmda_kernel(u, d, k, R, alpha, iterations, step_limit, max_steps, seeds, m
     for ch in prange(nchunks):
         s = np.empty(4, dtype=np.uint64)
         e = np.empty(M)
+        z = np.empty(M)
         bits = np.empty(M, dtype=np.int64)
         for f in range(ch * _CHUNK, min(F, (ch + 1) * _CHUNK)):
             fr.seed_state(seeds[f], s)
@@ -176,15 +177,18 @@ def _esmda_kernel(u, d, k, R, alpha, iterations, step_limit, max_steps, seeds, m
                 var_y = kf * kf * (see / M - me * me)
                 a = _inflation(budget - used, alpha, cov_uy, var_y, df - kf * (e0 + me), R[f],
                                step_limit, steps == max_steps - 1)
+                # the members' perturbations, drawn in member order before the update
+                # (the same numbers as drawn inside it), which then vectorises
+                fr.normals_into(s, z)
                 if a == alpha:               # the paper's iteration, bit for bit
                     gain = cov_uy / (var_y + aR)
                     for m in range(M):
-                        uf[m] += gain * (df + sq * fr.next_normal(s) - kf * e[m])
+                        uf[m] += gain * (df + sq * z[m] - kf * e[m])
                 else:
                     gain = cov_uy / (var_y + a * R[f])
                     sa = math.sqrt(a * R[f])
                     for m in range(M):
-                        uf[m] += gain * (df + sa * fr.next_normal(s) - kf * e[m])
+                        uf[m] += gain * (df + sa * z[m] - kf * e[m])
                 used += 1.0 / a
                 steps += 1
             steps_out[f] = steps

@@ -55,47 +55,96 @@ def seed_state(seed, s):
 
 
 @njit(inline="always")
+def _u64(s0, s1, s2, s3):
+    """xoshiro256++ step of a state held in four scalars: (output, the new state).
+
+    The generators below run on scalars so that a loop of draws keeps the state in
+    registers; through the 4-word array, every draw stored and reloaded it (the compiler
+    cannot tell that the kernel's float arrays do not alias it)."""
+    result = _rotl(s0 + s3, 23) + s0
+    t = s1 << uint64(17)
+    s2 ^= s0
+    s3 ^= s1
+    s1 ^= s2
+    s0 ^= s3
+    s2 ^= t
+    s3 = _rotl(s3, 45)
+    return result, s0, s1, s2, s3
+
+
+@njit(inline="always")
+def _unit(r):
+    """The top 53 bits of ``r`` as a uniform on [0, 1). Converted as a signed integer, which
+    is exact below 2**53 and one instruction; x86 without AVX-512 has no unsigned one."""
+    return float64(int64(r >> uint64(11))) * _TWO53
+
+
+@njit(inline="always")
+def _uniform(s0, s1, s2, s3):
+    r, s0, s1, s2, s3 = _u64(s0, s1, s2, s3)
+    return _unit(r), s0, s1, s2, s3
+
+
+@njit(inline="always")
+def _normal(s0, s1, s2, s3):
+    """Standard normal deviate by the ziggurat method: (deviate, the new state)."""
+    X = _ZX
+    FX = _ZF
+    while True:
+        r, s0, s1, s2, s3 = _u64(s0, s1, s2, s3)
+        i = int64(r & uint64(255))
+        x = _unit(r) * X[i]
+        if x < X[i + 1]:
+            break  # inside the layer's rectangle: ~98.5 % of draws
+        if i == 0:  # base strip beyond r: sample the tail exactly
+            while True:
+                u, s0, s1, s2, s3 = _uniform(s0, s1, s2, s3)
+                xx = -math.log(1.0 - u) / X[1]
+                u, s0, s1, s2, s3 = _uniform(s0, s1, s2, s3)
+                yy = -math.log(1.0 - u)
+                if 2.0 * yy > xx * xx:
+                    break
+            x = X[1] + xx
+            break
+        u, s0, s1, s2, s3 = _uniform(s0, s1, s2, s3)
+        if FX[i] + u * (FX[i + 1] - FX[i]) < math.exp(-0.5 * x * x):
+            break
+    # the sign by a multiplication (exactly x or -x): a branch on a random bit is
+    # mispredicted half the time, and had cost about as much as the rest of the draw
+    sign = 1.0 - 2.0 * float64(int64(((r >> uint64(8)) & uint64(1)) ^ uint64(1)))
+    return x * sign, s0, s1, s2, s3
+
+
+@njit(inline="always")
 def next_u64(s):
-    """xoshiro256++ step."""
-    result = _rotl(s[0] + s[3], 23) + s[0]
-    t = s[1] << uint64(17)
-    s[2] ^= s[0]
-    s[3] ^= s[1]
-    s[1] ^= s[2]
-    s[0] ^= s[3]
-    s[2] ^= t
-    s[3] = _rotl(s[3], 45)
-    return result
+    """xoshiro256++ step of the 4-word state ``s`` (updated in place)."""
+    r, s[0], s[1], s[2], s[3] = _u64(s[0], s[1], s[2], s[3])
+    return r
 
 
 @njit(inline="always")
 def next_uniform(s):
     """Uniform on [0, 1) with 53 random bits."""
-    return float64(next_u64(s) >> uint64(11)) * _TWO53
+    u, s[0], s[1], s[2], s[3] = _uniform(s[0], s[1], s[2], s[3])
+    return u
 
 
 @njit(inline="always")
 def next_normal(s):
     """Standard normal deviate by the ziggurat method."""
-    X = _ZX
-    FX = _ZF
-    while True:
-        r = next_u64(s)
-        i = int64(r & uint64(255))
-        x = float64(r >> uint64(11)) * _TWO53 * X[i]
-        if x < X[i + 1]:
-            break  # inside the layer's rectangle: ~98.5 % of draws
-        if i == 0:  # base strip beyond r: sample the tail exactly
-            while True:
-                xx = -math.log(1.0 - next_uniform(s)) / X[1]
-                yy = -math.log(1.0 - next_uniform(s))
-                if 2.0 * yy > xx * xx:
-                    break
-            x = X[1] + xx
-            break
-        if FX[i] + next_uniform(s) * (FX[i + 1] - FX[i]) < math.exp(-0.5 * x * x):
-            break
-    return x if (r >> uint64(8)) & uint64(1) else -x
+    x, s[0], s[1], s[2], s[3] = _normal(s[0], s[1], s[2], s[3])
+    return x
+
+
+@njit(inline="always")
+def normals_into(s, out):
+    """``out[:] =`` the next ``len(out)`` normal deviates of the stream ``s``, in order (the
+    numbers ``next_normal`` would give one by one), the state kept in registers between them."""
+    s0, s1, s2, s3 = s[0], s[1], s[2], s[3]
+    for m in range(out.shape[0]):
+        x, s0, s1, s2, s3 = _normal(s0, s1, s2, s3)
+        out[m] = x
+    s[0], s[1], s[2], s[3] = s0, s1, s2, s3
 
 
 @njit(inline="always")
@@ -144,8 +193,11 @@ def _fill_rows(seeds, cols, normal):
     for i in prange(n):
         s = np.empty(4, dtype=np.uint64)
         seed_state(seeds[i], s)
-        for j in range(cols):
-            out[i, j] = next_normal(s) if normal else next_uniform(s)
+        if normal:
+            normals_into(s, out[i])
+        else:
+            for j in range(cols):
+                out[i, j] = next_uniform(s)
     return out
 
 
