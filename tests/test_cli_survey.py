@@ -1410,6 +1410,51 @@ def test_infer_with_a_source_at_an_unknown_cell_prints_where_it_is(tmp_path):
     assert code == 2 and "--sequential" in err
 
 
+class _Terminal(io.StringIO):
+    def isatty(self):
+        return True
+
+
+def test_a_long_silent_command_says_it_is_still_working_on_a_terminal_only(tmp_path,
+                                                                          monkeypatch):
+    # a first infer of a source at an unknown cell after an install sat silent for over a
+    # minute while its kernels compiled (held back here by a sleep)
+    import time
+
+    from fluxpilot.experiments import progress
+    from fluxpilot.survey import infer
+
+    log = tmp_path / "f.csv"
+    assert _run(["simulate", "optimal", "--start", "upwind", "--flux", "250", "--out", log])[0] == 0
+    s = tmp_path / "unknown.toml"
+    s.write_text('[source]\nlocation = "unknown"\n')
+    expected = _run(["infer", log, "--scenario", s])
+    real = infer.infer_location
+
+    def slow(*args, **kwargs):
+        time.sleep(0.5)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(infer, "infer_location", slow)
+    monkeypatch.setattr(progress, "WAITING_NOTE_S", 0.05)
+    monkeypatch.delenv("TERM", raising=False)
+    for stream, said in ((_Terminal(), True), (io.StringIO(), False)):
+        out = io.StringIO()
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(stream):
+            assert main(["infer", str(log), "--scenario", str(s)]) == 0
+        note = ("fluxpilot infer: still working (on a first run after an install, the "
+                "numerical kernels compile first: a minute or two)\n")
+        assert stream.getvalue() == (note if said else expected[2])
+        assert out.getvalue() == expected[1]          # the result itself as without it
+    # a command that ends first says nothing, on a terminal too
+    monkeypatch.setattr(infer, "infer_location", real)
+    monkeypatch.setattr(progress, "WAITING_NOTE_S", 30.0)
+    stream = _Terminal()
+    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(stream):
+        assert main(["infer", str(log), "--scenario", str(s)]) == 0
+    assert stream.getvalue() == expected[2]
+
+
 def test_a_survey_flight_is_logged_with_its_wind_and_inferred_with_its_stability_summed_out(
         tmp_path):
     log = tmp_path / "survey.csv"

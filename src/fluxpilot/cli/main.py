@@ -29,6 +29,7 @@ from fluxpilot.cli.argtypes import positive_int as _positive_int
 from fluxpilot.cli.argtypes import seed as _seed
 from fluxpilot.errors import FluxpilotError, FluxpilotWarning
 from fluxpilot.files import check_input_kept, finite_json
+from fluxpilot.experiments.progress import working_note
 from fluxpilot.experiments.signals import (StopRequest, Terminated, interrupts_recorded,
                                            stop_on_signals)
 
@@ -693,7 +694,8 @@ def cmd_policy(args) -> int:
     resolved = resolve_policy_arg(args.policy, args.scenario)
     s, policy = resolved.scenario, resolved.policy
     start = named_start(args, s)
-    flight = policy_flight(resolved, start, args.seed)
+    with working_note(f"fluxpilot {args.command}"):
+        flight = policy_flight(resolved, start, args.seed)
     cells = flight.cells
     world = drawn_world(s, policy, flight, args.seed)
     varies = readings_note(resolved, start, flight, args.seed)

@@ -24,6 +24,7 @@ from fluxpilot.cli.argtypes import origin as _origin
 from fluxpilot.cli.argtypes import rotation as _rotation
 from fluxpilot.cli.argtypes import seed as _seed
 from fluxpilot.cli.argtypes import stability as _stability
+from fluxpilot.experiments.progress import working_note
 
 __all__ = ["add_commands"]
 
@@ -230,8 +231,9 @@ def cmd_simulate(args) -> int:
     # fly it closed loop, then log the readings of the observations the policy saw (in a
     # survey with the flight's own weather, source and wind)
     rng = np.random.default_rng(args.seed)
-    flight = fly_one(policy, SamplingDynamics(s, reward=None, footprint=resolved.footprint),
-                     start, flux=args.flux, rng=rng)
+    with working_note(f"fluxpilot {args.command}"):
+        flight = fly_one(policy, SamplingDynamics(s, reward=None, footprint=resolved.footprint),
+                         start, flux=args.flux, rng=rng)
     cells = flight.cells
     log = simulate_log(cells, s, None, flux=args.flux, rng=rng, k=flight.footprint,
                        observed=flight.observed,
@@ -403,7 +405,9 @@ def cmd_infer(args) -> int:
     obs = group_readings(log, s)
     if not s.source.known:
         return _infer_location(args, s, obs)
-    res = infer_flux(obs, s, rng=np.random.default_rng(INFER_SEED), sequential=args.sequential)
+    with working_note(f"fluxpilot {args.command}"):
+        res = infer_flux(obs, s, rng=np.random.default_rng(INFER_SEED),
+                         sequential=args.sequential)
     plot_error = None
     if args.plot:  # a figure that cannot be written must not cost the result
         from fluxpilot.viz.figures import save_figure
@@ -439,7 +443,8 @@ def _infer_location(args, s, obs) -> int:
     if args.sequential:
         raise FluxpilotError("--sequential is an ES-MDA scheme; a source at an unknown cell "
                              "is inferred by its exact posterior: leave --sequential out")
-    res = infer_location(obs, s)
+    with working_note(f"fluxpilot {args.command}"):
+        res = infer_location(obs, s)
     t = res.tonnes_per_year_per_flux
     plot_error = None
     if args.plot:
@@ -542,7 +547,8 @@ def cmd_plan(args) -> int:
     if args.out:
         check_not_an_input(args, args.out)
         check_writable(args.out, force=args.force)
-    flight = policy_flight(resolved, start)
+    with working_note(f"fluxpilot {args.command}"):
+        flight = policy_flight(resolved, start)
     cells = flight.cells
     world = drawn_world(s, policy, flight, 0)
     note = world or readings_note(resolved, start, flight, 0)
@@ -721,10 +727,11 @@ def cmd_next(args) -> int:
         rest = np.asarray(policy_path(resolved, first)).reshape(-1, 2)[len(flown):]
         _warn_off_plume(args, resolved, np.concatenate([flown, rest]),
                         f"from the flight's first cell {first}")
-    st = next_step(resolved.policy, obs, s, rng=np.random.default_rng(INFER_SEED),
-                   rotation_deg=args.rotation_deg,
-                   drone=None if drone is None else drone[:2],
-                   trace=None if drone is None else drone[3])
+    with working_note(f"fluxpilot {args.command}"):
+        st = next_step(resolved.policy, obs, s, rng=np.random.default_rng(INFER_SEED),
+                       rotation_deg=args.rotation_deg,
+                       drone=None if drone is None else drone[:2],
+                       trace=None if drone is None else drone[3])
     if st.unread:
         cells = " and ".join(_cell(c) for c in st.unread)
         warn(args, f"{log.name}: under an inlet lag of {s.sensor.inlet_lag_s:g} s the drone "

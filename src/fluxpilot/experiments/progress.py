@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 import sys
@@ -9,12 +10,16 @@ import threading
 import time
 from typing import TextIO
 
-__all__ = ["FIRST_BATCH_NOTE", "Progress", "ReportingPolicy", "format_duration", "format_rate",
-           "terminal_columns", "timings_line"]
+__all__ = ["FIRST_BATCH_NOTE", "FIRST_RUN_NOTE", "Progress", "ReportingPolicy",
+           "format_duration", "format_rate", "terminal_columns", "timings_line", "working_note"]
 
 FIRST_BATCH_NOTE = ("the first batch is still running (on a first run after an install, the "
                     "numerical kernels compile in it: a minute or two)")
 """A long command's ``waiting`` note (:class:`Progress`)."""
+
+FIRST_RUN_NOTE = ("still working (on a first run after an install, the numerical kernels "
+                  "compile first: a minute or two)")
+"""The note of a command that has no bar (:func:`working_note`)."""
 
 WAITING_NOTE_S = 5.0
 """Seconds (or the bar's ``delay``, where longer) after which a bar given ``waiting`` says so
@@ -215,6 +220,29 @@ class Progress:
                 self.stream.flush()
             except (OSError, ValueError, AttributeError):
                 self.enabled = False
+
+
+@contextlib.contextmanager
+def working_note(desc: str, *, stream: TextIO | None = None, enabled: bool = True):
+    """Say once on a terminal, after :data:`WAITING_NOTE_S` seconds, that ``desc`` is still
+    at the work inside, if it is (:data:`FIRST_RUN_NOTE`); nothing otherwise.
+
+    For a command with no bar: on a first run after an install, ``infer`` of a source at an
+    unknown cell sat silent for over a minute while its kernels compiled. Only on a
+    terminal: off one, a script that reads the command's warnings on stderr gets no more
+    lines than before.
+    """
+    stream = sys.stderr if stream is None else stream
+    try:
+        tty = bool(stream.isatty()) and os.environ.get("TERM", "") != "dumb"
+    except (AttributeError, OSError, ValueError):
+        tty = False
+    bar = Progress(1, desc=desc, stream=stream, enabled=enabled and tty,
+                   waiting=FIRST_RUN_NOTE)
+    try:
+        yield
+    finally:
+        bar.close()
 
 
 class ReportingPolicy:
