@@ -2409,3 +2409,52 @@ def test_a_folder_named_like_a_baseline_is_not_taken_for_a_run_by_the_input_guar
         code, _, err = _run(["plan", "grid", "--start", "upwind", "--out", "grid/plan.csv",
                              "--force"])
         assert code == 0, err
+
+
+def test_outputs_never_replace_a_fifo_or_a_device_and_refuse_an_unexpanded_home(tmp_path,
+                                                                                monkeypatch):
+    # --force had replaced a FIFO (or, as root, /dev/null itself) with a regular file, and a
+    # quoted '~/runs/a' had made a folder named '~' in the current one
+    monkeypatch.chdir(tmp_path)
+    fifo = tmp_path / "ofifo"
+    os.mkfifo(fifo)
+    link = tmp_path / "to-fifo"
+    link.symlink_to(fifo)
+    simulate = ["simulate", "grid", "--start", "upwind", "--flux", "250", "--out"]
+    # (not /dev/null itself: code that replaced it would break the machine the suite runs on)
+    for target, kind in ((fifo, "is a FIFO (named pipe)"), (link, "is a link to a FIFO")):
+        for force in ([], ["--force"]):
+            code, _, err = _run(simulate + [target, *force])
+            _one_line_refusal(code, err)
+            assert kind in err and "not a regular file" in err, err
+    assert fifo.is_fifo() and link.is_symlink()
+    for argv in (simulate + ["~/x.csv"], ["train", "--reward", "kl", "--out", "~/runs/a", *SMALL],
+                 ["plan", "grid", "--start", "upwind", "--out", "~/p.csv"]):
+        code, _, err = _run(argv)
+        _one_line_refusal(code, err)
+        assert "begins with '~', which only the shell expands" in err, err
+    assert not Path("~").exists()
+    # a folder of that name that is there already is the user's to write into
+    Path("~").mkdir()
+    assert _run(simulate + ["~/x.csv"])[0] == 0 and Path("~/x.csv").is_file()
+
+
+def test_flight_logs_and_path_files_are_read_up_to_a_cap(tmp_path, monkeypatch):
+    # /dev/zero or a sparse file had been read until the memory ran out, and the message
+    # then had named no file
+    from fluxpilot.survey import logs
+
+    monkeypatch.setattr(logs, "MAX_LOG_BYTES", 4096)
+    big = tmp_path / "big.csv"
+    with open(big, "wb") as fh:
+        fh.truncate(10 * 4096)                   # sparse: refused by its size, unread
+    for argv, stdin in ((["infer", big], None), (["infer", "/dev/zero"], None),
+                        (["next", "grid", "--log", "/dev/zero"], None),
+                        (["infer", "-"], b"x" * 5000)):
+        code, _, err = _run(argv, stdin=stdin, monkeypatch=monkeypatch)
+        _one_line_refusal(code, err)
+        assert "is larger than 0 GiB" not in err and "more than a flight log holds" in err, err
+        assert (str(argv[-1]) if stdin is None else "standard input") in err, err
+    code, _, err = _run(["policy", "path:/dev/zero", "--start", "upwind"])
+    _one_line_refusal(code, err)
+    assert "/dev/zero: is larger than 16 MiB: not a path file" in err, err

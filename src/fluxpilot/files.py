@@ -163,6 +163,39 @@ def refuse_links(paths, what: str) -> None:
                                     "remove the link, or give another --out")
 
 
+def refuse_unexpanded_home(path: str | os.PathLike) -> None:
+    """Refuse (:class:`InputFileError`) an output path whose first part is ``~`` or
+    ``~user`` where no such folder exists here: the shell expands it only unquoted, and a
+    quoted ``'~/runs/a'`` had made a folder named ``~`` in the current one."""
+    parts = Path(path).parts
+    if parts and parts[0].startswith("~") and not os.path.lexists(parts[0]):
+        home = os.path.expanduser(parts[0])
+        example = f" ({home}/...)" if home != parts[0] else ""
+        raise InputFileError(f"{shown_path(path)}: begins with {parts[0]!r}, which only the "
+                             f"shell expands, and only unquoted; fluxpilot would create a "
+                             f"folder named {parts[0]!r} here: write the home folder's path "
+                             f"out{example}, or leave the quotes off")
+
+
+_NODE_KINDS = ((stat.S_ISFIFO, "a FIFO (named pipe)"), (stat.S_ISCHR, "a character device"),
+               (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket"))
+
+
+def _special_node(p: Path) -> str | None:
+    """What ``p`` is where it is (or links to) a FIFO, a device or a socket; else None."""
+    try:
+        mode = os.lstat(p).st_mode
+        link = stat.S_ISLNK(mode)
+        if link:
+            mode = os.stat(p).st_mode
+    except OSError:                     # gone, or a dangling link: nothing special there
+        return None
+    for test, kind in _NODE_KINDS:
+        if test(mode):
+            return f"a link to {kind}" if link else kind
+    return None
+
+
 def check_writable(path: str | os.PathLike, *, force: bool) -> Path:
     """Raise unless ``path`` may be written: it must not exist (or ``force``), its folder must
     exist and accept a new file (checked by creating and removing a temporary one).
@@ -172,8 +205,10 @@ def check_writable(path: str | os.PathLike, *, force: bool) -> Path:
     OutputExistsError
         ``path`` exists and ``force`` is false.
     InputFileError
-        ``path`` is a folder, its folder is missing, not writable, or the name is too long.
+        ``path`` is a folder, a FIFO, a device or a socket (or a link to one), begins with an
+        unexpanded ``~``, its folder is missing, not writable, or the name is too long.
     """
+    refuse_unexpanded_home(path)
     p = Path(path)
     if isinstance(path, str) and path.endswith(("/", os.sep)) and not p.is_dir():
         # pathlib drops the slash: "plans/" would have become a file named plans
@@ -188,6 +223,13 @@ def check_writable(path: str | os.PathLike, *, force: bool) -> Path:
         raise os_error(p, exc) from None
     if is_dir:  # before "exists": --force would not help, so say what would
         raise InputFileError(f"{p}: is a directory, expected a file path")
+    special = _special_node(p) if exists else None
+    if special is not None:
+        # the write puts a new file in place: --force had replaced a FIFO, or as root
+        # /dev/null itself, with a regular file
+        raise InputFileError(f"{p}: is {special}, not a regular file, and an output is written "
+                             "as a new file put in its place: give a file's name (where the "
+                             "command takes --out -, that writes to standard output)")
     if exists and not force:
         raise OutputExistsError(f"{p}: already exists; pass --force to overwrite it")
     if not parent_ok:
@@ -405,6 +447,7 @@ def folder_lock(path: str | os.PathLike) -> Iterator[Path]:
     itself): it leaves no file behind and dies with its process, even one killed by SIGKILL.
     Where ``fcntl`` is missing (Windows) the folder is not locked.
     """
+    refuse_unexpanded_home(path)
     p = Path(path)
     try:
         p.mkdir(parents=True, exist_ok=True)

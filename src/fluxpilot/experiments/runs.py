@@ -63,8 +63,9 @@ from fluxpilot.errors import FluxpilotError, InputFileError, ScenarioError, out_
 from fluxpilot.experiments.progress import Progress
 from fluxpilot.experiments.signals import StopRequest, stop_on_signals
 from fluxpilot.files import (OutputExistsError, begins_with, folder_lock, folder_locked,
-                             load_npz, os_error, read_json, refuse_links, sha256_file,
-                             temporary_of, write_json, write_npz, write_text)
+                             load_npz, os_error, read_json, refuse_links,
+                             refuse_unexpanded_home, sha256_file, temporary_of, write_json,
+                             write_npz, write_text)
 from fluxpilot.model.footprint import Footprint
 
 __all__ = ["AGENT_KINDS", "REWARD_TITLES", "AgentKind", "FolderContents", "Run", "RunFolder",
@@ -198,6 +199,7 @@ def prepare_report_folder(out: Path, force: bool, ours: frozenset[str], what: st
     for n in strays:
         with contextlib.suppress(OSError):
             (out / n).unlink()
+    refuse_unexpanded_home(out)
     out.mkdir(parents=True, exist_ok=True)
     return note
 
@@ -497,6 +499,7 @@ class RunFolder:
                 raise OutputExistsError(f"{p}: folder exists and is not empty; pass --force to "
                                         "overwrite it or --resume to continue its training")
             self.clear()
+        refuse_unexpanded_home(p)
         try:
             p.mkdir(parents=True, exist_ok=True)
         except OSError as exc:

@@ -110,14 +110,19 @@ from fluxpilot.files import write_text
 from fluxpilot.model.grid import cell_of, cell_runs
 from fluxpilot.survey.geo import lonlat_to_local
 
-__all__ = ["COLUMNS", "LOG_HINTS", "MAX_ALTITUDE_M", "MAX_LOG_SPAN_S", "MAX_PPM",
-           "MAX_STEP_OBSERVATIONS", "MAX_VISIT_FLIGHTS", "HOVER_RADIUS_CELLS",
+__all__ = ["COLUMNS", "LOG_HINTS", "MAX_ALTITUDE_M", "MAX_LOG_BYTES", "MAX_LOG_SPAN_S",
+           "MAX_PPM", "MAX_STEP_OBSERVATIONS", "MAX_VISIT_FLIGHTS", "HOVER_RADIUS_CELLS",
            "HOVER_RADIUS_MIN_M", "MAX_WIND_M_S", "MIN_READING_STEP_S",
            "MIN_SIGMA_PPM",
            "PAUSE_STEPS", "NEAR_FIELD_RATIO", "REPEAT_CHANCE", "GROUND_M", "JUMP_SPEED_RATIO",
            "FlightLog", "NearField", "Observations", "Repeats", "Strays",
            "drone_visits", "format_log", "group_readings", "no_stability_class", "parse_log",
            "ppm_decimals", "read_log", "readings_per_observation", "write_log"]
+
+MAX_LOG_BYTES = 2**30
+"""Largest flight log read, 1 GiB (a 10 Hz CSV of a day's flying is about 100 MiB; a ULog
+of every topic a few hundred): ``/dev/zero`` or a sparse file had been read until the
+memory ran out."""
 
 MAX_PPM = 100_000.0
 """Highest concentration (ppm) a log may hold; 10 % by volume."""
@@ -1544,17 +1549,33 @@ def _read_bytes(path: str | os.PathLike) -> bytes:
     shown = str(path) if len(str(path)) <= 200 else str(path)[:180] + "..."
     if str(path) == "-":
         try:
-            return sys.stdin.buffer.read()
+            raw = sys.stdin.buffer.read(MAX_LOG_BYTES + 1)
         except (OSError, AttributeError, ValueError) as exc:
             raise InputFileError(f"-: standard input cannot be read ({exc})") from None
+        return _within_cap(raw, "standard input")
     try:
-        raw = p.read_bytes()
+        with open(p, "rb") as fh:
+            # a regular file's size is known (a sparse 40 GB one is refused unread); a
+            # device or a pipe is read up to the cap
+            if os.fstat(fh.fileno()).st_size > MAX_LOG_BYTES:
+                _within_cap(None, shown)
+            raw = fh.read(MAX_LOG_BYTES + 1)
     except FileNotFoundError:
         raise InputFileError(f"{shown}: flight log not found") from None
     except IsADirectoryError:
         raise InputFileError(f"{shown}: is a directory, not a flight log CSV") from None
     except OSError as exc:
         raise InputFileError(f"{shown}: cannot be read ({exc.strerror})") from None
+    return _within_cap(raw, shown)
+
+
+def _within_cap(raw: bytes | None, shown: str) -> bytes:
+    """``raw``, unless it (or a file known to be larger: None) passes the cap."""
+    if raw is None or len(raw) > MAX_LOG_BYTES:
+        cap = (f"{MAX_LOG_BYTES / 2**30:g} GiB" if MAX_LOG_BYTES >= 2**30
+               else f"{MAX_LOG_BYTES:,} bytes")
+        raise InputFileError(f"{shown}: is larger than {cap}, more than a flight log holds: "
+                             "give one flight's log (split a longer one by time)")
     return raw
 
 

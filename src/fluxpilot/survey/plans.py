@@ -23,6 +23,7 @@ import numpy as np
 
 from fluxpilot.agents.base import Policy
 from fluxpilot.config.scenario import Scenario
+from fluxpilot.config.toml import MAX_TOML_BYTES
 from fluxpilot.env.dynamics import Observation
 from fluxpilot.errors import FluxpilotError, InputFileError
 from fluxpilot.files import os_error
@@ -855,7 +856,12 @@ def read_path(spec: str | os.PathLike) -> list[tuple[int, int]]:
             raise InputFileError(f"{spec}: path file not found")
         return _cells_text(spec, "path")
     try:
-        text = p.read_text(encoding="utf-8-sig")
+        with open(p, "rb") as fh:     # capped: /dev/zero had been read until memory ran out
+            raw = fh.read(MAX_TOML_BYTES + 1)
+        if len(raw) > MAX_TOML_BYTES:
+            raise InputFileError(f"{spec}: is larger than {MAX_TOML_BYTES // 2**20} MiB: not a "
+                                 "path file (a plan's CSV or GeoJSON, a text file of cells)")
+        text = raw.decode("utf-8-sig")
     except (OSError, UnicodeDecodeError) as exc:
         raise InputFileError(f"{spec}: cannot be read as UTF-8 text ({exc})") from None
     head = text.lstrip()[:1]
