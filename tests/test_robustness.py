@@ -2458,3 +2458,11 @@ def test_flight_logs_and_path_files_are_read_up_to_a_cap(tmp_path, monkeypatch):
     code, _, err = _run(["policy", "path:/dev/zero", "--start", "upwind"])
     _one_line_refusal(code, err)
     assert "/dev/zero: is larger than 16 MiB: not a path file" in err, err
+
+
+def test_a_log_name_with_control_characters_is_shown_escaped(tmp_path, monkeypatch):
+    # an ESC in a file's name had reached the terminal raw through the log reader's message
+    monkeypatch.chdir(tmp_path)
+    code, _, err = _run(["infer", "a\x1b[31mRED.csv"])
+    _one_line_refusal(code, err)
+    assert "\x1b" not in err and "a\\x1b[31mRED.csv: flight log not found" in err, err

@@ -105,7 +105,7 @@ import numpy as np
 from fluxpilot.config.distributions import wrap_degrees
 from fluxpilot.config.scenario import Scenario, check_scenario
 from fluxpilot.config.stability import STABILITY_LETTERS
-from fluxpilot.errors import InputFileError
+from fluxpilot.errors import InputFileError, printable
 from fluxpilot.files import write_text
 from fluxpilot.model.grid import cell_of, cell_runs
 from fluxpilot.survey.geo import lonlat_to_local
@@ -1546,7 +1546,8 @@ def _read_bytes(path: str | os.PathLike) -> bytes:
     """The bytes of a log file (``-``: standard input); a missing or unreadable file is an
     :class:`InputFileError`."""
     p = Path(path)
-    shown = str(path) if len(str(path)) <= 200 else str(path)[:180] + "..."
+    shown = printable(str(path))          # an ESC or a newline in a name reaches no terminal
+    shown = shown if len(shown) <= 200 else shown[:180] + "..."
     if str(path) == "-":
         try:
             raw = sys.stdin.buffer.read(MAX_LOG_BYTES + 1)
