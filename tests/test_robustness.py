@@ -2466,3 +2466,52 @@ def test_a_log_name_with_control_characters_is_shown_escaped(tmp_path, monkeypat
     code, _, err = _run(["infer", "a\x1b[31mRED.csv"])
     _one_line_refusal(code, err)
     assert "\x1b" not in err and "a\\x1b[31mRED.csv: flight log not found" in err, err
+
+
+def test_out_of_memory_under_a_process_limit_names_the_limit_not_the_machines_memory(
+        monkeypatch):
+    # under ulimit -v 1.2 GB the line had said "22.4 GiB is available"
+    import importlib
+
+    cli_main = importlib.import_module("fluxpilot.cli.main")
+
+    def scenario(args):
+        raise MemoryError("Unable to allocate 2.00 GiB for an array with shape (4096, 65536)")
+
+    monkeypatch.setitem(cli_main.COMMANDS, "scenario", scenario)
+    monkeypatch.setattr(cli_main, "_address_space_limit", lambda: 1_200_000 * 1024)
+    code, _, err = _run(["scenario"])
+    _one_line_refusal(code, err)
+    assert "this process may use at most 1.1 GiB (a limit such as ulimit -v" in err, err
+    assert "is available" not in err and "raise the limit" in err, err
+    monkeypatch.setattr(cli_main, "_address_space_limit", lambda: None)
+    code, _, err = _run(["scenario"])
+    assert "is available: ask for less" in err and "ulimit" not in err, err
+
+
+def test_a_closed_stdout_refuses_json_before_the_work_and_a_zero_wide_terminal_is_unknown(
+        tmp_path, monkeypatch):
+    # train --json >&- had trained to the end, then been refused, naming --out
+    monkeypatch.setattr(sys, "stdout", None)
+    out = tmp_path / "run"
+    code, err = 0, io.StringIO()
+    with contextlib.redirect_stderr(err):
+        code = main(["train", "--reward", "kl", "--out", str(out), "--json", *SMALL])
+    _one_line_refusal(code, err.getvalue())
+    assert "--json prints there: give it a file (> FILE), or leave --json out" in err.getvalue()
+    assert not out.exists()
+    monkeypatch.undo()
+    # a pseudo-terminal with no size set reports 0 columns: the bar had been one character
+    import pty
+
+    from fluxpilot.experiments.progress import terminal_columns
+
+    monkeypatch.delenv("COLUMNS", raising=False)
+    leader, follower = pty.openpty()
+    try:
+        with open(follower, "w", closefd=False) as tty:
+            assert os.get_terminal_size(follower).columns == 0
+            assert terminal_columns(tty, 77) == 77
+    finally:
+        os.close(leader)
+        os.close(follower)

@@ -106,6 +106,18 @@ def finishing(args, out: str):
               "complete", file=sys.stderr)
 
 
+def _address_space_limit() -> int | None:
+    """The process's address-space limit (``ulimit -v``) in bytes, or None where none is set
+    (or it cannot be read)."""
+    try:
+        import resource
+
+        soft = resource.getrlimit(resource.RLIMIT_AS)[0]
+    except (ImportError, OSError, ValueError, AttributeError):
+        return None
+    return None if soft == resource.RLIM_INFINITY or soft < 0 else int(soft)
+
+
 def warnings_said(args) -> list[str]:
     """Every warning the command has printed, for its ``--json``: Python warnings caught so
     far (a library's, a registered reward's) are printed first, not only at the end, where
@@ -1375,6 +1387,10 @@ def _main(argv: list[str] | None, interrupted: StopRequest) -> int:
             raise FluxpilotError("standard output is closed and this command prints its "
                                  "results there: give it a file (> FILE"
                                  + (", or --out FILE)" if hasattr(args, "out") else ")"))
+        if sys.stdout is None and getattr(args, "json", False):
+            # a training's --json had been refused after the whole training, naming --out
+            raise FluxpilotError("standard output is closed and --json prints there: give it "
+                                 "a file (> FILE), or leave --json out")
         blank = _blank_argument(argv, _takes_value(parser, command))
         if blank is not None:
             raise FluxpilotError(blank)
@@ -1423,9 +1439,17 @@ def _main(argv: list[str] | None, interrupted: StopRequest) -> int:
         from fluxpilot.experiments.budget import available_bytes, format_bytes
 
         what = " ".join(str(exc).split())[:300] or "an allocation failed"
-        print(f"fluxpilot {command}: error: out of memory ({what}); "
-              f"{format_bytes(available_bytes())} is available: ask for less (fewer flights, "
-              "episodes, readings or candidate cells, a smaller grid) or free memory",
+        limit = _address_space_limit()
+        # under a process limit the machine's free memory is not what the process may take
+        # (it had said "22.4 GiB is available" under a 1.2 GB ulimit -v), and a first run's
+        # compiling of the kernels can alone need about 1 GB of it
+        room = (f"this process may use at most {format_bytes(limit)} (a limit such as "
+                "ulimit -v; a first run after an install compiles the kernels, which takes "
+                "about 1 GB of it, 2 GB for a survey)" if limit is not None
+                else f"{format_bytes(available_bytes())} is available")
+        print(f"fluxpilot {command}: error: out of memory ({what}); {room}: ask for less "
+              "(fewer flights, episodes, readings or candidate cells, a smaller grid) or free "
+              "memory" + (", or raise the limit" if limit is not None else ""),
               file=sys.stderr)
         return 2
     except OSError as exc:  # a path the user gave that the system refuses (name too long...)

@@ -39,9 +39,12 @@ def terminal_columns(stream: TextIO, fallback: int = 80) -> int:
     if columns > 0:
         return columns
     try:
-        return os.get_terminal_size(stream.fileno()).columns
+        columns = os.get_terminal_size(stream.fileno()).columns
     except (AttributeError, OSError, ValueError):   # no descriptor (StringIO), not a terminal
         return shutil.get_terminal_size((fallback, 24)).columns
+    # a pseudo-terminal with no size set reports 0 (script, some containers): the bar had
+    # been cut to one character; shutil takes 0 as unknown too
+    return columns if columns > 0 else fallback
 
 
 def format_duration(seconds: float) -> str:
