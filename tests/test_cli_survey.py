@@ -1429,25 +1429,27 @@ def test_a_long_silent_command_says_it_is_still_working_on_a_terminal_only(tmp_p
     s = tmp_path / "unknown.toml"
     s.write_text('[source]\nlocation = "unknown"\n')
     expected = _run(["infer", log, "--scenario", s])
-    real = infer.infer_location
-
-    def slow(*args, **kwargs):
-        time.sleep(0.5)
-        return real(*args, **kwargs)
-
-    monkeypatch.setattr(infer, "infer_location", slow)
     monkeypatch.setattr(progress, "WAITING_NOTE_S", 0.05)
     monkeypatch.delenv("TERM", raising=False)
-    for stream, said in ((_Terminal(), True), (io.StringIO(), False)):
-        out = io.StringIO()
-        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(stream):
-            assert main(["infer", str(log), "--scenario", str(s)]) == 0
-        note = ("fluxpilot infer: still working (on a first run after an install, the "
-                "numerical kernels compile first: a minute or two)\n")
-        assert stream.getvalue() == (note if said else expected[2])
-        assert out.getvalue() == expected[1]          # the result itself as without it
+    # the readings' grouping compiles kernels on a first run too: held back, it is said
+    for module, name in ((infer, "infer_location"), (fieldlog, "group_readings")):
+        real = getattr(module, name)
+
+        def slow(*args, real=real, **kwargs):
+            time.sleep(0.5)
+            return real(*args, **kwargs)
+
+        monkeypatch.setattr(module, name, slow)
+        for stream, said in ((_Terminal(), True), (io.StringIO(), False)):
+            out = io.StringIO()
+            with contextlib.redirect_stdout(out), contextlib.redirect_stderr(stream):
+                assert main(["infer", str(log), "--scenario", str(s)]) == 0
+            note = ("fluxpilot infer: still working (on a first run after an install, the "
+                    "numerical kernels compile first: a minute or two)\n")
+            assert stream.getvalue() == (note if said else expected[2]), name
+            assert out.getvalue() == expected[1]          # the result itself as without it
+        monkeypatch.setattr(module, name, real)
     # a command that ends first says nothing, on a terminal too
-    monkeypatch.setattr(infer, "infer_location", real)
     monkeypatch.setattr(progress, "WAITING_NOTE_S", 30.0)
     stream = _Terminal()
     with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(stream):

@@ -387,7 +387,7 @@ def cmd_infer(args) -> int:
     from fluxpilot.config.toml import load_scenario
     from fluxpilot.errors import FluxpilotError
     from fluxpilot.model.footprint import scenario_footprint
-    from fluxpilot.survey.infer import infer_flux
+    from fluxpilot.survey.infer import infer_flux, infer_location
     from fluxpilot.survey.logs import group_readings
 
     s = _with_stability(args, _with_lag(args, _with_site(args, load_scenario(args.scenario))))
@@ -401,13 +401,21 @@ def cmd_infer(args) -> int:
                              "metres (x_m, y_m): leave " + " and ".join(unused) + " out")
     if log.geographic:
         _warn_plane(args, s)
-    footprint = scenario_footprint(s)
-    obs = group_readings(log, s)
-    if not s.source.known:
-        return _infer_location(args, s, obs)
+    if args.sequential and not s.source.known:
+        raise FluxpilotError("--sequential is an ES-MDA scheme; a source at an unknown cell "
+                             "is inferred by its exact posterior: leave --sequential out")
+    # the readings' grouping compiles kernels on a first run too (13 s had gone before the
+    # note's clock started)
     with working_note(f"fluxpilot {args.command}"):
-        res = infer_flux(obs, s, rng=np.random.default_rng(INFER_SEED),
-                         sequential=args.sequential)
+        footprint = scenario_footprint(s)
+        obs = group_readings(log, s)
+        if not s.source.known:
+            located = infer_location(obs, s)
+        else:
+            res = infer_flux(obs, s, rng=np.random.default_rng(INFER_SEED),
+                             sequential=args.sequential)
+    if not s.source.known:
+        return _infer_location(args, s, obs, located)
     plot_error = None
     if args.plot:  # a figure that cannot be written must not cost the result
         from fluxpilot.viz.figures import save_figure
@@ -434,17 +442,13 @@ def cmd_infer(args) -> int:
     return 0
 
 
-def _infer_location(args, s, obs) -> int:
-    """``infer`` for a source at an unknown cell: the location posterior beside the flux."""
+def _infer_location(args, s, obs, res) -> int:
+    """``infer``'s output for a source at an unknown cell (``res``, the
+    :func:`~fluxpilot.survey.infer.infer_location` result): the location posterior beside
+    the flux."""
     from fluxpilot.cli.main import print_json, warn, warnings_said
     from fluxpilot.errors import FluxpilotError
-    from fluxpilot.survey.infer import infer_location
 
-    if args.sequential:
-        raise FluxpilotError("--sequential is an ES-MDA scheme; a source at an unknown cell "
-                             "is inferred by its exact posterior: leave --sequential out")
-    with working_note(f"fluxpilot {args.command}"):
-        res = infer_location(obs, s)
     t = res.tonnes_per_year_per_flux
     plot_error = None
     if args.plot:
@@ -710,24 +714,25 @@ def cmd_next(args) -> int:
              f"the drone is at cell {_cell(drone[0])}, where the next waypoint is flown from")
     if drone is not None and drone[2]:
         return _all_in_the_inlet(args, s, log, resolved.policy.name, drone)
-    obs = group_readings(log, s)
-    if len(obs):
-        # the plume the belief steers by is infer's: the same doubts about the readings'
-        # unit, the model's fit and how the log was flown (a log in mg m^-3 had steered
-        # silently); readings that infer refuses, next refuses in infer's words
-        for w in fit_warnings(obs, s) + log_warnings(obs, s):
-            warn(args, w)
-    if len(obs) and resolved.footprint is not None:
-        # one flight's observations: those flown (the counted ones), then the plan's rest
-        # of the budget (the whole plan beside them had counted up to twice the budget);
-        # a survey has no one plume to warn of, and its simulated rest of the flight had
-        # been flown for nothing (and refused where its posterior was past double precision)
-        first = (int(obs.cell[0][0]), int(obs.cell[0][1]))
-        flown = np.asarray(obs.cell)[obs.flight_observations()][:s.flight.observations]
-        rest = np.asarray(policy_path(resolved, first)).reshape(-1, 2)[len(flown):]
-        _warn_off_plume(args, resolved, np.concatenate([flown, rest]),
-                        f"from the flight's first cell {first}")
-    with working_note(f"fluxpilot {args.command}"):
+    with working_note(f"fluxpilot {args.command}"):    # grouping compiles kernels too
+        obs = group_readings(log, s)
+        if len(obs):
+            # the plume the belief steers by is infer's: the same doubts about the readings'
+            # unit, the model's fit and how the log was flown (a log in mg m^-3 had steered
+            # silently); readings that infer refuses, next refuses in infer's words
+            for w in fit_warnings(obs, s) + log_warnings(obs, s):
+                warn(args, w)
+        if len(obs) and resolved.footprint is not None:
+            # one flight's observations: those flown (the counted ones), then the plan's
+            # rest of the budget (the whole plan beside them had counted up to twice the
+            # budget); a survey has no one plume to warn of, and its simulated rest of the
+            # flight had been flown for nothing (and refused where its posterior was past
+            # double precision)
+            first = (int(obs.cell[0][0]), int(obs.cell[0][1]))
+            flown = np.asarray(obs.cell)[obs.flight_observations()][:s.flight.observations]
+            rest = np.asarray(policy_path(resolved, first)).reshape(-1, 2)[len(flown):]
+            _warn_off_plume(args, resolved, np.concatenate([flown, rest]),
+                            f"from the flight's first cell {first}")
         st = next_step(resolved.policy, obs, s, rng=np.random.default_rng(INFER_SEED),
                        rotation_deg=args.rotation_deg,
                        drone=None if drone is None else drone[:2],
