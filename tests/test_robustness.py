@@ -2434,6 +2434,8 @@ def test_outputs_never_replace_a_fifo_or_a_device_and_refuse_an_unexpanded_home(
         _one_line_refusal(code, err)
         assert "begins with '~', which only the shell expands" in err, err
     assert not Path("~").exists()
+    # a name that only begins with one (no such user) is a name
+    assert _run(simulate + ["~draft.csv"])[0] == 0 and Path("~draft.csv").is_file()
     # a folder of that name that is there already is the user's to write into
     Path("~").mkdir()
     assert _run(simulate + ["~/x.csv"])[0] == 0 and Path("~/x.csv").is_file()

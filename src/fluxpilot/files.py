@@ -164,17 +164,19 @@ def refuse_links(paths, what: str) -> None:
 
 
 def refuse_unexpanded_home(path: str | os.PathLike) -> None:
-    """Refuse (:class:`InputFileError`) an output path whose first part is ``~`` or
-    ``~user`` where no such folder exists here: the shell expands it only unquoted, and a
-    quoted ``'~/runs/a'`` had made a folder named ``~`` in the current one."""
+    """Refuse (:class:`InputFileError`) an output path whose first part is ``~`` or a
+    ``~user`` the shell would expand, where no such file or folder exists here: the shell
+    expands it only unquoted, and a quoted ``'~/runs/a'`` had made a folder named ``~`` in
+    the current one. A name such as ``~draft.csv`` (no such user) is a name."""
     parts = Path(path).parts
-    if parts and parts[0].startswith("~") and not os.path.lexists(parts[0]):
-        home = os.path.expanduser(parts[0])
-        example = f" ({home}/...)" if home != parts[0] else ""
+    if not parts or not parts[0].startswith("~") or os.path.lexists(parts[0]):
+        return
+    home = os.path.expanduser(parts[0])
+    if home != parts[0]:
         raise InputFileError(f"{shown_path(path)}: begins with {parts[0]!r}, which only the "
-                             f"shell expands, and only unquoted; fluxpilot would create a "
-                             f"folder named {parts[0]!r} here: write the home folder's path "
-                             f"out{example}, or leave the quotes off")
+                             f"shell expands, and only unquoted; fluxpilot would create "
+                             f"{parts[0]!r} here: write the home folder's path out "
+                             f"({home}/...), or leave the quotes off")
 
 
 _NODE_KINDS = ((stat.S_ISFIFO, "a FIFO (named pipe)"), (stat.S_ISCHR, "a character device"),

@@ -1571,7 +1571,7 @@ def _read_bytes(path: str | os.PathLike) -> bytes:
 
 
 def _within_cap(raw: bytes | None, shown: str) -> bytes:
-    """``raw``, unless it (or a file known to be larger: None) passes the cap."""
+    """``raw``, unless it is longer than the cap (None: a file known to be)."""
     if raw is None or len(raw) > MAX_LOG_BYTES:
         cap = (f"{MAX_LOG_BYTES / 2**30:g} GiB" if MAX_LOG_BYTES >= 2**30
                else f"{MAX_LOG_BYTES:,} bytes")
