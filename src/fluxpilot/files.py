@@ -614,6 +614,21 @@ def write_npz(path, *, force: bool = False, **arrays: np.ndarray) -> Path:
     return Path(path)
 
 
+def read_at_most(fh, cap: int) -> bytes | None:
+    """The bytes of the open binary file ``fh``, or None where it holds more than ``cap``:
+    the cap every reader of a user's file keeps (``/dev/zero`` or a sparse file had been
+    read until the memory ran out). A regular file its size shows to be larger is not read;
+    a device or a pipe is read up to the cap."""
+    try:
+        known = os.fstat(fh.fileno()).st_size
+    except (AttributeError, OSError, ValueError):     # no descriptor (a buffer in memory)
+        known = 0
+    if known > cap:
+        return None
+    raw = fh.read(cap + 1)
+    return None if len(raw) > cap else raw
+
+
 def _refuse_special(p: Path, expected: str) -> None:
     """Refuse (:class:`InputFileError`) a path that exists and is neither a regular file nor
     a folder (whose read says so itself): a FIFO would block, ``/dev/zero`` be read until
@@ -634,8 +649,8 @@ def read_json(path) -> Any:
     _refuse_special(p, "a JSON file")
     try:
         with open(p, "rb") as fh:
-            raw = fh.read(MAX_JSON_BYTES + 1)
-        if len(raw) > MAX_JSON_BYTES:
+            raw = read_at_most(fh, MAX_JSON_BYTES)
+        if raw is None:
             raise InputFileError(f"{p}: is larger than {MAX_JSON_BYTES // 2**20} MiB, "
                                  "not a JSON file fluxpilot wrote")
         return json.loads(raw.decode("utf-8"))

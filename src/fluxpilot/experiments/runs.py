@@ -199,7 +199,6 @@ def prepare_report_folder(out: Path, force: bool, ours: frozenset[str], what: st
     for n in strays:
         with contextlib.suppress(OSError):
             (out / n).unlink()
-    refuse_unexpanded_home(out)
     out.mkdir(parents=True, exist_ok=True)
     return note
 

@@ -77,6 +77,7 @@ from fluxpilot.config.distributions import wrap_degrees
 from fluxpilot.config.scenario import Scenario
 from fluxpilot.config.toml import MAX_TOML_BYTES
 from fluxpilot.errors import InputFileError, is_number, printable, quote
+from fluxpilot.files import read_at_most
 from fluxpilot.survey.logs import FlightLog, _decode, _read_bytes, parse_log
 
 __all__ = ["FORMATS", "ULOG_MAGIC", "LogOptions", "detect_format", "gasflux_columns",
@@ -262,9 +263,8 @@ def load_log_options(path: str | os.PathLike, **overrides) -> LogOptions:
         shown = printable(str(path))
         try:
             with open(path, "rb") as fh:      # at most MAX_TOML_BYTES (a /dev/zero link)
-                raw = fh.read(MAX_TOML_BYTES + 1)
-            data = (None if len(raw) > MAX_TOML_BYTES
-                    else tomllib.loads(raw.decode("utf-8-sig")))
+                raw = read_at_most(fh, MAX_TOML_BYTES)
+            data = None if raw is None else tomllib.loads(raw.decode("utf-8-sig"))
         except FileNotFoundError:
             raise InputFileError(f"{shown}: log options file not found") from None
         except (OSError, UnicodeDecodeError) as exc:

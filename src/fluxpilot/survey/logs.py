@@ -106,7 +106,7 @@ from fluxpilot.config.distributions import wrap_degrees
 from fluxpilot.config.scenario import Scenario, check_scenario
 from fluxpilot.config.stability import STABILITY_LETTERS
 from fluxpilot.errors import InputFileError, printable
-from fluxpilot.files import write_text
+from fluxpilot.files import read_at_most, write_text
 from fluxpilot.model.grid import cell_of, cell_runs
 from fluxpilot.survey.geo import lonlat_to_local
 
@@ -1550,17 +1550,13 @@ def _read_bytes(path: str | os.PathLike) -> bytes:
     shown = shown if len(shown) <= 200 else shown[:180] + "..."
     if str(path) == "-":
         try:
-            raw = sys.stdin.buffer.read(MAX_LOG_BYTES + 1)
+            raw = read_at_most(sys.stdin.buffer, MAX_LOG_BYTES)
         except (OSError, AttributeError, ValueError) as exc:
             raise InputFileError(f"-: standard input cannot be read ({exc})") from None
         return _within_cap(raw, "standard input")
     try:
         with open(p, "rb") as fh:
-            # a regular file's size is known (a sparse 40 GB one is refused unread); a
-            # device or a pipe is read up to the cap
-            if os.fstat(fh.fileno()).st_size > MAX_LOG_BYTES:
-                _within_cap(None, shown)
-            raw = fh.read(MAX_LOG_BYTES + 1)
+            raw = read_at_most(fh, MAX_LOG_BYTES)
     except FileNotFoundError:
         raise InputFileError(f"{shown}: flight log not found") from None
     except IsADirectoryError:
@@ -1571,8 +1567,8 @@ def _read_bytes(path: str | os.PathLike) -> bytes:
 
 
 def _within_cap(raw: bytes | None, shown: str) -> bytes:
-    """``raw``, unless it is longer than the cap (None: a file known to be)."""
-    if raw is None or len(raw) > MAX_LOG_BYTES:
+    """``raw``, unless :func:`~fluxpilot.files.read_at_most` found more than the cap."""
+    if raw is None:
         cap = (f"{MAX_LOG_BYTES / 2**30:g} GiB" if MAX_LOG_BYTES >= 2**30
                else f"{MAX_LOG_BYTES:,} bytes")
         raise InputFileError(f"{shown}: is larger than {cap}, more than a flight log holds: "

@@ -26,7 +26,7 @@ from fluxpilot.config.scenario import Scenario
 from fluxpilot.config.toml import MAX_TOML_BYTES
 from fluxpilot.env.dynamics import Observation
 from fluxpilot.errors import FluxpilotError, InputFileError
-from fluxpilot.files import os_error
+from fluxpilot.files import os_error, read_at_most
 from fluxpilot.inference.esmda import esmda_sequential, prior_log_ensemble
 from fluxpilot.model.grid import (ACTIONS, DX, DY, HOVER, available_actions, cell_runs,
                                   centre_of, is_transit, off_grid, transit_target)
@@ -856,9 +856,9 @@ def read_path(spec: str | os.PathLike) -> list[tuple[int, int]]:
             raise InputFileError(f"{spec}: path file not found")
         return _cells_text(spec, "path")
     try:
-        with open(p, "rb") as fh:     # capped: /dev/zero had been read until memory ran out
-            raw = fh.read(MAX_TOML_BYTES + 1)
-        if len(raw) > MAX_TOML_BYTES:
+        with open(p, "rb") as fh:
+            raw = read_at_most(fh, MAX_TOML_BYTES)
+        if raw is None:
             raise InputFileError(f"{spec}: is larger than {MAX_TOML_BYTES // 2**20} MiB: not a "
                                  "path file (a plan's CSV or GeoJSON, a text file of cells)")
         text = raw.decode("utf-8-sig")
