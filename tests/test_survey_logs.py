@@ -1,6 +1,7 @@
 """Flight-log CSV: validation messages, waypoint averaging, projection, atomic writing."""
 
 import math
+import sys
 import tempfile
 from dataclasses import replace
 from pathlib import Path
@@ -700,6 +701,41 @@ def test_a_log_saved_as_utf16_is_told_to_be_saved_as_utf8(tmp_path):
         with pytest.raises(InputFileError) as err:
             fieldlog.read_log(p, PAPER)
         assert "UTF-16" not in str(err.value), str(err.value)
+
+
+def test_a_compressed_or_archived_log_is_named_for_what_it_is(tmp_path, monkeypatch):
+    # a log sent as log.csv.gz had been told "byte 0x8b at offset 1 is not UTF-8 text"
+    import bz2
+    import gzip
+    import io
+    import lzma
+    import zipfile
+    text = b"x_m,y_m,z_m,co2_ppm\n250,750,10,600\n"
+    packed = io.BytesIO()
+    with zipfile.ZipFile(packed, "w") as z:
+        z.writestr("log.csv", text)
+    for raw, said in ((gzip.compress(text), "is a gzip-compressed file"),
+                      (bz2.compress(text), "is a bzip2-compressed file"),
+                      (lzma.compress(text), "is an xz-compressed file"),
+                      (b"\x28\xb5\x2f\xfd" + bytes(12), "is a zstd-compressed file"),
+                      (packed.getvalue(), "is a zip archive")):
+        p = tmp_path / "log.csv"
+        p.write_bytes(raw)
+        with pytest.raises(InputFileError) as err:
+            fieldlog.read_log(p, PAPER)
+        assert str(err.value) == (f"{p}: {said}, not the CSV text of a flight log: unpack it "
+                                  "first and give the file inside"), str(err.value)
+    # a header that begins as bzip2's magic does is a header
+    p.write_bytes(b"BZh_note,x_m,y_m,z_m,co2_ppm\na,250,750,10,600\n")
+    with pytest.raises(InputFileError) as err:
+        fieldlog.read_log(p, PAPER)
+    assert "unpack it" not in str(err.value) and "'BZh_note'" in str(err.value), str(err.value)
+    # nothing on standard input is named as that, not as an empty file
+    monkeypatch.setattr(sys, "stdin", io.TextIOWrapper(io.BytesIO(b"")))
+    with pytest.raises(InputFileError) as err:
+        fieldlog.read_log("-", PAPER)
+    assert str(err.value).startswith("-: standard input is empty; a flight log needs a header"
+                                     ), str(err.value)
 
 
 def test_a_repeated_header_in_capitals_is_named_as_a_repeated_header():

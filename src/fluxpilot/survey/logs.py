@@ -1334,8 +1334,10 @@ def parse_log(text: str, scenario: Scenario, *, name: str = "<flight log>",
     except csv.Error as exc:
         _fail(name, reader.line_num or None, None, None, f"not valid CSV ({exc})")
     if cols is None:
-        _fail(name, None, None, None, "the file is empty; a flight log needs a header row "
-              "(e.g. x_m,y_m,z_m,co2_ppm) and one row per reading")
+        _fail(name, None, None, None, ("standard input is empty" if name == "-" else
+                                       "the file is empty")
+              + "; a flight log needs a header row (e.g. x_m,y_m,z_m,co2_ppm) and one row "
+              "per reading")
     if not rows:
         _fail(name, None, None, None, f"the log has a header (line {header_line}) but no "
               "readings" + (f": its one reading, line {cut_line}, has no line end, as a "
@@ -1576,8 +1578,21 @@ def _within_cap(raw: bytes | None, shown: str) -> bytes:
     return raw
 
 
+# the leading bytes of the archives and compressed files a log is often sent as: each has
+# bytes that are not text (bzip2's "BZh" is followed by a level and its block magic), so none
+# is a CSV log's own start
+_PACKED = tuple((re.compile(magic, re.DOTALL), kind) for magic, kind in (
+    (rb"\x1f\x8b", "a gzip-compressed file"), (rb"BZh[1-9]1AY&SY", "a bzip2-compressed file"),
+    (rb"\xfd7zXZ\x00", "an xz-compressed file"), (rb"\x28\xb5\x2f\xfd", "a zstd-compressed file"),
+    (rb"PK\x03\x04", "a zip archive"), (rb"7z\xbc\xaf\x27\x1c", "a 7-Zip archive")))
+
+
 def _decode(raw: bytes, shown: str) -> str:
     """The UTF-8 text of a CSV log; other bytes or a NUL are an :class:`InputFileError`."""
+    packed = next((kind for magic, kind in _PACKED if magic.match(raw)), None)
+    if packed is not None:
+        raise InputFileError(f"{shown}: is {packed}, not the CSV text of a flight log: "
+                             "unpack it first and give the file inside")
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as exc:
