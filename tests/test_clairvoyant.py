@@ -105,11 +105,14 @@ def test_clairvoyant_flies_to_the_true_source():
 def test_clairvoyant_needs_an_unknown_source_and_a_horizon():
     with pytest.raises(ValueError, match="unknown cell"):
         ClairvoyantTeacher(PAPER)
-    for bad in (0, 1.5, True):
+    for bad in (0, 1.5, True, np.bool_(True), np.int64(0)):
         with pytest.raises(ValueError, match="horizon"):
             ClairvoyantTeacher(SURVEY, horizon=bad)
         with pytest.raises(ValueError, match="chunk"):
             ClairvoyantTeacher(SURVEY, chunk=bad)
+    # a numpy integer is an integer (np.int64(2) had been refused as a horizon)
+    taken = ClairvoyantTeacher(SURVEY, horizon=np.int64(2), chunk=np.int32(64))
+    assert (type(taken.horizon), taken.horizon, type(taken.chunk)) == (int, 2, int)
     # with fewer moves left than its horizon it looks as far as the battery goes
     dyn = SamplingDynamics(SURVEY, None)
     rng = np.random.default_rng(3)

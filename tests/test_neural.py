@@ -434,6 +434,27 @@ def test_configs_refuse_bad_values():
         dqn.DQNConfig(episodes=4096)
 
 
+def test_configs_take_numpy_numbers_and_keep_them_as_a_run_json_does():
+    # a budget or seed from numpy (np.arange, a sweep grid) had been refused: "`episodes`
+    # must be an integer >= 1, got np.int64(8192)"
+    c = ppo.PPOConfig(episodes=np.int64(8192), seed=np.uint32(3), flights=np.int32(512),
+                      learning_rate=np.float32(1e-3), teacher_episodes=np.int64(0))
+    d = dqn.DQNConfig(episodes=np.int64(9000), learning_starts=np.int64(0),
+                      target_every=np.int16(2), gamma=np.float32(0.5))
+    for config in (c, d):
+        values = config.to_dict()
+        assert all(type(v) in (int, float, str, bool, list, type(None))
+                   for v in values.values()), values
+        assert values == json.loads(json.dumps(values))
+    assert (c.episodes, c.seed, c.flights, c.learning_rate) == (8192, 3, 512, float(
+        np.float32(1e-3)))
+    assert (d.episodes, d.learning_starts, d.target_every, d.gamma) == (9000, 0, 2, 0.5)
+    for bad in ({"episodes": np.bool_(True)}, {"episodes": np.float64(8192)},
+                {"seed": np.int64(-1)}):
+        with pytest.raises(ValueError, match=f"`{next(iter(bad))}` must be an integer >= "):
+            ppo.PPOConfig(**bad)
+
+
 @pytest.mark.parametrize("flags, said", [
     (["--teacher-episodes", "5"], "--teacher and --teacher-episodes go together"),
     (["--learning-rate", "2"], "--learning-rate must be a finite number in (0, 1), got 2.0"),

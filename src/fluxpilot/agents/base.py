@@ -47,7 +47,7 @@ from fluxpilot.model.grid import ACTIONS, off_grid
 
 __all__ = ["POLICIES", "RESERVED_NAMES", "BasePolicy", "Policy", "PolicyEntry",
            "check_in_table", "check_policy_world", "first_cells", "get_policy",
-           "register_policy"]
+           "register_policy", "whole"]
 
 
 @runtime_checkable
@@ -216,6 +216,13 @@ def register_policy(name: str, description: str, *, holds_table: bool = False,
             _OWN.add(name)
         return build
     return deco
+
+
+def whole(v) -> int | None:
+    """``v`` as a Python int where it is an integer (an ``int`` or a numpy integer, not a
+    bool), else None: a count taken from numpy (``np.arange``, a sweep's grid) is accepted and
+    stored as the int a run.json holds."""
+    return None if isinstance(v, bool) or not isinstance(v, (int, np.integer)) else int(v)
 
 
 def check_in_table(name: str, shape: tuple[int, ...], x, y, t=None) -> None:

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from fluxpilot.agents.base import whole
 from fluxpilot.config.scenario import Scenario
 from fluxpilot.env.dynamics import Flights, SamplingDynamics
 from fluxpilot.inference.location import add_observation, location_posterior
@@ -58,11 +59,11 @@ class ClairvoyantTeacher:
         if scenario.paper_world or scenario.source.known:
             raise ValueError("the clairvoyant needs a survey scenario with the source at an "
                              "unknown cell")
-        if isinstance(horizon, bool) or not isinstance(horizon, int) or horizon < 1:
+        if whole(horizon) is None or horizon < 1:
             raise ValueError(f"`horizon` must be an integer >= 1, got {horizon!r}")
-        if isinstance(chunk, bool) or not isinstance(chunk, (int, np.integer)) or chunk < 1:
+        if whole(chunk) is None or chunk < 1:
             raise ValueError(f"`chunk` must be an integer >= 1 (flights per batch), got {chunk!r}")
-        self.horizon, self.chunk = horizon, int(chunk)
+        self.horizon, self.chunk = int(horizon), int(chunk)
         self.name = CLAIRVOYANT
         dyn = SamplingDynamics(scenario, None)
         self.candidates, self.nx, self.ny = dyn.candidates, dyn.nx, dyn.ny

@@ -34,7 +34,7 @@ import numpy as np
 
 from fluxpilot.agents.encoders import Encoder, require_torch
 from fluxpilot.agents.networks import (NetworkPolicy, NeuralTrainingState, build_network,
-                                       check_coefficients, check_hidden, check_seed,
+                                       check_coefficients, check_counts, check_hidden,
                                        load_module_arrays, load_optimizer_arrays, masked,
                                        module_arrays, optimizer_arrays, set_threads, threads_kept,
                                        torch_generator)
@@ -112,12 +112,9 @@ class DQNConfig:
     def __post_init__(self):
         object.__setattr__(self, "hidden", check_hidden(self.hidden))
         get_reward(self.reward)
-        for name in ("episodes", "flights", "buffer_episodes", "batch_size", "target_every",
-                     "threads"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"`{name}` must be an integer >= 1, got {v!r}")
-        check_seed(self.seed)
+        check_counts(self, dict.fromkeys(("episodes", "flights", "buffer_episodes",
+                                          "batch_size", "target_every", "threads"), 1)
+                     | {"seed": 0, "learning_starts": 0})
         check_coefficients(self, {"learning_rate": "(0, 1)", "gamma": "[0, 1]",
                                   "epsilon_start": "[0, 1]", "epsilon_end": "[0, 1]",
                                   "exploration_fraction": "(0, 1]"})
@@ -129,8 +126,6 @@ class DQNConfig:
         if self.reward_scale is not None:
             check_coefficients(self, {"reward_scale": "(0, inf)"})
         ls = self.learning_starts
-        if isinstance(ls, bool) or not isinstance(ls, int) or ls < 0:
-            raise ValueError(f"`learning_starts` must be an integer >= 0, got {ls!r}")
         if ls >= self.episodes:   # the run would end untrained yet be written as complete
             raise ValueError(f"`learning_starts` ({ls:,} episodes flown before the first "
                              f"gradient step) must be below `episodes` ({self.episodes:,}): "

@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from fluxpilot.agents.base import BasePolicy, check_in_table
+from fluxpilot.agents.base import BasePolicy, check_in_table, whole
 from fluxpilot.agents.encoders import Encoder, require_torch
 from fluxpilot.env.dynamics import Observation
 from fluxpilot.errors import FluxpilotError
@@ -59,7 +59,7 @@ def _start_numba_pool() -> None:
 _start_numba_pool()
 
 __all__ = ["ADAM_STATE", "MAX_LAYERS", "MAX_WIDTH", "NETWORKS", "NetworkPolicy",
-           "NeuralTrainingState", "build_network", "check_hidden", "check_network", "check_seed",
+           "NeuralTrainingState", "build_network", "check_counts", "check_hidden", "check_network",
            "load_module_arrays", "load_optimizer_arrays", "masked", "module_arrays",
            "optimizer_arrays", "set_threads", "threads_kept", "torch_generator", "torch_info"]
 
@@ -95,8 +95,27 @@ def check_hidden(hidden) -> tuple[int, ...]:
     return tuple(int(h) for h in widths)
 
 
+def check_counts(config, minimum: dict[str, int]) -> None:
+    """Check a frozen configuration's integer fields, each at least its ``minimum``, and store
+    each as a Python int (:func:`whole`); a ``seed`` >= 0 is what
+    :func:`numpy.random.default_rng` takes (``None`` would mean unseeded draws).
+
+    Raises
+    ------
+    ValueError
+        Naming the field, its value and the minimum.
+    """
+    for name, lo in minimum.items():
+        v = whole(getattr(config, name))
+        if v is None or v < lo:
+            raise ValueError(f"`{name}` must be an integer >= {lo}, got "
+                             f"{getattr(config, name)!r}"[:200])
+        object.__setattr__(config, name, v)
+
+
 def check_coefficients(config, rules: dict[str, str]) -> None:
-    """Check a configuration's float fields: each finite and in its range, given as
+    """Check a frozen configuration's float fields (a numpy float stored as a float): each
+    finite and in its range, given as
     ``"(0, 1)"``, ``"[0, inf)"``, ``"(0, inf)"`` (brackets: closed ends; a TOML ``nan`` or
     ``inf`` in a sweep file is refused here, not in a JSON writer later).
 
@@ -113,19 +132,8 @@ def check_coefficients(config, rules: dict[str, str]) -> None:
               and (v <= hi if rule[-1] == "]" else v < hi))
         if not ok:
             raise ValueError(f"`{name}` must be a finite number in {rule}, got {v!r}"[:200])
-
-
-def check_seed(seed) -> None:
-    """A configuration's ``seed``: an integer >= 0 (what :func:`numpy.random.default_rng`
-    takes; ``None`` would mean unseeded draws).
-
-    Raises
-    ------
-    ValueError
-        Naming the value.
-    """
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise ValueError(f"`seed` must be an integer >= 0, got {seed!r}"[:200])
+        if isinstance(v, np.floating):      # as a run.json holds it (np.float32 is no float)
+            object.__setattr__(config, name, float(v))
 
 
 def set_threads(threads: int) -> None:

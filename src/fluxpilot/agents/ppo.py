@@ -61,12 +61,12 @@ from typing import Callable, Literal
 
 import numpy as np
 
-from fluxpilot.agents.base import refuse_forbidden
+from fluxpilot.agents.base import refuse_forbidden, whole
 from fluxpilot.agents.clairvoyant import CLAIRVOYANT, ClairvoyantTeacher
 from fluxpilot.agents.encoders import Encoder, require_torch
 from fluxpilot.agents.infotaxis import hop_actions, hop_index, hop_mask, reach_offsets
 from fluxpilot.agents.networks import (NetworkPolicy, NeuralTrainingState, build_network,
-                                       check_coefficients, check_hidden, check_seed,
+                                       check_coefficients, check_counts, check_hidden,
                                        load_module_arrays, load_optimizer_arrays, masked,
                                        module_arrays, optimizer_arrays, set_threads, threads_kept,
                                        torch_generator)
@@ -168,11 +168,8 @@ class PPOConfig:
     def __post_init__(self):
         object.__setattr__(self, "hidden", check_hidden(self.hidden))
         get_reward(self.reward)
-        for name in ("episodes", "flights", "epochs", "minibatches", "threads", "reach"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"`{name}` must be an integer >= 1, got {v!r}")
-        check_seed(self.seed)
+        check_counts(self, dict.fromkeys(("episodes", "flights", "epochs", "minibatches",
+                                          "threads", "reach"), 1) | {"seed": 0})
         check_coefficients(self, {"learning_rate": "(0, 1)", "gamma": "[0, 1]",
                                   "gae_lambda": "[0, 1]"})
         if self.reward_form not in ("sum", "final"):
@@ -190,10 +187,11 @@ class PPOConfig:
         if self.flights < self.minibatches:
             raise ValueError(f"`minibatches` ({self.minibatches:,}) must not exceed `flights` "
                              f"({self.flights:,})")
-        t = self.teacher_episodes
-        if isinstance(t, bool) or not isinstance(t, int) or not 0 <= t <= self.episodes:
+        t = whole(self.teacher_episodes)
+        if t is None or not 0 <= t <= self.episodes:
             raise ValueError(f"`teacher_episodes` must be an integer from 0 to `episodes`, "
-                             f"got {t!r}")
+                             f"got {self.teacher_episodes!r}")
+        object.__setattr__(self, "teacher_episodes", t)
         if (self.teacher is None) != (t == 0):
             raise ValueError("`teacher` and `teacher_episodes` go together: name a policy and "
                              "give it episodes, or neither")
