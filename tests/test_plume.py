@@ -256,6 +256,9 @@ def test_wind_direction_convention():
     (dict(z=-10.0), r"receptor height `z` must be >= 0 m \(above ground\), got -10"),
     (dict(wind_direction=np.array([270.0, 280.0])), "`wind_direction` must be one number"),
     (dict(background_ppm="four hundred"), "`background_ppm` must be a number"),
+    # a word had raised numpy's TypeError ("ufunc 'isfinite' not supported")
+    (dict(pressure="sea level"), r"`pressure` must be a number or an array of numbers \(Pa\)"),
+    (dict(molar_mass="CO2"), r"`molar_mass` must be a number or an array of numbers"),
 ])
 def test_bad_arguments(bad, match):
     kw = dict(source=(0.0, 0.0, 0.0), wind_speed=4.0, wind_direction=0.0, stability=4)
@@ -263,6 +266,19 @@ def test_bad_arguments(bad, match):
     z = kw.pop("z", 0.0)
     with pytest.raises(ValueError, match=match):
         plume.concentration_ppm(10.0, 0.0, -100.0, z, **kw)
+
+
+def test_the_air_may_be_given_as_numbers_in_text_as_the_wind_may():
+    # "101325" passed the range check, then failed in the formula: "unsupported operand
+    # type(s) for /: 'float' and 'str'"
+    kw = dict(source=(0.0, 0.0, 0.0), wind_speed=4.0, wind_direction=0.0, stability=4)
+    want = plume.concentration_ppm(10.0, 0.0, -100.0, 0.0, **kw, temperature=290.0,
+                                   pressure=95000.0, molar_mass=16.04)
+    got = plume.concentration_ppm(10.0, 0.0, -100.0, 0.0, **kw, temperature="290",
+                                  pressure="95000", molar_mass="16.04")
+    assert got == want and want > 400.0
+    assert plume.concentration_ppm(10.0, 0.0, -100.0, 0.0, **(kw | {"wind_speed": "4"})) == (
+        plume.concentration_ppm(10.0, 0.0, -100.0, 0.0, **kw))
 
 
 def test_the_air_ranges_are_the_scenarios():

@@ -44,20 +44,34 @@ def gm3_to_ppm(concentration_g_m3, *, temperature: float = 298.15, pressure: flo
     >>> round(float(gm3_to_ppm(1.0, temperature=273.15, pressure=1e5)), 1)
     516.0
     """
-    if not np.all(np.isfinite(molar_mass) & (np.asarray(molar_mass) > 0)):
+    # the numbers as arrays of floats, each checked: a text "101325" had passed the range
+    # check and then failed in the formula with "unsupported operand type(s) for /"
+    m = _floats(molar_mass, "molar_mass", "g/mol")
+    if not np.all(np.isfinite(m) & (m > 0)):
         raise ValueError(f"`molar_mass` must be finite and > 0 (g/mol), got {molar_mass!r}")
     # a temperature in degrees C or a pressure in hPa had passed (> 0), the ppm 12 times too
     # low or 100 times too high
+    air = []
     for name, v, (lo, hi), unit, hint in (
             ("temperature", temperature, AIR_TEMPERATURE_K, "K", "degrees C? add 273.15"),
             ("pressure", pressure, AIR_PRESSURE_PA, "Pa", "hPa? multiply by 100")):
-        a = np.asarray(v, dtype=float)
+        a = _floats(v, name, unit)
         if not np.all(np.isfinite(a) & (a >= lo) & (a <= hi)):
             low = bool(np.any(a < lo))
             raise ValueError(f"`{name}` must be the air's {name} in {unit}, {lo:g} to {hi:g}, "
                              f"got {v!r}" + (f" (in {hint})" if low else ""))
+        air.append(a)
     return np.asarray(concentration_g_m3, dtype=float) * (
-        GAS_CONSTANT * temperature / pressure / molar_mass * 1e6)
+        GAS_CONSTANT * air[0] / air[1] / m * 1e6)
+
+
+def _floats(v, name: str, unit: str) -> np.ndarray:
+    """``v`` as an array of floats, or a ValueError naming ``name`` and its unit."""
+    try:
+        return np.asarray(v, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"`{name}` must be a number or an array of numbers ({unit}), got "
+                         f"{v!r}"[:200]) from None
 
 
 def plume_g_m3(q, x, y, z, xs, ys, zs, wind_speed, wind_direction, cls):
