@@ -497,7 +497,7 @@ def _cluster(tmp_path, workers: int = 2, worker_env: dict | None = None):
 def test_a_dask_cluster_gives_the_same_table(tiny, local_run, dask_cluster, tmp_path, capsys):
     out = tmp_path / "dask"
     assert _sweep(tiny, "--out", out, "--dask", dask_cluster) == 0
-    assert "Dask at" in capsys.readouterr().out
+    assert "(2 workers, 2 threads)" in capsys.readouterr().out
     assert (out / "results.csv").read_bytes() == (local_run / "results.csv").read_bytes()
     assert (out / "results.json").read_bytes() == (local_run / "results.json").read_bytes()
     info = json.loads((out / "sweep.json").read_text())
@@ -1801,6 +1801,80 @@ def test_a_sweep_at_a_scripts_top_level_is_named_in_the_workers_that_import_it(t
             in done.stderr), done.stderr
     assert "another fluxpilot process" not in done.stderr
     assert done.stdout.splitlines()[-1] == "rc 0"     # the worker went on, and the cell ran
+
+
+def test_the_engine_line_counts_in_words():
+    # "1 workers, 1 threads"
+    from fluxpilot.cli.sweep import _engine_text
+
+    assert _engine_text({"kind": "dask", "address": "tcp://h:8786", "workers": 1,
+                         "threads": 1}) == "Dask at tcp://h:8786 (1 worker, 1 thread)"
+    assert _engine_text({"kind": "dask", "address": "s.json", "workers": 3, "threads": 6}
+                        ) == "Dask at s.json (3 workers, 6 threads)"
+    assert _engine_text({"kind": "local", "jobs": 1}) == "1 local process"
+
+
+def test_a_port_that_is_no_dask_scheduler_is_refused_not_waited_on(dask_cluster):
+    # distributed's Client bounds the TCP connect only: a port that accepted and never
+    # answered (a silent listener), or answered as a web server (the dashboard's port), had
+    # left `sweep --dask` waiting for ever without a word; a worker's address had been
+    # refused with a dask-internal TypeError
+    import socket
+    import threading
+
+    from distributed import Client
+
+    from fluxpilot.errors import FluxpilotError
+    from fluxpilot.experiments.engines import DaskEngine
+
+    silent = socket.create_server(("127.0.0.1", 0))
+    web = socket.create_server(("127.0.0.1", 0))
+
+    def answer_as_a_web_server():
+        conn, _ = web.accept()
+        conn.recv(4096)
+        conn.sendall(b"HTTP/1.0 400 Bad Request\r\n\r\n")
+        conn.close()
+
+    threading.Thread(target=answer_as_a_web_server, daemon=True).start()
+    with Client(scheduler_file=str(dask_cluster), timeout=30) as client:
+        worker = min(client.scheduler_info()["workers"])
+    said = {}
+    try:
+        for name, address in (("silent", f"tcp://127.0.0.1:{silent.getsockname()[1]}"),
+                              ("web", f"tcp://127.0.0.1:{web.getsockname()[1]}"),
+                              ("worker", worker)):
+            raised = []
+
+            def connect():
+                try:
+                    DaskEngine(address, timeout_s=1.0).connect()
+                except FluxpilotError as exc:
+                    raised.append(str(exc))
+
+            # in a thread: a connect that waits for ever fails the test, not the suite
+            waiting = threading.Thread(target=connect, daemon=True)
+            waiting.start()
+            waiting.join(6.0)
+            assert not waiting.is_alive() and len(raised) == 1, (name, raised)
+            said[name] = raised[0]
+    finally:
+        silent.close()
+        web.close()
+    assert said["silent"].endswith("nothing answered as a Dask scheduler within 2 s (is it "
+                                   "the scheduler's port, 8786 by default, not its "
+                                   "dashboard's?)"), said
+    assert "something other than a Dask scheduler answered" in said["web"] and said[
+        "web"].endswith("not its dashboard's?"), said
+    assert said["worker"] == (f"--dask {worker}: no Dask scheduler at {worker}: a Dask worker "
+                              "answered: give the scheduler's address (its scheduler file, or "
+                              "the address `dask scheduler` prints)"), said
+    engine = DaskEngine(str(dask_cluster), timeout_s=5.0)      # the scheduler itself: welcome
+    try:
+        engine.connect()
+        assert engine.describe()["workers"] == 2
+    finally:
+        engine.close()
 
 
 def test_the_dask_engine_lets_go_of_each_finished_task(dask_cluster):

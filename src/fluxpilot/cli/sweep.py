@@ -43,8 +43,9 @@ def _engine_text(engine: dict) -> str:
         n = engine["jobs"]
         return f"{n} local process{'es' if n != 1 else ''}"
     if engine.get("kind") == "dask":
-        return (f"Dask at {engine['address']} ({engine.get('workers', '?')} workers, "
-                f"{engine.get('threads', '?')} threads)")
+        counts = [f"{n} {what}{'s' if n != 1 else ''}"
+                  for what in ("worker", "thread") for n in [engine.get(what + "s", "?")]]
+        return f"Dask at {engine['address']} ({', '.join(counts)})"
     return "no engine (nothing to run)"
 
 

@@ -415,6 +415,10 @@ class DaskEngine:
         from distributed import Client
 
         address = _scheduler_address(self.address)
+        problem = _probe_scheduler(address, self.timeout_s)
+        if problem is not None:
+            raise FluxpilotError(f"--dask {self.address}: no Dask scheduler at {address}: "
+                                 f"{problem}")
         try:
             self.client = Client(address, timeout=self.timeout_s, set_as_default=False)
         except BaseException as exc:   # OSError, TimeoutError, AssertionError...; Ctrl-C
@@ -633,6 +637,75 @@ def _abandon(exc: BaseException) -> None:
                     pass
             return
         tb = tb.tb_next
+
+
+def _probe_scheduler(address: str, timeout_s: float) -> str | None:
+    """None where a Dask scheduler answers at ``address`` (the TCP connect within
+    ``timeout_s``, it and the answers within twice that), else what answered, in words.
+
+    distributed's own connect bounds the TCP connect only: a port that accepts and never
+    answers (a silent listener) or answers otherwise (the dashboard's, an HTTP server) had
+    left ``Client`` waiting for ever without a word. A worker's address answers as a worker.
+    The probe runs in a thread of its own with its own event loop, so it also works where
+    the caller's thread runs one (a notebook). It speaks TCP and websockets, and TLS where
+    dask's configuration gives it a context; any other address (an unknown scheme, TLS
+    without its configuration, ucx) is left for ``Client``'s own message (None).
+    """
+    import asyncio
+    import threading
+
+    from distributed.comm import connect, parse_address
+    from distributed.security import Security
+
+    try:
+        scheme = parse_address(address)[0]
+    except ValueError:
+        return None
+    args = Security().get_connection_args("client")
+    if not (scheme in ("tcp", "ws") or scheme in ("tls", "wss") and args.get("ssl_context")):
+        return None
+    answer: list = []
+
+    async def probe() -> str | None:
+        comm = await connect(address, timeout=timeout_s, **args)
+        try:
+            await comm.write({"op": "identity", "reply": True})
+            reply = await comm.read()
+        finally:
+            comm.abort()
+        kind = reply.get("type") if isinstance(reply, dict) else None
+        if kind == "Scheduler":
+            return None
+        return (f"a Dask {kind.lower()} answered: give the scheduler's address (its "
+                "scheduler file, or the address `dask scheduler` prints)"
+                if isinstance(kind, str) else "something other than a Dask scheduler answered")
+
+    # the TCP connect has timeout_s (connect's own, retried within it), the answers as long
+    wait = 2.0 * timeout_s
+
+    def run() -> None:
+        try:
+            answer.append(asyncio.run(asyncio.wait_for(probe(), wait)))
+        except (asyncio.TimeoutError, TimeoutError):
+            answer.append(f"nothing answered as a Dask scheduler within {wait:g} s (is it "
+                          "the scheduler's port, 8786 by default, not its dashboard's?)")
+        except OSError as exc:     # refused, unreachable, closed (CommClosedError)
+            root = exc
+            while root.__cause__ is not None:      # "Connection refused", not the connector
+                root = root.__cause__
+            cause = (f" ({getattr(root, 'strerror', None) or root})" if root is not exc
+                     else "")
+            answer.append(f"{type(exc).__name__}: {str(exc)[:200]}{cause}"[:300])
+        except Exception as exc:   # bytes no Dask comm reads (a web server's answer read as
+            # a frame's length had asked for 3 EiB: MemoryError)
+            answer.append(f"something other than a Dask scheduler answered (its reply read "
+                          f"as Dask's: {type(exc).__name__}); is it the scheduler's port, "
+                          "8786 by default, not its dashboard's?")
+
+    thread = threading.Thread(target=run, name="fluxpilot-dask-probe", daemon=True)
+    thread.start()
+    thread.join(wait + 5.0)
+    return answer[0] if answer else f"nothing answered within {wait:g} s"
 
 
 def _scheduler_address(given: str) -> str:
