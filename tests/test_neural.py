@@ -853,6 +853,37 @@ def test_a_damaged_checkpoint_array_or_seed_is_one_line_naming_the_file(tmp_path
         load_run(done)
 
 
+def test_a_checkpoint_edited_to_other_valid_values_is_refused_not_resumed(tmp_path):
+    # checkpoint.npz had no checksum: a weight nudged by 1.0, another RNG state or another
+    # learning rate in its meta (which the finished run.json then recorded) were resumed
+    # without a word, where the finished run's files are refused for less
+    folder = _interrupted_ppo(tmp_path / "b")
+    ck = tmp_path / "b" / "checkpoint.npz"
+    original = dict(np.load(ck))
+    meta = json.loads(str(original["meta"]))
+    assert len(meta["digest"]) == 64
+    nudged = original["a.actor.0.net.0.weight"].copy()
+    nudged.flat[0] += 1.0
+    rng = np.random.default_rng(99).bit_generator.state
+    for change in ({"a.actor.0.net.0.weight": nudged},
+                   {"meta": {**meta, "config": {**meta["config"], "learning_rate": 0.01}}},
+                   {"meta": {**meta, "rng_state": rng}},
+                   {"returns": original["returns"] + 1.0}):
+        arrays = {**original, **change}
+        if isinstance(arrays["meta"], dict):
+            arrays["meta"] = np.array(json.dumps(arrays["meta"]))
+        np.savez(ck, **arrays)
+        with folder.lock(), pytest.raises(InputFileError) as err:
+            open_neural_training(folder, "ppo", resume=True)
+        assert str(err.value) == (
+            f"{ck}: its content is not what it was written with (its SHA-256 differs from "
+            "the one it records: edited or damaged); resume from a copy of the folder, or "
+            "start over with --force"), (change.keys(), str(err.value))
+    np.savez(ck, **original)                       # as written: resumed
+    with folder.lock():
+        assert open_neural_training(folder, "ppo", resume=True).state.episodes_done == 1024
+
+
 def test_optimiser_state_must_match_whether_the_training_stepped(tmp_path):
     # a DQN checkpoint stripped of its optimiser after it had stepped resumed as a fresh
     # Adam (as PPO's had: found unpinned by mutation testing), and state beside a training
@@ -1322,6 +1353,8 @@ def test_a_checkpoint_counting_more_iterations_than_episodes_done_is_refused(tmp
     with folder.lock():
         done = open_neural_training(folder, "ppo", resume=True).state.episodes_done
     assert 0 < done < 256
+    # without its digest, as a checkpoint of before it (the digest refuses any edit)
+    meta.pop("digest")
     for iterations, refused in ((done, False), (done + 1, True)):
         extra = {**meta["extra"], "iterations": iterations}
         np.savez(ck, **{**original, "meta": np.array(json.dumps({**meta, "extra": extra}))})

@@ -1777,6 +1777,38 @@ def test_a_checkpoint_of_another_run_is_started_over_without_pointing_at_resume(
     assert "--resume would" not in err
 
 
+def test_a_q_learning_checkpoint_edited_to_another_valid_table_is_refused(tmp_path, capsys):
+    # checkpoint.npz had no checksum: a table shifted by 0.5 (finite, the right shape) was
+    # resumed as the run's own
+    from fluxpilot.agents.qlearning import QLearningConfig, TrainingInterrupted
+    from fluxpilot.experiments.runs import RunFolder, run_training
+    from fluxpilot.experiments.signals import StopRequest
+
+    class StopAtOnce(StopRequest):
+        def __call__(self):
+            self.set(signal.SIGINT)
+            return super().__call__()
+
+    cfg = QLearningConfig(reward="kl", episodes=5000, batch=500, epsilon_decay=0.999)
+    folder = RunFolder(tmp_path / "a")
+    folder.prepare(force=False)
+    with pytest.raises(TrainingInterrupted):
+        run_training(folder, PAPER, cfg, checkpoint_every=500, stop=StopAtOnce())
+    ck = folder.path / "checkpoint.npz"
+    original = dict(np.load(ck))
+    assert len(json.loads(str(original["meta"]))["digest"]) == 64
+    q = original["q"].copy()
+    q[np.isfinite(q)] += 0.5
+    np.savez(ck, **{**original, "q": q})
+    resume = ["train", "--resume", "--out", str(folder.path), "--quiet"]
+    code, _, err = _run(resume)
+    _one_line_refusal(code, err)
+    assert f"{ck}: its content is not what it was written with" in err, err
+    np.savez(ck, **original)                        # as written: resumed to the end
+    assert main(resume) == 0
+    assert json.loads((folder.path / "run.json").read_text())["status"] == "complete"
+
+
 # -- the Python API refuses what the command line never passes it ------------------------------
 
 def test_a_training_state_of_another_scenario_or_a_longer_training_is_refused():

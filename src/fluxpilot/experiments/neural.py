@@ -36,6 +36,7 @@ from fluxpilot.config.scenario import Scenario
 from fluxpilot.errors import FluxpilotError, InputFileError, is_number, out_of_memory, quote
 from fluxpilot.experiments.progress import Progress
 from fluxpilot.experiments.runs import (RUN_FORMAT, RunFolder, _check_sha, _folder_scenario,
+                                        check_checkpoint_digest, checkpoint_digest,
                                         _new_run_id, _nothing_to_resume, _rng_from, check_agent,
                                         check_complete_outputs, check_config_keys, check_format,
                                         check_registered_reward, check_complete_episodes,
@@ -285,8 +286,10 @@ def _write_checkpoint(folder: RunFolder, agent: str, state, config, run_id: str,
             "config": config.to_dict(), "extra": state.extra, "run_id": run_id,
             "scenario_sha256": scenario_sha256 or sha256_file(folder.file("scenario.toml")),
             "written": utc_now()}
-    write_npz(folder.file("checkpoint.npz"), force=True, returns=state.returns,
-              meta=np.array(json.dumps(meta)), **{"a." + k: v for k, v in state.arrays.items()})
+    arrays = {"returns": state.returns, **{"a." + k: v for k, v in state.arrays.items()}}
+    meta["digest"] = checkpoint_digest(meta, arrays)
+    write_npz(folder.file("checkpoint.npz"), force=True, meta=np.array(json.dumps(meta)),
+              **arrays)
 
 
 def _read_checkpoint(folder: RunFolder, agent: str, scenario: Scenario, run_id: str | None):
@@ -348,6 +351,9 @@ def _read_checkpoint(folder: RunFolder, agent: str, scenario: Scenario, run_id: 
     # the networks and the optimiser built and loaded once, so that a damaged array is
     # refused here, naming the file, before the run's folder is marked as running
     agent_module(agent).restore(scenario, config, state, where=str(p))
+    # last: what the checks above name (a shape, a NaN, a setting) is said as that; what
+    # they let through (a weight or a setting changed to another valid one) is caught here
+    check_checkpoint_digest(p, meta, {k: v for k, v in z.items() if k != "meta"})
     return state, config, ck_id if isinstance(ck_id, str) else (run_id or _new_run_id())
 
 

@@ -35,6 +35,7 @@ runs never mix their files.
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import importlib
 import json
 import math
@@ -594,6 +595,7 @@ class RunFolder:
                 "run_id": run_id,
                 "scenario_sha256": scenario_sha256 or sha256_file(self.file("scenario.toml")),
                 "written": utc_now()}
+        meta["digest"] = checkpoint_digest(meta, {"q": state.q, "returns": state.returns})
         write_npz(self.file("checkpoint.npz"), force=True, q=state.q, returns=state.returns,
                   meta=np.array(json.dumps(meta)))
 
@@ -656,6 +658,8 @@ class RunFolder:
         if sha is not None and sha != sha256_file(self.file("scenario.toml")):
             raise InputFileError(f"{p}: was written for another scenario.toml than the one "
                                  "in its folder (SHA-256 differs); start over with --force")
+        # last, as a neural checkpoint's: the checks above name what they find
+        check_checkpoint_digest(p, meta, {k: v for k, v in z.items() if k != "meta"})
         state = TrainingState(q=np.array(q, dtype=np.float64), returns=np.array(returns),
                               episodes_done=done, rng=rng, wall_time_s=float(wall))
         return state, config, ck_id if isinstance(ck_id, str) else (run_id or _new_run_id())
@@ -676,6 +680,37 @@ class RunFolder:
 
 def _new_run_id() -> str:
     return uuid.uuid4().hex
+
+
+def checkpoint_digest(meta: dict, arrays: Mapping[str, np.ndarray]) -> str:
+    """SHA-256 of a checkpoint's content: its ``meta`` (but its ``digest``; keys sorted, as
+    JSON) and every array's name, dtype, shape and bytes, by name. A checkpoint records it,
+    so that one edited by hand (a weight, the RNG state, a setting in ``meta``) is refused
+    on resume as the finished run's files are, not continued as if it were the run's."""
+    rest = {k: v for k, v in meta.items() if k != "digest"}
+    h = hashlib.sha256(json.dumps(rest, sort_keys=True, separators=(",", ":")).encode())
+    for name in sorted(arrays):
+        a = np.ascontiguousarray(arrays[name])
+        h.update(f"\0{name}\0{a.dtype.str}\0{a.shape}\0".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def check_checkpoint_digest(p: Path, meta: dict, arrays: Mapping[str, np.ndarray]) -> None:
+    """Refuse the checkpoint ``p`` whose content is not the :func:`checkpoint_digest` it was
+    written with; one without a digest (written before 0.2.0 recorded one) is taken as it
+    is.
+
+    Raises
+    ------
+    InputFileError
+        Naming the file.
+    """
+    digest = meta.get("digest")
+    if digest is not None and digest != checkpoint_digest(meta, arrays):
+        raise InputFileError(f"{p}: its content is not what it was written with (its SHA-256 "
+                             "differs from the one it records: edited or damaged); resume "
+                             "from a copy of the folder, or start over with --force")
 
 
 def _rng_from(state, bad: str) -> np.random.Generator:
