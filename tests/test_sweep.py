@@ -8,6 +8,7 @@ import os
 import re
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -369,7 +370,11 @@ def test_an_interrupted_connection_to_a_scheduler_names_no_folder(tiny, tmp_path
         def __del__(self):
             assert self.status == "closed"        # abandoned, not left to wait
 
+    from fluxpilot.experiments import engines
+
     monkeypatch.setattr(distributed, "Client", Interrupted)
+    # as where a scheduler answers the probe: the interrupt comes in the Client
+    monkeypatch.setattr(engines, "_probe_scheduler", lambda address, timeout_s: None)
     with pytest.raises(KeyboardInterrupt):
         DaskEngine("tcp://127.0.0.1:1").connect()
     out = tmp_path / "never"
@@ -1434,6 +1439,32 @@ def test_a_policy_registered_only_in_the_sweeps_process_is_a_cell_error_that_say
     error, = report.failed.values()
     assert "policy 'test-mine' is not registered in this worker process" in error, error
     assert "--preload" in error
+
+
+def test_sweep_json_counts_the_cells_as_they_finish_and_names_its_process(tmp_path,
+                                                                          monkeypatch):
+    # it had been written at the start and the end only: "running, 0 done" the whole run,
+    # and so for good after the sweep process was killed, with nothing to tell it was gone
+    from fluxpilot.experiments import sweep as sweep_module
+
+    seen = []
+    real = sweep_module.write_json
+
+    def watch(path, data, **kw):
+        if Path(path).name == "sweep.json":
+            seen.append((data["status"], data["done"], data["client"]))
+        return real(path, data, **kw)
+
+    monkeypatch.setattr(sweep_module, "write_json", watch)
+    monkeypatch.setattr(sweep_module, "STATUS_EVERY_S", 0.0)
+    f = tmp_path / "s.toml"
+    f.write_text('[sweep]\nname = "t"\n[axes]\nagent = ["tomax", "grid", "optimal"]\n'
+                 '[evaluation]\nflights = 4\nstarts = ["upwind"]\n')
+    sweep_module.run_sweep(load_sweep(f), tmp_path / "o", jobs=1, show_progress=False)
+    me = {"host": socket.gethostname(), "pid": os.getpid()}
+    assert seen == [("running", 0, me), ("running", 1, me), ("running", 2, me),
+                    ("running", 3, me), ("complete", 3, me)], seen
+    assert json.loads((tmp_path / "o" / "sweep.json").read_text())["client"] == me
 
 
 def test_a_damaged_or_lost_sweep_json_keeps_the_done_cells(tmp_path, capsys):

@@ -1632,6 +1632,10 @@ def _engine(jobs: int | None, dask: str | None, cells_dir: Path, todo: Sequence[
     return LocalEngine(n, initializer=warm_up, initargs=(max(1, cpus // n), agents, planners))
 
 
+STATUS_EVERY_S = 5.0
+"""While cells finish, sweep.json is written again at most this often (seconds)."""
+
+
 @dataclass
 class _Session:
     """What one run of :func:`run_sweep` did so far, and how to write it down."""
@@ -1647,6 +1651,8 @@ class _Session:
     computed: list[str] = field(default_factory=list)
     failures: dict[str, dict] = field(default_factory=dict)
     timings: dict[str, dict] = field(default_factory=dict)
+    written: float = -math.inf
+    """When sweep.json was last written (time.monotonic())."""
 
     @property
     def pending(self) -> list[str]:
@@ -1681,9 +1687,12 @@ class _Session:
         """sweep.json (and, with ``tables``, results.csv and results.json)."""
         if tables:
             _write_tables(self.out, self.sweep, self.done, self.failures)
+        self.written = time.monotonic()
         write_json(self.out / "sweep.json", {
             "format": CELL_FORMAT, "kind": "fluxpilot sweep", "name": self.sweep.name,
             "file": self.sweep.file, "command": self.command, "status": self.status,
+            # who writes it: a "running" sweep whose process is gone (killed) is told apart
+            "client": {"host": socket.gethostname(), "pid": os.getpid()},
             "engine": self.engine, "cells": len(self.sweep), "done": len(self.done),
             "computed": self.computed,
             "failed": [{"id": k, **v} for k, v in self.failures.items()],
@@ -1821,6 +1830,10 @@ def _run_cells(engine, session: _Session, todo: Sequence[Cell], cells_dir: Path,
                 for ev in events:
                     if ev is not None:
                         session.collect(ev)
+                        # the counts as cells finish, for whoever watches from elsewhere
+                        # (a cluster's login node): not only at the start and the end
+                        if time.monotonic() - session.written >= STATUS_EVERY_S:
+                            session.write(tables=False)
                     bar.update(len(session.done), engine.running, len(session.failures),
                                force=ev is not None and bar.tty, workers=engine.slots > 0)
         finally:
