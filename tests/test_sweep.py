@@ -382,6 +382,18 @@ def test_an_interrupted_connection_to_a_scheduler_names_no_folder(tiny, tmp_path
     assert capsys.readouterr().err == ("fluxpilot sweep: interrupted; no cell was done; rerun "
                                        "the same command to start\n")
     assert not (out / "results.csv").exists()
+    # a SIGTERM there (a Terminated) is one too, exit 143: it had been "interrupted", 130
+    from fluxpilot.experiments.signals import Terminated
+
+    class Terminating(Interrupted):
+        def __init__(self, *args, **kwargs):
+            self.status = "connecting"
+            raise Terminated
+
+    monkeypatch.setattr(distributed, "Client", Terminating)
+    assert _sweep(tiny, "--out", out, "--dask", "tcp://127.0.0.1:1") == 143
+    assert capsys.readouterr().err == ("fluxpilot sweep: stopped by SIGTERM; no cell was done; "
+                                       "rerun the same command to start\n")
 
 
 def test_force_keeps_a_base_scenario_written_where_the_resolved_copy_goes(tmp_path, capsys):

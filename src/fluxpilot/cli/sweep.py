@@ -158,7 +158,13 @@ def cmd_sweep(args) -> int:
         report = run_sweep(sweep, out, jobs=args.jobs, dask=args.dask, force=args.force,
                            show_progress=not args.quiet, command=command)
     except KeyboardInterrupt as exc:    # SweepInterrupted: SIGINT or SIGTERM
-        why = f"stopped by {exc.signal_name}" if hasattr(exc, "signal_name") else "interrupted"
+        from fluxpilot.experiments.signals import Terminated
+
+        # before the cells run (while connecting) a SIGTERM is a Terminated: it had been
+        # "interrupted", exit 130
+        term = isinstance(exc, Terminated)
+        why = (f"stopped by {exc.signal_name}" if hasattr(exc, "signal_name")
+               else "stopped by SIGTERM" if term else "interrupted")
         # before the folder's table (while connecting to a scheduler) no cell is done: the
         # message had pointed at a folder that did not exist
         # after --force the same command would compute again the cells this run did: the
@@ -170,7 +176,7 @@ def cmd_sweep(args) -> int:
             f"the cells done so far are in {out} (see {out}/results.csv); {again}"
             if (out / "results.csv").is_file() else
             "no cell was done; rerun the same command to start"), file=sys.stderr)
-        return getattr(exc, "exit_status", 130)
+        return getattr(exc, "exit_status", 143 if term else 130)
     print(f"sweep {sweep.name}: {len(sweep)} cells: {len(report.done_before)} done before, "
           f"{len(report.computed)} computed, {len(report.failed)} failed, in "
           f"{format_duration(report.wall_s)} on {_engine_text(report.engine)} -> "
