@@ -279,6 +279,12 @@ def test_the_air_may_be_given_as_numbers_in_text_as_the_wind_may():
     assert got == want and want > 400.0
     assert plume.concentration_ppm(10.0, 0.0, -100.0, 0.0, **(kw | {"wind_speed": "4"})) == (
         plume.concentration_ppm(10.0, 0.0, -100.0, 0.0, **kw))
+    # numbers keep their own precision in the formula, as before text was read: float32
+    # air gives the float32 factor, not a float64 one
+    t, p = np.float32(290.1), np.float32(95123.4)
+    want = np.asarray(1.0) * (plume.GAS_CONSTANT * t / p / 44.01 * 1e6)
+    got = plume.gm3_to_ppm(1.0, temperature=t, pressure=p)
+    assert got.tobytes() == want.tobytes() and got.dtype == want.dtype
 
 
 def test_the_air_ranges_are_the_scenarios():

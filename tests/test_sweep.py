@@ -1912,6 +1912,14 @@ def test_a_port_that_is_no_dask_scheduler_is_refused_not_waited_on(dask_cluster)
     assert said["worker"] == (f"--dask {worker}: no Dask scheduler at {worker}: a Dask worker "
                               "answered: give the scheduler's address (its scheduler file, or "
                               "the address `dask scheduler` prints)"), said
+    # under require_encryption distributed refuses a tcp:// address before it connects, in
+    # its own words: the probe had read that as "something other than a Dask scheduler"
+    import dask
+
+    from fluxpilot.experiments.engines import _probe_scheduler
+
+    with dask.config.set({"distributed.comm.require-encryption": True}):
+        assert _probe_scheduler(worker, 1.0) is None
     engine = DaskEngine(str(dask_cluster), timeout_s=5.0)      # the scheduler itself: welcome
     try:
         engine.connect()

@@ -662,7 +662,11 @@ def _probe_scheduler(address: str, timeout_s: float) -> str | None:
     except ValueError:
         return None
     args = Security().get_connection_args("client")
-    if not (scheme in ("tcp", "ws") or scheme in ("tls", "wss") and args.get("ssl_context")):
+    secure = scheme in ("tls", "wss")
+    # an unencrypted address under require_encryption is refused by distributed before it
+    # connects: its own message says so
+    if not (secure and args.get("ssl_context")
+            or not secure and scheme in ("tcp", "ws") and not args.get("require_encryption")):
         return None
     answer: list = []
 
@@ -699,8 +703,8 @@ def _probe_scheduler(address: str, timeout_s: float) -> str | None:
         except Exception as exc:   # bytes no Dask comm reads (a web server's answer read as
             # a frame's length had asked for 3 EiB: MemoryError)
             answer.append(f"something other than a Dask scheduler answered (its reply read "
-                          f"as Dask's: {type(exc).__name__}); is it the scheduler's port, "
-                          "8786 by default, not its dashboard's?")
+                          f"as Dask's: {type(exc).__name__}: {str(exc)[:100]}); is it the "
+                          "scheduler's port, 8786 by default, not its dashboard's?")
 
     thread = threading.Thread(target=run, name="fluxpilot-dask-probe", daemon=True)
     thread.start()

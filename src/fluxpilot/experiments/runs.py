@@ -692,7 +692,7 @@ def checkpoint_digest(meta: dict, arrays: Mapping[str, np.ndarray]) -> str:
     for name in sorted(arrays):
         a = np.ascontiguousarray(arrays[name])
         h.update(f"\0{name}\0{a.dtype.str}\0{a.shape}\0".encode())
-        h.update(a.tobytes())
+        h.update(a.data)                  # the buffer itself: no copy of a large replay
     return h.hexdigest()
 
 

@@ -65,8 +65,13 @@ def gm3_to_ppm(concentration_g_m3, *, temperature: float = 298.15, pressure: flo
         GAS_CONSTANT * air[0] / air[1] / m * 1e6)
 
 
-def _floats(v, name: str, unit: str) -> np.ndarray:
-    """``v`` as an array of floats, or a ValueError naming ``name`` and its unit."""
+def _floats(v, name: str, unit: str):
+    """``v`` itself where it is a number or a numeric array (a Python float stays the weak
+    scalar, a float32 float32: the formula's precision as before), else (text, a list) an
+    array of floats; a ValueError naming ``name`` and its unit where it is none."""
+    if (isinstance(v, (int, float, np.number)) and not isinstance(v, (bool, np.bool_))
+            or isinstance(v, np.ndarray) and v.dtype.kind in "iuf"):
+        return v
     try:
         return np.asarray(v, dtype=float)
     except (TypeError, ValueError):
