@@ -1777,6 +1777,26 @@ def test_a_checkpoint_of_another_run_is_started_over_without_pointing_at_resume(
     assert "--resume would" not in err
 
 
+def test_matplotlibs_own_complaints_carry_the_commands_prefix(tmp_path):
+    # an MPLCONFIGDIR (or a HOME) that cannot be written: matplotlib's logging said
+    # "Matplotlib created a temporary cache directory ..." bare on stderr
+    import logging
+
+    not_a_folder = tmp_path / "file"
+    not_a_folder.write_text("")
+    r = _cli("field", "--plot", tmp_path / "f.png",
+             env={**os.environ, "MPLCONFIGDIR": str(not_a_folder)})
+    assert r.returncode == 0 and (tmp_path / "f.png").is_file(), r.stderr
+    lines = r.stderr.splitlines()
+    assert any(line.startswith("fluxpilot field: matplotlib: Matplotlib created a temporary "
+                               "cache directory") for line in lines), r.stderr
+    assert all(line.startswith("fluxpilot field: ") for line in lines), r.stderr
+    # in-process, the logger is left as it was
+    before = list(logging.getLogger("matplotlib").handlers)
+    assert main(["field", "--json"]) == 0
+    assert logging.getLogger("matplotlib").handlers == before
+
+
 def test_a_q_learning_checkpoint_edited_to_another_valid_table_is_refused(tmp_path, capsys):
     # checkpoint.npz had no checksum: a table shifted by 0.5 (finite, the right shape) was
     # resumed as the run's own

@@ -11,6 +11,7 @@ import contextlib
 import errno
 import importlib
 import json
+import logging
 import math
 import os
 import shlex
@@ -116,6 +117,38 @@ def _address_space_limit() -> int | None:
     except (ImportError, OSError, ValueError, AttributeError):
         return None
     return None if soft == resource.RLIM_INFINITY or soft < 0 else int(soft)
+
+
+class _LogLine(logging.Handler):
+    """A library's log record of WARNING or above as one stderr line with the command's
+    prefix, ``fluxpilot CMD: matplotlib: message`` (matplotlib's "created a temporary cache
+    directory" under an unwritable MPLCONFIGDIR or HOME had reached stderr bare, through
+    logging's last-resort handler). Not one of the command's warnings: it says nothing of
+    the results, so ``--strict`` and ``--json`` do not count it."""
+
+    def __init__(self, prefix: str):
+        super().__init__(logging.WARNING)
+        self.prefix = prefix
+
+    def emit(self, record: logging.LogRecord) -> None:
+        text = " ".join(record.getMessage().split())
+        print(f"{self.prefix}{record.name.split('.')[0]}: {text[:2000]}", file=sys.stderr)
+
+
+@contextlib.contextmanager
+def _library_log_lines(prefix: str, names: tuple[str, ...] = ("matplotlib",)):
+    """Within the block, the WARNING records of the loggers ``names`` are :class:`_LogLine`
+    lines (handlers of the caller's own, a notebook's logging, still get them too); the
+    loggers are as they were after it."""
+    handler = _LogLine(prefix)
+    loggers = [logging.getLogger(n) for n in names]
+    for logger in loggers:
+        logger.addHandler(handler)
+    try:
+        yield
+    finally:
+        for logger in loggers:
+            logger.removeHandler(handler)
 
 
 def warnings_said(args) -> list[str]:
@@ -1398,7 +1431,8 @@ def _main(argv: list[str] | None, interrupted: StopRequest) -> int:
         # what a run folder records as its command: this command line, also when main() is
         # called from Python (sys.argv is then the caller's)
         args._command_line = shlex.join(["fluxpilot", *map(str, given)])
-        with warnings.catch_warnings(record=True) as caught:
+        with (warnings.catch_warnings(record=True) as caught,
+              _library_log_lines(f"fluxpilot {command}: ")):
             warnings.simplefilter("default")
             args._caught, args._caught_seen, args._caught_said = caught, 0, set()
             import fluxpilot
