@@ -738,6 +738,20 @@ def test_a_compressed_or_archived_log_is_named_for_what_it_is(tmp_path, monkeypa
                                      ), str(err.value)
 
 
+def test_a_log_named_with_a_trailing_slash_is_not_read_as_the_file(tmp_path):
+    # pathlib drops the slash: "log.csv/" had been read as log.csv
+    p = tmp_path / "log.csv"
+    p.write_text("x_m,y_m,z_m,co2_ppm\n250,750,10,600\n")
+    with pytest.raises(InputFileError) as err:
+        fieldlog.read_log(f"{p}/", PAPER)
+    assert str(err.value) == (f"{p}/: ends with a slash, as a folder's name does, but {p} is "
+                              "a file: give it without the slash")
+    with pytest.raises(InputFileError) as err:
+        fieldlog.read_log(p / "inner.csv", PAPER)          # a file where a folder goes
+    assert str(err.value) == f"{p / 'inner.csv'}: cannot be read (Not a directory)"
+    assert fieldlog.read_log(p, PAPER).co2_ppm.tolist() == [600.0]
+
+
 def test_a_repeated_header_in_capitals_is_named_as_a_repeated_header():
     # the header's names are read whatever their case (X_m is x_m): a repeated header of a
     # logger that writes capitals had been told only "'X_m' is not a number"

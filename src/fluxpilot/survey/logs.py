@@ -1557,12 +1557,19 @@ def _read_bytes(path: str | os.PathLike) -> bytes:
             raise InputFileError(f"-: standard input cannot be read ({exc})") from None
         return _within_cap(raw, "standard input")
     try:
-        with open(p, "rb") as fh:
+        # the name as given: Path drops a trailing slash, and "log.csv/" had been read
+        with open(os.fspath(path), "rb") as fh:
             raw = read_at_most(fh, MAX_LOG_BYTES)
     except FileNotFoundError:
         raise InputFileError(f"{shown}: flight log not found") from None
     except IsADirectoryError:
         raise InputFileError(f"{shown}: is a directory, not a flight log CSV") from None
+    except NotADirectoryError as exc:
+        if str(path).endswith(os.sep):
+            raise InputFileError(f"{shown}: ends with a slash, as a folder's name does, but "
+                                 f"{printable(str(p))} is a file: give it without the slash"
+                                 ) from None
+        raise InputFileError(f"{shown}: cannot be read ({exc.strerror})") from None
     except OSError as exc:
         raise InputFileError(f"{shown}: cannot be read ({exc.strerror})") from None
     return _within_cap(raw, shown)
