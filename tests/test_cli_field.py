@@ -374,6 +374,32 @@ def test_the_figures_refuse_what_they_cannot_draw_from_python():
     example_worlds_figure(SURVEY, [world])             # a fitting world still draws
 
 
+def test_maps_say_their_wind_and_a_curves_legend_covers_no_curve():
+    # the field and path maps gave no wind (the survey's "one drawn world" neither), and the
+    # learning curves' legend, inside the axes, had covered the whole of a DQN curve
+    import dataclasses
+
+    from fluxpilot.config.scenario import PAPER, SURVEY
+    from fluxpilot.viz.figures import (field_figure, learning_curves_figure, path_figure,
+                                       wind_words)
+
+    assert field_figure(PAPER, 250.0).axes[0].get_title().endswith(
+        "\nwind 4 m/s from 320 deg, class B")
+    world = dataclasses.replace(PAPER, weather=dataclasses.replace(
+        PAPER.weather, wind_direction_deg=330.957, stability=3))
+    assert path_figure(world, {"a": [(0, 0), (0, 1)]}, flux=300.0).axes[0].get_title() \
+        .endswith(", wind 4 m/s from 331 deg, class C")
+    assert wind_words(SURVEY) == ""                   # drawn per flight: no one wind
+    fig = learning_curves_figure({"ppo (faint: its first 4,096 episodes, flown by the "
+                                  "teacher)": np.linspace(-4, -3, 400),
+                                  "dqn": np.linspace(-4.2, -3.8, 400)}, window=10,
+                                 ylabel="return")
+    fig.canvas.draw()
+    ax = fig.axes[0]
+    legend = ax.get_legend().get_window_extent()
+    assert legend.y1 <= ax.get_window_extent().y0         # below the axes, over no curve
+
+
 def test_the_inference_figure_zooms_on_a_narrow_posterior_and_ends_its_axis_at_its_tails():
     # an informative flight's posterior (246.8-259.1) had been a spike a few pixels wide on
     # the prior's decades; a flight that saw nothing had an axis from 1e-3 to 1e6

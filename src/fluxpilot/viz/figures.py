@@ -337,6 +337,21 @@ def _marker_legend(ax, dots: bool = False) -> None:
         ax.plot([], [], marker="o", color="0.35", ms=4, ls="none", label="observations")
 
 
+def wind_words(scenario: Scenario) -> str:
+    """``wind 4 m/s from 320 deg, class B`` for a scenario of one weather (the map's field
+    and plume follow it), as the inference figure says it; ``""`` where a value is drawn per
+    flight."""
+    from fluxpilot.config.stability import STABILITY_LETTERS
+
+    w = scenario.weather
+    values = (w.wind_speed_m_s, w.wind_direction_deg, w.stability)
+    if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values):
+        return ""
+    letter = STABILITY_LETTERS.get(int(w.stability), str(w.stability))
+    return (f"wind {w.wind_speed_m_s:.3g} m/s from {w.wind_direction_deg:.0f} deg, "
+            f"class {letter}")
+
+
 def field_figure(scenario: Scenario, flux: float, *, footprint: Footprint | None = None
                  ) -> Figure:
     """Heatmap of the concentration field at ``flux`` with the source and the noise isoline."""
@@ -344,8 +359,10 @@ def field_figure(scenario: Scenario, flux: float, *, footprint: Footprint | None
     ax = fig.add_subplot()
     # log colours, as a path's map: a field of 400 to 20,000 ppm had shown its hotspot alone
     draw_field(ax, scenario, flux, log=True, footprint=footprint)
+    wind = wind_words(scenario)
     ax.set_title(f"{plain(scenario.name)}: field at {flux:g} mg m$^{{-2}}$ s$^{{-1}}$, "
-                 f"z = {scenario.grid.altitude_m:g} m")
+                 f"z = {scenario.grid.altitude_m:g} m" + (f"\n{wind}" if wind else ""),
+                 fontsize=10)
     map_legend(ax, fontsize=8)
     return fig
 
@@ -365,8 +382,10 @@ def path_figure(scenario: Scenario, paths: dict, *, title: str = "", flux: float
                   dots=True, offset=(i - (len(paths) - 1) / 2) * 0.06 * scenario.grid.cell_size_m,
                   ls=LINE_STYLES[i % len(LINE_STYLES)], hover_slot=i)
     _marker_legend(ax, dots=True)
+    wind = wind_words(scenario)
     ax.set_title(f"{title or plain(scenario.name) + ': flight paths'}\nover the field at "
-                 f"{flux:.4g} mg m$^{{-2}}$ s$^{{-1}}$", fontsize=10)
+                 f"{flux:.4g} mg m$^{{-2}}$ s$^{{-1}}$" + (f", {wind}" if wind else ""),
+                 fontsize=10)
     map_legend(ax, fontsize=8, ncol=3)      # four columns were wider than the figure
     return fig
 
@@ -456,7 +475,10 @@ def learning_curves_figure(curves: dict, *, window: int = 1000, points: int = 30
     else:
         ax.set_ylabel(f"{ylabel}\n({window}-episode moving average)")
     ax.grid(alpha=0.3)
-    ax.legend(loc="lower right")
+    # below the axes, as a map's: inside, a legend of long labels (a teacher's note, a wind
+    # range) had covered a whole curve, washed out as a teacher's faint part is
+    labels = ax.get_legend_handles_labels()[1]
+    map_legend(ax, fontsize=8, ncol=1 if max(map(len, labels)) > 40 else 3)
     return fig
 
 
