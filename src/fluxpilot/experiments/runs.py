@@ -698,8 +698,8 @@ def checkpoint_digest(meta: dict, arrays: Mapping[str, np.ndarray]) -> str:
 
 def check_checkpoint_digest(p: Path, meta: dict, arrays: Mapping[str, np.ndarray]) -> None:
     """Refuse the checkpoint ``p`` whose content is not the :func:`checkpoint_digest` it was
-    written with; one without a digest (written before 0.2.0 recorded one) is taken as it
-    is.
+    written with; one without a digest (written before checkpoints recorded one) is taken
+    as it is.
 
     Raises
     ------

@@ -44,8 +44,8 @@ def gm3_to_ppm(concentration_g_m3, *, temperature: float = 298.15, pressure: flo
     >>> round(float(gm3_to_ppm(1.0, temperature=273.15, pressure=1e5)), 1)
     516.0
     """
-    # the numbers as arrays of floats, each checked: a text "101325" had passed the range
-    # check and then failed in the formula with "unsupported operand type(s) for /"
+    # each checked, text read as a float: "101325" had passed the range check and then
+    # failed in the formula with "unsupported operand type(s) for /"
     m = _floats(molar_mass, "molar_mass", "g/mol")
     if not np.all(np.isfinite(m) & (m > 0)):
         raise ValueError(f"`molar_mass` must be finite and > 0 (g/mol), got {molar_mass!r}")
@@ -69,7 +69,7 @@ def _floats(v, name: str, unit: str):
     """``v`` itself where it is a number or a numeric array (a Python float stays the weak
     scalar, a float32 float32: the formula's precision as before), else (text, a list) an
     array of floats; a ValueError naming ``name`` and its unit where it is none."""
-    if (isinstance(v, (int, float, np.number)) and not isinstance(v, (bool, np.bool_))
+    if (isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool)
             or isinstance(v, np.ndarray) and v.dtype.kind in "iuf"):
         return v
     try:

@@ -16,6 +16,7 @@ from matplotlib.figure import Figure
 from matplotlib.transforms import offset_copy
 
 from fluxpilot.config.scenario import Scenario
+from fluxpilot.config.stability import STABILITY_LETTERS
 from fluxpilot.errors import InputFileError
 from fluxpilot.files import atomic_path
 from fluxpilot.model.footprint import Footprint, build_footprint, plume_parameters
@@ -341,8 +342,6 @@ def wind_words(scenario: Scenario) -> str:
     """``wind 4 m/s from 320 deg, class B`` for a scenario of one weather (the map's field
     and plume follow it), as the inference figure says it; ``""`` where a value is drawn per
     flight."""
-    from fluxpilot.config.stability import STABILITY_LETTERS
-
     w = scenario.weather
     values = (w.wind_speed_m_s, w.wind_direction_deg, w.stability)
     if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values):
