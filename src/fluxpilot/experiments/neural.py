@@ -353,7 +353,7 @@ def _read_checkpoint(folder: RunFolder, agent: str, scenario: Scenario, run_id: 
     agent_module(agent).restore(scenario, config, state, where=str(p))
     # last: what the checks above name (a shape, a NaN, a setting) is said as that; what
     # they let through (a weight or a setting changed to another valid one) is caught here
-    check_checkpoint_digest(p, meta, {k: v for k, v in z.items() if k != "meta"})
+    check_checkpoint_digest(p, meta, z)
     return state, config, ck_id if isinstance(ck_id, str) else (run_id or _new_run_id())
 
 

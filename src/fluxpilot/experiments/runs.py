@@ -659,7 +659,7 @@ class RunFolder:
             raise InputFileError(f"{p}: was written for another scenario.toml than the one "
                                  "in its folder (SHA-256 differs); start over with --force")
         # last, as a neural checkpoint's: the checks above name what they find
-        check_checkpoint_digest(p, meta, {k: v for k, v in z.items() if k != "meta"})
+        check_checkpoint_digest(p, meta, z)
         state = TrainingState(q=np.array(q, dtype=np.float64), returns=np.array(returns),
                               episodes_done=done, rng=rng, wall_time_s=float(wall))
         return state, config, ck_id if isinstance(ck_id, str) else (run_id or _new_run_id())
@@ -696,10 +696,10 @@ def checkpoint_digest(meta: dict, arrays: Mapping[str, np.ndarray]) -> str:
     return h.hexdigest()
 
 
-def check_checkpoint_digest(p: Path, meta: dict, arrays: Mapping[str, np.ndarray]) -> None:
-    """Refuse the checkpoint ``p`` whose content is not the :func:`checkpoint_digest` it was
-    written with; one without a digest (written before checkpoints recorded one) is taken
-    as it is.
+def check_checkpoint_digest(p: Path, meta: dict, z: Mapping[str, np.ndarray]) -> None:
+    """Refuse the checkpoint ``p`` (``z``: every array of the file, its ``meta`` read as
+    ``meta``) whose content is not the :func:`checkpoint_digest` it was written with; one
+    without a digest (written before checkpoints recorded one) is taken as it is.
 
     Raises
     ------
@@ -707,6 +707,7 @@ def check_checkpoint_digest(p: Path, meta: dict, arrays: Mapping[str, np.ndarray
         Naming the file.
     """
     digest = meta.get("digest")
+    arrays = {k: v for k, v in z.items() if k != "meta"}
     if digest is not None and digest != checkpoint_digest(meta, arrays):
         raise InputFileError(f"{p}: its content is not what it was written with (its SHA-256 "
                              "differs from the one it records: edited or damaged); resume "
